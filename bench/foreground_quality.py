@@ -1,0 +1,97 @@
+"""Quality and speed of the mask-free foreground estimators on UMD_i.
+
+Compares :func:`affcorrs.foreground.depth_foreground` and
+:func:`affcorrs.foreground.image_foreground` with the UMD_i object masks
+(``*_mask.jpg > 128``) over every sample: mean / median IoU, the worst five and
+seconds per image.  Also times ``image_foreground`` on a 640x480 upscaled
+image (the size of a raw UMD / Kinect frame).
+
+Usage::
+
+    PYTHONPATH=src python bench/foreground_quality.py [--data DIR] [--show-all]
+
+``--data`` defaults to ``$AFFCORRS_UMDI`` or ``/work/shared/data/UMD_i``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from affcorrs.foreground import depth_foreground, image_foreground
+
+log = logging.getLogger("foreground_quality")
+
+
+def data_root(arg: str | None) -> Path:
+    root = Path(arg or os.environ.get("AFFCORRS_UMDI", "/work/shared/data/UMD_i"))
+    return root / "dataset" if (root / "dataset").is_dir() else root
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two boolean masks (1.0 when both are empty)."""
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=None, help="UMD_i root (or $AFFCORRS_UMDI)")
+    ap.add_argument("--show-all", action="store_true", help="log every sample")
+    ap.add_argument("--save", default=None, help="folder for side-by-side PNGs (gt | depth | image)")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+
+    root = data_root(args.data)
+    rows: dict[str, list[tuple[str, float]]] = {"depth": [], "image": []}
+    secs: dict[str, float] = {"depth": 0.0, "image": 0.0}
+    for d in sorted(p for p in root.iterdir() if p.is_dir()):
+        rgb_path = next(d.glob("*_rgb.jpg"))
+        mask_path = next(d.glob("*_mask.jpg"))
+        depth_path = next(d.glob("*_depth.png"), None)  # mug_13's depth has another frame id
+        rgb = cv2.cvtColor(cv2.imread(str(rgb_path)), cv2.COLOR_BGR2RGB)
+        gt = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) > 128
+        preds = {}
+        t = time.perf_counter()
+        preds["image"] = image_foreground(rgb)
+        secs["image"] += time.perf_counter() - t
+        if depth_path is not None:
+            depth = cv2.imread(str(depth_path), cv2.IMREAD_ANYDEPTH).astype(np.float32) / 1000.0
+            t = time.perf_counter()
+            preds["depth"] = depth_foreground(depth)
+            secs["depth"] += time.perf_counter() - t
+        for k, p in preds.items():
+            rows[k].append((d.name, iou(p, gt)))
+            if args.show_all:
+                log.info("%-14s %-5s IoU %.3f", d.name, k, rows[k][-1][1])
+        if args.save:
+            out = Path(args.save)
+            out.mkdir(parents=True, exist_ok=True)
+            tiles = [gt] + [preds.get(k, np.zeros_like(gt)) for k in ("depth", "image")]
+            vis = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
+                                 + [np.repeat(t[..., None], 3, 2).astype(np.uint8) * 255 for t in tiles], 1)
+            cv2.imwrite(str(out / f"{d.name}.png"), vis)
+
+    for k, r in rows.items():
+        v = np.array([x[1] for x in r])
+        worst = sorted(r, key=lambda x: x[1])[:5]
+        log.info("%-5s n=%d  mean IoU %.3f  median %.3f  >=0.8: %d  %.4f s/image  worst: %s", k, len(v),
+                 v.mean(), np.median(v), int((v >= 0.8).sum()), secs[k] / max(1, len(v)),
+                 ", ".join(f"{n} {s:.2f}" for n, s in worst))
+
+    big = cv2.resize(cv2.cvtColor(cv2.imread(str(next(next(root.iterdir()).glob("*_rgb.jpg")))),
+                                  cv2.COLOR_BGR2RGB), (640, 480))
+    t = time.perf_counter()
+    for _ in range(5):
+        image_foreground(big)
+    log.info("image_foreground at 640x480: %.3f s/image", (time.perf_counter() - t) / 5)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,202 @@
+"""Command line: ``affcorrs transfer | eval | demo | backbones``.
+
+Every user error (bad image, mask, config, missing weights ...) is printed as one
+message with its fix and exits with code 2; nothing half-written is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+from .errors import AffCorrsError, InputError
+
+log = logging.getLogger("affcorrs")
+
+_PART_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_RESERVED = {"overlay", "result"}
+
+
+def _parse_part(text: str) -> tuple[str, str]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"--part expects NAME=MASK.png, got {text!r}")
+    name, path = text.split("=", 1)
+    if not _PART_NAME.match(name) or name in _RESERVED:
+        raise argparse.ArgumentTypeError(
+            f"part name {name!r} must be letters, digits, '_', '-', '.' (and not {sorted(_RESERVED)})")
+    if not path:
+        raise argparse.ArgumentTypeError(f"--part {name}= needs a mask file")
+    return name, path
+
+
+def _parse_keypoint(text: str) -> tuple[float, float]:
+    try:
+        r, c = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--keypoint expects ROW,COL pixels, got {text!r}") from None
+    return r, c
+
+
+def _add_model_args(p: argparse.ArgumentParser, default_backbone: str = "dino_vits8") -> None:
+    p.add_argument("--backbone", default=default_backbone,
+                   help=f"backbone registry name (default {default_backbone}; `affcorrs backbones` lists them)")
+    p.add_argument("--weights", metavar="FILE",
+                   help="local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
+                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
+    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="affcorrs",
+        description="One-shot transfer of affordance regions (AffCorrs, CoRL 2022): segment, in a target "
+                    "image, the parts that correspond to annotated parts of a support image.")
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    ap.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("transfer", help="transfer part masks from a support image to a target image",
+                       description="Transfer each --part mask of SUPPORT_IMAGE to TARGET_IMAGE. Writes "
+                                   "DIR/<NAME>.png (0/255 mask, target resolution), DIR/<NAME>_score.npy "
+                                   "(float32 score map), DIR/overlay.png and DIR/result.json, atomically.")
+    t.add_argument("support", metavar="SUPPORT_IMAGE", help="support (reference) image")
+    t.add_argument("target", metavar="TARGET_IMAGE", help="target image")
+    t.add_argument("--part", action="append", type=_parse_part, required=True, metavar="NAME=MASK.png",
+                   help="a support part mask (repeatable), e.g. --part grasp=handle.png")
+    t.add_argument("--target-mask", metavar="MASK.png",
+                   help="target foreground mask (default: the backbone's saliency, or an image-based foreground)")
+    t.add_argument("--target-depth", metavar="DEPTH.png",
+                   help="16-bit depth (mm) of the target, for a depth foreground when the backbone has no saliency")
+    t.add_argument("--keypoint", action="append", type=_parse_keypoint, metavar="ROW,COL",
+                   help="support keypoint to transfer (repeatable); it must lie in a part mask")
+    _add_model_args(t)
+    t.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
+    t.add_argument("--out", required=True, metavar="DIR", help="output folder")
+
+    b = sub.add_parser("backbones", help="list the registered backbones",
+                       description="List backbone names, their weight sources and whether they have saliency.")
+    del b
+
+    from .eval.cli import add_eval_parser  # the benchmark harness adds its own subcommand
+
+    add_eval_parser(sub)
+    from .demo import add_demo_parser
+
+    add_demo_parser(sub)
+    return ap
+
+
+def cmd_transfer(args: argparse.Namespace) -> int:
+    from .io import load_image
+    from .pipeline import AffCorrs
+
+    parts = dict(args.part)
+    if len(parts) != len(args.part):
+        raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    t0 = time.perf_counter()
+    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=_config_with_crf(args),
+                                     device=args.device)
+    t_model = time.perf_counter() - t0
+    support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint)
+    result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
+    target = load_image(args.target, name="target image", max_pixels=model.config.max_pixels)
+    inputs = {"support_image": str(args.support), "target_image": str(args.target),
+              "parts": {n: str(p) for n, p in parts.items()}, "target_mask": args.target_mask}
+    write_transfer(args.out, target, support, result, inputs, t_model)
+    print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
+    for n, f in result.foreground_fraction().items():
+        print(f"  {n}: {100 * f:.1f}% of the target")
+    return 0
+
+
+def write_transfer(out_dir: str | Path, target, support, result, inputs: dict, t_model: float,
+                   extra_files: dict | None = None) -> None:
+    """Write one transfer's outputs atomically: masks, score maps, overlay, result.json.
+
+    Args:
+        target: ``(H, W, 3)`` uint8 target image.
+        support, result: from ``prepare_support`` / ``transfer``.
+        inputs: what the user gave (paths), copied into result.json.
+        extra_files: file name -> ``(H, W, 3)`` uint8 image to save beside (e.g. a figure).
+    """
+    import numpy as np
+
+    from .io import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
+    from .viz import overlay
+
+    with AtomicOutputDir(out_dir) as out:
+        for name, mask in result.masks.items():
+            save_mask_png(out / f"{name}.png", mask)
+            save_npy(out / f"{name}_score.npy", result.scores[name].astype(np.float32))
+        save_rgb_png(out / "overlay.png", overlay(target, result.masks))
+        for fname, img in (extra_files or {}).items():
+            save_rgb_png(out / fname, img)
+        info = {
+            **result.provenance, **inputs,
+            "background_energy": result.background_energy,
+            "foreground_fraction": result.foreground_fraction(),
+            "keypoints": {k: v.tolist() for k, v in result.keypoints.items()},
+            "seconds": {"load_model": t_model, **{f"support_{k}": v for k, v in support.seconds.items()},
+                        **result.seconds},
+        }
+        save_json(out / "result.json", info)
+
+
+def _config_with_crf(args: argparse.Namespace):
+    """The --config file (if any) with --no-crf applied, as a mapping for resolve_config."""
+    from .config import read_config_file
+
+    cfg = read_config_file(args.config) if args.config else {}
+    if getattr(args, "no_crf", False):
+        cfg = {**cfg, "crf": False}
+    return cfg
+
+
+def cmd_backbones(args: argparse.Namespace) -> int:  # noqa: ARG001
+    from . import backbones
+
+    for name in backbones.available():
+        s = backbones.get_spec(name)
+        print(f"{name:20s} {s.description}")
+        print(f"{'':20s} saliency: {'CLS attention' if s.has_saliency else 'none (mask / depth / image foreground)'}")
+        for src in s.weight_sources:
+            print(f"{'':20s} weights: {src}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    if args.version:
+        from . import __version__
+
+        print(__version__)
+        return 0
+    if args.command is None:
+        ap.print_help()
+        return 2
+    handlers = {"transfer": cmd_transfer, "backbones": cmd_backbones}
+    try:
+        if args.command in handlers:
+            return handlers[args.command](args)
+        return args.func(args)
+    except AffCorrsError as exc:
+        print(f"affcorrs: error: {exc.message}", file=sys.stderr)
+        if exc.hint:
+            print(f"  fix: {exc.hint}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # pragma: no cover
+        print("affcorrs: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

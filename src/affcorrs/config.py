@@ -1,0 +1,204 @@
+"""The one configuration object, with the paper's defaults.
+
+``Config`` is a frozen dataclass: every field is one knob of the method, named and
+commented here.  Defaults follow the paper text (Hadjivelichkov et al., CoRL 2022,
+Section 3.1 "Design choices").  ``Config.preset("released")`` gives the cluster
+counts of the authors' released code (K_T = 80 foreground and 80 background target
+clusters); see the README ("Which configuration produced the paper's tables").
+
+Resolution order, lowest to highest: paper defaults -> the backbone's calibrated
+values (its registry entry) -> a user config file or dict -> explicit overrides.
+Unknown keys are rejected everywhere.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from .errors import ConfigError
+
+VARIANTS = ("full", "ptq-only", "vqt-only")
+
+
+@dataclass(frozen=True)
+class Config:
+    # --- descriptors (Amir et al. 2021, as used by the paper) ---------------------
+    load_size: int = 256            # shorter image side fed to the backbone, in pixels
+    stride: int = 4                 # patch stride (overlapping patches); ViT-S/8 native is 8
+    layer: int = 11                 # backbone layer the part descriptors come from (-1 = last)
+    facet: str = "key"              # ViT facet: key | query | value | token (VGG: hypercolumn)
+    extra_layers: tuple[int, ...] = ()  # more layers concatenated to `layer` (VGG hypercolumns)
+    log_bin: bool = True            # 17-bin spatial log-binning of descriptors
+    keypoint_layer: int = 9         # layer of the point-correspondence descriptors (supplement)
+    bf16: bool = True               # bfloat16 autocast for the backbone forward pass
+    # --- target foreground ---------------------------------------------------------
+    saliency_threshold: float = 0.065          # on the min-max normalised CLS attention map
+    saliency_heads: tuple[int, ...] = (0, 2, 4, 5)  # heads averaged (Amir et al., ViT-S/8)
+    # --- clustering (Section 3.1 "Pre-processing") ---------------------------------
+    n_query_clusters: int = 10      # K_Q: k-means clusters of the support query region
+    n_target_clusters: int = 10     # K_T: k-means clusters of the salient target
+    n_background_clusters: int = 0  # clusters of the non-salient target; 0 = saliency mask as is
+    kmeans_iters: int = 30          # Lloyd iterations (k-means++ seeding)
+    seed: int = 0                   # seed of every random choice (k-means init)
+    # --- matching (Section 3.1, Eqs. 1-4) ------------------------------------------
+    tau_qt: float = 0.2             # forward-matching softmax temperature (Eq. 1)
+    tau_tr: float = 0.02            # backward-matching softmax temperature (Eq. 3)
+    variant: str = "full"           # full: S = V_QT * P_TQ; ptq-only (V=1); vqt-only (P=1)
+    # --- post-processing ------------------------------------------------------------
+    background_energy: float | None = None  # constant background energy; None = K_Q / (2 K_T)
+    crf: bool = True                # dense CRF; False = threshold scores at the background energy
+    crf_iterations: int = 10        # mean-field iterations
+    crf_gaussian_sxy: float = 3.0   # smoothness kernel: spatial std (px)
+    crf_gaussian_compat: float = 3.0  # smoothness kernel weight
+    crf_bilateral_sxy: float = 80.0   # appearance kernel: spatial std (px)
+    crf_bilateral_srgb: float = 13.0  # appearance kernel: colour std (0-255)
+    crf_bilateral_compat: float = 10.0  # appearance kernel weight
+    # --- object-relative geometry (offline backbones, issue 4) ---------------------
+    geometry_weight: float = 0.0    # weight of object-normalised coordinates appended to
+                                    # descriptors (0 = off, the paper's method)
+    # --- limits -------------------------------------------------------------------------
+    max_pixels: int = 40_000_000    # larger input images are refused
+
+    def __post_init__(self) -> None:
+        _check(self)
+
+    # -- derived -------------------------------------------------------------------------
+    @property
+    def resolved_background_energy(self) -> float:
+        """The CRF background energy: the explicit value, else K_Q / (2 K_T)."""
+        if self.background_energy is not None:
+            return float(self.background_energy)
+        return self.n_query_clusters / (2.0 * self.n_target_clusters)
+
+    def replace(self, **changes: Any) -> "Config":
+        """A copy with ``changes`` applied (unknown keys rejected)."""
+        return Config.from_dict({**self.to_dict(), **changes})
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    # -- construction ----------------------------------------------------------------
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = "config") -> "Config":
+        """Build from a mapping; unknown keys and wrong types raise ConfigError."""
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
+                              "write the config as `key: value` pairs")
+        unknown = sorted(set(data) - set(cls.keys()))
+        if unknown:
+            raise ConfigError(f"{source}: unknown config key(s) {', '.join(map(repr, unknown))}",
+                              f"valid keys are: {', '.join(cls.keys())}")
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name in data:
+                kwargs[f.name] = _coerce(f, data[f.name], source)
+        try:
+            return cls(**kwargs)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as exc:  # pragma: no cover - defensive
+            raise ConfigError(f"{source}: {exc}") from None
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Config":
+        """Load a YAML (.yaml/.yml) or JSON file."""
+        return cls.from_dict(read_config_file(path), source=str(path))
+
+    @classmethod
+    def preset(cls, name: str) -> "Config":
+        """``paper`` (the paper text) or ``released`` (the authors' released code)."""
+        if name not in PRESETS:
+            raise ConfigError(f"unknown preset {name!r}", f"choose one of {sorted(PRESETS)}")
+        return cls.from_dict(PRESETS[name])
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Section 3.1: K_Q = K_T = 10, background energy K_Q / (2 K_T) = 0.5.
+    "paper": {},
+    # The authors' released code: 80 foreground + 80 background target clusters and
+    # background energy 0.5 * K_Q / K_T = 0.0625 (the same formula, other counts).
+    "released": {"n_target_clusters": 80, "n_background_clusters": 80},
+}
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """Read a YAML or JSON mapping from ``path`` (ConfigError on any problem)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {p} does not exist", "check the path given to --config")
+    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        if p.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text)
+        else:
+            data = json.loads(text)
+    except Exception as exc:  # noqa: BLE001 - any parse error is the user's file
+        raise ConfigError(f"config file {p} cannot be parsed: {exc}",
+                          "write valid YAML (.yaml/.yml) or JSON (.json)") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {p} must hold a mapping, not a {type(data).__name__}",
+                          "write the config as `key: value` pairs")
+    return data
+
+
+def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
+    """Check (and lightly convert) one value against the field's declared type."""
+    name, t = f.name, str(f.type)
+    bad = ConfigError(f"{source}: {name} = {value!r} has the wrong type (expected {t})")
+    if t.startswith("tuple"):
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+            raise bad
+        return tuple(value)
+    if t == "bool":
+        if not isinstance(value, bool):
+            raise bad
+        return value
+    if t == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise bad
+        return value
+    if t.startswith("float"):
+        if value is None and "None" in t:
+            return None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise bad
+        return float(value)
+    if t == "str":
+        if not isinstance(value, str):
+            raise bad
+        return value
+    return value
+
+
+def _check(c: Config) -> None:
+    """Value checks shared by every way of building a Config."""
+    def need(ok: bool, msg: str) -> None:
+        if not ok:
+            raise ConfigError(msg)
+
+    need(c.load_size >= 16, f"load_size must be >= 16, got {c.load_size}")
+    need(c.stride >= 1, f"stride must be >= 1, got {c.stride}")
+    need(c.n_query_clusters >= 1, f"n_query_clusters must be >= 1, got {c.n_query_clusters}")
+    need(c.n_target_clusters >= 1, f"n_target_clusters must be >= 1, got {c.n_target_clusters}")
+    need(c.n_background_clusters >= 0, f"n_background_clusters must be >= 0, got {c.n_background_clusters}")
+    need(c.kmeans_iters >= 1, f"kmeans_iters must be >= 1, got {c.kmeans_iters}")
+    need(c.tau_qt > 0 and c.tau_tr > 0, "tau_qt and tau_tr must be > 0")
+    need(c.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {c.variant!r}")
+    need(c.background_energy is None or c.background_energy >= 0, "background_energy must be >= 0 or null")
+    need(0.0 <= c.saliency_threshold <= 1.0, "saliency_threshold must be in [0, 1]")
+    need(c.crf_iterations >= 1, "crf_iterations must be >= 1")
+    need(c.geometry_weight >= 0, "geometry_weight must be >= 0")
+    need(c.max_pixels >= 1, "max_pixels must be >= 1")

@@ -1,0 +1,33 @@
+"""Errors raised at affcorrs' public boundaries.
+
+Every error carries a message naming the offending input and a ``hint`` saying how
+to fix it.  The CLI turns any :class:`AffCorrsError` into one line on stderr and
+exit code 2; library users can catch the specific subclasses.
+"""
+
+from __future__ import annotations
+
+
+class AffCorrsError(Exception):
+    """Base class: a problem with the user's input or environment, not a bug."""
+
+    def __init__(self, message: str, hint: str | None = None) -> None:
+        self.message = message
+        self.hint = hint
+        super().__init__(message if hint is None else f"{message}\n  fix: {hint}")
+
+
+class InputError(AffCorrsError, ValueError):
+    """An image, mask, depth map or keypoint list that cannot be used."""
+
+
+class ConfigError(AffCorrsError, ValueError):
+    """An unknown key, a bad value or an unreadable config file."""
+
+
+class WeightsError(AffCorrsError, FileNotFoundError):
+    """Missing, unreadable or mismatched model weights."""
+
+
+class DatasetError(AffCorrsError, ValueError):
+    """A benchmark folder or sample that does not follow the expected layout."""

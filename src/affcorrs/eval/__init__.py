@@ -1,0 +1,1 @@
+"""Evaluation on the UMD_i one-shot affordance benchmark: pairs, metrics, harness."""

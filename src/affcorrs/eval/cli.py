@@ -1,0 +1,87 @@
+"""``affcorrs eval umdi``: the UMD_i one-shot affordance benchmark from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from typing import Any
+
+__all__ = ["add_eval_parser", "cmd_eval_umdi"]
+
+
+def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
+    """Add ``eval`` (with its ``umdi`` benchmark) to the top-level subparsers ``sub``."""
+    from ..config import VARIANTS
+    from .baselines import FOOTPRINTS
+    from .harness import METHODS, TARGET_MASKS
+    from .umdi import ENV_VAR, SPLITS
+
+    e = sub.add_parser("eval", help="run a benchmark (UMD_i)",
+                       description="Evaluate on a benchmark. `affcorrs eval umdi --help` for the UMD_i options.")
+    esub = e.add_subparsers(dest="benchmark", metavar="BENCHMARK")
+    e.set_defaults(func=lambda args: (e.print_help(), 2)[1])
+
+    u = esub.add_parser(
+        "umdi", help="UMD_i one-shot affordance transfer (paper Section 4.1)",
+        description="Transfer each support object's ground-truth affordance part to every target of the "
+                    "split and score it (IoU, weighted F-beta). Writes pairs.csv (row by row), summary.json, "
+                    "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
+                    "--out resumes (settings must match).")
+    u.add_argument("--split", required=True, choices=SPLITS, help="intra-class or inter-class pairs")
+    u.add_argument("--backbone", default="dino_vits8", help="backbone registry name (default dino_vits8)")
+    u.add_argument("--weights", metavar="FILE",
+                   help="weights file, or `random` (explicit random init: numbers say nothing about accuracy); "
+                        "default $AFFCORRS_WEIGHTS, else the backbone's own source")
+    u.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
+    u.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    u.add_argument("--target-mask", choices=TARGET_MASKS, default="saliency",
+                   help="target foreground: the backbone's own (saliency; depth/image fallback for backbones "
+                        "without saliency) or the dataset object mask (default saliency)")
+    u.add_argument("--method", choices=METHODS, default="affcorrs",
+                   help="affcorrs (default) or a baseline: whole-object (predict the whole target foreground), "
+                        "nearest-neighbour (per-descriptor nearest neighbours)")
+    u.add_argument("--variant", choices=VARIANTS, default="full",
+                   help="AffCorrs variant (Appendix A): full, ptq-only, vqt-only; the one-sided variants sweep "
+                        "the background threshold on the reported pairs (no CRF)")
+    u.add_argument("--nn-footprint", choices=FOOTPRINTS, default="cell",
+                   help="nearest-neighbour: marked patch -> pixels as its stride cell (default) or its full patch")
+    u.add_argument("--limit", type=int, metavar="N", help="only the first N pairs (round-robin over affordances)")
+    u.add_argument("--workers", type=int, default=1, metavar="N", help="processes (default 1: in-process)")
+    u.add_argument("--data", metavar="DIR", help=f"UMD_i folder (default ${ENV_VAR} or ../shared/data/UMD_i)")
+    u.add_argument("--compare", nargs="+", default=[], metavar="DIR",
+                   help="other `affcorrs eval umdi` output folders to add as rows of report.md")
+    u.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    u.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it exists)")
+    u.set_defaults(func=cmd_eval_umdi)
+    return e
+
+
+def cmd_eval_umdi(args: argparse.Namespace) -> int:
+    """Run the benchmark; prints the headline numbers.  Returns the exit code."""
+    from ..config import read_config_file
+    from .harness import run_umdi
+
+    logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(),
+                                                    logging.INFO))
+    cfg = read_config_file(args.config) if args.config else {}
+    if args.no_crf:
+        cfg = {**cfg, "crf": False}
+    s = run_umdi(args.out, args.split, data_root=args.data, method=args.method, variant=args.variant,
+                 backbone=args.backbone, weights=args.weights, config=cfg, target_mask=args.target_mask,
+                 limit=args.limit, workers=args.workers, device=args.device, footprint=args.nn_footprint,
+                 compare=args.compare)
+    w = s.get("weights")
+    wdesc = "none" if w is None else ("RANDOM-INIT (not pretrained)" if not w.get("pretrained") else w.get("path"))
+    print(f"umdi {s['split']}: {s['method']}" + (f" {s['variant']}" if s.get("variant") else "")
+          + f" | backbone {s['backbone']} | weights {wdesc} | target mask {s['target_mask']}")
+    for a, v in (s.get("per_affordance") or {}).items():
+        print(f"  {a:11s} n={v['n']:5d}  IoU {v['iou']:.3f}  Fw {v['fw']:.3f}")
+    m = s.get("mean") or {}
+    mi, mf = m.get("iou"), m.get("fw")
+    if mi is not None and not math.isnan(mi):
+        print(f"  {'mean':11s} n={s['n_pairs']:5d}  IoU {mi:.3f}  Fw {mf:.3f}")
+    if s.get("sweep"):
+        print(f"  swept threshold {s['sweep']['threshold']:g} (chosen on these pairs)")
+    print(f"  {s['seconds']:.1f} s; wrote pairs.csv, summary.json, report.md to {args.out}")
+    return 0

@@ -1,0 +1,804 @@
+"""The one gate for affcorrs' inputs (images, part masks, depth maps) and outputs.
+
+Every loader accepts a path (``str`` / :class:`pathlib.Path`), a :class:`PIL.Image.Image`
+or a :class:`numpy.ndarray`, and either returns a clean array or raises
+:class:`~affcorrs.errors.InputError` whose message names the input and the problem and
+whose hint says how to fix it.
+
+Conversion conventions (all logged):
+
+* **Images** are returned as ``H x W x 3`` ``uint8`` RGB, with the EXIF orientation applied.
+
+  - Grayscale (``1``, ``L``, ``I;16``, ``I``, ``F``) is replicated to three channels (info log).
+  - 16-bit / 32-bit / float images are scaled to 8 bit *by the image's own maximum*
+    (``round(v * 255 / max)``, negatives clipped to 0; an all-zero image stays black) with a
+    warning, because their absolute range is unknown.
+  - Transparency (``RGBA``, ``LA``, ``PA``, ``P`` with a transparency entry, ``H x W x 4``
+    arrays) is **composited on white** (``rgb * a + 255 * (1 - a)``) with a warning when any
+    pixel is not fully opaque; fully opaque alpha is dropped silently.  White is chosen
+    because transparent cut-outs of objects are usually shown on white and because black
+    would blend into dark object parts.
+  - ``CMYK`` / ``YCbCr`` / ``LAB`` / ``HSV`` are converted to RGB by PIL (info log).
+  - Arrays: ``uint8`` is taken as is; ``uint16`` follows the 16-bit rule; other integer
+    dtypes must lie in ``[0, 255]``; float arrays must be finite and in ``[0, 1]`` and are
+    mapped with ``round(v * 255)``; ``H x W`` and ``H x W x 1`` are grayscale,
+    ``H x W x 4`` is RGBA.  Anything else is refused, naming the shape / dtype.
+
+* **Masks** are returned as ``H x W`` ``bool``; see :func:`load_mask` for the rules.
+
+* **Depth** is returned as ``H x W`` ``float32`` metres; see :func:`load_depth`.
+
+Outputs are written through :class:`AtomicOutputDir` so that a failed run never leaves a
+half-written result folder behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import struct
+import tempfile
+import threading
+import warnings
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any, Union
+
+import numpy as np
+from PIL import Image, ImageFile, ImageOps, UnidentifiedImageError
+
+from affcorrs.errors import InputError
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "MAX_PIXELS",
+    "ImageSource",
+    "load_image",
+    "load_mask",
+    "load_depth",
+    "AtomicOutputDir",
+    "save_mask_png",
+    "save_npy",
+    "save_json",
+    "save_rgb_png",
+]
+
+#: Default upper limit on ``width * height`` of any loaded image / mask / depth map.
+MAX_PIXELS: int = 40_000_000
+
+ImageSource = Union[str, os.PathLike, Image.Image, np.ndarray]
+
+#: Fraction of pixels that must be near 0 or near the maximum for a mask to count as a
+#: JPEG-compressed binary mask (and be thresholded rather than refused).
+_NEAR_BINARY_FRACTION = 0.98
+#: "Near" tolerance, as a fraction of the mask's full scale (32 grey levels out of 255).
+_NEAR_BINARY_TOL = 32.0 / 255.0
+#: Relative tolerance on the aspect ratio for a wrong-size mask to be resized.
+_ASPECT_TOL = 0.01
+
+_PIL_ERRORS: tuple[type[BaseException], ...] = (
+    OSError,
+    SyntaxError,
+    ValueError,
+    EOFError,
+    zlib.error,
+    struct.error,
+    Image.DecompressionBombError,
+)
+_pil_lock = threading.Lock()
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _describe(name: str, src: Any) -> str:
+    """Human label for an input, e.g. ``"part mask 'grasp' (handle.png)"``."""
+    if isinstance(src, (str, os.PathLike)):
+        return f"{name} ({Path(src).name})"
+    return name
+
+
+def _size_str(h: int, w: int) -> str:
+    return f"{w}x{h} px (width x height)"
+
+
+@contextlib.contextmanager
+def _strict_pil() -> Iterator[None]:
+    """Make PIL refuse truncated files and leave bomb checks to us for the duration."""
+    with _pil_lock:
+        old = ImageFile.LOAD_TRUNCATED_IMAGES
+        ImageFile.LOAD_TRUNCATED_IMAGES = False
+        try:
+            with warnings.catch_warnings():
+                # We check the pixel count ourselves; PIL's warning would only be noise.
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                yield
+        finally:
+            ImageFile.LOAD_TRUNCATED_IMAGES = old
+
+
+def _check_pixels(label: str, h: int, w: int, max_pixels: int) -> None:
+    if h <= 0 or w <= 0:
+        raise InputError(
+            f"{label} has no pixels ({_size_str(h, w)})",
+            "pass a non-empty image",
+        )
+    if h * w > max_pixels:
+        raise InputError(
+            f"{label} is {_size_str(h, w)} = {h * w:,} pixels, over the limit of "
+            f"{max_pixels:,}",
+            "downscale the image first, or raise max_pixels if you really need it",
+        )
+
+
+def _open_path(src: str | os.PathLike, label: str, max_pixels: int) -> Image.Image:
+    """Open and fully decode an image file, refusing missing, corrupt and huge files."""
+    path = Path(src)
+    if not path.exists():
+        raise InputError(f"{label}: file not found: {path}", "check the path and its spelling")
+    if path.is_dir():
+        raise InputError(f"{label}: {path} is a directory, not an image file",
+                         "pass the path of an image file")
+    try:
+        with _strict_pil():
+            try:
+                img = Image.open(path)
+            except UnidentifiedImageError:
+                raise InputError(
+                    f"{label}: {path} is not a readable image file",
+                    "use a PNG or JPEG image (check the file is not empty, text, or "
+                    "a different format with an image extension)",
+                ) from None
+            with img:  # always closes the file handle, also on errors
+                w, h = img.size
+                _check_pixels(label, h, w, max_pixels)  # header size, before decoding
+                if img.format == "PNG":
+                    img.verify()  # chunk CRCs and IEND; the object is unusable afterwards
+                else:
+                    img.load()
+            if img.format == "PNG":
+                img = Image.open(path)
+                with img:
+                    img.load()
+    except InputError:
+        raise
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"{label}: {path} is too large to decode safely ({exc})",
+                         "downscale the image first") from None
+    except PermissionError:
+        raise InputError(f"{label}: permission denied reading {path}",
+                         "check the file's permissions") from None
+    except _PIL_ERRORS as exc:
+        raise InputError(
+            f"{label}: {path} is truncated or corrupt ({exc})",
+            "re-export or re-download the file",
+        ) from None
+    return img
+
+
+def _decode_pil(img: Image.Image, label: str, max_pixels: int) -> Image.Image:
+    """Make sure an in-memory PIL image is decoded and within the pixel limit."""
+    w, h = img.size
+    _check_pixels(label, h, w, max_pixels)
+    try:
+        with _strict_pil():
+            img.load()
+    except _PIL_ERRORS as exc:
+        raise InputError(f"{label}: the PIL image cannot be decoded ({exc})",
+                         "re-open the source file; it may be truncated or corrupt") from None
+    return img
+
+
+def _exif_transpose(img: Image.Image, label: str) -> Image.Image:
+    try:
+        out = ImageOps.exif_transpose(img)
+    except Exception as exc:  # malformed EXIF must not make an image unusable
+        logger.warning("%s: could not apply EXIF orientation (%s); using pixels as stored",
+                       label, exc)
+        return img
+    return img if out is None else out
+
+
+def _scale_by_max(arr: np.ndarray) -> np.ndarray:
+    """Scale a non-negative numeric array to uint8 by its own maximum (0 stays 0)."""
+    a = np.clip(arr.astype(np.float64), 0.0, None)
+    peak = float(a.max()) if a.size else 0.0
+    if peak <= 0.0:
+        return np.zeros(a.shape, dtype=np.uint8)
+    return np.floor(a * (255.0 / peak) + 0.5).astype(np.uint8)
+
+
+def _composite_white(rgb: np.ndarray, alpha: np.ndarray, label: str) -> np.ndarray:
+    """Composite ``H x W x 3`` uint8 ``rgb`` with ``H x W`` uint8 ``alpha`` on white."""
+    if alpha.min() == 255:
+        return rgb
+    n = int(np.count_nonzero(alpha < 255))
+    logger.warning(
+        "%s has transparency (%d of %d pixels not opaque); composited on white",
+        label, n, alpha.size,
+    )
+    a = alpha.astype(np.float32)[..., None] / 255.0
+    out = rgb.astype(np.float32) * a + 255.0 * (1.0 - a)
+    return np.floor(out + 0.5).astype(np.uint8)
+
+
+def _gray_to_rgb(gray: np.ndarray) -> np.ndarray:
+    return np.repeat(gray[..., None], 3, axis=2)
+
+
+def _pil_to_rgb(img: Image.Image, label: str) -> np.ndarray:
+    """Convert a decoded PIL image of any mode to ``H x W x 3`` uint8 RGB."""
+    mode = img.mode
+    if mode == "RGB":
+        return np.asarray(img, dtype=np.uint8)
+    if mode in ("1", "L"):
+        logger.info("%s is grayscale (mode %s); converted to RGB", label, mode)
+        return _gray_to_rgb(np.asarray(img.convert("L"), dtype=np.uint8))
+    if mode.startswith("I") or mode == "F":
+        logger.warning(
+            "%s is a %s image (mode %s); scaled to 8 bit by its maximum and converted to RGB",
+            label, "float" if mode == "F" else "16/32-bit", mode,
+        )
+        arr = np.asarray(img)
+        if arr.ndim == 3:  # e.g. I;16 RGB variants (rare)
+            return _scale_by_max(arr[..., :3])
+        return _gray_to_rgb(_scale_by_max(arr))
+    if mode == "P":
+        if "transparency" in img.info:
+            img = img.convert("RGBA")
+            mode = "RGBA"
+        else:
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    if mode == "PA":
+        img, mode = img.convert("RGBA"), "RGBA"
+    if mode in ("LA", "La"):
+        arr = np.asarray(img.convert("LA"), dtype=np.uint8)
+        logger.info("%s is grayscale (mode %s); converted to RGB", label, mode)
+        return _composite_white(_gray_to_rgb(arr[..., 0]), arr[..., 1], label)
+    if mode in ("RGBA", "RGBa"):
+        arr = np.asarray(img.convert("RGBA"), dtype=np.uint8)
+        return _composite_white(np.ascontiguousarray(arr[..., :3]), arr[..., 3], label)
+    logger.info("%s has mode %s; converted to RGB", label, mode)
+    try:
+        return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"{label} has unsupported image mode {mode!r} ({exc})",
+                         "convert it to an 8-bit RGB PNG or JPEG") from None
+
+
+def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
+    """Convert a user array to ``H x W x 3`` uint8 RGB following the module rules."""
+    shape = tuple(arr.shape)
+    hint_shape = "pass an H x W x 3 uint8 RGB array (H x W grayscale and H x W x 4 RGBA also work)"
+    if arr.ndim == 3 and arr.shape[0] in (1, 3, 4) and arr.shape[2] not in (1, 3, 4):
+        raise InputError(f"{label} has shape {shape}, which looks channels-first",
+                         "transpose it to H x W x C, e.g. arr.transpose(1, 2, 0)")
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (1, 3, 4)):
+        raise InputError(f"{label} has shape {shape}; expected H x W, H x W x 3 or H x W x 4",
+                         hint_shape)
+    h, w = shape[:2]
+    _check_pixels(label, h, w, max_pixels)
+
+    dt = arr.dtype
+    if dt == np.uint8:
+        a8 = arr
+    elif dt == np.bool_:
+        raise InputError(f"{label} is a boolean array of shape {shape}, not an image",
+                         "did you pass a mask as the image? " + hint_shape)
+    elif dt == np.uint16:
+        logger.warning("%s is a uint16 array; scaled to 8 bit by its maximum", label)
+        a8 = _scale_by_max(arr)
+    elif np.issubdtype(dt, np.integer):
+        lo, hi = int(arr.min()), int(arr.max())
+        if lo < 0 or hi > 255:
+            raise InputError(
+                f"{label} is a {dt} array of shape {shape} with values in [{lo}, {hi}], "
+                "outside [0, 255]",
+                "convert it to uint8 (0..255) or to float in [0, 1]",
+            )
+        a8 = arr.astype(np.uint8)
+    elif np.issubdtype(dt, np.floating):
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"{label} (float array of shape {shape}) contains NaN or inf",
+                             "replace non-finite values before passing the image")
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < 0.0 or hi > 1.0:
+            raise InputError(
+                f"{label} is a float array of shape {shape} with values in "
+                f"[{lo:.4g}, {hi:.4g}]; float images must lie in [0, 1]",
+                "divide by 255 (if it holds 0..255 values) or convert it to uint8",
+            )
+        a8 = np.floor(arr.astype(np.float64) * 255.0 + 0.5).astype(np.uint8)
+    else:
+        raise InputError(f"{label} has unsupported dtype {dt} (shape {shape})", hint_shape)
+
+    if a8.ndim == 2 or a8.shape[2] == 1:
+        logger.info("%s is grayscale (shape %s); converted to RGB", label, shape)
+        return _gray_to_rgb(a8.reshape(h, w))
+    if a8.shape[2] == 4:
+        return _composite_white(np.ascontiguousarray(a8[..., :3]), a8[..., 3], label)
+    return np.array(a8, dtype=np.uint8, order="C", copy=True)
+
+
+# --------------------------------------------------------------------------- images
+
+
+def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """Load an image as ``H x W x 3`` ``uint8`` RGB.
+
+    Args:
+        src: a file path, a :class:`PIL.Image.Image`, or an array (``H x W x 3`` uint8;
+            ``H x W`` / ``H x W x 1`` grayscale, ``H x W x 4`` RGBA, ``uint16`` and float
+            in ``[0, 1]`` are converted — see the module docstring).
+        name: how to refer to the input in messages, e.g. ``"support image"``.
+        max_pixels: refuse images with more than this many pixels (checked on the file
+            header, before decoding).  PIL's own decompression-bomb guard
+            (``2 * Image.MAX_IMAGE_PIXELS``, ~179 M by default) still applies above that.
+
+    Returns:
+        ``H x W x 3`` ``uint8`` C-contiguous array (a new array, never a view of ``src``).
+
+    Raises:
+        InputError: missing / unreadable / truncated file, too many pixels, bad array.
+    """
+    label = _describe(name, src)
+    if isinstance(src, np.ndarray):
+        return _array_to_rgb(src, label, max_pixels)
+    if isinstance(src, Image.Image):
+        img = _decode_pil(src, label, max_pixels)
+    elif isinstance(src, (str, os.PathLike)):
+        img = _open_path(src, label, max_pixels)
+    else:
+        raise InputError(f"{label} has unsupported type {type(src).__name__}",
+                         "pass a file path, a PIL image or a numpy array")
+    img = _exif_transpose(img, label)
+    rgb = _pil_to_rgb(img, label)
+    return np.array(rgb, dtype=np.uint8, order="C", copy=True)
+
+
+# --------------------------------------------------------------------------- masks
+
+
+def _pil_mask_array(img: Image.Image, label: str) -> np.ndarray:
+    """Raw mask values of a PIL image: ``H x W`` or ``H x W x C`` (alpha dropped / used)."""
+    mode = img.mode
+    if mode == "1":
+        return np.asarray(img, dtype=bool)
+    if mode == "P":
+        # Palette masks are label maps: use the indices, not the palette colours.
+        return np.asarray(img)
+    if mode == "PA":
+        img, mode = img.convert("LA"), "LA"
+    if mode in ("LA", "La", "RGBA", "RGBa"):
+        arr = np.asarray(img.convert("LA" if mode.startswith("L") else "RGBA"))
+        return _drop_alpha(arr, label)
+    if mode not in ("L", "RGB", "F") and not mode.startswith("I"):
+        img = img.convert("RGB")
+    return np.asarray(img)
+
+
+def _drop_alpha(arr: np.ndarray, label: str) -> np.ndarray:
+    """Drop the alpha channel of ``H x W x 2|4`` mask data, or use it if colour is flat."""
+    colour, alpha = arr[..., :-1], arr[..., -1]
+    if colour.min() == colour.max() and alpha.min() != alpha.max():
+        logger.warning("%s: colour channels are constant; using the alpha channel as the mask",
+                       label)
+        return alpha
+    return colour
+
+
+def _to_single_channel(arr: np.ndarray, label: str) -> np.ndarray:
+    """``H x W x C`` -> ``H x W``: the first channel if all are equal, else the channel max."""
+    if arr.ndim == 2:
+        return arr
+    if arr.shape[2] == 1:
+        return arr[..., 0]
+    first = arr[..., 0]
+    if all(np.array_equal(first, arr[..., c]) for c in range(1, arr.shape[2])):
+        return first
+    logger.info("%s has %d differing channels; using the maximum over channels",
+                label, arr.shape[2])
+    return arr.max(axis=2)
+
+
+def _binarize(values: np.ndarray, label: str) -> np.ndarray:
+    """Turn ``H x W`` numeric / bool mask values into a bool mask (see :func:`load_mask`)."""
+    if values.dtype == np.bool_:
+        return values.copy()
+    if not (np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)):
+        raise InputError(f"{label} has unsupported dtype {values.dtype}",
+                         "pass a bool array or a 0/255 (or 0/1) uint8 image")
+    if np.issubdtype(values.dtype, np.floating) and not np.all(np.isfinite(values)):
+        raise InputError(f"{label} contains NaN or inf", "pass a finite 0/1 mask")
+    lo = values.min()
+    if lo < 0:
+        raise InputError(f"{label} has negative values (min {lo})", "pass a 0/1 or 0/255 mask")
+    peak = values.max()
+    if peak == 0:
+        return np.zeros(values.shape, dtype=bool)
+    nonzero = values != 0
+    if np.all(values[nonzero] == peak):
+        return nonzero  # exactly two levels: {0, v}, e.g. {0, 1} or {0, 255}
+    tol = _NEAR_BINARY_TOL * float(peak)
+    v = values.astype(np.float64)
+    near = (v <= tol) | (v >= float(peak) - tol)
+    frac = float(np.count_nonzero(near)) / near.size
+    if frac >= _NEAR_BINARY_FRACTION:
+        logger.warning(
+            "%s is not strictly binary (%.1f%% of pixels near 0 or %s, e.g. JPEG artefacts); "
+            "thresholded at half the maximum",
+            label, 100.0 * frac, peak,
+        )
+        return v > float(peak) / 2.0
+    raise InputError(
+        f"{label} looks like a grey-level image, not a binary mask (only {100.0 * frac:.1f}% "
+        f"of pixels are near 0 or the maximum {peak})",
+        "save the part mask as a black/white PNG (0 = background, 255 = part)",
+    )
+
+
+def _aspect_matches(h: int, w: int, eh: int, ew: int) -> bool:
+    return abs((w / h) / (ew / eh) - 1.0) <= _ASPECT_TOL
+
+
+def load_mask(
+    src: ImageSource,
+    shape: tuple[int, int],
+    name: str = "mask",
+    allow_full: bool = False,
+) -> np.ndarray:
+    """Load a binary part mask as ``H x W`` ``bool`` matching ``shape = (H, W)``.
+
+    Rules, in order:
+
+    1. **Channels.**  PIL ``1`` masks are bool; ``P`` masks use palette *indices*; alpha is
+       dropped (``LA`` / ``RGBA`` / ``H x W x 2|4`` arrays), unless the colour channels are
+       constant and alpha varies, in which case alpha is the mask (warning).  Remaining
+       ``H x W x C`` data use the first channel if all channels are equal, else the
+       maximum over channels.
+    2. **Values.**  Values of exactly two levels ``{0, v}`` (``{0, 1}``, ``{0, 255}``, ...)
+       and bool are taken as is (non-zero = part).  Otherwise, if at least 98% of pixels
+       lie within ``32/255`` of the full scale of 0 or of the maximum (JPEG-compressed
+       masks), the mask is thresholded at half the maximum with a warning; else it is
+       refused as a grey-level image.
+    3. **Size.**  A mask of a different size whose aspect ratio matches ``shape`` within
+       1% is resized with nearest neighbour (warning); otherwise it is refused, naming
+       both sizes.
+    4. **Content.**  An empty mask is refused; a full mask (every pixel set) is refused
+       unless ``allow_full``.
+
+    Args:
+        src: a file path, a PIL image, or an ``H x W`` / ``H x W x C`` array.
+        shape: ``(H, W)`` of the image the mask belongs to.
+        name: label for messages, e.g. ``"part mask 'grasp'"``.
+        allow_full: accept a mask covering the whole image.
+
+    Returns:
+        ``H x W`` ``bool`` array.
+
+    Raises:
+        InputError: unreadable file, grey-level data, size mismatch, empty / full mask.
+        ValueError: ``shape`` is not two positive ints (a programming error).
+    """
+    eh, ew = _check_shape_arg(shape)
+    label = _describe(name, src)
+    if isinstance(src, np.ndarray):
+        raw = src
+        if raw.ndim == 3 and raw.shape[2] in (2, 4):
+            raw = _drop_alpha(raw, label)
+        if raw.ndim not in (2, 3) or (raw.ndim == 3 and raw.shape[2] > 4) or 0 in raw.shape:
+            raise InputError(f"{label} has shape {tuple(src.shape)}; expected H x W",
+                             "pass an H x W bool (or 0/255 uint8) array")
+    elif isinstance(src, Image.Image):
+        raw = _pil_mask_array(_exif_transpose(_decode_pil(src, label, MAX_PIXELS), label), label)
+    elif isinstance(src, (str, os.PathLike)):
+        raw = _pil_mask_array(_exif_transpose(_open_path(src, label, MAX_PIXELS), label), label)
+    else:
+        raise InputError(f"{label} has unsupported type {type(src).__name__}",
+                         "pass a file path, a PIL image or a numpy array")
+
+    mask = _binarize(_to_single_channel(np.asarray(raw), label), label)
+
+    h, w = mask.shape
+    resized = False
+    if (h, w) != (eh, ew):
+        if not _aspect_matches(h, w, eh, ew):
+            raise InputError(
+                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}, "
+                "and the aspect ratios differ",
+                "save the mask at the image's size (same width and height)",
+            )
+        logger.warning("%s is %s but the image is %s; resized with nearest neighbour",
+                       label, _size_str(h, w), _size_str(eh, ew))
+        pil = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
+        mask = np.asarray(pil.resize((ew, eh), Image.Resampling.NEAREST)) > 127
+        resized = True
+
+    if not mask.any():
+        extra = " after resizing to the image size" if resized else ""
+        raise InputError(f"{label} is empty{extra}: nothing to transfer",
+                         "mark the part with non-zero (white) pixels")
+    if not allow_full and mask.all():
+        raise InputError(
+            f"{label} covers every pixel of the image",
+            "a part mask must mark only the part (white) on a black background; "
+            "check it is not inverted",
+        )
+    return np.ascontiguousarray(mask)
+
+
+def _check_shape_arg(shape: Any) -> tuple[int, int]:
+    try:
+        eh, ew = (int(v) for v in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"shape must be (H, W), got {shape!r}") from None
+    if eh <= 0 or ew <= 0:
+        raise ValueError(f"shape must be two positive ints, got {shape!r}")
+    return eh, ew
+
+
+# --------------------------------------------------------------------------- depth
+
+
+_DEPTH_HINT = "depth must be a 16-bit PNG in millimetres (or a float array / .npy in metres)"
+
+
+def load_depth(
+    src: ImageSource,
+    shape: tuple[int, int] | None,
+    name: str = "depth",
+) -> np.ndarray:
+    """Load a depth map as ``H x W`` ``float32`` metres (0 = missing).
+
+    Accepted inputs:
+
+    * 16-bit PNG (PIL mode ``I;16*``) or 32-bit integer image (mode ``I``) in
+      **millimetres**, divided by 1000;
+    * float TIFF (mode ``F``) or a ``.npy`` file / float array in **metres**;
+    * integer arrays of >= 16 bits (``uint16``, ``int32``, ...) in millimetres.
+
+    8-bit images / arrays are refused (they cannot hold metric depth).  Non-finite values
+    become 0 with a warning; negative values and all-zero maps are refused; a float map
+    with values over 100 m triggers a "looks like millimetres" warning.
+
+    Args:
+        src: path (PNG / TIFF / ``.npy``), PIL image, or ``H x W`` (or ``H x W x 1``) array.
+        shape: expected ``(H, W)``; ``None`` skips the check.  A mismatch is refused.
+        name: label for messages.
+
+    Returns:
+        ``H x W`` ``float32`` depth in metres.
+
+    Raises:
+        InputError: see above.
+    """
+    label = _describe(name, src)
+    if isinstance(src, (str, os.PathLike)) and Path(src).suffix.lower() == ".npy":
+        path = Path(src)
+        if not path.exists():
+            raise InputError(f"{label}: file not found: {path}", "check the path")
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as exc:
+            raise InputError(f"{label}: {path} is not a readable .npy array ({exc})",
+                             "save it with numpy.save") from None
+        arr = _depth_from_array(arr, label)
+    elif isinstance(src, np.ndarray):
+        arr = _depth_from_array(src, label)
+    elif isinstance(src, (Image.Image, str, os.PathLike)):
+        img = (_decode_pil(src, label, MAX_PIXELS) if isinstance(src, Image.Image)
+               else _open_path(src, label, MAX_PIXELS))
+        mode = img.mode
+        if mode.startswith("I;16") or mode == "I":
+            raw = np.asarray(img)
+            arr = _depth_from_array(raw.astype(np.int64) if raw.dtype.kind in "iu" else raw,
+                                    label, assume_mm=True)
+        elif mode == "F":
+            arr = _depth_from_array(np.asarray(img, dtype=np.float32), label)
+        else:
+            raise InputError(f"{label} is an 8-bit image (mode {mode}), not a depth map",
+                             _DEPTH_HINT)
+    else:
+        raise InputError(f"{label} has unsupported type {type(src).__name__}",
+                         "pass a file path, a PIL image or a numpy array")
+
+    h, w = arr.shape
+    if shape is not None:
+        eh, ew = _check_shape_arg(shape)
+        if (h, w) != (eh, ew):
+            raise InputError(f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}",
+                             "the depth map must be registered to the RGB image at the same size")
+    return arr
+
+
+def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> np.ndarray:
+    """Validate and convert a depth array (ints = mm, floats = m) to float32 metres."""
+    shape = tuple(arr.shape)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[..., 0]
+    if arr.ndim != 2 or 0 in arr.shape:
+        raise InputError(f"{label} has shape {shape}; expected H x W", _DEPTH_HINT)
+    dt = arr.dtype
+    if dt == np.bool_ or (np.issubdtype(dt, np.integer) and dt.itemsize == 1):
+        raise InputError(f"{label} is an 8-bit ({dt}) array, not a depth map", _DEPTH_HINT)
+    if np.issubdtype(dt, np.integer):
+        if int(arr.min()) < 0:
+            raise InputError(f"{label} has negative values (min {int(arr.min())} mm)",
+                             _DEPTH_HINT)
+        out = (arr.astype(np.float64) / 1000.0).astype(np.float32)
+    elif np.issubdtype(dt, np.floating):
+        out = arr.astype(np.float32, copy=True)
+        bad = ~np.isfinite(out)
+        if bad.any():
+            logger.warning("%s: %d non-finite values set to 0 (missing depth)",
+                           label, int(bad.sum()))
+            out[bad] = 0.0
+        if float(out.min()) < 0.0:
+            raise InputError(f"{label} has negative depth (min {float(out.min()):.4g} m)",
+                             "depth must be non-negative metres (0 = missing)")
+        if not assume_mm and float(out.max()) > 100.0:
+            logger.warning("%s: float depth up to %.1f m looks like millimetres; "
+                           "float depth is taken as metres", label, float(out.max()))
+    else:
+        raise InputError(f"{label} has unsupported dtype {dt}", _DEPTH_HINT)
+    if not out.any():
+        raise InputError(f"{label} is all zero (no valid depth)", "check the depth file")
+    return np.ascontiguousarray(out)
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+class AtomicOutputDir:
+    """Stage output files and publish them into ``out_dir`` only if the block succeeds.
+
+    Usage::
+
+        with AtomicOutputDir("results/mug") as staging:
+            save_mask_png(staging / "grasp.png", mask)
+            save_json(staging / "summary.json", info)
+
+    ``staging`` is a fresh temporary directory created next to ``out_dir`` (same
+    filesystem, so moves are renames).  On normal exit every staged file (subfolders
+    included) is moved into ``out_dir`` with :func:`os.replace` — creating ``out_dir`` if
+    needed and overwriting files of the same name, leaving other existing files alone —
+    and the staging directory is removed.  If the block raises, the staging directory is
+    deleted and ``out_dir`` is left exactly as it was (not even created).
+
+    Each file move is atomic; the set of moves is not (a crash between two renames can
+    publish some files but not others).
+    """
+
+    def __init__(self, out_dir: str | os.PathLike) -> None:
+        self.out_dir = Path(out_dir).absolute()
+        self.staging: Path | None = None
+
+    def __enter__(self) -> Path:
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise InputError(f"output folder {self.out_dir} exists and is not a folder",
+                             "choose another output path or remove the file")
+        anchor = self.out_dir.parent
+        while not anchor.exists():  # staging must not create out_dir's missing parents
+            anchor = anchor.parent
+        try:
+            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.staging-",
+                                                 dir=anchor))
+        except OSError as exc:
+            raise InputError(f"cannot create a staging folder for {self.out_dir} in {anchor} "
+                             f"({exc})", "check the output location is writable") from None
+        return self.staging
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
+        staging = self.staging
+        assert staging is not None
+        try:
+            if exc_type is None:
+                self._publish(staging)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+            self.staging = None
+        return False
+
+    def _publish(self, staging: Path) -> None:
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            for root, dirs, files in os.walk(staging):
+                rel = Path(root).relative_to(staging)
+                dest_root = self.out_dir / rel
+                for d in dirs:
+                    (dest_root / d).mkdir(exist_ok=True)
+                for f in files:
+                    os.replace(Path(root) / f, dest_root / f)
+        except OSError as exc:
+            raise InputError(f"cannot write results into {self.out_dir} ({exc})",
+                             "check the output folder is writable and has free space") from None
+
+
+def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
+    """Write a file via a temporary sibling and :func:`os.replace` (never half-written)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_mask_png(path: str | os.PathLike, mask: np.ndarray) -> Path:
+    """Save an ``H x W`` bool mask as an 8-bit PNG with values 0 / 255."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be H x W, got shape {mask.shape}")
+    if mask.dtype != np.bool_:
+        if not np.isin(mask, (0, 1)).all():
+            raise ValueError("mask must be bool (or contain only 0 and 1)")
+        mask = mask.astype(bool)
+    img = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
+    return _write_atomic(path, lambda fh: img.save(fh, format="PNG"))
+
+
+def save_rgb_png(path: str | os.PathLike, img: np.ndarray) -> Path:
+    """Save an ``H x W x 3`` uint8 RGB image as PNG."""
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"image must be H x W x 3 uint8, got shape {img.shape} {img.dtype}")
+    pil = Image.fromarray(np.ascontiguousarray(img), mode="RGB")
+    return _write_atomic(path, lambda fh: pil.save(fh, format="PNG"))
+
+
+def save_npy(path: str | os.PathLike, arr: np.ndarray) -> Path:
+    """Save an array with :func:`numpy.save` (no pickles; the name is used verbatim)."""
+    a = np.asarray(arr)
+    return _write_atomic(path, lambda fh: np.save(fh, a, allow_pickle=False))
+
+
+def _to_jsonable(obj: Any) -> Any:
+    """Recursively convert numpy scalars / arrays, paths and tuples to JSON types.
+
+    Non-finite floats become ``None`` so the file stays strict JSON.
+    """
+    if isinstance(obj, dict):
+        return {_json_key(k): _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [_to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _to_jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if obj is None or isinstance(obj, str):
+        return obj
+    raise TypeError(f"cannot save {type(obj).__name__} to JSON")
+
+
+def _json_key(k: Any) -> str | int | float | bool | None:
+    if isinstance(k, np.generic):
+        return k.item()
+    if isinstance(k, os.PathLike):
+        return os.fspath(k)
+    return k
+
+
+def save_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Save ``obj`` as JSON (indent 2, key order kept, numpy values converted)."""
+    text = json.dumps(_to_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n"
+    data = text.encode("utf-8")
+    return _write_atomic(path, lambda fh: fh.write(data))

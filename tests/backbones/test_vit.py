@@ -1,0 +1,143 @@
+"""ViT backbones: every registry variant, built with random weights (no network)."""
+
+import pytest
+import torch
+
+from affcorrs import backbones
+from affcorrs.backbones.vit import _finish_block
+from affcorrs.errors import WeightsError
+
+VITS = ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vits14_reg"]
+
+
+@pytest.fixture(scope="module", params=VITS)
+def vit(request):
+    return backbones.create(request.param, "random", stride=4, bf16=False)
+
+
+def test_grid_and_facets(vit):
+    p = vit.patch_size
+    H, W = 2 * p + 8, 3 * p
+    x = torch.rand(3, H, W)
+    dim = vit.model.embed_dim
+    out = vit.extract(x, (11, 9), "key", saliency=True)
+    assert out.grid.shape == (1 + (H - p) // 4, 1 + (W - p) // 4)
+    assert out.maps[11].shape == (*out.grid.shape, dim) and out.maps[9].shape == out.maps[11].shape
+    assert out.saliency.shape == out.grid.shape
+    assert out.saliency.min() == 0 and out.saliency.max() == pytest.approx(1.0)
+    assert not vit.weights.pretrained
+
+
+def test_one_pass_equals_separate_passes(vit):
+    x = torch.rand(3, 40, 40)
+    both = vit.extract(x, (5, 11), "key", saliency=False)
+    only5 = vit.extract(x, (5,), "key", saliency=False)
+    assert torch.allclose(both.maps[5], only5.maps[5], atol=1e-5)
+
+
+def test_token_facet_equals_timm_forward():
+    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+    x = torch.rand(3, 32, 32)
+    out = vit.extract(x, (11,), "token", saliency=False)
+    xn = ((x - vit.mean) / vit.std)[None]
+    ref = vit.model.forward_features(xn)  # stride 8 = native: timm's own forward (final norm applied)
+    ours = vit.model.norm(out.maps[11].reshape(1, -1, 384))
+    assert torch.allclose(ours, ref[:, 1:], atol=1e-4)
+
+
+def test_finish_block_matches_block():
+    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+    blk = vit.model.blocks[3]
+    x = torch.randn(1, 17, 384)
+    y = blk.norm1(x)
+    with torch.no_grad():
+        assert torch.allclose(_finish_block(blk, x, y, blk.attn.qkv(y), 6), blk(x), atol=1e-5)
+
+
+def test_saliency_is_cls_attention():
+    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+    x = torch.rand(3, 32, 32)
+    out = vit.extract(x, (11,), "key", saliency=True, saliency_heads=(0, 2))
+    # naive attention of the last block from its input
+    m = vit.model
+    with torch.no_grad():
+        h = m.norm_pre(m._pos_embed(m.patch_embed.proj(((x - vit.mean) / vit.std)[None]).permute(0, 2, 3, 1)))
+        for b in m.blocks[:11]:
+            h = b(h)
+        qkv = m.blocks[11].attn.qkv(m.blocks[11].norm1(h)).reshape(1, -1, 3, 6, 64).permute(2, 0, 3, 1, 4)
+        a = ((qkv[0] @ qkv[1].transpose(-1, -2)) * 64 ** -0.5).softmax(-1)[0, [0, 2], 0, 1:].mean(0)
+    a = (a - a.min()) / (a.max() - a.min())
+    assert torch.allclose(out.saliency.reshape(-1), a, atol=1e-5)
+
+
+def test_bf16_close_to_fp32():
+    x = torch.rand(3, 48, 48)
+    a = backbones.create("dino_vits8", "random", stride=4, bf16=False).extract(x, (11,), "key", False).maps[11]
+    b = backbones.create("dino_vits8", "random", stride=4, bf16=True).extract(x, (11,), "key", False).maps[11]
+    cos = torch.nn.functional.cosine_similarity(a.reshape(-1, 384), b.reshape(-1, 384), dim=1)
+    assert cos.min() > 0.99
+
+
+# ------------------------------------------------------------------ weights
+
+
+def _vits8_state(seed=0):
+    import timm
+
+    torch.manual_seed(seed)
+    return timm.create_model("vit_small_patch8_224.dino", pretrained=False, num_classes=0).state_dict()
+
+
+def test_load_official_layout(dino_file):
+    bb = backbones.create("dino_vits8", dino_file, stride=4)
+    sd = torch.load(dino_file, weights_only=True)
+    assert torch.equal(bb.model.blocks[0].attn.qkv.weight, sd["blocks.0.attn.qkv.weight"])
+    assert bb.weights.source == "file" and len(bb.weights.sha256) == 64
+
+
+def test_load_training_checkpoint_and_safetensors(tmp_path):
+    from safetensors.torch import save_file
+
+    sd = _vits8_state(1)
+    ck = {"teacher": {f"module.backbone.{k}": v for k, v in sd.items()}, "epoch": 3}
+    torch.save(ck, tmp_path / "ck.pth")
+    bb = backbones.create("dino_vits8", tmp_path / "ck.pth")
+    assert torch.equal(bb.model.pos_embed, sd["pos_embed"])
+    save_file(sd, str(tmp_path / "m.safetensors"))
+    bb2 = backbones.create("dino_vits8", tmp_path / "m.safetensors")
+    assert torch.equal(bb2.model.norm.weight, sd["norm.weight"])
+
+
+class Evil:  # an arbitrary pickled object: refused by weights_only
+    pass
+
+
+def test_mismatched_missing_and_unsafe_weights(tmp_path, dino_file):
+    with pytest.raises(WeightsError, match="does not"):
+        backbones.create("dino_vitb8", dino_file)  # ViT-S weights into ViT-B
+    sd = _vits8_state()
+    del sd["blocks.3.mlp.fc1.weight"]
+    torch.save(sd, tmp_path / "partial.pth")
+    with pytest.raises(WeightsError, match="missing key"):
+        backbones.create("dino_vits8", tmp_path / "partial.pth")
+    with pytest.raises(WeightsError, match="does not exist"):
+        backbones.create("dino_vits8", tmp_path / "nope.pth")
+    torch.save({"x": Evil()}, tmp_path / "evil.pth")
+    with pytest.raises(WeightsError, match="cannot be read safely"):
+        backbones.create("dino_vits8", tmp_path / "evil.pth")
+
+
+def test_no_weights_offline_names_the_fix(monkeypatch):
+    monkeypatch.setenv("AFFCORRS_OFFLINE", "1")
+    monkeypatch.delenv("AFFCORRS_WEIGHTS", raising=False)
+    monkeypatch.setattr("affcorrs.backbones.vit._hf_cached_file", lambda name: None)
+    with pytest.raises(WeightsError) as e:
+        backbones.create("dino_vits8", None)
+    msg = str(e.value)
+    assert "dino_deitsmall8_pretrain.pth" in msg and "--weights" in msg and "vgg16_hed" in msg
+
+
+def test_registry_lists_required_names():
+    names = backbones.available()
+    for n in VITS + ["vgg16_hed"]:
+        assert n in names

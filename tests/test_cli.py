@@ -1,0 +1,157 @@
+"""`affcorrs transfer` end to end, and every bad input: exit 2, one message, no partial output."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from affcorrs.cli import main
+from conftest import make_scene
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("in")
+    s, sp = make_scene(0)
+    t, _ = make_scene(6, seed=1)
+    Image.fromarray(s).save(d / "support.png")
+    Image.fromarray(t).save(d / "target.png")
+    for n, m in sp.items():
+        Image.fromarray(m.astype(np.uint8) * 255).save(d / f"{n}.png")
+    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nbf16: false\n")
+    return d
+
+
+def run(files, dino_file, out, *extra, weights=True):
+    args = ["transfer", str(files / "support.png"), str(files / "target.png"),
+            "--part", f"grasp={files / 'grasp.png'}", "--part", f"body={files / 'body.png'}",
+            "--config", str(files / "small.yaml"), "--out", str(out), *extra]
+    if weights:
+        args += ["--weights", str(dino_file)]
+    return main(args)
+
+
+def test_transfer_end_to_end_official_layout(files, dino_file, tmp_path, capsys):
+    out = tmp_path / "res"
+    assert run(files, dino_file, out) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["body.png", "body_score.npy", "grasp.png", "grasp_score.npy", "overlay.png", "result.json"]
+    m = np.array(Image.open(out / "grasp.png"))
+    assert m.shape == (96, 128) and set(np.unique(m)) <= {0, 255}
+    s = np.load(out / "grasp_score.npy", allow_pickle=False)
+    assert s.dtype == np.float32 and s.shape == (96, 128)
+    info = json.loads((out / "result.json").read_text())
+    assert info["backbone"] == "dino_vits8"
+    assert info["weights"]["path"].endswith("dino_deitsmall8_pretrain.pth") and len(info["weights"]["sha256"]) == 64
+    assert info["config"]["load_size"] == 64 and info["config"]["crf"] is True
+    assert set(info["foreground_fraction"]) == {"grasp", "body"}
+    assert info["foreground_fraction"]["grasp"] == pytest.approx((m == 255).mean())
+    assert {"backbone", "matching", "crf", "load_model"} <= set(info["seconds"])
+    assert Image.open(out / "overlay.png").size == (128, 96)
+
+
+def test_no_crf_is_threshold(files, dino_file, tmp_path):
+    out = tmp_path / "res"
+    assert run(files, dino_file, out, "--no-crf") == 0
+    m = np.array(Image.open(out / "grasp.png")) == 255
+    s = np.load(out / "grasp_score.npy")
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["crf"] is False
+    np.testing.assert_array_equal(m, s > info["background_energy"])
+
+
+def _bad(files, dino_file, tmp_path, capsys, *extra, weights=True, **replace):
+    out = tmp_path / "bad"
+    args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}
+    args.update(replace)
+    argv = ["transfer", str(args["support"]), str(args["target"]), "--part", f"grasp={args['grasp']}",
+            "--config", str(files / "small.yaml"), "--out", str(out), *extra]
+    if weights:
+        argv += ["--weights", str(dino_file)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert not out.exists(), "no partial output on error"
+    assert "Traceback" not in err and "fix:" in err
+    return err
+
+
+def test_bad_images(files, dino_file, tmp_path, capsys):
+    txt = tmp_path / "notes.png"
+    txt.write_text("not an image")
+    assert "notes.png" in _bad(files, dino_file, tmp_path, capsys, support=txt)
+    trunc = tmp_path / "trunc.png"
+    trunc.write_bytes((files / "target.png").read_bytes()[:300])
+    assert "trunc.png" in _bad(files, dino_file, tmp_path, capsys, target=trunc)
+    assert "missing.jpg" in _bad(files, dino_file, tmp_path, capsys, target=tmp_path / "missing.jpg")
+
+
+def test_huge_image_refused(files, dino_file, tmp_path, capsys):
+    cfg = tmp_path / "tiny_limit.yaml"
+    cfg.write_text("load_size: 64\nstride: 8\nmax_pixels: 1000\n")
+    err = _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg))
+    assert "pixel" in err.lower()
+
+
+def test_bad_masks(files, dino_file, tmp_path, capsys):
+    empty = tmp_path / "empty.png"
+    Image.fromarray(np.zeros((96, 128), np.uint8)).save(empty)
+    assert "empty" in _bad(files, dino_file, tmp_path, capsys, grasp=empty)
+    wrong = tmp_path / "wrong.png"
+    Image.fromarray(np.full((50, 50), 255, np.uint8)).save(wrong)
+    assert "50" in _bad(files, dino_file, tmp_path, capsys, grasp=wrong)
+    full = tmp_path / "full.png"
+    Image.fromarray(np.full((96, 128), 255, np.uint8)).save(full)
+    assert "full" in _bad(files, dino_file, tmp_path, capsys, grasp=full).lower()
+    grey = tmp_path / "grey.png"
+    Image.fromarray(np.tile(np.arange(128, dtype=np.uint8), (96, 1))).save(grey)
+    assert "binary" in _bad(files, dino_file, tmp_path, capsys, grasp=grey)
+
+
+def test_resized_mask_with_matching_aspect_warns(files, dino_file, tmp_path, caplog):
+    half = tmp_path / "half.png"
+    m = np.array(Image.open(files / "grasp.png"))
+    Image.fromarray(m[::2, ::2]).save(half)
+    out = tmp_path / "ok"
+    code = main(["transfer", str(files / "support.png"), str(files / "target.png"), "--part", f"grasp={half}",
+                 "--config", str(files / "small.yaml"), "--weights", str(dino_file), "--out", str(out), "--no-crf"])
+    assert code == 0 and (out / "grasp.png").exists()
+    assert any("resiz" in r.getMessage().lower() for r in caplog.records)
+
+
+def test_bad_config_and_weights(files, dino_file, tmp_path, capsys, monkeypatch):
+    cfg = tmp_path / "typo.yaml"
+    cfg.write_text("strid: 8\n")
+    assert "strid" in _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg))
+    assert "does not exist" in _bad(files, dino_file, tmp_path, capsys, "--weights", str(tmp_path / "w.pth"),
+                                    weights=False)
+    monkeypatch.setattr("affcorrs.backbones.vit._hf_cached_file", lambda name: None)
+    monkeypatch.delenv("AFFCORRS_WEIGHTS", raising=False)
+    err = _bad(files, dino_file, tmp_path, capsys, weights=False)
+    assert "vgg16_hed" in err and "--weights" in err
+
+
+def test_env_weights(files, dino_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("AFFCORRS_WEIGHTS", str(dino_file))
+    out = tmp_path / "env"
+    assert run(files, dino_file, out, "--no-crf", weights=False) == 0
+    assert json.loads((out / "result.json").read_text())["weights"]["path"] == str(dino_file.resolve())
+
+
+def test_bad_part_syntax(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["transfer", "a.png", "b.png", "--part", "grasp", "--out", "x"])
+    assert e.value.code == 2
+    assert "NAME=MASK" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sub", [[], ["transfer"], ["eval", "umdi"], ["demo"], ["backbones"]])
+def test_help_is_complete(sub):
+    r = subprocess.run([sys.executable, "-m", "affcorrs.cli", *sub, "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "usage: affcorrs" in r.stdout
+    if sub == ["transfer"]:
+        for flag in ("--part", "--target-mask", "--backbone", "--weights", "--config", "--no-crf", "--out"):
+            assert flag in r.stdout

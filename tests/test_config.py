@@ -1,0 +1,56 @@
+import json
+
+import pytest
+
+from affcorrs.config import Config
+from affcorrs.errors import ConfigError
+
+
+def test_paper_defaults():
+    c = Config()
+    assert (c.load_size, c.stride, c.layer, c.facet, c.log_bin) == (256, 4, 11, "key", True)
+    assert (c.n_query_clusters, c.n_target_clusters, c.tau_qt, c.tau_tr) == (10, 10, 0.2, 0.02)
+    assert c.background_energy is None and c.resolved_background_energy == 0.5  # K_Q / (2 K_T)
+    assert c.crf is True and c.seed == 0
+
+
+def test_released_preset_energy():
+    c = Config.preset("released")
+    assert (c.n_target_clusters, c.n_background_clusters) == (80, 80)
+    assert c.resolved_background_energy == pytest.approx(0.5 * 10 / 80)
+
+
+def test_frozen_and_replace():
+    c = Config()
+    with pytest.raises(Exception):
+        c.stride = 8  # type: ignore[misc]
+    d = c.replace(stride=8, background_energy=0.3)
+    assert d.stride == 8 and d.resolved_background_energy == 0.3 and c.stride == 4
+
+
+@pytest.mark.parametrize("bad", [{"strid": 4}, {"stride": "4"}, {"crf": 1}, {"tau_qt": 0},
+                                 {"variant": "both"}, {"saliency_heads": [0.5]}])
+def test_rejects_bad(bad):
+    with pytest.raises(ConfigError):
+        Config.from_dict(bad)
+
+
+def test_unknown_key_message_lists_valid_keys():
+    with pytest.raises(ConfigError) as e:
+        Config.from_dict({"n_clusters": 3})
+    assert "n_clusters" in str(e.value) and "n_query_clusters" in str(e.value)
+
+
+def test_files(tmp_path):
+    y = tmp_path / "c.yaml"
+    y.write_text("stride: 8\nn_target_clusters: 20\nbackground_energy: null\n")
+    c = Config.from_file(y)
+    assert c.stride == 8 and c.n_target_clusters == 20 and c.resolved_background_energy == 0.25
+    j = tmp_path / "c.json"
+    j.write_text(json.dumps(c.to_dict()))
+    assert Config.from_file(j) == c
+    (tmp_path / "bad.yaml").write_text("stride: [\n")
+    with pytest.raises(ConfigError, match="cannot be parsed"):
+        Config.from_file(tmp_path / "bad.yaml")
+    with pytest.raises(ConfigError, match="does not exist"):
+        Config.from_file(tmp_path / "nope.yaml")

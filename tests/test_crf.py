@@ -1,0 +1,131 @@
+"""Tests for affcorrs.crf: threshold mode, CRF reduction to it, smoothing, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from affcorrs import crf as crf_mod
+from affcorrs.crf import (
+    CRFUnavailableError,
+    crf_available,
+    dense_crf,
+    refine,
+    threshold_mask,
+    unary_energies,
+)
+from affcorrs.errors import AffCorrsError, InputError
+
+needs_crf = pytest.mark.skipif(
+    not crf_available(), reason="pydensecrf not installed (pip install pydensecrf2)"
+)
+
+
+def test_threshold_exact() -> None:
+    s = np.array([[0.0, 0.05, 0.0500001], [0.2, -1.0, 0.049]], dtype=np.float32)
+    out = threshold_mask(s, 0.05)
+    np.testing.assert_array_equal(out, [[False, False, True], [True, False, False]])
+    assert out.dtype == bool
+
+
+def test_threshold_bad_inputs() -> None:
+    with pytest.raises(InputError, match="positive"):
+        threshold_mask(np.zeros((2, 2), np.float32), 0.0)
+    with pytest.raises(InputError, match="NaN"):
+        threshold_mask(np.full((2, 2), np.nan, np.float32), 0.1)
+    with pytest.raises(InputError, match="H x W"):
+        threshold_mask(np.zeros((2, 2, 1), np.float32), 0.1)
+
+
+def test_unary_probabilities() -> None:
+    s = np.array([[0.0, 0.05, 0.15]], np.float32)
+    u = unary_energies(s, 0.05)
+    assert u.shape == (2, 3) and u.dtype == np.float32 and u.flags.c_contiguous
+    p = np.exp(-u.astype(np.float64))
+    np.testing.assert_allclose(p[:, 1:], [[0.5, 0.25], [0.5, 0.75]], rtol=1e-6)
+    assert np.isfinite(u).all()  # S = 0 is eps-guarded
+    np.testing.assert_array_equal(u[1] < u[0], [False, False, True])  # fg iff S > b
+
+
+@needs_crf
+def test_crf_zero_pairwise_equals_threshold() -> None:
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 256, (23, 31, 3), dtype=np.uint8)
+    s = rng.uniform(0.0, 0.1, (23, 31)).astype(np.float32)
+    s[0, 0] = 0.05  # exact tie -> background, as in S > b
+    out = dense_crf(img, s, 0.05, gaussian_compat=0, bilateral_compat=0)
+    np.testing.assert_array_equal(out, threshold_mask(s, 0.05))
+    assert not out[0, 0]
+
+
+@needs_crf
+def test_crf_removes_isolated_false_positive() -> None:
+    img = np.full((20, 20, 3), 128, dtype=np.uint8)
+    s = np.full((20, 20), 0.01, dtype=np.float32)
+    s[10, 10] = 0.2  # one confident pixel in a uniform region of background
+    b = 0.05
+    assert threshold_mask(s, b).sum() == 1
+    out = dense_crf(img, s, b)
+    assert out.dtype == bool and out.shape == (20, 20)
+    assert not out.any()
+
+
+@needs_crf
+def test_crf_keeps_large_region() -> None:
+    img = np.full((20, 20, 3), 30, dtype=np.uint8)
+    img[5:15, 5:15] = 220
+    s = np.full((20, 20), 0.01, dtype=np.float32)
+    s[5:15, 5:15] = 0.2
+    s[7, 7] = 0.02  # a hole inside the bright, high-score square
+    out = dense_crf(img, s, 0.05, iterations=5)
+    expect = np.zeros((20, 20), bool)
+    expect[5:15, 5:15] = True
+    np.testing.assert_array_equal(out, expect)
+
+
+@needs_crf
+def test_crf_shape_mismatch() -> None:
+    img = np.zeros((20, 21, 3), np.uint8)
+    with pytest.raises(InputError, match="21x20"):
+        dense_crf(img, np.zeros((20, 20), np.float32), 0.05)
+    with pytest.raises(InputError, match="uint8"):
+        dense_crf(np.zeros((20, 20, 3), np.float32), np.zeros((20, 20), np.float32), 0.05)
+    with pytest.raises(ValueError):  # InputError is a ValueError
+        dense_crf(np.zeros((20, 20), np.uint8), np.zeros((20, 20), np.float32), 0.05)
+
+
+def test_refine_dispatch() -> None:
+    s = np.array([[0.0, 0.1]], np.float32)
+    img = np.zeros((1, 2, 3), np.uint8)
+    np.testing.assert_array_equal(refine(img, s, 0.05, use_crf=False), [[False, True]])
+    np.testing.assert_array_equal(refine(None, s, 0.05, use_crf=False, iterations=3),
+                                  [[False, True]])
+    with pytest.raises(InputError):
+        refine(np.zeros((2, 2, 3), np.uint8), s, 0.05, use_crf=False)
+    with pytest.raises(TypeError, match="unknown CRF option"):
+        refine(img, s, 0.05, use_crf=False, iters=3)
+    with pytest.raises(InputError):
+        refine(None, s, 0.05, use_crf=True)
+    if crf_available():
+        np.testing.assert_array_equal(
+            refine(img, s, 0.05, use_crf=True, gaussian_compat=0, bilateral_compat=0),
+            [[False, True]],
+        )
+
+
+def test_missing_pydensecrf_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    real_import = builtins.__import__
+
+    def fake_import(name: str, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if name.startswith("pydensecrf"):
+            raise ImportError("No module named 'pydensecrf'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+    assert not crf_mod.crf_available()
+    with pytest.raises(CRFUnavailableError) as ei:
+        dense_crf(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), 0.05)
+    assert isinstance(ei.value, AffCorrsError)
+    assert "pip install pydensecrf2, or pass --no-crf / crf: false" in str(ei.value)

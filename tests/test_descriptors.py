@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+import torch
+
+from affcorrs.backbones.base import PatchGrid
+from affcorrs.descriptors import (N_BINS, l2_normalize, log_bin, log_bin_reference, patch_to_pixels,
+                                  pixel_to_patch_mask, resized_shape)
+
+
+def test_grid_convention():
+    g = PatchGrid.for_image(256, 341, 8, 4)
+    assert g.shape == (63, 84) and g.n == 63 * 84
+    c = g.centers()
+    assert c[0].tolist() == [3.5, 3.5] and c[1].tolist() == [3.5, 7.5] and c[84].tolist() == [7.5, 3.5]
+
+
+def test_log_bin_matches_reference_5x5():
+    torch.manual_seed(0)
+    d = torch.randn(5, 5, 4, dtype=torch.float64)
+    out = log_bin(d)
+    assert out.shape == (5, 5, N_BINS * 4) == (5, 5, 68)
+    np.testing.assert_allclose(out.numpy(), log_bin_reference(d.numpy()), atol=1e-12)
+
+
+def test_log_bin_exact_values_on_ramp():
+    # one channel holding i*10 + j: the 9 single-patch bins of the centre patch (2, 2) by hand
+    d = torch.tensor([[[i * 10.0 + j] for j in range(5)] for i in range(5)], dtype=torch.float64)
+    assert log_bin(d)[2, 2, :9].tolist() == [11, 12, 13, 21, 22, 23, 31, 32, 33]
+    # corner patch (0, 0): neighbours outside the grid clamp to the border
+    assert log_bin(d)[0, 0, :9].tolist() == [0, 0, 1, 0, 0, 1, 10, 10, 11]
+
+
+def test_log_bin_border_cells_exact():
+    d = torch.tensor([[[i * 10.0 + j] for j in range(5)] for i in range(5)], dtype=torch.float64)
+    b = log_bin(d)[2, 2].tolist()
+    # ring order: (-1,-1) (-1,0) (-1,1) (0,-1) (0,1) (1,-1) (1,0) (1,1), each a 3x3 mean at offset 3, clamped
+    corner = lambda r, c: np.mean([i * 10 + j for i in range(max(r - 1, 0), min(r + 2, 5))
+                                   for j in range(max(c - 1, 0), min(c + 2, 5))])
+    want = [corner(0, 0), corner(0, 2), corner(0, 4), corner(2, 0), corner(2, 4), corner(4, 0), corner(4, 2), corner(4, 4)]
+    assert b[9:] == pytest.approx(want)
+    assert want[:3] == [5.5, 7.0, 8.5]
+
+
+def test_l2_normalize():
+    x = torch.tensor([[3.0, 4.0], [0.0, 0.0]])
+    assert torch.allclose(l2_normalize(x), torch.tensor([[0.6, 0.8], [0.0, 0.0]]))
+
+
+def test_resized_shape():
+    assert resized_shape(480, 640, 256) == (256, 341)
+    assert resized_shape(640, 480, 256) == (341, 256)
+    assert resized_shape(100, 100, 64) == (64, 64)
+
+
+def test_patch_mask_and_back():
+    g = PatchGrid.for_image(64, 64, 8, 8)  # 8x8 grid, no overlap
+    m = torch.zeros(128, 128, dtype=torch.bool)
+    m[:64, :64] = True  # top-left quarter of the original image
+    q = pixel_to_patch_mask(m, g).reshape(8, 8)
+    assert q[:4, :4].all() and not q[4:].any() and not q[:, 4:].any()
+    up = patch_to_pixels(q.float().reshape(-1), g, (128, 128))
+    assert up.shape == (128, 128)
+    assert torch.allclose(up[:56, :56], torch.tensor(1.0)) and torch.allclose(up[72:, :], torch.tensor(0.0))
+
+
+def test_patch_to_pixels_constant_and_identity():
+    g = PatchGrid.for_image(40, 40, 8, 4)
+    v = torch.full((g.n,), 0.25)
+    assert torch.allclose(patch_to_pixels(v, g, (30, 50)), torch.tensor(0.25))
+    # at a resolution equal to the resized image, patch centres take their own value
+    v = torch.arange(g.n, dtype=torch.float32)
+    out = patch_to_pixels(v, g, (40, 40))
+    c = g.centers()
+    # centres are at half-pixels (3.5 + 4k): the mean of the 2x2 pixels around a centre is its value
+    r, cc = int(c[10, 0]), int(c[10, 1])
+    assert out[r:r + 2, cc:cc + 2].mean().item() == pytest.approx(10.0, abs=1e-4)

@@ -1,0 +1,486 @@
+"""Tests for affcorrs.io: every bad input gives an InputError; conversions are exact."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from affcorrs.errors import InputError
+from affcorrs.io import (
+    AtomicOutputDir,
+    load_depth,
+    load_image,
+    load_mask,
+    save_json,
+    save_mask_png,
+    save_npy,
+    save_rgb_png,
+)
+
+RNG = np.random.default_rng(0)
+
+
+def _rgb(h: int = 32, w: int = 48) -> np.ndarray:
+    return RNG.integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def _save(tmp_path: Path, name: str, arr: np.ndarray, mode: str | None = None, **kw) -> Path:
+    p = tmp_path / name
+    Image.fromarray(arr, mode=mode).save(p, **kw) if mode else Image.fromarray(arr).save(p, **kw)
+    return p
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def test_load_rgb_png_roundtrip(tmp_path: Path) -> None:
+    a = _rgb()
+    out = load_image(_save(tmp_path, "a.png", a))
+    assert out.dtype == np.uint8 and out.shape == a.shape
+    np.testing.assert_array_equal(out, a)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="not found") as ei:
+        load_image(tmp_path / "nope.png", name="support image")
+    assert "support image (nope.png)" in str(ei.value)
+    assert ei.value.hint
+
+
+def test_directory_refused(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="directory"):
+        load_image(tmp_path)
+
+
+def test_text_file_renamed_png(tmp_path: Path) -> None:
+    p = tmp_path / "notes.png"
+    p.write_text("this is not an image\n")
+    with pytest.raises(InputError, match="not a readable image"):
+        load_image(p)
+
+
+def test_empty_file(tmp_path: Path) -> None:
+    p = tmp_path / "empty.jpg"
+    p.write_bytes(b"")
+    with pytest.raises(InputError):
+        load_image(p)
+
+
+@pytest.mark.parametrize("fmt,ext", [("PNG", "png"), ("JPEG", "jpg")])
+@pytest.mark.parametrize("keep", [0.5, 0.9])
+def test_truncated_file(tmp_path: Path, fmt: str, ext: str, keep: float) -> None:
+    p = tmp_path / f"full.{ext}"
+    Image.fromarray(_rgb(64, 64)).save(p, format=fmt)
+    data = p.read_bytes()
+    cut = tmp_path / f"cut.{ext}"
+    cut.write_bytes(data[: int(len(data) * keep)])
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        load_image(cut)
+
+
+def test_png_missing_iend_detected(tmp_path: Path) -> None:
+    p = tmp_path / "full.png"
+    Image.fromarray(_rgb(64, 64)).save(p)
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(p.read_bytes()[:-12])  # drop the IEND chunk only
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        load_image(cut)
+
+
+def test_corrupt_png_crc(tmp_path: Path) -> None:
+    p = tmp_path / "full.png"
+    Image.fromarray(_rgb(64, 64)).save(p)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        load_image(p)
+
+
+def test_too_many_pixels_file_and_array(tmp_path: Path) -> None:
+    p = _save(tmp_path, "big.png", _rgb(40, 50))
+    with pytest.raises(InputError, match="over the limit"):
+        load_image(p, max_pixels=1999)
+    assert load_image(p, max_pixels=2000).shape == (40, 50, 3)
+    with pytest.raises(InputError, match="over the limit"):
+        load_image(_rgb(40, 50), max_pixels=1999)
+    with pytest.raises(InputError, match="over the limit"):
+        load_image(Image.fromarray(_rgb(40, 50)), max_pixels=1999)
+
+
+def test_decompression_bomb_guard(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = _save(tmp_path, "bomb.png", _rgb(40, 50))
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 500)  # PIL refuses > 2 * 500 pixels
+    with pytest.raises(InputError):
+        load_image(p)
+
+
+def test_grayscale_file(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    g = np.array([[0, 10, 200], [255, 3, 7]], dtype=np.uint8)
+    with caplog.at_level(logging.INFO, logger="affcorrs.io"):
+        out = load_image(_save(tmp_path, "g.png", g, "L"))
+    assert out.shape == (2, 3, 3)
+    for c in range(3):
+        np.testing.assert_array_equal(out[..., c], g)
+    assert "grayscale" in caplog.text
+
+
+def test_rgba_composited_on_white(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    a = np.zeros((1, 3, 4), dtype=np.uint8)
+    a[0, 0] = (10, 20, 30, 255)   # opaque: unchanged
+    a[0, 1] = (10, 20, 30, 0)     # transparent: white
+    a[0, 2] = (0, 100, 200, 128)  # half: v * 128/255 + 255 * 127/255
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_image(_save(tmp_path, "a.png", a, "RGBA"))
+    expect = np.array([[[10, 20, 30], [255, 255, 255], [127, 177, 227]]], dtype=np.uint8)
+    np.testing.assert_array_equal(out, expect)
+    assert "composited on white" in caplog.text
+    # the same rule for arrays
+    np.testing.assert_array_equal(load_image(a), expect)
+
+
+def test_opaque_rgba_no_warning(caplog: pytest.LogCaptureFixture) -> None:
+    a = np.full((2, 2, 4), 255, dtype=np.uint8)
+    a[..., 0] = 7
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_image(a)
+    assert (out[..., 0] == 7).all() and caplog.text == ""
+
+
+def test_la_image(tmp_path: Path) -> None:
+    a = np.array([[[100, 255], [100, 0]]], dtype=np.uint8)
+    out = load_image(_save(tmp_path, "la.png", a, "LA"))
+    np.testing.assert_array_equal(out[0, :, 0], [100, 255])
+
+
+def test_palette_with_transparency(tmp_path: Path) -> None:
+    p = Image.new("P", (2, 1))
+    p.putpalette([0, 0, 255, 255, 0, 0] + [0] * 762)
+    p.putpixel((0, 0), 0)
+    p.putpixel((1, 0), 1)
+    p.info["transparency"] = 0
+    path = tmp_path / "p.png"
+    p.save(path, transparency=0)
+    out = load_image(path)
+    np.testing.assert_array_equal(out[0], [[255, 255, 255], [255, 0, 0]])
+
+
+def test_16bit_scaled_by_max(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    a = np.array([[0, 1000], [2000, 4000]], dtype=np.uint16)
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_image(_save(tmp_path, "d.png", a))
+    # round(v * 255 / 4000): 0, 63.75 -> 64, 127.5 -> 128, 255
+    np.testing.assert_array_equal(out[..., 0], [[0, 64], [128, 255]])
+    assert (out[..., 0] == out[..., 2]).all()
+    assert "scaled to 8 bit" in caplog.text
+    np.testing.assert_array_equal(load_image(a)[..., 1], [[0, 64], [128, 255]])
+
+
+def test_cmyk_converted(tmp_path: Path) -> None:
+    img = Image.new("CMYK", (2, 2), (0, 255, 255, 0))  # pure red
+    p = tmp_path / "c.jpg"
+    img.save(p, quality=100)
+    out = load_image(p)
+    assert out.shape == (2, 2, 3)
+    assert out[0, 0, 0] > 200 and out[0, 0, 1] < 60 and out[0, 0, 2] < 60
+
+
+def test_exif_orientation_applied(tmp_path: Path) -> None:
+    a = np.zeros((2, 3, 3), dtype=np.uint8)
+    a[0, 0] = 255  # top-left white
+    img = Image.fromarray(a)
+    exif = img.getexif()
+    exif[0x0112] = 6  # rotate 90 CW to display
+    p = tmp_path / "o.png"
+    img.save(p, exif=exif)
+    out = load_image(p)
+    assert out.shape == (3, 2, 3)
+    assert out[0, 1, 0] == 255 and out.sum() == 255 * 3
+
+
+def test_float_array_rules() -> None:
+    f = np.array([[0.0, 0.5], [1.0, 0.25]], dtype=np.float32)
+    np.testing.assert_array_equal(load_image(f)[..., 0], [[0, 128], [255, 64]])
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        load_image(f * 255)
+    with pytest.raises(InputError, match="NaN"):
+        load_image(np.full((2, 2, 3), np.nan))
+
+
+@pytest.mark.parametrize(
+    "arr,pattern",
+    [
+        (np.zeros((4, 4, 5), np.uint8), r"\(4, 4, 5\)"),
+        (np.zeros((4,), np.uint8), r"\(4,\)"),
+        (np.zeros((3, 40, 50), np.uint8), "channels-first"),
+        (np.zeros((4, 4, 3), bool), "boolean"),
+        (np.zeros((4, 4, 3), np.complex64), "dtype"),
+        (np.full((4, 4, 3), 300, np.int64), "outside"),
+        (np.zeros((0, 4, 3), np.uint8), "no pixels"),
+    ],
+)
+def test_bad_arrays(arr: np.ndarray, pattern: str) -> None:
+    with pytest.raises(InputError, match=pattern):
+        load_image(arr, name="target image")
+
+
+def test_int_array_accepted_and_copy() -> None:
+    a = np.array([[[1, 2, 3]]], dtype=np.int64)
+    np.testing.assert_array_equal(load_image(a), [[[1, 2, 3]]])
+    b = _rgb(2, 2)
+    out = load_image(b)
+    out[0, 0, 0] ^= 1
+    assert out[0, 0, 0] != b[0, 0, 0]  # never a view of the caller's array
+
+
+def test_bad_type() -> None:
+    with pytest.raises(InputError, match="unsupported type"):
+        load_image(12345)  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- masks
+
+
+def _mask(h: int = 20, w: int = 30) -> np.ndarray:
+    m = np.zeros((h, w), dtype=bool)
+    m[5:15, 10:20] = True
+    return m
+
+
+@pytest.mark.parametrize("scale", [1, 255])
+def test_mask_binary_png(tmp_path: Path, scale: int) -> None:
+    m = _mask()
+    p = _save(tmp_path, "m.png", m.astype(np.uint8) * scale, "L")
+    np.testing.assert_array_equal(load_mask(p, (20, 30)), m)
+
+
+def test_mask_sources() -> None:
+    m = _mask()
+    np.testing.assert_array_equal(load_mask(m, (20, 30)), m)
+    np.testing.assert_array_equal(load_mask(Image.fromarray(m), (20, 30)), m)
+    rgb = np.repeat(m[..., None].astype(np.uint8) * 255, 3, axis=2)
+    np.testing.assert_array_equal(load_mask(rgb, (20, 30)), m)
+
+
+def test_mask_multichannel_max() -> None:
+    m = _mask()
+    rgb = np.zeros((20, 30, 3), dtype=np.uint8)
+    rgb[..., 1][m] = 255  # part painted green only
+    np.testing.assert_array_equal(load_mask(rgb, (20, 30)), m)
+
+
+def test_mask_rgba_alpha_rules() -> None:
+    m = _mask()
+    rgba = np.zeros((20, 30, 4), dtype=np.uint8)
+    rgba[..., 0][m] = 255
+    rgba[..., 3] = 255  # opaque everywhere: alpha must be dropped, not make it full
+    np.testing.assert_array_equal(load_mask(rgba, (20, 30)), m)
+    cut = np.zeros((20, 30, 4), dtype=np.uint8)
+    cut[..., 3][m] = 255  # mask stored in alpha only
+    np.testing.assert_array_equal(load_mask(cut, (20, 30)), m)
+
+
+def test_mask_resized_when_aspect_matches(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    m = _mask(40, 60)
+    p = _save(tmp_path, "m.png", m.astype(np.uint8) * 255, "L")
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_mask(p, (20, 30), name="part mask 'grasp'")
+    assert out.shape == (20, 30)
+    np.testing.assert_array_equal(out, m[1::2, 1::2])  # nearest samples pixel centres
+    assert "resized with nearest neighbour" in caplog.text
+    assert "part mask 'grasp' (m.png)" in caplog.text
+
+
+def test_mask_size_mismatch_refused(tmp_path: Path) -> None:
+    p = _save(tmp_path, "m.png", _mask(20, 20).astype(np.uint8) * 255, "L")
+    with pytest.raises(InputError) as ei:
+        load_mask(p, (20, 30), name="part mask 'grasp'")
+    msg = str(ei.value)
+    assert "20x20" in msg and "30x20" in msg and "part mask 'grasp' (m.png)" in msg
+
+
+def test_mask_empty_and_full() -> None:
+    with pytest.raises(InputError, match="mask 'grasp' is empty: nothing to transfer"):
+        load_mask(np.zeros((20, 30), np.uint8), (20, 30), name="mask 'grasp'")
+    full = np.full((20, 30), 255, np.uint8)
+    with pytest.raises(InputError, match="every pixel"):
+        load_mask(full, (20, 30))
+    assert load_mask(full, (20, 30), allow_full=True).all()
+
+
+def test_mask_grey_level_refused(tmp_path: Path) -> None:
+    grey = np.tile(np.arange(30, dtype=np.uint8) * 8, (20, 1))
+    p = _save(tmp_path, "photo.png", grey, "L")
+    with pytest.raises(InputError, match="looks like a grey-level image, not a binary mask"):
+        load_mask(p, (20, 30))
+
+
+def test_mask_jpeg_like_thresholded(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    m = _mask(64, 96)
+    p = tmp_path / "m.jpg"
+    Image.fromarray(m.astype(np.uint8) * 255, mode="L").save(p, quality=90)
+    raw = np.asarray(Image.open(p))
+    assert not np.isin(raw, (0, 255)).all()  # JPEG really introduced grey levels
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_mask(p, (64, 96))
+    assert "thresholded at half the maximum" in caplog.text
+    assert (out != m).mean() < 0.01
+
+
+def test_mask_synthetic_near_binary_threshold() -> None:
+    v = np.zeros((10, 100), dtype=np.uint8)  # 1000 pixels
+    v[:, 50:] = 250
+    v[0, :10] = 140        # 1% grey (> 32 from both 0 and 250), 99% near-binary
+    v[0, 10] = 20          # near 0
+    out = load_mask(v, (10, 100))
+    assert out[0, :10].all() and not out[0, 10] and out[:, 50:].all()  # threshold 125
+    v[1:4, :10] = 100      # now 4% grey: refused
+    with pytest.raises(InputError, match="grey-level"):
+        load_mask(v, (10, 100))
+
+
+def test_mask_missing_and_corrupt(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="not found"):
+        load_mask(tmp_path / "x.png", (2, 2))
+    p = tmp_path / "m.png"
+    p.write_text("hello")
+    with pytest.raises(InputError):
+        load_mask(p, (2, 2))
+
+
+def test_mask_bad_shape_arg() -> None:
+    with pytest.raises(ValueError):
+        load_mask(_mask(), (20,))  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------- depth
+
+
+def test_depth_16bit_png_mm(tmp_path: Path) -> None:
+    d = np.array([[0, 1000], [1500, 65535]], dtype=np.uint16)
+    p = _save(tmp_path, "d.png", d)
+    out = load_depth(p, (2, 2))
+    assert out.dtype == np.float32
+    np.testing.assert_allclose(out, [[0.0, 1.0], [1.5, 65.535]], rtol=1e-6)
+
+
+def test_depth_float_array_and_npy(tmp_path: Path) -> None:
+    d = np.array([[0.5, 1.25]], dtype=np.float64)
+    np.testing.assert_allclose(load_depth(d, None), d)
+    p = tmp_path / "d.npy"
+    np.save(p, d.astype(np.float32))
+    np.testing.assert_allclose(load_depth(p, (1, 2)), d)
+
+
+def test_depth_8bit_refused(tmp_path: Path) -> None:
+    p = _save(tmp_path, "d.png", np.full((2, 2), 9, np.uint8), "L")
+    with pytest.raises(InputError, match="8-bit") as ei:
+        load_depth(p, (2, 2))
+    assert "16-bit PNG in millimetres" in ei.value.hint
+    with pytest.raises(InputError, match="8-bit"):
+        load_depth(np.full((2, 2), 9, np.uint8), None)
+
+
+def test_depth_size_mismatch_and_bad_values() -> None:
+    d = np.ones((2, 3), np.float32)
+    with pytest.raises(InputError, match="3x2"):
+        load_depth(d, (3, 2))
+    with pytest.raises(InputError, match="negative"):
+        load_depth(-d, None)
+    with pytest.raises(InputError, match="all zero"):
+        load_depth(np.zeros((2, 2), np.uint16), None)
+    with pytest.raises(InputError, match="shape"):
+        load_depth(np.ones((2, 2, 3), np.float32), None)
+
+
+def test_depth_nonfinite_zeroed(caplog: pytest.LogCaptureFixture) -> None:
+    d = np.array([[1.0, np.nan]], np.float32)
+    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+        out = load_depth(d, None)
+    np.testing.assert_array_equal(out, [[1.0, 0.0]])
+    assert "non-finite" in caplog.text
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def test_atomic_dir_success_moves_files(tmp_path: Path) -> None:
+    out = tmp_path / "nested" / "res"
+    m = _mask()
+    with AtomicOutputDir(out) as staging:
+        assert staging.parent == tmp_path  # nearest existing ancestor (same filesystem)
+        save_mask_png(staging / "grasp.png", m)
+        save_npy(staging / "scores.npy", np.arange(3))
+        save_json(staging / "sub" / "info.json", {"k": np.int64(3)})
+        assert not out.exists()
+    assert sorted(p.name for p in out.rglob("*")) == ["grasp.png", "info.json", "scores.npy",
+                                                      "sub"]
+    assert not staging.exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["nested"]
+    np.testing.assert_array_equal(np.asarray(Image.open(out / "grasp.png")) == 255, m)
+
+
+def test_atomic_dir_overwrites_and_keeps_others(tmp_path: Path) -> None:
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "a.txt").write_text("old")
+    (out / "keep.txt").write_text("keep")
+    with AtomicOutputDir(out) as staging:
+        (staging / "a.txt").write_text("new")
+    assert (out / "a.txt").read_text() == "new"
+    assert (out / "keep.txt").read_text() == "keep"
+
+
+def test_atomic_dir_exception_leaves_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "res"
+    with pytest.raises(RuntimeError):
+        with AtomicOutputDir(out) as staging:
+            (staging / "half.png").write_bytes(b"x")
+            raise RuntimeError("boom")
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_atomic_dir_exception_keeps_existing(tmp_path: Path) -> None:
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "a.txt").write_text("old")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    with pytest.raises(ValueError):
+        with AtomicOutputDir(out) as staging:
+            (staging / "a.txt").write_text("new")
+            (staging / "b.txt").write_text("new")
+            raise ValueError("fail")
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert [p.name for p in tmp_path.iterdir()] == ["res"]
+
+
+def test_atomic_dir_out_is_file(tmp_path: Path) -> None:
+    f = tmp_path / "res"
+    f.write_text("x")
+    with pytest.raises(InputError, match="not a folder"):
+        with AtomicOutputDir(f):
+            pass
+
+
+def test_save_helpers(tmp_path: Path) -> None:
+    img = _rgb(4, 5)
+    save_rgb_png(tmp_path / "i.png", img)
+    np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "i.png")), img)
+    save_npy(tmp_path / "a.bin", np.eye(2))  # name kept verbatim
+    np.testing.assert_array_equal(np.load(tmp_path / "a.bin"), np.eye(2))
+    save_json(tmp_path / "j.json", {"z": np.float32(0.5), "a": [np.bool_(True)],
+                                    "arr": np.arange(2), "nan": float("nan"), "p": tmp_path})
+    text = (tmp_path / "j.json").read_text()
+    assert json.loads(text) == {"z": 0.5, "a": [True], "arr": [0, 1], "nan": None,
+                                "p": str(tmp_path)}
+    assert text.index('"z"') < text.index('"a"')  # key order kept
+    assert '\n  "z"' in text  # indent 2
+    with pytest.raises(ValueError):
+        save_mask_png(tmp_path / "m.png", np.full((2, 2), 3))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "i.png", "j.json"]

@@ -1,0 +1,110 @@
+"""The predictor API (random-weight ViT; shapes, determinism, misuse)."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import distance_transform_edt
+
+from affcorrs import AffCorrs, InputError, Support, TransferResult
+from conftest import SMALL, make_scene
+
+
+def test_transfer_shapes_and_types(small_model, scene, scene_shifted):
+    img, parts = scene
+    sup = small_model.prepare_support(img, parts=parts)
+    assert isinstance(sup, Support) and set(sup.parts) == {"body", "grasp"}
+    timg, _ = scene_shifted
+    res = small_model.transfer(sup, timg)
+    assert isinstance(res, TransferResult)
+    for name in ("body", "grasp"):
+        assert res.masks[name].shape == timg.shape[:2] and res.masks[name].dtype == bool
+        assert res.scores[name].shape == timg.shape[:2] and res.scores[name].dtype == np.float32
+        assert np.isfinite(res.scores[name]).all() and (res.scores[name] >= 0).all()
+        assert res.cluster_scores[name].shape == (SMALL.get("n_target_clusters", 10),)
+    assert res.provenance["backbone"] == "dino_vits8"
+    assert res.provenance["weights"]["pretrained"] is False
+    assert res.provenance["target_foreground"] == "saliency"
+    assert {"backbone", "target_clustering", "matching", "crf"} <= set(res.seconds)
+
+
+def test_threshold_mode_is_scores_above_background(small_model, scene, scene_shifted):
+    sup = small_model.prepare_support(scene[0], parts=scene[1])
+    res = small_model.transfer(sup, scene_shifted[0])
+    bg = small_model.config.resolved_background_energy
+    for n in res.masks:
+        np.testing.assert_array_equal(res.masks[n], res.scores[n] > bg)
+
+
+def test_deterministic(small_model, scene, scene_shifted):
+    a = small_model.transfer(small_model.prepare_support(scene[0], scene[1]), scene_shifted[0])
+    b = small_model.transfer(small_model.prepare_support(scene[0], scene[1]), scene_shifted[0])
+    for n in a.masks:
+        np.testing.assert_array_equal(a.scores[n], b.scores[n])
+
+
+def test_target_mask_and_prepared_target(small_model, scene, scene_shifted):
+    sup = small_model.prepare_support(scene[0], scene[1])
+    timg, tparts = scene_shifted
+    obj = tparts["body"] | tparts["grasp"]
+    tgt = small_model.prepare_target(timg, target_mask=obj)
+    assert tgt.foreground_source == "mask"
+    r1 = small_model.transfer(sup, tgt)
+    r2 = small_model.transfer(sup, timg, target_mask=obj)
+    for n in r1.masks:
+        np.testing.assert_array_equal(r1.scores[n], r2.scores[n])
+        # scores vanish away from the object (background patches score 0; bilinear spread < 2 patches)
+        far = distance_transform_edt(~obj) > 16
+        assert (r1.scores[n][far] == 0).all()
+    assert not r1.foreground[0, 0]  # the corner is table, not object
+
+
+def test_keypoints(small_model, scene, scene_shifted):
+    sup = small_model.prepare_support(scene[0], scene[1], keypoints={"grasp": [(50, 95)]})
+    res = small_model.transfer(sup, scene_shifted[0])
+    kp = res.keypoints["grasp"]
+    assert kp.shape == (1, 2)
+    if res.masks["grasp"].any():
+        r, c = np.round(kp[0]).astype(int)
+        assert 0 <= r < 96 and 0 <= c < 128
+    else:
+        assert np.isnan(kp).all()
+    with pytest.raises(InputError, match="no part mask"):
+        small_model.prepare_support(scene[0], scene[1], keypoints=[(5, 5)])
+    with pytest.raises(InputError, match="outside"):
+        small_model.prepare_support(scene[0], scene[1], keypoints={"grasp": [(500, 5)]})
+
+
+def test_misuse_is_loud(small_model, scene):
+    img, parts = scene
+    with pytest.raises(InputError, match="no support parts"):
+        small_model.prepare_support(img, parts={})
+    with pytest.raises(InputError, match="prepare_support"):
+        small_model.transfer("not a support", img)
+    sup = small_model.prepare_support(img, parts)
+    with pytest.raises(InputError, match="unknown part"):
+        small_model.transfer(sup, img, parts=["cut"])
+    other = AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "n_target_clusters": 4})
+    with pytest.raises(InputError, match="another backbone or config"):
+        other.transfer(sup, img)
+    with pytest.raises(InputError, match="empty"):
+        small_model.prepare_support(img, parts={"grasp": np.zeros(img.shape[:2], bool)})
+    with pytest.raises(InputError, match="size"):
+        small_model.prepare_support(img, parts={"grasp": np.ones((10, 90), bool)})
+
+
+def test_released_preset_background_clusters(scene, scene_shifted):
+    m = AffCorrs.from_pretrained("dino_vits8", weights="random",
+                                 config={**SMALL, "n_target_clusters": 8, "n_background_clusters": 8})
+    res = m.transfer(m.prepare_support(scene[0], scene[1]), scene_shifted[0])
+    assert res.background_energy == pytest.approx(10 / 16)
+    assert res.cluster_scores["grasp"].shape == (8,)
+
+
+def test_config_layer_checks():
+    from affcorrs import ConfigError
+
+    with pytest.raises(ConfigError, match="out of range"):
+        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "layer": 12})
+    with pytest.raises(ConfigError, match="facet"):
+        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "facet": "hypercolumn"})
+    with pytest.raises(ConfigError, match="unknown backbone"):
+        AffCorrs.from_pretrained("resnet50", weights="random")
