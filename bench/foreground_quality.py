@@ -85,13 +85,13 @@ def main() -> None:
                  v.mean(), np.median(v), int((v >= 0.8).sum()), secs[k] / max(1, len(v)),
                  ", ".join(f"{n} {s:.2f}" for n, s in worst))
 
-    big = cv2.resize(cv2.cvtColor(cv2.imread(str(next(next(root.iterdir()).glob("*_rgb.jpg")))),
-                                  cv2.COLOR_BGR2RGB), (640, 480))
+    frames = [cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))), cv2.COLOR_BGR2RGB),
+                         (640, 480)) for d in sorted(p for p in root.iterdir() if p.is_dir())[::10]]
     t = time.perf_counter()
-    for _ in range(5):
-        image_foreground(big)
-    log.info("image_foreground at 640x480: %.3f s/image", (time.perf_counter() - t) / 5)
-
+    for f in frames:
+        image_foreground(f)
+    log.info("image_foreground at 640x480: %.3f s/image (%d images)",
+             (time.perf_counter() - t) / len(frames), len(frames))
 
 if __name__ == "__main__":
     main()

@@ -129,3 +129,22 @@ def test_missing_pydensecrf_error(monkeypatch: pytest.MonkeyPatch) -> None:
         dense_crf(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), 0.05)
     assert isinstance(ei.value, AffCorrsError)
     assert "pip install pydensecrf2, or pass --no-crf / crf: false" in str(ei.value)
+
+
+def test_downscaled_crf_close_to_full():
+    pytest.importorskip("pydensecrf")
+    from affcorrs.crf import dense_crf
+
+    rng = np.random.default_rng(0)
+    img = np.full((120, 160, 3), 200, np.uint8)
+    img[30:90, 40:120] = (40, 40, 180)
+    scores = np.full((120, 160), 0.1)
+    scores[26:95, 36:125] = 0.8  # a slightly too large, noisy score region around the object
+    scores = (scores + rng.normal(0, 0.05, scores.shape)).astype(np.float32)
+    full = dense_crf(img, scores, 0.5)
+    small = dense_crf(img, scores, 0.5, max_side=80)
+    assert small.shape == full.shape
+    inter, union = (full & small).sum(), (full | small).sum()
+    assert inter / union > 0.95
+    # below the limit nothing changes
+    np.testing.assert_array_equal(dense_crf(img, scores, 0.5, max_side=160), full)

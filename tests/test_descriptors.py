@@ -74,3 +74,21 @@ def test_patch_to_pixels_constant_and_identity():
     # centres are at half-pixels (3.5 + 4k): the mean of the 2x2 pixels around a centre is its value
     r, cc = int(c[10, 0]), int(c[10, 1])
     assert out[r:r + 2, cc:cc + 2].mean().item() == pytest.approx(10.0, abs=1e-4)
+
+
+def test_object_coordinates_frame():
+    from affcorrs.descriptors import object_coordinates
+
+    g = PatchGrid.for_image(48, 48, 8, 4)  # 11 x 11 grid
+    obj = torch.zeros(g.rows, g.cols, dtype=torch.bool)
+    obj[4:7, 1:10] = True  # a horizontal bar, 3 x 9 patches
+    obj[3:8, 8:10] = True  # heavier right end: positive third moment along +x
+    xy = object_coordinates(g, obj.reshape(-1))
+    o = xy[obj.reshape(-1)]
+    assert torch.allclose(o.mean(0), torch.zeros(2), atol=1e-5)  # centred
+    assert torch.allclose(o.std(0, correction=1), torch.ones(2), atol=1e-4)  # unit spread per axis
+    assert ((o ** 3).mean(0) >= 0).all()  # oriented by the third moment
+    # the major axis is the bar's direction: coordinate 0 varies along columns
+    row = obj.reshape(-1).nonzero()[:, 0]
+    cols = (row % g.cols).float()
+    assert abs(torch.corrcoef(torch.stack([o[:, 0], cols]))[0, 1]) > 0.95

@@ -61,3 +61,24 @@ def test_patch_scores_background_zero():
 def test_threshold():
     assert likely_match_threshold(10, 10) == 0.5
     assert likely_match_threshold(10, 80) == 0.0625
+
+
+def test_similarity_with_geometry_columns():
+    from affcorrs.matching import similarity
+
+    X = torch.tensor([[1.0, 0.0, 0.0, 0.0]])  # appearance (1, 0), coordinates (0, 0)
+    Y = torch.tensor([[1.0, 0.0, 3.0, 4.0], [0.0, 1.0, 0.0, 0.0]])
+    assert similarity(X, Y).tolist() == [[1.0, 0.0]]  # plain dot product, coordinates included
+    assert similarity(X, Y, 0.0, n_geo=2).tolist() == [[1.0, 0.0]]
+    assert similarity(X, Y, 0.1, n_geo=2)[0].tolist() == pytest.approx([1.0 - 0.1 * 25, 0.0])
+
+
+def test_best_flip_recovers_mirror():
+    from affcorrs.matching import apply_flip, best_flip
+
+    # support object: appearance a at (+1, 0), b at (-1, 0); target has them mirrored in x
+    F_obj = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, -1.0, 0.0]])
+    F_T = torch.tensor([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 1.0, 0.0]])
+    f = best_flip(F_T, F_obj, geometry_weight=1.0)
+    assert f[0] == -1.0
+    assert torch.equal(apply_flip(F_T, f)[:, 2], torch.tensor([1.0, -1.0]))

@@ -57,9 +57,12 @@ class Config:
     crf_bilateral_sxy: float = 80.0   # appearance kernel: spatial std (px)
     crf_bilateral_srgb: float = 13.0  # appearance kernel: colour std (0-255)
     crf_bilateral_compat: float = 10.0  # appearance kernel weight
+    crf_max_side: int = 400         # run the CRF with the longer side at most this (marginals
+                                    # upsampled); 0 = full resolution. UMD_i crops are <= 390 px
     # --- object-relative geometry (offline backbones, issue 4) ---------------------
-    geometry_weight: float = 0.0    # weight of object-normalised coordinates appended to
-                                    # descriptors (0 = off, the paper's method)
+    geometry_weight: float = 0.0    # sim -= geometry_weight * |g - g'|^2 on object-frame
+                                    # coordinates g (0 = off: the paper's cosine similarity)
+    geometry_flip: bool = True      # try the 4 mirrorings of the target frame, keep the best
     # --- limits -------------------------------------------------------------------------
     max_pixels: int = 40_000_000    # larger input images are refused
 
@@ -200,5 +203,6 @@ def _check(c: Config) -> None:
     need(c.background_energy is None or c.background_energy >= 0, "background_energy must be >= 0 or null")
     need(0.0 <= c.saliency_threshold <= 1.0, "saliency_threshold must be in [0, 1]")
     need(c.crf_iterations >= 1, "crf_iterations must be >= 1")
+    need(c.crf_max_side >= 0, "crf_max_side must be >= 0 (0 = full resolution)")
     need(c.geometry_weight >= 0, "geometry_weight must be >= 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")

@@ -42,7 +42,7 @@ __all__ = [
 _EPS = 1e-8
 
 _CRF_OPTIONS = frozenset({"iterations", "gaussian_sxy", "gaussian_compat", "bilateral_sxy",
-                          "bilateral_srgb", "bilateral_compat"})
+                          "bilateral_srgb", "bilateral_compat", "max_side"})
 
 _CRF_HINT = "pip install pydensecrf2, or pass --no-crf / crf: false"
 
@@ -153,6 +153,7 @@ def dense_crf(
     bilateral_sxy: float = 80,
     bilateral_srgb: float = 13,
     bilateral_compat: float = 10,
+    max_side: int = 0,
 ) -> np.ndarray:
     """Refine a score map into a binary mask with a 2-label fully connected CRF.
 
@@ -170,6 +171,10 @@ def dense_crf(
         bilateral_sxy: spatial std (px) of the appearance kernel.
         bilateral_srgb: colour std (0..255 units) of the appearance kernel.
         bilateral_compat: weight of the appearance kernel.
+        max_side: when > 0 and the image's longer side exceeds it, the CRF runs on the
+            image and scores resized to that longer side (spatial stds scaled alike) and
+            its foreground-minus-background marginal is upsampled bilinearly; 0 = always
+            at full resolution.
 
     Returns:
         ``H x W`` bool foreground mask.
@@ -192,6 +197,9 @@ def dense_crf(
             raise InputError(f"CRF parameter {label} = {v} is invalid",
                              "standard deviations must be > 0 and weights >= 0")
     dcrf = _import_densecrf()
+    if max_side and max(h, w) > max_side:
+        return _dense_crf_downscaled(img, s, background_energy, int(iterations), gaussian_sxy, gaussian_compat,
+                                     bilateral_sxy, bilateral_srgb, bilateral_compat, int(max_side))
     unary = unary_energies(s, background_energy)
 
     t0 = time.perf_counter()
@@ -210,6 +218,28 @@ def dense_crf(
     logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, iterations,
                  time.perf_counter() - t0)
     return mask
+
+
+def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, iterations: int, gsxy: float, gcompat: float,
+                          bsxy: float, bsrgb: float, bcompat: float, max_side: int) -> np.ndarray:
+    """:func:`dense_crf` at a longer side of ``max_side`` pixels, marginals upsampled."""
+    import cv2
+
+    dcrf = _import_densecrf()
+    h, w = s.shape
+    f = max_side / max(h, w)
+    hs, ws = max(1, round(h * f)), max(1, round(w * f))
+    img_s = np.ascontiguousarray(cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA))
+    s_s = cv2.resize(s.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
+    crf = dcrf.DenseCRF2D(ws, hs, 2)
+    crf.setUnaryEnergy(unary_energies(s_s, b))
+    if gcompat > 0:
+        crf.addPairwiseGaussian(sxy=max(float(gsxy) * f, 0.5), compat=float(gcompat))
+    if bcompat > 0:
+        crf.addPairwiseBilateral(sxy=max(float(bsxy) * f, 0.5), srgb=float(bsrgb), rgbim=img_s, compat=float(bcompat))
+    q = np.asarray(crf.inference(iterations), dtype=np.float32).reshape(2, hs, ws)
+    diff = cv2.resize(q[1] - q[0], (w, h), interpolation=cv2.INTER_LINEAR)
+    return diff > 0
 
 
 def refine(

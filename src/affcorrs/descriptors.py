@@ -8,6 +8,9 @@
 * :func:`l2_normalize` -- unit-length descriptors so that dot products are cosine
   similarities.
 * :func:`patch_to_pixels` -- per-patch values back to image resolution.
+* :func:`object_coordinates` -- patch positions in the object's own frame (centroid,
+  principal axes, unit spread), the object-relative geometry an offline backbone's
+  appearance descriptors are complemented with (``Config.geometry_weight``).
 """
 
 from __future__ import annotations
@@ -144,3 +147,34 @@ def patch_to_pixels(values: torch.Tensor, grid: PatchGrid, out_size: tuple[int, 
     g = torch.stack(torch.meshgrid(ny, nx, indexing="ij")[::-1], dim=-1)[None]  # (1,H0,W0,2) as (x,y)
     out = F.grid_sample(v, g, mode="bilinear", padding_mode="border", align_corners=True)
     return out[0, 0]
+
+
+def object_coordinates(grid: PatchGrid, obj: torch.Tensor) -> torch.Tensor:
+    """Patch centres in the object's principal-axes frame.
+
+    The frame is centred at the object's centroid, its axes are the principal axes of
+    the object's patch centres (major first), each scaled to unit standard deviation,
+    and each axis is oriented so the object's third moment along it is >= 0 (the
+    heavier tail points to +).  Mirror ambiguities that remain are resolved per pair
+    at matching time (:func:`affcorrs.matching.best_flip`).
+
+    Args:
+        grid: the patch grid.
+        obj: ``(N,)`` bool object patches (at least 2).
+
+    Returns:
+        ``(N, 2)`` float32 coordinates of every patch (background included).
+    """
+    c = grid.centers()
+    pts = c[obj]
+    if pts.shape[0] < 2:
+        return torch.zeros(grid.n, 2)
+    mu = pts.mean(0)
+    cov = torch.cov((pts - mu).T)
+    evals, evecs = torch.linalg.eigh(cov)  # ascending
+    order = torch.argsort(evals, descending=True)
+    evecs, evals = evecs[:, order], evals[order].clamp_min(1e-6)
+    proj = (c - mu) @ evecs / evals.sqrt()
+    skew = (proj[obj] ** 3).mean(0)
+    sign = torch.where(skew < 0, -1.0, 1.0)
+    return (proj * sign).float()

@@ -6,7 +6,8 @@ foreground from elsewhere:
 * :func:`depth_foreground` -- pixels clearly above the dominant support plane
   of a depth map;
 * :func:`image_foreground` -- an image-only estimate for table-top photos
-  (border colour contrast seeding GrabCut).
+  (minimum-barrier saliency against the image sides and the table, refined
+  by GrabCut).
 
 Both return an ``H x W`` bool mask at the input resolution.
 """
@@ -14,6 +15,7 @@ Both return an ``H x W`` bool mask at the input resolution.
 from __future__ import annotations
 
 import logging
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -22,7 +24,13 @@ from affcorrs.errors import InputError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["clean_mask", "depth_foreground", "fit_plane_inverse_depth", "image_foreground"]
+__all__ = [
+    "barrier_maps",
+    "clean_mask",
+    "depth_foreground",
+    "fit_plane_inverse_depth",
+    "image_foreground",
+]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -133,23 +141,32 @@ def fit_plane_inverse_depth(u: np.ndarray, v: np.ndarray, z: np.ndarray, *, tol:
     return p, mask
 
 
+def _quadratic_design(u: np.ndarray, v: np.ndarray, scale: float) -> np.ndarray:
+    """``(n, 6)`` design matrix ``[u^2, uv, v^2, u, v, 1]`` on coordinates divided by ``scale``."""
+    a, b = u / scale, v / scale
+    return np.stack([a * a, a * b, b * b, a, b, np.ones_like(a)], axis=-1)
+
+
 def depth_foreground(depth: np.ndarray, *, margin: float | None = None, max_height: float = 0.5,
-                     tol: float = 0.005, max_side: int = 160, iters: int = 256,
-                     seed: int = 0) -> np.ndarray:
+                     tol: float = 0.005, smooth: int = 0, quadratic: bool = True,
+                     max_side: int = 240, iters: int = 256, seed: int = 0) -> np.ndarray:
     """Pixels clearly above the dominant support plane.
 
-    Fits the table (RANSAC on ``(u, v, 1/z)``, see :func:`fit_plane_inverse_depth`)
-    at reduced resolution, keeps pixels at least ``margin`` closer to the camera
-    than the plane (and at most ``max_height``), cleans up with morphology,
-    keeps the largest component(s) and fills holes; the mask is upsampled to
-    the input size.
+    Fits the table at reduced resolution: RANSAC plane on ``(u, v, 1/z)`` (see
+    :func:`fit_plane_inverse_depth`), then optionally a quadratic surface in
+    inverse depth on the plane's inliers (absorbs the sensor's slight depth
+    bowl), keeps pixels at least ``margin`` closer to the camera than the
+    surface (and at most ``max_height``), optionally on a median-smoothed depth, cleans up
+    with morphology, keeps the largest component(s), fills holes and upsamples.
 
     Args:
         depth: ``(H, W)`` float depth in metres, 0 (or non-finite) = missing.
-        margin: height threshold in metres along the ray; None -> ``max(0.006,
-            3 * robust sigma of the plane inliers)``.
+        margin: height threshold in metres along the ray; None -> ``max(0.004,
+            3.5 * robust sigma of the table residuals)``.
         max_height: pixels higher above the plane than this are background.
         tol: RANSAC inlier tolerance in metres.
+        smooth: median filter size before thresholding (3 or 5 working pixels; 0 = none).
+        quadratic: refine the plane into a quadratic surface.
         max_side: working resolution (longest side, pixels).
         iters: RANSAC hypotheses.
         seed: RANSAC seed (results are deterministic).
@@ -160,44 +177,86 @@ def depth_foreground(depth: np.ndarray, *, margin: float | None = None, max_heig
     Raises:
         InputError: not a 2-D array, all zero / missing, or too few valid pixels.
     """
+    d = _check_depth(depth)
+    height, valid, margin = _depth_height(d, margin=margin, tol=tol, smooth=smooth,
+                                          quadratic=quadratic, max_side=max_side, iters=iters,
+                                          seed=seed)
+    fg = valid & (height > margin) & (height < max_height)
+    fg = clean_mask(fg, open_px=1, close_px=2, keep_ratio=0.25)
+    log.debug("depth_foreground: margin %.4f m, %.1f%% foreground", margin, 100 * fg.mean())
+    return _resize_mask(fg, d.shape)
+
+
+def _check_depth(depth: np.ndarray) -> np.ndarray:
+    """Validate a depth map; ``(H, W)`` float32 (0 / non-finite = missing)."""
     d = np.asarray(depth)
     if d.ndim != 2 or d.shape[0] < 4 or d.shape[1] < 4:
         raise InputError(f"depth must be a 2-D H x W array, got shape {d.shape}",
                          "pass a single-channel depth map in metres")
     d = d.astype(np.float32, copy=False)
-    valid_full = np.isfinite(d) & (d > 0)
-    if not valid_full.any():
+    if not (np.isfinite(d) & (d > 0)).any():
         raise InputError("depth map has no valid pixels (all zero or missing)",
                          "pass a depth map in metres with 0 only where depth is missing, "
                          "or use the image-based foreground instead")
+    return d
+
+
+def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: int,
+                  quadratic: bool, max_side: int, iters: int, seed: int
+                  ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Height above the fitted support surface at working resolution.
+
+    See :func:`depth_foreground` for the arguments (``d`` already checked by
+    :func:`_check_depth`).
+
+    Returns:
+        ``(height (h, w) float, valid (h, w) bool, margin)``: metres closer to
+        the camera than the table along the ray (missing pixels: 0), where the
+        depth is valid, and the height threshold (``margin`` or its automatic
+        value).
+
+    Raises:
+        InputError: too few valid pixels.
+    """
+    valid_full = np.isfinite(d) & (d > 0)
     s = _scale_for(d.shape, max_side)
-    small = d if s == 1.0 else cv2.resize(np.where(valid_full, d, 0), None, fx=s, fy=s,
-                                          interpolation=cv2.INTER_NEAREST)
-    small = np.where(np.isfinite(small), small, 0).astype(np.float32)
+    small = np.where(valid_full, d, 0).astype(np.float32)
+    if s < 1.0:
+        small = cv2.resize(small, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
     valid = small > 0
     if valid.sum() < 50:
         raise InputError(f"depth map has only {int(valid_full.sum())} valid pixels",
                          "pass a denser depth map or use the image-based foreground")
+    h, w = small.shape
     vv, uu = np.nonzero(valid)
-    zz = small[valid]
+    zz = small[valid].astype(np.float64)
     rng = np.random.default_rng(seed)
     pick = rng.choice(zz.size, size=min(zz.size, 2500), replace=False)
     p, _ = fit_plane_inverse_depth(uu[pick].astype(np.float64), vv[pick].astype(np.float64),
-                                   zz[pick].astype(np.float64), tol=tol, iters=iters, rng=rng)
-    rows, cols = np.mgrid[0:small.shape[0], 0:small.shape[1]]
-    pw = p[0] * cols + p[1] * rows + p[2]
+                                   zz[pick], tol=tol, iters=iters, rng=rng)
+    rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
+    inv = p[0] * cols + p[1] * rows + p[2]  # (h, w) inverse depth of the table
+    if quadratic:
+        scale = float(max(h, w))
+        for _ in range(2):
+            inl = valid & (np.abs(small - 1.0 / np.maximum(inv, 1e-12)) < tol)
+            if inl.sum() < 12:
+                break
+            A = _quadratic_design(cols[inl], rows[inl], scale)
+            q = np.linalg.lstsq(A, 1.0 / small[inl].astype(np.float64), rcond=None)[0]
+            inv = _quadratic_design(cols, rows, scale) @ q
     with np.errstate(divide="ignore"):
-        plane_z = np.where(pw > 0, 1.0 / np.maximum(pw, 1e-12), np.inf)
-    height = plane_z - small  # > 0: closer to the camera than the plane
+        plane_z = np.where(inv > 0, 1.0 / np.maximum(inv, 1e-12), np.inf)
+    # missing pixels take the table's depth so the median filter does not spread holes
+    filled = np.where(valid, small, np.minimum(plane_z, 1e3)).astype(np.float32)
+    if smooth > 1:
+        filled = cv2.medianBlur(filled, 3 if smooth <= 3 else 5)  # float32: sizes 3 and 5 only
+    height = plane_z - filled  # > 0: closer to the camera than the table
     if margin is None:
         res = height[valid & (np.abs(height) < tol)]
-        sigma = 1.4826 * np.median(np.abs(res - np.median(res))) if res.size else 0.0
-        margin = max(0.006, 3.0 * float(sigma))
-    fg = valid & (height > margin) & (height < max_height)
-    fg = clean_mask(fg, open_px=1, close_px=2, keep_ratio=0.25)
-    log.debug("depth_foreground: plane %s, margin %.4f m, %.1f%% foreground", p, margin,
-              100 * fg.mean())
-    return _resize_mask(fg, d.shape)
+        sigma = 1.4826 * float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
+        margin = max(0.004, 3.5 * sigma)
+    return np.where(valid, height, 0.0), valid, float(margin)
 
 
 # --------------------------------------------------------------------------- image
@@ -214,61 +273,168 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
     return a
 
 
-def image_foreground(rgb: np.ndarray, *, max_side: int = 160, border: float = 0.04,
-                     clusters: int = 6, iters: int = 4) -> np.ndarray:
+def barrier_maps(lab: np.ndarray, seeds: np.ndarray, step: float = 3.0) -> np.ndarray:
+    """Approximate minimum-barrier distance of every pixel to each seed set.
+
+    Threshold decomposition (Boolean-map surroundedness): for every channel and
+    every threshold ``t`` on a ``step`` grid, the maps ``I > t`` and ``I <= t``
+    are split into 4-connected components; a pixel whose component touches no
+    seed pixel is *surrounded* and gains ``step``.  Summed over thresholds this
+    is the L1 minimum barrier distance (max - min of each channel along the best
+    path to a seed), quantised to ``step``.  Gradual transitions (shadows,
+    shading) do not lower it, and texture does not accumulate.
+
+    Args:
+        lab: ``(h, w, C)`` float32 image (e.g. CIE Lab, units of ``step``).
+        seeds: ``(k, h, w)`` bool seed sets.
+        step: threshold spacing.
+
+    Returns:
+        ``(k, h, w)`` float32 barrier distances (0 on and near the seeds).
+    """
+    k, h, w = seeds.shape
+    flat_seeds = [np.flatnonzero(sd) for sd in seeds]
+    out = np.zeros((k, h * w), np.float32)
+    for c in range(lab.shape[2]):
+        ch = lab[..., c]
+        lo, hi = np.percentile(ch, [0.5, 99.5])
+        for t in np.arange(lo + step / 2, hi, step):
+            above = (ch > t).astype(np.uint8)
+            for m in (above, 1 - above):
+                n, lbl = cv2.connectedComponents(m, connectivity=4)
+                lbl = lbl.reshape(-1)
+                for j, idx in enumerate(flat_seeds):
+                    touched = np.zeros(n, bool)
+                    touched[lbl[idx]] = True
+                    touched[0] = True  # label 0 = the other polarity
+                    out[j] += (~touched[lbl]) * np.float32(step)
+    return out.reshape(k, h, w)
+
+
+def _table_region(lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: float = 0.15
+                  ) -> np.ndarray:
+    """Largest colour-uniform region touching the image border (the support surface).
+
+    k-means colour clusters (Lab), each split into connected components after a
+    3x3 opening; the largest component that meets ``band`` wins if it covers at
+    least ``min_frac`` of the image.  ``(h, w)`` bool (all False when none).
+    """
+    h, w = lab.shape[:2]
+    cv2.setRNGSeed(0)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
+    _, lbl, _ = cv2.kmeans(lab.reshape(-1, 3), clusters, None, crit, 2, cv2.KMEANS_PP_CENTERS)
+    lbl = lbl.reshape(h, w)
+    best, best_area = np.zeros((h, w), bool), 0
+    ker = np.ones((3, 3), np.uint8)
+    for c in range(clusters):
+        m = cv2.morphologyEx((lbl == c).astype(np.uint8), cv2.MORPH_OPEN, ker)
+        n, cc, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+        if n <= 1:
+            continue
+        touch = np.zeros(n, bool)
+        touch[cc[band]] = True
+        area = np.where(touch, stats[:, cv2.CC_STAT_AREA], 0)
+        area[0] = 0
+        i = int(area.argmax())
+        if area[i] > best_area:
+            best, best_area = cc == i, int(area[i])
+    return best if best_area >= min_frac * h * w else np.zeros((h, w), bool)
+
+
+def _disk(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float = 9.0,
+                     core: float = 2.0, step: float = 3.0, border: float = 0.04,
+                     clusters: int = 6, ring: int = 14, iters: int = 4) -> np.ndarray:
     """Image-only foreground for table-top photos.
 
-    The image border is taken as background: its colours (Lab, k-means) define a
-    background model, pixels far from every border colour seed probable
-    foreground, and GrabCut (border = definite background) refines the
-    segmentation; the result is cleaned (largest component(s), holes filled)
-    and upsampled.  Works at ``max_side`` pixels.
+    1. Work at ``max_side`` pixels on a lightly blurred CIE Lab image.
+    2. Background seeds: each image side (a band of ``border`` x shorter side)
+       together with the support surface (the largest colour-uniform region that
+       touches the border, see :func:`_table_region`).
+    3. Saliency = the second smallest of the four per-side minimum barrier
+       distances (:func:`barrier_maps`): an object must stand out from the
+       table and from at least three image sides, so objects that run off one
+       side are kept, while floor / wall regions beyond the table edge, which
+       touch two or more sides, are not.
+    4. ``saliency > threshold`` (Lab units) seeds probable foreground,
+       ``> core * threshold`` definite foreground; GrabCut refines the boundary
+       inside a ``ring``-pixel band around the seeds (further away, the image
+       border and the table are definite background).
+    5. Cleanup (largest component(s), holes filled) and upsampling.
 
     Args:
         rgb: ``(H, W, 3)`` uint8 RGB.
-        max_side: working resolution (longest side).
-        border: width of the definite-background band, fraction of the shorter side.
-        clusters: k-means clusters of the border colours.
+        max_side: working resolution (longest side, pixels).
+        threshold: barrier distance (Lab units) above which a pixel is foreground.
+        core: multiple of ``threshold`` marking definite foreground for GrabCut.
+        step: threshold spacing of the barrier computation (Lab units).
+        border: width of each side's seed band, fraction of the shorter side.
+        clusters: k-means clusters used to find the table.
+        ring: GrabCut may only move the boundary this far (working pixels).
         iters: GrabCut iterations.
 
     Returns:
-        ``(H, W)`` bool foreground.
+        ``(H, W)`` bool foreground (possibly empty when nothing stands out).
 
     Raises:
         InputError: not an ``H x W x 3`` uint8 array.
     """
     a = _check_rgb(rgb)
     H, W = a.shape[:2]
+    cues = _image_cues(a, max_side=max_side, step=step, border=border, clusters=clusters)
+    sal, band, table = cues.sal, cues.band, cues.table
+    seed = clean_mask(sal > threshold, open_px=1, close_px=1, keep_ratio=0.25)
+    if not seed.any():
+        log.debug("image_foreground: nothing stands out from the border/table")
+        return np.zeros((H, W), bool)
+
+    gc = np.full(sal.shape, cv2.GC_BGD, np.uint8)
+    gc[cv2.dilate(seed.astype(np.uint8), _disk(ring)).astype(bool)] = cv2.GC_PR_BGD
+    gc[seed] = cv2.GC_PR_FGD
+    sure = (sal > core * threshold) & seed
+    gc[(band & ~sure) | table] = cv2.GC_BGD
+    gc[cv2.erode(sure.astype(np.uint8), _disk(1)).astype(bool)] = cv2.GC_FGD
+    fg = _grabcut(cues.small, gc, iters, fallback=seed)
+    fg = clean_mask(fg, open_px=1, close_px=1, keep_ratio=0.25)
+    return _resize_mask(fg, (H, W))
+
+
+class _ImageCues(NamedTuple):
+    small: np.ndarray  # (h, w, 3) uint8 RGB at working resolution
+    lab: np.ndarray  # (h, w, 3) float32 blurred CIE Lab
+    band: np.ndarray  # (h, w) bool image-border band
+    table: np.ndarray  # (h, w) bool support surface (may be empty)
+    sal: np.ndarray  # (h, w) float32 second-smallest per-side barrier distance
+
+
+def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clusters: int
+                ) -> _ImageCues:
+    """Steps 1-3 of :func:`image_foreground` (``a`` already checked)."""
     s = _scale_for(a.shape, max_side)
     small = a if s == 1.0 else cv2.resize(a, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
     h, w = small.shape[:2]
     b = max(2, int(round(border * min(h, w))))
-    band = np.zeros((h, w), bool)
-    band[:b], band[-b:], band[:, :b], band[:, -b:] = True, True, True, True
+    sides = np.zeros((4, h, w), bool)
+    sides[0, :b], sides[1, -b:], sides[2, :, :b], sides[3, :, -b:] = True, True, True, True
+    band = sides.any(0)
+    lab = cv2.cvtColor(cv2.GaussianBlur(small, (0, 0), 1.0).astype(np.float32) / 255.0,
+                       cv2.COLOR_RGB2LAB)
+    table = _table_region(lab, band, clusters)
+    sal = np.sort(barrier_maps(lab, sides | table[None], step), axis=0)[1]  # (h, w)
+    return _ImageCues(small, lab, band, table, sal)
 
-    lab = cv2.cvtColor(small, cv2.COLOR_RGB2LAB).astype(np.float32)
-    bg_px = lab[band]
-    k = min(clusters, len(bg_px))
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
-    cv2.setRNGSeed(0)
-    _, _, centers = cv2.kmeans(bg_px, k, None, crit, 2, cv2.KMEANS_PP_CENTERS)
-    dist = np.sqrt(((lab[:, :, None, :] - centers[None, None]) ** 2).sum(-1)).min(-1)  # (h, w)
-    d8 = np.clip(dist * (255.0 / max(float(dist.max()), 1e-6)), 0, 255).astype(np.uint8)
-    thr, _ = cv2.threshold(d8[~band], 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    seed = (d8 > thr) & ~band
 
-    gc = np.full((h, w), cv2.GC_PR_BGD, np.uint8)
-    gc[seed] = cv2.GC_PR_FGD
-    if seed.sum() < 0.002 * h * w:  # nothing stands out: fall back to a central box
-        gc[h // 4: 3 * h // 4, w // 4: 3 * w // 4] = cv2.GC_PR_FGD
-    gc[band] = cv2.GC_BGD
+def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray) -> np.ndarray:
+    """GrabCut (deterministic) from an initial label map; ``fallback`` if it fails."""
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    cv2.setRNGSeed(0)
     try:
         cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, iters,
                     cv2.GC_INIT_WITH_MASK)
-        fg = (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
-    except cv2.error as e:  # degenerate colour models (e.g. a flat image)
-        log.debug("grabCut failed (%s); using the colour-contrast seed", e)
-        fg = seed
-    fg = clean_mask(fg, open_px=1, close_px=1, keep_ratio=0.25)
-    return _resize_mask(fg, (H, W))
+    except cv2.error as e:  # degenerate colour models (e.g. too few pixels of one kind)
+        log.debug("grabCut failed (%s); using the seed", e)
+        return fallback
+    return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)

@@ -1,8 +1,14 @@
 """Cyclic part matching: Section 3.1, Eqs. (1)-(4) and the score S.
 
-All inputs are unit-norm descriptors, so matrix products are cosine similarities.
-Shapes: ``F_Q`` (K_Q, D) query centroids, ``F_T`` (K_T, D) target foreground
-centroids, ``F_R`` (N_R, D) every support descriptor, ``query`` (N_R,) bool.
+All inputs are unit-norm descriptors, so matrix products are cosine similarities
+(the paper's ``sim``).  Shapes: ``F_Q`` (K_Q, D) query centroids, ``F_T`` (K_T, D)
+target foreground centroids, ``F_R`` (N_R, D) every support descriptor, ``query``
+(N_R,) bool.
+
+Optional object-relative geometry (off by default, the paper's method): when
+``n_geo = 2``, the last two columns of every descriptor are object-frame
+coordinates (:func:`affcorrs.descriptors.object_coordinates`) and ``sim`` becomes
+``cos(appearance) - geometry_weight * |g - g'|^2`` (:func:`similarity`).
 """
 
 from __future__ import annotations
@@ -10,9 +16,24 @@ from __future__ import annotations
 import torch
 
 
-def forward_affinity(F_Q: torch.Tensor, F_T: torch.Tensor, tau_qt: float) -> torch.Tensor:
+def similarity(X: torch.Tensor, Y: torch.Tensor, geometry_weight: float = 0.0, n_geo: int = 0) -> torch.Tensor:
+    """``sim(X, Y)``, ``(len(X), len(Y))``: cosine of unit-norm descriptors (the paper).
+
+    With ``n_geo > 0`` the last ``n_geo`` columns are coordinates, excluded from the
+    dot product and compared by squared distance: ``x.y - geometry_weight |g_x - g_y|^2``.
+    """
+    if n_geo == 0:
+        return X @ Y.T
+    s = X[:, :-n_geo] @ Y[:, :-n_geo].T
+    if geometry_weight:
+        s = s - geometry_weight * torch.cdist(X[:, -n_geo:], Y[:, -n_geo:]).pow_(2)
+    return s
+
+
+def forward_affinity(F_Q: torch.Tensor, F_T: torch.Tensor, tau_qt: float, geometry_weight: float = 0.0,
+                     n_geo: int = 0) -> torch.Tensor:
     """Eq. (1): ``A_QT = softmax_T(sim(F_Q, F_T) / tau_QT)``, ``(K_Q, K_T)``, rows sum to 1."""
-    return torch.softmax((F_Q @ F_T.T) / tau_qt, dim=1)
+    return torch.softmax(similarity(F_Q, F_T, geometry_weight, n_geo) / tau_qt, dim=1)
 
 
 def votes(A_QT: torch.Tensor) -> torch.Tensor:
@@ -20,9 +41,10 @@ def votes(A_QT: torch.Tensor) -> torch.Tensor:
     return A_QT.sum(0)
 
 
-def backward_affinity(F_T: torch.Tensor, F_R: torch.Tensor, tau_tr: float) -> torch.Tensor:
+def backward_affinity(F_T: torch.Tensor, F_R: torch.Tensor, tau_tr: float, geometry_weight: float = 0.0,
+                      n_geo: int = 0) -> torch.Tensor:
     """Eq. (3): ``A_TR = softmax_R(sim(F_T, F_R) / tau_TR)`` over the whole support image, ``(K_T, N_R)``."""
-    return torch.softmax((F_T @ F_R.T) / tau_tr, dim=1)
+    return torch.softmax(similarity(F_T, F_R, geometry_weight, n_geo) / tau_tr, dim=1)
 
 
 def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
@@ -31,7 +53,8 @@ def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
 
 
 def cluster_scores(F_Q: torch.Tensor, F_T: torch.Tensor, F_R: torch.Tensor, query: torch.Tensor,
-                   tau_qt: float = 0.2, tau_tr: float = 0.02, variant: str = "full") -> torch.Tensor:
+                   tau_qt: float = 0.2, tau_tr: float = 0.02, variant: str = "full",
+                   geometry_weight: float = 0.0, n_geo: int = 0) -> torch.Tensor:
     """Score per target cluster, ``S_{T,fg} = V_QT * P_TQ`` (Section 3.1, "Post-processing").
 
     Args:
@@ -43,8 +66,10 @@ def cluster_scores(F_Q: torch.Tensor, F_T: torch.Tensor, F_R: torch.Tensor, quer
     """
     if variant not in ("full", "ptq-only", "vqt-only"):
         raise ValueError(f"unknown variant {variant!r}")
-    v = votes(forward_affinity(F_Q, F_T, tau_qt)) if variant != "ptq-only" else torch.ones(F_T.shape[0])
-    p = query_probability(backward_affinity(F_T, F_R, tau_tr), query) if variant != "vqt-only" else torch.ones(F_T.shape[0])
+    g = (geometry_weight, n_geo)
+    v = votes(forward_affinity(F_Q, F_T, tau_qt, *g)) if variant != "ptq-only" else torch.ones(F_T.shape[0])
+    p = query_probability(backward_affinity(F_T, F_R, tau_tr, *g), query) if variant != "vqt-only" \
+        else torch.ones(F_T.shape[0])
     return (v * p).float()
 
 
@@ -65,3 +90,38 @@ def patch_scores(S: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 def likely_match_threshold(n_query: int, n_target: int) -> float:
     """The paper's score threshold: ``P_TQ > 0.5`` times ``V_QT > K_Q / K_T`` -> ``K_Q / (2 K_T)``."""
     return n_query / (2.0 * n_target)
+
+
+FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
+
+
+def best_flip(F_T: torch.Tensor, F_obj: torch.Tensor, geometry_weight: float, n_geo: int = 2) -> tuple[float, float]:
+    """The mirror of the target's object frame that agrees best with the support.
+
+    Principal axes have no intrinsic direction for symmetric objects, so each of the
+    four sign combinations of the target's coordinates is tried and the one whose
+    centroids find the most similar support object descriptors (sum over target
+    centroids of the best ``sim``) wins.
+
+    Args:
+        F_T: ``(K_T, D + n_geo)`` target centroids.
+        F_obj: ``(N_obj, D + n_geo)`` support descriptors on the support object.
+
+    Returns:
+        the sign per coordinate axis.
+    """
+    best, arg = None, FLIPS[0]
+    for f in FLIPS:
+        s = similarity(apply_flip(F_T, f, n_geo), F_obj, geometry_weight, n_geo).max(1).values.sum()
+        if best is None or s > best:
+            best, arg = s, f
+    return arg
+
+
+def apply_flip(F: torch.Tensor, flip: tuple[float, ...], n_geo: int = 2) -> torch.Tensor:
+    """``F`` with its coordinate columns multiplied by ``flip`` (a copy)."""
+    if n_geo == 0 or flip == (1.0,) * n_geo:
+        return F
+    out = F.clone()
+    out[:, -n_geo:] *= torch.tensor(flip, dtype=F.dtype)
+    return out

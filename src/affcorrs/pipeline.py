@@ -27,10 +27,11 @@ from . import crf as _crf
 from .backbones.base import Backbone, PatchGrid
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
-from .descriptors import l2_normalize, log_bin, patch_to_pixels, pixel_to_patch_mask, resized_shape
+from .descriptors import (l2_normalize, log_bin, object_coordinates, patch_to_pixels, pixel_to_patch_mask,
+                          resized_shape)
 from .errors import ConfigError, InputError
 from .io import load_image, load_mask
-from .matching import cluster_scores, patch_scores
+from .matching import apply_flip, best_flip, cluster_scores, patch_scores
 
 log = logging.getLogger(__name__)
 
@@ -78,15 +79,20 @@ class Support:
     """A prepared support image (reusable across any number of targets).
 
     Attributes:
-        features: the support's ImageFeatures; ``features.desc`` is F_R.
+        features: the support's ImageFeatures.
+        desc: ``(N_R, D [+ 2])`` F_R, the support descriptors matched against
+            (with object-frame coordinates appended when ``geometry_weight > 0``).
         parts: part name -> PartQuery.
         config: the config it was prepared with (transfer checks it matches).
+        object_patches: ``(N_R,)`` bool support object (geometry mode), else None.
     """
 
     features: ImageFeatures
+    desc: torch.Tensor
     parts: dict[str, PartQuery]
     config: Config
     backbone: str
+    object_patches: torch.Tensor | None = None
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -187,6 +193,8 @@ class AffCorrs:
             raise ConfigError(f"facet {config.facet!r} is not available for {backbone_name}",
                               f"use one of {spec.facets}")
         self.spec = spec
+        #: number of object-frame coordinate columns appended to descriptors (0 = paper)
+        self.n_geo = 2 if config.geometry_weight > 0 else 0
 
     @classmethod
     def from_pretrained(cls, backbone: str = "dino_vits8", weights: str | Path | None = None,
@@ -271,7 +279,8 @@ class AffCorrs:
 
     # ------------------------------------------------------------------ support
     def prepare_support(self, image: ImageLike | ImageFeatures, parts: Mapping[str, MaskLike],
-                        keypoints: Mapping[str, Sequence] | Sequence | np.ndarray | None = None) -> Support:
+                        keypoints: Mapping[str, Sequence] | Sequence | np.ndarray | None = None,
+                        object_mask: MaskLike | None = None, depth: Any = None) -> Support:
         """Describe the support image and cluster each part's query region.
 
         Args:
@@ -279,6 +288,9 @@ class AffCorrs:
             parts: part name -> ``(H, W)`` bool mask (or a mask file path).
             keypoints: optional points to transfer: part -> ``(K, 2)`` (row, col) pixels,
                 or one ``(K, 2)`` array whose points go to the part containing them.
+            object_mask: ``(H, W)`` bool support object, only used by the object-relative
+                geometry (``geometry_weight > 0``); default: the foreground method
+                (saliency, ``depth``, or the image-only foreground) joined with the parts.
 
         Returns:
             Support, reusable across targets.
@@ -294,20 +306,28 @@ class AffCorrs:
         t0 = time.perf_counter()
         masks = {str(n): load_mask(m, feats.size, name=f"part mask {n!r}") for n, m in parts.items()}
         kp_by_part = _assign_keypoints(keypoints, masks, feats.size) if has_kp else {}
+        queries = {n: pixel_to_patch_mask(torch.from_numpy(m), feats.grid) for n, m in masks.items()}
+        desc, obj = feats.desc, None
+        if self.n_geo:
+            obj, _ = self._foreground(feats, object_mask, depth, name="support object mask")
+            for q in queries.values():
+                obj = obj | q
+            desc = torch.cat([desc, object_coordinates(feats.grid, obj)], dim=1)
+        g = dict(geometry_weight=cfg.geometry_weight, n_geo=self.n_geo)
         out: dict[str, PartQuery] = {}
         for name, mask in masks.items():
-            q = pixel_to_patch_mask(torch.from_numpy(mask), feats.grid)
+            q = queries[name]
             if not bool(q.any()):
                 raise InputError(f"part mask {name!r} is smaller than one patch at load size {cfg.load_size}",
                                  "draw a larger region or raise load_size")
-            cent, _ = kmeans(feats.desc[q], cfg.n_query_clusters, cfg.kmeans_iters, cfg.seed, normalized=True)
+            cent, _ = kmeans(desc[q], cfg.n_query_clusters, cfg.kmeans_iters, cfg.seed, normalized=True, **g)
             pq = PartQuery(query=q, centroids=cent)
             if name in kp_by_part:
                 pts = kp_by_part[name]
                 pq.keypoints = pts
                 pq.keypoint_desc = feats.keypoint_desc[_nearest_patches(pts, feats.grid, feats.size)]
             out[name] = pq
-        return Support(feats, out, cfg, self.backbone_name,
+        return Support(feats, desc, out, cfg, self.backbone_name, obj,
                        {**feats.seconds, "query_clustering": time.perf_counter() - t0})
 
     # ------------------------------------------------------------------ target
@@ -322,19 +342,23 @@ class AffCorrs:
         cfg = self.config
         feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=keypoints, name="target image")
         t0 = time.perf_counter()
-        fg, source = self._target_foreground(feats, target_mask, depth)
+        fg, source = self._foreground(feats, target_mask, depth, name="target mask")
         if not bool(fg.any()):
             raise InputError(f"the target foreground ({source}) covers no patch",
                              "pass a target mask (--target-mask) that covers the object")
-        tc = cluster_target(feats.desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
-                            cfg.kmeans_iters, cfg.seed)
+        desc = feats.desc
+        if self.n_geo:
+            desc = torch.cat([desc, object_coordinates(feats.grid, fg)], dim=1)
+        tc = cluster_target(desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
+                            cfg.kmeans_iters, cfg.seed, cfg.geometry_weight, self.n_geo)
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
         return Target(feats.image, feats.grid, fg, tc.fg_centroids, tc.labels, feats.keypoint_desc, source, secs)
 
-    def _target_foreground(self, feats: ImageFeatures, target_mask: MaskLike | None,
-                           depth: Any) -> tuple[torch.Tensor, str]:
-        if target_mask is not None:
-            m = load_mask(target_mask, feats.size, name="target mask")
+    def _foreground(self, feats: ImageFeatures, mask: MaskLike | None, depth: Any,
+                    name: str) -> tuple[torch.Tensor, str]:
+        """``(N,)`` bool object patches and where they came from (mask/saliency/depth/image)."""
+        if mask is not None:
+            m = load_mask(mask, feats.size, name=name)
             return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "mask"
         if feats.saliency is not None:
             return feats.saliency > self.config.saliency_threshold, "saliency"
@@ -369,6 +393,7 @@ class AffCorrs:
             raise InputError("this support was prepared with another backbone or config",
                              "prepare the support with the same model that transfers it")
         cfg = self.config
+        g = dict(geometry_weight=cfg.geometry_weight, n_geo=self.n_geo)
         names = list(support.parts) if parts is None else list(parts)
         unknown = [n for n in names if n not in support.parts]
         if unknown:
@@ -381,12 +406,15 @@ class AffCorrs:
         bg = cfg.resolved_background_energy
         secs = dict(tgt.seconds)
         secs.update(matching=0.0, crf=0.0, keypoints=0.0)
-        F_R = support.features.desc
+        F_R = support.desc
+        F_T = tgt.fg_centroids
+        if self.n_geo and cfg.geometry_flip:
+            F_T = apply_flip(F_T, best_flip(F_T, F_R[support.object_patches], **g))
         masks, scores, cscores, kps = {}, {}, {}, {}
         for n in names:
             pq = support.parts[n]
             t0 = time.perf_counter()
-            S = cluster_scores(pq.centroids, tgt.fg_centroids, F_R, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant)
+            S = cluster_scores(pq.centroids, F_T, F_R, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant, **g)
             smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, (H0, W0)).numpy().astype(np.float32)
             t1 = time.perf_counter()
             mask = _crf.refine(tgt.image, smap, bg, use_crf=cfg.crf, **crf_kwargs(cfg))
@@ -407,7 +435,8 @@ def crf_kwargs(cfg: Config) -> dict[str, float]:
     """The CRF keyword arguments of :func:`affcorrs.crf.dense_crf` from a Config."""
     return dict(iterations=cfg.crf_iterations, gaussian_sxy=cfg.crf_gaussian_sxy,
                 gaussian_compat=cfg.crf_gaussian_compat, bilateral_sxy=cfg.crf_bilateral_sxy,
-                bilateral_srgb=cfg.crf_bilateral_srgb, bilateral_compat=cfg.crf_bilateral_compat)
+                bilateral_srgb=cfg.crf_bilateral_srgb, bilateral_compat=cfg.crf_bilateral_compat,
+                max_side=cfg.crf_max_side)
 
 
 def combine_layers(maps: Sequence[torch.Tensor], log_binned: bool) -> torch.Tensor:

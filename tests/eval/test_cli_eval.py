@@ -13,6 +13,9 @@ import pytest
 from affcorrs.cli import main
 from affcorrs.eval.harness import PAIRS_HEADER
 
+# the generated dataset and its fixtures live in test_harness.py (see its docstring)
+from test_harness import tiny_config, umdi_small  # noqa: F401  (pytest fixtures)
+
 SUMMARY_KEYS = {"split", "n_pairs", "method", "variant", "backbone", "weights", "target_mask", "config",
                 "per_affordance", "mean", "seconds", "stage_seconds"}
 
@@ -168,11 +171,17 @@ def test_sweep_variant_and_nearest_neighbour(umdi_small: SimpleNamespace, tiny_c
 
 
 @pytest.mark.slow
-def test_workers_match_in_process_and_saliency_mode(umdi_small: SimpleNamespace, tiny_config: Path,
-                                                    tmp_path: Path) -> None:
+def test_workers_match_in_process(umdi_small: SimpleNamespace, tiny_config: Path, tmp_path: Path) -> None:
+    import torch
+
     one, two = tmp_path / "w1", tmp_path / "w2"
-    args = ["--split", "intra", "--target-mask", "saliency", "--limit", "6", *_tiny(tiny_config)]
-    assert _eval(umdi_small.root, one, *args) == 0
+    args = ["--split", "intra", "--target-mask", "object", "--limit", "6", *_tiny(tiny_config)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each of the 2 workers on 2 cores: same float reductions
+    try:
+        assert _eval(umdi_small.root, one, *args) == 0
+    finally:
+        torch.set_num_threads(threads)
     assert _eval(umdi_small.root, two, *args, "--workers", "2") == 0
     r1 = {(r["support"], r["target"], r["affordance"]): float(r["iou"]) for r in _rows(one)}
     r2 = {(r["support"], r["target"], r["affordance"]): float(r["iou"]) for r in _rows(two)}
@@ -180,9 +189,21 @@ def test_workers_match_in_process_and_saliency_mode(umdi_small: SimpleNamespace,
     for k in r1:
         assert r1[k] == pytest.approx(r2[k], abs=1e-3)
     s = _summary(two)
-    assert s["target_mask"] == "saliency" and s["workers"] == 2
+    assert s["workers"] == 2 and s["stage_seconds"]["backbone"] > 0
+    assert s["counts"]["pairs"] == 6
+
+
+@pytest.mark.slow
+def test_saliency_mode_recorded(umdi_small: SimpleNamespace, tiny_config: Path, tmp_path: Path) -> None:
+    out = tmp_path / "sal"
+    assert _eval(umdi_small.root, out, "--split", "intra", "--limit", "3", *_tiny(tiny_config)) == 0
+    s = _summary(out)
+    assert s["target_mask"] == "saliency" and s["settings"]["target_mask"] == "saliency"
+    # the ViT has saliency; a target whose saliency covers no patch is a recorded failure
+    n_targets = len({r["target"] for r in _rows(out)})
+    assert sum(s["target_foreground_sources"].values()) + s["failed_pairs"] >= n_targets
     assert set(s["target_foreground_sources"]) <= {"saliency"}
-    assert s["stage_seconds"]["backbone"] > 0
+    assert "saliency" in (out / "report.md").read_text()
 
 
 def test_eval_without_benchmark_and_bad_data(tmp_path: Path, capsys: pytest.CaptureFixture,

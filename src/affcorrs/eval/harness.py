@@ -24,7 +24,9 @@ Pairs are processed grouped by support image.  Each worker keeps
   backbones fit all 94 images (one backbone pass per image); for the ViT
   (log-binned D = 6528, ~100 MB per image at load size 256) a whole class fits,
   so intra-class runs still describe each image once and inter-class runs about
-  twice.
+  twice;
+* for ``nearest-neighbour`` only, each target's foreground descriptors in float16
+  (about 10-25 MB per image for the ViT, so up to ~2 GB for all 94).
 
 ``workers > 1`` splits the support groups by object class (greedy balance on pair
 counts) over that many spawned processes, each with its own model, caches and
@@ -527,8 +529,11 @@ def _run_workers(chunks: list[list[tuple[str, list[tuple[str, str]]]]], n_worker
                         except _queue.Empty:
                             return
         except BaseException:
+            # an error or Ctrl-C: do not wait for the other chunks to finish
             for f in futs:
                 f.cancel()
+            for proc in list(getattr(ex, "_processes", {}).values()):
+                proc.terminate()
             raise
 
 
@@ -755,6 +760,8 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     root = Path(data_root) if data_root is not None else umdi.default_data_root()
 
     # ---- configuration and model
+    if method != "affcorrs" and variant != "full":
+        log.warning("--variant %s is ignored by the %s baseline", variant, method)
     user = dict(config or {})
     if method == "affcorrs":
         user["variant"] = variant
@@ -913,7 +920,11 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
             "selected_by": "mean over affordances of the per-affordance mean IoU",
             "note": "the threshold was swept and chosen on the reported pairs themselves, as in the "
                     "paper's Appendix A (an optimistic, oracle choice)",
+            "at_grid_edge": bool(best in (0, len(grid) - 1)),
         }
+        if sweep_info["at_grid_edge"]:
+            log.warning("the best swept threshold %g lies at the edge of the grid; the optimum may lie outside it",
+                        grid[best])
     per, mean = summarize(rows)
     notes = _read_jsonl(notes_path, ("note",)) if notes_path.is_file() else []
     row_keys = {(r["support"], r["target"], r["affordance"]) for r in rows}

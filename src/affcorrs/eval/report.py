@@ -275,7 +275,8 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
         md += ["## Threshold sweep (Appendix A protocol)", "",
                f"Background threshold **{sw['threshold']:g}** (= {sw['threshold_over_KQ_KT']:.3g} x K_Q/K_T), "
                f"mode: {sw['mode']}, selected by {sw['selected_by']}. "
-               f"**{sw['note']}.**", "",
+               f"**{sw['note']}.**"
+               + (" _The best value lies at the edge of the grid._" if sw.get("at_grid_edge") else ""), "",
                "| threshold | " + " | ".join(f"{t:g}" for t in sw["grid"]) + " |",
                "|---|" + "---:|" * len(sw["grid"]),
                "| mean IoU | " + " | ".join(_fmt(v, 3) for v in sw["mean_iou_curve"]) + " |", ""]
