@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.matching import apply_flip, best_flip, cluster_scores, patch_scores  # noqa: E402
+from affcorrs.matching import apply_flip, best_flip, patch_scores, scores_from_similarities, similarity  # noqa: E402
 
 log = logging.getLogger("calibrate")
 SCALE = 1  # score at 1/SCALE resolution (UMD_i crops are small: full resolution)
@@ -105,6 +105,7 @@ def main() -> int:
         bgs = torch.tensor(bgf) * cfg.n_query_clusters / (2 * kt)
         for sp, plist in pairs.items():
             per = np.zeros((len(tau_qts) * len(tau_trs), len(plist), len(bgf)), np.float32)
+            sim_tr_cache: dict = {}
             for pi, p in enumerate(plist):
                 sup, tgt = supports[p.support.name], targets[p.target.name]
                 F_T = tgt.fg_centroids
@@ -112,8 +113,12 @@ def main() -> int:
                     F_T = apply_flip(F_T, best_flip(F_T, sup.desc[sup.object_patches], **g))
                 pq = sup.parts[p.affordance]
                 gt = torch.from_numpy(gts_small[p.target.name][p.affordance])
+                sim_qt = similarity(pq.centroids, F_T, **g)  # once per pair; temperatures vary below
+                sim_tr = sim_tr_cache.get((p.support.name, p.target.name))
+                if sim_tr is None:
+                    sim_tr = sim_tr_cache[(p.support.name, p.target.name)] = similarity(F_T, sup.desc, **g)
                 for ci, (tq, tr) in enumerate(itertools.product(tau_qts, tau_trs)):
-                    S = cluster_scores(pq.centroids, F_T, sup.desc, pq.query, tq, tr, **g)
+                    S = scores_from_similarities(sim_qt, sim_tr, pq.query, tq, tr)
                     smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, tuple(gt.shape))
                     pred = smap[None] > bgs[:, None, None]  # (n_bg, h, w)
                     inter = (pred & gt).sum((1, 2)).float()

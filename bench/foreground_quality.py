@@ -1,10 +1,11 @@
 """Quality and speed of the mask-free foreground estimators on UMD_i.
 
-Compares :func:`affcorrs.foreground.depth_foreground` and
-:func:`affcorrs.foreground.image_foreground` with the UMD_i object masks
+Compares :func:`affcorrs.foreground.depth_foreground`,
+:func:`affcorrs.foreground.image_foreground` and
+:func:`affcorrs.foreground.rgbd_foreground` with the UMD_i object masks
 (``*_mask.jpg > 128``) over every sample: mean / median IoU, the worst five and
-seconds per image.  Also times ``image_foreground`` on a 640x480 upscaled
-image (the size of a raw UMD / Kinect frame).
+seconds per image.  Also times ``image_foreground`` and ``rgbd_foreground`` on
+640x480 upscaled frames (the size of a raw UMD / Kinect frame).
 
 Usage::
 
@@ -24,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from affcorrs.foreground import depth_foreground, image_foreground
+from affcorrs.foreground import depth_foreground, image_foreground, rgbd_foreground
 
 log = logging.getLogger("foreground_quality")
 
@@ -44,13 +45,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=None, help="UMD_i root (or $AFFCORRS_UMDI)")
     ap.add_argument("--show-all", action="store_true", help="log every sample")
-    ap.add_argument("--save", default=None, help="folder for side-by-side PNGs (gt | depth | image)")
+    ap.add_argument("--save", default=None,
+                    help="folder for side-by-side PNGs (rgb | gt | depth | image | rgbd)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
     root = data_root(args.data)
-    rows: dict[str, list[tuple[str, float]]] = {"depth": [], "image": []}
-    secs: dict[str, float] = {"depth": 0.0, "image": 0.0}
+    methods = ("depth", "image", "rgbd")
+    rows: dict[str, list[tuple[str, float]]] = {k: [] for k in methods}
+    secs: dict[str, float] = {k: 0.0 for k in methods}
     for d in sorted(p for p in root.iterdir() if p.is_dir()):
         rgb_path = next(d.glob("*_rgb.jpg"))
         mask_path = next(d.glob("*_mask.jpg"))
@@ -66,6 +69,9 @@ def main() -> None:
             t = time.perf_counter()
             preds["depth"] = depth_foreground(depth)
             secs["depth"] += time.perf_counter() - t
+            t = time.perf_counter()
+            preds["rgbd"] = rgbd_foreground(rgb, depth)
+            secs["rgbd"] += time.perf_counter() - t
         for k, p in preds.items():
             rows[k].append((d.name, iou(p, gt)))
             if args.show_all:
@@ -73,7 +79,7 @@ def main() -> None:
         if args.save:
             out = Path(args.save)
             out.mkdir(parents=True, exist_ok=True)
-            tiles = [gt] + [preds.get(k, np.zeros_like(gt)) for k in ("depth", "image")]
+            tiles = [gt] + [preds.get(k, np.zeros_like(gt)) for k in methods]
             vis = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
                                  + [np.repeat(t[..., None], 3, 2).astype(np.uint8) * 255 for t in tiles], 1)
             cv2.imwrite(str(out / f"{d.name}.png"), vis)
@@ -85,13 +91,24 @@ def main() -> None:
                  v.mean(), np.median(v), int((v >= 0.8).sum()), secs[k] / max(1, len(v)),
                  ", ".join(f"{n} {s:.2f}" for n, s in worst))
 
-    frames = [cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))), cv2.COLOR_BGR2RGB),
-                         (640, 480)) for d in sorted(p for p in root.iterdir() if p.is_dir())[::10]]
+    frames, depths = [], []
+    for d in sorted(p for p in root.iterdir() if p.is_dir())[::10]:
+        frames.append(cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))),
+                                              cv2.COLOR_BGR2RGB), (640, 480)))
+        depth = cv2.imread(str(next(d.glob("*_depth.png"))), cv2.IMREAD_ANYDEPTH)
+        depths.append(cv2.resize(depth.astype(np.float32) / 1000.0, (640, 480),
+                                 interpolation=cv2.INTER_NEAREST))
     t = time.perf_counter()
     for f in frames:
         image_foreground(f)
     log.info("image_foreground at 640x480: %.3f s/image (%d images)",
              (time.perf_counter() - t) / len(frames), len(frames))
+    t = time.perf_counter()
+    for f, z in zip(frames, depths):
+        rgbd_foreground(f, z)
+    log.info("rgbd_foreground at 640x480: %.3f s/image (%d images)",
+             (time.perf_counter() - t) / len(frames), len(frames))
+
 
 if __name__ == "__main__":
     main()

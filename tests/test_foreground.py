@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from affcorrs.errors import InputError
-from affcorrs.foreground import barrier_maps, clean_mask, depth_foreground, image_foreground
+from affcorrs.foreground import (
+    barrier_maps,
+    clean_mask,
+    depth_foreground,
+    image_foreground,
+    rgbd_foreground,
+)
 
 
 def iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -112,3 +118,80 @@ def test_barrier_maps_and_cleanup() -> None:
     m[27, 27] = True  # a speck
     out = clean_mask(m)
     assert out[10, 10] and not out[27, 27]
+
+
+def rgbd_scene(h: int = 240, w: int = 320, seed: int = 0
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A flat dark object only colour sees and a tall table-coloured box only depth sees.
+
+    Returns ``(rgb, depth, flat, tall)``: the tilted, noisy table of
+    :func:`plane_box_depth` (pinhole camera, 1 mm noise, 3 % missing pixels)
+    with a 5 mm-thin dark ellipse (under the depth noise margin) and a 6 cm box
+    painted exactly like the table.
+    """
+    rng = np.random.default_rng(seed)
+    f, cx, cy = 300.0, w / 2, h / 2
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(uu - cx) / f, (vv - cy) / f, np.ones_like(uu)], -1)
+    n = np.array([0.0, -0.6, -0.8])
+    z = 0.55 / -(rays @ n)
+    flat = ellipse(h, w, h * 0.55, w * 0.28, h * 0.2, w * 0.13)
+    tall = (np.abs(uu - w * 0.72) < w * 0.11) & (np.abs(vv - h * 0.55) < h * 0.2)
+    z[flat] -= 0.002 / 0.8  # 2 mm thick: below the depth threshold
+    z[tall] -= 0.06 / 0.8
+    z += rng.normal(0, 0.001, z.shape)
+    z[rng.random(z.shape) < 0.03] = 0.0
+
+    img = np.empty((h, w, 3), np.float32)
+    img[:] = np.array([205, 190, 165], np.float32)
+    img *= np.linspace(0.9, 1.05, w, dtype=np.float32)[None, :, None]
+    img[flat] = np.array([45, 40, 55], np.float32)
+    img += rng.normal(0, 4, img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8), z.astype(np.float32), flat, tall
+
+
+def test_rgbd_foreground_recovers_what_each_cue_alone_misses() -> None:
+    img, z, flat, tall = rgbd_scene()
+    # each single cue sees only one of the two objects ...
+    assert iou(image_foreground(img) & tall, tall) < 0.2
+    assert iou(depth_foreground(z) & flat, flat) < 0.2
+    # ... the combination recovers both
+    fg = rgbd_foreground(img, z)
+    assert fg.shape == flat.shape and fg.dtype == bool
+    assert iou(fg & ~tall, flat) > 0.85
+    assert iou(fg & ~flat, tall) > 0.85
+    assert iou(fg, flat | tall) > 0.85
+    np.testing.assert_array_equal(fg, rgbd_foreground(img, z))  # deterministic
+
+
+def test_rgbd_foreground_single_cue_scenes() -> None:
+    img, obj = table_scene()  # colour only: the depth is a bare table
+    assert iou(rgbd_foreground(img, _bare_table()), obj) > 0.85
+    z, box = plane_box_depth()  # depth only: a plain, noisy image
+    plain = np.clip(np.random.default_rng(2).normal(170, 4, (240, 320, 3)), 0, 255).astype(np.uint8)
+    # colour cannot place the edge here: GrabCut keeps the eroded depth core and a bit more
+    assert iou(rgbd_foreground(plain, z), box) > 0.8
+
+
+def _bare_table(h: int = 240, w: int = 320) -> np.ndarray:
+    """The tilted, noisy table of :func:`plane_box_depth` without the box."""
+    rng = np.random.default_rng(3)
+    f, cx, cy = 300.0, w / 2, h / 2
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(uu - cx) / f, (vv - cy) / f, np.ones_like(uu)], -1)
+    z = 0.55 / -(rays @ np.array([0.0, -0.6, -0.8])) + rng.normal(0, 0.001, (h, w))
+    return z.astype(np.float32)
+
+
+def test_rgbd_foreground_input_errors() -> None:
+    img, z, _, _ = rgbd_scene()
+    with pytest.raises(InputError, match="differ in size"):
+        rgbd_foreground(img, z[:, :-1])
+    with pytest.raises(InputError, match="differ in size"):
+        rgbd_foreground(img[:120], z)
+    with pytest.raises(InputError):
+        rgbd_foreground(img, np.repeat(z[..., None], 3, 2))
+    with pytest.raises(InputError, match="uint8"):
+        rgbd_foreground(img.astype(np.float32), z)
+    with pytest.raises(InputError, match="no valid pixels"):
+        rgbd_foreground(img, np.zeros_like(z))

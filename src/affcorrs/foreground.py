@@ -7,9 +7,12 @@ foreground from elsewhere:
   of a depth map;
 * :func:`image_foreground` -- an image-only estimate for table-top photos
   (minimum-barrier saliency against the image sides and the table, refined
-  by GrabCut).
+  by GrabCut);
+* :func:`rgbd_foreground` -- both cues together: depth for tall parts whose
+  colour matches the table, colour for flat parts within sensor noise of it,
+  one GrabCut over the union.
 
-Both return an ``H x W`` bool mask at the input resolution.
+All return an ``H x W`` bool mask at the input resolution.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ __all__ = [
     "depth_foreground",
     "fit_plane_inverse_depth",
     "image_foreground",
+    "rgbd_foreground",
 ]
 
 
@@ -345,6 +349,23 @@ def _disk(r: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
+def _erode(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.erode(mask.astype(np.uint8), _disk(r)).astype(bool) if r > 0 else mask
+
+
+def _dilate(mask: np.ndarray, r: int) -> np.ndarray:
+    return cv2.dilate(mask.astype(np.uint8), _disk(r)).astype(bool) if r > 0 else mask
+
+
+def _area_resize(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Resize a float / bool map to ``shape`` (area averaging when shrinking)."""
+    if x.shape == shape:
+        return x.astype(np.float32)
+    shrink = shape[0] < x.shape[0]
+    return cv2.resize(x.astype(np.float32), (shape[1], shape[0]),
+                      interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
 def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float = 9.0,
                      core: float = 2.0, step: float = 3.0, border: float = 0.04,
                      clusters: int = 6, ring: int = 14, iters: int = 4) -> np.ndarray:
@@ -438,3 +459,114 @@ def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray
         log.debug("grabCut failed (%s); using the seed", e)
         return fallback
     return (gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)
+
+
+# --------------------------------------------------------------------------- RGB-D
+
+
+def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
+                    threshold: float = 9.0, core: float = 4.0, depth_core: float = 2.0,
+                    tall: float = 3.0, ring: int = 14, iters: int = 4,
+                    margin: float | None = None, max_height: float = 0.5, tol: float = 0.005,
+                    depth_max_side: int = 240, seed: int = 0) -> np.ndarray:
+    """Foreground from an RGB image and its registered depth map together.
+
+    Colour (the minimum-barrier saliency of :func:`image_foreground`) sees flat
+    parts lying within sensor noise of the table -- knife blades, scissors --
+    while depth (the height above the support surface of
+    :func:`depth_foreground`) sees tall parts whose colour matches the table.
+    One GrabCut at ``max_side`` pixels refines the union of both seeds:
+
+    * probable foreground: the colour seed (``saliency > threshold``) or the
+      depth seed (``height > margin``); probable background: a ``ring``-pixel
+      band around them; definite background further away;
+    * definite foreground: ``saliency > core * threshold``, and pixels more than
+      ``depth_core`` margins above the table (eroded by 2 working pixels against
+      the depth edge bleeding, thin parts kept whole);
+    * definite background: the image border and the colour-found table unless
+      a cue says object; pixels that both cues call table (on the plane and not
+      salient); pixels more than 3 margins *below* the plane (floor or wall
+      beyond the table edge); table seen through a handle (holes of the depth
+      seed that lie on the plane); and, inside a colour component that is tall
+      (median height above ``tall`` margins, e.g. a mug), the pixels lying on
+      the plane (shadows, reflections).
+
+    The result is cleaned (largest component(s), holes filled except the
+    see-through ones) and upsampled.  Deterministic; about 0.2 s per image.
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 RGB.
+        depth: ``(H, W)`` float depth in metres registered to ``rgb``; 0 (or
+            non-finite) = missing.
+        max_side: working resolution of the colour cues and GrabCut.
+        threshold: barrier distance (Lab units) above which a pixel is salient.
+        core: multiple of ``threshold`` marking definite colour foreground.
+        depth_core: height (in margins) marking definite depth foreground.
+        tall: median height (in margins) that makes a colour component tall.
+        ring: GrabCut may only grow the seeds this far (working pixels).
+        iters: GrabCut iterations.
+        margin, max_height, tol: as in :func:`depth_foreground`.
+        depth_max_side: working resolution of the plane fit.
+        seed: RANSAC seed.
+
+    Returns:
+        ``(H, W)`` bool foreground (possibly empty when neither cue finds anything).
+
+    Raises:
+        InputError: ``rgb`` not ``H x W x 3`` uint8, ``depth`` not 2-D, the two
+            of different height / width, or a depth map without (enough) valid pixels.
+    """
+    a = _check_rgb(rgb)
+    d = _check_depth(depth)
+    if a.shape[:2] != d.shape:
+        raise InputError(f"image ({a.shape[0]} x {a.shape[1]}) and depth ({d.shape[0]} x "
+                         f"{d.shape[1]}) differ in size",
+                         "pass a depth map registered to the image, at the image's resolution")
+    H, W = d.shape
+    cues = _image_cues(a, max_side=max_side, step=3.0, border=0.04, clusters=6)
+    sal, band, table = cues.sal, cues.band, cues.table
+    gs = sal.shape
+
+    height, valid_d, margin = _depth_height(d, margin=margin, tol=tol, smooth=0, quadratic=True,
+                                            max_side=depth_max_side, iters=256, seed=seed)
+    above = clean_mask(valid_d & (height > margin) & (height < max_height),
+                       open_px=1, close_px=2, keep_ratio=0.25, fill=False)
+    dn = _area_resize(above, gs) > 0.3  # depth seed, holes kept (thin parts survive: 0.3)
+    dfg = _area_resize(_fill_holes(above), gs) > 0.3
+    hgt = _area_resize(height, gs) / max(margin, 1e-6)  # height in margins (0 where missing)
+    val = _area_resize(valid_d, gs) > 0.5
+
+    cseed = clean_mask(sal > threshold, open_px=1, close_px=1, keep_ratio=0.25)
+    ccore = (sal > core * threshold) & cseed
+    dcore = dfg & (hgt > depth_core)
+    k2 = _disk(2)
+    thin = dcore & ~cv2.morphologyEx(dcore.astype(np.uint8), cv2.MORPH_OPEN, k2).astype(bool)
+    dcore = _erode(dcore, 2) | thin
+    fg_seed = cseed | dfg
+    if not fg_seed.any():
+        log.debug("rgbd_foreground: neither colour nor depth finds an object")
+        return np.zeros((H, W), bool)
+
+    gc = np.full(gs, cv2.GC_BGD, np.uint8)
+    gc[_dilate(fg_seed, ring)] = cv2.GC_PR_BGD
+    gc[fg_seed] = cv2.GC_PR_FGD
+    on_plane = val & (np.abs(hgt) < 1.0)
+    bg = (band & ~ccore & ~dcore) | (table & ~ccore & ~dfg)
+    bg |= on_plane & (sal < threshold) & ~dfg  # both cues say table
+    bg |= val & (hgt < -3.0)  # below the support plane: beyond the table edge
+    gc[bg] = cv2.GC_BGD
+    sure = _erode(ccore, 1) | dcore
+    gc[sure] = cv2.GC_FGD
+    see_through = _fill_holes(dn) & ~dn & val & (hgt < 1.0)  # table seen through a handle
+    gc[see_through & ~dcore] = cv2.GC_BGD
+    n, lab = cv2.connectedComponents(cseed.astype(np.uint8), connectivity=8)
+    for j in range(1, n):
+        comp = lab == j
+        h_comp = hgt[comp & val]
+        if h_comp.size > 10 and float(np.median(h_comp)) > tall:  # a tall object: trust depth
+            gc[comp & val & (hgt < 0.5) & ~dfg & ~sure] = cv2.GC_BGD
+
+    fg = _grabcut(cues.small, gc, iters, fallback=fg_seed)
+    fg = clean_mask(fg, open_px=0, close_px=1, keep_ratio=0.25) & ~see_through
+    log.debug("rgbd_foreground: margin %.4f m, %.1f%% foreground", margin, 100 * fg.mean())
+    return _resize_mask(fg, (H, W))

@@ -67,6 +67,7 @@ __all__ = [
     "save_npy",
     "save_json",
     "save_rgb_png",
+    "write_bytes_atomic",
 ]
 
 #: Default upper limit on ``width * height`` of any loaded image / mask / depth map.
@@ -734,6 +735,11 @@ def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -
             os.unlink(tmp)
         raise
     return path
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` via a temporary sibling and :func:`os.replace`."""
+    return _write_atomic(path, lambda fh: fh.write(data))
 
 
 def save_mask_png(path: str | os.PathLike, mask: np.ndarray) -> Path:

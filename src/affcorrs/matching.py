@@ -64,12 +64,25 @@ def cluster_scores(F_Q: torch.Tensor, F_T: torch.Tensor, F_R: torch.Tensor, quer
     Returns:
         ``(K_T,)`` float32.
     """
+    g = (geometry_weight, n_geo)
+    sim_qt = similarity(F_Q, F_T, *g) if variant != "ptq-only" else None
+    sim_tr = similarity(F_T, F_R, *g) if variant != "vqt-only" else None
+    return scores_from_similarities(sim_qt, sim_tr, query, tau_qt, tau_tr, variant, F_T.shape[0])
+
+
+def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor | None, query: torch.Tensor,
+                             tau_qt: float, tau_tr: float, variant: str = "full",
+                             n_target: int | None = None) -> torch.Tensor:
+    """Eqs. (1)-(4) and S from precomputed ``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)``.
+
+    Lets a temperature sweep reuse the similarities (see ``bench/calibrate.py``).
+    """
     if variant not in ("full", "ptq-only", "vqt-only"):
         raise ValueError(f"unknown variant {variant!r}")
-    g = (geometry_weight, n_geo)
-    v = votes(forward_affinity(F_Q, F_T, tau_qt, *g)) if variant != "ptq-only" else torch.ones(F_T.shape[0])
-    p = query_probability(backward_affinity(F_T, F_R, tau_tr, *g), query) if variant != "vqt-only" \
-        else torch.ones(F_T.shape[0])
+    k = n_target if n_target is not None else (sim_qt.shape[1] if sim_qt is not None else sim_tr.shape[0])
+    v = votes(torch.softmax(sim_qt / tau_qt, dim=1)) if variant != "ptq-only" else torch.ones(k)
+    p = query_probability(torch.softmax(sim_tr / tau_tr, dim=1), query) if variant != "vqt-only" \
+        else torch.ones(k)
     return (v * p).float()
 
 

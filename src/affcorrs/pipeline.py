@@ -107,7 +107,7 @@ class Target:
         fg_centroids: ``(K_T, D)`` F_{T,fg}.
         labels: ``(N,)`` cluster per patch, -1 = background.
         keypoint_desc: ``(N, D_k)`` or None.
-        foreground_source: ``mask``, ``saliency``, ``depth`` or ``image``.
+        foreground_source: ``mask``, ``saliency``, ``rgbd`` or ``image``.
     """
 
     image: np.ndarray
@@ -336,8 +336,9 @@ class AffCorrs:
         """Describe the target, choose its foreground and cluster it (shared by all parts).
 
         Foreground: ``target_mask`` if given; else the backbone's saliency (thresholded
-        at ``saliency_threshold``); else a foreground from ``depth`` when given; else an
-        image-only foreground (:func:`affcorrs.foreground.image_foreground`).
+        at ``saliency_threshold``); else, for backbones without saliency, an RGB-D
+        foreground when ``depth`` is given (:func:`affcorrs.foreground.rgbd_foreground`),
+        else an image-only one (:func:`affcorrs.foreground.image_foreground`).
         """
         cfg = self.config
         feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=keypoints, name="target image")
@@ -367,10 +368,39 @@ class AffCorrs:
         if depth is not None:
             from .io import load_depth
 
-            m = foreground.depth_foreground(load_depth(depth, feats.size))
-            return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "depth"
+            m = foreground.rgbd_foreground(feats.image, load_depth(depth, feats.size))
+            return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "rgbd"
         m = foreground.image_foreground(feats.image)
         return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "image"
+
+    # ------------------------------------------------------------------ matching
+    def target_centroids(self, support: Support, target: Target) -> torch.Tensor:
+        """F_{T,fg} as matched against ``support``: in geometry mode, mirrored into the
+        support's frame (:func:`affcorrs.matching.best_flip`); else the centroids as they are."""
+        F_T = target.fg_centroids
+        if self.n_geo and self.config.geometry_flip:
+            F_T = apply_flip(F_T, best_flip(F_T, support.desc[support.object_patches],
+                                            self.config.geometry_weight, self.n_geo))
+        return F_T
+
+    def score_map(self, support: Support, part: str, target: Target,
+                  F_T: torch.Tensor | None = None) -> tuple[np.ndarray, torch.Tensor]:
+        """Eqs. (1)-(4) for one part: the score map S at the target's resolution.
+
+        Args:
+            F_T: :meth:`target_centroids` (computed when None; pass it to share it across parts).
+
+        Returns:
+            ``(H_T, W_T)`` float32 score map and the ``(K_T,)`` per-cluster scores.
+        """
+        cfg = self.config
+        pq = support.parts[part]
+        F_T = self.target_centroids(support, target) if F_T is None else F_T
+        S = cluster_scores(pq.centroids, F_T, support.desc, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant,
+                           cfg.geometry_weight, self.n_geo)
+        H0, W0 = target.image.shape[:2]
+        smap = patch_to_pixels(patch_scores(S, target.labels), target.grid, (H0, W0)).numpy().astype(np.float32)
+        return smap, S
 
     # ------------------------------------------------------------------ transfer
     def transfer(self, support: Support, target_image: ImageLike | Target, target_mask: MaskLike | None = None,
@@ -393,7 +423,6 @@ class AffCorrs:
             raise InputError("this support was prepared with another backbone or config",
                              "prepare the support with the same model that transfers it")
         cfg = self.config
-        g = dict(geometry_weight=cfg.geometry_weight, n_geo=self.n_geo)
         names = list(support.parts) if parts is None else list(parts)
         unknown = [n for n in names if n not in support.parts]
         if unknown:
@@ -406,16 +435,12 @@ class AffCorrs:
         bg = cfg.resolved_background_energy
         secs = dict(tgt.seconds)
         secs.update(matching=0.0, crf=0.0, keypoints=0.0)
-        F_R = support.desc
-        F_T = tgt.fg_centroids
-        if self.n_geo and cfg.geometry_flip:
-            F_T = apply_flip(F_T, best_flip(F_T, F_R[support.object_patches], **g))
+        F_T = self.target_centroids(support, tgt)
         masks, scores, cscores, kps = {}, {}, {}, {}
         for n in names:
             pq = support.parts[n]
             t0 = time.perf_counter()
-            S = cluster_scores(pq.centroids, F_T, F_R, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant, **g)
-            smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, (H0, W0)).numpy().astype(np.float32)
+            smap, S = self.score_map(support, n, tgt, F_T)
             t1 = time.perf_counter()
             mask = _crf.refine(tgt.image, smap, bg, use_crf=cfg.crf, **crf_kwargs(cfg))
             t2 = time.perf_counter()

@@ -314,7 +314,7 @@ def test_runner_failure_gives_empty_prediction(umdi_small: SimpleNamespace) -> N
             return ImageFeatures(img, g, torch.nn.functional.normalize(torch.ones(g.n, 4), dim=1), None, None,
                                  {"backbone": 0.0, "descriptors": 0.0})
 
-        def prepare_support(self, feats, parts):  # noqa: ANN001
+        def prepare_support(self, feats, parts, object_mask=None, depth=None):  # noqa: ANN001
             raise harness.InputError("part mask is smaller than one patch")
 
         def prepare_target(self, feats, target_mask=None, depth=None):  # noqa: ANN001

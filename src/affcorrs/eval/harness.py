@@ -72,8 +72,7 @@ from .. import crf as _crf
 from ..config import Config
 from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import AffCorrsError, InputError
-from ..io import save_json
-from ..matching import cluster_scores, patch_scores
+from ..io import save_json, write_bytes_atomic
 from . import baselines, metrics, umdi
 
 __all__ = ["METHODS", "TARGET_MASKS", "EvalSettingsError", "PairRunner", "order_pairs", "read_pairs_csv",
@@ -359,7 +358,9 @@ class PairRunner:
             masks = {a: s.gt(a, labels) for a in affs}
             t0 = self.timer.add("load_data", t0)
             if self.method == "affcorrs":
-                parts, notes = self._prepare_support(feats, masks)
+                obj = s.load_object_mask() if self.target_mask == "object" else None
+                depth = s.load_depth() if self.target_mask == "saliency" else None
+                parts, notes = self._prepare_support(feats, masks, obj, depth)
             else:
                 for a, m in masks.items():
                     q = pixel_to_patch_mask(torch.from_numpy(m), feats.grid)
@@ -374,22 +375,27 @@ class PairRunner:
         for tname, aff in items:
             yield "row", self._pair(name, feats, parts.get(aff), notes.get(aff), tname, aff)
 
-    def _prepare_support(self, feats: Any, masks: Mapping[str, np.ndarray]) -> tuple[dict[str, Any], dict[str, str]]:
-        """All parts in one call; on a refused part, part by part to isolate it."""
+    def _prepare_support(self, feats: Any, masks: Mapping[str, np.ndarray], obj: np.ndarray | None,
+                         depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+        """All parts in one call; on a refused part, part by part to isolate it.
+
+        Returns part -> ``(Support, part name)`` (what :meth:`AffCorrs.score_map` takes) and notes.
+        ``obj``/``depth`` give the support's object frame in geometry mode (as for targets).
+        """
         notes: dict[str, str] = {}
         try:
-            sup = self.model.prepare_support(feats, parts=dict(masks))
-            parts = dict(sup.parts)
+            sup = self.model.prepare_support(feats, parts=dict(masks), object_mask=obj, depth=depth)
+            parts = {a: (sup, a) for a in sup.parts}
             self.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
         except InputError:
             parts = {}
             for a, m in masks.items():
                 try:
-                    sup = self.model.prepare_support(feats, parts={a: m})
+                    sup = self.model.prepare_support(feats, parts={a: m}, object_mask=obj, depth=depth)
                 except InputError as exc:
                     notes[a] = exc.message
                     continue
-                parts[a] = sup.parts[a]
+                parts[a] = (sup, a)
                 self.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
         return parts, notes
 
@@ -427,12 +433,11 @@ class PairRunner:
         self.counts["pairs"] += 1
         return row
 
-    def _affcorrs_pair(self, feats: Any, pq: Any, entry: _TargetEntry, gt: np.ndarray) -> dict[str, Any]:
+    def _affcorrs_pair(self, feats: Any, part: tuple[Any, str], entry: _TargetEntry, gt: np.ndarray) -> dict[str, Any]:
         cfg = self.model.config
         tgt = entry.target
         t0 = time.perf_counter()
-        S = cluster_scores(pq.centroids, tgt.fg_centroids, feats.desc, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant)
-        smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, entry.size).numpy()
+        smap, _ = self.model.score_map(*part, tgt)
         t0 = self.timer.add("matching", t0)
         if self.grid is not None:
             return self._curves(smap, gt)
@@ -602,17 +607,7 @@ def _format_row(r: Mapping[str, Any]) -> str:
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_bytes_atomic(path, text.encode("utf-8"))
 
 
 # --------------------------------------------------------------------------- summary

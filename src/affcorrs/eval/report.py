@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from ..io import write_bytes_atomic
+
 __all__ = ["PAPER_ORDER", "PAPER_TABLES_ENV", "confusion", "find_paper_tables", "paper_rows", "write_report"]
 
 log = logging.getLogger(__name__)
@@ -138,20 +140,6 @@ def confusion(rows: Iterable[Mapping[str, Any]]) -> tuple[list[str], list[str], 
 
 
 # --------------------------------------------------------------------------- writing
-
-
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def _histogram_png(values: np.ndarray, title: str) -> bytes:
@@ -300,7 +288,7 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
             except Exception as exc:  # noqa: BLE001 - a plot failure must not lose the numbers
                 log.warning("histogram for %s failed: %s", a, exc)
                 continue
-            _atomic_bytes(out / f"hist_{a}.png", png)
+            write_bytes_atomic(out / f"hist_{a}.png", png)
             hist_lines.append(f"![{a}](hist_{a}.png)")
     if hist_lines:
         md += ["## IoU histograms", ""] + hist_lines + [""]
@@ -312,7 +300,7 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
     w.writerow(["support_class\\target_class", *tc])
     for i, s in enumerate(sc):
         w.writerow([s, *("" if np.isnan(x) else f"{x:.4f}" for x in cm[i])])
-    _atomic_bytes(out / "confusion.csv", buf.getvalue().encode("utf-8"))
+    write_bytes_atomic(out / "confusion.csv", buf.getvalue().encode("utf-8"))
     if sc:
         md += ["## Confusion: mean IoU per support class (rows) x target class (columns)", "",
                "| support \\ target | " + " | ".join(tc) + " |", "|---|" + "---:|" * len(tc)]
@@ -321,5 +309,5 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
         md += ["", "(also in `confusion.csv`; `·` = no pair)", ""]
 
     path = out / "report.md"
-    _atomic_bytes(path, ("\n".join(md) + "\n").encode("utf-8"))
+    write_bytes_atomic(path, ("\n".join(md) + "\n").encode("utf-8"))
     return path
