@@ -139,7 +139,7 @@ def test_whole_object_cli_and_report_rows(umdi_small: SimpleNamespace, tmp_path:
                  "--limit", "4", "--compare", str(a)) == 0
     text_b = (b / "report.md").read_text()
     assert "paper tables not found" in text_b
-    assert text_b.count("whole-object · dino_vits8 · object fg") >= 2
+    assert text_b.count("whole-object · no backbone · object fg") >= 2
 
 
 @pytest.mark.slow

@@ -461,6 +461,14 @@ class PairRunner:
         return i, f
 
 
+def _previous_summary(out: Path) -> dict[str, Any]:
+    """The summary.json an earlier run left in ``out`` ({} when none or unreadable)."""
+    try:
+        return json.loads((out / "summary.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+
+
 def _crf_kwargs(cfg: Config) -> dict[str, float]:
     from ..pipeline import crf_kwargs
 
@@ -790,6 +798,7 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
                 "backbone": backbone, "target_mask": target_mask, "config": cfg.to_dict(),
                 "weights_id": _weights_id(weights_info), "options": options}
     _check_settings(out, settings)
+    prev = _previous_summary(out)  # read before the start-of-run summary replaces it
     out.mkdir(parents=True, exist_ok=True)
 
     # ---- what is done already
@@ -821,7 +830,10 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     if weights_info is None:
         base_summary["weights_note"] = ("whole-object with --target-mask object predicts the dataset object "
                                         "mask: no model and no weights are used")
-    save_json(out / "summary.json", {**base_summary, "complete": False, "n_pairs": len(done)})
+    save_json(out / "summary.json", {**base_summary, "complete": False, "n_pairs": len(done),
+                                     "seconds": prev.get("seconds", 0.0) if n_resumed else 0.0,
+                                     "target_foreground_sources": prev.get("target_foreground_sources", {})
+                                     if n_resumed else {}})
 
     # ---- run
     stages: dict[str, float] = defaultdict(float)
@@ -925,6 +937,10 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     row_keys = {(r["support"], r["target"], r["affordance"]) for r in rows}
     failed = sum(1 for n in notes if (n.get("support"), n.get("target"), n.get("affordance")) in row_keys)
     seconds = time.perf_counter() - t_start
+    prev_seconds = float(prev.get("seconds", 0.0)) if n_resumed else 0.0
+    if n_resumed:  # a resumed run adds to what the earlier runs measured
+        for k, v in prev.get("target_foreground_sources", {}).items():
+            fg_sources[k] += int(v)
     stage_seconds = {k: round(v, 4) for k, v in sorted(stages.items(), key=lambda kv: -kv[1])}
     summary = {
         **base_summary,
@@ -932,7 +948,8 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
         "complete": len(row_keys & {p.key for p in all_pairs}) == len(all_pairs),
         "per_affordance": per,
         "mean": mean,
-        "seconds": round(seconds, 3),
+        "seconds": round(prev_seconds + seconds, 3),
+        "seconds_this_run": round(seconds, 3),
         "stage_seconds": stage_seconds,
         "stage_seconds_note": ("summed over workers, this run only; per-image work (backbone, descriptors, "
                                "clustering) is shared by all pairs of that image, pairs.csv `seconds` "

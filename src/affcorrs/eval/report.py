@@ -175,8 +175,8 @@ def _label(s: Mapping[str, Any]) -> str:
         parts[0] += f" {s['variant']}"
         if s.get("sweep"):
             parts[0] += f" (t={s['sweep']['threshold']:g}, swept)"
-    parts.append(str(s.get("backbone")))
     w = s.get("weights")
+    parts.append(str(s.get("backbone")) if w is not None or s.get("method") != "whole-object" else "no backbone")
     if w is not None and not w.get("pretrained", True):
         parts.append("RANDOM weights")
     parts.append(f"{s.get('target_mask')} fg")
@@ -206,7 +206,8 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
     else:
         crf = "on (dense CRF)" if summary.get("crf_applied") else "off (scores thresholded)"
     info = [
-        ("backbone", f"`{summary.get('backbone')}`"),
+        ("backbone", f"`{summary.get('backbone')}`" if summary.get("weights") is not None
+         or summary.get("method") != "whole-object" else "none (the dataset object mask is the prediction)"),
         ("weights", _weights_line(summary)),
         ("target mask", f"{summary.get('target_mask')}"
                         + (" (dataset object mask)" if summary.get("target_mask") == "object"
@@ -218,7 +219,9 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
         ("pairs", f"{summary.get('n_pairs')} of {summary.get('n_pairs_split')} in the split"
                   + ("" if summary.get("complete") else " (**partial run**)")),
         ("failed pairs (empty prediction)", str(summary.get("failed_pairs", 0))),
-        ("wall time", f"{summary.get('seconds', 0):.1f} s (this run; workers {summary.get('workers')})"),
+        ("wall time", f"{summary.get('seconds', 0):.1f} s over all runs into this folder "
+                      f"({summary.get('seconds_this_run', summary.get('seconds', 0)):.1f} s the last; "
+                      f"workers {summary.get('workers')})"),
     ]
     md += ["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in info] + [""]
 
