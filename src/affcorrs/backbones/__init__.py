@@ -58,14 +58,12 @@ _vit("dinov2_vits14_reg", "vit_small_patch14_reg4_dinov2.lvd142m", 12, "DINOv2 V
 
 def get_spec(name: str) -> BackboneSpec:
     """The registry entry for ``name`` (ConfigError listing the valid names otherwise)."""
-    _load_optional()
     if name not in REGISTRY:
         raise ConfigError(f"unknown backbone {name!r}", f"choose one of: {', '.join(sorted(REGISTRY))}")
     return REGISTRY[name]
 
 
 def available() -> list[str]:
-    _load_optional()
     return sorted(REGISTRY)
 
 
@@ -73,10 +71,6 @@ def create(name: str, weights: str | Path | None = None, stride: int = 4, **kw: 
     """Build backbone ``name`` with ``weights`` (see each builder for what it accepts)."""
     spec = get_spec(name)
     return spec.builder(spec, weights, stride=stride, **kw)
-
-
-def _load_optional() -> None:
-    """Kept for API stability: every backbone registers at import time."""
 
 
 def _build_vgg16_hed(spec: BackboneSpec, weights: str | Path | None, stride: int = 4, **kw: Any) -> Backbone:

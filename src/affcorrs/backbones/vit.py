@@ -112,7 +112,7 @@ class ViTBackbone(torch.nn.Module):
                     y = blk.norm1(x)
                     qkv = blk.attn.qkv(y)
                     if i in want and facet in QKV_FACETS:
-                        captured[i] = _facet_from_qkv(qkv, facet, self.num_heads)
+                        captured[i] = _facet_from_qkv(qkv, facet)
                     if saliency and i == sal_layer:
                         sal = _cls_saliency(blk.attn, qkv, self.num_heads, self.num_prefix, saliency_heads)
                     if last and not (i in want and facet == "token"):
@@ -139,7 +139,7 @@ def _split_qkv(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
     return qkv.reshape(B, N, 3, num_heads, C3 // (3 * num_heads)).permute(2, 0, 3, 1, 4)
 
 
-def _facet_from_qkv(qkv: torch.Tensor, facet: str, num_heads: int) -> torch.Tensor:
+def _facet_from_qkv(qkv: torch.Tensor, facet: str) -> torch.Tensor:
     """One facet with the heads concatenated: ``(1, N, C)`` (head-major channel order)."""
     idx = QKV_FACETS.index(facet)
     C = qkv.shape[-1] // 3
