@@ -271,8 +271,8 @@ class AffCorrs:
         desc = combine_layers(part, log_binned=cfg.log_bin)
         kp = None
         if keypoints:
-            kp = out.maps[cfg.keypoint_layer]
-            kp = combine_layers([kp], log_binned=cfg.log_bin)
+            same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
+            kp = desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
         t2 = time.perf_counter()
         sal = out.saliency.reshape(-1) if out.saliency is not None else None
         return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1})

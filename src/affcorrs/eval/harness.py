@@ -267,6 +267,9 @@ class PairRunner:
         self._feats_bytes = 0
         self._targets: dict[str, _TargetEntry] = {}
         self._whole_memo: dict[tuple[str, str], tuple[float, float]] = {}
+        # F_T as matched against the current support (the geometry flip), per target: shared
+        # by all affordances of one (support, target); cleared when the support changes
+        self._ft_memo: dict[tuple[int, int], torch.Tensor] = {}
 
     # ---------------------------------------------------------------- caches
     def features(self, name: str) -> Any:
@@ -346,6 +349,7 @@ class PairRunner:
             yield from self._run_support(name, items)
 
     def _run_support(self, name: str, items: Sequence[tuple[str, str]]) -> Iterator[tuple[str, Any]]:
+        self._ft_memo.clear()
         parts: dict[str, Any] = {}
         notes: dict[str, str] = {}
         feats = None
@@ -437,7 +441,12 @@ class PairRunner:
         cfg = self.model.config
         tgt = entry.target
         t0 = time.perf_counter()
-        smap, _ = self.model.score_map(*part, tgt)
+        sup, aff = part
+        key = (id(sup), id(tgt))  # both live in caches for the whole support group
+        F_T = self._ft_memo.get(key)
+        if F_T is None:
+            F_T = self._ft_memo[key] = self.model.target_centroids(sup, tgt)
+        smap, _ = self.model.score_map(sup, aff, tgt, F_T)
         t0 = self.timer.add("matching", t0)
         if self.grid is not None:
             return self._curves(smap, gt)
