@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from affcorrs.backbones.base import PatchGrid
-from affcorrs.descriptors import (N_BINS, l2_normalize, log_bin, log_bin_reference, patch_to_pixels,
-                                  pixel_to_patch_mask, resized_shape)
+from affcorrs.descriptors import (N_BINS, color_embedding, l2_normalize, log_bin, log_bin_reference, patch_colors,
+                                  patch_to_pixels, pixel_to_patch_mask, resized_shape, rgb_to_lab)
 
 
 def test_grid_convention():
@@ -92,3 +92,58 @@ def test_object_coordinates_frame():
     row = obj.reshape(-1).nonzero()[:, 0]
     cols = (row % g.cols).float()
     assert abs(torch.corrcoef(torch.stack([o[:, 0], cols]))[0, 1]) > 0.95
+
+
+# ---------------------------------------------------------------- colour cue
+
+def test_rgb_to_lab_reference_colours():
+    # CIELAB (D65) of sRGB white, black, red and green (standard published values)
+    rgb = torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    expected = torch.tensor([[100.0, 0.0, 0.0], [0.0, 0.0, 0.0], [53.24, 80.09, 67.20], [87.73, -86.18, 83.18]])
+    assert torch.allclose(rgb_to_lab(rgb), expected, atol=0.02)
+
+
+def test_rgb_to_lab_grey_has_no_chroma():
+    g = torch.linspace(0, 1, 11)[:, None].expand(11, 3)
+    lab = rgb_to_lab(g)
+    assert torch.allclose(lab[:, 1:], torch.zeros(11, 2), atol=1e-3)
+    assert bool((lab[1:, 0] > lab[:-1, 0]).all())  # L grows with grey level
+
+
+def test_patch_colors_are_window_means():
+    # 12 x 16 image, patch 8 stride 4 -> 2 x 3 grid; left half red, right half blue
+    img = torch.zeros(3, 12, 16)
+    img[0, :, :8] = 1.0
+    img[2, :, 8:] = 1.0
+    grid = PatchGrid.for_image(12, 16, 8, 4)
+    lab = patch_colors(img, grid)
+    assert lab.shape == (grid.n, 3) == (6, 3)
+    red, blue = rgb_to_lab(torch.tensor([1.0, 0, 0])), rgb_to_lab(torch.tensor([0, 0, 1.0]))
+    # column 0 covers x 0..7 (all red), column 2 covers x 8..15 (all blue), column 1 half of each
+    assert torch.allclose(lab[0], red, atol=1e-4) and torch.allclose(lab[3], red, atol=1e-4)
+    assert torch.allclose(lab[2], blue, atol=1e-4) and torch.allclose(lab[5], blue, atol=1e-4)
+    assert torch.allclose(lab[1], (red + blue) / 2, atol=1e-4)
+
+
+def test_patch_colors_rejects_wrong_grid():
+    with pytest.raises(ValueError, match="does not match"):
+        patch_colors(torch.zeros(3, 12, 16), PatchGrid.for_image(16, 16, 8, 4))
+
+
+def test_color_embedding_approximates_gaussian_kernel():
+    lab = torch.tensor([[50.0, 0, 0], [50.0, 3, 4], [60.0, 0, 0], [50.0, 40, 0]])  # |d| = 0, 5, 10, 40
+    z = color_embedding(lab, sigma=10.0)
+    assert z.shape == (4, 256)
+    assert torch.allclose(z.norm(dim=1), torch.ones(4), atol=1e-5)
+    k = z @ z[0]
+    expected = torch.exp(-torch.tensor([0.0, 25.0, 100.0, 1600.0]) / 200)
+    assert torch.allclose(k, expected, atol=0.08)  # Monte-Carlo features: ~1/sqrt(256) error
+    assert k[1] > k[2] > k[3]
+
+
+def test_color_embedding_is_deterministic_and_seeded():
+    lab = torch.rand(5, 3) * 100
+    assert torch.equal(color_embedding(lab, 10.0), color_embedding(lab, 10.0))
+    assert not torch.allclose(color_embedding(lab, 10.0, seed=1), color_embedding(lab, 10.0))
+    with pytest.raises(ValueError, match="sigma"):
+        color_embedding(lab, 0.0)

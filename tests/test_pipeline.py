@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 from scipy.ndimage import distance_transform_edt
 
 from affcorrs import AffCorrs, InputError, Support, TransferResult
@@ -108,3 +109,33 @@ def test_config_layer_checks():
         AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "facet": "hypercolumn"})
     with pytest.raises(ConfigError, match="unknown backbone"):
         AffCorrs.from_pretrained("resnet50", weights="random")
+
+
+def test_color_cue_descriptor_formula(small_model, scene):
+    """color_weight w appends w * z(colour): cos = (cos_app + w^2 k_colour) / (1 + w^2)."""
+    w = 0.7
+    m = AffCorrs(small_model.backbone, small_model.config.replace(color_weight=w), "dino_vits8")
+    plain, colored = small_model.describe(scene[0]), m.describe(scene[0])
+    assert colored.desc.shape == (plain.desc.shape[0], plain.desc.shape[1] + 256)
+    np.testing.assert_allclose(colored.desc.norm(dim=1).numpy(), 1.0, atol=1e-5)
+    z = colored.desc[:, plain.desc.shape[1]:] * np.sqrt(1 + w * w) / w  # the unit colour embedding
+    np.testing.assert_allclose(z.norm(dim=1).numpy(), 1.0, atol=1e-4)
+    expected = (plain.desc @ plain.desc.T + w * w * (z @ z.T)) / (1 + w * w)
+    np.testing.assert_allclose((colored.desc @ colored.desc.T).numpy(), expected.numpy(), atol=1e-4)
+    # the colour part is the embedding of the patches' mean colours
+    from affcorrs.descriptors import color_embedding
+
+    assert color_embedding(patch_lab(m, scene[0]), 10.0).sub(z).abs().max() < 1e-4
+
+
+def patch_lab(model: AffCorrs, image: np.ndarray) -> torch.Tensor:
+    """Mean CIELAB per patch of ``image`` as ``model.describe`` resizes it."""
+    import torch.nn.functional as F
+
+    from affcorrs.descriptors import patch_colors, resized_shape
+
+    feats = model.describe(image)
+    x = torch.from_numpy(image).permute(2, 0, 1).float().div(255)[None]
+    x = F.interpolate(x, size=resized_shape(*image.shape[:2], model.config.load_size), mode="bilinear",
+                      align_corners=False, antialias=True)[0]
+    return patch_colors(x, feats.grid)

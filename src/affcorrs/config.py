@@ -63,6 +63,11 @@ class Config:
     geometry_weight: float = 0.0    # sim -= geometry_weight * |g - g'|^2 on object-frame
                                     # coordinates g (0 = off: the paper's cosine similarity)
     geometry_flip: bool = True      # try the 4 mirrorings of the target frame, keep the best
+    # --- colour cue (offline backbones, issue 4) -------------------------------------
+    color_weight: float = 0.0       # append w * (CIELAB Gaussian-kernel embedding) to each
+                                    # descriptor before the final L2 norm; sim becomes
+                                    # (cos_app + w^2 k_colour) / (1 + w^2). 0 = off (the paper)
+    color_sigma: float = 10.0       # width of that colour kernel, in CIELAB units
     # --- limits -------------------------------------------------------------------------
     max_pixels: int = 40_000_000    # larger input images are refused
 
@@ -205,4 +210,6 @@ def _check(c: Config) -> None:
     need(c.crf_iterations >= 1, "crf_iterations must be >= 1")
     need(c.crf_max_side >= 0, "crf_max_side must be >= 0 (0 = full resolution)")
     need(c.geometry_weight >= 0, "geometry_weight must be >= 0")
+    need(c.color_weight >= 0, "color_weight must be >= 0")
+    need(c.color_sigma > 0, "color_sigma must be > 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")

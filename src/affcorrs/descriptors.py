@@ -11,6 +11,9 @@
 * :func:`object_coordinates` -- patch positions in the object's own frame (centroid,
   principal axes, unit spread), the object-relative geometry an offline backbone's
   appearance descriptors are complemented with (``Config.geometry_weight``).
+* :func:`patch_colors` / :func:`color_embedding` -- each patch's mean CIELAB colour
+  and a unit-norm embedding whose dot products approximate a Gaussian kernel on
+  colour differences, the colour cue of ``Config.color_weight``.
 """
 
 from __future__ import annotations
@@ -178,3 +181,79 @@ def object_coordinates(grid: PatchGrid, obj: torch.Tensor) -> torch.Tensor:
     skew = (proj[obj] ** 3).mean(0)
     sign = torch.where(skew < 0, -1.0, 1.0)
     return (proj * sign).float()
+
+
+# sRGB (D65) -> CIE XYZ, and the D65 white point
+_RGB_TO_XYZ = torch.tensor([[0.4124564, 0.3575761, 0.1804375],
+                            [0.2126729, 0.7151522, 0.0721750],
+                            [0.0193339, 0.1191920, 0.9503041]])
+_WHITE_D65 = torch.tensor([0.95047, 1.0, 1.08883])
+
+
+def rgb_to_lab(rgb: torch.Tensor) -> torch.Tensor:
+    """CIELAB (D65) of sRGB colours.
+
+    Args:
+        rgb: ``(..., 3)`` float sRGB in [0, 1].
+
+    Returns:
+        ``(..., 3)`` float32 (L in [0, 100], a and b roughly in [-128, 127]).
+    """
+    if rgb.shape[-1] != 3:
+        raise ValueError(f"rgb must have 3 channels in its last dimension, got shape {tuple(rgb.shape)}")
+    c = rgb.float().clamp(0, 1)
+    lin = torch.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    xyz = (lin @ _RGB_TO_XYZ.T) / _WHITE_D65
+    eps, kappa = 216 / 24389, 24389 / 27
+    f = torch.where(xyz > eps, xyz.clamp_min(eps) ** (1 / 3), (kappa * xyz + 16) / 116)
+    L = 116 * f[..., 1] - 16
+    a = 500 * (f[..., 0] - f[..., 1])
+    b = 200 * (f[..., 1] - f[..., 2])
+    return torch.stack([L, a, b], dim=-1)
+
+
+def patch_colors(image: torch.Tensor, grid: PatchGrid) -> torch.Tensor:
+    """Mean CIELAB colour of every patch window of ``grid``.
+
+    Args:
+        image: ``(3, H, W)`` float RGB in [0, 1], the resized image the grid was made for.
+        grid: its patch grid (``patch x patch`` windows every ``stride`` pixels).
+
+    Returns:
+        ``(grid.n, 3)`` float32 Lab, in the grid's row-major patch order.
+    """
+    if image.ndim != 3 or image.shape[0] != 3:
+        raise ValueError(f"image must be (3, H, W), got shape {tuple(image.shape)}")
+    lab = rgb_to_lab(image.permute(1, 2, 0)).permute(2, 0, 1)[None]
+    pooled = F.avg_pool2d(lab, kernel_size=grid.patch, stride=grid.stride)[0]
+    if tuple(pooled.shape[1:]) != grid.shape:
+        raise ValueError(f"image {tuple(image.shape[1:])} does not match the patch grid {grid.shape}")
+    return pooled.reshape(3, -1).T.contiguous()
+
+
+def color_embedding(lab: torch.Tensor, sigma: float, n_features: int = 256, seed: int = 0) -> torch.Tensor:
+    """Random Fourier features of colours: ``z(c) . z(c') ~ exp(-|c - c'|^2 / (2 sigma^2))``.
+
+    ``z(c) = sqrt(2 / n) cos(W c + b)`` with ``W ~ N(0, 1 / sigma^2)`` and ``b ~ U(0, 2 pi)``
+    (Rahimi and Recht 2007), then L2-normalised so the embedding can be appended to
+    unit-norm descriptors.  The frequencies come from NumPy's frozen ``RandomState``
+    stream, so the same ``seed`` gives the same embedding on every install.
+
+    Args:
+        lab: ``(N, 3)`` CIELAB colours (:func:`patch_colors`).
+        sigma: kernel width in Lab units (> 0).
+        n_features: embedding size.
+        seed: frequency seed.
+
+    Returns:
+        ``(N, n_features)`` float32 unit-norm rows.
+    """
+    if lab.ndim != 2 or lab.shape[1] != 3:
+        raise ValueError(f"lab must be (N, 3), got shape {tuple(lab.shape)}")
+    if not sigma > 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    rs = np.random.RandomState(seed)
+    W = torch.from_numpy(rs.standard_normal((3, n_features)).astype(np.float32)) / float(sigma)
+    b = torch.from_numpy(rs.uniform(0.0, 2 * np.pi, n_features).astype(np.float32))
+    z = torch.cos(lab.float() @ W + b) * float(np.sqrt(2.0 / n_features))
+    return l2_normalize(z)

@@ -27,8 +27,8 @@ from . import crf as _crf
 from .backbones.base import Backbone, PatchGrid
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
-from .descriptors import (l2_normalize, log_bin, object_coordinates, patch_to_pixels, pixel_to_patch_mask,
-                          resized_shape)
+from .descriptors import (color_embedding, l2_normalize, log_bin, object_coordinates, patch_colors, patch_to_pixels,
+                          pixel_to_patch_mask, resized_shape)
 from .errors import ConfigError, InputError
 from .io import load_image, load_mask
 from .matching import apply_flip, best_flip, cluster_scores, patch_scores
@@ -269,6 +269,8 @@ class AffCorrs:
         grid = out.grid
         part = [out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)]
         desc = combine_layers(part, log_binned=cfg.log_bin)
+        if cfg.color_weight > 0:
+            desc = append_color(desc, x, grid, cfg.color_weight, cfg.color_sigma)
         kp = None
         if keypoints:
             same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
@@ -477,6 +479,25 @@ def combine_layers(maps: Sequence[torch.Tensor], log_binned: bool) -> torch.Tens
         outs.append(l2_normalize(mm, inplace=True))
     d = outs[0] if len(outs) == 1 else l2_normalize(torch.cat(outs, dim=1), inplace=True)
     return d.contiguous()
+
+
+def append_color(desc: torch.Tensor, image: torch.Tensor, grid: PatchGrid, weight: float,
+                 sigma: float) -> torch.Tensor:
+    """Unit-norm ``[desc, weight * z(colour)]``: the colour cue (``Config.color_weight``).
+
+    With ``z`` the unit-norm Gaussian-kernel colour embedding of each patch's mean CIELAB
+    colour (:func:`affcorrs.descriptors.color_embedding`), the cosine of two such
+    descriptors is ``(cos_app + weight^2 k_colour) / (1 + weight^2)``.
+
+    Args:
+        desc: ``(N, D)`` unit-norm descriptors on ``grid``.
+        image: ``(3, H, W)`` float RGB in [0, 1], the resized image of ``grid``.
+
+    Returns:
+        ``(N, D + 256)`` unit-norm.
+    """
+    z = color_embedding(patch_colors(image, grid), sigma)
+    return l2_normalize(torch.cat([desc, z.mul_(weight)], dim=1), inplace=True)
 
 
 def _assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[int, int]) -> dict[str, np.ndarray]:

@@ -93,14 +93,18 @@ register(BackboneSpec(
                     "--weights FILE: a HED Keras .weights.h5 or torchvision's vgg16-397923af.pth"),
     description="VGG16 hypercolumns (ImageNet init, HED/BSDS500 fine-tuned weights from PyPI); offline",
     extra={"patch_size": 8},
-    # Calibrated for this backbone by bench/calibrate.py on UMD_i intra-class pairs with the
-    # dataset object masks, no CRF (README "Calibration"): fitted 0.704 mean IoU, leave-one-class-
-    # out 0.697, inter-class (never used for fitting) 0.617. background_energy = 0.35 K_Q / (2 K_T).
-    # The DINO-era CRF (bilateral sxy 80, compat 10) erases thin parts on these weaker scores
-    # (0.704 -> 0.589); a local CRF, chosen on the first 400 intra pairs, lifts them (0.754 -> 0.793).
+    # Calibrated for this backbone by `bench/calibrate.py --fit both` on UMD_i with the dataset
+    # object masks, no CRF (README "Calibration"): a grid over colour weight, geometry weight,
+    # temperatures and background energy, fitted on the mean of the intra- and inter-class mean
+    # IoU. Fitted intra 0.728 / inter 0.627; leave-one-class-out (every pair touching the target's
+    # class held out of the fit) intra 0.719 / inter 0.621. background_energy = 0.35 K_Q / (2 K_T).
+    # The DINO-era CRF (bilateral sxy 80, compat 10) erases thin parts on these weaker scores;
+    # a local CRF, chosen on the first 400 intra pairs, lifts them (0.754 -> 0.793 before the
+    # colour cue, 0.781 -> 0.810 with it).
     calibrated={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
-                "keypoint_layer": 9, "bf16": False, "geometry_weight": 0.5, "n_target_clusters": 40,
-                "tau_qt": 5.0, "tau_tr": 0.2, "background_energy": 0.04375,
+                "keypoint_layer": 9, "bf16": False, "color_weight": 0.5, "color_sigma": 10.0,
+                "geometry_weight": 0.35, "n_target_clusters": 40,
+                "tau_qt": 10.0, "tau_tr": 0.1, "background_energy": 0.04375,
                 "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
                 "crf_bilateral_compat": 3.0},))
 
