@@ -40,7 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.matching import apply_flip, best_flip, patch_scores, scores_from_similarities, similarity  # noqa: E402
+from affcorrs.matching import patch_scores, scores_from_similarities, similarity  # noqa: E402
 
 log = logging.getLogger("calibrate")
 SCALE = 1  # score at 1/SCALE resolution (UMD_i crops are small: full resolution)
@@ -69,18 +69,17 @@ def score_grid(model: AffCorrs, feats, gts, gts_small, objm, by_name, pairs, tau
     bgs = torch.tensor(bgf) * cfg.n_query_clusters / (2 * kt)
     for sp, plist in pairs.items():
         per = np.zeros((len(tau_qts) * len(tau_trs), len(plist), len(bgf)), np.float32)
-        sim_tr_cache: dict = {}
+        per_st: dict = {}  # (support, target) -> (F_T, sim(F_T, F_R)), shared by its affordances
         for pi, p in enumerate(plist):
             sup, tgt = supports[p.support.name], targets[p.target.name]
-            F_T = tgt.fg_centroids
-            if model.n_geo and cfg.geometry_flip:
-                F_T = apply_flip(F_T, best_flip(F_T, sup.desc[sup.object_patches], **g))
+            key = (p.support.name, p.target.name)
+            if key not in per_st:
+                F_T = model.target_centroids(sup, tgt)
+                per_st[key] = (F_T, similarity(F_T, sup.desc, **g))
+            F_T, sim_tr = per_st[key]
             pq = sup.parts[p.affordance]
             gt = torch.from_numpy(gts_small[p.target.name][p.affordance])
             sim_qt = similarity(pq.centroids, F_T, **g)  # once per pair; temperatures vary below
-            sim_tr = sim_tr_cache.get((p.support.name, p.target.name))
-            if sim_tr is None:
-                sim_tr = sim_tr_cache[(p.support.name, p.target.name)] = similarity(F_T, sup.desc, **g)
             for ci, (tq, tr) in enumerate(itertools.product(tau_qts, tau_trs)):
                 S = scores_from_similarities(sim_qt, sim_tr, pq.query, tq, tr)
                 smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, tuple(gt.shape))

@@ -139,3 +139,14 @@ def patch_lab(model: AffCorrs, image: np.ndarray) -> torch.Tensor:
     x = F.interpolate(x, size=resized_shape(*image.shape[:2], model.config.load_size), mode="bilinear",
                       align_corners=False, antialias=True)[0]
     return patch_colors(x, feats.grid)
+
+
+def test_color_cue_leaves_keypoint_descriptors(small_model, scene):
+    """Keypoints match on the keypoint layer alone, with or without the colour cue."""
+    cfg = small_model.config.replace(keypoint_layer=small_model.config.layer, extra_layers=())
+    plain = AffCorrs(small_model.backbone, cfg, "dino_vits8").describe(scene[0], keypoints=True)
+    colored = AffCorrs(small_model.backbone, cfg.replace(color_weight=0.7), "dino_vits8").describe(
+        scene[0], keypoints=True)
+    assert colored.desc.shape[1] == plain.desc.shape[1] + 256
+    assert torch.equal(colored.keypoint_desc, plain.keypoint_desc)
+    assert torch.equal(plain.keypoint_desc, plain.desc)

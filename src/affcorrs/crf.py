@@ -196,28 +196,33 @@ def dense_crf(
                                                            and float(v) == 0):
             raise InputError(f"CRF parameter {label} = {v} is invalid",
                              "standard deviations must be > 0 and weights >= 0")
-    dcrf = _import_densecrf()
     if max_side and max(h, w) > max_side:
         return _dense_crf_downscaled(img, s, background_energy, int(iterations), gaussian_sxy, gaussian_compat,
                                      bilateral_sxy, bilateral_srgb, bilateral_compat, int(max_side))
-    unary = unary_energies(s, background_energy)
-
-    t0 = time.perf_counter()
-    crf = dcrf.DenseCRF2D(w, h, 2)
-    crf.setUnaryEnergy(unary)
-    if gaussian_compat > 0:
-        crf.addPairwiseGaussian(sxy=float(gaussian_sxy), compat=float(gaussian_compat))
-    if bilateral_compat > 0:
-        crf.addPairwiseBilateral(sxy=float(bilateral_sxy), srgb=float(bilateral_srgb),
-                                 rgbim=img, compat=float(bilateral_compat))
-    q = np.asarray(crf.inference(int(iterations)), dtype=np.float32).reshape(2, h, w)
+    q = _marginals(img, s, background_energy, int(iterations), gaussian_sxy, gaussian_compat,
+                   bilateral_sxy, bilateral_srgb, bilateral_compat)
     mask = q[1] > q[0]
     ties = q[1] == q[0]
     if ties.any():  # float ties: decide as the threshold rule does (strict S > b)
         mask[ties] = (s > float(background_energy))[ties]
-    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, iterations,
-                 time.perf_counter() - t0)
     return mask
+
+
+def _marginals(img: np.ndarray, s: np.ndarray, b: float, iterations: int, gsxy: float, gcompat: float,
+               bsxy: float, bsrgb: float, bcompat: float) -> np.ndarray:
+    """``(2, h, w)`` float32 mean-field marginals ``[background, foreground]`` (arguments checked)."""
+    dcrf = _import_densecrf()
+    h, w = s.shape
+    t0 = time.perf_counter()
+    crf = dcrf.DenseCRF2D(w, h, 2)
+    crf.setUnaryEnergy(unary_energies(s, b))
+    if gcompat > 0:
+        crf.addPairwiseGaussian(sxy=float(gsxy), compat=float(gcompat))
+    if bcompat > 0:
+        crf.addPairwiseBilateral(sxy=float(bsxy), srgb=float(bsrgb), rgbim=img, compat=float(bcompat))
+    q = np.asarray(crf.inference(iterations), dtype=np.float32).reshape(2, h, w)
+    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, iterations, time.perf_counter() - t0)
+    return q
 
 
 def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, iterations: int, gsxy: float, gcompat: float,
@@ -225,19 +230,13 @@ def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, iterations: 
     """:func:`dense_crf` at a longer side of ``max_side`` pixels, marginals upsampled."""
     import cv2
 
-    dcrf = _import_densecrf()
     h, w = s.shape
     f = max_side / max(h, w)
     hs, ws = max(1, round(h * f)), max(1, round(w * f))
     img_s = np.ascontiguousarray(cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA))
     s_s = cv2.resize(s.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
-    crf = dcrf.DenseCRF2D(ws, hs, 2)
-    crf.setUnaryEnergy(unary_energies(s_s, b))
-    if gcompat > 0:
-        crf.addPairwiseGaussian(sxy=max(float(gsxy) * f, 0.5), compat=float(gcompat))
-    if bcompat > 0:
-        crf.addPairwiseBilateral(sxy=max(float(bsxy) * f, 0.5), srgb=float(bsrgb), rgbim=img_s, compat=float(bcompat))
-    q = np.asarray(crf.inference(iterations), dtype=np.float32).reshape(2, hs, ws)
+    q = _marginals(img_s, s_s, b, iterations, max(float(gsxy) * f, 0.5), gcompat,
+                   max(float(bsxy) * f, 0.5), bsrgb, bcompat)
     diff = cv2.resize(q[1] - q[0], (w, h), interpolation=cv2.INTER_LINEAR)
     return diff > 0
 

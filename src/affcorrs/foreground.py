@@ -413,11 +413,11 @@ def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float =
         return np.zeros((H, W), bool)
 
     gc = np.full(sal.shape, cv2.GC_BGD, np.uint8)
-    gc[cv2.dilate(seed.astype(np.uint8), _disk(ring)).astype(bool)] = cv2.GC_PR_BGD
+    gc[_dilate(seed, ring)] = cv2.GC_PR_BGD
     gc[seed] = cv2.GC_PR_FGD
     sure = (sal > core * threshold) & seed
     gc[(band & ~sure) | table] = cv2.GC_BGD
-    gc[cv2.erode(sure.astype(np.uint8), _disk(1)).astype(bool)] = cv2.GC_FGD
+    gc[_erode(sure, 1)] = cv2.GC_FGD
     fg = _grabcut(cues.small, gc, iters, fallback=seed)
     fg = clean_mask(fg, open_px=1, close_px=1, keep_ratio=0.25)
     return _resize_mask(fg, (H, W))

@@ -30,10 +30,15 @@ def similarity(X: torch.Tensor, Y: torch.Tensor, geometry_weight: float = 0.0, n
     return s
 
 
+def affinity(sim: torch.Tensor, tau: float) -> torch.Tensor:
+    """The row softmax of Eqs. (1) and (3): ``softmax(sim / tau)`` over the last dimension."""
+    return torch.softmax(sim / tau, dim=1)
+
+
 def forward_affinity(F_Q: torch.Tensor, F_T: torch.Tensor, tau_qt: float, geometry_weight: float = 0.0,
                      n_geo: int = 0) -> torch.Tensor:
     """Eq. (1): ``A_QT = softmax_T(sim(F_Q, F_T) / tau_QT)``, ``(K_Q, K_T)``, rows sum to 1."""
-    return torch.softmax(similarity(F_Q, F_T, geometry_weight, n_geo) / tau_qt, dim=1)
+    return affinity(similarity(F_Q, F_T, geometry_weight, n_geo), tau_qt)
 
 
 def votes(A_QT: torch.Tensor) -> torch.Tensor:
@@ -44,7 +49,7 @@ def votes(A_QT: torch.Tensor) -> torch.Tensor:
 def backward_affinity(F_T: torch.Tensor, F_R: torch.Tensor, tau_tr: float, geometry_weight: float = 0.0,
                       n_geo: int = 0) -> torch.Tensor:
     """Eq. (3): ``A_TR = softmax_R(sim(F_T, F_R) / tau_TR)`` over the whole support image, ``(K_T, N_R)``."""
-    return torch.softmax(similarity(F_T, F_R, geometry_weight, n_geo) / tau_tr, dim=1)
+    return affinity(similarity(F_T, F_R, geometry_weight, n_geo), tau_tr)
 
 
 def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
@@ -80,9 +85,8 @@ def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor |
     if variant not in ("full", "ptq-only", "vqt-only"):
         raise ValueError(f"unknown variant {variant!r}")
     k = n_target if n_target is not None else (sim_qt.shape[1] if sim_qt is not None else sim_tr.shape[0])
-    v = votes(torch.softmax(sim_qt / tau_qt, dim=1)) if variant != "ptq-only" else torch.ones(k)
-    p = query_probability(torch.softmax(sim_tr / tau_tr, dim=1), query) if variant != "vqt-only" \
-        else torch.ones(k)
+    v = votes(affinity(sim_qt, tau_qt)) if variant != "ptq-only" else torch.ones(k)  # Eqs. (1)-(2)
+    p = query_probability(affinity(sim_tr, tau_tr), query) if variant != "vqt-only" else torch.ones(k)  # (3)-(4)
     return (v * p).float()
 
 

@@ -268,13 +268,13 @@ class AffCorrs:
         t1 = time.perf_counter()
         grid = out.grid
         part = [out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)]
-        desc = combine_layers(part, log_binned=cfg.log_bin)
-        if cfg.color_weight > 0:
-            desc = append_color(desc, x, grid, cfg.color_weight, cfg.color_sigma)
+        layer_desc = combine_layers(part, log_binned=cfg.log_bin)
+        desc = append_color(layer_desc, x, grid, cfg.color_weight, cfg.color_sigma) if cfg.color_weight > 0 \
+            else layer_desc
         kp = None
-        if keypoints:
+        if keypoints:  # keypoints match on the keypoint layer alone (no colour cue)
             same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
-            kp = desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
+            kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
         t2 = time.perf_counter()
         sal = out.saliency.reshape(-1) if out.saliency is not None else None
         return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1})

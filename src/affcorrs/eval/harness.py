@@ -57,7 +57,6 @@ import multiprocessing as mp
 import os
 import queue as _queue
 import sys
-import tempfile
 import time
 from collections import OrderedDict, defaultdict
 from collections.abc import Iterable, Iterator, Mapping, Sequence

@@ -14,7 +14,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -169,6 +168,11 @@ def _weights_line(summary: Mapping[str, Any]) -> str:
     return f"`{w.get('path')}` (sha256 `{w.get('sha256')}`, source {w.get('source')})"
 
 
+def _uses_backbone(s: Mapping[str, Any]) -> bool:
+    """False only for whole-object with the dataset mask, which runs no model (no weights)."""
+    return s.get("weights") is not None or s.get("method") != "whole-object"
+
+
 def _label(s: Mapping[str, Any]) -> str:
     parts = [str(s.get("method"))]
     if s.get("method") == "affcorrs" and s.get("variant") not in (None, "full"):
@@ -176,7 +180,7 @@ def _label(s: Mapping[str, Any]) -> str:
         if s.get("sweep"):
             parts[0] += f" (t={s['sweep']['threshold']:g}, swept)"
     w = s.get("weights")
-    parts.append(str(s.get("backbone")) if w is not None or s.get("method") != "whole-object" else "no backbone")
+    parts.append(str(s.get("backbone")) if _uses_backbone(s) else "no backbone")
     if w is not None and not w.get("pretrained", True):
         parts.append("RANDOM weights")
     parts.append(f"{s.get('target_mask')} fg")
@@ -206,8 +210,8 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
     else:
         crf = "on (dense CRF)" if summary.get("crf_applied") else "off (scores thresholded)"
     info = [
-        ("backbone", f"`{summary.get('backbone')}`" if summary.get("weights") is not None
-         or summary.get("method") != "whole-object" else "none (the dataset object mask is the prediction)"),
+        ("backbone", f"`{summary.get('backbone')}`" if _uses_backbone(summary)
+         else "none (the dataset object mask is the prediction)"),
         ("weights", _weights_line(summary)),
         ("target mask", f"{summary.get('target_mask')}"
                         + (" (dataset object mask)" if summary.get("target_mask") == "object"
