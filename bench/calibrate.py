@@ -2,8 +2,8 @@
 
 The paper's temperatures (0.2, 0.02) and background energy K_Q / (2 K_T) were chosen
 for DINO's similarity distribution.  This script measures, for a backbone, the
-intra- and inter-class mean IoU of a grid of (color_weight, geometry_weight, K_T, tau_qt,
-tau_tr, background_energy) on UMD_i without the CRF (score maps thresholded at the
+intra- and inter-class mean IoU of a grid of (color_weight, depth_weight, geometry_weight,
+K_T, tau_qt, tau_tr, background_energy) on UMD_i without the CRF (score maps thresholded at the
 background energy), and reports
 
 * the best setting fitted on ALL pairs of the fitting objective (what goes in the
@@ -17,12 +17,11 @@ background energy), and reports
 
 Usage:
     python bench/calibrate.py --backbone vgg16_hed [--target-mask object|saliency] [--data DIR]
-        [--color 0,0.5] [--geometry 0,0.5,1,2] [--kt 10,20] [--out runs/calibrate_vgg16_hed.json]
+        [--color 0,0.5] [--depth 0,1] [--geometry 0,0.5,1,2] [--kt 10,20] [--out runs/calibrate_vgg16_hed.json]
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import json
 import logging
@@ -36,7 +35,9 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.dirname(__file__))
 
+from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
@@ -65,6 +66,7 @@ def score_grid(model: AffCorrs, feats, gts, gts_small, objm, by_name, pairs, tau
                 for n in feats if gts[n]}
     targets = {n: model.prepare_target(feats[n], target_mask=objm[n],
                                        depth=by_name[n].depth if objm[n] is None else None) for n in feats}
+    # (objm[n] is None only for backbones with saliency, which costs nothing to threshold)
     g = dict(geometry_weight=cfg.geometry_weight, n_geo=model.n_geo)
     bgs = torch.tensor(bgf) * cfg.n_query_clusters / (2 * kt)
     for sp, plist in pairs.items():
@@ -91,12 +93,10 @@ def score_grid(model: AffCorrs, feats, gts, gts_small, objm, by_name, pairs, tau
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backbone", default="vgg16_hed")
-    ap.add_argument("--weights")
-    ap.add_argument("--data")
-    ap.add_argument("--target-mask", default="object", choices=["object", "saliency"])
+    ap = umdi_parser(__doc__)
     ap.add_argument("--color", default=None, help="color_weight values (default: the backbone's)")
+    ap.add_argument("--depth", default=None, help="depth_weight values (default: the backbone's); the "
+                                                  "depth cue reads each sample's depth image")
     ap.add_argument("--geometry", default="0,0.5,1,2")
     ap.add_argument("--kt", default="10,20")
     ap.add_argument("--tau-qt", default="0.05,0.1,0.2")
@@ -129,20 +129,28 @@ def main() -> int:
 
     tau_qts, tau_trs, bgf = floats(args.tau_qt), floats(args.tau_tr), floats(args.bg_factors)
     colors = floats(args.color) if args.color else [base.config.color_weight]
-    combos = []  # (color, geometry, kt, tau_qt, tau_tr)
+    depths = floats(args.depth) if args.depth else [base.config.depth_weight]
+    combos = []  # (color, depth, geometry, kt, tau_qt, tau_tr)
     results = {sp: [] for sp in pairs}  # per split: list over settings of (n_pairs, n_bg) IoU arrays
-    for cw in colors:
+    for cw, dw in itertools.product(colors, depths):
         t1 = time.perf_counter()
-        described = AffCorrs(base.backbone, base.config.replace(color_weight=cw), args.backbone)
-        feats = {s.name: described.describe(s.load_rgb()) for s in samples}
-        log.info("color %.2f: described %d images in %.1f s", cw, len(samples), time.perf_counter() - t1)
+        described = AffCorrs(base.backbone, base.config.replace(color_weight=cw, depth_weight=dw), args.backbone)
+        feats = {s.name: described.describe(s.load_rgb(), depth=s.depth) for s in samples}
+        log.info("color %.2f depth %.2f: described %d images in %.1f s", cw, dw, len(samples),
+                 time.perf_counter() - t1)
+        if args.target_mask == "saliency" and any(v is None for v in objm.values()):
+            # a backbone without saliency: its RGB-D foreground depends on the image alone, so
+            # compute it once here instead of twice per image and grid point in score_grid
+            for s in samples:
+                if feats[s.name].saliency is None:
+                    objm[s.name] = base.pixel_foreground(feats[s.name], s.depth)[0]
         for gw, kt in itertools.product(floats(args.geometry), [int(v) for v in args.kt.split(",")]):
-            cfg = base.config.replace(color_weight=cw, geometry_weight=gw, n_target_clusters=kt)
+            cfg = base.config.replace(color_weight=cw, depth_weight=dw, geometry_weight=gw, n_target_clusters=kt)
             model = AffCorrs(base.backbone, cfg, args.backbone)
             t1 = time.perf_counter()
             score_grid(model, feats, gts, gts_small, objm, by_name, pairs, tau_qts, tau_trs, bgf, results)
-            combos.extend((cw, gw, kt, tq, tr) for tq, tr in itertools.product(tau_qts, tau_trs))
-            log.info("color %.2f geometry %.2f K_T %d: %.1f s", cw, gw, kt, time.perf_counter() - t1)
+            combos.extend((cw, dw, gw, kt, tq, tr) for tq, tr in itertools.product(tau_qts, tau_trs))
+            log.info("color %.2f depth %.2f geometry %.2f K_T %d: %.1f s", cw, dw, gw, kt, time.perf_counter() - t1)
 
     def mean_over_aff(iou: np.ndarray, plist, keep=None) -> np.ndarray:
         """(n_pairs, n_bg) -> (n_bg,) mean over affordances of per-affordance means."""
@@ -186,31 +194,27 @@ def main() -> int:
             idx = [i for i, p in enumerate(plist) if p.affordance == a]
             per_aff[a][f"{sp}_fit"] = float(results[sp][si][idx, bi].mean()) if idx else None
             per_aff[a][f"{sp}_loco"] = float(loco[sp][idx].mean()) if idx else None
-    # the best setting per (colour, geometry) weight (to see what each cue buys)
+    # the best setting per (colour, depth, geometry) weight (to see what each cue buys)
     by_geo = {}
-    for (cw, gw, kt, tq, tr), row in zip(combos, grid):
-        key = f"color {cw:g} geometry {gw:g}"
+    for (cw, dw, gw, kt, tq, tr), row in zip(combos, grid):
+        key = f"color {cw:g} depth {dw:g} geometry {gw:g}"
         if key not in by_geo or row.max() > by_geo[key]["objective"]:
             by_geo[key] = {"objective": float(row.max()), "kt": kt, "tau_qt": tq, "tau_tr": tr,
                            "bg_factor": bgf[int(row.argmax())]}
     report = {
         "backbone": args.backbone, "weights": base.provenance()["weights"], "target_mask": args.target_mask,
         "resolution": f"1/{SCALE}", "crf": False,
-        "best": dict(zip(["color_weight", "geometry_weight", "n_target_clusters", "tau_qt", "tau_tr", "bg_factor"],
-                         best)),
-        "best_background_energy": best[5] * base.config.n_query_clusters / (2 * best[2]),
+        "best": dict(zip(["color_weight", "depth_weight", "geometry_weight", "n_target_clusters", "tau_qt", "tau_tr",
+                          "bg_factor"], best)),
+        "best_background_energy": best[6] * base.config.n_query_clusters / (2 * best[3]),
         "fit_on": args.fit, "objective": float(grid[si, bi]),
         "intra_fit_mean_iou": fit_mean["intra"], "intra_loco_mean_iou": loco_mean["intra"],
         "inter_fit_mean_iou": fit_mean["inter"], "inter_loco_mean_iou": loco_mean["inter"],
         "per_affordance": per_aff, "loco_choices": chosen,
-        "best_per_color_and_geometry_weight": by_geo, "n_pairs": {k: len(v) for k, v in pairs.items()},
+        "best_per_cue_weights": by_geo, "n_pairs": {k: len(v) for k, v in pairs.items()},
         "seconds": time.perf_counter() - t0,
     }
-    print(json.dumps(report, indent=2))
-    if args.out:
-        os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-        with open(args.out, "w") as fh:
-            json.dump(report, fh, indent=2)
+    emit(report, args.out)
     return 0
 
 

@@ -89,6 +89,26 @@ def test_bad_images(files, dino_file, tmp_path, capsys):
     assert "missing.jpg" in _bad(files, dino_file, tmp_path, capsys, target=tmp_path / "missing.jpg")
 
 
+def test_depth_cue_from_the_command_line(files, dino_file, tmp_path, capsys):
+    """--support-depth / --target-depth feed the depth cue; result.json records them; a depth
+    of the wrong size is refused with exit 2 and no output."""
+    rows = np.arange(96, dtype=np.float64)[:, None]
+    z = np.broadcast_to(800 + 0.5 * rows, (96, 128)).astype(np.uint16)  # mm
+    Image.fromarray(z).save(tmp_path / "d.png")
+    Image.fromarray(z[:-8]).save(tmp_path / "short.png")
+    cfg = tmp_path / "depth.yaml"
+    cfg.write_text("load_size: 64\nstride: 8\nbf16: false\ndepth_weight: 1.0\n")
+    out = tmp_path / "res"
+    depth = ["--support-depth", str(tmp_path / "d.png"), "--target-depth", str(tmp_path / "d.png")]
+    assert run(files, dino_file, out, "--config", str(cfg), *depth) == 0
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["depth_weight"] == 1.0
+    assert info["support_depth"].endswith("d.png") and info["target_depth"].endswith("d.png")
+    err = _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg), "--support-depth",
+               str(tmp_path / "short.png"))
+    assert "depth" in err and "short.png" in err
+
+
 def test_huge_image_refused(files, dino_file, tmp_path, capsys):
     cfg = tmp_path / "tiny_limit.yaml"
     cfg.write_text("load_size: 64\nstride: 8\nmax_pixels: 1000\n")

@@ -12,7 +12,7 @@ def test_paper_defaults():
     assert (c.n_query_clusters, c.n_target_clusters, c.tau_qt, c.tau_tr) == (10, 10, 0.2, 0.02)
     assert c.background_energy is None and c.resolved_background_energy == 0.5  # K_Q / (2 K_T)
     assert c.crf is True and c.seed == 0
-    assert c.geometry_weight == 0 and c.color_weight == 0  # the offline-backbone cues are off
+    assert c.geometry_weight == 0 and c.color_weight == 0 and c.depth_weight == 0  # offline-backbone cues off
 
 
 def test_released_preset_energy():
@@ -31,7 +31,8 @@ def test_frozen_and_replace():
 
 @pytest.mark.parametrize("bad", [{"strid": 4}, {"stride": "4"}, {"crf": 1}, {"tau_qt": 0},
                                  {"variant": "both"}, {"saliency_heads": [0.5]}, {"color_weight": -0.1},
-                                 {"color_sigma": 0}, {"geometry_weight": -1}])
+                                 {"color_sigma": 0}, {"geometry_weight": -1}, {"depth_weight": -1},
+                                 {"depth_sigma": 0}, {"depth_scale": -2}])
 def test_rejects_bad(bad):
     with pytest.raises(ConfigError):
         Config.from_dict(bad)

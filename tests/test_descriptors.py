@@ -3,8 +3,9 @@ import pytest
 import torch
 
 from affcorrs.backbones.base import PatchGrid
-from affcorrs.descriptors import (N_BINS, color_embedding, l2_normalize, log_bin, log_bin_reference, patch_colors,
-                                  patch_to_pixels, pixel_to_patch_mask, resized_shape, rgb_to_lab)
+from affcorrs.descriptors import (N_BINS, color_embedding, depth_relief, kernel_embedding, l2_normalize, log_bin,
+                                  log_bin_reference, patch_colors, patch_depths, patch_to_pixels, pixel_to_patch_mask,
+                                  resized_shape, rgb_to_lab)
 
 
 def test_grid_convention():
@@ -147,3 +148,60 @@ def test_color_embedding_is_deterministic_and_seeded():
     assert not torch.allclose(color_embedding(lab, 10.0, seed=1), color_embedding(lab, 10.0))
     with pytest.raises(ValueError, match="sigma"):
         color_embedding(lab, 0.0)
+
+
+def test_patch_depths_are_valid_pixel_means():
+    # 12 x 16 depth, patch 8 stride 4 -> 2 x 3 grid; 1 m on the left, 2 m on the right
+    z = torch.ones(12, 16)
+    z[:, 8:] = 2.0
+    z[:4, :4] = 0.0  # a hole: a quarter of patch 0
+    grid = PatchGrid.for_image(12, 16, 8, 4)
+    mm, valid = patch_depths(z, grid)
+    assert mm.shape == valid.shape == (6,)
+    assert mm[0] == 1000.0 and mm[2] == 2000.0 and mm[1] == 1500.0  # the hole does not count
+    assert valid.all()
+    z[:8, :8] = 0.0  # patch 0 now has no depth at all
+    mm, valid = patch_depths(z, grid)
+    assert mm[0] == 0.0 and not valid[0] and valid[1:].all()
+    with pytest.raises(ValueError, match="does not match"):
+        patch_depths(torch.ones(16, 16), grid)
+
+
+def test_depth_relief_plane_pit_and_holes():
+    shape, s = (21, 21), 1.5
+    rows, cols = torch.meshgrid(torch.arange(21.0), torch.arange(21.0), indexing="ij")
+    plane = (800 + 3 * rows + 2 * cols).reshape(-1)  # a tilted plane, mm
+    ones = torch.ones(21 * 21, dtype=torch.bool)
+    inner = ((rows >= 5) & (rows <= 15) & (cols >= 5) & (cols <= 15)).reshape(-1)  # >= 3 sigma from the border
+    assert depth_relief(plane, ones, shape, s)[inner].abs().max() < 1e-2  # a plane has no relief (float32)
+    # one patch 10 mm deeper: relief 10 (1 - g0) there, g0 the Gaussian's centre weight
+    pit = plane.clone()
+    pit[10 * 21 + 10] += 10.0
+    k = torch.exp(-torch.arange(-5, 6.0) ** 2 / (2 * s * s))
+    g0 = float((k[5] / k.sum()) ** 2)
+    r = depth_relief(pit, ones, shape, s)
+    assert r[10 * 21 + 10] == pytest.approx(10 * (1 - g0), abs=1e-3)
+    assert r[10 * 21 + 11] < 0  # its neighbours stand out relative to it
+    # missing patches get 0 and do not pull their neighbours' mean towards 0
+    valid = ones.clone()
+    valid[10 * 21 + 10] = False
+    holed = plane.clone()
+    holed[10 * 21 + 10] = 0.0
+    r = depth_relief(holed, valid, shape, s)
+    # (a hole 800 mm deep pulling the mean to 0 would give ~40 mm; only the asymmetric
+    # neighbourhood's slope term, a fraction of 3 mm, remains)
+    assert r[10 * 21 + 10] == 0.0 and r[inner].abs().max() < 0.5
+    with pytest.raises(ValueError):
+        depth_relief(plane[:-1], ones[:-1], shape, s)
+
+
+def test_kernel_embedding_one_dimensional():
+    x = torch.tensor([[0.0], [5.0], [10.0], [40.0]])  # mm
+    z = kernel_embedding(x, sigma=5.0)
+    k = z @ z[0]
+    assert torch.allclose(k, torch.exp(-x[:, 0] ** 2 / 50), atol=0.08)
+    assert k[1] > k[2] > k[3]
+    lab = torch.rand(4, 3) * 100
+    assert torch.equal(kernel_embedding(lab, 10.0), color_embedding(lab, 10.0))
+    with pytest.raises(ValueError):
+        kernel_embedding(torch.zeros(4), 5.0)

@@ -150,3 +150,59 @@ def test_color_cue_leaves_keypoint_descriptors(small_model, scene):
     assert colored.desc.shape[1] == plain.desc.shape[1] + 256
     assert torch.equal(colored.keypoint_desc, plain.keypoint_desc)
     assert torch.equal(plain.keypoint_desc, plain.desc)
+
+
+def test_pixel_foreground_is_the_foreground_without_saliency(small_model):
+    """A backbone without saliency falls back to RGB-D (or image-only) foreground; handing
+    that mask back as ``target_mask`` selects the same patches (what calibrate.py relies on)."""
+    import dataclasses
+
+    from test_foreground import rgbd_scene
+
+    img, z, flat, tall = rgbd_scene(120, 160)
+    feats = dataclasses.replace(small_model.describe(img), saliency=None)
+    m, src = small_model.pixel_foreground(feats, z)
+    assert src == "rgbd" and m.shape == img.shape[:2] and m.dtype == bool
+    assert (m & (flat | tall)).sum() > 0.8 * (flat | tall).sum()
+    by_depth = small_model.prepare_target(feats, depth=z)
+    by_mask = small_model.prepare_target(feats, target_mask=m)
+    assert by_depth.foreground_source == "rgbd" and by_mask.foreground_source == "mask"
+    torch.testing.assert_close(by_depth.foreground, by_mask.foreground, rtol=0, atol=0)
+    assert small_model.pixel_foreground(feats)[1] == "image"
+
+
+def test_depth_cue_descriptor_formula(small_model, scene):
+    """depth_weight w appends w * z(relief): cos = (cos_desc + w^2 k_relief) / (1 + w^2);
+    an image without depth gets a zero block, i.e. its descriptors are unchanged."""
+    import torch.nn.functional as F
+
+    from affcorrs.descriptors import depth_relief, kernel_embedding, patch_depths, resized_shape
+
+    w = 1.0
+    img = scene[0]
+    H, W = img.shape[:2]
+    rows, cols = np.mgrid[0:H, 0:W]
+    depth = (0.8 + 0.001 * rows).astype(np.float32)  # a tilted table, metres
+    depth[(rows - 48) ** 2 + (cols - 64) ** 2 < 20 ** 2] += 0.03  # a 3 cm deep pit
+    depth[:5, :5] = 0.0  # missing pixels
+    m = AffCorrs(small_model.backbone, small_model.config.replace(depth_weight=w), "dino_vits8")
+    plain, with_d, without_d = small_model.describe(img), m.describe(img, depth=depth), m.describe(img)
+    D = plain.desc.shape[1]
+    assert with_d.desc.shape == without_d.desc.shape == (plain.desc.shape[0], D + 256)
+    assert torch.equal(without_d.desc[:, D:], torch.zeros_like(without_d.desc[:, D:]))
+    torch.testing.assert_close(without_d.desc[:, :D], plain.desc)
+    z = with_d.desc[:, D:] * np.sqrt(1 + w * w) / w
+    expected = (plain.desc @ plain.desc.T + w * w * (z @ z.T)) / (1 + w * w)
+    np.testing.assert_allclose((with_d.desc @ with_d.desc.T).numpy(), expected.numpy(), atol=1e-4)
+    # the block is the embedding of the relief of the depth resized as the image is
+    zr = F.interpolate(torch.from_numpy(depth)[None, None], size=resized_shape(H, W, m.config.load_size),
+                       mode="nearest")[0, 0]
+    mm, valid = patch_depths(zr, with_d.grid)
+    relief = depth_relief(mm, valid, with_d.grid.shape, m.config.depth_scale)
+    ref = kernel_embedding(relief[:, None], m.config.depth_sigma) * valid[:, None]
+    assert (ref - z).abs().max() < 1e-4
+    r, c = with_d.grid.shape
+    centre = (r // 2) * c + c // 2
+    assert relief.max() > 10 and relief[centre] > 0  # the pit lies deeper than its rim
+    with pytest.raises(InputError, match="depth"):
+        m.describe(img, depth=depth[:-1])

@@ -72,7 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--target-mask", metavar="MASK.png",
                    help="target foreground mask (default: the backbone's saliency, or an image-based foreground)")
     t.add_argument("--target-depth", metavar="DEPTH.png",
-                   help="16-bit depth (mm) of the target, for a depth foreground when the backbone has no saliency")
+                   help="16-bit depth (mm) of the target, for a depth foreground when the backbone has no saliency "
+                        "and for the depth cue (config depth_weight > 0)")
+    t.add_argument("--support-depth", metavar="DEPTH.png",
+                   help="16-bit depth (mm) of the support: its object frame and the depth cue (give both depths "
+                        "for the cue to count)")
     t.add_argument("--keypoint", action="append", type=_parse_keypoint, metavar="ROW,COL",
                    help="support keypoint to transfer (repeatable); it must lie in a part mask")
     _add_model_args(t)
@@ -103,11 +107,12 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=_config_with_crf(args),
                                      device=args.device)
     t_model = time.perf_counter() - t0
-    support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint)
+    support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint, depth=args.support_depth)
     result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
     target = load_image(args.target, name="target image", max_pixels=model.config.max_pixels)
     inputs = {"support_image": str(args.support), "target_image": str(args.target),
-              "parts": {n: str(p) for n, p in parts.items()}, "target_mask": args.target_mask}
+              "parts": {n: str(p) for n, p in parts.items()}, "target_mask": args.target_mask,
+              "support_depth": args.support_depth, "target_depth": args.target_depth}
     write_transfer(args.out, target, support, result, inputs, t_model)
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
     for n, f in result.foreground_fraction().items():

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -68,6 +68,13 @@ class Config:
                                     # descriptor before the final L2 norm; sim becomes
                                     # (cos_app + w^2 k_colour) / (1 + w^2). 0 = off (the paper)
     color_sigma: float = 10.0       # width of that colour kernel, in CIELAB units
+    # --- depth-relief cue (offline backbones, RGB-D input) ---------------------------
+    depth_weight: float = 0.0       # append w * (Gaussian-kernel embedding of the patch's
+                                    # depth relief) to each descriptor, like the colour cue;
+                                    # used only for images given with depth. 0 = off (the paper)
+    depth_sigma: float = 5.0        # width of that relief kernel, in millimetres
+    depth_scale: float = 3.0        # relief = patch depth minus its neighbourhood's mean depth,
+                                    # the neighbourhood a Gaussian of this std, in patches
     # --- limits -------------------------------------------------------------------------
     max_pixels: int = 40_000_000    # larger input images are refused
 
@@ -212,4 +219,7 @@ def _check(c: Config) -> None:
     need(c.geometry_weight >= 0, "geometry_weight must be >= 0")
     need(c.color_weight >= 0, "color_weight must be >= 0")
     need(c.color_sigma > 0, "color_sigma must be > 0")
+    need(c.depth_weight >= 0, "depth_weight must be >= 0")
+    need(c.depth_sigma > 0, "depth_sigma must be > 0")
+    need(c.depth_scale > 0, "depth_scale must be > 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")

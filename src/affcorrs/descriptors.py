@@ -14,6 +14,10 @@
 * :func:`patch_colors` / :func:`color_embedding` -- each patch's mean CIELAB colour
   and a unit-norm embedding whose dot products approximate a Gaussian kernel on
   colour differences, the colour cue of ``Config.color_weight``.
+* :func:`patch_depths` / :func:`depth_relief` / :func:`kernel_embedding` -- each
+  patch's depth relief (how much deeper than its surroundings it lies: cavities such
+  as a cup's inside are > 0, ridges such as a handle < 0), embedded the same way, the
+  depth cue of ``Config.depth_weight``.
 """
 
 from __future__ import annotations
@@ -232,28 +236,95 @@ def patch_colors(image: torch.Tensor, grid: PatchGrid) -> torch.Tensor:
 
 
 def color_embedding(lab: torch.Tensor, sigma: float, n_features: int = 256, seed: int = 0) -> torch.Tensor:
-    """Random Fourier features of colours: ``z(c) . z(c') ~ exp(-|c - c'|^2 / (2 sigma^2))``.
+    """:func:`kernel_embedding` of ``(N, 3)`` CIELAB colours (:func:`patch_colors`), ``sigma`` in Lab units."""
+    if lab.ndim != 2 or lab.shape[1] != 3:
+        raise ValueError(f"lab must be (N, 3), got shape {tuple(lab.shape)}")
+    return kernel_embedding(lab, sigma, n_features, seed)
 
-    ``z(c) = sqrt(2 / n) cos(W c + b)`` with ``W ~ N(0, 1 / sigma^2)`` and ``b ~ U(0, 2 pi)``
+
+def kernel_embedding(x: torch.Tensor, sigma: float, n_features: int = 256, seed: int = 0) -> torch.Tensor:
+    """Random Fourier features: ``z(x) . z(x') ~ exp(-|x - x'|^2 / (2 sigma^2))``.
+
+    ``z(x) = sqrt(2 / n) cos(W x + b)`` with ``W ~ N(0, 1 / sigma^2)`` and ``b ~ U(0, 2 pi)``
     (Rahimi and Recht 2007), then L2-normalised so the embedding can be appended to
     unit-norm descriptors.  The frequencies come from NumPy's frozen ``RandomState``
     stream, so the same ``seed`` gives the same embedding on every install.
 
     Args:
-        lab: ``(N, 3)`` CIELAB colours (:func:`patch_colors`).
-        sigma: kernel width in Lab units (> 0).
+        x: ``(N, d)`` values (colours, depth reliefs, ...).
+        sigma: kernel width in the units of ``x`` (> 0).
         n_features: embedding size.
         seed: frequency seed.
 
     Returns:
         ``(N, n_features)`` float32 unit-norm rows.
     """
-    if lab.ndim != 2 or lab.shape[1] != 3:
-        raise ValueError(f"lab must be (N, 3), got shape {tuple(lab.shape)}")
+    if x.ndim != 2:
+        raise ValueError(f"x must be (N, d), got shape {tuple(x.shape)}")
     if not sigma > 0:
         raise ValueError(f"sigma must be > 0, got {sigma}")
     rs = np.random.RandomState(seed)
-    W = torch.from_numpy(rs.standard_normal((3, n_features)).astype(np.float32)) / float(sigma)
+    W = torch.from_numpy(rs.standard_normal((x.shape[1], n_features)).astype(np.float32)) / float(sigma)
     b = torch.from_numpy(rs.uniform(0.0, 2 * np.pi, n_features).astype(np.float32))
-    z = torch.cos(lab.float() @ W + b) * float(np.sqrt(2.0 / n_features))
+    z = torch.cos(x.float() @ W + b) * float(np.sqrt(2.0 / n_features))
     return l2_normalize(z)
+
+
+def patch_depths(depth: torch.Tensor, grid: PatchGrid) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean depth of every patch window of ``grid`` over its valid pixels, in millimetres.
+
+    Args:
+        depth: ``(H, W)`` float depth in metres (0 = missing) at the size of the resized
+            image the grid was made for.
+        grid: its patch grid (``patch x patch`` windows every ``stride`` pixels).
+
+    Returns:
+        ``(grid.n,)`` float32 mean depth (mm; 0 where nothing is valid) and ``(grid.n,)``
+        bool: at least half of the window's pixels have a depth.
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
+    d = depth.float()[None, None] * 1000.0
+    valid = (d > 0).float()
+    num = F.avg_pool2d(d * valid, kernel_size=grid.patch, stride=grid.stride)[0, 0]
+    den = F.avg_pool2d(valid, kernel_size=grid.patch, stride=grid.stride)[0, 0]
+    if tuple(num.shape) != grid.shape:
+        raise ValueError(f"depth {tuple(depth.shape)} does not match the patch grid {grid.shape}")
+    mean = torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num))
+    return mean.reshape(-1), (den >= 0.5).reshape(-1)
+
+
+def depth_relief(mm: torch.Tensor, valid: torch.Tensor, shape: tuple[int, int], scale: float) -> torch.Tensor:
+    """How much deeper than its surroundings each patch lies, in millimetres.
+
+    ``relief = d - (G * (v d)) / (G * v)``: the patch depth minus the mean depth of the
+    valid patches around it, weighted by a Gaussian ``G`` of std ``scale`` patches
+    (normalised convolution, so missing depth does not pull the mean to 0).  A cavity
+    seen from above (the inside of a cup or bowl) is > 0, a ridge (a handle, a rim) < 0;
+    a plane, tilted or not, is 0.  Patches without valid depth get 0.
+
+    Args:
+        mm: ``(N,)`` patch depths in mm (:func:`patch_depths`).
+        valid: ``(N,)`` bool patches with a depth.
+        shape: the grid's ``(rows, cols)``, ``rows * cols = N``.
+        scale: the Gaussian's std in patches (> 0).
+
+    Returns:
+        ``(N,)`` float32 relief in mm.
+    """
+    if mm.shape != valid.shape or mm.ndim != 1 or mm.shape[0] != shape[0] * shape[1]:
+        raise ValueError(f"mm {tuple(mm.shape)} and valid {tuple(valid.shape)} must be ({shape[0] * shape[1]},)")
+    if not scale > 0:
+        raise ValueError(f"scale must be > 0, got {scale}")
+    r = max(1, int(np.ceil(3 * scale)))
+    k = torch.exp(-torch.arange(-r, r + 1, dtype=torch.float32) ** 2 / (2 * scale ** 2))
+    k = k / k.sum()
+
+    def blur(t: torch.Tensor) -> torch.Tensor:  # separable Gaussian, zero outside the grid
+        t = F.conv2d(F.pad(t, (r, r, 0, 0)), k.view(1, 1, 1, -1))
+        return F.conv2d(F.pad(t, (0, 0, r, r)), k.view(1, 1, -1, 1))
+
+    v = valid.float().view(1, 1, *shape)
+    d = mm.float().view(1, 1, *shape) * v
+    around = blur(d) / blur(v).clamp_min(1e-6)
+    return ((d - around) * v).reshape(-1)

@@ -27,13 +27,14 @@ from . import crf as _crf
 from .backbones.base import Backbone, PatchGrid
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
-from .descriptors import (color_embedding, l2_normalize, log_bin, object_coordinates, patch_colors, patch_to_pixels,
-                          pixel_to_patch_mask, resized_shape)
+from .descriptors import (color_embedding, depth_relief, kernel_embedding, l2_normalize, log_bin, object_coordinates,
+                          patch_colors, patch_depths, patch_to_pixels, pixel_to_patch_mask, resized_shape)
 from .errors import ConfigError, InputError
 from .io import load_image, load_mask
 from .matching import apply_flip, best_flip, cluster_scores, patch_scores
 
 log = logging.getLogger(__name__)
+RELIEF_FEATURES = 256  # size of the depth-relief embedding (Config.depth_weight)
 
 ImageLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W, 3) uint8
 MaskLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W) bool
@@ -246,13 +247,16 @@ class AffCorrs:
         return tuple(layers)
 
     def describe(self, image: ImageLike, keypoints: bool = False, saliency: bool | None = None,
-                 name: str = "image") -> ImageFeatures:
+                 name: str = "image", depth: Any = None) -> ImageFeatures:
         """Descriptors (and saliency) of one image, from one backbone pass.
 
         Args:
             image: path, PIL image or ``(H, W, 3)`` uint8.
             keypoints: also compute the keypoint-layer descriptors.
             saliency: compute the backbone's saliency (default: when it has one).
+            depth: optional ``(H, W)`` depth of the image (array, or 16-bit PNG path in mm),
+                for the depth-relief cue (``Config.depth_weight > 0``).  Without it that
+                cue's block is zero, so it adds nothing to this image's similarities.
         """
         cfg = self.config
         img = load_image(image, name=name, max_pixels=cfg.max_pixels)
@@ -269,8 +273,11 @@ class AffCorrs:
         grid = out.grid
         part = [out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)]
         layer_desc = combine_layers(part, log_binned=cfg.log_bin)
-        desc = append_color(layer_desc, x, grid, cfg.color_weight, cfg.color_sigma) if cfg.color_weight > 0 \
-            else layer_desc
+        desc = layer_desc
+        if cfg.color_weight > 0:
+            desc = append_cue(desc, color_embedding(patch_colors(x, grid), cfg.color_sigma), cfg.color_weight)
+        if cfg.depth_weight > 0:
+            desc = append_cue(desc, self._relief_embedding(depth, grid, (H0, W0), (Hr, Wr), name), cfg.depth_weight)
         kp = None
         if keypoints:  # keypoints match on the keypoint layer alone (no colour cue)
             same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
@@ -278,6 +285,21 @@ class AffCorrs:
         t2 = time.perf_counter()
         sal = out.saliency.reshape(-1) if out.saliency is not None else None
         return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1})
+
+    def _relief_embedding(self, depth: Any, grid: PatchGrid, size: tuple[int, int], resized: tuple[int, int],
+                          name: str) -> torch.Tensor:
+        """``(grid.n, 256)`` embedding of the depth relief (zeros without depth)."""
+        cfg = self.config
+        if depth is None:
+            log.info("%s has no depth: the depth cue (depth_weight %g) is off for it", name, cfg.depth_weight)
+            return torch.zeros(grid.n, RELIEF_FEATURES)
+        from .io import load_depth
+
+        z = torch.from_numpy(load_depth(depth, size, name=f"depth of the {name}"))
+        z = F.interpolate(z[None, None], size=resized, mode="nearest")[0, 0]  # nearest: keeps holes at 0
+        mm, valid = patch_depths(z, grid)
+        relief = depth_relief(mm, valid, grid.shape, cfg.depth_scale)
+        return kernel_embedding(relief[:, None], cfg.depth_sigma, RELIEF_FEATURES) * valid[:, None]
 
     # ------------------------------------------------------------------ support
     def prepare_support(self, image: ImageLike | ImageFeatures, parts: Mapping[str, MaskLike],
@@ -293,6 +315,8 @@ class AffCorrs:
             object_mask: ``(H, W)`` bool support object, only used by the object-relative
                 geometry (``geometry_weight > 0``); default: the foreground method
                 (saliency, ``depth``, or the image-only foreground) joined with the parts.
+            depth: optional ``(H, W)`` depth (array or 16-bit PNG path, mm): the RGB-D
+                foreground and, when ``image`` is not ImageFeatures, the depth cue.
 
         Returns:
             Support, reusable across targets.
@@ -301,7 +325,8 @@ class AffCorrs:
         if not parts:
             raise InputError("no support parts given", "pass at least one part mask, e.g. parts={'grasp': mask}")
         has_kp = keypoints is not None and len(keypoints) > 0
-        feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=has_kp, name="support image")
+        feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=has_kp, name="support image",
+                                                                             depth=depth)
         if has_kp and feats.keypoint_desc is None:
             raise InputError("support features were computed without keypoint descriptors",
                              "call describe(image, keypoints=True) or pass the image itself")
@@ -341,9 +366,12 @@ class AffCorrs:
         at ``saliency_threshold``); else, for backbones without saliency, an RGB-D
         foreground when ``depth`` is given (:func:`affcorrs.foreground.rgbd_foreground`),
         else an image-only one (:func:`affcorrs.foreground.image_foreground`).
+        ``depth`` also feeds the depth cue when ``image`` is not ImageFeatures (pass
+        ``describe(image, depth=...)`` otherwise).
         """
         cfg = self.config
-        feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=keypoints, name="target image")
+        feats = image if isinstance(image, ImageFeatures) else self.describe(image, keypoints=keypoints, name="target image",
+                                                                             depth=depth)
         t0 = time.perf_counter()
         fg, source = self._foreground(feats, target_mask, depth, name="target mask")
         if not bool(fg.any()):
@@ -365,15 +393,31 @@ class AffCorrs:
             return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "mask"
         if feats.saliency is not None:
             return feats.saliency > self.config.saliency_threshold, "saliency"
+        m, source = self.pixel_foreground(feats, depth)
+        return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), source
+
+    def pixel_foreground(self, feats: ImageFeatures, depth: Any = None) -> tuple[np.ndarray, str]:
+        """The foreground a backbone without saliency uses when no mask is given.
+
+        Passing it back as ``target_mask`` / ``object_mask`` gives the same patches, so
+        callers that prepare one image many times (``bench/calibrate.py``) compute it once.
+
+        Args:
+            feats: the image's features (its ``image`` is what is segmented).
+            depth: optional ``(H, W)`` depth (array or 16-bit PNG path, millimetres).
+
+        Returns:
+            ``(H, W)`` bool mask and its source: ``"rgbd"``
+            (:func:`affcorrs.foreground.rgbd_foreground`) when ``depth`` is given, else
+            ``"image"`` (:func:`affcorrs.foreground.image_foreground`).
+        """
         from . import foreground
 
         if depth is not None:
             from .io import load_depth
 
-            m = foreground.rgbd_foreground(feats.image, load_depth(depth, feats.size))
-            return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "rgbd"
-        m = foreground.image_foreground(feats.image)
-        return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "image"
+            return foreground.rgbd_foreground(feats.image, load_depth(depth, feats.size)), "rgbd"
+        return foreground.image_foreground(feats.image), "image"
 
     # ------------------------------------------------------------------ matching
     def target_centroids(self, support: Support, target: Target) -> torch.Tensor:
@@ -481,23 +525,22 @@ def combine_layers(maps: Sequence[torch.Tensor], log_binned: bool) -> torch.Tens
     return d.contiguous()
 
 
-def append_color(desc: torch.Tensor, image: torch.Tensor, grid: PatchGrid, weight: float,
-                 sigma: float) -> torch.Tensor:
-    """Unit-norm ``[desc, weight * z(colour)]``: the colour cue (``Config.color_weight``).
+def append_cue(desc: torch.Tensor, z: torch.Tensor, weight: float) -> torch.Tensor:
+    """Unit-norm ``[desc, weight * z]``: how the colour and depth cues join the descriptor.
 
-    With ``z`` the unit-norm Gaussian-kernel colour embedding of each patch's mean CIELAB
-    colour (:func:`affcorrs.descriptors.color_embedding`), the cosine of two such
-    descriptors is ``(cos_app + weight^2 k_colour) / (1 + weight^2)``.
+    With unit-norm ``desc`` and ``z`` a unit-norm kernel embedding
+    (:func:`affcorrs.descriptors.kernel_embedding`), the cosine of two such descriptors is
+    ``(cos_desc + weight^2 k) / (1 + weight^2)``; a zero ``z`` (a cue missing for this
+    image) leaves ``desc`` as it is.
 
     Args:
-        desc: ``(N, D)`` unit-norm descriptors on ``grid``.
-        image: ``(3, H, W)`` float RGB in [0, 1], the resized image of ``grid``.
+        desc: ``(N, D)`` unit-norm descriptors.
+        z: ``(N, E)`` unit-norm (or zero) rows.
 
     Returns:
-        ``(N, D + 256)`` unit-norm.
+        ``(N, D + E)`` unit-norm.
     """
-    z = color_embedding(patch_colors(image, grid), sigma)
-    return l2_normalize(torch.cat([desc, z.mul_(weight)], dim=1), inplace=True)
+    return l2_normalize(torch.cat([desc, z * weight], dim=1), inplace=True)
 
 
 def _assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[int, int]) -> dict[str, np.ndarray]:

@@ -307,7 +307,7 @@ def test_runner_failure_gives_empty_prediction(umdi_small: SimpleNamespace) -> N
     class FakeModel:
         config = Config(load_size=64, stride=8, crf=False)
 
-        def describe(self, img, name="image"):  # noqa: ANN001 - a minimal stand-in
+        def describe(self, img, name="image", depth=None):  # noqa: ANN001 - a minimal stand-in
             from affcorrs.pipeline import ImageFeatures
 
             g = PatchGrid.for_image(64, 80, 8, 8)

@@ -94,17 +94,19 @@ register(BackboneSpec(
     description="VGG16 hypercolumns (ImageNet init, HED/BSDS500 fine-tuned weights from PyPI); offline",
     extra={"patch_size": 8},
     # Calibrated for this backbone by `bench/calibrate.py --fit both` on UMD_i with the dataset
-    # object masks, no CRF (README "Calibration"): a grid over colour weight, geometry weight,
+    # object masks, no CRF (README "Calibration"): a grid over colour, depth and geometry weights,
     # temperatures and background energy, fitted on the mean of the intra- and inter-class mean
-    # IoU. Fitted intra 0.728 / inter 0.627; leave-one-class-out (every pair touching the target's
-    # class held out of the fit) intra 0.719 / inter 0.621. background_energy = 0.35 K_Q / (2 K_T).
+    # IoU. Fitted intra 0.751 / inter 0.636; leave-one-class-out (every pair touching the target's
+    # class held out of the fit) intra 0.751 / inter 0.637. background_energy = 0.5 K_Q / (2 K_T).
+    # The depth cue needs a depth image with each image; without one it is off (a zero block).
     # The DINO-era CRF (bilateral sxy 80, compat 10) erases thin parts on these weaker scores;
     # a local CRF, chosen on the first 400 intra pairs, lifts them (0.754 -> 0.793 before the
     # colour cue, 0.781 -> 0.810 with it).
     calibrated={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
                 "keypoint_layer": 9, "bf16": False, "color_weight": 0.5, "color_sigma": 10.0,
+                "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
                 "geometry_weight": 0.35, "n_target_clusters": 40,
-                "tau_qt": 10.0, "tau_tr": 0.1, "background_energy": 0.04375,
+                "tau_qt": 5.0, "tau_tr": 0.1, "background_energy": 0.0625,
                 "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
                 "crf_bilateral_compat": 3.0},))
 

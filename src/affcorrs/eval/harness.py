@@ -279,8 +279,10 @@ class PairRunner:
             return self._feats[name]
         t0 = time.perf_counter()
         img = self.samples[name].load_rgb()
+        # the depth cue, when the config uses it, reads the sample's depth (every UMD_i sample has one)
+        depth = self.samples[name].depth if self.model.config.depth_weight > 0 else None
         self.timer.add("load_data", t0)
-        f = self.model.describe(img, name=name)
+        f = self.model.describe(img, name=name, depth=depth)
         for k, v in f.seconds.items():
             self.timer.stages[k] += v
         self.counts["describes"] += 1

@@ -1,0 +1,122 @@
+"""How much the object-frame mirror choice costs (a diagnostic, not a test).
+
+With the object-relative geometry on (``geometry_weight > 0``), each target's
+principal-axes frame is mirrored into the support's by
+:func:`affcorrs.matching.best_flip`, which tries the four sign combinations of the two
+axes.  This script scores every UMD_i pair under each of the four mirrors (no CRF:
+score maps thresholded at the background energy, as in ``bench/calibrate.py``) and
+reports, per split and affordance, the mean IoU of
+
+* ``chosen``   -- the mirror ``best_flip`` picks (what the pipeline runs),
+* ``identity`` -- no mirror (the third-moment orientation of
+  :func:`affcorrs.descriptors.object_coordinates` alone),
+* ``oracle``   -- the best mirror per pair, picked on the ground truth.  It is an upper
+  bound on what a better mirror choice could give, NOT a result,
+* ``whole``    -- predicting the whole target foreground (the floor to beat),
+
+and how often ``chosen`` equals ``oracle``.
+
+Usage:
+    python bench/frame_headroom.py [--backbone vgg16_hed] [--target-mask object|saliency]
+        [--data DIR] [--out runs/frame_headroom.json]
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections import defaultdict
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit, umdi_parser  # noqa: E402
+from affcorrs import AffCorrs  # noqa: E402
+from affcorrs.descriptors import patch_to_pixels  # noqa: E402
+from affcorrs.eval import umdi  # noqa: E402
+from affcorrs.matching import FLIPS, apply_flip, best_flip, cluster_scores, patch_scores  # noqa: E402
+
+log = logging.getLogger("frame_headroom")
+WAYS = ("chosen", "identity", "oracle", "whole")
+
+
+def iou(pred: torch.Tensor, gt: torch.Tensor) -> float:
+    union = int((pred | gt).sum())
+    return int((pred & gt).sum()) / union if union else 1.0
+
+
+def main() -> int:
+    ap = umdi_parser(__doc__)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    torch.set_num_threads(os.cpu_count() or 1)
+    t0 = time.perf_counter()
+
+    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config={"crf": False})
+    cfg = model.config
+    if not model.n_geo:
+        log.error("%s has geometry_weight 0: there is no object frame to mirror", args.backbone)
+        return 2
+    samples = umdi.load_dataset(args.data)
+    presence = umdi.affordance_presence(samples)
+    supports, targets, gts, wholes = {}, {}, {}, {}
+    for s in samples:
+        feats = model.describe(s.load_rgb(), depth=s.depth)  # depth: for the depth cue, if on
+        labels = s.load_labels()
+        gts[s.name] = {a: torch.from_numpy(s.gt(a, labels)) for a in presence[s.name]}
+        if args.target_mask == "object":
+            fg, depth = s.load_object_mask(), None
+        else:  # the pipeline's own foreground (saliency, or RGB-D for backbones without it)
+            fg, depth = (model.pixel_foreground(feats, s.depth)[0] if feats.saliency is None else None), s.depth
+        if gts[s.name]:
+            supports[s.name] = model.prepare_support(feats, parts={a: g.numpy() for a, g in gts[s.name].items()},
+                                                     object_mask=fg, depth=depth)
+        tgt = targets[s.name] = model.prepare_target(feats, target_mask=fg, depth=depth)
+        # the whole-object baseline as the eval harness computes it
+        wholes[s.name] = (torch.from_numpy(fg) if args.target_mask == "object" else
+                          patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5)
+    log.info("prepared %d images in %.1f s", len(samples), time.perf_counter() - t0)
+
+    g = dict(geometry_weight=cfg.geometry_weight, n_geo=model.n_geo)
+    bg = cfg.resolved_background_energy
+    report: dict = {"backbone": args.backbone, "weights": model.provenance()["weights"],
+                    "target_mask": args.target_mask, "crf": False, "background_energy": bg}
+    for split in ("intra", "inter"):
+        per = defaultdict(lambda: defaultdict(list))  # affordance -> way -> IoUs
+        agree = []
+        flips: dict = {}
+        for p in umdi.enumerate_pairs(samples, split, presence):
+            sup, tgt = supports[p.support.name], targets[p.target.name]
+            key = (p.support.name, p.target.name)
+            if key not in flips:
+                pick = best_flip(tgt.fg_centroids, sup.desc[sup.object_patches], cfg.geometry_weight, model.n_geo)
+                flips = {key: (FLIPS.index(pick), [apply_flip(tgt.fg_centroids, f, model.n_geo) for f in FLIPS])}
+            pick, F_Ts = flips[key]
+            pq, gt = sup.parts[p.affordance], gts[p.target.name][p.affordance]
+            shape = tuple(gt.shape)
+            ious = []
+            for F_T in F_Ts:
+                S = cluster_scores(pq.centroids, F_T, sup.desc, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant, **g)
+                ious.append(iou(patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, shape) > bg, gt))
+            for way, v in zip(WAYS, (ious[pick], ious[0], max(ious), iou(wholes[p.target.name], gt))):
+                per[p.affordance][way].append(v)
+            agree.append(ious[pick] == max(ious))
+        table = {a: {w: float(np.mean(per[a][w])) for w in WAYS} | {"n": len(per[a]["chosen"])}
+                 for a in umdi.AFFORDANCES if a in per}
+        mean = {w: float(np.mean([t[w] for t in table.values()])) for w in WAYS}
+        report[split] = {"per_affordance": table, "mean": mean,
+                         "chosen_is_oracle": float(np.mean(agree)), "n_pairs": len(agree)}
+        log.info("%s: %s", split, "  ".join(f"{w} {v:.3f}" for w, v in mean.items()))
+    report["seconds"] = time.perf_counter() - t0
+    emit(report, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
