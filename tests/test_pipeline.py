@@ -206,3 +206,20 @@ def test_depth_cue_descriptor_formula(small_model, scene):
     assert relief.max() > 10 and relief[centre] > 0  # the pit lies deeper than its rim
     with pytest.raises(InputError, match="depth"):
         m.describe(img, depth=depth[:-1])
+
+
+def test_depth_cue_on_one_side_only_warns(small_model, scene, scene_shifted, caplog):
+    """The depth cue compares depths: a support with depth and a target without is said loudly."""
+    import logging
+
+    m = AffCorrs(small_model.backbone, small_model.config.replace(depth_weight=1.0, crf=False), "dino_vits8")
+    H, W = scene[0].shape[:2]
+    depth = np.full((H, W), 0.8, np.float32)
+    sup = m.prepare_support(scene[0], parts=scene[1], depth=depth)
+    assert sup.features.has_depth_cue
+    with caplog.at_level(logging.WARNING, logger="affcorrs.pipeline"):
+        m.transfer(sup, scene_shifted[0], depth=depth)
+    assert not [r for r in caplog.records if "depth" in r.getMessage()]
+    with caplog.at_level(logging.WARNING, logger="affcorrs.pipeline"):
+        m.transfer(sup, scene_shifted[0])
+    assert any("only the support was given a depth image" in r.getMessage() for r in caplog.records)

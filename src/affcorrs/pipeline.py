@@ -51,6 +51,7 @@ class ImageFeatures:
         saliency: ``(N,)`` float32 in [0, 1], or None (backbone without saliency).
         keypoint_desc: ``(N, D_k)`` unit-norm keypoint descriptors, or None.
         seconds: time of the forward pass and the binning.
+        has_depth_cue: ``desc`` carries a depth-relief block made from a depth image.
     """
 
     image: np.ndarray
@@ -59,6 +60,7 @@ class ImageFeatures:
     saliency: torch.Tensor | None
     keypoint_desc: torch.Tensor | None
     seconds: dict[str, float] = field(default_factory=dict)
+    has_depth_cue: bool = False
 
     @property
     def size(self) -> tuple[int, int]:
@@ -109,6 +111,7 @@ class Target:
         labels: ``(N,)`` cluster per patch, -1 = background.
         keypoint_desc: ``(N, D_k)`` or None.
         foreground_source: ``mask``, ``saliency``, ``rgbd`` or ``image``.
+        has_depth_cue: its descriptors carry the depth-relief cue (see ImageFeatures).
     """
 
     image: np.ndarray
@@ -119,6 +122,7 @@ class Target:
     keypoint_desc: torch.Tensor | None
     foreground_source: str
     seconds: dict[str, float] = field(default_factory=dict)
+    has_depth_cue: bool = False
 
 
 @dataclass
@@ -284,7 +288,8 @@ class AffCorrs:
             kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
         t2 = time.perf_counter()
         sal = out.saliency.reshape(-1) if out.saliency is not None else None
-        return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1})
+        return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1},
+                             has_depth_cue=cfg.depth_weight > 0 and depth is not None)
 
     def _relief_embedding(self, depth: Any, grid: PatchGrid, size: tuple[int, int], resized: tuple[int, int],
                           name: str) -> torch.Tensor:
@@ -383,7 +388,8 @@ class AffCorrs:
         tc = cluster_target(desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
                             cfg.kmeans_iters, cfg.seed, cfg.geometry_weight, self.n_geo)
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
-        return Target(feats.image, feats.grid, fg, tc.fg_centroids, tc.labels, feats.keypoint_desc, source, secs)
+        return Target(feats.image, feats.grid, fg, tc.fg_centroids, tc.labels, feats.keypoint_desc, source, secs,
+                      feats.has_depth_cue)
 
     def _foreground(self, feats: ImageFeatures, mask: MaskLike | None, depth: Any,
                     name: str) -> tuple[torch.Tensor, str]:
@@ -477,6 +483,11 @@ class AffCorrs:
         t_all = time.perf_counter()
         tgt = target_image if isinstance(target_image, Target) else \
             self.prepare_target(target_image, target_mask, keypoints=need_kp, depth=depth)
+        if cfg.depth_weight > 0 and support.features.has_depth_cue != tgt.has_depth_cue:
+            has, lacks = ("support", "target") if support.features.has_depth_cue else ("target", "support")
+            log.warning("only the %s was given a depth image: the depth cue cannot compare the two, and its "
+                        "similarities shrink by 1/sqrt(1 + depth_weight^2); give the %s's depth too, or neither",
+                        has, lacks)
         H0, W0 = tgt.image.shape[:2]
         bg = cfg.resolved_background_energy
         secs = dict(tgt.seconds)
