@@ -293,7 +293,8 @@ class AffCorrs:
 
     def _relief_embedding(self, depth: Any, grid: PatchGrid, size: tuple[int, int], resized: tuple[int, int],
                           name: str) -> torch.Tensor:
-        """``(grid.n, 256)`` embedding of the depth relief (zeros without depth)."""
+        """``(grid.n, 256)`` embedding of the depth relief; zero rows without depth, and for
+        patches with less than half their pixels valid."""
         cfg = self.config
         if depth is None:
             log.info("%s has no depth: the depth cue (depth_weight %g) is off for it", name, cfg.depth_weight)
