@@ -56,17 +56,14 @@ def downsample(mask: np.ndarray) -> np.ndarray:
     return (F.avg_pool2d(t, SCALE)[0, 0] > 0.5).numpy()
 
 
-def score_grid(model: AffCorrs, feats, gts, gts_small, objm, by_name, pairs, tau_qts, tau_trs, bgf,
-               results) -> None:
+def score_grid(model: AffCorrs, feats, gts, gts_small, objm, pairs, tau_qts, tau_trs, bgf, results) -> None:
     """Append, per split and temperature pair, the ``(n_pairs, n_bg)`` IoU array of ``model``."""
     cfg = model.config
     kt = cfg.n_target_clusters
-    supports = {n: model.prepare_support(feats[n], parts=gts[n], object_mask=objm[n],
-                                         depth=by_name[n].depth if objm[n] is None else None)
-                for n in feats if gts[n]}
-    targets = {n: model.prepare_target(feats[n], target_mask=objm[n],
-                                       depth=by_name[n].depth if objm[n] is None else None) for n in feats}
-    # (objm[n] is None only for backbones with saliency, which costs nothing to threshold)
+    # objm[n]: the object mask, or the RGB-D foreground of a backbone without saliency (see main);
+    # None only for a backbone with saliency, which thresholds it and needs no depth
+    supports = {n: model.prepare_support(feats[n], parts=gts[n], object_mask=objm[n]) for n in feats if gts[n]}
+    targets = {n: model.prepare_target(feats[n], target_mask=objm[n]) for n in feats}
     g = dict(geometry_weight=cfg.geometry_weight, n_geo=model.n_geo)
     bgs = torch.tensor(bgf) * cfg.n_query_clusters / (2 * kt)
     for sp, plist in pairs.items():
@@ -116,7 +113,6 @@ def main() -> int:
     samples = umdi.load_dataset(args.data)
     presence = umdi.affordance_presence(samples)
     pairs = {sp: umdi.enumerate_pairs(samples, sp, presence) for sp in ("intra", "inter")}
-    by_name = {s.name: s for s in samples}
     base = AffCorrs.from_pretrained(args.backbone, weights=args.weights,
                                     config={**json.loads(args.config), "crf": False})
     t0 = time.perf_counter()
@@ -148,7 +144,7 @@ def main() -> int:
             cfg = base.config.replace(color_weight=cw, depth_weight=dw, geometry_weight=gw, n_target_clusters=kt)
             model = AffCorrs(base.backbone, cfg, args.backbone)
             t1 = time.perf_counter()
-            score_grid(model, feats, gts, gts_small, objm, by_name, pairs, tau_qts, tau_trs, bgf, results)
+            score_grid(model, feats, gts, gts_small, objm, pairs, tau_qts, tau_trs, bgf, results)
             combos.extend((cw, dw, gw, kt, tq, tr) for tq, tr in itertools.product(tau_qts, tau_trs))
             log.info("color %.2f depth %.2f geometry %.2f K_T %d: %.1f s", cw, dw, gw, kt, time.perf_counter() - t1)
 

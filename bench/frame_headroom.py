@@ -39,7 +39,8 @@ from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.matching import FLIPS, apply_flip, best_flip, cluster_scores, patch_scores  # noqa: E402
+from affcorrs.matching import (FLIPS, apply_flip, best_flip, patch_scores, scores_from_similarities,  # noqa: E402
+                               similarity)
 
 log = logging.getLogger("frame_headroom")
 WAYS = ("chosen", "identity", "oracle", "whole")
@@ -71,13 +72,13 @@ def main() -> int:
         labels = s.load_labels()
         gts[s.name] = {a: torch.from_numpy(s.gt(a, labels)) for a in presence[s.name]}
         if args.target_mask == "object":
-            fg, depth = s.load_object_mask(), None
-        else:  # the pipeline's own foreground (saliency, or RGB-D for backbones without it)
-            fg, depth = (model.pixel_foreground(feats, s.depth)[0] if feats.saliency is None else None), s.depth
+            fg = s.load_object_mask()
+        else:  # the pipeline's own foreground: RGB-D for a backbone without saliency, else its saliency (None)
+            fg = model.pixel_foreground(feats, s.depth)[0] if feats.saliency is None else None
         if gts[s.name]:
             supports[s.name] = model.prepare_support(feats, parts={a: g.numpy() for a, g in gts[s.name].items()},
-                                                     object_mask=fg, depth=depth)
-        tgt = targets[s.name] = model.prepare_target(feats, target_mask=fg, depth=depth)
+                                                     object_mask=fg)
+        tgt = targets[s.name] = model.prepare_target(feats, target_mask=fg)
         # the whole-object baseline as the eval harness computes it
         wholes[s.name] = (torch.from_numpy(fg) if args.target_mask == "object" else
                           patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5)
@@ -96,13 +97,16 @@ def main() -> int:
             key = (p.support.name, p.target.name)
             if key not in flips:
                 pick = best_flip(tgt.fg_centroids, sup.desc[sup.object_patches], cfg.geometry_weight, model.n_geo)
-                flips = {key: (FLIPS.index(pick), [apply_flip(tgt.fg_centroids, f, model.n_geo) for f in FLIPS])}
+                F_Ts = [apply_flip(tgt.fg_centroids, f, model.n_geo) for f in FLIPS]
+                # sim(F_T, F_R) per mirror, shared by the pair's affordances
+                flips = {key: (FLIPS.index(pick), [(F_T, similarity(F_T, sup.desc, **g)) for F_T in F_Ts])}
             pick, F_Ts = flips[key]
             pq, gt = sup.parts[p.affordance], gts[p.target.name][p.affordance]
             shape = tuple(gt.shape)
             ious = []
-            for F_T in F_Ts:
-                S = cluster_scores(pq.centroids, F_T, sup.desc, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant, **g)
+            for F_T, sim_tr in F_Ts:
+                S = scores_from_similarities(similarity(pq.centroids, F_T, **g), sim_tr, pq.query, cfg.tau_qt,
+                                             cfg.tau_tr, cfg.variant)
                 ious.append(iou(patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, shape) > bg, gt))
             for way, v in zip(WAYS, (ious[pick], ious[0], max(ious), iou(wholes[p.target.name], gt))):
                 per[p.affordance][way].append(v)
