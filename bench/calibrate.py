@@ -28,65 +28,23 @@ import logging
 import os
 import sys
 import time
-from collections import defaultdict
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
-from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.matching import patch_scores, scores_from_similarities, similarity  # noqa: E402
+from affcorrs.eval.calibration import fit, leave_one_class_out, mean_over_affordances, score_grid  # noqa: E402
 
 log = logging.getLogger("calibrate")
-SCALE = 1  # score at 1/SCALE resolution (UMD_i crops are small: full resolution)
 
 
 def floats(s: str) -> list[float]:
     return [float(v) for v in s.split(",")]
-
-
-def downsample(mask: np.ndarray) -> np.ndarray:
-    t = torch.from_numpy(mask.astype(np.float32))[None, None]
-    return (F.avg_pool2d(t, SCALE)[0, 0] > 0.5).numpy()
-
-
-def score_grid(model: AffCorrs, feats, gts, gts_small, objm, pairs, tau_qts, tau_trs, bgf, results) -> None:
-    """Append, per split and temperature pair, the ``(n_pairs, n_bg)`` IoU array of ``model``."""
-    cfg = model.config
-    kt = cfg.n_target_clusters
-    # objm[n]: the object mask, or the RGB-D foreground of a backbone without saliency (see main);
-    # None only for a backbone with saliency, which thresholds it and needs no depth
-    supports = {n: model.prepare_support(feats[n], parts=gts[n], object_mask=objm[n]) for n in feats if gts[n]}
-    targets = {n: model.prepare_target(feats[n], target_mask=objm[n]) for n in feats}
-    g = dict(geometry_weight=cfg.geometry_weight, n_geo=model.n_geo)
-    bgs = torch.tensor(bgf) * cfg.n_query_clusters / (2 * kt)
-    for sp, plist in pairs.items():
-        per = np.zeros((len(tau_qts) * len(tau_trs), len(plist), len(bgf)), np.float32)
-        per_st: dict = {}  # (support, target) -> (F_T, sim(F_T, F_R)), shared by its affordances
-        for pi, p in enumerate(plist):
-            sup, tgt = supports[p.support.name], targets[p.target.name]
-            key = (p.support.name, p.target.name)
-            if key not in per_st:
-                F_T = model.target_centroids(sup, tgt)
-                per_st[key] = (F_T, similarity(F_T, sup.desc, **g))
-            F_T, sim_tr = per_st[key]
-            pq = sup.parts[p.affordance]
-            gt = torch.from_numpy(gts_small[p.target.name][p.affordance])
-            sim_qt = similarity(pq.centroids, F_T, **g)  # once per pair; temperatures vary below
-            for ci, (tq, tr) in enumerate(itertools.product(tau_qts, tau_trs)):
-                S = scores_from_similarities(sim_qt, sim_tr, pq.query, tq, tr)
-                smap = patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, tuple(gt.shape))
-                pred = smap[None] > bgs[:, None, None]  # (n_bg, h, w)
-                inter = (pred & gt).sum((1, 2)).float()
-                union = (pred | gt).sum((1, 2)).float()
-                per[ci, pi] = torch.where(union > 0, inter / union, torch.ones_like(union)).numpy()
-        results[sp].extend(per)
 
 
 def main() -> int:
@@ -116,11 +74,10 @@ def main() -> int:
     base = AffCorrs.from_pretrained(args.backbone, weights=args.weights,
                                     config={**json.loads(args.config), "crf": False})
     t0 = time.perf_counter()
-    gts, gts_small, objm = {}, {}, {}
+    gts, objm = {}, {}
     for s in samples:
         labels = s.load_labels()
         gts[s.name] = {a: s.gt(a, labels) for a in presence[s.name]}
-        gts_small[s.name] = {a: downsample(m) for a, m in gts[s.name].items()}
         objm[s.name] = s.load_object_mask() if args.target_mask == "object" else None
 
     tau_qts, tau_trs, bgf = floats(args.tau_qt), floats(args.tau_tr), floats(args.bg_factors)
@@ -144,45 +101,19 @@ def main() -> int:
             cfg = base.config.replace(color_weight=cw, depth_weight=dw, geometry_weight=gw, n_target_clusters=kt)
             model = AffCorrs(base.backbone, cfg, args.backbone)
             t1 = time.perf_counter()
-            score_grid(model, feats, gts, gts_small, objm, pairs, tau_qts, tau_trs, bgf, results)
+            for sp, plist in pairs.items():
+                results[sp].extend(score_grid(model, feats, gts, objm, plist, tau_qts, tau_trs, bgf))
             combos.extend((cw, dw, gw, kt, tq, tr) for tq, tr in itertools.product(tau_qts, tau_trs))
             log.info("color %.2f depth %.2f geometry %.2f K_T %d: %.1f s", cw, dw, gw, kt, time.perf_counter() - t1)
 
-    def mean_over_aff(iou: np.ndarray, plist, keep=None) -> np.ndarray:
-        """(n_pairs, n_bg) -> (n_bg,) mean over affordances of per-affordance means."""
-        groups = defaultdict(list)
-        for i, p in enumerate(plist):
-            if keep is None or keep(p):
-                groups[p.affordance].append(i)
-        return np.mean([iou[idx].mean(0) for idx in groups.values()], axis=0)
-
-    intra, inter = pairs["intra"], pairs["inter"]
-
-    def objective(keep=None) -> np.ndarray:
-        """(settings, n_bg): the fitting objective over the pairs ``keep`` accepts."""
-        g = np.stack([mean_over_aff(r, intra, keep) for r in results["intra"]])
-        if args.fit == "both":
-            g = 0.5 * (g + np.stack([mean_over_aff(r, inter, keep) for r in results["inter"]]))
-        return g
-
-    grid = objective()  # (settings, n_bg)
-    si, bi = np.unravel_index(np.argmax(grid), grid.shape)
+    splits = ("intra", "inter") if args.fit == "both" else ("intra",)
+    results = {sp: np.stack(v) for sp, v in results.items()}  # (settings, n_pairs, n_bg)
+    (si, bi), grid = fit(results, pairs, splits)
     best = (*combos[si], bgf[bi])
-    fit_mean = {sp: float(mean_over_aff(results[sp][si], pairs[sp])[bi]) for sp in pairs}
-    # leave-one-class-out: for each class c, choose the setting on the pairs that involve c
-    # neither as support nor as target, and score it on the pairs whose TARGET is of class c
-    # (intra-class pairs of c, and inter-class pairs from any other class into c)
-    classes = sorted({p.target.cls for p in intra} | {p.target.cls for p in inter})
-    loco = {sp: np.zeros(len(pairs[sp]), np.float32) for sp in pairs}
-    chosen = {}
-    for c in classes:
-        g = objective(keep=lambda p: c not in (p.support.cls, p.target.cls))
-        s2, b2 = np.unravel_index(np.argmax(g), g.shape)
-        chosen[c] = (*combos[s2], bgf[b2])
-        for sp, plist in pairs.items():
-            idx = [i for i, p in enumerate(plist) if p.target.cls == c]
-            loco[sp][idx] = results[sp][s2][idx, b2]
-    loco_mean = {sp: float(mean_over_aff(loco[sp][:, None], pairs[sp])[0]) for sp in pairs}
+    fit_mean = {sp: float(mean_over_affordances(results[sp][si], pairs[sp])[bi]) for sp in pairs}
+    loco, chosen_idx = leave_one_class_out(results, pairs, splits)
+    chosen = {c: (*combos[s2], bgf[b2]) for c, (s2, b2) in chosen_idx.items()}
+    loco_mean = {sp: float(mean_over_affordances(loco[sp][:, None], pairs[sp])[0]) for sp in pairs}
     per_aff = {}
     for a in umdi.AFFORDANCES:
         per_aff[a] = {}
@@ -199,7 +130,7 @@ def main() -> int:
                            "bg_factor": bgf[int(row.argmax())]}
     report = {
         "backbone": args.backbone, "weights": base.provenance()["weights"], "target_mask": args.target_mask,
-        "resolution": f"1/{SCALE}", "crf": False,
+        "crf": False,
         "best": dict(zip(["color_weight", "depth_weight", "geometry_weight", "n_target_clusters", "tau_qt", "tau_tr",
                           "bg_factor"], best)),
         "best_background_energy": best[6] * base.config.n_query_clusters / (2 * best[3]),

@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from affcorrs.eval.metrics import iou
 from affcorrs.foreground import depth_foreground, image_foreground, rgbd_foreground
 
 log = logging.getLogger("foreground_quality")
@@ -33,12 +34,6 @@ log = logging.getLogger("foreground_quality")
 def data_root(arg: str | None) -> Path:
     root = Path(arg or os.environ.get("AFFCORRS_UMDI", "/work/shared/data/UMD_i"))
     return root / "dataset" if (root / "dataset").is_dir() else root
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    """IoU of two boolean masks (1.0 when both are empty)."""
-    union = np.logical_or(a, b).sum()
-    return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
 def main() -> None:

@@ -39,16 +39,12 @@ from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.matching import (FLIPS, apply_flip, best_flip, patch_scores, scores_from_similarities,  # noqa: E402
-                               similarity)
+from affcorrs.eval.metrics import iou  # noqa: E402
+from affcorrs.matching import FLIPS, best_flip, scores_from_similarities, similarity  # noqa: E402
+from affcorrs.scoring import mask_from_scores, score_map  # noqa: E402
 
 log = logging.getLogger("frame_headroom")
 WAYS = ("chosen", "identity", "oracle", "whole")
-
-
-def iou(pred: torch.Tensor, gt: torch.Tensor) -> float:
-    union = int((pred | gt).sum())
-    return int((pred & gt).sum()) / union if union else 1.0
 
 
 def main() -> int:
@@ -61,7 +57,7 @@ def main() -> int:
 
     model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config={"crf": False})
     cfg = model.config
-    if not model.n_geo:
+    if cfg.geometry_weight <= 0:
         log.error("%s has geometry_weight 0: there is no object frame to mirror", args.backbone)
         return 2
     samples = umdi.load_dataset(args.data)
@@ -70,22 +66,20 @@ def main() -> int:
     for s in samples:
         feats = model.describe(s.load_rgb(), depth=s.depth)  # depth: for the depth cue, if on
         labels = s.load_labels()
-        gts[s.name] = {a: torch.from_numpy(s.gt(a, labels)) for a in presence[s.name]}
+        gts[s.name] = {a: s.gt(a, labels) for a in presence[s.name]}
         if args.target_mask == "object":
             fg = s.load_object_mask()
         else:  # the pipeline's own foreground: RGB-D for a backbone without saliency, else its saliency (None)
             fg = model.pixel_foreground(feats, s.depth)[0] if feats.saliency is None else None
         if gts[s.name]:
-            supports[s.name] = model.prepare_support(feats, parts={a: g.numpy() for a, g in gts[s.name].items()},
-                                                     object_mask=fg)
+            supports[s.name] = model.prepare_support(feats, parts=gts[s.name], object_mask=fg)
         tgt = targets[s.name] = model.prepare_target(feats, target_mask=fg)
         # the whole-object baseline as the eval harness computes it
-        wholes[s.name] = (torch.from_numpy(fg) if args.target_mask == "object" else
-                          patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5)
+        wholes[s.name] = (fg if args.target_mask == "object" else
+                          (patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5).numpy())
     log.info("prepared %d images in %.1f s", len(samples), time.perf_counter() - t0)
 
-    g = dict(geometry_weight=cfg.geometry_weight, n_geo=model.n_geo)
-    bg = cfg.resolved_background_energy
+    bg, w = cfg.resolved_background_energy, cfg.geometry_weight
     report: dict = {"backbone": args.backbone, "weights": model.provenance()["weights"],
                     "target_mask": args.target_mask, "crf": False, "background_energy": bg}
     for split in ("intra", "inter"):
@@ -96,18 +90,18 @@ def main() -> int:
             sup, tgt = supports[p.support.name], targets[p.target.name]
             key = (p.support.name, p.target.name)
             if key not in flips:
-                pick = best_flip(tgt.fg_centroids, sup.desc[sup.object_patches], cfg.geometry_weight, model.n_geo)
-                F_Ts = [apply_flip(tgt.fg_centroids, f, model.n_geo) for f in FLIPS]
+                pick = best_flip(tgt.fg_centroids, sup.desc[sup.object_patches], cfg.geometry_weight)
+                F_Ts = [tgt.fg_centroids.flipped(f) for f in FLIPS]
                 # sim(F_T, F_R) per mirror, shared by the pair's affordances
-                flips = {key: (FLIPS.index(pick), [(F_T, similarity(F_T, sup.desc, **g)) for F_T in F_Ts])}
+                flips = {key: (FLIPS.index(pick), [(F_T, similarity(F_T, sup.desc, w)) for F_T in F_Ts])}
             pick, F_Ts = flips[key]
-            pq, gt = sup.parts[p.affordance], gts[p.target.name][p.affordance]
-            shape = tuple(gt.shape)
+            gt = gts[p.target.name][p.affordance]
+            pq = sup.part(p.affordance)
             ious = []
             for F_T, sim_tr in F_Ts:
-                S = scores_from_similarities(similarity(pq.centroids, F_T, **g), sim_tr, pq.query, cfg.tau_qt,
+                S = scores_from_similarities(similarity(pq.centroids, F_T, w), sim_tr, pq.query, cfg.tau_qt,
                                              cfg.tau_tr, cfg.variant)
-                ious.append(iou(patch_to_pixels(patch_scores(S, tgt.labels), tgt.grid, shape) > bg, gt))
+                ious.append(iou(mask_from_scores(score_map(S, tgt), bg), gt))
             for way, v in zip(WAYS, (ious[pick], ious[0], max(ious), iou(wholes[p.target.name], gt))):
                 per[p.affordance][way].append(v)
             agree.append(ious[pick] == max(ious))

@@ -1,31 +1,24 @@
-"""Shared fixtures: small generated images and tiny random-weight models (no network)."""
+"""Shared fixtures: small generated images, datasets and tiny random-weight models (no network).
+
+Helper code the fixtures use lives in ``tests/helpers/`` (on the path through
+``pythonpath`` in pyproject.toml), so no test module imports another.
+"""
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
+from types import SimpleNamespace
 
-import numpy as np
 import pytest
 import torch
+from helpers.scenes import SMALL, make_scene
+from helpers.models import TINY_TIMM, register_tiny_vit
+from helpers.umdi_small import N_INTER, N_INTRA, OBJECTS, write_umdi
 
 os.environ.setdefault("AFFCORRS_OFFLINE", "1")  # never wait on a hub in tests
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
-
-SMALL = {"load_size": 64, "stride": 8, "crf": False, "bf16": False}
-
-
-def make_scene(shift: int = 0, h: int = 96, w: int = 128, seed: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """A 'mug': red body + blue handle on a grey table, with its part masks."""
-    rng = np.random.default_rng(seed)
-    img = np.full((h, w, 3), 200, np.uint8)
-    body = np.zeros((h, w), bool)
-    handle = np.zeros((h, w), bool)
-    body[30:70, 20 + shift:80 + shift] = True
-    handle[40:60, 80 + shift:110 + shift] = True
-    img[body] = (180, 40, 40)
-    img[handle] = (40, 40, 180)
-    img = np.clip(img.astype(int) + rng.integers(-8, 9, img.shape), 0, 255).astype(np.uint8)
-    return img, {"body": body, "grasp": handle}
 
 
 @pytest.fixture(scope="session")
@@ -45,6 +38,23 @@ def small_model():
     return AffCorrs.from_pretrained("dino_vits8", weights="random", config=SMALL)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _tiny_vit_registered():
+    register_tiny_vit()
+
+
+@pytest.fixture(scope="session")
+def tiny_vit_file(tmp_path_factory):
+    """A random tiny ViT/8 (``helpers.models``) saved once per session as a bare state dict."""
+    import timm
+
+    torch.manual_seed(0)
+    m = timm.create_model("vit_small_patch8_224", pretrained=False, num_classes=0, **TINY_TIMM)
+    p = tmp_path_factory.mktemp("w") / "tiny_vit.pth"
+    torch.save(m.state_dict(), p)
+    return p
+
+
 @pytest.fixture(scope="session")
 def dino_file(tmp_path_factory):
     """A random ViT-S/8 saved in the official DINO layout (bare backbone state dict)."""
@@ -54,4 +64,26 @@ def dino_file(tmp_path_factory):
     m = timm.create_model("vit_small_patch8_224.dino", pretrained=False, num_classes=0)
     p = tmp_path_factory.mktemp("w") / "dino_deitsmall8_pretrain.pth"
     torch.save(m.state_dict(), p)
+    return p
+
+
+@pytest.fixture()
+def umdi_small(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SimpleNamespace:
+    """A generated 6-object UMD_i (env overrides cleared).
+
+    Attributes: ``root``, ``truth`` (name -> {"object", "gt": {aff: mask}}), ``objects``,
+    ``n_intra``, ``n_inter``.
+    """
+    for var in ("AFFCORRS_UMDI", "AFFCORRS_PAPER_TABLES", "AFFCORRS_WEIGHTS", "AFFCORRS_EVAL_CACHE_MB"):
+        monkeypatch.delenv(var, raising=False)
+    root = tmp_path / "UMD_i"
+    truth = write_umdi(root)
+    return SimpleNamespace(root=root, truth=truth, objects=OBJECTS, n_intra=N_INTRA, n_inter=N_INTER)
+
+
+@pytest.fixture()
+def tiny_config(tmp_path: Path) -> Path:
+    """A config file for a quick random-weight ViT: 64 px, stride 8, no CRF."""
+    p = tmp_path / "tiny.json"
+    p.write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5}))
     return p

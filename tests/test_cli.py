@@ -9,7 +9,9 @@ import pytest
 from PIL import Image
 
 from affcorrs.cli import main
-from conftest import make_scene
+from affcorrs.viz import overlay
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
 
 
 @pytest.fixture(scope="module")
@@ -25,18 +27,18 @@ def files(tmp_path_factory):
     return d
 
 
-def run(files, dino_file, out, *extra, weights=True):
+def run(files, weights_file, out, *extra, weights=True, backbone=TINY_VIT):
     args = ["transfer", str(files / "support.png"), str(files / "target.png"),
             "--part", f"grasp={files / 'grasp.png'}", "--part", f"body={files / 'body.png'}",
-            "--config", str(files / "small.yaml"), "--out", str(out), *extra]
+            "--config", str(files / "small.yaml"), "--backbone", backbone, "--out", str(out), *extra]
     if weights:
-        args += ["--weights", str(dino_file)]
+        args += ["--weights", str(weights_file)]
     return main(args)
 
 
 def test_transfer_end_to_end_official_layout(files, dino_file, tmp_path, capsys):
     out = tmp_path / "res"
-    assert run(files, dino_file, out) == 0
+    assert run(files, dino_file, out, backbone="dino_vits8") == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == ["body.png", "body_score.npy", "grasp.png", "grasp_score.npy", "overlay.png", "result.json"]
     m = np.array(Image.open(out / "grasp.png"))
@@ -51,11 +53,16 @@ def test_transfer_end_to_end_official_layout(files, dino_file, tmp_path, capsys)
     assert info["foreground_fraction"]["grasp"] == pytest.approx((m == 255).mean())
     assert {"backbone", "matching", "crf", "load_model"} <= set(info["seconds"])
     assert Image.open(out / "overlay.png").size == (128, 96)
+    # overlay.png: the transferred masks over the target, in colours that stand out, with a legend
+    masks = {n: np.array(Image.open(out / f"{n}.png")) == 255 for n in ("grasp", "body")}
+    target = np.array(Image.open(files / "target.png").convert("RGB"))
+    np.testing.assert_array_equal(np.array(Image.open(out / "overlay.png")), overlay(target, masks, legend=True))
+    assert not np.array_equal(overlay(target, masks, legend=True), overlay(target, masks))
 
 
-def test_no_crf_is_threshold(files, dino_file, tmp_path):
+def test_no_crf_is_threshold(files, tiny_vit_file, tmp_path):
     out = tmp_path / "res"
-    assert run(files, dino_file, out, "--no-crf") == 0
+    assert run(files, tiny_vit_file, out, "--no-crf") == 0
     m = np.array(Image.open(out / "grasp.png")) == 255
     s = np.load(out / "grasp_score.npy")
     info = json.loads((out / "result.json").read_text())
@@ -63,14 +70,14 @@ def test_no_crf_is_threshold(files, dino_file, tmp_path):
     np.testing.assert_array_equal(m, s > info["background_energy"])
 
 
-def _bad(files, dino_file, tmp_path, capsys, *extra, weights=True, **replace):
+def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=TINY_VIT, **replace):
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}
     args.update(replace)
     argv = ["transfer", str(args["support"]), str(args["target"]), "--part", f"grasp={args['grasp']}",
-            "--config", str(files / "small.yaml"), "--out", str(out), *extra]
+            "--config", str(files / "small.yaml"), "--backbone", backbone, "--out", str(out), *extra]
     if weights:
-        argv += ["--weights", str(dino_file)]
+        argv += ["--weights", str(weights_file)]
     code = main(argv)
     err = capsys.readouterr().err
     assert code == 2, err
@@ -79,17 +86,17 @@ def _bad(files, dino_file, tmp_path, capsys, *extra, weights=True, **replace):
     return err
 
 
-def test_bad_images(files, dino_file, tmp_path, capsys):
+def test_bad_images(files, tiny_vit_file, tmp_path, capsys):
     txt = tmp_path / "notes.png"
     txt.write_text("not an image")
-    assert "notes.png" in _bad(files, dino_file, tmp_path, capsys, support=txt)
+    assert "notes.png" in _bad(files, tiny_vit_file, tmp_path, capsys, support=txt)
     trunc = tmp_path / "trunc.png"
     trunc.write_bytes((files / "target.png").read_bytes()[:300])
-    assert "trunc.png" in _bad(files, dino_file, tmp_path, capsys, target=trunc)
-    assert "missing.jpg" in _bad(files, dino_file, tmp_path, capsys, target=tmp_path / "missing.jpg")
+    assert "trunc.png" in _bad(files, tiny_vit_file, tmp_path, capsys, target=trunc)
+    assert "missing.jpg" in _bad(files, tiny_vit_file, tmp_path, capsys, target=tmp_path / "missing.jpg")
 
 
-def test_depth_cue_from_the_command_line(files, dino_file, tmp_path, capsys):
+def test_depth_cue_from_the_command_line(files, tiny_vit_file, tmp_path, capsys):
     """--support-depth / --target-depth feed the depth cue; result.json records them; a depth
     of the wrong size is refused with exit 2 and no output."""
     rows = np.arange(96, dtype=np.float64)[:, None]
@@ -100,65 +107,66 @@ def test_depth_cue_from_the_command_line(files, dino_file, tmp_path, capsys):
     cfg.write_text("load_size: 64\nstride: 8\nbf16: false\ndepth_weight: 1.0\n")
     out = tmp_path / "res"
     depth = ["--support-depth", str(tmp_path / "d.png"), "--target-depth", str(tmp_path / "d.png")]
-    assert run(files, dino_file, out, "--config", str(cfg), *depth) == 0
+    assert run(files, tiny_vit_file, out, "--config", str(cfg), *depth) == 0
     info = json.loads((out / "result.json").read_text())
     assert info["config"]["depth_weight"] == 1.0
     assert info["support_depth"].endswith("d.png") and info["target_depth"].endswith("d.png")
-    err = _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg), "--support-depth",
+    err = _bad(files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg), "--support-depth",
                str(tmp_path / "short.png"))
     assert "depth" in err and "short.png" in err
 
 
-def test_huge_image_refused(files, dino_file, tmp_path, capsys):
+def test_huge_image_refused(files, tiny_vit_file, tmp_path, capsys):
     cfg = tmp_path / "tiny_limit.yaml"
     cfg.write_text("load_size: 64\nstride: 8\nmax_pixels: 1000\n")
-    err = _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg))
+    err = _bad(files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg))
     assert "pixel" in err.lower()
 
 
-def test_bad_masks(files, dino_file, tmp_path, capsys):
+def test_bad_masks(files, tiny_vit_file, tmp_path, capsys):
     empty = tmp_path / "empty.png"
     Image.fromarray(np.zeros((96, 128), np.uint8)).save(empty)
-    assert "empty" in _bad(files, dino_file, tmp_path, capsys, grasp=empty)
+    assert "empty" in _bad(files, tiny_vit_file, tmp_path, capsys, grasp=empty)
     wrong = tmp_path / "wrong.png"
     Image.fromarray(np.full((50, 50), 255, np.uint8)).save(wrong)
-    assert "50" in _bad(files, dino_file, tmp_path, capsys, grasp=wrong)
+    assert "50" in _bad(files, tiny_vit_file, tmp_path, capsys, grasp=wrong)
     full = tmp_path / "full.png"
     Image.fromarray(np.full((96, 128), 255, np.uint8)).save(full)
-    assert "full" in _bad(files, dino_file, tmp_path, capsys, grasp=full).lower()
+    assert "full" in _bad(files, tiny_vit_file, tmp_path, capsys, grasp=full).lower()
     grey = tmp_path / "grey.png"
     Image.fromarray(np.tile(np.arange(128, dtype=np.uint8), (96, 1))).save(grey)
-    assert "binary" in _bad(files, dino_file, tmp_path, capsys, grasp=grey)
+    assert "binary" in _bad(files, tiny_vit_file, tmp_path, capsys, grasp=grey)
 
 
-def test_resized_mask_with_matching_aspect_warns(files, dino_file, tmp_path, caplog):
+def test_resized_mask_with_matching_aspect_warns(files, tiny_vit_file, tmp_path, caplog):
     half = tmp_path / "half.png"
     m = np.array(Image.open(files / "grasp.png"))
     Image.fromarray(m[::2, ::2]).save(half)
     out = tmp_path / "ok"
     code = main(["transfer", str(files / "support.png"), str(files / "target.png"), "--part", f"grasp={half}",
-                 "--config", str(files / "small.yaml"), "--weights", str(dino_file), "--out", str(out), "--no-crf"])
+                 "--config", str(files / "small.yaml"), "--backbone", TINY_VIT, "--weights", str(tiny_vit_file),
+                 "--out", str(out), "--no-crf"])
     assert code == 0 and (out / "grasp.png").exists()
     assert any("resiz" in r.getMessage().lower() for r in caplog.records)
 
 
-def test_bad_config_and_weights(files, dino_file, tmp_path, capsys, monkeypatch):
+def test_bad_config_and_weights(files, tiny_vit_file, tmp_path, capsys, monkeypatch):
     cfg = tmp_path / "typo.yaml"
     cfg.write_text("strid: 8\n")
-    assert "strid" in _bad(files, dino_file, tmp_path, capsys, "--config", str(cfg))
-    assert "does not exist" in _bad(files, dino_file, tmp_path, capsys, "--weights", str(tmp_path / "w.pth"),
+    assert "strid" in _bad(files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg))
+    assert "does not exist" in _bad(files, tiny_vit_file, tmp_path, capsys, "--weights", str(tmp_path / "w.pth"),
                                     weights=False)
     monkeypatch.setattr("affcorrs.backbones.vit._hf_cached_file", lambda name: None)
     monkeypatch.delenv("AFFCORRS_WEIGHTS", raising=False)
-    err = _bad(files, dino_file, tmp_path, capsys, weights=False)
+    err = _bad(files, None, tmp_path, capsys, weights=False, backbone="dino_vits8")
     assert "vgg16_hed" in err and "--weights" in err
 
 
-def test_env_weights(files, dino_file, tmp_path, monkeypatch):
-    monkeypatch.setenv("AFFCORRS_WEIGHTS", str(dino_file))
+def test_env_weights(files, tiny_vit_file, tmp_path, monkeypatch):
+    monkeypatch.setenv("AFFCORRS_WEIGHTS", str(tiny_vit_file))
     out = tmp_path / "env"
-    assert run(files, dino_file, out, "--no-crf", weights=False) == 0
-    assert json.loads((out / "result.json").read_text())["weights"]["path"] == str(dino_file.resolve())
+    assert run(files, tiny_vit_file, out, "--no-crf", weights=False) == 0
+    assert json.loads((out / "result.json").read_text())["weights"]["path"] == str(tiny_vit_file.resolve())
 
 
 def test_bad_part_syntax(capsys):

@@ -1,5 +1,7 @@
 import json
 
+import dataclasses
+
 import pytest
 
 from affcorrs.config import Config
@@ -23,7 +25,7 @@ def test_released_preset_energy():
 
 def test_frozen_and_replace():
     c = Config()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         c.stride = 8  # type: ignore[misc]
     d = c.replace(stride=8, background_energy=0.3)
     assert d.stride == 8 and d.resolved_background_energy == 0.3 and c.stride == 4
@@ -32,7 +34,8 @@ def test_frozen_and_replace():
 @pytest.mark.parametrize("bad", [{"strid": 4}, {"stride": "4"}, {"crf": 1}, {"tau_qt": 0},
                                  {"variant": "both"}, {"saliency_heads": [0.5]}, {"color_weight": -0.1},
                                  {"color_sigma": 0}, {"geometry_weight": -1}, {"depth_weight": -1},
-                                 {"depth_sigma": 0}, {"depth_scale": -2}])
+                                 {"depth_sigma": 0}, {"depth_scale": -2}, {"background_factor": 0},
+                                 {"background_energy": 0.0}, {"crf_gaussian_sxy": 0}, {"crf_bilateral_compat": -1}])
 def test_rejects_bad(bad):
     with pytest.raises(ConfigError):
         Config.from_dict(bad)
@@ -57,3 +60,15 @@ def test_files(tmp_path):
         Config.from_file(tmp_path / "bad.yaml")
     with pytest.raises(ConfigError, match="does not exist"):
         Config.from_file(tmp_path / "nope.yaml")
+
+
+def test_background_factor_and_crf_params():
+    c = Config(n_query_clusters=10, n_target_clusters=40, background_factor=0.5)
+    assert c.resolved_background_energy == pytest.approx(0.0625)  # 0.5 * K_Q / (2 K_T)
+    assert c.replace(n_target_clusters=20).resolved_background_energy == pytest.approx(0.125)
+    assert c.replace(background_energy=0.3).resolved_background_energy == 0.3  # an explicit value wins
+    p = Config(crf_iterations=5, crf_bilateral_sxy=20.0).crf_params()
+    assert (p.iterations, p.bilateral_sxy, p.gaussian_sxy, p.max_side) == (5, 20.0, 3.0, 400)
+    assert Config(crf=False).crf_params() is None
+    assert Config().differing(Config(tau_qt=0.3, seed=2)) == ["seed", "tau_qt"]
+    assert Config().differing(Config(tau_qt=0.3), keys=("stride",)) == []

@@ -7,6 +7,7 @@ import pytest
 
 from affcorrs import crf as crf_mod
 from affcorrs.crf import (
+    CRFParams,
     CRFUnavailableError,
     crf_available,
     dense_crf,
@@ -53,7 +54,7 @@ def test_crf_zero_pairwise_equals_threshold() -> None:
     img = rng.integers(0, 256, (23, 31, 3), dtype=np.uint8)
     s = rng.uniform(0.0, 0.1, (23, 31)).astype(np.float32)
     s[0, 0] = 0.05  # exact tie -> background, as in S > b
-    out = dense_crf(img, s, 0.05, gaussian_compat=0, bilateral_compat=0)
+    out = dense_crf(img, s, 0.05, CRFParams(gaussian_compat=0, bilateral_compat=0))
     np.testing.assert_array_equal(out, threshold_mask(s, 0.05))
     assert not out[0, 0]
 
@@ -77,7 +78,7 @@ def test_crf_keeps_large_region() -> None:
     s = np.full((20, 20), 0.01, dtype=np.float32)
     s[5:15, 5:15] = 0.2
     s[7, 7] = 0.02  # a hole inside the bright, high-score square
-    out = dense_crf(img, s, 0.05, iterations=5)
+    out = dense_crf(img, s, 0.05, CRFParams(iterations=5))
     expect = np.zeros((20, 20), bool)
     expect[5:15, 5:15] = True
     np.testing.assert_array_equal(out, expect)
@@ -97,20 +98,36 @@ def test_crf_shape_mismatch() -> None:
 def test_refine_dispatch() -> None:
     s = np.array([[0.0, 0.1]], np.float32)
     img = np.zeros((1, 2, 3), np.uint8)
-    np.testing.assert_array_equal(refine(img, s, 0.05, use_crf=False), [[False, True]])
-    np.testing.assert_array_equal(refine(None, s, 0.05, use_crf=False, iterations=3),
+    np.testing.assert_array_equal(refine(img, s, 0.05, None), [[False, True]])
+    np.testing.assert_array_equal(refine(None, s, 0.05, None), [[False, True]])
+    with pytest.raises(InputError):
+        refine(np.zeros((2, 2, 3), np.uint8), s, 0.05, None)
+    with pytest.raises(InputError, match="needs the target image"):
+        refine(None, s, 0.05, CRFParams())
+
+
+@needs_crf
+def test_refine_with_crf_without_pairwise_is_the_threshold() -> None:
+    s = np.array([[0.0, 0.1]], np.float32)
+    img = np.zeros((1, 2, 3), np.uint8)
+    np.testing.assert_array_equal(refine(img, s, 0.05, CRFParams(gaussian_compat=0, bilateral_compat=0)),
                                   [[False, True]])
-    with pytest.raises(InputError):
-        refine(np.zeros((2, 2, 3), np.uint8), s, 0.05, use_crf=False)
-    with pytest.raises(TypeError, match="unknown CRF option"):
-        refine(img, s, 0.05, use_crf=False, iters=3)
-    with pytest.raises(InputError):
-        refine(None, s, 0.05, use_crf=True)
-    if crf_available():
-        np.testing.assert_array_equal(
-            refine(img, s, 0.05, use_crf=True, gaussian_compat=0, bilateral_compat=0),
-            [[False, True]],
-        )
+
+
+def test_crf_params_validated() -> None:
+    with pytest.raises(InputError, match="gaussian_sxy"):
+        CRFParams(gaussian_sxy=0)
+    with pytest.raises(InputError, match="bilateral_compat"):
+        CRFParams(bilateral_compat=-1)
+    with pytest.raises(InputError, match="iterations"):
+        CRFParams(iterations=1.5)
+    with pytest.raises(InputError, match="max_side"):
+        CRFParams(max_side=-2)
+    with pytest.raises(TypeError, match="CRFParams"):
+        dense_crf(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), np.float32), 0.05, {"iterations": 3})
+    p = CRFParams(gaussian_sxy=3, bilateral_sxy=80, max_side=400).scaled(0.5)
+    assert (p.gaussian_sxy, p.bilateral_sxy, p.max_side, p.bilateral_srgb) == (1.5, 40.0, 0, 13.0)
+    assert CRFParams(gaussian_sxy=0.6).scaled(0.5).gaussian_sxy == 0.5  # floored at half a pixel
 
 
 def test_missing_pydensecrf_error(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -131,10 +148,8 @@ def test_missing_pydensecrf_error(monkeypatch: pytest.MonkeyPatch) -> None:
     assert "pip install pydensecrf2, or pass --no-crf / crf: false" in str(ei.value)
 
 
+@needs_crf
 def test_downscaled_crf_close_to_full():
-    pytest.importorskip("pydensecrf")
-    from affcorrs.crf import dense_crf
-
     rng = np.random.default_rng(0)
     img = np.full((120, 160, 3), 200, np.uint8)
     img[30:90, 40:120] = (40, 40, 180)
@@ -142,9 +157,9 @@ def test_downscaled_crf_close_to_full():
     scores[26:95, 36:125] = 0.8  # a slightly too large, noisy score region around the object
     scores = (scores + rng.normal(0, 0.05, scores.shape)).astype(np.float32)
     full = dense_crf(img, scores, 0.5)
-    small = dense_crf(img, scores, 0.5, max_side=80)
+    small = dense_crf(img, scores, 0.5, CRFParams(max_side=80))
     assert small.shape == full.shape
     inter, union = (full & small).sum(), (full | small).sum()
     assert inter / union > 0.95
     # below the limit nothing changes
-    np.testing.assert_array_equal(dense_crf(img, scores, 0.5, max_side=160), full)
+    np.testing.assert_array_equal(dense_crf(img, scores, 0.5, CRFParams(max_side=160)), full)

@@ -3,14 +3,16 @@ import math
 import pytest
 import torch
 
-from affcorrs.matching import (backward_affinity, cluster_scores, forward_affinity, likely_match_threshold,
-                               patch_scores, query_probability, votes)
+from affcorrs.descriptors import Descriptors
+from affcorrs.matching import (FLIPS, apply_flip_choice, backward_affinity, best_flip, cluster_scores,
+                               forward_affinity, likely_match_threshold, patch_scores, query_probability, similarity,
+                               votes)
 
 # hand-built unit descriptors in 2-D: two query centroids, two target centroids
-F_Q = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
-F_T = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+F_Q = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
+F_T = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
 # support: 3 descriptors; the query mask covers the first two
-F_R = torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+F_R = Descriptors(torch.tensor([[1.0, 0.0], [1.0, 0.0], [0.0, 1.0]]))
 Q = torch.tensor([True, True, False])
 
 
@@ -63,22 +65,22 @@ def test_threshold():
     assert likely_match_threshold(10, 80) == 0.0625
 
 
-def test_similarity_with_geometry_columns():
-    from affcorrs.matching import similarity
-
-    X = torch.tensor([[1.0, 0.0, 0.0, 0.0]])  # appearance (1, 0), coordinates (0, 0)
-    Y = torch.tensor([[1.0, 0.0, 3.0, 4.0], [0.0, 1.0, 0.0, 0.0]])
-    assert similarity(X, Y).tolist() == [[1.0, 0.0]]  # plain dot product, coordinates included
-    assert similarity(X, Y, 0.0, n_geo=2).tolist() == [[1.0, 0.0]]
-    assert similarity(X, Y, 0.1, n_geo=2)[0].tolist() == pytest.approx([1.0 - 0.1 * 25, 0.0])
+def test_similarity_with_object_frame_coordinates():
+    X = Descriptors(torch.tensor([[1.0, 0.0]]), torch.tensor([[0.0, 0.0]]))  # appearance (1, 0) at (0, 0)
+    Y = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[3.0, 4.0], [0.0, 0.0]]))
+    assert similarity(X, Y).tolist() == [[1.0, 0.0]]  # weight 0: the paper's cosine
+    assert similarity(X, Y, 0.1)[0].tolist() == pytest.approx([1.0 - 0.1 * 25, 0.0])
+    with pytest.raises(ValueError, match="with and without"):
+        similarity(Descriptors(X.app), Y, 0.1)
 
 
 def test_best_flip_recovers_mirror():
-    from affcorrs.matching import apply_flip, best_flip
-
-    # support object: appearance a at (+1, 0), b at (-1, 0); target has them mirrored in x
-    F_obj = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 1.0, -1.0, 0.0]])
-    F_T = torch.tensor([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 1.0, 0.0]])
+    # support object: appearance a at (+1, 0), b at (-1, 0); the target has them mirrored in x
+    F_obj = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 0.0], [-1.0, 0.0]]))
+    F_T = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[-1.0, 0.0], [1.0, 0.0]]))
     f = best_flip(F_T, F_obj, geometry_weight=1.0)
-    assert f[0] == -1.0
-    assert torch.equal(apply_flip(F_T, f)[:, 2], torch.tensor([1.0, -1.0]))
+    assert f == FLIPS[1] == (-1.0, 1.0)
+    assert apply_flip_choice(F_T, F_obj, 1.0).geo.tolist() == [[1.0, 0.0], [-1.0, 0.0]]
+    assert F_T.geo.tolist() == [[-1.0, 0.0], [1.0, 0.0]]  # flipping copies
+    with pytest.raises(ValueError, match="coordinates"):
+        best_flip(Descriptors(F_T.app), F_obj, 1.0)

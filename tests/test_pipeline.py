@@ -6,7 +6,7 @@ import torch
 from scipy.ndimage import distance_transform_edt
 
 from affcorrs import AffCorrs, InputError, Support, TransferResult
-from conftest import SMALL, make_scene
+from helpers.scenes import SMALL, make_scene
 
 
 def test_transfer_shapes_and_types(small_model, scene, scene_shifted):
@@ -58,16 +58,13 @@ def test_target_mask_and_prepared_target(small_model, scene, scene_shifted):
     assert not r1.foreground[0, 0]  # the corner is table, not object
 
 
-def test_keypoints(small_model, scene, scene_shifted):
+def test_keypoints(small_model, scene):
+    """Transferred to the support image itself, a keypoint comes back to its own patch."""
     sup = small_model.prepare_support(scene[0], scene[1], keypoints={"grasp": [(50, 95)]})
-    res = small_model.transfer(sup, scene_shifted[0])
+    res = small_model.transfer(sup, scene[0], target_mask=scene[1]["body"] | scene[1]["grasp"])
     kp = res.keypoints["grasp"]
-    assert kp.shape == (1, 2)
-    if res.masks["grasp"].any():
-        r, c = np.round(kp[0]).astype(int)
-        assert 0 <= r < 96 and 0 <= c < 128
-    else:
-        assert np.isnan(kp).all()
+    assert kp.shape == (1, 2) and res.masks["grasp"].any()
+    assert np.abs(kp[0] - (50, 95)).max() <= 8  # the patch centre: within one stride (8 px here)
     with pytest.raises(InputError, match="no part mask"):
         small_model.prepare_support(scene[0], scene[1], keypoints=[(5, 5)])
     with pytest.raises(InputError, match="outside"):
@@ -83,9 +80,22 @@ def test_misuse_is_loud(small_model, scene):
     sup = small_model.prepare_support(img, parts)
     with pytest.raises(InputError, match="unknown part"):
         small_model.transfer(sup, img, parts=["cut"])
-    other = AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "n_target_clusters": 4})
-    with pytest.raises(InputError, match="another backbone or config"):
+    other = AffCorrs(small_model.backbone, small_model.config.replace(n_target_clusters=4), "dino_vits8")
+    with pytest.raises(InputError, match=r"support was prepared under another config \(n_target_clusters\)"):
         other.transfer(sup, img)
+    # a target prepared under another config is refused too, whichever model is asked
+    tgt = other.prepare_target(img)
+    with pytest.raises(InputError, match=r"target was prepared under another config \(n_target_clusters\)"):
+        small_model.transfer(sup, tgt)
+    # features described under other descriptor settings are refused by prepare_support / prepare_target
+    coloured = AffCorrs(small_model.backbone, small_model.config.replace(color_weight=0.5), "dino_vits8")
+    feats = coloured.describe(img)
+    with pytest.raises(InputError, match=r"other descriptor settings \(color_weight\)"):
+        small_model.prepare_support(feats, parts)
+    with pytest.raises(InputError, match=r"other descriptor settings \(color_weight\)"):
+        small_model.prepare_target(feats)
+    # ... while settings that only change clustering may share them
+    assert other.prepare_target(small_model.describe(img)).fg_centroids.app.shape[0] == 4
     with pytest.raises(InputError, match="empty"):
         small_model.prepare_support(img, parts={"grasp": np.zeros(img.shape[:2], bool)})
     with pytest.raises(InputError, match="size"):
@@ -105,6 +115,10 @@ def test_config_layer_checks():
 
     with pytest.raises(ConfigError, match="out of range"):
         AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "layer": 12})
+    with pytest.raises(ConfigError, match="extra_layers = 13 is out of range"):
+        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "extra_layers": [13]})
+    with pytest.raises(ConfigError, match="keypoint_layer = -13"):
+        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "keypoint_layer": -13})
     with pytest.raises(ConfigError, match="facet"):
         AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "facet": "hypercolumn"})
     with pytest.raises(ConfigError, match="unknown backbone"):
@@ -157,7 +171,7 @@ def test_pixel_foreground_is_the_foreground_without_saliency(small_model):
     that mask back as ``target_mask`` selects the same patches (what calibrate.py relies on)."""
     import dataclasses
 
-    from test_foreground import rgbd_scene
+    from helpers.scenes import rgbd_scene
 
     img, z, flat, tall = rgbd_scene(120, 160)
     feats = dataclasses.replace(small_model.describe(img), saliency=None)
@@ -223,3 +237,33 @@ def test_depth_cue_on_one_side_only_warns(small_model, scene, scene_shifted, cap
     with caplog.at_level(logging.WARNING, logger="affcorrs.pipeline"):
         m.transfer(sup, scene_shifted[0])
     assert any("only the support was given a depth image" in r.getMessage() for r in caplog.records)
+
+
+def test_saliency_heads_out_of_range_is_an_error(small_model, scene):
+    from affcorrs import ConfigError
+
+    m = AffCorrs(small_model.backbone, small_model.config.replace(saliency_heads=(0, 6)), "dino_vits8")
+    with pytest.raises(ConfigError, match=r"saliency_heads \[0, 6\] are not heads of dino_vits8 \(6 heads\)"):
+        m.describe(scene[0])
+    m.describe(scene[0], saliency=False)  # heads are only read for the saliency
+
+
+def test_calibration_is_applied_and_never_dropped_silently():
+    """vgg16_hed's calibration sits between the paper defaults and the user's overrides; a
+    Config that contradicts it is refused unless the caller says to use it as it is."""
+    from affcorrs import Config, ConfigError
+    from affcorrs.pipeline import resolve_config
+
+    cfg = resolve_config("vgg16_hed")
+    assert (cfg.tau_qt, cfg.background_factor, cfg.n_target_clusters) == (5.0, 0.5, 40)
+    assert cfg.resolved_background_energy == pytest.approx(0.0625)
+    # the energy is stored as its factor: another K_T moves it with the paper's rule
+    assert resolve_config("vgg16_hed", {"n_target_clusters": 20}).resolved_background_energy == pytest.approx(0.125)
+    assert resolve_config("vgg16_hed", {"tau_qt": 2.0}).tau_qt == 2.0  # user overrides win
+    assert resolve_config("vgg16_hed", cfg) is cfg
+    with pytest.raises(ConfigError, match="differs from its calibration in .*tau_qt"):
+        resolve_config("vgg16_hed", Config())
+    assert resolve_config("vgg16_hed", Config(), apply_calibration=False) == Config()
+    assert resolve_config("vgg16_hed", {}, apply_calibration=False) == Config()
+    # a backbone without a calibration takes the paper defaults
+    assert resolve_config("dino_vits8") == Config()

@@ -11,7 +11,6 @@ import logging
 import re
 import sys
 import time
-from pathlib import Path
 from typing import Sequence
 
 from .errors import AffCorrsError, InputError
@@ -93,11 +92,15 @@ def build_parser() -> argparse.ArgumentParser:
     from .demo import add_demo_parser
 
     add_demo_parser(sub)
+    from .skills.cli import add_skill_parser
+
+    add_skill_parser(sub)
     return ap
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
     from .io import load_image
+    from .outputs import write_transfer
     from .pipeline import AffCorrs
 
     parts = dict(args.part)
@@ -118,39 +121,6 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     for n, f in result.foreground_fraction().items():
         print(f"  {n}: {100 * f:.1f}% of the target")
     return 0
-
-
-def write_transfer(out_dir: str | Path, target, support, result, inputs: dict, t_model: float,
-                   extra_files: dict | None = None) -> None:
-    """Write one transfer's outputs atomically: masks, score maps, overlay, result.json.
-
-    Args:
-        target: ``(H, W, 3)`` uint8 target image.
-        support, result: from ``prepare_support`` / ``transfer``.
-        inputs: what the user gave (paths), copied into result.json.
-        extra_files: file name -> ``(H, W, 3)`` uint8 image to save beside (e.g. a figure).
-    """
-    import numpy as np
-
-    from .io import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
-    from .viz import overlay
-
-    with AtomicOutputDir(out_dir) as out:
-        for name, mask in result.masks.items():
-            save_mask_png(out / f"{name}.png", mask)
-            save_npy(out / f"{name}_score.npy", result.scores[name].astype(np.float32))
-        save_rgb_png(out / "overlay.png", overlay(target, result.masks))
-        for fname, img in (extra_files or {}).items():
-            save_rgb_png(out / fname, img)
-        info = {
-            **result.provenance, **inputs,
-            "background_energy": result.background_energy,
-            "foreground_fraction": result.foreground_fraction(),
-            "keypoints": {k: v.tolist() for k, v in result.keypoints.items()},
-            "seconds": {"load_model": t_model, **{f"support_{k}": v for k, v in support.seconds.items()},
-                        **result.seconds},
-        }
-        save_json(out / "result.json", info)
 
 
 def _config_with_crf(args: argparse.Namespace):

@@ -43,13 +43,18 @@ class Config:
     n_target_clusters: int = 10     # K_T: k-means clusters of the salient target
     n_background_clusters: int = 0  # clusters of the non-salient target; 0 = saliency mask as is
     kmeans_iters: int = 30          # Lloyd iterations (k-means++ seeding)
-    seed: int = 0                   # seed of every random choice (k-means init)
+    seed: int = 0                   # seed of every random choice: k-means++ init, the cues'
+                                    # random Fourier features, RANSAC and GrabCut of the foreground
     # --- matching (Section 3.1, Eqs. 1-4) ------------------------------------------
     tau_qt: float = 0.2             # forward-matching softmax temperature (Eq. 1)
     tau_tr: float = 0.02            # backward-matching softmax temperature (Eq. 3)
     variant: str = "full"           # full: S = V_QT * P_TQ; ptq-only (V=1); vqt-only (P=1)
     # --- post-processing ------------------------------------------------------------
-    background_energy: float | None = None  # constant background energy; None = K_Q / (2 K_T)
+    background_energy: float | None = None  # constant background energy; None = the paper's
+                                    # rule, background_factor * K_Q / (2 K_T)
+    background_factor: float = 1.0  # multiple of K_Q / (2 K_T) used when background_energy is
+                                    # null (1 = the paper); a calibration stores this factor, so
+                                    # a changed K_T moves the energy with it
     crf: bool = True                # dense CRF; False = threshold scores at the background energy
     crf_iterations: int = 10        # mean-field iterations
     crf_gaussian_sxy: float = 3.0   # smoothness kernel: spatial std (px)
@@ -84,10 +89,18 @@ class Config:
     # -- derived -------------------------------------------------------------------------
     @property
     def resolved_background_energy(self) -> float:
-        """The CRF background energy: the explicit value, else K_Q / (2 K_T)."""
+        """The CRF background energy: the explicit value, else ``background_factor * K_Q / (2 K_T)``."""
         if self.background_energy is not None:
             return float(self.background_energy)
-        return self.n_query_clusters / (2.0 * self.n_target_clusters)
+        return self.background_factor * self.n_query_clusters / (2.0 * self.n_target_clusters)
+
+    def crf_params(self) -> "CRFParams | None":
+        """The dense CRF's parameters (:class:`affcorrs.crf.CRFParams`), or None when ``crf`` is off."""
+        return _crf_params(self) if self.crf else None
+
+    def differing(self, other: "Config", keys: tuple[str, ...] | None = None) -> list[str]:
+        """Names of the fields (among ``keys``, default all) whose values differ from ``other``'s."""
+        return [k for k in (keys or self.keys()) if getattr(self, k) != getattr(other, k)]
 
     def replace(self, **changes: Any) -> "Config":
         """A copy with ``changes`` applied (unknown keys rejected)."""
@@ -135,6 +148,14 @@ class Config:
             raise ConfigError(f"unknown preset {name!r}", f"choose one of {sorted(PRESETS)}")
         return cls.from_dict(PRESETS[name])
 
+
+#: the fields that change a backbone pass and the descriptors made from it
+#: (:meth:`affcorrs.pipeline.AffCorrs.describe`): features made under one config can be
+#: reused by another only when these agree.
+DESCRIBE_KEYS: tuple[str, ...] = (
+    "load_size", "stride", "layer", "facet", "extra_layers", "log_bin", "keypoint_layer", "bf16",
+    "saliency_heads", "color_weight", "color_sigma", "depth_weight", "depth_sigma", "depth_scale", "seed",
+    "max_pixels")
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Section 3.1: K_Q = K_T = 10, background energy K_Q / (2 K_T) = 0.5.
@@ -198,6 +219,15 @@ def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
     return value
 
 
+def _crf_params(c: Config) -> "CRFParams":
+    from .crf import CRFParams
+
+    return CRFParams(iterations=c.crf_iterations, gaussian_sxy=c.crf_gaussian_sxy,
+                     gaussian_compat=c.crf_gaussian_compat, bilateral_sxy=c.crf_bilateral_sxy,
+                     bilateral_srgb=c.crf_bilateral_srgb, bilateral_compat=c.crf_bilateral_compat,
+                     max_side=c.crf_max_side)
+
+
 def _check(c: Config) -> None:
     """Value checks shared by every way of building a Config."""
     def need(ok: bool, msg: str) -> None:
@@ -212,7 +242,8 @@ def _check(c: Config) -> None:
     need(c.kmeans_iters >= 1, f"kmeans_iters must be >= 1, got {c.kmeans_iters}")
     need(c.tau_qt > 0 and c.tau_tr > 0, "tau_qt and tau_tr must be > 0")
     need(c.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {c.variant!r}")
-    need(c.background_energy is None or c.background_energy >= 0, "background_energy must be >= 0 or null")
+    need(c.background_energy is None or c.background_energy > 0, "background_energy must be > 0 or null")
+    need(c.background_factor > 0, "background_factor must be > 0")
     need(0.0 <= c.saliency_threshold <= 1.0, "saliency_threshold must be in [0, 1]")
     need(c.crf_iterations >= 1, "crf_iterations must be >= 1")
     need(c.crf_max_side >= 0, "crf_max_side must be >= 0 (0 = full resolution)")
@@ -223,3 +254,9 @@ def _check(c: Config) -> None:
     need(c.depth_sigma > 0, "depth_sigma must be > 0")
     need(c.depth_scale > 0, "depth_scale must be > 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")
+    from .errors import InputError
+
+    try:
+        _crf_params(c)
+    except InputError as exc:
+        raise ConfigError(exc.message, exc.hint) from None

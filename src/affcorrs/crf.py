@@ -21,6 +21,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +31,7 @@ from affcorrs.errors import AffCorrsError, InputError
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "CRFParams",
     "CRFUnavailableError",
     "crf_available",
     "threshold_mask",
@@ -41,10 +43,46 @@ __all__ = [
 #: Probability floor, so that ``-log(p)`` stays finite where ``S == 0``.
 _EPS = 1e-8
 
-_CRF_OPTIONS = frozenset({"iterations", "gaussian_sxy", "gaussian_compat", "bilateral_sxy",
-                          "bilateral_srgb", "bilateral_compat", "max_side"})
-
 _CRF_HINT = "pip install pydensecrf2, or pass --no-crf / crf: false"
+
+
+@dataclass(frozen=True)
+class CRFParams:
+    """The dense CRF's pairwise kernels and inference settings (Krähenbühl and Koltun 2011).
+
+    The defaults are the DINO-era values of the paper's post-processing; a backbone's
+    calibration may override them through the ``crf_*`` keys of
+    :class:`affcorrs.config.Config` (:meth:`affcorrs.config.Config.crf_params`).
+    """
+
+    iterations: int = 10           # mean-field iterations (>= 0)
+    gaussian_sxy: float = 3.0      # smoothness kernel: spatial std (px, > 0)
+    gaussian_compat: float = 3.0   # smoothness kernel weight (>= 0; 0 = kernel left out)
+    bilateral_sxy: float = 80.0    # appearance kernel: spatial std (px, > 0)
+    bilateral_srgb: float = 13.0   # appearance kernel: colour std (0-255 units, > 0)
+    bilateral_compat: float = 10.0  # appearance kernel weight (>= 0; 0 = kernel left out)
+    max_side: int = 0              # > 0: run at this longer side, marginals upsampled; 0 = full size
+
+    def __post_init__(self) -> None:
+        if int(self.iterations) != self.iterations or self.iterations < 0:
+            raise InputError(f"CRF iterations must be a non-negative integer, got {self.iterations}",
+                             "use e.g. 10")
+        for label in ("gaussian_sxy", "gaussian_compat", "bilateral_sxy", "bilateral_srgb", "bilateral_compat"):
+            v = float(getattr(self, label))
+            if not math.isfinite(v) or v < 0 or (label.endswith(("sxy", "srgb")) and v == 0):
+                raise InputError(f"CRF parameter {label} = {v} is invalid",
+                                 "standard deviations must be > 0 and weights >= 0")
+        if int(self.max_side) != self.max_side or self.max_side < 0:
+            raise InputError(f"CRF max_side must be a non-negative integer, got {self.max_side}",
+                             "use 0 (full resolution) or a longer side in pixels")
+
+    def scaled(self, f: float) -> "CRFParams":
+        """The same CRF on an image resized by ``f`` (spatial stds scaled, floored at 0.5 px)."""
+        return CRFParams(self.iterations, max(self.gaussian_sxy * f, 0.5), self.gaussian_compat,
+                         max(self.bilateral_sxy * f, 0.5), self.bilateral_srgb, self.bilateral_compat, 0)
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
 
 
 class CRFUnavailableError(AffCorrsError):
@@ -142,39 +180,21 @@ def unary_energies(scores: np.ndarray, background_energy: float) -> np.ndarray:
     return np.ascontiguousarray(-np.log(p), dtype=np.float32)
 
 
-def dense_crf(
-    image: np.ndarray,
-    scores: np.ndarray,
-    background_energy: float,
-    *,
-    iterations: int = 10,
-    gaussian_sxy: float = 3,
-    gaussian_compat: float = 3,
-    bilateral_sxy: float = 80,
-    bilateral_srgb: float = 13,
-    bilateral_compat: float = 10,
-    max_side: int = 0,
-) -> np.ndarray:
+def dense_crf(image: np.ndarray, scores: np.ndarray, background_energy: float,
+              params: CRFParams = CRFParams()) -> np.ndarray:
     """Refine a score map into a binary mask with a 2-label fully connected CRF.
 
     Uses :class:`pydensecrf.densecrf.DenseCRF2D` with Potts compatibilities.  A kernel whose
     ``compat`` is 0 is not added (it would contribute nothing), so with both compats 0 the
-    result equals :func:`threshold_mask` exactly.
+    result equals :func:`threshold_mask` exactly.  With ``params.max_side > 0`` and a longer
+    image side above it, the CRF runs on the image and scores resized to that side (spatial
+    stds scaled alike) and its foreground-minus-background marginal is upsampled bilinearly.
 
     Args:
         image: ``H x W x 3`` uint8 RGB target image (drives the bilateral kernel).
         scores: ``H x W`` float score map ``S`` (foreground energy).
         background_energy: constant background energy ``b > 0``.
-        iterations: mean-field iterations (>= 0).
-        gaussian_sxy: spatial std (px) of the smoothness kernel.
-        gaussian_compat: weight of the smoothness kernel.
-        bilateral_sxy: spatial std (px) of the appearance kernel.
-        bilateral_srgb: colour std (0..255 units) of the appearance kernel.
-        bilateral_compat: weight of the appearance kernel.
-        max_side: when > 0 and the image's longer side exceeds it, the CRF runs on the
-            image and scores resized to that longer side (spatial stds scaled alike) and
-            its foreground-minus-background marginal is upsampled bilinearly; 0 = always
-            at full resolution.
+        params: kernels and inference settings.
 
     Returns:
         ``H x W`` bool foreground mask.
@@ -183,96 +203,75 @@ def dense_crf(
         InputError: bad shapes / values.
         CRFUnavailableError: ``pydensecrf`` is not installed.
     """
+    if not isinstance(params, CRFParams):
+        raise TypeError(f"params must be a CRFParams, not {type(params).__name__}")
     s = _check_scores(scores)
     h, w = s.shape
     img = np.ascontiguousarray(_check_image(image, (h, w)))
-    if int(iterations) != iterations or iterations < 0:
-        raise InputError(f"CRF iterations must be a non-negative integer, got {iterations}",
-                         "use e.g. 10")
-    for label, v in (("gaussian_sxy", gaussian_sxy), ("gaussian_compat", gaussian_compat),
-                     ("bilateral_sxy", bilateral_sxy), ("bilateral_srgb", bilateral_srgb),
-                     ("bilateral_compat", bilateral_compat)):
-        if not math.isfinite(float(v)) or float(v) < 0 or (label.endswith(("sxy", "srgb"))
-                                                           and float(v) == 0):
-            raise InputError(f"CRF parameter {label} = {v} is invalid",
-                             "standard deviations must be > 0 and weights >= 0")
-    if max_side and max(h, w) > max_side:
-        return _dense_crf_downscaled(img, s, background_energy, int(iterations), gaussian_sxy, gaussian_compat,
-                                     bilateral_sxy, bilateral_srgb, bilateral_compat, int(max_side))
-    q = _marginals(img, s, background_energy, int(iterations), gaussian_sxy, gaussian_compat,
-                   bilateral_sxy, bilateral_srgb, bilateral_compat)
+    b = _check_background(background_energy)
+    if params.max_side and max(h, w) > params.max_side:
+        return _dense_crf_downscaled(img, s, b, params)
+    q = _marginals(img, s, b, params)
     mask = q[1] > q[0]
     ties = q[1] == q[0]
     if ties.any():  # float ties: decide as the threshold rule does (strict S > b)
-        mask[ties] = (s > float(background_energy))[ties]
+        mask[ties] = (s > b)[ties]
     return mask
 
 
-def _marginals(img: np.ndarray, s: np.ndarray, b: float, iterations: int, gsxy: float, gcompat: float,
-               bsxy: float, bsrgb: float, bcompat: float) -> np.ndarray:
+def _marginals(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams) -> np.ndarray:
     """``(2, h, w)`` float32 mean-field marginals ``[background, foreground]`` (arguments checked)."""
     dcrf = _import_densecrf()
     h, w = s.shape
     t0 = time.perf_counter()
     crf = dcrf.DenseCRF2D(w, h, 2)
     crf.setUnaryEnergy(unary_energies(s, b))
-    if gcompat > 0:
-        crf.addPairwiseGaussian(sxy=float(gsxy), compat=float(gcompat))
-    if bcompat > 0:
-        crf.addPairwiseBilateral(sxy=float(bsxy), srgb=float(bsrgb), rgbim=img, compat=float(bcompat))
-    q = np.asarray(crf.inference(iterations), dtype=np.float32).reshape(2, h, w)
-    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, iterations, time.perf_counter() - t0)
+    if params.gaussian_compat > 0:
+        crf.addPairwiseGaussian(sxy=float(params.gaussian_sxy), compat=float(params.gaussian_compat))
+    if params.bilateral_compat > 0:
+        crf.addPairwiseBilateral(sxy=float(params.bilateral_sxy), srgb=float(params.bilateral_srgb), rgbim=img,
+                                 compat=float(params.bilateral_compat))
+    q = np.asarray(crf.inference(int(params.iterations)), dtype=np.float32).reshape(2, h, w)
+    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, params.iterations, time.perf_counter() - t0)
     return q
 
 
-def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, iterations: int, gsxy: float, gcompat: float,
-                          bsxy: float, bsrgb: float, bcompat: float, max_side: int) -> np.ndarray:
-    """:func:`dense_crf` at a longer side of ``max_side`` pixels, marginals upsampled."""
+def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams) -> np.ndarray:
+    """:func:`dense_crf` at a longer side of ``params.max_side`` pixels, marginals upsampled."""
     import cv2
 
     h, w = s.shape
-    f = max_side / max(h, w)
+    f = params.max_side / max(h, w)
     hs, ws = max(1, round(h * f)), max(1, round(w * f))
     img_s = np.ascontiguousarray(cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA))
     s_s = cv2.resize(s.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
-    q = _marginals(img_s, s_s, b, iterations, max(float(gsxy) * f, 0.5), gcompat,
-                   max(float(bsxy) * f, 0.5), bsrgb, bcompat)
+    q = _marginals(img_s, s_s, b, params.scaled(f))
     diff = cv2.resize(q[1] - q[0], (w, h), interpolation=cv2.INTER_LINEAR)
     return diff > 0
 
 
-def refine(
-    image: np.ndarray | None,
-    scores: np.ndarray,
-    background_energy: float,
-    use_crf: bool,
-    **crf_kwargs: Any,
-) -> np.ndarray:
-    """Score map -> ``H x W`` bool mask, with the dense CRF or the plain threshold.
+def refine(image: np.ndarray | None, scores: np.ndarray, background_energy: float,
+           crf: CRFParams | None) -> np.ndarray:
+    """Score map -> ``H x W`` bool mask: the dense CRF, or the plain threshold when ``crf`` is None.
+
+    This is the one score -> mask step of every caller (through
+    :func:`affcorrs.scoring.mask_from_scores`).
 
     Args:
-        image: ``H x W x 3`` uint8 target image (required when ``use_crf``; may be None
+        image: ``H x W x 3`` uint8 target image (required with a CRF; may be None
             otherwise, but is shape-checked when given).
         scores: ``H x W`` float score map.
         background_energy: constant background energy ``b > 0``.
-        use_crf: run :func:`dense_crf` if True, else :func:`threshold_mask`.
-        **crf_kwargs: keyword arguments for :func:`dense_crf` (checked, then ignored in
-            threshold mode); unknown names raise TypeError.
+        crf: the CRF's parameters, or None for :func:`threshold_mask`.
 
     Returns:
         ``H x W`` bool mask.
     """
-    unknown = set(crf_kwargs) - _CRF_OPTIONS
-    if unknown:
-        raise TypeError(f"unknown CRF option(s) {sorted(unknown)}; "
-                        f"expected some of {sorted(_CRF_OPTIONS)}")
-    if use_crf:
+    if crf is not None:
         if image is None:
             raise InputError("the dense CRF needs the target image", "pass image=...")
-        return dense_crf(image, scores, background_energy, **crf_kwargs)
+        return dense_crf(image, scores, background_energy, crf)
     s = _check_scores(scores)
     if image is not None:
         _check_image(image, s.shape)
-    if crf_kwargs:
-        logger.debug("threshold mode: ignoring CRF options %s", sorted(crf_kwargs))
     return threshold_mask(s, background_energy)

@@ -3,8 +3,10 @@
 Two mugs are drawn procedurally (different size, colour, position and handle
 shape, on a textured table); the support mug's handle (``grasp``) and opening
 (``contain``) are transferred to the target with the offline ``vgg16_hed``
-backbone, and the overlay is written.  Nothing is downloaded and no data from
-outside the package is read.
+backbone, and ``demo.png`` (support | target, parts in colours that stand out
+from both mugs, with a legend and each part's IoU against the drawn part) and the
+transfer's outputs are written.  Nothing is downloaded and no data from outside the
+package is read.
 """
 
 from __future__ import annotations
@@ -72,12 +74,58 @@ def make_example() -> dict[str, tuple]:
     }
 
 
+#: White gap between the two panels of ``demo.png``, in px.
+PANEL_GAP = 8
+#: Height of each panel's title strip in ``demo.png``, in px.
+TITLE_HEIGHT = 36
+#: Opacity of the part fills in ``demo.png``.
+FILL_ALPHA = 0.6
+
+
+def _union(masks: dict[str, np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+    out = np.zeros(shape, bool)
+    for m in masks.values():
+        out |= np.asarray(m, bool)
+    return out
+
+
+def demo_figure(s_img: np.ndarray, s_parts: dict[str, np.ndarray], t_img: np.ndarray,
+                t_masks: dict[str, np.ndarray], ious: dict[str, float],
+                backbone: str) -> tuple[np.ndarray, dict[str, tuple[int, int, int]]]:
+    """``demo.png``: the support with its annotated parts | the target with the transferred parts.
+
+    Both panels colour each part the same way, in a colour chosen to stand out from both
+    objects (:func:`affcorrs.viz.contrast_colors`), with outlines; each panel has a title
+    and a legend, the target's with each part's IoU against the drawn part.
+
+    Returns:
+        The figure, ``(H + TITLE_HEIGHT, 2 W + PANEL_GAP, 3)`` uint8 for two ``(H, W, 3)``
+        images, and the part colours it used.
+    """
+    from .viz import contrast_colors, draw_legend, overlay, titled
+
+    if s_img.shape != t_img.shape:
+        raise ValueError(f"support and target images differ in size: {s_img.shape} vs {t_img.shape}")
+    colors = contrast_colors([(s_img, s_parts), (t_img, t_masks)])
+    left = overlay(s_img, s_parts, alpha=FILL_ALPHA, colors=colors)
+    left = draw_legend(left, [(n, colors[n]) for n in s_parts], avoid=_union(s_parts, s_img.shape[:2]))
+    right = overlay(t_img, t_masks, alpha=FILL_ALPHA, colors=colors)
+    entries = [(f"{n}   IoU {ious[n]:.2f}" if n in ious else n, colors[n]) for n in t_masks]
+    if ious:
+        entries.append(("IoU: overlap with the drawn part (1 = exact)", None))
+    right = draw_legend(right, entries, avoid=_union(t_masks, t_img.shape[:2]))
+    left = titled(left, "support: annotated parts", height=TITLE_HEIGHT)
+    right = titled(right, f"target: transferred parts ({backbone})", height=TITLE_HEIGHT)
+    gap = np.full((left.shape[0], PANEL_GAP, 3), 255, np.uint8)
+    return np.concatenate([left, gap, right], axis=1), colors
+
+
 def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None,
              crf: bool = True) -> dict:
     """Run the demo transfer and write its outputs into ``out`` (atomically)."""
-    from .cli import write_transfer
+    from .eval.metrics import iou
+    from .outputs import write_transfer
     from .pipeline import AffCorrs
-    from .viz import overlay
 
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
@@ -87,14 +135,12 @@ def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None =
     t_model = time.perf_counter() - t0
     support = model.prepare_support(s_img, s_parts)
     result = model.transfer(support, t_img)
-    figure = np.concatenate([overlay(s_img, s_parts), np.full((s_img.shape[0], 8, 3), 255, np.uint8),
-                             overlay(t_img, result.masks)], axis=1)
-    from .eval.metrics import iou
-
     scores = {n: iou(result.masks[n], t_parts[n]) for n in t_parts}
+    figure, colors = demo_figure(s_img, s_parts, t_img, result.masks, scores, backbone)
     write_transfer(out, t_img, support, result,
                    {"demo": "generated mugs (affcorrs.demo.make_example)", "iou_vs_drawn_parts": scores},
-                   t_model, extra_files={"support.png": s_img, "target.png": t_img, "demo.png": figure})
+                   t_model, extra_files={"support.png": s_img, "target.png": t_img, "demo.png": figure},
+                   colors=colors)
     return {"iou": scores, "provenance": result.provenance, "seconds": result.seconds}
 
 

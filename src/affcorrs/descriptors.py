@@ -22,6 +22,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -32,6 +34,49 @@ from .backbones.base import PatchGrid
 _OFFSETS_3x3 = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _OFFSETS_RING = [o for o in _OFFSETS_3x3 if o != (0, 0)]
 N_BINS = len(_OFFSETS_3x3) + len(_OFFSETS_RING)  # 17
+
+
+@dataclass(frozen=True)
+class Descriptors:
+    """Patch or centroid descriptors, with appearance and object-frame coordinates apart.
+
+    The paper's ``sim`` is the cosine of appearance descriptors; the offline backbones
+    add the object-relative geometry (``Config.geometry_weight``), whose coordinates
+    are kept in their own field instead of trailing columns of one matrix, so no
+    function needs to know how many columns are coordinates.
+
+    Attributes:
+        app: ``(N, D)`` float32 unit-norm appearance descriptors (cue blocks included).
+        geo: ``(N, 2)`` float32 object-frame coordinates
+            (:func:`object_coordinates`), or None (the paper: appearance only).
+    """
+
+    app: torch.Tensor
+    geo: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.app.ndim != 2:
+            raise ValueError(f"appearance descriptors must be (N, D), got shape {tuple(self.app.shape)}")
+        if self.geo is not None and (self.geo.ndim != 2 or self.geo.shape[0] != self.app.shape[0]):
+            raise ValueError(f"object-frame coordinates must be (N, k) with N = {self.app.shape[0]}, "
+                             f"got shape {tuple(self.geo.shape)}")
+
+    def __len__(self) -> int:
+        return int(self.app.shape[0])
+
+    def __getitem__(self, index: torch.Tensor | slice | list[int]) -> "Descriptors":
+        """The rows ``index`` (a bool mask, indices or a slice) of both fields."""
+        return Descriptors(self.app[index], None if self.geo is None else self.geo[index])
+
+    @property
+    def has_geometry(self) -> bool:
+        return self.geo is not None
+
+    def flipped(self, flip: tuple[float, ...]) -> "Descriptors":
+        """These descriptors with each coordinate axis multiplied by ``flip`` (a mirror of the frame)."""
+        if self.geo is None or all(f == 1.0 for f in flip):
+            return self
+        return Descriptors(self.app, self.geo * torch.tensor(flip, dtype=self.geo.dtype))
 
 
 def log_bin(desc: torch.Tensor) -> torch.Tensor:

@@ -31,3 +31,7 @@ class WeightsError(AffCorrsError, FileNotFoundError):
 
 class DatasetError(AffCorrsError, ValueError):
     """A benchmark folder or sample that does not follow the expected layout."""
+
+
+class SkillError(AffCorrsError, ValueError):
+    """A skill cannot act on a part: empty region, too few valid depth points, unknown skill."""

@@ -368,7 +368,7 @@ def _area_resize(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float = 9.0,
                      core: float = 2.0, step: float = 3.0, border: float = 0.04,
-                     clusters: int = 6, ring: int = 14, iters: int = 4) -> np.ndarray:
+                     clusters: int = 6, ring: int = 14, iters: int = 4, seed: int = 0) -> np.ndarray:
     """Image-only foreground for table-top photos.
 
     1. Work at ``max_side`` pixels on a lightly blurred CIE Lab image.
@@ -396,6 +396,7 @@ def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float =
         clusters: k-means clusters used to find the table.
         ring: GrabCut may only move the boundary this far (working pixels).
         iters: GrabCut iterations.
+        seed: seed of GrabCut (OpenCV's generator).
 
     Returns:
         ``(H, W)`` bool foreground (possibly empty when nothing stands out).
@@ -407,18 +408,18 @@ def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float =
     H, W = a.shape[:2]
     cues = _image_cues(a, max_side=max_side, step=step, border=border, clusters=clusters)
     sal, band, table = cues.sal, cues.band, cues.table
-    seed = clean_mask(sal > threshold, open_px=1, close_px=1, keep_ratio=0.25)
-    if not seed.any():
+    seed_mask = clean_mask(sal > threshold, open_px=1, close_px=1, keep_ratio=0.25)
+    if not seed_mask.any():
         log.debug("image_foreground: nothing stands out from the border/table")
         return np.zeros((H, W), bool)
 
     gc = np.full(sal.shape, cv2.GC_BGD, np.uint8)
-    gc[_dilate(seed, ring)] = cv2.GC_PR_BGD
-    gc[seed] = cv2.GC_PR_FGD
-    sure = (sal > core * threshold) & seed
+    gc[_dilate(seed_mask, ring)] = cv2.GC_PR_BGD
+    gc[seed_mask] = cv2.GC_PR_FGD
+    sure = (sal > core * threshold) & seed_mask
     gc[(band & ~sure) | table] = cv2.GC_BGD
     gc[_erode(sure, 1)] = cv2.GC_FGD
-    fg = _grabcut(cues.small, gc, iters, fallback=seed)
+    fg = _grabcut(cues.small, gc, iters, fallback=seed_mask, seed=seed)
     fg = clean_mask(fg, open_px=1, close_px=1, keep_ratio=0.25)
     return _resize_mask(fg, (H, W))
 
@@ -448,10 +449,11 @@ def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clu
     return _ImageCues(small, lab, band, table, sal)
 
 
-def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray) -> np.ndarray:
-    """GrabCut (deterministic) from an initial label map; ``fallback`` if it fails."""
+def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray, seed: int = 0) -> np.ndarray:
+    """GrabCut (deterministic: OpenCV's generator seeded with ``seed``) from an initial label
+    map; ``fallback`` if it fails."""
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.setRNGSeed(0)
+    cv2.setRNGSeed(int(seed))
     try:
         cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, iters,
                     cv2.GC_INIT_WITH_MASK)
@@ -507,7 +509,7 @@ def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
         iters: GrabCut iterations.
         margin, max_height, tol: as in :func:`depth_foreground`.
         depth_max_side: working resolution of the plane fit.
-        seed: RANSAC seed.
+        seed: seed of the RANSAC plane fit and of GrabCut.
 
     Returns:
         ``(H, W)`` bool foreground (possibly empty when neither cue finds anything).
@@ -566,7 +568,14 @@ def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
         if h_comp.size > 10 and float(np.median(h_comp)) > tall:  # a tall object: trust depth
             gc[comp & val & (hgt < 0.5) & ~dfg & ~sure] = cv2.GC_BGD
 
-    fg = _grabcut(cues.small, gc, iters, fallback=fg_seed)
+    fg = _grabcut(cues.small, gc, iters, fallback=fg_seed, seed=seed)
     fg = clean_mask(fg, open_px=0, close_px=1, keep_ratio=0.25) & ~see_through
     log.debug("rgbd_foreground: margin %.4f m, %.1f%% foreground", margin, 100 * fg.mean())
     return _resize_mask(fg, (H, W))
+
+
+def foreground_constants() -> dict[str, dict[str, object]]:
+    """The default constants of :func:`rgbd_foreground` and :func:`image_foreground`, as
+    the pipeline calls them (for provenance and for keying cached results)."""
+    return {f.__name__: {k: v for k, v in (f.__kwdefaults__ or {}).items() if k != "seed"}
+            for f in (rgbd_foreground, image_foreground)}

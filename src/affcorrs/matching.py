@@ -1,32 +1,36 @@
 """Cyclic part matching: Section 3.1, Eqs. (1)-(4) and the score S.
 
-All inputs are unit-norm descriptors, so matrix products are cosine similarities
-(the paper's ``sim``).  Shapes: ``F_Q`` (K_Q, D) query centroids, ``F_T`` (K_T, D)
-target foreground centroids, ``F_R`` (N_R, D) every support descriptor, ``query``
-(N_R,) bool.
+All inputs are :class:`~affcorrs.descriptors.Descriptors` with unit-norm appearance
+rows, so matrix products are cosine similarities (the paper's ``sim``).  Sizes:
+``F_Q`` K_Q query centroids, ``F_T`` K_T target foreground centroids, ``F_R`` N_R
+support descriptors (every support patch), ``query`` (N_R,) bool.
 
-Optional object-relative geometry (off by default, the paper's method): when
-``n_geo = 2``, the last two columns of every descriptor are object-frame
-coordinates (:func:`affcorrs.descriptors.object_coordinates`) and ``sim`` becomes
-``cos(appearance) - geometry_weight * |g - g'|^2`` (:func:`similarity`).
+Optional object-relative geometry (off by default, the paper's method): descriptors
+that carry object-frame coordinates (:func:`affcorrs.descriptors.object_coordinates`)
+are compared by ``cos(appearance) - geometry_weight * |g - g'|^2`` (:func:`similarity`).
 """
 
 from __future__ import annotations
 
 import torch
 
+from .descriptors import Descriptors
 
-def similarity(X: torch.Tensor, Y: torch.Tensor, geometry_weight: float = 0.0, n_geo: int = 0) -> torch.Tensor:
-    """``sim(X, Y)``, ``(len(X), len(Y))``: cosine of unit-norm descriptors (the paper).
 
-    With ``n_geo > 0`` the last ``n_geo`` columns are coordinates, excluded from the
-    dot product and compared by squared distance: ``x.y - geometry_weight |g_x - g_y|^2``.
+def similarity(X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0) -> torch.Tensor:
+    """``sim(X, Y)``, ``(len(X), len(Y))``: cosine of the unit-norm appearance descriptors (the paper).
+
+    When both carry object-frame coordinates and ``geometry_weight > 0``, their squared
+    distance is subtracted: ``x.y - geometry_weight |g_x - g_y|^2``.
+
+    Raises:
+        ValueError: one side has coordinates and the other not (they come from different set-ups).
     """
-    if n_geo == 0:
-        return X @ Y.T
-    s = X[:, :-n_geo] @ Y[:, :-n_geo].T
-    if geometry_weight:
-        s = s - geometry_weight * torch.cdist(X[:, -n_geo:], Y[:, -n_geo:]).pow_(2)
+    if X.has_geometry != Y.has_geometry:
+        raise ValueError("similarity of descriptors with and without object-frame coordinates")
+    s = X.app @ Y.app.T
+    if X.has_geometry and geometry_weight:
+        s = s - geometry_weight * torch.cdist(X.geo, Y.geo).pow_(2)
     return s
 
 
@@ -35,10 +39,9 @@ def affinity(sim: torch.Tensor, tau: float) -> torch.Tensor:
     return torch.softmax(sim / tau, dim=1)
 
 
-def forward_affinity(F_Q: torch.Tensor, F_T: torch.Tensor, tau_qt: float, geometry_weight: float = 0.0,
-                     n_geo: int = 0) -> torch.Tensor:
+def forward_affinity(F_Q: Descriptors, F_T: Descriptors, tau_qt: float, geometry_weight: float = 0.0) -> torch.Tensor:
     """Eq. (1): ``A_QT = softmax_T(sim(F_Q, F_T) / tau_QT)``, ``(K_Q, K_T)``, rows sum to 1."""
-    return affinity(similarity(F_Q, F_T, geometry_weight, n_geo), tau_qt)
+    return affinity(similarity(F_Q, F_T, geometry_weight), tau_qt)
 
 
 def votes(A_QT: torch.Tensor) -> torch.Tensor:
@@ -46,10 +49,9 @@ def votes(A_QT: torch.Tensor) -> torch.Tensor:
     return A_QT.sum(0)
 
 
-def backward_affinity(F_T: torch.Tensor, F_R: torch.Tensor, tau_tr: float, geometry_weight: float = 0.0,
-                      n_geo: int = 0) -> torch.Tensor:
+def backward_affinity(F_T: Descriptors, F_R: Descriptors, tau_tr: float, geometry_weight: float = 0.0) -> torch.Tensor:
     """Eq. (3): ``A_TR = softmax_R(sim(F_T, F_R) / tau_TR)`` over the whole support image, ``(K_T, N_R)``."""
-    return affinity(similarity(F_T, F_R, geometry_weight, n_geo), tau_tr)
+    return affinity(similarity(F_T, F_R, geometry_weight), tau_tr)
 
 
 def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
@@ -57,9 +59,9 @@ def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
     return A_TR[:, query].sum(1)
 
 
-def cluster_scores(F_Q: torch.Tensor, F_T: torch.Tensor, F_R: torch.Tensor, query: torch.Tensor,
+def cluster_scores(F_Q: Descriptors, F_T: Descriptors, F_R: Descriptors, query: torch.Tensor,
                    tau_qt: float = 0.2, tau_tr: float = 0.02, variant: str = "full",
-                   geometry_weight: float = 0.0, n_geo: int = 0) -> torch.Tensor:
+                   geometry_weight: float = 0.0) -> torch.Tensor:
     """Score per target cluster, ``S_{T,fg} = V_QT * P_TQ`` (Section 3.1, "Post-processing").
 
     Args:
@@ -69,10 +71,9 @@ def cluster_scores(F_Q: torch.Tensor, F_T: torch.Tensor, F_R: torch.Tensor, quer
     Returns:
         ``(K_T,)`` float32.
     """
-    g = (geometry_weight, n_geo)
-    sim_qt = similarity(F_Q, F_T, *g) if variant != "ptq-only" else None
-    sim_tr = similarity(F_T, F_R, *g) if variant != "vqt-only" else None
-    return scores_from_similarities(sim_qt, sim_tr, query, tau_qt, tau_tr, variant, F_T.shape[0])
+    sim_qt = similarity(F_Q, F_T, geometry_weight) if variant != "ptq-only" else None
+    sim_tr = similarity(F_T, F_R, geometry_weight) if variant != "vqt-only" else None
+    return scores_from_similarities(sim_qt, sim_tr, query, tau_qt, tau_tr, variant, len(F_T))
 
 
 def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor | None, query: torch.Tensor,
@@ -112,33 +113,31 @@ def likely_match_threshold(n_query: int, n_target: int) -> float:
 FLIPS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
 
 
-def best_flip(F_T: torch.Tensor, F_obj: torch.Tensor, geometry_weight: float, n_geo: int = 2) -> tuple[float, float]:
+def best_flip(F_T: Descriptors, F_obj: Descriptors, geometry_weight: float) -> tuple[float, float]:
     """The mirror of the target's object frame that agrees best with the support.
 
     Principal axes have no intrinsic direction for symmetric objects, so each of the
     four sign combinations of the target's coordinates is tried and the one whose
     centroids find the most similar support object descriptors (sum over target
-    centroids of the best ``sim``) wins.
+    centroids of the best ``sim``) wins; ties go to the earlier entry of :data:`FLIPS`.
 
     Args:
-        F_T: ``(K_T, D + n_geo)`` target centroids.
-        F_obj: ``(N_obj, D + n_geo)`` support descriptors on the support object.
+        F_T: ``K_T`` target centroids with coordinates.
+        F_obj: the support descriptors on the support object, with coordinates.
 
     Returns:
-        the sign per coordinate axis.
+        the sign per coordinate axis (an entry of :data:`FLIPS`).
     """
+    if not (F_T.has_geometry and F_obj.has_geometry):
+        raise ValueError("best_flip needs descriptors with object-frame coordinates")
     best, arg = None, FLIPS[0]
     for f in FLIPS:
-        s = similarity(apply_flip(F_T, f, n_geo), F_obj, geometry_weight, n_geo).max(1).values.sum()
+        s = similarity(F_T.flipped(f), F_obj, geometry_weight).max(1).values.sum()
         if best is None or s > best:
             best, arg = s, f
     return arg
 
 
-def apply_flip(F: torch.Tensor, flip: tuple[float, ...], n_geo: int = 2) -> torch.Tensor:
-    """``F`` with its coordinate columns multiplied by ``flip`` (a copy)."""
-    if n_geo == 0 or flip == (1.0,) * n_geo:
-        return F
-    out = F.clone()
-    out[:, -n_geo:] *= torch.tensor(flip, dtype=F.dtype)
-    return out
+def apply_flip_choice(F_T: Descriptors, F_obj: Descriptors, geometry_weight: float) -> Descriptors:
+    """``F_T`` mirrored by :func:`best_flip` against the support object's descriptors ``F_obj``."""
+    return F_T.flipped(best_flip(F_T, F_obj, geometry_weight))

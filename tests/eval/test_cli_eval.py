@@ -13,8 +13,6 @@ import pytest
 from affcorrs.cli import main
 from affcorrs.eval.harness import PAIRS_HEADER
 
-# the generated dataset and its fixtures live in test_harness.py (see its docstring)
-from test_harness import tiny_config, umdi_small  # noqa: F401  (pytest fixtures)
 
 SUMMARY_KEYS = {"split", "n_pairs", "method", "variant", "backbone", "weights", "target_mask", "config",
                 "per_affordance", "mean", "seconds", "stage_seconds"}
@@ -215,3 +213,4 @@ def test_eval_without_benchmark_and_bad_data(tmp_path: Path, capsys: pytest.Capt
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "umdi", "--split", "sideways", "--out", str(tmp_path / "o")])
+

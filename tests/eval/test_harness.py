@@ -1,111 +1,24 @@
 """Unit tests of the harness pieces: baselines, sweep curves, summaries, pair order, runner.
 
-Also home of the generated UMD_i-layout dataset and its fixtures, which
-``test_cli_eval.py`` imports (no conftest.py here: ``tests/test_cli.py`` imports the
-top-level ``conftest`` by name, and a second one would shadow it).  Every mask edge
-lies on the 8-pixel JPEG block grid, so the JPEG object masks decode back exactly and
-expected metrics can be computed by hand from the arrays.
+The generated UMD_i-layout dataset is ``tests/helpers/umdi_small.py``; its fixtures
+(``umdi_small``, ``tiny_config``) live in ``tests/conftest.py``.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 from affcorrs.backbones.base import PatchGrid
 from affcorrs.config import Config
 from affcorrs.descriptors import patch_to_pixels
-from affcorrs.eval import baselines, harness, metrics, report, umdi
+from affcorrs.eval import baselines, harness, metrics, report, sweep, umdi
+from affcorrs.eval.pairs import split_groups
 from affcorrs.eval.umdi import AFFORDANCES
-
-
-# --------------------------------------------------------------------------- generated dataset
-
-H, W = 64, 80
-
-#: object -> affordances with ground truth.
-OBJECTS: dict[str, tuple[str, ...]] = {
-    "mug_01": ("grasp", "contain", "wrap-grasp"),
-    "mug_02": ("grasp", "contain", "wrap-grasp"),
-    "mug_03": ("contain", "wrap-grasp"),
-    "knife_01": ("grasp", "cut"),
-    "knife_02": ("grasp", "cut"),
-    "hammer_01": ("grasp", "pound"),
-}
-# intra: grasp 2 (mugs) + 2 (knives); contain 6; wrap-grasp 6; cut 2  -> 18
-# inter: grasp 5*4 - 4 = 16; nothing else crosses classes             -> 16
-N_INTRA, N_INTER = 18, 16
-
-
-def object_mask(i: int) -> np.ndarray:
-    """Object ``i``'s mask: rows 8..55, columns 8 .. 8 + 8 * (5 + i % 3)."""
-    m = np.zeros((H, W), bool)
-    m[8:56, 8:8 + 8 * (5 + i % 3)] = True
-    return m
-
-
-def part_mask(i: int, aff: str) -> np.ndarray:
-    """GT of ``aff`` on object ``i``: a 16-row band inside the object."""
-    k = AFFORDANCES.index(aff)
-    m = np.zeros((H, W), bool)
-    r0 = 8 + 8 * (k % 3)
-    m[r0:r0 + 16, 8:8 + 8 * (2 + i % 2)] = True
-    return m
-
-
-def write_umdi(root: Path, objects: dict[str, tuple[str, ...]] = OBJECTS) -> dict[str, dict]:
-    """Write the dataset under ``root/dataset``; returns name -> {"object": mask, "gt": {aff: mask}}."""
-    truth: dict[str, dict] = {}
-    for i, (name, affs) in enumerate(sorted(objects.items())):
-        folder = root / "dataset" / name
-        folder.mkdir(parents=True)
-        stem = f"{name}_0000{i:04d}"
-        rng = np.random.default_rng(i)
-        obj = object_mask(i)
-        rgb = rng.integers(0, 60, (H, W, 3)).astype(np.uint8)
-        rgb[obj] = np.array([180, 90 + 20 * i, 40], np.uint8) + rng.integers(0, 30, (int(obj.sum()), 3)).astype(np.uint8)
-        labels = np.zeros((H, W, len(AFFORDANCES)), np.uint8)
-        gts = {}
-        for a in affs:
-            g = part_mask(i, a)
-            labels[..., AFFORDANCES.index(a)][g] = 1
-            rgb[g] = rgb[g] // 2 + np.array([0, 0, 120], np.uint8)
-            gts[a] = g
-        labels[0, 0, AFFORDANCES.index("scoop")] = 2  # rank 2 is not ground truth
-        Image.fromarray(rgb).save(folder / f"{stem}_rgb.jpg", quality=95)
-        Image.fromarray(obj.astype(np.uint8) * 255).save(folder / f"{stem}_mask.jpg")
-        Image.fromarray(np.where(obj, 600, 900).astype(np.uint16)).save(folder / f"{stem}_depth.png")
-        np.save(folder / f"{stem}_label_rank.npy", labels)
-        truth[name] = {"object": obj, "gt": gts}
-    return truth
-
-
-@pytest.fixture()
-def umdi_small(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> SimpleNamespace:
-    """A generated 6-object UMD_i (env overrides cleared).
-
-    Attributes: ``root``, ``truth`` (name -> {"object", "gt": {aff: mask}}), ``objects``,
-    ``n_intra``, ``n_inter``.
-    """
-    for var in ("AFFCORRS_UMDI", "AFFCORRS_PAPER_TABLES", "AFFCORRS_WEIGHTS", "AFFCORRS_EVAL_CACHE_MB"):
-        monkeypatch.delenv(var, raising=False)
-    root = tmp_path / "UMD_i"
-    truth = write_umdi(root)
-    return SimpleNamespace(root=root, truth=truth, objects=OBJECTS, n_intra=N_INTRA, n_inter=N_INTER)
-
-
-@pytest.fixture()
-def tiny_config(tmp_path: Path) -> Path:
-    """A config file for a quick random-weight ViT: 64 px, stride 8, no CRF."""
-    p = tmp_path / "tiny.json"
-    p.write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5}))
-    return p
 
 
 # --------------------------------------------------------------------------- nearest neighbour
@@ -210,7 +123,7 @@ def test_choose_threshold_uses_affordance_means() -> None:
     grid = np.array([0.1, 0.2])
     # grasp (3 pairs) prefers t0, cut (1 pair) strongly prefers t1: affordance means, not pair means
     recs = [{"affordance": "grasp", "iou_curve": [0.6, 0.5]}] * 3 + [{"affordance": "cut", "iou_curve": [0.1, 0.9]}]
-    best, curve = harness._choose_threshold(recs, grid)
+    best, curve = sweep.choose_threshold(recs, grid)
     assert best == 1
     np.testing.assert_allclose(curve, [0.35, 0.7])
 
@@ -246,7 +159,7 @@ def test_split_groups_keeps_classes_together() -> None:
     groups = {"mug_01": [("mug_02", "grasp")] * 3, "mug_02": [("mug_01", "grasp")] * 3,
               "knife_01": [("knife_02", "cut")] * 2, "cup_01": [("cup_02", "contain")]}
     classes = {k: k.split("_")[0] for k in groups}
-    chunks = harness._split_groups(groups, classes, 2)
+    chunks = split_groups(groups, classes, 2)
     assert len(chunks) == 2
     names = [[s for s, _ in c] for c in chunks]
     assert ["mug_01", "mug_02"] in names
@@ -337,3 +250,31 @@ def test_real_data_whole_object_floor(tmp_path: Path, monkeypatch: pytest.Monkey
     assert 0.2 < s["mean"]["iou"] < 0.9
     text = (tmp_path / "real" / "report.md").read_text()
     assert "paper: AffCorrs" in text
+
+
+def test_support_is_prepared_with_all_its_parts(umdi_small: SimpleNamespace) -> None:
+    """The object frame joins a support's parts to its foreground, so the support is prepared
+    with every annotated part whatever pairs run: --limit leaves each pair's result unchanged
+    (the real-data check is tests/test_golden.py)."""
+    samples = {s.name: s for s in umdi.load_dataset(umdi_small.root)}
+    seen: list[set[str]] = []
+
+    class RecordingModel:
+        config = Config(load_size=64, stride=8, crf=False)
+
+        def describe(self, img, name="image", depth=None):  # noqa: ANN001 - a minimal stand-in
+            from affcorrs.features import ImageFeatures
+
+            g = PatchGrid.for_image(64, 80, 8, 8)
+            return ImageFeatures(img, g, torch.nn.functional.normalize(torch.ones(g.n, 4), dim=1), None, None)
+
+        def prepare_support(self, feats, parts, object_mask=None, depth=None):  # noqa: ANN001
+            seen.append(set(parts))
+            raise harness.InputError("stop here")
+
+        def prepare_target(self, feats, target_mask=None, depth=None):  # noqa: ANN001
+            raise harness.InputError("no target")
+
+    runner = harness.PairRunner(samples, "affcorrs", "object", model=RecordingModel())
+    list(runner.run([("mug_01", [("mug_02", "grasp")])]))  # one pair of one part
+    assert seen[0] == set(umdi_small.objects["mug_01"]) == {"grasp", "contain", "wrap-grasp"}

@@ -1,8 +1,9 @@
 """The backbone registry: name -> :class:`BackboneSpec`.
 
 Each entry names its builder, how many layers and which facets it has, where its
-weights come from, and the config values calibrated for it (applied on top of the
-paper defaults).  ``create(name, weights, stride)`` builds one.
+weights come from, and its calibration (:mod:`affcorrs.backbones.calibration`: the
+constants fitted for it, applied on top of the paper defaults, and their origin).
+``create(name, weights, stride)`` builds one.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from . import calibration as _calibration
 from .base import Backbone, BackboneOutput, BackboneSpec, PatchGrid
+from .calibration import Calibration
 from .vit import FACETS as VIT_FACETS
 from .vit import build_vit
 
@@ -21,17 +24,45 @@ _DINOV2 = "https://dl.fbaipublicfiles.com/dinov2"
 REGISTRY: dict[str, BackboneSpec] = {}
 
 
-def register(spec: BackboneSpec) -> BackboneSpec:
+def register(spec: BackboneSpec, replace: bool = False) -> BackboneSpec:
+    """Add ``spec`` to the registry.
+
+    Its calibration is checked against the spec (layers in range, facets it has).
+
+    Raises:
+        ConfigError: the name is taken (unless ``replace``), or the calibration does not fit.
+    """
+    if spec.name in REGISTRY and not replace:
+        raise ConfigError(f"a backbone named {spec.name!r} is already registered",
+                          "choose another name, or pass replace=True to overwrite it")
+    cal = spec.calibration
+    if cal is not None:
+        if not isinstance(cal, Calibration):
+            raise ConfigError(f"{spec.name}: calibration must be a Calibration, not {type(cal).__name__}")
+        check_layers(spec, cal.config())
     REGISTRY[spec.name] = spec
     return spec
+
+
+def check_layers(spec: BackboneSpec, cfg: Any) -> None:
+    """Raise ConfigError unless ``cfg``'s layers and facet exist in backbone ``spec``."""
+    n = spec.num_layers
+    for key, vals in (("layer", (cfg.layer,)), ("keypoint_layer", (cfg.keypoint_layer,)),
+                      ("extra_layers", cfg.extra_layers)):
+        for v in vals:
+            if not -n <= v < n:
+                raise ConfigError(f"{key} = {v} is out of range for {spec.name} ({n} layers)",
+                                  f"use layers in [-{n}, {n - 1}]")
+    if cfg.facet not in spec.facets:
+        raise ConfigError(f"facet {cfg.facet!r} is not available for {spec.name}", f"use one of {spec.facets}")
 
 
 def _vit(name: str, timm_name: str, layers: int, desc: str, sources: tuple[str, ...], **extra: Any) -> None:
     register(BackboneSpec(name=name, builder=build_vit, num_layers=layers, facets=VIT_FACETS,
                           has_saliency=True, weight_sources=sources,
                           extra={"timm": timm_name, **extra}, description=desc,
-                          # the paper's calibration is for DINO ViT-S/8; others inherit it (uncalibrated)
-                          calibrated={}))
+                          # the paper's constants are for DINO ViT-S/8; the others use them uncalibrated
+                          calibration=None))
 
 
 _vit("dino_vits8", "vit_small_patch8_224.dino", 12, "DINO ViT-S/8 (the paper's backbone)",
@@ -73,13 +104,16 @@ def create(name: str, weights: str | Path | None = None, stride: int = 4, **kw: 
     return spec.builder(spec, weights, stride=stride, **kw)
 
 
-def _build_vgg16_hed(spec: BackboneSpec, weights: str | Path | None, stride: int = 4, **kw: Any) -> Backbone:
-    """Lazy builder (h5py is only imported when VGG is asked for), recording provenance."""
+def _build_vgg16_hed(spec: BackboneSpec, weights: str | Path | None, stride: int = 4, bf16: bool = False,
+                     seed: int = 0) -> Backbone:
+    """Lazy builder (h5py is only imported when VGG is asked for), recording provenance.
+
+    ``seed`` is accepted like every builder's; VGG has no random initialisation."""
     from .vgg import build_vgg16_hed, find_hed_weights
     from .weights import WeightsInfo, sha256_file
 
-    kw.pop("seed", None)
-    net = build_vgg16_hed(spec, weights, stride=stride, **kw)
+    del seed
+    net = build_vgg16_hed(spec, weights, stride=stride, bf16=bf16)
     path = Path(net.source)
     source = "package" if weights is None and path == find_hed_weights() else "file"
     net.weights = WeightsInfo(source, str(path.resolve()), sha256_file(path), True)
@@ -93,23 +127,9 @@ register(BackboneSpec(
                     "--weights FILE: a HED Keras .weights.h5 or torchvision's vgg16-397923af.pth"),
     description="VGG16 hypercolumns (ImageNet init, HED/BSDS500 fine-tuned weights from PyPI); offline",
     extra={"patch_size": 8},
-    # Calibrated for this backbone by `bench/calibrate.py --fit both` on UMD_i with the dataset
-    # object masks, no CRF (README "Calibration"): a grid over colour, depth and geometry weights,
-    # temperatures and background energy, fitted on the mean of the intra- and inter-class mean
-    # IoU. Fitted intra 0.751 / inter 0.636; leave-one-class-out (every pair touching the target's
-    # class held out of the fit) intra 0.751 / inter 0.637. background_energy = 0.5 K_Q / (2 K_T).
-    # The depth cue needs a depth image with each image; without one it is off (a zero block).
-    # The DINO-era CRF (bilateral sxy 80, compat 10) erases thin parts on these weaker scores;
-    # a local CRF, chosen on the first 400 intra pairs, lifts them (0.754 -> 0.793 before the
-    # colour cue, 0.781 -> 0.810 with it).
-    calibrated={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
-                "keypoint_layer": 9, "bf16": False, "color_weight": 0.5, "color_sigma": 10.0,
-                "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
-                "geometry_weight": 0.35, "n_target_clusters": 40,
-                "tau_qt": 5.0, "tau_tr": 0.1, "background_energy": 0.0625,
-                "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
-                "crf_bilateral_compat": 3.0},))
+    # fitted on UMD_i by bench/calibrate.py; the record says how (README "Calibration")
+    calibration=_calibration.VGG16_HED))
 
 
-__all__ = ["Backbone", "BackboneOutput", "BackboneSpec", "PatchGrid", "REGISTRY", "available",
-           "create", "get_spec", "register"]
+__all__ = ["Backbone", "BackboneOutput", "BackboneSpec", "Calibration", "PatchGrid", "REGISTRY", "available",
+           "check_layers", "create", "get_spec", "register"]

@@ -11,7 +11,7 @@ this contract plugs into the pipeline unchanged.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import Any, Callable, Protocol
 
 import torch
 
@@ -103,8 +103,9 @@ class BackboneSpec:
         facets: facets ``Config.facet`` may name for this backbone.
         has_saliency: whether ``extract(..., saliency=True)`` yields a saliency map.
         weight_sources: human-readable list of where weights come from, for error messages.
-        calibrated: config overrides fitted for this backbone (see ``affcorrs.config``);
-            applied on top of the paper defaults, below any user config.
+        calibration: the constants fitted for this backbone and their origin
+            (:class:`affcorrs.backbones.calibration.Calibration`), applied on top of the
+            paper defaults and below any user config; None = the paper's constants.
         extra: free-form metadata (timm name, hub ids, saliency heads, ...).
     """
 
@@ -114,6 +115,6 @@ class BackboneSpec:
     facets: tuple[str, ...]
     has_saliency: bool
     weight_sources: tuple[str, ...] = ()
-    calibrated: dict = field(default_factory=dict)
+    calibration: Any = None
     extra: dict = field(default_factory=dict)
     description: str = ""

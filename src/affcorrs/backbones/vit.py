@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from ..errors import WeightsError
+from ..errors import ConfigError, WeightsError
 from .base import BackboneOutput, BackboneSpec, PatchGrid
 from .weights import RANDOM, WeightsInfo, hub_reachable, load_state_dict, sha256_file
 
@@ -78,7 +78,7 @@ class ViTBackbone(torch.nn.Module):
             layers: block indices (``-1`` = last) whose ``facet`` is returned.
             facet: ``key`` | ``query`` | ``value`` | ``token``.
             saliency: also compute the CLS-attention saliency of the last block.
-            saliency_heads: heads averaged for the saliency (indices >= num_heads ignored).
+            saliency_heads: heads averaged for the saliency (each in ``[0, num_heads)``).
 
         Returns:
             BackboneOutput with ``maps[layer]`` of shape ``(h, w, D)`` float32 (``D`` =
@@ -88,6 +88,14 @@ class ViTBackbone(torch.nn.Module):
         if facet not in FACETS:
             raise ValueError(f"facet must be one of {FACETS}, got {facet!r}")
         n_blocks = len(self.model.blocks)
+        bad = [l for l in layers if not -n_blocks <= l < n_blocks]
+        if bad:
+            raise ConfigError(f"layer(s) {bad} out of range for {self.spec.name} ({n_blocks} blocks)",
+                              f"use layers in [-{n_blocks}, {n_blocks - 1}]")
+        if saliency and (not saliency_heads or any(not 0 <= h < self.num_heads for h in saliency_heads)):
+            raise ConfigError(f"saliency_heads {list(saliency_heads)} are not heads of {self.spec.name} "
+                              f"({self.num_heads} heads)",
+                              f"choose heads in [0, {self.num_heads - 1}] (config key saliency_heads)")
         want = sorted({l % n_blocks for l in layers})
         sal_layer = n_blocks - 1
         deepest = max(want + ([sal_layer] if saliency else []))
@@ -177,8 +185,7 @@ def _cls_saliency(attn: torch.nn.Module, qkv: torch.Tensor, num_heads: int, num_
     q, k = attn.q_norm(q), attn.k_norm(k)
     scale = q.shape[-1] ** -0.5
     a = torch.softmax((q[:, :, :1].float() @ k.float().transpose(-1, -2)) * scale, dim=-1)  # (1,h,1,N)
-    hs = [h for h in heads if h < num_heads] or list(range(num_heads))
-    return a[0, hs, 0, num_prefix:].mean(0)
+    return a[0, list(heads), 0, num_prefix:].mean(0)
 
 
 def build_vit(spec: BackboneSpec, weights: str | Path | None, stride: int = 4,

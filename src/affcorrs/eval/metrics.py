@@ -21,11 +21,15 @@ predictions outside ``[0, 1]`` raise :class:`ValueError`.
 from __future__ import annotations
 
 import logging
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["iou", "weighted_fbeta", "FW_SIGMA", "FW_WINDOW"]
+__all__ = ["iou", "summarize", "weighted_fbeta", "FW_SIGMA", "FW_WINDOW"]
 
 logger = logging.getLogger(__name__)
 
@@ -204,3 +208,31 @@ def weighted_fbeta(pred: np.ndarray, gt: np.ndarray, beta2: float = 1.0) -> floa
     p = tpw / (_EPS + tpw + fpw)
     q = (1.0 + beta2) * r * p / (_EPS + r + beta2 * p)
     return float(min(max(q, 0.0), 1.0))
+
+
+def summarize(rows: Iterable[Mapping[str, Any]]) -> tuple[dict[str, dict[str, float]], dict[str, float]]:
+    """Per-affordance means and the headline mean (mean of the per-affordance means).
+
+    Args:
+        rows: dicts with ``affordance``, ``iou``, ``fw``.
+
+    Returns:
+        ``(per_affordance, mean)``: ``{aff: {"iou", "fw", "n"}}`` in label-channel order
+        (affordances without rows omitted) and ``{"iou", "fw"}`` (NaN when no rows).
+    """
+    acc: dict[str, list[tuple[float, float]]] = defaultdict(list)
+    for r in rows:
+        acc[r["affordance"]].append((float(r["iou"]), float(r["fw"])))
+    per: dict[str, dict[str, float]] = {}
+    from .umdi import AFFORDANCES
+
+    for a in AFFORDANCES:
+        if acc.get(a):
+            v = np.asarray(acc[a], dtype=np.float64)
+            per[a] = {"iou": float(v[:, 0].mean()), "fw": float(v[:, 1].mean()), "n": int(len(v))}
+    if per:
+        mean = {"iou": float(np.mean([p["iou"] for p in per.values()])),
+                "fw": float(np.mean([p["fw"] for p in per.values()]))}
+    else:
+        mean = {"iou": math.nan, "fw": math.nan}
+    return per, mean

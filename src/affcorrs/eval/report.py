@@ -187,6 +187,34 @@ def _label(s: Mapping[str, Any]) -> str:
     return " · ".join(parts)
 
 
+def calibration_section(cal: Mapping[str, Any] | None) -> list[str]:
+    """Markdown lines saying which constants of our rows were fitted on UMD_i, and how.
+
+    Empty when the backbone runs with the paper's constants (no calibration)."""
+    if not cal:
+        return []
+    vals = ", ".join(f"{k} {v}" for k, v in cal.get("values", {}).items())
+    held = {k: v for k, v in (cal.get("held_out") or {}).items() if k != "how"}
+    fitted = cal.get("in_sample") or {}
+    lines = ["## Constants fitted on UMD_i", "",
+             "Our rows use constants fitted on this benchmark (the backbone's calibration), so they are "
+             "**in-sample** figures; the held-out estimate of the fit is below.", "",
+             "| | |", "|---|---|",
+             f"| values | {vals} |",
+             f"| fitted on | {cal.get('data')} |",
+             f"| objective | {cal.get('objective')} |",
+             f"| command | `{cal.get('command')}` |",
+             f"| commit | {cal.get('commit')} |",
+             f"| in-sample (at the fit) | {', '.join(f'{k} {v}' for k, v in fitted.items()) or '–'} |",
+             f"| held out | {', '.join(f'{k} {v}' for k, v in held.items()) or '–'}"
+             f"{' (' + cal['held_out']['how'] + ')' if (cal.get('held_out') or {}).get('how') else ''} |"]
+    if cal.get("overridden"):
+        lines.append(f"| overridden in this run | {', '.join(cal['overridden'])} |")
+    if cal.get("notes"):
+        lines.append(f"| notes | {cal['notes']} |")
+    return lines + [""]
+
+
 def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
                  data_root: str | os.PathLike | None = None,
                  compare: Sequence[str | os.PathLike] = ()) -> Path:
@@ -256,6 +284,7 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
     if paper_path is not None:
         md += [f"_Paper rows from `{paper_path}`._", ""]
     md += cmp_notes + ([""] if cmp_notes else [])
+    md += calibration_section(summary.get("constants_fitted_on_umdi"))
 
     per = summary.get("per_affordance") or {}
     md += ["### This run per affordance", "", "| affordance | pairs | IoU | Fw |", "|---|---:|---:|---:|"]

@@ -1,0 +1,184 @@
+"""Acceptance / rejection rates of the multi-object scene step on UMD_i composites.
+
+For each skill part (``grasp``, ``contain``) and each UMD_i object ``d`` of a class without
+that affordance (so every one of the 16 classes is a distractor at least once: bowl, cup
+and pot for ``grasp``, the 12 others for ``contain``), one composite is made
+(:func:`affcorrs.skills.composite.compose`): two true objects of two classes that have the
+affordance, and ``d``, in a seeded random order; the support is an object of a third class
+with the affordance (inter-class, as in the paper's robot scenes), its ground-truth part the
+query.  Every choice is seeded; no constant is fitted here.
+
+Counted per object (instances are matched to the dataset objects by overlap > 0.5): a true
+object is a hit when accepted, a distractor a correct rejection when rejected; a composite
+succeeds (the paper's criterion) when every true object is accepted and no distractor is.
+Both decisions are reported: ``appearance`` (the default, geometry term off for the decision)
+and ``scores`` (the full model's scores), from the same runs.
+
+    python bench/skills_composites.py --out runs/skills_composites.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+SKILL_PARTS = ("grasp", "contain")
+
+
+def plan(samples, seed: int = 0) -> list[dict]:
+    from affcorrs.eval.umdi import affordance_presence
+
+    pres = affordance_presence(samples)
+    by_cls: dict[str, list] = defaultdict(list)
+    for s in samples:
+        by_cls[s.cls].append(s)
+    rng = np.random.default_rng(seed)
+    jobs = []
+    for aff in SKILL_PARTS:
+        pos_cls = sorted({s.cls for s in samples if aff in pres[s.name]})
+        for d in sorted((s for s in samples if aff not in pres[s.name]), key=lambda s: s.name):
+            cls3 = rng.choice(pos_cls, size=3, replace=False)
+            sup_c, a_c, b_c = (str(c) for c in cls3)
+            pick = lambda c: by_cls[c][int(rng.integers(len(by_cls[c])))]  # noqa: E731
+            sup, a, b = pick(sup_c), pick(a_c), pick(b_c)
+            while aff not in pres[sup.name] or aff not in pres[a.name] or aff not in pres[b.name]:
+                sup, a, b = pick(sup_c), pick(a_c), pick(b_c)
+            objs = [a, b, d]
+            order = rng.permutation(3)
+            jobs.append({"part": aff, "support": sup.name, "objects": [objs[i].name for i in order],
+                         "true": [a.name, b.name], "distractor": d.name})
+    return jobs
+
+
+def run(job: dict, model, s_by_name, cache: dict) -> dict:
+    from affcorrs.scenes import prepare_scene_support, transfer_scene
+    from affcorrs.skills.composite import compose
+
+    aff = job["part"]
+    key = (job["support"], aff)
+    if key not in cache:
+        S = s_by_name[job["support"]]
+        cache[key] = prepare_scene_support(model, S.load_rgb(), {aff: S.gt(aff)}, depth=S.load_depth())
+    c = compose([s_by_name[n] for n in job["objects"]])
+    t0 = time.perf_counter()
+    res = transfer_scene(model, cache[key], c.rgb, c.depth * c.camera.depth_scale, c.camera)
+    secs = time.perf_counter() - t0
+    rows = []
+    used = set()
+    for i, name in enumerate(c.names):
+        m = c.masks[i]
+        best, ov = None, 0.0
+        for o in res.objects:
+            f = float((o.instance.mask & m).sum() / max(1, m.sum()))
+            if f > ov:
+                best, ov = o, f
+        found = best is not None and ov > 0.5 and best.instance.id not in used
+        if found:
+            used.add(best.instance.id)
+        p = best.parts.get(aff) if found else None
+        acc_app = bool(found and p is not None and p.accepted)
+        acc_sc = bool(found and p is not None and p.full_best_score > p.background_energy and p.full_pixels > 0)
+        rows.append({"object": name, "true": name in job["true"], "found": found, "overlap": ov,
+                     "accepted_appearance": acc_app, "accepted_scores": acc_sc,
+                     "best_score_appearance": None if p is None else p.best_score,
+                     "best_score_full": None if p is None else p.full_best_score,
+                     "background_energy": None if p is None else p.background_energy,
+                     "skill_ok": bool(p is not None and p.skill_output is not None),
+                     "order": best.order if found else None})
+    extra = [o.instance.id for o in res.objects if o.instance.id not in used]
+    return {**job, "objects_result": rows, "extra_instances": len(extra),
+            "extra_accepted": sum(1 for o in res.objects if o.instance.id not in used and o.accepted),
+            "seconds": secs}
+
+
+def summarise(results: list[dict]) -> dict:
+    out = {}
+    for mode in ("appearance", "scores"):
+        k = f"accepted_{mode}"
+        per = {}
+        for aff in (*SKILL_PARTS, "all"):
+            rs = [r for r in results if aff == "all" or r["part"] == aff]
+            tr = [o for r in rs for o in r["objects_result"] if o["true"]]
+            ds = [o for r in rs for o in r["objects_result"] if not o["true"]]
+            succ = [all(o[k] for o in r["objects_result"] if o["true"]) and
+                    not any(o[k] for o in r["objects_result"] if not o["true"]) for r in rs]
+            per[aff] = {"composites": len(rs), "true_objects": len(tr), "distractors": len(ds),
+                        "true_accepted": float(np.mean([o[k] for o in tr])) if tr else None,
+                        "distractors_rejected": float(np.mean([not o[k] for o in ds])) if ds else None,
+                        "scene_success": float(np.mean(succ)) if succ else None}
+        dist_cls = defaultdict(list)
+        for r in results:
+            for o in r["objects_result"]:
+                if not o["true"]:
+                    dist_cls[o["object"].rsplit("_", 1)[0]].append(not o[k])
+        per["distractor_rejected_by_class"] = {c: float(np.mean(v)) for c, v in sorted(dist_cls.items())}
+        out[mode] = per
+    out["instances_found"] = float(np.mean([o["found"] for r in results for o in r["objects_result"]]))
+    out["extra_instances"] = int(sum(r["extra_instances"] for r in results))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=None, help="UMD_i root (default: affcorrs.eval.umdi.default_data_root())")
+    ap.add_argument("--backbone", default="vgg16_hed")
+    ap.add_argument("--limit", type=int, default=0, help="only the first N composites (0 = all)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--shard", default="0/1", metavar="I/N", help="run only composites i, i+N, ... (merge with --merge)")
+    ap.add_argument("--merge", nargs="*", metavar="JSON", help="merge shard outputs instead of running")
+    ap.add_argument("--out", required=True, help="JSON output file")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    from affcorrs import AffCorrs
+    from affcorrs.eval.umdi import load_dataset
+    if args.merge:
+        results = [r for f in args.merge for r in json.loads(Path(f).read_text())["composites"]]
+        return report(args, results, sum(json.loads(Path(f).read_text())["seconds"] for f in args.merge))
+    samples = load_dataset(args.data)
+    s_by_name = {s.name: s for s in samples}
+    jobs = plan(samples, args.seed)
+    if args.limit:
+        jobs = jobs[:args.limit]
+    i_shard, n_shard = (int(v) for v in args.shard.split("/"))
+    jobs = jobs[i_shard::n_shard]
+    model = AffCorrs.from_pretrained(args.backbone)
+    cache: dict = {}
+    results = []
+    t0 = time.perf_counter()
+    for i, job in enumerate(jobs):
+        r = run(job, model, s_by_name, cache)
+        results.append(r)
+        flags = " ".join(f"{o['object']}{'*' if o['true'] else ''}:{'A' if o['accepted_appearance'] else 'r'}"
+                         for o in r["objects_result"])
+        print(f"[{i + 1}/{len(jobs)}] {job['part']} from {job['support']}: {flags} ({r['seconds']:.1f} s)", flush=True)
+    return report(args, results, time.perf_counter() - t0)
+
+
+def report(args, results: list[dict], seconds: float) -> int:
+    from affcorrs.io import save_json
+
+    summary = summarise(results)
+    save_json(args.out, {"command": " ".join(sys.argv), "backbone": args.backbone, "seed": args.seed,
+                         "seconds": seconds, "summary": summary, "composites": results})
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+    for mode in ("appearance", "scores"):
+        for aff in (*SKILL_PARTS, "all"):
+            v = summary[mode][aff]
+            print(f"{mode:10s} {aff:8s} composites {v['composites']:3d}: true accepted {fmt(v['true_accepted'])} "
+                  f"({v['true_objects']}), distractors rejected {fmt(v['distractors_rejected'])} "
+                  f"({v['distractors']}), scene success {fmt(v['scene_success'])}")
+        print(f"{mode:10s} distractors rejected by class: "
+              + ", ".join(f"{c} {r:.2f}" for c, r in summary[mode]["distractor_rejected_by_class"].items()))
+    print(f"instances found {summary['instances_found']:.3f}, extra instances {summary['extra_instances']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""Calibration as data: the constants a backbone's registry entry carries, with their origin.
+
+The paper's constants (temperatures 0.2 / 0.02, the background energy K_Q / (2 K_T), the
+CRF kernels) were chosen for DINO's similarity distribution.  A backbone with other
+features needs its own, fitted on a benchmark; a :class:`Calibration` is that fit as a
+frozen record: the :class:`~affcorrs.config.Config` values, and what produced them (the
+data, the objective, the command, the commit) with the in-sample and held-out figures.
+Every report that uses a calibrated backbone prints it beside its rows, labelled
+"constants fitted on UMD_i".
+
+The background energy is stored as its factor of K_Q / (2 K_T)
+(``Config.background_factor``), never as an absolute value, so overriding K_T keeps the
+fitted rule instead of the fitted number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from ..config import Config
+from ..errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Constants fitted for one backbone, and where they come from.
+
+    Attributes:
+        values: Config keys -> values, applied over the paper defaults and under any
+            user config (checked to form a valid Config when the record is made).
+        data: what they were fitted on (benchmark, pairs, masks, CRF on or off).
+        objective: the quantity maximised.
+        command: the command that produced them.
+        commit: the commit of affcorrs that ran it.
+        in_sample: figures of the fitted constants on the data they were fitted on.
+        held_out: the held-out estimate of the same figures (and how it was held out).
+        notes: anything else a reader needs (choices made outside the grid, ...).
+    """
+
+    values: Mapping[str, Any]
+    data: str
+    objective: str
+    command: str
+    commit: str
+    in_sample: Mapping[str, float] = field(default_factory=dict)
+    held_out: Mapping[str, float] = field(default_factory=dict)
+    notes: str = ""
+
+    def __post_init__(self) -> None:
+        if "background_energy" in self.values:
+            raise ConfigError("a calibration stores the background energy as background_factor "
+                              "(a multiple of K_Q / (2 K_T)), not as background_energy",
+                              "store background_factor = energy * 2 K_T / K_Q")
+        Config.from_dict(dict(self.values), source="calibration")  # unknown keys / bad values raise
+        object.__setattr__(self, "values", MappingProxyType(dict(self.values)))
+        object.__setattr__(self, "in_sample", MappingProxyType(dict(self.in_sample)))
+        object.__setattr__(self, "held_out", MappingProxyType(dict(self.held_out)))
+
+    def config(self, **overrides: Any) -> Config:
+        """The paper defaults, these values, then ``overrides`` (unknown keys rejected)."""
+        return Config.from_dict({**self.values, **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"values": {k: list(v) if isinstance(v, tuple) else v for k, v in self.values.items()},
+                "data": self.data, "objective": self.objective, "command": self.command, "commit": self.commit,
+                "in_sample": dict(self.in_sample), "held_out": dict(self.held_out), "notes": self.notes}
+
+
+#: ``vgg16_hed``'s calibration (README "Calibration").
+VGG16_HED = Calibration(
+    values={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
+            "keypoint_layer": 9, "bf16": False, "color_weight": 0.5, "color_sigma": 10.0,
+            "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
+            "geometry_weight": 0.35, "n_target_clusters": 40,
+            "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
+            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
+            "crf_bilateral_compat": 3.0},
+    data=("UMD_i (94 samples): every intra-class (1606) and inter-class (6040) pair, dataset object "
+          "masks as the target foreground, no CRF (score maps thresholded at the background energy)"),
+    objective="mean of the intra- and inter-class mean IoU (each the mean over affordances)",
+    command=("python bench/calibrate.py --fit both --color 0.5 --depth 0,0.75,1.0 --geometry 0.35 --kt 40 "
+             "--tau-qt 5,10 --tau-tr 0.1,0.2 --bg-factors 0.25,0.35,0.5  (colour and geometry from "
+             "--fit both --color 0,0.5,0.7 --geometry 0.35,0.5 --kt 40 --tau-qt 5,10 --tau-tr 0.1,0.2 "
+             "--bg-factors 0.25,0.35,0.5,0.7)"),
+    commit="fa323e3",
+    in_sample={"intra_mean_iou": 0.751, "inter_mean_iou": 0.636},
+    held_out={"intra_mean_iou": 0.751, "inter_mean_iou": 0.637,
+              "how": "leave-one-class-out: for each target class, constants chosen on the pairs that "
+                     "involve that class neither as support nor as target"},
+    notes=("layer 9 + 12 hypercolumns chosen by bench/probe_vgg_layers.py; the CRF kernels were chosen on "
+           "the first 400 intra-class pairs (with the CRF on), not held out"),
+)

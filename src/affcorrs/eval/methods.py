@@ -1,0 +1,178 @@
+"""The methods the UMD_i harness scores, one strategy class each.
+
+A method turns a prepared support part and a prepared target into a prediction and
+its metrics.  The :class:`~affcorrs.eval.harness.PairRunner` owns the caches (image
+features, targets) and the order of work; a method only says what it needs from them:
+
+* :class:`AffCorrsMethod` -- the paper's method through the pipeline's one scoring path
+  (:func:`affcorrs.scoring.score_part` -> :func:`affcorrs.scoring.mask_from_scores`);
+  for the swept variants the score map is thresholded over a grid instead
+  (:mod:`affcorrs.eval.sweep`);
+* :class:`WholeObjectMethod` -- the floor: predict the whole target foreground;
+* :class:`NearestNeighbourMethod` -- per-descriptor nearest neighbours (:mod:`baselines`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from ..descriptors import patch_to_pixels, pixel_to_patch_mask
+from ..errors import InputError
+from ..scoring import mask_from_scores, matched_centroids, score_part
+from . import baselines
+from .sweep import threshold_curves
+
+if TYPE_CHECKING:
+    from .harness import PairRunner, TargetEntry
+
+__all__ = ["METHODS", "AffCorrsMethod", "Method", "NearestNeighbourMethod", "WholeObjectMethod", "make_method"]
+
+
+class Method:
+    """A benchmark method (subclasses override what they need)."""
+
+    name = ""
+    #: whether the support image is described at all (whole-object needs no support)
+    uses_support = True
+
+    def needs_model(self, target_mask: str) -> bool:
+        return True
+
+    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+        """Per-target data beyond the pipeline Target (called once per target)."""
+
+    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+        """Part -> whatever :meth:`predict` takes, and part -> why it could not be prepared."""
+        return {}, {}
+
+    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+                gt: np.ndarray) -> dict[str, Any]:
+        """``{"iou", "fw"}`` (or the sweep's curves) of one pair."""
+        raise NotImplementedError
+
+
+class AffCorrsMethod(Method):
+    name = "affcorrs"
+
+    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+        """All parts in one call; on a refused part, part by part to isolate it.
+
+        Returns part -> ``(Support, part name)`` and notes.  ``obj``/``depth`` give the
+        support's object frame in geometry mode (as for targets).
+        """
+        model = runner.model
+        notes: dict[str, str] = {}
+        try:
+            sup = model.prepare_support(feats, parts=dict(masks), object_mask=obj, depth=depth)
+            parts = {a: (sup, a) for a in sup.parts}
+            runner.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
+        except InputError:
+            parts = {}
+            for a, m in masks.items():
+                try:
+                    sup = model.prepare_support(feats, parts={a: m}, object_mask=obj, depth=depth)
+                except InputError as exc:
+                    notes[a] = exc.message
+                    continue
+                parts[a] = (sup, a)
+                runner.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
+        return parts, notes
+
+    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+                gt: np.ndarray) -> dict[str, Any]:
+        cfg = runner.model.config
+        tgt = entry.target
+        t0 = time.perf_counter()
+        sup, aff = part
+        key = (id(sup), id(tgt))  # both live in caches for the whole support group
+        F_T = runner.ft_memo.get(key)
+        if F_T is None:
+            F_T = runner.ft_memo[key] = matched_centroids(sup, tgt)
+        smap = score_part(sup, aff, tgt, F_T).scores
+        t0 = runner.timer.add("matching", t0)
+        if runner.grid is not None:
+            return runner.curves(smap, gt)
+        mask = mask_from_scores(smap, cfg.resolved_background_energy, cfg.crf_params(), tgt.image)
+        runner.timer.add("crf" if cfg.crf else "threshold", t0)
+        iou, fw = runner.metrics(mask, gt)
+        return {"iou": iou, "fw": fw}
+
+
+class WholeObjectMethod(Method):
+    name = "whole-object"
+    uses_support = False
+
+    def needs_model(self, target_mask: str) -> bool:
+        return target_mask != "object"  # with object masks the dataset mask is the prediction
+
+    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+        if obj is not None:
+            entry.whole = baselines.whole_object_mask(obj)
+        else:
+            tgt = entry.target
+            entry.whole = (patch_to_pixels(tgt.foreground.float(), tgt.grid, entry.size) > 0.5).numpy()
+        entry.target = None  # only the foreground is needed
+
+    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+                gt: np.ndarray) -> dict[str, Any]:
+        key = (entry.name, aff)
+        if key not in runner.whole_memo:  # independent of the support
+            runner.whole_memo[key] = runner.metrics(entry.whole, gt)
+        iou, fw = runner.whole_memo[key]
+        return {"iou": iou, "fw": fw}
+
+
+class NearestNeighbourMethod(Method):
+    name = "nearest-neighbour"
+
+    def __init__(self, footprint: str = "cell") -> None:
+        if footprint not in baselines.FOOTPRINTS:
+            raise InputError(f"unknown footprint {footprint!r}", f"choose one of {', '.join(baselines.FOOTPRINTS)}")
+        self.footprint = footprint
+
+    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+        entry.fg_desc = feats.desc[entry.target.foreground].to(torch.float16)
+
+    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+        parts, notes = {}, {}
+        for a, m in masks.items():
+            q = pixel_to_patch_mask(torch.from_numpy(m), feats.grid)
+            if bool(q.any()):
+                parts[a] = feats.desc[q]
+            else:
+                notes[a] = "support part smaller than one patch"
+        return parts, notes
+
+    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+                gt: np.ndarray) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        tgt = entry.target
+        marked = torch.zeros(tgt.grid.n, dtype=torch.bool)
+        idx = torch.nonzero(tgt.foreground, as_tuple=False)[:, 0]
+        marked[idx] = baselines.nearest_neighbour_marks(part, entry.fg_desc)
+        pred = baselines.marks_to_mask(marked, tgt.grid, entry.size, self.footprint)
+        runner.timer.add("nn_matching", t0)
+        iou, fw = runner.metrics(pred, gt)
+        return {"iou": iou, "fw": fw}
+
+
+METHODS: tuple[str, ...] = (AffCorrsMethod.name, WholeObjectMethod.name, NearestNeighbourMethod.name)
+
+
+def make_method(name: str, footprint: str = "cell") -> Method:
+    """The strategy for method ``name`` (InputError listing the methods otherwise)."""
+    if name == AffCorrsMethod.name:
+        return AffCorrsMethod()
+    if name == WholeObjectMethod.name:
+        return WholeObjectMethod()
+    if name == NearestNeighbourMethod.name:
+        return NearestNeighbourMethod(footprint)
+    raise InputError(f"unknown method {name!r}", f"choose one of {', '.join(METHODS)}")

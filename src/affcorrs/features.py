@@ -1,0 +1,180 @@
+"""One image -> its dense descriptors: the backbone pass and the descriptor assembly.
+
+Section 3.1: descriptors are the backbone's ``facet`` at ``layer`` on a patch grid of
+stride ``stride`` at ``load_size``, log-binned (Amir et al. 2021) and L2-normalised.
+The offline backbones may append two cue blocks (``Config.color_weight``,
+``Config.depth_weight``, see :func:`append_cue`); with both weights 0 the descriptors are
+exactly the paper's.
+
+:func:`describe` is a pure function of the image, its depth, the backbone and the
+config; :class:`ImageFeatures` is stamped with the backbone name and the config it was
+made under, so a later stage can refuse features made under another set-up.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .backbones.base import Backbone, BackboneSpec, PatchGrid
+from .config import DESCRIBE_KEYS, Config
+from .descriptors import (color_embedding, depth_relief, kernel_embedding, l2_normalize, log_bin, patch_colors,
+                          patch_depths, resized_shape)
+from .errors import InputError
+from .io import load_depth, load_image
+
+log = logging.getLogger(__name__)
+RELIEF_FEATURES = 256  # size of the depth-relief embedding (Config.depth_weight)
+
+
+@dataclass
+class ImageFeatures:
+    """Dense descriptors of one image.
+
+    Attributes:
+        image: ``(H, W, 3)`` uint8 RGB at the original resolution.
+        grid: the patch grid (of the resized image).
+        desc: ``(N, D)`` float32 unit-norm part descriptors (N = grid.n).
+        saliency: ``(N,)`` float32 in [0, 1], or None (backbone without saliency).
+        keypoint_desc: ``(N, D_k)`` unit-norm keypoint descriptors, or None.
+        seconds: time of the forward pass and the binning.
+        has_depth_cue: ``desc`` carries a depth-relief block made from a depth image.
+        backbone: the registry name of the backbone that made them.
+        config: the config they were made under (only :data:`DESCRIBE_KEYS` matter).
+    """
+
+    image: np.ndarray
+    grid: PatchGrid
+    desc: torch.Tensor
+    saliency: torch.Tensor | None
+    keypoint_desc: torch.Tensor | None
+    seconds: dict[str, float] = field(default_factory=dict)
+    has_depth_cue: bool = False
+    backbone: str = ""
+    config: Config | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return (int(self.image.shape[0]), int(self.image.shape[1]))
+
+    def check_made_by(self, backbone: str, config: Config, what: str = "these features") -> None:
+        """Raise InputError unless these features were made by ``backbone`` under ``config``'s
+        descriptor settings (:data:`affcorrs.config.DESCRIBE_KEYS`)."""
+        if self.backbone != backbone:
+            raise InputError(f"{what} were computed with backbone {self.backbone or '(unknown)'!r}, "
+                             f"not {backbone!r}", "describe the image with the model that uses it")
+        diff = [] if self.config is None else self.config.differing(config, DESCRIBE_KEYS)
+        if self.config is None or diff:
+            raise InputError(f"{what} were computed under other descriptor settings "
+                             f"({', '.join(diff) if diff else 'unknown config'})",
+                             "describe the image with the model that uses it")
+
+
+def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any, *, depth: Any = None,
+             keypoints: bool = False, saliency: bool | None = None, name: str = "image") -> ImageFeatures:
+    """Descriptors (and saliency) of one image, from one backbone pass.
+
+    Args:
+        backbone, spec: the network and its registry entry.
+        config: the descriptor settings (:data:`~affcorrs.config.DESCRIBE_KEYS`).
+        image: path, PIL image or ``(H, W, 3)`` uint8.
+        depth: optional ``(H, W)`` depth (array, or 16-bit PNG path in mm) for the
+            depth-relief cue (``depth_weight > 0``); without it that cue's block is zero.
+        keypoints: also compute the keypoint-layer descriptors.
+        saliency: compute the backbone's saliency (default: when it has one).
+        name: how errors name the image.
+
+    Returns:
+        ImageFeatures stamped with ``spec.name`` and ``config``.
+    """
+    cfg = config
+    img = load_image(image, name=name, max_pixels=cfg.max_pixels)
+    H0, W0 = img.shape[:2]
+    Hr, Wr = resized_shape(H0, W0, cfg.load_size)
+    t0 = time.perf_counter()
+    x = torch.from_numpy(img).permute(2, 0, 1).float().div_(255)[None]
+    x = F.interpolate(x, size=(Hr, Wr), mode="bilinear", align_corners=False, antialias=True)[0]
+    want_sal = spec.has_saliency if saliency is None else (saliency and spec.has_saliency)
+    layers = [cfg.layer, *cfg.extra_layers]
+    if keypoints and cfg.keypoint_layer not in layers:
+        layers.append(cfg.keypoint_layer)
+    out = backbone.extract(x, layers=tuple(layers), facet=cfg.facet, saliency=want_sal,
+                           **({"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}))
+    t1 = time.perf_counter()
+    grid = out.grid
+    layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)],
+                                log_binned=cfg.log_bin)
+    desc = layer_desc
+    if cfg.color_weight > 0:
+        desc = append_cue(desc, color_embedding(patch_colors(x, grid), cfg.color_sigma, seed=cfg.seed),
+                          cfg.color_weight)
+    if cfg.depth_weight > 0:
+        desc = append_cue(desc, relief_embedding(depth, grid, (H0, W0), cfg, name), cfg.depth_weight)
+    kp = None
+    if keypoints:  # keypoints match on the keypoint layer alone (no cue blocks)
+        same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
+        kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
+    t2 = time.perf_counter()
+    sal = out.saliency.reshape(-1) if out.saliency is not None else None
+    return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1},
+                         has_depth_cue=cfg.depth_weight > 0 and depth is not None, backbone=spec.name, config=cfg)
+
+
+def relief_embedding(depth: Any, grid: PatchGrid, size: tuple[int, int], config: Config,
+                     name: str = "image") -> torch.Tensor:
+    """``(grid.n, 256)`` embedding of the depth relief (:func:`affcorrs.descriptors.depth_relief`).
+
+    Zero rows without depth, and for patches with less than half their pixels valid.
+
+    Args:
+        depth: ``(H, W)`` depth (array or 16-bit PNG path, mm) of the original image, or None.
+        grid: the patch grid of the resized image.
+        size: ``(H, W)`` of the original image (the depth must have it).
+    """
+    if depth is None:
+        log.info("%s has no depth: the depth cue (depth_weight %g) is off for it", name, config.depth_weight)
+        return torch.zeros(grid.n, RELIEF_FEATURES)
+    z = torch.from_numpy(load_depth(depth, size, name=f"depth of the {name}"))
+    z = F.interpolate(z[None, None], size=grid.input_size, mode="nearest")[0, 0]  # nearest: keeps holes at 0
+    mm, valid = patch_depths(z, grid)
+    relief = depth_relief(mm, valid, grid.shape, config.depth_scale)
+    return kernel_embedding(relief[:, None], config.depth_sigma, RELIEF_FEATURES, seed=config.seed) * valid[:, None]
+
+
+def combine_layers(maps: Sequence[torch.Tensor], log_binned: bool) -> torch.Tensor:
+    """One descriptor per patch from one or more ``(h, w, D_i)`` layer maps.
+
+    Each map is optionally log-binned, L2-normalised, and the maps are concatenated
+    with equal weight, then normalised again.  Returns ``(h*w, sum D)`` unit-norm.
+    """
+    outs = []
+    for m in maps:
+        h, w, _ = m.shape
+        mm = log_bin(m).reshape(h * w, -1) if log_binned else m.reshape(h * w, -1).clone()
+        outs.append(l2_normalize(mm, inplace=True))
+    d = outs[0] if len(outs) == 1 else l2_normalize(torch.cat(outs, dim=1), inplace=True)
+    return d.contiguous()
+
+
+def append_cue(desc: torch.Tensor, z: torch.Tensor, weight: float) -> torch.Tensor:
+    """Unit-norm ``[desc, weight * z]``: how the colour and depth cues join the descriptor.
+
+    With unit-norm ``desc`` and ``z`` a unit-norm kernel embedding
+    (:func:`affcorrs.descriptors.kernel_embedding`), the cosine of two such descriptors is
+    ``(cos_desc + weight^2 k) / (1 + weight^2)``; a zero ``z`` (a cue missing for this
+    image) leaves ``desc`` as it is.
+
+    Args:
+        desc: ``(N, D)`` unit-norm descriptors.
+        z: ``(N, E)`` unit-norm (or zero) rows.
+
+    Returns:
+        ``(N, D + E)`` unit-norm.
+    """
+    return l2_normalize(torch.cat([desc, z * weight], dim=1), inplace=True)

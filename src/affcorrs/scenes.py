@@ -1,0 +1,490 @@
+"""Scenes with several objects: instances, per-object transfer, distractor rejection, order.
+
+The paper's multi-object robot setting (Section 4.2) holds several objects that truly
+correspond to the query and distractors that do not; a run succeeds when every
+corresponding object is used and no distractor is touched.  This module
+
+1. splits the target foreground into object instances (:func:`find_instances`): with depth,
+   the connected components of the points above the fitted support plane are the object
+   cores, and the rest of the foreground (flat parts within sensor noise of the table,
+   e.g. knife blades) joins the nearest core of its foreground component; without depth,
+   the connected components of the foreground;
+2. transfers the support's parts to each instance as its own target (its own crop, its own
+   foreground = the instance mask, its own clustering), so that one object's clusters never
+   absorb another's (:func:`transfer_scene`);
+3. rejects distractors with the method's own decision rule (:func:`part_match`): the CRF
+   (or the threshold without it) gives a pixel to a part when its cluster's score
+   ``S = V_QT * P_TQ`` beats the background energy; an object is a *likely match* for a part
+   when at least one of its clusters does (``max_k S_k > background_energy``) and the part's
+   final mask on the object is non-empty.  An object matching no part is rejected, with the
+   reason, and gets no part and no skill.
+
+   The scores that decide are those of the *appearance* similarity (``decision="appearance"``,
+   the default): the same model with the object-relative geometry term off
+   (``geometry_weight = 0``, the paper's own ``sim``; colour and depth-relief cues kept).
+   With the geometry term on (``vgg16_hed``'s calibration), each object is transferred in its
+   own principal-axes frame and ``sim`` rewards the same place in the frame, so every
+   object, a bowl included, has a cluster at the place of a knife's handle that maps back
+   onto the handle (``P_TQ`` near 1): place says *where* the part is on an object that
+   corresponds, never *whether* it corresponds.  The masks still come from the full model.
+   For a model without the geometry term both are the same scores.  ``decision="scores"``
+   uses the full model's scores (measured for comparison in ``bench/skills_composites.py``);
+4. orders the accepted objects for execution: highest first (the paper's "next grasp" is the
+   object with the highest point), by the 95th percentile of height above the support plane;
+   without depth, by the best part score.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import InputError, SkillError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Instance", "ObjectResult", "PartMatch", "SceneConfig", "SceneResult", "SceneSupport", "SupportPlane",
+           "decision_model", "find_instances", "fit_support_plane", "part_match", "prepare_scene_support",
+           "transfer_scene"]
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Constants of the scene step (fixed by their physical meaning, not fitted).
+
+    Attributes:
+        min_instance_frac: instances smaller than this fraction of the image are noise.
+        min_instance_px: ... and smaller than this many pixels.
+        crop_margin: each instance's crop is its bounding box grown by this fraction of the
+            box's longer side on every side (context for the CRF and the backbone).
+        plane_tol_m: RANSAC inlier tolerance of the support plane (metres along the ray).
+        height_margin_m: height above the plane that makes a point an object point; None =
+            ``max(0.004, 3.5 robust sigmas of the plane residuals)``.
+        max_height_m: points higher than this above the plane are not objects (hands, arms).
+        order_quantile: quantile of an instance's heights used as its top (robust maximum).
+    """
+
+    min_instance_frac: float = 0.002
+    min_instance_px: int = 150
+    crop_margin: float = 0.25
+    plane_tol_m: float = 0.005
+    height_margin_m: float | None = None
+    max_height_m: float = 0.5
+    order_quantile: float = 0.95
+
+
+@dataclass
+class SupportPlane:
+    """The fitted support surface.
+
+    Attributes:
+        height: ``(H, W)`` float metres above the plane (0 where depth is invalid).
+        valid: ``(H, W)`` bool valid depth.
+        margin: height threshold used for object points (metres).
+        normal: ``(3,)`` world unit normal (towards the camera side) when a camera was given.
+    """
+
+    height: np.ndarray
+    valid: np.ndarray
+    margin: float
+    normal: np.ndarray | None = None
+
+
+@dataclass
+class Instance:
+    """One object of the scene: ``mask`` ``(H, W)`` bool, ``bbox`` (row0, col0, row1, col1)
+    exclusive, ``height`` (robust top above the plane, metres; None without depth),
+    ``source`` ``depth`` (has a core above the plane), ``flat`` (foreground only) or
+    ``components`` (no depth)."""
+
+    id: int
+    mask: np.ndarray
+    bbox: tuple[int, int, int, int]
+    height: float | None
+    source: str
+
+
+@dataclass
+class PartMatch:
+    """One part on one object: the decision and its evidence.
+
+    Attributes:
+        mask: ``(H, W)`` bool part mask on the full image (inside the instance).
+        score_map: ``(h, w)`` float32 score map S on the instance's crop.
+        best_score: highest cluster score ``max_k S_k`` of the object's clusters, in the
+            deciding model (see the module docstring).
+        background_energy: the CRF background energy (the threshold).
+        accepted: best_score > background_energy and the mask is non-empty.
+        reason: why not, when not.
+        skill: skill name bound to the part (None = no skill).
+        skill_output: the skill's ``to_dict()``; None when not run.
+        skill_error: the SkillError message when the skill could not act.
+        full_best_score, full_pixels: the full model's best cluster score and mask pixels on
+            the object (the evidence of ``decision="scores"``, kept for comparison).
+    """
+
+    mask: np.ndarray
+    score_map: np.ndarray
+    best_score: float
+    background_energy: float
+    accepted: bool
+    reason: str | None
+    skill: str | None = None
+    skill_output: dict | None = None
+    skill_error: str | None = None
+    full_best_score: float | None = None
+    full_pixels: int = 0
+
+    @property
+    def pixels(self) -> int:
+        return int(self.mask.sum())
+
+
+@dataclass
+class ObjectResult:
+    """Per object: instance, per-part matches, the decision and the execution order (1 = first)."""
+
+    instance: Instance
+    parts: dict[str, PartMatch]
+    accepted: bool
+    reason: str | None
+    order: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        inst = self.instance
+        return {
+            "id": inst.id, "bbox": {"row0": inst.bbox[0], "col0": inst.bbox[1], "row1": inst.bbox[2],
+                                    "col1": inst.bbox[3]},
+            "pixels": int(inst.mask.sum()), "height_m": inst.height, "instance_source": inst.source,
+            "accepted": self.accepted, "reason": self.reason, "order": self.order,
+            "parts": {n: {"accepted": p.accepted, "reason": p.reason, "pixels": p.pixels,
+                          "best_score": p.best_score, "background_energy": p.background_energy,
+                          "full_model_best_score": p.full_best_score,
+                          "skill": p.skill, "skill_output": p.skill_output, "skill_error": p.skill_error}
+                      for n, p in self.parts.items()},
+        }
+
+
+@dataclass
+class SceneResult:
+    """What :func:`transfer_scene` returns: ``objects`` in instance order, ``plane`` (or None)."""
+
+    objects: list[ObjectResult]
+    plane: SupportPlane | None
+    foreground: np.ndarray
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def accepted(self) -> list[ObjectResult]:
+        """Accepted objects in execution order."""
+        return sorted((o for o in self.objects if o.accepted), key=lambda o: o.order)
+
+    def part_masks(self) -> dict[str, np.ndarray]:
+        """Part name -> ``(H, W)`` bool union over the accepted objects."""
+        out: dict[str, np.ndarray] = {}
+        for o in self.objects:
+            for n, p in o.parts.items():
+                m = out.setdefault(n, np.zeros_like(self.foreground))
+                if p.accepted:
+                    m |= p.mask
+        return out
+
+
+# --------------------------------------------------------------------------- support plane and instances
+
+
+def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConfig | None = None) -> SupportPlane:
+    """The dominant plane of a depth map and every pixel's height above it.
+
+    RANSAC in inverse depth over pixel coordinates
+    (:func:`affcorrs.foreground.fit_plane_inverse_depth`, no intrinsics needed) finds the
+    table's inliers; with a ``camera`` they are back-projected and a metric 3D plane is
+    fitted to them by least squares, so heights are distances to the plane; without one,
+    heights are measured along the ray.
+
+    Args:
+        depth_m: ``(H, W)`` float metres, 0 / NaN invalid.
+        camera: :class:`affcorrs.skills.Camera` or None.
+    """
+    from .foreground import fit_plane_inverse_depth
+
+    cfg = config or SceneConfig()
+    z = np.asarray(depth_m, np.float64)
+    valid = np.isfinite(z) & (z > 0)
+    if valid.sum() < 50:
+        raise InputError(f"the target depth has only {int(valid.sum())} valid pixels",
+                         "pass a denser depth map registered to the target image")
+    r, c = np.nonzero(valid)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(r.size, size=min(r.size, 4000), replace=False)
+    p, _ = fit_plane_inverse_depth(c[pick].astype(float), r[pick].astype(float), z[r[pick], c[pick]],
+                                   tol=cfg.plane_tol_m, iters=256, rng=rng)
+    rows, cols = np.mgrid[0:z.shape[0], 0:z.shape[1]].astype(np.float64)
+    plane_z = 1.0 / np.maximum(p[0] * cols + p[1] * rows + p[2], 1e-12)
+    height = np.where(valid, plane_z - z, 0.0)  # along the ray, > 0 = closer than the table
+    normal = None
+    inl = valid & (np.abs(height) < cfg.plane_tol_m)
+    if camera is not None and inl.sum() >= 3:
+        ir, ic = np.nonzero(inl)
+        sub = rng.choice(ir.size, size=min(ir.size, 20000), replace=False)
+        P = camera.to_world(camera.backproject(ic[sub], ir[sub], z[ir[sub], ic[sub]]))
+        centre = P.mean(0)
+        n = np.linalg.svd(P - centre, full_matrices=False)[2][2]
+        cam_centre = camera.T[:3, 3]
+        if n @ (cam_centre - centre) < 0:
+            n = -n
+        W, _ = camera.world_points(z)
+        height = np.zeros_like(z)
+        height[valid] = (W - centre) @ n
+        normal = n
+        inl = valid & (np.abs(height) < cfg.plane_tol_m)
+    res = height[inl]
+    sigma = 1.4826 * float(np.median(np.abs(res - np.median(res)))) if res.size else 0.0
+    margin = cfg.height_margin_m if cfg.height_margin_m is not None else max(0.004, 3.5 * sigma)
+    return SupportPlane(height, valid, float(margin), normal)
+
+
+def find_instances(image: np.ndarray, depth_m: np.ndarray | None = None, camera: Any = None,
+                   foreground: np.ndarray | None = None, config: SceneConfig | None = None
+                   ) -> tuple[list[Instance], np.ndarray, SupportPlane | None]:
+    """Split the scene's foreground into object instances.
+
+    Args:
+        image: ``(H, W, 3)`` uint8.
+        depth_m: ``(H, W)`` metres (0 / NaN invalid) or None.
+        camera: for metric heights (optional).
+        foreground: ``(H, W)`` bool scene foreground; default
+            :func:`affcorrs.foreground.rgbd_foreground` with depth, else
+            :func:`affcorrs.foreground.image_foreground`.
+
+    Returns:
+        instances (left to right by their first column), the foreground used, the plane (None
+        without depth).
+    """
+    from . import foreground as fgm
+
+    cfg = config or SceneConfig()
+    H, W = image.shape[:2]
+    min_px = max(cfg.min_instance_px, int(round(cfg.min_instance_frac * H * W)))
+    plane = None
+    if foreground is None:
+        fg = fgm.rgbd_foreground(image, np.nan_to_num(depth_m).astype(np.float32)) if depth_m is not None \
+            else fgm.image_foreground(image)
+    else:
+        fg = np.asarray(foreground, bool)
+        if fg.shape != (H, W):
+            raise InputError(f"target mask is {fg.shape[1]}x{fg.shape[0]} px, the image {W}x{H}",
+                             "pass a mask of the target's size")
+    labels = np.zeros((H, W), np.int32)
+    if depth_m is not None:
+        plane = fit_support_plane(depth_m, camera, cfg)
+        above = plane.valid & (plane.height > plane.margin) & (plane.height < cfg.max_height_m)
+        above = ndimage.binary_opening(above, np.ones((3, 3), bool))  # flying specks and noise
+        if foreground is not None:
+            above &= fg
+        cores, n_cores = ndimage.label(above, np.ones((3, 3), bool))
+        if n_cores:
+            sizes = ndimage.sum_labels(np.ones_like(cores), cores, np.arange(1, n_cores + 1))
+            keep = np.zeros(n_cores + 1, bool)
+            keep[1:] = sizes >= min_px / 4  # a core may be a small tall part of a mostly flat object
+            cores = np.where(keep[cores], cores, 0)
+        region = fg | (cores > 0)
+        comps, n = ndimage.label(region, np.ones((3, 3), bool))
+        next_id = 1
+        for j, sl in enumerate(ndimage.find_objects(comps), start=1):
+            comp = comps[sl] == j
+            ids = np.unique(cores[sl][comp])
+            ids = ids[ids > 0]
+            if ids.size == 0:
+                labels[sl][comp] = next_id
+                next_id += 1
+                continue
+            cc = np.where(comp, cores[sl], 0)
+            # every pixel of the component takes the label of its nearest core pixel
+            _, (ir, ic) = ndimage.distance_transform_edt(cc == 0, return_indices=True)
+            near = cc[ir, ic]
+            for k in ids:
+                labels[sl][comp & (near == k)] = next_id
+                next_id += 1
+    else:
+        labels, _ = ndimage.label(fg, np.ones((3, 3), bool))
+    out: list[Instance] = []
+    objs = ndimage.find_objects(labels)
+    order = sorted(range(len(objs)), key=lambda i: (objs[i][1].start, objs[i][0].start) if objs[i] else (1 << 30, 0))
+    for i in order:
+        sl = objs[i]
+        if sl is None:
+            continue
+        m = labels == i + 1
+        npx = int(m.sum())
+        if npx < min_px:
+            log.debug("instance of %d px dropped (< %d)", npx, min_px)
+            continue
+        h = None
+        src = "components"
+        if plane is not None:
+            hv = plane.height[m & plane.valid]
+            h = float(np.quantile(hv, cfg.order_quantile)) if hv.size else 0.0
+            src = "depth" if (m & (plane.height > plane.margin)).sum() >= min_px / 4 else "flat"
+        out.append(Instance(len(out), m, (sl[0].start, sl[1].start, sl[0].stop, sl[1].stop), h, src))
+    log.info("%d instance(s) (%s)", len(out), ", ".join(f"{o.id}: {int(o.mask.sum())} px {o.source}" for o in out))
+    return out, fg, plane
+
+
+# --------------------------------------------------------------------------- transfer and decision
+
+
+def part_match(best_score: float, background_energy: float, mask_pixels: int) -> tuple[bool, str | None]:
+    """The likely-match rule: the method's own pixel decision, lifted to an object.
+
+    The CRF's unary (and the no-CRF threshold) gives a pixel to the part exactly when its
+    cluster's score S exceeds the background energy.  An object whose clusters all score
+    below it has no pixel the method would call the part, i.e. no likely match; the
+    requirement of a non-empty final mask covers the CRF smoothing such a cluster away.
+    """
+    if not best_score > background_energy:
+        return False, (f"no cluster scores above the background energy (best S = {best_score:.4f} "
+                       f"<= {background_energy:.4f})")
+    if mask_pixels == 0:
+        return False, "the CRF gives no pixel to the part"
+    return True, None
+
+
+def _crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
+    r0, c0, r1, c1 = bbox
+    g = int(np.ceil(margin * max(r1 - r0, c1 - c0))) + 8
+    return max(0, r0 - g), max(0, c0 - g), min(shape[0], r1 + g), min(shape[1], c1 + g)
+
+
+@dataclass
+class SceneSupport:
+    """A support prepared for scenes: ``support`` (full model) and, when the model has the
+    geometry term, ``decision_model`` / ``decision_support`` (geometry off) for the decision."""
+
+    support: Any
+    decision_model: Any = None
+    decision_support: Any = None
+
+
+def decision_model(model: Any) -> Any:
+    """The model whose scores decide: ``model`` with ``geometry_weight = 0`` (same backbone
+    object, no second load), or ``model`` itself when it has no geometry term."""
+    if float(getattr(model.config, "geometry_weight", 0.0)) == 0.0:
+        return model
+    return type(model)(model.backbone, model.config.replace(geometry_weight=0.0), model.backbone_name)
+
+
+def prepare_scene_support(model: Any, image: Any, parts: Mapping[str, Any], depth: Any = None,
+                          decision: str = "appearance") -> SceneSupport:
+    """``model.prepare_support`` for :func:`transfer_scene`, plus the decision model's support."""
+    if decision not in ("appearance", "scores"):
+        raise ValueError(f"decision must be 'appearance' or 'scores', not {decision!r}")
+    sup = model.prepare_support(image, parts=dict(parts), depth=depth)
+    dm = decision_model(model) if decision == "appearance" else model
+    if dm is model:
+        return SceneSupport(sup)
+    return SceneSupport(sup, dm, dm.prepare_support(image, parts=dict(parts), depth=depth))
+
+
+def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndarray | None = None,
+                   camera: Any = None, foreground: np.ndarray | None = None,
+                   skills: Mapping[str, str] | None = None, config: SceneConfig | None = None,
+                   skill_config: Any = None) -> SceneResult:
+    """Transfer every support part to every object of a scene and run the bound skills.
+
+    Args:
+        model: :class:`affcorrs.AffCorrs`.
+        support: :func:`prepare_scene_support` (decides on appearance scores), or a plain
+            ``model.prepare_support`` result (decides on the full model's scores).
+        image: ``(H, W, 3)`` uint8 target scene.
+        depth_m: ``(H, W)`` metres registered to ``image`` (instances by height above the
+            support plane, the depth cue, the skills); None = connected components, no skills.
+        camera: :class:`affcorrs.skills.Camera` (needed by the skills).
+        foreground: optional ``(H, W)`` bool scene foreground.
+        skills: part name -> skill name (:func:`affcorrs.skills.bind`); default the bindings.
+
+    Returns:
+        SceneResult; accepted objects carry an ``order`` (1 = first to execute).
+    """
+    import time
+
+    from .skills.registry import bind, run_skill
+
+    t0 = time.perf_counter()
+    cfg = config or SceneConfig()
+    img = np.asarray(image)
+    H, W = img.shape[:2]
+    if depth_m is not None and np.asarray(depth_m).shape != (H, W):
+        raise InputError(f"target depth is {np.asarray(depth_m).shape[1]}x{np.asarray(depth_m).shape[0]} px, "
+                         f"the target image {W}x{H} px", "the depth map must be registered to the image")
+    instances, fg, plane = find_instances(img, depth_m, camera, foreground, cfg)
+    t1 = time.perf_counter()
+    if isinstance(support, SceneSupport):
+        sup, dmodel, dsup = support.support, support.decision_model, support.decision_support
+    else:
+        sup, dmodel, dsup = support, None, None
+    names = list(sup.parts)
+    binding = dict(skills) if skills is not None else bind(names)
+    objects: list[ObjectResult] = []
+    for inst in instances:
+        r0, c0, r1, c1 = _crop_box(inst.bbox, (H, W), cfg.crop_margin)
+        crop = np.ascontiguousarray(img[r0:r1, c0:c1])
+        cmask = inst.mask[r0:r1, c0:c1]
+        cdepth = None if depth_m is None else np.nan_to_num(np.asarray(depth_m, np.float32)[r0:r1, c0:c1])
+        if cdepth is not None and not (cdepth > 0).any():
+            cdepth = None
+        try:
+            # one backbone pass per object; each model clusters it in its own similarity
+            feats = model.describe(crop, name=f"object {inst.id}", depth=cdepth)
+            res = model.transfer(sup, model.prepare_target(feats, cmask, depth=cdepth))
+            dec = res if dmodel is None else dmodel.transfer(dsup, dmodel.prepare_target(feats, cmask, depth=cdepth))
+        except InputError as exc:  # e.g. an instance smaller than one patch at the load size
+            reason = f"cannot transfer to this object: {exc.message}"
+            objects.append(ObjectResult(inst, {}, False, reason))
+            continue
+        parts: dict[str, PartMatch] = {}
+        for n in names:
+            full = np.zeros((H, W), bool)
+            full[r0:r1, c0:c1] = res.masks[n] & cmask
+            cs = np.asarray(dec.cluster_scores[n])
+            best = float(cs.max()) if cs.size else 0.0
+            ok, why = part_match(best, float(dec.background_energy), int(full.sum()))
+            fcs = np.asarray(res.cluster_scores[n])
+            pm = PartMatch(full if ok else np.zeros((H, W), bool), res.scores[n].astype(np.float32), best,
+                           float(dec.background_energy), ok, why, binding.get(n),
+                           full_best_score=float(fcs.max()) if fcs.size else 0.0, full_pixels=int(full.sum()))
+            parts[n] = pm
+        accepted = any(p.accepted for p in parts.values())
+        reason = None if accepted else "no likely match for any part: " + "; ".join(
+            f"{n}: {p.reason}" for n, p in parts.items())
+        objects.append(ObjectResult(inst, parts, accepted, reason))
+    t2 = time.perf_counter()
+    # skills
+    for o in objects:
+        for n, p in o.parts.items():
+            if not (o.accepted and p.accepted and p.skill):
+                continue
+            if depth_m is None or camera is None:
+                p.skill_error = "no depth or camera: skills need both"
+                continue
+            try:
+                out = run_skill(p.skill, p.mask, np.asarray(depth_m, np.float64) / camera.depth_scale, camera,
+                                part=f"{n} of object {o.instance.id}", config=skill_config)
+                p.skill_output = out.to_dict()
+            except SkillError as exc:
+                p.skill_error = exc.message
+                log.warning("object %d: %s", o.instance.id, exc.message)
+    # order: highest first (paper: next grasp at the highest point); else the best score
+    acc = [o for o in objects if o.accepted]
+    if plane is not None:
+        acc.sort(key=lambda o: -(o.instance.height or 0.0))
+    else:
+        acc.sort(key=lambda o: -max(p.best_score for p in o.parts.values()))
+    for k, o in enumerate(acc, start=1):
+        o.order = k
+    return SceneResult(objects, plane, fg, {"instances": t1 - t0, "transfer": t2 - t1,
+                                            "skills": time.perf_counter() - t2})

@@ -1,0 +1,139 @@
+"""The one path from a prepared support and target to part scores and masks.
+
+Every caller -- :meth:`affcorrs.pipeline.AffCorrs.transfer`, the UMD_i harness, the
+calibration and diagnostic scripts in ``bench/`` -- goes through these functions, so
+the numbers a calibration fits are the numbers the benchmark reports:
+
+1. :func:`matched_centroids` -- the target centroids F_{T,fg} as matched against one
+   support (mirrored into its object frame when the geometry cue is on);
+2. :func:`part_similarities` -- ``sim(F_Q, F_T)`` and ``sim(F_T, F_R)`` of one part;
+3. :func:`affcorrs.matching.scores_from_similarities` -- Eqs. (1)-(4) and ``S``;
+4. :func:`score_map` -- per-cluster scores painted onto the target's pixels;
+5. :func:`mask_from_scores` -- the dense CRF, or the threshold at the background
+   energy (Section 3.1, "Post-processing").
+
+:func:`score_part` chains 1-4 with the temperatures of the support's config.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from .crf import CRFParams, refine
+from .descriptors import Descriptors, patch_to_pixels
+from .errors import InputError
+from .matching import apply_flip_choice, patch_scores, scores_from_similarities, similarity
+
+if TYPE_CHECKING:
+    from .pipeline import Support, Target
+
+
+@dataclass
+class PartScores:
+    """Scores of one support part on one target.
+
+    Attributes:
+        scores: ``(H_T, W_T)`` float32 score map S at the target's resolution (0 on
+            background patches).
+        clusters: ``(K_T,)`` float32 per-cluster scores ``S_{T,fg} = V_QT * P_TQ``.
+    """
+
+    scores: np.ndarray
+    clusters: torch.Tensor
+
+
+def check_pair(support: "Support", target: "Target") -> None:
+    """Raise InputError unless ``support`` and ``target`` were prepared by the same backbone
+    under the same config (the scores of a mixed pair mean nothing)."""
+    if support.backbone != target.backbone:
+        raise InputError(f"the support was prepared with backbone {support.backbone!r} and the target "
+                         f"with {target.backbone!r}", "prepare both with the same model")
+    diff = support.config.differing(target.config)
+    if diff:
+        raise InputError(f"the support and the target were prepared under different configs ({', '.join(diff)})",
+                         "prepare both with the same model")
+
+
+def matched_centroids(support: "Support", target: "Target") -> Descriptors:
+    """F_{T,fg} as matched against ``support``.
+
+    With the object-frame geometry on and ``geometry_flip``, the target frame is
+    mirrored into the support's (:func:`affcorrs.matching.best_flip` against the support
+    object's descriptors); otherwise the centroids as they are.  Compute it once per
+    (support, target) and pass it to :func:`score_part` for every part.
+    """
+    check_pair(support, target)
+    cfg = support.config
+    F_T = target.fg_centroids
+    if F_T.has_geometry and cfg.geometry_flip:
+        F_T = apply_flip_choice(F_T, support.desc[support.object_patches], cfg.geometry_weight)
+    return F_T
+
+
+def part_similarities(support: "Support", part: str, F_T: Descriptors) -> tuple[torch.Tensor, torch.Tensor]:
+    """``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)`` of one support part.
+
+    Args:
+        F_T: :func:`matched_centroids` of the target.
+    """
+    pq = support.part(part)
+    w = support.config.geometry_weight
+    return similarity(pq.centroids, F_T, w), similarity(F_T, support.desc, w)
+
+
+def score_map(clusters: torch.Tensor, target: "Target", size: tuple[int, int] | None = None) -> np.ndarray:
+    """Per-cluster scores on the target's pixels: each patch takes its cluster's score
+    (background patches 0), patches are mapped back to pixels.
+
+    Args:
+        clusters: ``(K_T,)`` scores.
+        size: ``(H, W)`` output size (default the target image's).
+
+    Returns:
+        ``(H, W)`` float32.
+    """
+    size = tuple(target.image.shape[:2]) if size is None else size
+    return patch_to_pixels(patch_scores(clusters, target.labels), target.grid, size).numpy().astype(np.float32)
+
+
+def score_part(support: "Support", part: str, target: "Target", F_T: Descriptors | None = None) -> PartScores:
+    """Eqs. (1)-(4) and ``S = V_QT * P_TQ`` of one support part on one target.
+
+    Args:
+        F_T: :func:`matched_centroids` (computed when None; pass it to share it across parts).
+
+    Returns:
+        PartScores at the target's resolution.
+    """
+    cfg = support.config
+    F_T = matched_centroids(support, target) if F_T is None else F_T
+    sim_qt, sim_tr = part_similarities(support, part, F_T)
+    if cfg.variant == "ptq-only":
+        sim_qt = None
+    elif cfg.variant == "vqt-only":
+        sim_tr = None
+    S = scores_from_similarities(sim_qt, sim_tr, support.part(part).query, cfg.tau_qt, cfg.tau_tr, cfg.variant,
+                                 len(F_T))
+    return PartScores(score_map(S, target), S)
+
+
+def mask_from_scores(scores: np.ndarray, background_energy: float, crf: CRFParams | None = None,
+                     image: np.ndarray | None = None) -> np.ndarray:
+    """Score map -> part mask: the dense CRF (``crf`` given; needs the target ``image``) or
+    ``scores > background_energy`` (``crf`` None).
+
+    Args:
+        scores: ``(H, W)`` float score map.
+        background_energy: the CRF's constant background energy, the threshold without it
+            (``Config.resolved_background_energy``).
+        crf: ``Config.crf_params()``.
+        image: ``(H, W, 3)`` uint8 target image.
+
+    Returns:
+        ``(H, W)`` bool.
+    """
+    return refine(image, scores, background_energy, crf)

@@ -1,0 +1,209 @@
+"""Pinhole camera with OpenCV axes, depth units and a camera-to-world pose.
+
+Pixel ``(u, v)`` (u = column, right; v = row, down) with depth ``z`` (along the optical
+axis, forward) back-projects to camera coordinates
+``X = ((u - cx) z / fx, (v - cy) z / fy, z)`` and to world coordinates
+``pose @ [X, 1]``.  The skills (:mod:`affcorrs.skills`) take world z as up.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Camera", "load_camera", "load_depth_m"]
+
+_KEYS = ("fx", "fy", "cx", "cy", "depth_scale", "pose")
+_REQUIRED = ("fx", "fy", "cx", "cy")
+_ORTHO_TOL = 1e-4  # |R^T R - I| and |det R - 1| allowed in a pose's rotation
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera.
+
+    Attributes:
+        fx, fy: focal lengths in pixels (> 0).
+        cx, cy: principal point in pixels (column, row).
+        depth_scale: metres per unit of the depth image (0.001 for a 16-bit PNG in mm).
+        pose: ``(4, 4)`` camera-to-world rigid transform; None = identity.
+    """
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float = 0.001
+    pose: np.ndarray | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        for k in ("fx", "fy", "cx", "cy", "depth_scale"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not math.isfinite(float(v)):
+                raise InputError(f"camera {k} must be a finite number, got {v!r}", "fix the camera file")
+            object.__setattr__(self, k, float(v))
+        for k in ("fx", "fy", "depth_scale"):
+            if getattr(self, k) <= 0:
+                raise InputError(f"camera {k} must be > 0, got {getattr(self, k)}", "fix the camera file")
+        object.__setattr__(self, "pose", _check_pose(self.pose))
+
+    @property
+    def T(self) -> np.ndarray:
+        """``(4, 4)`` float64 camera-to-world transform (identity when ``pose`` is None)."""
+        return np.eye(4) if self.pose is None else self.pose
+
+    def backproject(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Camera-frame points ``(n, 3)`` of pixels ``u, v`` ``(n,)`` at depth ``z`` ``(n,)`` metres."""
+        z = np.asarray(z, np.float64)
+        return np.stack([(np.asarray(u, np.float64) - self.cx) * z / self.fx,
+                         (np.asarray(v, np.float64) - self.cy) * z / self.fy, z], axis=-1)
+
+    def to_world(self, points: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` camera-frame points -> ``(n, 3)`` world points."""
+        T = self.T
+        return points @ T[:3, :3].T + T[:3, 3]
+
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` world points -> ``(n, 3)`` camera-frame points."""
+        T = self.T
+        return (points - T[:3, 3]) @ T[:3, :3]
+
+    def project(self, points_world: np.ndarray) -> np.ndarray:
+        """``(n, 3)`` world points -> ``(n, 2)`` pixel ``(u, v)`` (NaN behind the camera)."""
+        c = self.to_camera(np.atleast_2d(np.asarray(points_world, np.float64)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(c[:, 2] > 1e-9, c[:, 2], np.nan)
+            return np.stack([self.fx * c[:, 0] / z + self.cx, self.fy * c[:, 1] / z + self.cy], axis=-1)
+
+    def world_points(self, depth_m: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World points of the valid pixels of ``depth_m`` ``(H, W)`` metres (inside ``mask``).
+
+        Returns:
+            ``(n, 3)`` world points and their ``(n, 2)`` int pixel ``(row, col)``.
+        """
+        valid = np.isfinite(depth_m) & (depth_m > 0)
+        if mask is not None:
+            valid &= mask
+        r, c = np.nonzero(valid)
+        return self.to_world(self.backproject(c, r, depth_m[r, c])), np.stack([r, c], axis=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "depth_scale": self.depth_scale,
+                "pose": None if self.pose is None else self.pose.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str = "camera") -> "Camera":
+        """Build from a mapping with keys ``fx, fy, cx, cy`` [, ``depth_scale``, ``pose``]."""
+        if not isinstance(d, Mapping):
+            raise InputError(f"{source}: expected a mapping of {list(_KEYS)}, got {type(d).__name__}",
+                             "write the camera as a JSON/YAML object, e.g. {\"fx\": 525, \"fy\": 525, ...}")
+        unknown = sorted(set(map(str, d)) - set(_KEYS))
+        if unknown:
+            raise InputError(f"{source}: unknown key(s) {unknown}", f"the keys are {list(_KEYS)}")
+        missing = [k for k in _REQUIRED if k not in d]
+        if missing:
+            raise InputError(f"{source}: missing key(s) {missing}", f"give {list(_REQUIRED)} (pixels)")
+        try:
+            return cls(fx=d["fx"], fy=d["fy"], cx=d["cx"], cy=d["cy"],
+                       depth_scale=d.get("depth_scale", 0.001) if d.get("depth_scale") is not None else 0.001,
+                       pose=d.get("pose"))
+        except InputError as exc:
+            raise InputError(f"{source}: {exc.message}", exc.hint) from None
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "Camera":
+        """Read a JSON or YAML camera file (``yaml.safe_load``; JSON is YAML too)."""
+        return load_camera(path)
+
+
+def _check_pose(pose: Any) -> np.ndarray | None:
+    if pose is None:
+        return None
+    try:
+        T = np.asarray(pose, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("camera pose must be a 4 x 4 matrix of numbers", "give pose as 4 rows of 4 numbers") from None
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise InputError(f"camera pose must be a finite 4 x 4 matrix, got shape {T.shape}",
+                         "give pose as 4 rows of 4 numbers (camera-to-world)")
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
+        raise InputError(f"camera pose's last row must be [0, 0, 0, 1], got {T[3].tolist()}",
+                         "give a rigid camera-to-world transform")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > _ORTHO_TOL or abs(np.linalg.det(R) - 1) > _ORTHO_TOL:
+        raise InputError("camera pose's rotation is not a rotation (not orthonormal with det +1)",
+                         "give a rigid camera-to-world transform (no scale, no mirror)")
+    T = T.copy()
+    T.setflags(write=False)
+    return T
+
+
+def load_camera(path: str | Path) -> Camera:
+    """Read and validate a camera file (JSON or YAML with ``fx, fy, cx, cy, depth_scale, pose``).
+
+    Raises:
+        InputError: missing / unreadable file, bad syntax, unknown or missing keys, bad values.
+    """
+    import yaml
+
+    p = Path(path)
+    label = f"camera file {p.name}"
+    if not p.is_file():
+        raise InputError(f"{label}: file not found: {p}", "pass --camera CAM.json (fx, fy, cx, cy, depth_scale, pose)")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{label}: cannot read {p} ({exc})", "check the file") from None
+    try:
+        data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as exc:
+        raise InputError(f"{label}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({exc})",
+                         "fix the file's syntax") from None
+    return Camera.from_dict(data, source=label)
+
+
+def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: str = "depth") -> np.ndarray:
+    """Depth image -> ``(H, W)`` float64 metres using ``camera.depth_scale``; 0 = invalid.
+
+    Integer images (16-bit PNG) are raw units times ``depth_scale``; float inputs
+    (``.npy``, float TIFF, float arrays) are their values times ``depth_scale`` too (use
+    ``depth_scale: 1`` for depth already in metres).  NaN / inf become 0 (invalid).
+
+    Raises:
+        InputError: missing / unreadable / 8-bit / negative / all-invalid depth, or a size
+            other than ``shape``.
+    """
+    from PIL import Image
+
+    from ..io import load_depth
+
+    if isinstance(src, np.ndarray):
+        raw = np.asarray(src, np.float64)
+        if raw.ndim != 2:
+            raise InputError(f"{name} has shape {src.shape}; expected H x W", "pass a single-channel depth map")
+        raw = np.where(np.isfinite(raw), raw, 0.0)
+        if (raw < 0).any():
+            raise InputError(f"{name} has negative values", "depth must be >= 0 (0 = invalid)")
+        if not (raw > 0).any():
+            raise InputError(f"{name} has no valid pixel", "check the depth map")
+        if shape is not None and raw.shape != tuple(shape):
+            raise InputError(f"{name} is {raw.shape[1]}x{raw.shape[0]} px but the image is "
+                             f"{shape[1]}x{shape[0]} px", "the depth map must be registered to the RGB image")
+        return raw * camera.depth_scale
+    z = load_depth(src, shape, name=name).astype(np.float64)  # validates; integer PNGs come back as raw / 1000
+    integer = False
+    if isinstance(src, (str, Path)) and Path(src).suffix.lower() != ".npy":
+        with Image.open(src) as im:
+            integer = im.mode.startswith("I")
+    return z * (1000.0 * camera.depth_scale if integer else camera.depth_scale)

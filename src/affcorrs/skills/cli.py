@@ -1,0 +1,164 @@
+"""``affcorrs skill``: transfer parts to every object of an RGB-D scene and run their skills.
+
+Writes, atomically (nothing on any error): ``skills.json`` (per object: id, bbox, accepted
+or rejected with the reason, per part its skill output in world metres and radians),
+``<part>.png`` (0/255, the part on every accepted object), ``instances.png`` (0 = background,
+k = object k - 1's label, 8 bit), ``object<id>_<part>.png`` per accepted object and part, and
+``skills.png`` (:func:`affcorrs.skills.draw.draw_skills`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+import time
+
+import numpy as np
+
+from ..errors import InputError
+
+log = logging.getLogger(__name__)
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+_RESERVED = {"skills", "instances"}
+
+
+def _pair(flag: str, what: str):
+    def parse(text: str) -> tuple[str, str]:
+        if "=" not in text:
+            raise argparse.ArgumentTypeError(f"{flag} expects PART={what}, got {text!r}")
+        name, val = text.split("=", 1)
+        if not _NAME.match(name) or name in _RESERVED or name.startswith("object"):
+            raise argparse.ArgumentTypeError(f"part name {name!r} must be letters, digits, '_', '-', '.' "
+                                             f"(not {sorted(_RESERVED)} nor object*)")
+        if not val:
+            raise argparse.ArgumentTypeError(f"{flag} {name}= needs a {what}")
+        return name, val
+    return parse
+
+
+def add_skill_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``affcorrs skill``."""
+    p = sub.add_parser(
+        "skill", help="transfer parts to every object of an RGB-D scene and run their skills (grasp, contain)",
+        description="Split TARGET into objects, transfer each --part of SUPPORT to each object on its own, "
+                    "reject objects with no likely match, and run the skill bound to each part (grasp, wrap-grasp "
+                    "-> grasp: 3D centroid, largest XY principal axis, width; contain -> contain: release point "
+                    "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.")
+    p.add_argument("support", metavar="SUPPORT", help="support image")
+    p.add_argument("target", metavar="TARGET", help="target scene image")
+    p.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), required=True, metavar="NAME=MASK.png",
+                   help="a support part mask (repeatable), e.g. --part grasp=handle.png")
+    p.add_argument("--depth", required=True, metavar="T_DEPTH.png",
+                   help="depth of TARGET registered to it (16-bit PNG; metres = value * camera depth_scale)")
+    p.add_argument("--camera", required=True, metavar="CAM.json",
+                   help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, "
+                        "world z up)")
+    p.add_argument("--support-depth", metavar="S.png", help="16-bit depth (mm) of SUPPORT (object frame, depth cue)")
+    p.add_argument("--skill", action="append", type=_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
+                   help="bind PART to SKILL (grasp, contain or none), overriding the defaults")
+    p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
+    p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",
+                   help="scores that decide whether an object matches (default appearance: the geometry term off "
+                        "for the decision; see affcorrs.scenes)")
+    p.add_argument("--backbone", default="dino_vits8", help="backbone (default dino_vits8; vgg16_hed works offline)")
+    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
+    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_skill)
+
+
+def cmd_skill(args: argparse.Namespace) -> int:
+    from ..config import read_config_file
+    from ..io import AtomicOutputDir, load_image, load_mask, save_json, save_mask_png, save_rgb_png
+    from ..pipeline import AffCorrs
+    from ..scenes import prepare_scene_support, transfer_scene
+    from .camera import load_camera, load_depth_m
+    from .draw import draw_skills
+    from .registry import bind
+
+    parts = dict(args.part)
+    if len(parts) != len(args.part):
+        raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    overrides = dict(args.skill)
+    if len(overrides) != len(args.skill):
+        raise InputError("a part is given two --skill bindings", "give each part one --skill")
+    # every input is read and checked before the model is built and anything is written
+    camera = load_camera(args.camera)
+    target = load_image(args.target, name="target image")
+    H, W = target.shape[:2]
+    depth_m = load_depth_m(args.depth, camera, (H, W), name="target depth")
+    support_img = load_image(args.support, name="support image")
+    masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
+    s_depth = None
+    if args.support_depth:
+        from ..io import load_depth
+
+        s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
+    fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
+    binding = bind(list(parts), overrides)
+
+    cfg = read_config_file(args.config) if args.config else {}
+    if args.no_crf:
+        cfg = {**cfg, "crf": False}
+    t0 = time.perf_counter()
+    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
+    t_model = time.perf_counter() - t0
+    sup = prepare_scene_support(model, support_img, masks, depth=s_depth, decision=args.decision)
+    scene = transfer_scene(model, sup, target, depth_m, camera, foreground=fg, skills=binding)
+    figure = draw_skills(target, scene, camera)
+
+    objects = [o.to_dict() for o in scene.objects]
+    info = {
+        "inputs": {"support": args.support, "target": args.target, "parts": parts, "depth": args.depth,
+                   "camera": args.camera, "support_depth": args.support_depth, "target_mask": args.target_mask},
+        "camera": camera.to_dict(),
+        "skills": binding,
+        "decision": {"mode": args.decision,
+                     "rule": "a part matches an object when one of the object's target clusters scores above the "
+                             "background energy (the CRF's threshold) and its mask on the object is non-empty; "
+                             "an object matching no part is rejected"},
+        "order": [o.instance.id for o in scene.accepted],
+        "objects": objects,
+        "provenance": model.provenance(),
+        "seconds": {"load_model": t_model, **scene.seconds},
+        "units": "positions in world metres (camera pose applied), angles in radians (axis_yaw from world +x "
+                 "towards +y, in (-pi/2, pi/2])",
+    }
+    with AtomicOutputDir(args.out) as out:
+        for n, m in scene.part_masks().items():
+            save_mask_png(out / f"{n}.png", m)
+        inst = np.zeros((H, W), np.uint8)
+        for o in scene.objects:
+            inst[o.instance.mask] = min(255, o.instance.id + 1)
+            for n, p in o.parts.items():
+                if p.accepted:
+                    save_mask_png(out / f"object{o.instance.id}_{n}.png", p.mask)
+        from PIL import Image
+
+        from ..io import write_bytes_atomic
+        import io as _io
+
+        buf = _io.BytesIO()
+        Image.fromarray(inst, mode="L").save(buf, format="PNG")
+        write_bytes_atomic(out / "instances.png", buf.getvalue())
+        save_rgb_png(out / "skills.png", figure)
+        save_json(out / "skills.json", info)
+    acc = scene.accepted
+    print(f"{len(scene.objects)} object(s), {len(acc)} accepted; wrote skills.json, skills.png and masks to {args.out}")
+    for o in acc:
+        for n, p in o.parts.items():
+            if p.skill_output:
+                s = p.skill_output
+                extra = f", axis {s['axis_yaw_deg']:.1f} deg, width {100 * s['width']:.1f} cm" if s["skill"] == "grasp" else ""
+                print(f"  #{o.order} object {o.instance.id} {n} -> {s['skill']} at "
+                      f"({', '.join(f'{v:.3f}' for v in s['position'])}) m{extra}")
+            elif p.skill_error:
+                print(f"  #{o.order} object {o.instance.id} {n}: {p.skill_error}")
+    for o in scene.objects:
+        if not o.accepted:
+            print(f"  object {o.instance.id} rejected: {o.reason}")
+    return 0

@@ -1,0 +1,87 @@
+"""The grasp skill (paper Section 4.2, "Robot experiments": "picking at the 3D centroid of
+a part, with grasp orientation along the largest PCA axis in XY-space (i.e., we assume a
+top grasp)")."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .points import SkillConfig, part_points
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Grasp", "grasp_pose", "wrap_yaw"]
+
+
+@dataclass
+class Grasp:
+    """A top grasp.
+
+    Attributes:
+        position: ``(3,)`` world metres, the 3D centroid of the part's valid depth points.
+        axis_yaw: radians in ``(-pi/2, pi/2]``: the part's largest principal axis in world XY,
+            measured from world +x towards +y.  The gripper closes across it, i.e. its
+            fingers approach along ``axis_yaw + pi/2``.
+        width: metres, the part's extent across the axis (how far the gripper must open).
+        points: depth points used.
+        length: metres, the part's extent along the axis.
+        n_invalid, n_flying: mask pixels without depth / rejected as flying pixels.
+    """
+
+    position: np.ndarray
+    axis_yaw: float
+    width: float
+    points: int
+    length: float = 0.0
+    n_invalid: int = 0
+    n_flying: int = 0
+
+    def to_dict(self) -> dict:
+        return {"skill": "grasp", "position": [float(v) for v in self.position], "axis_yaw": float(self.axis_yaw),
+                "axis_yaw_deg": math.degrees(self.axis_yaw), "width": float(self.width),
+                "length": float(self.length), "points": int(self.points), "invalid_pixels": int(self.n_invalid),
+                "flying_pixels": int(self.n_flying)}
+
+
+def wrap_yaw(a: float) -> float:
+    """An axis direction (defined mod pi) as the angle in ``(-pi/2, pi/2]``."""
+    a = (a + math.pi / 2) % math.pi - math.pi / 2  # [-pi/2, pi/2)
+    return math.pi / 2 if a <= -math.pi / 2 + 1e-12 else a
+
+
+def grasp_pose(mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "grasp",
+               config: SkillConfig | None = None) -> Grasp:
+    """A top grasp of a part (Section 4.2): centroid, largest XY principal axis, width.
+
+    Args:
+        mask: ``(H, W)`` bool part region.
+        depth: ``(H, W)`` depth in the camera's units (metres = ``depth * camera.depth_scale``;
+            0 / NaN invalid).
+        camera: intrinsics, depth scale and camera-to-world pose (world z up).
+        part: part name for error messages.
+
+    Returns:
+        Grasp with ``position`` the mean of the kept world points, ``axis_yaw`` the
+        direction of the largest eigenvector of their XY covariance, ``width`` / ``length``
+        the spread of their XY coordinates across / along that axis (max - min).
+
+    Raises:
+        SkillError: empty region, too few valid points (see :func:`part_points`).
+    """
+    pts = part_points(mask, np.asarray(depth, np.float64) * camera.depth_scale, camera, part, config)
+    P = pts.world
+    c = P.mean(axis=0)
+    xy = P[:, :2] - c[:2]
+    evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))  # ascending
+    major, minor = evecs[:, 1], evecs[:, 0]
+    along, across = xy @ major, xy @ minor
+    g = Grasp(position=c, axis_yaw=wrap_yaw(math.atan2(major[1], major[0])),
+              width=float(across.max() - across.min()), points=len(P), length=float(along.max() - along.min()),
+              n_invalid=pts.n_invalid, n_flying=pts.n_flying)
+    log.debug("grasp %r: %s", part, g.to_dict())
+    return g

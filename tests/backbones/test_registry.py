@@ -1,0 +1,53 @@
+"""The backbone registry and calibration records: names are unique, calibrations are checked data."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from affcorrs import ConfigError
+from affcorrs.backbones import REGISTRY, Calibration, get_spec, register
+from affcorrs.backbones.calibration import VGG16_HED
+
+
+def test_register_refuses_a_taken_name() -> None:
+    spec = get_spec("dino_vits8")
+    with pytest.raises(ConfigError, match="'dino_vits8' is already registered"):
+        register(spec)
+    assert register(spec, replace=True) is spec and REGISTRY["dino_vits8"] is spec
+
+
+def test_register_checks_the_calibration_against_the_backbone() -> None:
+    bad_layer = dataclasses.replace(get_spec("vgg16_hed"), name="vgg_bad_layer",
+                                    calibration=dataclasses.replace(VGG16_HED, values={**VGG16_HED.values,
+                                                                                       "extra_layers": (13,)}))
+    with pytest.raises(ConfigError, match="extra_layers = 13 is out of range for vgg_bad_layer"):
+        register(bad_layer)
+    vgg_facet = dataclasses.replace(VGG16_HED, values={"facet": "hypercolumn"})
+    bad_facet = dataclasses.replace(get_spec("dino_vits8"), name="vit_bad_facet", calibration=vgg_facet)
+    with pytest.raises(ConfigError, match="facet 'hypercolumn' is not available for vit_bad_facet"):
+        register(bad_facet)
+    assert "vgg_bad_layer" not in REGISTRY and "vit_bad_facet" not in REGISTRY
+    with pytest.raises(ConfigError, match="must be a Calibration"):
+        register(dataclasses.replace(get_spec("dino_vits8"), name="vit_dict_cal", calibration={"tau_qt": 1.0}))
+
+
+def test_calibration_record_is_validated_frozen_data() -> None:
+    with pytest.raises(ConfigError, match="unknown config key"):
+        Calibration(values={"tau": 1.0}, data="d", objective="o", command="c", commit="x")
+    with pytest.raises(ConfigError, match="as background_factor"):
+        Calibration(values={"background_energy": 0.06}, data="d", objective="o", command="c", commit="x")
+    with pytest.raises(TypeError):
+        VGG16_HED.values["tau_qt"] = 1.0  # type: ignore[index]
+    d = VGG16_HED.to_dict()
+    assert d["values"]["background_factor"] == 0.5 and d["values"]["extra_layers"] == [12]
+    assert d["held_out"]["intra_mean_iou"] == 0.751 and "leave-one-class-out" in d["held_out"]["how"]
+    assert get_spec("vgg16_hed").calibration is VGG16_HED
+
+
+def test_vgg_builder_rejects_unknown_options() -> None:
+    from affcorrs.backbones.vgg import build_vgg16_hed
+
+    with pytest.raises(TypeError, match="autocast"):
+        build_vgg16_hed(None, None, stride=4, autocast=True)  # type: ignore[call-arg]

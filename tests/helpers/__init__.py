@@ -1,0 +1,1 @@
+"""Helpers the tests share: generated images and datasets (not tests themselves)."""

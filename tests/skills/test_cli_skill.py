@@ -1,0 +1,84 @@
+"""``affcorrs skill``: bad inputs exit 2 with nothing written; a run writes skills.json / skills.png."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from helpers.synth import look_at, render_box
+
+from affcorrs.cli import main
+from affcorrs.skills import Camera
+
+
+@pytest.fixture()
+def files(tmp_path):
+    cam = Camera(400, 400, 79.5, 59.5, 0.001, look_at(0.5, 20.0))
+    d1, m1, _ = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))
+    d2, m2, _ = render_box(cam, 120, 160, centre=(0.07, 0.0), yaw=-0.4, size=(0.06, 0.04, 0.05))
+    plane, _, _ = render_box(cam, 120, 160, centre=(5, 5))
+    depth = np.where(m1, d1, np.where(m2, d2, plane))
+    img = np.full((120, 160, 3), (60, 70, 150), np.uint8)
+    img[m1] = (200, 80, 40)
+    img[m2] = (40, 200, 80)
+    p = {k: tmp_path / f"{k}.png" for k in ("img", "depth", "mask", "small_depth")}
+    Image.fromarray(img).save(p["img"])
+    Image.fromarray(np.rint(depth * 1000).astype(np.uint16)).save(p["depth"])
+    Image.fromarray(np.rint(depth[:, :100] * 1000).astype(np.uint16)).save(p["small_depth"])
+    Image.fromarray((m1 * 255).astype(np.uint8)).save(p["mask"])
+    p["cam"] = tmp_path / "cam.json"
+    p["cam"].write_text(json.dumps(cam.to_dict()))
+    p["cfg"] = tmp_path / "cfg.json"
+    p["cfg"].write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "bf16": False}))
+    return p
+
+
+def _args(p, out, **over):
+    a = {"--depth": p["depth"], "--camera": p["cam"], **over}
+    argv = ["skill", str(p["img"]), str(p["img"]), "--part", f"grasp={p['mask']}", "--out", str(out),
+            "--backbone", "dino_vits8", "--weights", "random", "--config", str(p["cfg"])]
+    for k, v in a.items():
+        argv += [k, str(v)]
+    return argv
+
+
+@pytest.mark.parametrize("bad,match", [
+    ({"--depth": "missing.png"}, "not found"),
+    ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
+    ({"--camera": "badcam"}, "unknown key"),
+    ({"--skill": "grasp=poke"}, "unknown skill"),
+])
+def test_bad_inputs_exit_2_and_write_nothing(files, tmp_path, capsys, bad, match):
+    (tmp_path / "badcam.json").write_text('{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "k1": 0}')
+    over = {}
+    for k, v in bad.items():
+        over[k] = files[v] if v in files else (tmp_path / "badcam.json" if v == "badcam" else tmp_path / v if
+                                                k != "--skill" else v)
+    out = tmp_path / "out"
+    assert main(_args(files, out, **over)) == 2
+    err = capsys.readouterr().err
+    assert match in err and err.startswith("affcorrs: error:")
+    assert not out.exists()
+
+
+def test_skill_run_writes_outputs(files, tmp_path):
+    out = tmp_path / "out"
+    assert main(_args(files, out)) == 0
+    info = json.loads((out / "skills.json").read_text())
+    assert len(info["objects"]) == 2 and info["skills"] == {"grasp": "grasp"}
+    for o in info["objects"]:
+        assert set(o["bbox"]) == {"row0", "col0", "row1", "col1"}
+        assert o["accepted"] == (o["reason"] is None)
+        assert o["accepted"] == o["parts"]["grasp"]["accepted"]
+        if o["accepted"]:
+            s = o["parts"]["grasp"]["skill_output"] or {}
+            assert (s.get("skill") == "grasp") != bool(o["parts"]["grasp"]["skill_error"])
+    assert info["order"] == [o["id"] for o in sorted((o for o in info["objects"] if o["accepted"]),
+                                                     key=lambda o: o["order"])]
+    img = np.asarray(Image.open(out / "skills.png"))
+    assert img.shape == (120, 160, 3)
+    inst = np.asarray(Image.open(out / "instances.png"))
+    assert set(np.unique(inst)) == {0, 1, 2}
+    assert (out / "grasp.png").exists()
