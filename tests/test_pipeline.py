@@ -267,3 +267,16 @@ def test_calibration_is_applied_and_never_dropped_silently():
     assert resolve_config("vgg16_hed", {}, apply_calibration=False) == Config()
     # a backbone without a calibration takes the paper defaults
     assert resolve_config("dino_vits8") == Config()
+
+
+def test_pixel_foreground_config_skips_the_saliency(small_model, scene):
+    """foreground: pixel uses the RGB-D / image foreground even for a backbone with saliency,
+    and describe then does not compute the saliency."""
+    m = AffCorrs(small_model.backbone, small_model.config.replace(foreground="pixel"), "dino_vits8")
+    feats = m.describe(scene[0])
+    assert feats.saliency is None and small_model.describe(scene[0]).saliency is not None
+    assert m.prepare_target(feats).foreground_source == "image"
+    H, W = scene[0].shape[:2]
+    assert m.prepare_target(scene[0], depth=np.full((H, W), 0.8, np.float32)).foreground_source in ("rgbd",)
+    with pytest.raises(InputError, match=r"other descriptor settings \(foreground\)"):
+        small_model.prepare_target(feats)

@@ -22,6 +22,7 @@ from typing import Any, Mapping
 from .errors import ConfigError
 
 VARIANTS = ("full", "ptq-only", "vqt-only")
+FOREGROUNDS = ("saliency", "pixel")
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,10 @@ class Config:
     keypoint_layer: int = 9         # layer of the point-correspondence descriptors (supplement)
     bf16: bool = True               # bfloat16 autocast for the backbone forward pass
     # --- target foreground ---------------------------------------------------------
+    foreground: str = "saliency"    # the target's object when no mask is given: "saliency" = the
+                                    # backbone's CLS attention (the paper), or the pixel foreground
+                                    # for a backbone without one; "pixel" = always the pixel
+                                    # foreground (RGB-D with depth, else image-only; foreground.py)
     saliency_threshold: float = 0.065          # on the min-max normalised CLS attention map
     saliency_heads: tuple[int, ...] = (0, 2, 4, 5)  # heads averaged (Amir et al., ViT-S/8)
     # --- clustering (Section 3.1 "Pre-processing") ---------------------------------
@@ -154,7 +159,8 @@ class Config:
 #: reused by another only when these agree.
 DESCRIBE_KEYS: tuple[str, ...] = (
     "load_size", "stride", "layer", "facet", "extra_layers", "log_bin", "keypoint_layer", "bf16",
-    "saliency_heads", "color_weight", "color_sigma", "depth_weight", "depth_sigma", "depth_scale", "seed",
+    "saliency_heads", "foreground", "color_weight", "color_sigma", "depth_weight", "depth_sigma", "depth_scale",
+    "seed",
     "max_pixels")
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -242,6 +248,7 @@ def _check(c: Config) -> None:
     need(c.kmeans_iters >= 1, f"kmeans_iters must be >= 1, got {c.kmeans_iters}")
     need(c.tau_qt > 0 and c.tau_tr > 0, "tau_qt and tau_tr must be > 0")
     need(c.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {c.variant!r}")
+    need(c.foreground in FOREGROUNDS, f"foreground must be one of {FOREGROUNDS}, got {c.foreground!r}")
     need(c.background_energy is None or c.background_energy > 0, "background_energy must be > 0 or null")
     need(c.background_factor > 0, "background_factor must be > 0")
     need(0.0 <= c.saliency_threshold <= 1.0, "saliency_threshold must be in [0, 1]")

@@ -87,7 +87,8 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
         depth: optional ``(H, W)`` depth (array, or 16-bit PNG path in mm) for the
             depth-relief cue (``depth_weight > 0``); without it that cue's block is zero.
         keypoints: also compute the keypoint-layer descriptors.
-        saliency: compute the backbone's saliency (default: when it has one).
+        saliency: compute the backbone's saliency (default: when it has one and
+            ``config.foreground`` is ``saliency``).
         name: how errors name the image.
 
     Returns:
@@ -100,7 +101,8 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     t0 = time.perf_counter()
     x = torch.from_numpy(img).permute(2, 0, 1).float().div_(255)[None]
     x = F.interpolate(x, size=(Hr, Wr), mode="bilinear", align_corners=False, antialias=True)[0]
-    want_sal = spec.has_saliency if saliency is None else (saliency and spec.has_saliency)
+    # the saliency is computed when the config uses it (or when asked for explicitly)
+    want_sal = spec.has_saliency and (cfg.foreground == "saliency" if saliency is None else saliency)
     layers = [cfg.layer, *cfg.extra_layers]
     if keypoints and cfg.keypoint_layer not in layers:
         layers.append(cfg.keypoint_layer)

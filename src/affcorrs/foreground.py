@@ -315,8 +315,8 @@ def barrier_maps(lab: np.ndarray, seeds: np.ndarray, step: float = 3.0) -> np.nd
     return out.reshape(k, h, w)
 
 
-def _table_region(lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: float = 0.15
-                  ) -> np.ndarray:
+def _table_region(lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: float = 0.15,
+                  seed: int = 0) -> np.ndarray:
     """Largest colour-uniform region touching the image border (the support surface).
 
     k-means colour clusters (Lab), each split into connected components after a
@@ -324,7 +324,7 @@ def _table_region(lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: fl
     least ``min_frac`` of the image.  ``(h, w)`` bool (all False when none).
     """
     h, w = lab.shape[:2]
-    cv2.setRNGSeed(0)
+    cv2.setRNGSeed(int(seed))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.5)
     _, lbl, _ = cv2.kmeans(lab.reshape(-1, 3), clusters, None, crit, 2, cv2.KMEANS_PP_CENTERS)
     lbl = lbl.reshape(h, w)
@@ -406,7 +406,7 @@ def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float =
     """
     a = _check_rgb(rgb)
     H, W = a.shape[:2]
-    cues = _image_cues(a, max_side=max_side, step=step, border=border, clusters=clusters)
+    cues = _image_cues(a, max_side=max_side, step=step, border=border, clusters=clusters, seed=seed)
     sal, band, table = cues.sal, cues.band, cues.table
     seed_mask = clean_mask(sal > threshold, open_px=1, close_px=1, keep_ratio=0.25)
     if not seed_mask.any():
@@ -432,7 +432,7 @@ class _ImageCues(NamedTuple):
     sal: np.ndarray  # (h, w) float32 second-smallest per-side barrier distance
 
 
-def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clusters: int
+def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clusters: int, seed: int = 0
                 ) -> _ImageCues:
     """Steps 1-3 of :func:`image_foreground` (``a`` already checked)."""
     s = _scale_for(a.shape, max_side)
@@ -444,7 +444,7 @@ def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clu
     band = sides.any(0)
     lab = cv2.cvtColor(cv2.GaussianBlur(small, (0, 0), 1.0).astype(np.float32) / 255.0,
                        cv2.COLOR_RGB2LAB)
-    table = _table_region(lab, band, clusters)
+    table = _table_region(lab, band, clusters, seed=seed)
     sal = np.sort(barrier_maps(lab, sides | table[None], step), axis=0)[1]  # (h, w)
     return _ImageCues(small, lab, band, table, sal)
 
@@ -525,7 +525,7 @@ def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
                          f"{d.shape[1]}) differ in size",
                          "pass a depth map registered to the image, at the image's resolution")
     H, W = d.shape
-    cues = _image_cues(a, max_side=max_side, step=3.0, border=0.04, clusters=6)
+    cues = _image_cues(a, max_side=max_side, step=3.0, border=0.04, clusters=6, seed=seed)
     sal, band, table = cues.sal, cues.band, cues.table
     gs = sal.shape
 

@@ -336,7 +336,7 @@ class AffCorrs:
         """Describe the target, choose its foreground and cluster it (shared by all parts).
 
         Foreground: ``target_mask`` if given; else the backbone's saliency (thresholded
-        at ``saliency_threshold``); else, for backbones without saliency, an RGB-D
+        at ``saliency_threshold``, unless ``Config.foreground`` is ``pixel``); else an RGB-D
         foreground when ``depth`` is given (:func:`affcorrs.foreground.rgbd_foreground`),
         else an image-only one (:func:`affcorrs.foreground.image_foreground`).
         ``depth`` also feeds the depth cue when ``image`` is not ImageFeatures (pass
@@ -361,7 +361,7 @@ class AffCorrs:
         if mask is not None:
             m = load_mask(mask, feats.size, name=name)
             return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), "mask"
-        if feats.saliency is not None:
+        if feats.saliency is not None and self.config.foreground == "saliency":
             return feats.saliency > self.config.saliency_threshold, "saliency"
         m, source = self.pixel_foreground(feats, depth)
         return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), source

@@ -197,10 +197,9 @@ def test_saliency_mode_recorded(umdi_small: SimpleNamespace, tiny_config: Path, 
     assert _eval(umdi_small.root, out, "--split", "intra", "--limit", "3", *_tiny(tiny_config)) == 0
     s = _summary(out)
     assert s["target_mask"] == "saliency" and s["settings"]["target_mask"] == "saliency"
-    # the ViT has saliency; a target whose saliency covers no patch is a recorded failure
+    # the ViT has saliency: every target's foreground comes from it, and none is empty
     n_targets = len({r["target"] for r in _rows(out)})
-    assert sum(s["target_foreground_sources"].values()) + s["failed_pairs"] >= n_targets
-    assert set(s["target_foreground_sources"]) <= {"saliency"}
+    assert s["target_foreground_sources"] == {"saliency": n_targets} and s["failed_pairs"] == 0
     assert "saliency" in (out / "report.md").read_text()
 
 

@@ -92,3 +92,22 @@ VGG16_HED = Calibration(
     notes=("layer 9 + 12 hypercolumns chosen by bench/probe_vgg_layers.py; the CRF kernels were chosen on "
            "the first 400 intra-class pairs (with the CRF on), not held out"),
 )
+
+
+#: ``dinov2_vits14_focus``: only its foreground is chosen so far (the matching constants are the
+#: paper's, not fitted for it; README "The offline DINOv2 backbone").
+DINOV2_VITS14_FOCUS = Calibration(
+    values={"foreground": "pixel"},
+    data="the 94 UMD_i images and their object masks",
+    objective=("mean IoU of the target foreground against the object mask, among the CLS-attention "
+               "saliency, the wheel's saliency head, the RGB-D foreground and the image-only foreground"),
+    command="python bench/focus_saliency.py --out runs/focus_saliency.json",
+    commit="df450c2 + the dinov2_vits14_focus change (bench/focus_saliency.py)",
+    in_sample={"cls_attention_best_threshold_0.04": 0.665, "saliency_head_best_threshold_0.55": 0.756,
+               "rgbd_foreground": 0.843, "image_foreground": 0.808},
+    held_out={"cls_attention": 0.665, "saliency_head": 0.756,
+              "how": "thresholds chosen leave-one-class-out; the two pixel foregrounds have no fitted constant"},
+    notes=("'pixel' = the RGB-D foreground when a depth image is given (0.843), else the image-only one "
+           "(0.808); both beat the CLS attention and the saliency head. The matching constants are the "
+           "paper's defaults, not calibrated for this backbone."),
+)

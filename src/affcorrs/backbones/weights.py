@@ -35,12 +35,16 @@ class WeightsInfo:
         path: the file read (None for random weights).
         sha256: hex digest of that file (None for random weights).
         pretrained: False only for explicitly requested random weights.
+        converted_path, converted_sha256: the file actually loaded when ``path`` was
+            converted first (e.g. ONNX -> safetensors), else None.
     """
 
     source: str
     path: str | None
     sha256: str | None
     pretrained: bool
+    converted_path: str | None = None
+    converted_sha256: str | None = None
 
     def describe(self) -> str:
         if not self.pretrained:
@@ -48,8 +52,10 @@ class WeightsInfo:
         return f"{self.path} (sha256 {self.sha256[:12]}...)" if self.sha256 else str(self.path)
 
     def to_dict(self) -> dict:
-        return {"source": self.source, "path": self.path, "sha256": self.sha256,
-                "pretrained": self.pretrained}
+        d = {"source": self.source, "path": self.path, "sha256": self.sha256, "pretrained": self.pretrained}
+        if self.converted_path is not None:
+            d.update(converted_path=self.converted_path, converted_sha256=self.converted_sha256)
+        return d
 
 
 def sha256_file(path: str | Path) -> str:
