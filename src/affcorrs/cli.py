@@ -64,10 +64,17 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Transfer each --part mask of SUPPORT_IMAGE to TARGET_IMAGE. Writes "
                                    "DIR/<NAME>.png (0/255 mask, target resolution), DIR/<NAME>_score.npy "
                                    "(float32 score map), DIR/overlay.png and DIR/result.json, atomically.")
-    t.add_argument("support", metavar="SUPPORT_IMAGE", help="support (reference) image")
-    t.add_argument("target", metavar="TARGET_IMAGE", help="target image")
-    t.add_argument("--part", action="append", type=_parse_part, required=True, metavar="NAME=MASK.png",
+    t.add_argument("support", metavar="SUPPORT_IMAGE", nargs="?",
+                   help="support (reference) image (left out with --support NAME)")
+    t.add_argument("target", metavar="TARGET_IMAGE", nargs="?", help="target image")
+    t.add_argument("--part", action="append", type=_parse_part, metavar="NAME=MASK.png",
                    help="a support part mask (repeatable), e.g. --part grasp=handle.png")
+    t.add_argument("--support", dest="support_name", metavar="NAME",
+                   help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
+                        "its masks, depth, keypoints, and its cached features")
+    from .library.cli import add_library_arg
+
+    add_library_arg(t)
     t.add_argument("--target-mask", metavar="MASK.png",
                    help="target foreground mask (default: the backbone's saliency, or an image-based foreground)")
     t.add_argument("--target-depth", metavar="DEPTH.png",
@@ -95,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
     from .skills.cli import add_skill_parser
 
     add_skill_parser(sub)
+    from .library.cli import add_library_parser
+
+    add_library_parser(sub)
+    from .serve.cli import add_serve_parser
+
+    add_serve_parser(sub)
     return ap
 
 
@@ -103,14 +116,28 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     from .outputs import write_transfer
     from .pipeline import AffCorrs
 
-    parts = dict(args.part)
-    if len(parts) != len(args.part):
-        raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    from .library.cli import library_support_args
+
+    lib, args.support, args.target = library_support_args(args, "SUPPORT_IMAGE", "TARGET_IMAGE")
+    if lib is not None:
+        lib.get(args.support_name).verify()  # a missing or broken support fails before the model loads
+    else:
+        parts = dict(args.part)
+        if len(parts) != len(args.part):
+            raise InputError("a part name is given twice", "give each --part a distinct NAME")
     t0 = time.perf_counter()
     model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=_config_with_crf(args),
                                      device=args.device)
     t_model = time.perf_counter() - t0
-    support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint, depth=args.support_depth)
+    if lib is not None:
+        from .library import prepare_library_support
+
+        support, entry = prepare_library_support(lib, model, args.support_name)
+        parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
+        args.support = f"library:{args.support_name}"
+    else:
+        support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint,
+                                        depth=args.support_depth)
     result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
     target = load_image(args.target, name="target image", max_pixels=model.config.max_pixels)
     inputs = {"support_image": str(args.support), "target_image": str(args.target),

@@ -46,10 +46,16 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
                     "reject objects with no likely match, and run the skill bound to each part (grasp, wrap-grasp "
                     "-> grasp: 3D centroid, largest XY principal axis, width; contain -> contain: release point "
                     "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.")
-    p.add_argument("support", metavar="SUPPORT", help="support image")
-    p.add_argument("target", metavar="TARGET", help="target scene image")
-    p.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), required=True, metavar="NAME=MASK.png",
+    p.add_argument("support", metavar="SUPPORT", nargs="?", help="support image (left out with --support NAME)")
+    p.add_argument("target", metavar="TARGET", nargs="?", help="target scene image")
+    p.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
                    help="a support part mask (repeatable), e.g. --part grasp=handle.png")
+    p.add_argument("--support", dest="support_name", metavar="NAME",
+                   help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
+                        "and cached features")
+    from ..library.cli import add_library_arg
+
+    add_library_arg(p)
     p.add_argument("--depth", required=True, metavar="T_DEPTH.png",
                    help="depth of TARGET registered to it (16-bit PNG; metres = value * camera depth_scale)")
     p.add_argument("--camera", required=True, metavar="CAM.json",
@@ -80,9 +86,18 @@ def cmd_skill(args: argparse.Namespace) -> int:
     from .draw import draw_skills
     from .registry import bind
 
-    parts = dict(args.part)
-    if len(parts) != len(args.part):
-        raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    from ..library.cli import library_support_args
+
+    lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
+    entry = None
+    if lib is not None:
+        entry = lib.get(args.support_name)
+        parts = {n: f"library:{entry.name}/{n}" for n in entry.parts}
+        args.support = f"library:{entry.name}"
+    else:
+        parts = dict(args.part)
+        if len(parts) != len(args.part):
+            raise InputError("a part name is given twice", "give each --part a distinct NAME")
     overrides = dict(args.skill)
     if len(overrides) != len(args.skill):
         raise InputError("a part is given two --skill bindings", "give each part one --skill")
@@ -91,10 +106,16 @@ def cmd_skill(args: argparse.Namespace) -> int:
     target = load_image(args.target, name="target image")
     H, W = target.shape[:2]
     depth_m = load_depth_m(args.depth, camera, (H, W), name="target depth")
-    support_img = load_image(args.support, name="support image")
-    masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
-    s_depth = None
-    if args.support_depth:
+    if entry is not None:
+        support_img = entry.load_image()
+        masks = entry.load_masks()
+        s_depth = entry.load_depth()
+        overrides = {**{p: (entry.parts[p].get("skill") or "none") for p in entry.parts}, **overrides}
+    else:
+        support_img = load_image(args.support, name="support image")
+        masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
+        s_depth = None
+    if entry is None and args.support_depth:
         from ..io import load_depth
 
         s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
@@ -107,7 +128,12 @@ def cmd_skill(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
     t_model = time.perf_counter() - t0
-    sup = prepare_scene_support(model, support_img, masks, depth=s_depth, decision=args.decision)
+    support_src = support_img
+    if entry is not None:  # the library's cached features: no backbone pass for the support
+        from ..library import support_features
+
+        support_src = support_features(lib, model, entry)
+    sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
     scene = transfer_scene(model, sup, target, depth_m, camera, foreground=fg, skills=binding)
     figure = draw_skills(target, scene, camera)
 

@@ -1,0 +1,150 @@
+"""Cached support features: the backbone pass of a library support, done once per model set-up.
+
+A cache file ``cache/<key>.safetensors`` holds an :class:`~affcorrs.features.ImageFeatures`'
+tensors (``desc`` (N, D), ``saliency`` (N,), ``keypoint_desc`` (N, D_k)) and, in the
+safetensors metadata, its patch grid and the key material. The key is the sha256 of: the
+backbone name, the weights file's sha256, every config field that changes the descriptors
+(:data:`affcorrs.config.DESCRIBE_KEYS`), the support image's sha256 (and its depth's, when
+the depth cue is on) and whether keypoint descriptors are included. So a changed config,
+weights file or image never reuses a stale cache; random weights (no sha256) are never cached.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from ..io import write_bytes_atomic
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CACHE_VERSION", "cache_key", "key_material", "prepare_library_support", "support_features"]
+
+CACHE_VERSION = 1
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+def key_material(model: Any, entry: Any, keypoints: bool) -> dict[str, Any] | None:
+    """What the cache key hashes, or None when the model's weights have no sha256 (random init)."""
+    from ..config import DESCRIBE_KEYS
+
+    w = getattr(model.backbone, "weights", None)
+    sha = getattr(w, "sha256", None)
+    if not sha:
+        return None
+    cfg = model.config
+    return {
+        "version": CACHE_VERSION,
+        "backbone": model.backbone_name,
+        "weights_sha256": sha,
+        "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
+        "image_sha256": entry.image_sha256,
+        "depth_sha256": entry.depth_sha256 if cfg.depth_weight > 0 else None,
+        "keypoints": bool(keypoints),
+    }
+
+
+def cache_key(material: dict[str, Any]) -> str:
+    """Hex sha256 of the key material (canonical JSON)."""
+    return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()
+
+
+def _save(path: Path, feats: Any, material: dict[str, Any]) -> None:
+    from safetensors.torch import save
+
+    tensors = {"desc": feats.desc.contiguous()}
+    if feats.saliency is not None:
+        tensors["saliency"] = feats.saliency.contiguous()
+    if feats.keypoint_desc is not None:
+        tensors["keypoint_desc"] = feats.keypoint_desc.contiguous()
+    g = feats.grid
+    meta = {"key": json.dumps(material, sort_keys=True),
+            "grid": json.dumps({"rows": g.rows, "cols": g.cols, "patch": g.patch, "stride": g.stride,
+                                "input_size": list(g.input_size)}),
+            "has_depth_cue": json.dumps(bool(feats.has_depth_cue)),
+            "seconds": json.dumps(feats.seconds)}
+    write_bytes_atomic(path, save({k: v.detach().cpu() for k, v in tensors.items()}, metadata=meta))
+
+
+def _load(path: Path, material: dict[str, Any], image: Any, model: Any) -> Any | None:
+    """The cached ImageFeatures, or None when the file is unreadable or for another key."""
+    from safetensors import safe_open
+
+    from ..backbones.base import PatchGrid
+    from ..features import ImageFeatures
+
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+        if json.loads(meta["key"]) != json.loads(json.dumps(material, sort_keys=True)):
+            log.warning("feature cache %s holds another key; recomputing", path.name)
+            return None
+        g = json.loads(meta["grid"])
+        grid = PatchGrid(int(g["rows"]), int(g["cols"]), int(g["patch"]), int(g["stride"]),
+                         (int(g["input_size"][0]), int(g["input_size"][1])))
+        desc = tensors["desc"]
+        if desc.ndim != 2 or desc.shape[0] != grid.n:
+            raise ValueError(f"desc has shape {tuple(desc.shape)} for a grid of {grid.n} patches")
+        seconds = {k: float(v) for k, v in json.loads(meta.get("seconds", "{}")).items()}
+        return ImageFeatures(image, grid, desc, tensors.get("saliency"), tensors.get("keypoint_desc"),
+                             {**seconds, "backbone": 0.0, "cached": 1.0},
+                             has_depth_cue=bool(json.loads(meta.get("has_depth_cue", "false"))),
+                             backbone=model.backbone_name, config=model.config)
+    except Exception as exc:  # noqa: BLE001 - any unreadable cache file is a miss, never an error
+        log.warning("feature cache %s is unreadable (%s); recomputing", path.name, exc)
+        return None
+
+
+def support_features(library: Any, model: Any, entry: Any, keypoints: bool = False, use_cache: bool = True) -> Any:
+    """The ImageFeatures of a library support for ``model``, from the cache when it has them.
+
+    Args:
+        library: :class:`affcorrs.library.Library`.
+        model: :class:`affcorrs.AffCorrs`.
+        entry: :class:`affcorrs.library.SupportEntry`.
+        keypoints: include keypoint descriptors.
+
+    Returns:
+        ImageFeatures stamped with ``model``'s backbone and config; ``seconds["cached"]`` is
+        1.0 on a cache hit.
+    """
+    image = entry.load_image()
+    depth = entry.load_depth() if model.config.depth_weight > 0 else None
+    material = key_material(model, entry, keypoints) if use_cache else None
+    path = None
+    if material is not None:
+        path = Path(library.root) / "cache" / f"{cache_key(material)}.safetensors"
+        if path.is_file():
+            feats = _load(path, material, image, model)
+            if feats is not None:
+                log.info("feature cache hit for support %r (%s)", entry.name, path.name)
+                return feats
+    feats = model.describe(image, keypoints=keypoints, name=f"support {entry.name!r}", depth=depth)
+    if path is not None:
+        try:
+            _save(path, feats, material)
+        except OSError as exc:
+            log.warning("cannot write the feature cache %s (%s)", path, exc)
+    return feats
+
+
+def prepare_library_support(library: Any, model: Any, name: str, use_cache: bool = True) -> tuple[Any, Any]:
+    """``(Support, SupportEntry)`` for the library support ``name``: its masks, depth and
+    keypoints, and its features from the cache (``model.prepare_support`` skips the backbone
+    pass on a hit)."""
+    entry = library.get(name)
+    kps = entry.keypoints
+    feats = support_features(library, model, entry, keypoints=bool(kps), use_cache=use_cache)
+    support = model.prepare_support(feats, parts=entry.load_masks(), keypoints=kps or None,
+                                    depth=entry.load_depth())
+    return support, entry
+

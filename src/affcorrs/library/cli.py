@@ -1,0 +1,236 @@
+"""``affcorrs library add | list | show | remove | export | import | import-umdi | check``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+
+from .store import ENV_VAR
+
+log = logging.getLogger(__name__)
+
+
+def add_library_arg(p: argparse.ArgumentParser, suppress: bool = False) -> None:
+    """The ``--library DIR`` option shared by ``library``, ``transfer``, ``skill`` and ``serve``
+    (``suppress``: on a sub-action, so that it does not reset a value given before the action)."""
+    p.add_argument("--library", metavar="DIR", **({"default": argparse.SUPPRESS} if suppress else {}),
+                   help=f"library folder (default ${ENV_VAR}, else ~/.local/share/affcorrs/library)")
+
+
+def _pair(flag: str, what: str):
+    def parse(text: str) -> tuple[str, str]:
+        if "=" not in text:
+            raise argparse.ArgumentTypeError(f"{flag} expects NAME={what}, got {text!r}")
+        name, val = text.split("=", 1)
+        if not name or not val:
+            raise argparse.ArgumentTypeError(f"{flag} expects NAME={what}, got {text!r}")
+        return name, val
+    return parse
+
+
+def _keypoint(text: str) -> tuple[float, float]:
+    try:
+        r, c = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--keypoint expects ROW,COL pixels, got {text!r}") from None
+    return r, c
+
+
+def add_library_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``affcorrs library``."""
+    lp = sub.add_parser("library", help="the affordance library: annotated supports with cached features",
+                        description="Manage a library of annotated supports (SQLite index + PNG/JSON files). "
+                                    "`affcorrs transfer --support NAME` and `affcorrs skill --support NAME` use them.")
+    add_library_arg(lp)
+    lsub = lp.add_subparsers(dest="library_command", metavar="ACTION", required=True)
+
+    a = lsub.add_parser("add", help="add a support: an image and its part masks")
+    a.add_argument("name", metavar="NAME", help="support name (letters, digits, '_', '-', '.')")
+    a.add_argument("image", metavar="IMAGE", help="support image")
+    a.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), required=True,
+                   metavar="NAME=MASK.png", help="a part mask (repeatable), e.g. --part grasp=handle.png")
+    a.add_argument("--class", dest="cls", metavar="CLASS", help="object class, e.g. mug")
+    a.add_argument("--depth", metavar="D.png", help="16-bit depth of IMAGE in millimetres")
+    a.add_argument("--camera", metavar="C.json", help="camera of IMAGE (fx, fy, cx, cy, depth_scale, pose)")
+    a.add_argument("--skill", action="append", type=_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
+                   help="bind PART to SKILL (grasp, contain, none); default grasp/wrap-grasp -> grasp, contain -> contain")
+    a.add_argument("--keypoint", action="append", type=_keypoint, metavar="ROW,COL", help="support keypoint")
+    a.add_argument("--notes", default="", help="free text")
+    a.add_argument("--replace", action="store_true", help="overwrite a support of the same name")
+    add_library_arg(a, suppress=True)
+    a.set_defaults(func=cmd_add)
+
+    ls = lsub.add_parser("list", help="list the supports")
+    ls.add_argument("--json", action="store_true", help="print JSON")
+    add_library_arg(ls, suppress=True)
+    ls.set_defaults(func=cmd_list)
+
+    sh = lsub.add_parser("show", help="show one support")
+    sh.add_argument("name", metavar="NAME")
+    add_library_arg(sh, suppress=True)
+    sh.set_defaults(func=cmd_show)
+
+    rm = lsub.add_parser("remove", help="remove a support")
+    rm.add_argument("name", metavar="NAME")
+    add_library_arg(rm, suppress=True)
+    rm.set_defaults(func=cmd_remove)
+
+    ex = lsub.add_parser("export", help="copy supports to a folder of PNG + JSON (readable without affcorrs)")
+    ex.add_argument("names", nargs="+", metavar="NAME")
+    ex.add_argument("--to", required=True, metavar="DIR", help="output folder (DIR/<NAME>/support.json, ...)")
+    add_library_arg(ex, suppress=True)
+    ex.set_defaults(func=cmd_export)
+
+    im = lsub.add_parser("import", help="import supports written by `library export`")
+    im.add_argument("src", metavar="DIR")
+    im.add_argument("--replace", action="store_true", help="overwrite supports of the same names")
+    add_library_arg(im, suppress=True)
+    im.set_defaults(func=cmd_import)
+
+    um = lsub.add_parser("import-umdi", help="add every UMD_i object as a support (its affordance masks as parts)")
+    um.add_argument("--data", metavar="DIR", help="UMD_i folder (default $AFFCORRS_UMDI)")
+    um.add_argument("--class", dest="classes", action="append", metavar="CLASS", help="only these classes")
+    um.add_argument("--replace", action="store_true", help="overwrite supports of the same names")
+    add_library_arg(um, suppress=True)
+    um.set_defaults(func=cmd_import_umdi)
+
+    ck = lsub.add_parser("check", help="check every entry (files, sizes, JSON, sha256) and the index")
+    ck.add_argument("--fix", action="store_true",
+                    help="remove the leftovers of interrupted writes (run it while no other process writes)")
+    add_library_arg(ck, suppress=True)
+    ck.set_defaults(func=cmd_check)
+
+
+def open_library(args: argparse.Namespace):
+    from .store import Library
+
+    return Library(getattr(args, "library", None))
+
+
+def cmd_add(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+
+    parts = dict(args.part)
+    if len(parts) != len(args.part):
+        raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    lib = open_library(args)
+    e = lib.add(args.name, args.image, parts, cls=args.cls, depth=args.depth, camera=args.camera,
+                skills=dict(args.skill), keypoints=args.keypoint, notes=args.notes, replace=args.replace)
+    desc = ", ".join(f"{p}->{v.get('skill') or '-'}" for p, v in e.parts.items())
+    print(f"added {e.name!r} ({desc}) to {lib.root}")
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    rows = [e.summary() for e in lib.entries()]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    if not rows:
+        print(f"no supports in {lib.root}")
+    for r in rows:
+        parts = ", ".join(f"{p}->{s}" if s else p for p, s in r["parts"].items())
+        print(f"{r['name']:24s} {r['class'] or '-':12s} {r['size'][1]}x{r['size'][0]}"
+              f"{' depth' if r['has_depth'] else ''}{' camera' if r['has_camera'] else ''}  {parts}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    e = lib.get(args.name)
+    e.verify()
+    print(json.dumps({**e.summary(), "path": str(e.path)}, indent=2))
+    return 0
+
+
+def cmd_remove(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    lib.remove(args.name)
+    print(f"removed {args.name!r}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    paths = lib.export(args.names, args.to)
+    print(f"exported {len(paths)} support(s) to {args.to}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    names = lib.import_dir(args.src, replace=args.replace)
+    print(f"imported {', '.join(names)}")
+    return 0
+
+
+def cmd_import_umdi(args: argparse.Namespace) -> int:
+    from ..eval import umdi
+
+    lib = open_library(args)
+    samples = umdi.load_dataset(args.data)
+    if args.classes:
+        samples = [s for s in samples if s.cls in set(args.classes)]
+    presence = umdi.affordance_presence(samples)
+    added = skipped = 0
+    existing = set(lib.names())
+    for s in samples:
+        if s.name in existing and not args.replace:
+            skipped += 1
+            continue
+        labels = s.load_labels()
+        parts = {a: s.gt(a, labels) for a in umdi.AFFORDANCES if a in presence[s.name]}
+        if not parts:
+            continue
+        lib.add(s.name, s.load_rgb(), parts, cls=s.cls, depth=s.load_depth(), replace=args.replace,
+                notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks")
+        added += 1
+    print(f"added {added} UMD_i support(s) to {lib.root}" + (f"; {skipped} already there (--replace)" if skipped else ""))
+    return 0
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    lib = open_library(args)
+    problems = lib.check(fix=args.fix)
+    n = len(lib.names())
+    for p in problems:
+        print(f"{'fixed' if args.fix and p.fixable else 'problem'}: {p}")
+    bad = [p for p in problems if not (args.fix and p.fixable)]
+    print(f"{n} support(s) checked; {len(bad)} problem(s)" + (f", {len(problems) - len(bad)} fixed" if args.fix else ""))
+    if any(p.fixable for p in bad):
+        print("  fix: `affcorrs library check --fix` removes the leftovers of interrupted writes")
+    return 1 if bad else 0
+
+
+def library_support_args(args: argparse.Namespace, support_meta: str, target_meta: str):
+    """For ``transfer`` / ``skill``: ``(Library or None, support image or None, target image)``.
+
+    With ``--support NAME`` the one positional is the target and ``--part`` (and the other
+    support inputs) must not be given; without it both images and ``--part`` are needed.
+    """
+    from ..errors import InputError
+    from .store import Library, check_name
+
+    name = getattr(args, "support_name", None)
+    if name is not None:
+        check_name(name)
+        if args.target is not None:
+            raise InputError(f"with --support {name} give only {target_meta}, not {support_meta} too",
+                             f"drop {support_meta}, or drop --support to use an image and --part masks")
+        if args.support is None:
+            raise InputError(f"{target_meta} is missing", f"give {target_meta} after --support {name}")
+        clash = [f for f, v in (("--part", args.part), ("--keypoint", getattr(args, "keypoint", None)),
+                                ("--support-depth", getattr(args, "support_depth", None))) if v]
+        if clash:
+            raise InputError(f"{', '.join(clash)} cannot be combined with --support {name}",
+                             f"the library support brings its own parts, keypoints and depth "
+                             f"(`affcorrs library show {name}`); drop {', '.join(clash)}")
+        return Library(getattr(args, "library", None)), None, args.support
+    if args.support is None or args.target is None:
+        raise InputError(f"{support_meta} and {target_meta} are needed",
+                         f"give both images, or --support NAME (a library support) and {target_meta}")
+    if not args.part:
+        raise InputError("no --part given", "give --part NAME=MASK.png (repeatable), or --support NAME from the library")
+    return None, args.support, args.target

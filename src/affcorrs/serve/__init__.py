@@ -1,0 +1,1 @@
+"""The HTTP service and the browser UI (``affcorrs serve``)."""

@@ -1,0 +1,566 @@
+"""The HTTP service: one process holding the model, the library, the JSON API and the UI.
+
+Endpoints (JSON; images and masks travel as base64 PNG/JPEG, masks also as COCO RLE):
+
+* ``POST /v1/transfer``: a target image (optional ``depth`` 16-bit PNG in mm, ``camera``,
+  ``target_mask``) and a support (a library name, or inline: image + part masks) -> per part
+  its mask (``mask_format`` ``png`` or ``rle``), foreground fraction, optionally its score
+  map (``scores``: a heatmap PNG and the float32 values) and, with depth and camera, the
+  skill bound to the part run on the mask (:func:`affcorrs.skills.run_skill`); an overlay.
+* ``GET /v1/supports``, ``GET /v1/supports/{name}`` (+ ``/image``, ``/parts/{part}`` PNGs),
+  ``POST /v1/supports``, ``DELETE /v1/supports/{name}``.
+* ``GET /v1/backbones``, ``GET /healthz``, ``GET /openapi.json``; the UI at ``/``.
+
+Errors are ``{"error": message, "hint": fix}`` with 400 (bad input: the CLI's messages),
+401 (token), 404, 409 (exists), 413 (too large), 422 (malformed request); never a trace.
+Model passes run one at a time (a lock) in FastAPI's thread pool, so ``/healthz`` (async,
+on the event loop) answers while a transfer runs.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import hmac
+import io as _io
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Mapping, Optional, Union
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
+from PIL import Image
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .. import __version__
+from ..errors import AffCorrsError, InputError
+from ..library.store import ExistsError, Library, NotFoundError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ServiceSettings", "create_app"]
+
+MIN_SIDE = 16  # px: smaller images cannot hold one patch at any load size
+
+
+@dataclass
+class ServiceSettings:
+    """How ``affcorrs serve`` runs.
+
+    Attributes:
+        library: library folder (None: ``$AFFCORRS_LIBRARY`` / the per-user default).
+        backbone, weights, config, device: the model (:meth:`affcorrs.AffCorrs.from_pretrained`).
+        token: when set, every request must carry it (``Authorization: Bearer T``,
+            ``X-AffCorrs-Token``, ``?token=T`` or the cookie the UI gets from ``?token=``).
+        max_request_bytes: largest request body.
+        max_pixels: largest image (width x height).
+        model: a ready :class:`affcorrs.AffCorrs` to use instead of loading one (tests).
+    """
+
+    library: str | Path | None = None
+    backbone: str = "dino_vits8"
+    weights: str | Path | None = None
+    config: Mapping[str, Any] = field(default_factory=dict)
+    device: str = "cpu"
+    token: str | None = None
+    max_request_bytes: int = 32 * 2**20
+    max_pixels: int = 16_000_000
+    model: Any = None
+
+
+# --------------------------------------------------------------------------- schemas
+
+
+class ErrorBody(BaseModel):
+    error: str = Field(description="what is wrong, naming the input")
+    hint: Optional[str] = Field(None, description="how to fix it")
+
+
+class RLE(BaseModel):
+    """A COCO run-length encoding (column-major, zeros first)."""
+
+    size: list[int] = Field(description="[H, W]")
+    counts: Union[str, list[int]]
+
+
+MaskIn = Union[str, RLE]
+
+
+class CameraIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float = 0.001
+    pose: Optional[list[list[float]]] = Field(None, description="4 x 4 camera-to-world, world z up")
+
+
+class InlineSupport(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    image: str = Field(description="base64 PNG/JPEG (a data: URL prefix is allowed)")
+    parts: dict[str, MaskIn] = Field(description="part name -> mask (base64 PNG, white = part, or COCO RLE)")
+    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth in mm")
+    skills: dict[str, str] = Field(default_factory=dict, description="part -> skill overrides (grasp, contain, none)")
+
+
+class TransferRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    support: Union[str, InlineSupport] = Field(description="a library support's name, or an inline support")
+    target: str = Field(description="base64 PNG/JPEG target image")
+    target_mask: Optional[MaskIn] = Field(None, description="target foreground (default: saliency / image foreground)")
+    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth of the target (mm, or units of "
+                                                   "camera.depth_scale); with camera, the parts' skills run")
+    camera: Optional[CameraIn] = None
+    mask_format: Literal["png", "rle"] = "png"
+    scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")
+    overlay: bool = Field(True, description="return an overlay PNG of the parts on the target")
+
+
+class ScoreArray(BaseModel):
+    shape: list[int]
+    dtype: Literal["float32"] = "float32"
+    data: str = Field(description="base64 of the little-endian float32 values, row-major")
+
+
+class PartOut(BaseModel):
+    fraction: float = Field(description="fraction of the target's pixels in the mask")
+    mask_png: Optional[str] = None
+    rle: Optional[RLE] = None
+    score_max: Optional[float] = None
+    heatmap_png: Optional[str] = Field(None, description="score map / score_max, colour-mapped (RGB PNG)")
+    scores: Optional[ScoreArray] = None
+    skill: Optional[str] = None
+    skill_output: Optional[dict[str, Any]] = None
+    skill_error: Optional[str] = None
+
+
+class TransferResponse(BaseModel):
+    support: str
+    size: list[int] = Field(description="[H, W] of the target")
+    parts: dict[str, PartOut]
+    overlay_png: Optional[str] = None
+    background_energy: float
+    seconds: dict[str, float]
+    provenance: dict[str, Any]
+
+
+class SupportIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
+    name: str
+    image: str = Field(description="base64 PNG/JPEG")
+    parts: dict[str, MaskIn]
+    class_: Optional[str] = Field(None, alias="class")
+    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth in mm")
+    camera: Optional[CameraIn] = None
+    skills: dict[str, str] = Field(default_factory=dict)
+    keypoints: list[list[float]] = Field(default_factory=list)
+    notes: str = ""
+    replace: bool = False
+
+
+class SupportOut(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+    name: str
+    class_: Optional[str] = Field(None, alias="class")
+    parts: dict[str, Optional[str]] = Field(description="part -> bound skill")
+    size: list[int]
+    has_depth: bool
+    has_camera: bool
+    keypoints: list[list[float]]
+    notes: str
+    created: Optional[str]
+    updated: Optional[str]
+
+
+class SupportList(BaseModel):
+    supports: list[SupportOut]
+
+
+class BackboneOut(BaseModel):
+    name: str
+    description: str
+    has_saliency: bool
+    loaded: bool
+
+
+# --------------------------------------------------------------------------- decoding
+
+
+def b64decode(text: str, what: str) -> bytes:
+    """Bytes of a base64 string (a ``data:...;base64,`` prefix is dropped)."""
+    if text.startswith("data:"):
+        text = text.split(",", 1)[-1]
+    try:
+        return base64.b64decode(text.strip(), validate=True)
+    except (binascii.Error, ValueError):
+        raise InputError(f"{what} is not valid base64", f"send {what} as base64 PNG/JPEG bytes") from None
+
+
+def b64encode(data: bytes) -> str:
+    return base64.b64encode(data).decode("ascii")
+
+
+def png_b64(arr: np.ndarray) -> str:
+    buf = _io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(arr)).save(buf, format="PNG")
+    return b64encode(buf.getvalue())
+
+
+def open_image_bytes(data: bytes, what: str, max_pixels: int) -> Image.Image:
+    """A PIL image of ``data``, its size checked against ``max_pixels`` before decoding."""
+    try:
+        img = Image.open(_io.BytesIO(data))
+        w, h = img.size
+    except Exception:  # noqa: BLE001 - PIL raises many types for non-images
+        raise InputError(f"{what} is not a readable image", "send a PNG or JPEG file's bytes") from None
+    if w * h > max_pixels:
+        raise InputError(f"{what} is {w}x{h} px, over the limit of {max_pixels} pixels",
+                         "send a smaller image (downscale it)")
+    try:
+        img.load()
+    except Exception:  # noqa: BLE001
+        raise InputError(f"{what} is truncated or corrupt", "send a complete PNG or JPEG file") from None
+    return img
+
+
+def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
+    """``(H, W, 3)`` uint8 from base64."""
+    from ..io import load_image
+
+    img = load_image(open_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
+    h, w = img.shape[:2]
+    if min(h, w) < MIN_SIDE or max(h, w) > 20 * min(h, w):
+        raise InputError(f"{what} is {w}x{h} px", f"send an image at least {MIN_SIDE} px on each side "
+                                                  "and no more than 20 times longer than wide")
+    return img
+
+
+def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
+    """``(H, W)`` bool from base64 PNG or a COCO RLE of the image's size."""
+    from .. import rle as _rle
+    from ..io import load_mask
+
+    if isinstance(m, RLE):
+        if list(m.size) != [shape[0], shape[1]]:
+            raise InputError(f"{what} RLE size is {list(m.size)}, the image is [{shape[0]}, {shape[1]}]",
+                             "encode the mask at the image's size")
+        return _rle.decode(m.model_dump())
+    return load_mask(open_image_bytes(b64decode(m, what), what, max_pixels), shape, name=what)
+
+
+def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
+    """``(H, W)`` raw depth (uint16 / int32 units; mm for a 16-bit PNG), checked."""
+    from ..io import load_depth
+
+    img = open_image_bytes(b64decode(text, what), what, max_pixels)
+    if not img.mode.startswith("I"):
+        raise InputError(f"{what} is an {img.mode} image, not 16-bit depth", "send a 16-bit PNG (millimetres)")
+    raw = np.asarray(img)
+    load_depth(raw.astype(np.int32), shape, name=what)  # validates size and values
+    return raw
+
+
+def heatmap(scores: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(H, W, 3)`` uint8 'inferno' colour map of ``scores / max`` and the max."""
+    from matplotlib import colormaps
+
+    mx = float(scores.max()) if scores.size else 0.0
+    norm = scores / mx if mx > 0 else np.zeros_like(scores)
+    rgb = colormaps["inferno"](np.clip(norm, 0, 1))[..., :3]
+    return (rgb * 255 + 0.5).astype(np.uint8), mx
+
+
+# --------------------------------------------------------------------------- the app
+
+
+class _State:
+    def __init__(self, settings: ServiceSettings) -> None:
+        from ..pipeline import AffCorrs
+
+        self.settings = settings
+        self.library = Library(settings.library, max_pixels=settings.max_pixels)
+        self.model = settings.model or AffCorrs.from_pretrained(settings.backbone, weights=settings.weights,
+                                                                config=dict(settings.config), device=settings.device)
+        self.lock = threading.Lock()
+        self.started = time.time()
+        self.busy = 0
+
+
+def _error(status: int, message: str, hint: str | None = None) -> JSONResponse:
+    return JSONResponse({"error": message, "hint": hint}, status_code=status)
+
+
+class _BodyLimit:
+    """ASGI middleware: refuse bodies over ``limit`` bytes with 413 (declared or streamed)."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        too_big = _error(413, f"the request is over the limit of {self.limit} bytes",
+                         "send smaller images (the server's --max-request-mb sets the limit)")
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    if int(v) > self.limit:
+                        return await too_big(scope, receive, send)
+                except ValueError:
+                    return await _error(400, "bad Content-Length header")(scope, receive, send)
+        chunks, size, more = [], 0, True
+        while more:
+            msg = await receive()
+            if msg["type"] != "http.request":
+                break
+            chunks.append(msg.get("body", b""))
+            size += len(chunks[-1])
+            if size > self.limit:
+                return await too_big(scope, receive, send)
+            more = msg.get("more_body", False)
+        body = b"".join(chunks)
+        sent = False
+
+        async def replay() -> dict:
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+        return await self.app(scope, replay, send)
+
+
+_ERRORS = {400: {"model": ErrorBody, "description": "bad input"}, 401: {"model": ErrorBody},
+           404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
+           422: {"model": ErrorBody, "description": "malformed request"}}
+
+
+def create_app(settings: ServiceSettings | None = None) -> FastAPI:
+    """The FastAPI app (the model is loaded here, once)."""
+    settings = settings or ServiceSettings()
+    state = _State(settings)
+    app = FastAPI(title="affcorrs", version=__version__, docs_url=None, redoc_url=None,
+                  description="One-shot transfer of affordance part masks (AffCorrs, CoRL 2022): a library of "
+                              "annotated supports, transfer to targets, skills on RGB-D.")
+    app.state.affcorrs = state
+
+    # ---------------------------------------------------------------- errors
+    @app.exception_handler(NotFoundError)
+    async def _not_found(_: Request, exc: NotFoundError) -> JSONResponse:
+        return _error(404, exc.message, exc.hint)
+
+    @app.exception_handler(ExistsError)
+    async def _exists(_: Request, exc: ExistsError) -> JSONResponse:
+        return _error(409, exc.message, exc.hint)
+
+    @app.exception_handler(AffCorrsError)
+    async def _bad_input(_: Request, exc: AffCorrsError) -> JSONResponse:
+        return _error(400, exc.message, exc.hint)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        loc = ".".join(str(x) for x in first.get("loc", ()) if x != "body")
+        return JSONResponse({"error": f"invalid request: {loc or 'body'}: {first.get('msg', 'malformed')}",
+                             "hint": "see the request schema at /openapi.json",
+                             "detail": [{"loc": [str(x) for x in e.get("loc", ())], "msg": str(e.get("msg"))}
+                                        for e in errs[:20]]}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return _error(exc.status_code, str(exc.detail))
+
+    @app.exception_handler(Exception)
+    async def _internal(_: Request, exc: Exception) -> JSONResponse:  # pragma: no cover - a bug
+        log.exception("internal error")
+        return _error(500, f"internal error ({type(exc).__name__})", "this is a bug in affcorrs; please report it")
+
+    # ---------------------------------------------------------------- token
+    if settings.token:
+        token = settings.token
+
+        @app.middleware("http")
+        async def _auth(request: Request, call_next: Any) -> Response:
+            given = None
+            auth = request.headers.get("authorization", "")
+            if auth.lower().startswith("bearer "):
+                given = auth[7:].strip()
+            given = given or request.headers.get("x-affcorrs-token") or request.query_params.get("token") \
+                or request.cookies.get("affcorrs_token")
+            if not given or not hmac.compare_digest(given.encode(), token.encode()):
+                return _error(401, "missing or wrong token",
+                              "send 'Authorization: Bearer T' (or open the UI at /?token=T)")
+            resp = await call_next(request)
+            if request.query_params.get("token"):
+                resp.set_cookie("affcorrs_token", token, httponly=True, samesite="strict")
+            return resp
+
+    # ---------------------------------------------------------------- health, backbones
+    @app.get("/healthz", tags=["service"])
+    async def healthz() -> dict[str, Any]:
+        """Liveness: answers while a transfer runs."""
+        return {"status": "ok", "backbone": state.model.backbone_name, "busy": state.busy,
+                "uptime_s": round(time.time() - state.started, 3), "version": __version__}
+
+    @app.get("/v1/backbones", response_model=list[BackboneOut], tags=["service"])
+    def backbones() -> list[BackboneOut]:
+        from .. import backbones as _b
+
+        return [BackboneOut(name=n, description=_b.get_spec(n).description, has_saliency=_b.get_spec(n).has_saliency,
+                            loaded=n == state.model.backbone_name) for n in _b.available()]
+
+    # ---------------------------------------------------------------- supports
+    def _summary(e: Any) -> SupportOut:
+        return SupportOut.model_validate(e.summary())
+
+    @app.get("/v1/supports", response_model=SupportList, response_model_by_alias=True, tags=["supports"])
+    def list_supports() -> SupportList:
+        return SupportList(supports=[_summary(e) for e in state.library.entries()])
+
+    @app.get("/v1/supports/{name}", response_model=SupportOut, response_model_by_alias=True,
+             responses=_ERRORS, tags=["supports"])
+    def get_support(name: str) -> SupportOut:
+        return _summary(state.library.get(name))
+
+    @app.get("/v1/supports/{name}/image", responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+             response_class=Response, tags=["supports"])
+    def support_image(name: str) -> Response:
+        return Response(base64.b64decode(png_b64(state.library.get(name).load_image())), media_type="image/png")
+
+    @app.get("/v1/supports/{name}/parts/{part}", responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+             response_class=Response, tags=["supports"])
+    def support_part(name: str, part: str) -> Response:
+        m = state.library.get(name).load_mask(part)
+        return Response(base64.b64decode(png_b64(m.astype(np.uint8) * 255)), media_type="image/png")
+
+    @app.post("/v1/supports", response_model=SupportOut, response_model_by_alias=True, status_code=201,
+              responses=_ERRORS, tags=["supports"])
+    def add_support(body: SupportIn) -> SupportOut:
+        from ..library.store import check_name, check_part_name
+
+        mp = settings.max_pixels
+        check_name(body.name)
+        for p in body.parts:
+            check_part_name(p)
+        img = decode_image(body.image, "support image", mp)
+        shape = img.shape[:2]
+        masks = {p: decode_mask(m, shape, f"part mask {p!r}", mp) for p, m in body.parts.items()}
+        depth = decode_depth(body.depth, shape, "support depth", mp) if body.depth else None
+        e = state.library.add(body.name, img, masks, cls=body.class_, depth=depth,
+                              camera=body.camera.model_dump() if body.camera else None, skills=body.skills,
+                              keypoints=body.keypoints, notes=body.notes, replace=body.replace)
+        return _summary(e)
+
+    @app.delete("/v1/supports/{name}", responses=_ERRORS, tags=["supports"])
+    def delete_support(name: str) -> dict[str, str]:
+        state.library.remove(name)
+        return {"removed": name}
+
+    # ---------------------------------------------------------------- transfer
+    @app.post("/v1/transfer", response_model=TransferResponse, responses=_ERRORS, tags=["transfer"])
+    def transfer(body: TransferRequest) -> TransferResponse:
+        return _transfer(state, body)
+
+    # ---------------------------------------------------------------- UI
+    static = resources.files("affcorrs.serve") / "static"
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(str(static / "index.html"), media_type="text/html")
+
+    app.mount("/static", StaticFiles(directory=str(static)), name="static")
+    if settings.max_request_bytes:
+        app.add_middleware(_BodyLimit, limit=settings.max_request_bytes)
+    return app
+
+
+def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
+    """Decode and check every input, then run the model under the lock."""
+    from ..library.cache import prepare_library_support
+    from ..skills.camera import Camera, load_depth_m
+    from ..skills.registry import bind, run_skill
+    from ..io import _to_jsonable
+    from ..viz import overlay
+
+    mp = state.settings.max_pixels
+    model = state.model
+    target = decode_image(body.target, "target image", mp)
+    shape = target.shape[:2]
+    tmask = decode_mask(body.target_mask, shape, "target mask", mp) if body.target_mask is not None else None
+    depth_raw = decode_depth(body.depth, shape, "target depth", mp) if body.depth else None
+    camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
+    inline = None
+    if isinstance(body.support, str):
+        entry = state.library.get(body.support)
+        entry.verify()
+        support_name = body.support
+        binding = entry.skills
+    else:
+        from ..library.store import check_part_name
+
+        s = body.support
+        if not s.parts:
+            raise InputError("the inline support has no parts", "give at least one part mask")
+        for p in s.parts:
+            check_part_name(p)
+        simg = decode_image(s.image, "support image", mp)
+        smasks = {p: decode_mask(m, simg.shape[:2], f"part mask {p!r}", mp) for p, m in s.parts.items()}
+        sdepth = decode_depth(s.depth, simg.shape[:2], "support depth", mp) if s.depth else None
+        binding = bind(list(smasks), s.skills)
+        inline = (simg, smasks, sdepth)
+        support_name = "(inline)"
+    depth_m = load_depth_m(depth_raw, camera, shape, name="target depth") if (
+        depth_raw is not None and camera is not None) else None
+
+    state.busy += 1
+    try:
+        with state.lock:
+            if inline is None:
+                support, _ = prepare_library_support(state.library, model, support_name)
+            else:
+                support = model.prepare_support(inline[0], parts=inline[1], depth=inline[2])
+            result = model.transfer(support, target, target_mask=tmask, depth=depth_raw)
+    finally:
+        state.busy -= 1
+
+    parts: dict[str, PartOut] = {}
+    fractions = result.foreground_fraction()
+    for n, mask in result.masks.items():
+        po = PartOut(fraction=fractions[n])
+        if body.mask_format == "png":
+            po.mask_png = png_b64(mask.astype(np.uint8) * 255)
+        else:
+            from .. import rle as _rle
+
+            po.rle = RLE(**_rle.encode(mask))
+        if body.scores:
+            sc = result.scores[n].astype("<f4")
+            hm, mx = heatmap(sc)
+            po.heatmap_png, po.score_max = png_b64(hm), mx
+            po.scores = ScoreArray(shape=list(sc.shape), data=b64encode(sc.tobytes()))
+        skill = binding.get(n)
+        po.skill = skill
+        if skill and depth_m is not None:
+            try:
+                out = run_skill(skill, mask, depth_m, camera, part=n)
+                po.skill_output = _to_jsonable(out.to_dict() if hasattr(out, "to_dict") else dict(out))
+            except AffCorrsError as exc:
+                po.skill_error = exc.message
+        parts[n] = po
+
+    return TransferResponse(
+        support=support_name, size=[int(shape[0]), int(shape[1])], parts=parts,
+        overlay_png=png_b64(overlay(target, result.masks, legend=True)) if body.overlay else None,
+        background_energy=float(result.background_energy),
+        seconds={k: float(v) for k, v in result.seconds.items()},
+        provenance=_to_jsonable(result.provenance))

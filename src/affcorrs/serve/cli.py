@@ -1,0 +1,61 @@
+"""``affcorrs serve``: the HTTP API and the browser UI in one process (FastAPI + uvicorn, lazily imported)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
+TOKEN_ENV = "AFFCORRS_TOKEN"
+
+
+def add_serve_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``affcorrs serve``."""
+    from ..library.cli import add_library_arg
+
+    p = sub.add_parser("serve", help="serve the HTTP API (/v1/...) and the browser UI (/) from one process",
+                       description="One process holding the model: POST /v1/transfer, GET/POST/DELETE /v1/supports, "
+                                   "GET /v1/backbones, GET /healthz, the OpenAPI spec at /openapi.json "
+                                   "and the annotation UI at /. Binds 127.0.0.1 unless --host is given; any other "
+                                   f"address needs a token (--token or ${TOKEN_ENV}) on every request.")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
+    add_library_arg(p)
+    p.add_argument("--backbone", default="dino_vits8", help="backbone (default dino_vits8; vgg16_hed works offline)")
+    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
+    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    p.add_argument("--token", metavar="T", help=f"require 'Authorization: Bearer T' on every request (default ${TOKEN_ENV})")
+    p.add_argument("--max-request-mb", type=float, default=32.0, help="largest request body in MB (default 32)")
+    p.add_argument("--max-pixels", type=int, default=16_000_000, help="largest image in pixels (default 16000000)")
+    p.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from ..config import read_config_file
+    from ..errors import ConfigError, InputError
+
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    if args.host not in LOCAL_HOSTS and not token:
+        raise ConfigError(f"binding {args.host} exposes the service beyond this machine without a token",
+                          f"pass --token T (or set ${TOKEN_ENV}); clients then send 'Authorization: Bearer T'")
+    if not (0 < args.port < 65536):
+        raise InputError(f"--port {args.port} is not a port", "give 1-65535")
+    try:
+        import uvicorn
+
+        from .app import ServiceSettings, create_app
+    except ImportError as exc:
+        raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})",
+                          'pip install -e ".[serve]"') from None
+    cfg = read_config_file(args.config) if args.config else {}
+    if args.no_crf:
+        cfg = {**cfg, "crf": False}
+    settings = ServiceSettings(library=args.library, backbone=args.backbone, weights=args.weights, config=cfg,
+                               device=args.device, token=token, max_request_bytes=int(args.max_request_mb * 2**20),
+                               max_pixels=args.max_pixels)
+    app = create_app(settings)
+    print(f"affcorrs serve: http://{args.host}:{args.port}/ (API /v1, spec /openapi.json)", flush=True)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info")
+    return 0

@@ -1,0 +1,95 @@
+"""Cached support features: a second use skips the backbone; any change of set-up misses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers.library import TINY_CONFIG, add_mug
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
+
+from affcorrs import AffCorrs
+from affcorrs.library import Library, prepare_library_support
+
+
+def _model(weights, **over):
+    return AffCorrs.from_pretrained(TINY_VIT, weights=weights, config={**TINY_CONFIG, **over})
+
+
+def _count_passes(model):
+    calls = []
+    orig = model.backbone.extract
+
+    def extract(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
+    model.backbone.extract = extract
+    return calls
+
+
+@pytest.fixture()
+def lib(tmp_path):
+    lib = Library(tmp_path / "lib")
+    add_mug(lib)
+    return lib
+
+
+def test_second_transfer_skips_the_support_pass(lib, tiny_vit_file):
+    model = _model(tiny_vit_file)
+    calls = _count_passes(model)
+    target, _ = make_scene(6, seed=1)
+    s1, _ = prepare_library_support(lib, model, "mug")
+    r1 = model.transfer(s1, target)
+    assert len(calls) == 2 and len(list((lib.root / "cache").iterdir())) == 1
+    s2, _ = prepare_library_support(lib, model, "mug")
+    assert s2.features.seconds.get("cached") == 1.0
+    r2 = model.transfer(s2, target)
+    assert len(calls) == 3  # only the target's pass
+    assert torch.equal(s1.features.desc, s2.features.desc)
+    assert all(np.array_equal(r1.masks[k], r2.masks[k]) and np.array_equal(r1.scores[k], r2.scores[k])
+               for k in r1.masks)
+
+
+@pytest.mark.slow
+def test_changed_config_weights_or_image_miss(lib, tiny_vit_file, tmp_path):
+    prepare_library_support(lib, _model(tiny_vit_file), "mug")
+    m2 = _model(tiny_vit_file, load_size=72)  # a DESCRIBE_KEYS field
+    calls = _count_passes(m2)
+    s, _ = prepare_library_support(lib, m2, "mug")
+    assert len(calls) == 1 and "cached" not in s.features.seconds
+    # weights with another sha256 (same architecture, one value changed)
+    sd = torch.load(tiny_vit_file, weights_only=True)
+    k = next(iter(sd))
+    sd[k] = sd[k] + 1e-3
+    other = tmp_path / "other.pth"
+    torch.save(sd, other)
+    m3 = _model(other)
+    calls = _count_passes(m3)
+    prepare_library_support(lib, m3, "mug")
+    assert len(calls) == 1
+    # a config field the features do not depend on shares the cache
+    m4 = _model(tiny_vit_file, n_target_clusters=5)
+    calls = _count_passes(m4)
+    prepare_library_support(lib, m4, "mug")
+    assert calls == []
+    # replacing the support's image misses
+    img, parts = make_scene(2)
+    lib.add("mug", img, parts, replace=True)
+    m1 = _model(tiny_vit_file)
+    calls = _count_passes(m1)
+    prepare_library_support(lib, m1, "mug")
+    assert len(calls) == 1
+    assert len(list((lib.root / "cache").iterdir())) == 4
+
+
+@pytest.mark.slow
+def test_corrupt_cache_file_is_recomputed(lib, tiny_vit_file):
+    model = _model(tiny_vit_file)
+    s1, _ = prepare_library_support(lib, model, "mug")
+    (f,) = list((lib.root / "cache").iterdir())
+    f.write_bytes(b"garbage")
+    calls = _count_passes(model)
+    s2, _ = prepare_library_support(lib, model, "mug")
+    assert len(calls) == 1 and torch.equal(s1.features.desc, s2.features.desc)
+    assert f.stat().st_size > 100
