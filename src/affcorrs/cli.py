@@ -13,6 +13,7 @@ import sys
 import time
 from typing import Sequence
 
+from .cliargs import keypoint
 from .errors import AffCorrsError, InputError
 
 log = logging.getLogger("affcorrs")
@@ -31,14 +32,6 @@ def _parse_part(text: str) -> tuple[str, str]:
     if not path:
         raise argparse.ArgumentTypeError(f"--part {name}= needs a mask file")
     return name, path
-
-
-def _parse_keypoint(text: str) -> tuple[float, float]:
-    try:
-        r, c = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--keypoint expects ROW,COL pixels, got {text!r}") from None
-    return r, c
 
 
 def _add_model_args(p: argparse.ArgumentParser, default_backbone: str = "dino_vits8") -> None:
@@ -83,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--support-depth", metavar="DEPTH.png",
                    help="16-bit depth (mm) of the support: its object frame and the depth cue (give both depths "
                         "for the cue to count)")
-    t.add_argument("--keypoint", action="append", type=_parse_keypoint, metavar="ROW,COL",
+    t.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL",
                    help="support keypoint to transfer (repeatable); it must lie in a part mask")
     _add_model_args(t)
     t.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")

@@ -33,7 +33,7 @@ from .errors import ConfigError, InputError
 from .features import ImageFeatures, describe
 from .io import load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
-from .scoring import check_pair, mask_from_scores, matched_centroids, score_part
+from .scoring import check_pair, mask_from_scores, match_target, score_part
 
 log = logging.getLogger(__name__)
 
@@ -431,12 +431,12 @@ class AffCorrs:
         crf = cfg.crf_params()
         secs = dict(tgt.seconds)
         secs.update(matching=0.0, crf=0.0, keypoints=0.0)
-        F_T = matched_centroids(support, tgt)
+        matched = match_target(support, tgt)
         masks, scores, cscores, kps = {}, {}, {}, {}
         for n in names:
             pq = support.parts[n]
             t0 = time.perf_counter()
-            ps = score_part(support, n, tgt, F_T)
+            ps = score_part(support, n, tgt, matched)
             t1 = time.perf_counter()
             mask = mask_from_scores(ps.scores, bg, crf, tgt.image)
             t2 = time.perf_counter()

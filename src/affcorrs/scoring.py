@@ -4,9 +4,10 @@ Every caller -- :meth:`affcorrs.pipeline.AffCorrs.transfer`, the UMD_i harness, 
 calibration and diagnostic scripts in ``bench/`` -- goes through these functions, so
 the numbers a calibration fits are the numbers the benchmark reports:
 
-1. :func:`matched_centroids` -- the target centroids F_{T,fg} as matched against one
-   support (mirrored into its object frame when the geometry cue is on);
-2. :func:`part_similarities` -- ``sim(F_Q, F_T)`` and ``sim(F_T, F_R)`` of one part;
+1. :func:`match_target` -- the target centroids F_{T,fg} as matched against one support
+   (mirrored into its object frame when the geometry cue is on) and ``sim(F_T, F_R)``,
+   shared by every part of the pair;
+2. :func:`part_similarities` -- ``sim(F_Q, F_T)`` of one part (with the shared ``sim(F_T, F_R)``);
 3. :func:`affcorrs.matching.scores_from_similarities` -- Eqs. (1)-(4) and ``S``;
 4. :func:`score_map` -- per-cluster scores painted onto the target's pixels;
 5. :func:`mask_from_scores` -- the dense CRF, or the threshold at the background
@@ -58,31 +59,44 @@ def check_pair(support: "Support", target: "Target") -> None:
                          "prepare both with the same model")
 
 
-def matched_centroids(support: "Support", target: "Target") -> Descriptors:
-    """F_{T,fg} as matched against ``support``.
+@dataclass
+class Matched:
+    """A target as matched against one support: what every part of the pair shares.
+
+    Attributes:
+        F_T: the K_T target centroids (mirrored into the support's object frame when
+            the geometry cue is on).
+        sim_tr: ``(K_T, N_R)`` ``sim(F_T, F_R)``, the similarities of Eq. (3).
+    """
+
+    F_T: Descriptors
+    sim_tr: torch.Tensor
+
+
+def match_target(support: "Support", target: "Target") -> Matched:
+    """F_{T,fg} as matched against ``support``, and ``sim(F_T, F_R)``.
 
     With the object-frame geometry on and ``geometry_flip``, the target frame is
     mirrored into the support's (:func:`affcorrs.matching.best_flip` against the support
-    object's descriptors); otherwise the centroids as they are.  Compute it once per
-    (support, target) and pass it to :func:`score_part` for every part.
+    object's descriptors); otherwise the centroids are taken as they are.  Compute it
+    once per (support, target) and pass it to :func:`score_part` for every part.
     """
     check_pair(support, target)
     cfg = support.config
     F_T = target.fg_centroids
     if F_T.has_geometry and cfg.geometry_flip:
         F_T = apply_flip_choice(F_T, support.desc[support.object_patches], cfg.geometry_weight)
-    return F_T
+    return Matched(F_T, similarity(F_T, support.desc, cfg.geometry_weight))
 
 
-def part_similarities(support: "Support", part: str, F_T: Descriptors) -> tuple[torch.Tensor, torch.Tensor]:
-    """``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)`` of one support part.
+def part_similarities(support: "Support", part: str, matched: Matched) -> tuple[torch.Tensor, torch.Tensor]:
+    """``sim(F_Q, F_T)`` ``(K_Q, K_T)`` of one support part, and the pair's ``sim(F_T, F_R)`` ``(K_T, N_R)``.
 
     Args:
-        F_T: :func:`matched_centroids` of the target.
+        matched: :func:`match_target` of the target.
     """
     pq = support.part(part)
-    w = support.config.geometry_weight
-    return similarity(pq.centroids, F_T, w), similarity(F_T, support.desc, w)
+    return similarity(pq.centroids, matched.F_T, support.config.geometry_weight), matched.sim_tr
 
 
 def score_map(clusters: torch.Tensor, target: "Target", size: tuple[int, int] | None = None) -> np.ndarray:
@@ -100,24 +114,24 @@ def score_map(clusters: torch.Tensor, target: "Target", size: tuple[int, int] | 
     return patch_to_pixels(patch_scores(clusters, target.labels), target.grid, size).numpy().astype(np.float32)
 
 
-def score_part(support: "Support", part: str, target: "Target", F_T: Descriptors | None = None) -> PartScores:
+def score_part(support: "Support", part: str, target: "Target", matched: Matched | None = None) -> PartScores:
     """Eqs. (1)-(4) and ``S = V_QT * P_TQ`` of one support part on one target.
 
     Args:
-        F_T: :func:`matched_centroids` (computed when None; pass it to share it across parts).
+        matched: :func:`match_target` (computed when None; pass it to share it across parts).
 
     Returns:
         PartScores at the target's resolution.
     """
     cfg = support.config
-    F_T = matched_centroids(support, target) if F_T is None else F_T
-    sim_qt, sim_tr = part_similarities(support, part, F_T)
+    matched = match_target(support, target) if matched is None else matched
+    sim_qt, sim_tr = part_similarities(support, part, matched)
     if cfg.variant == "ptq-only":
         sim_qt = None
     elif cfg.variant == "vqt-only":
         sim_tr = None
     S = scores_from_similarities(sim_qt, sim_tr, support.part(part).query, cfg.tau_qt, cfg.tau_tr, cfg.variant,
-                                 len(F_T))
+                                 len(matched.F_T))
     return PartScores(score_map(S, target), S)
 
 

@@ -3,7 +3,7 @@
 :func:`score_grid` scores every pair of a split for a grid of temperatures and
 background-energy factors, without the CRF (score maps thresholded at the background
 energy), with exactly the functions the harness and ``transfer`` use
-(:func:`affcorrs.scoring.matched_centroids`, :func:`~affcorrs.scoring.part_similarities`,
+(:func:`affcorrs.scoring.match_target`, :func:`~affcorrs.scoring.part_similarities`,
 :func:`affcorrs.matching.scores_from_similarities`, :func:`~affcorrs.scoring.score_map`,
 :func:`~affcorrs.scoring.mask_from_scores`, :func:`affcorrs.eval.metrics.iou`): a pair's
 IoU here equals ``affcorrs eval umdi --no-crf``'s for the same constants.
@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..matching import scores_from_similarities
-from ..scoring import mask_from_scores, matched_centroids, part_similarities, score_map
+from ..scoring import mask_from_scores, match_target, part_similarities, score_map
 from . import metrics, umdi
 
 __all__ = ["fit", "leave_one_class_out", "mean_over_affordances", "score_grid"]
@@ -54,13 +54,15 @@ def score_grid(model: Any, feats: Mapping[str, Any], gts: Mapping[str, Mapping[s
     bgs = [f * cfg.n_query_clusters / (2 * cfg.n_target_clusters) for f in bg_factors]
     temps = list(itertools.product(tau_qts, tau_trs))
     out = np.zeros((len(temps), len(pairs), len(bgs)), np.float32)
-    shared: dict[tuple[str, str], Any] = {}  # (support, target) -> F_T, shared by its affordances
-    for pi, p in enumerate(pairs):
+    # pairs of one (support, target) share match_target; visit them together, one at a time
+    order = sorted(range(len(pairs)), key=lambda i: (pairs[i].support.name, pairs[i].target.name))
+    key, matched = None, None
+    for pi in order:
+        p = pairs[pi]
         sup, tgt = supports[p.support.name], targets[p.target.name]
-        key = (p.support.name, p.target.name)
-        if key not in shared:
-            shared = {key: matched_centroids(sup, tgt)}
-        sim_qt, sim_tr = part_similarities(sup, p.affordance, shared[key])
+        if key != (p.support.name, p.target.name):
+            key, matched = (p.support.name, p.target.name), match_target(sup, tgt)
+        sim_qt, sim_tr = part_similarities(sup, p.affordance, matched)
         query = sup.part(p.affordance).query
         gt = gts[p.target.name][p.affordance]
         for ci, (tq, tr) in enumerate(temps):

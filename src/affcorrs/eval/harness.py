@@ -137,9 +137,10 @@ class PairRunner:
         self._targets: dict[str, TargetEntry] = {}
         #: whole-object metrics per (target, affordance): independent of the support
         self.whole_memo: dict[tuple[str, str], tuple[float, float]] = {}
-        #: F_T as matched against the current support (the geometry flip), per target: shared
-        #: by all affordances of one (support, target); cleared when the support changes
-        self.ft_memo: dict[tuple[int, int], Any] = {}
+        #: each target as matched against the current support (scoring.match_target: the
+        #: geometry flip and sim(F_T, F_R)), shared by all affordances of one (support, target);
+        #: cleared when the support changes
+        self.match_memo: dict[tuple[int, int], Any] = {}
 
     # ---------------------------------------------------------------- caches
     def features(self, name: str) -> Any:
@@ -214,7 +215,7 @@ class PairRunner:
             yield from self._run_support(name, items)
 
     def _run_support(self, name: str, items: Sequence[tuple[str, str]]) -> Iterator[tuple[str, Any]]:
-        self.ft_memo.clear()
+        self.match_memo.clear()
         parts: dict[str, Any] = {}
         notes: dict[str, str] = {}
         if self.method.uses_support:

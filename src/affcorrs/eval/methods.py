@@ -23,7 +23,7 @@ import torch
 
 from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import InputError
-from ..scoring import mask_from_scores, matched_centroids, score_part
+from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
 from .sweep import threshold_curves
 
@@ -92,10 +92,10 @@ class AffCorrsMethod(Method):
         t0 = time.perf_counter()
         sup, aff = part
         key = (id(sup), id(tgt))  # both live in caches for the whole support group
-        F_T = runner.ft_memo.get(key)
-        if F_T is None:
-            F_T = runner.ft_memo[key] = matched_centroids(sup, tgt)
-        smap = score_part(sup, aff, tgt, F_T).scores
+        matched = runner.match_memo.get(key)
+        if matched is None:
+            matched = runner.match_memo[key] = match_target(sup, tgt)
+        smap = score_part(sup, aff, tgt, matched).scores
         t0 = runner.timer.add("matching", t0)
         if runner.grid is not None:
             return runner.curves(smap, gt)

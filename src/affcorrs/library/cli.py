@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 
+from ..cliargs import keypoint
 from .store import ENV_VAR
 
 log = logging.getLogger(__name__)
@@ -29,14 +30,6 @@ def _pair(flag: str, what: str):
     return parse
 
 
-def _keypoint(text: str) -> tuple[float, float]:
-    try:
-        r, c = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--keypoint expects ROW,COL pixels, got {text!r}") from None
-    return r, c
-
-
 def add_library_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs library``."""
     lp = sub.add_parser("library", help="the affordance library: annotated supports with cached features",
@@ -55,7 +48,7 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--camera", metavar="C.json", help="camera of IMAGE (fx, fy, cx, cy, depth_scale, pose)")
     a.add_argument("--skill", action="append", type=_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
                    help="bind PART to SKILL (grasp, contain, none); default grasp/wrap-grasp -> grasp, contain -> contain")
-    a.add_argument("--keypoint", action="append", type=_keypoint, metavar="ROW,COL", help="support keypoint")
+    a.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL", help="support keypoint")
     a.add_argument("--notes", default="", help="free text")
     a.add_argument("--replace", action="store_true", help="overwrite a support of the same name")
     add_library_arg(a, suppress=True)
