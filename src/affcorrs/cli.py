@@ -95,6 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .skills.cli import add_skill_parser
 
     add_skill_parser(sub)
+    from .sim.cli import add_sim_parser  # pybullet is imported only when `affcorrs sim` runs
+
+    add_sim_parser(sub)
     from .library.cli import add_library_parser
 
     add_library_parser(sub)

@@ -354,7 +354,9 @@ def part_match(best_score: float, background_energy: float, mask_pixels: int) ->
     return True, None
 
 
-def _crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
+def crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
+    """The crop an object is transferred on: its ``(r0, c0, r1, c1)`` box grown by ``margin``
+    times its longer side plus 8 px, clipped to the image ``shape``."""
     r0, c0, r1, c1 = bbox
     g = int(np.ceil(margin * max(r1 - r0, c1 - c0))) + 8
     return max(0, r0 - g), max(0, c0 - g), min(shape[0], r1 + g), min(shape[1], c1 + g)
@@ -431,7 +433,7 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
     binding = dict(skills) if skills is not None else bind(names)
     objects: list[ObjectResult] = []
     for inst in instances:
-        r0, c0, r1, c1 = _crop_box(inst.bbox, (H, W), cfg.crop_margin)
+        r0, c0, r1, c1 = crop_box(inst.bbox, (H, W), cfg.crop_margin)
         crop = np.ascontiguousarray(img[r0:r1, c0:c1])
         cmask = inst.mask[r0:r1, c0:c1]
         cdepth = None if depth_m is None else np.nan_to_num(np.asarray(depth_m, np.float32)[r0:r1, c0:c1])

@@ -1,0 +1,144 @@
+"""``affcorrs sim run`` and ``affcorrs sim table``: the paper's robot experiment in PyBullet.
+
+``run`` writes ``DIR/summary.json`` and per trial ``DIR/trials/trial_NNN.json`` (scene, accepted
+and rejected objects, poses, outcome and why) and ``DIR/trials/trial_NNN.png`` (the view with
+masks and the planned grasps / contain points; the scene after execution).  ``table`` runs
+the 4 cells x the methods into ``DIR/<skill>-<setting>-<method>/`` and writes ``DIR/table.md``
+(the paper's rows beside ours) and ``DIR/table.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from PIL import Image
+
+__all__ = ["add_sim_parser"]
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, default=10, help="trials per cell (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0); the same seed gives the "
+                                                        "same scenes for every method")
+    p.add_argument("--backbone", default="vgg16_hed", help="backbone of the affcorrs method (default vgg16_hed, "
+                                                           "offline)")
+    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
+    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+
+
+def add_sim_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``affcorrs sim run|table``."""
+    s = sub.add_parser("sim", help="the paper's robot experiment in simulation (PyBullet, Panda, seeded scenes)",
+                       description="Seeded table-top scenes with procedurally built objects whose parts are "
+                                   "labelled links, a Franka Panda executing the grasp / contain skills, the paper's "
+                                   "success rule.")
+    ss = s.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+    r = ss.add_parser("run", help="one cell: a skill, a setting, a method, N seeded trials")
+    r.add_argument("--skill", required=True, choices=("grasp", "contain"))
+    r.add_argument("--setting", required=True, choices=("single", "multiple"))
+    r.add_argument("--method", default="affcorrs", choices=("affcorrs", "whole-object", "oracle"),
+                   help="affcorrs (default), whole-object (the whole instance mask), oracle (ground-truth part masks)")
+    _common(r)
+    r.set_defaults(func=cmd_sim_run)
+    t = ss.add_parser("table", help="all 4 cells x the methods, and table.md beside the paper's rows")
+    t.add_argument("--methods", default="affcorrs,whole-object,oracle",
+                   help="comma-separated methods (default affcorrs,whole-object,oracle)")
+    t.add_argument("--cells", default="grasp-single,grasp-multiple,contain-single,contain-multiple",
+                   help="comma-separated SKILL-SETTING cells (default all four; a subset lets a long run be split "
+                        "over processes, merged with `python -m affcorrs.sim.report DIR... --out DIR`)")
+    _common(t)
+    t.set_defaults(func=cmd_sim_table)
+    s.set_defaults(func=lambda a: (s.print_help(), 2)[1])
+
+
+def _model(args):
+    from ..config import read_config_file
+    from ..pipeline import AffCorrs
+
+    cfg = read_config_file(args.config) if args.config else {}
+    return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
+
+
+def run_cell(ctx, skill: str, setting: str, method: str, trials: int, seed: int, out: Path, backbone: str | None,
+             pictures: bool = True, provenance: dict | None = None) -> dict:
+    from tqdm import tqdm
+
+    from .report import summary, trial_picture, write_json
+    from .trials import run_trial
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "trials").mkdir(exist_ok=True)
+    records = []
+    t0 = time.perf_counter()
+    bar = tqdm(range(trials), desc=f"{skill} {setting} {method}", unit="trial", leave=True)
+    for i in bar:
+        res = run_trial(ctx, skill, setting, method, seed, i)
+        records.append(res.record)
+        write_json(out / "trials" / f"trial_{i:03d}.json", res.record)
+        if pictures:
+            Image.fromarray(trial_picture(res, ctx.camera)).save(out / "trials" / f"trial_{i:03d}.png", optimize=True)
+        bar.set_postfix(successes=f"{sum(r['outcome']['success'] for r in records)}/{len(records)}")
+    s = summary(skill, setting, method, backbone if method == "affcorrs" else None, seed, records,
+                time.perf_counter() - t0, provenance if method == "affcorrs" else None, ctx.camera.intrinsics())
+    write_json(out / "summary.json", s)
+    return s
+
+
+def cmd_sim_run(args: argparse.Namespace) -> int:
+    try:
+        import pybullet  # noqa: F401
+    except ImportError:
+        from ..errors import InputError
+
+        raise InputError("affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)") from None
+    from .trials import SimContext
+
+    model = _model(args) if args.method == "affcorrs" else None
+    ctx = SimContext.create(model=model)
+    try:
+        s = run_cell(ctx, args.skill, args.setting, args.method, args.trials, args.seed, Path(args.out), args.backbone,
+                     not args.no_pictures, model.provenance() if model is not None else None)
+    finally:
+        ctx.close()
+    print(f"{args.skill} {args.setting} {args.method}: {s['successes']}/{s['trials']} = {s['rate']:.2f} "
+          f"[{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}] in {s['seconds']:.0f} s -> {args.out}/summary.json")
+    return 0
+
+
+def cmd_sim_table(args: argparse.Namespace) -> int:
+    from ..errors import InputError
+    from .report import CELLS, write_json, write_table
+    from .trials import METHODS, SimContext
+
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise InputError(f"--methods: unknown method(s) {bad}", f"the methods are {list(METHODS)}")
+    cells = [tuple(c.strip().split("-", 1)) for c in args.cells.split(",") if c.strip()]
+    if not cells or any(c not in CELLS for c in cells):
+        raise InputError(f"--cells: {args.cells!r} names an unknown cell",
+                         f"the cells are {[f'{a}-{b}' for a, b in CELLS]}")
+    t0 = time.perf_counter()
+    model = _model(args) if "affcorrs" in methods else None
+    prov = model.provenance() if model is not None else None
+    ctx = SimContext.create(model=model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summaries = []
+    try:
+        for skill, setting in cells:
+            for m in methods:
+                summaries.append(run_cell(ctx, skill, setting, m, args.trials, args.seed, out / f"{skill}-{setting}-{m}",
+                                          args.backbone, not args.no_pictures, prov))
+    finally:
+        ctx.close()
+    secs = time.perf_counter() - t0
+    write_json(out / "table.json", {"seconds": round(secs, 1), "trials": args.trials, "seed": args.seed,
+                                    "methods": methods, "summaries": summaries})
+    print(write_table(out, summaries, secs, provenance=prov))
+    return 0

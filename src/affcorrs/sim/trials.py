@@ -1,0 +1,416 @@
+"""Trials: perceive (affcorrs | whole-object | oracle), execute the skills on the Panda, judge.
+
+One trial = one seeded scene (:func:`affcorrs.sim.scenes.sample_scene`), one rendered RGB-D
+view, one :class:`affcorrs.scenes.SceneResult` from the method, the accepted objects executed
+in its order, and the paper's success rule (:func:`judge`).  The three methods differ only in
+the masks the same skills act on:
+
+- ``affcorrs``: :func:`affcorrs.scenes.transfer_scene` (instances, per-object transfer from the
+  rendered support, distractor rejection, order);
+- ``whole-object``: every instance of :func:`affcorrs.scenes.find_instances` accepted, its part
+  mask the whole instance mask;
+- ``oracle``: the ground-truth part masks (the segmentation of the part's link) of the objects
+  that have the affordance; the others rejected.  The skills' own ceiling.
+
+Executors.  Grasp: the TCP is teleported 15 cm above the grasp point (top grasp across the
+axis, fingers open), descends (simulated) to ``max(z - 5 mm, 12 mm)``, closes with 40 N per
+finger, lifts 18 cm; the object is *used* when it is then 8 cm or more above where it lay and
+touches a finger.  It is then put away (off the table, out of view).  Contain: the gripper,
+holding a 1.5 cm ball (a fixed constraint; no finger-ball collisions), is placed at the
+contain point and opens; the object is *used* when the ball comes to rest touching it, not
+the table, below its top.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import SkillError
+from ..scenes import Instance, ObjectResult, PartMatch, SceneResult, find_instances
+from ..skills.registry import run_skill
+from .camera import DEFAULT_CAMERA, Render, SimCamera
+from .objects import AFFORDANCE_PART
+from .scenes import SceneSpec, SimWorld, sample_scene, support_scene
+
+__all__ = ["METHODS", "SimContext", "TrialResult", "execute_contain", "execute_grasp", "judge", "perceive", "prepare_support", "run_trial"]
+
+METHODS = ("affcorrs", "whole-object", "oracle")
+BALL_RADIUS = 0.015
+_LIFT_OK = 0.08
+_PUT_AWAY = (-0.6, 0.8)
+
+
+# --------------------------------------------------------------------------- the success rule
+
+def judge(targets: set[int], used: set[int], distractors: set[int], touched: set[int]) -> tuple[bool, list[str]]:
+    """The paper's rule: success iff every corresponding object is used and no distractor touched.
+
+    Args:
+        targets: bodies that correspond to the query (have the affordance).
+        used: bodies whose affordance was used (lifted and held; the ball at rest inside).
+        distractors: bodies that do not correspond.
+        touched: bodies the robot (or its ball) acted on or came into contact with.
+
+    Returns:
+        (success, reasons of the failure; empty on success).
+    """
+    reasons = [f"object {b} (corresponding) not used" for b in sorted(targets - used)]
+    reasons += [f"object {b} (distractor) touched" for b in sorted(distractors & (touched | used))]
+    return not reasons, reasons
+
+
+# --------------------------------------------------------------------------- context
+
+@dataclass
+class SimContext:
+    """What trials share: the world, the camera, and (for ``affcorrs``) the model and supports."""
+
+    world: SimWorld
+    camera: SimCamera = DEFAULT_CAMERA
+    model: Any = None
+    supports: dict[str, Any] = field(default_factory=dict)
+    support_renders: dict[str, tuple[Render, np.ndarray]] = field(default_factory=dict)
+
+    @classmethod
+    def create(cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA) -> "SimContext":
+        return cls(SimWorld.create(), camera, model)
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def render_support(ctx: SimContext, skill: str) -> tuple[Render, np.ndarray, tuple[int, int, int, int]]:
+    """The support of ``skill`` rendered with the trial camera: render, part mask, crop box."""
+    if skill in ctx.support_renders:
+        return ctx.support_renders[skill]
+    scene = support_scene(skill)
+    ctx.world.reset(scene)
+    r = ctx.camera.render(ctx.world.cid, scene.light)
+    obj = ctx.world.objects[0]
+    mask = r.mask(obj.body, obj.link_of(AFFORDANCE_PART[skill]))
+    whole = r.mask(obj.body)
+    rows, cols = np.nonzero(whole)
+    from ..scenes import SceneConfig, crop_box
+
+    box = crop_box((rows.min(), cols.min(), rows.max() + 1, cols.max() + 1), whole.shape, SceneConfig().crop_margin)
+    ctx.support_renders[skill] = (r, mask, box)
+    return ctx.support_renders[skill]
+
+
+def prepare_support(ctx: SimContext, skill: str) -> Any:
+    """The prepared scene support (cached on the context): the support object's crop, its
+    part mask from the segmentation of the annotated link, its depth."""
+    if skill not in ctx.supports:
+        from ..scenes import prepare_scene_support
+
+        r, mask, (r0, c0, r1, c1) = render_support(ctx, skill)
+        ctx.supports[skill] = prepare_scene_support(
+            ctx.model, np.ascontiguousarray(r.rgb[r0:r1, c0:c1]), {skill: mask[r0:r1, c0:c1]},
+            depth=np.ascontiguousarray(r.depth[r0:r1, c0:c1]).astype(np.float32))
+    return ctx.supports[skill]
+
+
+# --------------------------------------------------------------------------- perception
+
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+    rows, cols = np.nonzero(mask)
+    return int(rows.min()), int(cols.min()), int(rows.max()) + 1, int(cols.max()) + 1
+
+
+def _skill_part(skill: str, name: str, mask: np.ndarray, depth: np.ndarray, cam) -> PartMatch:
+    pm = PartMatch(mask, np.zeros((1, 1), np.float32), 1.0, 0.0, True, None, skill)
+    try:
+        pm.skill_output = run_skill(skill, mask, depth, cam, part=name).to_dict()
+    except SkillError as exc:
+        pm.skill_error = exc.message
+    return pm
+
+
+def _order(objects: list[ObjectResult]) -> None:
+    acc = sorted((o for o in objects if o.accepted), key=lambda o: -(o.instance.height or 0.0))
+    for k, o in enumerate(acc, start=1):
+        o.order = k
+
+
+def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_world: SimWorld) -> SceneResult:
+    """The method's scene result on a rendered view (same skills, different masks)."""
+    cam = ctx.camera.skills_camera()
+    depth = render.depth
+    if method == "affcorrs":
+        from ..scenes import transfer_scene
+
+        return transfer_scene(ctx.model, prepare_support(ctx, skill), render.rgb, depth.astype(np.float32), cam,
+                              skills={skill: skill})
+    t0 = time.perf_counter()
+    objects: list[ObjectResult] = []
+    if method == "whole-object":
+        instances, fg, plane = find_instances(render.rgb, depth, cam)
+        for inst in instances:
+            objects.append(ObjectResult(inst, {skill: _skill_part(skill, skill, inst.mask, depth, cam)}, True, None))
+    elif method == "oracle":
+        fg = render.body >= 0
+        fg &= ~np.isin(render.body, [scene_world.table])
+        plane = None
+        W, px = cam.world_points(depth)
+        zmap = np.zeros(depth.shape)
+        zmap[px[:, 0], px[:, 1]] = W[:, 2]
+        for i, (o, pl) in enumerate(zip(scene_world.objects, scene_world.placed)):
+            whole = render.mask(o.body)
+            if not whole.any():
+                continue
+            inst = Instance(i, whole, _bbox(whole), float(np.quantile(zmap[whole], 0.95)), "oracle")
+            if skill in o.spec.affordances:
+                part = render.mask(o.body, o.link_of(AFFORDANCE_PART[skill]))
+                objects.append(ObjectResult(inst, {skill: _skill_part(skill, skill, part, depth, cam)}, True, None))
+            else:
+                objects.append(ObjectResult(inst, {}, False, f"oracle: a {o.spec.kind} has no {skill} part"))
+    else:
+        raise ValueError(f"unknown method {method!r}; the methods are {list(METHODS)}")
+    _order(objects)
+    return SceneResult(objects, plane, fg, {"instances": 0.0, "transfer": time.perf_counter() - t0, "skills": 0.0})
+
+
+def instance_body(render: Render, mask: np.ndarray, bodies: list[int]) -> tuple[int | None, float]:
+    """The object body most of an instance's pixels show, and the fraction it covers."""
+    b = render.body[mask]
+    if b.size == 0:
+        return None, 0.0
+    vals, counts = np.unique(b[np.isin(b, bodies)], return_counts=True)
+    if vals.size == 0:
+        return None, 0.0
+    k = int(np.argmax(counts))
+    return int(vals[k]), float(counts[k] / b.size)
+
+
+# --------------------------------------------------------------------------- execution
+
+class _Monitor:
+    """Records every object body the robot (or the ball) touches."""
+
+    def __init__(self, p, cid: int, robot: int, bodies: list[int]) -> None:
+        self.p, self.cid, self.robot, self.bodies = p, cid, robot, set(bodies)
+        self.ball: int | None = None
+        self.robot_contacts: set[int] = set()
+        self.ball_contacts: set[int] = set()
+        self._n = 0
+
+    def __call__(self) -> None:
+        self._n += 1
+        if self._n % 2:
+            return
+        for c in self.p.getContactPoints(bodyA=self.robot, physicsClientId=self.cid):
+            if c[2] in self.bodies:
+                self.robot_contacts.add(int(c[2]))
+        if self.ball is not None:
+            for c in self.p.getContactPoints(bodyA=self.ball, physicsClientId=self.cid):
+                if c[2] in self.bodies:
+                    self.ball_contacts.add(int(c[2]))
+
+
+def _held(p, cid, robot, bodies, z0: dict[int, float]) -> int | None:
+    for b in bodies:
+        z = p.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2]
+        if z - z0[b] < _LIFT_OK:
+            continue
+        fingers = {c[3] for c in p.getContactPoints(bodyA=robot, bodyB=b, physicsClientId=cid)}
+        if fingers & {9, 10}:
+            return b
+    return None
+
+
+def execute_grasp(world: SimWorld, robot, grasp: dict, bodies: list[int]) -> dict:
+    import pybullet as p
+
+    cid = world.cid
+    x, y, z = grasp["position"]
+    yaw = float(grasp["axis_yaw"])
+    zt = max(z - 0.005, 0.012)
+    z0 = {b: p.getBasePositionAndOrientation(b, physicsClientId=cid)[0][2] for b in bodies}
+    pre = (x, y, zt + 0.15)
+    err = robot.teleport(pre, yaw, 0.04)
+    robot.step(10)
+    e_down = robot.move_linear(pre, (x, y, zt), yaw, speed=0.3)
+    robot.gripper(0.0, steps=90, force=40.0)
+    closed = robot.finger_opening()
+    robot.move_linear((x, y, zt), (x, y, zt + 0.18), yaw, speed=0.25)
+    robot.step(60)
+    held = _held(p, cid, robot.body, bodies, z0)
+    out = {"tcp_target": [x, y, zt], "yaw": yaw, "reach_error_m": round(max(err, e_down), 4),
+           "finger_opening_after_close_m": round(closed, 4), "held_body": held}
+    if held is not None:  # put it away: used
+        k = len(world.__dict__.setdefault("_put_away", []))
+        world._put_away.append(held)
+        p.resetBasePositionAndOrientation(held, [_PUT_AWAY[0], _PUT_AWAY[1] + 0.25 * k, 0.1], [0, 0, 0, 1],
+                                          physicsClientId=cid)
+        p.resetBaseVelocity(held, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
+    robot.gripper(0.04, steps=20)
+    robot.park()
+    robot.step(30)
+    return out
+
+
+def _ball_inside(p, cid, ball: int, table: int, bodies: list[int]) -> int | None:
+    pos = p.getBasePositionAndOrientation(ball, physicsClientId=cid)[0]
+    touching = {int(c[2]) for c in p.getContactPoints(bodyA=ball, physicsClientId=cid)}
+    if table in touching:
+        return None
+    for b in bodies:
+        if b not in touching:
+            continue
+        top = max(p.getAABB(b, li, physicsClientId=cid)[1][2] for li in range(-1, p.getNumJoints(b, physicsClientId=cid)))
+        if pos[2] < top:
+            return b
+    return None
+
+
+def execute_contain(world: SimWorld, robot, contain: dict, bodies: list[int], monitor: _Monitor) -> dict:
+    import pybullet as p
+
+    cid = world.cid
+    pos = [float(v) for v in contain["position"]]
+    err = robot.teleport(pos, 0.0, 0.02)
+    col = p.createCollisionShape(p.GEOM_SPHERE, radius=BALL_RADIUS, physicsClientId=cid)
+    vis = p.createVisualShape(p.GEOM_SPHERE, radius=BALL_RADIUS, rgbaColor=[0.95, 0.95, 0.1, 1], physicsClientId=cid)
+    ball = p.createMultiBody(0.02, col, vis, robot.tcp().tolist(), physicsClientId=cid)
+    p.changeDynamics(ball, -1, restitution=0.1, lateralFriction=0.8, rollingFriction=0.002, spinningFriction=0.002,
+                     physicsClientId=cid)
+    for j in range(-1, 12):
+        p.setCollisionFilterPair(robot.body, ball, j, -1, 0, physicsClientId=cid)
+    cons = p.createConstraint(robot.body, 11, ball, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0],
+                              physicsClientId=cid)
+    robot.step(10)
+    monitor.ball = ball
+    p.removeConstraint(cons, physicsClientId=cid)
+    robot.gripper(0.04, steps=20)
+    rest = 0
+    for _ in range(480):  # at most 2 s to come to rest
+        robot.step(1)
+        v = np.linalg.norm(p.getBaseVelocity(ball, physicsClientId=cid)[0])
+        rest = rest + 1 if v < 0.01 else 0
+        if rest >= 24:
+            break
+    inside = _ball_inside(p, cid, ball, world.table, bodies)
+    bpos = p.getBasePositionAndOrientation(ball, physicsClientId=cid)[0]
+    robot.park()
+    robot.step(5)
+    return {"release": pos, "reach_error_m": round(err, 4), "ball_rest": [round(float(v), 4) for v in bpos],
+            "ball_at_rest": rest >= 24, "ball_inside_body": inside, "ball": ball}
+
+
+# --------------------------------------------------------------------------- one trial
+
+@dataclass
+class TrialResult:
+    record: dict
+    before: Render
+    after: Render
+    scene: SceneResult
+
+
+def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int, trial: int) -> TrialResult:
+    """Sample, render, perceive, execute and judge one trial (deterministic in its arguments)."""
+    import pybullet as p
+
+    from .robot import Panda
+
+    t0 = time.perf_counter()
+    if method == "affcorrs":
+        prepare_support(ctx, skill)  # renders the support in the world, so before the scene
+    spec: SceneSpec = sample_scene(skill, setting, seed, trial)
+    world = ctx.world
+    world.reset(spec)
+    world.__dict__["_put_away"] = []
+    robot = Panda(world.cid)
+    before = ctx.camera.render(world.cid, spec.light)
+    t1 = time.perf_counter()
+    scene = perceive(ctx, method, skill, before, world)
+    t2 = time.perf_counter()
+    bodies = [o.body for o in world.objects]
+    targets = {o.body for o in world.objects if skill in o.spec.affordances}
+    distractors = set(bodies) - targets
+    mon = _Monitor(p, world.cid, robot.body, bodies)
+    robot.monitor = mon
+    used: set[int] = set()
+    attempted: set[int] = set()
+    objects = []
+    for o in scene.objects:
+        body, purity = instance_body(before, o.instance.mask, bodies)
+        d = o.to_dict()
+        d["body"], d["body_fraction"] = body, round(purity, 3)
+        bo = world.by_body(body) if body is not None else None
+        d["object_kind"] = bo[0].spec.kind if bo else None
+        d["object_role"] = bo[1].role if bo else None
+        d["execution"] = None
+        objects.append((o, d, body))
+    for o, d, body in sorted((t for t in objects if t[0].accepted), key=lambda t: t[0].order):
+        pm = o.parts.get(skill)
+        if pm is None or pm.skill_output is None:
+            continue
+        if body is not None:
+            attempted.add(body)
+        if skill == "grasp":
+            ex = execute_grasp(world, robot, pm.skill_output, [b for b in bodies if b not in used])
+            if ex["held_body"] is not None:
+                used.add(ex["held_body"])
+        else:
+            ex = execute_contain(world, robot, pm.skill_output, bodies, mon)
+            if ex["ball_inside_body"] is not None:
+                used.add(ex["ball_inside_body"])
+        d["execution"] = ex
+    robot.monitor = None
+    robot.park()
+    after = ctx.camera.render(world.cid, spec.light)
+    touched = attempted | mon.robot_contacts | mon.ball_contacts
+    success, reasons = judge(targets, used, distractors, touched)
+    modes = failure_modes(skill, targets, distractors, used, attempted, mon, objects)
+    t3 = time.perf_counter()
+    by_body = {o.body: (o, pl) for o, pl in zip(world.objects, world.placed)}
+    record = {
+        "skill": skill, "setting": setting, "method": method, "seed": seed, "trial": trial,
+        "scene": spec.to_dict(),
+        "bodies": {str(b): {"kind": by_body[b][0].spec.kind, "role": by_body[b][1].role} for b in bodies},
+        "objects": [d for _, d, _ in objects],
+        "accepted": [d["body"] for o, d, _ in objects if o.accepted],
+        "rejected": [d["body"] for o, d, _ in objects if not o.accepted],
+        "order": [d["body"] for o, d, _ in sorted((t for t in objects if t[0].accepted), key=lambda t: t[0].order)],
+        "outcome": {"success": success, "why": reasons or ["every corresponding object used, no distractor touched"],
+                    "targets": sorted(targets), "distractors": sorted(distractors), "used": sorted(used),
+                    "attempted": sorted(attempted), "robot_contacts": sorted(mon.robot_contacts),
+                    "ball_contacts": sorted(mon.ball_contacts), "failure_modes": modes},
+        "seconds": {"scene_and_render": round(t1 - t0, 3), "perception": round(t2 - t1, 3),
+                    "execution": round(t3 - t2, 3), "total": round(t3 - t0, 3)},
+    }
+    return TrialResult(record, before, after, scene)
+
+
+def failure_modes(skill, targets, distractors, used, attempted, mon, objects) -> list[str]:
+    """Why a trial failed, one code per object at fault (counted in the report)."""
+    modes = []
+    found = {}
+    for o, d, body in objects:
+        if body is not None:
+            found.setdefault(body, []).append((o, d))
+    for t in sorted(targets - used):
+        insts = found.get(t, [])
+        if not insts:
+            modes.append("target not segmented as an instance")
+        elif not any(o.accepted for o, _ in insts):
+            modes.append("target rejected (no likely match)")
+        elif not any(o.accepted and o.parts.get(skill) is not None and o.parts[skill].skill_output for o, _ in insts):
+            modes.append("target's skill could not act (skill error)")
+        elif t in attempted:
+            modes.append("grasp executed, object not lifted/held" if skill == "grasp"
+                         else "ball released, not at rest inside")
+        else:
+            modes.append("target's instance merged with another object")
+    for b in sorted(distractors):
+        if b in attempted:
+            modes.append("distractor accepted and acted on")
+        elif b in mon.robot_contacts or b in mon.ball_contacts or b in used:
+            modes.append("distractor contacted during execution")
+    return modes

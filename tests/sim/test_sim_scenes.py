@@ -1,0 +1,85 @@
+"""Scene generation: seeded, labelled parts present in the segmentation, no touching objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from helpers.sim import sim_world
+
+from affcorrs.sim.objects import AFFORDANCE_PART, KINDS, footprint, sample_object
+from affcorrs.sim.scenes import _corners, rects_touch, sample_scene
+
+
+def test_same_seed_same_scene_other_seed_other_scene():
+    a = sample_scene("grasp", "multiple", 7, 3).to_dict()
+    assert a == sample_scene("grasp", "multiple", 7, 3).to_dict()
+    assert a != sample_scene("grasp", "multiple", 8, 3).to_dict()
+    assert a != sample_scene("grasp", "multiple", 7, 4).to_dict()
+
+
+@pytest.mark.parametrize("skill", ["grasp", "contain"])
+def test_settings_hold_the_right_objects(skill):
+    for t in range(6):
+        single = sample_scene(skill, "single", 0, t)
+        assert [o.role for o in single.objects] == ["target"]
+        assert skill in single.objects[0].spec.affordances
+        assert single.relation == ("intra" if t % 2 == 0 else "inter")
+        multi = sample_scene(skill, "multiple", 0, t)
+        roles = [o.role for o in multi.objects]
+        assert 2 <= roles.count("target") <= 3 and 1 <= roles.count("distractor") <= 2
+        for o in multi.objects:
+            assert (skill in o.spec.affordances) == (o.role == "target")
+
+
+def test_no_two_objects_touch():
+    for skill in ("grasp", "contain"):
+        for t in range(6):
+            objs = sample_scene(skill, "multiple", 1, t).objects
+            polys = [_corners(o.spec, o.xy, o.yaw, 0.0) for o in objs]
+            for i in range(len(polys)):
+                for j in range(i + 1, len(polys)):
+                    assert not rects_touch(polys[i], polys[j]), (skill, t, i, j)
+
+
+def test_rects_touch():
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    assert rects_touch(sq, sq + 0.5)
+    assert not rects_touch(sq, sq + [1.2, 0])
+
+
+def test_tool_handles_fit_the_gripper():
+    rng = np.random.default_rng(0)
+    for kind in ("screwdriver", "spatula", "hammer", "knife", "spoon"):
+        for _ in range(5):
+            s = sample_object(kind, rng)
+            assert 0.014 <= 2 * s.params["handle_radius"] <= 0.032
+            x0, x1, y0, y1 = footprint(s)
+            assert 0.12 < x1 - x0 < 0.32
+
+
+def test_labelled_parts_render_into_the_segmentation():
+    from affcorrs.sim.camera import DEFAULT_CAMERA
+    from affcorrs.sim.scenes import Placed, SceneSpec
+
+    rng = np.random.default_rng(2)
+    placed, xs = [], [0.36, 0.5, 0.64]
+    for i, kind in enumerate(KINDS):
+        placed.append(Placed(sample_object(kind, rng), (xs[i % 3], -0.2 + 0.13 * (i // 3)), 0.2, "target"))
+    w = sim_world()
+    try:
+        w.reset(SceneSpec("grasp", "multiple", [0], placed, (0.6, 0.6, 0.6), 0), texture=False)
+        r = DEFAULT_CAMERA.render(w.cid)
+        cam = DEFAULT_CAMERA.skills_camera()
+        for o in w.objects:
+            seen = {o.links[int(k)] for k in np.unique(r.link[r.body == o.body])}
+            for aff in o.spec.affordances:
+                assert AFFORDANCE_PART[aff] in seen, (o.spec.kind, seen)
+            # metric depth: the highest seen point is the body's top (within 3 mm)
+            P, _ = cam.world_points(r.depth, r.body == o.body)
+            import pybullet as p
+
+            top = max(p.getAABB(o.body, li, physicsClientId=w.cid)[1][2] for li in o.links)
+            assert abs(P[:, 2].max() - top) < 0.003, o.spec.kind
+        assert (r.body == w.table).mean() > 0.5
+    finally:
+        w.close()
