@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from affcorrs.descriptors import Descriptors
-from affcorrs.matching import (FLIPS, apply_flip_choice, backward_affinity, best_flip, cluster_scores,
+from affcorrs.matching import (FLIPS, apply_flip_choice, backward_affinity, best_flip,
                                forward_affinity, likely_match_threshold, patch_scores, query_probability, similarity,
-                               votes)
+                               scores_from_similarities, votes)
 
 # hand-built unit descriptors in 2-D: two query centroids, two target centroids
 F_Q = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))
@@ -39,14 +39,15 @@ def test_backward_and_ptq_eq3_eq4():
 
 
 def test_scores_product_and_variants():
-    S = cluster_scores(F_Q, F_T, F_R, Q, tau_qt=0.5, tau_tr=1.0)
+    sim_qt, sim_tr = similarity(F_Q, F_T), similarity(F_T, F_R)
+    S = scores_from_similarities(sim_qt, sim_tr, Q, tau_qt=0.5, tau_tr=1.0)
     V = votes(forward_affinity(F_Q, F_T, 0.5))
     P = query_probability(backward_affinity(F_T, F_R, 1.0), Q)
     assert S.tolist() == pytest.approx((V * P).tolist())
-    assert cluster_scores(F_Q, F_T, F_R, Q, 0.5, 1.0, "ptq-only").tolist() == pytest.approx(P.tolist())
-    assert cluster_scores(F_Q, F_T, F_R, Q, 0.5, 1.0, "vqt-only").tolist() == pytest.approx(V.tolist())
+    assert scores_from_similarities(None, sim_tr, Q, 0.5, 1.0, "ptq-only", 2).tolist() == pytest.approx(P.tolist())
+    assert scores_from_similarities(sim_qt, None, Q, 0.5, 1.0, "vqt-only", 2).tolist() == pytest.approx(V.tolist())
     with pytest.raises(ValueError):
-        cluster_scores(F_Q, F_T, F_R, Q, variant="nope")
+        scores_from_similarities(sim_qt, sim_tr, Q, 0.5, 1.0, variant="nope")
 
 
 def test_low_tau_tr_is_near_hard_assignment():

@@ -6,7 +6,7 @@ import torch
 from scipy.ndimage import distance_transform_edt
 
 from affcorrs import AffCorrs, InputError, Support, TransferResult
-from helpers.scenes import SMALL, make_scene
+from helpers.scenes import SMALL
 
 
 def test_transfer_shapes_and_types(small_model, scene, scene_shifted):

@@ -17,9 +17,12 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 from .errors import ConfigError
+
+if TYPE_CHECKING:
+    from .crf import CRFParams
 
 VARIANTS = ("full", "ptq-only", "vqt-only")
 FOREGROUNDS = ("saliency", "pixel")

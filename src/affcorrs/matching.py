@@ -59,29 +59,20 @@ def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
     return A_TR[:, query].sum(1)
 
 
-def cluster_scores(F_Q: Descriptors, F_T: Descriptors, F_R: Descriptors, query: torch.Tensor,
-                   tau_qt: float = 0.2, tau_tr: float = 0.02, variant: str = "full",
-                   geometry_weight: float = 0.0) -> torch.Tensor:
-    """Score per target cluster, ``S_{T,fg} = V_QT * P_TQ`` (Section 3.1, "Post-processing").
-
-    Args:
-        variant: ``full``; ``ptq-only`` (V_QT set to 1) or ``vqt-only`` (P_TQ set to 1),
-            the ablation of Appendix A.
-
-    Returns:
-        ``(K_T,)`` float32.
-    """
-    sim_qt = similarity(F_Q, F_T, geometry_weight) if variant != "ptq-only" else None
-    sim_tr = similarity(F_T, F_R, geometry_weight) if variant != "vqt-only" else None
-    return scores_from_similarities(sim_qt, sim_tr, query, tau_qt, tau_tr, variant, len(F_T))
-
-
 def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor | None, query: torch.Tensor,
                              tau_qt: float, tau_tr: float, variant: str = "full",
                              n_target: int | None = None) -> torch.Tensor:
-    """Eqs. (1)-(4) and S from precomputed ``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)``.
+    """Eqs. (1)-(4) and ``S_{T,fg} = V_QT * P_TQ`` (Section 3.1, "Post-processing") from
+    ``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)``.
 
-    Lets a temperature sweep reuse the similarities (see ``bench/calibrate.py``).
+    Args:
+        variant: ``full``; ``ptq-only`` (V_QT set to 1, ``sim_qt`` may be None) or
+            ``vqt-only`` (P_TQ set to 1, ``sim_tr`` may be None), the ablation of Appendix A.
+        n_target: K_T, needed when one of the similarities is None.
+
+    Returns:
+        ``(K_T,)`` float32.  :func:`affcorrs.scoring.score_part` computes the similarities;
+        a temperature sweep can reuse them (:mod:`affcorrs.eval.calibration`).
     """
     if variant not in ("full", "ptq-only", "vqt-only"):
         raise ValueError(f"unknown variant {variant!r}")

@@ -18,7 +18,6 @@ from affcorrs.config import Config
 from affcorrs.descriptors import patch_to_pixels
 from affcorrs.eval import baselines, harness, metrics, report, sweep, umdi
 from affcorrs.eval.pairs import split_groups
-from affcorrs.eval.umdi import AFFORDANCES
 
 
 # --------------------------------------------------------------------------- nearest neighbour

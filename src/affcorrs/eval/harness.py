@@ -49,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from .. import crf as _crf
 from ..errors import AffCorrsError, InputError

@@ -25,7 +25,6 @@ from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import InputError
 from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
-from .sweep import threshold_curves
 
 if TYPE_CHECKING:
     from .harness import PairRunner, TargetEntry

@@ -201,7 +201,7 @@ class SupportEntry:
         H, W = self.size
         if (img.height, img.width) != (H, W):
             raise LibraryError(f"library entry {self.name!r}: its {what} {rel} is {img.width}x{img.height} px, "
-                               f"the image is {W}x{H} px", f"re-add the support with masks of the image's size")
+                               f"the image is {W}x{H} px", "re-add the support with masks of the image's size")
 
     def load_image(self) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB."""

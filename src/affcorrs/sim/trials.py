@@ -23,7 +23,6 @@ the table, below its top.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
