@@ -22,14 +22,11 @@ Usage:
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 import os
 import sys
-import time
 
-import numpy as np
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
@@ -38,7 +35,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
-from affcorrs.eval.calibration import fit, leave_one_class_out, mean_over_affordances, score_grid  # noqa: E402
+from affcorrs.eval.calibration import fit, leave_one_class_out, run_grid  # noqa: E402
 
 log = logging.getLogger("calibrate")
 
@@ -49,6 +46,9 @@ def floats(s: str) -> list[float]:
 
 def main() -> int:
     ap = umdi_parser(__doc__)
+    ap.add_argument("--grid", default=None, choices=["registry"],
+                    help="search the backbone's recorded calibration grid (Calibration.grid) instead of the "
+                         "options below")
     ap.add_argument("--color", default=None, help="color_weight values (default: the backbone's)")
     ap.add_argument("--depth", default=None, help="depth_weight values (default: the backbone's); the "
                                                   "depth cue reads each sample's depth image")
@@ -58,7 +58,10 @@ def main() -> int:
     ap.add_argument("--tau-tr", default="0.005,0.01,0.02,0.05")
     ap.add_argument("--bg-factors", default="0.25,0.5,0.75,1,1.5,2,3",
                     help="background energy = factor * K_Q / (2 K_T)")
+    ap.add_argument("--extra", default="{}", help="more grid keys as JSON: {\"key\": [values...]}")
     ap.add_argument("--config", default="{}", help="extra config as JSON")
+    ap.add_argument("--no-depth", action="store_true", help="no depth anywhere (depth cue off, image-only "
+                                                            "foreground)")
     ap.add_argument("--fit", default="intra", choices=["intra", "both"],
                     help="fit on the intra-class pairs only, or on the mean of the intra- and "
                          "inter-class means (the leave-one-class-out estimate then holds out "
@@ -71,75 +74,56 @@ def main() -> int:
     samples = umdi.load_dataset(args.data)
     presence = umdi.affordance_presence(samples)
     pairs = {sp: umdi.enumerate_pairs(samples, sp, presence) for sp in ("intra", "inter")}
-    base = AffCorrs.from_pretrained(args.backbone, weights=args.weights,
-                                    config={**json.loads(args.config), "crf": False})
-    t0 = time.perf_counter()
-    gts, objm = {}, {}
-    for s in samples:
-        labels = s.load_labels()
-        gts[s.name] = {a: s.gt(a, labels) for a in presence[s.name]}
-        objm[s.name] = s.load_object_mask() if args.target_mask == "object" else None
-
-    tau_qts, tau_trs, bgf = floats(args.tau_qt), floats(args.tau_tr), floats(args.bg_factors)
-    colors = floats(args.color) if args.color else [base.config.color_weight]
-    depths = floats(args.depth) if args.depth else [base.config.depth_weight]
-    combos = []  # (color, depth, geometry, kt, tau_qt, tau_tr)
-    results = {sp: [] for sp in pairs}  # per split: list over settings of (n_pairs, n_bg) IoU arrays
-    for cw, dw in itertools.product(colors, depths):
-        t1 = time.perf_counter()
-        described = AffCorrs(base.backbone, base.config.replace(color_weight=cw, depth_weight=dw), args.backbone)
-        feats = {s.name: described.describe(s.load_rgb(), depth=s.depth) for s in samples}
-        log.info("color %.2f depth %.2f: described %d images in %.1f s", cw, dw, len(samples),
-                 time.perf_counter() - t1)
-        if args.target_mask == "saliency" and any(v is None for v in objm.values()):
-            # a backbone without saliency: its RGB-D foreground depends on the image alone, so
-            # compute it once here instead of twice per image and grid point in score_grid
-            for s in samples:
-                if feats[s.name].saliency is None:
-                    objm[s.name] = base.pixel_foreground(feats[s.name], s.depth)[0]
-        for gw, kt in itertools.product(floats(args.geometry), [int(v) for v in args.kt.split(",")]):
-            cfg = base.config.replace(color_weight=cw, depth_weight=dw, geometry_weight=gw, n_target_clusters=kt)
-            model = AffCorrs(base.backbone, cfg, args.backbone)
-            t1 = time.perf_counter()
-            for sp, plist in pairs.items():
-                results[sp].extend(score_grid(model, feats, gts, objm, plist, tau_qts, tau_trs, bgf))
-            combos.extend((cw, dw, gw, kt, tq, tr) for tq, tr in itertools.product(tau_qts, tau_trs))
-            log.info("color %.2f depth %.2f geometry %.2f K_T %d: %.1f s", cw, dw, gw, kt, time.perf_counter() - t1)
+    user = {**json.loads(args.config), "crf": False}
+    if args.no_depth:
+        user["depth_weight"] = 0.0
+    base = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=user)
+    if args.grid == "registry":
+        cal = base.spec.calibration
+        if cal is None or not cal.grid:
+            print(f"error: {args.backbone} has no recorded calibration grid", file=sys.stderr)
+            return 2
+        grid = {k: list(v) for k, v in cal.grid.items()}
+    else:
+        grid = {"color_weight": floats(args.color) if args.color else [base.config.color_weight],
+                "depth_weight": floats(args.depth) if args.depth else [base.config.depth_weight],
+                "geometry_weight": floats(args.geometry), "n_target_clusters": [int(v) for v in args.kt.split(",")],
+                "tau_qt": floats(args.tau_qt), "tau_tr": floats(args.tau_tr), "background_factor": floats(args.bg_factors),
+                **json.loads(args.extra)}
+    if args.no_depth:
+        grid["depth_weight"] = [0.0]
+    res = run_grid(base, samples, grid, pairs, target_mask=args.target_mask, use_depth=not args.no_depth)
 
     splits = ("intra", "inter") if args.fit == "both" else ("intra",)
-    results = {sp: np.stack(v) for sp, v in results.items()}  # (settings, n_pairs, n_bg)
-    (si, bi), grid = fit(results, pairs, splits)
-    best = (*combos[si], bgf[bi])
-    fit_mean = {sp: float(mean_over_affordances(results[sp][si], pairs[sp])[bi]) for sp in pairs}
-    loco, chosen_idx = leave_one_class_out(results, pairs, splits)
-    chosen = {c: (*combos[s2], bgf[b2]) for c, (s2, b2) in chosen_idx.items()}
-    loco_mean = {sp: float(mean_over_affordances(loco[sp][:, None], pairs[sp])[0]) for sp in pairs}
+    (si, bi), objective = fit(res.results, pairs, splits)
+    best, fit_mean = res.fitted(splits)
+    chosen, loco_mean = res.held_out(splits)
+    loco, _ = leave_one_class_out(res.results, pairs, splits)
     per_aff = {}
     for a in umdi.AFFORDANCES:
         per_aff[a] = {}
         for sp, plist in pairs.items():
             idx = [i for i, p in enumerate(plist) if p.affordance == a]
-            per_aff[a][f"{sp}_fit"] = float(results[sp][si][idx, bi].mean()) if idx else None
+            per_aff[a][f"{sp}_fit"] = float(res.results[sp][si][idx, bi].mean()) if idx else None
             per_aff[a][f"{sp}_loco"] = float(loco[sp][idx].mean()) if idx else None
-    # the best setting per (colour, depth, geometry) weight (to see what each cue buys)
-    by_geo = {}
-    for (cw, dw, gw, kt, tq, tr), row in zip(combos, grid):
-        key = f"color {cw:g} depth {dw:g} geometry {gw:g}"
-        if key not in by_geo or row.max() > by_geo[key]["objective"]:
-            by_geo[key] = {"objective": float(row.max()), "kt": kt, "tau_qt": tq, "tau_tr": tr,
-                           "bg_factor": bgf[int(row.argmax())]}
+    # the best setting per combination of the non-temperature keys (to see what each cue buys)
+    by_setting = {}
+    for st, row in zip(res.settings, objective):
+        key = ", ".join(f"{k} {v:g}" for k, v in st.items() if k not in ("tau_qt", "tau_tr"))
+        if key not in by_setting or row.max() > by_setting[key]["objective"]:
+            by_setting[key] = {"objective": float(row.max()), **{k: st[k] for k in ("tau_qt", "tau_tr") if k in st},
+                               "bg_factor": res.bg_factors[int(row.argmax())]}
+    kt = best.get("n_target_clusters", base.config.n_target_clusters)
     report = {
         "backbone": args.backbone, "weights": base.provenance()["weights"], "target_mask": args.target_mask,
-        "crf": False,
-        "best": dict(zip(["color_weight", "depth_weight", "geometry_weight", "n_target_clusters", "tau_qt", "tau_tr",
-                          "bg_factor"], best)),
-        "best_background_energy": best[6] * base.config.n_query_clusters / (2 * best[3]),
-        "fit_on": args.fit, "objective": float(grid[si, bi]),
+        "crf": False, "depth": not args.no_depth, "grid": grid, "best": best,
+        "best_background_energy": best["background_factor"] * base.config.n_query_clusters / (2 * kt),
+        "fit_on": args.fit, "objective": float(objective[si, bi]),
         "intra_fit_mean_iou": fit_mean["intra"], "intra_loco_mean_iou": loco_mean["intra"],
         "inter_fit_mean_iou": fit_mean["inter"], "inter_loco_mean_iou": loco_mean["inter"],
         "per_affordance": per_aff, "loco_choices": chosen,
-        "best_per_cue_weights": by_geo, "n_pairs": {k: len(v) for k, v in pairs.items()},
-        "seconds": time.perf_counter() - t0,
+        "best_per_setting": by_setting, "n_pairs": {k: len(v) for k, v in pairs.items()},
+        "seconds": res.seconds,
     }
     emit(report, args.out)
     return 0

@@ -112,12 +112,9 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     grid = out.grid
     layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)],
                                 log_binned=cfg.log_bin)
-    desc = layer_desc
-    if cfg.color_weight > 0:
-        desc = append_cue(desc, color_embedding(patch_colors(x, grid), cfg.color_sigma, seed=cfg.seed),
-                          cfg.color_weight)
-    if cfg.depth_weight > 0:
-        desc = append_cue(desc, relief_embedding(depth, grid, (H0, W0), cfg, name), cfg.depth_weight)
+    color_z = color_cue(img, grid, cfg) if cfg.color_weight > 0 else None
+    relief_z = relief_embedding(depth, grid, (H0, W0), cfg, name) if cfg.depth_weight > 0 else None
+    desc = with_cues(layer_desc, color_z, relief_z, cfg)
     kp = None
     if keypoints:  # keypoints match on the keypoint layer alone (no cue blocks)
         same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
@@ -126,6 +123,37 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     sal = out.saliency.reshape(-1) if out.saliency is not None else None
     return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1},
                          has_depth_cue=cfg.depth_weight > 0 and depth is not None, backbone=spec.name, config=cfg)
+
+
+def with_cues(layer_desc: torch.Tensor, color_z: torch.Tensor | None, relief_z: torch.Tensor | None,
+              config: Config) -> torch.Tensor:
+    """The part descriptors: the layer descriptors with the colour, then the depth-relief
+    cue appended (:func:`append_cue`) at ``config``'s weights; a weight of 0 leaves its cue out.
+
+    Args:
+        layer_desc: ``(N, D)`` unit-norm layer descriptors.
+        color_z: ``(N, E_c)`` colour embedding (needed when ``color_weight > 0``).
+        relief_z: ``(N, 256)`` relief embedding (needed when ``depth_weight > 0``).
+
+    Returns:
+        ``(N, D [+ E_c] [+ 256])`` unit-norm.
+    """
+    desc = layer_desc
+    for z, weight, what in ((color_z, config.color_weight, "colour"), (relief_z, config.depth_weight, "depth")):
+        if weight > 0:
+            if z is None:
+                raise ValueError(f"the {what} cue has weight {weight} but no embedding was given")
+            desc = append_cue(desc, z, weight)
+    return desc
+
+
+def color_cue(image: np.ndarray, grid: PatchGrid, config: Config) -> torch.Tensor:
+    """``(grid.n, E_c)`` colour embedding of ``(H, W, 3)`` uint8 ``image`` on ``grid``, exactly as
+    :func:`describe` makes it (the image resized to ``config.load_size`` first)."""
+    x = torch.from_numpy(image).permute(2, 0, 1).float().div_(255)[None]
+    size = resized_shape(image.shape[0], image.shape[1], config.load_size)
+    x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)[0]
+    return color_embedding(patch_colors(x, grid), config.color_sigma, seed=config.seed)
 
 
 def relief_embedding(depth: Any, grid: PatchGrid, size: tuple[int, int], config: Config,

@@ -213,3 +213,38 @@ def test_eval_without_benchmark_and_bad_data(tmp_path: Path, capsys: pytest.Capt
     with pytest.raises(SystemExit):
         main(["eval", "umdi", "--split", "sideways", "--out", str(tmp_path / "o")])
 
+
+
+@pytest.mark.slow
+def test_copart_method_equals_the_pure_functions(umdi_small: SimpleNamespace, tiny_vit_file: Path,
+                                                 tmp_path: Path) -> None:
+    """`--method copart` through the CLI: each pair's IoU is what the baseline's pure functions give."""
+    import torch
+    from helpers.models import TINY_VIT
+
+    from affcorrs import AffCorrs
+    from affcorrs.descriptors import pixel_to_patch_mask
+    from affcorrs.eval import baselines, metrics, umdi
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"load_size": 64, "stride": 8, "kmeans_iters": 5}))
+    out = tmp_path / "cp"
+    assert _eval(umdi_small.root, out, "--split", "inter", "--target-mask", "object", "--method", "copart",
+                 "--limit", "4", "--backbone", TINY_VIT, "--weights", str(tiny_vit_file), "--config", str(cfg)) == 0
+    s = _summary(out)
+    assert s["method"] == "copart" and s["n_pairs"] == 4 and "copart" in s["stage_seconds"]
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=str(tiny_vit_file), config=json.loads(cfg.read_text()))
+    samples = {x.name: x for x in umdi.load_dataset(umdi_small.root)}
+    for row in _rows(out):
+        sup, tgt = samples[row["support"]], samples[row["target"]]
+        fs, ft = model.describe(sup.load_rgb()), model.describe(tgt.load_rgb())
+        fg_s = pixel_to_patch_mask(torch.from_numpy(sup.load_object_mask()), fs.grid)
+        queries = {a: pixel_to_patch_mask(torch.from_numpy(sup.gt(a)), fs.grid)
+                   for a in umdi.affordance_presence([sup])[sup.name]}
+        for q in queries.values():
+            fg_s = fg_s | q
+        fg_t = pixel_to_patch_mask(torch.from_numpy(tgt.load_object_mask()), ft.grid)
+        s_lab, t_lab, _ = baselines.co_part_segments(fs.desc[fg_s], ft.desc[fg_t], iters=5)
+        pred = baselines.co_part_mask(s_lab, queries[row["affordance"]][fg_s], t_lab, fg_t, ft.grid,
+                                      tgt.load_object_mask().shape)
+        assert float(row["iou"]) == pytest.approx(metrics.iou(pred, tgt.gt(row["affordance"])), abs=1e-6)

@@ -64,6 +64,52 @@ def test_nearest_neighbour_mask_exact_pixels() -> None:
     assert only_bg[0:4, 8:12].all() and only_bg.sum() == 16
 
 
+# --------------------------------------------------------------------------- co-part segmentation
+
+
+def test_elbow_by_hand() -> None:
+    # inertia falls steeply to k index 2, then flattens: the elbow is index 2
+    assert baselines.elbow([100.0, 50.0, 10.0, 8.0, 6.0, 5.0]) == 2
+    assert baselines.elbow([3.0, 2.0, 1.0]) == 0  # a straight line has no elbow
+    assert baselines.elbow([5.0, 1.0]) == 0
+    with pytest.raises(ValueError):
+        baselines.elbow(np.zeros((2, 2)))
+
+
+def test_co_part_segments_share_labels_across_images() -> None:
+    # three well-separated directions, present in both images: k = 3 is the elbow, and the
+    # support's and the target's rows of one direction carry the same label
+    rng = np.random.default_rng(0)
+    dirs = np.eye(3, 8, dtype=np.float32)
+
+    def rows(which: list[int]) -> torch.Tensor:
+        return torch.tensor(dirs[which] + 0.01 * rng.standard_normal((len(which), 8)), dtype=torch.float32)
+
+    s_ids, t_ids = [0] * 5 + [1] * 5 + [2] * 5, [2] * 4 + [0] * 6 + [1] * 3
+    s_lab, t_lab, k = baselines.co_part_segments(rows(s_ids), rows(t_ids), k_range=(2, 6))
+    assert k == 3
+    to_label = {d: int(s_lab[s_ids.index(d)]) for d in range(3)}
+    assert len(set(to_label.values())) == 3
+    assert s_lab.tolist() == [to_label[d] for d in s_ids] and t_lab.tolist() == [to_label[d] for d in t_ids]
+
+
+def test_co_part_mask_selects_parts_half_inside_the_query() -> None:
+    grid = PatchGrid.for_image(8, 12, patch=4, stride=4)  # 2 x 3 patches, no overlap
+    s_lab = torch.tensor([0, 0, 1, 1, 2, 2, 2])
+    # part 0: 1 of 2 inside (50%: chosen); part 1: 0 of 2; part 2: 1 of 3 (33%: not chosen)
+    query = torch.tensor([True, False, False, False, True, False, False])
+    fg = torch.tensor([True, True, False, True, True, True])  # 5 target foreground patches
+    t_lab = torch.tensor([0, 1, 0, 2, 1])  # patches 0, 1, 3, 4, 5
+    mask = baselines.co_part_mask(s_lab, query, t_lab, fg, grid, (8, 12), footprint="patch")
+    expect = np.zeros((8, 12), bool)
+    expect[0:4, 0:4] = True  # patch 0 (part 0)
+    expect[4:8, 0:4] = True  # patch 3 (part 0)
+    np.testing.assert_array_equal(mask, expect)
+    assert not baselines.co_part_mask(s_lab, torch.zeros(7, dtype=torch.bool), t_lab, fg, grid, (8, 12)).any()
+    with pytest.raises(ValueError, match="target_fg"):
+        baselines.co_part_mask(s_lab, query, t_lab[:4], fg, grid, (8, 12))
+
+
 def test_patch_footprint_overlapping_and_rescaled() -> None:
     # patch 4, stride 2 on 8 x 8 -> 3 x 3 grid; centre patch covers pixels 2..5
     grid = PatchGrid.for_image(8, 8, patch=4, stride=2)

@@ -37,6 +37,13 @@ class Calibration:
         in_sample: figures of the fitted constants on the data they were fitted on.
         held_out: the held-out estimate of the same figures (and how it was held out).
         notes: anything else a reader needs (choices made outside the grid, ...).
+        grid: the search space the fit chose from: Config keys (and ``background_factor``)
+            -> candidate values; what ``affcorrs eval umdi --calibration loco`` refits on
+            every held-out fold.  Each of ``values``' keys in the grid must be one of its
+            candidates.  Empty: nothing to refit (the values were not chosen on a grid).
+        fit_splits: the splits of the objective (mean of their mean IoUs).
+        fit_target_mask: the target foreground the fit scores with (``object``: the dataset
+            object masks).
     """
 
     values: Mapping[str, Any]
@@ -47,6 +54,9 @@ class Calibration:
     in_sample: Mapping[str, float] = field(default_factory=dict)
     held_out: Mapping[str, float] = field(default_factory=dict)
     notes: str = ""
+    grid: Mapping[str, tuple] = field(default_factory=dict)
+    fit_splits: tuple[str, ...] = ("intra", "inter")
+    fit_target_mask: str = "object"
 
     def __post_init__(self) -> None:
         if "background_energy" in self.values:
@@ -54,6 +64,21 @@ class Calibration:
                               "(a multiple of K_Q / (2 K_T)), not as background_energy",
                               "store background_factor = energy * 2 K_T / K_Q")
         Config.from_dict(dict(self.values), source="calibration")  # unknown keys / bad values raise
+        grid = {k: tuple(v) for k, v in self.grid.items()}
+        for k, cands in grid.items():
+            if not cands:
+                raise ConfigError(f"calibration grid key {k!r} has no candidates", "give at least one value")
+            for v in cands:  # every candidate must form a valid Config
+                Config.from_dict({k: v}, source=f"calibration grid {k}")
+            if k in self.values and self.values[k] not in cands:
+                raise ConfigError(f"calibration value {k} = {self.values[k]!r} is not among its grid's "
+                                  f"candidates {cands}", "add it to the grid or fix the value")
+        if not set(self.fit_splits) <= {"intra", "inter"} or not self.fit_splits:
+            raise ConfigError(f"calibration fit_splits {self.fit_splits!r} must be intra and/or inter")
+        if self.fit_target_mask not in ("object", "saliency"):
+            raise ConfigError(f"calibration fit_target_mask {self.fit_target_mask!r} must be object or saliency")
+        object.__setattr__(self, "grid", MappingProxyType(grid))
+        object.__setattr__(self, "fit_splits", tuple(self.fit_splits))
         object.__setattr__(self, "values", MappingProxyType(dict(self.values)))
         object.__setattr__(self, "in_sample", MappingProxyType(dict(self.in_sample)))
         object.__setattr__(self, "held_out", MappingProxyType(dict(self.held_out)))
@@ -65,7 +90,9 @@ class Calibration:
     def to_dict(self) -> dict[str, Any]:
         return {"values": {k: list(v) if isinstance(v, tuple) else v for k, v in self.values.items()},
                 "data": self.data, "objective": self.objective, "command": self.command, "commit": self.commit,
-                "in_sample": dict(self.in_sample), "held_out": dict(self.held_out), "notes": self.notes}
+                "in_sample": dict(self.in_sample), "held_out": dict(self.held_out), "notes": self.notes,
+                "grid": {k: list(v) for k, v in self.grid.items()}, "fit_splits": list(self.fit_splits),
+                "fit_target_mask": self.fit_target_mask}
 
 
 #: ``vgg16_hed``'s calibration (README "Calibration").
@@ -91,6 +118,8 @@ VGG16_HED = Calibration(
                      "involve that class neither as support nor as target"},
     notes=("layer 9 + 12 hypercolumns chosen by bench/probe_vgg_layers.py; the CRF kernels were chosen on "
            "the first 400 intra-class pairs (with the CRF on), not held out"),
+    grid={"depth_weight": (0.0, 0.75, 1.0), "tau_qt": (5.0, 10.0), "tau_tr": (0.1, 0.2),
+          "background_factor": (0.25, 0.35, 0.5)},
 )
 
 

@@ -20,6 +20,14 @@ import torch
 
 from ..errors import WeightsError
 
+CACHE_ENV = "AFFCORRS_CACHE"
+
+
+def cache_root() -> Path:
+    """The user cache folder of affcorrs: ``$AFFCORRS_CACHE``, else ``~/.cache/affcorrs``
+    (converted weights under ``weights/``, held-out calibration folds under ``loco/``)."""
+    return Path(os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "affcorrs"))
+
 log = logging.getLogger(__name__)
 
 ENV_WEIGHTS = "AFFCORRS_WEIGHTS"

@@ -14,7 +14,7 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``eval`` (with its ``umdi`` benchmark) to the top-level subparsers ``sub``."""
     from ..config import VARIANTS
     from .baselines import FOOTPRINTS
-    from .harness import METHODS, TARGET_MASKS
+    from .harness import CALIBRATIONS, METHODS, TARGET_MASKS
     from .umdi import ENV_VAR, SPLITS
 
     e = sub.add_parser("eval", help="run a benchmark (UMD_i)",
@@ -38,14 +38,22 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     u.add_argument("--target-mask", choices=TARGET_MASKS, default="saliency",
                    help="target foreground: the backbone's own (saliency; depth/image fallback for backbones "
                         "without saliency) or the dataset object mask (default saliency)")
+    u.add_argument("--calibration", choices=CALIBRATIONS, default="registry",
+                   help="a calibrated backbone's constants: registry (default: the stored values, fitted on all "
+                        "of UMD_i, so in-sample figures) or loco (refitted on the backbone's calibration grid for "
+                        "each target class without the pairs that involve it: held-out figures; the fit is "
+                        "cached under $AFFCORRS_CACHE/loco)")
+    u.add_argument("--no-depth", action="store_true",
+                   help="RGB only, as the paper: no depth cue and the image-only target foreground")
     u.add_argument("--method", choices=METHODS, default="affcorrs",
                    help="affcorrs (default) or a baseline: whole-object (predict the whole target foreground), "
-                        "nearest-neighbour (per-descriptor nearest neighbours)")
+                        "nearest-neighbour (per-descriptor nearest neighbours), copart (co-part segmentation of "
+                        "support and target, Amir et al. 2021, as the paper's Section 4.1 runs it)")
     u.add_argument("--variant", choices=VARIANTS, default="full",
                    help="AffCorrs variant (Appendix A): full, ptq-only, vqt-only; the one-sided variants sweep "
                         "the background threshold on the reported pairs (no CRF)")
     u.add_argument("--nn-footprint", choices=FOOTPRINTS, default="cell",
-                   help="nearest-neighbour: marked patch -> pixels as its stride cell (default) or its full patch")
+                   help="nearest-neighbour, copart: marked patch -> pixels as its stride cell (default) or its full patch")
     u.add_argument("--limit", type=int, metavar="N", help="only the first N pairs (round-robin over affordances)")
     u.add_argument("--workers", type=int, default=1, metavar="N", help="processes (default 1: in-process)")
     u.add_argument("--data", metavar="DIR", help=f"UMD_i folder (default ${ENV_VAR} or ../shared/data/UMD_i)")
@@ -70,11 +78,14 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     s = run_umdi(args.out, args.split, data_root=args.data, method=args.method, variant=args.variant,
                  backbone=args.backbone, weights=args.weights, config=cfg, target_mask=args.target_mask,
                  limit=args.limit, workers=args.workers, device=args.device, footprint=args.nn_footprint,
-                 compare=args.compare)
+                 calibration=args.calibration, depth=not args.no_depth, compare=args.compare)
     w = s.get("weights")
     wdesc = "none" if w is None else ("RANDOM-INIT (not pretrained)" if not w.get("pretrained") else w.get("path"))
     print(f"umdi {s['split']}: {s['method']}" + (f" {s['variant']}" if s.get("variant") else "")
-          + f" | backbone {s['backbone']} | weights {wdesc} | target mask {s['target_mask']}")
+          + f" | backbone {s['backbone']} | weights {wdesc} | target mask {s['target_mask']}"
+          + ("" if s.get("depth", True) else " | RGB only")
+          + (f" | constants {'held out (loco)' if s.get('calibration') == 'loco' else 'in-sample (registry)'}"
+             if s.get("constants_fitted_on_umdi") else ""))
     for a, v in (s.get("per_affordance") or {}).items():
         print(f"  {a:11s} n={v['n']:5d}  IoU {v['iou']:.3f}  Fw {v['fw']:.3f}")
     m = s.get("mean") or {}

@@ -28,7 +28,8 @@ Pairs are processed grouped by support image.  Each worker keeps
   across workers; ``$AFFCORRS_EVAL_CACHE_MB`` overrides).  An image described as a
   target is reused when it comes up as a support (and vice versa), and the next
   support group is chosen among those whose features are still cached;
-* for ``nearest-neighbour`` only, each target's foreground descriptors in float16.
+* for ``nearest-neighbour`` only, each target's foreground descriptors in float16
+  (``copart``: in float32).
 
 Threshold sweep (``ptq-only`` / ``vqt-only``): see :mod:`affcorrs.eval.sweep`; the CRF
 is not applied for swept variants (``crf`` is forced off and recorded so).  Passing
@@ -69,6 +70,8 @@ __all__ = ["METHODS", "PAIRS_HEADER", "TARGET_MASKS", "EvalSettingsError", "Pair
 log = logging.getLogger(__name__)
 
 TARGET_MASKS: tuple[str, ...] = ("saliency", "object")
+#: ``--calibration``: the stored constants, or refitted leave-one-class-out
+CALIBRATIONS: tuple[str, ...] = ("registry", "loco")
 CACHE_ENV = "AFFCORRS_EVAL_CACHE_MB"
 DEFAULT_CACHE_BYTES = 2 << 30
 
@@ -83,7 +86,7 @@ class TargetEntry:
         gt: affordance -> ``(H, W)`` bool GT (present affordances only).
         target: the pipeline Target (None for whole-object in object mode or on failure).
         whole: ``(H, W)`` bool foreground prediction of the whole-object baseline.
-        fg_desc: ``(N_fg, D)`` float16 foreground descriptors (nearest-neighbour only).
+        fg_desc: ``(N_fg, D)`` foreground descriptors (nearest-neighbour: float16; copart).
         failure: why no prediction could be made (the pair then predicts nothing).
     """
 
@@ -117,11 +120,12 @@ class PairRunner:
         grid: sweep thresholds (swept variants) or None.
         footprint: nearest-neighbour patch -> pixel mapping.
         cache_bytes: byte budget of the ImageFeatures LRU.
+        depth: False: no depth image is read (RGB only).
     """
 
     def __init__(self, samples: Mapping[str, umdi.Sample], method: str, target_mask: str,
                  model: Any = None, grid: np.ndarray | None = None, footprint: str = "cell",
-                 cache_bytes: int = DEFAULT_CACHE_BYTES) -> None:
+                 cache_bytes: int = DEFAULT_CACHE_BYTES, depth: bool = True) -> None:
         self.method = method if isinstance(method, Method) else make_method(method, footprint)
         if model is None and self.method.needs_model(target_mask):
             raise ValueError(f"method {self.method.name!r} with target mask {target_mask!r} needs a model")
@@ -130,6 +134,7 @@ class PairRunner:
         self.model = model
         self.grid = grid
         self.cache_bytes = int(cache_bytes)
+        self.use_depth = bool(depth)
         self.timer = _Timer()
         self.counts: dict[str, int] = defaultdict(int)
         self.fg_sources: dict[str, int] = defaultdict(int)
@@ -153,7 +158,7 @@ class PairRunner:
         t0 = time.perf_counter()
         img = self.samples[name].load_rgb()
         # the depth cue, when the config uses it, reads the sample's depth (every UMD_i sample has one)
-        depth = self.samples[name].depth if self.model.config.depth_weight > 0 else None
+        depth = self.samples[name].depth if self.model.config.depth_weight > 0 and self.use_depth else None
         self.timer.add("load_data", t0)
         f = self.model.describe(img, name=name, depth=depth)
         for k, v in f.seconds.items():
@@ -179,7 +184,7 @@ class PairRunner:
         gt = _ground_truths(s, labels)
         size = (int(labels.shape[0]), int(labels.shape[1]))
         obj = s.load_object_mask() if self.target_mask == "object" else None
-        depth = s.load_depth() if self.target_mask == "saliency" else None
+        depth = s.load_depth() if self.target_mask == "saliency" and self.use_depth else None
         self.timer.add("load_data", t0)
         entry = TargetEntry(name=name, size=size, gt=gt)
         self.counts["targets"] += 1
@@ -227,7 +232,7 @@ class PairRunner:
             # parts to the foreground, so a pair's result must not depend on which pairs run (--limit)
             masks = _ground_truths(s, s.load_labels())
             obj = s.load_object_mask() if self.target_mask == "object" else None
-            depth = s.load_depth() if self.target_mask == "saliency" else None
+            depth = s.load_depth() if self.target_mask == "saliency" and self.use_depth else None
             t0 = self.timer.add("load_data", t0)
             parts, notes = self.method.support_parts(self, feats, masks, obj, depth)
             self.timer.add("support_parts", t0)
@@ -314,6 +319,10 @@ class EvalSettings:
         workers: processes (1 = in this process).
         device: torch device.
         footprint: nearest-neighbour patch -> pixel mapping (:mod:`baselines`).
+        calibration: ``registry`` (the backbone's stored constants: for a calibrated backbone
+            in-sample figures) or ``loco`` (each target class's constants refitted on the
+            backbone's calibration grid, leave-one-class-out: held-out figures).
+        depth: False: RGB only (no depth cue, the image-only foreground; the paper's inputs).
     """
 
     split: str
@@ -327,6 +336,8 @@ class EvalSettings:
     workers: int = 1
     device: str = "cpu"
     footprint: str = "cell"
+    calibration: str = "registry"
+    depth: bool = True
 
     def __post_init__(self) -> None:
         def need(ok: bool, msg: str, hint: str | None = None) -> None:
@@ -339,7 +350,24 @@ class EvalSettings:
              f"choose one of {', '.join(TARGET_MASKS)}")
         need(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         need(self.limit is None or self.limit >= 1, f"--limit must be >= 1, got {self.limit}")
+        need(self.calibration in CALIBRATIONS, f"unknown calibration mode {self.calibration!r}",
+             f"choose one of {', '.join(CALIBRATIONS)}")
         make_method(self.method, self.footprint)  # checks the footprint
+
+
+@dataclass(frozen=True)
+class Fold:
+    """Held-out constants (``--calibration loco``) shared by some target classes.
+
+    Attributes:
+        classes: the target classes whose pairs run under them.
+        values: the refitted Config values (keys of the calibration grid).
+        cfg: the run's config with ``values`` applied.
+    """
+
+    classes: tuple[str, ...]
+    values: Mapping[str, Any]
+    cfg: Any
 
 
 @dataclass
@@ -354,6 +382,8 @@ class _Run:
     all_pairs: list[umdi.Pair]
     pairs: list[umdi.Pair]
     settings: dict[str, Any]
+    folds: list[Fold] | None = None
+    loco: dict[str, Any] | None = None
 
 
 def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.PathLike | None = None,
@@ -413,7 +443,8 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
         "split": es.split, "method": es.method, "variant": run.settings["variant"], "backbone": es.backbone,
         "weights": prov["weights"] if prov else None,
         "weights_description": prov["weights_description"] if prov else None,
-        "constants_fitted_on_umdi": prov["calibration"] if prov else None,  # the calibration record
+        "constants_fitted_on_umdi": _constants_record(prov, es, run),  # the calibration record and mode
+        "calibration": es.calibration, "depth": es.depth,
         "target_mask": es.target_mask, "config": run.cfg.to_dict(), "settings": run.settings,
         "data_root": str(root), "limit": es.limit, "n_pairs_split": len(run.all_pairs), "workers": es.workers,
         "versions": prov["versions"] if prov else None,
@@ -430,7 +461,7 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     new_notes: list[dict[str, Any]] = []
     try:
         with stream:
-            for kind, payload in _events(es, run, root, todo, cache_bytes, progress, stats):
+            for kind, payload in _fold_events(es, run, root, todo, cache_bytes, progress, stats):
                 if kind == "row":
                     note = payload.pop("note", None)
                     if note:
@@ -497,6 +528,15 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     return summary
 
 
+def _constants_record(prov: Mapping[str, Any] | None, es: EvalSettings, run: _Run) -> dict[str, Any] | None:
+    """The calibration record with how this run used it: ``mode`` ``registry`` (the stored,
+    in-sample values) or ``loco`` (refitted per target class: ``folds``, the fit's figures)."""
+    cal = prov.get("calibration") if prov else None
+    if cal is None:
+        return None
+    return {**cal, "mode": es.calibration, **({"loco": run.loco} if run.loco is not None else {})}
+
+
 def _set_up(es: EvalSettings, root: Path) -> _Run:
     """The resolved config, the sweep grid, the model, the pairs and the settings record."""
     from ..pipeline import AffCorrs, resolve_config
@@ -506,6 +546,10 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
     user = dict(es.config)
     if es.method == "affcorrs":
         user["variant"] = es.variant
+    if not es.depth:
+        if float(user.get("depth_weight", 0.0)) > 0:
+            raise InputError("--no-depth with a depth_weight > 0 in --config", "drop one of them")
+        user["depth_weight"] = 0.0  # RGB only: no depth cue (and no depth foreground below)
     sweep = es.method == "affcorrs" and es.variant != "full" and "background_energy" not in user
     if sweep and user.get("crf", True):
         log.info("variant %s: the background threshold is swept in threshold (no-CRF) mode; crf forced off",
@@ -523,11 +567,13 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
     prov = model.provenance() if model is not None else None
 
     samples = umdi.load_dataset(root)
+    folds, loco = (_loco_folds(es, model, cfg, samples, root, user, prov)
+                   if es.calibration == "loco" else (None, None))
     presence = umdi.affordance_presence(samples)
     all_pairs = order_pairs(umdi.enumerate_pairs(samples, es.split, presence))
     pairs = all_pairs[:es.limit] if es.limit is not None else all_pairs
     options: dict[str, Any] = {}
-    if es.method == "nearest-neighbour":
+    if es.method in ("nearest-neighbour", "copart"):
         options["footprint"] = es.footprint
     if grid is not None:
         options["sweep_grid"] = [float(v) for v in grid]
@@ -537,12 +583,49 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
     # everything besides the config that changes a result: resume only into the same
     result_key = {"affcorrs": __version__, "code": code_fingerprint(),
                   "calibration": prov["calibration"] if prov else None,
-                  "foreground_constants": foreground_constants()}
+                  "foreground_constants": foreground_constants(),
+                  "folds": {c: dict(f.values) for f in folds for c in f.classes} if folds else None}
     settings = {"split": es.split, "method": es.method, "variant": es.variant if es.method == "affcorrs" else None,
                 "backbone": es.backbone, "target_mask": es.target_mask, "config": cfg.to_dict(),
+                "calibration": es.calibration, "depth": es.depth,
                 "weights_id": weights_id(prov["weights"] if prov else None), "options": options,
                 "result_key": result_key}
-    return _Run(cfg, grid, model, prov, samples, all_pairs, pairs, settings)
+    return _Run(cfg, grid, model, prov, samples, all_pairs, pairs, settings, folds, loco)
+
+
+def _loco_folds(es: EvalSettings, model: Any, cfg: Any, samples: list[umdi.Sample], root: Path,
+                user: Mapping[str, Any], prov: Mapping[str, Any] | None) -> tuple[list[Fold], dict[str, Any]]:
+    """``--calibration loco``: each target class's constants refitted on the backbone's
+    calibration grid without the pairs that involve that class (:func:`calibration.loco_folds`,
+    cached under ``$AFFCORRS_CACHE/loco``), grouped into folds of equal values."""
+    from ..backbones.weights import cache_root
+    from ..foreground import foreground_constants
+    from ..pipeline import AffCorrs
+    from .calibration import loco_folds
+
+    if es.method != "affcorrs" or es.variant != "full":
+        raise InputError("--calibration loco refits the constants of AffCorrs' full variant",
+                         "use it with --method affcorrs --variant full")
+    cal = model.spec.calibration
+    if cal is None or not cal.grid:
+        raise InputError(f"backbone {es.backbone} has no calibration grid to refit held out",
+                         "use --calibration registry (its constants are "
+                         + ("stored values without a grid)" if cal is not None else "the paper's)"))
+    grid = {k: v for k, v in cal.grid.items() if k not in user}  # what the user fixes is not refitted
+    if not es.depth:
+        grid["depth_weight"] = (0.0,)
+    base = AffCorrs(model.backbone, cfg.replace(crf=False), es.backbone)
+    key = {"weights": weights_id(prov["weights"] if prov else None), "code": code_fingerprint(),
+           "foreground_constants": foreground_constants(), "data_root": str(root.resolve())}
+    info = loco_folds(base, samples, grid, cal.fit_splits, cal.fit_target_mask, use_depth=es.depth,
+                      cache=cache_root() / "loco", key=key)
+    groups: dict[str, list[str]] = defaultdict(list)
+    for c, values in sorted(info["folds"].items()):
+        groups[json.dumps(values, sort_keys=True)].append(c)
+    folds = [Fold(tuple(cs), json.loads(v), cfg.replace(**json.loads(v))) for v, cs in groups.items()]
+    log.info("held-out constants: %d folds over %d target classes (fit %.0f s)", len(folds),
+             len(info["folds"]), info.get("seconds", 0.0))
+    return folds, {k: v for k, v in info.items() if k != "material"}
 
 
 @dataclass
@@ -561,6 +644,27 @@ class _Stats:
             self.fg_sources[k] += v
 
 
+def _fold_events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, str]],
+                 cache_bytes: int | None, progress: bool | None, stats: _Stats) -> Iterator[tuple[str, Any]]:
+    """:func:`_events` for all of ``todo``, or (``--calibration loco``) fold by fold, each
+    fold's pairs (those whose target is of its classes) under its own constants."""
+    if run.folds is None:
+        yield from _events(es, run, root, todo, cache_bytes, progress, stats)
+        return
+    import dataclasses
+
+    from ..pipeline import AffCorrs
+
+    cls_of = {s.name: s.cls for s in run.samples}
+    for fold in run.folds:
+        sub = [k for k in todo if cls_of[k[1]] in fold.classes]
+        if sub:
+            log.info("fold %s (%d pairs): %s", ",".join(fold.classes), len(sub), dict(fold.values))
+            model = AffCorrs(run.model.backbone, fold.cfg, es.backbone)
+            yield from _events(es, dataclasses.replace(run, cfg=fold.cfg, model=model), root, sub, cache_bytes,
+                               progress, stats)
+
+
 def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, str]], cache_bytes: int | None,
             progress: bool | None, stats: _Stats) -> Iterator[tuple[str, Any]]:
     """Run the pairs ``todo`` in this process or in workers; yields ``row`` and ``note`` events,
@@ -569,7 +673,7 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
 
     groups = group_by_support(todo)
     runner_args = {"method": es.method, "target_mask": es.target_mask, "grid": run.grid, "footprint": es.footprint,
-                   "cache_bytes": _cache_budget(es.workers, cache_bytes)}
+                   "cache_bytes": _cache_budget(es.workers, cache_bytes), "depth": es.depth}
     n_workers = min(es.workers, max(1, len(groups)))
     show = sys.stderr.isatty() if progress is None else progress
     log_every = max(1, len(todo) // 20)

@@ -9,7 +9,9 @@ features, targets) and the order of work; a method only says what it needs from 
   for the swept variants the score map is thresholded over a grid instead
   (:mod:`affcorrs.eval.sweep`);
 * :class:`WholeObjectMethod` -- the floor: predict the whole target foreground;
-* :class:`NearestNeighbourMethod` -- per-descriptor nearest neighbours (:mod:`baselines`).
+* :class:`NearestNeighbourMethod` -- per-descriptor nearest neighbours (:mod:`baselines`);
+* :class:`CoPartMethod` -- co-part segmentation (Amir et al. 2021) as Section 4.1 runs it
+  (:func:`baselines.co_part_segments`, :func:`baselines.co_part_mask`).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from . import baselines
 if TYPE_CHECKING:
     from .harness import PairRunner, TargetEntry
 
-__all__ = ["METHODS", "AffCorrsMethod", "Method", "NearestNeighbourMethod", "WholeObjectMethod", "make_method"]
+__all__ = ["METHODS", "AffCorrsMethod", "CoPartMethod", "Method", "NearestNeighbourMethod", "WholeObjectMethod",
+           "make_method"]
 
 
 class Method:
@@ -128,13 +131,18 @@ class WholeObjectMethod(Method):
         return {"iou": iou, "fw": fw}
 
 
-class NearestNeighbourMethod(Method):
-    name = "nearest-neighbour"
+class _PatchMarksMethod(Method):
+    """A method whose prediction is a set of marked target patches (``footprint``: how a
+    marked patch becomes pixels, :func:`baselines.marks_to_mask`)."""
 
     def __init__(self, footprint: str = "cell") -> None:
         if footprint not in baselines.FOOTPRINTS:
             raise InputError(f"unknown footprint {footprint!r}", f"choose one of {', '.join(baselines.FOOTPRINTS)}")
         self.footprint = footprint
+
+
+class NearestNeighbourMethod(_PatchMarksMethod):
+    name = "nearest-neighbour"
 
     def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground].to(torch.float16)
@@ -163,7 +171,63 @@ class NearestNeighbourMethod(Method):
         return {"iou": iou, "fw": fw}
 
 
-METHODS: tuple[str, ...] = (AffCorrsMethod.name, WholeObjectMethod.name, NearestNeighbourMethod.name)
+class CoPartMethod(_PatchMarksMethod):
+    """Co-part segmentation of support and target; the support's parts at least half inside
+    the query; their target counterparts as the answer (paper Section 4.1 and supplement).
+
+    Both images' foregrounds come from the run's target-mask mode (dataset object masks, or
+    the backbone's own foreground), the support's joined with its annotated parts; the
+    descriptors are the ones AffCorrs matches (same backbone, same cues).  Amir et al.'s
+    first step, the co-segmentation of the common foreground, is replaced by these
+    foregrounds.
+    """
+
+    name = "copart"
+    min_overlap = 0.5  # the paper's threshold
+
+    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+        entry.fg_desc = feats.desc[entry.target.foreground]
+
+    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+        """Part -> ``(support foreground descriptors, query patches among them)``."""
+        if obj is not None:
+            fg = pixel_to_patch_mask(torch.from_numpy(obj), feats.grid)
+        else:
+            fg = runner.model.prepare_target(feats, depth=depth).foreground
+        queries = {a: pixel_to_patch_mask(torch.from_numpy(m), feats.grid) for a, m in masks.items()}
+        for q in queries.values():
+            fg = fg | q
+        desc = feats.desc[fg]
+        parts, notes = {}, {}
+        for a, q in queries.items():
+            if bool(q.any()):
+                parts[a] = (desc, q[fg])
+            else:
+                notes[a] = "support part smaller than one patch"
+        return parts, notes
+
+    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+                gt: np.ndarray) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        desc, query = part
+        key = (id(desc), id(entry))  # the segmentation of one (support, target), shared by its parts
+        segs = runner.match_memo.get(key)
+        if segs is None:
+            cfg = runner.model.config
+            segs = runner.match_memo[key] = baselines.co_part_segments(desc, entry.fg_desc, iters=cfg.kmeans_iters,
+                                                                       seed=cfg.seed)
+        s_lab, t_lab, _ = segs
+        tgt = entry.target
+        pred = baselines.co_part_mask(s_lab, query, t_lab, tgt.foreground, tgt.grid, entry.size, self.min_overlap,
+                                      self.footprint)
+        runner.timer.add("copart", t0)
+        iou, fw = runner.metrics(pred, gt)
+        return {"iou": iou, "fw": fw}
+
+
+METHODS: tuple[str, ...] = (AffCorrsMethod.name, WholeObjectMethod.name, NearestNeighbourMethod.name,
+                            CoPartMethod.name)
 
 
 def make_method(name: str, footprint: str = "cell") -> Method:
@@ -174,4 +238,6 @@ def make_method(name: str, footprint: str = "cell") -> Method:
         return WholeObjectMethod()
     if name == NearestNeighbourMethod.name:
         return NearestNeighbourMethod(footprint)
+    if name == CoPartMethod.name:
+        return CoPartMethod(footprint)
     raise InputError(f"unknown method {name!r}", f"choose one of {', '.join(METHODS)}")

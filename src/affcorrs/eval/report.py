@@ -184,6 +184,11 @@ def _label(s: Mapping[str, Any]) -> str:
     if w is not None and not w.get("pretrained", True):
         parts.append("RANDOM weights")
     parts.append(f"{s.get('target_mask')} fg")
+    if s.get("depth") is False:
+        parts.append("RGB only")
+    cal = s.get("constants_fitted_on_umdi")
+    if cal:
+        parts.append("held-out constants (LOCO)" if cal.get("mode") == "loco" else "in-sample constants")
     return " · ".join(parts)
 
 
@@ -196,9 +201,16 @@ def calibration_section(cal: Mapping[str, Any] | None) -> list[str]:
     vals = ", ".join(f"{k} {v}" for k, v in cal.get("values", {}).items())
     held = {k: v for k, v in (cal.get("held_out") or {}).items() if k != "how"}
     fitted = cal.get("in_sample") or {}
-    lines = ["## Constants fitted on UMD_i", "",
-             "Our rows use constants fitted on this benchmark (the backbone's calibration), so they are "
-             "**in-sample** figures; the held-out estimate of the fit is below.", "",
+    if cal.get("mode") == "loco":
+        intro = ("Our rows use **held-out** constants (`--calibration loco`): for each target class, the "
+                 "backbone's calibration grid was refitted on the pairs that involve that class neither as "
+                 "support nor as target (no CRF, objective below), and that class's pairs ran with the result "
+                 "(with the CRF as configured). The keys outside the grid keep the stored values.")
+    else:
+        intro = ("Our rows use constants fitted on this benchmark (the backbone's calibration), so they are "
+                 "**in-sample** figures; the held-out estimate of the fit is below "
+                 "(`--calibration loco` reruns it held out).")
+    lines = ["## Constants fitted on UMD_i", "", intro, "",
              "| | |", "|---|---|",
              f"| values | {vals} |",
              f"| fitted on | {cal.get('data')} |",
@@ -212,6 +224,17 @@ def calibration_section(cal: Mapping[str, Any] | None) -> list[str]:
         lines.append(f"| overridden in this run | {', '.join(cal['overridden'])} |")
     if cal.get("notes"):
         lines.append(f"| notes | {cal['notes']} |")
+    if cal.get("grid"):
+        lines.append(f"| grid | {', '.join(f'{k} {v}' for k, v in cal['grid'].items())} |")
+    loco = cal.get("loco")
+    if loco:
+        fmt = ", ".join
+        lines.append(f"| this run's refit (no CRF, {loco.get('target_mask')} masks) | in-sample "
+                     f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('in_sample', {}).items())}; held out "
+                     f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('held_out', {}).items())} |")
+        lines += ["", "| held-out target class | constants |", "|---|---|"]
+        lines += [f"| {c} | {fmt(f'{k} {v}' for k, v in vals.items())} |"
+                  for c, vals in sorted(loco.get("folds", {}).items())]
     return lines + [""]
 
 

@@ -35,9 +35,11 @@ class EvalSettingsError(InputError):
 
 
 @lru_cache(maxsize=1)
+@lru_cache(maxsize=1)
 def code_fingerprint() -> str:
     """sha256 (first 16 hex digits) of every ``.py`` file of the installed affcorrs package,
-    in path order: any change of code that could change a result changes it."""
+    in path order: any change of code that could change a result changes it.  Read once per
+    process (the code a process runs is the code it imported, not what is on disk later)."""
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
     for p in sorted(root.rglob("*.py")):
