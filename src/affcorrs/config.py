@@ -39,6 +39,9 @@ class Config:
     log_bin: bool = True            # 17-bin spatial log-binning of descriptors
     keypoint_layer: int = 9         # layer of the point-correspondence descriptors (supplement)
     bf16: bool = True               # bfloat16 autocast for the backbone forward pass
+    flip_average: bool = False      # average each layer map with that of the mirrored image,
+                                    # mirrored back (the paper's Limitations: positional bias);
+                                    # two backbone passes per image
     # --- target foreground ---------------------------------------------------------
     foreground: str = "saliency"    # the target's object when no mask is given: "saliency" = the
                                     # backbone's CLS attention (the paper), or the pixel foreground
@@ -161,7 +164,7 @@ class Config:
 #: (:meth:`affcorrs.pipeline.AffCorrs.describe`): features made under one config can be
 #: reused by another only when these agree.
 DESCRIBE_KEYS: tuple[str, ...] = (
-    "load_size", "stride", "layer", "facet", "extra_layers", "log_bin", "keypoint_layer", "bf16",
+    "load_size", "stride", "layer", "facet", "extra_layers", "log_bin", "keypoint_layer", "bf16", "flip_average",
     "saliency_heads", "foreground", "color_weight", "color_sigma", "depth_weight", "depth_sigma", "depth_scale",
     "seed",
     "max_pixels")

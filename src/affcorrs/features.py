@@ -106,8 +106,11 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     layers = [cfg.layer, *cfg.extra_layers]
     if keypoints and cfg.keypoint_layer not in layers:
         layers.append(cfg.keypoint_layer)
-    out = backbone.extract(x, layers=tuple(layers), facet=cfg.facet, saliency=want_sal,
-                           **({"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}))
+    kw = {"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}
+    out = backbone.extract(x, layers=tuple(layers), facet=cfg.facet, saliency=want_sal, **kw)
+    if cfg.flip_average:
+        out = mirror_average(out, backbone.extract(x.flip(-1), layers=tuple(layers), facet=cfg.facet,
+                                                   saliency=want_sal, **kw))
     t1 = time.perf_counter()
     grid = out.grid
     layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)],
@@ -123,6 +126,25 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     sal = out.saliency.reshape(-1) if out.saliency is not None else None
     return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1},
                          has_depth_cue=cfg.depth_weight > 0 and depth is not None, backbone=spec.name, config=cfg)
+
+
+def mirror_average(out: Any, mirrored: Any) -> Any:
+    """``Config.flip_average``: each ``(h, w, D)`` layer map (and the saliency) averaged with
+    the mirrored image's, mirrored back along the width, so that what a descriptor says of
+    left and right is symmetric (the positional bias the paper's Limitations name).
+
+    The two grids coincide up to the sub-stride margin the patch grid leaves at the right
+    edge.  Returns a BackboneOutput like ``out``.
+    """
+    import dataclasses
+
+    if mirrored.grid.shape != out.grid.shape:
+        raise ValueError(f"mirrored grid {mirrored.grid.shape} differs from {out.grid.shape}")
+    maps = {k: (v + mirrored.maps[k].flip(1)) / 2 for k, v in out.maps.items()}
+    sal = out.saliency
+    if sal is not None and mirrored.saliency is not None:
+        sal = (sal + mirrored.saliency.flip(-1)) / 2
+    return dataclasses.replace(out, maps=maps, saliency=sal)
 
 
 def with_cues(layer_desc: torch.Tensor, color_z: torch.Tensor | None, relief_z: torch.Tensor | None,

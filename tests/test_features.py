@@ -1,0 +1,53 @@
+"""features.py: the cue assembly and the mirror average, by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from helpers.models import TINY_VIT
+
+from affcorrs import AffCorrs
+from affcorrs.backbones.base import BackboneOutput, PatchGrid
+from affcorrs.config import Config
+from affcorrs.features import append_cue, mirror_average, with_cues
+
+
+def test_mirror_average_by_hand() -> None:
+    grid = PatchGrid.for_image(4, 12, patch=4, stride=4)  # 1 x 3 patches
+    out = BackboneOutput(grid, {0: torch.tensor([[[0.0], [1.0], [2.0]]])}, torch.tensor([[0.0, 0.5, 1.0]]))
+    mirrored = BackboneOutput(grid, {0: torch.tensor([[[5.0], [6.0], [7.0]]])}, torch.tensor([[1.0, 0.0, 0.0]]))
+    avg = mirror_average(out, mirrored)
+    # column j averages with the mirrored image's column (w - 1 - j)
+    assert avg.maps[0][0, :, 0].tolist() == [3.5, 3.5, 3.5]
+    assert avg.saliency.tolist() == [[0.0, 0.25, 1.0]]
+    with pytest.raises(ValueError, match="grid"):
+        mirror_average(out, BackboneOutput(PatchGrid.for_image(4, 8, patch=4, stride=4), {0: torch.zeros(1, 2, 1)}))
+
+
+def test_with_cues_is_append_cue_in_order() -> None:
+    g = torch.Generator().manual_seed(0)
+    d = torch.nn.functional.normalize(torch.randn(5, 4, generator=g), dim=1)
+    c = torch.nn.functional.normalize(torch.randn(5, 3, generator=g), dim=1)
+    r = torch.nn.functional.normalize(torch.randn(5, 2, generator=g), dim=1)
+    cfg = Config(color_weight=0.5, depth_weight=0.75)
+    torch.testing.assert_close(with_cues(d, c, r, cfg), append_cue(append_cue(d, c, 0.5), r, 0.75))
+    torch.testing.assert_close(with_cues(d, None, None, Config(color_weight=0.0, depth_weight=0.0)), d)
+    with pytest.raises(ValueError, match="colour"):
+        with_cues(d, None, r, cfg)
+
+
+def test_flip_average_makes_mirror_images_mirror_descriptors(tiny_vit_file) -> None:
+    """With flip_average, the descriptors of an image's mirror are its own descriptors mirrored
+    (exactly, where the grid is symmetric), which they are not without it."""
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (62, 62, 3), dtype=np.uint8)  # 62 = (cols - 1) * 4 + 8 at stride 4: symmetric
+    res = {}
+    for flip in (False, True):
+        m = AffCorrs.from_pretrained(TINY_VIT, weights=str(tiny_vit_file),
+                                     config={"load_size": 62, "stride": 4, "bf16": False, "log_bin": False,
+                                             "flip_average": flip})
+        a, b = m.describe(img), m.describe(img[:, ::-1].copy())
+        h, w = a.grid.shape
+        res[flip] = (a.desc.reshape(h, w, -1) - b.desc.reshape(h, w, -1).flip(1)).abs().max().item()
+    assert res[True] < 1e-4 < res[False]
