@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .serve.cli import add_serve_parser
 
     add_serve_parser(sub)
+    from .label.cli import add_label_parser  # pyarrow and Ray are imported only when `affcorrs label` runs
+
+    add_label_parser(sub)
     return ap
 
 

@@ -1,0 +1,151 @@
+"""Images per second of ``affcorrs label`` on each engine (a benchmark script, not a test).
+
+Usage:
+    python bench/label_throughput.py [--images 200] [--size 480x640] [--repeats 3]
+        [--supports knife_01,cup_01] [--configs local:1,local:2,ray:1,ray:2]
+        [--backbone vgg16_hed] [--weights FILE] [--data UMD_i] [--out runs/label_throughput.json]
+
+Builds, in a temporary folder outside the repository: a library holding the UMD_i samples
+named by ``--supports`` (image and affordance masks; no depth, since the corpus has none),
+and ``--images`` JPEGs of ``--size`` made from the 94 UMD_i RGB images, cycled (each resized
+to the height, centred and padded to the width by replicating its border; ``--size native``
+keeps the crops as they are). Then it labels the corpus with
+:func:`affcorrs.label.run.label_corpus` for every engine:workers of ``--configs``,
+``--repeats`` times, each run into a fresh output folder, the configurations interleaved
+(round robin) so that load from other jobs spreads over all of them.
+
+Reports per configuration the median images/s over the repeats (images / wall time of the
+whole call: model load, support preparation, Ray start, worker start, labelling, merge),
+the median seconds of the labelling itself and of Ray's start, and every ratio against the
+baseline (the first configuration, ``local:1``) measured in the same run, with the load
+average of the machine before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import emit  # noqa: E402
+
+
+def corpus(folder: Path, samples: list, n: int, size: tuple[int, int] | None) -> list[str]:
+    """``n`` JPEGs ``img_<k>.jpg`` of ``size`` (H, W) from the UMD_i samples, cycled."""
+    import cv2
+    from PIL import Image
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(n):
+        rgb = samples[k % len(samples)].load_rgb()
+        if size is not None:
+            H, W = size
+            h, w = rgb.shape[:2]
+            s = min(H / h, W / w)
+            rgb = cv2.resize(rgb, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_CUBIC)
+            h, w = rgb.shape[:2]
+            top, left = (H - h) // 2, (W - w) // 2
+            rgb = cv2.copyMakeBorder(rgb, top, H - h - top, left, W - w - left, cv2.BORDER_REPLICATE)
+        p = folder / f"img_{k:04d}.jpg"
+        Image.fromarray(np.ascontiguousarray(rgb)).save(p, quality=95)
+        paths.append(str(p))
+    return paths
+
+
+def build_library(root: Path, samples: dict, names: list[str]):
+    from affcorrs.eval import umdi
+    from affcorrs.library import Library
+
+    lib = Library(root)
+    for n in names:
+        s = samples[n]
+        lab = s.load_labels()
+        parts = {a: lab[..., i] == 1 for i, a in enumerate(umdi.AFFORDANCES) if (lab[..., i] == 1).any()}
+        lib.add(n, s.load_rgb(), parts, cls=s.cls)
+    return lib
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--images", type=int, default=200)
+    ap.add_argument("--size", default="480x640", help="HxW of the generated images, or 'native' (UMD_i crops)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--supports", default="knife_01,cup_01")
+    ap.add_argument("--configs", default="local:1,local:2,ray:1,ray:2",
+                    help="engine:workers, comma-separated; the first is the baseline")
+    ap.add_argument("--backbone", default="vgg16_hed")
+    ap.add_argument("--weights", help="weights file (default: the backbone's own source)")
+    ap.add_argument("--data", help="UMD_i folder (default: ../shared/data/UMD_i or $AFFCORRS_UMDI)")
+    ap.add_argument("--out", help="write the report as JSON here (e.g. runs/label_throughput.json)")
+    args = ap.parse_args()
+
+    from affcorrs.eval import umdi
+    from affcorrs.label import read_labels
+    from affcorrs.label.run import label_corpus
+
+    configs = [(c.split(":")[0], int(c.split(":")[1])) for c in args.configs.split(",")]
+    size = None if args.size == "native" else tuple(int(v) for v in args.size.lower().split("x"))
+    samples = umdi.load_dataset(args.data)
+    by_name = {s.name: s for s in samples}
+    names = args.supports.split(",")
+    load_before = os.getloadavg()
+    runs: dict[str, list[dict]] = {f"{e}:{w}": [] for e, w in configs}
+    with tempfile.TemporaryDirectory(prefix="label-bench-") as tmp:
+        tmp_path = Path(tmp)
+        lib = build_library(tmp_path / "lib", by_name, names)
+        listing = tmp_path / "corpus.txt"
+        listing.write_text("\n".join(corpus(tmp_path / "images", samples, args.images, size)) + "\n")
+        provenance = None
+        for rep in range(args.repeats):
+            for engine, workers in configs:
+                name = f"{engine}:{workers}"
+                t0 = time.perf_counter()
+                s = label_corpus(lib.root, names, listing, tmp_path / f"out-{engine}{workers}-{rep}", engine=engine,
+                                 workers=workers, backbone=args.backbone, weights=args.weights, progress=False)
+                wall = time.perf_counter() - t0
+                if s.failed or s.n_labelled != args.images:
+                    raise SystemExit(f"{name}: {len(s.failed)} image(s) failed: {next(iter(s.failed.values()), '')}")
+                runs[name].append({"wall_seconds": wall, "images_per_second": args.images / wall,
+                                   "labelling_seconds": s.run.get("seconds"),
+                                   "ray_init_seconds": s.run.get("init_seconds"), "threads": s.run.get("threads"),
+                                   "setup_seconds": s.run.get("setup_seconds")})
+                if provenance is None:
+                    model = read_labels(s.out)[1]["model"]
+                    provenance = {"weights_used": model["weights"], "config": model["config"], "device": s.run["device"]}
+                print(f"repeat {rep + 1}/{args.repeats} {name}: {args.images / wall:.3f} images/s ({wall:.1f} s)",
+                      file=sys.stderr, flush=True)
+    med = {n: {"images_per_second": statistics.median(r["images_per_second"] for r in rs),
+               "wall_seconds": statistics.median(r["wall_seconds"] for r in rs),
+               "labelling_seconds": statistics.median(r["labelling_seconds"] for r in rs),
+               "ray_init_seconds": (statistics.median(r["ray_init_seconds"] for r in rs)
+                                    if rs[0]["ray_init_seconds"] is not None else None)}
+           for n, rs in runs.items()}
+    base = next(iter(med))
+    for n, m in med.items():
+        m["vs_baseline"] = m["images_per_second"] / med[base]["images_per_second"]
+    overhead = {}
+    for _, w in configs:
+        if f"ray:{w}" in med and f"local:{w}" in med:
+            loc, ray = med[f"local:{w}"], med[f"ray:{w}"]
+            overhead[str(w)] = {"wall_seconds": ray["wall_seconds"] - loc["wall_seconds"],
+                                "relative": ray["wall_seconds"] / loc["wall_seconds"] - 1.0}
+    report = {"what": "affcorrs label throughput per engine (bench/label_throughput.py)",
+              "command": " ".join(["python", *sys.argv]), "backbone": args.backbone,
+              "weights": args.weights or "the backbone's own source", "images": args.images,
+              "size": args.size, "supports": names, "repeats": args.repeats, "baseline": base,
+              "cpus": os.cpu_count(), "load_average_before": load_before, "load_average_after": os.getloadavg(),
+              "medians": med, "ray_overhead_vs_local_same_workers": overhead, "runs": runs, **(provenance or {})}
+    emit(report, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Label one image against prepared library supports: the rows every engine writes.
+
+Both engines (:mod:`affcorrs.label.local`, :mod:`affcorrs.label.ray_engine`) hold one
+:class:`Labeller` per worker (the model and the prepared supports, built once) and call
+:meth:`Labeller.label` per image, so their tables are equal row for row.
+
+Per image: the image is read (:func:`affcorrs.io.load_image`) and prepared as a target
+once (backbone pass, foreground, clustering), then every support is transferred to it
+(``AffCorrs.transfer`` with the prepared :class:`~affcorrs.pipeline.Target`), giving one
+row per (support, part):
+
+* ``rle``: the part's mask (COCO RLE, :func:`affcorrs.rle.encode`, as JSON);
+* ``score``: :func:`part_score`, the mean of the part's score map over its mask;
+* ``fraction``: mask pixels / image pixels.
+
+An image that cannot be read or prepared gives error rows for every (support, part);
+a support that fails on an image gives error rows for its parts. Nothing raises.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import AffCorrsError, InputError
+from .table import Row, run_key, write_mask_pngs
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Labeller", "WorkerSetupError", "WorkerSpec", "error_rows", "error_text", "part_rows", "part_score"]
+
+
+class WorkerSetupError(AffCorrsError):
+    """A worker could not build the same model and supports as the run's driver."""
+
+
+@dataclass(frozen=True)
+class WorkerSpec:
+    """What a worker process or Ray actor needs to build its :class:`Labeller` (picklable).
+
+    Attributes:
+        backbone, weights, config, device: the model (``config`` the resolved Config,
+            used exactly as it is).
+        library: the library folder; supports: the support names to prepare.
+        key: the run key (:func:`affcorrs.label.table.run_key`) the worker's model must
+            reproduce (same weights, config and code as the driver's).
+        threads: torch threads of the worker.
+        masks_dir, image_root: where ``--png`` masks go (None: no PNGs).
+    """
+
+    backbone: str
+    weights: str | None
+    config: Any
+    device: str
+    library: str
+    supports: tuple[str, ...]
+    key: dict[str, Any] = field(hash=False)
+    threads: int = 1
+    masks_dir: str | None = None
+    image_root: str = ""
+
+
+def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
+    """Confidence of a transferred part.
+
+    Args:
+        mask: ``(H, W)`` bool mask of the part.
+        scores: ``(H, W)`` float score map S = V_QT * P_TQ of the part.
+
+    Returns:
+        The mean of ``scores`` over the mask's pixels (float64), 0.0 for an empty mask.
+    """
+    m = np.asarray(mask, dtype=bool)
+    if m.shape != np.shape(scores):
+        raise ValueError(f"mask {m.shape} and score map {np.shape(scores)} differ in shape")
+    if not m.any():
+        return 0.0
+    return float(np.asarray(scores, dtype=np.float64)[m].mean())
+
+
+def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray],
+              scores: Mapping[str, np.ndarray]) -> list[Row]:
+    """The rows of one (image, support): one per part, in ``masks``' order.
+
+    Args:
+        image: the image's path; support: the support's name.
+        masks: part -> ``(H, W)`` bool; scores: part -> ``(H, W)`` float score map.
+    """
+    from ..rle import encode
+
+    rows = []
+    for part, m in masks.items():
+        m = np.asarray(m, dtype=bool)
+        rows.append({"image": image, "support": support, "part": part, "rle": json.dumps(encode(m)),
+                     "score": part_score(m, scores[part]), "fraction": float(m.mean()), "error": None})
+    return rows
+
+
+def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> list[Row]:
+    """One row per part with ``error`` set and no mask, score or fraction."""
+    return [{"image": image, "support": support, "part": p, "rle": None, "score": None, "fraction": None,
+             "error": error} for p in parts]
+
+
+def error_text(exc: BaseException) -> str:
+    """The ``error`` column for ``exc``: an AffCorrsError's message and fix, else its type and text."""
+    if isinstance(exc, AffCorrsError):
+        return f"{exc.message} (fix: {exc.hint})" if exc.hint else exc.message
+    return f"{type(exc).__name__}: {exc}"
+
+
+class _OnceFilter(logging.Filter):
+    """Lets each distinct message through once (the pipeline's per-transfer warnings)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seen: set[str] = set()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        msg = record.getMessage()
+        if msg in self.seen:
+            return False
+        self.seen.add(msg)
+        return True
+
+
+class Labeller:
+    """A model and its prepared library supports, labelling one image at a time.
+
+    Args:
+        model: :class:`affcorrs.AffCorrs`.
+        supports: support name -> ``(Support, SupportEntry)`` from
+            :func:`affcorrs.library.prepare_library_support` with ``model``.
+        masks_dir, image_root: write each labelled part as a PNG (see
+            :func:`affcorrs.label.table.mask_png_path`); None: no PNGs.
+    """
+
+    def __init__(self, model: Any, supports: Mapping[str, tuple[Any, Any]], masks_dir: str | None = None,
+                 image_root: str = "") -> None:
+        self.model = model
+        self.supports = {n: s for n, (s, _) in supports.items()}
+        self.parts = {n: list(e.parts) for n, (_, e) in supports.items()}
+        self.masks_dir, self.image_root = masks_dir, image_root
+        self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
+
+    @classmethod
+    def from_spec(cls, spec: WorkerSpec) -> "Labeller":
+        """Build the model and prepare the supports in a worker.
+
+        Raises:
+            WorkerSetupError: the worker's model differs from the driver's (other weights,
+                config or code on this machine), or a support cannot be prepared.
+        """
+        import torch
+
+        from ..library import Library, prepare_library_support
+        from ..pipeline import AffCorrs
+
+        torch.set_num_threads(max(1, spec.threads))
+        where = "a worker"
+        try:
+            model = AffCorrs.from_pretrained(spec.backbone, weights=spec.weights, config=spec.config,
+                                             device=spec.device, apply_calibration=False)
+            key = run_key(model.provenance())
+            diff = sorted(k for k in set(key) | set(spec.key) if key.get(k) != spec.key.get(k))
+            if diff:
+                raise WorkerSetupError(f"{where} built a model that differs from the driver's in {', '.join(diff)}",
+                                       "install the same affcorrs, weights and packages on every machine")
+            lib = Library(spec.library)
+            supports = {n: prepare_library_support(lib, model, n) for n in spec.supports}
+        except WorkerSetupError:
+            raise
+        except AffCorrsError as exc:
+            raise WorkerSetupError(f"{where} could not set up: {exc.message}",
+                                   exc.hint or "check the weights and the library on every machine") from None
+        return cls(model, supports, spec.masks_dir, spec.image_root)
+
+    def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
+        """Label ``image`` against ``supports`` (default: all).
+
+        Returns:
+            One row per (support, part), in support then part order (errors as rows).
+        """
+        names = list(self.supports) if supports is None else list(supports)
+        unknown = [n for n in names if n not in self.supports]
+        if unknown:
+            raise InputError(f"support(s) {unknown} were not prepared by this labeller", f"use {list(self.supports)}")
+        pipeline_log = logging.getLogger("affcorrs.pipeline")
+        pipeline_log.addFilter(self._once)
+        try:
+            rows = self._label(image, names)
+        finally:
+            pipeline_log.removeFilter(self._once)
+        if self.masks_dir is not None:
+            write_mask_pngs(Path(self.masks_dir), self.image_root, rows)
+        return rows
+
+    def _label(self, image: str, names: list[str]) -> list[Row]:
+        from ..io import load_image
+
+        model = self.model
+        try:
+            rgb = load_image(image, name="image", max_pixels=model.config.max_pixels)
+            kp = any(pq.keypoints is not None for n in names for pq in self.supports[n].parts.values())
+            target = model.prepare_target(rgb, keypoints=kp)
+        except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run
+            self._warn(image, None, exc)
+            return [r for n in names for r in error_rows(image, n, self.parts[n], error_text(exc))]
+        rows: list[Row] = []
+        for n in names:
+            try:
+                res = model.transfer(self.supports[n], target)
+                rows.extend(part_rows(image, n, {p: res.masks[p] for p in self.parts[n]}, res.scores))
+            except Exception as exc:  # noqa: BLE001 - as above, for one support
+                self._warn(image, n, exc)
+                rows.extend(error_rows(image, n, self.parts[n], error_text(exc)))
+        return rows
+
+    @staticmethod
+    def _warn(image: str, support: str | None, exc: BaseException) -> None:
+        what = image if support is None else f"{image} with support {support!r}"
+        log.warning("failed: %s: %s", what, error_text(exc), exc_info=not isinstance(exc, AffCorrsError)
+                    and log.isEnabledFor(logging.DEBUG))

@@ -1,0 +1,146 @@
+"""The Ray engine of ``affcorrs label``: Ray Data with an actor pool.
+
+The images (path and the supports still to do) become a Ray dataset
+(``ray.data.from_items``), streamed through ``map_batches`` with a callable class,
+:class:`RayLabeller`, on an actor pool of ``workers`` actors
+(``ray.data.ActorPoolStrategy(size=workers)``, ``num_cpus=threads`` each). Each actor
+builds its :class:`~affcorrs.label.core.Labeller` (model and prepared supports) once in
+its constructor and labels one image per batch; Ray writes the rows with
+``write_parquet`` into ``OUT/chunks/ray-<id>/``, which the driver merges into
+``OUT/labels.parquet`` (:func:`affcorrs.label.table.consolidate`).
+
+Without ``address`` a local Ray is started (``ray.init(num_cpus=..., include_dashboard=False)``)
+and shut down at the end; ``address="auto"`` joins a running cluster, ``ray://host:10001``
+connects through Ray Client. On a cluster every node needs affcorrs, the weights and the
+library, and the images and OUT at the same paths (a shared file system); an actor whose
+model differs from the driver's (other weights, config or code) fails the run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import re
+import time
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ..errors import AffCorrsError, InputError
+from .core import Labeller, WorkerSetupError, WorkerSpec
+from .table import CHUNKS_DIR, rows_to_table
+
+log = logging.getLogger(__name__)
+
+__all__ = ["RayLabeller", "run_ray"]
+
+_MARK = "[affcorrs-worker-error]"
+_MARK_RE = re.compile(re.escape(_MARK) + r"(\{.*?\})(?:'|\"|$)", re.MULTILINE)
+#: images per Ray block (blocks are what the actor pool balances)
+BLOCK_IMAGES = 4
+MAX_BLOCKS = 20_000
+
+
+class RayLabeller:
+    """Ray Data's callable class: one :class:`Labeller` per actor, one image per batch.
+
+    A set-up failure is kept and raised on the first batch as a RuntimeError carrying the
+    message and fix as JSON, so that the driver can report it (Ray wraps exceptions).
+    """
+
+    def __init__(self, spec: WorkerSpec) -> None:
+        self.error: dict[str, str | None] | None = None
+        try:
+            self.labeller = Labeller.from_spec(spec)
+        except AffCorrsError as exc:
+            self.error = {"message": exc.message, "hint": exc.hint}
+
+    def __call__(self, batch: dict[str, Any]) -> Any:
+        """``batch``: ``{"image": (B,) str, "supports": (B,) JSON lists}`` -> an arrow table of rows."""
+        if self.error is not None:
+            raise RuntimeError(_MARK + json.dumps(self.error))
+        rows = []
+        for image, todo in zip(batch["image"], batch["supports"]):
+            rows.extend(self.labeller.label(str(image), json.loads(str(todo))))
+        return rows_to_table(rows)
+
+
+def _ray() -> Any:
+    try:
+        import ray
+        import ray.data  # noqa: F401 - the Data library is a separate extra of ray
+    except ImportError:
+        raise InputError("--engine ray needs Ray Data", 'pip install "affcorrs[label]" (or pip install "ray[data]")') \
+            from None
+    return ray
+
+
+def _failure(exc: BaseException) -> AffCorrsError:
+    """A clear error for a failed Ray run: the worker's own error when it sent one."""
+    for m in _MARK_RE.finditer(str(exc)):
+        for text in (m.group(1), m.group(1).encode().decode("unicode_escape")):  # raw, or inside a repr
+            try:
+                d = json.loads(text)
+                return WorkerSetupError(str(d["message"]), d.get("hint"))
+            except (ValueError, KeyError, TypeError):
+                continue
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not set(ln.strip()) <= set("^~")]
+    return AffCorrsError(f"the Ray run failed: {lines[-1] if lines else type(exc).__name__}",
+                         "see Ray's log above; rerun with the same --out to resume")
+
+
+def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: Path, *, workers: int = 1,
+            threads: int | None = None, address: str | None = None, num_cpus: int | None = None) -> dict[str, Any]:
+    """Label ``items`` on Ray Data; Ray writes the rows under ``OUT/chunks/ray-<id>/``.
+
+    Args:
+        items: ``(N,)`` of (image path, support names).
+        spec: the workers' set-up (its ``threads`` is replaced by ``threads``).
+        workers: actors in the pool.
+        threads: CPUs (and torch threads) per actor; default the cluster's CPUs / workers.
+        address: a Ray cluster (``auto``, ``ray://host:port``); None = reuse the Ray this
+            process is connected to, else start a local one with ``num_cpus`` CPUs.
+
+    Returns:
+        ``{"engine": "ray", "workers", "threads", "address", "seconds", "init_seconds"}``.
+
+    Raises:
+        WorkerSetupError: an actor could not build the model or the supports.
+        AffCorrsError: the Ray run failed otherwise.
+    """
+    ray = _ray()
+    t0 = time.perf_counter()
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, log_to_driver=True)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=True)
+        started = True
+    t_init = time.perf_counter() - t0
+    try:
+        cpus = float(ray.cluster_resources().get("CPU", 1.0))
+        th = threads or max(1, int(cpus // workers))
+        spec = dataclasses.replace(spec, threads=th)
+        n_blocks = max(1, min(len(items), max(4 * workers, math.ceil(len(items) / BLOCK_IMAGES)), MAX_BLOCKS))
+        data = ray.data.from_items([{"image": img, "supports": json.dumps(list(sup))} for img, sup in items],
+                                   override_num_blocks=n_blocks)
+        labelled = data.map_batches(RayLabeller, fn_constructor_kwargs={"spec": spec}, batch_size=1,
+                                    batch_format="numpy", num_cpus=th,
+                                    compute=ray.data.ActorPoolStrategy(size=workers))
+        dest = Path(out) / CHUNKS_DIR / f"ray-{uuid.uuid4().hex[:8]}"
+        log.info("Ray: %d images in %d blocks on %d actor(s) x %d CPU(s) (cluster: %g CPUs) -> %s",
+                 len(items), n_blocks, workers, th, cpus, dest)
+        try:
+            # writes are light: with num_cpus=0 they never wait for the CPUs the actors hold
+            labelled.write_parquet(str(dest), ray_remote_args={"num_cpus": 0})
+        except Exception as exc:  # noqa: BLE001 - Ray wraps the workers' errors in its own types
+            raise _failure(exc) from None
+    finally:
+        if started:
+            ray.shutdown()
+    return {"engine": "ray", "workers": workers, "threads": th, "address": address, "cluster_cpus": cpus,
+            "blocks": n_blocks, "init_seconds": t_init, "seconds": time.perf_counter() - t0}

@@ -1,0 +1,252 @@
+"""The driver of ``affcorrs label``: check the inputs, resume, run an engine, merge the table.
+
+:func:`label_corpus` is what the CLI calls:
+
+1. the library and the supports must exist, the corpus must name at least one image
+   (:func:`affcorrs.label.sources.image_paths`); the output folder is locked;
+2. the model is built and every support prepared once here (so a bad support or missing
+   weights fail before any worker starts, and the feature cache is filled for the workers);
+3. an existing ``OUT`` resumes when its run key matches (else :class:`LabelSettingsError`,
+   or ``overwrite`` starts anew): leftover chunks of a killed run are merged, rows of a
+   support whose files changed are dropped, and every (image, support) without error
+   rows is skipped; images that failed before are tried again;
+4. the engine (``local`` or ``ray``) labels the rest; the rows are merged into
+   ``OUT/labels.parquet`` (sorted by image, support, part, written atomically) with the
+   provenance in its metadata and in ``OUT/provenance.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import logging
+import os
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..errors import InputError
+from .core import Labeller, WorkerSpec
+from .sources import image_paths
+from .table import (COLUMN_DOCS, FORMAT, MASKS_DIR, VERSION, ChunkWriter, check_resume, clear_outputs, consolidate,
+                    done_pairs, failed_images, locked, run_key, support_fingerprint, write_mask_pngs,
+                    write_provenance)
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ENGINES", "LabelSummary", "label_corpus", "open_library"]
+
+ENGINES: tuple[str, ...] = ("local", "ray")
+
+
+@dataclass
+class LabelSummary:
+    """What a run did.
+
+    Attributes:
+        out: the output folder; table: the whole labels table after the run (arrow).
+        n_images: images in the corpus; n_labelled: labelled in this run; n_skipped:
+            done before (every requested support); failed: image -> error, for the
+            corpus' images that have an error row now.
+        run: the run record written to the provenance (engine, workers, seconds, ...).
+    """
+
+    out: Path
+    table: Any
+    n_images: int
+    n_labelled: int
+    n_skipped: int
+    failed: dict[str, str]
+    run: dict[str, Any]
+
+
+def open_library(root: str | os.PathLike | None) -> Any:
+    """The :class:`affcorrs.library.Library` at ``root`` (default ``$AFFCORRS_LIBRARY``, ...);
+    unlike ``Library()`` it never creates one.
+
+    Raises:
+        InputError: no library there.
+    """
+    from ..library import ENV_VAR, Library, default_library_dir
+
+    path = Path(root).expanduser() if root is not None else default_library_dir()
+    if not (path / "index.sqlite").is_file():
+        raise InputError(f"no library at {path}",
+                         f"pass --library DIR (or set ${ENV_VAR}) naming a library made with `affcorrs library add`")
+    return Library(path)
+
+
+def _check_options(engine: str, workers: int, threads: int | None, address: str | None,
+                   supports: Sequence[str]) -> list[str]:
+    from ..library import check_name
+
+    if engine not in ENGINES:
+        raise InputError(f"unknown engine {engine!r}", f"use --engine {' or '.join(ENGINES)}")
+    if not isinstance(workers, int) or workers < 1:
+        raise InputError(f"--workers must be at least 1, got {workers!r}", "pass --workers N with N >= 1")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise InputError(f"--threads must be at least 1, got {threads!r}", "pass --threads N with N >= 1")
+    if address and engine != "ray":
+        raise InputError("--address is for --engine ray", "add --engine ray, or drop --address")
+    names = [check_name(s) for s in supports]
+    if not names:
+        raise InputError("no --support given", "give --support NAME (repeatable); `affcorrs library list` shows them")
+    dup = sorted({s for s in names if names.count(s) > 1})
+    if dup:
+        raise InputError(f"--support {', '.join(dup)} is given twice", "give each support once")
+    return names
+
+
+def _weights_arg(weights: str | os.PathLike | None) -> str | None:
+    """``weights`` as the workers should see it: a file as an absolute path."""
+    if weights is None or str(weights) == "random":
+        return None if weights is None else "random"
+    return os.path.abspath(os.path.expanduser(os.fspath(weights)))
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], images: str | os.PathLike,
+                 out: str | os.PathLike, *, engine: str = "local", workers: int = 1, threads: int | None = None,
+                 address: str | None = None, png: bool = False, overwrite: bool = False,
+                 backbone: str = "dino_vits8", weights: str | os.PathLike | None = None,
+                 config: Any = None, device: str = "cpu", progress: bool | None = None,
+                 ray_cpus: int | None = None) -> LabelSummary:
+    """Label every image of a corpus with the parts of library supports.
+
+    Args:
+        library: the library folder (None: ``$AFFCORRS_LIBRARY`` or the default).
+        supports: support names.
+        images: ``DIR | GLOB | LIST.txt | FILE.parquet`` (:mod:`affcorrs.label.sources`).
+        out: output folder (``labels.parquet``, ``provenance.json``, ``masks/``).
+        engine: ``local`` (this process or ``workers`` processes) or ``ray``.
+        workers: worker processes / Ray actors; threads: torch threads (Ray: CPUs) each,
+            default the CPUs / workers.
+        address: Ray cluster address (``auto``, ``ray://host:port``), engine ray only.
+        png: also write each mask as ``OUT/masks/<image>/<support>/<part>.png``.
+        overwrite: delete the previous labels in ``out`` instead of resuming.
+        backbone, weights, config, device: the model (as ``AffCorrs.from_pretrained``).
+        ray_cpus: CPUs of a local Ray started here (default: all).
+
+    Returns:
+        :class:`LabelSummary`.
+
+    Raises:
+        InputError: missing library or support, no images, bad options, another run's labels
+            in ``out``; WeightsError / ConfigError from the model; WorkerSetupError.
+    """
+    from ..library import prepare_library_support
+    from ..pipeline import AffCorrs
+
+    names = _check_options(engine, workers, threads, address, supports)
+    lib = open_library(library)
+    have = lib.names()
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise InputError(f"no support {', '.join(map(repr, missing))} in the library {lib.root}",
+                         f"its supports are {', '.join(have) or '(none)'}; add one with `affcorrs library add`")
+    out = Path(out).expanduser().absolute()
+    paths = image_paths(images, exclude=[out])
+    th = threads or max(1, (os.cpu_count() or 1) // workers)
+    started, t0 = _now(), time.perf_counter()
+    with locked(out), _torch_threads(th):  # the supports are prepared with the workers' thread count
+        model = AffCorrs.from_pretrained(backbone, weights=weights, config=config, device=device)
+        model_prov = model.provenance()
+        key = run_key(model_prov)
+        if overwrite:
+            clear_outputs(out)
+        old = None if overwrite else check_resume(out, key)
+        prepared = {n: prepare_library_support(lib, model, n) for n in names}
+        t_setup = time.perf_counter() - t0
+        prov, stale = _provenance(key, model_prov, prepared, str(lib.root), old)
+        table = consolidate(out, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale)
+        done = done_pairs(table)
+        items = [(p, todo) for p in paths if (todo := [n for n in names if (p, n) not in done])]
+        image_root = os.path.commonpath([os.path.dirname(p) for p in paths])
+        masks_dir = str(out / MASKS_DIR) if png else None
+        run: dict[str, Any] = {"status": "running", "started": started, "images": os.fspath(images),
+                               "n_images": len(paths), "n_todo": len(items), "supports": names, "engine": engine,
+                               "workers": workers, "threads": th, "address": address, "device": device}
+        write_provenance(out, {**prov, "run": run})
+        log.info("%d image(s), %d to label against %s (%d done before)", len(paths), len(items), names,
+                 len(paths) - len(items))
+        stats: dict[str, Any] = {}
+        if items:
+            spec = WorkerSpec(backbone, _weights_arg(weights), model.config, device, str(lib.root), tuple(names),
+                              key, th, masks_dir, image_root)
+            if engine == "local":
+                stats = _run_local(items, out, spec, model, prepared, workers, progress)
+            else:
+                from .ray_engine import run_ray
+
+                stats = run_ray(items, spec, out, workers=workers, threads=threads, address=address,
+                                num_cpus=ray_cpus)
+        run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
+        if items and stats.get("seconds"):
+            run["images_per_second"] = len(items) / stats["seconds"]
+        table = _finish(out, prov, run, paths, names, masks_dir, image_root, t0)
+    wanted = set(paths)
+    failed = {img: err for img, err in failed_images(table).items() if img in wanted}
+    return LabelSummary(out, table, len(paths), len(items), len(paths) - len(items), failed, run)
+
+
+def _provenance(key: Mapping[str, Any], model_prov: Mapping[str, Any], prepared: Mapping[str, Any], library: str,
+                old: Mapping[str, Any] | None) -> tuple[dict[str, Any], list[str]]:
+    """The run's provenance (without its ``run`` record) and the supports whose files changed
+    since ``old`` (their rows are labelled again). Supports of earlier runs that this one
+    does not name keep their record, as their rows stay in the table."""
+    info = {n: {"fingerprint": support_fingerprint(e), "class": e.cls, "parts": list(e.parts), "library": library}
+            for n, (_, e) in prepared.items()}
+    old_info: Mapping[str, Any] = (old or {}).get("supports", {})
+    stale = [n for n in info if n in old_info and old_info[n].get("fingerprint") != info[n]["fingerprint"]]
+    if stale:
+        log.warning("support(s) %s changed since the last run; their rows are labelled again", ", ".join(stale))
+    prov = {"format": FORMAT, "version": VERSION, "key": dict(key), "model": dict(model_prov), "columns": COLUMN_DOCS,
+            "supports": {**{k: v for k, v in old_info.items() if k not in stale}, **info}}
+    return prov, stale
+
+
+def _finish(out: Path, prov: Mapping[str, Any], run: dict[str, Any], paths: Sequence[str], names: Sequence[str],
+            masks_dir: str | None, image_root: str, t0: float) -> Any:
+    """Merge the run's rows into labels.parquet, fill in missing mask PNGs, write the provenance;
+    returns the table."""
+    t_merge = time.perf_counter()
+    table = consolidate(out, {**prov, "run": run})
+    run["merge_seconds"] = time.perf_counter() - t_merge
+    if masks_dir is not None:  # images done by an earlier run without --png get their masks too
+        wanted, named = set(paths), set(names)
+        rows = [r for r in table.to_pylist() if r["image"] in wanted and r["support"] in named]
+        write_mask_pngs(Path(masks_dir), image_root, rows, skip_existing=True)
+    run["total_seconds"] = time.perf_counter() - t0
+    write_provenance(out, {**prov, "run": run})
+    return table
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op threads set to ``n`` for the block: the same float reductions as a
+    worker with ``n`` threads, so every engine's rows are equal."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(max(1, n))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_local(items: Sequence[tuple[str, Sequence[str]]], out: Path, spec: WorkerSpec, model: Any,
+               prepared: Mapping[str, Any], workers: int, progress: bool | None) -> dict[str, Any]:
+    from .local import run_local
+
+    sink = ChunkWriter(out)
+    labeller = Labeller(model, prepared, spec.masks_dir, spec.image_root) if workers == 1 else None
+    try:
+        return run_local(items, sink.add, workers=workers, labeller=labeller, spec=spec, progress=progress)
+    finally:
+        sink.flush()  # what was labelled survives an error or Ctrl-C: the next run merges it

@@ -1,0 +1,378 @@
+"""The labels table of ``affcorrs label`` and the output folder that holds it.
+
+Output folder ``OUT/``::
+
+    labels.parquet     one row per (image, support, part), sorted by image, support, part;
+                       the run's provenance as JSON under the schema metadata key "affcorrs"
+    provenance.json    the same provenance (model, weights, config, supports, last run)
+    chunks/            rows of a run in progress: local-*.parquet (local engine),
+                       ray-*/ (Ray's write_parquet); merged into labels.parquet and removed
+                       at the end of a run, or at the start of the next one after a crash
+    masks/<image>/<support>/<part>.png   with --png: 0/255 masks, <image> the image's
+                       path relative to the corpus' common folder
+    .lock              held while a run writes (a second run into OUT is refused)
+
+Columns (:data:`COLUMNS`): ``image`` (absolute path), ``support``, ``part``, ``rle`` (COCO
+RLE as a JSON string ``{"size": [h, w], "counts": "..."}``), ``score``, ``fraction`` and
+``error``. ``rle``, ``score`` and ``fraction`` are null exactly when ``error`` is set.
+
+A rerun resumes only when the recorded run key (:func:`run_key`: backbone, weights
+sha256, config, calibration, foreground constants, affcorrs version and source
+fingerprint) equals the new one; an (image, support) whose rows have no error is done
+and skipped, unless the support's files changed since (:func:`support_fingerprint`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..errors import InputError
+from ..io import save_json, save_mask_png, write_bytes_atomic
+
+log = logging.getLogger(__name__)
+
+__all__ = ["CHUNKS_DIR", "COLUMNS", "COLUMN_DOCS", "FORMAT", "LABELS_FILE", "MASKS_DIR", "PROVENANCE_FILE",
+           "SCHEMA", "VERSION", "ChunkWriter", "LabelSettingsError", "check_resume", "clear_outputs",
+           "consolidate", "done_pairs", "failed_images", "locked", "mask_png_path", "merge_tables",
+           "read_labels", "read_provenance", "rows_to_table", "run_key", "support_fingerprint",
+           "write_labels", "write_mask_pngs", "write_provenance"]
+
+FORMAT = "affcorrs-labels"
+VERSION = 1
+LABELS_FILE = "labels.parquet"
+PROVENANCE_FILE = "provenance.json"
+CHUNKS_DIR = "chunks"
+MASKS_DIR = "masks"
+LOCK_FILE = ".lock"
+META_KEY = b"affcorrs"
+
+Row = dict[str, Any]
+
+COLUMNS: tuple[str, ...] = ("image", "support", "part", "rle", "score", "fraction", "error")
+SCHEMA = pa.schema([
+    pa.field("image", pa.string(), nullable=False),
+    pa.field("support", pa.string(), nullable=False),
+    pa.field("part", pa.string(), nullable=False),
+    pa.field("rle", pa.string()),
+    pa.field("score", pa.float64()),
+    pa.field("fraction", pa.float64()),
+    pa.field("error", pa.string()),
+])
+COLUMN_DOCS: dict[str, str] = {
+    "image": "absolute path of the image",
+    "support": "library support name",
+    "part": "the support's part",
+    "rle": 'COCO RLE of the (H, W) mask at the image\'s resolution, as JSON {"size": [H, W], "counts": str}',
+    "score": "mean of the part's score map S = V_QT * P_TQ over the mask's pixels (0 when the mask is empty)",
+    "fraction": "mask pixels / image pixels",
+    "error": "why the image (or this support on it) failed; null when it worked",
+}
+
+
+class LabelSettingsError(InputError):
+    """An output folder holds labels of another set-up (model, weights, config or code)."""
+
+
+# --------------------------------------------------------------------------- provenance
+
+def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
+    """What two runs must share for their rows to live in one table.
+
+    Args:
+        provenance: ``AffCorrs.provenance()``.
+
+    Returns:
+        backbone, weights id (sha256, pretrained, source), config, calibration,
+        foreground constants, affcorrs version, source fingerprint and the table format.
+    """
+    from .. import __version__
+    from ..eval.store import code_fingerprint, weights_id
+
+    return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
+            "config": provenance["config"], "calibration": provenance["calibration"],
+            "foreground_constants": provenance["foreground_constants"], "affcorrs": __version__,
+            "code": code_fingerprint()}
+
+
+def support_fingerprint(entry: Any) -> str:
+    """sha256 (16 hex digits) of what a library support contributes to its rows: the
+    image, depth and part-mask file hashes and the keypoints (``entry``: SupportEntry)."""
+    meta = entry.meta
+    material = {"image": meta["image"].get("sha256"), "depth": entry.depth_sha256,
+                "parts": {p: v.get("sha256") for p, v in sorted(entry.parts.items())},
+                "keypoints": entry.keypoints}
+    return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def read_provenance(out: Path) -> dict[str, Any] | None:
+    """``OUT/provenance.json``, or None when there is none.
+
+    Raises:
+        LabelSettingsError: it exists but is not a provenance file of ``affcorrs label``.
+    """
+    path = Path(out) / PROVENANCE_FILE
+    if not path.is_file():
+        return None
+    try:
+        prov = json.loads(path.read_text(encoding="utf-8"))
+        if prov.get("format") != FORMAT or not isinstance(prov.get("key"), dict):
+            raise ValueError("not an affcorrs-labels file")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise LabelSettingsError(f"{path} is unreadable or was not written by `affcorrs label` ({exc})",
+                                 "choose another --out folder, or pass --overwrite to start it anew") from None
+    return prov
+
+
+def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """``key`` or ``key.sub`` for every entry whose value differs."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            out.extend(f"{k}.{s}" for s in sorted(set(a) | set(b)) if a.get(s) != b.get(s))
+        else:
+            out.append(k)
+    return out
+
+
+def check_resume(out: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The previous run's provenance when ``out`` may be resumed under ``key``, None for a
+    fresh folder.
+
+    Raises:
+        LabelSettingsError: ``out`` holds labels of another run key, or rows whose run is unknown.
+    """
+    out = Path(out)
+    prov = read_provenance(out)
+    if prov is None:
+        if (out / LABELS_FILE).exists() or (out / CHUNKS_DIR).exists():
+            raise LabelSettingsError(f"{out} holds labels but no {PROVENANCE_FILE}, so the run that made them is "
+                                     "unknown", "choose another --out folder, or pass --overwrite to start it anew")
+        return None
+    diff = _differences(prov["key"], key)
+    if diff:
+        raise LabelSettingsError(f"{out} holds labels of another set-up ({', '.join(diff)} differ); refusing to mix "
+                                 "them", "rerun with the same backbone, weights, config and code to resume, "
+                                 "choose another --out folder, or pass --overwrite to start it anew")
+    return prov
+
+
+def clear_outputs(out: Path) -> None:
+    """Remove what ``affcorrs label`` writes in ``out`` (nothing else)."""
+    out = Path(out)
+    for name in (LABELS_FILE, PROVENANCE_FILE):
+        with contextlib.suppress(FileNotFoundError):
+            (out / name).unlink()
+    for name in (CHUNKS_DIR, MASKS_DIR):
+        shutil.rmtree(out / name, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def locked(out: Path) -> Iterator[None]:
+    """Hold ``OUT/.lock`` for the block (InputError when another run holds it)."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        fh = open(out / LOCK_FILE, "a+")
+    except OSError as exc:
+        raise InputError(f"cannot write into the output folder {out} ({exc})",
+                         "pass --out naming a writable folder") from None
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise InputError(f"another `affcorrs label` run is writing into {out}",
+                             "wait for it to finish, or choose another --out folder") from None
+        yield
+    finally:
+        fh.close()
+
+
+# --------------------------------------------------------------------------- tables
+
+def rows_to_table(rows: Iterable[Row]) -> pa.Table:
+    """Rows (dicts with the keys :data:`COLUMNS`) -> an arrow table of :data:`SCHEMA`."""
+    return pa.Table.from_pylist([{c: r[c] for c in COLUMNS} for r in rows], schema=SCHEMA)
+
+
+def _read_file(path: Path) -> pa.Table | None:
+    """A rows file cast to :data:`SCHEMA`, or None (with a warning) when it is unreadable."""
+    try:
+        t = pq.read_table(path)
+        return t.select(list(COLUMNS)).cast(SCHEMA)
+    except (OSError, pa.ArrowException, KeyError, ValueError) as exc:
+        log.warning("ignoring the unreadable rows file %s (%s); its images are labelled again", path, exc)
+        return None
+
+
+def merge_tables(tables: Sequence[pa.Table], drop_supports: Iterable[str] = ()) -> pa.Table:
+    """One sorted table of every (image, support, part) in ``tables``.
+
+    Args:
+        tables: oldest first. Of two rows with the same (image, support, part), a row
+            without error wins over one with; otherwise the later one wins.
+        drop_supports: support names whose rows are left out (their files changed).
+
+    Returns:
+        Table of :data:`SCHEMA` sorted by image, support, part.
+    """
+    if not tables:
+        return SCHEMA.empty_table()
+    t = pa.concat_tables([x.select(list(COLUMNS)).cast(SCHEMA).replace_schema_metadata(None) for x in tables])
+    drop = set(drop_supports)
+    images, supports, parts = (t.column(c).to_pylist() for c in ("image", "support", "part"))
+    ok = t.column("error").is_null().to_pylist()
+    best: dict[tuple[str, str, str], int] = {}
+    for i, key in enumerate(zip(images, supports, parts)):
+        if key[1] in drop:
+            continue
+        j = best.get(key)
+        if j is None or ok[i] or not ok[j]:
+            best[key] = i
+    keep = [best[k] for k in sorted(best)]
+    return t.take(pa.array(keep, pa.int64())) if keep else SCHEMA.empty_table()
+
+
+def write_labels(path: Path, table: pa.Table, provenance: Mapping[str, Any]) -> Path:
+    """Write ``table`` with ``provenance`` in its schema metadata, atomically."""
+    meta = {META_KEY: json.dumps(provenance, sort_keys=True).encode()}
+    sink = pa.BufferOutputStream()
+    pq.write_table(table.replace_schema_metadata(meta), sink)
+    return write_bytes_atomic(path, sink.getvalue().to_pybytes())
+
+
+def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | None]:
+    """A ``labels.parquet`` (or a folder holding one) and the provenance in its metadata.
+
+    Raises:
+        InputError: missing or unreadable file, or not a labels table.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / LABELS_FILE
+    try:
+        t = pq.read_table(p)
+    except FileNotFoundError:
+        raise InputError(f"no labels table at {p}", "run `affcorrs label ... --out DIR` first") from None
+    except (OSError, pa.ArrowException) as exc:
+        raise InputError(f"{p} is not a readable parquet file ({exc})", "rerun `affcorrs label`") from None
+    missing = [c for c in COLUMNS if c not in t.schema.names]
+    if missing:
+        raise InputError(f"{p} has no column(s) {', '.join(missing)}: not a labels table",
+                         "pass a labels.parquet written by `affcorrs label`")
+    meta = (t.schema.metadata or {}).get(META_KEY)
+    return t.select(list(COLUMNS)).cast(SCHEMA), (json.loads(meta) if meta else None)
+
+
+def consolidate(out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str] = ()) -> pa.Table:
+    """Merge ``OUT/labels.parquet`` and every rows file under ``OUT/chunks/`` into a new
+    ``labels.parquet`` (written atomically with ``provenance``), then remove the chunks.
+
+    Returns:
+        The merged table (sorted by image, support, part).
+    """
+    out = Path(out)
+    tables, files = [], []
+    if (out / LABELS_FILE).is_file():
+        tables.append(read_labels(out / LABELS_FILE)[0])
+    chunks = out / CHUNKS_DIR
+    if chunks.is_dir():
+        files = sorted(chunks.rglob("*.parquet"), key=lambda p: (p.stat().st_mtime_ns, str(p)))
+        tables.extend(t for t in map(_read_file, files) if t is not None)
+    merged = merge_tables(tables, drop_supports)
+    write_labels(out / LABELS_FILE, merged, provenance)
+    if chunks.is_dir():
+        shutil.rmtree(chunks, ignore_errors=True)
+    log.info("labels table %s: %d rows (%d rows file(s) merged)", out / LABELS_FILE, merged.num_rows, len(files))
+    return merged
+
+
+def done_pairs(table: pa.Table) -> set[tuple[str, str]]:
+    """(image, support) pairs whose rows all have no error."""
+    pairs: dict[tuple[str, str], bool] = {}
+    for img, sup, err in zip(*(table.column(c).to_pylist() for c in ("image", "support", "error"))):
+        pairs[(img, sup)] = pairs.get((img, sup), True) and err is None
+    return {k for k, ok in pairs.items() if ok}
+
+
+def failed_images(table: pa.Table) -> dict[str, str]:
+    """Image -> its first error, for the images with an error row."""
+    out: dict[str, str] = {}
+    for img, err in zip(table.column("image").to_pylist(), table.column("error").to_pylist()):
+        if err is not None:
+            out.setdefault(img, err)
+    return out
+
+
+class ChunkWriter:
+    """Collects rows and writes them to ``OUT/chunks/local-<id>-<k>.parquet`` (atomically)
+    every ``every_rows`` rows or ``every_seconds`` seconds, so a killed run loses little."""
+
+    def __init__(self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0) -> None:
+        self.dir = Path(out) / CHUNKS_DIR
+        self.prefix = f"local-{uuid.uuid4().hex[:8]}"
+        self.every_rows, self.every_seconds = every_rows, every_seconds
+        self.rows: list[Row] = []
+        self.n_files = 0
+        self._t = time.monotonic()
+
+    def add(self, rows: Iterable[Row]) -> None:
+        self.rows.extend(rows)
+        if len(self.rows) >= self.every_rows or time.monotonic() - self._t >= self.every_seconds:
+            self.flush()
+
+    def flush(self) -> None:
+        self._t = time.monotonic()
+        if not self.rows:
+            return
+        sink = pa.BufferOutputStream()
+        pq.write_table(rows_to_table(self.rows), sink)
+        write_bytes_atomic(self.dir / f"{self.prefix}-{self.n_files:06d}.parquet", sink.getvalue().to_pybytes())
+        self.n_files += 1
+        self.rows = []
+
+
+# --------------------------------------------------------------------------- masks
+
+def mask_png_path(masks_dir: Path, image_root: str, image: str, support: str, part: str) -> Path:
+    """``masks_dir/<image relative to image_root>/<support>/<part>.png``."""
+    rel = os.path.relpath(image, image_root) if image_root else image.lstrip(os.sep)
+    return Path(masks_dir) / rel / support / f"{part}.png"
+
+
+def write_mask_pngs(masks_dir: Path, image_root: str, rows: Iterable[Row], skip_existing: bool = False) -> int:
+    """Write each row's mask (decoded from its ``rle``) as a 0/255 PNG; rows with an error
+    have none. Returns the number of files written."""
+    from ..rle import decode
+
+    n = 0
+    for r in rows:
+        if r["rle"] is None:
+            continue
+        path = mask_png_path(masks_dir, image_root, r["image"], r["support"], r["part"])
+        if skip_existing and path.is_file():
+            continue
+        save_mask_png(path, decode(json.loads(r["rle"])))
+        n += 1
+    return n
+
+
+def write_provenance(out: Path, provenance: Mapping[str, Any]) -> Path:
+    """``OUT/provenance.json``, atomically."""
+    return save_json(Path(out) / PROVENANCE_FILE, dict(provenance))
