@@ -170,7 +170,9 @@ class Labeller:
             key = run_key(model.provenance())
             diff = sorted(k for k in set(key) | set(spec.key) if key.get(k) != spec.key.get(k))
             if diff:
-                raise WorkerSetupError(f"{where} built a model that differs from the driver's in {', '.join(diff)}",
+                shown = "; ".join(f"{k}: driver {spec.key.get(k)!r}, worker {key.get(k)!r}" for k in diff)
+                raise WorkerSetupError(f"{where} built a model that differs from the driver's in {', '.join(diff)} "
+                                       f"({shown[:400]})",
                                        "install the same affcorrs, weights and packages on every machine")
             lib = Library(spec.library)
             supports = {n: prepare_library_support(lib, model, n) for n in spec.supports}

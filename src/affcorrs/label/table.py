@@ -17,8 +17,8 @@ RLE as a JSON string ``{"size": [h, w], "counts": "..."}``), ``score``, ``fracti
 ``error``. ``rle``, ``score`` and ``fraction`` are null exactly when ``error`` is set.
 
 A rerun resumes only when the recorded run key (:func:`run_key`: backbone, weights
-sha256, config, calibration, foreground constants, affcorrs version and source
-fingerprint) equals the new one; an (image, support) whose rows have no error is done
+sha256, config, calibration, foreground constants, affcorrs version and the fingerprint
+of affcorrs' source files as they are on disk when the run starts) equals the new one; an (image, support) whose rows have no error is done
 and skipped, unless the support's files changed since (:func:`support_fingerprint`).
 """
 
@@ -105,7 +105,7 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
     return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
             "config": provenance["config"], "calibration": provenance["calibration"],
             "foreground_constants": provenance["foreground_constants"], "affcorrs": __version__,
-            "code": code_fingerprint()}
+            "code": code_fingerprint.__wrapped__()}  # the code on disk now (the workers about to start read it)
 
 
 def support_fingerprint(entry: Any) -> str:
