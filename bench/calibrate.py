@@ -34,6 +34,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
+from affcorrs.backbones.weights import cache_root  # noqa: E402
 from affcorrs.eval import umdi  # noqa: E402
 from affcorrs.eval.calibration import fit, leave_one_class_out, run_grid  # noqa: E402
 
@@ -66,6 +67,9 @@ def main() -> int:
                     help="fit on the intra-class pairs only, or on the mean of the intra- and "
                          "inter-class means (the leave-one-class-out estimate then holds out "
                          "every pair that touches the target's class)")
+    ap.add_argument("--feature-cache", default=None,
+                    help="folder keeping each image's backbone pass (default $AFFCORRS_CACHE/grid_features; "
+                         "'none' = no cache)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -92,7 +96,9 @@ def main() -> int:
                 **json.loads(args.extra)}
     if args.no_depth:
         grid["depth_weight"] = [0.0]
-    res = run_grid(base, samples, grid, pairs, target_mask=args.target_mask, use_depth=not args.no_depth)
+    fcache = None if args.feature_cache == "none" else (args.feature_cache or cache_root() / "grid_features")
+    res = run_grid(base, samples, grid, pairs, target_mask=args.target_mask, use_depth=not args.no_depth,
+                   feature_cache=fcache)
 
     splits = ("intra", "inter") if args.fit == "both" else ("intra",)
     (si, bi), objective = fit(res.results, pairs, splits)

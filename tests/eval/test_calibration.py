@@ -101,6 +101,10 @@ def test_loco_folds_are_leave_one_class_out_and_cached(umdi_small: SimpleNamespa
     assert info["folds"] == {c: res.values(si, bi) for c, (si, bi) in chosen.items()}
     assert set(info["folds"]) == {"mug", "knife", "hammer"}
     assert info["held_out"] == pytest.approx(res.held_out(("intra", "inter"))[1])
+    # each image's backbone pass was kept, and a grid run from that cache scores the same
+    assert len(list((tmp_path / "grid_features").glob("*.safetensors"))) == len(samples)
+    again = run_grid(model, samples, grid, pairs, feature_cache=tmp_path / "grid_features")
+    np.testing.assert_array_equal(again.results["inter"], res.results["inter"])
 
     def boom(*a: object, **k: object) -> None:
         raise AssertionError("the cache was not used")

@@ -4,7 +4,8 @@
 background-energy factors, without the CRF (score maps thresholded at the background
 energy), with exactly the functions the harness and ``transfer`` use
 (:func:`affcorrs.scoring.match_target`, :func:`~affcorrs.scoring.part_similarities`,
-:func:`affcorrs.matching.scores_from_similarities`, :func:`~affcorrs.scoring.score_map`,
+the equations of :func:`affcorrs.matching.scores_from_similarities` (with A_TR computed once
+per target and tau_tr), :func:`~affcorrs.scoring.score_map`,
 :func:`~affcorrs.scoring.mask_from_scores`, :func:`affcorrs.eval.metrics.iou`): a pair's
 IoU here equals ``affcorrs eval umdi --no-crf``'s for the same constants.
 :func:`fit` and :func:`leave_one_class_out` choose a grid point on all pairs and,
@@ -32,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from ..matching import scores_from_similarities
+from ..matching import affinity, query_probability, votes
 from ..scoring import mask_from_scores, match_target, part_similarities, score_map
 from . import metrics, umdi
 
@@ -75,19 +76,22 @@ def score_grid(model: Any, feats: Mapping[str, Any], gts: Mapping[str, Mapping[s
     bgs = [f * cfg.n_query_clusters / (2 * cfg.n_target_clusters) for f in bg_factors]
     temps = list(itertools.product(tau_qts, tau_trs))
     out = np.zeros((len(temps), len(pairs), len(bgs)), np.float32)
-    # pairs of one (support, target) share match_target; visit them together, one at a time
+    # pairs of one (support, target) share match_target and, per tau_tr, A_TR (Eq. 3): visit them
+    # together; Eqs. (1)-(4) as matching.scores_from_similarities computes them
     order = sorted(range(len(pairs)), key=lambda i: (pairs[i].support.name, pairs[i].target.name))
-    key, matched = None, None
+    key, matched, a_tr = None, None, {}
     for pi in order:
         p = pairs[pi]
         sup, tgt = supports[p.support.name], targets[p.target.name]
         if key != (p.support.name, p.target.name):
             key, matched = (p.support.name, p.target.name), match_target(sup, tgt)
-        sim_qt, sim_tr = part_similarities(sup, p.affordance, matched)
+            a_tr = {tr: affinity(matched.sim_tr, tr) for tr in tau_trs}
+        sim_qt, _ = part_similarities(sup, p.affordance, matched)
         query = sup.part(p.affordance).query
         gt = gts[p.target.name][p.affordance]
+        p_tq = {tr: query_probability(a, query) for tr, a in a_tr.items()}
         for ci, (tq, tr) in enumerate(temps):
-            smap = score_map(scores_from_similarities(sim_qt, sim_tr, query, tq, tr), tgt)
+            smap = score_map((votes(affinity(sim_qt, tq)) * p_tq[tr]).float(), tgt)
             for bi, b in enumerate(bgs):
                 out[ci, pi, bi] = metrics.iou(mask_from_scores(smap, b), gt)
     return out
@@ -195,9 +199,35 @@ def _grid_stages(grid: Mapping[str, Sequence[Any]]) -> tuple[list[dict], list[di
     return combos(backbone_keys), combos(cue_keys), combos(prepare_keys), bgs
 
 
+def _described(model: Any, sample: umdi.Sample, cache: Path | None) -> Any:
+    """``model.describe`` of a sample's RGB, from / into ``cache`` (keyed as the library's
+    feature cache: backbone, weights sha256, descriptor config, image sha256)."""
+    from ..config import DESCRIBE_KEYS
+    from ..library.cache import CACHE_VERSION, cache_key, load_features, save_features
+
+    img = sample.load_rgb()
+    sha = getattr(getattr(model.backbone, "weights", None), "sha256", None)
+    if cache is None or not sha:
+        return model.describe(img, name=sample.name)
+    material = {"version": CACHE_VERSION, "backbone": model.backbone_name, "weights_sha256": sha,
+                "config": {k: list(v) if isinstance(v, tuple) else v
+                           for k, v in ((k, getattr(model.config, k)) for k in DESCRIBE_KEYS)},
+                "image_sha256": hashlib.sha256(np.ascontiguousarray(img).tobytes()
+                                               + str(img.shape).encode()).hexdigest()}
+    path = Path(cache) / f"{cache_key(material)}.safetensors"
+    if path.is_file():
+        found = load_features(path, material, img, model)
+        if found is not None:
+            return found
+    feats = model.describe(img, name=sample.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_features(path, feats, material)
+    return feats
+
+
 def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
              pairs: Mapping[str, Sequence[umdi.Pair]], target_mask: str = "object",
-             use_depth: bool = True) -> GridResult:
+             use_depth: bool = True, feature_cache: str | Path | None = None) -> GridResult:
     """Score every pair of ``pairs`` at every point of ``grid``, without the CRF.
 
     One backbone pass per image and per combination of the grid's backbone keys: the
@@ -213,6 +243,8 @@ def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequ
         target_mask: ``object`` (the dataset object masks) or ``saliency`` (the
             pipeline's own pixel foreground, for backbones without saliency).
         use_depth: False: no depth anywhere (no depth cue, image-only foreground).
+        feature_cache: folder keeping the backbone pass of each image (safetensors), so a
+            rerun of a grid with the same descriptor settings skips the network.
 
     Returns:
         a :class:`GridResult`.
@@ -243,7 +275,7 @@ def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequ
         plain = AffCorrs(model.backbone, base_cfg.replace(color_weight=0.0, depth_weight=0.0),
                          model.backbone_name)
         t1 = time.perf_counter()
-        base = {n: plain.describe(by_name[n].load_rgb(), name=n) for n in names}
+        base = {n: _described(plain, by_name[n], Path(feature_cache) if feature_cache else None) for n in names}
         any_color = any(c.get("color_weight", base_cfg.color_weight) > 0 for c in cue_combos)
         any_depth = any(c.get("depth_weight", base_cfg.depth_weight) > 0 for c in cue_combos)
         colors = {n: color_cue(f.image, f.grid, base_cfg) for n, f in base.items()} if any_color else {}
@@ -311,7 +343,8 @@ def loco_folds(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Se
     pairs = {sp: umdi.enumerate_pairs(samples, sp, presence) for sp in umdi.SPLITS}
     log.info("fitting the held-out constants: %d settings x %d + %d pairs (no CRF) ...",
              int(np.prod([len(v) for v in grid.values()])), len(pairs["intra"]), len(pairs["inter"]))
-    res = run_grid(model, samples, grid, pairs, target_mask=target_mask, use_depth=use_depth)
+    res = run_grid(model, samples, grid, pairs, target_mask=target_mask, use_depth=use_depth,
+                   feature_cache=Path(cache).parent / "grid_features" if cache is not None else None)
     fitted, in_sample = res.fitted(splits)
     folds, held = res.held_out(splits)
     out = {"folds": folds, "fitted": fitted, "in_sample": in_sample, "held_out": held,

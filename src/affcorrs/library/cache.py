@@ -21,7 +21,8 @@ from ..io import write_bytes_atomic
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CACHE_VERSION", "cache_key", "key_material", "prepare_library_support", "support_features"]
+__all__ = ["CACHE_VERSION", "cache_key", "key_material", "load_features", "prepare_library_support", "save_features",
+           "support_features"]
 
 CACHE_VERSION = 1
 
@@ -57,7 +58,8 @@ def cache_key(material: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()
 
 
-def _save(path: Path, feats: Any, material: dict[str, Any]) -> None:
+def save_features(path: Path, feats: Any, material: dict[str, Any]) -> None:
+    """Write ``feats``' tensors and grid, with the key ``material``, as one safetensors file (atomic)."""
     from safetensors.torch import save
 
     tensors = {"desc": feats.desc.contiguous()}
@@ -74,7 +76,7 @@ def _save(path: Path, feats: Any, material: dict[str, Any]) -> None:
     write_bytes_atomic(path, save({k: v.detach().cpu() for k, v in tensors.items()}, metadata=meta))
 
 
-def _load(path: Path, material: dict[str, Any], image: Any, model: Any) -> Any | None:
+def load_features(path: Path, material: dict[str, Any], image: Any, model: Any) -> Any | None:
     """The cached ImageFeatures, or None when the file is unreadable or for another key."""
     from safetensors import safe_open
 
@@ -124,14 +126,14 @@ def support_features(library: Any, model: Any, entry: Any, keypoints: bool = Fal
     if material is not None:
         path = Path(library.root) / "cache" / f"{cache_key(material)}.safetensors"
         if path.is_file():
-            feats = _load(path, material, image, model)
+            feats = load_features(path, material, image, model)
             if feats is not None:
                 log.info("feature cache hit for support %r (%s)", entry.name, path.name)
                 return feats
     feats = model.describe(image, keypoints=keypoints, name=f"support {entry.name!r}", depth=depth)
     if path is not None:
         try:
-            _save(path, feats, material)
+            save_features(path, feats, material)
         except OSError as exc:
             log.warning("cannot write the feature cache %s (%s)", path, exc)
     return feats
