@@ -51,3 +51,24 @@ def test_vgg_builder_rejects_unknown_options() -> None:
 
     with pytest.raises(TypeError, match="autocast"):
         build_vgg16_hed(None, None, stride=4, autocast=True)  # type: ignore[call-arg]
+
+
+def test_auto_backbone_is_the_paper_one_only_when_its_weights_can_be_had(monkeypatch, tmp_path) -> None:
+    from affcorrs import backbones
+    from affcorrs.backbones import vit, weights
+
+    monkeypatch.delenv("AFFCORRS_WEIGHTS", raising=False)
+    monkeypatch.setattr(weights, "hub_reachable", lambda *a, **k: False)
+    monkeypatch.setattr(vit, "_hf_cached_file", lambda name: None)
+    name, why = backbones.resolve_auto()
+    assert name == backbones.OFFLINE_DEFAULT and "no dino_vits8 weights" in why
+    assert backbones.resolve_auto(tmp_path / "w.pth")[0] == backbones.PAPER_BACKBONE
+    monkeypatch.setenv("AFFCORRS_WEIGHTS", str(tmp_path / "w.pth"))
+    assert backbones.resolve_auto()[0] == backbones.PAPER_BACKBONE
+    monkeypatch.delenv("AFFCORRS_WEIGHTS")
+    monkeypatch.setattr(vit, "_hf_cached_file", lambda name: str(tmp_path / "model.safetensors"))
+    assert backbones.resolve_auto() == (backbones.PAPER_BACKBONE, "its weights are in the local hub cache")
+    monkeypatch.setattr(vit, "_hf_cached_file", lambda name: None)
+    monkeypatch.setattr(weights, "hub_reachable", lambda *a, **k: True)
+    assert backbones.resolve_auto()[0] == backbones.PAPER_BACKBONE
+    assert backbones.OFFLINE_DEFAULT in backbones.REGISTRY

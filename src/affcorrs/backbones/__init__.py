@@ -149,5 +149,35 @@ register(BackboneSpec(
     calibration=_calibration.VGG16_HED))
 
 
-__all__ = ["Backbone", "BackboneOutput", "BackboneSpec", "Calibration", "PatchGrid", "REGISTRY", "available",
-           "check_layers", "create", "get_spec", "register"]
+#: ``--backbone auto`` (the default of the commands): the paper's backbone when its weights can
+#: be had, else :data:`OFFLINE_DEFAULT`
+AUTO = "auto"
+PAPER_BACKBONE = "dino_vits8"
+#: the offline backbone that scores better on UMD_i held out (README "Which offline backbone")
+OFFLINE_DEFAULT = "vgg16_hed"
+
+
+def resolve_auto(weights: str | Path | None = None) -> tuple[str, str]:
+    """What ``auto`` means here: ``(backbone name, why)``.
+
+    :data:`PAPER_BACKBONE` when weights are given (``weights`` or ``$AFFCORRS_WEIGHTS``),
+    when timm's local hub cache holds them, or when the hub answers; otherwise
+    :data:`OFFLINE_DEFAULT`, whose weights install from PyPI.
+    """
+    from .vit import _hf_cached_file
+    from .weights import hub_reachable, requested_weights
+
+    if requested_weights(weights) is not None:
+        return PAPER_BACKBONE, "weights were given"
+    timm_name = REGISTRY[PAPER_BACKBONE].extra["timm"]
+    if _hf_cached_file(timm_name) is not None:
+        return PAPER_BACKBONE, "its weights are in the local hub cache"
+    if hub_reachable():
+        return PAPER_BACKBONE, "the model hub is reachable"
+    return OFFLINE_DEFAULT, (f"no {PAPER_BACKBONE} weights here (no --weights / $AFFCORRS_WEIGHTS, nothing in the hub "
+                             f"cache, hub unreachable): using the offline backbone {OFFLINE_DEFAULT}; pass "
+                             f"--backbone {PAPER_BACKBONE} --weights FILE for the paper's")
+
+
+__all__ = ["AUTO", "Backbone", "BackboneOutput", "BackboneSpec", "Calibration", "OFFLINE_DEFAULT", "PAPER_BACKBONE",
+           "PatchGrid", "REGISTRY", "available", "check_layers", "create", "get_spec", "register", "resolve_auto"]
