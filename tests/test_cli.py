@@ -183,3 +183,13 @@ def test_help_is_complete(sub):
     if sub == ["transfer"]:
         for flag in ("--part", "--target-mask", "--backbone", "--weights", "--config", "--no-crf", "--out"):
             assert flag in r.stdout
+
+
+def test_backbone_auto_is_resolved_and_said(monkeypatch, capsys) -> None:
+    from affcorrs import backbones, cliargs
+
+    monkeypatch.setattr(backbones, "resolve_auto", lambda weights: ("vgg16_hed", "no dino_vits8 weights here"))
+    assert cliargs.resolve_backbone("auto", None) == "vgg16_hed"
+    assert "--backbone auto -> vgg16_hed (no dino_vits8 weights here)" in capsys.readouterr().err
+    assert cliargs.resolve_backbone("dino_vits8", None) == "dino_vits8"
+    assert capsys.readouterr().err == ""

@@ -7,6 +7,8 @@ import logging
 import math
 from typing import Any
 
+from ..cliargs import add_backbone_arg, resolve_backbone
+
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 
 
@@ -29,7 +31,7 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
                     "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
                     "--out resumes (settings must match).")
     u.add_argument("--split", required=True, choices=SPLITS, help="intra-class or inter-class pairs")
-    u.add_argument("--backbone", default="dino_vits8", help="backbone registry name (default dino_vits8)")
+    add_backbone_arg(u)
     u.add_argument("--weights", metavar="FILE",
                    help="weights file, or `random` (explicit random init: numbers say nothing about accuracy); "
                         "default $AFFCORRS_WEIGHTS, else the backbone's own source")
@@ -76,7 +78,7 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     if args.no_crf:
         cfg = {**cfg, "crf": False}
     s = run_umdi(args.out, args.split, data_root=args.data, method=args.method, variant=args.variant,
-                 backbone=args.backbone, weights=args.weights, config=cfg, target_mask=args.target_mask,
+                 backbone=resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, target_mask=args.target_mask,
                  limit=args.limit, workers=args.workers, device=args.device, footprint=args.nn_footprint,
                  calibration=args.calibration, depth=not args.no_depth, compare=args.compare)
     w = s.get("weights")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
+from ..cliargs import add_backbone_arg, resolve_backbone
+
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 TOKEN_ENV = "AFFCORRS_TOKEN"
 
@@ -21,7 +23,7 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
     add_library_arg(p)
-    p.add_argument("--backbone", default="dino_vits8", help="backbone (default dino_vits8; vgg16_hed works offline)")
+    add_backbone_arg(p)
     p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -52,7 +54,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     cfg = read_config_file(args.config) if args.config else {}
     if args.no_crf:
         cfg = {**cfg, "crf": False}
-    settings = ServiceSettings(library=args.library, backbone=args.backbone, weights=args.weights, config=cfg,
+    settings = ServiceSettings(library=args.library, backbone=resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg,
                                device=args.device, token=token, max_request_bytes=int(args.max_request_mb * 2**20),
                                max_pixels=args.max_pixels)
     app = create_app(settings)

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from ..cliargs import add_backbone_arg, resolve_backbone
 from ..errors import InputError
 
 log = logging.getLogger(__name__)
@@ -68,7 +69,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",
                    help="scores that decide whether an object matches (default appearance: the geometry term off "
                         "for the decision; see affcorrs.scenes)")
-    p.add_argument("--backbone", default="dino_vits8", help="backbone (default dino_vits8; vgg16_hed works offline)")
+    add_backbone_arg(p)
     p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -126,7 +127,8 @@ def cmd_skill(args: argparse.Namespace) -> int:
     if args.no_crf:
         cfg = {**cfg, "crf": False}
     t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
+    model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg,
+                                     device=args.device)
     t_model = time.perf_counter() - t0
     support_src = support_img
     if entry is not None:  # the library's cached features: no backbone pass for the support
