@@ -123,20 +123,33 @@ VGG16_HED = Calibration(
 )
 
 
-#: ``dinov2_vits14_focus``: only its foreground is chosen so far (the matching constants are the
-#: paper's, not fitted for it; README "The offline DINOv2 backbone").
+#: ``dinov2_vits14_focus``: the foreground chosen by bench/focus_saliency.py; the matching constants
+#: refitted held out on the grid below (``affcorrs eval umdi --calibration loco``; README "The offline
+#: DINOv2 backbone"); ``values`` are the point fitted on all pairs.
 DINOV2_VITS14_FOCUS = Calibration(
-    values={"foreground": "pixel"},
-    data="the 94 UMD_i images and their object masks",
-    objective=("mean IoU of the target foreground against the object mask, among the CLS-attention "
-               "saliency, the wheel's saliency head, the RGB-D foreground and the image-only foreground"),
-    command="python bench/focus_saliency.py --out runs/focus_saliency.json",
-    commit="df450c2 + the dinov2_vits14_focus change (bench/focus_saliency.py)",
+    values={"foreground": "pixel", "log_bin": False, "color_weight": 0.5, "color_sigma": 10.0,
+            "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0, "geometry_weight": 0.35,
+            "n_target_clusters": 40, "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
+            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
+            "crf_bilateral_compat": 3.0},
+    data=("foreground: the 94 UMD_i images and their object masks; matching: every intra-class (1606) and "
+          "inter-class (6040) pair, dataset object masks as the target foreground, no CRF"),
+    objective=("foreground: mean IoU against the object masks among the CLS-attention saliency, the wheel's "
+               "saliency head, the RGB-D and the image-only foreground; matching: the mean of the intra- and "
+               "inter-class mean IoU"),
+    command=("python bench/focus_saliency.py --out runs/focus_saliency.json; affcorrs eval umdi --split intra "
+             "--backbone dinov2_vits14_focus --calibration loco (fits this grid on all pairs and per held-out "
+             "class)"),
+    commit="df450c2 (foreground); the matching grid in this session (issue 14)",
     in_sample={"cls_attention_best_threshold_0.04": 0.665, "saliency_head_best_threshold_0.55": 0.756,
                "rgbd_foreground": 0.843, "image_foreground": 0.808},
     held_out={"cls_attention": 0.665, "saliency_head": 0.756,
-              "how": "thresholds chosen leave-one-class-out; the two pixel foregrounds have no fitted constant"},
+              "how": "foreground thresholds chosen leave-one-class-out; the two pixel foregrounds have no fitted "
+                     "constant; the matching constants leave-one-class-out by --calibration loco"},
     notes=("'pixel' = the RGB-D foreground when a depth image is given (0.843), else the image-only one "
-           "(0.808); both beat the CLS attention and the saliency head. The matching constants are the "
-           "paper's defaults, not calibrated for this backbone."),
+           "(0.808); both beat the CLS attention and the saliency head. The cue and geometry constants start "
+           "from vgg16_hed's; layer 11 key facet without log-binning, not searched; the CRF kernels are "
+           "vgg16_hed's, not fitted for this backbone."),
+    grid={"color_weight": (0.0, 0.5), "depth_weight": (0.0, 0.75), "tau_qt": (5.0, 10.0), "tau_tr": (0.1, 0.2),
+          "background_factor": (0.25, 0.35, 0.5)},
 )
