@@ -163,3 +163,65 @@ def test_downscaled_crf_close_to_full():
     assert inter / union > 0.95
     # below the limit nothing changes
     np.testing.assert_array_equal(dense_crf(img, scores, 0.5, CRFParams(max_side=160)), full)
+
+
+def _textured(seed: int, h: int = 48, w: int = 64) -> tuple[np.ndarray, list[np.ndarray]]:
+    """A blocky random image and three score maps on it."""
+    rng = np.random.default_rng(seed)
+    img = np.repeat(np.repeat(rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8), 8, 0), 8, 1)
+    img = np.ascontiguousarray(img)
+    return img, [rng.uniform(0.0, 0.12, (h, w)).astype(np.float32) for _ in range(3)]
+
+
+@needs_crf
+def test_cached_kernels_give_the_marginals_of_a_fresh_crf() -> None:
+    crf_mod._KERNELS.clear()
+    img, maps = _textured(3)
+    p = CRFParams(iterations=5, gaussian_compat=1.0, bilateral_sxy=20.0, bilateral_compat=3.0)
+    fresh = [crf_mod._marginals(img, s, 0.05, p) for s in maps]  # key None: a new CRF each time
+    assert len(crf_mod._KERNELS) == 0
+    cached = [crf_mod._marginals(img, s, 0.05, p, key=img) for s in maps]  # one CRF, three unaries
+    assert len(crf_mod._KERNELS) == 1
+    for a, b in zip(fresh, cached):
+        np.testing.assert_array_equal(a, b)  # bit-identical, not just close
+    # the cache is used through dense_crf, per image object and parameters
+    masks = [dense_crf(img, s, 0.05, p) for s in maps]
+    assert [m.sum() for m in masks] == [(q[1] > q[0]).sum() for q in fresh]
+    assert len(crf_mod._KERNELS) == 1
+    dense_crf(img, maps[0], 0.05, CRFParams())  # other kernels: rebuilt, not reused
+    np.testing.assert_array_equal(crf_mod._marginals(img, maps[1], 0.05, p, key=img), fresh[1])
+
+
+@needs_crf
+def test_kernel_cache_never_serves_stale_kernels() -> None:
+    crf_mod._KERNELS.clear()
+    img, maps = _textured(4)
+    other, _ = _textured(5)
+    dense_crf(img, maps[0], 0.05)
+    img[:] = other  # the same array, changed in place: its kernels must be rebuilt
+    want = crf_mod._marginals(other.copy(), maps[0], 0.05, CRFParams())
+    np.testing.assert_array_equal(crf_mod._marginals(img, maps[0], 0.05, CRFParams(), key=img), want)
+    del img  # the image dies: its entry goes with it
+    import gc
+
+    gc.collect()
+    assert len(crf_mod._KERNELS) == 0
+
+
+@needs_crf
+def test_kernel_cache_budget(monkeypatch: pytest.MonkeyPatch) -> None:
+    crf_mod._KERNELS.clear()
+    imgs = [_textured(s)[0] for s in range(3)]
+    s = _textured(0)[1][0]
+    monkeypatch.setenv(crf_mod.CRF_CACHE_ENV, "0")
+    dense_crf(imgs[0], s, 0.05)
+    assert len(crf_mod._KERNELS) == 0  # 0 turns it off
+    one = 48 * 64 * crf_mod._CRF_BYTES_PER_PIXEL / 2**20
+    monkeypatch.setenv(crf_mod.CRF_CACHE_ENV, str(2.5 * one))  # room for two
+    for im in imgs:
+        dense_crf(im, s, 0.05)
+    assert len(crf_mod._KERNELS) == 2 and crf_mod._KERNELS.get(imgs[0], imgs[0], CRFParams()) is None
+    monkeypatch.setenv(crf_mod.CRF_CACHE_ENV, "lots")
+    with pytest.raises(InputError, match="AFFCORRS_CRF_CACHE_MB"):
+        dense_crf(imgs[0], s, 0.05)
+    crf_mod._KERNELS.clear()

@@ -205,3 +205,18 @@ def test_kernel_embedding_one_dimensional():
     assert torch.equal(kernel_embedding(lab, 10.0), color_embedding(lab, 10.0))
     with pytest.raises(ValueError):
         kernel_embedding(torch.zeros(4), 5.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_compact_rows_in_place_equals_gather(seed):
+    from affcorrs.descriptors import compact_rows_
+
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(700, 5, generator=g)
+    mask = torch.rand(700, generator=g) > (0.2 + 0.3 * seed)
+    mask[:300] |= seed == 2  # a long prefix already in place
+    want = x[mask].clone()
+    out = compact_rows_(x, mask, chunk=64)
+    assert torch.equal(out, want) and out.data_ptr() == x.data_ptr()
+    with pytest.raises(ValueError):
+        compact_rows_(torch.randn(4, 3).T, torch.ones(3, dtype=torch.bool))

@@ -280,3 +280,70 @@ def test_pixel_foreground_config_skips_the_saliency(small_model, scene):
     assert m.prepare_target(scene[0], depth=np.full((H, W), 0.8, np.float32)).foreground_source in ("rgbd",)
     with pytest.raises(InputError, match=r"other descriptor settings \(foreground\)"):
         small_model.prepare_target(feats)
+
+
+def test_target_from_an_image_equals_target_from_its_features(small_model, scene_shifted):
+    """prepare_target(image) gathers the foreground rows in place (its own features); the
+    clusters must be those of prepare_target(describe(image)), bit for bit."""
+    timg, _ = scene_shifted
+    feats = small_model.describe(timg)
+    before = feats.desc.clone()
+    a = small_model.prepare_target(feats)
+    b = small_model.prepare_target(timg)
+    assert torch.equal(feats.desc, before)  # features passed in are never touched
+    assert torch.equal(a.labels, b.labels) and torch.equal(a.foreground, b.foreground)
+    assert torch.equal(a.fg_centroids.app, b.fg_centroids.app)
+
+
+def _same_result(a, b):
+    assert set(a.masks) == set(b.masks)
+    for n in a.masks:
+        np.testing.assert_array_equal(a.masks[n], b.masks[n])
+        np.testing.assert_array_equal(a.scores[n], b.scores[n])  # bit for bit
+        np.testing.assert_array_equal(a.cluster_scores[n], b.cluster_scores[n])
+    np.testing.assert_array_equal(a.foreground, b.foreground)
+
+
+def test_describe_many_equals_describe_one_by_one(small_model):
+    from helpers.scenes import make_scene
+
+    imgs = [make_scene(i, seed=i)[0] for i in range(3)]
+    imgs.append(np.ascontiguousarray(imgs[0][:, : imgs[0].shape[1] * 3 // 4]))  # another shape: its own batch
+    many = small_model.describe_many(imgs, batch_size=2, keypoints=True)
+    assert len(many) == 4
+    for img, f in zip(imgs, many):
+        one = small_model.describe(img, keypoints=True)
+        assert f.grid == one.grid
+        assert torch.equal(f.desc, one.desc) and torch.equal(f.saliency, one.saliency)
+        assert torch.equal(f.keypoint_desc, one.keypoint_desc)
+        assert f.seconds["backbone"] > 0
+
+
+def test_transfer_many_equals_transfer(small_model, scene, scene_shifted):
+    from helpers.scenes import make_scene
+
+    sup = small_model.prepare_support(scene[0], scene[1])
+    targets = [scene_shifted[0], make_scene(3, seed=2)[0], scene[0]]
+    many = small_model.transfer_many(sup, targets, batch_size=2)
+    for t, r in zip(targets, many):
+        _same_result(r, small_model.transfer(sup, t))
+    obj = scene_shifted[1]["body"] | scene_shifted[1]["grasp"]
+    masked = small_model.transfer_many(sup, targets[:1], target_masks=[obj])[0]
+    _same_result(masked, small_model.transfer(sup, targets[0], target_mask=obj))
+
+
+def test_transfer_iter_reports_a_bad_target_and_goes_on(small_model, scene, scene_shifted, tmp_path):
+    from affcorrs.errors import AffCorrsError
+
+    sup = small_model.prepare_support(scene[0], scene[1])
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"not a png")
+    empty = np.zeros(scene_shifted[0].shape[:2], bool)  # a target mask covering nothing
+    got = dict(small_model.transfer_iter(sup, [scene_shifted[0], str(bad), scene_shifted[0]],
+                                         target_masks=[None, None, empty], names=["a", "b", "c"]))
+    assert sorted(got) == [0, 1, 2]
+    assert isinstance(got[1], AffCorrsError) and "b" in got[1].message
+    assert isinstance(got[2], AffCorrsError) and "target mask" in got[2].message
+    _same_result(got[0], small_model.transfer(sup, scene_shifted[0]))
+    with pytest.raises(AffCorrsError):
+        small_model.transfer_many(sup, [str(bad)])

@@ -53,13 +53,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="store_true", help="print the version and exit")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
-    t = sub.add_parser("transfer", help="transfer part masks from a support image to a target image",
+    t = sub.add_parser("transfer", help="transfer part masks from a support image to target images",
                        description="Transfer each --part mask of SUPPORT_IMAGE to TARGET_IMAGE. Writes "
                                    "DIR/<NAME>.png (0/255 mask, target resolution), DIR/<NAME>_score.npy "
-                                   "(float32 score map), DIR/overlay.png and DIR/result.json, atomically.")
+                                   "(float32 score map), DIR/overlay.png and DIR/result.json, atomically. "
+                                   "With several targets (TARGET_IMAGE ... and/or --targets FOLDER) each one's "
+                                   "files go into DIR/<target stem>/, DIR/summary.json lists them all, and the "
+                                   "exit status is 1 when any target failed (the others are still written).")
     t.add_argument("support", metavar="SUPPORT_IMAGE", nargs="?",
                    help="support (reference) image (left out with --support NAME)")
-    t.add_argument("target", metavar="TARGET_IMAGE", nargs="?", help="target image")
+    t.add_argument("target", metavar="TARGET_IMAGE", nargs="*", help="target image(s)")
     t.add_argument("--part", action="append", type=_parse_part, metavar="NAME=MASK.png",
                    help="a support part mask (repeatable), e.g. --part grasp=handle.png")
     t.add_argument("--support", dest="support_name", metavar="NAME",
@@ -80,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="support keypoint to transfer (repeatable); it must lie in a part mask")
     _add_model_args(t)
     t.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
+    from .multitarget import add_arguments
+
+    add_arguments(t)
     t.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
     b = sub.add_parser("backbones", help="list the registered backbones",
@@ -116,7 +122,25 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     from .pipeline import AffCorrs
 
     from .library.cli import library_support_args
+    from .multitarget import run_many, targets_in
 
+    targets = list(args.target)
+    if args.support_name is not None and args.support is not None:  # --support NAME: every positional is a target
+        targets.insert(0, args.support)
+        args.support = None
+    if args.targets is not None:
+        targets += [str(p) for p in targets_in(args.targets)]
+    many = len(targets) > 1 or args.targets is not None
+    if many and (args.target_mask or args.target_depth):
+        raise InputError("--target-mask and --target-depth name one target's files, and several targets are given",
+                         "transfer those targets one at a time, or use AffCorrs.transfer_many(..., target_masks=..., "
+                         "depths=...) from Python")
+    if args.batch_size < 1:
+        raise InputError(f"--batch-size must be >= 1, got {args.batch_size}", "use e.g. --batch-size 4")
+    if args.support_name is not None:
+        args.support, args.target = (targets[0] if targets else None), None
+    else:
+        args.target = targets[0] if targets else None
     lib, args.support, args.target = library_support_args(args, "SUPPORT_IMAGE", "TARGET_IMAGE")
     if lib is not None:
         lib.get(args.support_name).verify()  # a missing or broken support fails before the model loads
@@ -137,6 +161,10 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     else:
         support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint,
                                         depth=args.support_depth)
+    if many:
+        inputs = {"support_image": str(args.support), "parts": {n: str(p) for n, p in parts.items()},
+                  "support_depth": args.support_depth}
+        return run_many(model, support, targets, args.out, inputs=inputs, t_model=t_model, batch_size=args.batch_size)
     result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
     target = load_image(args.target, name="target image", max_pixels=model.config.max_pixels)
     inputs = {"support_image": str(args.support), "target_image": str(args.target),

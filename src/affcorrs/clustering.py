@@ -90,16 +90,18 @@ class TargetClusters:
     labels: torch.Tensor
 
 
-def cluster_target(desc: Descriptors, fg: torch.Tensor, n_fg: int, n_bg: int,
-                   iters: int = 30, seed: int = 0, geometry_weight: float = 0.0) -> TargetClusters:
+def cluster_target(desc: Descriptors | None, fg: torch.Tensor, n_fg: int, n_bg: int,
+                   iters: int = 30, seed: int = 0, geometry_weight: float = 0.0,
+                   fg_desc: Descriptors | None = None) -> TargetClusters:
     """Foreground (and optional background) clusters of the target descriptors.
 
     Args:
-        desc: N target descriptors (all patches).
+        desc: N target descriptors (all patches); may be None with ``fg_desc`` and ``n_bg = 0``.
         fg: ``(N,)`` bool foreground (saliency or user mask) on the same patches.
         n_fg: K_T.
         n_bg: background clusters; 0 keeps ``fg`` as the foreground exactly.
         seed: k-means seed (the background clustering uses ``seed + 1``).
+        fg_desc: ``desc[fg]`` when the caller has it (then ``desc[fg]`` is not copied).
 
     Returns:
         TargetClusters with every foreground patch labelled by its nearest foreground
@@ -108,8 +110,10 @@ def cluster_target(desc: Descriptors, fg: torch.Tensor, n_fg: int, n_bg: int,
     """
     if not bool(fg.any()):
         raise ValueError("the target foreground is empty")
-    fg_c, fg_lab = kmeans(desc[fg], n_fg, iters, seed, geometry_weight)
-    labels = torch.full((len(desc),), -1, dtype=torch.long)
+    if desc is None and (fg_desc is None or n_bg > 0):
+        raise ValueError("cluster_target needs all descriptors (desc) unless fg_desc is given and n_bg is 0")
+    fg_c, fg_lab = kmeans(desc[fg] if fg_desc is None else fg_desc, n_fg, iters, seed, geometry_weight)
+    labels = torch.full((len(fg),), -1, dtype=torch.long)
     if n_bg > 0 and bool((~fg).any()):
         bg_c, _ = kmeans(desc[~fg], n_bg, iters, seed + 1, geometry_weight)
         best_fg, arg_fg = similarity(desc, fg_c, geometry_weight).max(1)

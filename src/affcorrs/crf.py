@@ -14,13 +14,24 @@ and use ``unary = -log(p)``.  Without pairwise terms the mean-field solution is 
 
 Label order in the CRF is ``[background, foreground]``; exact ties go to background,
 matching the strict ``S > b``.
+
+The pairwise kernels depend on the image and the kernel parameters only, and building
+them (the permutohedral lattices) is about 40% of a CRF.  :func:`dense_crf` therefore keeps
+the CRF object of each image it has seen, with its kernels, while that image array lives
+(a byte-bounded LRU, ``$AFFCORRS_CRF_CACHE_MB``, default 1024; 0 = off): the UMD_i
+benchmark refines every target image once per pair, and a new score map only replaces the
+unary term.  Mean-field inference starts from the unary term alone, so a cached object
+gives bit-identical marginals (``tests/test_crf.py`` checks it).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
 import time
+import weakref
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -210,8 +221,8 @@ def dense_crf(image: np.ndarray, scores: np.ndarray, background_energy: float,
     img = np.ascontiguousarray(_check_image(image, (h, w)))
     b = _check_background(background_energy)
     if params.max_side and max(h, w) > params.max_side:
-        return _dense_crf_downscaled(img, s, b, params)
-    q = _marginals(img, s, b, params)
+        return _dense_crf_downscaled(img, s, b, params, key=image)
+    q = _marginals(img, s, b, params, key=image)
     mask = q[1] > q[0]
     ties = q[1] == q[0]
     if ties.any():  # float ties: decide as the threshold rule does (strict S > b)
@@ -219,24 +230,113 @@ def dense_crf(image: np.ndarray, scores: np.ndarray, background_energy: float,
     return mask
 
 
-def _marginals(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams) -> np.ndarray:
-    """``(2, h, w)`` float32 mean-field marginals ``[background, foreground]`` (arguments checked)."""
-    dcrf = _import_densecrf()
+def _marginals(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams, key: Any = None) -> np.ndarray:
+    """``(2, h, w)`` float32 mean-field marginals ``[background, foreground]`` (arguments checked).
+
+    ``key``: the caller's image array, whose CRF object (with its pairwise kernels) is
+    cached while it lives (:class:`_KernelCache`); None = build a fresh one.
+    """
     h, w = s.shape
     t0 = time.perf_counter()
-    crf = dcrf.DenseCRF2D(w, h, 2)
+    crf = _KERNELS.get(key, img, params) if key is not None else None
+    if crf is None:
+        crf = _new_crf(img, params)
+        if key is not None:
+            _KERNELS.put(key, img, params, crf)
     crf.setUnaryEnergy(unary_energies(s, b))
-    if params.gaussian_compat > 0:
-        crf.addPairwiseGaussian(sxy=float(params.gaussian_sxy), compat=float(params.gaussian_compat))
-    if params.bilateral_compat > 0:
-        crf.addPairwiseBilateral(sxy=float(params.bilateral_sxy), srgb=float(params.bilateral_srgb), rgbim=img,
-                                 compat=float(params.bilateral_compat))
     q = np.asarray(crf.inference(int(params.iterations)), dtype=np.float32).reshape(2, h, w)
     logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, params.iterations, time.perf_counter() - t0)
     return q
 
 
-def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams) -> np.ndarray:
+def _new_crf(img: np.ndarray, params: CRFParams) -> Any:
+    """A 2-label ``DenseCRF2D`` over ``img`` with the pairwise kernels of ``params`` (no unary yet)."""
+    dcrf = _import_densecrf()
+    h, w = img.shape[:2]
+    crf = dcrf.DenseCRF2D(w, h, 2)
+    if params.gaussian_compat > 0:
+        crf.addPairwiseGaussian(sxy=float(params.gaussian_sxy), compat=float(params.gaussian_compat))
+    if params.bilateral_compat > 0:
+        crf.addPairwiseBilateral(sxy=float(params.bilateral_sxy), srgb=float(params.bilateral_srgb), rgbim=img,
+                                 compat=float(params.bilateral_compat))
+    return crf
+
+
+#: bytes a CRF object with both kernels holds per pixel (measured: 18.3 MB for 300 x 390 px)
+_CRF_BYTES_PER_PIXEL = 160
+CRF_CACHE_ENV = "AFFCORRS_CRF_CACHE_MB"
+
+
+class _KernelCache:
+    """CRF objects with their pairwise kernels, per live image array (LRU, bounded in bytes).
+
+    An entry is found by the image object's id, and used only when that object is still
+    alive (a weak reference) and its pixels and the kernel parameters equal the ones the
+    kernels were built from (a copy of the image is kept and compared, so an image
+    changed in place is never refined with stale kernels).  Entries go when their image
+    is garbage-collected or when the budget (``$AFFCORRS_CRF_CACHE_MB``) is exceeded.
+    """
+
+    def __init__(self) -> None:
+        self._entries: OrderedDict[int, tuple[Any, np.ndarray, CRFParams, Any, int]] = OrderedDict()
+        self._bytes = 0
+
+    @staticmethod
+    def budget() -> int:
+        env = os.environ.get(CRF_CACHE_ENV, "").strip()
+        if not env:
+            return 1024 << 20
+        try:
+            return int(float(env) * (1 << 20))
+        except ValueError:
+            raise InputError(f"${CRF_CACHE_ENV} = {env!r} is not a number of megabytes",
+                             f"set {CRF_CACHE_ENV} to e.g. 512, or 0 to turn the CRF kernel cache off") from None
+
+    def get(self, key: Any, img: np.ndarray, params: CRFParams) -> Any:
+        e = self._entries.get(id(key))
+        if e is None:
+            return None
+        ref, pixels, p, crf, _ = e
+        if ref() is not key or p != params or pixels.shape != img.shape or not np.array_equal(pixels, img):
+            self._drop(id(key))
+            return None
+        self._entries.move_to_end(id(key))
+        return crf
+
+    def put(self, key: Any, img: np.ndarray, params: CRFParams, crf: Any) -> None:
+        budget = self.budget()
+        nbytes = img.shape[0] * img.shape[1] * _CRF_BYTES_PER_PIXEL
+        if nbytes > budget:
+            return
+        try:
+            ref = weakref.ref(key, lambda _r, k=id(key): self._drop(k, _r))
+        except TypeError:  # not weak-referenceable: nothing to tie the entry's life to
+            return
+        self._drop(id(key))
+        self._entries[id(key)] = (ref, img.copy(), params, crf, nbytes)
+        self._bytes += nbytes
+        while self._bytes > budget:
+            self._drop(next(iter(self._entries)))
+
+    def _drop(self, k: int, ref: Any = None) -> None:
+        e = self._entries.get(k)
+        if e is not None and (ref is None or e[0] is ref):
+            del self._entries[k]
+            self._bytes -= e[4]
+
+    def clear(self) -> None:
+        self._entries.clear()
+        self._bytes = 0
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+
+_KERNELS = _KernelCache()
+
+
+def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams,
+                          key: Any = None) -> np.ndarray:
     """:func:`dense_crf` at a longer side of ``params.max_side`` pixels, marginals upsampled."""
     import cv2
 
@@ -245,7 +345,7 @@ def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFP
     hs, ws = max(1, round(h * f)), max(1, round(w * f))
     img_s = np.ascontiguousarray(cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA))
     s_s = cv2.resize(s.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
-    q = _marginals(img_s, s_s, b, params.scaled(f))
+    q = _marginals(img_s, s_s, b, params.scaled(f), key=key)
     diff = cv2.resize(q[1] - q[0], (w, h), interpolation=cv2.INTER_LINEAR)
     return diff > 0
 

@@ -147,6 +147,32 @@ def l2_normalize(x: torch.Tensor, dim: int = -1, eps: float = 1e-8, inplace: boo
     return x.div_(n) if inplace else x / n
 
 
+def compact_rows_(x: torch.Tensor, mask: torch.Tensor, chunk: int = 256) -> torch.Tensor:
+    """``x[mask]`` gathered into the first rows of ``x`` itself, in place.
+
+    The same values as ``x[mask]`` without a second copy of the selected rows: row ``j``
+    of the result comes from row ``idx[j] >= j``, and rows are moved a chunk at a time in
+    increasing order, so no row is overwritten before it is read.  ``x`` is left with
+    its other rows in an unspecified state: use this only on a tensor nobody else reads.
+
+    Args:
+        x: ``(N, ...)`` contiguous.
+        mask: ``(N,)`` bool.
+
+    Returns:
+        ``(mask.sum(), ...)``: a view of the first rows of ``x``.
+    """
+    if not x.is_contiguous() or mask.shape != x.shape[:1]:
+        raise ValueError(f"compact_rows_ needs a contiguous (N, ...) tensor and an (N,) mask, got "
+                         f"{tuple(x.shape)} and {tuple(mask.shape)}")
+    idx = torch.nonzero(mask, as_tuple=False)[:, 0]
+    for j0 in range(0, len(idx), chunk):
+        part = idx[j0:j0 + chunk]
+        if int(part[0]) != j0 or int(part[-1]) != j0 + len(part) - 1:  # rows already in place stay
+            x[j0:j0 + len(part)] = x[part]
+    return x[:len(idx)]
+
+
 def resized_shape(height: int, width: int, load_size: int) -> tuple[int, int]:
     """Shape after resizing so the shorter side is ``load_size`` (aspect kept)."""
     if height <= width:

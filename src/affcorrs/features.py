@@ -94,24 +94,96 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     Returns:
         ImageFeatures stamped with ``spec.name`` and ``config``.
     """
+    return describe_many(backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency,
+                         names=[name])[0]
+
+
+def describe_many(backbone: Backbone, spec: BackboneSpec, config: Config, images: Sequence[Any], *,
+                  depths: Sequence[Any] | None = None, keypoints: bool = False, saliency: bool | None = None,
+                  names: Sequence[str] | None = None, batch_size: int = 4) -> list[ImageFeatures]:
+    """:func:`describe` of several images, batched through the backbone.
+
+    Images whose resized shapes agree go through the backbone together, ``batch_size``
+    at a time (a backbone without ``extract_batch`` takes them one by one); every other
+    step is per image.  The features are those :func:`describe` gives each image (the
+    tests check it, value for value); each image's ``seconds["backbone"]`` is its share of
+    its batch's time.
+
+    Args:
+        images: N paths, PIL images or ``(H, W, 3)`` uint8 arrays.
+        depths: None, or N depths (each None, an array or a 16-bit PNG path in mm).
+        names: N names for error messages (default ``image 1`` ...).
+        batch_size: most images per backbone pass (>= 1); memory grows with it.
+
+    Returns:
+        N ImageFeatures, in the order of ``images``.
+    """
     cfg = config
-    img = load_image(image, name=name, max_pixels=cfg.max_pixels)
-    H0, W0 = img.shape[:2]
-    Hr, Wr = resized_shape(H0, W0, cfg.load_size)
-    t0 = time.perf_counter()
-    x = torch.from_numpy(img).permute(2, 0, 1).float().div_(255)[None]
-    x = F.interpolate(x, size=(Hr, Wr), mode="bilinear", align_corners=False, antialias=True)[0]
+    n = len(images)
+    depths = [None] * n if depths is None else list(depths)
+    names = [f"image {i + 1}" for i in range(n)] if names is None else list(names)
+    if len(depths) != n or len(names) != n:
+        raise ValueError(f"describe_many: {n} images but {len(depths)} depths and {len(names)} names")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     # the saliency is computed when the config uses it (or when asked for explicitly)
     want_sal = spec.has_saliency and (cfg.foreground == "saliency" if saliency is None else saliency)
     layers = [cfg.layer, *cfg.extra_layers]
     if keypoints and cfg.keypoint_layer not in layers:
         layers.append(cfg.keypoint_layer)
+    imgs: list[np.ndarray] = []
+    pending: dict[tuple[int, int], list[tuple[int, torch.Tensor]]] = {}
+    results: list[ImageFeatures | None] = [None] * n
+
+    def run(batch: list[tuple[int, torch.Tensor]], t0: float) -> None:
+        outs = _extract(backbone, spec, cfg, torch.stack([x for _, x in batch]), tuple(layers), want_sal)
+        share = (time.perf_counter() - t0) / len(batch)
+        for (i, _), out in zip(batch, outs):
+            results[i] = _assemble(out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share)
+
+    for i, image in enumerate(images):
+        img = load_image(image, name=names[i], max_pixels=cfg.max_pixels)
+        imgs.append(img)
+        t0 = time.perf_counter()
+        x = _backbone_input(img, cfg)
+        group = pending.setdefault(tuple(x.shape[-2:]), [])
+        group.append((i, x))
+        if len(group) == batch_size:
+            run(pending.pop(tuple(x.shape[-2:])), t0)
+    for group in pending.values():
+        run(group, time.perf_counter())
+    return results  # type: ignore[return-value]
+
+
+def _backbone_input(img: np.ndarray, cfg: Config) -> torch.Tensor:
+    """``(3, Hr, Wr)`` float32 in [0, 1]: ``img`` resized so its shorter side is ``load_size``."""
+    Hr, Wr = resized_shape(img.shape[0], img.shape[1], cfg.load_size)
+    x = torch.from_numpy(img).permute(2, 0, 1).float().div_(255)[None]
+    return F.interpolate(x, size=(Hr, Wr), mode="bilinear", align_corners=False, antialias=True)[0]
+
+
+def _extract(backbone: Backbone, spec: BackboneSpec, cfg: Config, xs: torch.Tensor, layers: tuple[int, ...],
+             want_sal: bool) -> list[Any]:
+    """The backbone's outputs for ``(B, 3, H, W)`` ``xs`` (mirror-averaged with ``flip_average``)."""
     kw = {"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}
-    out = backbone.extract(x, layers=tuple(layers), facet=cfg.facet, saliency=want_sal, **kw)
+    batched = getattr(backbone, "extract_batch", None)
+
+    def run(t: torch.Tensor) -> list[Any]:
+        if batched is not None and len(t) > 1:
+            return batched(t, layers=layers, facet=cfg.facet, saliency=want_sal, **kw)
+        return [backbone.extract(x, layers=layers, facet=cfg.facet, saliency=want_sal, **kw) for x in t]
+
+    outs = run(xs)
     if cfg.flip_average:
-        out = mirror_average(out, backbone.extract(x.flip(-1), layers=tuple(layers), facet=cfg.facet,
-                                                   saliency=want_sal, **kw))
+        outs = [mirror_average(o, m) for o, m in zip(outs, run(xs.flip(-1)))]
+    return outs
+
+
+def _assemble(out: Any, img: np.ndarray, depth: Any, cfg: Config, spec: BackboneSpec, keypoints: bool,
+              name: str, backbone_seconds: float) -> ImageFeatures:
+    """ImageFeatures of one image from its backbone output: descriptors, cues, keypoint layer."""
     t1 = time.perf_counter()
+    H0, W0 = img.shape[:2]
     grid = out.grid
     layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)],
                                 log_binned=cfg.log_bin)
@@ -124,7 +196,7 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
         kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
     t2 = time.perf_counter()
     sal = out.saliency.reshape(-1) if out.saliency is not None else None
-    return ImageFeatures(img, grid, desc, sal, kp, {"backbone": t1 - t0, "descriptors": t2 - t1},
+    return ImageFeatures(img, grid, desc, sal, kp, {"backbone": backbone_seconds, "descriptors": t2 - t1},
                          has_depth_cue=cfg.depth_weight > 0 and depth is not None, backbone=spec.name, config=cfg)
 
 

@@ -12,12 +12,16 @@ foreground from elsewhere:
   colour matches the table, colour for flat parts within sensor noise of it,
   one GrabCut over the union.
 
-All return an ``H x W`` bool mask at the input resolution.
+All return an ``H x W`` bool mask at the input resolution.  :func:`pixel_foreground` is
+the pipeline's entry point: the RGB-D one with depth, else the image-only one, memoised by
+content (an image prepared as a support and as a target is segmented once).
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 from typing import NamedTuple
 
 import cv2
@@ -29,6 +33,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "barrier_maps",
+    "pixel_foreground",
     "clean_mask",
     "depth_foreground",
     "fit_plane_inverse_depth",
@@ -572,6 +577,52 @@ def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
     fg = clean_mask(fg, open_px=0, close_px=1, keep_ratio=0.25) & ~see_through
     log.debug("rgbd_foreground: margin %.4f m, %.1f%% foreground", margin, 100 * fg.mean())
     return _resize_mask(fg, (H, W))
+
+
+def pixel_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, *, seed: int = 0) -> tuple[np.ndarray, str]:
+    """The foreground of a backbone without saliency: :func:`rgbd_foreground` with ``depth``,
+    else :func:`image_foreground`, each with its default constants.
+
+    Memoised by content (the pixels of both arrays and ``seed``; both functions are
+    deterministic), so the same image asked for twice -- the UMD_i benchmark prepares
+    each image as a support and as a target -- is segmented once.  At most
+    :data:`FOREGROUND_CACHE_BYTES` of masks are kept (least recently used first out).
+
+    Args:
+        rgb: ``(H, W, 3)`` uint8 RGB.
+        depth: optional ``(H, W)`` float depth in metres registered to ``rgb``.
+        seed: seed of the RANSAC plane fit and of GrabCut.
+
+    Returns:
+        ``(H, W)`` bool mask (a copy: changing it changes nothing cached) and its source,
+        ``"rgbd"`` or ``"image"``.
+    """
+    a = _check_rgb(rgb)
+    d = None if depth is None else _check_depth(depth)
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (a, d):
+        if arr is not None:
+            arr = np.ascontiguousarray(arr)
+            h.update(repr((arr.shape, arr.dtype.str)).encode())
+            h.update(memoryview(arr).cast("B"))
+        h.update(b"|")
+    key = (h.digest(), int(seed))
+    hit = _FOREGROUNDS.get(key)
+    if hit is not None:
+        _FOREGROUNDS.move_to_end(key)
+        return hit[0].copy(), hit[1]
+    mask, source = (rgbd_foreground(a, d, seed=seed), "rgbd") if d is not None else (image_foreground(a, seed=seed),
+                                                                                       "image")
+    if mask.nbytes <= FOREGROUND_CACHE_BYTES:
+        _FOREGROUNDS[key] = (mask.copy(), source)
+        while sum(m.nbytes for m, _ in _FOREGROUNDS.values()) > FOREGROUND_CACHE_BYTES:
+            _FOREGROUNDS.popitem(last=False)
+    return mask, source
+
+
+#: bytes of masks :func:`pixel_foreground` keeps (about 1400 UMD_i-sized or 200 VGA masks)
+FOREGROUND_CACHE_BYTES = 64 << 20
+_FOREGROUNDS: OrderedDict[tuple[bytes, int], tuple[np.ndarray, str]] = OrderedDict()
 
 
 def foreground_constants() -> dict[str, dict[str, object]]:

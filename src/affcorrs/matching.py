@@ -17,18 +17,23 @@ import torch
 from .descriptors import Descriptors
 
 
-def similarity(X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0) -> torch.Tensor:
+def similarity(X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0,
+               appearance: torch.Tensor | None = None) -> torch.Tensor:
     """``sim(X, Y)``, ``(len(X), len(Y))``: cosine of the unit-norm appearance descriptors (the paper).
 
     When both carry object-frame coordinates and ``geometry_weight > 0``, their squared
     distance is subtracted: ``x.y - geometry_weight |g_x - g_y|^2``.
+
+    Args:
+        appearance: ``X.app @ Y.app.T`` when the caller has it already (e.g. the same
+            appearance under several mirrorings of the coordinates); it is not modified.
 
     Raises:
         ValueError: one side has coordinates and the other not (they come from different set-ups).
     """
     if X.has_geometry != Y.has_geometry:
         raise ValueError("similarity of descriptors with and without object-frame coordinates")
-    s = X.app @ Y.app.T
+    s = X.app @ Y.app.T if appearance is None else appearance
     if X.has_geometry and geometry_weight:
         s = s - geometry_weight * torch.cdist(X.geo, Y.geo).pow_(2)
     return s
@@ -111,6 +116,7 @@ def best_flip(F_T: Descriptors, F_obj: Descriptors, geometry_weight: float) -> t
     four sign combinations of the target's coordinates is tried and the one whose
     centroids find the most similar support object descriptors (sum over target
     centroids of the best ``sim``) wins; ties go to the earlier entry of :data:`FLIPS`.
+    A mirror changes only the coordinates, so the appearance similarities are computed once.
 
     Args:
         F_T: ``K_T`` target centroids with coordinates.
@@ -122,8 +128,9 @@ def best_flip(F_T: Descriptors, F_obj: Descriptors, geometry_weight: float) -> t
     if not (F_T.has_geometry and F_obj.has_geometry):
         raise ValueError("best_flip needs descriptors with object-frame coordinates")
     best, arg = None, FLIPS[0]
+    app = F_T.app @ F_obj.app.T
     for f in FLIPS:
-        s = similarity(F_T.flipped(f), F_obj, geometry_weight).max(1).values.sum()
+        s = similarity(F_T.flipped(f), F_obj, geometry_weight, appearance=app).max(1).values.sum()
         if best is None or s > best:
             best, arg = s, f
     return arg

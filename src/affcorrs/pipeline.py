@@ -18,8 +18,9 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -28,9 +29,9 @@ from . import backbones as _backbones
 from .backbones.base import Backbone, PatchGrid
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
-from .descriptors import Descriptors, object_coordinates, patch_to_pixels, pixel_to_patch_mask
-from .errors import ConfigError, InputError
-from .features import ImageFeatures, describe
+from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_to_pixels, pixel_to_patch_mask
+from .errors import AffCorrsError, ConfigError, InputError
+from .features import ImageFeatures, describe, describe_many
 from .io import load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
 from .scoring import check_pair, mask_from_scores, match_target, score_part
@@ -72,6 +73,14 @@ class Support:
     backbone: str
     object_patches: torch.Tensor | None = None
     seconds: dict[str, float] = field(default_factory=dict)
+
+    @cached_property
+    def object_desc(self) -> Descriptors:
+        """``desc`` on the support object's patches (geometry mode), gathered once: every
+        target's frame mirror is chosen against it (:func:`affcorrs.matching.best_flip`)."""
+        if self.object_patches is None:
+            raise ValueError("this support has no object patches (the geometry cue is off)")
+        return self.desc[self.object_patches]
 
     def part(self, name: str) -> PartQuery:
         """The part ``name`` (InputError naming the parts there are otherwise)."""
@@ -138,6 +147,18 @@ class TransferResult:
     def foreground_fraction(self) -> dict[str, float]:
         """Per part: fraction of target pixels in the transferred mask."""
         return {k: float(m.mean()) for k, m in self.masks.items()}
+
+
+@lru_cache(maxsize=1)
+def _timm_version() -> str | None:
+    """timm's version from its metadata: importing timm (and with it torchvision) would cost
+    about 200 MB of memory in a process that runs no ViT."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("timm")
+    except PackageNotFoundError:
+        return None
 
 
 def resolve_config(backbone: str, config: Config | Mapping[str, Any] | str | Path | None = None,
@@ -224,8 +245,6 @@ class AffCorrs:
     # ------------------------------------------------------------------ provenance
     def provenance(self) -> dict[str, Any]:
         """Backbone, weights (path, sha256), config, calibration and foreground constants, versions."""
-        import timm
-
         from . import __version__
         from .foreground import foreground_constants
 
@@ -243,7 +262,7 @@ class AffCorrs:
             "config": self.config.to_dict(),
             "calibration": calibration,
             "foreground_constants": foreground_constants(),
-            "versions": {"affcorrs": __version__, "torch": torch.__version__, "timm": timm.__version__},
+            "versions": {"affcorrs": __version__, "torch": torch.__version__, "timm": _timm_version()},
         }
 
     # ------------------------------------------------------------------ features
@@ -261,6 +280,23 @@ class AffCorrs:
         """
         return describe(self.backbone, self.spec, self.config, image, depth=depth, keypoints=keypoints,
                         saliency=saliency, name=name)
+
+    def describe_many(self, images: Sequence[ImageLike], keypoints: bool = False, saliency: bool | None = None,
+                      names: Sequence[str] | None = None, depths: Sequence[Any] | None = None,
+                      batch_size: int = 4) -> list[ImageFeatures]:
+        """:meth:`describe` of N images, batched through the backbone
+        (:func:`affcorrs.features.describe_many`: images of one resized shape share a
+        forward pass, ``batch_size`` at a time; the features equal :meth:`describe`'s).
+
+        Args:
+            images: N paths, PIL images or ``(H, W, 3)`` uint8 arrays.
+            depths: None or N depths (None, array or 16-bit PNG path, mm) for the depth cue.
+
+        Returns:
+            N ImageFeatures, each with its ``(N_i, D)`` descriptors, in input order.
+        """
+        return describe_many(self.backbone, self.spec, self.config, images, depths=depths, keypoints=keypoints,
+                             saliency=saliency, names=names, batch_size=batch_size)
 
     def _features(self, image: ImageLike | ImageFeatures, keypoints: bool, depth: Any, name: str) -> ImageFeatures:
         if isinstance(image, ImageFeatures):
@@ -342,15 +378,27 @@ class AffCorrs:
         ``depth`` also feeds the depth cue when ``image`` is not ImageFeatures (pass
         ``describe(image, depth=...)`` otherwise).
         """
+        owned = not isinstance(image, ImageFeatures)
+        return self._target(self._features(image, keypoints, depth, "target image"), owned, target_mask, depth)
+
+    def _target(self, feats: ImageFeatures, owned: bool, target_mask: MaskLike | None, depth: Any) -> Target:
+        """:meth:`prepare_target` of described features; ``owned``: nobody else reads ``feats``
+        (their descriptors may then be gathered in place)."""
         cfg = self.config
-        feats = self._features(image, keypoints, depth, "target image")
         t0 = time.perf_counter()
         fg, source = self._foreground(feats, target_mask, depth, name="target mask")
         if not bool(fg.any()):
             raise InputError(f"the target foreground ({source}) covers no patch",
                              "pass a target mask (--target-mask) that covers the object")
-        tc = cluster_target(self._descriptors(feats, fg), fg, cfg.n_target_clusters, cfg.n_background_clusters,
-                            cfg.kmeans_iters, cfg.seed, cfg.geometry_weight)
+        desc = self._descriptors(feats, fg)
+        fg_desc = None
+        if owned and cfg.n_background_clusters == 0 and feats.keypoint_desc is None:
+            # only the foreground rows are clustered and nothing else reads these features:
+            # gather them in place instead of into a copy (the same values; one N x D less at peak)
+            fg_desc = Descriptors(compact_rows_(feats.desc, fg), None if desc.geo is None else desc.geo[fg])
+            feats.desc = desc = None
+        tc = cluster_target(desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
+                            cfg.kmeans_iters, cfg.seed, cfg.geometry_weight, fg_desc=fg_desc)
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
         return Target(feats.image, feats.grid, fg, tc.fg_centroids, tc.labels, feats.keypoint_desc, source,
                       cfg, self.backbone_name, secs, feats.has_depth_cue)
@@ -381,13 +429,13 @@ class AffCorrs:
             (:func:`affcorrs.foreground.rgbd_foreground`) when ``depth`` is given, else
             ``"image"`` (:func:`affcorrs.foreground.image_foreground`).
         """
-        from . import foreground
+        from .foreground import pixel_foreground  # memoised: an image used twice is segmented once
 
         if depth is not None:
             from .io import load_depth
 
-            return foreground.rgbd_foreground(feats.image, load_depth(depth, feats.size), seed=self.config.seed), "rgbd"
-        return foreground.image_foreground(feats.image, seed=self.config.seed), "image"
+            depth = load_depth(depth, feats.size)
+        return pixel_foreground(feats.image, depth, seed=self.config.seed)
 
     # ------------------------------------------------------------------ transfer
     def transfer(self, support: Support, target_image: ImageLike | ImageFeatures | Target,
@@ -450,6 +498,92 @@ class AffCorrs:
         secs["transfer_total"] = time.perf_counter() - t_all
         prov = {**self.provenance(), "target_foreground": tgt.foreground_source}
         return TransferResult(masks, scores, cscores, kps, fg_px, bg, secs, prov)
+
+    def transfer_many(self, support: Support, targets: Sequence[ImageLike],
+                      target_masks: Sequence[MaskLike | None] | None = None, parts: Sequence[str] | None = None,
+                      depths: Sequence[Any] | None = None, batch_size: int = 4) -> list[TransferResult]:
+        """:meth:`transfer` of every part of ``support`` to N targets, the targets batched
+        through the backbone (:meth:`describe_many`).  Results equal N calls of
+        :meth:`transfer`.  Raises on the first bad target; :meth:`transfer_iter` reports
+        each target's error in its place instead.
+
+        Args:
+            targets: N target images (paths, PIL, ``(H, W, 3)`` uint8).
+            target_masks: None or N optional ``(H, W)`` bool foregrounds.
+            depths: None or N optional depths (array or 16-bit PNG path, mm).
+            batch_size: targets per backbone pass (memory grows with it: one
+                ``(N_patches, D)`` float32 descriptor matrix per target of a batch).
+
+        Returns:
+            N TransferResults in input order.
+        """
+        out = []
+        for _, res in self.transfer_iter(support, targets, target_masks, parts, depths, batch_size):
+            if isinstance(res, Exception):
+                raise res
+            out.append(res)
+        return out
+
+    def transfer_iter(self, support: Support, targets: Sequence[ImageLike],
+                      target_masks: Sequence[MaskLike | None] | None = None, parts: Sequence[str] | None = None,
+                      depths: Sequence[Any] | None = None, batch_size: int = 4,
+                      names: Sequence[str] | None = None) -> Iterator[tuple[int, TransferResult | AffCorrsError]]:
+        """Yield ``(i, result)`` for each target as soon as it is done, ``batch_size``
+        targets per backbone pass; a target that fails (unreadable image, empty
+        foreground, ...) yields its :class:`~affcorrs.errors.AffCorrsError` instead and the
+        others go on.  At most one batch of descriptors is held at a time.
+
+        Args: as :meth:`transfer_many`; ``names`` name the targets in error messages.
+        """
+        if not isinstance(support, Support):
+            raise InputError(f"support must come from prepare_support(), got {type(support).__name__}",
+                             "call model.prepare_support(image, parts={...}) first")
+        n = len(targets)
+        masks = [None] * n if target_masks is None else list(target_masks)
+        depths = [None] * n if depths is None else list(depths)
+        names = [f"target {i + 1}" for i in range(n)] if names is None else list(names)
+        if not (len(masks) == len(depths) == len(names) == n):
+            raise InputError(f"{n} targets but {len(masks)} target masks, {len(depths)} depths and {len(names)} names",
+                             "give one mask, depth and name per target (None where there is none)")
+        if batch_size < 1:
+            raise InputError(f"batch size must be >= 1, got {batch_size}", "use e.g. 4")
+        wanted = list(support.parts) if parts is None else list(parts)
+        need_kp = any(support.part(p).keypoints is not None for p in wanted)
+        from .io import load_image
+
+        for start in range(0, n, batch_size):
+            batch: list[tuple[int, np.ndarray]] = []
+            for i in range(start, min(start + batch_size, n)):
+                try:  # read each image alone, so that a bad one fails alone
+                    batch.append((i, load_image(targets[i], name=names[i], max_pixels=self.config.max_pixels)))
+                except AffCorrsError as exc:
+                    yield i, exc
+            try:
+                feats = self.describe_many([img for _, img in batch], keypoints=need_kp,
+                                           names=[names[i] for i, _ in batch],
+                                           depths=[depths[i] for i, _ in batch], batch_size=batch_size)
+            except AffCorrsError:  # e.g. a depth that does not fit its image: one by one, to name it
+                feats = []
+                for i, img in batch:
+                    try:
+                        feats.append(self.describe(img, keypoints=need_kp, name=names[i], depth=depths[i]))
+                    except AffCorrsError as exc:
+                        feats.append(exc)
+            for j, (i, _) in enumerate(batch):
+                f, feats[j] = feats[j], None  # each target's features go as soon as it is done
+                if isinstance(f, AffCorrsError):
+                    yield i, f
+                    continue
+                t0 = time.perf_counter()
+                try:
+                    res = self.transfer(support, self._target(f, True, masks[i], depths[i]), parts=wanted)
+                except AffCorrsError as exc:
+                    yield i, exc
+                    continue
+                res.seconds["transfer_total"] = (time.perf_counter() - t0 + f.seconds.get("backbone", 0.0)
+                                                 + f.seconds.get("descriptors", 0.0))
+                del f
+                yield i, res
 
     def _check_own(self, obj: Support | Target, what: str) -> None:
         """Refuse a support or target prepared by another backbone or under another config."""

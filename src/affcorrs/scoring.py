@@ -85,7 +85,7 @@ def match_target(support: "Support", target: "Target") -> Matched:
     cfg = support.config
     F_T = target.fg_centroids
     if F_T.has_geometry and cfg.geometry_flip:
-        F_T = apply_flip_choice(F_T, support.desc[support.object_patches], cfg.geometry_weight)
+        F_T = apply_flip_choice(F_T, support.object_desc, cfg.geometry_weight)
     return Matched(F_T, similarity(F_T, support.desc, cfg.geometry_weight))
 
 

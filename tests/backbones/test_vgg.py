@@ -239,3 +239,15 @@ def test_real_hed_file() -> None:
     assert on_edge > 0.5 > off_edge
     out = bb.extract(img, (9, 12), "hypercolumn", saliency=True)
     assert out.maps[12].shape == (23, 23, 512) and torch.isfinite(out.maps[12]).all()
+
+
+@pytest.mark.parametrize("ceil", [True, False])
+@pytest.mark.parametrize("hw", [(8, 8), (7, 9), (9, 6), (3, 5)])
+def test_maxpool2x2_equals_maxpool2d(ceil: bool, hw: tuple[int, int]) -> None:
+    x = torch.randn(2, 3, *hw)
+    x[0, 0, 0, 0] = float("nan")  # NaN propagates in both
+    want = torch.nn.MaxPool2d(2, 2, ceil_mode=ceil)(x)
+    got = vgg.MaxPool2x2(ceil_mode=ceil)(x)
+    assert got.shape == want.shape
+    assert torch.equal(torch.nan_to_num(got, nan=7.0), torch.nan_to_num(want, nan=7.0))  # bit-identical
+    assert torch.isnan(got).sum() == torch.isnan(want).sum()

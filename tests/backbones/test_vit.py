@@ -70,6 +70,20 @@ def test_saliency_is_cls_attention():
     assert torch.allclose(out.saliency.reshape(-1), a, atol=1e-5)
 
 
+def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights():
+    x = torch.rand(3, 40, 48)
+    stored = backbones.create("dino_vits8", "random", stride=4, bf16=True)
+    cast = backbones.create("dino_vits8", "random", stride=4, bf16=False)  # same seed, fp32 weights
+    cast.bf16 = True  # autocast rounds them to bf16 at every call
+    a = stored.extract(x, (11, 9), "key", saliency=True)
+    b = cast.extract(x, (11, 9), "key", saliency=True)
+    for k in (11, 9):
+        assert torch.equal(a.maps[k], b.maps[k])  # bit-identical
+    assert torch.equal(a.saliency, b.saliency)
+    n16 = sum(p.numel() for p in stored.parameters() if p.dtype == torch.bfloat16)
+    assert n16 > 0.95 * sum(p.numel() for p in stored.parameters())  # half the memory
+
+
 def test_bf16_close_to_fp32():
     x = torch.rand(3, 48, 48)
     a = backbones.create("dino_vits8", "random", stride=4, bf16=False).extract(x, (11,), "key", False).maps[11]
@@ -89,9 +103,13 @@ def _vits8_state(seed=0):
 
 
 def test_load_official_layout(dino_file):
-    bb = backbones.create("dino_vits8", dino_file, stride=4)
+    bb = backbones.create("dino_vits8", dino_file, stride=4, bf16=False)
     sd = torch.load(dino_file, weights_only=True)
     assert torch.equal(bb.model.blocks[0].attn.qkv.weight, sd["blocks.0.attn.qkv.weight"])
+    bf = backbones.create("dino_vits8", dino_file, stride=4)  # bf16: linear weights stored rounded
+    w = bf.model.blocks[0].attn.qkv.weight
+    assert w.dtype == torch.bfloat16 and torch.equal(w, sd["blocks.0.attn.qkv.weight"].to(torch.bfloat16))
+    assert bf.model.norm.weight.dtype == torch.float32 and torch.equal(bf.model.pos_embed, sd["pos_embed"])
     assert bb.weights.source == "file" and len(bb.weights.sha256) == 64
 
 

@@ -298,6 +298,32 @@ def load_vgg_weights(path: str | Path) -> VGGWeights:
 # --------------------------------------------------------------------------- model
 
 
+class MaxPool2x2(nn.Module):
+    """``nn.MaxPool2d(2, 2, ceil_mode=ceil_mode)`` as the maximum of four strided views.
+
+    A maximum does not depend on the order it is taken in, so the values are exactly
+    those of ``MaxPool2d`` (NaN propagates in both); it is 3-4x faster on CPU, which
+    computes no argmax indices this way.  Ceil mode pads an odd side with ``-inf``
+    (Keras ``padding='same'``), floor mode drops the last row / column.
+    """
+
+    def __init__(self, ceil_mode: bool) -> None:
+        super().__init__()
+        self.ceil_mode = bool(ceil_mode)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        H, W = int(x.shape[-2]), int(x.shape[-1])
+        if self.ceil_mode and (H % 2 or W % 2):
+            x = F.pad(x, (0, W % 2, 0, H % 2), value=float("-inf"))
+        elif not self.ceil_mode:
+            x = x[..., :H - H % 2, :W - W % 2]
+        return torch.maximum(torch.maximum(x[..., 0::2, 0::2], x[..., 0::2, 1::2]),
+                             torch.maximum(x[..., 1::2, 0::2], x[..., 1::2, 1::2]))
+
+    def extra_repr(self) -> str:
+        return f"ceil_mode={self.ceil_mode}"
+
+
 class VGGBackbone(nn.Module):
     """VGG16 conv stack as a :class:`~affcorrs.backbones.base.Backbone`.
 
@@ -335,10 +361,10 @@ class VGGBackbone(nn.Module):
         mods: list[nn.Module] = []
         for layer, fi in enumerate(FEATURE_INDICES):
             while len(mods) < fi:  # a pool between blocks
-                mods.append(nn.MaxPool2d(2, 2, ceil_mode=weights.ceil_pool))
+                mods.append(MaxPool2x2(ceil_mode=weights.ceil_pool))
             w = sd[f"features.{fi}.weight"]
             mods.append(nn.Conv2d(w.shape[1], w.shape[0], 3, padding=1))
-            mods.append(nn.ReLU(inplace=False))
+            mods.append(nn.ReLU(inplace=True))  # on the conv's own output: nothing else holds it
         self.features = nn.Sequential(*mods)
         self.features.load_state_dict(
             {k.removeprefix("features."): v for k, v in sd.items() if k.startswith("features.")},
@@ -377,12 +403,14 @@ class VGGBackbone(nn.Module):
         return out
 
     def normalise(self, image: torch.Tensor) -> torch.Tensor:
-        """``(3, H, W)`` RGB in [0, 1] -> ``(1, 3, H, W)`` network input."""
-        x = (image - self._mean) * self._scale
-        return x.index_select(0, self._perm).unsqueeze(0)
+        """``(3, H, W)`` (or ``(B, 3, H, W)``) RGB in [0, 1] -> ``(1, 3, H, W)`` (``(B, 3, H, W)``)
+        network input."""
+        x = ((image - self._mean) * self._scale).index_select(-3, self._perm)
+        return x.unsqueeze(0) if x.ndim == 3 else x
 
     def conv_maps(self, image: torch.Tensor, layers: list[int]) -> dict[int, torch.Tensor]:
-        """Full-resolution post-ReLU maps ``(1, C, H / 2**k, W / 2**k)`` of ``layers``.
+        """Full-resolution post-ReLU maps ``(B, C, H / 2**k, W / 2**k)`` of ``layers``
+        (B = 1 for a ``(3, H, W)`` image, else the batch of a ``(B, 3, H, W)`` one).
 
         The forward stops at the deepest requested layer.
         """
@@ -450,15 +478,31 @@ class VGGBackbone(nn.Module):
                 deepest layer's downsampling.
             ConfigError: unknown facet or layer.
         """
-        if facet != "hypercolumn":
-            raise ConfigError(f"facet '{facet}' is not available for vgg16_hed",
-                              "vgg16_hed supports facet 'hypercolumn' only")
         if not isinstance(image, torch.Tensor) or image.ndim != 3 or image.shape[0] != 3:
             shape = tuple(image.shape) if isinstance(image, torch.Tensor) else type(image).__name__
             raise InputError(f"VGG backbone expects a (3, H, W) image tensor, got {shape}",
                              "pass a float32 RGB tensor in [0, 1]")
+        return self.extract_batch(image.unsqueeze(0), layers, facet, saliency)[0]
+
+    def extract_batch(self, images: torch.Tensor, layers: tuple[int, ...], facet: str = "hypercolumn",
+                      saliency: bool = False) -> list[BackboneOutput]:
+        """:meth:`extract` of ``B`` images of one size in one forward pass.
+
+        Args:
+            images: ``(B, 3, H, W)`` float32 RGB in [0, 1].
+
+        Returns:
+            B BackboneOutputs, as :meth:`extract` of each image.
+        """
+        if facet != "hypercolumn":
+            raise ConfigError(f"facet '{facet}' is not available for vgg16_hed",
+                              "vgg16_hed supports facet 'hypercolumn' only")
+        if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 3:
+            shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+            raise InputError(f"VGG backbone expects (B, 3, H, W) image tensors, got {shape}",
+                             "pass float32 RGB tensors in [0, 1]")
         resolved = self._resolve_layers(tuple(layers))
-        H, W = int(image.shape[1]), int(image.shape[2])
+        H, W = int(images.shape[2]), int(images.shape[3])
         need = max(self.patch_size, 2 ** max(_POOLS_BEFORE[ly] for ly in resolved))
         if H < need or W < need:
             raise InputError(f"image {H}x{W} is too small for VGG layer(s) {list(layers)}",
@@ -466,15 +510,15 @@ class VGGBackbone(nn.Module):
         grid = PatchGrid.for_image(H, W, self.patch_size, self.stride)
         dev = self._mean.device
         with torch.inference_mode():
-            img = image.to(dev, torch.float32)
+            img = images.to(dev, torch.float32)
             if not bool(torch.isfinite(img).all()):
                 raise InputError("VGG backbone got non-finite pixel values",
                                  "pass a float32 RGB tensor in [0, 1]")
             raw = self.conv_maps(img, resolved)
             centers = grid.centers()
-            maps = {req: self.sample_at(raw[ly], centers, 2 ** _POOLS_BEFORE[ly], grid.shape)
-                    for req, ly in zip(layers, resolved)}
-        return BackboneOutput(grid=grid, maps=maps, saliency=None)
+            return [BackboneOutput(grid=grid, saliency=None, maps={
+                req: self.sample_at(raw[ly][b:b + 1], centers, 2 ** _POOLS_BEFORE[ly], grid.shape)
+                for req, ly in zip(layers, resolved)}) for b in range(img.shape[0])]
 
 
 # --------------------------------------------------------------------------- builder

@@ -37,7 +37,10 @@ class ViTBackbone(torch.nn.Module):
         spec: its registry entry.
         stride: patch stride in pixels (<= patch size).
         weights: provenance of the loaded weights.
-        bf16: run the blocks under bfloat16 autocast (CPU or CUDA).
+        bf16: run the blocks under bfloat16 autocast (CPU or CUDA).  The weights of the
+            linear and convolution layers are then stored in bfloat16: autocast would round
+            them to bfloat16 at every call anyway (the same rounding, so the same results),
+            and they take half the memory.  Norms and embeddings stay float32.
     """
 
     def __init__(self, model: torch.nn.Module, spec: BackboneSpec, stride: int,
@@ -58,6 +61,10 @@ class ViTBackbone(torch.nn.Module):
         std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
+        if bf16:
+            for mod in model.modules():
+                if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d)):
+                    mod.to(torch.bfloat16)
 
     @property
     def device(self) -> torch.device:
@@ -85,6 +92,19 @@ class ViTBackbone(torch.nn.Module):
             embed dim; for q/k/v the heads are concatenated) and ``saliency`` ``(h, w)``
             in [0, 1], or None.
         """
+        return self.extract_batch(image.unsqueeze(0), layers, facet, saliency, saliency_heads)[0]
+
+    @torch.inference_mode()
+    def extract_batch(self, images: torch.Tensor, layers: tuple[int, ...], facet: str,
+                      saliency: bool, saliency_heads: tuple[int, ...] = (0, 2, 4, 5)) -> list[BackboneOutput]:
+        """:meth:`extract` of ``B`` images of one size in one forward pass.
+
+        Args:
+            images: ``(B, 3, H, W)`` float32 RGB in [0, 1].
+
+        Returns:
+            B BackboneOutputs, as :meth:`extract` of each image.
+        """
         if facet not in FACETS:
             raise ValueError(f"facet must be one of {FACETS}, got {facet!r}")
         n_blocks = len(self.model.blocks)
@@ -96,19 +116,21 @@ class ViTBackbone(torch.nn.Module):
             raise ConfigError(f"saliency_heads {list(saliency_heads)} are not heads of {self.spec.name} "
                               f"({self.num_heads} heads)",
                               f"choose heads in [0, {self.num_heads - 1}] (config key saliency_heads)")
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         want = sorted({l % n_blocks for l in layers})
         sal_layer = n_blocks - 1
         deepest = max(want + ([sal_layer] if saliency else []))
-        H, W = int(image.shape[-2]), int(image.shape[-1])
+        H, W = int(images.shape[-2]), int(images.shape[-1])
         grid = PatchGrid.for_image(H, W, self.patch_size, self.stride)
-        x = ((image.to(self.device) - self.mean) / self.std).unsqueeze(0)
+        x = (images.to(self.device) - self.mean) / self.std
 
         m = self.model
         captured: dict[int, torch.Tensor] = {}
         sal = None
         with self._autocast():
             pe = m.patch_embed  # its forward insists on H, W divisible by the patch: call the conv
-            x = pe.norm(pe.proj(x).permute(0, 2, 3, 1))  # (1, h, w, C), the grid of PatchGrid
+            x = pe.norm(pe.proj(x).permute(0, 2, 3, 1))  # (B, h, w, C), the grid of PatchGrid
             x = m._pos_embed(x)
             x = m.norm_pre(x)
             for i in range(deepest + 1):
@@ -130,25 +152,29 @@ class ViTBackbone(torch.nn.Module):
                     x = blk(x)
                 if i in want and facet == "token":
                     captured[i] = x
-        maps = {}
-        for l in layers:
-            t = captured[l % n_blocks][0, self.num_prefix:].float()
-            maps[l] = t.reshape(grid.rows, grid.cols, -1)
-        if sal is not None:
-            sal = sal.float().reshape(grid.rows, grid.cols)
-            lo, hi = sal.min(), sal.max()
-            sal = (sal - lo) / (hi - lo).clamp_min(1e-12)
-        return BackboneOutput(grid=grid, maps=maps, saliency=sal)
+        outs = []
+        for b in range(images.shape[0]):
+            maps = {}
+            for l in layers:
+                t = captured[l % n_blocks][b, self.num_prefix:].float()
+                maps[l] = t.reshape(grid.rows, grid.cols, -1)
+            s = None
+            if sal is not None:
+                s = sal[b].float().reshape(grid.rows, grid.cols)
+                lo, hi = s.min(), s.max()
+                s = (s - lo) / (hi - lo).clamp_min(1e-12)
+            outs.append(BackboneOutput(grid=grid, maps=maps, saliency=s))
+        return outs
 
 
 def _split_qkv(qkv: torch.Tensor, num_heads: int) -> torch.Tensor:
-    """``(1, N, 3C)`` -> ``(3, 1, heads, N, C/heads)``."""
+    """``(B, N, 3C)`` -> ``(3, B, heads, N, C/heads)``."""
     B, N, C3 = qkv.shape
     return qkv.reshape(B, N, 3, num_heads, C3 // (3 * num_heads)).permute(2, 0, 3, 1, 4)
 
 
 def _facet_from_qkv(qkv: torch.Tensor, facet: str) -> torch.Tensor:
-    """One facet with the heads concatenated: ``(1, N, C)`` (head-major channel order)."""
+    """One facet with the heads concatenated: ``(B, N, C)`` (head-major channel order)."""
     idx = QKV_FACETS.index(facet)
     C = qkv.shape[-1] // 3
     return qkv[..., idx * C:(idx + 1) * C]
@@ -176,7 +202,7 @@ def _finish_block(blk: torch.nn.Module, x: torch.Tensor, y: torch.Tensor, qkv: t
 
 def _cls_saliency(attn: torch.nn.Module, qkv: torch.Tensor, num_heads: int, num_prefix: int,
                   heads: tuple[int, ...]) -> torch.Tensor:
-    """CLS-token attention to the patch tokens, averaged over ``heads``: ``(N - prefix,)``.
+    """CLS-token attention to the patch tokens, averaged over ``heads``: ``(B, N - prefix)``.
 
     timm's fused attention never materialises the attention matrix, so the CLS row
     is computed here from q and k: ``softmax(q_cls . k^T * scale)`` over all tokens.
@@ -184,8 +210,12 @@ def _cls_saliency(attn: torch.nn.Module, qkv: torch.Tensor, num_heads: int, num_
     q, k, _ = _split_qkv(qkv, num_heads).unbind(0)
     q, k = attn.q_norm(q), attn.k_norm(k)
     scale = q.shape[-1] ** -0.5
-    a = torch.softmax((q[:, :, :1].float() @ k.float().transpose(-1, -2)) * scale, dim=-1)  # (1,h,1,N)
-    return a[0, list(heads), 0, num_prefix:].mean(0)
+    out = []
+    for b in range(q.shape[0]):  # image by image: a batched matmul would round differently
+        qb, kb = q[b:b + 1, :, :1].float(), k[b:b + 1].float()
+        a = torch.softmax((qb @ kb.transpose(-1, -2)) * scale, dim=-1)  # (1,h,1,N)
+        out.append(a[0, list(heads), 0, num_prefix:].mean(0))
+    return torch.stack(out)
 
 
 def build_vit(spec: BackboneSpec, weights: str | Path | None, stride: int = 4,

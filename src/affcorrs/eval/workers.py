@@ -4,6 +4,10 @@
 (:func:`affcorrs.eval.pairs.split_groups`) over that many spawned processes, each with
 its own model, caches and ``torch.set_num_threads(max(1, cores // workers))``; rows
 stream back through a queue so ``pairs.csv`` is still written pair by pair.
+
+A worker exits as soon as the process that started it dies (killed, crashed), instead of
+computing its chunk to the end for nobody: :func:`exit_with_parent` (the kernel's
+parent-death signal on Linux, and a watchdog thread everywhere).
 """
 
 from __future__ import annotations
@@ -11,6 +15,10 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue as _queue
+import signal
+import sys
+import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -23,7 +31,36 @@ __all__ = ["run_workers"]
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(q: Any, threads: int, model_args: dict[str, Any] | None, runner_args: dict[str, Any]) -> None:
+def exit_with_parent(parent_pid: int, poll_seconds: float = 0.5) -> None:
+    """End this process when ``parent_pid`` is no longer its parent (the parent died).
+
+    On Linux the kernel sends SIGTERM when the parent dies (``prctl(PR_SET_PDEATHSIG)``);
+    a daemon thread also checks ``os.getppid()`` every ``poll_seconds`` (other systems,
+    and a parent that died before this was set up) and leaves with ``os._exit(1)``.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):  # pragma: no cover - no libc prctl: the watchdog remains
+            pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(poll_seconds)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="affcorrs-parent-watch", daemon=True).start()
+
+
+def _worker_init(parent_pid: int, q: Any, threads: int, model_args: dict[str, Any] | None,
+                 runner_args: dict[str, Any]) -> None:
+    exit_with_parent(parent_pid)
     torch.set_num_threads(threads)
     model = None
     if model_args is not None:  # its config is the resolved one: use it exactly as it is
@@ -60,7 +97,7 @@ def run_workers(chunks: list[list[tuple[str, list[tuple[str, str]]]]], n_workers
     q = ctx.Queue()
     threads = max(1, (os.cpu_count() or 1) // n_workers)
     with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(q, threads, model_args, runner_args)) as ex:
+                             initargs=(os.getpid(), q, threads, model_args, runner_args)) as ex:
         futs = [ex.submit(_worker_run, c) for c in chunks]
         try:
             while True:
