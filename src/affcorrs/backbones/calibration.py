@@ -153,3 +153,23 @@ DINOV2_VITS14_FOCUS = Calibration(
     grid={"color_weight": (0.0, 0.5), "depth_weight": (0.0, 0.75), "tau_qt": (5.0, 10.0), "tau_tr": (0.1, 0.2),
           "background_factor": (0.25, 0.35, 0.5)},
 )
+
+
+#: ``vgg16_hed_focus`` (both offline backbones concatenated): vgg16_hed's cue constants, the
+#: matching constants refitted on the grid below (``--calibration loco``).
+VGG16_HED_FOCUS = Calibration(
+    values={"facet": "concat", "layer": 0, "extra_layers": (1, 2), "log_bin": False, "keypoint_layer": 0,
+            "foreground": "pixel", "color_weight": 0.5, "color_sigma": 10.0, "depth_weight": 0.75,
+            "depth_sigma": 5.0, "depth_scale": 3.0, "geometry_weight": 0.35, "n_target_clusters": 40,
+            "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
+            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
+            "crf_bilateral_compat": 3.0},
+    data=("every intra-class (1606) and inter-class (6040) UMD_i pair, dataset object masks as the target "
+          "foreground, no CRF"),
+    objective="mean of the intra- and inter-class mean IoU (each the mean over affordances)",
+    command="affcorrs eval umdi --split intra --backbone vgg16_hed_focus --calibration loco",
+    commit="this session (issue 14)",
+    notes=("cue, geometry and CRF constants are vgg16_hed's, not refitted; the three maps weigh equally; "
+           "values = vgg16_hed's point until the fit replaces them"),
+    grid={"tau_qt": (5.0, 10.0), "tau_tr": (0.1, 0.2), "background_factor": (0.25, 0.35, 0.5)},
+)
