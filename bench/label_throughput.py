@@ -18,7 +18,9 @@ Reports per configuration the median images/s over the repeats (images / wall ti
 whole call: model load, support preparation, Ray start, worker start, labelling, merge),
 the median seconds of the labelling itself and of Ray's start, and every ratio against the
 baseline (the first configuration, ``local:1``) measured in the same run, with the load
-average of the machine before and after.
+average of the machine before and after. Images that fail (an error row, e.g. a foreground
+that covers no patch) count as labelled, as in any corpus; they must be the same images for
+every configuration.
 """
 
 from __future__ import annotations
@@ -103,7 +105,7 @@ def main() -> int:
         lib = build_library(tmp_path / "lib", by_name, names)
         listing = tmp_path / "corpus.txt"
         listing.write_text("\n".join(corpus(tmp_path / "images", samples, args.images, size)) + "\n")
-        provenance = None
+        provenance, failures = None, None
         for rep in range(args.repeats):
             for engine, workers in configs:
                 name = f"{engine}:{workers}"
@@ -111,8 +113,13 @@ def main() -> int:
                 s = label_corpus(lib.root, names, listing, tmp_path / f"out-{engine}{workers}-{rep}", engine=engine,
                                  workers=workers, backbone=args.backbone, weights=args.weights, progress=False)
                 wall = time.perf_counter() - t0
-                if s.failed or s.n_labelled != args.images:
-                    raise SystemExit(f"{name}: {len(s.failed)} image(s) failed: {next(iter(s.failed.values()), '')}")
+                if s.n_labelled != args.images:
+                    raise SystemExit(f"{name}: labelled {s.n_labelled} of {args.images} images")
+                failed = sorted(s.failed)
+                if failures is None:
+                    failures = failed
+                elif failed != failures:  # every engine must fail on the same images, as it labels the same
+                    raise SystemExit(f"{name}: failed on {failed}, the first run on {failures}")
                 runs[name].append({"wall_seconds": wall, "images_per_second": args.images / wall,
                                    "labelling_seconds": s.run.get("seconds"),
                                    "ray_init_seconds": s.run.get("init_seconds"), "threads": s.run.get("threads"),
@@ -142,7 +149,7 @@ def main() -> int:
               "weights": args.weights or "the backbone's own source", "images": args.images,
               "size": args.size, "supports": names, "repeats": args.repeats, "baseline": base,
               "cpus": os.cpu_count(), "load_average_before": load_before, "load_average_after": os.getloadavg(),
-              "medians": med, "ray_overhead_vs_local_same_workers": overhead, "runs": runs, **(provenance or {})}
+              "failed_images": failures, "medians": med, "ray_overhead_vs_local_same_workers": overhead, "runs": runs, **(provenance or {})}
     emit(report, args.out)
     return 0
 

@@ -4,7 +4,9 @@ With one worker the driver's own :class:`~affcorrs.label.core.Labeller` labels t
 in this process. With ``workers > 1`` each spawned process builds its Labeller once
 (:meth:`Labeller.from_spec`: model and prepared supports, ``torch.set_num_threads(threads)``)
 and labels one image per task; at most ``2 * workers`` tasks are in flight, so memory does
-not grow with the corpus. Only the driver writes the table (through a
+not grow with the corpus. A worker that dies (out of memory, a crash in native code) does
+not end the run: the images it may have held are labelled again one at a time, and the one
+that kills a worker gets error rows. Only the driver writes the table (through a
 :class:`~affcorrs.label.table.ChunkWriter`).
 """
 
@@ -14,12 +16,14 @@ import logging
 import multiprocessing as mp
 import sys
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from ..errors import AffCorrsError
-from .core import Labeller, WorkerSetupError, WorkerSpec
+from .core import Labeller, WorkerSetupError, WorkerSpec, error_rows
 from .table import Row
 
 log = logging.getLogger(__name__)
@@ -48,37 +52,116 @@ def _in_process(labeller: Labeller, items: Iterable[Item], sink: Callable[[list[
         sink(labeller.label(image, supports))
 
 
-def _in_workers(spec: WorkerSpec, items: Sequence[Item], workers: int, sink: Callable[[list[Row]], None]) -> None:
-    ctx = mp.get_context("spawn")
-    todo = iter(items)
-    running: set[Future] = set()
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init, initargs=(spec,)) as ex:
+def _ping() -> tuple[str, str | None] | None:
+    """Run by a new pool first: proves a worker has set up (or returns its set-up error)."""
+    return _STATE.get("error")
+
+
+#: the ``error`` of an image whose worker process died while labelling it, alone
+DIED = ("the worker process labelling this image died (killed, e.g. out of memory, or crashed in native code); "
+        "it was not labelled")
+
+
+def _start_pool(ctx: Any, workers: int, init: Callable[[Any], None], spec: Any) -> ProcessPoolExecutor:
+    """A pool whose workers have set up (one ping answered); two tries.
+
+    Raises:
+        WorkerSetupError: the workers die while setting up, or report a set-up error.
+    """
+    for attempt in range(2):
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init, initargs=(spec,))
         try:
-            while True:
-                while len(running) < 2 * workers:
-                    nxt = next(todo, None)
-                    if nxt is None:
-                        break
-                    running.add(ex.submit(_task, *nxt))
-                if not running:
-                    return
-                finished, running = wait(running, return_when=FIRST_COMPLETED)
-                for f in finished:
+            err = pool.submit(_ping).result()
+        except BrokenProcessPool:
+            _stop(pool)
+            log.warning("worker processes died while setting up (try %d of 2)", attempt + 1)
+            continue
+        if err is not None:
+            _stop(pool)
+            raise WorkerSetupError(*err)
+        return pool
+    raise WorkerSetupError("the worker processes die while setting up (out of memory?)",
+                           "use fewer --workers, or --workers 1 to see the error in this process")
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    procs = getattr(pool, "_processes", None) or {}
+    for proc in list(procs.values()):  # do not wait for images in flight
+        proc.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _in_workers(spec: Any, items: Sequence[Item], workers: int, sink: Callable[[list[Row]], None],
+                parts: Mapping[str, Sequence[str]], init: Callable[[Any], None] = _init,
+                task: Callable[..., Any] = _task) -> None:
+    """Label ``items`` on ``workers`` spawned processes (``init(spec)`` once in each, then
+    ``task(image, supports)`` per image), at most ``2 * workers`` images in flight.
+
+    A worker that dies (the pool breaks) loses the images in flight: a pool of one worker
+    labels them again one at a time, so the image that kills a worker is found and gets
+    error rows (:data:`DIED`, one per support and part of ``parts``) while the run goes on.
+
+    Raises:
+        WorkerSetupError: the workers cannot set up (their error, or they die doing so).
+    """
+    ctx = mp.get_context("spawn")
+    pending: deque[Item] = deque(items)
+    suspects: deque[Item] = deque()
+    running: dict[Future, Item] = {}
+    ex: ProcessPoolExecutor | None = _start_pool(ctx, workers, init, spec)
+    careful = False  # ex is a one-worker pool labelling the suspects
+    try:
+        while pending or suspects or running:
+            if ex is None or (careful and not running and not suspects):
+                if ex is not None:
+                    _stop(ex)
+                careful = bool(suspects)
+                ex = _start_pool(ctx, 1 if careful else workers, init, spec)
+            if careful:
+                if not running:  # one image at a time, until the one that kills is found
+                    item = suspects.popleft()
+                    running[ex.submit(task, *item)] = item
+            else:
+                while pending and len(running) < 2 * workers:
+                    item = pending.popleft()
+                    running[ex.submit(task, *item)] = item
+            finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
+            lost: list[Item] = []
+            for f in finished:
+                item = running.pop(f)
+                try:
                     out = f.result()
-                    if isinstance(out, tuple):
-                        raise WorkerSetupError(*out)
-                    sink(out)
-        except BaseException:
-            for f in running:
-                f.cancel()
-            for proc in list(getattr(ex, "_processes", {}).values()):  # do not wait for images in flight
-                proc.terminate()
-            raise
+                except BrokenProcessPool:
+                    lost.append(item)
+                    continue
+                if isinstance(out, tuple):
+                    raise WorkerSetupError(*out)
+                sink(out)
+            if not lost:
+                continue
+            lost.extend(running.values())
+            running.clear()
+            _stop(ex)
+            ex = None  # a new pool when there is work left
+            if careful:  # it died alone, after setting up: this image kills workers
+                image, sups = lost[0]
+                log.warning("failed: %s: %s", image, DIED)
+                sink([r for n in sups for r in error_rows(image, n, parts[n], DIED)])
+            else:
+                log.warning("a worker process died; labelling the %d image(s) in flight again, one at a time",
+                            len(lost))
+                suspects.extend(lost)
+    except BaseException:
+        if ex is not None:
+            _stop(ex)
+        raise
+    if ex is not None:
+        ex.shutdown(wait=True)
 
 
 def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, workers: int = 1,
               labeller: Labeller | None = None, spec: WorkerSpec | None = None,
-              progress: bool | None = None) -> dict[str, Any]:
+              parts: Mapping[str, Sequence[str]] | None = None, progress: bool | None = None) -> dict[str, Any]:
     """Label ``items`` and pass each image's rows to ``sink``, in the order they finish.
 
     Args:
@@ -86,6 +169,7 @@ def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, worke
         sink: called with the rows of each image.
         workers: 1 = in this process with ``labeller`` (and this process' torch threads); more =
             spawned processes built from ``spec`` (``spec.threads`` torch threads each).
+        parts: support -> its parts (for the error rows of an image that kills a worker).
         progress: tqdm bar on stderr (default: when stderr is a terminal).
 
     Returns:
@@ -117,9 +201,9 @@ def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, worke
                 raise ValueError("run_local with one worker needs the driver's labeller")
             _in_process(labeller, items, counted)
         else:
-            if spec is None:
-                raise ValueError("run_local with several workers needs a WorkerSpec")
-            _in_workers(spec, items, workers, counted)
+            if spec is None or parts is None:
+                raise ValueError("run_local with several workers needs a WorkerSpec and the supports' parts")
+            _in_workers(spec, items, workers, counted, parts)
     finally:
         bar.close()
     return {"engine": "local", "workers": workers, "seconds": time.perf_counter() - t0}

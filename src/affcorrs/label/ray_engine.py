@@ -22,6 +22,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import re
 import time
 import uuid
@@ -101,8 +102,8 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
         spec: the workers' set-up (its ``threads`` is replaced by ``threads``).
         workers: actors in the pool.
         threads: CPUs (and torch threads) per actor; default the cluster's CPUs / workers.
-        address: a Ray cluster (``auto``, ``ray://host:port``); None = reuse the Ray this
-            process is connected to, else start a local one with ``num_cpus`` CPUs.
+        address: a Ray cluster (``auto``, ``ray://host:port``); None = ``$RAY_ADDRESS``, else
+            reuse the Ray this process is connected to, else start a local one with ``num_cpus`` CPUs.
 
     Returns:
         ``{"engine": "ray", "workers", "threads", "address", "seconds", "init_seconds"}``.
@@ -112,6 +113,7 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
         AffCorrsError: the Ray run failed otherwise.
     """
     ray = _ray()
+    address = address or os.environ.get("RAY_ADDRESS") or None
     t0 = time.perf_counter()
     started = False
     if not ray.is_initialized():

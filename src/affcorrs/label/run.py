@@ -247,6 +247,7 @@ def _run_local(items: Sequence[tuple[str, Sequence[str]]], out: Path, spec: Work
     sink = ChunkWriter(out)
     labeller = Labeller(model, prepared, spec.masks_dir, spec.image_root) if workers == 1 else None
     try:
-        return run_local(items, sink.add, workers=workers, labeller=labeller, spec=spec, progress=progress)
+        return run_local(items, sink.add, workers=workers, labeller=labeller, spec=spec,
+                         parts={n: list(e.parts) for n, (_, e) in prepared.items()}, progress=progress)
     finally:
         sink.flush()  # what was labelled survives an error or Ctrl-C: the next run merges it
