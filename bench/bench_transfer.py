@@ -2,13 +2,21 @@
 
 Usage:
     python bench/bench_transfer.py [--backbone dino_vits8] [--weights random|FILE] [--runs 5]
-        [--size 480x640] [--no-crf] [--threads 2] [--fp32-baseline]
+        [--size 480x640] [--no-crf] [--threads 2] [--fp32-baseline] [--target-mask]
+        [--baseline SRC [--rounds 2]]
 
 Prints, for each stage, the median over ``--runs`` runs of the per-target step with a
 prepared support (target descriptors, target clustering, matching, CRF), the support
 preparation, the peak RSS of the process, and -- with ``--fp32-baseline`` -- the same
 per-target step in fp32 in the same process with the bf16/fp32 ratio and the descriptor
-agreement (cosine similarity) between the two.  Images are generated (no data needed).
+agreement (cosine similarity) between the two.  ``--target-mask`` gives the target's
+object mask (no saliency / pixel foreground).  Images are generated (no data needed).
+
+``--baseline SRC`` times another version of affcorrs in the same run: SRC is a checkout
+(e.g. ``git archive HEAD~1 | tar -x -C /tmp/base``) whose ``src/`` is put first on the
+path of a child process; the baseline and this checkout alternate ``--rounds`` times,
+each in its own process (so each peak RSS is its own), and the ratio of the medians of
+all their per-target runs is printed.
 """
 
 from __future__ import annotations
@@ -40,13 +48,13 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def per_target(model, support, target, runs: int) -> tuple[dict[str, float], float, list]:
+def per_target(model, support, target, runs: int, target_mask=None) -> tuple[dict[str, float], float, list]:
     stages: dict[str, list[float]] = {}
     totals = []
     results = []
     for _ in range(runs):
         t0 = time.perf_counter()
-        res = model.transfer(support, target)
+        res = model.transfer(support, target, target_mask=target_mask)
         totals.append(time.perf_counter() - t0)
         results.append(res)
         for k, v in res.seconds.items():
@@ -64,23 +72,32 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--fp32-baseline", action="store_true", help="also time fp32 in this process (ratio)")
     ap.add_argument("--config", help="extra config (YAML/JSON)")
+    ap.add_argument("--target-mask", action="store_true", help="give the target's object mask (no foreground step)")
+    ap.add_argument("--baseline", metavar="SRC", help="also time the affcorrs checkout SRC in this run (ratio)")
+    ap.add_argument("--rounds", type=int, default=1, help="with --baseline: baseline/current alternations")
     ap.add_argument("--json", help="write the numbers to this file")
     args = ap.parse_args()
+    if args.baseline:
+        return compare(args)
 
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+    sys.path.insert(0, os.environ.get(SRC_ENV) or os.path.join(os.path.dirname(__file__), "..", "src"))
     from affcorrs import AffCorrs
     from affcorrs.config import read_config_file
 
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
     s_img, s_parts = scene(h, w, 0.0, 0)
-    t_img, _ = scene(h, w, 0.05, 1)
+    t_img, t_parts = scene(h, w, 0.05, 1)
+    t_mask = (t_parts["grasp"] | t_parts["contain"]) if args.target_mask else None
     cfg = read_config_file(args.config) if args.config else {}
     if args.no_crf:
         cfg["crf"] = False
+    import affcorrs
+
     report: dict = {"backbone": args.backbone, "weights": args.weights, "size": [h, w], "runs": args.runs,
                     "threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "cpu": _cpu_name()}
+                    "cpu": _cpu_name(), "target_mask": bool(args.target_mask),
+                    "affcorrs": os.path.dirname(affcorrs.__file__), "load_average": os.getloadavg()[0]}
     variants = [("default", {})]
     if args.fp32_baseline:
         variants = [("fp32", {"bf16": False}), ("bf16", {"bf16": True})]
@@ -90,10 +107,12 @@ def main() -> int:
         t0 = time.perf_counter()
         support = model.prepare_support(s_img, s_parts)
         t_support = time.perf_counter() - t0
-        model.transfer(support, t_img)  # warm-up
-        stages, total, _ = per_target(model, support, t_img, args.runs)
+        model.transfer(support, t_img, target_mask=t_mask)  # warm-up
+        stages, total, results = per_target(model, support, t_img, args.runs, t_mask)
         descs[label] = model.describe(t_img).desc
         report[label] = {"support_seconds": t_support, "per_target_median_seconds": total,
+                         "per_target_seconds": [r.seconds["transfer_total"] for r in results],
+                         "mask_pixels": {n: int(m.sum()) for n, m in results[-1].masks.items()},
                          "stage_median_seconds": stages, "bf16": model.config.bf16,
                          "crf": model.config.crf, "grid": list(support.features.grid.shape),
                          "descriptor_dim": int(support.features.desc.shape[1])}
@@ -115,6 +134,56 @@ def main() -> int:
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=2)
+    return 0
+
+
+SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a --baseline child imports
+
+
+def compare(args: argparse.Namespace) -> int:
+    """Time the baseline checkout and this one in alternating child processes; print the ratio."""
+    import subprocess
+    import tempfile
+
+    here = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "src"))
+    base = os.path.abspath(os.path.join(args.baseline, "src"))
+    if not os.path.isdir(os.path.join(base, "affcorrs")):
+        raise SystemExit(f"--baseline {args.baseline}: no src/affcorrs in it (give a checkout of the repository)")
+    fwd = ["--backbone", args.backbone, "--weights", args.weights, "--runs", str(args.runs), "--size", args.size,
+           "--threads", str(args.threads)] + (["--no-crf"] if args.no_crf else []) \
+        + (["--target-mask"] if args.target_mask else []) + (["--config", args.config] if args.config else [])
+    runs: dict[str, list[dict]] = {"baseline": [], "current": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):
+            for label, src in (("baseline", base), ("current", here)):
+                out = os.path.join(tmp, f"{label}_{r}.json")
+                env = {**os.environ, SRC_ENV: src, "PYTHONPATH": src}
+                subprocess.run([sys.executable, os.path.abspath(__file__), *fwd, "--json", out], env=env, check=True,
+                               stdout=subprocess.DEVNULL)
+                runs[label].append(json.load(open(out)))
+    summary: dict = {"baseline_src": base, "current_src": here, "rounds": args.rounds, "runs_per_round": args.runs}
+    for label, reps in runs.items():
+        totals = [t for rep in reps for t in rep["default"]["per_target_seconds"]]
+        stages = {k: statistics.median([rep["default"]["stage_median_seconds"][k] for rep in reps])
+                  for k in reps[0]["default"]["stage_median_seconds"]}
+        summary[label] = {"per_target_median_seconds": statistics.median(totals), "per_target_seconds": totals,
+                          "stage_median_seconds": stages, "peak_rss_mb": max(rep["peak_rss_mb"] for rep in reps),
+                          "mask_pixels": reps[0]["default"]["mask_pixels"], "load_average": [rep["load_average"]
+                                                                                           for rep in reps]}
+    b, c = summary["baseline"], summary["current"]
+    summary["speedup"] = b["per_target_median_seconds"] / c["per_target_median_seconds"]
+    summary["same_mask_pixels"] = b["mask_pixels"] == c["mask_pixels"]
+    print(f"{args.backbone} weights={args.weights} {args.size} target mask={bool(args.target_mask)}, "
+          f"{args.rounds} x {args.runs} runs each, alternating processes")
+    for label in ("baseline", "current"):
+        v = summary[label]
+        print(f"  {label:8s} per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
+              f"{v['peak_rss_mb']:.0f} MB; " + ", ".join(f"{k} {x:.3f}" for k, x in v["stage_median_seconds"].items()
+                                                         if k != "transfer_total"))
+    print(f"  speed-up {summary['speedup']:.2f}x; same mask pixel counts: {summary['same_mask_pixels']}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(summary, fh, indent=2)
     return 0
 
 

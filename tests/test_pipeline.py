@@ -347,3 +347,19 @@ def test_transfer_iter_reports_a_bad_target_and_goes_on(small_model, scene, scen
     _same_result(got[0], small_model.transfer(sup, scene_shifted[0]))
     with pytest.raises(AffCorrsError):
         small_model.transfer_many(sup, [str(bad)])
+
+
+def test_target_save_and_load_round_trip(small_model, scene, scene_shifted, tmp_path):
+    from affcorrs.pipeline import Target
+
+    tgt = small_model.prepare_target(scene_shifted[0], keypoints=True)
+    tgt.save(tmp_path / "t.safetensors")
+    back = Target.load(tmp_path / "t.safetensors")
+    assert back.grid == tgt.grid and back.config == tgt.config and back.backbone == tgt.backbone
+    assert back.foreground_source == tgt.foreground_source and back.has_depth_cue == tgt.has_depth_cue
+    for a, b in ((back.foreground, tgt.foreground), (back.labels, tgt.labels), (back.fg_centroids.app,
+                 tgt.fg_centroids.app), (back.keypoint_desc, tgt.keypoint_desc)):
+        assert torch.equal(a, b)
+    np.testing.assert_array_equal(back.image, tgt.image)
+    sup = small_model.prepare_support(scene[0], scene[1])
+    _same_result(small_model.transfer(sup, back), small_model.transfer(sup, tgt))

@@ -18,7 +18,7 @@ matching the strict ``S > b``.
 The pairwise kernels depend on the image and the kernel parameters only, and building
 them (the permutohedral lattices) is about 40% of a CRF.  :func:`dense_crf` therefore keeps
 the CRF object of each image it has seen, with its kernels, while that image array lives
-(a byte-bounded LRU, ``$AFFCORRS_CRF_CACHE_MB``, default 1024; 0 = off): the UMD_i
+(a byte-bounded LRU, ``$AFFCORRS_CRF_CACHE_MB``, default 768; 0 = off): the UMD_i
 benchmark refines every target image once per pair, and a new score map only replaces the
 unary term.  Mean-field inference starts from the unary term alone, so a cached object
 gives bit-identical marginals (``tests/test_crf.py`` checks it).
@@ -285,7 +285,7 @@ class _KernelCache:
     def budget() -> int:
         env = os.environ.get(CRF_CACHE_ENV, "").strip()
         if not env:
-            return 1024 << 20
+            return 768 << 20
         try:
             return int(float(env) * (1 << 20))
         except ValueError:

@@ -118,6 +118,45 @@ class Target:
     seconds: dict[str, float] = field(default_factory=dict)
     has_depth_cue: bool = False
 
+    def save(self, path: str | Path) -> None:
+        """Write this target to one safetensors file (tensors exact; grid, config and the rest as
+        metadata; atomic: a temporary file renamed), e.g. for another process: :meth:`load`."""
+        import json
+
+        from safetensors.torch import save
+
+        from .io import write_bytes_atomic
+
+        tensors = {"image": torch.from_numpy(np.ascontiguousarray(self.image)), "foreground": self.foreground,
+                   "fg_app": self.fg_centroids.app, "labels": self.labels}
+        if self.fg_centroids.geo is not None:
+            tensors["fg_geo"] = self.fg_centroids.geo
+        if self.keypoint_desc is not None:
+            tensors["keypoint_desc"] = self.keypoint_desc
+        g = self.grid
+        meta = {"grid": json.dumps([g.rows, g.cols, g.patch, g.stride, list(g.input_size)]),
+                "foreground_source": self.foreground_source, "config": json.dumps(self.config.to_dict()),
+                "backbone": self.backbone, "seconds": json.dumps(self.seconds),
+                "has_depth_cue": json.dumps(bool(self.has_depth_cue))}
+        write_bytes_atomic(Path(path), save({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
+                                            metadata=meta))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Target":
+        """The Target :meth:`save` wrote (the same values, in arrays of its own)."""
+        import json
+
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as fh:
+            meta = fh.metadata()
+            t = {k: fh.get_tensor(k) for k in fh.keys()}
+        rows, cols, patch, stride, size = json.loads(meta["grid"])
+        return cls(t["image"].numpy().copy(), PatchGrid(rows, cols, patch, stride, (size[0], size[1])),
+                   t["foreground"], Descriptors(t["fg_app"], t.get("fg_geo")), t["labels"], t.get("keypoint_desc"),
+                   meta["foreground_source"], Config.from_dict(json.loads(meta["config"])), meta["backbone"],
+                   {k: float(v) for k, v in json.loads(meta["seconds"]).items()}, json.loads(meta["has_depth_cue"]))
+
 
 @dataclass
 class TransferResult:

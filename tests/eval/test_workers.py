@@ -64,3 +64,44 @@ def test_exit_with_parent_is_quiet_while_the_parent_lives() -> None:
             "exit_with_parent(os.getppid(), poll_seconds=0.05); time.sleep(0.5); print('still here')")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stdout.strip() == "still here"
+
+
+def test_shared_targets_are_the_other_chunks_needs() -> None:
+    from affcorrs.eval.workers import shared_targets
+
+    chunks = [[("a1", [("b1", "grasp"), ("b2", "grasp")]), ("a2", [("b1", "cut")])],
+              [("b1", [("a1", "grasp")]), ("b2", [("a1", "grasp"), ("c9", "grasp")])]]
+    assert shared_targets(chunks) == [["a1"], ["b1", "b2"]]
+    intra = [[("a1", [("a2", "grasp")]), ("a2", [("a1", "grasp")])], [("b1", [("b2", "cut")])]]
+    assert shared_targets(intra) == [[], []]  # nothing crosses: nothing to share
+
+
+@pytest.mark.slow
+def test_inter_workers_share_targets_with_the_results_of_one_process(umdi_small, tiny_config, tmp_path) -> None:
+    import csv
+    import json
+
+    import torch
+
+    from affcorrs.cli import main
+
+    args = ["eval", "umdi", "--data", str(umdi_small.root), "--split", "inter", "--target-mask", "saliency",
+            "--backbone", "dino_vits8", "--weights", "random", "--config", str(tiny_config)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as each of the 2 workers on 2 cores: the same float reductions
+    try:
+        assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    assert main([*args, "--out", str(tmp_path / "two"), "--workers", "2"]) == 0
+
+    def rows(d):
+        with open(d / "pairs.csv", newline="") as fh:
+            return {(r["support"], r["target"], r["affordance"]): (r["iou"], r["fw"]) for r in csv.DictReader(fh)}
+
+    one, two = rows(tmp_path / "one"), rows(tmp_path / "two")
+    assert len(one) == umdi_small.n_inter and one == two  # the same numbers to the last printed digit
+    s = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert s["counts"]["targets_from_other_workers"] > 0  # a worker read targets it did not prepare
+    one_counts = json.loads((tmp_path / "one" / "summary.json").read_text())["counts"]
+    assert s["counts"]["describes"] == one_counts["describes"]  # each image described once, as in one process
