@@ -13,7 +13,7 @@ import sys
 import time
 from typing import Sequence
 
-from .cliargs import keypoint
+from .cliargs import add_backbone_arg, keypoint, resolve_backbone
 from .errors import AffCorrsError, InputError
 
 log = logging.getLogger("affcorrs")
@@ -34,9 +34,8 @@ def _parse_part(text: str) -> tuple[str, str]:
     return name, path
 
 
-def _add_model_args(p: argparse.ArgumentParser, default_backbone: str = "dino_vits8") -> None:
-    p.add_argument("--backbone", default=default_backbone,
-                   help=f"backbone registry name (default {default_backbone}; `affcorrs backbones` lists them)")
+def _add_model_args(p: argparse.ArgumentParser) -> None:
+    add_backbone_arg(p)
     p.add_argument("--weights", metavar="FILE",
                    help="local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
                         ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
@@ -149,7 +148,8 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
     t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=_config_with_crf(args),
+    model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights,
+                                     config=_config_with_crf(args),
                                      device=args.device)
     t_model = time.perf_counter() - t0
     if lib is not None:

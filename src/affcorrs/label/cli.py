@@ -47,6 +47,7 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_label(args: argparse.Namespace) -> int:
     from ..cli import _config_with_crf
+    from ..cliargs import resolve_backbone
     from ..errors import InputError
 
     try:
@@ -57,7 +58,8 @@ def cmd_label(args: argparse.Namespace) -> int:
 
     s = label_corpus(getattr(args, "library", None), args.supports, args.images, args.out, engine=args.engine,
                      workers=args.workers, threads=args.threads, address=args.address, png=args.png,
-                     overwrite=args.overwrite, backbone=args.backbone, weights=args.weights,
+                     overwrite=args.overwrite, backbone=resolve_backbone(args.backbone, args.weights),
+                     weights=args.weights,
                      config=_config_with_crf(args), device=args.device, progress=args.progress)
     rate = s.run.get("images_per_second")
     print(f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
