@@ -125,7 +125,7 @@ VGG16_HED = Calibration(
 
 #: ``dinov2_vits14_focus``: the foreground chosen by bench/focus_saliency.py; the matching constants
 #: refitted held out on the grid below (``affcorrs eval umdi --calibration loco``; README "The offline
-#: DINOv2 backbone"); ``values`` are the point fitted on all pairs.
+#: DINOv2 backbone"); ``values`` are the point fitted on all pairs (vgg16_hed's own point again).
 DINOV2_VITS14_FOCUS = Calibration(
     values={"foreground": "pixel", "log_bin": False, "color_weight": 0.5, "color_sigma": 10.0,
             "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0, "geometry_weight": 0.35,
@@ -140,12 +140,14 @@ DINOV2_VITS14_FOCUS = Calibration(
     command=("python bench/focus_saliency.py --out runs/focus_saliency.json; affcorrs eval umdi --split intra "
              "--backbone dinov2_vits14_focus --calibration loco (fits this grid on all pairs and per held-out "
              "class)"),
-    commit="df450c2 (foreground); the matching grid in this session (issue 14)",
+    commit="df450c2 (foreground); f0bd262 (matching grid, fitted on 2026-12-15)",
     in_sample={"cls_attention_best_threshold_0.04": 0.665, "saliency_head_best_threshold_0.55": 0.756,
-               "rgbd_foreground": 0.843, "image_foreground": 0.808},
-    held_out={"cls_attention": 0.665, "saliency_head": 0.756,
+               "rgbd_foreground": 0.843, "image_foreground": 0.808,
+               "intra_mean_iou": 0.751, "inter_mean_iou": 0.622},
+    held_out={"cls_attention": 0.665, "saliency_head": 0.756, "intra_mean_iou": 0.749, "inter_mean_iou": 0.626,
               "how": "foreground thresholds chosen leave-one-class-out; the two pixel foregrounds have no fitted "
-                     "constant; the matching constants leave-one-class-out by --calibration loco"},
+                     "constant; the matching constants leave-one-class-out (--calibration loco; 11 of the 16 "
+                     "folds pick the all-pairs point)"},
     notes=("'pixel' = the RGB-D foreground when a depth image is given (0.843), else the image-only one "
            "(0.808); both beat the CLS attention and the saliency head. The cue and geometry constants start "
            "from vgg16_hed's; layer 11 key facet without log-binning, not searched; the CRF kernels are "
