@@ -73,7 +73,7 @@ def main() -> int:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", 0)) or os.cpu_count() or 1)
 
     samples = umdi.load_dataset(args.data)
     presence = umdi.affordance_presence(samples)
