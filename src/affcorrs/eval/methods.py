@@ -135,6 +135,18 @@ class _PatchMarksMethod(Method):
     """A method whose prediction is a set of marked target patches (``footprint``: how a
     marked patch becomes pixels, :func:`baselines.marks_to_mask`)."""
 
+    @staticmethod
+    def part_patches(feats: Any, masks: Mapping[str, np.ndarray]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        """Part -> its ``(N,)`` bool support patches, and part -> why it has none."""
+        queries, notes = {}, {}
+        for a, m in masks.items():
+            q = pixel_to_patch_mask(torch.from_numpy(m), feats.grid)
+            if bool(q.any()):
+                queries[a] = q
+            else:
+                notes[a] = "support part smaller than one patch"
+        return queries, notes
+
     def __init__(self, footprint: str = "cell") -> None:
         if footprint not in baselines.FOOTPRINTS:
             raise InputError(f"unknown footprint {footprint!r}", f"choose one of {', '.join(baselines.FOOTPRINTS)}")
@@ -149,14 +161,8 @@ class NearestNeighbourMethod(_PatchMarksMethod):
 
     def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
-        parts, notes = {}, {}
-        for a, m in masks.items():
-            q = pixel_to_patch_mask(torch.from_numpy(m), feats.grid)
-            if bool(q.any()):
-                parts[a] = feats.desc[q]
-            else:
-                notes[a] = "support part smaller than one patch"
-        return parts, notes
+        queries, notes = self.part_patches(feats, masks)
+        return {a: feats.desc[q] for a, q in queries.items()}, notes
 
     def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
@@ -195,17 +201,11 @@ class CoPartMethod(_PatchMarksMethod):
             fg = pixel_to_patch_mask(torch.from_numpy(obj), feats.grid)
         else:
             fg = runner.model.prepare_target(feats, depth=depth).foreground
-        queries = {a: pixel_to_patch_mask(torch.from_numpy(m), feats.grid) for a, m in masks.items()}
+        queries, notes = self.part_patches(feats, masks)
         for q in queries.values():
             fg = fg | q
         desc = feats.desc[fg]
-        parts, notes = {}, {}
-        for a, q in queries.items():
-            if bool(q.any()):
-                parts[a] = (desc, q[fg])
-            else:
-                notes[a] = "support part smaller than one patch"
-        return parts, notes
+        return {a: (desc, q[fg]) for a, q in queries.items()}, notes
 
     def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
