@@ -681,6 +681,7 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
     bar = tqdm(total=len(todo), desc=f"umdi {es.split} {es.method}", unit="pair", file=sys.stderr,
                disable=not show or not todo, dynamic_ncols=True)
     runner = None
+    done = 0  # rows of this call (stats.n_new counts every fold's)
     if n_workers <= 1:
         runner = PairRunner({s.name: s for s in run.samples}, model=run.model, **runner_args)
         events: Iterator[tuple[str, Any]] = runner.run(list(groups.items()))
@@ -698,15 +699,16 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
             if kind != "row":
                 continue
             stats.n_new += 1
+            done += 1
             bar.update(1)
             now = time.perf_counter()
-            if (stats.n_new % log_every == 0 and now - t_log >= 5.0) or stats.n_new == len(todo):
+            if (done % log_every == 0 and now - t_log >= 5.0) or done == len(todo):
                 t_log = now
                 el = now - t_run
-                eta = el / stats.n_new * (len(todo) - stats.n_new)
+                eta = el / done * (len(todo) - done)
                 log.log(logging.DEBUG if not bar.disable else logging.INFO,
-                        "%d/%d pairs (%.2f pairs/s, elapsed %s, ETA %s)", stats.n_new, len(todo),
-                        stats.n_new / max(el, 1e-9), _hms(el), _hms(eta))
+                        "%d/%d pairs (%.2f pairs/s, elapsed %s, ETA %s)", done, len(todo),
+                        done / max(el, 1e-9), _hms(el), _hms(eta))
     if runner is not None:
         stats.add(runner.timer.stages, runner.counts, runner.fg_sources)
 
