@@ -46,10 +46,9 @@ def _tiny_vit_registered():
 @pytest.fixture(scope="session")
 def tiny_vit_file(tmp_path_factory):
     """A random tiny ViT/8 (``helpers.models``) saved once per session as a bare state dict."""
-    import timm
+    from affcorrs.backbones.vit_model import create
 
-    torch.manual_seed(0)
-    m = timm.create_model("vit_small_patch8_224", pretrained=False, num_classes=0, **TINY_TIMM)
+    m = create("vit_small_patch8_224", seed=0, **TINY_TIMM)  # timm's init: the weights timm would draw
     p = tmp_path_factory.mktemp("w") / "tiny_vit.pth"
     torch.save(m.state_dict(), p)
     return p
@@ -58,10 +57,9 @@ def tiny_vit_file(tmp_path_factory):
 @pytest.fixture(scope="session")
 def dino_file(tmp_path_factory):
     """A random ViT-S/8 saved in the official DINO layout (bare backbone state dict)."""
-    import timm
+    from affcorrs.backbones.vit_model import create
 
-    torch.manual_seed(0)
-    m = timm.create_model("vit_small_patch8_224.dino", pretrained=False, num_classes=0)
+    m = create("vit_small_patch8_224", seed=0)
     p = tmp_path_factory.mktemp("w") / "dino_deitsmall8_pretrain.pth"
     torch.save(m.state_dict(), p)
     return p

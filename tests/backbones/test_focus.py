@@ -1,4 +1,4 @@
-"""dinov2_vits14_focus: ONNX (Hugging Face Dinov2 layout) -> timm conversion, caching, provenance."""
+"""dinov2_vits14_focus: ONNX (Hugging Face Dinov2 layout) -> timm-layout conversion, caching, provenance."""
 
 from __future__ import annotations
 
@@ -74,11 +74,10 @@ def test_conversion_maps_every_tensor_exactly(tmp_path: Path) -> None:
     assert torch.equal(sd["blocks.0.attn.qkv.bias"], torch.cat(
         [t(a[f"backbone.encoder.layer.0.attention.attention.{n}.bias"]) for n in ("query", "key", "value")]))
     assert torch.equal(sd["blocks.1.ls2.gamma"], t(a["backbone.encoder.layer.1.layer_scale2.lambda1"]))
-    # the result loads into timm's model of that shape with strict keys
-    import timm
+    # the result loads into the model of timm's layout of that shape with strict keys
+    from affcorrs.backbones.vit_model import create
 
-    m = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, embed_dim=D, depth=BLOCKS,
-                          num_heads=2, img_size=14 * GRID)
+    m = create("vit_small_patch14_dinov2", seed=0, embed_dim=D, depth=BLOCKS, num_heads=2, img_size=14 * GRID)
     m.load_state_dict(sd, strict=True)
 
 
@@ -99,10 +98,10 @@ needs_wheel = pytest.mark.skipif(find_focus_onnx() is None,
 @needs_wheel
 def test_real_conversion_matches_onnxruntime_and_is_cached(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     ort = pytest.importorskip("onnxruntime")
-    import timm
     from safetensors.torch import load_file
 
     from affcorrs.backbones import create
+    from affcorrs.backbones.vit_model import create as create_vit
 
     monkeypatch.setenv("AFFCORRS_CACHE", str(tmp_path / "cache"))
     src = find_focus_onnx()
@@ -120,7 +119,7 @@ def test_real_conversion_matches_onnxruntime_and_is_cached(tmp_path: Path, monke
     sess = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"])
     x = np.random.default_rng(0).standard_normal((1, 3, 518, 518)).astype(np.float32)
     ref = sess.run([name], {"input_image": x})[0]
-    tm = timm.create_model("vit_small_patch14_dinov2", pretrained=False, num_classes=0, img_size=518)
+    tm = create_vit("vit_small_patch14_dinov2", seed=0, img_size=518)
     tm.load_state_dict(load_file(str(st)), strict=True)
     with torch.no_grad():
         ours = tm.eval().forward_features(torch.from_numpy(x)).numpy()

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from affcorrs import backbones
-from affcorrs.backbones.vit import _finish_block
+from affcorrs.backbones.vit_model import create
 from affcorrs.errors import WeightsError
 
 VITS = ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vits14_reg"]
@@ -35,23 +35,30 @@ def test_one_pass_equals_separate_passes(vit):
     assert torch.allclose(both.maps[5], only5.maps[5], atol=1e-5)
 
 
-def test_token_facet_equals_timm_forward():
+def test_token_facet_equals_the_model_forward():
     vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
     x = torch.rand(3, 32, 32)
     out = vit.extract(x, (11,), "token", saliency=False)
     xn = ((x - vit.mean) / vit.std)[None]
-    ref = vit.model.forward_features(xn)  # stride 8 = native: timm's own forward (final norm applied)
+    ref = vit.model.forward_features(xn)  # stride 8 = native: the model's plain forward (final norm applied)
     ours = vit.model.norm(out.maps[11].reshape(1, -1, 384))
     assert torch.allclose(ours, ref[:, 1:], atol=1e-4)
 
 
-def test_finish_block_matches_block():
-    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+def test_block_is_prenorm_attention_and_mlp():
+    vit = backbones.create("dinov2_vits14", "random", stride=14, bf16=False)
     blk = vit.model.blocks[3]
-    x = torch.randn(1, 17, 384)
-    y = blk.norm1(x)
     with torch.no_grad():
-        assert torch.allclose(_finish_block(blk, x, y, blk.attn.qkv(y), 6), blk(x), atol=1e-5)
+        blk.ls1.gamma.uniform_(0.5, 1.5)  # random init has gamma = 1e-5: make the branches count
+        blk.ls2.gamma.uniform_(0.5, 1.5)
+        x = torch.randn(2, 17, 384)
+        q, k, v = blk.attn.qkv(torch.nn.functional.layer_norm(x, (384,), blk.norm1.weight, blk.norm1.bias, 1e-6)) \
+            .reshape(2, 17, 3, 6, 64).permute(2, 0, 3, 1, 4)
+        a = ((q @ k.transpose(-1, -2)) * 64 ** -0.5).softmax(-1) @ v
+        h = x + blk.ls1.gamma * blk.attn.proj(a.transpose(1, 2).reshape(2, 17, 384))
+        y = torch.nn.functional.layer_norm(h, (384,), blk.norm2.weight, blk.norm2.bias, 1e-6)
+        want = h + blk.ls2.gamma * blk.mlp.fc2(torch.nn.functional.gelu(blk.mlp.fc1(y)))
+        assert torch.allclose(blk(x), want, atol=1e-5)
 
 
 def test_saliency_is_cls_attention():
@@ -61,7 +68,7 @@ def test_saliency_is_cls_attention():
     # naive attention of the last block from its input
     m = vit.model
     with torch.no_grad():
-        h = m.norm_pre(m._pos_embed(m.patch_embed.proj(((x - vit.mean) / vit.std)[None]).permute(0, 2, 3, 1)))
+        h = m.embed(((x - vit.mean) / vit.std)[None])
         for b in m.blocks[:11]:
             h = b(h)
         qkv = m.blocks[11].attn.qkv(m.blocks[11].norm1(h)).reshape(1, -1, 3, 6, 64).permute(2, 0, 3, 1, 4)
@@ -96,10 +103,7 @@ def test_bf16_close_to_fp32():
 
 
 def _vits8_state(seed=0):
-    import timm
-
-    torch.manual_seed(seed)
-    return timm.create_model("vit_small_patch8_224.dino", pretrained=False, num_classes=0).state_dict()
+    return create("vit_small_patch8_224", seed=seed).state_dict()
 
 
 def test_load_official_layout(dino_file):

@@ -1,14 +1,14 @@
 """A test-only backbone: the layout of dino_vits8 (12 blocks, 6 heads, patch 8) at width 48.
 
 Its random checkpoint is ~1 MB instead of the 87 MB of a real ViT-S/8, so tests that
-only need *a* ViT go through the real loading code (timm, ``weights_only`` state dict)
-quickly.  ``tests/conftest.py`` registers it for the whole session.
+only need *a* ViT go through the real loading code (``weights_only`` state dict, strict
+keys) quickly.  ``tests/conftest.py`` registers it for the whole session.
 """
 
 from __future__ import annotations
 
 TINY_VIT = "test_vit_tiny"
-TINY_TIMM = {"embed_dim": 48, "num_heads": 6}  # over timm's vit_small_patch8_224
+TINY_TIMM = {"embed_dim": 48, "num_heads": 6}  # over the layout of timm's vit_small_patch8_224
 
 
 def register_tiny_vit() -> None:
