@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from functools import cached_property, lru_cache
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -188,18 +188,6 @@ class TransferResult:
         return {k: float(m.mean()) for k, m in self.masks.items()}
 
 
-@lru_cache(maxsize=1)
-def _timm_version() -> str | None:
-    """timm's version from its metadata: importing timm (and with it torchvision) would cost
-    about 200 MB of memory in a process that runs no ViT."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("timm")
-    except PackageNotFoundError:
-        return None
-
-
 def resolve_config(backbone: str, config: Config | Mapping[str, Any] | str | Path | None = None,
                    apply_calibration: bool = True) -> Config:
     """The config a model of ``backbone`` runs with.
@@ -301,7 +289,7 @@ class AffCorrs:
             "config": self.config.to_dict(),
             "calibration": calibration,
             "foreground_constants": foreground_constants(),
-            "versions": {"affcorrs": __version__, "torch": torch.__version__, "timm": _timm_version()},
+            "versions": {"affcorrs": __version__, "torch": torch.__version__},
         }
 
     # ------------------------------------------------------------------ features
