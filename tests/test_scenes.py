@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from helpers.synth import look_at, render_box
 
-from affcorrs.scenes import find_instances, part_match
+from affcorrs.scenes import (Instance, ObjectResult, PartMatch, SceneConfig, SupportPlane, buddy_shares, elongation,
+                             find_instances, object_decision, part_match, shape_ratio, skill_region)
 from affcorrs.skills import Camera
 
 
@@ -61,6 +62,101 @@ def test_likely_match_rule():
     assert not ok and "background energy" in why
     ok, why = part_match(0.2, 0.0625, 0)
     assert not ok and "no pixel" in why
+
+
+# --------------------------------------------------------------------------- the object-level rules
+
+
+def test_elongation_of_a_bar_a_square_and_degenerate_regions():
+    r, c = np.mgrid[0:40, 0:10]
+    # uniform grid of a x b points: variances (a^2 - 1) / 12 and (b^2 - 1) / 12
+    assert elongation(r.ravel(), c.ravel()) == pytest.approx(np.sqrt(1599 / 99), rel=1e-12)
+    assert elongation(c.ravel(), r.ravel()) == pytest.approx(np.sqrt(1599 / 99), rel=1e-12)  # rotation-free
+    assert elongation(3 * r.ravel() + 7, 3 * c.ravel() - 2) == pytest.approx(np.sqrt(1599 / 99), rel=1e-12)  # scale
+    q, k = np.mgrid[0:9, 0:9]
+    assert elongation(q.ravel(), k.ravel()) == pytest.approx(1.0, abs=1e-12)
+    assert elongation(np.arange(5), np.zeros(5)) is None  # a line has no second axis
+    assert elongation(np.array([1, 2]), np.array([1, 5])) is None
+
+
+def test_shape_ratio_is_symmetric():
+    assert shape_ratio(4.0, 2.0) == 2.0 and shape_ratio(2.0, 4.0) == 2.0 and shape_ratio(3.0, 3.0) == 1.0
+    assert shape_ratio(None, 2.0) is None and shape_ratio(2.0, None) is None
+
+
+def _unit(*v):
+    v = np.asarray(v, np.float32)
+    return v / np.linalg.norm(v)
+
+
+def test_buddy_shares_count_closed_cycles_and_instances_compete():
+    R = np.stack([_unit(1, 0, 0), _unit(0, 1, 0), _unit(0, 0, 1)])
+    query = np.array([True, True, False])
+    A = _unit(1, 0, 0)[None]            # e1 exactly: support patch 0 goes here and comes back to the part
+    B = _unit(0, 1, 0.1)[None]          # near e2: patch 1 goes here, its nearest support patch is e2 (part)
+    assert buddy_shares(R, query, [A, B]) == ([0.5, 0.5], [1, 1])
+    C = _unit(0, 1, 0)[None]            # e2 exactly: takes patch 1 from B
+    assert buddy_shares(R, query, [A, B, C]) == ([0.5, 0.0, 0.5], [1, 0, 1])
+    D = _unit(0, 0.6, 0.8)[None]        # patch 1's nearest, but D's nearest support patch is e3 (not the part)
+    assert buddy_shares(R, query, [A, D]) == ([0.5, 0.0], [1, 0])
+    assert buddy_shares(R, query, [np.concatenate([A, B])]) == ([1.0], [2])  # one instance with both patches
+    assert buddy_shares(R, np.zeros(3, bool), [A, B]) == ([0.0, 0.0], [0, 0])
+    assert buddy_shares(R, query, []) == ([], [])
+
+
+def test_object_decision_rules():
+    yes, no = (True, None), (False, "no cluster scores above the background energy")
+    assert object_decision("shape", no, 1.0, 1.0, 2.5, 0.025) == no  # the likely-match verdict comes first
+    assert object_decision("shape", yes, 2.4, 0.0, 2.5, 0.025) == (True, None)
+    assert object_decision("shape", yes, 2.5, 0.0, 2.5, 0.025) == (True, None)  # the tolerance is inclusive
+    ok, why = object_decision("shape", yes, 2.6, 1.0, 2.5, 0.025)
+    assert not ok and "elongation ratio 2.60 > 2.5" in why
+    ok, why = object_decision("shape", yes, None, 1.0, 2.5, 0.025)
+    assert not ok and "no shape" in why
+    assert object_decision("likely-match", yes, 9.0, 0.0, 2.5, 0.025) == (True, None)  # the rule before
+    assert object_decision("likely-match", no, 1.0, 1.0, 2.5, 0.025) == no
+    assert object_decision("buddies", yes, 9.0, 0.025, 2.5, 0.025) == (True, None)
+    ok, why = object_decision("buddies", yes, 1.0, 0.02, 2.5, 0.025)
+    assert not ok and "share 0.020 < 0.025" in why
+    assert not object_decision("shape+buddies", yes, 1.0, 0.02, 2.5, 0.025)[0]
+    assert not object_decision("shape+buddies", yes, 3.0, 0.5, 2.5, 0.025)[0]
+    assert object_decision("shape+buddies", yes, 2.0, 0.5, 2.5, 0.025) == (True, None)
+    with pytest.raises(ValueError, match="object_rule"):
+        object_decision("votes", yes, 1.0, 1.0, 2.5, 0.025)
+    with pytest.raises(ValueError, match="object_rule"):
+        SceneConfig(object_rule="votes")
+    with pytest.raises(ValueError, match="factor"):
+        SceneConfig(shape_tolerance=0.5)
+    assert SceneConfig().object_rule == "shape" and SceneConfig().shape_tolerance == 2.5
+
+
+def test_grasp_acts_on_the_standing_pixels_of_its_region():
+    height = np.zeros((20, 30))
+    height[5:15, 0:10] = 0.02                     # a handle standing 2 cm above the table
+    plane = SupportPlane(height, np.ones((20, 30), bool), 0.004)
+    region = np.zeros((20, 30), bool)
+    region[5:15, 0:25] = True                     # the handle and a flat blade beside it
+    cfg = SceneConfig(min_instance_px=150)        # at least 150 / 4 standing pixels
+    assert (skill_region("grasp", region, plane, cfg) == (region & (height > 0))).all()
+    assert skill_region("grasp", region, plane, cfg).sum() == 100
+    assert skill_region("contain", region, plane, cfg) is region
+    assert skill_region("grasp", region, None, cfg) is region
+    assert skill_region("grasp", region, plane, SceneConfig(min_instance_px=150, grasp_standing=False)) is region
+    few = np.zeros((20, 30), bool)
+    few[5:7, 8:25] = True                         # 4 standing pixels of 34: a flat object, the whole region
+    assert skill_region("grasp", few, plane, cfg) is few
+
+
+def test_object_result_records_the_decision_quantities():
+    m = np.zeros((4, 4), bool)
+    m[1:3, 1:3] = True
+    pm = PartMatch(m, np.zeros((4, 4), np.float32), 0.1, 0.0625, True, None, "grasp", full_best_score=0.3,
+                   full_pixels=4, likely_match=True, elongation=1.0, support_elongation=3.7, shape_ratio=3.7,
+                   buddy_share=0.25, buddies=7, skill_pixels=3)
+    d = ObjectResult(Instance(0, m, (1, 1, 3, 3), 0.02, "depth"), {"grasp": pm}, True, None, 1).to_dict()
+    g = d["parts"]["grasp"]
+    assert (g["likely_match"], g["elongation"], g["support_elongation"], g["shape_ratio"]) == (True, 1.0, 3.7, 3.7)
+    assert (g["buddy_share"], g["buddies"], g["skill_pixels"], g["full_model_pixels"], g["pixels"]) == (0.25, 7, 3, 4, 4)
 
 
 # --------------------------------------------------------------------------- UMD_i composites

@@ -28,7 +28,15 @@ corresponding object is used and no distractor is touched.  This module
    onto the handle (``P_TQ`` near 1): place says *where* the part is on an object that
    corresponds, never *whether* it corresponds.  The masks still come from the full model.
    For a model without the geometry term both are the same scores.  ``decision="scores"``
-   uses the full model's scores (measured for comparison in ``bench/skills_composites.py``);
+   uses the full model's scores (measured for comparison in ``bench/skills_composites.py``).
+   On top of it, the object-level test of ``SceneConfig.object_rule`` (:func:`object_decision`):
+   by default (``"shape"``) the part's transferred region must have the support part's shape
+   (:func:`elongation` within a factor ``shape_tolerance``), since appearance alone scores a
+   smooth ball like a handle; the joint best-buddy share of the scene (:func:`buddy_shares`,
+   the support part's patches competing for every instance's patches) is recorded and can
+   decide too (``"buddies"``, ``"shape+buddies"``); ``"likely-match"`` is the rule alone.
+   A ``grasp`` acts on the region's pixels standing above the support plane
+   (:func:`skill_region`);
 4. orders the accepted objects for execution: highest first (the paper's "next grasp" is the
    object with the highest point), by the 95th percentile of height above the support plane;
    without depth, by the best part score.
@@ -47,9 +55,9 @@ from .errors import InputError, SkillError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Instance", "ObjectResult", "PartMatch", "SceneConfig", "SceneResult", "SceneSupport", "SupportPlane",
-           "decision_model", "find_instances", "fit_support_plane", "part_match", "prepare_scene_support",
-           "transfer_scene"]
+__all__ = ["OBJECT_RULES", "Instance", "ObjectResult", "PartMatch", "SceneConfig", "SceneResult", "SceneSupport",
+           "SupportPlane", "buddy_shares", "decision_model", "elongation", "find_instances", "fit_support_plane",
+           "object_decision", "part_match", "skill_region", "prepare_scene_support", "shape_ratio", "transfer_scene"]
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,21 @@ class SceneConfig:
             ``max(0.004, 3.5 robust sigmas of the plane residuals)``.
         max_height_m: points higher than this above the plane are not objects (hands, arms).
         order_quantile: quantile of an instance's heights used as its top (robust maximum).
+        object_rule: the object-level decision on top of the likely-match rule (see
+            :func:`object_decision`): ``"shape"`` (default: the part's transferred region must
+            have the support part's shape, its elongation within a factor ``shape_tolerance``),
+            ``"likely-match"`` (the likely-match rule alone, the rule before the shape test),
+            ``"buddies"`` (the part's joint best-buddy share on the object at least
+            ``min_buddy_share``) or ``"shape+buddies"`` (both).  Every rule's quantities are
+            computed and recorded whichever decides.
+        shape_tolerance: largest factor between the elongation of the transferred region and
+            the support part's (chosen on the development seeds of ``affcorrs sim``; README
+            "The robot experiment in simulation").
+        min_buddy_share: smallest joint best-buddy share of an object (``"buddies"`` rules;
+            chosen on the same development seeds).
+        grasp_standing: a ``grasp`` skill acts on the region's pixels that stand above the
+            support plane (a top grasp cannot close on a blade lying flat on the table), when
+            there are at least ``min_instance_px / 4`` of them; False = on the whole region.
     """
 
     min_instance_frac: float = 0.002
@@ -75,6 +98,20 @@ class SceneConfig:
     height_margin_m: float | None = None
     max_height_m: float = 0.5
     order_quantile: float = 0.95
+    object_rule: str = "shape"
+    shape_tolerance: float = 2.5
+    min_buddy_share: float = 0.025
+    grasp_standing: bool = True
+
+    def __post_init__(self) -> None:
+        if self.object_rule not in OBJECT_RULES:
+            raise ValueError(f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}")
+        if not self.shape_tolerance >= 1.0:
+            raise ValueError(f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}")
+
+
+#: The object-level rules of :class:`SceneConfig` (``object_rule``).
+OBJECT_RULES = ("shape", "likely-match", "buddies", "shape+buddies")
 
 
 @dataclass
@@ -125,6 +162,13 @@ class PartMatch:
         skill_error: the SkillError message when the skill could not act.
         full_best_score, full_pixels: the full model's best cluster score and mask pixels on
             the object (the evidence of ``decision="scores"``, kept for comparison).
+        likely_match: the likely-match rule's verdict (:func:`part_match`) alone.
+        elongation: :func:`elongation` of the full model's region on the object (None: empty).
+        support_elongation: :func:`elongation` of the support part's patches.
+        shape_ratio: the larger of the two elongations over the smaller (None: empty region).
+        buddy_share: the joint best-buddy share of the object (:func:`buddy_shares`).
+        buddies: the number of support-part patches behind that share.
+        skill_pixels: pixels the skill acted on (``grasp_standing`` may keep fewer than ``pixels``).
     """
 
     mask: np.ndarray
@@ -138,6 +182,13 @@ class PartMatch:
     skill_error: str | None = None
     full_best_score: float | None = None
     full_pixels: int = 0
+    likely_match: bool | None = None
+    elongation: float | None = None
+    support_elongation: float | None = None
+    shape_ratio: float | None = None
+    buddy_share: float | None = None
+    buddies: int | None = None
+    skill_pixels: int | None = None
 
     @property
     def pixels(self) -> int:
@@ -163,7 +214,10 @@ class ObjectResult:
             "accepted": self.accepted, "reason": self.reason, "order": self.order,
             "parts": {n: {"accepted": p.accepted, "reason": p.reason, "pixels": p.pixels,
                           "best_score": p.best_score, "background_energy": p.background_energy,
-                          "full_model_best_score": p.full_best_score,
+                          "full_model_best_score": p.full_best_score, "full_model_pixels": p.full_pixels,
+                          "likely_match": p.likely_match, "elongation": p.elongation,
+                          "support_elongation": p.support_elongation, "shape_ratio": p.shape_ratio,
+                          "buddy_share": p.buddy_share, "buddies": p.buddies, "skill_pixels": p.skill_pixels,
                           "skill": p.skill, "skill_output": p.skill_output, "skill_error": p.skill_error}
                       for n, p in self.parts.items()},
         }
@@ -354,6 +408,110 @@ def part_match(best_score: float, background_energy: float, mask_pixels: int) ->
     return True, None
 
 
+def elongation(rows: np.ndarray, cols: np.ndarray) -> float | None:
+    """Shape of a region, invariant to scale, rotation and translation: ``sqrt(l1 / l2)`` of
+    the covariance eigenvalues ``l1 >= l2`` of its point coordinates (1 = no preferred axis,
+    a disc or a square; 4 = a 4:1 bar).  None for fewer than 3 points or a degenerate line."""
+    r = np.asarray(rows, np.float64)
+    c = np.asarray(cols, np.float64)
+    if r.size < 3:
+        return None
+    X = np.stack([r - r.mean(), c - c.mean()], 1)
+    lo, hi = np.linalg.eigvalsh(X.T @ X / len(X))
+    if not lo > 1e-12:
+        return None
+    return float(np.sqrt(hi / lo))
+
+
+def shape_ratio(region: float | None, support: float | None) -> float | None:
+    """The larger of two elongations over the smaller (1 = the same shape); None if either is None."""
+    if region is None or support is None:
+        return None
+    return float(max(region, support) / min(region, support))
+
+
+def buddy_shares(support_desc: Any, query: Any, instance_desc: list[Any], chunk: int = 4096) -> tuple[list[float], list[int]]:
+    """The joint best-buddy share of every instance: the support part's patches compete for
+    the scene's patches (the paper's cyclic consistency, Section 3.1, at patch level).
+
+    A support-part patch ``q`` goes to its most similar patch ``t`` among the foreground
+    patches of *all* instances together; it counts for the instance owning ``t`` when the
+    cycle closes, i.e. ``t``'s most similar patch in the whole support image is a part patch.
+    An instance's share is its count over the number of part patches, so the shares of a
+    scene sum to at most 1 and a distractor that only looks like the part a little loses its
+    patches to the objects that look like it more.
+
+    Args:
+        support_desc: ``(N_R, D)`` unit-norm descriptors of every support patch.
+        query: ``(N_R,)`` bool the part's patches.
+        instance_desc: per instance ``(N_i, D)`` unit-norm descriptors of its foreground patches.
+
+    Returns:
+        (shares, counts), one per instance.
+    """
+    import torch
+
+    R = torch.as_tensor(support_desc, dtype=torch.float32)
+    Q = torch.as_tensor(query, dtype=torch.bool)
+    n_q = int(Q.sum())
+    k = len(instance_desc)
+    if n_q == 0 or k == 0:
+        return [0.0] * k, [0] * k
+    T = torch.cat([torch.as_tensor(d, dtype=torch.float32) for d in instance_desc])
+    owner = torch.cat([torch.full((len(d),), i, dtype=torch.long) for i, d in enumerate(instance_desc)])
+    if len(T) == 0:
+        return [0.0] * k, [0] * k
+    Rq = R[Q]
+    best_t = torch.cat([(Rq[i:i + chunk] @ T.T).argmax(1) for i in range(0, len(Rq), chunk)])
+    uniq, inv = torch.unique(best_t, return_inverse=True)
+    back = (T[uniq] @ R.T).argmax(1)  # each reached scene patch -> its support patch
+    closes = Q[back][inv]
+    counts = torch.bincount(owner[best_t][closes], minlength=k)
+    return [float(c) / n_q for c in counts.tolist()], [int(c) for c in counts.tolist()]
+
+
+def object_decision(rule: str, likely: tuple[bool, str | None], ratio: float | None, share: float | None,
+                    tolerance: float, min_share: float) -> tuple[bool, str | None]:
+    """One part on one object: the likely-match verdict ``likely`` (:func:`part_match`), then
+    the object-level tests of ``rule`` (:data:`OBJECT_RULES`).
+
+    ``shape``: the region's elongation and the support part's agree within the factor
+    ``tolerance`` (``ratio`` <= ``tolerance``; an empty region fails).  ``buddies``: the
+    joint best-buddy ``share`` is at least ``min_share``.  ``likely-match``: no further test.
+    """
+    if rule not in OBJECT_RULES:
+        raise ValueError(f"object_rule must be one of {list(OBJECT_RULES)}, not {rule!r}")
+    ok, why = likely
+    if not ok:
+        return ok, why
+    if "shape" in rule and (ratio is None or ratio > tolerance):
+        return False, ("the region has no shape to compare" if ratio is None else
+                       f"the region's shape differs from the support part's (elongation ratio {ratio:.2f} "
+                       f"> {tolerance:g})")
+    if "buddies" in rule and not (share is not None and share >= min_share):
+        return False, (f"too few of the support part's patches are best buddies on it (share {share or 0.0:.3f} "
+                       f"< {min_share:g})")
+    return True, None
+
+
+def skill_region(skill: str, mask: np.ndarray, plane: SupportPlane | None, config: SceneConfig | None = None
+                 ) -> np.ndarray:
+    """The pixels of a part region a skill acts on.
+
+    A ``grasp`` (a top grasp, closing the fingers across the region) acts on the region's
+    pixels that stand above the support plane (``plane.height > plane.margin``): a blade or a
+    scoop lying flat on the table gives the fingers nothing to close on, and a region spread
+    from a handle onto a blade would otherwise put the grasp between the two.  When fewer than
+    ``min_instance_px / 4`` pixels stand (a flat object), or without a plane, or with
+    ``grasp_standing`` off, or for any other skill, the whole region.
+    """
+    cfg = config or SceneConfig()
+    if skill != "grasp" or plane is None or not cfg.grasp_standing:
+        return mask
+    standing = mask & plane.valid & (plane.height > plane.margin)
+    return standing if standing.sum() >= cfg.min_instance_px / 4 else mask
+
+
 def crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
     """The crop an object is transferred on: its ``(r0, c0, r1, c1)`` box grown by ``margin``
     times its longer side plus 8 px, clipped to the image ``shape``."""
@@ -431,6 +589,8 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
         sup, dmodel, dsup = support, None, None
     names = list(sup.parts)
     binding = dict(skills) if skills is not None else bind(names)
+    dsup_or_sup = sup if dsup is None else dsup
+    done: list[tuple[Instance, tuple[int, int, int, int], np.ndarray, Any, Any, Any]] = []
     objects: list[ObjectResult] = []
     for inst in instances:
         r0, c0, r1, c1 = crop_box(inst.bbox, (H, W), cfg.crop_margin)
@@ -442,28 +602,51 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
         try:
             # one backbone pass per object; each model clusters it in its own similarity
             feats = model.describe(crop, name=f"object {inst.id}", depth=cdepth)
-            res = model.transfer(sup, model.prepare_target(feats, cmask, depth=cdepth))
-            dec = res if dmodel is None else dmodel.transfer(dsup, dmodel.prepare_target(feats, cmask, depth=cdepth))
+            tgt = model.prepare_target(feats, cmask, depth=cdepth)
+            res = model.transfer(sup, tgt)
+            dtgt = tgt if dmodel is None else dmodel.prepare_target(feats, cmask, depth=cdepth)
+            dec = res if dmodel is None else dmodel.transfer(dsup, dtgt)
         except InputError as exc:  # e.g. an instance smaller than one patch at the load size
             reason = f"cannot transfer to this object: {exc.message}"
             objects.append(ObjectResult(inst, {}, False, reason))
             continue
+        done.append((inst, (r0, c0, r1, c1), cmask, res, dec, feats.desc[dtgt.foreground].clone()))
+        objects.append(ObjectResult(inst, {}, False, None))
+    # the object-level tests: the support part's shape, the joint best buddies of the scene
+    grid_c = dsup_or_sup.features.grid.centers().numpy()
+    shares: dict[str, tuple[list[float], list[int]]] = {}
+    sup_elong: dict[str, float | None] = {}
+    for n in names:
+        q = dsup_or_sup.parts[n].query
+        qn = q.numpy()
+        sup_elong[n] = elongation(grid_c[qn, 0], grid_c[qn, 1])
+        shares[n] = buddy_shares(dsup_or_sup.desc.app, q, [d[5] for d in done])
+    by_id = {o.instance.id: o for o in objects}
+    for j, (inst, (r0, c0, r1, c1), cmask, res, dec, _) in enumerate(done):
         parts: dict[str, PartMatch] = {}
         for n in names:
             full = np.zeros((H, W), bool)
             full[r0:r1, c0:c1] = res.masks[n] & cmask
             cs = np.asarray(dec.cluster_scores[n])
             best = float(cs.max()) if cs.size else 0.0
-            ok, why = part_match(best, float(dec.background_energy), int(full.sum()))
+            likely = part_match(best, float(dec.background_energy), int(full.sum()))
+            rr, cc = np.nonzero(full)
+            el = elongation(rr, cc)
+            ratio = shape_ratio(el, sup_elong[n])
+            share, count = shares[n][0][j], shares[n][1][j]
+            ok, why = object_decision(cfg.object_rule, likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share)
             fcs = np.asarray(res.cluster_scores[n])
             pm = PartMatch(full if ok else np.zeros((H, W), bool), res.scores[n].astype(np.float32), best,
                            float(dec.background_energy), ok, why, binding.get(n),
-                           full_best_score=float(fcs.max()) if fcs.size else 0.0, full_pixels=int(full.sum()))
+                           full_best_score=float(fcs.max()) if fcs.size else 0.0, full_pixels=int(full.sum()),
+                           likely_match=likely[0], elongation=el, support_elongation=sup_elong[n],
+                           shape_ratio=ratio, buddy_share=share, buddies=count)
             parts[n] = pm
         accepted = any(p.accepted for p in parts.values())
-        reason = None if accepted else "no likely match for any part: " + "; ".join(
+        reason = None if accepted else "no match for any part: " + "; ".join(
             f"{n}: {p.reason}" for n, p in parts.items())
-        objects.append(ObjectResult(inst, parts, accepted, reason))
+        o = by_id[inst.id]
+        o.parts, o.accepted, o.reason = parts, accepted, reason
     t2 = time.perf_counter()
     # skills
     for o in objects:
@@ -473,8 +656,10 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
             if depth_m is None or camera is None:
                 p.skill_error = "no depth or camera: skills need both"
                 continue
+            act = skill_region(p.skill, p.mask, plane, cfg)
+            p.skill_pixels = int(act.sum())
             try:
-                out = run_skill(p.skill, p.mask, np.asarray(depth_m, np.float64) / camera.depth_scale, camera,
+                out = run_skill(p.skill, act, np.asarray(depth_m, np.float64) / camera.depth_scale, camera,
                                 part=f"{n} of object {o.instance.id}", config=skill_config)
                 p.skill_output = out.to_dict()
             except SkillError as exc:

@@ -93,6 +93,25 @@ def test_table_md_has_the_papers_rows_and_ours(tmp_path):
     assert (tmp_path / "table.md").read_text() == text
 
 
+def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
+    import argparse
+
+    from affcorrs.scenes import OBJECT_RULES
+    from affcorrs.sim.cli import add_sim_parser
+
+    ap = argparse.ArgumentParser()
+    add_sim_parser(ap.add_subparsers(dest="cmd"))
+    run = ["sim", "run", "--skill", "grasp", "--setting", "multiple", "--out", "x"]
+    a = ap.parse_args(run)
+    assert (a.object_rule, a.grasp_region) == ("shape", "standing")
+    for rule in OBJECT_RULES:
+        assert ap.parse_args(run + ["--object-rule", rule, "--grasp-region", "whole"]).object_rule == rule
+    s = {"skill": "grasp", "setting": "multiple", "method": "affcorrs", "backbone": "vgg16_hed", "seed": 1,
+         "trials": 10, "successes": 9, "rate": 0.9, "wilson95": [0.596, 0.982], "failure_modes": {}}
+    text = write_table(tmp_path, [s], 1.0, provenance={"scene_config": {"object_rule": "shape"}})
+    assert "| sim: AffCorrs (vgg16_hed, weights: -, object rule shape), seed 1, 10 trials | - | 0.90 (9/10)" in text
+
+
 def test_a_trial_is_deterministic_in_its_seed():
     pytest.importorskip("pybullet")
     from affcorrs.sim.trials import SimContext, run_trial

@@ -27,6 +27,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--object-rule", default="shape", choices=("shape", "likely-match", "buddies", "shape+buddies"),
+                   help="affcorrs' object-level decision (SceneConfig.object_rule; default shape: the likely-match "
+                        "rule and the support part's shape; likely-match: the rule alone, as before)")
+    p.add_argument("--grasp-region", default="standing", choices=("standing", "whole"),
+                   help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
+                        "standing: those above the table plane; whole: all, as before)")
     p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
@@ -64,6 +70,21 @@ def _model(args):
     return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
 
 
+def _context(args, model):
+    """The SimContext of a run: the model and affcorrs' scene config from the flags."""
+    from ..scenes import SceneConfig
+    from .trials import SimContext
+
+    return SimContext.create(model=model, scene_config=SceneConfig(object_rule=args.object_rule,
+                                                                  grasp_standing=args.grasp_region == "standing"))
+
+
+def _provenance(ctx, model) -> dict | None:
+    from dataclasses import asdict
+
+    return None if model is None else {**model.provenance(), "scene_config": asdict(ctx.scene_config)}
+
+
 def run_cell(ctx, skill: str, setting: str, method: str, trials: int, seed: int, out: Path, backbone: str | None,
              pictures: bool = True, provenance: dict | None = None) -> dict:
     from tqdm import tqdm
@@ -96,13 +117,11 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         from ..errors import InputError
 
         raise InputError("affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)") from None
-    from .trials import SimContext
-
     model = _model(args) if args.method == "affcorrs" else None
-    ctx = SimContext.create(model=model)
+    ctx = _context(args, model)
     try:
         s = run_cell(ctx, args.skill, args.setting, args.method, args.trials, args.seed, Path(args.out), args.backbone,
-                     not args.no_pictures, model.provenance() if model is not None else None)
+                     not args.no_pictures, _provenance(ctx, model))
     finally:
         ctx.close()
     print(f"{args.skill} {args.setting} {args.method}: {s['successes']}/{s['trials']} = {s['rate']:.2f} "
@@ -113,7 +132,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
 def cmd_sim_table(args: argparse.Namespace) -> int:
     from ..errors import InputError
     from .report import CELLS, write_json, write_table
-    from .trials import METHODS, SimContext
+    from .trials import METHODS
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
@@ -125,8 +144,8 @@ def cmd_sim_table(args: argparse.Namespace) -> int:
                          f"the cells are {[f'{a}-{b}' for a, b in CELLS]}")
     t0 = time.perf_counter()
     model = _model(args) if "affcorrs" in methods else None
-    prov = model.provenance() if model is not None else None
-    ctx = SimContext.create(model=model)
+    ctx = _context(args, model)
+    prov = _provenance(ctx, model)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summaries = []

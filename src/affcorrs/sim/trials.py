@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SkillError
-from ..scenes import Instance, ObjectResult, PartMatch, SceneResult, find_instances
+from ..scenes import Instance, ObjectResult, PartMatch, SceneConfig, SceneResult, find_instances
 from ..skills.registry import run_skill
 from .camera import DEFAULT_CAMERA, Render, SimCamera
 from .objects import AFFORDANCE_PART
@@ -74,10 +74,12 @@ class SimContext:
     model: Any = None
     supports: dict[str, Any] = field(default_factory=dict)
     support_renders: dict[str, tuple[Render, np.ndarray]] = field(default_factory=dict)
+    scene_config: SceneConfig = field(default_factory=SceneConfig)  # of affcorrs' transfer_scene
 
     @classmethod
-    def create(cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA) -> "SimContext":
-        return cls(SimWorld.create(), camera, model)
+    def create(cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA,
+               scene_config: SceneConfig | None = None) -> "SimContext":
+        return cls(SimWorld.create(), camera, model, scene_config=scene_config or SceneConfig())
 
     def close(self) -> None:
         self.world.close()
@@ -94,7 +96,7 @@ def render_support(ctx: SimContext, skill: str) -> tuple[Render, np.ndarray, tup
     mask = r.mask(obj.body, obj.link_of(AFFORDANCE_PART[skill]))
     whole = r.mask(obj.body)
     rows, cols = np.nonzero(whole)
-    from ..scenes import SceneConfig, crop_box
+    from ..scenes import crop_box
 
     box = crop_box((rows.min(), cols.min(), rows.max() + 1, cols.max() + 1), whole.shape, SceneConfig().crop_margin)
     ctx.support_renders[skill] = (r, mask, box)
@@ -144,7 +146,7 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
         from ..scenes import transfer_scene
 
         return transfer_scene(ctx.model, prepare_support(ctx, skill), render.rgb, depth.astype(np.float32), cam,
-                              skills={skill: skill})
+                              skills={skill: skill}, config=ctx.scene_config)
     t0 = time.perf_counter()
     objects: list[ObjectResult] = []
     if method == "whole-object":
@@ -399,7 +401,8 @@ def failure_modes(skill, targets, distractors, used, attempted, mon, objects) ->
         if not insts:
             modes.append("target not segmented as an instance")
         elif not any(o.accepted for o, _ in insts):
-            modes.append("target rejected (no likely match)")
+            lm = [o.parts[skill].likely_match for o, _ in insts if skill in o.parts]
+            modes.append("target rejected (object-level test)" if any(lm) else "target rejected (no likely match)")
         elif not any(o.accepted and o.parts.get(skill) is not None and o.parts[skill].skill_output for o, _ in insts):
             modes.append("target's skill could not act (skill error)")
         elif t in attempted:
