@@ -128,6 +128,14 @@ def test_object_decision_rules():
     with pytest.raises(ValueError, match="factor"):
         SceneConfig(shape_tolerance=0.5)
     assert SceneConfig().object_rule == "shape" and SceneConfig().shape_tolerance == 2.5
+    # per skill: rule_by_skill decides its skills' parts, object_rule every other part
+    cfg = SceneConfig(rule_by_skill=(("contain", "shape+buddies"),))
+    assert (cfg.rule_for("contain"), cfg.rule_for("grasp"), cfg.rule_for(None)) == ("shape+buddies", "shape", "shape")
+    one = SceneConfig(object_rule="likely-match")
+    assert one.rule_for("contain") == one.rule_for("grasp") == "likely-match"
+    assert SceneConfig(rule_by_skill=(("grasp", "buddies"),)).rule_for("grasp") == "buddies"
+    with pytest.raises(ValueError, match="rule_by_skill"):
+        SceneConfig(rule_by_skill=(("contain", "votes"),))
 
 
 def test_grasp_acts_on_the_standing_pixels_of_its_region():

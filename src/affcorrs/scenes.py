@@ -80,7 +80,14 @@ class SceneConfig:
             ``"likely-match"`` (the likely-match rule alone, the rule before the shape test),
             ``"buddies"`` (the part's joint best-buddy share on the object at least
             ``min_buddy_share``) or ``"shape+buddies"`` (both).  Every rule's quantities are
-            computed and recorded whichever decides.
+            computed and recorded whichever decides.  It decides the parts whose skill has no
+            entry in ``rule_by_skill``.
+        rule_by_skill: ``(skill, rule)`` pairs: the object-level rule of the parts bound to
+            that skill, e.g. ``(("contain", "shape+buddies"),)`` (a mug's inside and a ball or
+            box top share their round shape, but not their best buddies: better on the
+            development seeds of ``affcorrs sim``, but it rejects a UMD_i bowl beside a mug,
+            README "The robot experiment in simulation"); default ``()``: ``object_rule``
+            for every part.
         shape_tolerance: largest factor between the elongation of the transferred region and
             the support part's (chosen on the development seeds of ``affcorrs sim``; README
             "The robot experiment in simulation").
@@ -99,13 +106,22 @@ class SceneConfig:
     max_height_m: float = 0.5
     order_quantile: float = 0.95
     object_rule: str = "shape"
+    rule_by_skill: tuple[tuple[str, str], ...] = ()
     shape_tolerance: float = 2.5
     min_buddy_share: float = 0.025
     grasp_standing: bool = True
 
+    def rule_for(self, skill: str | None) -> str:
+        """The object-level rule of a part bound to ``skill`` (``rule_by_skill``, else ``object_rule``)."""
+        return dict(self.rule_by_skill).get(skill, self.object_rule) if skill is not None else self.object_rule
+
     def __post_init__(self) -> None:
         if self.object_rule not in OBJECT_RULES:
             raise ValueError(f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}")
+        for pair in self.rule_by_skill:
+            if not (isinstance(pair, tuple) and len(pair) == 2 and pair[1] in OBJECT_RULES):
+                raise ValueError(f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, "
+                                 f"not {pair!r}")
         if not self.shape_tolerance >= 1.0:
             raise ValueError(f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}")
 
@@ -634,7 +650,7 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
             el = elongation(rr, cc)
             ratio = shape_ratio(el, sup_elong[n])
             share, count = shares[n][0][j], shares[n][1][j]
-            ok, why = object_decision(cfg.object_rule, likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share)
+            ok, why = object_decision(cfg.rule_for(binding.get(n)), likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share)
             fcs = np.asarray(res.cluster_scores[n])
             pm = PartMatch(full if ok else np.zeros((H, W), bool), res.scores[n].astype(np.float32), best,
                            float(dec.background_energy), ok, why, binding.get(n),

@@ -104,12 +104,30 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     run = ["sim", "run", "--skill", "grasp", "--setting", "multiple", "--out", "x"]
     a = ap.parse_args(run)
     assert (a.object_rule, a.grasp_region) == ("shape", "standing")
+    from affcorrs.errors import InputError
+    from affcorrs.sim.cli import _context, parse_object_rule
+
     for rule in OBJECT_RULES:
-        assert ap.parse_args(run + ["--object-rule", rule, "--grasp-region", "whole"]).object_rule == rule
+        assert parse_object_rule(ap.parse_args(run + ["--object-rule", rule]).object_rule) == {
+            "object_rule": rule, "rule_by_skill": ()}
+    assert parse_object_rule("shape,contain=shape+buddies") == {"object_rule": "shape",
+                                                                "rule_by_skill": (("contain", "shape+buddies"),)}
+    assert parse_object_rule("contain=buddies") == {"object_rule": "shape", "rule_by_skill": (("contain", "buddies"),)}
+    for bad in ("votes", "contain=votes", "shape,buddies", "=shape"):
+        with pytest.raises(InputError, match="--object-rule"):
+            parse_object_rule(bad)
+    ctx = _context(ap.parse_args(run + ["--object-rule", "shape,contain=shape+buddies"]), None)
+    try:
+        assert ctx.scene_config.rule_for("contain") == "shape+buddies" and ctx.scene_config.rule_for("grasp") == "shape"
+    finally:
+        ctx.close()
     s = {"skill": "grasp", "setting": "multiple", "method": "affcorrs", "backbone": "vgg16_hed", "seed": 1,
          "trials": 10, "successes": 9, "rate": 0.9, "wilson95": [0.596, 0.982], "failure_modes": {}}
     text = write_table(tmp_path, [s], 1.0, provenance={"scene_config": {"object_rule": "shape"}})
     assert "| sim: AffCorrs (vgg16_hed, weights: -, object rule shape), seed 1, 10 trials | - | 0.90 (9/10)" in text
+    text = write_table(tmp_path, [s], 1.0, provenance={"scene_config": {"object_rule": "shape", "rule_by_skill": [
+        ["contain", "shape+buddies"]]}})
+    assert "(vgg16_hed, weights: -, object rule contain: shape+buddies, else shape), seed 1" in text
 
 
 def test_a_trial_is_deterministic_in_its_seed():

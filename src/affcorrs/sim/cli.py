@@ -27,9 +27,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--object-rule", default="shape", choices=("shape", "likely-match", "buddies", "shape+buddies"),
-                   help="affcorrs' object-level decision (SceneConfig.object_rule; default shape: the likely-match "
-                        "rule and the support part's shape; likely-match: the rule alone, as before)")
+    p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
+                   help="affcorrs' object-level decision: a rule for every part (SceneConfig.object_rule), then "
+                        "optional per-skill rules (rule_by_skill), e.g. 'shape,contain=shape+buddies'; rules: "
+                        "shape (default: the likely-match rule and the support part's shape), likely-match (the "
+                        "rule alone, as before), buddies, shape+buddies")
     p.add_argument("--grasp-region", default="standing", choices=("standing", "whole"),
                    help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
                         "standing: those above the table plane; whole: all, as before)")
@@ -70,12 +72,39 @@ def _model(args):
     return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
 
 
+def parse_object_rule(text: str) -> dict:
+    """``--object-rule``: ``RULE[,SKILL=RULE...]`` -> SceneConfig's ``object_rule`` and ``rule_by_skill``.
+
+    Raises:
+        InputError: an unknown rule, or more than one rule without a skill.
+    """
+    from ..errors import InputError
+    from ..scenes import OBJECT_RULES
+
+    default, by = "shape", []
+    bare = 0
+    for item in (t.strip() for t in str(text).split(",")):
+        skill, _, rule = item.rpartition("=")
+        if rule not in OBJECT_RULES or (skill == "" and "=" in item):
+            raise InputError(f"--object-rule: {item!r} is not RULE or SKILL=RULE with a known rule",
+                             f"the rules are {list(OBJECT_RULES)}, e.g. --object-rule shape,contain=shape+buddies")
+        if skill:
+            by.append((skill, rule))
+        else:
+            bare += 1
+            default = rule
+    if bare > 1:
+        raise InputError(f"--object-rule: {text!r} names more than one rule for every part",
+                         "give one RULE, then SKILL=RULE entries")
+    return {"object_rule": default, "rule_by_skill": tuple(by)}
+
+
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
     from ..scenes import SceneConfig
     from .trials import SimContext
 
-    return SimContext.create(model=model, scene_config=SceneConfig(object_rule=args.object_rule,
+    return SimContext.create(model=model, scene_config=SceneConfig(**parse_object_rule(args.object_rule),
                                                                   grasp_standing=args.grasp_region == "standing"))
 
 

@@ -137,8 +137,10 @@ def write_table(out: Path, summaries: list[dict], seconds: float, paper_path: st
         by = {(s["skill"], s["setting"]): s for s in summaries if s["method"] == m}
         any_s = next(iter(by.values()))
         n = sorted({s["trials"] for s in by.values()})
-        rule = ((provenance or {}).get("scene_config") or {}).get("object_rule")
-        rtxt = f", object rule {rule}" if rule else ""
+        sc = (provenance or {}).get("scene_config") or {}
+        rule = sc.get("object_rule")
+        per_skill = ", ".join(f"{k}: {v}" for k, v in sc.get("rule_by_skill") or ())
+        rtxt = (f", object rule {per_skill}, else {rule}" if per_skill else f", object rule {rule}") if rule else ""
         desc = {"affcorrs": f"AffCorrs ({any_s['backbone']}, {wtxt}{rtxt})", "whole-object": "whole-object mask",
                 "oracle": "oracle (ground-truth part masks)"}.get(m, m)
         lines.append(f"| sim: {desc}, seed {any_s['seed']}, {'/'.join(map(str, n))} trials | " +
