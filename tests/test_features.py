@@ -51,3 +51,18 @@ def test_flip_average_makes_mirror_images_mirror_descriptors(tiny_vit_file) -> N
         h, w = a.grid.shape
         res[flip] = (a.desc.reshape(h, w, -1) - b.desc.reshape(h, w, -1).flip(1)).abs().max().item()
     assert res[True] < 1e-4 < res[False]
+
+
+def test_color_cue_takes_a_read_only_image_without_a_warning():
+    import warnings
+
+    from affcorrs.features import color_cue
+
+    img = np.random.RandomState(0).randint(0, 255, (64, 80, 3)).astype(np.uint8)
+    ro = img.copy()
+    ro.flags.writeable = False
+    grid = PatchGrid.for_image(256, 320, 8, 4)  # the grid of the image resized to load size 256
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = color_cue(ro, grid, Config())
+    assert torch.equal(out, color_cue(img, grid, Config())) and not ro.flags.writeable

@@ -244,7 +244,8 @@ def with_cues(layer_desc: torch.Tensor, color_z: torch.Tensor | None, relief_z: 
 def color_cue(image: np.ndarray, grid: PatchGrid, config: Config) -> torch.Tensor:
     """``(grid.n, E_c)`` colour embedding of ``(H, W, 3)`` uint8 ``image`` on ``grid``, exactly as
     :func:`describe` makes it (the image resized to ``config.load_size`` first)."""
-    x = torch.from_numpy(image).permute(2, 0, 1).float().div_(255)[None]
+    # a read-only array (e.g. a cached image) is copied: torch.from_numpy warns on it
+    x = torch.from_numpy(image if image.flags.writeable else image.copy()).permute(2, 0, 1).float().div_(255)[None]
     size = resized_shape(image.shape[0], image.shape[1], config.load_size)
     x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)[0]
     return color_embedding(patch_colors(x, grid), config.color_sigma, seed=config.seed)

@@ -105,7 +105,8 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     a = ap.parse_args(run)
     assert (a.object_rule, a.grasp_region) == ("shape", "standing")
     from affcorrs.errors import InputError
-    from affcorrs.sim.cli import _context, parse_object_rule
+    from affcorrs.cliargs import parse_object_rule
+    from affcorrs.sim.cli import _context
 
     for rule in OBJECT_RULES:
         assert parse_object_rule(ap.parse_args(run + ["--object-rule", rule]).object_rule) == {

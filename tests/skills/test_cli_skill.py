@@ -49,13 +49,14 @@ def _args(p, out, **over):
     ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
     ({"--camera": "badcam"}, "unknown key"),
     ({"--skill": "grasp=poke"}, "unknown skill"),
+    ({"--object-rule": "contain=votes"}, "--object-rule: 'contain=votes' is not RULE or SKILL=RULE"),
 ])
 def test_bad_inputs_exit_2_and_write_nothing(files, tmp_path, capsys, bad, match):
     (tmp_path / "badcam.json").write_text('{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "k1": 0}')
     over = {}
     for k, v in bad.items():
         over[k] = files[v] if v in files else (tmp_path / "badcam.json" if v == "badcam" else tmp_path / v if
-                                                k != "--skill" else v)
+                                                k not in ("--skill", "--object-rule") else v)
     out = tmp_path / "out"
     assert main(_args(files, out, **over)) == 2
     err = capsys.readouterr().err
@@ -68,6 +69,7 @@ def test_skill_run_writes_outputs(files, tmp_path):
     assert main(_args(files, out)) == 0
     info = json.loads((out / "skills.json").read_text())
     assert len(info["objects"]) == 2 and info["skills"] == {"grasp": "grasp"}
+    assert (info["decision"]["object_rule"], info["decision"]["rule_by_skill"]) == ("shape", [])
     for o in info["objects"]:
         assert set(o["bbox"]) == {"row0", "col0", "row1", "col1"}
         assert o["accepted"] == (o["reason"] is None)

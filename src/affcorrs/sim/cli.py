@@ -72,35 +72,9 @@ def _model(args):
     return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
 
 
-def parse_object_rule(text: str) -> dict:
-    """``--object-rule``: ``RULE[,SKILL=RULE...]`` -> SceneConfig's ``object_rule`` and ``rule_by_skill``.
-
-    Raises:
-        InputError: an unknown rule, or more than one rule without a skill.
-    """
-    from ..errors import InputError
-    from ..scenes import OBJECT_RULES
-
-    default, by = "shape", []
-    bare = 0
-    for item in (t.strip() for t in str(text).split(",")):
-        skill, _, rule = item.rpartition("=")
-        if rule not in OBJECT_RULES or (skill == "" and "=" in item):
-            raise InputError(f"--object-rule: {item!r} is not RULE or SKILL=RULE with a known rule",
-                             f"the rules are {list(OBJECT_RULES)}, e.g. --object-rule shape,contain=shape+buddies")
-        if skill:
-            by.append((skill, rule))
-        else:
-            bare += 1
-            default = rule
-    if bare > 1:
-        raise InputError(f"--object-rule: {text!r} names more than one rule for every part",
-                         "give one RULE, then SKILL=RULE entries")
-    return {"object_rule": default, "rule_by_skill": tuple(by)}
-
-
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
+    from ..cliargs import parse_object_rule
     from ..scenes import SceneConfig
     from .trials import SimContext
 

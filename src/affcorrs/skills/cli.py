@@ -74,15 +74,19 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
+                   help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
+                        "'shape,contain=shape+buddies'; rules: shape (default), likely-match, buddies, shape+buddies")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_skill)
 
 
 def cmd_skill(args: argparse.Namespace) -> int:
+    from ..cliargs import parse_object_rule
     from ..config import read_config_file
     from ..io import AtomicOutputDir, load_image, load_mask, save_json, save_mask_png, save_rgb_png
     from ..pipeline import AffCorrs
-    from ..scenes import prepare_scene_support, transfer_scene
+    from ..scenes import SceneConfig, prepare_scene_support, transfer_scene
     from .camera import load_camera, load_depth_m
     from .draw import draw_skills
     from .registry import bind
@@ -99,6 +103,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         parts = dict(args.part)
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
+    rules = parse_object_rule(args.object_rule)
     overrides = dict(args.skill)
     if len(overrides) != len(args.skill):
         raise InputError("a part is given two --skill bindings", "give each part one --skill")
@@ -136,7 +141,8 @@ def cmd_skill(args: argparse.Namespace) -> int:
 
         support_src = support_features(lib, model, entry)
     sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
-    scene = transfer_scene(model, sup, target, depth_m, camera, foreground=fg, skills=binding)
+    scene = transfer_scene(model, sup, target, depth_m, camera, foreground=fg, skills=binding,
+                           config=SceneConfig(**rules))
     figure = draw_skills(target, scene, camera)
 
     objects = [o.to_dict() for o in scene.objects]
@@ -146,9 +152,12 @@ def cmd_skill(args: argparse.Namespace) -> int:
         "camera": camera.to_dict(),
         "skills": binding,
         "decision": {"mode": args.decision,
+                     "object_rule": rules["object_rule"], "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
                      "rule": "a part matches an object when one of the object's target clusters scores above the "
-                             "background energy (the CRF's threshold) and its mask on the object is non-empty; "
-                             "an object matching no part is rejected"},
+                             "background energy (the CRF's threshold), its mask on the object is non-empty and it "
+                             "passes the object-level rule (shape: the region's elongation within a factor of the "
+                             "support part's; buddies: its joint best-buddy share); an object matching no part is "
+                             "rejected"},
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,
         "provenance": model.provenance(),
