@@ -58,8 +58,10 @@ def plan(samples, seed: int = 0) -> list[dict]:
 
 
 def run(job: dict, model, s_by_name, cache: dict) -> dict:
-    from affcorrs.scenes import prepare_scene_support, transfer_scene
+    from affcorrs.scenes import SceneConfig, object_decision, prepare_scene_support, transfer_scene
     from affcorrs.skills.composite import compose
+
+    sc = SceneConfig()
 
     aff = job["part"]
     key = (job["support"], aff)
@@ -85,8 +87,16 @@ def run(job: dict, model, s_by_name, cache: dict) -> dict:
         p = best.parts.get(aff) if found else None
         acc_app = bool(found and p is not None and p.accepted)
         acc_sc = bool(found and p is not None and p.full_best_score > p.background_energy and p.full_pixels > 0)
+        # the other object-level rules, from the same quantities (scenes.object_decision, one path)
+        acc_lm = bool(found and p is not None and p.likely_match)
+        acc_sb = bool(found and p is not None and object_decision(
+            "shape+buddies", (p.likely_match, None), p.shape_ratio, p.buddy_share, sc.shape_tolerance,
+            sc.min_buddy_share)[0])
         rows.append({"object": name, "true": name in job["true"], "found": found, "overlap": ov,
                      "accepted_appearance": acc_app, "accepted_scores": acc_sc,
+                     "accepted_likely_match": acc_lm, "accepted_shape_buddies": acc_sb,
+                     "shape_ratio": None if p is None else p.shape_ratio,
+                     "buddy_share": None if p is None else p.buddy_share,
                      "best_score_appearance": None if p is None else p.best_score,
                      "best_score_full": None if p is None else p.full_best_score,
                      "background_energy": None if p is None else p.background_energy,
@@ -98,9 +108,16 @@ def run(job: dict, model, s_by_name, cache: dict) -> dict:
             "seconds": secs}
 
 
+#: decisions reported: appearance = the default object rule (SceneConfig(): likely match on the
+#: appearance scores, then the shape test), scores = the likely-match rule on the full model's
+#: scores, likely_match = the likely-match rule alone (appearance), shape_buddies = the default
+#: plus the joint best-buddy share
+MODES = ("appearance", "scores", "likely_match", "shape_buddies")
+
+
 def summarise(results: list[dict]) -> dict:
     out = {}
-    for mode in ("appearance", "scores"):
+    for mode in MODES:
         k = f"accepted_{mode}"
         per = {}
         for aff in (*SKILL_PARTS, "all"):
@@ -168,7 +185,7 @@ def report(args, results: list[dict], seconds: float) -> int:
     save_json(args.out, {"command": " ".join(sys.argv), "backbone": args.backbone, "seed": args.seed,
                          "seconds": seconds, "summary": summary, "composites": results})
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-    for mode in ("appearance", "scores"):
+    for mode in MODES:
         for aff in (*SKILL_PARTS, "all"):
             v = summary[mode][aff]
             print(f"{mode:10s} {aff:8s} composites {v['composites']:3d}: true accepted {fmt(v['true_accepted'])} "
