@@ -95,15 +95,18 @@ class Calibration:
                 "fit_target_mask": self.fit_target_mask}
 
 
+#: ``vgg16_hed``'s fitted cue, matching and CRF constants (README "Calibration"); the other offline
+#: backbones start from (and, held out, mostly return to) the same point.
+VGG16_HED_POINT: dict[str, Any] = {
+    "color_weight": 0.5, "color_sigma": 10.0, "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
+    "geometry_weight": 0.35, "n_target_clusters": 40, "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
+    "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0, "crf_bilateral_compat": 3.0}
+
+
 #: ``vgg16_hed``'s calibration (README "Calibration").
 VGG16_HED = Calibration(
     values={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
-            "keypoint_layer": 9, "bf16": False, "color_weight": 0.5, "color_sigma": 10.0,
-            "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
-            "geometry_weight": 0.35, "n_target_clusters": 40,
-            "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
-            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
-            "crf_bilateral_compat": 3.0},
+            "keypoint_layer": 9, "bf16": False, **VGG16_HED_POINT},
     data=("UMD_i (94 samples): every intra-class (1606) and inter-class (6040) pair, dataset object "
           "masks as the target foreground, no CRF (score maps thresholded at the background energy)"),
     objective="mean of the intra- and inter-class mean IoU (each the mean over affordances)",
@@ -127,11 +130,7 @@ VGG16_HED = Calibration(
 #: refitted held out on the grid below (``affcorrs eval umdi --calibration loco``; README "The offline
 #: DINOv2 backbone"); ``values`` are the point fitted on all pairs (vgg16_hed's own point again).
 DINOV2_VITS14_FOCUS = Calibration(
-    values={"foreground": "pixel", "log_bin": False, "color_weight": 0.5, "color_sigma": 10.0,
-            "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0, "geometry_weight": 0.35,
-            "n_target_clusters": 40, "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
-            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
-            "crf_bilateral_compat": 3.0},
+    values={"foreground": "pixel", "log_bin": False, **VGG16_HED_POINT},
     data=("foreground: the 94 UMD_i images and their object masks; matching: every intra-class (1606) and "
           "inter-class (6040) pair, dataset object masks as the target foreground, no CRF"),
     objective=("foreground: mean IoU against the object masks among the CLS-attention saliency, the wheel's "
@@ -161,11 +160,7 @@ DINOV2_VITS14_FOCUS = Calibration(
 #: matching constants refitted on the grid below (``--calibration loco``).
 VGG16_HED_FOCUS = Calibration(
     values={"facet": "concat", "layer": 0, "extra_layers": (1, 2), "log_bin": False, "keypoint_layer": 0,
-            "foreground": "pixel", "color_weight": 0.5, "color_sigma": 10.0, "depth_weight": 0.75,
-            "depth_sigma": 5.0, "depth_scale": 3.0, "geometry_weight": 0.35, "n_target_clusters": 40,
-            "tau_qt": 5.0, "tau_tr": 0.1, "background_factor": 0.5,
-            "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0,
-            "crf_bilateral_compat": 3.0},
+            "foreground": "pixel", **VGG16_HED_POINT},
     data=("every intra-class (1606) and inter-class (6040) UMD_i pair, dataset object masks as the target "
           "foreground, no CRF"),
     objective="mean of the intra- and inter-class mean IoU (each the mean over affordances)",
