@@ -35,11 +35,13 @@ half-written result folder behind.
 from __future__ import annotations
 
 import contextlib
+import io as _io
 import json
 import logging
 import math
 import os
 import shutil
+import stat
 import struct
 import tempfile
 import threading
@@ -57,8 +59,12 @@ from affcorrs.errors import InputError
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "MAX_FILE_BYTES",
+    "MAX_JSON_BYTES",
     "MAX_PIXELS",
     "ImageSource",
+    "decode_image_bytes",
+    "read_file",
     "load_image",
     "load_mask",
     "load_depth",
@@ -72,6 +78,10 @@ __all__ = [
 
 #: Default upper limit on ``width * height`` of any loaded image / mask / depth map.
 MAX_PIXELS: int = 40_000_000
+#: Default upper limit on the size of any file read (:func:`read_file`), checked before reading.
+MAX_FILE_BYTES: int = 256 * 2**20
+#: Upper limit on the size of a JSON file read (support.json, camera.json, configs).
+MAX_JSON_BYTES: int = 4 * 2**20
 
 ImageSource = Union[str, os.PathLike, Image.Image, np.ndarray]
 
@@ -138,49 +148,165 @@ def _check_pixels(label: str, h: int, w: int, max_pixels: int) -> None:
         )
 
 
-def _open_path(src: str | os.PathLike, label: str, max_pixels: int) -> Image.Image:
-    """Open and fully decode an image file, refusing missing, corrupt and huge files."""
-    path = Path(src)
-    if not path.exists():
-        raise InputError(f"{label}: file not found: {path}", "check the path and its spelling")
-    if path.is_dir():
-        raise InputError(f"{label}: {path} is a directory, not an image file",
-                         "pass the path of an image file")
+def _regular_file_bytes(path: Path, label: str, max_bytes: int, confined: bool) -> bytes:
+    """Open ``path`` without blocking (a FIFO must not hang us), insist on a regular file
+    (and, when ``confined``, no symbolic link as its last component and a single hard link),
+    check its size before reading and read at most ``max_bytes``."""
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    if confined:
+        flags |= getattr(os, "O_NOFOLLOW", 0)
+    try:
+        fd = os.open(path, flags)
+    except FileNotFoundError:
+        raise InputError(f"{label}: file not found: {path}", "check the path and its spelling") from None
+    except IsADirectoryError:
+        raise InputError(f"{label}: {path} is a directory, not a file", "pass the path of a file") from None
+    except PermissionError:
+        raise InputError(f"{label}: permission denied reading {path}", "check the file's permissions") from None
+    except OSError as exc:
+        if confined and path.is_symlink():
+            raise InputError(f"{label}: {path} is a symbolic link", _LINK_HINT) from None
+        raise InputError(f"{label}: cannot open {path} ({exc.strerror or exc})",
+                         "check the path and its permissions") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise InputError(f"{label}: {path} is a directory, not a file", "pass the path of a file")
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
+                    or stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+            raise InputError(f"{label}: {path} is {kind}, not a regular file",
+                             "pass a regular file (copy the data into one first)")
+        if confined and st.st_nlink > 1:
+            raise InputError(f"{label}: {path} is a hard link ({st.st_nlink} names for one file)", _LINK_HINT)
+        if st.st_size > max_bytes:
+            raise InputError(f"{label}: {path} is {st.st_size:,} bytes, over the limit of {max_bytes:,}",
+                             "pass a smaller file (downscale or re-compress the image)")
+        chunks, size = [], 0
+        while True:
+            chunk = os.read(fd, min(1 << 20, max_bytes + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+            if size > max_bytes:  # the file grew while we read it
+                raise InputError(f"{label}: {path} is over the limit of {max_bytes:,} bytes",
+                                 "pass a smaller file that is not being written to")
+        return b"".join(chunks)
+    except OSError as exc:
+        raise InputError(f"{label}: cannot read {path} ({exc.strerror or exc})",
+                         "check the file is readable (not a broken disk or a stale network mount)") from None
+    finally:
+        os.close(fd)
+
+
+_LINK_HINT = "files inside an imported folder must be plain files in that folder: copy the file in instead of linking it"
+
+
+def _confine(path: Path, root: str | os.PathLike, label: str) -> None:
+    """Refuse ``path`` unless it lies inside ``root`` with no symbolic link between them."""
+    root_abs = os.path.abspath(root)
+    p_abs = os.path.abspath(path)
+    rel = os.path.relpath(p_abs, root_abs)
+    if rel == os.curdir or rel == os.pardir or rel.startswith(os.pardir + os.sep) or os.path.isabs(rel):
+        raise InputError(f"{label}: {path} lies outside {root}", _LINK_HINT)
+    real_parent = os.path.realpath(os.path.dirname(p_abs))
+    expected_parent = os.path.join(os.path.realpath(root_abs), os.path.dirname(rel))
+    if os.path.normpath(real_parent) != os.path.normpath(expected_parent):
+        raise InputError(f"{label}: {path} is reached through a symbolic link (it resolves to {real_parent})",
+                         _LINK_HINT)
+
+
+def read_file(path: str | os.PathLike, name: str = "file", *, max_bytes: int = MAX_FILE_BYTES,
+              root: str | os.PathLike | None = None, timeout: float | None = None) -> bytes:
+    """The one reader of files that come from outside: every loader of images, masks, depth,
+    cameras, configs, library entries and imports reads its bytes here.
+
+    A file is read only when it is a regular file (never a FIFO, device or socket: the open
+    does not block) of at most ``max_bytes`` bytes (checked on its size before reading).
+
+    Args:
+        path: the file.
+        name: how to refer to it in messages.
+        max_bytes: the largest file accepted.
+        root: when given, ``path`` must lie inside this folder, reached without any symbolic
+            link (its own name included) and with a single hard link: an imported folder
+            never makes us read a file from elsewhere.
+        timeout: seconds; a file not read by then raises InputError (the read runs on a
+            helper thread, which is left behind if the file system never answers).
+
+    Returns:
+        The file's bytes.
+
+    Raises:
+        InputError: missing, not a regular file, too large, a link out of ``root``,
+            unreadable, or not read within ``timeout``.
+    """
+    p = Path(path)
+    label = name
+    if root is not None:
+        _confine(p, root, label)
+    if timeout is None:
+        return _regular_file_bytes(p, label, max_bytes, root is not None)
+    box: dict[str, Any] = {}
+
+    def work() -> None:
+        try:
+            box["data"] = _regular_file_bytes(p, label, max_bytes, root is not None)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            box["error"] = exc
+
+    t = threading.Thread(target=work, name="affcorrs-read", daemon=True)
+    t.start()
+    t.join(timeout)
+    if t.is_alive():
+        raise InputError(f"{label}: {p} could not be read within {timeout:g} s",
+                         "check the file is on a working disk or mount (a stale network share hangs reads)")
+    if "error" in box:
+        raise box["error"]
+    return box["data"]
+
+
+def decode_image_bytes(data: bytes, label: str, max_pixels: int = MAX_PIXELS) -> Image.Image:
+    """The one image decoder: a decoded PIL image of ``data``, its pixel count read from the
+    header and checked against ``max_pixels`` before any pixel is decoded.
+
+    Raises:
+        InputError: not an image, too many pixels, truncated or corrupt.
+    """
     try:
         with _strict_pil():
             try:
-                img = Image.open(path)
+                img = Image.open(_io.BytesIO(data))
             except UnidentifiedImageError:
                 raise InputError(
-                    f"{label}: {path} is not a readable image file",
+                    f"{label} is not a readable image file",
                     "use a PNG or JPEG image (check the file is not empty, text, or "
                     "a different format with an image extension)",
                 ) from None
-            with img:  # always closes the file handle, also on errors
-                w, h = img.size
-                _check_pixels(label, h, w, max_pixels)  # header size, before decoding
-                if img.format == "PNG":
-                    img.verify()  # chunk CRCs and IEND; the object is unusable afterwards
-                else:
-                    img.load()
+            w, h = img.size
+            _check_pixels(label, h, w, max_pixels)  # header size, before decoding
             if img.format == "PNG":
-                img = Image.open(path)
-                with img:
-                    img.load()
+                img.verify()  # chunk CRCs and IEND; the object is unusable afterwards
+                img = Image.open(_io.BytesIO(data))
+            img.load()
     except InputError:
         raise
     except Image.DecompressionBombError as exc:
-        raise InputError(f"{label}: {path} is too large to decode safely ({exc})",
+        raise InputError(f"{label} is too large to decode safely ({exc}); the limit is {max_pixels:,} pixels",
                          "downscale the image first") from None
-    except PermissionError:
-        raise InputError(f"{label}: permission denied reading {path}",
-                         "check the file's permissions") from None
     except _PIL_ERRORS as exc:
         raise InputError(
-            f"{label}: {path} is truncated or corrupt ({exc})",
+            f"{label} is truncated or corrupt ({exc})",
             "re-export or re-download the file",
         ) from None
     return img
+
+
+def _open_path(src: str | os.PathLike, label: str, max_pixels: int, timeout: float | None = None) -> Image.Image:
+    """Read (:func:`read_file`) and decode (:func:`decode_image_bytes`) an image file."""
+    path = Path(src)
+    return decode_image_bytes(read_file(path, label, timeout=timeout), f"{label}: {path}", max_pixels)
 
 
 def _decode_pil(img: Image.Image, label: str, max_pixels: int) -> Image.Image:
@@ -330,7 +456,8 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
 # --------------------------------------------------------------------------- images
 
 
-def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXELS) -> np.ndarray:
+def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXELS,
+               read_timeout: float | None = None) -> np.ndarray:
     """Load an image as ``H x W x 3`` ``uint8`` RGB.
 
     Args:
@@ -341,6 +468,7 @@ def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXE
         max_pixels: refuse images with more than this many pixels (checked on the file
             header, before decoding).  PIL's own decompression-bomb guard
             (``2 * Image.MAX_IMAGE_PIXELS``, ~179 M by default) still applies above that.
+        read_timeout: seconds to wait for a file's bytes (:func:`read_file`); None waits.
 
     Returns:
         ``H x W x 3`` ``uint8`` C-contiguous array (a new array, never a view of ``src``).
@@ -354,7 +482,7 @@ def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXE
     if isinstance(src, Image.Image):
         img = _decode_pil(src, label, max_pixels)
     elif isinstance(src, (str, os.PathLike)):
-        img = _open_path(src, label, max_pixels)
+        img = _open_path(src, label, max_pixels, read_timeout)
     else:
         raise InputError(f"{label} has unsupported type {type(src).__name__}",
                          "pass a file path, a PIL image or a numpy array")
@@ -581,14 +709,7 @@ def load_depth(
     """
     label = _describe(name, src)
     if isinstance(src, (str, os.PathLike)) and Path(src).suffix.lower() == ".npy":
-        path = Path(src)
-        if not path.exists():
-            raise InputError(f"{label}: file not found: {path}", "check the path")
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as exc:
-            raise InputError(f"{label}: {path} is not a readable .npy array ({exc})",
-                             "save it with numpy.save") from None
+        arr = _npy_from_bytes(read_file(src, label), f"{label}: {Path(src)}", MAX_PIXELS)
         arr = _depth_from_array(arr, label)
     elif isinstance(src, np.ndarray):
         arr = _depth_from_array(src, label)
@@ -616,6 +737,36 @@ def load_depth(
             raise InputError(f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}",
                              "the depth map must be registered to the RGB image at the same size")
     return arr
+
+
+def _npy_from_bytes(data: bytes, label: str, max_items: int) -> np.ndarray:
+    """A ``.npy`` array from its bytes: the header's shape and dtype are checked (no object
+    dtype, at most ``max_items`` values, the data's length matching) before the array is made."""
+    buf = _io.BytesIO(data)
+    hint = "save it with numpy.save (a plain numeric array)"
+    try:
+        version = np.lib.format.read_magic(buf)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(buf)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(buf)
+        else:
+            raise ValueError(f"unknown .npy version {version}")
+    except (ValueError, EOFError, SyntaxError, TypeError) as exc:
+        raise InputError(f"{label} is not a readable .npy array ({exc})", hint) from None
+    if dtype.hasobject or dtype.kind not in "biuf":
+        raise InputError(f"{label} holds {dtype} values, not numbers", hint)
+    count = 1
+    for d in shape:
+        count *= int(d)
+    if count > max_items:
+        raise InputError(f"{label} has shape {tuple(shape)} = {count:,} values, over the limit of {max_items:,}",
+                         "downscale the depth map first")
+    if len(data) - buf.tell() != count * dtype.itemsize:
+        raise InputError(f"{label} is truncated or corrupt (shape {tuple(shape)} needs {count * dtype.itemsize:,} "
+                         f"bytes of data, the file has {len(data) - buf.tell():,})", hint)
+    arr = np.frombuffer(data, dtype=dtype, count=count, offset=buf.tell())
+    return arr.reshape(shape, order="F" if fortran else "C").copy()
 
 
 def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> np.ndarray:
@@ -722,10 +873,23 @@ class AtomicOutputDir:
 
 
 def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write a file via a temporary sibling and :func:`os.replace` (never half-written)."""
+    """Write a file via a temporary sibling and :func:`os.replace` (never half-written).
+
+    The file gets the permissions any new file gets (0666 less the umask), not the 0600 of
+    :func:`tempfile.mkstemp`.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0)
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{os.urandom(6).hex()}.tmp"
+        try:
+            fd = os.open(tmp, flags, 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:  # pragma: no cover - 100 collisions of 48 random bits
+        raise FileExistsError(f"cannot create a temporary file beside {path}")
     try:
         with os.fdopen(fd, "wb") as fh:
             write(fh)
