@@ -484,3 +484,111 @@ def test_save_helpers(tmp_path: Path) -> None:
     with pytest.raises(ValueError):
         save_mask_png(tmp_path / "m.png", np.full((2, 2), 3))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bin", "i.png", "j.json"]
+
+
+# ----------------------------------------------------------------------------- the one reader
+
+
+def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    fifo = tmp_path / "image.png"
+    os.mkfifo(fifo)
+    code = ("import sys\nfrom affcorrs.io import load_image\nfrom affcorrs.errors import InputError\n"
+            "try:\n    load_image(sys.argv[1])\nexcept InputError as e:\n    print(e.message)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(fifo)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "is a FIFO (named pipe), not a regular file" in r.stdout, r
+
+
+def test_device_and_symlink_to_device_refused(tmp_path: Path) -> None:
+    import os
+
+    link = tmp_path / "zero.png"
+    os.symlink("/dev/zero", link)
+    for p in ("/dev/zero", link):
+        with pytest.raises(InputError, match="is a device, not a regular file"):
+            load_image(p)
+
+
+def test_read_file_caps_bytes_and_confines(tmp_path: Path) -> None:
+    import os
+
+    from affcorrs.io import read_file
+
+    (tmp_path / "root").mkdir()
+    f = tmp_path / "root" / "a.bin"
+    f.write_bytes(b"x" * 100)
+    assert read_file(f, max_bytes=100) == b"x" * 100
+    with pytest.raises(InputError, match="is 101 bytes, over the limit of 100"):
+        f.write_bytes(b"x" * 101)
+        read_file(f, max_bytes=100)
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"secret")
+    os.symlink(outside, tmp_path / "root" / "link.bin")
+    assert read_file(tmp_path / "root" / "link.bin") == b"secret"  # a user's own path may be a link
+    with pytest.raises(InputError, match="symbolic link"):
+        read_file(tmp_path / "root" / "link.bin", root=tmp_path / "root")
+    with pytest.raises(InputError, match="lies outside"):
+        read_file(outside, root=tmp_path / "root")
+    os.link(outside, tmp_path / "root" / "hard.bin")
+    with pytest.raises(InputError, match="hard link"):
+        read_file(tmp_path / "root" / "hard.bin", root=tmp_path / "root")
+
+
+def test_read_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import time
+
+    import affcorrs.io as aio
+
+    f = tmp_path / "a.png"
+    Image.fromarray(_rgb()).save(f)
+    real = aio._regular_file_bytes
+
+    def slow(*a, **k):
+        time.sleep(2.0)
+        return real(*a, **k)
+    monkeypatch.setattr(aio, "_regular_file_bytes", slow)
+    t0 = time.perf_counter()
+    with pytest.raises(InputError, match="could not be read within 0.2 s"):
+        load_image(f, read_timeout=0.2)
+    assert time.perf_counter() - t0 < 1.5
+
+
+def test_huge_image_is_too_large_not_unreadable(tmp_path: Path) -> None:
+    """20000 x 20000 is over PIL's own bomb limit: still reported as too large, not unreadable."""
+    p = tmp_path / "huge.png"
+    Image.new("1", (20000, 20000)).save(p)
+    with pytest.raises(InputError, match="over the limit|too large"):
+        load_image(p)
+    with pytest.raises(InputError, match="over the limit|too large"):
+        load_mask(p, (20000, 20000))
+
+
+def test_npy_header_checked_before_the_array(tmp_path: Path) -> None:
+    p = tmp_path / "d.npy"
+    header = "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }"
+    header += " " * (63 - len(header) % 64) + "\n"
+    p.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header.encode() + b"\0" * 16)
+    with pytest.raises(InputError, match="over the limit"):
+        load_depth(p, None)
+    np.save(p, np.ones((4, 5), np.float32))
+    p.write_bytes(p.read_bytes()[:-8])
+    with pytest.raises(InputError, match="truncated or corrupt"):
+        load_depth(p, None)
+    np.save(p, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="not a readable .npy|not numbers"):
+        load_depth(p, None)
+
+
+def test_written_files_get_the_umask_mode(tmp_path: Path) -> None:
+    import os
+
+    old = os.umask(0o022)
+    try:
+        paths = [save_json(tmp_path / "a.json", {"a": 1}), save_npy(tmp_path / "a.npy", np.zeros(3)),
+                 save_mask_png(tmp_path / "m.png", np.ones((2, 2), bool))]
+    finally:
+        os.umask(old)
+    assert [oct(p.stat().st_mode & 0o777) for p in paths] == ["0o644"] * 3

@@ -39,3 +39,71 @@ def test_known_values():
 def test_bad_rle(bad, match):
     with pytest.raises(InputError, match=match):
         rle.decode(bad)
+
+
+# ---------------------------------------------------------------- hostile counts and sizes
+
+_WRAPPING = [12288, 2**62, 2**62, 2**62, 2**62]  # wraps an int64 sum back to 96 * 128
+
+
+def test_wrapping_counts_do_not_crash_the_process():
+    """Counts whose int64 sum wraps to H * W made numpy write past its buffer (a segfault):
+    the decoder runs in a subprocess, which must exit normally with an InputError."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom affcorrs import rle\nfrom affcorrs.errors import InputError\n"
+            f"for c in ({_WRAPPING!r}, [2**63 - 1, 2**63 - 1, 2, 12286]):\n"
+            "    try:\n        rle.decode({'size': [96, 128], 'counts': c})\n"
+            "    except InputError as e:\n        print('InputError:', e.message)\n"
+            "    else:\n        sys.exit(5)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
+    assert r.stdout.count("InputError: RLE counts sum to more than H * W = 12288") == 2, r.stdout
+
+
+@pytest.mark.parametrize("rle_in,match", [
+    ({"size": [96, 128], "counts": [10**30]}, "sum to more than"),
+    ({"size": [96, 128], "counts": [-5, 12293]}, "negative"),
+    ({"size": [96, 128], "counts": [0] * 20000}, "20,000 counts for a mask of 12,288 pixels"),
+    ({"size": [10**9, 10**9], "counts": [10**18]}, "over the limit"),
+    ({"size": [2**40, 0], "counts": [0]}, None),  # zero pixels: an empty mask, no allocation
+    ({"size": [96, 128], "counts": "0" + "\x6f" * 40}, "too large"),  # one count of 200 bits
+    ({"size": [96, 128], "counts": "PP?"}, "is 15360, outside 0"),
+    ({"size": [96, 128], "counts": [1.5, 12286.5]}, "list of integers"),
+    ({"size": [True, 5], "counts": [5]}, "size must be"),
+])
+def test_hostile_rle_is_an_input_error(rle_in, match):
+    if match is None:
+        assert rle.decode(rle_in).shape == (2**40, 0)
+        return
+    with pytest.raises(InputError, match=match):
+        rle.decode(rle_in)
+
+
+def test_max_pixels_is_a_parameter():
+    m = np.ones((10, 10), bool)
+    with pytest.raises(InputError, match="over the limit of 99"):
+        rle.decode(rle.encode(m), max_pixels=99)
+    assert rle.decode(rle.encode(m), max_pixels=100).all()
+
+
+def test_fuzzed_rle_never_raises_anything_but_input_error():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    ints = st.one_of(st.integers(-5, 200), st.integers(-(2**70), 2**70))
+    counts = st.one_of(st.lists(ints, max_size=30), st.text(max_size=60))
+    size = st.lists(st.one_of(st.integers(-3, 20), st.integers(0, 2**40)), min_size=0, max_size=3)
+
+    @given(size=size, counts=counts)
+    @settings(max_examples=400, deadline=None, derandomize=True, database=None)
+    def run(size, counts):
+        try:
+            m = rle.decode({"size": size, "counts": counts})
+        except InputError:
+            return
+        assert m.shape == tuple(size) and m.dtype == bool
+        assert rle.to_counts(m) == rle.to_counts(rle.decode(rle.encode(m)))
+
+    run()

@@ -8,27 +8,27 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
+import os
 import sys
 import time
 from typing import Sequence
 
 from .cliargs import add_backbone_arg, keypoint, resolve_backbone
 from .errors import AffCorrsError, InputError
+from .library.store import check_part_name
 
 log = logging.getLogger("affcorrs")
 
-_PART_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_RESERVED = {"overlay", "result"}
 
 
 def _parse_part(text: str) -> tuple[str, str]:
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"--part expects NAME=MASK.png, got {text!r}")
     name, path = text.split("=", 1)
-    if not _PART_NAME.match(name) or name in _RESERVED:
-        raise argparse.ArgumentTypeError(
-            f"part name {name!r} must be letters, digits, '_', '-', '.' (and not {sorted(_RESERVED)})")
+    try:
+        check_part_name(name)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
     if not path:
         raise argparse.ArgumentTypeError(f"--part {name}= needs a mask file")
     return name, path
@@ -214,9 +214,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     handlers = {"transfer": cmd_transfer, "backbones": cmd_backbones}
     try:
-        if args.command in handlers:
-            return handlers[args.command](args)
-        return args.func(args)
+        code = handlers[args.command](args) if args.command in handlers else args.func(args)
+        sys.stdout.flush()  # a closed pipe (`affcorrs library show X | head`) surfaces here, not at exit
+        return code
+    except BrokenPipeError:
+        # the reader went away: stop quietly, as other command-line tools do (128 + SIGPIPE)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 141
     except AffCorrsError as exc:
         print(f"affcorrs: error: {exc.message}", file=sys.stderr)
         if exc.hint:

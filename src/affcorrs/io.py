@@ -63,6 +63,7 @@ __all__ = [
     "MAX_JSON_BYTES",
     "MAX_PIXELS",
     "ImageSource",
+    "check_inside",
     "decode_image_bytes",
     "read_file",
     "load_image",
@@ -203,7 +204,7 @@ def _regular_file_bytes(path: Path, label: str, max_bytes: int, confined: bool) 
 _LINK_HINT = "files inside an imported folder must be plain files in that folder: copy the file in instead of linking it"
 
 
-def _confine(path: Path, root: str | os.PathLike, label: str) -> None:
+def check_inside(path: str | os.PathLike, root: str | os.PathLike, label: str) -> None:
     """Refuse ``path`` unless it lies inside ``root`` with no symbolic link between them."""
     root_abs = os.path.abspath(root)
     p_abs = os.path.abspath(path)
@@ -245,7 +246,7 @@ def read_file(path: str | os.PathLike, name: str = "file", *, max_bytes: int = M
     p = Path(path)
     label = name
     if root is not None:
-        _confine(p, root, label)
+        check_inside(p, root, label)
     if timeout is None:
         return _regular_file_bytes(p, label, max_bytes, root is not None)
     box: dict[str, Any] = {}

@@ -64,9 +64,9 @@ def test_check_reports_tampered_entry(files, capsys):
     (e.path / "support.json").write_text("[1, 2")
     capsys.readouterr()
     assert _lib(files, "check") == 1
-    assert "problem: mug: support.json is not valid JSON" in capsys.readouterr().out
+    assert "problem: mug: its support.json was changed outside the library" in capsys.readouterr().out
     assert _lib(files, "show", "mug") == 2
-    assert "library entry 'mug': support.json is not valid JSON" in capsys.readouterr().err
+    assert "library entry 'mug': its support.json was changed outside the library" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -109,7 +109,7 @@ def _tamper(path, kind):
 @pytest.mark.parametrize("kind,match", [
     ("missing", "its part 'grasp' mask file parts/grasp.png is missing"),
     ("wrong-size", "changed outside the library"),
-    ("bad-json", "support.json is not valid JSON"),
+    ("bad-json", "its support.json was changed outside the library"),
     ("changed", "its image file image.png was changed outside the library"),
 ])
 def test_tampered_entry_is_named(lib, kind, match):
@@ -124,15 +124,17 @@ def test_tampered_entry_is_named(lib, kind, match):
     lib.get("fine").verify()
 
 
-def test_wrong_size_mask_without_sha_is_named(lib):
-    """A foreign edit that also fixes the sha256 still fails on the size."""
-    e = add_mug(lib)
-    Image.fromarray(np.full((10, 10), 255, np.uint8)).save(e.path / "parts" / "grasp.png")
-    meta = json.loads((e.path / "support.json").read_text())
+def test_wrong_size_mask_without_sha_is_named(lib, tmp_path):
+    """A foreign folder whose support.json was edited to drop a mask's sha256 still fails on the size."""
+    add_mug(lib)
+    lib.export(["mug"], tmp_path / "x")
+    folder = tmp_path / "x" / "mug"
+    Image.fromarray(np.full((10, 10), 255, np.uint8)).save(folder / "parts" / "grasp.png")
+    meta = json.loads((folder / "support.json").read_text())
     del meta["parts"]["grasp"]["sha256"]
-    (e.path / "support.json").write_text(json.dumps(meta))
+    (folder / "support.json").write_text(json.dumps(meta))
     with pytest.raises(LibraryError, match=r"part 'grasp' mask parts/grasp.png is 10x10 px, the image is 128x96"):
-        lib.get("mug").load_masks()
+        Library(tmp_path / "other").import_dir(folder)
 
 
 def test_interrupted_write_leaves_index_consistent(lib, monkeypatch):

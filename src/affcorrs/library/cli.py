@@ -7,7 +7,7 @@ import json
 import logging
 
 from ..cliargs import keypoint
-from .store import ENV_VAR
+from .store import ENV_VAR, LibraryError
 
 log = logging.getLogger(__name__)
 
@@ -88,9 +88,15 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(um, suppress=True)
     um.set_defaults(func=cmd_import_umdi)
 
-    ck = lsub.add_parser("check", help="check every entry (files, sizes, JSON, sha256) and the index")
+    ck = lsub.add_parser("check", help="check every entry (files, sizes, JSON, sha256) and the index",
+                         description="Check the index and every entry. Exit 0 when nothing is wrong (after the "
+                                     "repairs asked for), 1 otherwise. Run the repairs while no other process "
+                                     "writes the library.")
     ck.add_argument("--fix", action="store_true",
-                    help="remove the leftovers of interrupted writes (run it while no other process writes)")
+                    help="remove the leftovers of interrupted writes (never an intact support the index lacks)")
+    ck.add_argument("--rebuild-index", action="store_true",
+                    help="rebuild index.sqlite from the intact entries (a damaged index is kept beside it as "
+                         "index.sqlite.damaged-<time>); support.json files are trusted as they are now")
     add_library_arg(ck, suppress=True)
     ck.set_defaults(func=cmd_check)
 
@@ -186,14 +192,24 @@ def cmd_import_umdi(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     lib = open_library(args)
+    if args.rebuild_index:
+        changed = lib.rebuild_index()
+        print(f"index rebuilt: {len(changed['kept']) + len(changed['added'])} support(s)"
+              + "".join(f"; {k}: {', '.join(v)}" for k, v in changed.items() if k != "kept" and v))
     problems = lib.check(fix=args.fix)
-    n = len(lib.names())
+    try:
+        n = len(lib.names())
+    except LibraryError:  # a damaged index: check reported it
+        n = 0
     for p in problems:
         print(f"{'fixed' if args.fix and p.fixable else 'problem'}: {p}")
     bad = [p for p in problems if not (args.fix and p.fixable)]
     print(f"{n} support(s) checked; {len(bad)} problem(s)" + (f", {len(problems) - len(bad)} fixed" if args.fix else ""))
     if any(p.fixable for p in bad):
         print("  fix: `affcorrs library check --fix` removes the leftovers of interrupted writes")
+    if any(p.rebuild for p in bad):
+        print("  fix: `affcorrs library check --rebuild-index` rebuilds the index from the intact entries "
+              "(re-add any support it cannot restore)")
     return 1 if bad else 0
 
 

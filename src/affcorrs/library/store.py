@@ -23,6 +23,7 @@ entry raises :class:`LibraryError` naming it. No pickles anywhere.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import io as _io
@@ -41,6 +42,8 @@ import numpy as np
 from PIL import Image
 
 from ..errors import AffCorrsError, InputError
+from ..io import (MAX_FILE_BYTES, MAX_JSON_BYTES, MAX_PIXELS, AtomicOutputDir, check_inside, decode_image_bytes,
+                  load_depth, load_image, load_mask, read_file)
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +53,12 @@ __all__ = ["ENV_VAR", "FORMAT", "Library", "LibraryError", "NotFoundError", "Exi
 ENV_VAR = "AFFCORRS_LIBRARY"
 FORMAT = "affcorrs-support"
 VERSION = 1
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+#: a support, part or class name (matched whole, with ``fullmatch``: no trailing newline slips through)
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: an entry folder's name: ``<support name>.<12 hex digits>``, one component directly under ``entries/``
+_DIR = re.compile(r"(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]{0,63})\.[0-9a-f]{12}")
+#: the largest support.json / camera.json read
+MAX_META_BYTES = MAX_JSON_BYTES
 #: part names the CLI's output files would collide with (``transfer``, ``skill``)
 RESERVED_PARTS = frozenset({"overlay", "result", "skills", "instances"})
 _SCHEMA = """
@@ -60,8 +68,10 @@ CREATE TABLE IF NOT EXISTS supports (
     class TEXT,
     parts TEXT NOT NULL,
     created TEXT NOT NULL,
-    updated TEXT NOT NULL
+    updated TEXT NOT NULL,
+    meta_sha256 TEXT
 )"""
+_REBUILD_HINT = "`affcorrs library check --rebuild-index` rebuilds the index from the intact entries"
 
 
 class LibraryError(AffCorrsError, ValueError):
@@ -90,7 +100,7 @@ def default_library_dir() -> Path:
 
 def check_name(name: Any) -> str:
     """A valid support name (letters, digits, ``_ - .``, 1-64 characters) or InputError."""
-    if not isinstance(name, str) or not _NAME.match(name):
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise InputError(f"support name {name!r} is not valid",
                          "use 1-64 letters, digits, '_', '-', '.', starting with a letter or digit")
     return name
@@ -98,7 +108,7 @@ def check_name(name: Any) -> str:
 
 def check_part_name(name: Any) -> str:
     """A valid part name or InputError."""
-    if not isinstance(name, str) or not _NAME.match(name) or name in RESERVED_PARTS or name.startswith("object"):
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or name in RESERVED_PARTS or name.startswith("object"):
         raise InputError(f"part name {name!r} is not valid",
                          f"use letters, digits, '_', '-', '.' (not {sorted(RESERVED_PARTS)} nor object*)")
     return name
@@ -110,6 +120,26 @@ def _now() -> str:
 
 def _sha256(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def _write_synced(path: Path, data: bytes) -> None:
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _index_error(db: Path, exc: sqlite3.Error) -> LibraryError:
+    """The LibraryError for an SQLite error on the index, with the fix that fits it."""
+    text = str(exc)
+    if isinstance(exc, sqlite3.OperationalError) and ("locked" in text or "busy" in text):
+        return LibraryError(f"library index {db} is locked by another process ({text})",
+                            "wait for the other affcorrs process writing the library to finish, then retry")
+    if isinstance(exc, sqlite3.OperationalError) and ("unable to open" in text or "readonly" in text):
+        return LibraryError(f"library index {db} cannot be opened for writing ({text})",
+                            "check the library folder's permissions and free space")
+    return LibraryError(f"library index {db} is damaged or unreadable ({text})",
+                        f"{_REBUILD_HINT} (the damaged file is kept beside it)")
 
 
 def _png_bytes(arr: np.ndarray) -> bytes:
@@ -125,7 +155,10 @@ class Problem:
 
     entry: str
     message: str
+    #: ``library check --fix`` removes it
     fixable: bool = False
+    #: ``library check --rebuild-index`` repairs it (the index is rebuilt from the intact entries)
+    rebuild: bool = False
 
     def __str__(self) -> str:
         return f"{self.entry}: {self.message}"
@@ -172,16 +205,21 @@ class SupportEntry:
     def keypoints(self) -> list[list[float]]:
         return [list(map(float, k)) for k in self.meta.get("keypoints") or []]
 
-    def _read(self, rel: str, sha: str | None, what: str) -> bytes:
+    def _read(self, rel: str, sha: str | None, what: str, max_bytes: int = MAX_FILE_BYTES) -> bytes:
+        """The bytes of ``rel`` (a plain file inside the entry folder, no links), sha256 checked."""
         p = self.path / rel
         try:
-            data = p.read_bytes()
-        except FileNotFoundError:
+            check_inside(p, self.path, f"library entry {self.name!r}: its {what} file {rel}")
+        except InputError as exc:
+            raise LibraryError(exc.message, exc.hint) from None
+        if not os.path.lexists(p):
             raise LibraryError(f"library entry {self.name!r}: its {what} file {rel} is missing",
-                               f"re-add the support, or `affcorrs library remove {self.name}`") from None
-        except OSError as exc:
-            raise LibraryError(f"library entry {self.name!r}: cannot read its {what} file {rel} ({exc})",
-                               "check the library folder's permissions") from None
+                               f"re-add the support, or `affcorrs library remove {self.name}`")
+        try:
+            data = read_file(p, f"library entry {self.name!r}: its {what} file {rel}", max_bytes=max_bytes,
+                             root=self.path)
+        except InputError as exc:
+            raise LibraryError(exc.message, exc.hint) from None
         if sha is not None and _sha256(data) != sha:
             raise LibraryError(f"library entry {self.name!r}: its {what} file {rel} was changed outside the library "
                                "(sha256 differs from support.json)",
@@ -189,13 +227,12 @@ class SupportEntry:
         return data
 
     def _decode(self, data: bytes, rel: str, what: str) -> Image.Image:
+        """Decode with the header checked first: no file may hold more pixels than the entry's image."""
+        H, W = self.size
         try:
-            img = Image.open(_io.BytesIO(data))
-            img.load()
-            return img
-        except Exception as exc:  # noqa: BLE001 - PIL raises many types for a broken file
-            raise LibraryError(f"library entry {self.name!r}: its {what} file {rel} is not a readable PNG ({exc})",
-                               f"re-add the support or `affcorrs library remove {self.name}`") from None
+            return decode_image_bytes(data, f"library entry {self.name!r}: its {what} file {rel}", max_pixels=H * W)
+        except InputError as exc:
+            raise LibraryError(exc.message, f"re-add the support or `affcorrs library remove {self.name}`") from None
 
     def _check_size(self, img: Image.Image, rel: str, what: str) -> None:
         H, W = self.size
@@ -250,7 +287,7 @@ class SupportEntry:
         from ..skills.camera import Camera
 
         rel = str(c["file"])
-        data = self._read(rel, c.get("sha256"), "camera")
+        data = self._read(rel, c.get("sha256"), "camera", max_bytes=MAX_META_BYTES)
         try:
             d = json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -260,6 +297,14 @@ class SupportEntry:
             return Camera.from_dict(d, source=f"library entry {self.name!r} camera")
         except InputError as exc:
             raise LibraryError(exc.message, exc.hint) from None
+
+    def files(self) -> list[tuple[str, str | None, str]]:
+        """``(relative file, sha256, what)`` of every file support.json names."""
+        m = self.meta
+        out: list[tuple[str, str | None, str]] = [(str(m["image"]["file"]), m["image"].get("sha256"), "image")]
+        out += [(str(v["mask"]), v.get("sha256"), f"part {p!r} mask") for p, v in self.parts.items()]
+        out += [(str(m[k]["file"]), m[k].get("sha256"), k) for k in ("depth", "camera") if m.get(k)]
+        return out
 
     def verify(self) -> None:
         """Read every file and check its sha256, decoding and size (LibraryError otherwise)."""
@@ -277,8 +322,9 @@ class SupportEntry:
                 "updated": m.get("updated")}
 
 
-def _parse_meta(name: str, text: bytes | str, where: str) -> dict[str, Any]:
-    """Parse and check a ``support.json`` (LibraryError naming the entry)."""
+def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_PIXELS) -> dict[str, Any]:
+    """Parse and check a ``support.json`` (LibraryError naming the entry); its image may hold
+    at most ``max_pixels`` pixels (checked here, before any file is decoded)."""
     try:
         meta = json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -297,11 +343,14 @@ def _parse_meta(name: str, text: bytes | str, where: str) -> dict[str, Any]:
     if (not isinstance(im, dict) or not isinstance(im.get("file"), str) or not isinstance(im.get("height"), int)
             or not isinstance(im.get("width"), int) or im["height"] <= 0 or im["width"] <= 0):
         raise bad("has no valid 'image' (file, height, width)")
+    if im["height"] * im["width"] > max_pixels:
+        raise bad(f"declares a {im['width']}x{im['height']} image, over the limit of {max_pixels:,} pixels")
     parts = meta.get("parts")
     if not isinstance(parts, dict) or not parts:
         raise bad("has no 'parts'")
     for p, v in parts.items():
-        if not isinstance(p, str) or not _NAME.match(p) or not isinstance(v, dict) or not isinstance(v.get("mask"), str):
+        if (not isinstance(p, str) or not _NAME.fullmatch(p) or not isinstance(v, dict)
+                or not isinstance(v.get("mask"), str)):
             raise bad(f"has a malformed part {p!r}")
         if v.get("skill") is not None and not isinstance(v["skill"], str):
             raise bad(f"has a malformed skill for part {p!r}")
@@ -330,13 +379,13 @@ class Library:
     """A library folder (created on first use).
 
     Safe for several threads and processes at once: each call opens its own SQLite
-    connection; writers serialise on ``BEGIN IMMEDIATE``.
+    connection; writers serialise on ``BEGIN IMMEDIATE``. Every folder the index names is
+    checked to be one component directly under ``entries/`` before it is read or removed,
+    and every ``support.json`` is checked against the sha256 the index keeps of it.
     """
 
     def __init__(self, root: str | os.PathLike | None = None, max_pixels: int | None = None) -> None:
         self.root = Path(root).expanduser() if root is not None else default_library_dir()
-        from ..io import MAX_PIXELS
-
         self.max_pixels = max_pixels or MAX_PIXELS
         if self.root.exists() and not self.root.is_dir():
             raise LibraryError(f"library {self.root} is not a folder", "pass --library DIR naming a folder")
@@ -346,65 +395,131 @@ class Library:
         except OSError as exc:
             raise LibraryError(f"cannot create the library folder {self.root} ({exc})",
                                f"pass --library DIR (or set ${ENV_VAR}) to a writable folder") from None
-        with self._connect() as con:
-            con.execute(_SCHEMA)
+        #: the index's damage found on opening (None: readable); every call that needs the index
+        #: then raises it, and ``check`` / ``rebuild_index`` work from the entries
+        self.index_error: LibraryError | None = None
+        try:
+            with self._db() as con:
+                con.execute(_SCHEMA)
+                self._migrate(con)
+        except LibraryError as exc:
+            self.index_error = exc
+            log.warning("%s", exc.message)
 
     @property
     def db_path(self) -> Path:
         return self.root / "index.sqlite"
 
-    def _connect(self) -> sqlite3.Connection:
+    @property
+    def entries_dir(self) -> Path:
+        return self.root / "entries"
+
+    # ------------------------------------------------------------------ the index
+    @contextlib.contextmanager
+    def _db(self) -> Iterator[sqlite3.Connection]:
+        """A connection to the index; any SQLite error on the way is a LibraryError naming the fix."""
+        con = None
         try:
             con = sqlite3.connect(self.db_path, timeout=60.0, isolation_level=None)
-            con.execute("PRAGMA journal_mode=WAL")
             con.execute("PRAGMA busy_timeout=60000")
+            con.execute("PRAGMA journal_mode=WAL")
             con.execute("PRAGMA synchronous=NORMAL")
+            yield con
         except sqlite3.DatabaseError as exc:
-            raise LibraryError(f"library index {self.db_path} cannot be opened ({exc})",
-                               "restore the library folder from a backup, or export the entries and start anew") from None
-        return con
+            if con is not None and con.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    con.execute("ROLLBACK")
+            raise _index_error(self.db_path, exc) from None
+        finally:
+            if con is not None:
+                con.close()
 
-    def _row(self, con: sqlite3.Connection, name: str) -> tuple[str, str] | None:
-        r = con.execute("SELECT dir, created FROM supports WHERE name = ?", (name,)).fetchone()
-        return (r[0], r[1]) if r else None
+    def _migrate(self, con: sqlite3.Connection) -> None:
+        """Indexes written before support.json digests get the column, filled from the entries
+        as they are now (trusted once, logged)."""
+        cols = {r[1] for r in con.execute("PRAGMA table_info(supports)")}
+        if "meta_sha256" in cols:
+            return
+        con.execute("BEGIN IMMEDIATE")
+        cols = {r[1] for r in con.execute("PRAGMA table_info(supports)")}
+        if "meta_sha256" not in cols:
+            con.execute("ALTER TABLE supports ADD COLUMN meta_sha256 TEXT")
+            for name, d in con.execute("SELECT name, dir FROM supports").fetchall():
+                try:
+                    digest = _sha256(self._read_meta_bytes(name, self._entry_dir(name, d)))
+                except AffCorrsError:
+                    continue  # `check` reports it
+                con.execute("UPDATE supports SET meta_sha256 = ? WHERE name = ?", (digest, name))
+            log.warning("library %s: index upgraded; support.json digests recorded from the entries as they are now",
+                        self.root)
+        con.execute("COMMIT")
+
+    @staticmethod
+    def _row(con: sqlite3.Connection, name: str) -> tuple[str, str, str | None] | None:
+        """``(dir, created, meta_sha256)`` of ``name``, or None."""
+        r = con.execute("SELECT dir, created, meta_sha256 FROM supports WHERE name = ?", (name,)).fetchone()
+        return (r[0], r[1], r[2]) if r else None
+
+    def _entry_dir(self, name: str, d: Any) -> Path:
+        """The folder the index names for ``name``: refused unless it is ``<name>.<12 hex>``, one
+        component directly under ``entries/`` and not a link (so no index row, however edited,
+        makes us read or delete anything elsewhere)."""
+        m = _DIR.fullmatch(d) if isinstance(d, str) else None
+        if m is None or m.group("name") != name:
+            raise LibraryError(f"library entry {name!r}: the index points it at {d!r}, which is not a folder "
+                               "directly under entries/ (the index was edited or damaged)", _REBUILD_HINT)
+        path = self.entries_dir / d
+        if path.is_symlink() or (path.exists() and path.resolve().parent != self.entries_dir.resolve()):
+            raise LibraryError(f"library entry {name!r}: entries/{d} is a link out of the library", _REBUILD_HINT)
+        return path
+
+    def _read_meta_bytes(self, name: str, path: Path) -> bytes:
+        """The bytes of ``path/support.json`` (a plain file inside the folder, capped)."""
+        try:
+            return read_file(path / "support.json", f"library entry {name!r}: support.json",
+                             max_bytes=MAX_META_BYTES, root=path)
+        except InputError as exc:
+            raise LibraryError(exc.message, f"`affcorrs library remove {name}` and add it again") from None
 
     # ------------------------------------------------------------------ reading
     def names(self) -> list[str]:
         """Support names, sorted."""
-        con = self._connect()
-        try:
+        with self._db() as con:
             return [r[0] for r in con.execute("SELECT name FROM supports ORDER BY name")]
-        finally:
-            con.close()
 
     def __contains__(self, name: str) -> bool:
         return name in self.names()
 
     def get(self, name: str) -> SupportEntry:
-        """The entry ``name`` (its support.json parsed and checked; files are checked when read).
+        """The entry ``name`` (its support.json parsed and checked against the index's digest;
+        files are checked when read).
 
         Raises:
-            NotFoundError: no such support. LibraryError: its folder or support.json is broken.
+            NotFoundError: no such support. LibraryError: its folder or support.json is broken
+            or was changed outside the library.
         """
         check_name(name)
         for attempt in range(2):  # a concurrent replace may move the entry between the two reads
-            con = self._connect()
-            try:
+            with self._db() as con:
                 row = self._row(con, name)
-            finally:
-                con.close()
             if row is None:
                 raise NotFoundError(f"no support {name!r} in the library {self.root}",
                                     "`affcorrs library list` shows the supports; add one with `affcorrs library add`")
-            path = self.root / "entries" / row[0]
-            try:
-                text = (path / "support.json").read_bytes()
-            except FileNotFoundError:
+            path = self._entry_dir(name, row[0])
+            if not os.path.lexists(path / "support.json"):
                 if attempt == 0:
                     continue
                 raise LibraryError(f"library entry {name!r}: its folder or support.json is missing ({path})",
-                                   f"`affcorrs library remove {name}` and add it again") from None
-            meta = _parse_meta(name, text, "support.json")
+                                   f"`affcorrs library remove {name}` and add it again")
+            text = self._read_meta_bytes(name, path)
+            if row[2] is not None and _sha256(text) != row[2]:
+                if attempt == 0:
+                    continue
+                raise LibraryError(f"library entry {name!r}: its support.json was changed outside the library "
+                                   "(sha256 differs from the index)",
+                                   f"re-add the support (`affcorrs library add {name} ... --replace`); if the edit "
+                                   f"was yours, {_REBUILD_HINT} and trusts them as they are")
+            meta = _parse_meta(name, text, "support.json", self.max_pixels)
             if meta.get("name") != name:
                 raise LibraryError(f"library entry {name!r}: support.json names {meta.get('name')!r}",
                                    f"`affcorrs library remove {name}` and add it again")
@@ -443,7 +558,6 @@ class Library:
             InputError: bad name, image, mask, depth, camera, skill. ExistsError: ``name`` exists
             and not ``replace``.
         """
-        from ..io import load_depth, load_image, load_mask
         from ..skills.registry import bind
 
         check_name(name)
@@ -451,7 +565,7 @@ class Library:
             raise InputError("no support parts given", "give at least one part mask, e.g. --part grasp=handle.png")
         for p in parts:
             check_part_name(p)
-        if cls is not None and (not isinstance(cls, str) or not _NAME.match(cls)):
+        if cls is not None and (not isinstance(cls, str) or not _NAME.fullmatch(cls)):
             raise InputError(f"object class {cls!r} is not valid", "use letters, digits, '_', '-', '.'")
         if not isinstance(notes, str) or len(notes) > 10_000:
             raise InputError("notes must be text of at most 10000 characters", "shorten the notes")
@@ -520,58 +634,55 @@ class Library:
     def _commit(self, name: str, meta: dict[str, Any], files: Mapping[str, bytes], replace: bool) -> SupportEntry:
         dirname = f"{name}.{uuid.uuid4().hex[:12]}"
         staging = self.root / ".staging" / dirname
-        final = self.root / "entries" / dirname
+        final = self.entries_dir / dirname
         now = _now()
+        old: Path | None = None
         try:
             staging.mkdir(parents=True)
             (staging / "parts").mkdir()
             for rel, data in files.items():
-                with open(staging / rel, "wb") as fh:
-                    fh.write(data)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-            # created / updated are filled in under the lock, below; write a provisional json now
-            con = self._connect()
-            try:
-                con.execute("BEGIN IMMEDIATE")
-                row = self._row(con, name)
-                if row is not None and not replace:
-                    con.execute("ROLLBACK")
-                    raise ExistsError(f"a support {name!r} is already in the library",
-                                      "choose another name, or replace it (--replace)")
-                meta = {**meta, "created": row[1] if row else now, "updated": now}
-                data = (json.dumps(meta, indent=2) + "\n").encode()
-                with open(staging / "support.json", "wb") as fh:
-                    fh.write(data)
-                    fh.flush()
-                    os.fsync(fh.fileno())
-                os.rename(staging, final)
-                con.execute("INSERT OR REPLACE INTO supports (name, dir, class, parts, created, updated) "
-                            "VALUES (?, ?, ?, ?, ?, ?)",
-                            (name, dirname, meta.get("class"), json.dumps(sorted(meta["parts"])), meta["created"], now))
-                con.execute("COMMIT")
-            except BaseException:
-                if con.in_transaction:
-                    con.execute("ROLLBACK")
-                    shutil.rmtree(final, ignore_errors=True)
-                raise
-            finally:
-                con.close()
+                _write_synced(staging / rel, data)
+            with self._db() as con:
+                try:
+                    con.execute("BEGIN IMMEDIATE")
+                    row = self._row(con, name)
+                    if row is not None and not replace:
+                        con.execute("ROLLBACK")
+                        raise ExistsError(f"a support {name!r} is already in the library",
+                                          "choose another name, or replace it (--replace)")
+                    if row is not None:
+                        old = self._entry_dir(name, row[0])  # a row naming a folder elsewhere is refused here
+                    # created / updated are filled in under the lock
+                    meta = {**meta, "created": row[1] if row else now, "updated": now}
+                    data = (json.dumps(meta, indent=2) + "\n").encode()
+                    _write_synced(staging / "support.json", data)
+                    os.rename(staging, final)
+                    con.execute("INSERT OR REPLACE INTO supports (name, dir, class, parts, created, updated, "
+                                "meta_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                                (name, dirname, meta.get("class"), json.dumps(sorted(meta["parts"])),
+                                 meta["created"], now, _sha256(data)))
+                    con.execute("COMMIT")
+                except BaseException:
+                    if con.in_transaction:
+                        with contextlib.suppress(sqlite3.Error):
+                            con.execute("ROLLBACK")
+                        shutil.rmtree(final, ignore_errors=True)
+                    raise
         except OSError as exc:
             raise LibraryError(f"cannot write support {name!r} into the library {self.root} ({exc})",
                                "check the library folder is writable and has free space") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
-        if row is not None and row[0] != dirname:
-            shutil.rmtree(self.root / "entries" / row[0], ignore_errors=True)
-        log.info("library: %s support %r (%s)", "replaced" if row else "added", name, dirname)
+        if old is not None and old.name != dirname:
+            shutil.rmtree(old, ignore_errors=True)
+        log.info("library: %s support %r (%s)", "replaced" if old else "added", name, dirname)
         return _entry_from_meta(name, meta, final)
 
     def remove(self, name: str) -> None:
-        """Remove a support (NotFoundError when there is none)."""
+        """Remove a support (NotFoundError when there is none). Its folder is deleted only when
+        it is a folder of the library (an index row naming anything else loses the row alone)."""
         check_name(name)
-        con = self._connect()
-        try:
+        with self._db() as con:
             con.execute("BEGIN IMMEDIATE")
             row = self._row(con, name)
             if row is None:
@@ -580,15 +691,19 @@ class Library:
                                     "`affcorrs library list` shows the supports")
             con.execute("DELETE FROM supports WHERE name = ?", (name,))
             con.execute("COMMIT")
-        finally:
-            con.close()
-        shutil.rmtree(self.root / "entries" / row[0], ignore_errors=True)
+        try:
+            path = self._entry_dir(name, row[0])
+        except LibraryError as exc:
+            log.warning("%s; its index row is removed, nothing else is deleted", exc.message)
+            return
+        shutil.rmtree(path, ignore_errors=True)
 
     # ------------------------------------------------------------------ exchange
     def export(self, names: Sequence[str], to: str | os.PathLike) -> list[Path]:
-        """Copy supports to ``to/<name>/`` (support.json + PNGs + camera.json), verified first."""
-        from ..io import AtomicOutputDir
+        """Write supports to ``to/<name>/`` (support.json + PNGs + camera.json), verified first.
 
+        Only the files each support.json names are written, from the bytes read and checked
+        (never a copy of whatever else its folder holds)."""
         entries = [self.get(n) for n in names]
         for e in entries:
             e.verify()
@@ -596,31 +711,51 @@ class Library:
         with AtomicOutputDir(to) as staging:
             for e in entries:
                 dest = staging / e.name
-                shutil.copytree(e.path, dest)
+                files = {"support.json": self._read_meta_bytes(e.name, e.path)}
+                for rel, sha, what in e.files():
+                    files[rel] = e._read(rel, sha, what)
+                for rel, data in files.items():
+                    (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+                    (dest / rel).write_bytes(data)
                 out.append(Path(to) / e.name)
         return out
 
     def import_dir(self, src: str | os.PathLike, replace: bool = False) -> list[str]:
         """Import a folder written by :meth:`export` (one support with ``support.json``, or
-        sub-folders of them). Every support is checked before any is added."""
+        sub-folders of them). Every support is checked before any is added.
+
+        The folder is untrusted: every file is read as a plain file inside its support's
+        folder (no symbolic or hard links, no FIFOs or devices, sizes capped) and every image's
+        pixel count is checked on its header before it is decoded.
+        """
         src = Path(src)
-        if (src / "support.json").is_file():
+        hint = "pass a folder written by `affcorrs library export`"
+        if not src.exists():
+            raise InputError(f"import folder {src} does not exist", hint)
+        if not src.is_dir():
+            raise InputError(f"{src} is a file, not a folder: `library import` takes a folder written by "
+                             "`affcorrs library export`", f"{hint} (unpack an archive first, e.g. `tar -xf {src.name}`)")
+        if os.path.lexists(src / "support.json"):
             folders = [src]
-        elif src.is_dir():
-            folders = sorted(p for p in src.iterdir() if (p / "support.json").is_file())
         else:
-            raise InputError(f"import folder {src} does not exist", "pass a folder written by `affcorrs library export`")
+            folders = []
+            for p in sorted(src.iterdir()):
+                if os.path.lexists(p / "support.json"):
+                    if p.is_symlink():
+                        raise InputError(f"{p} is a symbolic link", "copy the support's folder in instead of linking it")
+                    folders.append(p)
         if not folders:
-            raise InputError(f"{src} holds no support.json", "pass a folder written by `affcorrs library export`")
+            raise InputError(f"{src} holds no support.json", hint)
         loaded = []
         for f in folders:
-            text = (f / "support.json").read_bytes()
+            where = f"{f / 'support.json'}"
+            text = read_file(f / "support.json", where, max_bytes=MAX_META_BYTES, root=f)
             try:
                 guess = json.loads(text).get("name", f.name)
             except (ValueError, AttributeError):
                 guess = f.name
             name = check_name(guess if isinstance(guess, str) else f.name)
-            e = _entry_from_meta(name, _parse_meta(name, text, f"{f / 'support.json'}"), f)
+            e = _entry_from_meta(name, _parse_meta(name, text, where, self.max_pixels), f)
             kw = dict(image=e.load_image(), parts=e.load_masks(), cls=e.cls, depth=e.load_depth(),
                       camera=e.load_camera(), skills={p: (s or "none") for p, s in
                                                       ((p, v.get("skill")) for p, v in e.parts.items())},
@@ -633,36 +768,138 @@ class Library:
         return [n for n, _ in loaded]
 
     # ------------------------------------------------------------------ integrity
-    def check(self, fix: bool = False) -> list[Problem]:
-        """Find broken entries (missing / changed / wrong-size files, bad JSON), folders no entry
-        points to (interrupted writes) and index damage. ``fix`` removes the leftover folders
-        (never an entry)."""
-        problems: list[Problem] = []
-        con = self._connect()
+    def _inspect(self, path: Path) -> tuple[SupportEntry | None, str]:
+        """A folder under ``entries/``: ``(the intact entry, sha256 of its support.json)``, or
+        ``(None, what is wrong)``. Intact = named ``<name>.<id>``, a valid support.json naming
+        ``<name>`` and every file present, unchanged and of the right size."""
+        if path.is_symlink() or not path.is_dir():
+            return None, "is not an entry folder (a link or a file)"
+        m = _DIR.fullmatch(path.name)
+        if m is None:
+            return None, "is not named <support>.<id>"
+        name = m.group("name")
         try:
-            res = con.execute("PRAGMA integrity_check").fetchone()
+            text = self._read_meta_bytes(name, path)
+            meta = _parse_meta(name, text, "support.json", self.max_pixels)
+            if meta.get("name") != name:
+                return None, f"its support.json names {meta.get('name')!r}"
+            e = _entry_from_meta(name, meta, path)
+            e.verify()
+        except AffCorrsError as exc:
+            return None, exc.message.replace(f"library entry {name!r}: ", "")
+        return e, _sha256(text)
+
+    def _index_rows(self) -> tuple[dict[str, tuple[Any, Any]] | None, LibraryError | None]:
+        """``(name -> (dir, meta_sha256) of every index row, None)``, or ``(None, the error)``
+        when the index cannot be read."""
+        try:
+            with self._db() as con:
+                return {n: (d, h) for n, d, h in con.execute("SELECT name, dir, meta_sha256 FROM supports")}, None
+        except LibraryError as exc:
+            return None, exc
+
+    def check(self, fix: bool = False) -> list[Problem]:
+        """Find index damage, broken entries (missing / changed / wrong-size files, bad JSON, a
+        support.json that differs from the index's digest, an index row naming a folder outside
+        ``entries/``) and folders no index row uses.
+
+        An unused folder holding an intact support whose name the index has is the leftover of
+        an interrupted replace (``fix`` removes it); one whose name the index lacks is an intact
+        entry missing from the index (:meth:`rebuild_index` restores it; ``fix`` never deletes
+        it); one holding no intact support is reported and left alone. ``fix`` also removes
+        ``.staging/`` leftovers. Run it while no other process writes.
+        """
+        problems: list[Problem] = []
+        rows, error = self._index_rows()
+        if rows is None:
+            problems.append(Problem("index.sqlite", error.message if error else "unreadable", rebuild=True))
+            rows = {}
+        else:
+            try:
+                with self._db() as con:
+                    res = con.execute("PRAGMA integrity_check").fetchone()
+            except LibraryError as exc:
+                res = (exc.message,)
             if res and res[0] != "ok":
-                problems.append(Problem("index.sqlite", f"SQLite integrity check: {res[0]}"))
-            rows = con.execute("SELECT name, dir FROM supports ORDER BY name").fetchall()
-        finally:
-            con.close()
-        used = set()
-        for name, d in rows:
-            used.add(d)
+                problems.append(Problem("index.sqlite", f"SQLite integrity check: {res[0]}", rebuild=True))
+        good: set[str] = set()
+        for name in sorted(rows):
             try:
                 self.get(name).verify()
+                good.add(name)
             except AffCorrsError as exc:
-                problems.append(Problem(name, exc.message.replace(f"library entry {name!r}: ", "")))
-        for p in sorted((self.root / "entries").iterdir()):
-            if p.name not in used:
-                problems.append(Problem(f"entries/{p.name}", "folder of an interrupted write (no entry uses it)", True))
+                problems.append(Problem(name, exc.message.replace(f"library entry {name!r}: ", ""), rebuild=True))
+        used = {d for d, _ in rows.values() if isinstance(d, str)}
+        for p in sorted(self.entries_dir.iterdir()):
+            if p.name in used:
+                continue
+            e, why = self._inspect(p)
+            where = f"entries/{p.name}"
+            if e is None:
+                problems.append(Problem(where, f"no index row uses it and it holds no intact support ({why}); "
+                                               "move it out of the library or delete it"))
+            elif e.name in good:
+                problems.append(Problem(where, f"an unused copy of support {e.name!r} (left by an interrupted "
+                                               "write)", fixable=True))
                 if fix:
                     shutil.rmtree(p, ignore_errors=True)
+            else:
+                problems.append(Problem(where, f"an intact support {e.name!r} missing from the index", rebuild=True))
         for p in sorted((self.root / ".staging").iterdir()):
             problems.append(Problem(f".staging/{p.name}", "leftover of an interrupted write", True))
             if fix:
-                shutil.rmtree(p, ignore_errors=True)
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
         return problems
+
+    def rebuild_index(self) -> dict[str, list[str]]:
+        """Rebuild ``index.sqlite`` from the intact entries under ``entries/``.
+
+        A readable index's rows whose folder is intact are kept as they are; every other name
+        gets the intact folder holding it (the most recently updated, when there are several);
+        rows with no intact folder are dropped. An index that cannot be read is moved aside to
+        ``index.sqlite.damaged-<UTC time>`` (never deleted) and a new one is written. The
+        support.json digests are taken from the entries as they are now, so a deliberate edit
+        is trusted from here on. Run it while no other process writes.
+
+        Returns:
+            ``{"kept": [...], "added": [...], "dropped": [...]}`` support names, sorted.
+        """
+        rows, _ = self._index_rows()
+        if rows is None:
+            stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+            for suffix in ("", "-wal", "-shm"):
+                p = Path(f"{self.db_path}{suffix}")
+                if p.exists():
+                    os.replace(p, Path(f"{self.db_path}.damaged-{stamp}{suffix}"))
+            log.warning("library %s: the damaged index was moved to %s.damaged-%s", self.root, self.db_path.name, stamp)
+            rows = {}
+        intact: dict[str, list[tuple[SupportEntry, str]]] = {}
+        for p in sorted(self.entries_dir.iterdir()):
+            e, digest = self._inspect(p)
+            if e is not None:
+                intact.setdefault(e.name, []).append((e, digest))
+        chosen: dict[str, tuple[SupportEntry, str]] = {}
+        for name, cands in intact.items():
+            indexed = [c for c in cands if c[0].path.name == (rows.get(name) or (None,))[0]]
+            chosen[name] = indexed[0] if indexed else max(cands, key=lambda c: (str(c[0].meta.get("updated")),
+                                                                              c[0].path.name))
+        with self._db() as con:
+            con.execute(_SCHEMA)
+            self._migrate(con)
+            con.execute("BEGIN IMMEDIATE")
+            con.execute("DELETE FROM supports")
+            for name, (e, digest) in sorted(chosen.items()):
+                now = _now()
+                con.execute("INSERT INTO supports (name, dir, class, parts, created, updated, meta_sha256) "
+                            "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                            (name, e.path.name, e.cls, json.dumps(sorted(e.parts)), str(e.meta.get("created") or now),
+                             str(e.meta.get("updated") or now), digest))
+            con.execute("COMMIT")
+        kept = sorted(n for n in chosen if n in rows and rows[n][0] == chosen[n][0].path.name)
+        return {"kept": kept, "added": sorted(set(chosen) - set(kept)), "dropped": sorted(set(rows) - set(chosen))}
 
     def __iter__(self) -> Iterator[SupportEntry]:
         return iter(self.entries())

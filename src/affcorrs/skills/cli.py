@@ -11,18 +11,16 @@ from __future__ import annotations
 
 import argparse
 import logging
-import re
 import time
 
 import numpy as np
 
 from ..cliargs import add_backbone_arg, resolve_backbone
 from ..errors import InputError
+from ..library.store import check_part_name
 
 log = logging.getLogger(__name__)
 
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-_RESERVED = {"skills", "instances"}
 
 
 def _pair(flag: str, what: str):
@@ -30,9 +28,10 @@ def _pair(flag: str, what: str):
         if "=" not in text:
             raise argparse.ArgumentTypeError(f"{flag} expects PART={what}, got {text!r}")
         name, val = text.split("=", 1)
-        if not _NAME.match(name) or name in _RESERVED or name.startswith("object"):
-            raise argparse.ArgumentTypeError(f"part name {name!r} must be letters, digits, '_', '-', '.' "
-                                             f"(not {sorted(_RESERVED)} nor object*)")
+        try:
+            check_part_name(name)
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
         if not val:
             raise argparse.ArgumentTypeError(f"{flag} {name}= needs a {what}")
         return name, val
