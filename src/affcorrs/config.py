@@ -19,7 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
-from .errors import ConfigError
+from .errors import ConfigError, InputError
+from .io import MAX_JSON_BYTES, read_file
 
 if TYPE_CHECKING:
     from .crf import CRFParams
@@ -181,9 +182,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """Read a YAML or JSON mapping from ``path`` (ConfigError on any problem)."""
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise ConfigError(f"config file {p} does not exist", "check the path given to --config")
-    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        text = read_file(p, f"config file {p.name}", max_bytes=MAX_JSON_BYTES).decode("utf-8", errors="replace")
+    except InputError as exc:
+        raise ConfigError(exc.message, exc.hint) from None
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
             import yaml

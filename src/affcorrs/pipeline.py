@@ -416,7 +416,8 @@ class AffCorrs:
         fg, source = self._foreground(feats, target_mask, depth, name="target mask")
         if not bool(fg.any()):
             raise InputError(f"the target foreground ({source}) covers no patch",
-                             "pass a target mask (--target-mask) that covers the object")
+                             "pass a target mask that covers the object (--target-mask on the command line, "
+                             "target_mask in the API)")
         desc = self._descriptors(feats, fg)
         fg_desc = None
         if owned and cfg.n_background_clusters == 0 and feats.keypoint_desc is None:

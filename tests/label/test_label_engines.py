@@ -67,3 +67,30 @@ def test_local_workers_equal_in_process(corpus: SimpleNamespace, random_vit: dic
     s = _run(corpus, random_vit, tmp_path / "two", workers=2)
     assert s.table.to_pylist() == in_process.table.to_pylist()
     assert read_labels(tmp_path / "two")[1]["run"]["workers"] == 2
+
+
+def test_ray_writes_a_rows_file_per_flush_every_images_and_a_fifo_is_error_rows(
+        local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path) -> None:
+    import os
+
+    import pyarrow.parquet as pq
+
+    from affcorrs import AffCorrs
+    from affcorrs.label.core import WorkerSpec
+    from affcorrs.label.ray_engine import run_ray
+    from affcorrs.label.table import CHUNKS_DIR, run_key
+
+    fifo = tmp_path / "pipe.png"
+    os.mkfifo(fifo)
+    model = AffCorrs.from_pretrained(random_vit["backbone"], weights="random", config=random_vit["config"])
+    spec = WorkerSpec(random_vit["backbone"], "random", model.config, "cpu", str(corpus.lib.root), ("mug",),
+                      run_key(model.provenance()), 1, read_timeout=5.0)
+    images = [str(p) for p in corpus.good] + [str(fifo), str(corpus.missing)]
+    out = tmp_path / "o"
+    stats = run_ray([(p, ["mug"]) for p in images], spec, out, workers=1, threads=1, flush_every=1)
+    files = sorted((out / CHUNKS_DIR).rglob("*.parquet"))
+    assert stats["blocks"] == 5 and len(files) == 5  # one block, so one rows file, per image (4 by default)
+    per_file = [sorted(set(pq.read_table(f).column("image").to_pylist())) for f in files]
+    assert sorted(i for imgs in per_file for i in imgs) == sorted(images) and all(len(i) == 1 for i in per_file)
+    rows = [r for f in files for r in pq.read_table(f).to_pylist() if r["image"] == str(fifo)]
+    assert len(rows) == 2 and all("FIFO" in r["error"] and "not a regular file" in r["error"] for r in rows)

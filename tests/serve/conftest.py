@@ -1,4 +1,8 @@
-"""A service app on the tiny ViT with a library holding the generated mug."""
+"""A service app on the tiny ViT with a library holding the generated mug.
+
+The test client talks to ``http://127.0.0.1`` (``Host: 127.0.0.1``), so the service's default
+Host allow list (the loopback names) is what every test goes through.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +10,7 @@ import pytest
 from helpers.library import TINY_CONFIG, add_mug
 from helpers.models import TINY_VIT
 
+BASE_URL = "http://127.0.0.1"
 
 
 @pytest.fixture(scope="session")
@@ -16,21 +21,31 @@ def tiny_model(tiny_vit_file):
 
 
 @pytest.fixture()
-def service(tmp_path, tiny_model):
-    """``(app, library)``."""
+def make_service(tmp_path, tiny_model):
+    """``make_service(**settings) -> (app, library)``: the mug library under ``tmp_path/lib``;
+    ``settings`` override the ServiceSettings fields (2 MB requests, 200k pixels by default)."""
     from affcorrs.library import Library
     from affcorrs.serve.app import ServiceSettings, create_app
 
-    lib = Library(tmp_path / "lib")
-    add_mug(lib)
-    app = create_app(ServiceSettings(library=lib.root, model=tiny_model, max_request_bytes=2_000_000,
-                                     max_pixels=200_000))
-    return app, lib
+    def make(**overrides):
+        lib = Library(tmp_path / "lib")
+        if "mug" not in lib:
+            add_mug(lib)
+        kw = {"library": lib.root, "model": tiny_model, "max_request_bytes": 2_000_000, "max_pixels": 200_000,
+              **overrides}
+        return create_app(ServiceSettings(**kw)), lib
+    return make
+
+
+@pytest.fixture()
+def service(make_service):
+    """``(app, library)``."""
+    return make_service()
 
 
 @pytest.fixture()
 def client(service):
     from fastapi.testclient import TestClient
 
-    with TestClient(service[0]) as c:
+    with TestClient(service[0], base_url=BASE_URL) as c:
         yield c

@@ -56,7 +56,7 @@ def test_supports_crud(client):
     ({"parts": {"grasp": b64png(np.ones((10, 40), bool))}}, 400, "part mask 'grasp'"),
     ({"parts": {"grasp": {"size": [5, 5], "counts": [25]}}}, 400, "RLE size is [5, 5], the image is [96, 128]"),
     ({"skills": {"grasp": "poke"}}, 400, "unknown skill 'poke'"),
-    ({"image": b64png(np.zeros((600, 600, 3), np.uint8))}, 400, "over the limit of 200000 pixels"),
+    ({"image": b64png(np.zeros((600, 600, 3), np.uint8))}, 400, "over the limit of 200,000"),
     ({"name": 5}, 422, "invalid request: name"),
     ({"colour": "red"}, 422, "invalid request: colour"),
 ])
@@ -133,20 +133,25 @@ def test_request_size_limit(client):
     assert client.get("/v1/nothing").json() == {"error": "Not Found", "hint": None}
 
 
+TOKEN = "a-long-test-token-0123456789"
+
+
 def test_token_required_on_every_request(tmp_path, tiny_model):
     from fastapi.testclient import TestClient
 
     from affcorrs.serve.app import ServiceSettings, create_app
 
-    app = create_app(ServiceSettings(library=tmp_path / "lib", model=tiny_model, token="s3cret"))
-    with TestClient(app) as c:
+    app = create_app(ServiceSettings(library=tmp_path / "lib", model=tiny_model, token=TOKEN))
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         for path in ("/healthz", "/v1/supports", "/openapi.json", "/"):
             r = c.get(path)
             assert r.status_code == 401 and "token" in r.json()["error"]
         assert c.get("/v1/supports", headers={"Authorization": "Bearer wrong"}).status_code == 401
-        assert c.get("/v1/supports", headers={"Authorization": "Bearer s3cret"}).status_code == 200
-        assert c.get("/?token=s3cret").status_code == 200  # the UI's link sets a cookie
-        assert c.get("/v1/supports").status_code == 200
+        assert c.get("/v1/supports", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+        assert c.get("/v1/supports", headers={"X-AffCorrs-Token": TOKEN}).status_code == 200
+        r = c.get(f"/?token={TOKEN}", follow_redirects=False)  # the UI's link sets a cookie
+        assert r.status_code == 303 and r.headers["location"] == "/"
+        assert c.get("/").status_code == 200 and c.get("/v1/supports").status_code == 200
 
 
 def test_serve_refuses_public_address_without_token(capsys, monkeypatch):

@@ -15,8 +15,12 @@ from schemathesis.checks import not_a_server_error
 
 
 @pytest.mark.slow
-def test_no_server_errors(service):
-    schema = schemathesis.openapi.from_asgi("/openapi.json", service[0])
+def test_no_server_errors(make_service):
+    from affcorrs.serve.app import LOOPBACK_HOSTS
+
+    # schemathesis' ASGI client sends 'Host: testserver': that name is allowed here explicitly
+    app, _ = make_service(allowed_hosts=(*LOOPBACK_HOSTS, "testserver"))
+    schema = schemathesis.openapi.from_asgi("/openapi.json", app)
     operations = [r.ok() for r in schema.get_all_operations()]
     labels = {op.label for op in operations}
     assert {"POST /v1/transfer", "POST /v1/supports", "DELETE /v1/supports/{name}", "GET /healthz"} <= labels

@@ -1,4 +1,15 @@
-"""``affcorrs label``: label a corpus of images with the parts of library supports."""
+"""``affcorrs label``: label a corpus of images with the parts of library supports.
+
+Besides the inputs, the engine and the model, two options bound what one bad file can cost:
+
+* ``--read-timeout SECONDS`` (default 30, > 0): an image whose bytes are not read by then
+  (a hung network mount) gets error rows and the run goes on; a FIFO, device or socket in
+  the corpus gets error rows at once (only regular files are read).
+* ``--flush-every N`` (default 50 images, >= 1): the finished rows are written to
+  ``OUT/chunks/`` at least every N images (local engine: and every 60 s; Ray: blocks of at
+  most N images), so the rows of a run that is killed or stuck survive and the next run
+  into the same ``OUT`` resumes from them.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +19,11 @@ import logging
 log = logging.getLogger(__name__)
 
 __all__ = ["add_label_parser", "cmd_label"]
+
+# the defaults of affcorrs.label.run (DEFAULT_READ_TIMEOUT, DEFAULT_FLUSH_EVERY), repeated here so
+# that registering the command imports no pyarrow (a test checks that they agree)
+DEFAULT_READ_TIMEOUT = 30.0
+DEFAULT_FLUSH_EVERY = 50
 
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +52,13 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, metavar="N", help="torch threads (ray: CPUs) per worker (default CPUs / N)")
     p.add_argument("--address", metavar="ray://HOST:PORT|auto",
                    help="with --engine ray: the cluster to run on (default: start a local Ray)")
+    p.add_argument("--read-timeout", type=float, default=DEFAULT_READ_TIMEOUT, metavar="SECONDS",
+                   help="an image not read within SECONDS (a hung network mount) gets error rows and the run goes "
+                        "on; a FIFO, device or socket gets error rows at once (default %(default)g, > 0)")
+    p.add_argument("--flush-every", type=int, default=DEFAULT_FLUSH_EVERY, metavar="N",
+                   help="write the finished rows to OUT/chunks/ at least every N images (local: also every 60 s; "
+                        "ray: blocks of at most N images), so a killed or stuck run keeps them (default "
+                        "%(default)d, >= 1)")
     p.add_argument("--png", action="store_true", help="also write OUT/masks/<image>/<support>/<part>.png (0/255)")
     p.add_argument("--overwrite", action="store_true", help="delete the labels already in OUT instead of resuming")
     p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
@@ -60,7 +83,8 @@ def cmd_label(args: argparse.Namespace) -> int:
                      workers=args.workers, threads=args.threads, address=args.address, png=args.png,
                      overwrite=args.overwrite, backbone=resolve_backbone(args.backbone, args.weights),
                      weights=args.weights,
-                     config=_config_with_crf(args), device=args.device, progress=args.progress)
+                     config=_config_with_crf(args), device=args.device, progress=args.progress,
+                     read_timeout=args.read_timeout, flush_every=args.flush_every)
     rate = s.run.get("images_per_second")
     print(f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
           f"{', '.join(args.supports)} on {args.engine}"

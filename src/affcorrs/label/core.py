@@ -4,7 +4,9 @@ Both engines (:mod:`affcorrs.label.local`, :mod:`affcorrs.label.ray_engine`) hol
 :class:`Labeller` per worker (the model and the prepared supports, built once) and call
 :meth:`Labeller.label` per image, so their tables are equal row for row.
 
-Per image: the image is read (:func:`affcorrs.io.load_image`) and prepared as a target
+Per image: the image is read (:func:`affcorrs.io.load_image`, regular files only, within
+``read_timeout`` seconds: a FIFO, device or socket, or a file on a hung mount, becomes error
+rows at once or after ``read_timeout`` instead of stalling the run) and prepared as a target
 once (backbone pass, foreground, clustering), then every support is transferred to it
 (``AffCorrs.transfer`` with the prepared :class:`~affcorrs.pipeline.Target`), giving one
 row per (support, part):
@@ -33,7 +35,12 @@ from .table import Row, run_key, write_mask_pngs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Labeller", "WorkerSetupError", "WorkerSpec", "error_rows", "error_text", "part_rows", "part_score"]
+__all__ = ["DEFAULT_READ_TIMEOUT", "Labeller", "WorkerSetupError", "WorkerSpec", "error_rows", "error_text",
+           "part_rows", "part_score"]
+
+
+#: seconds an image's bytes may take to read (``affcorrs label --read-timeout``)
+DEFAULT_READ_TIMEOUT: float = 30.0
 
 
 class WorkerSetupError(AffCorrsError):
@@ -52,6 +59,8 @@ class WorkerSpec:
             reproduce (same weights, config and code as the driver's).
         threads: torch threads of the worker.
         masks_dir, image_root: where ``--png`` masks go (None: no PNGs).
+        read_timeout: seconds an image's bytes may take to read before the image becomes
+            error rows (``--read-timeout``; None waits for ever).
     """
 
     backbone: str
@@ -64,6 +73,7 @@ class WorkerSpec:
     threads: int = 1
     masks_dir: str | None = None
     image_root: str = ""
+    read_timeout: float | None = DEFAULT_READ_TIMEOUT
 
 
 def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
@@ -139,14 +149,18 @@ class Labeller:
             :func:`affcorrs.library.prepare_library_support` with ``model``.
         masks_dir, image_root: write each labelled part as a PNG (see
             :func:`affcorrs.label.table.mask_png_path`); None: no PNGs.
+        read_timeout: seconds to wait for an image's bytes (:func:`affcorrs.io.read_file`);
+            an image not read by then gives error rows ("could not be read within T s"),
+            and the read is left behind on a helper thread. None waits for ever.
     """
 
     def __init__(self, model: Any, supports: Mapping[str, tuple[Any, Any]], masks_dir: str | None = None,
-                 image_root: str = "") -> None:
+                 image_root: str = "", read_timeout: float | None = DEFAULT_READ_TIMEOUT) -> None:
         self.model = model
         self.supports = {n: s for n, (s, _) in supports.items()}
         self.parts = {n: list(e.parts) for n, (_, e) in supports.items()}
         self.masks_dir, self.image_root = masks_dir, image_root
+        self.read_timeout = read_timeout
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
 
     @classmethod
@@ -181,7 +195,7 @@ class Labeller:
         except AffCorrsError as exc:
             raise WorkerSetupError(f"{where} could not set up: {exc.message}",
                                    exc.hint or "check the weights and the library on every machine") from None
-        return cls(model, supports, spec.masks_dir, spec.image_root)
+        return cls(model, supports, spec.masks_dir, spec.image_root, spec.read_timeout)
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
         """Label ``image`` against ``supports`` (default: all).
@@ -208,7 +222,7 @@ class Labeller:
 
         model = self.model
         try:
-            rgb = load_image(image, name="image", max_pixels=model.config.max_pixels)
+            rgb = load_image(image, name="image", max_pixels=model.config.max_pixels, read_timeout=self.read_timeout)
             kp = any(pq.keypoints is not None for n in names for pq in self.supports[n].parts.values())
             target = model.prepare_target(rgb, keypoints=kp)
         except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run

@@ -5,9 +5,13 @@ The images (path and the supports still to do) become a Ray dataset
 :class:`RayLabeller`, on an actor pool of ``workers`` actors
 (``ray.data.ActorPoolStrategy(size=workers)``, ``num_cpus=threads`` each). Each actor
 builds its :class:`~affcorrs.label.core.Labeller` (model and prepared supports) once in
-its constructor and labels one image per batch; Ray writes the rows with
-``write_parquet`` into ``OUT/chunks/ray-<id>/``, which the driver merges into
-``OUT/labels.parquet`` (:func:`affcorrs.label.table.consolidate`).
+its constructor and labels one image per batch (each image read within the spec's
+``read_timeout``: a FIFO or a hung read gives error rows); Ray writes the rows with
+``write_parquet`` into ``OUT/chunks/ray-<id>/``, one file per block as each block is done,
+which the driver merges into ``OUT/labels.parquet``
+(:func:`affcorrs.label.table.consolidate`). A block holds at most ``flush_every`` images
+(``--flush-every``) and usually :data:`BLOCK_IMAGES`, so the finished rows reach disk at
+least every ``flush_every`` images of an actor.
 
 Without ``address`` a local Ray is started (``ray.init(num_cpus=..., include_dashboard=False)``)
 and shut down at the end; ``address="auto"`` joins a running cluster, ``ray://host:10001``
@@ -32,17 +36,30 @@ from typing import Any
 
 from ..errors import AffCorrsError, InputError
 from .core import Labeller, WorkerSetupError, WorkerSpec
+from .run import DEFAULT_FLUSH_EVERY
 from .table import CHUNKS_DIR, rows_to_table
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RayLabeller", "run_ray"]
+__all__ = ["RayLabeller", "n_blocks_for", "run_ray"]
 
 _MARK = "[affcorrs-worker-error]"
 _MARK_RE = re.compile(re.escape(_MARK) + r"(\{.*?\})(?:'|\"|$)", re.MULTILINE)
-#: images per Ray block (blocks are what the actor pool balances)
+#: images per Ray block (blocks are what the actor pool balances, and each is one rows file)
 BLOCK_IMAGES = 4
+#: at most this many blocks, unless ``flush_every`` needs more
 MAX_BLOCKS = 20_000
+
+
+def n_blocks_for(n_items: int, workers: int, flush_every: int) -> int:
+    """Blocks for ``n_items`` images: about :data:`BLOCK_IMAGES` images each, at least
+    ``4 * workers`` blocks (to balance the pool), at most :data:`MAX_BLOCKS` unless blocks
+    of at most ``flush_every`` images need more, and never more blocks than images."""
+    if n_items <= 0:
+        return 1
+    per = max(1, min(BLOCK_IMAGES, flush_every))
+    n = min(max(4 * workers, math.ceil(n_items / per)), max(MAX_BLOCKS, math.ceil(n_items / max(1, flush_every))))
+    return max(1, min(n_items, n))
 
 
 class RayLabeller:
@@ -94,7 +111,8 @@ def _failure(exc: BaseException) -> AffCorrsError:
 
 
 def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: Path, *, workers: int = 1,
-            threads: int | None = None, address: str | None = None, num_cpus: int | None = None) -> dict[str, Any]:
+            threads: int | None = None, address: str | None = None, num_cpus: int | None = None,
+            flush_every: int = DEFAULT_FLUSH_EVERY) -> dict[str, Any]:
     """Label ``items`` on Ray Data; Ray writes the rows under ``OUT/chunks/ray-<id>/``.
 
     Args:
@@ -104,6 +122,8 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
         threads: CPUs (and torch threads) per actor; default the cluster's CPUs / workers.
         address: a Ray cluster (``auto``, ``ray://host:port``); None = ``$RAY_ADDRESS``, else
             reuse the Ray this process is connected to, else start a local one with ``num_cpus`` CPUs.
+        flush_every: blocks (each written as one rows file when it is done) hold at most this
+            many images.
 
     Returns:
         ``{"engine": "ray", "workers", "threads", "address", "seconds", "init_seconds"}``.
@@ -127,7 +147,7 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         th = threads or max(1, int(cpus // workers))
         spec = dataclasses.replace(spec, threads=th)
-        n_blocks = max(1, min(len(items), max(4 * workers, math.ceil(len(items) / BLOCK_IMAGES)), MAX_BLOCKS))
+        n_blocks = n_blocks_for(len(items), workers, flush_every)
         data = ray.data.from_items([{"image": img, "supports": json.dumps(list(sup))} for img, sup in items],
                                    override_num_blocks=n_blocks)
         labelled = data.map_batches(RayLabeller, fn_constructor_kwargs={"spec": spec}, batch_size=1,

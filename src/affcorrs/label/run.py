@@ -10,7 +10,11 @@
    or ``overwrite`` starts anew): leftover chunks of a killed run are merged, rows of a
    support whose files changed are dropped, and every (image, support) without error
    rows is skipped; images that failed before are tried again;
-4. the engine (``local`` or ``ray``) labels the rest; the rows are merged into
+4. the engine (``local`` or ``ray``) labels the rest: each image is read within
+   ``read_timeout`` seconds (regular files only; a FIFO, device, socket or a read that
+   hangs gives error rows) and the finished rows reach ``OUT/chunks/`` at least every
+   ``flush_every`` images (local: and every 60 s), so a killed run loses little; the
+   rows are merged into
    ``OUT/labels.parquet`` (sorted by image, support, part, written atomically) with the
    provenance in its metadata and in ``OUT/provenance.json``.
 """
@@ -20,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import logging
+import math
 import os
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -28,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from .core import Labeller, WorkerSpec
+from .core import DEFAULT_READ_TIMEOUT, Labeller, WorkerSpec
 from .sources import image_paths
 from .table import (COLUMN_DOCS, FORMAT, MASKS_DIR, VERSION, ChunkWriter, check_resume, clear_outputs, consolidate,
                     done_pairs, failed_images, locked, run_key, support_fingerprint, write_mask_pngs,
@@ -36,9 +41,11 @@ from .table import (COLUMN_DOCS, FORMAT, MASKS_DIR, VERSION, ChunkWriter, check_
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ENGINES", "LabelSummary", "label_corpus", "open_library"]
+__all__ = ["DEFAULT_FLUSH_EVERY", "DEFAULT_READ_TIMEOUT", "ENGINES", "LabelSummary", "label_corpus", "open_library"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
+#: images after which finished rows are written to ``OUT/chunks/`` (``--flush-every``)
+DEFAULT_FLUSH_EVERY: int = 50
 
 
 @dataclass
@@ -79,7 +86,8 @@ def open_library(root: str | os.PathLike | None) -> Any:
 
 
 def _check_options(engine: str, workers: int, threads: int | None, address: str | None,
-                   supports: Sequence[str]) -> list[str]:
+                   supports: Sequence[str], read_timeout: float = DEFAULT_READ_TIMEOUT,
+                   flush_every: int = DEFAULT_FLUSH_EVERY) -> list[str]:
     from ..library import check_name
 
     if engine not in ENGINES:
@@ -88,6 +96,13 @@ def _check_options(engine: str, workers: int, threads: int | None, address: str 
         raise InputError(f"--workers must be at least 1, got {workers!r}", "pass --workers N with N >= 1")
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise InputError(f"--threads must be at least 1, got {threads!r}", "pass --threads N with N >= 1")
+    if (isinstance(read_timeout, bool) or not isinstance(read_timeout, (int, float))
+            or not math.isfinite(read_timeout) or read_timeout <= 0):
+        raise InputError(f"--read-timeout must be a number of seconds above 0, got {read_timeout!r}",
+                         "pass --read-timeout SECONDS with SECONDS > 0 (default 30)")
+    if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
+        raise InputError(f"--flush-every must be at least 1, got {flush_every!r}",
+                         f"pass --flush-every N with N >= 1 images (default {DEFAULT_FLUSH_EVERY})")
     if address and engine != "ray":
         raise InputError("--address is for --engine ray", "add --engine ray, or drop --address")
     names = [check_name(s) for s in supports]
@@ -115,7 +130,8 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
                  address: str | None = None, png: bool = False, overwrite: bool = False,
                  backbone: str = "dino_vits8", weights: str | os.PathLike | None = None,
                  config: Any = None, device: str = "cpu", progress: bool | None = None,
-                 ray_cpus: int | None = None) -> LabelSummary:
+                 ray_cpus: int | None = None, read_timeout: float = DEFAULT_READ_TIMEOUT,
+                 flush_every: int = DEFAULT_FLUSH_EVERY) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
     Args:
@@ -131,6 +147,12 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
         overwrite: delete the previous labels in ``out`` instead of resuming.
         backbone, weights, config, device: the model (as ``AffCorrs.from_pretrained``).
         ray_cpus: CPUs of a local Ray started here (default: all).
+        read_timeout: seconds (> 0) an image's bytes may take to read; an image not read by
+            then (a hung network mount) gets error rows, as does a FIFO, device or socket
+            at once (``--read-timeout``, default 30).
+        flush_every: the finished rows reach ``OUT/chunks/`` at least every this many images
+            (>= 1; local: also every 60 s; Ray: blocks of at most this many images), so a
+            killed or stuck run keeps them (``--flush-every``, default 50).
 
     Returns:
         :class:`LabelSummary`.
@@ -142,7 +164,7 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
     from ..library import prepare_library_support
     from ..pipeline import AffCorrs
 
-    names = _check_options(engine, workers, threads, address, supports)
+    names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every)
     lib = open_library(library)
     have = lib.names()
     missing = [n for n in names if n not in have]
@@ -170,21 +192,22 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
         masks_dir = str(out / MASKS_DIR) if png else None
         run: dict[str, Any] = {"status": "running", "started": started, "images": os.fspath(images),
                                "n_images": len(paths), "n_todo": len(items), "supports": names, "engine": engine,
-                               "workers": workers, "threads": th, "address": address, "device": device}
+                               "workers": workers, "threads": th, "address": address, "device": device,
+                               "read_timeout": float(read_timeout), "flush_every": flush_every}
         write_provenance(out, {**prov, "run": run})
         log.info("%d image(s), %d to label against %s (%d done before)", len(paths), len(items), names,
                  len(paths) - len(items))
         stats: dict[str, Any] = {}
         if items:
             spec = WorkerSpec(backbone, _weights_arg(weights), model.config, device, str(lib.root), tuple(names),
-                              key, th, masks_dir, image_root)
+                              key, th, masks_dir, image_root, float(read_timeout))
             if engine == "local":
-                stats = _run_local(items, out, spec, model, prepared, workers, progress)
+                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every)
             else:
                 from .ray_engine import run_ray
 
                 stats = run_ray(items, spec, out, workers=workers, threads=threads, address=address,
-                                num_cpus=ray_cpus)
+                                num_cpus=ray_cpus, flush_every=flush_every)
         run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
         if items and stats.get("seconds"):
             run["images_per_second"] = len(items) / stats["seconds"]
@@ -241,11 +264,13 @@ def _torch_threads(n: int) -> Iterator[None]:
 
 
 def _run_local(items: Sequence[tuple[str, Sequence[str]]], out: Path, spec: WorkerSpec, model: Any,
-               prepared: Mapping[str, Any], workers: int, progress: bool | None) -> dict[str, Any]:
+               prepared: Mapping[str, Any], workers: int, progress: bool | None,
+               flush_every: int = DEFAULT_FLUSH_EVERY) -> dict[str, Any]:
     from .local import run_local
 
-    sink = ChunkWriter(out)
-    labeller = Labeller(model, prepared, spec.masks_dir, spec.image_root) if workers == 1 else None
+    sink = ChunkWriter(out, every_images=flush_every)
+    labeller = (Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout) if workers == 1
+                else None)
     try:
         return run_local(items, sink.add, workers=workers, labeller=labeller, spec=spec,
                          parts={n: list(e.parts) for n, (_, e) in prepared.items()}, progress=progress)

@@ -26,6 +26,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from ..errors import InputError
+from ..io import read_file
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,8 @@ IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".ti
 _FORMS = "a folder of images, a glob such as 'data/**/*.jpg', a LIST.txt (one path a line) or a FILE.parquet " \
          "with an 'image' column"
 _GLOB_CHARS = frozenset("*?[")
+#: the largest LIST.txt read (about 4 million paths)
+_MAX_LIST_BYTES = 512 * 2**20
 
 
 def _unique(paths: Iterable[str], where: str) -> list[str]:
@@ -65,11 +68,9 @@ def _from_dir(root: Path) -> list[str]:
 
 def _from_list(path: Path) -> list[str]:
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_file(path, f"image list {path.name}", max_bytes=_MAX_LIST_BYTES).decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(f"image list {path} is not UTF-8 text", "write one image path a line, in UTF-8") from None
-    except OSError as exc:
-        raise InputError(f"cannot read the image list {path} ({exc})", "check the path and its permissions") from None
     base = path.parent
     out = []
     for line in text.splitlines():

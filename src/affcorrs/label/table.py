@@ -5,9 +5,11 @@ Output folder ``OUT/``::
     labels.parquet     one row per (image, support, part), sorted by image, support, part;
                        the run's provenance as JSON under the schema metadata key "affcorrs"
     provenance.json    the same provenance (model, weights, config, supports, last run)
-    chunks/            rows of a run in progress: local-*.parquet (local engine),
-                       ray-*/ (Ray's write_parquet); merged into labels.parquet and removed
-                       at the end of a run, or at the start of the next one after a crash
+    chunks/            rows of a run in progress: local-*.parquet (local engine, written
+                       every --flush-every images or 60 s), ray-*/ (Ray's write_parquet, one
+                       file per block of at most --flush-every images); merged into
+                       labels.parquet and removed at the end of a run, or at the start of
+                       the next one after a crash
     masks/<image>/<support>/<part>.png   with --png: 0/255 masks, <image> the image's
                        path relative to the corpus' common folder
     .lock              held while a run writes (a second run into OUT is refused)
@@ -322,23 +324,41 @@ def failed_images(table: pa.Table) -> dict[str, str]:
 
 class ChunkWriter:
     """Collects rows and writes them to ``OUT/chunks/local-<id>-<k>.parquet`` (atomically)
-    every ``every_rows`` rows or ``every_seconds`` seconds, so a killed run loses little."""
+    every ``every_rows`` rows, every ``every_images`` images or every ``every_seconds``
+    seconds, whichever comes first, so a killed or stuck run loses little.
 
-    def __init__(self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0) -> None:
+    Args:
+        out: the output folder.
+        every_rows: flush when this many rows are waiting.
+        every_images: flush when this many images are waiting (each :meth:`add` is one
+            image's rows; ``affcorrs label --flush-every``); None: no limit on images.
+        every_seconds: flush at the first :meth:`add` this long after the last flush.
+    """
+
+    def __init__(self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0,
+                 every_images: int | None = None) -> None:
+        if every_images is not None and every_images < 1:
+            raise ValueError(f"every_images must be at least 1, got {every_images!r}")
         self.dir = Path(out) / CHUNKS_DIR
         self.prefix = f"local-{uuid.uuid4().hex[:8]}"
-        self.every_rows, self.every_seconds = every_rows, every_seconds
+        self.every_rows, self.every_seconds, self.every_images = every_rows, every_seconds, every_images
         self.rows: list[Row] = []
+        self.n_images = 0  # images whose rows are waiting
         self.n_files = 0
         self._t = time.monotonic()
 
     def add(self, rows: Iterable[Row]) -> None:
+        """Add the rows of one image (flushing when a limit is reached)."""
         self.rows.extend(rows)
-        if len(self.rows) >= self.every_rows or time.monotonic() - self._t >= self.every_seconds:
+        self.n_images += 1
+        if (len(self.rows) >= self.every_rows or (self.every_images is not None and self.n_images >= self.every_images)
+                or time.monotonic() - self._t >= self.every_seconds):
             self.flush()
 
     def flush(self) -> None:
+        """Write the waiting rows (if any) as the next chunk file."""
         self._t = time.monotonic()
+        self.n_images = 0
         if not self.rows:
             return
         sink = pa.BufferOutputStream()

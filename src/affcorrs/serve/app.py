@@ -11,8 +11,26 @@ Endpoints (JSON; images and masks travel as base64 PNG/JPEG, masks also as COCO 
   ``POST /v1/supports``, ``DELETE /v1/supports/{name}``.
 * ``GET /v1/backbones``, ``GET /healthz``, ``GET /openapi.json``; the UI at ``/``.
 
-Errors are ``{"error": message, "hint": fix}`` with 400 (bad input: the CLI's messages),
-401 (token), 404, 409 (exists), 413 (too large), 422 (malformed request); never a trace.
+Errors are ``{"error": message, "hint": fix}`` with 400 (bad input: the CLI's messages;
+a Host header the service does not answer to), 401 (token), 404, 409 (exists), 413 (too
+large), 422 (malformed request); never a trace.
+
+Every request passes, in this order, before the app sees it:
+
+1. the **Host check**: the ``Host`` header (port dropped, IPv6 brackets removed) must be one
+   of ``ServiceSettings.allowed_hosts`` (the loopback names by default; ``affcorrs serve`` adds
+   the ``--host`` it binds and each ``--allow-host NAME``), else 400.  A web page the user
+   visits cannot drive the service through DNS rebinding (its requests carry its own name).
+2. the **token** (when ``ServiceSettings.token`` is set), read without touching the body:
+   ``Authorization: Bearer T``, ``X-AffCorrs-Token: T`` or the ``affcorrs_token`` cookie; else
+   401.  The UI link ``GET /?token=T`` (the only place a query token counts) sets that cookie
+   (HttpOnly, SameSite=Strict) and answers 303 to ``/`` without the token.  ``token=`` values
+   are redacted from uvicorn's access log (:func:`install_log_redaction`).
+3. the **body limit** (``max_request_bytes``), else 413.
+
+Images are decoded by :func:`affcorrs.io.decode_image_bytes` (pixel count from the header,
+checked against ``max_pixels`` before any pixel is decoded); RLE masks by
+:func:`affcorrs.rle.decode` under the same ``max_pixels``.
 Model passes run one at a time (a lock) in FastAPI's thread pool, so ``/healthz`` (async,
 on the event loop) answers while a transfer runs.
 """
@@ -24,31 +42,38 @@ import binascii
 import hmac
 import io as _io
 import logging
+import re
 import threading
 import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, Mapping, Optional, Union
+from urllib.parse import parse_qsl, unquote_plus, urlencode
 
 import numpy as np
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from PIL import Image
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import HTTPConnection
 
 from .. import __version__
-from ..errors import AffCorrsError, InputError
+from ..errors import AffCorrsError, ConfigError, InputError
 from ..library.store import ExistsError, Library, NotFoundError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ServiceSettings", "create_app"]
+__all__ = ["LOOPBACK_HOSTS", "ServiceSettings", "create_app", "install_log_redaction"]
 
 MIN_SIDE = 16  # px: smaller images cannot hold one patch at any load size
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")  # the Host names answered by default
+MIN_TOKEN_CHARS = 16  # shorter tokens are refused (guessable)
+TOKEN_COOKIE = "affcorrs_token"  # the cookie the UI link /?token=T sets
+_HOST_CHARS = re.compile(r"[a-z0-9._:%-]+")  # what a host name or address in the allow list may hold
 
 
 @dataclass
@@ -59,21 +84,93 @@ class ServiceSettings:
         library: library folder (None: ``$AFFCORRS_LIBRARY`` / the per-user default).
         backbone, weights, config, device: the model (:meth:`affcorrs.AffCorrs.from_pretrained`).
         token: when set, every request must carry it (``Authorization: Bearer T``,
-            ``X-AffCorrs-Token``, ``?token=T`` or the cookie the UI gets from ``?token=``).
+            ``X-AffCorrs-Token: T`` or the ``affcorrs_token`` cookie, which the UI link
+            ``GET /?token=T`` sets); at least 16 visible ASCII characters.
+        allowed_hosts: the names the ``Host`` header may carry (port dropped; ``[::1]`` and
+            ``::1`` are the same); any other Host, or none, gets 400.
         max_request_bytes: largest request body.
-        max_pixels: largest image (width x height).
+        max_pixels: largest image (width x height), also the largest RLE mask.
         model: a ready :class:`affcorrs.AffCorrs` to use instead of loading one (tests).
+
+    Raises:
+        ConfigError: a token that is too short, blank or not sendable in a header; an
+            allowed host that is not a host name or address.
     """
 
-    library: str | Path | None = None
-    backbone: str = "dino_vits8"
-    weights: str | Path | None = None
-    config: Mapping[str, Any] = field(default_factory=dict)
-    device: str = "cpu"
-    token: str | None = None
-    max_request_bytes: int = 32 * 2**20
-    max_pixels: int = 16_000_000
-    model: Any = None
+    library: str | Path | None = None  # library folder; None: $AFFCORRS_LIBRARY / the per-user default
+    backbone: str = "dino_vits8"  # backbone name (affcorrs.backbones)
+    weights: str | Path | None = None  # weights file; None: $AFFCORRS_WEIGHTS or the backbone's source
+    config: Mapping[str, Any] = field(default_factory=dict)  # overrides of the pipeline's defaults
+    device: str = "cpu"  # torch device
+    token: str | None = None  # required on every request when set (see the class docstring)
+    allowed_hosts: tuple[str, ...] = LOOPBACK_HOSTS  # Host header names answered; others get 400
+    max_request_bytes: int = 32 * 2**20  # largest request body (bytes); 0: no limit
+    max_pixels: int = 16_000_000  # largest image / RLE mask (width x height)
+    model: Any = None  # a ready AffCorrs instead of loading one (tests)
+
+    def __post_init__(self) -> None:
+        self.check()
+
+    def check(self) -> None:
+        """Refuse a weak token or a malformed allowed host (:class:`ConfigError`)."""
+        check_token(self.token)
+        if isinstance(self.allowed_hosts, str) or not all(isinstance(h, str) for h in self.allowed_hosts):
+            raise ConfigError(f"allowed_hosts must be a tuple of host names, got {self.allowed_hosts!r}"[:300],
+                              "pass e.g. ('127.0.0.1', 'localhost', 'myhost.lan')")
+        self.allowed_hosts = tuple(self.allowed_hosts)
+        for h in self.allowed_hosts:
+            allowed_host_name(h)
+
+
+def check_token(token: str | None) -> str | None:
+    """``token`` if it is usable: None (no token), or 16+ visible ASCII characters.
+
+    Raises:
+        ConfigError: too short, only whitespace, or holding characters (spaces, control or
+            non-ASCII characters) that cannot travel unchanged in an HTTP header or cookie.
+    """
+    if token is None:
+        return None
+    if not isinstance(token, str):
+        raise ConfigError(f"the token must be a string, got {type(token).__name__}", "pass --token T")
+    fix = f"use a random token of at least {MIN_TOKEN_CHARS} characters, e.g. from: python -c " \
+          "'import secrets; print(secrets.token_urlsafe(24))'"
+    if not token.strip():
+        raise ConfigError("the token is blank (only whitespace)", fix)
+    if len(token) < MIN_TOKEN_CHARS:
+        raise ConfigError(f"the token is {len(token)} characters, shorter than {MIN_TOKEN_CHARS}", fix)
+    if not all("!" <= c <= "~" for c in token):
+        raise ConfigError("the token holds spaces, control or non-ASCII characters, which cannot be sent "
+                          "unchanged in an HTTP header", fix)
+    return token
+
+
+def host_name(value: str) -> str | None:
+    """The host name of a ``Host`` header value: port dropped, IPv6 brackets removed, lower
+    case (``"[::1]:8765"`` -> ``"::1"``, ``"LocalHost:80"`` -> ``"localhost"``); None if malformed."""
+    v = value.strip().lower()
+    if v.startswith("["):
+        end = v.find("]")
+        if end < 0:
+            return None
+        name, rest = v[1:end], v[end + 1:]
+        if rest and not (rest[0] == ":" and (rest[1:] == "" or (rest[1:].isascii() and rest[1:].isdigit()))):
+            return None
+        return name or None
+    if v.count(":") == 1:  # name:port (a bare IPv6 address has several colons)
+        v, port = v.split(":")
+        if port and not (port.isascii() and port.isdigit()):
+            return None
+    return v or None
+
+
+def allowed_host_name(value: str) -> str:
+    """The normalized name of an allow-list entry (:func:`host_name`), or ConfigError."""
+    name = host_name(value) if isinstance(value, str) else None
+    if name is None or not _HOST_CHARS.fullmatch(name):
+        raise ConfigError(f"allowed host {value!r} is not a host name or address"[:300],
+                          "give a name such as myhost.lan or an address such as 192.168.1.5 (--allow-host NAME)")
+    return name
 
 
 # --------------------------------------------------------------------------- schemas
@@ -215,28 +312,12 @@ def png_b64(arr: np.ndarray) -> str:
     return b64encode(buf.getvalue())
 
 
-def open_image_bytes(data: bytes, what: str, max_pixels: int) -> Image.Image:
-    """A PIL image of ``data``, its size checked against ``max_pixels`` before decoding."""
-    try:
-        img = Image.open(_io.BytesIO(data))
-        w, h = img.size
-    except Exception:  # noqa: BLE001 - PIL raises many types for non-images
-        raise InputError(f"{what} is not a readable image", "send a PNG or JPEG file's bytes") from None
-    if w * h > max_pixels:
-        raise InputError(f"{what} is {w}x{h} px, over the limit of {max_pixels} pixels",
-                         "send a smaller image (downscale it)")
-    try:
-        img.load()
-    except Exception:  # noqa: BLE001
-        raise InputError(f"{what} is truncated or corrupt", "send a complete PNG or JPEG file") from None
-    return img
-
-
 def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W, 3)`` uint8 from base64."""
-    from ..io import load_image
+    """``(H, W, 3)`` uint8 from base64 (:func:`affcorrs.io.decode_image_bytes`: the pixel count
+    is checked on the header, before decoding)."""
+    from ..io import decode_image_bytes, load_image
 
-    img = load_image(open_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
+    img = load_image(decode_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
     h, w = img.shape[:2]
     if min(h, w) < MIN_SIDE or max(h, w) > 20 * min(h, w):
         raise InputError(f"{what} is {w}x{h} px", f"send an image at least {MIN_SIDE} px on each side "
@@ -247,21 +328,26 @@ def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
 def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
     """``(H, W)`` bool from base64 PNG or a COCO RLE of the image's size."""
     from .. import rle as _rle
-    from ..io import load_mask
+    from ..io import decode_image_bytes, load_mask
 
     if isinstance(m, RLE):
-        if list(m.size) != [shape[0], shape[1]]:
-            raise InputError(f"{what} RLE size is {list(m.size)}, the image is [{shape[0]}, {shape[1]}]",
+        size = list(m.size)
+        if size != [shape[0], shape[1]]:
+            shown = repr(size) if len(size) <= 4 else f"a list of {len(size)} numbers"
+            raise InputError(f"{what} RLE size is {shown[:100]}, the image is [{shape[0]}, {shape[1]}]",
                              "encode the mask at the image's size")
-        return _rle.decode(m.model_dump())
-    return load_mask(open_image_bytes(b64decode(m, what), what, max_pixels), shape, name=what)
+        try:
+            return _rle.decode(m.model_dump(), max_pixels=max_pixels)
+        except InputError as exc:
+            raise InputError(f"{what}: {exc.message}", exc.hint) from None
+    return load_mask(decode_image_bytes(b64decode(m, what), what, max_pixels), shape, name=what)
 
 
 def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
     """``(H, W)`` raw depth (uint16 / int32 units; mm for a 16-bit PNG), checked."""
-    from ..io import load_depth
+    from ..io import decode_image_bytes, load_depth
 
-    img = open_image_bytes(b64decode(text, what), what, max_pixels)
+    img = decode_image_bytes(b64decode(text, what), what, max_pixels)
     if not img.mode.startswith("I"):
         raise InputError(f"{what} is an {img.mode} image, not 16-bit depth", "send a 16-bit PNG (millimetres)")
     raw = np.asarray(img)
@@ -339,14 +425,140 @@ class _BodyLimit:
         return await self.app(scope, replay, send)
 
 
+async def _refuse(scope: dict, receive: Any, send: Any, response: Response) -> None:
+    """Answer ``response`` without reading the body (a WebSocket is closed: policy violation)."""
+    if scope["type"] == "websocket":
+        await send({"type": "websocket.close", "code": 1008})
+        return
+    await response(scope, receive, send)
+
+
+class _HostCheck:
+    """ASGI middleware (outermost): answer only requests whose ``Host`` names this service.
+
+    A page on another site can make the browser send requests to 127.0.0.1 under its own
+    name (DNS rebinding); such requests carry that name in ``Host`` and get 400 here.
+    """
+
+    def __init__(self, app: Any, allowed: tuple[str, ...]) -> None:
+        self.app = app
+        self.allowed = frozenset(allowed_host_name(h) for h in allowed)
+        self.shown = ", ".join(sorted(self.allowed))
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        hosts = [v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"]
+        if len(hosts) != 1:
+            what = "has no Host header" if not hosts else "has several Host headers"
+            return await _refuse(scope, receive, send, _error(
+                400, f"the request {what}", "send one 'Host: 127.0.0.1:PORT' header (HTTP/1.1 clients do)"))
+        name = host_name(hosts[0])
+        if name is None or name not in self.allowed:
+            shown = repr(hosts[0][:100])
+            fix = f"open the service by one of its names ({self.shown})"
+            if name is not None and _HOST_CHARS.fullmatch(name):
+                fix += (f", or start it with --allow-host {name} (ServiceSettings.allowed_hosts) if clients "
+                        "reach it by that name")
+            return await _refuse(scope, receive, send, _error(
+                400, f"the Host header {shown} is not a name this service answers to", fix))
+        return await self.app(scope, receive, send)
+
+
+class _TokenCheck:
+    """ASGI middleware: every request carries the token (headers or cookie), checked before the
+    body is read; ``GET /?token=T`` (the UI link) sets the cookie and redirects to ``/``."""
+
+    def __init__(self, app: Any, token: str) -> None:
+        self.app, self.token = app, token
+        self._token = token.encode("utf-8")
+
+    def _ok(self, given: str | None) -> bool:
+        return bool(given) and hmac.compare_digest(given.encode("utf-8", "replace"), self._token)
+
+    @staticmethod
+    def _credential(conn: HTTPConnection) -> str | None:
+        scheme, _, value = conn.headers.get("authorization", "").partition(" ")
+        if scheme.lower() == "bearer" and value.strip():
+            return value.strip()
+        return conn.headers.get("x-affcorrs-token") or conn.cookies.get(TOKEN_COOKIE) or None
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        if scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == "/":
+            pairs = parse_qsl(scope.get("query_string", b"").decode("latin-1"), keep_blank_values=True)
+            given = [v for k, v in pairs if k == "token"]
+            if given:
+                if len(given) != 1 or not self._ok(given[0]):
+                    return await _refuse(scope, receive, send, self._unauthorized())
+                kept = urlencode([(k, v) for k, v in pairs if k != "token"])
+                resp = RedirectResponse("/" + (f"?{kept}" if kept else ""), status_code=303,
+                                        headers={"cache-control": "no-store", "referrer-policy": "no-referrer"})
+                resp.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="strict", path="/")
+                return await resp(scope, receive, send)
+        if not self._ok(self._credential(HTTPConnection(scope))):
+            return await _refuse(scope, receive, send, self._unauthorized())
+        return await self.app(scope, receive, send)
+
+    @staticmethod
+    def _unauthorized() -> JSONResponse:
+        resp = _error(401, "missing or wrong token",
+                      "send 'Authorization: Bearer T' or 'X-AffCorrs-Token: T' (or open the UI at /?token=T)")
+        resp.headers["www-authenticate"] = "Bearer"
+        return resp
+
+
+_QUERY_PARAM = re.compile(r"([?&;])([^=&;#\s\"]*)=([^&;#\s\"]*)")
+_SECRET_PARAMS = frozenset({"token", TOKEN_COOKIE})
+
+
+def redact_tokens(text: str) -> str:
+    """``text`` with the value of every ``token=`` query parameter replaced by ``[redacted]``
+    (the name compared case-insensitively, after percent-decoding)."""
+    def sub(m: re.Match) -> str:
+        return f"{m[1]}{m[2]}=[redacted]" if unquote_plus(m[2]).lower() in _SECRET_PARAMS else m[0]
+    return _QUERY_PARAM.sub(sub, text) if "=" in text else text
+
+
+class RedactTokens(logging.Filter):
+    """A logging filter: :func:`redact_tokens` on a record's string arguments (uvicorn's access
+    record: ``(client, method, path?query, http_version, status)``) or on its message."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.args, tuple) and record.args:
+            record.args = tuple(redact_tokens(a) if isinstance(a, str) else a for a in record.args)
+        elif not record.args and isinstance(record.msg, str):
+            record.msg = redact_tokens(record.msg)
+        return True
+
+
+def install_log_redaction(names: tuple[str, ...] = ("uvicorn.access",)) -> None:
+    """Put one :class:`RedactTokens` filter on each named logger (idempotent). Logging
+    configuration (uvicorn's ``dictConfig``) replaces the loggers' handlers, not their filters."""
+    for n in names:
+        lg = logging.getLogger(n)
+        if not any(isinstance(f, RedactTokens) for f in lg.filters):
+            lg.addFilter(RedactTokens())
+
+
 _ERRORS = {400: {"model": ErrorBody, "description": "bad input"}, 401: {"model": ErrorBody},
            404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
            422: {"model": ErrorBody, "description": "malformed request"}}
 
 
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
-    """The FastAPI app (the model is loaded here, once)."""
+    """The FastAPI app (the model is loaded here, once).
+
+    Requests pass the Host check, then the token (when set), then the body limit, before the
+    app (see the module docstring); ``token=`` values are kept out of uvicorn's access log.
+
+    Raises:
+        ConfigError: bad settings (:meth:`ServiceSettings.check`).
+    """
     settings = settings or ServiceSettings()
+    settings.check()
+    install_log_redaction()
     state = _State(settings)
     app = FastAPI(title="affcorrs", version=__version__, docs_url=None, redoc_url=None,
                   description="One-shot transfer of affordance part masks (AffCorrs, CoRL 2022): a library of "
@@ -384,26 +596,6 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def _internal(_: Request, exc: Exception) -> JSONResponse:  # pragma: no cover - a bug
         log.exception("internal error")
         return _error(500, f"internal error ({type(exc).__name__})", "this is a bug in affcorrs; please report it")
-
-    # ---------------------------------------------------------------- token
-    if settings.token:
-        token = settings.token
-
-        @app.middleware("http")
-        async def _auth(request: Request, call_next: Any) -> Response:
-            given = None
-            auth = request.headers.get("authorization", "")
-            if auth.lower().startswith("bearer "):
-                given = auth[7:].strip()
-            given = given or request.headers.get("x-affcorrs-token") or request.query_params.get("token") \
-                or request.cookies.get("affcorrs_token")
-            if not given or not hmac.compare_digest(given.encode(), token.encode()):
-                return _error(401, "missing or wrong token",
-                              "send 'Authorization: Bearer T' (or open the UI at /?token=T)")
-            resp = await call_next(request)
-            if request.query_params.get("token"):
-                resp.set_cookie("affcorrs_token", token, httponly=True, samesite="strict")
-            return resp
 
     # ---------------------------------------------------------------- health, backbones
     @app.get("/healthz", tags=["service"])
@@ -479,8 +671,12 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return FileResponse(str(static / "index.html"), media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
+    # the last added runs first: Host check -> token -> body limit -> app
     if settings.max_request_bytes:
         app.add_middleware(_BodyLimit, limit=settings.max_request_bytes)
+    if settings.token:
+        app.add_middleware(_TokenCheck, token=settings.token)
+    app.add_middleware(_HostCheck, allowed=settings.allowed_hosts)
     return app
 
 

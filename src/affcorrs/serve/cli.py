@@ -19,7 +19,9 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
                        description="One process holding the model: POST /v1/transfer, GET/POST/DELETE /v1/supports, "
                                    "GET /v1/backbones, GET /healthz, the OpenAPI spec at /openapi.json "
                                    "and the annotation UI at /. Binds 127.0.0.1 unless --host is given; any other "
-                                   f"address needs a token (--token or ${TOKEN_ENV}) on every request.")
+                                   f"address needs a token (--token or ${TOKEN_ENV}) on every request. Answers only "
+                                   "requests whose Host header is a loopback name, the --host address or an "
+                                   "--allow-host name (a web page cannot reach it by DNS rebinding).")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
     add_library_arg(p)
@@ -28,7 +30,12 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
-    p.add_argument("--token", metavar="T", help=f"require 'Authorization: Bearer T' on every request (default ${TOKEN_ENV})")
+    p.add_argument("--allow-host", metavar="NAME", action="append", default=[],
+                   help="also answer requests whose Host header is NAME (the name clients use to reach this "
+                        "machine, e.g. myhost.lan; repeatable). 127.0.0.1, localhost, ::1 and the --host "
+                        "address are always answered")
+    p.add_argument("--token", metavar="T", help="require T (16+ characters) on every request: 'Authorization: Bearer T' "
+                                                f"or 'X-AffCorrs-Token: T'; the UI opens at /?token=T (default ${TOKEN_ENV})")
     p.add_argument("--max-request-mb", type=float, default=32.0, help="largest request body in MB (default 32)")
     p.add_argument("--max-pixels", type=int, default=16_000_000, help="largest image in pixels (default 16000000)")
     p.set_defaults(func=cmd_serve)
@@ -38,7 +45,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from ..config import read_config_file
     from ..errors import ConfigError, InputError
 
-    token = args.token or os.environ.get(TOKEN_ENV) or None
+    token = args.token if args.token is not None else (os.environ.get(TOKEN_ENV) or None)  # --token "" is refused
     if args.host not in LOCAL_HOSTS and not token:
         raise ConfigError(f"binding {args.host} exposes the service beyond this machine without a token",
                           f"pass --token T (or set ${TOKEN_ENV}); clients then send 'Authorization: Bearer T'")
@@ -47,17 +54,27 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from .app import ServiceSettings, create_app
+        from .app import LOOPBACK_HOSTS, ServiceSettings, create_app
     except ImportError as exc:
         raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})",
                           'pip install -e ".[serve]"') from None
     cfg = read_config_file(args.config) if args.config else {}
     if args.no_crf:
         cfg = {**cfg, "crf": False}
-    settings = ServiceSettings(library=args.library, backbone=resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg,
-                               device=args.device, token=token, max_request_bytes=int(args.max_request_mb * 2**20),
+    wildcard = args.host in ("0.0.0.0", "::", "")  # not a name clients use
+    hosts = [*LOOPBACK_HOSTS]
+    hosts += [h for h in ([] if wildcard else [args.host]) + list(args.allow_host) if h not in hosts]
+    # ServiceSettings refuses a weak token and a malformed --allow-host (ConfigError: exit 2)
+    settings = ServiceSettings(library=args.library, backbone=resolve_backbone(args.backbone, args.weights),
+                               weights=args.weights, config=cfg, device=args.device, token=token,
+                               allowed_hosts=tuple(hosts), max_request_bytes=int(args.max_request_mb * 2**20),
                                max_pixels=args.max_pixels)
-    app = create_app(settings)
-    print(f"affcorrs serve: http://{args.host}:{args.port}/ (API /v1, spec /openapi.json)", flush=True)
+    app = create_app(settings)  # also keeps token= values out of uvicorn's access log
+    shown = f"[{args.host}]" if ":" in args.host else args.host
+    extra = hosts[len(LOOPBACK_HOSTS):]
+    print(f"affcorrs serve: http://{shown}:{args.port}/ (API /v1, spec /openapi.json); answering Host "
+          + ", ".join([*extra, "the loopback names"])
+          + ("; clients reaching it by another name or address need --allow-host NAME" if wildcard else ""),
+          flush=True)
     uvicorn.run(app, host=args.host, port=args.port, log_level="info")
     return 0

@@ -157,14 +157,16 @@ def load_camera(path: str | Path) -> Camera:
     """
     import yaml
 
+    from ..io import MAX_JSON_BYTES, read_file
+
     p = Path(path)
     label = f"camera file {p.name}"
-    if not p.is_file():
+    if not p.exists():
         raise InputError(f"{label}: file not found: {p}", "pass --camera CAM.json (fx, fy, cx, cy, depth_scale, pose)")
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{label}: cannot read {p} ({exc})", "check the file") from None
+        text = read_file(p, label, max_bytes=MAX_JSON_BYTES).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{label}: {p} is not UTF-8 text ({exc})", "check the file") from None
     try:
         data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
@@ -186,7 +188,7 @@ def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: 
     """
     from PIL import Image
 
-    from ..io import load_depth
+    from ..io import MAX_PIXELS, decode_image_bytes, load_depth, read_file
 
     if isinstance(src, np.ndarray):
         raw = np.asarray(src, np.float64)
@@ -201,9 +203,8 @@ def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: 
             raise InputError(f"{name} is {raw.shape[1]}x{raw.shape[0]} px but the image is "
                              f"{shape[1]}x{shape[0]} px", "the depth map must be registered to the RGB image")
         return raw * camera.depth_scale
-    z = load_depth(src, shape, name=name).astype(np.float64)  # validates; integer PNGs come back as raw / 1000
-    integer = False
     if isinstance(src, (str, Path)) and Path(src).suffix.lower() != ".npy":
-        with Image.open(src) as im:
-            integer = im.mode.startswith("I")
+        src = decode_image_bytes(read_file(src, name), f"{name}: {src}", MAX_PIXELS)  # read once, header first
+    integer = isinstance(src, Image.Image) and src.mode.startswith("I")
+    z = load_depth(src, shape, name=name).astype(np.float64)  # validates; integer images come back as raw / 1000
     return z * (1000.0 * camera.depth_scale if integer else camera.depth_scale)
