@@ -85,3 +85,13 @@ def tiny_config(tmp_path: Path) -> Path:
     p = tmp_path / "tiny.json"
     p.write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5}))
     return p
+
+
+def pytest_runtest_setup(item):
+    """``@pytest.mark.needs(available, reason)``: skip, or fail under $AFFCORRS_REQUIRE_DATA=1."""
+    from helpers.require import missing
+
+    for mark in item.iter_markers("needs"):
+        available, reason = mark.args
+        if not available:
+            missing(reason)

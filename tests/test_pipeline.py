@@ -361,5 +361,8 @@ def test_target_save_and_load_round_trip(small_model, scene, scene_shifted, tmp_
                  tgt.fg_centroids.app), (back.keypoint_desc, tgt.keypoint_desc)):
         assert torch.equal(a, b)
     np.testing.assert_array_equal(back.image, tgt.image)
+    # storage of its own, aligned as the allocator aligns it (misaligned views of the file's
+    # buffer take other SIMD paths and made the results differ in the last bits)
+    assert all(t.data_ptr() % 64 == 0 for t in (back.foreground, back.labels, back.fg_centroids.app))
     sup = small_model.prepare_support(scene[0], scene[1])
     _same_result(small_model.transfer(sup, back), small_model.transfer(sup, tgt))

@@ -13,7 +13,7 @@ import sys
 import time
 from typing import Sequence
 
-from .cliargs import add_backbone_arg, keypoint, resolve_backbone
+from .cliargs import add_model_args, config_from_args, keypoint, resolve_backbone
 from .errors import AffCorrsError, InputError
 from .library.store import check_part_name
 
@@ -32,15 +32,6 @@ def _parse_part(text: str) -> tuple[str, str]:
     if not path:
         raise argparse.ArgumentTypeError(f"--part {name}= needs a mask file")
     return name, path
-
-
-def _add_model_args(p: argparse.ArgumentParser) -> None:
-    add_backbone_arg(p)
-    p.add_argument("--weights", metavar="FILE",
-                   help="local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
-                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
-    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,8 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "for the cue to count)")
     t.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL",
                    help="support keypoint to transfer (repeatable); it must lie in a part mask")
-    _add_model_args(t)
-    t.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
+    add_model_args(t)
     from .multitarget import add_arguments
 
     add_arguments(t)
@@ -149,7 +139,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
     t0 = time.perf_counter()
     model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights,
-                                     config=_config_with_crf(args),
+                                     config=config_from_args(args),
                                      device=args.device)
     t_model = time.perf_counter() - t0
     if lib is not None:
@@ -175,16 +165,6 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     for n, f in result.foreground_fraction().items():
         print(f"  {n}: {100 * f:.1f}% of the target")
     return 0
-
-
-def _config_with_crf(args: argparse.Namespace):
-    """The --config file (if any) with --no-crf applied, as a mapping for resolve_config."""
-    from .config import read_config_file
-
-    cfg = read_config_file(args.config) if args.config else {}
-    if getattr(args, "no_crf", False):
-        cfg = {**cfg, "crf": False}
-    return cfg
 
 
 def cmd_backbones(args: argparse.Namespace) -> int:  # noqa: ARG001

@@ -22,6 +22,31 @@ def add_backbone_arg(p: argparse.ArgumentParser) -> None:
                         "reachable hub), else the offline backbone the README recommends")
 
 
+def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True) -> None:
+    """The model options every model-loading command shares: ``--backbone`` (unless the command
+    has its own default), ``--weights``, ``--config``, ``--device`` and ``--no-crf``
+    (:func:`config_from_args` folds the last two into the config)."""
+    if backbone:
+        add_backbone_arg(p)
+    p.add_argument("--weights", metavar="FILE",
+                   help="local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
+                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
+    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)")
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    if crf:
+        p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
+
+
+def config_from_args(args: argparse.Namespace) -> dict:
+    """The ``--config`` file (if any) with ``--no-crf`` applied, as a mapping for ``resolve_config``."""
+    from .config import read_config_file
+
+    cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
+    if getattr(args, "no_crf", False):
+        cfg = {**cfg, "crf": False}
+    return cfg
+
+
 def resolve_backbone(name: str, weights: str | None) -> str:
     """The registry name ``--backbone`` stands for; ``auto`` is resolved here, and what it chose
     (and why) goes to stderr, so every output names a real backbone."""

@@ -16,7 +16,7 @@ from .descriptors import pixel_to_patch_mask
 from .errors import InputError
 
 if TYPE_CHECKING:
-    from .pipeline import Target
+    from .records import Target
 
 
 def assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[int, int]) -> dict[str, np.ndarray]:

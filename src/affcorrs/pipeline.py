@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
@@ -26,7 +24,7 @@ import numpy as np
 import torch
 
 from . import backbones as _backbones
-from .backbones.base import Backbone, PatchGrid
+from .backbones.base import Backbone
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
 from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_to_pixels, pixel_to_patch_mask
@@ -34,158 +32,13 @@ from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
 from .io import load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
+from .records import PartQuery, Support, Target, TransferResult
 from .scoring import check_pair, mask_from_scores, match_target, score_part
 
 log = logging.getLogger(__name__)
 
 ImageLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W, 3) uint8
 MaskLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W) bool
-
-
-@dataclass
-class PartQuery:
-    """One support part: ``query`` (N_R,) bool patches and its K_Q centroids F_Q."""
-
-    query: torch.Tensor
-    centroids: Descriptors
-    keypoints: np.ndarray | None = None   # (K, 2) float (row, col) support pixels
-    keypoint_desc: torch.Tensor | None = None  # (K, D_k)
-
-
-@dataclass
-class Support:
-    """A prepared support image (reusable across any number of targets).
-
-    Attributes:
-        features: the support's ImageFeatures.
-        desc: F_R, the N_R support descriptors matched against (with object-frame
-            coordinates when ``geometry_weight > 0``).
-        parts: part name -> PartQuery.
-        config: the config it was prepared with (transfer checks it matches).
-        backbone: the registry name of the backbone that described it.
-        object_patches: ``(N_R,)`` bool support object (geometry mode), else None.
-    """
-
-    features: ImageFeatures
-    desc: Descriptors
-    parts: dict[str, PartQuery]
-    config: Config
-    backbone: str
-    object_patches: torch.Tensor | None = None
-    seconds: dict[str, float] = field(default_factory=dict)
-
-    @cached_property
-    def object_desc(self) -> Descriptors:
-        """``desc`` on the support object's patches (geometry mode), gathered once: every
-        target's frame mirror is chosen against it (:func:`affcorrs.matching.best_flip`)."""
-        if self.object_patches is None:
-            raise ValueError("this support has no object patches (the geometry cue is off)")
-        return self.desc[self.object_patches]
-
-    def part(self, name: str) -> PartQuery:
-        """The part ``name`` (InputError naming the parts there are otherwise)."""
-        if name not in self.parts:
-            raise InputError(f"unknown part {name!r}", f"the support has {list(self.parts)}")
-        return self.parts[name]
-
-
-@dataclass
-class Target:
-    """A prepared target: its clusters, shared by every part transferred to it.
-
-    Attributes:
-        image: ``(H, W, 3)`` uint8.
-        grid: patch grid.
-        foreground: ``(N,)`` bool patches used as the target foreground.
-        fg_centroids: the K_T centroids F_{T,fg}.
-        labels: ``(N,)`` cluster per patch, -1 = background.
-        keypoint_desc: ``(N, D_k)`` or None.
-        foreground_source: ``mask``, ``saliency``, ``rgbd`` or ``image``.
-        config: the config it was prepared with (scoring checks it matches the support's).
-        backbone: the registry name of the backbone that described it.
-        has_depth_cue: its descriptors carry the depth-relief cue (see ImageFeatures).
-    """
-
-    image: np.ndarray
-    grid: PatchGrid
-    foreground: torch.Tensor
-    fg_centroids: Descriptors
-    labels: torch.Tensor
-    keypoint_desc: torch.Tensor | None
-    foreground_source: str
-    config: Config
-    backbone: str
-    seconds: dict[str, float] = field(default_factory=dict)
-    has_depth_cue: bool = False
-
-    def save(self, path: str | Path) -> None:
-        """Write this target to one safetensors file (tensors exact; grid, config and the rest as
-        metadata; atomic: a temporary file renamed), e.g. for another process: :meth:`load`."""
-        import json
-
-        from safetensors.torch import save
-
-        from .io import write_bytes_atomic
-
-        tensors = {"image": torch.from_numpy(np.ascontiguousarray(self.image)), "foreground": self.foreground,
-                   "fg_app": self.fg_centroids.app, "labels": self.labels}
-        if self.fg_centroids.geo is not None:
-            tensors["fg_geo"] = self.fg_centroids.geo
-        if self.keypoint_desc is not None:
-            tensors["keypoint_desc"] = self.keypoint_desc
-        g = self.grid
-        meta = {"grid": json.dumps([g.rows, g.cols, g.patch, g.stride, list(g.input_size)]),
-                "foreground_source": self.foreground_source, "config": json.dumps(self.config.to_dict()),
-                "backbone": self.backbone, "seconds": json.dumps(self.seconds),
-                "has_depth_cue": json.dumps(bool(self.has_depth_cue))}
-        write_bytes_atomic(Path(path), save({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
-                                            metadata=meta))
-
-    @classmethod
-    def load(cls, path: str | Path) -> "Target":
-        """The Target :meth:`save` wrote (the same values, in arrays of its own)."""
-        import json
-
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata()
-            t = {k: fh.get_tensor(k) for k in fh.keys()}
-        rows, cols, patch, stride, size = json.loads(meta["grid"])
-        return cls(t["image"].numpy().copy(), PatchGrid(rows, cols, patch, stride, (size[0], size[1])),
-                   t["foreground"], Descriptors(t["fg_app"], t.get("fg_geo")), t["labels"], t.get("keypoint_desc"),
-                   meta["foreground_source"], Config.from_dict(json.loads(meta["config"])), meta["backbone"],
-                   {k: float(v) for k, v in json.loads(meta["seconds"]).items()}, json.loads(meta["has_depth_cue"]))
-
-
-@dataclass
-class TransferResult:
-    """What :meth:`AffCorrs.transfer` returns.
-
-    Attributes:
-        masks: part -> ``(H_T, W_T)`` bool.
-        scores: part -> ``(H_T, W_T)`` float32 score map S (0 on background patches).
-        cluster_scores: part -> ``(K_T,)`` float32 per-cluster scores.
-        keypoints: part -> ``(K, 2)`` float32 (row, col) target pixels (NaN when the
-            transferred region is empty); only parts that had support keypoints.
-        foreground: ``(H_T, W_T)`` bool target foreground used.
-        background_energy: the CRF background energy / threshold used.
-        seconds: per-stage timings.
-        provenance: backbone, weights (path, sha256), config, versions.
-    """
-
-    masks: dict[str, np.ndarray]
-    scores: dict[str, np.ndarray]
-    cluster_scores: dict[str, np.ndarray]
-    keypoints: dict[str, np.ndarray]
-    foreground: np.ndarray
-    background_energy: float
-    seconds: dict[str, float]
-    provenance: dict[str, Any]
-
-    def foreground_fraction(self) -> dict[str, float]:
-        """Per part: fraction of target pixels in the transferred mask."""
-        return {k: float(m.mean()) for k, m in self.masks.items()}
 
 
 def resolve_config(backbone: str, config: Config | Mapping[str, Any] | str | Path | None = None,

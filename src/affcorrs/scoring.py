@@ -30,7 +30,7 @@ from .errors import InputError
 from .matching import apply_flip_choice, patch_scores, scores_from_similarities, similarity
 
 if TYPE_CHECKING:
-    from .pipeline import Support, Target
+    from .records import Support, Target
 
 
 @dataclass

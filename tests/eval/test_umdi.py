@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.require import missing
 from PIL import Image
 
 from affcorrs.errors import DatasetError
@@ -272,7 +273,7 @@ REAL_INTER = {"grasp": 4242, "cut": 226, "scoop": 132, "contain": 1016, "pound":
 def test_real_umdi(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     root = default_data_root()
     if not root.is_dir():
-        pytest.skip(f"real UMD_i data not found at {root} (set AFFCORRS_UMDI to run this test)")
+        missing(f"real UMD_i data not found at {root} (set AFFCORRS_UMDI to run this test)")
     samples = load_dataset(root)
     assert len(samples) == 94
     assert len({s.cls for s in samples}) == 16

@@ -93,3 +93,31 @@ def test_corrupt_cache_file_is_recomputed(lib, tiny_vit_file):
     s2, _ = prepare_library_support(lib, model, "mug")
     assert len(calls) == 1 and torch.equal(s1.features.desc, s2.features.desc)
     assert f.stat().st_size > 100
+
+
+def _fake(depth_weight: float, depth_sha: str | None):
+    from types import SimpleNamespace
+
+    from affcorrs.config import Config
+
+    cfg = Config(depth_weight=depth_weight) if depth_weight else Config()
+    model = SimpleNamespace(backbone=SimpleNamespace(weights=SimpleNamespace(sha256="w" * 64)),
+                            backbone_name="vgg16_hed", config=cfg)
+    entry = SimpleNamespace(image_sha256="i" * 64, depth_sha256=depth_sha)
+    return model, entry
+
+
+def test_cache_key_covers_the_keypoint_flag():
+    from affcorrs.library.cache import cache_key, key_material
+
+    model, entry = _fake(0.0, None)
+    assert cache_key(key_material(model, entry, True)) != cache_key(key_material(model, entry, False))
+
+
+def test_cache_key_covers_the_depth_when_the_depth_cue_is_on():
+    from affcorrs.library.cache import cache_key, key_material
+
+    on_a, on_b = _fake(0.5, "a" * 64), _fake(0.5, "b" * 64)
+    assert cache_key(key_material(*on_a, False)) != cache_key(key_material(*on_b, False))
+    off_a, off_b = _fake(0.0, "a" * 64), _fake(0.0, "b" * 64)  # the depth changes nothing without the cue
+    assert cache_key(key_material(*off_a, False)) == cache_key(key_material(*off_b, False))

@@ -145,23 +145,26 @@ def _corrupt(path: Path, where: str) -> None:
 
 
 @pytest.mark.parametrize("where", ["header", "page"])
-def test_corrupt_index_gives_clear_errors_and_is_rebuilt(tmp_path, where, files_for_cli):
+def test_corrupt_index_gives_clear_errors_and_is_rebuilt(tmp_path, where, files_for_cli, capsys):
+    from affcorrs.cli import main
+
     root = tmp_path / "lib"
     lib = Library(root)
     for i in range(3):
         add_mug(lib, f"mug{i}")
     _corrupt(lib.db_path, where)
+    capsys.readouterr()
     for args in (["check"], ["list"], ["show", "mug0"], ["remove", "mug0"]):
-        r = _cli("library", "--library", str(root), *args)
-        assert r.returncode in (1, 2), (args, r)
-        assert "Traceback" not in r.stderr and "sqlite3." not in r.stderr, (args, r.stderr)
-        assert "damaged" in r.stdout + r.stderr and "--rebuild-index" in r.stdout + r.stderr, (args, r)
-    t = _cli("transfer", "--support", "mug0", str(files_for_cli["target"]), "--library", str(root),
-             "--out", str(tmp_path / "out"))
-    assert t.returncode == 2 and "Traceback" not in t.stderr and "--rebuild-index" in t.stderr, t.stderr
-    r = _cli("library", "--library", str(root), "check", "--rebuild-index")
-    assert r.returncode == 0, r
-    assert "3 support(s) checked; 0 problem(s)" in r.stdout
+        code = main(["library", "--library", str(root), *args])  # an escaping sqlite3 error fails the test
+        out = capsys.readouterr()
+        assert code in (1, 2), (args, out)
+        assert "sqlite3." not in out.err, (args, out.err)
+        assert "damaged" in out.out + out.err and "--rebuild-index" in out.out + out.err, (args, out)
+    code = main(["transfer", "--support", "mug0", str(files_for_cli["target"]), "--library", str(root),
+                 "--out", str(tmp_path / "out")])
+    assert code == 2 and "--rebuild-index" in capsys.readouterr().err
+    assert main(["library", "--library", str(root), "check", "--rebuild-index"]) == 0
+    assert "3 support(s) checked; 0 problem(s)" in capsys.readouterr().out
     assert list(root.glob("index.sqlite.damaged-*")), "the damaged index is kept"
     assert Library(root).names() == ["mug0", "mug1", "mug2"]
 

@@ -21,7 +21,7 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disa
         "--disable-component-update", "--disable-sync"]
 
 pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium at /usr/bin/chromium "
+              pytest.mark.needs(CHROMIUM.exists(), "needs Debian's chromium at /usr/bin/chromium "
                                                                 "(apt-get install chromium; .ci/run installs it)")]
 
 

@@ -145,3 +145,40 @@ def test_a_trial_is_deterministic_in_its_seed():
     assert json.dumps(ra, sort_keys=True) == json.dumps(rb, sort_keys=True)
     assert np.array_equal(a.before.rgb, b.before.rgb) and np.array_equal(a.after.body, b.after.body)
     assert len(ra["outcome"]["targets"]) >= 2  # a multi-object scene, executed
+
+
+def test_contacts_with_a_distractor_fail_the_trial():
+    """Touched is more than acted on: a robot or ball contact with a distractor fails a trial
+    whose every target was used."""
+    from types import SimpleNamespace
+
+    from affcorrs.sim.trials import verdict
+
+    clean = SimpleNamespace(robot_contacts={1}, ball_contacts=set())
+    assert verdict({1}, {3}, {1}, {1}, clean) == (True, [])
+    for mon in (SimpleNamespace(robot_contacts={1, 3}, ball_contacts=set()),
+                SimpleNamespace(robot_contacts=set(), ball_contacts={3})):
+        assert verdict({1}, {3}, {1}, {1}, mon) == (False, ["object 3 (distractor) touched"])
+
+
+def test_monitor_records_robot_and_ball_contacts():
+    pytest.importorskip("pybullet")
+    import pybullet as p
+
+    from affcorrs.sim.trials import _Monitor
+
+    cid = p.connect(p.DIRECT)
+    try:
+        def box(x):
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05] * 3, physicsClientId=cid)
+            return p.createMultiBody(1.0, shape, basePosition=[x, 0, 0.5], physicsClientId=cid)
+        robot, obj, ball, far = box(0.0), box(0.09), box(0.18), box(2.0)
+        p.setGravity(0, 0, 0, physicsClientId=cid)
+        mon = _Monitor(p, cid, robot, [obj, far])
+        mon.ball = ball
+        p.stepSimulation(physicsClientId=cid)
+        mon()
+        mon()  # the monitor looks every second step
+        assert mon.robot_contacts == {obj} and mon.ball_contacts == {obj}
+    finally:
+        p.disconnect(cid)

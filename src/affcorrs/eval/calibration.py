@@ -35,6 +35,7 @@ import numpy as np
 
 from ..matching import affinity, query_probability, votes
 from ..scoring import mask_from_scores, match_target, part_similarities, score_map
+from ..provenance import json_sha256
 from . import metrics, umdi
 
 __all__ = ["GridResult", "fit", "leave_one_class_out", "loco_folds", "mean_over_affordances", "run_grid",
@@ -329,7 +330,7 @@ def loco_folds(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Se
     material = {"grid": {k: list(v) for k, v in grid.items()}, "splits": list(splits), "target_mask": target_mask,
                 "use_depth": use_depth, "config": model.config.to_dict(), "backbone": model.backbone_name,
                 "samples": sorted(s.name for s in samples), **(key or {})}
-    digest = hashlib.sha256(json.dumps(material, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    digest = json_sha256(material, 20, default=str)
     file = Path(cache) / f"{model.backbone_name}-{digest}.json" if cache is not None else None
     if file is not None and file.is_file():
         try:

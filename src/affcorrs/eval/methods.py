@@ -1,7 +1,7 @@
 """The methods the UMD_i harness scores, one strategy class each.
 
 A method turns a prepared support part and a prepared target into a prediction and
-its metrics.  The :class:`~affcorrs.eval.harness.PairRunner` owns the caches (image
+its metrics.  The :class:`~affcorrs.eval.runner.PairRunner` owns the caches (image
 features, targets) and the order of work; a method only says what it needs from them:
 
 * :class:`AffCorrsMethod` -- the paper's method through the pipeline's one scoring path
@@ -17,22 +17,75 @@ features, targets) and the order of work; a method only says what it needs from 
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Any
+from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 
 from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import InputError
+from ..pipeline import AffCorrs
 from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
 
-if TYPE_CHECKING:
-    from .harness import PairRunner, TargetEntry
 
-__all__ = ["METHODS", "AffCorrsMethod", "CoPartMethod", "Method", "NearestNeighbourMethod", "WholeObjectMethod",
-           "make_method"]
+__all__ = ["METHODS", "AffCorrsMethod", "CoPartMethod", "Method", "NearestNeighbourMethod", "Runner", "TargetEntry",
+           "Timer", "WholeObjectMethod", "make_method"]
+
+
+@dataclass
+class TargetEntry:
+    """What one target image contributes to every pair: small, kept for the whole run.
+
+    Attributes:
+        name: the sample's name.
+        size: ``(H, W)``.
+        gt: affordance -> ``(H, W)`` bool GT (present affordances only).
+        target: the pipeline Target (None for whole-object in object mode or on failure).
+        whole: ``(H, W)`` bool foreground prediction of the whole-object baseline.
+        fg_desc: ``(N_fg, D)`` foreground descriptors (nearest-neighbour: float16; copart).
+        failure: why no prediction could be made (the pair then predicts nothing).
+    """
+
+    name: str
+    size: tuple[int, int]
+    gt: dict[str, np.ndarray]
+    target: Any = None
+    whole: np.ndarray | None = None
+    fg_desc: torch.Tensor | None = None
+    failure: str | None = None
+
+
+@dataclass
+class Timer:
+    """Seconds per stage, summed over a run."""
+
+    stages: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, name: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        self.stages[name] += t1 - t0
+        return t1
+
+
+class Runner(Protocol):
+    """What a method reads and writes of the :class:`~affcorrs.eval.runner.PairRunner` that calls it."""
+
+    model: AffCorrs | None
+    grid: np.ndarray | None
+    timer: Timer
+    #: whole-object metrics per (target, affordance)
+    whole_memo: dict[tuple[str, str], tuple[float, float]]
+    #: each target matched against the current support (:func:`affcorrs.scoring.match_target`)
+    match_memo: dict[tuple[int, int], Any]
+
+    def curves(self, smap: np.ndarray, gt: np.ndarray) -> dict[str, Any]: ...
+
+    def metrics(self, pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]: ...
+
 
 
 class Method:
@@ -45,15 +98,15 @@ class Method:
     def needs_model(self, target_mask: str) -> bool:
         return True
 
-    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
         """Per-target data beyond the pipeline Target (called once per target)."""
 
-    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> whatever :meth:`predict` takes, and part -> why it could not be prepared."""
         return {}, {}
 
-    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
         """``{"iou", "fw"}`` (or the sweep's curves) of one pair."""
         raise NotImplementedError
@@ -62,7 +115,7 @@ class Method:
 class AffCorrsMethod(Method):
     name = "affcorrs"
 
-    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """All parts in one call; on a refused part, part by part to isolate it.
 
@@ -87,7 +140,7 @@ class AffCorrsMethod(Method):
                 runner.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
         return parts, notes
 
-    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
         cfg = runner.model.config
         tgt = entry.target
@@ -114,7 +167,7 @@ class WholeObjectMethod(Method):
     def needs_model(self, target_mask: str) -> bool:
         return target_mask != "object"  # with object masks the dataset mask is the prediction
 
-    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
         if obj is not None:
             entry.whole = baselines.whole_object_mask(obj)
         else:
@@ -122,7 +175,7 @@ class WholeObjectMethod(Method):
             entry.whole = (patch_to_pixels(tgt.foreground.float(), tgt.grid, entry.size) > 0.5).numpy()
         entry.target = None  # only the foreground is needed
 
-    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
         key = (entry.name, aff)
         if key not in runner.whole_memo:  # independent of the support
@@ -156,15 +209,15 @@ class _PatchMarksMethod(Method):
 class NearestNeighbourMethod(_PatchMarksMethod):
     name = "nearest-neighbour"
 
-    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground].to(torch.float16)
 
-    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         queries, notes = self.part_patches(feats, masks)
         return {a: feats.desc[q] for a, q in queries.items()}, notes
 
-    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
         t0 = time.perf_counter()
         tgt = entry.target
@@ -191,10 +244,10 @@ class CoPartMethod(_PatchMarksMethod):
     name = "copart"
     min_overlap = 0.5  # the paper's threshold
 
-    def target_extras(self, runner: "PairRunner", entry: "TargetEntry", feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground]
 
-    def support_parts(self, runner: "PairRunner", feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> ``(support foreground descriptors, query patches among them)``."""
         if obj is not None:
@@ -207,7 +260,7 @@ class CoPartMethod(_PatchMarksMethod):
         desc = feats.desc[fg]
         return {a: (desc, q[fg]) for a, q in queries.items()}, notes
 
-    def predict(self, runner: "PairRunner", part: Any, entry: "TargetEntry", aff: str,
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
                 gt: np.ndarray) -> dict[str, Any]:
         t0 = time.perf_counter()
         desc, query = part

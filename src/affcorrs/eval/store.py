@@ -11,15 +11,14 @@ constants -- so results of other code or other constants are never mixed in.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 from collections.abc import Mapping, Sequence
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
 from ..io import write_bytes_atomic
+from ..provenance import code_fingerprint, weights_id
 from . import umdi
 
 __all__ = ["PAIRS_HEADER", "EvalSettingsError", "check_settings", "code_fingerprint", "format_row",
@@ -32,20 +31,6 @@ SETTINGS_KEYS = ("split", "method", "variant", "backbone", "target_mask", "confi
 
 class EvalSettingsError(InputError):
     """An output folder holds results of a run with other settings."""
-
-
-@lru_cache(maxsize=1)
-@lru_cache(maxsize=1)
-def code_fingerprint() -> str:
-    """sha256 (first 16 hex digits) of every ``.py`` file of the installed affcorrs package,
-    in path order: any change of code that could change a result changes it.  Read once per
-    process (the code a process runs is the code it imported, not what is on disk later)."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*.py")):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def read_pairs_csv(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
@@ -119,12 +104,6 @@ def previous_summary(out: Path) -> dict[str, Any]:
         return json.loads((out / "summary.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-
-
-def weights_id(w: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    if w is None:
-        return None
-    return {"sha256": w.get("sha256"), "pretrained": w.get("pretrained"), "source": w.get("source")}
 
 
 def check_settings(out: Path, settings: Mapping[str, Any]) -> None:

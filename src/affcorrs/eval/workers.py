@@ -29,11 +29,17 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import torch
 
+from ..io import write_bytes_atomic
+from ..pipeline import AffCorrs
+from ..records import Target
 from . import umdi
+from .methods import TargetEntry
+from .runner import PairRunner, ground_truths
 
 __all__ = ["run_workers"]
 
@@ -75,87 +81,77 @@ def _worker_init(parent_pid: int, q: Any, threads: int, model_args: dict[str, An
     torch.set_num_threads(threads)
     model = None
     if model_args is not None:  # its config is the resolved one: use it exactly as it is
-        from ..pipeline import AffCorrs
-
         model = AffCorrs.from_pretrained(**model_args, apply_calibration=False)
     samples = {s.name: s for s in umdi.load_dataset(runner_args.pop("data_root"))}
     share_dir = runner_args.pop("share_dir", None)
     _WORKER["queue"] = q
-    _WORKER["runner"] = _sharing_runner()(samples, model=model, share_dir=share_dir, **runner_args)
+    _WORKER["runner"] = SharingRunner(samples, model=model, share_dir=share_dir, **runner_args)
 
 
-def _sharing_runner() -> type:
-    """:class:`~affcorrs.eval.harness.PairRunner` whose targets can come from the other workers."""
-    from pathlib import Path
+class SharingRunner(PairRunner):
+    """:class:`~affcorrs.eval.runner.PairRunner` whose targets can come from the other workers."""
 
-    from ..io import write_bytes_atomic
-    from ..pipeline import Target
-    from .harness import PairRunner, TargetEntry, _ground_truths
+    def __init__(self, *args: Any, share_dir: str | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.share_dir = Path(share_dir) if share_dir and self.method.name == "affcorrs" else None
+        self._adopted: dict[str, Any] = {}
+        self._published: set[str] = set()
+        self.publishers: dict[str, int] = {}  # target -> the chunk that publishes it
 
-    class SharingRunner(PairRunner):
-        def __init__(self, *args: Any, share_dir: str | None = None, **kwargs: Any) -> None:
-            super().__init__(*args, **kwargs)
-            self.share_dir = Path(share_dir) if share_dir and self.method.name == "affcorrs" else None
-            self._adopted: dict[str, Any] = {}
-            self._published: set[str] = set()
-            self.publishers: dict[str, int] = {}  # target -> the chunk that publishes it
+    def _wait_for(self, name: str, path: Any) -> None:
+        """Wait while the worker publishing ``name`` is still at it (it publishes before
+        anything else); when it is done without ``name``, compute it here."""
+        k = self.publishers.get(name)
+        if k is None:
+            return
+        t0 = time.perf_counter()
+        done = self.share_dir / f"done_{k}"
+        while not (path.is_file() or path.with_suffix(".failure").is_file() or done.is_file()):
+            if time.perf_counter() - t0 > WAIT_SECONDS:
+                break
+            time.sleep(0.02)
+        self.timer.add("wait_shared_targets", t0)
 
-        def _wait_for(self, name: str, path: Any) -> None:
-            """Wait while the worker publishing ``name`` is still at it (it publishes before
-            anything else); when it is done without ``name``, compute it here."""
-            k = self.publishers.get(name)
-            if k is None:
-                return
+    def _file(self, name: str) -> Any:
+        return self.share_dir / f"{name}.safetensors" if self.share_dir is not None else None
+
+    def publish(self, name: str) -> None:
+        """Prepare target ``name`` here and write it for the other workers."""
+        self._published.add(name)  # from now on this worker uses its own entry
+        entry = self.target(name)
+        t0 = time.perf_counter()
+        path = self._file(name)
+        if path is None or entry.target is None and entry.failure is None:
+            return
+        if entry.failure is not None:
+            write_bytes_atomic(path.with_suffix(".failure"), entry.failure.encode("utf-8"))
+        else:
+            entry.target.save(path)
+        self.timer.add("share_targets", t0)
+
+    def target(self, name: str) -> TargetEntry:
+        if name in self._adopted:
+            return self._adopted[name]
+        path = None if name in self._published else self._file(name)
+        if path is not None:
+            self._wait_for(name, path)
+        if path is not None and (path.is_file() or path.with_suffix(".failure").is_file()):
             t0 = time.perf_counter()
-            done = self.share_dir / f"done_{k}"
-            while not (path.is_file() or path.with_suffix(".failure").is_file() or done.is_file()):
-                if time.perf_counter() - t0 > WAIT_SECONDS:
-                    break
-                time.sleep(0.02)
-            self.timer.add("wait_shared_targets", t0)
-
-        def _file(self, name: str) -> Any:
-            return self.share_dir / f"{name}.safetensors" if self.share_dir is not None else None
-
-        def publish(self, name: str) -> None:
-            """Prepare target ``name`` here and write it for the other workers."""
-            self._published.add(name)  # from now on this worker uses its own entry
-            entry = self.target(name)
-            t0 = time.perf_counter()
-            path = self._file(name)
-            if path is None or entry.target is None and entry.failure is None:
-                return
-            if entry.failure is not None:
-                write_bytes_atomic(path.with_suffix(".failure"), entry.failure.encode("utf-8"))
+            s = self.samples[name]
+            labels = s.load_labels()
+            entry = TargetEntry(name=name, size=(int(labels.shape[0]), int(labels.shape[1])),
+                                gt=ground_truths(s, labels))
+            if path.is_file():
+                entry.target = Target.load(path)
+                self.fg_sources[entry.target.foreground_source] += 1
             else:
-                entry.target.save(path)
+                entry.failure = path.with_suffix(".failure").read_text(encoding="utf-8")
+            self.counts["targets"] += 1
+            self.counts["targets_from_other_workers"] += 1
             self.timer.add("share_targets", t0)
-
-        def target(self, name: str) -> Any:
-            if name in self._adopted:
-                return self._adopted[name]
-            path = None if name in self._published else self._file(name)
-            if path is not None:
-                self._wait_for(name, path)
-            if path is not None and (path.is_file() or path.with_suffix(".failure").is_file()):
-                t0 = time.perf_counter()
-                s = self.samples[name]
-                labels = s.load_labels()
-                entry = TargetEntry(name=name, size=(int(labels.shape[0]), int(labels.shape[1])),
-                                    gt=_ground_truths(s, labels))
-                if path.is_file():
-                    entry.target = Target.load(path)
-                    self.fg_sources[entry.target.foreground_source] += 1
-                else:
-                    entry.failure = path.with_suffix(".failure").read_text(encoding="utf-8")
-                self.counts["targets"] += 1
-                self.counts["targets_from_other_workers"] += 1
-                self.timer.add("share_targets", t0)
-                self._adopted[name] = entry
-                return entry
-            return super().target(name)
-
-    return SharingRunner
+            self._adopted[name] = entry
+            return entry
+        return super().target(name)
 
 
 def _worker_run(chunk: list[tuple[str, list[tuple[str, str]]]], index: int = 0,

@@ -28,7 +28,7 @@ DEFAULT_FLUSH_EVERY = 50
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs label``."""
-    from ..cli import _add_model_args
+    from ..cliargs import add_model_args
     from ..library.cli import add_library_arg
 
     p = sub.add_parser(
@@ -61,16 +61,14 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
                         "%(default)d, >= 1)")
     p.add_argument("--png", action="store_true", help="also write OUT/masks/<image>/<support>/<part>.png (0/255)")
     p.add_argument("--overwrite", action="store_true", help="delete the labels already in OUT instead of resuming")
-    p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="progress bar (default: when stderr is a terminal)")
-    _add_model_args(p)
+    add_model_args(p)
     p.set_defaults(func=cmd_label)
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from ..cli import _config_with_crf
-    from ..cliargs import resolve_backbone
+    from ..cliargs import config_from_args, resolve_backbone
     from ..errors import InputError
 
     try:
@@ -83,7 +81,7 @@ def cmd_label(args: argparse.Namespace) -> int:
                      workers=args.workers, threads=args.threads, address=args.address, png=args.png,
                      overwrite=args.overwrite, backbone=resolve_backbone(args.backbone, args.weights),
                      weights=args.weights,
-                     config=_config_with_crf(args), device=args.device, progress=args.progress,
+                     config=config_from_args(args), device=args.device, progress=args.progress,
                      read_timeout=args.read_timeout, flush_every=args.flush_every)
     rate = s.run.get("images_per_second")
     print(f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "

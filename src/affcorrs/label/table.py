@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -44,6 +43,7 @@ import pyarrow.parquet as pq
 
 from ..errors import InputError
 from ..io import save_json, save_mask_png, write_bytes_atomic
+from ..provenance import json_sha256, source_fingerprint, weights_id
 
 log = logging.getLogger(__name__)
 
@@ -102,12 +102,11 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
         foreground constants, affcorrs version, source fingerprint and the table format.
     """
     from .. import __version__
-    from ..eval.store import code_fingerprint, weights_id
 
     return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
             "config": provenance["config"], "calibration": provenance["calibration"],
             "foreground_constants": provenance["foreground_constants"], "affcorrs": __version__,
-            "code": code_fingerprint.__wrapped__()}  # the code on disk now (the workers about to start read it)
+            "code": source_fingerprint()}  # the code on disk now (the workers about to start read it)
 
 
 def support_fingerprint(entry: Any) -> str:
@@ -117,7 +116,7 @@ def support_fingerprint(entry: Any) -> str:
     material = {"image": meta["image"].get("sha256"), "depth": entry.depth_sha256,
                 "parts": {p: v.get("sha256") for p, v in sorted(entry.parts.items())},
                 "keypoints": entry.keypoints}
-    return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()[:16]
+    return json_sha256(material, 16)
 
 
 def read_provenance(out: Path) -> dict[str, Any] | None:

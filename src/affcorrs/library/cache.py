@@ -11,13 +11,13 @@ weights file or image never reuses a stale cache; random weights (no sha256) are
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from pathlib import Path
 from typing import Any
 
 from ..io import write_bytes_atomic
+from ..provenance import json_sha256
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def key_material(model: Any, entry: Any, keypoints: bool) -> dict[str, Any] | No
 
 def cache_key(material: dict[str, Any]) -> str:
     """Hex sha256 of the key material (canonical JSON)."""
-    return hashlib.sha256(json.dumps(material, sort_keys=True).encode()).hexdigest()
+    return json_sha256(material)
 
 
 def save_features(path: Path, feats: Any, material: dict[str, Any]) -> None:
@@ -86,7 +86,7 @@ def load_features(path: Path, material: dict[str, Any], image: Any, model: Any) 
     try:
         with safe_open(str(path), framework="pt") as fh:
             meta = fh.metadata() or {}
-            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+            tensors = {k: fh.get_tensor(k).clone() for k in fh.keys()}  # aligned storage (see records.Target.load)
         if json.loads(meta["key"]) != json.loads(json.dumps(material, sort_keys=True)):
             log.warning("feature cache %s holds another key; recomputing", path.name)
             return None

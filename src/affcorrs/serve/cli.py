@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from ..cliargs import add_backbone_arg, resolve_backbone
+from ..cliargs import add_model_args, config_from_args, resolve_backbone
 
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 TOKEN_ENV = "AFFCORRS_TOKEN"
@@ -25,11 +25,7 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765)")
     add_library_arg(p)
-    add_backbone_arg(p)
-    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
-    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    add_model_args(p)
     p.add_argument("--allow-host", metavar="NAME", action="append", default=[],
                    help="also answer requests whose Host header is NAME (the name clients use to reach this "
                         "machine, e.g. myhost.lan; repeatable). 127.0.0.1, localhost, ::1 and the --host "
@@ -42,7 +38,6 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from ..config import read_config_file
     from ..errors import ConfigError, InputError
 
     token = args.token if args.token is not None else (os.environ.get(TOKEN_ENV) or None)  # --token "" is refused
@@ -58,9 +53,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})",
                           'pip install -e ".[serve]"') from None
-    cfg = read_config_file(args.config) if args.config else {}
-    if args.no_crf:
-        cfg = {**cfg, "crf": False}
+    cfg = config_from_args(args)
     wildcard = args.host in ("0.0.0.0", "::", "")  # not a name clients use
     hosts = [*LOOPBACK_HOSTS]
     hosts += [h for h in ([] if wildcard else [args.host]) + list(args.allow_host) if h not in hosts]

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from PIL import Image
 
+from ..cliargs import add_model_args, config_from_args
+
 __all__ = ["add_sim_parser"]
 
 
@@ -24,9 +26,7 @@ def _common(p: argparse.ArgumentParser) -> None:
                                                         "same scenes for every method")
     p.add_argument("--backbone", default="vgg16_hed", help="backbone of the affcorrs method (default vgg16_hed, "
                                                            "offline)")
-    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
-    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    add_model_args(p, backbone=False, crf=False)
     p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
                    help="affcorrs' object-level decision: a rule for every part (SceneConfig.object_rule), then "
                         "optional per-skill rules (rule_by_skill), e.g. 'shape,contain=shape+buddies'; rules: "
@@ -65,11 +65,10 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _model(args):
-    from ..config import read_config_file
     from ..pipeline import AffCorrs
 
-    cfg = read_config_file(args.config) if args.config else {}
-    return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg, device=args.device)
+    return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=config_from_args(args),
+                                    device=args.device)
 
 
 def _context(args, model):

@@ -188,6 +188,13 @@ def instance_body(render: Render, mask: np.ndarray, bodies: list[int]) -> tuple[
     return int(vals[k]), float(counts[k] / b.size)
 
 
+def verdict(targets: set[int], distractors: set[int], used: set[int], attempted: set[int],
+            mon: "_Monitor") -> tuple[bool, list[str]]:
+    """:func:`judge` on what a trial did: a distractor counts as touched when the robot acted
+    on it (attempted), or when the robot or the ball came into contact with it (``mon``)."""
+    return judge(targets, used, distractors, attempted | mon.robot_contacts | mon.ball_contacts)
+
+
 # --------------------------------------------------------------------------- execution
 
 class _Monitor:
@@ -366,8 +373,7 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
     robot.monitor = None
     robot.park()
     after = ctx.camera.render(world.cid, spec.light)
-    touched = attempted | mon.robot_contacts | mon.ball_contacts
-    success, reasons = judge(targets, used, distractors, touched)
+    success, reasons = verdict(targets, distractors, used, attempted, mon)
     modes = failure_modes(skill, targets, distractors, used, attempted, mon, objects)
     t3 = time.perf_counter()
     by_body = {o.body: (o, pl) for o, pl in zip(world.objects, world.placed)}

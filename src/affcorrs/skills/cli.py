@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from ..cliargs import add_backbone_arg, resolve_backbone
+from ..cliargs import add_model_args, config_from_args, resolve_backbone
 from ..errors import InputError
 from ..library.store import check_part_name
 
@@ -68,11 +68,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",
                    help="scores that decide whether an object matches (default appearance: the geometry term off "
                         "for the decision; see affcorrs.scenes)")
-    add_backbone_arg(p)
-    p.add_argument("--weights", metavar="FILE", help="weights file (default $AFFCORRS_WEIGHTS or the backbone's source)")
-    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
-    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    add_model_args(p)
     p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
                    help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
                         "'shape,contain=shape+buddies'; rules: shape (default), likely-match, buddies, shape+buddies")
@@ -82,7 +78,6 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
 
 def cmd_skill(args: argparse.Namespace) -> int:
     from ..cliargs import parse_object_rule
-    from ..config import read_config_file
     from ..io import AtomicOutputDir, load_image, load_mask, save_json, save_mask_png, save_rgb_png
     from ..pipeline import AffCorrs
     from ..scenes import SceneConfig, prepare_scene_support, transfer_scene
@@ -127,9 +122,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
     binding = bind(list(parts), overrides)
 
-    cfg = read_config_file(args.config) if args.config else {}
-    if args.no_crf:
-        cfg = {**cfg, "crf": False}
+    cfg = config_from_args(args)
     t0 = time.perf_counter()
     model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg,
                                      device=args.device)
