@@ -82,7 +82,7 @@ def main() -> int:
         part_args, targets = _write_inputs(d, args.targets, h, w)
         for r in range(args.runs):  # interleaved, so both ways see the same machine load
             t = 0.0
-            for i, tgt in enumerate(targets):
+            for tgt in targets:
                 t += _run(exe + [str(d / "support.png"), str(tgt), *part_args, *model,
                                  "--out", str(d / f"one_{r}" / tgt.stem)], env)
             per_call.append(t)

@@ -35,7 +35,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.backbones.weights import cache_root  # noqa: E402
-from affcorrs.eval import umdi  # noqa: E402
+from affcorrs.datasets import umdi  # noqa: E402
 from affcorrs.eval.calibration import fit, leave_one_class_out, run_grid  # noqa: E402
 
 log = logging.getLogger("calibrate")

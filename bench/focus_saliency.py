@@ -34,8 +34,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.backbones.focus import saliency_head  # noqa: E402
+from affcorrs.datasets import umdi  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
-from affcorrs.eval import umdi  # noqa: E402
 from affcorrs.eval.metrics import iou  # noqa: E402
 from affcorrs.foreground import image_foreground, rgbd_foreground  # noqa: E402
 from affcorrs.io import load_depth  # noqa: E402

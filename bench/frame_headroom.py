@@ -37,8 +37,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import emit, umdi_parser  # noqa: E402
 from affcorrs import AffCorrs  # noqa: E402
+from affcorrs.datasets import umdi  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
-from affcorrs.eval import umdi  # noqa: E402
 from affcorrs.eval.metrics import iou  # noqa: E402
 from affcorrs.matching import FLIPS, best_flip, scores_from_similarities, similarity  # noqa: E402
 from affcorrs.scoring import mask_from_scores, score_map  # noqa: E402

@@ -63,7 +63,7 @@ def corpus(folder: Path, samples: list, n: int, size: tuple[int, int] | None) ->
 
 
 def build_library(root: Path, samples: dict, names: list[str]):
-    from affcorrs.eval import umdi
+    from affcorrs.datasets import umdi
     from affcorrs.library import Library
 
     lib = Library(root)
@@ -89,7 +89,7 @@ def main() -> int:
     ap.add_argument("--out", help="write the report as JSON here (e.g. runs/label_throughput.json)")
     args = ap.parse_args()
 
-    from affcorrs.eval import umdi
+    from affcorrs.datasets import umdi
     from affcorrs.label import read_labels
     from affcorrs.label.run import label_corpus
 

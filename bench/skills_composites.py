@@ -33,7 +33,7 @@ SKILL_PARTS = ("grasp", "contain")
 
 
 def plan(samples, seed: int = 0) -> list[dict]:
-    from affcorrs.eval.umdi import affordance_presence
+    from affcorrs.datasets.umdi import affordance_presence
 
     pres = affordance_presence(samples)
     by_cls: dict[str, list] = defaultdict(list)
@@ -58,8 +58,8 @@ def plan(samples, seed: int = 0) -> list[dict]:
 
 
 def run(job: dict, model, s_by_name, cache: dict) -> dict:
-    from affcorrs.scenes import SceneConfig, object_decision, prepare_scene_support, transfer_scene
     from affcorrs.skills.composite import compose
+    from affcorrs.skills.scenes import SceneConfig, object_decision, prepare_scene_support, transfer_scene
 
     sc = SceneConfig()
 
@@ -144,7 +144,7 @@ def summarise(results: list[dict]) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", default=None, help="UMD_i root (default: affcorrs.eval.umdi.default_data_root())")
+    ap.add_argument("--data", default=None, help="UMD_i root (default: affcorrs.datasets.umdi.default_data_root())")
     ap.add_argument("--backbone", default="vgg16_hed")
     ap.add_argument("--limit", type=int, default=0, help="only the first N composites (0 = all)")
     ap.add_argument("--seed", type=int, default=0)
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     from affcorrs import AffCorrs
-    from affcorrs.eval.umdi import load_dataset
+    from affcorrs.datasets.umdi import load_dataset
     if args.merge:
         results = [r for f in args.merge for r in json.loads(Path(f).read_text())["composites"]]
         return report(args, results, sum(json.loads(Path(f).read_text())["seconds"] for f in args.merge))

@@ -18,10 +18,9 @@ import numpy as np
 from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from helpers.server import running  # noqa: E402
-
 from affcorrs.demo import make_example  # noqa: E402
 from affcorrs.serve.app import ServiceSettings, create_app  # noqa: E402
+from helpers.server import running  # noqa: E402
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
         "--disable-component-update", "--disable-sync"]

@@ -13,8 +13,9 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from helpers.scenes import SMALL, make_scene
+
 from helpers.models import TINY_TIMM, register_tiny_vit
+from helpers.scenes import SMALL, make_scene
 from helpers.umdi_small import N_INTER, N_INTRA, OBJECTS, write_umdi
 
 os.environ.setdefault("AFFCORRS_OFFLINE", "1")  # never wait on a hub in tests

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.require import missing
 from PIL import Image
 from scipy import ndimage
 
@@ -17,6 +16,7 @@ from affcorrs.backbones.vgg import find_hed_weights
 from affcorrs.cli import main
 from affcorrs.demo import FILL_ALPHA, PANEL_GAP, TITLE_HEIGHT, demo_figure, make_example, render_mug
 from affcorrs.viz import MIN_OBJECT_DELTA_E, MIN_PART_DELTA_E, delta_e, mean_lab, srgb_to_lab
+from helpers.require import missing
 
 
 def test_render_mug_parts_inside_object():
@@ -74,7 +74,7 @@ def test_demo_legends_show_swatches_and_iou(figure):
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]
     h, w = s_img.shape[:2]
-    for (img, parts, _), panel in zip((ex["support"], ex["target"]), _panels(fig, w)):
+    for (_img, parts, _), panel in zip((ex["support"], ex["target"]), _panels(fig, w)):
         # pixels off the parts and their outlines
         away = ~ndimage.binary_dilation(np.logical_or.reduce(list(parts.values())), iterations=4)
         for name, c in colours.items():

@@ -3,9 +3,21 @@ import pytest
 import torch
 
 from affcorrs.backbones.base import PatchGrid
-from affcorrs.descriptors import (N_BINS, color_embedding, depth_relief, kernel_embedding, l2_normalize, log_bin,
-                                  log_bin_reference, patch_colors, patch_depths, patch_to_pixels, pixel_to_patch_mask,
-                                  resized_shape, rgb_to_lab)
+from affcorrs.descriptors import (
+    N_BINS,
+    color_embedding,
+    depth_relief,
+    kernel_embedding,
+    l2_normalize,
+    log_bin,
+    log_bin_reference,
+    patch_colors,
+    patch_depths,
+    patch_to_pixels,
+    pixel_to_patch_mask,
+    resized_shape,
+    rgb_to_lab,
+)
 
 
 def test_grid_convention():
@@ -35,8 +47,8 @@ def test_log_bin_border_cells_exact():
     d = torch.tensor([[[i * 10.0 + j] for j in range(5)] for i in range(5)], dtype=torch.float64)
     b = log_bin(d)[2, 2].tolist()
     # ring order: (-1,-1) (-1,0) (-1,1) (0,-1) (0,1) (1,-1) (1,0) (1,1), each a 3x3 mean at offset 3, clamped
-    corner = lambda r, c: np.mean([i * 10 + j for i in range(max(r - 1, 0), min(r + 2, 5))
-                                   for j in range(max(c - 1, 0), min(c + 2, 5))])
+    def corner(r, c):
+        return np.mean([i * 10 + j for i in range(max(r - 1, 0), min(r + 2, 5)) for j in range(max(c - 1, 0), min(c + 2, 5))])
     want = [corner(0, 0), corner(0, 2), corner(0, 4), corner(2, 0), corner(2, 4), corner(4, 0), corner(4, 2), corner(4, 4)]
     assert b[9:] == pytest.approx(want)
     assert want[:3] == [5.5, 7.0, 8.5]

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers.models import TINY_VIT
 
 from affcorrs import AffCorrs
 from affcorrs.backbones.base import BackboneOutput, PatchGrid
 from affcorrs.config import Config
 from affcorrs.features import append_cue, mirror_average, with_cues
+from helpers.models import TINY_VIT
 
 
 def test_mirror_average_by_hand() -> None:

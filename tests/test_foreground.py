@@ -7,7 +7,6 @@ import pytest
 
 from affcorrs.errors import InputError
 from affcorrs.eval.metrics import iou
-from helpers.scenes import ellipse, rgbd_scene
 from affcorrs.foreground import (
     barrier_maps,
     clean_mask,
@@ -15,6 +14,7 @@ from affcorrs.foreground import (
     image_foreground,
     rgbd_foreground,
 )
+from helpers.scenes import ellipse, rgbd_scene
 
 
 def table_scene(h: int = 240, w: int = 320, floor: bool = False, seed: int = 0

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers.scenes import SMALL, make_scene
 
 from affcorrs import AffCorrs
 from affcorrs.backbones.vgg import find_hed_weights
-from affcorrs.eval import umdi
+from affcorrs.datasets import umdi
 from affcorrs.eval.harness import read_pairs_csv, run_umdi
+from helpers.scenes import SMALL, make_scene
 
 GOLDEN = Path(__file__).parent / "golden"
 

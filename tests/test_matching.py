@@ -4,9 +4,19 @@ import pytest
 import torch
 
 from affcorrs.descriptors import Descriptors
-from affcorrs.matching import (FLIPS, apply_flip_choice, backward_affinity, best_flip,
-                               forward_affinity, likely_match_threshold, patch_scores, query_probability, similarity,
-                               scores_from_similarities, votes)
+from affcorrs.matching import (
+    FLIPS,
+    apply_flip_choice,
+    backward_affinity,
+    best_flip,
+    forward_affinity,
+    likely_match_threshold,
+    patch_scores,
+    query_probability,
+    scores_from_similarities,
+    similarity,
+    votes,
+)
 
 # hand-built unit descriptors in 2-D: two query centroids, two target centroids
 F_Q = Descriptors(torch.tensor([[1.0, 0.0], [0.0, 1.0]]))

@@ -5,9 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from affcorrs.viz import (CONTRAST_PALETTE, MIN_OBJECT_DELTA_E, MIN_PART_DELTA_E, OUTLINE_COLOR, PART_COLORS,
-                          contrast_colors, delta_e, draw_legend, mean_lab, overlay, part_color, srgb_to_lab,
-                          titled)
+from affcorrs.viz import (
+    CONTRAST_PALETTE,
+    MIN_OBJECT_DELTA_E,
+    MIN_PART_DELTA_E,
+    OUTLINE_COLOR,
+    PART_COLORS,
+    contrast_colors,
+    delta_e,
+    draw_legend,
+    mean_lab,
+    overlay,
+    part_color,
+    srgb_to_lab,
+    titled,
+)
 
 RED_MUG = (205, 55, 45)   # the demo's support mug
 BLUE_MUG = (60, 110, 190)  # the demo's target mug

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
-
-from .config import Config  # noqa: E402
-from .errors import AffCorrsError, ConfigError, DatasetError, InputError, SkillError, WeightsError  # noqa: E402
-from .pipeline import AffCorrs, ImageFeatures, Support, Target, TransferResult  # noqa: E402
+from .config import Config
+from .errors import AffCorrsError, ConfigError, DatasetError, InputError, SkillError, WeightsError
+from .pipeline import AffCorrs, ImageFeatures, Support, Target, TransferResult
+from .provenance import __version__
 
 __all__ = ["AffCorrs", "AffCorrsError", "Config", "ConfigError", "DatasetError", "ImageFeatures",
            "InputError", "SkillError", "Support", "Target", "TransferResult", "WeightsError", "__version__"]

@@ -69,9 +69,9 @@ def kmeans(x: Descriptors | torch.Tensor, k: int, iters: int = 30, seed: int = 0
         counts = torch.bincount(labels, minlength=k).unsqueeze(1)
         keep = (counts[:, 0] == 0).unsqueeze(1)
 
-        def update(old: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-            sums = torch.zeros_like(old).index_add_(0, labels, rows)
-            return torch.where(keep, old, sums / counts.clamp_min(1))
+        def update(old: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:  # called at once, in this iteration
+            sums = torch.zeros_like(old).index_add_(0, labels, rows)  # noqa: B023
+            return torch.where(keep, old, sums / counts.clamp_min(1))  # noqa: B023
 
         c = Descriptors(l2_normalize(update(c.app, x.app)), None if x.geo is None else update(c.geo, x.geo))
     return c, labels

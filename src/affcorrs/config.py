@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any
 
 from .errors import ConfigError, InputError
 from .io import MAX_JSON_BYTES, read_file
@@ -106,15 +107,15 @@ class Config:
             return float(self.background_energy)
         return self.background_factor * self.n_query_clusters / (2.0 * self.n_target_clusters)
 
-    def crf_params(self) -> "CRFParams | None":
+    def crf_params(self) -> CRFParams | None:
         """The dense CRF's parameters (:class:`affcorrs.crf.CRFParams`), or None when ``crf`` is off."""
         return _crf_params(self) if self.crf else None
 
-    def differing(self, other: "Config", keys: tuple[str, ...] | None = None) -> list[str]:
+    def differing(self, other: Config, keys: tuple[str, ...] | None = None) -> list[str]:
         """Names of the fields (among ``keys``, default all) whose values differ from ``other``'s."""
         return [k for k in (keys or self.keys()) if getattr(self, k) != getattr(other, k)]
 
-    def replace(self, **changes: Any) -> "Config":
+    def replace(self, **changes: Any) -> Config:
         """A copy with ``changes`` applied (unknown keys rejected)."""
         return Config.from_dict({**self.to_dict(), **changes})
 
@@ -128,7 +129,7 @@ class Config:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any], source: str = "config") -> "Config":
+    def from_dict(cls, data: Mapping[str, Any], source: str = "config") -> Config:
         """Build from a mapping; unknown keys and wrong types raise ConfigError."""
         if not isinstance(data, Mapping):
             raise ConfigError(f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
@@ -149,12 +150,12 @@ class Config:
             raise ConfigError(f"{source}: {exc}") from None
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Config":
+    def from_file(cls, path: str | Path) -> Config:
         """Load a YAML (.yaml/.yml) or JSON file."""
         return cls.from_dict(read_config_file(path), source=str(path))
 
     @classmethod
-    def preset(cls, name: str) -> "Config":
+    def preset(cls, name: str) -> Config:
         """``paper`` (the paper text) or ``released`` (the authors' released code)."""
         if name not in PRESETS:
             raise ConfigError(f"unknown preset {name!r}", f"choose one of {sorted(PRESETS)}")
@@ -235,7 +236,7 @@ def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
     return value
 
 
-def _crf_params(c: Config) -> "CRFParams":
+def _crf_params(c: Config) -> CRFParams:
     from .crf import CRFParams
 
     return CRFParams(iterations=c.crf_iterations, gaussian_sxy=c.crf_gaussian_sxy,

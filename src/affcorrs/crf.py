@@ -87,7 +87,7 @@ class CRFParams:
             raise InputError(f"CRF max_side must be a non-negative integer, got {self.max_side}",
                              "use 0 (full resolution) or a longer side in pixels")
 
-    def scaled(self, f: float) -> "CRFParams":
+    def scaled(self, f: float) -> CRFParams:
         """The same CRF on an image resized by ``f`` (spatial stds scaled, floored at 0.5 px)."""
         return CRFParams(self.iterations, max(self.gaussian_sxy * f, 0.5), self.gaussian_compat,
                          max(self.bilateral_sxy * f, 0.5), self.bilateral_srgb, self.bilateral_compat, 0)

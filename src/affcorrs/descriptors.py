@@ -64,7 +64,7 @@ class Descriptors:
     def __len__(self) -> int:
         return int(self.app.shape[0])
 
-    def __getitem__(self, index: torch.Tensor | slice | list[int]) -> "Descriptors":
+    def __getitem__(self, index: torch.Tensor | slice | list[int]) -> Descriptors:
         """The rows ``index`` (a bool mask, indices or a slice) of both fields."""
         return Descriptors(self.app[index], None if self.geo is None else self.geo[index])
 
@@ -72,7 +72,7 @@ class Descriptors:
     def has_geometry(self) -> bool:
         return self.geo is not None
 
-    def flipped(self, flip: tuple[float, ...]) -> "Descriptors":
+    def flipped(self, flip: tuple[float, ...]) -> Descriptors:
         """These descriptors with each coordinate axis multiplied by ``flip`` (a mirror of the frame)."""
         if self.geo is None or all(f == 1.0 for f in flip):
             return self

@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -24,8 +25,16 @@ import torch.nn.functional as F
 
 from .backbones.base import Backbone, BackboneSpec, PatchGrid
 from .config import DESCRIBE_KEYS, Config
-from .descriptors import (color_embedding, depth_relief, kernel_embedding, l2_normalize, log_bin, patch_colors,
-                          patch_depths, resized_shape)
+from .descriptors import (
+    color_embedding,
+    depth_relief,
+    kernel_embedding,
+    l2_normalize,
+    log_bin,
+    patch_colors,
+    patch_depths,
+    resized_shape,
+)
 from .errors import InputError
 from .io import load_depth, load_image
 

@@ -6,7 +6,8 @@ descriptors, ``Config.keypoint_layer``) inside the region its part was transferr
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Mapping
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -68,7 +69,7 @@ def nearest_patches(pts: np.ndarray, grid: PatchGrid, size: tuple[int, int]) -> 
     return i * grid.cols + j
 
 
-def match_keypoints(kp_desc: torch.Tensor, tgt: "Target", mask: np.ndarray) -> np.ndarray:
+def match_keypoints(kp_desc: torch.Tensor, tgt: Target, mask: np.ndarray) -> np.ndarray:
     """Best-matching target patch inside the transferred region for each support keypoint.
 
     Returns ``(K, 2)`` float32 (row, col) in target pixels; NaN rows when the region is empty.

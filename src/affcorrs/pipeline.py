@@ -17,8 +17,9 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -97,7 +98,7 @@ class AffCorrs:
     @classmethod
     def from_pretrained(cls, backbone: str = "dino_vits8", weights: str | Path | None = None,
                         config: Config | Mapping[str, Any] | str | Path | None = None,
-                        device: str | torch.device = "cpu", apply_calibration: bool = True) -> "AffCorrs":
+                        device: str | torch.device = "cpu", apply_calibration: bool = True) -> AffCorrs:
         """Build the predictor.
 
         Args:
@@ -125,8 +126,8 @@ class AffCorrs:
     # ------------------------------------------------------------------ provenance
     def provenance(self) -> dict[str, Any]:
         """Backbone, weights (path, sha256), config, calibration and foreground constants, versions."""
-        from . import __version__
         from .foreground import foreground_constants
+        from .provenance import __version__
 
         w = getattr(self.backbone, "weights", None)
         cal = self.spec.calibration

@@ -13,7 +13,10 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-__all__ = ["canonical_json", "code_fingerprint", "json_sha256", "source_fingerprint", "weights_id"]
+__all__ = ["__version__", "canonical_json", "code_fingerprint", "json_sha256", "source_fingerprint", "weights_id"]
+
+#: affcorrs' version (re-exported as ``affcorrs.__version__``)
+__version__ = "0.1.0"
 
 #: the installed package's folder, whose ``.py`` files the fingerprint hashes
 _ROOT = Path(__file__).resolve().parent

@@ -123,7 +123,7 @@ class Target:
                                             metadata=meta))
 
     @classmethod
-    def load(cls, path: str | Path) -> "Target":
+    def load(cls, path: str | Path) -> Target:
         """The Target :meth:`save` wrote (the same values, in arrays of its own)."""
         from safetensors import safe_open
 

@@ -12,7 +12,8 @@ what ``pycocotools.mask.encode`` gives; :func:`decode` reads both.
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -47,7 +47,7 @@ class PartScores:
     clusters: torch.Tensor
 
 
-def check_pair(support: "Support", target: "Target") -> None:
+def check_pair(support: Support, target: Target) -> None:
     """Raise InputError unless ``support`` and ``target`` were prepared by the same backbone
     under the same config (the scores of a mixed pair mean nothing)."""
     if support.backbone != target.backbone:
@@ -73,7 +73,7 @@ class Matched:
     sim_tr: torch.Tensor
 
 
-def match_target(support: "Support", target: "Target") -> Matched:
+def match_target(support: Support, target: Target) -> Matched:
     """F_{T,fg} as matched against ``support``, and ``sim(F_T, F_R)``.
 
     With the object-frame geometry on and ``geometry_flip``, the target frame is
@@ -89,7 +89,7 @@ def match_target(support: "Support", target: "Target") -> Matched:
     return Matched(F_T, similarity(F_T, support.desc, cfg.geometry_weight))
 
 
-def part_similarities(support: "Support", part: str, matched: Matched) -> tuple[torch.Tensor, torch.Tensor]:
+def part_similarities(support: Support, part: str, matched: Matched) -> tuple[torch.Tensor, torch.Tensor]:
     """``sim(F_Q, F_T)`` ``(K_Q, K_T)`` of one support part, and the pair's ``sim(F_T, F_R)`` ``(K_T, N_R)``.
 
     Args:
@@ -99,7 +99,7 @@ def part_similarities(support: "Support", part: str, matched: Matched) -> tuple[
     return similarity(pq.centroids, matched.F_T, support.config.geometry_weight), matched.sim_tr
 
 
-def score_map(clusters: torch.Tensor, target: "Target", size: tuple[int, int] | None = None) -> np.ndarray:
+def score_map(clusters: torch.Tensor, target: Target, size: tuple[int, int] | None = None) -> np.ndarray:
     """Per-cluster scores on the target's pixels: each patch takes its cluster's score
     (background patches 0), patches are mapped back to pixels.
 
@@ -114,7 +114,7 @@ def score_map(clusters: torch.Tensor, target: "Target", size: tuple[int, int] | 
     return patch_to_pixels(patch_scores(clusters, target.labels), target.grid, size).numpy().astype(np.float32)
 
 
-def score_part(support: "Support", part: str, target: "Target", matched: Matched | None = None) -> PartScores:
+def score_part(support: Support, part: str, target: Target, matched: Matched | None = None) -> PartScores:
     """Eqs. (1)-(4) and ``S = V_QT * P_TQ`` of one support part on one target.
 
     Args:

@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.require import missing
 import torch
 
 from affcorrs import WeightsError
 from affcorrs.backbones.focus import convert_onnx, converted_weights, find_focus_onnx
+from helpers.require import missing
 
 onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
@@ -136,7 +136,7 @@ def test_real_conversion_matches_onnxruntime_and_is_cached(tmp_path: Path, monke
 def test_saliency_head_finds_a_umdi_object() -> None:
     pytest.importorskip("onnxruntime")
     from affcorrs.backbones.focus import saliency_head
-    from affcorrs.eval import umdi
+    from affcorrs.datasets import umdi
     from affcorrs.eval.metrics import iou
 
     root = umdi.default_data_root()

@@ -8,7 +8,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from helpers.require import missing
 import torch
 import torch.nn.functional as F
 
@@ -28,6 +27,7 @@ from affcorrs.backbones.vgg import (
     read_hed_h5,
 )
 from affcorrs.errors import ConfigError, InputError, WeightsError
+from helpers.require import missing
 
 TINY = (4, 4, 6, 6, 8, 8, 8, 8, 8, 8, 8, 8, 8)
 BLOCKS = (2, 2, 3, 3, 3)

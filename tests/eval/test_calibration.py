@@ -7,12 +7,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from helpers.models import TINY_VIT
 
 from affcorrs import AffCorrs
-from affcorrs.eval import umdi
+from affcorrs.datasets import umdi
 from affcorrs.eval.calibration import fit, leave_one_class_out, loco_folds, mean_over_affordances, run_grid, score_grid
 from affcorrs.eval.harness import read_pairs_csv, run_umdi
+from helpers.models import TINY_VIT
 
 TINY = {"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5, "bf16": False}
 
@@ -119,11 +119,10 @@ def test_loco_folds_are_leave_one_class_out_and_cached(umdi_small: SimpleNamespa
 @pytest.fixture
 def calibrated_tiny_vit() -> str:
     """The tiny ViT registered with a calibration record and a small grid."""
-    from helpers.models import TINY_TIMM
-
     from affcorrs.backbones import REGISTRY, BackboneSpec, register
     from affcorrs.backbones.calibration import Calibration
     from affcorrs.backbones.vit import FACETS, build_vit
+    from helpers.models import TINY_TIMM
 
     name = "test_vit_tiny_calibrated"
     cal = Calibration(values={"tau_qt": 1.0, "background_factor": 1.0}, data="test", objective="test",

@@ -13,7 +13,6 @@ import pytest
 from affcorrs.cli import main
 from affcorrs.eval.harness import PAIRS_HEADER
 
-
 SUMMARY_KEYS = {"split", "n_pairs", "method", "variant", "backbone", "weights", "target_mask", "config",
                 "per_affordance", "mean", "seconds", "stage_seconds"}
 
@@ -220,11 +219,12 @@ def test_copart_method_equals_the_pure_functions(umdi_small: SimpleNamespace, ti
                                                  tmp_path: Path) -> None:
     """`--method copart` through the CLI: each pair's IoU is what the baseline's pure functions give."""
     import torch
-    from helpers.models import TINY_VIT
 
     from affcorrs import AffCorrs
+    from affcorrs.datasets import umdi
     from affcorrs.descriptors import pixel_to_patch_mask
-    from affcorrs.eval import baselines, metrics, umdi
+    from affcorrs.eval import baselines, metrics
+    from helpers.models import TINY_VIT
 
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"load_size": 64, "stride": 8, "kmeans_iters": 5}))

@@ -15,10 +15,10 @@ import torch
 
 from affcorrs.backbones.base import PatchGrid
 from affcorrs.config import Config
+from affcorrs.datasets import umdi
 from affcorrs.descriptors import patch_to_pixels
-from affcorrs.eval import baselines, harness, metrics, report, sweep, umdi
+from affcorrs.eval import baselines, harness, metrics, report, sweep
 from affcorrs.eval.pairs import split_groups
-
 
 # --------------------------------------------------------------------------- nearest neighbour
 

@@ -11,7 +11,6 @@ import time
 
 import pytest
 
-
 # a parent that starts a "worker" which arms exit_with_parent and then computes for a long time
 _PARENT = textwrap.dedent("""
     import subprocess, sys, time

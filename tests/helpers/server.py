@@ -8,7 +8,7 @@ import io
 import socket
 import threading
 import time
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 from PIL import Image

@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from affcorrs.eval.umdi import AFFORDANCES
-
+from affcorrs.datasets.umdi import AFFORDANCES
 
 H, W = 64, 80
 

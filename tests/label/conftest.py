@@ -6,10 +6,11 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from PIL import Image
+
 from helpers.library import TINY_CONFIG, add_mug
 from helpers.models import TINY_VIT
 from helpers.scenes import make_scene
-from PIL import Image
 
 pytest.importorskip("pyarrow")
 

@@ -8,12 +8,12 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from helpers.library import dump_json
 from PIL import Image
 
 from affcorrs.cli import main
 from affcorrs.label import read_labels
 from affcorrs.rle import decode
+from helpers.library import dump_json
 
 
 def _args(c: SimpleNamespace, tmp_path: Path) -> list[str]:

@@ -9,7 +9,6 @@ from types import SimpleNamespace
 import numpy as np
 import pyarrow.compute as pc
 import pytest
-from helpers.library import add_mug
 from PIL import Image
 
 from affcorrs.errors import InputError
@@ -17,6 +16,7 @@ from affcorrs.label import read_labels
 from affcorrs.label.run import label_corpus
 from affcorrs.label.table import LabelSettingsError, mask_png_path
 from affcorrs.rle import decode
+from helpers.library import add_mug
 
 
 def _run(c: SimpleNamespace, out: Path, supports=("mug",), images=None, **kw):

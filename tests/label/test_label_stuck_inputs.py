@@ -15,8 +15,6 @@ from typing import Any
 
 import pyarrow.parquet as pq
 import pytest
-from helpers.library import dump_json
-from helpers.scenes import make_scene
 from PIL import Image
 
 import affcorrs.io as aio
@@ -24,6 +22,8 @@ from affcorrs.cli import main
 from affcorrs.label import read_labels
 from affcorrs.label import table as T
 from affcorrs.label.core import Labeller
+from helpers.library import dump_json
+from helpers.scenes import make_scene
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs os.mkfifo (POSIX)")
 
@@ -205,7 +205,8 @@ def test_bad_option_values_exit_2_with_one_line(corpus: SimpleNamespace, tmp_pat
 
 
 def test_cli_defaults_are_the_drivers() -> None:
-    from affcorrs.label import cli, run
+    from affcorrs.cli import label as cli
+    from affcorrs.label import run
 
     assert (cli.DEFAULT_READ_TIMEOUT, cli.DEFAULT_FLUSH_EVERY) == (run.DEFAULT_READ_TIMEOUT, run.DEFAULT_FLUSH_EVERY)
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers.library import TINY_CONFIG, add_mug
-from helpers.models import TINY_VIT
-from helpers.scenes import make_scene
 
 from affcorrs import AffCorrs
 from affcorrs.library import Library, prepare_library_support
+from helpers.library import TINY_CONFIG, add_mug
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
 
 
 def _model(weights, **over):

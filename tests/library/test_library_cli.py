@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from helpers.library import TINY_CONFIG, dump_json, write_pngs
-from helpers.models import TINY_VIT
 
 from affcorrs.cli import main
 from affcorrs.library import Library
+from helpers.library import TINY_CONFIG, dump_json, write_pngs
+from helpers.models import TINY_VIT
 
 
 @pytest.fixture()
@@ -97,9 +97,8 @@ def test_transfer_support_name_argument_errors(files, capsys):
 
 @pytest.mark.slow
 def test_skill_with_support_name(files, tmp_path, tiny_vit_file):
-    from helpers.synth import look_at, render_box
-
     from affcorrs.skills import Camera
+    from helpers.synth import look_at, render_box
 
     cam = Camera(400, 400, 79.5, 59.5, 0.001, look_at(0.5, 20.0))
     d1, m1, _ = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.library import add_mug
-from helpers.scenes import make_scene
 from PIL import Image
 
 from affcorrs.errors import InputError
 from affcorrs.library import Library, LibraryError
+from helpers.library import add_mug
+from helpers.scenes import make_scene
 
 
 @pytest.fixture()
@@ -77,11 +77,11 @@ def test_entry_folder_that_is_a_link_out_is_refused(lib, outside):
 
 def test_service_delete_with_an_edited_index_deletes_nothing_outside(tmp_path, outside, tiny_vit_file):
     from fastapi.testclient import TestClient
-    from helpers.library import TINY_CONFIG
-    from helpers.models import TINY_VIT
 
     from affcorrs import AffCorrs
     from affcorrs.serve.app import ServiceSettings, create_app
+    from helpers.library import TINY_CONFIG
+    from helpers.models import TINY_VIT
 
     tiny_model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
 

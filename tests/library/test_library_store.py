@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from helpers.library import add_mug, camera_dict, depth_mm
-from helpers.scenes import make_scene
 
 from affcorrs.errors import InputError, SkillError
 from affcorrs.library import ExistsError, Library, LibraryError, NotFoundError
+from helpers.library import add_mug, camera_dict, depth_mm
+from helpers.scenes import make_scene
 
 
 @pytest.fixture()

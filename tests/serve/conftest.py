@@ -7,6 +7,7 @@ Host allow list (the loopback names) is what every test goes through.
 from __future__ import annotations
 
 import pytest
+
 from helpers.library import TINY_CONFIG, add_mug
 from helpers.models import TINY_VIT
 

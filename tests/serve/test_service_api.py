@@ -8,12 +8,12 @@ import time
 
 import numpy as np
 import pytest
-from helpers.library import camera_dict
-from helpers.scenes import make_scene
-from helpers.server import b64png, running, unpng
 
 from affcorrs import rle
 from affcorrs.library import prepare_library_support
+from helpers.library import camera_dict
+from helpers.scenes import make_scene
+from helpers.server import b64png, running, unpng
 
 
 def test_health_backbones_openapi(client, tiny_model):

@@ -12,12 +12,12 @@ from urllib.parse import quote
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from helpers.scenes import make_scene
-from helpers.server import b64png
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from affcorrs import rle
+from helpers.scenes import make_scene
+from helpers.server import b64png
 
 SETTINGS = settings(max_examples=150, deadline=None, derandomize=True, database=None,
                     suppress_health_check=list(HealthCheck))

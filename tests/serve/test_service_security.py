@@ -15,14 +15,14 @@ import time
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from helpers.library import TINY_CONFIG
-from helpers.models import TINY_VIT
-from helpers.scenes import make_scene
-from helpers.server import b64png, free_port, running
 from PIL import Image
 
 from affcorrs import rle
 from affcorrs.errors import ConfigError
+from helpers.library import TINY_CONFIG
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
+from helpers.server import b64png, free_port, running
 
 TOKEN = "a-long-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

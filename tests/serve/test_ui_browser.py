@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from helpers.library import write_pngs
 from helpers.server import running, unpng
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers.sim import sim_world
 
 from affcorrs.sim.objects import AFFORDANCE_PART, KINDS, footprint, sample_object
 from affcorrs.sim.scenes import _corners, rects_touch, sample_scene
+from helpers.sim import sim_world
 
 
 def test_same_seed_same_scene_other_seed_other_scene():

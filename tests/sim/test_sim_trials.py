@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
-from helpers.sim import easy_scene, sim_world
 
 from affcorrs.sim.report import wilson, write_table
 from affcorrs.sim.trials import judge
+from helpers.sim import easy_scene, sim_world
 
 
 def test_rule_success_needs_every_target_and_no_distractor():
@@ -49,8 +49,9 @@ def _run(skill, scene, mutate=None):
         bodies = [o.body for o in w.objects]
         if skill == "grasp":
             return execute_grasp(w, robot, out, bodies), w.objects[0].body
-        from affcorrs.sim.trials import _Monitor
         import pybullet as p
+
+        from affcorrs.sim.trials import _Monitor
 
         return execute_contain(w, robot, out, bodies, _Monitor(p, w.cid, robot.body, bodies)), w.objects[0].body
     finally:
@@ -96,17 +97,17 @@ def test_table_md_has_the_papers_rows_and_ours(tmp_path):
 def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     import argparse
 
-    from affcorrs.scenes import OBJECT_RULES
-    from affcorrs.sim.cli import add_sim_parser
+    from affcorrs.cli.sim import add_sim_parser
+    from affcorrs.skills.scenes import OBJECT_RULES
 
     ap = argparse.ArgumentParser()
     add_sim_parser(ap.add_subparsers(dest="cmd"))
     run = ["sim", "run", "--skill", "grasp", "--setting", "multiple", "--out", "x"]
     a = ap.parse_args(run)
     assert (a.object_rule, a.grasp_region) == ("shape", "standing")
+    from affcorrs.cli.args import parse_object_rule
+    from affcorrs.cli.sim import _context
     from affcorrs.errors import InputError
-    from affcorrs.cliargs import parse_object_rule
-    from affcorrs.sim.cli import _context
 
     for rule in OBJECT_RULES:
         assert parse_object_rule(ap.parse_args(run + ["--object-rule", rule]).object_rule) == {

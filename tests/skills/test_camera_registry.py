@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
-from helpers.synth import look_at
 
 from affcorrs import InputError, SkillError
 from affcorrs.skills import SKILLS, Camera, bind, load_camera, load_depth_m, register
+from helpers.synth import look_at
 
 
 def test_camera_json_and_yaml_roundtrip(tmp_path):

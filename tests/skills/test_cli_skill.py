@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
-from helpers.synth import look_at, render_box
 
 from affcorrs.cli import main
 from affcorrs.skills import Camera
+from helpers.synth import look_at, render_box
 
 
 @pytest.fixture()

@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 import pytest
-from helpers.synth import corrupt, look_at, render_box
 
 from affcorrs import SkillError
 from affcorrs.skills import Camera, contain_point, grasp_pose
+from helpers.synth import corrupt, look_at, render_box
 
 
 def _angle_err(a: float, b: float) -> float:

@@ -10,8 +10,9 @@ this contract plugs into the pipeline unchanged.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import torch
 
@@ -34,7 +35,7 @@ class PatchGrid:
     input_size: tuple[int, int]
 
     @staticmethod
-    def for_image(height: int, width: int, patch: int, stride: int) -> "PatchGrid":
+    def for_image(height: int, width: int, patch: int, stride: int) -> PatchGrid:
         """Grid for an ``height x width`` input (the convention above)."""
         if height < patch or width < patch:
             raise ValueError(f"image {height}x{width} is smaller than one patch ({patch})")
@@ -84,7 +85,7 @@ class Backbone(Protocol):
     ``layers`` -- all from a single forward pass.
     """
 
-    spec: "BackboneSpec"
+    spec: BackboneSpec
     patch_size: int
     stride: int
 

@@ -15,9 +15,10 @@ fitted rule instead of the fitted number.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any
 
 from ..config import Config
 from ..errors import ConfigError

@@ -33,10 +33,11 @@ from typing import Any
 
 import numpy as np
 
+from ..datasets import umdi
 from ..matching import affinity, query_probability, votes
-from ..scoring import mask_from_scores, match_target, part_similarities, score_map
 from ..provenance import json_sha256
-from . import metrics, umdi
+from ..scoring import mask_from_scores, match_target, part_similarities, score_map
+from . import metrics
 
 __all__ = ["GridResult", "fit", "leave_one_class_out", "loco_folds", "mean_over_affordances", "run_grid",
            "score_grid"]

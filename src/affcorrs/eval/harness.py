@@ -1,6 +1,6 @@
 """The UMD_i benchmark harness (paper Section 4.1; variants ablation of Appendix A).
 
-Protocol: for every pair of :func:`affcorrs.eval.umdi.enumerate_pairs` the support's
+Protocol: for every pair of :func:`affcorrs.datasets.umdi.enumerate_pairs` the support's
 ground-truth part ``support.gt(aff)`` is transferred to the target and the predicted
 ``(H_T, W_T)`` bool mask is scored against ``target.gt(aff)`` with
 :func:`~affcorrs.eval.metrics.iou` and :func:`~affcorrs.eval.metrics.weighted_fbeta`.
@@ -52,16 +52,26 @@ from typing import Any
 import numpy as np
 
 from .. import crf as _crf
+from ..datasets import umdi
 from ..errors import AffCorrsError, InputError
 from ..io import save_json
-from . import umdi
 from .methods import METHODS, make_method
 from .metrics import summarize
 from .pairs import group_by_support, order_pairs, split_groups
-from .store import (PAIRS_HEADER, EvalSettingsError, check_settings, code_fingerprint, format_row, previous_summary,
-                    read_jsonl, read_pairs_csv, weights_id, write_text_atomic)
-from .sweep import choose_threshold, sweep_grid, threshold_curves
 from .runner import PairRunner, cache_budget
+from .store import (
+    PAIRS_HEADER,
+    EvalSettingsError,
+    check_settings,
+    code_fingerprint,
+    format_row,
+    previous_summary,
+    read_jsonl,
+    read_pairs_csv,
+    weights_id,
+    write_text_atomic,
+)
+from .sweep import choose_threshold, sweep_grid, threshold_curves
 from .workers import run_workers
 
 __all__ = ["METHODS", "PAIRS_HEADER", "TARGET_MASKS", "EvalSettingsError", "PairRunner", "order_pairs",
@@ -346,8 +356,8 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
         options["footprint"] = es.footprint
     if grid is not None:
         options["sweep_grid"] = [float(v) for v in grid]
-    from .. import __version__
     from ..foreground import foreground_constants
+    from ..provenance import __version__
 
     # everything besides the config that changes a result: resume only into the same
     result_key = {"affcorrs": __version__, "code": code_fingerprint(),

@@ -31,7 +31,6 @@ from ..pipeline import AffCorrs
 from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
 
-
 __all__ = ["METHODS", "AffCorrsMethod", "CoPartMethod", "Method", "NearestNeighbourMethod", "Runner", "TargetEntry",
            "Timer", "WholeObjectMethod", "make_method"]
 

@@ -224,7 +224,7 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> tuple[dict[str, dict[str, fl
     for r in rows:
         acc[r["affordance"]].append((float(r["iou"]), float(r["fw"])))
     per: dict[str, dict[str, float]] = {}
-    from .umdi import AFFORDANCES
+    from ..datasets.umdi import AFFORDANCES
 
     for a in AFFORDANCES:
         if acc.get(a):

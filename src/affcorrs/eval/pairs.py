@@ -7,7 +7,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from . import umdi
+from ..datasets import umdi
 
 __all__ = ["group_by_support", "order_pairs", "split_groups"]
 
@@ -32,7 +32,7 @@ def order_pairs(pairs: Sequence[umdi.Pair]) -> list[umdi.Pair]:
     return out
 
 
-def group_by_support(keys: Iterable[tuple[str, str, str]]) -> "OrderedDict[str, list[tuple[str, str]]]":
+def group_by_support(keys: Iterable[tuple[str, str, str]]) -> OrderedDict[str, list[tuple[str, str]]]:
     groups: OrderedDict[str, list[tuple[str, str]]] = OrderedDict()
     for s, t, a in sorted(keys):
         groups.setdefault(s, []).append((t, a))

@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from ..datasets import umdi
 from ..errors import InputError
-from . import metrics, umdi
+from . import metrics
 from .methods import Method, TargetEntry, Timer, make_method
 from .sweep import threshold_curves
 

@@ -16,10 +16,10 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ..datasets import umdi
 from ..errors import InputError
 from ..io import write_bytes_atomic
 from ..provenance import code_fingerprint, weights_id
-from . import umdi
 
 __all__ = ["PAIRS_HEADER", "EvalSettingsError", "check_settings", "code_fingerprint", "format_row",
            "previous_summary", "read_jsonl", "read_pairs_csv", "weights_id", "write_text_atomic"]

@@ -34,10 +34,10 @@ from typing import Any
 
 import torch
 
+from ..datasets import umdi
 from ..io import write_bytes_atomic
 from ..pipeline import AffCorrs
 from ..records import Target
-from . import umdi
 from .methods import TargetEntry
 from .runner import PairRunner, ground_truths
 

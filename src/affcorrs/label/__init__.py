@@ -6,7 +6,7 @@ image, support and part: ``image``, ``support``, ``part``, ``rle``, ``score``, `
 Modules: :mod:`~affcorrs.label.sources` (which images), :mod:`~affcorrs.label.core` (the
 rows of one image), :mod:`~affcorrs.label.table` (the table, resume, output folder),
 :mod:`~affcorrs.label.local` and :mod:`~affcorrs.label.ray_engine` (engines),
-:mod:`~affcorrs.label.run` (the driver), :mod:`~affcorrs.label.cli`.
+:mod:`~affcorrs.label.run` (the driver), :mod:`~affcorrs.cli.label`.
 
 Names are imported lazily: the CLI registers ``affcorrs label`` without importing pyarrow.
 """

@@ -164,7 +164,7 @@ class Labeller:
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
 
     @classmethod
-    def from_spec(cls, spec: WorkerSpec) -> "Labeller":
+    def from_spec(cls, spec: WorkerSpec) -> Labeller:
         """Build the model and prepare the supports in a worker.
 
         Raises:

@@ -36,8 +36,7 @@ from typing import Any
 
 from ..errors import AffCorrsError, InputError
 from .core import Labeller, WorkerSetupError, WorkerSpec
-from .run import DEFAULT_FLUSH_EVERY
-from .table import CHUNKS_DIR, rows_to_table
+from .table import CHUNKS_DIR, DEFAULT_FLUSH_EVERY, rows_to_table
 
 log = logging.getLogger(__name__)
 

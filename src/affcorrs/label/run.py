@@ -35,17 +35,30 @@ from typing import Any
 from ..errors import InputError
 from .core import DEFAULT_READ_TIMEOUT, Labeller, WorkerSpec
 from .sources import image_paths
-from .table import (COLUMN_DOCS, FORMAT, MASKS_DIR, VERSION, ChunkWriter, check_resume, clear_outputs, consolidate,
-                    done_pairs, failed_images, locked, run_key, support_fingerprint, write_mask_pngs,
-                    write_provenance)
+from .table import (
+    COLUMN_DOCS,
+    DEFAULT_FLUSH_EVERY,
+    FORMAT,
+    MASKS_DIR,
+    VERSION,
+    ChunkWriter,
+    check_resume,
+    clear_outputs,
+    consolidate,
+    done_pairs,
+    failed_images,
+    locked,
+    run_key,
+    support_fingerprint,
+    write_mask_pngs,
+    write_provenance,
+)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_FLUSH_EVERY", "DEFAULT_READ_TIMEOUT", "ENGINES", "LabelSummary", "label_corpus", "open_library"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
-#: images after which finished rows are written to ``OUT/chunks/`` (``--flush-every``)
-DEFAULT_FLUSH_EVERY: int = 50
 
 
 @dataclass

@@ -101,7 +101,7 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
         backbone, weights id (sha256, pretrained, source), config, calibration,
         foreground constants, affcorrs version, source fingerprint and the table format.
     """
-    from .. import __version__
+    from ..provenance import __version__
 
     return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
             "config": provenance["config"], "calibration": provenance["calibration"],
@@ -319,6 +319,10 @@ def failed_images(table: pa.Table) -> dict[str, str]:
         if err is not None:
             out.setdefault(img, err)
     return out
+
+
+#: images after which finished rows are written to ``OUT/chunks/`` (``affcorrs label --flush-every``)
+DEFAULT_FLUSH_EVERY: int = 50
 
 
 class ChunkWriter:

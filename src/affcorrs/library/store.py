@@ -34,16 +34,27 @@ import re
 import shutil
 import sqlite3
 import uuid
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from PIL import Image
 
 from ..errors import AffCorrsError, InputError
-from ..io import (MAX_FILE_BYTES, MAX_JSON_BYTES, MAX_PIXELS, AtomicOutputDir, check_inside, decode_image_bytes,
-                  load_depth, load_image, load_mask, read_file)
+from ..io import (
+    MAX_FILE_BYTES,
+    MAX_JSON_BYTES,
+    MAX_PIXELS,
+    AtomicOutputDir,
+    check_inside,
+    decode_image_bytes,
+    load_depth,
+    load_image,
+    load_mask,
+    read_file,
+)
 
 log = logging.getLogger(__name__)
 

@@ -45,10 +45,11 @@ import logging
 import re
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, Mapping, Optional, Union
+from typing import Any, Literal, Optional, Union
 from urllib.parse import parse_qsl, unquote_plus, urlencode
 
 import numpy as np
@@ -61,9 +62,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import HTTPConnection
 
-from .. import __version__
 from ..errors import AffCorrsError, ConfigError, InputError
 from ..library.store import ExistsError, Library, NotFoundError
+from ..provenance import __version__
 
 log = logging.getLogger(__name__)
 
@@ -682,10 +683,10 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
 def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     """Decode and check every input, then run the model under the lock."""
+    from ..io import _to_jsonable
     from ..library.cache import prepare_library_support
     from ..skills.camera import Camera, load_depth_m
     from ..skills.registry import bind, run_skill
-    from ..io import _to_jsonable
     from ..viz import overlay
 
     mp = state.settings.max_pixels

@@ -13,7 +13,7 @@ lift, release) is simulated with position-controlled joints and contacts.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

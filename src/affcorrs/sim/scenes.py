@@ -177,7 +177,7 @@ class SimWorld:
     _texdir: Any = None
 
     @classmethod
-    def create(cls) -> "SimWorld":
+    def create(cls) -> SimWorld:
         import pybullet as p
 
         w = cls(cid=p.connect(p.DIRECT))

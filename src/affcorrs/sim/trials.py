@@ -1,13 +1,13 @@
 """Trials: perceive (affcorrs | whole-object | oracle), execute the skills on the Panda, judge.
 
 One trial = one seeded scene (:func:`affcorrs.sim.scenes.sample_scene`), one rendered RGB-D
-view, one :class:`affcorrs.scenes.SceneResult` from the method, the accepted objects executed
+view, one :class:`affcorrs.skills.scenes.SceneResult` from the method, the accepted objects executed
 in its order, and the paper's success rule (:func:`judge`).  The three methods differ only in
 the masks the same skills act on:
 
-- ``affcorrs``: :func:`affcorrs.scenes.transfer_scene` (instances, per-object transfer from the
+- ``affcorrs``: :func:`affcorrs.skills.scenes.transfer_scene` (instances, per-object transfer from the
   rendered support, distractor rejection, order);
-- ``whole-object``: every instance of :func:`affcorrs.scenes.find_instances` accepted, its part
+- ``whole-object``: every instance of :func:`affcorrs.skills.scenes.find_instances` accepted, its part
   mask the whole instance mask;
 - ``oracle``: the ground-truth part masks (the segmentation of the part's link) of the objects
   that have the affordance; the others rejected.  The skills' own ceiling.
@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import SkillError
-from ..scenes import Instance, ObjectResult, PartMatch, SceneConfig, SceneResult, find_instances
 from ..skills.registry import run_skill
+from ..skills.scenes import Instance, ObjectResult, PartMatch, SceneConfig, SceneResult, find_instances
 from .camera import DEFAULT_CAMERA, Render, SimCamera
 from .objects import AFFORDANCE_PART
 from .scenes import SceneSpec, SimWorld, sample_scene, support_scene
@@ -78,7 +78,7 @@ class SimContext:
 
     @classmethod
     def create(cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA,
-               scene_config: SceneConfig | None = None) -> "SimContext":
+               scene_config: SceneConfig | None = None) -> SimContext:
         return cls(SimWorld.create(), camera, model, scene_config=scene_config or SceneConfig())
 
     def close(self) -> None:
@@ -96,7 +96,7 @@ def render_support(ctx: SimContext, skill: str) -> tuple[Render, np.ndarray, tup
     mask = r.mask(obj.body, obj.link_of(AFFORDANCE_PART[skill]))
     whole = r.mask(obj.body)
     rows, cols = np.nonzero(whole)
-    from ..scenes import crop_box
+    from ..skills.scenes import crop_box
 
     box = crop_box((rows.min(), cols.min(), rows.max() + 1, cols.max() + 1), whole.shape, SceneConfig().crop_margin)
     ctx.support_renders[skill] = (r, mask, box)
@@ -107,7 +107,7 @@ def prepare_support(ctx: SimContext, skill: str) -> Any:
     """The prepared scene support (cached on the context): the support object's crop, its
     part mask from the segmentation of the annotated link, its depth."""
     if skill not in ctx.supports:
-        from ..scenes import prepare_scene_support
+        from ..skills.scenes import prepare_scene_support
 
         r, mask, (r0, c0, r1, c1) = render_support(ctx, skill)
         ctx.supports[skill] = prepare_scene_support(
@@ -143,7 +143,7 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
     cam = ctx.camera.skills_camera()
     depth = render.depth
     if method == "affcorrs":
-        from ..scenes import transfer_scene
+        from ..skills.scenes import transfer_scene
 
         return transfer_scene(ctx.model, prepare_support(ctx, skill), render.rgb, depth.astype(np.float32), cam,
                               skills={skill: skill}, config=ctx.scene_config)
@@ -160,7 +160,7 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
         W, px = cam.world_points(depth)
         zmap = np.zeros(depth.shape)
         zmap[px[:, 0], px[:, 1]] = W[:, 2]
-        for i, (o, pl) in enumerate(zip(scene_world.objects, scene_world.placed)):
+        for i, (o, _pl) in enumerate(zip(scene_world.objects, scene_world.placed)):
             whole = render.mask(o.body)
             if not whole.any():
                 continue
@@ -189,7 +189,7 @@ def instance_body(render: Render, mask: np.ndarray, bodies: list[int]) -> tuple[
 
 
 def verdict(targets: set[int], distractors: set[int], used: set[int], attempted: set[int],
-            mon: "_Monitor") -> tuple[bool, list[str]]:
+            mon: _Monitor) -> tuple[bool, list[str]]:
     """:func:`judge` on what a trial did: a distractor counts as touched when the robot acted
     on it (attempted), or when the robot or the ball came into contact with it (``mon``)."""
     return judge(targets, used, distractors, attempted | mon.robot_contacts | mon.ball_contacts)

@@ -11,9 +11,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -103,7 +104,7 @@ class Camera:
                 "pose": None if self.pose is None else self.pose.tolist()}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], source: str = "camera") -> "Camera":
+    def from_dict(cls, d: Mapping[str, Any], source: str = "camera") -> Camera:
         """Build from a mapping with keys ``fx, fy, cx, cy`` [, ``depth_scale``, ``pose``]."""
         if not isinstance(d, Mapping):
             raise InputError(f"{source}: expected a mapping of {list(_KEYS)}, got {type(d).__name__}",
@@ -122,7 +123,7 @@ class Camera:
             raise InputError(f"{source}: {exc.message}", exc.hint) from None
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "Camera":
+    def from_file(cls, path: str | Path) -> Camera:
         """Read a JSON or YAML camera file (``yaml.safe_load``; JSON is YAML too)."""
         return load_camera(path)
 

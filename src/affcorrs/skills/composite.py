@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 from scipy import ndimage
@@ -91,7 +91,7 @@ def _tile_residual(depth: np.ndarray, obj: np.ndarray) -> np.ndarray:
 
 
 def compose(samples: Sequence, gap: int = 24, border: int = 24, seed: int = 0, **camera_kw) -> Composite:
-    """Composite UMD_i samples (:class:`affcorrs.eval.umdi.Sample`) left to right.
+    """Composite UMD_i samples (:class:`affcorrs.datasets.umdi.Sample`) left to right.
 
     Tiles keep their native pixel size (the crops share one camera and distance, so the
     objects keep their relative sizes) and are centred vertically.

@@ -7,7 +7,7 @@ returning an object with ``to_dict()``, with :func:`register`.
 
 from __future__ import annotations
 
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 

@@ -39,7 +39,7 @@ def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool 
 
 def config_from_args(args: argparse.Namespace) -> dict:
     """The ``--config`` file (if any) with ``--no-crf`` applied, as a mapping for ``resolve_config``."""
-    from .config import read_config_file
+    from ..config import read_config_file
 
     cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
     if getattr(args, "no_crf", False):
@@ -52,7 +52,7 @@ def resolve_backbone(name: str, weights: str | None) -> str:
     (and why) goes to stderr, so every output names a real backbone."""
     import sys
 
-    from .backbones import AUTO, resolve_auto
+    from ..backbones import AUTO, resolve_auto
 
     if name != AUTO:
         return name
@@ -67,8 +67,8 @@ def parse_object_rule(text: str) -> dict:
     Raises:
         InputError: an unknown rule, or more than one rule without a skill.
     """
-    from .errors import InputError
-    from .scenes import OBJECT_RULES
+    from ..errors import InputError
+    from ..skills.scenes import OBJECT_RULES
 
     default, by = "shape", []
     bare = 0

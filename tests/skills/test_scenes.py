@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from affcorrs.skills import Camera
+from affcorrs.skills.scenes import (
+    Instance,
+    ObjectResult,
+    PartMatch,
+    SceneConfig,
+    SupportPlane,
+    buddy_shares,
+    elongation,
+    find_instances,
+    object_decision,
+    part_match,
+    shape_ratio,
+    skill_region,
+)
 from helpers.require import missing
 from helpers.synth import look_at, render_box
-
-from affcorrs.scenes import (Instance, ObjectResult, PartMatch, SceneConfig, SupportPlane, buddy_shares, elongation,
-                             find_instances, object_decision, part_match, shape_ratio, skill_region)
-from affcorrs.skills import Camera
 
 
 def _scene():
@@ -172,7 +184,7 @@ def test_object_result_records_the_decision_quantities():
 
 
 def _umdi():
-    from affcorrs.eval.umdi import default_data_root, load_dataset
+    from affcorrs.datasets.umdi import default_data_root, load_dataset
 
     try:
         return {s.name: s for s in load_dataset(default_data_root())}
@@ -190,8 +202,8 @@ def _vgg():
 
 
 def _run(model, s, support, part, names):
-    from affcorrs.scenes import prepare_scene_support, transfer_scene
     from affcorrs.skills.composite import compose
+    from affcorrs.skills.scenes import prepare_scene_support, transfer_scene
 
     S = s[support]
     sup = prepare_scene_support(model, S.load_rgb(), {part: S.gt(part)}, depth=S.load_depth())

@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from affcorrs.cli import main
-from affcorrs.multitarget import output_names, targets_in
+from affcorrs.cli.multitarget import output_names, targets_in
 from helpers.models import TINY_VIT
 from helpers.scenes import make_scene
 

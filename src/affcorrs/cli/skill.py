@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
-from ..cliargs import add_model_args, config_from_args, resolve_backbone
 from ..errors import InputError
 from ..library.store import check_part_name
+from .args import add_model_args, config_from_args, resolve_backbone
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--support", dest="support_name", metavar="NAME",
                    help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
                         "and cached features")
-    from ..library.cli import add_library_arg
+    from .library import add_library_arg
 
     add_library_arg(p)
     p.add_argument("--depth", required=True, metavar="T_DEPTH.png",
@@ -67,7 +67,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
     p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",
                    help="scores that decide whether an object matches (default appearance: the geometry term off "
-                        "for the decision; see affcorrs.scenes)")
+                        "for the decision; see affcorrs.skills.scenes)")
     add_model_args(p)
     p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
                    help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
@@ -77,15 +77,14 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_skill(args: argparse.Namespace) -> int:
-    from ..cliargs import parse_object_rule
     from ..io import AtomicOutputDir, load_image, load_mask, save_json, save_mask_png, save_rgb_png
     from ..pipeline import AffCorrs
-    from ..scenes import SceneConfig, prepare_scene_support, transfer_scene
-    from .camera import load_camera, load_depth_m
-    from .draw import draw_skills
-    from .registry import bind
-
-    from ..library.cli import library_support_args
+    from ..skills.camera import load_camera, load_depth_m
+    from ..skills.draw import draw_skills
+    from ..skills.registry import bind
+    from ..skills.scenes import SceneConfig, prepare_scene_support, transfer_scene
+    from .args import parse_object_rule
+    from .library import library_support_args
 
     lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
     entry = None
@@ -166,10 +165,11 @@ def cmd_skill(args: argparse.Namespace) -> int:
             for n, p in o.parts.items():
                 if p.accepted:
                     save_mask_png(out / f"object{o.instance.id}_{n}.png", p.mask)
+        import io as _io
+
         from PIL import Image
 
         from ..io import write_bytes_atomic
-        import io as _io
 
         buf = _io.BytesIO()
         Image.fromarray(inst, mode="L").save(buf, format="PNG")

@@ -186,7 +186,8 @@ def test_help_is_complete(sub):
 
 
 def test_backbone_auto_is_resolved_and_said(monkeypatch, capsys) -> None:
-    from affcorrs import backbones, cliargs
+    from affcorrs import backbones
+    from affcorrs.cli import args as cliargs
 
     monkeypatch.setattr(backbones, "resolve_auto", lambda weights: ("vgg16_hed", "no dino_vits8 weights here"))
     assert cliargs.resolve_backbone("auto", None) == "vgg16_hed"

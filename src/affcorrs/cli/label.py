@@ -28,8 +28,8 @@ DEFAULT_FLUSH_EVERY = 50
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs label``."""
-    from ..cliargs import add_model_args
-    from ..library.cli import add_library_arg
+    from .args import add_model_args
+    from .library import add_library_arg
 
     p = sub.add_parser(
         "label", help="label a corpus of images with the parts of library supports (parquet, local or Ray)",
@@ -68,14 +68,14 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from ..cliargs import config_from_args, resolve_backbone
     from ..errors import InputError
+    from .args import config_from_args, resolve_backbone
 
     try:
         import pyarrow  # noqa: F401
     except ImportError:
         raise InputError("affcorrs label needs pyarrow", 'pip install "affcorrs[label]"') from None
-    from .run import label_corpus
+    from ..label.run import label_corpus
 
     s = label_corpus(getattr(args, "library", None), args.supports, args.images, args.out, engine=args.engine,
                      workers=args.workers, threads=args.threads, address=args.address, png=args.png,

@@ -7,7 +7,7 @@ import logging
 import math
 from typing import Any
 
-from ..cliargs import add_backbone_arg, resolve_backbone
+from .args import add_backbone_arg, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 
@@ -15,9 +15,9 @@ __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``eval`` (with its ``umdi`` benchmark) to the top-level subparsers ``sub``."""
     from ..config import VARIANTS
-    from .baselines import FOOTPRINTS
-    from .harness import CALIBRATIONS, METHODS, TARGET_MASKS
-    from .umdi import ENV_VAR, SPLITS
+    from ..datasets.umdi import ENV_VAR, SPLITS
+    from ..eval.baselines import FOOTPRINTS
+    from ..eval.harness import CALIBRATIONS, METHODS, TARGET_MASKS
 
     e = sub.add_parser("eval", help="run a benchmark (UMD_i)",
                        description="Evaluate on a benchmark. `affcorrs eval umdi --help` for the UMD_i options.")
@@ -70,7 +70,7 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
 def cmd_eval_umdi(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the headline numbers.  Returns the exit code."""
     from ..config import read_config_file
-    from .harness import run_umdi
+    from ..eval.harness import run_umdi
 
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(),
                                                     logging.INFO))

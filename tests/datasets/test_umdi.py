@@ -1,4 +1,4 @@
-"""Tests for affcorrs.eval.umdi: the UMD_i layout, loaders, presence and pairs."""
+"""Tests for affcorrs.datasets.umdi: the UMD_i layout, loaders, presence and pairs."""
 
 from __future__ import annotations
 
@@ -9,12 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.require import missing
 from PIL import Image
 
-from affcorrs.errors import DatasetError
-from affcorrs.eval import umdi
-from affcorrs.eval.umdi import (
+from affcorrs.datasets import umdi
+from affcorrs.datasets.umdi import (
     AFFORDANCES,
     Pair,
     Sample,
@@ -23,6 +21,8 @@ from affcorrs.eval.umdi import (
     enumerate_pairs,
     load_dataset,
 )
+from affcorrs.errors import DatasetError
+from helpers.require import missing
 
 H, W = 12, 16
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 
-from ..cliargs import add_model_args, config_from_args, resolve_backbone
+from .args import add_model_args, config_from_args, resolve_backbone
 
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 TOKEN_ENV = "AFFCORRS_TOKEN"
@@ -13,7 +13,7 @@ TOKEN_ENV = "AFFCORRS_TOKEN"
 
 def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs serve``."""
-    from ..library.cli import add_library_arg
+    from .library import add_library_arg
 
     p = sub.add_parser("serve", help="serve the HTTP API (/v1/...) and the browser UI (/) from one process",
                        description="One process holding the model: POST /v1/transfer, GET/POST/DELETE /v1/supports, "
@@ -49,7 +49,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from .app import LOOPBACK_HOSTS, ServiceSettings, create_app
+        from ..serve.app import LOOPBACK_HOSTS, ServiceSettings, create_app
     except ImportError as exc:
         raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})",
                           'pip install -e ".[serve]"') from None

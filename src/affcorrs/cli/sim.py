@@ -15,7 +15,7 @@ from pathlib import Path
 
 from PIL import Image
 
-from ..cliargs import add_model_args, config_from_args
+from .args import add_model_args, config_from_args
 
 __all__ = ["add_sim_parser"]
 
@@ -73,9 +73,9 @@ def _model(args):
 
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
-    from ..cliargs import parse_object_rule
-    from ..scenes import SceneConfig
-    from .trials import SimContext
+    from ..sim.trials import SimContext
+    from ..skills.scenes import SceneConfig
+    from .args import parse_object_rule
 
     return SimContext.create(model=model, scene_config=SceneConfig(**parse_object_rule(args.object_rule),
                                                                   grasp_standing=args.grasp_region == "standing"))
@@ -91,8 +91,8 @@ def run_cell(ctx, skill: str, setting: str, method: str, trials: int, seed: int,
              pictures: bool = True, provenance: dict | None = None) -> dict:
     from tqdm import tqdm
 
-    from .report import summary, trial_picture, write_json
-    from .trials import run_trial
+    from ..sim.report import summary, trial_picture, write_json
+    from ..sim.trials import run_trial
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "trials").mkdir(exist_ok=True)
@@ -133,8 +133,8 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
 
 def cmd_sim_table(args: argparse.Namespace) -> int:
     from ..errors import InputError
-    from .report import CELLS, write_json, write_table
-    from .trials import METHODS
+    from ..sim.report import CELLS, write_json, write_table
+    from ..sim.trials import METHODS
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]

@@ -16,10 +16,11 @@ from __future__ import annotations
 import argparse
 import re
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["IMAGE_SUFFIXES", "output_names", "run_many", "targets_in"]
 
@@ -77,8 +78,8 @@ def run_many(model: Any, support: Any, targets: Sequence[str | Path], out: str |
     Returns:
         The exit status: 0 when every target succeeded, 1 when one or more failed.
     """
-    from .io import AtomicOutputDir, load_image, save_json
-    from .outputs import write_transfer
+    from ..io import AtomicOutputDir, load_image, save_json
+    from ..outputs import write_transfer
 
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -6,8 +6,8 @@ import argparse
 import json
 import logging
 
-from ..cliargs import keypoint
-from .store import ENV_VAR, LibraryError
+from ..library.store import ENV_VAR, LibraryError
+from .args import keypoint
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def open_library(args: argparse.Namespace):
-    from .store import Library
+    from ..library.store import Library
 
     return Library(getattr(args, "library", None))
 
@@ -166,7 +166,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_import_umdi(args: argparse.Namespace) -> int:
-    from ..eval import umdi
+    from ..datasets import umdi
 
     lib = open_library(args)
     samples = umdi.load_dataset(args.data)
@@ -220,7 +220,7 @@ def library_support_args(args: argparse.Namespace, support_meta: str, target_met
     support inputs) must not be given; without it both images and ``--part`` are needed.
     """
     from ..errors import InputError
-    from .store import Library, check_name
+    from ..library.store import Library, check_name
 
     name = getattr(args, "support_name", None)
     if name is not None:

@@ -11,11 +11,11 @@ import logging
 import os
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
-from .cliargs import add_model_args, config_from_args, keypoint, resolve_backbone
-from .errors import AffCorrsError, InputError
-from .library.store import check_part_name
+from ..errors import AffCorrsError, InputError
+from ..library.store import check_part_name
+from .args import add_model_args, config_from_args, keypoint, resolve_backbone
 
 log = logging.getLogger("affcorrs")
 
@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--support", dest="support_name", metavar="NAME",
                    help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
                         "its masks, depth, keypoints, and its cached features")
-    from .library.cli import add_library_arg
+    from .library import add_library_arg
 
     add_library_arg(t)
     t.add_argument("--target-mask", metavar="MASK.png",
@@ -81,36 +81,35 @@ def build_parser() -> argparse.ArgumentParser:
                        description="List backbone names, their weight sources and whether they have saliency.")
     del b
 
-    from .eval.cli import add_eval_parser  # the benchmark harness adds its own subcommand
+    from .eval import add_eval_parser  # the benchmark harness adds its own subcommand
 
     add_eval_parser(sub)
-    from .demo import add_demo_parser
+    from ..demo import add_demo_parser
 
     add_demo_parser(sub)
-    from .skills.cli import add_skill_parser
+    from .skill import add_skill_parser
 
     add_skill_parser(sub)
-    from .sim.cli import add_sim_parser  # pybullet is imported only when `affcorrs sim` runs
+    from .sim import add_sim_parser  # pybullet is imported only when `affcorrs sim` runs
 
     add_sim_parser(sub)
-    from .library.cli import add_library_parser
+    from .library import add_library_parser
 
     add_library_parser(sub)
-    from .serve.cli import add_serve_parser
+    from .serve import add_serve_parser
 
     add_serve_parser(sub)
-    from .label.cli import add_label_parser  # pyarrow and Ray are imported only when `affcorrs label` runs
+    from .label import add_label_parser  # pyarrow and Ray are imported only when `affcorrs label` runs
 
     add_label_parser(sub)
     return ap
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
-    from .io import load_image
-    from .outputs import write_transfer
-    from .pipeline import AffCorrs
-
-    from .library.cli import library_support_args
+    from ..io import load_image
+    from ..outputs import write_transfer
+    from ..pipeline import AffCorrs
+    from .library import library_support_args
     from .multitarget import run_many, targets_in
 
     targets = list(args.target)
@@ -143,7 +142,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
                                      device=args.device)
     t_model = time.perf_counter() - t0
     if lib is not None:
-        from .library import prepare_library_support
+        from ..library import prepare_library_support
 
         support, entry = prepare_library_support(lib, model, args.support_name)
         parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
@@ -168,7 +167,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
 
 
 def cmd_backbones(args: argparse.Namespace) -> int:  # noqa: ARG001
-    from . import backbones
+    from .. import backbones
 
     for name in backbones.available():
         s = backbones.get_spec(name)
@@ -185,7 +184,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     if args.version:
-        from . import __version__
+        from ..provenance import __version__
 
         print(__version__)
         return 0

@@ -45,13 +45,14 @@ corresponding object is used and no distractor is touched.  This module
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
-from .errors import InputError, SkillError
+from ..errors import InputError, SkillError
 
 log = logging.getLogger(__name__)
 
@@ -280,7 +281,7 @@ def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConf
         depth_m: ``(H, W)`` float metres, 0 / NaN invalid.
         camera: :class:`affcorrs.skills.Camera` or None.
     """
-    from .foreground import fit_plane_inverse_depth
+    from ..foreground import fit_plane_inverse_depth
 
     cfg = config or SceneConfig()
     z = np.asarray(depth_m, np.float64)
@@ -335,7 +336,7 @@ def find_instances(image: np.ndarray, depth_m: np.ndarray | None = None, camera:
         instances (left to right by their first column), the foreground used, the plane (None
         without depth).
     """
-    from . import foreground as fgm
+    from .. import foreground as fgm
 
     cfg = config or SceneConfig()
     H, W = image.shape[:2]
@@ -588,7 +589,7 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
     """
     import time
 
-    from .skills.registry import bind, run_skill
+    from .registry import bind, run_skill
 
     t0 = time.perf_counter()
     cfg = config or SceneConfig()

@@ -1,0 +1,7 @@
+"""``python -m affcorrs.cli``: the same as the ``affcorrs`` command."""
+
+import sys
+
+from .main import main
+
+sys.exit(main())
