@@ -73,7 +73,11 @@ def kmeans(x: Descriptors | torch.Tensor, k: int, iters: int = 30, seed: int = 0
             sums = torch.zeros_like(old).index_add_(0, labels, rows)  # noqa: B023
             return torch.where(keep, old, sums / counts.clamp_min(1))  # noqa: B023
 
-        c = Descriptors(l2_normalize(update(c.app, x.app)), None if x.geo is None else update(c.geo, x.geo))
+        geo = None
+        if x.geo is not None:
+            assert c.geo is not None  # the centroids were picked from x: they have coordinates when x has
+            geo = update(c.geo, x.geo)
+        c = Descriptors(l2_normalize(update(c.app, x.app)), geo)
     return c, labels
 
 
@@ -112,9 +116,13 @@ def cluster_target(desc: Descriptors | None, fg: torch.Tensor, n_fg: int, n_bg: 
         raise ValueError("the target foreground is empty")
     if desc is None and (fg_desc is None or n_bg > 0):
         raise ValueError("cluster_target needs all descriptors (desc) unless fg_desc is given and n_bg is 0")
-    fg_c, fg_lab = kmeans(desc[fg] if fg_desc is None else fg_desc, n_fg, iters, seed, geometry_weight)
+    if fg_desc is None:
+        assert desc is not None  # checked above: desc may be None only when fg_desc is given
+        fg_desc = desc[fg]
+    fg_c, fg_lab = kmeans(fg_desc, n_fg, iters, seed, geometry_weight)
     labels = torch.full((len(fg),), -1, dtype=torch.long)
     if n_bg > 0 and bool((~fg).any()):
+        assert desc is not None  # checked above: n_bg > 0 needs desc
         bg_c, _ = kmeans(desc[~fg], n_bg, iters, seed + 1, geometry_weight)
         best_fg, arg_fg = similarity(desc, fg_c, geometry_weight).max(1)
         is_fg = best_fg >= similarity(desc, bg_c, geometry_weight).max(1).values

@@ -4,7 +4,7 @@
 commented here.  Defaults follow the paper text (Hadjivelichkov et al., CoRL 2022,
 Section 3.1 "Design choices").  ``Config.preset("released")`` gives the cluster
 counts of the authors' released code (K_T = 80 foreground and 80 background target
-clusters); see the README ("Which configuration produced the paper's tables").
+clusters); see docs/method.md ("Which configuration produced the paper's tables").
 
 Resolution order, lowest to highest: paper defaults -> the backbone's calibrated
 values (its registry entry) -> a user config file or dict -> explicit overrides.

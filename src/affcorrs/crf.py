@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from affcorrs.errors import AffCorrsError, InputError
+from affcorrs.errors import CRFUnavailableError, InputError
 
 logger = logging.getLogger(__name__)
 
@@ -94,10 +94,6 @@ class CRFParams:
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
-
-
-class CRFUnavailableError(AffCorrsError):
-    """The dense CRF was requested but ``pydensecrf`` cannot be imported."""
 
 
 def crf_available() -> bool:
@@ -308,8 +304,9 @@ class _KernelCache:
         nbytes = img.shape[0] * img.shape[1] * _CRF_BYTES_PER_PIXEL
         if nbytes > budget:
             return
+        k = id(key)  # the callback must not hold key itself
         try:
-            ref = weakref.ref(key, lambda _r, k=id(key): self._drop(k, _r))
+            ref = weakref.ref(key, lambda _r: self._drop(k, _r))
         except TypeError:  # not weak-referenceable: nothing to tie the entry's life to
             return
         self._drop(id(key))

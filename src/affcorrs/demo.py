@@ -18,6 +18,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .eval.metrics import iou
+from .outputs import write_transfer
+from .pipeline import AffCorrs
+from .viz import contrast_colors, draw_legend, overlay, titled
+
 log = logging.getLogger(__name__)
 
 
@@ -102,8 +107,6 @@ def demo_figure(s_img: np.ndarray, s_parts: dict[str, np.ndarray], t_img: np.nda
         The figure, ``(H + TITLE_HEIGHT, 2 W + PANEL_GAP, 3)`` uint8 for two ``(H, W, 3)``
         images, and the part colours it used.
     """
-    from .viz import contrast_colors, draw_legend, overlay, titled
-
     if s_img.shape != t_img.shape:
         raise ValueError(f"support and target images differ in size: {s_img.shape} vs {t_img.shape}")
     colors = contrast_colors([(s_img, s_parts), (t_img, t_masks)])
@@ -123,10 +126,6 @@ def demo_figure(s_img: np.ndarray, s_parts: dict[str, np.ndarray], t_img: np.nda
 def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None,
              crf: bool = True) -> dict:
     """Run the demo transfer and write its outputs into ``out`` (atomically)."""
-    from .eval.metrics import iou
-    from .outputs import write_transfer
-    from .pipeline import AffCorrs
-
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]

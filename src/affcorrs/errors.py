@@ -1,7 +1,8 @@
 """Errors raised at affcorrs' public boundaries.
 
 Every error carries a message naming the offending input and a ``hint`` saying how
-to fix it.  The CLI turns any :class:`AffCorrsError` into one line on stderr and
+to fix it. This module is the one home of every error class; the packages re-export the ones
+their callers catch (``affcorrs.library.LibraryError`` is this module's).  The CLI turns any :class:`AffCorrsError` into one line on stderr and
 exit code 2; library users can catch the specific subclasses.
 """
 
@@ -35,3 +36,34 @@ class DatasetError(AffCorrsError, ValueError):
 
 class SkillError(AffCorrsError, ValueError):
     """A skill cannot act on a part: empty region, too few valid depth points, unknown skill."""
+
+
+class CRFUnavailableError(AffCorrsError):
+    """The dense CRF was requested but ``pydensecrf`` cannot be imported."""
+
+
+class LibraryError(AffCorrsError, ValueError):
+    """A library that cannot be used, or an entry that is missing, malformed or tampered with."""
+
+
+class NotFoundError(LibraryError, KeyError):
+    """No support of that name."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return self.message
+
+
+class ExistsError(LibraryError):
+    """A support of that name exists already."""
+
+
+class EvalSettingsError(InputError):
+    """An eval output folder holds results of a run with other settings."""
+
+
+class LabelSettingsError(InputError):
+    """A labelling output folder holds labels of another set-up (model, weights, config or code)."""
+
+
+class WorkerSetupError(AffCorrsError):
+    """A labelling worker could not build the same model and supports as the run's driver."""

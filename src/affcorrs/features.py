@@ -155,13 +155,16 @@ def describe_many(backbone: Backbone, spec: BackboneSpec, config: Config, images
         imgs.append(img)
         t0 = time.perf_counter()
         x = _backbone_input(img, cfg)
-        group = pending.setdefault(tuple(x.shape[-2:]), [])
+        shape = (int(x.shape[-2]), int(x.shape[-1]))
+        group = pending.setdefault(shape, [])
         group.append((i, x))
         if len(group) == batch_size:
-            run(pending.pop(tuple(x.shape[-2:])), t0)
+            run(pending.pop(shape), t0)
     for group in pending.values():
         run(group, time.perf_counter())
-    return results  # type: ignore[return-value]
+    done = [r for r in results if r is not None]
+    assert len(done) == n  # every image went into one group and every group was run: no slot is None
+    return done
 
 
 def _backbone_input(img: np.ndarray, cfg: Config) -> torch.Tensor:

@@ -71,7 +71,7 @@ def clean_mask(mask: np.ndarray, *, open_px: int = 1, close_px: int = 2,
     Returns:
         ``(H, W)`` bool.
     """
-    m = mask.astype(np.uint8)
+    m: np.ndarray = mask.astype(np.uint8)  # uint8 throughout; OpenCV's stubs type its results loosely
     if open_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * open_px + 1, 2 * open_px + 1))
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
@@ -229,7 +229,7 @@ def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: in
     """
     valid_full = np.isfinite(d) & (d > 0)
     s = _scale_for(d.shape, max_side)
-    small = np.where(valid_full, d, 0).astype(np.float32)
+    small: np.ndarray = np.where(valid_full, d, 0).astype(np.float32)  # float32, also after cv2.resize
     if s < 1.0:
         small = cv2.resize(small, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
     valid = small > 0
@@ -257,7 +257,7 @@ def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: in
     with np.errstate(divide="ignore"):
         plane_z = np.where(inv > 0, 1.0 / np.maximum(inv, 1e-12), np.inf)
     # missing pixels take the table's depth so the median filter does not spread holes
-    filled = np.where(valid, small, np.minimum(plane_z, 1e3)).astype(np.float32)
+    filled: np.ndarray = np.where(valid, small, np.minimum(plane_z, 1e3)).astype(np.float32)
     if smooth > 1:
         filled = cv2.medianBlur(filled, 3 if smooth <= 3 else 5)  # float32: sizes 3 and 5 only
     height = plane_z - filled  # > 0: closer to the camera than the table
@@ -447,6 +447,7 @@ def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clu
     sides = np.zeros((4, h, w), bool)
     sides[0, :b], sides[1, -b:], sides[2, :, :b], sides[3, :, -b:] = True, True, True, True
     band = sides.any(0)
+    assert isinstance(band, np.ndarray)  # any() over one axis of a 3-D array: a 2-D array, not a scalar
     lab = cv2.cvtColor(cv2.GaussianBlur(small, (0, 0), 1.0).astype(np.float32) / 255.0,
                        cv2.COLOR_RGB2LAB)
     table = _table_region(lab, band, clusters, seed=seed)
@@ -460,7 +461,8 @@ def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
     cv2.setRNGSeed(int(seed))
     try:
-        cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, iters,
+        # rect None: unused with GC_INIT_WITH_MASK (OpenCV accepts None; its stubs want a Sequence[int])
+        cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, iters,  # type: ignore[call-overload]
                     cv2.GC_INIT_WITH_MASK)
     except cv2.error as e:  # degenerate colour models (e.g. too few pixels of one kind)
         log.debug("grabCut failed (%s); using the seed", e)
@@ -604,7 +606,7 @@ def pixel_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, *, seed: 
         if arr is not None:
             arr = np.ascontiguousarray(arr)
             h.update(repr((arr.shape, arr.dtype.str)).encode())
-            h.update(memoryview(arr).cast("B"))
+            h.update(arr.data.cast("B"))  # arr.data: memoryview(arr), typed as one
         h.update(b"|")
     key = (h.digest(), int(seed))
     hit = _FOREGROUNDS.get(key)

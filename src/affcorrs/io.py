@@ -49,7 +49,7 @@ import warnings
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any, Union
+from typing import IO, Any, Literal, Union
 
 import numpy as np
 from PIL import Image, ImageFile, ImageOps, UnidentifiedImageError
@@ -435,11 +435,11 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
         if not np.all(np.isfinite(arr)):
             raise InputError(f"{label} (float array of shape {shape}) contains NaN or inf",
                              "replace non-finite values before passing the image")
-        lo, hi = float(arr.min()), float(arr.max())
-        if lo < 0.0 or hi > 1.0:
+        flo, fhi = float(arr.min()), float(arr.max())
+        if flo < 0.0 or fhi > 1.0:
             raise InputError(
                 f"{label} is a float array of shape {shape} with values in "
-                f"[{lo:.4g}, {hi:.4g}]; float images must lie in [0, 1]",
+                f"[{flo:.4g}, {fhi:.4g}]; float images must lie in [0, 1]",
                 "divide by 255 (if it holds 0..255 values) or convert it to uint8",
             )
         a8 = np.floor(arr.astype(np.float64) * 255.0 + 0.5).astype(np.uint8)
@@ -847,7 +847,7 @@ class AtomicOutputDir:
                              f"({exc})", "check the output location is writable") from None
         return self.staging
 
-    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> Literal[False]:  # never swallows an exception
         staging = self.staging
         assert staging is not None
         try:
@@ -873,7 +873,7 @@ class AtomicOutputDir:
                              "check the output folder is writable and has free space") from None
 
 
-def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
+def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) -> Path:
     """Write a file via a temporary sibling and :func:`os.replace` (never half-written).
 
     The file gets the permissions any new file gets (0666 less the umask), not the 0600 of

@@ -38,22 +38,22 @@ def assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[i
         return a
 
     if isinstance(keypoints, Mapping):
-        out = {}
+        out: dict[str, np.ndarray] = {}
         for k, v in keypoints.items():
             if k not in masks:
                 raise InputError(f"keypoints given for unknown part {k!r}", f"parts are {list(masks)}")
             out[k] = as_pts(v, f"keypoints of {k!r}")
         return out
     pts = as_pts(keypoints, "keypoints")
-    out: dict[str, list] = {}
+    by_part: dict[str, list[np.ndarray]] = {}
     for p in pts:
         r, c = int(round(p[0])), int(round(p[1]))
         owner = next((n for n, m in masks.items() if m[r, c]), None)
         if owner is None:
             raise InputError(f"keypoint {p.tolist()} lies in no part mask",
                              "place each keypoint inside a part, or pass keypoints per part as a dict")
-        out.setdefault(owner, []).append(p)
-    return {k: np.stack(v) for k, v in out.items()}
+        by_part.setdefault(owner, []).append(p)
+    return {k: np.stack(v) for k, v in by_part.items()}
 
 
 def nearest_patches(pts: np.ndarray, grid: PatchGrid, size: tuple[int, int]) -> torch.Tensor:

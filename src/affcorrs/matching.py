@@ -34,7 +34,9 @@ def similarity(X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0,
     if X.has_geometry != Y.has_geometry:
         raise ValueError("similarity of descriptors with and without object-frame coordinates")
     s = X.app @ Y.app.T if appearance is None else appearance
-    if X.has_geometry and geometry_weight:
+    # X.geo and Y.geo are both set or both None (checked above); testing them rather than the
+    # has_geometry property lets mypy narrow them
+    if X.geo is not None and Y.geo is not None and geometry_weight:
         s = s - geometry_weight * torch.cdist(X.geo, Y.geo).pow_(2)
     return s
 
@@ -81,9 +83,20 @@ def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor |
     """
     if variant not in ("full", "ptq-only", "vqt-only"):
         raise ValueError(f"unknown variant {variant!r}")
-    k = n_target if n_target is not None else (sim_qt.shape[1] if sim_qt is not None else sim_tr.shape[0])
-    v = votes(affinity(sim_qt, tau_qt)) if variant != "ptq-only" else torch.ones(k)  # Eqs. (1)-(2)
-    p = query_probability(affinity(sim_tr, tau_tr), query) if variant != "vqt-only" else torch.ones(k)  # (3)-(4)
+    if sim_qt is None and variant != "ptq-only":
+        raise ValueError(f"variant {variant!r} needs sim_qt (only 'ptq-only' goes without it)")
+    if sim_tr is None and variant != "vqt-only":
+        raise ValueError(f"variant {variant!r} needs sim_tr (only 'vqt-only' goes without it)")
+    if n_target is not None:
+        k = n_target
+    elif sim_qt is not None:
+        k = sim_qt.shape[1]
+    else:
+        assert sim_tr is not None  # every variant needs sim_qt or sim_tr (checked above)
+        k = sim_tr.shape[0]
+    v = votes(affinity(sim_qt, tau_qt)) if sim_qt is not None and variant != "ptq-only" else torch.ones(k)  # (1)-(2)
+    p = (query_probability(affinity(sim_tr, tau_tr), query) if sim_tr is not None and variant != "vqt-only"
+         else torch.ones(k))  # Eqs. (3)-(4)
     return (v * p).float()
 
 

@@ -10,6 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .io import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
+from .viz import overlay
+
 __all__ = ["write_transfer"]
 
 
@@ -25,9 +28,6 @@ def write_transfer(out_dir: str | Path, target, support, result, inputs: dict, t
         colors: part name -> RGB for overlay.png (default: chosen to stand out from the
             target, :func:`affcorrs.viz.contrast_colors`); overlay.png has a legend.
     """
-    from .io import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
-    from .viz import overlay
-
     with AtomicOutputDir(out_dir) as out:
         for name, mask in result.masks.items():
             save_mask_png(out / f"{name}.png", mask)

@@ -120,6 +120,9 @@ class AffCorrs:
         cfg = resolve_config(backbone, config, apply_calibration)
         spec = _backbones.get_spec(backbone)
         net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, bf16=cfg.bf16, seed=cfg.seed)
+        if not isinstance(net, torch.nn.Module):  # the Backbone protocol has no .to(); every builder makes a Module
+            raise TypeError(f"backbone {backbone!r}: its builder returned a {type(net).__name__}, "
+                            "not a torch.nn.Module that can be moved to a device")
         net = net.to(device)
         return cls(net, cfg, backbone)
 
@@ -192,6 +195,8 @@ class AffCorrs:
         """F for matching: the appearance descriptors, with object-frame coordinates of
         ``obj`` when the geometry cue is on."""
         if self.config.geometry_weight > 0:
+            if obj is None:
+                raise ValueError("the object-relative geometry (geometry_weight > 0) needs the object's patches")
             return Descriptors(feats.desc, object_coordinates(feats.grid, obj))
         return Descriptors(feats.desc)
 
@@ -242,6 +247,8 @@ class AffCorrs:
             if name in kp_by_part:
                 pts = kp_by_part[name]
                 pq.keypoints = pts
+                # _features(..., has_kp) made or checked the keypoint descriptors: has_kp is true here
+                assert feats.keypoint_desc is not None
                 pq.keypoint_desc = feats.keypoint_desc[nearest_patches(pts, feats.grid, feats.size)]
             out[name] = pq
         return Support(feats, desc, out, cfg, self.backbone_name, obj,
@@ -272,13 +279,17 @@ class AffCorrs:
             raise InputError(f"the target foreground ({source}) covers no patch",
                              "pass a target mask that covers the object (--target-mask on the command line, "
                              "target_mask in the API)")
+        desc: Descriptors | None  # None once only the foreground rows are kept (below)
         desc = self._descriptors(feats, fg)
         fg_desc = None
         if owned and cfg.n_background_clusters == 0 and feats.keypoint_desc is None:
             # only the foreground rows are clustered and nothing else reads these features:
             # gather them in place instead of into a copy (the same values; one N x D less at peak)
             fg_desc = Descriptors(compact_rows_(feats.desc, fg), None if desc.geo is None else desc.geo[fg])
-            feats.desc = desc = None
+            # the consumed features drop their (now scrambled) descriptors, so that the N x D
+            # storage goes with fg_desc; ImageFeatures.desc is not Optional for any other use
+            feats.desc = None  # type: ignore[assignment]
+            desc = None
         tc = cluster_target(desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
                             cfg.kmeans_iters, cfg.seed, cfg.geometry_weight, fg_desc=fg_desc)
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
@@ -374,6 +385,7 @@ class AffCorrs:
             secs["crf"] += t2 - t1
             masks[n], scores[n], cscores[n] = mask, ps.scores, ps.clusters.numpy()
             if pq.keypoints is not None:
+                assert pq.keypoint_desc is not None  # prepare_support sets both keypoint fields together
                 kps[n] = match_keypoints(pq.keypoint_desc, tgt, mask)
                 secs["keypoints"] += time.perf_counter() - t2
         fg_px = patch_to_pixels(tgt.foreground.float(), tgt.grid, (H0, W0)).numpy() > 0.5
@@ -440,10 +452,12 @@ class AffCorrs:
                     batch.append((i, load_image(targets[i], name=names[i], max_pixels=self.config.max_pixels)))
                 except AffCorrsError as exc:
                     yield i, exc
+            # each target's features, or the error describing it; None once it is done
+            feats: list[ImageFeatures | AffCorrsError | None]
             try:
-                feats = self.describe_many([img for _, img in batch], keypoints=need_kp,
-                                           names=[names[i] for i, _ in batch],
-                                           depths=[depths[i] for i, _ in batch], batch_size=batch_size)
+                feats = list(self.describe_many([img for _, img in batch], keypoints=need_kp,
+                                                names=[names[i] for i, _ in batch],
+                                                depths=[depths[i] for i, _ in batch], batch_size=batch_size))
             except AffCorrsError:  # e.g. a depth that does not fit its image: one by one, to name it
                 feats = []
                 for i, img in batch:
@@ -456,6 +470,7 @@ class AffCorrs:
                 if isinstance(f, AffCorrsError):
                     yield i, f
                     continue
+                assert f is not None  # slot j is cleared only here, after it is read
                 t0 = time.perf_counter()
                 try:
                     res = self.transfer(support, self._target(f, True, masks[i], depths[i]), parts=wanted)

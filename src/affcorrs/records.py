@@ -9,6 +9,7 @@ stages that read them (matching, scoring, keypoints) and the orchestrator that b
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -16,6 +17,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save as safetensors_save
 
 from .backbones.base import PatchGrid
 from .config import Config
@@ -24,7 +27,26 @@ from .errors import InputError
 from .features import ImageFeatures
 from .io import write_bytes_atomic
 
-__all__ = ["PartQuery", "Support", "Target", "TransferResult"]
+__all__ = ["PartQuery", "Support", "Target", "TransferResult", "load_tensors", "save_tensors"]
+
+
+def save_tensors(path: str | Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> Path:
+    """The one safetensors writer (targets, the feature cache): every tensor detached, on the
+    CPU and contiguous, ``metadata`` as the file's string metadata; atomic (a temporary file
+    renamed)."""
+    data = safetensors_save({k: v.detach().cpu().contiguous() for k, v in tensors.items()}, metadata=dict(metadata))
+    return write_bytes_atomic(Path(path), data)
+
+
+def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The one safetensors reader: ``(tensors, metadata)``, each tensor in storage of its own.
+
+    The clone matters: safetensors' tensors may start at any byte offset of the file's buffer,
+    and misaligned storage takes other SIMD paths (results differing in the last bits)."""
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+        tensors = {k: fh.get_tensor(k).clone() for k in fh.keys()}
+    return tensors, dict(meta)
 
 
 @dataclass
@@ -106,8 +128,6 @@ class Target:
     def save(self, path: str | Path) -> None:
         """Write this target to one safetensors file (tensors exact; grid, config and the rest as
         metadata; atomic: a temporary file renamed), e.g. for another process: :meth:`load`."""
-        from safetensors.torch import save
-
         tensors = {"image": torch.from_numpy(np.ascontiguousarray(self.image)), "foreground": self.foreground,
                    "fg_app": self.fg_centroids.app, "labels": self.labels}
         if self.fg_centroids.geo is not None:
@@ -119,19 +139,12 @@ class Target:
                 "foreground_source": self.foreground_source, "config": json.dumps(self.config.to_dict()),
                 "backbone": self.backbone, "seconds": json.dumps(self.seconds),
                 "has_depth_cue": json.dumps(bool(self.has_depth_cue))}
-        write_bytes_atomic(Path(path), save({k: v.detach().cpu().contiguous() for k, v in tensors.items()},
-                                            metadata=meta))
+        save_tensors(path, tensors, meta)
 
     @classmethod
     def load(cls, path: str | Path) -> Target:
         """The Target :meth:`save` wrote (the same values, in arrays of its own)."""
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata()
-            # clone: safetensors' tensors may start at any byte offset of the file's buffer, and
-            # misaligned storage takes other SIMD paths (results differing in the last bits)
-            t = {k: fh.get_tensor(k).clone() for k in fh.keys()}
+        t, meta = load_tensors(path)
         rows, cols, patch, stride, size = json.loads(meta["grid"])
         return cls(t["image"].numpy().copy(), PatchGrid(rows, cols, patch, stride, (size[0], size[1])),
                    t["foreground"], Descriptors(t["fg_app"], t.get("fg_geo")), t["labels"], t.get("keypoint_desc"),

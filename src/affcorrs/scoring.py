@@ -125,11 +125,10 @@ def score_part(support: Support, part: str, target: Target, matched: Matched | N
     """
     cfg = support.config
     matched = match_target(support, target) if matched is None else matched
-    sim_qt, sim_tr = part_similarities(support, part, matched)
-    if cfg.variant == "ptq-only":
-        sim_qt = None
-    elif cfg.variant == "vqt-only":
-        sim_tr = None
+    sim_qt_all, sim_tr_all = part_similarities(support, part, matched)
+    # the ablations drop the similarity they do not use
+    sim_qt = None if cfg.variant == "ptq-only" else sim_qt_all
+    sim_tr = None if cfg.variant == "vqt-only" else sim_tr_all
     S = scores_from_similarities(sim_qt, sim_tr, support.part(part).query, cfg.tau_qt, cfg.tau_tr, cfg.variant,
                                  len(matched.F_T))
     return PartScores(score_map(S, target), S)

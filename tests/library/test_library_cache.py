@@ -95,29 +95,51 @@ def test_corrupt_cache_file_is_recomputed(lib, tiny_vit_file):
     assert f.stat().st_size > 100
 
 
-def _fake(depth_weight: float, depth_sha: str | None):
+def _fake(depth_weight: float):
     from types import SimpleNamespace
 
     from affcorrs.config import Config
 
     cfg = Config(depth_weight=depth_weight) if depth_weight else Config()
-    model = SimpleNamespace(backbone=SimpleNamespace(weights=SimpleNamespace(sha256="w" * 64)),
-                            backbone_name="vgg16_hed", config=cfg)
-    entry = SimpleNamespace(image_sha256="i" * 64, depth_sha256=depth_sha)
-    return model, entry
+    return SimpleNamespace(backbone=SimpleNamespace(weights=SimpleNamespace(sha256="w" * 64)),
+                           backbone_name="vgg16_hed", config=cfg)
 
 
-def test_cache_key_covers_the_keypoint_flag():
+IMG = np.zeros((4, 5, 3), np.uint8)
+
+
+def test_cache_key_covers_the_keypoint_flag_and_the_pixels():
     from affcorrs.library.cache import cache_key, key_material
 
-    model, entry = _fake(0.0, None)
-    assert cache_key(key_material(model, entry, True)) != cache_key(key_material(model, entry, False))
+    model = _fake(0.0)
+    assert cache_key(key_material(model, IMG, None, True)) != cache_key(key_material(model, IMG, None, False))
+    other = IMG.copy()
+    other[0, 0, 0] = 1
+    assert cache_key(key_material(model, IMG)) != cache_key(key_material(model, other))
+    assert cache_key(key_material(model, IMG)) == cache_key(key_material(model, IMG.copy()))
 
 
 def test_cache_key_covers_the_depth_when_the_depth_cue_is_on():
     from affcorrs.library.cache import cache_key, key_material
 
-    on_a, on_b = _fake(0.5, "a" * 64), _fake(0.5, "b" * 64)
-    assert cache_key(key_material(*on_a, False)) != cache_key(key_material(*on_b, False))
-    off_a, off_b = _fake(0.0, "a" * 64), _fake(0.0, "b" * 64)  # the depth changes nothing without the cue
-    assert cache_key(key_material(*off_a, False)) == cache_key(key_material(*off_b, False))
+    a, b = np.full((4, 5), 600, np.uint16), np.full((4, 5), 601, np.uint16)
+    on = _fake(0.5)
+    assert cache_key(key_material(on, IMG, a)) != cache_key(key_material(on, IMG, b))
+    off = _fake(0.0)  # the depth changes nothing without the cue
+    assert cache_key(key_material(off, IMG, a)) == cache_key(key_material(off, IMG, b))
+
+
+def test_calibration_and_library_share_one_key(tmp_path, tiny_vit_file, monkeypatch):
+    """The calibration grid's feature cache is the library's: same key function, same files."""
+    from types import SimpleNamespace
+
+    from affcorrs.eval import calibration
+    from affcorrs.library.cache import cache_key, key_material
+
+    model = _model(tiny_vit_file)
+    model.backbone.weights = SimpleNamespace(sha256="t" * 64)  # pretend real weights: cacheable
+    img, _ = make_scene(0)
+    sample = SimpleNamespace(load_rgb=lambda: img, name="mug")
+    calibration._described(model, sample, tmp_path)
+    (f,) = list(tmp_path.iterdir())
+    assert f.name == f"{cache_key(key_material(model, img))}.safetensors"

@@ -96,7 +96,7 @@ class Calibration:
                 "fit_target_mask": self.fit_target_mask}
 
 
-#: ``vgg16_hed``'s fitted cue, matching and CRF constants (README "Calibration"); the other offline
+#: ``vgg16_hed``'s fitted cue, matching and CRF constants (docs/backbones.md, "Calibration"); the other offline
 #: backbones start from (and, held out, mostly return to) the same point.
 VGG16_HED_POINT: dict[str, Any] = {
     "color_weight": 0.5, "color_sigma": 10.0, "depth_weight": 0.75, "depth_sigma": 5.0, "depth_scale": 3.0,
@@ -104,7 +104,7 @@ VGG16_HED_POINT: dict[str, Any] = {
     "crf_iterations": 5, "crf_gaussian_compat": 1.0, "crf_bilateral_sxy": 20.0, "crf_bilateral_compat": 3.0}
 
 
-#: ``vgg16_hed``'s calibration (README "Calibration").
+#: ``vgg16_hed``'s calibration (docs/backbones.md, "Calibration").
 VGG16_HED = Calibration(
     values={"facet": "hypercolumn", "layer": 9, "extra_layers": (12,), "log_bin": False,
             "keypoint_layer": 9, "bf16": False, **VGG16_HED_POINT},
@@ -128,7 +128,7 @@ VGG16_HED = Calibration(
 
 
 #: ``dinov2_vits14_focus``: the foreground chosen by bench/focus_saliency.py; the matching constants
-#: refitted held out on the grid below (``affcorrs eval umdi --calibration loco``; README "The offline
+#: refitted held out on the grid below (``affcorrs eval umdi --calibration loco``; docs/backbones.md, "The offline
 #: DINOv2 backbone"); ``values`` are the point fitted on all pairs (vgg16_hed's own point again).
 DINOV2_VITS14_FOCUS = Calibration(
     values={"foreground": "pixel", "log_bin": False, **VGG16_HED_POINT},

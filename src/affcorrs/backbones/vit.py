@@ -283,7 +283,7 @@ _HUB_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
 def _hf_download(timm_name: str) -> str:
-    from huggingface_hub import hf_hub_download
+    from huggingface_hub import hf_hub_download  # ~80 ms: only when the hub is asked
 
     err: Exception | None = None
     for fname in _HUB_FILES:
@@ -295,7 +295,7 @@ def _hf_download(timm_name: str) -> str:
 
 
 def _hf_cached_file(timm_name: str) -> str | None:
-    try:
+    try:  # ~80 ms: only when the hub cache is looked in
         from huggingface_hub import try_to_load_from_cache
     except ImportError:  # pragma: no cover
         return None

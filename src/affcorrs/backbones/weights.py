@@ -17,6 +17,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import torch
+from safetensors.torch import load_file
 
 from ..errors import WeightsError
 
@@ -105,8 +106,6 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
                            "check the path given to --weights / $AFFCORRS_WEIGHTS")
     try:
         if p.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
             sd = load_file(str(p))
         else:
             sd = torch.load(str(p), map_location="cpu", weights_only=True)

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
+
+from ..errors import InputError
+from ..library.store import check_part_name
 
 
 def keypoint(text: str) -> tuple[float, float]:
@@ -14,12 +18,32 @@ def keypoint(text: str) -> tuple[float, float]:
     return r, c
 
 
+def part_pair(flag: str, what: str) -> Callable[[str], tuple[str, str]]:
+    """An argparse type for ``PART=VALUE`` options (``--part grasp=handle.png``, ``--skill
+    grasp=contain``): the part name passes :func:`affcorrs.library.store.check_part_name` (the one
+    part-name rule) and the value is not empty."""
+
+    def parse(text: str) -> tuple[str, str]:
+        if "=" not in text:
+            raise argparse.ArgumentTypeError(f"{flag} expects PART={what}, got {text!r}")
+        name, val = text.split("=", 1)
+        try:
+            check_part_name(name)
+        except InputError as exc:
+            raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
+        if not val:
+            raise argparse.ArgumentTypeError(f"{flag} {name}= needs a {what}")
+        return name, val
+
+    return parse
+
+
 def add_backbone_arg(p: argparse.ArgumentParser) -> None:
     """``--backbone NAME|auto`` (default ``auto``: :func:`affcorrs.backbones.resolve_auto`)."""
     p.add_argument("--backbone", default="auto",
                    help="backbone registry name (`affcorrs backbones` lists them); default auto: dino_vits8 (the "
                         "paper's) when its weights can be had (--weights, $AFFCORRS_WEIGHTS, the hub cache, a "
-                        "reachable hub), else the offline backbone the README recommends")
+                        "reachable hub), else the offline backbone docs/backbones.md recommends")
 
 
 def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True) -> None:

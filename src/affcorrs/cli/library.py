@@ -7,7 +7,7 @@ import json
 import logging
 
 from ..library.store import ENV_VAR, LibraryError
-from .args import keypoint
+from .args import keypoint, part_pair
 
 log = logging.getLogger(__name__)
 
@@ -17,17 +17,6 @@ def add_library_arg(p: argparse.ArgumentParser, suppress: bool = False) -> None:
     (``suppress``: on a sub-action, so that it does not reset a value given before the action)."""
     p.add_argument("--library", metavar="DIR", **({"default": argparse.SUPPRESS} if suppress else {}),
                    help=f"library folder (default ${ENV_VAR}, else ~/.local/share/affcorrs/library)")
-
-
-def _pair(flag: str, what: str):
-    def parse(text: str) -> tuple[str, str]:
-        if "=" not in text:
-            raise argparse.ArgumentTypeError(f"{flag} expects NAME={what}, got {text!r}")
-        name, val = text.split("=", 1)
-        if not name or not val:
-            raise argparse.ArgumentTypeError(f"{flag} expects NAME={what}, got {text!r}")
-        return name, val
-    return parse
 
 
 def add_library_parser(sub: argparse._SubParsersAction) -> None:
@@ -41,12 +30,12 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     a = lsub.add_parser("add", help="add a support: an image and its part masks")
     a.add_argument("name", metavar="NAME", help="support name (letters, digits, '_', '-', '.')")
     a.add_argument("image", metavar="IMAGE", help="support image")
-    a.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), required=True,
+    a.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), required=True,
                    metavar="NAME=MASK.png", help="a part mask (repeatable), e.g. --part grasp=handle.png")
     a.add_argument("--class", dest="cls", metavar="CLASS", help="object class, e.g. mug")
     a.add_argument("--depth", metavar="D.png", help="16-bit depth of IMAGE in millimetres")
     a.add_argument("--camera", metavar="C.json", help="camera of IMAGE (fx, fy, cx, cy, depth_scale, pose)")
-    a.add_argument("--skill", action="append", type=_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
+    a.add_argument("--skill", action="append", type=part_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
                    help="bind PART to SKILL (grasp, contain, none); default grasp/wrap-grasp -> grasp, contain -> contain")
     a.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL", help="support keypoint")
     a.add_argument("--notes", default="", help="free text")

@@ -14,24 +14,10 @@ import time
 from collections.abc import Sequence
 
 from ..errors import AffCorrsError, InputError
-from ..library.store import check_part_name
-from .args import add_model_args, config_from_args, keypoint, resolve_backbone
+from .args import add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
 
 log = logging.getLogger("affcorrs")
 
-
-
-def _parse_part(text: str) -> tuple[str, str]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"--part expects NAME=MASK.png, got {text!r}")
-    name, path = text.split("=", 1)
-    try:
-        check_part_name(name)
-    except InputError as exc:
-        raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
-    if not path:
-        raise argparse.ArgumentTypeError(f"--part {name}= needs a mask file")
-    return name, path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("support", metavar="SUPPORT_IMAGE", nargs="?",
                    help="support (reference) image (left out with --support NAME)")
     t.add_argument("target", metavar="TARGET_IMAGE", nargs="*", help="target image(s)")
-    t.add_argument("--part", action="append", type=_parse_part, metavar="NAME=MASK.png",
+    t.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
                    help="a support part mask (repeatable), e.g. --part grasp=handle.png")
     t.add_argument("--support", dest="support_name", metavar="NAME",
                    help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "

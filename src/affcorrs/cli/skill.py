@@ -16,26 +16,10 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from ..library.store import check_part_name
-from .args import add_model_args, config_from_args, resolve_backbone
+from .args import add_model_args, config_from_args, part_pair, resolve_backbone
 
 log = logging.getLogger(__name__)
 
-
-
-def _pair(flag: str, what: str):
-    def parse(text: str) -> tuple[str, str]:
-        if "=" not in text:
-            raise argparse.ArgumentTypeError(f"{flag} expects PART={what}, got {text!r}")
-        name, val = text.split("=", 1)
-        try:
-            check_part_name(name)
-        except InputError as exc:
-            raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
-        if not val:
-            raise argparse.ArgumentTypeError(f"{flag} {name}= needs a {what}")
-        return name, val
-    return parse
 
 
 def add_skill_parser(sub: argparse._SubParsersAction) -> None:
@@ -48,7 +32,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
                     "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.")
     p.add_argument("support", metavar="SUPPORT", nargs="?", help="support image (left out with --support NAME)")
     p.add_argument("target", metavar="TARGET", nargs="?", help="target scene image")
-    p.add_argument("--part", action="append", type=_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
+    p.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
                    help="a support part mask (repeatable), e.g. --part grasp=handle.png")
     p.add_argument("--support", dest="support_name", metavar="NAME",
                    help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
@@ -62,7 +46,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
                    help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, "
                         "world z up)")
     p.add_argument("--support-depth", metavar="S.png", help="16-bit depth (mm) of SUPPORT (object frame, depth cue)")
-    p.add_argument("--skill", action="append", type=_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
+    p.add_argument("--skill", action="append", type=part_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
                    help="bind PART to SKILL (grasp, contain or none), overriding the defaults")
     p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
     p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",

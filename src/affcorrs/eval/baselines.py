@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..backbones.base import PatchGrid
+from ..clustering import kmeans
 from ..descriptors import l2_normalize, patch_to_pixels
 
 __all__ = ["FOOTPRINTS", "co_part_mask", "co_part_segments", "elbow", "marks_to_mask", "nearest_neighbour_marks",
@@ -190,8 +191,6 @@ def co_part_segments(support_desc: torch.Tensor, target_desc: torch.Tensor, k_ra
     Returns:
         ``(N_s,)`` and ``(N_t,)`` int64 labels, and the chosen k.
     """
-    from ..clustering import kmeans
-
     if support_desc.ndim != 2 or target_desc.ndim != 2 or support_desc.shape[1] != target_desc.shape[1]:
         raise ValueError(f"descriptors must be (N_s, D) and (N_t, D), got {tuple(support_desc.shape)} and "
                          f"{tuple(target_desc.shape)}")

@@ -20,7 +20,6 @@ line around them.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import itertools
 import json
 import logging
@@ -33,8 +32,13 @@ from typing import Any
 
 import numpy as np
 
+from ..config import DESCRIBE_KEYS
 from ..datasets import umdi
+from ..features import color_cue, relief_embedding, with_cues
+from ..io import save_json
+from ..library.cache import cache_key, key_material, load_features, save_features
 from ..matching import affinity, query_probability, votes
+from ..pipeline import AffCorrs
 from ..provenance import json_sha256
 from ..scoring import mask_from_scores, match_target, part_similarities, score_map
 from . import metrics
@@ -188,8 +192,6 @@ def _grid_stages(grid: Mapping[str, Sequence[Any]]) -> tuple[list[dict], list[di
     """Split a grid into its stages: the combinations of the describe keys that need a
     backbone pass, of the cue weights, of the target-preparation keys (each in grid
     order), and the background factors.  The temperatures are :func:`score_grid`'s."""
-    from ..config import DESCRIBE_KEYS
-
     def combos(keys: Sequence[str]) -> list[dict[str, Any]]:
         return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
 
@@ -202,20 +204,12 @@ def _grid_stages(grid: Mapping[str, Sequence[Any]]) -> tuple[list[dict], list[di
 
 
 def _described(model: Any, sample: umdi.Sample, cache: Path | None) -> Any:
-    """``model.describe`` of a sample's RGB, from / into ``cache`` (keyed as the library's
-    feature cache: backbone, weights sha256, descriptor config, image sha256)."""
-    from ..config import DESCRIBE_KEYS
-    from ..library.cache import CACHE_VERSION, cache_key, load_features, save_features
-
+    """``model.describe`` of a sample's RGB, from / into ``cache`` (the library's feature cache,
+    keyed by :func:`affcorrs.library.cache.key_material`)."""
     img = sample.load_rgb()
-    sha = getattr(getattr(model.backbone, "weights", None), "sha256", None)
-    if cache is None or not sha:
+    material = key_material(model, img) if cache is not None else None
+    if material is None:
         return model.describe(img, name=sample.name)
-    material = {"version": CACHE_VERSION, "backbone": model.backbone_name, "weights_sha256": sha,
-                "config": {k: list(v) if isinstance(v, tuple) else v
-                           for k, v in ((k, getattr(model.config, k)) for k in DESCRIBE_KEYS)},
-                "image_sha256": hashlib.sha256(np.ascontiguousarray(img).tobytes()
-                                               + str(img.shape).encode()).hexdigest()}
     path = Path(cache) / f"{cache_key(material)}.safetensors"
     if path.is_file():
         found = load_features(path, material, img, model)
@@ -251,9 +245,6 @@ def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequ
     Returns:
         a :class:`GridResult`.
     """
-    from ..features import color_cue, relief_embedding, with_cues
-    from ..pipeline import AffCorrs
-
     t0 = time.perf_counter()
     grid = {k: tuple(v) for k, v in grid.items()}
     if not grid.get(BG_KEY):
@@ -353,8 +344,6 @@ def loco_folds(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Se
            "grid": material["grid"], "splits": list(splits), "target_mask": target_mask,
            "seconds": round(res.seconds, 1), "material": json.loads(json.dumps(material, default=str))}
     if file is not None:
-        from ..io import save_json
-
         file.parent.mkdir(parents=True, exist_ok=True)
         save_json(file, out)
     return out

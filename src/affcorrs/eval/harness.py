@@ -38,6 +38,7 @@ an explicit ``background_energy`` in ``--config`` disables the sweep.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -50,11 +51,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from .. import crf as _crf
+from ..backbones.weights import cache_root
 from ..datasets import umdi
 from ..errors import AffCorrsError, InputError
+from ..foreground import foreground_constants
 from ..io import save_json
+from ..pipeline import AffCorrs, resolve_config
+from ..provenance import __version__
+from . import report
+from .calibration import loco_folds
 from .methods import METHODS, make_method
 from .metrics import summarize
 from .pairs import group_by_support, order_pairs, split_groups
@@ -296,8 +304,6 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
         "compare": [str(c) for c in compare],
     }
     save_json(out / "summary.json", summary)
-    from . import report
-
     try:
         report.write_report(out, summary, rows, data_root=root, compare=compare)
     except AffCorrsError:
@@ -318,8 +324,6 @@ def _constants_record(prov: Mapping[str, Any] | None, es: EvalSettings, run: _Ru
 
 def _set_up(es: EvalSettings, root: Path) -> _Run:
     """The resolved config, the sweep grid, the model, the pairs and the settings record."""
-    from ..pipeline import AffCorrs, resolve_config
-
     if es.method != "affcorrs" and es.variant != "full":
         log.warning("--variant %s is ignored by the %s baseline", es.variant, es.method)
     user = dict(es.config)
@@ -356,8 +360,6 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
         options["footprint"] = es.footprint
     if grid is not None:
         options["sweep_grid"] = [float(v) for v in grid]
-    from ..foreground import foreground_constants
-    from ..provenance import __version__
 
     # everything besides the config that changes a result: resume only into the same
     result_key = {"affcorrs": __version__, "code": code_fingerprint(),
@@ -377,11 +379,6 @@ def _loco_folds(es: EvalSettings, model: Any, cfg: Any, samples: list[umdi.Sampl
     """``--calibration loco``: each target class's constants refitted on the backbone's
     calibration grid without the pairs that involve that class (:func:`calibration.loco_folds`,
     cached under ``$AFFCORRS_CACHE/loco``), grouped into folds of equal values."""
-    from ..backbones.weights import cache_root
-    from ..foreground import foreground_constants
-    from ..pipeline import AffCorrs
-    from .calibration import loco_folds
-
     if es.method != "affcorrs" or es.variant != "full":
         raise InputError("--calibration loco refits the constants of AffCorrs' full variant",
                          "use it with --method affcorrs --variant full")
@@ -430,10 +427,6 @@ def _fold_events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, 
     if run.folds is None:
         yield from _events(es, run, root, todo, cache_bytes, progress, stats)
         return
-    import dataclasses
-
-    from ..pipeline import AffCorrs
-
     cls_of = {s.name: s.cls for s in run.samples}
     for fold in run.folds:
         sub = [k for k in todo if cls_of[k[1]] in fold.classes]
@@ -448,8 +441,6 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
             progress: bool | None, stats: _Stats) -> Iterator[tuple[str, Any]]:
     """Run the pairs ``todo`` in this process or in workers; yields ``row`` and ``note`` events,
     adds the workers' timings to ``stats``, shows progress."""
-    from tqdm import tqdm
-
     groups = group_by_support(todo)
     runner_args = {"method": es.method, "target_mask": es.target_mask, "grid": run.grid, "footprint": es.footprint,
                    "cache_bytes": cache_budget(es.workers, cache_bytes), "depth": es.depth}

@@ -29,6 +29,8 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from ..datasets.umdi import AFFORDANCES
+
 __all__ = ["iou", "summarize", "weighted_fbeta", "FW_SIGMA", "FW_WINDOW"]
 
 logger = logging.getLogger(__name__)
@@ -224,8 +226,6 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> tuple[dict[str, dict[str, fl
     for r in rows:
         acc[r["affordance"]].append((float(r["iou"]), float(r["fw"])))
     per: dict[str, dict[str, float]] = {}
-    from ..datasets.umdi import AFFORDANCES
-
     for a in AFFORDANCES:
         if acc.get(a):
             v = np.asarray(acc[a], dtype=np.float64)

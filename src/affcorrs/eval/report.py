@@ -142,6 +142,7 @@ def confusion(rows: Iterable[Mapping[str, Any]]) -> tuple[list[str], list[str], 
 
 
 def _histogram_png(values: np.ndarray, title: str) -> bytes:
+    # matplotlib: ~0.4 s, only when a report is written (not on every `affcorrs` start)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

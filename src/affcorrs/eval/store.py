@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ..datasets import umdi
-from ..errors import InputError
+from ..errors import EvalSettingsError
 from ..io import write_bytes_atomic
 from ..provenance import code_fingerprint, weights_id
 
@@ -27,10 +27,6 @@ __all__ = ["PAIRS_HEADER", "EvalSettingsError", "check_settings", "code_fingerpr
 PAIRS_HEADER: tuple[str, ...] = ("support", "target", "affordance", "iou", "fw", "seconds")
 SETTINGS_KEYS = ("split", "method", "variant", "backbone", "target_mask", "config", "weights_id", "options",
                  "result_key")
-
-
-class EvalSettingsError(InputError):
-    """An output folder holds results of a run with other settings."""
 
 
 def read_pairs_csv(path: Path) -> tuple[list[dict[str, Any]], list[str]]:

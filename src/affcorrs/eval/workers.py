@@ -21,14 +21,18 @@ passes go.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
 import queue as _queue
+import shutil
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -57,8 +61,6 @@ def exit_with_parent(parent_pid: int, poll_seconds: float = 0.5) -> None:
     """
     if sys.platform.startswith("linux"):
         try:
-            import ctypes
-
             libc = ctypes.CDLL(None, use_errno=True)
             libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
         except (OSError, AttributeError):  # pragma: no cover - no libc prctl: the watchdog remains
@@ -191,10 +193,6 @@ def shared_targets(chunks: list[list[tuple[str, list[tuple[str, str]]]]]) -> lis
 
 def run_workers(chunks: list[list[tuple[str, list[tuple[str, str]]]]], n_workers: int,
                  model_args: dict[str, Any] | None, runner_args: dict[str, Any]) -> Iterator[tuple[str, Any]]:
-    import shutil
-    import tempfile
-    from concurrent.futures import ProcessPoolExecutor
-
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     threads = max(1, (os.cpu_count() or 1) // n_workers)

@@ -13,6 +13,7 @@ Names are imported lazily: the CLI registers ``affcorrs label`` without importin
 
 from __future__ import annotations
 
+import importlib
 from typing import Any
 
 __all__ = ["COLUMNS", "LabelSummary", "image_paths", "label_corpus", "read_labels"]
@@ -23,7 +24,5 @@ _WHERE = {"COLUMNS": "table", "read_labels": "table", "LabelSummary": "run", "la
 
 def __getattr__(name: str) -> Any:
     if name in _WHERE:
-        import importlib
-
         return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

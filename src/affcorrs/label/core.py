@@ -29,8 +29,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from ..errors import AffCorrsError, InputError
+from ..errors import AffCorrsError, InputError, WorkerSetupError
+from ..io import load_image
+from ..library import Library, prepare_library_support
+from ..pipeline import AffCorrs
+from ..rle import encode
 from .table import Row, run_key, write_mask_pngs
 
 log = logging.getLogger(__name__)
@@ -41,10 +46,6 @@ __all__ = ["DEFAULT_READ_TIMEOUT", "Labeller", "WorkerSetupError", "WorkerSpec",
 
 #: seconds an image's bytes may take to read (``affcorrs label --read-timeout``)
 DEFAULT_READ_TIMEOUT: float = 30.0
-
-
-class WorkerSetupError(AffCorrsError):
-    """A worker could not build the same model and supports as the run's driver."""
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,6 @@ def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray],
         image: the image's path; support: the support's name.
         masks: part -> ``(H, W)`` bool; scores: part -> ``(H, W)`` float score map.
     """
-    from ..rle import encode
-
     rows = []
     for part, m in masks.items():
         m = np.asarray(m, dtype=bool)
@@ -171,11 +170,6 @@ class Labeller:
             WorkerSetupError: the worker's model differs from the driver's (other weights,
                 config or code on this machine), or a support cannot be prepared.
         """
-        import torch
-
-        from ..library import Library, prepare_library_support
-        from ..pipeline import AffCorrs
-
         torch.set_num_threads(max(1, spec.threads))
         where = "a worker"
         try:
@@ -218,8 +212,6 @@ class Labeller:
         return rows
 
     def _label(self, image: str, names: list[str]) -> list[Row]:
-        from ..io import load_image
-
         model = self.model
         try:
             rgb = load_image(image, name="image", max_pixels=model.config.max_pixels, read_timeout=self.read_timeout)

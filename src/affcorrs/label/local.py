@@ -22,6 +22,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from tqdm import tqdm
+
 from ..errors import AffCorrsError
 from .core import Labeller, WorkerSetupError, WorkerSpec, error_rows
 from .table import Row
@@ -178,8 +180,6 @@ def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, worke
     Raises:
         WorkerSetupError: a worker could not build the model or the supports.
     """
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress
     bar = tqdm(total=len(items), desc="label", unit="image", file=sys.stderr, disable=not show)

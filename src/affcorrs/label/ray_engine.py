@@ -86,7 +86,7 @@ class RayLabeller:
 
 
 def _ray() -> Any:
-    try:
+    try:  # ray: optional (the label extra), only for --engine ray
         import ray
         import ray.data  # noqa: F401 - the Data library is a separate extra of ray
     except ImportError:

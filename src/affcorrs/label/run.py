@@ -32,8 +32,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from ..errors import InputError
+from ..library import ENV_VAR, Library, check_name, default_library_dir, prepare_library_support
+from ..pipeline import AffCorrs
 from .core import DEFAULT_READ_TIMEOUT, Labeller, WorkerSpec
+from .local import run_local
+from .ray_engine import run_ray
 from .sources import image_paths
 from .table import (
     COLUMN_DOCS,
@@ -89,8 +95,6 @@ def open_library(root: str | os.PathLike | None) -> Any:
     Raises:
         InputError: no library there.
     """
-    from ..library import ENV_VAR, Library, default_library_dir
-
     path = Path(root).expanduser() if root is not None else default_library_dir()
     if not (path / "index.sqlite").is_file():
         raise InputError(f"no library at {path}",
@@ -101,8 +105,6 @@ def open_library(root: str | os.PathLike | None) -> Any:
 def _check_options(engine: str, workers: int, threads: int | None, address: str | None,
                    supports: Sequence[str], read_timeout: float = DEFAULT_READ_TIMEOUT,
                    flush_every: int = DEFAULT_FLUSH_EVERY) -> list[str]:
-    from ..library import check_name
-
     if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", f"use --engine {' or '.join(ENGINES)}")
     if not isinstance(workers, int) or workers < 1:
@@ -174,9 +176,6 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
         InputError: missing library or support, no images, bad options, another run's labels
             in ``out``; WeightsError / ConfigError from the model; WorkerSetupError.
     """
-    from ..library import prepare_library_support
-    from ..pipeline import AffCorrs
-
     names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every)
     lib = open_library(library)
     have = lib.names()
@@ -217,8 +216,6 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
             if engine == "local":
                 stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every)
             else:
-                from .ray_engine import run_ray
-
                 stats = run_ray(items, spec, out, workers=workers, threads=threads, address=address,
                                 num_cpus=ray_cpus, flush_every=flush_every)
         run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
@@ -266,8 +263,6 @@ def _finish(out: Path, prov: Mapping[str, Any], run: dict[str, Any], paths: Sequ
 def _torch_threads(n: int) -> Iterator[None]:
     """torch's intra-op threads set to ``n`` for the block: the same float reductions as a
     worker with ``n`` threads, so every engine's rows are equal."""
-    import torch
-
     before = torch.get_num_threads()
     torch.set_num_threads(max(1, n))
     try:
@@ -279,8 +274,6 @@ def _torch_threads(n: int) -> Iterator[None]:
 def _run_local(items: Sequence[tuple[str, Sequence[str]]], out: Path, spec: WorkerSpec, model: Any,
                prepared: Mapping[str, Any], workers: int, progress: bool | None,
                flush_every: int = DEFAULT_FLUSH_EVERY) -> dict[str, Any]:
-    from .local import run_local
-
     sink = ChunkWriter(out, every_images=flush_every)
     labeller = (Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout) if workers == 1
                 else None)

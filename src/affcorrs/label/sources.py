@@ -83,7 +83,7 @@ def _from_list(path: Path) -> list[str]:
 
 
 def _from_parquet(path: Path) -> list[str]:
-    try:
+    try:  # pyarrow: optional (the label extra), only for a .parquet image list
         import pyarrow as pa
         import pyarrow.parquet as pq
     except ImportError:

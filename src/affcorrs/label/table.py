@@ -41,9 +41,10 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..errors import InputError
+from ..errors import InputError, LabelSettingsError
 from ..io import save_json, save_mask_png, write_bytes_atomic
-from ..provenance import json_sha256, source_fingerprint, weights_id
+from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
+from ..rle import decode
 
 log = logging.getLogger(__name__)
 
@@ -85,10 +86,6 @@ COLUMN_DOCS: dict[str, str] = {
 }
 
 
-class LabelSettingsError(InputError):
-    """An output folder holds labels of another set-up (model, weights, config or code)."""
-
-
 # --------------------------------------------------------------------------- provenance
 
 def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
@@ -101,8 +98,6 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
         backbone, weights id (sha256, pretrained, source), config, calibration,
         foreground constants, affcorrs version, source fingerprint and the table format.
     """
-    from ..provenance import __version__
-
     return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
             "config": provenance["config"], "calibration": provenance["calibration"],
             "foreground_constants": provenance["foreground_constants"], "affcorrs": __version__,
@@ -382,8 +377,6 @@ def mask_png_path(masks_dir: Path, image_root: str, image: str, support: str, pa
 def write_mask_pngs(masks_dir: Path, image_root: str, rows: Iterable[Row], skip_existing: bool = False) -> int:
     """Write each row's mask (decoded from its ``rle``) as a 0/255 PNG; rows with an error
     have none. Returns the number of files written."""
-    from ..rle import decode
-
     n = 0
     for r in rows:
         if r["rle"] is None:

@@ -4,27 +4,35 @@ A cache file ``cache/<key>.safetensors`` holds an :class:`~affcorrs.features.Ima
 tensors (``desc`` (N, D), ``saliency`` (N,), ``keypoint_desc`` (N, D_k)) and, in the
 safetensors metadata, its patch grid and the key material. The key is the sha256 of: the
 backbone name, the weights file's sha256, every config field that changes the descriptors
-(:data:`affcorrs.config.DESCRIBE_KEYS`), the support image's sha256 (and its depth's, when
-the depth cue is on) and whether keypoint descriptors are included. So a changed config,
+(:data:`affcorrs.config.DESCRIBE_KEYS`), the sha256 of the image's pixels (and of the depth's,
+when the depth cue is on) and whether keypoint descriptors are included. So a changed config,
 weights file or image never reuses a stale cache; random weights (no sha256) are never cached.
+:func:`key_material` is the one key: the library's supports and the calibration grid's images
+(:mod:`affcorrs.eval.calibration`) share a cache folder's files when their pixels are equal.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from pathlib import Path
 from typing import Any
 
-from ..io import write_bytes_atomic
+import numpy as np
+
+from ..backbones.base import PatchGrid
+from ..config import DESCRIBE_KEYS
+from ..features import ImageFeatures
 from ..provenance import json_sha256
+from ..records import load_tensors, save_tensors
 
 log = logging.getLogger(__name__)
 
 __all__ = ["CACHE_VERSION", "cache_key", "key_material", "load_features", "prepare_library_support", "save_features",
            "support_features"]
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: images keyed by their pixels (was: the library's PNG file)
 
 
 def _jsonable(v: Any) -> Any:
@@ -33,10 +41,25 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def key_material(model: Any, entry: Any, keypoints: bool) -> dict[str, Any] | None:
-    """What the cache key hashes, or None when the model's weights have no sha256 (random init)."""
-    from ..config import DESCRIBE_KEYS
+def pixels_sha256(arr: np.ndarray) -> str:
+    """Hex sha256 of an array's shape, dtype and C-order bytes: the identity of an image's pixels."""
+    a = np.ascontiguousarray(arr)
+    h = hashlib.sha256(f"{a.shape}|{a.dtype.str}|".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()
 
+
+def key_material(model: Any, image: np.ndarray, depth: np.ndarray | None = None,
+                 keypoints: bool = False) -> dict[str, Any] | None:
+    """What the cache key of ``model.describe(image, depth=depth, keypoints=keypoints)`` hashes,
+    or None when the model's weights have no sha256 (random init: never cached).
+
+    Args:
+        model: :class:`affcorrs.AffCorrs`.
+        image: ``(H, W, 3)`` uint8, as described.
+        depth: the depth given to ``describe`` (counted only when the depth cue is on).
+        keypoints: whether keypoint descriptors are included.
+    """
     w = getattr(model.backbone, "weights", None)
     sha = getattr(w, "sha256", None)
     if not sha:
@@ -47,8 +70,8 @@ def key_material(model: Any, entry: Any, keypoints: bool) -> dict[str, Any] | No
         "backbone": model.backbone_name,
         "weights_sha256": sha,
         "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
-        "image_sha256": entry.image_sha256,
-        "depth_sha256": entry.depth_sha256 if cfg.depth_weight > 0 else None,
+        "image_sha256": pixels_sha256(image),
+        "depth_sha256": pixels_sha256(depth) if cfg.depth_weight > 0 and depth is not None else None,
         "keypoints": bool(keypoints),
     }
 
@@ -60,33 +83,24 @@ def cache_key(material: dict[str, Any]) -> str:
 
 def save_features(path: Path, feats: Any, material: dict[str, Any]) -> None:
     """Write ``feats``' tensors and grid, with the key ``material``, as one safetensors file (atomic)."""
-    from safetensors.torch import save
-
-    tensors = {"desc": feats.desc.contiguous()}
+    tensors = {"desc": feats.desc}
     if feats.saliency is not None:
-        tensors["saliency"] = feats.saliency.contiguous()
+        tensors["saliency"] = feats.saliency
     if feats.keypoint_desc is not None:
-        tensors["keypoint_desc"] = feats.keypoint_desc.contiguous()
+        tensors["keypoint_desc"] = feats.keypoint_desc
     g = feats.grid
     meta = {"key": json.dumps(material, sort_keys=True),
             "grid": json.dumps({"rows": g.rows, "cols": g.cols, "patch": g.patch, "stride": g.stride,
                                 "input_size": list(g.input_size)}),
             "has_depth_cue": json.dumps(bool(feats.has_depth_cue)),
             "seconds": json.dumps(feats.seconds)}
-    write_bytes_atomic(path, save({k: v.detach().cpu() for k, v in tensors.items()}, metadata=meta))
+    save_tensors(path, tensors, meta)
 
 
 def load_features(path: Path, material: dict[str, Any], image: Any, model: Any) -> Any | None:
     """The cached ImageFeatures, or None when the file is unreadable or for another key."""
-    from safetensors import safe_open
-
-    from ..backbones.base import PatchGrid
-    from ..features import ImageFeatures
-
     try:
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
-            tensors = {k: fh.get_tensor(k).clone() for k in fh.keys()}  # aligned storage (see records.Target.load)
+        tensors, meta = load_tensors(path)
         if json.loads(meta["key"]) != json.loads(json.dumps(material, sort_keys=True)):
             log.warning("feature cache %s holds another key; recomputing", path.name)
             return None
@@ -121,7 +135,7 @@ def support_features(library: Any, model: Any, entry: Any, keypoints: bool = Fal
     """
     image = entry.load_image()
     depth = entry.load_depth() if model.config.depth_weight > 0 else None
-    material = key_material(model, entry, keypoints) if use_cache else None
+    material = key_material(model, image, depth, keypoints) if use_cache else None
     path = None
     if material is not None:
         path = Path(library.root) / "cache" / f"{cache_key(material)}.safetensors"

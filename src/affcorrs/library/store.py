@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..errors import AffCorrsError, InputError
+from ..errors import AffCorrsError, ExistsError, InputError, LibraryError, NotFoundError
 from ..io import (
     MAX_FILE_BYTES,
     MAX_JSON_BYTES,
@@ -55,6 +55,8 @@ from ..io import (
     load_mask,
     read_file,
 )
+from ..skills.camera import Camera, load_camera
+from ..skills.registry import bind
 
 log = logging.getLogger(__name__)
 
@@ -83,21 +85,6 @@ CREATE TABLE IF NOT EXISTS supports (
     meta_sha256 TEXT
 )"""
 _REBUILD_HINT = "`affcorrs library check --rebuild-index` rebuilds the index from the intact entries"
-
-
-class LibraryError(AffCorrsError, ValueError):
-    """A library that cannot be used, or an entry that is missing, malformed or tampered with."""
-
-
-class NotFoundError(LibraryError, KeyError):
-    """No support of that name."""
-
-    def __str__(self) -> str:  # KeyError would quote the message
-        return self.message
-
-
-class ExistsError(LibraryError):
-    """A support of that name exists already."""
 
 
 def default_library_dir() -> Path:
@@ -295,8 +282,6 @@ class SupportEntry:
         c = self.meta.get("camera")
         if not c:
             return None
-        from ..skills.camera import Camera
-
         rel = str(c["file"])
         data = self._read(rel, c.get("sha256"), "camera", max_bytes=MAX_META_BYTES)
         try:
@@ -569,8 +554,6 @@ class Library:
             InputError: bad name, image, mask, depth, camera, skill. ExistsError: ``name`` exists
             and not ``replace``.
         """
-        from ..skills.registry import bind
-
         check_name(name)
         if not parts:
             raise InputError("no support parts given", "give at least one part mask, e.g. --part grasp=handle.png")
@@ -631,8 +614,6 @@ class Library:
     def _camera(camera: Any) -> Any:
         if camera is None:
             return None
-        from ..skills.camera import Camera, load_camera
-
         if isinstance(camera, Camera):
             return camera
         if isinstance(camera, Mapping):

@@ -62,9 +62,17 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import HTTPConnection
 
+from .. import backbones as _b
+from .. import rle as _rle
 from ..errors import AffCorrsError, ConfigError, InputError
-from ..library.store import ExistsError, Library, NotFoundError
+from ..io import _to_jsonable, decode_image_bytes, load_depth, load_image, load_mask
+from ..library.cache import prepare_library_support
+from ..library.store import ExistsError, Library, NotFoundError, check_name, check_part_name
+from ..pipeline import AffCorrs
 from ..provenance import __version__
+from ..skills.camera import Camera, load_depth_m
+from ..skills.registry import bind, run_skill
+from ..viz import overlay
 
 log = logging.getLogger(__name__)
 
@@ -316,8 +324,6 @@ def png_b64(arr: np.ndarray) -> str:
 def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
     """``(H, W, 3)`` uint8 from base64 (:func:`affcorrs.io.decode_image_bytes`: the pixel count
     is checked on the header, before decoding)."""
-    from ..io import decode_image_bytes, load_image
-
     img = load_image(decode_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
     h, w = img.shape[:2]
     if min(h, w) < MIN_SIDE or max(h, w) > 20 * min(h, w):
@@ -328,9 +334,6 @@ def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
 
 def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
     """``(H, W)`` bool from base64 PNG or a COCO RLE of the image's size."""
-    from .. import rle as _rle
-    from ..io import decode_image_bytes, load_mask
-
     if isinstance(m, RLE):
         size = list(m.size)
         if size != [shape[0], shape[1]]:
@@ -346,8 +349,6 @@ def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> n
 
 def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
     """``(H, W)`` raw depth (uint16 / int32 units; mm for a 16-bit PNG), checked."""
-    from ..io import decode_image_bytes, load_depth
-
     img = decode_image_bytes(b64decode(text, what), what, max_pixels)
     if not img.mode.startswith("I"):
         raise InputError(f"{what} is an {img.mode} image, not 16-bit depth", "send a 16-bit PNG (millimetres)")
@@ -358,7 +359,7 @@ def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) 
 
 def heatmap(scores: np.ndarray) -> tuple[np.ndarray, float]:
     """``(H, W, 3)`` uint8 'inferno' colour map of ``scores / max`` and the max."""
-    from matplotlib import colormaps
+    from matplotlib import colormaps  # ~0.1 s: on the first heatmap, not at start-up
 
     mx = float(scores.max()) if scores.size else 0.0
     norm = scores / mx if mx > 0 else np.zeros_like(scores)
@@ -371,8 +372,6 @@ def heatmap(scores: np.ndarray) -> tuple[np.ndarray, float]:
 
 class _State:
     def __init__(self, settings: ServiceSettings) -> None:
-        from ..pipeline import AffCorrs
-
         self.settings = settings
         self.library = Library(settings.library, max_pixels=settings.max_pixels)
         self.model = settings.model or AffCorrs.from_pretrained(settings.backbone, weights=settings.weights,
@@ -607,8 +606,6 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
     @app.get("/v1/backbones", response_model=list[BackboneOut], tags=["service"])
     def backbones() -> list[BackboneOut]:
-        from .. import backbones as _b
-
         return [BackboneOut(name=n, description=_b.get_spec(n).description, has_saliency=_b.get_spec(n).has_saliency,
                             loaded=n == state.model.backbone_name) for n in _b.available()]
 
@@ -639,8 +636,6 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.post("/v1/supports", response_model=SupportOut, response_model_by_alias=True, status_code=201,
               responses=_ERRORS, tags=["supports"])
     def add_support(body: SupportIn) -> SupportOut:
-        from ..library.store import check_name, check_part_name
-
         mp = settings.max_pixels
         check_name(body.name)
         for p in body.parts:
@@ -683,12 +678,6 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
 
 def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     """Decode and check every input, then run the model under the lock."""
-    from ..io import _to_jsonable
-    from ..library.cache import prepare_library_support
-    from ..skills.camera import Camera, load_depth_m
-    from ..skills.registry import bind, run_skill
-    from ..viz import overlay
-
     mp = state.settings.max_pixels
     model = state.model
     target = decode_image(body.target, "target image", mp)
@@ -703,8 +692,6 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         support_name = body.support
         binding = entry.skills
     else:
-        from ..library.store import check_part_name
-
         s = body.support
         if not s.parts:
             raise InputError("the inline support has no parts", "give at least one part mask")
@@ -737,8 +724,6 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         if body.mask_format == "png":
             po.mask_png = png_b64(mask.astype(np.uint8) * 255)
         else:
-            from .. import rle as _rle
-
             po.rle = RLE(**_rle.encode(mask))
         if body.scores:
             sc = result.scores[n].astype("<f4")

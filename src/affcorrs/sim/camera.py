@@ -74,7 +74,7 @@ class SimCamera:
                 "cx": c.cx, "cy": c.cy, "eye": list(self.eye), "target": list(self.target), "up": list(self.up)}
 
     def render(self, cid: int, light_direction: tuple | None = None) -> Render:
-        import pybullet as p
+        import pybullet as p  # pybullet: optional (the sim extra)
 
         view = p.computeViewMatrix(self.eye, self.target, self.up, physicsClientId=cid)
         proj = p.computeProjectionMatrixFOV(self.fov_deg, self.width / self.height, self.near, self.far,

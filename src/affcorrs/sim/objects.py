@@ -16,6 +16,7 @@ are 1.4-3.2 cm across.
 
 from __future__ import annotations
 
+import colorsys
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -81,8 +82,6 @@ def kinds_with(affordance: str) -> tuple[str, ...]:
 # --------------------------------------------------------------------------- colours
 
 def _colour(rng: np.random.Generator, sat=(0.45, 0.9), val=(0.45, 0.95)) -> tuple:
-    import colorsys
-
     r, g, b = colorsys.hsv_to_rgb(rng.uniform(0, 1), rng.uniform(*sat), rng.uniform(*val))
     return (r, g, b, 1.0)
 
@@ -316,7 +315,7 @@ def _shape_arrays(p, shapes: list[Shape], centre: np.ndarray, cid: int, visual: 
 
 def build(spec: ObjectSpec, xy: tuple[float, float], yaw: float, cid: int, z: float = 0.0) -> BuiltObject:
     """Create ``spec`` as one multi-body (one link per part, fixed joints) at ``xy``, ``yaw``."""
-    import pybullet as p
+    import pybullet as p  # pybullet: optional (the sim extra)
 
     centres = []
     for part in spec.parts:

@@ -12,6 +12,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..skills.draw import draw_skills
+
 __all__ = ["CELLS", "failure_counts", "paper_rows", "summary", "trial_picture", "wilson", "write_json",
            "write_table"]
 
@@ -55,8 +57,6 @@ def trial_picture(result, camera) -> np.ndarray:
     """Left: the rendered view with the method's masks, instance outlines (white accepted with
     their order, grey dashed rejected), grasp axes (yellow) and closing direction (green) or
     contain points (cyan); right: the scene after execution, with the outcome."""
-    from ..skills.draw import draw_skills
-
     rec = result.record
     left = draw_skills(result.before.rgb, result.scene, camera.skills_camera())
     right = result.after.rgb.copy()

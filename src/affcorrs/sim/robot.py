@@ -34,8 +34,8 @@ class Panda:
     """A fixed-base Panda at ``base`` (world), the table top at z = 0."""
 
     def __init__(self, cid: int, base=(0.0, 0.0, 0.0)) -> None:
-        import pybullet as p
-        import pybullet_data
+        import pybullet as p  # pybullet: optional (the sim extra)
+        import pybullet_data  # ... and its data files (the Panda, the plane)
 
         self.p, self.cid = p, cid
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from .objects import CONTAINERS, DISTRACTORS, TOOLS, BuiltObject, ObjectSpec, build, footprint, sample_object
 
@@ -178,14 +179,14 @@ class SimWorld:
 
     @classmethod
     def create(cls) -> SimWorld:
-        import pybullet as p
+        import pybullet as p  # pybullet: optional (the sim extra)
 
         w = cls(cid=p.connect(p.DIRECT))
         w._texdir = tempfile.TemporaryDirectory(prefix="affcorrs-sim-")
         return w
 
     def close(self) -> None:
-        import pybullet as p
+        import pybullet as p  # pybullet: optional (the sim extra)
 
         if self.cid >= 0:
             p.disconnect(self.cid)
@@ -196,8 +197,7 @@ class SimWorld:
 
     def reset(self, scene: SceneSpec, texture: bool = True) -> None:
         """Empty the world and build ``scene`` (table, objects); the objects settle for 0.25 s."""
-        import pybullet as p
-        from PIL import Image
+        import pybullet as p  # pybullet: optional (the sim extra)
 
         cid = self.cid
         p.resetSimulation(physicsClientId=cid)
@@ -220,7 +220,7 @@ class SimWorld:
         self.step(60)
 
     def step(self, n: int) -> None:
-        import pybullet as p
+        import pybullet as p  # pybullet: optional (the sim extra)
 
         for _ in range(n):
             p.stepSimulation(physicsClientId=self.cid)

@@ -31,9 +31,20 @@ import numpy as np
 
 from ..errors import SkillError
 from ..skills.registry import run_skill
-from ..skills.scenes import Instance, ObjectResult, PartMatch, SceneConfig, SceneResult, find_instances
+from ..skills.scenes import (
+    Instance,
+    ObjectResult,
+    PartMatch,
+    SceneConfig,
+    SceneResult,
+    crop_box,
+    find_instances,
+    prepare_scene_support,
+    transfer_scene,
+)
 from .camera import DEFAULT_CAMERA, Render, SimCamera
 from .objects import AFFORDANCE_PART
+from .robot import Panda
 from .scenes import SceneSpec, SimWorld, sample_scene, support_scene
 
 __all__ = ["METHODS", "SimContext", "TrialResult", "execute_contain", "execute_grasp", "judge", "perceive", "prepare_support", "run_trial"]
@@ -96,8 +107,6 @@ def render_support(ctx: SimContext, skill: str) -> tuple[Render, np.ndarray, tup
     mask = r.mask(obj.body, obj.link_of(AFFORDANCE_PART[skill]))
     whole = r.mask(obj.body)
     rows, cols = np.nonzero(whole)
-    from ..skills.scenes import crop_box
-
     box = crop_box((rows.min(), cols.min(), rows.max() + 1, cols.max() + 1), whole.shape, SceneConfig().crop_margin)
     ctx.support_renders[skill] = (r, mask, box)
     return ctx.support_renders[skill]
@@ -107,8 +116,6 @@ def prepare_support(ctx: SimContext, skill: str) -> Any:
     """The prepared scene support (cached on the context): the support object's crop, its
     part mask from the segmentation of the annotated link, its depth."""
     if skill not in ctx.supports:
-        from ..skills.scenes import prepare_scene_support
-
         r, mask, (r0, c0, r1, c1) = render_support(ctx, skill)
         ctx.supports[skill] = prepare_scene_support(
             ctx.model, np.ascontiguousarray(r.rgb[r0:r1, c0:c1]), {skill: mask[r0:r1, c0:c1]},
@@ -143,8 +150,6 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
     cam = ctx.camera.skills_camera()
     depth = render.depth
     if method == "affcorrs":
-        from ..skills.scenes import transfer_scene
-
         return transfer_scene(ctx.model, prepare_support(ctx, skill), render.rgb, depth.astype(np.float32), cam,
                               skills={skill: skill}, config=ctx.scene_config)
     t0 = time.perf_counter()
@@ -232,7 +237,7 @@ def _held(p, cid, robot, bodies, z0: dict[int, float]) -> int | None:
 
 
 def execute_grasp(world: SimWorld, robot, grasp: dict, bodies: list[int]) -> dict:
-    import pybullet as p
+    import pybullet as p  # pybullet: optional (the sim extra)
 
     cid = world.cid
     x, y, z = grasp["position"]
@@ -277,7 +282,7 @@ def _ball_inside(p, cid, ball: int, table: int, bodies: list[int]) -> int | None
 
 
 def execute_contain(world: SimWorld, robot, contain: dict, bodies: list[int], monitor: _Monitor) -> dict:
-    import pybullet as p
+    import pybullet as p  # pybullet: optional (the sim extra)
 
     cid = world.cid
     pos = [float(v) for v in contain["position"]]
@@ -322,9 +327,7 @@ class TrialResult:
 
 def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int, trial: int) -> TrialResult:
     """Sample, render, perceive, execute and judge one trial (deterministic in its arguments)."""
-    import pybullet as p
-
-    from .robot import Panda
+    import pybullet as p  # pybullet: optional (the sim extra)
 
     t0 = time.perf_counter()
     if method == "affcorrs":

@@ -71,13 +71,14 @@ def draw_skills(image: np.ndarray, scene, camera: Camera | None) -> np.ndarray:
                 a = np.array([math.cos(yaw), math.sin(yaw), 0.0])
                 b = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
                 half = max(s.get("length", 0.0) / 2, 0.02)
-                ends = [_px(camera, pos - half * a), _px(camera, pos + half * a)]
-                close = [_px(camera, pos - max(s["width"], 0.01) / 2 * b), _px(camera, pos + max(s["width"], 0.01) / 2 * b)]
-                if None not in ends:
-                    cv2.line(out, ends[0], ends[1], (0, 0, 0), 4, cv2.LINE_AA)
-                    cv2.line(out, ends[0], ends[1], _AXIS, 2, cv2.LINE_AA)
-                if None not in close:
-                    cv2.line(out, close[0], close[1], _CLOSE, 2, cv2.LINE_AA)
+                end0, end1 = _px(camera, pos - half * a), _px(camera, pos + half * a)
+                close0 = _px(camera, pos - max(s["width"], 0.01) / 2 * b)
+                close1 = _px(camera, pos + max(s["width"], 0.01) / 2 * b)
+                if end0 is not None and end1 is not None:
+                    cv2.line(out, end0, end1, (0, 0, 0), 4, cv2.LINE_AA)
+                    cv2.line(out, end0, end1, _AXIS, 2, cv2.LINE_AA)
+                if close0 is not None and close1 is not None:
+                    cv2.line(out, close0, close1, _CLOSE, 2, cv2.LINE_AA)
                 c = _px(camera, pos)
                 if c is not None:
                     cv2.circle(out, c, 3, _AXIS, -1, cv2.LINE_AA)

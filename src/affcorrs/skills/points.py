@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from ..errors import SkillError
+from ..errors import ConfigError, SkillError
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -48,11 +48,12 @@ class SkillConfig:
 
     def __post_init__(self) -> None:
         if self.min_points < 3:
-            raise ValueError("min_points must be >= 3 (a principal axis needs points)")
+            raise ConfigError("min_points must be >= 3 (a principal axis needs points)", "raise min_points to 3 or more")
         if self.flying_window < 3 or self.flying_window % 2 == 0:
-            raise ValueError("flying_window must be odd and >= 3")
+            raise ConfigError("flying_window must be odd and >= 3", "use e.g. 5")
         if self.flying_k <= 0 or self.flying_floor_m < 0 or self.contain_clearance_m < 0:
-            raise ValueError("flying_k must be > 0, flying_floor_m and contain_clearance_m >= 0")
+            raise ConfigError("flying_k must be > 0, flying_floor_m and contain_clearance_m >= 0",
+                              "use the defaults of SkillConfig")
 
 
 @dataclass

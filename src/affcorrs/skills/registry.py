@@ -8,6 +8,7 @@ returning an object with ``to_dict()``, with :func:`register`.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from typing import Protocol
 
 import numpy as np
 
@@ -17,9 +18,17 @@ from .contain import contain_point
 from .grasp import grasp_pose
 from .points import SkillConfig
 
-__all__ = ["DEFAULT_BINDINGS", "SKILLS", "SkillFn", "bind", "register", "run_skill"]
+__all__ = ["DEFAULT_BINDINGS", "SKILLS", "SkillFn", "SkillResult", "bind", "register", "run_skill"]
 
-SkillFn = Callable[..., object]
+
+class SkillResult(Protocol):
+    """What a skill returns (:class:`~affcorrs.skills.grasp.Grasp`, :class:`~affcorrs.skills.contain.Contain`):
+    an object with ``to_dict()``."""
+
+    def to_dict(self) -> dict: ...
+
+
+SkillFn = Callable[..., SkillResult]
 
 #: skill name -> function(mask, depth, camera, part=..., config=...)
 SKILLS: dict[str, SkillFn] = {"grasp": grasp_pose, "contain": contain_point}
@@ -59,7 +68,7 @@ def bind(parts: list[str] | tuple[str, ...], overrides: Mapping[str, str] | None
 
 
 def run_skill(skill: str, mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str,
-              config: SkillConfig | None = None) -> object:
+              config: SkillConfig | None = None) -> SkillResult:
     """Run the skill ``skill`` on ``part``'s ``(H, W)`` mask and the ``(H, W)`` raw depth."""
     if skill not in SKILLS:
         raise SkillError(f"unknown skill {skill!r}", f"the skills are {sorted(SKILLS)}")

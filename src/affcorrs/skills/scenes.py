@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from ..errors import InputError, SkillError
+from ..errors import ConfigError, InputError, SkillError
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +87,7 @@ class SceneConfig:
             that skill, e.g. ``(("contain", "shape+buddies"),)`` (a mug's inside and a ball or
             box top share their round shape, but not their best buddies: better on the
             development seeds of ``affcorrs sim``, but it rejects a UMD_i bowl beside a mug,
-            README "The robot experiment in simulation"); default ``()``: ``object_rule``
+            docs/simulator.md); default ``()``: ``object_rule``
             for every part.
         shape_tolerance: largest factor between the elongation of the transferred region and
             the support part's (chosen on the development seeds of ``affcorrs sim``; README
@@ -118,13 +118,15 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         if self.object_rule not in OBJECT_RULES:
-            raise ValueError(f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}")
+            raise ConfigError(f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}",
+                              "choose a rule of OBJECT_RULES (--object-rule)")
         for pair in self.rule_by_skill:
             if not (isinstance(pair, tuple) and len(pair) == 2 and pair[1] in OBJECT_RULES):
-                raise ValueError(f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, "
-                                 f"not {pair!r}")
+                raise ConfigError(f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, "
+                                  f"not {pair!r}", "e.g. rule_by_skill=(('contain', 'shape+buddies'),)")
         if not self.shape_tolerance >= 1.0:
-            raise ValueError(f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}")
+            raise ConfigError(f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}",
+                              "give a factor of at least 1 (the default is fitted: see docs/skills.md)")
 
 
 #: The object-level rules of :class:`SceneConfig` (``object_rule``).
@@ -240,6 +242,13 @@ class ObjectResult:
         }
 
 
+def _execution_order(o: ObjectResult) -> int:
+    """The sort key of :attr:`SceneResult.accepted`: every accepted object has an ``order``."""
+    if o.order is None:
+        raise ValueError(f"accepted object {o.instance.id} has no execution order")
+    return o.order
+
+
 @dataclass
 class SceneResult:
     """What :func:`transfer_scene` returns: ``objects`` in instance order, ``plane`` (or None)."""
@@ -252,7 +261,7 @@ class SceneResult:
     @property
     def accepted(self) -> list[ObjectResult]:
         """Accepted objects in execution order."""
-        return sorted((o for o in self.objects if o.accepted), key=lambda o: o.order)
+        return sorted((o for o in self.objects if o.accepted), key=_execution_order)
 
     def part_masks(self) -> dict[str, np.ndarray]:
         """Part name -> ``(H, W)`` bool union over the accepted objects."""
@@ -497,7 +506,8 @@ def object_decision(rule: str, likely: tuple[bool, str | None], ratio: float | N
     joint best-buddy ``share`` is at least ``min_share``.  ``likely-match``: no further test.
     """
     if rule not in OBJECT_RULES:
-        raise ValueError(f"object_rule must be one of {list(OBJECT_RULES)}, not {rule!r}")
+        raise ConfigError(f"object_rule must be one of {list(OBJECT_RULES)}, not {rule!r}",
+                          "choose a rule of OBJECT_RULES (--object-rule)")
     ok, why = likely
     if not ok:
         return ok, why
@@ -559,7 +569,7 @@ def prepare_scene_support(model: Any, image: Any, parts: Mapping[str, Any], dept
                           decision: str = "appearance") -> SceneSupport:
     """``model.prepare_support`` for :func:`transfer_scene`, plus the decision model's support."""
     if decision not in ("appearance", "scores"):
-        raise ValueError(f"decision must be 'appearance' or 'scores', not {decision!r}")
+        raise ConfigError(f"decision must be 'appearance' or 'scores', not {decision!r}", "use --decision appearance")
     sup = model.prepare_support(image, parts=dict(parts), depth=depth)
     dm = decision_model(model) if decision == "appearance" else model
     if dm is model:
@@ -624,8 +634,8 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
             dtgt = tgt if dmodel is None else dmodel.prepare_target(feats, cmask, depth=cdepth)
             dec = res if dmodel is None else dmodel.transfer(dsup, dtgt)
         except InputError as exc:  # e.g. an instance smaller than one patch at the load size
-            reason = f"cannot transfer to this object: {exc.message}"
-            objects.append(ObjectResult(inst, {}, False, reason))
+            failure = f"cannot transfer to this object: {exc.message}"
+            objects.append(ObjectResult(inst, {}, False, failure))
             continue
         done.append((inst, (r0, c0, r1, c1), cmask, res, dec, feats.desc[dtgt.foreground].clone()))
         objects.append(ObjectResult(inst, {}, False, None))
