@@ -88,6 +88,7 @@ def test_demo_legends_show_swatches_and_iou(figure):
     assert not diff[TITLE_HEIGHT:][np.nonzero(t_parts["grasp"] | t_parts["contain"])].any()
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_demo_does_not_import_cli():
     """The cli <-> demo import cycle is gone: demo and outputs never import affcorrs.cli."""
     code = ("import sys, affcorrs.demo, affcorrs.outputs; "

@@ -489,6 +489,7 @@ def test_save_helpers(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- the one reader
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
     import os
     import subprocess

@@ -46,6 +46,7 @@ def test_bad_rle(bad, match):
 _WRAPPING = [12288, 2**62, 2**62, 2**62, 2**62]  # wraps an int64 sum back to 96 * 128
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_wrapping_counts_do_not_crash_the_process():
     """Counts whose int64 sum wraps to H * W made numpy write past its buffer (a segfault):
     the decoder runs in a subprocess, which must exit normally with an InputError."""

@@ -21,6 +21,7 @@ def _mypy() -> str:
     return found
 
 
+@pytest.mark.slow  # mypy without a cache: about 17 s
 def test_mypy_is_clean():
     # no file arguments: mypy reads `files` (and every other setting) from pyproject.toml
     r = subprocess.run([_mypy()], cwd=ROOT, capture_output=True, text=True, timeout=600)

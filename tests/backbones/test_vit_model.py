@@ -170,6 +170,7 @@ def test_dino_training_checkpoint_and_grids(tmp_path) -> None:
         convert_checkpoint({"pos_embed": torch.zeros(1, 1 + 6, 48)}, m)
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_a_vit_run_imports_neither_timm_nor_torchvision() -> None:
     code = """
 import json, sys

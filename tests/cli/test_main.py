@@ -176,6 +176,7 @@ def test_bad_part_syntax(capsys):
     assert "NAME=MASK" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 @pytest.mark.parametrize("sub", [[], ["transfer"], ["eval", "umdi"], ["demo"], ["backbones"]])
 def test_help_is_complete(sub):
     r = subprocess.run([sys.executable, "-m", "affcorrs.cli", *sub, "--help"], capture_output=True, text=True)

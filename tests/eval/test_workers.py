@@ -41,6 +41,7 @@ def _alive(pid: int) -> bool:
         return True
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_worker_exits_when_its_parent_is_killed() -> None:
     parent = subprocess.Popen([sys.executable, "-c", _PARENT], stdout=subprocess.PIPE, text=True)
@@ -57,6 +58,7 @@ def test_worker_exits_when_its_parent_is_killed() -> None:
         parent.kill()
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_exit_with_parent_is_quiet_while_the_parent_lives() -> None:
     code = ("import os, time; from affcorrs.eval.workers import exit_with_parent; "
             "exit_with_parent(os.getppid(), poll_seconds=0.05); time.sleep(0.5); print('still here')")

@@ -233,6 +233,7 @@ def test_import_refuses_a_symlink_to_dev_zero(exported, tmp_path):
     assert time.perf_counter() - t0 < 5
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_import_of_a_fifo_does_not_hang(exported, tmp_path):
     (exported / "image.png").unlink()
     os.mkfifo(exported / "image.png")
@@ -344,6 +345,7 @@ def test_cli_part_names_are_matched_whole(argv, capsys):
 
 # ---------------------------------------------------------------- output to a closed pipe
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_show_into_a_closed_pipe_prints_no_traceback(lib):
     add_mug(lib)
     r, w = os.pipe()
