@@ -38,7 +38,7 @@ from affcorrs.datasets import umdi  # noqa: E402
 from affcorrs.descriptors import patch_to_pixels  # noqa: E402
 from affcorrs.eval.metrics import iou  # noqa: E402
 from affcorrs.foreground import image_foreground, rgbd_foreground  # noqa: E402
-from affcorrs.io import load_depth  # noqa: E402
+from affcorrs.inputs import load_depth  # noqa: E402
 
 log = logging.getLogger("focus_saliency")
 GRIDS = {"cls": np.round(np.r_[0.02, 0.04, 0.065, np.arange(0.1, 0.61, 0.05)], 3),

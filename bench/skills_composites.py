@@ -179,7 +179,7 @@ def main(argv=None) -> int:
 
 
 def report(args, results: list[dict], seconds: float) -> int:
-    from affcorrs.io import save_json
+    from affcorrs.outputs import save_json
 
     summary = summarise(results)
     save_json(args.out, {"command": " ".join(sys.argv), "backbone": args.backbone, "seed": args.seed,

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .errors import ConfigError, InputError
-from .io import MAX_JSON_BYTES, read_file
+from .inputs import MAX_JSON_BYTES, read_file
 
 if TYPE_CHECKING:
     from .crf import CRFParams

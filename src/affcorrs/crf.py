@@ -143,7 +143,7 @@ def _check_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise InputError(f"CRF image has shape {img.shape} and dtype {img.dtype}; "
                          "expected H x W x 3 uint8",
-                         "pass the RGB target image as loaded by affcorrs.io.load_image")
+                         "pass the RGB target image as loaded by affcorrs.inputs.load_image")
     if img.shape[:2] != shape:
         raise InputError(
             f"score map is {shape[1]}x{shape[0]} px but the CRF image is "

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from .eval.metrics import iou
-from .outputs import write_transfer
 from .pipeline import AffCorrs
+from .results import write_transfer
 from .viz import contrast_colors, draw_legend, overlay, titled
 
 log = logging.getLogger(__name__)

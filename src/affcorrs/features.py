@@ -36,7 +36,7 @@ from .descriptors import (
     resized_shape,
 )
 from .errors import InputError
-from .io import load_depth, load_image
+from .inputs import load_depth, load_image
 
 log = logging.getLogger(__name__)
 RELIEF_FEATURES = 256  # size of the depth-relief embedding (Config.depth_weight)

@@ -31,7 +31,7 @@ from .config import Config, read_config_file
 from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_to_pixels, pixel_to_patch_mask
 from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
-from .io import load_mask
+from .inputs import load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
 from .records import PartQuery, Support, Target, TransferResult
 from .scoring import check_pair, mask_from_scores, match_target, score_part
@@ -325,7 +325,7 @@ class AffCorrs:
         from .foreground import pixel_foreground  # memoised: an image used twice is segmented once
 
         if depth is not None:
-            from .io import load_depth
+            from .inputs import load_depth
 
             depth = load_depth(depth, feats.size)
         return pixel_foreground(feats.image, depth, seed=self.config.seed)
@@ -443,7 +443,7 @@ class AffCorrs:
             raise InputError(f"batch size must be >= 1, got {batch_size}", "use e.g. 4")
         wanted = list(support.parts) if parts is None else list(parts)
         need_kp = any(support.part(p).keypoints is not None for p in wanted)
-        from .io import load_image
+        from .inputs import load_image
 
         for start in range(0, n, batch_size):
             batch: list[tuple[int, np.ndarray]] = []

@@ -25,7 +25,7 @@ from .config import Config
 from .descriptors import Descriptors
 from .errors import InputError
 from .features import ImageFeatures
-from .io import write_bytes_atomic
+from .outputs import write_bytes_atomic
 
 __all__ = ["PartQuery", "Support", "Target", "TransferResult", "load_tensors", "save_tensors"]
 

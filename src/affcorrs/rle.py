@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InputError
-from .io import MAX_PIXELS
+from .inputs import MAX_PIXELS
 
 __all__ = ["decode", "encode", "from_counts", "to_counts"]
 

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-import affcorrs.io as aio
+import affcorrs.inputs as aio
 from affcorrs.cli import main
 from affcorrs.label import read_labels
 from affcorrs.label import table as T
@@ -79,7 +79,7 @@ def _unblock_fifo(fifo: Path) -> None:
 
 
 def _hold_reads(monkeypatch: pytest.MonkeyPatch, name: str) -> threading.Event:
-    """Make every read of a file called ``name`` (through affcorrs.io.read_file) wait until the
+    """Make every read of a file called ``name`` (through affcorrs.inputs.read_file) wait until the
     returned event is set, as a read on a hung network mount would; other files read as usual."""
     real = aio._regular_file_bytes
     release = threading.Event()

@@ -92,9 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
-    from ..io import load_image
-    from ..outputs import write_transfer
+    from ..inputs import load_image
     from ..pipeline import AffCorrs
+    from ..results import write_transfer
     from .library import library_support_args
     from .multitarget import run_many, targets_in
 

@@ -78,8 +78,9 @@ def run_many(model: Any, support: Any, targets: Sequence[str | Path], out: str |
     Returns:
         The exit status: 0 when every target succeeded, 1 when one or more failed.
     """
-    from ..io import AtomicOutputDir, load_image, save_json
-    from ..outputs import write_transfer
+    from ..inputs import load_image
+    from ..outputs import AtomicOutputDir, save_json
+    from ..results import write_transfer
 
     out = Path(out)
     if out.exists() and not out.is_dir():

@@ -61,7 +61,8 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_skill(args: argparse.Namespace) -> int:
-    from ..io import AtomicOutputDir, load_image, load_mask, save_json, save_mask_png, save_rgb_png
+    from ..inputs import load_image, load_mask
+    from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png
     from ..pipeline import AffCorrs
     from ..skills.camera import load_camera, load_depth_m
     from ..skills.draw import draw_skills
@@ -99,7 +100,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
         s_depth = None
     if entry is None and args.support_depth:
-        from ..io import load_depth
+        from ..inputs import load_depth
 
         s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
@@ -153,7 +154,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
 
         from PIL import Image
 
-        from ..io import write_bytes_atomic
+        from ..outputs import write_bytes_atomic
 
         buf = _io.BytesIO()
         Image.fromarray(inst, mode="L").save(buf, format="PNG")

@@ -35,9 +35,9 @@ import numpy as np
 from ..config import DESCRIBE_KEYS
 from ..datasets import umdi
 from ..features import color_cue, relief_embedding, with_cues
-from ..io import save_json
 from ..library.cache import cache_key, key_material, load_features, save_features
 from ..matching import affinity, query_probability, votes
+from ..outputs import save_json
 from ..pipeline import AffCorrs
 from ..provenance import json_sha256
 from ..scoring import mask_from_scores, match_target, part_similarities, score_map

@@ -58,7 +58,7 @@ from ..backbones.weights import cache_root
 from ..datasets import umdi
 from ..errors import AffCorrsError, InputError
 from ..foreground import foreground_constants
-from ..io import save_json
+from ..outputs import save_json
 from ..pipeline import AffCorrs, resolve_config
 from ..provenance import __version__
 from . import report

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..io import write_bytes_atomic
+from ..outputs import write_bytes_atomic
 
 __all__ = ["PAPER_ORDER", "PAPER_TABLES_ENV", "confusion", "find_paper_tables", "paper_rows", "write_report"]
 

@@ -18,7 +18,7 @@ from typing import Any
 
 from ..datasets import umdi
 from ..errors import EvalSettingsError
-from ..io import write_bytes_atomic
+from ..outputs import write_bytes_atomic
 from ..provenance import code_fingerprint, weights_id
 
 __all__ = ["PAIRS_HEADER", "EvalSettingsError", "check_settings", "code_fingerprint", "format_row",

@@ -39,7 +39,7 @@ from typing import Any
 import torch
 
 from ..datasets import umdi
-from ..io import write_bytes_atomic
+from ..outputs import write_bytes_atomic
 from ..pipeline import AffCorrs
 from ..records import Target
 from .methods import TargetEntry

@@ -4,7 +4,7 @@ Both engines (:mod:`affcorrs.label.local`, :mod:`affcorrs.label.ray_engine`) hol
 :class:`Labeller` per worker (the model and the prepared supports, built once) and call
 :meth:`Labeller.label` per image, so their tables are equal row for row.
 
-Per image: the image is read (:func:`affcorrs.io.load_image`, regular files only, within
+Per image: the image is read (:func:`affcorrs.inputs.load_image`, regular files only, within
 ``read_timeout`` seconds: a FIFO, device or socket, or a file on a hung mount, becomes error
 rows at once or after ``read_timeout`` instead of stalling the run) and prepared as a target
 once (backbone pass, foreground, clustering), then every support is transferred to it
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from ..errors import AffCorrsError, InputError, WorkerSetupError
-from ..io import load_image
+from ..inputs import load_image
 from ..library import Library, prepare_library_support
 from ..pipeline import AffCorrs
 from ..rle import encode
@@ -148,7 +148,7 @@ class Labeller:
             :func:`affcorrs.library.prepare_library_support` with ``model``.
         masks_dir, image_root: write each labelled part as a PNG (see
             :func:`affcorrs.label.table.mask_png_path`); None: no PNGs.
-        read_timeout: seconds to wait for an image's bytes (:func:`affcorrs.io.read_file`);
+        read_timeout: seconds to wait for an image's bytes (:func:`affcorrs.inputs.read_file`);
             an image not read by then gives error rows ("could not be read within T s"),
             and the read is left behind on a helper thread. None waits for ever.
     """

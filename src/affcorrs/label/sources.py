@@ -26,7 +26,7 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 from ..errors import InputError
-from ..io import read_file
+from ..inputs import read_file
 
 log = logging.getLogger(__name__)
 

@@ -42,7 +42,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError, LabelSettingsError
-from ..io import save_json, save_mask_png, write_bytes_atomic
+from ..outputs import save_json, save_mask_png, write_bytes_atomic
 from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
 from ..rle import decode
 

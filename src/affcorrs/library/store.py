@@ -43,11 +43,10 @@ import numpy as np
 from PIL import Image
 
 from ..errors import AffCorrsError, ExistsError, InputError, LibraryError, NotFoundError
-from ..io import (
+from ..inputs import (
     MAX_FILE_BYTES,
     MAX_JSON_BYTES,
     MAX_PIXELS,
-    AtomicOutputDir,
     check_inside,
     decode_image_bytes,
     load_depth,
@@ -55,6 +54,7 @@ from ..io import (
     load_mask,
     read_file,
 )
+from ..outputs import AtomicOutputDir
 from ..skills.camera import Camera, load_camera
 from ..skills.registry import bind
 
@@ -542,9 +542,9 @@ class Library:
         Args:
             name: support name (:func:`check_name`).
             image: path, PIL image or ``(H, W, 3)`` uint8.
-            parts: part name -> ``(H, W)`` mask (path, PIL or bool array; :func:`affcorrs.io.load_mask`).
+            parts: part name -> ``(H, W)`` mask (path, PIL or bool array; :func:`affcorrs.inputs.load_mask`).
             cls: object class, e.g. ``"mug"``.
-            depth: optional ``(H, W)`` depth (16-bit PNG path in mm, or array; :func:`affcorrs.io.load_depth`).
+            depth: optional ``(H, W)`` depth (16-bit PNG path in mm, or array; :func:`affcorrs.inputs.load_depth`).
             camera: optional camera: :class:`affcorrs.skills.Camera`, a mapping or a JSON/YAML path.
             skills: part -> skill overrides (``none`` unbinds) over the default bindings.
             keypoints: optional ``(K, 2)`` (row, col) support pixels.

@@ -28,7 +28,7 @@ Every request passes, in this order, before the app sees it:
    are redacted from uvicorn's access log (:func:`install_log_redaction`).
 3. the **body limit** (``max_request_bytes``), else 413.
 
-Images are decoded by :func:`affcorrs.io.decode_image_bytes` (pixel count from the header,
+Images are decoded by :func:`affcorrs.inputs.decode_image_bytes` (pixel count from the header,
 checked against ``max_pixels`` before any pixel is decoded); RLE masks by
 :func:`affcorrs.rle.decode` under the same ``max_pixels``.
 Model passes run one at a time (a lock) in FastAPI's thread pool, so ``/healthz`` (async,
@@ -65,9 +65,10 @@ from starlette.requests import HTTPConnection
 from .. import backbones as _b
 from .. import rle as _rle
 from ..errors import AffCorrsError, ConfigError, InputError
-from ..io import _to_jsonable, decode_image_bytes, load_depth, load_image, load_mask
+from ..inputs import decode_image_bytes, load_depth, load_image, load_mask
 from ..library.cache import prepare_library_support
 from ..library.store import ExistsError, Library, NotFoundError, check_name, check_part_name
+from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..skills.camera import Camera, load_depth_m
@@ -322,7 +323,7 @@ def png_b64(arr: np.ndarray) -> str:
 
 
 def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W, 3)`` uint8 from base64 (:func:`affcorrs.io.decode_image_bytes`: the pixel count
+    """``(H, W, 3)`` uint8 from base64 (:func:`affcorrs.inputs.decode_image_bytes`: the pixel count
     is checked on the header, before decoding)."""
     img = load_image(decode_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
     h, w = img.shape[:2]
@@ -735,7 +736,7 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         if skill and depth_m is not None:
             try:
                 out = run_skill(skill, mask, depth_m, camera, part=n)
-                po.skill_output = _to_jsonable(out.to_dict() if hasattr(out, "to_dict") else dict(out))
+                po.skill_output = to_jsonable(out.to_dict() if hasattr(out, "to_dict") else dict(out))
             except AffCorrsError as exc:
                 po.skill_error = exc.message
         parts[n] = po
@@ -745,4 +746,4 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         overlay_png=png_b64(overlay(target, result.masks, legend=True)) if body.overlay else None,
         background_energy=float(result.background_energy),
         seconds={k: float(v) for k, v in result.seconds.items()},
-        provenance=_to_jsonable(result.provenance))
+        provenance=to_jsonable(result.provenance))

@@ -158,7 +158,7 @@ def load_camera(path: str | Path) -> Camera:
     """
     import yaml
 
-    from ..io import MAX_JSON_BYTES, read_file
+    from ..inputs import MAX_JSON_BYTES, read_file
 
     p = Path(path)
     label = f"camera file {p.name}"
@@ -189,7 +189,7 @@ def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: 
     """
     from PIL import Image
 
-    from ..io import MAX_PIXELS, decode_image_bytes, load_depth, read_file
+    from ..inputs import MAX_PIXELS, decode_image_bytes, load_depth, read_file
 
     if isinstance(src, np.ndarray):
         raw = np.asarray(src, np.float64)

@@ -31,7 +31,7 @@ def _png16(a: np.ndarray) -> bytes:
 
 def write_example(out: str, data: str | None = None) -> None:
     from ..datasets.umdi import load_dataset
-    from ..io import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
+    from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
     from .composite import compose
 
     s = {x.name: x for x in load_dataset(data)}

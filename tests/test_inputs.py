@@ -1,4 +1,4 @@
-"""Tests for affcorrs.io: every bad input gives an InputError; conversions are exact."""
+"""Tests for affcorrs.inputs and affcorrs.outputs: every bad input gives an InputError; conversions are exact."""
 
 from __future__ import annotations
 
@@ -11,16 +11,8 @@ import pytest
 from PIL import Image
 
 from affcorrs.errors import InputError
-from affcorrs.io import (
-    AtomicOutputDir,
-    load_depth,
-    load_image,
-    load_mask,
-    save_json,
-    save_mask_png,
-    save_npy,
-    save_rgb_png,
-)
+from affcorrs.inputs import load_depth, load_image, load_mask
+from affcorrs.outputs import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
 
 RNG = np.random.default_rng(0)
 
@@ -122,7 +114,7 @@ def test_decompression_bomb_guard(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
 def test_grayscale_file(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     g = np.array([[0, 10, 200], [255, 3, 7]], dtype=np.uint8)
-    with caplog.at_level(logging.INFO, logger="affcorrs.io"):
+    with caplog.at_level(logging.INFO, logger="affcorrs.inputs"):
         out = load_image(_save(tmp_path, "g.png", g, "L"))
     assert out.shape == (2, 3, 3)
     for c in range(3):
@@ -135,7 +127,7 @@ def test_rgba_composited_on_white(tmp_path: Path, caplog: pytest.LogCaptureFixtu
     a[0, 0] = (10, 20, 30, 255)   # opaque: unchanged
     a[0, 1] = (10, 20, 30, 0)     # transparent: white
     a[0, 2] = (0, 100, 200, 128)  # half: v * 128/255 + 255 * 127/255
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_image(_save(tmp_path, "a.png", a, "RGBA"))
     expect = np.array([[[10, 20, 30], [255, 255, 255], [127, 177, 227]]], dtype=np.uint8)
     np.testing.assert_array_equal(out, expect)
@@ -147,7 +139,7 @@ def test_rgba_composited_on_white(tmp_path: Path, caplog: pytest.LogCaptureFixtu
 def test_opaque_rgba_no_warning(caplog: pytest.LogCaptureFixture) -> None:
     a = np.full((2, 2, 4), 255, dtype=np.uint8)
     a[..., 0] = 7
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_image(a)
     assert (out[..., 0] == 7).all() and caplog.text == ""
 
@@ -172,7 +164,7 @@ def test_palette_with_transparency(tmp_path: Path) -> None:
 
 def test_16bit_scaled_by_max(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     a = np.array([[0, 1000], [2000, 4000]], dtype=np.uint16)
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_image(_save(tmp_path, "d.png", a))
     # round(v * 255 / 4000): 0, 63.75 -> 64, 127.5 -> 128, 255
     np.testing.assert_array_equal(out[..., 0], [[0, 64], [128, 255]])
@@ -288,7 +280,7 @@ def test_mask_rgba_alpha_rules() -> None:
 def test_mask_resized_when_aspect_matches(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     m = _mask(40, 60)
     p = _save(tmp_path, "m.png", m.astype(np.uint8) * 255, "L")
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_mask(p, (20, 30), name="part mask 'grasp'")
     assert out.shape == (20, 30)
     np.testing.assert_array_equal(out, m[1::2, 1::2])  # nearest samples pixel centres
@@ -326,7 +318,7 @@ def test_mask_jpeg_like_thresholded(tmp_path: Path, caplog: pytest.LogCaptureFix
     Image.fromarray(m.astype(np.uint8) * 255, mode="L").save(p, quality=90)
     raw = np.asarray(Image.open(p))
     assert not np.isin(raw, (0, 255)).all()  # JPEG really introduced grey levels
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_mask(p, (64, 96))
     assert "thresholded at half the maximum" in caplog.text
     assert (out != m).mean() < 0.01
@@ -400,7 +392,7 @@ def test_depth_size_mismatch_and_bad_values() -> None:
 
 def test_depth_nonfinite_zeroed(caplog: pytest.LogCaptureFixture) -> None:
     d = np.array([[1.0, np.nan]], np.float32)
-    with caplog.at_level(logging.WARNING, logger="affcorrs.io"):
+    with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_depth(d, None)
     np.testing.assert_array_equal(out, [[1.0, 0.0]])
     assert "non-finite" in caplog.text
@@ -497,7 +489,7 @@ def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
 
     fifo = tmp_path / "image.png"
     os.mkfifo(fifo)
-    code = ("import sys\nfrom affcorrs.io import load_image\nfrom affcorrs.errors import InputError\n"
+    code = ("import sys\nfrom affcorrs.inputs import load_image\nfrom affcorrs.errors import InputError\n"
             "try:\n    load_image(sys.argv[1])\nexcept InputError as e:\n    print(e.message)\n")
     r = subprocess.run([sys.executable, "-c", code, str(fifo)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "is a FIFO (named pipe), not a regular file" in r.stdout, r
@@ -516,7 +508,7 @@ def test_device_and_symlink_to_device_refused(tmp_path: Path) -> None:
 def test_read_file_caps_bytes_and_confines(tmp_path: Path) -> None:
     import os
 
-    from affcorrs.io import read_file
+    from affcorrs.inputs import read_file
 
     (tmp_path / "root").mkdir()
     f = tmp_path / "root" / "a.bin"
@@ -541,7 +533,7 @@ def test_read_file_caps_bytes_and_confines(tmp_path: Path) -> None:
 def test_read_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import time
 
-    import affcorrs.io as aio
+    import affcorrs.inputs as aio
 
     f = tmp_path / "a.png"
     Image.fromarray(_rgb()).save(f)
