@@ -46,15 +46,16 @@ def add_backbone_arg(p: argparse.ArgumentParser) -> None:
                         "reachable hub), else the offline backbone docs/backbones.md recommends")
 
 
-def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True) -> None:
+def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True,
+                   weights_help: str | None = None) -> None:
     """The model options every model-loading command shares: ``--backbone`` (unless the command
     has its own default), ``--weights``, ``--config``, ``--device`` and ``--no-crf``
     (:func:`config_from_args` folds the last two into the config)."""
     if backbone:
         add_backbone_arg(p)
     p.add_argument("--weights", metavar="FILE",
-                   help="local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
-                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
+                   help=weights_help or "local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
+                                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
     p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     if crf:

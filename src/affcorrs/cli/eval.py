@@ -7,7 +7,7 @@ import logging
 import math
 from typing import Any
 
-from .args import add_backbone_arg, resolve_backbone
+from .args import add_model_args, config_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 
@@ -31,12 +31,8 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
                     "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
                     "--out resumes (settings must match).")
     u.add_argument("--split", required=True, choices=SPLITS, help="intra-class or inter-class pairs")
-    add_backbone_arg(u)
-    u.add_argument("--weights", metavar="FILE",
-                   help="weights file, or `random` (explicit random init: numbers say nothing about accuracy); "
-                        "default $AFFCORRS_WEIGHTS, else the backbone's own source")
-    u.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults")
-    u.add_argument("--no-crf", action="store_true", help="threshold the scores instead of the dense CRF")
+    add_model_args(u, weights_help="weights file, or `random` (explicit random init: numbers say nothing about "
+                                   "accuracy); default $AFFCORRS_WEIGHTS, else the backbone's own source")
     u.add_argument("--target-mask", choices=TARGET_MASKS, default="saliency",
                    help="target foreground: the backbone's own (saliency; depth/image fallback for backbones "
                         "without saliency) or the dataset object mask (default saliency)")
@@ -61,7 +57,6 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     u.add_argument("--data", metavar="DIR", help=f"UMD_i folder (default ${ENV_VAR} or ../shared/data/UMD_i)")
     u.add_argument("--compare", nargs="+", default=[], metavar="DIR",
                    help="other `affcorrs eval umdi` output folders to add as rows of report.md")
-    u.add_argument("--device", default="cpu", help="torch device (default cpu)")
     u.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it exists)")
     u.set_defaults(func=cmd_eval_umdi)
     return e
@@ -69,14 +64,11 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
 
 def cmd_eval_umdi(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the headline numbers.  Returns the exit code."""
-    from ..config import read_config_file
     from ..eval.harness import run_umdi
 
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(),
                                                     logging.INFO))
-    cfg = read_config_file(args.config) if args.config else {}
-    if args.no_crf:
-        cfg = {**cfg, "crf": False}
+    cfg = config_from_args(args)
     s = run_umdi(args.out, args.split, data_root=args.data, method=args.method, variant=args.variant,
                  backbone=resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, target_mask=args.target_mask,
                  limit=args.limit, workers=args.workers, device=args.device, footprint=args.nn_footprint,
