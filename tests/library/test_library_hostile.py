@@ -365,3 +365,26 @@ def test_many_supports_round_trip_after_rebuild(lib):
     assert lib.names() == [f"m{i}" for i in range(4)]
     img, parts = make_scene(0)
     assert all(np.array_equal(lib.get(f"m{i}").load_image(), img) for i in range(4))
+
+
+def test_a_write_killed_before_its_commit_is_a_fixable_leftover(lib):
+    """A SIGKILL between the rename into entries/ and the index commit leaves a complete folder
+    still marked pending: --fix removes it; an intact folder without the marker is kept."""
+    import shutil
+
+    from affcorrs.library.store import PENDING
+
+    e = add_mug(lib)
+    assert not (e.path / PENDING).exists()  # removed once committed
+    killed = lib.entries_dir / "mug2.bbbbbbbbbbbb"
+    shutil.copytree(e.path, killed)
+    meta = json.loads((killed / "support.json").read_text())
+    (killed / "support.json").write_text(json.dumps({**meta, "name": "mug2"}))
+    (killed / PENDING).write_bytes(b"")
+    (p,) = lib.check()
+    assert p.entry == f"entries/{killed.name}" and p.fixable and "interrupted write" in p.message
+    # a lost index then: the committed entry is restored, the pending one is taken only for want of another
+    lib.db_path.unlink()
+    lib = Library(lib.root)
+    assert lib.rebuild_index()["added"] == ["mug", "mug2"]
+    assert not (killed / PENDING).exists() and lib.check() == []

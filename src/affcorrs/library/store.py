@@ -13,12 +13,16 @@ Layout of a library folder::
     cache/                     support features (:mod:`affcorrs.library.cache`)
     .staging/                  writes in progress
 
-A write builds the whole entry folder under ``.staging/``, renames it into ``entries/``
-and only then points the index at it in one transaction (``BEGIN IMMEDIATE``), so two
-writers serialise on the index and a killed writer leaves at most an unreferenced folder
-(``library check`` reports it, ``library check --fix`` removes it). Every file's sha256
-is recorded in ``support.json``; reading an entry checks them, so a tampered or broken
-entry raises :class:`LibraryError` naming it. No pickles anywhere.
+A write builds the whole entry folder under ``.staging/`` (with a ``.pending`` marker),
+renames it into ``entries/``, points the index at it in one transaction (``BEGIN
+IMMEDIATE``) and then drops the marker, so two writers serialise on the index and a killed
+writer leaves at most a folder still marked pending or an unused copy (``library check``
+reports it, ``library check --fix`` removes it). An intact unmarked folder that no index row
+uses is an entry the index lost: ``check --fix`` never deletes it, ``check --rebuild-index``
+restores it. Every file's sha256 is recorded in ``support.json`` and the sha256 of
+``support.json`` in the index; reading an entry checks them, so a tampered or broken entry
+raises :class:`LibraryError` naming it. Every folder the index names is checked to be one
+component directly under ``entries/`` before it is read or removed. No pickles anywhere.
 """
 
 from __future__ import annotations
@@ -72,6 +76,10 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _DIR = re.compile(r"(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]{0,63})\.[0-9a-f]{12}")
 #: the largest support.json / camera.json read
 MAX_META_BYTES = MAX_JSON_BYTES
+#: marker file of an entry folder whose write was not yet committed to the index: a folder that
+#: holds it and that no index row uses is the leftover of an interrupted write (``check --fix``
+#: removes it); an intact folder without it that no row uses is an entry the index lost
+PENDING = ".pending"
 #: part names the CLI's output files would collide with (``transfer``, ``skill``)
 RESERVED_PARTS = frozenset({"overlay", "result", "skills", "instances"})
 _SCHEMA = """
@@ -648,6 +656,7 @@ class Library:
                     meta = {**meta, "created": row[1] if row else now, "updated": now}
                     data = (json.dumps(meta, indent=2) + "\n").encode()
                     _write_synced(staging / "support.json", data)
+                    _write_synced(staging / PENDING, b"")  # until the index points here: an unfinished write
                     os.rename(staging, final)
                     con.execute("INSERT OR REPLACE INTO supports (name, dir, class, parts, created, updated, "
                                 "meta_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)",
@@ -665,6 +674,7 @@ class Library:
                                "check the library folder is writable and has free space") from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
+        (final / PENDING).unlink(missing_ok=True)  # committed: a killed writer left the marker at most
         if old is not None and old.name != dirname:
             shutil.rmtree(old, ignore_errors=True)
         log.info("library: %s support %r (%s)", "replaced" if old else "added", name, dirname)
@@ -823,10 +833,21 @@ class Library:
                 problems.append(Problem(name, exc.message.replace(f"library entry {name!r}: ", ""), rebuild=True))
         used = {d for d, _ in rows.values() if isinstance(d, str)}
         for p in sorted(self.entries_dir.iterdir()):
+            where = f"entries/{p.name}"
+            pending = not p.is_symlink() and (p / PENDING).is_file()
             if p.name in used:
+                if pending:  # a writer killed between its commit and removing the marker
+                    problems.append(Problem(where, "the marker of a finished write was left behind", fixable=True))
+                    if fix:
+                        (p / PENDING).unlink(missing_ok=True)
+                continue
+            if pending:
+                problems.append(Problem(where, "folder of an interrupted write (never committed to the index)",
+                                        fixable=True))
+                if fix:
+                    shutil.rmtree(p, ignore_errors=True)
                 continue
             e, why = self._inspect(p)
-            where = f"entries/{p.name}"
             if e is None:
                 problems.append(Problem(where, f"no index row uses it and it holds no intact support ({why}); "
                                                "move it out of the library or delete it"))
@@ -876,8 +897,10 @@ class Library:
         chosen: dict[str, tuple[SupportEntry, str]] = {}
         for name, cands in intact.items():
             indexed = [c for c in cands if c[0].path.name == (rows.get(name) or (None,))[0]]
-            chosen[name] = indexed[0] if indexed else max(cands, key=lambda c: (str(c[0].meta.get("updated")),
-                                                                              c[0].path.name))
+            # a folder still marked pending may never have been committed: it is taken only when
+            # no committed folder holds the name (an index lost together with a killed writer)
+            chosen[name] = indexed[0] if indexed else max(cands, key=lambda c: (
+                not (c[0].path / PENDING).is_file(), str(c[0].meta.get("updated")), c[0].path.name))
         with self._db() as con:
             con.execute(_SCHEMA)
             self._migrate(con)
@@ -890,6 +913,8 @@ class Library:
                             (name, e.path.name, e.cls, json.dumps(sorted(e.parts)), str(e.meta.get("created") or now),
                              str(e.meta.get("updated") or now), digest))
             con.execute("COMMIT")
+        for e, _ in chosen.values():
+            (e.path / PENDING).unlink(missing_ok=True)
         kept = sorted(n for n in chosen if n in rows and rows[n][0] == chosen[n][0].path.name)
         return {"kept": kept, "added": sorted(set(chosen) - set(kept)), "dropped": sorted(set(rows) - set(chosen))}
 
