@@ -17,7 +17,8 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     from ..config import VARIANTS
     from ..datasets.umdi import ENV_VAR, SPLITS
     from ..eval.baselines import FOOTPRINTS
-    from ..eval.harness import CALIBRATIONS, METHODS, TARGET_MASKS
+    from ..eval.methods import METHODS
+    from ..eval.settings import CALIBRATIONS, TARGET_MASKS
 
     e = sub.add_parser("eval", help="run a benchmark (UMD_i)",
                        description="Evaluate on a benchmark. `affcorrs eval umdi --help` for the UMD_i options.")

@@ -67,6 +67,7 @@ from .methods import METHODS, make_method
 from .metrics import summarize
 from .pairs import group_by_support, order_pairs, split_groups
 from .runner import PairRunner, cache_budget
+from .settings import TARGET_MASKS, EvalSettings, Fold
 from .store import (
     PAIRS_HEADER,
     EvalSettingsError,
@@ -79,83 +80,13 @@ from .store import (
     weights_id,
     write_text_atomic,
 )
-from .sweep import choose_threshold, sweep_grid, threshold_curves
+from .sweep import apply_sweep, sweep_grid, threshold_curves
 from .workers import run_workers
 
 __all__ = ["METHODS", "PAIRS_HEADER", "TARGET_MASKS", "EvalSettingsError", "PairRunner", "order_pairs",
            "read_pairs_csv", "run_umdi", "summarize", "sweep_grid", "threshold_curves"]
 
 log = logging.getLogger(__name__)
-
-TARGET_MASKS: tuple[str, ...] = ("saliency", "object")
-#: ``--calibration``: the stored constants, or refitted leave-one-class-out
-CALIBRATIONS: tuple[str, ...] = ("registry", "loco")
-@dataclass(frozen=True)
-class EvalSettings:
-    """One benchmark run's settings (what :func:`run_umdi` takes, validated).
-
-    Attributes:
-        split: ``intra`` or ``inter``.
-        method: one of :data:`METHODS`.
-        variant: ``full``, ``ptq-only`` or ``vqt-only`` (``affcorrs`` only).
-        backbone, weights: as for ``AffCorrs.from_pretrained``.
-        config: user overrides (a mapping, e.g. a read ``--config`` file plus ``crf: false``).
-        target_mask: ``saliency`` (the backbone's own foreground; depth / image fallback
-            for backbones without saliency) or ``object`` (the dataset object mask).
-        limit: only the first ``limit`` pairs of :func:`order_pairs`.
-        workers: processes (1 = in this process).
-        device: torch device.
-        footprint: nearest-neighbour patch -> pixel mapping (:mod:`baselines`).
-        calibration: ``registry`` (the backbone's stored constants: for a calibrated backbone
-            in-sample figures) or ``loco`` (each target class's constants refitted on the
-            backbone's calibration grid, leave-one-class-out: held-out figures).
-        depth: False: RGB only (no depth cue, the image-only foreground; the paper's inputs).
-    """
-
-    split: str
-    method: str = "affcorrs"
-    variant: str = "full"
-    backbone: str = "dino_vits8"
-    weights: str | None = None
-    config: Mapping[str, Any] = field(default_factory=dict)
-    target_mask: str = "saliency"
-    limit: int | None = None
-    workers: int = 1
-    device: str = "cpu"
-    footprint: str = "cell"
-    calibration: str = "registry"
-    depth: bool = True
-
-    def __post_init__(self) -> None:
-        def need(ok: bool, msg: str, hint: str | None = None) -> None:
-            if not ok:
-                raise InputError(msg, hint)
-
-        need(self.split in umdi.SPLITS, f"unknown split {self.split!r}", f"choose one of {', '.join(umdi.SPLITS)}")
-        need(self.method in METHODS, f"unknown method {self.method!r}", f"choose one of {', '.join(METHODS)}")
-        need(self.target_mask in TARGET_MASKS, f"unknown target mask mode {self.target_mask!r}",
-             f"choose one of {', '.join(TARGET_MASKS)}")
-        need(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
-        need(self.limit is None or self.limit >= 1, f"--limit must be >= 1, got {self.limit}")
-        need(self.calibration in CALIBRATIONS, f"unknown calibration mode {self.calibration!r}",
-             f"choose one of {', '.join(CALIBRATIONS)}")
-        make_method(self.method, self.footprint)  # checks the footprint
-
-
-@dataclass(frozen=True)
-class Fold:
-    """Held-out constants (``--calibration loco``) shared by some target classes.
-
-    Attributes:
-        classes: the target classes whose pairs run under them.
-        values: the refitted Config values (keys of the calibration grid).
-        cfg: the run's config with ``values`` applied.
-    """
-
-    classes: tuple[str, ...]
-    values: Mapping[str, Any]
-    cfg: Any
-
 
 @dataclass
 class _Run:
@@ -272,7 +203,7 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
     # ---- results
     sweep_info = None
     if grid is not None:
-        rows, sweep_info = _apply_sweep(rows, grid, run.cfg)
+        rows, sweep_info = apply_sweep(rows, grid, run.cfg)
         write_text_atomic(pairs_path, ",".join(PAIRS_HEADER) + "\n" + "".join(format_row(r) + "\n" for r in rows))
     per, mean = summarize(rows)
     notes = read_jsonl(notes_path, ("note",)) if notes_path.is_file() else []
@@ -481,30 +412,6 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
                         done / max(el, 1e-9), _hms(el), _hms(eta))
     if runner is not None:
         stats.add(runner.timer.stages, runner.counts, runner.fg_sources)
-
-
-def _apply_sweep(recs: list[dict[str, Any]], grid: np.ndarray, cfg: Any) -> tuple[list[dict[str, Any]], dict]:
-    """The rows at the swept threshold that maximises the mean IoU, and the sweep's record."""
-    best, mean_curve = choose_threshold(recs, grid)
-    rows = [{"support": r["support"], "target": r["target"], "affordance": r["affordance"],
-             "iou": float(r["iou_curve"][best]), "fw": float(r["fw_curve"][best]),
-             "seconds": float(r["seconds"])} for r in recs]
-    kq_kt = cfg.n_query_clusters / cfg.n_target_clusters
-    info = {
-        "threshold": float(grid[best]),
-        "threshold_over_KQ_KT": float(grid[best] / kq_kt),
-        "grid": [float(v) for v in grid],
-        "mean_iou_curve": [float(v) for v in mean_curve],
-        "mode": "threshold (scores > t, no CRF)",
-        "selected_by": "mean over affordances of the per-affordance mean IoU",
-        "note": "the threshold was swept and chosen on the reported pairs themselves, as in the "
-                "paper's Appendix A (an optimistic, oracle choice)",
-        "at_grid_edge": bool(best in (0, len(grid) - 1)),
-    }
-    if info["at_grid_edge"]:
-        log.warning("the best swept threshold %g lies at the edge of the grid; the optimum may lie outside it",
-                    grid[best])
-    return rows, info
 
 
 def _hms(s: float) -> str:

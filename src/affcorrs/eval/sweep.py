@@ -9,6 +9,7 @@ these results are optimistic and are labelled so.
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -18,7 +19,9 @@ import numpy as np
 from ..config import Config
 from . import metrics
 
-__all__ = ["choose_threshold", "sweep_grid", "threshold_curves"]
+__all__ = ["apply_sweep", "choose_threshold", "sweep_grid", "threshold_curves"]
+
+log = logging.getLogger(__name__)
 
 
 def sweep_grid(variant: str, cfg: Config) -> np.ndarray:
@@ -87,3 +90,27 @@ def choose_threshold(recs: Sequence[Mapping[str, Any]], grid: np.ndarray) -> tup
     curves = [np.asarray(v, dtype=np.float64).mean(0) for v in by_aff.values()]
     mean_curve = np.mean(curves, axis=0) if curves else np.zeros(len(grid))
     return int(np.argmax(mean_curve)), mean_curve
+
+
+def apply_sweep(recs: list[dict[str, Any]], grid: np.ndarray, cfg: Any) -> tuple[list[dict[str, Any]], dict]:
+    """The rows at the swept threshold that maximises the mean IoU, and the sweep's record."""
+    best, mean_curve = choose_threshold(recs, grid)
+    rows = [{"support": r["support"], "target": r["target"], "affordance": r["affordance"],
+             "iou": float(r["iou_curve"][best]), "fw": float(r["fw_curve"][best]),
+             "seconds": float(r["seconds"])} for r in recs]
+    kq_kt = cfg.n_query_clusters / cfg.n_target_clusters
+    info = {
+        "threshold": float(grid[best]),
+        "threshold_over_KQ_KT": float(grid[best] / kq_kt),
+        "grid": [float(v) for v in grid],
+        "mean_iou_curve": [float(v) for v in mean_curve],
+        "mode": "threshold (scores > t, no CRF)",
+        "selected_by": "mean over affordances of the per-affordance mean IoU",
+        "note": "the threshold was swept and chosen on the reported pairs themselves, as in the "
+                "paper's Appendix A (an optimistic, oracle choice)",
+        "at_grid_edge": bool(best in (0, len(grid) - 1)),
+    }
+    if info["at_grid_edge"]:
+        log.warning("the best swept threshold %g lies at the edge of the grid; the optimum may lie outside it",
+                    grid[best])
+    return rows, info
