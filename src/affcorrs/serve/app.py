@@ -1,4 +1,5 @@
-"""The HTTP service: one process holding the model, the library, the JSON API and the UI.
+"""The HTTP service: one process holding the model, the library, the JSON API and the UI
+(request bodies in :mod:`~affcorrs.serve.schemas`, their decoding in :mod:`~affcorrs.serve.codec`).
 
 Endpoints (JSON; images and masks travel as base64 PNG/JPEG, masks also as COCO RLE):
 
@@ -38,9 +39,7 @@ on the event loop) answers while a transfer runs.
 from __future__ import annotations
 
 import base64
-import binascii
 import hmac
-import io as _io
 import logging
 import re
 import threading
@@ -49,7 +48,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, Optional, Union
+from typing import Any
 from urllib.parse import parse_qsl, unquote_plus, urlencode
 
 import numpy as np
@@ -57,15 +56,12 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
-from PIL import Image
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import HTTPConnection
 
 from .. import backbones as _b
 from .. import rle as _rle
 from ..errors import AffCorrsError, ConfigError, InputError
-from ..inputs import decode_image_bytes, load_depth, load_image, load_mask
 from ..library.cache import prepare_library_support
 from ..library.store import ExistsError, Library, NotFoundError, check_name, check_part_name
 from ..outputs import to_jsonable
@@ -74,12 +70,24 @@ from ..provenance import __version__
 from ..skills.camera import Camera, load_depth_m
 from ..skills.registry import bind, run_skill
 from ..viz import overlay
+from .codec import b64encode, decode_depth, decode_image, decode_mask, heatmap, png_b64
+from .schemas import (
+    RLE,
+    BackboneOut,
+    ErrorBody,
+    PartOut,
+    ScoreArray,
+    SupportIn,
+    SupportList,
+    SupportOut,
+    TransferRequest,
+    TransferResponse,
+)
 
 log = logging.getLogger(__name__)
 
 __all__ = ["LOOPBACK_HOSTS", "ServiceSettings", "create_app", "install_log_redaction"]
 
-MIN_SIDE = 16  # px: smaller images cannot hold one patch at any load size
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")  # the Host names answered by default
 MIN_TOKEN_CHARS = 16  # shorter tokens are refused (guessable)
 TOKEN_COOKIE = "affcorrs_token"  # the cookie the UI link /?token=T sets
@@ -181,191 +189,6 @@ def allowed_host_name(value: str) -> str:
         raise ConfigError(f"allowed host {value!r} is not a host name or address"[:300],
                           "give a name such as myhost.lan or an address such as 192.168.1.5 (--allow-host NAME)")
     return name
-
-
-# --------------------------------------------------------------------------- schemas
-
-
-class ErrorBody(BaseModel):
-    error: str = Field(description="what is wrong, naming the input")
-    hint: Optional[str] = Field(None, description="how to fix it")
-
-
-class RLE(BaseModel):
-    """A COCO run-length encoding (column-major, zeros first)."""
-
-    size: list[int] = Field(description="[H, W]")
-    counts: Union[str, list[int]]
-
-
-MaskIn = Union[str, RLE]
-
-
-class CameraIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    depth_scale: float = 0.001
-    pose: Optional[list[list[float]]] = Field(None, description="4 x 4 camera-to-world, world z up")
-
-
-class InlineSupport(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    image: str = Field(description="base64 PNG/JPEG (a data: URL prefix is allowed)")
-    parts: dict[str, MaskIn] = Field(description="part name -> mask (base64 PNG, white = part, or COCO RLE)")
-    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth in mm")
-    skills: dict[str, str] = Field(default_factory=dict, description="part -> skill overrides (grasp, contain, none)")
-
-
-class TransferRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    support: Union[str, InlineSupport] = Field(description="a library support's name, or an inline support")
-    target: str = Field(description="base64 PNG/JPEG target image")
-    target_mask: Optional[MaskIn] = Field(None, description="target foreground (default: saliency / image foreground)")
-    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth of the target (mm, or units of "
-                                                   "camera.depth_scale); with camera, the parts' skills run")
-    camera: Optional[CameraIn] = None
-    mask_format: Literal["png", "rle"] = "png"
-    scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")
-    overlay: bool = Field(True, description="return an overlay PNG of the parts on the target")
-
-
-class ScoreArray(BaseModel):
-    shape: list[int]
-    dtype: Literal["float32"] = "float32"
-    data: str = Field(description="base64 of the little-endian float32 values, row-major")
-
-
-class PartOut(BaseModel):
-    fraction: float = Field(description="fraction of the target's pixels in the mask")
-    mask_png: Optional[str] = None
-    rle: Optional[RLE] = None
-    score_max: Optional[float] = None
-    heatmap_png: Optional[str] = Field(None, description="score map / score_max, colour-mapped (RGB PNG)")
-    scores: Optional[ScoreArray] = None
-    skill: Optional[str] = None
-    skill_output: Optional[dict[str, Any]] = None
-    skill_error: Optional[str] = None
-
-
-class TransferResponse(BaseModel):
-    support: str
-    size: list[int] = Field(description="[H, W] of the target")
-    parts: dict[str, PartOut]
-    overlay_png: Optional[str] = None
-    background_energy: float
-    seconds: dict[str, float]
-    provenance: dict[str, Any]
-
-
-class SupportIn(BaseModel):
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
-    name: str
-    image: str = Field(description="base64 PNG/JPEG")
-    parts: dict[str, MaskIn]
-    class_: Optional[str] = Field(None, alias="class")
-    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth in mm")
-    camera: Optional[CameraIn] = None
-    skills: dict[str, str] = Field(default_factory=dict)
-    keypoints: list[list[float]] = Field(default_factory=list)
-    notes: str = ""
-    replace: bool = False
-
-
-class SupportOut(BaseModel):
-    model_config = ConfigDict(populate_by_name=True)
-    name: str
-    class_: Optional[str] = Field(None, alias="class")
-    parts: dict[str, Optional[str]] = Field(description="part -> bound skill")
-    size: list[int]
-    has_depth: bool
-    has_camera: bool
-    keypoints: list[list[float]]
-    notes: str
-    created: Optional[str]
-    updated: Optional[str]
-
-
-class SupportList(BaseModel):
-    supports: list[SupportOut]
-
-
-class BackboneOut(BaseModel):
-    name: str
-    description: str
-    has_saliency: bool
-    loaded: bool
-
-
-# --------------------------------------------------------------------------- decoding
-
-
-def b64decode(text: str, what: str) -> bytes:
-    """Bytes of a base64 string (a ``data:...;base64,`` prefix is dropped)."""
-    if text.startswith("data:"):
-        text = text.split(",", 1)[-1]
-    try:
-        return base64.b64decode(text.strip(), validate=True)
-    except (binascii.Error, ValueError):
-        raise InputError(f"{what} is not valid base64", f"send {what} as base64 PNG/JPEG bytes") from None
-
-
-def b64encode(data: bytes) -> str:
-    return base64.b64encode(data).decode("ascii")
-
-
-def png_b64(arr: np.ndarray) -> str:
-    buf = _io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(arr)).save(buf, format="PNG")
-    return b64encode(buf.getvalue())
-
-
-def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W, 3)`` uint8 from base64 (:func:`affcorrs.inputs.decode_image_bytes`: the pixel count
-    is checked on the header, before decoding)."""
-    img = load_image(decode_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
-    h, w = img.shape[:2]
-    if min(h, w) < MIN_SIDE or max(h, w) > 20 * min(h, w):
-        raise InputError(f"{what} is {w}x{h} px", f"send an image at least {MIN_SIDE} px on each side "
-                                                  "and no more than 20 times longer than wide")
-    return img
-
-
-def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W)`` bool from base64 PNG or a COCO RLE of the image's size."""
-    if isinstance(m, RLE):
-        size = list(m.size)
-        if size != [shape[0], shape[1]]:
-            shown = repr(size) if len(size) <= 4 else f"a list of {len(size)} numbers"
-            raise InputError(f"{what} RLE size is {shown[:100]}, the image is [{shape[0]}, {shape[1]}]",
-                             "encode the mask at the image's size")
-        try:
-            return _rle.decode(m.model_dump(), max_pixels=max_pixels)
-        except InputError as exc:
-            raise InputError(f"{what}: {exc.message}", exc.hint) from None
-    return load_mask(decode_image_bytes(b64decode(m, what), what, max_pixels), shape, name=what)
-
-
-def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W)`` raw depth (uint16 / int32 units; mm for a 16-bit PNG), checked."""
-    img = decode_image_bytes(b64decode(text, what), what, max_pixels)
-    if not img.mode.startswith("I"):
-        raise InputError(f"{what} is an {img.mode} image, not 16-bit depth", "send a 16-bit PNG (millimetres)")
-    raw = np.asarray(img)
-    load_depth(raw.astype(np.int32), shape, name=what)  # validates size and values
-    return raw
-
-
-def heatmap(scores: np.ndarray) -> tuple[np.ndarray, float]:
-    """``(H, W, 3)`` uint8 'inferno' colour map of ``scores / max`` and the max."""
-    from matplotlib import colormaps  # ~0.1 s: on the first heatmap, not at start-up
-
-    mx = float(scores.max()) if scores.size else 0.0
-    norm = scores / mx if mx > 0 else np.zeros_like(scores)
-    rgb = colormaps["inferno"](np.clip(norm, 0, 1))[..., :3]
-    return (rgb * 255 + 0.5).astype(np.uint8), mx
 
 
 # --------------------------------------------------------------------------- the app
