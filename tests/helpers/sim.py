@@ -6,9 +6,9 @@ import pytest
 
 
 def sim_world():
-    """A fresh :class:`affcorrs.sim.scenes.SimWorld` (skips when PyBullet is missing)."""
+    """A fresh :class:`affcorrs.sim.worlds.SimWorld` (skips when PyBullet is missing)."""
     pytest.importorskip("pybullet")
-    from affcorrs.sim.scenes import SimWorld
+    from affcorrs.sim.worlds import SimWorld
 
     return SimWorld.create()
 
@@ -18,7 +18,7 @@ def easy_scene(skill: str):
     import numpy as np
 
     from affcorrs.sim.objects import sample_object
-    from affcorrs.sim.scenes import SUPPORT_CLASS, Placed, SceneSpec
+    from affcorrs.sim.worlds import SUPPORT_CLASS, Placed, SceneSpec
 
     spec = sample_object(SUPPORT_CLASS[skill], np.random.default_rng(3))
     return SceneSpec(skill, "single", [0], [Placed(spec, (0.5, 0.0), 0.3, "target")], (0.7, 0.7, 0.7), 1, "intra")

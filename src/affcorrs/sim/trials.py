@@ -1,6 +1,6 @@
 """Trials: perceive (affcorrs | whole-object | oracle), execute the skills on the Panda, judge.
 
-One trial = one seeded scene (:func:`affcorrs.sim.scenes.sample_scene`), one rendered RGB-D
+One trial = one seeded scene (:func:`affcorrs.sim.worlds.sample_scene`), one rendered RGB-D
 view, one :class:`affcorrs.skills.scenes.SceneResult` from the method, the accepted objects executed
 in its order, and the paper's success rule (:func:`judge`).  The three methods differ only in
 the masks the same skills act on:
@@ -45,7 +45,7 @@ from ..skills.scenes import (
 from .camera import DEFAULT_CAMERA, Render, SimCamera
 from .objects import AFFORDANCE_PART
 from .robot import Panda
-from .scenes import SceneSpec, SimWorld, sample_scene, support_scene
+from .worlds import SceneSpec, SimWorld, sample_scene, support_scene
 
 __all__ = ["METHODS", "SimContext", "TrialResult", "execute_contain", "execute_grasp", "judge", "perceive", "prepare_support", "run_trial"]
 

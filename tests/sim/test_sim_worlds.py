@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from affcorrs.sim.objects import AFFORDANCE_PART, KINDS, footprint, sample_object
-from affcorrs.sim.scenes import _corners, rects_touch, sample_scene
+from affcorrs.sim.worlds import _corners, rects_touch, sample_scene
 from helpers.sim import sim_world
 
 
@@ -59,7 +59,7 @@ def test_tool_handles_fit_the_gripper():
 
 def test_labelled_parts_render_into_the_segmentation():
     from affcorrs.sim.camera import DEFAULT_CAMERA
-    from affcorrs.sim.scenes import Placed, SceneSpec
+    from affcorrs.sim.worlds import Placed, SceneSpec
 
     rng = np.random.default_rng(2)
     placed, xs = [], [0.36, 0.5, 0.64]
