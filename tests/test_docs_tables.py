@@ -1,0 +1,33 @@
+"""The tables of README.md and docs/ equal their rendering from docs/results/ (bench/tables.py)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _tables():
+    spec = importlib.util.spec_from_file_location("bench_tables", ROOT / "bench" / "tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_marked_table_is_as_rendered():
+    t = _tables()
+    marked = 0
+    for doc in t.documents():
+        text = doc.read_text(encoding="utf-8")
+        marked += text.count("<!-- table: ")
+        assert t.render(text) == text, f"{doc.relative_to(ROOT)}: a table differs from docs/results (run bench/tables.py)"
+    assert marked >= 1
+
+
+def test_render_replaces_only_the_marked_block(tmp_path):
+    t = _tables()
+    text = "before\n<!-- table: umdi_vgg16_hed_in_sample -->\nstale\n<!-- /table -->\nafter\n"
+    out = t.render(text)
+    assert out.startswith("before\n<!-- table: umdi_vgg16_hed_in_sample -->\n| split |")
+    assert out.endswith("<!-- /table -->\nafter\n") and "stale" not in out
