@@ -62,9 +62,39 @@ def umdi_vgg16_hed_in_sample(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+_CELLS = (("grasp", "single"), ("grasp", "multiple"), ("contain", "single"), ("contain", "multiple"))
+_METHOD = {"affcorrs": "AffCorrs", "whole-object": "whole-object", "oracle": "oracle (ground-truth part masks)"}
+
+
+def sim_seed0_10_trials(results: Path) -> str:
+    """The simulator's default table (``affcorrs sim table --trials 10 --seed 0``): each method's
+    rate (successes / trials) [95% Wilson interval] per cell, from the table.json it wrote."""
+    t = _load("sim_table_seed0_10_trials.json")
+    lines = ["| Method | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
+             "| --- | --- | --- | --- | --- |"]
+    methods = list(dict.fromkeys(s["method"] for s in t["summaries"]))
+    for m in methods:
+        by = {(s["skill"], s["setting"]): s for s in t["summaries"] if s["method"] == m}
+        any_s = next(iter(by.values()))
+        name = _METHOD.get(m, m) + (f" (`{any_s['backbone']}`)" if any_s.get("backbone") else "")
+        cells = []
+        for c in _CELLS:
+            s = by.get(c)
+            cells.append("-" if s is None else
+                         f"{s['rate']:.2f} ({s['successes']}/{s['trials']}) [{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}]")
+        lines.append(f"| sim, {any_s['trials']} trials: {name} | " + " | ".join(cells) + " |")
+    prov = next((s.get("provenance") for s in t["summaries"] if s.get("provenance")), None) or {}
+    rule = (prov.get("scene_config") or {}).get("object_rule")
+    lines.append("")
+    lines.append(f"Seed {t['summaries'][0]['seed']}, object rule `{rule}`; the whole table took "
+                 f"{float(t['seconds']) / 60:.1f} min. File: `docs/results/sim_table_seed0_10_trials.json`.")
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
+    "sim_seed0_10_trials": sim_seed0_10_trials,
 }
 
 
