@@ -34,7 +34,7 @@ import numpy as np
 
 from ..config import DESCRIBE_KEYS
 from ..datasets import umdi
-from ..features import color_cue, relief_embedding, with_cues
+from ..features import ImageFeatures, color_cue, relief_embedding, with_cues
 from ..library.cache import cache_key, key_material, load_features, save_features
 from ..matching import affinity, query_probability, votes
 from ..outputs import save_json
@@ -56,7 +56,7 @@ BG_KEY = "background_factor"
 CUE_KEYS = ("color_weight", "depth_weight")
 
 
-def score_grid(model: Any, feats: Mapping[str, Any], gts: Mapping[str, Mapping[str, np.ndarray]],
+def score_grid(model: AffCorrs, feats: Mapping[str, ImageFeatures], gts: Mapping[str, Mapping[str, np.ndarray]],
                fg: Mapping[str, np.ndarray | None], pairs: Sequence[umdi.Pair], tau_qts: Sequence[float],
                tau_trs: Sequence[float], bg_factors: Sequence[float]) -> np.ndarray:
     """IoU of every pair at every grid point, without the CRF.
@@ -203,7 +203,7 @@ def _grid_stages(grid: Mapping[str, Sequence[Any]]) -> tuple[list[dict], list[di
     return combos(backbone_keys), combos(cue_keys), combos(prepare_keys), bgs
 
 
-def _described(model: Any, sample: umdi.Sample, cache: Path | None) -> Any:
+def _described(model: AffCorrs, sample: umdi.Sample, cache: Path | None) -> ImageFeatures:
     """``model.describe`` of a sample's RGB, from / into ``cache`` (the library's feature cache,
     keyed by :func:`affcorrs.library.cache.key_material`)."""
     img = sample.load_rgb()
@@ -221,7 +221,7 @@ def _described(model: Any, sample: umdi.Sample, cache: Path | None) -> Any:
     return feats
 
 
-def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
+def run_grid(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
              pairs: Mapping[str, Sequence[umdi.Pair]], target_mask: str = "object",
              use_depth: bool = True, feature_cache: str | Path | None = None) -> GridResult:
     """Score every pair of ``pairs`` at every point of ``grid``, without the CRF.
@@ -302,7 +302,7 @@ def run_grid(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequ
                       {sp: list(ps) for sp, ps in pairs.items()}, time.perf_counter() - t0)
 
 
-def loco_folds(model: Any, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
+def loco_folds(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
                splits: Sequence[str], target_mask: str = "object", use_depth: bool = True,
                cache: str | Path | None = None, key: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Each target class's constants fitted leave-one-class-out on ``grid`` (:func:`run_grid`

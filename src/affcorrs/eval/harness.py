@@ -55,6 +55,7 @@ from tqdm import tqdm
 
 from .. import crf as _crf
 from ..backbones.weights import cache_root
+from ..config import Config
 from ..datasets import umdi
 from ..errors import AffCorrsError, InputError
 from ..foreground import foreground_constants
@@ -94,7 +95,7 @@ class _Run:
 
     cfg: Any
     grid: np.ndarray | None
-    model: Any
+    model: AffCorrs | None
     prov: dict[str, Any] | None
     samples: list[umdi.Sample]
     all_pairs: list[umdi.Pair]
@@ -305,7 +306,7 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
     return _Run(cfg, grid, model, prov, samples, all_pairs, pairs, settings, folds, loco)
 
 
-def _loco_folds(es: EvalSettings, model: Any, cfg: Any, samples: list[umdi.Sample], root: Path,
+def _loco_folds(es: EvalSettings, model: AffCorrs, cfg: Config, samples: list[umdi.Sample], root: Path,
                 user: Mapping[str, Any], prov: Mapping[str, Any] | None) -> tuple[list[Fold], dict[str, Any]]:
     """``--calibration loco``: each target class's constants refitted on the backbone's
     calibration grid without the pairs that involve that class (:func:`calibration.loco_folds`,

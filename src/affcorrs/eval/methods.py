@@ -27,7 +27,9 @@ import torch
 
 from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import InputError
+from ..features import ImageFeatures
 from ..pipeline import AffCorrs
+from ..records import Target
 from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
 
@@ -52,7 +54,7 @@ class TargetEntry:
     name: str
     size: tuple[int, int]
     gt: dict[str, np.ndarray]
-    target: Any = None
+    target: Target | None = None
     whole: np.ndarray | None = None
     fg_desc: torch.Tensor | None = None
     failure: str | None = None
@@ -97,10 +99,10 @@ class Method:
     def needs_model(self, target_mask: str) -> bool:
         return True
 
-    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         """Per-target data beyond the pipeline Target (called once per target)."""
 
-    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> whatever :meth:`predict` takes, and part -> why it could not be prepared."""
         return {}, {}
@@ -114,7 +116,7 @@ class Method:
 class AffCorrsMethod(Method):
     name = "affcorrs"
 
-    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """All parts in one call; on a refused part, part by part to isolate it.
 
@@ -166,7 +168,7 @@ class WholeObjectMethod(Method):
     def needs_model(self, target_mask: str) -> bool:
         return target_mask != "object"  # with object masks the dataset mask is the prediction
 
-    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         if obj is not None:
             entry.whole = baselines.whole_object_mask(obj)
         else:
@@ -188,7 +190,7 @@ class _PatchMarksMethod(Method):
     marked patch becomes pixels, :func:`baselines.marks_to_mask`)."""
 
     @staticmethod
-    def part_patches(feats: Any, masks: Mapping[str, np.ndarray]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    def part_patches(feats: ImageFeatures, masks: Mapping[str, np.ndarray]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         """Part -> its ``(N,)`` bool support patches, and part -> why it has none."""
         queries, notes = {}, {}
         for a, m in masks.items():
@@ -208,10 +210,10 @@ class _PatchMarksMethod(Method):
 class NearestNeighbourMethod(_PatchMarksMethod):
     name = "nearest-neighbour"
 
-    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground].to(torch.float16)
 
-    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         queries, notes = self.part_patches(feats, masks)
         return {a: feats.desc[q] for a, q in queries.items()}, notes
@@ -243,10 +245,10 @@ class CoPartMethod(_PatchMarksMethod):
     name = "copart"
     min_overlap = 0.5  # the paper's threshold
 
-    def target_extras(self, runner: Runner, entry: TargetEntry, feats: Any, obj: np.ndarray | None) -> None:
+    def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground]
 
-    def support_parts(self, runner: Runner, feats: Any, masks: Mapping[str, np.ndarray],
+    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
                       obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> ``(support foreground descriptors, query patches among them)``."""
         if obj is not None:

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..datasets import umdi
 from ..errors import InputError
+from ..pipeline import AffCorrs
 from . import metrics
 from .methods import Method, TargetEntry, Timer, make_method
 from .sweep import threshold_curves
@@ -45,7 +46,7 @@ class PairRunner:
     """
 
     def __init__(self, samples: Mapping[str, umdi.Sample], method: str, target_mask: str,
-                 model: Any = None, grid: np.ndarray | None = None, footprint: str = "cell",
+                 model: AffCorrs | None = None, grid: np.ndarray | None = None, footprint: str = "cell",
                  cache_bytes: int = DEFAULT_CACHE_BYTES, depth: bool = True) -> None:
         self.method = method if isinstance(method, Method) else make_method(method, footprint)
         if model is None and self.method.needs_model(target_mask):

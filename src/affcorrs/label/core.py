@@ -34,7 +34,9 @@ import torch
 from ..errors import AffCorrsError, InputError, WorkerSetupError
 from ..inputs import load_image
 from ..library import Library, prepare_library_support
+from ..library.store import SupportEntry
 from ..pipeline import AffCorrs
+from ..records import Support
 from ..rle import encode
 from .table import Row, run_key, write_mask_pngs
 
@@ -153,7 +155,8 @@ class Labeller:
             and the read is left behind on a helper thread. None waits for ever.
     """
 
-    def __init__(self, model: Any, supports: Mapping[str, tuple[Any, Any]], masks_dir: str | None = None,
+    def __init__(self, model: AffCorrs, supports: Mapping[str, tuple[Support, SupportEntry]],
+                 masks_dir: str | None = None,
                  image_root: str = "", read_timeout: float | None = DEFAULT_READ_TIMEOUT) -> None:
         self.model = model
         self.supports = {n: s for n, (s, _) in supports.items()}

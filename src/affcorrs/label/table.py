@@ -42,6 +42,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError, LabelSettingsError
+from ..library.store import SupportEntry
 from ..outputs import save_json, save_mask_png, write_bytes_atomic
 from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
 from ..rle import decode
@@ -104,7 +105,7 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
             "code": source_fingerprint()}  # the code on disk now (the workers about to start read it)
 
 
-def support_fingerprint(entry: Any) -> str:
+def support_fingerprint(entry: SupportEntry) -> str:
     """sha256 (16 hex digits) of what a library support contributes to its rows: the
     image, depth and part-mask file hashes and the keypoints (``entry``: SupportEntry)."""
     meta = entry.meta

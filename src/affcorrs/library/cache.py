@@ -24,8 +24,10 @@ import numpy as np
 from ..backbones.base import PatchGrid
 from ..config import DESCRIBE_KEYS
 from ..features import ImageFeatures
+from ..pipeline import AffCorrs
 from ..provenance import json_sha256
-from ..records import load_tensors, save_tensors
+from ..records import Support, load_tensors, save_tensors
+from .store import Library, SupportEntry
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +51,7 @@ def pixels_sha256(arr: np.ndarray) -> str:
     return h.hexdigest()
 
 
-def key_material(model: Any, image: np.ndarray, depth: np.ndarray | None = None,
+def key_material(model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None,
                  keypoints: bool = False) -> dict[str, Any] | None:
     """What the cache key of ``model.describe(image, depth=depth, keypoints=keypoints)`` hashes,
     or None when the model's weights have no sha256 (random init: never cached).
@@ -81,7 +83,7 @@ def cache_key(material: dict[str, Any]) -> str:
     return json_sha256(material)
 
 
-def save_features(path: Path, feats: Any, material: dict[str, Any]) -> None:
+def save_features(path: Path, feats: ImageFeatures, material: dict[str, Any]) -> None:
     """Write ``feats``' tensors and grid, with the key ``material``, as one safetensors file (atomic)."""
     tensors = {"desc": feats.desc}
     if feats.saliency is not None:
@@ -97,7 +99,7 @@ def save_features(path: Path, feats: Any, material: dict[str, Any]) -> None:
     save_tensors(path, tensors, meta)
 
 
-def load_features(path: Path, material: dict[str, Any], image: Any, model: Any) -> Any | None:
+def load_features(path: Path, material: dict[str, Any], image: np.ndarray, model: AffCorrs) -> ImageFeatures | None:
     """The cached ImageFeatures, or None when the file is unreadable or for another key."""
     try:
         tensors, meta = load_tensors(path)
@@ -120,7 +122,8 @@ def load_features(path: Path, material: dict[str, Any], image: Any, model: Any) 
         return None
 
 
-def support_features(library: Any, model: Any, entry: Any, keypoints: bool = False, use_cache: bool = True) -> Any:
+def support_features(library: Library, model: AffCorrs, entry: SupportEntry, keypoints: bool = False,
+                     use_cache: bool = True) -> ImageFeatures:
     """The ImageFeatures of a library support for ``model``, from the cache when it has them.
 
     Args:
@@ -153,7 +156,8 @@ def support_features(library: Any, model: Any, entry: Any, keypoints: bool = Fal
     return feats
 
 
-def prepare_library_support(library: Any, model: Any, name: str, use_cache: bool = True) -> tuple[Any, Any]:
+def prepare_library_support(library: Library, model: AffCorrs, name: str,
+                            use_cache: bool = True) -> tuple[Support, SupportEntry]:
     """``(Support, SupportEntry)`` for the library support ``name``: its masks, depth and
     keypoints, and its features from the cache (``model.prepare_support`` skips the backbone
     pass on a hit)."""
