@@ -56,3 +56,15 @@ def test_labelling_run_key_sees_code_changed_on_disk(tmp_path, monkeypatch):
     assert k1["code"] != k2["code"] and {k: v for k, v in k1.items() if k != "code"} == \
         {k: v for k, v in k2.items() if k != "code"}
     provenance.code_fingerprint.cache_clear()
+
+
+def test_array_sha256_is_shape_dtype_and_bytes():
+    import numpy as np
+
+    a = np.arange(24, dtype=np.uint16).reshape(4, 6)
+    assert provenance.array_sha256(a) == hashlib.sha256(b"(4, 6)|<u2|" + a.tobytes()).hexdigest()
+    view = a[:, ::2]  # not contiguous: hashed as its C-order copy
+    assert provenance.array_sha256(view) == provenance.array_sha256(np.ascontiguousarray(view))
+    assert provenance.array_sha256(a.reshape(6, 4)) != provenance.array_sha256(a)  # the shape counts
+    assert provenance.array_sha256(a.astype(np.int16)) != provenance.array_sha256(a)  # so does the dtype
+    assert provenance.array_sha256(np.zeros((0, 3), bool)) == hashlib.sha256(b"(0, 3)||b1|").hexdigest()

@@ -19,7 +19,6 @@ content (an image prepared as a support and as a target is segmented once).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections import OrderedDict
 from typing import NamedTuple
@@ -28,6 +27,7 @@ import cv2
 import numpy as np
 
 from affcorrs.errors import InputError
+from affcorrs.provenance import array_sha256
 
 log = logging.getLogger(__name__)
 
@@ -601,14 +601,7 @@ def pixel_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, *, seed: 
     """
     a = _check_rgb(rgb)
     d = None if depth is None else _check_depth(depth)
-    h = hashlib.blake2b(digest_size=16)
-    for arr in (a, d):
-        if arr is not None:
-            arr = np.ascontiguousarray(arr)
-            h.update(repr((arr.shape, arr.dtype.str)).encode())
-            h.update(arr.data.cast("B"))  # arr.data: memoryview(arr), typed as one
-        h.update(b"|")
-    key = (h.digest(), int(seed))
+    key = (array_sha256(a), None if d is None else array_sha256(d), int(seed))
     hit = _FOREGROUNDS.get(key)
     if hit is not None:
         _FOREGROUNDS.move_to_end(key)
@@ -624,7 +617,7 @@ def pixel_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, *, seed: 
 
 #: bytes of masks :func:`pixel_foreground` keeps (about 1400 UMD_i-sized or 200 VGA masks)
 FOREGROUND_CACHE_BYTES = 64 << 20
-_FOREGROUNDS: OrderedDict[tuple[bytes, int], tuple[np.ndarray, str]] = OrderedDict()
+_FOREGROUNDS: OrderedDict[tuple[str, str | None, int], tuple[np.ndarray, str]] = OrderedDict()
 
 
 def foreground_constants() -> dict[str, dict[str, object]]:

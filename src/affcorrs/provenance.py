@@ -13,7 +13,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-__all__ = ["__version__", "canonical_json", "code_fingerprint", "json_sha256", "source_fingerprint", "weights_id"]
+import numpy as np
+
+__all__ = ["__version__", "array_sha256", "canonical_json", "code_fingerprint", "json_sha256", "source_fingerprint", "weights_id"]
 
 #: affcorrs' version (re-exported as ``affcorrs.__version__``)
 __version__ = "0.1.0"
@@ -50,6 +52,15 @@ def weights_id(w: Mapping[str, Any] | None) -> dict[str, Any] | None:
     if w is None:
         return None
     return {"sha256": w.get("sha256"), "pretrained": w.get("pretrained"), "source": w.get("source")}
+
+
+def array_sha256(arr: np.ndarray) -> str:
+    """Hex sha256 of an array's shape, dtype and C-order bytes: the identity of its content
+    (an image's pixels), the same in every process."""
+    a = np.ascontiguousarray(arr)
+    h = hashlib.sha256(f"{a.shape}|{a.dtype.str}|".encode())
+    h.update(a.reshape(-1).view(np.uint8).data)  # the buffer itself as bytes, no copy (empty arrays too)
+    return h.hexdigest()
 
 
 def canonical_json(obj: Any, default: Callable[[Any], Any] | None = None) -> bytes:

@@ -13,7 +13,6 @@ weights file or image never reuses a stale cache; random weights (no sha256) are
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -25,7 +24,7 @@ from ..backbones.base import PatchGrid
 from ..config import DESCRIBE_KEYS
 from ..features import ImageFeatures
 from ..pipeline import AffCorrs
-from ..provenance import json_sha256
+from ..provenance import array_sha256, json_sha256
 from ..records import Support, load_tensors, save_tensors
 from .store import Library, SupportEntry
 
@@ -41,14 +40,6 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, tuple):
         return [_jsonable(x) for x in v]
     return v
-
-
-def pixels_sha256(arr: np.ndarray) -> str:
-    """Hex sha256 of an array's shape, dtype and C-order bytes: the identity of an image's pixels."""
-    a = np.ascontiguousarray(arr)
-    h = hashlib.sha256(f"{a.shape}|{a.dtype.str}|".encode())
-    h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def key_material(model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None,
@@ -72,8 +63,8 @@ def key_material(model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = 
         "backbone": model.backbone_name,
         "weights_sha256": sha,
         "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
-        "image_sha256": pixels_sha256(image),
-        "depth_sha256": pixels_sha256(depth) if cfg.depth_weight > 0 and depth is not None else None,
+        "image_sha256": array_sha256(image),
+        "depth_sha256": array_sha256(depth) if cfg.depth_weight > 0 and depth is not None else None,
         "keypoints": bool(keypoints),
     }
 
