@@ -399,16 +399,12 @@ class Library:
         except OSError as exc:
             raise LibraryError(f"cannot create the library folder {self.root} ({exc})",
                                f"pass --library DIR (or set ${ENV_VAR}) to a writable folder") from None
-        #: the index's damage found on opening (None: readable); every call that needs the index
-        #: then raises it, and ``check`` / ``rebuild_index`` work from the entries
-        self.index_error: LibraryError | None = None
         try:
             with self._db() as con:
                 con.execute(_SCHEMA)
                 self._migrate(con)
-        except LibraryError as exc:
-            self.index_error = exc
-            log.warning("%s", exc.message)
+        except LibraryError as exc:  # a damaged index: every call that needs it raises this again,
+            log.warning("%s", exc.message)  # while ``check`` and ``rebuild_index`` work from the entries
 
     @property
     def db_path(self) -> Path:
@@ -515,20 +511,25 @@ class Library:
                     continue
                 raise LibraryError(f"library entry {name!r}: its folder or support.json is missing ({path})",
                                    f"`affcorrs library remove {name}` and add it again")
-            text = self._read_meta_bytes(name, path)
-            if row[2] is not None and _sha256(text) != row[2]:
-                if attempt == 0:
-                    continue
-                raise LibraryError(f"library entry {name!r}: its support.json was changed outside the library "
-                                   "(sha256 differs from the index)",
-                                   f"re-add the support (`affcorrs library add {name} ... --replace`); if the edit "
-                                   f"was yours, {_REBUILD_HINT} and trusts them as they are")
-            meta = _parse_meta(name, text, "support.json", self.max_pixels)
-            if meta.get("name") != name:
-                raise LibraryError(f"library entry {name!r}: support.json names {meta.get('name')!r}",
-                                   f"`affcorrs library remove {name}` and add it again")
-            return _entry_from_meta(name, meta, path)
+            return self._entry_at(name, path, row[2])[0]
         raise AssertionError("unreachable")
+
+    def _entry_at(self, name: str, path: Path, digest: str | None = None) -> tuple[SupportEntry, str]:
+        """``(entry, sha256 of its support.json)`` of the folder ``path`` holding support ``name``:
+        support.json read (capped, no links), checked against ``digest`` (the index's, when
+        given) before it is parsed, parsed and checked to name ``name``."""
+        text = self._read_meta_bytes(name, path)
+        sha = _sha256(text)
+        if digest is not None and sha != digest:  # a folder's support.json never changes once committed
+            raise LibraryError(f"library entry {name!r}: its support.json was changed outside the library "
+                               "(sha256 differs from the index)",
+                               f"re-add the support (`affcorrs library add {name} ... --replace`); if the edit "
+                               f"was yours, {_REBUILD_HINT} and trusts them as they are")
+        meta = _parse_meta(name, text, "support.json", self.max_pixels)
+        if meta.get("name") != name:
+            raise LibraryError(f"library entry {name!r}: support.json names {meta.get('name')!r}",
+                               f"`affcorrs library remove {name}` and add it again")
+        return _entry_from_meta(name, meta, path), sha
 
     def entries(self) -> list[SupportEntry]:
         """Every readable entry (broken ones are skipped with a warning; ``check`` lists them)."""
@@ -781,15 +782,11 @@ class Library:
             return None, "is not named <support>.<id>"
         name = m.group("name")
         try:
-            text = self._read_meta_bytes(name, path)
-            meta = _parse_meta(name, text, "support.json", self.max_pixels)
-            if meta.get("name") != name:
-                return None, f"its support.json names {meta.get('name')!r}"
-            e = _entry_from_meta(name, meta, path)
+            e, sha = self._entry_at(name, path)
             e.verify()
         except AffCorrsError as exc:
             return None, exc.message.replace(f"library entry {name!r}: ", "")
-        return e, _sha256(text)
+        return e, sha
 
     def _index_rows(self) -> tuple[dict[str, tuple[Any, Any]] | None, LibraryError | None]:
         """``(name -> (dir, meta_sha256) of every index row, None)``, or ``(None, the error)``
