@@ -88,7 +88,7 @@ def from_counts(counts: Sequence[int], size: tuple[int, int], max_pixels: int = 
         InputError: a size over ``max_pixels``, a negative count, or counts that do not sum to
             H * W (all checked in Python integers before any array is made).
     """
-    h, w = _check_size(list(size) if isinstance(size, tuple) else size, max_pixels)
+    h, w = _check_size(size, max_pixels)
     c = _check_counts(counts, h * w)
     values = np.zeros(len(c), bool)
     values[1::2] = True
