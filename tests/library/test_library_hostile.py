@@ -388,3 +388,28 @@ def test_a_write_killed_before_its_commit_is_a_fixable_leftover(lib):
     lib = Library(lib.root)
     assert lib.rebuild_index()["added"] == ["mug", "mug2"]
     assert not (killed / PENDING).exists() and lib.check() == []
+
+
+def test_a_delete_killed_midway_leaves_no_half_folder_in_entries(lib, monkeypatch):
+    """A replace or remove killed while deleting the old folder: the folder was moved into
+    .staging/ first, so entries/ holds only intact folders and --fix cleans the rest."""
+    import affcorrs.library.store as store
+
+    first = add_mug(lib)
+
+    def killed(path, ignore_errors=False):  # the kill lands inside the deletion of the old folder
+        if not (Path(path) / "support.json").exists():
+            return  # the write's own staging folder, already renamed away
+        (Path(path) / "support.json").unlink()
+        raise KeyboardInterrupt
+    monkeypatch.setattr(store.shutil, "rmtree", killed)
+    with pytest.raises(KeyboardInterrupt):
+        add_mug(lib, replace=True, notes="new")
+    monkeypatch.undo()
+    assert not first.path.exists()
+    assert [p.name for p in lib.entries_dir.iterdir()] == [lib.get("mug").path.name]
+    assert lib.get("mug").meta["notes"] == "new"
+    problems = lib.check()
+    assert problems and all(p.fixable and p.entry.startswith(".staging/") for p in problems)
+    lib.check(fix=True)
+    assert lib.check() == []

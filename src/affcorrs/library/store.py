@@ -668,7 +668,7 @@ class Library:
                     if con.in_transaction:
                         with contextlib.suppress(sqlite3.Error):
                             con.execute("ROLLBACK")
-                        shutil.rmtree(final, ignore_errors=True)
+                        self._discard(final)
                     raise
         except OSError as exc:
             raise LibraryError(f"cannot write support {name!r} into the library {self.root} ({exc})",
@@ -677,9 +677,22 @@ class Library:
             shutil.rmtree(staging, ignore_errors=True)
         (final / PENDING).unlink(missing_ok=True)  # committed: a killed writer left the marker at most
         if old is not None and old.name != dirname:
-            shutil.rmtree(old, ignore_errors=True)
+            self._discard(old)
         log.info("library: %s support %r (%s)", "replaced" if old else "added", name, dirname)
         return _entry_from_meta(name, meta, final)
+
+    def _discard(self, path: Path) -> None:
+        """Delete an entry folder: renamed into ``.staging/`` first (atomic), then removed there, so
+        a process killed while deleting leaves a ``.staging/`` leftover (``check --fix`` removes
+        it), never a half-deleted folder in ``entries/``."""
+        gone = self.root / ".staging" / f"{path.name}.discard-{uuid.uuid4().hex[:8]}"
+        try:
+            os.rename(path, gone)
+        except FileNotFoundError:
+            return
+        except OSError:
+            gone = path  # not renameable (another file system?): delete in place
+        shutil.rmtree(gone, ignore_errors=True)
 
     def remove(self, name: str) -> None:
         """Remove a support (NotFoundError when there is none). Its folder is deleted only when
@@ -699,7 +712,7 @@ class Library:
         except LibraryError as exc:
             log.warning("%s; its index row is removed, nothing else is deleted", exc.message)
             return
-        shutil.rmtree(path, ignore_errors=True)
+        self._discard(path)
 
     # ------------------------------------------------------------------ exchange
     def export(self, names: Sequence[str], to: str | os.PathLike) -> list[Path]:
@@ -842,7 +855,7 @@ class Library:
                 problems.append(Problem(where, "folder of an interrupted write (never committed to the index)",
                                         fixable=True))
                 if fix:
-                    shutil.rmtree(p, ignore_errors=True)
+                    self._discard(p)
                 continue
             e, why = self._inspect(p)
             if e is None:
@@ -852,7 +865,7 @@ class Library:
                 problems.append(Problem(where, f"an unused copy of support {e.name!r} (left by an interrupted "
                                                "write)", fixable=True))
                 if fix:
-                    shutil.rmtree(p, ignore_errors=True)
+                    self._discard(p)
             else:
                 problems.append(Problem(where, f"an intact support {e.name!r} missing from the index", rebuild=True))
         for p in sorted((self.root / ".staging").iterdir()):
