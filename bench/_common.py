@@ -14,8 +14,12 @@ def umdi_parser(doc: str) -> argparse.ArgumentParser:
     ap.add_argument("--backbone", default="vgg16_hed")
     ap.add_argument("--weights", help="weights file (default: the backbone's own source)")
     ap.add_argument("--data", help="UMD_i folder (default: ../shared/data/UMD_i or $AFFCORRS_UMDI)")
-    ap.add_argument("--target-mask", default="object", choices=["object", "saliency"],
-                    help="target foreground: the dataset object mask, or the pipeline's own")
+    ap.add_argument(
+        "--target-mask",
+        default="object",
+        choices=["object", "saliency"],
+        help="target foreground: the dataset object mask, or the pipeline's own",
+    )
     return ap
 
 

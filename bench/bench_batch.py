@@ -72,8 +72,11 @@ def main() -> int:
 
     h, w = (int(v) for v in args.size.split("x"))
     root = Path(__file__).resolve().parent.parent
-    env = {**os.environ, "PYTHONPATH": str(root / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
-           "OMP_NUM_THREADS": str(args.threads)}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(root / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        "OMP_NUM_THREADS": str(args.threads),
+    }
     exe = [sys.executable, "-m", "affcorrs.cli", "transfer"]
     model = ["--backbone", args.backbone] + (["--weights", args.weights] if args.weights else [])
     per_call, batched, inner = [], [], []
@@ -83,33 +86,70 @@ def main() -> int:
         for r in range(args.runs):  # interleaved, so both ways see the same machine load
             t = 0.0
             for tgt in targets:
-                t += _run(exe + [str(d / "support.png"), str(tgt), *part_args, *model,
-                                 "--out", str(d / f"one_{r}" / tgt.stem)], env)
+                t += _run(
+                    exe
+                    + [str(d / "support.png"), str(tgt), *part_args, *model, "--out", str(d / f"one_{r}" / tgt.stem)],
+                    env,
+                )
             per_call.append(t)
             out = d / f"many_{r}"
-            batched.append(_run(exe + [str(d / "support.png"), *map(str, targets), *part_args, *model,
-                                       "--batch-size", str(args.batch_size), "--out", str(out)], env))
+            batched.append(
+                _run(
+                    exe
+                    + [
+                        str(d / "support.png"),
+                        *map(str, targets),
+                        *part_args,
+                        *model,
+                        "--batch-size",
+                        str(args.batch_size),
+                        "--out",
+                        str(out),
+                    ],
+                    env,
+                )
+            )
             inner.append(json.loads((out / "summary.json").read_text())["images_per_second"])
-            print(f"run {r + 1}/{args.runs}: one call per image {t:.1f} s, one call for all {batched[-1]:.1f} s",
-                  flush=True)
-        same = all(np.array_equal(np.array(Image.open(d / "one_0" / t.stem / f"{p}.png")),
-                                  np.array(Image.open(d / "many_0" / t.stem / f"{p}.png")))
-                   for t in targets for p in ("grasp", "contain"))
+            print(
+                f"run {r + 1}/{args.runs}: one call per image {t:.1f} s, one call for all {batched[-1]:.1f} s",
+                flush=True,
+            )
+        same = all(
+            np.array_equal(
+                np.array(Image.open(d / "one_0" / t.stem / f"{p}.png")),
+                np.array(Image.open(d / "many_0" / t.stem / f"{p}.png")),
+            )
+            for t in targets
+            for p in ("grasp", "contain")
+        )
     n = args.targets
     med_one, med_many = statistics.median(per_call), statistics.median(batched)
     report = {
-        "backbone": args.backbone, "weights": args.weights or "the backbone's own source", "targets": n,
-        "size": [h, w], "runs": args.runs, "batch_size": args.batch_size, "threads": args.threads,
-        "cpu": _cpu_name(), "load_average_at_end": os.getloadavg()[0],
+        "backbone": args.backbone,
+        "weights": args.weights or "the backbone's own source",
+        "targets": n,
+        "size": [h, w],
+        "runs": args.runs,
+        "batch_size": args.batch_size,
+        "threads": args.threads,
+        "cpu": _cpu_name(),
+        "load_average_at_end": os.getloadavg()[0],
         "one_call_per_image": {"median_seconds": med_one, "images_per_second": n / med_one, "all_seconds": per_call},
-        "one_call_for_all": {"median_seconds": med_many, "images_per_second": n / med_many, "all_seconds": batched,
-                             "targets_only_images_per_second_median": statistics.median(inner)},
-        "speedup": med_one / med_many, "same_masks": bool(same),
+        "one_call_for_all": {
+            "median_seconds": med_many,
+            "images_per_second": n / med_many,
+            "all_seconds": batched,
+            "targets_only_images_per_second_median": statistics.median(inner),
+        },
+        "speedup": med_one / med_many,
+        "same_masks": bool(same),
     }
     print(f"{args.backbone} ({report['weights']}), {n} targets {h}x{w}, median of {args.runs}:")
     print(f"  one call per image: {med_one:.1f} s = {n / med_one:.3f} images/s (process start + model load each)")
-    print(f"  one call for all:   {med_many:.1f} s = {n / med_many:.3f} images/s "
-          f"(targets alone {statistics.median(inner):.3f} images/s, batch {args.batch_size})")
+    print(
+        f"  one call for all:   {med_many:.1f} s = {n / med_many:.3f} images/s "
+        f"(targets alone {statistics.median(inner):.3f} images/s, batch {args.batch_size})"
+    )
     print(f"  ratio {report['speedup']:.2f}x; same masks both ways: {same}")
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))

@@ -94,10 +94,18 @@ def main() -> int:
         cfg["crf"] = False
     import affcorrs
 
-    report: dict = {"backbone": args.backbone, "weights": args.weights, "size": [h, w], "runs": args.runs,
-                    "threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "cpu": _cpu_name(), "target_mask": bool(args.target_mask),
-                    "affcorrs": os.path.dirname(affcorrs.__file__), "load_average": os.getloadavg()[0]}
+    report: dict = {
+        "backbone": args.backbone,
+        "weights": args.weights,
+        "size": [h, w],
+        "runs": args.runs,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cpu": _cpu_name(),
+        "target_mask": bool(args.target_mask),
+        "affcorrs": os.path.dirname(affcorrs.__file__),
+        "load_average": os.getloadavg()[0],
+    }
     variants = [("default", {})]
     if args.fp32_baseline:
         variants = [("fp32", {"bf16": False}), ("bf16", {"bf16": True})]
@@ -110,25 +118,37 @@ def main() -> int:
         model.transfer(support, t_img, target_mask=t_mask)  # warm-up
         stages, total, results = per_target(model, support, t_img, args.runs, t_mask)
         descs[label] = model.describe(t_img).desc
-        report[label] = {"support_seconds": t_support, "per_target_median_seconds": total,
-                         "per_target_seconds": [r.seconds["transfer_total"] for r in results],
-                         "mask_pixels": {n: int(m.sum()) for n, m in results[-1].masks.items()},
-                         "stage_median_seconds": stages, "bf16": model.config.bf16,
-                         "crf": model.config.crf, "grid": list(support.features.grid.shape),
-                         "descriptor_dim": int(support.features.desc.shape[1])}
+        report[label] = {
+            "support_seconds": t_support,
+            "per_target_median_seconds": total,
+            "per_target_seconds": [r.seconds["transfer_total"] for r in results],
+            "mask_pixels": {n: int(m.sum()) for n, m in results[-1].masks.items()},
+            "stage_median_seconds": stages,
+            "bf16": model.config.bf16,
+            "crf": model.config.crf,
+            "grid": list(support.features.grid.shape),
+            "descriptor_dim": int(support.features.desc.shape[1]),
+        }
         print(f"[{label}] {args.backbone} weights={model.provenance()['weights_description']}")
-        print(f"  support preparation: {t_support:.3f} s; grid {support.features.grid.shape}, "
-              f"D = {support.features.desc.shape[1]}")
+        print(
+            f"  support preparation: {t_support:.3f} s; grid {support.features.grid.shape}, "
+            f"D = {support.features.desc.shape[1]}"
+        )
         print(f"  per-target step, median of {args.runs}: {total:.3f} s")
         for k, v in stages.items():
             print(f"    {k:20s} {v:.3f} s")
     if args.fp32_baseline:
         cos = torch.nn.functional.cosine_similarity(descs["fp32"], descs["bf16"], dim=1)
         ratio = report["fp32"]["per_target_median_seconds"] / report["bf16"]["per_target_median_seconds"]
-        report["bf16_vs_fp32"] = {"speedup": ratio, "desc_cos_min": float(cos.min()),
-                                  "desc_cos_median": float(cos.median())}
-        print(f"  bf16 speed-up over fp32 (same process): {ratio:.2f}x; descriptor cosine bf16 vs fp32: "
-              f"min {cos.min():.5f}, median {cos.median():.5f}")
+        report["bf16_vs_fp32"] = {
+            "speedup": ratio,
+            "desc_cos_min": float(cos.min()),
+            "desc_cos_median": float(cos.median()),
+        }
+        print(
+            f"  bf16 speed-up over fp32 (same process): {ratio:.2f}x; descriptor cosine bf16 vs fp32: "
+            f"min {cos.min():.5f}, median {cos.median():.5f}"
+        )
     report["peak_rss_mb"] = peak_rss_mb()
     print(f"  peak RSS of this process: {report['peak_rss_mb']:.0f} MB")
     if args.json:
@@ -149,37 +169,65 @@ def compare(args: argparse.Namespace) -> int:
     base = os.path.abspath(os.path.join(args.baseline, "src"))
     if not os.path.isdir(os.path.join(base, "affcorrs")):
         raise SystemExit(f"--baseline {args.baseline}: no src/affcorrs in it (give a checkout of the repository)")
-    fwd = ["--backbone", args.backbone, "--weights", args.weights, "--runs", str(args.runs), "--size", args.size,
-           "--threads", str(args.threads)] + (["--no-crf"] if args.no_crf else []) \
-        + (["--target-mask"] if args.target_mask else []) + (["--config", args.config] if args.config else [])
+    fwd = (
+        [
+            "--backbone",
+            args.backbone,
+            "--weights",
+            args.weights,
+            "--runs",
+            str(args.runs),
+            "--size",
+            args.size,
+            "--threads",
+            str(args.threads),
+        ]
+        + (["--no-crf"] if args.no_crf else [])
+        + (["--target-mask"] if args.target_mask else [])
+        + (["--config", args.config] if args.config else [])
+    )
     runs: dict[str, list[dict]] = {"baseline": [], "current": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             for label, src in (("baseline", base), ("current", here)):
                 out = os.path.join(tmp, f"{label}_{r}.json")
                 env = {**os.environ, SRC_ENV: src, "PYTHONPATH": src}
-                subprocess.run([sys.executable, os.path.abspath(__file__), *fwd, "--json", out], env=env, check=True,
-                               stdout=subprocess.DEVNULL)
+                subprocess.run(
+                    [sys.executable, os.path.abspath(__file__), *fwd, "--json", out],
+                    env=env,
+                    check=True,
+                    stdout=subprocess.DEVNULL,
+                )
                 runs[label].append(json.load(open(out)))
     summary: dict = {"baseline_src": base, "current_src": here, "rounds": args.rounds, "runs_per_round": args.runs}
     for label, reps in runs.items():
         totals = [t for rep in reps for t in rep["default"]["per_target_seconds"]]
-        stages = {k: statistics.median([rep["default"]["stage_median_seconds"][k] for rep in reps])
-                  for k in reps[0]["default"]["stage_median_seconds"]}
-        summary[label] = {"per_target_median_seconds": statistics.median(totals), "per_target_seconds": totals,
-                          "stage_median_seconds": stages, "peak_rss_mb": max(rep["peak_rss_mb"] for rep in reps),
-                          "mask_pixels": reps[0]["default"]["mask_pixels"], "load_average": [rep["load_average"]
-                                                                                           for rep in reps]}
+        stages = {
+            k: statistics.median([rep["default"]["stage_median_seconds"][k] for rep in reps])
+            for k in reps[0]["default"]["stage_median_seconds"]
+        }
+        summary[label] = {
+            "per_target_median_seconds": statistics.median(totals),
+            "per_target_seconds": totals,
+            "stage_median_seconds": stages,
+            "peak_rss_mb": max(rep["peak_rss_mb"] for rep in reps),
+            "mask_pixels": reps[0]["default"]["mask_pixels"],
+            "load_average": [rep["load_average"] for rep in reps],
+        }
     b, c = summary["baseline"], summary["current"]
     summary["speedup"] = b["per_target_median_seconds"] / c["per_target_median_seconds"]
     summary["same_mask_pixels"] = b["mask_pixels"] == c["mask_pixels"]
-    print(f"{args.backbone} weights={args.weights} {args.size} target mask={bool(args.target_mask)}, "
-          f"{args.rounds} x {args.runs} runs each, alternating processes")
+    print(
+        f"{args.backbone} weights={args.weights} {args.size} target mask={bool(args.target_mask)}, "
+        f"{args.rounds} x {args.runs} runs each, alternating processes"
+    )
     for label in ("baseline", "current"):
         v = summary[label]
-        print(f"  {label:8s} per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
-              f"{v['peak_rss_mb']:.0f} MB; " + ", ".join(f"{k} {x:.3f}" for k, x in v["stage_median_seconds"].items()
-                                                         if k != "transfer_total"))
+        print(
+            f"  {label:8s} per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
+            f"{v['peak_rss_mb']:.0f} MB; "
+            + ", ".join(f"{k} {x:.3f}" for k, x in v["stage_median_seconds"].items() if k != "transfer_total")
+        )
     print(f"  speed-up {summary['speedup']:.2f}x; same mask pixel counts: {summary['same_mask_pixels']}")
     if args.json:
         with open(args.json, "w") as fh:

@@ -41,8 +41,10 @@ from affcorrs.foreground import image_foreground, rgbd_foreground  # noqa: E402
 from affcorrs.inputs import load_depth  # noqa: E402
 
 log = logging.getLogger("focus_saliency")
-GRIDS = {"cls": np.round(np.r_[0.02, 0.04, 0.065, np.arange(0.1, 0.61, 0.05)], 3),
-         "head": np.round(np.arange(0.1, 0.91, 0.05), 3)}
+GRIDS = {
+    "cls": np.round(np.r_[0.02, 0.04, 0.065, np.arange(0.1, 0.61, 0.05)], 3),
+    "head": np.round(np.arange(0.1, 0.91, 0.05), 3),
+}
 
 
 def held_out(ious: np.ndarray, classes: list[str]) -> tuple[float, dict[str, float]]:
@@ -79,18 +81,27 @@ def main() -> int:
         ious["head"].append([iou(head > t, obj) for t in GRIDS["head"]])
         ious["rgbd"].append([iou(rgbd_foreground(rgb, load_depth(s.depth, rgb.shape[:2])), obj)])
         ious["image"].append([iou(image_foreground(rgb), obj)])
-    report = {"backbone": args.backbone, "weights": model.provenance()["weights"], "n_images": len(samples),
-              "config": {k: model.config.to_dict()[k] for k in ("load_size", "stride", "saliency_heads",
-                                                                  "saliency_threshold")}}
+    report = {
+        "backbone": args.backbone,
+        "weights": model.provenance()["weights"],
+        "n_images": len(samples),
+        "config": {
+            k: model.config.to_dict()[k] for k in ("load_size", "stride", "saliency_heads", "saliency_threshold")
+        },
+    }
     for k, v in ious.items():
         a = np.asarray(v)
         entry = {"mean_iou_per_threshold": [round(float(x), 4) for x in a.mean(0)]}
         if k in GRIDS:
             ho, chosen = held_out(a, classes)
             best = int(np.argmax(a.mean(0)))
-            entry.update(grid=[float(x) for x in GRIDS[k]], held_out_mean_iou=ho,
-                         held_out_thresholds={c: float(GRIDS[k][i]) for c, i in chosen.items()},
-                         in_sample_best_threshold=float(GRIDS[k][best]), in_sample_best_mean_iou=float(a.mean(0)[best]))
+            entry.update(
+                grid=[float(x) for x in GRIDS[k]],
+                held_out_mean_iou=ho,
+                held_out_thresholds={c: float(GRIDS[k][i]) for c, i in chosen.items()},
+                in_sample_best_threshold=float(GRIDS[k][best]),
+                in_sample_best_mean_iou=float(a.mean(0)[best]),
+            )
         else:
             entry["mean_iou"] = float(a.mean())
         report[k] = entry

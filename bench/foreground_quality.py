@@ -40,8 +40,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=None, help="UMD_i root (or $AFFCORRS_UMDI)")
     ap.add_argument("--show-all", action="store_true", help="log every sample")
-    ap.add_argument("--save", default=None,
-                    help="folder for side-by-side PNGs (rgb | gt | depth | image | rgbd)")
+    ap.add_argument("--save", default=None, help="folder for side-by-side PNGs (rgb | gt | depth | image | rgbd)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
@@ -75,34 +74,46 @@ def main() -> None:
             out = Path(args.save)
             out.mkdir(parents=True, exist_ok=True)
             tiles = [gt] + [preds.get(k, np.zeros_like(gt)) for k in methods]
-            vis = np.concatenate([cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
-                                 + [np.repeat(t[..., None], 3, 2).astype(np.uint8) * 255 for t in tiles], 1)
+            vis = np.concatenate(
+                [cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)]
+                + [np.repeat(t[..., None], 3, 2).astype(np.uint8) * 255 for t in tiles],
+                1,
+            )
             cv2.imwrite(str(out / f"{d.name}.png"), vis)
 
     for k, r in rows.items():
         v = np.array([x[1] for x in r])
         worst = sorted(r, key=lambda x: x[1])[:5]
-        log.info("%-5s n=%d  mean IoU %.3f  median %.3f  >=0.8: %d  %.4f s/image  worst: %s", k, len(v),
-                 v.mean(), np.median(v), int((v >= 0.8).sum()), secs[k] / max(1, len(v)),
-                 ", ".join(f"{n} {s:.2f}" for n, s in worst))
+        log.info(
+            "%-5s n=%d  mean IoU %.3f  median %.3f  >=0.8: %d  %.4f s/image  worst: %s",
+            k,
+            len(v),
+            v.mean(),
+            np.median(v),
+            int((v >= 0.8).sum()),
+            secs[k] / max(1, len(v)),
+            ", ".join(f"{n} {s:.2f}" for n, s in worst),
+        )
 
     frames, depths = [], []
     for d in sorted(p for p in root.iterdir() if p.is_dir())[::10]:
-        frames.append(cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))),
-                                              cv2.COLOR_BGR2RGB), (640, 480)))
+        frames.append(
+            cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))), cv2.COLOR_BGR2RGB), (640, 480))
+        )
         depth = cv2.imread(str(next(d.glob("*_depth.png"))), cv2.IMREAD_ANYDEPTH)
-        depths.append(cv2.resize(depth.astype(np.float32) / 1000.0, (640, 480),
-                                 interpolation=cv2.INTER_NEAREST))
+        depths.append(cv2.resize(depth.astype(np.float32) / 1000.0, (640, 480), interpolation=cv2.INTER_NEAREST))
     t = time.perf_counter()
     for f in frames:
         image_foreground(f)
-    log.info("image_foreground at 640x480: %.3f s/image (%d images)",
-             (time.perf_counter() - t) / len(frames), len(frames))
+    log.info(
+        "image_foreground at 640x480: %.3f s/image (%d images)", (time.perf_counter() - t) / len(frames), len(frames)
+    )
     t = time.perf_counter()
     for f, z in zip(frames, depths):
         rgbd_foreground(f, z)
-    log.info("rgbd_foreground at 640x480: %.3f s/image (%d images)",
-             (time.perf_counter() - t) / len(frames), len(frames))
+    log.info(
+        "rgbd_foreground at 640x480: %.3f s/image (%d images)", (time.perf_counter() - t) / len(frames), len(frames)
+    )
 
 
 if __name__ == "__main__":

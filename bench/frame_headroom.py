@@ -75,13 +75,21 @@ def main() -> int:
             supports[s.name] = model.prepare_support(feats, parts=gts[s.name], object_mask=fg)
         tgt = targets[s.name] = model.prepare_target(feats, target_mask=fg)
         # the whole-object baseline as the eval harness computes it
-        wholes[s.name] = (fg if args.target_mask == "object" else
-                          (patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5).numpy())
+        wholes[s.name] = (
+            fg
+            if args.target_mask == "object"
+            else (patch_to_pixels(tgt.foreground.float(), tgt.grid, tuple(tgt.image.shape[:2])) > 0.5).numpy()
+        )
     log.info("prepared %d images in %.1f s", len(samples), time.perf_counter() - t0)
 
     bg, w = cfg.resolved_background_energy, cfg.geometry_weight
-    report: dict = {"backbone": args.backbone, "weights": model.provenance()["weights"],
-                    "target_mask": args.target_mask, "crf": False, "background_energy": bg}
+    report: dict = {
+        "backbone": args.backbone,
+        "weights": model.provenance()["weights"],
+        "target_mask": args.target_mask,
+        "crf": False,
+        "background_energy": bg,
+    }
     for split in ("intra", "inter"):
         per = defaultdict(lambda: defaultdict(list))  # affordance -> way -> IoUs
         agree = []
@@ -99,17 +107,25 @@ def main() -> int:
             pq = sup.part(p.affordance)
             ious = []
             for F_T, sim_tr in F_Ts:
-                S = scores_from_similarities(similarity(pq.centroids, F_T, w), sim_tr, pq.query, cfg.tau_qt,
-                                             cfg.tau_tr, cfg.variant)
+                S = scores_from_similarities(
+                    similarity(pq.centroids, F_T, w), sim_tr, pq.query, cfg.tau_qt, cfg.tau_tr, cfg.variant
+                )
                 ious.append(iou(mask_from_scores(score_map(S, tgt), bg), gt))
             for way, v in zip(WAYS, (ious[pick], ious[0], max(ious), iou(wholes[p.target.name], gt))):
                 per[p.affordance][way].append(v)
             agree.append(ious[pick] == max(ious))
-        table = {a: {w: float(np.mean(per[a][w])) for w in WAYS} | {"n": len(per[a]["chosen"])}
-                 for a in umdi.AFFORDANCES if a in per}
+        table = {
+            a: {w: float(np.mean(per[a][w])) for w in WAYS} | {"n": len(per[a]["chosen"])}
+            for a in umdi.AFFORDANCES
+            if a in per
+        }
         mean = {w: float(np.mean([t[w] for t in table.values()])) for w in WAYS}
-        report[split] = {"per_affordance": table, "mean": mean,
-                         "chosen_is_oracle": float(np.mean(agree)), "n_pairs": len(agree)}
+        report[split] = {
+            "per_affordance": table,
+            "mean": mean,
+            "chosen_is_oracle": float(np.mean(agree)),
+            "n_pairs": len(agree),
+        }
         log.info("%s: %s", split, "  ".join(f"{w} {v:.3f}" for w, v in mean.items()))
     report["seconds"] = time.perf_counter() - t0
     emit(report, args.out)

@@ -81,8 +81,11 @@ def main() -> int:
     ap.add_argument("--size", default="480x640", help="HxW of the generated images, or 'native' (UMD_i crops)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--supports", default="knife_01,cup_01")
-    ap.add_argument("--configs", default="local:1,local:2,ray:1,ray:2",
-                    help="engine:workers, comma-separated; the first is the baseline")
+    ap.add_argument(
+        "--configs",
+        default="local:1,local:2,ray:1,ray:2",
+        help="engine:workers, comma-separated; the first is the baseline",
+    )
     ap.add_argument("--backbone", default="vgg16_hed")
     ap.add_argument("--weights", help="weights file (default: the backbone's own source)")
     ap.add_argument("--data", help="UMD_i folder (default: ../shared/data/UMD_i or $AFFCORRS_UMDI)")
@@ -98,11 +101,18 @@ def main() -> int:
     samples = umdi.load_dataset(args.data)
     by_name = {s.name: s for s in samples}
     names = args.supports.split(",")
-    meta = {"what": "affcorrs label throughput per engine (bench/label_throughput.py)",
-            "command": " ".join(["python", *sys.argv]), "backbone": args.backbone,
-            "weights": args.weights or "the backbone's own source", "images": args.images, "size": args.size,
-            "supports": names, "repeats": args.repeats, "cpus": os.cpu_count(),
-            "load_average_before": os.getloadavg()}
+    meta = {
+        "what": "affcorrs label throughput per engine (bench/label_throughput.py)",
+        "command": " ".join(["python", *sys.argv]),
+        "backbone": args.backbone,
+        "weights": args.weights or "the backbone's own source",
+        "images": args.images,
+        "size": args.size,
+        "supports": names,
+        "repeats": args.repeats,
+        "cpus": os.cpu_count(),
+        "load_average_before": os.getloadavg(),
+    }
     runs: dict[str, list[dict]] = {f"{e}:{w}": [] for e, w in configs}
     with tempfile.TemporaryDirectory(prefix="label-bench-") as tmp:
         tmp_path = Path(tmp)
@@ -113,28 +123,57 @@ def main() -> int:
             for engine, workers in configs:
                 name = f"{engine}:{workers}"
                 load0, t0 = os.getloadavg()[0], time.perf_counter()
-                s = label_corpus(lib.root, names, listing, tmp_path / f"out-{engine}{workers}-{rep}", engine=engine,
-                                 workers=workers, backbone=args.backbone, weights=args.weights, progress=False)
+                s = label_corpus(
+                    lib.root,
+                    names,
+                    listing,
+                    tmp_path / f"out-{engine}{workers}-{rep}",
+                    engine=engine,
+                    workers=workers,
+                    backbone=args.backbone,
+                    weights=args.weights,
+                    progress=False,
+                )
                 wall = time.perf_counter() - t0
                 if s.n_labelled != args.images:
                     raise SystemExit(f"{name}: labelled {s.n_labelled} of {args.images} images")
                 failed = sorted(s.failed)
                 if "failed_images" not in meta:
                     model = read_labels(s.out)[1]["model"]
-                    meta.update(failed_images=failed, weights_used=model["weights"], config=model["config"],
-                                device=s.run["device"])
+                    meta.update(
+                        failed_images=failed,
+                        weights_used=model["weights"],
+                        config=model["config"],
+                        device=s.run["device"],
+                    )
                 elif failed != meta["failed_images"]:  # every engine labels the same, so fails on the same
                     raise SystemExit(f"{name}: failed on {failed}, the first run on {meta['failed_images']}")
-                runs[name].append({"wall_seconds": wall, "images_per_second": args.images / wall,
-                                   "labelling_seconds": s.run.get("seconds"),
-                                   "ray_init_seconds": s.run.get("init_seconds"), "threads": s.run.get("threads"),
-                                   "setup_seconds": s.run.get("setup_seconds"),
-                                   "load_average_1min": [load0, os.getloadavg()[0]]})
-                print(f"repeat {rep + 1}/{args.repeats} {name}: {args.images / wall:.3f} images/s ({wall:.1f} s)",
-                      file=sys.stderr, flush=True)
-            report = summarise(runs, configs, {**meta, "repeats_done": rep + 1,
-                                               "complete": rep + 1 == args.repeats,
-                                               "load_average_after": os.getloadavg()})
+                runs[name].append(
+                    {
+                        "wall_seconds": wall,
+                        "images_per_second": args.images / wall,
+                        "labelling_seconds": s.run.get("seconds"),
+                        "ray_init_seconds": s.run.get("init_seconds"),
+                        "threads": s.run.get("threads"),
+                        "setup_seconds": s.run.get("setup_seconds"),
+                        "load_average_1min": [load0, os.getloadavg()[0]],
+                    }
+                )
+                print(
+                    f"repeat {rep + 1}/{args.repeats} {name}: {args.images / wall:.3f} images/s ({wall:.1f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            report = summarise(
+                runs,
+                configs,
+                {
+                    **meta,
+                    "repeats_done": rep + 1,
+                    "complete": rep + 1 == args.repeats,
+                    "load_average_after": os.getloadavg(),
+                },
+            )
             if rep + 1 < args.repeats and args.out:  # what is done survives a kill
                 emit(report, args.out)
     emit(report, args.out)
@@ -145,17 +184,23 @@ def summarise(runs: dict[str, list[dict]], configs: list[tuple[str, int]], meta:
     """Medians per configuration, and ratios against the first (the baseline): of the medians,
     and the median of the per-repeat ratios (each repeat's runs are back to back, so these
     are the robust ones on a shared machine)."""
-    med = {n: {"images_per_second": statistics.median(r["images_per_second"] for r in rs),
-               "wall_seconds": statistics.median(r["wall_seconds"] for r in rs),
-               "labelling_seconds": statistics.median(r["labelling_seconds"] for r in rs),
-               "ray_init_seconds": (statistics.median(r["ray_init_seconds"] for r in rs)
-                                    if rs[0]["ray_init_seconds"] is not None else None)}
-           for n, rs in runs.items()}
+    med = {
+        n: {
+            "images_per_second": statistics.median(r["images_per_second"] for r in rs),
+            "wall_seconds": statistics.median(r["wall_seconds"] for r in rs),
+            "labelling_seconds": statistics.median(r["labelling_seconds"] for r in rs),
+            "ray_init_seconds": (
+                statistics.median(r["ray_init_seconds"] for r in rs) if rs[0]["ray_init_seconds"] is not None else None
+            ),
+        }
+        for n, rs in runs.items()
+    }
     base = next(iter(med))
     for n, m in med.items():
         m["vs_baseline"] = m["images_per_second"] / med[base]["images_per_second"]
         m["vs_baseline_per_repeat_median"] = statistics.median(
-            b["wall_seconds"] / r["wall_seconds"] for b, r in zip(runs[base], runs[n]))
+            b["wall_seconds"] / r["wall_seconds"] for b, r in zip(runs[base], runs[n])
+        )
     overhead = {}
     for _, w in configs:
         loc, ray = runs.get(f"local:{w}"), runs.get(f"ray:{w}")
@@ -163,8 +208,10 @@ def summarise(runs: dict[str, list[dict]], configs: list[tuple[str, int]], meta:
             overhead[str(w)] = {
                 "wall_seconds": med[f"ray:{w}"]["wall_seconds"] - med[f"local:{w}"]["wall_seconds"],
                 "relative": med[f"ray:{w}"]["wall_seconds"] / med[f"local:{w}"]["wall_seconds"] - 1.0,
-                "relative_per_repeat_median": statistics.median(r["wall_seconds"] / lo["wall_seconds"] - 1.0
-                                                                for lo, r in zip(loc, ray))}
+                "relative_per_repeat_median": statistics.median(
+                    r["wall_seconds"] / lo["wall_seconds"] - 1.0 for lo, r in zip(loc, ray)
+                ),
+            }
     return {**meta, "baseline": base, "medians": med, "ray_overhead_vs_local_same_workers": overhead, "runs": runs}
 
 

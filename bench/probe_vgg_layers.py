@@ -94,8 +94,9 @@ def load_sample(folder: Path, backbone, layers: tuple[int, ...], short: int) -> 
     r0 = np.clip(np.round((c[:, 0] + 0.5) / s - 0.5).astype(int), 0, h0 - 1)
     c0 = np.clip(np.round((c[:, 1] + 0.5) / s - 0.5).astype(int), 0, w0 - 1)
     obj = mask[r0, c0]
-    feats = {ly: F.normalize(out.maps[ly].reshape(-1, out.maps[ly].shape[-1])[torch.from_numpy(obj)],
-                             dim=1) for ly in layers}
+    feats = {
+        ly: F.normalize(out.maps[ly].reshape(-1, out.maps[ly].shape[-1])[torch.from_numpy(obj)], dim=1) for ly in layers
+    }
     return Sample(folder.name, lab[r0, c0][obj], feats)
 
 
@@ -170,8 +171,13 @@ def main() -> None:
             if p not in cache:
                 cache[p] = load_sample(p, bb, layers, args.short_side)
     n_img = len(cache)
-    log.info("%d pairs, %d images, features in %.1f s (%.2f s/image)", len(pairs), n_img,
-             time.perf_counter() - t0, (time.perf_counter() - t0) / n_img)
+    log.info(
+        "%d pairs, %d images, features in %.1f s (%.2f s/image)",
+        len(pairs),
+        n_img,
+        time.perf_counter() - t0,
+        (time.perf_counter() - t0) / n_img,
+    )
 
     results: dict[str, list[tuple[int, float]]] = {}
     for name, cfg in {**CONFIGS, "baseline: support majority": ()}.items():
@@ -189,10 +195,17 @@ def main() -> None:
     for name, rows in results.items():
         arr = np.array(rows)
         per_aff = {AFFORDANCES[int(a)]: arr[arr[:, 0] == a, 1].mean() for a in np.unique(arr[:, 0])}
-        log.info("%-28s %8.3f %10.3f  %s", name, arr[:, 1].mean(), np.mean(list(per_aff.values())),
-                 " ".join(f"{k}={v:.2f}" for k, v in per_aff.items()))
-    log.info("(mIoU: mean over (pair, affordance); aff-mIoU: mean of per-affordance means; "
-             "layers: %s)", ", ".join(f"{i}={n}" for i, n in enumerate(CONV_NAMES)))
+        log.info(
+            "%-28s %8.3f %10.3f  %s",
+            name,
+            arr[:, 1].mean(),
+            np.mean(list(per_aff.values())),
+            " ".join(f"{k}={v:.2f}" for k, v in per_aff.items()),
+        )
+    log.info(
+        "(mIoU: mean over (pair, affordance); aff-mIoU: mean of per-affordance means; layers: %s)",
+        ", ".join(f"{i}={n}" for i, n in enumerate(CONV_NAMES)),
+    )
 
 
 if __name__ == "__main__":

@@ -52,8 +52,15 @@ def plan(samples, seed: int = 0) -> list[dict]:
                 sup, a, b = pick(sup_c), pick(a_c), pick(b_c)
             objs = [a, b, d]
             order = rng.permutation(3)
-            jobs.append({"part": aff, "support": sup.name, "objects": [objs[i].name for i in order],
-                         "true": [a.name, b.name], "distractor": d.name})
+            jobs.append(
+                {
+                    "part": aff,
+                    "support": sup.name,
+                    "objects": [objs[i].name for i in order],
+                    "true": [a.name, b.name],
+                    "distractor": d.name,
+                }
+            )
     return jobs
 
 
@@ -89,23 +96,45 @@ def run(job: dict, model, s_by_name, cache: dict) -> dict:
         acc_sc = bool(found and p is not None and p.full_best_score > p.background_energy and p.full_pixels > 0)
         # the other object-level rules, from the same quantities (scenes.object_decision, one path)
         acc_lm = bool(found and p is not None and p.likely_match)
-        acc_sb = bool(found and p is not None and object_decision(
-            "shape+buddies", (p.likely_match, None), p.shape_ratio, p.buddy_share, sc.shape_tolerance,
-            sc.min_buddy_share)[0])
-        rows.append({"object": name, "true": name in job["true"], "found": found, "overlap": ov,
-                     "accepted_appearance": acc_app, "accepted_scores": acc_sc,
-                     "accepted_likely_match": acc_lm, "accepted_shape_buddies": acc_sb,
-                     "shape_ratio": None if p is None else p.shape_ratio,
-                     "buddy_share": None if p is None else p.buddy_share,
-                     "best_score_appearance": None if p is None else p.best_score,
-                     "best_score_full": None if p is None else p.full_best_score,
-                     "background_energy": None if p is None else p.background_energy,
-                     "skill_ok": bool(p is not None and p.skill_output is not None),
-                     "order": best.order if found else None})
+        acc_sb = bool(
+            found
+            and p is not None
+            and object_decision(
+                "shape+buddies",
+                (p.likely_match, None),
+                p.shape_ratio,
+                p.buddy_share,
+                sc.shape_tolerance,
+                sc.min_buddy_share,
+            )[0]
+        )
+        rows.append(
+            {
+                "object": name,
+                "true": name in job["true"],
+                "found": found,
+                "overlap": ov,
+                "accepted_appearance": acc_app,
+                "accepted_scores": acc_sc,
+                "accepted_likely_match": acc_lm,
+                "accepted_shape_buddies": acc_sb,
+                "shape_ratio": None if p is None else p.shape_ratio,
+                "buddy_share": None if p is None else p.buddy_share,
+                "best_score_appearance": None if p is None else p.best_score,
+                "best_score_full": None if p is None else p.full_best_score,
+                "background_energy": None if p is None else p.background_energy,
+                "skill_ok": bool(p is not None and p.skill_output is not None),
+                "order": best.order if found else None,
+            }
+        )
     extra = [o.instance.id for o in res.objects if o.instance.id not in used]
-    return {**job, "objects_result": rows, "extra_instances": len(extra),
-            "extra_accepted": sum(1 for o in res.objects if o.instance.id not in used and o.accepted),
-            "seconds": secs}
+    return {
+        **job,
+        "objects_result": rows,
+        "extra_instances": len(extra),
+        "extra_accepted": sum(1 for o in res.objects if o.instance.id not in used and o.accepted),
+        "seconds": secs,
+    }
 
 
 #: decisions reported: appearance = the default object rule (SceneConfig(): likely match on the
@@ -124,12 +153,19 @@ def summarise(results: list[dict]) -> dict:
             rs = [r for r in results if aff == "all" or r["part"] == aff]
             tr = [o for r in rs for o in r["objects_result"] if o["true"]]
             ds = [o for r in rs for o in r["objects_result"] if not o["true"]]
-            succ = [all(o[k] for o in r["objects_result"] if o["true"]) and
-                    not any(o[k] for o in r["objects_result"] if not o["true"]) for r in rs]
-            per[aff] = {"composites": len(rs), "true_objects": len(tr), "distractors": len(ds),
-                        "true_accepted": float(np.mean([o[k] for o in tr])) if tr else None,
-                        "distractors_rejected": float(np.mean([not o[k] for o in ds])) if ds else None,
-                        "scene_success": float(np.mean(succ)) if succ else None}
+            succ = [
+                all(o[k] for o in r["objects_result"] if o["true"])
+                and not any(o[k] for o in r["objects_result"] if not o["true"])
+                for r in rs
+            ]
+            per[aff] = {
+                "composites": len(rs),
+                "true_objects": len(tr),
+                "distractors": len(ds),
+                "true_accepted": float(np.mean([o[k] for o in tr])) if tr else None,
+                "distractors_rejected": float(np.mean([not o[k] for o in ds])) if ds else None,
+                "scene_success": float(np.mean(succ)) if succ else None,
+            }
         dist_cls = defaultdict(list)
         for r in results:
             for o in r["objects_result"]:
@@ -148,13 +184,16 @@ def main(argv=None) -> int:
     ap.add_argument("--backbone", default="vgg16_hed")
     ap.add_argument("--limit", type=int, default=0, help="only the first N composites (0 = all)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--shard", default="0/1", metavar="I/N", help="run only composites i, i+N, ... (merge with --merge)")
+    ap.add_argument(
+        "--shard", default="0/1", metavar="I/N", help="run only composites i, i+N, ... (merge with --merge)"
+    )
     ap.add_argument("--merge", nargs="*", metavar="JSON", help="merge shard outputs instead of running")
     ap.add_argument("--out", required=True, help="JSON output file")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     from affcorrs import AffCorrs
     from affcorrs.datasets.umdi import load_dataset
+
     if args.merge:
         results = [r for f in args.merge for r in json.loads(Path(f).read_text())["composites"]]
         return report(args, results, sum(json.loads(Path(f).read_text())["seconds"] for f in args.merge))
@@ -162,7 +201,7 @@ def main(argv=None) -> int:
     s_by_name = {s.name: s for s in samples}
     jobs = plan(samples, args.seed)
     if args.limit:
-        jobs = jobs[:args.limit]
+        jobs = jobs[: args.limit]
     i_shard, n_shard = (int(v) for v in args.shard.split("/"))
     jobs = jobs[i_shard::n_shard]
     model = AffCorrs.from_pretrained(args.backbone)
@@ -172,8 +211,10 @@ def main(argv=None) -> int:
     for i, job in enumerate(jobs):
         r = run(job, model, s_by_name, cache)
         results.append(r)
-        flags = " ".join(f"{o['object']}{'*' if o['true'] else ''}:{'A' if o['accepted_appearance'] else 'r'}"
-                         for o in r["objects_result"])
+        flags = " ".join(
+            f"{o['object']}{'*' if o['true'] else ''}:{'A' if o['accepted_appearance'] else 'r'}"
+            for o in r["objects_result"]
+        )
         print(f"[{i + 1}/{len(jobs)}] {job['part']} from {job['support']}: {flags} ({r['seconds']:.1f} s)", flush=True)
     return report(args, results, time.perf_counter() - t0)
 
@@ -182,17 +223,30 @@ def report(args, results: list[dict], seconds: float) -> int:
     from affcorrs.outputs import save_json
 
     summary = summarise(results)
-    save_json(args.out, {"command": " ".join(sys.argv), "backbone": args.backbone, "seed": args.seed,
-                         "seconds": seconds, "summary": summary, "composites": results})
+    save_json(
+        args.out,
+        {
+            "command": " ".join(sys.argv),
+            "backbone": args.backbone,
+            "seed": args.seed,
+            "seconds": seconds,
+            "summary": summary,
+            "composites": results,
+        },
+    )
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
     for mode in MODES:
         for aff in (*SKILL_PARTS, "all"):
             v = summary[mode][aff]
-            print(f"{mode:10s} {aff:8s} composites {v['composites']:3d}: true accepted {fmt(v['true_accepted'])} "
-                  f"({v['true_objects']}), distractors rejected {fmt(v['distractors_rejected'])} "
-                  f"({v['distractors']}), scene success {fmt(v['scene_success'])}")
-        print(f"{mode:10s} distractors rejected by class: "
-              + ", ".join(f"{c} {r:.2f}" for c, r in summary[mode]["distractor_rejected_by_class"].items()))
+            print(
+                f"{mode:10s} {aff:8s} composites {v['composites']:3d}: true accepted {fmt(v['true_accepted'])} "
+                f"({v['true_objects']}), distractors rejected {fmt(v['distractors_rejected'])} "
+                f"({v['distractors']}), scene success {fmt(v['scene_success'])}"
+            )
+        print(
+            f"{mode:10s} distractors rejected by class: "
+            + ", ".join(f"{c} {r:.2f}" for c, r in summary[mode]["distractor_rejected_by_class"].items())
+        )
     print(f"instances found {summary['instances_found']:.3f}, extra instances {summary['extra_instances']}")
     return 0
 

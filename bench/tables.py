@@ -50,15 +50,23 @@ def umdi_vgg16_hed_in_sample(results: Path) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for split, s in runs:
         per = s["per_affordance"]
-        cells = [split, str(s["n_pairs"]), f"{s['mean']['iou']:.4f}", f"{s['mean']['fw']:.4f}",
-                 *(f"{per[a]['iou']:.3f}" if a in per else "-" for a in AFFORDANCES), f"{s['seconds']:.0f} s"]
+        cells = [
+            split,
+            str(s["n_pairs"]),
+            f"{s['mean']['iou']:.4f}",
+            f"{s['mean']['fw']:.4f}",
+            *(f"{per[a]['iou']:.3f}" if a in per else "-" for a in AFFORDANCES),
+            f"{s['seconds']:.0f} s",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     s0 = runs[0][1]
     lines.append("")
-    lines.append(f"Backbone `{s0['backbone']}`, weights {_weights(s0)}; constants: the registry's "
-                 f"(fitted on UMD_i: in-sample); target mask `{s0['target_mask']}`, CRF "
-                 f"{'on' if s0.get('crf_applied') else 'off'}, `--workers {s0['workers']}`; "
-                 f"torch {s0['versions'].get('torch', '?')}. Files: `docs/results/umdi_vgg16_hed_*_saliency.json`.")
+    lines.append(
+        f"Backbone `{s0['backbone']}`, weights {_weights(s0)}; constants: the registry's "
+        f"(fitted on UMD_i: in-sample); target mask `{s0['target_mask']}`, CRF "
+        f"{'on' if s0.get('crf_applied') else 'off'}, `--workers {s0['workers']}`; "
+        f"torch {s0['versions'].get('torch', '?')}. Files: `docs/results/umdi_vgg16_hed_*_saliency.json`."
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -70,8 +78,10 @@ def sim_seed0_10_trials(results: Path) -> str:
     """The simulator's default table (``affcorrs sim table --trials 10 --seed 0``): each method's
     rate (successes / trials) [95% Wilson interval] per cell, from the table.json it wrote."""
     t = _load("sim_table_seed0_10_trials.json")
-    lines = ["| Method | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
-             "| --- | --- | --- | --- | --- |"]
+    lines = [
+        "| Method | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
+        "| --- | --- | --- | --- | --- |",
+    ]
     methods = list(dict.fromkeys(s["method"] for s in t["summaries"]))
     for m in methods:
         by = {(s["skill"], s["setting"]): s for s in t["summaries"] if s["method"] == m}
@@ -80,14 +90,19 @@ def sim_seed0_10_trials(results: Path) -> str:
         cells = []
         for c in _CELLS:
             s = by.get(c)
-            cells.append("-" if s is None else
-                         f"{s['rate']:.2f} ({s['successes']}/{s['trials']}) [{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}]")
+            cells.append(
+                "-"
+                if s is None
+                else f"{s['rate']:.2f} ({s['successes']}/{s['trials']}) [{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}]"
+            )
         lines.append(f"| sim, {any_s['trials']} trials: {name} | " + " | ".join(cells) + " |")
     prov = next((s.get("provenance") for s in t["summaries"] if s.get("provenance")), None) or {}
     rule = (prov.get("scene_config") or {}).get("object_rule")
     lines.append("")
-    lines.append(f"Seed {t['summaries'][0]['seed']}, object rule `{rule}`; the whole table took "
-                 f"{float(t['seconds']) / 60:.1f} min. File: `docs/results/sim_table_seed0_10_trials.json`.")
+    lines.append(
+        f"Seed {t['summaries'][0]['seed']}, object rule `{rule}`; the whole table took "
+        f"{float(t['seconds']) / 60:.1f} min. File: `docs/results/sim_table_seed0_10_trials.json`."
+    )
     return "\n".join(lines) + "\n"
 
 
@@ -100,6 +115,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
 
 def render(text: str, results: Path = RESULTS) -> str:
     """``text`` with every marked table replaced by its rendering."""
+
     def one(m: re.Match) -> str:
         name = m.group("name")
         if name not in TABLES:

@@ -22,8 +22,15 @@ from affcorrs.demo import make_example  # noqa: E402
 from affcorrs.serve.app import ServiceSettings, create_app  # noqa: E402
 from helpers.server import running  # noqa: E402
 
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def paint(page, mask: np.ndarray, step: int = 8) -> None:
@@ -74,8 +81,9 @@ def main() -> None:
             page.wait_for_selector("#save-status.ok")
             page.set_input_files("#target-files", str(tmp / "mug_blue.png"))
             page.click("#run-transfer")
-            page.wait_for_function("document.getElementById('progress-text').textContent.startsWith('done')",
-                                   timeout=120_000)
+            page.wait_for_function(
+                "document.getElementById('progress-text').textContent.startsWith('done')", timeout=120_000
+            )
             page.screenshot(path=str(tmp / "full.png"), full_page=True)
             browser.close()
         img = Image.open(tmp / "full.png").convert("RGB")

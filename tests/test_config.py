@@ -30,11 +30,27 @@ def test_frozen_and_replace():
     assert d.stride == 8 and d.resolved_background_energy == 0.3 and c.stride == 4
 
 
-@pytest.mark.parametrize("bad", [{"strid": 4}, {"stride": "4"}, {"crf": 1}, {"tau_qt": 0},
-                                 {"variant": "both"}, {"saliency_heads": [0.5]}, {"color_weight": -0.1},
-                                 {"color_sigma": 0}, {"geometry_weight": -1}, {"depth_weight": -1},
-                                 {"depth_sigma": 0}, {"depth_scale": -2}, {"background_factor": 0},
-                                 {"background_energy": 0.0}, {"crf_gaussian_sxy": 0}, {"crf_bilateral_compat": -1}])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"strid": 4},
+        {"stride": "4"},
+        {"crf": 1},
+        {"tau_qt": 0},
+        {"variant": "both"},
+        {"saliency_heads": [0.5]},
+        {"color_weight": -0.1},
+        {"color_sigma": 0},
+        {"geometry_weight": -1},
+        {"depth_weight": -1},
+        {"depth_sigma": 0},
+        {"depth_scale": -2},
+        {"background_factor": 0},
+        {"background_energy": 0.0},
+        {"crf_gaussian_sxy": 0},
+        {"crf_bilateral_compat": -1},
+    ],
+)
 def test_rejects_bad(bad):
     with pytest.raises(ConfigError):
         Config.from_dict(bad)

@@ -17,9 +17,7 @@ from affcorrs.crf import (
 )
 from affcorrs.errors import AffCorrsError, InputError
 
-needs_crf = pytest.mark.skipif(
-    not crf_available(), reason="pydensecrf not installed (pip install pydensecrf2)"
-)
+needs_crf = pytest.mark.skipif(not crf_available(), reason="pydensecrf not installed (pip install pydensecrf2)")
 
 
 def test_threshold_exact() -> None:
@@ -110,8 +108,9 @@ def test_refine_dispatch() -> None:
 def test_refine_with_crf_without_pairwise_is_the_threshold() -> None:
     s = np.array([[0.0, 0.1]], np.float32)
     img = np.zeros((1, 2, 3), np.uint8)
-    np.testing.assert_array_equal(refine(img, s, 0.05, CRFParams(gaussian_compat=0, bilateral_compat=0)),
-                                  [[False, True]])
+    np.testing.assert_array_equal(
+        refine(img, s, 0.05, CRFParams(gaussian_compat=0, bilateral_compat=0)), [[False, True]]
+    )
 
 
 def test_crf_params_validated() -> None:

@@ -40,7 +40,7 @@ def figure():
 
 def _panels(fig, w):
     left = fig[TITLE_HEIGHT:, :w]
-    right = fig[TITLE_HEIGHT:, w + PANEL_GAP:]
+    right = fig[TITLE_HEIGHT:, w + PANEL_GAP :]
     return left, right
 
 
@@ -48,9 +48,9 @@ def test_demo_figure_layout(figure):
     fig, _, ex = figure
     h, w = ex["support"][0].shape[:2]
     assert fig.shape == (h + TITLE_HEIGHT, 2 * w + PANEL_GAP, 3) and fig.dtype == np.uint8
-    assert (fig[:, w:w + PANEL_GAP] == 255).all()  # white gap
+    assert (fig[:, w : w + PANEL_GAP] == 255).all()  # white gap
     for x0 in (0, w + PANEL_GAP):  # a title strip with black text over each panel
-        strip = fig[:TITLE_HEIGHT, x0:x0 + w]
+        strip = fig[:TITLE_HEIGHT, x0 : x0 + w]
         assert (strip == 255).all(-1).mean() > 0.8 and (strip < 60).all(-1).sum() >= 200
 
 
@@ -91,8 +91,10 @@ def test_demo_legends_show_swatches_and_iou(figure):
 @pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_demo_does_not_import_cli():
     """The cli <-> demo import cycle is gone: demo and outputs never import affcorrs.cli."""
-    code = ("import sys, affcorrs.demo, affcorrs.outputs; "
-            "print(sorted(m for m in sys.modules if m.startswith('affcorrs.cli')))")
+    code = (
+        "import sys, affcorrs.demo, affcorrs.outputs; "
+        "print(sorted(m for m in sys.modules if m.startswith('affcorrs.cli')))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]"

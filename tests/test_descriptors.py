@@ -46,10 +46,23 @@ def test_log_bin_exact_values_on_ramp():
 def test_log_bin_border_cells_exact():
     d = torch.tensor([[[i * 10.0 + j] for j in range(5)] for i in range(5)], dtype=torch.float64)
     b = log_bin(d)[2, 2].tolist()
+
     # ring order: (-1,-1) (-1,0) (-1,1) (0,-1) (0,1) (1,-1) (1,0) (1,1), each a 3x3 mean at offset 3, clamped
     def corner(r, c):
-        return np.mean([i * 10 + j for i in range(max(r - 1, 0), min(r + 2, 5)) for j in range(max(c - 1, 0), min(c + 2, 5))])
-    want = [corner(0, 0), corner(0, 2), corner(0, 4), corner(2, 0), corner(2, 4), corner(4, 0), corner(4, 2), corner(4, 4)]
+        return np.mean(
+            [i * 10 + j for i in range(max(r - 1, 0), min(r + 2, 5)) for j in range(max(c - 1, 0), min(c + 2, 5))]
+        )
+
+    want = [
+        corner(0, 0),
+        corner(0, 2),
+        corner(0, 4),
+        corner(2, 0),
+        corner(2, 4),
+        corner(4, 0),
+        corner(4, 2),
+        corner(4, 4),
+    ]
     assert b[9:] == pytest.approx(want)
     assert want[:3] == [5.5, 7.0, 8.5]
 
@@ -86,7 +99,7 @@ def test_patch_to_pixels_constant_and_identity():
     c = g.centers()
     # centres are at half-pixels (3.5 + 4k): the mean of the 2x2 pixels around a centre is its value
     r, cc = int(c[10, 0]), int(c[10, 1])
-    assert out[r:r + 2, cc:cc + 2].mean().item() == pytest.approx(10.0, abs=1e-4)
+    assert out[r : r + 2, cc : cc + 2].mean().item() == pytest.approx(10.0, abs=1e-4)
 
 
 def test_object_coordinates_frame():
@@ -100,7 +113,7 @@ def test_object_coordinates_frame():
     o = xy[obj.reshape(-1)]
     assert torch.allclose(o.mean(0), torch.zeros(2), atol=1e-5)  # centred
     assert torch.allclose(o.std(0, correction=1), torch.ones(2), atol=1e-4)  # unit spread per axis
-    assert ((o ** 3).mean(0) >= 0).all()  # oriented by the third moment
+    assert ((o**3).mean(0) >= 0).all()  # oriented by the third moment
     # the major axis is the bar's direction: coordinate 0 varies along columns
     row = obj.reshape(-1).nonzero()[:, 0]
     cols = (row % g.cols).float()
@@ -108,6 +121,7 @@ def test_object_coordinates_frame():
 
 
 # ---------------------------------------------------------------- colour cue
+
 
 def test_rgb_to_lab_reference_colours():
     # CIELAB (D65) of sRGB white, black, red and green (standard published values)
@@ -189,7 +203,7 @@ def test_depth_relief_plane_pit_and_holes():
     # one patch 10 mm deeper: relief 10 (1 - g0) there, g0 the Gaussian's centre weight
     pit = plane.clone()
     pit[10 * 21 + 10] += 10.0
-    k = torch.exp(-torch.arange(-5, 6.0) ** 2 / (2 * s * s))
+    k = torch.exp(-(torch.arange(-5, 6.0) ** 2) / (2 * s * s))
     g0 = float((k[5] / k.sum()) ** 2)
     r = depth_relief(pit, ones, shape, s)
     assert r[10 * 21 + 10] == pytest.approx(10 * (1 - g0), abs=1e-3)
@@ -211,7 +225,7 @@ def test_kernel_embedding_one_dimensional():
     x = torch.tensor([[0.0], [5.0], [10.0], [40.0]])  # mm
     z = kernel_embedding(x, sigma=5.0)
     k = z @ z[0]
-    assert torch.allclose(k, torch.exp(-x[:, 0] ** 2 / 50), atol=0.08)
+    assert torch.allclose(k, torch.exp(-(x[:, 0] ** 2) / 50), atol=0.08)
     assert k[1] > k[2] > k[3]
     lab = torch.rand(4, 3) * 100
     assert torch.equal(kernel_embedding(lab, 10.0), color_embedding(lab, 10.0))

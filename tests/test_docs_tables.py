@@ -21,7 +21,9 @@ def test_every_marked_table_is_as_rendered():
     for doc in t.documents():
         text = doc.read_text(encoding="utf-8")
         marked += text.count("<!-- table: ")
-        assert t.render(text) == text, f"{doc.relative_to(ROOT)}: a table differs from docs/results (run bench/tables.py)"
+        assert t.render(text) == text, (
+            f"{doc.relative_to(ROOT)}: a table differs from docs/results (run bench/tables.py)"
+        )
     assert marked >= 1
 
 

@@ -44,9 +44,11 @@ def test_flip_average_makes_mirror_images_mirror_descriptors(tiny_vit_file) -> N
     img = rng.integers(0, 255, (62, 62, 3), dtype=np.uint8)  # 62 = (cols - 1) * 4 + 8 at stride 4: symmetric
     res = {}
     for flip in (False, True):
-        m = AffCorrs.from_pretrained(TINY_VIT, weights=str(tiny_vit_file),
-                                     config={"load_size": 62, "stride": 4, "bf16": False, "log_bin": False,
-                                             "flip_average": flip})
+        m = AffCorrs.from_pretrained(
+            TINY_VIT,
+            weights=str(tiny_vit_file),
+            config={"load_size": 62, "stride": 4, "bf16": False, "log_bin": False, "flip_average": flip},
+        )
         a, b = m.describe(img), m.describe(img[:, ::-1].copy())
         h, w = a.grid.shape
         res[flip] = (a.desc.reshape(h, w, -1) - b.desc.reshape(h, w, -1).flip(1)).abs().max().item()

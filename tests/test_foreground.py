@@ -17,8 +17,7 @@ from affcorrs.foreground import (
 from helpers.scenes import ellipse, rgbd_scene
 
 
-def table_scene(h: int = 240, w: int = 320, floor: bool = False, seed: int = 0
-                ) -> tuple[np.ndarray, np.ndarray]:
+def table_scene(h: int = 240, w: int = 320, floor: bool = False, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """A dark object on a bright, slightly shaded and noisy table."""
     rng = np.random.default_rng(seed)
     img = np.empty((h, w, 3), np.float32)
@@ -27,8 +26,11 @@ def table_scene(h: int = 240, w: int = 320, floor: bool = False, seed: int = 0
     if floor:  # a grey wall/floor strip beyond the table edge, touching three sides
         img[: h // 6] = np.array([120, 125, 130], np.float32)
     obj = ellipse(h, w, h * 0.55, w * 0.5, h * 0.18, w * 0.25)
-    obj |= (np.abs(np.mgrid[0:h, 0:w][0] - h * 0.55) < 6) & (np.mgrid[0:h, 0:w][1] > w * 0.7) \
-        & (np.mgrid[0:h, 0:w][1] < w * 0.85)  # a handle
+    obj |= (
+        (np.abs(np.mgrid[0:h, 0:w][0] - h * 0.55) < 6)
+        & (np.mgrid[0:h, 0:w][1] > w * 0.7)
+        & (np.mgrid[0:h, 0:w][1] < w * 0.85)
+    )  # a handle
     img[obj] = np.array([45, 40, 55], np.float32)
     img += rng.normal(0, 4, img.shape).astype(np.float32)
     return np.clip(img, 0, 255).astype(np.uint8), obj

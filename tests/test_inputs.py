@@ -124,8 +124,8 @@ def test_grayscale_file(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> Non
 
 def test_rgba_composited_on_white(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     a = np.zeros((1, 3, 4), dtype=np.uint8)
-    a[0, 0] = (10, 20, 30, 255)   # opaque: unchanged
-    a[0, 1] = (10, 20, 30, 0)     # transparent: white
+    a[0, 0] = (10, 20, 30, 255)  # opaque: unchanged
+    a[0, 1] = (10, 20, 30, 0)  # transparent: white
     a[0, 2] = (0, 100, 200, 128)  # half: v * 128/255 + 255 * 127/255
     with caplog.at_level(logging.WARNING, logger="affcorrs.inputs"):
         out = load_image(_save(tmp_path, "a.png", a, "RGBA"))
@@ -327,11 +327,11 @@ def test_mask_jpeg_like_thresholded(tmp_path: Path, caplog: pytest.LogCaptureFix
 def test_mask_synthetic_near_binary_threshold() -> None:
     v = np.zeros((10, 100), dtype=np.uint8)  # 1000 pixels
     v[:, 50:] = 250
-    v[0, :10] = 140        # 1% grey (> 32 from both 0 and 250), 99% near-binary
-    v[0, 10] = 20          # near 0
+    v[0, :10] = 140  # 1% grey (> 32 from both 0 and 250), 99% near-binary
+    v[0, 10] = 20  # near 0
     out = load_mask(v, (10, 100))
     assert out[0, :10].all() and not out[0, 10] and out[:, 50:].all()  # threshold 125
-    v[1:4, :10] = 100      # now 4% grey: refused
+    v[1:4, :10] = 100  # now 4% grey: refused
     with pytest.raises(InputError, match="grey-level"):
         load_mask(v, (10, 100))
 
@@ -410,8 +410,7 @@ def test_atomic_dir_success_moves_files(tmp_path: Path) -> None:
         save_npy(staging / "scores.npy", np.arange(3))
         save_json(staging / "sub" / "info.json", {"k": np.int64(3)})
         assert not out.exists()
-    assert sorted(p.name for p in out.rglob("*")) == ["grasp.png", "info.json", "scores.npy",
-                                                      "sub"]
+    assert sorted(p.name for p in out.rglob("*")) == ["grasp.png", "info.json", "scores.npy", "sub"]
     assert not staging.exists()
     assert [p.name for p in tmp_path.iterdir()] == ["nested"]
     np.testing.assert_array_equal(np.asarray(Image.open(out / "grasp.png")) == 255, m)
@@ -466,11 +465,12 @@ def test_save_helpers(tmp_path: Path) -> None:
     np.testing.assert_array_equal(np.asarray(Image.open(tmp_path / "i.png")), img)
     save_npy(tmp_path / "a.bin", np.eye(2))  # name kept verbatim
     np.testing.assert_array_equal(np.load(tmp_path / "a.bin"), np.eye(2))
-    save_json(tmp_path / "j.json", {"z": np.float32(0.5), "a": [np.bool_(True)],
-                                    "arr": np.arange(2), "nan": float("nan"), "p": tmp_path})
+    save_json(
+        tmp_path / "j.json",
+        {"z": np.float32(0.5), "a": [np.bool_(True)], "arr": np.arange(2), "nan": float("nan"), "p": tmp_path},
+    )
     text = (tmp_path / "j.json").read_text()
-    assert json.loads(text) == {"z": 0.5, "a": [True], "arr": [0, 1], "nan": None,
-                                "p": str(tmp_path)}
+    assert json.loads(text) == {"z": 0.5, "a": [True], "arr": [0, 1], "nan": None, "p": str(tmp_path)}
     assert text.index('"z"') < text.index('"a"')  # key order kept
     assert '\n  "z"' in text  # indent 2
     with pytest.raises(ValueError):
@@ -489,8 +489,10 @@ def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
 
     fifo = tmp_path / "image.png"
     os.mkfifo(fifo)
-    code = ("import sys\nfrom affcorrs.inputs import load_image\nfrom affcorrs.errors import InputError\n"
-            "try:\n    load_image(sys.argv[1])\nexcept InputError as e:\n    print(e.message)\n")
+    code = (
+        "import sys\nfrom affcorrs.inputs import load_image\nfrom affcorrs.errors import InputError\n"
+        "try:\n    load_image(sys.argv[1])\nexcept InputError as e:\n    print(e.message)\n"
+    )
     r = subprocess.run([sys.executable, "-c", code, str(fifo)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "is a FIFO (named pipe), not a regular file" in r.stdout, r
 
@@ -542,6 +544,7 @@ def test_read_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     def slow(*a, **k):
         time.sleep(2.0)
         return real(*a, **k)
+
     monkeypatch.setattr(aio, "_regular_file_bytes", slow)
     t0 = time.perf_counter()
     with pytest.raises(InputError, match="could not be read within 0.2 s"):
@@ -580,8 +583,11 @@ def test_written_files_get_the_umask_mode(tmp_path: Path) -> None:
 
     old = os.umask(0o022)
     try:
-        paths = [save_json(tmp_path / "a.json", {"a": 1}), save_npy(tmp_path / "a.npy", np.zeros(3)),
-                 save_mask_png(tmp_path / "m.png", np.ones((2, 2), bool))]
+        paths = [
+            save_json(tmp_path / "a.json", {"a": 1}),
+            save_npy(tmp_path / "a.npy", np.zeros(3)),
+            save_mask_png(tmp_path / "m.png", np.ones((2, 2), bool)),
+        ]
     finally:
         os.umask(old)
     assert [oct(p.stat().st_mode & 0o777) for p in paths] == ["0o644"] * 3

@@ -103,8 +103,9 @@ def test_misuse_is_loud(small_model, scene):
 
 
 def test_released_preset_background_clusters(scene, scene_shifted):
-    m = AffCorrs.from_pretrained("dino_vits8", weights="random",
-                                 config={**SMALL, "n_target_clusters": 8, "n_background_clusters": 8})
+    m = AffCorrs.from_pretrained(
+        "dino_vits8", weights="random", config={**SMALL, "n_target_clusters": 8, "n_background_clusters": 8}
+    )
     res = m.transfer(m.prepare_support(scene[0], scene[1]), scene_shifted[0])
     assert res.background_energy == pytest.approx(10 / 16)
     assert res.cluster_scores["grasp"].shape == (8,)
@@ -132,7 +133,7 @@ def test_color_cue_descriptor_formula(small_model, scene):
     plain, colored = small_model.describe(scene[0]), m.describe(scene[0])
     assert colored.desc.shape == (plain.desc.shape[0], plain.desc.shape[1] + 256)
     np.testing.assert_allclose(colored.desc.norm(dim=1).numpy(), 1.0, atol=1e-5)
-    z = colored.desc[:, plain.desc.shape[1]:] * np.sqrt(1 + w * w) / w  # the unit colour embedding
+    z = colored.desc[:, plain.desc.shape[1] :] * np.sqrt(1 + w * w) / w  # the unit colour embedding
     np.testing.assert_allclose(z.norm(dim=1).numpy(), 1.0, atol=1e-4)
     expected = (plain.desc @ plain.desc.T + w * w * (z @ z.T)) / (1 + w * w)
     np.testing.assert_allclose((colored.desc @ colored.desc.T).numpy(), expected.numpy(), atol=1e-4)
@@ -150,8 +151,13 @@ def patch_lab(model: AffCorrs, image: np.ndarray) -> torch.Tensor:
 
     feats = model.describe(image)
     x = torch.from_numpy(image).permute(2, 0, 1).float().div(255)[None]
-    x = F.interpolate(x, size=resized_shape(*image.shape[:2], model.config.load_size), mode="bilinear",
-                      align_corners=False, antialias=True)[0]
+    x = F.interpolate(
+        x,
+        size=resized_shape(*image.shape[:2], model.config.load_size),
+        mode="bilinear",
+        align_corners=False,
+        antialias=True,
+    )[0]
     return patch_colors(x, feats.grid)
 
 
@@ -160,7 +166,8 @@ def test_color_cue_leaves_keypoint_descriptors(small_model, scene):
     cfg = small_model.config.replace(keypoint_layer=small_model.config.layer, extra_layers=())
     plain = AffCorrs(small_model.backbone, cfg, "dino_vits8").describe(scene[0], keypoints=True)
     colored = AffCorrs(small_model.backbone, cfg.replace(color_weight=0.7), "dino_vits8").describe(
-        scene[0], keypoints=True)
+        scene[0], keypoints=True
+    )
     assert colored.desc.shape[1] == plain.desc.shape[1] + 256
     assert torch.equal(colored.keypoint_desc, plain.keypoint_desc)
     assert torch.equal(plain.keypoint_desc, plain.desc)
@@ -197,7 +204,7 @@ def test_depth_cue_descriptor_formula(small_model, scene):
     H, W = img.shape[:2]
     rows, cols = np.mgrid[0:H, 0:W]
     depth = (0.8 + 0.001 * rows).astype(np.float32)  # a tilted table, metres
-    depth[(rows - 48) ** 2 + (cols - 64) ** 2 < 20 ** 2] += 0.03  # a 3 cm deep pit
+    depth[(rows - 48) ** 2 + (cols - 64) ** 2 < 20**2] += 0.03  # a 3 cm deep pit
     depth[:5, :5] = 0.0  # missing pixels
     m = AffCorrs(small_model.backbone, small_model.config.replace(depth_weight=w), "dino_vits8")
     plain, with_d, without_d = small_model.describe(img), m.describe(img, depth=depth), m.describe(img)
@@ -209,8 +216,9 @@ def test_depth_cue_descriptor_formula(small_model, scene):
     expected = (plain.desc @ plain.desc.T + w * w * (z @ z.T)) / (1 + w * w)
     np.testing.assert_allclose((with_d.desc @ with_d.desc.T).numpy(), expected.numpy(), atol=1e-4)
     # the block is the embedding of the relief of the depth resized as the image is
-    zr = F.interpolate(torch.from_numpy(depth)[None, None], size=resized_shape(H, W, m.config.load_size),
-                       mode="nearest")[0, 0]
+    zr = F.interpolate(
+        torch.from_numpy(depth)[None, None], size=resized_shape(H, W, m.config.load_size), mode="nearest"
+    )[0, 0]
     mm, valid = patch_depths(zr, with_d.grid)
     relief = depth_relief(mm, valid, with_d.grid.shape, m.config.depth_scale)
     ref = kernel_embedding(relief[:, None], m.config.depth_sigma) * valid[:, None]
@@ -339,8 +347,11 @@ def test_transfer_iter_reports_a_bad_target_and_goes_on(small_model, scene, scen
     bad = tmp_path / "broken.png"
     bad.write_bytes(b"not a png")
     empty = np.zeros(scene_shifted[0].shape[:2], bool)  # a target mask covering nothing
-    got = dict(small_model.transfer_iter(sup, [scene_shifted[0], str(bad), scene_shifted[0]],
-                                         target_masks=[None, None, empty], names=["a", "b", "c"]))
+    got = dict(
+        small_model.transfer_iter(
+            sup, [scene_shifted[0], str(bad), scene_shifted[0]], target_masks=[None, None, empty], names=["a", "b", "c"]
+        )
+    )
     assert sorted(got) == [0, 1, 2]
     assert isinstance(got[1], AffCorrsError) and "b" in got[1].message
     assert isinstance(got[2], AffCorrsError) and "target mask" in got[2].message
@@ -357,8 +368,12 @@ def test_target_save_and_load_round_trip(small_model, scene, scene_shifted, tmp_
     back = Target.load(tmp_path / "t.safetensors")
     assert back.grid == tgt.grid and back.config == tgt.config and back.backbone == tgt.backbone
     assert back.foreground_source == tgt.foreground_source and back.has_depth_cue == tgt.has_depth_cue
-    for a, b in ((back.foreground, tgt.foreground), (back.labels, tgt.labels), (back.fg_centroids.app,
-                 tgt.fg_centroids.app), (back.keypoint_desc, tgt.keypoint_desc)):
+    for a, b in (
+        (back.foreground, tgt.foreground),
+        (back.labels, tgt.labels),
+        (back.fg_centroids.app, tgt.fg_centroids.app),
+        (back.keypoint_desc, tgt.keypoint_desc),
+    ):
         assert torch.equal(a, b)
     np.testing.assert_array_equal(back.image, tgt.image)
     # storage of its own, aligned as the allocator aligns it (misaligned views of the file's

@@ -12,8 +12,10 @@ def test_json_sha256_is_the_canonical_json_digest():
     want = hashlib.sha256(b'{"a": "x", "b": [1, 2.5, null]}').hexdigest()
     assert provenance.json_sha256(obj) == want
     assert provenance.json_sha256(obj, 16) == want[:16]
-    assert provenance.json_sha256({"p": provenance}, default=str) == hashlib.sha256(
-        ('{"p": "' + str(provenance) + '"}').encode()).hexdigest()
+    assert (
+        provenance.json_sha256({"p": provenance}, default=str)
+        == hashlib.sha256(('{"p": "' + str(provenance) + '"}').encode()).hexdigest()
+    )
 
 
 def test_source_fingerprint_reads_the_disk_now(tmp_path):
@@ -45,16 +47,22 @@ def test_labelling_run_key_sees_code_changed_on_disk(tmp_path, monkeypatch):
     lru_cache made ``code_fingerprint.__wrapped__()`` return the first cached value)."""
     from affcorrs.label.table import run_key
 
-    prov = {"backbone": "vgg16_hed", "weights": {"sha256": "ab", "pretrained": True, "source": "f"},
-            "config": {"crf": True}, "calibration": None, "foreground_constants": {}}
+    prov = {
+        "backbone": "vgg16_hed",
+        "weights": {"sha256": "ab", "pretrained": True, "source": "f"},
+        "config": {"crf": True},
+        "calibration": None,
+        "foreground_constants": {},
+    }
     (tmp_path / "a.py").write_text("x = 1\n")
     monkeypatch.setattr(provenance, "_ROOT", tmp_path)
     provenance.code_fingerprint()  # the driver's own code, cached
     k1 = run_key(prov)
     (tmp_path / "a.py").write_text("x = 2\n")
     k2 = run_key(prov)
-    assert k1["code"] != k2["code"] and {k: v for k, v in k1.items() if k != "code"} == \
-        {k: v for k, v in k2.items() if k != "code"}
+    assert k1["code"] != k2["code"] and {k: v for k, v in k1.items() if k != "code"} == {
+        k: v for k, v in k2.items() if k != "code"
+    }
     provenance.code_fingerprint.cache_clear()
 
 

@@ -29,13 +29,16 @@ def test_known_values():
     assert np.array_equal(rle.decode(rle.encode(big)), big)
 
 
-@pytest.mark.parametrize("bad,match", [
-    ({"size": [2, 2], "counts": [1, 2]}, "sum to 3"),
-    ({"size": [2], "counts": [4]}, "size must be"),
-    ({"counts": "13"}, "'size'"),
-    ({"size": [2, 2], "counts": "1\x7f"}, "invalid character"),
-    ({"size": [2, 2], "counts": 5}, "string or a list"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        ({"size": [2, 2], "counts": [1, 2]}, "sum to 3"),
+        ({"size": [2], "counts": [4]}, "size must be"),
+        ({"counts": "13"}, "'size'"),
+        ({"size": [2, 2], "counts": "1\x7f"}, "invalid character"),
+        ({"size": [2, 2], "counts": 5}, "string or a list"),
+    ],
+)
 def test_bad_rle(bad, match):
     with pytest.raises(InputError, match=match):
         rle.decode(bad)
@@ -53,27 +56,32 @@ def test_wrapping_counts_do_not_crash_the_process():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom affcorrs import rle\nfrom affcorrs.errors import InputError\n"
-            f"for c in ({_WRAPPING!r}, [2**63 - 1, 2**63 - 1, 2, 12286]):\n"
-            "    try:\n        rle.decode({'size': [96, 128], 'counts': c})\n"
-            "    except InputError as e:\n        print('InputError:', e.message)\n"
-            "    else:\n        sys.exit(5)\n")
+    code = (
+        "import sys\nfrom affcorrs import rle\nfrom affcorrs.errors import InputError\n"
+        f"for c in ({_WRAPPING!r}, [2**63 - 1, 2**63 - 1, 2, 12286]):\n"
+        "    try:\n        rle.decode({'size': [96, 128], 'counts': c})\n"
+        "    except InputError as e:\n        print('InputError:', e.message)\n"
+        "    else:\n        sys.exit(5)\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
     assert r.stdout.count("InputError: RLE counts sum to more than H * W = 12288") == 2, r.stdout
 
 
-@pytest.mark.parametrize("rle_in,match", [
-    ({"size": [96, 128], "counts": [10**30]}, "sum to more than"),
-    ({"size": [96, 128], "counts": [-5, 12293]}, "negative"),
-    ({"size": [96, 128], "counts": [0] * 20000}, "20,000 counts for a mask of 12,288 pixels"),
-    ({"size": [10**9, 10**9], "counts": [10**18]}, "over the limit"),
-    ({"size": [2**40, 0], "counts": [0]}, None),  # zero pixels: an empty mask, no allocation
-    ({"size": [96, 128], "counts": "0" + "\x6f" * 40}, "too large"),  # one count of 200 bits
-    ({"size": [96, 128], "counts": "PP?"}, "is 15360, outside 0"),
-    ({"size": [96, 128], "counts": [1.5, 12286.5]}, "list of integers"),
-    ({"size": [True, 5], "counts": [5]}, "size must be"),
-])
+@pytest.mark.parametrize(
+    "rle_in,match",
+    [
+        ({"size": [96, 128], "counts": [10**30]}, "sum to more than"),
+        ({"size": [96, 128], "counts": [-5, 12293]}, "negative"),
+        ({"size": [96, 128], "counts": [0] * 20000}, "20,000 counts for a mask of 12,288 pixels"),
+        ({"size": [10**9, 10**9], "counts": [10**18]}, "over the limit"),
+        ({"size": [2**40, 0], "counts": [0]}, None),  # zero pixels: an empty mask, no allocation
+        ({"size": [96, 128], "counts": "0" + "\x6f" * 40}, "too large"),  # one count of 200 bits
+        ({"size": [96, 128], "counts": "PP?"}, "is 15360, outside 0"),
+        ({"size": [96, 128], "counts": [1.5, 12286.5]}, "list of integers"),
+        ({"size": [True, 5], "counts": [5]}, "size must be"),
+    ],
+)
 def test_hostile_rle_is_an_input_error(rle_in, match):
     if match is None:
         assert rle.decode(rle_in).shape == (2**40, 0)

@@ -21,7 +21,7 @@ from affcorrs.viz import (
     titled,
 )
 
-RED_MUG = (205, 55, 45)   # the demo's support mug
+RED_MUG = (205, 55, 45)  # the demo's support mug
 BLUE_MUG = (60, 110, 190)  # the demo's target mug
 GREY = (128, 128, 128)
 
@@ -54,8 +54,9 @@ def test_srgb_to_lab_reference_values() -> None:
     np.testing.assert_allclose(srgb_to_lab([0, 0, 0]), [0, 0, 0], atol=1e-9)
     np.testing.assert_allclose(srgb_to_lab([255, 0, 0]), [53.2408, 80.0925, 67.2032], atol=1e-3)
     assert delta_e((255, 0, 0), (255, 0, 0)) == 0.0
-    np.testing.assert_allclose(mean_lab(np.full((2, 2, 3), 255, np.uint8), np.ones((2, 2), bool)),
-                               [100, 0, 0], atol=1e-3)
+    np.testing.assert_allclose(
+        mean_lab(np.full((2, 2, 3), 255, np.uint8), np.ones((2, 2), bool)), [100, 0, 0], atol=1e-3
+    )
     assert np.isnan(mean_lab(np.zeros((2, 2, 3), np.uint8), np.zeros((2, 2), bool))).all()
 
 
@@ -178,4 +179,4 @@ def test_titled_adds_a_strip_with_text() -> None:
     np.testing.assert_array_equal(out[30:], img)
     strip = out[:30]
     assert (strip == 255).all(-1).mean() > 0.5  # white background
-    assert (strip < 60).all(-1).sum() >= 50    # black text
+    assert (strip < 60).all(-1).sum() >= 50  # black text

@@ -7,5 +7,18 @@ from .errors import AffCorrsError, ConfigError, DatasetError, InputError, SkillE
 from .pipeline import AffCorrs, ImageFeatures, Support, Target, TransferResult
 from .provenance import __version__
 
-__all__ = ["AffCorrs", "AffCorrsError", "Config", "ConfigError", "DatasetError", "ImageFeatures",
-           "InputError", "SkillError", "Support", "Target", "TransferResult", "WeightsError", "__version__"]
+__all__ = [
+    "AffCorrs",
+    "AffCorrsError",
+    "Config",
+    "ConfigError",
+    "DatasetError",
+    "ImageFeatures",
+    "InputError",
+    "SkillError",
+    "Support",
+    "Target",
+    "TransferResult",
+    "WeightsError",
+    "__version__",
+]

@@ -21,8 +21,9 @@ from .descriptors import Descriptors, l2_normalize
 from .matching import similarity
 
 
-def kmeans(x: Descriptors | torch.Tensor, k: int, iters: int = 30, seed: int = 0,
-           geometry_weight: float = 0.0) -> tuple[Descriptors, torch.Tensor]:
+def kmeans(
+    x: Descriptors | torch.Tensor, k: int, iters: int = 30, seed: int = 0, geometry_weight: float = 0.0
+) -> tuple[Descriptors, torch.Tensor]:
     """Lloyd's k-means with k-means++ seeding on unit-norm descriptors.
 
     Args:
@@ -58,7 +59,7 @@ def kmeans(x: Descriptors | torch.Tensor, k: int, iters: int = 30, seed: int = 0
         p = d2 / d2.sum() if d2.sum() > 0 else torch.full_like(d2, 1.0 / n)
         nxt = int(torch.multinomial(p, 1, generator=g))
         idx.append(nxt)
-        d2 = torch.minimum(d2, dist2(x[nxt:nxt + 1]))
+        d2 = torch.minimum(d2, dist2(x[nxt : nxt + 1]))
     c = Descriptors(x.app[idx].clone(), None if x.geo is None else x.geo[idx].clone())
     labels = torch.full((n,), -1, dtype=torch.long)
     for _ in range(iters):
@@ -94,9 +95,16 @@ class TargetClusters:
     labels: torch.Tensor
 
 
-def cluster_target(desc: Descriptors | None, fg: torch.Tensor, n_fg: int, n_bg: int,
-                   iters: int = 30, seed: int = 0, geometry_weight: float = 0.0,
-                   fg_desc: Descriptors | None = None) -> TargetClusters:
+def cluster_target(
+    desc: Descriptors | None,
+    fg: torch.Tensor,
+    n_fg: int,
+    n_bg: int,
+    iters: int = 30,
+    seed: int = 0,
+    geometry_weight: float = 0.0,
+    fg_desc: Descriptors | None = None,
+) -> TargetClusters:
     """Foreground (and optional background) clusters of the target descriptors.
 
     Args:

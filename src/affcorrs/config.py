@@ -33,68 +33,68 @@ FOREGROUNDS = ("saliency", "pixel")
 @dataclass(frozen=True)
 class Config:
     # --- descriptors (Amir et al. 2021, as used by the paper) ---------------------
-    load_size: int = 256            # shorter image side fed to the backbone, in pixels
-    stride: int = 4                 # patch stride (overlapping patches); ViT-S/8 native is 8
-    layer: int = 11                 # backbone layer the part descriptors come from (-1 = last)
-    facet: str = "key"              # ViT facet: key | query | value | token (VGG: hypercolumn)
+    load_size: int = 256  # shorter image side fed to the backbone, in pixels
+    stride: int = 4  # patch stride (overlapping patches); ViT-S/8 native is 8
+    layer: int = 11  # backbone layer the part descriptors come from (-1 = last)
+    facet: str = "key"  # ViT facet: key | query | value | token (VGG: hypercolumn)
     extra_layers: tuple[int, ...] = ()  # more layers concatenated to `layer` (VGG hypercolumns)
-    log_bin: bool = True            # 17-bin spatial log-binning of descriptors
-    keypoint_layer: int = 9         # layer of the point-correspondence descriptors (supplement)
-    bf16: bool = True               # bfloat16 autocast for the backbone forward pass
-    flip_average: bool = False      # average each layer map with that of the mirrored image,
-                                    # mirrored back (the paper's Limitations: positional bias);
-                                    # two backbone passes per image
+    log_bin: bool = True  # 17-bin spatial log-binning of descriptors
+    keypoint_layer: int = 9  # layer of the point-correspondence descriptors (supplement)
+    bf16: bool = True  # bfloat16 autocast for the backbone forward pass
+    flip_average: bool = False  # average each layer map with that of the mirrored image,
+    # mirrored back (the paper's Limitations: positional bias);
+    # two backbone passes per image
     # --- target foreground ---------------------------------------------------------
-    foreground: str = "saliency"    # the target's object when no mask is given: "saliency" = the
-                                    # backbone's CLS attention (the paper), or the pixel foreground
-                                    # for a backbone without one; "pixel" = always the pixel
-                                    # foreground (RGB-D with depth, else image-only; foreground.py)
-    saliency_threshold: float = 0.065          # on the min-max normalised CLS attention map
+    foreground: str = "saliency"  # the target's object when no mask is given: "saliency" = the
+    # backbone's CLS attention (the paper), or the pixel foreground
+    # for a backbone without one; "pixel" = always the pixel
+    # foreground (RGB-D with depth, else image-only; foreground.py)
+    saliency_threshold: float = 0.065  # on the min-max normalised CLS attention map
     saliency_heads: tuple[int, ...] = (0, 2, 4, 5)  # heads averaged (Amir et al., ViT-S/8)
     # --- clustering (Section 3.1 "Pre-processing") ---------------------------------
-    n_query_clusters: int = 10      # K_Q: k-means clusters of the support query region
-    n_target_clusters: int = 10     # K_T: k-means clusters of the salient target
+    n_query_clusters: int = 10  # K_Q: k-means clusters of the support query region
+    n_target_clusters: int = 10  # K_T: k-means clusters of the salient target
     n_background_clusters: int = 0  # clusters of the non-salient target; 0 = saliency mask as is
-    kmeans_iters: int = 30          # Lloyd iterations (k-means++ seeding)
-    seed: int = 0                   # seed of every random choice: k-means++ init, the cues'
-                                    # random Fourier features, RANSAC and GrabCut of the foreground
+    kmeans_iters: int = 30  # Lloyd iterations (k-means++ seeding)
+    seed: int = 0  # seed of every random choice: k-means++ init, the cues'
+    # random Fourier features, RANSAC and GrabCut of the foreground
     # --- matching (Section 3.1, Eqs. 1-4) ------------------------------------------
-    tau_qt: float = 0.2             # forward-matching softmax temperature (Eq. 1)
-    tau_tr: float = 0.02            # backward-matching softmax temperature (Eq. 3)
-    variant: str = "full"           # full: S = V_QT * P_TQ; ptq-only (V=1); vqt-only (P=1)
+    tau_qt: float = 0.2  # forward-matching softmax temperature (Eq. 1)
+    tau_tr: float = 0.02  # backward-matching softmax temperature (Eq. 3)
+    variant: str = "full"  # full: S = V_QT * P_TQ; ptq-only (V=1); vqt-only (P=1)
     # --- post-processing ------------------------------------------------------------
     background_energy: float | None = None  # constant background energy; None = the paper's
-                                    # rule, background_factor * K_Q / (2 K_T)
+    # rule, background_factor * K_Q / (2 K_T)
     background_factor: float = 1.0  # multiple of K_Q / (2 K_T) used when background_energy is
-                                    # null (1 = the paper); a calibration stores this factor, so
-                                    # a changed K_T moves the energy with it
-    crf: bool = True                # dense CRF; False = threshold scores at the background energy
-    crf_iterations: int = 10        # mean-field iterations
-    crf_gaussian_sxy: float = 3.0   # smoothness kernel: spatial std (px)
+    # null (1 = the paper); a calibration stores this factor, so
+    # a changed K_T moves the energy with it
+    crf: bool = True  # dense CRF; False = threshold scores at the background energy
+    crf_iterations: int = 10  # mean-field iterations
+    crf_gaussian_sxy: float = 3.0  # smoothness kernel: spatial std (px)
     crf_gaussian_compat: float = 3.0  # smoothness kernel weight
-    crf_bilateral_sxy: float = 80.0   # appearance kernel: spatial std (px)
+    crf_bilateral_sxy: float = 80.0  # appearance kernel: spatial std (px)
     crf_bilateral_srgb: float = 13.0  # appearance kernel: colour std (0-255)
     crf_bilateral_compat: float = 10.0  # appearance kernel weight
-    crf_max_side: int = 400         # run the CRF with the longer side at most this (marginals
-                                    # upsampled); 0 = full resolution. UMD_i crops are <= 390 px
+    crf_max_side: int = 400  # run the CRF with the longer side at most this (marginals
+    # upsampled); 0 = full resolution. UMD_i crops are <= 390 px
     # --- object-relative geometry (offline backbones, issue 4) ---------------------
-    geometry_weight: float = 0.0    # sim -= geometry_weight * |g - g'|^2 on object-frame
-                                    # coordinates g (0 = off: the paper's cosine similarity)
-    geometry_flip: bool = True      # try the 4 mirrorings of the target frame, keep the best
+    geometry_weight: float = 0.0  # sim -= geometry_weight * |g - g'|^2 on object-frame
+    # coordinates g (0 = off: the paper's cosine similarity)
+    geometry_flip: bool = True  # try the 4 mirrorings of the target frame, keep the best
     # --- colour cue (offline backbones, issue 4) -------------------------------------
-    color_weight: float = 0.0       # append w * (CIELAB Gaussian-kernel embedding) to each
-                                    # descriptor before the final L2 norm; sim becomes
-                                    # (cos_app + w^2 k_colour) / (1 + w^2). 0 = off (the paper)
-    color_sigma: float = 10.0       # width of that colour kernel, in CIELAB units
+    color_weight: float = 0.0  # append w * (CIELAB Gaussian-kernel embedding) to each
+    # descriptor before the final L2 norm; sim becomes
+    # (cos_app + w^2 k_colour) / (1 + w^2). 0 = off (the paper)
+    color_sigma: float = 10.0  # width of that colour kernel, in CIELAB units
     # --- depth-relief cue (offline backbones, RGB-D input) ---------------------------
-    depth_weight: float = 0.0       # append w * (Gaussian-kernel embedding of the patch's
-                                    # depth relief) to each descriptor, like the colour cue;
-                                    # used only for images given with depth. 0 = off (the paper)
-    depth_sigma: float = 5.0        # width of that relief kernel, in millimetres
-    depth_scale: float = 3.0        # relief = patch depth minus its neighbourhood's mean depth,
-                                    # the neighbourhood a Gaussian of this std, in patches
+    depth_weight: float = 0.0  # append w * (Gaussian-kernel embedding of the patch's
+    # depth relief) to each descriptor, like the colour cue;
+    # used only for images given with depth. 0 = off (the paper)
+    depth_sigma: float = 5.0  # width of that relief kernel, in millimetres
+    depth_scale: float = 3.0  # relief = patch depth minus its neighbourhood's mean depth,
+    # the neighbourhood a Gaussian of this std, in patches
     # --- limits -------------------------------------------------------------------------
-    max_pixels: int = 40_000_000    # larger input images are refused
+    max_pixels: int = 40_000_000  # larger input images are refused
 
     def __post_init__(self) -> None:
         _check(self)
@@ -132,12 +132,16 @@ class Config:
     def from_dict(cls, data: Mapping[str, Any], source: str = "config") -> Config:
         """Build from a mapping; unknown keys and wrong types raise ConfigError."""
         if not isinstance(data, Mapping):
-            raise ConfigError(f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
-                              "write the config as `key: value` pairs")
+            raise ConfigError(
+                f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
+                "write the config as `key: value` pairs",
+            )
         unknown = sorted(set(data) - set(cls.keys()))
         if unknown:
-            raise ConfigError(f"{source}: unknown config key(s) {', '.join(map(repr, unknown))}",
-                              f"valid keys are: {', '.join(cls.keys())}")
+            raise ConfigError(
+                f"{source}: unknown config key(s) {', '.join(map(repr, unknown))}",
+                f"valid keys are: {', '.join(cls.keys())}",
+            )
         kwargs = {}
         for f in dataclasses.fields(cls):
             if f.name in data:
@@ -166,10 +170,25 @@ class Config:
 #: (:meth:`affcorrs.pipeline.AffCorrs.describe`): features made under one config can be
 #: reused by another only when these agree.
 DESCRIBE_KEYS: tuple[str, ...] = (
-    "load_size", "stride", "layer", "facet", "extra_layers", "log_bin", "keypoint_layer", "bf16", "flip_average",
-    "saliency_heads", "foreground", "color_weight", "color_sigma", "depth_weight", "depth_sigma", "depth_scale",
+    "load_size",
+    "stride",
+    "layer",
+    "facet",
+    "extra_layers",
+    "log_bin",
+    "keypoint_layer",
+    "bf16",
+    "flip_average",
+    "saliency_heads",
+    "foreground",
+    "color_weight",
+    "color_sigma",
+    "depth_weight",
+    "depth_sigma",
+    "depth_scale",
     "seed",
-    "max_pixels")
+    "max_pixels",
+)
 
 PRESETS: dict[str, dict[str, Any]] = {
     # Section 3.1: K_Q = K_T = 10, background energy K_Q / (2 K_T) = 0.5.
@@ -197,13 +216,16 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
         else:
             data = json.loads(text)
     except Exception as exc:  # noqa: BLE001 - any parse error is the user's file
-        raise ConfigError(f"config file {p} cannot be parsed: {exc}",
-                          "write valid YAML (.yaml/.yml) or JSON (.json)") from None
+        raise ConfigError(
+            f"config file {p} cannot be parsed: {exc}", "write valid YAML (.yaml/.yml) or JSON (.json)"
+        ) from None
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {p} must hold a mapping, not a {type(data).__name__}",
-                          "write the config as `key: value` pairs")
+        raise ConfigError(
+            f"config file {p} must hold a mapping, not a {type(data).__name__}",
+            "write the config as `key: value` pairs",
+        )
     return data
 
 
@@ -212,7 +234,9 @@ def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
     name, t = f.name, str(f.type)
     bad = ConfigError(f"{source}: {name} = {value!r} has the wrong type (expected {t})")
     if t.startswith("tuple"):
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        if not isinstance(value, (list, tuple)) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value
+        ):
             raise bad
         return tuple(value)
     if t == "bool":
@@ -239,14 +263,20 @@ def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
 def _crf_params(c: Config) -> CRFParams:
     from .crf import CRFParams
 
-    return CRFParams(iterations=c.crf_iterations, gaussian_sxy=c.crf_gaussian_sxy,
-                     gaussian_compat=c.crf_gaussian_compat, bilateral_sxy=c.crf_bilateral_sxy,
-                     bilateral_srgb=c.crf_bilateral_srgb, bilateral_compat=c.crf_bilateral_compat,
-                     max_side=c.crf_max_side)
+    return CRFParams(
+        iterations=c.crf_iterations,
+        gaussian_sxy=c.crf_gaussian_sxy,
+        gaussian_compat=c.crf_gaussian_compat,
+        bilateral_sxy=c.crf_bilateral_sxy,
+        bilateral_srgb=c.crf_bilateral_srgb,
+        bilateral_compat=c.crf_bilateral_compat,
+        max_side=c.crf_max_side,
+    )
 
 
 def _check(c: Config) -> None:
     """Value checks shared by every way of building a Config."""
+
     def need(ok: bool, msg: str) -> None:
         if not ok:
             raise ConfigError(msg)

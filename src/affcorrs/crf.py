@@ -66,31 +66,40 @@ class CRFParams:
     :class:`affcorrs.config.Config` (:meth:`affcorrs.config.Config.crf_params`).
     """
 
-    iterations: int = 10           # mean-field iterations (>= 0)
-    gaussian_sxy: float = 3.0      # smoothness kernel: spatial std (px, > 0)
-    gaussian_compat: float = 3.0   # smoothness kernel weight (>= 0; 0 = kernel left out)
-    bilateral_sxy: float = 80.0    # appearance kernel: spatial std (px, > 0)
-    bilateral_srgb: float = 13.0   # appearance kernel: colour std (0-255 units, > 0)
+    iterations: int = 10  # mean-field iterations (>= 0)
+    gaussian_sxy: float = 3.0  # smoothness kernel: spatial std (px, > 0)
+    gaussian_compat: float = 3.0  # smoothness kernel weight (>= 0; 0 = kernel left out)
+    bilateral_sxy: float = 80.0  # appearance kernel: spatial std (px, > 0)
+    bilateral_srgb: float = 13.0  # appearance kernel: colour std (0-255 units, > 0)
     bilateral_compat: float = 10.0  # appearance kernel weight (>= 0; 0 = kernel left out)
-    max_side: int = 0              # > 0: run at this longer side, marginals upsampled; 0 = full size
+    max_side: int = 0  # > 0: run at this longer side, marginals upsampled; 0 = full size
 
     def __post_init__(self) -> None:
         if int(self.iterations) != self.iterations or self.iterations < 0:
-            raise InputError(f"CRF iterations must be a non-negative integer, got {self.iterations}",
-                             "use e.g. 10")
+            raise InputError(f"CRF iterations must be a non-negative integer, got {self.iterations}", "use e.g. 10")
         for label in ("gaussian_sxy", "gaussian_compat", "bilateral_sxy", "bilateral_srgb", "bilateral_compat"):
             v = float(getattr(self, label))
             if not math.isfinite(v) or v < 0 or (label.endswith(("sxy", "srgb")) and v == 0):
-                raise InputError(f"CRF parameter {label} = {v} is invalid",
-                                 "standard deviations must be > 0 and weights >= 0")
+                raise InputError(
+                    f"CRF parameter {label} = {v} is invalid", "standard deviations must be > 0 and weights >= 0"
+                )
         if int(self.max_side) != self.max_side or self.max_side < 0:
-            raise InputError(f"CRF max_side must be a non-negative integer, got {self.max_side}",
-                             "use 0 (full resolution) or a longer side in pixels")
+            raise InputError(
+                f"CRF max_side must be a non-negative integer, got {self.max_side}",
+                "use 0 (full resolution) or a longer side in pixels",
+            )
 
     def scaled(self, f: float) -> CRFParams:
         """The same CRF on an image resized by ``f`` (spatial stds scaled, floored at 0.5 px)."""
-        return CRFParams(self.iterations, max(self.gaussian_sxy * f, 0.5), self.gaussian_compat,
-                         max(self.bilateral_sxy * f, 0.5), self.bilateral_srgb, self.bilateral_compat, 0)
+        return CRFParams(
+            self.iterations,
+            max(self.gaussian_sxy * f, 0.5),
+            self.gaussian_compat,
+            max(self.bilateral_sxy * f, 0.5),
+            self.bilateral_srgb,
+            self.bilateral_compat,
+            0,
+        )
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -110,8 +119,7 @@ def _import_densecrf() -> Any:
         import pydensecrf.densecrf as dcrf
     except Exception as exc:
         raise CRFUnavailableError(
-            f"dense CRF post-processing needs the 'pydensecrf' package, which cannot be "
-            f"imported ({exc})",
+            f"dense CRF post-processing needs the 'pydensecrf' package, which cannot be imported ({exc})",
             _CRF_HINT,
         ) from None
     return dcrf
@@ -120,11 +128,11 @@ def _import_densecrf() -> Any:
 def _check_scores(scores: np.ndarray) -> np.ndarray:
     s = np.asarray(scores)
     if s.ndim != 2 or 0 in s.shape:
-        raise InputError(f"score map has shape {s.shape}; expected H x W",
-                         "pass the per-pixel score map of the target image")
+        raise InputError(
+            f"score map has shape {s.shape}; expected H x W", "pass the per-pixel score map of the target image"
+        )
     if not (np.issubdtype(s.dtype, np.floating) or np.issubdtype(s.dtype, np.integer)):
-        raise InputError(f"score map has dtype {s.dtype}; expected float",
-                         "pass a float32 score map")
+        raise InputError(f"score map has dtype {s.dtype}; expected float", "pass a float32 score map")
     if not np.all(np.isfinite(s)):
         raise InputError("score map contains NaN or inf", "check the scoring step")
     return s
@@ -133,17 +141,20 @@ def _check_scores(scores: np.ndarray) -> np.ndarray:
 def _check_background(background_energy: float) -> float:
     b = float(background_energy)
     if not math.isfinite(b) or b <= 0.0:
-        raise InputError(f"background energy must be a finite positive number, got {b}",
-                         "use the paper's K_Q / (2 K_T), e.g. 0.05 for K_Q = K_T = 10")
+        raise InputError(
+            f"background energy must be a finite positive number, got {b}",
+            "use the paper's K_Q / (2 K_T), e.g. 0.05 for K_Q = K_T = 10",
+        )
     return b
 
 
 def _check_image(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise InputError(f"CRF image has shape {img.shape} and dtype {img.dtype}; "
-                         "expected H x W x 3 uint8",
-                         "pass the RGB target image as loaded by affcorrs.inputs.load_image")
+        raise InputError(
+            f"CRF image has shape {img.shape} and dtype {img.dtype}; expected H x W x 3 uint8",
+            "pass the RGB target image as loaded by affcorrs.inputs.load_image",
+        )
     if img.shape[:2] != shape:
         raise InputError(
             f"score map is {shape[1]}x{shape[0]} px but the CRF image is "
@@ -187,8 +198,9 @@ def unary_energies(scores: np.ndarray, background_energy: float) -> np.ndarray:
     return np.ascontiguousarray(-np.log(p), dtype=np.float32)
 
 
-def dense_crf(image: np.ndarray, scores: np.ndarray, background_energy: float,
-              params: CRFParams = CRFParams()) -> np.ndarray:
+def dense_crf(
+    image: np.ndarray, scores: np.ndarray, background_energy: float, params: CRFParams = CRFParams()
+) -> np.ndarray:
     """Refine a score map into a binary mask with a 2-label fully connected CRF.
 
     Uses :class:`pydensecrf.densecrf.DenseCRF2D` with Potts compatibilities.  A kernel whose
@@ -253,8 +265,12 @@ def _new_crf(img: np.ndarray, params: CRFParams) -> Any:
     if params.gaussian_compat > 0:
         crf.addPairwiseGaussian(sxy=float(params.gaussian_sxy), compat=float(params.gaussian_compat))
     if params.bilateral_compat > 0:
-        crf.addPairwiseBilateral(sxy=float(params.bilateral_sxy), srgb=float(params.bilateral_srgb), rgbim=img,
-                                 compat=float(params.bilateral_compat))
+        crf.addPairwiseBilateral(
+            sxy=float(params.bilateral_sxy),
+            srgb=float(params.bilateral_srgb),
+            rgbim=img,
+            compat=float(params.bilateral_compat),
+        )
     return crf
 
 
@@ -285,8 +301,10 @@ class _KernelCache:
         try:
             return int(float(env) * (1 << 20))
         except ValueError:
-            raise InputError(f"${CRF_CACHE_ENV} = {env!r} is not a number of megabytes",
-                             f"set {CRF_CACHE_ENV} to e.g. 512, or 0 to turn the CRF kernel cache off") from None
+            raise InputError(
+                f"${CRF_CACHE_ENV} = {env!r} is not a number of megabytes",
+                f"set {CRF_CACHE_ENV} to e.g. 512, or 0 to turn the CRF kernel cache off",
+            ) from None
 
     def get(self, key: Any, img: np.ndarray, params: CRFParams) -> Any:
         e = self._entries.get(id(key))
@@ -332,8 +350,7 @@ class _KernelCache:
 _KERNELS = _KernelCache()
 
 
-def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams,
-                          key: Any = None) -> np.ndarray:
+def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams, key: Any = None) -> np.ndarray:
     """:func:`dense_crf` at a longer side of ``params.max_side`` pixels, marginals upsampled."""
     import cv2
 
@@ -347,8 +364,7 @@ def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFP
     return diff > 0
 
 
-def refine(image: np.ndarray | None, scores: np.ndarray, background_energy: float,
-           crf: CRFParams | None) -> np.ndarray:
+def refine(image: np.ndarray | None, scores: np.ndarray, background_energy: float, crf: CRFParams | None) -> np.ndarray:
     """Score map -> ``H x W`` bool mask: the dense CRF, or the plain threshold when ``crf`` is None.
 
     This is the one score -> mask step of every caller (through

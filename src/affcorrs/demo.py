@@ -26,9 +26,17 @@ from .viz import contrast_colors, draw_legend, overlay, titled
 log = logging.getLogger(__name__)
 
 
-def render_mug(h: int = 480, w: int = 640, *, cx: float = 0.45, cy: float = 0.55, scale: float = 1.0,
-               color: tuple[int, int, int] = (200, 60, 50), handle: str = "round",
-               seed: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
+def render_mug(
+    h: int = 480,
+    w: int = 640,
+    *,
+    cx: float = 0.45,
+    cy: float = 0.55,
+    scale: float = 1.0,
+    color: tuple[int, int, int] = (200, 60, 50),
+    handle: str = "round",
+    seed: int = 0,
+) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray]:
     """Draw a mug on a table.
 
     Returns:
@@ -94,9 +102,14 @@ def _union(masks: dict[str, np.ndarray], shape: tuple[int, int]) -> np.ndarray:
     return out
 
 
-def demo_figure(s_img: np.ndarray, s_parts: dict[str, np.ndarray], t_img: np.ndarray,
-                t_masks: dict[str, np.ndarray], ious: dict[str, float],
-                backbone: str) -> tuple[np.ndarray, dict[str, tuple[int, int, int]]]:
+def demo_figure(
+    s_img: np.ndarray,
+    s_parts: dict[str, np.ndarray],
+    t_img: np.ndarray,
+    t_masks: dict[str, np.ndarray],
+    ious: dict[str, float],
+    backbone: str,
+) -> tuple[np.ndarray, dict[str, tuple[int, int, int]]]:
     """``demo.png``: the support with its annotated parts | the target with the transferred parts.
 
     Both panels colour each part the same way, in a colour chosen to stand out from both
@@ -123,8 +136,7 @@ def demo_figure(s_img: np.ndarray, s_parts: dict[str, np.ndarray], t_img: np.nda
     return np.concatenate([left, gap, right], axis=1), colors
 
 
-def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None,
-             crf: bool = True) -> dict:
+def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None, crf: bool = True) -> dict:
     """Run the demo transfer and write its outputs into ``out`` (atomically)."""
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
@@ -136,19 +148,28 @@ def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None =
     result = model.transfer(support, t_img)
     scores = {n: iou(result.masks[n], t_parts[n]) for n in t_parts}
     figure, colors = demo_figure(s_img, s_parts, t_img, result.masks, scores, backbone)
-    write_transfer(out, t_img, support, result,
-                   {"demo": "generated mugs (affcorrs.demo.make_example)", "iou_vs_drawn_parts": scores},
-                   t_model, extra_files={"support.png": s_img, "target.png": t_img, "demo.png": figure},
-                   colors=colors)
+    write_transfer(
+        out,
+        t_img,
+        support,
+        result,
+        {"demo": "generated mugs (affcorrs.demo.make_example)", "iou_vs_drawn_parts": scores},
+        t_model,
+        extra_files={"support.png": s_img, "target.png": t_img, "demo.png": figure},
+        colors=colors,
+    )
     return {"iou": scores, "provenance": result.provenance, "seconds": result.seconds}
 
 
 def add_demo_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="transfer parts between generated example images (offline)",
-                       description="Draw two different mugs, transfer the support's handle (grasp) and "
-                                   "opening (contain) to the target with the offline vgg16_hed backbone, "
-                                   "and write DIR/demo.png (support | target with transferred parts), "
-                                   "DIR/overlay.png, the masks, score maps and result.json.")
+    p = sub.add_parser(
+        "demo",
+        help="transfer parts between generated example images (offline)",
+        description="Draw two different mugs, transfer the support's handle (grasp) and "
+        "opening (contain) to the target with the offline vgg16_hed backbone, "
+        "and write DIR/demo.png (support | target with transferred parts), "
+        "DIR/overlay.png, the masks, score maps and result.json.",
+    )
     p.add_argument("--out", default="affcorrs-demo", metavar="DIR", help="output folder (default ./affcorrs-demo)")
     p.add_argument("--backbone", default="vgg16_hed", help="backbone (default vgg16_hed, which works offline)")
     p.add_argument("--weights", metavar="FILE", help="weights file (default: the backbone's own source)")

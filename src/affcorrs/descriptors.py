@@ -58,8 +58,10 @@ class Descriptors:
         if self.app.ndim != 2:
             raise ValueError(f"appearance descriptors must be (N, D), got shape {tuple(self.app.shape)}")
         if self.geo is not None and (self.geo.ndim != 2 or self.geo.shape[0] != self.app.shape[0]):
-            raise ValueError(f"object-frame coordinates must be (N, k) with N = {self.app.shape[0]}, "
-                             f"got shape {tuple(self.geo.shape)}")
+            raise ValueError(
+                f"object-frame coordinates must be (N, k) with N = {self.app.shape[0]}, "
+                f"got shape {tuple(self.geo.shape)}"
+            )
 
     def __len__(self) -> int:
         return int(self.app.shape[0])
@@ -95,8 +97,9 @@ def log_bin(desc: torch.Tensor) -> torch.Tensor:
     if desc.ndim != 3:
         raise ValueError(f"log_bin expects (h, w, D), got {tuple(desc.shape)}")
     h, w, D = desc.shape
-    avg = F.avg_pool2d(desc.permute(2, 0, 1).unsqueeze(0), 3, stride=1, padding=1,
-                       count_include_pad=False)[0].permute(1, 2, 0)  # (h, w, D)
+    avg = F.avg_pool2d(desc.permute(2, 0, 1).unsqueeze(0), 3, stride=1, padding=1, count_include_pad=False)[0].permute(
+        1, 2, 0
+    )  # (h, w, D)
     out = desc.new_empty(h, w, N_BINS, D)  # written in place: no list of 17 copies
     for b, (dy, dx) in enumerate(_OFFSETS_3x3):
         out[:, :, b] = _shifted(desc, dy, dx)
@@ -126,8 +129,7 @@ def log_bin_reference(desc: np.ndarray) -> np.ndarray:
     avg = np.zeros_like(desc, dtype=np.float64)
     for i in range(h):
         for j in range(w):
-            cells = [desc[a, b] for a in range(i - 1, i + 2) for b in range(j - 1, j + 2)
-                     if 0 <= a < h and 0 <= b < w]
+            cells = [desc[a, b] for a in range(i - 1, i + 2) for b in range(j - 1, j + 2) if 0 <= a < h and 0 <= b < w]
             avg[i, j] = np.mean(cells, axis=0)
     out = np.zeros((h, w, N_BINS * D), dtype=np.float64)
     for i in range(h):
@@ -163,14 +165,16 @@ def compact_rows_(x: torch.Tensor, mask: torch.Tensor, chunk: int = 256) -> torc
         ``(mask.sum(), ...)``: a view of the first rows of ``x``.
     """
     if not x.is_contiguous() or mask.shape != x.shape[:1]:
-        raise ValueError(f"compact_rows_ needs a contiguous (N, ...) tensor and an (N,) mask, got "
-                         f"{tuple(x.shape)} and {tuple(mask.shape)}")
+        raise ValueError(
+            f"compact_rows_ needs a contiguous (N, ...) tensor and an (N,) mask, got "
+            f"{tuple(x.shape)} and {tuple(mask.shape)}"
+        )
     idx = torch.nonzero(mask, as_tuple=False)[:, 0]
     for j0 in range(0, len(idx), chunk):
-        part = idx[j0:j0 + chunk]
+        part = idx[j0 : j0 + chunk]
         if int(part[0]) != j0 or int(part[-1]) != j0 + len(part) - 1:  # rows already in place stay
-            x[j0:j0 + len(part)] = x[part]
-    return x[:len(idx)]
+            x[j0 : j0 + len(part)] = x[part]
+    return x[: len(idx)]
 
 
 def resized_shape(height: int, width: int, load_size: int) -> tuple[int, int]:
@@ -259,9 +263,9 @@ def object_coordinates(grid: PatchGrid, obj: torch.Tensor) -> torch.Tensor:
 
 
 # sRGB (D65) -> CIE XYZ, and the D65 white point
-_RGB_TO_XYZ = torch.tensor([[0.4124564, 0.3575761, 0.1804375],
-                            [0.2126729, 0.7151522, 0.0721750],
-                            [0.0193339, 0.1191920, 0.9503041]])
+_RGB_TO_XYZ = torch.tensor(
+    [[0.4124564, 0.3575761, 0.1804375], [0.2126729, 0.7151522, 0.0721750], [0.0193339, 0.1191920, 0.9503041]]
+)
 _WHITE_D65 = torch.tensor([0.95047, 1.0, 1.08883])
 
 
@@ -388,7 +392,7 @@ def depth_relief(mm: torch.Tensor, valid: torch.Tensor, shape: tuple[int, int], 
     if not scale > 0:
         raise ValueError(f"scale must be > 0, got {scale}")
     r = max(1, int(np.ceil(3 * scale)))
-    k = torch.exp(-torch.arange(-r, r + 1, dtype=torch.float32) ** 2 / (2 * scale ** 2))
+    k = torch.exp(-(torch.arange(-r, r + 1, dtype=torch.float32) ** 2) / (2 * scale**2))
     k = k / k.sum()
 
     def blur(t: torch.Tensor) -> torch.Tensor:  # separable Gaussian, zero outside the grid

@@ -76,17 +76,30 @@ class ImageFeatures:
         """Raise InputError unless these features were made by ``backbone`` under ``config``'s
         descriptor settings (:data:`affcorrs.config.DESCRIBE_KEYS`)."""
         if self.backbone != backbone:
-            raise InputError(f"{what} were computed with backbone {self.backbone or '(unknown)'!r}, "
-                             f"not {backbone!r}", "describe the image with the model that uses it")
+            raise InputError(
+                f"{what} were computed with backbone {self.backbone or '(unknown)'!r}, not {backbone!r}",
+                "describe the image with the model that uses it",
+            )
         diff = [] if self.config is None else self.config.differing(config, DESCRIBE_KEYS)
         if self.config is None or diff:
-            raise InputError(f"{what} were computed under other descriptor settings "
-                             f"({', '.join(diff) if diff else 'unknown config'})",
-                             "describe the image with the model that uses it")
+            raise InputError(
+                f"{what} were computed under other descriptor settings "
+                f"({', '.join(diff) if diff else 'unknown config'})",
+                "describe the image with the model that uses it",
+            )
 
 
-def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any, *, depth: Any = None,
-             keypoints: bool = False, saliency: bool | None = None, name: str = "image") -> ImageFeatures:
+def describe(
+    backbone: Backbone,
+    spec: BackboneSpec,
+    config: Config,
+    image: Any,
+    *,
+    depth: Any = None,
+    keypoints: bool = False,
+    saliency: bool | None = None,
+    name: str = "image",
+) -> ImageFeatures:
     """Descriptors (and saliency) of one image, from one backbone pass.
 
     Args:
@@ -103,13 +116,23 @@ def describe(backbone: Backbone, spec: BackboneSpec, config: Config, image: Any,
     Returns:
         ImageFeatures stamped with ``spec.name`` and ``config``.
     """
-    return describe_many(backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency,
-                         names=[name])[0]
+    return describe_many(
+        backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency, names=[name]
+    )[0]
 
 
-def describe_many(backbone: Backbone, spec: BackboneSpec, config: Config, images: Sequence[Any], *,
-                  depths: Sequence[Any] | None = None, keypoints: bool = False, saliency: bool | None = None,
-                  names: Sequence[str] | None = None, batch_size: int = 4) -> list[ImageFeatures]:
+def describe_many(
+    backbone: Backbone,
+    spec: BackboneSpec,
+    config: Config,
+    images: Sequence[Any],
+    *,
+    depths: Sequence[Any] | None = None,
+    keypoints: bool = False,
+    saliency: bool | None = None,
+    names: Sequence[str] | None = None,
+    batch_size: int = 4,
+) -> list[ImageFeatures]:
     """:func:`describe` of several images, batched through the backbone.
 
     Images whose resized shapes agree go through the backbone together, ``batch_size``
@@ -174,8 +197,9 @@ def _backbone_input(img: np.ndarray, cfg: Config) -> torch.Tensor:
     return F.interpolate(x, size=(Hr, Wr), mode="bilinear", align_corners=False, antialias=True)[0]
 
 
-def _extract(backbone: Backbone, spec: BackboneSpec, cfg: Config, xs: torch.Tensor, layers: tuple[int, ...],
-             want_sal: bool) -> list[Any]:
+def _extract(
+    backbone: Backbone, spec: BackboneSpec, cfg: Config, xs: torch.Tensor, layers: tuple[int, ...], want_sal: bool
+) -> list[Any]:
     """The backbone's outputs for ``(B, 3, H, W)`` ``xs`` (mirror-averaged with ``flip_average``)."""
     kw = {"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}
     batched = getattr(backbone, "extract_batch", None)
@@ -191,14 +215,21 @@ def _extract(backbone: Backbone, spec: BackboneSpec, cfg: Config, xs: torch.Tens
     return outs
 
 
-def _assemble(out: Any, img: np.ndarray, depth: Any, cfg: Config, spec: BackboneSpec, keypoints: bool,
-              name: str, backbone_seconds: float) -> ImageFeatures:
+def _assemble(
+    out: Any,
+    img: np.ndarray,
+    depth: Any,
+    cfg: Config,
+    spec: BackboneSpec,
+    keypoints: bool,
+    name: str,
+    backbone_seconds: float,
+) -> ImageFeatures:
     """ImageFeatures of one image from its backbone output: descriptors, cues, keypoint layer."""
     t1 = time.perf_counter()
     H0, W0 = img.shape[:2]
     grid = out.grid
-    layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)],
-                                log_binned=cfg.log_bin)
+    layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)], log_binned=cfg.log_bin)
     color_z = color_cue(img, grid, cfg) if cfg.color_weight > 0 else None
     relief_z = relief_embedding(depth, grid, (H0, W0), cfg, name) if cfg.depth_weight > 0 else None
     desc = with_cues(layer_desc, color_z, relief_z, cfg)
@@ -208,8 +239,17 @@ def _assemble(out: Any, img: np.ndarray, depth: Any, cfg: Config, spec: Backbone
         kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
     t2 = time.perf_counter()
     sal = out.saliency.reshape(-1) if out.saliency is not None else None
-    return ImageFeatures(img, grid, desc, sal, kp, {"backbone": backbone_seconds, "descriptors": t2 - t1},
-                         has_depth_cue=cfg.depth_weight > 0 and depth is not None, backbone=spec.name, config=cfg)
+    return ImageFeatures(
+        img,
+        grid,
+        desc,
+        sal,
+        kp,
+        {"backbone": backbone_seconds, "descriptors": t2 - t1},
+        has_depth_cue=cfg.depth_weight > 0 and depth is not None,
+        backbone=spec.name,
+        config=cfg,
+    )
 
 
 def mirror_average(out: Any, mirrored: Any) -> Any:
@@ -231,8 +271,9 @@ def mirror_average(out: Any, mirrored: Any) -> Any:
     return dataclasses.replace(out, maps=maps, saliency=sal)
 
 
-def with_cues(layer_desc: torch.Tensor, color_z: torch.Tensor | None, relief_z: torch.Tensor | None,
-              config: Config) -> torch.Tensor:
+def with_cues(
+    layer_desc: torch.Tensor, color_z: torch.Tensor | None, relief_z: torch.Tensor | None, config: Config
+) -> torch.Tensor:
     """The part descriptors: the layer descriptors with the colour, then the depth-relief
     cue appended (:func:`append_cue`) at ``config``'s weights; a weight of 0 leaves its cue out.
 
@@ -263,8 +304,9 @@ def color_cue(image: np.ndarray, grid: PatchGrid, config: Config) -> torch.Tenso
     return color_embedding(patch_colors(x, grid), config.color_sigma, seed=config.seed)
 
 
-def relief_embedding(depth: Any, grid: PatchGrid, size: tuple[int, int], config: Config,
-                     name: str = "image") -> torch.Tensor:
+def relief_embedding(
+    depth: Any, grid: PatchGrid, size: tuple[int, int], config: Config, name: str = "image"
+) -> torch.Tensor:
     """``(grid.n, 256)`` embedding of the depth relief (:func:`affcorrs.descriptors.depth_relief`).
 
     Zero rows without depth, and for patches with less than half their pixels valid.

@@ -54,8 +54,9 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     return (flood[1:-1, 1:-1] != 2) | mask
 
 
-def clean_mask(mask: np.ndarray, *, open_px: int = 1, close_px: int = 2,
-               keep_ratio: float = 0.25, fill: bool = True) -> np.ndarray:
+def clean_mask(
+    mask: np.ndarray, *, open_px: int = 1, close_px: int = 2, keep_ratio: float = 0.25, fill: bool = True
+) -> np.ndarray:
     """Morphological cleanup of a binary foreground.
 
     Opens (removes specks), closes (bridges small gaps), keeps the largest
@@ -77,8 +78,7 @@ def clean_mask(mask: np.ndarray, *, open_px: int = 1, close_px: int = 2,
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
     if close_px > 0:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * close_px + 1, 2 * close_px + 1))
-        m = cv2.morphologyEx(np.pad(m, close_px), cv2.MORPH_CLOSE, k)[close_px:-close_px,
-                                                                     close_px:-close_px]
+        m = cv2.morphologyEx(np.pad(m, close_px), cv2.MORPH_CLOSE, k)[close_px:-close_px, close_px:-close_px]
     n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
     if n <= 1:
         return m.astype(bool)
@@ -104,9 +104,15 @@ def _scale_for(shape: tuple[int, ...], max_side: int) -> float:
 # --------------------------------------------------------------------------- depth
 
 
-def fit_plane_inverse_depth(u: np.ndarray, v: np.ndarray, z: np.ndarray, *, tol: float = 0.005,
-                            iters: int = 256, rng: np.random.Generator | None = None
-                            ) -> tuple[np.ndarray, np.ndarray]:
+def fit_plane_inverse_depth(
+    u: np.ndarray,
+    v: np.ndarray,
+    z: np.ndarray,
+    *,
+    tol: float = 0.005,
+    iters: int = 256,
+    rng: np.random.Generator | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC fit of the dominant plane as ``1/z = a*u + b*v + c``.
 
     For any pinhole camera a 3D plane is affine in inverse depth over pixel
@@ -156,9 +162,18 @@ def _quadratic_design(u: np.ndarray, v: np.ndarray, scale: float) -> np.ndarray:
     return np.stack([a * a, a * b, b * b, a, b, np.ones_like(a)], axis=-1)
 
 
-def depth_foreground(depth: np.ndarray, *, margin: float | None = None, max_height: float = 0.5,
-                     tol: float = 0.005, smooth: int = 0, quadratic: bool = True,
-                     max_side: int = 240, iters: int = 256, seed: int = 0) -> np.ndarray:
+def depth_foreground(
+    depth: np.ndarray,
+    *,
+    margin: float | None = None,
+    max_height: float = 0.5,
+    tol: float = 0.005,
+    smooth: int = 0,
+    quadratic: bool = True,
+    max_side: int = 240,
+    iters: int = 256,
+    seed: int = 0,
+) -> np.ndarray:
     """Pixels clearly above the dominant support plane.
 
     Fits the table at reduced resolution: RANSAC plane on ``(u, v, 1/z)`` (see
@@ -187,9 +202,9 @@ def depth_foreground(depth: np.ndarray, *, margin: float | None = None, max_heig
         InputError: not a 2-D array, all zero / missing, or too few valid pixels.
     """
     d = _check_depth(depth)
-    height, valid, margin = _depth_height(d, margin=margin, tol=tol, smooth=smooth,
-                                          quadratic=quadratic, max_side=max_side, iters=iters,
-                                          seed=seed)
+    height, valid, margin = _depth_height(
+        d, margin=margin, tol=tol, smooth=smooth, quadratic=quadratic, max_side=max_side, iters=iters, seed=seed
+    )
     fg = valid & (height > margin) & (height < max_height)
     fg = clean_mask(fg, open_px=1, close_px=2, keep_ratio=0.25)
     log.debug("depth_foreground: margin %.4f m, %.1f%% foreground", margin, 100 * fg.mean())
@@ -200,19 +215,29 @@ def _check_depth(depth: np.ndarray) -> np.ndarray:
     """Validate a depth map; ``(H, W)`` float32 (0 / non-finite = missing)."""
     d = np.asarray(depth)
     if d.ndim != 2 or d.shape[0] < 4 or d.shape[1] < 4:
-        raise InputError(f"depth must be a 2-D H x W array, got shape {d.shape}",
-                         "pass a single-channel depth map in metres")
+        raise InputError(
+            f"depth must be a 2-D H x W array, got shape {d.shape}", "pass a single-channel depth map in metres"
+        )
     d = d.astype(np.float32, copy=False)
     if not (np.isfinite(d) & (d > 0)).any():
-        raise InputError("depth map has no valid pixels (all zero or missing)",
-                         "pass a depth map in metres with 0 only where depth is missing, "
-                         "or use the image-based foreground instead")
+        raise InputError(
+            "depth map has no valid pixels (all zero or missing)",
+            "pass a depth map in metres with 0 only where depth is missing, or use the image-based foreground instead",
+        )
     return d
 
 
-def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: int,
-                  quadratic: bool, max_side: int, iters: int, seed: int
-                  ) -> tuple[np.ndarray, np.ndarray, float]:
+def _depth_height(
+    d: np.ndarray,
+    *,
+    margin: float | None,
+    tol: float,
+    smooth: int,
+    quadratic: bool,
+    max_side: int,
+    iters: int,
+    seed: int,
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Height above the fitted support surface at working resolution.
 
     See :func:`depth_foreground` for the arguments (``d`` already checked by
@@ -234,15 +259,18 @@ def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: in
         small = cv2.resize(small, None, fx=s, fy=s, interpolation=cv2.INTER_NEAREST)
     valid = small > 0
     if valid.sum() < 50:
-        raise InputError(f"depth map has only {int(valid_full.sum())} valid pixels",
-                         "pass a denser depth map or use the image-based foreground")
+        raise InputError(
+            f"depth map has only {int(valid_full.sum())} valid pixels",
+            "pass a denser depth map or use the image-based foreground",
+        )
     h, w = small.shape
     vv, uu = np.nonzero(valid)
     zz = small[valid].astype(np.float64)
     rng = np.random.default_rng(seed)
     pick = rng.choice(zz.size, size=min(zz.size, 2500), replace=False)
-    p, _ = fit_plane_inverse_depth(uu[pick].astype(np.float64), vv[pick].astype(np.float64),
-                                   zz[pick], tol=tol, iters=iters, rng=rng)
+    p, _ = fit_plane_inverse_depth(
+        uu[pick].astype(np.float64), vv[pick].astype(np.float64), zz[pick], tol=tol, iters=iters, rng=rng
+    )
     rows, cols = np.mgrid[0:h, 0:w].astype(np.float64)
     inv = p[0] * cols + p[1] * rows + p[2]  # (h, w) inverse depth of the table
     if quadratic:
@@ -274,11 +302,13 @@ def _depth_height(d: np.ndarray, *, margin: float | None, tol: float, smooth: in
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
     a = np.asarray(rgb)
     if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] < 8 or a.shape[1] < 8:
-        raise InputError(f"image must be an H x W x 3 RGB array, got shape {a.shape}",
-                         "pass an 8-bit RGB image (at least 8 x 8)")
+        raise InputError(
+            f"image must be an H x W x 3 RGB array, got shape {a.shape}", "pass an 8-bit RGB image (at least 8 x 8)"
+        )
     if a.dtype != np.uint8:
-        raise InputError(f"image must be uint8, got {a.dtype}",
-                         "convert with (img * 255).round().astype(np.uint8) for [0, 1] floats")
+        raise InputError(
+            f"image must be uint8, got {a.dtype}", "convert with (img * 255).round().astype(np.uint8) for [0, 1] floats"
+        )
     return a
 
 
@@ -320,8 +350,9 @@ def barrier_maps(lab: np.ndarray, seeds: np.ndarray, step: float = 3.0) -> np.nd
     return out.reshape(k, h, w)
 
 
-def _table_region(lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: float = 0.15,
-                  seed: int = 0) -> np.ndarray:
+def _table_region(
+    lab: np.ndarray, band: np.ndarray, clusters: int, min_frac: float = 0.15, seed: int = 0
+) -> np.ndarray:
     """Largest colour-uniform region touching the image border (the support surface).
 
     k-means colour clusters (Lab), each split into connected components after a
@@ -367,13 +398,24 @@ def _area_resize(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     if x.shape == shape:
         return x.astype(np.float32)
     shrink = shape[0] < x.shape[0]
-    return cv2.resize(x.astype(np.float32), (shape[1], shape[0]),
-                      interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return cv2.resize(
+        x.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    )
 
 
-def image_foreground(rgb: np.ndarray, *, max_side: int = 128, threshold: float = 9.0,
-                     core: float = 2.0, step: float = 3.0, border: float = 0.04,
-                     clusters: int = 6, ring: int = 14, iters: int = 4, seed: int = 0) -> np.ndarray:
+def image_foreground(
+    rgb: np.ndarray,
+    *,
+    max_side: int = 128,
+    threshold: float = 9.0,
+    core: float = 2.0,
+    step: float = 3.0,
+    border: float = 0.04,
+    clusters: int = 6,
+    ring: int = 14,
+    iters: int = 4,
+    seed: int = 0,
+) -> np.ndarray:
     """Image-only foreground for table-top photos.
 
     1. Work at ``max_side`` pixels on a lightly blurred CIE Lab image.
@@ -437,8 +479,9 @@ class _ImageCues(NamedTuple):
     sal: np.ndarray  # (h, w) float32 second-smallest per-side barrier distance
 
 
-def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clusters: int, seed: int = 0
-                ) -> _ImageCues:
+def _image_cues(
+    a: np.ndarray, *, max_side: int, step: float, border: float, clusters: int, seed: int = 0
+) -> _ImageCues:
     """Steps 1-3 of :func:`image_foreground` (``a`` already checked)."""
     s = _scale_for(a.shape, max_side)
     small = a if s == 1.0 else cv2.resize(a, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
@@ -448,8 +491,7 @@ def _image_cues(a: np.ndarray, *, max_side: int, step: float, border: float, clu
     sides[0, :b], sides[1, -b:], sides[2, :, :b], sides[3, :, -b:] = True, True, True, True
     band = sides.any(0)
     assert isinstance(band, np.ndarray)  # any() over one axis of a 3-D array: a 2-D array, not a scalar
-    lab = cv2.cvtColor(cv2.GaussianBlur(small, (0, 0), 1.0).astype(np.float32) / 255.0,
-                       cv2.COLOR_RGB2LAB)
+    lab = cv2.cvtColor(cv2.GaussianBlur(small, (0, 0), 1.0).astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
     table = _table_region(lab, band, clusters, seed=seed)
     sal = np.sort(barrier_maps(lab, sides | table[None], step), axis=0)[1]  # (h, w)
     return _ImageCues(small, lab, band, table, sal)
@@ -462,8 +504,15 @@ def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray
     cv2.setRNGSeed(int(seed))
     try:
         # rect None: unused with GC_INIT_WITH_MASK (OpenCV accepts None; its stubs want a Sequence[int])
-        cv2.grabCut(cv2.cvtColor(small, cv2.COLOR_RGB2BGR), gc, None, bgd, fgd, iters,  # type: ignore[call-overload]
-                    cv2.GC_INIT_WITH_MASK)
+        cv2.grabCut(
+            cv2.cvtColor(small, cv2.COLOR_RGB2BGR),
+            gc,
+            None,
+            bgd,
+            fgd,
+            iters,  # type: ignore[call-overload]
+            cv2.GC_INIT_WITH_MASK,
+        )
     except cv2.error as e:  # degenerate colour models (e.g. too few pixels of one kind)
         log.debug("grabCut failed (%s); using the seed", e)
         return fallback
@@ -473,11 +522,23 @@ def _grabcut(small: np.ndarray, gc: np.ndarray, iters: int, fallback: np.ndarray
 # --------------------------------------------------------------------------- RGB-D
 
 
-def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
-                    threshold: float = 9.0, core: float = 4.0, depth_core: float = 2.0,
-                    tall: float = 3.0, ring: int = 14, iters: int = 4,
-                    margin: float | None = None, max_height: float = 0.5, tol: float = 0.005,
-                    depth_max_side: int = 240, seed: int = 0) -> np.ndarray:
+def rgbd_foreground(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    *,
+    max_side: int = 128,
+    threshold: float = 9.0,
+    core: float = 4.0,
+    depth_core: float = 2.0,
+    tall: float = 3.0,
+    ring: int = 14,
+    iters: int = 4,
+    margin: float | None = None,
+    max_height: float = 0.5,
+    tol: float = 0.005,
+    depth_max_side: int = 240,
+    seed: int = 0,
+) -> np.ndarray:
     """Foreground from an RGB image and its registered depth map together.
 
     Colour (the minimum-barrier saliency of :func:`image_foreground`) sees flat
@@ -528,18 +589,21 @@ def rgbd_foreground(rgb: np.ndarray, depth: np.ndarray, *, max_side: int = 128,
     a = _check_rgb(rgb)
     d = _check_depth(depth)
     if a.shape[:2] != d.shape:
-        raise InputError(f"image ({a.shape[0]} x {a.shape[1]}) and depth ({d.shape[0]} x "
-                         f"{d.shape[1]}) differ in size",
-                         "pass a depth map registered to the image, at the image's resolution")
+        raise InputError(
+            f"image ({a.shape[0]} x {a.shape[1]}) and depth ({d.shape[0]} x {d.shape[1]}) differ in size",
+            "pass a depth map registered to the image, at the image's resolution",
+        )
     H, W = d.shape
     cues = _image_cues(a, max_side=max_side, step=3.0, border=0.04, clusters=6, seed=seed)
     sal, band, table = cues.sal, cues.band, cues.table
     gs = sal.shape
 
-    height, valid_d, margin = _depth_height(d, margin=margin, tol=tol, smooth=0, quadratic=True,
-                                            max_side=depth_max_side, iters=256, seed=seed)
-    above = clean_mask(valid_d & (height > margin) & (height < max_height),
-                       open_px=1, close_px=2, keep_ratio=0.25, fill=False)
+    height, valid_d, margin = _depth_height(
+        d, margin=margin, tol=tol, smooth=0, quadratic=True, max_side=depth_max_side, iters=256, seed=seed
+    )
+    above = clean_mask(
+        valid_d & (height > margin) & (height < max_height), open_px=1, close_px=2, keep_ratio=0.25, fill=False
+    )
     dn = _area_resize(above, gs) > 0.3  # depth seed, holes kept (thin parts survive: 0.3)
     dfg = _area_resize(_fill_holes(above), gs) > 0.3
     hgt = _area_resize(height, gs) / max(margin, 1e-6)  # height in margins (0 where missing)
@@ -606,8 +670,9 @@ def pixel_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, *, seed: 
     if hit is not None:
         _FOREGROUNDS.move_to_end(key)
         return hit[0].copy(), hit[1]
-    mask, source = (rgbd_foreground(a, d, seed=seed), "rgbd") if d is not None else (image_foreground(a, seed=seed),
-                                                                                       "image")
+    mask, source = (
+        (rgbd_foreground(a, d, seed=seed), "rgbd") if d is not None else (image_foreground(a, seed=seed), "image")
+    )
     if mask.nbytes <= FOREGROUND_CACHE_BYTES:
         _FOREGROUNDS[key] = (mask.copy(), source)
         while sum(m.nbytes for m, _ in _FOREGROUNDS.values()) > FOREGROUND_CACHE_BYTES:
@@ -623,5 +688,7 @@ _FOREGROUNDS: OrderedDict[tuple[str, str | None, int], tuple[np.ndarray, str]] =
 def foreground_constants() -> dict[str, dict[str, object]]:
     """The default constants of :func:`rgbd_foreground` and :func:`image_foreground`, as
     the pipeline calls them (for provenance and for keying cached results)."""
-    return {f.__name__: {k: v for k, v in (f.__kwdefaults__ or {}).items() if k != "seed"}
-            for f in (rgbd_foreground, image_foreground)}
+    return {
+        f.__name__: {k: v for k, v in (f.__kwdefaults__ or {}).items() if k != "seed"}
+        for f in (rgbd_foreground, image_foreground)
+    }

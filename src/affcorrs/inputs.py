@@ -132,8 +132,7 @@ def _check_pixels(label: str, h: int, w: int, max_pixels: int) -> None:
         )
     if h * w > max_pixels:
         raise InputError(
-            f"{label} is {_size_str(h, w)} = {h * w:,} pixels, over the limit of "
-            f"{max_pixels:,}",
+            f"{label} is {_size_str(h, w)} = {h * w:,} pixels, over the limit of {max_pixels:,}",
             "downscale the image first, or raise max_pixels if you really need it",
         )
 
@@ -156,22 +155,33 @@ def _regular_file_bytes(path: Path, label: str, max_bytes: int, confined: bool) 
     except OSError as exc:
         if confined and path.is_symlink():
             raise InputError(f"{label}: {path} is a symbolic link", _LINK_HINT) from None
-        raise InputError(f"{label}: cannot open {path} ({exc.strerror or exc})",
-                         "check the path and its permissions") from None
+        raise InputError(
+            f"{label}: cannot open {path} ({exc.strerror or exc})", "check the path and its permissions"
+        ) from None
     try:
         st = os.fstat(fd)
         if stat.S_ISDIR(st.st_mode):
             raise InputError(f"{label}: {path} is a directory, not a file", "pass the path of a file")
         if not stat.S_ISREG(st.st_mode):
-            kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else "a device" if stat.S_ISCHR(st.st_mode)
-                    or stat.S_ISBLK(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
-            raise InputError(f"{label}: {path} is {kind}, not a regular file",
-                             "pass a regular file (copy the data into one first)")
+            kind = (
+                "a FIFO (named pipe)"
+                if stat.S_ISFIFO(st.st_mode)
+                else "a device"
+                if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode)
+                else "a socket"
+                if stat.S_ISSOCK(st.st_mode)
+                else "not a regular file"
+            )
+            raise InputError(
+                f"{label}: {path} is {kind}, not a regular file", "pass a regular file (copy the data into one first)"
+            )
         if confined and st.st_nlink > 1:
             raise InputError(f"{label}: {path} is a hard link ({st.st_nlink} names for one file)", _LINK_HINT)
         if st.st_size > max_bytes:
-            raise InputError(f"{label}: {path} is {st.st_size:,} bytes, over the limit of {max_bytes:,}",
-                             "pass a smaller file (downscale or re-compress the image)")
+            raise InputError(
+                f"{label}: {path} is {st.st_size:,} bytes, over the limit of {max_bytes:,}",
+                "pass a smaller file (downscale or re-compress the image)",
+            )
         chunks, size = [], 0
         while True:
             chunk = os.read(fd, min(1 << 20, max_bytes + 1 - size))
@@ -180,17 +190,23 @@ def _regular_file_bytes(path: Path, label: str, max_bytes: int, confined: bool) 
             chunks.append(chunk)
             size += len(chunk)
             if size > max_bytes:  # the file grew while we read it
-                raise InputError(f"{label}: {path} is over the limit of {max_bytes:,} bytes",
-                                 "pass a smaller file that is not being written to")
+                raise InputError(
+                    f"{label}: {path} is over the limit of {max_bytes:,} bytes",
+                    "pass a smaller file that is not being written to",
+                )
         return b"".join(chunks)
     except OSError as exc:
-        raise InputError(f"{label}: cannot read {path} ({exc.strerror or exc})",
-                         "check the file is readable (not a broken disk or a stale network mount)") from None
+        raise InputError(
+            f"{label}: cannot read {path} ({exc.strerror or exc})",
+            "check the file is readable (not a broken disk or a stale network mount)",
+        ) from None
     finally:
         os.close(fd)
 
 
-_LINK_HINT = "files inside an imported folder must be plain files in that folder: copy the file in instead of linking it"
+_LINK_HINT = (
+    "files inside an imported folder must be plain files in that folder: copy the file in instead of linking it"
+)
 
 
 def check_inside(path: str | os.PathLike, root: str | os.PathLike, label: str) -> None:
@@ -203,12 +219,19 @@ def check_inside(path: str | os.PathLike, root: str | os.PathLike, label: str) -
     real_parent = os.path.realpath(os.path.dirname(p_abs))
     expected_parent = os.path.join(os.path.realpath(root_abs), os.path.dirname(rel))
     if os.path.normpath(real_parent) != os.path.normpath(expected_parent):
-        raise InputError(f"{label}: {path} is reached through a symbolic link (it resolves to {real_parent})",
-                         _LINK_HINT)
+        raise InputError(
+            f"{label}: {path} is reached through a symbolic link (it resolves to {real_parent})", _LINK_HINT
+        )
 
 
-def read_file(path: str | os.PathLike, name: str = "file", *, max_bytes: int = MAX_FILE_BYTES,
-              root: str | os.PathLike | None = None, timeout: float | None = None) -> bytes:
+def read_file(
+    path: str | os.PathLike,
+    name: str = "file",
+    *,
+    max_bytes: int = MAX_FILE_BYTES,
+    root: str | os.PathLike | None = None,
+    timeout: float | None = None,
+) -> bytes:
     """The one reader of files that come from outside: every loader of images, masks, depth,
     cameras, configs, library entries and imports reads its bytes here.
 
@@ -250,8 +273,10 @@ def read_file(path: str | os.PathLike, name: str = "file", *, max_bytes: int = M
     t.start()
     t.join(timeout)
     if t.is_alive():
-        raise InputError(f"{label}: {p} could not be read within {timeout:g} s",
-                         "check the file is on a working disk or mount (a stale network share hangs reads)")
+        raise InputError(
+            f"{label}: {p} could not be read within {timeout:g} s",
+            "check the file is on a working disk or mount (a stale network share hangs reads)",
+        )
     if "error" in box:
         raise box["error"]
     return box["data"]
@@ -283,8 +308,10 @@ def decode_image_bytes(data: bytes, label: str, max_pixels: int = MAX_PIXELS) ->
     except InputError:
         raise
     except Image.DecompressionBombError as exc:
-        raise InputError(f"{label} is too large to decode safely ({exc}); the limit is {max_pixels:,} pixels",
-                         "downscale the image first") from None
+        raise InputError(
+            f"{label} is too large to decode safely ({exc}); the limit is {max_pixels:,} pixels",
+            "downscale the image first",
+        ) from None
     except _PIL_ERRORS as exc:
         raise InputError(
             f"{label} is truncated or corrupt ({exc})",
@@ -307,8 +334,10 @@ def _decode_pil(img: Image.Image, label: str, max_pixels: int) -> Image.Image:
         with _strict_pil():
             img.load()
     except _PIL_ERRORS as exc:
-        raise InputError(f"{label}: the PIL image cannot be decoded ({exc})",
-                         "re-open the source file; it may be truncated or corrupt") from None
+        raise InputError(
+            f"{label}: the PIL image cannot be decoded ({exc})",
+            "re-open the source file; it may be truncated or corrupt",
+        ) from None
     return img
 
 
@@ -316,8 +345,7 @@ def _exif_transpose(img: Image.Image, label: str) -> Image.Image:
     try:
         out = ImageOps.exif_transpose(img)
     except Exception as exc:  # malformed EXIF must not make an image unusable
-        logger.warning("%s: could not apply EXIF orientation (%s); using pixels as stored",
-                       label, exc)
+        logger.warning("%s: could not apply EXIF orientation (%s); using pixels as stored", label, exc)
         return img
     return img if out is None else out
 
@@ -338,7 +366,9 @@ def _composite_white(rgb: np.ndarray, alpha: np.ndarray, label: str) -> np.ndarr
     n = int(np.count_nonzero(alpha < 255))
     logger.warning(
         "%s has transparency (%d of %d pixels not opaque); composited on white",
-        label, n, alpha.size,
+        label,
+        n,
+        alpha.size,
     )
     a = alpha.astype(np.float32)[..., None] / 255.0
     out = rgb.astype(np.float32) * a + 255.0 * (1.0 - a)
@@ -360,7 +390,9 @@ def _pil_to_rgb(img: Image.Image, label: str) -> np.ndarray:
     if mode.startswith("I") or mode == "F":
         logger.warning(
             "%s is a %s image (mode %s); scaled to 8 bit by its maximum and converted to RGB",
-            label, "float" if mode == "F" else "16/32-bit", mode,
+            label,
+            "float" if mode == "F" else "16/32-bit",
+            mode,
         )
         arr = np.asarray(img)
         if arr.ndim == 3:  # e.g. I;16 RGB variants (rare)
@@ -385,8 +417,9 @@ def _pil_to_rgb(img: Image.Image, label: str) -> np.ndarray:
     try:
         return np.asarray(img.convert("RGB"), dtype=np.uint8)
     except (ValueError, OSError) as exc:
-        raise InputError(f"{label} has unsupported image mode {mode!r} ({exc})",
-                         "convert it to an 8-bit RGB PNG or JPEG") from None
+        raise InputError(
+            f"{label} has unsupported image mode {mode!r} ({exc})", "convert it to an 8-bit RGB PNG or JPEG"
+        ) from None
 
 
 def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
@@ -394,11 +427,12 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
     shape = tuple(arr.shape)
     hint_shape = "pass an H x W x 3 uint8 RGB array (H x W grayscale and H x W x 4 RGBA also work)"
     if arr.ndim == 3 and arr.shape[0] in (1, 3, 4) and arr.shape[2] not in (1, 3, 4):
-        raise InputError(f"{label} has shape {shape}, which looks channels-first",
-                         "transpose it to H x W x C, e.g. arr.transpose(1, 2, 0)")
+        raise InputError(
+            f"{label} has shape {shape}, which looks channels-first",
+            "transpose it to H x W x C, e.g. arr.transpose(1, 2, 0)",
+        )
     if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (1, 3, 4)):
-        raise InputError(f"{label} has shape {shape}; expected H x W, H x W x 3 or H x W x 4",
-                         hint_shape)
+        raise InputError(f"{label} has shape {shape}; expected H x W, H x W x 3 or H x W x 4", hint_shape)
     h, w = shape[:2]
     _check_pixels(label, h, w, max_pixels)
 
@@ -406,8 +440,10 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
     if dt == np.uint8:
         a8 = arr
     elif dt == np.bool_:
-        raise InputError(f"{label} is a boolean array of shape {shape}, not an image",
-                         "did you pass a mask as the image? " + hint_shape)
+        raise InputError(
+            f"{label} is a boolean array of shape {shape}, not an image",
+            "did you pass a mask as the image? " + hint_shape,
+        )
     elif dt == np.uint16:
         logger.warning("%s is a uint16 array; scaled to 8 bit by its maximum", label)
         a8 = _scale_by_max(arr)
@@ -415,15 +451,16 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
         lo, hi = int(arr.min()), int(arr.max())
         if lo < 0 or hi > 255:
             raise InputError(
-                f"{label} is a {dt} array of shape {shape} with values in [{lo}, {hi}], "
-                "outside [0, 255]",
+                f"{label} is a {dt} array of shape {shape} with values in [{lo}, {hi}], outside [0, 255]",
                 "convert it to uint8 (0..255) or to float in [0, 1]",
             )
         a8 = arr.astype(np.uint8)
     elif np.issubdtype(dt, np.floating):
         if not np.all(np.isfinite(arr)):
-            raise InputError(f"{label} (float array of shape {shape}) contains NaN or inf",
-                             "replace non-finite values before passing the image")
+            raise InputError(
+                f"{label} (float array of shape {shape}) contains NaN or inf",
+                "replace non-finite values before passing the image",
+            )
         flo, fhi = float(arr.min()), float(arr.max())
         if flo < 0.0 or fhi > 1.0:
             raise InputError(
@@ -446,8 +483,9 @@ def _array_to_rgb(arr: np.ndarray, label: str, max_pixels: int) -> np.ndarray:
 # --------------------------------------------------------------------------- images
 
 
-def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXELS,
-               read_timeout: float | None = None) -> np.ndarray:
+def load_image(
+    src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXELS, read_timeout: float | None = None
+) -> np.ndarray:
     """Load an image as ``H x W x 3`` ``uint8`` RGB.
 
     Args:
@@ -474,8 +512,9 @@ def load_image(src: ImageSource, name: str = "image", max_pixels: int = MAX_PIXE
     elif isinstance(src, (str, os.PathLike)):
         img = _open_path(src, label, max_pixels, read_timeout)
     else:
-        raise InputError(f"{label} has unsupported type {type(src).__name__}",
-                         "pass a file path, a PIL image or a numpy array")
+        raise InputError(
+            f"{label} has unsupported type {type(src).__name__}", "pass a file path, a PIL image or a numpy array"
+        )
     img = _exif_transpose(img, label)
     rgb = _pil_to_rgb(img, label)
     return np.array(rgb, dtype=np.uint8, order="C", copy=True)
@@ -506,8 +545,7 @@ def _drop_alpha(arr: np.ndarray, label: str) -> np.ndarray:
     """Drop the alpha channel of ``H x W x 2|4`` mask data, or use it if colour is flat."""
     colour, alpha = arr[..., :-1], arr[..., -1]
     if colour.min() == colour.max() and alpha.min() != alpha.max():
-        logger.warning("%s: colour channels are constant; using the alpha channel as the mask",
-                       label)
+        logger.warning("%s: colour channels are constant; using the alpha channel as the mask", label)
         return alpha
     return colour
 
@@ -521,8 +559,7 @@ def _to_single_channel(arr: np.ndarray, label: str) -> np.ndarray:
     first = arr[..., 0]
     if all(np.array_equal(first, arr[..., c]) for c in range(1, arr.shape[2])):
         return first
-    logger.info("%s has %d differing channels; using the maximum over channels",
-                label, arr.shape[2])
+    logger.info("%s has %d differing channels; using the maximum over channels", label, arr.shape[2])
     return arr.max(axis=2)
 
 
@@ -531,8 +568,9 @@ def _binarize(values: np.ndarray, label: str) -> np.ndarray:
     if values.dtype == np.bool_:
         return values.copy()
     if not (np.issubdtype(values.dtype, np.integer) or np.issubdtype(values.dtype, np.floating)):
-        raise InputError(f"{label} has unsupported dtype {values.dtype}",
-                         "pass a bool array or a 0/255 (or 0/1) uint8 image")
+        raise InputError(
+            f"{label} has unsupported dtype {values.dtype}", "pass a bool array or a 0/255 (or 0/1) uint8 image"
+        )
     if np.issubdtype(values.dtype, np.floating) and not np.all(np.isfinite(values)):
         raise InputError(f"{label} contains NaN or inf", "pass a finite 0/1 mask")
     lo = values.min()
@@ -552,7 +590,9 @@ def _binarize(values: np.ndarray, label: str) -> np.ndarray:
         logger.warning(
             "%s is not strictly binary (%.1f%% of pixels near 0 or %s, e.g. JPEG artefacts); "
             "thresholded at half the maximum",
-            label, 100.0 * frac, peak,
+            label,
+            100.0 * frac,
+            peak,
         )
         return v > float(peak) / 2.0
     raise InputError(
@@ -612,15 +652,17 @@ def load_mask(
         if raw.ndim == 3 and raw.shape[2] in (2, 4):
             raw = _drop_alpha(raw, label)
         if raw.ndim not in (2, 3) or (raw.ndim == 3 and raw.shape[2] > 4) or 0 in raw.shape:
-            raise InputError(f"{label} has shape {tuple(src.shape)}; expected H x W",
-                             "pass an H x W bool (or 0/255 uint8) array")
+            raise InputError(
+                f"{label} has shape {tuple(src.shape)}; expected H x W", "pass an H x W bool (or 0/255 uint8) array"
+            )
     elif isinstance(src, Image.Image):
         raw = _pil_mask_array(_exif_transpose(_decode_pil(src, label, MAX_PIXELS), label), label)
     elif isinstance(src, (str, os.PathLike)):
         raw = _pil_mask_array(_exif_transpose(_open_path(src, label, MAX_PIXELS), label), label)
     else:
-        raise InputError(f"{label} has unsupported type {type(src).__name__}",
-                         "pass a file path, a PIL image or a numpy array")
+        raise InputError(
+            f"{label} has unsupported type {type(src).__name__}", "pass a file path, a PIL image or a numpy array"
+        )
 
     mask = _binarize(_to_single_channel(np.asarray(raw), label), label)
 
@@ -629,25 +671,23 @@ def load_mask(
     if (h, w) != (eh, ew):
         if not _aspect_matches(h, w, eh, ew):
             raise InputError(
-                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}, "
-                "and the aspect ratios differ",
+                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}, and the aspect ratios differ",
                 "save the mask at the image's size (same width and height)",
             )
-        logger.warning("%s is %s but the image is %s; resized with nearest neighbour",
-                       label, _size_str(h, w), _size_str(eh, ew))
+        logger.warning(
+            "%s is %s but the image is %s; resized with nearest neighbour", label, _size_str(h, w), _size_str(eh, ew)
+        )
         pil = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
         mask = np.asarray(pil.resize((ew, eh), Image.Resampling.NEAREST)) > 127
         resized = True
 
     if not mask.any():
         extra = " after resizing to the image size" if resized else ""
-        raise InputError(f"{label} is empty{extra}: nothing to transfer",
-                         "mark the part with non-zero (white) pixels")
+        raise InputError(f"{label} is empty{extra}: nothing to transfer", "mark the part with non-zero (white) pixels")
     if not allow_full and mask.all():
         raise InputError(
             f"{label} covers every pixel of the image",
-            "a part mask must mark only the part (white) on a black background; "
-            "check it is not inverted",
+            "a part mask must mark only the part (white) on a black background; check it is not inverted",
         )
     return np.ascontiguousarray(mask)
 
@@ -704,28 +744,30 @@ def load_depth(
     elif isinstance(src, np.ndarray):
         arr = _depth_from_array(src, label)
     elif isinstance(src, (Image.Image, str, os.PathLike)):
-        img = (_decode_pil(src, label, MAX_PIXELS) if isinstance(src, Image.Image)
-               else _open_path(src, label, MAX_PIXELS))
+        img = (
+            _decode_pil(src, label, MAX_PIXELS) if isinstance(src, Image.Image) else _open_path(src, label, MAX_PIXELS)
+        )
         mode = img.mode
         if mode.startswith("I;16") or mode == "I":
             raw = np.asarray(img)
-            arr = _depth_from_array(raw.astype(np.int64) if raw.dtype.kind in "iu" else raw,
-                                    label, assume_mm=True)
+            arr = _depth_from_array(raw.astype(np.int64) if raw.dtype.kind in "iu" else raw, label, assume_mm=True)
         elif mode == "F":
             arr = _depth_from_array(np.asarray(img, dtype=np.float32), label)
         else:
-            raise InputError(f"{label} is an 8-bit image (mode {mode}), not a depth map",
-                             _DEPTH_HINT)
+            raise InputError(f"{label} is an 8-bit image (mode {mode}), not a depth map", _DEPTH_HINT)
     else:
-        raise InputError(f"{label} has unsupported type {type(src).__name__}",
-                         "pass a file path, a PIL image or a numpy array")
+        raise InputError(
+            f"{label} has unsupported type {type(src).__name__}", "pass a file path, a PIL image or a numpy array"
+        )
 
     h, w = arr.shape
     if shape is not None:
         eh, ew = _check_shape_arg(shape)
         if (h, w) != (eh, ew):
-            raise InputError(f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}",
-                             "the depth map must be registered to the RGB image at the same size")
+            raise InputError(
+                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}",
+                "the depth map must be registered to the RGB image at the same size",
+            )
     return arr
 
 
@@ -750,11 +792,16 @@ def _npy_from_bytes(data: bytes, label: str, max_items: int) -> np.ndarray:
     for d in shape:
         count *= int(d)
     if count > max_items:
-        raise InputError(f"{label} has shape {tuple(shape)} = {count:,} values, over the limit of {max_items:,}",
-                         "downscale the depth map first")
+        raise InputError(
+            f"{label} has shape {tuple(shape)} = {count:,} values, over the limit of {max_items:,}",
+            "downscale the depth map first",
+        )
     if len(data) - buf.tell() != count * dtype.itemsize:
-        raise InputError(f"{label} is truncated or corrupt (shape {tuple(shape)} needs {count * dtype.itemsize:,} "
-                         f"bytes of data, the file has {len(data) - buf.tell():,})", hint)
+        raise InputError(
+            f"{label} is truncated or corrupt (shape {tuple(shape)} needs {count * dtype.itemsize:,} "
+            f"bytes of data, the file has {len(data) - buf.tell():,})",
+            hint,
+        )
     arr = np.frombuffer(data, dtype=dtype, count=count, offset=buf.tell())
     return arr.reshape(shape, order="F" if fortran else "C").copy()
 
@@ -771,22 +818,25 @@ def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> n
         raise InputError(f"{label} is an 8-bit ({dt}) array, not a depth map", _DEPTH_HINT)
     if np.issubdtype(dt, np.integer):
         if int(arr.min()) < 0:
-            raise InputError(f"{label} has negative values (min {int(arr.min())} mm)",
-                             _DEPTH_HINT)
+            raise InputError(f"{label} has negative values (min {int(arr.min())} mm)", _DEPTH_HINT)
         out = (arr.astype(np.float64) / 1000.0).astype(np.float32)
     elif np.issubdtype(dt, np.floating):
         out = arr.astype(np.float32, copy=True)
         bad = ~np.isfinite(out)
         if bad.any():
-            logger.warning("%s: %d non-finite values set to 0 (missing depth)",
-                           label, int(bad.sum()))
+            logger.warning("%s: %d non-finite values set to 0 (missing depth)", label, int(bad.sum()))
             out[bad] = 0.0
         if float(out.min()) < 0.0:
-            raise InputError(f"{label} has negative depth (min {float(out.min()):.4g} m)",
-                             "depth must be non-negative metres (0 = missing)")
+            raise InputError(
+                f"{label} has negative depth (min {float(out.min()):.4g} m)",
+                "depth must be non-negative metres (0 = missing)",
+            )
         if not assume_mm and float(out.max()) > 100.0:
-            logger.warning("%s: float depth up to %.1f m looks like millimetres; "
-                           "float depth is taken as metres", label, float(out.max()))
+            logger.warning(
+                "%s: float depth up to %.1f m looks like millimetres; float depth is taken as metres",
+                label,
+                float(out.max()),
+            )
     else:
         raise InputError(f"{label} has unsupported dtype {dt}", _DEPTH_HINT)
     if not out.any():

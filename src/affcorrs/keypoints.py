@@ -27,14 +27,17 @@ def assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[i
     Raises:
         InputError: malformed points, points outside the image or in no part, unknown parts.
     """
+
     def as_pts(v: Any, what: str) -> np.ndarray:
         a = np.asarray(v, dtype=np.float32).reshape(-1, 2) if len(v) else np.zeros((0, 2), np.float32)
         if a.ndim != 2 or a.shape[1] != 2 or not np.isfinite(a).all():
             raise InputError(f"{what}: keypoints must be (K, 2) (row, col) pixel coordinates")
         bad = (a[:, 0] < 0) | (a[:, 0] > size[0] - 1) | (a[:, 1] < 0) | (a[:, 1] > size[1] - 1)
         if bad.any():
-            raise InputError(f"{what}: keypoint {a[bad][0].tolist()} lies outside the {size[0]}x{size[1]} support image",
-                             "give keypoints as (row, col) inside the image")
+            raise InputError(
+                f"{what}: keypoint {a[bad][0].tolist()} lies outside the {size[0]}x{size[1]} support image",
+                "give keypoints as (row, col) inside the image",
+            )
         return a
 
     if isinstance(keypoints, Mapping):
@@ -50,8 +53,10 @@ def assign_keypoints(keypoints: Any, masks: dict[str, np.ndarray], size: tuple[i
         r, c = int(round(p[0])), int(round(p[1]))
         owner = next((n for n, m in masks.items() if m[r, c]), None)
         if owner is None:
-            raise InputError(f"keypoint {p.tolist()} lies in no part mask",
-                             "place each keypoint inside a part, or pass keypoints per part as a dict")
+            raise InputError(
+                f"keypoint {p.tolist()} lies in no part mask",
+                "place each keypoint inside a part, or pass keypoints per part as a dict",
+            )
         by_part.setdefault(owner, []).append(p)
     return {k: np.stack(v) for k, v in by_part.items()}
 

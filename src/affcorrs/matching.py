@@ -17,8 +17,9 @@ import torch
 from .descriptors import Descriptors
 
 
-def similarity(X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0,
-               appearance: torch.Tensor | None = None) -> torch.Tensor:
+def similarity(
+    X: Descriptors, Y: Descriptors, geometry_weight: float = 0.0, appearance: torch.Tensor | None = None
+) -> torch.Tensor:
     """``sim(X, Y)``, ``(len(X), len(Y))``: cosine of the unit-norm appearance descriptors (the paper).
 
     When both carry object-frame coordinates and ``geometry_weight > 0``, their squared
@@ -66,9 +67,15 @@ def query_probability(A_TR: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
     return A_TR[:, query].sum(1)
 
 
-def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor | None, query: torch.Tensor,
-                             tau_qt: float, tau_tr: float, variant: str = "full",
-                             n_target: int | None = None) -> torch.Tensor:
+def scores_from_similarities(
+    sim_qt: torch.Tensor | None,
+    sim_tr: torch.Tensor | None,
+    query: torch.Tensor,
+    tau_qt: float,
+    tau_tr: float,
+    variant: str = "full",
+    n_target: int | None = None,
+) -> torch.Tensor:
     """Eqs. (1)-(4) and ``S_{T,fg} = V_QT * P_TQ`` (Section 3.1, "Post-processing") from
     ``sim(F_Q, F_T)`` ``(K_Q, K_T)`` and ``sim(F_T, F_R)`` ``(K_T, N_R)``.
 
@@ -95,8 +102,11 @@ def scores_from_similarities(sim_qt: torch.Tensor | None, sim_tr: torch.Tensor |
         assert sim_tr is not None  # every variant needs sim_qt or sim_tr (checked above)
         k = sim_tr.shape[0]
     v = votes(affinity(sim_qt, tau_qt)) if sim_qt is not None and variant != "ptq-only" else torch.ones(k)  # (1)-(2)
-    p = (query_probability(affinity(sim_tr, tau_tr), query) if sim_tr is not None and variant != "vqt-only"
-         else torch.ones(k))  # Eqs. (3)-(4)
+    p = (
+        query_probability(affinity(sim_tr, tau_tr), query)
+        if sim_tr is not None and variant != "vqt-only"
+        else torch.ones(k)
+    )  # Eqs. (3)-(4)
     return (v * p).float()
 
 

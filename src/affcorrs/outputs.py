@@ -21,8 +21,15 @@ from PIL import Image
 
 from .errors import InputError
 
-__all__ = ["AtomicOutputDir", "save_json", "save_mask_png", "save_npy", "save_rgb_png", "to_jsonable",
-           "write_bytes_atomic"]
+__all__ = [
+    "AtomicOutputDir",
+    "save_json",
+    "save_mask_png",
+    "save_npy",
+    "save_rgb_png",
+    "to_jsonable",
+    "write_bytes_atomic",
+]
 
 
 class AtomicOutputDir:
@@ -51,17 +58,20 @@ class AtomicOutputDir:
 
     def __enter__(self) -> Path:
         if self.out_dir.exists() and not self.out_dir.is_dir():
-            raise InputError(f"output folder {self.out_dir} exists and is not a folder",
-                             "choose another output path or remove the file")
+            raise InputError(
+                f"output folder {self.out_dir} exists and is not a folder",
+                "choose another output path or remove the file",
+            )
         anchor = self.out_dir.parent
         while not anchor.exists():  # staging must not create out_dir's missing parents
             anchor = anchor.parent
         try:
-            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.staging-",
-                                                 dir=anchor))
+            self.staging = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.staging-", dir=anchor))
         except OSError as exc:
-            raise InputError(f"cannot create a staging folder for {self.out_dir} in {anchor} "
-                             f"({exc})", "check the output location is writable") from None
+            raise InputError(
+                f"cannot create a staging folder for {self.out_dir} in {anchor} ({exc})",
+                "check the output location is writable",
+            ) from None
         return self.staging
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> Literal[False]:  # never swallows an exception
@@ -86,8 +96,10 @@ class AtomicOutputDir:
                 for f in files:
                     os.replace(Path(root) / f, dest_root / f)
         except OSError as exc:
-            raise InputError(f"cannot write results into {self.out_dir} ({exc})",
-                             "check the output folder is writable and has free space") from None
+            raise InputError(
+                f"cannot write results into {self.out_dir} ({exc})",
+                "check the output folder is writable and has free space",
+            ) from None
 
 
 def _write_atomic(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) -> Path:

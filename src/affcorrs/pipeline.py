@@ -42,8 +42,9 @@ ImageLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W, 3) uint8
 MaskLike = Any  # str | Path | PIL.Image.Image | np.ndarray (H, W) bool
 
 
-def resolve_config(backbone: str, config: Config | Mapping[str, Any] | str | Path | None = None,
-                   apply_calibration: bool = True) -> Config:
+def resolve_config(
+    backbone: str, config: Config | Mapping[str, Any] | str | Path | None = None, apply_calibration: bool = True
+) -> Config:
     """The config a model of ``backbone`` runs with.
 
     Resolution, lowest to highest: the paper defaults -> the backbone's calibration
@@ -65,7 +66,8 @@ def resolve_config(backbone: str, config: Config | Mapping[str, Any] | str | Pat
                 raise ConfigError(
                     f"the Config given for {backbone} differs from its calibration in {', '.join(diff)}",
                     "pass the overrides as a mapping (config={'key': value}) to apply them over the calibration, "
-                    "or apply_calibration=False to use this Config exactly as it is")
+                    "or apply_calibration=False to use this Config exactly as it is",
+                )
         return config
     if config is None:
         user: Mapping[str, Any] = {}
@@ -96,9 +98,14 @@ class AffCorrs:
         self.spec = spec
 
     @classmethod
-    def from_pretrained(cls, backbone: str = "dino_vits8", weights: str | Path | None = None,
-                        config: Config | Mapping[str, Any] | str | Path | None = None,
-                        device: str | torch.device = "cpu", apply_calibration: bool = True) -> AffCorrs:
+    def from_pretrained(
+        cls,
+        backbone: str = "dino_vits8",
+        weights: str | Path | None = None,
+        config: Config | Mapping[str, Any] | str | Path | None = None,
+        device: str | torch.device = "cpu",
+        apply_calibration: bool = True,
+    ) -> AffCorrs:
         """Build the predictor.
 
         Args:
@@ -121,8 +128,10 @@ class AffCorrs:
         spec = _backbones.get_spec(backbone)
         net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, bf16=cfg.bf16, seed=cfg.seed)
         if not isinstance(net, torch.nn.Module):  # the Backbone protocol has no .to(); every builder makes a Module
-            raise TypeError(f"backbone {backbone!r}: its builder returned a {type(net).__name__}, "
-                            "not a torch.nn.Module that can be moved to a device")
+            raise TypeError(
+                f"backbone {backbone!r}: its builder returned a {type(net).__name__}, "
+                "not a torch.nn.Module that can be moved to a device"
+            )
         net = net.to(device)
         return cls(net, cfg, backbone)
 
@@ -137,8 +146,10 @@ class AffCorrs:
         calibration = None
         if cal is not None:
             ref = cal.config()
-            calibration = {**cal.to_dict(), "overridden": [k for k in cal.values
-                                                           if getattr(self.config, k) != getattr(ref, k)]}
+            calibration = {
+                **cal.to_dict(),
+                "overridden": [k for k in cal.values if getattr(self.config, k) != getattr(ref, k)],
+            }
         return {
             "backbone": self.backbone_name,
             "weights": w.to_dict() if w is not None else None,
@@ -150,8 +161,14 @@ class AffCorrs:
         }
 
     # ------------------------------------------------------------------ features
-    def describe(self, image: ImageLike, keypoints: bool = False, saliency: bool | None = None,
-                 name: str = "image", depth: Any = None) -> ImageFeatures:
+    def describe(
+        self,
+        image: ImageLike,
+        keypoints: bool = False,
+        saliency: bool | None = None,
+        name: str = "image",
+        depth: Any = None,
+    ) -> ImageFeatures:
         """Descriptors (and saliency) of one image, from one backbone pass
         (:func:`affcorrs.features.describe` with this model's backbone and config).
 
@@ -162,12 +179,19 @@ class AffCorrs:
             depth: optional ``(H, W)`` depth of the image (array, or 16-bit PNG path in mm),
                 for the depth-relief cue (``Config.depth_weight > 0``).
         """
-        return describe(self.backbone, self.spec, self.config, image, depth=depth, keypoints=keypoints,
-                        saliency=saliency, name=name)
+        return describe(
+            self.backbone, self.spec, self.config, image, depth=depth, keypoints=keypoints, saliency=saliency, name=name
+        )
 
-    def describe_many(self, images: Sequence[ImageLike], keypoints: bool = False, saliency: bool | None = None,
-                      names: Sequence[str] | None = None, depths: Sequence[Any] | None = None,
-                      batch_size: int = 4) -> list[ImageFeatures]:
+    def describe_many(
+        self,
+        images: Sequence[ImageLike],
+        keypoints: bool = False,
+        saliency: bool | None = None,
+        names: Sequence[str] | None = None,
+        depths: Sequence[Any] | None = None,
+        batch_size: int = 4,
+    ) -> list[ImageFeatures]:
         """:meth:`describe` of N images, batched through the backbone
         (:func:`affcorrs.features.describe_many`: images of one resized shape share a
         forward pass, ``batch_size`` at a time; the features equal :meth:`describe`'s).
@@ -179,15 +203,26 @@ class AffCorrs:
         Returns:
             N ImageFeatures, each with its ``(N_i, D)`` descriptors, in input order.
         """
-        return describe_many(self.backbone, self.spec, self.config, images, depths=depths, keypoints=keypoints,
-                             saliency=saliency, names=names, batch_size=batch_size)
+        return describe_many(
+            self.backbone,
+            self.spec,
+            self.config,
+            images,
+            depths=depths,
+            keypoints=keypoints,
+            saliency=saliency,
+            names=names,
+            batch_size=batch_size,
+        )
 
     def _features(self, image: ImageLike | ImageFeatures, keypoints: bool, depth: Any, name: str) -> ImageFeatures:
         if isinstance(image, ImageFeatures):
             image.check_made_by(self.backbone_name, self.config, f"the {name}'s features")
             if keypoints and image.keypoint_desc is None:
-                raise InputError(f"the {name}'s features were computed without keypoint descriptors",
-                                 "call describe(image, keypoints=True) or pass the image itself")
+                raise InputError(
+                    f"the {name}'s features were computed without keypoint descriptors",
+                    "call describe(image, keypoints=True) or pass the image itself",
+                )
             return image
         return self.describe(image, keypoints=keypoints, name=name, depth=depth)
 
@@ -201,9 +236,14 @@ class AffCorrs:
         return Descriptors(feats.desc)
 
     # ------------------------------------------------------------------ support
-    def prepare_support(self, image: ImageLike | ImageFeatures, parts: Mapping[str, MaskLike],
-                        keypoints: Mapping[str, Sequence] | Sequence | np.ndarray | None = None,
-                        object_mask: MaskLike | None = None, depth: Any = None) -> Support:
+    def prepare_support(
+        self,
+        image: ImageLike | ImageFeatures,
+        parts: Mapping[str, MaskLike],
+        keypoints: Mapping[str, Sequence] | Sequence | np.ndarray | None = None,
+        object_mask: MaskLike | None = None,
+        depth: Any = None,
+    ) -> Support:
         """Describe the support image and cluster each part's query region.
 
         Args:
@@ -232,8 +272,10 @@ class AffCorrs:
         queries = {n: pixel_to_patch_mask(torch.from_numpy(m), feats.grid) for n, m in masks.items()}
         for name, q in queries.items():
             if not bool(q.any()):
-                raise InputError(f"part mask {name!r} is smaller than one patch at load size {cfg.load_size}",
-                                 "draw a larger region or raise load_size")
+                raise InputError(
+                    f"part mask {name!r} is smaller than one patch at load size {cfg.load_size}",
+                    "draw a larger region or raise load_size",
+                )
         obj = None
         if cfg.geometry_weight > 0:
             obj, _ = self._foreground(feats, object_mask, depth, name="support object mask")
@@ -251,12 +293,24 @@ class AffCorrs:
                 assert feats.keypoint_desc is not None
                 pq.keypoint_desc = feats.keypoint_desc[nearest_patches(pts, feats.grid, feats.size)]
             out[name] = pq
-        return Support(feats, desc, out, cfg, self.backbone_name, obj,
-                       {**feats.seconds, "query_clustering": time.perf_counter() - t0})
+        return Support(
+            feats,
+            desc,
+            out,
+            cfg,
+            self.backbone_name,
+            obj,
+            {**feats.seconds, "query_clustering": time.perf_counter() - t0},
+        )
 
     # ------------------------------------------------------------------ target
-    def prepare_target(self, image: ImageLike | ImageFeatures, target_mask: MaskLike | None = None,
-                       keypoints: bool = False, depth: Any = None) -> Target:
+    def prepare_target(
+        self,
+        image: ImageLike | ImageFeatures,
+        target_mask: MaskLike | None = None,
+        keypoints: bool = False,
+        depth: Any = None,
+    ) -> Target:
         """Describe the target, choose its foreground and cluster it (shared by all parts).
 
         Foreground: ``target_mask`` if given; else the backbone's saliency (thresholded
@@ -276,9 +330,10 @@ class AffCorrs:
         t0 = time.perf_counter()
         fg, source = self._foreground(feats, target_mask, depth, name="target mask")
         if not bool(fg.any()):
-            raise InputError(f"the target foreground ({source}) covers no patch",
-                             "pass a target mask that covers the object (--target-mask on the command line, "
-                             "target_mask in the API)")
+            raise InputError(
+                f"the target foreground ({source}) covers no patch",
+                "pass a target mask that covers the object (--target-mask on the command line, target_mask in the API)",
+            )
         desc: Descriptors | None  # None once only the foreground rows are kept (below)
         desc = self._descriptors(feats, fg)
         fg_desc = None
@@ -290,14 +345,34 @@ class AffCorrs:
             # storage goes with fg_desc; ImageFeatures.desc is not Optional for any other use
             feats.desc = None  # type: ignore[assignment]
             desc = None
-        tc = cluster_target(desc, fg, cfg.n_target_clusters, cfg.n_background_clusters,
-                            cfg.kmeans_iters, cfg.seed, cfg.geometry_weight, fg_desc=fg_desc)
+        tc = cluster_target(
+            desc,
+            fg,
+            cfg.n_target_clusters,
+            cfg.n_background_clusters,
+            cfg.kmeans_iters,
+            cfg.seed,
+            cfg.geometry_weight,
+            fg_desc=fg_desc,
+        )
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
-        return Target(feats.image, feats.grid, fg, tc.fg_centroids, tc.labels, feats.keypoint_desc, source,
-                      cfg, self.backbone_name, secs, feats.has_depth_cue)
+        return Target(
+            feats.image,
+            feats.grid,
+            fg,
+            tc.fg_centroids,
+            tc.labels,
+            feats.keypoint_desc,
+            source,
+            cfg,
+            self.backbone_name,
+            secs,
+            feats.has_depth_cue,
+        )
 
-    def _foreground(self, feats: ImageFeatures, mask: MaskLike | None, depth: Any,
-                    name: str) -> tuple[torch.Tensor, str]:
+    def _foreground(
+        self, feats: ImageFeatures, mask: MaskLike | None, depth: Any, name: str
+    ) -> tuple[torch.Tensor, str]:
         """``(N,)`` bool object patches and where they came from (mask/saliency/depth/image)."""
         if mask is not None:
             m = load_mask(mask, feats.size, name=name)
@@ -331,9 +406,14 @@ class AffCorrs:
         return pixel_foreground(feats.image, depth, seed=self.config.seed)
 
     # ------------------------------------------------------------------ transfer
-    def transfer(self, support: Support, target_image: ImageLike | ImageFeatures | Target,
-                 target_mask: MaskLike | None = None, parts: Sequence[str] | None = None,
-                 depth: Any = None) -> TransferResult:
+    def transfer(
+        self,
+        support: Support,
+        target_image: ImageLike | ImageFeatures | Target,
+        target_mask: MaskLike | None = None,
+        parts: Sequence[str] | None = None,
+        depth: Any = None,
+    ) -> TransferResult:
         """Transfer every part of ``support`` to one target.
 
         Args:
@@ -347,8 +427,10 @@ class AffCorrs:
             TransferResult with masks and score maps at the target's resolution.
         """
         if not isinstance(support, Support):
-            raise InputError(f"support must come from prepare_support(), got {type(support).__name__}",
-                             "call model.prepare_support(image, parts={...}) first")
+            raise InputError(
+                f"support must come from prepare_support(), got {type(support).__name__}",
+                "call model.prepare_support(image, parts={...}) first",
+            )
         self._check_own(support, "support")
         cfg = self.config
         names = list(support.parts) if parts is None else list(parts)
@@ -364,9 +446,12 @@ class AffCorrs:
         check_pair(support, tgt)
         if cfg.depth_weight > 0 and support.features.has_depth_cue != tgt.has_depth_cue:
             has, lacks = ("support", "target") if support.features.has_depth_cue else ("target", "support")
-            log.warning("only the %s was given a depth image: the depth cue cannot compare the two, and its "
-                        "similarities shrink by 1/sqrt(1 + depth_weight^2); give the %s's depth too, or neither",
-                        has, lacks)
+            log.warning(
+                "only the %s was given a depth image: the depth cue cannot compare the two, and its "
+                "similarities shrink by 1/sqrt(1 + depth_weight^2); give the %s's depth too, or neither",
+                has,
+                lacks,
+            )
         H0, W0 = tgt.image.shape[:2]
         bg = cfg.resolved_background_energy
         crf = cfg.crf_params()
@@ -393,9 +478,15 @@ class AffCorrs:
         prov = {**self.provenance(), "target_foreground": tgt.foreground_source}
         return TransferResult(masks, scores, cscores, kps, fg_px, bg, secs, prov)
 
-    def transfer_many(self, support: Support, targets: Sequence[ImageLike],
-                      target_masks: Sequence[MaskLike | None] | None = None, parts: Sequence[str] | None = None,
-                      depths: Sequence[Any] | None = None, batch_size: int = 4) -> list[TransferResult]:
+    def transfer_many(
+        self,
+        support: Support,
+        targets: Sequence[ImageLike],
+        target_masks: Sequence[MaskLike | None] | None = None,
+        parts: Sequence[str] | None = None,
+        depths: Sequence[Any] | None = None,
+        batch_size: int = 4,
+    ) -> list[TransferResult]:
         """:meth:`transfer` of every part of ``support`` to N targets, the targets batched
         through the backbone (:meth:`describe_many`).  Results equal N calls of
         :meth:`transfer`.  Raises on the first bad target; :meth:`transfer_iter` reports
@@ -418,10 +509,16 @@ class AffCorrs:
             out.append(res)
         return out
 
-    def transfer_iter(self, support: Support, targets: Sequence[ImageLike],
-                      target_masks: Sequence[MaskLike | None] | None = None, parts: Sequence[str] | None = None,
-                      depths: Sequence[Any] | None = None, batch_size: int = 4,
-                      names: Sequence[str] | None = None) -> Iterator[tuple[int, TransferResult | AffCorrsError]]:
+    def transfer_iter(
+        self,
+        support: Support,
+        targets: Sequence[ImageLike],
+        target_masks: Sequence[MaskLike | None] | None = None,
+        parts: Sequence[str] | None = None,
+        depths: Sequence[Any] | None = None,
+        batch_size: int = 4,
+        names: Sequence[str] | None = None,
+    ) -> Iterator[tuple[int, TransferResult | AffCorrsError]]:
         """Yield ``(i, result)`` for each target as soon as it is done, ``batch_size``
         targets per backbone pass; a target that fails (unreadable image, empty
         foreground, ...) yields its :class:`~affcorrs.errors.AffCorrsError` instead and the
@@ -430,15 +527,19 @@ class AffCorrs:
         Args: as :meth:`transfer_many`; ``names`` name the targets in error messages.
         """
         if not isinstance(support, Support):
-            raise InputError(f"support must come from prepare_support(), got {type(support).__name__}",
-                             "call model.prepare_support(image, parts={...}) first")
+            raise InputError(
+                f"support must come from prepare_support(), got {type(support).__name__}",
+                "call model.prepare_support(image, parts={...}) first",
+            )
         n = len(targets)
         masks = [None] * n if target_masks is None else list(target_masks)
         depths = [None] * n if depths is None else list(depths)
         names = [f"target {i + 1}" for i in range(n)] if names is None else list(names)
         if not (len(masks) == len(depths) == len(names) == n):
-            raise InputError(f"{n} targets but {len(masks)} target masks, {len(depths)} depths and {len(names)} names",
-                             "give one mask, depth and name per target (None where there is none)")
+            raise InputError(
+                f"{n} targets but {len(masks)} target masks, {len(depths)} depths and {len(names)} names",
+                "give one mask, depth and name per target (None where there is none)",
+            )
         if batch_size < 1:
             raise InputError(f"batch size must be >= 1, got {batch_size}", "use e.g. 4")
         wanted = list(support.parts) if parts is None else list(parts)
@@ -455,9 +556,15 @@ class AffCorrs:
             # each target's features, or the error describing it; None once it is done
             feats: list[ImageFeatures | AffCorrsError | None]
             try:
-                feats = list(self.describe_many([img for _, img in batch], keypoints=need_kp,
-                                                names=[names[i] for i, _ in batch],
-                                                depths=[depths[i] for i, _ in batch], batch_size=batch_size))
+                feats = list(
+                    self.describe_many(
+                        [img for _, img in batch],
+                        keypoints=need_kp,
+                        names=[names[i] for i, _ in batch],
+                        depths=[depths[i] for i, _ in batch],
+                        batch_size=batch_size,
+                    )
+                )
             except AffCorrsError:  # e.g. a depth that does not fit its image: one by one, to name it
                 feats = []
                 for i, img in batch:
@@ -477,17 +584,22 @@ class AffCorrs:
                 except AffCorrsError as exc:
                     yield i, exc
                     continue
-                res.seconds["transfer_total"] = (time.perf_counter() - t0 + f.seconds.get("backbone", 0.0)
-                                                 + f.seconds.get("descriptors", 0.0))
+                res.seconds["transfer_total"] = (
+                    time.perf_counter() - t0 + f.seconds.get("backbone", 0.0) + f.seconds.get("descriptors", 0.0)
+                )
                 del f
                 yield i, res
 
     def _check_own(self, obj: Support | Target, what: str) -> None:
         """Refuse a support or target prepared by another backbone or under another config."""
         if obj.backbone != self.backbone_name:
-            raise InputError(f"this {what} was prepared with backbone {obj.backbone!r}, not {self.backbone_name!r}",
-                             f"prepare the {what} with the same model that transfers it")
+            raise InputError(
+                f"this {what} was prepared with backbone {obj.backbone!r}, not {self.backbone_name!r}",
+                f"prepare the {what} with the same model that transfers it",
+            )
         diff = obj.config.differing(self.config)
         if diff:
-            raise InputError(f"this {what} was prepared under another config ({', '.join(diff)})",
-                             f"prepare the {what} with the same model that transfers it")
+            raise InputError(
+                f"this {what} was prepared under another config ({', '.join(diff)})",
+                f"prepare the {what} with the same model that transfers it",
+            )

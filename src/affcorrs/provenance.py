@@ -15,7 +15,15 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["__version__", "array_sha256", "canonical_json", "code_fingerprint", "json_sha256", "source_fingerprint", "weights_id"]
+__all__ = [
+    "__version__",
+    "array_sha256",
+    "canonical_json",
+    "code_fingerprint",
+    "json_sha256",
+    "source_fingerprint",
+    "weights_id",
+]
 
 #: affcorrs' version (re-exported as ``affcorrs.__version__``)
 __version__ = "0.1.0"

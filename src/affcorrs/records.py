@@ -55,7 +55,7 @@ class PartQuery:
 
     query: torch.Tensor
     centroids: Descriptors
-    keypoints: np.ndarray | None = None   # (K, 2) float (row, col) support pixels
+    keypoints: np.ndarray | None = None  # (K, 2) float (row, col) support pixels
     keypoint_desc: torch.Tensor | None = None  # (K, D_k)
 
 
@@ -128,17 +128,25 @@ class Target:
     def save(self, path: str | Path) -> None:
         """Write this target to one safetensors file (tensors exact; grid, config and the rest as
         metadata; atomic: a temporary file renamed), e.g. for another process: :meth:`load`."""
-        tensors = {"image": torch.from_numpy(np.ascontiguousarray(self.image)), "foreground": self.foreground,
-                   "fg_app": self.fg_centroids.app, "labels": self.labels}
+        tensors = {
+            "image": torch.from_numpy(np.ascontiguousarray(self.image)),
+            "foreground": self.foreground,
+            "fg_app": self.fg_centroids.app,
+            "labels": self.labels,
+        }
         if self.fg_centroids.geo is not None:
             tensors["fg_geo"] = self.fg_centroids.geo
         if self.keypoint_desc is not None:
             tensors["keypoint_desc"] = self.keypoint_desc
         g = self.grid
-        meta = {"grid": json.dumps([g.rows, g.cols, g.patch, g.stride, list(g.input_size)]),
-                "foreground_source": self.foreground_source, "config": json.dumps(self.config.to_dict()),
-                "backbone": self.backbone, "seconds": json.dumps(self.seconds),
-                "has_depth_cue": json.dumps(bool(self.has_depth_cue))}
+        meta = {
+            "grid": json.dumps([g.rows, g.cols, g.patch, g.stride, list(g.input_size)]),
+            "foreground_source": self.foreground_source,
+            "config": json.dumps(self.config.to_dict()),
+            "backbone": self.backbone,
+            "seconds": json.dumps(self.seconds),
+            "has_depth_cue": json.dumps(bool(self.has_depth_cue)),
+        }
         save_tensors(path, tensors, meta)
 
     @classmethod
@@ -146,10 +154,19 @@ class Target:
         """The Target :meth:`save` wrote (the same values, in arrays of its own)."""
         t, meta = load_tensors(path)
         rows, cols, patch, stride, size = json.loads(meta["grid"])
-        return cls(t["image"].numpy().copy(), PatchGrid(rows, cols, patch, stride, (size[0], size[1])),
-                   t["foreground"], Descriptors(t["fg_app"], t.get("fg_geo")), t["labels"], t.get("keypoint_desc"),
-                   meta["foreground_source"], Config.from_dict(json.loads(meta["config"])), meta["backbone"],
-                   {k: float(v) for k, v in json.loads(meta["seconds"]).items()}, json.loads(meta["has_depth_cue"]))
+        return cls(
+            t["image"].numpy().copy(),
+            PatchGrid(rows, cols, patch, stride, (size[0], size[1])),
+            t["foreground"],
+            Descriptors(t["fg_app"], t.get("fg_geo")),
+            t["labels"],
+            t.get("keypoint_desc"),
+            meta["foreground_source"],
+            Config.from_dict(json.loads(meta["config"])),
+            meta["backbone"],
+            {k: float(v) for k, v in json.loads(meta["seconds"]).items()},
+            json.loads(meta["has_depth_cue"]),
+        )
 
 
 @dataclass

@@ -16,8 +16,16 @@ from .viz import overlay
 __all__ = ["write_transfer"]
 
 
-def write_transfer(out_dir: str | Path, target, support, result, inputs: dict, t_model: float,
-                   extra_files: dict | None = None, colors: dict | None = None) -> None:
+def write_transfer(
+    out_dir: str | Path,
+    target,
+    support,
+    result,
+    inputs: dict,
+    t_model: float,
+    extra_files: dict | None = None,
+    colors: dict | None = None,
+) -> None:
     """Write one transfer's outputs atomically: masks, score maps, overlay, result.json.
 
     Args:
@@ -36,11 +44,15 @@ def write_transfer(out_dir: str | Path, target, support, result, inputs: dict, t
         for fname, img in (extra_files or {}).items():
             save_rgb_png(out / fname, img)
         info = {
-            **result.provenance, **inputs,
+            **result.provenance,
+            **inputs,
             "background_energy": result.background_energy,
             "foreground_fraction": result.foreground_fraction(),
             "keypoints": {k: v.tolist() for k, v in result.keypoints.items()},
-            "seconds": {"load_model": t_model, **{f"support_{k}": v for k, v in support.seconds.items()},
-                        **result.seconds},
+            "seconds": {
+                "load_model": t_model,
+                **{f"support_{k}": v for k, v in support.seconds.items()},
+                **result.seconds,
+            },
         }
         save_json(out / "result.json", info)

@@ -41,15 +41,19 @@ def to_counts(mask: np.ndarray) -> list[int]:
 
 def _check_size(size: Any, max_pixels: int) -> tuple[int, int]:
     """``(H, W)`` of an RLE's ``size``, checked as Python integers (at most ``max_pixels``)."""
-    if (not isinstance(size, (list, tuple)) or len(size) != 2
-            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in size)):
+    if (
+        not isinstance(size, (list, tuple))
+        or len(size) != 2
+        or not all(isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) for v in size)
+    ):
         raise InputError(f"RLE size must be [H, W] non-negative integers, got {size!r}"[:300], "pass a COCO RLE")
     h, w = int(size[0]), int(size[1])
     if h < 0 or w < 0:
         raise InputError(f"RLE size must be [H, W] non-negative integers, got [{h}, {w}]"[:300], "pass a COCO RLE")
     if h * w > max_pixels:
-        raise InputError(f"RLE size [{h}, {w}] is {h * w:,} pixels, over the limit of {max_pixels:,}"[:300],
-                         "encode a smaller mask")
+        raise InputError(
+            f"RLE size [{h}, {w}] is {h * w:,} pixels, over the limit of {max_pixels:,}"[:300], "encode a smaller mask"
+        )
     return h, w
 
 
@@ -60,8 +64,10 @@ def _check_counts(counts: Sequence[Any], total: int) -> list[int]:
     so no value can wrap an int64 sum or make numpy write past a buffer.
     """
     if len(counts) > total + 1:
-        raise InputError(f"RLE has {len(counts):,} counts for a mask of {total:,} pixels",
-                         "give counts for the whole mask (column-major, zeros first)")
+        raise InputError(
+            f"RLE has {len(counts):,} counts for a mask of {total:,} pixels",
+            "give counts for the whole mask (column-major, zeros first)",
+        )
     out: list[int] = []
     run = 0
     for i, v in enumerate(counts):
@@ -72,12 +78,16 @@ def _check_counts(counts: Sequence[Any], total: int) -> list[int]:
             raise InputError(f"RLE count {i} is negative ({c})"[:200], "give non-negative run lengths")
         run += c
         if run > total:
-            raise InputError(f"RLE counts sum to more than H * W = {total} (at count {i})",
-                             "give counts for the whole mask (column-major, zeros first)")
+            raise InputError(
+                f"RLE counts sum to more than H * W = {total} (at count {i})",
+                "give counts for the whole mask (column-major, zeros first)",
+            )
         out.append(c)
     if run != total:
-        raise InputError(f"RLE counts sum to {run}, not H * W = {total}",
-                         "give counts for the whole mask (column-major, zeros first)")
+        raise InputError(
+            f"RLE counts sum to {run}, not H * W = {total}",
+            "give counts for the whole mask (column-major, zeros first)",
+        )
     return out
 
 
@@ -138,8 +148,10 @@ def _decompress(s: str, total: int) -> list[int]:
         if len(counts) > 2:
             x += counts[-2]
         if not 0 <= x <= total:
-            raise InputError(f"RLE count {len(counts)} is {x}, outside 0..H * W = {total}"[:200],
-                             "give counts for the whole mask (column-major, zeros first)")
+            raise InputError(
+                f"RLE count {len(counts)} is {x}, outside 0..H * W = {total}"[:200],
+                "give counts for the whole mask (column-major, zeros first)",
+            )
         counts.append(x)
     return counts
 

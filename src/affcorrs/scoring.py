@@ -51,12 +51,16 @@ def check_pair(support: Support, target: Target) -> None:
     """Raise InputError unless ``support`` and ``target`` were prepared by the same backbone
     under the same config (the scores of a mixed pair mean nothing)."""
     if support.backbone != target.backbone:
-        raise InputError(f"the support was prepared with backbone {support.backbone!r} and the target "
-                         f"with {target.backbone!r}", "prepare both with the same model")
+        raise InputError(
+            f"the support was prepared with backbone {support.backbone!r} and the target with {target.backbone!r}",
+            "prepare both with the same model",
+        )
     diff = support.config.differing(target.config)
     if diff:
-        raise InputError(f"the support and the target were prepared under different configs ({', '.join(diff)})",
-                         "prepare both with the same model")
+        raise InputError(
+            f"the support and the target were prepared under different configs ({', '.join(diff)})",
+            "prepare both with the same model",
+        )
 
 
 @dataclass
@@ -129,13 +133,15 @@ def score_part(support: Support, part: str, target: Target, matched: Matched | N
     # the ablations drop the similarity they do not use
     sim_qt = None if cfg.variant == "ptq-only" else sim_qt_all
     sim_tr = None if cfg.variant == "vqt-only" else sim_tr_all
-    S = scores_from_similarities(sim_qt, sim_tr, support.part(part).query, cfg.tau_qt, cfg.tau_tr, cfg.variant,
-                                 len(matched.F_T))
+    S = scores_from_similarities(
+        sim_qt, sim_tr, support.part(part).query, cfg.tau_qt, cfg.tau_tr, cfg.variant, len(matched.F_T)
+    )
     return PartScores(score_map(S, target), S)
 
 
-def mask_from_scores(scores: np.ndarray, background_energy: float, crf: CRFParams | None = None,
-                     image: np.ndarray | None = None) -> np.ndarray:
+def mask_from_scores(
+    scores: np.ndarray, background_energy: float, crf: CRFParams | None = None, image: np.ndarray | None = None
+) -> np.ndarray:
     """Score map -> part mask: the dense CRF (``crf`` given; needs the target ``image``) or
     ``scores > background_energy`` (``crf`` None).
 

@@ -22,34 +22,46 @@ from scipy import ndimage
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CONTRAST_PALETTE", "MIN_OBJECT_DELTA_E", "MIN_PART_DELTA_E", "OUTLINE_COLOR", "PART_COLORS",
-           "contrast_colors", "delta_e", "draw_legend", "mean_lab", "overlay", "part_color", "srgb_to_lab",
-           "titled"]
+__all__ = [
+    "CONTRAST_PALETTE",
+    "MIN_OBJECT_DELTA_E",
+    "MIN_PART_DELTA_E",
+    "OUTLINE_COLOR",
+    "PART_COLORS",
+    "contrast_colors",
+    "delta_e",
+    "draw_legend",
+    "mean_lab",
+    "overlay",
+    "part_color",
+    "srgb_to_lab",
+    "titled",
+]
 
 RGB = tuple[int, int, int]
 
 #: Preferred colours for the UMD / AffCorrs affordance names (RGB, 0..255).
 PART_COLORS: dict[str, RGB] = {
-    "grasp": (255, 0, 0),          # red
-    "cut": (255, 255, 0),          # yellow
-    "scoop": (0, 255, 0),          # green
-    "contain": (0, 160, 255),      # cyan-ish blue
-    "pound": (255, 128, 0),        # orange
-    "support": (128, 0, 255),      # purple
-    "wrap-grasp": (255, 0, 255),   # magenta
+    "grasp": (255, 0, 0),  # red
+    "cut": (255, 255, 0),  # yellow
+    "scoop": (0, 255, 0),  # green
+    "contain": (0, 160, 255),  # cyan-ish blue
+    "pound": (255, 128, 0),  # orange
+    "support": (128, 0, 255),  # purple
+    "wrap-grasp": (255, 0, 255),  # magenta
 }
 
 #: Colours tried, in order, when a part's preferred colour is too close to its object.
 CONTRAST_PALETTE: tuple[RGB, ...] = (
-    (255, 225, 0),    # yellow
-    (255, 0, 255),    # magenta
-    (0, 235, 90),     # green
-    (0, 235, 255),    # cyan
-    (255, 130, 0),    # orange
+    (255, 225, 0),  # yellow
+    (255, 0, 255),  # magenta
+    (0, 235, 90),  # green
+    (0, 235, 255),  # cyan
+    (255, 130, 0),  # orange
     (255, 255, 255),  # white
-    (140, 60, 255),   # violet
-    (255, 0, 0),      # red
-    (0, 70, 255),     # blue
+    (140, 60, 255),  # violet
+    (255, 0, 0),  # red
+    (0, 70, 255),  # blue
 )
 
 #: A part's colour must differ by at least this CIE76 Delta E from the mean colour under its mask.
@@ -88,9 +100,9 @@ def srgb_to_lab(rgb) -> np.ndarray:
     """CIELAB (D65) of sRGB colours given as ``(..., 3)`` values in 0..255."""
     c = np.asarray(rgb, np.float64) / 255.0
     lin = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    m = np.array([[0.4124564, 0.3575761, 0.1804375],
-                  [0.2126729, 0.7151522, 0.0721750],
-                  [0.0193339, 0.1191920, 0.9503041]])
+    m = np.array(
+        [[0.4124564, 0.3575761, 0.1804375], [0.2126729, 0.7151522, 0.0721750], [0.0193339, 0.1191920, 0.9503041]]
+    )
     xyz = lin @ m.T / np.array([0.95047, 1.0, 1.08883])
     f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
     return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
@@ -223,8 +235,7 @@ def overlay(
         for m, colour in checked:
             if not m.any():
                 continue
-            inner = ndimage.binary_erosion(m, structure=structure, iterations=contour_width,
-                                           border_value=1)
+            inner = ndimage.binary_erosion(m, structure=structure, iterations=contour_width, border_value=1)
             out[m & ~inner] = colour
     out = np.clip(out, 0, 255).astype(np.uint8)
     if legend and checked:
@@ -273,8 +284,12 @@ def draw_legend(
     bw = min(w, max(widths) + 2 * pad)
     bh = min(h, len(entries) * line_h + pad)
     margin = max(2, pad)
-    corners = {"top-left": (margin, margin), "top-right": (w - bw - margin, margin),
-               "bottom-left": (margin, h - bh - margin), "bottom-right": (w - bw - margin, h - bh - margin)}
+    corners = {
+        "top-left": (margin, margin),
+        "top-right": (w - bw - margin, margin),
+        "bottom-left": (margin, h - bh - margin),
+        "bottom-right": (w - bw - margin, h - bh - margin),
+    }
     if corner is not None:
         if corner not in corners:
             raise ValueError(f"corner must be one of {sorted(corners)}, got {corner!r}")
@@ -286,22 +301,24 @@ def draw_legend(
 
         def covered(xy: tuple[int, int]) -> int:
             x, y = max(0, xy[0]), max(0, xy[1])
-            return int(cover[y:y + bh, x:x + bw].sum())
+            return int(cover[y : y + bh, x : x + bw].sum())
 
         x0, y0 = min(corners.values(), key=covered)
     x0, y0 = max(0, x0), max(0, y0)
     # translucent white box with a dark border
     box = Image.new("RGBA", pil.size, (0, 0, 0, 0))
-    ImageDraw.Draw(box).rectangle([x0, y0, x0 + bw - 1, y0 + bh - 1], fill=(255, 255, 255, 225),
-                                  outline=OUTLINE_COLOR + (255,), width=1)
+    ImageDraw.Draw(box).rectangle(
+        [x0, y0, x0 + bw - 1, y0 + bh - 1], fill=(255, 255, 255, 225), outline=OUTLINE_COLOR + (255,), width=1
+    )
     pil = Image.alpha_composite(pil.convert("RGBA"), box).convert("RGB")
     draw = ImageDraw.Draw(pil)
     for i, (label, colour) in enumerate(entries):
         y = y0 + pad + i * line_h
         x = x0 + pad
         if colour is not None:
-            draw.rectangle([x, y, x + sw - 1, y + sw - 1], fill=tuple(int(v) for v in colour),
-                           outline=OUTLINE_COLOR, width=1)
+            draw.rectangle(
+                [x, y, x + sw - 1, y + sw - 1], fill=tuple(int(v) for v in colour), outline=OUTLINE_COLOR, width=1
+            )
             x += sw + pad
         tb = draw.textbbox((0, 0), label, font=font)
         draw.text((x, y + (sw - (tb[3] - tb[1])) // 2 - tb[1]), label, fill=(0, 0, 0), font=font)

@@ -19,9 +19,11 @@ def test_register_refuses_a_taken_name() -> None:
 
 
 def test_register_checks_the_calibration_against_the_backbone() -> None:
-    bad_layer = dataclasses.replace(get_spec("vgg16_hed"), name="vgg_bad_layer",
-                                    calibration=dataclasses.replace(VGG16_HED, values={**VGG16_HED.values,
-                                                                                       "extra_layers": (13,)}))
+    bad_layer = dataclasses.replace(
+        get_spec("vgg16_hed"),
+        name="vgg_bad_layer",
+        calibration=dataclasses.replace(VGG16_HED, values={**VGG16_HED.values, "extra_layers": (13,)}),
+    )
     with pytest.raises(ConfigError, match="extra_layers = 13 is out of range for vgg_bad_layer"):
         register(bad_layer)
     vgg_facet = dataclasses.replace(VGG16_HED, values={"facet": "hypercolumn"})

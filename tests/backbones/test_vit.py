@@ -52,9 +52,12 @@ def test_block_is_prenorm_attention_and_mlp():
         blk.ls1.gamma.uniform_(0.5, 1.5)  # random init has gamma = 1e-5: make the branches count
         blk.ls2.gamma.uniform_(0.5, 1.5)
         x = torch.randn(2, 17, 384)
-        q, k, v = blk.attn.qkv(torch.nn.functional.layer_norm(x, (384,), blk.norm1.weight, blk.norm1.bias, 1e-6)) \
-            .reshape(2, 17, 3, 6, 64).permute(2, 0, 3, 1, 4)
-        a = ((q @ k.transpose(-1, -2)) * 64 ** -0.5).softmax(-1) @ v
+        q, k, v = (
+            blk.attn.qkv(torch.nn.functional.layer_norm(x, (384,), blk.norm1.weight, blk.norm1.bias, 1e-6))
+            .reshape(2, 17, 3, 6, 64)
+            .permute(2, 0, 3, 1, 4)
+        )
+        a = ((q @ k.transpose(-1, -2)) * 64**-0.5).softmax(-1) @ v
         h = x + blk.ls1.gamma * blk.attn.proj(a.transpose(1, 2).reshape(2, 17, 384))
         y = torch.nn.functional.layer_norm(h, (384,), blk.norm2.weight, blk.norm2.bias, 1e-6)
         want = h + blk.ls2.gamma * blk.mlp.fc2(torch.nn.functional.gelu(blk.mlp.fc1(y)))
@@ -72,7 +75,7 @@ def test_saliency_is_cls_attention():
         for b in m.blocks[:11]:
             h = b(h)
         qkv = m.blocks[11].attn.qkv(m.blocks[11].norm1(h)).reshape(1, -1, 3, 6, 64).permute(2, 0, 3, 1, 4)
-        a = ((qkv[0] @ qkv[1].transpose(-1, -2)) * 64 ** -0.5).softmax(-1)[0, [0, 2], 0, 1:].mean(0)
+        a = ((qkv[0] @ qkv[1].transpose(-1, -2)) * 64**-0.5).softmax(-1)[0, [0, 2], 0, 1:].mean(0)
     a = (a - a.min()) / (a.max() - a.min())
     assert torch.allclose(out.saliency.reshape(-1), a, atol=1e-5)
 

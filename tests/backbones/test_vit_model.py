@@ -28,8 +28,11 @@ TINY = {
     "dinov2_reg4": ("vit_small_patch14_reg4_dinov2", {"embed_dim": 48, "num_heads": 6, "img_size": 224}),
 }
 #: (H, W, stride) per patch size: native stride, overlapping strides, sizes that are no multiple of the patch
-SIZES = {8: [(32, 32, 8), (37, 45, 4), (30, 51, 3)], 16: [(48, 64, 16), (41, 53, 4)],
-         14: [(42, 56, 14), (45, 61, 4), (50, 38, 7)]}
+SIZES = {
+    8: [(32, 32, 8), (37, 45, 4), (30, 51, 3)],
+    16: [(48, 64, 16), (41, 53, 4)],
+    14: [(42, 56, 14), (45, 61, 4), (50, 38, 7)],
+}
 
 
 def _timm():
@@ -44,24 +47,34 @@ def _perturbed_state(name: str, kw: dict, seed: int = 1) -> dict[str, torch.Tens
     """Random weights with every tensor away from its init (LayerScale 1e-5, norms 1/0, zero biases)."""
     g = torch.Generator().manual_seed(seed)
     sd = create(name, seed=0, **kw).state_dict()
-    return {k: v + 0.3 * torch.randn(v.shape, generator=g) * (v.std() if v.numel() > 1 and v.std() > 0 else 1)
-            for k, v in sd.items()}
+    return {
+        k: v + 0.3 * torch.randn(v.shape, generator=g) * (v.std() if v.numel() > 1 and v.std() > 0 else 1)
+        for k, v in sd.items()
+    }
 
 
 def _spec(name: str, kw: dict) -> BackboneSpec:
     depth = kw.get("depth", 12)
-    return BackboneSpec(name=f"tiny_{name}", builder=build_vit, num_layers=depth, facets=FACETS, has_saliency=True,
-                        extra={"timm": name, "timm_kwargs": kw})
+    return BackboneSpec(
+        name=f"tiny_{name}",
+        builder=build_vit,
+        num_layers=depth,
+        facets=FACETS,
+        has_saliency=True,
+        extra={"timm": name, "timm_kwargs": kw},
+    )
 
 
-def _timm_reference(tm, x: torch.Tensor, stride: int, layers: tuple[int, ...], facet: str,
-                    heads: tuple[int, ...]) -> tuple[dict[int, torch.Tensor], torch.Tensor]:
+def _timm_reference(
+    tm, x: torch.Tensor, stride: int, layers: tuple[int, ...], facet: str, heads: tuple[int, ...]
+) -> tuple[dict[int, torch.Tensor], torch.Tensor]:
     """The maps and CLS saliency from timm's own modules: its patch conv at ``stride``, its
     ``_pos_embed``, every block's own forward; q/k/v read by a hook on ``attn.qkv``."""
     tm.patch_embed.proj.stride = (stride, stride)
     qkv: dict[int, torch.Tensor] = {}
-    hooks = [b.attn.qkv.register_forward_hook(lambda m, i, o, n=n: qkv.__setitem__(n, o))
-             for n, b in enumerate(tm.blocks)]
+    hooks = [
+        b.attn.qkv.register_forward_hook(lambda m, i, o, n=n: qkv.__setitem__(n, o)) for n, b in enumerate(tm.blocks)
+    ]
     tokens = {}
     try:
         with torch.no_grad():
@@ -80,7 +93,7 @@ def _timm_reference(tm, x: torch.Tensor, stride: int, layers: tuple[int, ...], f
             maps[l] = tokens[l][0, p:]
         else:
             i = QKV_FACETS.index(facet)
-            maps[l] = qkv[l][0, p:, i * C:(i + 1) * C]
+            maps[l] = qkv[l][0, p:, i * C : (i + 1) * C]
     nh = tm.blocks[-1].attn.num_heads
     last = qkv[len(tm.blocks) - 1][0].reshape(-1, 3, nh, C // nh).permute(1, 2, 0, 3)  # (3, heads, N, d)
     a = ((last[0][:, :1] @ last[1].transpose(-1, -2)) * (C // nh) ** -0.5).softmax(-1)[:, 0, p:]
@@ -118,8 +131,10 @@ def test_descriptors_and_saliency_equal_timms(layout, tmp_path) -> None:
         for facet in FACETS:
             out = ours.extract(img, layers, facet, saliency=True, saliency_heads=heads)
             ref, sal = _timm_reference(tm, x, stride, layers, facet, heads)
-            assert out.grid.shape == ((H - tm.patch_embed.patch_size[0]) // stride + 1,
-                                      (W - tm.patch_embed.patch_size[0]) // stride + 1)
+            assert out.grid.shape == (
+                (H - tm.patch_embed.patch_size[0]) // stride + 1,
+                (W - tm.patch_embed.patch_size[0]) // stride + 1,
+            )
             for l in layers:
                 got = out.maps[l].reshape(-1, out.maps[l].shape[-1])
                 assert got.shape == ref[l].shape

@@ -28,9 +28,22 @@ def files(tmp_path_factory):
 
 
 def run(files, weights_file, out, *extra, weights=True, backbone=TINY_VIT):
-    args = ["transfer", str(files / "support.png"), str(files / "target.png"),
-            "--part", f"grasp={files / 'grasp.png'}", "--part", f"body={files / 'body.png'}",
-            "--config", str(files / "small.yaml"), "--backbone", backbone, "--out", str(out), *extra]
+    args = [
+        "transfer",
+        str(files / "support.png"),
+        str(files / "target.png"),
+        "--part",
+        f"grasp={files / 'grasp.png'}",
+        "--part",
+        f"body={files / 'body.png'}",
+        "--config",
+        str(files / "small.yaml"),
+        "--backbone",
+        backbone,
+        "--out",
+        str(out),
+        *extra,
+    ]
     if weights:
         args += ["--weights", str(weights_file)]
     return main(args)
@@ -74,8 +87,20 @@ def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=T
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}
     args.update(replace)
-    argv = ["transfer", str(args["support"]), str(args["target"]), "--part", f"grasp={args['grasp']}",
-            "--config", str(files / "small.yaml"), "--backbone", backbone, "--out", str(out), *extra]
+    argv = [
+        "transfer",
+        str(args["support"]),
+        str(args["target"]),
+        "--part",
+        f"grasp={args['grasp']}",
+        "--config",
+        str(files / "small.yaml"),
+        "--backbone",
+        backbone,
+        "--out",
+        str(out),
+        *extra,
+    ]
     if weights:
         argv += ["--weights", str(weights_file)]
     code = main(argv)
@@ -111,8 +136,9 @@ def test_depth_cue_from_the_command_line(files, tiny_vit_file, tmp_path, capsys)
     info = json.loads((out / "result.json").read_text())
     assert info["config"]["depth_weight"] == 1.0
     assert info["support_depth"].endswith("d.png") and info["target_depth"].endswith("d.png")
-    err = _bad(files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg), "--support-depth",
-               str(tmp_path / "short.png"))
+    err = _bad(
+        files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg), "--support-depth", str(tmp_path / "short.png")
+    )
     assert "depth" in err and "short.png" in err
 
 
@@ -143,9 +169,24 @@ def test_resized_mask_with_matching_aspect_warns(files, tiny_vit_file, tmp_path,
     m = np.array(Image.open(files / "grasp.png"))
     Image.fromarray(m[::2, ::2]).save(half)
     out = tmp_path / "ok"
-    code = main(["transfer", str(files / "support.png"), str(files / "target.png"), "--part", f"grasp={half}",
-                 "--config", str(files / "small.yaml"), "--backbone", TINY_VIT, "--weights", str(tiny_vit_file),
-                 "--out", str(out), "--no-crf"])
+    code = main(
+        [
+            "transfer",
+            str(files / "support.png"),
+            str(files / "target.png"),
+            "--part",
+            f"grasp={half}",
+            "--config",
+            str(files / "small.yaml"),
+            "--backbone",
+            TINY_VIT,
+            "--weights",
+            str(tiny_vit_file),
+            "--out",
+            str(out),
+            "--no-crf",
+        ]
+    )
     assert code == 0 and (out / "grasp.png").exists()
     assert any("resiz" in r.getMessage().lower() for r in caplog.records)
 
@@ -154,8 +195,9 @@ def test_bad_config_and_weights(files, tiny_vit_file, tmp_path, capsys, monkeypa
     cfg = tmp_path / "typo.yaml"
     cfg.write_text("strid: 8\n")
     assert "strid" in _bad(files, tiny_vit_file, tmp_path, capsys, "--config", str(cfg))
-    assert "does not exist" in _bad(files, tiny_vit_file, tmp_path, capsys, "--weights", str(tmp_path / "w.pth"),
-                                    weights=False)
+    assert "does not exist" in _bad(
+        files, tiny_vit_file, tmp_path, capsys, "--weights", str(tmp_path / "w.pth"), weights=False
+    )
     monkeypatch.setattr("affcorrs.backbones.vit._hf_cached_file", lambda name: None)
     monkeypatch.delenv("AFFCORRS_WEIGHTS", raising=False)
     err = _bad(files, None, tmp_path, capsys, weights=False, backbone="dino_vits8")

@@ -33,9 +33,24 @@ def files(tmp_path_factory):
 
 
 def _argv(files, weights, out, *targets, extra=()):
-    return ["transfer", str(files / "support.png"), *map(str, targets), "--part", f"grasp={files / 'grasp.png'}",
-            "--part", f"body={files / 'body.png'}", "--config", str(files / "small.yaml"), "--backbone", TINY_VIT,
-            "--weights", str(weights), "--out", str(out), *extra]
+    return [
+        "transfer",
+        str(files / "support.png"),
+        *map(str, targets),
+        "--part",
+        f"grasp={files / 'grasp.png'}",
+        "--part",
+        f"body={files / 'body.png'}",
+        "--config",
+        str(files / "small.yaml"),
+        "--backbone",
+        TINY_VIT,
+        "--weights",
+        str(weights),
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def _same_outputs(a: Path, b: Path) -> None:
@@ -96,7 +111,12 @@ def test_bad_multi_target_use_is_one_clear_error(files, tiny_vit_file, tmp_path,
 
 def test_output_names_and_targets_in(files, tmp_path):
     assert output_names(["a/x.png", "b/x.jpg", "c/X.png", "d/y z.png", "e/summary.json.png"]) == [
-        "x", "x_2", "X_3", "y_z", "summary.json_2"]
+        "x",
+        "x_2",
+        "X_3",
+        "y_z",
+        "summary.json_2",
+    ]
     assert [p.name for p in targets_in(files / "targets")] == ["t0.png", "t1.png", "t2.png"]  # not notes.txt
     (tmp_path / "e").mkdir()
     with pytest.raises(Exception, match="holds no image"):

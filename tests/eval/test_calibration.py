@@ -18,8 +18,9 @@ TINY = {"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5, "bf16": F
 
 
 @pytest.mark.parametrize("target_mask", ["object", "saliency"])
-def test_calibrate_iou_equals_eval_no_crf(umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path,
-                                          target_mask: str) -> None:
+def test_calibrate_iou_equals_eval_no_crf(
+    umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path, target_mask: str
+) -> None:
     samples = umdi.load_dataset(umdi_small.root)
     presence = umdi.affordance_presence(samples)
     pairs = umdi.enumerate_pairs(samples, "intra", presence)
@@ -32,9 +33,18 @@ def test_calibrate_iou_equals_eval_no_crf(umdi_small: SimpleNamespace, tiny_vit_
     grid = score_grid(model, feats, gts, fg, pairs, [cfg.tau_qt, 1.0], [cfg.tau_tr], [factor, 3.0])
     assert grid.shape == (2, len(pairs), 2)
 
-    run_umdi(tmp_path / "e", "intra", data_root=umdi_small.root, backbone=TINY_VIT, weights=str(tiny_vit_file),
-             config=TINY, target_mask=target_mask)
-    rows = {(r["support"], r["target"], r["affordance"]): r["iou"] for r in read_pairs_csv(tmp_path / "e" / "pairs.csv")[0]}
+    run_umdi(
+        tmp_path / "e",
+        "intra",
+        data_root=umdi_small.root,
+        backbone=TINY_VIT,
+        weights=str(tiny_vit_file),
+        config=TINY,
+        target_mask=target_mask,
+    )
+    rows = {
+        (r["support"], r["target"], r["affordance"]): r["iou"] for r in read_pairs_csv(tmp_path / "e" / "pairs.csv")[0]
+    }
     assert len(rows) == len(pairs)
     ours = np.array([rows[p.key] for p in pairs])
     np.testing.assert_allclose(grid[0, :, 0], ours, atol=1e-6)  # pairs.csv keeps 6 decimals
@@ -70,8 +80,13 @@ def test_run_grid_reweighted_cues_equal_describe(umdi_small: SimpleNamespace, ti
     at that point would (the colour and depth cue weights included)."""
     samples, pairs = _tiny_samples_pairs(umdi_small.root)
     model = AffCorrs.from_pretrained(TINY_VIT, weights=str(tiny_vit_file), config=TINY)
-    grid = {"color_weight": (0.0, 0.5), "depth_weight": (0.0, 0.75), "n_target_clusters": (4, 6),
-            "tau_qt": (0.2, 1.0), "background_factor": (0.5, 1.0)}
+    grid = {
+        "color_weight": (0.0, 0.5),
+        "depth_weight": (0.0, 0.75),
+        "n_target_clusters": (4, 6),
+        "tau_qt": (0.2, 1.0),
+        "background_factor": (0.5, 1.0),
+    }
     res = run_grid(model, samples, grid, pairs)
     assert len(res.settings) == 2 * 2 * 2 * 2 and res.results["intra"].shape == (16, len(pairs["intra"]), 2)
     assert res.settings[5] == {"color_weight": 0.0, "depth_weight": 0.75, "n_target_clusters": 4, "tau_qt": 1.0}
@@ -80,16 +95,16 @@ def test_run_grid_reweighted_cues_equal_describe(umdi_small: SimpleNamespace, ti
     fg = {s.name: s.load_object_mask() for s in samples}
     for si in (0, 5, 15):  # a few settings, described from scratch
         st = res.settings[si]
-        m = AffCorrs(model.backbone, model.config.replace(**{k: v for k, v in st.items() if k != "tau_qt"}),
-                     TINY_VIT)
+        m = AffCorrs(model.backbone, model.config.replace(**{k: v for k, v in st.items() if k != "tau_qt"}), TINY_VIT)
         feats = {s.name: m.describe(s.load_rgb(), depth=s.depth, name=s.name) for s in samples}
         direct = score_grid(m, feats, gts, fg, pairs["inter"], [st["tau_qt"]], [m.config.tau_tr], [0.5, 1.0])
         np.testing.assert_allclose(res.results["inter"][si], direct[0], atol=1e-6)
     assert len({res.results["intra"][si].tobytes() for si in range(16)}) > 8  # the grid points differ
 
 
-def test_loco_folds_are_leave_one_class_out_and_cached(umdi_small: SimpleNamespace, tiny_vit_file: Path,
-                                                       tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_loco_folds_are_leave_one_class_out_and_cached(
+    umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     from affcorrs.eval import calibration
 
     samples, pairs = _tiny_samples_pairs(umdi_small.root)
@@ -110,8 +125,10 @@ def test_loco_folds_are_leave_one_class_out_and_cached(umdi_small: SimpleNamespa
         raise AssertionError("the cache was not used")
 
     monkeypatch.setattr(calibration, "run_grid", boom)
-    assert loco_folds(model, samples, grid, ("intra", "inter"), cache=tmp_path / "loco", key={"k": 1})["folds"] \
+    assert (
+        loco_folds(model, samples, grid, ("intra", "inter"), cache=tmp_path / "loco", key={"k": 1})["folds"]
         == info["folds"]
+    )
     with pytest.raises(AssertionError, match="cache"):  # another key is another fit
         loco_folds(model, samples, grid, ("intra", "inter"), cache=tmp_path / "loco", key={"k": 2})
 
@@ -125,31 +142,53 @@ def calibrated_tiny_vit() -> str:
     from helpers.models import TINY_TIMM
 
     name = "test_vit_tiny_calibrated"
-    cal = Calibration(values={"tau_qt": 1.0, "background_factor": 1.0}, data="test", objective="test",
-                      command="test", commit="test",
-                      grid={"tau_qt": (0.2, 1.0), "background_factor": (0.5, 1.0, 2.0)})
-    register(BackboneSpec(name=name, builder=build_vit, num_layers=12, facets=FACETS, has_saliency=True,
-                          extra={"timm": "vit_small_patch8_224", "timm_kwargs": TINY_TIMM},
-                          description="test-only calibrated tiny ViT", calibration=cal), replace=True)
+    cal = Calibration(
+        values={"tau_qt": 1.0, "background_factor": 1.0},
+        data="test",
+        objective="test",
+        command="test",
+        commit="test",
+        grid={"tau_qt": (0.2, 1.0), "background_factor": (0.5, 1.0, 2.0)},
+    )
+    register(
+        BackboneSpec(
+            name=name,
+            builder=build_vit,
+            num_layers=12,
+            facets=FACETS,
+            has_saliency=True,
+            extra={"timm": "vit_small_patch8_224", "timm_kwargs": TINY_TIMM},
+            description="test-only calibrated tiny ViT",
+            calibration=cal,
+        ),
+        replace=True,
+    )
     yield name
     REGISTRY.pop(name, None)
 
 
 @pytest.mark.slow
-def test_eval_loco_runs_each_class_with_its_held_out_constants(umdi_small: SimpleNamespace, tiny_vit_file: Path,
-                                                               tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                               calibrated_tiny_vit: str) -> None:
+def test_eval_loco_runs_each_class_with_its_held_out_constants(
+    umdi_small: SimpleNamespace,
+    tiny_vit_file: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    calibrated_tiny_vit: str,
+) -> None:
     monkeypatch.setenv("AFFCORRS_CACHE", str(tmp_path / "cache"))
-    common = dict(data_root=umdi_small.root, backbone=calibrated_tiny_vit, weights=str(tiny_vit_file),
-                  target_mask="object")
+    common = dict(
+        data_root=umdi_small.root, backbone=calibrated_tiny_vit, weights=str(tiny_vit_file), target_mask="object"
+    )
     s = run_umdi(tmp_path / "loco", "inter", calibration="loco", config=TINY, **common)
     cal = s["constants_fitted_on_umdi"]
     assert cal["mode"] == "loco" and s["calibration"] == "loco"
     folds = cal["loco"]["folds"]
     assert set(folds) == {"mug", "knife", "hammer"}
     assert (tmp_path / "cache" / "loco").is_dir()
-    rows = {r["support"] + r["target"] + r["affordance"]: r["iou"]
-            for r in read_pairs_csv(tmp_path / "loco" / "pairs.csv")[0]}
+    rows = {
+        r["support"] + r["target"] + r["affordance"]: r["iou"]
+        for r in read_pairs_csv(tmp_path / "loco" / "pairs.csv")[0]
+    }
     cls = {x.name: x.cls for x in umdi.load_dataset(umdi_small.root)}
     for c, values in folds.items():  # each class's pairs equal a registry run under its fold's values
         ref = run_umdi(tmp_path / f"ref_{c}", "inter", config={**TINY, **values}, **common)
@@ -162,13 +201,21 @@ def test_eval_loco_runs_each_class_with_its_held_out_constants(umdi_small: Simpl
     assert "in-sample constants" in (tmp_path / f"ref_{c}" / "report.md").read_text()
 
 
-def test_eval_loco_refuses_uncalibrated_backbones(umdi_small: SimpleNamespace, tiny_vit_file: Path,
-                                                  tmp_path: Path) -> None:
+def test_eval_loco_refuses_uncalibrated_backbones(
+    umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path
+) -> None:
     from affcorrs.errors import InputError
 
     with pytest.raises(InputError, match="no calibration grid"):
-        run_umdi(tmp_path / "e", "intra", data_root=umdi_small.root, backbone=TINY_VIT, weights=str(tiny_vit_file),
-                 config=TINY, calibration="loco")
+        run_umdi(
+            tmp_path / "e",
+            "intra",
+            data_root=umdi_small.root,
+            backbone=TINY_VIT,
+            weights=str(tiny_vit_file),
+            config=TINY,
+            calibration="loco",
+        )
 
 
 def test_eval_no_depth_reads_no_depth(umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path) -> None:

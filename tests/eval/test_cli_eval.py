@@ -13,8 +13,20 @@ import pytest
 from affcorrs.cli import main
 from affcorrs.eval.harness import PAIRS_HEADER
 
-SUMMARY_KEYS = {"split", "n_pairs", "method", "variant", "backbone", "weights", "target_mask", "config",
-                "per_affordance", "mean", "seconds", "stage_seconds"}
+SUMMARY_KEYS = {
+    "split",
+    "n_pairs",
+    "method",
+    "variant",
+    "backbone",
+    "weights",
+    "target_mask",
+    "config",
+    "per_affordance",
+    "mean",
+    "seconds",
+    "stage_seconds",
+}
 
 
 def _eval(root: Path, out: Path, *extra: str) -> int:
@@ -35,11 +47,14 @@ def _tiny(cfg: Path) -> list[str]:
 
 
 @pytest.mark.slow
-def test_end_to_end_affcorrs_outputs(umdi_small: SimpleNamespace, tiny_config: Path, tmp_path: Path,
-                                     capsys: pytest.CaptureFixture) -> None:
+def test_end_to_end_affcorrs_outputs(
+    umdi_small: SimpleNamespace, tiny_config: Path, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "run"
-    assert _eval(umdi_small.root, out, "--split", "intra", "--target-mask", "object", "--limit", "5",
-                 *_tiny(tiny_config)) == 0
+    assert (
+        _eval(umdi_small.root, out, "--split", "intra", "--target-mask", "object", "--limit", "5", *_tiny(tiny_config))
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "RANDOM" in printed and "mean" in printed
     rows = _rows(out)
@@ -102,8 +117,9 @@ def test_resume_after_crash_keeps_finished_rows(umdi_small: SimpleNamespace, tmp
     assert s["complete"] is True and s["counts"]["resumed_pairs"] == 6
 
 
-def test_mismatched_settings_refused(umdi_small: SimpleNamespace, tmp_path: Path,
-                                     capsys: pytest.CaptureFixture) -> None:
+def test_mismatched_settings_refused(
+    umdi_small: SimpleNamespace, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
     out = tmp_path / "wo"
     base = ["--method", "whole-object", "--target-mask", "object", "--limit", "3"]
     assert _eval(umdi_small.root, out, "--split", "intra", *base) == 0
@@ -119,11 +135,15 @@ def test_mismatched_settings_refused(umdi_small: SimpleNamespace, tmp_path: Path
     assert (out / "pairs.csv").read_text() == before  # nothing mixed in
 
 
-def test_whole_object_cli_and_report_rows(umdi_small: SimpleNamespace, tmp_path: Path,
-                                          monkeypatch: pytest.MonkeyPatch) -> None:
+def test_whole_object_cli_and_report_rows(
+    umdi_small: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     tables = tmp_path / "paper_tables.json"  # next to the UMD_i folder, where the report looks
-    tables.write_text(json.dumps({"umdi_intra_class": {"AffCorrs": {
-        "grasp": {"iou": 0.55, "fw": 0.65}, "cut": {"iou": 0.72, "fw": 0.81}}}}))
+    tables.write_text(
+        json.dumps(
+            {"umdi_intra_class": {"AffCorrs": {"grasp": {"iou": 0.55, "fw": 0.65}, "cut": {"iou": 0.72, "fw": 0.81}}}}
+        )
+    )
     a, b = tmp_path / "a", tmp_path / "b"
     assert _eval(umdi_small.root, a, "--split", "intra", "--method", "whole-object", "--target-mask", "object") == 0
     text = (a / "report.md").read_text()
@@ -132,8 +152,23 @@ def test_whole_object_cli_and_report_rows(umdi_small: SimpleNamespace, tmp_path:
     assert s["weights"] is None and s["n_pairs"] == umdi_small.n_intra
     # a second run lists the first as a comparison row; a missing paper table is a note
     tables.unlink()
-    assert _eval(umdi_small.root, b, "--split", "intra", "--method", "whole-object", "--target-mask", "object",
-                 "--limit", "4", "--compare", str(a)) == 0
+    assert (
+        _eval(
+            umdi_small.root,
+            b,
+            "--split",
+            "intra",
+            "--method",
+            "whole-object",
+            "--target-mask",
+            "object",
+            "--limit",
+            "4",
+            "--compare",
+            str(a),
+        )
+        == 0
+    )
     text_b = (b / "report.md").read_text()
     assert "paper tables not found" in text_b
     assert text_b.count("whole-object · no backbone · object fg") >= 2
@@ -142,8 +177,22 @@ def test_whole_object_cli_and_report_rows(umdi_small: SimpleNamespace, tmp_path:
 @pytest.mark.slow
 def test_sweep_variant_and_nearest_neighbour(umdi_small: SimpleNamespace, tiny_config: Path, tmp_path: Path) -> None:
     out = tmp_path / "ptq"
-    assert _eval(umdi_small.root, out, "--split", "intra", "--target-mask", "object", "--variant", "ptq-only",
-                 "--limit", "4", *_tiny(tiny_config)) == 0
+    assert (
+        _eval(
+            umdi_small.root,
+            out,
+            "--split",
+            "intra",
+            "--target-mask",
+            "object",
+            "--variant",
+            "ptq-only",
+            "--limit",
+            "4",
+            *_tiny(tiny_config),
+        )
+        == 0
+    )
     s = _summary(out)
     sw = s["sweep"]
     assert sw["threshold"] in sw["grid"] and "reported pairs" in sw["note"]
@@ -154,14 +203,31 @@ def test_sweep_variant_and_nearest_neighbour(umdi_small: SimpleNamespace, tiny_c
     best = sw["grid"].index(sw["threshold"])
     assert max(sw["mean_iou_curve"]) == pytest.approx(sw["mean_iou_curve"][best])
     for row in _rows(out):
-        rec = next(r for r in recs if (r["support"], r["target"], r["affordance"])
-                   == (row["support"], row["target"], row["affordance"]))
+        rec = next(
+            r
+            for r in recs
+            if (r["support"], r["target"], r["affordance"]) == (row["support"], row["target"], row["affordance"])
+        )
         assert float(row["iou"]) == pytest.approx(rec["iou_curve"][best], abs=1e-6)
     assert "swept" in (out / "report.md").read_text()
 
     nn = tmp_path / "nn"
-    assert _eval(umdi_small.root, nn, "--split", "intra", "--target-mask", "object", "--method",
-                 "nearest-neighbour", "--limit", "3", *_tiny(tiny_config)) == 0
+    assert (
+        _eval(
+            umdi_small.root,
+            nn,
+            "--split",
+            "intra",
+            "--target-mask",
+            "object",
+            "--method",
+            "nearest-neighbour",
+            "--limit",
+            "3",
+            *_tiny(tiny_config),
+        )
+        == 0
+    )
     s = _summary(nn)
     assert s["method"] == "nearest-neighbour" and s["variant"] is None and s["n_pairs"] == 3
     assert "nn_matching" in s["stage_seconds"]
@@ -202,21 +268,39 @@ def test_saliency_mode_recorded(umdi_small: SimpleNamespace, tiny_config: Path, 
     assert "saliency" in (out / "report.md").read_text()
 
 
-def test_eval_without_benchmark_and_bad_data(tmp_path: Path, capsys: pytest.CaptureFixture,
-                                             monkeypatch: pytest.MonkeyPatch) -> None:
+def test_eval_without_benchmark_and_bad_data(
+    tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
     monkeypatch.delenv("AFFCORRS_UMDI", raising=False)
     assert main(["eval"]) == 2
-    assert main(["eval", "umdi", "--split", "intra", "--method", "whole-object", "--target-mask", "object",
-                 "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                "umdi",
+                "--split",
+                "intra",
+                "--method",
+                "whole-object",
+                "--target-mask",
+                "object",
+                "--data",
+                str(tmp_path / "nowhere"),
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 2
+    )
     assert "does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["eval", "umdi", "--split", "sideways", "--out", str(tmp_path / "o")])
 
 
-
 @pytest.mark.slow
-def test_copart_method_equals_the_pure_functions(umdi_small: SimpleNamespace, tiny_vit_file: Path,
-                                                 tmp_path: Path) -> None:
+def test_copart_method_equals_the_pure_functions(
+    umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path
+) -> None:
     """`--method copart` through the CLI: each pair's IoU is what the baseline's pure functions give."""
     import torch
 
@@ -229,8 +313,27 @@ def test_copart_method_equals_the_pure_functions(umdi_small: SimpleNamespace, ti
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"load_size": 64, "stride": 8, "kmeans_iters": 5}))
     out = tmp_path / "cp"
-    assert _eval(umdi_small.root, out, "--split", "inter", "--target-mask", "object", "--method", "copart",
-                 "--limit", "4", "--backbone", TINY_VIT, "--weights", str(tiny_vit_file), "--config", str(cfg)) == 0
+    assert (
+        _eval(
+            umdi_small.root,
+            out,
+            "--split",
+            "inter",
+            "--target-mask",
+            "object",
+            "--method",
+            "copart",
+            "--limit",
+            "4",
+            "--backbone",
+            TINY_VIT,
+            "--weights",
+            str(tiny_vit_file),
+            "--config",
+            str(cfg),
+        )
+        == 0
+    )
     s = _summary(out)
     assert s["method"] == "copart" and s["n_pairs"] == 4 and "copart" in s["stage_seconds"]
     model = AffCorrs.from_pretrained(TINY_VIT, weights=str(tiny_vit_file), config=json.loads(cfg.read_text()))
@@ -239,12 +342,15 @@ def test_copart_method_equals_the_pure_functions(umdi_small: SimpleNamespace, ti
         sup, tgt = samples[row["support"]], samples[row["target"]]
         fs, ft = model.describe(sup.load_rgb()), model.describe(tgt.load_rgb())
         fg_s = pixel_to_patch_mask(torch.from_numpy(sup.load_object_mask()), fs.grid)
-        queries = {a: pixel_to_patch_mask(torch.from_numpy(sup.gt(a)), fs.grid)
-                   for a in umdi.affordance_presence([sup])[sup.name]}
+        queries = {
+            a: pixel_to_patch_mask(torch.from_numpy(sup.gt(a)), fs.grid)
+            for a in umdi.affordance_presence([sup])[sup.name]
+        }
         for q in queries.values():
             fg_s = fg_s | q
         fg_t = pixel_to_patch_mask(torch.from_numpy(tgt.load_object_mask()), ft.grid)
         s_lab, t_lab, _ = baselines.co_part_segments(fs.desc[fg_s], ft.desc[fg_t], iters=5)
-        pred = baselines.co_part_mask(s_lab, queries[row["affordance"]][fg_s], t_lab, fg_t, ft.grid,
-                                      tgt.load_object_mask().shape)
+        pred = baselines.co_part_mask(
+            s_lab, queries[row["affordance"]][fg_s], t_lab, fg_t, ft.grid, tgt.load_object_mask().shape
+        )
         assert float(row["iou"]) == pytest.approx(metrics.iou(pred, tgt.gt(row["affordance"])), abs=1e-6)

@@ -47,9 +47,9 @@ def test_nearest_neighbour_mask_exact_pixels() -> None:
     # query 1 (1,.1,0): patch 0 (cos .995); query 3 (0,1,.05): patch 1
     mask = baselines.nearest_neighbour_mask(sdesc, query, tdesc, fg, grid, (8, 12), footprint="patch")
     expect = np.zeros((8, 12), bool)
-    expect[0:4, 0:4] = True   # patch 0
-    expect[0:4, 4:8] = True   # patch 1
-    expect[4:8, 4:8] = True   # patch 4
+    expect[0:4, 0:4] = True  # patch 0
+    expect[0:4, 4:8] = True  # patch 1
+    expect[4:8, 4:8] = True  # patch 4
     np.testing.assert_array_equal(mask, expect)
     # "cell": the pipeline's bilinear patch -> pixel map of the indicator, thresholded at 1/2
     cell = baselines.nearest_neighbour_mask(sdesc, query, tdesc, fg, grid, (8, 12), footprint="cell")
@@ -58,9 +58,15 @@ def test_nearest_neighbour_mask_exact_pixels() -> None:
     centres = [(1, 1), (1, 5), (1, 9), (5, 1), (5, 5), (5, 9)]  # pixel nearest each patch centre
     assert [bool(cell[c]) for c in centres] == [True, True, False, False, True, False]
     # patch 2 is background: never marked even when it would be the nearest
-    only_bg = baselines.nearest_neighbour_mask(torch.tensor([[0, 0, 1.0]]), torch.tensor([True]),
-                                               tdesc, torch.tensor([False, False, True, False, False, False]),
-                                               grid, (8, 12), footprint="patch")
+    only_bg = baselines.nearest_neighbour_mask(
+        torch.tensor([[0, 0, 1.0]]),
+        torch.tensor([True]),
+        tdesc,
+        torch.tensor([False, False, True, False, False, False]),
+        grid,
+        (8, 12),
+        footprint="patch",
+    )
     assert only_bg[0:4, 8:12].all() and only_bg.sum() == 16
 
 
@@ -177,8 +183,7 @@ def test_choose_threshold_uses_affordance_means() -> None:
 
 
 def test_summarize_mean_of_affordance_means() -> None:
-    rows = ([{"affordance": "grasp", "iou": 1.0, "fw": 0.5}] * 3
-            + [{"affordance": "cut", "iou": 0.0, "fw": 0.1}])
+    rows = [{"affordance": "grasp", "iou": 1.0, "fw": 0.5}] * 3 + [{"affordance": "cut", "iou": 0.0, "fw": 0.1}]
     per, mean = harness.summarize(rows)
     assert per["grasp"] == {"iou": 1.0, "fw": 0.5, "n": 3}
     assert per["cut"]["n"] == 1
@@ -197,12 +202,16 @@ def test_order_pairs_round_robin_and_prefix(umdi_small: SimpleNamespace) -> None
     ordered = harness.order_pairs(pairs)
     assert sorted(p.key for p in ordered) == sorted(p.key for p in pairs)
     present = [a for a in umdi.AFFORDANCES if any(p.affordance == a for p in pairs)]
-    assert [p.affordance for p in ordered[:len(present)]] == present
+    assert [p.affordance for p in ordered[: len(present)]] == present
 
 
 def test_split_groups_keeps_classes_together() -> None:
-    groups = {"mug_01": [("mug_02", "grasp")] * 3, "mug_02": [("mug_01", "grasp")] * 3,
-              "knife_01": [("knife_02", "cut")] * 2, "cup_01": [("cup_02", "contain")]}
+    groups = {
+        "mug_01": [("mug_02", "grasp")] * 3,
+        "mug_02": [("mug_01", "grasp")] * 3,
+        "knife_01": [("knife_02", "cut")] * 2,
+        "cup_01": [("cup_02", "contain")],
+    }
     classes = {k: k.split("_")[0] for k in groups}
     chunks = split_groups(groups, classes, 2)
     assert len(chunks) == 2
@@ -213,19 +222,23 @@ def test_split_groups_keeps_classes_together() -> None:
 
 def test_read_pairs_csv_drops_partial_line(tmp_path: Path) -> None:
     p = tmp_path / "pairs.csv"
-    p.write_text("support,target,affordance,iou,fw,seconds\n"
-                 "a_1,a_2,grasp,0.500000,0.400000,0.0100\n"
-                 "a_1,a_2,grasp,0.900000,0.400000,0.0100\n"  # duplicate key: first wins
-                 "a_2,a_1,cut,0.1")  # crash mid-line
+    p.write_text(
+        "support,target,affordance,iou,fw,seconds\n"
+        "a_1,a_2,grasp,0.500000,0.400000,0.0100\n"
+        "a_1,a_2,grasp,0.900000,0.400000,0.0100\n"  # duplicate key: first wins
+        "a_2,a_1,cut,0.1"
+    )  # crash mid-line
     rows, lines = harness.read_pairs_csv(p)
     assert len(rows) == 1 and rows[0]["iou"] == 0.5
     assert lines == ["a_1,a_2,grasp,0.500000,0.400000,0.0100"]
 
 
 def test_confusion_table() -> None:
-    rows = [{"support": "mug_01", "target": "mug_02", "iou": 0.2},
-            {"support": "mug_02", "target": "mug_01", "iou": 0.4},
-            {"support": "mug_01", "target": "knife_01", "iou": 1.0}]
+    rows = [
+        {"support": "mug_01", "target": "mug_02", "iou": 0.2},
+        {"support": "mug_02", "target": "mug_01", "iou": 0.4},
+        {"support": "mug_01", "target": "knife_01", "iou": 1.0},
+    ]
     sc, tc, m, n = report.confusion(rows)
     assert sc == ["mug"] and tc == ["knife", "mug"]
     np.testing.assert_allclose(m, [[1.0, 0.3]])
@@ -249,8 +262,11 @@ def test_run_umdi_whole_object_by_hand(umdi_small: SimpleNamespace, tmp_path: Pa
     # hand-computed per-affordance means and the headline mean
     per_hand = {}
     for aff in {r["affordance"] for r in rows}:
-        vals = [truth[r["target"]]["gt"][aff].sum() / truth[r["target"]]["object"].sum()
-                for r in rows if r["affordance"] == aff]
+        vals = [
+            truth[r["target"]]["gt"][aff].sum() / truth[r["target"]]["object"].sum()
+            for r in rows
+            if r["affordance"] == aff
+        ]
         per_hand[aff] = float(np.mean(vals))
         assert s["per_affordance"][aff]["iou"] == pytest.approx(per_hand[aff], abs=1e-6)
     assert s["mean"]["iou"] == pytest.approx(np.mean(list(per_hand.values())), abs=1e-6)
@@ -269,8 +285,14 @@ def test_runner_failure_gives_empty_prediction(umdi_small: SimpleNamespace) -> N
             from affcorrs.pipeline import ImageFeatures
 
             g = PatchGrid.for_image(64, 80, 8, 8)
-            return ImageFeatures(img, g, torch.nn.functional.normalize(torch.ones(g.n, 4), dim=1), None, None,
-                                 {"backbone": 0.0, "descriptors": 0.0})
+            return ImageFeatures(
+                img,
+                g,
+                torch.nn.functional.normalize(torch.ones(g.n, 4), dim=1),
+                None,
+                None,
+                {"backbone": 0.0, "descriptors": 0.0},
+            )
 
         def prepare_support(self, feats, parts, object_mask=None, depth=None):  # noqa: ANN001
             raise harness.InputError("part mask is smaller than one patch")

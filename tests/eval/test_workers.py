@@ -60,8 +60,10 @@ def test_worker_exits_when_its_parent_is_killed() -> None:
 
 @pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_exit_with_parent_is_quiet_while_the_parent_lives() -> None:
-    code = ("import os, time; from affcorrs.eval.workers import exit_with_parent; "
-            "exit_with_parent(os.getppid(), poll_seconds=0.05); time.sleep(0.5); print('still here')")
+    code = (
+        "import os, time; from affcorrs.eval.workers import exit_with_parent; "
+        "exit_with_parent(os.getppid(), poll_seconds=0.05); time.sleep(0.5); print('still here')"
+    )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stdout.strip() == "still here"
 
@@ -69,8 +71,10 @@ def test_exit_with_parent_is_quiet_while_the_parent_lives() -> None:
 def test_shared_targets_are_the_other_chunks_needs() -> None:
     from affcorrs.eval.workers import shared_targets
 
-    chunks = [[("a1", [("b1", "grasp"), ("b2", "grasp")]), ("a2", [("b1", "cut")])],
-              [("b1", [("a1", "grasp")]), ("b2", [("a1", "grasp"), ("c9", "grasp")])]]
+    chunks = [
+        [("a1", [("b1", "grasp"), ("b2", "grasp")]), ("a2", [("b1", "cut")])],
+        [("b1", [("a1", "grasp")]), ("b2", [("a1", "grasp"), ("c9", "grasp")])],
+    ]
     assert shared_targets(chunks) == [["a1"], ["b1", "b2"]]
     intra = [[("a1", [("a2", "grasp")]), ("a2", [("a1", "grasp")])], [("b1", [("b2", "cut")])]]
     assert shared_targets(intra) == [[], []]  # nothing crosses: nothing to share
@@ -85,8 +89,22 @@ def test_inter_workers_share_targets_with_the_results_of_one_process(umdi_small,
 
     from affcorrs.cli import main
 
-    args = ["eval", "umdi", "--data", str(umdi_small.root), "--split", "inter", "--target-mask", "saliency",
-            "--backbone", "dino_vits8", "--weights", "random", "--config", str(tiny_config)]
+    args = [
+        "eval",
+        "umdi",
+        "--data",
+        str(umdi_small.root),
+        "--split",
+        "inter",
+        "--target-mask",
+        "saliency",
+        "--backbone",
+        "dino_vits8",
+        "--weights",
+        "random",
+        "--config",
+        str(tiny_config),
+    ]
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # as each of the 2 workers on 2 cores: the same float reductions
     try:

@@ -19,8 +19,12 @@ def write_pngs(folder: Path) -> dict[str, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     img, parts = make_scene(0)
     tgt, _ = make_scene(6, seed=1)
-    out = {"support": folder / "support.png", "target": folder / "target.png",
-           "grasp": folder / "grasp.png", "body": folder / "body.png"}
+    out = {
+        "support": folder / "support.png",
+        "target": folder / "target.png",
+        "grasp": folder / "grasp.png",
+        "body": folder / "body.png",
+    }
     Image.fromarray(img).save(out["support"])
     Image.fromarray(tgt).save(out["target"])
     for k in ("grasp", "body"):

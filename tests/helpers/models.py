@@ -15,6 +15,15 @@ def register_tiny_vit() -> None:
     from affcorrs.backbones import BackboneSpec, register
     from affcorrs.backbones.vit import FACETS, build_vit
 
-    register(BackboneSpec(name=TINY_VIT, builder=build_vit, num_layers=12, facets=FACETS, has_saliency=True,
-                          extra={"timm": "vit_small_patch8_224", "timm_kwargs": TINY_TIMM},
-                          description="test-only tiny ViT/8 (width 48)"), replace=True)
+    register(
+        BackboneSpec(
+            name=TINY_VIT,
+            builder=build_vit,
+            num_layers=12,
+            facets=FACETS,
+            has_saliency=True,
+            extra={"timm": "vit_small_patch8_224", "timm_kwargs": TINY_TIMM},
+            description="test-only tiny ViT/8 (width 48)",
+        ),
+        replace=True,
+    )

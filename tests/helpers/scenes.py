@@ -13,8 +13,8 @@ def make_scene(shift: int = 0, h: int = 96, w: int = 128, seed: int = 0) -> tupl
     img = np.full((h, w, 3), 200, np.uint8)
     body = np.zeros((h, w), bool)
     handle = np.zeros((h, w), bool)
-    body[30:70, 20 + shift:80 + shift] = True
-    handle[40:60, 80 + shift:110 + shift] = True
+    body[30:70, 20 + shift : 80 + shift] = True
+    handle[40:60, 80 + shift : 110 + shift] = True
     img[body] = (180, 40, 40)
     img[handle] = (40, 40, 180)
     img = np.clip(img.astype(int) + rng.integers(-8, 9, img.shape), 0, 255).astype(np.uint8)
@@ -26,8 +26,7 @@ def ellipse(h: int, w: int, cy: float, cx: float, ry: float, rx: float) -> np.nd
     return ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 <= 1.0
 
 
-def rgbd_scene(h: int = 240, w: int = 320, seed: int = 0
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def rgbd_scene(h: int = 240, w: int = 320, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A flat dark object only colour sees and a tall table-coloured box only depth sees.
 
     Returns ``(rgb, depth, flat, tall)``: the tilted, noisy table of

@@ -21,8 +21,7 @@ def look_at(distance: float, tilt_deg: float, yaw_deg: float = 0.0, target=(0.0,
     return T
 
 
-def render_box(camera: Camera, h: int, w: int, centre=(0.0, 0.0), yaw: float = 0.3,
-               size=(0.12, 0.025, 0.02)):
+def render_box(camera: Camera, h: int, w: int, centre=(0.0, 0.0), yaw: float = 0.3, size=(0.12, 0.025, 0.02)):
     """Depth (metres) of a box (length, width, height) lying on z = 0 with its long axis at ``yaw``.
 
     Returns:

@@ -32,7 +32,7 @@ N_INTRA, N_INTER = 18, 16
 def object_mask(i: int) -> np.ndarray:
     """Object ``i``'s mask: rows 8..55, columns 8 .. 8 + 8 * (5 + i % 3)."""
     m = np.zeros((H, W), bool)
-    m[8:56, 8:8 + 8 * (5 + i % 3)] = True
+    m[8:56, 8 : 8 + 8 * (5 + i % 3)] = True
     return m
 
 
@@ -41,7 +41,7 @@ def part_mask(i: int, aff: str) -> np.ndarray:
     k = AFFORDANCES.index(aff)
     m = np.zeros((H, W), bool)
     r0 = 8 + 8 * (k % 3)
-    m[r0:r0 + 16, 8:8 + 8 * (2 + i % 2)] = True
+    m[r0 : r0 + 16, 8 : 8 + 8 * (2 + i % 2)] = True
     return m
 
 
@@ -55,7 +55,9 @@ def write_umdi(root: Path, objects: dict[str, tuple[str, ...]] = OBJECTS) -> dic
         rng = np.random.default_rng(i)
         obj = object_mask(i)
         rgb = rng.integers(0, 60, (H, W, 3)).astype(np.uint8)
-        rgb[obj] = np.array([180, 90 + 20 * i, 40], np.uint8) + rng.integers(0, 30, (int(obj.sum()), 3)).astype(np.uint8)
+        rgb[obj] = np.array([180, 90 + 20 * i, 40], np.uint8) + rng.integers(0, 30, (int(obj.sum()), 3)).astype(
+            np.uint8
+        )
         labels = np.zeros((H, W, len(AFFORDANCES)), np.uint8)
         gts = {}
         for a in affs:

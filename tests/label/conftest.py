@@ -46,8 +46,16 @@ def corpus(tmp_path: Path, tiny_vit_file: Path) -> SimpleNamespace:
     bad = tmp_path / "images" / "broken.png"
     bad.write_bytes(Image.new("RGB", (8, 8)).tobytes()[:40])  # not an image at all
     listing = tmp_path / "list.txt"
-    listing.write_text("# corpus\n" + "\n".join(f"images/{p.name}" for p in good) + "\nimages/broken.png\n"
-                       "images/missing.png\n\n")
+    listing.write_text(
+        "# corpus\n" + "\n".join(f"images/{p.name}" for p in good) + "\nimages/broken.png\nimages/missing.png\n\n"
+    )
     model = {"backbone": TINY_VIT, "weights": str(tiny_vit_file), "config": TINY_CONFIG}
-    return SimpleNamespace(lib=lib, root=tmp_path, good=good, bad=bad, missing=tmp_path / "images" / "missing.png",
-                           listing=listing, model=model)
+    return SimpleNamespace(
+        lib=lib,
+        root=tmp_path,
+        good=good,
+        bad=bad,
+        missing=tmp_path / "images" / "missing.png",
+        listing=listing,
+        model=model,
+    )

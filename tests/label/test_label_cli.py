@@ -18,8 +18,17 @@ from helpers.library import dump_json
 
 def _args(c: SimpleNamespace, tmp_path: Path) -> list[str]:
     cfg = dump_json(tmp_path / "cfg.json", c.model["config"])
-    return ["--library", str(c.lib.root), "--backbone", c.model["backbone"], "--weights", c.model["weights"],
-            "--config", str(cfg), "--no-progress"]
+    return [
+        "--library",
+        str(c.lib.root),
+        "--backbone",
+        c.model["backbone"],
+        "--weights",
+        c.model["weights"],
+        "--config",
+        str(cfg),
+        "--no-progress",
+    ]
 
 
 def test_label_folder_with_pngs_end_to_end(corpus: SimpleNamespace, tmp_path: Path, capsys) -> None:
@@ -39,11 +48,14 @@ def test_label_folder_with_pngs_end_to_end(corpus: SimpleNamespace, tmp_path: Pa
     assert "labelled 1 image(s) (3 done before) of 4" in capsys.readouterr().out  # the broken one again, no masks
 
 
-@pytest.mark.parametrize("extra, needle", [
-    (["--support", "knife"], "no support 'knife' in the library"),
-    (["--support", "mug", "--address", "auto"], "--address is for --engine ray"),
-    (["--support", "mug", "--workers", "0"], "--workers must be at least 1"),
-])
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--support", "knife"], "no support 'knife' in the library"),
+        (["--support", "mug", "--address", "auto"], "--address is for --engine ray"),
+        (["--support", "mug", "--workers", "0"], "--workers must be at least 1"),
+    ],
+)
 def test_errors_exit_2_with_one_line(corpus: SimpleNamespace, tmp_path: Path, capsys, extra, needle) -> None:
     argv = ["label", "--images", str(corpus.listing), "--out", str(tmp_path / "o"), *_args(corpus, tmp_path), *extra]
     assert main(argv) == 2

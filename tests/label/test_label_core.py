@@ -41,8 +41,7 @@ def test_part_score_refuses_mismatched_shapes() -> None:
 def test_error_rows_have_no_mask() -> None:
     rows = error_rows("x.png", "mug", ["body", "grasp"], "boom")
     assert [r["part"] for r in rows] == ["body", "grasp"]
-    assert all(r["rle"] is None and r["score"] is None and r["fraction"] is None and r["error"] == "boom"
-               for r in rows)
+    assert all(r["rle"] is None and r["score"] is None and r["fraction"] is None and r["error"] == "boom" for r in rows)
     assert error_text(InputError("bad image", "use a PNG")) == "bad image (fix: use a PNG)"
     assert error_text(ZeroDivisionError("x")) == "ZeroDivisionError: x"
 
@@ -52,8 +51,9 @@ def labeller(corpus: SimpleNamespace) -> Labeller:
     from affcorrs import AffCorrs
     from affcorrs.library import prepare_library_support
 
-    model = AffCorrs.from_pretrained(corpus.model["backbone"], weights=corpus.model["weights"],
-                                     config=corpus.model["config"])
+    model = AffCorrs.from_pretrained(
+        corpus.model["backbone"], weights=corpus.model["weights"], config=corpus.model["config"]
+    )
     return Labeller(model, {"mug": prepare_library_support(corpus.lib, model, "mug")})
 
 

@@ -33,8 +33,9 @@ def in_process(corpus: SimpleNamespace, random_vit: dict, tmp_path: Path):
     return _run(corpus, random_vit, tmp_path / "one")
 
 
-def test_ray_table_equals_local_row_for_row(local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path,
-                                            in_process) -> None:
+def test_ray_table_equals_local_row_for_row(
+    local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path, in_process
+) -> None:
     out = tmp_path / "ray"
     s = _run(corpus, random_vit, out, engine="ray", workers=2)
     assert s.n_labelled == 5 and s.table.num_rows == 10
@@ -47,8 +48,9 @@ def test_ray_table_equals_local_row_for_row(local_ray, corpus: SimpleNamespace, 
     assert (again.n_labelled, again.n_skipped) == (2, 3) and again.table.equals(s.table)
 
 
-def test_ray_worker_setup_error_is_reported(local_ray, corpus: SimpleNamespace, random_vit: dict,
-                                            tmp_path: Path) -> None:
+def test_ray_worker_setup_error_is_reported(
+    local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path
+) -> None:
     from affcorrs import AffCorrs
     from affcorrs.label.core import WorkerSetupError, WorkerSpec
     from affcorrs.label.ray_engine import run_ray
@@ -62,15 +64,15 @@ def test_ray_worker_setup_error_is_reported(local_ray, corpus: SimpleNamespace, 
     assert "differs from the driver's in code" in ei.value.message and "every machine" in ei.value.hint
 
 
-def test_local_workers_equal_in_process(corpus: SimpleNamespace, random_vit: dict, tmp_path: Path,
-                                        in_process) -> None:
+def test_local_workers_equal_in_process(corpus: SimpleNamespace, random_vit: dict, tmp_path: Path, in_process) -> None:
     s = _run(corpus, random_vit, tmp_path / "two", workers=2)
     assert s.table.to_pylist() == in_process.table.to_pylist()
     assert read_labels(tmp_path / "two")[1]["run"]["workers"] == 2
 
 
 def test_ray_writes_a_rows_file_per_flush_every_images_and_a_fifo_is_error_rows(
-        local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path) -> None:
+    local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path
+) -> None:
     import os
 
     import pyarrow.parquet as pq
@@ -83,8 +85,17 @@ def test_ray_writes_a_rows_file_per_flush_every_images_and_a_fifo_is_error_rows(
     fifo = tmp_path / "pipe.png"
     os.mkfifo(fifo)
     model = AffCorrs.from_pretrained(random_vit["backbone"], weights="random", config=random_vit["config"])
-    spec = WorkerSpec(random_vit["backbone"], "random", model.config, "cpu", str(corpus.lib.root), ("mug",),
-                      run_key(model.provenance()), 1, read_timeout=5.0)
+    spec = WorkerSpec(
+        random_vit["backbone"],
+        "random",
+        model.config,
+        "cpu",
+        str(corpus.lib.root),
+        ("mug",),
+        run_key(model.provenance()),
+        1,
+        read_timeout=5.0,
+    )
     images = [str(p) for p in corpus.good] + [str(fifo), str(corpus.missing)]
     out = tmp_path / "o"
     stats = run_ray([(p, ["mug"]) for p in images], spec, out, workers=1, threads=1, flush_every=1)

@@ -24,16 +24,25 @@ def _task(image: str, supports) -> list[dict]:
     """Rows without a model; the image 'poison' kills its worker, as a crash in native code would."""
     if "poison" in image:
         os._exit(3)
-    return [{"image": image, "support": s, "part": "p", "rle": None, "score": 1.0, "fraction": 0.5, "error": None}
-            for s in supports]
+    return [
+        {"image": image, "support": s, "part": "p", "rle": None, "score": 1.0, "fraction": 0.5, "error": None}
+        for s in supports
+    ]
 
 
 def test_a_killing_image_becomes_error_rows_and_the_rest_is_labelled() -> None:
     images = [f"/c/{k}.png" for k in range(7)]
     images.insert(3, "/c/poison.png")
     rows: list[dict] = []
-    _in_workers(None, [(i, ["mug", "cup"]) for i in images], 2, rows.extend, {"mug": ["p"], "cup": ["p", "q"]},
-                init=_no_setup, task=_task)
+    _in_workers(
+        None,
+        [(i, ["mug", "cup"]) for i in images],
+        2,
+        rows.extend,
+        {"mug": ["p"], "cup": ["p", "q"]},
+        init=_no_setup,
+        task=_task,
+    )
     by_image: dict[str, list[dict]] = {}
     for r in rows:
         by_image.setdefault(r["image"], []).append(r)
@@ -46,5 +55,4 @@ def test_a_killing_image_becomes_error_rows_and_the_rest_is_labelled() -> None:
 
 def test_workers_that_never_start_stop_the_run() -> None:
     with pytest.raises(WorkerSetupError, match="die while setting up"):
-        _in_workers(None, [("/c/a.png", ["mug"])], 2, lambda rows: None, {"mug": ["p"]}, init=_die_at_setup,
-                    task=_task)
+        _in_workers(None, [("/c/a.png", ["mug"])], 2, lambda rows: None, {"mug": ["p"]}, init=_die_at_setup, task=_task)

@@ -36,8 +36,10 @@ def test_corpus_with_bad_images_is_labelled_whole(corpus: SimpleNamespace, tmp_p
         by_image.setdefault(r["image"], []).append(r)
     assert set(s.failed) == {str(corpus.bad), str(corpus.missing)}
     assert all("not a readable image" in r["error"] for r in by_image[str(corpus.bad)])
-    assert all("file not found" in r["error"] and r["rle"] is None and r["score"] is None and r["fraction"] is None
-               for r in by_image[str(corpus.missing)])
+    assert all(
+        "file not found" in r["error"] and r["rle"] is None and r["score"] is None and r["fraction"] is None
+        for r in by_image[str(corpus.missing)]
+    )
     for p in corpus.good:
         for r in by_image[str(p)]:
             m = decode(json.loads(r["rle"]))

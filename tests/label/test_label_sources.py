@@ -61,17 +61,20 @@ def test_paths_are_absolute_without_resolving_links(tree: Path, tmp_path: Path) 
     assert image_paths(link) == [str(link / "x.png"), str(link / "y.png")]  # two names, two images
 
 
-@pytest.mark.parametrize("make, needle", [
-    (lambda d: d / "nope", "no such file or folder"),
-    (lambda d: str(d / "*.gif"), "no images found in the glob"),
-    (lambda d: d / "empty", "no images found in the folder"),
-    (lambda d: d / "empty.txt", "no images found in the image list"),
-    (lambda d: d / "nocol.parquet", "has no column 'image'"),
-    (lambda d: d / "ints.parquet", "column 'image' is int64"),
-    (lambda d: d / "nulls.parquet", "row(s) of column 'image' are empty"),
-    (lambda d: d / "broken.parquet", "is not a readable parquet file"),
-    (lambda d: "  ", "--images is empty"),
-])
+@pytest.mark.parametrize(
+    "make, needle",
+    [
+        (lambda d: d / "nope", "no such file or folder"),
+        (lambda d: str(d / "*.gif"), "no images found in the glob"),
+        (lambda d: d / "empty", "no images found in the folder"),
+        (lambda d: d / "empty.txt", "no images found in the image list"),
+        (lambda d: d / "nocol.parquet", "has no column 'image'"),
+        (lambda d: d / "ints.parquet", "column 'image' is int64"),
+        (lambda d: d / "nulls.parquet", "row(s) of column 'image' are empty"),
+        (lambda d: d / "broken.parquet", "is not a readable parquet file"),
+        (lambda d: "  ", "--images is empty"),
+    ],
+)
 def test_bad_specs_name_the_problem(tmp_path: Path, make, needle: str) -> None:
     (tmp_path / "empty").mkdir()
     (tmp_path / "empty" / "readme.md").write_text("no images")

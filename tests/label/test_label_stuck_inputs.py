@@ -51,8 +51,17 @@ def _mode(p: Path) -> int:
 
 def _args(c: SimpleNamespace, tmp_path: Path) -> list[str]:
     cfg = dump_json(tmp_path / "cfg.json", c.model["config"])
-    return ["--library", str(c.lib.root), "--backbone", c.model["backbone"], "--weights", c.model["weights"],
-            "--config", str(cfg), "--no-progress"]
+    return [
+        "--library",
+        str(c.lib.root),
+        "--backbone",
+        c.model["backbone"],
+        "--weights",
+        c.model["weights"],
+        "--config",
+        str(cfg),
+        "--no-progress",
+    ]
 
 
 def _in_thread(fn: Callable[[], Any]) -> tuple[threading.Thread, dict[str, Any]]:
@@ -103,8 +112,9 @@ def _by_image(rows: list[dict]) -> dict[str, list[dict]]:
 # --------------------------------------------------------------------------- end to end
 
 
-def test_fifo_in_the_corpus_folder_gives_error_rows_and_the_run_finishes(corpus: SimpleNamespace,
-                                                                          tmp_path: Path, capsys) -> None:
+def test_fifo_in_the_corpus_folder_gives_error_rows_and_the_run_finishes(
+    corpus: SimpleNamespace, tmp_path: Path, capsys
+) -> None:
     images = tmp_path / "fifo_corpus"
     write_corpus(images, n=2)
     fifo = images / "pipe.png"  # an image suffix: the folder scan picks it up
@@ -122,18 +132,30 @@ def test_fifo_in_the_corpus_folder_gives_error_rows_and_the_run_finishes(corpus:
     by = _by_image(read_labels(out)[0].to_pylist())
     assert sorted(by) == ["img_0.png", "img_1.png", "pipe.png"]
     assert len(by["pipe.png"]) == 2 and all(
-        "FIFO" in r["error"] and "not a regular file" in r["error"] and r["rle"] is None for r in by["pipe.png"])
+        "FIFO" in r["error"] and "not a regular file" in r["error"] and r["rle"] is None for r in by["pipe.png"]
+    )
     assert all(r["error"] is None and r["rle"] for k in ("img_0.png", "img_1.png") for r in by[k])
 
 
-def test_a_read_that_hangs_times_out_into_error_rows(corpus: SimpleNamespace, tmp_path: Path,
-                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_read_that_hangs_times_out_into_error_rows(
+    corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     images = tmp_path / "c"
     write_corpus(images, n=3)
     release = _hold_reads(monkeypatch, "img_1.png")
     out = tmp_path / "out"
-    argv = ["label", "--support", "mug", "--images", str(images), "--out", str(out), "--read-timeout", "0.5",
-            *_args(corpus, tmp_path)]
+    argv = [
+        "label",
+        "--support",
+        "mug",
+        "--images",
+        str(images),
+        "--out",
+        str(out),
+        "--read-timeout",
+        "0.5",
+        *_args(corpus, tmp_path),
+    ]
     t, box = _in_thread(lambda: main(argv))
     t.join(120)
     release.set()
@@ -146,15 +168,25 @@ def test_a_read_that_hangs_times_out_into_error_rows(corpus: SimpleNamespace, tm
     assert prov["run"]["read_timeout"] == 0.5 and prov["run"]["flush_every"] == 50
 
 
-def test_finished_rows_reach_disk_every_n_images_while_a_read_hangs(corpus: SimpleNamespace, tmp_path: Path,
-                                                                    monkeypatch: pytest.MonkeyPatch,
-                                                                    umask022: int) -> None:
+def test_finished_rows_reach_disk_every_n_images_while_a_read_hangs(
+    corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, umask022: int
+) -> None:
     images = tmp_path / "c"
     write_corpus(images, n=3)
     release = _hold_reads(monkeypatch, "img_2.png")  # the last image (a folder is labelled in sorted order)
     out = tmp_path / "out"
-    argv = ["label", "--support", "mug", "--images", str(images), "--out", str(out), "--flush-every", "1",
-            *_args(corpus, tmp_path)]
+    argv = [
+        "label",
+        "--support",
+        "mug",
+        "--images",
+        str(images),
+        "--out",
+        str(out),
+        "--flush-every",
+        "1",
+        *_args(corpus, tmp_path),
+    ]
     t, box = _in_thread(lambda: main(argv))
     seen: set[str] = set()
     files: list[Path] = []
@@ -184,20 +216,32 @@ def test_outputs_get_0666_less_the_umask(corpus: SimpleNamespace, tmp_path: Path
     assert len(masks) == 3 * 2  # three good images, two parts
     written = [out / T.LABELS_FILE, out / T.PROVENANCE_FILE, *masks]
     written += sorted((out / T.CHUNKS_DIR).rglob("*.parquet")) if (out / T.CHUNKS_DIR).is_dir() else []
-    assert {str(p.relative_to(out)): oct(_mode(p)) for p in written} == \
-        {str(p.relative_to(out)): oct(0o644) for p in written}
+    assert {str(p.relative_to(out)): oct(_mode(p)) for p in written} == {
+        str(p.relative_to(out)): oct(0o644) for p in written
+    }
 
 
-@pytest.mark.parametrize("extra, needle", [
-    (["--read-timeout", "0"], "--read-timeout must be a number of seconds above 0"),
-    (["--read-timeout", "-1"], "--read-timeout must be a number of seconds above 0"),
-    (["--read-timeout", "nan"], "--read-timeout must be a number of seconds above 0"),
-    (["--flush-every", "0"], "--flush-every must be at least 1"),
-])
-def test_bad_option_values_exit_2_with_one_line(corpus: SimpleNamespace, tmp_path: Path, capsys, extra,
-                                                needle) -> None:
-    argv = ["label", "--support", "mug", "--images", str(corpus.listing), "--out", str(tmp_path / "o"),
-            *_args(corpus, tmp_path), *extra]
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--read-timeout", "0"], "--read-timeout must be a number of seconds above 0"),
+        (["--read-timeout", "-1"], "--read-timeout must be a number of seconds above 0"),
+        (["--read-timeout", "nan"], "--read-timeout must be a number of seconds above 0"),
+        (["--flush-every", "0"], "--flush-every must be at least 1"),
+    ],
+)
+def test_bad_option_values_exit_2_with_one_line(corpus: SimpleNamespace, tmp_path: Path, capsys, extra, needle) -> None:
+    argv = [
+        "label",
+        "--support",
+        "mug",
+        "--images",
+        str(corpus.listing),
+        "--out",
+        str(tmp_path / "o"),
+        *_args(corpus, tmp_path),
+        *extra,
+    ]
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"affcorrs: error: {needle}") and "fix:" in err and "Traceback" not in err
@@ -219,13 +263,15 @@ def labeller(corpus: SimpleNamespace) -> Labeller:
     from affcorrs import AffCorrs
     from affcorrs.library import prepare_library_support
 
-    model = AffCorrs.from_pretrained(corpus.model["backbone"], weights=corpus.model["weights"],
-                                     config=corpus.model["config"])
+    model = AffCorrs.from_pretrained(
+        corpus.model["backbone"], weights=corpus.model["weights"], config=corpus.model["config"]
+    )
     return Labeller(model, {"mug": prepare_library_support(corpus.lib, model, "mug")}, read_timeout=0.3)
 
 
-def test_labeller_read_timeout_gives_error_rows(labeller: Labeller, corpus: SimpleNamespace,
-                                                monkeypatch: pytest.MonkeyPatch) -> None:
+def test_labeller_read_timeout_gives_error_rows(
+    labeller: Labeller, corpus: SimpleNamespace, monkeypatch: pytest.MonkeyPatch
+) -> None:
     release = _hold_reads(monkeypatch, corpus.good[0].name)
     try:
         t0 = time.monotonic()
@@ -234,8 +280,7 @@ def test_labeller_read_timeout_gives_error_rows(labeller: Labeller, corpus: Simp
     finally:
         release.set()
     assert [r["part"] for r in rows] == ["body", "grasp"]
-    assert all("could not be read within 0.3 s" in r["error"] and r["rle"] is None and r["score"] is None
-               for r in rows)
+    assert all("could not be read within 0.3 s" in r["error"] and r["rle"] is None and r["score"] is None for r in rows)
     assert took < 5.0
     assert all(r["error"] is None for r in labeller.label(str(corpus.good[1])))  # other images as usual
 

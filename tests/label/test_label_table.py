@@ -34,8 +34,9 @@ def test_rows_to_table_schema_and_nulls() -> None:
 
 def test_merge_sorts_and_prefers_rows_without_error_then_the_later() -> None:
     old = T.rows_to_table(_rows("/b.png") + _rows("/a.png", ok=False) + _rows("/c.png", frac=0.5))
-    new = T.rows_to_table(_rows("/a.png") + _rows("/b.png", ok=False) + _rows("/c.png", frac=0.75)
-                          + _rows("/c.png", support="knife"))
+    new = T.rows_to_table(
+        _rows("/a.png") + _rows("/b.png", ok=False) + _rows("/c.png", frac=0.75) + _rows("/c.png", support="knife")
+    )
     m = T.merge_tables([old, new])
     keys = list(zip(*(m.column(c).to_pylist() for c in ("image", "support", "part"))))
     assert keys == sorted(keys) and len(keys) == 8

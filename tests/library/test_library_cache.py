@@ -24,6 +24,7 @@ def _count_passes(model):
     def extract(*a, **k):
         calls.append(1)
         return orig(*a, **k)
+
     model.backbone.extract = extract
     return calls
 
@@ -47,8 +48,9 @@ def test_second_transfer_skips_the_support_pass(lib, tiny_vit_file):
     r2 = model.transfer(s2, target)
     assert len(calls) == 3  # only the target's pass
     assert torch.equal(s1.features.desc, s2.features.desc)
-    assert all(np.array_equal(r1.masks[k], r2.masks[k]) and np.array_equal(r1.scores[k], r2.scores[k])
-               for k in r1.masks)
+    assert all(
+        np.array_equal(r1.masks[k], r2.masks[k]) and np.array_equal(r1.scores[k], r2.scores[k]) for k in r1.masks
+    )
 
 
 @pytest.mark.slow
@@ -101,8 +103,9 @@ def _fake(depth_weight: float):
     from affcorrs.config import Config
 
     cfg = Config(depth_weight=depth_weight) if depth_weight else Config()
-    return SimpleNamespace(backbone=SimpleNamespace(weights=SimpleNamespace(sha256="w" * 64)),
-                           backbone_name="vgg16_hed", config=cfg)
+    return SimpleNamespace(
+        backbone=SimpleNamespace(weights=SimpleNamespace(sha256="w" * 64)), backbone_name="vgg16_hed", config=cfg
+    )
 
 
 IMG = np.zeros((4, 5, 3), np.uint8)

@@ -27,8 +27,23 @@ def _lib(f, *argv):
 
 
 def test_add_list_show_remove_export_import(files, tmp_path, capsys, monkeypatch):
-    assert _lib(files, "add", "mug", files["support"], "--part", f"grasp={files['grasp']}",
-                "--part", f"body={files['body']}", "--class", "mug", "--skill", "body=contain") == 0
+    assert (
+        _lib(
+            files,
+            "add",
+            "mug",
+            files["support"],
+            "--part",
+            f"grasp={files['grasp']}",
+            "--part",
+            f"body={files['body']}",
+            "--class",
+            "mug",
+            "--skill",
+            "body=contain",
+        )
+        == 0
+    )
     monkeypatch.setenv("AFFCORRS_LIBRARY", str(files["lib"]))  # the env var names the same library
     assert main(["library", "list"]) == 0
     assert "mug" in capsys.readouterr().out
@@ -73,11 +88,38 @@ def test_check_reports_tampered_entry(files, capsys):
 def test_transfer_with_support_name_matches_files(files, tmp_path, tiny_vit_file):
     _lib(files, "add", "mug", files["support"], "--part", f"grasp={files['grasp']}")
     common = ["--backbone", TINY_VIT, "--weights", str(tiny_vit_file), "--config", str(files["cfg"])]
-    assert main(["transfer", str(files["support"]), str(files["target"]), "--part", f"grasp={files['grasp']}",
-                 "--out", str(tmp_path / "a"), *common]) == 0
+    assert (
+        main(
+            [
+                "transfer",
+                str(files["support"]),
+                str(files["target"]),
+                "--part",
+                f"grasp={files['grasp']}",
+                "--out",
+                str(tmp_path / "a"),
+                *common,
+            ]
+        )
+        == 0
+    )
     for out in ("b", "c"):  # the second run reads the cached features
-        assert main(["transfer", "--support", "mug", str(files["target"]), "--library", str(files["lib"]),
-                     "--out", str(tmp_path / out), *common]) == 0
+        assert (
+            main(
+                [
+                    "transfer",
+                    "--support",
+                    "mug",
+                    str(files["target"]),
+                    "--library",
+                    str(files["lib"]),
+                    "--out",
+                    str(tmp_path / out),
+                    *common,
+                ]
+            )
+            == 0
+        )
     a, b, c = (np.asarray(Image.open(tmp_path / o / "grasp.png")) for o in "abc")
     assert np.array_equal(a, b) and np.array_equal(b, c)
     info = json.loads((tmp_path / "c" / "result.json").read_text())
@@ -85,11 +127,41 @@ def test_transfer_with_support_name_matches_files(files, tmp_path, tiny_vit_file
 
 
 def test_transfer_support_name_argument_errors(files, capsys):
-    assert main(["transfer", "--support", "mug", str(files["target"]), "--library", str(files["lib"]),
-                 "--part", f"grasp={files['grasp']}", "--out", "x"]) == 2
+    assert (
+        main(
+            [
+                "transfer",
+                "--support",
+                "mug",
+                str(files["target"]),
+                "--library",
+                str(files["lib"]),
+                "--part",
+                f"grasp={files['grasp']}",
+                "--out",
+                "x",
+            ]
+        )
+        == 2
+    )
     assert "--part cannot be combined with --support mug" in capsys.readouterr().err
-    assert main(["transfer", "--support", "nope", str(files["target"]), "--library", str(files["lib"]),
-                 "--out", "x", "--weights", "random"]) == 2
+    assert (
+        main(
+            [
+                "transfer",
+                "--support",
+                "nope",
+                str(files["target"]),
+                "--library",
+                str(files["lib"]),
+                "--out",
+                "x",
+                "--weights",
+                "random",
+            ]
+        )
+        == 2
+    )
     assert "no support 'nope'" in capsys.readouterr().err
     assert main(["transfer", str(files["support"]), str(files["target"]), "--out", "x"]) == 2
     assert "no --part given" in capsys.readouterr().err
@@ -112,11 +184,38 @@ def test_skill_with_support_name(files, tmp_path, tiny_vit_file):
     Image.fromarray(np.rint(depth * 1000).astype(np.uint16)).save(p / "depth.png")
     Image.fromarray((m1 * 255).astype(np.uint8)).save(p / "mask.png")
     dump_json(p / "cam.json", cam.to_dict())
-    _lib(files, "add", "box", p / "img.png", "--part", f"handle={p / 'mask.png'}", "--skill", "handle=grasp",
-         "--depth", p / "depth.png")
-    argv = ["skill", "--support", "box", str(p / "img.png"), "--library", str(files["lib"]), "--depth",
-            str(p / "depth.png"), "--camera", str(p / "cam.json"), "--backbone", TINY_VIT, "--weights",
-            str(tiny_vit_file), "--config", str(files["cfg"]), "--out", str(tmp_path / "out")]
+    _lib(
+        files,
+        "add",
+        "box",
+        p / "img.png",
+        "--part",
+        f"handle={p / 'mask.png'}",
+        "--skill",
+        "handle=grasp",
+        "--depth",
+        p / "depth.png",
+    )
+    argv = [
+        "skill",
+        "--support",
+        "box",
+        str(p / "img.png"),
+        "--library",
+        str(files["lib"]),
+        "--depth",
+        str(p / "depth.png"),
+        "--camera",
+        str(p / "cam.json"),
+        "--backbone",
+        TINY_VIT,
+        "--weights",
+        str(tiny_vit_file),
+        "--config",
+        str(files["cfg"]),
+        "--out",
+        str(tmp_path / "out"),
+    ]
     assert main(argv) == 0
     info = json.loads((tmp_path / "out" / "skills.json").read_text())
     assert info["skills"] == {"handle": "grasp"} and info["inputs"]["support"] == "library:box"

@@ -32,8 +32,9 @@ _WRITER = textwrap.dedent("""
 def _writer(tmp_path, root, tag, n):
     script = tmp_path / "writer.py"
     script.write_text(_WRITER.format(tests=os.path.join(os.path.dirname(__file__), ".."), root=str(root)))
-    return subprocess.Popen([sys.executable, str(script), tag, str(n)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, str(script), tag, str(n)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 @pytest.mark.slow

@@ -48,6 +48,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 # ---------------------------------------------------------------- index rows naming folders elsewhere
 
+
 @pytest.mark.parametrize("how", ["relative", "absolute", "nested"])
 def test_index_dir_outside_entries_is_never_read_or_deleted(lib, outside, how):
     add_mug(lib)
@@ -96,6 +97,7 @@ def test_service_delete_with_an_edited_index_deletes_nothing_outside(tmp_path, o
 
 
 # ---------------------------------------------------------------- a lost, emptied or corrupt index
+
 
 @pytest.mark.parametrize("how", ["deleted", "emptied"])
 def test_lost_index_is_rebuilt_and_never_wiped(tmp_path, how):
@@ -160,8 +162,18 @@ def test_corrupt_index_gives_clear_errors_and_is_rebuilt(tmp_path, where, files_
         assert code in (1, 2), (args, out)
         assert "sqlite3." not in out.err, (args, out.err)
         assert "damaged" in out.out + out.err and "--rebuild-index" in out.out + out.err, (args, out)
-    code = main(["transfer", "--support", "mug0", str(files_for_cli["target"]), "--library", str(root),
-                 "--out", str(tmp_path / "out")])
+    code = main(
+        [
+            "transfer",
+            "--support",
+            "mug0",
+            str(files_for_cli["target"]),
+            "--library",
+            str(root),
+            "--out",
+            str(tmp_path / "out"),
+        ]
+    )
     assert code == 2 and "--rebuild-index" in capsys.readouterr().err
     assert main(["library", "--library", str(root), "check", "--rebuild-index"]) == 0
     assert "3 support(s) checked; 0 problem(s)" in capsys.readouterr().out
@@ -177,6 +189,7 @@ def files_for_cli(tmp_path):
 
 
 # ---------------------------------------------------------------- support.json covered by the index's digest
+
 
 @pytest.mark.parametrize("edit", ["skill", "class"])
 def test_edited_support_json_is_detected(lib, edit, tmp_path):
@@ -213,6 +226,7 @@ def test_index_written_before_digests_is_upgraded(lib):
 
 # ---------------------------------------------------------------- import: links, special files, bombs, archives
 
+
 @pytest.fixture()
 def exported(lib, tmp_path):
     add_mug(lib)
@@ -237,11 +251,14 @@ def test_import_refuses_a_symlink_to_dev_zero(exported, tmp_path):
 def test_import_of_a_fifo_does_not_hang(exported, tmp_path):
     (exported / "image.png").unlink()
     os.mkfifo(exported / "image.png")
-    code = ("import sys; from affcorrs.library import Library; from affcorrs.errors import AffCorrsError\n"
-            "try:\n    Library(sys.argv[2]).import_dir(sys.argv[1])\n"
-            "except AffCorrsError as e:\n    print(e.message); sys.exit(3)\n")
-    r = subprocess.run([sys.executable, "-c", code, str(exported), str(tmp_path / "other")],
-                       capture_output=True, text=True, timeout=60)
+    code = (
+        "import sys; from affcorrs.library import Library; from affcorrs.errors import AffCorrsError\n"
+        "try:\n    Library(sys.argv[2]).import_dir(sys.argv[1])\n"
+        "except AffCorrsError as e:\n    print(e.message); sys.exit(3)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(exported), str(tmp_path / "other")], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 3 and "FIFO" in r.stdout, r
 
 
@@ -314,12 +331,14 @@ def test_export_writes_only_the_files_the_entry_names(lib, tmp_path):
     (tmp_path / "secret").write_text("secret")
     os.symlink(tmp_path / "secret", e.path / "extra.txt")
     lib.export(["mug"], tmp_path / "ex")
-    got = sorted(str(p.relative_to(tmp_path / "ex" / "mug")) for p in (tmp_path / "ex" / "mug").rglob("*")
-                 if p.is_file())
+    got = sorted(
+        str(p.relative_to(tmp_path / "ex" / "mug")) for p in (tmp_path / "ex" / "mug").rglob("*") if p.is_file()
+    )
     assert got == ["image.png", "parts/body.png", "parts/grasp.png", "support.json"]
 
 
 # ---------------------------------------------------------------- names
+
 
 @pytest.mark.parametrize("name", ["evil\n", "mug\n", "a\nb", "x\r"])
 def test_names_ending_in_a_newline_are_refused(lib, name):
@@ -333,8 +352,13 @@ def test_names_ending_in_a_newline_are_refused(lib, name):
     assert lib.names() == [] and list(lib.entries_dir.iterdir()) == []
 
 
-@pytest.mark.parametrize("argv", [["transfer", "s.png", "t.png", "--part", "grasp\n=m.png"],
-                                  ["skill", "s.png", "t.png", "--part", "grasp\n=m.png", "--depth", "d.png"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["transfer", "s.png", "t.png", "--part", "grasp\n=m.png"],
+        ["skill", "s.png", "t.png", "--part", "grasp\n=m.png", "--depth", "d.png"],
+    ],
+)
 def test_cli_part_names_are_matched_whole(argv, capsys):
     from affcorrs.cli import main
 
@@ -345,13 +369,19 @@ def test_cli_part_names_are_matched_whole(argv, capsys):
 
 # ---------------------------------------------------------------- output to a closed pipe
 
+
 @pytest.mark.slow  # a Python subprocess (imports torch): seconds
 def test_show_into_a_closed_pipe_prints_no_traceback(lib):
     add_mug(lib)
     r, w = os.pipe()
     os.close(r)
-    p = subprocess.run([sys.executable, "-m", "affcorrs.cli", "library", "--library", str(lib.root), "show", "mug"],
-                       stdout=w, stderr=subprocess.PIPE, text=True, timeout=60)
+    p = subprocess.run(
+        [sys.executable, "-m", "affcorrs.cli", "library", "--library", str(lib.root), "show", "mug"],
+        stdout=w,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=60,
+    )
     os.close(w)
     assert p.returncode == 141 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
 
@@ -402,6 +432,7 @@ def test_a_delete_killed_midway_leaves_no_half_folder_in_entries(lib, monkeypatc
             return  # the write's own staging folder, already renamed away
         (Path(path) / "support.json").unlink()
         raise KeyboardInterrupt
+
     monkeypatch.setattr(store.shutil, "rmtree", killed)
     with pytest.raises(KeyboardInterrupt):
         add_mug(lib, replace=True, notes="new")

@@ -21,8 +21,17 @@ def lib(tmp_path):
 
 def test_round_trip_keeps_everything(lib):
     img, parts = make_scene(0)
-    e = lib.add("mug", img, parts, cls="mug", depth=depth_mm(), camera=camera_dict(), notes="a red mug",
-                keypoints=[[50, 90]], skills={"body": "contain"})
+    e = lib.add(
+        "mug",
+        img,
+        parts,
+        cls="mug",
+        depth=depth_mm(),
+        camera=camera_dict(),
+        notes="a red mug",
+        keypoints=[[50, 90]],
+        skills={"body": "contain"},
+    )
     got = lib.get("mug")
     assert np.array_equal(got.load_image(), img)
     masks = got.load_masks()
@@ -106,12 +115,15 @@ def _tamper(path, kind):
         Image.fromarray(img).save(path / "image.png")
 
 
-@pytest.mark.parametrize("kind,match", [
-    ("missing", "its part 'grasp' mask file parts/grasp.png is missing"),
-    ("wrong-size", "changed outside the library"),
-    ("bad-json", "its support.json was changed outside the library"),
-    ("changed", "its image file image.png was changed outside the library"),
-])
+@pytest.mark.parametrize(
+    "kind,match",
+    [
+        ("missing", "its part 'grasp' mask file parts/grasp.png is missing"),
+        ("wrong-size", "changed outside the library"),
+        ("bad-json", "its support.json was changed outside the library"),
+        ("changed", "its image file image.png was changed outside the library"),
+    ],
+)
 def test_tampered_entry_is_named(lib, kind, match):
     add_mug(lib)
     add_mug(lib, "fine")
@@ -143,6 +155,7 @@ def test_interrupted_write_leaves_index_consistent(lib, monkeypatch):
 
     def boom(*a, **k):
         raise KeyboardInterrupt  # a kill between the files and the index
+
     monkeypatch.setattr(store.os, "rename", boom)
     with pytest.raises(KeyboardInterrupt):
         add_mug(lib, "mug2")

@@ -32,9 +32,15 @@ def make_service(tmp_path, tiny_model):
         lib = Library(tmp_path / "lib")
         if "mug" not in lib:
             add_mug(lib)
-        kw = {"library": lib.root, "model": tiny_model, "max_request_bytes": 2_000_000, "max_pixels": 200_000,
-              **overrides}
+        kw = {
+            "library": lib.root,
+            "model": tiny_model,
+            "max_request_bytes": 2_000_000,
+            "max_pixels": 200_000,
+            **overrides,
+        }
         return create_app(ServiceSettings(**kw)), lib
+
     return make
 
 

@@ -29,9 +29,15 @@ def test_health_backbones_openapi(client, tiny_model):
 
 def test_supports_crud(client):
     img, parts = make_scene(3)
-    body = {"name": "mug2", "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"]),
-                                                             "body": rle.encode(parts["body"])},
-            "class": "mug", "skills": {"body": "contain"}, "camera": camera_dict(), "notes": "n"}
+    body = {
+        "name": "mug2",
+        "image": b64png(img),
+        "parts": {"grasp": b64png(parts["grasp"]), "body": rle.encode(parts["body"])},
+        "class": "mug",
+        "skills": {"body": "contain"},
+        "camera": camera_dict(),
+        "notes": "n",
+    }
     r = client.post("/v1/supports", json=body)
     assert r.status_code == 201, r.text
     assert r.json()["parts"] == {"grasp": "grasp", "body": "contain"} and r.json()["class"] == "mug"
@@ -48,18 +54,21 @@ def test_supports_crud(client):
     assert client.delete("/v1/supports/mug2").status_code == 404
 
 
-@pytest.mark.parametrize("change,status,message", [
-    ({"name": "../x"}, 400, "support name '../x' is not valid"),
-    ({"image": "not base64!"}, 400, "support image is not valid base64"),
-    ({"image": base64.b64encode(b"hello").decode()}, 400, "support image is not a readable image"),
-    ({"parts": {"overlay": "x"}}, 400, "part name 'overlay' is not valid"),
-    ({"parts": {"grasp": b64png(np.ones((10, 40), bool))}}, 400, "part mask 'grasp'"),
-    ({"parts": {"grasp": {"size": [5, 5], "counts": [25]}}}, 400, "RLE size is [5, 5], the image is [96, 128]"),
-    ({"skills": {"grasp": "poke"}}, 400, "unknown skill 'poke'"),
-    ({"image": b64png(np.zeros((600, 600, 3), np.uint8))}, 400, "over the limit of 200,000"),
-    ({"name": 5}, 422, "invalid request: name"),
-    ({"colour": "red"}, 422, "invalid request: colour"),
-])
+@pytest.mark.parametrize(
+    "change,status,message",
+    [
+        ({"name": "../x"}, 400, "support name '../x' is not valid"),
+        ({"image": "not base64!"}, 400, "support image is not valid base64"),
+        ({"image": base64.b64encode(b"hello").decode()}, 400, "support image is not a readable image"),
+        ({"parts": {"overlay": "x"}}, 400, "part name 'overlay' is not valid"),
+        ({"parts": {"grasp": b64png(np.ones((10, 40), bool))}}, 400, "part mask 'grasp'"),
+        ({"parts": {"grasp": {"size": [5, 5], "counts": [25]}}}, 400, "RLE size is [5, 5], the image is [96, 128]"),
+        ({"skills": {"grasp": "poke"}}, 400, "unknown skill 'poke'"),
+        ({"image": b64png(np.zeros((600, 600, 3), np.uint8))}, 400, "over the limit of 200,000"),
+        ({"name": 5}, 422, "invalid request: name"),
+        ({"colour": "red"}, 422, "invalid request: colour"),
+    ],
+)
 def test_add_support_errors(client, change, status, message):
     img, parts = make_scene(0)
     body = {"name": "m", "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}, **change}
@@ -90,9 +99,14 @@ def test_transfer_inline_rle_and_skills(client, tiny_model):
     img, parts = make_scene(0)
     target, _ = make_scene(6, seed=1)
     depth = (600 + np.mgrid[0:96, 0:128][0]).astype(np.uint16)
-    body = {"support": {"image": b64png(img), "parts": {"grasp": rle.encode(parts["grasp"])}},
-            "target": b64png(target), "mask_format": "rle", "overlay": False,
-            "depth": b64png(depth), "camera": camera_dict()}
+    body = {
+        "support": {"image": b64png(img), "parts": {"grasp": rle.encode(parts["grasp"])}},
+        "target": b64png(target),
+        "mask_format": "rle",
+        "overlay": False,
+        "depth": b64png(depth),
+        "camera": camera_dict(),
+    }
     r = client.post("/v1/transfer", json=body)
     assert r.status_code == 200, r.text
     out = r.json()
@@ -106,18 +120,21 @@ def test_transfer_inline_rle_and_skills(client, tiny_model):
         assert g["skill_output"]["skill"] == "grasp"
 
 
-@pytest.mark.parametrize("change,status,message", [
-    ({"support": "nope"}, 404, "no support 'nope'"),
-    ({"support": "../x"}, 400, "support name '../x' is not valid"),
-    ({"target": "%%%"}, 400, "target image is not valid base64"),
-    ({"target": b64png(np.zeros((8, 8, 3), np.uint8))}, 400, "target image is 8x8 px"),
-    ({"depth": b64png(np.zeros((96, 128, 3), np.uint8))}, 400, "target depth is an RGB image"),
-    ({"depth": b64png(np.full((50, 50), 700, np.uint16))}, 400, "target depth"),
-    ({"camera": {"fx": -1, "fy": 1, "cx": 0, "cy": 0}}, 400, "camera fx must be > 0"),
-    ({"target_mask": b64png(np.zeros((96, 128), bool))}, 400, "target mask is empty"),
-    ({"mask_format": "jpeg"}, 422, "invalid request: mask_format"),
-    ({"support": {"image": "x", "parts": {}}}, 400, "the inline support has no parts"),
-])
+@pytest.mark.parametrize(
+    "change,status,message",
+    [
+        ({"support": "nope"}, 404, "no support 'nope'"),
+        ({"support": "../x"}, 400, "support name '../x' is not valid"),
+        ({"target": "%%%"}, 400, "target image is not valid base64"),
+        ({"target": b64png(np.zeros((8, 8, 3), np.uint8))}, 400, "target image is 8x8 px"),
+        ({"depth": b64png(np.zeros((96, 128, 3), np.uint8))}, 400, "target depth is an RGB image"),
+        ({"depth": b64png(np.full((50, 50), 700, np.uint16))}, 400, "target depth"),
+        ({"camera": {"fx": -1, "fy": 1, "cx": 0, "cy": 0}}, 400, "camera fx must be > 0"),
+        ({"target_mask": b64png(np.zeros((96, 128), bool))}, 400, "target mask is empty"),
+        ({"mask_format": "jpeg"}, 422, "invalid request: mask_format"),
+        ({"support": {"image": "x", "parts": {}}}, 400, "the inline support has no parts"),
+    ],
+)
 def test_transfer_errors(client, change, status, message):
     target, _ = make_scene(6, seed=1)
     r = client.post("/v1/transfer", json={"support": "mug", "target": b64png(target), **change})
@@ -126,8 +143,9 @@ def test_transfer_errors(client, change, status, message):
 
 
 def test_request_size_limit(client):
-    r = client.post("/v1/transfer", content=b"{" + b" " * 2_100_000 + b"}",
-                    headers={"content-type": "application/json"})
+    r = client.post(
+        "/v1/transfer", content=b"{" + b" " * 2_100_000 + b"}", headers={"content-type": "application/json"}
+    )
     assert r.status_code == 413 and "over the limit of 2000000 bytes" in r.json()["error"]
     assert client.post("/v1/transfer", content=b"{]", headers={"content-type": "application/json"}).status_code == 422
     assert client.get("/v1/nothing").json() == {"error": "Not Found", "hint": None}
@@ -172,12 +190,16 @@ def test_slow_transfer_does_not_block_healthz(service, tiny_model, monkeypatch):
     def slow(*a, **k):
         time.sleep(3.0)
         return real(*a, **k)
+
     monkeypatch.setattr(tiny_model, "transfer", slow)
     target, _ = make_scene(6, seed=1)
     with running(app) as url:
         res = {}
-        t = threading.Thread(target=lambda: res.update(r=httpx.post(f"{url}/v1/transfer", timeout=60,
-                                                                    json={"support": "mug", "target": b64png(target)})))
+        t = threading.Thread(
+            target=lambda: res.update(
+                r=httpx.post(f"{url}/v1/transfer", timeout=60, json={"support": "mug", "target": b64png(target)})
+            )
+        )
         t.start()
         time.sleep(0.5)
         t0 = time.perf_counter()

@@ -26,12 +26,15 @@ def test_no_server_errors(make_service):
     assert {"POST /v1/transfer", "POST /v1/supports", "DELETE /v1/supports/{name}", "GET /healthz"} <= labels
     statuses: dict[str, set[int]] = {}
     for op, mode in [(op, mode) for op in operations for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE)]:
+
         @given(case=op.as_strategy(generation_mode=mode))
-        @settings(max_examples=20, deadline=None, derandomize=True, database=None,
-                  suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=20, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck)
+        )
         def run(case):  # run at once, below: the loop's op is the one meant
             response = case.call_and_validate(checks=[not_a_server_error])
             statuses.setdefault(op.label, set()).add(response.status_code)  # noqa: B023
+
         try:
             run()
         except Unsatisfiable:  # no negative case exists for operations with only string path parameters

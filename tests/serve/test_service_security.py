@@ -49,10 +49,21 @@ def asgi_call(app, method: str, path: str, headers=(), body: bytes = b"", query:
     async def send(msg: dict) -> None:
         sent.append(msg)
 
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method,
-             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": query, "root_path": "",
-             "headers": [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers],
-             "client": ("127.0.0.1", 50000), "server": ("127.0.0.1", 8765), "state": {}}
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "query_string": query,
+        "root_path": "",
+        "headers": [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in headers],
+        "client": ("127.0.0.1", 50000),
+        "server": ("127.0.0.1", 8765),
+        "state": {},
+    }
     anyio.run(app, scope, receive, send)
     status = next(m["status"] for m in sent if m["type"] == "http.response.start")
     data = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
@@ -62,15 +73,27 @@ def asgi_call(app, method: str, path: str, headers=(), body: bytes = b"", query:
 # --------------------------------------------------------------------------- 1. Host allow list
 
 
-@pytest.mark.parametrize("host", ["127.0.0.1", "127.0.0.1:8765", "localhost", "LocalHost:80", "[::1]",
-                                  "[::1]:8765", "::1"])
+@pytest.mark.parametrize(
+    "host", ["127.0.0.1", "127.0.0.1:8765", "localhost", "LocalHost:80", "[::1]", "[::1]:8765", "::1"]
+)
 def test_loopback_hosts_are_answered(service, host):
     status, body, _ = asgi_call(service[0], "GET", "/healthz", headers=[("host", host)])
     assert status == 200 and body["status"] == "ok"
 
 
-@pytest.mark.parametrize("host", ["evil.example", "evil.example:8765", "127.0.0.1.evil.example",
-                                  "localhost.evil.example:80", "[::2]:8765", "127.0.0.1:80x", "", "[::1"])
+@pytest.mark.parametrize(
+    "host",
+    [
+        "evil.example",
+        "evil.example:8765",
+        "127.0.0.1.evil.example",
+        "localhost.evil.example:80",
+        "[::2]:8765",
+        "127.0.0.1:80x",
+        "",
+        "[::1",
+    ],
+)
 def test_other_hosts_get_400_naming_the_fix(service, host):
     status, body, calls = asgi_call(service[0], "GET", "/v1/supports", headers=[("host", host)])
     assert status == 400 and set(body) == {"error", "hint"}, body
@@ -118,8 +141,12 @@ def test_real_server_refuses_a_rebinding_page(service):
         assert httpx.get(f"{url}/healthz", timeout=10).status_code == 200
         r = httpx.get(f"{url}/v1/supports", headers={"Host": "attacker.example:8765"}, timeout=10)
         assert r.status_code == 400 and "attacker.example" in r.json()["error"]
-        r = httpx.post(f"{url}/v1/supports", headers={"Host": "attacker.example"}, timeout=10,
-                       json={"name": "x", "image": "", "parts": {}})
+        r = httpx.post(
+            f"{url}/v1/supports",
+            headers={"Host": "attacker.example"},
+            timeout=10,
+            json={"name": "x", "image": "", "parts": {}},
+        )
         assert r.status_code == 400 and "Host header" in r.json()["error"]
     assert service[1].get("mug") and "x" not in service[1]
 
@@ -142,9 +169,22 @@ def serve_main(tmp_path, tiny_vit_file, monkeypatch):
     monkeypatch.delenv("AFFCORRS_TOKEN", raising=False)
 
     def run(*args: str):
-        rc = main(["serve", "--library", str(tmp_path / "lib"), "--backbone", TINY_VIT,
-                   "--weights", str(tiny_vit_file), "--config", str(cfg), *args])
+        rc = main(
+            [
+                "serve",
+                "--library",
+                str(tmp_path / "lib"),
+                "--backbone",
+                TINY_VIT,
+                "--weights",
+                str(tiny_vit_file),
+                "--config",
+                str(cfg),
+                *args,
+            ]
+        )
         return rc, (calls[-1] if calls else None)
+
     return run
 
 
@@ -152,8 +192,14 @@ def test_serve_allow_host_and_bound_host(serve_main):
     rc, call = serve_main("--allow-host", "myhost.lan", "--allow-host", "other.lan")
     assert rc == 0 and call["host"] == "127.0.0.1"
     app = call["app"]
-    for base, status in [("http://127.0.0.1:8765", 200), ("http://localhost:8765", 200), ("http://[::1]:8765", 200),
-                         ("http://myhost.lan:8765", 200), ("http://other.lan", 200), ("http://evil.lan:8765", 400)]:
+    for base, status in [
+        ("http://127.0.0.1:8765", 200),
+        ("http://localhost:8765", 200),
+        ("http://[::1]:8765", 200),
+        ("http://myhost.lan:8765", 200),
+        ("http://other.lan", 200),
+        ("http://evil.lan:8765", 400),
+    ]:
         with TestClient(app, base_url=base) as c:
             assert c.get("/healthz").status_code == status, base
     rc, call = serve_main("--host", "192.168.7.9", "--token", TOKEN)
@@ -195,9 +241,15 @@ def test_serve_refuses_a_weak_token(serve_main, capsys, token):
 def test_weak_tokens_raise_config_error(tmp_path, tiny_model):
     from affcorrs.serve.app import ServiceSettings, create_app
 
-    for bad, match in [("short", "shorter than 16"), ("x" * 15, "shorter than 16"), (" " * 16, "blank"),
-                       ("\t\n" * 10, "blank"), ("0123456789abcdef\n", "spaces, control"),
-                       ("0123456789abcdéf", "non-ASCII"), ("", "blank")]:
+    for bad, match in [
+        ("short", "shorter than 16"),
+        ("x" * 15, "shorter than 16"),
+        (" " * 16, "blank"),
+        ("\t\n" * 10, "blank"),
+        ("0123456789abcdef\n", "spaces, control"),
+        ("0123456789abcdéf", "non-ASCII"),
+        ("", "blank"),
+    ]:
         with pytest.raises(ConfigError, match=match):
             ServiceSettings(token=bad)
     assert ServiceSettings(token="x" * 16).token == "x" * 16
@@ -235,11 +287,14 @@ def test_post_and_delete_need_the_token(make_service):
     img, parts = make_scene(3)
     body = {"name": "mug2", "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}}
     with TestClient(app, base_url=LOCAL) as c:
-        for r in (c.post("/v1/supports", json=body), c.delete("/v1/supports/mug"),
-                  c.post("/v1/transfer", json={"support": "mug", "target": _target()}),
-                  c.post("/v1/supports", json=body, headers={"Authorization": "Bearer wrong-token-0123456789"}),
-                  c.delete("/v1/supports/mug", headers={"X-AffCorrs-Token": TOKEN[:-1]}),
-                  c.delete(f"/v1/supports/mug?token={TOKEN}")):
+        for r in (
+            c.post("/v1/supports", json=body),
+            c.delete("/v1/supports/mug"),
+            c.post("/v1/transfer", json={"support": "mug", "target": _target()}),
+            c.post("/v1/supports", json=body, headers={"Authorization": "Bearer wrong-token-0123456789"}),
+            c.delete("/v1/supports/mug", headers={"X-AffCorrs-Token": TOKEN[:-1]}),
+            c.delete(f"/v1/supports/mug?token={TOKEN}"),
+        ):
             assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer", r.text
         assert "mug" in lib and "mug2" not in lib
         assert c.post("/v1/supports", json=body, headers=AUTH).status_code == 201
@@ -253,8 +308,7 @@ def test_token_checked_before_the_body_is_read(make_service):
     body = json.dumps({"support": "mug", "target": "x"}).encode()
     host = ("host", "127.0.0.1")
     ctype = ("content-type", "application/json")
-    status, err, calls = asgi_call(app, "POST", "/v1/transfer", [host, ctype, ("content-length", str(len(body)))],
-                                   body)
+    status, err, calls = asgi_call(app, "POST", "/v1/transfer", [host, ctype, ("content-length", str(len(body)))], body)
     assert status == 401 and "token" in err["error"] and calls == 0
     # a body over max_request_bytes (2 MB here): refused for the token, not read for its size
     status, err, calls = asgi_call(app, "POST", "/v1/transfer", [host, ctype, ("content-length", "30000000")])
@@ -264,8 +318,9 @@ def test_token_checked_before_the_body_is_read(make_service):
     # with the token the body is read (and checked)
     status, err, calls = asgi_call(app, "POST", "/v1/transfer", [host, ctype, *AUTH.items()], body)
     assert status == 400 and "target image is not valid base64" in err["error"] and calls >= 1
-    status, err, _ = asgi_call(app, "POST", "/v1/transfer", [host, ctype, *AUTH.items(),
-                                                             ("content-length", "30000000")])
+    status, err, _ = asgi_call(
+        app, "POST", "/v1/transfer", [host, ctype, *AUTH.items(), ("content-length", "30000000")]
+    )
     assert status == 413
     with TestClient(app, base_url=LOCAL) as c:
         r = c.post("/v1/transfer", content=b"{" + b" " * 2_100_000 + b"}", headers={"content-type": "application/json"})
@@ -297,12 +352,14 @@ def test_access_log_never_shows_the_token(make_service):
             time.sleep(0.02)
         assert server.started
         url = f"http://127.0.0.1:{port}"
-        statuses = [httpx.get(f"{url}/?token={TOKEN}&lang=en", follow_redirects=True, timeout=10).status_code,
-                    # (the UI link: 303, then /?lang=en with the cookie) and, each without a cookie:
-                    httpx.get(f"{url}/v1/supports?token={TOKEN}", timeout=10).status_code,
-                    httpx.get(f"{url}/v1/supports?x=1&TOKEN={TOKEN}", timeout=10).status_code,
-                    httpx.get(f"{url}/v1/supports?%74oken={TOKEN}&y=2", timeout=10).status_code,
-                    httpx.get(f"{url}/healthz?affcorrs_token={TOKEN}", headers=AUTH, timeout=10).status_code]
+        statuses = [
+            httpx.get(f"{url}/?token={TOKEN}&lang=en", follow_redirects=True, timeout=10).status_code,
+            # (the UI link: 303, then /?lang=en with the cookie) and, each without a cookie:
+            httpx.get(f"{url}/v1/supports?token={TOKEN}", timeout=10).status_code,
+            httpx.get(f"{url}/v1/supports?x=1&TOKEN={TOKEN}", timeout=10).status_code,
+            httpx.get(f"{url}/v1/supports?%74oken={TOKEN}&y=2", timeout=10).status_code,
+            httpx.get(f"{url}/healthz?affcorrs_token={TOKEN}", headers=AUTH, timeout=10).status_code,
+        ]
         deadline = time.time() + 5
         while len(records) < 6 and time.time() < deadline:
             time.sleep(0.02)
@@ -325,8 +382,15 @@ def test_redaction_filter_on_records():
     assert redact_tokens("/a?x=token=1&Token=abc") == "/a?x=token=1&Token=[redacted]"
     assert redact_tokens('"GET /?tok%65n=abc HTTP/1.1" 303') == '"GET /?tok%65n=[redacted] HTTP/1.1" 303'
     assert redact_tokens("/v1/supports?mytoken=abc") == "/v1/supports?mytoken=abc"
-    rec = logging.LogRecord("uvicorn.access", logging.INFO, __file__, 1, '%s - "%s %s HTTP/%s" %d',
-                            ("127.0.0.1:5", "GET", "/?token=abc", "1.1", 303), None)
+    rec = logging.LogRecord(
+        "uvicorn.access",
+        logging.INFO,
+        __file__,
+        1,
+        '%s - "%s %s HTTP/%s" %d',
+        ("127.0.0.1:5", "GET", "/?token=abc", "1.1", 303),
+        None,
+    )
     assert RedactTokens().filter(rec) and "abc" not in rec.getMessage() and rec.args[4] == 303
 
 
@@ -342,8 +406,7 @@ def huge_png() -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-@pytest.mark.parametrize("where", ["target", "target_mask", "depth", "support image", "support part",
-                                   "library image"])
+@pytest.mark.parametrize("where", ["target", "target_mask", "depth", "support image", "support part", "library image"])
 def test_huge_image_is_too_large_not_unreadable(client, huge_png, where):
     img, parts = make_scene(0)
     body = {"support": "mug", "target": _target()}
@@ -373,16 +436,24 @@ def test_huge_image_is_too_large_not_unreadable(client, huge_png, where):
 # --------------------------------------------------------------------------- 4. RLE counts
 
 
-@pytest.mark.parametrize("counts,statuses", [([12288, 2**62, 2**62, 2**62, 2**62], (400,)),
-                                             ([10**30], (400, 422)),
-                                             ([-5, 12293], (400,)),
-                                             ([2**64, -(2**64) + 12288], (400, 422))])
+@pytest.mark.parametrize(
+    "counts,statuses",
+    [
+        ([12288, 2**62, 2**62, 2**62, 2**62], (400,)),
+        ([10**30], (400, 422)),
+        ([-5, 12293], (400,)),
+        ([2**64, -(2**64) + 12288], (400, 422)),
+    ],
+)
 @pytest.mark.parametrize("where", ["target mask", "part mask 'grasp'"])
 def test_hostile_rle_counts_are_400(client, counts, statuses, where):
     img, _ = make_scene(0)
     m = {"size": [96, 128], "counts": counts}
-    body = {"support": "mug", "target": _target(), "target_mask": m} if where == "target mask" else \
-        {"support": {"image": b64png(img), "parts": {"grasp": m}}, "target": _target()}
+    body = (
+        {"support": "mug", "target": _target(), "target_mask": m}
+        if where == "target mask"
+        else {"support": {"image": b64png(img), "parts": {"grasp": m}}, "target": _target()}
+    )
     r = client.post("/v1/transfer", json=body)
     assert r.status_code in statuses, r.text
     err = r.json()["error"]
@@ -400,18 +471,22 @@ def test_rle_decoded_under_the_services_pixel_limit(client, monkeypatch):
     def spy(m, *a, **k):
         seen.append(k.get("max_pixels", a[0] if a else None))
         return real(m, *a, **k)
+
     monkeypatch.setattr(rle, "decode", spy)
     mask = np.zeros((96, 128), bool)
     mask[20:80, 10:120] = True
-    r = client.post("/v1/transfer", json={"support": "mug", "target": _target(), "target_mask": rle.encode(mask),
-                                          "overlay": False})
+    r = client.post(
+        "/v1/transfer", json={"support": "mug", "target": _target(), "target_mask": rle.encode(mask), "overlay": False}
+    )
     assert r.status_code == 200, r.text
     assert seen == [200_000]
 
 
 def test_rle_size_list_is_not_echoed_whole(client):
-    r = client.post("/v1/transfer", json={"support": "mug", "target": _target(),
-                                          "target_mask": {"size": [1] * 10_000, "counts": [1]}})
+    r = client.post(
+        "/v1/transfer",
+        json={"support": "mug", "target": _target(), "target_mask": {"size": [1] * 10_000, "counts": [1]}},
+    )
     assert r.status_code == 400 and "a list of 10000 numbers" in r.json()["error"]
     assert len(r.json()["error"]) < 200
 
@@ -433,7 +508,9 @@ def test_empty_foreground_hint_names_the_api_field(client):
 @pytest.mark.parametrize("name", ["evil\n", "mug\n", "../x", "/abs", "a/b", "", "x" * 65, ".hidden", "é"])
 def test_bad_support_names_are_400(client, service, name):
     img, parts = make_scene(0)
-    r = client.post("/v1/supports", json={"name": name, "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}})
+    r = client.post(
+        "/v1/supports", json={"name": name, "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}}
+    )
     assert r.status_code == 400 and "support name" in r.json()["error"], r.text
     assert [e.name for e in service[1].entries()] == ["mug"]
 
@@ -443,6 +520,8 @@ def test_bad_part_names_are_400(client, part):
     img, parts = make_scene(0)
     r = client.post("/v1/supports", json={"name": "ok", "image": b64png(img), "parts": {part: b64png(parts["grasp"])}})
     assert r.status_code == 400 and "part name" in r.json()["error"], r.text
-    r = client.post("/v1/transfer", json={"support": {"image": b64png(img), "parts": {part: b64png(parts["grasp"])}},
-                                          "target": _target()})
+    r = client.post(
+        "/v1/transfer",
+        json={"support": {"image": b64png(img), "parts": {part: b64png(parts["grasp"])}}, "target": _target()},
+    )
     assert r.status_code == 400 and "part name" in r.json()["error"], r.text

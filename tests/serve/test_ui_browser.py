@@ -18,12 +18,23 @@ from helpers.library import write_pngs
 from helpers.server import running, unpng
 
 CHROMIUM = Path("/usr/bin/chromium")
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync"]
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.needs(CHROMIUM.exists(), "needs Debian's chromium at /usr/bin/chromium "
-                                                                "(apt-get install chromium; .ci/run installs it)")]
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.needs(
+        CHROMIUM.exists(),
+        "needs Debian's chromium at /usr/bin/chromium (apt-get install chromium; .ci/run installs it)",
+    ),
+]
 
 
 def test_paint_save_transfer_in_browser(service, tmp_path):
@@ -81,9 +92,11 @@ def test_paint_save_transfer_in_browser(service, tmp_path):
         heat = page.get_attribute(".result-heatmap", "src")
         mask_link = page.get_attribute(".download-mask", "href")
         browser.close()
-        api = httpx.post(url + "/v1/transfer", timeout=60, json={
-            "support": "cup", "target": base64.b64encode(files["target"].read_bytes()).decode(),
-            "scores": True}).json()
+        api = httpx.post(
+            url + "/v1/transfer",
+            timeout=60,
+            json={"support": "cup", "target": base64.b64encode(files["target"].read_bytes()).decode(), "scores": True},
+        ).json()
     assert errors == []
     assert all(r.startswith(url) or r.startswith("data:") or r.startswith("blob:") for r in requests), requests
     assert np.array_equal(unpng(shown), unpng(api["overlay_png"]))

@@ -86,8 +86,18 @@ def test_contain_beside_the_mug_misses():
 
 
 def test_table_md_has_the_papers_rows_and_ours(tmp_path):
-    s = {"skill": "grasp", "setting": "single", "method": "oracle", "backbone": None, "seed": 0, "trials": 10,
-         "successes": 9, "rate": 0.9, "wilson95": [0.596, 0.982], "failure_modes": {"x": 1}}
+    s = {
+        "skill": "grasp",
+        "setting": "single",
+        "method": "oracle",
+        "backbone": None,
+        "seed": 0,
+        "trials": 10,
+        "successes": 9,
+        "rate": 0.9,
+        "wilson95": [0.596, 0.982],
+        "failure_modes": {"x": 1},
+    }
     text = write_table(tmp_path, [s], 60.0)
     assert "| paper: AffCorrs (real Franka, 10 trials) | 1.0 | 0.7 | 1.0 | 0.8 |" in text
     assert "| sim: oracle (ground-truth part masks), seed 0, 10 trials | 0.90 (9/10) [0.60, 0.98] | - | - | - |" in text
@@ -111,9 +121,13 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
 
     for rule in OBJECT_RULES:
         assert parse_object_rule(ap.parse_args(run + ["--object-rule", rule]).object_rule) == {
-            "object_rule": rule, "rule_by_skill": ()}
-    assert parse_object_rule("shape,contain=shape+buddies") == {"object_rule": "shape",
-                                                                "rule_by_skill": (("contain", "shape+buddies"),)}
+            "object_rule": rule,
+            "rule_by_skill": (),
+        }
+    assert parse_object_rule("shape,contain=shape+buddies") == {
+        "object_rule": "shape",
+        "rule_by_skill": (("contain", "shape+buddies"),),
+    }
     assert parse_object_rule("contain=buddies") == {"object_rule": "shape", "rule_by_skill": (("contain", "buddies"),)}
     for bad in ("votes", "contain=votes", "shape,buddies", "=shape"):
         with pytest.raises(InputError, match="--object-rule"):
@@ -123,12 +137,26 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
         assert ctx.scene_config.rule_for("contain") == "shape+buddies" and ctx.scene_config.rule_for("grasp") == "shape"
     finally:
         ctx.close()
-    s = {"skill": "grasp", "setting": "multiple", "method": "affcorrs", "backbone": "vgg16_hed", "seed": 1,
-         "trials": 10, "successes": 9, "rate": 0.9, "wilson95": [0.596, 0.982], "failure_modes": {}}
+    s = {
+        "skill": "grasp",
+        "setting": "multiple",
+        "method": "affcorrs",
+        "backbone": "vgg16_hed",
+        "seed": 1,
+        "trials": 10,
+        "successes": 9,
+        "rate": 0.9,
+        "wilson95": [0.596, 0.982],
+        "failure_modes": {},
+    }
     text = write_table(tmp_path, [s], 1.0, provenance={"scene_config": {"object_rule": "shape"}})
     assert "| sim: AffCorrs (vgg16_hed, weights: -, object rule shape), seed 1, 10 trials | - | 0.90 (9/10)" in text
-    text = write_table(tmp_path, [s], 1.0, provenance={"scene_config": {"object_rule": "shape", "rule_by_skill": [
-        ["contain", "shape+buddies"]]}})
+    text = write_table(
+        tmp_path,
+        [s],
+        1.0,
+        provenance={"scene_config": {"object_rule": "shape", "rule_by_skill": [["contain", "shape+buddies"]]}},
+    )
     assert "(vgg16_hed, weights: -, object rule contain: shape+buddies, else shape), seed 1" in text
 
 
@@ -157,8 +185,10 @@ def test_contacts_with_a_distractor_fail_the_trial():
 
     clean = SimpleNamespace(robot_contacts={1}, ball_contacts=set())
     assert verdict({1}, {3}, {1}, {1}, clean) == (True, [])
-    for mon in (SimpleNamespace(robot_contacts={1, 3}, ball_contacts=set()),
-                SimpleNamespace(robot_contacts=set(), ball_contacts={3})):
+    for mon in (
+        SimpleNamespace(robot_contacts={1, 3}, ball_contacts=set()),
+        SimpleNamespace(robot_contacts=set(), ball_contacts={3}),
+    ):
         assert verdict({1}, {3}, {1}, {1}, mon) == (False, ["object 3 (distractor) touched"])
 
 
@@ -170,9 +200,11 @@ def test_monitor_records_robot_and_ball_contacts():
 
     cid = p.connect(p.DIRECT)
     try:
+
         def box(x):
             shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.05] * 3, physicsClientId=cid)
             return p.createMultiBody(1.0, shape, basePosition=[x, 0, 0.5], physicsClientId=cid)
+
         robot, obj, ball, far = box(0.0), box(0.09), box(0.18), box(2.0)
         p.setGravity(0, 0, 0, physicsClientId=cid)
         mon = _Monitor(p, cid, robot, [obj, far])

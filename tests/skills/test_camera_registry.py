@@ -18,8 +18,10 @@ def test_camera_json_and_yaml_roundtrip(tmp_path):
     pj = tmp_path / "cam.json"
     pj.write_text(json.dumps(cam.to_dict()))
     py = tmp_path / "cam.yaml"
-    py.write_text("fx: 525\nfy: 526\ncx: 319.5\ncy: 239.5\ndepth_scale: 0.001\npose:\n"
-                  + "".join(f"  - [{', '.join(repr(float(v)) for v in row)}]\n" for row in T))
+    py.write_text(
+        "fx: 525\nfy: 526\ncx: 319.5\ncy: 239.5\ndepth_scale: 0.001\npose:\n"
+        + "".join(f"  - [{', '.join(repr(float(v)) for v in row)}]\n" for row in T)
+    )
     for p in (pj, py):
         c = load_camera(p)
         assert (c.fx, c.fy, c.cx, c.cy, c.depth_scale) == (525, 526, 319.5, 239.5, 0.001)
@@ -30,17 +32,23 @@ def test_camera_json_and_yaml_roundtrip(tmp_path):
     assert np.allclose(cam.to_world(cam.backproject(uv[:, 0], uv[:, 1], z)), pts)
 
 
-@pytest.mark.parametrize("text,match", [
-    ('{"fx": 525, "fy": 525, "cx": 1}', "missing"),
-    ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "focal": 3}', "unknown"),
-    ('{"fx": -5, "fy": 525, "cx": 1, "cy": 1}', "fx must be > 0"),
-    ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "depth_scale": 0}', "depth_scale must be > 0"),
-    ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "pose": [[1, 0], [0, 1]]}', "4 x 4"),
-    ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "pose": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}', "not a rotation"),
-    ('{"fx": 525, "fy": "a", "cx": 1, "cy": 1}', "finite number"),
-    ('{"fx": 525,', "not valid JSON"),
-    ('[1, 2]', "expected a mapping"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ('{"fx": 525, "fy": 525, "cx": 1}', "missing"),
+        ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "focal": 3}', "unknown"),
+        ('{"fx": -5, "fy": 525, "cx": 1, "cy": 1}', "fx must be > 0"),
+        ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "depth_scale": 0}', "depth_scale must be > 0"),
+        ('{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "pose": [[1, 0], [0, 1]]}', "4 x 4"),
+        (
+            '{"fx": 525, "fy": 525, "cx": 1, "cy": 1, "pose": [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}',
+            "not a rotation",
+        ),
+        ('{"fx": 525, "fy": "a", "cx": 1, "cy": 1}', "finite number"),
+        ('{"fx": 525,', "not valid JSON"),
+        ("[1, 2]", "expected a mapping"),
+    ],
+)
 def test_bad_camera_files(tmp_path, text, match):
     p = tmp_path / "cam.json"
     p.write_text(text)
@@ -67,8 +75,11 @@ def test_depth_png_uses_depth_scale(tmp_path):
 
 
 def test_bindings_and_registry():
-    assert bind(["grasp", "wrap_grasp", "contain", "cut"]) == {"grasp": "grasp", "wrap_grasp": "grasp",
-                                                              "contain": "contain"}
+    assert bind(["grasp", "wrap_grasp", "contain", "cut"]) == {
+        "grasp": "grasp",
+        "wrap_grasp": "grasp",
+        "contain": "contain",
+    }
     assert bind(["grasp", "opening"], {"opening": "contain", "grasp": "none"}) == {"opening": "contain"}
     with pytest.raises(SkillError, match="unknown skill 'poke'"):
         bind(["grasp"], {"grasp": "poke"})

@@ -37,26 +37,51 @@ def files(tmp_path):
 
 def _args(p, out, **over):
     a = {"--depth": p["depth"], "--camera": p["cam"], **over}
-    argv = ["skill", str(p["img"]), str(p["img"]), "--part", f"grasp={p['mask']}", "--out", str(out),
-            "--backbone", "dino_vits8", "--weights", "random", "--config", str(p["cfg"])]
+    argv = [
+        "skill",
+        str(p["img"]),
+        str(p["img"]),
+        "--part",
+        f"grasp={p['mask']}",
+        "--out",
+        str(out),
+        "--backbone",
+        "dino_vits8",
+        "--weights",
+        "random",
+        "--config",
+        str(p["cfg"]),
+    ]
     for k, v in a.items():
         argv += [k, str(v)]
     return argv
 
 
-@pytest.mark.parametrize("bad,match", [
-    ({"--depth": "missing.png"}, "not found"),
-    ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
-    ({"--camera": "badcam"}, "unknown key"),
-    ({"--skill": "grasp=poke"}, "unknown skill"),
-    ({"--object-rule": "contain=votes"}, "--object-rule: 'contain=votes' is not RULE or SKILL=RULE"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        ({"--depth": "missing.png"}, "not found"),
+        ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
+        ({"--camera": "badcam"}, "unknown key"),
+        ({"--skill": "grasp=poke"}, "unknown skill"),
+        ({"--object-rule": "contain=votes"}, "--object-rule: 'contain=votes' is not RULE or SKILL=RULE"),
+    ],
+)
 def test_bad_inputs_exit_2_and_write_nothing(files, tmp_path, capsys, bad, match):
     (tmp_path / "badcam.json").write_text('{"fx": 1, "fy": 1, "cx": 0, "cy": 0, "k1": 0}')
     over = {}
     for k, v in bad.items():
-        over[k] = files[v] if v in files else (tmp_path / "badcam.json" if v == "badcam" else tmp_path / v if
-                                                k not in ("--skill", "--object-rule") else v)
+        over[k] = (
+            files[v]
+            if v in files
+            else (
+                tmp_path / "badcam.json"
+                if v == "badcam"
+                else tmp_path / v
+                if k not in ("--skill", "--object-rule")
+                else v
+            )
+        )
     out = tmp_path / "out"
     assert main(_args(files, out, **over)) == 2
     err = capsys.readouterr().err
@@ -77,8 +102,9 @@ def test_skill_run_writes_outputs(files, tmp_path):
         if o["accepted"]:
             s = o["parts"]["grasp"]["skill_output"] or {}
             assert (s.get("skill") == "grasp") != bool(o["parts"]["grasp"]["skill_error"])
-    assert info["order"] == [o["id"] for o in sorted((o for o in info["objects"] if o["accepted"]),
-                                                     key=lambda o: o["order"])]
+    assert info["order"] == [
+        o["id"] for o in sorted((o for o in info["objects"] if o["accepted"]), key=lambda o: o["order"])
+    ]
     img = np.asarray(Image.open(out / "skills.png"))
     assert img.shape == (120, 160, 3)
     inst = np.asarray(Image.open(out / "instances.png"))

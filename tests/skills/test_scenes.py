@@ -26,10 +26,16 @@ from helpers.synth import look_at, render_box
 
 def _scene():
     cam = Camera(500, 500, 159.5, 119.5, 1.0, look_at(0.6, 30.0))
-    boxes = [((-0.12, 0.0), 0.3, (0.10, 0.03, 0.03)),   # tall handle ...
-             ((-0.12 + 0.09 * np.cos(0.3), 0.09 * np.sin(0.3)), 0.3, (0.08, 0.03, 0.002)),  # ... with a flat blade in line with it
-             ((0.07, 0.0), 1.2, (0.06, 0.06, 0.08)),     # a tall block
-             ((0.17, 0.0), 1.2, (0.04, 0.04, 0.02))]     # a low block
+    boxes = [
+        ((-0.12, 0.0), 0.3, (0.10, 0.03, 0.03)),  # tall handle ...
+        (
+            (-0.12 + 0.09 * np.cos(0.3), 0.09 * np.sin(0.3)),
+            0.3,
+            (0.08, 0.03, 0.002),
+        ),  # ... with a flat blade in line with it
+        ((0.07, 0.0), 1.2, (0.06, 0.06, 0.08)),  # a tall block
+        ((0.17, 0.0), 1.2, (0.04, 0.04, 0.02)),
+    ]  # a low block
     ds = []
     for c, yaw, size in boxes:
         d, m, _ = render_box(cam, 240, 320, centre=c, yaw=yaw, size=size)
@@ -105,12 +111,12 @@ def _unit(*v):
 def test_buddy_shares_count_closed_cycles_and_instances_compete():
     R = np.stack([_unit(1, 0, 0), _unit(0, 1, 0), _unit(0, 0, 1)])
     query = np.array([True, True, False])
-    A = _unit(1, 0, 0)[None]            # e1 exactly: support patch 0 goes here and comes back to the part
-    B = _unit(0, 1, 0.1)[None]          # near e2: patch 1 goes here, its nearest support patch is e2 (part)
+    A = _unit(1, 0, 0)[None]  # e1 exactly: support patch 0 goes here and comes back to the part
+    B = _unit(0, 1, 0.1)[None]  # near e2: patch 1 goes here, its nearest support patch is e2 (part)
     assert buddy_shares(R, query, [A, B]) == ([0.5, 0.5], [1, 1])
-    C = _unit(0, 1, 0)[None]            # e2 exactly: takes patch 1 from B
+    C = _unit(0, 1, 0)[None]  # e2 exactly: takes patch 1 from B
     assert buddy_shares(R, query, [A, B, C]) == ([0.5, 0.0, 0.5], [1, 0, 1])
-    D = _unit(0, 0.6, 0.8)[None]        # patch 1's nearest, but D's nearest support patch is e3 (not the part)
+    D = _unit(0, 0.6, 0.8)[None]  # patch 1's nearest, but D's nearest support patch is e3 (not the part)
     assert buddy_shares(R, query, [A, D]) == ([0.5, 0.0], [1, 0])
     assert buddy_shares(R, query, [np.concatenate([A, B])]) == ([1.0], [2])  # one instance with both patches
     assert buddy_shares(R, np.zeros(3, bool), [A, B]) == ([0.0, 0.0], [0, 0])
@@ -153,31 +159,52 @@ def test_object_decision_rules():
 
 def test_grasp_acts_on_the_standing_pixels_of_its_region():
     height = np.zeros((20, 30))
-    height[5:15, 0:10] = 0.02                     # a handle standing 2 cm above the table
+    height[5:15, 0:10] = 0.02  # a handle standing 2 cm above the table
     plane = SupportPlane(height, np.ones((20, 30), bool), 0.004)
     region = np.zeros((20, 30), bool)
-    region[5:15, 0:25] = True                     # the handle and a flat blade beside it
-    cfg = SceneConfig(min_instance_px=150)        # at least 150 / 4 standing pixels
+    region[5:15, 0:25] = True  # the handle and a flat blade beside it
+    cfg = SceneConfig(min_instance_px=150)  # at least 150 / 4 standing pixels
     assert (skill_region("grasp", region, plane, cfg) == (region & (height > 0))).all()
     assert skill_region("grasp", region, plane, cfg).sum() == 100
     assert skill_region("contain", region, plane, cfg) is region
     assert skill_region("grasp", region, None, cfg) is region
     assert skill_region("grasp", region, plane, SceneConfig(min_instance_px=150, grasp_standing=False)) is region
     few = np.zeros((20, 30), bool)
-    few[5:7, 8:25] = True                         # 4 standing pixels of 34: a flat object, the whole region
+    few[5:7, 8:25] = True  # 4 standing pixels of 34: a flat object, the whole region
     assert skill_region("grasp", few, plane, cfg) is few
 
 
 def test_object_result_records_the_decision_quantities():
     m = np.zeros((4, 4), bool)
     m[1:3, 1:3] = True
-    pm = PartMatch(m, np.zeros((4, 4), np.float32), 0.1, 0.0625, True, None, "grasp", full_best_score=0.3,
-                   full_pixels=4, likely_match=True, elongation=1.0, support_elongation=3.7, shape_ratio=3.7,
-                   buddy_share=0.25, buddies=7, skill_pixels=3)
+    pm = PartMatch(
+        m,
+        np.zeros((4, 4), np.float32),
+        0.1,
+        0.0625,
+        True,
+        None,
+        "grasp",
+        full_best_score=0.3,
+        full_pixels=4,
+        likely_match=True,
+        elongation=1.0,
+        support_elongation=3.7,
+        shape_ratio=3.7,
+        buddy_share=0.25,
+        buddies=7,
+        skill_pixels=3,
+    )
     d = ObjectResult(Instance(0, m, (1, 1, 3, 3), 0.02, "depth"), {"grasp": pm}, True, None, 1).to_dict()
     g = d["parts"]["grasp"]
     assert (g["likely_match"], g["elongation"], g["support_elongation"], g["shape_ratio"]) == (True, 1.0, 3.7, 3.7)
-    assert (g["buddy_share"], g["buddies"], g["skill_pixels"], g["full_model_pixels"], g["pixels"]) == (0.25, 7, 3, 4, 4)
+    assert (g["buddy_share"], g["buddies"], g["skill_pixels"], g["full_model_pixels"], g["pixels"]) == (
+        0.25,
+        7,
+        3,
+        4,
+        4,
+    )
 
 
 # --------------------------------------------------------------------------- UMD_i composites

@@ -13,17 +13,32 @@ from __future__ import annotations
 from .base import Backbone, BackboneOutput, BackboneSpec, PatchGrid
 from .calibration import Calibration
 from .registry import (
-                       AUTO,
-                       OFFLINE_DEFAULT,
-                       PAPER_BACKBONE,
-                       REGISTRY,
-                       available,
-                       check_layers,
-                       create,
-                       get_spec,
-                       register,
-                       resolve_auto,
+    AUTO,
+    OFFLINE_DEFAULT,
+    PAPER_BACKBONE,
+    REGISTRY,
+    available,
+    check_layers,
+    create,
+    get_spec,
+    register,
+    resolve_auto,
 )
 
-__all__ = ["AUTO", "Backbone", "BackboneOutput", "BackboneSpec", "Calibration", "OFFLINE_DEFAULT", "PAPER_BACKBONE",
-           "PatchGrid", "REGISTRY", "available", "check_layers", "create", "get_spec", "register", "resolve_auto"]
+__all__ = [
+    "AUTO",
+    "Backbone",
+    "BackboneOutput",
+    "BackboneSpec",
+    "Calibration",
+    "OFFLINE_DEFAULT",
+    "PAPER_BACKBONE",
+    "PatchGrid",
+    "REGISTRY",
+    "available",
+    "check_layers",
+    "create",
+    "get_spec",
+    "register",
+    "resolve_auto",
+]

@@ -39,8 +39,7 @@ class PatchGrid:
         """Grid for an ``height x width`` input (the convention above)."""
         if height < patch or width < patch:
             raise ValueError(f"image {height}x{width} is smaller than one patch ({patch})")
-        return PatchGrid(1 + (height - patch) // stride, 1 + (width - patch) // stride,
-                         patch, stride, (height, width))
+        return PatchGrid(1 + (height - patch) // stride, 1 + (width - patch) // stride, patch, stride, (height, width))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -89,8 +88,7 @@ class Backbone(Protocol):
     patch_size: int
     stride: int
 
-    def extract(self, image: torch.Tensor, layers: tuple[int, ...], facet: str,
-                saliency: bool) -> BackboneOutput: ...
+    def extract(self, image: torch.Tensor, layers: tuple[int, ...], facet: str, saliency: bool) -> BackboneOutput: ...
 
 
 @dataclass(frozen=True)

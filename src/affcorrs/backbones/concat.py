@@ -58,13 +58,19 @@ class ConcatBackbone(torch.nn.Module):
         self.patch_size, self.stride = vit.patch_size, vit.stride
         a, b = vgg.weights, vit.weights
         sha = hashlib.sha256(f"{a.sha256}:{b.sha256}".encode()).hexdigest() if a.sha256 and b.sha256 else None
-        self.weights = WeightsInfo(f"{a.source}+{b.source}", f"{a.path} + {b.path}", sha,
-                                   a.pretrained and b.pretrained,
-                                   converted_path=b.converted_path, converted_sha256=b.converted_sha256)
+        self.weights = WeightsInfo(
+            f"{a.source}+{b.source}",
+            f"{a.path} + {b.path}",
+            sha,
+            a.pretrained and b.pretrained,
+            converted_path=b.converted_path,
+            converted_sha256=b.converted_sha256,
+        )
         self.parts = {"vgg": a, "vit": b}
 
-    def extract(self, image: torch.Tensor, layers: tuple[int, ...], facet: str = FACET,
-                saliency: bool = False) -> BackboneOutput:
+    def extract(
+        self, image: torch.Tensor, layers: tuple[int, ...], facet: str = FACET, saliency: bool = False
+    ) -> BackboneOutput:
         """The requested maps of ``(3, H, W)`` ``image`` on the ViT's grid.
 
         Raises:
@@ -82,14 +88,17 @@ class ConcatBackbone(torch.nn.Module):
         # the ViT's grid is the output grid, even when no ViT map is asked for
         vit_out = self.vit.extract(image, layers=vit_layers or (11,), facet="key", saliency=False)
         grid = vit_out.grid
-        vgg_out = self.vgg.extract(image, layers=vgg_layers, facet="hypercolumn", saliency=False) if vgg_layers else None
+        vgg_out = (
+            self.vgg.extract(image, layers=vgg_layers, facet="hypercolumn", saliency=False) if vgg_layers else None
+        )
         maps = {}
         for l in layers:
             part, sub = MAPS[l]
             maps[l] = vit_out.maps[sub] if part == "vit" else resample_to_grid(vgg_out.maps[sub], vgg_out.grid, grid)
         return BackboneOutput(grid, maps, None)
 
-    def extract_batch(self, images: torch.Tensor, layers: tuple[int, ...], facet: str = FACET,
-                      saliency: bool = False) -> list[BackboneOutput]:
+    def extract_batch(
+        self, images: torch.Tensor, layers: tuple[int, ...], facet: str = FACET, saliency: bool = False
+    ) -> list[BackboneOutput]:
         """:meth:`extract` of each of ``(B, 3, H, W)`` images."""
         return [self.extract(im, layers, facet, saliency) for im in images]

@@ -34,8 +34,9 @@ ARCHS: dict[str, dict[str, Any]] = {
     "vit_base_patch8_224": dict(patch_size=8, embed_dim=768, depth=12, num_heads=12),
     "vit_base_patch16_224": dict(patch_size=16, embed_dim=768, depth=12, num_heads=12),
     "vit_small_patch14_dinov2": dict(patch_size=14, embed_dim=384, depth=12, num_heads=6, init_values=1e-5),
-    "vit_small_patch14_reg4_dinov2": dict(patch_size=14, embed_dim=384, depth=12, num_heads=6, init_values=1e-5,
-                                          reg_tokens=4, no_embed_class=True),
+    "vit_small_patch14_reg4_dinov2": dict(
+        patch_size=14, embed_dim=384, depth=12, num_heads=6, init_values=1e-5, reg_tokens=4, no_embed_class=True
+    ),
 }
 LN_EPS = 1e-6
 
@@ -143,8 +144,17 @@ class VisionTransformer(nn.Module):
         no_embed_class: the position embedding covers the patches only (DINOv2 with registers).
     """
 
-    def __init__(self, patch_size: int, embed_dim: int, depth: int, num_heads: int, img_size: int = 224,
-                 init_values: float | None = None, reg_tokens: int = 0, no_embed_class: bool = False) -> None:
+    def __init__(
+        self,
+        patch_size: int,
+        embed_dim: int,
+        depth: int,
+        num_heads: int,
+        img_size: int = 224,
+        init_values: float | None = None,
+        reg_tokens: int = 0,
+        no_embed_class: bool = False,
+    ) -> None:
         super().__init__()
         self.embed_dim, self.num_heads = embed_dim, num_heads
         self.num_prefix_tokens = 1 + reg_tokens
@@ -259,7 +269,8 @@ def convert_checkpoint(sd: dict[str, torch.Tensor], model: VisionTransformer) ->
         n = pe.shape[1] - model.pos_prefix
         side = math.isqrt(max(n, 0))
         if side * side != n:
-            raise ValueError(f"pos_embed of {pe.shape[1]} rows is not {model.pos_prefix} prefix row(s) "
-                             f"and a square grid")
+            raise ValueError(
+                f"pos_embed of {pe.shape[1]} rows is not {model.pos_prefix} prefix row(s) and a square grid"
+            )
         out["pos_embed"] = resample_pos_embed(pe, (side, side), model.patch_embed.grid_size, model.pos_prefix)
     return out

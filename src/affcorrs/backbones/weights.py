@@ -29,6 +29,7 @@ def cache_root() -> Path:
     (converted weights under ``weights/``, held-out calibration folds under ``loco/``)."""
     return Path(os.environ.get(CACHE_ENV) or os.path.join(os.path.expanduser("~"), ".cache", "affcorrs"))
 
+
 log = logging.getLogger(__name__)
 
 ENV_WEIGHTS = "AFFCORRS_WEIGHTS"
@@ -102,23 +103,25 @@ def load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """
     p = Path(path)
     if not p.is_file():
-        raise WeightsError(f"weights file {p} does not exist",
-                           "check the path given to --weights / $AFFCORRS_WEIGHTS")
+        raise WeightsError(f"weights file {p} does not exist", "check the path given to --weights / $AFFCORRS_WEIGHTS")
     try:
         if p.suffix == ".safetensors":
             sd = load_file(str(p))
         else:
             sd = torch.load(str(p), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - report any reader failure as the user's file
-        raise WeightsError(f"weights file {p} cannot be read safely: {str(exc).splitlines()[0][:300]}",
-                           "pass a plain state dict saved with torch.save(model.state_dict()) "
-                           "or a .safetensors file") from None
+        raise WeightsError(
+            f"weights file {p} cannot be read safely: {str(exc).splitlines()[0][:300]}",
+            "pass a plain state dict saved with torch.save(model.state_dict()) or a .safetensors file",
+        ) from None
     for key in ("teacher", "state_dict", "model"):
         if isinstance(sd, dict) and key in sd and isinstance(sd[key], dict):
             sd = sd[key]
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise WeightsError(f"weights file {p} does not hold a state dict of tensors",
-                           "save it with torch.save(model.state_dict(), path)")
+        raise WeightsError(
+            f"weights file {p} does not hold a state dict of tensors",
+            "save it with torch.save(model.state_dict(), path)",
+        )
     return dict(sd)
 
 

@@ -40,23 +40,33 @@ def part_pair(flag: str, what: str) -> Callable[[str], tuple[str, str]]:
 
 def add_backbone_arg(p: argparse.ArgumentParser) -> None:
     """``--backbone NAME|auto`` (default ``auto``: :func:`affcorrs.backbones.resolve_auto`)."""
-    p.add_argument("--backbone", default="auto",
-                   help="backbone registry name (`affcorrs backbones` lists them); default auto: dino_vits8 (the "
-                        "paper's) when its weights can be had (--weights, $AFFCORRS_WEIGHTS, the hub cache, a "
-                        "reachable hub), else the offline backbone docs/backbones.md recommends")
+    p.add_argument(
+        "--backbone",
+        default="auto",
+        help="backbone registry name (`affcorrs backbones` lists them); default auto: dino_vits8 (the "
+        "paper's) when its weights can be had (--weights, $AFFCORRS_WEIGHTS, the hub cache, a "
+        "reachable hub), else the offline backbone docs/backbones.md recommends",
+    )
 
 
-def add_model_args(p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True,
-                   weights_help: str | None = None) -> None:
+def add_model_args(
+    p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True, weights_help: str | None = None
+) -> None:
     """The model options every model-loading command shares: ``--backbone`` (unless the command
     has its own default), ``--weights``, ``--config``, ``--device`` and ``--no-crf``
     (:func:`config_from_args` folds the last two into the config)."""
     if backbone:
         add_backbone_arg(p)
-    p.add_argument("--weights", metavar="FILE",
-                   help=weights_help or "local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
-                                        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source")
-    p.add_argument("--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)")
+    p.add_argument(
+        "--weights",
+        metavar="FILE",
+        help=weights_help
+        or "local weights file (.pth official DINO/DINOv2 layout, timm state dict or "
+        ".safetensors); default $AFFCORRS_WEIGHTS, else the backbone's own source",
+    )
+    p.add_argument(
+        "--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)"
+    )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     if crf:
         p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
@@ -100,14 +110,17 @@ def parse_object_rule(text: str) -> dict:
     for item in (t.strip() for t in str(text).split(",")):
         skill, _, rule = item.rpartition("=")
         if rule not in OBJECT_RULES or (skill == "" and "=" in item):
-            raise InputError(f"--object-rule: {item!r} is not RULE or SKILL=RULE with a known rule",
-                             f"the rules are {list(OBJECT_RULES)}, e.g. --object-rule shape,contain=shape+buddies")
+            raise InputError(
+                f"--object-rule: {item!r} is not RULE or SKILL=RULE with a known rule",
+                f"the rules are {list(OBJECT_RULES)}, e.g. --object-rule shape,contain=shape+buddies",
+            )
         if skill:
             by.append((skill, rule))
         else:
             bare += 1
             default = rule
     if bare > 1:
-        raise InputError(f"--object-rule: {text!r} names more than one rule for every part",
-                         "give one RULE, then SKILL=RULE entries")
+        raise InputError(
+            f"--object-rule: {text!r} names more than one rule for every part", "give one RULE, then SKILL=RULE entries"
+        )
     return {"object_rule": default, "rule_by_skill": tuple(by)}

@@ -20,44 +20,80 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     from ..eval.methods import METHODS
     from ..eval.settings import CALIBRATIONS, TARGET_MASKS
 
-    e = sub.add_parser("eval", help="run a benchmark (UMD_i)",
-                       description="Evaluate on a benchmark. `affcorrs eval umdi --help` for the UMD_i options.")
+    e = sub.add_parser(
+        "eval",
+        help="run a benchmark (UMD_i)",
+        description="Evaluate on a benchmark. `affcorrs eval umdi --help` for the UMD_i options.",
+    )
     esub = e.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     e.set_defaults(func=lambda args: (e.print_help(), 2)[1])
 
     u = esub.add_parser(
-        "umdi", help="UMD_i one-shot affordance transfer (paper Section 4.1)",
+        "umdi",
+        help="UMD_i one-shot affordance transfer (paper Section 4.1)",
         description="Transfer each support object's ground-truth affordance part to every target of the "
-                    "split and score it (IoU, weighted F-beta). Writes pairs.csv (row by row), summary.json, "
-                    "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
-                    "--out resumes (settings must match).")
+        "split and score it (IoU, weighted F-beta). Writes pairs.csv (row by row), summary.json, "
+        "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
+        "--out resumes (settings must match).",
+    )
     u.add_argument("--split", required=True, choices=SPLITS, help="intra-class or inter-class pairs")
-    add_model_args(u, weights_help="weights file, or `random` (explicit random init: numbers say nothing about "
-                                   "accuracy); default $AFFCORRS_WEIGHTS, else the backbone's own source")
-    u.add_argument("--target-mask", choices=TARGET_MASKS, default="saliency",
-                   help="target foreground: the backbone's own (saliency; depth/image fallback for backbones "
-                        "without saliency) or the dataset object mask (default saliency)")
-    u.add_argument("--calibration", choices=CALIBRATIONS, default="registry",
-                   help="a calibrated backbone's constants: registry (default: the stored values, fitted on all "
-                        "of UMD_i, so in-sample figures) or loco (refitted on the backbone's calibration grid for "
-                        "each target class without the pairs that involve it: held-out figures; the fit is "
-                        "cached under $AFFCORRS_CACHE/loco)")
-    u.add_argument("--no-depth", action="store_true",
-                   help="RGB only, as the paper: no depth cue and the image-only target foreground")
-    u.add_argument("--method", choices=METHODS, default="affcorrs",
-                   help="affcorrs (default) or a baseline: whole-object (predict the whole target foreground), "
-                        "nearest-neighbour (per-descriptor nearest neighbours), copart (co-part segmentation of "
-                        "support and target, Amir et al. 2021, as the paper's Section 4.1 runs it)")
-    u.add_argument("--variant", choices=VARIANTS, default="full",
-                   help="AffCorrs variant (Appendix A): full, ptq-only, vqt-only; the one-sided variants sweep "
-                        "the background threshold on the reported pairs (no CRF)")
-    u.add_argument("--nn-footprint", choices=FOOTPRINTS, default="cell",
-                   help="nearest-neighbour, copart: marked patch -> pixels as its stride cell (default) or its full patch")
+    add_model_args(
+        u,
+        weights_help="weights file, or `random` (explicit random init: numbers say nothing about "
+        "accuracy); default $AFFCORRS_WEIGHTS, else the backbone's own source",
+    )
+    u.add_argument(
+        "--target-mask",
+        choices=TARGET_MASKS,
+        default="saliency",
+        help="target foreground: the backbone's own (saliency; depth/image fallback for backbones "
+        "without saliency) or the dataset object mask (default saliency)",
+    )
+    u.add_argument(
+        "--calibration",
+        choices=CALIBRATIONS,
+        default="registry",
+        help="a calibrated backbone's constants: registry (default: the stored values, fitted on all "
+        "of UMD_i, so in-sample figures) or loco (refitted on the backbone's calibration grid for "
+        "each target class without the pairs that involve it: held-out figures; the fit is "
+        "cached under $AFFCORRS_CACHE/loco)",
+    )
+    u.add_argument(
+        "--no-depth",
+        action="store_true",
+        help="RGB only, as the paper: no depth cue and the image-only target foreground",
+    )
+    u.add_argument(
+        "--method",
+        choices=METHODS,
+        default="affcorrs",
+        help="affcorrs (default) or a baseline: whole-object (predict the whole target foreground), "
+        "nearest-neighbour (per-descriptor nearest neighbours), copart (co-part segmentation of "
+        "support and target, Amir et al. 2021, as the paper's Section 4.1 runs it)",
+    )
+    u.add_argument(
+        "--variant",
+        choices=VARIANTS,
+        default="full",
+        help="AffCorrs variant (Appendix A): full, ptq-only, vqt-only; the one-sided variants sweep "
+        "the background threshold on the reported pairs (no CRF)",
+    )
+    u.add_argument(
+        "--nn-footprint",
+        choices=FOOTPRINTS,
+        default="cell",
+        help="nearest-neighbour, copart: marked patch -> pixels as its stride cell (default) or its full patch",
+    )
     u.add_argument("--limit", type=int, metavar="N", help="only the first N pairs (round-robin over affordances)")
     u.add_argument("--workers", type=int, default=1, metavar="N", help="processes (default 1: in-process)")
     u.add_argument("--data", metavar="DIR", help=f"UMD_i folder (default ${ENV_VAR} or ../shared/data/UMD_i)")
-    u.add_argument("--compare", nargs="+", default=[], metavar="DIR",
-                   help="other `affcorrs eval umdi` output folders to add as rows of report.md")
+    u.add_argument(
+        "--compare",
+        nargs="+",
+        default=[],
+        metavar="DIR",
+        help="other `affcorrs eval umdi` output folders to add as rows of report.md",
+    )
     u.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it exists)")
     u.set_defaults(func=cmd_eval_umdi)
     return e
@@ -67,20 +103,39 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the headline numbers.  Returns the exit code."""
     from ..eval.harness import run_umdi
 
-    logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(),
-                                                    logging.INFO))
+    logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(), logging.INFO))
     cfg = config_from_args(args)
-    s = run_umdi(args.out, args.split, data_root=args.data, method=args.method, variant=args.variant,
-                 backbone=resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, target_mask=args.target_mask,
-                 limit=args.limit, workers=args.workers, device=args.device, footprint=args.nn_footprint,
-                 calibration=args.calibration, depth=not args.no_depth, compare=args.compare)
+    s = run_umdi(
+        args.out,
+        args.split,
+        data_root=args.data,
+        method=args.method,
+        variant=args.variant,
+        backbone=resolve_backbone(args.backbone, args.weights),
+        weights=args.weights,
+        config=cfg,
+        target_mask=args.target_mask,
+        limit=args.limit,
+        workers=args.workers,
+        device=args.device,
+        footprint=args.nn_footprint,
+        calibration=args.calibration,
+        depth=not args.no_depth,
+        compare=args.compare,
+    )
     w = s.get("weights")
     wdesc = "none" if w is None else ("RANDOM-INIT (not pretrained)" if not w.get("pretrained") else w.get("path"))
-    print(f"umdi {s['split']}: {s['method']}" + (f" {s['variant']}" if s.get("variant") else "")
-          + f" | backbone {s['backbone']} | weights {wdesc} | target mask {s['target_mask']}"
-          + ("" if s.get("depth", True) else " | RGB only")
-          + (f" | constants {'held out (loco)' if s.get('calibration') == 'loco' else 'in-sample (registry)'}"
-             if s.get("constants_fitted_on_umdi") else ""))
+    print(
+        f"umdi {s['split']}: {s['method']}"
+        + (f" {s['variant']}" if s.get("variant") else "")
+        + f" | backbone {s['backbone']} | weights {wdesc} | target mask {s['target_mask']}"
+        + ("" if s.get("depth", True) else " | RGB only")
+        + (
+            f" | constants {'held out (loco)' if s.get('calibration') == 'loco' else 'in-sample (registry)'}"
+            if s.get("constants_fitted_on_umdi")
+            else ""
+        )
+    )
     for a, v in (s.get("per_affordance") or {}).items():
         print(f"  {a:11s} n={v['n']:5d}  IoU {v['iou']:.3f}  Fw {v['fw']:.3f}")
     m = s.get("mean") or {}

@@ -32,37 +32,75 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     from .library import add_library_arg
 
     p = sub.add_parser(
-        "label", help="label a corpus of images with the parts of library supports (parquet, local or Ray)",
+        "label",
+        help="label a corpus of images with the parts of library supports (parquet, local or Ray)",
         description="Transfer the parts of each --support (from the library) to every image of --images and write "
-                    "OUT/labels.parquet: one row per image, support and part with the columns image, support, part, "
-                    "rle (COCO RLE as JSON), score (mean score over the mask), fraction (of the image) and error "
-                    "(null when it worked), the provenance in its metadata and in OUT/provenance.json. A rerun into "
-                    "the same OUT skips what is done; a failed image is an error row, not the end of the run.")
+        "OUT/labels.parquet: one row per image, support and part with the columns image, support, part, "
+        "rle (COCO RLE as JSON), score (mean score over the mask), fraction (of the image) and error "
+        "(null when it worked), the provenance in its metadata and in OUT/provenance.json. A rerun into "
+        "the same OUT skips what is done; a failed image is an error row, not the end of the run.",
+    )
     add_library_arg(p)
-    p.add_argument("--support", dest="supports", action="append", required=True, metavar="NAME",
-                   help="a library support (repeatable); `affcorrs library list` shows them")
-    p.add_argument("--images", required=True, metavar="DIR|GLOB|LIST.txt|FILE.parquet",
-                   help="a folder (recursive), a glob ('data/**/*.jpg'), a text file of paths (one a line, '#' "
-                        "comments) or a parquet table with a string column 'image'")
+    p.add_argument(
+        "--support",
+        dest="supports",
+        action="append",
+        required=True,
+        metavar="NAME",
+        help="a library support (repeatable); `affcorrs library list` shows them",
+    )
+    p.add_argument(
+        "--images",
+        required=True,
+        metavar="DIR|GLOB|LIST.txt|FILE.parquet",
+        help="a folder (recursive), a glob ('data/**/*.jpg'), a text file of paths (one a line, '#' "
+        "comments) or a parquet table with a string column 'image'",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (labels.parquet, provenance.json)")
-    p.add_argument("--engine", choices=["local", "ray"], default="local",
-                   help="local: this process or --workers processes (default); ray: Ray Data with an actor pool")
-    p.add_argument("--workers", type=int, default=1, metavar="N",
-                   help="worker processes (local) or actors (ray), each holding the model and supports (default 1)")
+    p.add_argument(
+        "--engine",
+        choices=["local", "ray"],
+        default="local",
+        help="local: this process or --workers processes (default); ray: Ray Data with an actor pool",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="worker processes (local) or actors (ray), each holding the model and supports (default 1)",
+    )
     p.add_argument("--threads", type=int, metavar="N", help="torch threads (ray: CPUs) per worker (default CPUs / N)")
-    p.add_argument("--address", metavar="ray://HOST:PORT|auto",
-                   help="with --engine ray: the cluster to run on (default: start a local Ray)")
-    p.add_argument("--read-timeout", type=float, default=DEFAULT_READ_TIMEOUT, metavar="SECONDS",
-                   help="an image not read within SECONDS (a hung network mount) gets error rows and the run goes "
-                        "on; a FIFO, device or socket gets error rows at once (default %(default)g, > 0)")
-    p.add_argument("--flush-every", type=int, default=DEFAULT_FLUSH_EVERY, metavar="N",
-                   help="write the finished rows to OUT/chunks/ at least every N images (local: also every 60 s; "
-                        "ray: blocks of at most N images), so a killed or stuck run keeps them (default "
-                        "%(default)d, >= 1)")
+    p.add_argument(
+        "--address",
+        metavar="ray://HOST:PORT|auto",
+        help="with --engine ray: the cluster to run on (default: start a local Ray)",
+    )
+    p.add_argument(
+        "--read-timeout",
+        type=float,
+        default=DEFAULT_READ_TIMEOUT,
+        metavar="SECONDS",
+        help="an image not read within SECONDS (a hung network mount) gets error rows and the run goes "
+        "on; a FIFO, device or socket gets error rows at once (default %(default)g, > 0)",
+    )
+    p.add_argument(
+        "--flush-every",
+        type=int,
+        default=DEFAULT_FLUSH_EVERY,
+        metavar="N",
+        help="write the finished rows to OUT/chunks/ at least every N images (local: also every 60 s; "
+        "ray: blocks of at most N images), so a killed or stuck run keeps them (default "
+        "%(default)d, >= 1)",
+    )
     p.add_argument("--png", action="store_true", help="also write OUT/masks/<image>/<support>/<part>.png (0/255)")
     p.add_argument("--overwrite", action="store_true", help="delete the labels already in OUT instead of resuming")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bar (default: when stderr is a terminal)")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar (default: when stderr is a terminal)",
+    )
     add_model_args(p)
     p.set_defaults(func=cmd_label)
 
@@ -77,18 +115,35 @@ def cmd_label(args: argparse.Namespace) -> int:
         raise InputError("affcorrs label needs pyarrow", 'pip install "affcorrs[label]"') from None
     from ..label.run import label_corpus
 
-    s = label_corpus(getattr(args, "library", None), args.supports, args.images, args.out, engine=args.engine,
-                     workers=args.workers, threads=args.threads, address=args.address, png=args.png,
-                     overwrite=args.overwrite, backbone=resolve_backbone(args.backbone, args.weights),
-                     weights=args.weights,
-                     config=config_from_args(args), device=args.device, progress=args.progress,
-                     read_timeout=args.read_timeout, flush_every=args.flush_every)
+    s = label_corpus(
+        getattr(args, "library", None),
+        args.supports,
+        args.images,
+        args.out,
+        engine=args.engine,
+        workers=args.workers,
+        threads=args.threads,
+        address=args.address,
+        png=args.png,
+        overwrite=args.overwrite,
+        backbone=resolve_backbone(args.backbone, args.weights),
+        weights=args.weights,
+        config=config_from_args(args),
+        device=args.device,
+        progress=args.progress,
+        read_timeout=args.read_timeout,
+        flush_every=args.flush_every,
+    )
     rate = s.run.get("images_per_second")
-    print(f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
-          f"{', '.join(args.supports)} on {args.engine}"
-          + (f" at {rate:.2f} images/s" if rate else "")
-          + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)")
+    print(
+        f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
+        f"{', '.join(args.supports)} on {args.engine}"
+        + (f" at {rate:.2f} images/s" if rate else "")
+        + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)"
+    )
     if s.failed:
-        print(f"{len(s.failed)} image(s) failed (their rows carry the error), e.g. {next(iter(s.failed))}: "
-              f"{next(iter(s.failed.values()))}")
+        print(
+            f"{len(s.failed)} image(s) failed (their rows carry the error), e.g. {next(iter(s.failed))}: "
+            f"{next(iter(s.failed.values()))}"
+        )
     return 0

@@ -15,28 +15,47 @@ log = logging.getLogger(__name__)
 def add_library_arg(p: argparse.ArgumentParser, suppress: bool = False) -> None:
     """The ``--library DIR`` option shared by ``library``, ``transfer``, ``skill`` and ``serve``
     (``suppress``: on a sub-action, so that it does not reset a value given before the action)."""
-    p.add_argument("--library", metavar="DIR", **({"default": argparse.SUPPRESS} if suppress else {}),
-                   help=f"library folder (default ${ENV_VAR}, else ~/.local/share/affcorrs/library)")
+    p.add_argument(
+        "--library",
+        metavar="DIR",
+        **({"default": argparse.SUPPRESS} if suppress else {}),
+        help=f"library folder (default ${ENV_VAR}, else ~/.local/share/affcorrs/library)",
+    )
 
 
 def add_library_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs library``."""
-    lp = sub.add_parser("library", help="the affordance library: annotated supports with cached features",
-                        description="Manage a library of annotated supports (SQLite index + PNG/JSON files). "
-                                    "`affcorrs transfer --support NAME` and `affcorrs skill --support NAME` use them.")
+    lp = sub.add_parser(
+        "library",
+        help="the affordance library: annotated supports with cached features",
+        description="Manage a library of annotated supports (SQLite index + PNG/JSON files). "
+        "`affcorrs transfer --support NAME` and `affcorrs skill --support NAME` use them.",
+    )
     add_library_arg(lp)
     lsub = lp.add_subparsers(dest="library_command", metavar="ACTION", required=True)
 
     a = lsub.add_parser("add", help="add a support: an image and its part masks")
     a.add_argument("name", metavar="NAME", help="support name (letters, digits, '_', '-', '.')")
     a.add_argument("image", metavar="IMAGE", help="support image")
-    a.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), required=True,
-                   metavar="NAME=MASK.png", help="a part mask (repeatable), e.g. --part grasp=handle.png")
+    a.add_argument(
+        "--part",
+        action="append",
+        type=part_pair("--part", "MASK.png"),
+        required=True,
+        metavar="NAME=MASK.png",
+        help="a part mask (repeatable), e.g. --part grasp=handle.png",
+    )
     a.add_argument("--class", dest="cls", metavar="CLASS", help="object class, e.g. mug")
     a.add_argument("--depth", metavar="D.png", help="16-bit depth of IMAGE in millimetres")
     a.add_argument("--camera", metavar="C.json", help="camera of IMAGE (fx, fy, cx, cy, depth_scale, pose)")
-    a.add_argument("--skill", action="append", type=part_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
-                   help="bind PART to SKILL (grasp, contain, none); default grasp/wrap-grasp -> grasp, contain -> contain")
+    a.add_argument(
+        "--skill",
+        action="append",
+        type=part_pair("--skill", "SKILL"),
+        default=[],
+        metavar="PART=SKILL",
+        help="bind PART to SKILL (grasp, contain, none); default grasp/wrap-grasp -> grasp, contain -> contain",
+    )
     a.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL", help="support keypoint")
     a.add_argument("--notes", default="", help="free text")
     a.add_argument("--replace", action="store_true", help="overwrite a support of the same name")
@@ -77,15 +96,24 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(um, suppress=True)
     um.set_defaults(func=cmd_import_umdi)
 
-    ck = lsub.add_parser("check", help="check every entry (files, sizes, JSON, sha256) and the index",
-                         description="Check the index and every entry. Exit 0 when nothing is wrong (after the "
-                                     "repairs asked for), 1 otherwise. Run the repairs while no other process "
-                                     "writes the library.")
-    ck.add_argument("--fix", action="store_true",
-                    help="remove the leftovers of interrupted writes (never an intact support the index lacks)")
-    ck.add_argument("--rebuild-index", action="store_true",
-                    help="rebuild index.sqlite from the intact entries (a damaged index is kept beside it as "
-                         "index.sqlite.damaged-<time>); support.json files are trusted as they are now")
+    ck = lsub.add_parser(
+        "check",
+        help="check every entry (files, sizes, JSON, sha256) and the index",
+        description="Check the index and every entry. Exit 0 when nothing is wrong (after the "
+        "repairs asked for), 1 otherwise. Run the repairs while no other process "
+        "writes the library.",
+    )
+    ck.add_argument(
+        "--fix",
+        action="store_true",
+        help="remove the leftovers of interrupted writes (never an intact support the index lacks)",
+    )
+    ck.add_argument(
+        "--rebuild-index",
+        action="store_true",
+        help="rebuild index.sqlite from the intact entries (a damaged index is kept beside it as "
+        "index.sqlite.damaged-<time>); support.json files are trusted as they are now",
+    )
     add_library_arg(ck, suppress=True)
     ck.set_defaults(func=cmd_check)
 
@@ -103,8 +131,18 @@ def cmd_add(args: argparse.Namespace) -> int:
     if len(parts) != len(args.part):
         raise InputError("a part name is given twice", "give each --part a distinct NAME")
     lib = open_library(args)
-    e = lib.add(args.name, args.image, parts, cls=args.cls, depth=args.depth, camera=args.camera,
-                skills=dict(args.skill), keypoints=args.keypoint, notes=args.notes, replace=args.replace)
+    e = lib.add(
+        args.name,
+        args.image,
+        parts,
+        cls=args.cls,
+        depth=args.depth,
+        camera=args.camera,
+        skills=dict(args.skill),
+        keypoints=args.keypoint,
+        notes=args.notes,
+        replace=args.replace,
+    )
     desc = ", ".join(f"{p}->{v.get('skill') or '-'}" for p, v in e.parts.items())
     print(f"added {e.name!r} ({desc}) to {lib.root}")
     return 0
@@ -120,8 +158,10 @@ def cmd_list(args: argparse.Namespace) -> int:
         print(f"no supports in {lib.root}")
     for r in rows:
         parts = ", ".join(f"{p}->{s}" if s else p for p, s in r["parts"].items())
-        print(f"{r['name']:24s} {r['class'] or '-':12s} {r['size'][1]}x{r['size'][0]}"
-              f"{' depth' if r['has_depth'] else ''}{' camera' if r['has_camera'] else ''}  {parts}")
+        print(
+            f"{r['name']:24s} {r['class'] or '-':12s} {r['size'][1]}x{r['size'][0]}"
+            f"{' depth' if r['has_depth'] else ''}{' camera' if r['has_camera'] else ''}  {parts}"
+        )
     return 0
 
 
@@ -172,10 +212,19 @@ def cmd_import_umdi(args: argparse.Namespace) -> int:
         parts = {a: s.gt(a, labels) for a in umdi.AFFORDANCES if a in presence[s.name]}
         if not parts:
             continue
-        lib.add(s.name, s.load_rgb(), parts, cls=s.cls, depth=s.load_depth(), replace=args.replace,
-                notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks")
+        lib.add(
+            s.name,
+            s.load_rgb(),
+            parts,
+            cls=s.cls,
+            depth=s.load_depth(),
+            replace=args.replace,
+            notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks",
+        )
         added += 1
-    print(f"added {added} UMD_i support(s) to {lib.root}" + (f"; {skipped} already there (--replace)" if skipped else ""))
+    print(
+        f"added {added} UMD_i support(s) to {lib.root}" + (f"; {skipped} already there (--replace)" if skipped else "")
+    )
     return 0
 
 
@@ -183,8 +232,10 @@ def cmd_check(args: argparse.Namespace) -> int:
     lib = open_library(args)
     if args.rebuild_index:
         changed = lib.rebuild_index()
-        print(f"index rebuilt: {len(changed['kept']) + len(changed['added'])} support(s)"
-              + "".join(f"; {k}: {', '.join(v)}" for k, v in changed.items() if k != "kept" and v))
+        print(
+            f"index rebuilt: {len(changed['kept']) + len(changed['added'])} support(s)"
+            + "".join(f"; {k}: {', '.join(v)}" for k, v in changed.items() if k != "kept" and v)
+        )
     problems = lib.check(fix=args.fix)
     try:
         n = len(lib.names())
@@ -193,12 +244,16 @@ def cmd_check(args: argparse.Namespace) -> int:
     for p in problems:
         print(f"{'fixed' if args.fix and p.fixable else 'problem'}: {p}")
     bad = [p for p in problems if not (args.fix and p.fixable)]
-    print(f"{n} support(s) checked; {len(bad)} problem(s)" + (f", {len(problems) - len(bad)} fixed" if args.fix else ""))
+    print(
+        f"{n} support(s) checked; {len(bad)} problem(s)" + (f", {len(problems) - len(bad)} fixed" if args.fix else "")
+    )
     if any(p.fixable for p in bad):
         print("  fix: `affcorrs library check --fix` removes the leftovers of interrupted writes")
     if any(p.rebuild for p in bad):
-        print("  fix: `affcorrs library check --rebuild-index` rebuilds the index from the intact entries "
-              "(re-add any support it cannot restore)")
+        print(
+            "  fix: `affcorrs library check --rebuild-index` rebuilds the index from the intact entries "
+            "(re-add any support it cannot restore)"
+        )
     return 1 if bad else 0
 
 
@@ -215,20 +270,35 @@ def library_support_args(args: argparse.Namespace, support_meta: str, target_met
     if name is not None:
         check_name(name)
         if args.target is not None:
-            raise InputError(f"with --support {name} give only {target_meta}, not {support_meta} too",
-                             f"drop {support_meta}, or drop --support to use an image and --part masks")
+            raise InputError(
+                f"with --support {name} give only {target_meta}, not {support_meta} too",
+                f"drop {support_meta}, or drop --support to use an image and --part masks",
+            )
         if args.support is None:
             raise InputError(f"{target_meta} is missing", f"give {target_meta} after --support {name}")
-        clash = [f for f, v in (("--part", args.part), ("--keypoint", getattr(args, "keypoint", None)),
-                                ("--support-depth", getattr(args, "support_depth", None))) if v]
+        clash = [
+            f
+            for f, v in (
+                ("--part", args.part),
+                ("--keypoint", getattr(args, "keypoint", None)),
+                ("--support-depth", getattr(args, "support_depth", None)),
+            )
+            if v
+        ]
         if clash:
-            raise InputError(f"{', '.join(clash)} cannot be combined with --support {name}",
-                             f"the library support brings its own parts, keypoints and depth "
-                             f"(`affcorrs library show {name}`); drop {', '.join(clash)}")
+            raise InputError(
+                f"{', '.join(clash)} cannot be combined with --support {name}",
+                f"the library support brings its own parts, keypoints and depth "
+                f"(`affcorrs library show {name}`); drop {', '.join(clash)}",
+            )
         return Library(getattr(args, "library", None)), None, args.support
     if args.support is None or args.target is None:
-        raise InputError(f"{support_meta} and {target_meta} are needed",
-                         f"give both images, or --support NAME (a library support) and {target_meta}")
+        raise InputError(
+            f"{support_meta} and {target_meta} are needed",
+            f"give both images, or --support NAME (a library support) and {target_meta}",
+        )
     if not args.part:
-        raise InputError("no --part given", "give --part NAME=MASK.png (repeatable), or --support NAME from the library")
+        raise InputError(
+            "no --part given", "give --part NAME=MASK.png (repeatable), or --support NAME from the library"
+        )
     return None, args.support, args.target

@@ -19,52 +19,82 @@ from .args import add_model_args, config_from_args, keypoint, part_pair, resolve
 log = logging.getLogger("affcorrs")
 
 
-
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="affcorrs",
         description="One-shot transfer of affordance regions (AffCorrs, CoRL 2022): segment, in a target "
-                    "image, the parts that correspond to annotated parts of a support image.")
+        "image, the parts that correspond to annotated parts of a support image.",
+    )
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     ap.add_argument("--version", action="store_true", help="print the version and exit")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
-    t = sub.add_parser("transfer", help="transfer part masks from a support image to target images",
-                       description="Transfer each --part mask of SUPPORT_IMAGE to TARGET_IMAGE. Writes "
-                                   "DIR/<NAME>.png (0/255 mask, target resolution), DIR/<NAME>_score.npy "
-                                   "(float32 score map), DIR/overlay.png and DIR/result.json, atomically. "
-                                   "With several targets (TARGET_IMAGE ... and/or --targets FOLDER) each one's "
-                                   "files go into DIR/<target stem>/, DIR/summary.json lists them all, and the "
-                                   "exit status is 1 when any target failed (the others are still written).")
-    t.add_argument("support", metavar="SUPPORT_IMAGE", nargs="?",
-                   help="support (reference) image (left out with --support NAME)")
+    t = sub.add_parser(
+        "transfer",
+        help="transfer part masks from a support image to target images",
+        description="Transfer each --part mask of SUPPORT_IMAGE to TARGET_IMAGE. Writes "
+        "DIR/<NAME>.png (0/255 mask, target resolution), DIR/<NAME>_score.npy "
+        "(float32 score map), DIR/overlay.png and DIR/result.json, atomically. "
+        "With several targets (TARGET_IMAGE ... and/or --targets FOLDER) each one's "
+        "files go into DIR/<target stem>/, DIR/summary.json lists them all, and the "
+        "exit status is 1 when any target failed (the others are still written).",
+    )
+    t.add_argument(
+        "support", metavar="SUPPORT_IMAGE", nargs="?", help="support (reference) image (left out with --support NAME)"
+    )
     t.add_argument("target", metavar="TARGET_IMAGE", nargs="*", help="target image(s)")
-    t.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
-                   help="a support part mask (repeatable), e.g. --part grasp=handle.png")
-    t.add_argument("--support", dest="support_name", metavar="NAME",
-                   help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
-                        "its masks, depth, keypoints, and its cached features")
+    t.add_argument(
+        "--part",
+        action="append",
+        type=part_pair("--part", "MASK.png"),
+        metavar="NAME=MASK.png",
+        help="a support part mask (repeatable), e.g. --part grasp=handle.png",
+    )
+    t.add_argument(
+        "--support",
+        dest="support_name",
+        metavar="NAME",
+        help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
+        "its masks, depth, keypoints, and its cached features",
+    )
     from .library import add_library_arg
 
     add_library_arg(t)
-    t.add_argument("--target-mask", metavar="MASK.png",
-                   help="target foreground mask (default: the backbone's saliency, or an image-based foreground)")
-    t.add_argument("--target-depth", metavar="DEPTH.png",
-                   help="16-bit depth (mm) of the target, for a depth foreground when the backbone has no saliency "
-                        "and for the depth cue (config depth_weight > 0)")
-    t.add_argument("--support-depth", metavar="DEPTH.png",
-                   help="16-bit depth (mm) of the support: its object frame and the depth cue (give both depths "
-                        "for the cue to count)")
-    t.add_argument("--keypoint", action="append", type=keypoint, metavar="ROW,COL",
-                   help="support keypoint to transfer (repeatable); it must lie in a part mask")
+    t.add_argument(
+        "--target-mask",
+        metavar="MASK.png",
+        help="target foreground mask (default: the backbone's saliency, or an image-based foreground)",
+    )
+    t.add_argument(
+        "--target-depth",
+        metavar="DEPTH.png",
+        help="16-bit depth (mm) of the target, for a depth foreground when the backbone has no saliency "
+        "and for the depth cue (config depth_weight > 0)",
+    )
+    t.add_argument(
+        "--support-depth",
+        metavar="DEPTH.png",
+        help="16-bit depth (mm) of the support: its object frame and the depth cue (give both depths "
+        "for the cue to count)",
+    )
+    t.add_argument(
+        "--keypoint",
+        action="append",
+        type=keypoint,
+        metavar="ROW,COL",
+        help="support keypoint to transfer (repeatable); it must lie in a part mask",
+    )
     add_model_args(t)
     from .multitarget import add_arguments
 
     add_arguments(t)
     t.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
-    b = sub.add_parser("backbones", help="list the registered backbones",
-                       description="List backbone names, their weight sources and whether they have saliency.")
+    b = sub.add_parser(
+        "backbones",
+        help="list the registered backbones",
+        description="List backbone names, their weight sources and whether they have saliency.",
+    )
     del b
 
     from .eval import add_eval_parser  # the benchmark harness adds its own subcommand
@@ -106,9 +136,11 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         targets += [str(p) for p in targets_in(args.targets)]
     many = len(targets) > 1 or args.targets is not None
     if many and (args.target_mask or args.target_depth):
-        raise InputError("--target-mask and --target-depth name one target's files, and several targets are given",
-                         "transfer those targets one at a time, or use AffCorrs.transfer_many(..., target_masks=..., "
-                         "depths=...) from Python")
+        raise InputError(
+            "--target-mask and --target-depth name one target's files, and several targets are given",
+            "transfer those targets one at a time, or use AffCorrs.transfer_many(..., target_masks=..., "
+            "depths=...) from Python",
+        )
     if args.batch_size < 1:
         raise InputError(f"--batch-size must be >= 1, got {args.batch_size}", "use e.g. --batch-size 4")
     if args.support_name is not None:
@@ -123,9 +155,12 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
     t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights,
-                                     config=config_from_args(args),
-                                     device=args.device)
+    model = AffCorrs.from_pretrained(
+        resolve_backbone(args.backbone, args.weights),
+        weights=args.weights,
+        config=config_from_args(args),
+        device=args.device,
+    )
     t_model = time.perf_counter() - t0
     if lib is not None:
         from ..library import prepare_library_support
@@ -134,17 +169,24 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
         args.support = f"library:{args.support_name}"
     else:
-        support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint,
-                                        depth=args.support_depth)
+        support = model.prepare_support(args.support, parts=parts, keypoints=args.keypoint, depth=args.support_depth)
     if many:
-        inputs = {"support_image": str(args.support), "parts": {n: str(p) for n, p in parts.items()},
-                  "support_depth": args.support_depth}
+        inputs = {
+            "support_image": str(args.support),
+            "parts": {n: str(p) for n, p in parts.items()},
+            "support_depth": args.support_depth,
+        }
         return run_many(model, support, targets, args.out, inputs=inputs, t_model=t_model, batch_size=args.batch_size)
     result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
     target = load_image(args.target, name="target image", max_pixels=model.config.max_pixels)
-    inputs = {"support_image": str(args.support), "target_image": str(args.target),
-              "parts": {n: str(p) for n, p in parts.items()}, "target_mask": args.target_mask,
-              "support_depth": args.support_depth, "target_depth": args.target_depth}
+    inputs = {
+        "support_image": str(args.support),
+        "target_image": str(args.target),
+        "parts": {n: str(p) for n, p in parts.items()},
+        "target_mask": args.target_mask,
+        "support_depth": args.support_depth,
+        "target_depth": args.target_depth,
+    }
     write_transfer(args.out, target, support, result, inputs, t_model)
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
     for n, f in result.foreground_fraction().items():
@@ -167,8 +209,9 @@ def cmd_backbones(args: argparse.Namespace) -> int:  # noqa: ARG001
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     if args.version:
         from ..provenance import __version__
 

@@ -41,8 +41,10 @@ def targets_in(folder: str | Path) -> list[Path]:
         raise InputError(f"--targets {d} is not a folder", "give a folder of target images")
     found = sorted(p for p in d.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not found:
-        raise InputError(f"--targets {d} holds no image ({', '.join(IMAGE_SUFFIXES)})",
-                         "put the target images in it, or list them after SUPPORT_IMAGE")
+        raise InputError(
+            f"--targets {d} holds no image ({', '.join(IMAGE_SUFFIXES)})",
+            "put the target images in it, or list them after SUPPORT_IMAGE",
+        )
     return found
 
 
@@ -63,9 +65,17 @@ def output_names(targets: Sequence[str | Path]) -> list[str]:
     return out
 
 
-def run_many(model: Any, support: Any, targets: Sequence[str | Path], out: str | Path, *,
-             inputs: dict[str, Any], t_model: float, batch_size: int = 4,
-             printer: Any = print) -> int:
+def run_many(
+    model: Any,
+    support: Any,
+    targets: Sequence[str | Path],
+    out: str | Path,
+    *,
+    inputs: dict[str, Any],
+    t_model: float,
+    batch_size: int = 4,
+    printer: Any = print,
+) -> int:
     """Transfer ``support`` to every target, writing ``out/<name>/`` and ``out/summary.json``.
 
     Args:
@@ -89,8 +99,9 @@ def run_many(model: Any, support: Any, targets: Sequence[str | Path], out: str |
     t_start = time.perf_counter()
     records: list[dict[str, Any]] = [{} for _ in targets]
     n_failed = 0
-    for i, res in model.transfer_iter(support, [str(t) for t in targets], batch_size=batch_size,
-                                      names=[f"target image {t}" for t in targets]):
+    for i, res in model.transfer_iter(
+        support, [str(t) for t in targets], batch_size=batch_size, names=[f"target image {t}" for t in targets]
+    ):
         rec = {"target_image": str(targets[i]), "folder": names[i]}
         if isinstance(res, Exception):
             n_failed += 1
@@ -101,30 +112,47 @@ def run_many(model: Any, support: Any, targets: Sequence[str | Path], out: str |
             write_transfer(out / names[i], img, support, res, {**inputs, "target_image": str(targets[i])}, t_model)
             fr = res.foreground_fraction()
             rec.update(status="ok", foreground_fraction=fr, seconds=res.seconds.get("transfer_total"))
-            printer(f"  ok {targets[i]} -> {out / names[i]}: "
-                    + ", ".join(f"{n} {100 * f:.1f}%" for n, f in fr.items()))
+            printer(
+                f"  ok {targets[i]} -> {out / names[i]}: " + ", ".join(f"{n} {100 * f:.1f}%" for n, f in fr.items())
+            )
         records[i] = rec
     seconds = time.perf_counter() - t_start
     summary = {
-        "support_image": inputs.get("support_image"), "parts": inputs.get("parts"),
-        "n_targets": len(targets), "n_ok": len(targets) - n_failed, "n_failed": n_failed,
+        "support_image": inputs.get("support_image"),
+        "parts": inputs.get("parts"),
+        "n_targets": len(targets),
+        "n_ok": len(targets) - n_failed,
+        "n_failed": n_failed,
         "failed": [r["target_image"] for r in records if r.get("status") == "failed"],
-        "batch_size": batch_size, "seconds_targets": round(seconds, 3), "seconds_load_model": round(t_model, 3),
+        "batch_size": batch_size,
+        "seconds_targets": round(seconds, 3),
+        "seconds_load_model": round(t_model, 3),
         "images_per_second": round(len(targets) / seconds, 4) if seconds > 0 else None,
-        "targets": records, **{k: v for k, v in model.provenance().items() if k in ("backbone", "weights_description")},
+        "targets": records,
+        **{k: v for k, v in model.provenance().items() if k in ("backbone", "weights_description")},
     }
     with AtomicOutputDir(out) as staging:
         save_json(staging / "summary.json", summary)
-    printer(f"{len(targets) - n_failed} of {len(targets)} targets transferred into {out}/<target>/ "
-            f"({summary['images_per_second']} images/s); summary.json lists each"
-            + (f"; {n_failed} failed" if n_failed else ""))
+    printer(
+        f"{len(targets) - n_failed} of {len(targets)} targets transferred into {out}/<target>/ "
+        f"({summary['images_per_second']} images/s); summary.json lists each"
+        + (f"; {n_failed} failed" if n_failed else "")
+    )
     return 1 if n_failed else 0
 
 
 def add_arguments(t: argparse.ArgumentParser) -> None:
     """The options of the multi-target form of ``affcorrs transfer``."""
-    t.add_argument("--targets", metavar="DIR",
-                   help="transfer to every image in DIR (with or instead of TARGET_IMAGEs); several targets write "
-                        "OUT/<target stem>/ each and OUT/summary.json")
-    t.add_argument("--batch-size", type=int, default=4, metavar="N",
-                   help="targets per backbone pass with several targets (default 4; memory grows with it)")
+    t.add_argument(
+        "--targets",
+        metavar="DIR",
+        help="transfer to every image in DIR (with or instead of TARGET_IMAGEs); several targets write "
+        "OUT/<target stem>/ each and OUT/summary.json",
+    )
+    t.add_argument(
+        "--batch-size",
+        type=int,
+        default=4,
+        metavar="N",
+        help="targets per backbone pass with several targets (default 4; memory grows with it)",
+    )

@@ -22,43 +22,69 @@ __all__ = ["add_sim_parser"]
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trials", type=int, default=10, help="trials per cell (default 10)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0); the same seed gives the "
-                                                        "same scenes for every method")
-    p.add_argument("--backbone", default="vgg16_hed", help="backbone of the affcorrs method (default vgg16_hed, "
-                                                           "offline)")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the scenes (default 0); the same seed gives the same scenes for every method",
+    )
+    p.add_argument(
+        "--backbone", default="vgg16_hed", help="backbone of the affcorrs method (default vgg16_hed, offline)"
+    )
     add_model_args(p, backbone=False, crf=False)
-    p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
-                   help="affcorrs' object-level decision: a rule for every part (SceneConfig.object_rule), then "
-                        "optional per-skill rules (rule_by_skill), e.g. 'shape,contain=shape+buddies'; rules: "
-                        "shape (default: the likely-match rule and the support part's shape), likely-match (the "
-                        "rule alone, as before), buddies, shape+buddies")
-    p.add_argument("--grasp-region", default="standing", choices=("standing", "whole"),
-                   help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
-                        "standing: those above the table plane; whole: all, as before)")
+    p.add_argument(
+        "--object-rule",
+        default="shape",
+        metavar="RULE[,SKILL=RULE...]",
+        help="affcorrs' object-level decision: a rule for every part (SceneConfig.object_rule), then "
+        "optional per-skill rules (rule_by_skill), e.g. 'shape,contain=shape+buddies'; rules: "
+        "shape (default: the likely-match rule and the support part's shape), likely-match (the "
+        "rule alone, as before), buddies, shape+buddies",
+    )
+    p.add_argument(
+        "--grasp-region",
+        default="standing",
+        choices=("standing", "whole"),
+        help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
+        "standing: those above the table plane; whole: all, as before)",
+    )
     p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
 
 def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs sim run|table``."""
-    s = sub.add_parser("sim", help="the paper's robot experiment in simulation (PyBullet, Panda, seeded scenes)",
-                       description="Seeded table-top scenes with procedurally built objects whose parts are "
-                                   "labelled links, a Franka Panda executing the grasp / contain skills, the paper's "
-                                   "success rule.")
+    s = sub.add_parser(
+        "sim",
+        help="the paper's robot experiment in simulation (PyBullet, Panda, seeded scenes)",
+        description="Seeded table-top scenes with procedurally built objects whose parts are "
+        "labelled links, a Franka Panda executing the grasp / contain skills, the paper's "
+        "success rule.",
+    )
     ss = s.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     r = ss.add_parser("run", help="one cell: a skill, a setting, a method, N seeded trials")
     r.add_argument("--skill", required=True, choices=("grasp", "contain"))
     r.add_argument("--setting", required=True, choices=("single", "multiple"))
-    r.add_argument("--method", default="affcorrs", choices=("affcorrs", "whole-object", "oracle"),
-                   help="affcorrs (default), whole-object (the whole instance mask), oracle (ground-truth part masks)")
+    r.add_argument(
+        "--method",
+        default="affcorrs",
+        choices=("affcorrs", "whole-object", "oracle"),
+        help="affcorrs (default), whole-object (the whole instance mask), oracle (ground-truth part masks)",
+    )
     _common(r)
     r.set_defaults(func=cmd_sim_run)
     t = ss.add_parser("table", help="all 4 cells x the methods, and table.md beside the paper's rows")
-    t.add_argument("--methods", default="affcorrs,whole-object,oracle",
-                   help="comma-separated methods (default affcorrs,whole-object,oracle)")
-    t.add_argument("--cells", default="grasp-single,grasp-multiple,contain-single,contain-multiple",
-                   help="comma-separated SKILL-SETTING cells (default all four; a subset lets a long run be split "
-                        "over processes, merged with `python -m affcorrs.sim.report DIR... --out DIR`)")
+    t.add_argument(
+        "--methods",
+        default="affcorrs,whole-object,oracle",
+        help="comma-separated methods (default affcorrs,whole-object,oracle)",
+    )
+    t.add_argument(
+        "--cells",
+        default="grasp-single,grasp-multiple,contain-single,contain-multiple",
+        help="comma-separated SKILL-SETTING cells (default all four; a subset lets a long run be split "
+        "over processes, merged with `python -m affcorrs.sim.report DIR... --out DIR`)",
+    )
     _common(t)
     t.set_defaults(func=cmd_sim_table)
     s.set_defaults(func=lambda a: (s.print_help(), 2)[1])
@@ -67,8 +93,9 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
 def _model(args):
     from ..pipeline import AffCorrs
 
-    return AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=config_from_args(args),
-                                    device=args.device)
+    return AffCorrs.from_pretrained(
+        args.backbone, weights=args.weights, config=config_from_args(args), device=args.device
+    )
 
 
 def _context(args, model):
@@ -77,8 +104,10 @@ def _context(args, model):
     from ..skills.scenes import SceneConfig
     from .args import parse_object_rule
 
-    return SimContext.create(model=model, scene_config=SceneConfig(**parse_object_rule(args.object_rule),
-                                                                  grasp_standing=args.grasp_region == "standing"))
+    return SimContext.create(
+        model=model,
+        scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
+    )
 
 
 def _provenance(ctx, model) -> dict | None:
@@ -87,8 +116,18 @@ def _provenance(ctx, model) -> dict | None:
     return None if model is None else {**model.provenance(), "scene_config": asdict(ctx.scene_config)}
 
 
-def run_cell(ctx, skill: str, setting: str, method: str, trials: int, seed: int, out: Path, backbone: str | None,
-             pictures: bool = True, provenance: dict | None = None) -> dict:
+def run_cell(
+    ctx,
+    skill: str,
+    setting: str,
+    method: str,
+    trials: int,
+    seed: int,
+    out: Path,
+    backbone: str | None,
+    pictures: bool = True,
+    provenance: dict | None = None,
+) -> dict:
     from tqdm import tqdm
 
     from ..sim.report import summary, trial_picture, write_json
@@ -106,8 +145,17 @@ def run_cell(ctx, skill: str, setting: str, method: str, trials: int, seed: int,
         if pictures:
             Image.fromarray(trial_picture(res, ctx.camera)).save(out / "trials" / f"trial_{i:03d}.png", optimize=True)
         bar.set_postfix(successes=f"{sum(r['outcome']['success'] for r in records)}/{len(records)}")
-    s = summary(skill, setting, method, backbone if method == "affcorrs" else None, seed, records,
-                time.perf_counter() - t0, provenance if method == "affcorrs" else None, ctx.camera.intrinsics())
+    s = summary(
+        skill,
+        setting,
+        method,
+        backbone if method == "affcorrs" else None,
+        seed,
+        records,
+        time.perf_counter() - t0,
+        provenance if method == "affcorrs" else None,
+        ctx.camera.intrinsics(),
+    )
     write_json(out / "summary.json", s)
     return s
 
@@ -118,16 +166,30 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     except ImportError:
         from ..errors import InputError
 
-        raise InputError("affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)") from None
+        raise InputError(
+            "affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)"
+        ) from None
     model = _model(args) if args.method == "affcorrs" else None
     ctx = _context(args, model)
     try:
-        s = run_cell(ctx, args.skill, args.setting, args.method, args.trials, args.seed, Path(args.out), args.backbone,
-                     not args.no_pictures, _provenance(ctx, model))
+        s = run_cell(
+            ctx,
+            args.skill,
+            args.setting,
+            args.method,
+            args.trials,
+            args.seed,
+            Path(args.out),
+            args.backbone,
+            not args.no_pictures,
+            _provenance(ctx, model),
+        )
     finally:
         ctx.close()
-    print(f"{args.skill} {args.setting} {args.method}: {s['successes']}/{s['trials']} = {s['rate']:.2f} "
-          f"[{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}] in {s['seconds']:.0f} s -> {args.out}/summary.json")
+    print(
+        f"{args.skill} {args.setting} {args.method}: {s['successes']}/{s['trials']} = {s['rate']:.2f} "
+        f"[{s['wilson95'][0]:.2f}, {s['wilson95'][1]:.2f}] in {s['seconds']:.0f} s -> {args.out}/summary.json"
+    )
     return 0
 
 
@@ -142,8 +204,9 @@ def cmd_sim_table(args: argparse.Namespace) -> int:
         raise InputError(f"--methods: unknown method(s) {bad}", f"the methods are {list(METHODS)}")
     cells = [tuple(c.strip().split("-", 1)) for c in args.cells.split(",") if c.strip()]
     if not cells or any(c not in CELLS for c in cells):
-        raise InputError(f"--cells: {args.cells!r} names an unknown cell",
-                         f"the cells are {[f'{a}-{b}' for a, b in CELLS]}")
+        raise InputError(
+            f"--cells: {args.cells!r} names an unknown cell", f"the cells are {[f'{a}-{b}' for a, b in CELLS]}"
+        )
     t0 = time.perf_counter()
     model = _model(args) if "affcorrs" in methods else None
     ctx = _context(args, model)
@@ -154,12 +217,32 @@ def cmd_sim_table(args: argparse.Namespace) -> int:
     try:
         for skill, setting in cells:
             for m in methods:
-                summaries.append(run_cell(ctx, skill, setting, m, args.trials, args.seed, out / f"{skill}-{setting}-{m}",
-                                          args.backbone, not args.no_pictures, prov))
+                summaries.append(
+                    run_cell(
+                        ctx,
+                        skill,
+                        setting,
+                        m,
+                        args.trials,
+                        args.seed,
+                        out / f"{skill}-{setting}-{m}",
+                        args.backbone,
+                        not args.no_pictures,
+                        prov,
+                    )
+                )
     finally:
         ctx.close()
     secs = time.perf_counter() - t0
-    write_json(out / "table.json", {"seconds": round(secs, 1), "trials": args.trials, "seed": args.seed,
-                                    "methods": methods, "summaries": summaries})
+    write_json(
+        out / "table.json",
+        {
+            "seconds": round(secs, 1),
+            "trials": args.trials,
+            "seed": args.seed,
+            "methods": methods,
+            "summaries": summaries,
+        },
+    )
     print(write_table(out, summaries, secs, provenance=prov))
     return 0

@@ -21,41 +21,72 @@ from .args import add_model_args, config_from_args, part_pair, resolve_backbone
 log = logging.getLogger(__name__)
 
 
-
 def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs skill``."""
     p = sub.add_parser(
-        "skill", help="transfer parts to every object of an RGB-D scene and run their skills (grasp, contain)",
+        "skill",
+        help="transfer parts to every object of an RGB-D scene and run their skills (grasp, contain)",
         description="Split TARGET into objects, transfer each --part of SUPPORT to each object on its own, "
-                    "reject objects with no likely match, and run the skill bound to each part (grasp, wrap-grasp "
-                    "-> grasp: 3D centroid, largest XY principal axis, width; contain -> contain: release point "
-                    "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.")
+        "reject objects with no likely match, and run the skill bound to each part (grasp, wrap-grasp "
+        "-> grasp: 3D centroid, largest XY principal axis, width; contain -> contain: release point "
+        "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.",
+    )
     p.add_argument("support", metavar="SUPPORT", nargs="?", help="support image (left out with --support NAME)")
     p.add_argument("target", metavar="TARGET", nargs="?", help="target scene image")
-    p.add_argument("--part", action="append", type=part_pair("--part", "MASK.png"), metavar="NAME=MASK.png",
-                   help="a support part mask (repeatable), e.g. --part grasp=handle.png")
-    p.add_argument("--support", dest="support_name", metavar="NAME",
-                   help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
-                        "and cached features")
+    p.add_argument(
+        "--part",
+        action="append",
+        type=part_pair("--part", "MASK.png"),
+        metavar="NAME=MASK.png",
+        help="a support part mask (repeatable), e.g. --part grasp=handle.png",
+    )
+    p.add_argument(
+        "--support",
+        dest="support_name",
+        metavar="NAME",
+        help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
+        "and cached features",
+    )
     from .library import add_library_arg
 
     add_library_arg(p)
-    p.add_argument("--depth", required=True, metavar="T_DEPTH.png",
-                   help="depth of TARGET registered to it (16-bit PNG; metres = value * camera depth_scale)")
-    p.add_argument("--camera", required=True, metavar="CAM.json",
-                   help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, "
-                        "world z up)")
+    p.add_argument(
+        "--depth",
+        required=True,
+        metavar="T_DEPTH.png",
+        help="depth of TARGET registered to it (16-bit PNG; metres = value * camera depth_scale)",
+    )
+    p.add_argument(
+        "--camera",
+        required=True,
+        metavar="CAM.json",
+        help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, world z up)",
+    )
     p.add_argument("--support-depth", metavar="S.png", help="16-bit depth (mm) of SUPPORT (object frame, depth cue)")
-    p.add_argument("--skill", action="append", type=part_pair("--skill", "SKILL"), default=[], metavar="PART=SKILL",
-                   help="bind PART to SKILL (grasp, contain or none), overriding the defaults")
+    p.add_argument(
+        "--skill",
+        action="append",
+        type=part_pair("--skill", "SKILL"),
+        default=[],
+        metavar="PART=SKILL",
+        help="bind PART to SKILL (grasp, contain or none), overriding the defaults",
+    )
     p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
-    p.add_argument("--decision", choices=("appearance", "scores"), default="appearance",
-                   help="scores that decide whether an object matches (default appearance: the geometry term off "
-                        "for the decision; see affcorrs.skills.scenes)")
+    p.add_argument(
+        "--decision",
+        choices=("appearance", "scores"),
+        default="appearance",
+        help="scores that decide whether an object matches (default appearance: the geometry term off "
+        "for the decision; see affcorrs.skills.scenes)",
+    )
     add_model_args(p)
-    p.add_argument("--object-rule", default="shape", metavar="RULE[,SKILL=RULE...]",
-                   help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
-                        "'shape,contain=shape+buddies'; rules: shape (default), likely-match, buddies, shape+buddies")
+    p.add_argument(
+        "--object-rule",
+        default="shape",
+        metavar="RULE[,SKILL=RULE...]",
+        help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
+        "'shape,contain=shape+buddies'; rules: shape (default), likely-match, buddies, shape+buddies",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_skill)
 
@@ -108,8 +139,9 @@ def cmd_skill(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(args)
     t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg,
-                                     device=args.device)
+    model = AffCorrs.from_pretrained(
+        resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, device=args.device
+    )
     t_model = time.perf_counter() - t0
     support_src = support_img
     if entry is not None:  # the library's cached features: no backbone pass for the support
@@ -117,29 +149,40 @@ def cmd_skill(args: argparse.Namespace) -> int:
 
         support_src = support_features(lib, model, entry)
     sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
-    scene = transfer_scene(model, sup, target, depth_m, camera, foreground=fg, skills=binding,
-                           config=SceneConfig(**rules))
+    scene = transfer_scene(
+        model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
+    )
     figure = draw_skills(target, scene, camera)
 
     objects = [o.to_dict() for o in scene.objects]
     info = {
-        "inputs": {"support": args.support, "target": args.target, "parts": parts, "depth": args.depth,
-                   "camera": args.camera, "support_depth": args.support_depth, "target_mask": args.target_mask},
+        "inputs": {
+            "support": args.support,
+            "target": args.target,
+            "parts": parts,
+            "depth": args.depth,
+            "camera": args.camera,
+            "support_depth": args.support_depth,
+            "target_mask": args.target_mask,
+        },
         "camera": camera.to_dict(),
         "skills": binding,
-        "decision": {"mode": args.decision,
-                     "object_rule": rules["object_rule"], "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
-                     "rule": "a part matches an object when one of the object's target clusters scores above the "
-                             "background energy (the CRF's threshold), its mask on the object is non-empty and it "
-                             "passes the object-level rule (shape: the region's elongation within a factor of the "
-                             "support part's; buddies: its joint best-buddy share); an object matching no part is "
-                             "rejected"},
+        "decision": {
+            "mode": args.decision,
+            "object_rule": rules["object_rule"],
+            "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
+            "rule": "a part matches an object when one of the object's target clusters scores above the "
+            "background energy (the CRF's threshold), its mask on the object is non-empty and it "
+            "passes the object-level rule (shape: the region's elongation within a factor of the "
+            "support part's; buddies: its joint best-buddy share); an object matching no part is "
+            "rejected",
+        },
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,
         "provenance": model.provenance(),
         "seconds": {"load_model": t_model, **scene.seconds},
         "units": "positions in world metres (camera pose applied), angles in radians (axis_yaw from world +x "
-                 "towards +y, in (-pi/2, pi/2])",
+        "towards +y, in (-pi/2, pi/2])",
     }
     with AtomicOutputDir(args.out) as out:
         for n, m in scene.part_masks().items():
@@ -167,9 +210,15 @@ def cmd_skill(args: argparse.Namespace) -> int:
         for n, p in o.parts.items():
             if p.skill_output:
                 s = p.skill_output
-                extra = f", axis {s['axis_yaw_deg']:.1f} deg, width {100 * s['width']:.1f} cm" if s["skill"] == "grasp" else ""
-                print(f"  #{o.order} object {o.instance.id} {n} -> {s['skill']} at "
-                      f"({', '.join(f'{v:.3f}' for v in s['position'])}) m{extra}")
+                extra = (
+                    f", axis {s['axis_yaw_deg']:.1f} deg, width {100 * s['width']:.1f} cm"
+                    if s["skill"] == "grasp"
+                    else ""
+                )
+                print(
+                    f"  #{o.order} object {o.instance.id} {n} -> {s['skill']} at "
+                    f"({', '.join(f'{v:.3f}' for v in s['position'])}) m{extra}"
+                )
             elif p.skill_error:
                 print(f"  #{o.order} object {o.instance.id} {n}: {p.skill_error}")
     for o in scene.objects:

@@ -165,8 +165,7 @@ class Sample:
         arr = self._read_image(self.depth, None)
         if arr.ndim != 2:
             raise DatasetError(
-                f"depth image {str(self.depth)!r} has shape {arr.shape}, "
-                "expected a single-channel H x W image",
+                f"depth image {str(self.depth)!r} has shape {arr.shape}, expected a single-channel H x W image",
                 "the depth file must be a 16-bit single-channel PNG in millimetres",
             )
         return arr.astype(np.float32) / np.float32(1000.0)
@@ -192,9 +191,7 @@ class Sample:
         hint = f"the label file must be an H x W x {len(AFFORDANCES)} uint8 array matching the RGB image"
         if not isinstance(arr, np.ndarray) or arr.ndim != 3 or arr.shape[2] != len(AFFORDANCES):
             shape = getattr(arr, "shape", None)
-            raise DatasetError(
-                f"label file {str(path)!r} has shape {shape}, expected H x W x {len(AFFORDANCES)}", hint
-            )
+            raise DatasetError(f"label file {str(path)!r} has shape {shape}, expected H x W x {len(AFFORDANCES)}", hint)
         if not (np.issubdtype(arr.dtype, np.integer) or arr.dtype == np.bool_):
             raise DatasetError(f"label file {str(path)!r} has dtype {arr.dtype}, expected uint8", hint)
         if arr.dtype != np.uint8:
@@ -244,8 +241,7 @@ def _find_one(folder: Path, suffix: str) -> Path:
         )
     if len(matches) > 1:
         raise DatasetError(
-            f"sample folder {str(folder)!r} has {len(matches)} '*{suffix}' files: "
-            f"{', '.join(p.name for p in matches)}",
+            f"sample folder {str(folder)!r} has {len(matches)} '*{suffix}' files: {', '.join(p.name for p in matches)}",
             "keep exactly one file of each kind per sample folder",
         )
     return matches[0]
@@ -315,9 +311,7 @@ def _read_cache(file: Path) -> dict[str, list[str]]:
     }
 
 
-def affordance_presence(
-    samples: Iterable[Sample], cache_dir: Path | str | None = None
-) -> dict[str, frozenset[str]]:
+def affordance_presence(samples: Iterable[Sample], cache_dir: Path | str | None = None) -> dict[str, frozenset[str]]:
     """Which affordances each sample has (non-empty ground truth).
 
     Args:

@@ -35,8 +35,16 @@ from ..backbones.base import PatchGrid
 from ..clustering import kmeans
 from ..descriptors import l2_normalize, patch_to_pixels
 
-__all__ = ["FOOTPRINTS", "co_part_mask", "co_part_segments", "elbow", "marks_to_mask", "nearest_neighbour_marks",
-           "nearest_neighbour_mask", "whole_object_mask"]
+__all__ = [
+    "FOOTPRINTS",
+    "co_part_mask",
+    "co_part_segments",
+    "elbow",
+    "marks_to_mask",
+    "nearest_neighbour_marks",
+    "nearest_neighbour_mask",
+    "whole_object_mask",
+]
 
 FOOTPRINTS: tuple[str, ...] = ("cell", "patch")
 
@@ -56,8 +64,7 @@ def whole_object_mask(foreground: np.ndarray) -> np.ndarray:
     return fg.astype(bool, copy=True)
 
 
-def nearest_neighbour_marks(query_desc: torch.Tensor, candidate_desc: torch.Tensor,
-                            chunk: int = 1024) -> torch.Tensor:
+def nearest_neighbour_marks(query_desc: torch.Tensor, candidate_desc: torch.Tensor, chunk: int = 1024) -> torch.Tensor:
     """Which candidates are the cosine nearest neighbour of at least one query descriptor.
 
     Ties go to the lowest candidate index (``argmax`` convention).
@@ -71,21 +78,23 @@ def nearest_neighbour_marks(query_desc: torch.Tensor, candidate_desc: torch.Tens
         ``(N,)`` bool; all False when ``M == 0`` or ``N == 0``.
     """
     if query_desc.ndim != 2 or candidate_desc.ndim != 2 or query_desc.shape[1] != candidate_desc.shape[1]:
-        raise ValueError(f"descriptors must be (M, D) and (N, D), got {tuple(query_desc.shape)} "
-                         f"and {tuple(candidate_desc.shape)}")
+        raise ValueError(
+            f"descriptors must be (M, D) and (N, D), got {tuple(query_desc.shape)} and {tuple(candidate_desc.shape)}"
+        )
     n = candidate_desc.shape[0]
     marked = torch.zeros(n, dtype=torch.bool)
     if query_desc.shape[0] == 0 or n == 0:
         return marked
     c = l2_normalize(candidate_desc.float())
     for s in range(0, query_desc.shape[0], chunk):
-        q = l2_normalize(query_desc[s:s + chunk].float())
+        q = l2_normalize(query_desc[s : s + chunk].float())
         marked[(q @ c.T).argmax(1)] = True
     return marked
 
 
-def marks_to_mask(marked: torch.Tensor, grid: PatchGrid, out_size: tuple[int, int],
-                  footprint: str = "cell") -> np.ndarray:
+def marks_to_mask(
+    marked: torch.Tensor, grid: PatchGrid, out_size: tuple[int, int], footprint: str = "cell"
+) -> np.ndarray:
     """Per-patch indicator -> ``(H0, W0)`` bool pixel mask (see the module doc for ``footprint``).
 
     Args:
@@ -124,9 +133,15 @@ def _band(n_pix: int, n_patch: int, stride: int, patch: int) -> torch.Tensor:
     return ((y >= start) & (y < start + patch)).float()
 
 
-def nearest_neighbour_mask(support_desc: torch.Tensor, query: torch.Tensor, target_desc: torch.Tensor,
-                           target_fg: torch.Tensor, grid: PatchGrid, out_size: tuple[int, int],
-                           footprint: str = "cell") -> np.ndarray:
+def nearest_neighbour_mask(
+    support_desc: torch.Tensor,
+    query: torch.Tensor,
+    target_desc: torch.Tensor,
+    target_fg: torch.Tensor,
+    grid: PatchGrid,
+    out_size: tuple[int, int],
+    footprint: str = "cell",
+) -> np.ndarray:
     """The nearest-neighbour baseline prediction on one target.
 
     Args:
@@ -173,8 +188,13 @@ def elbow(inertias: np.ndarray | list[float]) -> int:
     return int(np.argmax(gap)) if gap.max() > 0 else 0
 
 
-def co_part_segments(support_desc: torch.Tensor, target_desc: torch.Tensor, k_range: tuple[int, int] = (2, 10),
-                     iters: int = 30, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, int]:
+def co_part_segments(
+    support_desc: torch.Tensor,
+    target_desc: torch.Tensor,
+    k_range: tuple[int, int] = (2, 10),
+    iters: int = 30,
+    seed: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor, int]:
     """Co-part segmentation of two images' foregrounds (Amir et al. 2021, parts step).
 
     The rows of both images are clustered together with k-means for every k in
@@ -192,8 +212,9 @@ def co_part_segments(support_desc: torch.Tensor, target_desc: torch.Tensor, k_ra
         ``(N_s,)`` and ``(N_t,)`` int64 labels, and the chosen k.
     """
     if support_desc.ndim != 2 or target_desc.ndim != 2 or support_desc.shape[1] != target_desc.shape[1]:
-        raise ValueError(f"descriptors must be (N_s, D) and (N_t, D), got {tuple(support_desc.shape)} and "
-                         f"{tuple(target_desc.shape)}")
+        raise ValueError(
+            f"descriptors must be (N_s, D) and (N_t, D), got {tuple(support_desc.shape)} and {tuple(target_desc.shape)}"
+        )
     lo, hi = k_range
     if not 1 <= lo <= hi:
         raise ValueError(f"k_range must be 1 <= lo <= hi, got {k_range}")
@@ -212,9 +233,16 @@ def co_part_segments(support_desc: torch.Tensor, target_desc: torch.Tensor, k_ra
     return labels[:n_s], labels[n_s:], k
 
 
-def co_part_mask(support_labels: torch.Tensor, query: torch.Tensor, target_labels: torch.Tensor,
-                 target_fg: torch.Tensor, grid: PatchGrid, out_size: tuple[int, int], min_overlap: float = 0.5,
-                 footprint: str = "cell") -> np.ndarray:
+def co_part_mask(
+    support_labels: torch.Tensor,
+    query: torch.Tensor,
+    target_labels: torch.Tensor,
+    target_fg: torch.Tensor,
+    grid: PatchGrid,
+    out_size: tuple[int, int],
+    min_overlap: float = 0.5,
+    footprint: str = "cell",
+) -> np.ndarray:
     """The co-part baseline's answer on one target: every part with at least ``min_overlap``
     of its support patches inside the query, mapped to the target's patches of that part.
 
@@ -236,8 +264,15 @@ def co_part_mask(support_labels: torch.Tensor, query: torch.Tensor, target_label
     fg = target_fg.reshape(-1)
     if int(fg.sum()) != target_labels.shape[0]:
         raise ValueError(f"target_fg has {int(fg.sum())} patches, target_labels {target_labels.shape[0]}")
-    n = int(max(int(support_labels.max()) if support_labels.numel() else -1,
-                int(target_labels.max()) if target_labels.numel() else -1)) + 1
+    n = (
+        int(
+            max(
+                int(support_labels.max()) if support_labels.numel() else -1,
+                int(target_labels.max()) if target_labels.numel() else -1,
+            )
+        )
+        + 1
+    )
     size = torch.bincount(support_labels, minlength=n).float()
     inside = torch.bincount(support_labels[query], minlength=n).float()
     chosen = (size > 0) & (inside >= min_overlap * size)

@@ -43,8 +43,7 @@ from ..provenance import json_sha256
 from ..scoring import mask_from_scores, match_target, part_similarities, score_map
 from . import metrics
 
-__all__ = ["GridResult", "fit", "leave_one_class_out", "loco_folds", "mean_over_affordances", "run_grid",
-           "score_grid"]
+__all__ = ["GridResult", "fit", "leave_one_class_out", "loco_folds", "mean_over_affordances", "run_grid", "score_grid"]
 
 log = logging.getLogger(__name__)
 
@@ -56,9 +55,16 @@ BG_KEY = "background_factor"
 CUE_KEYS = ("color_weight", "depth_weight")
 
 
-def score_grid(model: AffCorrs, feats: Mapping[str, ImageFeatures], gts: Mapping[str, Mapping[str, np.ndarray]],
-               fg: Mapping[str, np.ndarray | None], pairs: Sequence[umdi.Pair], tau_qts: Sequence[float],
-               tau_trs: Sequence[float], bg_factors: Sequence[float]) -> np.ndarray:
+def score_grid(
+    model: AffCorrs,
+    feats: Mapping[str, ImageFeatures],
+    gts: Mapping[str, Mapping[str, np.ndarray]],
+    fg: Mapping[str, np.ndarray | None],
+    pairs: Sequence[umdi.Pair],
+    tau_qts: Sequence[float],
+    tau_trs: Sequence[float],
+    bg_factors: Sequence[float],
+) -> np.ndarray:
     """IoU of every pair at every grid point, without the CRF.
 
     Args:
@@ -76,8 +82,10 @@ def score_grid(model: AffCorrs, feats: Mapping[str, ImageFeatures], gts: Mapping
     """
     cfg = model.config
     names = {p.support.name for p in pairs} | {p.target.name for p in pairs}
-    supports = {n: model.prepare_support(feats[n], parts=dict(gts[n]), object_mask=fg[n])
-                for n in sorted({p.support.name for p in pairs})}
+    supports = {
+        n: model.prepare_support(feats[n], parts=dict(gts[n]), object_mask=fg[n])
+        for n in sorted({p.support.name for p in pairs})
+    }
     targets = {n: model.prepare_target(feats[n], target_mask=fg[n]) for n in sorted(names)}
     bgs = [f * cfg.n_query_clusters / (2 * cfg.n_target_clusters) for f in bg_factors]
     temps = list(itertools.product(tau_qts, tau_trs))
@@ -103,8 +111,9 @@ def score_grid(model: AffCorrs, feats: Mapping[str, ImageFeatures], gts: Mapping
     return out
 
 
-def mean_over_affordances(iou: np.ndarray, pairs: Sequence[umdi.Pair],
-                          keep: Callable[[umdi.Pair], bool] | None = None) -> np.ndarray:
+def mean_over_affordances(
+    iou: np.ndarray, pairs: Sequence[umdi.Pair], keep: Callable[[umdi.Pair], bool] | None = None
+) -> np.ndarray:
     """``(..., n_pairs, n_bg)`` -> ``(..., n_bg)``: mean over affordances of the per-affordance
     means, over the pairs ``keep`` accepts (all by default)."""
     groups: dict[str, list[int]] = defaultdict(list)
@@ -114,8 +123,12 @@ def mean_over_affordances(iou: np.ndarray, pairs: Sequence[umdi.Pair],
     return np.mean([iou[..., idx, :].mean(-2) for idx in groups.values()], axis=0)
 
 
-def fit(results: Mapping[str, np.ndarray], pairs: Mapping[str, Sequence[umdi.Pair]], splits: Sequence[str],
-        keep: Callable[[umdi.Pair], bool] | None = None) -> tuple[tuple[int, int], np.ndarray]:
+def fit(
+    results: Mapping[str, np.ndarray],
+    pairs: Mapping[str, Sequence[umdi.Pair]],
+    splits: Sequence[str],
+    keep: Callable[[umdi.Pair], bool] | None = None,
+) -> tuple[tuple[int, int], np.ndarray]:
     """The grid point maximising the mean over ``splits`` of each split's mean IoU.
 
     Args:
@@ -132,8 +145,9 @@ def fit(results: Mapping[str, np.ndarray], pairs: Mapping[str, Sequence[umdi.Pai
     return (int(si), int(bi)), objective
 
 
-def leave_one_class_out(results: Mapping[str, np.ndarray], pairs: Mapping[str, Sequence[umdi.Pair]],
-                        splits: Sequence[str]) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int]]]:
+def leave_one_class_out(
+    results: Mapping[str, np.ndarray], pairs: Mapping[str, Sequence[umdi.Pair]], splits: Sequence[str]
+) -> tuple[dict[str, np.ndarray], dict[str, tuple[int, int]]]:
     """Held-out IoU of every pair: for each class c, the grid point is chosen (:func:`fit`)
     on the pairs that involve c neither as support nor as target, and read off for the
     pairs whose *target* is of class c.
@@ -192,6 +206,7 @@ def _grid_stages(grid: Mapping[str, Sequence[Any]]) -> tuple[list[dict], list[di
     """Split a grid into its stages: the combinations of the describe keys that need a
     backbone pass, of the cue weights, of the target-preparation keys (each in grid
     order), and the background factors.  The temperatures are :func:`score_grid`'s."""
+
     def combos(keys: Sequence[str]) -> list[dict[str, Any]]:
         return [dict(zip(keys, vals)) for vals in itertools.product(*(grid[k] for k in keys))]
 
@@ -221,9 +236,15 @@ def _described(model: AffCorrs, sample: umdi.Sample, cache: Path | None) -> Imag
     return feats
 
 
-def run_grid(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
-             pairs: Mapping[str, Sequence[umdi.Pair]], target_mask: str = "object",
-             use_depth: bool = True, feature_cache: str | Path | None = None) -> GridResult:
+def run_grid(
+    model: AffCorrs,
+    samples: Sequence[umdi.Sample],
+    grid: Mapping[str, Sequence[Any]],
+    pairs: Mapping[str, Sequence[umdi.Pair]],
+    target_mask: str = "object",
+    use_depth: bool = True,
+    feature_cache: str | Path | None = None,
+) -> GridResult:
     """Score every pair of ``pairs`` at every point of ``grid``, without the CRF.
 
     One backbone pass per image and per combination of the grid's backbone keys: the
@@ -253,8 +274,9 @@ def run_grid(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str,
         raise ValueError("use_depth=False with a depth_weight > 0 in the grid or the config")
     backbone_combos, cue_combos, prepare_combos, bgs = _grid_stages(grid)
     by_name = {s.name: s for s in samples}
-    names = sorted({p.support.name for ps in pairs.values() for p in ps}
-                   | {p.target.name for ps in pairs.values() for p in ps})
+    names = sorted(
+        {p.support.name for ps in pairs.values() for p in ps} | {p.target.name for ps in pairs.values() for p in ps}
+    )
     gts, fgs = {}, {}
     for n in names:
         s = by_name[n]
@@ -265,23 +287,30 @@ def run_grid(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str,
     results: dict[str, list[np.ndarray]] = {sp: [] for sp in pairs}
     for bk in backbone_combos:
         base_cfg = model.config.replace(**bk)
-        plain = AffCorrs(model.backbone, base_cfg.replace(color_weight=0.0, depth_weight=0.0),
-                         model.backbone_name)
+        plain = AffCorrs(model.backbone, base_cfg.replace(color_weight=0.0, depth_weight=0.0), model.backbone_name)
         t1 = time.perf_counter()
         base = {n: _described(plain, by_name[n], Path(feature_cache) if feature_cache else None) for n in names}
         any_color = any(c.get("color_weight", base_cfg.color_weight) > 0 for c in cue_combos)
         any_depth = any(c.get("depth_weight", base_cfg.depth_weight) > 0 for c in cue_combos)
         colors = {n: color_cue(f.image, f.grid, base_cfg) for n, f in base.items()} if any_color else {}
         depths = {n: by_name[n].depth if use_depth else None for n in names}
-        reliefs = ({n: relief_embedding(depths[n], f.grid, f.size, base_cfg, n) for n, f in base.items()}
-                   if any_depth else {})
-        log.info("grid %s: one backbone pass over %d images in %.1f s", bk or "(base)", len(names),
-                 time.perf_counter() - t1)
+        reliefs = (
+            {n: relief_embedding(depths[n], f.grid, f.size, base_cfg, n) for n, f in base.items()} if any_depth else {}
+        )
+        log.info(
+            "grid %s: one backbone pass over %d images in %.1f s", bk or "(base)", len(names), time.perf_counter() - t1
+        )
         for ck in cue_combos:
             cue_cfg = base_cfg.replace(**ck)
-            feats = {n: dataclasses.replace(
-                f, desc=with_cues(f.desc, colors.get(n), reliefs.get(n), cue_cfg), config=cue_cfg,
-                has_depth_cue=cue_cfg.depth_weight > 0 and depths[n] is not None) for n, f in base.items()}
+            feats = {
+                n: dataclasses.replace(
+                    f,
+                    desc=with_cues(f.desc, colors.get(n), reliefs.get(n), cue_cfg),
+                    config=cue_cfg,
+                    has_depth_cue=cue_cfg.depth_weight > 0 and depths[n] is not None,
+                )
+                for n, f in base.items()
+            }
             fg = dict(fgs)
             if target_mask == "saliency":
                 for n, f in feats.items():
@@ -298,13 +327,25 @@ def run_grid(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str,
                     taus = {k: v for k, v in (("tau_qt", tq), ("tau_tr", tr)) if k in grid}
                     settings.append({**bk, **ck, **pk, **taus})
                 log.info("grid %s: %.1f s", {**bk, **ck, **pk}, time.perf_counter() - t1)
-    return GridResult(settings, [float(b) for b in bgs], {sp: np.stack(v) for sp, v in results.items()},
-                      {sp: list(ps) for sp, ps in pairs.items()}, time.perf_counter() - t0)
+    return GridResult(
+        settings,
+        [float(b) for b in bgs],
+        {sp: np.stack(v) for sp, v in results.items()},
+        {sp: list(ps) for sp, ps in pairs.items()},
+        time.perf_counter() - t0,
+    )
 
 
-def loco_folds(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[str, Sequence[Any]],
-               splits: Sequence[str], target_mask: str = "object", use_depth: bool = True,
-               cache: str | Path | None = None, key: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def loco_folds(
+    model: AffCorrs,
+    samples: Sequence[umdi.Sample],
+    grid: Mapping[str, Sequence[Any]],
+    splits: Sequence[str],
+    target_mask: str = "object",
+    use_depth: bool = True,
+    cache: str | Path | None = None,
+    key: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
     """Each target class's constants fitted leave-one-class-out on ``grid`` (:func:`run_grid`
     over both splits, objective over ``splits``), with the fit's figures; cached.
 
@@ -319,9 +360,16 @@ def loco_folds(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[st
         "held_out": {split: mean IoU}, "grid": ..., "splits": ..., "seconds": ...}`` (the
         means without the CRF, with ``target_mask``).
     """
-    material = {"grid": {k: list(v) for k, v in grid.items()}, "splits": list(splits), "target_mask": target_mask,
-                "use_depth": use_depth, "config": model.config.to_dict(), "backbone": model.backbone_name,
-                "samples": sorted(s.name for s in samples), **(key or {})}
+    material = {
+        "grid": {k: list(v) for k, v in grid.items()},
+        "splits": list(splits),
+        "target_mask": target_mask,
+        "use_depth": use_depth,
+        "config": model.config.to_dict(),
+        "backbone": model.backbone_name,
+        "samples": sorted(s.name for s in samples),
+        **(key or {}),
+    }
     digest = json_sha256(material, 20, default=str)
     file = Path(cache) / f"{model.backbone_name}-{digest}.json" if cache is not None else None
     if file is not None and file.is_file():
@@ -334,15 +382,34 @@ def loco_folds(model: AffCorrs, samples: Sequence[umdi.Sample], grid: Mapping[st
             log.warning("ignoring the unreadable calibration cache %s", file)
     presence = umdi.affordance_presence(samples)
     pairs = {sp: umdi.enumerate_pairs(samples, sp, presence) for sp in umdi.SPLITS}
-    log.info("fitting the held-out constants: %d settings x %d + %d pairs (no CRF) ...",
-             int(np.prod([len(v) for v in grid.values()])), len(pairs["intra"]), len(pairs["inter"]))
-    res = run_grid(model, samples, grid, pairs, target_mask=target_mask, use_depth=use_depth,
-                   feature_cache=Path(cache).parent / "grid_features" if cache is not None else None)
+    log.info(
+        "fitting the held-out constants: %d settings x %d + %d pairs (no CRF) ...",
+        int(np.prod([len(v) for v in grid.values()])),
+        len(pairs["intra"]),
+        len(pairs["inter"]),
+    )
+    res = run_grid(
+        model,
+        samples,
+        grid,
+        pairs,
+        target_mask=target_mask,
+        use_depth=use_depth,
+        feature_cache=Path(cache).parent / "grid_features" if cache is not None else None,
+    )
     fitted, in_sample = res.fitted(splits)
     folds, held = res.held_out(splits)
-    out = {"folds": folds, "fitted": fitted, "in_sample": in_sample, "held_out": held,
-           "grid": material["grid"], "splits": list(splits), "target_mask": target_mask,
-           "seconds": round(res.seconds, 1), "material": json.loads(json.dumps(material, default=str))}
+    out = {
+        "folds": folds,
+        "fitted": fitted,
+        "in_sample": in_sample,
+        "held_out": held,
+        "grid": material["grid"],
+        "splits": list(splits),
+        "target_mask": target_mask,
+        "seconds": round(res.seconds, 1),
+        "material": json.loads(json.dumps(material, default=str)),
+    }
     if file is not None:
         file.parent.mkdir(parents=True, exist_ok=True)
         save_json(file, out)

@@ -84,10 +84,22 @@ from .store import (
 from .sweep import apply_sweep, sweep_grid, threshold_curves
 from .workers import run_workers
 
-__all__ = ["METHODS", "PAIRS_HEADER", "TARGET_MASKS", "EvalSettingsError", "PairRunner", "order_pairs",
-           "read_pairs_csv", "run_umdi", "summarize", "sweep_grid", "threshold_curves"]
+__all__ = [
+    "METHODS",
+    "PAIRS_HEADER",
+    "TARGET_MASKS",
+    "EvalSettingsError",
+    "PairRunner",
+    "order_pairs",
+    "read_pairs_csv",
+    "run_umdi",
+    "summarize",
+    "sweep_grid",
+    "threshold_curves",
+]
 
 log = logging.getLogger(__name__)
+
 
 @dataclass
 class _Run:
@@ -105,9 +117,16 @@ class _Run:
     loco: dict[str, Any] | None = None
 
 
-def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.PathLike | None = None,
-             compare: Sequence[str | os.PathLike] = (), progress: bool | None = None,
-             cache_bytes: int | None = None, **settings: Any) -> dict[str, Any]:
+def run_umdi(
+    out_dir: str | os.PathLike,
+    split: str,
+    *,
+    data_root: str | os.PathLike | None = None,
+    compare: Sequence[str | os.PathLike] = (),
+    progress: bool | None = None,
+    cache_bytes: int | None = None,
+    **settings: Any,
+) -> dict[str, Any]:
     """Run (or resume) the UMD_i benchmark and write every output into ``out_dir``.
 
     Args:
@@ -159,22 +178,38 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
 
     prov = run.prov
     base_summary = {
-        "split": es.split, "method": es.method, "variant": run.settings["variant"], "backbone": es.backbone,
+        "split": es.split,
+        "method": es.method,
+        "variant": run.settings["variant"],
+        "backbone": es.backbone,
         "weights": prov["weights"] if prov else None,
         "weights_description": prov["weights_description"] if prov else None,
         "constants_fitted_on_umdi": _constants_record(prov, es, run),  # the calibration record and mode
-        "calibration": es.calibration, "depth": es.depth,
-        "target_mask": es.target_mask, "config": run.cfg.to_dict(), "settings": run.settings,
-        "data_root": str(root), "limit": es.limit, "n_pairs_split": len(run.all_pairs), "workers": es.workers,
+        "calibration": es.calibration,
+        "depth": es.depth,
+        "target_mask": es.target_mask,
+        "config": run.cfg.to_dict(),
+        "settings": run.settings,
+        "data_root": str(root),
+        "limit": es.limit,
+        "n_pairs_split": len(run.all_pairs),
+        "workers": es.workers,
         "versions": prov["versions"] if prov else None,
     }
     if prov is None:
-        base_summary["weights_note"] = ("whole-object with --target-mask object predicts the dataset object "
-                                        "mask: no model and no weights are used")
-    save_json(out / "summary.json", {**base_summary, "complete": False, "n_pairs": len(done),
-                                     "seconds": prev.get("seconds", 0.0) if n_resumed else 0.0,
-                                     "target_foreground_sources": prev.get("target_foreground_sources", {})
-                                     if n_resumed else {}})
+        base_summary["weights_note"] = (
+            "whole-object with --target-mask object predicts the dataset object mask: no model and no weights are used"
+        )
+    save_json(
+        out / "summary.json",
+        {
+            **base_summary,
+            "complete": False,
+            "n_pairs": len(done),
+            "seconds": prev.get("seconds", 0.0) if n_resumed else 0.0,
+            "target_foreground_sources": prev.get("target_foreground_sources", {}) if n_resumed else {},
+        },
+    )
 
     stats = _Stats()
     new_notes: list[dict[str, Any]] = []
@@ -224,9 +259,11 @@ def run_umdi(out_dir: str | os.PathLike, split: str, *, data_root: str | os.Path
         "seconds": round(prev_seconds + seconds, 3),
         "seconds_this_run": round(seconds, 3),
         "stage_seconds": {k: round(v, 4) for k, v in sorted(stats.stages.items(), key=lambda kv: -kv[1])},
-        "stage_seconds_note": ("summed over workers, this run only; per-image work (backbone, descriptors, "
-                               "clustering) is shared by all pairs of that image, pairs.csv `seconds` "
-                               "counts only the per-pair work (matching, mask, metrics)"),
+        "stage_seconds_note": (
+            "summed over workers, this run only; per-image work (backbone, descriptors, "
+            "clustering) is shared by all pairs of that image, pairs.csv `seconds` "
+            "counts only the per-pair work (matching, mask, metrics)"
+        ),
         "counts": {**dict(stats.counts), "new_pairs": stats.n_new, "resumed_pairs": n_resumed},
         "pair_seconds_sum": round(float(sum(r["seconds"] for r in rows)), 3),
         "target_foreground_sources": dict(stats.fg_sources),
@@ -267,26 +304,29 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
         user["depth_weight"] = 0.0  # RGB only: no depth cue (and no depth foreground below)
     sweep = es.method == "affcorrs" and es.variant != "full" and "background_energy" not in user
     if sweep and user.get("crf", True):
-        log.info("variant %s: the background threshold is swept in threshold (no-CRF) mode; crf forced off",
-                 es.variant)
+        log.info("variant %s: the background threshold is swept in threshold (no-CRF) mode; crf forced off", es.variant)
         user["crf"] = False
     cfg = resolve_config(es.backbone, user)
     if cfg.crf and es.method == "affcorrs" and not _crf.crf_available():
-        raise InputError("the dense CRF is enabled but pydensecrf is not installed",
-                         "pip install pydensecrf2, or pass --no-crf")
+        raise InputError(
+            "the dense CRF is enabled but pydensecrf is not installed", "pip install pydensecrf2, or pass --no-crf"
+        )
     grid = sweep_grid(es.variant, cfg) if sweep else None
     method = make_method(es.method, es.footprint)
-    model = (AffCorrs.from_pretrained(es.backbone, weights=es.weights, config=cfg, device=es.device,
-                                      apply_calibration=False)  # cfg is resolved already
-             if method.needs_model(es.target_mask) else None)
+    model = (
+        AffCorrs.from_pretrained(
+            es.backbone, weights=es.weights, config=cfg, device=es.device, apply_calibration=False
+        )  # cfg is resolved already
+        if method.needs_model(es.target_mask)
+        else None
+    )
     prov = model.provenance() if model is not None else None
 
     samples = umdi.load_dataset(root)
-    folds, loco = (_loco_folds(es, model, cfg, samples, root, user, prov)
-                   if es.calibration == "loco" else (None, None))
+    folds, loco = _loco_folds(es, model, cfg, samples, root, user, prov) if es.calibration == "loco" else (None, None)
     presence = umdi.affordance_presence(samples)
     all_pairs = order_pairs(umdi.enumerate_pairs(samples, es.split, presence))
-    pairs = all_pairs[:es.limit] if es.limit is not None else all_pairs
+    pairs = all_pairs[: es.limit] if es.limit is not None else all_pairs
     options: dict[str, Any] = {}
     if es.method in ("nearest-neighbour", "copart"):
         options["footprint"] = es.footprint
@@ -294,45 +334,83 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
         options["sweep_grid"] = [float(v) for v in grid]
 
     # everything besides the config that changes a result: resume only into the same
-    result_key = {"affcorrs": __version__, "code": code_fingerprint(),
-                  "calibration": prov["calibration"] if prov else None,
-                  "foreground_constants": foreground_constants(),
-                  "folds": {c: dict(f.values) for f in folds for c in f.classes} if folds else None}
-    settings = {"split": es.split, "method": es.method, "variant": es.variant if es.method == "affcorrs" else None,
-                "backbone": es.backbone, "target_mask": es.target_mask, "config": cfg.to_dict(),
-                "calibration": es.calibration, "depth": es.depth,
-                "weights_id": weights_id(prov["weights"] if prov else None), "options": options,
-                "result_key": result_key}
+    result_key = {
+        "affcorrs": __version__,
+        "code": code_fingerprint(),
+        "calibration": prov["calibration"] if prov else None,
+        "foreground_constants": foreground_constants(),
+        "folds": {c: dict(f.values) for f in folds for c in f.classes} if folds else None,
+    }
+    settings = {
+        "split": es.split,
+        "method": es.method,
+        "variant": es.variant if es.method == "affcorrs" else None,
+        "backbone": es.backbone,
+        "target_mask": es.target_mask,
+        "config": cfg.to_dict(),
+        "calibration": es.calibration,
+        "depth": es.depth,
+        "weights_id": weights_id(prov["weights"] if prov else None),
+        "options": options,
+        "result_key": result_key,
+    }
     return _Run(cfg, grid, model, prov, samples, all_pairs, pairs, settings, folds, loco)
 
 
-def _loco_folds(es: EvalSettings, model: AffCorrs, cfg: Config, samples: list[umdi.Sample], root: Path,
-                user: Mapping[str, Any], prov: Mapping[str, Any] | None) -> tuple[list[Fold], dict[str, Any]]:
+def _loco_folds(
+    es: EvalSettings,
+    model: AffCorrs,
+    cfg: Config,
+    samples: list[umdi.Sample],
+    root: Path,
+    user: Mapping[str, Any],
+    prov: Mapping[str, Any] | None,
+) -> tuple[list[Fold], dict[str, Any]]:
     """``--calibration loco``: each target class's constants refitted on the backbone's
     calibration grid without the pairs that involve that class (:func:`calibration.loco_folds`,
     cached under ``$AFFCORRS_CACHE/loco``), grouped into folds of equal values."""
     if es.method != "affcorrs" or es.variant != "full":
-        raise InputError("--calibration loco refits the constants of AffCorrs' full variant",
-                         "use it with --method affcorrs --variant full")
+        raise InputError(
+            "--calibration loco refits the constants of AffCorrs' full variant",
+            "use it with --method affcorrs --variant full",
+        )
     cal = model.spec.calibration
     if cal is None or not cal.grid:
-        raise InputError(f"backbone {es.backbone} has no calibration grid to refit held out",
-                         "use --calibration registry (its constants are "
-                         + ("stored values without a grid)" if cal is not None else "the paper's)"))
+        raise InputError(
+            f"backbone {es.backbone} has no calibration grid to refit held out",
+            "use --calibration registry (its constants are "
+            + ("stored values without a grid)" if cal is not None else "the paper's)"),
+        )
     grid = {k: v for k, v in cal.grid.items() if k not in user}  # what the user fixes is not refitted
     if not es.depth:
         grid["depth_weight"] = (0.0,)
     base = AffCorrs(model.backbone, cfg.replace(crf=False), es.backbone)
-    key = {"weights": weights_id(prov["weights"] if prov else None), "code": code_fingerprint(),
-           "foreground_constants": foreground_constants(), "data_root": str(root.resolve())}
-    info = loco_folds(base, samples, grid, cal.fit_splits, cal.fit_target_mask, use_depth=es.depth,
-                      cache=cache_root() / "loco", key=key)
+    key = {
+        "weights": weights_id(prov["weights"] if prov else None),
+        "code": code_fingerprint(),
+        "foreground_constants": foreground_constants(),
+        "data_root": str(root.resolve()),
+    }
+    info = loco_folds(
+        base,
+        samples,
+        grid,
+        cal.fit_splits,
+        cal.fit_target_mask,
+        use_depth=es.depth,
+        cache=cache_root() / "loco",
+        key=key,
+    )
     groups: dict[str, list[str]] = defaultdict(list)
     for c, values in sorted(info["folds"].items()):
         groups[json.dumps(values, sort_keys=True)].append(c)
     folds = [Fold(tuple(cs), json.loads(v), cfg.replace(**json.loads(v))) for v, cs in groups.items()]
-    log.info("held-out constants: %d folds over %d target classes (fit %.0f s)", len(folds),
-             len(info["folds"]), info.get("seconds", 0.0))
+    log.info(
+        "held-out constants: %d folds over %d target classes (fit %.0f s)",
+        len(folds),
+        len(info["folds"]),
+        info.get("seconds", 0.0),
+    )
     return folds, {k: v for k, v in info.items() if k != "material"}
 
 
@@ -352,8 +430,15 @@ class _Stats:
             self.fg_sources[k] += v
 
 
-def _fold_events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, str]],
-                 cache_bytes: int | None, progress: bool | None, stats: _Stats) -> Iterator[tuple[str, Any]]:
+def _fold_events(
+    es: EvalSettings,
+    run: _Run,
+    root: Path,
+    todo: list[tuple[str, str, str]],
+    cache_bytes: int | None,
+    progress: bool | None,
+    stats: _Stats,
+) -> Iterator[tuple[str, Any]]:
     """:func:`_events` for all of ``todo``, or (``--calibration loco``) fold by fold, each
     fold's pairs (those whose target is of its classes) under its own constants."""
     if run.folds is None:
@@ -365,23 +450,43 @@ def _fold_events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, 
         if sub:
             log.info("fold %s (%d pairs): %s", ",".join(fold.classes), len(sub), dict(fold.values))
             model = AffCorrs(run.model.backbone, fold.cfg, es.backbone)
-            yield from _events(es, dataclasses.replace(run, cfg=fold.cfg, model=model), root, sub, cache_bytes,
-                               progress, stats)
+            yield from _events(
+                es, dataclasses.replace(run, cfg=fold.cfg, model=model), root, sub, cache_bytes, progress, stats
+            )
 
 
-def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, str]], cache_bytes: int | None,
-            progress: bool | None, stats: _Stats) -> Iterator[tuple[str, Any]]:
+def _events(
+    es: EvalSettings,
+    run: _Run,
+    root: Path,
+    todo: list[tuple[str, str, str]],
+    cache_bytes: int | None,
+    progress: bool | None,
+    stats: _Stats,
+) -> Iterator[tuple[str, Any]]:
     """Run the pairs ``todo`` in this process or in workers; yields ``row`` and ``note`` events,
     adds the workers' timings to ``stats``, shows progress."""
     groups = group_by_support(todo)
-    runner_args = {"method": es.method, "target_mask": es.target_mask, "grid": run.grid, "footprint": es.footprint,
-                   "cache_bytes": cache_budget(es.workers, cache_bytes), "depth": es.depth}
+    runner_args = {
+        "method": es.method,
+        "target_mask": es.target_mask,
+        "grid": run.grid,
+        "footprint": es.footprint,
+        "cache_bytes": cache_budget(es.workers, cache_bytes),
+        "depth": es.depth,
+    }
     n_workers = min(es.workers, max(1, len(groups)))
     show = sys.stderr.isatty() if progress is None else progress
     log_every = max(1, len(todo) // 20)
     t_run = t_log = time.perf_counter()
-    bar = tqdm(total=len(todo), desc=f"umdi {es.split} {es.method}", unit="pair", file=sys.stderr,
-               disable=not show or not todo, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(todo),
+        desc=f"umdi {es.split} {es.method}",
+        unit="pair",
+        file=sys.stderr,
+        disable=not show or not todo,
+        dynamic_ncols=True,
+    )
     runner = None
     done = 0  # rows of this call (stats.n_new counts every fold's)
     if n_workers <= 1:
@@ -389,8 +494,11 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
         events: Iterator[tuple[str, Any]] = runner.run(list(groups.items()))
     else:
         chunks = split_groups(groups, {s.name: s.cls for s in run.samples}, n_workers)
-        model_args = ({"backbone": es.backbone, "weights": es.weights, "config": run.cfg, "device": es.device}
-                      if run.model is not None else None)
+        model_args = (
+            {"backbone": es.backbone, "weights": es.weights, "config": run.cfg, "device": es.device}
+            if run.model is not None
+            else None
+        )
         events = run_workers(chunks, len(chunks), model_args, {**runner_args, "data_root": str(root)})
     with bar:
         for kind, payload in events:
@@ -408,9 +516,15 @@ def _events(es: EvalSettings, run: _Run, root: Path, todo: list[tuple[str, str, 
                 t_log = now
                 el = now - t_run
                 eta = el / done * (len(todo) - done)
-                log.log(logging.DEBUG if not bar.disable else logging.INFO,
-                        "%d/%d pairs (%.2f pairs/s, elapsed %s, ETA %s)", done, len(todo),
-                        done / max(el, 1e-9), _hms(el), _hms(eta))
+                log.log(
+                    logging.DEBUG if not bar.disable else logging.INFO,
+                    "%d/%d pairs (%.2f pairs/s, elapsed %s, ETA %s)",
+                    done,
+                    len(todo),
+                    done / max(el, 1e-9),
+                    _hms(el),
+                    _hms(eta),
+                )
     if runner is not None:
         stats.add(runner.timer.stages, runner.counts, runner.fg_sources)
 

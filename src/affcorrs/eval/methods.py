@@ -33,8 +33,18 @@ from ..records import Target
 from ..scoring import mask_from_scores, match_target, score_part
 from . import baselines
 
-__all__ = ["METHODS", "AffCorrsMethod", "CoPartMethod", "Method", "NearestNeighbourMethod", "Runner", "TargetEntry",
-           "Timer", "WholeObjectMethod", "make_method"]
+__all__ = [
+    "METHODS",
+    "AffCorrsMethod",
+    "CoPartMethod",
+    "Method",
+    "NearestNeighbourMethod",
+    "Runner",
+    "TargetEntry",
+    "Timer",
+    "WholeObjectMethod",
+    "make_method",
+]
 
 
 @dataclass
@@ -88,7 +98,6 @@ class Runner(Protocol):
     def metrics(self, pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]: ...
 
 
-
 class Method:
     """A benchmark method (subclasses override what they need)."""
 
@@ -102,13 +111,18 @@ class Method:
     def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         """Per-target data beyond the pipeline Target (called once per target)."""
 
-    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
-                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+    def support_parts(
+        self,
+        runner: Runner,
+        feats: ImageFeatures,
+        masks: Mapping[str, np.ndarray],
+        obj: np.ndarray | None,
+        depth: np.ndarray | None,
+    ) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> whatever :meth:`predict` takes, and part -> why it could not be prepared."""
         return {}, {}
 
-    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
-                gt: np.ndarray) -> dict[str, Any]:
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str, gt: np.ndarray) -> dict[str, Any]:
         """``{"iou", "fw"}`` (or the sweep's curves) of one pair."""
         raise NotImplementedError
 
@@ -116,8 +130,14 @@ class Method:
 class AffCorrsMethod(Method):
     name = "affcorrs"
 
-    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
-                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+    def support_parts(
+        self,
+        runner: Runner,
+        feats: ImageFeatures,
+        masks: Mapping[str, np.ndarray],
+        obj: np.ndarray | None,
+        depth: np.ndarray | None,
+    ) -> tuple[dict[str, Any], dict[str, str]]:
         """All parts in one call; on a refused part, part by part to isolate it.
 
         Returns part -> ``(Support, part name)`` and notes.  ``obj``/``depth`` give the
@@ -141,8 +161,7 @@ class AffCorrsMethod(Method):
                 runner.timer.stages["query_clustering"] += sup.seconds.get("query_clustering", 0.0)
         return parts, notes
 
-    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
-                gt: np.ndarray) -> dict[str, Any]:
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str, gt: np.ndarray) -> dict[str, Any]:
         cfg = runner.model.config
         tgt = entry.target
         t0 = time.perf_counter()
@@ -176,8 +195,7 @@ class WholeObjectMethod(Method):
             entry.whole = (patch_to_pixels(tgt.foreground.float(), tgt.grid, entry.size) > 0.5).numpy()
         entry.target = None  # only the foreground is needed
 
-    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
-                gt: np.ndarray) -> dict[str, Any]:
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str, gt: np.ndarray) -> dict[str, Any]:
         key = (entry.name, aff)
         if key not in runner.whole_memo:  # independent of the support
             runner.whole_memo[key] = runner.metrics(entry.whole, gt)
@@ -190,7 +208,9 @@ class _PatchMarksMethod(Method):
     marked patch becomes pixels, :func:`baselines.marks_to_mask`)."""
 
     @staticmethod
-    def part_patches(feats: ImageFeatures, masks: Mapping[str, np.ndarray]) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    def part_patches(
+        feats: ImageFeatures, masks: Mapping[str, np.ndarray]
+    ) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         """Part -> its ``(N,)`` bool support patches, and part -> why it has none."""
         queries, notes = {}, {}
         for a, m in masks.items():
@@ -213,13 +233,18 @@ class NearestNeighbourMethod(_PatchMarksMethod):
     def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground].to(torch.float16)
 
-    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
-                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+    def support_parts(
+        self,
+        runner: Runner,
+        feats: ImageFeatures,
+        masks: Mapping[str, np.ndarray],
+        obj: np.ndarray | None,
+        depth: np.ndarray | None,
+    ) -> tuple[dict[str, Any], dict[str, str]]:
         queries, notes = self.part_patches(feats, masks)
         return {a: feats.desc[q] for a, q in queries.items()}, notes
 
-    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
-                gt: np.ndarray) -> dict[str, Any]:
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str, gt: np.ndarray) -> dict[str, Any]:
         t0 = time.perf_counter()
         tgt = entry.target
         marked = torch.zeros(tgt.grid.n, dtype=torch.bool)
@@ -248,8 +273,14 @@ class CoPartMethod(_PatchMarksMethod):
     def target_extras(self, runner: Runner, entry: TargetEntry, feats: ImageFeatures, obj: np.ndarray | None) -> None:
         entry.fg_desc = feats.desc[entry.target.foreground]
 
-    def support_parts(self, runner: Runner, feats: ImageFeatures, masks: Mapping[str, np.ndarray],
-                      obj: np.ndarray | None, depth: np.ndarray | None) -> tuple[dict[str, Any], dict[str, str]]:
+    def support_parts(
+        self,
+        runner: Runner,
+        feats: ImageFeatures,
+        masks: Mapping[str, np.ndarray],
+        obj: np.ndarray | None,
+        depth: np.ndarray | None,
+    ) -> tuple[dict[str, Any], dict[str, str]]:
         """Part -> ``(support foreground descriptors, query patches among them)``."""
         if obj is not None:
             fg = pixel_to_patch_mask(torch.from_numpy(obj), feats.grid)
@@ -261,27 +292,27 @@ class CoPartMethod(_PatchMarksMethod):
         desc = feats.desc[fg]
         return {a: (desc, q[fg]) for a, q in queries.items()}, notes
 
-    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str,
-                gt: np.ndarray) -> dict[str, Any]:
+    def predict(self, runner: Runner, part: Any, entry: TargetEntry, aff: str, gt: np.ndarray) -> dict[str, Any]:
         t0 = time.perf_counter()
         desc, query = part
         key = (id(desc), id(entry))  # the segmentation of one (support, target), shared by its parts
         segs = runner.match_memo.get(key)
         if segs is None:
             cfg = runner.model.config
-            segs = runner.match_memo[key] = baselines.co_part_segments(desc, entry.fg_desc, iters=cfg.kmeans_iters,
-                                                                       seed=cfg.seed)
+            segs = runner.match_memo[key] = baselines.co_part_segments(
+                desc, entry.fg_desc, iters=cfg.kmeans_iters, seed=cfg.seed
+            )
         s_lab, t_lab, _ = segs
         tgt = entry.target
-        pred = baselines.co_part_mask(s_lab, query, t_lab, tgt.foreground, tgt.grid, entry.size, self.min_overlap,
-                                      self.footprint)
+        pred = baselines.co_part_mask(
+            s_lab, query, t_lab, tgt.foreground, tgt.grid, entry.size, self.min_overlap, self.footprint
+        )
         runner.timer.add("copart", t0)
         iou, fw = runner.metrics(pred, gt)
         return {"iou": iou, "fw": fw}
 
 
-METHODS: tuple[str, ...] = (AffCorrsMethod.name, WholeObjectMethod.name, NearestNeighbourMethod.name,
-                            CoPartMethod.name)
+METHODS: tuple[str, ...] = (AffCorrsMethod.name, WholeObjectMethod.name, NearestNeighbourMethod.name, CoPartMethod.name)
 
 
 def make_method(name: str, footprint: str = "cell") -> Method:

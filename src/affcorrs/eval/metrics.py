@@ -231,8 +231,10 @@ def summarize(rows: Iterable[Mapping[str, Any]]) -> tuple[dict[str, dict[str, fl
             v = np.asarray(acc[a], dtype=np.float64)
             per[a] = {"iou": float(v[:, 0].mean()), "fw": float(v[:, 1].mean()), "n": int(len(v))}
     if per:
-        mean = {"iou": float(np.mean([p["iou"] for p in per.values()])),
-                "fw": float(np.mean([p["fw"] for p in per.values()]))}
+        mean = {
+            "iou": float(np.mean([p["iou"] for p in per.values()])),
+            "fw": float(np.mean([p["fw"] for p in per.values()])),
+        }
     else:
         mean = {"iou": math.nan, "fw": math.nan}
     return per, mean

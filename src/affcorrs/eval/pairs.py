@@ -39,8 +39,9 @@ def group_by_support(keys: Iterable[tuple[str, str, str]]) -> OrderedDict[str, l
     return groups
 
 
-def split_groups(groups: Mapping[str, list[tuple[str, str]]], classes: Mapping[str, str],
-                  n: int) -> list[list[tuple[str, list[tuple[str, str]]]]]:
+def split_groups(
+    groups: Mapping[str, list[tuple[str, str]]], classes: Mapping[str, str], n: int
+) -> list[list[tuple[str, list[tuple[str, str]]]]]:
     """Split support groups into ``n`` chunks, keeping each object class together.
 
     Greedy longest-processing-time assignment on the number of pairs per class.

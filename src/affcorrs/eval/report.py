@@ -45,8 +45,11 @@ def find_paper_tables(data_root: str | os.PathLike | None) -> Path | None:
     if data_root is None:
         return None
     root = Path(data_root).resolve()
-    for cand in (root.parent / "paper_tables.json", root.parent.parent / "paper_tables.json",
-                 root / "paper_tables.json"):
+    for cand in (
+        root.parent / "paper_tables.json",
+        root.parent.parent / "paper_tables.json",
+        root / "paper_tables.json",
+    ):
         if cand.is_file():
             return cand
     return None
@@ -60,8 +63,10 @@ def paper_rows(path: Path | None, split: str, variant: str | None = None) -> tup
         missing (None when all is well).
     """
     if path is None:
-        return {}, (f"paper tables not found (set ${PAPER_TABLES_ENV} or put paper_tables.json "
-                    "next to the UMD_i folder); paper rows skipped")
+        return {}, (
+            f"paper tables not found (set ${PAPER_TABLES_ENV} or put paper_tables.json "
+            "next to the UMD_i folder); paper rows skipped"
+        )
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
         rows = dict(data[_PAPER_KEYS[split]])
@@ -94,8 +99,9 @@ def _row_means(per: Mapping[str, Mapping[str, Any]]) -> tuple[float | None, floa
     return out[0], out[1]
 
 
-def results_table(rows: Sequence[tuple[str, Mapping[str, Mapping[str, Any]], Mapping[str, Any] | None]],
-                  nd: int = 2) -> str:
+def results_table(
+    rows: Sequence[tuple[str, Mapping[str, Mapping[str, Any]], Mapping[str, Any] | None]], nd: int = 2
+) -> str:
     """Markdown table: one line per ``(label, per_affordance, mean or None)``."""
     head = "| Method | " + " | ".join(f"{a} IoU | {a} Fw" for a in PAPER_ORDER) + " | mean IoU | mean Fw |"
     sep = "|---|" + "---:|" * (2 * len(PAPER_ORDER) + 2)
@@ -203,24 +209,34 @@ def calibration_section(cal: Mapping[str, Any] | None) -> list[str]:
     held = {k: v for k, v in (cal.get("held_out") or {}).items() if k != "how"}
     fitted = cal.get("in_sample") or {}
     if cal.get("mode") == "loco":
-        intro = ("Our rows use **held-out** constants (`--calibration loco`): for each target class, the "
-                 "backbone's calibration grid was refitted on the pairs that involve that class neither as "
-                 "support nor as target (no CRF, objective below), and that class's pairs ran with the result "
-                 "(with the CRF as configured). The keys outside the grid keep the stored values.")
+        intro = (
+            "Our rows use **held-out** constants (`--calibration loco`): for each target class, the "
+            "backbone's calibration grid was refitted on the pairs that involve that class neither as "
+            "support nor as target (no CRF, objective below), and that class's pairs ran with the result "
+            "(with the CRF as configured). The keys outside the grid keep the stored values."
+        )
     else:
-        intro = ("Our rows use constants fitted on this benchmark (the backbone's calibration), so they are "
-                 "**in-sample** figures; the held-out estimate of the fit is below "
-                 "(`--calibration loco` reruns it held out).")
-    lines = ["## Constants fitted on UMD_i", "", intro, "",
-             "| | |", "|---|---|",
-             f"| values | {vals} |",
-             f"| fitted on | {cal.get('data')} |",
-             f"| objective | {cal.get('objective')} |",
-             f"| command | `{cal.get('command')}` |",
-             f"| commit | {cal.get('commit')} |",
-             f"| in-sample (at the fit) | {', '.join(f'{k} {v}' for k, v in fitted.items()) or '–'} |",
-             f"| held out | {', '.join(f'{k} {v}' for k, v in held.items()) or '–'}"
-             f"{' (' + cal['held_out']['how'] + ')' if (cal.get('held_out') or {}).get('how') else ''} |"]
+        intro = (
+            "Our rows use constants fitted on this benchmark (the backbone's calibration), so they are "
+            "**in-sample** figures; the held-out estimate of the fit is below "
+            "(`--calibration loco` reruns it held out)."
+        )
+    lines = [
+        "## Constants fitted on UMD_i",
+        "",
+        intro,
+        "",
+        "| | |",
+        "|---|---|",
+        f"| values | {vals} |",
+        f"| fitted on | {cal.get('data')} |",
+        f"| objective | {cal.get('objective')} |",
+        f"| command | `{cal.get('command')}` |",
+        f"| commit | {cal.get('commit')} |",
+        f"| in-sample (at the fit) | {', '.join(f'{k} {v}' for k, v in fitted.items()) or '–'} |",
+        f"| held out | {', '.join(f'{k} {v}' for k, v in held.items()) or '–'}"
+        f"{' (' + cal['held_out']['how'] + ')' if (cal.get('held_out') or {}).get('how') else ''} |",
+    ]
     if cal.get("overridden"):
         lines.append(f"| overridden in this run | {', '.join(cal['overridden'])} |")
     if cal.get("notes"):
@@ -230,18 +246,25 @@ def calibration_section(cal: Mapping[str, Any] | None) -> list[str]:
     loco = cal.get("loco")
     if loco:
         fmt = ", ".join
-        lines.append(f"| this run's refit (no CRF, {loco.get('target_mask')} masks) | in-sample "
-                     f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('in_sample', {}).items())}; held out "
-                     f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('held_out', {}).items())} |")
+        lines.append(
+            f"| this run's refit (no CRF, {loco.get('target_mask')} masks) | in-sample "
+            f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('in_sample', {}).items())}; held out "
+            f"{fmt(f'{k} {v:.3f}' for k, v in loco.get('held_out', {}).items())} |"
+        )
         lines += ["", "| held-out target class | constants |", "|---|---|"]
-        lines += [f"| {c} | {fmt(f'{k} {v}' for k, v in vals.items())} |"
-                  for c, vals in sorted(loco.get("folds", {}).items())]
+        lines += [
+            f"| {c} | {fmt(f'{k} {v}' for k, v in vals.items())} |" for c, vals in sorted(loco.get("folds", {}).items())
+        ]
     return lines + [""]
 
 
-def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]],
-                 data_root: str | os.PathLike | None = None,
-                 compare: Sequence[str | os.PathLike] = ()) -> Path:
+def write_report(
+    out: str | os.PathLike,
+    summary: Mapping[str, Any],
+    rows: Sequence[Mapping[str, Any]],
+    data_root: str | os.PathLike | None = None,
+    compare: Sequence[str | os.PathLike] = (),
+) -> Path:
     """Write ``report.md``, ``hist_<aff>.png`` and ``confusion.csv`` into ``out``.
 
     Args:
@@ -262,22 +285,41 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
     else:
         crf = "on (dense CRF)" if summary.get("crf_applied") else "off (scores thresholded)"
     info = [
-        ("backbone", f"`{summary.get('backbone')}`" if _uses_backbone(summary)
-         else "none (the dataset object mask is the prediction)"),
+        (
+            "backbone",
+            f"`{summary.get('backbone')}`"
+            if _uses_backbone(summary)
+            else "none (the dataset object mask is the prediction)",
+        ),
         ("weights", _weights_line(summary)),
-        ("target mask", f"{summary.get('target_mask')}"
-                        + (" (dataset object mask)" if summary.get("target_mask") == "object"
-                           else " (backbone's own foreground: saliency; depth/image fallback without saliency)")),
-        ("target foreground sources", ", ".join(f"{k}: {v}" for k, v in (summary.get("target_foreground_sources") or {}).items()) or "–"),
+        (
+            "target mask",
+            f"{summary.get('target_mask')}"
+            + (
+                " (dataset object mask)"
+                if summary.get("target_mask") == "object"
+                else " (backbone's own foreground: saliency; depth/image fallback without saliency)"
+            ),
+        ),
+        (
+            "target foreground sources",
+            ", ".join(f"{k}: {v}" for k, v in (summary.get("target_foreground_sources") or {}).items()) or "–",
+        ),
         ("method", str(summary.get("method"))),
         ("variant", str(summary.get("variant"))),
         ("CRF", crf),
-        ("pairs", f"{summary.get('n_pairs')} of {summary.get('n_pairs_split')} in the split"
-                  + ("" if summary.get("complete") else " (**partial run**)")),
+        (
+            "pairs",
+            f"{summary.get('n_pairs')} of {summary.get('n_pairs_split')} in the split"
+            + ("" if summary.get("complete") else " (**partial run**)"),
+        ),
         ("failed pairs (empty prediction)", str(summary.get("failed_pairs", 0))),
-        ("wall time", f"{summary.get('seconds', 0):.1f} s over all runs into this folder "
-                      f"({summary.get('seconds_this_run', summary.get('seconds', 0)):.1f} s the last; "
-                      f"workers {summary.get('workers')})"),
+        (
+            "wall time",
+            f"{summary.get('seconds', 0):.1f} s over all runs into this folder "
+            f"({summary.get('seconds_this_run', summary.get('seconds', 0)):.1f} s the last; "
+            f"workers {summary.get('workers')})",
+        ),
     ]
     md += ["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in info] + [""]
 
@@ -299,10 +341,15 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
             continue
         extra = "" if s.get("complete") else f", partial: {s.get('n_pairs')} pairs"
         table_rows.append((f"{_label(s)}{extra}", s.get("per_affordance") or {}, s.get("mean")))
-    md += ["## Results (paper layout)", "",
-           "Per-affordance mean IoU and weighted F-beta (Fw); mean = mean over the affordances "
-           "(ours: those present). Paper rows: means only where all seven values exist.", "",
-           results_table(table_rows), ""]
+    md += [
+        "## Results (paper layout)",
+        "",
+        "Per-affordance mean IoU and weighted F-beta (Fw); mean = mean over the affordances "
+        "(ours: those present). Paper rows: means only where all seven values exist.",
+        "",
+        results_table(table_rows),
+        "",
+    ]
     if note:
         md += [f"_Note: {note}._", ""]
     if paper_path is not None:
@@ -320,14 +367,19 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
 
     sw = summary.get("sweep")
     if sw:
-        md += ["## Threshold sweep (Appendix A protocol)", "",
-               f"Background threshold **{sw['threshold']:g}** (= {sw['threshold_over_KQ_KT']:.3g} x K_Q/K_T), "
-               f"mode: {sw['mode']}, selected by {sw['selected_by']}. "
-               f"**{sw['note']}.**"
-               + (" _The best value lies at the edge of the grid._" if sw.get("at_grid_edge") else ""), "",
-               "| threshold | " + " | ".join(f"{t:g}" for t in sw["grid"]) + " |",
-               "|---|" + "---:|" * len(sw["grid"]),
-               "| mean IoU | " + " | ".join(_fmt(v, 3) for v in sw["mean_iou_curve"]) + " |", ""]
+        md += [
+            "## Threshold sweep (Appendix A protocol)",
+            "",
+            f"Background threshold **{sw['threshold']:g}** (= {sw['threshold_over_KQ_KT']:.3g} x K_Q/K_T), "
+            f"mode: {sw['mode']}, selected by {sw['selected_by']}. "
+            f"**{sw['note']}.**"
+            + (" _The best value lies at the edge of the grid._" if sw.get("at_grid_edge") else ""),
+            "",
+            "| threshold | " + " | ".join(f"{t:g}" for t in sw["grid"]) + " |",
+            "|---|" + "---:|" * len(sw["grid"]),
+            "| mean IoU | " + " | ".join(_fmt(v, 3) for v in sw["mean_iou_curve"]) + " |",
+            "",
+        ]
 
     st = summary.get("stage_seconds") or {}
     if st:
@@ -362,8 +414,12 @@ def write_report(out: str | os.PathLike, summary: Mapping[str, Any], rows: Seque
         w.writerow([s, *("" if np.isnan(x) else f"{x:.4f}" for x in cm[i])])
     write_bytes_atomic(out / "confusion.csv", buf.getvalue().encode("utf-8"))
     if sc:
-        md += ["## Confusion: mean IoU per support class (rows) x target class (columns)", "",
-               "| support \\ target | " + " | ".join(tc) + " |", "|---|" + "---:|" * len(tc)]
+        md += [
+            "## Confusion: mean IoU per support class (rows) x target class (columns)",
+            "",
+            "| support \\ target | " + " | ".join(tc) + " |",
+            "|---|" + "---:|" * len(tc),
+        ]
         for i, s in enumerate(sc):
             md.append(f"| {s} | " + " | ".join("·" if np.isnan(x) else f"{x:.2f}" for x in cm[i]) + " |")
         md += ["", "(also in `confusion.csv`; `·` = no pair)", ""]

@@ -24,8 +24,15 @@ from .sweep import threshold_curves
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CACHE_ENV", "DEFAULT_CACHE_BYTES", "PairRunner", "TargetEntry", "cache_budget", "feature_bytes",
-           "ground_truths"]
+__all__ = [
+    "CACHE_ENV",
+    "DEFAULT_CACHE_BYTES",
+    "PairRunner",
+    "TargetEntry",
+    "cache_budget",
+    "feature_bytes",
+    "ground_truths",
+]
 
 CACHE_ENV = "AFFCORRS_EVAL_CACHE_MB"
 DEFAULT_CACHE_BYTES = 2 << 30
@@ -45,9 +52,17 @@ class PairRunner:
         depth: False: no depth image is read (RGB only).
     """
 
-    def __init__(self, samples: Mapping[str, umdi.Sample], method: str, target_mask: str,
-                 model: AffCorrs | None = None, grid: np.ndarray | None = None, footprint: str = "cell",
-                 cache_bytes: int = DEFAULT_CACHE_BYTES, depth: bool = True) -> None:
+    def __init__(
+        self,
+        samples: Mapping[str, umdi.Sample],
+        method: str,
+        target_mask: str,
+        model: AffCorrs | None = None,
+        grid: np.ndarray | None = None,
+        footprint: str = "cell",
+        cache_bytes: int = DEFAULT_CACHE_BYTES,
+        depth: bool = True,
+    ) -> None:
         self.method = method if isinstance(method, Method) else make_method(method, footprint)
         if model is None and self.method.needs_model(target_mask):
             raise ValueError(f"method {self.method.name!r} with target mask {target_mask!r} needs a model")

@@ -62,12 +62,18 @@ class EvalSettings:
 
         need(self.split in umdi.SPLITS, f"unknown split {self.split!r}", f"choose one of {', '.join(umdi.SPLITS)}")
         need(self.method in METHODS, f"unknown method {self.method!r}", f"choose one of {', '.join(METHODS)}")
-        need(self.target_mask in TARGET_MASKS, f"unknown target mask mode {self.target_mask!r}",
-             f"choose one of {', '.join(TARGET_MASKS)}")
+        need(
+            self.target_mask in TARGET_MASKS,
+            f"unknown target mask mode {self.target_mask!r}",
+            f"choose one of {', '.join(TARGET_MASKS)}",
+        )
         need(self.workers >= 1, f"--workers must be >= 1, got {self.workers}")
         need(self.limit is None or self.limit >= 1, f"--limit must be >= 1, got {self.limit}")
-        need(self.calibration in CALIBRATIONS, f"unknown calibration mode {self.calibration!r}",
-             f"choose one of {', '.join(CALIBRATIONS)}")
+        need(
+            self.calibration in CALIBRATIONS,
+            f"unknown calibration mode {self.calibration!r}",
+            f"choose one of {', '.join(CALIBRATIONS)}",
+        )
         make_method(self.method, self.footprint)  # checks the footprint
 
 

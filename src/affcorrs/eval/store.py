@@ -21,12 +21,31 @@ from ..errors import EvalSettingsError
 from ..outputs import write_bytes_atomic
 from ..provenance import code_fingerprint, weights_id
 
-__all__ = ["PAIRS_HEADER", "EvalSettingsError", "check_settings", "code_fingerprint", "format_row",
-           "previous_summary", "read_jsonl", "read_pairs_csv", "weights_id", "write_text_atomic"]
+__all__ = [
+    "PAIRS_HEADER",
+    "EvalSettingsError",
+    "check_settings",
+    "code_fingerprint",
+    "format_row",
+    "previous_summary",
+    "read_jsonl",
+    "read_pairs_csv",
+    "weights_id",
+    "write_text_atomic",
+]
 
 PAIRS_HEADER: tuple[str, ...] = ("support", "target", "affordance", "iou", "fw", "seconds")
-SETTINGS_KEYS = ("split", "method", "variant", "backbone", "target_mask", "config", "weights_id", "options",
-                 "result_key")
+SETTINGS_KEYS = (
+    "split",
+    "method",
+    "variant",
+    "backbone",
+    "target_mask",
+    "config",
+    "weights_id",
+    "options",
+    "result_key",
+)
 
 
 def read_pairs_csv(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
@@ -51,8 +70,14 @@ def read_pairs_csv(path: Path) -> tuple[list[dict[str, Any]], list[str]]:
         if len(vals) != len(PAIRS_HEADER):
             continue
         try:
-            r = {"support": vals[0], "target": vals[1], "affordance": vals[2],
-                 "iou": float(vals[3]), "fw": float(vals[4]), "seconds": float(vals[5])}
+            r = {
+                "support": vals[0],
+                "target": vals[1],
+                "affordance": vals[2],
+                "iou": float(vals[3]),
+                "fw": float(vals[4]),
+                "seconds": float(vals[5]),
+            }
         except ValueError:
             continue
         key = (r["support"], r["target"], r["affordance"])
@@ -107,16 +132,20 @@ def check_settings(out: Path, settings: Mapping[str, Any]) -> None:
     path = out / "summary.json"
     if not path.is_file():
         if (out / "pairs.csv").is_file() or (out / "sweep.jsonl").is_file():
-            raise EvalSettingsError(f"{out} holds pairs.csv/sweep.jsonl but no summary.json, so the "
-                                    "settings that produced them are unknown",
-                                    "use a fresh --out folder, or delete the old results")
+            raise EvalSettingsError(
+                f"{out} holds pairs.csv/sweep.jsonl but no summary.json, so the "
+                "settings that produced them are unknown",
+                "use a fresh --out folder, or delete the old results",
+            )
         return
     try:
         old = json.loads(path.read_text(encoding="utf-8"))
         old_settings = old["settings"]
     except (OSError, ValueError, KeyError, TypeError):
-        raise EvalSettingsError(f"{path} is unreadable or was not written by `affcorrs eval umdi`",
-                                "use a fresh --out folder, or delete the old results") from None
+        raise EvalSettingsError(
+            f"{path} is unreadable or was not written by `affcorrs eval umdi`",
+            "use a fresh --out folder, or delete the old results",
+        ) from None
     diffs = []
     for k in SETTINGS_KEYS:
         a, b = old_settings.get(k), settings.get(k)
@@ -128,6 +157,7 @@ def check_settings(out: Path, settings: Mapping[str, Any]) -> None:
         else:
             diffs.append(f"{k}: {a!r} -> {b!r}")
     if diffs:
-        raise EvalSettingsError(f"{out} holds results of a run with other settings ({'; '.join(diffs)}); "
-                                "refusing to mix them",
-                                "rerun with the same settings to resume, or choose another --out folder")
+        raise EvalSettingsError(
+            f"{out} holds results of a run with other settings ({'; '.join(diffs)}); refusing to mix them",
+            "rerun with the same settings to resume, or choose another --out folder",
+        )

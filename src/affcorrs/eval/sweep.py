@@ -45,8 +45,9 @@ def sweep_grid(variant: str, cfg: Config) -> np.ndarray:
     return np.round(g, 6)
 
 
-def threshold_curves(scores: np.ndarray, gt: np.ndarray, thresholds: np.ndarray,
-                     with_fw: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def threshold_curves(
+    scores: np.ndarray, gt: np.ndarray, thresholds: np.ndarray, with_fw: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """IoU and Fw of ``scores > t`` against ``gt`` for every threshold ``t``.
 
     IoU is computed for all thresholds at once from sorted scores (same conventions as
@@ -95,9 +96,17 @@ def choose_threshold(recs: Sequence[Mapping[str, Any]], grid: np.ndarray) -> tup
 def apply_sweep(recs: list[dict[str, Any]], grid: np.ndarray, cfg: Any) -> tuple[list[dict[str, Any]], dict]:
     """The rows at the swept threshold that maximises the mean IoU, and the sweep's record."""
     best, mean_curve = choose_threshold(recs, grid)
-    rows = [{"support": r["support"], "target": r["target"], "affordance": r["affordance"],
-             "iou": float(r["iou_curve"][best]), "fw": float(r["fw_curve"][best]),
-             "seconds": float(r["seconds"])} for r in recs]
+    rows = [
+        {
+            "support": r["support"],
+            "target": r["target"],
+            "affordance": r["affordance"],
+            "iou": float(r["iou_curve"][best]),
+            "fw": float(r["fw_curve"][best]),
+            "seconds": float(r["seconds"]),
+        }
+        for r in recs
+    ]
     kq_kt = cfg.n_query_clusters / cfg.n_target_clusters
     info = {
         "threshold": float(grid[best]),
@@ -107,10 +116,11 @@ def apply_sweep(recs: list[dict[str, Any]], grid: np.ndarray, cfg: Any) -> tuple
         "mode": "threshold (scores > t, no CRF)",
         "selected_by": "mean over affordances of the per-affordance mean IoU",
         "note": "the threshold was swept and chosen on the reported pairs themselves, as in the "
-                "paper's Appendix A (an optimistic, oracle choice)",
+        "paper's Appendix A (an optimistic, oracle choice)",
         "at_grid_edge": bool(best in (0, len(grid) - 1)),
     }
     if info["at_grid_edge"]:
-        log.warning("the best swept threshold %g lies at the edge of the grid; the optimum may lie outside it",
-                    grid[best])
+        log.warning(
+            "the best swept threshold %g lies at the edge of the grid; the optimum may lie outside it", grid[best]
+        )
     return rows, info

@@ -77,8 +77,9 @@ def exit_with_parent(parent_pid: int, poll_seconds: float = 0.5) -> None:
     threading.Thread(target=watch, name="affcorrs-parent-watch", daemon=True).start()
 
 
-def _worker_init(parent_pid: int, q: Any, threads: int, model_args: dict[str, Any] | None,
-                 runner_args: dict[str, Any]) -> None:
+def _worker_init(
+    parent_pid: int, q: Any, threads: int, model_args: dict[str, Any] | None, runner_args: dict[str, Any]
+) -> None:
     exit_with_parent(parent_pid)
     torch.set_num_threads(threads)
     model = None
@@ -141,8 +142,9 @@ class SharingRunner(PairRunner):
             t0 = time.perf_counter()
             s = self.samples[name]
             labels = s.load_labels()
-            entry = TargetEntry(name=name, size=(int(labels.shape[0]), int(labels.shape[1])),
-                                gt=ground_truths(s, labels))
+            entry = TargetEntry(
+                name=name, size=(int(labels.shape[0]), int(labels.shape[1])), gt=ground_truths(s, labels)
+            )
             if path.is_file():
                 entry.target = Target.load(path)
                 self.fg_sources[entry.target.foreground_source] += 1
@@ -156,8 +158,9 @@ class SharingRunner(PairRunner):
         return super().target(name)
 
 
-def _worker_run(chunk: list[tuple[str, list[tuple[str, str]]]], index: int = 0,
-                publishers: dict[str, int] | None = None) -> int:
+def _worker_run(
+    chunk: list[tuple[str, list[tuple[str, str]]]], index: int = 0, publishers: dict[str, int] | None = None
+) -> int:
     q = _WORKER["queue"]
     runner = _WORKER["runner"]
     publishers = publishers or {}
@@ -172,8 +175,12 @@ def _worker_run(chunk: list[tuple[str, list[tuple[str, str]]]], index: int = 0,
     for ev in runner.run(chunk):
         q.put(ev)
         n += ev[0] == "row"
-    q.put(("stats", {"stages": dict(runner.timer.stages), "counts": dict(runner.counts),
-                     "fg_sources": dict(runner.fg_sources)}))
+    q.put(
+        (
+            "stats",
+            {"stages": dict(runner.timer.stages), "counts": dict(runner.counts), "fg_sources": dict(runner.fg_sources)},
+        )
+    )
     runner.timer.stages.clear()
     runner.counts.clear()
     runner.fg_sources.clear()
@@ -191,8 +198,12 @@ def shared_targets(chunks: list[list[tuple[str, list[tuple[str, str]]]]]) -> lis
     return out
 
 
-def run_workers(chunks: list[list[tuple[str, list[tuple[str, str]]]]], n_workers: int,
-                 model_args: dict[str, Any] | None, runner_args: dict[str, Any]) -> Iterator[tuple[str, Any]]:
+def run_workers(
+    chunks: list[list[tuple[str, list[tuple[str, str]]]]],
+    n_workers: int,
+    model_args: dict[str, Any] | None,
+    runner_args: dict[str, Any],
+) -> Iterator[tuple[str, Any]]:
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     threads = max(1, (os.cpu_count() or 1) // n_workers)
@@ -200,8 +211,9 @@ def run_workers(chunks: list[list[tuple[str, list[tuple[str, str]]]]], n_workers
     publishers = {name: k for k, names in enumerate(publish) for name in names}
     share_dir = tempfile.mkdtemp(prefix="affcorrs-targets-") if publishers else None
     runner_args = {**runner_args, "share_dir": share_dir}
-    with ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(os.getpid(), q, threads, model_args, runner_args)) as ex:
+    with ProcessPoolExecutor(
+        n_workers, mp_context=ctx, initializer=_worker_init, initargs=(os.getpid(), q, threads, model_args, runner_args)
+    ) as ex:
         futs = [ex.submit(_worker_run, c, k, publishers) for k, c in enumerate(chunks)]
         try:
             while True:

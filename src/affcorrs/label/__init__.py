@@ -18,8 +18,13 @@ from typing import Any
 
 __all__ = ["COLUMNS", "LabelSummary", "image_paths", "label_corpus", "read_labels"]
 
-_WHERE = {"COLUMNS": "table", "read_labels": "table", "LabelSummary": "run", "label_corpus": "run",
-          "image_paths": "sources"}
+_WHERE = {
+    "COLUMNS": "table",
+    "read_labels": "table",
+    "LabelSummary": "run",
+    "label_corpus": "run",
+    "image_paths": "sources",
+}
 
 
 def __getattr__(name: str) -> Any:

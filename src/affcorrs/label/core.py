@@ -42,8 +42,16 @@ from .table import Row, run_key, write_mask_pngs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_READ_TIMEOUT", "Labeller", "WorkerSetupError", "WorkerSpec", "error_rows", "error_text",
-           "part_rows", "part_score"]
+__all__ = [
+    "DEFAULT_READ_TIMEOUT",
+    "Labeller",
+    "WorkerSetupError",
+    "WorkerSpec",
+    "error_rows",
+    "error_text",
+    "part_rows",
+    "part_score",
+]
 
 
 #: seconds an image's bytes may take to read (``affcorrs label --read-timeout``)
@@ -97,8 +105,7 @@ def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
     return float(np.asarray(scores, dtype=np.float64)[m].mean())
 
 
-def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray],
-              scores: Mapping[str, np.ndarray]) -> list[Row]:
+def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray], scores: Mapping[str, np.ndarray]) -> list[Row]:
     """The rows of one (image, support): one per part, in ``masks``' order.
 
     Args:
@@ -108,15 +115,26 @@ def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray],
     rows = []
     for part, m in masks.items():
         m = np.asarray(m, dtype=bool)
-        rows.append({"image": image, "support": support, "part": part, "rle": json.dumps(encode(m)),
-                     "score": part_score(m, scores[part]), "fraction": float(m.mean()), "error": None})
+        rows.append(
+            {
+                "image": image,
+                "support": support,
+                "part": part,
+                "rle": json.dumps(encode(m)),
+                "score": part_score(m, scores[part]),
+                "fraction": float(m.mean()),
+                "error": None,
+            }
+        )
     return rows
 
 
 def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> list[Row]:
     """One row per part with ``error`` set and no mask, score or fraction."""
-    return [{"image": image, "support": support, "part": p, "rle": None, "score": None, "fraction": None,
-             "error": error} for p in parts]
+    return [
+        {"image": image, "support": support, "part": p, "rle": None, "score": None, "fraction": None, "error": error}
+        for p in parts
+    ]
 
 
 def error_text(exc: BaseException) -> str:
@@ -155,9 +173,14 @@ class Labeller:
             and the read is left behind on a helper thread. None waits for ever.
     """
 
-    def __init__(self, model: AffCorrs, supports: Mapping[str, tuple[Support, SupportEntry]],
-                 masks_dir: str | None = None,
-                 image_root: str = "", read_timeout: float | None = DEFAULT_READ_TIMEOUT) -> None:
+    def __init__(
+        self,
+        model: AffCorrs,
+        supports: Mapping[str, tuple[Support, SupportEntry]],
+        masks_dir: str | None = None,
+        image_root: str = "",
+        read_timeout: float | None = DEFAULT_READ_TIMEOUT,
+    ) -> None:
         self.model = model
         self.supports = {n: s for n, (s, _) in supports.items()}
         self.parts = {n: list(e.parts) for n, (_, e) in supports.items()}
@@ -176,22 +199,26 @@ class Labeller:
         torch.set_num_threads(max(1, spec.threads))
         where = "a worker"
         try:
-            model = AffCorrs.from_pretrained(spec.backbone, weights=spec.weights, config=spec.config,
-                                             device=spec.device, apply_calibration=False)
+            model = AffCorrs.from_pretrained(
+                spec.backbone, weights=spec.weights, config=spec.config, device=spec.device, apply_calibration=False
+            )
             key = run_key(model.provenance())
             diff = sorted(k for k in set(key) | set(spec.key) if key.get(k) != spec.key.get(k))
             if diff:
                 shown = "; ".join(f"{k}: driver {spec.key.get(k)!r}, worker {key.get(k)!r}" for k in diff)
-                raise WorkerSetupError(f"{where} built a model that differs from the driver's in {', '.join(diff)} "
-                                       f"({shown[:400]})",
-                                       "install the same affcorrs, weights and packages on every machine")
+                raise WorkerSetupError(
+                    f"{where} built a model that differs from the driver's in {', '.join(diff)} ({shown[:400]})",
+                    "install the same affcorrs, weights and packages on every machine",
+                )
             lib = Library(spec.library)
             supports = {n: prepare_library_support(lib, model, n) for n in spec.supports}
         except WorkerSetupError:
             raise
         except AffCorrsError as exc:
-            raise WorkerSetupError(f"{where} could not set up: {exc.message}",
-                                   exc.hint or "check the weights and the library on every machine") from None
+            raise WorkerSetupError(
+                f"{where} could not set up: {exc.message}",
+                exc.hint or "check the weights and the library on every machine",
+            ) from None
         return cls(model, supports, spec.masks_dir, spec.image_root, spec.read_timeout)
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
@@ -236,5 +263,9 @@ class Labeller:
     @staticmethod
     def _warn(image: str, support: str | None, exc: BaseException) -> None:
         what = image if support is None else f"{image} with support {support!r}"
-        log.warning("failed: %s: %s", what, error_text(exc), exc_info=not isinstance(exc, AffCorrsError)
-                    and log.isEnabledFor(logging.DEBUG))
+        log.warning(
+            "failed: %s: %s",
+            what,
+            error_text(exc),
+            exc_info=not isinstance(exc, AffCorrsError) and log.isEnabledFor(logging.DEBUG),
+        )

@@ -60,8 +60,10 @@ def _ping() -> tuple[str, str | None] | None:
 
 
 #: the ``error`` of an image whose worker process died while labelling it, alone
-DIED = ("the worker process labelling this image died (killed, e.g. out of memory, or crashed in native code); "
-        "it was not labelled")
+DIED = (
+    "the worker process labelling this image died (killed, e.g. out of memory, or crashed in native code); "
+    "it was not labelled"
+)
 
 
 def _start_pool(ctx: Any, workers: int, init: Callable[[Any], None], spec: Any) -> ProcessPoolExecutor:
@@ -82,8 +84,10 @@ def _start_pool(ctx: Any, workers: int, init: Callable[[Any], None], spec: Any) 
             _stop(pool)
             raise WorkerSetupError(*err)
         return pool
-    raise WorkerSetupError("the worker processes die while setting up (out of memory?)",
-                           "use fewer --workers, or --workers 1 to see the error in this process")
+    raise WorkerSetupError(
+        "the worker processes die while setting up (out of memory?)",
+        "use fewer --workers, or --workers 1 to see the error in this process",
+    )
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
@@ -93,9 +97,15 @@ def _stop(pool: ProcessPoolExecutor) -> None:
     pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _in_workers(spec: Any, items: Sequence[Item], workers: int, sink: Callable[[list[Row]], None],
-                parts: Mapping[str, Sequence[str]], init: Callable[[Any], None] = _init,
-                task: Callable[..., Any] = _task) -> None:
+def _in_workers(
+    spec: Any,
+    items: Sequence[Item],
+    workers: int,
+    sink: Callable[[list[Row]], None],
+    parts: Mapping[str, Sequence[str]],
+    init: Callable[[Any], None] = _init,
+    task: Callable[..., Any] = _task,
+) -> None:
     """Label ``items`` on ``workers`` spawned processes (``init(spec)`` once in each, then
     ``task(image, supports)`` per image), at most ``2 * workers`` images in flight.
 
@@ -150,8 +160,9 @@ def _in_workers(spec: Any, items: Sequence[Item], workers: int, sink: Callable[[
                 log.warning("failed: %s: %s", image, DIED)
                 sink([r for n in sups for r in error_rows(image, n, parts[n], DIED)])
             else:
-                log.warning("a worker process died; labelling the %d image(s) in flight again, one at a time",
-                            len(lost))
+                log.warning(
+                    "a worker process died; labelling the %d image(s) in flight again, one at a time", len(lost)
+                )
                 suspects.extend(lost)
     except BaseException:
         if ex is not None:
@@ -161,9 +172,16 @@ def _in_workers(spec: Any, items: Sequence[Item], workers: int, sink: Callable[[
         ex.shutdown(wait=True)
 
 
-def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, workers: int = 1,
-              labeller: Labeller | None = None, spec: WorkerSpec | None = None,
-              parts: Mapping[str, Sequence[str]] | None = None, progress: bool | None = None) -> dict[str, Any]:
+def run_local(
+    items: Sequence[Item],
+    sink: Callable[[list[Row]], None],
+    *,
+    workers: int = 1,
+    labeller: Labeller | None = None,
+    spec: WorkerSpec | None = None,
+    parts: Mapping[str, Sequence[str]] | None = None,
+    progress: bool | None = None,
+) -> dict[str, Any]:
     """Label ``items`` and pass each image's rows to ``sink``, in the order they finish.
 
     Args:
@@ -192,8 +210,12 @@ def run_local(items: Sequence[Item], sink: Callable[[list[Row]], None], *, worke
         bar.update(1)
         if time.monotonic() - t_log[0] >= 30.0 or done[0] == len(items):
             t_log[0] = time.monotonic()
-            log.info("labelled %d / %d images (%.2f images/s)", done[0], len(items),
-                     done[0] / max(1e-9, time.perf_counter() - t0))
+            log.info(
+                "labelled %d / %d images (%.2f images/s)",
+                done[0],
+                len(items),
+                done[0] / max(1e-9, time.perf_counter() - t0),
+            )
 
     try:
         if workers <= 1:

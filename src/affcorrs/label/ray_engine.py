@@ -90,8 +90,9 @@ def _ray() -> Any:
         import ray
         import ray.data  # noqa: F401 - the Data library is a separate extra of ray
     except ImportError:
-        raise InputError("--engine ray needs Ray Data", 'pip install "affcorrs[label]" (or pip install "ray[data]")') \
-            from None
+        raise InputError(
+            "--engine ray needs Ray Data", 'pip install "affcorrs[label]" (or pip install "ray[data]")'
+        ) from None
     return ray
 
 
@@ -105,13 +106,23 @@ def _failure(exc: BaseException) -> AffCorrsError:
             except (ValueError, KeyError, TypeError):
                 continue
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not set(ln.strip()) <= set("^~")]
-    return AffCorrsError(f"the Ray run failed: {lines[-1] if lines else type(exc).__name__}",
-                         "see Ray's log above; rerun with the same --out to resume")
+    return AffCorrsError(
+        f"the Ray run failed: {lines[-1] if lines else type(exc).__name__}",
+        "see Ray's log above; rerun with the same --out to resume",
+    )
 
 
-def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: Path, *, workers: int = 1,
-            threads: int | None = None, address: str | None = None, num_cpus: int | None = None,
-            flush_every: int = DEFAULT_FLUSH_EVERY) -> dict[str, Any]:
+def run_ray(
+    items: Sequence[tuple[str, Sequence[str]]],
+    spec: WorkerSpec,
+    out: Path,
+    *,
+    workers: int = 1,
+    threads: int | None = None,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    flush_every: int = DEFAULT_FLUSH_EVERY,
+) -> dict[str, Any]:
     """Label ``items`` on Ray Data; Ray writes the rows under ``OUT/chunks/ray-<id>/``.
 
     Args:
@@ -147,14 +158,27 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
         th = threads or max(1, int(cpus // workers))
         spec = dataclasses.replace(spec, threads=th)
         n_blocks = n_blocks_for(len(items), workers, flush_every)
-        data = ray.data.from_items([{"image": img, "supports": json.dumps(list(sup))} for img, sup in items],
-                                   override_num_blocks=n_blocks)
-        labelled = data.map_batches(RayLabeller, fn_constructor_kwargs={"spec": spec}, batch_size=1,
-                                    batch_format="numpy", num_cpus=th,
-                                    compute=ray.data.ActorPoolStrategy(size=workers))
+        data = ray.data.from_items(
+            [{"image": img, "supports": json.dumps(list(sup))} for img, sup in items], override_num_blocks=n_blocks
+        )
+        labelled = data.map_batches(
+            RayLabeller,
+            fn_constructor_kwargs={"spec": spec},
+            batch_size=1,
+            batch_format="numpy",
+            num_cpus=th,
+            compute=ray.data.ActorPoolStrategy(size=workers),
+        )
         dest = Path(out) / CHUNKS_DIR / f"ray-{uuid.uuid4().hex[:8]}"
-        log.info("Ray: %d images in %d blocks on %d actor(s) x %d CPU(s) (cluster: %g CPUs) -> %s",
-                 len(items), n_blocks, workers, th, cpus, dest)
+        log.info(
+            "Ray: %d images in %d blocks on %d actor(s) x %d CPU(s) (cluster: %g CPUs) -> %s",
+            len(items),
+            n_blocks,
+            workers,
+            th,
+            cpus,
+            dest,
+        )
         try:
             # writes are light: with num_cpus=0 they never wait for the CPUs the actors hold
             labelled.write_parquet(str(dest), ray_remote_args={"num_cpus": 0})
@@ -163,5 +187,13 @@ def run_ray(items: Sequence[tuple[str, Sequence[str]]], spec: WorkerSpec, out: P
     finally:
         if started:
             ray.shutdown()
-    return {"engine": "ray", "workers": workers, "threads": th, "address": address, "cluster_cpus": cpus,
-            "blocks": n_blocks, "init_seconds": t_init, "seconds": time.perf_counter() - t0}
+    return {
+        "engine": "ray",
+        "workers": workers,
+        "threads": th,
+        "address": address,
+        "cluster_cpus": cpus,
+        "blocks": n_blocks,
+        "init_seconds": t_init,
+        "seconds": time.perf_counter() - t0,
+    }

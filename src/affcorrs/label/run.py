@@ -97,27 +97,43 @@ def open_library(root: str | os.PathLike | None) -> Any:
     """
     path = Path(root).expanduser() if root is not None else default_library_dir()
     if not (path / "index.sqlite").is_file():
-        raise InputError(f"no library at {path}",
-                         f"pass --library DIR (or set ${ENV_VAR}) naming a library made with `affcorrs library add`")
+        raise InputError(
+            f"no library at {path}",
+            f"pass --library DIR (or set ${ENV_VAR}) naming a library made with `affcorrs library add`",
+        )
     return Library(path)
 
 
-def _check_options(engine: str, workers: int, threads: int | None, address: str | None,
-                   supports: Sequence[str], read_timeout: float = DEFAULT_READ_TIMEOUT,
-                   flush_every: int = DEFAULT_FLUSH_EVERY) -> list[str]:
+def _check_options(
+    engine: str,
+    workers: int,
+    threads: int | None,
+    address: str | None,
+    supports: Sequence[str],
+    read_timeout: float = DEFAULT_READ_TIMEOUT,
+    flush_every: int = DEFAULT_FLUSH_EVERY,
+) -> list[str]:
     if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", f"use --engine {' or '.join(ENGINES)}")
     if not isinstance(workers, int) or workers < 1:
         raise InputError(f"--workers must be at least 1, got {workers!r}", "pass --workers N with N >= 1")
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise InputError(f"--threads must be at least 1, got {threads!r}", "pass --threads N with N >= 1")
-    if (isinstance(read_timeout, bool) or not isinstance(read_timeout, (int, float))
-            or not math.isfinite(read_timeout) or read_timeout <= 0):
-        raise InputError(f"--read-timeout must be a number of seconds above 0, got {read_timeout!r}",
-                         "pass --read-timeout SECONDS with SECONDS > 0 (default 30)")
+    if (
+        isinstance(read_timeout, bool)
+        or not isinstance(read_timeout, (int, float))
+        or not math.isfinite(read_timeout)
+        or read_timeout <= 0
+    ):
+        raise InputError(
+            f"--read-timeout must be a number of seconds above 0, got {read_timeout!r}",
+            "pass --read-timeout SECONDS with SECONDS > 0 (default 30)",
+        )
     if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
-        raise InputError(f"--flush-every must be at least 1, got {flush_every!r}",
-                         f"pass --flush-every N with N >= 1 images (default {DEFAULT_FLUSH_EVERY})")
+        raise InputError(
+            f"--flush-every must be at least 1, got {flush_every!r}",
+            f"pass --flush-every N with N >= 1 images (default {DEFAULT_FLUSH_EVERY})",
+        )
     if address and engine != "ray":
         raise InputError("--address is for --engine ray", "add --engine ray, or drop --address")
     names = [check_name(s) for s in supports]
@@ -140,13 +156,27 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], images: str | os.PathLike,
-                 out: str | os.PathLike, *, engine: str = "local", workers: int = 1, threads: int | None = None,
-                 address: str | None = None, png: bool = False, overwrite: bool = False,
-                 backbone: str = "dino_vits8", weights: str | os.PathLike | None = None,
-                 config: Any = None, device: str = "cpu", progress: bool | None = None,
-                 ray_cpus: int | None = None, read_timeout: float = DEFAULT_READ_TIMEOUT,
-                 flush_every: int = DEFAULT_FLUSH_EVERY) -> LabelSummary:
+def label_corpus(
+    library: str | os.PathLike | None,
+    supports: Sequence[str],
+    images: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    engine: str = "local",
+    workers: int = 1,
+    threads: int | None = None,
+    address: str | None = None,
+    png: bool = False,
+    overwrite: bool = False,
+    backbone: str = "dino_vits8",
+    weights: str | os.PathLike | None = None,
+    config: Any = None,
+    device: str = "cpu",
+    progress: bool | None = None,
+    ray_cpus: int | None = None,
+    read_timeout: float = DEFAULT_READ_TIMEOUT,
+    flush_every: int = DEFAULT_FLUSH_EVERY,
+) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
     Args:
@@ -181,8 +211,10 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
     have = lib.names()
     missing = [n for n in names if n not in have]
     if missing:
-        raise InputError(f"no support {', '.join(map(repr, missing))} in the library {lib.root}",
-                         f"its supports are {', '.join(have) or '(none)'}; add one with `affcorrs library add`")
+        raise InputError(
+            f"no support {', '.join(map(repr, missing))} in the library {lib.root}",
+            f"its supports are {', '.join(have) or '(none)'}; add one with `affcorrs library add`",
+        )
     out = Path(out).expanduser().absolute()
     paths = image_paths(images, exclude=[out])
     th = threads or max(1, (os.cpu_count() or 1) // workers)
@@ -202,22 +234,57 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
         items = [(p, todo) for p in paths if (todo := [n for n in names if (p, n) not in done])]
         image_root = os.path.commonpath([os.path.dirname(p) for p in paths])
         masks_dir = str(out / MASKS_DIR) if png else None
-        run: dict[str, Any] = {"status": "running", "started": started, "images": os.fspath(images),
-                               "n_images": len(paths), "n_todo": len(items), "supports": names, "engine": engine,
-                               "workers": workers, "threads": th, "address": address, "device": device,
-                               "read_timeout": float(read_timeout), "flush_every": flush_every}
+        run: dict[str, Any] = {
+            "status": "running",
+            "started": started,
+            "images": os.fspath(images),
+            "n_images": len(paths),
+            "n_todo": len(items),
+            "supports": names,
+            "engine": engine,
+            "workers": workers,
+            "threads": th,
+            "address": address,
+            "device": device,
+            "read_timeout": float(read_timeout),
+            "flush_every": flush_every,
+        }
         write_provenance(out, {**prov, "run": run})
-        log.info("%d image(s), %d to label against %s (%d done before)", len(paths), len(items), names,
-                 len(paths) - len(items))
+        log.info(
+            "%d image(s), %d to label against %s (%d done before)",
+            len(paths),
+            len(items),
+            names,
+            len(paths) - len(items),
+        )
         stats: dict[str, Any] = {}
         if items:
-            spec = WorkerSpec(backbone, _weights_arg(weights), model.config, device, str(lib.root), tuple(names),
-                              key, th, masks_dir, image_root, float(read_timeout))
+            spec = WorkerSpec(
+                backbone,
+                _weights_arg(weights),
+                model.config,
+                device,
+                str(lib.root),
+                tuple(names),
+                key,
+                th,
+                masks_dir,
+                image_root,
+                float(read_timeout),
+            )
             if engine == "local":
                 stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every)
             else:
-                stats = run_ray(items, spec, out, workers=workers, threads=threads, address=address,
-                                num_cpus=ray_cpus, flush_every=flush_every)
+                stats = run_ray(
+                    items,
+                    spec,
+                    out,
+                    workers=workers,
+                    threads=threads,
+                    address=address,
+                    num_cpus=ray_cpus,
+                    flush_every=flush_every,
+                )
         run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
         if items and stats.get("seconds"):
             run["images_per_second"] = len(items) / stats["seconds"]
@@ -227,24 +294,45 @@ def label_corpus(library: str | os.PathLike | None, supports: Sequence[str], ima
     return LabelSummary(out, table, len(paths), len(items), len(paths) - len(items), failed, run)
 
 
-def _provenance(key: Mapping[str, Any], model_prov: Mapping[str, Any], prepared: Mapping[str, Any], library: str,
-                old: Mapping[str, Any] | None) -> tuple[dict[str, Any], list[str]]:
+def _provenance(
+    key: Mapping[str, Any],
+    model_prov: Mapping[str, Any],
+    prepared: Mapping[str, Any],
+    library: str,
+    old: Mapping[str, Any] | None,
+) -> tuple[dict[str, Any], list[str]]:
     """The run's provenance (without its ``run`` record) and the supports whose files changed
     since ``old`` (their rows are labelled again). Supports of earlier runs that this one
     does not name keep their record, as their rows stay in the table."""
-    info = {n: {"fingerprint": support_fingerprint(e), "class": e.cls, "parts": list(e.parts), "library": library}
-            for n, (_, e) in prepared.items()}
+    info = {
+        n: {"fingerprint": support_fingerprint(e), "class": e.cls, "parts": list(e.parts), "library": library}
+        for n, (_, e) in prepared.items()
+    }
     old_info: Mapping[str, Any] = (old or {}).get("supports", {})
     stale = [n for n in info if n in old_info and old_info[n].get("fingerprint") != info[n]["fingerprint"]]
     if stale:
         log.warning("support(s) %s changed since the last run; their rows are labelled again", ", ".join(stale))
-    prov = {"format": FORMAT, "version": VERSION, "key": dict(key), "model": dict(model_prov), "columns": COLUMN_DOCS,
-            "supports": {**{k: v for k, v in old_info.items() if k not in stale}, **info}}
+    prov = {
+        "format": FORMAT,
+        "version": VERSION,
+        "key": dict(key),
+        "model": dict(model_prov),
+        "columns": COLUMN_DOCS,
+        "supports": {**{k: v for k, v in old_info.items() if k not in stale}, **info},
+    }
     return prov, stale
 
 
-def _finish(out: Path, prov: Mapping[str, Any], run: dict[str, Any], paths: Sequence[str], names: Sequence[str],
-            masks_dir: str | None, image_root: str, t0: float) -> Any:
+def _finish(
+    out: Path,
+    prov: Mapping[str, Any],
+    run: dict[str, Any],
+    paths: Sequence[str],
+    names: Sequence[str],
+    masks_dir: str | None,
+    image_root: str,
+    t0: float,
+) -> Any:
     """Merge the run's rows into labels.parquet, fill in missing mask PNGs, write the provenance;
     returns the table."""
     t_merge = time.perf_counter()
@@ -271,14 +359,27 @@ def _torch_threads(n: int) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-def _run_local(items: Sequence[tuple[str, Sequence[str]]], out: Path, spec: WorkerSpec, model: Any,
-               prepared: Mapping[str, Any], workers: int, progress: bool | None,
-               flush_every: int = DEFAULT_FLUSH_EVERY) -> dict[str, Any]:
+def _run_local(
+    items: Sequence[tuple[str, Sequence[str]]],
+    out: Path,
+    spec: WorkerSpec,
+    model: Any,
+    prepared: Mapping[str, Any],
+    workers: int,
+    progress: bool | None,
+    flush_every: int = DEFAULT_FLUSH_EVERY,
+) -> dict[str, Any]:
     sink = ChunkWriter(out, every_images=flush_every)
-    labeller = (Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout) if workers == 1
-                else None)
+    labeller = Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout) if workers == 1 else None
     try:
-        return run_local(items, sink.add, workers=workers, labeller=labeller, spec=spec,
-                         parts={n: list(e.parts) for n, (_, e) in prepared.items()}, progress=progress)
+        return run_local(
+            items,
+            sink.add,
+            workers=workers,
+            labeller=labeller,
+            spec=spec,
+            parts={n: list(e.parts) for n, (_, e) in prepared.items()},
+            progress=progress,
+        )
     finally:
         sink.flush()  # what was labelled survives an error or Ctrl-C: the next run merges it

@@ -34,8 +34,10 @@ __all__ = ["IMAGE_SUFFIXES", "image_paths"]
 
 #: suffixes (lower case) a folder's files must have to count as images
 IMAGE_SUFFIXES: tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-_FORMS = "a folder of images, a glob such as 'data/**/*.jpg', a LIST.txt (one path a line) or a FILE.parquet " \
-         "with an 'image' column"
+_FORMS = (
+    "a folder of images, a glob such as 'data/**/*.jpg', a LIST.txt (one path a line) or a FILE.parquet "
+    "with an 'image' column"
+)
 _GLOB_CHARS = frozenset("*?[")
 #: the largest LIST.txt read (about 4 million paths)
 _MAX_LIST_BYTES = 512 * 2**20
@@ -61,8 +63,11 @@ def _from_dir(root: Path) -> list[str]:
     found = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        found.extend(os.path.join(dirpath, f) for f in filenames
-                     if not f.startswith(".") and os.path.splitext(f)[1].lower() in IMAGE_SUFFIXES)
+        found.extend(
+            os.path.join(dirpath, f)
+            for f in filenames
+            if not f.startswith(".") and os.path.splitext(f)[1].lower() in IMAGE_SUFFIXES
+        )
     return sorted(found)
 
 
@@ -91,22 +96,29 @@ def _from_parquet(path: Path) -> list[str]:
     try:
         schema = pq.read_schema(path)
     except (OSError, pa.ArrowException) as exc:
-        raise InputError(f"{path} is not a readable parquet file ({exc})",
-                         "pass a parquet table with a string column 'image', or a LIST.txt") from None
+        raise InputError(
+            f"{path} is not a readable parquet file ({exc})",
+            "pass a parquet table with a string column 'image', or a LIST.txt",
+        ) from None
     if "image" not in schema.names:
-        raise InputError(f"{path} has no column 'image' (its columns: {', '.join(schema.names)})",
-                         "give the table a string column 'image' holding the image paths")
+        raise InputError(
+            f"{path} has no column 'image' (its columns: {', '.join(schema.names)})",
+            "give the table a string column 'image' holding the image paths",
+        )
     if not (pa.types.is_string(schema.field("image").type) or pa.types.is_large_string(schema.field("image").type)):
-        raise InputError(f"{path}: column 'image' is {schema.field('image').type}, not strings",
-                         "store the image paths as strings")
+        raise InputError(
+            f"{path}: column 'image' is {schema.field('image').type}, not strings", "store the image paths as strings"
+        )
     try:
         values = pq.read_table(path, columns=["image"]).column("image").to_pylist()
     except (OSError, pa.ArrowException) as exc:
         raise InputError(f"cannot read column 'image' of {path} ({exc})", "re-write the parquet file") from None
     missing = [i for i, v in enumerate(values) if v is None or not str(v).strip()]
     if missing:
-        raise InputError(f"{path}: {len(missing)} row(s) of column 'image' are empty (first: row {missing[0]})",
-                         "give every row an image path, or drop the empty rows")
+        raise InputError(
+            f"{path}: {len(missing)} row(s) of column 'image' are empty (first: row {missing[0]})",
+            "give every row an image path, or drop the empty rows",
+        )
     base = path.parent
     return [str(Path(v).expanduser() if Path(v).expanduser().is_absolute() else base / v) for v in values]
 
@@ -145,7 +157,9 @@ def image_paths(spec: str | os.PathLike, exclude: Sequence[str | os.PathLike] = 
         raise InputError(f"--images {text}: no such file or folder", f"give {_FORMS}")
     paths = [p for p in _unique(found, kind) if not _under(p, excl)]
     if not paths:
-        raise InputError(f"no images found in the {kind}",
-                         f"check the path; a folder's images need one of the suffixes {', '.join(IMAGE_SUFFIXES)}")
+        raise InputError(
+            f"no images found in the {kind}",
+            f"check the path; a folder's images need one of the suffixes {', '.join(IMAGE_SUFFIXES)}",
+        )
     log.info("%d image(s) from the %s", len(paths), kind)
     return paths

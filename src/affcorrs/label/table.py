@@ -49,11 +49,35 @@ from ..rle import decode
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CHUNKS_DIR", "COLUMNS", "COLUMN_DOCS", "FORMAT", "LABELS_FILE", "MASKS_DIR", "PROVENANCE_FILE",
-           "SCHEMA", "VERSION", "ChunkWriter", "LabelSettingsError", "check_resume", "clear_outputs",
-           "consolidate", "done_pairs", "failed_images", "locked", "mask_png_path", "merge_tables",
-           "read_labels", "read_provenance", "rows_to_table", "run_key", "support_fingerprint",
-           "write_labels", "write_mask_pngs", "write_provenance"]
+__all__ = [
+    "CHUNKS_DIR",
+    "COLUMNS",
+    "COLUMN_DOCS",
+    "FORMAT",
+    "LABELS_FILE",
+    "MASKS_DIR",
+    "PROVENANCE_FILE",
+    "SCHEMA",
+    "VERSION",
+    "ChunkWriter",
+    "LabelSettingsError",
+    "check_resume",
+    "clear_outputs",
+    "consolidate",
+    "done_pairs",
+    "failed_images",
+    "locked",
+    "mask_png_path",
+    "merge_tables",
+    "read_labels",
+    "read_provenance",
+    "rows_to_table",
+    "run_key",
+    "support_fingerprint",
+    "write_labels",
+    "write_mask_pngs",
+    "write_provenance",
+]
 
 FORMAT = "affcorrs-labels"
 VERSION = 1
@@ -67,15 +91,17 @@ META_KEY = b"affcorrs"
 Row = dict[str, Any]
 
 COLUMNS: tuple[str, ...] = ("image", "support", "part", "rle", "score", "fraction", "error")
-SCHEMA = pa.schema([
-    pa.field("image", pa.string(), nullable=False),
-    pa.field("support", pa.string(), nullable=False),
-    pa.field("part", pa.string(), nullable=False),
-    pa.field("rle", pa.string()),
-    pa.field("score", pa.float64()),
-    pa.field("fraction", pa.float64()),
-    pa.field("error", pa.string()),
-])
+SCHEMA = pa.schema(
+    [
+        pa.field("image", pa.string(), nullable=False),
+        pa.field("support", pa.string(), nullable=False),
+        pa.field("part", pa.string(), nullable=False),
+        pa.field("rle", pa.string()),
+        pa.field("score", pa.float64()),
+        pa.field("fraction", pa.float64()),
+        pa.field("error", pa.string()),
+    ]
+)
 COLUMN_DOCS: dict[str, str] = {
     "image": "absolute path of the image",
     "support": "library support name",
@@ -89,6 +115,7 @@ COLUMN_DOCS: dict[str, str] = {
 
 # --------------------------------------------------------------------------- provenance
 
+
 def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
     """What two runs must share for their rows to live in one table.
 
@@ -99,19 +126,28 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
         backbone, weights id (sha256, pretrained, source), config, calibration,
         foreground constants, affcorrs version, source fingerprint and the table format.
     """
-    return {"format": VERSION, "backbone": provenance["backbone"], "weights": weights_id(provenance["weights"]),
-            "config": provenance["config"], "calibration": provenance["calibration"],
-            "foreground_constants": provenance["foreground_constants"], "affcorrs": __version__,
-            "code": source_fingerprint()}  # the code on disk now (the workers about to start read it)
+    return {
+        "format": VERSION,
+        "backbone": provenance["backbone"],
+        "weights": weights_id(provenance["weights"]),
+        "config": provenance["config"],
+        "calibration": provenance["calibration"],
+        "foreground_constants": provenance["foreground_constants"],
+        "affcorrs": __version__,
+        "code": source_fingerprint(),
+    }  # the code on disk now (the workers about to start read it)
 
 
 def support_fingerprint(entry: SupportEntry) -> str:
     """sha256 (16 hex digits) of what a library support contributes to its rows: the
     image, depth and part-mask file hashes and the keypoints (``entry``: SupportEntry)."""
     meta = entry.meta
-    material = {"image": meta["image"].get("sha256"), "depth": entry.depth_sha256,
-                "parts": {p: v.get("sha256") for p, v in sorted(entry.parts.items())},
-                "keypoints": entry.keypoints}
+    material = {
+        "image": meta["image"].get("sha256"),
+        "depth": entry.depth_sha256,
+        "parts": {p: v.get("sha256") for p, v in sorted(entry.parts.items())},
+        "keypoints": entry.keypoints,
+    }
     return json_sha256(material, 16)
 
 
@@ -129,8 +165,10 @@ def read_provenance(out: Path) -> dict[str, Any] | None:
         if prov.get("format") != FORMAT or not isinstance(prov.get("key"), dict):
             raise ValueError("not an affcorrs-labels file")
     except (OSError, ValueError, AttributeError) as exc:
-        raise LabelSettingsError(f"{path} is unreadable or was not written by `affcorrs label` ({exc})",
-                                 "choose another --out folder, or pass --overwrite to start it anew") from None
+        raise LabelSettingsError(
+            f"{path} is unreadable or was not written by `affcorrs label` ({exc})",
+            "choose another --out folder, or pass --overwrite to start it anew",
+        ) from None
     return prov
 
 
@@ -159,14 +197,18 @@ def check_resume(out: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
     prov = read_provenance(out)
     if prov is None:
         if (out / LABELS_FILE).exists() or (out / CHUNKS_DIR).exists():
-            raise LabelSettingsError(f"{out} holds labels but no {PROVENANCE_FILE}, so the run that made them is "
-                                     "unknown", "choose another --out folder, or pass --overwrite to start it anew")
+            raise LabelSettingsError(
+                f"{out} holds labels but no {PROVENANCE_FILE}, so the run that made them is unknown",
+                "choose another --out folder, or pass --overwrite to start it anew",
+            )
         return None
     diff = _differences(prov["key"], key)
     if diff:
-        raise LabelSettingsError(f"{out} holds labels of another set-up ({', '.join(diff)} differ); refusing to mix "
-                                 "them", "rerun with the same backbone, weights, config and code to resume, "
-                                 "choose another --out folder, or pass --overwrite to start it anew")
+        raise LabelSettingsError(
+            f"{out} holds labels of another set-up ({', '.join(diff)} differ); refusing to mix them",
+            "rerun with the same backbone, weights, config and code to resume, "
+            "choose another --out folder, or pass --overwrite to start it anew",
+        )
     return prov
 
 
@@ -188,20 +230,24 @@ def locked(out: Path) -> Iterator[None]:
         out.mkdir(parents=True, exist_ok=True)
         fh = open(out / LOCK_FILE, "a+")
     except OSError as exc:
-        raise InputError(f"cannot write into the output folder {out} ({exc})",
-                         "pass --out naming a writable folder") from None
+        raise InputError(
+            f"cannot write into the output folder {out} ({exc})", "pass --out naming a writable folder"
+        ) from None
     try:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
-            raise InputError(f"another `affcorrs label` run is writing into {out}",
-                             "wait for it to finish, or choose another --out folder") from None
+            raise InputError(
+                f"another `affcorrs label` run is writing into {out}",
+                "wait for it to finish, or choose another --out folder",
+            ) from None
         yield
     finally:
         fh.close()
 
 
 # --------------------------------------------------------------------------- tables
+
 
 def rows_to_table(rows: Iterable[Row]) -> pa.Table:
     """Rows (dicts with the keys :data:`COLUMNS`) -> an arrow table of :data:`SCHEMA`."""
@@ -271,8 +317,10 @@ def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | Non
         raise InputError(f"{p} is not a readable parquet file ({exc})", "rerun `affcorrs label`") from None
     missing = [c for c in COLUMNS if c not in t.schema.names]
     if missing:
-        raise InputError(f"{p} has no column(s) {', '.join(missing)}: not a labels table",
-                         "pass a labels.parquet written by `affcorrs label`")
+        raise InputError(
+            f"{p} has no column(s) {', '.join(missing)}: not a labels table",
+            "pass a labels.parquet written by `affcorrs label`",
+        )
     meta = (t.schema.metadata or {}).get(META_KEY)
     return t.select(list(COLUMNS)).cast(SCHEMA), (json.loads(meta) if meta else None)
 
@@ -334,8 +382,9 @@ class ChunkWriter:
         every_seconds: flush at the first :meth:`add` this long after the last flush.
     """
 
-    def __init__(self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0,
-                 every_images: int | None = None) -> None:
+    def __init__(
+        self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0, every_images: int | None = None
+    ) -> None:
         if every_images is not None and every_images < 1:
             raise ValueError(f"every_images must be at least 1, got {every_images!r}")
         self.dir = Path(out) / CHUNKS_DIR
@@ -350,8 +399,11 @@ class ChunkWriter:
         """Add the rows of one image (flushing when a limit is reached)."""
         self.rows.extend(rows)
         self.n_images += 1
-        if (len(self.rows) >= self.every_rows or (self.every_images is not None and self.n_images >= self.every_images)
-                or time.monotonic() - self._t >= self.every_seconds):
+        if (
+            len(self.rows) >= self.every_rows
+            or (self.every_images is not None and self.n_images >= self.every_images)
+            or time.monotonic() - self._t >= self.every_seconds
+        ):
             self.flush()
 
     def flush(self) -> None:
@@ -368,6 +420,7 @@ class ChunkWriter:
 
 
 # --------------------------------------------------------------------------- masks
+
 
 def mask_png_path(masks_dir: Path, image_root: str, image: str, support: str, part: str) -> Path:
     """``masks_dir/<image relative to image_root>/<support>/<part>.png``."""

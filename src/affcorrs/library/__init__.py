@@ -5,17 +5,29 @@ from __future__ import annotations
 
 from .cache import prepare_library_support, support_features
 from .store import (
-                    ENV_VAR,
-                    ExistsError,
-                    Library,
-                    LibraryError,
-                    NotFoundError,
-                    Problem,
-                    SupportEntry,
-                    check_name,
-                    check_part_name,
-                    default_library_dir,
+    ENV_VAR,
+    ExistsError,
+    Library,
+    LibraryError,
+    NotFoundError,
+    Problem,
+    SupportEntry,
+    check_name,
+    check_part_name,
+    default_library_dir,
 )
 
-__all__ = ["ENV_VAR", "ExistsError", "Library", "LibraryError", "NotFoundError", "Problem", "SupportEntry",
-           "check_name", "check_part_name", "default_library_dir", "prepare_library_support", "support_features"]
+__all__ = [
+    "ENV_VAR",
+    "ExistsError",
+    "Library",
+    "LibraryError",
+    "NotFoundError",
+    "Problem",
+    "SupportEntry",
+    "check_name",
+    "check_part_name",
+    "default_library_dir",
+    "prepare_library_support",
+    "support_features",
+]

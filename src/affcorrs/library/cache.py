@@ -30,8 +30,15 @@ from .store import Library, SupportEntry
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CACHE_VERSION", "cache_key", "key_material", "load_features", "prepare_library_support", "save_features",
-           "support_features"]
+__all__ = [
+    "CACHE_VERSION",
+    "cache_key",
+    "key_material",
+    "load_features",
+    "prepare_library_support",
+    "save_features",
+    "support_features",
+]
 
 CACHE_VERSION = 2  # 2: images keyed by their pixels (was: the library's PNG file)
 
@@ -42,8 +49,9 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
-def key_material(model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None,
-                 keypoints: bool = False) -> dict[str, Any] | None:
+def key_material(
+    model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None, keypoints: bool = False
+) -> dict[str, Any] | None:
     """What the cache key of ``model.describe(image, depth=depth, keypoints=keypoints)`` hashes,
     or None when the model's weights have no sha256 (random init: never cached).
 
@@ -82,11 +90,14 @@ def save_features(path: Path, feats: ImageFeatures, material: dict[str, Any]) ->
     if feats.keypoint_desc is not None:
         tensors["keypoint_desc"] = feats.keypoint_desc
     g = feats.grid
-    meta = {"key": json.dumps(material, sort_keys=True),
-            "grid": json.dumps({"rows": g.rows, "cols": g.cols, "patch": g.patch, "stride": g.stride,
-                                "input_size": list(g.input_size)}),
-            "has_depth_cue": json.dumps(bool(feats.has_depth_cue)),
-            "seconds": json.dumps(feats.seconds)}
+    meta = {
+        "key": json.dumps(material, sort_keys=True),
+        "grid": json.dumps(
+            {"rows": g.rows, "cols": g.cols, "patch": g.patch, "stride": g.stride, "input_size": list(g.input_size)}
+        ),
+        "has_depth_cue": json.dumps(bool(feats.has_depth_cue)),
+        "seconds": json.dumps(feats.seconds),
+    }
     save_tensors(path, tensors, meta)
 
 
@@ -98,23 +109,36 @@ def load_features(path: Path, material: dict[str, Any], image: np.ndarray, model
             log.warning("feature cache %s holds another key; recomputing", path.name)
             return None
         g = json.loads(meta["grid"])
-        grid = PatchGrid(int(g["rows"]), int(g["cols"]), int(g["patch"]), int(g["stride"]),
-                         (int(g["input_size"][0]), int(g["input_size"][1])))
+        grid = PatchGrid(
+            int(g["rows"]),
+            int(g["cols"]),
+            int(g["patch"]),
+            int(g["stride"]),
+            (int(g["input_size"][0]), int(g["input_size"][1])),
+        )
         desc = tensors["desc"]
         if desc.ndim != 2 or desc.shape[0] != grid.n:
             raise ValueError(f"desc has shape {tuple(desc.shape)} for a grid of {grid.n} patches")
         seconds = {k: float(v) for k, v in json.loads(meta.get("seconds", "{}")).items()}
-        return ImageFeatures(image, grid, desc, tensors.get("saliency"), tensors.get("keypoint_desc"),
-                             {**seconds, "backbone": 0.0, "cached": 1.0},
-                             has_depth_cue=bool(json.loads(meta.get("has_depth_cue", "false"))),
-                             backbone=model.backbone_name, config=model.config)
+        return ImageFeatures(
+            image,
+            grid,
+            desc,
+            tensors.get("saliency"),
+            tensors.get("keypoint_desc"),
+            {**seconds, "backbone": 0.0, "cached": 1.0},
+            has_depth_cue=bool(json.loads(meta.get("has_depth_cue", "false"))),
+            backbone=model.backbone_name,
+            config=model.config,
+        )
     except Exception as exc:  # noqa: BLE001 - any unreadable cache file is a miss, never an error
         log.warning("feature cache %s is unreadable (%s); recomputing", path.name, exc)
         return None
 
 
-def support_features(library: Library, model: AffCorrs, entry: SupportEntry, keypoints: bool = False,
-                     use_cache: bool = True) -> ImageFeatures:
+def support_features(
+    library: Library, model: AffCorrs, entry: SupportEntry, keypoints: bool = False, use_cache: bool = True
+) -> ImageFeatures:
     """The ImageFeatures of a library support for ``model``, from the cache when it has them.
 
     Args:
@@ -147,15 +171,14 @@ def support_features(library: Library, model: AffCorrs, entry: SupportEntry, key
     return feats
 
 
-def prepare_library_support(library: Library, model: AffCorrs, name: str,
-                            use_cache: bool = True) -> tuple[Support, SupportEntry]:
+def prepare_library_support(
+    library: Library, model: AffCorrs, name: str, use_cache: bool = True
+) -> tuple[Support, SupportEntry]:
     """``(Support, SupportEntry)`` for the library support ``name``: its masks, depth and
     keypoints, and its features from the cache (``model.prepare_support`` skips the backbone
     pass on a hit)."""
     entry = library.get(name)
     kps = entry.keypoints
     feats = support_features(library, model, entry, keypoints=bool(kps), use_cache=use_cache)
-    support = model.prepare_support(feats, parts=entry.load_masks(), keypoints=kps or None,
-                                    depth=entry.load_depth())
+    support = model.prepare_support(feats, parts=entry.load_masks(), keypoints=kps or None, depth=entry.load_depth())
     return support, entry
-

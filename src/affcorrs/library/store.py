@@ -64,8 +64,19 @@ from ..skills.registry import bind
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ENV_VAR", "FORMAT", "Library", "LibraryError", "NotFoundError", "ExistsError", "Problem",
-           "SupportEntry", "check_name", "check_part_name", "default_library_dir"]
+__all__ = [
+    "ENV_VAR",
+    "FORMAT",
+    "Library",
+    "LibraryError",
+    "NotFoundError",
+    "ExistsError",
+    "Problem",
+    "SupportEntry",
+    "check_name",
+    "check_part_name",
+    "default_library_dir",
+]
 
 ENV_VAR = "AFFCORRS_LIBRARY"
 FORMAT = "affcorrs-support"
@@ -107,16 +118,20 @@ def default_library_dir() -> Path:
 def check_name(name: Any) -> str:
     """A valid support name (letters, digits, ``_ - .``, 1-64 characters) or InputError."""
     if not isinstance(name, str) or not _NAME.fullmatch(name):
-        raise InputError(f"support name {name!r} is not valid",
-                         "use 1-64 letters, digits, '_', '-', '.', starting with a letter or digit")
+        raise InputError(
+            f"support name {name!r} is not valid",
+            "use 1-64 letters, digits, '_', '-', '.', starting with a letter or digit",
+        )
     return name
 
 
 def check_part_name(name: Any) -> str:
     """A valid part name or InputError."""
     if not isinstance(name, str) or not _NAME.fullmatch(name) or name in RESERVED_PARTS or name.startswith("object"):
-        raise InputError(f"part name {name!r} is not valid",
-                         f"use letters, digits, '_', '-', '.' (not {sorted(RESERVED_PARTS)} nor object*)")
+        raise InputError(
+            f"part name {name!r} is not valid",
+            f"use letters, digits, '_', '-', '.' (not {sorted(RESERVED_PARTS)} nor object*)",
+        )
     return name
 
 
@@ -139,13 +154,18 @@ def _index_error(db: Path, exc: sqlite3.Error) -> LibraryError:
     """The LibraryError for an SQLite error on the index, with the fix that fits it."""
     text = str(exc)
     if isinstance(exc, sqlite3.OperationalError) and ("locked" in text or "busy" in text):
-        return LibraryError(f"library index {db} is locked by another process ({text})",
-                            "wait for the other affcorrs process writing the library to finish, then retry")
+        return LibraryError(
+            f"library index {db} is locked by another process ({text})",
+            "wait for the other affcorrs process writing the library to finish, then retry",
+        )
     if isinstance(exc, sqlite3.OperationalError) and ("unable to open" in text or "readonly" in text):
-        return LibraryError(f"library index {db} cannot be opened for writing ({text})",
-                            "check the library folder's permissions and free space")
-    return LibraryError(f"library index {db} is damaged or unreadable ({text})",
-                        f"{_REBUILD_HINT} (the damaged file is kept beside it)")
+        return LibraryError(
+            f"library index {db} cannot be opened for writing ({text})",
+            "check the library folder's permissions and free space",
+        )
+    return LibraryError(
+        f"library index {db} is damaged or unreadable ({text})", f"{_REBUILD_HINT} (the damaged file is kept beside it)"
+    )
 
 
 def _png_bytes(arr: np.ndarray) -> bytes:
@@ -219,17 +239,22 @@ class SupportEntry:
         except InputError as exc:
             raise LibraryError(exc.message, exc.hint) from None
         if not os.path.lexists(p):
-            raise LibraryError(f"library entry {self.name!r}: its {what} file {rel} is missing",
-                               f"re-add the support, or `affcorrs library remove {self.name}`")
+            raise LibraryError(
+                f"library entry {self.name!r}: its {what} file {rel} is missing",
+                f"re-add the support, or `affcorrs library remove {self.name}`",
+            )
         try:
-            data = read_file(p, f"library entry {self.name!r}: its {what} file {rel}", max_bytes=max_bytes,
-                             root=self.path)
+            data = read_file(
+                p, f"library entry {self.name!r}: its {what} file {rel}", max_bytes=max_bytes, root=self.path
+            )
         except InputError as exc:
             raise LibraryError(exc.message, exc.hint) from None
         if sha is not None and _sha256(data) != sha:
-            raise LibraryError(f"library entry {self.name!r}: its {what} file {rel} was changed outside the library "
-                               "(sha256 differs from support.json)",
-                               f"re-add the support (`affcorrs library add {self.name} ... --replace`) or remove it")
+            raise LibraryError(
+                f"library entry {self.name!r}: its {what} file {rel} was changed outside the library "
+                "(sha256 differs from support.json)",
+                f"re-add the support (`affcorrs library add {self.name} ... --replace`) or remove it",
+            )
         return data
 
     def _decode(self, data: bytes, rel: str, what: str) -> Image.Image:
@@ -243,8 +268,11 @@ class SupportEntry:
     def _check_size(self, img: Image.Image, rel: str, what: str) -> None:
         H, W = self.size
         if (img.height, img.width) != (H, W):
-            raise LibraryError(f"library entry {self.name!r}: its {what} {rel} is {img.width}x{img.height} px, "
-                               f"the image is {W}x{H} px", "re-add the support with masks of the image's size")
+            raise LibraryError(
+                f"library entry {self.name!r}: its {what} {rel} is {img.width}x{img.height} px, "
+                f"the image is {W}x{H} px",
+                "re-add the support with masks of the image's size",
+            )
 
     def load_image(self) -> np.ndarray:
         """``(H, W, 3)`` uint8 RGB."""
@@ -264,8 +292,10 @@ class SupportEntry:
         self._check_size(img, rel, f"part {part!r} mask")
         m = np.asarray(img.convert("L")) > 127
         if not m.any():
-            raise LibraryError(f"library entry {self.name!r}: part {part!r} mask {rel} is empty",
-                               "re-add the support with a non-empty mask")
+            raise LibraryError(
+                f"library entry {self.name!r}: part {part!r} mask {rel} is empty",
+                "re-add the support with a non-empty mask",
+            )
         return m
 
     def load_masks(self) -> dict[str, np.ndarray]:
@@ -281,8 +311,10 @@ class SupportEntry:
         img = self._decode(self._read(rel, d.get("sha256"), "depth"), rel, "depth")
         self._check_size(img, rel, "depth")
         if not img.mode.startswith("I"):
-            raise LibraryError(f"library entry {self.name!r}: depth {rel} is not a 16-bit PNG (mode {img.mode})",
-                               "re-add the support with a 16-bit depth PNG in millimetres")
+            raise LibraryError(
+                f"library entry {self.name!r}: depth {rel} is not a 16-bit PNG (mode {img.mode})",
+                "re-add the support with a 16-bit depth PNG in millimetres",
+            )
         return np.asarray(img, dtype=np.int64).clip(0, 65535).astype(np.uint16)
 
     def load_camera(self) -> Any:
@@ -295,8 +327,10 @@ class SupportEntry:
         try:
             d = json.loads(data.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise LibraryError(f"library entry {self.name!r}: camera {rel} is not valid JSON ({exc})",
-                               "re-add the support with a valid camera file") from None
+            raise LibraryError(
+                f"library entry {self.name!r}: camera {rel} is not valid JSON ({exc})",
+                "re-add the support with a valid camera file",
+            ) from None
         try:
             return Camera.from_dict(d, source=f"library entry {self.name!r} camera")
         except InputError as exc:
@@ -320,10 +354,18 @@ class SupportEntry:
     def summary(self) -> dict[str, Any]:
         """What ``library list`` / ``GET /v1/supports`` show."""
         m = self.meta
-        return {"name": self.name, "class": self.cls, "parts": {p: v.get("skill") for p, v in self.parts.items()},
-                "size": list(self.size), "has_depth": self.has_depth, "has_camera": bool(m.get("camera")),
-                "keypoints": self.keypoints, "notes": m.get("notes", ""), "created": m.get("created"),
-                "updated": m.get("updated")}
+        return {
+            "name": self.name,
+            "class": self.cls,
+            "parts": {p: v.get("skill") for p, v in self.parts.items()},
+            "size": list(self.size),
+            "has_depth": self.has_depth,
+            "has_camera": bool(m.get("camera")),
+            "keypoints": self.keypoints,
+            "notes": m.get("notes", ""),
+            "created": m.get("created"),
+            "updated": m.get("updated"),
+        }
 
 
 def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_PIXELS) -> dict[str, Any]:
@@ -332,20 +374,29 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
     try:
         meta = json.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise LibraryError(f"library entry {name!r}: {where} is not valid JSON ({exc})",
-                           f"re-add the support or `affcorrs library remove {name}`") from None
+        raise LibraryError(
+            f"library entry {name!r}: {where} is not valid JSON ({exc})",
+            f"re-add the support or `affcorrs library remove {name}`",
+        ) from None
 
     def bad(msg: str) -> LibraryError:
-        return LibraryError(f"library entry {name!r}: {where} {msg}",
-                            f"re-add the support or `affcorrs library remove {name}`")
+        return LibraryError(
+            f"library entry {name!r}: {where} {msg}", f"re-add the support or `affcorrs library remove {name}`"
+        )
 
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise bad(f"is not an {FORMAT} file")
     if not isinstance(meta.get("version"), int) or meta["version"] > VERSION:
         raise bad(f"has version {meta.get('version')!r}; this affcorrs reads version {VERSION}")
     im = meta.get("image")
-    if (not isinstance(im, dict) or not isinstance(im.get("file"), str) or not isinstance(im.get("height"), int)
-            or not isinstance(im.get("width"), int) or im["height"] <= 0 or im["width"] <= 0):
+    if (
+        not isinstance(im, dict)
+        or not isinstance(im.get("file"), str)
+        or not isinstance(im.get("height"), int)
+        or not isinstance(im.get("width"), int)
+        or im["height"] <= 0
+        or im["width"] <= 0
+    ):
         raise bad("has no valid 'image' (file, height, width)")
     if im["height"] * im["width"] > max_pixels:
         raise bad(f"declares a {im['width']}x{im['height']} image, over the limit of {max_pixels:,} pixels")
@@ -353,8 +404,12 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
     if not isinstance(parts, dict) or not parts:
         raise bad("has no 'parts'")
     for p, v in parts.items():
-        if (not isinstance(p, str) or not _NAME.fullmatch(p) or not isinstance(v, dict)
-                or not isinstance(v.get("mask"), str)):
+        if (
+            not isinstance(p, str)
+            or not _NAME.fullmatch(p)
+            or not isinstance(v, dict)
+            or not isinstance(v.get("mask"), str)
+        ):
             raise bad(f"has a malformed part {p!r}")
         if v.get("skill") is not None and not isinstance(v["skill"], str):
             raise bad(f"has a malformed skill for part {p!r}")
@@ -363,11 +418,15 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
         if v is not None and (not isinstance(v, dict) or not isinstance(v.get("file"), str)):
             raise bad(f"has a malformed {key!r}")
     kps = meta.get("keypoints") or []
-    if not isinstance(kps, list) or not all(isinstance(k, list) and len(k) == 2 and
-                                            all(isinstance(x, (int, float)) for x in k) for k in kps):
+    if not isinstance(kps, list) or not all(
+        isinstance(k, list) and len(k) == 2 and all(isinstance(x, (int, float)) for x in k) for k in kps
+    ):
         raise bad("has malformed 'keypoints' (a list of [row, col])")
-    for rel in [im["file"], *(v["mask"] for v in parts.values()),
-                *(meta[k]["file"] for k in ("depth", "camera") if meta.get(k))]:
+    for rel in [
+        im["file"],
+        *(v["mask"] for v in parts.values()),
+        *(meta[k]["file"] for k in ("depth", "camera") if meta.get(k)),
+    ]:
         if rel.startswith(("/", "\\")) or ".." in Path(rel).parts:
             raise bad(f"names a file outside its folder ({rel!r})")
     return meta
@@ -375,8 +434,14 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
 
 def _entry_from_meta(name: str, meta: dict[str, Any], path: Path) -> SupportEntry:
     im = meta["image"]
-    return SupportEntry(name=name, cls=meta.get("class"), parts=dict(meta["parts"]),
-                        size=(int(im["height"]), int(im["width"])), path=path, meta=meta)
+    return SupportEntry(
+        name=name,
+        cls=meta.get("class"),
+        parts=dict(meta["parts"]),
+        size=(int(im["height"]), int(im["width"])),
+        path=path,
+        meta=meta,
+    )
 
 
 class Library:
@@ -397,8 +462,10 @@ class Library:
             for sub in ("entries", "cache", ".staging"):
                 (self.root / sub).mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise LibraryError(f"cannot create the library folder {self.root} ({exc})",
-                               f"pass --library DIR (or set ${ENV_VAR}) to a writable folder") from None
+            raise LibraryError(
+                f"cannot create the library folder {self.root} ({exc})",
+                f"pass --library DIR (or set ${ENV_VAR}) to a writable folder",
+            ) from None
         try:
             with self._db() as con:
                 con.execute(_SCHEMA)
@@ -450,8 +517,9 @@ class Library:
                 except AffCorrsError:
                     continue  # `check` reports it
                 con.execute("UPDATE supports SET meta_sha256 = ? WHERE name = ?", (digest, name))
-            log.warning("library %s: index upgraded; support.json digests recorded from the entries as they are now",
-                        self.root)
+            log.warning(
+                "library %s: index upgraded; support.json digests recorded from the entries as they are now", self.root
+            )
         con.execute("COMMIT")
 
     @staticmethod
@@ -466,8 +534,11 @@ class Library:
         makes us read or delete anything elsewhere)."""
         m = _DIR.fullmatch(d) if isinstance(d, str) else None
         if m is None or m.group("name") != name:
-            raise LibraryError(f"library entry {name!r}: the index points it at {d!r}, which is not a folder "
-                               "directly under entries/ (the index was edited or damaged)", _REBUILD_HINT)
+            raise LibraryError(
+                f"library entry {name!r}: the index points it at {d!r}, which is not a folder "
+                "directly under entries/ (the index was edited or damaged)",
+                _REBUILD_HINT,
+            )
         path = self.entries_dir / d
         if path.is_symlink() or (path.exists() and path.resolve().parent != self.entries_dir.resolve()):
             raise LibraryError(f"library entry {name!r}: entries/{d} is a link out of the library", _REBUILD_HINT)
@@ -476,8 +547,9 @@ class Library:
     def _read_meta_bytes(self, name: str, path: Path) -> bytes:
         """The bytes of ``path/support.json`` (a plain file inside the folder, capped)."""
         try:
-            return read_file(path / "support.json", f"library entry {name!r}: support.json",
-                             max_bytes=MAX_META_BYTES, root=path)
+            return read_file(
+                path / "support.json", f"library entry {name!r}: support.json", max_bytes=MAX_META_BYTES, root=path
+            )
         except InputError as exc:
             raise LibraryError(exc.message, f"`affcorrs library remove {name}` and add it again") from None
 
@@ -503,14 +575,18 @@ class Library:
             with self._db() as con:
                 row = self._row(con, name)
             if row is None:
-                raise NotFoundError(f"no support {name!r} in the library {self.root}",
-                                    "`affcorrs library list` shows the supports; add one with `affcorrs library add`")
+                raise NotFoundError(
+                    f"no support {name!r} in the library {self.root}",
+                    "`affcorrs library list` shows the supports; add one with `affcorrs library add`",
+                )
             path = self._entry_dir(name, row[0])
             if not os.path.lexists(path / "support.json"):
                 if attempt == 0:
                     continue
-                raise LibraryError(f"library entry {name!r}: its folder or support.json is missing ({path})",
-                                   f"`affcorrs library remove {name}` and add it again")
+                raise LibraryError(
+                    f"library entry {name!r}: its folder or support.json is missing ({path})",
+                    f"`affcorrs library remove {name}` and add it again",
+                )
             return self._entry_at(name, path, row[2])[0]
         raise AssertionError("unreachable")
 
@@ -521,14 +597,18 @@ class Library:
         text = self._read_meta_bytes(name, path)
         sha = _sha256(text)
         if digest is not None and sha != digest:  # a folder's support.json never changes once committed
-            raise LibraryError(f"library entry {name!r}: its support.json was changed outside the library "
-                               "(sha256 differs from the index)",
-                               f"re-add the support (`affcorrs library add {name} ... --replace`); if the edit "
-                               f"was yours, {_REBUILD_HINT} and trusts them as they are")
+            raise LibraryError(
+                f"library entry {name!r}: its support.json was changed outside the library "
+                "(sha256 differs from the index)",
+                f"re-add the support (`affcorrs library add {name} ... --replace`); if the edit "
+                f"was yours, {_REBUILD_HINT} and trusts them as they are",
+            )
         meta = _parse_meta(name, text, "support.json", self.max_pixels)
         if meta.get("name") != name:
-            raise LibraryError(f"library entry {name!r}: support.json names {meta.get('name')!r}",
-                               f"`affcorrs library remove {name}` and add it again")
+            raise LibraryError(
+                f"library entry {name!r}: support.json names {meta.get('name')!r}",
+                f"`affcorrs library remove {name}` and add it again",
+            )
         return _entry_from_meta(name, meta, path), sha
 
     def entries(self) -> list[SupportEntry]:
@@ -542,10 +622,20 @@ class Library:
         return out
 
     # ------------------------------------------------------------------ writing
-    def add(self, name: str, image: Any, parts: Mapping[str, Any], *, cls: str | None = None,
-            depth: Any = None, camera: Any = None, skills: Mapping[str, str] | None = None,
-            keypoints: Sequence[Sequence[float]] | None = None, notes: str = "",
-            replace: bool = False) -> SupportEntry:
+    def add(
+        self,
+        name: str,
+        image: Any,
+        parts: Mapping[str, Any],
+        *,
+        cls: str | None = None,
+        depth: Any = None,
+        camera: Any = None,
+        skills: Mapping[str, str] | None = None,
+        keypoints: Sequence[Sequence[float]] | None = None,
+        notes: str = "",
+        replace: bool = False,
+    ) -> SupportEntry:
         """Add (or with ``replace`` overwrite) a support.
 
         Args:
@@ -593,8 +683,9 @@ class Library:
             except (TypeError, ValueError, IndexError):
                 raise InputError(f"keypoint {k!r} is not (row, col)", "give keypoints as ROW,COL pixels") from None
             if not (0 <= r < H and 0 <= c < W):
-                raise InputError(f"keypoint ({r:g}, {c:g}) lies outside the {W}x{H} image",
-                                 "give keypoints inside the support image")
+                raise InputError(
+                    f"keypoint ({r:g}, {c:g}) lies outside the {W}x{H} image", "give keypoints inside the support image"
+                )
             if not any(m[int(r), int(c)] for m in masks.values()):
                 raise InputError(f"keypoint ({r:g}, {c:g}) lies in no part mask", "give keypoints inside a part")
             kps.append([r, c])
@@ -604,12 +695,18 @@ class Library:
         for p, m in masks.items():
             rel = f"parts/{p}.png"
             files[rel] = _png_bytes(m.astype(np.uint8) * 255)
-            part_meta[p] = {"mask": rel, "skill": binding.get(p), "sha256": _sha256(files[rel]),
-                            "pixels": int(m.sum())}
+            part_meta[p] = {"mask": rel, "skill": binding.get(p), "sha256": _sha256(files[rel]), "pixels": int(m.sum())}
         meta: dict[str, Any] = {
-            "format": FORMAT, "version": VERSION, "name": name, "class": cls, "notes": notes,
+            "format": FORMAT,
+            "version": VERSION,
+            "name": name,
+            "class": cls,
+            "notes": notes,
             "image": {"file": "image.png", "height": H, "width": W, "sha256": _sha256(files["image.png"])},
-            "parts": part_meta, "depth": None, "camera": None, "keypoints": kps,
+            "parts": part_meta,
+            "depth": None,
+            "camera": None,
+            "keypoints": kps,
         }
         if depth_mm is not None:
             files["depth.png"] = _png_bytes(depth_mm)
@@ -629,8 +726,9 @@ class Library:
             return Camera.from_dict(camera)
         if isinstance(camera, (str, os.PathLike)):
             return load_camera(camera)
-        raise InputError(f"camera must be a Camera, a mapping or a file, not {type(camera).__name__}",
-                         "pass --camera CAM.json")
+        raise InputError(
+            f"camera must be a Camera, a mapping or a file, not {type(camera).__name__}", "pass --camera CAM.json"
+        )
 
     def _commit(self, name: str, meta: dict[str, Any], files: Mapping[str, bytes], replace: bool) -> SupportEntry:
         dirname = f"{name}.{uuid.uuid4().hex[:12]}"
@@ -649,8 +747,10 @@ class Library:
                     row = self._row(con, name)
                     if row is not None and not replace:
                         con.execute("ROLLBACK")
-                        raise ExistsError(f"a support {name!r} is already in the library",
-                                          "choose another name, or replace it (--replace)")
+                        raise ExistsError(
+                            f"a support {name!r} is already in the library",
+                            "choose another name, or replace it (--replace)",
+                        )
                     if row is not None:
                         old = self._entry_dir(name, row[0])  # a row naming a folder elsewhere is refused here
                     # created / updated are filled in under the lock
@@ -659,10 +759,19 @@ class Library:
                     _write_synced(staging / "support.json", data)
                     _write_synced(staging / PENDING, b"")  # until the index points here: an unfinished write
                     os.rename(staging, final)
-                    con.execute("INSERT OR REPLACE INTO supports (name, dir, class, parts, created, updated, "
-                                "meta_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                                (name, dirname, meta.get("class"), json.dumps(sorted(meta["parts"])),
-                                 meta["created"], now, _sha256(data)))
+                    con.execute(
+                        "INSERT OR REPLACE INTO supports (name, dir, class, parts, created, updated, "
+                        "meta_sha256) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        (
+                            name,
+                            dirname,
+                            meta.get("class"),
+                            json.dumps(sorted(meta["parts"])),
+                            meta["created"],
+                            now,
+                            _sha256(data),
+                        ),
+                    )
                     con.execute("COMMIT")
                 except BaseException:
                     if con.in_transaction:
@@ -671,8 +780,10 @@ class Library:
                         self._discard(final)
                     raise
         except OSError as exc:
-            raise LibraryError(f"cannot write support {name!r} into the library {self.root} ({exc})",
-                               "check the library folder is writable and has free space") from None
+            raise LibraryError(
+                f"cannot write support {name!r} into the library {self.root} ({exc})",
+                "check the library folder is writable and has free space",
+            ) from None
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         (final / PENDING).unlink(missing_ok=True)  # committed: a killed writer left the marker at most
@@ -703,8 +814,9 @@ class Library:
             row = self._row(con, name)
             if row is None:
                 con.execute("ROLLBACK")
-                raise NotFoundError(f"no support {name!r} in the library {self.root}",
-                                    "`affcorrs library list` shows the supports")
+                raise NotFoundError(
+                    f"no support {name!r} in the library {self.root}", "`affcorrs library list` shows the supports"
+                )
             con.execute("DELETE FROM supports WHERE name = ?", (name,))
             con.execute("COMMIT")
         try:
@@ -749,8 +861,10 @@ class Library:
         if not src.exists():
             raise InputError(f"import folder {src} does not exist", hint)
         if not src.is_dir():
-            raise InputError(f"{src} is a file, not a folder: `library import` takes a folder written by "
-                             "`affcorrs library export`", f"{hint} (unpack an archive first, e.g. `tar -xf {src.name}`)")
+            raise InputError(
+                f"{src} is a file, not a folder: `library import` takes a folder written by `affcorrs library export`",
+                f"{hint} (unpack an archive first, e.g. `tar -xf {src.name}`)",
+            )
         if os.path.lexists(src / "support.json"):
             folders = [src]
         else:
@@ -758,7 +872,9 @@ class Library:
             for p in sorted(src.iterdir()):
                 if os.path.lexists(p / "support.json"):
                     if p.is_symlink():
-                        raise InputError(f"{p} is a symbolic link", "copy the support's folder in instead of linking it")
+                        raise InputError(
+                            f"{p} is a symbolic link", "copy the support's folder in instead of linking it"
+                        )
                     folders.append(p)
         if not folders:
             raise InputError(f"{src} holds no support.json", hint)
@@ -772,10 +888,16 @@ class Library:
                 guess = f.name
             name = check_name(guess if isinstance(guess, str) else f.name)
             e = _entry_from_meta(name, _parse_meta(name, text, where, self.max_pixels), f)
-            kw = dict(image=e.load_image(), parts=e.load_masks(), cls=e.cls, depth=e.load_depth(),
-                      camera=e.load_camera(), skills={p: (s or "none") for p, s in
-                                                      ((p, v.get("skill")) for p, v in e.parts.items())},
-                      keypoints=e.keypoints, notes=str(e.meta.get("notes") or ""))
+            kw = dict(
+                image=e.load_image(),
+                parts=e.load_masks(),
+                cls=e.cls,
+                depth=e.load_depth(),
+                camera=e.load_camera(),
+                skills={p: (s or "none") for p, s in ((p, v.get("skill")) for p, v in e.parts.items())},
+                keypoints=e.keypoints,
+                notes=str(e.meta.get("notes") or ""),
+            )
             if not replace and name in self:
                 raise ExistsError(f"a support {name!r} is already in the library", "import with --replace")
             loaded.append((name, kw))
@@ -852,18 +974,25 @@ class Library:
                         (p / PENDING).unlink(missing_ok=True)
                 continue
             if pending:
-                problems.append(Problem(where, "folder of an interrupted write (never committed to the index)",
-                                        fixable=True))
+                problems.append(
+                    Problem(where, "folder of an interrupted write (never committed to the index)", fixable=True)
+                )
                 if fix:
                     self._discard(p)
                 continue
             e, why = self._inspect(p)
             if e is None:
-                problems.append(Problem(where, f"no index row uses it and it holds no intact support ({why}); "
-                                               "move it out of the library or delete it"))
+                problems.append(
+                    Problem(
+                        where,
+                        f"no index row uses it and it holds no intact support ({why}); "
+                        "move it out of the library or delete it",
+                    )
+                )
             elif e.name in good:
-                problems.append(Problem(where, f"an unused copy of support {e.name!r} (left by an interrupted "
-                                               "write)", fixable=True))
+                problems.append(
+                    Problem(where, f"an unused copy of support {e.name!r} (left by an interrupted write)", fixable=True)
+                )
                 if fix:
                     self._discard(p)
             else:
@@ -909,8 +1038,14 @@ class Library:
             indexed = [c for c in cands if c[0].path.name == (rows.get(name) or (None,))[0]]
             # a folder still marked pending may never have been committed: it is taken only when
             # no committed folder holds the name (an index lost together with a killed writer)
-            chosen[name] = indexed[0] if indexed else max(cands, key=lambda c: (
-                not (c[0].path / PENDING).is_file(), str(c[0].meta.get("updated")), c[0].path.name))
+            chosen[name] = (
+                indexed[0]
+                if indexed
+                else max(
+                    cands,
+                    key=lambda c: (not (c[0].path / PENDING).is_file(), str(c[0].meta.get("updated")), c[0].path.name),
+                )
+            )
         with self._db() as con:
             con.execute(_SCHEMA)
             self._migrate(con)
@@ -918,10 +1053,19 @@ class Library:
             con.execute("DELETE FROM supports")
             for name, (e, digest) in sorted(chosen.items()):
                 now = _now()
-                con.execute("INSERT INTO supports (name, dir, class, parts, created, updated, meta_sha256) "
-                            "VALUES (?, ?, ?, ?, ?, ?, ?)",
-                            (name, e.path.name, e.cls, json.dumps(sorted(e.parts)), str(e.meta.get("created") or now),
-                             str(e.meta.get("updated") or now), digest))
+                con.execute(
+                    "INSERT INTO supports (name, dir, class, parts, created, updated, meta_sha256) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        name,
+                        e.path.name,
+                        e.cls,
+                        json.dumps(sorted(e.parts)),
+                        str(e.meta.get("created") or now),
+                        str(e.meta.get("updated") or now),
+                        digest,
+                    ),
+                )
             con.execute("COMMIT")
         for e, _ in chosen.values():
             (e.path / PENDING).unlink(missing_ok=True)

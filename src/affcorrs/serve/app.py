@@ -133,8 +133,10 @@ class ServiceSettings:
         """Refuse a weak token or a malformed allowed host (:class:`ConfigError`)."""
         check_token(self.token)
         if isinstance(self.allowed_hosts, str) or not all(isinstance(h, str) for h in self.allowed_hosts):
-            raise ConfigError(f"allowed_hosts must be a tuple of host names, got {self.allowed_hosts!r}"[:300],
-                              "pass e.g. ('127.0.0.1', 'localhost', 'myhost.lan')")
+            raise ConfigError(
+                f"allowed_hosts must be a tuple of host names, got {self.allowed_hosts!r}"[:300],
+                "pass e.g. ('127.0.0.1', 'localhost', 'myhost.lan')",
+            )
         self.allowed_hosts = tuple(self.allowed_hosts)
         for h in self.allowed_hosts:
             allowed_host_name(h)
@@ -151,15 +153,19 @@ def check_token(token: str | None) -> str | None:
         return None
     if not isinstance(token, str):
         raise ConfigError(f"the token must be a string, got {type(token).__name__}", "pass --token T")
-    fix = f"use a random token of at least {MIN_TOKEN_CHARS} characters, e.g. from: python -c " \
-          "'import secrets; print(secrets.token_urlsafe(24))'"
+    fix = (
+        f"use a random token of at least {MIN_TOKEN_CHARS} characters, e.g. from: python -c "
+        "'import secrets; print(secrets.token_urlsafe(24))'"
+    )
     if not token.strip():
         raise ConfigError("the token is blank (only whitespace)", fix)
     if len(token) < MIN_TOKEN_CHARS:
         raise ConfigError(f"the token is {len(token)} characters, shorter than {MIN_TOKEN_CHARS}", fix)
     if not all("!" <= c <= "~" for c in token):
-        raise ConfigError("the token holds spaces, control or non-ASCII characters, which cannot be sent "
-                          "unchanged in an HTTP header", fix)
+        raise ConfigError(
+            "the token holds spaces, control or non-ASCII characters, which cannot be sent unchanged in an HTTP header",
+            fix,
+        )
     return token
 
 
@@ -171,7 +177,7 @@ def host_name(value: str) -> str | None:
         end = v.find("]")
         if end < 0:
             return None
-        name, rest = v[1:end], v[end + 1:]
+        name, rest = v[1:end], v[end + 1 :]
         if rest and not (rest[0] == ":" and (rest[1:] == "" or (rest[1:].isascii() and rest[1:].isdigit()))):
             return None
         return name or None
@@ -186,8 +192,10 @@ def allowed_host_name(value: str) -> str:
     """The normalized name of an allow-list entry (:func:`host_name`), or ConfigError."""
     name = host_name(value) if isinstance(value, str) else None
     if name is None or not _HOST_CHARS.fullmatch(name):
-        raise ConfigError(f"allowed host {value!r} is not a host name or address"[:300],
-                          "give a name such as myhost.lan or an address such as 192.168.1.5 (--allow-host NAME)")
+        raise ConfigError(
+            f"allowed host {value!r} is not a host name or address"[:300],
+            "give a name such as myhost.lan or an address such as 192.168.1.5 (--allow-host NAME)",
+        )
     return name
 
 
@@ -198,8 +206,9 @@ class _State:
     def __init__(self, settings: ServiceSettings) -> None:
         self.settings = settings
         self.library = Library(settings.library, max_pixels=settings.max_pixels)
-        self.model = settings.model or AffCorrs.from_pretrained(settings.backbone, weights=settings.weights,
-                                                                config=dict(settings.config), device=settings.device)
+        self.model = settings.model or AffCorrs.from_pretrained(
+            settings.backbone, weights=settings.weights, config=dict(settings.config), device=settings.device
+        )
         self.lock = threading.Lock()
         self.started = time.time()
         self.busy = 0
@@ -218,8 +227,11 @@ class _BodyLimit:
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        too_big = _error(413, f"the request is over the limit of {self.limit} bytes",
-                         "send smaller images (the server's --max-request-mb sets the limit)")
+        too_big = _error(
+            413,
+            f"the request is over the limit of {self.limit} bytes",
+            "send smaller images (the server's --max-request-mb sets the limit)",
+        )
         for k, v in scope.get("headers", []):
             if k == b"content-length":
                 try:
@@ -246,6 +258,7 @@ class _BodyLimit:
                 sent = True
                 return {"type": "http.request", "body": body, "more_body": False}
             return await receive()
+
         return await self.app(scope, replay, send)
 
 
@@ -275,17 +288,24 @@ class _HostCheck:
         hosts = [v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"]
         if len(hosts) != 1:
             what = "has no Host header" if not hosts else "has several Host headers"
-            return await _refuse(scope, receive, send, _error(
-                400, f"the request {what}", "send one 'Host: 127.0.0.1:PORT' header (HTTP/1.1 clients do)"))
+            return await _refuse(
+                scope,
+                receive,
+                send,
+                _error(400, f"the request {what}", "send one 'Host: 127.0.0.1:PORT' header (HTTP/1.1 clients do)"),
+            )
         name = host_name(hosts[0])
         if name is None or name not in self.allowed:
             shown = repr(hosts[0][:100])
             fix = f"open the service by one of its names ({self.shown})"
             if name is not None and _HOST_CHARS.fullmatch(name):
-                fix += (f", or start it with --allow-host {name} (ServiceSettings.allowed_hosts) if clients "
-                        "reach it by that name")
-            return await _refuse(scope, receive, send, _error(
-                400, f"the Host header {shown} is not a name this service answers to", fix))
+                fix += (
+                    f", or start it with --allow-host {name} (ServiceSettings.allowed_hosts) if clients "
+                    "reach it by that name"
+                )
+            return await _refuse(
+                scope, receive, send, _error(400, f"the Host header {shown} is not a name this service answers to", fix)
+            )
         return await self.app(scope, receive, send)
 
 
@@ -317,8 +337,11 @@ class _TokenCheck:
                 if len(given) != 1 or not self._ok(given[0]):
                     return await _refuse(scope, receive, send, self._unauthorized())
                 kept = urlencode([(k, v) for k, v in pairs if k != "token"])
-                resp = RedirectResponse("/" + (f"?{kept}" if kept else ""), status_code=303,
-                                        headers={"cache-control": "no-store", "referrer-policy": "no-referrer"})
+                resp = RedirectResponse(
+                    "/" + (f"?{kept}" if kept else ""),
+                    status_code=303,
+                    headers={"cache-control": "no-store", "referrer-policy": "no-referrer"},
+                )
                 resp.set_cookie(TOKEN_COOKIE, self.token, httponly=True, samesite="strict", path="/")
                 return await resp(scope, receive, send)
         if not self._ok(self._credential(HTTPConnection(scope))):
@@ -327,8 +350,11 @@ class _TokenCheck:
 
     @staticmethod
     def _unauthorized() -> JSONResponse:
-        resp = _error(401, "missing or wrong token",
-                      "send 'Authorization: Bearer T' or 'X-AffCorrs-Token: T' (or open the UI at /?token=T)")
+        resp = _error(
+            401,
+            "missing or wrong token",
+            "send 'Authorization: Bearer T' or 'X-AffCorrs-Token: T' (or open the UI at /?token=T)",
+        )
         resp.headers["www-authenticate"] = "Bearer"
         return resp
 
@@ -340,8 +366,10 @@ _SECRET_PARAMS = frozenset({"token", TOKEN_COOKIE})
 def redact_tokens(text: str) -> str:
     """``text`` with the value of every ``token=`` query parameter replaced by ``[redacted]``
     (the name compared case-insensitively, after percent-decoding)."""
+
     def sub(m: re.Match) -> str:
         return f"{m[1]}{m[2]}=[redacted]" if unquote_plus(m[2]).lower() in _SECRET_PARAMS else m[0]
+
     return _QUERY_PARAM.sub(sub, text) if "=" in text else text
 
 
@@ -366,9 +394,14 @@ def install_log_redaction(names: tuple[str, ...] = ("uvicorn.access",)) -> None:
             lg.addFilter(RedactTokens())
 
 
-_ERRORS = {400: {"model": ErrorBody, "description": "bad input"}, 401: {"model": ErrorBody},
-           404: {"model": ErrorBody}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
-           422: {"model": ErrorBody, "description": "malformed request"}}
+_ERRORS = {
+    400: {"model": ErrorBody, "description": "bad input"},
+    401: {"model": ErrorBody},
+    404: {"model": ErrorBody},
+    409: {"model": ErrorBody},
+    413: {"model": ErrorBody},
+    422: {"model": ErrorBody, "description": "malformed request"},
+}
 
 
 def create_app(settings: ServiceSettings | None = None) -> FastAPI:
@@ -384,9 +417,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     settings.check()
     install_log_redaction()
     state = _State(settings)
-    app = FastAPI(title="affcorrs", version=__version__, docs_url=None, redoc_url=None,
-                  description="One-shot transfer of affordance part masks (AffCorrs, CoRL 2022): a library of "
-                              "annotated supports, transfer to targets, skills on RGB-D.")
+    app = FastAPI(
+        title="affcorrs",
+        version=__version__,
+        docs_url=None,
+        redoc_url=None,
+        description="One-shot transfer of affordance part masks (AffCorrs, CoRL 2022): a library of "
+        "annotated supports, transfer to targets, skills on RGB-D.",
+    )
     app.state.affcorrs = state
 
     # ---------------------------------------------------------------- errors
@@ -407,10 +445,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         errs = exc.errors()
         first = errs[0] if errs else {}
         loc = ".".join(str(x) for x in first.get("loc", ()) if x != "body")
-        return JSONResponse({"error": f"invalid request: {loc or 'body'}: {first.get('msg', 'malformed')}",
-                             "hint": "see the request schema at /openapi.json",
-                             "detail": [{"loc": [str(x) for x in e.get("loc", ())], "msg": str(e.get("msg"))}
-                                        for e in errs[:20]]}, status_code=422)
+        return JSONResponse(
+            {
+                "error": f"invalid request: {loc or 'body'}: {first.get('msg', 'malformed')}",
+                "hint": "see the request schema at /openapi.json",
+                "detail": [{"loc": [str(x) for x in e.get("loc", ())], "msg": str(e.get("msg"))} for e in errs[:20]],
+            },
+            status_code=422,
+        )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -425,13 +467,25 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.get("/healthz", tags=["service"])
     async def healthz() -> dict[str, Any]:
         """Liveness: answers while a transfer runs."""
-        return {"status": "ok", "backbone": state.model.backbone_name, "busy": state.busy,
-                "uptime_s": round(time.time() - state.started, 3), "version": __version__}
+        return {
+            "status": "ok",
+            "backbone": state.model.backbone_name,
+            "busy": state.busy,
+            "uptime_s": round(time.time() - state.started, 3),
+            "version": __version__,
+        }
 
     @app.get("/v1/backbones", response_model=list[BackboneOut], tags=["service"])
     def backbones() -> list[BackboneOut]:
-        return [BackboneOut(name=n, description=_b.get_spec(n).description, has_saliency=_b.get_spec(n).has_saliency,
-                            loaded=n == state.model.backbone_name) for n in _b.available()]
+        return [
+            BackboneOut(
+                name=n,
+                description=_b.get_spec(n).description,
+                has_saliency=_b.get_spec(n).has_saliency,
+                loaded=n == state.model.backbone_name,
+            )
+            for n in _b.available()
+        ]
 
     # ---------------------------------------------------------------- supports
     def _summary(e: Any) -> SupportOut:
@@ -441,24 +495,43 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     def list_supports() -> SupportList:
         return SupportList(supports=[_summary(e) for e in state.library.entries()])
 
-    @app.get("/v1/supports/{name}", response_model=SupportOut, response_model_by_alias=True,
-             responses=_ERRORS, tags=["supports"])
+    @app.get(
+        "/v1/supports/{name}",
+        response_model=SupportOut,
+        response_model_by_alias=True,
+        responses=_ERRORS,
+        tags=["supports"],
+    )
     def get_support(name: str) -> SupportOut:
         return _summary(state.library.get(name))
 
-    @app.get("/v1/supports/{name}/image", responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
-             response_class=Response, tags=["supports"])
+    @app.get(
+        "/v1/supports/{name}/image",
+        responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+        response_class=Response,
+        tags=["supports"],
+    )
     def support_image(name: str) -> Response:
         return Response(base64.b64decode(png_b64(state.library.get(name).load_image())), media_type="image/png")
 
-    @app.get("/v1/supports/{name}/parts/{part}", responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
-             response_class=Response, tags=["supports"])
+    @app.get(
+        "/v1/supports/{name}/parts/{part}",
+        responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+        response_class=Response,
+        tags=["supports"],
+    )
     def support_part(name: str, part: str) -> Response:
         m = state.library.get(name).load_mask(part)
         return Response(base64.b64decode(png_b64(m.astype(np.uint8) * 255)), media_type="image/png")
 
-    @app.post("/v1/supports", response_model=SupportOut, response_model_by_alias=True, status_code=201,
-              responses=_ERRORS, tags=["supports"])
+    @app.post(
+        "/v1/supports",
+        response_model=SupportOut,
+        response_model_by_alias=True,
+        status_code=201,
+        responses=_ERRORS,
+        tags=["supports"],
+    )
     def add_support(body: SupportIn) -> SupportOut:
         mp = settings.max_pixels
         check_name(body.name)
@@ -468,9 +541,18 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         shape = img.shape[:2]
         masks = {p: decode_mask(m, shape, f"part mask {p!r}", mp) for p, m in body.parts.items()}
         depth = decode_depth(body.depth, shape, "support depth", mp) if body.depth else None
-        e = state.library.add(body.name, img, masks, cls=body.class_, depth=depth,
-                              camera=body.camera.model_dump() if body.camera else None, skills=body.skills,
-                              keypoints=body.keypoints, notes=body.notes, replace=body.replace)
+        e = state.library.add(
+            body.name,
+            img,
+            masks,
+            cls=body.class_,
+            depth=depth,
+            camera=body.camera.model_dump() if body.camera else None,
+            skills=body.skills,
+            keypoints=body.keypoints,
+            notes=body.notes,
+            replace=body.replace,
+        )
         return _summary(e)
 
     @app.delete("/v1/supports/{name}", responses=_ERRORS, tags=["supports"])
@@ -527,8 +609,11 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         binding = bind(list(smasks), s.skills)
         inline = (simg, smasks, sdepth)
         support_name = "(inline)"
-    depth_m = load_depth_m(depth_raw, camera, shape, name="target depth") if (
-        depth_raw is not None and camera is not None) else None
+    depth_m = (
+        load_depth_m(depth_raw, camera, shape, name="target depth")
+        if (depth_raw is not None and camera is not None)
+        else None
+    )
 
     state.busy += 1
     try:
@@ -565,8 +650,11 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         parts[n] = po
 
     return TransferResponse(
-        support=support_name, size=[int(shape[0]), int(shape[1])], parts=parts,
+        support=support_name,
+        size=[int(shape[0]), int(shape[1])],
+        parts=parts,
         overlay_png=png_b64(overlay(target, result.masks, legend=True)) if body.overlay else None,
         background_energy=float(result.background_energy),
         seconds={k: float(v) for k, v in result.seconds.items()},
-        provenance=to_jsonable(result.provenance))
+        provenance=to_jsonable(result.provenance),
+    )

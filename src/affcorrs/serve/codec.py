@@ -49,8 +49,10 @@ def decode_image(text: str, what: str, max_pixels: int) -> np.ndarray:
     img = load_image(decode_image_bytes(b64decode(text, what), what, max_pixels), name=what, max_pixels=max_pixels)
     h, w = img.shape[:2]
     if min(h, w) < MIN_SIDE or max(h, w) > 20 * min(h, w):
-        raise InputError(f"{what} is {w}x{h} px", f"send an image at least {MIN_SIDE} px on each side "
-                                                  "and no more than 20 times longer than wide")
+        raise InputError(
+            f"{what} is {w}x{h} px",
+            f"send an image at least {MIN_SIDE} px on each side and no more than 20 times longer than wide",
+        )
     return img
 
 
@@ -60,8 +62,10 @@ def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> n
         size = list(m.size)
         if size != [shape[0], shape[1]]:
             shown = repr(size) if len(size) <= 4 else f"a list of {len(size)} numbers"
-            raise InputError(f"{what} RLE size is {shown[:100]}, the image is [{shape[0]}, {shape[1]}]",
-                             "encode the mask at the image's size")
+            raise InputError(
+                f"{what} RLE size is {shown[:100]}, the image is [{shape[0]}, {shape[1]}]",
+                "encode the mask at the image's size",
+            )
         try:
             return _rle.decode(m.model_dump(), max_pixels=max_pixels)
         except InputError as exc:

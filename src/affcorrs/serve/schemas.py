@@ -6,9 +6,21 @@ from typing import Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["RLE", "BackboneOut", "CameraIn", "ErrorBody", "InlineSupport", "MaskIn", "PartOut", "ScoreArray",
-           "SupportIn", "SupportList", "SupportOut", "TransferRequest", "TransferResponse"]
-
+__all__ = [
+    "RLE",
+    "BackboneOut",
+    "CameraIn",
+    "ErrorBody",
+    "InlineSupport",
+    "MaskIn",
+    "PartOut",
+    "ScoreArray",
+    "SupportIn",
+    "SupportList",
+    "SupportOut",
+    "TransferRequest",
+    "TransferResponse",
+]
 
 
 class ErrorBody(BaseModel):
@@ -49,8 +61,11 @@ class TransferRequest(BaseModel):
     support: Union[str, InlineSupport] = Field(description="a library support's name, or an inline support")
     target: str = Field(description="base64 PNG/JPEG target image")
     target_mask: Optional[MaskIn] = Field(None, description="target foreground (default: saliency / image foreground)")
-    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth of the target (mm, or units of "
-                                                   "camera.depth_scale); with camera, the parts' skills run")
+    depth: Optional[str] = Field(
+        None,
+        description="base64 16-bit PNG depth of the target (mm, or units of "
+        "camera.depth_scale); with camera, the parts' skills run",
+    )
     camera: Optional[CameraIn] = None
     mask_format: Literal["png", "rle"] = "png"
     scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")

@@ -65,24 +65,44 @@ class SimCamera:
 
     def skills_camera(self) -> Camera:
         """The matching :class:`affcorrs.skills.Camera` (depth in metres: ``depth_scale = 1``)."""
-        return Camera(fx=self.f, fy=self.f, cx=self.width / 2 - 0.5, cy=self.height / 2 - 0.5, depth_scale=1.0,
-                      pose=self.pose())
+        return Camera(
+            fx=self.f, fy=self.f, cx=self.width / 2 - 0.5, cy=self.height / 2 - 0.5, depth_scale=1.0, pose=self.pose()
+        )
 
     def intrinsics(self) -> dict:
         c = self.skills_camera()
-        return {"width": self.width, "height": self.height, "fov_deg": self.fov_deg, "fx": c.fx, "fy": c.fy,
-                "cx": c.cx, "cy": c.cy, "eye": list(self.eye), "target": list(self.target), "up": list(self.up)}
+        return {
+            "width": self.width,
+            "height": self.height,
+            "fov_deg": self.fov_deg,
+            "fx": c.fx,
+            "fy": c.fy,
+            "cx": c.cx,
+            "cy": c.cy,
+            "eye": list(self.eye),
+            "target": list(self.target),
+            "up": list(self.up),
+        }
 
     def render(self, cid: int, light_direction: tuple | None = None) -> Render:
         import pybullet as p  # pybullet: optional (the sim extra)
 
         view = p.computeViewMatrix(self.eye, self.target, self.up, physicsClientId=cid)
-        proj = p.computeProjectionMatrixFOV(self.fov_deg, self.width / self.height, self.near, self.far,
-                                            physicsClientId=cid)
+        proj = p.computeProjectionMatrixFOV(
+            self.fov_deg, self.width / self.height, self.near, self.far, physicsClientId=cid
+        )
         kw = {} if light_direction is None else {"lightDirection": list(light_direction)}
         _, _, rgba, zbuf, seg = p.getCameraImage(
-            self.width, self.height, view, proj, renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, shadow=1, physicsClientId=cid, **kw)
+            self.width,
+            self.height,
+            view,
+            proj,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+            shadow=1,
+            physicsClientId=cid,
+            **kw,
+        )
         rgb = np.asarray(rgba, np.uint8).reshape(self.height, self.width, 4)[..., :3].copy()
         zb = np.asarray(zbuf, np.float64).reshape(self.height, self.width)
         depth = self.far * self.near / (self.far - (self.far - self.near) * zb)

@@ -14,8 +14,7 @@ import numpy as np
 
 from ..skills.draw import draw_skills
 
-__all__ = ["CELLS", "failure_counts", "paper_rows", "summary", "trial_picture", "wilson", "write_json",
-           "write_table"]
+__all__ = ["CELLS", "failure_counts", "paper_rows", "summary", "trial_picture", "wilson", "write_json", "write_table"]
 
 CELLS = [("grasp", "single"), ("grasp", "multiple"), ("contain", "single"), ("contain", "multiple")]
 
@@ -77,30 +76,49 @@ def failure_counts(records: Iterable[dict]) -> dict[str, int]:
     return dict(c.most_common())
 
 
-def summary(skill: str, setting: str, method: str, backbone: str | None, seed: int, records: list[dict],
-            seconds: float, provenance: dict | None = None, camera: dict | None = None) -> dict:
+def summary(
+    skill: str,
+    setting: str,
+    method: str,
+    backbone: str | None,
+    seed: int,
+    records: list[dict],
+    seconds: float,
+    provenance: dict | None = None,
+    camera: dict | None = None,
+) -> dict:
     k = sum(1 for r in records if r["outcome"]["success"])
     n = len(records)
     lo, hi = wilson(k, n)
     rel = Counter(r["scene"]["relation"] for r in records if r["scene"]["relation"])
     rel_ok = Counter(r["scene"]["relation"] for r in records if r["scene"]["relation"] and r["outcome"]["success"])
     return {
-        "skill": skill, "setting": setting, "method": method, "backbone": backbone, "seed": seed, "trials": n,
-        "successes": k, "rate": k / n if n else 0.0, "seconds": round(seconds, 2),
+        "skill": skill,
+        "setting": setting,
+        "method": method,
+        "backbone": backbone,
+        "seed": seed,
+        "trials": n,
+        "successes": k,
+        "rate": k / n if n else 0.0,
+        "seconds": round(seconds, 2),
         "wilson95": [round(lo, 3), round(hi, 3)],
         "relation": {r: {"trials": rel[r], "successes": rel_ok[r]} for r in sorted(rel)},
         "failure_modes": failure_counts(records),
         "seconds_per_trial": round(seconds / n, 2) if n else None,
-        "camera": camera, "provenance": provenance,
+        "camera": camera,
+        "provenance": provenance,
         "rule": "success iff every corresponding object is used (grasp: lifted >= 8 cm and held; contain: the ball "
-                "at rest inside) and no distractor is acted on or touched by the robot or its ball",
+        "at rest inside) and no distractor is acted on or touched by the robot or its ball",
     }
 
 
 def paper_rows(path: str | Path | None = None) -> dict[str, dict]:
     """The paper's robot table (``robot_affordance_transfer_success``)."""
-    for cand in ([Path(path)] if path else []) + [Path(__file__).resolve().parents[3] / ".." / "shared" / "data" /
-                                                    "paper_tables.json", Path("/work/shared/data/paper_tables.json")]:
+    for cand in ([Path(path)] if path else []) + [
+        Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "paper_tables.json",
+        Path("/work/shared/data/paper_tables.json"),
+    ]:
         if cand.is_file():
             data = json.loads(cand.read_text())["robot_affordance_transfer_success"]
             return {k: v for k, v in data.items() if k != "note"}
@@ -117,17 +135,23 @@ def _cell(s: dict | None, interval: bool) -> str:
     return txt
 
 
-def write_table(out: Path, summaries: list[dict], seconds: float, paper_path: str | None = None,
-                provenance: dict | None = None) -> str:
+def write_table(
+    out: Path, summaries: list[dict], seconds: float, paper_path: str | None = None, provenance: dict | None = None
+) -> str:
     """``table.md``: the paper's rows, then ours (method, backbone, weights, seed, trials)."""
     paper = paper_rows(paper_path)
-    head = "| Method | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |\n" \
-           "| --- | --- | --- | --- | --- |\n"
+    head = (
+        "| Method | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |\n"
+        "| --- | --- | --- | --- | --- |\n"
+    )
     lines = []
     for name, cells in paper.items():
         vals = [cells.get(sk, {}).get(st) for sk, st in CELLS]
-        lines.append(f"| paper: {name} (real Franka, 10 trials) | " +
-                     " | ".join("-" if v is None else f"{v:.1f}" for v in vals) + " |")
+        lines.append(
+            f"| paper: {name} (real Franka, 10 trials) | "
+            + " | ".join("-" if v is None else f"{v:.1f}" for v in vals)
+            + " |"
+        )
     methods = []
     for s in summaries:
         if s["method"] not in methods:
@@ -142,22 +166,33 @@ def write_table(out: Path, summaries: list[dict], seconds: float, paper_path: st
         rule = sc.get("object_rule")
         per_skill = ", ".join(f"{k}: {v}" for k, v in sc.get("rule_by_skill") or ())
         rtxt = (f", object rule {per_skill}, else {rule}" if per_skill else f", object rule {rule}") if rule else ""
-        desc = {"affcorrs": f"AffCorrs ({any_s['backbone']}, {wtxt}{rtxt})", "whole-object": "whole-object mask",
-                "oracle": "oracle (ground-truth part masks)"}.get(m, m)
-        lines.append(f"| sim: {desc}, seed {any_s['seed']}, {'/'.join(map(str, n))} trials | " +
-                     " | ".join(_cell(by.get(c), True) for c in CELLS) + " |")
+        desc = {
+            "affcorrs": f"AffCorrs ({any_s['backbone']}, {wtxt}{rtxt})",
+            "whole-object": "whole-object mask",
+            "oracle": "oracle (ground-truth part masks)",
+        }.get(m, m)
+        lines.append(
+            f"| sim: {desc}, seed {any_s['seed']}, {'/'.join(map(str, n))} trials | "
+            + " | ".join(_cell(by.get(c), True) for c in CELLS)
+            + " |"
+        )
     fm = []
     for s in summaries:
         if s["failure_modes"]:
             modes = "; ".join(f"{k}: {v}" for k, v in s["failure_modes"].items())
             fm.append(f"- {s['method']}, {s['skill']} {s['setting']}: {modes}")
-    text = ("# Robot affordance transfer: success rates\n\n"
-            "Paper: Table of Section 4.2 / appendix (real Franka, arm-mounted RGB-D camera, 10 trials per cell). "
-            "Ours: PyBullet simulation (`affcorrs sim`), rate (successes/trials) [95% Wilson interval].\n\n"
-            + head + "\n".join(lines) + "\n\n"
-            f"Whole table: {seconds / 60:.1f} min ({seconds:.0f} s) wall clock.\n\n"
-            "Failure modes (objects at fault in the failed trials, from the trial records):\n\n"
-            + ("\n".join(fm) if fm else "- none") + "\n")
+    text = (
+        "# Robot affordance transfer: success rates\n\n"
+        "Paper: Table of Section 4.2 / appendix (real Franka, arm-mounted RGB-D camera, 10 trials per cell). "
+        "Ours: PyBullet simulation (`affcorrs sim`), rate (successes/trials) [95% Wilson interval].\n\n"
+        + head
+        + "\n".join(lines)
+        + "\n\n"
+        f"Whole table: {seconds / 60:.1f} min ({seconds:.0f} s) wall clock.\n\n"
+        "Failure modes (objects at fault in the failed trials, from the trial records):\n\n"
+        + ("\n".join(fm) if fm else "- none")
+        + "\n"
+    )
     (Path(out) / "table.md").write_text(text)
     return text
 
@@ -175,8 +210,9 @@ def merge(dirs: list[str | Path], out: str | Path) -> str:
     summaries.sort(key=lambda s: order[(s["skill"], s["setting"])])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "table.json", {"seconds": round(secs, 1), "merged_from": [str(d) for d in dirs],
-                                    "summaries": summaries})
+    write_json(
+        out / "table.json", {"seconds": round(secs, 1), "merged_from": [str(d) for d in dirs], "summaries": summaries}
+    )
     return write_table(out, summaries, secs, provenance=prov)
 
 

@@ -39,8 +39,13 @@ class Panda:
 
         self.p, self.cid = p, cid
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=cid)
-        self.body = p.loadURDF("franka_panda/panda.urdf", list(base), useFixedBase=True,
-                               flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT, physicsClientId=cid)
+        self.body = p.loadURDF(
+            "franka_panda/panda.urdf",
+            list(base),
+            useFixedBase=True,
+            flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT,
+            physicsClientId=cid,
+        )
         for j in FINGERS:
             p.changeDynamics(self.body, j, lateralFriction=1.6, spinningFriction=0.01, physicsClientId=cid)
         self.monitor: Callable[[], None] | None = None
@@ -52,18 +57,31 @@ class Panda:
 
     def ik(self, pos, yaw: float) -> list[float]:
         p = self.p
-        q = p.calculateInverseKinematics(self.body, TCP, list(pos), self._orn(yaw), lowerLimits=_LL, upperLimits=_UL,
-                                         jointRanges=[u - l for l, u in zip(_LL, _UL)], restPoses=_REST,
-                                         maxNumIterations=200, residualThreshold=1e-5, physicsClientId=self.cid)
+        q = p.calculateInverseKinematics(
+            self.body,
+            TCP,
+            list(pos),
+            self._orn(yaw),
+            lowerLimits=_LL,
+            upperLimits=_UL,
+            jointRanges=[u - l for l, u in zip(_LL, _UL)],
+            restPoses=_REST,
+            maxNumIterations=200,
+            residualThreshold=1e-5,
+            physicsClientId=self.cid,
+        )
         return list(q[:7])
 
     def tcp(self) -> np.ndarray:
-        return np.array(self.p.getLinkState(self.body, TCP, computeForwardKinematics=True,
-                                            physicsClientId=self.cid)[4])
+        return np.array(self.p.getLinkState(self.body, TCP, computeForwardKinematics=True, physicsClientId=self.cid)[4])
 
     def finger_positions(self) -> np.ndarray:
-        return np.array([self.p.getLinkState(self.body, j, computeForwardKinematics=True,
-                                             physicsClientId=self.cid)[4] for j in FINGERS])
+        return np.array(
+            [
+                self.p.getLinkState(self.body, j, computeForwardKinematics=True, physicsClientId=self.cid)[4]
+                for j in FINGERS
+            ]
+        )
 
     def set_joints(self, q, fingers: float | None = None) -> None:
         """Kinematic: reset the arm (and fingers, per-finger opening in metres) and hold them there."""
@@ -78,11 +96,18 @@ class Panda:
     def _command(self, q, fingers: float | None, finger_force: float = 40.0) -> None:
         p = self.p
         self._q = list(q)
-        p.setJointMotorControlArray(self.body, ARM, p.POSITION_CONTROL, targetPositions=list(q), forces=_FORCES,
-                                    physicsClientId=self.cid)
+        p.setJointMotorControlArray(
+            self.body, ARM, p.POSITION_CONTROL, targetPositions=list(q), forces=_FORCES, physicsClientId=self.cid
+        )
         if fingers is not None:
-            p.setJointMotorControlArray(self.body, FINGERS, p.POSITION_CONTROL, targetPositions=[fingers] * 2,
-                                        forces=[finger_force] * 2, physicsClientId=self.cid)
+            p.setJointMotorControlArray(
+                self.body,
+                FINGERS,
+                p.POSITION_CONTROL,
+                targetPositions=[fingers] * 2,
+                forces=[finger_force] * 2,
+                physicsClientId=self.cid,
+            )
 
     def park(self) -> None:
         self.set_joints(PARK, 0.04)

@@ -47,7 +47,17 @@ from .objects import AFFORDANCE_PART
 from .robot import Panda
 from .worlds import SceneSpec, SimWorld, sample_scene, support_scene
 
-__all__ = ["METHODS", "SimContext", "TrialResult", "execute_contain", "execute_grasp", "judge", "perceive", "prepare_support", "run_trial"]
+__all__ = [
+    "METHODS",
+    "SimContext",
+    "TrialResult",
+    "execute_contain",
+    "execute_grasp",
+    "judge",
+    "perceive",
+    "prepare_support",
+    "run_trial",
+]
 
 METHODS = ("affcorrs", "whole-object", "oracle")
 BALL_RADIUS = 0.015
@@ -56,6 +66,7 @@ _PUT_AWAY = (-0.6, 0.8)
 
 
 # --------------------------------------------------------------------------- the success rule
+
 
 def judge(targets: set[int], used: set[int], distractors: set[int], touched: set[int]) -> tuple[bool, list[str]]:
     """The paper's rule: success iff every corresponding object is used and no distractor touched.
@@ -76,6 +87,7 @@ def judge(targets: set[int], used: set[int], distractors: set[int], touched: set
 
 # --------------------------------------------------------------------------- context
 
+
 @dataclass
 class SimContext:
     """What trials share: the world, the camera, and (for ``affcorrs``) the model and supports."""
@@ -88,8 +100,9 @@ class SimContext:
     scene_config: SceneConfig = field(default_factory=SceneConfig)  # of affcorrs' transfer_scene
 
     @classmethod
-    def create(cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA,
-               scene_config: SceneConfig | None = None) -> SimContext:
+    def create(
+        cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA, scene_config: SceneConfig | None = None
+    ) -> SimContext:
         return cls(SimWorld.create(), camera, model, scene_config=scene_config or SceneConfig())
 
     def close(self) -> None:
@@ -118,12 +131,16 @@ def prepare_support(ctx: SimContext, skill: str) -> Any:
     if skill not in ctx.supports:
         r, mask, (r0, c0, r1, c1) = render_support(ctx, skill)
         ctx.supports[skill] = prepare_scene_support(
-            ctx.model, np.ascontiguousarray(r.rgb[r0:r1, c0:c1]), {skill: mask[r0:r1, c0:c1]},
-            depth=np.ascontiguousarray(r.depth[r0:r1, c0:c1]).astype(np.float32))
+            ctx.model,
+            np.ascontiguousarray(r.rgb[r0:r1, c0:c1]),
+            {skill: mask[r0:r1, c0:c1]},
+            depth=np.ascontiguousarray(r.depth[r0:r1, c0:c1]).astype(np.float32),
+        )
     return ctx.supports[skill]
 
 
 # --------------------------------------------------------------------------- perception
+
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     rows, cols = np.nonzero(mask)
@@ -150,8 +167,15 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
     cam = ctx.camera.skills_camera()
     depth = render.depth
     if method == "affcorrs":
-        return transfer_scene(ctx.model, prepare_support(ctx, skill), render.rgb, depth.astype(np.float32), cam,
-                              skills={skill: skill}, config=ctx.scene_config)
+        return transfer_scene(
+            ctx.model,
+            prepare_support(ctx, skill),
+            render.rgb,
+            depth.astype(np.float32),
+            cam,
+            skills={skill: skill},
+            config=ctx.scene_config,
+        )
     t0 = time.perf_counter()
     objects: list[ObjectResult] = []
     if method == "whole-object":
@@ -193,14 +217,16 @@ def instance_body(render: Render, mask: np.ndarray, bodies: list[int]) -> tuple[
     return int(vals[k]), float(counts[k] / b.size)
 
 
-def verdict(targets: set[int], distractors: set[int], used: set[int], attempted: set[int],
-            mon: _Monitor) -> tuple[bool, list[str]]:
+def verdict(
+    targets: set[int], distractors: set[int], used: set[int], attempted: set[int], mon: _Monitor
+) -> tuple[bool, list[str]]:
     """:func:`judge` on what a trial did: a distractor counts as touched when the robot acted
     on it (attempted), or when the robot or the ball came into contact with it (``mon``)."""
     return judge(targets, used, distractors, attempted | mon.robot_contacts | mon.ball_contacts)
 
 
 # --------------------------------------------------------------------------- execution
+
 
 class _Monitor:
     """Records every object body the robot (or the ball) touches."""
@@ -253,13 +279,19 @@ def execute_grasp(world: SimWorld, robot, grasp: dict, bodies: list[int]) -> dic
     robot.move_linear((x, y, zt), (x, y, zt + 0.18), yaw, speed=0.25)
     robot.step(60)
     held = _held(p, cid, robot.body, bodies, z0)
-    out = {"tcp_target": [x, y, zt], "yaw": yaw, "reach_error_m": round(max(err, e_down), 4),
-           "finger_opening_after_close_m": round(closed, 4), "held_body": held}
+    out = {
+        "tcp_target": [x, y, zt],
+        "yaw": yaw,
+        "reach_error_m": round(max(err, e_down), 4),
+        "finger_opening_after_close_m": round(closed, 4),
+        "held_body": held,
+    }
     if held is not None:  # put it away: used
         k = len(world.__dict__.setdefault("_put_away", []))
         world._put_away.append(held)
-        p.resetBasePositionAndOrientation(held, [_PUT_AWAY[0], _PUT_AWAY[1] + 0.25 * k, 0.1], [0, 0, 0, 1],
-                                          physicsClientId=cid)
+        p.resetBasePositionAndOrientation(
+            held, [_PUT_AWAY[0], _PUT_AWAY[1] + 0.25 * k, 0.1], [0, 0, 0, 1], physicsClientId=cid
+        )
         p.resetBaseVelocity(held, [0, 0, 0], [0, 0, 0], physicsClientId=cid)
     robot.gripper(0.04, steps=20)
     robot.park()
@@ -275,7 +307,9 @@ def _ball_inside(p, cid, ball: int, table: int, bodies: list[int]) -> int | None
     for b in bodies:
         if b not in touching:
             continue
-        top = max(p.getAABB(b, li, physicsClientId=cid)[1][2] for li in range(-1, p.getNumJoints(b, physicsClientId=cid)))
+        top = max(
+            p.getAABB(b, li, physicsClientId=cid)[1][2] for li in range(-1, p.getNumJoints(b, physicsClientId=cid))
+        )
         if pos[2] < top:
             return b
     return None
@@ -290,12 +324,20 @@ def execute_contain(world: SimWorld, robot, contain: dict, bodies: list[int], mo
     col = p.createCollisionShape(p.GEOM_SPHERE, radius=BALL_RADIUS, physicsClientId=cid)
     vis = p.createVisualShape(p.GEOM_SPHERE, radius=BALL_RADIUS, rgbaColor=[0.95, 0.95, 0.1, 1], physicsClientId=cid)
     ball = p.createMultiBody(0.02, col, vis, robot.tcp().tolist(), physicsClientId=cid)
-    p.changeDynamics(ball, -1, restitution=0.1, lateralFriction=0.8, rollingFriction=0.002, spinningFriction=0.002,
-                     physicsClientId=cid)
+    p.changeDynamics(
+        ball,
+        -1,
+        restitution=0.1,
+        lateralFriction=0.8,
+        rollingFriction=0.002,
+        spinningFriction=0.002,
+        physicsClientId=cid,
+    )
     for j in range(-1, 12):
         p.setCollisionFilterPair(robot.body, ball, j, -1, 0, physicsClientId=cid)
-    cons = p.createConstraint(robot.body, 11, ball, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0],
-                              physicsClientId=cid)
+    cons = p.createConstraint(
+        robot.body, 11, ball, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], [0, 0, 0], physicsClientId=cid
+    )
     robot.step(10)
     monitor.ball = ball
     p.removeConstraint(cons, physicsClientId=cid)
@@ -311,11 +353,18 @@ def execute_contain(world: SimWorld, robot, contain: dict, bodies: list[int], mo
     bpos = p.getBasePositionAndOrientation(ball, physicsClientId=cid)[0]
     robot.park()
     robot.step(5)
-    return {"release": pos, "reach_error_m": round(err, 4), "ball_rest": [round(float(v), 4) for v in bpos],
-            "ball_at_rest": rest >= 24, "ball_inside_body": inside, "ball": ball}
+    return {
+        "release": pos,
+        "reach_error_m": round(err, 4),
+        "ball_rest": [round(float(v), 4) for v in bpos],
+        "ball_at_rest": rest >= 24,
+        "ball_inside_body": inside,
+        "ball": ball,
+    }
 
 
 # --------------------------------------------------------------------------- one trial
+
 
 @dataclass
 class TrialResult:
@@ -381,19 +430,34 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
     t3 = time.perf_counter()
     by_body = {o.body: (o, pl) for o, pl in zip(world.objects, world.placed)}
     record = {
-        "skill": skill, "setting": setting, "method": method, "seed": seed, "trial": trial,
+        "skill": skill,
+        "setting": setting,
+        "method": method,
+        "seed": seed,
+        "trial": trial,
         "scene": spec.to_dict(),
         "bodies": {str(b): {"kind": by_body[b][0].spec.kind, "role": by_body[b][1].role} for b in bodies},
         "objects": [d for _, d, _ in objects],
         "accepted": [d["body"] for o, d, _ in objects if o.accepted],
         "rejected": [d["body"] for o, d, _ in objects if not o.accepted],
         "order": [d["body"] for o, d, _ in sorted((t for t in objects if t[0].accepted), key=lambda t: t[0].order)],
-        "outcome": {"success": success, "why": reasons or ["every corresponding object used, no distractor touched"],
-                    "targets": sorted(targets), "distractors": sorted(distractors), "used": sorted(used),
-                    "attempted": sorted(attempted), "robot_contacts": sorted(mon.robot_contacts),
-                    "ball_contacts": sorted(mon.ball_contacts), "failure_modes": modes},
-        "seconds": {"scene_and_render": round(t1 - t0, 3), "perception": round(t2 - t1, 3),
-                    "execution": round(t3 - t2, 3), "total": round(t3 - t0, 3)},
+        "outcome": {
+            "success": success,
+            "why": reasons or ["every corresponding object used, no distractor touched"],
+            "targets": sorted(targets),
+            "distractors": sorted(distractors),
+            "used": sorted(used),
+            "attempted": sorted(attempted),
+            "robot_contacts": sorted(mon.robot_contacts),
+            "ball_contacts": sorted(mon.ball_contacts),
+            "failure_modes": modes,
+        },
+        "seconds": {
+            "scene_and_render": round(t1 - t0, 3),
+            "perception": round(t2 - t1, 3),
+            "execution": round(t3 - t2, 3),
+            "total": round(t3 - t0, 3),
+        },
     }
     return TrialResult(record, before, after, scene)
 
@@ -415,8 +479,9 @@ def failure_modes(skill, targets, distractors, used, attempted, mon, objects) ->
         elif not any(o.accepted and o.parts.get(skill) is not None and o.parts[skill].skill_output for o, _ in insts):
             modes.append("target's skill could not act (skill error)")
         elif t in attempted:
-            modes.append("grasp executed, object not lifted/held" if skill == "grasp"
-                         else "ball released, not at rest inside")
+            modes.append(
+                "grasp executed, object not lifted/held" if skill == "grasp" else "ball released, not at rest inside"
+            )
         else:
             modes.append("target's instance merged with another object")
     for b in sorted(distractors):

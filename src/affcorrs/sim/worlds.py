@@ -24,8 +24,17 @@ from PIL import Image
 
 from .objects import CONTAINERS, DISTRACTORS, TOOLS, BuiltObject, ObjectSpec, build, footprint, sample_object
 
-__all__ = ["Placed", "SceneSpec", "SimWorld", "SUPPORT_CLASS", "WORKSPACE", "rects_touch", "sample_scene",
-           "scene_rng", "support_scene"]
+__all__ = [
+    "Placed",
+    "SceneSpec",
+    "SimWorld",
+    "SUPPORT_CLASS",
+    "WORKSPACE",
+    "rects_touch",
+    "sample_scene",
+    "scene_rng",
+    "support_scene",
+]
 
 #: the support object of each skill (paper: a screwdriver's grasp area, a mug's containment area)
 SUPPORT_CLASS = {"grasp": "screwdriver", "contain": "mug"}
@@ -43,8 +52,12 @@ class Placed:
     role: str  # "target" (has the queried affordance) or "distractor"
 
     def to_dict(self) -> dict[str, Any]:
-        return {**self.spec.to_dict(), "xy": [round(self.xy[0], 4), round(self.xy[1], 4)],
-                "yaw": round(self.yaw, 4), "role": self.role}
+        return {
+            **self.spec.to_dict(),
+            "xy": [round(self.xy[0], 4), round(self.xy[1], 4)],
+            "yaw": round(self.yaw, 4),
+            "role": self.role,
+        }
 
 
 @dataclass
@@ -59,9 +72,16 @@ class SceneSpec:
     light: tuple = (0.3, -0.4, 1.0)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"skill": self.skill, "setting": self.setting, "seed": self.seed, "relation": self.relation,
-                "table_rgb": [round(float(c), 3) for c in self.table_rgb], "table_texture_seed": self.table_texture_seed,
-                "light": [round(float(c), 3) for c in self.light], "objects": [o.to_dict() for o in self.objects]}
+        return {
+            "skill": self.skill,
+            "setting": self.setting,
+            "seed": self.seed,
+            "relation": self.relation,
+            "table_rgb": [round(float(c), 3) for c in self.table_rgb],
+            "table_texture_seed": self.table_texture_seed,
+            "light": [round(float(c), 3) for c in self.light],
+            "objects": [o.to_dict() for o in self.objects],
+        }
 
 
 def scene_rng(seed: int, skill: str, setting: str, trial: int) -> tuple[np.random.Generator, list[int]]:
@@ -100,8 +120,12 @@ def _place(specs: list[tuple[ObjectSpec, str]], rng: np.random.Generator, gap: f
             x0, x1, y0, y1 = footprint(spec)
             xy = (float(rng.uniform(xa, xb)), float(rng.uniform(ya, yb)))
             poly = _corners(spec, xy, yaw, 0.0)
-            if poly[:, 0].min() < xa - 0.03 or poly[:, 0].max() > xb + 0.03 or poly[:, 1].min() < ya - 0.03 \
-                    or poly[:, 1].max() > yb + 0.03:
+            if (
+                poly[:, 0].min() < xa - 0.03
+                or poly[:, 0].max() > xb + 0.03
+                or poly[:, 1].min() < ya - 0.03
+                or poly[:, 1].max() > yb + 0.03
+            ):
                 continue
             grown = _corners(spec, xy, yaw, gap / 2)
             if any(rects_touch(grown, q) for q in polys):
@@ -128,10 +152,11 @@ def sample_scene(skill: str, setting: str, seed: int, trial: int, gap: float = 0
         kinds = [(SUPPORT_CLASS[skill] if relation == "intra" else str(rng.choice(others)), "target")]
     else:
         n_t, n_d = int(rng.integers(2, 4)), int(rng.integers(1, 3))
-        kinds = [(str(rng.choice(pool)), "target") for _ in range(n_t)] + \
-            [(str(rng.choice(distractors)), "distractor") for _ in range(n_d)]
+        kinds = [(str(rng.choice(pool)), "target") for _ in range(n_t)] + [
+            (str(rng.choice(distractors)), "distractor") for _ in range(n_d)
+        ]
     table = tuple(float(c) for c in rng.uniform(0.35, 0.85, 3))
-    tex_seed = int(rng.integers(0, 2 ** 31 - 1))
+    tex_seed = int(rng.integers(0, 2**31 - 1))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
     for _ in range(50):
         specs = [(sample_object(k, rng), role) for k, role in kinds]
@@ -145,8 +170,16 @@ def support_scene(skill: str) -> SceneSpec:
     """The support scene of a skill: its support class alone, fixed seed, plain table."""
     rng = np.random.default_rng(np.random.SeedSequence([20220901, _SKILLS.index(skill)]))
     spec = sample_object(SUPPORT_CLASS[skill], rng)
-    return SceneSpec(skill, "support", [20220901, _SKILLS.index(skill)],
-                     [Placed(spec, (0.5, 0.02), 0.5, "target")], (0.72, 0.68, 0.6), 7, None, (0.3, -0.4, 1.0))
+    return SceneSpec(
+        skill,
+        "support",
+        [20220901, _SKILLS.index(skill)],
+        [Placed(spec, (0.5, 0.02), 0.5, "target")],
+        (0.72, 0.68, 0.6),
+        7,
+        None,
+        (0.3, -0.4, 1.0),
+    )
 
 
 def table_texture(rgb: tuple, seed: int, size: int = 128) -> np.ndarray:

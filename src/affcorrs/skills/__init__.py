@@ -16,5 +16,20 @@ from .grasp import Grasp, grasp_pose
 from .points import SkillConfig, part_points
 from .registry import DEFAULT_BINDINGS, SKILLS, bind, register, run_skill
 
-__all__ = ["Camera", "Contain", "DEFAULT_BINDINGS", "Grasp", "SKILLS", "SkillConfig", "SkillError", "bind",
-           "contain_point", "grasp_pose", "load_camera", "load_depth_m", "part_points", "register", "run_skill"]
+__all__ = [
+    "Camera",
+    "Contain",
+    "DEFAULT_BINDINGS",
+    "Grasp",
+    "SKILLS",
+    "SkillConfig",
+    "SkillError",
+    "bind",
+    "contain_point",
+    "grasp_pose",
+    "load_camera",
+    "load_depth_m",
+    "part_points",
+    "register",
+    "run_skill",
+]

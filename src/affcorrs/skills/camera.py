@@ -50,8 +50,11 @@ class Camera:
     def __post_init__(self) -> None:
         for k in ("fx", "fy", "cx", "cy", "depth_scale"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
-                    or not math.isfinite(float(v)):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.integer, np.floating))
+                or not math.isfinite(float(v))
+            ):
                 raise InputError(f"camera {k} must be a finite number, got {v!r}", "fix the camera file")
             object.__setattr__(self, k, float(v))
         for k in ("fx", "fy", "depth_scale"):
@@ -67,8 +70,14 @@ class Camera:
     def backproject(self, u: np.ndarray, v: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Camera-frame points ``(n, 3)`` of pixels ``u, v`` ``(n,)`` at depth ``z`` ``(n,)`` metres."""
         z = np.asarray(z, np.float64)
-        return np.stack([(np.asarray(u, np.float64) - self.cx) * z / self.fx,
-                         (np.asarray(v, np.float64) - self.cy) * z / self.fy, z], axis=-1)
+        return np.stack(
+            [
+                (np.asarray(u, np.float64) - self.cx) * z / self.fx,
+                (np.asarray(v, np.float64) - self.cy) * z / self.fy,
+                z,
+            ],
+            axis=-1,
+        )
 
     def to_world(self, points: np.ndarray) -> np.ndarray:
         """``(n, 3)`` camera-frame points -> ``(n, 3)`` world points."""
@@ -100,15 +109,23 @@ class Camera:
         return self.to_world(self.backproject(c, r, depth_m[r, c])), np.stack([r, c], axis=1)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "depth_scale": self.depth_scale,
-                "pose": None if self.pose is None else self.pose.tolist()}
+        return {
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "depth_scale": self.depth_scale,
+            "pose": None if self.pose is None else self.pose.tolist(),
+        }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "camera") -> Camera:
         """Build from a mapping with keys ``fx, fy, cx, cy`` [, ``depth_scale``, ``pose``]."""
         if not isinstance(d, Mapping):
-            raise InputError(f"{source}: expected a mapping of {list(_KEYS)}, got {type(d).__name__}",
-                             "write the camera as a JSON/YAML object, e.g. {\"fx\": 525, \"fy\": 525, ...}")
+            raise InputError(
+                f"{source}: expected a mapping of {list(_KEYS)}, got {type(d).__name__}",
+                'write the camera as a JSON/YAML object, e.g. {"fx": 525, "fy": 525, ...}',
+            )
         unknown = sorted(set(map(str, d)) - set(_KEYS))
         if unknown:
             raise InputError(f"{source}: unknown key(s) {unknown}", f"the keys are {list(_KEYS)}")
@@ -116,9 +133,14 @@ class Camera:
         if missing:
             raise InputError(f"{source}: missing key(s) {missing}", f"give {list(_REQUIRED)} (pixels)")
         try:
-            return cls(fx=d["fx"], fy=d["fy"], cx=d["cx"], cy=d["cy"],
-                       depth_scale=d.get("depth_scale", 0.001) if d.get("depth_scale") is not None else 0.001,
-                       pose=d.get("pose"))
+            return cls(
+                fx=d["fx"],
+                fy=d["fy"],
+                cx=d["cx"],
+                cy=d["cy"],
+                depth_scale=d.get("depth_scale", 0.001) if d.get("depth_scale") is not None else 0.001,
+                pose=d.get("pose"),
+            )
         except InputError as exc:
             raise InputError(f"{source}: {exc.message}", exc.hint) from None
 
@@ -136,15 +158,21 @@ def _check_pose(pose: Any) -> np.ndarray | None:
     except (TypeError, ValueError):
         raise InputError("camera pose must be a 4 x 4 matrix of numbers", "give pose as 4 rows of 4 numbers") from None
     if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise InputError(f"camera pose must be a finite 4 x 4 matrix, got shape {T.shape}",
-                         "give pose as 4 rows of 4 numbers (camera-to-world)")
+        raise InputError(
+            f"camera pose must be a finite 4 x 4 matrix, got shape {T.shape}",
+            "give pose as 4 rows of 4 numbers (camera-to-world)",
+        )
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        raise InputError(f"camera pose's last row must be [0, 0, 0, 1], got {T[3].tolist()}",
-                         "give a rigid camera-to-world transform")
+        raise InputError(
+            f"camera pose's last row must be [0, 0, 0, 1], got {T[3].tolist()}",
+            "give a rigid camera-to-world transform",
+        )
     R = T[:3, :3]
     if np.abs(R.T @ R - np.eye(3)).max() > _ORTHO_TOL or abs(np.linalg.det(R) - 1) > _ORTHO_TOL:
-        raise InputError("camera pose's rotation is not a rotation (not orthonormal with det +1)",
-                         "give a rigid camera-to-world transform (no scale, no mirror)")
+        raise InputError(
+            "camera pose's rotation is not a rotation (not orthonormal with det +1)",
+            "give a rigid camera-to-world transform (no scale, no mirror)",
+        )
     T = T.copy()
     T.setflags(write=False)
     return T
@@ -171,8 +199,9 @@ def load_camera(path: str | Path) -> Camera:
     try:
         data = json.loads(text) if p.suffix.lower() == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise InputError(f"{label}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({exc})",
-                         "fix the file's syntax") from None
+        raise InputError(
+            f"{label}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({exc})", "fix the file's syntax"
+        ) from None
     return Camera.from_dict(data, source=label)
 
 
@@ -201,8 +230,10 @@ def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: 
         if not (raw > 0).any():
             raise InputError(f"{name} has no valid pixel", "check the depth map")
         if shape is not None and raw.shape != tuple(shape):
-            raise InputError(f"{name} is {raw.shape[1]}x{raw.shape[0]} px but the image is "
-                             f"{shape[1]}x{shape[0]} px", "the depth map must be registered to the RGB image")
+            raise InputError(
+                f"{name} is {raw.shape[1]}x{raw.shape[0]} px but the image is {shape[1]}x{shape[0]} px",
+                "the depth map must be registered to the RGB image",
+            )
         return raw * camera.depth_scale
     if isinstance(src, (str, Path)) and Path(src).suffix.lower() != ".npy":
         src = decode_image_bytes(read_file(src, name), f"{name}: {src}", MAX_PIXELS)  # read once, header first

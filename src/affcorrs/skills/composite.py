@@ -56,8 +56,8 @@ def table_camera(h: int, w: int, f: float = 525.0, distance: float = 0.72, tilt_
     ``tilt_deg`` from straight down about the image's horizontal axis (image up = world +y)."""
     t = math.radians(tilt_deg)
     z_c = np.array([0.0, math.sin(t), -math.cos(t)])  # optical axis (forward)
-    x_c = np.array([1.0, 0.0, 0.0])                   # image right
-    y_c = np.cross(z_c, x_c)                          # image down
+    x_c = np.array([1.0, 0.0, 0.0])  # image right
+    y_c = np.cross(z_c, x_c)  # image down
     T = np.eye(4)
     T[:3, :3] = np.stack([x_c, y_c, z_c], axis=1)
     T[:3, 3] = -distance * z_c
@@ -83,9 +83,10 @@ def _tile_residual(depth: np.ndarray, obj: np.ndarray) -> np.ndarray:
     r, c = np.nonzero(off)
     rng = np.random.default_rng(0)
     pick = rng.choice(r.size, size=min(r.size, 3000), replace=False)
-    p, _ = fit_plane_inverse_depth(c[pick].astype(float), r[pick].astype(float), depth[r[pick], c[pick]].astype(float),
-                                   tol=0.005, rng=rng)
-    rows, cols = np.mgrid[0:depth.shape[0], 0:depth.shape[1]].astype(np.float64)
+    p, _ = fit_plane_inverse_depth(
+        c[pick].astype(float), r[pick].astype(float), depth[r[pick], c[pick]].astype(float), tol=0.005, rng=rng
+    )
+    rows, cols = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]].astype(np.float64)
     plane = 1.0 / np.maximum(p[0] * cols + p[1] * rows + p[2], 1e-9)
     return np.where(valid, depth - plane, np.nan)
 
@@ -103,8 +104,19 @@ def compose(samples: Sequence, gap: int = 24, border: int = 24, seed: int = 0, *
         tiles.append((s, rgb, _tile_residual(d, m), m, s.load_labels()))
     H = max(t[1].shape[0] for t in tiles) + 2 * border
     W = sum(t[1].shape[1] for t in tiles) + gap * (len(tiles) - 1) + 2 * border
-    ring = np.concatenate([np.concatenate([t[1][:4].reshape(-1, 3), t[1][-4:].reshape(-1, 3),
-                                           t[1][:, :4].reshape(-1, 3), t[1][:, -4:].reshape(-1, 3)]) for t in tiles])
+    ring = np.concatenate(
+        [
+            np.concatenate(
+                [
+                    t[1][:4].reshape(-1, 3),
+                    t[1][-4:].reshape(-1, 3),
+                    t[1][:, :4].reshape(-1, 3),
+                    t[1][:, -4:].reshape(-1, 3),
+                ]
+            )
+            for t in tiles
+        ]
+    )
     table_rgb = np.median(ring, axis=0)
     rgb = np.clip(table_rgb + rng.normal(0, 3.0, (H, W, 3)), 0, 255)
     rgb = ndimage.uniform_filter(rgb, size=(3, 3, 1))

@@ -35,13 +35,20 @@ class Contain:
     n_flying: int = 0
 
     def to_dict(self) -> dict:
-        return {"skill": "contain", "position": [float(v) for v in self.position], "top": float(self.top),
-                "clearance": float(self.clearance), "points": int(self.points),
-                "invalid_pixels": int(self.n_invalid), "flying_pixels": int(self.n_flying)}
+        return {
+            "skill": "contain",
+            "position": [float(v) for v in self.position],
+            "top": float(self.top),
+            "clearance": float(self.clearance),
+            "points": int(self.points),
+            "invalid_pixels": int(self.n_invalid),
+            "flying_pixels": int(self.n_flying),
+        }
 
 
-def contain_point(mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "contain",
-                  config: SkillConfig | None = None) -> Contain:
+def contain_point(
+    mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "contain", config: SkillConfig | None = None
+) -> Contain:
     """The release point above a containing region (Section 4.2).
 
     Args:

@@ -57,8 +57,16 @@ def draw_skills(image: np.ndarray, scene, camera: Camera | None) -> np.ndarray:
         r0, c0 = o.instance.bbox[0], o.instance.bbox[1]
         label = f"#{o.order}" if o.accepted else "x"
         cv2.putText(out, label, (c0, max(12, r0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(out, label, (c0, max(12, r0 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    _ACCEPTED if o.accepted else _REJECTED, 1, cv2.LINE_AA)
+        cv2.putText(
+            out,
+            label,
+            (c0, max(12, r0 - 4)),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            _ACCEPTED if o.accepted else _REJECTED,
+            1,
+            cv2.LINE_AA,
+        )
         if camera is None:
             continue
         for p in o.parts.values():

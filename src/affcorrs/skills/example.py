@@ -58,8 +58,10 @@ def main(argv=None) -> int:
     except AffCorrsError as exc:
         print(f"affcorrs: error: {exc.message}", file=sys.stderr)
         return 2
-    print(f"wrote support.png, support_grasp.png, support_depth.png, target.png, target_depth.png, camera.json "
-          f"to {args.out}")
+    print(
+        f"wrote support.png, support_grasp.png, support_depth.png, target.png, target_depth.png, camera.json "
+        f"to {args.out}"
+    )
     return 0
 
 

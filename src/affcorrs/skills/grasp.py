@@ -42,10 +42,17 @@ class Grasp:
     n_flying: int = 0
 
     def to_dict(self) -> dict:
-        return {"skill": "grasp", "position": [float(v) for v in self.position], "axis_yaw": float(self.axis_yaw),
-                "axis_yaw_deg": math.degrees(self.axis_yaw), "width": float(self.width),
-                "length": float(self.length), "points": int(self.points), "invalid_pixels": int(self.n_invalid),
-                "flying_pixels": int(self.n_flying)}
+        return {
+            "skill": "grasp",
+            "position": [float(v) for v in self.position],
+            "axis_yaw": float(self.axis_yaw),
+            "axis_yaw_deg": math.degrees(self.axis_yaw),
+            "width": float(self.width),
+            "length": float(self.length),
+            "points": int(self.points),
+            "invalid_pixels": int(self.n_invalid),
+            "flying_pixels": int(self.n_flying),
+        }
 
 
 def wrap_yaw(a: float) -> float:
@@ -54,8 +61,9 @@ def wrap_yaw(a: float) -> float:
     return math.pi / 2 if a <= -math.pi / 2 + 1e-12 else a
 
 
-def grasp_pose(mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "grasp",
-               config: SkillConfig | None = None) -> Grasp:
+def grasp_pose(
+    mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "grasp", config: SkillConfig | None = None
+) -> Grasp:
     """A top grasp of a part (Section 4.2): centroid, largest XY principal axis, width.
 
     Args:
@@ -80,8 +88,14 @@ def grasp_pose(mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = 
     evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))  # ascending
     major, minor = evecs[:, 1], evecs[:, 0]
     along, across = xy @ major, xy @ minor
-    g = Grasp(position=c, axis_yaw=wrap_yaw(math.atan2(major[1], major[0])),
-              width=float(across.max() - across.min()), points=len(P), length=float(along.max() - along.min()),
-              n_invalid=pts.n_invalid, n_flying=pts.n_flying)
+    g = Grasp(
+        position=c,
+        axis_yaw=wrap_yaw(math.atan2(major[1], major[0])),
+        width=float(across.max() - across.min()),
+        points=len(P),
+        length=float(along.max() - along.min()),
+        n_invalid=pts.n_invalid,
+        n_flying=pts.n_flying,
+    )
     log.debug("grasp %r: %s", part, g.to_dict())
     return g

@@ -48,12 +48,15 @@ class SkillConfig:
 
     def __post_init__(self) -> None:
         if self.min_points < 3:
-            raise ConfigError("min_points must be >= 3 (a principal axis needs points)", "raise min_points to 3 or more")
+            raise ConfigError(
+                "min_points must be >= 3 (a principal axis needs points)", "raise min_points to 3 or more"
+            )
         if self.flying_window < 3 or self.flying_window % 2 == 0:
             raise ConfigError("flying_window must be odd and >= 3", "use e.g. 5")
         if self.flying_k <= 0 or self.flying_floor_m < 0 or self.contain_clearance_m < 0:
-            raise ConfigError("flying_k must be > 0, flying_floor_m and contain_clearance_m >= 0",
-                              "use the defaults of SkillConfig")
+            raise ConfigError(
+                "flying_k must be > 0, flying_floor_m and contain_clearance_m >= 0", "use the defaults of SkillConfig"
+            )
 
 
 @dataclass
@@ -75,8 +78,9 @@ class PartPoints:
     n_flying: int
 
 
-def part_points(mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str = "part",
-                config: SkillConfig | None = None) -> PartPoints:
+def part_points(
+    mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str = "part", config: SkillConfig | None = None
+) -> PartPoints:
     """World points of a part's valid, non-flying depth pixels.
 
     Args:
@@ -93,8 +97,10 @@ def part_points(mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str
     mask = np.asarray(mask, dtype=bool)
     z = np.asarray(depth_m, dtype=np.float64)
     if mask.shape != z.shape or mask.ndim != 2:
-        raise SkillError(f"part {part!r}: mask {mask.shape} and depth {z.shape} differ in shape",
-                         "pass the part mask and the depth map of the same image")
+        raise SkillError(
+            f"part {part!r}: mask {mask.shape} and depth {z.shape} differ in shape",
+            "pass the part mask and the depth map of the same image",
+        )
     n_mask = int(mask.sum())
     if n_mask == 0:
         raise SkillError(f"part {part!r}: the region is empty", "no pixel was transferred to this part")
@@ -104,8 +110,10 @@ def part_points(mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str
     valid = mc & np.isfinite(zc) & (zc > 0)
     n_valid = int(valid.sum())
     if n_valid < cfg.min_points:
-        raise SkillError(f"part {part!r}: only {n_valid} of {n_mask} pixels have valid depth "
-                         f"(need {cfg.min_points})", "check the depth map covers the part (0 / NaN = missing)")
+        raise SkillError(
+            f"part {part!r}: only {n_valid} of {n_mask} pixels have valid depth (need {cfg.min_points})",
+            "check the depth map covers the part (0 / NaN = missing)",
+        )
     h = cfg.flying_window // 2
     zn = np.pad(np.where(valid, zc, np.nan), h, constant_values=np.nan)
     win = sliding_window_view(zn, (cfg.flying_window, cfg.flying_window))  # (h, w, k, k)
@@ -117,10 +125,19 @@ def part_points(mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str
     pr, pc = vr[keep_v] + r0, vc[keep_v] + c0
     n_keep = int(keep_v.sum())
     if n_keep < cfg.min_points:
-        raise SkillError(f"part {part!r}: only {n_keep} valid depth points after rejecting "
-                         f"{n_valid - n_keep} flying pixels (need {cfg.min_points})",
-                         "the part's depth is too noisy or too small")
+        raise SkillError(
+            f"part {part!r}: only {n_keep} valid depth points after rejecting "
+            f"{n_valid - n_keep} flying pixels (need {cfg.min_points})",
+            "the part's depth is too noisy or too small",
+        )
     world = camera.to_world(camera.backproject(pc, pr, z[pr, pc]))
-    log.debug("part %r: %d mask px, %d invalid, %d flying (sigma %.4f m), %d kept", part, n_mask,
-              n_mask - n_valid, n_valid - n_keep, sigma, n_keep)
+    log.debug(
+        "part %r: %d mask px, %d invalid, %d flying (sigma %.4f m), %d kept",
+        part,
+        n_mask,
+        n_mask - n_valid,
+        n_valid - n_keep,
+        sigma,
+        n_keep,
+    )
     return PartPoints(world, np.stack([pr, pc], axis=1), n_mask, n_mask - n_valid, n_valid - n_keep)

@@ -67,8 +67,9 @@ def bind(parts: list[str] | tuple[str, ...], overrides: Mapping[str, str] | None
     return out
 
 
-def run_skill(skill: str, mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str,
-              config: SkillConfig | None = None) -> SkillResult:
+def run_skill(
+    skill: str, mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str, config: SkillConfig | None = None
+) -> SkillResult:
     """Run the skill ``skill`` on ``part``'s ``(H, W)`` mask and the ``(H, W)`` raw depth."""
     if skill not in SKILLS:
         raise SkillError(f"unknown skill {skill!r}", f"the skills are {sorted(SKILLS)}")

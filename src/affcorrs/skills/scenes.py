@@ -56,9 +56,27 @@ from ..errors import ConfigError, InputError, SkillError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OBJECT_RULES", "Instance", "ObjectResult", "PartMatch", "SceneConfig", "SceneResult", "SceneSupport",
-           "SupportPlane", "buddy_shares", "decision_model", "elongation", "find_instances", "fit_support_plane",
-           "object_decision", "part_match", "skill_region", "prepare_scene_support", "shape_ratio", "transfer_scene"]
+__all__ = [
+    "OBJECT_RULES",
+    "Instance",
+    "ObjectResult",
+    "PartMatch",
+    "SceneConfig",
+    "SceneResult",
+    "SceneSupport",
+    "SupportPlane",
+    "buddy_shares",
+    "decision_model",
+    "elongation",
+    "find_instances",
+    "fit_support_plane",
+    "object_decision",
+    "part_match",
+    "skill_region",
+    "prepare_scene_support",
+    "shape_ratio",
+    "transfer_scene",
+]
 
 
 @dataclass(frozen=True)
@@ -118,15 +136,21 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         if self.object_rule not in OBJECT_RULES:
-            raise ConfigError(f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}",
-                              "choose a rule of OBJECT_RULES (--object-rule)")
+            raise ConfigError(
+                f"object_rule must be one of {list(OBJECT_RULES)}, not {self.object_rule!r}",
+                "choose a rule of OBJECT_RULES (--object-rule)",
+            )
         for pair in self.rule_by_skill:
             if not (isinstance(pair, tuple) and len(pair) == 2 and pair[1] in OBJECT_RULES):
-                raise ConfigError(f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, "
-                                  f"not {pair!r}", "e.g. rule_by_skill=(('contain', 'shape+buddies'),)")
+                raise ConfigError(
+                    f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, not {pair!r}",
+                    "e.g. rule_by_skill=(('contain', 'shape+buddies'),)",
+                )
         if not self.shape_tolerance >= 1.0:
-            raise ConfigError(f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}",
-                              "give a factor of at least 1 (the default is fitted: see docs/skills.md)")
+            raise ConfigError(
+                f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}",
+                "give a factor of at least 1 (the default is fitted: see docs/skills.md)",
+            )
 
 
 #: The object-level rules of :class:`SceneConfig` (``object_rule``).
@@ -227,18 +251,36 @@ class ObjectResult:
     def to_dict(self) -> dict[str, Any]:
         inst = self.instance
         return {
-            "id": inst.id, "bbox": {"row0": inst.bbox[0], "col0": inst.bbox[1], "row1": inst.bbox[2],
-                                    "col1": inst.bbox[3]},
-            "pixels": int(inst.mask.sum()), "height_m": inst.height, "instance_source": inst.source,
-            "accepted": self.accepted, "reason": self.reason, "order": self.order,
-            "parts": {n: {"accepted": p.accepted, "reason": p.reason, "pixels": p.pixels,
-                          "best_score": p.best_score, "background_energy": p.background_energy,
-                          "full_model_best_score": p.full_best_score, "full_model_pixels": p.full_pixels,
-                          "likely_match": p.likely_match, "elongation": p.elongation,
-                          "support_elongation": p.support_elongation, "shape_ratio": p.shape_ratio,
-                          "buddy_share": p.buddy_share, "buddies": p.buddies, "skill_pixels": p.skill_pixels,
-                          "skill": p.skill, "skill_output": p.skill_output, "skill_error": p.skill_error}
-                      for n, p in self.parts.items()},
+            "id": inst.id,
+            "bbox": {"row0": inst.bbox[0], "col0": inst.bbox[1], "row1": inst.bbox[2], "col1": inst.bbox[3]},
+            "pixels": int(inst.mask.sum()),
+            "height_m": inst.height,
+            "instance_source": inst.source,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "order": self.order,
+            "parts": {
+                n: {
+                    "accepted": p.accepted,
+                    "reason": p.reason,
+                    "pixels": p.pixels,
+                    "best_score": p.best_score,
+                    "background_energy": p.background_energy,
+                    "full_model_best_score": p.full_best_score,
+                    "full_model_pixels": p.full_pixels,
+                    "likely_match": p.likely_match,
+                    "elongation": p.elongation,
+                    "support_elongation": p.support_elongation,
+                    "shape_ratio": p.shape_ratio,
+                    "buddy_share": p.buddy_share,
+                    "buddies": p.buddies,
+                    "skill_pixels": p.skill_pixels,
+                    "skill": p.skill,
+                    "skill_output": p.skill_output,
+                    "skill_error": p.skill_error,
+                }
+                for n, p in self.parts.items()
+            },
         }
 
 
@@ -296,14 +338,17 @@ def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConf
     z = np.asarray(depth_m, np.float64)
     valid = np.isfinite(z) & (z > 0)
     if valid.sum() < 50:
-        raise InputError(f"the target depth has only {int(valid.sum())} valid pixels",
-                         "pass a denser depth map registered to the target image")
+        raise InputError(
+            f"the target depth has only {int(valid.sum())} valid pixels",
+            "pass a denser depth map registered to the target image",
+        )
     r, c = np.nonzero(valid)
     rng = np.random.default_rng(0)
     pick = rng.choice(r.size, size=min(r.size, 4000), replace=False)
-    p, _ = fit_plane_inverse_depth(c[pick].astype(float), r[pick].astype(float), z[r[pick], c[pick]],
-                                   tol=cfg.plane_tol_m, iters=256, rng=rng)
-    rows, cols = np.mgrid[0:z.shape[0], 0:z.shape[1]].astype(np.float64)
+    p, _ = fit_plane_inverse_depth(
+        c[pick].astype(float), r[pick].astype(float), z[r[pick], c[pick]], tol=cfg.plane_tol_m, iters=256, rng=rng
+    )
+    rows, cols = np.mgrid[0 : z.shape[0], 0 : z.shape[1]].astype(np.float64)
     plane_z = 1.0 / np.maximum(p[0] * cols + p[1] * rows + p[2], 1e-12)
     height = np.where(valid, plane_z - z, 0.0)  # along the ray, > 0 = closer than the table
     normal = None
@@ -328,9 +373,13 @@ def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConf
     return SupportPlane(height, valid, float(margin), normal)
 
 
-def find_instances(image: np.ndarray, depth_m: np.ndarray | None = None, camera: Any = None,
-                   foreground: np.ndarray | None = None, config: SceneConfig | None = None
-                   ) -> tuple[list[Instance], np.ndarray, SupportPlane | None]:
+def find_instances(
+    image: np.ndarray,
+    depth_m: np.ndarray | None = None,
+    camera: Any = None,
+    foreground: np.ndarray | None = None,
+    config: SceneConfig | None = None,
+) -> tuple[list[Instance], np.ndarray, SupportPlane | None]:
     """Split the scene's foreground into object instances.
 
     Args:
@@ -352,13 +401,17 @@ def find_instances(image: np.ndarray, depth_m: np.ndarray | None = None, camera:
     min_px = max(cfg.min_instance_px, int(round(cfg.min_instance_frac * H * W)))
     plane = None
     if foreground is None:
-        fg = fgm.rgbd_foreground(image, np.nan_to_num(depth_m).astype(np.float32)) if depth_m is not None \
+        fg = (
+            fgm.rgbd_foreground(image, np.nan_to_num(depth_m).astype(np.float32))
+            if depth_m is not None
             else fgm.image_foreground(image)
+        )
     else:
         fg = np.asarray(foreground, bool)
         if fg.shape != (H, W):
-            raise InputError(f"target mask is {fg.shape[1]}x{fg.shape[0]} px, the image {W}x{H}",
-                             "pass a mask of the target's size")
+            raise InputError(
+                f"target mask is {fg.shape[1]}x{fg.shape[0]} px, the image {W}x{H}", "pass a mask of the target's size"
+            )
     labels = np.zeros((H, W), np.int32)
     if depth_m is not None:
         plane = fit_support_plane(depth_m, camera, cfg)
@@ -427,8 +480,9 @@ def part_match(best_score: float, background_energy: float, mask_pixels: int) ->
     requirement of a non-empty final mask covers the CRF smoothing such a cluster away.
     """
     if not best_score > background_energy:
-        return False, (f"no cluster scores above the background energy (best S = {best_score:.4f} "
-                       f"<= {background_energy:.4f})")
+        return False, (
+            f"no cluster scores above the background energy (best S = {best_score:.4f} <= {background_energy:.4f})"
+        )
     if mask_pixels == 0:
         return False, "the CRF gives no pixel to the part"
     return True, None
@@ -456,7 +510,9 @@ def shape_ratio(region: float | None, support: float | None) -> float | None:
     return float(max(region, support) / min(region, support))
 
 
-def buddy_shares(support_desc: Any, query: Any, instance_desc: list[Any], chunk: int = 4096) -> tuple[list[float], list[int]]:
+def buddy_shares(
+    support_desc: Any, query: Any, instance_desc: list[Any], chunk: int = 4096
+) -> tuple[list[float], list[int]]:
     """The joint best-buddy share of every instance: the support part's patches compete for
     the scene's patches (the paper's cyclic consistency, Section 3.1, at patch level).
 
@@ -488,7 +544,7 @@ def buddy_shares(support_desc: Any, query: Any, instance_desc: list[Any], chunk:
     if len(T) == 0:
         return [0.0] * k, [0] * k
     Rq = R[Q]
-    best_t = torch.cat([(Rq[i:i + chunk] @ T.T).argmax(1) for i in range(0, len(Rq), chunk)])
+    best_t = torch.cat([(Rq[i : i + chunk] @ T.T).argmax(1) for i in range(0, len(Rq), chunk)])
     uniq, inv = torch.unique(best_t, return_inverse=True)
     back = (T[uniq] @ R.T).argmax(1)  # each reached scene patch -> its support patch
     closes = Q[back][inv]
@@ -496,8 +552,14 @@ def buddy_shares(support_desc: Any, query: Any, instance_desc: list[Any], chunk:
     return [float(c) / n_q for c in counts.tolist()], [int(c) for c in counts.tolist()]
 
 
-def object_decision(rule: str, likely: tuple[bool, str | None], ratio: float | None, share: float | None,
-                    tolerance: float, min_share: float) -> tuple[bool, str | None]:
+def object_decision(
+    rule: str,
+    likely: tuple[bool, str | None],
+    ratio: float | None,
+    share: float | None,
+    tolerance: float,
+    min_share: float,
+) -> tuple[bool, str | None]:
     """One part on one object: the likely-match verdict ``likely`` (:func:`part_match`), then
     the object-level tests of ``rule`` (:data:`OBJECT_RULES`).
 
@@ -506,23 +568,29 @@ def object_decision(rule: str, likely: tuple[bool, str | None], ratio: float | N
     joint best-buddy ``share`` is at least ``min_share``.  ``likely-match``: no further test.
     """
     if rule not in OBJECT_RULES:
-        raise ConfigError(f"object_rule must be one of {list(OBJECT_RULES)}, not {rule!r}",
-                          "choose a rule of OBJECT_RULES (--object-rule)")
+        raise ConfigError(
+            f"object_rule must be one of {list(OBJECT_RULES)}, not {rule!r}",
+            "choose a rule of OBJECT_RULES (--object-rule)",
+        )
     ok, why = likely
     if not ok:
         return ok, why
     if "shape" in rule and (ratio is None or ratio > tolerance):
-        return False, ("the region has no shape to compare" if ratio is None else
-                       f"the region's shape differs from the support part's (elongation ratio {ratio:.2f} "
-                       f"> {tolerance:g})")
+        return False, (
+            "the region has no shape to compare"
+            if ratio is None
+            else f"the region's shape differs from the support part's (elongation ratio {ratio:.2f} > {tolerance:g})"
+        )
     if "buddies" in rule and not (share is not None and share >= min_share):
-        return False, (f"too few of the support part's patches are best buddies on it (share {share or 0.0:.3f} "
-                       f"< {min_share:g})")
+        return False, (
+            f"too few of the support part's patches are best buddies on it (share {share or 0.0:.3f} < {min_share:g})"
+        )
     return True, None
 
 
-def skill_region(skill: str, mask: np.ndarray, plane: SupportPlane | None, config: SceneConfig | None = None
-                 ) -> np.ndarray:
+def skill_region(
+    skill: str, mask: np.ndarray, plane: SupportPlane | None, config: SceneConfig | None = None
+) -> np.ndarray:
     """The pixels of a part region a skill acts on.
 
     A ``grasp`` (a top grasp, closing the fingers across the region) acts on the region's
@@ -565,8 +633,9 @@ def decision_model(model: Any) -> Any:
     return type(model)(model.backbone, model.config.replace(geometry_weight=0.0), model.backbone_name)
 
 
-def prepare_scene_support(model: Any, image: Any, parts: Mapping[str, Any], depth: Any = None,
-                          decision: str = "appearance") -> SceneSupport:
+def prepare_scene_support(
+    model: Any, image: Any, parts: Mapping[str, Any], depth: Any = None, decision: str = "appearance"
+) -> SceneSupport:
     """``model.prepare_support`` for :func:`transfer_scene`, plus the decision model's support."""
     if decision not in ("appearance", "scores"):
         raise ConfigError(f"decision must be 'appearance' or 'scores', not {decision!r}", "use --decision appearance")
@@ -577,10 +646,17 @@ def prepare_scene_support(model: Any, image: Any, parts: Mapping[str, Any], dept
     return SceneSupport(sup, dm, dm.prepare_support(image, parts=dict(parts), depth=depth))
 
 
-def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndarray | None = None,
-                   camera: Any = None, foreground: np.ndarray | None = None,
-                   skills: Mapping[str, str] | None = None, config: SceneConfig | None = None,
-                   skill_config: Any = None) -> SceneResult:
+def transfer_scene(
+    model: Any,
+    support: Any,
+    image: np.ndarray,
+    depth_m: np.ndarray | None = None,
+    camera: Any = None,
+    foreground: np.ndarray | None = None,
+    skills: Mapping[str, str] | None = None,
+    config: SceneConfig | None = None,
+    skill_config: Any = None,
+) -> SceneResult:
     """Transfer every support part to every object of a scene and run the bound skills.
 
     Args:
@@ -606,8 +682,11 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
     img = np.asarray(image)
     H, W = img.shape[:2]
     if depth_m is not None and np.asarray(depth_m).shape != (H, W):
-        raise InputError(f"target depth is {np.asarray(depth_m).shape[1]}x{np.asarray(depth_m).shape[0]} px, "
-                         f"the target image {W}x{H} px", "the depth map must be registered to the image")
+        raise InputError(
+            f"target depth is {np.asarray(depth_m).shape[1]}x{np.asarray(depth_m).shape[0]} px, "
+            f"the target image {W}x{H} px",
+            "the depth map must be registered to the image",
+        )
     instances, fg, plane = find_instances(img, depth_m, camera, foreground, cfg)
     t1 = time.perf_counter()
     if isinstance(support, SceneSupport):
@@ -661,17 +740,32 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
             el = elongation(rr, cc)
             ratio = shape_ratio(el, sup_elong[n])
             share, count = shares[n][0][j], shares[n][1][j]
-            ok, why = object_decision(cfg.rule_for(binding.get(n)), likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share)
+            ok, why = object_decision(
+                cfg.rule_for(binding.get(n)), likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share
+            )
             fcs = np.asarray(res.cluster_scores[n])
-            pm = PartMatch(full if ok else np.zeros((H, W), bool), res.scores[n].astype(np.float32), best,
-                           float(dec.background_energy), ok, why, binding.get(n),
-                           full_best_score=float(fcs.max()) if fcs.size else 0.0, full_pixels=int(full.sum()),
-                           likely_match=likely[0], elongation=el, support_elongation=sup_elong[n],
-                           shape_ratio=ratio, buddy_share=share, buddies=count)
+            pm = PartMatch(
+                full if ok else np.zeros((H, W), bool),
+                res.scores[n].astype(np.float32),
+                best,
+                float(dec.background_energy),
+                ok,
+                why,
+                binding.get(n),
+                full_best_score=float(fcs.max()) if fcs.size else 0.0,
+                full_pixels=int(full.sum()),
+                likely_match=likely[0],
+                elongation=el,
+                support_elongation=sup_elong[n],
+                shape_ratio=ratio,
+                buddy_share=share,
+                buddies=count,
+            )
             parts[n] = pm
         accepted = any(p.accepted for p in parts.values())
-        reason = None if accepted else "no match for any part: " + "; ".join(
-            f"{n}: {p.reason}" for n, p in parts.items())
+        reason = (
+            None if accepted else "no match for any part: " + "; ".join(f"{n}: {p.reason}" for n, p in parts.items())
+        )
         o = by_id[inst.id]
         o.parts, o.accepted, o.reason = parts, accepted, reason
     t2 = time.perf_counter()
@@ -686,8 +780,14 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
             act = skill_region(p.skill, p.mask, plane, cfg)
             p.skill_pixels = int(act.sum())
             try:
-                out = run_skill(p.skill, act, np.asarray(depth_m, np.float64) / camera.depth_scale, camera,
-                                part=f"{n} of object {o.instance.id}", config=skill_config)
+                out = run_skill(
+                    p.skill,
+                    act,
+                    np.asarray(depth_m, np.float64) / camera.depth_scale,
+                    camera,
+                    part=f"{n} of object {o.instance.id}",
+                    config=skill_config,
+                )
                 p.skill_output = out.to_dict()
             except SkillError as exc:
                 p.skill_error = exc.message
@@ -700,5 +800,6 @@ def transfer_scene(model: Any, support: Any, image: np.ndarray, depth_m: np.ndar
         acc.sort(key=lambda o: -max(p.best_score for p in o.parts.values()))
     for k, o in enumerate(acc, start=1):
         o.order = k
-    return SceneResult(objects, plane, fg, {"instances": t1 - t0, "transfer": t2 - t1,
-                                            "skills": time.perf_counter() - t2})
+    return SceneResult(
+        objects, plane, fg, {"instances": t1 - t0, "transfer": t2 - t1, "skills": time.perf_counter() - t2}
+    )
