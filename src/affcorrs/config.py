@@ -18,13 +18,11 @@ import json
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from .crf import CRFParams
 from .errors import ConfigError, InputError
 from .inputs import MAX_JSON_BYTES, read_file
-
-if TYPE_CHECKING:
-    from .crf import CRFParams
 
 VARIANTS = ("full", "ptq-only", "vqt-only")
 FOREGROUNDS = ("saliency", "pixel")
@@ -261,8 +259,6 @@ def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
 
 
 def _crf_params(c: Config) -> CRFParams:
-    from .crf import CRFParams
-
     return CRFParams(
         iterations=c.crf_iterations,
         gaussian_sxy=c.crf_gaussian_sxy,
@@ -302,8 +298,6 @@ def _check(c: Config) -> None:
     need(c.depth_sigma > 0, "depth_sigma must be > 0")
     need(c.depth_scale > 0, "depth_scale must be > 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")
-    from .errors import InputError
-
     try:
         _crf_params(c)
     except InputError as exc:

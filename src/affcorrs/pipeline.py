@@ -26,13 +26,16 @@ import torch
 
 from . import backbones as _backbones
 from .backbones.base import Backbone
+from .backbones.weights import requested_weights
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
 from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_to_pixels, pixel_to_patch_mask
 from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
-from .inputs import load_mask
+from .foreground import foreground_constants, pixel_foreground
+from .inputs import load_depth, load_image, load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
+from .provenance import __version__
 from .records import PartQuery, Support, Target, TransferResult
 from .scoring import check_pair, mask_from_scores, match_target, score_part
 
@@ -122,8 +125,6 @@ class AffCorrs:
             WeightsError: when no weights can be had (the message says which file and how).
             ConfigError: bad config, or a Config that contradicts the calibration.
         """
-        from .backbones.weights import requested_weights
-
         cfg = resolve_config(backbone, config, apply_calibration)
         spec = _backbones.get_spec(backbone)
         net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, bf16=cfg.bf16, seed=cfg.seed)
@@ -138,9 +139,6 @@ class AffCorrs:
     # ------------------------------------------------------------------ provenance
     def provenance(self) -> dict[str, Any]:
         """Backbone, weights (path, sha256), config, calibration and foreground constants, versions."""
-        from .foreground import foreground_constants
-        from .provenance import __version__
-
         w = getattr(self.backbone, "weights", None)
         cal = self.spec.calibration
         calibration = None
@@ -397,12 +395,9 @@ class AffCorrs:
             (:func:`affcorrs.foreground.rgbd_foreground`) when ``depth`` is given, else
             ``"image"`` (:func:`affcorrs.foreground.image_foreground`).
         """
-        from .foreground import pixel_foreground  # memoised: an image used twice is segmented once
-
         if depth is not None:
-            from .inputs import load_depth
-
             depth = load_depth(depth, feats.size)
+        # memoised: an image used twice is segmented once
         return pixel_foreground(feats.image, depth, seed=self.config.seed)
 
     # ------------------------------------------------------------------ transfer
@@ -544,8 +539,6 @@ class AffCorrs:
             raise InputError(f"batch size must be >= 1, got {batch_size}", "use e.g. 4")
         wanted = list(support.parts) if parts is None else list(parts)
         need_kp = any(support.part(p).keypoints is not None for p in wanted)
-        from .inputs import load_image
-
         for start in range(0, n, batch_size):
             batch: list[tuple[int, np.ndarray]] = []
             for i in range(start, min(start + batch_size, n)):

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..inputs import MAX_JSON_BYTES, MAX_PIXELS, decode_image_bytes, load_depth, read_file
 
 log = logging.getLogger(__name__)
 
@@ -186,8 +187,6 @@ def load_camera(path: str | Path) -> Camera:
     """
     import yaml
 
-    from ..inputs import MAX_JSON_BYTES, read_file
-
     p = Path(path)
     label = f"camera file {p.name}"
     if not p.exists():
@@ -217,8 +216,6 @@ def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: 
             other than ``shape``.
     """
     from PIL import Image
-
-    from ..inputs import MAX_PIXELS, decode_image_bytes, load_depth, read_file
 
     if isinstance(src, np.ndarray):
         raw = np.asarray(src, np.float64)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ..foreground import fit_plane_inverse_depth
 from .camera import Camera
 
 log = logging.getLogger(__name__)
@@ -76,8 +77,6 @@ def _table_depth(camera: Camera, h: int, w: int) -> np.ndarray:
 
 def _tile_residual(depth: np.ndarray, obj: np.ndarray) -> np.ndarray:
     """Tile depth minus its table plane (m, along the ray; negative = above the table; NaN = invalid)."""
-    from ..foreground import fit_plane_inverse_depth
-
     valid = depth > 0
     off = valid & ~ndimage.binary_dilation(obj, iterations=6)
     r, c = np.nonzero(off)

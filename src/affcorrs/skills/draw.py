@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from ..viz import overlay
 from .camera import Camera
 
 __all__ = ["draw_skills"]
@@ -48,8 +49,6 @@ def draw_skills(image: np.ndarray, scene, camera: Camera | None) -> np.ndarray:
     Returns:
         ``(H, W, 3)`` uint8.
     """
-    from ..viz import overlay
-
     out = overlay(np.asarray(image, np.uint8), scene.part_masks(), alpha=0.45)
     for o in scene.objects:
         _outline(out, o.instance.mask, _ACCEPTED if o.accepted else _REJECTED, dashed=not o.accepted)

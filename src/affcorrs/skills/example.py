@@ -19,6 +19,11 @@ import sys
 import numpy as np
 from PIL import Image
 
+from ..datasets.umdi import load_dataset
+from ..errors import AffCorrsError
+from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
+from .composite import compose
+
 SUPPORT = "knife_01"
 OBJECTS = ("hammer_01", "bowl_01", "spoon_01")
 
@@ -30,10 +35,6 @@ def _png16(a: np.ndarray) -> bytes:
 
 
 def write_example(out: str, data: str | None = None) -> None:
-    from ..datasets.umdi import load_dataset
-    from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
-    from .composite import compose
-
     s = {x.name: x for x in load_dataset(data)}
     sup = s[SUPPORT]
     c = compose([s[n] for n in OBJECTS])
@@ -51,8 +52,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="skills-example", help="output folder")
     ap.add_argument("--data", default=None, help="UMD_i folder")
     args = ap.parse_args(argv)
-    from ..errors import AffCorrsError
-
     try:
         write_example(args.out, args.data)
     except AffCorrsError as exc:

@@ -52,7 +52,10 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from .. import foreground as fgm
 from ..errors import ConfigError, InputError, SkillError
+from ..foreground import fit_plane_inverse_depth
+from .registry import bind, run_skill
 
 log = logging.getLogger(__name__)
 
@@ -332,8 +335,6 @@ def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConf
         depth_m: ``(H, W)`` float metres, 0 / NaN invalid.
         camera: :class:`affcorrs.skills.Camera` or None.
     """
-    from ..foreground import fit_plane_inverse_depth
-
     cfg = config or SceneConfig()
     z = np.asarray(depth_m, np.float64)
     valid = np.isfinite(z) & (z > 0)
@@ -394,8 +395,6 @@ def find_instances(
         instances (left to right by their first column), the foreground used, the plane (None
         without depth).
     """
-    from .. import foreground as fgm
-
     cfg = config or SceneConfig()
     H, W = image.shape[:2]
     min_px = max(cfg.min_instance_px, int(round(cfg.min_instance_frac * H * W)))
@@ -674,8 +673,6 @@ def transfer_scene(
         SceneResult; accepted objects carry an ``order`` (1 = first to execute).
     """
     import time
-
-    from .registry import bind, run_skill
 
     t0 = time.perf_counter()
     cfg = config or SceneConfig()
