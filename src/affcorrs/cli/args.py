@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
+from .. import backbones
+from ..config import read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
+from ..skills.scenes import OBJECT_RULES
 
 
 def keypoint(text: str) -> tuple[float, float]:
@@ -74,8 +77,6 @@ def add_model_args(
 
 def config_from_args(args: argparse.Namespace) -> dict:
     """The ``--config`` file (if any) with ``--no-crf`` applied, as a mapping for ``resolve_config``."""
-    from ..config import read_config_file
-
     cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
     if getattr(args, "no_crf", False):
         cfg = {**cfg, "crf": False}
@@ -87,11 +88,9 @@ def resolve_backbone(name: str, weights: str | None) -> str:
     (and why) goes to stderr, so every output names a real backbone."""
     import sys
 
-    from ..backbones import AUTO, resolve_auto
-
-    if name != AUTO:
+    if name != backbones.AUTO:  # backbones.resolve_auto is looked up per call (tests replace it)
         return name
-    chosen, why = resolve_auto(weights)
+    chosen, why = backbones.resolve_auto(weights)
     print(f"affcorrs: --backbone auto -> {chosen} ({why})", file=sys.stderr)
     return chosen
 
@@ -102,9 +101,6 @@ def parse_object_rule(text: str) -> dict:
     Raises:
         InputError: an unknown rule, or more than one rule without a skill.
     """
-    from ..errors import InputError
-    from ..skills.scenes import OBJECT_RULES
-
     default, by = "shape", []
     bare = 0
     for item in (t.strip() for t in str(text).split(",")):

@@ -7,6 +7,12 @@ import logging
 import math
 from typing import Any
 
+from ..config import VARIANTS
+from ..datasets.umdi import ENV_VAR, SPLITS
+from ..eval.baselines import FOOTPRINTS
+from ..eval.harness import run_umdi
+from ..eval.methods import METHODS
+from ..eval.settings import CALIBRATIONS, TARGET_MASKS
 from .args import add_model_args, config_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
@@ -14,12 +20,6 @@ __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 
 def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
     """Add ``eval`` (with its ``umdi`` benchmark) to the top-level subparsers ``sub``."""
-    from ..config import VARIANTS
-    from ..datasets.umdi import ENV_VAR, SPLITS
-    from ..eval.baselines import FOOTPRINTS
-    from ..eval.methods import METHODS
-    from ..eval.settings import CALIBRATIONS, TARGET_MASKS
-
     e = sub.add_parser(
         "eval",
         help="run a benchmark (UMD_i)",
@@ -101,8 +101,6 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
 
 def cmd_eval_umdi(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the headline numbers.  Returns the exit code."""
-    from ..eval.harness import run_umdi
-
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(), logging.INFO))
     cfg = config_from_args(args)
     s = run_umdi(

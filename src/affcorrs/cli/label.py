@@ -16,6 +16,10 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..errors import InputError
+from .args import add_model_args, config_from_args, resolve_backbone
+from .library import add_library_arg
+
 log = logging.getLogger(__name__)
 
 __all__ = ["add_label_parser", "cmd_label"]
@@ -28,9 +32,6 @@ DEFAULT_FLUSH_EVERY = 50
 
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs label``."""
-    from .args import add_model_args
-    from .library import add_library_arg
-
     p = sub.add_parser(
         "label",
         help="label a corpus of images with the parts of library supports (parquet, local or Ray)",
@@ -106,14 +107,11 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_label(args: argparse.Namespace) -> int:
-    from ..errors import InputError
-    from .args import config_from_args, resolve_backbone
-
     try:
         import pyarrow  # noqa: F401
     except ImportError:
         raise InputError("affcorrs label needs pyarrow", 'pip install "affcorrs[label]"') from None
-    from ..label.run import label_corpus
+    from ..label.run import label_corpus  # imports pyarrow: only `affcorrs label` runs it, not --help
 
     s = label_corpus(
         getattr(args, "library", None),

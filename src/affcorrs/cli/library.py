@@ -6,7 +6,9 @@ import argparse
 import json
 import logging
 
-from ..library.store import ENV_VAR, LibraryError
+from ..datasets import umdi
+from ..errors import InputError
+from ..library.store import ENV_VAR, Library, LibraryError, check_name
 from .args import keypoint, part_pair
 
 log = logging.getLogger(__name__)
@@ -119,14 +121,10 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def open_library(args: argparse.Namespace):
-    from ..library.store import Library
-
     return Library(getattr(args, "library", None))
 
 
 def cmd_add(args: argparse.Namespace) -> int:
-    from ..errors import InputError
-
     parts = dict(args.part)
     if len(parts) != len(args.part):
         raise InputError("a part name is given twice", "give each --part a distinct NAME")
@@ -195,8 +193,6 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_import_umdi(args: argparse.Namespace) -> int:
-    from ..datasets import umdi
-
     lib = open_library(args)
     samples = umdi.load_dataset(args.data)
     if args.classes:
@@ -263,9 +259,6 @@ def library_support_args(args: argparse.Namespace, support_meta: str, target_met
     With ``--support NAME`` the one positional is the target and ``--part`` (and the other
     support inputs) must not be given; without it both images and ``--part`` are needed.
     """
-    from ..errors import InputError
-    from ..library.store import Library, check_name
-
     name = getattr(args, "support_name", None)
     if name is not None:
         check_name(name)

@@ -13,8 +13,22 @@ import sys
 import time
 from collections.abc import Sequence
 
+from .. import backbones
+from ..demo import add_demo_parser
 from ..errors import AffCorrsError, InputError
+from ..inputs import load_image
+from ..library import prepare_library_support
+from ..pipeline import AffCorrs
+from ..provenance import __version__
+from ..results import write_transfer
 from .args import add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
+from .eval import add_eval_parser
+from .label import add_label_parser
+from .library import add_library_arg, add_library_parser, library_support_args
+from .multitarget import add_arguments, run_many, targets_in
+from .serve import add_serve_parser
+from .sim import add_sim_parser
+from .skill import add_skill_parser
 
 log = logging.getLogger("affcorrs")
 
@@ -57,8 +71,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
         "its masks, depth, keypoints, and its cached features",
     )
-    from .library import add_library_arg
-
     add_library_arg(t)
     t.add_argument(
         "--target-mask",
@@ -85,8 +97,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="support keypoint to transfer (repeatable); it must lie in a part mask",
     )
     add_model_args(t)
-    from .multitarget import add_arguments
-
     add_arguments(t)
     t.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
@@ -97,37 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     del b
 
-    from .eval import add_eval_parser  # the benchmark harness adds its own subcommand
-
-    add_eval_parser(sub)
-    from ..demo import add_demo_parser
-
+    add_eval_parser(sub)  # the benchmark harness adds its own subcommand
     add_demo_parser(sub)
-    from .skill import add_skill_parser
-
     add_skill_parser(sub)
-    from .sim import add_sim_parser  # pybullet is imported only when `affcorrs sim` runs
-
-    add_sim_parser(sub)
-    from .library import add_library_parser
-
+    add_sim_parser(sub)  # pybullet is imported only when `affcorrs sim` runs
     add_library_parser(sub)
-    from .serve import add_serve_parser
-
     add_serve_parser(sub)
-    from .label import add_label_parser  # pyarrow and Ray are imported only when `affcorrs label` runs
-
-    add_label_parser(sub)
+    add_label_parser(sub)  # pyarrow and Ray are imported only when `affcorrs label` runs
     return ap
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
-    from ..inputs import load_image
-    from ..pipeline import AffCorrs
-    from ..results import write_transfer
-    from .library import library_support_args
-    from .multitarget import run_many, targets_in
-
     targets = list(args.target)
     if args.support_name is not None and args.support is not None:  # --support NAME: every positional is a target
         targets.insert(0, args.support)
@@ -163,8 +153,6 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     )
     t_model = time.perf_counter() - t0
     if lib is not None:
-        from ..library import prepare_library_support
-
         support, entry = prepare_library_support(lib, model, args.support_name)
         parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
         args.support = f"library:{args.support_name}"
@@ -195,8 +183,6 @@ def cmd_transfer(args: argparse.Namespace) -> int:
 
 
 def cmd_backbones(args: argparse.Namespace) -> int:  # noqa: ARG001
-    from .. import backbones
-
     for name in backbones.available():
         s = backbones.get_spec(name)
         print(f"{name:20s} {s.description}")
@@ -213,8 +199,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
     if args.version:
-        from ..provenance import __version__
-
         print(__version__)
         return 0
     if args.command is None:

@@ -21,6 +21,9 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
+from ..inputs import load_image
+from ..outputs import AtomicOutputDir, save_json
+from ..results import write_transfer
 
 __all__ = ["IMAGE_SUFFIXES", "output_names", "run_many", "targets_in"]
 
@@ -88,10 +91,6 @@ def run_many(
     Returns:
         The exit status: 0 when every target succeeded, 1 when one or more failed.
     """
-    from ..inputs import load_image
-    from ..outputs import AtomicOutputDir, save_json
-    from ..results import write_transfer
-
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"output folder {out} exists and is not a folder", "choose another --out")

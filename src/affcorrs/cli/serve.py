@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import os
 
+from ..errors import ConfigError, InputError
 from .args import add_model_args, config_from_args, resolve_backbone
+from .library import add_library_arg
 
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 TOKEN_ENV = "AFFCORRS_TOKEN"
@@ -13,8 +15,6 @@ TOKEN_ENV = "AFFCORRS_TOKEN"
 
 def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs serve``."""
-    from .library import add_library_arg
-
     p = sub.add_parser(
         "serve",
         help="serve the HTTP API (/v1/...) and the browser UI (/) from one process",
@@ -50,8 +50,6 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from ..errors import ConfigError, InputError
-
     token = args.token if args.token is not None else (os.environ.get(TOKEN_ENV) or None)  # --token "" is refused
     if args.host not in LOCAL_HOSTS and not token:
         raise ConfigError(
@@ -63,7 +61,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     try:
         import uvicorn
 
-        from ..serve.app import LOOPBACK_HOSTS, ServiceSettings, create_app
+        from ..serve.app import LOOPBACK_HOSTS, ServiceSettings, create_app  # imports fastapi: only `affcorrs serve`
     except ImportError as exc:
         raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})", 'pip install -e ".[serve]"') from None
     cfg = config_from_args(args)

@@ -15,7 +15,12 @@ from pathlib import Path
 
 from PIL import Image
 
-from .args import add_model_args, config_from_args
+from ..errors import InputError
+from ..pipeline import AffCorrs
+from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
+from ..sim.trials import METHODS, SimContext, run_trial
+from ..skills.scenes import SceneConfig
+from .args import add_model_args, config_from_args, parse_object_rule
 
 __all__ = ["add_sim_parser"]
 
@@ -91,8 +96,6 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _model(args):
-    from ..pipeline import AffCorrs
-
     return AffCorrs.from_pretrained(
         args.backbone, weights=args.weights, config=config_from_args(args), device=args.device
     )
@@ -100,10 +103,6 @@ def _model(args):
 
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
-    from ..sim.trials import SimContext
-    from ..skills.scenes import SceneConfig
-    from .args import parse_object_rule
-
     return SimContext.create(
         model=model,
         scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
@@ -129,9 +128,6 @@ def run_cell(
     provenance: dict | None = None,
 ) -> dict:
     from tqdm import tqdm
-
-    from ..sim.report import summary, trial_picture, write_json
-    from ..sim.trials import run_trial
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "trials").mkdir(exist_ok=True)
@@ -164,8 +160,6 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
     try:
         import pybullet  # noqa: F401
     except ImportError:
-        from ..errors import InputError
-
         raise InputError(
             "affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)"
         ) from None
@@ -194,10 +188,6 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim_table(args: argparse.Namespace) -> int:
-    from ..errors import InputError
-    from ..sim.report import CELLS, write_json, write_table
-    from ..sim.trials import METHODS
-
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods:

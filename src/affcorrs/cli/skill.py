@@ -16,7 +16,16 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from .args import add_model_args, config_from_args, part_pair, resolve_backbone
+from ..inputs import load_depth, load_image, load_mask
+from ..library import support_features
+from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
+from ..pipeline import AffCorrs
+from ..skills.camera import load_camera, load_depth_m
+from ..skills.draw import draw_skills
+from ..skills.registry import bind
+from ..skills.scenes import SceneConfig, prepare_scene_support, transfer_scene
+from .args import add_model_args, config_from_args, parse_object_rule, part_pair, resolve_backbone
+from .library import add_library_arg, library_support_args
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +56,6 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         help="a support from the library instead of SUPPORT and --part: its masks, depth, skill bindings "
         "and cached features",
     )
-    from .library import add_library_arg
-
     add_library_arg(p)
     p.add_argument(
         "--depth",
@@ -92,16 +99,6 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_skill(args: argparse.Namespace) -> int:
-    from ..inputs import load_image, load_mask
-    from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png
-    from ..pipeline import AffCorrs
-    from ..skills.camera import load_camera, load_depth_m
-    from ..skills.draw import draw_skills
-    from ..skills.registry import bind
-    from ..skills.scenes import SceneConfig, prepare_scene_support, transfer_scene
-    from .args import parse_object_rule
-    from .library import library_support_args
-
     lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
     entry = None
     if lib is not None:
@@ -131,8 +128,6 @@ def cmd_skill(args: argparse.Namespace) -> int:
         masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
         s_depth = None
     if entry is None and args.support_depth:
-        from ..inputs import load_depth
-
         s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
     binding = bind(list(parts), overrides)
@@ -145,8 +140,6 @@ def cmd_skill(args: argparse.Namespace) -> int:
     t_model = time.perf_counter() - t0
     support_src = support_img
     if entry is not None:  # the library's cached features: no backbone pass for the support
-        from ..library import support_features
-
         support_src = support_features(lib, model, entry)
     sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
     scene = transfer_scene(
@@ -196,8 +189,6 @@ def cmd_skill(args: argparse.Namespace) -> int:
         import io as _io
 
         from PIL import Image
-
-        from ..outputs import write_bytes_atomic
 
         buf = _io.BytesIO()
         Image.fromarray(inst, mode="L").save(buf, format="PNG")
