@@ -36,7 +36,7 @@ from .descriptors import (
     resized_shape,
 )
 from .errors import InputError
-from .inputs import load_depth, load_image
+from .inputs import DepthSource, ImageSource, load_depth, load_image
 
 log = logging.getLogger(__name__)
 RELIEF_FEATURES = 256  # size of the depth-relief embedding (Config.depth_weight)
@@ -93,9 +93,9 @@ def describe(
     backbone: Backbone,
     spec: BackboneSpec,
     config: Config,
-    image: Any,
+    image: ImageSource,
     *,
-    depth: Any = None,
+    depth: DepthSource | None = None,
     keypoints: bool = False,
     saliency: bool | None = None,
     name: str = "image",

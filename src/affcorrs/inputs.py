@@ -74,6 +74,9 @@ MAX_FILE_BYTES: int = 256 * 2**20
 MAX_JSON_BYTES: int = 4 * 2**20
 
 ImageSource = Union[str, os.PathLike, Image.Image, np.ndarray]
+#: What a depth argument may be (:func:`load_depth`): a 16-bit PNG path (millimetres), a PIL image
+#: or an ``(H, W)`` array.
+DepthSource = ImageSource
 
 #: Fraction of pixels that must be near 0 or near the maximum for a mask to count as a
 #: JPEG-compressed binary mask (and be thresholded rather than refused).

@@ -33,7 +33,7 @@ from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_t
 from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
 from .foreground import foreground_constants, pixel_foreground
-from .inputs import load_depth, load_image, load_mask
+from .inputs import DepthSource, load_depth, load_image, load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
 from .provenance import __version__
 from .records import PartQuery, Support, Target, TransferResult
@@ -165,7 +165,7 @@ class AffCorrs:
         keypoints: bool = False,
         saliency: bool | None = None,
         name: str = "image",
-        depth: Any = None,
+        depth: DepthSource | None = None,
     ) -> ImageFeatures:
         """Descriptors (and saliency) of one image, from one backbone pass
         (:func:`affcorrs.features.describe` with this model's backbone and config).
@@ -187,7 +187,7 @@ class AffCorrs:
         keypoints: bool = False,
         saliency: bool | None = None,
         names: Sequence[str] | None = None,
-        depths: Sequence[Any] | None = None,
+        depths: Sequence[DepthSource | None] | None = None,
         batch_size: int = 4,
     ) -> list[ImageFeatures]:
         """:meth:`describe` of N images, batched through the backbone
@@ -213,7 +213,9 @@ class AffCorrs:
             batch_size=batch_size,
         )
 
-    def _features(self, image: ImageLike | ImageFeatures, keypoints: bool, depth: Any, name: str) -> ImageFeatures:
+    def _features(
+        self, image: ImageLike | ImageFeatures, keypoints: bool, depth: DepthSource | None, name: str
+    ) -> ImageFeatures:
         if isinstance(image, ImageFeatures):
             image.check_made_by(self.backbone_name, self.config, f"the {name}'s features")
             if keypoints and image.keypoint_desc is None:
@@ -240,7 +242,7 @@ class AffCorrs:
         parts: Mapping[str, MaskLike],
         keypoints: Mapping[str, Sequence] | Sequence | np.ndarray | None = None,
         object_mask: MaskLike | None = None,
-        depth: Any = None,
+        depth: DepthSource | None = None,
     ) -> Support:
         """Describe the support image and cluster each part's query region.
 
@@ -307,7 +309,7 @@ class AffCorrs:
         image: ImageLike | ImageFeatures,
         target_mask: MaskLike | None = None,
         keypoints: bool = False,
-        depth: Any = None,
+        depth: DepthSource | None = None,
     ) -> Target:
         """Describe the target, choose its foreground and cluster it (shared by all parts).
 
@@ -321,7 +323,9 @@ class AffCorrs:
         owned = not isinstance(image, ImageFeatures)
         return self._target(self._features(image, keypoints, depth, "target image"), owned, target_mask, depth)
 
-    def _target(self, feats: ImageFeatures, owned: bool, target_mask: MaskLike | None, depth: Any) -> Target:
+    def _target(
+        self, feats: ImageFeatures, owned: bool, target_mask: MaskLike | None, depth: DepthSource | None
+    ) -> Target:
         """:meth:`prepare_target` of described features; ``owned``: nobody else reads ``feats``
         (their descriptors may then be gathered in place)."""
         cfg = self.config
@@ -369,7 +373,7 @@ class AffCorrs:
         )
 
     def _foreground(
-        self, feats: ImageFeatures, mask: MaskLike | None, depth: Any, name: str
+        self, feats: ImageFeatures, mask: MaskLike | None, depth: DepthSource | None, name: str
     ) -> tuple[torch.Tensor, str]:
         """``(N,)`` bool object patches and where they came from (mask/saliency/depth/image)."""
         if mask is not None:
@@ -380,7 +384,7 @@ class AffCorrs:
         m, source = self.pixel_foreground(feats, depth)
         return pixel_to_patch_mask(torch.from_numpy(m), feats.grid), source
 
-    def pixel_foreground(self, feats: ImageFeatures, depth: Any = None) -> tuple[np.ndarray, str]:
+    def pixel_foreground(self, feats: ImageFeatures, depth: DepthSource | None = None) -> tuple[np.ndarray, str]:
         """The foreground a backbone without saliency uses when no mask is given.
 
         Passing it back as ``target_mask`` / ``object_mask`` gives the same patches, so
@@ -407,7 +411,7 @@ class AffCorrs:
         target_image: ImageLike | ImageFeatures | Target,
         target_mask: MaskLike | None = None,
         parts: Sequence[str] | None = None,
-        depth: Any = None,
+        depth: DepthSource | None = None,
     ) -> TransferResult:
         """Transfer every part of ``support`` to one target.
 
@@ -479,7 +483,7 @@ class AffCorrs:
         targets: Sequence[ImageLike],
         target_masks: Sequence[MaskLike | None] | None = None,
         parts: Sequence[str] | None = None,
-        depths: Sequence[Any] | None = None,
+        depths: Sequence[DepthSource | None] | None = None,
         batch_size: int = 4,
     ) -> list[TransferResult]:
         """:meth:`transfer` of every part of ``support`` to N targets, the targets batched
@@ -510,7 +514,7 @@ class AffCorrs:
         targets: Sequence[ImageLike],
         target_masks: Sequence[MaskLike | None] | None = None,
         parts: Sequence[str] | None = None,
-        depths: Sequence[Any] | None = None,
+        depths: Sequence[DepthSource | None] | None = None,
         batch_size: int = 4,
         names: Sequence[str] | None = None,
     ) -> Iterator[tuple[int, TransferResult | AffCorrsError]]:
