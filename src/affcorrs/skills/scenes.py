@@ -47,15 +47,24 @@ from __future__ import annotations
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import ndimage
 
 from .. import foreground as fgm
 from ..errors import ConfigError, InputError, SkillError
+from ..features import ImageFeatures
 from ..foreground import fit_plane_inverse_depth
+from ..inputs import DepthSource, ImageSource
+from ..pipeline import AffCorrs
+from ..records import Support
+from .camera import Camera
+from .points import SkillConfig
 from .registry import bind, run_skill
+
+if TYPE_CHECKING:  # torch is imported where the descriptors are compared (buddy_shares)
+    import torch
 
 log = logging.getLogger(__name__)
 
@@ -322,7 +331,9 @@ class SceneResult:
 # --------------------------------------------------------------------------- support plane and instances
 
 
-def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConfig | None = None) -> SupportPlane:
+def fit_support_plane(
+    depth_m: np.ndarray, camera: Camera | None = None, config: SceneConfig | None = None
+) -> SupportPlane:
     """The dominant plane of a depth map and every pixel's height above it.
 
     RANSAC in inverse depth over pixel coordinates
@@ -377,7 +388,7 @@ def fit_support_plane(depth_m: np.ndarray, camera: Any = None, config: SceneConf
 def find_instances(
     image: np.ndarray,
     depth_m: np.ndarray | None = None,
-    camera: Any = None,
+    camera: Camera | None = None,
     foreground: np.ndarray | None = None,
     config: SceneConfig | None = None,
 ) -> tuple[list[Instance], np.ndarray, SupportPlane | None]:
@@ -510,7 +521,10 @@ def shape_ratio(region: float | None, support: float | None) -> float | None:
 
 
 def buddy_shares(
-    support_desc: Any, query: Any, instance_desc: list[Any], chunk: int = 4096
+    support_desc: torch.Tensor | np.ndarray,
+    query: torch.Tensor | np.ndarray,
+    instance_desc: list[Any],
+    chunk: int = 4096,
 ) -> tuple[list[float], list[int]]:
     """The joint best-buddy share of every instance: the support part's patches compete for
     the scene's patches (the paper's cyclic consistency, Section 3.1, at patch level).
@@ -624,7 +638,7 @@ class SceneSupport:
     decision_support: Any = None
 
 
-def decision_model(model: Any) -> Any:
+def decision_model(model: AffCorrs) -> AffCorrs:
     """The model whose scores decide: ``model`` with ``geometry_weight = 0`` (same backbone
     object, no second load), or ``model`` itself when it has no geometry term."""
     if float(getattr(model.config, "geometry_weight", 0.0)) == 0.0:
@@ -633,7 +647,11 @@ def decision_model(model: Any) -> Any:
 
 
 def prepare_scene_support(
-    model: Any, image: Any, parts: Mapping[str, Any], depth: Any = None, decision: str = "appearance"
+    model: AffCorrs,
+    image: ImageSource | ImageFeatures,
+    parts: Mapping[str, Any],
+    depth: DepthSource | None = None,
+    decision: str = "appearance",
 ) -> SceneSupport:
     """``model.prepare_support`` for :func:`transfer_scene`, plus the decision model's support."""
     if decision not in ("appearance", "scores"):
@@ -646,15 +664,15 @@ def prepare_scene_support(
 
 
 def transfer_scene(
-    model: Any,
-    support: Any,
+    model: AffCorrs,
+    support: SceneSupport | Support,
     image: np.ndarray,
     depth_m: np.ndarray | None = None,
-    camera: Any = None,
+    camera: Camera | None = None,
     foreground: np.ndarray | None = None,
     skills: Mapping[str, str] | None = None,
     config: SceneConfig | None = None,
-    skill_config: Any = None,
+    skill_config: SkillConfig | None = None,
 ) -> SceneResult:
     """Transfer every support part to every object of a scene and run the bound skills.
 
