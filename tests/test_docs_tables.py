@@ -33,3 +33,14 @@ def test_render_replaces_only_the_marked_block(tmp_path):
     out = t.render(text)
     assert out.startswith("before\n<!-- table: umdi_vgg16_hed_in_sample -->\n| split |")
     assert out.endswith("<!-- /table -->\nafter\n") and "stale" not in out
+
+
+def test_every_result_file_has_its_run_record():
+    t = _tables()
+    files = [f for f in sorted(t.RESULTS.glob("*.json")) if not f.name.endswith(".run.json")]
+    assert files
+    for f in files:
+        rec = t.RESULTS / f"{f.stem}.run.json"
+        assert rec.exists(), f"{f.name}: no {rec.name} (keep result files with bench/record.py)"
+        for key in ("command", "started_utc", "machine", "wall_seconds"):
+            assert key in t.json.loads(rec.read_text(encoding="utf-8")), f"{rec.name}: no {key!r}"
