@@ -36,16 +36,27 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(lp)
     lsub = lp.add_subparsers(dest="library_command", metavar="ACTION", required=True)
 
-    a = lsub.add_parser("add", help="add a support: an image and its part masks")
+    a = lsub.add_parser(
+        "add",
+        help="add a support: an image and its part masks (or --negative: an object without parts)",
+        description="Add a support: an image and its part masks. With --negative, add an object that has "
+        "none of the library's parts (a ball, a box, a plate): the memory votes with it to reject "
+        "distractors; it is never transferred from.",
+    )
     a.add_argument("name", metavar="NAME", help="support name (letters, digits, '_', '-', '.')")
     a.add_argument("image", metavar="IMAGE", help="support image")
     a.add_argument(
         "--part",
         action="append",
         type=part_pair("--part", "MASK.png"),
-        required=True,
+        default=[],
         metavar="NAME=MASK.png",
-        help="a part mask (repeatable), e.g. --part grasp=handle.png",
+        help="a part mask (repeatable, at least one unless --negative), e.g. --part grasp=handle.png",
+    )
+    a.add_argument(
+        "--negative",
+        action="store_true",
+        help="a negative entry: an object with none of the library's parts (no --part, --skill, --keypoint)",
     )
     a.add_argument("--class", dest="cls", metavar="CLASS", help="object class, e.g. mug")
     a.add_argument("--depth", metavar="D.png", help="16-bit depth of IMAGE in millimetres")
@@ -125,6 +136,18 @@ def open_library(args: argparse.Namespace):
 
 
 def cmd_add(args: argparse.Namespace) -> int:
+    if args.negative:
+        clash = [f for f, v in (("--part", args.part), ("--skill", args.skill), ("--keypoint", args.keypoint)) if v]
+        if clash:
+            raise InputError(
+                f"--negative cannot be combined with {', '.join(clash)}: a negative entry is an object without parts",
+                f"drop {', '.join(clash)} to add {args.name} as a negative, or drop --negative to add a support",
+            )
+    elif not args.part:
+        raise InputError(
+            "no --part given",
+            "give --part NAME=MASK.png (repeatable), or --negative for an object with none of the library's parts",
+        )
     parts = dict(args.part)
     if len(parts) != len(args.part):
         raise InputError("a part name is given twice", "give each --part a distinct NAME")
@@ -133,6 +156,7 @@ def cmd_add(args: argparse.Namespace) -> int:
         args.name,
         args.image,
         parts,
+        negative=args.negative,
         cls=args.cls,
         depth=args.depth,
         camera=args.camera,
@@ -141,7 +165,9 @@ def cmd_add(args: argparse.Namespace) -> int:
         notes=args.notes,
         replace=args.replace,
     )
-    desc = ", ".join(f"{p}->{v.get('skill') or '-'}" for p, v in e.parts.items())
+    desc = (
+        "negative: no parts" if e.negative else ", ".join(f"{p}->{v.get('skill') or '-'}" for p, v in e.parts.items())
+    )
     print(f"added {e.name!r} ({desc}) to {lib.root}")
     return 0
 
@@ -155,7 +181,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     if not rows:
         print(f"no supports in {lib.root}")
     for r in rows:
-        parts = ", ".join(f"{p}->{s}" if s else p for p, s in r["parts"].items())
+        parts = "(negative)" if r["negative"] else ", ".join(f"{p}->{s}" if s else p for p, s in r["parts"].items())
         print(
             f"{r['name']:24s} {r['class'] or '-':12s} {r['size'][1]}x{r['size'][0]}"
             f"{' depth' if r['has_depth'] else ''}{' camera' if r['has_camera'] else ''}  {parts}"

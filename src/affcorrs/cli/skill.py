@@ -102,7 +102,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
     lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
     entry = None
     if lib is not None:
-        entry = lib.get(args.support_name)
+        entry = lib.get(args.support_name).check_support()
         parts = {n: f"library:{entry.name}/{n}" for n in entry.parts}
         args.support = f"library:{entry.name}"
     else:

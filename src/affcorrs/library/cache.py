@@ -176,8 +176,13 @@ def prepare_library_support(
 ) -> tuple[Support, SupportEntry]:
     """``(Support, SupportEntry)`` for the library support ``name``: its masks, depth and
     keypoints, and its features from the cache (``model.prepare_support`` skips the backbone
-    pass on a hit)."""
-    entry = library.get(name)
+    pass on a hit).
+
+    Raises:
+        LibraryError: ``name`` is a negative entry (an object without parts), which cannot be a
+        support (:meth:`~affcorrs.library.SupportEntry.check_support`).
+    """
+    entry = library.get(name).check_support()
     kps = entry.keypoints
     feats = support_features(library, model, entry, keypoints=bool(kps), use_cache=use_cache)
     support = model.prepare_support(feats, parts=entry.load_masks(), keypoints=kps or None, depth=entry.load_depth())

@@ -4,8 +4,8 @@ Layout of a library folder::
 
     index.sqlite               SQLite (WAL): one row per support -> its entry folder
     entries/<name>.<id>/       one support, readable without affcorrs:
-        support.json           name, class, parts (mask file, skill, sha256), image, depth,
-                               camera, keypoints, notes, created / updated (UTC ISO 8601)
+        support.json           name, class, parts (mask file, skill, sha256), negative, image,
+                               depth, camera, keypoints, notes, created / updated (UTC ISO 8601)
         image.png              RGB
         parts/<part>.png       0/255 masks at the image's size
         depth.png              optional 16-bit depth in millimetres
@@ -23,6 +23,10 @@ restores it. Every file's sha256 is recorded in ``support.json`` and the sha256 
 ``support.json`` in the index; reading an entry checks them, so a tampered or broken entry
 raises :class:`LibraryError` naming it. Every folder the index names is checked to be one
 component directly under ``entries/`` before it is read or removed. No pickles anywhere.
+
+A *negative* entry (``"negative": true``, no parts, no keypoints) is an object with none of the
+library's affordances (a ball, a box, a plate): :mod:`affcorrs.memory` votes with it to reject
+distractors, and it can never be a support to transfer from (:meth:`SupportEntry.check_support`).
 """
 
 from __future__ import annotations
@@ -196,7 +200,8 @@ class SupportEntry:
 
     Attributes:
         name, cls: support name and object class (or None).
-        parts: part name -> {"mask": relative file, "skill": skill or None, "sha256", "pixels"}.
+        parts: part name -> {"mask": relative file, "skill": skill or None, "sha256", "pixels"};
+            empty for a negative entry.
         size: ``(H, W)`` of the image.
         path: the entry folder.
         meta: the whole ``support.json``.
@@ -213,6 +218,20 @@ class SupportEntry:
     def skills(self) -> dict[str, str]:
         """Part -> bound skill (parts bound to no skill left out)."""
         return {p: v["skill"] for p, v in self.parts.items() if v.get("skill")}
+
+    @property
+    def negative(self) -> bool:
+        """Whether this is a negative entry: an object with none of the library's parts."""
+        return self.meta.get("negative") is True or not self.parts
+
+    def check_support(self) -> SupportEntry:
+        """This entry, when it can be a support to transfer from (LibraryError for a negative)."""
+        if self.negative:
+            raise LibraryError(
+                f"{self.name!r} is a negative entry (an object without parts): it cannot be a support",
+                "choose a support with parts (affcorrs library list), or --support auto",
+            )
+        return self
 
     @property
     def image_sha256(self) -> str:
@@ -358,6 +377,7 @@ class SupportEntry:
             "name": self.name,
             "class": self.cls,
             "parts": {p: v.get("skill") for p, v in self.parts.items()},
+            "negative": self.negative,
             "size": list(self.size),
             "has_depth": self.has_depth,
             "has_camera": bool(m.get("camera")),
@@ -379,9 +399,9 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
             f"re-add the support or `affcorrs library remove {name}`",
         ) from None
 
-    def bad(msg: str) -> LibraryError:
+    def bad(msg: str, fix: str | None = None) -> LibraryError:
         return LibraryError(
-            f"library entry {name!r}: {where} {msg}", f"re-add the support or `affcorrs library remove {name}`"
+            f"library entry {name!r}: {where} {msg}", fix or f"re-add the support or `affcorrs library remove {name}`"
         )
 
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
@@ -400,9 +420,24 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
         raise bad("has no valid 'image' (file, height, width)")
     if im["height"] * im["width"] > max_pixels:
         raise bad(f"declares a {im['width']}x{im['height']} image, over the limit of {max_pixels:,} pixels")
+    negative = meta.get("negative", False)
+    if not isinstance(negative, bool):
+        raise bad(f"has a malformed 'negative' ({negative!r}; it must be true or false)")
     parts = meta.get("parts")
-    if not isinstance(parts, dict) or not parts:
+    if not isinstance(parts, dict):
         raise bad("has no 'parts'")
+    if negative and parts:
+        raise bad(
+            f"is marked negative but has parts {sorted(map(str, parts))}",
+            f"re-add it either with its parts and without --negative, or with --negative and no --part "
+            f"(`affcorrs library add {name} IMAGE --negative --replace`), or `affcorrs library remove {name}`",
+        )
+    if not parts and not negative:
+        raise bad(
+            "has no 'parts' and is not marked negative",
+            f"re-add it with its parts (--part NAME=MASK.png), or as a negative entry "
+            f"(`affcorrs library add {name} IMAGE --negative --replace`), or `affcorrs library remove {name}`",
+        )
     for p, v in parts.items():
         if (
             not isinstance(p, str)
@@ -422,6 +457,8 @@ def _parse_meta(name: str, text: bytes | str, where: str, max_pixels: int = MAX_
         isinstance(k, list) and len(k) == 2 and all(isinstance(x, (int, float)) for x in k) for k in kps
     ):
         raise bad("has malformed 'keypoints' (a list of [row, col])")
+    if negative and kps:
+        raise bad("is marked negative but has keypoints (keypoints lie in parts)")
     for rel in [
         im["file"],
         *(v["mask"] for v in parts.values()),
@@ -626,8 +663,9 @@ class Library:
         self,
         name: str,
         image: Any,
-        parts: Mapping[str, Any],
+        parts: Mapping[str, Any] | None = None,
         *,
+        negative: bool = False,
         cls: str | None = None,
         depth: Any = None,
         camera: Any = None,
@@ -641,7 +679,10 @@ class Library:
         Args:
             name: support name (:func:`check_name`).
             image: path, PIL image or ``(H, W, 3)`` uint8.
-            parts: part name -> ``(H, W)`` mask (path, PIL or bool array; :func:`affcorrs.inputs.load_mask`).
+            parts: part name -> ``(H, W)`` mask (path, PIL or bool array; :func:`affcorrs.inputs.load_mask`);
+                at least one, unless ``negative``.
+            negative: a negative entry: an object with none of the library's parts (no ``parts``,
+                ``skills`` or ``keypoints``), which the memory votes with but never transfers from.
             cls: object class, e.g. ``"mug"``.
             depth: optional ``(H, W)`` depth (16-bit PNG path in mm, or array; :func:`affcorrs.inputs.load_depth`).
             camera: optional camera: :class:`affcorrs.skills.Camera`, a mapping or a JSON/YAML path.
@@ -654,8 +695,20 @@ class Library:
             and not ``replace``.
         """
         check_name(name)
-        if not parts:
-            raise InputError("no support parts given", "give at least one part mask, e.g. --part grasp=handle.png")
+        if not isinstance(negative, bool):
+            raise InputError(f"negative must be True or False, not {negative!r}", "pass negative=True or leave it out")
+        parts = dict(parts or {})
+        if negative and (parts or skills or keypoints):
+            given = [w for w, v in (("parts", parts), ("skills", skills), ("keypoints", keypoints)) if v]
+            raise InputError(
+                f"support {name!r} is negative (an object without parts) but {', '.join(given)} are given",
+                "drop the parts (--part), skills and keypoints of a negative entry, or drop --negative",
+            )
+        if not parts and not negative:
+            raise InputError(
+                "no support parts given",
+                "give at least one part mask, e.g. --part grasp=handle.png (or --negative for an object without parts)",
+            )
         for p in parts:
             check_part_name(p)
         if cls is not None and (not isinstance(cls, str) or not _NAME.fullmatch(cls)):
@@ -704,6 +757,7 @@ class Library:
             "notes": notes,
             "image": {"file": "image.png", "height": H, "width": W, "sha256": _sha256(files["image.png"])},
             "parts": part_meta,
+            "negative": negative,
             "depth": None,
             "camera": None,
             "keypoints": kps,
@@ -891,6 +945,7 @@ class Library:
             kw = dict(
                 image=e.load_image(),
                 parts=e.load_masks(),
+                negative=e.negative,
                 cls=e.cls,
                 depth=e.load_depth(),
                 camera=e.load_camera(),
