@@ -37,7 +37,7 @@ from .inputs import DepthSource, load_depth, load_image, load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
 from .provenance import __version__
 from .records import PartQuery, Support, Target, TransferResult
-from .scoring import check_pair, mask_from_scores, match_target, score_part
+from .scoring import check_pair, mask_from_scores, match_target, part_presence, score_part
 
 log = logging.getLogger(__name__)
 
@@ -372,6 +372,13 @@ class AffCorrs:
             feats.has_depth_cue,
         )
 
+    def foreground(
+        self, feats: ImageFeatures, mask: MaskLike | None = None, depth: DepthSource | None = None
+    ) -> tuple[torch.Tensor, str]:
+        """The object patches of ``feats`` by the rule :meth:`prepare_target` applies:
+        ``(N,)`` bool and their source (``mask``, ``saliency``, ``rgbd`` or ``image``)."""
+        return self._foreground(feats, mask, depth, name="object mask")
+
     def _foreground(
         self, feats: ImageFeatures, mask: MaskLike | None, depth: DepthSource | None, name: str
     ) -> tuple[torch.Tensor, str]:
@@ -475,7 +482,8 @@ class AffCorrs:
         fg_px = patch_to_pixels(tgt.foreground.float(), tgt.grid, (H0, W0)).numpy() > 0.5
         secs["transfer_total"] = time.perf_counter() - t_all
         prov = {**self.provenance(), "target_foreground": tgt.foreground_source}
-        return TransferResult(masks, scores, cscores, kps, fg_px, bg, secs, prov)
+        presence = {n: part_presence(cscores[n], bg, masks[n]) for n in names}
+        return TransferResult(masks, scores, cscores, kps, fg_px, bg, secs, prov, presence)
 
     def transfer_many(
         self,

@@ -183,6 +183,8 @@ class TransferResult:
         background_energy: the CRF background energy / threshold used.
         seconds: per-stage timings.
         provenance: backbone, weights (path, sha256), config, versions.
+        presence: part -> whether the part is there (:func:`affcorrs.scoring.part_presence`:
+            ``present``, ``best_score``, ``background_energy``, ``mask_pixels``, ``reason``).
     """
 
     masks: dict[str, np.ndarray]
@@ -193,6 +195,11 @@ class TransferResult:
     background_energy: float
     seconds: dict[str, float]
     provenance: dict[str, Any]
+    presence: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def present(self, part: str) -> bool:
+        """Whether ``part`` was found (True when no presence was recorded)."""
+        return bool(self.presence.get(part, {}).get("present", True))
 
     def foreground_fraction(self) -> dict[str, float]:
         """Per part: fraction of target pixels in the transferred mask."""

@@ -30,7 +30,9 @@ def write_transfer(
 
     Args:
         target: ``(H, W, 3)`` uint8 target image.
-        support, result: from ``prepare_support`` / ``transfer``.
+        support, result: from ``prepare_support`` / ``transfer`` (support None for a memory
+            transfer, :meth:`affcorrs.memory.Memory.transfer`, whose supports are in the result's
+            provenance).
         inputs: what the user gave (paths), copied into result.json.
         extra_files: file name -> ``(H, W, 3)`` uint8 image to save beside (e.g. a figure).
         colors: part name -> RGB for overlay.png (default: chosen to stand out from the
@@ -40,7 +42,8 @@ def write_transfer(
         for name, mask in result.masks.items():
             save_mask_png(out / f"{name}.png", mask)
             save_npy(out / f"{name}_score.npy", result.scores[name].astype(np.float32))
-        save_rgb_png(out / "overlay.png", overlay(target, result.masks, colors=colors, legend=True))
+        labels = {n: f"{n}: not found" for n in result.masks if not result.present(n)}
+        save_rgb_png(out / "overlay.png", overlay(target, result.masks, colors=colors, legend=True, labels=labels))
         for fname, img in (extra_files or {}).items():
             save_rgb_png(out / fname, img)
         info = {
@@ -48,10 +51,12 @@ def write_transfer(
             **inputs,
             "background_energy": result.background_energy,
             "foreground_fraction": result.foreground_fraction(),
+            "present": {n: result.present(n) for n in result.masks},
+            "presence": result.presence,
             "keypoints": {k: v.tolist() for k, v in result.keypoints.items()},
             "seconds": {
                 "load_model": t_model,
-                **{f"support_{k}": v for k, v in support.seconds.items()},
+                **({f"support_{k}": v for k, v in support.seconds.items()} if support is not None else {}),
                 **result.seconds,
             },
         }

@@ -156,3 +156,43 @@ def mask_from_scores(
         ``(H, W)`` bool.
     """
     return refine(image, scores, background_energy, crf)
+
+
+def part_match(best_score: float, background_energy: float, mask_pixels: int) -> tuple[bool, str | None]:
+    """The likely-match rule: the method's own pixel decision, lifted to an object.
+
+    The CRF's unary (and the no-CRF threshold) gives a pixel to the part exactly when its
+    cluster's score S exceeds the background energy.  An object whose clusters all score
+    below it has no pixel the method would call the part, i.e. no likely match; the
+    requirement of a non-empty final mask covers the CRF smoothing such a cluster away.
+    """
+    if not best_score > background_energy:
+        return False, (
+            f"no cluster scores above the background energy (best S = {best_score:.4f} <= {background_energy:.4f})"
+        )
+    if mask_pixels == 0:
+        return False, "the CRF gives no pixel to the part"
+    return True, None
+
+
+def part_presence(cluster_scores: np.ndarray, background_energy: float, mask: np.ndarray) -> dict[str, object]:
+    """Whether a transferred part is there (:func:`part_match` on the part's per-cluster scores
+    and final mask), with the evidence: ``{"present", "best_score", "background_energy",
+    "mask_pixels", "reason"}`` (``reason`` None when present).
+
+    Args:
+        cluster_scores: ``(K_T,)`` per-cluster scores S of the part.
+        background_energy: the CRF's background energy (the threshold without it).
+        mask: ``(H, W)`` bool final mask of the part.
+    """
+    cs = np.asarray(cluster_scores, np.float64).reshape(-1)
+    best = float(cs.max()) if cs.size else 0.0
+    pixels = int(np.count_nonzero(mask))
+    ok, why = part_match(best, float(background_energy), pixels)
+    return {
+        "present": bool(ok),
+        "best_score": round(best, 6),
+        "background_energy": round(float(background_energy), 6),
+        "mask_pixels": pixels,
+        "reason": why,
+    }

@@ -178,6 +178,7 @@ def overlay(
     contour_width: int = 2,
     colors: Mapping[str, Sequence[int]] | None = None,
     legend: bool = False,
+    labels: Mapping[str, str] | None = None,
 ) -> np.ndarray:
     """Blend part colours over masked pixels, outline each mask, optionally add a legend.
 
@@ -198,6 +199,7 @@ def overlay(
         colors: part name -> RGB; default :func:`contrast_colors` of this image and masks.
         legend: draw a legend (swatch + part name) in the image corner that covers the
             fewest mask pixels (:func:`draw_legend`).
+        labels: part name -> its legend text (default: the name), e.g. ``"grasp: not found"``.
 
     Returns:
         New ``H x W x 3`` uint8 image.
@@ -240,7 +242,8 @@ def overlay(
     out = np.clip(out, 0, 255).astype(np.uint8)
     if legend and checked:
         avoid = np.logical_or.reduce([m for m, _ in checked])
-        out = draw_legend(out, [(n, tuple(int(v) for v in colors[n])) for n in bool_masks], avoid=avoid)
+        text = labels or {}
+        out = draw_legend(out, [(text.get(n, n), tuple(int(v) for v in colors[n])) for n in bool_masks], avoid=avoid)
     return out
 
 

@@ -69,7 +69,9 @@ def test_transfer_end_to_end_official_layout(files, dino_file, tmp_path, capsys)
     # overlay.png: the transferred masks over the target, in colours that stand out, with a legend
     masks = {n: np.array(Image.open(out / f"{n}.png")) == 255 for n in ("grasp", "body")}
     target = np.array(Image.open(files / "target.png").convert("RGB"))
-    np.testing.assert_array_equal(np.array(Image.open(out / "overlay.png")), overlay(target, masks, legend=True))
+    labels = {n: f"{n}: not found" for n, ok in info["present"].items() if not ok}  # the legend says "not found"
+    want = overlay(target, masks, legend=True, labels=labels)
+    np.testing.assert_array_equal(np.array(Image.open(out / "overlay.png")), want)
     assert not np.array_equal(overlay(target, masks, legend=True), overlay(target, masks))
 
 
@@ -212,10 +214,13 @@ def test_env_weights(files, tiny_vit_file, tmp_path, monkeypatch):
 
 
 def test_bad_part_syntax(capsys):
+    # a bare NAME is a part to look for with --support auto; without it, the mask is missing
+    assert main(["transfer", "a.png", "b.png", "--part", "grasp", "--out", "x"]) == 2
+    err = capsys.readouterr().err
+    assert "names no mask" in err and "--part grasp=MASK.png" in err
     with pytest.raises(SystemExit) as e:
-        main(["transfer", "a.png", "b.png", "--part", "grasp", "--out", "x"])
+        main(["transfer", "a.png", "b.png", "--part", "grasp=", "--out", "x"])
     assert e.value.code == 2
-    assert "NAME=MASK" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # a Python subprocess (imports torch): seconds

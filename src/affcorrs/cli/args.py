@@ -9,6 +9,7 @@ from .. import backbones
 from ..config import read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
+from ..memory import FUSION_RULES, MEMORY_DEFAULTS, VIEW_SETS
 from ..skills.scenes import OBJECT_RULES
 
 
@@ -21,13 +22,19 @@ def keypoint(text: str) -> tuple[float, float]:
     return r, c
 
 
-def part_pair(flag: str, what: str) -> Callable[[str], tuple[str, str]]:
+def part_pair(flag: str, what: str, bare: bool = False) -> Callable[[str], tuple[str, str | None]]:
     """An argparse type for ``PART=VALUE`` options (``--part grasp=handle.png``, ``--skill
     grasp=contain``): the part name passes :func:`affcorrs.library.store.check_part_name` (the one
-    part-name rule) and the value is not empty."""
+    part-name rule) and the value is not empty.  With ``bare`` a lone ``PART`` is accepted too,
+    as ``(PART, None)`` (``--support auto --part grasp``: which parts to look for)."""
 
-    def parse(text: str) -> tuple[str, str]:
+    def parse(text: str) -> tuple[str, str | None]:
         if "=" not in text:
+            if bare:
+                try:
+                    return check_part_name(text), None
+                except InputError as exc:
+                    raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
             raise argparse.ArgumentTypeError(f"{flag} expects PART={what}, got {text!r}")
         name, val = text.split("=", 1)
         try:
@@ -39,6 +46,32 @@ def part_pair(flag: str, what: str) -> Callable[[str], tuple[str, str]]:
         return name, val
 
     return parse
+
+
+def add_memory_args(p: argparse.ArgumentParser) -> None:
+    """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``, ``--views``."""
+    g = p.add_argument_group("memory (--support auto)")
+    g.add_argument(
+        "--top-k",
+        type=int,
+        default=MEMORY_DEFAULTS["top_k"],
+        metavar="K",
+        help=f"fuse the K best-retrieved supports of each part (default {MEMORY_DEFAULTS['top_k']}; "
+        "more than the candidates is clamped with a warning)",
+    )
+    g.add_argument(
+        "--fusion",
+        choices=FUSION_RULES,
+        default=MEMORY_DEFAULTS["fusion"],
+        help=f"how the K score maps are fused (default {MEMORY_DEFAULTS['fusion']}; docs/memory.md)",
+    )
+    g.add_argument(
+        "--views",
+        choices=tuple(VIEW_SETS),
+        default=MEMORY_DEFAULTS["views"],
+        help="candidate views of each support: as annotated, or with their mirror images "
+        f"(default {MEMORY_DEFAULTS['views']})",
+    )
 
 
 def add_backbone_arg(p: argparse.ArgumentParser) -> None:

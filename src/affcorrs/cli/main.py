@@ -15,13 +15,14 @@ from collections.abc import Sequence
 
 from .. import backbones
 from ..demo import add_demo_parser
-from ..errors import AffCorrsError, InputError
+from ..errors import AffCorrsError, InputError, LibraryError
 from ..inputs import load_image
-from ..library import prepare_library_support
+from ..library import Library, prepare_library_support
+from ..memory import AUTO, VIEW_SETS, Memory, is_negative
 from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..results import write_transfer
-from .args import add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
+from .args import add_memory_args, add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
 from .eval import add_eval_parser
 from .label import add_label_parser
 from .library import add_library_arg, add_library_parser, library_support_args
@@ -60,17 +61,20 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--part",
         action="append",
-        type=part_pair("--part", "MASK.png"),
+        type=part_pair("--part", "MASK.png", bare=True),
         metavar="NAME=MASK.png",
-        help="a support part mask (repeatable), e.g. --part grasp=handle.png",
+        help="a support part mask (repeatable), e.g. --part grasp=handle.png; with --support auto a bare "
+        "NAME: a part to look for (default: every part of the library)",
     )
     t.add_argument(
         "--support",
         dest="support_name",
         metavar="NAME",
         help="a support from the library (`affcorrs library list`) instead of SUPPORT_IMAGE and --part: "
-        "its masks, depth, keypoints, and its cached features",
+        "its masks, depth, keypoints, and its cached features; `auto`: the library as a memory (each part "
+        "from its --top-k best-retrieved supports, their scores fused; docs/memory.md)",
     )
+    add_memory_args(t)
     add_library_arg(t)
     t.add_argument(
         "--target-mask",
@@ -118,6 +122,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_transfer(args: argparse.Namespace) -> int:
+    if args.support_name == AUTO:
+        return cmd_transfer_auto(args)
+    bare = [n for n, v in args.part or [] if v is None]
+    if bare:
+        raise InputError(
+            f"--part {bare[0]} names no mask",
+            f"give --part {bare[0]}=MASK.png, or --support auto to take the part from the library",
+        )
     targets = list(args.target)
     if args.support_name is not None and args.support is not None:  # --support NAME: every positional is a target
         targets.insert(0, args.support)
@@ -179,6 +191,78 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
     for n, f in result.foreground_fraction().items():
         print(f"  {n}: {100 * f:.1f}% of the target")
+    return 0
+
+
+def cmd_transfer_auto(args: argparse.Namespace) -> int:
+    """``affcorrs transfer --support auto TARGET_IMAGE``: the library as a memory (:mod:`affcorrs.memory`)."""
+    targets = [t for t in [args.support, *args.target] if t is not None]
+    if args.targets is not None:
+        targets += [str(p) for p in targets_in(args.targets)]
+    if len(targets) != 1:
+        raise InputError(
+            f"--support auto takes one TARGET_IMAGE, got {len(targets)}",
+            "run one target at a time (a shell loop), or name a support (--support NAME) for many targets",
+        )
+    clash = [f for f, v in (("--keypoint", args.keypoint), ("--support-depth", args.support_depth)) if v]
+    if clash:
+        raise InputError(
+            f"{', '.join(clash)} cannot be combined with --support auto",
+            "the library's supports bring their own keypoints and depth; drop " + ", ".join(clash),
+        )
+    given = [n for n, v in args.part or []]
+    if any(v is not None for _, v in args.part or []):
+        raise InputError(
+            "with --support auto, --part names a part to look for, not a mask",
+            "give --part NAME (e.g. --part grasp), or drop --support auto to use your own mask",
+        )
+    if args.top_k < 1:
+        raise InputError(f"--top-k must be at least 1, got {args.top_k}", "use e.g. --top-k 3")
+    target_path = targets[0]
+    lib = Library(args.library)
+    entries = lib.entries()
+    positives = sorted({p for e in entries if not is_negative(e) for p in e.parts})
+    if not positives:
+        raise LibraryError(
+            f"the library {lib.root} has no support with parts"
+            + (" (only negative entries)" if entries else " (it is empty)"),
+            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
+        )
+    parts = list(dict.fromkeys(given)) or positives
+    missing = [p for p in parts if p not in positives]
+    if missing:
+        raise LibraryError(
+            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(positives)})",
+            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
+        )
+    t0 = time.perf_counter()
+    model = AffCorrs.from_pretrained(
+        resolve_backbone(args.backbone, args.weights),
+        weights=args.weights,
+        config=config_from_args(args),
+        device=args.device,
+    )
+    t_model = time.perf_counter() - t0
+    memory = Memory(lib, model, views=VIEW_SETS[args.views])
+    target = load_image(target_path, name="target image", max_pixels=model.config.max_pixels)
+    mt = memory.prepare_target(target, target_mask=args.target_mask, depth=args.target_depth)
+    result = memory.transfer(mt, parts, top_k=args.top_k, fusion=args.fusion)
+    inputs = {
+        "support_image": "auto",
+        "target_image": str(target_path),
+        "parts": {n: "auto" for n in parts},
+        "target_mask": args.target_mask,
+        "target_depth": args.target_depth,
+    }
+    write_transfer(args.out, target, None, result, inputs, t_model + memory.seconds.get("describe_entries", 0.0))
+    print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
+    used = result.provenance["memory"]["parts"]
+    for n, f in result.foreground_fraction().items():
+        hits = ", ".join(
+            f"{h['support']}{'' if h['view'] == 'original' else ' (mirror)'} {h['score']:.3f}" for h in used[n]["hits"]
+        )
+        state = "" if result.present(n) else " (not found)"
+        print(f"  {n}: {100 * f:.1f}% of the target{state}; from {hits}")
     return 0
 
 

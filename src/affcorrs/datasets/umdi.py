@@ -34,6 +34,7 @@ from affcorrs.errors import DatasetError
 __all__ = [
     "AFFORDANCES",
     "ENV_VAR",
+    "MEMORY_SPLITS",
     "SPLITS",
     "Pair",
     "Sample",
@@ -41,6 +42,7 @@ __all__ = [
     "default_data_root",
     "enumerate_pairs",
     "load_dataset",
+    "memory_candidates",
 ]
 
 logger = logging.getLogger(__name__)
@@ -419,3 +421,30 @@ def enumerate_pairs(
                     pairs.append(Pair(support=sup, target=tgt, affordance=aff))
     logger.debug("enumerated %d %s-class pairs", len(pairs), split)
     return pairs
+
+
+#: The memory protocols (:mod:`affcorrs.eval.memory`): a target's memory is its inter- or
+#: intra-class supports.
+MEMORY_SPLITS: tuple[str, ...] = ("memory-inter", "memory-intra")
+
+
+def memory_candidates(
+    samples: Iterable[Sample],
+    split: str,
+    presence: Mapping[str, frozenset[str]] | None = None,
+) -> dict[tuple[str, str], list[str]]:
+    """The memory of each (target, affordance) of a memory protocol: the support names the
+    paper's protocol pairs with that target (``memory-inter``: the objects of other classes
+    having the affordance; ``memory-intra``: the other objects of its class having it), never
+    the target itself.
+
+    Returns:
+        ``(target name, affordance) -> sorted support names``, for every target and affordance
+        with at least one candidate.
+    """
+    if split not in MEMORY_SPLITS:
+        raise ValueError(f"unknown memory split {split!r}; expected one of {', '.join(MEMORY_SPLITS)}")
+    out: dict[tuple[str, str], list[str]] = {}
+    for p in enumerate_pairs(samples, split.removeprefix("memory-"), presence):
+        out.setdefault((p.target.name, p.affordance), []).append(p.support.name)
+    return {k: sorted(v) for k, v in out.items()}

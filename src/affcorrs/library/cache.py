@@ -33,6 +33,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "CACHE_VERSION",
     "cache_key",
+    "cached_features",
     "key_material",
     "load_features",
     "prepare_library_support",
@@ -153,16 +154,38 @@ def support_features(
     """
     image = entry.load_image()
     depth = entry.load_depth() if model.config.depth_weight > 0 else None
+    return cached_features(
+        Path(library.root) / "cache", model, image, depth, keypoints, f"support {entry.name!r}", use_cache
+    )
+
+
+def cached_features(
+    cache_dir: Path,
+    model: AffCorrs,
+    image: np.ndarray,
+    depth: np.ndarray | None,
+    keypoints: bool = False,
+    name: str = "image",
+    use_cache: bool = True,
+) -> ImageFeatures:
+    """``model.describe(image, depth=depth, keypoints=keypoints)``, read from / written to
+    ``cache_dir/<key>.safetensors`` (the one cached describe: library supports, their mirror
+    views in :mod:`affcorrs.memory`).
+
+    Args:
+        image: ``(H, W, 3)`` uint8.
+        depth: ``(H, W)`` float32 metres or None (read only when the depth cue is on).
+    """
     material = key_material(model, image, depth, keypoints) if use_cache else None
     path = None
     if material is not None:
-        path = Path(library.root) / "cache" / f"{cache_key(material)}.safetensors"
+        path = cache_dir / f"{cache_key(material)}.safetensors"
         if path.is_file():
             feats = load_features(path, material, image, model)
             if feats is not None:
-                log.info("feature cache hit for support %r (%s)", entry.name, path.name)
+                log.info("feature cache hit for %s (%s)", name, path.name)
                 return feats
-    feats = model.describe(image, keypoints=keypoints, name=f"support {entry.name!r}", depth=depth)
+    feats = model.describe(image, keypoints=keypoints, name=name, depth=depth)
     if path is not None:
         try:
             save_features(path, feats, material)

@@ -59,6 +59,7 @@ from ..foreground import fit_plane_inverse_depth
 from ..inputs import DepthSource, ImageSource
 from ..pipeline import AffCorrs
 from ..records import Support
+from ..scoring import part_match
 from .camera import Camera
 from .points import SkillConfig
 from .registry import bind, run_skill
@@ -479,23 +480,6 @@ def find_instances(
 
 
 # --------------------------------------------------------------------------- transfer and decision
-
-
-def part_match(best_score: float, background_energy: float, mask_pixels: int) -> tuple[bool, str | None]:
-    """The likely-match rule: the method's own pixel decision, lifted to an object.
-
-    The CRF's unary (and the no-CRF threshold) gives a pixel to the part exactly when its
-    cluster's score S exceeds the background energy.  An object whose clusters all score
-    below it has no pixel the method would call the part, i.e. no likely match; the
-    requirement of a non-empty final mask covers the CRF smoothing such a cluster away.
-    """
-    if not best_score > background_energy:
-        return False, (
-            f"no cluster scores above the background energy (best S = {best_score:.4f} <= {background_energy:.4f})"
-        )
-    if mask_pixels == 0:
-        return False, "the CRF gives no pixel to the part"
-    return True, None
 
 
 def elongation(rows: np.ndarray, cols: np.ndarray) -> float | None:

@@ -1,0 +1,327 @@
+"""The memory protocol on UMD_i (``affcorrs eval umdi --split memory-inter | memory-intra``).
+
+For each target image and each affordance it has, the memory is every other UMD_i object with
+that affordance: of other classes (``memory-inter``) or other objects of the same class
+(``memory-intra``), i.e. exactly the supports the paper's protocol pairs with that target
+(:func:`affcorrs.datasets.umdi.memory_candidates`).  Each candidate is kept as its views
+(:data:`affcorrs.memory.VIEWS`).  One pass per target computes, side by side:
+
+- ``paper``: the paper's protocol, every candidate (original view) as the one support: the
+  mean over pairs (equal to ``--split inter|intra``'s numbers for the same settings);
+- ``oracle``: the best single support for that target, chosen with its ground truth (the
+  ceiling of choosing one support; never a result);
+- ``top1`` and ``fused``: retrieval (:func:`affcorrs.memory.rank` of the global descriptors)
+  and the fusion of the top-K views' score maps (:func:`affcorrs.memory.fuse_scores`), for
+  every ``(K, rule, views)`` of the grid;
+- ``whole``: the whole-object floor (the target's foreground as the part).
+
+The constants of retrieval and fusion (K, rule, views) are chosen held out: for each target
+class, the setting with the best mean IoU on the targets of the other classes
+(leave-one-class-out over target classes) is the one applied to that class's targets; the
+headline is that held-out figure.  The in-sample best setting is reported beside it, labelled.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets import umdi
+from ..descriptors import patch_to_pixels
+from ..library.cache import cached_features
+from ..memory import (
+    FUSION_RULES,
+    VIEW_SETS,
+    VIEWS,
+    fuse_scores,
+    fusion_weights,
+    mirror,
+    rank,
+    support_descriptor,
+    target_descriptor,
+)
+from ..outputs import save_json
+from ..pipeline import AffCorrs
+from ..records import Support
+from ..scoring import mask_from_scores, match_target, part_presence, score_part
+from . import metrics
+from .runner import ground_truths
+
+log = logging.getLogger(__name__)
+
+__all__ = ["DEFAULT_KS", "held_out_choice", "run_memory", "summarise"]
+
+#: Fusion sizes of the grid (K = 1 is retrieval's top-1).
+DEFAULT_KS: tuple[int, ...] = (1, 2, 3, 5)
+
+
+def _setting(k: int, rule: str, views: str) -> str:
+    return f"k={k},rule={rule},views={views}"
+
+
+def run_memory(
+    model: AffCorrs,
+    split: str,
+    root: Path | str | None,
+    out_dir: Path | str,
+    target_mask: str = "saliency",
+    ks: Sequence[int] = DEFAULT_KS,
+    rules: Sequence[str] = FUSION_RULES,
+    view_sets: Sequence[str] = tuple(VIEW_SETS),
+    limit: int | None = None,
+    progress: Callable[[str], None] | None = None,
+    cache_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
+
+    Args:
+        model: the AffCorrs model.
+        split: ``memory-inter`` or ``memory-intra``.
+        root: the UMD_i folder (None: ``$AFFCORRS_UMDI`` / the default).
+        target_mask: ``saliency`` (the model's own foreground) or ``object`` (dataset masks).
+        ks, rules, view_sets: the grid of retrieval/fusion settings.
+        limit: only the first ``limit`` targets (a smoke run; the summary says so).
+        cache_dir: the feature cache folder (:func:`affcorrs.library.cache.cached_features`;
+            None: no cache).
+
+    Returns:
+        The summary (also written).
+    """
+    if split not in umdi.MEMORY_SPLITS:
+        raise ValueError(f"split must be one of {umdi.MEMORY_SPLITS}, not {split!r}")
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    samples = umdi.load_dataset(root)
+    by_name = {s.name: s for s in samples}
+    presence = umdi.affordance_presence(samples)
+    cands = umdi.memory_candidates(samples, split, presence)
+    targets = sorted({t for t, _ in cands})
+    if limit is not None:
+        targets = targets[:limit]
+    needed = sorted({c for (t, _), cs in cands.items() if t in targets for c in cs} | set(targets))
+    say = progress or (lambda m: log.info("%s", m))
+    cfg = model.config
+    bg = cfg.resolved_background_energy
+    crf = cfg.crf_params()
+    use_depth = target_mask == "saliency"
+
+    # every needed object as a support (each view) and its global descriptors
+    supports: dict[tuple[str, str], Support] = {}
+    descs: dict[tuple[str, str], np.ndarray] = {}
+    feats0: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    for i, name in enumerate(needed):
+        s = by_name[name]
+        img, dep = s.load_rgb(), s.load_depth()
+        masks = ground_truths(s, s.load_labels())
+        obj = s.load_object_mask() if target_mask == "object" else None
+        for view in VIEWS:
+            im, dp, ms, ob = img, dep, masks, obj
+            if view == "mirror":
+                im, dp = mirror(img), mirror(dep)
+                ms = {k: mirror(m) for k, m in masks.items()}
+                ob = None if obj is None else mirror(obj)
+            f = cached_features(
+                cache_dir,
+                model,
+                im,
+                dp if cfg.depth_weight > 0 else None,
+                False,
+                f"{name} ({view})",
+                cache_dir is not None,
+            )
+            if view == "original":
+                feats0[name] = f
+            sup = model.prepare_support(f, parts=ms, object_mask=ob, depth=dp if use_depth else None)
+            supports[name, view] = sup
+            descs[name, view] = support_descriptor(model, f, ms, dp if use_depth else None)
+        if (i + 1) % 10 == 0 or i + 1 == len(needed):
+            say(f"supports: {i + 1}/{len(needed)} described ({time.perf_counter() - t0:.0f} s)")
+    t_supports = time.perf_counter() - t0
+
+    settings = [(k, r, v) for v in view_sets for r in rules for k in ks if not (k == 1 and r != rules[0])]
+    rows_path = out / "rows.jsonl"
+    n_rows = 0
+    t1 = time.perf_counter()
+    with rows_path.open("w", encoding="utf-8") as fh:
+        for ti, tname in enumerate(targets):
+            s = by_name[tname]
+            gts = ground_truths(s, s.load_labels())
+            obj = s.load_object_mask() if target_mask == "object" else None
+            feats = feats0[tname]
+            tgt = model.prepare_target(feats, target_mask=obj, depth=s.load_depth() if use_depth else None)
+            tdesc = target_descriptor(feats, tgt)
+            H, W = tgt.image.shape[:2]
+            fg_px = patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
+            matched: dict[tuple[str, str], Any] = {}
+            for aff in umdi.AFFORDANCES:
+                cs = cands.get((tname, aff))
+                if not cs:
+                    continue
+                gt = gts[aff]
+                smaps: dict[tuple[str, str], np.ndarray] = {}
+                clus: dict[tuple[str, str], np.ndarray] = {}
+                for c in cs:
+                    for view in VIEWS:
+                        sup = supports[c, view]
+                        key = (c, view)
+                        if key not in matched:
+                            matched[key] = match_target(sup, tgt)
+                        ps = score_part(sup, aff, tgt, matched[key])
+                        smaps[key], clus[key] = ps.scores, ps.clusters.numpy()
+                masks_cache: dict[tuple[str, str], np.ndarray] = {}
+                mask_of = _MaskMemo(smaps, masks_cache, bg, crf, tgt.image)
+                pair_iou = {c: metrics.iou(mask_of((c, "original")), gt) for c in cs}
+                best = max(cs, key=lambda c: (pair_iou[c], c))
+                row: dict[str, Any] = {
+                    "target": tname,
+                    "class": s.cls,
+                    "affordance": aff,
+                    "candidates": len(cs),
+                    "paper_sum": float(sum(pair_iou.values())),
+                    "paper_mean": float(np.mean(list(pair_iou.values()))),
+                    "oracle": pair_iou[best],
+                    "oracle_support": best,
+                    "whole": metrics.iou(fg_px, gt),
+                    "fused": {},
+                    "present": {},
+                    "retrieved": {},
+                }
+                for vs in view_sets:
+                    keys = [(c, v) for c in cs for v in VIEW_SETS[vs]]
+                    mat = np.stack([descs[k] for k in keys])
+                    kmax = min(max(ks), len(keys))
+                    idx, sims = rank(tdesc, mat, kmax)
+                    row["retrieved"][vs] = [[keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx, sims)]
+                    for k, rule, v in settings:
+                        if v != vs:
+                            continue
+                        kk = min(k, len(keys))
+                        top = [keys[i] for i in idx[:kk]]
+                        w = fusion_weights(sims[:kk], rule)
+                        if kk == 1:
+                            mask = mask_of(top[0])
+                            cl = clus[top[0]]
+                        else:
+                            fused = fuse_scores([smaps[t] for t in top], w, rule)
+                            mask = mask_from_scores(fused, bg, crf, tgt.image)
+                            cl = fuse_scores([clus[t].reshape(1, -1) for t in top], w, rule).reshape(-1)
+                        name = _setting(k, rule, vs)
+                        row["fused"][name] = metrics.iou(mask, gt)
+                        pr = part_presence(cl, bg, mask)
+                        row["present"][name] = pr["present"]
+                fh.write(json.dumps(row) + "\n")
+                n_rows += 1
+            if (ti + 1) % 5 == 0 or ti + 1 == len(targets):
+                say(f"targets: {ti + 1}/{len(targets)} ({time.perf_counter() - t1:.0f} s)")
+    rows = [json.loads(line) for line in rows_path.read_text(encoding="utf-8").splitlines()]
+    summary = summarise(rows, [_setting(*x) for x in settings])
+    summary.update(
+        split=split,
+        method="affcorrs-memory",
+        backbone=model.backbone_name,
+        **{k: v for k, v in model.provenance().items() if k in ("weights", "weights_description", "versions")},
+        config=cfg.to_dict(),
+        target_mask=target_mask,
+        crf_applied=crf is not None,
+        limit=limit,
+        complete=limit is None,
+        n_targets=len(targets),
+        n_rows=n_rows,
+        seconds=round(time.perf_counter() - t_start, 1),
+        stage_seconds={"supports": round(t_supports, 1), "targets": round(time.perf_counter() - t1, 1)},
+        grid={"ks": list(ks), "rules": list(rules), "view_sets": list(view_sets)},
+        held_out_how=(
+            "leave-one-class-out over target classes: each class's targets use the setting (K, rule, views) "
+            "with the best mean IoU on the other classes' targets"
+        ),
+    )
+    save_json(out / "summary.json", summary)
+    return summary
+
+
+class _MaskMemo:
+    """The CRF mask of each candidate view's score map, computed once."""
+
+    def __init__(self, smaps: Mapping[Any, np.ndarray], memo: dict, bg: float, crf: Any, image: np.ndarray) -> None:
+        self.smaps, self.memo, self.bg, self.crf, self.image = smaps, memo, bg, crf, image
+
+    def __call__(self, key: tuple[str, str]) -> np.ndarray:
+        if key not in self.memo:
+            self.memo[key] = mask_from_scores(self.smaps[key], self.bg, self.crf, self.image)
+        return self.memo[key]
+
+
+def _per_affordance(rows: Iterable[Mapping[str, Any]], value: Callable[[Mapping[str, Any]], float]) -> dict[str, float]:
+    acc: dict[str, list[float]] = defaultdict(list)
+    for r in rows:
+        acc[r["affordance"]].append(value(r))
+    return {a: float(np.mean(acc[a])) for a in umdi.AFFORDANCES if a in acc}
+
+
+def _mean(per: Mapping[str, float]) -> float:
+    return float(np.mean(list(per.values()))) if per else float("nan")
+
+
+def held_out_choice(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, str]:
+    """Target class -> the setting with the best mean IoU (mean over affordances) on the rows of
+    the other classes' targets."""
+    classes = sorted({r["class"] for r in rows})
+    out = {}
+    for c in classes:
+        rest = [r for r in rows if r["class"] != c]
+        if not rest:  # a single class: nothing to choose on; the first setting
+            out[c] = settings[0]
+            continue
+        out[c] = max(settings, key=lambda st: (_mean(_per_affordance(rest, lambda r: r["fused"][st])), st))
+    return out
+
+
+def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, Any]:
+    """Per affordance and mean: paper protocol, top-1 and fusion held out, oracle, floor."""
+    if not rows:
+        return {"per_affordance": {}, "mean": {}, "n_pairs": 0}
+    # the paper's protocol averages over pairs: weight each row by its candidates
+    acc: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for r in rows:
+        acc[r["affordance"]][0] += r["paper_sum"]
+        acc[r["affordance"]][1] += r["candidates"]
+    paper = {a: acc[a][0] / acc[a][1] for a in umdi.AFFORDANCES if a in acc}
+    choice = held_out_choice(rows, settings)
+    top1_settings = [s for s in settings if s.startswith("k=1,")]
+    choice_top1 = held_out_choice(rows, top1_settings) if top1_settings else {}
+    cols = {
+        "paper": paper,
+        "top1_held_out": _per_affordance(rows, lambda r: r["fused"][choice_top1[r["class"]]]),
+        "fused_held_out": _per_affordance(rows, lambda r: r["fused"][choice[r["class"]]]),
+        "oracle": _per_affordance(rows, lambda r: r["oracle"]),
+        "whole_object": _per_affordance(rows, lambda r: r["whole"]),
+    }
+    in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in settings}
+    best_in = max(settings, key=lambda st: (in_sample[st], st))
+    cols["fused_best_in_sample"] = _per_affordance(rows, lambda r: r["fused"][best_in])
+    absent = {
+        "fused_held_out": float(np.mean([not r["present"][choice[r["class"]]] for r in rows])),
+    }
+    emptied = _per_affordance(
+        rows, lambda r: r["fused"][choice[r["class"]]] if r["present"][choice[r["class"]]] else 0.0
+    )
+    return {
+        "per_affordance": cols,
+        "mean": {k: _mean(v) for k, v in cols.items()},
+        "n_pairs": int(sum(r["candidates"] for r in rows)),
+        "n_target_affordances": len(rows),
+        "held_out_choice": choice,
+        "held_out_choice_top1": choice_top1,
+        "in_sample": {"best": best_in, "means": {k: round(v, 6) for k, v in in_sample.items()}},
+        "absent_fraction": absent,
+        "fused_held_out_absent_emptied": {"per_affordance": emptied, "mean": _mean(emptied)},
+    }

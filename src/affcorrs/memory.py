@@ -1,0 +1,552 @@
+"""The affordance memory: choose the supports of a target from the library, fuse their scores,
+and say whether a part is there at all.
+
+The library's entries are the memory.  Each entry is kept under one or more *views*
+(:data:`VIEWS`: the image as annotated and its mirror image, so that a handle drawn on the
+left can answer for a handle on the right); each view has a global descriptor
+(:func:`pooled_descriptor`: the mean of the backbone's patch descriptors over the object,
+L2-normalised), computed once from the cached features and kept beside them in the
+library's feature cache under the same key plus :data:`MEMORY_VERSION` and the view.
+
+>>> memory = Memory(Library(), model)                 # descriptors of every entry's views (cached)
+>>> target = memory.prepare_target(image, depth=depth) # one backbone pass; Target + descriptor
+>>> memory.retrieve(target, part="grasp", k=3)        # Ranking: entries with "grasp", best first
+>>> result = memory.transfer(target, parts=["grasp"], top_k=3)
+
+:meth:`Memory.transfer` transfers every part from the top-K views of the entries that have it
+and fuses their score maps into one per part (:func:`fuse_scores`, rule ``fusion``), with one
+CRF on the fused map; the result's provenance lists the supports that took part, their
+retrieval scores and weights.  Negative entries (objects with none of the library's parts,
+``affcorrs library add NAME IMAGE --negative``) are never transferred from; they take part
+in :meth:`Memory.vote` (the k-NN rule of the scene step).
+
+Retrieval is brute force (one ``(M, D) @ (D,)`` product): ``bench/bench_memory.py`` times it
+to 100k views.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .descriptors import patch_to_pixels, pixel_to_patch_mask
+from .errors import InputError, LibraryError
+from .features import ImageFeatures
+from .inputs import DepthSource, ImageSource, load_depth, load_image
+from .library.cache import cache_key, cached_features, key_material
+from .library.store import Library, SupportEntry
+from .pipeline import AffCorrs, MaskLike
+from .provenance import json_sha256
+from .records import Support, Target, TransferResult, load_tensors, save_tensors
+from .scoring import check_pair, mask_from_scores, match_target, part_presence, score_part
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "AUTO",
+    "FUSION_RULES",
+    "MEMORY_DEFAULTS",
+    "MEMORY_VERSION",
+    "VIEWS",
+    "VIEW_SETS",
+    "Memory",
+    "MemoryTarget",
+    "Ranking",
+    "Retrieved",
+    "fuse_scores",
+    "fusion_weights",
+    "is_negative",
+    "mirror",
+    "pooled_descriptor",
+    "rank",
+    "retrieve",
+    "support_descriptor",
+    "target_descriptor",
+]
+
+#: Bumped when the global descriptor changes (old cache files are then recomputed).
+MEMORY_VERSION = 1
+#: The views of an entry: as annotated, and mirrored left-right.
+VIEWS: tuple[str, ...] = ("original", "mirror")
+#: Score-map fusion rules of :func:`fuse_scores`.
+FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max")
+#: The support name that asks for the memory (``--support auto``, ``"support": "auto"``).
+AUTO = "auto"
+#: The candidate view sets a user chooses among (``--views``).
+VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
+#: Defaults of ``--support auto`` (chosen on UMD_i's memory protocols, held out: docs/memory.md).
+MEMORY_DEFAULTS: dict[str, object] = {"top_k": 3, "fusion": "weighted", "views": "original"}
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def pooled_descriptor(desc: torch.Tensor, patches: torch.Tensor) -> np.ndarray:
+    """The global descriptor of an object: the mean of its patches' descriptors, unit length.
+
+    Args:
+        desc: ``(N, D)`` float patch descriptors.
+        patches: ``(N,)`` bool, the object's patches (at least one).
+
+    Returns:
+        ``(D,)`` float32 with L2 norm 1.
+    """
+    if desc.ndim != 2 or patches.shape != (desc.shape[0],):
+        raise ValueError(f"desc must be (N, D) and patches (N,), got {tuple(desc.shape)} and {tuple(patches.shape)}")
+    if not bool(patches.any()):
+        raise InputError("the object covers no patch, so it has no global descriptor", "give a larger object mask")
+    g = desc[patches].double().mean(0)
+    n = float(g.norm())
+    if not np.isfinite(n) or n == 0.0:
+        raise InputError("the object's descriptors pool to zero", "check the image: it may be blank")
+    return (g / n).float().numpy()
+
+
+def rank(query: np.ndarray, matrix: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` rows of ``matrix`` most similar to ``query`` (cosine; rows and query unit length).
+
+    Brute force: one matrix-vector product, then a partial sort of ``k``.
+
+    Args:
+        query: ``(D,)`` float32.
+        matrix: ``(M, D)`` float32.
+        k: ``1 <= k <= M``.
+
+    Returns:
+        ``(idx (k,) int64, scores (k,) float32)``, best first (ties by row order).
+    """
+    m = matrix.shape[0]
+    if query.ndim != 1 or matrix.ndim != 2 or matrix.shape[1] != query.shape[0]:
+        raise ValueError(f"query (D,) and matrix (M, D) expected, got {query.shape} and {matrix.shape}")
+    if not 1 <= k <= m:
+        raise ValueError(f"k must be in 1..{m}, got {k}")
+    sims = matrix @ query
+    top = np.argpartition(-sims, k - 1)[:k] if k < m else np.arange(m)
+    order = top[np.lexsort((top, -sims[top]))]
+    return order.astype(np.int64), sims[order].astype(np.float32)
+
+
+def fusion_weights(scores: Sequence[float], rule: str) -> np.ndarray:
+    """Weights of the fused views: ``weighted`` = their retrieval scores (cosine, floored at 0;
+    equal when all are 0), ``mean`` and ``max`` = equal.  Sums to 1."""
+    if rule not in FUSION_RULES:
+        raise InputError(f"unknown fusion rule {rule!r}", f"choose one of {list(FUSION_RULES)}")
+    s = np.asarray(scores, np.float64)
+    if s.ndim != 1 or s.size == 0:
+        raise ValueError("at least one score is needed")
+    w = np.clip(s, 0.0, None) if rule == "weighted" else np.ones_like(s)
+    if w.sum() <= 0:
+        w = np.ones_like(s)
+    return w / w.sum()
+
+
+def fuse_scores(maps: Sequence[np.ndarray], weights: Sequence[float], rule: str) -> np.ndarray:
+    """One score map from K: the weighted mean (``weighted``, ``mean``) or the pixel-wise
+    maximum (``max``) of the supports' maps S.  K identical maps fuse to that map.
+
+    Args:
+        maps: K ``(H, W)`` float32 score maps of one part on one target.
+        weights: K weights (:func:`fusion_weights`), used by the mean rules.
+
+    Returns:
+        ``(H, W)`` float32.
+    """
+    if not maps:
+        raise ValueError("nothing to fuse")
+    shape = maps[0].shape
+    if any(m.shape != shape for m in maps):
+        raise ValueError(f"score maps of different shapes: {[m.shape for m in maps]}")
+    if len(weights) != len(maps):
+        raise ValueError(f"{len(maps)} maps but {len(weights)} weights")
+    if rule == "max":
+        return np.maximum.reduce([np.asarray(m, np.float32) for m in maps])
+    if rule not in FUSION_RULES:
+        raise InputError(f"unknown fusion rule {rule!r}", f"choose one of {list(FUSION_RULES)}")
+    if len(maps) == 1:
+        return np.asarray(maps[0], np.float32)
+    out = np.zeros(shape, np.float64)
+    for m, w in zip(maps, weights):
+        out += float(w) * m
+    return out.astype(np.float32)
+
+
+def support_descriptor(
+    model: AffCorrs, feats: ImageFeatures, masks: Mapping[str, np.ndarray], depth: np.ndarray | None = None
+) -> np.ndarray:
+    """A support's global descriptor: :func:`pooled_descriptor` over its object, i.e. the
+    foreground a target of this image would get (:meth:`AffCorrs.foreground`) joined with the
+    part masks.
+
+    Args:
+        feats: the support's ImageFeatures.
+        masks: part -> ``(H, W)`` bool.
+        depth: ``(H, W)`` float32 metres, or None.
+    """
+    obj, _ = model.foreground(feats, None, depth)
+    for m in masks.values():
+        obj = obj | pixel_to_patch_mask(torch.from_numpy(np.asarray(m, bool)), feats.grid)
+    return pooled_descriptor(feats.desc, obj)
+
+
+def target_descriptor(feats: ImageFeatures, target: Target) -> np.ndarray:
+    """A target's global descriptor: :func:`pooled_descriptor` over its foreground patches."""
+    return pooled_descriptor(feats.desc, target.foreground)
+
+
+def mirror(a: np.ndarray) -> np.ndarray:
+    """``a`` mirrored left-right (axis 1), contiguous: images ``(H, W, 3)``, masks and depth ``(H, W)``."""
+    return np.ascontiguousarray(a[:, ::-1])
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class Retrieved:
+    """One retrieved view: ``entry`` (library name), ``view`` (:data:`VIEWS`), cosine ``score``."""
+
+    entry: str
+    view: str
+    score: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"support": self.entry, "view": self.view, "score": round(float(self.score), 6)}
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """What :meth:`Memory.retrieve` returns: the best ``k`` views having ``part``, best first,
+    out of ``candidates`` views."""
+
+    part: str
+    hits: tuple[Retrieved, ...]
+    candidates: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"part": self.part, "candidates": self.candidates, "hits": [h.to_dict() for h in self.hits]}
+
+
+@dataclass
+class MemoryTarget:
+    """A prepared target with its global descriptor (:meth:`Memory.prepare_target`).
+
+    Attributes:
+        target: the pipeline's Target.
+        descriptor: ``(D,)`` float32 unit global descriptor of its foreground.
+    """
+
+    target: Target
+    descriptor: np.ndarray
+
+
+@dataclass
+class _View:
+    entry: str
+    view: str
+    parts: tuple[str, ...]
+    negative: bool
+    descriptor: np.ndarray
+
+
+# --------------------------------------------------------------------------- the memory
+
+
+@dataclass
+class Memory:
+    """The library as a memory for one model (descriptors of every entry's views).
+
+    Args:
+        library: the :class:`~affcorrs.library.Library`.
+        model: the :class:`~affcorrs.AffCorrs` whose descriptors are compared; entries are
+            described with it (features and descriptors are cached per backbone, weights and
+            config, so entries described with another backbone are re-described, never mixed).
+        views: which views of each entry are candidates (:data:`VIEWS`).
+        use_cache: read and write the library's feature cache.
+        max_supports: prepared supports kept in memory (an LRU).
+    """
+
+    library: Library
+    model: AffCorrs
+    views: tuple[str, ...] = VIEWS
+    use_cache: bool = True
+    max_supports: int = 8
+    _views: list[_View] = field(default_factory=list, init=False, repr=False)
+    _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
+    _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
+    seconds: dict[str, float] = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        bad = [v for v in self.views if v not in VIEWS]
+        if bad or not self.views:
+            raise InputError(f"unknown memory views {bad or list(self.views)}", f"choose among {list(VIEWS)}")
+        t0 = time.perf_counter()
+        for entry in self.library.entries():
+            for view in self.views:
+                self._views.append(
+                    _View(entry.name, view, tuple(entry.parts), is_negative(entry), self._descriptor(entry, view))
+                )
+        d = self._views[0].descriptor.shape[0] if self._views else 0
+        self._matrix = np.stack([v.descriptor for v in self._views]) if self._views else np.zeros((0, d), np.float32)
+        self.seconds["describe_entries"] = time.perf_counter() - t0
+
+    # ------------------------------------------------------------------ contents
+    def __len__(self) -> int:
+        return len(self._views)
+
+    def parts(self) -> set[str]:
+        """Every part some (positive) entry has."""
+        return {p for v in self._views if not v.negative for p in v.parts}
+
+    def _candidates(self, part: str) -> np.ndarray:
+        return np.array([i for i, v in enumerate(self._views) if not v.negative and part in v.parts], np.int64)
+
+    # ------------------------------------------------------------------ entries' views
+    def _view_inputs(
+        self, entry: SupportEntry, view: str
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+        image = entry.load_image()
+        masks = entry.load_masks()
+        depth = entry.load_depth()
+        if view == "mirror":
+            image, depth = mirror(image), None if depth is None else mirror(depth)
+            masks = {k: mirror(m) for k, m in masks.items()}
+        return image, masks, depth
+
+    def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
+        image, masks, depth = self._view_inputs(entry, view)
+        feats = cached_features(
+            Path(self.library.root) / "cache",
+            self.model,
+            image,
+            depth if self.model.config.depth_weight > 0 else None,
+            False,
+            f"support {entry.name!r} ({view})",
+            self.use_cache,
+        )
+        return feats, masks, depth
+
+    def _descriptor(self, entry: SupportEntry, view: str) -> np.ndarray:
+        """The view's global descriptor: from the cache, else described and pooled (and cached)."""
+        image, masks, depth = self._view_inputs(entry, view)
+        material = key_material(self.model, image, depth, False) if self.use_cache else None
+        path = None
+        if material is not None:
+            material = {
+                **material,
+                "memory": MEMORY_VERSION,
+                "view": view,
+                "parts_sha256": json_sha256({p: v.get("sha256") for p, v in sorted(entry.parts.items())}),
+                "foreground": [self.model.config.foreground, self.model.config.saliency_threshold],
+            }
+            path = Path(self.library.root) / "cache" / f"{cache_key(material)}.memory.safetensors"
+            if path.is_file():
+                try:
+                    t, meta = load_tensors(path)
+                    g = t["descriptor"].numpy()
+                    if meta.get("key") == json_sha256(material) and g.ndim == 1 and np.isfinite(g).all():
+                        return g.astype(np.float32)
+                except Exception as exc:  # noqa: BLE001 - an unreadable cache file is a miss
+                    log.warning("memory cache %s is unreadable (%s); recomputing", path.name, exc)
+        feats, masks, depth = self._features(entry, view)
+        g = support_descriptor(self.model, feats, masks, depth)
+        if path is not None and material is not None:
+            try:
+                save_tensors(path, {"descriptor": torch.from_numpy(g)}, {"key": json_sha256(material)})
+            except OSError as exc:
+                log.warning("cannot write the memory cache %s (%s)", path, exc)
+        return g
+
+    def support(self, entry: str, view: str = "original") -> Support:
+        """The prepared Support of one entry's view (LRU-cached)."""
+        key = (entry, view)
+        sup = self._supports.get(key)
+        if sup is not None:
+            self._supports.move_to_end(key)
+            return sup
+        e = self.library.get(entry)
+        if is_negative(e):
+            raise LibraryError(
+                f"{entry!r} is a negative entry (an object without parts): it cannot be a support",
+                "choose a support with parts (affcorrs library list), or --support auto",
+            )
+        feats, masks, depth = self._features(e, view)
+        sup = self.model.prepare_support(feats, parts=masks, depth=depth)
+        self._supports[key] = sup
+        while len(self._supports) > self.max_supports:
+            self._supports.popitem(last=False)
+        return sup
+
+    # ------------------------------------------------------------------ targets
+    def prepare_target(
+        self, image: ImageSource | ImageFeatures, target_mask: MaskLike | None = None, depth: DepthSource | None = None
+    ) -> MemoryTarget:
+        """Describe and prepare a target (as :meth:`AffCorrs.prepare_target`) and pool its
+        global descriptor over its foreground."""
+        if isinstance(image, ImageFeatures):
+            feats = image
+        else:
+            img = load_image(image, name="target image", max_pixels=self.model.config.max_pixels)
+            dep = None if depth is None else load_depth(depth, img.shape[:2], name="target depth")
+            feats = self.model.describe(img, name="target image", depth=dep)
+            depth = dep
+        tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=depth)
+        return MemoryTarget(tgt, target_descriptor(feats, tgt))
+
+    # ------------------------------------------------------------------ retrieval
+    def retrieve(self, target: MemoryTarget, part: str, k: int = 3) -> Ranking:
+        """The ``k`` views most similar to ``target`` among the positive entries having ``part``.
+
+        Raises:
+            InputError: ``k < 1``; LibraryError: no entry has ``part`` (the message names it and
+            how to add one).  ``k`` above the number of candidates is clamped (a warning).
+        """
+        if k < 1:
+            raise InputError(f"top-k must be at least 1, got {k}", "use e.g. --top-k 3")
+        cand = self._candidates(part)
+        if cand.size == 0:
+            have = sorted(self.parts())
+            raise LibraryError(
+                f"no support in the library {self.library.root} has the part {part!r}"
+                + (f" (its parts: {', '.join(have)})" if have else " (the library has no supports)"),
+                f"add one: affcorrs library add NAME IMAGE --part {part}=MASK.png",
+            )
+        if k > cand.size:
+            log.warning("top-k %d is more than the %d views having %r: using %d", k, cand.size, part, cand.size)
+            k = int(cand.size)
+        if self._matrix.shape[1] != target.descriptor.shape[0]:
+            raise InputError(
+                f"the target's descriptor has {target.descriptor.shape[0]} dimensions, the memory's "
+                f"{self._matrix.shape[1]}",
+                "prepare the target with this memory's model (Memory.prepare_target)",
+            )
+        idx, sims = rank(target.descriptor, self._matrix[cand], k)
+        hits = tuple(
+            Retrieved(self._views[cand[i]].entry, self._views[cand[i]].view, float(s)) for i, s in zip(idx, sims)
+        )
+        return Ranking(part, hits, int(cand.size))
+
+    def vote(self, target: MemoryTarget, part: str, k: int = 5) -> dict[str, Any]:
+        """The k-NN vote of the memory on ``target`` for ``part``: among the ``k`` views nearest
+        to it (positives of any part and negatives), the share of views of entries having
+        ``part``, with the neighbours."""
+        n = len(self._views)
+        if n == 0:
+            raise LibraryError("the memory is empty", "add supports: affcorrs library add NAME IMAGE --part P=MASK.png")
+        k = max(1, min(int(k), n))
+        idx, sims = rank(target.descriptor, self._matrix, k)
+        nb = [self._views[i] for i in idx]
+        share = sum(1 for v in nb if not v.negative and part in v.parts) / k
+        return {
+            "part": part,
+            "k": k,
+            "share": share,
+            "neighbours": [
+                {"support": v.entry, "view": v.view, "negative": v.negative, "score": round(float(s), 6)}
+                for v, s in zip(nb, sims)
+            ],
+        }
+
+    # ------------------------------------------------------------------ transfer
+    def transfer(
+        self,
+        target: MemoryTarget,
+        parts: Sequence[str],
+        top_k: int = 3,
+        fusion: str = "weighted",
+    ) -> TransferResult:
+        """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
+
+        Returns:
+            TransferResult as :meth:`AffCorrs.transfer` (its ``presence`` judged on the fused
+            scores); ``provenance["memory"]`` holds, per part, the ranking and each view's weight.
+        """
+        if fusion not in FUSION_RULES:
+            raise InputError(f"unknown fusion rule {fusion!r}", f"choose one of {list(FUSION_RULES)}")
+        if not parts:
+            raise InputError("no parts asked for", "name at least one part, e.g. --part grasp")
+        cfg = self.model.config
+        tgt = target.target
+        t_all = time.perf_counter()
+        bg = cfg.resolved_background_energy
+        crf = cfg.crf_params()
+        masks, scores, cscores, used = {}, {}, {}, {}
+        secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
+        for part in parts:
+            ranking = self.retrieve(target, part, top_k)
+            maps, clusters = [], []
+            t0 = time.perf_counter()
+            for h in ranking.hits:
+                sup = self.support(h.entry, h.view)
+                check_pair(sup, tgt)
+                ps = score_part(sup, part, tgt, match_target(sup, tgt))
+                maps.append(ps.scores)
+                clusters.append(ps.clusters.numpy())
+            w = fusion_weights([h.score for h in ranking.hits], fusion)
+            fused = fuse_scores(maps, w, fusion)
+            t1 = time.perf_counter()
+            masks[part] = mask_from_scores(fused, bg, crf, tgt.image)
+            secs["matching"] += t1 - t0
+            secs["crf"] += time.perf_counter() - t1
+            scores[part] = fused
+            cscores[part] = fuse_scores([c.reshape(1, -1) for c in clusters], w, fusion).reshape(-1)
+            used[part] = {
+                **ranking.to_dict(),
+                "fusion": fusion,
+                "weights": [round(float(x), 6) for x in w],
+            }
+        fg = _pixels(tgt)
+        secs["transfer_total"] = time.perf_counter() - t_all
+        prov = {
+            **self.model.provenance(),
+            "target_foreground": tgt.foreground_source,
+            "memory": {"library": str(self.library.root), "views": list(self.views), "top_k": top_k, "parts": used},
+        }
+        presence = {p: part_presence(cscores[p], bg, masks[p]) for p in parts}
+        return TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence)
+
+
+def is_negative(entry: SupportEntry) -> bool:
+    """Whether a library entry is a negative (an object without any of the library's parts)."""
+    return bool(entry.meta.get("negative")) or not entry.parts
+
+
+def _pixels(tgt: Target) -> np.ndarray:
+    H, W = tgt.image.shape[:2]
+    return patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
+
+
+def retrieve(
+    library: Library | Memory,
+    model: AffCorrs,
+    target: ImageSource | MemoryTarget,
+    part: str,
+    k: int = 3,
+    depth: DepthSource | None = None,
+    target_mask: MaskLike | None = None,
+) -> Ranking:
+    """Rank the library's entries having ``part`` by the cosine similarity of their views'
+    global descriptors to the target's (:class:`Memory` does the work; pass a Memory to reuse
+    its descriptors across calls).
+
+    Args:
+        library: a :class:`~affcorrs.library.Library` or a :class:`Memory` of ``model``.
+        target: an image (path, PIL, ``(H, W, 3)`` uint8) or a :class:`MemoryTarget`.
+        part: the part the supports must have.
+        k: how many views to return (clamped to the candidates, with a warning).
+
+    Returns:
+        :class:`Ranking`, best first, with the scores.
+    """
+    mem = library if isinstance(library, Memory) else Memory(library, model)
+    if mem.model is not model:
+        raise InputError("the Memory was built for another model", "pass the library itself, or a Memory of this model")
+    tgt = target if isinstance(target, MemoryTarget) else mem.prepare_target(target, target_mask, depth)
+    return mem.retrieve(tgt, part, k)

@@ -1,0 +1,214 @@
+"""The affordance memory: retrieval, fusion, views, presence, and the CLI's --support auto."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from affcorrs import AffCorrs
+from affcorrs.cli.main import main
+from affcorrs.errors import InputError, LibraryError
+from affcorrs.library import Library
+from affcorrs.memory import (
+    Memory,
+    fuse_scores,
+    fusion_weights,
+    mirror,
+    pooled_descriptor,
+    rank,
+    retrieve,
+)
+from affcorrs.scoring import part_presence
+from helpers.library import TINY_CONFIG, write_pngs
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
+
+
+@pytest.fixture(scope="module")
+def model(tiny_vit_file):
+    return AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+
+
+def _other_scene(seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    img, parts = make_scene(3 * seed, seed=seed)
+    img = np.clip(img.astype(int) + rng.integers(-60, 60, 3), 0, 255).astype(np.uint8)  # another colour
+    return img, parts
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def test_pooled_descriptor_is_the_unit_mean_of_the_object_patches():
+    desc = torch.tensor([[3.0, 0.0], [1.0, 0.0], [0.0, 100.0]])
+    g = pooled_descriptor(desc, torch.tensor([True, True, False]))
+    assert np.allclose(g, [1.0, 0.0])
+    with pytest.raises(InputError, match="covers no patch"):
+        pooled_descriptor(desc, torch.zeros(3, dtype=torch.bool))
+
+
+def test_rank_puts_a_copy_of_the_query_first_and_orders_by_cosine():
+    m = np.array([[1, 0, 0], [0.6, 0.8, 0], [0, 0, 1], [0.8, 0.6, 0]], np.float32)
+    idx, s = rank(np.array([0.8, 0.6, 0], np.float32), m, 3)
+    assert idx.tolist() == [3, 1, 0] and s[0] == pytest.approx(1.0)
+    assert s.tolist() == sorted(s.tolist(), reverse=True)
+    idx, _ = rank(m[2], m, 4)  # k = M: a full sort
+    assert idx[0] == 2
+    with pytest.raises(ValueError):
+        rank(m[0], m, 5)
+
+
+def test_fusion_of_identical_maps_is_that_map_and_weights_sum_to_one():
+    rng = np.random.default_rng(0)
+    s = rng.random((5, 7)).astype(np.float32)
+    for rule in ("weighted", "mean", "max"):
+        w = fusion_weights([0.9, 0.5, 0.7], rule)
+        assert w.sum() == pytest.approx(1.0)
+        np.testing.assert_allclose(fuse_scores([s, s, s], w, rule), s, rtol=1e-6)
+    assert fusion_weights([0.6, 0.2], "weighted").tolist() == pytest.approx([0.75, 0.25])
+    assert fusion_weights([-0.5, -0.1], "weighted").tolist() == [0.5, 0.5]  # all floored to 0: equal
+    a, b = np.zeros((2, 2), np.float32), np.ones((2, 2), np.float32)
+    np.testing.assert_allclose(fuse_scores([a, b], [0.25, 0.75], "weighted"), 0.75)
+    np.testing.assert_allclose(fuse_scores([a, b], [0.25, 0.75], "max"), 1.0)
+    with pytest.raises(InputError, match="fusion rule"):
+        fusion_weights([1.0], "median")
+
+
+def test_part_presence_is_the_likely_match_rule_with_its_evidence():
+    m = np.zeros((4, 4), bool)
+    m[1, 1] = True
+    p = part_presence(np.array([0.01, 0.2]), 0.1, m)
+    assert p["present"] is True and p["best_score"] == 0.2 and p["mask_pixels"] == 1 and p["reason"] is None
+    p = part_presence(np.array([0.01, 0.05]), 0.1, m)
+    assert p["present"] is False and "background energy" in p["reason"]
+    assert part_presence(np.array([0.5]), 0.1, np.zeros((4, 4), bool))["present"] is False
+
+
+# --------------------------------------------------------------------------- the memory
+
+
+@pytest.fixture()
+def lib(tmp_path):
+    lib = Library(tmp_path / "lib")
+    img, parts = make_scene(0)
+    lib.add("mug", img, parts, cls="mug")
+    for i in (1, 2):
+        o, p = _other_scene(i + 3)
+        lib.add(f"other{i}", o, {"grasp": p["grasp"]}, cls="thing")
+    return lib
+
+
+def test_retrieval_ranks_a_copy_of_the_target_first(lib, model):
+    img, _ = make_scene(0)
+    r = retrieve(lib, model, img, part="grasp", k=3)
+    assert r.hits[0].entry == "mug" and r.hits[0].view == "original"
+    # not exactly 1: a support pools over its foreground joined with its part masks
+    assert r.hits[0].score > 0.99 and r.hits[0].score > r.hits[1].score
+    assert r.candidates == 6  # 3 entries x 2 views
+    assert [h.score for h in r.hits] == sorted((h.score for h in r.hits), reverse=True)
+    # the mirror of the target finds the mug's mirror view first
+    r = retrieve(lib, model, mirror(img), part="grasp", k=1)
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "mirror")
+
+
+def test_retrieval_only_offers_entries_with_the_part_and_clamps_k(lib, model, caplog):
+    img, _ = make_scene(0)
+    mem = Memory(lib, model, views=("original",))
+    mt = mem.prepare_target(img)
+    with caplog.at_level(logging.WARNING):
+        r = mem.retrieve(mt, part="body", k=5)
+    assert [h.entry for h in r.hits] == ["mug"] and "using 1" in caplog.text
+    with pytest.raises(LibraryError, match="'spout'.*") as exc:
+        mem.retrieve(mt, part="spout", k=1)
+    assert "library add" in exc.value.hint
+    with pytest.raises(InputError, match="at least 1"):
+        mem.retrieve(mt, part="grasp", k=0)
+
+
+def test_fusion_of_k_identical_supports_equals_the_single_support(tmp_path, model):
+    lib = Library(tmp_path / "same")
+    img, parts = make_scene(0)
+    for n in ("a", "b", "c"):
+        lib.add(n, img, parts)
+    target, _ = make_scene(6, seed=1)
+    single = model.transfer(model.prepare_support(img, parts=parts), target)
+    mem = Memory(lib, model, views=("original",))
+    mt = mem.prepare_target(target)
+    for rule in ("weighted", "mean", "max"):
+        fused = mem.transfer(mt, ["grasp", "body"], top_k=3, fusion=rule)
+        for p in ("grasp", "body"):
+            np.testing.assert_allclose(fused.scores[p], single.scores[p], rtol=1e-6, atol=1e-7)
+            assert np.array_equal(fused.masks[p], single.masks[p])
+            assert fused.presence[p] == single.presence[p]
+        used = fused.provenance["memory"]["parts"]["grasp"]
+        assert sorted(h["support"] for h in used["hits"]) == ["a", "b", "c"]
+        assert sum(used["weights"]) == pytest.approx(1.0, abs=1e-5)  # rounded to 6 places
+
+
+def test_a_transfer_records_presence_per_part(model):
+    img, parts = make_scene(0)
+    target, _ = make_scene(6, seed=1)
+    res = model.transfer(model.prepare_support(img, parts=parts), target)
+    assert set(res.presence) == {"grasp", "body"}
+    for p, ev in res.presence.items():
+        assert ev["present"] == (ev["best_score"] > ev["background_energy"] and ev["mask_pixels"] > 0)
+        assert ev["mask_pixels"] == int(res.masks[p].sum())
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _run(argv, capsys):
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def _model_args(tiny_vit_file, tmp_path):
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY_CONFIG))
+    return ["--backbone", TINY_VIT, "--weights", str(tiny_vit_file), "--config", str(cfg)]
+
+
+def test_cli_auto_writes_the_fused_result_with_its_supports(lib, tiny_vit_file, tmp_path, capsys):
+    files = write_pngs(tmp_path / "in")
+    out = tmp_path / "out"
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--top-k", "2",
+         "--part", "grasp", "--out", str(out), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, text
+    info = json.loads((out / "result.json").read_text())
+    hits = info["memory"]["parts"]["grasp"]["hits"]
+    assert len(hits) == 2 and hits[0]["score"] >= hits[1]["score"]
+    assert set(info["present"]) == {"grasp"} and isinstance(info["present"]["grasp"], bool)
+    assert info["presence"]["grasp"]["mask_pixels"] == int(np.count_nonzero(np.array(Image.open(out / "grasp.png"))))
+    assert (out / "overlay.png").is_file() and not (out / "body.png").exists()
+
+
+def test_cli_auto_with_an_empty_library_or_a_missing_part_exits_2(tmp_path, tiny_vit_file, lib, capsys):
+    files = write_pngs(tmp_path / "in")
+    args = [str(files["target"]), "--out", str(tmp_path / "o"), *_model_args(tiny_vit_file, tmp_path)]
+    code, text = _run(["transfer", "--support", "auto", "--library", str(tmp_path / "empty"), *args], capsys)
+    assert code == 2 and "empty" in text and "library add" in text and "Traceback" not in text
+    code, text = _run(["transfer", "--support", "auto", "--library", str(lib.root), "--part", "spout", *args], capsys)
+    assert code == 2 and "'spout'" in text and "--part spout=" in text
+    code, text = _run(["transfer", "--support", "auto", "--library", str(lib.root), "--top-k", "0", *args], capsys)
+    assert code == 2 and "--top-k" in text
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bare_part_without_auto_is_refused(tmp_path, tiny_vit_file, capsys):
+    files = write_pngs(tmp_path / "in")
+    code, text = _run(
+        ["transfer", str(files["support"]), str(files["target"]), "--part", "grasp", "--out", str(tmp_path / "o"),
+         *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 2 and "names no mask" in text
