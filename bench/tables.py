@@ -71,9 +71,11 @@ def _provenance(name: str) -> str:
         )
     m = r.get("machine") or {}
     load = (r.get("load_average_before") or ["?"])[0]
+    if r.get("load_average_after"):
+        load = f"{load} at the start, {r['load_average_after'][0]} at the end"
     return (
         f"`docs/results/{name}.json`: `{r['command']}`, {r['started_utc'][:16].replace('T', ' ')} UTC, "
-        f"{m.get('cpu', '?')} ({m.get('cores', '?')} cores), load {load}, {r['wall_seconds']:.0f} s wall"
+        f"{m.get('cpu', '?')} ({m.get('cores', '?')} cores), load average {load}, {r['wall_seconds']:.0f} s wall"
     )
 
 
