@@ -4,12 +4,17 @@
 Endpoints (JSON; images and masks travel as base64 PNG/JPEG, masks also as COCO RLE):
 
 * ``POST /v1/transfer``: a target image (optional ``depth`` 16-bit PNG in mm, ``camera``,
-  ``target_mask``) and a support (a library name, or inline: image + part masks) -> per part
-  its mask (``mask_format`` ``png`` or ``rle``), foreground fraction, optionally its score
-  map (``scores``: a heatmap PNG and the float32 values) and, with depth and camera, the
-  skill bound to the part run on the mask (:func:`affcorrs.skills.run_skill`); an overlay.
-* ``GET /v1/supports``, ``GET /v1/supports/{name}`` (+ ``/image``, ``/parts/{part}`` PNGs),
-  ``POST /v1/supports``, ``DELETE /v1/supports/{name}``.
+  ``target_mask``) and a support (a library name, ``"auto"``, or inline: image + part masks)
+  -> per part its mask (``mask_format`` ``png`` or ``rle``), foreground fraction, whether it
+  is there (``present`` and its evidence ``presence``), optionally its score map (``scores``:
+  a heatmap PNG and the float32 values) and, with depth and camera, the skill bound to the
+  part run on the mask (:func:`affcorrs.skills.run_skill`); an overlay.  ``"support": "auto"``
+  uses the library as a memory (:mod:`affcorrs.memory`: ``parts``, ``top_k``, ``fusion``,
+  ``views``) and answers, per part, the supports fused (``supports``: view, score, weight).
+* ``POST /v1/retrieve``: a target image and parts -> per part the library's best supports
+  (support, view, score), as ``"support": "auto"`` would fuse them.
+* ``GET /v1/supports``, ``GET /v1/supports/{name}`` (+ ``/image``, ``/thumbnail``,
+  ``/parts/{part}`` PNGs), ``POST /v1/supports``, ``DELETE /v1/supports/{name}``.
 * ``GET /v1/backbones``, ``GET /healthz``, ``GET /openapi.json``; the UI at ``/``.
 
 Errors are ``{"error": message, "hint": fix}`` with 400 (bad input: the CLI's messages;
@@ -33,7 +38,10 @@ Images are decoded by :func:`affcorrs.inputs.decode_image_bytes` (pixel count fr
 checked against ``max_pixels`` before any pixel is decoded); RLE masks by
 :func:`affcorrs.rle.decode` under the same ``max_pixels``.
 Model passes run one at a time (a lock) in FastAPI's thread pool, so ``/healthz`` (async,
-on the event loop) answers while a transfer runs.
+on the event loop) answers while a transfer runs.  The memory of ``"support": "auto"`` (the
+global descriptors of every entry's views) is kept per library state (each entry's name and
+folder, which every add or replace changes) and view set, so repeated requests describe no
+entry again; a library changed by the API or by another process gets a new one.
 """
 
 from __future__ import annotations
@@ -44,15 +52,16 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Mapping
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 from urllib.parse import parse_qsl, unquote_plus, urlencode
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -61,12 +70,14 @@ from starlette.requests import HTTPConnection
 
 from .. import backbones as _b
 from .. import rle as _rle
-from ..errors import AffCorrsError, ConfigError, InputError
+from ..errors import AffCorrsError, ConfigError, InputError, LibraryError
 from ..library.cache import prepare_library_support
-from ..library.store import ExistsError, Library, NotFoundError, check_name, check_part_name
+from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name
+from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
 from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..provenance import __version__
+from ..records import TransferResult
 from ..skills.camera import Camera, load_depth_m
 from ..skills.registry import bind, run_skill
 from ..viz import overlay
@@ -76,7 +87,13 @@ from .schemas import (
     BackboneOut,
     ErrorBody,
     PartOut,
+    PresenceOut,
+    RankingOut,
+    RetrievedOut,
+    RetrieveRequest,
+    RetrieveResponse,
     ScoreArray,
+    SupportHitOut,
     SupportIn,
     SupportList,
     SupportOut,
@@ -212,6 +229,22 @@ class _State:
         self.lock = threading.Lock()
         self.started = time.time()
         self.busy = 0
+        #: (library state, model, views) -> Memory; only the current library state's are kept
+        self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
+
+    def memory(self, views: str, lib_state: tuple[tuple[str, str], ...]) -> Memory:
+        """The Memory of the library as it is (``lib_state``: each entry's name and folder,
+        ``<name>.<random hex>``, new on every add or replace) for this model and view set, built
+        once (call it under the model lock: it describes the entries the feature cache lacks)."""
+        key = (lib_state, id(self.model), views)
+        mem = self.memories.get(key)
+        if mem is None:
+            for k in [k for k in self.memories if k[0] != lib_state]:
+                del self.memories[k]
+            mem = Memory(self.library, self.model, views=VIEW_SETS[views])
+            self.memories[key] = mem
+        self.memories.move_to_end(key)
+        return mem
 
 
 def _error(status: int, message: str, hint: str | None = None) -> JSONResponse:
@@ -515,6 +548,31 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return Response(base64.b64decode(png_b64(state.library.get(name).load_image())), media_type="image/png")
 
     @app.get(
+        "/v1/supports/{name}/thumbnail",
+        responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
+        response_class=Response,
+        tags=["supports"],
+    )
+    def support_thumbnail(
+        name: str,
+        size: int = Query(128, ge=16, le=512, description="longest side in pixels"),
+        view: Literal["original", "mirror"] = Query("original", description="mirror: flipped left-right"),
+    ) -> Response:
+        """The support's image scaled down to ``size`` px on its longest side (never up)."""
+        from PIL import Image
+
+        img = state.library.get(name).load_image()
+        if view == "mirror":
+            img = mirror(img)
+        pil = Image.fromarray(img)
+        pil.thumbnail((size, size), Image.Resampling.LANCZOS)
+        return Response(
+            base64.b64decode(png_b64(np.asarray(pil))),
+            media_type="image/png",
+            headers={"cache-control": "no-cache"},
+        )
+
+    @app.get(
         "/v1/supports/{name}/parts/{part}",
         responses={**_ERRORS, 200: {"content": {"image/png": {}}}},
         response_class=Response,
@@ -563,7 +621,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     # ---------------------------------------------------------------- transfer
     @app.post("/v1/transfer", response_model=TransferResponse, responses=_ERRORS, tags=["transfer"])
     def transfer(body: TransferRequest) -> TransferResponse:
+        if body.support == AUTO:
+            return _transfer_auto(state, body)
         return _transfer(state, body)
+
+    @app.post("/v1/retrieve", response_model=RetrieveResponse, responses=_ERRORS, tags=["transfer"])
+    def retrieve(body: RetrieveRequest) -> RetrieveResponse:
+        """The best supports of each part for a target, as ``"support": "auto"`` would fuse them."""
+        return _retrieve(state, body)
 
     # ---------------------------------------------------------------- UI
     static = resources.files("affcorrs.serve") / "static"
@@ -582,18 +647,37 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     return app
 
 
-def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
-    """Decode and check every input, then run the model under the lock."""
+_AUTO_ONLY = ("parts", "top_k", "fusion", "views")  # the request fields that only "support": "auto" reads
+
+
+def _target_inputs(
+    state: _State, body: TransferRequest | RetrieveRequest
+) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """The decoded and checked ``(target, target_mask, raw depth)`` of a request."""
     mp = state.settings.max_pixels
-    model = state.model
     target = decode_image(body.target, "target image", mp)
     shape = target.shape[:2]
     tmask = decode_mask(body.target_mask, shape, "target mask", mp) if body.target_mask is not None else None
     depth_raw = decode_depth(body.depth, shape, "target depth", mp) if body.depth else None
+    return target, tmask, depth_raw
+
+
+def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
+    """Decode and check every input, then run the model under the lock."""
+    mp = state.settings.max_pixels
+    model = state.model
+    given = [f for f in _AUTO_ONLY if getattr(body, f) is not None]
+    if given:
+        raise InputError(
+            f'{", ".join(given)} {"applies" if len(given) == 1 else "apply"} only with "support": "auto"',
+            f'send "support": "auto" to use the library as a memory, or drop {", ".join(given)}',
+        )
+    target, tmask, depth_raw = _target_inputs(state, body)
+    shape = target.shape[:2]
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
     inline = None
     if isinstance(body.support, str):
-        entry = state.library.get(body.support)
+        entry = state.library.get(body.support).check_support()
         entry.verify()
         support_name = body.support
         binding = entry.skills
@@ -625,11 +709,125 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
             result = model.transfer(support, target, target_mask=tmask, depth=depth_raw)
     finally:
         state.busy -= 1
+    return _response(body, support_name, target, result, binding, depth_m, camera)
 
+
+def _auto_parts(state: _State, requested: Sequence[str] | None) -> tuple[list[str], dict[str, SupportEntry]]:
+    """The parts to look for (``requested``, or every part of the library's positive entries)
+    and the library's entries by name; LibraryError for an empty library or a missing part."""
+    for p in requested or ():
+        check_part_name(p)
+    entries = {e.name: e for e in state.library.entries()}
+    positives = sorted({p for e in entries.values() if not is_negative(e) for p in e.parts})
+    if not positives:
+        raise LibraryError(
+            "the library has no support with parts" + (" (only negative entries)" if entries else " (it is empty)"),
+            "add one: POST /v1/supports, the UI's 'Save to library', or affcorrs library add NAME IMAGE "
+            "--part P=MASK.png",
+        )
+    parts = list(dict.fromkeys(requested or ())) or positives
+    missing = [p for p in parts if p not in positives]
+    if missing:
+        raise LibraryError(
+            f"no support in the library has the part {missing[0]!r} (its parts: {', '.join(positives)})",
+            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png (or POST /v1/supports), "
+            "or leave the part out",
+        )
+    return parts, entries
+
+
+def _clamped(parts: Mapping[str, Mapping[str, Any]], top_k: int) -> list[str]:
+    """Warnings for the parts whose candidates were fewer than ``top_k``."""
+    return [
+        f"top_k {top_k} is more than the {r['candidates']} support views having {p!r}: using {r['candidates']}"
+        for p, r in parts.items()
+        if top_k > r["candidates"]
+    ]
+
+
+def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
+    """``"support": "auto"``: the parts' best supports retrieved from the library, fused."""
+    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
+    fusion = str(body.fusion or MEMORY_DEFAULTS["fusion"])
+    views = str(body.views or MEMORY_DEFAULTS["views"])
+    target, tmask, depth_raw = _target_inputs(state, body)
+    camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
+    depth_m = (
+        load_depth_m(depth_raw, camera, target.shape[:2], name="target depth")
+        if (depth_raw is not None and camera is not None)
+        else None
+    )
+    parts, entries = _auto_parts(state, body.parts)
+    lib_state = tuple((e.name, e.path.name) for e in entries.values())
+    state.busy += 1
+    try:
+        with state.lock:
+            mem = state.memory(views, lib_state)
+            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
+            result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion)
+    finally:
+        state.busy -= 1
+    used = result.provenance["memory"]["parts"]
+    supports = {p: [SupportHitOut(**h, weight=w) for h, w in zip(used[p]["hits"], used[p]["weights"])] for p in parts}
+    # a part's skill: the one its best support binds
+    binding = {p: s for p in parts if (s := entries[used[p]["hits"][0]["support"]].skills.get(p))}
+    resp = _response(body, AUTO, target, result, binding, depth_m, camera)
+    resp.supports = supports
+    resp.warnings += _clamped(used, top_k)
+    return resp
+
+
+def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
+    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
+    views = str(body.views or MEMORY_DEFAULTS["views"])
+    target, tmask, depth_raw = _target_inputs(state, body)
+    parts, entries = _auto_parts(state, body.parts)
+    lib_state = tuple((e.name, e.path.name) for e in entries.values())
+    t0 = time.perf_counter()
+    state.busy += 1
+    try:
+        with state.lock:
+            mem = state.memory(views, lib_state)
+            t1 = time.perf_counter()
+            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
+            t2 = time.perf_counter()
+            rankings = {p: mem.retrieve(mt, p, top_k).to_dict() for p in parts}
+    finally:
+        state.busy -= 1
+    return RetrieveResponse(
+        parts={
+            p: RankingOut(candidates=r["candidates"], hits=[RetrievedOut(**h) for h in r["hits"]])
+            for p, r in rankings.items()
+        },
+        views=list(VIEW_SETS[views]),
+        warnings=_clamped(rankings, top_k),
+        seconds={
+            "memory": round(t1 - t0, 6),
+            "target": round(t2 - t1, 6),
+            "retrieve": round(time.perf_counter() - t2, 6),
+        },
+    )
+
+
+def _response(
+    body: TransferRequest,
+    support_name: str,
+    target: np.ndarray,
+    result: TransferResult,
+    binding: Mapping[str, str],
+    depth_m: np.ndarray | None,
+    camera: Camera | None,
+) -> TransferResponse:
+    """The response of a transfer: per part its mask, presence, scores and skill; the overlay
+    (a part not found says so in its legend)."""
+    shape = target.shape[:2]
     parts: dict[str, PartOut] = {}
     fractions = result.foreground_fraction()
     for n, mask in result.masks.items():
-        po = PartOut(fraction=fractions[n])
+        ev = result.presence.get(n)
+        po = PartOut(
+            fraction=fractions[n], present=result.present(n), presence=PresenceOut(**ev) if ev is not None else None
+        )
         if body.mask_format == "png":
             po.mask_png = png_b64(mask.astype(np.uint8) * 255)
         else:
@@ -649,11 +847,12 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
                 po.skill_error = exc.message
         parts[n] = po
 
+    labels = {n: f"{n}: not found" for n in result.masks if not result.present(n)}
     return TransferResponse(
         support=support_name,
         size=[int(shape[0]), int(shape[1])],
         parts=parts,
-        overlay_png=png_b64(overlay(target, result.masks, legend=True)) if body.overlay else None,
+        overlay_png=png_b64(overlay(target, result.masks, legend=True, labels=labels)) if body.overlay else None,
         background_energy=float(result.background_energy),
         seconds={k: float(v) for k, v in result.seconds.items()},
         provenance=to_jsonable(result.provenance),

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictInt
+
+from ..memory import FUSION_RULES, VIEW_SETS
 
 __all__ = [
     "RLE",
@@ -14,7 +16,13 @@ __all__ = [
     "InlineSupport",
     "MaskIn",
     "PartOut",
+    "PresenceOut",
+    "RankingOut",
+    "RetrieveRequest",
+    "RetrieveResponse",
+    "RetrievedOut",
     "ScoreArray",
+    "SupportHitOut",
     "SupportIn",
     "SupportList",
     "SupportOut",
@@ -56,9 +64,23 @@ class InlineSupport(BaseModel):
     skills: dict[str, str] = Field(default_factory=dict, description="part -> skill overrides (grasp, contain, none)")
 
 
+#: the largest top_k a request may ask for
+MAX_TOP_K = 1000
+#: the most part names a request may list
+MAX_PARTS = 64
+
+TopK = Annotated[StrictInt, Field(ge=1, le=MAX_TOP_K)]
+Fusion = Literal[FUSION_RULES]  # type: ignore[valid-type]
+Views = Literal[tuple(VIEW_SETS)]  # type: ignore[valid-type]
+_AUTO_HELP = ' (with "support": "auto")'
+
+
 class TransferRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    support: Union[str, InlineSupport] = Field(description="a library support's name, or an inline support")
+    support: Union[str, InlineSupport] = Field(
+        description='a library support\'s name, "auto" (the library as a memory: the best supports of each '
+        "part, retrieved and fused), or an inline support"
+    )
     target: str = Field(description="base64 PNG/JPEG target image")
     target_mask: Optional[MaskIn] = Field(None, description="target foreground (default: saliency / image foreground)")
     depth: Optional[str] = Field(
@@ -70,6 +92,48 @@ class TransferRequest(BaseModel):
     mask_format: Literal["png", "rle"] = "png"
     scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")
     overlay: bool = Field(True, description="return an overlay PNG of the parts on the target")
+    parts: Optional[list[str]] = Field(
+        None,
+        max_length=MAX_PARTS,
+        description="the parts to look for" + _AUTO_HELP + "; default every part of the library's positive entries",
+    )
+    top_k: Optional[TopK] = Field(
+        None, description="how many supports to fuse per part" + _AUTO_HELP + "; default 3, clamped to the candidates"
+    )
+    fusion: Optional[Fusion] = Field(None, description="score-map fusion rule" + _AUTO_HELP + "; default weighted")
+    views: Optional[Views] = Field(
+        None, description="candidate views" + _AUTO_HELP + ": original, or both (also mirrored); default original"
+    )
+
+
+class RetrieveRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    target: str = Field(description="base64 PNG/JPEG target image")
+    target_mask: Optional[MaskIn] = Field(None, description="target foreground (default: saliency / image foreground)")
+    depth: Optional[str] = Field(None, description="base64 16-bit PNG depth of the target (mm)")
+    parts: Optional[list[str]] = Field(
+        None, max_length=MAX_PARTS, description="the parts; default every part of the library's positive entries"
+    )
+    top_k: Optional[TopK] = Field(None, description="how many supports per part; default 3, clamped to the candidates")
+    views: Optional[Views] = Field(None, description="candidate views: original, or both (also mirrored)")
+
+
+class RetrievedOut(BaseModel):
+    support: str = Field(description="library support name")
+    view: str = Field(description="original or mirror")
+    score: float = Field(description="cosine similarity of the global descriptors")
+
+
+class RankingOut(BaseModel):
+    candidates: int = Field(description="views having the part")
+    hits: list[RetrievedOut] = Field(description="best first")
+
+
+class RetrieveResponse(BaseModel):
+    parts: dict[str, RankingOut]
+    views: list[str]
+    warnings: list[str] = Field(default_factory=list)
+    seconds: dict[str, float]
 
 
 class ScoreArray(BaseModel):
@@ -78,8 +142,24 @@ class ScoreArray(BaseModel):
     data: str = Field(description="base64 of the little-endian float32 values, row-major")
 
 
+class PresenceOut(BaseModel):
+    """The evidence of ``present`` (affcorrs.scoring.part_presence, the likely-match rule)."""
+
+    present: bool
+    best_score: float = Field(description="the part's best per-cluster score")
+    background_energy: float = Field(description="the threshold it must beat")
+    mask_pixels: int = Field(description="pixels in the final mask")
+    reason: Optional[str] = Field(None, description="why it is not found (None when present)")
+
+
+class SupportHitOut(RetrievedOut):
+    weight: float = Field(description="its weight in the fused score map (the weights of a part sum to 1)")
+
+
 class PartOut(BaseModel):
     fraction: float = Field(description="fraction of the target's pixels in the mask")
+    present: bool = Field(True, description="whether the part was found on the target (false: 'not found')")
+    presence: Optional[PresenceOut] = Field(None, description="the evidence of present")
     mask_png: Optional[str] = None
     rle: Optional[RLE] = None
     score_max: Optional[float] = None
@@ -91,9 +171,13 @@ class PartOut(BaseModel):
 
 
 class TransferResponse(BaseModel):
-    support: str
+    support: str = Field(description='the support\'s name, "auto" or "(inline)"')
     size: list[int] = Field(description="[H, W] of the target")
     parts: dict[str, PartOut]
+    supports: Optional[dict[str, list[SupportHitOut]]] = Field(
+        None, description='with "support": "auto": per part the supports fused, best first'
+    )
+    warnings: list[str] = Field(default_factory=list, description="e.g. top_k clamped to the candidates")
     overlay_png: Optional[str] = None
     background_energy: float
     seconds: dict[str, float]
