@@ -4,6 +4,7 @@ support thumbnails, presence in every transfer response, and their errors (never
 from __future__ import annotations
 
 import base64
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from affcorrs.memory import FUSION_RULES, MEMORY_DEFAULTS, VIEW_SETS
 from helpers.library import add_mug
 from helpers.scenes import make_scene
-from helpers.server import b64png, unpng
+from helpers.server import b64png, running, unpng
 
 
 @pytest.fixture(scope="module")
@@ -259,3 +260,101 @@ def test_support_thumbnails(client, service):
         r = client.get(url)
         assert r.status_code in (status, 404), (url, r.text)
         assert r.json()["error"], url
+
+
+# --------------------------------------------------------------------------- the browser UI
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = [  # as tests/serve/test_ui_browser.py
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+
+@pytest.mark.slow
+@pytest.mark.needs(CHROMIUM.exists(), "needs Debian's chromium at /usr/bin/chromium (apt-get install chromium)")
+def test_ui_best_supports_auto_shows_thumbnails_and_not_found(service, tmp_path):
+    import httpx
+    from PIL import Image
+    from playwright.sync_api import sync_playwright
+
+    from helpers.library import write_pngs
+
+    app, lib = service
+    add_mug(lib, "mug_b")
+    _plate(lib)
+    files = write_pngs(tmp_path / "in")
+    blank = tmp_path / "in" / "blank.png"
+    Image.fromarray(np.full((96, 128, 3), 255, np.uint8)).save(blank)
+    with running(app) as url, sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=ARGS, headless=True)
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        requests: list[str] = []
+        page.on("request", lambda r: requests.append(r.url))
+        page.goto(url + "/")
+        page.wait_for_selector("body[data-ready='1']")
+        page.wait_for_function("document.getElementById('target-support').options.length > 3")  # -, auto, 3 entries
+        assert page.is_hidden("#auto-options")
+        page.select_option("#target-support", label="best supports (auto)")
+        assert page.is_visible("#auto-options")
+        page.fill("#auto-top-k", "2")
+        page.set_input_files("#target-files", [str(files["target"]), str(blank)])
+        page.click("#run-transfer")
+        page.wait_for_function(
+            "document.getElementById('progress-text').textContent.startsWith('done')", timeout=120_000
+        )
+        page.wait_for_function(
+            "[...document.querySelectorAll('img.support-thumb')].every(i => i.complete && i.naturalWidth > 0)"
+        )
+        page.screenshot(path="/tmp/ui_auto.png", full_page=True)
+        cards = page.locator(".result")
+        assert cards.count() == 2
+        shown = {}
+        for i in range(2):
+            card = cards.nth(i)
+            name = card.locator(".result-name").text_content()
+            shown[name] = {
+                "status": {
+                    li.get_attribute("data-part"): li.text_content() for li in card.locator(".part-status li").all()
+                },
+                "captions": [
+                    (
+                        f.get_attribute("data-support"),
+                        f.get_attribute("data-view"),
+                        f.locator("figcaption").inner_text(),
+                    )
+                    for f in card.locator(".support-hit").all()
+                ],
+                "thumbs": [img.get_attribute("src") for img in card.locator("img.support-thumb").all()],
+            }
+        assert "not found" not in page.text_content("#transfer-status")
+        browser.close()
+        api = {
+            p.name: httpx.post(
+                url + "/v1/transfer",
+                timeout=60,
+                json={"support": "auto", "target": b64png(np.asarray(Image.open(p).convert("RGB"))), "top_k": 2},
+            ).json()
+            for p in (files["target"], blank)
+        }
+    assert errors == []
+    assert all(r.startswith(url) or r.startswith("data:") or r.startswith("blob:") for r in requests), requests
+    for name, d in api.items():
+        ui = shown[name]
+        assert set(ui["status"]) == set(d["parts"]) == {"grasp", "body"}
+        for part, p in d["parts"].items():
+            assert ("not found" in ui["status"][part]) == (not p["present"]), (name, part, ui["status"][part])
+        assert len(ui["captions"]) == len(ui["thumbs"]) == 4  # 2 parts x top-2
+        for hits in d["supports"].values():
+            for h in hits:
+                cap = (h["support"], h["view"], f"{h['support']}\nscore {h['score']:.3f}\nweight {h['weight']:.2f}")
+                assert cap in ui["captions"], (cap, ui["captions"])
+        assert all("/thumbnail?size=96&view=original" in t for t in ui["thumbs"])
+    assert any(not p["present"] for p in api["blank.png"]["parts"].values())  # the blank target shows 'not found'

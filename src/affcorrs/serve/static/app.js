@@ -5,6 +5,7 @@
 const COLORS = ["#ff3b30", "#1e90ff", "#34c759", "#ffcc00", "#af52de", "#ff9500", "#00c7be", "#ff2d55"];
 const SKILLS = ["none", "grasp", "contain"];
 const $ = (id) => document.getElementById(id);
+const AUTO = "@auto";  // the support picker's "best supports (auto)" (no support name starts with @)
 
 const state = {
   image: null,          // HTMLImageElement of the support (natural size = mask size)
@@ -44,6 +45,12 @@ async function refreshLibrary(select) {
     const el = $(id);
     const keep = select || el.value;
     el.innerHTML = '<option value="">—</option>';
+    if (id === "target-support") {
+      const o = document.createElement("option");
+      o.value = AUTO;
+      o.textContent = "best supports (auto)";
+      el.appendChild(o);
+    }
     for (const s of data.supports) {
       const o = document.createElement("option");
       o.value = s.name;
@@ -52,6 +59,11 @@ async function refreshLibrary(select) {
     }
     if (keep) el.value = keep;
   }
+  autoOptions();
+}
+
+function autoOptions() {
+  $("auto-options").hidden = $("target-support").value !== AUTO;
 }
 
 async function health() {
@@ -292,12 +304,88 @@ function figure(src, caption, cls) {
   return f;
 }
 
+function thumbUrl(name, view) {
+  return `/v1/supports/${encodeURIComponent(name)}/thumbnail?size=96&view=${encodeURIComponent(view)}`;
+}
+
+// per part: found / not found, with the evidence in the tooltip
+function partStatus(parts) {
+  const ul = document.createElement("ul");
+  ul.className = "part-status";
+  for (const [part, p] of Object.entries(parts)) {
+    const li = document.createElement("li");
+    li.dataset.part = part;
+    const b = document.createElement("span");
+    b.className = p.present ? "found" : "not-found";
+    b.textContent = p.present ? "found" : "not found";
+    li.append(`${part}: `, b, p.present ? ` (${(100 * p.fraction).toFixed(1)}% of the target)` : "");
+    const ev = p.presence;
+    if (ev) {
+      li.title = `best score ${ev.best_score.toFixed(3)} vs background ${ev.background_energy.toFixed(3)}, ` +
+        `${ev.mask_pixels} px` + (ev.reason ? ` — ${ev.reason}` : "");
+    }
+    ul.appendChild(li);
+  }
+  return ul;
+}
+
+// per part: the supports the memory fused, as thumbnails with their scores and weights
+function bestSupports(r) {
+  const box = document.createElement("div");
+  box.className = "best-supports";
+  const h = document.createElement("b");
+  h.textContent = "best supports";
+  box.appendChild(h);
+  for (const [part, hits] of Object.entries(r.supports || {})) {
+    const row = document.createElement("div");
+    row.className = "part-row";
+    row.dataset.part = part;
+    const name = document.createElement("b");
+    name.textContent = part + (r.parts[part] && !r.parts[part].present ? " (not found)" : "");
+    row.appendChild(name);
+    for (const hit of hits) {
+      const f = document.createElement("figure");
+      f.className = "support-hit";
+      f.innerHTML = '<img class="support-thumb"><figcaption></figcaption>';
+      const img = f.querySelector("img");
+      img.src = thumbUrl(hit.support, hit.view);
+      img.alt = `${hit.support}${hit.view === "mirror" ? " (mirrored)" : ""}`;
+      f.dataset.support = hit.support;
+      f.dataset.view = hit.view;
+      const cap = f.querySelector("figcaption");
+      const n = document.createElement("span");
+      n.className = "hit-name";
+      n.textContent = hit.support + (hit.view === "mirror" ? " (mirrored)" : "");
+      const sc = document.createElement("span");
+      sc.className = "hit-score";
+      sc.textContent = `score ${hit.score.toFixed(3)}`;
+      const w = document.createElement("span");
+      w.className = "hit-weight";
+      w.textContent = `weight ${hit.weight.toFixed(2)}`;
+      cap.append(n, sc, w);
+      row.appendChild(f);
+    }
+    box.appendChild(row);
+  }
+  return box;
+}
+
+function transferBody(support, target) {
+  const body = { support, target, scores: true, overlay: true };
+  if (support !== AUTO) return body;
+  const k = Number($("auto-top-k").value);
+  if (!Number.isInteger(k) || k < 1 || k > 1000) throw new Error("top-k must be a whole number from 1 to 1000");
+  return { ...body, support: "auto", top_k: k, fusion: $("auto-fusion").value,
+           views: $("auto-mirror").checked ? "both" : "original" };
+}
+
 async function runTransfer() {
   const status = $("transfer-status");
   const files = Array.from($("target-files").files);
   const support = $("target-support").value;
   if (!support) { setStatus(status, "choose a support (save one first)", "error"); return; }
   if (!files.length) { setStatus(status, "choose one or more target images", "error"); return; }
+  try { transferBody(support, ""); } catch (e) { setStatus(status, e.message, "error"); return; }
   const prog = $("progress");
   prog.hidden = false;
   prog.max = files.length;
@@ -311,11 +399,11 @@ async function runTransfer() {
     card.className = "result";
     card.innerHTML = `<div><b class="result-name"></b> <span class="muted"></span></div>`;
     card.querySelector(".result-name").textContent = file.name;
-    card.querySelector(".muted").textContent = `support ${support}`;
+    card.querySelector(".muted").textContent = support === AUTO ? "best supports (auto)" : `support ${support}`;
     $("results").prepend(card);
     try {
       const target = await fileToDataUrl(file);
-      const r = await api("POST", "/v1/transfer", { support, target, scores: true, overlay: true });
+      const r = await api("POST", "/v1/transfer", transferBody(support, target));
       const images = document.createElement("div");
       images.className = "images";
       images.appendChild(figure("data:image/png;base64," + r.overlay_png, "transferred parts", "result-overlay"));
@@ -324,13 +412,22 @@ async function runTransfer() {
       const stem = file.name.replace(/\.[^.]+$/, "");
       for (const [part, p] of Object.entries(r.parts)) {
         images.appendChild(figure("data:image/png;base64," + p.heatmap_png,
-          `${part} score (max ${p.score_max.toFixed(3)}), ${(100 * p.fraction).toFixed(1)}%`, "result-heatmap"));
+          p.present ? `${part} score (max ${p.score_max.toFixed(3)}), ${(100 * p.fraction).toFixed(1)}%`
+                    : `${part}: not found (score max ${p.score_max.toFixed(3)})`, "result-heatmap"));
         const a = document.createElement("a");
         a.href = "data:image/png;base64," + p.mask_png;
         a.download = `${stem}_${part}.png`;
         a.className = "download-mask";
         a.textContent = `download ${part} mask`;
         links.appendChild(a);
+      }
+      card.appendChild(partStatus(r.parts));
+      if (r.supports) card.appendChild(bestSupports(r));
+      for (const w of r.warnings || []) {
+        const d = document.createElement("div");
+        d.className = "muted warning";
+        d.textContent = w;
+        card.appendChild(d);
       }
       card.appendChild(images);
       card.appendChild(links);
@@ -397,6 +494,7 @@ function init() {
   $("open-support").onclick = openSupport;
   $("save-support").onclick = saveSupport;
   $("run-transfer").onclick = runTransfer;
+  $("target-support").onchange = autoOptions;
   refreshLibrary().catch((e) => setStatus($("save-status"), e.message, "error"));
   health();
   setInterval(health, 5000);
