@@ -22,11 +22,14 @@ from affcorrs.memory import (
     pooled_descriptor,
     rank,
     retrieve,
+    scene_transfer,
 )
 from affcorrs.scoring import part_presence
+from affcorrs.skills.camera import Camera
+from affcorrs.skills.scenes import SceneConfig, concavity, object_decision, transfer_scene
 from helpers.library import TINY_CONFIG, write_pngs
 from helpers.models import TINY_VIT
-from helpers.scenes import make_scene
+from helpers.scenes import make_scene, rgbd_scene
 
 
 @pytest.fixture(scope="module")
@@ -212,3 +215,58 @@ def test_cli_bare_part_without_auto_is_refused(tmp_path, tiny_vit_file, capsys):
         capsys,
     )  # fmt: skip
     assert code == 2 and "names no mask" in text
+
+
+# --------------------------------------------------------------------------- scenes
+
+
+def test_concavity_tells_a_hollow_from_a_dome():
+    h = np.array([[0.10, 0.10, 0.10], [0.10, 0.02, 0.02], [0.10, 0.02, 0.02]])
+    valid = np.ones((3, 3), bool)
+    inside = np.zeros((3, 3), bool)
+    inside[1:, 1:] = True
+    assert concavity(inside, h, valid, 0.10) == pytest.approx(0.8)  # a bowl's inside: near the table
+    top = np.zeros((3, 3), bool)
+    top[0, :] = True
+    assert concavity(top, h, valid, 0.10) == pytest.approx(0.0)  # a ball's top: its highest point
+    assert concavity(top, h, valid, None) is None and concavity(top, h, ~valid, 0.1) is None
+
+
+def test_memory_and_concave_object_rules():
+    yes = (True, None)
+    assert object_decision("memory", yes, None, None, 2.5, 0.025, 0.6, 0.5) == (True, None)
+    ok, why = object_decision("memory", yes, None, None, 2.5, 0.025, 0.4, 0.5)
+    assert not ok and "share 0.40 < 0.5" in why
+    ok, why = object_decision("memory", yes, None, None, 2.5, 0.025, None, 0.5)
+    assert not ok and "--support auto" in why
+    ok, why = object_decision("shape+concave", yes, 1.0, None, 2.5, 0.025, None, 0.5, 0.1, 0.2)
+    assert not ok and "concavity 0.10 < 0.2" in why
+    assert object_decision("shape+memory+concave", yes, 1.0, None, 2.5, 0.025, 0.8, 0.5, 0.5, 0.2) == (True, None)
+    no = (False, "no cluster scores above the background energy")
+    assert object_decision("memory", no, None, None, 2.5, 0.025, 1.0, 0.5) == no  # the likely match first
+
+
+def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tmp_path, model):
+    rgb, depth, flat, tall = rgbd_scene()
+    h, w = rgb.shape[:2]
+    cam = Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+    lib = Library(tmp_path / "scene")
+    lib.add("box", rgb, {"contain": tall})
+    lib.add("plate", rgb * np.uint8(0) + np.uint8(120), negative=True)
+    mem = Memory(lib, model)
+    ot = scene_transfer(mem, ["contain"], top_k=2, vote_k=3)
+    res = transfer_scene(
+        model, None, rgb, depth, cam, config=SceneConfig(object_rule="memory"), object_transfer=ot, parts=["contain"]
+    )
+    assert res.objects
+    for o in res.objects:
+        p = o.parts["contain"]
+        assert p.memory_share is not None and 0.0 <= p.memory_share <= 1.0
+        assert [s["support"] for s in p.supports] == ["box", "box"]  # the negative is never a support
+        assert sum(s["weight"] for s in p.supports) == pytest.approx(1.0, abs=1e-5)
+        if p.likely_match:
+            assert p.accepted == (p.memory_share >= 0.5)
+        d = o.to_dict()["parts"]["contain"]
+        assert d["memory_share"] == p.memory_share and d["supports"] == p.supports
+    with pytest.raises(InputError, match="memory mode"):
+        transfer_scene(model, None, rgb, depth, cam, object_transfer=ot)

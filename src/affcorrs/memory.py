@@ -29,7 +29,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .config import DESCRIBE_KEYS
 from .descriptors import patch_to_pixels, pixel_to_patch_mask
 from .errors import InputError, LibraryError
 from .features import ImageFeatures
@@ -47,6 +48,7 @@ from .pipeline import AffCorrs, MaskLike
 from .provenance import json_sha256
 from .records import Support, Target, TransferResult, load_tensors, save_tensors
 from .scoring import check_pair, mask_from_scores, match_target, part_presence, score_part
+from .skills.scenes import ObjectTransfer, ObjectTransferred
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +70,7 @@ __all__ = [
     "pooled_descriptor",
     "rank",
     "retrieve",
+    "scene_transfer",
     "support_descriptor",
     "target_descriptor",
 ]
@@ -254,6 +257,7 @@ class _View:
     parts: tuple[str, ...]
     negative: bool
     descriptor: np.ndarray
+    cls: str | None = None
 
 
 # --------------------------------------------------------------------------- the memory
@@ -271,6 +275,7 @@ class Memory:
         views: which views of each entry are candidates (:data:`VIEWS`).
         use_cache: read and write the library's feature cache.
         max_supports: prepared supports kept in memory (an LRU).
+        cache_dir: the feature cache folder (default: the library's ``cache/``).
     """
 
     library: Library
@@ -278,6 +283,7 @@ class Memory:
     views: tuple[str, ...] = VIEWS
     use_cache: bool = True
     max_supports: int = 8
+    cache_dir: Path | None = None
     _views: list[_View] = field(default_factory=list, init=False, repr=False)
     _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
     _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
@@ -287,15 +293,53 @@ class Memory:
         bad = [v for v in self.views if v not in VIEWS]
         if bad or not self.views:
             raise InputError(f"unknown memory views {bad or list(self.views)}", f"choose among {list(VIEWS)}")
+        if self.cache_dir is None:
+            self.cache_dir = Path(self.library.root) / "cache"
         t0 = time.perf_counter()
         for entry in self.library.entries():
             for view in self.views:
                 self._views.append(
-                    _View(entry.name, view, tuple(entry.parts), is_negative(entry), self._descriptor(entry, view))
+                    _View(
+                        entry.name,
+                        view,
+                        tuple(entry.parts),
+                        is_negative(entry),
+                        self._descriptor(entry, view),
+                        entry.cls,
+                    )
                 )
+        self._stack()
+        self.seconds["describe_entries"] = time.perf_counter() - t0
+
+    def _stack(self) -> None:
         d = self._views[0].descriptor.shape[0] if self._views else 0
         self._matrix = np.stack([v.descriptor for v in self._views]) if self._views else np.zeros((0, d), np.float32)
-        self.seconds["describe_entries"] = time.perf_counter() - t0
+
+    def derived(self, model: AffCorrs | None = None, keep: Callable[[str, str | None], bool] | None = None) -> Memory:
+        """This memory with another model of the same backbone and descriptor config (e.g. the
+        scene step's decision model: its descriptors are the same) and/or only the entries
+        ``keep(name, cls)`` accepts (e.g. never a trial's own objects); the descriptors are
+        shared, not recomputed.  Prepared supports are shared when the model is the same."""
+        m = model or self.model
+        if m.backbone_name != self.model.backbone_name or m.config.differing(self.model.config, keys=DESCRIBE_KEYS):
+            raise InputError(
+                "a derived memory needs the same backbone and descriptor settings",
+                "build a new Memory(library, model) for another backbone or descriptor config",
+            )
+        out = object.__new__(Memory)
+        out.library, out.model, out.views, out.use_cache, out.max_supports = (
+            self.library,
+            m,
+            self.views,
+            self.use_cache,
+            self.max_supports,
+        )
+        out.cache_dir = self.cache_dir
+        out._views = [v for v in self._views if keep is None or keep(v.entry, v.cls)]
+        out._supports = self._supports if m is self.model else OrderedDict()
+        out.seconds = dict(self.seconds)
+        out._stack()
+        return out
 
     # ------------------------------------------------------------------ contents
     def __len__(self) -> int:
@@ -322,8 +366,9 @@ class Memory:
 
     def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
         image, masks, depth = self._view_inputs(entry, view)
+        assert self.cache_dir is not None  # set by __post_init__
         feats = cached_features(
-            Path(self.library.root) / "cache",
+            self.cache_dir,
             self.model,
             image,
             depth if self.model.config.depth_weight > 0 else None,
@@ -346,7 +391,7 @@ class Memory:
                 "parts_sha256": json_sha256({p: v.get("sha256") for p, v in sorted(entry.parts.items())}),
                 "foreground": [self.model.config.foreground, self.model.config.saliency_threshold],
             }
-            path = Path(self.library.root) / "cache" / f"{cache_key(material)}.memory.safetensors"
+            path = Path(str(self.cache_dir)) / f"{cache_key(material)}.memory.safetensors"
             if path.is_file():
                 try:
                     t, meta = load_tensors(path)
@@ -461,8 +506,12 @@ class Memory:
         parts: Sequence[str],
         top_k: int = 3,
         fusion: str = "weighted",
+        rankings: Mapping[str, Ranking] | None = None,
     ) -> TransferResult:
         """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
+
+        ``rankings`` (part -> :class:`Ranking`) reuses a retrieval made before (e.g. by the scene
+        step's full model for its decision model); default: :meth:`retrieve` with ``top_k``.
 
         Returns:
             TransferResult as :meth:`AffCorrs.transfer` (its ``presence`` judged on the fused
@@ -480,7 +529,9 @@ class Memory:
         masks, scores, cscores, used = {}, {}, {}, {}
         secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
         for part in parts:
-            ranking = self.retrieve(target, part, top_k)
+            ranking = (
+                rankings[part] if rankings is not None and part in rankings else self.retrieve(target, part, top_k)
+            )
             maps, clusters = [], []
             t0 = time.perf_counter()
             for h in ranking.hits:
@@ -513,9 +564,55 @@ class Memory:
         return TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence)
 
 
+def scene_transfer(
+    memory: Memory,
+    parts: Sequence[str],
+    top_k: int = 3,
+    fusion: str = "weighted",
+    vote_k: int = 5,
+    decision: Memory | None = None,
+) -> ObjectTransfer:
+    """The per-object transfer of :func:`affcorrs.skills.scenes.transfer_scene` in memory mode:
+    each object retrieves its own top-K supports per part (on its own descriptor), their scores
+    are fused, and the memory's k-NN vote (:meth:`Memory.vote`, ``vote_k`` neighbours, negatives
+    included) is recorded for the ``memory`` object rules.
+
+    Args:
+        memory: the memory of the full model (its masks).
+        decision: the memory of the deciding model (:func:`affcorrs.skills.scenes.decision_model`,
+            via :meth:`Memory.derived`); None: the full model decides.
+    """
+
+    def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
+        mt = MemoryTarget(tgt, target_descriptor(feats, tgt))
+        rankings = {p: memory.retrieve(mt, p, top_k) for p in parts}
+        res = memory.transfer(mt, parts, top_k=top_k, fusion=fusion, rankings=rankings)
+        if decision is None:
+            dec = res
+        else:
+            dtgt = decision.model.prepare_target(feats, tgt_mask_of(tgt, feats), depth=depth)
+            dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor), parts, top_k, fusion, rankings=rankings)
+        ref = {p: memory.support(rankings[p].hits[0].entry, rankings[p].hits[0].view) for p in parts}
+        votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
+        used = res.provenance["memory"]["parts"]
+        return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts})
+
+    return run
+
+
+def tgt_mask_of(tgt: Target, feats: ImageFeatures) -> np.ndarray:
+    """The pixel mask of a prepared target's foreground (to prepare the same object again)."""
+    H, W = feats.size
+    return patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
+
+
+def _supports_of(used: Mapping[str, Any]) -> list[dict]:
+    return [{**h, "weight": w} for h, w in zip(used["hits"], used["weights"])]
+
+
 def is_negative(entry: SupportEntry) -> bool:
     """Whether a library entry is a negative (an object without any of the library's parts)."""
-    return bool(entry.meta.get("negative")) or not entry.parts
+    return entry.negative
 
 
 def _pixels(tgt: Target) -> np.ndarray:

@@ -321,3 +321,32 @@ def library_support_args(args: argparse.Namespace, support_meta: str, target_met
             "no --part given", "give --part NAME=MASK.png (repeatable), or --support NAME from the library"
         )
     return None, args.support, args.target
+
+
+def memory_library(path: str | None, wanted: list[str], top_k: int) -> tuple[Library, list[str]]:
+    """``--support auto``: the library and the parts to look for (``wanted``, or every part of its
+    positive entries), checked before any model loads.
+
+    Raises:
+        InputError: ``top_k < 1``.  LibraryError: no support with parts, or none with a wanted
+        part (the message names it and how to add one).
+    """
+    if top_k < 1:
+        raise InputError(f"--top-k must be at least 1, got {top_k}", "use e.g. --top-k 3")
+    lib = Library(path)
+    entries = lib.entries()
+    positives = sorted({p for e in entries if not e.negative for p in e.parts})
+    if not positives:
+        raise LibraryError(
+            f"the library {lib.root} has no support with parts"
+            + (" (only negative entries)" if entries else " (it is empty)"),
+            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
+        )
+    parts = list(dict.fromkeys(wanted)) or positives
+    missing = [p for p in parts if p not in positives]
+    if missing:
+        raise LibraryError(
+            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(positives)})",
+            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
+        )
+    return lib, parts

@@ -15,17 +15,17 @@ from collections.abc import Sequence
 
 from .. import backbones
 from ..demo import add_demo_parser
-from ..errors import AffCorrsError, InputError, LibraryError
+from ..errors import AffCorrsError, InputError
 from ..inputs import load_image
-from ..library import Library, prepare_library_support
-from ..memory import AUTO, VIEW_SETS, Memory, is_negative
+from ..library import prepare_library_support
+from ..memory import AUTO, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..results import write_transfer
 from .args import add_memory_args, add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
 from .eval import add_eval_parser
 from .label import add_label_parser
-from .library import add_library_arg, add_library_parser, library_support_args
+from .library import add_library_arg, add_library_parser, library_support_args, memory_library
 from .multitarget import add_arguments, run_many, targets_in
 from .serve import add_serve_parser
 from .sim import add_sim_parser
@@ -216,25 +216,8 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
             "with --support auto, --part names a part to look for, not a mask",
             "give --part NAME (e.g. --part grasp), or drop --support auto to use your own mask",
         )
-    if args.top_k < 1:
-        raise InputError(f"--top-k must be at least 1, got {args.top_k}", "use e.g. --top-k 3")
     target_path = targets[0]
-    lib = Library(args.library)
-    entries = lib.entries()
-    positives = sorted({p for e in entries if not is_negative(e) for p in e.parts})
-    if not positives:
-        raise LibraryError(
-            f"the library {lib.root} has no support with parts"
-            + (" (only negative entries)" if entries else " (it is empty)"),
-            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
-        )
-    parts = list(dict.fromkeys(given)) or positives
-    missing = [p for p in parts if p not in positives]
-    if missing:
-        raise LibraryError(
-            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(positives)})",
-            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
-        )
+    lib, parts = memory_library(args.library, given, args.top_k)
     t0 = time.perf_counter()
     model = AffCorrs.from_pretrained(
         resolve_backbone(args.backbone, args.weights),

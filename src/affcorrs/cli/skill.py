@@ -17,15 +17,16 @@ import numpy as np
 
 from ..errors import InputError
 from ..inputs import load_depth, load_image, load_mask
-from ..library import support_features
+from ..library import Library, support_features
+from ..memory import AUTO, VIEW_SETS, Memory, scene_transfer
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
 from ..pipeline import AffCorrs
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
-from ..skills.scenes import SceneConfig, prepare_scene_support, transfer_scene
-from .args import add_model_args, config_from_args, parse_object_rule, part_pair, resolve_backbone
-from .library import add_library_arg, library_support_args
+from ..skills.scenes import SceneConfig, decision_model, prepare_scene_support, transfer_scene
+from .args import add_memory_args, add_model_args, config_from_args, parse_object_rule, part_pair, resolve_backbone
+from .library import add_library_arg, library_support_args, memory_library
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +46,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--part",
         action="append",
-        type=part_pair("--part", "MASK.png"),
+        type=part_pair("--part", "MASK.png", bare=True),
         metavar="NAME=MASK.png",
         help="a support part mask (repeatable), e.g. --part grasp=handle.png",
     )
@@ -87,6 +88,14 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         "for the decision; see affcorrs.skills.scenes)",
     )
     add_model_args(p)
+    add_memory_args(p)
+    p.add_argument(
+        "--vote-k",
+        type=int,
+        default=5,
+        metavar="K",
+        help="--support auto: the memory's nearest views that vote on each object (the memory object rules)",
+    )
     p.add_argument(
         "--object-rule",
         default="shape",
@@ -99,9 +108,22 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_skill(args: argparse.Namespace) -> int:
-    lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
+    auto = args.support_name == AUTO
+    bare = [n for n, v in args.part or [] if v is None]
+    if bare and not auto:
+        raise InputError(
+            f"--part {bare[0]} names no mask",
+            f"give --part {bare[0]}=MASK.png, or --support auto to take the part from the library",
+        )
+    if auto:
+        lib, parts = _auto_parts(args)
+        args.support = "auto"
+    else:
+        lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
     entry = None
-    if lib is not None:
+    if auto:
+        pass
+    elif lib is not None:
         entry = lib.get(args.support_name).check_support()
         parts = {n: f"library:{entry.name}/{n}" for n in entry.parts}
         args.support = f"library:{entry.name}"
@@ -118,7 +140,9 @@ def cmd_skill(args: argparse.Namespace) -> int:
     target = load_image(args.target, name="target image")
     H, W = target.shape[:2]
     depth_m = load_depth_m(args.depth, camera, (H, W), name="target depth")
-    if entry is not None:
+    if auto:
+        support_img, masks, s_depth = None, {}, None
+    elif entry is not None:
         support_img = entry.load_image()
         masks = entry.load_masks()
         s_depth = entry.load_depth()
@@ -127,7 +151,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         support_img = load_image(args.support, name="support image")
         masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
         s_depth = None
-    if entry is None and args.support_depth:
+    if entry is None and not auto and args.support_depth:
         s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
     binding = bind(list(parts), overrides)
@@ -138,13 +162,32 @@ def cmd_skill(args: argparse.Namespace) -> int:
         resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, device=args.device
     )
     t_model = time.perf_counter() - t0
-    support_src = support_img
-    if entry is not None:  # the library's cached features: no backbone pass for the support
-        support_src = support_features(lib, model, entry)
-    sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
-    scene = transfer_scene(
-        model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
-    )
+    if auto:
+        assert lib is not None  # _auto_parts opened it
+        memory = Memory(lib, model, views=VIEW_SETS[args.views])
+        dmodel = decision_model(model) if args.decision == "appearance" else model
+        dmem = None if dmodel is model else memory.derived(dmodel)
+        ot = scene_transfer(memory, list(parts), args.top_k, args.fusion, args.vote_k, dmem)
+        scene = transfer_scene(
+            model,
+            None,
+            target,
+            depth_m,
+            camera,
+            foreground=fg,
+            skills=binding,
+            config=SceneConfig(**rules),
+            object_transfer=ot,
+            parts=list(parts),
+        )
+    else:
+        support_src = support_img
+        if entry is not None:  # the library's cached features: no backbone pass for the support
+            support_src = support_features(lib, model, entry)
+        sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
+        scene = transfer_scene(
+            model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
+        )
     figure = draw_skills(target, scene, camera)
 
     objects = [o.to_dict() for o in scene.objects]
@@ -170,6 +213,17 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "support part's; buddies: its joint best-buddy share); an object matching no part is "
             "rejected",
         },
+        "memory": (
+            {
+                "library": str(lib.root) if lib else None,
+                "top_k": args.top_k,
+                "fusion": args.fusion,
+                "views": args.views,
+                "vote_k": args.vote_k,
+            }
+            if auto
+            else None
+        ),
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,
         "provenance": model.provenance(),
@@ -216,3 +270,21 @@ def cmd_skill(args: argparse.Namespace) -> int:
         if not o.accepted:
             print(f"  object {o.instance.id} rejected: {o.reason}")
     return 0
+
+
+def _auto_parts(args: argparse.Namespace) -> tuple[Library, dict[str, str]]:
+    """``--support auto``: the library and the parts to look for (the bare ``--part`` names, or
+    every part of its positive entries), checked before the model loads."""
+    if args.target is not None or args.support is None:
+        raise InputError("with --support auto give only TARGET", "drop SUPPORT: the library's supports are used")
+    args.target, args.support = args.support, None
+    clash = [f for f, v in (("--support-depth", args.support_depth),) if v]
+    if clash:
+        raise InputError(f"{clash[0]} cannot be combined with --support auto", f"drop {clash[0]}")
+    if any(v is not None for _, v in args.part or []):
+        raise InputError(
+            "with --support auto, --part names a part to look for, not a mask",
+            "give --part NAME (e.g. --part grasp), or drop --support auto to use your own mask",
+        )
+    lib, wanted = memory_library(args.library, [n for n, _ in args.part or []], args.top_k)
+    return lib, {p: "auto" for p in wanted}

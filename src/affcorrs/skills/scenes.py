@@ -45,7 +45,7 @@ corresponding object is used and no distractor is touched.  This module
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -58,7 +58,7 @@ from ..features import ImageFeatures
 from ..foreground import fit_plane_inverse_depth
 from ..inputs import DepthSource, ImageSource
 from ..pipeline import AffCorrs
-from ..records import Support
+from ..records import Support, Target, TransferResult
 from ..scoring import part_match
 from .camera import Camera
 from .points import SkillConfig
@@ -72,6 +72,8 @@ log = logging.getLogger(__name__)
 __all__ = [
     "OBJECT_RULES",
     "Instance",
+    "ObjectTransfer",
+    "ObjectTransferred",
     "ObjectResult",
     "PartMatch",
     "SceneConfig",
@@ -79,6 +81,7 @@ __all__ = [
     "SceneSupport",
     "SupportPlane",
     "buddy_shares",
+    "concavity",
     "decision_model",
     "elongation",
     "find_instances",
@@ -125,6 +128,13 @@ class SceneConfig:
             "The robot experiment in simulation").
         min_buddy_share: smallest joint best-buddy share of an object (``"buddies"`` rules;
             chosen on the same development seeds).
+        min_memory_share: smallest share of the memory's nearest views that have the part
+            (``"memory"`` rules: the k-NN vote of :meth:`affcorrs.memory.Memory.vote`; 0.5 = a
+            majority, not fitted).
+        min_concavity: smallest concavity of the part's region (``"concave"`` rules): how far the
+            region's median height lies below the object's top, as a fraction of that top
+            (:func:`concavity`: an inside lies below its rim, a ball's top is its highest point;
+            0.2 fixed by that meaning, not fitted).
         grasp_standing: a ``grasp`` skill acts on the region's pixels that stand above the
             support plane (a top grasp cannot close on a blade lying flat on the table), when
             there are at least ``min_instance_px / 4`` of them; False = on the whole region.
@@ -142,6 +152,8 @@ class SceneConfig:
     shape_tolerance: float = 2.5
     min_buddy_share: float = 0.025
     grasp_standing: bool = True
+    min_memory_share: float = 0.5
+    min_concavity: float = 0.2
 
     def rule_for(self, skill: str | None) -> str:
         """The object-level rule of a part bound to ``skill`` (``rule_by_skill``, else ``object_rule``)."""
@@ -166,8 +178,20 @@ class SceneConfig:
             )
 
 
-#: The object-level rules of :class:`SceneConfig` (``object_rule``).
-OBJECT_RULES = ("shape", "likely-match", "buddies", "shape+buddies")
+#: The object-level rules of :class:`SceneConfig` (``object_rule``): ``likely-match`` alone, or
+#: the likely-match rule and each named test (``shape``, ``buddies``, ``memory``, ``concave``).
+OBJECT_RULES = (
+    "shape",
+    "likely-match",
+    "buddies",
+    "shape+buddies",
+    "memory",
+    "shape+memory",
+    "concave",
+    "shape+concave",
+    "memory+concave",
+    "shape+memory+concave",
+)
 
 
 @dataclass
@@ -225,6 +249,9 @@ class PartMatch:
         buddy_share: the joint best-buddy share of the object (:func:`buddy_shares`).
         buddies: the number of support-part patches behind that share.
         skill_pixels: pixels the skill acted on (``grasp_standing`` may keep fewer than ``pixels``).
+        memory_share: the memory's k-NN vote for the part (memory mode; None otherwise).
+        concavity: :func:`concavity` of the region (None without depth).
+        supports: the memory's supports that took part (memory mode), with scores and weights.
     """
 
     mask: np.ndarray
@@ -245,6 +272,9 @@ class PartMatch:
     buddy_share: float | None = None
     buddies: int | None = None
     skill_pixels: int | None = None
+    memory_share: float | None = None
+    concavity: float | None = None
+    supports: list[dict] | None = None
 
     @property
     def pixels(self) -> int:
@@ -288,6 +318,9 @@ class ObjectResult:
                     "buddy_share": p.buddy_share,
                     "buddies": p.buddies,
                     "skill_pixels": p.skill_pixels,
+                    "memory_share": p.memory_share,
+                    "concavity": p.concavity,
+                    "supports": p.supports,
                     "skill": p.skill,
                     "skill_output": p.skill_output,
                     "skill_error": p.skill_error,
@@ -556,13 +589,20 @@ def object_decision(
     share: float | None,
     tolerance: float,
     min_share: float,
+    memory_share: float | None = None,
+    min_memory_share: float = 0.5,
+    concave: float | None = None,
+    min_concavity: float = 0.2,
 ) -> tuple[bool, str | None]:
     """One part on one object: the likely-match verdict ``likely`` (:func:`part_match`), then
     the object-level tests of ``rule`` (:data:`OBJECT_RULES`).
 
     ``shape``: the region's elongation and the support part's agree within the factor
     ``tolerance`` (``ratio`` <= ``tolerance``; an empty region fails).  ``buddies``: the
-    joint best-buddy ``share`` is at least ``min_share``.  ``likely-match``: no further test.
+    joint best-buddy ``share`` is at least ``min_share``.  ``memory``: the memory's k-NN vote
+    ``memory_share`` is at least ``min_memory_share`` (None: no memory, fails).  ``concave``: the
+    region's :func:`concavity` is at least ``min_concavity`` (None: no depth, fails).
+    ``likely-match``: no further test.
     """
     if rule not in OBJECT_RULES:
         raise ConfigError(
@@ -582,7 +622,41 @@ def object_decision(
         return False, (
             f"too few of the support part's patches are best buddies on it (share {share or 0.0:.3f} < {min_share:g})"
         )
+    if "memory" in rule and not (memory_share is not None and memory_share >= min_memory_share):
+        return False, (
+            "no memory to vote (the memory rules need --support auto)"
+            if memory_share is None
+            else f"its nearest views in the memory are mostly objects without the part "
+            f"(share {memory_share:.2f} < {min_memory_share:g})"
+        )
+    if "concave" in rule and not (concave is not None and concave >= min_concavity):
+        return False, (
+            "no depth to tell a hollow from a dome"
+            if concave is None
+            else f"the region is not below the object's top (concavity {concave:.2f} < {min_concavity:g})"
+        )
     return True, None
+
+
+def concavity(region: np.ndarray, height: np.ndarray, valid: np.ndarray, top: float | None) -> float | None:
+    """How far a region lies below its object's top: ``(top - median height of the region) / top``
+    (0 = the region is the object's top, as on a ball; near 1 = at the table, as a bowl's inside).
+
+    Args:
+        region: ``(H, W)`` bool part region.
+        height: ``(H, W)`` heights above the support plane (metres).
+        valid: ``(H, W)`` bool pixels with a height.
+        top: the object's robust top height (:attr:`Instance.height`).
+
+    Returns:
+        The concavity, or None without a top, or with fewer than 3 valid region pixels.
+    """
+    if top is None or not top > 0:
+        return None
+    h = height[region & valid]
+    if h.size < 3:
+        return None
+    return float((top - np.median(h)) / top)
 
 
 def skill_region(
@@ -604,6 +678,18 @@ def skill_region(
     return standing if standing.sum() >= cfg.min_instance_px / 4 else mask
 
 
+def _part_elongations(support: Support | Mapping[str, Support], names: Sequence[str]) -> dict[str, float | None]:
+    """Part -> :func:`elongation` of the support part's patches (the shape test's reference), from
+    one support or from each part's own (part -> Support)."""
+    out: dict[str, float | None] = {}
+    for n in names:
+        sup = support if isinstance(support, Support) else support[n]
+        grid_c = sup.features.grid.centers().numpy()
+        qn = sup.parts[n].query.numpy()
+        out[n] = elongation(grid_c[qn, 0], grid_c[qn, 1])
+    return out
+
+
 def crop_box(bbox: tuple[int, int, int, int], shape: tuple[int, int], margin: float) -> tuple[int, int, int, int]:
     """The crop an object is transferred on: its ``(r0, c0, r1, c1)`` box grown by ``margin``
     times its longer side plus 8 px, clipped to the image ``shape``."""
@@ -620,6 +706,25 @@ class SceneSupport:
     support: Any
     decision_model: Any = None
     decision_support: Any = None
+
+
+@dataclass
+class ObjectTransferred:
+    """What an :data:`ObjectTransfer` returns for one object: ``result`` (the masks),
+    ``decision`` (the scores that decide, see the module docstring), ``support`` (whose part
+    shapes the shape test compares with: one Support, or part -> Support), ``memory_share`` (part -> the memory's k-NN vote) and
+    ``supports`` (part -> the memory's supports that took part)."""
+
+    result: TransferResult
+    decision: TransferResult
+    support: Support | Mapping[str, Support]
+    memory_share: dict[str, float] | None = None
+    supports: dict[str, list[dict]] | None = None
+
+
+#: Transfers the parts to one object, given its features and its prepared target (memory
+#: mode, :func:`affcorrs.memory.scene_transfer`); None = the one support of :func:`transfer_scene`.
+ObjectTransfer = Callable[[ImageFeatures, Target, "np.ndarray | None"], ObjectTransferred]
 
 
 def decision_model(model: AffCorrs) -> AffCorrs:
@@ -649,7 +754,7 @@ def prepare_scene_support(
 
 def transfer_scene(
     model: AffCorrs,
-    support: SceneSupport | Support,
+    support: SceneSupport | Support | None,
     image: np.ndarray,
     depth_m: np.ndarray | None = None,
     camera: Camera | None = None,
@@ -657,6 +762,8 @@ def transfer_scene(
     skills: Mapping[str, str] | None = None,
     config: SceneConfig | None = None,
     skill_config: SkillConfig | None = None,
+    object_transfer: ObjectTransfer | None = None,
+    parts: Sequence[str] | None = None,
 ) -> SceneResult:
     """Transfer every support part to every object of a scene and run the bound skills.
 
@@ -670,6 +777,10 @@ def transfer_scene(
         camera: :class:`affcorrs.skills.Camera` (needed by the skills).
         foreground: optional ``(H, W)`` bool scene foreground.
         skills: part name -> skill name (:func:`affcorrs.skills.bind`); default the bindings.
+        object_transfer: memory mode (:func:`affcorrs.memory.scene_transfer`): each object's
+            parts come from it (its own supports, fused) instead of ``support`` (then None);
+            the joint best-buddy shares need one support and are not computed.
+        parts: the part names in memory mode.
 
     Returns:
         SceneResult; accepted objects carry an ``order`` (1 = first to execute).
@@ -688,14 +799,25 @@ def transfer_scene(
         )
     instances, fg, plane = find_instances(img, depth_m, camera, foreground, cfg)
     t1 = time.perf_counter()
-    if isinstance(support, SceneSupport):
-        sup, dmodel, dsup = support.support, support.decision_model, support.decision_support
+    sup: Support | None
+    if object_transfer is not None:
+        if support is not None or not parts:
+            raise InputError(
+                "memory mode takes parts and no support", "pass object_transfer=..., parts=[...] and support=None"
+            )
+        sup, dmodel, dsup = None, None, None
+        names = list(parts)
     else:
-        sup, dmodel, dsup = support, None, None
-    names = list(sup.parts)
+        if support is None:
+            raise InputError("no support given", "pass a prepared support, or object_transfer=... (memory mode)")
+        if isinstance(support, SceneSupport):
+            sup, dmodel, dsup = support.support, support.decision_model, support.decision_support
+        else:
+            sup, dmodel, dsup = support, None, None
+        names = list(sup.parts)
     binding = dict(skills) if skills is not None else bind(names)
     dsup_or_sup = sup if dsup is None else dsup
-    done: list[tuple[Instance, tuple[int, int, int, int], np.ndarray, Any, Any, Any]] = []
+    done: list[tuple[Instance, tuple[int, int, int, int], np.ndarray, ObjectTransferred, Any]] = []
     objects: list[ObjectResult] = []
     for inst in instances:
         r0, c0, r1, c1 = crop_box(inst.bbox, (H, W), cfg.crop_margin)
@@ -708,27 +830,35 @@ def transfer_scene(
             # one backbone pass per object; each model clusters it in its own similarity
             feats = model.describe(crop, name=f"object {inst.id}", depth=cdepth)
             tgt = model.prepare_target(feats, cmask, depth=cdepth)
-            res = model.transfer(sup, tgt)
-            dtgt = tgt if dmodel is None else dmodel.prepare_target(feats, cmask, depth=cdepth)
-            dec = res if dmodel is None else dmodel.transfer(dsup, dtgt)
+            if object_transfer is not None:
+                got = object_transfer(feats, tgt, cdepth)
+                fg_desc = None
+            else:
+                assert sup is not None and dsup_or_sup is not None  # a support is given without object_transfer
+                res = model.transfer(sup, tgt)
+                dtgt = tgt if dmodel is None else dmodel.prepare_target(feats, cmask, depth=cdepth)
+                dec = res if dmodel is None else dmodel.transfer(dsup, dtgt)
+                got = ObjectTransferred(res, dec, dsup_or_sup)
+                fg_desc = feats.desc[dtgt.foreground].clone()
         except InputError as exc:  # e.g. an instance smaller than one patch at the load size
             failure = f"cannot transfer to this object: {exc.message}"
             objects.append(ObjectResult(inst, {}, False, failure))
             continue
-        done.append((inst, (r0, c0, r1, c1), cmask, res, dec, feats.desc[dtgt.foreground].clone()))
+        done.append((inst, (r0, c0, r1, c1), cmask, got, fg_desc))
         objects.append(ObjectResult(inst, {}, False, None))
     # the object-level tests: the support part's shape, the joint best buddies of the scene
-    grid_c = dsup_or_sup.features.grid.centers().numpy()
-    shares: dict[str, tuple[list[float], list[int]]] = {}
-    sup_elong: dict[str, float | None] = {}
+    shares: dict[str, tuple[list[float | None], list[int | None]]] = {}
     for n in names:
-        q = dsup_or_sup.parts[n].query
-        qn = q.numpy()
-        sup_elong[n] = elongation(grid_c[qn, 0], grid_c[qn, 1])
-        shares[n] = buddy_shares(dsup_or_sup.desc.app, q, [d[5] for d in done])
+        if dsup_or_sup is not None:
+            sh, cnt = buddy_shares(dsup_or_sup.desc.app, dsup_or_sup.parts[n].query, [d[4] for d in done])
+            shares[n] = (list(sh), list(cnt))
+        else:  # memory mode: each object has its own supports, so no joint competition
+            shares[n] = ([None] * len(done), [None] * len(done))
     by_id = {o.instance.id: o for o in objects}
-    for j, (inst, (r0, c0, r1, c1), cmask, res, dec, _) in enumerate(done):
-        parts: dict[str, PartMatch] = {}
+    for j, (inst, (r0, c0, r1, c1), cmask, got, _) in enumerate(done):
+        res, dec = got.result, got.decision
+        sup_elong = _part_elongations(got.support, names)
+        part_matches: dict[str, PartMatch] = {}
         for n in names:
             full = np.zeros((H, W), bool)
             full[r0:r1, c0:c1] = res.masks[n] & cmask
@@ -739,8 +869,19 @@ def transfer_scene(
             el = elongation(rr, cc)
             ratio = shape_ratio(el, sup_elong[n])
             share, count = shares[n][0][j], shares[n][1][j]
+            mshare = None if got.memory_share is None else got.memory_share.get(n)
+            conc = None if plane is None else concavity(full, plane.height, plane.valid, inst.height)
             ok, why = object_decision(
-                cfg.rule_for(binding.get(n)), likely, ratio, share, cfg.shape_tolerance, cfg.min_buddy_share
+                cfg.rule_for(binding.get(n)),
+                likely,
+                ratio,
+                share,
+                cfg.shape_tolerance,
+                cfg.min_buddy_share,
+                mshare,
+                cfg.min_memory_share,
+                conc,
+                cfg.min_concavity,
             )
             fcs = np.asarray(res.cluster_scores[n])
             pm = PartMatch(
@@ -759,14 +900,19 @@ def transfer_scene(
                 shape_ratio=ratio,
                 buddy_share=share,
                 buddies=count,
+                memory_share=mshare,
+                concavity=conc,
+                supports=None if got.supports is None else got.supports.get(n),
             )
-            parts[n] = pm
-        accepted = any(p.accepted for p in parts.values())
+            part_matches[n] = pm
+        accepted = any(p.accepted for p in part_matches.values())
         reason = (
-            None if accepted else "no match for any part: " + "; ".join(f"{n}: {p.reason}" for n, p in parts.items())
+            None
+            if accepted
+            else "no match for any part: " + "; ".join(f"{n}: {p.reason}" for n, p in part_matches.items())
         )
         o = by_id[inst.id]
-        o.parts, o.accepted, o.reason = parts, accepted, reason
+        o.parts, o.accepted, o.reason = part_matches, accepted, reason
     t2 = time.perf_counter()
     # skills
     for o in objects:
