@@ -64,20 +64,38 @@ def plan(samples, seed: int = 0) -> list[dict]:
     return jobs
 
 
-def run(job: dict, model, s_by_name, cache: dict) -> dict:
+def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) -> dict:
+    from affcorrs.memory import scene_transfer
     from affcorrs.skills.composite import compose
-    from affcorrs.skills.scenes import SceneConfig, object_decision, prepare_scene_support, transfer_scene
+    from affcorrs.skills.scenes import (
+        OBJECT_RULES,
+        SceneConfig,
+        object_decision,
+        prepare_scene_support,
+        transfer_scene,
+    )
 
     sc = SceneConfig()
 
     aff = job["part"]
-    key = (job["support"], aff)
-    if key not in cache:
-        S = s_by_name[job["support"]]
-        cache[key] = prepare_scene_support(model, S.load_rgb(), {aff: S.gt(aff)}, depth=S.load_depth())
     c = compose([s_by_name[n] for n in job["objects"]])
     t0 = time.perf_counter()
-    res = transfer_scene(model, cache[key], c.rgb, c.depth * c.camera.depth_scale, c.camera)
+    if memory is None:
+        key = (job["support"], aff)
+        if key not in cache:
+            S = s_by_name[job["support"]]
+            cache[key] = prepare_scene_support(model, S.load_rgb(), {aff: S.gt(aff)}, depth=S.load_depth())
+        res = transfer_scene(model, cache[key], c.rgb, c.depth * c.camera.depth_scale, c.camera)
+    else:
+        # the memory of the other classes: never a class of this composite's objects
+        own = {s_by_name[n].cls for n in job["objects"]}
+        full, dec = memory
+        mem = full.derived(keep=lambda name, cls: cls not in own)
+        dmem = None if dec is None else dec.derived(keep=lambda name, cls: cls not in own)
+        ot = scene_transfer(mem, [aff], mem_args["top_k"], mem_args["fusion"], mem_args["vote_k"], dmem)
+        res = transfer_scene(
+            model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, object_transfer=ot, parts=[aff]
+        )
     secs = time.perf_counter() - t0
     rows = []
     used = set()
@@ -108,8 +126,28 @@ def run(job: dict, model, s_by_name, cache: dict) -> dict:
                 sc.min_buddy_share,
             )[0]
         )
+        by_rule = {
+            f"accepted_rule_{rule}": bool(
+                found
+                and p is not None
+                and object_decision(
+                    rule,
+                    (bool(p.likely_match), None),
+                    p.shape_ratio,
+                    p.buddy_share,
+                    sc.shape_tolerance,
+                    sc.min_buddy_share,
+                    p.memory_share,
+                    sc.min_memory_share,
+                    p.concavity,
+                    sc.min_concavity,
+                )[0]
+            )
+            for rule in OBJECT_RULES
+        }
         rows.append(
             {
+                **by_rule,
                 "object": name,
                 "true": name in job["true"],
                 "found": found,
@@ -118,8 +156,12 @@ def run(job: dict, model, s_by_name, cache: dict) -> dict:
                 "accepted_scores": acc_sc,
                 "accepted_likely_match": acc_lm,
                 "accepted_shape_buddies": acc_sb,
+                "likely_match": None if p is None else p.likely_match,
                 "shape_ratio": None if p is None else p.shape_ratio,
                 "buddy_share": None if p is None else p.buddy_share,
+                "memory_share": None if p is None else p.memory_share,
+                "concavity": None if p is None else p.concavity,
+                "supports": None if p is None else p.supports,
                 "best_score_appearance": None if p is None else p.best_score,
                 "best_score_full": None if p is None else p.full_best_score,
                 "background_energy": None if p is None else p.background_energy,
@@ -146,7 +188,9 @@ MODES = ("appearance", "scores", "likely_match", "shape_buddies")
 
 def summarise(results: list[dict]) -> dict:
     out = {}
-    for mode in MODES:
+    keys = results[0]["objects_result"][0].keys() if results and results[0]["objects_result"] else ()
+    rule_modes = [k.removeprefix("accepted_") for k in keys if k.startswith("accepted_rule_")]
+    for mode in (*MODES, *rule_modes):
         k = f"accepted_{mode}"
         per = {}
         for aff in (*SKILL_PARTS, "all"):
@@ -189,6 +233,21 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--merge", nargs="*", metavar="JSON", help="merge shard outputs instead of running")
     ap.add_argument("--out", required=True, help="JSON output file")
+    ap.add_argument(
+        "--memory",
+        action="store_true",
+        help="each object's supports retrieved from a memory of every UMD_i object of the other classes "
+        "(affcorrs.memory; objects without the part vote as negatives) instead of the one planned support",
+    )
+    ap.add_argument("--top-k", type=int, default=3)
+    ap.add_argument("--fusion", default="weighted")
+    ap.add_argument("--vote-k", type=int, default=5)
+    ap.add_argument(
+        "--memory-library",
+        default=None,
+        help="library folder of the memory (default: a temporary folder, filled with every UMD_i object)",
+    )
+    ap.add_argument("--cache", default=None, help="feature cache folder shared across runs (default: none)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     from affcorrs import AffCorrs
@@ -207,9 +266,11 @@ def main(argv=None) -> int:
     model = AffCorrs.from_pretrained(args.backbone)
     cache: dict = {}
     results = []
+    memory = build_memory(args, model, samples) if args.memory else None
+    mem_args = {"top_k": args.top_k, "fusion": args.fusion, "vote_k": args.vote_k}
     t0 = time.perf_counter()
     for i, job in enumerate(jobs):
-        r = run(job, model, s_by_name, cache)
+        r = run(job, model, s_by_name, cache, memory, mem_args)
         results.append(r)
         flags = " ".join(
             f"{o['object']}{'*' if o['true'] else ''}:{'A' if o['accepted_appearance'] else 'r'}"
@@ -217,6 +278,30 @@ def main(argv=None) -> int:
         )
         print(f"[{i + 1}/{len(jobs)}] {job['part']} from {job['support']}: {flags} ({r['seconds']:.1f} s)", flush=True)
     return report(args, results, time.perf_counter() - t0)
+
+
+def build_memory(args, model, samples):
+    """(full-model Memory, decision-model Memory or None) over a library holding every UMD_i
+    object with its ground-truth parts (written once into ``--memory-library``)."""
+    import tempfile
+
+    from affcorrs.eval.runner import ground_truths
+    from affcorrs.library import Library
+    from affcorrs.memory import Memory
+    from affcorrs.skills.scenes import decision_model
+
+    root = Path(args.memory_library) if args.memory_library else Path(tempfile.mkdtemp(prefix="affcorrs-memory-"))
+    lib = Library(root)
+    have = set(lib.names())
+    for s in samples:
+        if s.name not in have:
+            depth_mm = np.round(s.load_depth() * 1000.0).astype(np.uint16)
+            lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_mm)
+    t0 = time.perf_counter()
+    mem = Memory(lib, model, views=("original",), max_supports=512, cache_dir=Path(args.cache) if args.cache else None)
+    print(f"memory of {len(mem)} views in {time.perf_counter() - t0:.0f} s ({root})", flush=True)
+    dm = decision_model(model)
+    return mem, (None if dm is model else mem.derived(dm))
 
 
 def report(args, results: list[dict], seconds: float) -> int:
@@ -229,13 +314,18 @@ def report(args, results: list[dict], seconds: float) -> int:
             "command": " ".join(sys.argv),
             "backbone": args.backbone,
             "seed": args.seed,
+            "memory": (
+                {"top_k": args.top_k, "fusion": args.fusion, "vote_k": args.vote_k, "views": ["original"]}
+                if getattr(args, "memory", False)
+                else None
+            ),
             "seconds": seconds,
             "summary": summary,
             "composites": results,
         },
     )
     fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
-    for mode in MODES:
+    for mode in [m for m in summary if isinstance(summary[m], dict) and "all" in summary[m]]:
         for aff in (*SKILL_PARTS, "all"):
             v = summary[mode][aff]
             print(

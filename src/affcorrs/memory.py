@@ -26,6 +26,7 @@ to 100k views.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import OrderedDict
@@ -69,6 +70,7 @@ __all__ = [
     "mirror",
     "pooled_descriptor",
     "rank",
+    "rank_scores",
     "retrieve",
     "scene_transfer",
     "support_descriptor",
@@ -126,13 +128,25 @@ def rank(query: np.ndarray, matrix: np.ndarray, k: int) -> tuple[np.ndarray, np.
     Returns:
         ``(idx (k,) int64, scores (k,) float32)``, best first (ties by row order).
     """
-    m = matrix.shape[0]
     if query.ndim != 1 or matrix.ndim != 2 or matrix.shape[1] != query.shape[0]:
         raise ValueError(f"query (D,) and matrix (M, D) expected, got {query.shape} and {matrix.shape}")
-    if not 1 <= k <= m:
-        raise ValueError(f"k must be in 1..{m}, got {k}")
-    sims = matrix @ query
-    top = np.argpartition(-sims, k - 1)[:k] if k < m else np.arange(m)
+    return rank_scores(matrix @ query, np.arange(matrix.shape[0]), k)
+
+
+def rank_scores(scores: np.ndarray, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` best of ``scores[rows]``: positions into ``rows`` and their scores, best first
+    (ties by position).  The partial sort of :func:`rank`.
+
+    Args:
+        scores: ``(M,)`` cosine similarities of every view.
+        rows: ``(C,)`` int rows that are candidates.
+        k: ``1 <= k <= C``.
+    """
+    c = rows.shape[0]
+    if not 1 <= k <= c:
+        raise ValueError(f"k must be in 1..{c}, got {k}")
+    sims = scores[rows]
+    top = np.argpartition(-sims, k - 1)[:k] if k < c else np.arange(c)
     order = top[np.lexsort((top, -sims[top]))]
     return order.astype(np.int64), sims[order].astype(np.float32)
 
@@ -287,6 +301,7 @@ class Memory:
     _views: list[_View] = field(default_factory=list, init=False, repr=False)
     _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
     _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
+    _by_part: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
     seconds: dict[str, float] = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -314,6 +329,9 @@ class Memory:
     def _stack(self) -> None:
         d = self._views[0].descriptor.shape[0] if self._views else 0
         self._matrix = np.stack([v.descriptor for v in self._views]) if self._views else np.zeros((0, d), np.float32)
+        for i, v in enumerate(self._views):  # the views keep rows of the matrix, not copies
+            v.descriptor = self._matrix[i]
+        self._by_part = {}
 
     def derived(self, model: AffCorrs | None = None, keep: Callable[[str, str | None], bool] | None = None) -> Memory:
         """This memory with another model of the same backbone and descriptor config (e.g. the
@@ -335,7 +353,7 @@ class Memory:
             self.max_supports,
         )
         out.cache_dir = self.cache_dir
-        out._views = [v for v in self._views if keep is None or keep(v.entry, v.cls)]
+        out._views = [dataclasses.replace(v) for v in self._views if keep is None or keep(v.entry, v.cls)]
         out._supports = self._supports if m is self.model else OrderedDict()
         out.seconds = dict(self.seconds)
         out._stack()
@@ -350,7 +368,12 @@ class Memory:
         return {p for v in self._views if not v.negative for p in v.parts}
 
     def _candidates(self, part: str) -> np.ndarray:
-        return np.array([i for i, v in enumerate(self._views) if not v.negative and part in v.parts], np.int64)
+        """Rows of the views of positive entries having ``part`` (computed once per part)."""
+        got = self._by_part.get(part)
+        if got is None:
+            got = np.array([i for i, v in enumerate(self._views) if not v.negative and part in v.parts], np.int64)
+            self._by_part[part] = got
+        return got
 
     # ------------------------------------------------------------------ entries' views
     def _view_inputs(
@@ -358,7 +381,8 @@ class Memory:
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
         image = entry.load_image()
         masks = entry.load_masks()
-        depth = entry.load_depth()
+        raw = entry.load_depth()  # uint16 mm; in metres as every describe takes it (one cache key)
+        depth = None if raw is None else load_depth(raw, image.shape[:2], name=f"depth of {entry.name!r}")
         if view == "mirror":
             image, depth = mirror(image), None if depth is None else mirror(depth)
             masks = {k: mirror(m) for k, m in masks.items()}
@@ -472,7 +496,8 @@ class Memory:
                 f"{self._matrix.shape[1]}",
                 "prepare the target with this memory's model (Memory.prepare_target)",
             )
-        idx, sims = rank(target.descriptor, self._matrix[cand], k)
+        # one product over the whole matrix, then the candidates' scores (no copy of their rows)
+        idx, sims = rank_scores(self._matrix @ target.descriptor, cand, k)
         hits = tuple(
             Retrieved(self._views[cand[i]].entry, self._views[cand[i]].view, float(s)) for i, s in zip(idx, sims)
         )
