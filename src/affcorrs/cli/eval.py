@@ -7,12 +7,16 @@ import logging
 import math
 from typing import Any
 
+from ..backbones.weights import cache_root
 from ..config import VARIANTS
-from ..datasets.umdi import ENV_VAR, SPLITS
+from ..datasets.umdi import ENV_VAR, MEMORY_SPLITS, SPLITS
+from ..errors import InputError
 from ..eval.baselines import FOOTPRINTS
 from ..eval.harness import run_umdi
+from ..eval.memory import DEFAULT_KS, run_memory
 from ..eval.methods import METHODS
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
+from ..pipeline import AffCorrs
 from .args import add_model_args, config_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
@@ -36,7 +40,19 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
         "report.md, hist_<affordance>.png and confusion.csv into --out; rerunning with the same "
         "--out resumes (settings must match).",
     )
-    u.add_argument("--split", required=True, choices=SPLITS, help="intra-class or inter-class pairs")
+    u.add_argument(
+        "--split",
+        required=True,
+        choices=(*SPLITS, *MEMORY_SPLITS),
+        help="intra-class or inter-class pairs; memory-inter / memory-intra: the memory protocol (each "
+        "target's supports retrieved and fused among its inter- / intra-class supports; docs/memory.md)",
+    )
+    u.add_argument(
+        "--top-k",
+        default=None,
+        metavar="K[,K...]",
+        help="memory splits: the fusion sizes of the grid, chosen held out (default 1,2,3,5)",
+    )
     add_model_args(
         u,
         weights_help="weights file, or `random` (explicit random init: numbers say nothing about "
@@ -103,6 +119,10 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     """Run the benchmark; prints the headline numbers.  Returns the exit code."""
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(), logging.INFO))
     cfg = config_from_args(args)
+    if args.split in MEMORY_SPLITS:
+        return _memory(args, cfg)
+    if args.top_k is not None:
+        raise InputError("--top-k is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
     s = run_umdi(
         args.out,
         args.split,
@@ -143,4 +163,49 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     if s.get("sweep"):
         print(f"  swept threshold {s['sweep']['threshold']:g} (chosen on these pairs)")
     print(f"  {s['seconds']:.1f} s; wrote pairs.csv, summary.json, report.md to {args.out}")
+    return 0
+
+
+def _memory(args: argparse.Namespace, cfg: Any) -> int:
+    """``--split memory-inter | memory-intra`` (:func:`affcorrs.eval.memory.run_memory`)."""
+    ks = DEFAULT_KS
+    if args.top_k is not None:
+        try:
+            ks = tuple(sorted({int(v) for v in str(args.top_k).split(",") if v.strip()}))
+        except ValueError:
+            raise InputError(f"--top-k {args.top_k!r} is not a list of integers", "e.g. --top-k 1,3") from None
+        if not ks or ks[0] < 1:
+            raise InputError(f"--top-k must list integers >= 1, got {args.top_k!r}", "e.g. --top-k 1,3")
+    other = [f for f, v in (("--method", args.method != "affcorrs"), ("--variant", args.variant != "full"),
+                            ("--calibration", args.calibration != "registry"), ("--limit", args.limit is not None),
+                            ("--workers", args.workers != 1), ("--compare", bool(args.compare)),
+                            ("--no-depth", args.no_depth)) if v]  # fmt: skip
+    if other:
+        raise InputError(
+            f"{', '.join(other)} cannot be combined with --split {args.split}",
+            "the memory protocol runs AffCorrs with the model's constants, in one process; drop " + ", ".join(other),
+        )
+    model = AffCorrs.from_pretrained(
+        resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, device=args.device
+    )
+    s = run_memory(
+        model,
+        args.split,
+        args.data,
+        args.out,
+        target_mask=args.target_mask,
+        ks=ks,
+        progress=print,
+        cache_dir=cache_root() / "umdi-features",
+    )
+    w = s.get("weights") or {}
+    print(f"umdi {s['split']} | backbone {s['backbone']} | weights {w.get('path')} | target mask {s['target_mask']}")
+    cols = s["per_affordance"]
+    head = ("paper", "top1_held_out", "fused_held_out", "oracle", "whole_object")
+    print(f"  {'':11s} " + " ".join(f"{h:>15s}" for h in head))
+    for a in cols["paper"]:
+        print(f"  {a:11s} " + " ".join(f"{cols[h].get(a, float('nan')):15.3f}" for h in head))
+    print(f"  {'mean':11s} " + " ".join(f"{s['mean'][h]:15.3f}" for h in head))
+    print(f"  (oracle: the best single support chosen with the ground truth, a ceiling; {s['seconds']:.0f} s; wrote "
+          f"rows.jsonl, summary.json to {args.out})")  # fmt: skip
     return 0

@@ -1,0 +1,65 @@
+"""The memory protocol on UMD_i: its pair enumeration, the held-out choice, and a small run."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from affcorrs import AffCorrs
+from affcorrs.cli.main import main
+from affcorrs.datasets import umdi
+from affcorrs.eval.memory import held_out_choice, run_memory, summarise
+from helpers.library import TINY_CONFIG
+from helpers.models import TINY_VIT
+
+
+def test_memory_candidates_never_hold_the_target_or_leak_its_class(umdi_small):
+    samples = umdi.load_dataset(umdi_small.root)
+    cls = {s.name: s.cls for s in samples}
+    inter = umdi.memory_candidates(samples, "memory-inter")
+    intra = umdi.memory_candidates(samples, "memory-intra")
+    for (t, aff), cs in inter.items():
+        assert t not in cs and all(cls[c] != cls[t] for c in cs)
+        assert all(aff in umdi_small.objects[c] for c in cs)
+    for (t, aff), cs in intra.items():
+        assert t not in cs and all(cls[c] == cls[t] and aff in umdi_small.objects[c] for c in cs)
+    # exactly the paper protocol's pairs, grouped by target
+    assert sum(len(v) for v in inter.values()) == umdi_small.n_inter
+    assert sum(len(v) for v in intra.values()) == umdi_small.n_intra
+    assert inter[("knife_01", "grasp")] == ["hammer_01", "mug_01", "mug_02"]
+    assert intra[("mug_03", "contain")] == ["mug_01", "mug_02"]
+    with pytest.raises(ValueError, match="memory split"):
+        umdi.memory_candidates(samples, "inter")
+
+
+def _row(cls, aff, a, b):
+    return {"class": cls, "affordance": aff, "fused": {"A": a, "B": b}, "present": {"A": True, "B": True}}
+
+
+def test_held_out_choice_ignores_the_held_out_class():
+    rows = [_row("mug", "grasp", 0.9, 0.1), _row("knife", "grasp", 0.2, 0.6), _row("bowl", "grasp", 0.3, 0.5)]
+    # mug's setting is chosen on knife + bowl (B: 0.55 > A: 0.25); knife's on mug + bowl (A: 0.6 > 0.3)
+    assert held_out_choice(rows, ["A", "B"]) == {"bowl": "A", "knife": "A", "mug": "B"}
+
+
+def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, tmp_path):
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+    s = run_memory(model, "memory-inter", umdi_small.root, tmp_path / "out", ks=(1, 2), rules=("weighted", "max"))
+    rows = [json.loads(x) for x in (tmp_path / "out" / "rows.jsonl").read_text().splitlines()]
+    assert s["n_pairs"] == umdi_small.n_inter == sum(r["candidates"] for r in rows)
+    for r in rows:
+        # the oracle is the best single support: at least top-1 on the annotated views
+        assert r["fused"]["k=1,rule=weighted,views=original"] <= r["oracle"] + 1e-12
+        assert r["oracle"] >= r["paper_mean"] - 1e-12
+        assert set(r["fused"]) == set(r["present"])
+        assert r["retrieved"]["both"][0][2] >= r["retrieved"]["both"][-1][2]
+    assert s == {**s, **summarise(rows, list(rows[0]["fused"]))}  # the summary is the rows' summary
+    assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
+
+
+def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
+    assert main(["eval", "umdi", "--split", "memory-intra", "--workers", "2", "--out", str(tmp_path / "o")]) == 2
+    assert "--workers cannot be combined" in capsys.readouterr().err
+    assert main(["eval", "umdi", "--split", "inter", "--top-k", "3", "--out", str(tmp_path / "o")]) == 2
+    assert "memory splits" in capsys.readouterr().err
