@@ -1,4 +1,4 @@
-"""Trials: perceive (affcorrs | whole-object | oracle), execute the skills on the Panda, judge.
+"""Trials: perceive (affcorrs | affcorrs-memory | whole-object | oracle), execute the skills on the Panda, judge.
 
 One trial = one seeded scene (:func:`affcorrs.sim.worlds.sample_scene`), one rendered RGB-D
 view, one :class:`affcorrs.skills.scenes.SceneResult` from the method, the accepted objects executed
@@ -7,6 +7,10 @@ the masks the same skills act on:
 
 - ``affcorrs``: :func:`affcorrs.skills.scenes.transfer_scene` (instances, per-object transfer from the
   rendered support, distractor rejection, order);
+- ``affcorrs-memory``: the same scene step in memory mode (:func:`affcorrs.memory.scene_transfer`):
+  each object retrieves its own top-K supports from the simulated memory
+  (:mod:`affcorrs.sim.memory`: rendered tools, containers and negatives, never a trial's own
+  objects), their score maps fused, the memory's k-NN vote recorded;
 - ``whole-object``: every instance of :func:`affcorrs.skills.scenes.find_instances` accepted, its part
   mask the whole instance mask;
 - ``oracle``: the ground-truth part masks (the segmentation of the part's link) of the objects
@@ -30,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SkillError
+from ..memory import scene_transfer
 from ..skills.registry import run_skill
 from ..skills.scenes import (
     Instance,
@@ -37,12 +42,12 @@ from ..skills.scenes import (
     PartMatch,
     SceneConfig,
     SceneResult,
-    crop_box,
     find_instances,
     prepare_scene_support,
     transfer_scene,
 )
 from .camera import DEFAULT_CAMERA, Render, SimCamera
+from .memory import MEMORY_PER_KIND, SimMemory, render_alone
 from .objects import AFFORDANCE_PART
 from .robot import Panda
 from .worlds import SceneSpec, SimWorld, sample_scene, support_scene
@@ -57,9 +62,12 @@ __all__ = [
     "perceive",
     "prepare_support",
     "run_trial",
+    "sim_memory",
 ]
 
-METHODS = ("affcorrs", "whole-object", "oracle")
+METHODS = ("affcorrs", "affcorrs-memory", "whole-object", "oracle")
+#: the methods that run the AffCorrs model
+MODEL_METHODS = ("affcorrs", "affcorrs-memory")
 BALL_RADIUS = 0.015
 _LIFT_OK = 0.08
 _PUT_AWAY = (-0.6, 0.8)
@@ -98,31 +106,53 @@ class SimContext:
     supports: dict[str, Any] = field(default_factory=dict)
     support_renders: dict[str, tuple[Render, np.ndarray]] = field(default_factory=dict)
     scene_config: SceneConfig = field(default_factory=SceneConfig)  # of affcorrs' transfer_scene
+    memory_dir: str | None = None  # affcorrs-memory: the library's folder (None: a temporary one)
+    memory_per_kind: int = MEMORY_PER_KIND
+    memory_options: dict[str, Any] = field(default_factory=dict)  # top_k, fusion, views, vote_k
+    memory: SimMemory | None = None  # built on the first affcorrs-memory trial
 
     @classmethod
     def create(
-        cls, model: Any = None, camera: SimCamera = DEFAULT_CAMERA, scene_config: SceneConfig | None = None
+        cls,
+        model: Any = None,
+        camera: SimCamera = DEFAULT_CAMERA,
+        scene_config: SceneConfig | None = None,
+        memory_dir: str | None = None,
+        memory_per_kind: int = MEMORY_PER_KIND,
+        memory_options: dict[str, Any] | None = None,
     ) -> SimContext:
-        return cls(SimWorld.create(), camera, model, scene_config=scene_config or SceneConfig())
+        return cls(
+            SimWorld.create(),
+            camera,
+            model,
+            scene_config=scene_config or SceneConfig(),
+            memory_dir=memory_dir,
+            memory_per_kind=memory_per_kind,
+            memory_options=dict(memory_options or {}),
+        )
 
     def close(self) -> None:
+        if self.memory is not None:
+            self.memory.close()
+            self.memory = None
         self.world.close()
 
 
 def render_support(ctx: SimContext, skill: str) -> tuple[Render, np.ndarray, tuple[int, int, int, int]]:
     """The support of ``skill`` rendered with the trial camera: render, part mask, crop box."""
-    if skill in ctx.support_renders:
-        return ctx.support_renders[skill]
-    scene = support_scene(skill)
-    ctx.world.reset(scene)
-    r = ctx.camera.render(ctx.world.cid, scene.light)
-    obj = ctx.world.objects[0]
-    mask = r.mask(obj.body, obj.link_of(AFFORDANCE_PART[skill]))
-    whole = r.mask(obj.body)
-    rows, cols = np.nonzero(whole)
-    box = crop_box((rows.min(), cols.min(), rows.max() + 1, cols.max() + 1), whole.shape, SceneConfig().crop_margin)
-    ctx.support_renders[skill] = (r, mask, box)
+    if skill not in ctx.support_renders:
+        ctx.support_renders[skill] = render_alone(ctx.world, ctx.camera, support_scene(skill), AFFORDANCE_PART[skill])
     return ctx.support_renders[skill]
+
+
+def sim_memory(ctx: SimContext) -> SimMemory:
+    """The simulated memory (built on first use, cached on the context; it renders its entries
+    in the world, so before a trial's scene)."""
+    if ctx.memory is None:
+        ctx.memory = SimMemory.build(
+            ctx.world, ctx.camera, ctx.model, ctx.memory_dir, ctx.memory_per_kind, ctx.memory_options
+        )
+    return ctx.memory
 
 
 def prepare_support(ctx: SimContext, skill: str) -> Any:
@@ -175,6 +205,21 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
             cam,
             skills={skill: skill},
             config=ctx.scene_config,
+        )
+    if method == "affcorrs-memory":
+        sm = sim_memory(ctx)
+        mem, dmem, _ = sm.for_scene(o.spec for o in scene_world.objects)
+        opts = sm.options
+        return transfer_scene(
+            ctx.model,
+            None,
+            render.rgb,
+            depth.astype(np.float32),
+            cam,
+            skills={skill: skill},
+            config=ctx.scene_config,
+            object_transfer=scene_transfer(mem, [skill], opts["top_k"], opts["fusion"], opts["vote_k"], dmem),
+            parts=[skill],
         )
     t0 = time.perf_counter()
     objects: list[ObjectResult] = []
@@ -381,6 +426,8 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
     t0 = time.perf_counter()
     if method == "affcorrs":
         prepare_support(ctx, skill)  # renders the support in the world, so before the scene
+    elif method == "affcorrs-memory":
+        sim_memory(ctx)  # renders the memory's entries in the world, so before the scene
     spec: SceneSpec = sample_scene(skill, setting, seed, trial)
     world = ctx.world
     world.reset(spec)
@@ -441,6 +488,7 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
         "accepted": [d["body"] for o, d, _ in objects if o.accepted],
         "rejected": [d["body"] for o, d, _ in objects if not o.accepted],
         "order": [d["body"] for o, d, _ in sorted((t for t in objects if t[0].accepted), key=lambda t: t[0].order)],
+        "memory": None if method != "affcorrs-memory" else memory_record(ctx, world, objects, skill),
         "outcome": {
             "success": success,
             "why": reasons or ["every corresponding object used, no distractor touched"],
@@ -460,6 +508,27 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
         },
     }
     return TrialResult(record, before, after, scene)
+
+
+def memory_record(ctx: SimContext, world: SimWorld, objects: list, skill: str) -> dict:
+    """What an ``affcorrs-memory`` trial records about its memory: the settings, the entries
+    dropped as equal to one of the scene's objects (none by the seed rule), and the supports
+    that took part (per object in its part's ``supports``; here the union, with the objects)."""
+    sm = sim_memory(ctx)
+    _, _, dropped = sm.for_scene(o.spec for o in world.objects)
+    used: dict[str, list] = {}
+    for _o, d, body in objects:
+        for h in (d["parts"].get(skill) or {}).get("supports") or []:
+            used.setdefault(h["support"], []).append(body)
+    return {
+        "entries": len(sm.objects),
+        "top_k": sm.options["top_k"],
+        "fusion": sm.options["fusion"],
+        "views": sm.options["views"],
+        "vote_k": sm.options["vote_k"],
+        "excluded_as_trial_objects": dropped,
+        "supports_used": {k: used[k] for k in sorted(used)},
+    }
 
 
 def failure_modes(skill, targets, distractors, used, attempted, mon, objects) -> list[str]:

@@ -1,0 +1,141 @@
+"""The simulated memory of ``--method affcorrs-memory``: its entries, and that it never holds a
+trial's own objects; one end-to-end memory trial per skill (slow)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from affcorrs.sim.memory import (
+    MEMORY_SEED,
+    excluded_entries,
+    memory_objects,
+    same_object,
+)
+from affcorrs.sim.objects import CONTAINERS, DISTRACTORS, KINDS, TOOLS
+from affcorrs.sim.report import CELLS
+from affcorrs.sim.worlds import sample_scene, support_scene
+
+#: the reported seed 0, the development seeds 1 and 2, the confirmation seeds 7 and 13
+SEEDS = (0, 1, 2, 7, 13)
+
+
+def _trial_specs(seed: int, trials: int):
+    for skill, setting in CELLS:
+        for t in range(trials):
+            try:
+                scene = sample_scene(skill, setting, seed, t)
+            except RuntimeError:  # a scene that cannot be placed is never run either
+                continue
+            for pl in scene.objects:
+                yield (skill, setting, t), pl.spec
+
+
+def test_memory_objects_cover_every_kind_with_their_parts():
+    objs = memory_objects(2)
+    assert [o.kind for o in objs] == [k for k in KINDS for _ in range(2)]
+    assert {o.part for o in objs if o.kind in TOOLS} == {"grasp"}
+    assert {o.part for o in objs if o.kind in CONTAINERS} == {"contain"}
+    assert {o.part for o in objs if o.kind in DISTRACTORS} == {None}
+    assert len({o.name for o in objs}) == len(objs)
+    # deterministic, and the same object whatever per_kind says
+    again = memory_objects(3)
+    assert all(same_object(a.spec, b.spec) and a.yaw == b.yaw for a, b in zip(objs[:2], again[:2]))
+    with pytest.raises(ValueError):
+        memory_objects(0)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_memory_never_holds_a_trials_object(seed):
+    """No memory entry is the same object (kind and parameters) as any object of the first 50
+    trials of any cell of the seed, nor as the simulator's supports; nor the same size alone
+    (params rounded as recorded) together with the same colours."""
+    objs = memory_objects(3)
+    specs = list(_trial_specs(seed, 50))
+    assert len(specs) > 300
+    specs += [(("support", s), support_scene(s).objects[0].spec) for s in ("grasp", "contain")]
+    clashes = [(o.name, where) for o in objs for where, s in specs if same_object(o.spec, s)]
+    assert clashes == []
+    assert excluded_entries(objs, [s for _, s in specs]) == []
+    # the exact parameters: no entry shares its size with an object of the trials either
+    assert not [o.name for o in objs for _, s in specs if o.kind == s.kind and o.spec.params == s.params]
+
+
+def test_same_object_and_exclusion():
+    a, b = memory_objects(2)[:2]
+    assert same_object(a.spec, a.spec) and not same_object(a.spec, b.spec)
+    # an object of a trial equal to an entry would be dropped from that trial's memory
+    assert excluded_entries([a, b], [b.spec]) == [b.name]
+    assert MEMORY_SEED not in SEEDS
+
+
+def test_memory_library_renders_every_entry_with_its_part(tmp_path):
+    """The library (no model needed): every entry rendered as the supports are, positives with
+    a non-empty part mask inside the object, negatives flagged, pixels unlike the supports'."""
+    pytest.importorskip("pybullet")
+    from affcorrs.library.store import Library
+    from affcorrs.sim.camera import DEFAULT_CAMERA
+    from affcorrs.sim.memory import build_library
+    from affcorrs.sim.trials import SimContext, render_support
+
+    objs = memory_objects(1)
+    ctx = SimContext.create()
+    try:
+        lib, shas = build_library(ctx.world, ctx.camera, tmp_path / "lib", objs)
+        sup_px = set()
+        for skill in ("grasp", "contain"):
+            r, _, (r0, c0, r1, c1) = render_support(ctx, skill)
+            sup_px.add(hashlib.sha256(np.ascontiguousarray(r.rgb[r0:r1, c0:c1]).tobytes()).hexdigest())
+    finally:
+        ctx.close()
+    assert DEFAULT_CAMERA.width == 480
+    lib = Library(tmp_path / "lib")
+    assert sorted(lib.names()) == sorted(o.name for o in objs)
+    pixels = set()
+    for o in objs:
+        e = lib.get(o.name)
+        assert e.cls == o.kind and e.negative == (o.part is None) and e.has_depth
+        img = e.load_image()
+        pixels.add(hashlib.sha256(np.ascontiguousarray(img).tobytes()).hexdigest())
+        if o.part is not None:
+            m = e.load_masks()[o.part]
+            assert list(e.load_masks()) == [o.part] and 20 < m.sum() < m.size / 2
+    assert len(pixels) == len(objs) and not (pixels & sup_px)
+    assert len(set(shas.values())) == len(objs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("skill", ["grasp", "contain"])
+def test_sim_run_one_memory_trial(tmp_path, skill):
+    """``affcorrs sim run --method affcorrs-memory`` end to end on two trials (intra, inter) with a
+    one-object-per-kind memory: the record names the supports that took part, all from the memory,
+    none excluded."""
+    pytest.importorskip("pybullet")
+    from affcorrs.cli import main
+
+    out = tmp_path / skill
+    args = ["sim", "run", "--skill", skill, "--setting", "single", "--trials", "2", "--seed", "0"]
+    args += ["--method", "affcorrs-memory", "--memory-per-kind", "1", "--no-pictures", "--out", str(out)]
+    args += ["--memory-dir", str(tmp_path / "mem")]
+    assert main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["method"], s["backbone"], s["trials"]) == ("affcorrs-memory", "vgg16_hed", 2)
+    assert s["provenance"]["memory"]["entries"] == len(KINDS)
+    names = {o.name for o in memory_objects(1)}
+    for i in range(2):
+        rec = json.loads((out / "trials" / f"trial_{i:03d}.json").read_text())
+        mem = rec["memory"]
+        assert mem["top_k"] == 3 and mem["vote_k"] == 5 and mem["excluded_as_trial_objects"] == []
+        assert mem["supports_used"] and set(mem["supports_used"]) <= names
+        part = "grasp" if skill == "grasp" else "contain"
+        kinds = TOOLS if skill == "grasp" else CONTAINERS
+        assert all(n.split("_")[1] in kinds for n in mem["supports_used"])
+        for o in rec["objects"]:
+            if o["parts"]:
+                assert o["parts"][part]["memory_share"] is not None
+                assert len(o["parts"][part]["supports"]) == 3
+    rec0 = json.loads((out / "trials" / "trial_000.json").read_text())
+    assert rec0["accepted"] == rec0["outcome"]["targets"]  # the support class alone: found and accepted
