@@ -16,9 +16,11 @@ from pathlib import Path
 from PIL import Image
 
 from ..errors import InputError
+from ..memory import FUSION_RULES, VIEW_SETS
 from ..pipeline import AffCorrs
+from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
-from ..sim.trials import METHODS, SimContext, run_trial
+from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
 from ..skills.scenes import SceneConfig
 from .args import add_model_args, config_from_args, parse_object_rule
 
@@ -53,6 +55,46 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
         "standing: those above the table plane; whole: all, as before)",
     )
+    g = p.add_argument_group("affcorrs-memory (the simulated memory, affcorrs.sim.memory)")
+    g.add_argument(
+        "--memory-dir",
+        metavar="DIR",
+        help="folder of the memory's library and its feature cache (default: a temporary folder); "
+        "reusing one skips describing the entries again",
+    )
+    g.add_argument(
+        "--memory-per-kind",
+        type=int,
+        default=MEMORY_PER_KIND,
+        metavar="N",
+        help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
+    )
+    g.add_argument(
+        "--top-k",
+        type=int,
+        default=MEMORY_OPTIONS["top_k"],
+        metavar="K",
+        help=f"fuse each object's K best-retrieved supports (default {MEMORY_OPTIONS['top_k']})",
+    )
+    g.add_argument(
+        "--fusion",
+        choices=FUSION_RULES,
+        default=MEMORY_OPTIONS["fusion"],
+        help=f"how the K score maps are fused (default {MEMORY_OPTIONS['fusion']})",
+    )
+    g.add_argument(
+        "--views",
+        choices=tuple(VIEW_SETS),
+        default=MEMORY_OPTIONS["views"],
+        help=f"candidate views of each entry (default {MEMORY_OPTIONS['views']})",
+    )
+    g.add_argument(
+        "--vote-k",
+        type=int,
+        default=MEMORY_OPTIONS["vote_k"],
+        metavar="K",
+        help=f"the memory's nearest views that vote on each object (default {MEMORY_OPTIONS['vote_k']})",
+    )
     p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
@@ -73,8 +115,9 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--method",
         default="affcorrs",
-        choices=("affcorrs", "whole-object", "oracle"),
-        help="affcorrs (default), whole-object (the whole instance mask), oracle (ground-truth part masks)",
+        choices=METHODS,
+        help="affcorrs (default), affcorrs-memory (the scene step in memory mode, with the simulated "
+        "memory), whole-object (the whole instance mask), oracle (ground-truth part masks)",
     )
     _common(r)
     r.set_defaults(func=cmd_sim_run)
@@ -82,7 +125,7 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--methods",
         default="affcorrs,whole-object,oracle",
-        help="comma-separated methods (default affcorrs,whole-object,oracle)",
+        help="comma-separated methods (default affcorrs,whole-object,oracle; also affcorrs-memory)",
     )
     t.add_argument(
         "--cells",
@@ -103,16 +146,26 @@ def _model(args):
 
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
+    if args.memory_per_kind < 1 or args.top_k < 1 or args.vote_k < 1:
+        raise InputError("--memory-per-kind, --top-k and --vote-k must be at least 1", "e.g. --top-k 3 --vote-k 5")
     return SimContext.create(
         model=model,
         scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
+        memory_dir=args.memory_dir,
+        memory_per_kind=args.memory_per_kind,
+        memory_options={"top_k": args.top_k, "fusion": args.fusion, "views": args.views, "vote_k": args.vote_k},
     )
 
 
-def _provenance(ctx, model) -> dict | None:
+def _provenance(ctx, model, methods=()) -> dict | None:
     from dataclasses import asdict
 
-    return None if model is None else {**model.provenance(), "scene_config": asdict(ctx.scene_config)}
+    if model is None:
+        return None
+    prov = {**model.provenance(), "scene_config": asdict(ctx.scene_config)}
+    if "affcorrs-memory" in methods:
+        prov["memory"] = {**ctx.memory_options, "per_kind": ctx.memory_per_kind, "dir": ctx.memory_dir}
+    return prov
 
 
 def run_cell(
@@ -145,15 +198,26 @@ def run_cell(
         skill,
         setting,
         method,
-        backbone if method == "affcorrs" else None,
+        backbone if method in MODEL_METHODS else None,
         seed,
         records,
         time.perf_counter() - t0,
-        provenance if method == "affcorrs" else None,
+        _method_provenance(ctx, provenance, method),
         ctx.camera.intrinsics(),
     )
     write_json(out / "summary.json", s)
     return s
+
+
+def _method_provenance(ctx, provenance: dict | None, method: str) -> dict | None:
+    """The provenance a cell's summary keeps: the model's for the model methods, with the
+    memory's (library, entries, settings) for ``affcorrs-memory``."""
+    if method not in MODEL_METHODS or provenance is None:
+        return None
+    prov = {k: v for k, v in provenance.items() if k != "memory"}
+    if method == "affcorrs-memory" and ctx.memory is not None:
+        prov["memory"] = ctx.memory.info()
+    return prov
 
 
 def cmd_sim_run(args: argparse.Namespace) -> int:
@@ -163,7 +227,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
         raise InputError(
             "affcorrs sim needs PyBullet", "pip install 'affcorrs[sim]' (or pip install pybullet)"
         ) from None
-    model = _model(args) if args.method == "affcorrs" else None
+    model = _model(args) if args.method in MODEL_METHODS else None
     ctx = _context(args, model)
     try:
         s = run_cell(
@@ -176,7 +240,7 @@ def cmd_sim_run(args: argparse.Namespace) -> int:
             Path(args.out),
             args.backbone,
             not args.no_pictures,
-            _provenance(ctx, model),
+            _provenance(ctx, model, (args.method,)),
         )
     finally:
         ctx.close()
@@ -198,9 +262,9 @@ def cmd_sim_table(args: argparse.Namespace) -> int:
             f"--cells: {args.cells!r} names an unknown cell", f"the cells are {[f'{a}-{b}' for a, b in CELLS]}"
         )
     t0 = time.perf_counter()
-    model = _model(args) if "affcorrs" in methods else None
+    model = _model(args) if any(m in MODEL_METHODS for m in methods) else None
     ctx = _context(args, model)
-    prov = _provenance(ctx, model)
+    prov = _provenance(ctx, model, methods)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summaries = []

@@ -166,8 +166,16 @@ def write_table(
         rule = sc.get("object_rule")
         per_skill = ", ".join(f"{k}: {v}" for k, v in sc.get("rule_by_skill") or ())
         rtxt = (f", object rule {per_skill}, else {rule}" if per_skill else f", object rule {rule}") if rule else ""
+        mem = (any_s.get("provenance") or {}).get("memory") or (provenance or {}).get("memory") or {}
+        mtxt = (
+            f", memory of {mem.get('entries', '?')} entries, top-{mem.get('top_k')} {mem.get('fusion')}, "
+            f"{mem.get('views')} views, vote-k {mem.get('vote_k')}"
+            if mem
+            else ""
+        )
         desc = {
             "affcorrs": f"AffCorrs ({any_s['backbone']}, {wtxt}{rtxt})",
+            "affcorrs-memory": f"AffCorrs memory ({any_s['backbone']}, {wtxt}{rtxt}{mtxt})",
             "whole-object": "whole-object mask",
             "oracle": "oracle (ground-truth part masks)",
         }.get(m, m)
