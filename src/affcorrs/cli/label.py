@@ -1,5 +1,11 @@
 """``affcorrs label``: label a corpus of images with the parts of library supports.
 
+``--support auto [--part NAME ...] [--top-k K --fusion R --views V]`` makes the library a
+memory (:mod:`affcorrs.memory`): each image's parts come from its K best-retrieved supports,
+their score maps fused; every row records whether the part is there (``present``) and the
+supports used with their retrieval scores and fusion weights (``supports``, JSON). The library
+and the parts are checked (:func:`affcorrs.cli.library.memory_library`) before the model loads.
+
 Besides the inputs, the engine and the model, two options bound what one bad file can cost:
 
 * ``--read-timeout SECONDS`` (default 30, > 0): an image whose bytes are not read by then
@@ -17,8 +23,10 @@ import argparse
 import logging
 
 from ..errors import InputError
-from .args import add_model_args, config_from_args, resolve_backbone
-from .library import add_library_arg
+from ..library.store import check_part_name
+from ..memory import AUTO
+from .args import add_memory_args, add_model_args, config_from_args, resolve_backbone
+from .library import add_library_arg, memory_library
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +38,13 @@ DEFAULT_READ_TIMEOUT = 30.0
 DEFAULT_FLUSH_EVERY = 50
 
 
+def _part_name(text: str) -> str:
+    try:
+        return check_part_name(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(f"{exc.message}: {exc.hint}") from None
+
+
 def add_label_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``affcorrs label``."""
     p = sub.add_parser(
@@ -39,7 +54,9 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
         "OUT/labels.parquet: one row per image, support and part with the columns image, support, part, "
         "rle (COCO RLE as JSON), score (mean score over the mask), fraction (of the image) and error "
         "(null when it worked), the provenance in its metadata and in OUT/provenance.json. A rerun into "
-        "the same OUT skips what is done; a failed image is an error row, not the end of the run.",
+        "the same OUT skips what is done; a failed image is an error row, not the end of the run. With "
+        "--support auto the library is a memory: each image's parts come from its --top-k best-retrieved "
+        "supports, fused, and each row also records present and the supports used (JSON).",
     )
     add_library_arg(p)
     p.add_argument(
@@ -48,7 +65,16 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
         action="append",
         required=True,
         metavar="NAME",
-        help="a library support (repeatable); `affcorrs library list` shows them",
+        help="a library support (repeatable); `affcorrs library list` shows them; `auto`: the library as a "
+        "memory (each image's parts from its --top-k best-retrieved supports, fused; docs/labelling.md)",
+    )
+    p.add_argument(
+        "--part",
+        dest="parts",
+        action="append",
+        type=_part_name,
+        metavar="NAME",
+        help="with --support auto: a part to look for (repeatable; default every part of the library)",
     )
     p.add_argument(
         "--images",
@@ -102,6 +128,7 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="progress bar (default: when stderr is a terminal)",
     )
+    add_memory_args(p)
     add_model_args(p)
     p.set_defaults(func=cmd_label)
 
@@ -111,10 +138,25 @@ def cmd_label(args: argparse.Namespace) -> int:
         import pyarrow  # noqa: F401
     except ImportError:
         raise InputError("affcorrs label needs pyarrow", 'pip install "affcorrs[label]"') from None
-    from ..label.run import label_corpus  # imports pyarrow: only `affcorrs label` runs it, not --help
+    from ..label.run import label_corpus, open_library  # imports pyarrow: only `affcorrs label` runs it
 
+    library = getattr(args, "library", None)
+    parts = args.parts or []
+    auto = AUTO in args.supports
+    if auto and len(args.supports) > 1:
+        raise InputError(
+            f"--support {AUTO} cannot be combined with named supports",
+            f"label with --support {AUTO} into one --out, and with the named supports into another",
+        )
+    if parts and not auto:
+        raise InputError(
+            "--part is for --support auto (a named support brings its own parts)", "drop --part, or use --support auto"
+        )
+    if auto:  # the library and its parts, checked before the model loads
+        open_library(library)  # never creates one
+        _, parts = memory_library(library, parts, args.top_k)
     s = label_corpus(
-        getattr(args, "library", None),
+        library,
         args.supports,
         args.images,
         args.out,
@@ -131,11 +173,17 @@ def cmd_label(args: argparse.Namespace) -> int:
         progress=args.progress,
         read_timeout=args.read_timeout,
         flush_every=args.flush_every,
+        parts=parts or None,
+        top_k=args.top_k,
+        fusion=args.fusion,
+        views=args.views,
     )
     rate = s.run.get("images_per_second")
     print(
         f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
-        f"{', '.join(args.supports)} on {args.engine}"
+        f"{', '.join(args.supports)}"
+        + (f" (parts {', '.join(parts)}, top-{args.top_k} {args.fusion})" if auto else "")
+        + f" on {args.engine}"
         + (f" at {rate:.2f} images/s" if rate else "")
         + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)"
     )

@@ -13,7 +13,15 @@ row per (support, part):
 
 * ``rle``: the part's mask (COCO RLE, :func:`affcorrs.rle.encode`, as JSON);
 * ``score``: :func:`part_score`, the mean of the part's score map over its mask;
-* ``fraction``: mask pixels / image pixels.
+* ``fraction``: mask pixels / image pixels;
+* ``present``: whether the part was found (the result's ``presence``).
+
+With ``--support auto`` (:class:`MemorySettings`) the worker holds a
+:class:`~affcorrs.memory.Memory` of the library instead of prepared supports (built once per
+worker, with the model): per image the target is prepared once with it, each part's top-K
+supports are retrieved and their score maps fused (:meth:`Memory.transfer`), giving one row
+per part with the support ``auto`` and, in ``supports``, the supports used (JSON: support,
+view, retrieval score, fusion weight).
 
 An image that cannot be read or prepared gives error rows for every (support, part);
 a support that fails on an image gives error rows for its parts. Nothing raises.
@@ -26,25 +34,28 @@ import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 
+from ..config import Config
 from ..errors import AffCorrsError, InputError, WorkerSetupError
 from ..inputs import load_image
 from ..library import Library, prepare_library_support
 from ..library.store import SupportEntry
+from ..memory import AUTO, FUSION_RULES, MEMORY_DEFAULTS, MEMORY_VERSION, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
-from ..records import Support
+from ..records import Support, TransferResult
 from ..rle import encode
-from .table import Row, run_key, write_mask_pngs
+from .table import Row, library_state, run_key, write_mask_pngs
 
 log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_READ_TIMEOUT",
     "Labeller",
+    "MemorySettings",
     "WorkerSetupError",
     "WorkerSpec",
     "error_rows",
@@ -56,6 +67,47 @@ __all__ = [
 
 #: seconds an image's bytes may take to read (``affcorrs label --read-timeout``)
 DEFAULT_READ_TIMEOUT: float = 30.0
+
+
+@dataclass(frozen=True)
+class MemorySettings:
+    """``--support auto``: how each image's parts come from the library as a memory (picklable).
+
+    Attributes:
+        parts: the parts to look for, in row order.
+        top_k: supports fused per part (>= 1; more than the candidates is clamped).
+        fusion: :data:`affcorrs.memory.FUSION_RULES`.
+        views: a key of :data:`affcorrs.memory.VIEW_SETS`.
+    """
+
+    parts: tuple[str, ...]
+    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"])
+    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"])
+    views: str = cast(str, MEMORY_DEFAULTS["views"])
+
+    def check(self) -> MemorySettings:
+        """This, when its options are valid (InputError naming the option otherwise); the
+        parts are checked against the library by the driver."""
+        if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
+            raise InputError(f"--top-k must be at least 1, got {self.top_k!r}", "use e.g. --top-k 3")
+        if self.fusion not in FUSION_RULES:
+            raise InputError(f"unknown fusion rule {self.fusion!r}", f"choose one of {list(FUSION_RULES)}")
+        if self.views not in VIEW_SETS:
+            raise InputError(f"unknown --views {self.views!r}", f"choose one of {list(VIEW_SETS)}")
+        return self
+
+    def key(self, state: Mapping[str, str]) -> dict[str, Any]:
+        """The run key's ``memory`` (:func:`affcorrs.label.table.run_key`): what the rows of a part
+        depend on besides the model: the settings and the library's state
+        (:func:`affcorrs.label.table.library_state`). The parts are not in it: each part's rows
+        depend on that part only, so a rerun may ask for more parts."""
+        return {
+            "version": MEMORY_VERSION,
+            "top_k": self.top_k,
+            "fusion": self.fusion,
+            "views": list(VIEW_SETS[self.views]),
+            "library": dict(state),
+        }
 
 
 @dataclass(frozen=True)
@@ -72,11 +124,13 @@ class WorkerSpec:
         masks_dir, image_root: where ``--png`` masks go (None: no PNGs).
         read_timeout: seconds an image's bytes may take to read before the image becomes
             error rows (``--read-timeout``; None waits for ever).
+        memory: ``--support auto`` (then ``supports`` is ``("auto",)``): the worker builds a
+            Memory of the library once and checks the library's state against ``key["memory"]``.
     """
 
     backbone: str
     weights: str | None
-    config: Any
+    config: Config
     device: str
     library: str
     supports: tuple[str, ...]
@@ -85,6 +139,7 @@ class WorkerSpec:
     masks_dir: str | None = None
     image_root: str = ""
     read_timeout: float | None = DEFAULT_READ_TIMEOUT
+    memory: MemorySettings | None = None
 
 
 def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
@@ -105,12 +160,22 @@ def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
     return float(np.asarray(scores, dtype=np.float64)[m].mean())
 
 
-def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray], scores: Mapping[str, np.ndarray]) -> list[Row]:
+def part_rows(
+    image: str,
+    support: str,
+    masks: Mapping[str, np.ndarray],
+    scores: Mapping[str, np.ndarray],
+    present: Mapping[str, bool] | None = None,
+    used: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+) -> list[Row]:
     """The rows of one (image, support): one per part, in ``masks``' order.
 
     Args:
         image: the image's path; support: the support's name.
         masks: part -> ``(H, W)`` bool; scores: part -> ``(H, W)`` float score map.
+        present: part -> whether it was found (default: True for every part).
+        used: ``--support auto``: part -> the supports fused (``support``, ``view``, ``score``,
+            ``weight``), stored as JSON in ``supports``; None: ``supports`` is null.
     """
     rows = []
     for part, m in masks.items():
@@ -124,15 +189,34 @@ def part_rows(image: str, support: str, masks: Mapping[str, np.ndarray], scores:
                 "score": part_score(m, scores[part]),
                 "fraction": float(m.mean()),
                 "error": None,
+                "present": True if present is None else bool(present[part]),
+                "supports": None if used is None else json.dumps([dict(u) for u in used[part]]),
             }
         )
     return rows
 
 
+def memory_supports(result: TransferResult, part: str) -> list[dict[str, Any]]:
+    """The supports :meth:`Memory.transfer` fused for ``part``, best first: ``support``, ``view``,
+    ``score`` (retrieval cosine) and ``weight`` (fusion weight), from its provenance."""
+    used = result.provenance["memory"]["parts"][part]
+    return [{**h, "weight": w} for h, w in zip(used["hits"], used["weights"])]
+
+
 def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> list[Row]:
-    """One row per part with ``error`` set and no mask, score or fraction."""
+    """One row per part with ``error`` set and no mask, score, fraction or presence."""
     return [
-        {"image": image, "support": support, "part": p, "rle": None, "score": None, "fraction": None, "error": error}
+        {
+            "image": image,
+            "support": support,
+            "part": p,
+            "rle": None,
+            "score": None,
+            "fraction": None,
+            "error": error,
+            "present": None,
+            "supports": None,
+        }
         for p in parts
     ]
 
@@ -160,7 +244,8 @@ class _OnceFilter(logging.Filter):
 
 
 class Labeller:
-    """A model and its prepared library supports, labelling one image at a time.
+    """A model and its prepared library supports (or a memory of the library), labelling one
+    image at a time.
 
     Args:
         model: :class:`affcorrs.AffCorrs`.
@@ -171,6 +256,9 @@ class Labeller:
         read_timeout: seconds to wait for an image's bytes (:func:`affcorrs.inputs.read_file`);
             an image not read by then gives error rows ("could not be read within T s"),
             and the read is left behind on a helper thread. None waits for ever.
+        memory, settings: ``--support auto``: a :class:`~affcorrs.memory.Memory` of ``model``
+            and how to use it; the labeller then has the one support ``auto`` (with
+            ``settings.parts``) besides ``supports``.
     """
 
     def __init__(
@@ -180,10 +268,19 @@ class Labeller:
         masks_dir: str | None = None,
         image_root: str = "",
         read_timeout: float | None = DEFAULT_READ_TIMEOUT,
+        memory: Memory | None = None,
+        settings: MemorySettings | None = None,
     ) -> None:
+        if (memory is None) != (settings is None):
+            raise ValueError("a memory needs its settings, and settings their memory")
+        if memory is not None and memory.model is not model:
+            raise ValueError("the memory was built for another model")
         self.model = model
         self.supports = {n: s for n, (s, _) in supports.items()}
         self.parts = {n: list(e.parts) for n, (_, e) in supports.items()}
+        self.memory, self.settings = memory, settings
+        if settings is not None:
+            self.parts[AUTO] = list(settings.parts)
         self.masks_dir, self.image_root = masks_dir, image_root
         self.read_timeout = read_timeout
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
@@ -203,15 +300,19 @@ class Labeller:
                 spec.backbone, weights=spec.weights, config=spec.config, device=spec.device, apply_calibration=False
             )
             key = run_key(model.provenance())
-            diff = sorted(k for k in set(key) | set(spec.key) if key.get(k) != spec.key.get(k))
+            want = {k: v for k, v in spec.key.items() if k != "memory"}  # the library: _worker_memory
+            diff = sorted(k for k in set(key) | set(want) if key.get(k) != want.get(k))
             if diff:
-                shown = "; ".join(f"{k}: driver {spec.key.get(k)!r}, worker {key.get(k)!r}" for k in diff)
+                shown = "; ".join(f"{k}: driver {want.get(k)!r}, worker {key.get(k)!r}" for k in diff)
                 raise WorkerSetupError(
                     f"{where} built a model that differs from the driver's in {', '.join(diff)} ({shown[:400]})",
                     "install the same affcorrs, weights and packages on every machine",
                 )
             lib = Library(spec.library)
-            supports = {n: prepare_library_support(lib, model, n) for n in spec.supports}
+            memory = None
+            if spec.memory is not None:
+                memory = _worker_memory(lib, model, spec)
+            supports = {n: prepare_library_support(lib, model, n) for n in spec.supports if n != AUTO}
         except WorkerSetupError:
             raise
         except AffCorrsError as exc:
@@ -219,7 +320,7 @@ class Labeller:
                 f"{where} could not set up: {exc.message}",
                 exc.hint or "check the weights and the library on every machine",
             ) from None
-        return cls(model, supports, spec.masks_dir, spec.image_root, spec.read_timeout)
+        return cls(model, supports, spec.masks_dir, spec.image_root, spec.read_timeout, memory, spec.memory)
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
         """Label ``image`` against ``supports`` (default: all).
@@ -227,37 +328,52 @@ class Labeller:
         Returns:
             One row per (support, part), in support then part order (errors as rows).
         """
-        names = list(self.supports) if supports is None else list(supports)
-        unknown = [n for n in names if n not in self.supports]
+        names = list(self.parts) if supports is None else list(supports)
+        unknown = [n for n in names if n not in self.parts]
         if unknown:
-            raise InputError(f"support(s) {unknown} were not prepared by this labeller", f"use {list(self.supports)}")
-        pipeline_log = logging.getLogger("affcorrs.pipeline")
-        pipeline_log.addFilter(self._once)
+            raise InputError(f"support(s) {unknown} were not prepared by this labeller", f"use {list(self.parts)}")
+        logs = [logging.getLogger(n) for n in ("affcorrs.pipeline", "affcorrs.memory")]
+        for lg in logs:  # "top-k 3 is more than the 2 views having 'grasp'" once, not per image
+            lg.addFilter(self._once)
         try:
             rows = self._label(image, names)
         finally:
-            pipeline_log.removeFilter(self._once)
+            for lg in logs:
+                lg.removeFilter(self._once)
         if self.masks_dir is not None:
             write_mask_pngs(Path(self.masks_dir), self.image_root, rows)
         return rows
 
     def _label(self, image: str, names: list[str]) -> list[Row]:
         model = self.model
+        named = [n for n in names if n != AUTO]
         try:
             rgb = load_image(image, name="image", max_pixels=model.config.max_pixels, read_timeout=self.read_timeout)
-            kp = any(pq.keypoints is not None for n in names for pq in self.supports[n].parts.values())
-            target = model.prepare_target(rgb, keypoints=kp)
+            kp = any(pq.keypoints is not None for n in named for pq in self.supports[n].parts.values())
+            target = model.prepare_target(rgb, keypoints=kp) if named else None
+            # the memory's target and its global descriptor (as `affcorrs transfer --support auto`)
+            mt = self.memory.prepare_target(rgb) if self.memory is not None and AUTO in names else None
         except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run
             self._warn(image, None, exc)
             return [r for n in names for r in error_rows(image, n, self.parts[n], error_text(exc))]
         rows: list[Row] = []
         for n in names:
+            parts = self.parts[n]
             try:
-                res = model.transfer(self.supports[n], target)
-                rows.extend(part_rows(image, n, {p: res.masks[p] for p in self.parts[n]}, res.scores))
+                if n == AUTO:
+                    assert self.memory is not None and self.settings is not None and mt is not None
+                    s = self.settings
+                    res = self.memory.transfer(mt, parts, top_k=s.top_k, fusion=s.fusion)
+                    used = {p: memory_supports(res, p) for p in parts}
+                else:
+                    assert target is not None
+                    res = model.transfer(self.supports[n], target)
+                    used = None
+                masks = {p: res.masks[p] for p in parts}
+                rows.extend(part_rows(image, n, masks, res.scores, {p: res.present(p) for p in parts}, used))
             except Exception as exc:  # noqa: BLE001 - as above, for one support
                 self._warn(image, n, exc)
-                rows.extend(error_rows(image, n, self.parts[n], error_text(exc)))
+                rows.extend(error_rows(image, n, parts, error_text(exc)))
         return rows
 
     @staticmethod
@@ -269,3 +385,22 @@ class Labeller:
             error_text(exc),
             exc_info=not isinstance(exc, AffCorrsError) and log.isEnabledFor(logging.DEBUG),
         )
+
+
+def _worker_memory(lib: Library, model: AffCorrs, spec: WorkerSpec) -> Memory:
+    """The worker's Memory of ``lib`` (built once per worker), after checking that the library is
+    the one the driver saw (its state is in the run key).
+
+    Raises:
+        WorkerSetupError: the library's entries differ from the driver's.
+    """
+    assert spec.memory is not None
+    want = (spec.key.get("memory") or {}).get("library")
+    have = library_state(lib.entries())
+    if want is not None and have != want:
+        diff = sorted(n for n in set(have) | set(want) if have.get(n) != want.get(n))
+        raise WorkerSetupError(
+            f"a worker sees the library {lib.root} with other entries than the driver's ({', '.join(diff[:10])})",
+            "do not change the library while a run starts; on a cluster give every node the same library",
+        )
+    return Memory(lib, model, views=VIEW_SETS[spec.memory.views])

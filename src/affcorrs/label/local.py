@@ -2,7 +2,8 @@
 
 With one worker the driver's own :class:`~affcorrs.label.core.Labeller` labels the images
 in this process. With ``workers > 1`` each spawned process builds its Labeller once
-(:meth:`Labeller.from_spec`: model and prepared supports, ``torch.set_num_threads(threads)``)
+(:meth:`Labeller.from_spec`: model and prepared supports, or with ``--support auto`` the
+library's :class:`~affcorrs.memory.Memory`, ``torch.set_num_threads(threads)``)
 and labels one image per task; at most ``2 * workers`` tasks are in flight, so memory does
 not grow with the corpus. A worker that dies (out of memory, a crash in native code) does
 not end the run: the images it may have held are labelled again one at a time, and the one
@@ -20,6 +21,7 @@ from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from multiprocessing.context import BaseContext
 from typing import Any
 
 from tqdm import tqdm
@@ -66,7 +68,9 @@ DIED = (
 )
 
 
-def _start_pool(ctx: Any, workers: int, init: Callable[[Any], None], spec: Any) -> ProcessPoolExecutor:
+def _start_pool(
+    ctx: BaseContext, workers: int, init: Callable[[WorkerSpec], None], spec: WorkerSpec
+) -> ProcessPoolExecutor:
     """A pool whose workers have set up (one ping answered); two tries.
 
     Raises:
@@ -98,13 +102,13 @@ def _stop(pool: ProcessPoolExecutor) -> None:
 
 
 def _in_workers(
-    spec: Any,
+    spec: WorkerSpec,
     items: Sequence[Item],
     workers: int,
     sink: Callable[[list[Row]], None],
     parts: Mapping[str, Sequence[str]],
-    init: Callable[[Any], None] = _init,
-    task: Callable[..., Any] = _task,
+    init: Callable[[WorkerSpec], None] = _init,
+    task: Callable[[str, Sequence[str]], list[Row] | tuple[str, str | None]] = _task,
 ) -> None:
     """Label ``items`` on ``workers`` spawned processes (``init(spec)`` once in each, then
     ``task(image, supports)`` per image), at most ``2 * workers`` images in flight.

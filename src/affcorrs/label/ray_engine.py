@@ -34,6 +34,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import pyarrow as pa
+
 from ..errors import AffCorrsError, InputError
 from .core import Labeller, WorkerSetupError, WorkerSpec
 from .table import CHUNKS_DIR, DEFAULT_FLUSH_EVERY, rows_to_table
@@ -75,7 +77,7 @@ class RayLabeller:
         except AffCorrsError as exc:
             self.error = {"message": exc.message, "hint": exc.hint}
 
-    def __call__(self, batch: dict[str, Any]) -> Any:
+    def __call__(self, batch: dict[str, Any]) -> pa.Table:
         """``batch``: ``{"image": (B,) str, "supports": (B,) JSON lists}`` -> an arrow table of rows."""
         if self.error is not None:
             raise RuntimeError(_MARK + json.dumps(self.error))

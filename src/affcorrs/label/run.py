@@ -17,11 +17,20 @@
    rows are merged into
    ``OUT/labels.parquet`` (sorted by image, support, part, written atomically) with the
    provenance in its metadata and in ``OUT/provenance.json``.
+
+With ``supports=["auto"]`` the library is a memory (:mod:`affcorrs.memory`): step 2 builds a
+:class:`~affcorrs.memory.Memory` (every entry described once, the descriptors cached for the
+workers, each of which builds its own Memory once), every image gets the parts ``parts`` from
+its top-``top_k`` retrieved supports, fused (``fusion``), and the run key holds the memory's
+settings and the library's state (:func:`affcorrs.label.table.library_state`), so a folder of
+another memory is refused instead of mixed; an image is done when each asked part has a row
+without error.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import logging
 import math
@@ -30,14 +39,19 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
+import pyarrow as pa
 import torch
 
-from ..errors import InputError
-from ..library import ENV_VAR, Library, check_name, default_library_dir, prepare_library_support
+from ..config import Config
+from ..errors import InputError, LibraryError
+from ..library import ENV_VAR, Library, SupportEntry, check_name, default_library_dir, prepare_library_support
+from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
-from .core import DEFAULT_READ_TIMEOUT, Labeller, WorkerSpec
+from ..provenance import json_sha256
+from ..records import Support
+from .core import DEFAULT_READ_TIMEOUT, Labeller, MemorySettings, WorkerSpec
 from .local import run_local
 from .ray_engine import run_ray
 from .sources import image_paths
@@ -52,7 +66,9 @@ from .table import (
     clear_outputs,
     consolidate,
     done_pairs,
+    done_parts,
     failed_images,
+    library_state,
     locked,
     run_key,
     support_fingerprint,
@@ -65,6 +81,7 @@ log = logging.getLogger(__name__)
 __all__ = ["DEFAULT_FLUSH_EVERY", "DEFAULT_READ_TIMEOUT", "ENGINES", "LabelSummary", "label_corpus", "open_library"]
 
 ENGINES: tuple[str, ...] = ("local", "ray")
+Prepared = Mapping[str, tuple[Support, SupportEntry]]
 
 
 @dataclass
@@ -80,7 +97,7 @@ class LabelSummary:
     """
 
     out: Path
-    table: Any
+    table: pa.Table
     n_images: int
     n_labelled: int
     n_skipped: int
@@ -88,7 +105,7 @@ class LabelSummary:
     run: dict[str, Any]
 
 
-def open_library(root: str | os.PathLike | None) -> Any:
+def open_library(root: str | os.PathLike | None) -> Library:
     """The :class:`affcorrs.library.Library` at ``root`` (default ``$AFFCORRS_LIBRARY``, ...);
     unlike ``Library()`` it never creates one.
 
@@ -112,6 +129,7 @@ def _check_options(
     supports: Sequence[str],
     read_timeout: float = DEFAULT_READ_TIMEOUT,
     flush_every: int = DEFAULT_FLUSH_EVERY,
+    parts: Sequence[str] | None = None,
 ) -> list[str]:
     if engine not in ENGINES:
         raise InputError(f"unknown engine {engine!r}", f"use --engine {' or '.join(ENGINES)}")
@@ -142,6 +160,15 @@ def _check_options(
     dup = sorted({s for s in names if names.count(s) > 1})
     if dup:
         raise InputError(f"--support {', '.join(dup)} is given twice", "give each support once")
+    if AUTO in names and len(names) > 1:
+        raise InputError(
+            f"--support {AUTO} cannot be combined with named supports ({', '.join(n for n in names if n != AUTO)})",
+            f"label with --support {AUTO} into one --out, and with the named supports into another",
+        )
+    if parts and AUTO not in names:
+        raise InputError(
+            "--part is for --support auto (a named support brings its own parts)", "drop --part, or use --support auto"
+        )
     return names
 
 
@@ -170,18 +197,23 @@ def label_corpus(
     overwrite: bool = False,
     backbone: str = "dino_vits8",
     weights: str | os.PathLike | None = None,
-    config: Any = None,
+    config: Config | Mapping[str, Any] | str | Path | None = None,
     device: str = "cpu",
     progress: bool | None = None,
     ray_cpus: int | None = None,
     read_timeout: float = DEFAULT_READ_TIMEOUT,
     flush_every: int = DEFAULT_FLUSH_EVERY,
+    parts: Sequence[str] | None = None,
+    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
+    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
+    views: str = cast(str, MEMORY_DEFAULTS["views"]),
 ) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
     Args:
         library: the library folder (None: ``$AFFCORRS_LIBRARY`` or the default).
-        supports: support names.
+        supports: support names, or ``["auto"]``: the library as a memory (each image's parts
+            from its ``top_k`` best-retrieved supports, fused by ``fusion``, over the ``views``).
         images: ``DIR | GLOB | LIST.txt | FILE.parquet`` (:mod:`affcorrs.label.sources`).
         out: output folder (``labels.parquet``, ``provenance.json``, ``masks/``).
         engine: ``local`` (this process or ``workers`` processes) or ``ray``.
@@ -198,18 +230,27 @@ def label_corpus(
         flush_every: the finished rows reach ``OUT/chunks/`` at least every this many images
             (>= 1; local: also every 60 s; Ray: blocks of at most this many images), so a
             killed or stuck run keeps them (``--flush-every``, default 50).
+        parts: ``--support auto``: the parts to look for (None or empty: every part of the
+            library's positive entries).
+        top_k, fusion, views: ``--support auto``: :meth:`affcorrs.memory.Memory.transfer`'s
+            ``top_k`` (>= 1) and ``fusion``, and a key of :data:`affcorrs.memory.VIEW_SETS`.
 
     Returns:
         :class:`LabelSummary`.
 
     Raises:
         InputError: missing library or support, no images, bad options, another run's labels
-            in ``out``; WeightsError / ConfigError from the model; WorkerSetupError.
+            in ``out``; LibraryError: ``auto`` with a library without a support having the
+            parts; WeightsError / ConfigError from the model; WorkerSetupError.
     """
-    names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every)
+    names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every, parts)
+    auto = names == [AUTO]
+    settings = MemorySettings(tuple(dict.fromkeys(parts or ())), top_k, fusion, views)
+    if auto:
+        settings.check()
     lib = open_library(library)
     have = lib.names()
-    missing = [n for n in names if n not in have]
+    missing = [] if auto else [n for n in names if n not in have]
     if missing:
         raise InputError(
             f"no support {', '.join(map(repr, missing))} in the library {lib.root}",
@@ -222,16 +263,27 @@ def label_corpus(
     with locked(out), _torch_threads(th):  # the supports are prepared with the workers' thread count
         model = AffCorrs.from_pretrained(backbone, weights=weights, config=config, device=device)
         model_prov = model.provenance()
-        key = run_key(model_prov)
+        memory: Memory | None = None
+        if auto:
+            state = library_state(lib.entries())
+            memory = Memory(lib, model, views=VIEW_SETS[settings.views])  # fills the cache for the workers
+            settings = _memory_parts(memory, settings, parts, lib)
+            key = run_key(model_prov, settings.key(state))
+        else:
+            key = run_key(model_prov)
         if overwrite:
             clear_outputs(out)
         old = None if overwrite else check_resume(out, key)
-        prepared = {n: prepare_library_support(lib, model, n) for n in names}
+        prepared = {} if auto else {n: prepare_library_support(lib, model, n) for n in names}
         t_setup = time.perf_counter() - t0
-        prov, stale = _provenance(key, model_prov, prepared, str(lib.root), old)
+        prov, stale = _provenance(key, model_prov, prepared, str(lib.root), old, settings if auto else None)
         table = consolidate(out, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale)
-        done = done_pairs(table)
-        items = [(p, todo) for p in paths if (todo := [n for n in names if (p, n) not in done])]
+        if auto:
+            done_ok = done_parts(table)
+            items = [(p, [AUTO]) for p in paths if any((p, AUTO, q) not in done_ok for q in settings.parts)]
+        else:
+            done = done_pairs(table)
+            items = [(p, todo) for p in paths if (todo := [n for n in names if (p, n) not in done])]
         image_root = os.path.commonpath([os.path.dirname(p) for p in paths])
         masks_dir = str(out / MASKS_DIR) if png else None
         run: dict[str, Any] = {
@@ -249,6 +301,8 @@ def label_corpus(
             "read_timeout": float(read_timeout),
             "flush_every": flush_every,
         }
+        if auto:
+            run["memory"] = {**_settings_record(settings), "candidate_views": len(memory or ())}
         write_provenance(out, {**prov, "run": run})
         log.info(
             "%d image(s), %d to label against %s (%d done before)",
@@ -271,9 +325,10 @@ def label_corpus(
                 masks_dir,
                 image_root,
                 float(read_timeout),
+                settings if auto else None,
             )
             if engine == "local":
-                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every)
+                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every, memory)
             else:
                 stats = run_ray(
                     items,
@@ -294,20 +349,60 @@ def label_corpus(
     return LabelSummary(out, table, len(paths), len(items), len(paths) - len(items), failed, run)
 
 
+def _memory_parts(
+    memory: Memory, settings: MemorySettings, parts: Sequence[str] | None, lib: Library
+) -> MemorySettings:
+    """``settings`` with the parts to look for: ``parts``, or every part of the memory's positive
+    entries (the CLI checked them before the model loaded: :func:`affcorrs.cli.library.memory_library`).
+
+    Raises:
+        LibraryError: no entry has a part asked for, or the library has no support with parts.
+    """
+    have = sorted(memory.parts())
+    if not have:
+        raise LibraryError(
+            f"the library {lib.root} has no support with parts" + (" (only negative entries)" if len(memory) else ""),
+            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
+        )
+    wanted = list(dict.fromkeys(parts or ())) or have
+    missing = [p for p in wanted if p not in have]
+    if missing:
+        raise LibraryError(
+            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(have)})",
+            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
+        )
+    return dataclasses.replace(settings, parts=tuple(wanted))
+
+
+def _settings_record(settings: MemorySettings) -> dict[str, Any]:
+    return {"parts": list(settings.parts), "top_k": settings.top_k, "fusion": settings.fusion, "views": settings.views}
+
+
 def _provenance(
     key: Mapping[str, Any],
     model_prov: Mapping[str, Any],
-    prepared: Mapping[str, Any],
+    prepared: Prepared,
     library: str,
     old: Mapping[str, Any] | None,
+    settings: MemorySettings | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """The run's provenance (without its ``run`` record) and the supports whose files changed
     since ``old`` (their rows are labelled again). Supports of earlier runs that this one
-    does not name keep their record, as their rows stay in the table."""
-    info = {
+    does not name keep their record, as their rows stay in the table. With ``settings``
+    (``--support auto``) the one support ``auto`` is recorded with the memory's settings and
+    the library state's fingerprint (the state itself is in the run key)."""
+    info: dict[str, dict[str, Any]] = {
         n: {"fingerprint": support_fingerprint(e), "class": e.cls, "parts": list(e.parts), "library": library}
         for n, (_, e) in prepared.items()
     }
+    if settings is not None:
+        info[AUTO] = {
+            "fingerprint": json_sha256(key.get("memory", {}).get("library", {}), 16),
+            "class": None,
+            "parts": list(settings.parts),
+            "library": library,
+            "memory": _settings_record(settings),
+        }
     old_info: Mapping[str, Any] = (old or {}).get("supports", {})
     stale = [n for n in info if n in old_info and old_info[n].get("fingerprint") != info[n]["fingerprint"]]
     if stale:
@@ -332,7 +427,7 @@ def _finish(
     masks_dir: str | None,
     image_root: str,
     t0: float,
-) -> Any:
+) -> pa.Table:
     """Merge the run's rows into labels.parquet, fill in missing mask PNGs, write the provenance;
     returns the table."""
     t_merge = time.perf_counter()
@@ -363,14 +458,23 @@ def _run_local(
     items: Sequence[tuple[str, Sequence[str]]],
     out: Path,
     spec: WorkerSpec,
-    model: Any,
-    prepared: Mapping[str, Any],
+    model: AffCorrs,
+    prepared: Prepared,
     workers: int,
     progress: bool | None,
     flush_every: int = DEFAULT_FLUSH_EVERY,
+    memory: Memory | None = None,
 ) -> dict[str, Any]:
     sink = ChunkWriter(out, every_images=flush_every)
-    labeller = Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout) if workers == 1 else None
+    settings = spec.memory if memory is not None else None
+    labeller = (
+        Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout, memory, settings)
+        if workers == 1
+        else None
+    )
+    parts = {n: list(e.parts) for n, (_, e) in prepared.items()}
+    if spec.memory is not None:
+        parts[AUTO] = list(spec.memory.parts)
     try:
         return run_local(
             items,
@@ -378,7 +482,7 @@ def _run_local(
             workers=workers,
             labeller=labeller,
             spec=spec,
-            parts={n: list(e.parts) for n, (_, e) in prepared.items()},
+            parts=parts,
             progress=progress,
         )
     finally:

@@ -60,7 +60,7 @@ def _under(path: str, folders: Sequence[str]) -> bool:
 
 
 def _from_dir(root: Path) -> list[str]:
-    found = []
+    found: list[str] = []
     for dirpath, dirnames, filenames in os.walk(root):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         found.extend(

@@ -15,19 +15,27 @@ Output folder ``OUT/``::
     .lock              held while a run writes (a second run into OUT is refused)
 
 Columns (:data:`COLUMNS`): ``image`` (absolute path), ``support``, ``part``, ``rle`` (COCO
-RLE as a JSON string ``{"size": [h, w], "counts": "..."}``), ``score``, ``fraction`` and
-``error``. ``rle``, ``score`` and ``fraction`` are null exactly when ``error`` is set.
+RLE as a JSON string ``{"size": [h, w], "counts": "..."}``), ``score``, ``fraction``,
+``error``, ``present`` (whether the part was found: :func:`affcorrs.scoring.part_presence`)
+and ``supports`` (``--support auto`` only: the memory's supports of the part as a JSON list
+``[{"support", "view", "score", "weight"}]``, best first; null for a named support).
+``rle``, ``score``, ``fraction`` and ``present`` are null exactly when ``error`` is set.
+Tables written before ``present`` and ``supports`` existed read with those columns null.
 
 A rerun resumes only when the recorded run key (:func:`run_key`: backbone, weights
 sha256, config, calibration, foreground constants, affcorrs version and the fingerprint
-of affcorrs' source files as they are on disk when the run starts) equals the new one; an (image, support) whose rows have no error is done
-and skipped, unless the support's files changed since (:func:`support_fingerprint`).
+of affcorrs' source files as they are on disk when the run starts; with ``--support auto``
+also the memory's settings and the library's state, :func:`library_state`) equals the new
+one; an (image, support) whose rows have no error is done and skipped, unless the support's
+files changed since (:func:`support_fingerprint`); with ``--support auto`` an image is done
+when every part asked for has a row without error.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import logging
 import os
@@ -41,7 +49,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..errors import InputError, LabelSettingsError
+from ..errors import InputError, LabelSettingsError, LibraryError
 from ..library.store import SupportEntry
 from ..outputs import save_json, save_mask_png, write_bytes_atomic
 from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
@@ -57,6 +65,7 @@ __all__ = [
     "LABELS_FILE",
     "MASKS_DIR",
     "PROVENANCE_FILE",
+    "REQUIRED_COLUMNS",
     "SCHEMA",
     "VERSION",
     "ChunkWriter",
@@ -65,7 +74,9 @@ __all__ = [
     "clear_outputs",
     "consolidate",
     "done_pairs",
+    "done_parts",
     "failed_images",
+    "library_state",
     "locked",
     "mask_png_path",
     "merge_tables",
@@ -80,7 +91,8 @@ __all__ = [
 ]
 
 FORMAT = "affcorrs-labels"
-VERSION = 1
+#: 2: the columns ``present`` and ``supports``, and ``--support auto``
+VERSION = 2
 LABELS_FILE = "labels.parquet"
 PROVENANCE_FILE = "provenance.json"
 CHUNKS_DIR = "chunks"
@@ -90,7 +102,9 @@ META_KEY = b"affcorrs"
 
 Row = dict[str, Any]
 
-COLUMNS: tuple[str, ...] = ("image", "support", "part", "rle", "score", "fraction", "error")
+COLUMNS: tuple[str, ...] = ("image", "support", "part", "rle", "score", "fraction", "error", "present", "supports")
+#: columns of tables written before ``present`` and ``supports`` (VERSION 1): the rest read as null
+REQUIRED_COLUMNS: tuple[str, ...] = COLUMNS[:7]
 SCHEMA = pa.schema(
     [
         pa.field("image", pa.string(), nullable=False),
@@ -100,6 +114,8 @@ SCHEMA = pa.schema(
         pa.field("score", pa.float64()),
         pa.field("fraction", pa.float64()),
         pa.field("error", pa.string()),
+        pa.field("present", pa.bool_()),
+        pa.field("supports", pa.string()),
     ]
 )
 COLUMN_DOCS: dict[str, str] = {
@@ -110,23 +126,30 @@ COLUMN_DOCS: dict[str, str] = {
     "score": "mean of the part's score map S = V_QT * P_TQ over the mask's pixels (0 when the mask is empty)",
     "fraction": "mask pixels / image pixels",
     "error": "why the image (or this support on it) failed; null when it worked",
+    "present": "whether the part was found on the image (affcorrs.scoring.part_presence; its mask may be empty "
+    "when not); null with an error",
+    "supports": "--support auto: the memory's supports of this part, best first, as a JSON list of "
+    '{"support", "view", "score" (retrieval cosine), "weight" (fusion weight)}; null for a named support',
 }
 
 
 # --------------------------------------------------------------------------- provenance
 
 
-def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
+def run_key(provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """What two runs must share for their rows to live in one table.
 
     Args:
         provenance: ``AffCorrs.provenance()``.
+        memory: ``--support auto``: the memory's settings and the library's state
+            (:meth:`affcorrs.label.core.MemorySettings.key`); None for named supports.
 
     Returns:
         backbone, weights id (sha256, pretrained, source), config, calibration,
-        foreground constants, affcorrs version, source fingerprint and the table format.
+        foreground constants, affcorrs version, source fingerprint and the table format
+        (and ``memory`` when given).
     """
-    return {
+    key = {
         "format": VERSION,
         "backbone": provenance["backbone"],
         "weights": weights_id(provenance["weights"]),
@@ -134,8 +157,31 @@ def run_key(provenance: Mapping[str, Any]) -> dict[str, Any]:
         "calibration": provenance["calibration"],
         "foreground_constants": provenance["foreground_constants"],
         "affcorrs": __version__,
-        "code": source_fingerprint(),
-    }  # the code on disk now (the workers about to start read it)
+        "code": source_fingerprint(),  # the code on disk now (the workers about to start read it)
+    }
+    if memory is not None:
+        key["memory"] = dict(memory)
+    return key
+
+
+def library_state(entries: Iterable[SupportEntry]) -> dict[str, str]:
+    """The state of a library as a memory sees it: entry name -> sha256 of its ``support.json``
+    (the digest the library's index keeps: every file's sha256 is in it, so any change to an
+    entry, an added or a removed one changes the state).
+
+    Raises:
+        LibraryError: a ``support.json`` cannot be read.
+    """
+    out: dict[str, str] = {}
+    for e in entries:
+        try:
+            out[e.name] = hashlib.sha256((Path(e.path) / "support.json").read_bytes()).hexdigest()
+        except OSError as exc:
+            raise LibraryError(
+                f"library entry {e.name!r}: cannot read its support.json ({exc})",
+                "`affcorrs library check` names the problem",
+            ) from None
+    return dict(sorted(out.items()))
 
 
 def support_fingerprint(entry: SupportEntry) -> str:
@@ -174,7 +220,7 @@ def read_provenance(out: Path) -> dict[str, Any] | None:
 
 def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """``key`` or ``key.sub`` for every entry whose value differs."""
-    out = []
+    out: list[str] = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k), new.get(k)
         if a == b:
@@ -250,15 +296,32 @@ def locked(out: Path) -> Iterator[None]:
 
 
 def rows_to_table(rows: Iterable[Row]) -> pa.Table:
-    """Rows (dicts with the keys :data:`COLUMNS`) -> an arrow table of :data:`SCHEMA`."""
-    return pa.Table.from_pylist([{c: r[c] for c in COLUMNS} for r in rows], schema=SCHEMA)
+    """Rows (dicts with the keys :data:`REQUIRED_COLUMNS`, and ``present`` and ``supports``
+    when known) -> an arrow table of :data:`SCHEMA`."""
+    return pa.Table.from_pylist(
+        [{c: r[c] if c in REQUIRED_COLUMNS else r.get(c) for c in COLUMNS} for r in rows], schema=SCHEMA
+    )
+
+
+def _normalised(t: pa.Table) -> pa.Table:
+    """``t`` with the columns of :data:`SCHEMA` in order (missing optional ones null), cast to it.
+
+    Raises:
+        KeyError: a column of :data:`REQUIRED_COLUMNS` is missing.
+    """
+    for c in COLUMNS:
+        if c not in t.schema.names:
+            if c in REQUIRED_COLUMNS:
+                raise KeyError(c)
+            t = t.append_column(c, pa.nulls(t.num_rows, SCHEMA.field(c).type))
+    return t.select(list(COLUMNS)).cast(SCHEMA)
 
 
 def _read_file(path: Path) -> pa.Table | None:
     """A rows file cast to :data:`SCHEMA`, or None (with a warning) when it is unreadable."""
     try:
         t = pq.read_table(path)
-        return t.select(list(COLUMNS)).cast(SCHEMA)
+        return _normalised(t)
     except (OSError, pa.ArrowException, KeyError, ValueError) as exc:
         log.warning("ignoring the unreadable rows file %s (%s); its images are labelled again", path, exc)
         return None
@@ -277,7 +340,7 @@ def merge_tables(tables: Sequence[pa.Table], drop_supports: Iterable[str] = ()) 
     """
     if not tables:
         return SCHEMA.empty_table()
-    t = pa.concat_tables([x.select(list(COLUMNS)).cast(SCHEMA).replace_schema_metadata(None) for x in tables])
+    t = pa.concat_tables([_normalised(x).replace_schema_metadata(None) for x in tables])
     drop = set(drop_supports)
     images, supports, parts = (t.column(c).to_pylist() for c in ("image", "support", "part"))
     ok = t.column("error").is_null().to_pylist()
@@ -315,14 +378,14 @@ def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | Non
         raise InputError(f"no labels table at {p}", "run `affcorrs label ... --out DIR` first") from None
     except (OSError, pa.ArrowException) as exc:
         raise InputError(f"{p} is not a readable parquet file ({exc})", "rerun `affcorrs label`") from None
-    missing = [c for c in COLUMNS if c not in t.schema.names]
+    missing = [c for c in REQUIRED_COLUMNS if c not in t.schema.names]
     if missing:
         raise InputError(
             f"{p} has no column(s) {', '.join(missing)}: not a labels table",
             "pass a labels.parquet written by `affcorrs label`",
         )
     meta = (t.schema.metadata or {}).get(META_KEY)
-    return t.select(list(COLUMNS)).cast(SCHEMA), (json.loads(meta) if meta else None)
+    return _normalised(t), (json.loads(meta) if meta else None)
 
 
 def consolidate(out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str] = ()) -> pa.Table:
@@ -354,6 +417,12 @@ def done_pairs(table: pa.Table) -> set[tuple[str, str]]:
     for img, sup, err in zip(*(table.column(c).to_pylist() for c in ("image", "support", "error"))):
         pairs[(img, sup)] = pairs.get((img, sup), True) and err is None
     return {k for k, ok in pairs.items() if ok}
+
+
+def done_parts(table: pa.Table) -> set[tuple[str, str, str]]:
+    """(image, support, part) triples whose row has no error."""
+    cols = (table.column(c).to_pylist() for c in ("image", "support", "part", "error"))
+    return {(i, s, p) for i, s, p, err in zip(*cols) if err is None}
 
 
 def failed_images(table: pa.Table) -> dict[str, str]:
