@@ -139,3 +139,55 @@ def test_sim_run_one_memory_trial(tmp_path, skill):
                 assert len(o["parts"][part]["supports"]) == 3
     rec0 = json.loads((out / "trials" / "trial_000.json").read_text())
     assert rec0["accepted"] == rec0["outcome"]["targets"]  # the support class alone: found and accepted
+
+
+def test_memory_flags_and_the_table_row(tmp_path):
+    """``--method affcorrs-memory`` and its flags parse; ``sim table`` accepts it among the methods;
+    table.md shows its row beside the oracle's."""
+    import argparse
+
+    from affcorrs.cli.sim import _context, add_sim_parser
+    from affcorrs.sim.report import write_table
+
+    ap = argparse.ArgumentParser()
+    add_sim_parser(ap.add_subparsers(dest="cmd"))
+    a = ap.parse_args(
+        ["sim", "run", "--skill", "grasp", "--setting", "single", "--method", "affcorrs-memory"] + ["--out", "x"]
+    )
+    assert (a.top_k, a.fusion, a.views, a.vote_k, a.memory_per_kind, a.memory_dir) == (
+        3,
+        "weighted",
+        "original",
+        5,
+        2,
+        None,
+    )
+    t = ap.parse_args(["sim", "table", "--methods", "affcorrs,affcorrs-memory,whole-object,oracle", "--out", "x"])
+    assert t.methods.split(",")[1] == "affcorrs-memory"
+
+    def s(method, k, prov=None):
+        return {
+            "skill": "grasp",
+            "setting": "single",
+            "method": method,
+            "backbone": "vgg16_hed" if method.startswith("affcorrs") else None,
+            "seed": 0,
+            "trials": 10,
+            "successes": k,
+            "rate": k / 10,
+            "wilson95": [0.0, 1.0],
+            "failure_modes": {},
+            "provenance": prov,
+        }
+
+    mem = {"entries": 22, "top_k": 3, "fusion": "weighted", "views": "original", "vote_k": 5}
+    text = write_table(tmp_path, [s("affcorrs-memory", 9, {"memory": mem}), s("oracle", 10)], 1.0)
+    rows = [r for r in text.splitlines() if r.startswith("| sim:")]
+    assert rows[0].startswith("| sim: AffCorrs memory (vgg16_hed, weights: -, memory of 22 entries, top-3 weighted")
+    assert rows[1].startswith("| sim: oracle") and len(rows) == 2
+    pytest.importorskip("pybullet")
+    ctx = _context(a, None)
+    try:
+        assert ctx.memory_options == {"top_k": 3, "fusion": "weighted", "views": "original", "vote_k": 5}
+    finally:
+        ctx.close()
