@@ -239,3 +239,33 @@ def test_api_auto_with_an_empty_library_raises(corpus: SimpleNamespace, tmp_path
     empty = Library(tmp_path / "empty").root
     with pytest.raises(LibraryError, match="has no support with parts"):
         label_corpus(empty, ["auto"], corpus.listing, tmp_path / "o", progress=False, **corpus.model)
+
+
+def test_a_table_without_the_new_columns_reads_them_as_null(tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from affcorrs.label.table import COLUMNS, REQUIRED_COLUMNS, merge_tables, rows_to_table
+
+    row = {"image": "/a.png", "support": "mug", "part": "grasp", "rle": None, "score": None, "fraction": None}
+    old = rows_to_table([{**row, "error": "x"}]).select(list(REQUIRED_COLUMNS))  # as VERSION 1 wrote it
+    pq.write_table(old, tmp_path / "labels.parquet")
+    table, _ = read_labels(tmp_path)
+    assert table.schema.names == list(COLUMNS) and table.column("present").to_pylist() == [None]
+    assert merge_tables([old, table]).num_rows == 1
+
+
+@pytest.mark.slow
+def test_ray_auto_equals_local_auto(corpus: SimpleNamespace, random_vit: dict, tmp_path: Path) -> None:
+    """Ray actors (each with its own Memory) write the local engine's auto rows, row for row."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.data")
+    add_mug(corpus.lib, "mug2")
+    kw = {**random_vit, "progress": False, "threads": 1, "top_k": 2}
+    local = label_corpus(corpus.lib.root, ["auto"], corpus.listing, tmp_path / "local", **kw)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        on_ray = label_corpus(corpus.lib.root, ["auto"], corpus.listing, tmp_path / "ray", engine="ray", **kw)
+    finally:
+        ray.shutdown()
+    assert on_ray.table.to_pylist() == local.table.to_pylist()
+    assert sum(r["supports"] is not None for r in on_ray.table.to_pylist()) == 2 * len(corpus.good)

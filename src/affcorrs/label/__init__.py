@@ -2,7 +2,9 @@
 
 ``label_corpus(library, supports, images, out)`` writes ``OUT/labels.parquet`` (one row per
 image, support and part: ``image``, ``support``, ``part``, ``rle``, ``score``, ``fraction``,
-``error``) and ``OUT/provenance.json``, on the local engine (processes) or on Ray Data.
+``error``, ``present``, ``supports``) and ``OUT/provenance.json``, on the local engine
+(processes) or on Ray Data; ``supports=["auto"]`` takes each image's parts from the library
+as a memory (:mod:`affcorrs.memory`).
 Modules: :mod:`~affcorrs.label.sources` (which images), :mod:`~affcorrs.label.core` (the
 rows of one image), :mod:`~affcorrs.label.table` (the table, resume, output folder),
 :mod:`~affcorrs.label.local` and :mod:`~affcorrs.label.ray_engine` (engines),
