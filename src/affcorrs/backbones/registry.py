@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from ..config import Config
 from ..errors import ConfigError, WeightsError
 from . import calibration as _calibration
 from . import vit as _vit_module  # resolve_auto looks up vit._hf_cached_file and weights.hub_reachable
@@ -48,7 +49,7 @@ def register(spec: BackboneSpec, replace: bool = False) -> BackboneSpec:
     return spec
 
 
-def check_layers(spec: BackboneSpec, cfg: Any) -> None:
+def check_layers(spec: BackboneSpec, cfg: Config) -> None:
     """Raise ConfigError unless ``cfg``'s layers and facet exist in backbone ``spec``."""
     n = spec.num_layers
     for key, vals in (

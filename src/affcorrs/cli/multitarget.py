@@ -16,13 +16,15 @@ from __future__ import annotations
 import argparse
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
 from ..inputs import load_image
 from ..outputs import AtomicOutputDir, save_json
+from ..pipeline import AffCorrs
+from ..records import Support
 from ..results import write_transfer
 
 __all__ = ["IMAGE_SUFFIXES", "output_names", "run_many", "targets_in"]
@@ -69,15 +71,15 @@ def output_names(targets: Sequence[str | Path]) -> list[str]:
 
 
 def run_many(
-    model: Any,
-    support: Any,
+    model: AffCorrs,
+    support: Support,
     targets: Sequence[str | Path],
     out: str | Path,
     *,
     inputs: dict[str, Any],
     t_model: float,
     batch_size: int = 4,
-    printer: Any = print,
+    printer: Callable[[str], object] = print,
 ) -> int:
     """Transfer ``support`` to every target, writing ``out/<name>/`` and ``out/summary.json``.
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..datasets import umdi
 from ..errors import InputError
+from ..features import ImageFeatures
 from ..pipeline import AffCorrs
 from . import metrics
 from .methods import Method, TargetEntry, Timer, make_method
@@ -232,7 +233,7 @@ def cache_budget(workers: int, override: int | None) -> int:
     return DEFAULT_CACHE_BYTES // max(1, workers)
 
 
-def feature_bytes(f: Any) -> int:
+def feature_bytes(f: ImageFeatures) -> int:
     n = f.desc.element_size() * f.desc.numel() + f.image.nbytes
     for t in (f.saliency, f.keypoint_desc):
         if t is not None:

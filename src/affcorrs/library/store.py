@@ -55,6 +55,8 @@ from ..inputs import (
     MAX_FILE_BYTES,
     MAX_JSON_BYTES,
     MAX_PIXELS,
+    DepthSource,
+    ImageSource,
     check_inside,
     decode_image_bytes,
     load_depth,
@@ -662,13 +664,13 @@ class Library:
     def add(
         self,
         name: str,
-        image: Any,
-        parts: Mapping[str, Any] | None = None,
+        image: ImageSource,
+        parts: Mapping[str, ImageSource] | None = None,
         *,
         negative: bool = False,
         cls: str | None = None,
-        depth: Any = None,
-        camera: Any = None,
+        depth: DepthSource | None = None,
+        camera: Camera | Mapping[str, Any] | str | os.PathLike | None = None,
         skills: Mapping[str, str] | None = None,
         keypoints: Sequence[Sequence[float]] | None = None,
         notes: str = "",
@@ -771,7 +773,7 @@ class Library:
         return self._commit(name, meta, files, replace)
 
     @staticmethod
-    def _camera(camera: Any) -> Any:
+    def _camera(camera: Camera | Mapping[str, Any] | str | os.PathLike | None) -> Camera | None:
         if camera is None:
             return None
         if isinstance(camera, Camera):
