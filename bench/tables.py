@@ -494,6 +494,88 @@ def skills_composites(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+_MEMORY_COLUMNS = (
+    ("paper", "paper protocol (mean over every support)"),
+    ("top1_held_out", "top-1 retrieval (held out)"),
+    ("fused_held_out", "top-K fusion (held out)"),
+    ("fused_best_in_sample", "top-K fusion, best setting in-sample"),
+    ("oracle", "oracle single support (ceiling, chosen with the ground truth)"),
+    ("whole_object", "whole-object floor"),
+)
+
+
+def memory_umdi(results: Path) -> str:
+    """``affcorrs eval umdi --split memory-inter | memory-intra``: per affordance and the mean, the
+    paper protocol, retrieval, fusion (held out), the oracle ceiling and the floor."""
+    lines = []
+    for split in ("inter", "intra"):
+        name = f"umdi_memory_{split}_vgg16_hed"
+        try:
+            s = _load(f"{name}.json")
+        except MissingResult:
+            lines += [f"*memory-{split}: not yet rendered, `docs/results/{name}.json` is not committed yet.*", ""]
+            continue
+        cols = s["per_affordance"]
+        affs = [a for a in AFFORDANCES if a in cols["paper"]]
+        lines.append(f"**memory-{split}** ({s['n_pairs']} pairs, {s['n_target_affordances']} target-affordances, "
+                     f"{s['n_targets']} targets{'' if s.get('complete') else ', INCOMPLETE'}), mean IoU:")  # fmt: skip
+        lines.append("")
+        lines.append("| | " + " | ".join(affs) + " | mean |")
+        lines.append("|" + " --- |" * (len(affs) + 2))
+        for key, label in _MEMORY_COLUMNS:
+            per = cols.get(key, {})
+            lines.append(f"| {label} | " + " | ".join(f"{per[a]:.3f}" if a in per else "-" for a in affs)
+                         + f" | {s['mean'][key]:.3f} |")  # fmt: skip
+        chosen = sorted(set(s["held_out_choice"].values()))
+        absent = s["absent_fraction"]["fused_held_out"]
+        lines.append("")
+        lines.append(
+            f"Held-out settings chosen (per target class, on the other classes): {', '.join(f'`{c}`' for c in chosen)}; "
+            f"in-sample best `{s['in_sample']['best']}`. Parts judged absent by the held-out fusion: {absent:.1%} "
+            f"(every UMD_i target has its part; emptying their masks would give mean "
+            f"{s['fused_held_out_absent_emptied']['mean']:.3f}). Backbone `{s['backbone']}`, weights {_weights(s)}, "
+            f"target mask `{s['target_mask']}`, CRF {'on' if s['crf_applied'] else 'off'}; "
+            f"{s['seconds'] / 60:.0f} min. File: {_provenance(name)}."
+        )
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def memory_speed(results: Path) -> str:
+    """``bench/bench_memory.py``: retrieval time per memory size, and top-K fusion against one transfer."""
+    lines = [
+        "| views | matrix MB | retrieve (1 BLAS thread) | rank alone | faiss IndexFlatIP | retrieve (2 BLAS threads) |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    one = _load("memory_bench_blas1.json")
+    two = _load("memory_bench.json")
+    ms = lambda d: f"{1000 * d['median_s']:.2f} ms"  # noqa: E731
+    for m, r in one["retrieval"]["sizes"].items():
+        r2 = two["retrieval"]["sizes"].get(m, {})
+        fa = r.get("faiss_flat_ip", {}).get("search")
+        lines.append(
+            f"| {int(m):,} | {r['matrix_mb']:.0f} | {ms(r['retrieve'])} | {ms(r['rank'])} | "
+            f"{ms(fa) if fa else '-'} | {ms(r2['retrieve']) if r2 else '-'} |"
+        )
+    f = one["fusion"]
+    lines.append("")
+    lines.append("| per target (UMD_i, warm memory) | median | against one transfer |")
+    lines.append("| --- | --- | --- |")
+    for key, label in (("single_transfer", "one transfer (target prepared each time)"), ("memory_top3", "memory, top-3 fused"),
+                       ("memory_top1", "memory, top-1")):  # fmt: skip
+        if key in f:
+            lines.append(
+                f"| {label} | {f[key]['median_s']:.2f} s | {f[key]['median_s'] / f['single_transfer']['median_s']:.2f}x |"
+            )
+    lines.append("")
+    lines.append(
+        f"Descriptors of {one['retrieval']['dim']} dimensions (`{one['backbone']}`, weights {_weights(one)}); "
+        f"synthetic unit rows for retrieval, {one['retrieval']['queries']} queries, k = {one['retrieval']['k']}. "
+        f"Files: {_provenance('memory_bench_blas1')}; {_provenance('memory_bench')}."
+    )
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -507,6 +589,8 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "batch": batch,
     "skills_composites": skills_composites,
     "sim_seed0_10_trials": sim_seed0_10_trials,
+    "memory_umdi": memory_umdi,
+    "memory_speed": memory_speed,
 }
 
 
