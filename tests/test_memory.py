@@ -270,3 +270,9 @@ def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tm
         assert d["memory_share"] == p.memory_share and d["supports"] == p.supports
     with pytest.raises(InputError, match="memory mode"):
         transfer_scene(model, None, rgb, depth, cam, object_transfer=ot)
+
+
+def test_auto_is_not_a_support_name(tmp_path):
+    img, parts = make_scene(0)
+    with pytest.raises(InputError, match="reserved"):
+        Library(tmp_path / "l").add("auto", img, parts)

@@ -44,7 +44,7 @@ from .errors import InputError, LibraryError
 from .features import ImageFeatures
 from .inputs import DepthSource, ImageSource, load_depth, load_image
 from .library.cache import cache_key, cached_features, key_material
-from .library.store import Library, SupportEntry
+from .library.store import RESERVED_SUPPORT, Library, SupportEntry
 from .pipeline import AffCorrs, MaskLike
 from .provenance import json_sha256
 from .records import Support, Target, TransferResult, load_tensors, save_tensors
@@ -83,8 +83,9 @@ MEMORY_VERSION = 1
 VIEWS: tuple[str, ...] = ("original", "mirror")
 #: Score-map fusion rules of :func:`fuse_scores`.
 FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max")
-#: The support name that asks for the memory (``--support auto``, ``"support": "auto"``).
-AUTO = "auto"
+#: The support name that asks for the memory (``--support auto``, ``"support": "auto"``; no
+#: library entry may have it).
+AUTO = RESERVED_SUPPORT
 #: The candidate view sets a user chooses among (``--views``).
 VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
 #: Defaults of ``--support auto`` (chosen on UMD_i's memory protocols, held out: docs/memory.md).

@@ -151,7 +151,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         args.target = targets[0] if targets else None
     lib, args.support, args.target = library_support_args(args, "SUPPORT_IMAGE", "TARGET_IMAGE")
     if lib is not None:
-        lib.get(args.support_name).verify()  # a missing or broken support fails before the model loads
+        lib.get(args.support_name).check_support().verify()  # a missing, broken or negative support fails first
     else:
         parts = dict(args.part)
         if len(parts) != len(args.part):

@@ -99,6 +99,8 @@ MAX_META_BYTES = MAX_JSON_BYTES
 PENDING = ".pending"
 #: part names the CLI's output files would collide with (``transfer``, ``skill``)
 RESERVED_PARTS = frozenset({"overlay", "result", "skills", "instances"})
+#: The support name that asks for the memory (affcorrs.memory.AUTO): never an entry's name.
+RESERVED_SUPPORT = "auto"
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS supports (
     name TEXT PRIMARY KEY,
@@ -127,6 +129,11 @@ def check_name(name: Any) -> str:
         raise InputError(
             f"support name {name!r} is not valid",
             "use 1-64 letters, digits, '_', '-', '.', starting with a letter or digit",
+        )
+    if name == RESERVED_SUPPORT:
+        raise InputError(
+            f"support name {name!r} is reserved: --support {name} asks for the memory (the best supports)",
+            "choose another name",
         )
     return name
 
