@@ -186,6 +186,58 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
 MODES = ("appearance", "scores", "likely_match", "shape_buddies")
 
 
+#: the memory vote's thresholds tried (vote shares of 5 neighbours are multiples of 0.2)
+MEMORY_THRESHOLDS = (0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+def _success_at(r: dict, rule: str, threshold: float) -> bool:
+    from affcorrs.skills.scenes import SceneConfig, object_decision
+
+    sc = SceneConfig()
+
+    def acc(o: dict) -> bool:
+        return bool(
+            o["found"]
+            and o.get("likely_match")
+            and object_decision(
+                rule,
+                (True, None),
+                o["shape_ratio"],
+                o["buddy_share"],
+                sc.shape_tolerance,
+                sc.min_buddy_share,
+                o["memory_share"],
+                threshold,
+                o["concavity"],
+                sc.min_concavity,
+            )[0]
+        )
+
+    objs = r["objects_result"]
+    return all(acc(o) for o in objs if o["true"]) and not any(acc(o) for o in objs if not o["true"])
+
+
+def memory_threshold_held_out(results: list[dict]) -> dict:
+    """Scene success of the memory rules with the vote's threshold chosen held out: each composite
+    gets the threshold with the best success on the composites sharing none of its classes."""
+    out = {}
+    cls = [{n.rsplit("_", 1)[0] for n in r["objects"]} for r in results]
+    for rule in ("memory", "shape+memory"):
+        table = {t: [_success_at(r, rule, t) for r in results] for t in MEMORY_THRESHOLDS}
+        chosen, succ = [], []
+        for i in range(len(results)):
+            rest = [j for j in range(len(results)) if not (cls[j] & cls[i])]
+            best = max(MEMORY_THRESHOLDS, key=lambda t: (np.mean([table[t][j] for j in rest]) if rest else 0.0, -t))
+            chosen.append(best)
+            succ.append(table[best][i])
+        out[rule] = {
+            "scene_success_held_out": float(np.mean(succ)) if succ else None,
+            "thresholds_chosen": {str(t): chosen.count(t) for t in MEMORY_THRESHOLDS if chosen.count(t)},
+            "scene_success_by_threshold_in_sample": {str(t): float(np.mean(v)) for t, v in table.items()},
+        }
+    return out
+
+
 def summarise(results: list[dict]) -> dict:
     out = {}
     keys = results[0]["objects_result"][0].keys() if results and results[0]["objects_result"] else ()
@@ -217,6 +269,8 @@ def summarise(results: list[dict]) -> dict:
                     dist_cls[o["object"].rsplit("_", 1)[0]].append(not o[k])
         per["distractor_rejected_by_class"] = {c: float(np.mean(v)) for c, v in sorted(dist_cls.items())}
         out[mode] = per
+    if "memory_share" in keys:
+        out["memory_threshold_held_out"] = memory_threshold_held_out(results)
     out["instances_found"] = float(np.mean([o["found"] for r in results for o in r["objects_result"]]))
     out["extra_instances"] = int(sum(r["extra_instances"] for r in results))
     return out

@@ -576,6 +576,51 @@ def memory_speed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+_MEMORY_RULES = (
+    ("rule_shape", "shape (the default rule), memory mode"),
+    ("rule_likely-match", "likely-match alone"),
+    ("rule_memory", "memory (k-NN vote >= 0.5)"),
+    ("rule_shape+memory", "shape + memory"),
+    ("rule_concave", "concave (>= 0.2)"),
+    ("rule_shape+concave", "shape + concave"),
+    ("rule_memory+concave", "memory + concave"),
+    ("rule_shape+memory+concave", "shape + memory + concave"),
+)
+
+
+def memory_composites(results: Path) -> str:
+    """``bench/skills_composites.py --memory``: scenes fully right per object rule, each object's
+    supports retrieved from a memory of the other classes."""
+    name = "skills_composites_memory_vgg16_hed"
+    r = _load(f"{name}.json")
+    su = r["summary"]
+    f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    lines = [
+        "| object rule | grasp: scenes fully right | contain: scenes fully right | all | true accepted | distractors rejected |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for mode, label in _MEMORY_RULES:
+        if mode not in su:
+            continue
+        c = su[mode]
+        lines.append(
+            f"| {label} | {f(c['grasp']['scene_success'])} ({c['grasp']['composites']}) | "
+            f"{f(c['contain']['scene_success'])} ({c['contain']['composites']}) | {f(c['all']['scene_success'])} | "
+            f"{f(c['all']['true_accepted'])} | {f(c['all']['distractors_rejected'])} |"
+        )
+    ho = su.get("memory_threshold_held_out", {})
+    lines.append("")
+    lines.append(
+        "The vote's threshold chosen held out (each composite gets the threshold best on the composites sharing none "
+        "of its classes): "
+        + "; ".join(f"{rule}: {f(v['scene_success_held_out'])} of scenes fully right" for rule, v in ho.items())
+        + f". `{r['backbone']}`, memory top-{r['memory']['top_k']} `{r['memory']['fusion']}` fusion, vote of "
+        f"{r['memory']['vote_k']} neighbours, views {', '.join(r['memory']['views'])}; seed {r['seed']}; "
+        f"{r['seconds'] / 60:.0f} min of composites. File: {_provenance(name)}."
+    )
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -591,6 +636,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "sim_seed0_10_trials": sim_seed0_10_trials,
     "memory_umdi": memory_umdi,
     "memory_speed": memory_speed,
+    "memory_composites": memory_composites,
 }
 
 
