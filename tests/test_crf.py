@@ -224,3 +224,14 @@ def test_kernel_cache_budget(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(InputError, match="AFFCORRS_CRF_CACHE_MB"):
         dense_crf(imgs[0], s, 0.05)
     crf_mod._KERNELS.clear()
+
+
+def test_a_read_only_image_is_accepted():
+    # np.asarray of a PIL image and cached features give read-only arrays; pydensecrf needs a writable one
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    scores = rng.random((24, 32)).astype(np.float32)
+    ro = img.copy()
+    ro.setflags(write=False)
+    params = CRFParams(iterations=3)
+    assert np.array_equal(dense_crf(ro, scores, 0.5, params), dense_crf(img, scores, 0.5, params))

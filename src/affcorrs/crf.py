@@ -268,7 +268,9 @@ def _new_crf(img: np.ndarray, params: CRFParams) -> Any:
         crf.addPairwiseBilateral(
             sxy=float(params.bilateral_sxy),
             srgb=float(params.bilateral_srgb),
-            rgbim=img,
+            # pydensecrf takes a writable C-contiguous buffer; a read-only image (np.asarray of a
+            # PIL image, cached features) is copied
+            rgbim=np.require(img, np.uint8, ["C", "W"]),
             compat=float(params.bilateral_compat),
         )
     return crf
