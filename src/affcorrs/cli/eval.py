@@ -166,7 +166,7 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     return 0
 
 
-def _memory(args: argparse.Namespace, cfg: Any) -> int:
+def _memory(args: argparse.Namespace, cfg: dict[str, Any]) -> int:
     """``--split memory-inter | memory-intra`` (:func:`affcorrs.eval.memory.run_memory`)."""
     ks = DEFAULT_KS
     if args.top_k is not None:

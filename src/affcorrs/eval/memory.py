@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ..crf import CRFParams
 from ..datasets import umdi
 from ..descriptors import patch_to_pixels
 from ..library.cache import cached_features
@@ -251,7 +252,9 @@ def run_memory(
 class _MaskMemo:
     """The CRF mask of each candidate view's score map, computed once."""
 
-    def __init__(self, smaps: Mapping[Any, np.ndarray], memo: dict, bg: float, crf: Any, image: np.ndarray) -> None:
+    def __init__(
+        self, smaps: Mapping[Any, np.ndarray], memo: dict, bg: float, crf: CRFParams | None, image: np.ndarray
+    ) -> None:
         self.smaps, self.memo, self.bg, self.crf, self.image = smaps, memo, bg, crf, image
 
     def __call__(self, key: tuple[str, str]) -> np.ndarray:
