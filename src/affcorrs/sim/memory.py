@@ -36,6 +36,7 @@ import numpy as np
 
 from ..library.store import Library
 from ..memory import MEMORY_DEFAULTS, VIEW_SETS, Memory
+from ..pipeline import AffCorrs
 from ..skills.scenes import SceneConfig, crop_box, decision_model
 from .camera import Render, SimCamera
 from .objects import AFFORDANCE_PART, CONTAINERS, DISTRACTORS, KINDS, TOOLS, ObjectSpec, sample_object
@@ -201,7 +202,7 @@ class SimMemory:
         cls,
         world: SimWorld,
         camera: SimCamera,
-        model: Any,
+        model: AffCorrs,
         root: str | Path | None = None,
         per_kind: int = MEMORY_PER_KIND,
         options: dict[str, Any] | None = None,

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import SkillError
 from ..memory import scene_transfer
+from ..pipeline import AffCorrs
 from ..skills.registry import run_skill
 from ..skills.scenes import (
     Instance,
@@ -114,7 +115,7 @@ class SimContext:
     @classmethod
     def create(
         cls,
-        model: Any = None,
+        model: AffCorrs | None = None,
         camera: SimCamera = DEFAULT_CAMERA,
         scene_config: SceneConfig | None = None,
         memory_dir: str | None = None,
