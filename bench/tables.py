@@ -322,7 +322,12 @@ def umdi_vgg16_hed_in_sample(results: Path) -> str:
 
 
 _CELLS = (("grasp", "single"), ("grasp", "multiple"), ("contain", "single"), ("contain", "multiple"))
-_METHOD = {"affcorrs": "AffCorrs", "whole-object": "whole-object", "oracle": "oracle (ground-truth part masks)"}
+_METHOD = {
+    "affcorrs": "AffCorrs",
+    "affcorrs-memory": "AffCorrs memory",
+    "whole-object": "whole-object",
+    "oracle": "oracle (ground-truth part masks)",
+}
 
 
 def sim_seed0_10_trials(results: Path) -> str:
@@ -621,6 +626,49 @@ def memory_composites(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+_SIM_MEMORY_FILES = (
+    ("sim_memory_seed0_10_trials", None),
+    ("sim_memory_concave_seed0_contain_multiple_10_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed13_10_trials", None),
+    ("sim_memory_concave_seed13_contain_multiple_10_trials", "shape, contain=shape+concave"),
+)
+
+
+def sim_memory(results: Path) -> str:
+    """``affcorrs sim table|run --method affcorrs-memory``: per seed, the memory method's rate
+    [95% Wilson interval] per cell beside the oracle's, from the files the runs wrote."""
+    lines = [
+        "| seed | method (object rule) | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    names = []
+    for name, rule in _SIM_MEMORY_FILES:
+        try:
+            t = _load(f"{name}.json")
+        except MissingResult:
+            continue
+        names.append(name)
+        summaries = t["summaries"] if "summaries" in t else [t]
+        for m in dict.fromkeys(x["method"] for x in summaries):
+            by = {(x["skill"], x["setting"]): x for x in summaries if x["method"] == m}
+            any_s = next(iter(by.values()))
+            sc = (any_s.get("provenance") or {}).get("scene_config") or {}
+            shown = rule or sc.get("object_rule")
+            cells = [
+                "-"
+                if (x := by.get(c)) is None
+                else f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{x['wilson95'][0]:.2f}, {x['wilson95'][1]:.2f}]"
+                for c in _CELLS
+            ]
+            label = _METHOD.get(m, m) + (f" ({shown})" if shown and m != "oracle" else "")
+            lines.append(f"| {any_s['seed']} | {label} | " + " | ".join(cells) + " |")
+    if not names:
+        raise MissingResult("sim_memory_seed0_10_trials.json")
+    lines.append("")
+    lines.append("Files: " + "; ".join(_provenance(n) for n in names) + ".")
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -637,6 +685,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "memory_umdi": memory_umdi,
     "memory_speed": memory_speed,
     "memory_composites": memory_composites,
+    "sim_memory": sim_memory,
 }
 
 
