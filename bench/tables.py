@@ -628,19 +628,19 @@ def memory_composites(results: Path) -> str:
 
 _SIM_MEMORY_FILES = (
     ("sim_memory_seed0_10_trials", None),
+    ("sim_memory_concave_seed0_contain_single_10_trials", "shape, contain=shape+concave"),
     ("sim_memory_concave_seed0_contain_multiple_10_trials", "shape, contain=shape+concave"),
     ("sim_memory_seed13_10_trials", None),
+    ("sim_memory_concave_seed13_contain_single_10_trials", "shape, contain=shape+concave"),
     ("sim_memory_concave_seed13_contain_multiple_10_trials", "shape, contain=shape+concave"),
 )
 
 
 def sim_memory(results: Path) -> str:
     """``affcorrs sim table|run --method affcorrs-memory``: per seed, the memory method's rate
-    [95% Wilson interval] per cell beside the oracle's, from the files the runs wrote."""
-    lines = [
-        "| seed | method (object rule) | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
+    [95% Wilson interval] per cell beside the oracle's, from the files the runs wrote (the cells of
+    one seed, method and object rule on one row)."""
+    rows: dict[tuple[int, str], dict] = {}
     names = []
     for name, rule in _SIM_MEMORY_FILES:
         try:
@@ -648,22 +648,25 @@ def sim_memory(results: Path) -> str:
         except MissingResult:
             continue
         names.append(name)
-        summaries = t["summaries"] if "summaries" in t else [t]
-        for m in dict.fromkeys(x["method"] for x in summaries):
-            by = {(x["skill"], x["setting"]): x for x in summaries if x["method"] == m}
-            any_s = next(iter(by.values()))
-            sc = (any_s.get("provenance") or {}).get("scene_config") or {}
+        for x in t["summaries"] if "summaries" in t else [t]:
+            sc = (x.get("provenance") or {}).get("scene_config") or {}
             shown = rule or sc.get("object_rule")
-            cells = [
-                "-"
-                if (x := by.get(c)) is None
-                else f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{x['wilson95'][0]:.2f}, {x['wilson95'][1]:.2f}]"
-                for c in _CELLS
-            ]
-            label = _METHOD.get(m, m) + (f" ({shown})" if shown and m != "oracle" else "")
-            lines.append(f"| {any_s['seed']} | {label} | " + " | ".join(cells) + " |")
+            label = _METHOD.get(x["method"], x["method"]) + (f" ({shown})" if shown and x["method"] != "oracle" else "")
+            rows.setdefault((int(x["seed"]), label), {})[(x["skill"], x["setting"])] = x
     if not names:
         raise MissingResult("sim_memory_seed0_10_trials.json")
+    lines = [
+        "| seed | method (object rule) | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for (seed, label), by in rows.items():
+        cells = [
+            "-"
+            if (x := by.get(c)) is None
+            else f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{x['wilson95'][0]:.2f}, {x['wilson95'][1]:.2f}]"
+            for c in _CELLS
+        ]
+        lines.append(f"| {seed} | {label} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Files: " + "; ".join(_provenance(n) for n in names) + ".")
     return "\n".join(lines) + "\n"
