@@ -308,8 +308,10 @@ def main(argv=None) -> int:
     from affcorrs.datasets.umdi import load_dataset
 
     if args.merge:
-        results = [r for f in args.merge for r in json.loads(Path(f).read_text())["composites"]]
-        return report(args, results, sum(json.loads(Path(f).read_text())["seconds"] for f in args.merge))
+        shards = [json.loads(Path(f).read_text()) for f in args.merge]
+        results = [r for sh in shards for r in sh["composites"]]
+        extra = {"memory": shards[0].get("memory"), "shards": [sh.get("command") for sh in shards]}
+        return report(args, results, sum(sh["seconds"] for sh in shards), extra)
     samples = load_dataset(args.data)
     s_by_name = {s.name: s for s in samples}
     jobs = plan(samples, args.seed)
@@ -358,7 +360,7 @@ def build_memory(args, model, samples):
     return mem, (None if dm is model else mem.derived(dm))
 
 
-def report(args, results: list[dict], seconds: float) -> int:
+def report(args, results: list[dict], seconds: float, extra: dict | None = None) -> int:
     from affcorrs.outputs import save_json
 
     summary = summarise(results)
@@ -373,6 +375,7 @@ def report(args, results: list[dict], seconds: float) -> int:
                 if getattr(args, "memory", False)
                 else None
             ),
+            **(extra or {}),
             "seconds": seconds,
             "summary": summary,
             "composites": results,

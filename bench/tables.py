@@ -509,6 +509,10 @@ _MEMORY_COLUMNS = (
 )
 
 
+#: ``affcorrs.memory.MEMORY_DEFAULTS`` as the memory protocol names its settings
+_MEMORY_DEFAULT_SETTING = "k=3,rule=weighted,views=original"
+
+
 def memory_umdi(results: Path) -> str:
     """``affcorrs eval umdi --split memory-inter | memory-intra``: per affordance and the mean, the
     paper protocol, retrieval, fusion (held out), the oracle ceiling and the floor."""
@@ -531,6 +535,12 @@ def memory_umdi(results: Path) -> str:
             per = cols.get(key, {})
             lines.append(f"| {label} | " + " | ".join(f"{per[a]:.3f}" if a in per else "-" for a in affs)
                          + f" | {s['mean'][key]:.3f} |")  # fmt: skip
+        fixed = _MEMORY_DEFAULT_SETTING
+        if fixed in s["in_sample"]["means"]:
+            lines.append(
+                f"| the shipped default (`{fixed}`, fixed before the runs) | " + " | ".join("-" for _ in affs)
+                + f" | {s['in_sample']['means'][fixed]:.3f} |"
+            )  # fmt: skip
         chosen = sorted(set(s["held_out_choice"].values()))
         absent = s["absent_fraction"]["fused_held_out"]
         lines.append("")

@@ -44,3 +44,9 @@ def test_every_result_file_has_its_run_record():
         assert rec.exists(), f"{f.name}: no {rec.name} (keep result files with bench/record.py)"
         for key in ("command", "started_utc", "machine", "wall_seconds"):
             assert key in t.json.loads(rec.read_text(encoding="utf-8")), f"{rec.name}: no {key!r}"
+
+
+def test_the_memory_table_names_the_shipped_default():
+    from affcorrs.memory import MEMORY_DEFAULTS as d
+
+    assert _tables()._MEMORY_DEFAULT_SETTING == f"k={d['top_k']},rule={d['fusion']},views={d['views']}"

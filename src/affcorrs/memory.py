@@ -88,7 +88,8 @@ FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max")
 AUTO = RESERVED_SUPPORT
 #: The candidate view sets a user chooses among (``--views``).
 VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
-#: Defaults of ``--support auto`` (chosen on UMD_i's memory protocols, held out: docs/memory.md).
+#: Defaults of ``--support auto``: fixed before any measurement (docs/memory.md reports them and
+#: every other setting on UMD_i's memory protocols; bench/tables.py names them in its table).
 MEMORY_DEFAULTS: dict[str, object] = {"top_k": 3, "fusion": "weighted", "views": "original"}
 
 
