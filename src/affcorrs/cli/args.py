@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import time
 from collections.abc import Callable
 
 from .. import backbones
@@ -10,6 +11,7 @@ from ..config import read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import FUSION_RULES, MEMORY_DEFAULTS, VIEW_SETS
+from ..pipeline import AffCorrs
 from ..skills.scenes import OBJECT_RULES
 
 
@@ -153,3 +155,15 @@ def parse_object_rule(text: str) -> dict:
             f"--object-rule: {text!r} names more than one rule for every part", "give one RULE, then SKILL=RULE entries"
         )
     return {"object_rule": default, "rule_by_skill": tuple(by)}
+
+
+def model_from_args(args: argparse.Namespace) -> tuple[AffCorrs, float]:
+    """The model of ``--backbone/--weights/--config/--no-crf/--device`` and the seconds it took to load."""
+    t0 = time.perf_counter()
+    model = AffCorrs.from_pretrained(
+        resolve_backbone(args.backbone, args.weights),
+        weights=args.weights,
+        config=config_from_args(args),
+        device=args.device,
+    )
+    return model, time.perf_counter() - t0

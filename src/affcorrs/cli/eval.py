@@ -16,8 +16,7 @@ from ..eval.harness import run_umdi
 from ..eval.memory import DEFAULT_KS, run_memory
 from ..eval.methods import METHODS
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
-from ..pipeline import AffCorrs
-from .args import add_model_args, config_from_args, resolve_backbone
+from .args import add_model_args, config_from_args, model_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
 
@@ -120,7 +119,7 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(), logging.INFO))
     cfg = config_from_args(args)
     if args.split in MEMORY_SPLITS:
-        return _memory(args, cfg)
+        return _memory(args)
     if args.top_k is not None:
         raise InputError("--top-k is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
     s = run_umdi(
@@ -166,7 +165,7 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     return 0
 
 
-def _memory(args: argparse.Namespace, cfg: dict[str, Any]) -> int:
+def _memory(args: argparse.Namespace) -> int:
     """``--split memory-inter | memory-intra`` (:func:`affcorrs.eval.memory.run_memory`)."""
     ks = DEFAULT_KS
     if args.top_k is not None:
@@ -185,9 +184,7 @@ def _memory(args: argparse.Namespace, cfg: dict[str, Any]) -> int:
             f"{', '.join(other)} cannot be combined with --split {args.split}",
             "the memory protocol runs AffCorrs with the model's constants, in one process; drop " + ", ".join(other),
         )
-    model = AffCorrs.from_pretrained(
-        resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, device=args.device
-    )
+    model, _ = model_from_args(args)
     s = run_memory(
         model,
         args.split,

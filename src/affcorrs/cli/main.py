@@ -10,7 +10,6 @@ import argparse
 import logging
 import os
 import sys
-import time
 from collections.abc import Sequence
 
 from .. import backbones
@@ -19,10 +18,9 @@ from ..errors import AffCorrsError, InputError
 from ..inputs import load_image
 from ..library import prepare_library_support
 from ..memory import AUTO, VIEW_SETS, Memory
-from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..results import write_transfer
-from .args import add_memory_args, add_model_args, config_from_args, keypoint, part_pair, resolve_backbone
+from .args import add_memory_args, add_model_args, keypoint, model_from_args, part_pair
 from .eval import add_eval_parser
 from .label import add_label_parser
 from .library import add_library_arg, add_library_parser, library_support_args, memory_library
@@ -156,14 +154,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         parts = dict(args.part)
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
-    t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(
-        resolve_backbone(args.backbone, args.weights),
-        weights=args.weights,
-        config=config_from_args(args),
-        device=args.device,
-    )
-    t_model = time.perf_counter() - t0
+    model, t_model = model_from_args(args)
     if lib is not None:
         support, entry = prepare_library_support(lib, model, args.support_name)
         parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
@@ -218,14 +209,7 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
         )
     target_path = targets[0]
     lib, parts = memory_library(args.library, given, args.top_k)
-    t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(
-        resolve_backbone(args.backbone, args.weights),
-        weights=args.weights,
-        config=config_from_args(args),
-        device=args.device,
-    )
-    t_model = time.perf_counter() - t0
+    model, t_model = model_from_args(args)
     memory = Memory(lib, model, views=VIEW_SETS[args.views])
     target = load_image(target_path, name="target image", max_pixels=model.config.max_pixels)
     mt = memory.prepare_target(target, target_mask=args.target_mask, depth=args.target_depth)

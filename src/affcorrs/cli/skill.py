@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import time
 
 import numpy as np
 
@@ -20,12 +19,11 @@ from ..inputs import load_depth, load_image, load_mask
 from ..library import Library, support_features
 from ..memory import AUTO, VIEW_SETS, Memory, scene_transfer
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
-from ..pipeline import AffCorrs
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
 from ..skills.scenes import SceneConfig, decision_model, prepare_scene_support, transfer_scene
-from .args import add_memory_args, add_model_args, config_from_args, parse_object_rule, part_pair, resolve_backbone
+from .args import add_memory_args, add_model_args, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
 
 log = logging.getLogger(__name__)
@@ -156,12 +154,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
     binding = bind(list(parts), overrides)
 
-    cfg = config_from_args(args)
-    t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(
-        resolve_backbone(args.backbone, args.weights), weights=args.weights, config=cfg, device=args.device
-    )
-    t_model = time.perf_counter() - t0
+    model, t_model = model_from_args(args)
     if auto:
         assert lib is not None  # _auto_parts opened it
         memory = Memory(lib, model, views=VIEW_SETS[args.views])
