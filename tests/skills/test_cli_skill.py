@@ -110,3 +110,26 @@ def test_skill_run_writes_outputs(files, tmp_path):
     inst = np.asarray(Image.open(out / "instances.png"))
     assert set(np.unique(inst)) == {0, 1, 2}
     assert (out / "grasp.png").exists()
+
+
+def test_skill_support_auto_takes_each_objects_supports_from_the_library(files, tmp_path, capsys):
+    from affcorrs.library import Library
+
+    lib = Library(tmp_path / "lib")
+    img = np.array(Image.open(files["img"]))
+    lib.add("box", img, {"grasp": np.array(Image.open(files["mask"])) > 0})
+    lib.add("plain", np.full_like(img, 90), negative=True)
+    out = tmp_path / "auto"
+    argv = ["skill", "--support", "auto", str(files["img"]), "--library", str(lib.root), "--top-k", "1",
+            "--depth", str(files["depth"]), "--camera", str(files["cam"]), "--out", str(out),
+            "--backbone", "dino_vits8", "--weights", "random", "--config", str(files["cfg"])]  # fmt: skip
+    assert main(argv) == 0, capsys.readouterr().err
+    info = json.loads((out / "skills.json").read_text())
+    assert info["memory"]["top_k"] == 1 and info["inputs"]["support"] == "auto"
+    parts = [o["parts"]["grasp"] for o in info["objects"] if o["parts"]]
+    assert parts and all(p["supports"][0]["support"] == "box" and p["memory_share"] is not None for p in parts)
+    # an empty library, or a part no support has, exits 2 before the model loads
+    assert main([*argv[:4], "--library", str(tmp_path / "none"), *argv[6:]]) == 2
+    assert "empty" in capsys.readouterr().err
+    assert main([*argv, "--part", "spout"]) == 2
+    assert "'spout'" in capsys.readouterr().err
