@@ -559,18 +559,21 @@ def memory_umdi(results: Path) -> str:
 def memory_speed(results: Path) -> str:
     """``bench/bench_memory.py``: retrieval time per memory size, and top-K fusion against one transfer."""
     lines = [
-        "| views | matrix MB | retrieve (1 BLAS thread) | rank alone | faiss IndexFlatIP | retrieve (2 BLAS threads) |",
+        "| views | matrix MB | retrieve (1 BLAS thread) | rank alone | faiss IndexFlatIP | "
+        "retrieve, earlier code (1 / 2 BLAS threads) |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
+    now = _load("memory_bench_retrieval_blas1.json")
     one = _load("memory_bench_blas1.json")
     two = _load("memory_bench.json")
     ms = lambda d: f"{1000 * d['median_s']:.2f} ms"  # noqa: E731
-    for m, r in one["retrieval"]["sizes"].items():
+    for m, r in now["retrieval"]["sizes"].items():
+        r1 = one["retrieval"]["sizes"].get(m, {})
         r2 = two["retrieval"]["sizes"].get(m, {})
         fa = r.get("faiss_flat_ip", {}).get("search")
         lines.append(
             f"| {int(m):,} | {r['matrix_mb']:.0f} | {ms(r['retrieve'])} | {ms(r['rank'])} | "
-            f"{ms(fa) if fa else '-'} | {ms(r2['retrieve']) if r2 else '-'} |"
+            f"{ms(fa) if fa else '-'} | {ms(r1['retrieve']) if r1 else '-'} / {ms(r2['retrieve']) if r2 else '-'} |"
         )
     f = one["fusion"]
     lines.append("")
@@ -586,7 +589,9 @@ def memory_speed(results: Path) -> str:
     lines.append(
         f"Descriptors of {one['retrieval']['dim']} dimensions (`{one['backbone']}`, weights {_weights(one)}); "
         f"synthetic unit rows for retrieval, {one['retrieval']['queries']} queries, k = {one['retrieval']['k']}. "
-        f"Files: {_provenance('memory_bench_blas1')}; {_provenance('memory_bench')}."
+        f"The earlier code gathered the candidates' rows before the product (retrieval now takes one product "
+        f"over the whole matrix). Files: {_provenance('memory_bench_retrieval_blas1')}; "
+        f"{_provenance('memory_bench_blas1')} (also the fusion rows); {_provenance('memory_bench')}."
     )
     return "\n".join(lines) + "\n"
 
