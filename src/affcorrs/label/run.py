@@ -154,7 +154,7 @@ def _check_options(
         )
     if address and engine != "ray":
         raise InputError("--address is for --engine ray", "add --engine ray, or drop --address")
-    names = [check_name(s) for s in supports]
+    names = [s if s == AUTO else check_name(s) for s in supports]
     if not names:
         raise InputError("no --support given", "give --support NAME (repeatable); `affcorrs library list` shows them")
     dup = sorted({s for s in names if names.count(s) > 1})
