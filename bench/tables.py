@@ -648,6 +648,8 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_seed13_10_trials", None),
     ("sim_memory_concave_seed13_contain_single_10_trials", "shape, contain=shape+concave"),
     ("sim_memory_concave_seed13_contain_multiple_10_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed0_grasp_multiple_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_concave_seed0_contain_multiple_50_trials", "shape, contain=shape+concave"),
 )
 
 
@@ -655,7 +657,7 @@ def sim_memory(results: Path) -> str:
     """``affcorrs sim table|run --method affcorrs-memory``: per seed, the memory method's rate
     [95% Wilson interval] per cell beside the oracle's, from the files the runs wrote (the cells of
     one seed, method and object rule on one row)."""
-    rows: dict[tuple[int, str], dict] = {}
+    rows: dict[tuple[int, str, int], dict] = {}
     names = []
     for name, rule in _SIM_MEMORY_FILES:
         try:
@@ -667,21 +669,21 @@ def sim_memory(results: Path) -> str:
             sc = (x.get("provenance") or {}).get("scene_config") or {}
             shown = rule or sc.get("object_rule")
             label = _METHOD.get(x["method"], x["method"]) + (f" ({shown})" if shown and x["method"] != "oracle" else "")
-            rows.setdefault((int(x["seed"]), label), {})[(x["skill"], x["setting"])] = x
+            rows.setdefault((int(x["seed"]), label, int(x["trials"])), {})[(x["skill"], x["setting"])] = x
     if not names:
         raise MissingResult("sim_memory_seed0_10_trials.json")
     lines = [
-        "| seed | method (object rule) | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| seed | trials | method (object rule) | Grasp: single | Grasp: multiple | Contain: single | Contain: multiple |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for (seed, label), by in rows.items():
+    for (seed, label, trials), by in sorted(rows.items(), key=lambda kv: (kv[0][0], kv[0][2])):
         cells = [
             "-"
             if (x := by.get(c)) is None
             else f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{x['wilson95'][0]:.2f}, {x['wilson95'][1]:.2f}]"
             for c in _CELLS
         ]
-        lines.append(f"| {seed} | {label} | " + " | ".join(cells) + " |")
+        lines.append(f"| {seed} | {trials} | {label} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Files: " + "; ".join(_provenance(n) for n in names) + ".")
     return "\n".join(lines) + "\n"
