@@ -650,6 +650,8 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_concave_seed13_contain_multiple_10_trials", "shape, contain=shape+concave"),
     ("sim_memory_seed0_grasp_multiple_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_concave_seed0_contain_multiple_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed13_grasp_multiple_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_concave_seed13_contain_multiple_50_trials", "shape, contain=shape+concave"),
 )
 
 
