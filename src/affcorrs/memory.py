@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from .config import DESCRIBE_KEYS
-from .descriptors import patch_to_pixels, pixel_to_patch_mask
+from .descriptors import pixel_to_patch_mask
 from .errors import InputError, LibraryError
 from .features import ImageFeatures
 from .inputs import DepthSource, ImageSource, load_depth, load_image
@@ -580,7 +580,7 @@ class Memory:
                 "fusion": fusion,
                 "weights": [round(float(x), 6) for x in w],
             }
-        fg = _pixels(tgt)
+        fg = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all
         prov = {
             **self.model.provenance(),
@@ -617,7 +617,7 @@ def scene_transfer(
         if decision is None:
             dec = res
         else:
-            dtgt = decision.model.prepare_target(feats, tgt_mask_of(tgt, feats), depth=depth)
+            dtgt = decision.model.prepare_target(feats, tgt.foreground_pixels(), depth=depth)
             dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor), parts, top_k, fusion, rankings=rankings)
         ref = {p: memory.support(rankings[p].hits[0].entry, rankings[p].hits[0].view) for p in parts}
         votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
@@ -627,12 +627,6 @@ def scene_transfer(
     return run
 
 
-def tgt_mask_of(tgt: Target, feats: ImageFeatures) -> np.ndarray:
-    """The pixel mask of a prepared target's foreground (to prepare the same object again)."""
-    H, W = feats.size
-    return patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
-
-
 def _supports_of(used: Mapping[str, Any]) -> list[dict]:
     return [{**h, "weight": w} for h, w in zip(used["hits"], used["weights"])]
 
@@ -640,11 +634,6 @@ def _supports_of(used: Mapping[str, Any]) -> list[dict]:
 def is_negative(entry: SupportEntry) -> bool:
     """Whether a library entry is a negative (an object without any of the library's parts)."""
     return entry.negative
-
-
-def _pixels(tgt: Target) -> np.ndarray:
-    H, W = tgt.image.shape[:2]
-    return patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
 
 
 def retrieve(

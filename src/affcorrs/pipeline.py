@@ -29,7 +29,7 @@ from .backbones.base import Backbone
 from .backbones.weights import requested_weights
 from .clustering import cluster_target, kmeans
 from .config import Config, read_config_file
-from .descriptors import Descriptors, compact_rows_, object_coordinates, patch_to_pixels, pixel_to_patch_mask
+from .descriptors import Descriptors, compact_rows_, object_coordinates, pixel_to_patch_mask
 from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
 from .foreground import foreground_constants, pixel_foreground
@@ -479,7 +479,7 @@ class AffCorrs:
                 assert pq.keypoint_desc is not None  # prepare_support sets both keypoint fields together
                 kps[n] = match_keypoints(pq.keypoint_desc, tgt, mask)
                 secs["keypoints"] += time.perf_counter() - t2
-        fg_px = patch_to_pixels(tgt.foreground.float(), tgt.grid, (H0, W0)).numpy() > 0.5
+        fg_px = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all
         prov = {**self.provenance(), "target_foreground": tgt.foreground_source}
         presence = {n: part_presence(cscores[n], bg, masks[n]) for n in names}

@@ -22,7 +22,7 @@ from safetensors.torch import save as safetensors_save
 
 from .backbones.base import PatchGrid
 from .config import Config
-from .descriptors import Descriptors
+from .descriptors import Descriptors, patch_to_pixels
 from .errors import InputError
 from .features import ImageFeatures
 from .outputs import write_bytes_atomic
@@ -124,6 +124,11 @@ class Target:
     backbone: str
     seconds: dict[str, float] = field(default_factory=dict)
     has_depth_cue: bool = False
+
+    def foreground_pixels(self) -> np.ndarray:
+        """``(H, W)`` bool: the foreground patches painted onto the target image's pixels."""
+        H, W = self.image.shape[:2]
+        return patch_to_pixels(self.foreground.float(), self.grid, (H, W)).numpy() > 0.5
 
     def save(self, path: str | Path) -> None:
         """Write this target to one safetensors file (tensors exact; grid, config and the rest as

@@ -35,7 +35,6 @@ import numpy as np
 
 from ..crf import CRFParams
 from ..datasets import umdi
-from ..descriptors import patch_to_pixels
 from ..library.cache import cached_features
 from ..memory import (
     FUSION_RULES,
@@ -160,8 +159,7 @@ def run_memory(
             feats = feats0[tname]
             tgt = model.prepare_target(feats, target_mask=obj, depth=s.load_depth() if use_depth else None)
             tdesc = target_descriptor(feats, tgt)
-            H, W = tgt.image.shape[:2]
-            fg_px = patch_to_pixels(tgt.foreground.float(), tgt.grid, (H, W)).numpy() > 0.5
+            fg_px = tgt.foreground_pixels()
             matched: dict[tuple[str, str], Any] = {}
             for aff in umdi.AFFORDANCES:
                 cs = cands.get((tname, aff))
