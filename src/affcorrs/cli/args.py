@@ -50,9 +50,10 @@ def part_pair(flag: str, what: str, bare: bool = False) -> Callable[[str], tuple
     return parse
 
 
-def add_memory_args(p: argparse.ArgumentParser) -> None:
-    """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``, ``--views``."""
-    g = p.add_argument_group("memory (--support auto)")
+def add_memory_args(p: argparse.ArgumentParser, group: argparse._ArgumentGroup | None = None) -> None:
+    """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``,
+    ``--views``, into ``group`` (default: a new group of ``p``)."""
+    g = group if group is not None else p.add_argument_group("memory (--support auto)")
     g.add_argument(
         "--top-k",
         type=int,

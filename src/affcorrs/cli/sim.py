@@ -16,13 +16,12 @@ from pathlib import Path
 from PIL import Image
 
 from ..errors import InputError
-from ..memory import FUSION_RULES, VIEW_SETS
 from ..pipeline import AffCorrs
 from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
 from ..skills.scenes import SceneConfig
-from .args import add_model_args, config_from_args, parse_object_rule
+from .args import add_memory_args, add_model_args, config_from_args, parse_object_rule
 
 __all__ = ["add_sim_parser"]
 
@@ -69,25 +68,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
     )
-    g.add_argument(
-        "--top-k",
-        type=int,
-        default=MEMORY_OPTIONS["top_k"],
-        metavar="K",
-        help=f"fuse each object's K best-retrieved supports (default {MEMORY_OPTIONS['top_k']})",
-    )
-    g.add_argument(
-        "--fusion",
-        choices=FUSION_RULES,
-        default=MEMORY_OPTIONS["fusion"],
-        help=f"how the K score maps are fused (default {MEMORY_OPTIONS['fusion']})",
-    )
-    g.add_argument(
-        "--views",
-        choices=tuple(VIEW_SETS),
-        default=MEMORY_OPTIONS["views"],
-        help=f"candidate views of each entry (default {MEMORY_OPTIONS['views']})",
-    )
+    add_memory_args(p, g)  # --top-k, --fusion, --views: the options of every --support auto
     g.add_argument(
         "--vote-k",
         type=int,
