@@ -83,3 +83,15 @@ def test_labelled_parts_render_into_the_segmentation():
         assert (r.body == w.table).mean() > 0.5
     finally:
         w.close()
+
+
+def test_scene_whose_first_kinds_do_not_fit_is_redrawn_and_placed():
+    # seed 13, contain/multiple, trial 34: its first draw of kinds does not fit the workspace in
+    # 50 tries; the sampler draws the kinds again instead of stopping the run
+    scene = sample_scene("contain", "multiple", 13, 34)
+    polys = [_corners(o.spec, o.xy, o.yaw, 0.0) for o in scene.objects]
+    assert 3 <= len(polys) <= 5
+    assert not any(rects_touch(a, b) for i, a in enumerate(polys) for b in polys[i + 1 :])
+    assert {o.role for o in scene.objects} == {"target", "distractor"}
+    # deterministic, like every scene
+    assert scene.to_dict() == sample_scene("contain", "multiple", 13, 34).to_dict()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -146,24 +147,46 @@ def sample_scene(skill: str, setting: str, seed: int, trial: int, gap: float = 0
     pool = TOOLS if skill == "grasp" else CONTAINERS
     others = [k for k in pool if k != SUPPORT_CLASS[skill]]
     distractors = DISTRACTORS if skill == "grasp" else DISTRACTORS + TOOLS
-    relation = None
-    if setting == "single":
-        relation = "intra" if trial % 2 == 0 else "inter"
-        kinds = [(SUPPORT_CLASS[skill] if relation == "intra" else str(rng.choice(others)), "target")]
-    else:
-        n_t, n_d = int(rng.integers(2, 4)), int(rng.integers(1, 3))
-        kinds = [(str(rng.choice(pool)), "target") for _ in range(n_t)] + [
-            (str(rng.choice(distractors)), "distractor") for _ in range(n_d)
-        ]
+    relation = None if setting != "single" else ("intra" if trial % 2 == 0 else "inter")
+    kinds = _draw_kinds(skill, setting, trial, rng, pool, others, distractors)
     table = tuple(float(c) for c in rng.uniform(0.35, 0.85, 3))
     tex_seed = int(rng.integers(0, 2**31 - 1))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
-    for _ in range(50):
-        specs = [(sample_object(k, rng), role) for k, role in kinds]
-        placed = _place(specs, rng, gap)
-        if placed is not None:
-            return SceneSpec(skill, setting, key, placed, table, tex_seed, relation, light)
+    for redraw in range(_KIND_REDRAWS + 1):
+        if redraw:
+            # these kinds did not fit the workspace in 50 tries: draw the scene's kinds again from
+            # the same generator (only a scene that failed takes this path, so every scene that
+            # placed at its first draw is unchanged)
+            kinds = _draw_kinds(skill, setting, trial, rng, pool, others, distractors)
+        for _ in range(50):
+            specs = [(sample_object(k, rng), role) for k, role in kinds]
+            placed = _place(specs, rng, gap)
+            if placed is not None:
+                return SceneSpec(skill, setting, key, placed, table, tex_seed, relation, light)
     raise RuntimeError(f"could not place the objects of scene {key} without contact")
+
+
+#: How often :func:`sample_scene` draws a scene's object kinds again when they do not fit.
+_KIND_REDRAWS = 10
+
+
+def _draw_kinds(
+    skill: str,
+    setting: str,
+    trial: int,
+    rng: np.random.Generator,
+    pool: Sequence[str],
+    others: Sequence[str],
+    distractors: Sequence[str],
+) -> list[tuple[str, str]]:
+    """The (kind, role) list of one scene, drawn from ``rng``."""
+    if setting == "single":
+        relation = "intra" if trial % 2 == 0 else "inter"
+        return [(SUPPORT_CLASS[skill] if relation == "intra" else str(rng.choice(others)), "target")]
+    n_t, n_d = int(rng.integers(2, 4)), int(rng.integers(1, 3))
+    return [(str(rng.choice(pool)), "target") for _ in range(n_t)] + [
+        (str(rng.choice(distractors)), "distractor") for _ in range(n_d)
+    ]
 
 
 def support_scene(skill: str) -> SceneSpec:
