@@ -48,7 +48,7 @@ from .library.store import RESERVED_SUPPORT, Library, SupportEntry
 from .pipeline import AffCorrs, MaskLike
 from .provenance import json_sha256
 from .records import Support, Target, TransferResult, load_tensors, save_tensors
-from .scoring import check_pair, mask_from_scores, match_target, part_presence, score_part
+from .scoring import Matched, check_pair, mask_from_scores, match_target, part_presence, part_similarities, score_part
 from .skills.scenes import ObjectTransfer, ObjectTransferred
 
 log = logging.getLogger(__name__)
@@ -64,6 +64,7 @@ __all__ = [
     "MemoryTarget",
     "Ranking",
     "Retrieved",
+    "cycle_consistency",
     "fuse_scores",
     "fusion_weights",
     "is_negative",
@@ -75,6 +76,7 @@ __all__ = [
     "scene_transfer",
     "support_descriptor",
     "target_descriptor",
+    "transfer_evidence",
 ]
 
 #: Bumped when the global descriptor changes (old cache files are then recomputed).
@@ -218,6 +220,87 @@ def support_descriptor(
 def target_descriptor(feats: ImageFeatures, target: Target) -> np.ndarray:
     """A target's global descriptor: :func:`pooled_descriptor` over its foreground patches."""
     return pooled_descriptor(feats.desc, target.foreground)
+
+
+def transfer_evidence(
+    support: Support, part: str, target: Target, matched: Matched, clusters: np.ndarray, background_energy: float
+) -> dict[str, float]:
+    """What one support's transfer of ``part`` says about itself, without ground truth.
+
+    - ``qt``: the mean over the part's query centroids of their best similarity to the target's
+      centroids (does the part find itself in the target?);
+    - ``tr``: the mean over the target's centroids of their best similarity to the support's
+      descriptors (does the support explain the target?);
+    - ``best``: the best cluster score S (the likely-match rule's number);
+    - ``cover``: the fraction of the target's foreground patches whose cluster scores above the
+      background energy (the part's share of the object, as transferred).
+
+    Args:
+        matched: :func:`affcorrs.scoring.match_target` of the pair.
+        clusters: ``(K_T,)`` per-cluster scores S of the part.
+    """
+    sim_qt, _ = part_similarities(support, part, matched)
+    cs = torch.as_tensor(np.asarray(clusters, np.float32).reshape(-1))
+    if cs.shape[0] != sim_qt.shape[1]:
+        raise ValueError(f"clusters must be (K_T,) = ({sim_qt.shape[1]},), got {tuple(cs.shape)}")
+    lab = target.labels
+    fg = lab >= 0
+    on = torch.zeros_like(fg)
+    on[fg] = cs[lab[fg]] > background_energy
+    n_fg = int(fg.sum())
+    return {
+        "qt": float(sim_qt.max(1).values.mean()),
+        "tr": float(matched.sim_tr.max(1).values.mean()),
+        "best": float(cs.max()) if cs.numel() else 0.0,
+        "cover": float(on.sum()) / n_fg if n_fg else 0.0,
+    }
+
+
+def cycle_consistency(
+    model: AffCorrs,
+    target_features: ImageFeatures,
+    part: str,
+    part_pixels: np.ndarray,
+    back_target: Target,
+    support_query: torch.Tensor,
+    depth: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Transfer ``part`` back: the target, with its transferred region as the part, is the
+    support, and the support image (prepared as a target, ``back_target``) the target.  A
+    teacher whose correspondence holds brings the part back onto itself.
+
+    Args:
+        target_features: the target's ImageFeatures.
+        part_pixels: ``(H_T, W_T)`` bool, the part as transferred (the scores above the
+            background energy).
+        back_target: the support image prepared as a target by ``model``.
+        support_query: ``(N_R,)`` bool, the support's own part patches (``Support.part(p).query``,
+            on ``back_target``'s grid).
+        depth: the target's depth (its foreground, as :meth:`AffCorrs.prepare_support` reads it).
+
+    Returns:
+        ``{"cycle": IoU of the patches brought back with the support's part patches (0 when the
+        transferred region is smaller than one patch), "support_cover": the support part's share
+        of the support image's foreground patches}``.
+    """
+    if support_query.shape != back_target.labels.shape:
+        raise ValueError(
+            f"support_query must be on the back target's grid ({tuple(back_target.labels.shape)}), "
+            f"got {tuple(support_query.shape)}"
+        )
+    fg = back_target.labels >= 0
+    n_fg = int(fg.sum())
+    share = float((support_query & fg).sum()) / n_fg if n_fg else 0.0
+    try:
+        back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
+    except InputError:  # the transferred region covers no patch: nothing comes back
+        return {"cycle": 0.0, "support_cover": share}
+    ps = score_part(back, part, back_target)
+    lab = back_target.labels
+    on = torch.zeros_like(fg)
+    on[fg] = ps.clusters[lab[fg]] > model.config.resolved_background_energy
+    union = int((on | support_query).sum())
+    return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}
 
 
 def mirror(a: np.ndarray) -> np.ndarray:

@@ -40,16 +40,18 @@ from ..memory import (
     FUSION_RULES,
     VIEW_SETS,
     VIEWS,
+    cycle_consistency,
     fuse_scores,
     fusion_weights,
     mirror,
     rank,
     support_descriptor,
     target_descriptor,
+    transfer_evidence,
 )
 from ..outputs import save_json
 from ..pipeline import AffCorrs
-from ..records import Support
+from ..records import Support, Target
 from ..scoring import mask_from_scores, match_target, part_presence, score_part
 from . import metrics
 from .runner import ground_truths
@@ -60,6 +62,8 @@ __all__ = ["DEFAULT_KS", "held_out_choice", "run_memory", "summarise"]
 
 #: Fusion sizes of the grid (K = 1 is retrieval's top-1).
 DEFAULT_KS: tuple[int, ...] = (1, 2, 3, 5)
+#: Views per view set whose evidence each row records (the re-ranking candidates).
+DETAIL_N = 10
 
 
 def _setting(k: int, rule: str, views: str) -> str:
@@ -78,6 +82,7 @@ def run_memory(
     limit: int | None = None,
     progress: Callable[[str], None] | None = None,
     cache_dir: Path | None = None,
+    detail_n: int = DETAIL_N,
 ) -> dict[str, Any]:
     """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
 
@@ -90,6 +95,9 @@ def run_memory(
         limit: only the first ``limit`` targets (a smoke run; the summary says so).
         cache_dir: the feature cache folder (:func:`affcorrs.library.cache.cached_features`;
             None: no cache).
+        detail_n: each row's ``detail`` holds the evidence (:func:`affcorrs.memory.transfer_evidence`,
+            :func:`affcorrs.memory.cycle_consistency`) and IoU of the top ``detail_n`` views of
+            every view set.
 
     Returns:
         The summary (also written).
@@ -117,6 +125,7 @@ def run_memory(
     supports: dict[tuple[str, str], Support] = {}
     descs: dict[tuple[str, str], np.ndarray] = {}
     feats0: dict[str, Any] = {}
+    back: dict[tuple[str, str], Target] = {}
     t0 = time.perf_counter()
     for i, name in enumerate(needed):
         s = by_name[name]
@@ -142,6 +151,8 @@ def run_memory(
                 feats0[name] = f
             sup = model.prepare_support(f, parts=ms, object_mask=ob, depth=dp if use_depth else None)
             supports[name, view] = sup
+            # the support image as a target: where the cycle check brings each part back
+            back[name, view] = model.prepare_target(f, target_mask=ob, depth=dp if use_depth else None)
             descs[name, view] = support_descriptor(model, f, ms, dp if use_depth else None)
         if (i + 1) % 10 == 0 or i + 1 == len(needed):
             say(f"supports: {i + 1}/{len(needed)} described ({time.perf_counter() - t0:.0f} s)")
@@ -157,7 +168,8 @@ def run_memory(
             gts = ground_truths(s, s.load_labels())
             obj = s.load_object_mask() if target_mask == "object" else None
             feats = feats0[tname]
-            tgt = model.prepare_target(feats, target_mask=obj, depth=s.load_depth() if use_depth else None)
+            tdepth = s.load_depth() if use_depth else None
+            tgt = model.prepare_target(feats, target_mask=obj, depth=tdepth)
             tdesc = target_descriptor(feats, tgt)
             fg_px = tgt.foreground_pixels()
             matched: dict[tuple[str, str], Any] = {}
@@ -194,11 +206,44 @@ def run_memory(
                     "present": {},
                     "retrieved": {},
                 }
+                ranked = {}
                 for vs in view_sets:
                     keys = [(c, v) for c in cs for v in VIEW_SETS[vs]]
                     mat = np.stack([descs[k] for k in keys])
+                    ranked[vs] = (keys, *rank(tdesc, mat, min(max(max(ks), detail_n), len(keys))))
+                # the evidence of the top views of every view set, for re-ranking them
+                # (bench/memory_rerank.py): each view's own numbers, its IoU and the cycle check
+                detail = {}
+                for keys, idx, sims in ranked.values():
+                    for i, x in zip(idx[:detail_n], sims[:detail_n]):
+                        key = keys[i]
+                        if key in detail:
+                            continue
+                        sup = supports[key]
+                        ev = transfer_evidence(sup, aff, tgt, matched[key], clus[key], bg)
+                        ev.update(
+                            cycle_consistency(
+                                model,
+                                feats,
+                                aff,
+                                smaps[key] > bg,
+                                back[key],
+                                sup.part(aff).query,
+                                depth=tdepth,
+                            )
+                        )
+                        detail[key] = {
+                            "support": key[0],
+                            "view": key[1],
+                            "sim": round(float(x), 6),
+                            "iou": metrics.iou(mask_of(key), gt),
+                            **{k: round(v, 6) for k, v in ev.items()},
+                        }
+                row["detail"] = list(detail.values())
+                for vs in view_sets:
+                    keys, idx, sims = ranked[vs]
                     kmax = min(max(ks), len(keys))
-                    idx, sims = rank(tdesc, mat, kmax)
+                    idx, sims = idx[:kmax], sims[:kmax]
                     row["retrieved"][vs] = [[keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx, sims)]
                     for k, rule, v in settings:
                         if v != vs:
