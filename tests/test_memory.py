@@ -15,16 +15,21 @@ from affcorrs.cli.main import main
 from affcorrs.errors import InputError, LibraryError
 from affcorrs.library import Library
 from affcorrs.memory import (
+    RERANK_RULES,
     Memory,
+    cycle_consistency,
     fuse_scores,
     fusion_weights,
     mirror,
     pooled_descriptor,
     rank,
+    rerank,
+    rerank_score,
     retrieve,
     scene_transfer,
+    transfer_evidence,
 )
-from affcorrs.scoring import part_presence
+from affcorrs.scoring import match_target, part_presence, score_part
 from affcorrs.skills.camera import Camera
 from affcorrs.skills.scenes import SceneConfig, concavity, object_decision, transfer_scene
 from helpers.library import TINY_CONFIG, write_pngs
@@ -161,6 +166,49 @@ def test_a_transfer_records_presence_per_part(model):
     for p, ev in res.presence.items():
         assert ev["present"] == (ev["best_score"] > ev["background_energy"] and ev["mask_pixels"] > 0)
         assert ev["mask_pixels"] == int(res.masks[p].sum())
+
+
+def test_rerank_scores_on_hand_built_views():
+    v = {"sim": 0.9, "cycle": 0.25, "qt": 0.5, "tr": 0.7, "cover": 0.09, "support_cover": 0.19}
+    assert rerank_score(v, "sim") == 0.9
+    assert rerank_score(v, "cycle") == 0.25
+    assert rerank_score(v, "sim+cycle") == pytest.approx(1.15)
+    assert rerank_score(v, "qt") == 0.5 and rerank_score(v, "tr") == 0.7
+    assert rerank_score(v, "shape") == pytest.approx(-np.log(2.0))  # (0.19 + 0.01) / (0.09 + 0.01)
+    assert rerank_score(v, "cycle+shape") == pytest.approx(0.25 - np.log(2.0))
+    with pytest.raises(InputError, match="unknown re-ranking rule"):
+        rerank_score(v, "votes")
+    views = [dict(v, cycle=0.1), dict(v, cycle=0.6), dict(v, cycle=0.6), dict(v, cycle=0.3)]
+    assert rerank(views, "cycle") == [1, 2, 3, 0]  # a tie keeps the retrieval order
+    assert rerank(views, "sim") == [0, 1, 2, 3]
+    assert set(RERANK_RULES) >= {"sim", "cycle", "shape"}
+
+
+def test_cycle_brings_a_part_back_onto_its_own_copy_and_evidence_is_in_range(model):
+    img, parts = make_scene(0)
+    feats = model.describe(img)
+    sup = model.prepare_support(feats, parts=parts)
+    # the support image itself as the target (the object as its foreground: the random tiny
+    # model's saliency does not find it)
+    tgt = model.prepare_target(feats, target_mask=parts["grasp"] | parts["body"])
+    bg = model.config.resolved_background_energy
+    m = match_target(sup, tgt)
+    for part in ("grasp", "body"):
+        ps = score_part(sup, part, tgt, m)
+        ev = transfer_evidence(sup, part, tgt, m, ps.clusters.numpy(), bg)
+        assert set(ev) == {"qt", "tr", "best", "cover"}
+        assert -1.0 <= ev["qt"] <= 1.0 + 1e-5 and -1.0 <= ev["tr"] <= 1.0 + 1e-5
+        assert 0.0 <= ev["cover"] <= 1.0 and ev["best"] == pytest.approx(float(ps.clusters.max()))
+        cyc = cycle_consistency(model, feats, part, ps.scores > bg, tgt, sup.part(part).query)
+        fg = tgt.labels >= 0
+        q = sup.part(part).query
+        assert cyc["support_cover"] == pytest.approx(float((q & fg).sum()) / float(fg.sum()))
+        assert cyc["cycle"] > 0.5, (part, cyc)
+    # a region smaller than one patch brings nothing back, and wrong grids are refused
+    none = np.zeros(img.shape[:2], bool)
+    assert cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query)["cycle"] == 0.0
+    with pytest.raises(ValueError, match="back target's grid"):
+        cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query[:-1])
 
 
 # --------------------------------------------------------------------------- command line

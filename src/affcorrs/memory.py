@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "AUTO",
+    "CYCLE_RULES",
     "FUSION_RULES",
     "MEMORY_DEFAULTS",
     "MEMORY_VERSION",
@@ -63,6 +64,7 @@ __all__ = [
     "Memory",
     "MemoryTarget",
     "Ranking",
+    "RERANK_RULES",
     "Retrieved",
     "cycle_consistency",
     "fuse_scores",
@@ -72,9 +74,12 @@ __all__ = [
     "pooled_descriptor",
     "rank",
     "rank_scores",
+    "rerank",
+    "rerank_score",
     "retrieve",
     "scene_transfer",
     "support_descriptor",
+    "support_share",
     "target_descriptor",
     "transfer_evidence",
 ]
@@ -256,6 +261,24 @@ def transfer_evidence(
     }
 
 
+def support_share(back_target: Target, support_query: torch.Tensor) -> float:
+    """The support part's share of the support image's foreground patches (``support_cover`` of
+    :func:`rerank_score`'s ``shape`` rule).
+
+    Args:
+        back_target: the support image prepared as a target.
+        support_query: ``(N_R,)`` bool, the part's patches on ``back_target``'s grid.
+    """
+    if support_query.shape != back_target.labels.shape:
+        raise ValueError(
+            f"support_query must be on the back target's grid ({tuple(back_target.labels.shape)}), "
+            f"got {tuple(support_query.shape)}"
+        )
+    fg = back_target.labels >= 0
+    n_fg = int(fg.sum())
+    return float((support_query & fg).sum()) / n_fg if n_fg else 0.0
+
+
 def cycle_consistency(
     model: AffCorrs,
     target_features: ImageFeatures,
@@ -283,14 +306,8 @@ def cycle_consistency(
         transferred region is smaller than one patch), "support_cover": the support part's share
         of the support image's foreground patches}``.
     """
-    if support_query.shape != back_target.labels.shape:
-        raise ValueError(
-            f"support_query must be on the back target's grid ({tuple(back_target.labels.shape)}), "
-            f"got {tuple(support_query.shape)}"
-        )
+    share = support_share(back_target, support_query)
     fg = back_target.labels >= 0
-    n_fg = int(fg.sum())
-    share = float((support_query & fg).sum()) / n_fg if n_fg else 0.0
     try:
         back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
     except InputError:  # the transferred region covers no patch: nothing comes back
@@ -301,6 +318,43 @@ def cycle_consistency(
     on[fg] = ps.clusters[lab[fg]] > model.config.resolved_background_energy
     union = int((on | support_query).sum())
     return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}
+
+
+#: Re-ranking rules (:func:`rerank_score`): the score each of the top-N retrieved views gets from
+#: its retrieval score ``sim`` and its evidence (:func:`transfer_evidence`, :func:`cycle_consistency`).
+RERANK_RULES: tuple[str, ...] = ("sim", "cycle", "sim+cycle", "qt", "tr", "shape", "cycle+shape")
+#: The rules that read the cycle check (a second transfer per view; the others are free).
+CYCLE_RULES: frozenset[str] = frozenset({"cycle", "sim+cycle", "cycle+shape"})
+
+
+def rerank_score(view: Mapping[str, float], rule: str) -> float:
+    """The re-ranking score of one retrieved view under ``rule`` (higher is better).
+
+    - ``sim``: the retrieval score (the ranking unchanged);
+    - ``cycle``: the cycle check's IoU; ``sim+cycle``: their sum;
+    - ``qt``, ``tr``: :func:`transfer_evidence`'s similarities;
+    - ``shape``: ``-|log((cover + e) / (support_cover + e))|``, e = 0.01: the part's share of the
+      target as transferred against its share of the support (a teacher whose part is a small
+      handle should not paint the whole object); ``cycle+shape``: the cycle IoU plus it.
+
+    Args:
+        view: the view's numbers: ``sim`` and the keys the rule reads.
+    """
+    if rule not in RERANK_RULES:
+        raise InputError(f"unknown re-ranking rule {rule!r}", f"choose one of {list(RERANK_RULES)}")
+    if rule in ("sim", "qt", "tr", "cycle"):
+        return float(view[rule])
+    if rule == "sim+cycle":
+        return float(view["sim"]) + float(view["cycle"])
+    shape = -abs(float(np.log((float(view["cover"]) + 0.01) / (float(view["support_cover"]) + 0.01))))
+    return shape if rule == "shape" else float(view["cycle"]) + shape
+
+
+def rerank(views: Sequence[Mapping[str, float]], rule: str) -> list[int]:
+    """Positions of ``views`` (retrieved views, best retrieval first) ordered by
+    :func:`rerank_score`, best first; ties keep the retrieval order."""
+    scores = [rerank_score(v, rule) for v in views]
+    return sorted(range(len(views)), key=lambda i: (-scores[i], i))
 
 
 def mirror(a: np.ndarray) -> np.ndarray:

@@ -9,7 +9,7 @@ import pytest
 from affcorrs import AffCorrs
 from affcorrs.cli.main import main
 from affcorrs.datasets import umdi
-from affcorrs.eval.memory import held_out_choice, run_memory, summarise
+from affcorrs.eval.memory import DETAIL_N, held_out_choice, rerank_settings, run_memory, summarise
 from helpers.library import TINY_CONFIG
 from helpers.models import TINY_VIT
 
@@ -54,7 +54,22 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
         assert r["oracle"] >= r["paper_mean"] - 1e-12
         assert set(r["fused"]) == set(r["present"])
         assert r["retrieved"]["both"][0][2] >= r["retrieved"]["both"][-1][2]
-    assert s == {**s, **summarise(rows, list(rows[0]["fused"]))}  # the summary is the rows' summary
+        # the re-ranking grid: every rule but "sim", N, K and view set; the cycle rules only
+        # where N <= the views the cycle check covered
+        rr = [k for k in r["fused"] if k.startswith("rerank=")]
+        assert set(rr) == set(rerank_settings(detail_n=DETAIL_N))
+        assert all("n=all" not in k for k in rr if k.startswith("rerank=cycle"))
+        # each cycle-checked view is recorded with its evidence
+        for d in r["detail"]:
+            assert {"sim", "qt", "tr", "best", "cover", "support_cover", "cycle"} <= set(d)
+            assert 0.0 <= d["cycle"] <= 1.0 and 0.0 <= d["cover"] <= 1.0
+        assert len(r["detail"]) >= min(2 * r["candidates"], DETAIL_N)  # the cycle-checked views
+    fusion = [k for k in rows[0]["fused"] if not k.startswith("rerank=")]
+    rerank = [k for k in rows[0]["fused"] if k.startswith("rerank=")]
+    assert s == {**s, **summarise(rows, fusion, rerank)}  # the summary is the rows' summary
+    # the headline grid is both grids: its held-out figure is one of theirs per class
+    for c, st in s["held_out_choice_memory"].items():
+        assert st in fusion + rerank
     assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
 
 

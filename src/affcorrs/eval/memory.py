@@ -37,7 +37,9 @@ from ..crf import CRFParams
 from ..datasets import umdi
 from ..library.cache import cached_features
 from ..memory import (
+    CYCLE_RULES,
     FUSION_RULES,
+    RERANK_RULES,
     VIEW_SETS,
     VIEWS,
     cycle_consistency,
@@ -45,7 +47,9 @@ from ..memory import (
     fusion_weights,
     mirror,
     rank,
+    rerank,
     support_descriptor,
+    support_share,
     target_descriptor,
     transfer_evidence,
 )
@@ -58,12 +62,25 @@ from .runner import ground_truths
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_KS", "held_out_choice", "run_memory", "summarise"]
+__all__ = [
+    "DEFAULT_KS",
+    "DETAIL_N",
+    "RERANK_KS",
+    "RERANK_NS",
+    "held_out_choice",
+    "rerank_settings",
+    "run_memory",
+    "summarise",
+]
 
 #: Fusion sizes of the grid (K = 1 is retrieval's top-1).
 DEFAULT_KS: tuple[int, ...] = (1, 2, 3, 5)
 #: Views per view set whose evidence each row records (the re-ranking candidates).
 DETAIL_N = 10
+#: Re-ranking depths of the grid: the top N retrieved views are re-ranked ("all": every candidate).
+RERANK_NS: tuple[int | str, ...] = (3, 5, 10, "all")
+#: How many of the re-ranked views are fused (their score maps' mean; K = 1: the first alone).
+RERANK_KS: tuple[int, ...] = (1, 2, 3)
 
 
 def _setting(k: int, rule: str, views: str) -> str:
@@ -83,6 +100,8 @@ def run_memory(
     progress: Callable[[str], None] | None = None,
     cache_dir: Path | None = None,
     detail_n: int = DETAIL_N,
+    rerank_ns: Sequence[int | str] = RERANK_NS,
+    rerank_ks: Sequence[int] = RERANK_KS,
 ) -> dict[str, Any]:
     """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
 
@@ -95,9 +114,10 @@ def run_memory(
         limit: only the first ``limit`` targets (a smoke run; the summary says so).
         cache_dir: the feature cache folder (:func:`affcorrs.library.cache.cached_features`;
             None: no cache).
-        detail_n: each row's ``detail`` holds the evidence (:func:`affcorrs.memory.transfer_evidence`,
-            :func:`affcorrs.memory.cycle_consistency`) and IoU of the top ``detail_n`` views of
-            every view set.
+        detail_n: the cycle check (:func:`affcorrs.memory.cycle_consistency`, a second transfer)
+            is made for the top ``detail_n`` views of every view set; each row's ``detail`` holds
+            their evidence (and the IoU of those a setting chose alone).
+        rerank_ns, rerank_ks: the re-ranking grid (:func:`rerank_settings`).
 
     Returns:
         The summary (also written).
@@ -210,36 +230,54 @@ def run_memory(
                 for vs in view_sets:
                     keys = [(c, v) for c in cs for v in VIEW_SETS[vs]]
                     mat = np.stack([descs[k] for k in keys])
-                    ranked[vs] = (keys, *rank(tdesc, mat, min(max(max(ks), detail_n), len(keys))))
-                # the evidence of the top views of every view set, for re-ranking them
-                # (bench/memory_rerank.py): each view's own numbers, its IoU and the cycle check
-                detail = {}
+                    ranked[vs] = (keys, *rank(tdesc, mat, len(keys)))
+                # every view's evidence (transfer_evidence, the support part's share); the cycle
+                # check (a second transfer) for the top ``detail_n`` views of each view set
+                evid: dict[tuple[str, str], dict[str, float]] = {}
                 for keys, idx, sims in ranked.values():
-                    for i, x in zip(idx[:detail_n], sims[:detail_n]):
+                    for rank_i, (i, x) in enumerate(zip(idx, sims)):
                         key = keys[i]
-                        if key in detail:
-                            continue
-                        sup = supports[key]
-                        ev = transfer_evidence(sup, aff, tgt, matched[key], clus[key], bg)
-                        ev.update(
-                            cycle_consistency(
-                                model,
-                                feats,
-                                aff,
-                                smaps[key] > bg,
-                                back[key],
-                                sup.part(aff).query,
-                                depth=tdepth,
+                        if key not in evid:
+                            sup = supports[key]
+                            ev = transfer_evidence(sup, aff, tgt, matched[key], clus[key], bg)
+                            ev["support_cover"] = support_share(back[key], sup.part(aff).query)
+                            evid[key] = {"sim": float(x), **ev}
+                        if rank_i < detail_n and "cycle" not in evid[key]:
+                            sup = supports[key]
+                            evid[key].update(
+                                cycle_consistency(
+                                    model, feats, aff, smaps[key] > bg, back[key], sup.part(aff).query, depth=tdepth
+                                )
                             )
-                        )
-                        detail[key] = {
-                            "support": key[0],
-                            "view": key[1],
-                            "sim": round(float(x), 6),
-                            "iou": metrics.iou(mask_of(key), gt),
-                            **{k: round(v, 6) for k, v in ev.items()},
-                        }
-                row["detail"] = list(detail.values())
+                # re-ranking: the top N views by retrieval, ordered by a rule; the first K are fused
+                for vs in view_sets:
+                    keys, idx, sims = ranked[vs]
+                    for n in rerank_ns:
+                        nn = len(keys) if n == "all" else min(int(n), len(keys))
+                        top = [keys[i] for i in idx[:nn]]
+                        for rule in RERANK_RULES:
+                            if rule == "sim" or (rule in CYCLE_RULES and (n == "all" or int(n) > detail_n)):
+                                continue
+                            order = rerank([evid[t] for t in top], rule)
+                            for k in rerank_ks:
+                                chosen = [top[j] for j in order[: min(k, nn)]]
+                                if len(chosen) == 1:
+                                    mask, cl = mask_of(chosen[0]), clus[chosen[0]]
+                                else:
+                                    w = fusion_weights([1.0] * len(chosen), "mean")
+                                    fused = fuse_scores([smaps[t] for t in chosen], w, "mean")
+                                    mask = mask_from_scores(fused, bg, crf, tgt.image)
+                                    cl = fuse_scores([clus[t].reshape(1, -1) for t in chosen], w, "mean").reshape(-1)
+                                name = _rerank_setting(rule, n, k, vs)
+                                row["fused"][name] = metrics.iou(mask, gt)
+                                row["present"][name] = part_presence(cl, bg, mask)["present"]
+                                if k == 1:
+                                    evid[chosen[0]].setdefault("iou", row["fused"][name])
+                row["detail"] = [
+                    {"support": key[0], "view": key[1], **{k: round(v, 6) for k, v in ev.items()}}
+                    for key, ev in evid.items()
+                    if "cycle" in ev
+                ]
                 for vs in view_sets:
                     keys, idx, sims = ranked[vs]
                     kmax = min(max(ks), len(keys))
@@ -267,7 +305,9 @@ def run_memory(
             if (ti + 1) % 5 == 0 or ti + 1 == len(targets):
                 say(f"targets: {ti + 1}/{len(targets)} ({time.perf_counter() - t1:.0f} s)")
     rows = [json.loads(line) for line in rows_path.read_text(encoding="utf-8").splitlines()]
-    summary = summarise(rows, [_setting(*x) for x in settings])
+    summary = summarise(
+        rows, [_setting(*x) for x in settings], rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n)
+    )
     summary.update(
         split=split,
         method="affcorrs-memory",
@@ -282,7 +322,15 @@ def run_memory(
         n_rows=n_rows,
         seconds=round(time.perf_counter() - t_start, 1),
         stage_seconds={"supports": round(t_supports, 1), "targets": round(time.perf_counter() - t1, 1)},
-        grid={"ks": list(ks), "rules": list(rules), "view_sets": list(view_sets)},
+        grid={
+            "ks": list(ks),
+            "rules": list(rules),
+            "view_sets": list(view_sets),
+            "rerank_rules": [r for r in RERANK_RULES if r != "sim"],
+            "rerank_ns": list(rerank_ns),
+            "rerank_ks": list(rerank_ks),
+            "cycle_checked_views": detail_n,
+        },
         held_out_how=(
             "leave-one-class-out over target classes: each class's targets use the setting (K, rule, views) "
             "with the best mean IoU on the other classes' targets"
@@ -317,6 +365,28 @@ def _mean(per: Mapping[str, float]) -> float:
     return float(np.mean(list(per.values()))) if per else float("nan")
 
 
+def _rerank_setting(rule: str, n: int | str, k: int, views: str) -> str:
+    return f"rerank={rule},n={n},k={k},views={views}"
+
+
+def rerank_settings(
+    view_sets: Sequence[str] = tuple(VIEW_SETS),
+    ns: Sequence[int | str] = RERANK_NS,
+    ks: Sequence[int] = RERANK_KS,
+    detail_n: int = DETAIL_N,
+) -> list[str]:
+    """Names of the re-ranking settings :func:`run_memory` scores: every rule but ``sim`` (which is
+    retrieval's own order), depth N and fused K; the cycle rules only where N <= ``detail_n``."""
+    return [
+        _rerank_setting(r, n, k, v)
+        for v in view_sets
+        for n in ns
+        for r in RERANK_RULES
+        if r != "sim" and not (r in CYCLE_RULES and (n == "all" or int(n) > detail_n))
+        for k in ks
+    ]
+
+
 def held_out_choice(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, str]:
     """Target class -> the setting with the best mean IoU (mean over affordances) on the rows of
     the other classes' targets."""
@@ -331,8 +401,11 @@ def held_out_choice(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) 
     return out
 
 
-def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, Any]:
-    """Per affordance and mean: paper protocol, top-1 and fusion held out, oracle, floor."""
+def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank: Sequence[str] = ()) -> dict[str, Any]:
+    """Per affordance and mean: the paper's protocol, top-1 retrieval, the fusion grid
+    (``settings``), the re-ranking grid (``rerank``) and both grids together (``memory``: the
+    headline), each chosen held out; the in-sample best of each grid (labelled); the oracle and
+    the whole-object floor."""
     if not rows:
         return {"per_affordance": {}, "mean": {}, "n_pairs": 0}
     # the paper's protocol averages over pairs: weight each row by its candidates
@@ -341,33 +414,45 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dic
         acc[r["affordance"]][0] += r["paper_sum"]
         acc[r["affordance"]][1] += r["candidates"]
     paper = {a: acc[a][0] / acc[a][1] for a in umdi.AFFORDANCES if a in acc}
-    choice = held_out_choice(rows, settings)
-    top1_settings = [s for s in settings if s.startswith("k=1,")]
-    choice_top1 = held_out_choice(rows, top1_settings) if top1_settings else {}
-    cols = {
-        "paper": paper,
-        "top1_held_out": _per_affordance(rows, lambda r: r["fused"][choice_top1[r["class"]]]),
-        "fused_held_out": _per_affordance(rows, lambda r: r["fused"][choice[r["class"]]]),
-        "oracle": _per_affordance(rows, lambda r: r["oracle"]),
-        "whole_object": _per_affordance(rows, lambda r: r["whole"]),
-    }
-    in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in settings}
-    best_in = max(settings, key=lambda st: (in_sample[st], st))
-    cols["fused_best_in_sample"] = _per_affordance(rows, lambda r: r["fused"][best_in])
-    absent = {
-        "fused_held_out": float(np.mean([not r["present"][choice[r["class"]]] for r in rows])),
-    }
-    emptied = _per_affordance(
-        rows, lambda r: r["fused"][choice[r["class"]]] if r["present"][choice[r["class"]]] else 0.0
-    )
+    grids = {"top1": [s for s in settings if s.startswith("k=1,")], "fused": list(settings), "rerank": list(rerank)}
+    grids["memory"] = grids["fused"] + grids["rerank"]
+    cols: dict[str, dict[str, float]] = {"paper": paper}
+    choices: dict[str, dict[str, str]] = {}
+    for g, sts in grids.items():
+        if sts:
+            choices[g] = held_out_choice(rows, sts)
+            cols[f"{g}_held_out"] = _per_affordance(rows, lambda r, c=choices[g]: r["fused"][c[r["class"]]])
+    cols["oracle"] = _per_affordance(rows, lambda r: r["oracle"])
+    cols["whole_object"] = _per_affordance(rows, lambda r: r["whole"])
+    in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in grids["memory"]}
+    best = {}
+    for g in ("fused", "rerank"):
+        if grids[g]:
+            best[g] = max(grids[g], key=lambda st: (in_sample[st], st))
+            cols[f"{g}_best_in_sample"] = _per_affordance(rows, lambda r, b=best[g]: r["fused"][b])
+    absent, emptied = {}, {}
+    for g in ("fused", "memory"):
+        if g in choices:
+            c = choices[g]
+            absent[f"{g}_held_out"] = float(np.mean([not r["present"][c[r["class"]]] for r in rows]))
+            per = _per_affordance(
+                rows, lambda r, c=c: r["fused"][c[r["class"]]] if r["present"][c[r["class"]]] else 0.0
+            )
+            emptied[f"{g}_held_out"] = {"per_affordance": per, "mean": _mean(per)}
     return {
         "per_affordance": cols,
         "mean": {k: _mean(v) for k, v in cols.items()},
         "n_pairs": int(sum(r["candidates"] for r in rows)),
         "n_target_affordances": len(rows),
-        "held_out_choice": choice,
-        "held_out_choice_top1": choice_top1,
-        "in_sample": {"best": best_in, "means": {k: round(v, 6) for k, v in in_sample.items()}},
+        "held_out_choice": choices.get("fused", {}),
+        "held_out_choice_top1": choices.get("top1", {}),
+        "held_out_choice_rerank": choices.get("rerank", {}),
+        "held_out_choice_memory": choices.get("memory", {}),
+        "in_sample": {
+            "best": best.get("fused"),
+            "best_rerank": best.get("rerank"),
+            "means": {k: round(v, 6) for k, v in in_sample.items()},
+        },
         "absent_fraction": absent,
-        "fused_held_out_absent_emptied": {"per_affordance": emptied, "mean": _mean(emptied)},
+        "held_out_absent_emptied": emptied,
     }
