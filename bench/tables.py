@@ -652,6 +652,12 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_concave_seed0_contain_multiple_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_seed13_grasp_multiple_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_concave_seed13_contain_multiple_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed0_grasp_single_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed0_contain_single_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed13_grasp_single_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_seed13_contain_single_50_trials", "shape, contain=shape+concave"),
+    ("sim_oracle_seed0_50_trials", None),
+    ("sim_oracle_seed13_50_trials", None),
 )
 
 
