@@ -158,6 +158,33 @@ def test_fusion_of_k_identical_supports_equals_the_single_support(tmp_path, mode
         assert sum(used["weights"]) == pytest.approx(1.0, abs=1e-5)  # rounded to 6 places
 
 
+def test_rerank_orders_the_retrieved_views_by_their_evidence_and_sim_changes_nothing(lib, model):
+    target, _ = make_scene(6, seed=1)
+    mem = Memory(lib, model, views=("original", "mirror"))
+    mt = mem.prepare_target(target)
+    plain = mem.transfer(mt, ["grasp"], top_k=1)
+    same = mem.transfer(mt, ["grasp"], top_k=1, rerank_rule="sim")
+    np.testing.assert_array_equal(plain.scores["grasp"], same.scores["grasp"])
+    for rule in ("qt", "tr", "shape", "cycle", "cycle+shape"):
+        res = mem.transfer(mt, ["grasp"], top_k=2, rerank_rule=rule, rerank_n=4)
+        used = res.provenance["memory"]["parts"]["grasp"]
+        cands = used["rerank"]["candidates"]
+        assert used["rerank"]["rule"] == rule and len(cands) == 4  # the 4 best-retrieved views
+        assert [c["sim"] for c in cands] == sorted((c["sim"] for c in cands), reverse=True)
+        # the fused views are the first two by the rule's score, in that order
+        best = sorted(cands, key=lambda c: -rerank_score(c, rule))[:2]
+        assert [(h["support"], h["view"]) for h in used["hits"]] == [(c["support"], c["view"]) for c in best]
+        assert len(used["weights"]) == 2 and used["candidates"] == 6
+        assert all({"qt", "tr", "best", "cover"} <= set(c) for c in cands)
+    # a depth beyond the candidates is clamped; bad rules and depths are refused
+    res = mem.transfer(mt, ["grasp"], top_k=1, rerank_rule="qt", rerank_n=50)
+    assert res.provenance["memory"]["parts"]["grasp"]["rerank"]["n"] == 6
+    with pytest.raises(InputError, match="unknown re-ranking rule"):
+        mem.transfer(mt, ["grasp"], rerank_rule="votes")
+    with pytest.raises(InputError, match="at least 1"):
+        mem.transfer(mt, ["grasp"], rerank_rule="qt", rerank_n=0)
+
+
 def test_a_transfer_records_presence_per_part(model):
     img, parts = make_scene(0)
     target, _ = make_scene(6, seed=1)
@@ -241,6 +268,27 @@ def test_cli_auto_writes_the_fused_result_with_its_supports(lib, tiny_vit_file, 
     assert set(info["present"]) == {"grasp"} and isinstance(info["present"]["grasp"], bool)
     assert info["presence"]["grasp"]["mask_pixels"] == int(np.count_nonzero(np.array(Image.open(out / "grasp.png"))))
     assert (out / "overlay.png").is_file() and not (out / "body.png").exists()
+
+
+def test_cli_auto_rerank_records_the_rule_and_its_candidates(lib, tiny_vit_file, tmp_path, capsys):
+    files = write_pngs(tmp_path / "in")
+    out = tmp_path / "out"
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--top-k", "1",
+         "--rerank", "qt", "--rerank-n", "3", "--part", "grasp", "--out", str(out), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, text
+    mem = json.loads((out / "result.json").read_text())["memory"]
+    assert mem["rerank"] == {"rule": "qt", "n": 3}
+    assert len(mem["parts"]["grasp"]["rerank"]["candidates"]) == 3 and len(mem["parts"]["grasp"]["hits"]) == 1
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--rerank", "qt",
+         "--rerank-n", "0", "--part", "grasp", "--out", str(tmp_path / "o2"), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 2 and "re-ranking depth must be at least 1" in text
+    assert not (tmp_path / "o2" / "result.json").exists()
 
 
 def test_cli_auto_with_an_empty_library_or_a_missing_part_exits_2(tmp_path, tiny_vit_file, lib, capsys):

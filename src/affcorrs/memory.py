@@ -97,7 +97,13 @@ AUTO = RESERVED_SUPPORT
 VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
 #: Defaults of ``--support auto``: fixed before any measurement (docs/memory.md reports them and
 #: every other setting on UMD_i's memory protocols; bench/tables.py names them in its table).
-MEMORY_DEFAULTS: dict[str, object] = {"top_k": 3, "fusion": "weighted", "views": "original"}
+MEMORY_DEFAULTS: dict[str, object] = {
+    "top_k": 3,
+    "fusion": "weighted",
+    "views": "original",
+    "rerank": "sim",  # a rule of RERANK_RULES ("sim": retrieval's own order, no re-ranking)
+    "rerank_n": 10,  # the retrieved views a re-ranking rule orders
+}
 
 
 # --------------------------------------------------------------------------- pure functions
@@ -397,10 +403,12 @@ class MemoryTarget:
     Attributes:
         target: the pipeline's Target.
         descriptor: ``(D,)`` float32 unit global descriptor of its foreground.
+        features: its ImageFeatures (the cycle re-ranking rules transfer back from them).
     """
 
     target: Target
     descriptor: np.ndarray
+    features: ImageFeatures | None = None
 
 
 @dataclass
@@ -440,6 +448,7 @@ class Memory:
     _views: list[_View] = field(default_factory=list, init=False, repr=False)
     _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
     _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
+    _backs: OrderedDict[tuple[str, str], Target] = field(default_factory=OrderedDict, init=False, repr=False)
     _by_part: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
     seconds: dict[str, float] = field(default_factory=dict, init=False)
 
@@ -592,6 +601,58 @@ class Memory:
             self._supports.popitem(last=False)
         return sup
 
+    def back_target(self, entry: str, view: str = "original") -> Target:
+        """One entry's view prepared as a target (LRU-cached): where the re-ranking's cycle check
+        brings a part back, and whose foreground gives the part's share."""
+        key = (entry, view)
+        back = self._backs.get(key)
+        if back is not None:
+            self._backs.move_to_end(key)
+            return back
+        feats, _, depth = self._features(self.library.get(entry), view)
+        back = self.model.prepare_target(feats, depth=depth)
+        self._backs[key] = back
+        while len(self._backs) > self.max_supports:
+            self._backs.popitem(last=False)
+        return back
+
+    def _reranked(
+        self, target: MemoryTarget, part: str, ranking: Ranking, rule: str, top_k: int
+    ) -> tuple[list[Retrieved], list[tuple[np.ndarray, np.ndarray]], list[dict[str, Any]]]:
+        """Order ``ranking``'s views by ``rule`` (:func:`rerank_score` of each one's own transfer)
+        and keep the first ``top_k``: their hits, ``(score map, cluster scores)`` and every view's
+        evidence."""
+        bg = self.model.config.resolved_background_energy
+        tgt = target.target
+        evs, outs = [], []
+        for h in ranking.hits:
+            sup = self.support(h.entry, h.view)
+            check_pair(sup, tgt)
+            m = match_target(sup, tgt)
+            ps = score_part(sup, part, tgt, m)
+            cl = ps.clusters.numpy()
+            ev: dict[str, Any] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
+            if rule in CYCLE_RULES or "shape" in rule:
+                back = self.back_target(h.entry, h.view)
+                ev["support_cover"] = support_share(back, sup.part(part).query)
+                if rule in CYCLE_RULES:
+                    if target.features is None:
+                        raise InputError(
+                            f"the re-ranking rule {rule!r} needs the target's features",
+                            "prepare the target with Memory.prepare_target",
+                        )
+                    ev.update(
+                        cycle_consistency(self.model, target.features, part, ps.scores > bg, back, sup.part(part).query)
+                    )
+            evs.append(ev)
+            outs.append((ps.scores, cl))
+        order = rerank(evs, rule)[: min(top_k, len(evs))]
+        records = [
+            {"support": h.entry, "view": h.view, **{k: round(float(v), 6) for k, v in ev.items()}}
+            for h, ev in zip(ranking.hits, evs)
+        ]
+        return [ranking.hits[i] for i in order], [outs[i] for i in order], records
+
     # ------------------------------------------------------------------ targets
     def prepare_target(
         self, image: ImageSource | ImageFeatures, target_mask: MaskLike | None = None, depth: DepthSource | None = None
@@ -606,7 +667,7 @@ class Memory:
             feats = self.model.describe(img, name="target image", depth=dep)
             depth = dep
         tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=depth)
-        return MemoryTarget(tgt, target_descriptor(feats, tgt))
+        return MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
 
     # ------------------------------------------------------------------ retrieval
     def retrieve(self, target: MemoryTarget, part: str, k: int = 3) -> Ranking:
@@ -671,11 +732,16 @@ class Memory:
         top_k: int = 3,
         fusion: str = "weighted",
         rankings: Mapping[str, Ranking] | None = None,
+        rerank_rule: str | None = None,
+        rerank_n: int = 10,
     ) -> TransferResult:
         """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
 
         ``rankings`` (part -> :class:`Ranking`) reuses a retrieval made before (e.g. by the scene
         step's full model for its decision model); default: :meth:`retrieve` with ``top_k``.
+        ``rerank_rule`` (one of :data:`RERANK_RULES`; None: retrieval's order): the top
+        ``rerank_n`` views by retrieval (clamped to the candidates) are each transferred, ordered
+        by the rule (:func:`rerank_score` of their own evidence) and the first ``top_k`` fused.
 
         Returns:
             TransferResult as :meth:`AffCorrs.transfer` (its ``presence`` judged on the fused
@@ -685,6 +751,10 @@ class Memory:
             raise InputError(f"unknown fusion rule {fusion!r}", f"choose one of {list(FUSION_RULES)}")
         if not parts:
             raise InputError("no parts asked for", "name at least one part, e.g. --part grasp")
+        if rerank_rule is not None and rerank_rule not in RERANK_RULES:
+            raise InputError(f"unknown re-ranking rule {rerank_rule!r}", f"choose one of {list(RERANK_RULES)}")
+        if rerank_n < 1:
+            raise InputError(f"the re-ranking depth must be at least 1, got {rerank_n}", "use e.g. --rerank-n 10")
         cfg = self.model.config
         tgt = target.target
         t_all = time.perf_counter()
@@ -698,13 +768,22 @@ class Memory:
             )
             maps, clusters = [], []
             t0 = time.perf_counter()
-            for h in ranking.hits:
-                sup = self.support(h.entry, h.view)
-                check_pair(sup, tgt)
-                ps = score_part(sup, part, tgt, match_target(sup, tgt))
-                maps.append(ps.scores)
-                clusters.append(ps.clusters.numpy())
-            w = fusion_weights([h.score for h in ranking.hits], fusion)
+            hits = list(ranking.hits)
+            reranked = None
+            if rerank_rule is None or rerank_rule == "sim":
+                for h in hits:
+                    sup = self.support(h.entry, h.view)
+                    check_pair(sup, tgt)
+                    ps = score_part(sup, part, tgt, match_target(sup, tgt))
+                    maps.append(ps.scores)
+                    clusters.append(ps.clusters.numpy())
+            else:
+                if rankings is None or part not in rankings:
+                    ranking = self.retrieve(target, part, min(max(rerank_n, top_k), int(self._candidates(part).size)))
+                hits, outs, reranked = self._reranked(target, part, ranking, rerank_rule, top_k)
+                maps = [o[0] for o in outs]
+                clusters = [o[1] for o in outs]
+            w = fusion_weights([h.score for h in hits], fusion)
             fused = fuse_scores(maps, w, fusion)
             t1 = time.perf_counter()
             masks[part] = mask_from_scores(fused, bg, crf, tgt.image)
@@ -713,16 +792,24 @@ class Memory:
             scores[part] = fused
             cscores[part] = fuse_scores([c.reshape(1, -1) for c in clusters], w, fusion).reshape(-1)
             used[part] = {
-                **ranking.to_dict(),
+                **Ranking(part, tuple(hits), ranking.candidates).to_dict(),
                 "fusion": fusion,
                 "weights": [round(float(x), 6) for x in w],
             }
+            if reranked is not None:
+                used[part]["rerank"] = {"rule": rerank_rule, "n": len(reranked), "candidates": reranked}
         fg = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all
         prov = {
             **self.model.provenance(),
             "target_foreground": tgt.foreground_source,
-            "memory": {"library": str(self.library.root), "views": list(self.views), "top_k": top_k, "parts": used},
+            "memory": {
+                "library": str(self.library.root),
+                "views": list(self.views),
+                "top_k": top_k,
+                "rerank": None if rerank_rule is None else {"rule": rerank_rule, "n": rerank_n},
+                "parts": used,
+            },
         }
         presence = {p: part_presence(cscores[p], bg, masks[p]) for p in parts}
         return TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence)
@@ -735,6 +822,8 @@ def scene_transfer(
     fusion: str = "weighted",
     vote_k: int = 5,
     decision: Memory | None = None,
+    rerank_rule: str | None = None,
+    rerank_n: int = 10,
 ) -> ObjectTransfer:
     """The per-object transfer of :func:`affcorrs.skills.scenes.transfer_scene` in memory mode:
     each object retrieves its own top-K supports per part (on its own descriptor), their scores
@@ -745,20 +834,34 @@ def scene_transfer(
         memory: the memory of the full model (its masks).
         decision: the memory of the deciding model (:func:`affcorrs.skills.scenes.decision_model`,
             via :meth:`Memory.derived`); None: the full model decides.
+        rerank_rule, rerank_n: :meth:`Memory.transfer`'s re-ranking, made by the full model; the
+            deciding model transfers from the views it chose.
     """
+    reranks = rerank_rule not in (None, "sim")
 
     def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
-        mt = MemoryTarget(tgt, target_descriptor(feats, tgt))
-        rankings = {p: memory.retrieve(mt, p, top_k) for p in parts}
-        res = memory.transfer(mt, parts, top_k=top_k, fusion=fusion, rankings=rankings)
+        mt = MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
+        depth_k = {p: min(max(rerank_n, top_k), int(memory._candidates(p).size)) if reranks else top_k for p in parts}
+        rankings = {p: memory.retrieve(mt, p, depth_k[p]) for p in parts}
+        res = memory.transfer(
+            mt, parts, top_k=top_k, fusion=fusion, rankings=rankings, rerank_rule=rerank_rule, rerank_n=rerank_n
+        )
+        used = res.provenance["memory"]["parts"]
+        chosen = {
+            p: Ranking(
+                p,
+                tuple(Retrieved(h["support"], h["view"], h["score"]) for h in used[p]["hits"]),
+                int(used[p]["candidates"]),
+            )
+            for p in parts
+        }
         if decision is None:
             dec = res
         else:
             dtgt = decision.model.prepare_target(feats, tgt.foreground_pixels(), depth=depth)
-            dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor), parts, top_k, fusion, rankings=rankings)
-        ref = {p: memory.support(rankings[p].hits[0].entry, rankings[p].hits[0].view) for p in parts}
+            dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor, feats), parts, top_k, fusion, rankings=chosen)
+        ref = {p: memory.support(chosen[p].hits[0].entry, chosen[p].hits[0].view) for p in parts}
         votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
-        used = res.provenance["memory"]["parts"]
         return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts})
 
     return run

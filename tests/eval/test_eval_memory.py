@@ -68,8 +68,7 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
     rerank = [k for k in rows[0]["fused"] if k.startswith("rerank=")]
     assert s == {**s, **summarise(rows, fusion, rerank)}  # the summary is the rows' summary
     # the headline grid is both grids: its held-out figure is one of theirs per class
-    for c, st in s["held_out_choice_memory"].items():
-        assert st in fusion + rerank
+    assert set(s["held_out_choice_memory"].values()) <= set(fusion + rerank)
     assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
 
 

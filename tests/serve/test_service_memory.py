@@ -156,6 +156,8 @@ def test_the_memory_is_cached_per_library_state(client, service, target_b64):
         ({"top_k": True}, 422, "top_k"),
         ({"fusion": "median"}, 422, "fusion"),
         ({"views": "mirror"}, 422, "views"),
+        ({"rerank": "votes"}, 422, "rerank"),
+        ({"rerank_n": 0}, 422, "rerank_n"),
         ({"parts": "grasp"}, 422, "parts"),
         ({"parts": ["spout"]}, 400, "no support in the library has the part 'spout'"),
         ({"parts": ["../x"]}, 400, "part name '../x' is not valid"),
@@ -167,6 +169,15 @@ def test_bad_auto_inputs_are_4xx_naming_the_problem(client, target_b64, change, 
     assert message in r.json()["error"]
     if status == 400 and "spout" in message:
         assert "--part spout=MASK.png" in r.json()["hint"]
+
+
+def test_auto_rerank_reports_the_supports_it_chose(client, target_b64):
+    body = {"support": "auto", "target": target_b64, "parts": ["grasp"], "top_k": 1, "rerank": "qt", "rerank_n": 3}
+    r = client.post("/v1/transfer", json=body)
+    assert r.status_code == 200, r.text
+    assert len(r.json()["supports"]["grasp"]) == 1
+    r = client.post("/v1/transfer", json={"support": "mug", "target": target_b64, "rerank": "qt"})
+    assert r.status_code == 400 and r.json()["error"] == 'rerank applies only with "support": "auto"'
 
 
 def test_auto_fields_without_auto_are_refused(client, target_b64):

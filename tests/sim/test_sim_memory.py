@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from affcorrs.memory import MEMORY_DEFAULTS
 from affcorrs.sim.memory import (
     MEMORY_SEED,
     excluded_entries,
@@ -188,6 +189,13 @@ def test_memory_flags_and_the_table_row(tmp_path):
     pytest.importorskip("pybullet")
     ctx = _context(a, None)
     try:
-        assert ctx.memory_options == {"top_k": 3, "fusion": "weighted", "views": "original", "vote_k": 5}
+        assert ctx.memory_options == {
+            "top_k": 3,
+            "fusion": "weighted",
+            "views": "original",
+            "rerank": MEMORY_DEFAULTS["rerank"],
+            "rerank_n": MEMORY_DEFAULTS["rerank_n"],
+            "vote_k": 5,
+        }
     finally:
         ctx.close()

@@ -10,7 +10,7 @@ from .. import backbones
 from ..config import read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
-from ..memory import FUSION_RULES, MEMORY_DEFAULTS, VIEW_SETS
+from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
 from ..pipeline import AffCorrs
 from ..skills.scenes import OBJECT_RULES
 
@@ -52,7 +52,7 @@ def part_pair(flag: str, what: str, bare: bool = False) -> Callable[[str], tuple
 
 def add_memory_args(p: argparse.ArgumentParser, group: argparse._ArgumentGroup | None = None) -> None:
     """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``,
-    ``--views``, into ``group`` (default: a new group of ``p``)."""
+    ``--views``, ``--rerank``, ``--rerank-n``, into ``group`` (default: a new group of ``p``)."""
     g = group if group is not None else p.add_argument_group("memory (--support auto)")
     g.add_argument(
         "--top-k",
@@ -74,6 +74,23 @@ def add_memory_args(p: argparse.ArgumentParser, group: argparse._ArgumentGroup |
         default=MEMORY_DEFAULTS["views"],
         help="candidate views of each support: as annotated, or with their mirror images "
         f"(default {MEMORY_DEFAULTS['views']})",
+    )
+    g.add_argument(
+        "--rerank",
+        choices=RERANK_RULES,
+        default=MEMORY_DEFAULTS["rerank"],
+        metavar="RULE",
+        help="order the --rerank-n best-retrieved views by their own transfer's evidence before the "
+        f"first K are fused: {', '.join(RERANK_RULES)} (sim: retrieval's order; default "
+        f"{MEMORY_DEFAULTS['rerank']}; docs/memory.md)",
+    )
+    g.add_argument(
+        "--rerank-n",
+        type=int,
+        default=MEMORY_DEFAULTS["rerank_n"],
+        metavar="N",
+        help=f"how many retrieved views --rerank orders (default {MEMORY_DEFAULTS['rerank_n']}; "
+        "clamped to the candidates)",
     )
 
 

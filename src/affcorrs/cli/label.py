@@ -177,6 +177,8 @@ def cmd_label(args: argparse.Namespace) -> int:
         top_k=args.top_k,
         fusion=args.fusion,
         views=args.views,
+        rerank=args.rerank,
+        rerank_n=args.rerank_n,
     )
     rate = s.run.get("images_per_second")
     print(

@@ -213,7 +213,9 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
     memory = Memory(lib, model, views=VIEW_SETS[args.views])
     target = load_image(target_path, name="target image", max_pixels=model.config.max_pixels)
     mt = memory.prepare_target(target, target_mask=args.target_mask, depth=args.target_depth)
-    result = memory.transfer(mt, parts, top_k=args.top_k, fusion=args.fusion)
+    result = memory.transfer(
+        mt, parts, top_k=args.top_k, fusion=args.fusion, rerank_rule=args.rerank, rerank_n=args.rerank_n
+    )
     inputs = {
         "support_image": "auto",
         "target_image": str(target_path),

@@ -68,7 +68,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
     )
-    add_memory_args(p, g)  # --top-k, --fusion, --views: the options of every --support auto
+    add_memory_args(p, g)  # --top-k, --fusion, --views, --rerank: the options of every --support auto
     g.add_argument(
         "--vote-k",
         type=int,
@@ -127,14 +127,23 @@ def _model(args):
 
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
-    if args.memory_per_kind < 1 or args.top_k < 1 or args.vote_k < 1:
-        raise InputError("--memory-per-kind, --top-k and --vote-k must be at least 1", "e.g. --top-k 3 --vote-k 5")
+    if args.memory_per_kind < 1 or args.top_k < 1 or args.vote_k < 1 or args.rerank_n < 1:
+        raise InputError(
+            "--memory-per-kind, --top-k, --vote-k and --rerank-n must be at least 1", "e.g. --top-k 3 --vote-k 5"
+        )
     return SimContext.create(
         model=model,
         scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
         memory_dir=args.memory_dir,
         memory_per_kind=args.memory_per_kind,
-        memory_options={"top_k": args.top_k, "fusion": args.fusion, "views": args.views, "vote_k": args.vote_k},
+        memory_options={
+            "top_k": args.top_k,
+            "fusion": args.fusion,
+            "views": args.views,
+            "rerank": args.rerank,
+            "rerank_n": args.rerank_n,
+            "vote_k": args.vote_k,
+        },
     )
 
 

@@ -160,7 +160,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         memory = Memory(lib, model, views=VIEW_SETS[args.views])
         dmodel = decision_model(model) if args.decision == "appearance" else model
         dmem = None if dmodel is model else memory.derived(dmodel)
-        ot = scene_transfer(memory, list(parts), args.top_k, args.fusion, args.vote_k, dmem)
+        ot = scene_transfer(memory, list(parts), args.top_k, args.fusion, args.vote_k, dmem, args.rerank, args.rerank_n)
         scene = transfer_scene(
             model,
             None,
@@ -212,6 +212,8 @@ def cmd_skill(args: argparse.Namespace) -> int:
                 "top_k": args.top_k,
                 "fusion": args.fusion,
                 "views": args.views,
+                "rerank": args.rerank,
+                "rerank_n": args.rerank_n,
                 "vote_k": args.vote_k,
             }
             if auto

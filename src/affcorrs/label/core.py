@@ -44,7 +44,7 @@ from ..errors import AffCorrsError, InputError, WorkerSetupError
 from ..inputs import load_image
 from ..library import Library, prepare_library_support
 from ..library.store import SupportEntry
-from ..memory import AUTO, FUSION_RULES, MEMORY_DEFAULTS, MEMORY_VERSION, VIEW_SETS, Memory
+from ..memory import AUTO, FUSION_RULES, MEMORY_DEFAULTS, MEMORY_VERSION, RERANK_RULES, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
 from ..records import Support, TransferResult
 from ..rle import encode
@@ -78,12 +78,16 @@ class MemorySettings:
         top_k: supports fused per part (>= 1; more than the candidates is clamped).
         fusion: :data:`affcorrs.memory.FUSION_RULES`.
         views: a key of :data:`affcorrs.memory.VIEW_SETS`.
+        rerank: :data:`affcorrs.memory.RERANK_RULES` (``sim``: retrieval's order).
+        rerank_n: the retrieved views ``rerank`` orders (>= 1).
     """
 
     parts: tuple[str, ...]
     top_k: int = cast(int, MEMORY_DEFAULTS["top_k"])
     fusion: str = cast(str, MEMORY_DEFAULTS["fusion"])
     views: str = cast(str, MEMORY_DEFAULTS["views"])
+    rerank: str = cast(str, MEMORY_DEFAULTS["rerank"])
+    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"])
 
     def check(self) -> MemorySettings:
         """This, when its options are valid (InputError naming the option otherwise); the
@@ -94,6 +98,10 @@ class MemorySettings:
             raise InputError(f"unknown fusion rule {self.fusion!r}", f"choose one of {list(FUSION_RULES)}")
         if self.views not in VIEW_SETS:
             raise InputError(f"unknown --views {self.views!r}", f"choose one of {list(VIEW_SETS)}")
+        if self.rerank not in RERANK_RULES:
+            raise InputError(f"unknown --rerank {self.rerank!r}", f"choose one of {list(RERANK_RULES)}")
+        if isinstance(self.rerank_n, bool) or not isinstance(self.rerank_n, int) or self.rerank_n < 1:
+            raise InputError(f"--rerank-n must be at least 1, got {self.rerank_n!r}", "use e.g. --rerank-n 10")
         return self
 
     def key(self, state: Mapping[str, str]) -> dict[str, Any]:
@@ -101,13 +109,16 @@ class MemorySettings:
         depend on besides the model: the settings and the library's state
         (:func:`affcorrs.label.table.library_state`). The parts are not in it: each part's rows
         depend on that part only, so a rerun may ask for more parts."""
-        return {
+        key = {
             "version": MEMORY_VERSION,
             "top_k": self.top_k,
             "fusion": self.fusion,
             "views": list(VIEW_SETS[self.views]),
             "library": dict(state),
         }
+        if self.rerank != "sim":  # (a run key made before re-ranking existed stays the same)
+            key["rerank"] = {"rule": self.rerank, "n": self.rerank_n}
+        return key
 
 
 @dataclass(frozen=True)
@@ -363,7 +374,9 @@ class Labeller:
                 if n == AUTO:
                     assert self.memory is not None and self.settings is not None and mt is not None
                     s = self.settings
-                    res = self.memory.transfer(mt, parts, top_k=s.top_k, fusion=s.fusion)
+                    res = self.memory.transfer(
+                        mt, parts, top_k=s.top_k, fusion=s.fusion, rerank_rule=s.rerank, rerank_n=s.rerank_n
+                    )
                     used = {p: memory_supports(res, p) for p in parts}
                 else:
                     assert target is not None

@@ -207,6 +207,8 @@ def label_corpus(
     top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
     fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
     views: str = cast(str, MEMORY_DEFAULTS["views"]),
+    rerank: str = cast(str, MEMORY_DEFAULTS["rerank"]),
+    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
 ) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
@@ -234,6 +236,8 @@ def label_corpus(
             library's positive entries).
         top_k, fusion, views: ``--support auto``: :meth:`affcorrs.memory.Memory.transfer`'s
             ``top_k`` (>= 1) and ``fusion``, and a key of :data:`affcorrs.memory.VIEW_SETS`.
+        rerank, rerank_n: ``--support auto``: the re-ranking rule and depth
+            (:meth:`affcorrs.memory.Memory.transfer`).
 
     Returns:
         :class:`LabelSummary`.
@@ -245,7 +249,7 @@ def label_corpus(
     """
     names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every, parts)
     auto = names == [AUTO]
-    settings = MemorySettings(tuple(dict.fromkeys(parts or ())), top_k, fusion, views)
+    settings = MemorySettings(tuple(dict.fromkeys(parts or ())), top_k, fusion, views, rerank, rerank_n)
     if auto:
         settings.check()
     lib = open_library(library)

@@ -647,7 +647,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     return app
 
 
-_AUTO_ONLY = ("parts", "top_k", "fusion", "views")  # the request fields that only "support": "auto" reads
+_AUTO_ONLY = ("parts", "top_k", "fusion", "views", "rerank", "rerank_n")  # fields only "support": "auto" reads
 
 
 def _target_inputs(
@@ -750,6 +750,8 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
     fusion = str(body.fusion or MEMORY_DEFAULTS["fusion"])
     views = str(body.views or MEMORY_DEFAULTS["views"])
+    rerank = str(body.rerank or MEMORY_DEFAULTS["rerank"])
+    rerank_n = int(body.rerank_n if body.rerank_n is not None else MEMORY_DEFAULTS["rerank_n"])  # type: ignore[call-overload]
     target, tmask, depth_raw = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
     depth_m = (
@@ -764,7 +766,7 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
         with state.lock:
             mem = state.memory(views, lib_state)
             mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
-            result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion)
+            result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion, rerank_rule=rerank, rerank_n=rerank_n)
     finally:
         state.busy -= 1
     used = result.provenance["memory"]["parts"]

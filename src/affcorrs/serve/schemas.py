@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt
 
-from ..memory import FUSION_RULES, VIEW_SETS
+from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
 
 __all__ = [
     "RLE",
@@ -71,6 +71,7 @@ MAX_PARTS = 64
 
 TopK = Annotated[StrictInt, Field(ge=1, le=MAX_TOP_K)]
 Fusion = Literal[FUSION_RULES]  # type: ignore[valid-type]
+Rerank = Literal[RERANK_RULES]  # type: ignore[valid-type]
 Views = Literal[tuple(VIEW_SETS)]  # type: ignore[valid-type]
 _AUTO_HELP = ' (with "support": "auto")'
 
@@ -103,6 +104,16 @@ class TransferRequest(BaseModel):
     fusion: Optional[Fusion] = Field(None, description="score-map fusion rule" + _AUTO_HELP + "; default weighted")
     views: Optional[Views] = Field(
         None, description="candidate views" + _AUTO_HELP + ": original, or both (also mirrored); default original"
+    )
+    rerank: Optional[Rerank] = Field(
+        None,
+        description="re-ranking rule" + _AUTO_HELP + ": order the rerank_n best-retrieved views by their own "
+        f"transfer's evidence before fusing the first top_k (sim: retrieval's order); default {MEMORY_DEFAULTS['rerank']}",
+    )
+    rerank_n: Optional[TopK] = Field(
+        None,
+        description="how many retrieved views rerank orders" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['rerank_n']}, "
+        "clamped to the candidates",
     )
 
 

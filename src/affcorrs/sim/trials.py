@@ -219,7 +219,9 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
             cam,
             skills={skill: skill},
             config=ctx.scene_config,
-            object_transfer=scene_transfer(mem, [skill], opts["top_k"], opts["fusion"], opts["vote_k"], dmem),
+            object_transfer=scene_transfer(
+                mem, [skill], opts["top_k"], opts["fusion"], opts["vote_k"], dmem, opts["rerank"], opts["rerank_n"]
+            ),
             parts=[skill],
         )
     t0 = time.perf_counter()
@@ -526,6 +528,8 @@ def memory_record(ctx: SimContext, world: SimWorld, objects: list, skill: str) -
         "top_k": sm.options["top_k"],
         "fusion": sm.options["fusion"],
         "views": sm.options["views"],
+        "rerank": sm.options["rerank"],
+        "rerank_n": sm.options["rerank_n"],
         "vote_k": sm.options["vote_k"],
         "excluded_as_trial_objects": dropped,
         "supports_used": {k: used[k] for k in sorted(used)},
