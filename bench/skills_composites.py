@@ -92,7 +92,16 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
         full, dec = memory
         mem = full.derived(keep=lambda name, cls: cls not in own)
         dmem = None if dec is None else dec.derived(keep=lambda name, cls: cls not in own)
-        ot = scene_transfer(mem, [aff], mem_args["top_k"], mem_args["fusion"], mem_args["vote_k"], dmem)
+        ot = scene_transfer(
+            mem,
+            [aff],
+            mem_args["top_k"],
+            mem_args["fusion"],
+            mem_args["vote_k"],
+            dmem,
+            mem_args["rerank"],
+            mem_args["rerank_n"],
+        )
         res = transfer_scene(
             model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, object_transfer=ot, parts=[aff]
         )
@@ -295,7 +304,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--top-k", type=int, default=3)
     ap.add_argument("--fusion", default="weighted")
+    ap.add_argument("--views", default="original", choices=("original", "both"), help="candidate views of each entry")
     ap.add_argument("--vote-k", type=int, default=5)
+    ap.add_argument(
+        "--rerank", default="sim", help="re-ranking rule of the retrieved views (affcorrs.memory.RERANK_RULES)"
+    )
+    ap.add_argument("--rerank-n", type=int, default=10, help="how many retrieved views --rerank orders")
     ap.add_argument(
         "--memory-library",
         default=None,
@@ -323,7 +337,13 @@ def main(argv=None) -> int:
     cache: dict = {}
     results = []
     memory = build_memory(args, model, samples) if args.memory else None
-    mem_args = {"top_k": args.top_k, "fusion": args.fusion, "vote_k": args.vote_k}
+    mem_args = {
+        "top_k": args.top_k,
+        "fusion": args.fusion,
+        "vote_k": args.vote_k,
+        "rerank": args.rerank,
+        "rerank_n": args.rerank_n,
+    }
     t0 = time.perf_counter()
     for i, job in enumerate(jobs):
         r = run(job, model, s_by_name, cache, memory, mem_args)
@@ -343,7 +363,7 @@ def build_memory(args, model, samples):
 
     from affcorrs.eval.runner import ground_truths
     from affcorrs.library import Library
-    from affcorrs.memory import Memory
+    from affcorrs.memory import VIEW_SETS, Memory
     from affcorrs.skills.scenes import decision_model
 
     root = Path(args.memory_library) if args.memory_library else Path(tempfile.mkdtemp(prefix="affcorrs-memory-"))
@@ -354,7 +374,9 @@ def build_memory(args, model, samples):
             depth_mm = np.round(s.load_depth() * 1000.0).astype(np.uint16)
             lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_mm)
     t0 = time.perf_counter()
-    mem = Memory(lib, model, views=("original",), max_supports=512, cache_dir=Path(args.cache) if args.cache else None)
+    mem = Memory(
+        lib, model, views=VIEW_SETS[args.views], max_supports=512, cache_dir=Path(args.cache) if args.cache else None
+    )
     print(f"memory of {len(mem)} views in {time.perf_counter() - t0:.0f} s ({root})", flush=True)
     dm = decision_model(model)
     return mem, (None if dm is model else mem.derived(dm))
@@ -371,7 +393,14 @@ def report(args, results: list[dict], seconds: float, extra: dict | None = None)
             "backbone": args.backbone,
             "seed": args.seed,
             "memory": (
-                {"top_k": args.top_k, "fusion": args.fusion, "vote_k": args.vote_k, "views": ["original"]}
+                {
+                    "top_k": args.top_k,
+                    "fusion": args.fusion,
+                    "vote_k": args.vote_k,
+                    "views": args.views,
+                    "rerank": args.rerank,
+                    "rerank_n": args.rerank_n,
+                }
                 if getattr(args, "memory", False)
                 else None
             ),

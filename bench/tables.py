@@ -503,14 +503,20 @@ _MEMORY_COLUMNS = (
     ("paper", "paper protocol (mean over every support)"),
     ("top1_held_out", "top-1 retrieval (held out)"),
     ("fused_held_out", "top-K fusion (held out)"),
+    ("rerank_held_out", "re-ranking of the top N, first K fused (held out)"),
+    ("memory_held_out", "**both grids together (held out): the headline**"),
     ("fused_best_in_sample", "top-K fusion, best setting in-sample"),
+    ("rerank_best_in_sample", "re-ranking, best setting in-sample"),
     ("oracle", "oracle single support (ceiling, chosen with the ground truth)"),
     ("whole_object", "whole-object floor"),
 )
 
 
-#: ``affcorrs.memory.MEMORY_DEFAULTS`` as the memory protocol names its settings
-_MEMORY_DEFAULT_SETTING = "k=3,rule=weighted,views=original"
+#: ``affcorrs.memory.MEMORY_DEFAULTS`` as the memory protocol names its settings (tests/test_docs_tables.py
+#: checks the two agree; this renderer does not import affcorrs)
+_MEMORY_DEFAULT_SETTING = "rerank=qt,n=10,k=2,views=both"
+#: the defaults before re-ranking (top_k 3, weighted, original), fixed before any measurement
+_MEMORY_FIRST_DEFAULT = "k=3,rule=weighted,views=original"
 
 
 def memory_umdi(results: Path) -> str:
@@ -535,20 +541,22 @@ def memory_umdi(results: Path) -> str:
             per = cols.get(key, {})
             lines.append(f"| {label} | " + " | ".join(f"{per[a]:.3f}" if a in per else "-" for a in affs)
                          + f" | {s['mean'][key]:.3f} |")  # fmt: skip
-        fixed = _MEMORY_DEFAULT_SETTING
-        if fixed in s["in_sample"]["means"]:
-            lines.append(
-                f"| the shipped default (`{fixed}`, fixed before the runs) | " + " | ".join("-" for _ in affs)
-                + f" | {s['in_sample']['means'][fixed]:.3f} |"
-            )  # fmt: skip
-        chosen = sorted(set(s["held_out_choice"].values()))
-        absent = s["absent_fraction"]["fused_held_out"]
+        for fixed, what in ((_MEMORY_DEFAULT_SETTING, "the shipped default, chosen on these runs: in-sample"),
+                            (_MEMORY_FIRST_DEFAULT, "the first default, fixed before any run")):  # fmt: skip
+            if fixed in s["in_sample"]["means"]:
+                lines.append(
+                    f"| `{fixed}` ({what}) | " + " | ".join("-" for _ in affs)
+                    + f" | {s['in_sample']['means'][fixed]:.3f} |"
+                )  # fmt: skip
+        chosen = sorted(set(s["held_out_choice_memory"].values()))
+        absent = s["absent_fraction"]["memory_held_out"]
         lines.append("")
         lines.append(
-            f"Held-out settings chosen (per target class, on the other classes): {', '.join(f'`{c}`' for c in chosen)}; "
-            f"in-sample best `{s['in_sample']['best']}`. Parts judged absent by the held-out fusion: {absent:.1%} "
+            f"Held-out settings of the headline (per target class, chosen on the other classes): "
+            f"{', '.join(f'`{c}`' for c in chosen)}; in-sample best fusion `{s['in_sample']['best']}`, re-ranking "
+            f"`{s['in_sample']['best_rerank']}`. Parts judged absent by the headline: {absent:.1%} "
             f"(every UMD_i target has its part; emptying their masks would give mean "
-            f"{s['fused_held_out_absent_emptied']['mean']:.3f}). Backbone `{s['backbone']}`, weights {_weights(s)}, "
+            f"{s['held_out_absent_emptied']['memory_held_out']['mean']:.3f}). Backbone `{s['backbone']}`, weights {_weights(s)}, "
             f"target mask `{s['target_mask']}`, CRF {'on' if s['crf_applied'] else 'off'}; "
             f"{s['seconds'] / 60:.0f} min. File: {_provenance(name)}."
         )

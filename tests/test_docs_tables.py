@@ -49,4 +49,9 @@ def test_every_result_file_has_its_run_record():
 def test_the_memory_table_names_the_shipped_default():
     from affcorrs.memory import MEMORY_DEFAULTS as d
 
-    assert _tables()._MEMORY_DEFAULT_SETTING == f"k={d['top_k']},rule={d['fusion']},views={d['views']}"
+    name = (
+        f"k={d['top_k']},rule={d['fusion']},views={d['views']}"
+        if d["rerank"] == "sim"
+        else f"rerank={d['rerank']},n={d['rerank_n']},k={d['top_k']},views={d['views']}"
+    )
+    assert _tables()._MEMORY_DEFAULT_SETTING == name

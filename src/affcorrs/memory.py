@@ -11,7 +11,7 @@ library's feature cache under the same key plus :data:`MEMORY_VERSION` and the v
 >>> memory = Memory(Library(), model)                 # descriptors of every entry's views (cached)
 >>> target = memory.prepare_target(image, depth=depth) # one backbone pass; Target + descriptor
 >>> memory.retrieve(target, part="grasp", k=3)        # Ranking: entries with "grasp", best first
->>> result = memory.transfer(target, parts=["grasp"], top_k=3)
+>>> result = memory.transfer(target, parts=["grasp"])  # MEMORY_DEFAULTS: re-ranked, top 2 fused
 
 :meth:`Memory.transfer` transfers every part from the top-K views of the entries that have it
 and fuses their score maps into one per part (:func:`fuse_scores`, rule ``fusion``), with one
@@ -33,7 +33,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -95,13 +95,15 @@ FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max")
 AUTO = RESERVED_SUPPORT
 #: The candidate view sets a user chooses among (``--views``).
 VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
-#: Defaults of ``--support auto``: fixed before any measurement (docs/memory.md reports them and
-#: every other setting on UMD_i's memory protocols; bench/tables.py names them in its table).
+#: Defaults of ``--support auto``: the re-ranking setting with the best mean of UMD_i's two memory
+#: protocols (memory-inter 0.718, memory-intra 0.797, both in-sample: chosen on those runs;
+#: docs/memory.md reports the held-out figures beside them).  The defaults before re-ranking
+#: existed (top_k 3, weighted, original: fixed before any measurement) are a row of its table.
 MEMORY_DEFAULTS: dict[str, object] = {
-    "top_k": 3,
-    "fusion": "weighted",
-    "views": "original",
-    "rerank": "sim",  # a rule of RERANK_RULES ("sim": retrieval's own order, no re-ranking)
+    "top_k": 2,  # the views fused per part, after re-ranking
+    "fusion": "mean",  # how their score maps are fused (FUSION_RULES)
+    "views": "both",  # each entry as annotated and mirrored (VIEW_SETS)
+    "rerank": "qt",  # a rule of RERANK_RULES ("sim": retrieval's own order, no re-ranking)
     "rerank_n": 10,  # the retrieved views a re-ranking rule orders
 }
 
@@ -729,17 +731,17 @@ class Memory:
         self,
         target: MemoryTarget,
         parts: Sequence[str],
-        top_k: int = 3,
-        fusion: str = "weighted",
+        top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
+        fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
         rankings: Mapping[str, Ranking] | None = None,
-        rerank_rule: str | None = None,
-        rerank_n: int = 10,
+        rerank_rule: str | None = cast(str, MEMORY_DEFAULTS["rerank"]),
+        rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
     ) -> TransferResult:
         """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
 
         ``rankings`` (part -> :class:`Ranking`) reuses a retrieval made before (e.g. by the scene
         step's full model for its decision model); default: :meth:`retrieve` with ``top_k``.
-        ``rerank_rule`` (one of :data:`RERANK_RULES`; None: retrieval's order): the top
+        ``rerank_rule`` (one of :data:`RERANK_RULES`; None or ``sim``: retrieval's order): the top
         ``rerank_n`` views by retrieval (clamped to the candidates) are each transferred, ordered
         by the rule (:func:`rerank_score` of their own evidence) and the first ``top_k`` fused.
 
@@ -818,12 +820,12 @@ class Memory:
 def scene_transfer(
     memory: Memory,
     parts: Sequence[str],
-    top_k: int = 3,
-    fusion: str = "weighted",
+    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
+    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
     vote_k: int = 5,
     decision: Memory | None = None,
-    rerank_rule: str | None = None,
-    rerank_n: int = 10,
+    rerank_rule: str | None = cast(str, MEMORY_DEFAULTS["rerank"]),
+    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
 ) -> ObjectTransfer:
     """The per-object transfer of :func:`affcorrs.skills.scenes.transfer_scene` in memory mode:
     each object retrieves its own top-K supports per part (on its own descriptor), their scores
@@ -859,7 +861,9 @@ def scene_transfer(
             dec = res
         else:
             dtgt = decision.model.prepare_target(feats, tgt.foreground_pixels(), depth=depth)
-            dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor, feats), parts, top_k, fusion, rankings=chosen)
+            dec = decision.transfer(
+                MemoryTarget(dtgt, mt.descriptor, feats), parts, top_k, fusion, rankings=chosen, rerank_rule=None
+            )
         ref = {p: memory.support(chosen[p].hits[0].entry, chosen[p].hits[0].view) for p in parts}
         votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
         return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts})

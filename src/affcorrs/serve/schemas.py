@@ -99,11 +99,18 @@ class TransferRequest(BaseModel):
         description="the parts to look for" + _AUTO_HELP + "; default every part of the library's positive entries",
     )
     top_k: Optional[TopK] = Field(
-        None, description="how many supports to fuse per part" + _AUTO_HELP + "; default 3, clamped to the candidates"
+        None,
+        description="how many supports to fuse per part" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['top_k']}, "
+        "clamped to the candidates",
     )
-    fusion: Optional[Fusion] = Field(None, description="score-map fusion rule" + _AUTO_HELP + "; default weighted")
+    fusion: Optional[Fusion] = Field(
+        None, description="score-map fusion rule" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['fusion']}"
+    )
     views: Optional[Views] = Field(
-        None, description="candidate views" + _AUTO_HELP + ": original, or both (also mirrored); default original"
+        None,
+        description="candidate views"
+        + _AUTO_HELP
+        + f": original, or both (also mirrored); default {MEMORY_DEFAULTS['views']}",
     )
     rerank: Optional[Rerank] = Field(
         None,
@@ -125,7 +132,9 @@ class RetrieveRequest(BaseModel):
     parts: Optional[list[str]] = Field(
         None, max_length=MAX_PARTS, description="the parts; default every part of the library's positive entries"
     )
-    top_k: Optional[TopK] = Field(None, description="how many supports per part; default 3, clamped to the candidates")
+    top_k: Optional[TopK] = Field(
+        None, description=f"how many supports per part; default {MEMORY_DEFAULTS['top_k']}, clamped to the candidates"
+    )
     views: Optional[Views] = Field(None, description="candidate views: original, or both (also mirrored)")
 
 
