@@ -616,37 +616,61 @@ _MEMORY_RULES = (
 )
 
 
+#: the composite runs in memory mode, and what each one's memory settings were
+_MEMORY_COMPOSITE_RUNS = (
+    ("skills_composites_memory_rerank_vgg16_hed", "the defaults (qt re-ranking of the top 10, top 2 fused)"),
+    ("skills_composites_memory_vgg16_hed", "the first defaults (retrieval's order, top 3 fused)"),
+)
+
+
+def _memory_settings(m: dict) -> str:
+    views = m["views"] if isinstance(m["views"], str) else ", ".join(m["views"])
+    rr = m.get("rerank") or "sim"
+    order = "retrieval's order" if rr == "sim" else f"`{rr}` re-ranking of the top {m.get('rerank_n')}"
+    return f"{order}, top-{m['top_k']} `{m['fusion']}` fusion, views {views}, vote of {m['vote_k']} neighbours"
+
+
 def memory_composites(results: Path) -> str:
     """``bench/skills_composites.py --memory``: scenes fully right per object rule, each object's
-    supports retrieved from a memory of the other classes."""
-    name = "skills_composites_memory_vgg16_hed"
-    r = _load(f"{name}.json")
-    su = r["summary"]
+    supports retrieved from a memory of the other classes; one block per run (memory settings)."""
     f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
-    lines = [
-        "| object rule | grasp: scenes fully right | contain: scenes fully right | all | true accepted | distractors rejected |",
-        "| --- | --- | --- | --- | --- | --- |",
-    ]
-    for mode, label in _MEMORY_RULES:
-        if mode not in su:
+    lines = []
+    found = 0
+    for name, what in _MEMORY_COMPOSITE_RUNS:
+        try:
+            r = _load(f"{name}.json")
+        except MissingResult:
             continue
-        c = su[mode]
+        found += 1
+        su = r["summary"]
+        lines += [
+            f"**{what}**:",
+            "",
+            "| object rule | grasp: scenes fully right | contain: scenes fully right | all | true accepted | distractors rejected |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]  # fmt: skip
+        for mode, label in _MEMORY_RULES:
+            if mode not in su:
+                continue
+            c = su[mode]
+            lines.append(
+                f"| {label} | {f(c['grasp']['scene_success'])} ({c['grasp']['composites']}) | "
+                f"{f(c['contain']['scene_success'])} ({c['contain']['composites']}) | {f(c['all']['scene_success'])} | "
+                f"{f(c['all']['true_accepted'])} | {f(c['all']['distractors_rejected'])} |"
+            )
+        ho = su.get("memory_threshold_held_out", {})
+        lines.append("")
         lines.append(
-            f"| {label} | {f(c['grasp']['scene_success'])} ({c['grasp']['composites']}) | "
-            f"{f(c['contain']['scene_success'])} ({c['contain']['composites']}) | {f(c['all']['scene_success'])} | "
-            f"{f(c['all']['true_accepted'])} | {f(c['all']['distractors_rejected'])} |"
+            "The vote's threshold chosen held out (each composite gets the threshold best on the composites sharing "
+            "none of its classes): "
+            + "; ".join(f"{rule}: {f(v['scene_success_held_out'])} of scenes fully right" for rule, v in ho.items())
+            + f". `{r['backbone']}`, memory: {_memory_settings(r['memory'])}; seed {r['seed']}; "
+            f"{r['seconds'] / 60:.0f} min of composites. File: {_provenance(name)}."
         )
-    ho = su.get("memory_threshold_held_out", {})
-    lines.append("")
-    lines.append(
-        "The vote's threshold chosen held out (each composite gets the threshold best on the composites sharing none "
-        "of its classes): "
-        + "; ".join(f"{rule}: {f(v['scene_success_held_out'])} of scenes fully right" for rule, v in ho.items())
-        + f". `{r['backbone']}`, memory top-{r['memory']['top_k']} `{r['memory']['fusion']}` fusion, vote of "
-        f"{r['memory']['vote_k']} neighbours, views {', '.join(r['memory']['views'])}; seed {r['seed']}; "
-        f"{r['seconds'] / 60:.0f} min of composites. File: {_provenance(name)}."
-    )
-    return "\n".join(lines) + "\n"
+        lines.append("")
+    if not found:
+        raise MissingResult(f"{_MEMORY_COMPOSITE_RUNS[0][0]}.json")
+    return "\n".join(lines).rstrip() + "\n"
 
 
 _SIM_MEMORY_FILES = (

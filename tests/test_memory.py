@@ -15,6 +15,7 @@ from affcorrs.cli.main import main
 from affcorrs.errors import InputError, LibraryError
 from affcorrs.library import Library
 from affcorrs.memory import (
+    MEMORY_DEFAULTS,
     RERANK_RULES,
     Memory,
     cycle_consistency,
@@ -162,7 +163,7 @@ def test_rerank_orders_the_retrieved_views_by_their_evidence_and_sim_changes_not
     target, _ = make_scene(6, seed=1)
     mem = Memory(lib, model, views=("original", "mirror"))
     mt = mem.prepare_target(target)
-    plain = mem.transfer(mt, ["grasp"], top_k=1)
+    plain = mem.transfer(mt, ["grasp"], top_k=1, rerank_rule=None)
     same = mem.transfer(mt, ["grasp"], top_k=1, rerank_rule="sim")
     np.testing.assert_array_equal(plain.scores["grasp"], same.scores["grasp"])
     for rule in ("qt", "tr", "shape", "cycle", "cycle+shape"):
@@ -263,8 +264,14 @@ def test_cli_auto_writes_the_fused_result_with_its_supports(lib, tiny_vit_file, 
     )  # fmt: skip
     assert code == 0, text
     info = json.loads((out / "result.json").read_text())
-    hits = info["memory"]["parts"]["grasp"]["hits"]
-    assert len(hits) == 2 and hits[0]["score"] >= hits[1]["score"]
+    used = info["memory"]["parts"]["grasp"]
+    hits = used["hits"]
+    # the defaults: the 10 best-retrieved views (here all 6) re-ranked by qt, the first two fused
+    assert info["memory"]["rerank"] == {"rule": MEMORY_DEFAULTS["rerank"], "n": MEMORY_DEFAULTS["rerank_n"]}
+    cands = used["rerank"]["candidates"]
+    assert len(cands) == 6 and [c["sim"] for c in cands] == sorted((c["sim"] for c in cands), reverse=True)
+    best = sorted(cands, key=lambda c: -c["qt"])[:2]
+    assert [(h["support"], h["view"]) for h in hits] == [(c["support"], c["view"]) for c in best]
     assert set(info["present"]) == {"grasp"} and isinstance(info["present"]["grasp"], bool)
     assert info["presence"]["grasp"]["mask_pixels"] == int(np.count_nonzero(np.array(Image.open(out / "grasp.png"))))
     assert (out / "overlay.png").is_file() and not (out / "body.png").exists()

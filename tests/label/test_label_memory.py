@@ -21,6 +21,7 @@ from affcorrs.label import read_labels
 from affcorrs.label.core import MemorySettings, WorkerSetupError, WorkerSpec
 from affcorrs.label.run import label_corpus
 from affcorrs.label.table import LabelSettingsError, library_state, run_key
+from affcorrs.memory import MEMORY_DEFAULTS
 from helpers.library import add_mug, dump_json
 
 PARTS = ["body", "grasp"]
@@ -40,7 +41,7 @@ def two_mugs(corpus: SimpleNamespace) -> SimpleNamespace:
 def test_auto_rows_record_presence_and_the_supports_fused(two_mugs: SimpleNamespace, tmp_path: Path) -> None:
     c = two_mugs
     out = tmp_path / "out"
-    s = _auto(c, out, top_k=2)
+    s = _auto(c, out, top_k=2, fusion="weighted", views="original", rerank="sim")  # retrieval's order
     assert (s.n_images, s.n_labelled) == (5, 5)
     rows = s.table.to_pylist()
     assert len(rows) == 5 * 2 and {r["support"] for r in rows} == {"auto"}
@@ -60,6 +61,7 @@ def test_auto_rows_record_presence_and_the_supports_fused(two_mugs: SimpleNamesp
     assert table.equals(s.table)
     mem = prov["key"]["memory"]
     assert (mem["top_k"], mem["fusion"], mem["views"]) == (2, "weighted", ["original"])
+    assert "rerank" not in mem  # retrieval's order: the run key of a run made before re-ranking existed
     assert mem["library"] == library_state(c.lib.entries()) and sorted(mem["library"]) == ["mug", "mug2"]
     assert prov["supports"]["auto"]["parts"] == PARTS and prov["run"]["memory"]["top_k"] == 2
 
@@ -201,9 +203,12 @@ def test_cli_auto_end_to_end(two_mugs: SimpleNamespace, tmp_path: Path, capsys) 
     argv = [*_cli(two_mugs, tmp_path), "--support", "auto", "--part", "grasp", "--top-k", "2", "--views", "both"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert "labelled 5 image(s) (0 done before) of 5 against auto (parts grasp, top-2 weighted)" in text
+    fusion = MEMORY_DEFAULTS["fusion"]
+    assert f"labelled 5 image(s) (0 done before) of 5 against auto (parts grasp, top-2 {fusion})" in text
     table, prov = read_labels(tmp_path / "o")
     assert table.num_rows == 5 and prov["key"]["memory"]["views"] == ["original", "mirror"]
+    # the default re-ranking is part of the run key (a run with another rule is another run)
+    assert prov["key"]["memory"]["rerank"] == {"rule": MEMORY_DEFAULTS["rerank"], "n": MEMORY_DEFAULTS["rerank_n"]}
     used = json.loads(next(r["supports"] for r in table.to_pylist() if r["error"] is None))
     assert len(used) == 2 and {u["view"] for u in used} <= {"original", "mirror"}
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affcorrs.memory import FUSION_RULES, MEMORY_DEFAULTS, VIEW_SETS
+from affcorrs.memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
 from helpers.library import add_mug
 from helpers.scenes import make_scene
 from helpers.server import b64png, running, unpng
@@ -35,15 +35,17 @@ def test_schema_enums_are_the_memory_s():
     from affcorrs.serve.schemas import TransferRequest
 
     props = TransferRequest.model_json_schema()["properties"]
-    enums = {k: next(a["enum"] for a in props[k]["anyOf"] if "enum" in a) for k in ("fusion", "views")}
-    assert enums == {"fusion": list(FUSION_RULES), "views": list(VIEW_SETS)}
+    enums = {k: next(a["enum"] for a in props[k]["anyOf"] if "enum" in a) for k in ("fusion", "views", "rerank")}
+    assert enums == {"fusion": list(FUSION_RULES), "views": list(VIEW_SETS), "rerank": list(RERANK_RULES)}
 
 
 def test_auto_transfer_returns_masks_presence_and_supports(client, service, target_b64):
     _, lib = service
     add_mug(lib, "mug_b")
     _plate(lib)
-    r = client.post("/v1/transfer", json={"support": "auto", "target": target_b64, "scores": True})
+    # retrieval's order (the defaults re-rank: test_auto_rerank_reports_the_supports_it_chose)
+    plain = {"top_k": 3, "fusion": "weighted", "views": "original", "rerank": "sim"}
+    r = client.post("/v1/transfer", json={"support": "auto", "target": target_b64, "scores": True, **plain})
     assert r.status_code == 200, r.text
     d = r.json()
     assert d["support"] == "auto" and set(d["parts"]) == {"grasp", "body"}  # every positive part
@@ -58,7 +60,10 @@ def test_auto_transfer_returns_masks_presence_and_supports(client, service, targ
         assert [h["score"] for h in hits] == sorted((h["score"] for h in hits), reverse=True)
     # top_k 3 but two candidates: clamped, with a warning
     assert any("top_k 3 is more than the 2" in w for w in d["warnings"])
+    assert d["provenance"]["memory"]["top_k"] == 3 and d["provenance"]["memory"]["rerank"] == {"rule": "sim", "n": 10}
+    d = client.post("/v1/transfer", json={"support": "auto", "target": target_b64}).json()
     assert d["provenance"]["memory"]["top_k"] == MEMORY_DEFAULTS["top_k"]
+    assert d["provenance"]["memory"]["rerank"] == {"rule": MEMORY_DEFAULTS["rerank"], "n": MEMORY_DEFAULTS["rerank_n"]}
     assert d["parts"]["grasp"]["skill"] == "grasp"  # bound by the best support
     assert unpng(d["overlay_png"]).shape == (96, 128, 3)
     # one part, top-1, both views
@@ -126,7 +131,7 @@ def test_a_part_not_found_says_so_in_the_overlay_legend(client, target_b64, monk
 def test_the_memory_is_cached_per_library_state(client, service, target_b64):
     app, lib = service
     st = app.state.affcorrs
-    body = {"support": "auto", "target": target_b64, "parts": ["grasp"]}
+    body = {"support": "auto", "target": target_b64, "parts": ["grasp"], "views": "original"}
     assert client.post("/v1/transfer", json=body).status_code == 200
     (mem,) = st.memories.values()
     assert client.post("/v1/transfer", json=body).status_code == 200

@@ -155,10 +155,12 @@ def test_memory_flags_and_the_table_row(tmp_path):
     a = ap.parse_args(
         ["sim", "run", "--skill", "grasp", "--setting", "single", "--method", "affcorrs-memory"] + ["--out", "x"]
     )
-    assert (a.top_k, a.fusion, a.views, a.vote_k, a.memory_per_kind, a.memory_dir) == (
-        3,
-        "weighted",
-        "original",
+    assert (a.top_k, a.fusion, a.views, a.rerank, a.rerank_n, a.vote_k, a.memory_per_kind, a.memory_dir) == (
+        MEMORY_DEFAULTS["top_k"],
+        MEMORY_DEFAULTS["fusion"],
+        MEMORY_DEFAULTS["views"],
+        MEMORY_DEFAULTS["rerank"],
+        MEMORY_DEFAULTS["rerank_n"],
         5,
         2,
         None,
@@ -190,9 +192,9 @@ def test_memory_flags_and_the_table_row(tmp_path):
     ctx = _context(a, None)
     try:
         assert ctx.memory_options == {
-            "top_k": 3,
-            "fusion": "weighted",
-            "views": "original",
+            "top_k": MEMORY_DEFAULTS["top_k"],
+            "fusion": MEMORY_DEFAULTS["fusion"],
+            "views": MEMORY_DEFAULTS["views"],
             "rerank": MEMORY_DEFAULTS["rerank"],
             "rerank_n": MEMORY_DEFAULTS["rerank_n"],
             "vote_k": 5,
