@@ -261,13 +261,22 @@ def fusion_bench(
             return model.transfer(support, t_img, parts=[part], depth=dep)
 
         def fused(k):
-            def run():
+            def run():  # retrieval's order, the first defaults' fusion
                 mt = mem.prepare_target(t_img, depth=dep)
-                return mem.transfer(mt, [part], top_k=k)
+                return mem.transfer(mt, [part], top_k=k, fusion="weighted", rerank_rule=None)
 
             return run
 
-        variants = {"single_transfer": plain, "memory_top3": fused(3), "memory_top1": fused(1)}
+        def default():  # MEMORY_DEFAULTS: the top views re-ranked, the first ones fused
+            mt = mem.prepare_target(t_img, depth=dep)
+            return mem.transfer(mt, [part])
+
+        variants = {
+            "single_transfer": plain,
+            "memory_top3": fused(3),
+            "memory_top1": fused(1),
+            "memory_default": default,
+        }
         # warm-up: prepares the Memory's supports (LRU) and the backbone
         t_first = {}
         for name, fn in variants.items():

@@ -583,23 +583,32 @@ def memory_speed(results: Path) -> str:
             f"| {int(m):,} | {r['matrix_mb']:.0f} | {ms(r['retrieve'])} | {ms(r['rank'])} | "
             f"{ms(fa) if fa else '-'} | {ms(r1['retrieve']) if r1 else '-'} / {ms(r2['retrieve']) if r2 else '-'} |"
         )
-    f = one["fusion"]
     lines.append("")
     lines.append("| per target (UMD_i, warm memory) | median | against one transfer |")
     lines.append("| --- | --- | --- |")
-    for key, label in (("single_transfer", "one transfer (target prepared each time)"), ("memory_top3", "memory, top-3 fused"),
-                       ("memory_top1", "memory, top-1")):  # fmt: skip
-        if key in f:
-            lines.append(
-                f"| {label} | {f[key]['median_s']:.2f} s | {f[key]['median_s'] / f['single_transfer']['median_s']:.2f}x |"
-            )
+    rows = (("single_transfer", "one transfer (target prepared each time)"), ("memory_top3", "memory, top-3 fused"),
+            ("memory_top1", "memory, top-1"), ("memory_default", "memory, the defaults (qt re-ranking, top 2 fused)"))  # fmt: skip
+    runs = [("memory_bench_blas1", one)]
+    try:
+        runs.append(("memory_bench_default", _load("memory_bench_default.json")))
+    except MissingResult:
+        pass
+    for run_name, run in runs:
+        fr = run["fusion"]
+        for key, label in rows:
+            if key in fr:
+                lines.append(
+                    f"| {label}; views {fr['views']}, {len(fr['library'])} entries (`{run_name}`) | "
+                    f"{fr[key]['median_s']:.2f} s | {fr[key]['median_s'] / fr['single_transfer']['median_s']:.2f}x |"
+                )
     lines.append("")
     lines.append(
         f"Descriptors of {one['retrieval']['dim']} dimensions (`{one['backbone']}`, weights {_weights(one)}); "
         f"synthetic unit rows for retrieval, {one['retrieval']['queries']} queries, k = {one['retrieval']['k']}. "
         f"The earlier code gathered the candidates' rows before the product (retrieval now takes one product "
         f"over the whole matrix). Files: {_provenance('memory_bench_retrieval_blas1')}; "
-        f"{_provenance('memory_bench_blas1')} (also the fusion rows); {_provenance('memory_bench')}."
+        f"{_provenance('memory_bench_blas1')} (also the fusion rows); {_provenance('memory_bench')}"
+        + (f"; {_provenance('memory_bench_default')}." if len(runs) > 1 else ".")
     )
     return "\n".join(lines) + "\n"
 

@@ -4,6 +4,7 @@ support thumbnails, presence in every transfer response, and their errors (never
 from __future__ import annotations
 
 import base64
+import re
 from pathlib import Path
 
 import numpy as np
@@ -370,7 +371,29 @@ def test_ui_best_supports_auto_shows_thumbnails_and_not_found(service, tmp_path)
         assert len(ui["captions"]) == len(ui["thumbs"]) == 4  # 2 parts x top-2
         for hits in d["supports"].values():
             for h in hits:
-                cap = (h["support"], h["view"], f"{h['support']}\nscore {h['score']:.3f}\nweight {h['weight']:.2f}")
+                shown_as = h["support"] + (" (mirrored)" if h["view"] == "mirror" else "")
+                cap = (h["support"], h["view"], f"{shown_as}\nscore {h['score']:.3f}\nweight {h['weight']:.2f}")
                 assert cap in ui["captions"], (cap, ui["captions"])
-        assert all("/thumbnail?size=96&view=original" in t for t in ui["thumbs"])
+        # each thumbnail is its support's view (the defaults match mirrored supports too)
+        views = [v for _, v, _ in ui["captions"]]
+        assert [t.rsplit("view=", 1)[1] for t in ui["thumbs"]] == views and set(views) <= {"original", "mirror"}
     assert any(not p["present"] for p in api["blank.png"]["parts"].values())  # the blank target shows 'not found'
+
+
+def test_the_ui_defaults_are_the_memory_defaults():
+    # the UI's "best supports (auto)" options start at MEMORY_DEFAULTS (what an API call without them gets)
+    from affcorrs.serve import app as app_module
+
+    html = (Path(app_module.__file__).parent / "static" / "index.html").read_text(encoding="utf-8")
+    assert re.search(r'id="auto-top-k"[^>]*value="(\d+)"', html).group(1) == str(MEMORY_DEFAULTS["top_k"])
+    for sel, key in (("auto-fusion", "fusion"), ("auto-rerank", "rerank")):
+        block = re.search(rf'<select id="{sel}">(.*?)</select>', html, re.S).group(1)
+        assert re.findall(r"<option>([^<]+)</option>|<option selected>([^<]+)</option>", block)
+        assert re.search(r"<option selected>([^<]+)</option>", block).group(1) == MEMORY_DEFAULTS[key]
+    rules = re.findall(
+        r"<option(?: selected)?>([^<]+)</option>",
+        re.search(r'<select id="auto-rerank">(.*?)</select>', html, re.S).group(1),
+    )
+    assert rules == list(RERANK_RULES)
+    checked = re.search(r'<input id="auto-mirror"[^>]*>', html).group(0)
+    assert ("checked" in checked) == (MEMORY_DEFAULTS["views"] == "both")

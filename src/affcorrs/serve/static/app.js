@@ -376,7 +376,7 @@ function transferBody(support, target) {
   const k = Number($("auto-top-k").value);
   if (!Number.isInteger(k) || k < 1 || k > 1000) throw new Error("top-k must be a whole number from 1 to 1000");
   return { ...body, support: "auto", top_k: k, fusion: $("auto-fusion").value,
-           views: $("auto-mirror").checked ? "both" : "original" };
+           views: $("auto-mirror").checked ? "both" : "original", rerank: $("auto-rerank").value };
 }
 
 async function runTransfer() {
