@@ -699,7 +699,17 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_seed13_contain_single_50_trials", "shape, contain=shape+concave"),
     ("sim_oracle_seed0_50_trials", None),
     ("sim_oracle_seed13_50_trials", None),
+    ("sim_memory_rerank_seed0_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_rerank_seed13_50_trials", "shape, contain=shape+concave"),
 )
+
+
+def _sim_memory_settings(x: dict) -> str:
+    """A memory run's settings, as its row names them (runs before re-ranking: retrieval's order)."""
+    m = (x.get("provenance") or {}).get("memory") or {}
+    rr = m.get("rerank") or "sim"
+    order = "retrieval's order" if rr == "sim" else f"{rr} re-ranking of {m.get('rerank_n')}"
+    return f"{order}, top-{m.get('top_k')} {m.get('fusion')}, views {m.get('views')}"
 
 
 def sim_memory(results: Path) -> str:
@@ -717,7 +727,9 @@ def sim_memory(results: Path) -> str:
         for x in t["summaries"] if "summaries" in t else [t]:
             sc = (x.get("provenance") or {}).get("scene_config") or {}
             shown = rule or sc.get("object_rule")
-            label = _METHOD.get(x["method"], x["method"]) + (f" ({shown})" if shown and x["method"] != "oracle" else "")
+            label = _METHOD.get(x["method"], x["method"]) + (
+                f" ({shown}; {_sim_memory_settings(x)})" if shown and x["method"] != "oracle" else ""
+            )
             rows.setdefault((int(x["seed"]), label, int(x["trials"])), {})[(x["skill"], x["setting"])] = x
     if not names:
         raise MissingResult("sim_memory_seed0_10_trials.json")
