@@ -29,6 +29,7 @@ from affcorrs.memory import (
     retrieve,
     scene_transfer,
     transfer_evidence,
+    vote_masks,
 )
 from affcorrs.scoring import match_target, part_presence, score_part
 from affcorrs.skills.camera import Camera
@@ -194,6 +195,20 @@ def test_a_transfer_records_presence_per_part(model):
     for p, ev in res.presence.items():
         assert ev["present"] == (ev["best_score"] > ev["background_energy"] and ev["mask_pixels"] > 0)
         assert ev["mask_pixels"] == int(res.masks[p].sum())
+
+
+def test_vote_of_masks_on_hand_built_masks():
+    a = np.array([[1, 1, 0, 0]], bool)
+    b = np.array([[1, 0, 1, 0]], bool)
+    c = np.array([[0, 0, 1, 1]], bool)
+    half = fusion_weights([0.9, 0.1], "vote")  # equal weights, whatever the scores
+    assert np.allclose(half, [0.5, 0.5])
+    assert vote_masks([a, b], half).tolist() == [[True, True, True, False]]  # K = 2: either view
+    third = fusion_weights([1.0, 1.0, 1.0], "vote")
+    assert vote_masks([a, b, c], third).tolist() == [[True, False, True, False]]  # two of three
+    assert np.array_equal(vote_masks([a, a, a], third), a)
+    with pytest.raises(ValueError, match="masks but"):
+        vote_masks([a, b], third)
 
 
 def test_rerank_scores_on_hand_built_views():

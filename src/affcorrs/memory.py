@@ -82,6 +82,7 @@ __all__ = [
     "support_share",
     "target_descriptor",
     "transfer_evidence",
+    "vote_masks",
 ]
 
 #: Bumped when the global descriptor changes (old cache files are then recomputed).
@@ -89,7 +90,7 @@ MEMORY_VERSION = 1
 #: The views of an entry: as annotated, and mirrored left-right.
 VIEWS: tuple[str, ...] = ("original", "mirror")
 #: Score-map fusion rules of :func:`fuse_scores`.
-FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max")
+FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max", "vote")
 #: The support name that asks for the memory (``--support auto``, ``"support": "auto"``; no
 #: library entry may have it).
 AUTO = RESERVED_SUPPORT
@@ -170,7 +171,7 @@ def rank_scores(scores: np.ndarray, rows: np.ndarray, k: int) -> tuple[np.ndarra
 
 def fusion_weights(scores: Sequence[float], rule: str) -> np.ndarray:
     """Weights of the fused views: ``weighted`` = their retrieval scores (cosine, floored at 0;
-    equal when all are 0), ``mean`` and ``max`` = equal.  Sums to 1."""
+    equal when all are 0), ``mean``, ``max`` and ``vote`` = equal.  Sums to 1."""
     if rule not in FUSION_RULES:
         raise InputError(f"unknown fusion rule {rule!r}", f"choose one of {list(FUSION_RULES)}")
     s = np.asarray(scores, np.float64)
@@ -183,8 +184,9 @@ def fusion_weights(scores: Sequence[float], rule: str) -> np.ndarray:
 
 
 def fuse_scores(maps: Sequence[np.ndarray], weights: Sequence[float], rule: str) -> np.ndarray:
-    """One score map from K: the weighted mean (``weighted``, ``mean``) or the pixel-wise
-    maximum (``max``) of the supports' maps S.  K identical maps fuse to that map.
+    """One score map from K: the weighted mean (``weighted``, ``mean``; ``vote`` too, whose mask
+    is :func:`vote_masks` of the views' own masks) or the pixel-wise maximum (``max``) of the
+    supports' maps S.  K identical maps fuse to that map.
 
     Args:
         maps: K ``(H, W)`` float32 score maps of one part on one target.
@@ -210,6 +212,29 @@ def fuse_scores(maps: Sequence[np.ndarray], weights: Sequence[float], rule: str)
     for m, w in zip(maps, weights):
         out += float(w) * m
     return out.astype(np.float32)
+
+
+def vote_masks(masks: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray:
+    """The ``vote`` fusion's mask: a pixel is the part where the views whose own masks have it
+    hold at least half the weight (K = 2: either view; K = 3: two of three).  K identical
+    masks vote that mask.
+
+    Args:
+        masks: K ``(H, W)`` bool masks (each view's own CRF mask).
+        weights: K weights summing to 1 (:func:`fusion_weights`).
+
+    Returns:
+        ``(H, W)`` bool.
+    """
+    if not masks or len(masks) != len(weights):
+        raise ValueError(f"{len(masks)} masks but {len(weights)} weights")
+    shape = masks[0].shape
+    if any(m.shape != shape for m in masks):
+        raise ValueError(f"masks of different shapes: {[m.shape for m in masks]}")
+    share = np.zeros(shape, np.float64)
+    for m, w in zip(masks, weights):
+        share += float(w) * np.asarray(m, bool)
+    return share >= 0.5 - 1e-9
 
 
 def support_descriptor(
@@ -788,7 +813,10 @@ class Memory:
             w = fusion_weights([h.score for h in hits], fusion)
             fused = fuse_scores(maps, w, fusion)
             t1 = time.perf_counter()
-            masks[part] = mask_from_scores(fused, bg, crf, tgt.image)
+            if fusion == "vote" and len(maps) > 1:  # each view's own CRF mask, then their vote
+                masks[part] = vote_masks([mask_from_scores(m, bg, crf, tgt.image) for m in maps], w)
+            else:
+                masks[part] = mask_from_scores(fused, bg, crf, tgt.image)
             secs["matching"] += t1 - t0
             secs["crf"] += time.perf_counter() - t1
             scores[part] = fused

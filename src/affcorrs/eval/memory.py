@@ -52,6 +52,7 @@ from ..memory import (
     support_share,
     target_descriptor,
     transfer_evidence,
+    vote_masks,
 )
 from ..outputs import save_json
 from ..pipeline import AffCorrs
@@ -65,6 +66,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_KS",
     "DETAIL_N",
+    "RERANK_FUSIONS",
     "RERANK_KS",
     "RERANK_NS",
     "held_out_choice",
@@ -79,8 +81,10 @@ DEFAULT_KS: tuple[int, ...] = (1, 2, 3, 5)
 DETAIL_N = 10
 #: Re-ranking depths of the grid: the top N retrieved views are re-ranked ("all": every candidate).
 RERANK_NS: tuple[int | str, ...] = (3, 5, 10, "all")
-#: How many of the re-ranked views are fused (their score maps' mean; K = 1: the first alone).
+#: How many of the re-ranked views are fused (K = 1: the first alone).
 RERANK_KS: tuple[int, ...] = (1, 2, 3)
+#: How the first K re-ranked views are fused: their score maps' mean, or a vote of their masks.
+RERANK_FUSIONS: tuple[str, ...] = ("mean", "vote")
 
 
 def _setting(k: int, rule: str, views: str) -> str:
@@ -210,6 +214,7 @@ def run_memory(
                         smaps[key], clus[key] = ps.scores, ps.clusters.numpy()
                 masks_cache: dict[tuple[str, str], np.ndarray] = {}
                 mask_of = _MaskMemo(smaps, masks_cache, bg, crf, tgt.image)
+                fused_of = _FusedMemo(mask_of, smaps, clus)
                 pair_iou = {c: metrics.iou(mask_of((c, "original")), gt) for c in cs}
                 best = max(cs, key=lambda c: (pair_iou[c], c))
                 row: dict[str, Any] = {
@@ -260,19 +265,15 @@ def run_memory(
                                 continue
                             order = rerank([evid[t] for t in top], rule)
                             for k in rerank_ks:
-                                chosen = [top[j] for j in order[: min(k, nn)]]
-                                if len(chosen) == 1:
-                                    mask, cl = mask_of(chosen[0]), clus[chosen[0]]
-                                else:
-                                    w = fusion_weights([1.0] * len(chosen), "mean")
-                                    fused = fuse_scores([smaps[t] for t in chosen], w, "mean")
-                                    mask = mask_from_scores(fused, bg, crf, tgt.image)
-                                    cl = fuse_scores([clus[t].reshape(1, -1) for t in chosen], w, "mean").reshape(-1)
-                                name = _rerank_setting(rule, n, k, vs)
-                                row["fused"][name] = metrics.iou(mask, gt)
-                                row["present"][name] = part_presence(cl, bg, mask)["present"]
+                                chosen = tuple(top[j] for j in order[: min(k, nn)])
+                                for fuse in RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1]:
+                                    w = fusion_weights([1.0] * len(chosen), fuse)
+                                    mask, cl = fused_of(chosen, w, fuse)
+                                    name = _rerank_setting(rule, n, k, vs, fuse)
+                                    row["fused"][name] = metrics.iou(mask, gt)
+                                    row["present"][name] = part_presence(cl, bg, mask)["present"]
                                 if k == 1:
-                                    evid[chosen[0]].setdefault("iou", row["fused"][name])
+                                    evid[chosen[0]].setdefault("iou", row["fused"][_rerank_setting(rule, n, k, vs)])
                 row["detail"] = [
                     {"support": key[0], "view": key[1], **{k: round(v, 6) for k, v in ev.items()}}
                     for key, ev in evid.items()
@@ -287,15 +288,7 @@ def run_memory(
                         if v != vs:
                             continue
                         kk = min(k, len(keys))
-                        top = [keys[i] for i in idx[:kk]]
-                        w = fusion_weights(sims[:kk], rule)
-                        if kk == 1:
-                            mask = mask_of(top[0])
-                            cl = clus[top[0]]
-                        else:
-                            fused = fuse_scores([smaps[t] for t in top], w, rule)
-                            mask = mask_from_scores(fused, bg, crf, tgt.image)
-                            cl = fuse_scores([clus[t].reshape(1, -1) for t in top], w, rule).reshape(-1)
+                        mask, cl = fused_of(tuple(keys[i] for i in idx[:kk]), fusion_weights(sims[:kk], rule), rule)
                         name = _setting(k, rule, vs)
                         row["fused"][name] = metrics.iou(mask, gt)
                         pr = part_presence(cl, bg, mask)
@@ -354,6 +347,29 @@ class _MaskMemo:
         return self.memo[key]
 
 
+class _FusedMemo:
+    """The mask and cluster scores of some views fused by a rule (one view: its own), computed
+    once per (views, weights, rule): many settings choose the same views."""
+
+    def __init__(self, mask_of: _MaskMemo, smaps: Mapping[Any, np.ndarray], clus: Mapping[Any, np.ndarray]) -> None:
+        self.mask_of, self.smaps, self.clus = mask_of, smaps, clus
+        self.memo: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, chosen: tuple, w: np.ndarray, rule: str) -> tuple[np.ndarray, np.ndarray]:
+        if len(chosen) == 1:
+            return self.mask_of(chosen[0]), self.clus[chosen[0]]
+        key = (chosen, tuple(np.round(np.asarray(w, np.float64), 9)), rule)
+        if key not in self.memo:
+            cl = fuse_scores([self.clus[t].reshape(1, -1) for t in chosen], w, rule).reshape(-1)
+            if rule == "vote":  # each view's own CRF mask, then their vote
+                mask = vote_masks([self.mask_of(t) for t in chosen], w)
+            else:
+                m = self.mask_of
+                mask = mask_from_scores(fuse_scores([self.smaps[t] for t in chosen], w, rule), m.bg, m.crf, m.image)
+            self.memo[key] = (mask, cl)
+        return self.memo[key]
+
+
 def _per_affordance(rows: Iterable[Mapping[str, Any]], value: Callable[[Mapping[str, Any]], float]) -> dict[str, float]:
     acc: dict[str, list[float]] = defaultdict(list)
     for r in rows:
@@ -365,8 +381,8 @@ def _mean(per: Mapping[str, float]) -> float:
     return float(np.mean(list(per.values()))) if per else float("nan")
 
 
-def _rerank_setting(rule: str, n: int | str, k: int, views: str) -> str:
-    return f"rerank={rule},n={n},k={k},views={views}"
+def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "mean") -> str:
+    return f"rerank={rule},n={n},k={k},views={views}" + ("" if fuse == "mean" else f",fuse={fuse}")
 
 
 def rerank_settings(
@@ -376,14 +392,16 @@ def rerank_settings(
     detail_n: int = DETAIL_N,
 ) -> list[str]:
     """Names of the re-ranking settings :func:`run_memory` scores: every rule but ``sim`` (which is
-    retrieval's own order), depth N and fused K; the cycle rules only where N <= ``detail_n``."""
+    retrieval's own order), depth N, fused K and (K > 1) fusion :data:`RERANK_FUSIONS`; the cycle
+    rules only where N <= ``detail_n``."""
     return [
-        _rerank_setting(r, n, k, v)
+        _rerank_setting(r, n, k, v, f)
         for v in view_sets
         for n in ns
         for r in RERANK_RULES
         if r != "sim" and not (r in CYCLE_RULES and (n == "all" or int(n) > detail_n))
         for k in ks
+        for f in (RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1])
     ]
 
 
