@@ -627,8 +627,14 @@ _MEMORY_RULES = (
 
 #: the composite runs in memory mode, and what each one's memory settings were
 _MEMORY_COMPOSITE_RUNS = (
-    ("skills_composites_memory_rerank_vgg16_hed", "the defaults (qt re-ranking of the top 10, top 2 fused)"),
-    ("skills_composites_memory_vgg16_hed", "the first defaults (retrieval's order, top 3 fused)"),
+    (
+        "skills_composites_memory_vgg16_hed",
+        "the scene step's defaults (SCENE_MEMORY_DEFAULTS: retrieval's order, top 3 fused)",
+    ),
+    (
+        "skills_composites_memory_rerank_vgg16_hed",
+        "the transfer defaults in scenes (MEMORY_DEFAULTS: qt re-ranking of the top 10, top 2 fused)",
+    ),
 )
 
 

@@ -66,6 +66,7 @@ __all__ = [
     "Ranking",
     "RERANK_RULES",
     "Retrieved",
+    "SCENE_MEMORY_DEFAULTS",
     "cycle_consistency",
     "fuse_scores",
     "fusion_weights",
@@ -106,6 +107,20 @@ MEMORY_DEFAULTS: dict[str, object] = {
     "views": "both",  # each entry as annotated and mirrored (VIEW_SETS)
     "rerank": "qt",  # a rule of RERANK_RULES ("sim": retrieval's own order, no re-ranking)
     "rerank_n": 10,  # the retrieved views a re-ranking rule orders
+}
+#: Defaults of the scene step in memory mode (``affcorrs skill --support auto``, the simulator's
+#: ``affcorrs-memory``): retrieval's order, top 3 fused by their retrieval scores, as annotated
+#: (the first defaults).  Re-ranking finds each support's best match of its part in *any*
+#: object, which is what a transfer to an object known to have the part wants and what deciding
+#: whether an object has it does not: with MEMORY_DEFAULTS the UMD_i composites' distractors
+#: are rejected less often (0.75 against 0.85) and the simulator's grasp-multiple cells fall
+#: (docs/memory.md, docs/simulator.md).
+SCENE_MEMORY_DEFAULTS: dict[str, object] = {
+    **MEMORY_DEFAULTS,
+    "top_k": 3,
+    "fusion": "weighted",
+    "views": "original",
+    "rerank": "sim",
 }
 
 
@@ -848,12 +863,12 @@ class Memory:
 def scene_transfer(
     memory: Memory,
     parts: Sequence[str],
-    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
-    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
+    top_k: int = cast(int, SCENE_MEMORY_DEFAULTS["top_k"]),
+    fusion: str = cast(str, SCENE_MEMORY_DEFAULTS["fusion"]),
     vote_k: int = 5,
     decision: Memory | None = None,
-    rerank_rule: str | None = cast(str, MEMORY_DEFAULTS["rerank"]),
-    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
+    rerank_rule: str | None = cast(str, SCENE_MEMORY_DEFAULTS["rerank"]),
+    rerank_n: int = cast(int, SCENE_MEMORY_DEFAULTS["rerank_n"]),
 ) -> ObjectTransfer:
     """The per-object transfer of :func:`affcorrs.skills.scenes.transfer_scene` in memory mode:
     each object retrieves its own top-K supports per part (on its own descriptor), their scores

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from affcorrs.memory import MEMORY_DEFAULTS
+from affcorrs.memory import SCENE_MEMORY_DEFAULTS as MEMORY_DEFAULTS  # the scene step's defaults
 from affcorrs.sim.memory import (
     MEMORY_SEED,
     excluded_entries,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from .. import backbones
 from ..config import read_config_file
@@ -50,47 +50,52 @@ def part_pair(flag: str, what: str, bare: bool = False) -> Callable[[str], tuple
     return parse
 
 
-def add_memory_args(p: argparse.ArgumentParser, group: argparse._ArgumentGroup | None = None) -> None:
+def add_memory_args(
+    p: argparse.ArgumentParser,
+    group: argparse._ArgumentGroup | None = None,
+    defaults: Mapping[str, object] = MEMORY_DEFAULTS,
+) -> None:
     """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``,
-    ``--views``, ``--rerank``, ``--rerank-n``, into ``group`` (default: a new group of ``p``)."""
+    ``--views``, ``--rerank``, ``--rerank-n``, into ``group`` (default: a new group of ``p``),
+    with ``defaults`` (:data:`~affcorrs.memory.MEMORY_DEFAULTS`; the scene commands pass
+    :data:`~affcorrs.memory.SCENE_MEMORY_DEFAULTS`)."""
     g = group if group is not None else p.add_argument_group("memory (--support auto)")
     g.add_argument(
         "--top-k",
         type=int,
-        default=MEMORY_DEFAULTS["top_k"],
+        default=defaults["top_k"],
         metavar="K",
-        help=f"fuse the K best-retrieved supports of each part (default {MEMORY_DEFAULTS['top_k']}; "
+        help=f"fuse the K best-retrieved supports of each part (default {defaults['top_k']}; "
         "more than the candidates is clamped with a warning)",
     )
     g.add_argument(
         "--fusion",
         choices=FUSION_RULES,
-        default=MEMORY_DEFAULTS["fusion"],
-        help=f"how the K score maps are fused (default {MEMORY_DEFAULTS['fusion']}; docs/memory.md)",
+        default=defaults["fusion"],
+        help=f"how the K score maps are fused (default {defaults['fusion']}; docs/memory.md)",
     )
     g.add_argument(
         "--views",
         choices=tuple(VIEW_SETS),
-        default=MEMORY_DEFAULTS["views"],
+        default=defaults["views"],
         help="candidate views of each support: as annotated, or with their mirror images "
-        f"(default {MEMORY_DEFAULTS['views']})",
+        f"(default {defaults['views']})",
     )
     g.add_argument(
         "--rerank",
         choices=RERANK_RULES,
-        default=MEMORY_DEFAULTS["rerank"],
+        default=defaults["rerank"],
         metavar="RULE",
         help="order the --rerank-n best-retrieved views by their own transfer's evidence before the "
         f"first K are fused: {', '.join(RERANK_RULES)} (sim: retrieval's order; default "
-        f"{MEMORY_DEFAULTS['rerank']}; docs/memory.md)",
+        f"{defaults['rerank']}; docs/memory.md)",
     )
     g.add_argument(
         "--rerank-n",
         type=int,
-        default=MEMORY_DEFAULTS["rerank_n"],
+        default=defaults["rerank_n"],
         metavar="N",
-        help=f"how many retrieved views --rerank orders (default {MEMORY_DEFAULTS['rerank_n']}; "
-        "clamped to the candidates)",
+        help=f"how many retrieved views --rerank orders (default {defaults['rerank_n']}; clamped to the candidates)",
     )
 
 

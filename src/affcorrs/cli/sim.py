@@ -68,7 +68,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
     )
-    add_memory_args(p, g)  # --top-k, --fusion, --views, --rerank: the options of every --support auto
+    add_memory_args(p, g, MEMORY_OPTIONS)  # --top-k, --fusion, --views, --rerank: the scene step's defaults
     g.add_argument(
         "--vote-k",
         type=int,

@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import InputError
 from ..inputs import load_depth, load_image, load_mask
 from ..library import Library, support_features
-from ..memory import AUTO, VIEW_SETS, Memory, scene_transfer
+from ..memory import AUTO, SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory, scene_transfer
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
@@ -86,7 +86,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         "for the decision; see affcorrs.skills.scenes)",
     )
     add_model_args(p)
-    add_memory_args(p)
+    add_memory_args(p, defaults=SCENE_MEMORY_DEFAULTS)  # the scene step's own defaults
     p.add_argument(
         "--vote-k",
         type=int,

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..library.store import Library
-from ..memory import MEMORY_DEFAULTS, VIEW_SETS, Memory
+from ..memory import SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
 from ..skills.scenes import SceneConfig, crop_box, decision_model
 from .camera import Render, SimCamera
@@ -62,7 +62,7 @@ MEMORY_SEED = 20230901
 MEMORY_PER_KIND = 2
 #: The scene step's memory settings of ``affcorrs-memory`` (the defaults of ``--support auto``,
 #: with the k-NN vote of 5 views).
-MEMORY_OPTIONS: dict[str, Any] = {**MEMORY_DEFAULTS, "vote_k": 5}
+MEMORY_OPTIONS: dict[str, Any] = {**SCENE_MEMORY_DEFAULTS, "vote_k": 5}
 
 
 @dataclass(frozen=True)
