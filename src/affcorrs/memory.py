@@ -98,9 +98,10 @@ AUTO = RESERVED_SUPPORT
 #: The candidate view sets a user chooses among (``--views``).
 VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
 #: Defaults of ``--support auto``: the re-ranking setting with the best mean of UMD_i's two memory
-#: protocols (memory-inter 0.718, memory-intra 0.797, both in-sample: chosen on those runs;
-#: docs/memory.md reports the held-out figures beside them).  The defaults before re-ranking
-#: existed (top_k 3, weighted, original: fixed before any measurement) are a row of its table.
+#: protocols before vote fusion joined the grid (memory-inter 0.718, memory-intra 0.797, both
+#: in-sample: chosen on those runs; docs/memory.md reports the held-out figures beside them).
+#: With vote, ``k=3`` voted is 0.002 higher in-sample at three CRFs instead of one: not taken.
+#: The defaults before re-ranking existed are :data:`SCENE_MEMORY_DEFAULTS`.
 MEMORY_DEFAULTS: dict[str, object] = {
     "top_k": 2,  # the views fused per part, after re-ranking
     "fusion": "mean",  # how their score maps are fused (FUSION_RULES)
