@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from .config import DESCRIBE_KEYS
+from .crf import CRFParams
 from .descriptors import pixel_to_patch_mask
 from .errors import InputError, LibraryError
 from .features import ImageFeatures
@@ -48,7 +49,16 @@ from .library.store import RESERVED_SUPPORT, Library, SupportEntry
 from .pipeline import AffCorrs, MaskLike
 from .provenance import json_sha256
 from .records import Support, Target, TransferResult, load_tensors, save_tensors
-from .scoring import Matched, check_pair, mask_from_scores, match_target, part_presence, part_similarities, score_part
+from .scoring import (
+    Matched,
+    PartScores,
+    check_pair,
+    mask_from_scores,
+    match_target,
+    part_presence,
+    part_similarities,
+    score_part,
+)
 from .skills.scenes import ObjectTransfer, ObjectTransferred
 
 log = logging.getLogger(__name__)
@@ -69,6 +79,7 @@ __all__ = [
     "SCENE_MEMORY_DEFAULTS",
     "cycle_consistency",
     "fuse_scores",
+    "fused_mask",
     "fusion_weights",
     "is_negative",
     "mirror",
@@ -253,6 +264,33 @@ def vote_masks(masks: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndar
     return share >= 0.5 - 1e-9
 
 
+def fused_mask(
+    maps: Sequence[np.ndarray],
+    weights: Sequence[float],
+    rule: str,
+    background_energy: float,
+    crf: CRFParams | None,
+    image: np.ndarray,
+    view_mask: Callable[[int], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The part mask of K fused views, and their fused score map (:func:`fuse_scores`): one CRF
+    on the fused map, or for ``vote`` (K > 1) :func:`vote_masks` of each view's own CRF mask.
+
+    Args:
+        maps: K ``(H, W)`` score maps; weights: :func:`fusion_weights`.
+        crf, image: :func:`affcorrs.scoring.mask_from_scores`'s.
+        view_mask: ``i ->`` view i's own mask when the caller has it (default: its CRF here).
+
+    Returns:
+        ``((H, W)`` bool mask, ``(H, W)`` float32 fused scores``)``.
+    """
+    fused = fuse_scores(maps, weights, rule)
+    if rule != "vote" or len(maps) == 1:
+        return mask_from_scores(fused, background_energy, crf, image), fused
+    own = view_mask or (lambda i: mask_from_scores(maps[i], background_energy, crf, image))
+    return vote_masks([own(i) for i in range(len(maps))], weights), fused
+
+
 def support_descriptor(
     model: AffCorrs, feats: ImageFeatures, masks: Mapping[str, np.ndarray], depth: np.ndarray | None = None
 ) -> np.ndarray:
@@ -297,10 +335,8 @@ def transfer_evidence(
     cs = torch.as_tensor(np.asarray(clusters, np.float32).reshape(-1))
     if cs.shape[0] != sim_qt.shape[1]:
         raise ValueError(f"clusters must be (K_T,) = ({sim_qt.shape[1]},), got {tuple(cs.shape)}")
-    lab = target.labels
-    fg = lab >= 0
-    on = torch.zeros_like(fg)
-    on[fg] = cs[lab[fg]] > background_energy
+    fg = target.labels >= 0
+    on = _patches_above(target, cs, background_energy)
     n_fg = int(fg.sum())
     return {
         "qt": float(sim_qt.max(1).values.mean()),
@@ -308,6 +344,16 @@ def transfer_evidence(
         "best": float(cs.max()) if cs.numel() else 0.0,
         "cover": float(on.sum()) / n_fg if n_fg else 0.0,
     }
+
+
+def _patches_above(target: Target, clusters: torch.Tensor, background_energy: float) -> torch.Tensor:
+    """``(N,)`` bool: the target's foreground patches whose cluster scores above the background
+    energy (the part as the method's pixel rule paints it, on patches)."""
+    lab = target.labels
+    fg = lab >= 0
+    on = torch.zeros_like(fg)
+    on[fg] = clusters[lab[fg]] > background_energy
+    return on
 
 
 def support_share(back_target: Target, support_query: torch.Tensor) -> float:
@@ -356,15 +402,12 @@ def cycle_consistency(
         of the support image's foreground patches}``.
     """
     share = support_share(back_target, support_query)
-    fg = back_target.labels >= 0
     try:
         back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
     except InputError:  # the transferred region covers no patch: nothing comes back
         return {"cycle": 0.0, "support_cover": share}
     ps = score_part(back, part, back_target)
-    lab = back_target.labels
-    on = torch.zeros_like(fg)
-    on[fg] = ps.clusters[lab[fg]] > model.config.resolved_background_energy
+    on = _patches_above(back_target, ps.clusters, model.config.resolved_background_energy)
     union = int((on | support_query).sum())
     return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}
 
@@ -397,6 +440,11 @@ def rerank_score(view: Mapping[str, float], rule: str) -> float:
         return float(view["sim"]) + float(view["cycle"])
     shape = -abs(float(np.log((float(view["cover"]) + 0.01) / (float(view["support_cover"]) + 0.01))))
     return shape if rule == "shape" else float(view["cycle"]) + shape
+
+
+def _reranks(rule: str | None) -> bool:
+    """Whether ``rule`` reorders the retrieved views (None and ``sim`` keep retrieval's order)."""
+    return rule not in (None, "sim")
 
 
 def rerank(views: Sequence[Mapping[str, float]], rule: str) -> list[int]:
@@ -659,6 +707,18 @@ class Memory:
             self._backs.popitem(last=False)
         return back
 
+    def _scored(self, hit: Retrieved, part: str, tgt: Target) -> tuple[Support, Matched, PartScores]:
+        """One retrieved view's Support, its match of ``tgt`` and its scores of ``part``."""
+        sup = self.support(hit.entry, hit.view)
+        check_pair(sup, tgt)
+        m = match_target(sup, tgt)
+        return sup, m, score_part(sup, part, tgt, m)
+
+    def rerank_depth(self, part: str, top_k: int, rerank_n: int) -> int:
+        """How many views a re-ranking of ``part`` retrieves: ``rerank_n`` (at least ``top_k``),
+        clamped to the views having the part."""
+        return min(max(rerank_n, top_k), int(self._candidates(part).size))
+
     def _reranked(
         self, target: MemoryTarget, part: str, ranking: Ranking, rule: str, top_k: int
     ) -> tuple[list[Retrieved], list[tuple[np.ndarray, np.ndarray]], list[dict[str, Any]]]:
@@ -669,10 +729,7 @@ class Memory:
         tgt = target.target
         evs, outs = [], []
         for h in ranking.hits:
-            sup = self.support(h.entry, h.view)
-            check_pair(sup, tgt)
-            m = match_target(sup, tgt)
-            ps = score_part(sup, part, tgt, m)
+            sup, m, ps = self._scored(h, part, tgt)
             cl = ps.clusters.numpy()
             ev: dict[str, Any] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
             if rule in CYCLE_RULES or "shape" in rule:
@@ -808,31 +865,26 @@ class Memory:
         for part in parts:
             ranking = (
                 rankings[part] if rankings is not None and part in rankings else self.retrieve(target, part, top_k)
-            )
+            )  # (re-ranking retrieves deeper, below)
             maps, clusters = [], []
             t0 = time.perf_counter()
             hits = list(ranking.hits)
             reranked = None
-            if rerank_rule is None or rerank_rule == "sim":
+            if not _reranks(rerank_rule):
                 for h in hits:
-                    sup = self.support(h.entry, h.view)
-                    check_pair(sup, tgt)
-                    ps = score_part(sup, part, tgt, match_target(sup, tgt))
+                    _, _, ps = self._scored(h, part, tgt)
                     maps.append(ps.scores)
                     clusters.append(ps.clusters.numpy())
             else:
+                assert rerank_rule is not None  # _reranks
                 if rankings is None or part not in rankings:
-                    ranking = self.retrieve(target, part, min(max(rerank_n, top_k), int(self._candidates(part).size)))
+                    ranking = self.retrieve(target, part, self.rerank_depth(part, top_k, rerank_n))
                 hits, outs, reranked = self._reranked(target, part, ranking, rerank_rule, top_k)
                 maps = [o[0] for o in outs]
                 clusters = [o[1] for o in outs]
             w = fusion_weights([h.score for h in hits], fusion)
-            fused = fuse_scores(maps, w, fusion)
             t1 = time.perf_counter()
-            if fusion == "vote" and len(maps) > 1:  # each view's own CRF mask, then their vote
-                masks[part] = vote_masks([mask_from_scores(m, bg, crf, tgt.image) for m in maps], w)
-            else:
-                masks[part] = mask_from_scores(fused, bg, crf, tgt.image)
+            masks[part], fused = fused_mask(maps, w, fusion, bg, crf, tgt.image)
             secs["matching"] += t1 - t0
             secs["crf"] += time.perf_counter() - t1
             scores[part] = fused
@@ -883,12 +935,13 @@ def scene_transfer(
         rerank_rule, rerank_n: :meth:`Memory.transfer`'s re-ranking, made by the full model; the
             deciding model transfers from the views it chose.
     """
-    reranks = rerank_rule not in (None, "sim")
 
     def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
         mt = MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
-        depth_k = {p: min(max(rerank_n, top_k), int(memory._candidates(p).size)) if reranks else top_k for p in parts}
-        rankings = {p: memory.retrieve(mt, p, depth_k[p]) for p in parts}
+        deep = _reranks(rerank_rule)
+        rankings = {
+            p: memory.retrieve(mt, p, memory.rerank_depth(p, top_k, rerank_n) if deep else top_k) for p in parts
+        }
         res = memory.transfer(
             mt, parts, top_k=top_k, fusion=fusion, rankings=rankings, rerank_rule=rerank_rule, rerank_n=rerank_n
         )

@@ -44,6 +44,7 @@ from ..memory import (
     VIEWS,
     cycle_consistency,
     fuse_scores,
+    fused_mask,
     fusion_weights,
     mirror,
     rank,
@@ -52,7 +53,6 @@ from ..memory import (
     support_share,
     target_descriptor,
     transfer_evidence,
-    vote_masks,
 )
 from ..outputs import save_json
 from ..pipeline import AffCorrs
@@ -261,7 +261,7 @@ def run_memory(
                         nn = len(keys) if n == "all" else min(int(n), len(keys))
                         top = [keys[i] for i in idx[:nn]]
                         for rule in RERANK_RULES:
-                            if rule == "sim" or (rule in CYCLE_RULES and (n == "all" or int(n) > detail_n)):
+                            if not _rerank_scored(rule, n, detail_n):
                                 continue
                             order = rerank([evid[t] for t in top], rule)
                             for k in rerank_ks:
@@ -361,11 +361,10 @@ class _FusedMemo:
         key = (chosen, tuple(np.round(np.asarray(w, np.float64), 9)), rule)
         if key not in self.memo:
             cl = fuse_scores([self.clus[t].reshape(1, -1) for t in chosen], w, rule).reshape(-1)
-            if rule == "vote":  # each view's own CRF mask, then their vote
-                mask = vote_masks([self.mask_of(t) for t in chosen], w)
-            else:
-                m = self.mask_of
-                mask = mask_from_scores(fuse_scores([self.smaps[t] for t in chosen], w, rule), m.bg, m.crf, m.image)
+            m = self.mask_of
+            mask, _ = fused_mask(
+                [self.smaps[t] for t in chosen], w, rule, m.bg, m.crf, m.image, view_mask=lambda i: m(chosen[i])
+            )
             self.memo[key] = (mask, cl)
         return self.memo[key]
 
@@ -385,6 +384,12 @@ def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "me
     return f"rerank={rule},n={n},k={k},views={views}" + ("" if fuse == "mean" else f",fuse={fuse}")
 
 
+def _rerank_scored(rule: str, n: int | str, detail_n: int) -> bool:
+    """Whether the grid scores re-ranking ``rule`` at depth ``n``: every rule but ``sim``
+    (retrieval's own order), the cycle rules only where the cycle check covers the top ``n``."""
+    return rule != "sim" and not (rule in CYCLE_RULES and (n == "all" or int(n) > detail_n))
+
+
 def rerank_settings(
     view_sets: Sequence[str] = tuple(VIEW_SETS),
     ns: Sequence[int | str] = RERANK_NS,
@@ -399,7 +404,7 @@ def rerank_settings(
         for v in view_sets
         for n in ns
         for r in RERANK_RULES
-        if r != "sim" and not (r in CYCLE_RULES and (n == "all" or int(n) > detail_n))
+        if _rerank_scored(r, n, detail_n)
         for k in ks
         for f in (RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1])
     ]
