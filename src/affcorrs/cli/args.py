@@ -99,6 +99,18 @@ def add_memory_args(
     )
 
 
+def memory_options(args: argparse.Namespace) -> dict[str, object]:
+    """The :func:`add_memory_args` options of a parsed command line, by their
+    :data:`~affcorrs.memory.MEMORY_DEFAULTS` names (what a run records of its memory)."""
+    return {
+        "top_k": args.top_k,
+        "fusion": args.fusion,
+        "views": args.views,
+        "rerank": args.rerank,
+        "rerank_n": args.rerank_n,
+    }
+
+
 def add_backbone_arg(p: argparse.ArgumentParser) -> None:
     """``--backbone NAME|auto`` (default ``auto``: :func:`affcorrs.backbones.resolve_auto`)."""
     p.add_argument(

@@ -8,7 +8,7 @@ import logging
 
 from ..datasets import umdi
 from ..errors import InputError
-from ..library.store import ENV_VAR, Library, LibraryError, check_name
+from ..library.store import ADD_PART_HINTS, ENV_VAR, Library, LibraryError, check_name, wanted_parts
 from .args import keypoint, part_pair
 
 log = logging.getLogger(__name__)
@@ -336,17 +336,4 @@ def memory_library(path: str | None, wanted: list[str], top_k: int) -> tuple[Lib
     lib = Library(path)
     entries = lib.entries()
     positives = sorted({p for e in entries if not e.negative for p in e.parts})
-    if not positives:
-        raise LibraryError(
-            f"the library {lib.root} has no support with parts"
-            + (" (only negative entries)" if entries else " (it is empty)"),
-            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
-        )
-    parts = list(dict.fromkeys(wanted)) or positives
-    missing = [p for p in parts if p not in positives]
-    if missing:
-        raise LibraryError(
-            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(positives)})",
-            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
-        )
-    return lib, parts
+    return lib, wanted_parts(positives, bool(entries), wanted, f"the library {lib.root}", *ADD_PART_HINTS)

@@ -21,7 +21,7 @@ from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
 from ..skills.scenes import SceneConfig
-from .args import add_memory_args, add_model_args, config_from_args, parse_object_rule
+from .args import add_memory_args, add_model_args, config_from_args, memory_options, parse_object_rule
 
 __all__ = ["add_sim_parser"]
 
@@ -136,14 +136,7 @@ def _context(args, model):
         scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
         memory_dir=args.memory_dir,
         memory_per_kind=args.memory_per_kind,
-        memory_options={
-            "top_k": args.top_k,
-            "fusion": args.fusion,
-            "views": args.views,
-            "rerank": args.rerank,
-            "rerank_n": args.rerank_n,
-            "vote_k": args.vote_k,
-        },
+        memory_options={**memory_options(args), "vote_k": args.vote_k},
     )
 
 

@@ -23,7 +23,7 @@ from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
 from ..skills.scenes import SceneConfig, decision_model, prepare_scene_support, transfer_scene
-from .args import add_memory_args, add_model_args, model_from_args, parse_object_rule, part_pair
+from .args import add_memory_args, add_model_args, memory_options, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
 
 log = logging.getLogger(__name__)
@@ -207,17 +207,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "rejected",
         },
         "memory": (
-            {
-                "library": str(lib.root) if lib else None,
-                "top_k": args.top_k,
-                "fusion": args.fusion,
-                "views": args.views,
-                "rerank": args.rerank,
-                "rerank_n": args.rerank_n,
-                "vote_k": args.vote_k,
-            }
-            if auto
-            else None
+            {"library": str(lib.root) if lib else None, **memory_options(args), "vote_k": args.vote_k} if auto else None
         ),
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,

@@ -45,8 +45,9 @@ import pyarrow as pa
 import torch
 
 from ..config import Config
-from ..errors import InputError, LibraryError
+from ..errors import InputError
 from ..library import ENV_VAR, Library, SupportEntry, check_name, default_library_dir, prepare_library_support
+from ..library.store import ADD_PART_HINTS, wanted_parts
 from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
 from ..provenance import json_sha256
@@ -362,19 +363,7 @@ def _memory_parts(
     Raises:
         LibraryError: no entry has a part asked for, or the library has no support with parts.
     """
-    have = sorted(memory.parts())
-    if not have:
-        raise LibraryError(
-            f"the library {lib.root} has no support with parts" + (" (only negative entries)" if len(memory) else ""),
-            "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
-        )
-    wanted = list(dict.fromkeys(parts or ())) or have
-    missing = [p for p in wanted if p not in have]
-    if missing:
-        raise LibraryError(
-            f"no support in the library {lib.root} has the part {missing[0]!r} (its parts: {', '.join(have)})",
-            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png",
-        )
+    wanted = wanted_parts(sorted(memory.parts()), len(memory) > 0, parts, f"the library {lib.root}", *ADD_PART_HINTS)
     return dataclasses.replace(settings, parts=tuple(wanted))
 
 

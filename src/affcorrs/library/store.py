@@ -71,6 +71,7 @@ from ..skills.registry import bind
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "ADD_PART_HINTS",
     "ENV_VAR",
     "FORMAT",
     "Library",
@@ -82,6 +83,7 @@ __all__ = [
     "check_name",
     "check_part_name",
     "default_library_dir",
+    "wanted_parts",
 ]
 
 ENV_VAR = "AFFCORRS_LIBRARY"
@@ -146,6 +148,44 @@ def check_part_name(name: Any) -> str:
             f"use letters, digits, '_', '-', '.' (not {sorted(RESERVED_PARTS)} nor object*)",
         )
     return name
+
+
+#: :func:`wanted_parts`'s fixes on the command line (no support with parts; a missing ``{part}``).
+ADD_PART_HINTS: tuple[str, str] = (
+    "add one: affcorrs library add NAME IMAGE --part grasp=MASK.png",
+    "add one: affcorrs library add NAME IMAGE --part {part}=MASK.png",
+)
+
+
+def wanted_parts(
+    positives: Sequence[str],
+    has_entries: bool,
+    wanted: Sequence[str] | None,
+    where: str,
+    none_hint: str,
+    missing_hint: str,
+) -> list[str]:
+    """The parts ``--support auto`` looks for: ``wanted`` (first occurrences, in order), or every
+    part of the positive entries (``positives``); LibraryError when there is none or one is missing.
+
+    Args:
+        has_entries: the library has entries (only negatives, when ``positives`` is empty).
+        where: how the messages name the library (e.g. ``the library /path``).
+        none_hint, missing_hint: the fixes; ``missing_hint`` may name ``{part}``.
+    """
+    if not positives:
+        raise LibraryError(
+            f"{where} has no support with parts" + (" (only negative entries)" if has_entries else " (it is empty)"),
+            none_hint,
+        )
+    parts = list(dict.fromkeys(wanted or ())) or list(positives)
+    missing = [p for p in parts if p not in positives]
+    if missing:
+        raise LibraryError(
+            f"no support in {where} has the part {missing[0]!r} (its parts: {', '.join(positives)})",
+            missing_hint.format(part=missing[0]),
+        )
+    return parts
 
 
 def _now() -> str:

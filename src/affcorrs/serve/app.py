@@ -70,9 +70,9 @@ from starlette.requests import HTTPConnection
 
 from .. import backbones as _b
 from .. import rle as _rle
-from ..errors import AffCorrsError, ConfigError, InputError, LibraryError
+from ..errors import AffCorrsError, ConfigError, InputError
 from ..library.cache import prepare_library_support
-from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name
+from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name, wanted_parts
 from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
 from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
@@ -719,20 +719,14 @@ def _auto_parts(state: _State, requested: Sequence[str] | None) -> tuple[list[st
         check_part_name(p)
     entries = {e.name: e for e in state.library.entries()}
     positives = sorted({p for e in entries.values() if not is_negative(e) for p in e.parts})
-    if not positives:
-        raise LibraryError(
-            "the library has no support with parts" + (" (only negative entries)" if entries else " (it is empty)"),
-            "add one: POST /v1/supports, the UI's 'Save to library', or affcorrs library add NAME IMAGE "
-            "--part P=MASK.png",
-        )
-    parts = list(dict.fromkeys(requested or ())) or positives
-    missing = [p for p in parts if p not in positives]
-    if missing:
-        raise LibraryError(
-            f"no support in the library has the part {missing[0]!r} (its parts: {', '.join(positives)})",
-            f"add one: affcorrs library add NAME IMAGE --part {missing[0]}=MASK.png (or POST /v1/supports), "
-            "or leave the part out",
-        )
+    parts = wanted_parts(
+        positives,
+        bool(entries),
+        requested,
+        "the library",
+        "add one: POST /v1/supports, the UI's 'Save to library', or affcorrs library add NAME IMAGE --part P=MASK.png",
+        "add one: affcorrs library add NAME IMAGE --part {part}=MASK.png (or POST /v1/supports), or leave the part out",
+    )
     return parts, entries
 
 
