@@ -639,10 +639,12 @@ _MEMORY_COMPOSITE_RUNS = (
 
 
 def _memory_settings(m: dict) -> str:
-    views = m["views"] if isinstance(m["views"], str) else ", ".join(m["views"])
+    """A run's memory settings (runs made before re-ranking existed: retrieval's order)."""
+    views = m.get("views")
+    views = views if isinstance(views, str) else ", ".join(views or ())
     rr = m.get("rerank") or "sim"
     order = "retrieval's order" if rr == "sim" else f"`{rr}` re-ranking of the top {m.get('rerank_n')}"
-    return f"{order}, top-{m['top_k']} `{m['fusion']}` fusion, views {views}, vote of {m['vote_k']} neighbours"
+    return f"{order}, top-{m.get('top_k')} `{m.get('fusion')}` fusion, views {views}"
 
 
 def memory_composites(results: Path) -> str:
@@ -679,7 +681,8 @@ def memory_composites(results: Path) -> str:
             "The vote's threshold chosen held out (each composite gets the threshold best on the composites sharing "
             "none of its classes): "
             + "; ".join(f"{rule}: {f(v['scene_success_held_out'])} of scenes fully right" for rule, v in ho.items())
-            + f". `{r['backbone']}`, memory: {_memory_settings(r['memory'])}; seed {r['seed']}; "
+            + f". `{r['backbone']}`, memory: {_memory_settings(r['memory'])}, vote of {r['memory']['vote_k']} "
+            f"neighbours; seed {r['seed']}; "
             f"{r['seconds'] / 60:.0f} min of composites. File: {_provenance(name)}."
         )
         lines.append("")
@@ -710,14 +713,6 @@ _SIM_MEMORY_FILES = (
 )
 
 
-def _sim_memory_settings(x: dict) -> str:
-    """A memory run's settings, as its row names them (runs before re-ranking: retrieval's order)."""
-    m = (x.get("provenance") or {}).get("memory") or {}
-    rr = m.get("rerank") or "sim"
-    order = "retrieval's order" if rr == "sim" else f"{rr} re-ranking of {m.get('rerank_n')}"
-    return f"{order}, top-{m.get('top_k')} {m.get('fusion')}, views {m.get('views')}"
-
-
 def sim_memory(results: Path) -> str:
     """``affcorrs sim table|run --method affcorrs-memory``: per seed, the memory method's rate
     [95% Wilson interval] per cell beside the oracle's, from the files the runs wrote (the cells of
@@ -734,7 +729,9 @@ def sim_memory(results: Path) -> str:
             sc = (x.get("provenance") or {}).get("scene_config") or {}
             shown = rule or sc.get("object_rule")
             label = _METHOD.get(x["method"], x["method"]) + (
-                f" ({shown}; {_sim_memory_settings(x)})" if shown and x["method"] != "oracle" else ""
+                f" ({shown}; {_memory_settings((x.get('provenance') or {}).get('memory') or {})})"
+                if shown and x["method"] != "oracle"
+                else ""
             )
             rows.setdefault((int(x["seed"]), label, int(x["trials"])), {})[(x["skill"], x["setting"])] = x
     if not names:
