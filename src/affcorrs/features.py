@@ -56,6 +56,8 @@ class ImageFeatures:
         has_depth_cue: ``desc`` carries a depth-relief block made from a depth image.
         backbone: the registry name of the backbone that made them.
         config: the config they were made under (only :data:`DESCRIBE_KEYS` matter).
+        cls: ``(D_c,)`` float32 unit-norm class token of the whole image (a ViT's, when
+            :func:`describe` was asked for it), or None.
     """
 
     image: np.ndarray
@@ -67,6 +69,7 @@ class ImageFeatures:
     has_depth_cue: bool = False
     backbone: str = ""
     config: Config | None = None
+    cls: torch.Tensor | None = None
 
     @property
     def size(self) -> tuple[int, int]:
@@ -99,6 +102,7 @@ def describe(
     keypoints: bool = False,
     saliency: bool | None = None,
     name: str = "image",
+    cls: bool = False,
 ) -> ImageFeatures:
     """Descriptors (and saliency) of one image, from one backbone pass.
 
@@ -112,12 +116,14 @@ def describe(
         saliency: compute the backbone's saliency (default: when it has one and
             ``config.foreground`` is ``saliency``).
         name: how errors name the image.
+        cls: also keep the backbone's class token (``ImageFeatures.cls``; a backbone without
+            one, :attr:`~affcorrs.backbones.base.BackboneSpec.has_cls`, is an error).
 
     Returns:
         ImageFeatures stamped with ``spec.name`` and ``config``.
     """
     return describe_many(
-        backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency, names=[name]
+        backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency, names=[name], cls=cls
     )[0]
 
 
@@ -132,6 +138,7 @@ def describe_many(
     saliency: bool | None = None,
     names: Sequence[str] | None = None,
     batch_size: int = 4,
+    cls: bool = False,
 ) -> list[ImageFeatures]:
     """:func:`describe` of several images, batched through the backbone.
 
@@ -146,6 +153,7 @@ def describe_many(
         depths: None, or N depths (each None, an array or a 16-bit PNG path in mm).
         names: N names for error messages (default ``image 1`` ...).
         batch_size: most images per backbone pass (>= 1); memory grows with it.
+        cls: also keep each image's class token (as :func:`describe`).
 
     Returns:
         N ImageFeatures, in the order of ``images``.
@@ -158,6 +166,11 @@ def describe_many(
         raise ValueError(f"describe_many: {n} images but {len(depths)} depths and {len(names)} names")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if cls and not spec.has_cls:
+        raise InputError(
+            f"backbone {spec.name} has no class token",
+            "use the pooled descriptor, or a ViT backbone (dinov2_vits14_focus)",
+        )
     # the saliency is computed when the config uses it (or when asked for explicitly)
     want_sal = spec.has_saliency and (cfg.foreground == "saliency" if saliency is None else saliency)
     layers = [cfg.layer, *cfg.extra_layers]
@@ -168,7 +181,7 @@ def describe_many(
     results: list[ImageFeatures | None] = [None] * n
 
     def run(batch: list[tuple[int, torch.Tensor]], t0: float) -> None:
-        outs = _extract(backbone, spec, cfg, torch.stack([x for _, x in batch]), tuple(layers), want_sal)
+        outs = _extract(backbone, spec, cfg, torch.stack([x for _, x in batch]), tuple(layers), want_sal, cls)
         share = (time.perf_counter() - t0) / len(batch)
         for (i, _), out in zip(batch, outs):
             results[i] = _assemble(out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share)
@@ -198,10 +211,18 @@ def _backbone_input(img: np.ndarray, cfg: Config) -> torch.Tensor:
 
 
 def _extract(
-    backbone: Backbone, spec: BackboneSpec, cfg: Config, xs: torch.Tensor, layers: tuple[int, ...], want_sal: bool
+    backbone: Backbone,
+    spec: BackboneSpec,
+    cfg: Config,
+    xs: torch.Tensor,
+    layers: tuple[int, ...],
+    want_sal: bool,
+    cls: bool = False,
 ) -> list[Any]:
     """The backbone's outputs for ``(B, 3, H, W)`` ``xs`` (mirror-averaged with ``flip_average``)."""
-    kw = {"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}
+    kw: dict[str, Any] = {"saliency_heads": cfg.saliency_heads} if spec.has_saliency else {}
+    if cls:  # only backbones with a class token take the keyword (describe_many checked has_cls)
+        kw["cls"] = True
     batched = getattr(backbone, "extract_batch", None)
 
     def run(t: torch.Tensor) -> list[Any]:
@@ -249,6 +270,7 @@ def _assemble(
         has_depth_cue=cfg.depth_weight > 0 and depth is not None,
         backbone=spec.name,
         config=cfg,
+        cls=None if out.cls is None else l2_normalize(out.cls.reshape(1, -1).float(), inplace=False)[0],
     )
 
 
@@ -268,7 +290,10 @@ def mirror_average(out: Any, mirrored: Any) -> Any:
     sal = out.saliency
     if sal is not None and mirrored.saliency is not None:
         sal = (sal + mirrored.saliency.flip(-1)) / 2
-    return dataclasses.replace(out, maps=maps, saliency=sal)
+    cls = out.cls
+    if cls is not None and mirrored.cls is not None:  # one token per image: no flip
+        cls = (cls + mirrored.cls) / 2
+    return dataclasses.replace(out, maps=maps, saliency=sal, cls=cls)
 
 
 def with_cues(

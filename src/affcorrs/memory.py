@@ -66,6 +66,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "AUTO",
     "CYCLE_RULES",
+    "DESCRIPTORS",
     "FUSION_RULES",
     "MEMORY_DEFAULTS",
     "MEMORY_VERSION",
@@ -77,6 +78,7 @@ __all__ = [
     "RERANK_RULES",
     "Retrieved",
     "SCENE_MEMORY_DEFAULTS",
+    "class_token_descriptor",
     "cycle_consistency",
     "fuse_scores",
     "fused_mask",
@@ -101,6 +103,11 @@ __all__ = [
 MEMORY_VERSION = 1
 #: The views of an entry: as annotated, and mirrored left-right.
 VIEWS: tuple[str, ...] = ("original", "mirror")
+#: The global descriptors retrieval compares (``Memory(descriptor=...)``): ``pooled``, the mean of
+#: the patch descriptors over the object (:func:`pooled_descriptor`, every backbone, the default);
+#: ``cls``, a ViT's class token of the whole image (:func:`class_token_descriptor`; one object per
+#: image only, so never the scene step, whose objects share an image).  docs/memory.md compares them.
+DESCRIPTORS: tuple[str, ...] = ("pooled", "cls")
 #: Score-map fusion rules of :func:`fuse_scores`.
 FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max", "vote")
 #: The support name that asks for the memory (``--support auto``, ``"support": "auto"``; no
@@ -157,6 +164,28 @@ def pooled_descriptor(desc: torch.Tensor, patches: torch.Tensor) -> np.ndarray:
     n = float(g.norm())
     if not np.isfinite(n) or n == 0.0:
         raise InputError("the object's descriptors pool to zero", "check the image: it may be blank")
+    return (g / n).float().numpy()
+
+
+def class_token_descriptor(feats: ImageFeatures) -> np.ndarray:
+    """The ``cls`` global descriptor: the image's class token (``ImageFeatures.cls``), unit length.
+
+    Returns:
+        ``(D_c,)`` float32 with L2 norm 1.
+
+    Raises:
+        InputError: the features have no class token (not described with ``cls=True``, or a
+        backbone without one).
+    """
+    if feats.cls is None:
+        raise InputError(
+            f"the features of backbone {feats.backbone or '(unknown)'} have no class token",
+            "describe the image with cls=True (a ViT backbone), or use the pooled descriptor",
+        )
+    g = feats.cls.double().reshape(-1)
+    n = float(g.norm())
+    if not np.isfinite(n) or n == 0.0:
+        raise InputError("the class token is zero or not finite", "check the image: it may be blank")
     return (g / n).float().numpy()
 
 
@@ -528,6 +557,8 @@ class Memory:
         use_cache: read and write the library's feature cache.
         max_supports: prepared supports kept in memory (an LRU).
         cache_dir: the feature cache folder (default: the library's ``cache/``).
+        descriptor: the global descriptor retrieval compares (:data:`DESCRIPTORS`); ``cls``
+            needs a backbone with a class token and whole single-object images.
     """
 
     library: Library
@@ -536,6 +567,7 @@ class Memory:
     use_cache: bool = True
     max_supports: int = 8
     cache_dir: Path | None = None
+    descriptor: str = "pooled"
     _views: list[_View] = field(default_factory=list, init=False, repr=False)
     _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
     _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
@@ -547,6 +579,13 @@ class Memory:
         bad = [v for v in self.views if v not in VIEWS]
         if bad or not self.views:
             raise InputError(f"unknown memory views {bad or list(self.views)}", f"choose among {list(VIEWS)}")
+        if self.descriptor not in DESCRIPTORS:
+            raise InputError(f"unknown memory descriptor {self.descriptor!r}", f"choose among {list(DESCRIPTORS)}")
+        if self.descriptor == "cls" and not self.model.spec.has_cls:
+            raise InputError(
+                f"backbone {self.model.backbone_name} has no class token for the cls descriptor",
+                "use descriptor='pooled', or a ViT backbone (dinov2_vits14_focus)",
+            )
         if self.cache_dir is None:
             self.cache_dir = Path(self.library.root) / "cache"
         t0 = time.perf_counter()
@@ -592,6 +631,7 @@ class Memory:
             self.max_supports,
         )
         out.cache_dir = self.cache_dir
+        out.descriptor = self.descriptor
         out._views = [dataclasses.replace(v) for v in self._views if keep is None or keep(v.entry, v.cls)]
         out._supports = self._supports if m is self.model else OrderedDict()
         out.seconds = dict(self.seconds)
@@ -627,7 +667,9 @@ class Memory:
             masks = {k: mirror(m) for k, m in masks.items()}
         return image, masks, depth
 
-    def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
+    def _features(
+        self, entry: SupportEntry, view: str, cls: bool = False
+    ) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
         image, masks, depth = self._view_inputs(entry, view)
         assert self.cache_dir is not None  # set by __post_init__
         feats = cached_features(
@@ -638,6 +680,7 @@ class Memory:
             False,
             f"support {entry.name!r} ({view})",
             self.use_cache,
+            cls=cls,
         )
         return feats, masks, depth
 
@@ -653,6 +696,8 @@ class Memory:
                 "view": view,
                 "parts_sha256": json_sha256({p: v.get("sha256") for p, v in sorted(entry.parts.items())}),
                 "foreground": [self.model.config.foreground, self.model.config.saliency_threshold],
+                # pooled keys stay as they were before the cls descriptor existed
+                **({} if self.descriptor == "pooled" else {"descriptor": self.descriptor}),
             }
             path = Path(str(self.cache_dir)) / f"{cache_key(material)}.memory.safetensors"
             if path.is_file():
@@ -663,8 +708,11 @@ class Memory:
                         return g.astype(np.float32)
                 except Exception as exc:  # noqa: BLE001 - an unreadable cache file is a miss
                     log.warning("memory cache %s is unreadable (%s); recomputing", path.name, exc)
-        feats, masks, depth = self._features(entry, view)
-        g = support_descriptor(self.model, feats, masks, depth)
+        if self.descriptor == "cls":
+            g = class_token_descriptor(self._features(entry, view, cls=True)[0])
+        else:
+            feats, masks, depth = self._features(entry, view)
+            g = support_descriptor(self.model, feats, masks, depth)
         if path is not None and material is not None:
             try:
                 save_tensors(path, {"descriptor": torch.from_numpy(g)}, {"key": json_sha256(material)})
@@ -757,17 +805,18 @@ class Memory:
     def prepare_target(
         self, image: ImageSource | ImageFeatures, target_mask: MaskLike | None = None, depth: DepthSource | None = None
     ) -> MemoryTarget:
-        """Describe and prepare a target (as :meth:`AffCorrs.prepare_target`) and pool its
-        global descriptor over its foreground."""
+        """Describe and prepare a target (as :meth:`AffCorrs.prepare_target`) and take its global
+        descriptor (:attr:`descriptor`: pooled over its foreground, or its class token)."""
+        cls = self.descriptor == "cls"
         if isinstance(image, ImageFeatures):
             feats = image
         else:
             img = load_image(image, name="target image", max_pixels=self.model.config.max_pixels)
             dep = None if depth is None else load_depth(depth, img.shape[:2], name="target depth")
-            feats = self.model.describe(img, name="target image", depth=dep)
+            feats = self.model.describe(img, name="target image", depth=dep, cls=cls)
             depth = dep
         tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=depth)
-        return MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
+        return MemoryTarget(tgt, class_token_descriptor(feats) if cls else target_descriptor(feats, tgt), feats)
 
     # ------------------------------------------------------------------ retrieval
     def retrieve(self, target: MemoryTarget, part: str, k: int = 3) -> Ranking:
@@ -934,7 +983,17 @@ def scene_transfer(
             via :meth:`Memory.derived`); None: the full model decides.
         rerank_rule, rerank_n: :meth:`Memory.transfer`'s re-ranking, made by the full model; the
             deciding model transfers from the views it chose.
+
+    Raises:
+        InputError: a memory of the ``cls`` descriptor (one token for the whole scene image
+        cannot tell its objects apart).
     """
+    if memory.descriptor != "pooled":
+        raise InputError(
+            f"the scene step needs the pooled descriptor, not {memory.descriptor!r}: the objects of a "
+            "scene share one image and so one class token",
+            "build the Memory with descriptor='pooled' (the default)",
+        )
 
     def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
         mt = MemoryTarget(tgt, target_descriptor(feats, tgt), feats)

@@ -166,6 +166,7 @@ class AffCorrs:
         saliency: bool | None = None,
         name: str = "image",
         depth: DepthSource | None = None,
+        cls: bool = False,
     ) -> ImageFeatures:
         """Descriptors (and saliency) of one image, from one backbone pass
         (:func:`affcorrs.features.describe` with this model's backbone and config).
@@ -176,9 +177,18 @@ class AffCorrs:
             saliency: compute the backbone's saliency (default: when it has one).
             depth: optional ``(H, W)`` depth of the image (array, or 16-bit PNG path in mm),
                 for the depth-relief cue (``Config.depth_weight > 0``).
+            cls: also keep the class token (``ImageFeatures.cls``; ViT backbones only).
         """
         return describe(
-            self.backbone, self.spec, self.config, image, depth=depth, keypoints=keypoints, saliency=saliency, name=name
+            self.backbone,
+            self.spec,
+            self.config,
+            image,
+            depth=depth,
+            keypoints=keypoints,
+            saliency=saliency,
+            name=name,
+            cls=cls,
         )
 
     def describe_many(
@@ -189,6 +199,7 @@ class AffCorrs:
         names: Sequence[str] | None = None,
         depths: Sequence[DepthSource | None] | None = None,
         batch_size: int = 4,
+        cls: bool = False,
     ) -> list[ImageFeatures]:
         """:meth:`describe` of N images, batched through the backbone
         (:func:`affcorrs.features.describe_many`: images of one resized shape share a
@@ -211,6 +222,7 @@ class AffCorrs:
             saliency=saliency,
             names=names,
             batch_size=batch_size,
+            cls=cls,
         )
 
     def _features(

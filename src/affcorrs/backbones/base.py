@@ -68,11 +68,15 @@ class BackboneOutput:
         saliency: ``(h, w)`` float32 in [0, 1] (min-max normalised), or None when the
             backbone has no saliency of its own (then a mask or an image-based
             foreground must be used).
+        cls: ``(D,)`` float32, the class token after the last block and the final norm (a
+            whole-image descriptor), when asked for (``extract(..., cls=True)``) of a backbone
+            that has one (:attr:`BackboneSpec.has_cls`); else None.
     """
 
     grid: PatchGrid
     maps: dict[int, torch.Tensor]
     saliency: torch.Tensor | None = None
+    cls: torch.Tensor | None = None
 
 
 class Backbone(Protocol):
@@ -101,6 +105,7 @@ class BackboneSpec:
         num_layers: number of selectable layers (layer indices 0 .. num_layers-1; -1 = last).
         facets: facets ``Config.facet`` may name for this backbone.
         has_saliency: whether ``extract(..., saliency=True)`` yields a saliency map.
+        has_cls: whether ``extract(..., cls=True)`` yields a class token (the ViTs).
         weight_sources: human-readable list of where weights come from, for error messages.
         calibration: the constants fitted for this backbone and their origin
             (:class:`affcorrs.backbones.calibration.Calibration`), applied on top of the
@@ -117,3 +122,4 @@ class BackboneSpec:
     calibration: Any = None
     extra: dict = field(default_factory=dict)
     description: str = ""
+    has_cls: bool = False

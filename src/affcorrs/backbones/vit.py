@@ -87,6 +87,7 @@ class ViTBackbone(torch.nn.Module):
         facet: str,
         saliency: bool,
         saliency_heads: tuple[int, ...] = (0, 2, 4, 5),
+        cls: bool = False,
     ) -> BackboneOutput:
         """Dense descriptors of one image.
 
@@ -96,13 +97,15 @@ class ViTBackbone(torch.nn.Module):
             facet: ``key`` | ``query`` | ``value`` | ``token``.
             saliency: also compute the CLS-attention saliency of the last block.
             saliency_heads: heads averaged for the saliency (each in ``[0, num_heads)``).
+            cls: also return the class token after the last block and the final norm (every
+                block is then run to its end).
 
         Returns:
             BackboneOutput with ``maps[layer]`` of shape ``(h, w, D)`` float32 (``D`` =
-            embed dim; for q/k/v the heads are concatenated) and ``saliency`` ``(h, w)``
-            in [0, 1], or None.
+            embed dim; for q/k/v the heads are concatenated), ``saliency`` ``(h, w)``
+            in [0, 1] or None, and ``cls`` ``(D,)`` float32 or None.
         """
-        return self.extract_batch(image.unsqueeze(0), layers, facet, saliency, saliency_heads)[0]
+        return self.extract_batch(image.unsqueeze(0), layers, facet, saliency, saliency_heads, cls)[0]
 
     @torch.inference_mode()
     def extract_batch(
@@ -112,6 +115,7 @@ class ViTBackbone(torch.nn.Module):
         facet: str,
         saliency: bool,
         saliency_heads: tuple[int, ...] = (0, 2, 4, 5),
+        cls: bool = False,
     ) -> list[BackboneOutput]:
         """:meth:`extract` of ``B`` images of one size in one forward pass.
 
@@ -139,7 +143,7 @@ class ViTBackbone(torch.nn.Module):
             raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         want = sorted({l % n_blocks for l in layers})
         sal_layer = n_blocks - 1
-        deepest = max(want + ([sal_layer] if saliency else []))
+        deepest = n_blocks - 1 if cls else max(want + ([sal_layer] if saliency else []))
         H, W = int(images.shape[-2]), int(images.shape[-1])
         grid = PatchGrid.for_image(H, W, self.patch_size, self.stride)
         x = (images.to(self.device) - self.mean) / self.std
@@ -160,13 +164,14 @@ class ViTBackbone(torch.nn.Module):
                         captured[i] = _facet_from_qkv(qkv, facet)
                     if saliency and i == sal_layer:
                         sal = _cls_saliency(qkv, self.num_heads, self.num_prefix, saliency_heads)
-                    if last and not (i in want and facet == "token"):
+                    if last and not (i in want and facet == "token") and not cls:
                         break
                     x = blk.finish(x, qkv)
                 else:
                     x = blk(x)
                 if i in want and facet == "token":
                     captured[i] = x
+            cls_tok = m.norm(x)[:, 0] if cls else None
         outs = []
         for b in range(images.shape[0]):
             maps = {}
@@ -178,7 +183,8 @@ class ViTBackbone(torch.nn.Module):
                 s = sal[b].float().reshape(grid.rows, grid.cols)
                 lo, hi = s.min(), s.max()
                 s = (s - lo) / (hi - lo).clamp_min(1e-12)
-            outs.append(BackboneOutput(grid=grid, maps=maps, saliency=s))
+            c = None if cls_tok is None else cls_tok[b].float()
+            outs.append(BackboneOutput(grid=grid, maps=maps, saliency=s, cls=c))
         return outs
 
 

@@ -16,6 +16,7 @@ from ..eval.harness import run_umdi
 from ..eval.memory import DEFAULT_KS, run_memory
 from ..eval.methods import METHODS
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
+from ..memory import DESCRIPTORS
 from .args import add_model_args, config_from_args, model_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
@@ -51,6 +52,13 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="K[,K...]",
         help="memory splits: the fusion sizes of the grid, chosen held out (default 1,2,3,5)",
+    )
+    u.add_argument(
+        "--descriptors",
+        default=None,
+        metavar="D[,D...]",
+        help="memory splits: the global descriptors ranked over the whole grid, side by side on the same "
+        f"transfers ({', '.join(DESCRIPTORS)}; cls: a ViT's class token; default pooled)",
     )
     add_model_args(
         u,
@@ -120,8 +128,9 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     if args.split in MEMORY_SPLITS:
         return _memory(args)
-    if args.top_k is not None:
-        raise InputError("--top-k is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
+    if args.top_k is not None or args.descriptors is not None:
+        flag = "--top-k" if args.top_k is not None else "--descriptors"
+        raise InputError(f"{flag} is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
     s = run_umdi(
         args.out,
         args.split,
@@ -175,6 +184,15 @@ def _memory(args: argparse.Namespace) -> int:
             raise InputError(f"--top-k {args.top_k!r} is not a list of integers", "e.g. --top-k 1,3") from None
         if not ks or ks[0] < 1:
             raise InputError(f"--top-k must list integers >= 1, got {args.top_k!r}", "e.g. --top-k 1,3")
+    descriptors: tuple[str, ...] = ("pooled",)
+    if args.descriptors is not None:
+        descriptors = tuple(dict.fromkeys(v.strip() for v in str(args.descriptors).split(",") if v.strip()))
+        bad = [d for d in descriptors if d not in DESCRIPTORS]
+        if bad or not descriptors:
+            raise InputError(
+                f"--descriptors {args.descriptors!r} names unknown descriptors {bad}",
+                f"choose among {', '.join(DESCRIPTORS)}, e.g. --descriptors pooled,cls",
+            )
     other = [f for f, v in (("--method", args.method != "affcorrs"), ("--variant", args.variant != "full"),
                             ("--calibration", args.calibration != "registry"), ("--limit", args.limit is not None),
                             ("--workers", args.workers != 1), ("--compare", bool(args.compare)),
@@ -185,6 +203,11 @@ def _memory(args: argparse.Namespace) -> int:
             "the memory protocol runs AffCorrs with the model's constants, in one process; drop " + ", ".join(other),
         )
     model, _ = model_from_args(args)
+    if "cls" in descriptors and not model.spec.has_cls:
+        raise InputError(
+            f"--descriptors cls: backbone {model.backbone_name} has no class token",
+            "use a ViT backbone (--backbone dinov2_vits14_focus), or --descriptors pooled",
+        )
     s = run_memory(
         model,
         args.split,
@@ -194,11 +217,14 @@ def _memory(args: argparse.Namespace) -> int:
         ks=ks,
         progress=print,
         cache_dir=cache_root() / "umdi-features",
+        descriptors=descriptors,
     )
     w = s.get("weights") or {}
     print(f"umdi {s['split']} | backbone {s['backbone']} | weights {w.get('path')} | target mask {s['target_mask']}")
     cols = s["per_affordance"]
-    head = ("paper", "top1_held_out", "fused_held_out", "oracle", "whole_object")
+    head = ("paper", "top1_held_out", "memory_held_out", *(f"memory_{d}_held_out" for d in descriptors[1:]),
+            "oracle", "whole_object")  # fmt: skip
+    head = tuple(h for h in head if h in cols)
     print(f"  {'':11s} " + " ".join(f"{h:>15s}" for h in head))
     for a in cols["paper"]:
         print(f"  {a:11s} " + " ".join(f"{cols[h].get(a, float('nan')):15.3f}" for h in head))

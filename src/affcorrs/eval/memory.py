@@ -38,10 +38,12 @@ from ..datasets import umdi
 from ..library.cache import cached_features
 from ..memory import (
     CYCLE_RULES,
+    DESCRIPTORS,
     FUSION_RULES,
     RERANK_RULES,
     VIEW_SETS,
     VIEWS,
+    class_token_descriptor,
     cycle_consistency,
     fuse_scores,
     fused_mask,
@@ -87,8 +89,14 @@ RERANK_KS: tuple[int, ...] = (1, 2, 3)
 RERANK_FUSIONS: tuple[str, ...] = ("mean", "vote")
 
 
-def _setting(k: int, rule: str, views: str) -> str:
-    return f"k={k},rule={rule},views={views}"
+def _desc(descriptor: str) -> str:
+    """The suffix of a setting's name for its global descriptor (none for ``pooled``: the names
+    from before the ``cls`` descriptor existed stay as they were)."""
+    return "" if descriptor == "pooled" else f",desc={descriptor}"
+
+
+def _setting(k: int, rule: str, views: str, descriptor: str = "pooled") -> str:
+    return f"k={k},rule={rule},views={views}" + _desc(descriptor)
 
 
 def run_memory(
@@ -106,6 +114,7 @@ def run_memory(
     detail_n: int = DETAIL_N,
     rerank_ns: Sequence[int | str] = RERANK_NS,
     rerank_ks: Sequence[int] = RERANK_KS,
+    descriptors: Sequence[str] = ("pooled",),
 ) -> dict[str, Any]:
     """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
 
@@ -122,12 +131,19 @@ def run_memory(
             is made for the top ``detail_n`` views of every view set; each row's ``detail`` holds
             their evidence (and the IoU of those a setting chose alone).
         rerank_ns, rerank_ks: the re-ranking grid (:func:`rerank_settings`).
+        descriptors: the global descriptors ranked (:data:`affcorrs.memory.DESCRIPTORS`), each
+            over the whole grid; ``cls`` needs a ViT backbone.  The transfers are the same for
+            all, so the descriptors are compared on the same pairs.
 
     Returns:
         The summary (also written).
     """
     if split not in umdi.MEMORY_SPLITS:
         raise ValueError(f"split must be one of {umdi.MEMORY_SPLITS}, not {split!r}")
+    bad = [d for d in descriptors if d not in DESCRIPTORS]
+    if bad or not descriptors:
+        raise ValueError(f"descriptors must be among {DESCRIPTORS}, got {list(descriptors)}")
+    want_cls = "cls" in descriptors
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -147,7 +163,7 @@ def run_memory(
 
     # every needed object as a support (each view) and its global descriptors
     supports: dict[tuple[str, str], Support] = {}
-    descs: dict[tuple[str, str], np.ndarray] = {}
+    descs: dict[tuple[str, str, str], np.ndarray] = {}
     feats0: dict[str, Any] = {}
     back: dict[tuple[str, str], Target] = {}
     t0 = time.perf_counter()
@@ -170,6 +186,7 @@ def run_memory(
                 False,
                 f"{name} ({view})",
                 cache_dir is not None,
+                cls=want_cls,
             )
             if view == "original":
                 feats0[name] = f
@@ -177,12 +194,22 @@ def run_memory(
             supports[name, view] = sup
             # the support image as a target: where the cycle check brings each part back
             back[name, view] = model.prepare_target(f, target_mask=ob, depth=dp if use_depth else None)
-            descs[name, view] = support_descriptor(model, f, ms, dp if use_depth else None)
+            descs[name, view, "pooled"] = support_descriptor(model, f, ms, dp if use_depth else None)
+            if want_cls:
+                descs[name, view, "cls"] = class_token_descriptor(f)
         if (i + 1) % 10 == 0 or i + 1 == len(needed):
             say(f"supports: {i + 1}/{len(needed)} described ({time.perf_counter() - t0:.0f} s)")
     t_supports = time.perf_counter() - t0
 
-    settings = [(k, r, v) for v in view_sets for r in rules for k in ks if not (k == 1 and r != rules[0])]
+    settings = [
+        (k, r, v, d)
+        for d in descriptors
+        for v in view_sets
+        for r in rules
+        for k in ks
+        if not (k == 1 and r != rules[0])
+    ]
+    rankings = [(vs, d) for d in descriptors for vs in view_sets]
     rows_path = out / "rows.jsonl"
     n_rows = 0
     t1 = time.perf_counter()
@@ -194,7 +221,9 @@ def run_memory(
             feats = feats0[tname]
             tdepth = s.load_depth() if use_depth else None
             tgt = model.prepare_target(feats, target_mask=obj, depth=tdepth)
-            tdesc = target_descriptor(feats, tgt)
+            tdesc = {"pooled": target_descriptor(feats, tgt)}
+            if want_cls:
+                tdesc["cls"] = class_token_descriptor(feats)
             fg_px = tgt.foreground_pixels()
             matched: dict[tuple[str, str], Any] = {}
             for aff in umdi.AFFORDANCES:
@@ -232,21 +261,24 @@ def run_memory(
                     "retrieved": {},
                 }
                 ranked = {}
-                for vs in view_sets:
+                for vs, d in rankings:
                     keys = [(c, v) for c in cs for v in VIEW_SETS[vs]]
-                    mat = np.stack([descs[k] for k in keys])
-                    ranked[vs] = (keys, *rank(tdesc, mat, len(keys)))
+                    mat = np.stack([descs[(*k, d)] for k in keys])
+                    ranked[vs, d] = (keys, *rank(tdesc[d], mat, len(keys)))
                 # every view's evidence (transfer_evidence, the support part's share); the cycle
-                # check (a second transfer) for the top ``detail_n`` views of each view set
+                # check (a second transfer) for the top ``detail_n`` views of each ranking.  ``sim``
+                # is the pooled descriptor's cosine (its order is retrieval's), ``sim_cls`` the
+                # class token's
                 evid: dict[tuple[str, str], dict[str, float]] = {}
-                for keys, idx, sims in ranked.values():
+                for (_, d), (keys, idx, sims) in ranked.items():
                     for rank_i, (i, x) in enumerate(zip(idx, sims)):
                         key = keys[i]
                         if key not in evid:
                             sup = supports[key]
                             ev = transfer_evidence(sup, aff, tgt, matched[key], clus[key], bg)
                             ev["support_cover"] = support_share(back[key], sup.part(aff).query)
-                            evid[key] = {"sim": float(x), **ev}
+                            evid[key] = ev
+                        evid[key][_sim(d)] = float(x)
                         if rank_i < detail_n and "cycle" not in evid[key]:
                             sup = supports[key]
                             evid[key].update(
@@ -255,41 +287,45 @@ def run_memory(
                                 )
                             )
                 # re-ranking: the top N views by retrieval, ordered by a rule; the first K are fused
-                for vs in view_sets:
-                    keys, idx, sims = ranked[vs]
+                for vs, d in rankings:
+                    keys, idx, sims = ranked[vs, d]
                     for n in rerank_ns:
                         nn = len(keys) if n == "all" else min(int(n), len(keys))
                         top = [keys[i] for i in idx[:nn]]
                         for rule in RERANK_RULES:
                             if not _rerank_scored(rule, n, detail_n):
                                 continue
-                            order = rerank([evid[t] for t in top], rule)
+                            order = rerank([{**evid[t], "sim": evid[t][_sim(d)]} for t in top], rule)
                             for k in rerank_ks:
                                 chosen = tuple(top[j] for j in order[: min(k, nn)])
                                 for fuse in RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1]:
                                     w = fusion_weights([1.0] * len(chosen), fuse)
                                     mask, cl = fused_of(chosen, w, fuse)
-                                    name = _rerank_setting(rule, n, k, vs, fuse)
+                                    name = _rerank_setting(rule, n, k, vs, fuse, d)
                                     row["fused"][name] = metrics.iou(mask, gt)
                                     row["present"][name] = part_presence(cl, bg, mask)["present"]
                                 if k == 1:
-                                    evid[chosen[0]].setdefault("iou", row["fused"][_rerank_setting(rule, n, k, vs)])
+                                    evid[chosen[0]].setdefault(
+                                        "iou", row["fused"][_rerank_setting(rule, n, k, vs, descriptor=d)]
+                                    )
                 row["detail"] = [
                     {"support": key[0], "view": key[1], **{k: round(v, 6) for k, v in ev.items()}}
                     for key, ev in evid.items()
                     if "cycle" in ev
                 ]
-                for vs in view_sets:
-                    keys, idx, sims = ranked[vs]
+                for vs, d in rankings:
+                    keys, idx, sims = ranked[vs, d]
                     kmax = min(max(ks), len(keys))
                     idx, sims = idx[:kmax], sims[:kmax]
-                    row["retrieved"][vs] = [[keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx, sims)]
-                    for k, rule, v in settings:
-                        if v != vs:
+                    row["retrieved"][vs + _desc(d)] = [
+                        [keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx, sims)
+                    ]
+                    for k, rule, v, dd in settings:
+                        if v != vs or dd != d:
                             continue
                         kk = min(k, len(keys))
                         mask, cl = fused_of(tuple(keys[i] for i in idx[:kk]), fusion_weights(sims[:kk], rule), rule)
-                        name = _setting(k, rule, vs)
+                        name = _setting(k, rule, vs, d)
                         row["fused"][name] = metrics.iou(mask, gt)
                         pr = part_presence(cl, bg, mask)
                         row["present"][name] = pr["present"]
@@ -299,7 +335,9 @@ def run_memory(
                 say(f"targets: {ti + 1}/{len(targets)} ({time.perf_counter() - t1:.0f} s)")
     rows = [json.loads(line) for line in rows_path.read_text(encoding="utf-8").splitlines()]
     summary = summarise(
-        rows, [_setting(*x) for x in settings], rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n)
+        rows,
+        [_setting(*x) for x in settings],
+        rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n, descriptors),
     )
     summary.update(
         split=split,
@@ -323,6 +361,7 @@ def run_memory(
             "rerank_ns": list(rerank_ns),
             "rerank_ks": list(rerank_ks),
             "cycle_checked_views": detail_n,
+            "descriptors": list(descriptors),
         },
         held_out_how=(
             "leave-one-class-out over target classes: each class's targets use the setting (K, rule, views) "
@@ -380,8 +419,13 @@ def _mean(per: Mapping[str, float]) -> float:
     return float(np.mean(list(per.values()))) if per else float("nan")
 
 
-def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "mean") -> str:
-    return f"rerank={rule},n={n},k={k},views={views}" + ("" if fuse == "mean" else f",fuse={fuse}")
+def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "mean", descriptor: str = "pooled") -> str:
+    return f"rerank={rule},n={n},k={k},views={views}" + ("" if fuse == "mean" else f",fuse={fuse}") + _desc(descriptor)
+
+
+def _sim(descriptor: str) -> str:
+    """The evidence key of a descriptor's retrieval cosine (the ``sim`` of the re-ranking rules)."""
+    return "sim" if descriptor == "pooled" else f"sim_{descriptor}"
 
 
 def _rerank_scored(rule: str, n: int | str, detail_n: int) -> bool:
@@ -395,12 +439,14 @@ def rerank_settings(
     ns: Sequence[int | str] = RERANK_NS,
     ks: Sequence[int] = RERANK_KS,
     detail_n: int = DETAIL_N,
+    descriptors: Sequence[str] = ("pooled",),
 ) -> list[str]:
     """Names of the re-ranking settings :func:`run_memory` scores: every rule but ``sim`` (which is
     retrieval's own order), depth N, fused K and (K > 1) fusion :data:`RERANK_FUSIONS`; the cycle
-    rules only where N <= ``detail_n``."""
+    rules only where N <= ``detail_n``; for each descriptor."""
     return [
-        _rerank_setting(r, n, k, v, f)
+        _rerank_setting(r, n, k, v, f, d)
+        for d in descriptors
         for v in view_sets
         for n in ns
         for r in RERANK_RULES
@@ -408,6 +454,12 @@ def rerank_settings(
         for k in ks
         for f in (RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1])
     ]
+
+
+def _of(setting: str) -> str:
+    """The global descriptor of a setting's name (:func:`_desc`)."""
+    tail = setting.rsplit(",desc=", 1)
+    return tail[1] if len(tail) == 2 else "pooled"
 
 
 def held_out_choice(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, str]:
@@ -437,8 +489,19 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
         acc[r["affordance"]][0] += r["paper_sum"]
         acc[r["affordance"]][1] += r["candidates"]
     paper = {a: acc[a][0] / acc[a][1] for a in umdi.AFFORDANCES if a in acc}
-    grids = {"top1": [s for s in settings if s.startswith("k=1,")], "fused": list(settings), "rerank": list(rerank)}
-    grids["memory"] = grids["fused"] + grids["rerank"]
+    # one set of grids per descriptor: the pooled one's names are the headline's (``memory``),
+    # another's carry its name (``memory_cls``); ``memory_any`` chooses among all of them
+    grids: dict[str, list[str]] = {}
+    descs = [d for d in DESCRIPTORS if any(_of(st) == d for st in [*settings, *rerank])]
+    for d in descs:
+        tag = "" if d == "pooled" else f"_{d}"
+        fused = [st for st in settings if _of(st) == d]
+        rr = [st for st in rerank if _of(st) == d]
+        grids["top1" + tag] = [st for st in fused if st.startswith("k=1,")]
+        grids["fused" + tag], grids["rerank" + tag] = fused, rr
+        grids["memory" + tag] = fused + rr
+    if len(descs) > 1:
+        grids["memory_any"] = list(settings) + list(rerank)
     cols: dict[str, dict[str, float]] = {"paper": paper}
     choices: dict[str, dict[str, str]] = {}
     for g, sts in grids.items():
@@ -447,9 +510,9 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
             cols[f"{g}_held_out"] = _per_affordance(rows, lambda r, c=choices[g]: r["fused"][c[r["class"]]])
     cols["oracle"] = _per_affordance(rows, lambda r: r["oracle"])
     cols["whole_object"] = _per_affordance(rows, lambda r: r["whole"])
-    in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in grids["memory"]}
+    in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in [*settings, *rerank]}
     best = {}
-    for g in ("fused", "rerank"):
+    for g in [g for g in grids if g.startswith(("fused", "rerank"))]:
         if grids[g]:
             best[g] = max(grids[g], key=lambda st: (in_sample[st], st))
             cols[f"{g}_best_in_sample"] = _per_affordance(rows, lambda r, b=best[g]: r["fused"][b])
@@ -471,9 +534,11 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
         "held_out_choice_top1": choices.get("top1", {}),
         "held_out_choice_rerank": choices.get("rerank", {}),
         "held_out_choice_memory": choices.get("memory", {}),
+        "held_out_choices": choices,
         "in_sample": {
             "best": best.get("fused"),
             "best_rerank": best.get("rerank"),
+            "best_of": best,
             "means": {k: round(v, 6) for k, v in in_sample.items()},
         },
         "absent_fraction": absent,

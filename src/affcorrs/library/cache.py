@@ -1,7 +1,8 @@
 """Cached support features: the backbone pass of a library support, done once per model set-up.
 
 A cache file ``cache/<key>.safetensors`` holds an :class:`~affcorrs.features.ImageFeatures`'
-tensors (``desc`` (N, D), ``saliency`` (N,), ``keypoint_desc`` (N, D_k)) and, in the
+tensors (``desc`` (N, D), ``saliency`` (N,), ``keypoint_desc`` (N, D_k), a ViT's class token
+``cls`` (D_c,) when it was asked for) and, in the
 safetensors metadata, its patch grid and the key material. The key is the sha256 of: the
 backbone name, the weights file's sha256, every config field that changes the descriptors
 (:data:`affcorrs.config.DESCRIBE_KEYS`), the sha256 of the image's pixels (and of the depth's,
@@ -90,6 +91,8 @@ def save_features(path: Path, feats: ImageFeatures, material: dict[str, Any]) ->
         tensors["saliency"] = feats.saliency
     if feats.keypoint_desc is not None:
         tensors["keypoint_desc"] = feats.keypoint_desc
+    if feats.cls is not None:
+        tensors["cls"] = feats.cls
     g = feats.grid
     meta = {
         "key": json.dumps(material, sort_keys=True),
@@ -121,6 +124,9 @@ def load_features(path: Path, material: dict[str, Any], image: np.ndarray, model
         if desc.ndim != 2 or desc.shape[0] != grid.n:
             raise ValueError(f"desc has shape {tuple(desc.shape)} for a grid of {grid.n} patches")
         seconds = {k: float(v) for k, v in json.loads(meta.get("seconds", "{}")).items()}
+        cls = tensors.get("cls")
+        if cls is not None and (cls.ndim != 1 or not bool(cls.isfinite().all())):
+            raise ValueError(f"cls has shape {tuple(cls.shape)} or is not finite")
         return ImageFeatures(
             image,
             grid,
@@ -131,6 +137,7 @@ def load_features(path: Path, material: dict[str, Any], image: np.ndarray, model
             has_depth_cue=bool(json.loads(meta.get("has_depth_cue", "false"))),
             backbone=model.backbone_name,
             config=model.config,
+            cls=cls,
         )
     except Exception as exc:  # noqa: BLE001 - any unreadable cache file is a miss, never an error
         log.warning("feature cache %s is unreadable (%s); recomputing", path.name, exc)
@@ -167,14 +174,17 @@ def cached_features(
     keypoints: bool = False,
     name: str = "image",
     use_cache: bool = True,
+    cls: bool = False,
 ) -> ImageFeatures:
-    """``model.describe(image, depth=depth, keypoints=keypoints)``, read from / written to
+    """``model.describe(image, depth=depth, keypoints=keypoints, cls=cls)``, read from / written to
     ``cache_dir/<key>.safetensors`` (the one cached describe: library supports, their mirror
     views in :mod:`affcorrs.memory`).
 
     Args:
         image: ``(H, W, 3)`` uint8.
         depth: ``(H, W)`` float32 metres or None (read only when the depth cue is on).
+        cls: the class token is wanted too: a cached file without it is a miss (it is then
+            rewritten with it; the key does not depend on it, since the other tensors are equal).
     """
     material = key_material(model, image, depth, keypoints) if use_cache else None
     path = None
@@ -182,10 +192,13 @@ def cached_features(
         path = cache_dir / f"{cache_key(material)}.safetensors"
         if path.is_file():
             feats = load_features(path, material, image, model)
+            if feats is not None and cls and feats.cls is None:
+                log.info("feature cache %s has no class token; recomputing", path.name)
+                feats = None
             if feats is not None:
                 log.info("feature cache hit for %s (%s)", name, path.name)
                 return feats
-    feats = model.describe(image, keypoints=keypoints, name=name, depth=depth)
+    feats = model.describe(image, keypoints=keypoints, name=name, depth=depth, cls=cls)
     if path is not None:
         try:
             save_features(path, feats, material)
