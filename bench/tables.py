@@ -564,6 +564,48 @@ def memory_umdi(results: Path) -> str:
     return "\n".join(lines).rstrip() + "\n"
 
 
+_DESCRIPTOR_ROWS = (
+    ("paper", "paper protocol (mean over every support)"),
+    ("top1_held_out", "top-1 retrieval, pooled (held out)"),
+    ("top1_cls_held_out", "top-1 retrieval, cls (held out)"),
+    ("fused_held_out", "top-K fusion, pooled (held out)"),
+    ("fused_cls_held_out", "top-K fusion, cls (held out)"),
+    ("rerank_held_out", "re-ranking, pooled (held out)"),
+    ("rerank_cls_held_out", "re-ranking, cls (held out)"),
+    ("memory_held_out", "**both grids, pooled (held out)**"),
+    ("memory_cls_held_out", "**both grids, cls (held out)**"),
+    ("memory_any_held_out", "both grids, either descriptor (held out)"),
+    ("fused_best_in_sample", "top-K fusion, pooled, best in-sample"),
+    ("fused_cls_best_in_sample", "top-K fusion, cls, best in-sample"),
+    ("oracle", "oracle single support (ceiling)"),
+    ("whole_object", "whole-object floor"),
+)
+
+
+def memory_descriptors(results: Path) -> str:
+    """``--descriptors pooled,cls`` with ``dinov2_vits14_focus``: the two global descriptors ranked on
+    the same transfers, both memory protocols, mean IoU over the affordances."""
+    runs = {split: _load(f"umdi_memory_{split}_dinov2_vits14_focus.json") for split in ("inter", "intra")}
+    lines = ["| measure (mean IoU) | memory-inter | memory-intra |", "| --- | --- | --- |"]
+    for key, label in _DESCRIPTOR_ROWS:
+        vals = [runs[sp]["mean"].get(key) for sp in ("inter", "intra")]
+        lines.append(f"| {label} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in vals) + " |")
+    lines.append("")
+    for split, s in runs.items():
+        grasp = s["per_affordance"]
+        lines.append(
+            f"memory-{split}: {s['n_pairs']} pairs, {s['n_target_affordances']} target-affordances"
+            f"{'' if s.get('complete') else ', INCOMPLETE'}; `grasp` pooled {grasp['memory_held_out']['grasp']:.3f}, "
+            f"cls {grasp['memory_cls_held_out']['grasp']:.3f} (floor {grasp['whole_object']['grasp']:.3f}); "
+            f"held-out choices over both descriptors: "
+            f"{', '.join(f'`{c}`' for c in sorted(set(s['held_out_choices']['memory_any'].values())))}; "
+            f"backbone `{s['backbone']}`, weights {_weights(s)}, target mask `{s['target_mask']}`, "
+            f"{s['seconds'] / 60:.0f} min. File: {_provenance(f'umdi_memory_{split}_dinov2_vits14_focus')}."
+        )
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def memory_speed(results: Path) -> str:
     """``bench/bench_memory.py``: retrieval time per memory size, and top-K fusion against one transfer."""
     lines = [
@@ -767,6 +809,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "skills_composites": skills_composites,
     "sim_seed0_10_trials": sim_seed0_10_trials,
     "memory_umdi": memory_umdi,
+    "memory_descriptors": memory_descriptors,
     "memory_speed": memory_speed,
     "memory_composites": memory_composites,
     "sim_memory": sim_memory,

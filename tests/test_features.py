@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,8 @@ import torch
 from affcorrs import AffCorrs
 from affcorrs.backbones.base import BackboneOutput, PatchGrid
 from affcorrs.config import Config
-from affcorrs.features import append_cue, mirror_average, with_cues
+from affcorrs.errors import InputError
+from affcorrs.features import append_cue, describe, mirror_average, with_cues
 from helpers.models import TINY_VIT
 
 
@@ -23,6 +26,34 @@ def test_mirror_average_by_hand() -> None:
     assert avg.saliency.tolist() == [[0.0, 0.25, 1.0]]
     with pytest.raises(ValueError, match="grid"):
         mirror_average(out, BackboneOutput(PatchGrid.for_image(4, 8, patch=4, stride=4), {0: torch.zeros(1, 2, 1)}))
+
+
+def test_mirror_average_averages_the_class_token_unflipped() -> None:
+    grid = PatchGrid.for_image(4, 4, patch=4, stride=4)
+    out = BackboneOutput(grid, {0: torch.zeros(1, 1, 1)}, None, torch.tensor([1.0, 2.0, 3.0]))
+    mirrored = BackboneOutput(grid, {0: torch.zeros(1, 1, 1)}, None, torch.tensor([3.0, 0.0, 1.0]))
+    assert mirror_average(out, mirrored).cls.tolist() == [2.0, 1.0, 2.0]
+    assert mirror_average(BackboneOutput(grid, {0: torch.zeros(1, 1, 1)}), mirrored).cls is None
+
+
+def test_describe_keeps_a_unit_class_token_only_when_asked(tiny_vit_file) -> None:
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config={"load_size": 48})
+    img = np.random.default_rng(0).integers(0, 255, (40, 48, 3), dtype=np.uint8)
+    plain, with_cls = model.describe(img), model.describe(img, cls=True)
+    assert plain.cls is None and with_cls.cls.shape == (48,)
+    assert float(with_cls.cls.norm()) == pytest.approx(1.0, abs=1e-5)
+    assert torch.equal(plain.desc, with_cls.desc)
+    many = model.describe_many([img, img[:, ::-1].copy()], cls=True)
+    torch.testing.assert_close(many[0].cls, with_cls.cls, atol=1e-4, rtol=1e-4)
+
+
+def test_a_class_token_from_a_backbone_without_one_is_refused(tiny_vit_file) -> None:
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config={"load_size": 48})
+    spec = dataclasses.replace(model.spec, has_cls=False)
+    img = np.zeros((40, 48, 3), np.uint8)
+    with pytest.raises(InputError, match="no class token") as exc:
+        describe(model.backbone, spec, model.config, img, cls=True)
+    assert "pooled" in exc.value.hint
 
 
 def test_with_cues_is_append_cue_in_order() -> None:

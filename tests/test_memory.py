@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 
@@ -18,6 +19,7 @@ from affcorrs.memory import (
     MEMORY_DEFAULTS,
     RERANK_RULES,
     Memory,
+    class_token_descriptor,
     cycle_consistency,
     fuse_scores,
     fusion_weights,
@@ -33,7 +35,14 @@ from affcorrs.memory import (
 )
 from affcorrs.scoring import match_target, part_presence, score_part
 from affcorrs.skills.camera import Camera
-from affcorrs.skills.scenes import SceneConfig, concavity, object_decision, transfer_scene
+from affcorrs.skills.scenes import (
+    SceneConfig,
+    concavity,
+    elongation,
+    fused_elongation,
+    object_decision,
+    transfer_scene,
+)
 from helpers.library import TINY_CONFIG, write_pngs
 from helpers.models import TINY_VIT
 from helpers.scenes import make_scene, rgbd_scene
@@ -124,6 +133,38 @@ def test_retrieval_ranks_a_copy_of_the_target_first(lib, model):
     # the mirror of the target finds the mug's mirror view first
     r = retrieve(lib, model, mirror(img), part="grasp", k=1)
     assert (r.hits[0].entry, r.hits[0].view) == ("mug", "mirror")
+
+
+def test_cls_retrieval_ranks_a_copy_of_the_target_and_of_its_mirror_first(lib, model):
+    img, _ = make_scene(0)
+    mem = Memory(lib, model, descriptor="cls")
+    mt = mem.prepare_target(img)
+    assert np.allclose(mt.descriptor, class_token_descriptor(model.describe(img, cls=True)), atol=1e-6)
+    r = mem.retrieve(mt, part="grasp", k=3)
+    # the class token is of the whole image: a copy's is the same token
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "original") and r.hits[0].score == pytest.approx(1.0, abs=1e-5)
+    r = mem.retrieve(mem.prepare_target(mirror(img)), part="grasp", k=1)
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "mirror") and r.hits[0].score == pytest.approx(1.0, abs=1e-5)
+    # the two descriptors are cached apart, and a second memory reads them back
+    pooled = Memory(lib, model)
+    assert mem._matrix.shape == (6, 48) and pooled._matrix.shape[0] == 6 and pooled._matrix.shape[1] != 48
+    np.testing.assert_array_equal(Memory(lib, model, descriptor="cls")._matrix, mem._matrix)
+    with pytest.raises(InputError, match="class token"):
+        mem.prepare_target(model.describe(img))  # features described without the token
+
+
+def test_the_cls_descriptor_is_refused_where_it_cannot_work(lib, model, tiny_vit_file):
+    with pytest.raises(InputError, match="unknown memory descriptor"):
+        Memory(lib, model, descriptor="mean")
+    no_cls = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+    no_cls.spec = dataclasses.replace(no_cls.spec, has_cls=False)
+    with pytest.raises(InputError, match="no class token") as exc:
+        Memory(lib, no_cls, descriptor="cls")
+    assert "pooled" in exc.value.hint
+    with pytest.raises(InputError, match="pooled descriptor"):
+        scene_transfer(Memory(lib, model, descriptor="cls"), ["grasp"])
+    with pytest.raises(InputError, match="no class token"):
+        class_token_descriptor(model.describe(make_scene(0)[0]))
 
 
 def test_retrieval_only_offers_entries_with_the_part_and_clamps_k(lib, model, caplog):
@@ -388,6 +429,36 @@ def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tm
         assert d["memory_share"] == p.memory_share and d["supports"] == p.supports
     with pytest.raises(InputError, match="memory mode"):
         transfer_scene(model, None, rgb, depth, cam, object_transfer=ot)
+
+
+def test_the_fused_shape_reference_is_the_weighted_mean_of_the_fused_supports_shapes(tmp_path, model):
+    rgb, depth, flat, tall = rgbd_scene()
+    h, w = rgb.shape[:2]
+    cam = Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+    lib = Library(tmp_path / "shapes")
+    lib.add("tall", rgb, {"contain": tall})
+    lib.add("flat", rgb, {"contain": flat})
+    mem = Memory(lib, model, views=("original",))
+
+    def part_elongation(name):
+        sup = mem.support(name)
+        c = sup.features.grid.centers().numpy()[sup.parts["contain"].query.numpy()]
+        return elongation(c[:, 0], c[:, 1])
+
+    own = {n: part_elongation(n) for n in ("tall", "flat")}
+    assert own["tall"] != pytest.approx(own["flat"])
+    got = {}
+    for ref in ("first", "fused"):
+        res = transfer_scene(
+            model, None, rgb, depth, cam, config=SceneConfig(object_rule="likely-match", shape_reference=ref),
+            object_transfer=scene_transfer(mem, ["contain"], top_k=2), parts=["contain"],
+        )  # fmt: skip
+        got[ref] = [o.parts["contain"] for o in res.objects]
+    for first, fused in zip(got["first"], got["fused"]):
+        assert first.support_elongation == pytest.approx(own[first.supports[0]["support"]])
+        want = fused_elongation([(own[s["support"]], s["weight"]) for s in fused.supports])
+        assert fused.support_elongation == pytest.approx(want, rel=1e-4)  # weights are rounded to 6 places
+        assert fused.elongation == first.elongation  # the region is the same; only its reference differs
 
 
 def test_auto_is_not_a_support_name(tmp_path):

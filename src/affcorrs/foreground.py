@@ -85,7 +85,7 @@ def clean_mask(
     areas = stats[1:, cv2.CC_STAT_AREA]
     keep = np.zeros(n, bool)
     keep[1:] = areas >= keep_ratio * areas.max()
-    out = keep[lab]
+    out = keep[np.asarray(lab, np.int64)]  # OpenCV 5's stubs type the labels as Mat | ndarray
     return _fill_holes(out) if fill else out
 
 

@@ -1022,7 +1022,13 @@ def scene_transfer(
             )
         ref = {p: memory.support(chosen[p].hits[0].entry, chosen[p].hits[0].view) for p in parts}
         votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
-        return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts})
+        shape_refs = {
+            p: [
+                (memory.support(h["support"], h["view"]), float(w)) for h, w in zip(used[p]["hits"], used[p]["weights"])
+            ]
+            for p in parts
+        }
+        return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts}, shape_refs)
 
     return run
 

@@ -45,6 +45,19 @@ def test_token_facet_equals_the_model_forward():
     assert torch.allclose(ours, ref[:, 1:], atol=1e-4)
 
 
+def test_class_token_is_the_model_forward_and_leaves_the_maps_as_they_were(vit):
+    x = torch.rand(3, 2 * vit.patch_size + 4, 2 * vit.patch_size)
+    plain = vit.extract(x, (9,), "key", saliency=True)
+    out = vit.extract(x, (9,), "key", saliency=True, cls=True)
+    assert plain.cls is None and out.cls.shape == (vit.model.embed_dim,)
+    assert torch.equal(out.maps[9], plain.maps[9]) and torch.equal(out.saliency, plain.saliency)
+    xn = ((x - vit.mean) / vit.std)[None]
+    ref = vit.model.forward_features(xn)[0, 0]  # token 0 after every block and the final norm
+    assert torch.allclose(out.cls, ref, atol=1e-4)
+    batch = vit.extract_batch(torch.stack([x, x.flip(-1)]), (9,), "key", saliency=False, cls=True)
+    assert torch.allclose(batch[0].cls, out.cls, atol=1e-4) and not torch.allclose(batch[1].cls, out.cls)
+
+
 def test_block_is_prenorm_attention_and_mlp():
     vit = backbones.create("dinov2_vits14", "random", stride=14, bf16=False)
     blk = vit.model.blocks[3]

@@ -72,11 +72,45 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
     assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
 
 
+def test_run_memory_ranks_both_descriptors_on_the_same_transfers(umdi_small, tiny_vit_file, tmp_path):
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+    kw = {"ks": (1, 2), "rules": ("mean",), "rerank_ns": (3,), "rerank_ks": (1,)}
+    s = run_memory(model, "memory-intra", umdi_small.root, tmp_path / "b", descriptors=("pooled", "cls"), **kw)
+    p = run_memory(model, "memory-intra", umdi_small.root, tmp_path / "p", **kw)
+    rows = [json.loads(x) for x in (tmp_path / "b" / "rows.jsonl").read_text().splitlines()]
+    alone = [json.loads(x) for x in (tmp_path / "p" / "rows.jsonl").read_text().splitlines()]
+    for r, q in zip(rows, alone):
+        # the pooled settings are the run without cls, value for value; cls adds its own
+        assert {k: v for k, v in r["fused"].items() if ",desc=" not in k} == q["fused"]
+        cls = {k[: -len(",desc=cls")]: v for k, v in r["fused"].items() if k.endswith(",desc=cls")}
+        assert set(cls) == set(q["fused"])
+        assert r["oracle"] == q["oracle"] and r["paper_mean"] == q["paper_mean"]
+        assert cls["k=1,rule=mean,views=both"] <= r["oracle"] + 1e-12
+        assert r["retrieved"]["both,desc=cls"][0][2] >= r["retrieved"]["both,desc=cls"][-1][2]
+        assert all("sim_cls" in d for d in r["detail"])
+    # pooled keeps its column names; cls gets its own grids, and one choice spans both
+    assert s["mean"]["memory_held_out"] == p["mean"]["memory_held_out"]
+    assert {"top1_cls_held_out", "memory_cls_held_out", "memory_any_held_out"} <= set(s["mean"])
+    assert all(st.endswith(",desc=cls") for st in s["held_out_choices"]["memory_cls"].values())
+    assert s["grid"]["descriptors"] == ["pooled", "cls"]
+    with pytest.raises(ValueError, match="descriptors"):
+        run_memory(model, "memory-intra", umdi_small.root, tmp_path / "x", descriptors=("token",))
+
+
 def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     assert main(["eval", "umdi", "--split", "memory-intra", "--workers", "2", "--out", str(tmp_path / "o")]) == 2
     assert "--workers cannot be combined" in capsys.readouterr().err
     assert main(["eval", "umdi", "--split", "inter", "--top-k", "3", "--out", str(tmp_path / "o")]) == 2
     assert "memory splits" in capsys.readouterr().err
+    assert main(["eval", "umdi", "--split", "inter", "--descriptors", "cls", "--out", str(tmp_path / "o")]) == 2
+    assert "--descriptors is for the memory splits" in capsys.readouterr().err
+    argv = ["eval", "umdi", "--split", "memory-intra", "--descriptors", "pooled,token", "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "unknown descriptors ['token']" in err and "pooled,cls" in err
+    argv = ["eval", "umdi", "--split", "memory-intra", "--descriptors", "cls", "--backbone", "vgg16_hed"]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    assert "vgg16_hed has no class token" in capsys.readouterr().err
 
 
 def test_the_paper_column_equals_the_harness_on_the_same_pairs(umdi_small, tiny_vit_file, tmp_path):

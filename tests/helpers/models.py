@@ -22,6 +22,7 @@ def register_tiny_vit() -> None:
             num_layers=12,
             facets=FACETS,
             has_saliency=True,
+            has_cls=True,
             extra={"timm": "vit_small_patch8_224", "timm_kwargs": TINY_TIMM},
             description="test-only tiny ViT/8 (width 48)",
         ),

@@ -8,6 +8,8 @@ import torch
 
 from affcorrs import AffCorrs
 from affcorrs.library import Library, prepare_library_support
+from affcorrs.library.cache import cached_features
+from affcorrs.records import load_tensors, save_tensors
 from helpers.library import TINY_CONFIG, add_mug
 from helpers.models import TINY_VIT
 from helpers.scenes import make_scene
@@ -51,6 +53,25 @@ def test_second_transfer_skips_the_support_pass(lib, tiny_vit_file):
     assert all(
         np.array_equal(r1.masks[k], r2.masks[k]) and np.array_equal(r1.scores[k], r2.scores[k]) for k in r1.masks
     )
+
+
+def test_a_class_token_is_cached_and_a_file_without_one_is_a_miss_only_when_it_is_asked_for(tmp_path, tiny_vit_file):
+    model = _model(tiny_vit_file)
+    img, _ = make_scene(0)
+    calls = _count_passes(model)
+    plain = cached_features(tmp_path, model, img, None)
+    assert plain.cls is None and len(calls) == 1
+    assert cached_features(tmp_path, model, img, None).seconds.get("cached") == 1.0 and len(calls) == 1
+    first = cached_features(tmp_path, model, img, None, cls=True)  # the file has no token: described again
+    assert len(calls) == 2 and first.cls is not None and len(list(tmp_path.iterdir())) == 1
+    again = cached_features(tmp_path, model, img, None, cls=True)
+    assert len(calls) == 2 and again.seconds.get("cached") == 1.0 and torch.equal(again.cls, first.cls)
+    assert torch.equal(again.desc, plain.desc)
+    (f,) = list(tmp_path.iterdir())
+    t, meta = load_tensors(f)
+    t["cls"] = torch.full_like(t["cls"], float("nan"))  # a damaged token: the file is a miss
+    save_tensors(f, t, meta)
+    assert cached_features(tmp_path, model, img, None, cls=True).cls.isfinite().all() and len(calls) == 3
 
 
 @pytest.mark.slow

@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from affcorrs.errors import ConfigError
 from affcorrs.skills import Camera
 from affcorrs.skills.scenes import (
+    SHAPE_REFERENCES,
     Instance,
     ObjectResult,
     PartMatch,
@@ -15,6 +17,7 @@ from affcorrs.skills.scenes import (
     buddy_shares,
     elongation,
     find_instances,
+    fused_elongation,
     object_decision,
     part_match,
     shape_ratio,
@@ -101,6 +104,18 @@ def test_elongation_of_a_bar_a_square_and_degenerate_regions():
 def test_shape_ratio_is_symmetric():
     assert shape_ratio(4.0, 2.0) == 2.0 and shape_ratio(2.0, 4.0) == 2.0 and shape_ratio(3.0, 3.0) == 1.0
     assert shape_ratio(None, 2.0) is None and shape_ratio(2.0, None) is None
+
+
+def test_fused_elongation_is_the_weighted_geometric_mean_of_the_supports():
+    assert fused_elongation([(2.0, 0.5), (8.0, 0.5)]) == pytest.approx(4.0, rel=1e-12)
+    assert fused_elongation([(2.0, 3.0), (8.0, 1.0)]) == pytest.approx(2.0**0.75 * 8.0**0.25, rel=1e-12)
+    assert fused_elongation([(5.0, 1.0)]) == pytest.approx(5.0)
+    assert fused_elongation([(None, 0.9), (3.0, 0.1)]) == pytest.approx(3.0)  # a support without a shape is left out
+    assert fused_elongation([(None, 1.0)]) is None and fused_elongation([]) is None
+    assert fused_elongation([(2.0, 0.0)]) is None
+    assert SceneConfig().shape_reference == "first" and set(SHAPE_REFERENCES) == {"first", "fused"}
+    with pytest.raises(ConfigError, match="shape_reference"):
+        SceneConfig(shape_reference="mean")
 
 
 def _unit(*v):

@@ -20,7 +20,7 @@ from ..pipeline import AffCorrs
 from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
-from ..skills.scenes import SceneConfig
+from ..skills.scenes import SHAPE_REFERENCES, SceneConfig
 from .args import add_memory_args, add_model_args, config_from_args, memory_options, parse_object_rule
 
 __all__ = ["add_sim_parser"]
@@ -53,6 +53,14 @@ def _common(p: argparse.ArgumentParser) -> None:
         choices=("standing", "whole"),
         help="pixels of an affcorrs grasp region the grasp acts on (SceneConfig.grasp_standing; default "
         "standing: those above the table plane; whole: all, as before)",
+    )
+    p.add_argument(
+        "--shape-reference",
+        default="first",
+        choices=SHAPE_REFERENCES,
+        help="affcorrs-memory: whose elongation the shape test compares an object's fused region with "
+        "(SceneConfig.shape_reference; first: the first support's part, the default; fused: the "
+        "fusion-weighted geometric mean of the fused supports' parts)",
     )
     g = p.add_argument_group("affcorrs-memory (the simulated memory, affcorrs.sim.memory)")
     g.add_argument(
@@ -133,7 +141,11 @@ def _context(args, model):
         )
     return SimContext.create(
         model=model,
-        scene_config=SceneConfig(**parse_object_rule(args.object_rule), grasp_standing=args.grasp_region == "standing"),
+        scene_config=SceneConfig(
+            **parse_object_rule(args.object_rule),
+            grasp_standing=args.grasp_region == "standing",
+            shape_reference=args.shape_reference,
+        ),
         memory_dir=args.memory_dir,
         memory_per_kind=args.memory_per_kind,
         memory_options={**memory_options(args), "vote_k": args.vote_k},

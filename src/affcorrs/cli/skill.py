@@ -22,7 +22,7 @@ from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, w
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
-from ..skills.scenes import SceneConfig, decision_model, prepare_scene_support, transfer_scene
+from ..skills.scenes import SHAPE_REFERENCES, SceneConfig, decision_model, prepare_scene_support, transfer_scene
 from .args import add_memory_args, add_model_args, memory_options, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
 
@@ -101,6 +101,14 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         help="the object-level decision (SceneConfig.object_rule, then per-skill rules), e.g. "
         "'shape,contain=shape+buddies'; rules: shape (default), likely-match, buddies, shape+buddies",
     )
+    p.add_argument(
+        "--shape-reference",
+        default="first",
+        choices=SHAPE_REFERENCES,
+        help="--support auto: whose elongation the shape test compares an object's fused region with "
+        "(SceneConfig.shape_reference; first: the first support's part, the default; fused: the "
+        "fusion-weighted geometric mean of the fused supports' parts)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_skill)
 
@@ -129,7 +137,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         parts = dict(args.part)
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
-    rules = parse_object_rule(args.object_rule)
+    rules = {**parse_object_rule(args.object_rule), "shape_reference": args.shape_reference}
     overrides = dict(args.skill)
     if len(overrides) != len(args.skill):
         raise InputError("a part is given two --skill bindings", "give each part one --skill")
@@ -200,6 +208,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "mode": args.decision,
             "object_rule": rules["object_rule"],
             "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
+            "shape_reference": rules["shape_reference"],
             "rule": "a part matches an object when one of the object's target clusters scores above the "
             "background energy (the CRF's threshold), its mask on the object is non-empty and it "
             "passes the object-level rule (shape: the region's elongation within a factor of the "

@@ -71,6 +71,7 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "OBJECT_RULES",
+    "SHAPE_REFERENCES",
     "Instance",
     "ObjectTransfer",
     "ObjectTransferred",
@@ -86,6 +87,7 @@ __all__ = [
     "elongation",
     "find_instances",
     "fit_support_plane",
+    "fused_elongation",
     "object_decision",
     "part_match",
     "skill_region",
@@ -138,6 +140,11 @@ class SceneConfig:
         grasp_standing: a ``grasp`` skill acts on the region's pixels that stand above the
             support plane (a top grasp cannot close on a blade lying flat on the table), when
             there are at least ``min_instance_px / 4`` of them; False = on the whole region.
+        shape_reference: whose elongation the ``shape`` test compares the region with in memory
+            mode, where an object's region is fused from several supports: ``"first"`` (the
+            first support's part, the rule before fusion) or ``"fused"`` (the fusion-weighted
+            geometric mean of the fused supports' parts' elongations: the shape a fused region
+            is expected to have; :func:`fused_elongation`).  One support: the same either way.
     """
 
     min_instance_frac: float = 0.002
@@ -154,6 +161,7 @@ class SceneConfig:
     grasp_standing: bool = True
     min_memory_share: float = 0.5
     min_concavity: float = 0.2
+    shape_reference: str = "first"
 
     def rule_for(self, skill: str | None) -> str:
         """The object-level rule of a part bound to ``skill`` (``rule_by_skill``, else ``object_rule``)."""
@@ -171,12 +179,20 @@ class SceneConfig:
                     f"rule_by_skill must hold (skill, rule) pairs with a rule of {list(OBJECT_RULES)}, not {pair!r}",
                     "e.g. rule_by_skill=(('contain', 'shape+buddies'),)",
                 )
+        if self.shape_reference not in SHAPE_REFERENCES:
+            raise ConfigError(
+                f"shape_reference must be one of {list(SHAPE_REFERENCES)}, not {self.shape_reference!r}",
+                "use first or fused (--shape-reference)",
+            )
         if not self.shape_tolerance >= 1.0:
             raise ConfigError(
                 f"shape_tolerance is a factor >= 1, not {self.shape_tolerance}",
                 "give a factor of at least 1 (the default is fitted: see docs/skills.md)",
             )
 
+
+#: What the ``shape`` test compares a region with (:attr:`SceneConfig.shape_reference`).
+SHAPE_REFERENCES = ("first", "fused")
 
 #: The object-level rules of :class:`SceneConfig` (``object_rule``): ``likely-match`` alone, or
 #: the likely-match rule and each named test (``shape``, ``buddies``, ``memory``, ``concave``).
@@ -530,6 +546,22 @@ def elongation(rows: np.ndarray, cols: np.ndarray) -> float | None:
     return float(np.sqrt(hi / lo))
 
 
+def fused_elongation(refs: Sequence[tuple[float | None, float]]) -> float | None:
+    """The elongation a region fused from several supports is expected to have: the weighted
+    geometric mean of their parts' elongations (``(elongation, fusion weight)`` pairs; the shape
+    test compares ratios, so the mean is taken of logarithms).  Supports without an elongation
+    are left out; None when none has one or the weights are all 0.
+
+    >>> round(fused_elongation([(2.0, 0.5), (8.0, 0.5)]), 6)
+    4.0
+    """
+    got = [(float(e), float(w)) for e, w in refs if e is not None and e > 0 and w > 0]
+    tot = sum(w for _, w in got)
+    if not got or tot <= 0:
+        return None
+    return float(np.exp(sum(w * np.log(e) for e, w in got) / tot))
+
+
 def shape_ratio(region: float | None, support: float | None) -> float | None:
     """The larger of two elongations over the smaller (1 = the same shape); None if either is None."""
     if region is None or support is None:
@@ -720,6 +752,9 @@ class ObjectTransferred:
     support: Support | Mapping[str, Support]
     memory_share: dict[str, float] | None = None
     supports: dict[str, list[dict]] | None = None
+    #: part -> every fused support with its fusion weight (memory mode), for
+    #: ``SceneConfig.shape_reference = "fused"``
+    shape_refs: dict[str, list[tuple[Support, float]]] | None = None
 
 
 #: Transfers the parts to one object, given its features and its prepared target (memory
@@ -858,6 +893,9 @@ def transfer_scene(
     for j, (inst, (r0, c0, r1, c1), cmask, got, _) in enumerate(done):
         res, dec = got.result, got.decision
         sup_elong = _part_elongations(got.support, names)
+        if cfg.shape_reference == "fused" and got.shape_refs is not None:
+            refs = got.shape_refs
+            sup_elong = {n: fused_elongation([(_part_elongations(s, [n])[n], w) for s, w in refs[n]]) for n in names}
         part_matches: dict[str, PartMatch] = {}
         for n in names:
             full = np.zeros((H, W), bool)
