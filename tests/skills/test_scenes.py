@@ -113,7 +113,7 @@ def test_fused_elongation_is_the_weighted_geometric_mean_of_the_supports():
     assert fused_elongation([(None, 0.9), (3.0, 0.1)]) == pytest.approx(3.0)  # a support without a shape is left out
     assert fused_elongation([(None, 1.0)]) is None and fused_elongation([]) is None
     assert fused_elongation([(2.0, 0.0)]) is None
-    assert SceneConfig().shape_reference == "first" and set(SHAPE_REFERENCES) == {"first", "fused"}
+    assert SceneConfig().shape_reference == "fused" and set(SHAPE_REFERENCES) == {"first", "fused"}
     with pytest.raises(ConfigError, match="shape_reference"):
         SceneConfig(shape_reference="mean")
 

@@ -56,11 +56,11 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--shape-reference",
-        default="first",
+        default="fused",
         choices=SHAPE_REFERENCES,
         help="affcorrs-memory: whose elongation the shape test compares an object's fused region with "
-        "(SceneConfig.shape_reference; first: the first support's part, the default; fused: the "
-        "fusion-weighted geometric mean of the fused supports' parts)",
+        "(SceneConfig.shape_reference; fused, the default: the fusion-weighted geometric mean of "
+        "the fused supports' parts; first: the first support's part, as before)",
     )
     g = p.add_argument_group("affcorrs-memory (the simulated memory, affcorrs.sim.memory)")
     g.add_argument(

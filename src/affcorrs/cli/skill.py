@@ -103,11 +103,11 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--shape-reference",
-        default="first",
+        default="fused",
         choices=SHAPE_REFERENCES,
         help="--support auto: whose elongation the shape test compares an object's fused region with "
-        "(SceneConfig.shape_reference; first: the first support's part, the default; fused: the "
-        "fusion-weighted geometric mean of the fused supports' parts)",
+        "(SceneConfig.shape_reference; fused, the default: the fusion-weighted geometric mean of "
+        "the fused supports' parts; first: the first support's part, as before)",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=cmd_skill)

@@ -141,10 +141,11 @@ class SceneConfig:
             support plane (a top grasp cannot close on a blade lying flat on the table), when
             there are at least ``min_instance_px / 4`` of them; False = on the whole region.
         shape_reference: whose elongation the ``shape`` test compares the region with in memory
-            mode, where an object's region is fused from several supports: ``"first"`` (the
-            first support's part, the rule before fusion) or ``"fused"`` (the fusion-weighted
-            geometric mean of the fused supports' parts' elongations: the shape a fused region
-            is expected to have; :func:`fused_elongation`).  One support: the same either way.
+            mode, where an object's region is fused from several supports: ``"fused"`` (default:
+            the fusion-weighted geometric mean of the fused supports' parts' elongations, the
+            shape a fused region is expected to have; :func:`fused_elongation`) or ``"first"``
+            (the first support's part, the rule before; chosen on the development seeds 1 and 2
+            of ``affcorrs sim``, docs/simulator.md).  One support: the same either way.
     """
 
     min_instance_frac: float = 0.002
@@ -161,7 +162,7 @@ class SceneConfig:
     grasp_standing: bool = True
     min_memory_share: float = 0.5
     min_concavity: float = 0.2
-    shape_reference: str = "first"
+    shape_reference: str = "fused"
 
     def rule_for(self, skill: str | None) -> str:
         """The object-level rule of a part bound to ``skill`` (``rule_by_skill``, else ``object_rule``)."""
