@@ -75,7 +75,7 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
         transfer_scene,
     )
 
-    sc = SceneConfig()
+    sc = SceneConfig() if mem_args is None else SceneConfig(shape_reference=mem_args["shape_reference"])
 
     aff = job["part"]
     c = compose([s_by_name[n] for n in job["objects"]])
@@ -103,7 +103,7 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
             mem_args["rerank_n"],
         )
         res = transfer_scene(
-            model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, object_transfer=ot, parts=[aff]
+            model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, config=sc, object_transfer=ot, parts=[aff]
         )
     secs = time.perf_counter() - t0
     rows = []
@@ -311,6 +311,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--rerank-n", type=int, default=10, help="how many retrieved views --rerank orders")
     ap.add_argument(
+        "--shape-reference",
+        default="fused",
+        choices=("first", "fused"),
+        help="memory mode: SceneConfig.shape_reference, whose elongation the shape test compares with (default fused)",
+    )
+    ap.add_argument(
         "--memory-library",
         default=None,
         help="library folder of the memory (default: a temporary folder, filled with every UMD_i object)",
@@ -343,6 +349,7 @@ def main(argv=None) -> int:
         "vote_k": args.vote_k,
         "rerank": args.rerank,
         "rerank_n": args.rerank_n,
+        "shape_reference": args.shape_reference,
     }
     t0 = time.perf_counter()
     for i, job in enumerate(jobs):
@@ -400,6 +407,7 @@ def report(args, results: list[dict], seconds: float, extra: dict | None = None)
                     "views": args.views,
                     "rerank": args.rerank,
                     "rerank_n": args.rerank_n,
+                    "shape_reference": args.shape_reference,
                 }
                 if getattr(args, "memory", False)
                 else None

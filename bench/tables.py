@@ -670,8 +670,12 @@ _MEMORY_RULES = (
 #: the composite runs in memory mode, and what each one's memory settings were
 _MEMORY_COMPOSITE_RUNS = (
     (
+        "skills_composites_memory_fused_vgg16_hed",
+        "the scene step's defaults (SCENE_MEMORY_DEFAULTS: retrieval's order, top 3 fused; shape reference fused)",
+    ),
+    (
         "skills_composites_memory_vgg16_hed",
-        "the scene step's defaults (SCENE_MEMORY_DEFAULTS: retrieval's order, top 3 fused)",
+        "the scene step's memory defaults with the shape reference before (first)",
     ),
     (
         "skills_composites_memory_rerank_vgg16_hed",
@@ -723,7 +727,8 @@ def memory_composites(results: Path) -> str:
             "The vote's threshold chosen held out (each composite gets the threshold best on the composites sharing "
             "none of its classes): "
             + "; ".join(f"{rule}: {f(v['scene_success_held_out'])} of scenes fully right" for rule, v in ho.items())
-            + f". `{r['backbone']}`, memory: {_memory_settings(r['memory'])}, vote of {r['memory']['vote_k']} "
+            + f". `{r['backbone']}`, memory: {_memory_settings(r['memory'])}, shape reference "
+            f"{r['memory'].get('shape_reference', 'first')}, vote of {r['memory']['vote_k']} "
             f"neighbours; seed {r['seed']}; "
             f"{r['seconds'] / 60:.0f} min of composites. File: {_provenance(name)}."
         )
@@ -752,7 +757,51 @@ _SIM_MEMORY_FILES = (
     ("sim_oracle_seed13_50_trials", None),
     ("sim_memory_rerank_seed0_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_rerank_seed13_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_fused_seed0_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_fused_seed13_50_trials", "shape, contain=shape+concave"),
 )
+
+
+#: the development runs that chose SceneConfig.shape_reference (seeds 1 and 2, never reported as results)
+_SIM_DEV_SHAPE = (
+    (1, "grasp", "single", "sim_dev_memory_seed1_grasp_single_50_trials", "sim_dev_s1_grasp_single_fused"),
+    (2, "grasp", "single", "sim_dev_s2_grasp_single_first", "sim_dev_s2_grasp_single_fused"),
+    (1, "grasp", "multiple", "sim_dev_s1_grasp_multiple_first", "sim_dev_s1_grasp_multiple_fused"),
+    (2, "grasp", "multiple", "sim_dev_s2_grasp_multiple_first", "sim_dev_s2_grasp_multiple_fused"),
+    (1, "contain", "multiple", "sim_dev_s1_contain_multiple_first", "sim_dev_s1_contain_multiple_fused"),
+)
+
+
+def sim_dev_shape_reference(results: Path) -> str:
+    """The development seeds' cells with ``--shape-reference first`` and ``fused`` (``affcorrs sim run
+    --method affcorrs-memory``, 50 trials each): what chose the default."""
+    lines = [
+        "| seed | cell | shape reference first | shape reference fused | failures (first -> fused) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    names = []
+    for seed, skill, setting, first, fused in _SIM_DEV_SHAPE:
+        a, b = _load(f"{first}.json"), _load(f"{fused}.json")
+        names += [first, fused]
+        for x, want in ((a, "first"), (b, "fused")):
+            got = ((x.get("provenance") or {}).get("scene_config") or {}).get("shape_reference", "first")
+            if got != want or x["seed"] != seed or (x["skill"], x["setting"]) != (skill, setting):
+                raise SystemExit(
+                    f"tables: {first if want == 'first' else fused}.json is not the {want} run it is listed as"
+                )
+
+        def fails(x: dict) -> str:
+            return ", ".join(f"{k} {v}" for k, v in sorted(x["failure_modes"].items())) or "none"
+
+        cell = f"{skill} {setting}"
+        lines.append(
+            f"| {seed} | {cell} | {a['successes']}/{a['trials']} | {b['successes']}/{b['trials']} | "
+            f"{fails(a)} -> {fails(b)} |"
+        )
+    lines.append("")
+    lines.append(f"`{a['method']}`, `{a['backbone']}`, object rule `shape, contain=shape+concave`, the scene defaults. "
+                 "Files: " + "; ".join(_provenance(n) for n in names) + ".")  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def sim_memory(results: Path) -> str:
@@ -770,8 +819,10 @@ def sim_memory(results: Path) -> str:
         for x in t["summaries"] if "summaries" in t else [t]:
             sc = (x.get("provenance") or {}).get("scene_config") or {}
             shown = rule or sc.get("object_rule")
+            # runs made before SceneConfig.shape_reference existed compared with the first support
+            ref = f"; shape reference {sc.get('shape_reference', 'first')}" if x["method"] == "affcorrs-memory" else ""
             label = _METHOD.get(x["method"], x["method"]) + (
-                f" ({shown}; {_memory_settings((x.get('provenance') or {}).get('memory') or {})})"
+                f" ({shown}; {_memory_settings((x.get('provenance') or {}).get('memory') or {})}{ref})"
                 if shown and x["method"] != "oracle"
                 else ""
             )
@@ -813,6 +864,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "memory_speed": memory_speed,
     "memory_composites": memory_composites,
     "sim_memory": sim_memory,
+    "sim_dev_shape_reference": sim_dev_shape_reference,
 }
 
 

@@ -133,7 +133,8 @@ MEMORY_DEFAULTS: dict[str, object] = {
 #: object, which is what a transfer to an object known to have the part wants and what deciding
 #: whether an object has it does not: with MEMORY_DEFAULTS the UMD_i composites' distractors
 #: are rejected less often (0.75 against 0.85) and the simulator's grasp-multiple cells fall
-#: (docs/memory.md, docs/simulator.md).
+#: (docs/memory.md, docs/simulator.md).  The scene step's shape test compares each object's region
+#: with the fused supports' parts (``SceneConfig.shape_reference``, ``ObjectTransferred.shape_refs``).
 SCENE_MEMORY_DEFAULTS: dict[str, object] = {
     **MEMORY_DEFAULTS,
     "top_k": 3,
