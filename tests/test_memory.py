@@ -405,10 +405,15 @@ def test_memory_and_concave_object_rules():
     assert object_decision("memory", no, None, None, 2.5, 0.025, 1.0, 0.5) == no  # the likely match first
 
 
-def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tmp_path, model):
+def _scene_with_camera():
+    """The RGB-D test scene, its two part masks and a camera for it."""
     rgb, depth, flat, tall = rgbd_scene()
     h, w = rgb.shape[:2]
-    cam = Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+    return rgb, depth, flat, tall, Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+
+
+def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tmp_path, model):
+    rgb, depth, flat, tall, cam = _scene_with_camera()
     lib = Library(tmp_path / "scene")
     lib.add("box", rgb, {"contain": tall})
     lib.add("plate", rgb * np.uint8(0) + np.uint8(120), negative=True)
@@ -432,9 +437,7 @@ def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tm
 
 
 def test_the_fused_shape_reference_is_the_weighted_mean_of_the_fused_supports_shapes(tmp_path, model):
-    rgb, depth, flat, tall = rgbd_scene()
-    h, w = rgb.shape[:2]
-    cam = Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+    rgb, depth, flat, tall, cam = _scene_with_camera()
     lib = Library(tmp_path / "shapes")
     lib.add("tall", rgb, {"contain": tall})
     lib.add("flat", rgb, {"contain": flat})
