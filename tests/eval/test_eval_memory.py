@@ -111,6 +111,7 @@ def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     argv = ["eval", "umdi", "--split", "memory-intra", "--descriptors", "cls", "--backbone", "vgg16_hed"]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     assert "vgg16_hed has no class token" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
 def test_the_paper_column_equals_the_harness_on_the_same_pairs(umdi_small, tiny_vit_file, tmp_path):

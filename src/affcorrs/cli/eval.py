@@ -203,11 +203,6 @@ def _memory(args: argparse.Namespace) -> int:
             "the memory protocol runs AffCorrs with the model's constants, in one process; drop " + ", ".join(other),
         )
     model, _ = model_from_args(args)
-    if "cls" in descriptors and not model.spec.has_cls:
-        raise InputError(
-            f"--descriptors cls: backbone {model.backbone_name} has no class token",
-            "use a ViT backbone (--backbone dinov2_vits14_focus), or --descriptors pooled",
-        )
     s = run_memory(
         model,
         args.split,

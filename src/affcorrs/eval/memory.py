@@ -35,6 +35,7 @@ import numpy as np
 
 from ..crf import CRFParams
 from ..datasets import umdi
+from ..errors import InputError
 from ..library.cache import cached_features
 from ..memory import (
     CYCLE_RULES,
@@ -144,6 +145,11 @@ def run_memory(
     if bad or not descriptors:
         raise ValueError(f"descriptors must be among {DESCRIPTORS}, got {list(descriptors)}")
     want_cls = "cls" in descriptors
+    if want_cls and not model.spec.has_cls:  # before anything is written under out_dir
+        raise InputError(
+            f"the cls descriptor: backbone {model.backbone_name} has no class token",
+            "use a ViT backbone (--backbone dinov2_vits14_focus), or --descriptors pooled",
+        )
     t_start = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -893,9 +893,10 @@ def transfer_scene(
     by_id = {o.instance.id: o for o in objects}
     for j, (inst, (r0, c0, r1, c1), cmask, got, _) in enumerate(done):
         res, dec = got.result, got.decision
-        sup_elong = _part_elongations(got.support, names)
-        if cfg.shape_reference == "fused" and got.shape_refs is not None:
-            refs = got.shape_refs
+        refs = got.shape_refs if cfg.shape_reference == "fused" else None
+        if refs is None:  # one support, or the first support's part
+            sup_elong = _part_elongations(got.support, names)
+        else:
             sup_elong = {n: fused_elongation([(_part_elongations(s, [n])[n], w) for s, w in refs[n]]) for n in names}
         part_matches: dict[str, PartMatch] = {}
         for n in names:
