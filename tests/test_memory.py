@@ -33,6 +33,7 @@ from affcorrs.memory import (
     transfer_evidence,
     vote_masks,
 )
+from affcorrs.records import load_tensors, save_tensors
 from affcorrs.scoring import match_target, part_presence, score_part
 from affcorrs.skills.camera import Camera
 from affcorrs.skills.scenes import (
@@ -151,6 +152,20 @@ def test_cls_retrieval_ranks_a_copy_of_the_target_and_of_its_mirror_first(lib, m
     np.testing.assert_array_equal(Memory(lib, model, descriptor="cls")._matrix, mem._matrix)
     with pytest.raises(InputError, match="class token"):
         mem.prepare_target(model.describe(img))  # features described without the token
+
+
+@pytest.mark.parametrize("damage", ["another length", "not unit length"])
+def test_a_damaged_memory_cache_file_is_described_again(lib, model, damage, caplog):
+    good = Memory(lib, model)._matrix.copy()
+    f = sorted((lib.root / "cache").glob("*.memory.safetensors"))[0]
+    t, meta = load_tensors(f)
+    t["descriptor"] = torch.full((5,), 5**-0.5) if damage == "another length" else t["descriptor"] * 3
+    save_tensors(f, t, meta)
+    with caplog.at_level(logging.WARNING):
+        again = Memory(lib, model)
+    np.testing.assert_array_equal(again._matrix, good)
+    assert ("has another length" in caplog.text) == (damage == "another length")
+    assert load_tensors(f)[0]["descriptor"].shape == (good.shape[1],)  # rewritten
 
 
 def test_the_cls_descriptor_is_refused_where_it_cannot_work(lib, model, tiny_vit_file):

@@ -590,7 +590,9 @@ class Memory:
         if self.cache_dir is None:
             self.cache_dir = Path(self.library.root) / "cache"
         t0 = time.perf_counter()
+        entries = {}
         for entry in self.library.entries():
+            entries[entry.name] = entry
             for view in self.views:
                 self._views.append(
                     _View(
@@ -601,6 +603,20 @@ class Memory:
                         self._descriptor(entry, view),
                         entry.cls,
                     )
+                )
+        # one backbone and config give every view one length: another length came from a damaged
+        # memory cache file, so those views are described again (not read)
+        dims = [v.descriptor.shape[0] for v in self._views]
+        if len(set(dims)) > 1:
+            common = max(set(dims), key=dims.count)
+            for v in self._views:
+                if v.descriptor.shape[0] != common:
+                    log.warning("memory cache of %r (%s) has another length; describing it again", v.entry, v.view)
+                    v.descriptor = self._descriptor(entries[v.entry], v.view, read_cache=False)
+            if len({v.descriptor.shape[0] for v in self._views}) > 1:
+                raise LibraryError(
+                    f"the memory's descriptors differ in length even when described again ({sorted(set(dims))})",
+                    f"delete the cache folder {self.cache_dir} and build the Memory again",
                 )
         self._stack()
         self.seconds["describe_entries"] = time.perf_counter() - t0
@@ -685,8 +701,9 @@ class Memory:
         )
         return feats, masks, depth
 
-    def _descriptor(self, entry: SupportEntry, view: str) -> np.ndarray:
-        """The view's global descriptor: from the cache, else described and pooled (and cached)."""
+    def _descriptor(self, entry: SupportEntry, view: str, read_cache: bool = True) -> np.ndarray:
+        """The view's global descriptor: from the cache (unless ``read_cache`` is False), else
+        described and pooled (and cached)."""
         image, masks, depth = self._view_inputs(entry, view)
         material = key_material(self.model, image, depth, False) if self.use_cache else None
         path = None
@@ -701,11 +718,12 @@ class Memory:
                 **({} if self.descriptor == "pooled" else {"descriptor": self.descriptor}),
             }
             path = Path(str(self.cache_dir)) / f"{cache_key(material)}.memory.safetensors"
-            if path.is_file():
+            if read_cache and path.is_file():
                 try:
                     t, meta = load_tensors(path)
                     g = t["descriptor"].numpy()
-                    if meta.get("key") == json_sha256(material) and g.ndim == 1 and np.isfinite(g).all():
+                    unit = g.ndim == 1 and bool(np.isfinite(g).all()) and abs(float(np.linalg.norm(g)) - 1.0) < 1e-3
+                    if meta.get("key") == json_sha256(material) and unit:
                         return g.astype(np.float32)
                 except Exception as exc:  # noqa: BLE001 - an unreadable cache file is a miss
                     log.warning("memory cache %s is unreadable (%s); recomputing", path.name, exc)
