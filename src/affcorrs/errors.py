@@ -3,7 +3,9 @@
 Every error carries a message naming the offending input and a ``hint`` saying how
 to fix it. This module is the one home of every error class; the packages re-export the ones
 their callers catch (``affcorrs.library.LibraryError`` is this module's).  The CLI turns any :class:`AffCorrsError` into one line on stderr and
-exit code 2; library users can catch the specific subclasses.
+exit code 2; library users can catch the specific subclasses.  :func:`clip` is how a message
+shows a value it did not choose (cut, so a 5000-character name does not make a 5000-character
+message).
 """
 
 from __future__ import annotations
@@ -67,3 +69,26 @@ class LabelSettingsError(InputError):
 
 class WorkerSetupError(AffCorrsError):
     """A labelling worker could not build the same model and supports as the run's driver."""
+
+
+class BusyError(AffCorrsError):
+    """The service cannot take the request now: its queue for the model is full, or the request
+    waited for the model past its time limit (the service answers 503 with ``Retry-After``).
+
+    Attributes:
+        retry_after: whole seconds after which a retry may be taken (at least 1).
+    """
+
+    def __init__(self, message: str, hint: str | None = None, retry_after: int = 1) -> None:
+        super().__init__(message, hint)
+        self.retry_after = max(1, int(retry_after))
+
+
+#: how many characters of a user-supplied value a message shows (:func:`clip`)
+CLIP_CHARS = 80
+
+
+def clip(text: str, limit: int = CLIP_CHARS) -> str:
+    """``text`` cut to at most ``limit`` characters, ending in ``...`` when cut: how a message
+    shows a value it did not choose (a name, a header), e.g. ``clip(repr(name))``."""
+    return text if len(text) <= limit else text[: max(0, limit - 3)] + "..."

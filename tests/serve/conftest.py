@@ -6,6 +6,8 @@ Host allow list (the loopback names) is what every test goes through.
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from helpers.library import TINY_CONFIG, add_mug
@@ -56,3 +58,37 @@ def client(service):
 
     with TestClient(service[0], base_url=BASE_URL) as c:
         yield c
+
+
+@pytest.fixture()
+def serve_main(tmp_path, tiny_vit_file, monkeypatch):
+    """``serve_main(*args) -> (exit code, captured uvicorn.run call or None)``: ``affcorrs serve``
+    on the tiny ViT with uvicorn.run replaced by a recorder."""
+    import uvicorn
+
+    from affcorrs.cli import main
+
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY_CONFIG))
+    calls: list[dict] = []
+    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append({"app": app, **kw}))
+    monkeypatch.delenv("AFFCORRS_TOKEN", raising=False)
+
+    def run(*args: str):
+        rc = main(
+            [
+                "serve",
+                "--library",
+                str(tmp_path / "lib"),
+                "--backbone",
+                TINY_VIT,
+                "--weights",
+                str(tiny_vit_file),
+                "--config",
+                str(cfg),
+                *args,
+            ]
+        )
+        return rc, (calls[-1] if calls else None)
+
+    return run

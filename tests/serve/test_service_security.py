@@ -19,8 +19,6 @@ from PIL import Image
 
 from affcorrs import rle
 from affcorrs.errors import ConfigError
-from helpers.library import TINY_CONFIG
-from helpers.models import TINY_VIT
 from helpers.scenes import make_scene
 from helpers.server import b64png, free_port, running
 
@@ -152,40 +150,6 @@ def test_real_server_refuses_a_rebinding_page(service):
 
 
 # --------------------------------------------------------------------------- the CLI: --allow-host, --token
-
-
-@pytest.fixture()
-def serve_main(tmp_path, tiny_vit_file, monkeypatch):
-    """``serve_main(*args) -> (exit code, captured uvicorn.run call or None)``: ``affcorrs serve``
-    on the tiny ViT with uvicorn.run replaced by a recorder."""
-    import uvicorn
-
-    from affcorrs.cli import main
-
-    cfg = tmp_path / "tiny.json"
-    cfg.write_text(json.dumps(TINY_CONFIG))
-    calls: list[dict] = []
-    monkeypatch.setattr(uvicorn, "run", lambda app, **kw: calls.append({"app": app, **kw}))
-    monkeypatch.delenv("AFFCORRS_TOKEN", raising=False)
-
-    def run(*args: str):
-        rc = main(
-            [
-                "serve",
-                "--library",
-                str(tmp_path / "lib"),
-                "--backbone",
-                TINY_VIT,
-                "--weights",
-                str(tiny_vit_file),
-                "--config",
-                str(cfg),
-                *args,
-            ]
-        )
-        return rc, (calls[-1] if calls else None)
-
-    return run
 
 
 def test_serve_allow_host_and_bound_host(serve_main):

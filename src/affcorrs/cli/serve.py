@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
+from dataclasses import fields
 
 from ..errors import ConfigError, InputError
+from ..serve.limits import Limits
 from .args import add_model_args, config_from_args, resolve_backbone
 from .library import add_library_arg
 
@@ -46,7 +48,29 @@ def add_serve_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--max-request-mb", type=float, default=32.0, help="largest request body in MB (default 32)")
     p.add_argument("--max-pixels", type=int, default=16_000_000, help="largest image in pixels (default 16000000)")
+    add_limit_args(p)
     p.set_defaults(func=cmd_serve)
+
+
+def add_limit_args(p: argparse.ArgumentParser) -> None:
+    """The load-shedding flags, one per :class:`~affcorrs.serve.limits.Limits` field (its flag,
+    default and help)."""
+    g = p.add_argument_group("load shedding (503 with Retry-After when busy; slow clients cut)")
+    for f in fields(Limits):
+        m = f.metadata
+        g.add_argument(
+            m["flag"],
+            dest=f"limit_{f.name}",
+            type=type(f.default),
+            default=f.default,
+            metavar=m["metavar"],
+            help=f"{m['help']} (default {f.default:g})",
+        )
+
+
+def limits_from_args(args: argparse.Namespace) -> Limits:
+    """The :class:`Limits` of the flags (ConfigError naming a bad one)."""
+    return Limits(**{f.name: getattr(args, f"limit_{f.name}") for f in fields(Limits)})
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -62,6 +86,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         import uvicorn
 
         from ..serve.app import LOOPBACK_HOSTS, ServiceSettings, create_app  # imports fastapi: only `affcorrs serve`
+        from ..serve.server import uvicorn_options
     except ImportError as exc:
         raise ConfigError(f"the service needs FastAPI and uvicorn ({exc})", 'pip install -e ".[serve]"') from None
     cfg = config_from_args(args)
@@ -79,6 +104,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         allowed_hosts=tuple(hosts),
         max_request_bytes=int(args.max_request_mb * 2**20),
         max_pixels=args.max_pixels,
+        limits=limits_from_args(args),
     )
     app = create_app(settings)  # also keeps token= values out of uvicorn's access log
     shown = f"[{args.host}]" if ":" in args.host else args.host
@@ -89,5 +115,5 @@ def cmd_serve(args: argparse.Namespace) -> int:
         + ("; clients reaching it by another name or address need --allow-host NAME" if wildcard else ""),
         flush=True,
     )
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info")
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info", **uvicorn_options(settings.limits))
     return 0

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from ..errors import AffCorrsError, ExistsError, InputError, LibraryError, NotFoundError
+from ..errors import AffCorrsError, ExistsError, InputError, LibraryError, NotFoundError, clip
 from ..inputs import (
     MAX_FILE_BYTES,
     MAX_JSON_BYTES,
@@ -129,7 +129,7 @@ def check_name(name: Any) -> str:
     """A valid support name (letters, digits, ``_ - .``, 1-64 characters) or InputError."""
     if not isinstance(name, str) or not _NAME.fullmatch(name):
         raise InputError(
-            f"support name {name!r} is not valid",
+            f"support name {clip(repr(name))} is not valid",
             "use 1-64 letters, digits, '_', '-', '.', starting with a letter or digit",
         )
     if name == RESERVED_SUPPORT:
@@ -144,7 +144,7 @@ def check_part_name(name: Any) -> str:
     """A valid part name or InputError."""
     if not isinstance(name, str) or not _NAME.fullmatch(name) or name in RESERVED_PARTS or name.startswith("object"):
         raise InputError(
-            f"part name {name!r} is not valid",
+            f"part name {clip(repr(name))} is not valid",
             f"use letters, digits, '_', '-', '.' (not {sorted(RESERVED_PARTS)} nor object*)",
         )
     return name

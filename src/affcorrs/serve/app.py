@@ -18,8 +18,11 @@ Endpoints (JSON; images and masks travel as base64 PNG/JPEG, masks also as COCO 
 * ``GET /v1/backbones``, ``GET /healthz``, ``GET /openapi.json``; the UI at ``/``.
 
 Errors are ``{"error": message, "hint": fix}`` with 400 (bad input: the CLI's messages;
-a Host header the service does not answer to), 401 (token), 404, 409 (exists), 413 (too
-large), 422 (malformed request); never a trace.
+a Host header the service does not answer to), 401 (token), 404, 409 (exists), 408 (a body
+that did not arrive in time), 413 (too large), 422 (malformed request), 503 with
+``Retry-After`` (busy: see below); never a trace. Messages and provenance name the library by
+its folder name and weights by their file name (and sha256), never by a server path, and cut
+echoed input (:mod:`~affcorrs.serve.public`).
 
 Every request passes, in this order, before the app sees it:
 
@@ -32,13 +35,20 @@ Every request passes, in this order, before the app sees it:
    401.  The UI link ``GET /?token=T`` (the only place a query token counts) sets that cookie
    (HttpOnly, SameSite=Strict) and answers 303 to ``/`` without the token.  ``token=`` values
    are redacted from uvicorn's access log (:func:`install_log_redaction`).
-3. the **body limit** (``max_request_bytes``), else 413.
+3. the **body reader**: the whole body, at most ``max_request_bytes`` (else 413), within
+   ``limits.body_timeout`` seconds of the headers (else 408, and the connection is closed).
 
 Images are decoded by :func:`affcorrs.inputs.decode_image_bytes` (pixel count from the header,
 checked against ``max_pixels`` before any pixel is decoded); RLE masks by
 :func:`affcorrs.rle.decode` under the same ``max_pixels``.
-Model passes run one at a time (a lock) in FastAPI's thread pool, so ``/healthz`` (async,
-on the event loop) answers while a transfer runs.  The memory of ``"support": "auto"`` (the
+**Load shedding** (:class:`~affcorrs.serve.limits.Limits`): model work (``/v1/transfer``,
+``/v1/retrieve``) goes through a bounded line (:class:`~affcorrs.serve.work.ModelQueue`): one
+pass at a time in arrival order, at most ``limits.max_queue`` requests waiting (one more gets
+503 with ``Retry-After`` at once), none waiting more than ``limits.request_timeout`` seconds
+to start (503 with ``Retry-After``; work that started runs to its end). It runs in the line's
+own worker threads, so reads (``/v1/supports``, its images and thumbnails, ``/v1/backbones``,
+``/healthz``) never wait for the model nor for its threads. Connections are capped and slow
+heads cut by the server (:mod:`~affcorrs.serve.server`).  The memory of ``"support": "auto"`` (the
 global descriptors of every entry's views) is kept per library state (each entry's name and
 folder, which every add or replace changes) and view set, so repeated requests describe no
 entry again; a library changed by the API or by another process gets a new one.
@@ -49,8 +59,8 @@ from __future__ import annotations
 import base64
 import hmac
 import logging
+import os
 import re
-import threading
 import time
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -60,6 +70,7 @@ from pathlib import Path
 from typing import Any, Literal
 from urllib.parse import parse_qsl, unquote_plus, urlencode
 
+import anyio
 import numpy as np
 from fastapi import FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
@@ -70,7 +81,7 @@ from starlette.requests import HTTPConnection
 
 from .. import backbones as _b
 from .. import rle as _rle
-from ..errors import AffCorrsError, ConfigError, InputError
+from ..errors import AffCorrsError, BusyError, ConfigError, InputError, clip
 from ..library.cache import prepare_library_support
 from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name, wanted_parts
 from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
@@ -82,6 +93,8 @@ from ..skills.camera import Camera, load_depth_m
 from ..skills.registry import bind, run_skill
 from ..viz import overlay
 from .codec import b64encode, decode_depth, decode_image, decode_mask, heatmap, png_b64
+from .limits import Limits
+from .public import Redactor, public_weights
 from .schemas import (
     RLE,
     BackboneOut,
@@ -100,6 +113,7 @@ from .schemas import (
     TransferRequest,
     TransferResponse,
 )
+from .work import ModelQueue
 
 log = logging.getLogger(__name__)
 
@@ -125,11 +139,14 @@ class ServiceSettings:
             ``::1`` are the same); any other Host, or none, gets 400.
         max_request_bytes: largest request body.
         max_pixels: largest image (width x height), also the largest RLE mask.
+        limits: the load-shedding settings (:class:`~affcorrs.serve.limits.Limits`: the
+            model's queue and time limit, the body deadline; the server's connection cap and
+            head deadline are :func:`affcorrs.serve.server.uvicorn_options` of them).
         model: a ready :class:`affcorrs.AffCorrs` to use instead of loading one (tests).
 
     Raises:
         ConfigError: a token that is too short, blank or not sendable in a header; an
-            allowed host that is not a host name or address.
+            allowed host that is not a host name or address; limits that are not Limits.
     """
 
     library: str | Path | None = None  # library folder; None: $AFFCORRS_LIBRARY / the per-user default
@@ -141,6 +158,7 @@ class ServiceSettings:
     allowed_hosts: tuple[str, ...] = LOOPBACK_HOSTS  # Host header names answered; others get 400
     max_request_bytes: int = 32 * 2**20  # largest request body (bytes); 0: no limit
     max_pixels: int = 16_000_000  # largest image / RLE mask (width x height)
+    limits: Limits = Limits()  # the model's queue and time limit, the body and head deadlines, the connection cap
     model: Any = None  # a ready AffCorrs instead of loading one (tests)
 
     def __post_init__(self) -> None:
@@ -157,6 +175,11 @@ class ServiceSettings:
         self.allowed_hosts = tuple(self.allowed_hosts)
         for h in self.allowed_hosts:
             allowed_host_name(h)
+        if not isinstance(self.limits, Limits):
+            raise ConfigError(
+                f"limits must be an affcorrs.serve.limits.Limits, got {type(self.limits).__name__}",
+                "pass limits=Limits(max_queue=..., ...)",
+            )
 
 
 def check_token(token: str | None) -> str | None:
@@ -226,11 +249,23 @@ class _State:
         self.model = settings.model or AffCorrs.from_pretrained(
             settings.backbone, weights=settings.weights, config=dict(settings.config), device=settings.device
         )
-        self.lock = threading.Lock()
+        lim = settings.limits
+        self.queue = ModelQueue(lim.max_queue, lim.request_timeout)  # the model: `with state.queue.model():`
+        weights = getattr(getattr(self.model, "backbone", None), "weights", None)
+        named = {self.library.root: self.library_name}
+        for p in (getattr(weights, "path", None), getattr(weights, "converted_path", None)):
+            if p:
+                named[p] = Path(p).name
+        self.redact = Redactor(named)
         self.started = time.time()
         self.busy = 0
         #: (library state, model, views) -> Memory; only the current library state's are kept
         self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
+
+    @property
+    def library_name(self) -> str:
+        """The library's folder name (what answers call it; never its path)."""
+        return Path(os.path.abspath(self.library.root)).name
 
     def memory(self, views: str, lib_state: tuple[tuple[str, str], ...]) -> Memory:
         """The Memory of the library as it is (``lib_state``: each entry's name and folder,
@@ -251,11 +286,14 @@ def _error(status: int, message: str, hint: str | None = None) -> JSONResponse:
     return JSONResponse({"error": message, "hint": hint}, status_code=status)
 
 
-class _BodyLimit:
-    """ASGI middleware: refuse bodies over ``limit`` bytes with 413 (declared or streamed)."""
+class _BodyRead:
+    """ASGI middleware: the whole body is read before the app sees the request. Over ``limit``
+    bytes (declared or streamed; 0: no limit) -> 413; not all there within ``timeout`` seconds
+    of the first read -> 408 and the connection is closed (a client sending a byte now and
+    then holds nothing for long)."""
 
-    def __init__(self, app: Any, limit: int) -> None:
-        self.app, self.limit = app, limit
+    def __init__(self, app: Any, limit: int, timeout: float) -> None:
+        self.app, self.limit, self.timeout = app, limit, timeout
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -268,20 +306,29 @@ class _BodyLimit:
         for k, v in scope.get("headers", []):
             if k == b"content-length":
                 try:
-                    if int(v) > self.limit:
+                    if self.limit and int(v) > self.limit:
                         return await too_big(scope, receive, send)
                 except ValueError:
                     return await _error(400, "bad Content-Length header")(scope, receive, send)
         chunks, size, more = [], 0, True
-        while more:
-            msg = await receive()
-            if msg["type"] != "http.request":
-                break
-            chunks.append(msg.get("body", b""))
-            size += len(chunks[-1])
-            if size > self.limit:
-                return await too_big(scope, receive, send)
-            more = msg.get("more_body", False)
+        with anyio.move_on_after(self.timeout) as deadline:
+            while more:
+                msg = await receive()
+                if msg["type"] != "http.request":
+                    break
+                chunks.append(msg.get("body", b""))
+                size += len(chunks[-1])
+                if self.limit and size > self.limit:
+                    return await too_big(scope, receive, send)
+                more = msg.get("more_body", False)
+        if deadline.cancelled_caught:
+            slow = _error(
+                408,
+                f"the request body did not arrive within {self.timeout:g} s",
+                "send the whole body at once (the server's --body-timeout sets the limit)",
+            )
+            slow.headers["connection"] = "close"
+            return await slow(scope, receive, send)
         body = b"".join(chunks)
         sent = False
 
@@ -431,9 +478,11 @@ _ERRORS = {
     400: {"model": ErrorBody, "description": "bad input"},
     401: {"model": ErrorBody},
     404: {"model": ErrorBody},
+    408: {"model": ErrorBody, "description": "the body did not arrive in time"},
     409: {"model": ErrorBody},
     413: {"model": ErrorBody},
     422: {"model": ErrorBody, "description": "malformed request"},
+    503: {"model": ErrorBody, "description": "busy: retry after the Retry-After header's seconds"},
 }
 
 
@@ -461,35 +510,48 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     app.state.affcorrs = state
 
     # ---------------------------------------------------------------- errors
+    def _answer(status: int, message: str, hint: str | None = None) -> JSONResponse:
+        """An error as answered: no server path, echoed input cut (:meth:`Redactor.message`)."""
+        return _error(status, state.redact.message(message) or "", state.redact.message(hint))
+
     @app.exception_handler(NotFoundError)
     async def _not_found(_: Request, exc: NotFoundError) -> JSONResponse:
-        return _error(404, exc.message, exc.hint)
+        return _answer(404, exc.message, exc.hint)
 
     @app.exception_handler(ExistsError)
     async def _exists(_: Request, exc: ExistsError) -> JSONResponse:
-        return _error(409, exc.message, exc.hint)
+        return _answer(409, exc.message, exc.hint)
+
+    @app.exception_handler(BusyError)
+    async def _busy(_: Request, exc: BusyError) -> JSONResponse:
+        resp = _answer(503, exc.message, exc.hint)
+        resp.headers["retry-after"] = str(exc.retry_after)
+        return resp
 
     @app.exception_handler(AffCorrsError)
     async def _bad_input(_: Request, exc: AffCorrsError) -> JSONResponse:
-        return _error(400, exc.message, exc.hint)
+        return _answer(400, exc.message, exc.hint)
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
         errs = exc.errors()
         first = errs[0] if errs else {}
-        loc = ".".join(str(x) for x in first.get("loc", ()) if x != "body")
+        loc = ".".join(clip(str(x)) for x in first.get("loc", ()) if x != "body")
+        msg = state.redact.message
         return JSONResponse(
             {
-                "error": f"invalid request: {loc or 'body'}: {first.get('msg', 'malformed')}",
+                "error": msg(f"invalid request: {loc or 'body'}: {first.get('msg', 'malformed')}"),
                 "hint": "see the request schema at /openapi.json",
-                "detail": [{"loc": [str(x) for x in e.get("loc", ())], "msg": str(e.get("msg"))} for e in errs[:20]],
+                "detail": [
+                    {"loc": [clip(str(x)) for x in e.get("loc", ())], "msg": msg(str(e.get("msg")))} for e in errs[:20]
+                ],
             },
             status_code=422,
         )
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return _error(exc.status_code, str(exc.detail))
+        return _answer(exc.status_code, str(exc.detail))
 
     @app.exception_handler(Exception)
     async def _internal(_: Request, exc: Exception) -> JSONResponse:  # pragma: no cover - a bug
@@ -499,11 +561,17 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     # ---------------------------------------------------------------- health, backbones
     @app.get("/healthz", tags=["service"])
     async def healthz() -> dict[str, Any]:
-        """Liveness: answers while a transfer runs."""
+        """Liveness: answers while transfers run and wait. ``busy``: requests admitted for the
+        model (running, waiting or decoding their inputs); ``queued``: those waiting for it."""
+        weights = getattr(getattr(state.model, "backbone", None), "weights", None)
         return {
             "status": "ok",
             "backbone": state.model.backbone_name,
-            "busy": state.busy,
+            "weights": public_weights(weights.to_dict()) if weights is not None else None,
+            "library": state.library_name,
+            "busy": state.queue.admitted,
+            "queued": state.queue.waiting,
+            "max_queue": state.queue.max_queue,
             "uptime_s": round(time.time() - state.started, 3),
             "version": __version__,
         }
@@ -619,16 +687,18 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return {"removed": name}
 
     # ---------------------------------------------------------------- transfer
+    # model work: admitted to the bounded line, run in its own threads (ModelQueue.run)
     @app.post("/v1/transfer", response_model=TransferResponse, responses=_ERRORS, tags=["transfer"])
-    def transfer(body: TransferRequest) -> TransferResponse:
-        if body.support == AUTO:
-            return _transfer_auto(state, body)
-        return _transfer(state, body)
+    async def transfer(body: TransferRequest) -> TransferResponse:
+        resp = await state.queue.run(_transfer_auto if body.support == AUTO else _transfer, state, body)
+        return _public_transfer(state, resp)
 
     @app.post("/v1/retrieve", response_model=RetrieveResponse, responses=_ERRORS, tags=["transfer"])
-    def retrieve(body: RetrieveRequest) -> RetrieveResponse:
+    async def retrieve(body: RetrieveRequest) -> RetrieveResponse:
         """The best supports of each part for a target, as ``"support": "auto"`` would fuse them."""
-        return _retrieve(state, body)
+        resp = await state.queue.run(_retrieve, state, body)
+        resp.warnings = [state.redact.path_free(w) for w in resp.warnings]
+        return resp
 
     # ---------------------------------------------------------------- UI
     static = resources.files("affcorrs.serve") / "static"
@@ -638,9 +708,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         return FileResponse(str(static / "index.html"), media_type="text/html")
 
     app.mount("/static", StaticFiles(directory=str(static)), name="static")
-    # the last added runs first: Host check -> token -> body limit -> app
-    if settings.max_request_bytes:
-        app.add_middleware(_BodyLimit, limit=settings.max_request_bytes)
+    # the last added runs first: Host check -> token -> body reader -> app
+    app.add_middleware(_BodyRead, limit=settings.max_request_bytes, timeout=settings.limits.body_timeout)
     if settings.token:
         app.add_middleware(_TokenCheck, token=settings.token)
     app.add_middleware(_HostCheck, allowed=settings.allowed_hosts)
@@ -701,7 +770,7 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
 
     state.busy += 1
     try:
-        with state.lock:
+        with state.queue.model():
             if inline is None:
                 support, _ = prepare_library_support(state.library, model, support_name)
             else:
@@ -757,7 +826,7 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     lib_state = tuple((e.name, e.path.name) for e in entries.values())
     state.busy += 1
     try:
-        with state.lock:
+        with state.queue.model():
             mem = state.memory(views, lib_state)
             mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
             result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion, rerank_rule=rerank, rerank_n=rerank_n)
@@ -782,7 +851,7 @@ def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
     t0 = time.perf_counter()
     state.busy += 1
     try:
-        with state.lock:
+        with state.queue.model():
             mem = state.memory(views, lib_state)
             t1 = time.perf_counter()
             mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
@@ -803,6 +872,20 @@ def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
             "retrieve": round(time.perf_counter() - t2, 6),
         },
     )
+
+
+def _public_transfer(state: _State, resp: TransferResponse) -> TransferResponse:
+    """``resp`` as answered: its provenance names weights by file name (and sha256) and the
+    library by its folder name; no server path in it, its warnings or its skill errors."""
+    prov = dict(resp.provenance)
+    if isinstance(prov.get("weights"), Mapping):
+        prov["weights"] = public_weights(prov["weights"])
+    resp.provenance = state.redact.json(prov)
+    resp.warnings = [state.redact.path_free(w) for w in resp.warnings]
+    for p in resp.parts.values():
+        if p.skill_error is not None:
+            p.skill_error = state.redact.message(p.skill_error)
+    return resp
 
 
 def _response(
