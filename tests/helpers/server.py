@@ -21,12 +21,13 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def running(app) -> Iterator[str]:
-    """Serve ``app`` on 127.0.0.1:<free port>; yields the base URL."""
+def running(app, **options) -> Iterator[str]:
+    """Serve ``app`` on 127.0.0.1:<free port> (``options``: more ``uvicorn.Config`` arguments,
+    e.g. ``affcorrs.serve.server.uvicorn_options(limits)``); yields the base URL."""
     import uvicorn
 
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", **options))
     t = threading.Thread(target=server.run, daemon=True)
     t.start()
     deadline = time.time() + 30

@@ -17,7 +17,12 @@ def test_other_absolute_paths_keep_their_last_part_and_api_paths_stay():
     r = Redactor({})
     assert r.path_free("cache /root/.cache/affcorrs/f/ab.safetensors: bad") == "cache ab.safetensors: bad"
     assert r.path_free("['/home/u/a.png', '/tmp/q/b c']") == "['a.png', 'b c']"
-    for kept in ("POST /v1/supports, see /openapi.json", "http://127.0.0.1:8765/tmp/a/b", "iVBOR/tmp/abc+/usr/x", "'/tmp'"):
+    for kept in (
+        "POST /v1/supports, see /openapi.json",
+        "http://127.0.0.1:8765/tmp/a/b",
+        "iVBOR/tmp/abc+/usr/x",
+        "'/tmp'",
+    ):
         assert r.path_free(kept) == kept
 
 

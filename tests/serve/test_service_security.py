@@ -489,3 +489,85 @@ def test_bad_part_names_are_400(client, part):
         json={"support": {"image": b64png(img), "parts": {part: b64png(parts["grasp"])}}, "target": _target()},
     )
     assert r.status_code == 400 and "part name" in r.json()["error"], r.text
+
+
+LONG = "n" * 5000
+
+
+@pytest.mark.parametrize(
+    "method,path,body",
+    [
+        ("GET", f"/v1/supports/{LONG}", None),
+        ("GET", f"/v1/supports/{LONG}/thumbnail", None),
+        ("DELETE", f"/v1/supports/{LONG}", None),
+        ("POST", "/v1/supports", "name"),
+        ("POST", "/v1/supports", "part"),
+        ("POST", "/v1/supports", "skill"),
+        ("POST", "/v1/transfer", "support"),
+        ("POST", "/v1/transfer", "inline part"),
+        ("POST", "/v1/transfer", "auto part"),
+        ("POST", "/v1/retrieve", "auto part"),
+        ("POST", "/v1/transfer", "field"),
+    ],
+)
+def test_a_5000_character_name_gets_a_short_4xx(client, method, path, body):
+    img, parts = make_scene(0)
+    grasp = b64png(parts["grasp"])
+    bodies = {
+        "name": {"name": LONG, "image": b64png(img), "parts": {"grasp": grasp}},
+        "part": {"name": "ok", "image": b64png(img), "parts": {LONG: grasp}},
+        "skill": {"name": "ok", "image": b64png(img), "parts": {"grasp": grasp}, "skills": {"grasp": LONG}},
+        "support": {"support": LONG, "target": _target()},
+        "inline part": {"support": {"image": b64png(img), "parts": {LONG: grasp}}, "target": _target()},
+        "auto part": {"support": "auto", "target": _target(), "parts": [LONG]},
+        "field": {"support": "mug", "target": _target(), LONG: 1},
+    }
+    if path == "/v1/retrieve":
+        bodies["auto part"] = {"target": _target(), "parts": [LONG]}
+    r = client.request(method, path, json=bodies[body] if body else None)
+    assert 400 <= r.status_code < 500 and len(r.content) < 1000, (r.status_code, r.content[:300])
+    assert "..." in r.text and LONG[:200] not in r.text
+
+
+def _strings(value, where=""):
+    """Every string (and key) of a JSON value, with where it is."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield f"{where}.{k}", str(k)
+            yield from _strings(v, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _strings(v, f"{where}[{i}]")
+    elif isinstance(value, str):
+        yield where, value
+
+
+def test_no_answer_holds_a_server_path(client, service, tiny_vit_file, tmp_path):
+    from affcorrs.backbones.weights import sha256_file
+
+    lib = service[1]
+    target = _target()
+    answers = {
+        "transfer": client.post("/v1/transfer", json={"support": "mug", "target": target, "overlay": False}),
+        "auto": client.post("/v1/transfer", json={"support": "auto", "target": target, "overlay": False}),
+        "retrieve": client.post("/v1/retrieve", json={"target": target}),
+        "healthz": client.get("/healthz"),
+        "backbones": client.get("/v1/backbones"),
+        "supports": client.get("/v1/supports"),
+        "support": client.get("/v1/supports/mug"),
+        "404": client.get("/v1/supports/nope"),
+        "400": client.post("/v1/transfer", json={"support": "../x", "target": target}),
+        "422": client.post("/v1/transfer", json={"support": "mug"}),
+    }
+    secret = {str(tmp_path), str(tmp_path.resolve()), str(lib.root), str(tiny_vit_file), str(tiny_vit_file.parent)}
+    for name, r in answers.items():
+        assert r.status_code < 500, name
+        for where, s in _strings(r.json()):
+            assert not any(p in s for p in secret), (name, where, s)
+    assert answers["404"].json()["error"] == "no support 'nope' in the library lib"
+    w = {"source": "file", "name": tiny_vit_file.name, "sha256": sha256_file(tiny_vit_file), "pretrained": True}
+    assert answers["healthz"].json()["weights"] == w and answers["healthz"].json()["library"] == "lib"
+    for kind in ("transfer", "auto"):
+        prov = answers[kind].json()["provenance"]
+        assert prov["weights"] == w and prov["weights_description"].startswith(f"{tiny_vit_file.name} (sha256 ")
+    assert answers["auto"].json()["provenance"]["memory"]["library"] == "lib"
