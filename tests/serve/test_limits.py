@@ -70,3 +70,11 @@ def test_serve_refuses_bad_limits(serve_main, capsys):
     rc, call = serve_main("--max-queue", "-1")
     assert rc == 2 and call is None
     assert "--max-queue -1 is not valid" in capsys.readouterr().err
+
+
+def test_the_service_page_lists_every_flag_with_its_default():
+    from pathlib import Path
+
+    page = (Path(__file__).resolve().parents[2] / "docs" / "service.md").read_text(encoding="utf-8")
+    for f in dataclasses.fields(Limits):
+        assert f"| `{f.metadata['flag']}` | {f.default:g} |" in page, f.metadata["flag"]
