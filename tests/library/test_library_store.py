@@ -76,6 +76,15 @@ def test_bad_names_are_refused(lib, name):
         lib.add(name, img, parts)
 
 
+def test_long_names_are_cut_in_the_message():
+    from affcorrs.library.store import check_name, check_part_name
+
+    for check, what in ((check_name, "support"), (check_part_name, "part")):
+        with pytest.raises(InputError) as e:
+            check("n" * 5000)
+        assert e.value.message == f"{what} name '" + "n" * 76 + "... is not valid"
+
+
 def test_bad_parts_are_refused(lib):
     img, parts = make_scene(0)
     with pytest.raises(InputError, match="part name 'overlay'"):
