@@ -47,8 +47,8 @@ pass at a time in arrival order, at most ``limits.max_queue`` requests waiting (
 503 with ``Retry-After`` at once), none waiting more than ``limits.request_timeout`` seconds
 to start (503 with ``Retry-After``; work that started runs to its end). It runs in the line's
 own worker threads, so reads (``/v1/supports``, its images and thumbnails, ``/v1/backbones``,
-``/healthz``) never wait for the model nor for its threads. Connections are capped and slow
-heads cut by the server (:mod:`~affcorrs.serve.server`).  The memory of ``"support": "auto"`` (the
+``/healthz``) never wait for the model nor for its threads. ``affcorrs serve`` also caps the connections
+and cuts slow request heads (uvicorn's settings, :mod:`~affcorrs.serve.server`).  The memory of ``"support": "auto"`` (the
 global descriptors of every entry's views) is kept per library state (each entry's name and
 folder, which every add or replace changes) and view set, so repeated requests describe no
 entry again; a library changed by the API or by another process gets a new one.
@@ -258,7 +258,7 @@ class _State:
                 named[p] = Path(p).name
         self.redact = Redactor(named)
         self.started = time.time()
-        self.busy = 0
+        self.busy = 0  # requests inside their model section; /healthz reports the queue's own counts
         #: (library state, model, views) -> Memory; only the current library state's are kept
         self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
 
