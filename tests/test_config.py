@@ -44,7 +44,7 @@ def test_frozen_and_replace():
         {"geometry_weight": -1},
         {"depth_weight": -1},
         {"depth_sigma": 0},
-        {"depth_scale": -2},
+        {"relief_scale": -2},
         {"background_factor": 0},
         {"background_energy": 0.0},
         {"crf_gaussian_sxy": 0},
@@ -54,6 +54,22 @@ def test_frozen_and_replace():
 def test_rejects_bad(bad):
     with pytest.raises(ConfigError):
         Config.from_dict(bad)
+
+
+def test_the_relief_scale_was_depth_scale_and_the_old_key_still_reads(tmp_path):
+    """``depth_scale`` (a relief width in patches, unrelated to the camera's depth_scale) is now
+    ``relief_scale``: an old config file keeps working, with a warning naming the new key."""
+    old = tmp_path / "old.yaml"
+    old.write_text("depth_scale: 2.5\ndepth_weight: 0.5\n")
+    with pytest.warns(FutureWarning, match=r"'depth_scale' is now 'relief_scale'"):
+        c = Config.from_file(old)
+    assert c.relief_scale == 2.5 and c.depth_weight == 0.5 and "depth_scale" not in c.to_dict()
+    assert Config().relief_scale == 3.0
+    with pytest.raises(ConfigError, match="both 'depth_scale' and its new name 'relief_scale'") as e:
+        Config.from_dict({"depth_scale": 2.5, "relief_scale": 2.5})
+    assert "keep only 'relief_scale'" in e.value.hint
+    with pytest.raises(ConfigError, match="relief_scale must be > 0"), pytest.warns(FutureWarning):
+        Config.from_dict({"depth_scale": -2})
 
 
 def test_unknown_key_message_lists_valid_keys():

@@ -220,7 +220,7 @@ def test_depth_cue_descriptor_formula(small_model, scene):
         torch.from_numpy(depth)[None, None], size=resized_shape(H, W, m.config.load_size), mode="nearest"
     )[0, 0]
     mm, valid = patch_depths(zr, with_d.grid)
-    relief = depth_relief(mm, valid, with_d.grid.shape, m.config.depth_scale)
+    relief = depth_relief(mm, valid, with_d.grid.shape, m.config.relief_scale)
     ref = kernel_embedding(relief[:, None], m.config.depth_sigma) * valid[:, None]
     assert (ref - z).abs().max() < 1e-4
     r, c = with_d.grid.shape

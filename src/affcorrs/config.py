@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -89,8 +90,8 @@ class Config:
     # depth relief) to each descriptor, like the colour cue;
     # used only for images given with depth. 0 = off (the paper)
     depth_sigma: float = 5.0  # width of that relief kernel, in millimetres
-    depth_scale: float = 3.0  # relief = patch depth minus its neighbourhood's mean depth,
-    # the neighbourhood a Gaussian of this std, in patches
+    relief_scale: float = 3.0  # relief = patch depth minus its neighbourhood's mean depth,
+    # the neighbourhood a Gaussian of this std, in patches (was `depth_scale`, still read)
     # --- limits -------------------------------------------------------------------------
     max_pixels: int = 40_000_000  # larger input images are refused
 
@@ -134,6 +135,7 @@ class Config:
                 f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
                 "write the config as `key: value` pairs",
             )
+        data = _renamed_keys(data, source)
         unknown = sorted(set(data) - set(cls.keys()))
         if unknown:
             raise ConfigError(
@@ -183,7 +185,7 @@ DESCRIBE_KEYS: tuple[str, ...] = (
     "color_sigma",
     "depth_weight",
     "depth_sigma",
-    "depth_scale",
+    "relief_scale",
     "seed",
     "max_pixels",
 )
@@ -225,6 +227,33 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
             "write the config as `key: value` pairs",
         )
     return data
+
+
+#: old config key -> its new name: read with a warning naming the new key
+RENAMED_KEYS: dict[str, str] = {"depth_scale": "relief_scale"}
+
+
+def _renamed_keys(data: Mapping[str, Any], source: str) -> Mapping[str, Any]:
+    """``data`` with its old keys (:data:`RENAMED_KEYS`) under their new names, each with a
+    FutureWarning; ConfigError when an old key and its new one are both given."""
+    old = [k for k in RENAMED_KEYS if k in data]
+    if not old:
+        return data
+    out = dict(data)
+    for k in old:
+        new = RENAMED_KEYS[k]
+        if new in out:
+            raise ConfigError(
+                f"{source}: both {k!r} and its new name {new!r} are given", f"keep only {new!r} (drop {k!r})"
+            )
+        warnings.warn(
+            f"{source}: config key {k!r} is now {new!r} (the relief cue's neighbourhood, in patches; "
+            f"the camera's depth_scale is unrelated); rename it",
+            FutureWarning,
+            stacklevel=4,
+        )
+        out[new] = out.pop(k)
+    return out
 
 
 def _coerce(f: dataclasses.Field, value: Any, source: str) -> Any:
@@ -296,7 +325,7 @@ def _check(c: Config) -> None:
     need(c.color_sigma > 0, "color_sigma must be > 0")
     need(c.depth_weight >= 0, "depth_weight must be >= 0")
     need(c.depth_sigma > 0, "depth_sigma must be > 0")
-    need(c.depth_scale > 0, "depth_scale must be > 0")
+    need(c.relief_scale > 0, "relief_scale must be > 0")
     need(c.max_pixels >= 1, "max_pixels must be >= 1")
     try:
         _crf_params(c)

@@ -110,8 +110,8 @@ def describe(
         backbone, spec: the network and its registry entry.
         config: the descriptor settings (:data:`~affcorrs.config.DESCRIBE_KEYS`).
         image: path, PIL image or ``(H, W, 3)`` uint8.
-        depth: optional ``(H, W)`` depth (array, or 16-bit PNG path in mm) for the
-            depth-relief cue (``depth_weight > 0``); without it that cue's block is zero.
+        depth: optional ``(H, W)`` depth for the depth-relief cue, in metres or as read by
+            :func:`affcorrs.inputs.load_depth` (a 16-bit PNG path or an integer array in mm) (``depth_weight > 0``); without it that cue's block is zero.
         keypoints: also compute the keypoint-layer descriptors.
         saliency: compute the backbone's saliency (default: when it has one and
             ``config.foreground`` is ``saliency``).
@@ -150,7 +150,7 @@ def describe_many(
 
     Args:
         images: N paths, PIL images or ``(H, W, 3)`` uint8 arrays.
-        depths: None, or N depths (each None, an array or a 16-bit PNG path in mm).
+        depths: None, or N depths (each None, metres or a :func:`affcorrs.inputs.load_depth` source).
         names: N names for error messages (default ``image 1`` ...).
         batch_size: most images per backbone pass (>= 1); memory grows with it.
         cls: also keep each image's class token (as :func:`describe`).
@@ -337,7 +337,8 @@ def relief_embedding(
     Zero rows without depth, and for patches with less than half their pixels valid.
 
     Args:
-        depth: ``(H, W)`` depth (array or 16-bit PNG path, mm) of the original image, or None.
+        depth: ``(H, W)`` depth of the original image (metres, or a 16-bit PNG path / integer array
+            in mm: :func:`affcorrs.inputs.load_depth`), or None.
         grid: the patch grid of the resized image.
         size: ``(H, W)`` of the original image (the depth must have it).
     """
@@ -347,7 +348,7 @@ def relief_embedding(
     z = torch.from_numpy(load_depth(depth, size, name=f"depth of the {name}"))
     z = F.interpolate(z[None, None], size=grid.input_size, mode="nearest")[0, 0]  # nearest: keeps holes at 0
     mm, valid = patch_depths(z, grid)
-    relief = depth_relief(mm, valid, grid.shape, config.depth_scale)
+    relief = depth_relief(mm, valid, grid.shape, config.relief_scale)
     return kernel_embedding(relief[:, None], config.depth_sigma, RELIEF_FEATURES, seed=config.seed) * valid[:, None]
 
 

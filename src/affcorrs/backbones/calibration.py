@@ -115,7 +115,7 @@ VGG16_HED_POINT: dict[str, Any] = {
     "color_sigma": 10.0,
     "depth_weight": 0.75,
     "depth_sigma": 5.0,
-    "depth_scale": 3.0,
+    "relief_scale": 3.0,
     "geometry_weight": 0.35,
     "n_target_clusters": 40,
     "tau_qt": 5.0,
