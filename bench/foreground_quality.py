@@ -27,6 +27,7 @@ import numpy as np
 
 from affcorrs.eval.metrics import iou
 from affcorrs.foreground import depth_foreground, image_foreground, rgbd_foreground
+from affcorrs.inputs import load_depth
 
 log = logging.getLogger("foreground_quality")
 
@@ -59,7 +60,7 @@ def main() -> None:
         preds["image"] = image_foreground(rgb)
         secs["image"] += time.perf_counter() - t
         if depth_path is not None:
-            depth = cv2.imread(str(depth_path), cv2.IMREAD_ANYDEPTH).astype(np.float32) / 1000.0
+            depth = load_depth(depth_path, None)
             t = time.perf_counter()
             preds["depth"] = depth_foreground(depth)
             secs["depth"] += time.perf_counter() - t
@@ -100,8 +101,8 @@ def main() -> None:
         frames.append(
             cv2.resize(cv2.cvtColor(cv2.imread(str(next(d.glob("*_rgb.jpg")))), cv2.COLOR_BGR2RGB), (640, 480))
         )
-        depth = cv2.imread(str(next(d.glob("*_depth.png"))), cv2.IMREAD_ANYDEPTH)
-        depths.append(cv2.resize(depth.astype(np.float32) / 1000.0, (640, 480), interpolation=cv2.INTER_NEAREST))
+        depth = load_depth(next(d.glob("*_depth.png")), None)
+        depths.append(cv2.resize(depth, (640, 480), interpolation=cv2.INTER_NEAREST))
     t = time.perf_counter()
     for f in frames:
         image_foreground(f)

@@ -65,6 +65,7 @@ def plan(samples, seed: int = 0) -> list[dict]:
 
 
 def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) -> dict:
+    from affcorrs.inputs import load_depth
     from affcorrs.memory import scene_transfer
     from affcorrs.skills.composite import compose
     from affcorrs.skills.scenes import (
@@ -79,13 +80,14 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
 
     aff = job["part"]
     c = compose([s_by_name[n] for n in job["objects"]])
+    depth_m = load_depth(c.depth, None, name="composite depth", depth_scale=c.camera.depth_scale)
     t0 = time.perf_counter()
     if memory is None:
         key = (job["support"], aff)
         if key not in cache:
             S = s_by_name[job["support"]]
             cache[key] = prepare_scene_support(model, S.load_rgb(), {aff: S.gt(aff)}, depth=S.load_depth())
-        res = transfer_scene(model, cache[key], c.rgb, c.depth * c.camera.depth_scale, c.camera)
+        res = transfer_scene(model, cache[key], c.rgb, depth_m, c.camera)
     else:
         # the memory of the other classes: never a class of this composite's objects
         own = {s_by_name[n].cls for n in job["objects"]}
@@ -103,7 +105,7 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
             mem_args["rerank_n"],
         )
         res = transfer_scene(
-            model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, config=sc, object_transfer=ot, parts=[aff]
+            model, None, c.rgb, depth_m, c.camera, config=sc, object_transfer=ot, parts=[aff]
         )
     secs = time.perf_counter() - t0
     rows = []
@@ -369,6 +371,7 @@ def build_memory(args, model, samples):
     import tempfile
 
     from affcorrs.eval.runner import ground_truths
+    from affcorrs.inputs import depth_units
     from affcorrs.library import Library
     from affcorrs.memory import VIEW_SETS, Memory
     from affcorrs.skills.scenes import decision_model
@@ -378,8 +381,7 @@ def build_memory(args, model, samples):
     have = set(lib.names())
     for s in samples:
         if s.name not in have:
-            depth_mm = np.round(s.load_depth() * 1000.0).astype(np.uint16)
-            lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_mm)
+            lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_units(s.load_depth()))
     t0 = time.perf_counter()
     mem = Memory(
         lib, model, views=VIEW_SETS[args.views], max_supports=512, cache_dir=Path(args.cache) if args.cache else None

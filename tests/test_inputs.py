@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from affcorrs.errors import InputError
-from affcorrs.inputs import load_depth, load_image, load_mask
+from affcorrs.inputs import depth_units, load_depth, load_image, load_mask
 from affcorrs.outputs import AtomicOutputDir, save_json, save_mask_png, save_npy, save_rgb_png
 
 RNG = np.random.default_rng(0)
@@ -296,6 +296,27 @@ def test_mask_size_mismatch_refused(tmp_path: Path) -> None:
     assert "20x20" in msg and "30x20" in msg and "part mask 'grasp' (m.png)" in msg
 
 
+def test_mask_one_pixel_off_is_another_aspect_and_refused(tmp_path: Path) -> None:
+    """A 127 x 96 mask for a 128 x 96 image would be stretched by 0.8%: refused, naming both sizes."""
+    m = np.zeros((96, 127), np.uint8)
+    m[30:60, 40:90] = 255
+    p = _save(tmp_path, "m.png", m, "L")
+    with pytest.raises(InputError) as ei:
+        load_mask(p, (96, 128), name="part mask 'grasp'")
+    msg = str(ei.value)
+    assert "part mask 'grasp' (m.png) is 127x96 px" in msg and "the image is 128x96 px" in msg
+    assert "another aspect ratio" in msg and "save the mask at the image's size" in ei.value.hint
+
+
+@pytest.mark.parametrize("size", [(240, 320), (962, 1282)])
+def test_mask_at_another_scale_is_resized_despite_rounding(size: tuple[int, int]) -> None:
+    """The image halved (641 / 2 rounds to 320) or doubled: the same aspect at another size."""
+    m = np.zeros(size, bool)
+    m[size[0] // 4 : size[0] // 2, size[1] // 4 : size[1] // 2] = True
+    out = load_mask(m, (481, 641))
+    assert out.shape == (481, 641) and 0.05 < out.mean() < 0.08
+
+
 def test_mask_empty_and_full() -> None:
     with pytest.raises(InputError, match="mask 'grasp' is empty: nothing to transfer"):
         load_mask(np.zeros((20, 30), np.uint8), (20, 30), name="mask 'grasp'")
@@ -396,6 +417,68 @@ def test_depth_nonfinite_zeroed(caplog: pytest.LogCaptureFixture) -> None:
         out = load_depth(d, None)
     np.testing.assert_array_equal(out, [[1.0, 0.0]])
     assert "non-finite" in caplog.text
+
+
+def test_depth_scale_applies_to_integer_depth_only(tmp_path: Path) -> None:
+    """Integers are raw units times the camera's depth_scale; floats are metres as they are, so
+    metres loaded again stay metres (one conversion, wherever the loader is called)."""
+    raw = np.full((10, 12), 700, np.uint16)
+    raw[0, 0] = 0
+    p = _save(tmp_path, "d.png", raw)
+    z = load_depth(p, (10, 12), depth_scale=0.0005)
+    assert z.dtype == np.float32 and z[1, 1] == pytest.approx(0.35) and z[0, 0] == 0
+    assert load_depth(raw, None)[1, 1] == pytest.approx(0.7)  # millimetres by default
+    np.testing.assert_array_equal(load_depth(z, None, depth_scale=0.0005), z)
+    np.testing.assert_array_equal(load_depth(z, None), z)
+    with pytest.raises(InputError, match="12x10"):
+        load_depth(p, (10, 13), depth_scale=0.0005)
+
+
+@pytest.mark.parametrize("bad", [0, -0.001, float("nan"), float("inf"), "0.001", True])
+def test_depth_scale_must_be_a_positive_number(bad) -> None:
+    with pytest.raises(InputError, match="depth_scale"):
+        load_depth(np.full((4, 4), 700, np.uint16), None, depth_scale=bad)
+
+
+def test_depth_saved_in_whole_metres_is_refused_with_the_fix(tmp_path: Path) -> None:
+    """A 16-bit PNG of 0 / 1 (metres as integers) read as millimetres: median 1 mm, refused."""
+    d = np.zeros((96, 128), np.uint16)
+    d[:, 20:] = 1
+    p = _save(tmp_path, "scene_depth.png", d)
+    with pytest.raises(InputError) as ei:
+        load_depth(p, (96, 128), name="target depth")
+    msg = str(ei.value)
+    assert "target depth (scene_depth.png)" in msg and "median valid depth is 0.001 m" in msg
+    assert "16-bit PNG" in ei.value.hint and "float metres" in ei.value.hint and "depth_scale" in ei.value.hint
+
+
+def test_depth_of_one_level_is_refused_even_at_a_plausible_median() -> None:
+    """Metres saved as integers with the camera's depth_scale set to 1: a median of 1 m, but one
+    valid value over the whole map: no sensor or renderer makes that."""
+    d = np.ones((64, 64), np.uint16)
+    d[:, 40:] = 0
+    with pytest.raises(InputError, match=r"only 1 distinct valid value \(1\) over 2560 valid pixels \(median 1 m\)"):
+        load_depth(d, None, depth_scale=1.0)
+    d[0, 0] = 2  # two levels: coarse, but not that mistake
+    assert load_depth(d, None, depth_scale=1.0).max() == 2.0
+    assert load_depth(np.full((30, 30), 700, np.uint16), None).min() == pytest.approx(0.7)  # small: not judged
+
+
+@pytest.mark.parametrize("value,median", [(700.0, "700 m"), (0.05, "0.05 m"), (15.0, "15 m")])
+def test_float_depth_of_an_implausible_median_is_refused(value: float, median: str) -> None:
+    """Float depth is metres: millimetres saved as floats (median 700 m) is refused, not warned about."""
+    d = np.full((8, 8), value, np.float32)
+    with pytest.raises(InputError, match=f"median valid depth is {median} .float depth is read as metres."):
+        load_depth(d, None)
+    assert load_depth(np.full((8, 8), 9.5, np.float32), None).max() == pytest.approx(9.5)
+
+
+def test_depth_units_inverts_the_loader() -> None:
+    for scale, top in ((0.001, 12_000), (0.0001, 65_536)):  # every unit up to 12 m / 6.5 m
+        raw = np.arange(0, top, dtype=np.uint16).reshape(-1, 16 if top == 65_536 else 8)
+        metres = load_depth(raw, None, depth_scale=scale)
+        np.testing.assert_array_equal(depth_units(metres, scale), raw)
+    assert depth_units(np.array([[np.nan, -1.0, 0.0, 70.0]])).tolist() == [[0, 0, 0, 65535]]
 
 
 # ----------------------------------------------------------------------------- outputs

@@ -12,6 +12,7 @@ import torch
 from PIL import Image
 
 from affcorrs import AffCorrs
+from affcorrs.camera import Camera
 from affcorrs.cli.main import main
 from affcorrs.errors import InputError, LibraryError
 from affcorrs.library import Library
@@ -35,7 +36,6 @@ from affcorrs.memory import (
 )
 from affcorrs.records import load_tensors, save_tensors
 from affcorrs.scoring import match_target, part_presence, score_part
-from affcorrs.skills.camera import Camera
 from affcorrs.skills.scenes import (
     SceneConfig,
     concavity,

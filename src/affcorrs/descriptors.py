@@ -345,6 +345,12 @@ def kernel_embedding(x: torch.Tensor, sigma: float, n_features: int = 256, seed:
     return l2_normalize(z)
 
 
+#: The depth relief is measured in millimetres (the unit of ``Config.depth_sigma``): metres in,
+#: millimetres inside the cue.  Not a depth unit conversion: depth arrives in metres
+#: (:func:`affcorrs.inputs.load_depth`).
+_RELIEF_MM_PER_M = 1000.0
+
+
 def patch_depths(depth: torch.Tensor, grid: PatchGrid) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean depth of every patch window of ``grid`` over its valid pixels, in millimetres.
 
@@ -359,7 +365,7 @@ def patch_depths(depth: torch.Tensor, grid: PatchGrid) -> tuple[torch.Tensor, to
     """
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {tuple(depth.shape)}")
-    d = depth.float()[None, None] * 1000.0
+    d = depth.float()[None, None] * _RELIEF_MM_PER_M
     valid = (d > 0).float()
     num = F.avg_pool2d(d * valid, kernel_size=grid.patch, stride=grid.stride)[0, 0]
     den = F.avg_pool2d(valid, kernel_size=grid.patch, stride=grid.stride)[0, 0]

@@ -26,7 +26,8 @@ Conversion conventions (all logged):
 
 * **Masks** are returned as ``H x W`` ``bool``; see :func:`load_mask` for the rules.
 
-* **Depth** is returned as ``H x W`` ``float32`` metres; see :func:`load_depth`.
+* **Depth** is returned as ``H x W`` ``float32`` metres, converted once (integer depth times the
+  camera's ``depth_scale``, float depth as metres); see :func:`load_depth`.
 
 The writers (atomic files and folders) are :mod:`affcorrs.outputs`.
 """
@@ -64,6 +65,10 @@ __all__ = [
     "load_image",
     "load_mask",
     "load_depth",
+    "depth_units",
+    "DEFAULT_DEPTH_SCALE",
+    "DepthSource",
+    "PLAUSIBLE_DEPTH_M",
 ]
 
 #: Default upper limit on ``width * height`` of any loaded image / mask / depth map.
@@ -74,17 +79,25 @@ MAX_FILE_BYTES: int = 256 * 2**20
 MAX_JSON_BYTES: int = 4 * 2**20
 
 ImageSource = Union[str, os.PathLike, Image.Image, np.ndarray]
-#: What a depth argument may be (:func:`load_depth`): a 16-bit PNG path (millimetres), a PIL image
-#: or an ``(H, W)`` array.
+#: What a depth argument may be (:func:`load_depth`): a 16-bit PNG path (millimetres, or units of
+#: the camera's ``depth_scale``), a float ``.npy`` / TIFF path (metres), a PIL image or an ``(H, W)``
+#: array (integers: raw units; floats: metres).
 DepthSource = ImageSource
+#: Metres per unit of an integer depth image when no camera says otherwise: a 16-bit PNG in millimetres.
+DEFAULT_DEPTH_SCALE: float = 0.001
+#: The median valid depth (metres) a depth map must have: outside it, its units are wrong.
+PLAUSIBLE_DEPTH_M: tuple[float, float] = (0.1, 10.0)
+#: An integer depth map of more than this many valid pixels ...
+_DEPTH_LEVELS_MIN_PIXELS = 1000
+#: ... needs at least this many distinct valid values: a sensor's or a renderer's depth has
+#: hundreds, depth in metres saved as integers (0 and 1) has one.
+_DEPTH_MIN_LEVELS = 2
 
 #: Fraction of pixels that must be near 0 or near the maximum for a mask to count as a
 #: JPEG-compressed binary mask (and be thresholded rather than refused).
 _NEAR_BINARY_FRACTION = 0.98
 #: "Near" tolerance, as a fraction of the mask's full scale (32 grey levels out of 255).
 _NEAR_BINARY_TOL = 32.0 / 255.0
-#: Relative tolerance on the aspect ratio for a wrong-size mask to be resized.
-_ASPECT_TOL = 0.01
 
 _PIL_ERRORS: tuple[type[BaseException], ...] = (
     OSError,
@@ -606,7 +619,11 @@ def _binarize(values: np.ndarray, label: str) -> np.ndarray:
 
 
 def _aspect_matches(h: int, w: int, eh: int, ew: int) -> bool:
-    return abs((w / h) / (ew / eh) - 1.0) <= _ASPECT_TOL
+    """Whether sizes ``(h, w)`` and ``(eh, ew)`` are one image at two scales: the larger scaled to
+    the smaller's height has the smaller's width, and scaled to its width its height, each to the
+    nearest pixel.  A size a few pixels off at the same scale is another aspect ratio."""
+    (H, W), (sh, sw) = sorted([(h, w), (eh, ew)], key=lambda s: s[0] * s[1], reverse=True)
+    return abs(W * sh / H - sw) <= 0.5 and abs(H * sw / W - sh) <= 0.5
 
 
 def load_mask(
@@ -629,9 +646,10 @@ def load_mask(
        lie within ``32/255`` of the full scale of 0 or of the maximum (JPEG-compressed
        masks), the mask is thresholded at half the maximum with a warning; else it is
        refused as a grey-level image.
-    3. **Size.**  A mask of a different size whose aspect ratio matches ``shape`` within
-       1% is resized with nearest neighbour (warning); otherwise it is refused, naming
-       both sizes.
+    3. **Size.**  A mask of another size is resized with nearest neighbour (warning) only
+       when it is the image at another scale (the larger size scaled to the smaller's height
+       gives its width, and to its width its height, to the nearest pixel); a mask of
+       another aspect ratio, even one pixel off, is refused, naming both sizes.
     4. **Content.**  An empty mask is refused; a full mask (every pixel set) is refused
        unless ``allow_full``.
 
@@ -674,8 +692,9 @@ def load_mask(
     if (h, w) != (eh, ew):
         if not _aspect_matches(h, w, eh, ew):
             raise InputError(
-                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}, and the aspect ratios differ",
-                "save the mask at the image's size (same width and height)",
+                f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}: another aspect ratio "
+                f"({w / h:.4g} against {ew / eh:.4g}), so it cannot be resized without stretching",
+                "save the mask at the image's size (same width and height), or draw it on the image itself",
             )
         logger.warning(
             "%s is %s but the image is %s; resized with nearest neighbour", label, _size_str(h, w), _size_str(eh, ew)
@@ -709,30 +728,40 @@ def _check_shape_arg(shape: Any) -> tuple[int, int]:
 
 
 _DEPTH_HINT = "depth must be a 16-bit PNG in millimetres (or a float array / .npy in metres)"
+_PLAUSIBLE_HINT = (
+    "save depth in millimetres as a 16-bit PNG, or as float metres (.npy / float TIFF), or set the "
+    "camera's depth_scale to the metres per unit of the depth image"
+)
 
 
 def load_depth(
-    src: ImageSource,
+    src: DepthSource,
     shape: tuple[int, int] | None,
     name: str = "depth",
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
 ) -> np.ndarray:
-    """Load a depth map as ``H x W`` ``float32`` metres (0 = missing).
+    """Load a depth map as ``H x W`` ``float32`` metres (0 = missing): the package's one
+    conversion of depth to metres.
 
-    Accepted inputs:
+    Accepted inputs and their units:
 
-    * 16-bit PNG (PIL mode ``I;16*``) or 32-bit integer image (mode ``I``) in
-      **millimetres**, divided by 1000;
-    * float TIFF (mode ``F``) or a ``.npy`` file / float array in **metres**;
-    * integer arrays of >= 16 bits (``uint16``, ``int32``, ...) in millimetres.
+    * integer images (16-bit PNG, PIL mode ``I;16*``; 32-bit mode ``I``) and integer arrays
+      of >= 16 bits (``uint16``, ``int32``, ...): raw units, times ``depth_scale`` (the
+      camera's metres per unit, :attr:`affcorrs.camera.Camera.depth_scale`; the default
+      0.001 reads millimetres);
+    * float TIFF (mode ``F``), a ``.npy`` file of floats and float arrays: metres, taken as
+      they are (``depth_scale`` is not applied), so metres loaded again stay the same.
 
-    8-bit images / arrays are refused (they cannot hold metric depth).  Non-finite values
-    become 0 with a warning; negative values and all-zero maps are refused; a float map
-    with values over 100 m triggers a "looks like millimetres" warning.
+    Refused: 8-bit images / arrays (they cannot hold metric depth), negative values, all-zero
+    maps, and implausible depth, the sign of a unit mistake: a median valid depth outside
+    0.1-10 m, or an integer map of more than 1000 valid pixels holding a single valid value
+    (depth in metres saved as integers: 0 and 1).  Non-finite values become 0 with a warning.
 
     Args:
         src: path (PNG / TIFF / ``.npy``), PIL image, or ``H x W`` (or ``H x W x 1``) array.
         shape: expected ``(H, W)``; ``None`` skips the check.  A mismatch is refused.
         name: label for messages.
+        depth_scale: metres per unit of an integer depth (finite, > 0).
 
     Returns:
         ``H x W`` ``float32`` depth in metres.
@@ -741,29 +770,33 @@ def load_depth(
         InputError: see above.
     """
     label = _describe(name, src)
+    if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float, np.integer, np.floating)):
+        raise InputError(f"{label}: depth_scale {depth_scale!r} is not a number", "set the camera's depth_scale")
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise InputError(f"{label}: depth_scale must be a finite number > 0, got {depth_scale}", _PLAUSIBLE_HINT)
     if isinstance(src, (str, os.PathLike)) and Path(src).suffix.lower() == ".npy":
         arr = _npy_from_bytes(read_file(src, label), f"{label}: {Path(src)}", MAX_PIXELS)
-        arr = _depth_from_array(arr, label)
     elif isinstance(src, np.ndarray):
-        arr = _depth_from_array(src, label)
+        arr = src
     elif isinstance(src, (Image.Image, str, os.PathLike)):
         img = (
             _decode_pil(src, label, MAX_PIXELS) if isinstance(src, Image.Image) else _open_path(src, label, MAX_PIXELS)
         )
         mode = img.mode
         if mode.startswith("I;16") or mode == "I":
-            raw = np.asarray(img)
-            arr = _depth_from_array(raw.astype(np.int64) if raw.dtype.kind in "iu" else raw, label, assume_mm=True)
+            arr = np.asarray(img)
+            arr = arr.astype(np.int64) if arr.dtype.kind in "iu" else arr
         elif mode == "F":
-            arr = _depth_from_array(np.asarray(img, dtype=np.float32), label)
+            arr = np.asarray(img, dtype=np.float32)
         else:
             raise InputError(f"{label} is an 8-bit image (mode {mode}), not a depth map", _DEPTH_HINT)
     else:
         raise InputError(
             f"{label} has unsupported type {type(src).__name__}", "pass a file path, a PIL image or a numpy array"
         )
+    out = _depth_from_array(arr, label, float(depth_scale))
 
-    h, w = arr.shape
+    h, w = out.shape
     if shape is not None:
         eh, ew = _check_shape_arg(shape)
         if (h, w) != (eh, ew):
@@ -771,7 +804,18 @@ def load_depth(
                 f"{label} is {_size_str(h, w)} but the image is {_size_str(eh, ew)}",
                 "the depth map must be registered to the RGB image at the same size",
             )
-    return arr
+    return out
+
+
+def depth_units(depth_m: np.ndarray, depth_scale: float = DEFAULT_DEPTH_SCALE) -> np.ndarray:
+    """``(H, W)`` metres -> ``(H, W)`` ``uint16`` units of ``depth_scale`` (millimetres by default),
+    to save as a 16-bit PNG: the inverse of :func:`load_depth`'s conversion.  Invalid depth (0,
+    NaN, negative) becomes 0; depth beyond 65535 units is clipped to 65535."""
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale must be a finite number > 0, got {depth_scale}")
+    z = np.asarray(depth_m, np.float64)
+    z = np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    return np.clip(np.rint(z / depth_scale), 0, 65535).astype(np.uint16)
 
 
 def _npy_from_bytes(data: bytes, label: str, max_items: int) -> np.ndarray:
@@ -809,8 +853,9 @@ def _npy_from_bytes(data: bytes, label: str, max_items: int) -> np.ndarray:
     return arr.reshape(shape, order="F" if fortran else "C").copy()
 
 
-def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> np.ndarray:
-    """Validate and convert a depth array (ints = mm, floats = m) to float32 metres."""
+def _depth_from_array(arr: np.ndarray, label: str, depth_scale: float) -> np.ndarray:
+    """Validate a depth array and convert it to float32 metres (ints: units x ``depth_scale``;
+    floats: metres), refusing implausible depth (:func:`load_depth`)."""
     shape = tuple(arr.shape)
     if arr.ndim == 3 and arr.shape[2] == 1:
         arr = arr[..., 0]
@@ -821,8 +866,9 @@ def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> n
         raise InputError(f"{label} is an 8-bit ({dt}) array, not a depth map", _DEPTH_HINT)
     if np.issubdtype(dt, np.integer):
         if int(arr.min()) < 0:
-            raise InputError(f"{label} has negative values (min {int(arr.min())} mm)", _DEPTH_HINT)
-        out = (arr.astype(np.float64) / 1000.0).astype(np.float32)
+            raise InputError(f"{label} has negative values (min {int(arr.min())})", _DEPTH_HINT)
+        out = (arr.astype(np.float64) * depth_scale).astype(np.float32)
+        unit = f" (raw units x depth_scale {depth_scale:g} m)"
     elif np.issubdtype(dt, np.floating):
         out = arr.astype(np.float32, copy=True)
         bad = ~np.isfinite(out)
@@ -834,14 +880,39 @@ def _depth_from_array(arr: np.ndarray, label: str, assume_mm: bool = False) -> n
                 f"{label} has negative depth (min {float(out.min()):.4g} m)",
                 "depth must be non-negative metres (0 = missing)",
             )
-        if not assume_mm and float(out.max()) > 100.0:
-            logger.warning(
-                "%s: float depth up to %.1f m looks like millimetres; float depth is taken as metres",
-                label,
-                float(out.max()),
-            )
+        unit = " (float depth is read as metres)"
     else:
         raise InputError(f"{label} has unsupported dtype {dt}", _DEPTH_HINT)
-    if not out.any():
+    valid = out[out > 0]
+    if not valid.size:
         raise InputError(f"{label} is all zero (no valid depth)", "check the depth file")
+    med = float(np.median(valid))
+    lo, hi = PLAUSIBLE_DEPTH_M
+    if not lo <= med <= hi:
+        raise InputError(
+            f"{label}: the median valid depth is {med:.4g} m{unit}, outside the plausible {lo:g}-{hi:g} m",
+            _PLAUSIBLE_HINT,
+        )
+    if np.issubdtype(dt, np.integer):
+        _check_levels(arr, label, med)
     return np.ascontiguousarray(out)
+
+
+def _check_levels(arr: np.ndarray, label: str, median_m: float) -> None:
+    """Refuse an integer depth map of many valid pixels holding fewer than
+    ``_DEPTH_MIN_LEVELS`` distinct valid values (depth in whole metres): linear time, no sort."""
+    v = arr[arr > 0]
+    if v.size <= _DEPTH_LEVELS_MIN_PIXELS:
+        return
+    levels = []
+    for _ in range(_DEPTH_MIN_LEVELS):
+        if not v.size:
+            shown = ", ".join(str(int(x)) for x in levels)
+            raise InputError(
+                f"{label} has only {len(levels)} distinct valid value{'s' if len(levels) > 1 else ''} ({shown}) "
+                f"over {int((arr > 0).sum())} valid pixels (median {median_m:.4g} m): not a depth map "
+                "(depth saved in whole metres?)",
+                _PLAUSIBLE_HINT,
+            )
+        levels.append(v[0])
+        v = v[v != v[0]]

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from affcorrs.skills import Camera
+from affcorrs.camera import Camera
 
 
 def look_at(distance: float, tilt_deg: float, yaw_deg: float = 0.0, target=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -70,3 +70,42 @@ def corrupt(depth: np.ndarray, mask: np.ndarray, invalid: float = 0.2, flying: b
     k = rng.random(r.size) < invalid
     z[r[k], c[k]] = np.where(rng.random(k.sum()) < 0.5, 0.0, np.nan)
     return z
+
+
+#: :func:`box_scene`'s camera: 100 px focal length, 0.6 m straight above the world origin, image
+#: right = world +x, image down = world -y (world z up, the table at z = 0).
+BOX_SCENE_POSE = np.array([[1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 0.6], [0, 0, 0, 1.0]])
+
+
+def box_scene(depth_scale: float = 0.001, h: int = 96, w: int = 128):
+    """A hand-built RGB-D scene with known answers: a table (the plane z = 0, 0.6 m below the
+    camera), a bar 4 cm high (the ``grasp`` part: image rows 36-51, columns 16-59, its top
+    0.56 m from the camera) and a box 8 cm high (the ``contain`` part: rows 20-59, columns
+    80-111, its top at 0.52 m), seen straight down.
+
+    Returns:
+        ``rgb`` ``(h, w, 3)`` uint8, ``depth`` ``(h, w)`` uint16 in units of ``depth_scale``, the
+        camera dict (``fx, fy, cx, cy, depth_scale, pose``), the part masks, and the known answers:
+        the grasp's world ``position`` (the bar top's centroid), ``width`` (across: 16 rows) and
+        ``length``; the contain point's ``position`` (the box top's XY centroid, 5 cm above it).
+    """
+    cam = {"fx": 100.0, "fy": 100.0, "cx": 63.5, "cy": 47.5, "depth_scale": depth_scale, "pose": BOX_SCENE_POSE.tolist()}
+    z = np.full((h, w), 0.6)
+    grasp = np.zeros((h, w), bool)
+    grasp[36:52, 16:60] = True
+    contain = np.zeros((h, w), bool)
+    contain[20:60, 80:112] = True
+    z[grasp], z[contain] = 0.56, 0.52
+    rgb = np.full((h, w, 3), 190, np.uint8)
+    rgb[grasp] = (40, 40, 180)
+    rgb[contain] = (180, 40, 40)
+    depth = np.rint(z / depth_scale).astype(np.uint16)
+
+    def world(u: float, v: float, d: float) -> np.ndarray:  # pixel (u, v) at depth d, top-down pose
+        return np.array([(u - 63.5) * d / 100.0, -(v - 47.5) * d / 100.0, 0.6 - d])
+
+    truth = {
+        "grasp": {"position": world(37.5, 43.5, 0.56), "width": 15 * 0.56 / 100.0, "length": 43 * 0.56 / 100.0},
+        "contain": {"position": world(95.5, 39.5, 0.52) + np.array([0.0, 0.0, 0.05])},
+    }
+    return rgb, depth, cam, {"grasp": grasp, "contain": contain}, truth

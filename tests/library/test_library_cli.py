@@ -169,7 +169,7 @@ def test_transfer_support_name_argument_errors(files, capsys):
 
 @pytest.mark.slow
 def test_skill_with_support_name(files, tmp_path, tiny_vit_file):
-    from affcorrs.skills import Camera
+    from affcorrs.camera import Camera
     from helpers.synth import look_at, render_box
 
     cam = Camera(400, 400, 79.5, 59.5, 0.001, look_at(0.5, 20.0))

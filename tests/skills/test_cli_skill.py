@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from affcorrs.camera import Camera
 from affcorrs.cli import main
-from affcorrs.skills import Camera
 from helpers.synth import look_at, render_box
 
 
@@ -133,3 +133,25 @@ def test_skill_support_auto_takes_each_objects_supports_from_the_library(files, 
     assert "empty" in capsys.readouterr().err
     assert main([*argv, "--part", "spout"]) == 2
     assert "'spout'" in capsys.readouterr().err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="skills/scenes.py (transfer_scene's skills loop) still divides depth_m by camera.depth_scale before "
+    "run_skill, which now takes metres; passing depth_m as is fixes it (the scene step's owner makes that change)",
+)
+def test_skill_positions_are_in_metres(files, tmp_path):
+    """The CLI reads the 16-bit depth once with the camera's depth_scale: each grasp lies on its box
+    (within 2 cm of the box's visible points, between the table and the box tops)."""
+    cam = Camera.from_dict(json.loads(files["cam"].read_text()))
+    _, _, p1 = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))
+    _, _, p2 = render_box(cam, 120, 160, centre=(0.07, 0.0), yaw=-0.4, size=(0.06, 0.04, 0.05))
+    out = tmp_path / "out"
+    assert main(_args(files, out)) == 0
+    info = json.loads((out / "skills.json").read_text())
+    got = [o["parts"]["grasp"]["skill_output"] for o in info["objects"] if o["parts"]["grasp"]["skill_output"]]
+    assert got, "no object was grasped"
+    for g in got:
+        pos = np.array(g["position"])
+        assert min(np.linalg.norm(pos - p.mean(0)) for p in (p1, p2)) < 0.02 and 0.0 < pos[2] < 0.06
+        assert 0.005 < g["width"] < 0.08

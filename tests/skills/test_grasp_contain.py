@@ -1,15 +1,19 @@
-"""Skills on exact synthetic depth: a box handle on a plane, known camera and pose."""
+"""Skills on exact synthetic depth in metres: a box handle on a plane, known camera and pose."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from affcorrs import SkillError
-from affcorrs.skills import Camera, contain_point, grasp_pose
-from helpers.synth import corrupt, look_at, render_box
+from affcorrs.camera import Camera, load_camera
+from affcorrs.inputs import load_depth
+from affcorrs.skills import contain_point, grasp_pose, run_skill
+from helpers.synth import box_scene, corrupt, look_at, render_box
 
 
 def _angle_err(a: float, b: float) -> float:
@@ -52,12 +56,34 @@ def test_flying_pixels_are_rejected_not_averaged():
     assert np.linalg.norm(g.position - pts.mean(0)) < 0.003
 
 
-def test_depth_scale_millimetres():
-    camera = CAMS["tilted"]
-    depth, mask, pts = render_box(camera, 240, 320, yaw=0.2)
-    mm = Camera(camera.fx, camera.fy, camera.cx, camera.cy, 0.001, camera.pose)
-    g = grasp_pose(mask, np.rint(depth * 1000).astype(np.uint16), mm)
-    assert np.linalg.norm(g.position - pts.mean(0)) < 0.002
+@pytest.mark.parametrize("depth_scale", [0.001, 0.0001, 0.00025])
+def test_hand_built_scene_has_its_known_grasp_and_contain(tmp_path, depth_scale):
+    """A 16-bit depth PNG and a camera file, read once into metres with the camera's
+    depth_scale: the grasp and contain points are the hand-computed ones to well within 1 mm."""
+    rgb, depth, cam_dict, parts, truth = box_scene(depth_scale)
+    (tmp_path / "cam.json").write_text(json.dumps(cam_dict))
+    Image.fromarray(depth).save(tmp_path / "depth.png")
+    camera = load_camera(tmp_path / "cam.json")
+    depth_m = load_depth(tmp_path / "depth.png", rgb.shape[:2], depth_scale=camera.depth_scale)
+    assert depth_m.dtype == np.float32 and float(depth_m[0, 0]) == pytest.approx(0.6, abs=1e-6)
+    g = run_skill("grasp", parts["grasp"], depth_m, camera, part="grasp")
+    assert np.abs(g.position - truth["grasp"]["position"]).max() < 1e-4
+    assert g.width == pytest.approx(truth["grasp"]["width"], abs=1e-4)
+    assert g.length == pytest.approx(truth["grasp"]["length"], abs=1e-4)
+    assert _angle_err(g.axis_yaw, 0.0) < 0.01 and g.n_flying == 0 and g.points == parts["grasp"].sum()
+    c = run_skill("contain", parts["contain"], depth_m, camera, part="contain")
+    assert np.abs(c.position - truth["contain"]["position"]).max() < 1e-4
+    assert c.top == pytest.approx(0.08, abs=1e-4)
+
+
+def test_skills_take_metres_not_raw_units():
+    """Millimetres handed to a skill as if metres land 1000 times too far: the skill converts nothing."""
+    rgb, depth, cam_dict, parts, truth = box_scene()
+    camera = Camera.from_dict(cam_dict)
+    g = grasp_pose(parts["grasp"], load_depth(depth, rgb.shape[:2], depth_scale=camera.depth_scale), camera)
+    assert np.abs(g.position - truth["grasp"]["position"]).max() < 1e-4
+    raw = grasp_pose(parts["grasp"], depth.astype(np.float64), camera)
+    assert raw.position[2] < -500  # 560 "metres" below a camera 0.6 m above the table
 
 
 def test_identity_pose_is_camera_frame():

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from affcorrs.camera import Camera
 from affcorrs.errors import ConfigError
-from affcorrs.skills import Camera
 from affcorrs.skills.scenes import (
     SHAPE_REFERENCES,
     Instance,

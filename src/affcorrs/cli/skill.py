@@ -14,14 +14,14 @@ import logging
 
 import numpy as np
 
+from ..camera import load_camera
 from ..errors import InputError
 from ..inputs import load_depth, load_image, load_mask
 from ..library import Library, support_features
 from ..memory import AUTO, SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory, scene_transfer
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
-from ..skills.camera import load_camera, load_depth_m
+from ..skillnames import bind
 from ..skills.draw import draw_skills
-from ..skills.registry import bind
 from ..skills.scenes import SHAPE_REFERENCES, SceneConfig, decision_model, prepare_scene_support, transfer_scene
 from .args import add_memory_args, add_model_args, memory_options, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
@@ -60,7 +60,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         "--depth",
         required=True,
         metavar="T_DEPTH.png",
-        help="depth of TARGET registered to it (16-bit PNG; metres = value * camera depth_scale)",
+        help="depth of TARGET registered to it: a 16-bit PNG (metres = value * the camera's depth_scale, 0.001 for millimetres) or float metres (.npy, float TIFF)",
     )
     p.add_argument(
         "--camera",
@@ -145,7 +145,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
     camera = load_camera(args.camera)
     target = load_image(args.target, name="target image")
     H, W = target.shape[:2]
-    depth_m = load_depth_m(args.depth, camera, (H, W), name="target depth")
+    depth_m = load_depth(args.depth, (H, W), name="target depth", depth_scale=camera.depth_scale)
     if auto:
         support_img, masks, s_depth = None, {}, None
     elif entry is not None:

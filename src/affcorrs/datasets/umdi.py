@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from affcorrs.errors import DatasetError
+from affcorrs.errors import DatasetError, InputError
+from affcorrs.inputs import load_depth
 
 __all__ = [
     "AFFORDANCES",
@@ -164,13 +165,10 @@ class Sample:
         Returns:
             ``H x W`` float32 array.
         """
-        arr = self._read_image(self.depth, None)
-        if arr.ndim != 2:
-            raise DatasetError(
-                f"depth image {str(self.depth)!r} has shape {arr.shape}, expected a single-channel H x W image",
-                "the depth file must be a 16-bit single-channel PNG in millimetres",
-            )
-        return arr.astype(np.float32) / np.float32(1000.0)
+        try:
+            return load_depth(self.depth, None, name=f"depth image of {self.name}")  # millimetres -> metres
+        except InputError as exc:
+            raise DatasetError(exc.message, exc.hint) from None
 
     def load_labels(self) -> np.ndarray:
         """The affordance label array, validated against the RGB image size.

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from ..camera import Camera, load_camera
 from ..errors import AffCorrsError, ExistsError, InputError, LibraryError, NotFoundError
 from ..inputs import (
     MAX_FILE_BYTES,
@@ -65,8 +66,7 @@ from ..inputs import (
     read_file,
 )
 from ..outputs import AtomicOutputDir
-from ..skills.camera import Camera, load_camera
-from ..skills.registry import bind
+from ..skillnames import bind
 
 log = logging.getLogger(__name__)
 

@@ -70,7 +70,9 @@ from starlette.requests import HTTPConnection
 
 from .. import backbones as _b
 from .. import rle as _rle
+from ..camera import Camera
 from ..errors import AffCorrsError, ConfigError, InputError
+from ..inputs import DEFAULT_DEPTH_SCALE
 from ..library.cache import prepare_library_support
 from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name, wanted_parts
 from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
@@ -78,8 +80,8 @@ from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..records import TransferResult
-from ..skills.camera import Camera, load_depth_m
-from ..skills.registry import bind, run_skill
+from ..skillnames import bind
+from ..skills.registry import run_skill
 from ..viz import overlay
 from .codec import b64encode, decode_depth, decode_image, decode_mask, heatmap, png_b64
 from .schemas import (
@@ -653,13 +655,16 @@ _AUTO_ONLY = ("parts", "top_k", "fusion", "views", "rerank", "rerank_n")  # fiel
 def _target_inputs(
     state: _State, body: TransferRequest | RetrieveRequest
 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """The decoded and checked ``(target, target_mask, raw depth)`` of a request."""
+    """The decoded and checked ``(target, target_mask, depth in metres)`` of a request (the depth
+    read with the request camera's ``depth_scale``, millimetres without a camera)."""
     mp = state.settings.max_pixels
     target = decode_image(body.target, "target image", mp)
     shape = target.shape[:2]
     tmask = decode_mask(body.target_mask, shape, "target mask", mp) if body.target_mask is not None else None
-    depth_raw = decode_depth(body.depth, shape, "target depth", mp) if body.depth else None
-    return target, tmask, depth_raw
+    camera = body.camera if isinstance(body, TransferRequest) else None
+    scale = camera.depth_scale if camera is not None else DEFAULT_DEPTH_SCALE
+    depth_m = decode_depth(body.depth, shape, "target depth", mp, scale) if body.depth else None
+    return target, tmask, depth_m
 
 
 def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
@@ -672,8 +677,7 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
             f'{", ".join(given)} {"applies" if len(given) == 1 else "apply"} only with "support": "auto"',
             f'send "support": "auto" to use the library as a memory, or drop {", ".join(given)}',
         )
-    target, tmask, depth_raw = _target_inputs(state, body)
-    shape = target.shape[:2]
+    target, tmask, depth_m = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
     inline = None
     if isinstance(body.support, str):
@@ -693,11 +697,6 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         binding = bind(list(smasks), s.skills)
         inline = (simg, smasks, sdepth)
         support_name = "(inline)"
-    depth_m = (
-        load_depth_m(depth_raw, camera, shape, name="target depth")
-        if (depth_raw is not None and camera is not None)
-        else None
-    )
 
     state.busy += 1
     try:
@@ -706,10 +705,10 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
                 support, _ = prepare_library_support(state.library, model, support_name)
             else:
                 support = model.prepare_support(inline[0], parts=inline[1], depth=inline[2])
-            result = model.transfer(support, target, target_mask=tmask, depth=depth_raw)
+            result = model.transfer(support, target, target_mask=tmask, depth=depth_m)
     finally:
         state.busy -= 1
-    return _response(body, support_name, target, result, binding, depth_m, camera)
+    return _response(body, support_name, target, result, binding, depth_m if camera else None, camera)
 
 
 def _auto_parts(state: _State, requested: Sequence[str] | None) -> tuple[list[str], dict[str, SupportEntry]]:
@@ -746,20 +745,15 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     views = str(body.views or MEMORY_DEFAULTS["views"])
     rerank = str(body.rerank or MEMORY_DEFAULTS["rerank"])
     rerank_n = int(body.rerank_n if body.rerank_n is not None else MEMORY_DEFAULTS["rerank_n"])  # type: ignore[call-overload]
-    target, tmask, depth_raw = _target_inputs(state, body)
+    target, tmask, depth_m = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
-    depth_m = (
-        load_depth_m(depth_raw, camera, target.shape[:2], name="target depth")
-        if (depth_raw is not None and camera is not None)
-        else None
-    )
     parts, entries = _auto_parts(state, body.parts)
     lib_state = tuple((e.name, e.path.name) for e in entries.values())
     state.busy += 1
     try:
         with state.lock:
             mem = state.memory(views, lib_state)
-            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
+            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
             result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion, rerank_rule=rerank, rerank_n=rerank_n)
     finally:
         state.busy -= 1
@@ -767,7 +761,7 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     supports = {p: [SupportHitOut(**h, weight=w) for h, w in zip(used[p]["hits"], used[p]["weights"])] for p in parts}
     # a part's skill: the one its best support binds
     binding = {p: s for p in parts if (s := entries[used[p]["hits"][0]["support"]].skills.get(p))}
-    resp = _response(body, AUTO, target, result, binding, depth_m, camera)
+    resp = _response(body, AUTO, target, result, binding, depth_m if camera else None, camera)
     resp.supports = supports
     resp.warnings += _clamped(used, top_k)
     return resp
@@ -776,7 +770,7 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
 def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
     top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
     views = str(body.views or MEMORY_DEFAULTS["views"])
-    target, tmask, depth_raw = _target_inputs(state, body)
+    target, tmask, depth_m = _target_inputs(state, body)
     parts, entries = _auto_parts(state, body.parts)
     lib_state = tuple((e.name, e.path.name) for e in entries.values())
     t0 = time.perf_counter()
@@ -785,7 +779,7 @@ def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
         with state.lock:
             mem = state.memory(views, lib_state)
             t1 = time.perf_counter()
-            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
+            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
             t2 = time.perf_counter()
             rankings = {p: mem.retrieve(mt, p, top_k).to_dict() for p in parts}
     finally:

@@ -15,7 +15,7 @@ from PIL import Image
 
 from .. import rle as _rle
 from ..errors import InputError
-from ..inputs import decode_image_bytes, load_depth, load_image, load_mask
+from ..inputs import DEFAULT_DEPTH_SCALE, decode_image_bytes, load_depth, load_image, load_mask
 from .schemas import RLE
 
 __all__ = ["MIN_SIDE", "b64decode", "b64encode", "decode_depth", "decode_image", "decode_mask", "heatmap", "png_b64"]
@@ -73,14 +73,15 @@ def decode_mask(m: Any, shape: tuple[int, int], what: str, max_pixels: int) -> n
     return load_mask(decode_image_bytes(b64decode(m, what), what, max_pixels), shape, name=what)
 
 
-def decode_depth(text: str, shape: tuple[int, int], what: str, max_pixels: int) -> np.ndarray:
-    """``(H, W)`` raw depth (uint16 / int32 units; mm for a 16-bit PNG), checked."""
+def decode_depth(
+    text: str, shape: tuple[int, int], what: str, max_pixels: int, depth_scale: float = DEFAULT_DEPTH_SCALE
+) -> np.ndarray:
+    """``(H, W)`` float32 metres of a base64 16-bit PNG depth: its units times ``depth_scale``
+    (the request camera's; millimetres by default), checked (:func:`affcorrs.inputs.load_depth`)."""
     img = decode_image_bytes(b64decode(text, what), what, max_pixels)
     if not img.mode.startswith("I"):
         raise InputError(f"{what} is an {img.mode} image, not 16-bit depth", "send a 16-bit PNG (millimetres)")
-    raw = np.asarray(img)
-    load_depth(raw.astype(np.int32), shape, name=what)  # validates size and values
-    return raw
+    return load_depth(img, shape, name=what, depth_scale=depth_scale)
 
 
 def heatmap(scores: np.ndarray) -> tuple[np.ndarray, float]:

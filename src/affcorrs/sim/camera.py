@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..skills.camera import Camera
+from ..camera import Camera
 
 __all__ = ["Render", "SimCamera", "DEFAULT_CAMERA"]
 

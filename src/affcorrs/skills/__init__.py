@@ -1,8 +1,13 @@
 """Affordance skills from RGB-D (paper Sections 3.2 and 4.2): transferred part regions -> actions.
 
 >>> cam = Camera(fx=525, fy=525, cx=320, cy=240, depth_scale=0.001, pose=T_world_cam)
->>> g = grasp_pose(result.masks["grasp"], depth_raw, cam)      # Grasp: position, axis_yaw, width
->>> c = contain_point(result.masks["contain"], depth_raw, cam)  # Contain: position
+>>> depth_m = load_depth("depth.png", image.shape[:2], depth_scale=cam.depth_scale)  # metres, once
+>>> g = grasp_pose(result.masks["grasp"], depth_m, cam)      # Grasp: position, axis_yaw, width
+>>> c = contain_point(result.masks["contain"], depth_m, cam)  # Contain: position
+
+Every skill takes depth in metres (:func:`affcorrs.inputs.load_depth` applies the camera's
+``depth_scale`` to an integer depth image, once).  The camera is :mod:`affcorrs.camera`; the
+skills' names and the part -> skill binding are :mod:`affcorrs.skillnames`.
 
 Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcorrs.skills.scenes`.
 """
@@ -10,14 +15,12 @@ Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcor
 from __future__ import annotations
 
 from ..errors import SkillError
-from .camera import Camera, load_camera, load_depth_m
 from .contain import Contain, contain_point
 from .grasp import Grasp, grasp_pose
 from .points import SkillConfig, part_points
-from .registry import DEFAULT_BINDINGS, SKILLS, bind, register, run_skill
+from .registry import DEFAULT_BINDINGS, SKILLS, bind, register, run_skill, unregister
 
 __all__ = [
-    "Camera",
     "Contain",
     "DEFAULT_BINDINGS",
     "Grasp",
@@ -27,9 +30,8 @@ __all__ = [
     "bind",
     "contain_point",
     "grasp_pose",
-    "load_camera",
-    "load_depth_m",
     "part_points",
     "register",
     "run_skill",
+    "unregister",
 ]

@@ -21,8 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from ..camera import Camera
 from ..foreground import fit_plane_inverse_depth
-from .camera import Camera
+from ..inputs import DEFAULT_DEPTH_SCALE, depth_units
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +36,8 @@ class Composite:
 
     Attributes:
         rgb: ``(H, W, 3)`` uint8.
-        depth: ``(H, W)`` uint16 millimetres (0 = invalid), for ``camera.depth_scale = 0.001``.
+        depth: ``(H, W)`` uint16 units of ``camera.depth_scale`` (millimetres; 0 = invalid): read it
+            with :func:`affcorrs.inputs.load_depth` and that ``depth_scale`` for metres.
         camera: the canvas camera (pose: camera-to-world, world z up, table z = 0).
         names: UMD_i folder name of each object, left to right.
         masks: ``(n, H, W)`` bool object masks (the dataset's), in ``names`` order.
@@ -62,7 +64,7 @@ def table_camera(h: int, w: int, f: float = 525.0, distance: float = 0.72, tilt_
     T = np.eye(4)
     T[:3, :3] = np.stack([x_c, y_c, z_c], axis=1)
     T[:3, 3] = -distance * z_c
-    return Camera(f, f, (w - 1) / 2.0, (h - 1) / 2.0, 0.001, T)
+    return Camera(f, f, (w - 1) / 2.0, (h - 1) / 2.0, DEFAULT_DEPTH_SCALE, T)
 
 
 def _table_depth(camera: Camera, h: int, w: int) -> np.ndarray:
@@ -139,5 +141,5 @@ def compose(samples: Sequence, gap: int = 24, border: int = 24, seed: int = 0, *
         boxes.append((r0, c0, r0 + h, c0 + w))
         names.append(s.name)
         c0 += w + gap
-    depth = np.clip(np.rint(np.where(z > 0, z, 0) * 1000.0), 0, 65535).astype(np.uint16)
+    depth = depth_units(z, cam.depth_scale)
     return Composite(rgb.astype(np.uint8), depth, cam, names, masks, labels, boxes)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
+from ..camera import Camera
 from .points import SkillConfig, part_points
 
 log = logging.getLogger(__name__)
@@ -47,14 +47,15 @@ class Contain:
 
 
 def contain_point(
-    mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "contain", config: SkillConfig | None = None
+    mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str = "contain", config: SkillConfig | None = None
 ) -> Contain:
     """The release point above a containing region (Section 4.2).
 
     Args:
         mask: ``(H, W)`` bool part region.
-        depth: ``(H, W)`` depth in the camera's units (metres = ``depth * camera.depth_scale``).
-        camera: intrinsics, depth scale and camera-to-world pose (world z up).
+        depth_m: ``(H, W)`` depth in metres (0 / NaN invalid): a depth image read with
+            :func:`affcorrs.inputs.load_depth` and the camera's ``depth_scale``.
+        camera: intrinsics and camera-to-world pose (world z up).
 
     Returns:
         Contain at ``(mean x, mean y, max z + clearance)`` of the kept world points.
@@ -63,7 +64,7 @@ def contain_point(
         SkillError: empty region, too few valid points.
     """
     cfg = config or SkillConfig()
-    pts = part_points(mask, np.asarray(depth, np.float64) * camera.depth_scale, camera, part, cfg)
+    pts = part_points(mask, depth_m, camera, part, cfg)
     P = pts.world
     top = float(P[:, 2].max())
     pos = np.array([P[:, 0].mean(), P[:, 1].mean(), top + cfg.contain_clearance_m])

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from ..camera import Camera
 from ..viz import overlay
-from .camera import Camera
 
 __all__ = ["draw_skills"]
 

@@ -21,6 +21,7 @@ from PIL import Image
 
 from ..datasets.umdi import load_dataset
 from ..errors import AffCorrsError
+from ..inputs import depth_units
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
 from .composite import compose
 
@@ -41,7 +42,7 @@ def write_example(out: str, data: str | None = None) -> None:
     with AtomicOutputDir(out) as d:
         save_rgb_png(d / "support.png", sup.load_rgb())
         save_mask_png(d / "support_grasp.png", sup.gt("grasp"))
-        write_bytes_atomic(d / "support_depth.png", _png16(np.rint(sup.load_depth() * 1000)))
+        write_bytes_atomic(d / "support_depth.png", _png16(depth_units(sup.load_depth())))
         save_rgb_png(d / "target.png", c.rgb)
         write_bytes_atomic(d / "target_depth.png", _png16(c.depth))
         save_json(d / "camera.json", c.camera.to_dict())

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
+from ..camera import Camera
 from .points import SkillConfig, part_points
 
 log = logging.getLogger(__name__)
@@ -62,15 +62,15 @@ def wrap_yaw(a: float) -> float:
 
 
 def grasp_pose(
-    mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str = "grasp", config: SkillConfig | None = None
+    mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str = "grasp", config: SkillConfig | None = None
 ) -> Grasp:
     """A top grasp of a part (Section 4.2): centroid, largest XY principal axis, width.
 
     Args:
         mask: ``(H, W)`` bool part region.
-        depth: ``(H, W)`` depth in the camera's units (metres = ``depth * camera.depth_scale``;
-            0 / NaN invalid).
-        camera: intrinsics, depth scale and camera-to-world pose (world z up).
+        depth_m: ``(H, W)`` depth in metres (0 / NaN invalid): a depth image read with
+            :func:`affcorrs.inputs.load_depth` and the camera's ``depth_scale``.
+        camera: intrinsics and camera-to-world pose (world z up).
         part: part name for error messages.
 
     Returns:
@@ -81,7 +81,7 @@ def grasp_pose(
     Raises:
         SkillError: empty region, too few valid points (see :func:`part_points`).
     """
-    pts = part_points(mask, np.asarray(depth, np.float64) * camera.depth_scale, camera, part, config)
+    pts = part_points(mask, depth_m, camera, part, config)
     P = pts.world
     c = P.mean(axis=0)
     xy = P[:, :2] - c[:2]

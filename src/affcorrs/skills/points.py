@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from ..camera import Camera
 from ..errors import ConfigError, SkillError
-from .camera import Camera
 
 log = logging.getLogger(__name__)
 

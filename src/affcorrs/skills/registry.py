@@ -1,24 +1,25 @@
-"""Skills by name, and which part name binds to which skill (paper Section 3.2: "a stack of
-skills S_i(o_aff) associated with manually annotated parts", transferred with the parts).
+"""Skills by name: the functions behind the names of :mod:`affcorrs.skillnames` (where the
+part -> skill binding, :func:`~affcorrs.skillnames.bind`, lives, below the library).
 
-Adding a skill is adding one function ``f(mask, depth, camera, part=..., config=...)``
-returning an object with ``to_dict()``, with :func:`register`.
+Adding a skill is adding one function ``f(mask, depth_m, camera, part=..., config=...)``
+(``depth_m`` in metres) returning an object with ``to_dict()``, with :func:`register`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
 
+from ..camera import Camera
 from ..errors import SkillError
-from .camera import Camera
+from ..skillnames import DEFAULT_BINDINGS, add_skill_name, bind, remove_skill_name, skill_names
 from .contain import contain_point
 from .grasp import grasp_pose
 from .points import SkillConfig
 
-__all__ = ["DEFAULT_BINDINGS", "SKILLS", "SkillFn", "SkillResult", "bind", "register", "run_skill"]
+__all__ = ["DEFAULT_BINDINGS", "SKILLS", "SkillFn", "SkillResult", "bind", "register", "run_skill", "unregister"]
 
 
 class SkillResult(Protocol):
@@ -30,47 +31,28 @@ class SkillResult(Protocol):
 
 SkillFn = Callable[..., SkillResult]
 
-#: skill name -> function(mask, depth, camera, part=..., config=...)
+#: skill name -> function(mask, depth_m, camera, part=..., config=...); its names are
+#: :func:`affcorrs.skillnames.skill_names`
 SKILLS: dict[str, SkillFn] = {"grasp": grasp_pose, "contain": contain_point}
-
-#: part name -> skill name (the UMD affordances that have a skill here)
-DEFAULT_BINDINGS: dict[str, str] = {"grasp": "grasp", "wrap-grasp": "grasp", "contain": "contain"}
 
 
 def register(name: str, fn: SkillFn) -> None:
-    """Add (or replace) a skill."""
+    """Add (or replace) a skill: its name for :func:`~affcorrs.skillnames.bind`, its function here."""
+    add_skill_name(name)
     SKILLS[name] = fn
 
 
-def bind(parts: list[str] | tuple[str, ...], overrides: Mapping[str, str] | None = None) -> dict[str, str]:
-    """Part name -> skill name: the defaults (``grasp``, ``wrap-grasp`` -> grasp; ``contain`` ->
-    contain; ``_`` and ``-`` equivalent), with ``overrides`` (``--skill PART=SKILL``) on top.
-    Parts bound to nothing get no skill; ``SKILL = none`` unbinds.
-
-    Raises:
-        SkillError: an override names an unknown part or skill.
-    """
-    out: dict[str, str] = {}
-    for p in parts:
-        key = p.strip().lower().replace("_", "-")
-        if key in DEFAULT_BINDINGS:
-            out[p] = DEFAULT_BINDINGS[key]
-    for p, s in (overrides or {}).items():
-        if p not in parts:
-            raise SkillError(f"--skill {p}={s}: there is no part {p!r}", f"the parts are {list(parts)}")
-        if s == "none":
-            out.pop(p, None)
-        elif s not in SKILLS:
-            raise SkillError(f"--skill {p}={s}: unknown skill {s!r}", f"the skills are {sorted(SKILLS)} (or none)")
-        else:
-            out[p] = s
-    return out
+def unregister(name: str) -> None:
+    """Remove a registered skill (SkillError for a built-in one)."""
+    remove_skill_name(name)
+    SKILLS.pop(name, None)
 
 
 def run_skill(
-    skill: str, mask: np.ndarray, depth: np.ndarray, camera: Camera, part: str, config: SkillConfig | None = None
+    skill: str, mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str, config: SkillConfig | None = None
 ) -> SkillResult:
-    """Run the skill ``skill`` on ``part``'s ``(H, W)`` mask and the ``(H, W)`` raw depth."""
+    """Run the skill ``skill`` on ``part``'s ``(H, W)`` bool mask and the ``(H, W)`` depth in metres
+    (:func:`affcorrs.inputs.load_depth` with the camera's ``depth_scale``; 0 / NaN invalid)."""
     if skill not in SKILLS:
-        raise SkillError(f"unknown skill {skill!r}", f"the skills are {sorted(SKILLS)}")
-    return SKILLS[skill](mask, depth, camera, part=part, config=config)
+        raise SkillError(f"unknown skill {skill!r}", f"the skills are {skill_names()}")
+    return SKILLS[skill](mask, depth_m, camera, part=part, config=config)

@@ -53,6 +53,7 @@ import numpy as np
 from scipy import ndimage
 
 from .. import foreground as fgm
+from ..camera import Camera
 from ..errors import ConfigError, InputError, SkillError
 from ..features import ImageFeatures
 from ..foreground import fit_plane_inverse_depth
@@ -60,7 +61,6 @@ from ..inputs import DepthSource, ImageSource
 from ..pipeline import AffCorrs
 from ..records import Support, Target, TransferResult
 from ..scoring import part_match
-from .camera import Camera
 from .points import SkillConfig
 from .registry import bind, run_skill
 

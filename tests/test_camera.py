@@ -1,4 +1,4 @@
-"""Camera files, depth units, skill bindings."""
+"""The pinhole camera: its files, its checks, its projections (:mod:`affcorrs.camera`)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from affcorrs import InputError, SkillError
-from affcorrs.skills import SKILLS, Camera, bind, load_camera, load_depth_m, register
+from affcorrs import InputError
+from affcorrs.camera import Camera, load_camera
 from helpers.synth import look_at
 
 
@@ -59,34 +59,3 @@ def test_bad_camera_files(tmp_path, text, match):
 def test_missing_camera_file(tmp_path):
     with pytest.raises(InputError, match="not found"):
         load_camera(tmp_path / "nope.json")
-
-
-def test_depth_png_uses_depth_scale(tmp_path):
-    from PIL import Image
-
-    raw = np.full((10, 12), 700, np.uint16)
-    raw[0, 0] = 0
-    p = tmp_path / "d.png"
-    Image.fromarray(raw).save(p)
-    z = load_depth_m(p, Camera(1, 1, 0, 0, 0.0005), (10, 12))
-    assert z[1, 1] == pytest.approx(0.35) and z[0, 0] == 0
-    with pytest.raises(InputError, match="12x10"):
-        load_depth_m(p, Camera(1, 1, 0, 0), (10, 13))
-
-
-def test_bindings_and_registry():
-    assert bind(["grasp", "wrap_grasp", "contain", "cut"]) == {
-        "grasp": "grasp",
-        "wrap_grasp": "grasp",
-        "contain": "contain",
-    }
-    assert bind(["grasp", "opening"], {"opening": "contain", "grasp": "none"}) == {"opening": "contain"}
-    with pytest.raises(SkillError, match="unknown skill 'poke'"):
-        bind(["grasp"], {"grasp": "poke"})
-    with pytest.raises(SkillError, match="no part 'lid'"):
-        bind(["grasp"], {"lid": "grasp"})
-    register("poke", lambda mask, depth, camera, part="", config=None: None)
-    try:
-        assert bind(["grasp"], {"grasp": "poke"}) == {"grasp": "poke"}
-    finally:
-        SKILLS.pop("poke")

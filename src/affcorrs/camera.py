@@ -4,6 +4,11 @@ Pixel ``(u, v)`` (u = column, right; v = row, down) with depth ``z`` (along the 
 axis, forward) back-projects to camera coordinates
 ``X = ((u - cx) z / fx, (v - cy) z / fy, z)`` and to world coordinates
 ``pose @ [X, 1]``.  The skills (:mod:`affcorrs.skills`) take world z as up.
+
+``depth_scale`` is the one raw-to-metre factor of the package: an integer depth image's
+units times ``depth_scale`` are metres, applied once by :func:`affcorrs.inputs.load_depth`
+(``load_depth(path, shape, depth_scale=camera.depth_scale)``); everything past the loader
+takes metres.
 """
 
 from __future__ import annotations
@@ -18,12 +23,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..inputs import MAX_JSON_BYTES, MAX_PIXELS, decode_image_bytes, load_depth, read_file
+from .errors import InputError
+from .inputs import DEFAULT_DEPTH_SCALE, MAX_JSON_BYTES, read_file
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Camera", "load_camera", "load_depth_m"]
+__all__ = ["Camera", "load_camera"]
 
 _KEYS = ("fx", "fy", "cx", "cy", "depth_scale", "pose")
 _REQUIRED = ("fx", "fy", "cx", "cy")
@@ -37,7 +42,8 @@ class Camera:
     Attributes:
         fx, fy: focal lengths in pixels (> 0).
         cx, cy: principal point in pixels (column, row).
-        depth_scale: metres per unit of the depth image (0.001 for a 16-bit PNG in mm).
+        depth_scale: metres per unit of the camera's integer depth image (0.001 for a 16-bit
+            PNG in millimetres); float depth (``.npy``, float TIFF) is metres whatever it is.
         pose: ``(4, 4)`` camera-to-world rigid transform; None = identity.
     """
 
@@ -45,7 +51,7 @@ class Camera:
     fy: float
     cx: float
     cy: float
-    depth_scale: float = 0.001
+    depth_scale: float = DEFAULT_DEPTH_SCALE
     pose: np.ndarray | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
@@ -139,7 +145,7 @@ class Camera:
                 fy=d["fy"],
                 cx=d["cx"],
                 cy=d["cy"],
-                depth_scale=d.get("depth_scale", 0.001) if d.get("depth_scale") is not None else 0.001,
+                depth_scale=DEFAULT_DEPTH_SCALE if d.get("depth_scale") is None else d["depth_scale"],
                 pose=d.get("pose"),
             )
         except InputError as exc:
@@ -202,38 +208,3 @@ def load_camera(path: str | Path) -> Camera:
             f"{label}: not valid {'JSON' if p.suffix.lower() == '.json' else 'YAML'} ({exc})", "fix the file's syntax"
         ) from None
     return Camera.from_dict(data, source=label)
-
-
-def load_depth_m(src: Any, camera: Camera, shape: tuple[int, int] | None, name: str = "depth") -> np.ndarray:
-    """Depth image -> ``(H, W)`` float64 metres using ``camera.depth_scale``; 0 = invalid.
-
-    Integer images (16-bit PNG) are raw units times ``depth_scale``; float inputs
-    (``.npy``, float TIFF, float arrays) are their values times ``depth_scale`` too (use
-    ``depth_scale: 1`` for depth already in metres).  NaN / inf become 0 (invalid).
-
-    Raises:
-        InputError: missing / unreadable / 8-bit / negative / all-invalid depth, or a size
-            other than ``shape``.
-    """
-    from PIL import Image
-
-    if isinstance(src, np.ndarray):
-        raw = np.asarray(src, np.float64)
-        if raw.ndim != 2:
-            raise InputError(f"{name} has shape {src.shape}; expected H x W", "pass a single-channel depth map")
-        raw = np.where(np.isfinite(raw), raw, 0.0)
-        if (raw < 0).any():
-            raise InputError(f"{name} has negative values", "depth must be >= 0 (0 = invalid)")
-        if not (raw > 0).any():
-            raise InputError(f"{name} has no valid pixel", "check the depth map")
-        if shape is not None and raw.shape != tuple(shape):
-            raise InputError(
-                f"{name} is {raw.shape[1]}x{raw.shape[0]} px but the image is {shape[1]}x{shape[0]} px",
-                "the depth map must be registered to the RGB image",
-            )
-        return raw * camera.depth_scale
-    if isinstance(src, (str, Path)) and Path(src).suffix.lower() != ".npy":
-        src = decode_image_bytes(read_file(src, name), f"{name}: {src}", MAX_PIXELS)  # read once, header first
-    integer = isinstance(src, Image.Image) and src.mode.startswith("I")
-    z = load_depth(src, shape, name=name).astype(np.float64)  # validates; integer images come back as raw / 1000
-    return z * (1000.0 * camera.depth_scale if integer else camera.depth_scale)

@@ -1,0 +1,71 @@
+"""The service's skills act in metres, once: its grasp and contain points equal the library's
+(:func:`affcorrs.inputs.load_depth` with the camera's depth_scale, then
+:func:`affcorrs.skills.run_skill`) on the same masks, depth and camera."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from affcorrs.camera import Camera
+from affcorrs.inputs import load_depth
+from affcorrs.skills import run_skill
+from helpers.server import b64png, unpng
+from helpers.synth import box_scene
+
+
+@pytest.mark.parametrize("depth_scale", [0.001, 0.0001])
+@pytest.mark.parametrize("support", ["inline", "library", "auto"])
+def test_service_skill_positions_equal_the_library_in_metres(client, service, support, depth_scale):
+    rgb, depth, cam, parts, truth = box_scene(depth_scale)
+    if support == "inline":
+        sup = {"image": b64png(rgb), "parts": {p: b64png(m) for p, m in parts.items()}}
+    else:
+        # the library keeps a support's depth in millimetres, whatever the request's camera
+        service[1].add("box", rgb, parts, cls="box", depth=load_depth(depth, None, depth_scale=depth_scale))
+        sup = "box" if support == "library" else "auto"
+    body = {"support": sup, "target": b64png(rgb), "depth": b64png(depth), "camera": cam}
+    if support == "auto":
+        body["parts"] = ["grasp", "contain"]
+    r = client.post("/v1/transfer", json=body)
+    assert r.status_code == 200, r.text
+    out = r.json()["parts"]
+    camera = Camera.from_dict(cam)
+    depth_m = load_depth(depth, rgb.shape[:2], depth_scale=camera.depth_scale)
+    assert float(depth_m[0, 0]) == pytest.approx(0.6, abs=1e-6)
+    for part in ("grasp", "contain"):
+        got = out[part]
+        assert got["skill"] == part and got["skill_error"] is None, got["skill_error"]
+        mask = unpng(got["mask_png"]) > 127
+        ref = run_skill(part, mask, depth_m, camera, part=part).to_dict()
+        assert got["skill_output"]["position"] == pytest.approx(ref["position"], abs=1e-9)
+        # and it is near the part (the tiny model's masks are rough), not at the camera (0, 0, 0.6)
+        pos = np.array(got["skill_output"]["position"])
+        assert np.linalg.norm(pos - truth[part]["position"]) < 0.1 and 0.0 <= pos[2] <= 0.15
+    g = out["grasp"]["skill_output"]
+    assert g["width"] == pytest.approx(ref_width(out, depth_m, camera), abs=1e-9)
+    assert 0.5 * truth["grasp"]["width"] < g["width"] < 2 * truth["grasp"]["width"]
+
+
+def ref_width(out, depth_m, camera) -> float:
+    mask = unpng(out["grasp"]["mask_png"]) > 127
+    return run_skill("grasp", mask, depth_m, camera, part="grasp").width
+
+
+def test_depth_without_a_camera_is_millimetres_and_runs_no_skill(client):
+    rgb, depth, _, parts, _ = box_scene()
+    sup = {"image": b64png(rgb), "parts": {p: b64png(m) for p, m in parts.items()}}
+    r = client.post("/v1/transfer", json={"support": sup, "target": b64png(rgb), "depth": b64png(depth)})
+    assert r.status_code == 200, r.text
+    assert all(p["skill_output"] is None for p in r.json()["parts"].values())
+
+
+def test_depth_in_the_wrong_unit_is_refused_with_the_fix(client):
+    """Depth in metres saved as integers (0 / 1): a 400 naming the median and the fix, not a grasp."""
+    rgb, depth, cam, parts, _ = box_scene()
+    sup = {"image": b64png(rgb), "parts": {p: b64png(m) for p, m in parts.items()}}
+    metres = (depth > 0).astype(np.uint16)
+    r = client.post("/v1/transfer", json={"support": sup, "target": b64png(rgb), "depth": b64png(metres), "camera": cam})
+    assert r.status_code == 400, r.text
+    text = r.text
+    assert "target depth" in text and "median valid depth is 0.001 m" in text and "depth_scale" in text
