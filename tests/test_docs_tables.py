@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -15,6 +18,15 @@ def _tables():
     return mod
 
 
+#: the paper's numbers the tables print beside ours (bench/tables.py reads them from here)
+PAPER = Path(os.environ.get(_tables().PAPER_ENV) or ROOT.parent / "shared" / "data" / "paper_tables.json")
+
+
+@pytest.mark.needs(
+    PAPER.is_file(),
+    f"the paper's tables {PAPER} are missing (../shared/data/paper_tables.json beside the checkout, "
+    "or set $AFFCORRS_PAPER_TABLES)",
+)
 def test_every_marked_table_is_as_rendered():
     t = _tables()
     marked = 0

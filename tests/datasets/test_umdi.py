@@ -204,6 +204,31 @@ def test_missing_root(tmp_path: Path) -> None:
         load_dataset(tmp_path / "empty")
 
 
+def test_missing_default_root_says_where_it_looked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No --data and no $AFFCORRS_UMDI in a fresh clone: the error names the default path it
+    looked at, says it is the default, and gives the fix."""
+    monkeypatch.delenv("AFFCORRS_UMDI", raising=False)
+    monkeypatch.setattr(umdi, "default_data_root", lambda: tmp_path / "shared" / "data" / "UMD_i")
+    with pytest.raises(DatasetError) as exc:
+        load_dataset()
+    msg = exc.value.message
+    assert str(tmp_path / "shared" / "data" / "UMD_i") in msg and "(the default: ../shared/data/UMD_i" in msg
+    assert exc.value.hint == "pass --data DIR or set AFFCORRS_UMDI to the UMD_i folder (or its dataset/ subfolder)"
+    monkeypatch.setenv("AFFCORRS_UMDI", str(tmp_path / "typo"))
+    monkeypatch.setattr(umdi, "default_data_root", lambda: tmp_path / "typo")
+    with pytest.raises(DatasetError, match=r"typo' \(from \$AFFCORRS_UMDI\) does not exist"):
+        load_dataset()
+
+
+def test_depth_of_another_unit_is_a_dataset_error(fake_root: Path) -> None:
+    """The depth goes through the one loader: a 0 / 1 depth (metres as integers) names the sample."""
+    s = {x.name: x for x in load_dataset(fake_root)}["mug_02"]
+    Image.fromarray(np.ones((H, W), np.uint16)).save(s.depth)
+    with pytest.raises(DatasetError, match=r"depth image of mug_02 .*median valid depth is 0.001 m") as exc:
+        s.load_depth()
+    assert "depth_scale" in (exc.value.hint or "")
+
+
 def test_missing_file_named(fake_root: Path) -> None:
     next((fake_root / "dataset" / "cup_02").glob("*_depth.png")).unlink()
     with pytest.raises(DatasetError) as exc:

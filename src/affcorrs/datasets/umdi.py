@@ -70,7 +70,7 @@ _SUFFIXES: dict[str, str] = {
     "labels": "_label_rank.npy",
 }
 _NAME_RE = re.compile(r"^(?P<cls>.+)_(?P<num>\d+)$")
-_ROOT_HINT = f"pass --data PATH or set {ENV_VAR} to the UMD_i folder (or its dataset/ subfolder)"
+_ROOT_HINT = f"pass --data DIR or set {ENV_VAR} to the UMD_i folder (or its dataset/ subfolder)"
 _CACHE_FILE = "umdi_presence.json"
 _CACHE_VERSION = 1
 _IMAGE_HINT = "replace the file with a valid image"
@@ -96,10 +96,18 @@ def default_data_root() -> Path:
     return (Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "UMD_i").resolve()
 
 
-def _dataset_dir(root: Path) -> Path:
-    """Resolve ``root`` (``UMD_i`` or ``UMD_i/dataset``) to the folder of sample dirs."""
+def _dataset_dir(root: Path, given: bool = True) -> Path:
+    """Resolve ``root`` (``UMD_i`` or ``UMD_i/dataset``) to the folder of sample dirs; ``given``:
+    it was passed in (else it is :func:`default_data_root`'s, which the message says)."""
     if not root.is_dir():
-        raise DatasetError(f"UMD_i data root {str(root)!r} does not exist or is not a folder", _ROOT_HINT)
+        origin = (
+            ""
+            if given
+            else f" (from ${ENV_VAR})"
+            if os.environ.get(ENV_VAR)
+            else " (the default: ../shared/data/UMD_i beside the current folder or the checkout)"
+        )
+        raise DatasetError(f"UMD_i data root {str(root)!r}{origin} does not exist or is not a folder", _ROOT_HINT)
     sub = root / "dataset"
     return sub if sub.is_dir() else root
 
@@ -261,7 +269,7 @@ def load_dataset(root: Path | str | None = None) -> list[Sample]:
         DatasetError: the root is missing, holds no sample folders, a folder name is
             not ``<class>_<NN>``, or a folder lacks (or duplicates) one of its files.
     """
-    base = _dataset_dir(Path(root) if root is not None else default_data_root())
+    base = _dataset_dir(Path(root) if root is not None else default_data_root(), given=root is not None)
     samples: list[Sample] = []
     for folder in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith((".", "_"))):
         m = _NAME_RE.match(folder.name)

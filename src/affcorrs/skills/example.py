@@ -57,6 +57,8 @@ def main(argv=None) -> int:
         write_example(args.out, args.data)
     except AffCorrsError as exc:
         print(f"affcorrs: error: {exc.message}", file=sys.stderr)
+        if exc.hint:
+            print(f"  fix: {exc.hint}", file=sys.stderr)
         return 2
     print(
         f"wrote support.png, support_grasp.png, support_depth.png, target.png, target_depth.png, camera.json "
