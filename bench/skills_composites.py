@@ -104,9 +104,7 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
             mem_args["rerank"],
             mem_args["rerank_n"],
         )
-        res = transfer_scene(
-            model, None, c.rgb, depth_m, c.camera, config=sc, object_transfer=ot, parts=[aff]
-        )
+        res = transfer_scene(model, None, c.rgb, depth_m, c.camera, config=sc, object_transfer=ot, parts=[aff])
     secs = time.perf_counter() - t0
     rows = []
     used = set()
@@ -381,7 +379,9 @@ def build_memory(args, model, samples):
     have = set(lib.names())
     for s in samples:
         if s.name not in have:
-            lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_units(s.load_depth()))
+            lib.add(
+                s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_units(s.load_depth())
+            )
     t0 = time.perf_counter()
     mem = Memory(
         lib, model, views=VIEW_SETS[args.views], max_supports=512, cache_dir=Path(args.cache) if args.cache else None

@@ -904,7 +904,7 @@ def _check_levels(arr: np.ndarray, label: str, median_m: float) -> None:
     v = arr[arr > 0]
     if v.size <= _DEPTH_LEVELS_MIN_PIXELS:
         return
-    levels = []
+    levels: list[int] = []
     for _ in range(_DEPTH_MIN_LEVELS):
         if not v.size:
             shown = ", ".join(str(int(x)) for x in levels)
@@ -914,5 +914,5 @@ def _check_levels(arr: np.ndarray, label: str, median_m: float) -> None:
                 "(depth saved in whole metres?)",
                 _PLAUSIBLE_HINT,
             )
-        levels.append(v[0])
+        levels.append(int(v[0]))
         v = v[v != v[0]]

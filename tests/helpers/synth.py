@@ -89,7 +89,14 @@ def box_scene(depth_scale: float = 0.001, h: int = 96, w: int = 128):
         the grasp's world ``position`` (the bar top's centroid), ``width`` (across: 16 rows) and
         ``length``; the contain point's ``position`` (the box top's XY centroid, 5 cm above it).
     """
-    cam = {"fx": 100.0, "fy": 100.0, "cx": 63.5, "cy": 47.5, "depth_scale": depth_scale, "pose": BOX_SCENE_POSE.tolist()}
+    cam = {
+        "fx": 100.0,
+        "fy": 100.0,
+        "cx": 63.5,
+        "cy": 47.5,
+        "depth_scale": depth_scale,
+        "pose": BOX_SCENE_POSE.tolist(),
+    }
     z = np.full((h, w), 0.6)
     grasp = np.zeros((h, w), bool)
     grasp[36:52, 16:60] = True

@@ -65,7 +65,9 @@ def test_depth_in_the_wrong_unit_is_refused_with_the_fix(client):
     rgb, depth, cam, parts, _ = box_scene()
     sup = {"image": b64png(rgb), "parts": {p: b64png(m) for p, m in parts.items()}}
     metres = (depth > 0).astype(np.uint16)
-    r = client.post("/v1/transfer", json={"support": sup, "target": b64png(rgb), "depth": b64png(metres), "camera": cam})
+    r = client.post(
+        "/v1/transfer", json={"support": sup, "target": b64png(rgb), "depth": b64png(metres), "camera": cam}
+    )
     assert r.status_code == 400, r.text
     text = r.text
     assert "target depth" in text and "median valid depth is 0.001 m" in text and "depth_scale" in text
