@@ -71,3 +71,14 @@ def test_depth_in_the_wrong_unit_is_refused_with_the_fix(client):
     assert r.status_code == 400, r.text
     text = r.text
     assert "target depth" in text and "median valid depth is 0.001 m" in text and "depth_scale" in text
+
+
+def test_a_support_added_with_its_camera_keeps_its_depth_in_metres(client, service):
+    """POST /v1/supports: the depth is read with the support camera's depth_scale, once (the
+    library stores millimetres)."""
+    rgb, depth, cam, parts, _ = box_scene(0.0001)  # units of 0.1 mm
+    body = {"name": "box", "image": b64png(rgb), "parts": {"grasp": b64png(parts["grasp"])}, "depth": b64png(depth)}
+    r = client.post("/v1/supports", json={**body, "camera": cam})
+    assert r.status_code == 201, r.text
+    stored = service[1].get("box").load_depth()
+    assert stored.dtype == np.uint16 and stored[0, 0] == 600 and stored[40, 30] == 560  # millimetres

@@ -600,7 +600,8 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
         img = decode_image(body.image, "support image", mp)
         shape = img.shape[:2]
         masks = {p: decode_mask(m, shape, f"part mask {p!r}", mp) for p, m in body.parts.items()}
-        depth = decode_depth(body.depth, shape, "support depth", mp) if body.depth else None
+        scale = body.camera.depth_scale if body.camera else DEFAULT_DEPTH_SCALE
+        depth = decode_depth(body.depth, shape, "support depth", mp, scale) if body.depth else None
         e = state.library.add(
             body.name,
             img,

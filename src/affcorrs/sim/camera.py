@@ -4,7 +4,7 @@ The camera is a pinhole with square pixels: ``width x height`` pixels and a vert
 view ``fov_deg``, so ``fx = fy = (height / 2) / tan(fov / 2)``; the principal point is the
 image centre in pixel-index coordinates (``cx = width / 2 - 0.5``, ``cy = height / 2 - 0.5``:
 pixel ``(u, v)`` is sampled at its centre).  The OpenGL z-buffer is linearised to depth
-along the optical axis in metres, which is what :class:`affcorrs.skills.Camera` back-projects.
+along the optical axis in metres, which is what :class:`affcorrs.camera.Camera` back-projects.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ class SimCamera:
         return T
 
     def skills_camera(self) -> Camera:
-        """The matching :class:`affcorrs.skills.Camera` (depth in metres: ``depth_scale = 1``)."""
+        """The matching :class:`affcorrs.camera.Camera` (depth in metres: ``depth_scale = 1``)."""
         return Camera(
             fx=self.f, fy=self.f, cx=self.width / 2 - 0.5, cy=self.height / 2 - 0.5, depth_scale=1.0, pose=self.pose()
         )
