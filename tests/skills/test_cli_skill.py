@@ -28,6 +28,8 @@ def files(tmp_path):
     Image.fromarray(np.rint(depth * 1000).astype(np.uint16)).save(p["depth"])
     Image.fromarray(np.rint(depth[:, :100] * 1000).astype(np.uint16)).save(p["small_depth"])
     Image.fromarray((m1 * 255).astype(np.uint8)).save(p["mask"])
+    p["metres_depth"] = tmp_path / "metres_depth.png"  # metres saved as integers: 0 / 1
+    Image.fromarray(np.rint(depth).astype(np.uint16)).save(p["metres_depth"])
     p["cam"] = tmp_path / "cam.json"
     p["cam"].write_text(json.dumps(cam.to_dict()))
     p["cfg"] = tmp_path / "cfg.json"
@@ -62,6 +64,10 @@ def _args(p, out, **over):
     [
         ({"--depth": "missing.png"}, "not found"),
         ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
+        (
+            {"--depth": "metres_depth"},
+            "target depth (metres_depth.png): the median valid depth is 0.001 m (raw units x depth_scale 0.001 m)",
+        ),
         ({"--camera": "badcam"}, "unknown key"),
         ({"--skill": "grasp=poke"}, "unknown skill"),
         ({"--object-rule": "contain=votes"}, "--object-rule: 'contain=votes' is not RULE or SKILL=RULE"),
@@ -85,7 +91,7 @@ def test_bad_inputs_exit_2_and_write_nothing(files, tmp_path, capsys, bad, match
     out = tmp_path / "out"
     assert main(_args(files, out, **over)) == 2
     err = capsys.readouterr().err
-    assert match in err and err.startswith("affcorrs: error:")
+    assert match in err and err.startswith("affcorrs: error:") and "\n  fix: " in err
     assert not out.exists()
 
 
