@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from affcorrs.camera import Camera
 from affcorrs.cli import main
-from affcorrs.skills import Camera
 from helpers.synth import look_at, render_box
 
 
@@ -28,6 +28,8 @@ def files(tmp_path):
     Image.fromarray(np.rint(depth * 1000).astype(np.uint16)).save(p["depth"])
     Image.fromarray(np.rint(depth[:, :100] * 1000).astype(np.uint16)).save(p["small_depth"])
     Image.fromarray((m1 * 255).astype(np.uint8)).save(p["mask"])
+    p["metres_depth"] = tmp_path / "metres_depth.png"  # metres saved as integers: 0 / 1
+    Image.fromarray(np.rint(depth).astype(np.uint16)).save(p["metres_depth"])
     p["cam"] = tmp_path / "cam.json"
     p["cam"].write_text(json.dumps(cam.to_dict()))
     p["cfg"] = tmp_path / "cfg.json"
@@ -62,6 +64,10 @@ def _args(p, out, **over):
     [
         ({"--depth": "missing.png"}, "not found"),
         ({"--depth": "small_depth"}, "is 100x120 px (width x height) but the image is 160x120"),
+        (
+            {"--depth": "metres_depth"},
+            "target depth (metres_depth.png): the median valid depth is 0.001 m (raw units x depth_scale 0.001 m)",
+        ),
         ({"--camera": "badcam"}, "unknown key"),
         ({"--skill": "grasp=poke"}, "unknown skill"),
         ({"--object-rule": "contain=votes"}, "--object-rule: 'contain=votes' is not RULE or SKILL=RULE"),
@@ -85,7 +91,7 @@ def test_bad_inputs_exit_2_and_write_nothing(files, tmp_path, capsys, bad, match
     out = tmp_path / "out"
     assert main(_args(files, out, **over)) == 2
     err = capsys.readouterr().err
-    assert match in err and err.startswith("affcorrs: error:")
+    assert match in err and err.startswith("affcorrs: error:") and "\n  fix: " in err
     assert not out.exists()
 
 
@@ -133,3 +139,25 @@ def test_skill_support_auto_takes_each_objects_supports_from_the_library(files, 
     assert "empty" in capsys.readouterr().err
     assert main([*argv, "--part", "spout"]) == 2
     assert "'spout'" in capsys.readouterr().err
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="skills/scenes.py (transfer_scene's skills loop) still divides depth_m by camera.depth_scale before "
+    "run_skill, which now takes metres; passing depth_m as is fixes it (the scene step's owner makes that change)",
+)
+def test_skill_positions_are_in_metres(files, tmp_path):
+    """The CLI reads the 16-bit depth once with the camera's depth_scale: each grasp lies on its box
+    (within 2 cm of the box's visible points, between the table and the box tops)."""
+    cam = Camera.from_dict(json.loads(files["cam"].read_text()))
+    _, _, p1 = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))
+    _, _, p2 = render_box(cam, 120, 160, centre=(0.07, 0.0), yaw=-0.4, size=(0.06, 0.04, 0.05))
+    out = tmp_path / "out"
+    assert main(_args(files, out)) == 0
+    info = json.loads((out / "skills.json").read_text())
+    got = [o["parts"]["grasp"]["skill_output"] for o in info["objects"] if o["parts"]["grasp"]["skill_output"]]
+    assert got, "no object was grasped"
+    for g in got:
+        pos = np.array(g["position"])
+        assert min(np.linalg.norm(pos - p.mean(0)) for p in (p1, p2)) < 0.02 and 0.0 < pos[2] < 0.06
+        assert 0.005 < g["width"] < 0.08
