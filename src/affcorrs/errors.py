@@ -67,3 +67,14 @@ class LabelSettingsError(InputError):
 
 class WorkerSetupError(AffCorrsError):
     """A labelling worker could not build the same model and supports as the run's driver."""
+
+
+class LibraryChanged(LibraryError):
+    """A support taken from one state of a library was removed or replaced while in use: the
+    library's generation moved on (:meth:`affcorrs.library.Library.state`). Retrying works on
+    the new state."""
+
+
+class LabelWriteError(AffCorrsError):
+    """``affcorrs label`` could not write its table or provenance into the output folder (the
+    labelled rows are kept in its ``chunks/``)."""

@@ -37,7 +37,8 @@ def test_round_trip_keeps_everything(lib):
     masks = got.load_masks()
     assert set(masks) == {"grasp", "body"}
     assert all(np.array_equal(masks[k], parts[k]) for k in parts)
-    assert np.array_equal(got.load_depth(), depth_mm())
+    depth = got.load_depth()  # metres, from the PNG's millimetres
+    assert depth.dtype == np.float32 and np.array_equal(depth, (depth_mm() / 1000.0).astype(np.float32))
     assert got.load_camera().to_dict() == camera_dict()
     assert got.skills == {"grasp": "grasp", "body": "contain"}
     assert got.cls == "mug" and got.keypoints == [[50.0, 90.0]] and got.meta["notes"] == "a red mug"
@@ -98,8 +99,19 @@ def test_export_import_round_trip(lib, tmp_path):
     assert np.array_equal(a.load_depth(), b.load_depth())
     assert all(np.array_equal(a.load_mask(p), b.load_mask(p)) for p in a.parts)
     assert other.get("mug").load_camera().to_dict() == camera_dict()
-    with pytest.raises(ExistsError):
+    # a rerun of a finished import succeeds and leaves the equal supports as they are
+    folders = sorted(p.name for p in other.entries_dir.iterdir())
+    generation = other.generation()
+    assert other.import_dir(tmp_path / "ex") == ["mug", "mug2"]
+    assert sorted(p.name for p in other.entries_dir.iterdir()) == folders and other.generation() == generation
+    # a support of another content under a name the library has is refused, and nothing is imported
+    meta = json.loads((tmp_path / "ex" / "mug2" / "support.json").read_text())
+    (tmp_path / "ex" / "mug2" / "support.json").write_text(json.dumps({**meta, "notes": "other"}))
+    with pytest.raises(ExistsError, match="'mug2' is already in the library") as ei:
         other.import_dir(tmp_path / "ex")
+    assert "--replace" in ei.value.hint and other.get("mug2").meta["notes"] == ""
+    assert other.import_dir(tmp_path / "ex", replace=True) == ["mug", "mug2"]
+    assert other.get("mug2").meta["notes"] == "other"
 
 
 def _tamper(path, kind):

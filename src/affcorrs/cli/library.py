@@ -85,8 +85,14 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(sh, suppress=True)
     sh.set_defaults(func=cmd_show)
 
-    rm = lsub.add_parser("remove", help="remove a support")
-    rm.add_argument("name", metavar="NAME")
+    rm = lsub.add_parser(
+        "remove",
+        help="remove supports (all of the names, or none when one is unknown)",
+        description="Remove one or more supports in one change: every name is checked first, and when "
+        "one is unknown nothing is removed. A removal interrupted at any point is undone or finished "
+        "by `affcorrs library check --fix`.",
+    )
+    rm.add_argument("names", nargs="+", metavar="NAME")
     add_library_arg(rm, suppress=True)
     rm.set_defaults(func=cmd_remove)
 
@@ -96,7 +102,13 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(ex, suppress=True)
     ex.set_defaults(func=cmd_export)
 
-    im = lsub.add_parser("import", help="import supports written by `library export`")
+    im = lsub.add_parser(
+        "import",
+        help="import supports written by `library export` (all or none)",
+        description="Import a folder written by `affcorrs library export` in one change: all of its "
+        "supports or, when one is refused or the import is killed, none. Supports equal to the "
+        "library's are left as they are, so a rerun succeeds.",
+    )
     im.add_argument("src", metavar="DIR")
     im.add_argument("--replace", action="store_true", help="overwrite supports of the same names")
     add_library_arg(im, suppress=True)
@@ -104,7 +116,16 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
 
     um = lsub.add_parser("import-umdi", help="add every UMD_i object as a support (its affordance masks as parts)")
     um.add_argument("--data", metavar="DIR", help="UMD_i folder (default $AFFCORRS_UMDI)")
-    um.add_argument("--class", dest="classes", action="append", metavar="CLASS", help="only these classes")
+    um.add_argument(
+        "--class", dest="classes", action="append", metavar="CLASS", help="only this class (repeatable)"
+    )
+    um.add_argument(
+        "--exclude-class",
+        dest="exclude",
+        action="append",
+        metavar="CLASS",
+        help="leave this class out (repeatable), e.g. to try the memory on objects it has not seen",
+    )
     um.add_argument("--replace", action="store_true", help="overwrite supports of the same names")
     add_library_arg(um, suppress=True)
     um.set_defaults(func=cmd_import_umdi)
@@ -199,8 +220,8 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def cmd_remove(args: argparse.Namespace) -> int:
     lib = open_library(args)
-    lib.remove(args.name)
-    print(f"removed {args.name!r}")
+    names = lib.remove_many(args.names)
+    print(f"removed {', '.join(map(repr, names))}")
     return 0
 
 
@@ -214,38 +235,48 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_import(args: argparse.Namespace) -> int:
     lib = open_library(args)
     names = lib.import_dir(args.src, replace=args.replace)
-    print(f"imported {', '.join(names)}")
+    print(f"imported {', '.join(names)} (generation {lib.generation()})")
     return 0
 
 
 def cmd_import_umdi(args: argparse.Namespace) -> int:
     lib = open_library(args)
     samples = umdi.load_dataset(args.data)
+    classes = sorted({s.cls for s in samples})
+    for flag, given in (("--class", args.classes), ("--exclude-class", args.exclude)):
+        unknown = sorted(set(given or ()) - set(classes))
+        if unknown:
+            raise InputError(
+                f"{flag} {', '.join(unknown)}: no such UMD_i class",
+                f"the classes are {', '.join(classes)}",
+            )
     if args.classes:
         samples = [s for s in samples if s.cls in set(args.classes)]
+    if args.exclude:
+        samples = [s for s in samples if s.cls not in set(args.exclude)]
     presence = umdi.affordance_presence(samples)
-    added = skipped = 0
     existing = set(lib.names())
-    for s in samples:
-        if s.name in existing and not args.replace:
-            skipped += 1
-            continue
-        labels = s.load_labels()
-        parts = {a: s.gt(a, labels) for a in umdi.AFFORDANCES if a in presence[s.name]}
-        if not parts:
-            continue
-        lib.add(
-            s.name,
-            s.load_rgb(),
-            parts,
-            cls=s.cls,
-            depth=s.load_depth(),
-            replace=args.replace,
-            notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks",
-        )
-        added += 1
+    todo = [s for s in samples if args.replace or s.name not in existing]
+    skipped = len(samples) - len(todo)
+
+    def supports():
+        for s in todo:
+            labels = s.load_labels()
+            parts = {a: s.gt(a, labels) for a in umdi.AFFORDANCES if a in presence[s.name]}
+            if parts:
+                yield dict(
+                    name=s.name,
+                    image=s.load_rgb(),
+                    parts=parts,
+                    cls=s.cls,
+                    depth=s.load_depth(),
+                    notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks",
+                )
+
+    added = lib.add_many(supports(), replace=args.replace)  # one change: all of them or none
     print(
-        f"added {added} UMD_i support(s) to {lib.root}" + (f"; {skipped} already there (--replace)" if skipped else "")
+        f"added {len(added)} UMD_i support(s) to {lib.root}"
+        + (f"; {skipped} already there (--replace)" if skipped else "")
     )
     return 0
 
