@@ -233,3 +233,31 @@ def test_import_umdi(umdi_small, files, capsys):
     capsys.readouterr()
     assert _lib(files, "import-umdi", "--data", umdi_small.root) == 0
     assert "6 already there" in capsys.readouterr().out
+
+
+def test_import_umdi_excludes_classes_and_refuses_unknown_ones(umdi_small, files, capsys):
+    assert _lib(files, "import-umdi", "--data", umdi_small.root, "--exclude-class", "mug") == 0
+    assert Library(files["lib"]).names() == ["hammer_01", "knife_01", "knife_02"]
+    assert "added 3 UMD_i support(s)" in capsys.readouterr().out
+    assert (
+        _lib(files, "import-umdi", "--data", umdi_small.root, "--exclude-class", "knife", "--exclude-class", "hammer")
+        == 0
+    )
+    assert Library(files["lib"]).names() == sorted(umdi_small.objects)
+    for flag in ("--exclude-class", "--class"):
+        assert _lib(files, "import-umdi", "--data", umdi_small.root, flag, "mugg", flag, "knife") == 2
+        err = capsys.readouterr().err
+        assert f"{flag} mugg: no such UMD_i class" in err and "the classes are hammer, knife, mug" in err
+
+
+def test_remove_takes_several_names_all_or_nothing(files, capsys):
+    for n in ("a", "b", "c"):
+        assert _lib(files, "add", n, files["support"], "--part", f"grasp={files['grasp']}") == 0
+    capsys.readouterr()
+    assert _lib(files, "remove", "a", "nope", "c", "gone") == 2
+    err = capsys.readouterr().err
+    assert "no supports 'nope', 'gone' in the library" in err and "nothing was removed" in err
+    assert Library(files["lib"]).names() == ["a", "b", "c"]
+    assert _lib(files, "remove", "a", "c") == 0
+    assert capsys.readouterr().out.strip() == "removed 'a', 'c'"
+    assert Library(files["lib"]).names() == ["b"]

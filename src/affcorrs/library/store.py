@@ -125,7 +125,8 @@ _DIR = re.compile(r"(?P<name>[A-Za-z0-9][A-Za-z0-9_.-]{0,63})\.[0-9a-f]{12}")
 MAX_META_BYTES = MAX_JSON_BYTES
 #: marker file of an entry folder whose write was not yet committed to the index: a folder that
 #: holds it and that no index row uses is the leftover of an interrupted write (``check --fix``
-#: removes it); an intact folder without it that no row uses is an entry the index lost
+#: removes it); an intact folder without it that no row uses is an entry the index lost. It holds
+#: ``{"batch": id, "folders": n}``: the write (an add, an import) and how many folders it made
 PENDING = ".pending"
 #: marker file of an entry folder being removed or superseded: written (and synced) before the
 #: index commit that drops or replaces its row. A marked folder that an index row still uses is
@@ -665,6 +666,16 @@ def _entry_from_meta(
         meta_sha256=meta_sha256,
         source=source,
     )
+
+
+def _pending_batch(folder: Path) -> tuple[str, int]:
+    """``(write id, folders it made)`` of a folder's ``.pending`` marker (a marker of another form
+    is a write of this one folder)."""
+    try:
+        d = json.loads((folder / PENDING).read_bytes()[:1000])
+        return str(d["batch"]), int(d["folders"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return f"folder:{folder.name}", 1
 
 
 def _quoted(names: Sequence[str]) -> str:
@@ -1310,10 +1321,12 @@ class Library:
                         else f"the supports {_quoted(clash)} are already in the library",
                         "choose another name, or replace it (--replace)",
                     )
+                # until the index points here, each folder is an unfinished write of this batch
+                pending = json.dumps({"batch": uuid.uuid4().hex, "folders": len(todo)}).encode()
                 for i, (st, meta, _, old) in enumerate(todo):  # created / updated are filled in under the lock
                     data = (json.dumps(meta, indent=2) + "\n").encode()
                     _write_synced(st.staging / "support.json", data)
-                    _write_synced(st.staging / PENDING, b"")  # until the index points here: an unfinished write
+                    _write_synced(st.staging / PENDING, pending)
                     todo[i] = (st, meta, data, old)
                 for _, _, _, old in todo:  # superseded folders are never restored, whatever happens next
                     if old is not None and old.is_dir():
@@ -1679,8 +1692,10 @@ class Library:
         A readable index's rows whose folder is intact are kept as they are (a ``.removed``
         marker on such a folder, of a removal never committed, is dropped); every other name
         gets the intact folder holding it (the most recently updated, when there are several),
-        never a folder marked ``.removed`` (a support removed or superseded); rows with no
-        intact folder are dropped. An index that cannot be read is moved aside to
+        never a folder marked ``.removed`` (a support removed or superseded), and a folder of a
+        write that was never committed (marked ``.pending``) only for want of another and only
+        with every other folder of its write (an import is restored whole or not at all); rows
+        with no intact folder are dropped. An index that cannot be read is moved aside to
         ``index.sqlite.damaged-<UTC time>`` (never deleted) and a new one is written. The
         support.json digests are taken from the entries as they are now, so a deliberate edit
         is trusted from here on. The generation moves. Run it while no other process writes.
@@ -1698,6 +1713,8 @@ class Library:
             log.warning("library %s: the damaged index was moved to %s.damaged-%s", self.root, self.db_path.name, stamp)
             rows = {}
         intact: dict[str, list[tuple[SupportEntry, str]]] = {}
+        batches: dict[str, list[Path]] = {}  # an unfinished write -> its intact folders here
+        sizes: dict[str, int] = {}
         for p in sorted(self.entries_dir.iterdir()):
             m = _DIR.fullmatch(p.name)
             indexed = m is not None and (rows.get(m.group("name")) or (None,))[0] == p.name
@@ -1706,6 +1723,15 @@ class Library:
             e, digest = self._inspect(p)
             if e is not None:
                 intact.setdefault(e.name, []).append((e, digest))
+                if not indexed and (p / PENDING).is_file():
+                    batch, size = _pending_batch(p)
+                    batches.setdefault(batch, []).append(p)
+                    sizes[batch] = size
+        # an unfinished write is restored whole or not at all (an import killed between its renames)
+        partial = {p for b, folders in batches.items() if len(folders) != sizes[b] for p in folders}
+        intact = {
+            n: kept for n, cands in intact.items() if (kept := [c for c in cands if c[0].path not in partial])
+        }
         chosen: dict[str, tuple[SupportEntry, str]] = {}
         for name, cands in intact.items():
             indexed = [c for c in cands if c[0].path.name == (rows.get(name) or (None,))[0]]
