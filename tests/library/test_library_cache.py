@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -9,6 +11,7 @@ import torch
 from affcorrs import AffCorrs
 from affcorrs.library import Library, prepare_library_support
 from affcorrs.library.cache import cached_features
+from affcorrs.provenance import array_sha256
 from affcorrs.records import load_tensors, save_tensors
 from helpers.library import TINY_CONFIG, add_mug
 from helpers.models import TINY_VIT
@@ -44,7 +47,7 @@ def test_second_transfer_skips_the_support_pass(lib, tiny_vit_file):
     target, _ = make_scene(6, seed=1)
     s1, _ = prepare_library_support(lib, model, "mug")
     r1 = model.transfer(s1, target)
-    assert len(calls) == 2 and len(list((lib.root / "cache").iterdir())) == 1
+    assert len(calls) == 2 and len(list((lib.root / "cache").glob("*.safetensors"))) == 1
     s2, _ = prepare_library_support(lib, model, "mug")
     assert s2.features.seconds.get("cached") == 1.0
     r2 = model.transfer(s2, target)
@@ -63,11 +66,11 @@ def test_a_class_token_is_cached_and_a_file_without_one_is_a_miss_only_when_it_i
     assert plain.cls is None and len(calls) == 1
     assert cached_features(tmp_path, model, img, None).seconds.get("cached") == 1.0 and len(calls) == 1
     first = cached_features(tmp_path, model, img, None, cls=True)  # the file has no token: described again
-    assert len(calls) == 2 and first.cls is not None and len(list(tmp_path.iterdir())) == 1
+    assert len(calls) == 2 and first.cls is not None and len(list(tmp_path.glob("*.safetensors"))) == 1
     again = cached_features(tmp_path, model, img, None, cls=True)
     assert len(calls) == 2 and again.seconds.get("cached") == 1.0 and torch.equal(again.cls, first.cls)
     assert torch.equal(again.desc, plain.desc)
-    (f,) = list(tmp_path.iterdir())
+    (f,) = list(tmp_path.glob("*.safetensors"))
     t, meta = load_tensors(f)
     t["cls"] = torch.full_like(t["cls"], float("nan"))  # a damaged token: the file is a miss
     save_tensors(f, t, meta)
@@ -103,14 +106,14 @@ def test_changed_config_weights_or_image_miss(lib, tiny_vit_file, tmp_path):
     calls = _count_passes(m1)
     prepare_library_support(lib, m1, "mug")
     assert len(calls) == 1
-    assert len(list((lib.root / "cache").iterdir())) == 4
+    assert len(list((lib.root / "cache").glob("*.safetensors"))) == 4
 
 
 @pytest.mark.slow
 def test_corrupt_cache_file_is_recomputed(lib, tiny_vit_file):
     model = _model(tiny_vit_file)
     s1, _ = prepare_library_support(lib, model, "mug")
-    (f,) = list((lib.root / "cache").iterdir())
+    (f,) = list((lib.root / "cache").glob("*.safetensors"))
     f.write_bytes(b"garbage")
     calls = _count_passes(model)
     s2, _ = prepare_library_support(lib, model, "mug")
@@ -165,5 +168,198 @@ def test_calibration_and_library_share_one_key(tmp_path, tiny_vit_file, monkeypa
     img, _ = make_scene(0)
     sample = SimpleNamespace(load_rgb=lambda: img, name="mug")
     calibration._described(model, sample, tmp_path)
-    (f,) = list(tmp_path.iterdir())
+    (f,) = list(tmp_path.glob("*.safetensors"))
     assert f.name == f"{cache_key(key_material(model, img))}.safetensors"
+
+
+# ---------------------------------------------------------------- files of other contents are misses
+
+
+def _grid_swapped(t, m):
+    g = json.loads(m["grid"])
+    m["grid"] = json.dumps({**g, "rows": g["cols"], "cols": g["rows"]})
+
+
+def _nan_at(name, where):
+    def edit(t, m):
+        t[name] = t[name].clone()
+        t[name].view(-1)[where] = float("nan")
+
+    return edit
+
+
+POISONS = {
+    "grid rows and columns swapped": (_grid_swapped, "its grid is"),
+    "grid of another stride": (
+        lambda t, m: m.update(grid=json.dumps({**json.loads(m["grid"]), "stride": 4})),
+        "its grid is",
+    ),
+    "descriptor one shorter": (lambda t, m: t.update(desc=t["desc"][:, :-1].contiguous()), "desc has length"),
+    "descriptor padded with a zero (still unit norm)": (
+        lambda t, m: t.update(desc=torch.cat([t["desc"], torch.zeros(len(t["desc"]), 1)], 1)),
+        "desc has length",
+    ),
+    "descriptor rows missing": (lambda t, m: t.update(desc=t["desc"][:-3].contiguous()), "desc has shape"),
+    "descriptor in float64": (lambda t, m: t.update(desc=t["desc"].double()), "desc has dtype"),
+    "descriptor in float16": (lambda t, m: t.update(desc=t["desc"].half()), "desc has dtype"),
+    "descriptor as integers": (lambda t, m: t.update(desc=t["desc"].to(torch.int32)), "desc has dtype"),
+    "descriptor all NaN": (lambda t, m: t.update(desc=torch.full_like(t["desc"], float("nan"))), "not finite"),
+    "one descriptor value NaN": (_nan_at("desc", 77), "desc has 1 value(s) that are not finite"),
+    "one descriptor value inf": (
+        lambda t, m: t.update(desc=t["desc"].index_fill(0, torch.tensor([2]), float("inf"))),
+        "not finite",
+    ),
+    "saliency one short": (lambda t, m: t.update(saliency=t["saliency"][:-1].contiguous()), "saliency has shape"),
+    "saliency missing": (lambda t, m: t.pop("saliency"), "it has no saliency"),
+    "saliency NaN": (_nan_at("saliency", 0), "saliency has 1 value(s)"),
+    "saliency in float64": (lambda t, m: t.update(saliency=t["saliency"].double()), "saliency has dtype"),
+    "keypoint descriptors without the flag": (
+        lambda t, m: t.update(keypoint_desc=t["desc"].clone()),
+        "keypoint descriptors",
+    ),
+    "a depth cue the key has not": (lambda t, m: m.update(has_depth_cue="true"), "depth cue flag"),
+}
+
+
+@pytest.fixture(scope="module")
+def _clean_files(tmp_path_factory, tiny_vit_file):
+    model = _model(tiny_vit_file)
+    img, _ = make_scene(0)  # 96 x 128: a grid of other rows than columns
+    folder = tmp_path_factory.mktemp("clean")
+    feats = cached_features(folder, model, img, None)
+    assert feats.grid.rows != feats.grid.cols and feats.saliency is not None
+    return model, img, feats, {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
+@pytest.fixture()
+def clean(_clean_files, tmp_path):
+    """A tiny-ViT model, a non-square image and its features cached under tmp_path/cache (with
+    the set-up's record)."""
+    from affcorrs.library import cache
+
+    model, img, feats, files = _clean_files
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    cache._DIMS.clear()
+    (f,) = list(folder.glob("*.safetensors"))
+    extract = model.backbone.extract
+    yield model, img, feats, f
+    model.backbone.extract = extract
+
+
+def _poison(f, edit):
+    t, meta = load_tensors(f)
+    edit(t, meta)
+    save_tensors(f, t, meta)
+
+
+@pytest.mark.parametrize("poison", sorted(POISONS))
+def test_a_cache_file_of_other_contents_is_recomputed_and_rewritten(clean, poison, caplog):
+    model, img, feats, f = clean
+    edit, reason = POISONS[poison]
+    _poison(f, edit)
+    calls = _count_passes(model)
+    with caplog.at_level("WARNING", logger="affcorrs.library.cache"):
+        again = cached_features(f.parent, model, img, None)
+    assert len(calls) == 1 and "cached" not in again.seconds  # computed again
+    assert "does not match its key" in caplog.text and reason in caplog.text
+    assert torch.equal(again.desc, feats.desc) and torch.equal(again.saliency, feats.saliency)
+    assert again.grid == feats.grid
+    third = cached_features(f.parent, model, img, None)  # the file was rewritten clean
+    assert len(calls) == 1 and third.seconds.get("cached") == 1.0 and torch.equal(third.desc, feats.desc)
+
+
+@pytest.mark.parametrize(
+    "edit,reason",
+    [
+        (lambda t, m: t.update(keypoint_desc=t["keypoint_desc"][:, :-1].contiguous()), "keypoint_desc has length"),
+        (lambda t, m: t.pop("keypoint_desc"), "keypoint descriptors"),
+        (_nan_at("keypoint_desc", 5), "keypoint_desc has 1 value(s)"),
+        (lambda t, m: t.update(cls=t["cls"][:-1].contiguous()), "cls has length"),
+        (lambda t, m: t.update(cls=torch.cat([t["cls"], t["cls"]])), "cls has length"),
+    ],
+)
+def test_keypoint_descriptors_and_class_token_are_checked_too(tmp_path, tiny_vit_file, edit, reason, caplog):
+    model = _model(tiny_vit_file)
+    img, _ = make_scene(0)
+    first = cached_features(tmp_path, model, img, None, keypoints=True, cls=True)
+    (f,) = list(tmp_path.glob("*.safetensors"))
+    _poison(f, edit)
+    calls = _count_passes(model)
+    again = cached_features(tmp_path, model, img, None, keypoints=True, cls=True)
+    assert len(calls) == 1 and reason in caplog.text
+    assert torch.equal(again.keypoint_desc, first.keypoint_desc) and torch.equal(again.cls, first.cls)
+
+
+def test_without_the_set_ups_record_the_other_checks_still_hold(clean):
+    from affcorrs.library import cache
+
+    model, img, feats, f = clean
+    for p in f.parent.glob("dims-*.json"):
+        p.unlink()
+    cache._DIMS.clear()
+    _poison(f, _grid_swapped)
+    calls = _count_passes(model)
+    again = cached_features(f.parent, model, img, None)
+    assert len(calls) == 1 and torch.equal(again.desc, feats.desc)
+    assert list(f.parent.glob("dims-*.json")), "the fresh pass records the set-up's lengths again"
+
+
+def test_a_wrong_record_costs_one_pass_and_is_rewritten(clean):
+    from affcorrs.library import cache
+
+    model, img, feats, f = clean
+    (rec,) = f.parent.glob("dims-*.json")
+    rec.write_text(json.dumps({"desc": [7, "float32"]}))
+    cache._DIMS.clear()
+    calls = _count_passes(model)
+    assert "cached" not in cached_features(f.parent, model, img, None).seconds and len(calls) == 1
+    cache._DIMS.clear()
+    assert cached_features(f.parent, model, img, None).seconds.get("cached") == 1.0 and len(calls) == 1
+
+
+def test_a_poisoned_support_file_never_breaks_a_transfer(lib, tiny_vit_file):
+    model = _model(tiny_vit_file)
+    target, _ = make_scene(6, seed=1)
+    s1, _ = prepare_library_support(lib, model, "mug")
+    (f,) = list((lib.root / "cache").glob("*.safetensors"))
+    _poison(f, POISONS["descriptor padded with a zero (still unit norm)"][0])
+    s2, _ = prepare_library_support(lib, model, "mug")
+    r1, r2 = model.transfer(s1, target), model.transfer(s2, target)
+    assert all(np.array_equal(r1.masks[k], r2.masks[k]) for k in r1.masks)
+
+
+# ---------------------------------------------------------------- depth keyed in metres
+
+
+def test_the_depth_is_keyed_in_metres_whatever_its_form():
+    from affcorrs.library.cache import cache_key, key_material
+
+    on = _fake(0.5)
+    mm = np.full((4, 5), 600, np.uint16)
+    mm[0, 0] = 612
+    metres = (mm / 1000.0).astype(np.float32)
+    k = cache_key(key_material(on, IMG, metres))
+    assert cache_key(key_material(on, IMG, mm)) == k  # 16-bit millimetres
+    assert cache_key(key_material(on, IMG, metres.astype(np.float64))) == k
+    assert key_material(on, IMG, metres)["depth_sha256"] == array_sha256(metres)
+
+
+def test_a_library_support_and_the_memory_share_one_cache_entry(tmp_path, tiny_vit_file):
+    """The library's cache keys the support's depth as float32 metres, as the memory does."""
+    from affcorrs.inputs import load_depth
+    from affcorrs.library.cache import cache_key, key_material
+    from helpers.library import depth_mm
+
+    lib = Library(tmp_path / "lib")
+    add_mug(lib, depth=depth_mm())
+    model = _model(tiny_vit_file, depth_weight=0.5)
+    prepare_library_support(lib, model, "mug")
+    (f,) = list((lib.root / "cache").glob("*.safetensors"))
+    img, _ = make_scene(0)
+    metres = load_depth(depth_mm(), img.shape[:2])
+    assert metres.dtype == np.float32 and np.array_equal(metres, (depth_mm() / 1000.0).astype(np.float32))
+    assert f.name == f"{cache_key(key_material(model, img, metres))}.safetensors"
+    assert cached_features(lib.root / "cache", model, img, metres).seconds.get("cached") == 1.0
