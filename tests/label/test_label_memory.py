@@ -1,8 +1,9 @@
 """``affcorrs label --support auto``: each image's parts from the library as a memory.
 
 Rows carry ``present`` and the supports fused (``supports``, JSON); the run key holds the
-memory's settings and the library's state, so a resumed run with another memory is refused;
-each local worker builds its Memory once; bad input exits 2 with one line.
+memory's settings, so a resumed run with another memory is refused, and the rows carry the
+library state's digest, so a resumed run after the library changed labels them again; each
+local worker builds its Memory once; bad input exits 2 with one line.
 """
 
 from __future__ import annotations
@@ -16,11 +17,11 @@ from types import SimpleNamespace
 import pytest
 
 from affcorrs.cli import main
-from affcorrs.errors import LibraryError
+from affcorrs.errors import LibraryChanged, LibraryError
 from affcorrs.label import read_labels
-from affcorrs.label.core import MemorySettings, WorkerSetupError, WorkerSpec
+from affcorrs.label.core import MemorySettings, WorkerSpec
 from affcorrs.label.run import label_corpus
-from affcorrs.label.table import LabelSettingsError, library_state, run_key
+from affcorrs.label.table import LabelSettingsError, run_key
 from affcorrs.memory import MEMORY_DEFAULTS
 from helpers.library import add_mug, dump_json
 
@@ -62,7 +63,11 @@ def test_auto_rows_record_presence_and_the_supports_fused(two_mugs: SimpleNamesp
     mem = prov["key"]["memory"]
     assert (mem["top_k"], mem["fusion"], mem["views"]) == (2, "weighted", ["original"])
     assert "rerank" not in mem  # retrieval's order: the run key of a run made before re-ranking existed
-    assert mem["library"] == library_state(c.lib.entries()) and sorted(mem["library"]) == ["mug", "mug2"]
+    assert "library" not in mem  # the state is recorded beside the key, with the rows' digest
+    state = c.lib.state()
+    assert prov["library"] == state.provenance() == {"library": "lib", "generation": 2, "entries": 2}
+    assert prov["run"]["library"] == state.provenance() and s.library == state.provenance()
+    assert prov["supports"]["auto"]["fingerprint"] == state.digest()
     assert prov["supports"]["auto"]["parts"] == PARTS and prov["run"]["memory"]["top_k"] == 2
 
 
@@ -91,15 +96,21 @@ def test_resume_with_another_memory_reuses_no_rows(
         _auto(c, out, top_k=2)
     with pytest.raises(LabelSettingsError, match=r"memory\.fusion"):
         _auto(c, out, top_k=1, fusion="max")
-    add_mug(c.lib, "mug3")
-    with pytest.raises(LabelSettingsError, match=r"memory\.library"):
-        _auto(c, out, top_k=1)
-    c.lib.remove("mug3")
-    assert _auto(c, out, top_k=1).n_skipped == 3  # the same library state again: resumes
-    add_mug(c.lib, "mug3")
+    generation = c.lib.generation()
+    add_mug(c.lib, "mug3")  # another library state: every row of the old one is labelled again
+    changed = _auto(c, out, top_k=1)
+    assert (changed.n_labelled, changed.n_skipped) == (5, 0)
+    assert changed.relabelled == {"rows": 10, "images": 5, "generation": generation}
+    assert changed.table.num_rows == 10 and changed.library["generation"] == c.lib.generation()
+    assert {u["support"] for r in changed.table.to_pylist() if r["supports"] for u in json.loads(r["supports"])} <= {
+        "mug",
+        "mug2",
+        "mug3",
+    }
+    assert _auto(c, out, top_k=1).n_skipped == 3 and _auto(c, out, top_k=1).relabelled == {}  # resumes
     fresh = _auto(c, out, top_k=1, overwrite=True)
-    assert (fresh.n_labelled, fresh.n_skipped) == (5, 0)
-    assert read_labels(out)[1]["key"]["memory"]["library"].keys() == {"mug", "mug2", "mug3"}
+    assert (fresh.n_labelled, fresh.n_skipped, fresh.relabelled) == (5, 0, {})
+    assert read_labels(out)[1]["supports"]["auto"]["fingerprint"] == c.lib.state().digest()
 
 
 def test_worker_refuses_a_library_other_than_the_drivers(corpus: SimpleNamespace) -> None:
@@ -109,17 +120,19 @@ def test_worker_refuses_a_library_other_than_the_drivers(corpus: SimpleNamespace
     m = corpus.model
     model = AffCorrs.from_pretrained(m["backbone"], weights=m["weights"], config=m["config"], apply_calibration=False)
     settings = MemorySettings(("grasp",), 1)
-    state = library_state(corpus.lib.entries())
-    spec = _spec(corpus, model, settings, state)
+    spec = _spec(corpus, model, settings, {"auto": corpus.lib.state().digest()})
     lab = Labeller.from_spec(spec)
     assert lab.memory is not None and list(lab.parts) == ["auto"]
-    add_mug(corpus.lib, "mug2")  # changed after the driver's key
-    with pytest.raises(WorkerSetupError, match="other entries than the driver's"):
+    assert lab.generation == corpus.lib.generation()
+    add_mug(corpus.lib, "mug2")  # changed after the driver took its state
+    with pytest.raises(LibraryChanged, match="other entries than the driver's, for auto"):
         Labeller.from_spec(spec)
+    with pytest.raises(LibraryChanged, match=r"changed during the run \(generation 1 -> 2\)"):
+        lab.label(str(corpus.good[0]))  # the first labeller's state is gone too
 
 
-def _spec(c: SimpleNamespace, model, settings: MemorySettings, state: dict) -> WorkerSpec:
-    key = run_key(model.provenance(), settings.key(state))
+def _spec(c: SimpleNamespace, model, settings: MemorySettings, fingerprints: dict) -> WorkerSpec:
+    key = run_key(model.provenance(), settings.key())
     return WorkerSpec(
         c.model["backbone"],
         c.model["weights"],
@@ -130,6 +143,7 @@ def _spec(c: SimpleNamespace, model, settings: MemorySettings, state: dict) -> W
         key,
         1,
         memory=settings,
+        fingerprints=fingerprints,
     )
 
 
@@ -167,7 +181,7 @@ def test_local_pool_builds_the_memory_once_per_worker(
     m = corpus.model
     model = AffCorrs.from_pretrained(m["backbone"], weights=m["weights"], config=m["config"], apply_calibration=False)
     settings = MemorySettings(tuple(PARTS), 1)
-    spec = _spec(corpus, model, settings, library_state(corpus.lib.entries()))
+    spec = _spec(corpus, model, settings, {"auto": corpus.lib.state().digest()})
     counts = tmp_path / "builds.txt"
     monkeypatch.setenv(_COUNT_ENV, str(counts))
     images = [str(p) for p in corpus.good] * 3  # 9 images on 2 workers

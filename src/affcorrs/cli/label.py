@@ -15,6 +15,12 @@ Besides the inputs, the engine and the model, two options bound what one bad fil
   ``OUT/chunks/`` at least every N images (local engine: and every 60 s; Ray: blocks of at
   most N images), so the rows of a run that is killed or stuck survive and the next run
   into the same ``OUT`` resumes from them.
+
+A run works on one state of the library (printed with its generation): when the library
+changes during the run, it stops with exit code 2 and one line saying how to resume (rerun the
+same command); rows labelled under a state that differs for them are labelled again then, and
+the summary line says how many. When ``labels.parquet`` cannot be written (a full disk, a
+read-only folder) the run exits 2 naming the file and the fix; the rows stay in ``OUT/chunks/``.
 """
 
 from __future__ import annotations
@@ -181,12 +187,19 @@ def cmd_label(args: argparse.Namespace) -> int:
         rerank_n=args.rerank_n,
     )
     rate = s.run.get("images_per_second")
+    if s.relabelled:
+        r = s.relabelled
+        print(
+            f"the library changed since the last run: {r['rows']} row(s) of {r['images']} image(s) labelled "
+            f"under generation {r['generation']} were labelled again"
+        )
     print(
         f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
         f"{', '.join(args.supports)}"
         + (f" (parts {', '.join(parts)}, top-{args.top_k} {args.fusion})" if auto else "")
         + f" on {args.engine}"
         + (f" at {rate:.2f} images/s" if rate else "")
+        + (f" with library {s.library['library']!r} generation {s.library['generation']}" if s.library else "")
         + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)"
     )
     if s.failed:

@@ -24,7 +24,12 @@ per part with the support ``auto`` and, in ``supports``, the supports used (JSON
 view, retrieval score, fusion weight).
 
 An image that cannot be read or prepared gives error rows for every (support, part);
-a support that fails on an image gives error rows for its parts. Nothing raises.
+a support that fails on an image gives error rows for its parts. Nothing raises, but for one
+thing: the library changing under the run. A Labeller works on one state of the library (the
+supports it prepared, or its Memory): it checks the library's generation before and after
+each image and raises :class:`~affcorrs.errors.LibraryChanged` when it moved (so an image
+labelled while the library changed gives no rows at all), as it does when a support's file is
+read after the support was removed or replaced; the driver then stops the run, resumably.
 """
 
 from __future__ import annotations
@@ -40,15 +45,15 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..errors import AffCorrsError, InputError, WorkerSetupError
+from ..errors import AffCorrsError, InputError, LibraryChanged, WorkerSetupError
 from ..inputs import load_image
 from ..library import Library, prepare_library_support
-from ..library.store import SupportEntry
+from ..library.store import LibraryState, SupportEntry
 from ..memory import AUTO, FUSION_RULES, MEMORY_DEFAULTS, MEMORY_VERSION, RERANK_RULES, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
 from ..records import Support, TransferResult
 from ..rle import encode
-from .table import Row, library_state, run_key, write_mask_pngs
+from .table import Row, run_key, support_fingerprint, write_mask_pngs
 
 log = logging.getLogger(__name__)
 
@@ -104,17 +109,17 @@ class MemorySettings:
             raise InputError(f"--rerank-n must be at least 1, got {self.rerank_n!r}", "use e.g. --rerank-n 10")
         return self
 
-    def key(self, state: Mapping[str, str]) -> dict[str, Any]:
+    def key(self) -> dict[str, Any]:
         """The run key's ``memory`` (:func:`affcorrs.label.table.run_key`): what the rows of a part
-        depend on besides the model: the settings and the library's state
-        (:func:`affcorrs.label.table.library_state`). The parts are not in it: each part's rows
-        depend on that part only, so a rerun may ask for more parts."""
+        depend on besides the model and the library: the settings. The parts are not in it: each
+        part's rows depend on that part only, so a rerun may ask for more parts. The library's
+        state is not in it either: rows are valid for the state's digest recorded with them
+        (:func:`state_fingerprints`), and rows of another state are labelled again."""
         key = {
             "version": MEMORY_VERSION,
             "top_k": self.top_k,
             "fusion": self.fusion,
             "views": list(VIEW_SETS[self.views]),
-            "library": dict(state),
         }
         if self.rerank != "sim":  # (a run key made before re-ranking existed stays the same)
             key["rerank"] = {"rule": self.rerank, "n": self.rerank_n}
@@ -136,7 +141,10 @@ class WorkerSpec:
         read_timeout: seconds an image's bytes may take to read before the image becomes
             error rows (``--read-timeout``; None waits for ever).
         memory: ``--support auto`` (then ``supports`` is ``("auto",)``): the worker builds a
-            Memory of the library once and checks the library's state against ``key["memory"]``.
+            Memory of the library once.
+        fingerprints: what the driver's rows depend on in its library state
+            (:func:`state_fingerprints`): a worker whose state differs refuses to label
+            (:class:`~affcorrs.errors.LibraryChanged`); None: not checked.
     """
 
     backbone: str
@@ -151,6 +159,17 @@ class WorkerSpec:
     image_root: str = ""
     read_timeout: float | None = DEFAULT_READ_TIMEOUT
     memory: MemorySettings | None = None
+    fingerprints: dict[str, str] | None = field(default=None, hash=False)
+
+
+def state_fingerprints(state: LibraryState, prepared: Mapping[str, SupportEntry], auto: bool) -> dict[str, str]:
+    """Support -> the fingerprint of what its rows depend on in ``state``: a named support's
+    files (:func:`affcorrs.label.table.support_fingerprint` of ``prepared[name]``) and, for
+    ``auto``, the whole state (:meth:`LibraryState.digest`)."""
+    out = {n: support_fingerprint(e) for n, e in prepared.items()}
+    if auto:
+        out[AUTO] = state.digest()
+    return out
 
 
 def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
@@ -270,6 +289,9 @@ class Labeller:
         memory, settings: ``--support auto``: a :class:`~affcorrs.memory.Memory` of ``model``
             and how to use it; the labeller then has the one support ``auto`` (with
             ``settings.parts``) besides ``supports``.
+        library, generation: the library the supports (or the memory) were taken from and the
+            generation of that state: checked before and after each image (LibraryChanged when
+            it moved); None: not checked.
     """
 
     def __init__(
@@ -281,6 +303,8 @@ class Labeller:
         read_timeout: float | None = DEFAULT_READ_TIMEOUT,
         memory: Memory | None = None,
         settings: MemorySettings | None = None,
+        library: Library | None = None,
+        generation: int | None = None,
     ) -> None:
         if (memory is None) != (settings is None):
             raise ValueError("a memory needs its settings, and settings their memory")
@@ -294,6 +318,7 @@ class Labeller:
             self.parts[AUTO] = list(settings.parts)
         self.masks_dir, self.image_root = masks_dir, image_root
         self.read_timeout = read_timeout
+        self.library, self.generation = library, generation
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
 
     @classmethod
@@ -303,6 +328,8 @@ class Labeller:
         Raises:
             WorkerSetupError: the worker's model differs from the driver's (other weights,
                 config or code on this machine), or a support cannot be prepared.
+            LibraryChanged: the worker's library state differs from the driver's
+                (``spec.fingerprints``), or changed while the worker set up.
         """
         torch.set_num_threads(max(1, spec.threads))
         where = "a worker"
@@ -320,18 +347,40 @@ class Labeller:
                     "install the same affcorrs, weights and packages on every machine",
                 )
             lib = Library(spec.library)
+            state = lib.state()
             memory = None
             if spec.memory is not None:
-                memory = _worker_memory(lib, model, spec)
-            supports = {n: prepare_library_support(lib, model, n) for n in spec.supports if n != AUTO}
-        except WorkerSetupError:
+                memory = Memory(lib, model, views=VIEW_SETS[spec.memory.views])
+            supports = {n: prepare_library_support(lib, model, n, state=state) for n in spec.supports if n != AUTO}
+            check_state(lib, state)
+            if spec.fingerprints is not None:
+                have = state_fingerprints(state, {n: e for n, (_, e) in supports.items()}, spec.memory is not None)
+                diff = sorted(n for n in set(have) | set(spec.fingerprints) if have.get(n) != spec.fingerprints.get(n))
+                if diff:
+                    raise LibraryChanged(
+                        f"a worker sees the library {lib.name!r} (generation {state.generation}) with other "
+                        f"entries than the driver's, for {', '.join(diff)}",
+                        "rerun the same command to resume once the library stays as it is; "
+                        "on a cluster give every node the same library",
+                    )
+        except (WorkerSetupError, LibraryChanged):
             raise
         except AffCorrsError as exc:
             raise WorkerSetupError(
                 f"{where} could not set up: {exc.message}",
                 exc.hint or "check the weights and the library on every machine",
             ) from None
-        return cls(model, supports, spec.masks_dir, spec.image_root, spec.read_timeout, memory, spec.memory)
+        return cls(
+            model,
+            supports,
+            spec.masks_dir,
+            spec.image_root,
+            spec.read_timeout,
+            memory,
+            spec.memory,
+            library=lib,
+            generation=state.generation,
+        )
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
         """Label ``image`` against ``supports`` (default: all).
@@ -347,13 +396,26 @@ class Labeller:
         for lg in logs:  # "top-k 3 is more than the 2 views having 'grasp'" once, not per image
             lg.addFilter(self._once)
         try:
+            self._check_library()
             rows = self._label(image, names)
+            self._check_library()  # an image labelled while the library changed gives no rows
         finally:
             for lg in logs:
                 lg.removeFilter(self._once)
         if self.masks_dir is not None:
             write_mask_pngs(Path(self.masks_dir), self.image_root, rows)
         return rows
+
+    def _check_library(self) -> None:
+        """LibraryChanged when the library's generation moved from this labeller's state."""
+        if self.library is None or self.generation is None:
+            return
+        now = self.library.generation()
+        if now != self.generation:
+            raise LibraryChanged(
+                f"library {self.library.name!r} changed during the run (generation {self.generation} -> {now})",
+                "rerun the same command to resume with the new state",
+            )
 
     def _label(self, image: str, names: list[str]) -> list[Row]:
         model = self.model
@@ -364,6 +426,8 @@ class Labeller:
             target = model.prepare_target(rgb, keypoints=kp) if named else None
             # the memory's target and its global descriptor (as `affcorrs transfer --support auto`)
             mt = self.memory.prepare_target(rgb) if self.memory is not None and AUTO in names else None
+        except LibraryChanged:
+            raise
         except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run
             self._warn(image, None, exc)
             return [r for n in names for r in error_rows(image, n, self.parts[n], error_text(exc))]
@@ -384,6 +448,8 @@ class Labeller:
                     used = None
                 masks = {p: res.masks[p] for p in parts}
                 rows.extend(part_rows(image, n, masks, res.scores, {p: res.present(p) for p in parts}, used))
+            except LibraryChanged:
+                raise
             except Exception as exc:  # noqa: BLE001 - as above, for one support
                 self._warn(image, n, exc)
                 rows.extend(error_rows(image, n, parts, error_text(exc)))
@@ -400,20 +466,12 @@ class Labeller:
         )
 
 
-def _worker_memory(lib: Library, model: AffCorrs, spec: WorkerSpec) -> Memory:
-    """The worker's Memory of ``lib`` (built once per worker), after checking that the library is
-    the one the driver saw (its state is in the run key).
-
-    Raises:
-        WorkerSetupError: the library's entries differ from the driver's.
-    """
-    assert spec.memory is not None
-    want = (spec.key.get("memory") or {}).get("library")
-    have = library_state(lib.entries())
-    if want is not None and have != want:
-        diff = sorted(n for n in set(have) | set(want) if have.get(n) != want.get(n))
-        raise WorkerSetupError(
-            f"a worker sees the library {lib.root} with other entries than the driver's ({', '.join(diff[:10])})",
-            "do not change the library while a run starts; on a cluster give every node the same library",
+def check_state(library: Library, state: LibraryState) -> None:
+    """LibraryChanged when ``library`` moved on from ``state`` (a run's set-up took longer than
+    the library stayed as it was)."""
+    now = library.generation()
+    if now != state.generation:
+        raise LibraryChanged(
+            f"library {state.name!r} changed while the run set up (generation {state.generation} -> {now})",
+            "rerun the same command: it starts from the new state",
         )
-    return Memory(lib, model, views=VIEW_SETS[spec.memory.views])

@@ -8,7 +8,9 @@ and labels one image per task; at most ``2 * workers`` tasks are in flight, so m
 not grow with the corpus. A worker that dies (out of memory, a crash in native code) does
 not end the run: the images it may have held are labelled again one at a time, and the one
 that kills a worker gets error rows. Only the driver writes the table (through a
-:class:`~affcorrs.label.table.ChunkWriter`).
+:class:`~affcorrs.label.table.ChunkWriter`). A worker whose library changed
+(:class:`~affcorrs.errors.LibraryChanged`, at set-up or on an image) ends the run with that
+error; the rows finished before are passed on.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from ..errors import AffCorrsError
+from ..errors import AffCorrsError, LibraryChanged
 from .core import Labeller, WorkerSetupError, WorkerSpec, error_rows
 from .table import Row
 
@@ -35,20 +37,35 @@ log = logging.getLogger(__name__)
 __all__ = ["run_local"]
 
 Item = tuple[str, Sequence[str]]  # (image path, support names still to do)
+#: what a worker sends back instead of rows: ``(kind, message, hint)``, kind ``setup`` (a
+#: WorkerSetupError) or ``changed`` (a LibraryChanged)
+Failure = tuple[str, str, str | None]
 _STATE: dict[str, Any] = {}
+
+
+def _failure(exc: AffCorrsError) -> Failure:
+    return ("changed" if isinstance(exc, LibraryChanged) else "setup", exc.message, exc.hint)
+
+
+def _raise(failure: Failure) -> None:
+    kind, message, hint = failure
+    raise (LibraryChanged if kind == "changed" else WorkerSetupError)(message, hint)
 
 
 def _init(spec: WorkerSpec) -> None:
     try:
         _STATE["labeller"] = Labeller.from_spec(spec)
     except AffCorrsError as exc:  # reported by the first task, as a clear error
-        _STATE["error"] = (exc.message, exc.hint)
+        _STATE["error"] = _failure(exc)
 
 
-def _task(image: str, supports: Sequence[str]) -> list[Row] | tuple[str, str | None]:
+def _task(image: str, supports: Sequence[str]) -> list[Row] | Failure:
     if "error" in _STATE:
         return _STATE["error"]
-    return _STATE["labeller"].label(image, supports)
+    try:
+        return _STATE["labeller"].label(image, supports)
+    except LibraryChanged as exc:
+        return _failure(exc)
 
 
 def _in_process(labeller: Labeller, items: Iterable[Item], sink: Callable[[list[Row]], None]) -> None:
@@ -56,7 +73,7 @@ def _in_process(labeller: Labeller, items: Iterable[Item], sink: Callable[[list[
         sink(labeller.label(image, supports))
 
 
-def _ping() -> tuple[str, str | None] | None:
+def _ping() -> Failure | None:
     """Run by a new pool first: proves a worker has set up (or returns its set-up error)."""
     return _STATE.get("error")
 
@@ -75,6 +92,7 @@ def _start_pool(
 
     Raises:
         WorkerSetupError: the workers die while setting up, or report a set-up error.
+        LibraryChanged: a worker's library state is not the driver's.
     """
     for attempt in range(2):
         pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=init, initargs=(spec,))
@@ -86,7 +104,7 @@ def _start_pool(
             continue
         if err is not None:
             _stop(pool)
-            raise WorkerSetupError(*err)
+            _raise(err)
         return pool
     raise WorkerSetupError(
         "the worker processes die while setting up (out of memory?)",
@@ -108,7 +126,7 @@ def _in_workers(
     sink: Callable[[list[Row]], None],
     parts: Mapping[str, Sequence[str]],
     init: Callable[[WorkerSpec], None] = _init,
-    task: Callable[[str, Sequence[str]], list[Row] | tuple[str, str | None]] = _task,
+    task: Callable[[str, Sequence[str]], list[Row] | Failure] = _task,
 ) -> None:
     """Label ``items`` on ``workers`` spawned processes (``init(spec)`` once in each, then
     ``task(image, supports)`` per image), at most ``2 * workers`` images in flight.
@@ -119,6 +137,7 @@ def _in_workers(
 
     Raises:
         WorkerSetupError: the workers cannot set up (their error, or they die doing so).
+        LibraryChanged: a worker's library changed (the rows finished before are passed on).
     """
     ctx = mp.get_context("spawn")
     pending: deque[Item] = deque(items)
@@ -151,7 +170,7 @@ def _in_workers(
                     lost.append(item)
                     continue
                 if isinstance(out, tuple):
-                    raise WorkerSetupError(*out)
+                    _raise(out)
                 sink(out)
             if not lost:
                 continue
@@ -201,6 +220,7 @@ def run_local(
 
     Raises:
         WorkerSetupError: a worker could not build the model or the supports.
+        LibraryChanged: the library changed under a worker (or the labeller).
     """
     t0 = time.perf_counter()
     show = sys.stderr.isatty() if progress is None else progress

@@ -36,7 +36,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..errors import AffCorrsError, InputError
+from ..errors import AffCorrsError, InputError, LibraryChanged
 from .core import Labeller, WorkerSetupError, WorkerSpec
 from .table import CHUNKS_DIR, DEFAULT_FLUSH_EVERY, rows_to_table
 
@@ -67,7 +67,8 @@ class RayLabeller:
     """Ray Data's callable class: one :class:`Labeller` per actor, one image per batch.
 
     A set-up failure is kept and raised on the first batch as a RuntimeError carrying the
-    message and fix as JSON, so that the driver can report it (Ray wraps exceptions).
+    message and fix as JSON, so that the driver can report it (Ray wraps exceptions); so is
+    a LibraryChanged (the library changed under the actor), whose block is then not written.
     """
 
     def __init__(self, spec: WorkerSpec) -> None:
@@ -75,16 +76,23 @@ class RayLabeller:
         try:
             self.labeller = Labeller.from_spec(spec)
         except AffCorrsError as exc:
-            self.error = {"message": exc.message, "hint": exc.hint}
+            self.error = _error_record(exc)
 
     def __call__(self, batch: dict[str, Any]) -> pa.Table:
         """``batch``: ``{"image": (B,) str, "supports": (B,) JSON lists}`` -> an arrow table of rows."""
         if self.error is not None:
             raise RuntimeError(_MARK + json.dumps(self.error))
         rows = []
-        for image, todo in zip(batch["image"], batch["supports"]):
-            rows.extend(self.labeller.label(str(image), json.loads(str(todo))))
+        try:
+            for image, todo in zip(batch["image"], batch["supports"]):
+                rows.extend(self.labeller.label(str(image), json.loads(str(todo))))
+        except LibraryChanged as exc:
+            raise RuntimeError(_MARK + json.dumps(_error_record(exc))) from None
         return rows_to_table(rows)
+
+
+def _error_record(exc: AffCorrsError) -> dict[str, str | None]:
+    return {"message": exc.message, "hint": exc.hint, "kind": "changed" if isinstance(exc, LibraryChanged) else "setup"}
 
 
 def _ray() -> Any:
@@ -104,7 +112,8 @@ def _failure(exc: BaseException) -> AffCorrsError:
         for text in (m.group(1), m.group(1).encode().decode("unicode_escape")):  # raw, or inside a repr
             try:
                 d = json.loads(text)
-                return WorkerSetupError(str(d["message"]), d.get("hint"))
+                kind = LibraryChanged if d.get("kind") == "changed" else WorkerSetupError
+                return kind(str(d["message"]), d.get("hint"))
             except (ValueError, KeyError, TypeError):
                 continue
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not set(ln.strip()) <= set("^~")]
@@ -142,6 +151,7 @@ def run_ray(
 
     Raises:
         WorkerSetupError: an actor could not build the model or the supports.
+        LibraryChanged: the library changed under an actor.
         AffCorrsError: the Ray run failed otherwise.
     """
     ray = _ray()

@@ -22,9 +22,22 @@ With ``supports=["auto"]`` the library is a memory (:mod:`affcorrs.memory`): ste
 :class:`~affcorrs.memory.Memory` (every entry described once, the descriptors cached for the
 workers, each of which builds its own Memory once), every image gets the parts ``parts`` from
 its top-``top_k`` retrieved supports, fused (``fusion``), and the run key holds the memory's
-settings and the library's state (:func:`affcorrs.label.table.library_state`), so a folder of
-another memory is refused instead of mixed; an image is done when each asked part has a row
-without error.
+settings, so a folder of another memory is refused instead of mixed; an image is done when
+each asked part has a row without error.
+
+**One library state per run.** The run works on one state of the library
+(:meth:`affcorrs.library.Library.state`, taken when the model is built) and records it
+(``library``: name, generation, entries) in its provenance and summary before it labels. Each
+support's rows are valid for the fingerprint recorded with them
+(:func:`affcorrs.label.core.state_fingerprints`: a named support's files; with ``auto`` the
+whole state). When the library changes during the run (its generation moves: checked before
+and after every image, in every worker), the run stops with a
+:class:`~affcorrs.errors.LibraryChanged` saying so and how to resume (the rows finished are
+kept in ``OUT/chunks/``; no row of an image labelled while it changed). The rerun of the same
+command starts from the new state: rows labelled under a state whose fingerprint differs
+(with ``auto``: any change of the library) are dropped and labelled again
+(:attr:`LabelSummary.relabelled` says how many), so one ``labels.parquet`` never holds rows of
+two states that differ for them.
 """
 
 from __future__ import annotations
@@ -45,18 +58,18 @@ import pyarrow as pa
 import torch
 
 from ..config import Config
-from ..errors import InputError
+from ..errors import InputError, LibraryChanged, LibraryError
 from ..library import ENV_VAR, Library, SupportEntry, check_name, default_library_dir, prepare_library_support
-from ..library.store import ADD_PART_HINTS, wanted_parts
+from ..library.store import ADD_PART_HINTS, LibraryState, wanted_parts
 from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
-from ..provenance import json_sha256
 from ..records import Support
-from .core import DEFAULT_READ_TIMEOUT, Labeller, MemorySettings, WorkerSpec
+from .core import DEFAULT_READ_TIMEOUT, Labeller, MemorySettings, WorkerSpec, check_state, state_fingerprints
 from .local import run_local
 from .ray_engine import run_ray
 from .sources import image_paths
 from .table import (
+    CHUNKS_DIR,
     COLUMN_DOCS,
     DEFAULT_FLUSH_EVERY,
     FORMAT,
@@ -69,10 +82,8 @@ from .table import (
     done_pairs,
     done_parts,
     failed_images,
-    library_state,
     locked,
     run_key,
-    support_fingerprint,
     write_mask_pngs,
     write_provenance,
 )
@@ -95,6 +106,11 @@ class LabelSummary:
             done before (every requested support); failed: image -> error, for the
             corpus' images that have an error row now.
         run: the run record written to the provenance (engine, workers, seconds, ...).
+        library: the library state the run worked on (``{"library": name, "generation": g,
+            "entries": n}``, :meth:`LibraryState.provenance`).
+        relabelled: ``{"rows", "images", "generation"}``: the rows (and images) of earlier runs
+            dropped at the start because they were labelled under a library state that
+            differs for them (``generation``: that state's), labelled again by this run.
     """
 
     out: Path
@@ -104,6 +120,8 @@ class LabelSummary:
     n_skipped: int
     failed: dict[str, str]
     run: dict[str, Any]
+    library: dict[str, object] = dataclasses.field(default_factory=dict)
+    relabelled: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def open_library(root: str | os.PathLike | None) -> Library:
@@ -246,7 +264,9 @@ def label_corpus(
     Raises:
         InputError: missing library or support, no images, bad options, another run's labels
             in ``out``; LibraryError: ``auto`` with a library without a support having the
-            parts; WeightsError / ConfigError from the model; WorkerSetupError.
+            parts; LibraryChanged: the library changed during the run (rerun to resume);
+            LabelWriteError: the table, provenance or a chunk cannot be written;
+            WeightsError / ConfigError from the model; WorkerSetupError.
     """
     names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every, parts)
     auto = names == [AUTO]
@@ -254,7 +274,7 @@ def label_corpus(
     if auto:
         settings.check()
     lib = open_library(library)
-    have = lib.names()
+    have = lib.state().names()
     missing = [] if auto else [n for n in names if n not in have]
     if missing:
         raise InputError(
@@ -269,20 +289,42 @@ def label_corpus(
         model = AffCorrs.from_pretrained(backbone, weights=weights, config=config, device=device)
         model_prov = model.provenance()
         memory: Memory | None = None
-        if auto:
-            state = library_state(lib.entries())
-            memory = Memory(lib, model, views=VIEW_SETS[settings.views])  # fills the cache for the workers
-            settings = _memory_parts(memory, settings, parts, lib)
-            key = run_key(model_prov, settings.key(state))
-        else:
-            key = run_key(model_prov)
-        if overwrite:
-            clear_outputs(out)
-        old = None if overwrite else check_resume(out, key)
-        prepared = {} if auto else {n: prepare_library_support(lib, model, n) for n in names}
+        state = lib.state()  # the run's one state of the library
+        try:
+            if auto:
+                memory = Memory(lib, model, views=VIEW_SETS[settings.views])  # fills the cache for the workers
+                settings = _memory_parts(memory, settings, parts, lib)
+                key = run_key(model_prov, settings.key())
+            else:
+                key = run_key(model_prov)
+            if overwrite:
+                clear_outputs(out)
+            old = None if overwrite else check_resume(out, key)
+            prepared = {} if auto else {n: prepare_library_support(lib, model, n, state=state) for n in names}
+            check_state(lib, state)
+        except LibraryChanged as exc:
+            raise _stopped(lib, state, exc, out, 0, auto) from None
+        fingerprints = state_fingerprints(state, {n: e for n, (_, e) in prepared.items()}, auto)
         t_setup = time.perf_counter() - t0
-        prov, stale = _provenance(key, model_prov, prepared, str(lib.root), old, settings if auto else None)
-        table = consolidate(out, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale)
+        prov, stale = _provenance(
+            key, model_prov, prepared, str(lib.root), old, settings if auto else None, fingerprints, state
+        )
+        dropped: dict[str, int] = {}
+        table = consolidate(
+            out, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale, dropped=dropped
+        )
+        relabelled: dict[str, Any] = {}
+        if dropped.get("rows"):
+            relabelled = {**dropped, "generation": ((old or {}).get("library") or {}).get("generation")}
+            log.warning(
+                "the library %r changed since the last run (generation %s -> %d): %d row(s) of %d image(s) "
+                "labelled under the old state are labelled again",
+                lib.name,
+                relabelled["generation"],
+                state.generation,
+                dropped["rows"],
+                dropped["images"],
+            )
         if auto:
             done_ok = done_parts(table)
             items = [(p, [AUTO]) for p in paths if any((p, AUTO, q) not in done_ok for q in settings.parts)]
@@ -305,7 +347,10 @@ def label_corpus(
             "device": device,
             "read_timeout": float(read_timeout),
             "flush_every": flush_every,
+            "library": state.provenance(),
         }
+        if relabelled:
+            run["relabelled"] = relabelled
         if auto:
             run["memory"] = {**_settings_record(settings), "candidate_views": len(memory or ())}
         write_provenance(out, {**prov, "run": run})
@@ -317,6 +362,7 @@ def label_corpus(
             len(paths) - len(items),
         )
         stats: dict[str, Any] = {}
+        labelled = [0]  # images whose rows reached OUT/chunks/ (the local engine)
         if items:
             spec = WorkerSpec(
                 backbone,
@@ -331,27 +377,65 @@ def label_corpus(
                 image_root,
                 float(read_timeout),
                 settings if auto else None,
+                fingerprints,
             )
-            if engine == "local":
-                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every, memory)
-            else:
-                stats = run_ray(
-                    items,
-                    spec,
-                    out,
-                    workers=workers,
-                    threads=threads,
-                    address=address,
-                    num_cpus=ray_cpus,
-                    flush_every=flush_every,
+            try:
+                if engine == "local":
+                    stats = _run_local(
+                        items, out, spec, model, prepared, workers, progress, flush_every, memory, lib, state, labelled
+                    )
+                else:
+                    labelled[0] = -1  # unknown: Ray keeps the blocks it finished
+                    stats = run_ray(
+                        items,
+                        spec,
+                        out,
+                        workers=workers,
+                        threads=threads,
+                        address=address,
+                        num_cpus=ray_cpus,
+                        flush_every=flush_every,
+                    )
+            except LibraryChanged as exc:
+                write_provenance(
+                    out, {**prov, "run": {**run, "status": "stopped", "stopped": _now(), "reason": exc.message}}
                 )
+                raise _stopped(lib, state, exc, out, labelled[0], auto) from None
         run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
         if items and stats.get("seconds"):
             run["images_per_second"] = len(items) / stats["seconds"]
         table = _finish(out, prov, run, paths, names, masks_dir, image_root, t0)
     wanted = set(paths)
     failed = {img: err for img, err in failed_images(table).items() if img in wanted}
-    return LabelSummary(out, table, len(paths), len(items), len(paths) - len(items), failed, run)
+    return LabelSummary(
+        out, table, len(paths), len(items), len(paths) - len(items), failed, run, state.provenance(), relabelled
+    )
+
+
+def _stopped(lib: Library, state: LibraryState, exc: LibraryChanged, out: Path, n: int, auto: bool) -> LibraryChanged:
+    """The error a run ends with when the library changed under it: what happened, what was
+    kept (``n`` images labelled; -1: unknown) and how to resume."""
+    try:
+        now: int | None = lib.generation()
+    except LibraryError:
+        now = None
+    moved = f"generation {state.generation} -> {now}" if now is not None else f"from generation {state.generation}"
+    if n == 0:
+        kept = "nothing was labelled"
+    elif n < 0:
+        kept = f"the rows finished are kept in {out / CHUNKS_DIR}"
+    else:
+        kept = f"the rows of the {n} image(s) labelled are kept in {out / CHUNKS_DIR}"
+    log.info("stopped: %s", exc.message)
+    return LibraryChanged(
+        f"the library {lib.name!r} changed during the run ({moved}): labelling stopped; {kept}",
+        "rerun the same command to resume with the new state: "
+        + (
+            "the images labelled under the old state are labelled again"
+            if auto
+            else "the rows of the supports that changed are labelled again, the others kept"
+        ),
+    )
 
 
 def _memory_parts(
@@ -377,20 +461,22 @@ def _provenance(
     prepared: Prepared,
     library: str,
     old: Mapping[str, Any] | None,
-    settings: MemorySettings | None = None,
+    settings: MemorySettings | None,
+    fingerprints: Mapping[str, str],
+    state: LibraryState,
 ) -> tuple[dict[str, Any], list[str]]:
-    """The run's provenance (without its ``run`` record) and the supports whose files changed
-    since ``old`` (their rows are labelled again). Supports of earlier runs that this one
-    does not name keep their record, as their rows stay in the table. With ``settings``
+    """The run's provenance (without its ``run`` record) and the supports whose fingerprint
+    changed since ``old`` (their rows are labelled again). Supports of earlier runs that this
+    one does not name keep their record, as their rows stay in the table. With ``settings``
     (``--support auto``) the one support ``auto`` is recorded with the memory's settings and
-    the library state's fingerprint (the state itself is in the run key)."""
+    the library state's digest (``fingerprints["auto"]``); ``library`` is the state."""
     info: dict[str, dict[str, Any]] = {
-        n: {"fingerprint": support_fingerprint(e), "class": e.cls, "parts": list(e.parts), "library": library}
+        n: {"fingerprint": fingerprints[n], "class": e.cls, "parts": list(e.parts), "library": library}
         for n, (_, e) in prepared.items()
     }
     if settings is not None:
         info[AUTO] = {
-            "fingerprint": json_sha256(key.get("memory", {}).get("library", {}), 16),
+            "fingerprint": fingerprints[AUTO],
             "class": None,
             "parts": list(settings.parts),
             "library": library,
@@ -399,13 +485,14 @@ def _provenance(
     old_info: Mapping[str, Any] = (old or {}).get("supports", {})
     stale = [n for n in info if n in old_info and old_info[n].get("fingerprint") != info[n]["fingerprint"]]
     if stale:
-        log.warning("support(s) %s changed since the last run; their rows are labelled again", ", ".join(stale))
+        log.info("support(s) %s changed since the last run; their rows are labelled again", ", ".join(stale))
     prov = {
         "format": FORMAT,
         "version": VERSION,
         "key": dict(key),
         "model": dict(model_prov),
         "columns": COLUMN_DOCS,
+        "library": state.provenance(),
         "supports": {**{k: v for k, v in old_info.items() if k not in stale}, **info},
     }
     return prov, stale
@@ -457,11 +544,32 @@ def _run_local(
     progress: bool | None,
     flush_every: int = DEFAULT_FLUSH_EVERY,
     memory: Memory | None = None,
+    library: Library | None = None,
+    state: LibraryState | None = None,
+    labelled: list[int] | None = None,
 ) -> dict[str, Any]:
-    sink = ChunkWriter(out, every_images=flush_every)
+    """The local engine on the driver's model and supports (or memory) of ``state``;
+    ``labelled[0]`` counts the images whose rows reached the chunk writer."""
+    writer = ChunkWriter(out, every_images=flush_every)
+    count = labelled if labelled is not None else [0]
+
+    def sink(rows: list[dict[str, Any]]) -> None:
+        writer.add(rows)
+        count[0] += 1
+
     settings = spec.memory if memory is not None else None
     labeller = (
-        Labeller(model, prepared, spec.masks_dir, spec.image_root, spec.read_timeout, memory, settings)
+        Labeller(
+            model,
+            prepared,
+            spec.masks_dir,
+            spec.image_root,
+            spec.read_timeout,
+            memory,
+            settings,
+            library=library,
+            generation=None if state is None else state.generation,
+        )
         if workers == 1
         else None
     )
@@ -471,7 +579,7 @@ def _run_local(
     try:
         return run_local(
             items,
-            sink.add,
+            sink,
             workers=workers,
             labeller=labeller,
             spec=spec,
@@ -479,4 +587,4 @@ def _run_local(
             progress=progress,
         )
     finally:
-        sink.flush()  # what was labelled survives an error or Ctrl-C: the next run merges it
+        writer.flush()  # what was labelled survives an error or Ctrl-C: the next run merges it

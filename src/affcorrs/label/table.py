@@ -25,17 +25,25 @@ Tables written before ``present`` and ``supports`` existed read with those colum
 A rerun resumes only when the recorded run key (:func:`run_key`: backbone, weights
 sha256, config, calibration, foreground constants, affcorrs version and the fingerprint
 of affcorrs' source files as they are on disk when the run starts; with ``--support auto``
-also the memory's settings and the library's state, :func:`library_state`) equals the new
-one; an (image, support) whose rows have no error is done and skipped, unless the support's
-files changed since (:func:`support_fingerprint`); with ``--support auto`` an image is done
-when every part asked for has a row without error.
+also the memory's settings) equals the new one; an (image, support) whose rows have no error
+is done and skipped, unless the support changed since: each support's rows are valid for the
+fingerprint recorded with them (:func:`support_fingerprint` of a named support; with
+``--support auto`` the digest of the whole library state,
+:meth:`affcorrs.library.LibraryState.digest`), and rows of another fingerprint are dropped from
+the table and the chunks and labelled again. A run records the library state it works on
+(``library``: name, generation, entries) before it writes any chunk, so the chunks always
+belong to the state of ``provenance.json``. With ``--support auto`` an image is done when
+every part asked for has a row without error.
+
+A table, provenance or chunk that cannot be written (a read-only folder, a full disk) is a
+:class:`~affcorrs.errors.LabelWriteError` naming the file and the fix; the chunks written
+before stay, for the rerun to merge.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import json
 import logging
 import os
@@ -49,7 +57,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..errors import InputError, LabelSettingsError, LibraryError
+from ..errors import InputError, LabelSettingsError, LabelWriteError
 from ..library.store import SupportEntry
 from ..outputs import save_json, save_mask_png, write_bytes_atomic
 from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
@@ -76,7 +84,6 @@ __all__ = [
     "done_pairs",
     "done_parts",
     "failed_images",
-    "library_state",
     "locked",
     "mask_png_path",
     "merge_tables",
@@ -164,24 +171,15 @@ def run_key(provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = No
     return key
 
 
-def library_state(entries: Iterable[SupportEntry]) -> dict[str, str]:
-    """The state of a library as a memory sees it: entry name -> sha256 of its ``support.json``
-    (the digest the library's index keeps: every file's sha256 is in it, so any change to an
-    entry, an added or a removed one changes the state).
-
-    Raises:
-        LibraryError: a ``support.json`` cannot be read.
-    """
-    out: dict[str, str] = {}
-    for e in entries:
-        try:
-            out[e.name] = hashlib.sha256((Path(e.path) / "support.json").read_bytes()).hexdigest()
-        except OSError as exc:
-            raise LibraryError(
-                f"library entry {e.name!r}: cannot read its support.json ({exc})",
-                "`affcorrs library check` names the problem",
-            ) from None
-    return dict(sorted(out.items()))
+def write_error(path: Path, exc: OSError, out: Path | None = None) -> LabelWriteError:
+    """The error of a file of the output folder ``out`` (default: the file's folder) that cannot
+    be written, with the fix (the chunks stay)."""
+    out = Path(path).parent if out is None else Path(out)
+    return LabelWriteError(
+        f"cannot write {path} ({exc.strerror or exc})",
+        f"free space on its disk or make {out} writable, then rerun the same command: the rows "
+        f"labelled so far are kept in {out / CHUNKS_DIR} and merged then",
+    )
 
 
 def support_fingerprint(entry: SupportEntry) -> str:
@@ -327,17 +325,23 @@ def _read_file(path: Path) -> pa.Table | None:
         return None
 
 
-def merge_tables(tables: Sequence[pa.Table], drop_supports: Iterable[str] = ()) -> pa.Table:
+def merge_tables(
+    tables: Sequence[pa.Table], drop_supports: Iterable[str] = (), dropped: dict[str, int] | None = None
+) -> pa.Table:
     """One sorted table of every (image, support, part) in ``tables``.
 
     Args:
         tables: oldest first. Of two rows with the same (image, support, part), a row
             without error wins over one with; otherwise the later one wins.
-        drop_supports: support names whose rows are left out (their files changed).
+        drop_supports: support names whose rows are left out (the support changed).
+        dropped: filled with ``{"rows": ..., "images": ...}`` of the rows left out for
+            ``drop_supports`` (each (image, support, part) once).
 
     Returns:
         Table of :data:`SCHEMA` sorted by image, support, part.
     """
+    if dropped is not None:
+        dropped.update(rows=0, images=0)
     if not tables:
         return SCHEMA.empty_table()
     t = pa.concat_tables([_normalised(x).replace_schema_metadata(None) for x in tables])
@@ -345,22 +349,33 @@ def merge_tables(tables: Sequence[pa.Table], drop_supports: Iterable[str] = ()) 
     images, supports, parts = (t.column(c).to_pylist() for c in ("image", "support", "part"))
     ok = t.column("error").is_null().to_pylist()
     best: dict[tuple[str, str, str], int] = {}
+    left_out: set[tuple[str, str, str]] = set()
     for i, key in enumerate(zip(images, supports, parts)):
         if key[1] in drop:
+            left_out.add(key)
             continue
         j = best.get(key)
         if j is None or ok[i] or not ok[j]:
             best[key] = i
+    if dropped is not None:
+        dropped.update(rows=len(left_out), images=len({k[0] for k in left_out}))
     keep = [best[k] for k in sorted(best)]
     return t.take(pa.array(keep, pa.int64())) if keep else SCHEMA.empty_table()
 
 
 def write_labels(path: Path, table: pa.Table, provenance: Mapping[str, Any]) -> Path:
-    """Write ``table`` with ``provenance`` in its schema metadata, atomically."""
+    """Write ``table`` with ``provenance`` in its schema metadata, atomically.
+
+    Raises:
+        LabelWriteError: it cannot be written (a read-only folder, a full disk).
+    """
     meta = {META_KEY: json.dumps(provenance, sort_keys=True).encode()}
     sink = pa.BufferOutputStream()
     pq.write_table(table.replace_schema_metadata(meta), sink)
-    return write_bytes_atomic(path, sink.getvalue().to_pybytes())
+    try:
+        return write_bytes_atomic(path, sink.getvalue().to_pybytes())
+    except OSError as exc:
+        raise write_error(Path(path), exc) from None
 
 
 def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | None]:
@@ -388,12 +403,20 @@ def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | Non
     return _normalised(t), (json.loads(meta) if meta else None)
 
 
-def consolidate(out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str] = ()) -> pa.Table:
+def consolidate(
+    out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str] = (), dropped: dict[str, int] | None = None
+) -> pa.Table:
     """Merge ``OUT/labels.parquet`` and every rows file under ``OUT/chunks/`` into a new
     ``labels.parquet`` (written atomically with ``provenance``), then remove the chunks.
 
+    Args:
+        drop_supports, dropped: as :func:`merge_tables`.
+
     Returns:
         The merged table (sorted by image, support, part).
+
+    Raises:
+        LabelWriteError: labels.parquet cannot be written (the chunks are kept).
     """
     out = Path(out)
     tables, files = [], []
@@ -403,7 +426,7 @@ def consolidate(out: Path, provenance: Mapping[str, Any], drop_supports: Iterabl
     if chunks.is_dir():
         files = sorted(chunks.rglob("*.parquet"), key=lambda p: (p.stat().st_mtime_ns, str(p)))
         tables.extend(t for t in map(_read_file, files) if t is not None)
-    merged = merge_tables(tables, drop_supports)
+    merged = merge_tables(tables, drop_supports, dropped)
     write_labels(out / LABELS_FILE, merged, provenance)
     if chunks.is_dir():
         shutil.rmtree(chunks, ignore_errors=True)
@@ -483,7 +506,11 @@ class ChunkWriter:
             return
         sink = pa.BufferOutputStream()
         pq.write_table(rows_to_table(self.rows), sink)
-        write_bytes_atomic(self.dir / f"{self.prefix}-{self.n_files:06d}.parquet", sink.getvalue().to_pybytes())
+        path = self.dir / f"{self.prefix}-{self.n_files:06d}.parquet"
+        try:
+            write_bytes_atomic(path, sink.getvalue().to_pybytes())
+        except OSError as exc:
+            raise write_error(path, exc, self.dir.parent) from None
         self.n_files += 1
         self.rows = []
 
@@ -513,5 +540,8 @@ def write_mask_pngs(masks_dir: Path, image_root: str, rows: Iterable[Row], skip_
 
 
 def write_provenance(out: Path, provenance: Mapping[str, Any]) -> Path:
-    """``OUT/provenance.json``, atomically."""
-    return save_json(Path(out) / PROVENANCE_FILE, dict(provenance))
+    """``OUT/provenance.json``, atomically (LabelWriteError when it cannot be written)."""
+    try:
+        return save_json(Path(out) / PROVENANCE_FILE, dict(provenance))
+    except OSError as exc:
+        raise write_error(Path(out) / PROVENANCE_FILE, exc) from None
