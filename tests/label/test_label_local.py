@@ -56,3 +56,31 @@ def test_a_killing_image_becomes_error_rows_and_the_rest_is_labelled() -> None:
 def test_workers_that_never_start_stop_the_run() -> None:
     with pytest.raises(WorkerSetupError, match="die while setting up"):
         _in_workers(None, [("/c/a.png", ["mug"])], 2, lambda rows: None, {"mug": ["p"]}, init=_die_at_setup, task=_task)
+
+
+def _changed_task(image: str, supports) -> list[dict] | tuple[str, str, str]:
+    """Rows, until the image 'late': the library changed under the worker (a LibraryChanged)."""
+    if "late" in image:
+        return ("changed", "library 'lib' changed during the run (generation 1 -> 2)", "rerun")
+    return _task(image, supports)
+
+
+def _changed_setup(spec) -> None:  # noqa: ARG001
+    from affcorrs.errors import LibraryChanged
+    from affcorrs.label import local
+
+    local._STATE["error"] = local._failure(LibraryChanged("a worker sees the library 'lib' with other entries", "x"))
+
+
+def test_a_worker_whose_library_changed_stops_the_run_with_library_changed() -> None:
+    from affcorrs.errors import LibraryChanged
+
+    rows: list[dict] = []
+    images = ["/c/0.png", "/c/late.png"]
+    with pytest.raises(LibraryChanged, match=r"changed during the run \(generation 1 -> 2\)"):
+        _in_workers(
+            None, [(i, ["mug"]) for i in images], 1, rows.extend, {"mug": ["p"]}, init=_no_setup, task=_changed_task
+        )
+    assert {r["image"] for r in rows} <= {"/c/0.png"}  # never a row of the image labelled under the change
+    with pytest.raises(LibraryChanged, match="other entries"):
+        _in_workers(None, [("/c/0.png", ["mug"])], 1, rows.extend, {"mug": ["p"]}, init=_changed_setup, task=_task)
