@@ -50,7 +50,9 @@ def test_add_get_list_a_negative(lib):
     add_mug(lib)
     got = lib.get("ball")
     assert got.negative and got.cls == "ball" and got.meta["notes"] == "no handle"
-    assert np.array_equal(got.load_image(), _ball()) and np.array_equal(got.load_depth(), (depth_mm() / 1000.0).astype(np.float32))
+    assert np.array_equal(got.load_image(), _ball()) and np.array_equal(
+        got.load_depth(), (depth_mm() / 1000.0).astype(np.float32)
+    )
     assert got.load_masks() == {}
     got.verify()
     meta = json.loads((got.path / "support.json").read_text())

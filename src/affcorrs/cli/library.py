@@ -116,9 +116,7 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
 
     um = lsub.add_parser("import-umdi", help="add every UMD_i object as a support (its affordance masks as parts)")
     um.add_argument("--data", metavar="DIR", help="UMD_i folder (default $AFFCORRS_UMDI)")
-    um.add_argument(
-        "--class", dest="classes", action="append", metavar="CLASS", help="only this class (repeatable)"
-    )
+    um.add_argument("--class", dest="classes", action="append", metavar="CLASS", help="only this class (repeatable)")
     um.add_argument(
         "--exclude-class",
         dest="exclude",

@@ -338,7 +338,7 @@ class Labeller:
                 spec.backbone, weights=spec.weights, config=spec.config, device=spec.device, apply_calibration=False
             )
             key = run_key(model.provenance())
-            want = {k: v for k, v in spec.key.items() if k != "memory"}  # the library: _worker_memory
+            want = {k: v for k, v in spec.key.items() if k != "memory"}  # the model alone (the memory: spec.memory)
             diff = sorted(k for k in set(key) | set(want) if key.get(k) != want.get(k))
             if diff:
                 shown = "; ".join(f"{k}: driver {want.get(k)!r}, worker {key.get(k)!r}" for k in diff)

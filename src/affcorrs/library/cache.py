@@ -163,9 +163,7 @@ def _write_dims(path: Path, feats: ImageFeatures) -> None:
         _DIMS[str(path)] = dims
 
 
-def _check_tensor(
-    name: str, t: torch.Tensor, rows: int | None, dims: dict[str, list[Any]], ndim: int = 2
-) -> None:
+def _check_tensor(name: str, t: torch.Tensor, rows: int | None, dims: dict[str, list[Any]], ndim: int = 2) -> None:
     """ValueError naming what ``t`` (the cache file's ``name``) gets wrong: its shape (``rows``
     rows, the set-up's length), its dtype or a value that is not finite."""
     if t.ndim != ndim or (rows is not None and t.shape[0] != rows):
@@ -226,7 +224,9 @@ def load_features(
         log.warning("feature cache %s is unreadable (%s); recomputing", path.name, exc)
         return None
     try:
-        feats = _features_from(tensors, meta, material, image, model, dims or _read_dims(_dims_path(path.parent, material)))
+        feats = _features_from(
+            tensors, meta, material, image, model, dims or _read_dims(_dims_path(path.parent, material))
+        )
     except Exception as exc:  # noqa: BLE001 - as above: a file of other contents is a miss
         log.warning("feature cache %s does not match its key (%s); recomputing", path.name, exc)
         return None

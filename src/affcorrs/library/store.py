@@ -1529,6 +1529,7 @@ class Library:
                     folders.append(p)
         if not folders:
             raise InputError(f"{src} holds no support.json", hint)
+
         def supports() -> Iterator[dict[str, Any]]:
             for f in folders:
                 where = f"{f / 'support.json'}"
@@ -1729,9 +1730,7 @@ class Library:
                     sizes[batch] = size
         # an unfinished write is restored whole or not at all (an import killed between its renames)
         partial = {p for b, folders in batches.items() if len(folders) != sizes[b] for p in folders}
-        intact = {
-            n: kept for n, cands in intact.items() if (kept := [c for c in cands if c[0].path not in partial])
-        }
+        intact = {n: kept for n, cands in intact.items() if (kept := [c for c in cands if c[0].path not in partial])}
         chosen: dict[str, tuple[SupportEntry, str]] = {}
         for name, cands in intact.items():
             indexed = [c for c in cands if c[0].path.name == (rows.get(name) or (None,))[0]]
