@@ -1,5 +1,7 @@
 """The affordance library: annotated supports (SQLite index + PNG/JSON files) and their cached
-features. See :mod:`affcorrs.library.store` for the layout and :mod:`affcorrs.library.cache`."""
+features. See :mod:`affcorrs.library.store` for the layout, the generation and
+:class:`LibraryState` (``Library.state()``: the library as of one generation), and
+:mod:`affcorrs.library.cache`."""
 
 from __future__ import annotations
 
@@ -8,7 +10,9 @@ from .store import (
     ENV_VAR,
     ExistsError,
     Library,
+    LibraryChanged,
     LibraryError,
+    LibraryState,
     NotFoundError,
     Problem,
     SupportEntry,
@@ -21,7 +25,9 @@ __all__ = [
     "ENV_VAR",
     "ExistsError",
     "Library",
+    "LibraryChanged",
     "LibraryError",
+    "LibraryState",
     "NotFoundError",
     "Problem",
     "SupportEntry",
