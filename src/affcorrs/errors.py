@@ -92,3 +92,14 @@ def clip(text: str, limit: int = CLIP_CHARS) -> str:
     """``text`` cut to at most ``limit`` characters, ending in ``...`` when cut: how a message
     shows a value it did not choose (a name, a header), e.g. ``clip(repr(name))``."""
     return text if len(text) <= limit else text[: max(0, limit - 3)] + "..."
+
+
+class LibraryChanged(LibraryError):
+    """A support taken from one state of a library was removed or replaced while in use: the
+    library's generation moved on (:meth:`affcorrs.library.Library.state`). Retrying works on
+    the new state."""
+
+
+class LabelWriteError(AffCorrsError):
+    """``affcorrs label`` could not write its table or provenance into the output folder (the
+    labelled rows are kept in its ``chunks/``)."""
