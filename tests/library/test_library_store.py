@@ -186,3 +186,16 @@ def test_interrupted_write_leaves_index_consistent(lib, monkeypatch):
     assert lib.names() == ["mug"] and lib.get("mug").meta["notes"] == ""
     lib.get("mug").verify()
     assert [p for p in lib.check() if not p.fixable] == []
+
+
+def test_raw_depth_is_read_with_its_cameras_depth_scale(tmp_path):
+    """Raw depth in units of 0.1 mm with a camera saying so: the entry keeps millimetres, its camera
+    says millimetres, and the depth reads back as the same metres."""
+    lib = Library(tmp_path / "lib")
+    cam = {**camera_dict(), "depth_scale": 0.0001}
+    raw = (depth_mm().astype(np.uint32) * 10).astype(np.uint16)  # 6000..6950 units of 0.1 mm
+    entry = add_mug(lib, depth=raw, camera=cam)
+    z = entry.load_depth()
+    assert z.dtype == np.float32
+    np.testing.assert_allclose(z, depth_mm().astype(np.float64) / 1000.0, atol=1e-6)
+    assert entry.load_camera().depth_scale == 0.001

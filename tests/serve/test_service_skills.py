@@ -80,5 +80,7 @@ def test_a_support_added_with_its_camera_keeps_its_depth_in_metres(client, servi
     body = {"name": "box", "image": b64png(rgb), "parts": {"grasp": b64png(parts["grasp"])}, "depth": b64png(depth)}
     r = client.post("/v1/supports", json={**body, "camera": cam})
     assert r.status_code == 201, r.text
-    stored = service[1].get("box").load_depth()
-    assert stored.dtype == np.uint16 and stored[0, 0] == 600 and stored[40, 30] == 560  # millimetres
+    entry = service[1].get("box")
+    stored = entry.load_depth()  # the entry keeps millimetres, read back as metres
+    assert stored.dtype == np.float32 and abs(stored[0, 0] - 0.6) < 1e-6 and abs(stored[40, 30] - 0.56) < 1e-6
+    assert entry.load_camera().depth_scale == 0.001

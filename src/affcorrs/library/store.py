@@ -56,6 +56,7 @@ distractors, and it can never be a support to transfer from (:meth:`SupportEntry
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime as _dt
 import hashlib
 import io as _io
@@ -78,6 +79,7 @@ from PIL import Image
 from ..camera import Camera, load_camera
 from ..errors import AffCorrsError, ExistsError, InputError, LibraryChanged, LibraryError, NotFoundError, clip
 from ..inputs import (
+    DEFAULT_DEPTH_SCALE,
     MAX_FILE_BYTES,
     MAX_JSON_BYTES,
     MAX_PIXELS,
@@ -85,6 +87,7 @@ from ..inputs import (
     ImageSource,
     check_inside,
     decode_image_bytes,
+    depth_units,
     load_depth,
     load_image,
     load_mask,
@@ -1203,11 +1206,16 @@ class Library:
                 raise InputError(f"part mask {p!r} is empty", "draw the part (white on black)")
             masks[p] = mask
         binding = bind(list(masks), dict(skills or {}))
+        cam = self._camera(camera)
         depth_mm = None
         if depth is not None:
-            z = load_depth(depth, (H, W), name=f"depth of {name!r}")
-            depth_mm = np.clip(np.rint(z.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16)
-        cam = self._camera(camera)
+            # raw depth is read with its camera's depth_scale; the entry keeps millimetres, and its
+            # camera says so, whatever unit the depth came in
+            scale = cam.depth_scale if cam is not None else DEFAULT_DEPTH_SCALE
+            z = load_depth(depth, (H, W), name=f"depth of {name!r}", depth_scale=scale)
+            depth_mm = depth_units(z)
+        if cam is not None:
+            cam = dataclasses.replace(cam, depth_scale=DEFAULT_DEPTH_SCALE)
         kps: list[list[float]] = []
         for k in keypoints or []:
             try:
