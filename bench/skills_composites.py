@@ -67,7 +67,7 @@ def plan(samples, seed: int = 0) -> list[dict]:
 def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) -> dict:
     from affcorrs.memory import scene_transfer
     from affcorrs.skills.composite import compose
-    from affcorrs.skills.scenes import (
+    from affcorrs.scenes import (
         OBJECT_RULES,
         SceneConfig,
         object_decision,
@@ -200,7 +200,7 @@ MEMORY_THRESHOLDS = (0.2, 0.4, 0.6, 0.8, 1.0)
 
 
 def _success_at(r: dict, rule: str, threshold: float) -> bool:
-    from affcorrs.skills.scenes import SceneConfig, object_decision
+    from affcorrs.scenes import SceneConfig, object_decision
 
     sc = SceneConfig()
 
@@ -371,7 +371,7 @@ def build_memory(args, model, samples):
     from affcorrs.eval.runner import ground_truths
     from affcorrs.library import Library
     from affcorrs.memory import VIEW_SETS, Memory
-    from affcorrs.skills.scenes import decision_model
+    from affcorrs.scenes import decision_model
 
     root = Path(args.memory_library) if args.memory_library else Path(tempfile.mkdtemp(prefix="affcorrs-memory-"))
     lib = Library(root)

@@ -108,7 +108,7 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     import argparse
 
     from affcorrs.cli.sim import add_sim_parser
-    from affcorrs.skills.scenes import OBJECT_RULES
+    from affcorrs.scenes import OBJECT_RULES
 
     ap = argparse.ArgumentParser()
     add_sim_parser(ap.add_subparsers(dest="cmd"))

@@ -12,7 +12,7 @@ from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
 from ..pipeline import AffCorrs
-from ..skills.scenes import OBJECT_RULES
+from ..scenes import OBJECT_RULES
 
 
 def keypoint(text: str) -> tuple[float, float]:

@@ -20,7 +20,7 @@ from ..pipeline import AffCorrs
 from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
-from ..skills.scenes import SHAPE_REFERENCES, SceneConfig
+from ..scenes import SHAPE_REFERENCES, SceneConfig
 from .args import add_memory_args, add_model_args, config_from_args, memory_options, parse_object_rule
 
 __all__ = ["add_sim_parser"]

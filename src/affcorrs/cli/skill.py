@@ -22,7 +22,7 @@ from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, w
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
-from ..skills.scenes import SHAPE_REFERENCES, SceneConfig, decision_model, prepare_scene_support, transfer_scene
+from ..scenes import SHAPE_REFERENCES, SceneConfig, decision_model, prepare_scene_support, transfer_scene
 from .args import add_memory_args, add_model_args, memory_options, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
 
@@ -83,7 +83,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         choices=("appearance", "scores"),
         default="appearance",
         help="scores that decide whether an object matches (default appearance: the geometry term off "
-        "for the decision; see affcorrs.skills.scenes)",
+        "for the decision; see affcorrs.scenes)",
     )
     add_model_args(p)
     add_memory_args(p, defaults=SCENE_MEMORY_DEFAULTS)  # the scene step's own defaults

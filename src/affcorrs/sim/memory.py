@@ -8,7 +8,7 @@ supports use), and the distractor kinds (box, ball, plate) as negative entries
 (``Library.add(..., negative=True)``), each with its class (the kind) and its depth.  They
 are rendered exactly as the simulator's two supports are (:func:`render_alone`: the trial
 camera, the object alone on the support scene's plain table and light, cropped as
-:func:`affcorrs.skills.scenes.transfer_scene` crops objects, the part mask the segmentation of
+:func:`affcorrs.scenes.transfer_scene` crops objects, the part mask the segmentation of
 its link).
 
 The disjointness rule.  Entry ``j`` of kind ``k`` is drawn from its own generator
@@ -37,7 +37,7 @@ import numpy as np
 from ..library.store import Library
 from ..memory import SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory
 from ..pipeline import AffCorrs
-from ..skills.scenes import SceneConfig, crop_box, decision_model
+from ..scenes import SceneConfig, crop_box, decision_model
 from .camera import Render, SimCamera
 from .objects import AFFORDANCE_PART, CONTAINERS, DISTRACTORS, KINDS, TOOLS, ObjectSpec, sample_object
 from .worlds import Placed, SceneSpec, SimWorld, support_scene
@@ -148,7 +148,7 @@ def render_alone(
 ) -> tuple[Render, np.ndarray, tuple[int, int, int, int]]:
     """A one-object scene rendered as the simulator's supports are: the render, the mask of the
     object's link ``part`` (None: the whole object) and the crop box of the object
-    (:func:`affcorrs.skills.scenes.crop_box` with the default crop margin)."""
+    (:func:`affcorrs.scenes.crop_box` with the default crop margin)."""
     world.reset(scene)
     r = camera.render(world.cid, scene.light)
     obj = world.objects[0]

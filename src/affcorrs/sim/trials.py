@@ -1,17 +1,17 @@
 """Trials: perceive (affcorrs | affcorrs-memory | whole-object | oracle), execute the skills on the Panda, judge.
 
 One trial = one seeded scene (:func:`affcorrs.sim.worlds.sample_scene`), one rendered RGB-D
-view, one :class:`affcorrs.skills.scenes.SceneResult` from the method, the accepted objects executed
+view, one :class:`affcorrs.scenes.SceneResult` from the method, the accepted objects executed
 in its order, and the paper's success rule (:func:`judge`).  The three methods differ only in
 the masks the same skills act on:
 
-- ``affcorrs``: :func:`affcorrs.skills.scenes.transfer_scene` (instances, per-object transfer from the
+- ``affcorrs``: :func:`affcorrs.scenes.transfer_scene` (instances, per-object transfer from the
   rendered support, distractor rejection, order);
 - ``affcorrs-memory``: the same scene step in memory mode (:func:`affcorrs.memory.scene_transfer`):
   each object retrieves its own top-K supports from the simulated memory
   (:mod:`affcorrs.sim.memory`: rendered tools, containers and negatives, never a trial's own
   objects), their score maps fused, the memory's k-NN vote recorded;
-- ``whole-object``: every instance of :func:`affcorrs.skills.scenes.find_instances` accepted, its part
+- ``whole-object``: every instance of :func:`affcorrs.scenes.find_instances` accepted, its part
   mask the whole instance mask;
 - ``oracle``: the ground-truth part masks (the segmentation of the part's link) of the objects
   that have the affordance; the others rejected.  The skills' own ceiling.
@@ -37,7 +37,7 @@ from ..errors import SkillError
 from ..memory import scene_transfer
 from ..pipeline import AffCorrs
 from ..skills.registry import run_skill
-from ..skills.scenes import (
+from ..scenes import (
     Instance,
     ObjectResult,
     PartMatch,

@@ -4,7 +4,7 @@
 >>> g = grasp_pose(result.masks["grasp"], depth_raw, cam)      # Grasp: position, axis_yaw, width
 >>> c = contain_point(result.masks["contain"], depth_raw, cam)  # Contain: position
 
-Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcorrs.skills.scenes`.
+Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcorrs.scenes` (above skills and memory).
 """
 
 from __future__ import annotations

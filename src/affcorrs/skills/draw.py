@@ -38,7 +38,7 @@ def _px(camera: Camera, p: np.ndarray) -> tuple[int, int] | None:
 
 
 def draw_skills(image: np.ndarray, scene, camera: Camera | None) -> np.ndarray:
-    """Draw a :class:`affcorrs.skills.scenes.SceneResult` on its ``(H, W, 3)`` uint8 scene image.
+    """Draw a :class:`affcorrs.scenes.SceneResult` on its ``(H, W, 3)`` uint8 scene image.
 
     Accepted objects: white outline, part overlays (:func:`affcorrs.viz.overlay`), the
     execution order as ``#k``; grasps: the grasp axis as a yellow line through the grasp

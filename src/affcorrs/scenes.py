@@ -52,17 +52,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import ndimage
 
-from .. import foreground as fgm
-from ..errors import ConfigError, InputError, SkillError
-from ..features import ImageFeatures
-from ..foreground import fit_plane_inverse_depth
-from ..inputs import DepthSource, ImageSource
-from ..pipeline import AffCorrs
-from ..records import Support, Target, TransferResult
-from ..scoring import part_match
-from .camera import Camera
-from .points import SkillConfig
-from .registry import bind, run_skill
+from . import foreground as fgm
+from .errors import ConfigError, InputError, SkillError
+from .features import ImageFeatures
+from .foreground import fit_plane_inverse_depth
+from .inputs import DepthSource, ImageSource
+from .pipeline import AffCorrs
+from .records import Support, Target, TransferResult
+from .scoring import part_match
+from .skills.camera import Camera
+from .skills.points import SkillConfig
+from .skills.registry import bind, run_skill
 
 if TYPE_CHECKING:  # torch is imported where the descriptors are compared (buddy_shares)
     import torch

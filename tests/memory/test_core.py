@@ -36,7 +36,7 @@ from affcorrs.memory import (
 from affcorrs.records import load_tensors, save_tensors
 from affcorrs.scoring import match_target, part_presence, score_part
 from affcorrs.skills.camera import Camera
-from affcorrs.skills.scenes import (
+from affcorrs.scenes import (
     SceneConfig,
     concavity,
     elongation,

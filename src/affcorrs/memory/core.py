@@ -38,18 +38,18 @@ from typing import Any, cast
 import numpy as np
 import torch
 
-from .config import DESCRIBE_KEYS
-from .crf import CRFParams
-from .descriptors import pixel_to_patch_mask
-from .errors import InputError, LibraryError
-from .features import ImageFeatures
-from .inputs import DepthSource, ImageSource, load_depth, load_image
-from .library.cache import cache_key, cached_features, key_material
-from .library.store import RESERVED_SUPPORT, Library, SupportEntry
-from .pipeline import AffCorrs, MaskLike
-from .provenance import json_sha256
-from .records import Support, Target, TransferResult, load_tensors, save_tensors
-from .scoring import (
+from ..config import DESCRIBE_KEYS
+from ..crf import CRFParams
+from ..descriptors import pixel_to_patch_mask
+from ..errors import InputError, LibraryError
+from ..features import ImageFeatures
+from ..inputs import DepthSource, ImageSource, load_depth, load_image
+from ..library.cache import cache_key, cached_features, key_material
+from ..library.store import RESERVED_SUPPORT, Library, SupportEntry
+from ..pipeline import AffCorrs, MaskLike
+from ..provenance import json_sha256
+from ..records import Support, Target, TransferResult, load_tensors, save_tensors
+from ..scoring import (
     Matched,
     PartScores,
     check_pair,
@@ -59,7 +59,7 @@ from .scoring import (
     part_similarities,
     score_part,
 )
-from .skills.scenes import ObjectTransfer, ObjectTransferred
+from ..scenes import ObjectTransfer, ObjectTransferred
 
 log = logging.getLogger(__name__)
 
@@ -991,14 +991,14 @@ def scene_transfer(
     rerank_rule: str | None = cast(str, SCENE_MEMORY_DEFAULTS["rerank"]),
     rerank_n: int = cast(int, SCENE_MEMORY_DEFAULTS["rerank_n"]),
 ) -> ObjectTransfer:
-    """The per-object transfer of :func:`affcorrs.skills.scenes.transfer_scene` in memory mode:
+    """The per-object transfer of :func:`affcorrs.scenes.transfer_scene` in memory mode:
     each object retrieves its own top-K supports per part (on its own descriptor), their scores
     are fused, and the memory's k-NN vote (:meth:`Memory.vote`, ``vote_k`` neighbours, negatives
     included) is recorded for the ``memory`` object rules.
 
     Args:
         memory: the memory of the full model (its masks).
-        decision: the memory of the deciding model (:func:`affcorrs.skills.scenes.decision_model`,
+        decision: the memory of the deciding model (:func:`affcorrs.scenes.decision_model`,
             via :meth:`Memory.derived`); None: the full model decides.
         rerank_rule, rerank_n: :meth:`Memory.transfer`'s re-ranking, made by the full model; the
             deciding model transfers from the views it chose.

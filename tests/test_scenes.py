@@ -7,7 +7,7 @@ import pytest
 
 from affcorrs.errors import ConfigError
 from affcorrs.skills import Camera
-from affcorrs.skills.scenes import (
+from affcorrs.scenes import (
     SHAPE_REFERENCES,
     Instance,
     ObjectResult,
@@ -245,7 +245,7 @@ def _vgg():
 
 def _run(model, s, support, part, names):
     from affcorrs.skills.composite import compose
-    from affcorrs.skills.scenes import prepare_scene_support, transfer_scene
+    from affcorrs.scenes import prepare_scene_support, transfer_scene
 
     S = s[support]
     sup = prepare_scene_support(model, S.load_rgb(), {part: S.gt(part)}, depth=S.load_depth())
