@@ -85,24 +85,24 @@ def unit_rows(rng: np.random.Generator, m: int, d: int) -> np.ndarray:
 def synthetic_memory(matrix: np.ndarray, rng: np.random.Generator, model=None):
     """A Memory whose internal arrays are ``matrix`` (views: half with "grasp", a tenth negative)."""
     from affcorrs.library import Library
-    from affcorrs.memory import VIEWS, Memory, _View
+    from affcorrs.memory import VIEWS, Memory
+    from affcorrs.memory.core import _View
 
     m = matrix.shape[0]
     has_grasp = rng.random(m) < 0.5
     negative = rng.random(m) < 0.1
     with tempfile.TemporaryDirectory() as tmp:
-        mem = Memory(Library(tmp), model)  # empty library: nothing described
+        mem = Memory(Library(tmp), model, use_cache=False)  # empty library: nothing described
     mem._views = [
         _View(
             f"e{i // 2}",
             VIEWS[i % 2],
             () if negative[i] else (("grasp", "contain") if has_grasp[i] else ("contain",)),
             bool(negative[i]),
-            matrix[i],  # a view of the row (the real Memory keeps a copy here too)
         )
         for i in range(m)
     ]
-    mem._matrix = matrix
+    mem._matrix = matrix  # row i: view i's descriptor
     return mem
 
 
@@ -203,7 +203,7 @@ def fusion_bench(
 ) -> dict:
     from affcorrs.library import Library
     from affcorrs.library.cache import prepare_library_support
-    from affcorrs.memory import VIEW_SETS, Memory
+    from affcorrs.memory import Memory, MemorySettings
 
     part = "grasp"
     for n in [*lib_names, target_name]:
@@ -237,12 +237,13 @@ def fusion_bench(
         cache = Path(tmp) / "cache"
         # one-time cost of the Memory: cold, features cached only, warm
         build = {}
-        t, mem = _timed(Memory, lib, model, views=VIEW_SETS[views])
+        settings = MemorySettings(views=views)
+        t, mem = _timed(Memory, lib, model, settings)
         build["cold_s"] = t
-        for f in cache.glob("*.memory.safetensors"):
+        for f in (cache / "memory").glob("*.safetensors"):  # the descriptor store
             f.unlink()
-        build["features_cached_s"] = _timed(Memory, lib, model, views=VIEW_SETS[views])[0]
-        warm = [_timed(Memory, lib, model, views=VIEW_SETS[views])[0] for _ in range(3)]
+        build["features_cached_s"] = _timed(Memory, lib, model, settings)[0]
+        warm = [_timed(Memory, lib, model, settings)[0] for _ in range(3)]
         build["warm_s"] = statistics.median(warm)
         build["warm_runs_s"] = warm
         build["views_described"] = len(mem)
@@ -252,7 +253,7 @@ def fusion_bench(
             f"{build['features_cached_s']:.3f} s, warm {build['warm_s'] * 1e3:.1f} ms",
             flush=True,
         )
-        mem = Memory(lib, model, views=VIEW_SETS[views])
+        mem = Memory(lib, model, settings)
         t, (support, _) = _timed(prepare_library_support, lib, model, support_name)
         out["support_prepare_s"] = t
         dep = t_depth if use_depth else None
@@ -263,13 +264,13 @@ def fusion_bench(
         def fused(k):
             def run():  # retrieval's order, the first defaults' fusion
                 mt = mem.prepare_target(t_img, depth=dep)
-                return mem.transfer(mt, [part], top_k=k, fusion="weighted", rerank_rule=None)
+                return mem.transfer(mt, [part], settings.replace(top_k=k, fusion="weighted", rerank="sim")).result
 
             return run
 
-        def default():  # MEMORY_DEFAULTS: the top views re-ranked, the first ones fused
+        def default():  # MemorySettings(): the top views re-ranked, the first ones fused
             mt = mem.prepare_target(t_img, depth=dep)
-            return mem.transfer(mt, [part])
+            return mem.transfer(mt, [part]).result
 
         variants = {
             "single_transfer": plain,

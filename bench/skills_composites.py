@@ -65,15 +65,15 @@ def plan(samples, seed: int = 0) -> list[dict]:
 
 
 def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) -> dict:
-    from affcorrs.memory import scene_transfer
-    from affcorrs.skills.composite import compose
     from affcorrs.scenes import (
         OBJECT_RULES,
         SceneConfig,
         object_decision,
         prepare_scene_support,
+        scene_transfer,
         transfer_scene,
     )
+    from affcorrs.skills.composite import compose
 
     sc = SceneConfig() if mem_args is None else SceneConfig(shape_reference=mem_args["shape_reference"])
 
@@ -92,16 +92,7 @@ def run(job: dict, model, s_by_name, cache: dict, memory=None, mem_args=None) ->
         full, dec = memory
         mem = full.derived(keep=lambda name, cls: cls not in own)
         dmem = None if dec is None else dec.derived(keep=lambda name, cls: cls not in own)
-        ot = scene_transfer(
-            mem,
-            [aff],
-            mem_args["top_k"],
-            mem_args["fusion"],
-            mem_args["vote_k"],
-            dmem,
-            mem_args["rerank"],
-            mem_args["rerank_n"],
-        )
+        ot = scene_transfer(mem, [aff], mem_args["settings"], dmem)
         res = transfer_scene(
             model, None, c.rgb, c.depth * c.camera.depth_scale, c.camera, config=sc, object_transfer=ot, parts=[aff]
         )
@@ -302,14 +293,10 @@ def main(argv=None) -> int:
         help="each object's supports retrieved from a memory of every UMD_i object of the other classes "
         "(affcorrs.memory; objects without the part vote as negatives) instead of the one planned support",
     )
-    ap.add_argument("--top-k", type=int, default=3)
-    ap.add_argument("--fusion", default="weighted")
-    ap.add_argument("--views", default="original", choices=("original", "both"), help="candidate views of each entry")
-    ap.add_argument("--vote-k", type=int, default=5)
-    ap.add_argument(
-        "--rerank", default="sim", help="re-ranking rule of the retrieved views (affcorrs.memory.RERANK_RULES)"
-    )
-    ap.add_argument("--rerank-n", type=int, default=10, help="how many retrieved views --rerank orders")
+    from affcorrs.cli.args import add_memory_args, memory_settings
+    from affcorrs.memory import MemorySettings
+
+    add_memory_args(ap, defaults=MemorySettings.scene(), scene=True)  # the scene step's defaults
     ap.add_argument(
         "--shape-reference",
         default="fused",
@@ -343,14 +330,7 @@ def main(argv=None) -> int:
     cache: dict = {}
     results = []
     memory = build_memory(args, model, samples) if args.memory else None
-    mem_args = {
-        "top_k": args.top_k,
-        "fusion": args.fusion,
-        "vote_k": args.vote_k,
-        "rerank": args.rerank,
-        "rerank_n": args.rerank_n,
-        "shape_reference": args.shape_reference,
-    }
+    mem_args = {"settings": memory_settings(args, MemorySettings.scene()), "shape_reference": args.shape_reference}
     t0 = time.perf_counter()
     for i, job in enumerate(jobs):
         r = run(job, model, s_by_name, cache, memory, mem_args)
@@ -368,9 +348,10 @@ def build_memory(args, model, samples):
     object with its ground-truth parts (written once into ``--memory-library``)."""
     import tempfile
 
+    from affcorrs.cli.args import memory_settings
     from affcorrs.eval.runner import ground_truths
     from affcorrs.library import Library
-    from affcorrs.memory import VIEW_SETS, Memory
+    from affcorrs.memory import Memory, MemorySettings
     from affcorrs.scenes import decision_model
 
     root = Path(args.memory_library) if args.memory_library else Path(tempfile.mkdtemp(prefix="affcorrs-memory-"))
@@ -381,15 +362,16 @@ def build_memory(args, model, samples):
             depth_mm = np.round(s.load_depth() * 1000.0).astype(np.uint16)
             lib.add(s.name, s.load_rgb(), ground_truths(s, s.load_labels()), cls=s.cls, depth=depth_mm)
     t0 = time.perf_counter()
-    mem = Memory(
-        lib, model, views=VIEW_SETS[args.views], max_supports=512, cache_dir=Path(args.cache) if args.cache else None
-    )
+    settings = memory_settings(args, MemorySettings.scene())
+    mem = Memory(lib, model, settings, max_supports=512, cache_dir=Path(args.cache) if args.cache else None)
     print(f"memory of {len(mem)} views in {time.perf_counter() - t0:.0f} s ({root})", flush=True)
     dm = decision_model(model)
     return mem, (None if dm is model else mem.derived(dm))
 
 
 def report(args, results: list[dict], seconds: float, extra: dict | None = None) -> int:
+    from affcorrs.cli.args import memory_settings
+    from affcorrs.memory import MemorySettings
     from affcorrs.outputs import save_json
 
     summary = summarise(results)
@@ -400,15 +382,7 @@ def report(args, results: list[dict], seconds: float, extra: dict | None = None)
             "backbone": args.backbone,
             "seed": args.seed,
             "memory": (
-                {
-                    "top_k": args.top_k,
-                    "fusion": args.fusion,
-                    "vote_k": args.vote_k,
-                    "views": args.views,
-                    "rerank": args.rerank,
-                    "rerank_n": args.rerank_n,
-                    "shape_reference": args.shape_reference,
-                }
+                {**memory_settings(args, MemorySettings.scene()).to_dict(), "shape_reference": args.shape_reference}
                 if getattr(args, "memory", False)
                 else None
             ),

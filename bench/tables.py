@@ -30,6 +30,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from affcorrs.memory.settings import MemorySettings  # noqa: E402  (the one definition of the defaults)
+
 RESULTS = ROOT / "docs" / "results"
 PAPER_ENV = "AFFCORRS_PAPER_TABLES"
 AFFORDANCES = ("grasp", "cut", "scoop", "contain", "pound", "support", "wrap-grasp")
@@ -512,11 +516,10 @@ _MEMORY_COLUMNS = (
 )
 
 
-#: ``affcorrs.memory.MEMORY_DEFAULTS`` as the memory protocol names its settings (tests/test_docs_tables.py
-#: checks the two agree; this renderer does not import affcorrs)
-_MEMORY_DEFAULT_SETTING = "rerank=qt,n=10,k=2,views=both"
-#: the defaults before re-ranking (top_k 3, weighted, original), fixed before any measurement
-_MEMORY_FIRST_DEFAULT = "k=3,rule=weighted,views=original"
+#: the defaults of ``--support auto`` as the memory protocol names its settings
+_MEMORY_DEFAULT_SETTING = MemorySettings().protocol_name()
+#: the defaults before re-ranking (top_k 3, weighted, original: the scene step's), fixed before any measurement
+_MEMORY_FIRST_DEFAULT = MemorySettings.scene().protocol_name()
 
 
 def memory_umdi(results: Path) -> str:
@@ -671,7 +674,7 @@ _MEMORY_RULES = (
 _MEMORY_COMPOSITE_RUNS = (
     (
         "skills_composites_memory_fused_vgg16_hed",
-        "the scene step's defaults (SCENE_MEMORY_DEFAULTS: retrieval's order, top 3 fused; shape reference fused)",
+        "the scene step's defaults (MemorySettings.scene(): retrieval's order, top 3 fused; shape reference fused)",
     ),
     (
         "skills_composites_memory_vgg16_hed",
@@ -679,7 +682,7 @@ _MEMORY_COMPOSITE_RUNS = (
     ),
     (
         "skills_composites_memory_rerank_vgg16_hed",
-        "the transfer defaults in scenes (MEMORY_DEFAULTS: qt re-ranking of the top 10, top 2 fused)",
+        "the transfer defaults in scenes (MemorySettings(): qt re-ranking of the top 10, top 2 fused)",
     ),
 )
 

@@ -57,6 +57,7 @@ from .errors import ConfigError, InputError, SkillError
 from .features import ImageFeatures
 from .foreground import fit_plane_inverse_depth
 from .inputs import DepthSource, ImageSource
+from .memory import FusedSupport, Memory, MemorySettings, MemoryTarget, target_descriptor
 from .pipeline import AffCorrs
 from .records import Support, Target, TransferResult
 from .scoring import part_match
@@ -92,6 +93,7 @@ __all__ = [
     "part_match",
     "skill_region",
     "prepare_scene_support",
+    "scene_transfer",
     "shape_ratio",
     "transfer_scene",
 ]
@@ -291,7 +293,7 @@ class PartMatch:
     skill_pixels: int | None = None
     memory_share: float | None = None
     concavity: float | None = None
-    supports: list[dict] | None = None
+    supports: tuple[FusedSupport, ...] | None = None
 
     @property
     def pixels(self) -> int:
@@ -337,7 +339,7 @@ class ObjectResult:
                     "skill_pixels": p.skill_pixels,
                     "memory_share": p.memory_share,
                     "concavity": p.concavity,
-                    "supports": p.supports,
+                    "supports": None if p.supports is None else [s.to_dict() for s in p.supports],
                     "skill": p.skill,
                     "skill_output": p.skill_output,
                     "skill_error": p.skill_error,
@@ -752,14 +754,14 @@ class ObjectTransferred:
     decision: TransferResult
     support: Support | Mapping[str, Support]
     memory_share: dict[str, float] | None = None
-    supports: dict[str, list[dict]] | None = None
+    supports: dict[str, tuple[FusedSupport, ...]] | None = None
     #: part -> every fused support with its fusion weight (memory mode), for
     #: ``SceneConfig.shape_reference = "fused"``
     shape_refs: dict[str, list[tuple[Support, float]]] | None = None
 
 
 #: Transfers the parts to one object, given its features and its prepared target (memory
-#: mode, :func:`affcorrs.memory.scene_transfer`); None = the one support of :func:`transfer_scene`.
+#: mode, :func:`scene_transfer`); None = the one support of :func:`transfer_scene`.
 ObjectTransfer = Callable[[ImageFeatures, Target, "np.ndarray | None"], ObjectTransferred]
 
 
@@ -769,6 +771,57 @@ def decision_model(model: AffCorrs) -> AffCorrs:
     if float(getattr(model.config, "geometry_weight", 0.0)) == 0.0:
         return model
     return type(model)(model.backbone, model.config.replace(geometry_weight=0.0), model.backbone_name)
+
+
+def scene_transfer(
+    memory: Memory,
+    parts: Sequence[str],
+    settings: MemorySettings | None = None,
+    decision: Memory | None = None,
+) -> ObjectTransfer:
+    """The per-object transfer of :func:`transfer_scene` in memory mode: each object retrieves
+    its own supports per part (on its own descriptor) and their scores are fused
+    (:meth:`affcorrs.memory.Memory.transfer`), and the memory's k-NN vote
+    (:meth:`~affcorrs.memory.Memory.vote`, ``settings.vote_k`` neighbours, negatives included) is
+    recorded for the ``memory`` object rules.
+
+    Args:
+        memory: the memory of the full model (its masks).
+        settings: the transfers' settings (default: the memory's; the scene step's defaults are
+            :meth:`MemorySettings.scene`); re-ranking is made by the full model.
+        decision: the memory of the deciding model (:func:`decision_model`, via
+            :meth:`~affcorrs.memory.Memory.derived`), which transfers from the views the full
+            model fused; None: the full model decides.
+
+    Raises:
+        InputError: a memory of the ``cls`` descriptor (one token for the whole scene image
+        cannot tell its objects apart).
+    """
+    if memory.descriptor != "pooled":
+        raise InputError(
+            f"the scene step needs the pooled descriptor, not {memory.descriptor!r}: the objects of a "
+            "scene share one image and so one class token",
+            "build the Memory with MemorySettings(descriptor='pooled') (the default)",
+        )
+    s = memory.settings if settings is None else settings
+    plain = s.replace(rerank="sim")
+
+    def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
+        mt = MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
+        out = memory.transfer(mt, parts, s)
+        fused = {p: out.supports(p) for p in parts}
+        if decision is None:
+            dec = out.result
+        else:
+            dtgt = decision.model.prepare_target(feats, tgt.foreground_pixels(), depth=depth)
+            chosen = {p: out.parts[p].ranking() for p in parts}
+            dec = decision.transfer(MemoryTarget(dtgt, mt.descriptor, feats), parts, plain, rankings=chosen).result
+        ref = {p: memory.support(fused[p][0].entry, fused[p][0].view) for p in parts}
+        votes = {p: float(memory.vote(mt, p, s.vote_k)["share"]) for p in parts}
+        shape_refs = {p: [(memory.support(f.entry, f.view), f.weight) for f in fused[p]] for p in parts}
+        return ObjectTransferred(out.result, dec, ref, votes, fused, shape_refs)
+
+    return run
 
 
 def prepare_scene_support(
@@ -813,7 +866,7 @@ def transfer_scene(
         camera: :class:`affcorrs.skills.Camera` (needed by the skills).
         foreground: optional ``(H, W)`` bool scene foreground.
         skills: part name -> skill name (:func:`affcorrs.skills.bind`); default the bindings.
-        object_transfer: memory mode (:func:`affcorrs.memory.scene_transfer`): each object's
+        object_transfer: memory mode (:func:`scene_transfer`): each object's
             parts come from it (its own supports, fused) instead of ``support`` (then None);
             the joint best-buddy shares need one support and are not computed.
         parts: the part names in memory mode.
@@ -968,7 +1021,7 @@ def transfer_scene(
                 out = run_skill(
                     p.skill,
                     act,
-                    np.asarray(depth_m, np.float64) / camera.depth_scale,
+                    np.asarray(depth_m, np.float64),
                     camera,
                     part=f"{n} of object {o.instance.id}",
                     config=skill_config,

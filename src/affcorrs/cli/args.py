@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
+from typing import Any
 
 from .. import backbones
 from ..config import read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
-from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
+from ..memory import MemorySettings
 from ..pipeline import AffCorrs
 from ..scenes import OBJECT_RULES
 
@@ -53,62 +55,40 @@ def part_pair(flag: str, what: str, bare: bool = False) -> Callable[[str], tuple
 def add_memory_args(
     p: argparse.ArgumentParser,
     group: argparse._ArgumentGroup | None = None,
-    defaults: Mapping[str, object] = MEMORY_DEFAULTS,
+    defaults: MemorySettings | None = None,
+    scene: bool = False,
 ) -> None:
-    """The options of ``--support auto`` (:mod:`affcorrs.memory`): ``--top-k``, ``--fusion``,
-    ``--views``, ``--rerank``, ``--rerank-n``, into ``group`` (default: a new group of ``p``),
-    with ``defaults`` (:data:`~affcorrs.memory.MEMORY_DEFAULTS`; the scene commands pass
-    :data:`~affcorrs.memory.SCENE_MEMORY_DEFAULTS`)."""
+    """The options of ``--support auto``, one per :class:`~affcorrs.memory.MemorySettings`
+    field with its help (``--top-k``, ``--fusion``, ``--views``, ``--rerank``, ``--rerank-n``;
+    ``scene``: also ``--vote-k``), into ``group`` (default: a new group of ``p``), with the
+    defaults of ``defaults`` (default ``MemorySettings()``; the scene commands pass
+    :meth:`~affcorrs.memory.MemorySettings.scene`).  :func:`memory_settings` reads them back."""
+    d = defaults if defaults is not None else MemorySettings()
     g = group if group is not None else p.add_argument_group("memory (--support auto)")
-    g.add_argument(
-        "--top-k",
-        type=int,
-        default=defaults["top_k"],
-        metavar="K",
-        help=f"fuse the K best-retrieved supports of each part (default {defaults['top_k']}; "
-        "more than the candidates is clamped with a warning)",
-    )
-    g.add_argument(
-        "--fusion",
-        choices=FUSION_RULES,
-        default=defaults["fusion"],
-        help=f"how the K score maps are fused (default {defaults['fusion']}; docs/memory.md)",
-    )
-    g.add_argument(
-        "--views",
-        choices=tuple(VIEW_SETS),
-        default=defaults["views"],
-        help="candidate views of each support: as annotated, or with their mirror images "
-        f"(default {defaults['views']})",
-    )
-    g.add_argument(
-        "--rerank",
-        choices=RERANK_RULES,
-        default=defaults["rerank"],
-        metavar="RULE",
-        help="order the --rerank-n best-retrieved views by their own transfer's evidence before the "
-        f"first K are fused: {', '.join(RERANK_RULES)} (sim: retrieval's order; default "
-        f"{defaults['rerank']}; docs/memory.md)",
-    )
-    g.add_argument(
-        "--rerank-n",
-        type=int,
-        default=defaults["rerank_n"],
-        metavar="N",
-        help=f"how many retrieved views --rerank orders (default {defaults['rerank_n']}; clamped to the candidates)",
-    )
+    for f in dataclasses.fields(MemorySettings):
+        md = f.metadata
+        if md.get("cli") is False or (md.get("scene") and not scene):
+            continue
+        default = getattr(d, f.name)
+        kw: dict[str, Any] = {"dest": f.name, "default": default, "help": f"{md['help']} (default {default})"}
+        if "choices" in md:
+            kw["choices"] = md["choices"]
+        else:
+            kw["type"] = int
+        if "metavar" in md:
+            kw["metavar"] = md["metavar"]
+        g.add_argument(md["flag"], **kw)
 
 
-def memory_options(args: argparse.Namespace) -> dict[str, object]:
-    """The :func:`add_memory_args` options of a parsed command line, by their
-    :data:`~affcorrs.memory.MEMORY_DEFAULTS` names (what a run records of its memory)."""
-    return {
-        "top_k": args.top_k,
-        "fusion": args.fusion,
-        "views": args.views,
-        "rerank": args.rerank,
-        "rerank_n": args.rerank_n,
-    }
+def memory_settings(args: argparse.Namespace, base: MemorySettings | None = None) -> MemorySettings:
+    """The :class:`~affcorrs.memory.MemorySettings` of a command line's :func:`add_memory_args`
+    options (the others from ``base``, default ``MemorySettings()``).
+
+    Raises:
+        InputError: an option's value is not allowed (it names the option and the fix).
+    """
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(MemorySettings) if hasattr(args, f.name)}
+    return MemorySettings.from_dict(values, base)
 
 
 def add_backbone_arg(p: argparse.ArgumentParser) -> None:

@@ -25,7 +25,7 @@ import logging
 from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import AUTO
-from .args import add_memory_args, add_model_args, config_from_args, resolve_backbone
+from .args import add_memory_args, add_model_args, config_from_args, memory_settings, resolve_backbone
 from .library import add_library_arg, memory_library
 
 log = logging.getLogger(__name__)
@@ -152,9 +152,10 @@ def cmd_label(args: argparse.Namespace) -> int:
         raise InputError(
             "--part is for --support auto (a named support brings its own parts)", "drop --part, or use --support auto"
         )
+    settings = memory_settings(args)
     if auto:  # the library and its parts, checked before the model loads
         open_library(library)  # never creates one
-        _, parts = memory_library(library, parts, args.top_k)
+        _, parts = memory_library(library, parts, settings.top_k)
     s = label_corpus(
         library,
         args.supports,
@@ -174,17 +175,13 @@ def cmd_label(args: argparse.Namespace) -> int:
         read_timeout=args.read_timeout,
         flush_every=args.flush_every,
         parts=parts or None,
-        top_k=args.top_k,
-        fusion=args.fusion,
-        views=args.views,
-        rerank=args.rerank,
-        rerank_n=args.rerank_n,
+        memory=settings,
     )
     rate = s.run.get("images_per_second")
     print(
         f"labelled {s.n_labelled} image(s) ({s.n_skipped} done before) of {s.n_images} against "
         f"{', '.join(args.supports)}"
-        + (f" (parts {', '.join(parts)}, top-{args.top_k} {args.fusion})" if auto else "")
+        + (f" (parts {', '.join(parts)}, top-{settings.top_k} {settings.fusion})" if auto else "")
         + f" on {args.engine}"
         + (f" at {rate:.2f} images/s" if rate else "")
         + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)"

@@ -17,10 +17,10 @@ from ..demo import add_demo_parser
 from ..errors import AffCorrsError, InputError
 from ..inputs import load_image
 from ..library import prepare_library_support
-from ..memory import AUTO, VIEW_SETS, Memory
+from ..memory import AUTO, Memory
 from ..provenance import __version__
 from ..results import write_transfer
-from .args import add_memory_args, add_model_args, keypoint, model_from_args, part_pair
+from .args import add_memory_args, add_model_args, keypoint, memory_settings, model_from_args, part_pair
 from .eval import add_eval_parser
 from .label import add_label_parser
 from .library import add_library_arg, add_library_parser, library_support_args, memory_library
@@ -208,14 +208,15 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
             "give --part NAME (e.g. --part grasp), or drop --support auto to use your own mask",
         )
     target_path = targets[0]
-    lib, parts = memory_library(args.library, given, args.top_k)
+    settings = memory_settings(args)  # every option checked before the model loads
+    lib, parts = memory_library(args.library, given, settings.top_k)
     model, t_model = model_from_args(args)
-    memory = Memory(lib, model, views=VIEW_SETS[args.views])
-    target = load_image(target_path, name="target image", max_pixels=model.config.max_pixels)
-    mt = memory.prepare_target(target, target_mask=args.target_mask, depth=args.target_depth)
-    result = memory.transfer(
-        mt, parts, top_k=args.top_k, fusion=args.fusion, rerank_rule=args.rerank, rerank_n=args.rerank_n
-    )
+    memory = Memory(lib, model, settings)
+    # the target is loaded once, by the memory's describe; its pixels come back in the Target
+    mt = memory.prepare_target(target_path, target_mask=args.target_mask, depth=args.target_depth)
+    target = mt.target.image
+    out = memory.transfer(mt, parts)
+    result = out.result
     inputs = {
         "support_image": "auto",
         "target_image": str(target_path),
@@ -225,10 +226,9 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
     }
     write_transfer(args.out, target, None, result, inputs, t_model + memory.seconds.get("describe_entries", 0.0))
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
-    used = result.provenance["memory"]["parts"]
     for n, f in result.foreground_fraction().items():
         hits = ", ".join(
-            f"{h['support']}{'' if h['view'] == 'original' else ' (mirror)'} {h['score']:.3f}" for h in used[n]["hits"]
+            f"{h.entry}{'' if h.view == 'original' else ' (mirror)'} {h.score:.3f}" for h in out.supports(n)
         )
         state = "" if result.present(n) else " (not found)"
         print(f"  {n}: {100 * f:.1f}% of the target{state}; from {hits}")

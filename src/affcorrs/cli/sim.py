@@ -16,12 +16,13 @@ from pathlib import Path
 from PIL import Image
 
 from ..errors import InputError
+from ..memory import MemorySettings
 from ..pipeline import AffCorrs
-from ..sim.memory import MEMORY_OPTIONS, MEMORY_PER_KIND
+from ..scenes import SHAPE_REFERENCES, SceneConfig
+from ..sim.memory import MEMORY_PER_KIND
 from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
-from ..scenes import SHAPE_REFERENCES, SceneConfig
-from .args import add_memory_args, add_model_args, config_from_args, memory_options, parse_object_rule
+from .args import add_memory_args, add_model_args, config_from_args, memory_settings, parse_object_rule
 
 __all__ = ["add_sim_parser"]
 
@@ -76,14 +77,7 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
     )
-    add_memory_args(p, g, MEMORY_OPTIONS)  # --top-k, --fusion, --views, --rerank: the scene step's defaults
-    g.add_argument(
-        "--vote-k",
-        type=int,
-        default=MEMORY_OPTIONS["vote_k"],
-        metavar="K",
-        help=f"the memory's nearest views that vote on each object (default {MEMORY_OPTIONS['vote_k']})",
-    )
+    add_memory_args(p, g, MemorySettings.scene(), scene=True)  # the scene step's defaults, and --vote-k
     p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
@@ -135,10 +129,9 @@ def _model(args):
 
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
-    if args.memory_per_kind < 1 or args.top_k < 1 or args.vote_k < 1 or args.rerank_n < 1:
-        raise InputError(
-            "--memory-per-kind, --top-k, --vote-k and --rerank-n must be at least 1", "e.g. --top-k 3 --vote-k 5"
-        )
+    if args.memory_per_kind < 1:
+        raise InputError(f"--memory-per-kind must be at least 1, got {args.memory_per_kind}", "e.g. --memory-per-kind 2")
+    settings = memory_settings(args, MemorySettings.scene())
     return SimContext.create(
         model=model,
         scene_config=SceneConfig(
@@ -148,7 +141,7 @@ def _context(args, model):
         ),
         memory_dir=args.memory_dir,
         memory_per_kind=args.memory_per_kind,
-        memory_options={**memory_options(args), "vote_k": args.vote_k},
+        memory_settings=settings,
     )
 
 
@@ -159,7 +152,7 @@ def _provenance(ctx, model, methods=()) -> dict | None:
         return None
     prov = {**model.provenance(), "scene_config": asdict(ctx.scene_config)}
     if "affcorrs-memory" in methods:
-        prov["memory"] = {**ctx.memory_options, "per_kind": ctx.memory_per_kind, "dir": ctx.memory_dir}
+        prov["memory"] = {**ctx.memory_settings.to_dict(), "per_kind": ctx.memory_per_kind, "dir": ctx.memory_dir}
     return prov
 
 

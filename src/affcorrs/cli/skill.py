@@ -17,13 +17,20 @@ import numpy as np
 from ..errors import InputError
 from ..inputs import load_depth, load_image, load_mask
 from ..library import Library, support_features
-from ..memory import AUTO, SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory, scene_transfer
+from ..memory import AUTO, Memory, MemorySettings
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
+from ..scenes import (
+    SHAPE_REFERENCES,
+    SceneConfig,
+    decision_model,
+    prepare_scene_support,
+    scene_transfer,
+    transfer_scene,
+)
 from ..skills.camera import load_camera, load_depth_m
 from ..skills.draw import draw_skills
 from ..skills.registry import bind
-from ..scenes import SHAPE_REFERENCES, SceneConfig, decision_model, prepare_scene_support, transfer_scene
-from .args import add_memory_args, add_model_args, memory_options, model_from_args, parse_object_rule, part_pair
+from .args import add_memory_args, add_model_args, memory_settings, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
 
 log = logging.getLogger(__name__)
@@ -86,14 +93,7 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         "for the decision; see affcorrs.scenes)",
     )
     add_model_args(p)
-    add_memory_args(p, defaults=SCENE_MEMORY_DEFAULTS)  # the scene step's own defaults
-    p.add_argument(
-        "--vote-k",
-        type=int,
-        default=5,
-        metavar="K",
-        help="--support auto: the memory's nearest views that vote on each object (the memory object rules)",
-    )
+    add_memory_args(p, defaults=MemorySettings.scene(), scene=True)  # the scene step's own defaults
     p.add_argument(
         "--object-rule",
         default="shape",
@@ -121,8 +121,9 @@ def cmd_skill(args: argparse.Namespace) -> int:
             f"--part {bare[0]} names no mask",
             f"give --part {bare[0]}=MASK.png, or --support auto to take the part from the library",
         )
+    settings = memory_settings(args, MemorySettings.scene())
     if auto:
-        lib, parts = _auto_parts(args)
+        lib, parts = _auto_parts(args, settings)
         args.support = "auto"
     else:
         lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
@@ -165,10 +166,10 @@ def cmd_skill(args: argparse.Namespace) -> int:
     model, t_model = model_from_args(args)
     if auto:
         assert lib is not None  # _auto_parts opened it
-        memory = Memory(lib, model, views=VIEW_SETS[args.views])
+        memory = Memory(lib, model, settings)
         dmodel = decision_model(model) if args.decision == "appearance" else model
         dmem = None if dmodel is model else memory.derived(dmodel)
-        ot = scene_transfer(memory, list(parts), args.top_k, args.fusion, args.vote_k, dmem, args.rerank, args.rerank_n)
+        ot = scene_transfer(memory, list(parts), decision=dmem)
         scene = transfer_scene(
             model,
             None,
@@ -216,7 +217,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "rejected",
         },
         "memory": (
-            {"library": str(lib.root) if lib else None, **memory_options(args), "vote_k": args.vote_k} if auto else None
+            {"library": memory.state.provenance(), **settings.to_dict()} if auto else None
         ),
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,
@@ -266,7 +267,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
     return 0
 
 
-def _auto_parts(args: argparse.Namespace) -> tuple[Library, dict[str, str]]:
+def _auto_parts(args: argparse.Namespace, settings: MemorySettings) -> tuple[Library, dict[str, str]]:
     """``--support auto``: the library and the parts to look for (the bare ``--part`` names, or
     every part of its positive entries), checked before the model loads."""
     if args.target is not None or args.support is None:
@@ -280,5 +281,5 @@ def _auto_parts(args: argparse.Namespace) -> tuple[Library, dict[str, str]]:
             "with --support auto, --part names a part to look for, not a mask",
             "give --part NAME (e.g. --part grasp), or drop --support auto to use your own mask",
         )
-    lib, wanted = memory_library(args.library, [n for n, _ in args.part or []], args.top_k)
+    lib, wanted = memory_library(args.library, [n for n, _ in args.part or []], settings.top_k)
     return lib, {p: "auto" for p in wanted}

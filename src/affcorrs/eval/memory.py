@@ -44,6 +44,7 @@ from ..memory import (
     RERANK_RULES,
     VIEW_SETS,
     VIEWS,
+    MemorySettings,
     class_token_descriptor,
     cycle_consistency,
     fuse_scores,
@@ -52,6 +53,7 @@ from ..memory import (
     mirror,
     rank,
     rerank,
+    setting_name,
     support_descriptor,
     support_share,
     target_descriptor,
@@ -97,7 +99,8 @@ def _desc(descriptor: str) -> str:
 
 
 def _setting(k: int, rule: str, views: str, descriptor: str = "pooled") -> str:
-    return f"k={k},rule={rule},views={views}" + _desc(descriptor)
+    """The name of a retrieval-order setting (:func:`affcorrs.memory.setting_name`)."""
+    return setting_name(k, rule, views, descriptor=descriptor)
 
 
 def run_memory(
@@ -369,6 +372,8 @@ def run_memory(
             "cycle_checked_views": detail_n,
             "descriptors": list(descriptors),
         },
+        # the shipped defaults by the names of the grid (MemorySettings: --support auto, the scene step)
+        defaults={"transfer": MemorySettings().protocol_name(), "scene": MemorySettings.scene().protocol_name()},
         held_out_how=(
             "leave-one-class-out over target classes: each class's targets use the setting (K, rule, views) "
             "with the best mean IoU on the other classes' targets"
@@ -426,7 +431,8 @@ def _mean(per: Mapping[str, float]) -> float:
 
 
 def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "mean", descriptor: str = "pooled") -> str:
-    return f"rerank={rule},n={n},k={k},views={views}" + ("" if fuse == "mean" else f",fuse={fuse}") + _desc(descriptor)
+    """The name of a re-ranking setting (:func:`affcorrs.memory.setting_name`)."""
+    return setting_name(k, fuse, views, rule, n, descriptor)
 
 
 def _sim(descriptor: str) -> str:

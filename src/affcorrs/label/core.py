@@ -16,7 +16,7 @@ row per (support, part):
 * ``fraction``: mask pixels / image pixels;
 * ``present``: whether the part was found (the result's ``presence``).
 
-With ``--support auto`` (:class:`MemorySettings`) the worker holds a
+With ``--support auto`` (:class:`LabelMemory`) the worker holds a
 :class:`~affcorrs.memory.Memory` of the library instead of prepared supports (built once per
 worker, with the model): per image the target is prepared once with it, each part's top-K
 supports are retrieved and their score maps fused (:meth:`Memory.transfer`), giving one row
@@ -34,7 +34,7 @@ import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 import torch
@@ -44,9 +44,9 @@ from ..errors import AffCorrsError, InputError, WorkerSetupError
 from ..inputs import load_image
 from ..library import Library, prepare_library_support
 from ..library.store import SupportEntry
-from ..memory import AUTO, FUSION_RULES, MEMORY_DEFAULTS, MEMORY_VERSION, RERANK_RULES, VIEW_SETS, Memory
+from ..memory import AUTO, MEMORY_VERSION, Memory, MemorySettings
 from ..pipeline import AffCorrs
-from ..records import Support, TransferResult
+from ..records import Support
 from ..rle import encode
 from .table import Row, library_state, run_key, write_mask_pngs
 
@@ -55,7 +55,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_READ_TIMEOUT",
     "Labeller",
-    "MemorySettings",
+    "LabelMemory",
     "WorkerSetupError",
     "WorkerSpec",
     "error_rows",
@@ -70,54 +70,34 @@ DEFAULT_READ_TIMEOUT: float = 30.0
 
 
 @dataclass(frozen=True)
-class MemorySettings:
+class LabelMemory:
     """``--support auto``: how each image's parts come from the library as a memory (picklable).
 
     Attributes:
         parts: the parts to look for, in row order.
-        top_k: supports fused per part (>= 1; more than the candidates is clamped).
-        fusion: :data:`affcorrs.memory.FUSION_RULES`.
-        views: a key of :data:`affcorrs.memory.VIEW_SETS`.
-        rerank: :data:`affcorrs.memory.RERANK_RULES` (``sim``: retrieval's order).
-        rerank_n: the retrieved views ``rerank`` orders (>= 1).
+        settings: the memory's :class:`~affcorrs.memory.MemorySettings` (validated on creation).
     """
 
     parts: tuple[str, ...]
-    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"])
-    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"])
-    views: str = cast(str, MEMORY_DEFAULTS["views"])
-    rerank: str = cast(str, MEMORY_DEFAULTS["rerank"])
-    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"])
-
-    def check(self) -> MemorySettings:
-        """This, when its options are valid (InputError naming the option otherwise); the
-        parts are checked against the library by the driver."""
-        if isinstance(self.top_k, bool) or not isinstance(self.top_k, int) or self.top_k < 1:
-            raise InputError(f"--top-k must be at least 1, got {self.top_k!r}", "use e.g. --top-k 3")
-        if self.fusion not in FUSION_RULES:
-            raise InputError(f"unknown fusion rule {self.fusion!r}", f"choose one of {list(FUSION_RULES)}")
-        if self.views not in VIEW_SETS:
-            raise InputError(f"unknown --views {self.views!r}", f"choose one of {list(VIEW_SETS)}")
-        if self.rerank not in RERANK_RULES:
-            raise InputError(f"unknown --rerank {self.rerank!r}", f"choose one of {list(RERANK_RULES)}")
-        if isinstance(self.rerank_n, bool) or not isinstance(self.rerank_n, int) or self.rerank_n < 1:
-            raise InputError(f"--rerank-n must be at least 1, got {self.rerank_n!r}", "use e.g. --rerank-n 10")
-        return self
+    settings: MemorySettings = field(default_factory=MemorySettings)
 
     def key(self, state: Mapping[str, str]) -> dict[str, Any]:
         """The run key's ``memory`` (:func:`affcorrs.label.table.run_key`): what the rows of a part
         depend on besides the model: the settings and the library's state
         (:func:`affcorrs.label.table.library_state`). The parts are not in it: each part's rows
         depend on that part only, so a rerun may ask for more parts."""
+        s = self.settings
         key = {
             "version": MEMORY_VERSION,
-            "top_k": self.top_k,
-            "fusion": self.fusion,
-            "views": list(VIEW_SETS[self.views]),
+            "top_k": s.top_k,
+            "fusion": s.fusion,
+            "views": list(s.view_set),
             "library": dict(state),
         }
-        if self.rerank != "sim":  # (a run key made before re-ranking existed stays the same)
-            key["rerank"] = {"rule": self.rerank, "n": self.rerank_n}
+        if s.reranks:  # (a run key made before re-ranking existed stays the same)
+            key["rerank"] = {"rule": s.rerank, "n": s.rerank_n}
+        if s.descriptor != "pooled":  # (as for the descriptor)
+            key["descriptor"] = s.descriptor
         return key
 
 
@@ -150,7 +130,7 @@ class WorkerSpec:
     masks_dir: str | None = None
     image_root: str = ""
     read_timeout: float | None = DEFAULT_READ_TIMEOUT
-    memory: MemorySettings | None = None
+    memory: LabelMemory | None = None
 
 
 def part_score(mask: np.ndarray, scores: np.ndarray) -> float:
@@ -205,13 +185,6 @@ def part_rows(
             }
         )
     return rows
-
-
-def memory_supports(result: TransferResult, part: str) -> list[dict[str, Any]]:
-    """The supports :meth:`Memory.transfer` fused for ``part``, best first: ``support``, ``view``,
-    ``score`` (retrieval cosine) and ``weight`` (fusion weight), from its provenance."""
-    used = result.provenance["memory"]["parts"][part]
-    return [{**h, "weight": w} for h, w in zip(used["hits"], used["weights"])]
 
 
 def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> list[Row]:
@@ -280,7 +253,7 @@ class Labeller:
         image_root: str = "",
         read_timeout: float | None = DEFAULT_READ_TIMEOUT,
         memory: Memory | None = None,
-        settings: MemorySettings | None = None,
+        settings: LabelMemory | None = None,
     ) -> None:
         if (memory is None) != (settings is None):
             raise ValueError("a memory needs its settings, and settings their memory")
@@ -373,11 +346,9 @@ class Labeller:
             try:
                 if n == AUTO:
                     assert self.memory is not None and self.settings is not None and mt is not None
-                    s = self.settings
-                    res = self.memory.transfer(
-                        mt, parts, top_k=s.top_k, fusion=s.fusion, rerank_rule=s.rerank, rerank_n=s.rerank_n
-                    )
-                    used = {p: memory_supports(res, p) for p in parts}
+                    out = self.memory.transfer(mt, parts, self.settings.settings)
+                    res = out.result
+                    used = {p: [f.to_dict() for f in out.supports(p)] for p in parts}
                 else:
                     assert target is not None
                     res = model.transfer(self.supports[n], target)
@@ -416,4 +387,4 @@ def _worker_memory(lib: Library, model: AffCorrs, spec: WorkerSpec) -> Memory:
             f"a worker sees the library {lib.root} with other entries than the driver's ({', '.join(diff[:10])})",
             "do not change the library while a run starts; on a cluster give every node the same library",
         )
-    return Memory(lib, model, views=VIEW_SETS[spec.memory.views])
+    return Memory(lib, model, spec.memory.settings)

@@ -21,7 +21,7 @@
 With ``supports=["auto"]`` the library is a memory (:mod:`affcorrs.memory`): step 2 builds a
 :class:`~affcorrs.memory.Memory` (every entry described once, the descriptors cached for the
 workers, each of which builds its own Memory once), every image gets the parts ``parts`` from
-its top-``top_k`` retrieved supports, fused (``fusion``), and the run key holds the memory's
+its best-retrieved supports, fused (``memory``: MemorySettings), and the run key holds the memory's
 settings and the library's state (:func:`affcorrs.label.table.library_state`), so a folder of
 another memory is refused instead of mixed; an image is done when each asked part has a row
 without error.
@@ -39,7 +39,7 @@ import time
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import pyarrow as pa
 import torch
@@ -48,11 +48,11 @@ from ..config import Config
 from ..errors import InputError
 from ..library import ENV_VAR, Library, SupportEntry, check_name, default_library_dir, prepare_library_support
 from ..library.store import ADD_PART_HINTS, wanted_parts
-from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory
+from ..memory import AUTO, Memory, MemorySettings
 from ..pipeline import AffCorrs
 from ..provenance import json_sha256
 from ..records import Support
-from .core import DEFAULT_READ_TIMEOUT, Labeller, MemorySettings, WorkerSpec
+from .core import DEFAULT_READ_TIMEOUT, Labeller, LabelMemory, WorkerSpec
 from .local import run_local
 from .ray_engine import run_ray
 from .sources import image_paths
@@ -205,18 +205,14 @@ def label_corpus(
     read_timeout: float = DEFAULT_READ_TIMEOUT,
     flush_every: int = DEFAULT_FLUSH_EVERY,
     parts: Sequence[str] | None = None,
-    top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
-    fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
-    views: str = cast(str, MEMORY_DEFAULTS["views"]),
-    rerank: str = cast(str, MEMORY_DEFAULTS["rerank"]),
-    rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
+    memory: MemorySettings | None = None,
 ) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
     Args:
         library: the library folder (None: ``$AFFCORRS_LIBRARY`` or the default).
         supports: support names, or ``["auto"]``: the library as a memory (each image's parts
-            from its ``top_k`` best-retrieved supports, fused by ``fusion``, over the ``views``).
+            from its best-retrieved supports, fused: ``memory``).
         images: ``DIR | GLOB | LIST.txt | FILE.parquet`` (:mod:`affcorrs.label.sources`).
         out: output folder (``labels.parquet``, ``provenance.json``, ``masks/``).
         engine: ``local`` (this process or ``workers`` processes) or ``ray``.
@@ -235,10 +231,8 @@ def label_corpus(
             killed or stuck run keeps them (``--flush-every``, default 50).
         parts: ``--support auto``: the parts to look for (None or empty: every part of the
             library's positive entries).
-        top_k, fusion, views: ``--support auto``: :meth:`affcorrs.memory.Memory.transfer`'s
-            ``top_k`` (>= 1) and ``fusion``, and a key of :data:`affcorrs.memory.VIEW_SETS`.
-        rerank, rerank_n: ``--support auto``: the re-ranking rule and depth
-            (:meth:`affcorrs.memory.Memory.transfer`).
+        memory: ``--support auto``: the memory's :class:`~affcorrs.memory.MemorySettings`
+            (default ``MemorySettings()``).
 
     Returns:
         :class:`LabelSummary`.
@@ -250,9 +244,7 @@ def label_corpus(
     """
     names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every, parts)
     auto = names == [AUTO]
-    settings = MemorySettings(tuple(dict.fromkeys(parts or ())), top_k, fusion, views, rerank, rerank_n)
-    if auto:
-        settings.check()
+    settings = LabelMemory(tuple(dict.fromkeys(parts or ())), memory if memory is not None else MemorySettings())
     lib = open_library(library)
     have = lib.names()
     missing = [] if auto else [n for n in names if n not in have]
@@ -268,11 +260,11 @@ def label_corpus(
     with locked(out), _torch_threads(th):  # the supports are prepared with the workers' thread count
         model = AffCorrs.from_pretrained(backbone, weights=weights, config=config, device=device)
         model_prov = model.provenance()
-        memory: Memory | None = None
+        mem: Memory | None = None
         if auto:
             state = library_state(lib.entries())
-            memory = Memory(lib, model, views=VIEW_SETS[settings.views])  # fills the cache for the workers
-            settings = _memory_parts(memory, settings, parts, lib)
+            mem = Memory(lib, model, settings.settings)  # fills the cache and the store for the workers
+            settings = _memory_parts(mem, settings, parts, lib)
             key = run_key(model_prov, settings.key(state))
         else:
             key = run_key(model_prov)
@@ -307,7 +299,7 @@ def label_corpus(
             "flush_every": flush_every,
         }
         if auto:
-            run["memory"] = {**_settings_record(settings), "candidate_views": len(memory or ())}
+            run["memory"] = {**_settings_record(settings), "candidate_views": len(mem or ())}
         write_provenance(out, {**prov, "run": run})
         log.info(
             "%d image(s), %d to label against %s (%d done before)",
@@ -333,7 +325,7 @@ def label_corpus(
                 settings if auto else None,
             )
             if engine == "local":
-                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every, memory)
+                stats = _run_local(items, out, spec, model, prepared, workers, progress, flush_every, mem)
             else:
                 stats = run_ray(
                     items,
@@ -355,8 +347,8 @@ def label_corpus(
 
 
 def _memory_parts(
-    memory: Memory, settings: MemorySettings, parts: Sequence[str] | None, lib: Library
-) -> MemorySettings:
+    memory: Memory, settings: LabelMemory, parts: Sequence[str] | None, lib: Library
+) -> LabelMemory:
     """``settings`` with the parts to look for: ``parts``, or every part of the memory's positive
     entries (the CLI checked them before the model loaded: :func:`affcorrs.cli.library.memory_library`).
 
@@ -367,8 +359,8 @@ def _memory_parts(
     return dataclasses.replace(settings, parts=tuple(wanted))
 
 
-def _settings_record(settings: MemorySettings) -> dict[str, Any]:
-    return {"parts": list(settings.parts), "top_k": settings.top_k, "fusion": settings.fusion, "views": settings.views}
+def _settings_record(settings: LabelMemory) -> dict[str, Any]:
+    return {"parts": list(settings.parts), **settings.settings.to_dict()}
 
 
 def _provenance(
@@ -377,7 +369,7 @@ def _provenance(
     prepared: Prepared,
     library: str,
     old: Mapping[str, Any] | None,
-    settings: MemorySettings | None = None,
+    settings: LabelMemory | None = None,
 ) -> tuple[dict[str, Any], list[str]]:
     """The run's provenance (without its ``run`` record) and the supports whose files changed
     since ``old`` (their rows are labelled again). Supports of earlier runs that this one

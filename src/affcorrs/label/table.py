@@ -142,7 +142,7 @@ def run_key(provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = No
     Args:
         provenance: ``AffCorrs.provenance()``.
         memory: ``--support auto``: the memory's settings and the library's state
-            (:meth:`affcorrs.label.core.MemorySettings.key`); None for named supports.
+            (:meth:`affcorrs.label.core.LabelMemory.key`); None for named supports.
 
     Returns:
         backbone, weights id (sha256, pretrained, source), config, calibration,

@@ -37,6 +37,7 @@ __all__ = [
     "cached_features",
     "key_material",
     "load_features",
+    "model_material",
     "prepare_library_support",
     "save_features",
     "support_features",
@@ -51,6 +52,23 @@ def _jsonable(v: Any) -> Any:
     return v
 
 
+def model_material(model: AffCorrs) -> dict[str, Any] | None:
+    """The model's part of every cache key (:func:`key_material`; the memory's descriptor store
+    keys on it too): the cache version, the backbone, its weights' sha256 and the config fields
+    that change the descriptors; None when the weights have no sha256 (random init: never cached)."""
+    w = getattr(model.backbone, "weights", None)
+    sha = getattr(w, "sha256", None)
+    if not sha:
+        return None
+    cfg = model.config
+    return {
+        "version": CACHE_VERSION,
+        "backbone": model.backbone_name,
+        "weights_sha256": sha,
+        "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
+    }
+
+
 def key_material(
     model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None, keypoints: bool = False
 ) -> dict[str, Any] | None:
@@ -63,16 +81,12 @@ def key_material(
         depth: the depth given to ``describe`` (counted only when the depth cue is on).
         keypoints: whether keypoint descriptors are included.
     """
-    w = getattr(model.backbone, "weights", None)
-    sha = getattr(w, "sha256", None)
-    if not sha:
+    base = model_material(model)
+    if base is None:
         return None
     cfg = model.config
     return {
-        "version": CACHE_VERSION,
-        "backbone": model.backbone_name,
-        "weights_sha256": sha,
-        "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
+        **base,
         "image_sha256": array_sha256(image),
         "depth_sha256": array_sha256(depth) if cfg.depth_weight > 0 and depth is not None else None,
         "keypoints": bool(keypoints),

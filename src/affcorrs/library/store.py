@@ -65,6 +65,7 @@ from ..inputs import (
     read_file,
 )
 from ..outputs import AtomicOutputDir
+from ..provenance import json_sha256
 from ..skills.camera import Camera, load_camera
 from ..skills.registry import bind
 
@@ -290,6 +291,18 @@ class SupportEntry:
     def depth_sha256(self) -> str | None:
         d = self.meta.get("depth")
         return str(d["sha256"]) if d else None
+
+    @property
+    def content_sha256(self) -> str:
+        """sha256 of the entry's pixels as support.json records them: its image's, depth's and
+        part masks' file digests, with the part names (no file is read)."""
+        return json_sha256(
+            {
+                "image": self.image_sha256,
+                "depth": self.depth_sha256,
+                "parts": {p: v.get("sha256") for p, v in sorted(self.parts.items())},
+            }
+        )
 
     @property
     def has_depth(self) -> bool:

@@ -1,6 +1,97 @@
-"""The affordance memory (:mod:`affcorrs.memory.core`)."""
+"""The affordance memory: the library as a memory of supports, retrieved, re-ranked and fused.
+
+- :mod:`~affcorrs.memory.settings`: :class:`MemorySettings`, every option defined once, and the
+  allowed values;
+- :mod:`~affcorrs.memory.rules`: the pure rules (ranking, fusion, the vote, re-ranking scores);
+- :mod:`~affcorrs.memory.evidence`: what the model says (global descriptors, a transfer's
+  evidence, the cycle check);
+- :mod:`~affcorrs.memory.index`: the descriptor store a build reads without decoding images;
+- :mod:`~affcorrs.memory.core`: :class:`Memory` and its records (:class:`MemoryTransfer`,
+  :class:`FusedSupport`, :class:`Ranking`).
+
+The scene step's use of the memory is :func:`affcorrs.scenes.scene_transfer`.
+"""
 
 from __future__ import annotations
 
-from .core import *  # noqa: F403
-from .core import __all__, _View  # noqa: F401
+from .core import (
+    AUTO,
+    EntriesState,
+    FusedSupport,
+    LibraryStateLike,
+    Memory,
+    MemoryTarget,
+    MemoryTransfer,
+    PartFusion,
+    Ranking,
+    RerankedView,
+    Retrieved,
+    fused_mask,
+    is_negative,
+    retrieve,
+)
+from .evidence import (
+    class_token_descriptor,
+    cycle_consistency,
+    pooled_descriptor,
+    support_descriptor,
+    support_share,
+    target_descriptor,
+    transfer_evidence,
+)
+from .index import DescriptorStore, store_material
+from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, rerank_score, vote_masks
+from .settings import (
+    CYCLE_RULES,
+    DESCRIPTORS,
+    FUSION_RULES,
+    MEMORY_VERSION,
+    RERANK_RULES,
+    VIEW_SETS,
+    VIEWS,
+    MemorySettings,
+    setting_name,
+)
+
+__all__ = [
+    "AUTO",
+    "CYCLE_RULES",
+    "DESCRIPTORS",
+    "FUSION_RULES",
+    "MEMORY_VERSION",
+    "RERANK_RULES",
+    "VIEWS",
+    "VIEW_SETS",
+    "DescriptorStore",
+    "EntriesState",
+    "FusedSupport",
+    "LibraryStateLike",
+    "Memory",
+    "MemorySettings",
+    "MemoryTarget",
+    "MemoryTransfer",
+    "PartFusion",
+    "Ranking",
+    "RerankedView",
+    "Retrieved",
+    "class_token_descriptor",
+    "cycle_consistency",
+    "fuse_scores",
+    "fused_mask",
+    "fusion_weights",
+    "is_negative",
+    "mirror",
+    "pooled_descriptor",
+    "rank",
+    "rank_scores",
+    "rerank",
+    "rerank_score",
+    "retrieve",
+    "setting_name",
+    "store_material",
+    "support_descriptor",
+    "support_share",
+    "target_descriptor",
+    "transfer_evidence",
+    "vote_masks",
+]

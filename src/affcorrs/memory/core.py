@@ -2,301 +2,333 @@
 and say whether a part is there at all.
 
 The library's entries are the memory.  Each entry is kept under one or more *views*
-(:data:`VIEWS`: the image as annotated and its mirror image, so that a handle drawn on the
-left can answer for a handle on the right); each view has a global descriptor
-(:func:`pooled_descriptor`: the mean of the backbone's patch descriptors over the object,
-L2-normalised), computed once from the cached features and kept beside them in the
-library's feature cache under the same key plus :data:`MEMORY_VERSION` and the view.
+(:data:`~affcorrs.memory.settings.VIEWS`: the image as annotated and its mirror image, so that
+a handle drawn on the left can answer for a handle on the right); each view has a global
+descriptor (:func:`~affcorrs.memory.evidence.pooled_descriptor`: the mean of the backbone's
+patch descriptors over the object, unit length), computed once from the cached features and
+kept in the descriptor store (:mod:`affcorrs.memory.index`), so a warm build reads one file and
+decodes no image.
 
->>> memory = Memory(Library(), model)                 # descriptors of every entry's views (cached)
->>> target = memory.prepare_target(image, depth=depth) # one backbone pass; Target + descriptor
->>> memory.retrieve(target, part="grasp", k=3)        # Ranking: entries with "grasp", best first
->>> result = memory.transfer(target, parts=["grasp"])  # MEMORY_DEFAULTS: re-ranked, top 2 fused
+>>> memory = Memory(library, model)                     # MemorySettings(): descriptors from the store
+>>> target = memory.prepare_target(image, depth=depth)  # one backbone pass; Target + descriptor
+>>> memory.retrieve(target, part="grasp", k=3)          # Ranking: entries with "grasp", best first
+>>> out = memory.transfer(target, parts=["grasp"])      # MemoryTransfer: re-ranked, top 2 fused
+>>> out.result.masks["grasp"], out.supports("grasp")    # the fused mask; its FusedSupport records
+
+A Memory is built for one library state (:attr:`Memory.state`: its entries as read once; a
+:class:`~affcorrs.library.Library` given is read once) and never reads the library again: its
+supports are prepared from that state's entries, and every transfer's provenance names it
+(``provenance["memory"]["library"]``).
 
 :meth:`Memory.transfer` transfers every part from the top-K views of the entries that have it
-and fuses their score maps into one per part (:func:`fuse_scores`, rule ``fusion``), with one
-CRF on the fused map; the result's provenance lists the supports that took part, their
-retrieval scores and weights.  Negative entries (objects with none of the library's parts,
-``affcorrs library add NAME IMAGE --negative``) are never transferred from; they take part
-in :meth:`Memory.vote` (the k-NN rule of the scene step).
+and fuses their score maps into one per part (:func:`~affcorrs.memory.rules.fuse_scores`, rule
+``fusion``), with one CRF on the fused map; its :class:`MemoryTransfer` lists, per part, the
+supports that took part (:class:`FusedSupport`: retrieval score, re-ranking evidence, weight),
+from which ``provenance["memory"]`` is written (:meth:`MemoryTransfer.to_dict`).  Negative
+entries (objects with none of the library's parts, ``affcorrs library add NAME IMAGE
+--negative``) are never transferred from; they take part in :meth:`Memory.vote` (the k-NN rule
+of the scene step, :func:`affcorrs.scenes.scene_transfer`).
 
 Retrieval is brute force (one ``(M, D) @ (D,)`` product): ``bench/bench_memory.py`` times it
-to 100k views.
+to 100k views, ``bench/bench_memory_scale.py`` the build.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Protocol
 
 import numpy as np
-import torch
 
 from ..config import DESCRIBE_KEYS
 from ..crf import CRFParams
-from ..descriptors import pixel_to_patch_mask
-from ..errors import InputError, LibraryError
+from ..errors import InputError, LibraryError, NotFoundError
 from ..features import ImageFeatures
-from ..inputs import DepthSource, ImageSource, load_depth, load_image
+from ..inputs import DepthSource, ImageSource, load_depth
 from ..library.cache import cache_key, cached_features, key_material
 from ..library.store import RESERVED_SUPPORT, Library, SupportEntry
 from ..pipeline import AffCorrs, MaskLike
-from ..provenance import json_sha256
-from ..records import Support, Target, TransferResult, load_tensors, save_tensors
-from ..scoring import (
-    Matched,
-    PartScores,
-    check_pair,
-    mask_from_scores,
-    match_target,
-    part_presence,
-    part_similarities,
-    score_part,
+from ..records import Support, Target, TransferResult
+from ..scoring import Matched, PartScores, check_pair, mask_from_scores, match_target, part_presence, score_part
+from .evidence import (
+    class_token_descriptor,
+    cycle_consistency,
+    support_descriptor,
+    support_share,
+    target_descriptor,
+    transfer_evidence,
 )
-from ..scenes import ObjectTransfer, ObjectTransferred
+from .index import DescriptorStore, StoredRow, StoreRead, store_material
+from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, vote_masks
+from .settings import CYCLE_RULES, MemorySettings
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("affcorrs.memory")
 
 __all__ = [
     "AUTO",
-    "CYCLE_RULES",
-    "DESCRIPTORS",
-    "FUSION_RULES",
-    "MEMORY_DEFAULTS",
-    "MEMORY_VERSION",
-    "VIEWS",
-    "VIEW_SETS",
+    "EntriesState",
+    "FusedSupport",
+    "LibraryStateLike",
     "Memory",
     "MemoryTarget",
+    "MemoryTransfer",
+    "PartFusion",
     "Ranking",
-    "RERANK_RULES",
+    "RerankedView",
     "Retrieved",
-    "SCENE_MEMORY_DEFAULTS",
-    "class_token_descriptor",
-    "cycle_consistency",
-    "fuse_scores",
     "fused_mask",
-    "fusion_weights",
     "is_negative",
-    "mirror",
-    "pooled_descriptor",
-    "rank",
-    "rank_scores",
-    "rerank",
-    "rerank_score",
     "retrieve",
-    "scene_transfer",
-    "support_descriptor",
-    "support_share",
-    "target_descriptor",
-    "transfer_evidence",
-    "vote_masks",
 ]
 
-#: Bumped when the global descriptor changes (old cache files are then recomputed).
-MEMORY_VERSION = 1
-#: The views of an entry: as annotated, and mirrored left-right.
-VIEWS: tuple[str, ...] = ("original", "mirror")
-#: The global descriptors retrieval compares (``Memory(descriptor=...)``): ``pooled``, the mean of
-#: the patch descriptors over the object (:func:`pooled_descriptor`, every backbone, the default);
-#: ``cls``, a ViT's class token of the whole image (:func:`class_token_descriptor`; one object per
-#: image only, so never the scene step, whose objects share an image).  docs/memory.md compares them.
-DESCRIPTORS: tuple[str, ...] = ("pooled", "cls")
-#: Score-map fusion rules of :func:`fuse_scores`.
-FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max", "vote")
 #: The support name that asks for the memory (``--support auto``, ``"support": "auto"``; no
 #: library entry may have it).
 AUTO = RESERVED_SUPPORT
-#: The candidate view sets a user chooses among (``--views``).
-VIEW_SETS: dict[str, tuple[str, ...]] = {"original": ("original",), "both": VIEWS}
-#: Defaults of ``--support auto``: the re-ranking setting with the best mean of UMD_i's two memory
-#: protocols before vote fusion joined the grid (memory-inter 0.718, memory-intra 0.797, both
-#: in-sample: chosen on those runs; docs/memory.md reports the held-out figures beside them).
-#: With vote, ``k=3`` voted is 0.002 higher in-sample at three CRFs instead of one: not taken.
-#: The defaults before re-ranking existed are :data:`SCENE_MEMORY_DEFAULTS`.
-MEMORY_DEFAULTS: dict[str, object] = {
-    "top_k": 2,  # the views fused per part, after re-ranking
-    "fusion": "mean",  # how their score maps are fused (FUSION_RULES)
-    "views": "both",  # each entry as annotated and mirrored (VIEW_SETS)
-    "rerank": "qt",  # a rule of RERANK_RULES ("sim": retrieval's own order, no re-ranking)
-    "rerank_n": 10,  # the retrieved views a re-ranking rule orders
-}
-#: Defaults of the scene step in memory mode (``affcorrs skill --support auto``, the simulator's
-#: ``affcorrs-memory``): retrieval's order, top 3 fused by their retrieval scores, as annotated
-#: (the first defaults).  Re-ranking finds each support's best match of its part in *any*
-#: object, which is what a transfer to an object known to have the part wants and what deciding
-#: whether an object has it does not: with MEMORY_DEFAULTS the UMD_i composites' distractors
-#: are rejected less often (0.75 against 0.85) and the simulator's grasp-multiple cells fall
-#: (docs/memory.md, docs/simulator.md).  The scene step's shape test compares each object's region
-#: with the fused supports' parts (``SceneConfig.shape_reference``, ``ObjectTransferred.shape_refs``).
-SCENE_MEMORY_DEFAULTS: dict[str, object] = {
-    **MEMORY_DEFAULTS,
-    "top_k": 3,
-    "fusion": "weighted",
-    "views": "original",
-    "rerank": "sim",
-}
 
 
-# --------------------------------------------------------------------------- pure functions
+# --------------------------------------------------------------------------- the library state
 
 
-def pooled_descriptor(desc: torch.Tensor, patches: torch.Tensor) -> np.ndarray:
-    """The global descriptor of an object: the mean of its patches' descriptors, unit length.
+class LibraryStateLike(Protocol):
+    """What a Memory reads of a library: one state of it (its entries as read once).
 
-    Args:
-        desc: ``(N, D)`` float patch descriptors.
-        patches: ``(N,)`` bool, the object's patches (at least one).
+    ``root``: the library folder (its ``cache/`` holds the features and the descriptor store);
+    ``name`` and ``generation`` identify the state in provenance (:meth:`provenance`)."""
 
-    Returns:
-        ``(D,)`` float32 with L2 norm 1.
-    """
-    if desc.ndim != 2 or patches.shape != (desc.shape[0],):
-        raise ValueError(f"desc must be (N, D) and patches (N,), got {tuple(desc.shape)} and {tuple(patches.shape)}")
-    if not bool(patches.any()):
-        raise InputError("the object covers no patch, so it has no global descriptor", "give a larger object mask")
-    g = desc[patches].double().mean(0)
-    n = float(g.norm())
-    if not np.isfinite(n) or n == 0.0:
-        raise InputError("the object's descriptors pool to zero", "check the image: it may be blank")
-    return (g / n).float().numpy()
+    @property
+    def root(self) -> Path: ...
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def generation(self) -> int | None: ...
+
+    @property
+    def entries(self) -> tuple[SupportEntry, ...]: ...
+
+    def get(self, name: str) -> SupportEntry: ...
+
+    def provenance(self) -> dict[str, Any]: ...
 
 
-def class_token_descriptor(feats: ImageFeatures) -> np.ndarray:
-    """The ``cls`` global descriptor: the image's class token (``ImageFeatures.cls``), unit length.
+@dataclass(frozen=True)
+class EntriesState:
+    """A library's entries as read once by :meth:`of` (``Library.entries()``): the state a
+    Memory is built for when it is given the Library itself.  ``generation`` is None (the
+    index's generation number is not read here)."""
 
-    Returns:
-        ``(D_c,)`` float32 with L2 norm 1.
+    root: Path
+    name: str
+    generation: int | None
+    entries: tuple[SupportEntry, ...]
+    _by_name: Mapping[str, SupportEntry] = field(init=False, repr=False, compare=False)
 
-    Raises:
-        InputError: the features have no class token (not described with ``cls=True``, or a
-        backbone without one).
-    """
-    if feats.cls is None:
-        raise InputError(
-            f"the features of backbone {feats.backbone or '(unknown)'} have no class token",
-            "describe the image with cls=True (a ViT backbone), or use the pooled descriptor",
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_by_name", {e.name: e for e in self.entries})
+
+    @classmethod
+    def of(cls, library: Library) -> EntriesState:
+        return cls(Path(library.root), Path(library.root).name, None, tuple(library.entries()))
+
+    def get(self, name: str) -> SupportEntry:
+        e = self._by_name.get(name)
+        if e is None:
+            raise NotFoundError(
+                f"no support {name!r} in the library state the memory was built for",
+                "`affcorrs library list` shows the supports; build the memory again after the library changed",
+            )
+        return e
+
+    def provenance(self) -> dict[str, Any]:
+        return {"name": self.name, "generation": self.generation}
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class Retrieved:
+    """One retrieved view: ``entry`` (library name), ``view`` (``VIEWS``), cosine ``score``."""
+
+    entry: str
+    view: str
+    score: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"support": self.entry, "view": self.view, "score": round(float(self.score), 6)}
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """What :meth:`Memory.retrieve` returns: the best ``k`` views having ``part``, best first,
+    out of ``candidates`` views."""
+
+    part: str
+    hits: tuple[Retrieved, ...]
+    candidates: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"part": self.part, "candidates": self.candidates, "hits": [h.to_dict() for h in self.hits]}
+
+
+@dataclass(frozen=True)
+class FusedSupport:
+    """One view fused into a part: ``entry`` and ``view``, its retrieval ``score`` (cosine), its
+    fusion ``weight`` and, when the views were re-ranked, the ``evidence`` the rule read
+    (``sim``, ``qt``, ``tr``, ``best``, ``cover``, and ``support_cover`` / ``cycle`` for the
+    rules that need them)."""
+
+    entry: str
+    view: str
+    score: float
+    weight: float
+    evidence: Mapping[str, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """``support``, ``view``, ``score``, ``weight`` (6 places): a label row's and a service
+        response's record of it."""
+        return {
+            "support": self.entry,
+            "view": self.view,
+            "score": round(float(self.score), 6),
+            "weight": round(float(self.weight), 6),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FusedSupport:
+        """The record of :meth:`to_dict` (the evidence is not in it)."""
+        return cls(str(d["support"]), str(d["view"]), float(d["score"]), float(d["weight"]))
+
+
+@dataclass(frozen=True)
+class RerankedView:
+    """One view a re-ranking rule ordered: ``entry``, ``view`` and its ``evidence``."""
+
+    entry: str
+    view: str
+    evidence: Mapping[str, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"support": self.entry, "view": self.view, **{k: round(float(v), 6) for k, v in self.evidence.items()}}
+
+
+@dataclass(frozen=True)
+class PartFusion:
+    """How one part was fused: ``candidates`` (the views having it), the fused ``supports``
+    (best first), the ``fusion`` rule and, when re-ranked, the ``rerank_rule`` with every view
+    it ordered (``reranked``, in retrieval order)."""
+
+    part: str
+    candidates: int
+    supports: tuple[FusedSupport, ...]
+    fusion: str
+    rerank_rule: str | None = None
+    reranked: tuple[RerankedView, ...] = ()
+
+    def ranking(self) -> Ranking:
+        """The fused views as a :class:`Ranking` (a transfer from exactly these views)."""
+        return Ranking(self.part, tuple(Retrieved(s.entry, s.view, s.score) for s in self.supports), self.candidates)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``provenance["memory"]["parts"][part]``: the ranking of the fused views, the rule, the
+        weights and (re-ranked) every candidate's evidence."""
+        out: dict[str, Any] = {
+            **self.ranking().to_dict(),
+            "fusion": self.fusion,
+            "weights": [round(float(s.weight), 6) for s in self.supports],
+        }
+        if self.rerank_rule is not None:
+            out["rerank"] = {
+                "rule": self.rerank_rule,
+                "n": len(self.reranked),
+                "candidates": [r.to_dict() for r in self.reranked],
+            }
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PartFusion:
+        """The record of :meth:`to_dict` (a result.json's, a label run's, a response's); the
+        fused supports' evidence is taken from the re-ranking candidates."""
+        rr = d.get("rerank")
+        reranked = tuple(
+            RerankedView(
+                str(c["support"]), str(c["view"]), {k: float(v) for k, v in c.items() if k not in ("support", "view")}
+            )
+            for c in (rr or {}).get("candidates", [])
         )
-    g = feats.cls.double().reshape(-1)
-    n = float(g.norm())
-    if not np.isfinite(n) or n == 0.0:
-        raise InputError("the class token is zero or not finite", "check the image: it may be blank")
-    return (g / n).float().numpy()
+        ev = {(r.entry, r.view): r.evidence for r in reranked}
+        sups = tuple(
+            FusedSupport(str(h["support"]), str(h["view"]), float(h["score"]), float(w), ev.get((h["support"], h["view"])))
+            for h, w in zip(d["hits"], d["weights"])
+        )
+        return cls(str(d["part"]), int(d["candidates"]), sups, str(d["fusion"]), rr["rule"] if rr else None, reranked)
 
 
-def rank(query: np.ndarray, matrix: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` rows of ``matrix`` most similar to ``query`` (cosine; rows and query unit length).
+@dataclass(frozen=True)
+class MemoryTransfer:
+    """What :meth:`Memory.transfer` returns: the fused ``result`` (a TransferResult whose
+    ``provenance["memory"]`` is :meth:`to_dict`), per part its :class:`PartFusion`, the
+    ``settings`` used and the library state's provenance (``library``)."""
 
-    Brute force: one matrix-vector product, then a partial sort of ``k``.
+    result: TransferResult
+    parts: Mapping[str, PartFusion]
+    settings: MemorySettings
+    library: Mapping[str, Any]
 
-    Args:
-        query: ``(D,)`` float32.
-        matrix: ``(M, D)`` float32.
-        k: ``1 <= k <= M``.
+    def supports(self, part: str) -> tuple[FusedSupport, ...]:
+        """The views fused for ``part``, best first."""
+        return self.parts[part].supports
 
-    Returns:
-        ``(idx (k,) int64, scores (k,) float32)``, best first (ties by row order).
+    def to_dict(self) -> dict[str, Any]:
+        """``provenance["memory"]``: the library state, the views, the settings' top-K and
+        re-ranking, and per part :meth:`PartFusion.to_dict`."""
+        s = self.settings
+        return {
+            "library": dict(self.library),
+            "views": list(s.view_set),
+            "top_k": s.top_k,
+            "rerank": {"rule": s.rerank, "n": s.rerank_n},
+            "parts": {p: f.to_dict() for p, f in self.parts.items()},
+        }
+
+
+@dataclass
+class MemoryTarget:
+    """A prepared target with its global descriptor (:meth:`Memory.prepare_target`).
+
+    Attributes:
+        target: the pipeline's Target.
+        descriptor: ``(D,)`` float32 unit global descriptor of its foreground.
+        features: its ImageFeatures (the cycle re-ranking rules transfer back from them).
     """
-    if query.ndim != 1 or matrix.ndim != 2 or matrix.shape[1] != query.shape[0]:
-        raise ValueError(f"query (D,) and matrix (M, D) expected, got {query.shape} and {matrix.shape}")
-    return rank_scores(matrix @ query, np.arange(matrix.shape[0]), k)
+
+    target: Target
+    descriptor: np.ndarray
+    features: ImageFeatures | None = None
 
 
-def rank_scores(scores: np.ndarray, rows: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` best of ``scores[rows]``: positions into ``rows`` and their scores, best first
-    (ties by position).  The partial sort of :func:`rank`.
+@dataclass(frozen=True)
+class _View:
+    """One candidate view: row ``i`` of :attr:`Memory._matrix` is its descriptor."""
 
-    Args:
-        scores: ``(M,)`` cosine similarities of every view.
-        rows: ``(C,)`` int rows that are candidates.
-        k: ``1 <= k <= C``.
-    """
-    c = rows.shape[0]
-    if not 1 <= k <= c:
-        raise ValueError(f"k must be in 1..{c}, got {k}")
-    sims = scores[rows]
-    top = np.argpartition(-sims, k - 1)[:k] if k < c else np.arange(c)
-    order = top[np.lexsort((top, -sims[top]))]
-    return order.astype(np.int64), sims[order].astype(np.float32)
-
-
-def fusion_weights(scores: Sequence[float], rule: str) -> np.ndarray:
-    """Weights of the fused views: ``weighted`` = their retrieval scores (cosine, floored at 0;
-    equal when all are 0), ``mean``, ``max`` and ``vote`` = equal.  Sums to 1."""
-    if rule not in FUSION_RULES:
-        raise InputError(f"unknown fusion rule {rule!r}", f"choose one of {list(FUSION_RULES)}")
-    s = np.asarray(scores, np.float64)
-    if s.ndim != 1 or s.size == 0:
-        raise ValueError("at least one score is needed")
-    w = np.clip(s, 0.0, None) if rule == "weighted" else np.ones_like(s)
-    if w.sum() <= 0:
-        w = np.ones_like(s)
-    return w / w.sum()
-
-
-def fuse_scores(maps: Sequence[np.ndarray], weights: Sequence[float], rule: str) -> np.ndarray:
-    """One score map from K: the weighted mean (``weighted``, ``mean``; ``vote`` too, whose mask
-    is :func:`vote_masks` of the views' own masks) or the pixel-wise maximum (``max``) of the
-    supports' maps S.  K identical maps fuse to that map.
-
-    Args:
-        maps: K ``(H, W)`` float32 score maps of one part on one target.
-        weights: K weights (:func:`fusion_weights`), used by the mean rules.
-
-    Returns:
-        ``(H, W)`` float32.
-    """
-    if not maps:
-        raise ValueError("nothing to fuse")
-    shape = maps[0].shape
-    if any(m.shape != shape for m in maps):
-        raise ValueError(f"score maps of different shapes: {[m.shape for m in maps]}")
-    if len(weights) != len(maps):
-        raise ValueError(f"{len(maps)} maps but {len(weights)} weights")
-    if rule == "max":
-        return np.maximum.reduce([np.asarray(m, np.float32) for m in maps])
-    if rule not in FUSION_RULES:
-        raise InputError(f"unknown fusion rule {rule!r}", f"choose one of {list(FUSION_RULES)}")
-    if len(maps) == 1:
-        return np.asarray(maps[0], np.float32)
-    out = np.zeros(shape, np.float64)
-    for m, w in zip(maps, weights):
-        out += float(w) * m
-    return out.astype(np.float32)
-
-
-def vote_masks(masks: Sequence[np.ndarray], weights: Sequence[float]) -> np.ndarray:
-    """The ``vote`` fusion's mask: a pixel is the part where the views whose own masks have it
-    hold at least half the weight (K = 2: either view; K = 3: two of three).  K identical
-    masks vote that mask.
-
-    Args:
-        masks: K ``(H, W)`` bool masks (each view's own CRF mask).
-        weights: K weights summing to 1 (:func:`fusion_weights`).
-
-    Returns:
-        ``(H, W)`` bool.
-    """
-    if not masks or len(masks) != len(weights):
-        raise ValueError(f"{len(masks)} masks but {len(weights)} weights")
-    shape = masks[0].shape
-    if any(m.shape != shape for m in masks):
-        raise ValueError(f"masks of different shapes: {[m.shape for m in masks]}")
-    share = np.zeros(shape, np.float64)
-    for m, w in zip(masks, weights):
-        share += float(w) * np.asarray(m, bool)
-    return share >= 0.5 - 1e-9
+    entry: str
+    view: str
+    parts: tuple[str, ...]
+    negative: bool
+    cls: str | None = None
+    content: str = ""
+    features: str = ""
 
 
 def fused_mask(
     maps: Sequence[np.ndarray],
-    weights: Sequence[float],
+    weights: Sequence[float] | np.ndarray,
     rule: str,
     background_energy: float,
     crf: CRFParams | None,
@@ -321,318 +353,149 @@ def fused_mask(
     return vote_masks([own(i) for i in range(len(maps))], weights), fused
 
 
-def support_descriptor(
-    model: AffCorrs, feats: ImageFeatures, masks: Mapping[str, np.ndarray], depth: np.ndarray | None = None
-) -> np.ndarray:
-    """A support's global descriptor: :func:`pooled_descriptor` over its object, i.e. the
-    foreground a target of this image would get (:meth:`AffCorrs.foreground`) joined with the
-    part masks.
-
-    Args:
-        feats: the support's ImageFeatures.
-        masks: part -> ``(H, W)`` bool.
-        depth: ``(H, W)`` float32 metres, or None.
-    """
-    obj, _ = model.foreground(feats, None, depth)
-    for m in masks.values():
-        obj = obj | pixel_to_patch_mask(torch.from_numpy(np.asarray(m, bool)), feats.grid)
-    return pooled_descriptor(feats.desc, obj)
-
-
-def target_descriptor(feats: ImageFeatures, target: Target) -> np.ndarray:
-    """A target's global descriptor: :func:`pooled_descriptor` over its foreground patches."""
-    return pooled_descriptor(feats.desc, target.foreground)
-
-
-def transfer_evidence(
-    support: Support, part: str, target: Target, matched: Matched, clusters: np.ndarray, background_energy: float
-) -> dict[str, float]:
-    """What one support's transfer of ``part`` says about itself, without ground truth.
-
-    - ``qt``: the mean over the part's query centroids of their best similarity to the target's
-      centroids (does the part find itself in the target?);
-    - ``tr``: the mean over the target's centroids of their best similarity to the support's
-      descriptors (does the support explain the target?);
-    - ``best``: the best cluster score S (the likely-match rule's number);
-    - ``cover``: the fraction of the target's foreground patches whose cluster scores above the
-      background energy (the part's share of the object, as transferred).
-
-    Args:
-        matched: :func:`affcorrs.scoring.match_target` of the pair.
-        clusters: ``(K_T,)`` per-cluster scores S of the part.
-    """
-    sim_qt, _ = part_similarities(support, part, matched)
-    cs = torch.as_tensor(np.asarray(clusters, np.float32).reshape(-1))
-    if cs.shape[0] != sim_qt.shape[1]:
-        raise ValueError(f"clusters must be (K_T,) = ({sim_qt.shape[1]},), got {tuple(cs.shape)}")
-    fg = target.labels >= 0
-    on = _patches_above(target, cs, background_energy)
-    n_fg = int(fg.sum())
-    return {
-        "qt": float(sim_qt.max(1).values.mean()),
-        "tr": float(matched.sim_tr.max(1).values.mean()),
-        "best": float(cs.max()) if cs.numel() else 0.0,
-        "cover": float(on.sum()) / n_fg if n_fg else 0.0,
-    }
-
-
-def _patches_above(target: Target, clusters: torch.Tensor, background_energy: float) -> torch.Tensor:
-    """``(N,)`` bool: the target's foreground patches whose cluster scores above the background
-    energy (the part as the method's pixel rule paints it, on patches)."""
-    lab = target.labels
-    fg = lab >= 0
-    on = torch.zeros_like(fg)
-    on[fg] = clusters[lab[fg]] > background_energy
-    return on
-
-
-def support_share(back_target: Target, support_query: torch.Tensor) -> float:
-    """The support part's share of the support image's foreground patches (``support_cover`` of
-    :func:`rerank_score`'s ``shape`` rule).
-
-    Args:
-        back_target: the support image prepared as a target.
-        support_query: ``(N_R,)`` bool, the part's patches on ``back_target``'s grid.
-    """
-    if support_query.shape != back_target.labels.shape:
-        raise ValueError(
-            f"support_query must be on the back target's grid ({tuple(back_target.labels.shape)}), "
-            f"got {tuple(support_query.shape)}"
-        )
-    fg = back_target.labels >= 0
-    n_fg = int(fg.sum())
-    return float((support_query & fg).sum()) / n_fg if n_fg else 0.0
-
-
-def cycle_consistency(
-    model: AffCorrs,
-    target_features: ImageFeatures,
-    part: str,
-    part_pixels: np.ndarray,
-    back_target: Target,
-    support_query: torch.Tensor,
-    depth: np.ndarray | None = None,
-) -> dict[str, float]:
-    """Transfer ``part`` back: the target, with its transferred region as the part, is the
-    support, and the support image (prepared as a target, ``back_target``) the target.  A
-    teacher whose correspondence holds brings the part back onto itself.
-
-    Args:
-        target_features: the target's ImageFeatures.
-        part_pixels: ``(H_T, W_T)`` bool, the part as transferred (the scores above the
-            background energy).
-        back_target: the support image prepared as a target by ``model``.
-        support_query: ``(N_R,)`` bool, the support's own part patches (``Support.part(p).query``,
-            on ``back_target``'s grid).
-        depth: the target's depth (its foreground, as :meth:`AffCorrs.prepare_support` reads it).
-
-    Returns:
-        ``{"cycle": IoU of the patches brought back with the support's part patches (0 when the
-        transferred region is smaller than one patch), "support_cover": the support part's share
-        of the support image's foreground patches}``.
-    """
-    share = support_share(back_target, support_query)
-    try:
-        back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
-    except InputError:  # the transferred region covers no patch: nothing comes back
-        return {"cycle": 0.0, "support_cover": share}
-    ps = score_part(back, part, back_target)
-    on = _patches_above(back_target, ps.clusters, model.config.resolved_background_energy)
-    union = int((on | support_query).sum())
-    return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}
-
-
-#: Re-ranking rules (:func:`rerank_score`): the score each of the top-N retrieved views gets from
-#: its retrieval score ``sim`` and its evidence (:func:`transfer_evidence`, :func:`cycle_consistency`).
-RERANK_RULES: tuple[str, ...] = ("sim", "cycle", "sim+cycle", "qt", "tr", "shape", "cycle+shape")
-#: The rules that read the cycle check (a second transfer per view; the others are free).
-CYCLE_RULES: frozenset[str] = frozenset({"cycle", "sim+cycle", "cycle+shape"})
-
-
-def rerank_score(view: Mapping[str, float], rule: str) -> float:
-    """The re-ranking score of one retrieved view under ``rule`` (higher is better).
-
-    - ``sim``: the retrieval score (the ranking unchanged);
-    - ``cycle``: the cycle check's IoU; ``sim+cycle``: their sum;
-    - ``qt``, ``tr``: :func:`transfer_evidence`'s similarities;
-    - ``shape``: ``-|log((cover + e) / (support_cover + e))|``, e = 0.01: the part's share of the
-      target as transferred against its share of the support (a teacher whose part is a small
-      handle should not paint the whole object); ``cycle+shape``: the cycle IoU plus it.
-
-    Args:
-        view: the view's numbers: ``sim`` and the keys the rule reads.
-    """
-    if rule not in RERANK_RULES:
-        raise InputError(f"unknown re-ranking rule {rule!r}", f"choose one of {list(RERANK_RULES)}")
-    if rule in ("sim", "qt", "tr", "cycle"):
-        return float(view[rule])
-    if rule == "sim+cycle":
-        return float(view["sim"]) + float(view["cycle"])
-    shape = -abs(float(np.log((float(view["cover"]) + 0.01) / (float(view["support_cover"]) + 0.01))))
-    return shape if rule == "shape" else float(view["cycle"]) + shape
-
-
-def _reranks(rule: str | None) -> bool:
-    """Whether ``rule`` reorders the retrieved views (None and ``sim`` keep retrieval's order)."""
-    return rule not in (None, "sim")
-
-
-def rerank(views: Sequence[Mapping[str, float]], rule: str) -> list[int]:
-    """Positions of ``views`` (retrieved views, best retrieval first) ordered by
-    :func:`rerank_score`, best first; ties keep the retrieval order."""
-    scores = [rerank_score(v, rule) for v in views]
-    return sorted(range(len(views)), key=lambda i: (-scores[i], i))
-
-
-def mirror(a: np.ndarray) -> np.ndarray:
-    """``a`` mirrored left-right (axis 1), contiguous: images ``(H, W, 3)``, masks and depth ``(H, W)``."""
-    return np.ascontiguousarray(a[:, ::-1])
-
-
-# --------------------------------------------------------------------------- records
-
-
-@dataclass(frozen=True)
-class Retrieved:
-    """One retrieved view: ``entry`` (library name), ``view`` (:data:`VIEWS`), cosine ``score``."""
-
-    entry: str
-    view: str
-    score: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"support": self.entry, "view": self.view, "score": round(float(self.score), 6)}
-
-
-@dataclass(frozen=True)
-class Ranking:
-    """What :meth:`Memory.retrieve` returns: the best ``k`` views having ``part``, best first,
-    out of ``candidates`` views."""
-
-    part: str
-    hits: tuple[Retrieved, ...]
-    candidates: int
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"part": self.part, "candidates": self.candidates, "hits": [h.to_dict() for h in self.hits]}
-
-
-@dataclass
-class MemoryTarget:
-    """A prepared target with its global descriptor (:meth:`Memory.prepare_target`).
-
-    Attributes:
-        target: the pipeline's Target.
-        descriptor: ``(D,)`` float32 unit global descriptor of its foreground.
-        features: its ImageFeatures (the cycle re-ranking rules transfer back from them).
-    """
-
-    target: Target
-    descriptor: np.ndarray
-    features: ImageFeatures | None = None
-
-
-@dataclass
-class _View:
-    entry: str
-    view: str
-    parts: tuple[str, ...]
-    negative: bool
-    descriptor: np.ndarray
-    cls: str | None = None
+def is_negative(entry: SupportEntry) -> bool:
+    """Whether a library entry is a negative (an object without any of the library's parts)."""
+    return entry.negative
 
 
 # --------------------------------------------------------------------------- the memory
 
 
-@dataclass
 class Memory:
-    """The library as a memory for one model (descriptors of every entry's views).
+    """The library, in one state, as a memory for one model (descriptors of every entry's views).
 
     Args:
-        library: the :class:`~affcorrs.library.Library`.
+        library: a :class:`~affcorrs.library.Library` (its entries are read once, here) or a
+            library state (:class:`LibraryStateLike`).
         model: the :class:`~affcorrs.AffCorrs` whose descriptors are compared; entries are
-            described with it (features and descriptors are cached per backbone, weights and
-            config, so entries described with another backbone are re-described, never mixed).
-        views: which views of each entry are candidates (:data:`VIEWS`).
-        use_cache: read and write the library's feature cache.
-        max_supports: prepared supports kept in memory (an LRU).
+            described with it (features and descriptors are stored per backbone, weights and
+            config, so entries described with another backbone are described again, never mixed).
+        settings: :class:`~affcorrs.memory.settings.MemorySettings`; its ``views`` and
+            ``descriptor`` choose the descriptors, the rest are the transfers' defaults.
+        use_cache: read and write the feature cache and the descriptor store.
+        max_supports: prepared supports (and back targets) kept in memory (LRUs).
         cache_dir: the feature cache folder (default: the library's ``cache/``).
-        descriptor: the global descriptor retrieval compares (:data:`DESCRIPTORS`); ``cls``
-            needs a backbone with a class token and whole single-object images.
+
+    Raises:
+        InputError: the ``cls`` descriptor with a backbone without a class token.
+        LibraryError: the descriptors differ in length even when described again.
     """
 
-    library: Library
-    model: AffCorrs
-    views: tuple[str, ...] = VIEWS
-    use_cache: bool = True
-    max_supports: int = 8
-    cache_dir: Path | None = None
-    descriptor: str = "pooled"
-    _views: list[_View] = field(default_factory=list, init=False, repr=False)
-    _matrix: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32), init=False, repr=False)
-    _supports: OrderedDict[tuple[str, str], Support] = field(default_factory=OrderedDict, init=False, repr=False)
-    _backs: OrderedDict[tuple[str, str], Target] = field(default_factory=OrderedDict, init=False, repr=False)
-    _by_part: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
-    seconds: dict[str, float] = field(default_factory=dict, init=False)
-
-    def __post_init__(self) -> None:
-        bad = [v for v in self.views if v not in VIEWS]
-        if bad or not self.views:
-            raise InputError(f"unknown memory views {bad or list(self.views)}", f"choose among {list(VIEWS)}")
-        if self.descriptor not in DESCRIPTORS:
-            raise InputError(f"unknown memory descriptor {self.descriptor!r}", f"choose among {list(DESCRIPTORS)}")
-        if self.descriptor == "cls" and not self.model.spec.has_cls:
+    def __init__(
+        self,
+        library: Library | LibraryStateLike,
+        model: AffCorrs,
+        settings: MemorySettings | None = None,
+        *,
+        use_cache: bool = True,
+        max_supports: int = 8,
+        cache_dir: str | Path | None = None,
+    ) -> None:
+        self.model = model
+        self.settings = MemorySettings() if settings is None else settings
+        if not isinstance(self.settings, MemorySettings):
+            raise TypeError(f"settings must be MemorySettings, not {type(self.settings).__name__}")
+        if self.descriptor == "cls" and not model.spec.has_cls:
             raise InputError(
-                f"backbone {self.model.backbone_name} has no class token for the cls descriptor",
+                f"backbone {model.backbone_name} has no class token for the cls descriptor",
                 "use descriptor='pooled', or a ViT backbone (dinov2_vits14_focus)",
             )
-        if self.cache_dir is None:
-            self.cache_dir = Path(self.library.root) / "cache"
         t0 = time.perf_counter()
-        entries = {}
-        for entry in self.library.entries():
-            entries[entry.name] = entry
-            for view in self.views:
-                self._views.append(
-                    _View(
-                        entry.name,
-                        view,
-                        tuple(entry.parts),
-                        is_negative(entry),
-                        self._descriptor(entry, view),
-                        entry.cls,
-                    )
-                )
-        # one backbone and config give every view one length: another length came from a damaged
-        # memory cache file, so those views are described again (not read)
-        dims = [v.descriptor.shape[0] for v in self._views]
-        if len(set(dims)) > 1:
-            common = max(set(dims), key=dims.count)
-            for v in self._views:
-                if v.descriptor.shape[0] != common:
-                    log.warning("memory cache of %r (%s) has another length; describing it again", v.entry, v.view)
-                    v.descriptor = self._descriptor(entries[v.entry], v.view, read_cache=False)
-            if len({v.descriptor.shape[0] for v in self._views}) > 1:
-                raise LibraryError(
-                    f"the memory's descriptors differ in length even when described again ({sorted(set(dims))})",
-                    f"delete the cache folder {self.cache_dir} and build the Memory again",
-                )
-        self._stack()
-        self.seconds["describe_entries"] = time.perf_counter() - t0
+        self.state: LibraryStateLike = EntriesState.of(library) if isinstance(library, Library) else library
+        self.seconds: dict[str, float] = {"read_library": time.perf_counter() - t0}
+        self.use_cache = use_cache
+        self.max_supports = max_supports
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else Path(self.state.root) / "cache"
+        self._supports: OrderedDict[tuple[str, str], Support] = OrderedDict()
+        self._backs: OrderedDict[tuple[str, str], Target] = OrderedDict()
+        self._by_part: dict[str, np.ndarray] = {}
+        self._views: list[_View] = []
+        self._matrix = np.zeros((0, 0), np.float32)
+        t1 = time.perf_counter()
+        self._build()
+        self.seconds["describe_entries"] = time.perf_counter() - t1
 
-    def _stack(self) -> None:
-        d = self._views[0].descriptor.shape[0] if self._views else 0
-        self._matrix = np.stack([v.descriptor for v in self._views]) if self._views else np.zeros((0, d), np.float32)
-        for i, v in enumerate(self._views):  # the views keep rows of the matrix, not copies
-            v.descriptor = self._matrix[i]
-        self._by_part = {}
+    @property
+    def views(self) -> tuple[str, ...]:
+        """The candidate views of each entry (the settings' view set)."""
+        return self.settings.view_set
+
+    @property
+    def descriptor(self) -> str:
+        """The global descriptor retrieval compares (``pooled`` or ``cls``)."""
+        return self.settings.descriptor
+
+    # ------------------------------------------------------------------ building
+    def _build(self) -> None:
+        """Every entry's views, from the descriptor store where it has them, else described
+        (the store is then written back whole)."""
+        material = store_material(self.model, self.views, self.descriptor) if self.use_cache else None
+        store = None if material is None else DescriptorStore(self.cache_dir, material)
+        read = store.read() if store is not None else StoreRead(np.zeros((0, 0), np.float32), {})
+        views: list[_View] = []
+        stored: list[int] = []  # per view: its row in read.matrix, or -1 when described here
+        fresh: dict[int, np.ndarray] = {}
+        entries: dict[str, SupportEntry] = {}
+        for entry in self.state.entries:
+            entries[entry.name] = entry
+            content = entry.content_sha256
+            for view in self.views:
+                hit = read.rows.get((content, view))
+                if hit is None:
+                    g, features = self._describe(entry, view)
+                    fresh[len(views)] = g
+                    stored.append(-1)
+                else:
+                    features = hit[1]
+                    stored.append(hit[0])
+                views.append(_View(entry.name, view, tuple(entry.parts), entry.negative, entry.cls, content, features))
+        # one backbone and config give every view one length: stored rows of another length than
+        # the views described now are described again
+        dims = {g.shape[0] for g in fresh.values()}
+        if dims and read.dim is not None and read.dim not in dims:
+            log.warning("memory store %s has another descriptor length; describing it again", store and store.path)
+            for i, v in enumerate(views):
+                if stored[i] >= 0:
+                    fresh[i], _ = self._describe(entries[v.entry], v.view)
+                    stored[i] = -1
+            dims = {g.shape[0] for g in fresh.values()}
+        if len(dims) > 1:
+            raise LibraryError(
+                f"the memory's descriptors differ in length even when described again ({sorted(dims)})",
+                f"delete the cache folder {self.cache_dir} and build the Memory again",
+            )
+        d = next(iter(dims)) if dims else (read.dim or 0)
+        matrix = np.empty((len(views), d), np.float32)
+        pos = np.array([i for i, r in enumerate(stored) if r >= 0], np.int64)
+        if pos.size:
+            matrix[pos] = read.matrix[np.array([stored[i] for i in pos], np.int64)]
+        for i, g in fresh.items():
+            matrix[i] = g
+        self._views, self._matrix, self._by_part = views, matrix, {}
+        used = {(v.content, v.view) for v in views}
+        if store is not None and (fresh or read.rejected or len(read.rows) != len(used)):
+            store.write(
+                StoredRow(v.entry, v.view, v.parts, v.negative, v.cls, v.content, v.features, matrix[i])
+                for i, v in enumerate(views)
+            )
+
+    def _describe(self, entry: SupportEntry, view: str) -> tuple[np.ndarray, str]:
+        """One view's global descriptor, pooled from its (cached) features, and their cache key."""
+        image, masks, depth = self._view_inputs(entry, view)
+        dep = depth if self.model.config.depth_weight > 0 else None
+        material = key_material(self.model, image, dep, False)
+        features = "" if material is None else cache_key(material)
+        cls = self.descriptor == "cls"
+        feats = self._cached(image, dep, f"support {entry.name!r} ({view})", cls=cls)
+        g = class_token_descriptor(feats) if cls else support_descriptor(self.model, feats, masks, depth)
+        return g, features
 
     def derived(self, model: AffCorrs | None = None, keep: Callable[[str, str | None], bool] | None = None) -> Memory:
         """This memory with another model of the same backbone and descriptor config (e.g. the
         scene step's decision model: its descriptors are the same) and/or only the entries
         ``keep(name, cls)`` accepts (e.g. never a trial's own objects); the descriptors are
-        shared, not recomputed.  Prepared supports are shared when the model is the same."""
+        shared, not recomputed.  Prepared supports and back targets are shared when the model
+        is the same."""
         m = model or self.model
         if m.backbone_name != self.model.backbone_name or m.config.differing(self.model.config, keys=DESCRIBE_KEYS):
             raise InputError(
@@ -640,19 +503,16 @@ class Memory:
                 "build a new Memory(library, model) for another backbone or descriptor config",
             )
         out = object.__new__(Memory)
-        out.library, out.model, out.views, out.use_cache, out.max_supports = (
-            self.library,
-            m,
-            self.views,
-            self.use_cache,
-            self.max_supports,
-        )
-        out.cache_dir = self.cache_dir
-        out.descriptor = self.descriptor
-        out._views = [dataclasses.replace(v) for v in self._views if keep is None or keep(v.entry, v.cls)]
-        out._supports = self._supports if m is self.model else OrderedDict()
+        out.model, out.settings, out.state = m, self.settings, self.state
+        out.use_cache, out.max_supports, out.cache_dir = self.use_cache, self.max_supports, self.cache_dir
+        idx = [i for i, v in enumerate(self._views) if keep is None or keep(v.entry, v.cls)]
+        out._views = [self._views[i] for i in idx]
+        out._matrix = self._matrix if keep is None else self._matrix[np.array(idx, np.int64)].reshape(len(idx), -1)
+        same = m is self.model
+        out._supports = self._supports if same else OrderedDict()
+        out._backs = self._backs if same else OrderedDict()
+        out._by_part = {}
         out.seconds = dict(self.seconds)
-        out._stack()
         return out
 
     # ------------------------------------------------------------------ contents
@@ -675,69 +535,23 @@ class Memory:
     def _view_inputs(
         self, entry: SupportEntry, view: str
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+        """``(image, masks, depth in metres)`` of one entry's view, decoded from its files."""
         image = entry.load_image()
         masks = entry.load_masks()
-        raw = entry.load_depth()  # uint16 mm; in metres as every describe takes it (one cache key)
+        raw = entry.load_depth()
         depth = None if raw is None else load_depth(raw, image.shape[:2], name=f"depth of {entry.name!r}")
         if view == "mirror":
             image, depth = mirror(image), None if depth is None else mirror(depth)
             masks = {k: mirror(m) for k, m in masks.items()}
         return image, masks, depth
 
-    def _features(
-        self, entry: SupportEntry, view: str, cls: bool = False
-    ) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
-        image, masks, depth = self._view_inputs(entry, view)
-        assert self.cache_dir is not None  # set by __post_init__
-        feats = cached_features(
-            self.cache_dir,
-            self.model,
-            image,
-            depth if self.model.config.depth_weight > 0 else None,
-            False,
-            f"support {entry.name!r} ({view})",
-            self.use_cache,
-            cls=cls,
-        )
-        return feats, masks, depth
+    def _cached(self, image: np.ndarray, depth: np.ndarray | None, name: str, cls: bool = False) -> ImageFeatures:
+        return cached_features(self.cache_dir, self.model, image, depth, False, name, self.use_cache, cls=cls)
 
-    def _descriptor(self, entry: SupportEntry, view: str, read_cache: bool = True) -> np.ndarray:
-        """The view's global descriptor: from the cache (unless ``read_cache`` is False), else
-        described and pooled (and cached)."""
+    def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
         image, masks, depth = self._view_inputs(entry, view)
-        material = key_material(self.model, image, depth, False) if self.use_cache else None
-        path = None
-        if material is not None:
-            material = {
-                **material,
-                "memory": MEMORY_VERSION,
-                "view": view,
-                "parts_sha256": json_sha256({p: v.get("sha256") for p, v in sorted(entry.parts.items())}),
-                "foreground": [self.model.config.foreground, self.model.config.saliency_threshold],
-                # pooled keys stay as they were before the cls descriptor existed
-                **({} if self.descriptor == "pooled" else {"descriptor": self.descriptor}),
-            }
-            path = Path(str(self.cache_dir)) / f"{cache_key(material)}.memory.safetensors"
-            if read_cache and path.is_file():
-                try:
-                    t, meta = load_tensors(path)
-                    g = t["descriptor"].numpy()
-                    unit = g.ndim == 1 and bool(np.isfinite(g).all()) and abs(float(np.linalg.norm(g)) - 1.0) < 1e-3
-                    if meta.get("key") == json_sha256(material) and unit:
-                        return g.astype(np.float32)
-                except Exception as exc:  # noqa: BLE001 - an unreadable cache file is a miss
-                    log.warning("memory cache %s is unreadable (%s); recomputing", path.name, exc)
-        if self.descriptor == "cls":
-            g = class_token_descriptor(self._features(entry, view, cls=True)[0])
-        else:
-            feats, masks, depth = self._features(entry, view)
-            g = support_descriptor(self.model, feats, masks, depth)
-        if path is not None and material is not None:
-            try:
-                save_tensors(path, {"descriptor": torch.from_numpy(g)}, {"key": json_sha256(material)})
-            except OSError as exc:
-                log.warning("cannot write the memory cache %s (%s)", path, exc)
-        return g
+        dep = depth if self.model.config.depth_weight > 0 else None
+        return self._cached(image, dep, f"support {entry.name!r} ({view})"), masks, depth
 
     def support(self, entry: str, view: str = "original") -> Support:
         """The prepared Support of one entry's view (LRU-cached)."""
@@ -746,7 +560,7 @@ class Memory:
         if sup is not None:
             self._supports.move_to_end(key)
             return sup
-        e = self.library.get(entry)
+        e = self.state.get(entry)
         if is_negative(e):
             raise LibraryError(
                 f"{entry!r} is a negative entry (an object without parts): it cannot be a support",
@@ -767,7 +581,7 @@ class Memory:
         if back is not None:
             self._backs.move_to_end(key)
             return back
-        feats, _, depth = self._features(self.library.get(entry), view)
+        feats, _, depth = self._features(self.state.get(entry), view)
         back = self.model.prepare_target(feats, depth=depth)
         self._backs[key] = back
         while len(self._backs) > self.max_supports:
@@ -783,22 +597,22 @@ class Memory:
 
     def rerank_depth(self, part: str, top_k: int, rerank_n: int) -> int:
         """How many views a re-ranking of ``part`` retrieves: ``rerank_n`` (at least ``top_k``),
-        clamped to the views having the part."""
-        return min(max(rerank_n, top_k), int(self._candidates(part).size))
+        clamped to the views having the part (at least 1)."""
+        return max(1, min(max(rerank_n, top_k), int(self._candidates(part).size)))
 
     def _reranked(
         self, target: MemoryTarget, part: str, ranking: Ranking, rule: str, top_k: int
-    ) -> tuple[list[Retrieved], list[tuple[np.ndarray, np.ndarray]], list[dict[str, Any]]]:
+    ) -> tuple[list[int], list[tuple[np.ndarray, np.ndarray]], list[RerankedView]]:
         """Order ``ranking``'s views by ``rule`` (:func:`rerank_score` of each one's own transfer)
-        and keep the first ``top_k``: their hits, ``(score map, cluster scores)`` and every view's
-        evidence."""
+        and keep the first ``top_k``: their positions in the ranking, ``(score map, cluster
+        scores)`` and every view's evidence."""
         bg = self.model.config.resolved_background_energy
         tgt = target.target
         evs, outs = [], []
         for h in ranking.hits:
             sup, m, ps = self._scored(h, part, tgt)
             cl = ps.clusters.numpy()
-            ev: dict[str, Any] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
+            ev: dict[str, float] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
             if rule in CYCLE_RULES or "shape" in rule:
                 back = self.back_target(h.entry, h.view)
                 ev["support_cover"] = support_share(back, sup.part(part).query)
@@ -814,27 +628,28 @@ class Memory:
             evs.append(ev)
             outs.append((ps.scores, cl))
         order = rerank(evs, rule)[: min(top_k, len(evs))]
-        records = [
-            {"support": h.entry, "view": h.view, **{k: round(float(v), 6) for k, v in ev.items()}}
-            for h, ev in zip(ranking.hits, evs)
-        ]
-        return [ranking.hits[i] for i in order], [outs[i] for i in order], records
+        views = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
+        return order, [outs[i] for i in order], views
 
     # ------------------------------------------------------------------ targets
     def prepare_target(
         self, image: ImageSource | ImageFeatures, target_mask: MaskLike | None = None, depth: DepthSource | None = None
     ) -> MemoryTarget:
         """Describe and prepare a target (as :meth:`AffCorrs.prepare_target`) and take its global
-        descriptor (:attr:`descriptor`: pooled over its foreground, or its class token)."""
+        descriptor (:attr:`descriptor`: pooled over its foreground, or its class token).  The
+        image is loaded once (by the describe), the depth once, in metres."""
         cls = self.descriptor == "cls"
+        dep = None if depth is None else load_depth(depth, None, name="target depth")
         if isinstance(image, ImageFeatures):
             feats = image
         else:
-            img = load_image(image, name="target image", max_pixels=self.model.config.max_pixels)
-            dep = None if depth is None else load_depth(depth, img.shape[:2], name="target depth")
-            feats = self.model.describe(img, name="target image", depth=dep, cls=cls)
-            depth = dep
-        tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=depth)
+            feats = self.model.describe(image, name="target image", depth=dep, cls=cls)
+        if dep is not None and dep.shape != tuple(feats.size):
+            raise InputError(
+                f"target depth is {dep.shape[1]}x{dep.shape[0]} px, the target image {feats.size[1]}x{feats.size[0]} px",
+                "the depth map must be registered to the image",
+            )
+        tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=dep)
         return MemoryTarget(tgt, class_token_descriptor(feats) if cls else target_descriptor(feats, tgt), feats)
 
     # ------------------------------------------------------------------ retrieval
@@ -851,7 +666,7 @@ class Memory:
         if cand.size == 0:
             have = sorted(self.parts())
             raise LibraryError(
-                f"no support in the library {self.library.root} has the part {part!r}"
+                f"no support in the library {self.state.name!r} has the part {part!r}"
                 + (f" (its parts: {', '.join(have)})" if have else " (the library has no supports)"),
                 f"add one: affcorrs library add NAME IMAGE --part {part}=MASK.png",
             )
@@ -893,172 +708,110 @@ class Memory:
         }
 
     # ------------------------------------------------------------------ transfer
+    def _settings_for(self, settings: MemorySettings | None) -> MemorySettings:
+        if settings is None:
+            return self.settings
+        for name in ("views", "descriptor"):
+            if getattr(settings, name) != getattr(self.settings, name):
+                raise InputError(
+                    f"the transfer's {name} {getattr(settings, name)!r} differ from the memory's "
+                    f"{getattr(self.settings, name)!r}, which its descriptors were made for",
+                    "build a Memory with these settings: Memory(library, model, settings=...)",
+                )
+        return settings
+
     def transfer(
         self,
         target: MemoryTarget,
         parts: Sequence[str],
-        top_k: int = cast(int, MEMORY_DEFAULTS["top_k"]),
-        fusion: str = cast(str, MEMORY_DEFAULTS["fusion"]),
+        settings: MemorySettings | None = None,
         rankings: Mapping[str, Ranking] | None = None,
-        rerank_rule: str | None = cast(str, MEMORY_DEFAULTS["rerank"]),
-        rerank_n: int = cast(int, MEMORY_DEFAULTS["rerank_n"]),
-    ) -> TransferResult:
+    ) -> MemoryTransfer:
         """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
 
-        ``rankings`` (part -> :class:`Ranking`) reuses a retrieval made before (e.g. by the scene
-        step's full model for its decision model); default: :meth:`retrieve` with ``top_k``.
-        ``rerank_rule`` (one of :data:`RERANK_RULES`; None or ``sim``: retrieval's order): the top
-        ``rerank_n`` views by retrieval (clamped to the candidates) are each transferred, ordered
-        by the rule (:func:`rerank_score` of their own evidence) and the first ``top_k`` fused.
+        Each part is retrieved once: its top ``top_k`` views, or with a re-ranking rule
+        (``settings.rerank`` other than ``sim``) its top ``rerank_n`` (clamped to the
+        candidates), each transferred, ordered by the rule (:func:`rerank_score` of their own
+        evidence) and the first ``top_k`` fused.  ``rankings`` (part -> :class:`Ranking`)
+        reuses a retrieval made before (e.g. the views the scene step's full model fused, for
+        its decision model).
+
+        Args:
+            settings: the transfer's settings (default: the memory's); their ``views`` and
+                ``descriptor`` must be the memory's.
 
         Returns:
-            TransferResult as :meth:`AffCorrs.transfer` (its ``presence`` judged on the fused
-            scores); ``provenance["memory"]`` holds, per part, the ranking and each view's weight.
+            :class:`MemoryTransfer`: the TransferResult as :meth:`AffCorrs.transfer` gives it
+            (its ``presence`` judged on the fused scores, ``provenance["memory"]`` the
+            records' :meth:`MemoryTransfer.to_dict`) and per part the fused supports.
         """
-        if fusion not in FUSION_RULES:
-            raise InputError(f"unknown fusion rule {fusion!r}", f"choose one of {list(FUSION_RULES)}")
+        s = self._settings_for(settings)
         if not parts:
             raise InputError("no parts asked for", "name at least one part, e.g. --part grasp")
-        if rerank_rule is not None and rerank_rule not in RERANK_RULES:
-            raise InputError(f"unknown re-ranking rule {rerank_rule!r}", f"choose one of {list(RERANK_RULES)}")
-        if rerank_n < 1:
-            raise InputError(f"the re-ranking depth must be at least 1, got {rerank_n}", "use e.g. --rerank-n 10")
         cfg = self.model.config
         tgt = target.target
         t_all = time.perf_counter()
         bg = cfg.resolved_background_energy
         crf = cfg.crf_params()
-        masks, scores, cscores, used = {}, {}, {}, {}
+        masks, scores, cscores, fusions = {}, {}, {}, {}
         secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
         for part in parts:
-            ranking = (
-                rankings[part] if rankings is not None and part in rankings else self.retrieve(target, part, top_k)
-            )  # (re-ranking retrieves deeper, below)
-            maps, clusters = [], []
+            given = None if rankings is None else rankings.get(part)
+            ranking = given
+            if ranking is None:
+                ranking = self.retrieve(
+                    target, part, self.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k
+                )
             t0 = time.perf_counter()
             hits = list(ranking.hits)
-            reranked = None
-            if not _reranks(rerank_rule):
+            reranked: list[RerankedView] | None = None
+            evidence: list[Mapping[str, float] | None] = [None] * len(hits)
+            if s.reranks:
+                if s.top_k > ranking.candidates:
+                    log.warning(
+                        "top-k %d is more than the %d views having %r: using %d",
+                        s.top_k,
+                        ranking.candidates,
+                        part,
+                        ranking.candidates,
+                    )
+                order, outs, reranked = self._reranked(target, part, ranking, s.rerank, s.top_k)
+                hits = [ranking.hits[i] for i in order]
+                evidence = [reranked[i].evidence for i in order]
+            else:
+                outs = []
                 for h in hits:
                     _, _, ps = self._scored(h, part, tgt)
-                    maps.append(ps.scores)
-                    clusters.append(ps.clusters.numpy())
-            else:
-                assert rerank_rule is not None  # _reranks
-                if rankings is None or part not in rankings:
-                    ranking = self.retrieve(target, part, self.rerank_depth(part, top_k, rerank_n))
-                hits, outs, reranked = self._reranked(target, part, ranking, rerank_rule, top_k)
-                maps = [o[0] for o in outs]
-                clusters = [o[1] for o in outs]
-            w = fusion_weights([h.score for h in hits], fusion)
+                    outs.append((ps.scores, ps.clusters.numpy()))
+            maps = [o[0] for o in outs]
+            clusters = [o[1] for o in outs]
+            w = fusion_weights([h.score for h in hits], s.fusion)
             t1 = time.perf_counter()
-            masks[part], fused = fused_mask(maps, w, fusion, bg, crf, tgt.image)
+            masks[part], fused = fused_mask(maps, w, s.fusion, bg, crf, tgt.image)
             secs["matching"] += t1 - t0
             secs["crf"] += time.perf_counter() - t1
             scores[part] = fused
-            cscores[part] = fuse_scores([c.reshape(1, -1) for c in clusters], w, fusion).reshape(-1)
-            used[part] = {
-                **Ranking(part, tuple(hits), ranking.candidates).to_dict(),
-                "fusion": fusion,
-                "weights": [round(float(x), 6) for x in w],
-            }
-            if reranked is not None:
-                used[part]["rerank"] = {"rule": rerank_rule, "n": len(reranked), "candidates": reranked}
+            cscores[part] = fuse_scores([c.reshape(1, -1) for c in clusters], w, s.fusion).reshape(-1)
+            fusions[part] = PartFusion(
+                part,
+                ranking.candidates,
+                tuple(FusedSupport(h.entry, h.view, h.score, float(x), ev) for h, x, ev in zip(hits, w, evidence)),
+                s.fusion,
+                s.rerank if reranked is not None else None,
+                tuple(reranked or ()),
+            )
         fg = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all
-        prov = {
-            **self.model.provenance(),
-            "target_foreground": tgt.foreground_source,
-            "memory": {
-                "library": str(self.library.root),
-                "views": list(self.views),
-                "top_k": top_k,
-                "rerank": None if rerank_rule is None else {"rule": rerank_rule, "n": rerank_n},
-                "parts": used,
-            },
-        }
+        prov: dict[str, Any] = {**self.model.provenance(), "target_foreground": tgt.foreground_source}
         presence = {p: part_presence(cscores[p], bg, masks[p]) for p in parts}
-        return TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence)
-
-
-def scene_transfer(
-    memory: Memory,
-    parts: Sequence[str],
-    top_k: int = cast(int, SCENE_MEMORY_DEFAULTS["top_k"]),
-    fusion: str = cast(str, SCENE_MEMORY_DEFAULTS["fusion"]),
-    vote_k: int = 5,
-    decision: Memory | None = None,
-    rerank_rule: str | None = cast(str, SCENE_MEMORY_DEFAULTS["rerank"]),
-    rerank_n: int = cast(int, SCENE_MEMORY_DEFAULTS["rerank_n"]),
-) -> ObjectTransfer:
-    """The per-object transfer of :func:`affcorrs.scenes.transfer_scene` in memory mode:
-    each object retrieves its own top-K supports per part (on its own descriptor), their scores
-    are fused, and the memory's k-NN vote (:meth:`Memory.vote`, ``vote_k`` neighbours, negatives
-    included) is recorded for the ``memory`` object rules.
-
-    Args:
-        memory: the memory of the full model (its masks).
-        decision: the memory of the deciding model (:func:`affcorrs.scenes.decision_model`,
-            via :meth:`Memory.derived`); None: the full model decides.
-        rerank_rule, rerank_n: :meth:`Memory.transfer`'s re-ranking, made by the full model; the
-            deciding model transfers from the views it chose.
-
-    Raises:
-        InputError: a memory of the ``cls`` descriptor (one token for the whole scene image
-        cannot tell its objects apart).
-    """
-    if memory.descriptor != "pooled":
-        raise InputError(
-            f"the scene step needs the pooled descriptor, not {memory.descriptor!r}: the objects of a "
-            "scene share one image and so one class token",
-            "build the Memory with descriptor='pooled' (the default)",
+        out = MemoryTransfer(
+            TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence),
+            fusions,
+            s,
+            self.state.provenance(),
         )
-
-    def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:
-        mt = MemoryTarget(tgt, target_descriptor(feats, tgt), feats)
-        deep = _reranks(rerank_rule)
-        rankings = {
-            p: memory.retrieve(mt, p, memory.rerank_depth(p, top_k, rerank_n) if deep else top_k) for p in parts
-        }
-        res = memory.transfer(
-            mt, parts, top_k=top_k, fusion=fusion, rankings=rankings, rerank_rule=rerank_rule, rerank_n=rerank_n
-        )
-        used = res.provenance["memory"]["parts"]
-        chosen = {
-            p: Ranking(
-                p,
-                tuple(Retrieved(h["support"], h["view"], h["score"]) for h in used[p]["hits"]),
-                int(used[p]["candidates"]),
-            )
-            for p in parts
-        }
-        if decision is None:
-            dec = res
-        else:
-            dtgt = decision.model.prepare_target(feats, tgt.foreground_pixels(), depth=depth)
-            dec = decision.transfer(
-                MemoryTarget(dtgt, mt.descriptor, feats), parts, top_k, fusion, rankings=chosen, rerank_rule=None
-            )
-        ref = {p: memory.support(chosen[p].hits[0].entry, chosen[p].hits[0].view) for p in parts}
-        votes = {p: float(memory.vote(mt, p, vote_k)["share"]) for p in parts}
-        shape_refs = {
-            p: [
-                (memory.support(h["support"], h["view"]), float(w)) for h, w in zip(used[p]["hits"], used[p]["weights"])
-            ]
-            for p in parts
-        }
-        return ObjectTransferred(res, dec, ref, votes, {p: _supports_of(used[p]) for p in parts}, shape_refs)
-
-    return run
-
-
-def _supports_of(used: Mapping[str, Any]) -> list[dict]:
-    return [{**h, "weight": w} for h, w in zip(used["hits"], used["weights"])]
-
-
-def is_negative(entry: SupportEntry) -> bool:
-    """Whether a library entry is a negative (an object without any of the library's parts)."""
-    return entry.negative
+        prov["memory"] = out.to_dict()
+        return out
 
 
 def retrieve(

@@ -73,7 +73,7 @@ from .. import rle as _rle
 from ..errors import AffCorrsError, ConfigError, InputError
 from ..library.cache import prepare_library_support
 from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name, wanted_parts
-from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
+from ..memory import AUTO, EntriesState, Memory, MemorySettings, is_negative, mirror
 from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..provenance import __version__
@@ -229,19 +229,23 @@ class _State:
         self.lock = threading.Lock()
         self.started = time.time()
         self.busy = 0
-        #: (library state, model, views) -> Memory; only the current library state's are kept
+        #: (library state, model, views, descriptor) -> Memory; only the current library state's are kept
         self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
 
-    def memory(self, views: str, lib_state: tuple[tuple[str, str], ...]) -> Memory:
-        """The Memory of the library as it is (``lib_state``: each entry's name and folder,
-        ``<name>.<random hex>``, new on every add or replace) for this model and view set, built
-        once (call it under the model lock: it describes the entries the feature cache lacks)."""
-        key = (lib_state, id(self.model), views)
+    def memory(
+        self, settings: MemorySettings, lib_state: tuple[tuple[str, str], ...], entries: Mapping[str, SupportEntry]
+    ) -> Memory:
+        """The Memory of the library as the request read it (``entries``; ``lib_state``: each
+        entry's name and folder, ``<name>.<random hex>``, new on every add or replace) for this
+        model and the settings' views and descriptor, built once (call it under the model lock:
+        it describes the entries the descriptor store lacks)."""
+        key = (lib_state, id(self.model), settings.views, settings.descriptor)
         mem = self.memories.get(key)
         if mem is None:
             for k in [k for k in self.memories if k[0] != lib_state]:
                 del self.memories[k]
-            mem = Memory(self.library, self.model, views=VIEW_SETS[views])
+            root = Path(self.library.root)
+            mem = Memory(EntriesState(root, root.name, None, tuple(entries.values())), self.model, settings)
             self.memories[key] = mem
         self.memories.move_to_end(key)
         return mem
@@ -730,22 +734,18 @@ def _auto_parts(state: _State, requested: Sequence[str] | None) -> tuple[list[st
     return parts, entries
 
 
-def _clamped(parts: Mapping[str, Mapping[str, Any]], top_k: int) -> list[str]:
-    """Warnings for the parts whose candidates were fewer than ``top_k``."""
+def _clamped(candidates: Mapping[str, int], top_k: int) -> list[str]:
+    """Warnings for the parts whose candidates (part -> views having it) were fewer than ``top_k``."""
     return [
-        f"top_k {top_k} is more than the {r['candidates']} support views having {p!r}: using {r['candidates']}"
-        for p, r in parts.items()
-        if top_k > r["candidates"]
+        f"top_k {top_k} is more than the {n} support views having {p!r}: using {n}"
+        for p, n in candidates.items()
+        if top_k > n
     ]
 
 
 def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     """``"support": "auto"``: the parts' best supports retrieved from the library, fused."""
-    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
-    fusion = str(body.fusion or MEMORY_DEFAULTS["fusion"])
-    views = str(body.views or MEMORY_DEFAULTS["views"])
-    rerank = str(body.rerank or MEMORY_DEFAULTS["rerank"])
-    rerank_n = int(body.rerank_n if body.rerank_n is not None else MEMORY_DEFAULTS["rerank_n"])  # type: ignore[call-overload]
+    settings = body.memory_settings()
     target, tmask, depth_raw = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
     depth_m = (
@@ -758,24 +758,22 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     state.busy += 1
     try:
         with state.lock:
-            mem = state.memory(views, lib_state)
+            mem = state.memory(settings, lib_state, entries)
             mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
-            result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion, rerank_rule=rerank, rerank_n=rerank_n)
+            out = mem.transfer(mt, parts, settings)
     finally:
         state.busy -= 1
-    used = result.provenance["memory"]["parts"]
-    supports = {p: [SupportHitOut(**h, weight=w) for h, w in zip(used[p]["hits"], used[p]["weights"])] for p in parts}
+    supports = {p: [SupportHitOut(**f.to_dict()) for f in out.supports(p)] for p in parts}
     # a part's skill: the one its best support binds
-    binding = {p: s for p in parts if (s := entries[used[p]["hits"][0]["support"]].skills.get(p))}
-    resp = _response(body, AUTO, target, result, binding, depth_m, camera)
+    binding = {p: s for p in parts if (s := entries[out.supports(p)[0].entry].skills.get(p))}
+    resp = _response(body, AUTO, target, out.result, binding, depth_m, camera)
     resp.supports = supports
-    resp.warnings += _clamped(used, top_k)
+    resp.warnings += _clamped({p: f.candidates for p, f in out.parts.items()}, settings.top_k)
     return resp
 
 
 def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
-    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
-    views = str(body.views or MEMORY_DEFAULTS["views"])
+    settings = body.memory_settings()
     target, tmask, depth_raw = _target_inputs(state, body)
     parts, entries = _auto_parts(state, body.parts)
     lib_state = tuple((e.name, e.path.name) for e in entries.values())
@@ -783,20 +781,20 @@ def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
     state.busy += 1
     try:
         with state.lock:
-            mem = state.memory(views, lib_state)
+            mem = state.memory(settings, lib_state, entries)
             t1 = time.perf_counter()
             mt = mem.prepare_target(target, target_mask=tmask, depth=depth_raw)
             t2 = time.perf_counter()
-            rankings = {p: mem.retrieve(mt, p, top_k).to_dict() for p in parts}
+            rankings = {p: mem.retrieve(mt, p, settings.top_k) for p in parts}
     finally:
         state.busy -= 1
     return RetrieveResponse(
         parts={
-            p: RankingOut(candidates=r["candidates"], hits=[RetrievedOut(**h) for h in r["hits"]])
+            p: RankingOut(candidates=r.candidates, hits=[RetrievedOut(**h.to_dict()) for h in r.hits])
             for p, r in rankings.items()
         },
-        views=list(VIEW_SETS[views]),
-        warnings=_clamped(rankings, top_k),
+        views=list(settings.view_set),
+        warnings=_clamped({p: r.candidates for p, r in rankings.items()}, settings.top_k),
         seconds={
             "memory": round(t1 - t0, 6),
             "target": round(t2 - t1, 6),

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt
 
-from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
+from ..memory import FUSION_RULES, RERANK_RULES, VIEW_SETS, MemorySettings
 
 __all__ = [
     "RLE",
@@ -64,6 +64,8 @@ class InlineSupport(BaseModel):
     skills: dict[str, str] = Field(default_factory=dict, description="part -> skill overrides (grasp, contain, none)")
 
 
+#: the request fields of ``"support": "auto"``: :class:`~affcorrs.memory.MemorySettings`' options
+MEMORY_FIELDS: tuple[str, ...] = ("top_k", "fusion", "views", "rerank", "rerank_n")
 #: the largest top_k a request may ask for
 MAX_TOP_K = 1000
 #: the most part names a request may list
@@ -74,6 +76,11 @@ Fusion = Literal[FUSION_RULES]  # type: ignore[valid-type]
 Rerank = Literal[RERANK_RULES]  # type: ignore[valid-type]
 Views = Literal[tuple(VIEW_SETS)]  # type: ignore[valid-type]
 _AUTO_HELP = ' (with "support": "auto")'
+
+
+def _memory_help(name: str, auto: bool = True) -> str:
+    """A memory field's description: :class:`~affcorrs.memory.MemorySettings`' help and default."""
+    return f"{MemorySettings.help(name)}{_AUTO_HELP if auto else ''}; default {MemorySettings.default(name)}"
 
 
 class TransferRequest(BaseModel):
@@ -98,30 +105,15 @@ class TransferRequest(BaseModel):
         max_length=MAX_PARTS,
         description="the parts to look for" + _AUTO_HELP + "; default every part of the library's positive entries",
     )
-    top_k: Optional[TopK] = Field(
-        None,
-        description="how many supports to fuse per part" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['top_k']}, "
-        "clamped to the candidates",
-    )
-    fusion: Optional[Fusion] = Field(
-        None, description="score-map fusion rule" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['fusion']}"
-    )
-    views: Optional[Views] = Field(
-        None,
-        description="candidate views"
-        + _AUTO_HELP
-        + f": original, or both (also mirrored); default {MEMORY_DEFAULTS['views']}",
-    )
-    rerank: Optional[Rerank] = Field(
-        None,
-        description="re-ranking rule" + _AUTO_HELP + ": order the rerank_n best-retrieved views by their own "
-        f"transfer's evidence before fusing the first top_k (sim: retrieval's order); default {MEMORY_DEFAULTS['rerank']}",
-    )
-    rerank_n: Optional[TopK] = Field(
-        None,
-        description="how many retrieved views rerank orders" + _AUTO_HELP + f"; default {MEMORY_DEFAULTS['rerank_n']}, "
-        "clamped to the candidates",
-    )
+    top_k: Optional[TopK] = Field(None, description=_memory_help("top_k"))
+    fusion: Optional[Fusion] = Field(None, description=_memory_help("fusion"))
+    views: Optional[Views] = Field(None, description=_memory_help("views"))
+    rerank: Optional[Rerank] = Field(None, description=_memory_help("rerank"))
+    rerank_n: Optional[TopK] = Field(None, description=_memory_help("rerank_n"))
+
+    def memory_settings(self) -> MemorySettings:
+        """The request's :class:`~affcorrs.memory.MemorySettings` (the fields left out: the defaults)."""
+        return MemorySettings.from_dict({f: getattr(self, f) for f in MEMORY_FIELDS})
 
 
 class RetrieveRequest(BaseModel):
@@ -133,9 +125,14 @@ class RetrieveRequest(BaseModel):
         None, max_length=MAX_PARTS, description="the parts; default every part of the library's positive entries"
     )
     top_k: Optional[TopK] = Field(
-        None, description=f"how many supports per part; default {MEMORY_DEFAULTS['top_k']}, clamped to the candidates"
+        None,
+        description=f"how many supports per part; default {MemorySettings.default('top_k')}, clamped to the candidates",
     )
-    views: Optional[Views] = Field(None, description="candidate views: original, or both (also mirrored)")
+    views: Optional[Views] = Field(None, description=_memory_help("views", auto=False))
+
+    def memory_settings(self) -> MemorySettings:
+        """The request's :class:`~affcorrs.memory.MemorySettings` (the fields left out: the defaults)."""
+        return MemorySettings.from_dict({"top_k": self.top_k, "views": self.views})
 
 
 class RetrievedOut(BaseModel):

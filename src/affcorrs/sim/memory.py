@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from ..library.store import Library
-from ..memory import SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory
+from ..memory import Memory, MemorySettings
 from ..pipeline import AffCorrs
 from ..scenes import SceneConfig, crop_box, decision_model
 from .camera import Render, SimCamera
@@ -43,7 +43,6 @@ from .objects import AFFORDANCE_PART, CONTAINERS, DISTRACTORS, KINDS, TOOLS, Obj
 from .worlds import Placed, SceneSpec, SimWorld, support_scene
 
 __all__ = [
-    "MEMORY_OPTIONS",
     "MEMORY_PER_KIND",
     "MEMORY_SEED",
     "MemoryObject",
@@ -60,9 +59,6 @@ __all__ = [
 MEMORY_SEED = 20230901
 #: Objects of each kind in the memory (``affcorrs sim ... --memory-per-kind``).
 MEMORY_PER_KIND = 2
-#: The scene step's memory settings of ``affcorrs-memory`` (the defaults of ``--support auto``,
-#: with the k-NN vote of 5 views).
-MEMORY_OPTIONS: dict[str, Any] = {**SCENE_MEMORY_DEFAULTS, "vote_k": 5}
 
 
 @dataclass(frozen=True)
@@ -187,13 +183,13 @@ def build_library(
 class SimMemory:
     """The memory of a simulation run: the library, the :class:`~affcorrs.memory.Memory` of the
     model, the decision model's (None when the model itself decides), the entries' objects and
-    the scene step's settings (:data:`MEMORY_OPTIONS`)."""
+    the scene step's settings (default :meth:`~affcorrs.memory.MemorySettings.scene`)."""
 
     library: Library
     memory: Memory
     decision: Memory | None
     objects: list[MemoryObject]
-    options: dict[str, Any]
+    settings: MemorySettings
     image_sha256: dict[str, str] = field(default_factory=dict)
     _tmp: Any = None
 
@@ -205,11 +201,11 @@ class SimMemory:
         model: AffCorrs,
         root: str | Path | None = None,
         per_kind: int = MEMORY_PER_KIND,
-        options: dict[str, Any] | None = None,
+        settings: MemorySettings | None = None,
     ) -> SimMemory:
         """Render the entries into the library at ``root`` (None: a temporary folder, removed by
         :meth:`close`) and describe them with ``model`` (features cached in ``root/cache``)."""
-        opts = {**MEMORY_OPTIONS, **(options or {})}
+        opts = settings or MemorySettings.scene()
         tmp = None
         if root is None:
             tmp = tempfile.TemporaryDirectory(prefix="affcorrs-sim-memory-")
@@ -220,7 +216,7 @@ class SimMemory:
         if set(lib.names()) != names:  # a reused folder holding other entries: keep only ours
             for n in set(lib.names()) - names:
                 lib.remove(n)
-        mem = Memory(lib, model, views=VIEW_SETS[opts["views"]])
+        mem = Memory(lib, model, opts)
         dmodel = decision_model(model)
         dmem = None if dmodel is model else mem.derived(dmodel)
         return cls(lib, mem, dmem, objs, opts, shas, tmp)
@@ -241,7 +237,7 @@ class SimMemory:
     def info(self) -> dict[str, Any]:
         """What the run's provenance records about the memory."""
         return {
-            **self.options,
+            **self.settings.to_dict(),
             "library": str(self.library.root),
             "entries": len(self.objects),
             "per_kind": len(self.objects) // len(KINDS),

@@ -7,7 +7,7 @@ the masks the same skills act on:
 
 - ``affcorrs``: :func:`affcorrs.scenes.transfer_scene` (instances, per-object transfer from the
   rendered support, distractor rejection, order);
-- ``affcorrs-memory``: the same scene step in memory mode (:func:`affcorrs.memory.scene_transfer`):
+- ``affcorrs-memory``: the same scene step in memory mode (:func:`affcorrs.scenes.scene_transfer`):
   each object retrieves its own top-K supports from the simulated memory
   (:mod:`affcorrs.sim.memory`: rendered tools, containers and negatives, never a trial's own
   objects), their score maps fused, the memory's k-NN vote recorded;
@@ -34,9 +34,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import SkillError
-from ..memory import scene_transfer
+from ..memory import MemorySettings
 from ..pipeline import AffCorrs
-from ..skills.registry import run_skill
 from ..scenes import (
     Instance,
     ObjectResult,
@@ -45,8 +44,10 @@ from ..scenes import (
     SceneResult,
     find_instances,
     prepare_scene_support,
+    scene_transfer,
     transfer_scene,
 )
+from ..skills.registry import run_skill
 from .camera import DEFAULT_CAMERA, Render, SimCamera
 from .memory import MEMORY_PER_KIND, SimMemory, render_alone
 from .objects import AFFORDANCE_PART
@@ -109,7 +110,7 @@ class SimContext:
     scene_config: SceneConfig = field(default_factory=SceneConfig)  # of affcorrs' transfer_scene
     memory_dir: str | None = None  # affcorrs-memory: the library's folder (None: a temporary one)
     memory_per_kind: int = MEMORY_PER_KIND
-    memory_options: dict[str, Any] = field(default_factory=dict)  # top_k, fusion, views, vote_k
+    memory_settings: MemorySettings = field(default_factory=MemorySettings.scene)  # of affcorrs-memory
     memory: SimMemory | None = None  # built on the first affcorrs-memory trial
 
     @classmethod
@@ -120,7 +121,7 @@ class SimContext:
         scene_config: SceneConfig | None = None,
         memory_dir: str | None = None,
         memory_per_kind: int = MEMORY_PER_KIND,
-        memory_options: dict[str, Any] | None = None,
+        memory_settings: MemorySettings | None = None,
     ) -> SimContext:
         return cls(
             SimWorld.create(),
@@ -129,7 +130,7 @@ class SimContext:
             scene_config=scene_config or SceneConfig(),
             memory_dir=memory_dir,
             memory_per_kind=memory_per_kind,
-            memory_options=dict(memory_options or {}),
+            memory_settings=memory_settings or MemorySettings.scene(),
         )
 
     def close(self) -> None:
@@ -151,7 +152,7 @@ def sim_memory(ctx: SimContext) -> SimMemory:
     in the world, so before a trial's scene)."""
     if ctx.memory is None:
         ctx.memory = SimMemory.build(
-            ctx.world, ctx.camera, ctx.model, ctx.memory_dir, ctx.memory_per_kind, ctx.memory_options
+            ctx.world, ctx.camera, ctx.model, ctx.memory_dir, ctx.memory_per_kind, ctx.memory_settings
         )
     return ctx.memory
 
@@ -210,7 +211,6 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
     if method == "affcorrs-memory":
         sm = sim_memory(ctx)
         mem, dmem, _ = sm.for_scene(o.spec for o in scene_world.objects)
-        opts = sm.options
         return transfer_scene(
             ctx.model,
             None,
@@ -219,9 +219,7 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
             cam,
             skills={skill: skill},
             config=ctx.scene_config,
-            object_transfer=scene_transfer(
-                mem, [skill], opts["top_k"], opts["fusion"], opts["vote_k"], dmem, opts["rerank"], opts["rerank_n"]
-            ),
+            object_transfer=scene_transfer(mem, [skill], sm.settings, dmem),
             parts=[skill],
         )
     t0 = time.perf_counter()
@@ -525,12 +523,7 @@ def memory_record(ctx: SimContext, world: SimWorld, objects: list, skill: str) -
             used.setdefault(h["support"], []).append(body)
     return {
         "entries": len(sm.objects),
-        "top_k": sm.options["top_k"],
-        "fusion": sm.options["fusion"],
-        "views": sm.options["views"],
-        "rerank": sm.options["rerank"],
-        "rerank_n": sm.options["rerank_n"],
-        "vote_k": sm.options["vote_k"],
+        **sm.settings.to_dict(),
         "excluded_as_trial_objects": dropped,
         "supports_used": {k: used[k] for k in sorted(used)},
     }

@@ -1,0 +1,199 @@
+"""What the model says about a support or a transfer: global descriptors, a transfer's own
+evidence, the support's part share and the cycle check (torch, the pipeline's matching).
+
+- global descriptors: :func:`pooled_descriptor` (the mean of the patch descriptors over the
+  object, unit length; :func:`support_descriptor`, :func:`target_descriptor`) and
+  :func:`class_token_descriptor` (a ViT's class token);
+- a transfer's evidence without ground truth (:func:`transfer_evidence`), the support part's
+  share of its own object (:func:`support_share`) and the part brought back
+  (:func:`cycle_consistency`): what the re-ranking rules (:func:`affcorrs.memory.rules.rerank_score`)
+  read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from ..descriptors import pixel_to_patch_mask
+from ..errors import InputError
+from ..features import ImageFeatures
+from ..pipeline import AffCorrs
+from ..records import Support, Target
+from ..scoring import Matched, part_similarities, score_part
+
+__all__ = [
+    "class_token_descriptor",
+    "cycle_consistency",
+    "pooled_descriptor",
+    "support_descriptor",
+    "support_share",
+    "target_descriptor",
+    "transfer_evidence",
+]
+
+
+def pooled_descriptor(desc: torch.Tensor, patches: torch.Tensor) -> np.ndarray:
+    """The global descriptor of an object: the mean of its patches' descriptors, unit length.
+
+    Args:
+        desc: ``(N, D)`` float patch descriptors.
+        patches: ``(N,)`` bool, the object's patches (at least one).
+
+    Returns:
+        ``(D,)`` float32 with L2 norm 1.
+    """
+    if desc.ndim != 2 or patches.shape != (desc.shape[0],):
+        raise ValueError(f"desc must be (N, D) and patches (N,), got {tuple(desc.shape)} and {tuple(patches.shape)}")
+    if not bool(patches.any()):
+        raise InputError("the object covers no patch, so it has no global descriptor", "give a larger object mask")
+    g = desc[patches].double().mean(0)
+    n = float(g.norm())
+    if not np.isfinite(n) or n == 0.0:
+        raise InputError("the object's descriptors pool to zero", "check the image: it may be blank")
+    return (g / n).float().numpy()
+
+
+def class_token_descriptor(feats: ImageFeatures) -> np.ndarray:
+    """The ``cls`` global descriptor: the image's class token (``ImageFeatures.cls``), unit length.
+
+    Returns:
+        ``(D_c,)`` float32 with L2 norm 1.
+
+    Raises:
+        InputError: the features have no class token (not described with ``cls=True``, or a
+        backbone without one).
+    """
+    if feats.cls is None:
+        raise InputError(
+            f"the features of backbone {feats.backbone or '(unknown)'} have no class token",
+            "describe the image with cls=True (a ViT backbone), or use the pooled descriptor",
+        )
+    g = feats.cls.double().reshape(-1)
+    n = float(g.norm())
+    if not np.isfinite(n) or n == 0.0:
+        raise InputError("the class token is zero or not finite", "check the image: it may be blank")
+    return (g / n).float().numpy()
+
+
+def support_descriptor(
+    model: AffCorrs, feats: ImageFeatures, masks: Mapping[str, np.ndarray], depth: np.ndarray | None = None
+) -> np.ndarray:
+    """A support's global descriptor: :func:`pooled_descriptor` over its object, i.e. the
+    foreground a target of this image would get (:meth:`AffCorrs.foreground`) joined with the
+    part masks.
+
+    Args:
+        feats: the support's ImageFeatures.
+        masks: part -> ``(H, W)`` bool.
+        depth: ``(H, W)`` float32 metres, or None.
+    """
+    obj, _ = model.foreground(feats, None, depth)
+    for m in masks.values():
+        obj = obj | pixel_to_patch_mask(torch.from_numpy(np.asarray(m, bool)), feats.grid)
+    return pooled_descriptor(feats.desc, obj)
+
+
+def target_descriptor(feats: ImageFeatures, target: Target) -> np.ndarray:
+    """A target's global descriptor: :func:`pooled_descriptor` over its foreground patches."""
+    return pooled_descriptor(feats.desc, target.foreground)
+
+
+def transfer_evidence(
+    support: Support, part: str, target: Target, matched: Matched, clusters: np.ndarray, background_energy: float
+) -> dict[str, float]:
+    """What one support's transfer of ``part`` says about itself, without ground truth.
+
+    - ``qt``: the mean over the part's query centroids of their best similarity to the target's
+      centroids (does the part find itself in the target?);
+    - ``tr``: the mean over the target's centroids of their best similarity to the support's
+      descriptors (does the support explain the target?);
+    - ``best``: the best cluster score S (the likely-match rule's number);
+    - ``cover``: the fraction of the target's foreground patches whose cluster scores above the
+      background energy (the part's share of the object, as transferred).
+
+    Args:
+        matched: :func:`affcorrs.scoring.match_target` of the pair.
+        clusters: ``(K_T,)`` per-cluster scores S of the part.
+    """
+    sim_qt, _ = part_similarities(support, part, matched)
+    cs = torch.as_tensor(np.asarray(clusters, np.float32).reshape(-1))
+    if cs.shape[0] != sim_qt.shape[1]:
+        raise ValueError(f"clusters must be (K_T,) = ({sim_qt.shape[1]},), got {tuple(cs.shape)}")
+    fg = target.labels >= 0
+    on = _patches_above(target, cs, background_energy)
+    n_fg = int(fg.sum())
+    return {
+        "qt": float(sim_qt.max(1).values.mean()),
+        "tr": float(matched.sim_tr.max(1).values.mean()),
+        "best": float(cs.max()) if cs.numel() else 0.0,
+        "cover": float(on.sum()) / n_fg if n_fg else 0.0,
+    }
+
+
+def _patches_above(target: Target, clusters: torch.Tensor, background_energy: float) -> torch.Tensor:
+    """``(N,)`` bool: the target's foreground patches whose cluster scores above the background
+    energy (the part as the method's pixel rule paints it, on patches)."""
+    lab = target.labels
+    fg = lab >= 0
+    on = torch.zeros_like(fg)
+    on[fg] = clusters[lab[fg]] > background_energy
+    return on
+
+
+def support_share(back_target: Target, support_query: torch.Tensor) -> float:
+    """The support part's share of the support image's foreground patches (``support_cover`` of
+    :func:`affcorrs.memory.rules.rerank_score`'s ``shape`` rule).
+
+    Args:
+        back_target: the support image prepared as a target.
+        support_query: ``(N_R,)`` bool, the part's patches on ``back_target``'s grid.
+    """
+    if support_query.shape != back_target.labels.shape:
+        raise ValueError(
+            f"support_query must be on the back target's grid ({tuple(back_target.labels.shape)}), "
+            f"got {tuple(support_query.shape)}"
+        )
+    fg = back_target.labels >= 0
+    n_fg = int(fg.sum())
+    return float((support_query & fg).sum()) / n_fg if n_fg else 0.0
+
+
+def cycle_consistency(
+    model: AffCorrs,
+    target_features: ImageFeatures,
+    part: str,
+    part_pixels: np.ndarray,
+    back_target: Target,
+    support_query: torch.Tensor,
+    depth: np.ndarray | None = None,
+) -> dict[str, float]:
+    """Transfer ``part`` back: the target, with its transferred region as the part, is the
+    support, and the support image (prepared as a target, ``back_target``) the target.  A
+    teacher whose correspondence holds brings the part back onto itself.
+
+    Args:
+        target_features: the target's ImageFeatures.
+        part_pixels: ``(H_T, W_T)`` bool, the part as transferred (the scores above the
+            background energy).
+        back_target: the support image prepared as a target by ``model``.
+        support_query: ``(N_R,)`` bool, the support's own part patches (``Support.part(p).query``,
+            on ``back_target``'s grid).
+        depth: the target's depth (its foreground, as :meth:`AffCorrs.prepare_support` reads it).
+
+    Returns:
+        ``{"cycle": IoU of the patches brought back with the support's part patches (0 when the
+        transferred region is smaller than one patch), "support_cover": the support part's share
+        of the support image's foreground patches}``.
+    """
+    share = support_share(back_target, support_query)
+    try:
+        back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
+    except InputError:  # the transferred region covers no patch: nothing comes back
+        return {"cycle": 0.0, "support_cover": share}
+    ps = score_part(back, part, back_target)
+    on = _patches_above(back_target, ps.clusters, model.config.resolved_background_energy)
+    union = int((on | support_query).sum())
+    return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}

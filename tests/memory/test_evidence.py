@@ -1,0 +1,60 @@
+"""What the model says about a support or a transfer: global descriptors, evidence, the cycle check."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from affcorrs.errors import InputError
+from affcorrs.memory.evidence import (
+    class_token_descriptor,
+    cycle_consistency,
+    pooled_descriptor,
+    transfer_evidence,
+)
+from affcorrs.scoring import match_target, score_part
+from helpers.scenes import make_scene
+
+
+def test_pooled_descriptor_is_the_unit_mean_of_the_object_patches():
+    desc = torch.tensor([[3.0, 0.0], [1.0, 0.0], [0.0, 100.0]])
+    g = pooled_descriptor(desc, torch.tensor([True, True, False]))
+    assert np.allclose(g, [1.0, 0.0])
+    with pytest.raises(InputError, match="covers no patch"):
+        pooled_descriptor(desc, torch.zeros(3, dtype=torch.bool))
+
+
+def test_class_token_descriptor_needs_the_token(model):
+    img = make_scene(0)[0]
+    g = class_token_descriptor(model.describe(img, cls=True))
+    assert g.shape == (48,) and np.linalg.norm(g) == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(InputError, match="no class token"):
+        class_token_descriptor(model.describe(img))
+
+
+def test_cycle_brings_a_part_back_onto_its_own_copy_and_evidence_is_in_range(model):
+    img, parts = make_scene(0)
+    feats = model.describe(img)
+    sup = model.prepare_support(feats, parts=parts)
+    # the support image itself as the target (the object as its foreground: the random tiny
+    # model's saliency does not find it)
+    tgt = model.prepare_target(feats, target_mask=parts["grasp"] | parts["body"])
+    bg = model.config.resolved_background_energy
+    m = match_target(sup, tgt)
+    for part in ("grasp", "body"):
+        ps = score_part(sup, part, tgt, m)
+        ev = transfer_evidence(sup, part, tgt, m, ps.clusters.numpy(), bg)
+        assert set(ev) == {"qt", "tr", "best", "cover"}
+        assert -1.0 <= ev["qt"] <= 1.0 + 1e-5 and -1.0 <= ev["tr"] <= 1.0 + 1e-5
+        assert 0.0 <= ev["cover"] <= 1.0 and ev["best"] == pytest.approx(float(ps.clusters.max()))
+        cyc = cycle_consistency(model, feats, part, ps.scores > bg, tgt, sup.part(part).query)
+        fg = tgt.labels >= 0
+        q = sup.part(part).query
+        assert cyc["support_cover"] == pytest.approx(float((q & fg).sum()) / float(fg.sum()))
+        assert cyc["cycle"] > 0.5, (part, cyc)
+    # a region smaller than one patch brings nothing back, and wrong grids are refused
+    none = np.zeros(img.shape[:2], bool)
+    assert cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query)["cycle"] == 0.0
+    with pytest.raises(ValueError, match="back target's grid"):
+        cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query[:-1])
