@@ -46,12 +46,8 @@ def test_every_result_file_has_its_run_record():
             assert key in t.json.loads(rec.read_text(encoding="utf-8")), f"{rec.name}: no {key!r}"
 
 
-def test_the_memory_table_names_the_shipped_default():
-    from affcorrs.memory import MEMORY_DEFAULTS as d
-
-    name = (
-        f"k={d['top_k']},rule={d['fusion']},views={d['views']}"
-        if d["rerank"] == "sim"
-        else f"rerank={d['rerank']},n={d['rerank_n']},k={d['top_k']},views={d['views']}"
-    )
-    assert _tables()._MEMORY_DEFAULT_SETTING == name
+def test_the_memory_table_names_the_shipped_defaults():
+    # the renderer takes both from MemorySettings (the one definition), by the protocol's names
+    t = _tables()
+    assert t._MEMORY_DEFAULT_SETTING == "rerank=qt,n=10,k=2,views=both"
+    assert t._MEMORY_FIRST_DEFAULT == "k=3,rule=weighted,views=original"

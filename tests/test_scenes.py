@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from affcorrs.errors import ConfigError
-from affcorrs.skills import Camera
+from affcorrs import AffCorrs
+from affcorrs.errors import ConfigError, InputError
+from affcorrs.library import Library
+from affcorrs.memory import FusedSupport, Memory, MemorySettings
 from affcorrs.scenes import (
     SHAPE_REFERENCES,
     Instance,
@@ -15,15 +17,22 @@ from affcorrs.scenes import (
     SceneConfig,
     SupportPlane,
     buddy_shares,
+    concavity,
     elongation,
     find_instances,
     fused_elongation,
     object_decision,
     part_match,
+    scene_transfer,
     shape_ratio,
     skill_region,
+    transfer_scene,
 )
+from affcorrs.skills import Camera
+from helpers.library import TINY_CONFIG
+from helpers.models import TINY_VIT
 from helpers.require import missing
+from helpers.scenes import rgbd_scene
 from helpers.synth import look_at, render_box
 
 
@@ -222,6 +231,120 @@ def test_object_result_records_the_decision_quantities():
     )
 
 
+def test_concavity_tells_a_hollow_from_a_dome():
+    h = np.array([[0.10, 0.10, 0.10], [0.10, 0.02, 0.02], [0.10, 0.02, 0.02]])
+    valid = np.ones((3, 3), bool)
+    inside = np.zeros((3, 3), bool)
+    inside[1:, 1:] = True
+    assert concavity(inside, h, valid, 0.10) == pytest.approx(0.8)  # a bowl's inside: near the table
+    top = np.zeros((3, 3), bool)
+    top[0, :] = True
+    assert concavity(top, h, valid, 0.10) == pytest.approx(0.0)  # a ball's top: its highest point
+    assert concavity(top, h, valid, None) is None and concavity(top, h, ~valid, 0.1) is None
+
+
+def test_memory_and_concave_object_rules():
+    yes = (True, None)
+    assert object_decision("memory", yes, None, None, 2.5, 0.025, 0.6, 0.5) == (True, None)
+    ok, why = object_decision("memory", yes, None, None, 2.5, 0.025, 0.4, 0.5)
+    assert not ok and "share 0.40 < 0.5" in why
+    ok, why = object_decision("memory", yes, None, None, 2.5, 0.025, None, 0.5)
+    assert not ok and "--support auto" in why
+    ok, why = object_decision("shape+concave", yes, 1.0, None, 2.5, 0.025, None, 0.5, 0.1, 0.2)
+    assert not ok and "concavity 0.10 < 0.2" in why
+    assert object_decision("shape+memory+concave", yes, 1.0, None, 2.5, 0.025, 0.8, 0.5, 0.5, 0.2) == (True, None)
+    no = (False, "no cluster scores above the background energy")
+    assert object_decision("memory", no, None, None, 2.5, 0.025, 1.0, 0.5) == no  # the likely match first
+
+
+# --------------------------------------------------------------------------- memory mode
+
+
+@pytest.fixture(scope="module")
+def model(tiny_vit_file):
+    return AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+
+
+def _scene_with_camera():
+    """The RGB-D test scene (depth in metres), its two part masks and a camera for it."""
+    rgb, depth, flat, tall = rgbd_scene()
+    h, w = rgb.shape[:2]
+    return rgb, depth, flat, tall, Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
+
+
+def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tmp_path, model):
+    rgb, depth, flat, tall, cam = _scene_with_camera()
+    lib = Library(tmp_path / "scene")
+    lib.add("box", rgb, {"contain": tall})
+    lib.add("plate", rgb * np.uint8(0) + np.uint8(120), negative=True)
+    mem = Memory(lib, model)
+    ot = scene_transfer(mem, ["contain"], MemorySettings(top_k=2, vote_k=3))
+    res = transfer_scene(
+        model, None, rgb, depth, cam, config=SceneConfig(object_rule="memory"), object_transfer=ot, parts=["contain"]
+    )
+    assert res.objects
+    for o in res.objects:
+        p = o.parts["contain"]
+        assert p.memory_share is not None and 0.0 <= p.memory_share <= 1.0
+        assert all(isinstance(s, FusedSupport) for s in p.supports)
+        assert [s.entry for s in p.supports] == ["box", "box"]  # the negative is never a support
+        assert sum(s.weight for s in p.supports) == pytest.approx(1.0, abs=1e-9)
+        if p.likely_match:
+            assert p.accepted == (p.memory_share >= 0.5)
+        d = o.to_dict()["parts"]["contain"]
+        assert d["memory_share"] == p.memory_share and d["supports"] == [s.to_dict() for s in p.supports]
+        assert set(d["supports"][0]) == {"support", "view", "score", "weight"}
+    with pytest.raises(InputError, match="memory mode"):
+        transfer_scene(model, None, rgb, depth, cam, object_transfer=ot)
+
+
+def test_scene_transfer_uses_the_memorys_settings_unless_given(tmp_path, model):
+    rgb, depth, flat, tall, cam = _scene_with_camera()
+    lib = Library(tmp_path / "scene")
+    lib.add("box", rgb, {"contain": tall})
+    lib.add("flat", rgb, {"contain": flat})
+    mem = Memory(lib, model, MemorySettings.scene())
+    res = transfer_scene(
+        model, None, rgb, depth, cam, config=SceneConfig(object_rule="likely-match"),
+        object_transfer=scene_transfer(mem, ["contain"]), parts=["contain"],
+    )  # fmt: skip
+    # the scene step's defaults: top 3 fused in retrieval's order, of the 2 views there are (as annotated)
+    assert all(len(o.parts["contain"].supports) == 2 for o in res.objects if o.parts)
+    with pytest.raises(InputError, match="views 'both' differ"):
+        transfer_scene(
+            model, None, rgb, depth, cam, object_transfer=scene_transfer(mem, ["contain"], MemorySettings()),
+            parts=["contain"],
+        )  # fmt: skip
+
+
+def test_the_fused_shape_reference_is_the_weighted_mean_of_the_fused_supports_shapes(tmp_path, model):
+    rgb, depth, flat, tall, cam = _scene_with_camera()
+    lib = Library(tmp_path / "shapes")
+    lib.add("tall", rgb, {"contain": tall})
+    lib.add("flat", rgb, {"contain": flat})
+    mem = Memory(lib, model, MemorySettings(views="original"))
+
+    def part_elongation(name):
+        sup = mem.support(name)
+        c = sup.features.grid.centers().numpy()[sup.parts["contain"].query.numpy()]
+        return elongation(c[:, 0], c[:, 1])
+
+    own = {n: part_elongation(n) for n in ("tall", "flat")}
+    assert own["tall"] != pytest.approx(own["flat"])
+    got = {}
+    for ref in ("first", "fused"):
+        res = transfer_scene(
+            model, None, rgb, depth, cam, config=SceneConfig(object_rule="likely-match", shape_reference=ref),
+            object_transfer=scene_transfer(mem, ["contain"], mem.settings.replace(top_k=2)), parts=["contain"],
+        )  # fmt: skip
+        got[ref] = [o.parts["contain"] for o in res.objects]
+    for first, fused in zip(got["first"], got["fused"]):
+        assert first.support_elongation == pytest.approx(own[first.supports[0].entry])
+        want = fused_elongation([(own[s.entry], s.weight) for s in fused.supports])
+        assert fused.support_elongation == pytest.approx(want, rel=1e-9)
+        assert fused.elongation == first.elongation  # the region is the same; only its reference differs
+
+
 # --------------------------------------------------------------------------- UMD_i composites
 
 
@@ -244,8 +367,8 @@ def _vgg():
 
 
 def _run(model, s, support, part, names):
-    from affcorrs.skills.composite import compose
     from affcorrs.scenes import prepare_scene_support, transfer_scene
+    from affcorrs.skills.composite import compose
 
     S = s[support]
     sup = prepare_scene_support(model, S.load_rgb(), {part: S.gt(part)}, depth=S.load_depth())

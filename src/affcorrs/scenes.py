@@ -803,7 +803,7 @@ def scene_transfer(
             "scene share one image and so one class token",
             "build the Memory with MemorySettings(descriptor='pooled') (the default)",
         )
-    s = memory.settings if settings is None else settings
+    s = memory.settings_for(settings)  # refused here, not per object
     plain = s.replace(rerank="sim")
 
     def run(feats: ImageFeatures, tgt: Target, depth: np.ndarray | None) -> ObjectTransferred:

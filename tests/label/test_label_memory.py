@@ -18,17 +18,23 @@ import pytest
 from affcorrs.cli import main
 from affcorrs.errors import LibraryError
 from affcorrs.label import read_labels
-from affcorrs.label.core import MemorySettings, WorkerSetupError, WorkerSpec
+from affcorrs.label.core import LabelMemory, WorkerSetupError, WorkerSpec
 from affcorrs.label.run import label_corpus
 from affcorrs.label.table import LabelSettingsError, library_state, run_key
-from affcorrs.memory import MEMORY_DEFAULTS
+from affcorrs.memory import MemorySettings
 from helpers.library import add_mug, dump_json
 
 PARTS = ["body", "grasp"]
 
 
+_MEMORY_OPTIONS = {"top_k", "fusion", "views", "rerank", "rerank_n"}
+
+
 def _auto(c: SimpleNamespace, out: Path, **kw):
-    return label_corpus(c.lib.root, ["auto"], c.listing, out, progress=False, **{**c.model, **kw})
+    """label_corpus with --support auto; the memory options of ``kw`` go into its MemorySettings."""
+    memory = MemorySettings(**{k: v for k, v in kw.items() if k in _MEMORY_OPTIONS})
+    rest = {k: v for k, v in kw.items() if k not in _MEMORY_OPTIONS}
+    return label_corpus(c.lib.root, ["auto"], c.listing, out, progress=False, memory=memory, **{**c.model, **rest})
 
 
 @pytest.fixture()
@@ -108,7 +114,7 @@ def test_worker_refuses_a_library_other_than_the_drivers(corpus: SimpleNamespace
 
     m = corpus.model
     model = AffCorrs.from_pretrained(m["backbone"], weights=m["weights"], config=m["config"], apply_calibration=False)
-    settings = MemorySettings(("grasp",), 1)
+    settings = LabelMemory(("grasp",), MemorySettings(top_k=1))
     state = library_state(corpus.lib.entries())
     spec = _spec(corpus, model, settings, state)
     lab = Labeller.from_spec(spec)
@@ -118,7 +124,7 @@ def test_worker_refuses_a_library_other_than_the_drivers(corpus: SimpleNamespace
         Labeller.from_spec(spec)
 
 
-def _spec(c: SimpleNamespace, model, settings: MemorySettings, state: dict) -> WorkerSpec:
+def _spec(c: SimpleNamespace, model, settings: LabelMemory, state: dict) -> WorkerSpec:
     key = run_key(model.provenance(), settings.key(state))
     return WorkerSpec(
         c.model["backbone"],
@@ -166,7 +172,7 @@ def test_local_pool_builds_the_memory_once_per_worker(
 
     m = corpus.model
     model = AffCorrs.from_pretrained(m["backbone"], weights=m["weights"], config=m["config"], apply_calibration=False)
-    settings = MemorySettings(tuple(PARTS), 1)
+    settings = LabelMemory(tuple(PARTS), MemorySettings(top_k=1))
     spec = _spec(corpus, model, settings, library_state(corpus.lib.entries()))
     counts = tmp_path / "builds.txt"
     monkeypatch.setenv(_COUNT_ENV, str(counts))
@@ -203,12 +209,13 @@ def test_cli_auto_end_to_end(two_mugs: SimpleNamespace, tmp_path: Path, capsys) 
     argv = [*_cli(two_mugs, tmp_path), "--support", "auto", "--part", "grasp", "--top-k", "2", "--views", "both"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    fusion = MEMORY_DEFAULTS["fusion"]
+    fusion = MemorySettings().fusion
     assert f"labelled 5 image(s) (0 done before) of 5 against auto (parts grasp, top-2 {fusion})" in text
     table, prov = read_labels(tmp_path / "o")
     assert table.num_rows == 5 and prov["key"]["memory"]["views"] == ["original", "mirror"]
     # the default re-ranking is part of the run key (a run with another rule is another run)
-    assert prov["key"]["memory"]["rerank"] == {"rule": MEMORY_DEFAULTS["rerank"], "n": MEMORY_DEFAULTS["rerank_n"]}
+    d = MemorySettings()
+    assert prov["key"]["memory"]["rerank"] == {"rule": d.rerank, "n": d.rerank_n}
     used = json.loads(next(r["supports"] for r in table.to_pylist() if r["error"] is None))
     assert len(used) == 2 and {u["view"] for u in used} <= {"original", "mirror"}
 
@@ -265,7 +272,7 @@ def test_ray_auto_equals_local_auto(corpus: SimpleNamespace, random_vit: dict, t
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.data")
     add_mug(corpus.lib, "mug2")
-    kw = {**random_vit, "progress": False, "threads": 1, "top_k": 2}
+    kw = {**random_vit, "progress": False, "threads": 1, "memory": MemorySettings(top_k=2)}
     local = label_corpus(corpus.lib.root, ["auto"], corpus.listing, tmp_path / "local", **kw)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affcorrs.memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
+from affcorrs.memory import FUSION_RULES, RERANK_RULES, VIEW_SETS, MemorySettings
 from helpers.library import add_mug
 from helpers.scenes import make_scene
 from helpers.server import b64png, running, unpng
@@ -63,8 +63,9 @@ def test_auto_transfer_returns_masks_presence_and_supports(client, service, targ
     assert any("top_k 3 is more than the 2" in w for w in d["warnings"])
     assert d["provenance"]["memory"]["top_k"] == 3 and d["provenance"]["memory"]["rerank"] == {"rule": "sim", "n": 10}
     d = client.post("/v1/transfer", json={"support": "auto", "target": target_b64}).json()
-    assert d["provenance"]["memory"]["top_k"] == MEMORY_DEFAULTS["top_k"]
-    assert d["provenance"]["memory"]["rerank"] == {"rule": MEMORY_DEFAULTS["rerank"], "n": MEMORY_DEFAULTS["rerank_n"]}
+    dflt = MemorySettings()
+    assert d["provenance"]["memory"]["top_k"] == dflt.top_k
+    assert d["provenance"]["memory"]["rerank"] == {"rule": dflt.rerank, "n": dflt.rerank_n}
     assert d["parts"]["grasp"]["skill"] == "grasp"  # bound by the best support
     assert unpng(d["overlay_png"]).shape == (96, 128, 3)
     # one part, top-1, both views
@@ -381,19 +382,20 @@ def test_ui_best_supports_auto_shows_thumbnails_and_not_found(service, tmp_path)
 
 
 def test_the_ui_defaults_are_the_memory_defaults():
-    # the UI's "best supports (auto)" options start at MEMORY_DEFAULTS (what an API call without them gets)
+    # the UI's "best supports (auto)" options start at MemorySettings() (what an API call without them gets)
     from affcorrs.serve import app as app_module
 
+    d = MemorySettings().to_dict()
     html = (Path(app_module.__file__).parent / "static" / "index.html").read_text(encoding="utf-8")
-    assert re.search(r'id="auto-top-k"[^>]*value="(\d+)"', html).group(1) == str(MEMORY_DEFAULTS["top_k"])
+    assert re.search(r'id="auto-top-k"[^>]*value="(\d+)"', html).group(1) == str(d["top_k"])
     for sel, key in (("auto-fusion", "fusion"), ("auto-rerank", "rerank")):
         block = re.search(rf'<select id="{sel}">(.*?)</select>', html, re.S).group(1)
         assert re.findall(r"<option>([^<]+)</option>|<option selected>([^<]+)</option>", block)
-        assert re.search(r"<option selected>([^<]+)</option>", block).group(1) == MEMORY_DEFAULTS[key]
+        assert re.search(r"<option selected>([^<]+)</option>", block).group(1) == d[key]
     rules = re.findall(
         r"<option(?: selected)?>([^<]+)</option>",
         re.search(r'<select id="auto-rerank">(.*?)</select>', html, re.S).group(1),
     )
     assert rules == list(RERANK_RULES)
     checked = re.search(r'<input id="auto-mirror"[^>]*>', html).group(0)
-    assert ("checked" in checked) == (MEMORY_DEFAULTS["views"] == "both")
+    assert ("checked" in checked) == (d["views"] == "both")

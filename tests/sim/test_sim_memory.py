@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from affcorrs.memory import SCENE_MEMORY_DEFAULTS as MEMORY_DEFAULTS  # the scene step's defaults
+from affcorrs.memory import MemorySettings
 from affcorrs.sim.memory import (
     MEMORY_SEED,
     excluded_entries,
@@ -155,12 +155,13 @@ def test_memory_flags_and_the_table_row(tmp_path):
     a = ap.parse_args(
         ["sim", "run", "--skill", "grasp", "--setting", "single", "--method", "affcorrs-memory"] + ["--out", "x"]
     )
+    d = MemorySettings.scene()  # the scene step's defaults
     assert (a.top_k, a.fusion, a.views, a.rerank, a.rerank_n, a.vote_k, a.memory_per_kind, a.memory_dir) == (
-        MEMORY_DEFAULTS["top_k"],
-        MEMORY_DEFAULTS["fusion"],
-        MEMORY_DEFAULTS["views"],
-        MEMORY_DEFAULTS["rerank"],
-        MEMORY_DEFAULTS["rerank_n"],
+        d.top_k,
+        d.fusion,
+        d.views,
+        d.rerank,
+        d.rerank_n,
         5,
         2,
         None,
@@ -191,13 +192,6 @@ def test_memory_flags_and_the_table_row(tmp_path):
     pytest.importorskip("pybullet")
     ctx = _context(a, None)
     try:
-        assert ctx.memory_options == {
-            "top_k": MEMORY_DEFAULTS["top_k"],
-            "fusion": MEMORY_DEFAULTS["fusion"],
-            "views": MEMORY_DEFAULTS["views"],
-            "rerank": MEMORY_DEFAULTS["rerank"],
-            "rerank_n": MEMORY_DEFAULTS["rerank_n"],
-            "vote_k": 5,
-        }
+        assert ctx.memory_settings == d
     finally:
         ctx.close()

@@ -708,7 +708,9 @@ class Memory:
         }
 
     # ------------------------------------------------------------------ transfer
-    def _settings_for(self, settings: MemorySettings | None) -> MemorySettings:
+    def settings_for(self, settings: MemorySettings | None) -> MemorySettings:
+        """``settings`` (default: the memory's) when a transfer can use them: their ``views`` and
+        ``descriptor`` are the memory's (InputError otherwise)."""
         if settings is None:
             return self.settings
         for name in ("views", "descriptor"):
@@ -745,7 +747,7 @@ class Memory:
             (its ``presence`` judged on the fused scores, ``provenance["memory"]`` the
             records' :meth:`MemoryTransfer.to_dict`) and per part the fused supports.
         """
-        s = self._settings_for(settings)
+        s = self.settings_for(settings)
         if not parts:
             raise InputError("no parts asked for", "name at least one part, e.g. --part grasp")
         cfg = self.model.config
