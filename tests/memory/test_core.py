@@ -238,7 +238,9 @@ def test_a_derived_memory_reranks_with_shape_and_cycle(lib, model, tiny_vit_file
             assert ("cycle" in cands[0]) == (rule == "cycle")
     kept = mem.derived(keep=lambda name, cls: name != "other2")
     assert len(kept) == 4 and {v.entry for v in kept._views} == {"mug", "other1"}
-    np.testing.assert_array_equal(kept._matrix, mem._matrix[[i for i, v in enumerate(mem._views) if v.entry != "other2"]])
+    np.testing.assert_array_equal(
+        kept._matrix, mem._matrix[[i for i, v in enumerate(mem._views) if v.entry != "other2"]]
+    )
     assert mem.derived()._backs is mem._backs and mem.derived(other)._backs is not mem._backs
 
 

@@ -88,6 +88,9 @@ def test_every_field_has_its_help_and_the_cli_options_are_built_from_them():
 def test_the_protocol_names_the_settings_as_its_result_files_do():
     assert MemorySettings().protocol_name() == "rerank=qt,n=10,k=2,views=both"
     assert MemorySettings.scene().protocol_name() == "k=3,rule=weighted,views=original"
-    assert MemorySettings(fusion="vote", descriptor="cls").protocol_name() == "rerank=qt,n=10,k=2,views=both,fuse=vote,desc=cls"
+    assert (
+        MemorySettings(fusion="vote", descriptor="cls").protocol_name()
+        == "rerank=qt,n=10,k=2,views=both,fuse=vote,desc=cls"
+    )
     assert setting_name(1, "max", "both", descriptor="cls") == "k=1,rule=max,views=both,desc=cls"
     assert setting_name(2, "mean", "both", "cycle", "all") == "rerank=cycle,n=all,k=2,views=both"

@@ -130,7 +130,9 @@ def _model(args):
 def _context(args, model):
     """The SimContext of a run: the model and affcorrs' scene config from the flags."""
     if args.memory_per_kind < 1:
-        raise InputError(f"--memory-per-kind must be at least 1, got {args.memory_per_kind}", "e.g. --memory-per-kind 2")
+        raise InputError(
+            f"--memory-per-kind must be at least 1, got {args.memory_per_kind}", "e.g. --memory-per-kind 2"
+        )
     settings = memory_settings(args, MemorySettings.scene())
     return SimContext.create(
         model=model,

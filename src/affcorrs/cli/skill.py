@@ -216,9 +216,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "support part's; buddies: its joint best-buddy share); an object matching no part is "
             "rejected",
         },
-        "memory": (
-            {"library": memory.state.provenance(), **settings.to_dict()} if auto else None
-        ),
+        "memory": ({"library": memory.state.provenance(), **settings.to_dict()} if auto else None),
         "order": [o.instance.id for o in scene.accepted],
         "objects": objects,
         "provenance": model.provenance(),

@@ -346,9 +346,7 @@ def label_corpus(
     return LabelSummary(out, table, len(paths), len(items), len(paths) - len(items), failed, run)
 
 
-def _memory_parts(
-    memory: Memory, settings: LabelMemory, parts: Sequence[str] | None, lib: Library
-) -> LabelMemory:
+def _memory_parts(memory: Memory, settings: LabelMemory, parts: Sequence[str] | None, lib: Library) -> LabelMemory:
     """``settings`` with the parts to look for: ``parts``, or every part of the memory's positive
     entries (the CLI checked them before the model loaded: :func:`affcorrs.cli.library.memory_library`).
 

@@ -264,7 +264,9 @@ class PartFusion:
         )
         ev = {(r.entry, r.view): r.evidence for r in reranked}
         sups = tuple(
-            FusedSupport(str(h["support"]), str(h["view"]), float(h["score"]), float(w), ev.get((h["support"], h["view"])))
+            FusedSupport(
+                str(h["support"]), str(h["view"]), float(h["score"]), float(w), ev.get((h["support"], h["view"]))
+            )
             for h, w in zip(d["hits"], d["weights"])
         )
         return cls(str(d["part"]), int(d["candidates"]), sups, str(d["fusion"]), rr["rule"] if rr else None, reranked)

@@ -86,9 +86,7 @@ class MemorySettings:
     )
     fusion: str = field(
         default="mean",
-        metadata=_choice(
-            "--fusion", "how the K score maps are fused (docs/memory.md)", FUSION_RULES, "fusion rule"
-        ),
+        metadata=_choice("--fusion", "how the K score maps are fused (docs/memory.md)", FUSION_RULES, "fusion rule"),
     )
     views: str = field(
         default="both",
