@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import functools
 import hashlib
 import io as _io
 import json
@@ -292,7 +293,7 @@ class SupportEntry:
         d = self.meta.get("depth")
         return str(d["sha256"]) if d else None
 
-    @property
+    @functools.cached_property
     def content_sha256(self) -> str:
         """sha256 of the entry's pixels as support.json records them: its image's, depth's and
         part masks' file digests, with the part names (no file is read)."""

@@ -467,12 +467,15 @@ class Memory:
                 f"delete the cache folder {self.cache_dir} and build the Memory again",
             )
         d = next(iter(dims)) if dims else (read.dim or 0)
-        matrix = np.empty((len(views), d), np.float32)
-        pos = np.array([i for i, r in enumerate(stored) if r >= 0], np.int64)
-        if pos.size:
-            matrix[pos] = read.matrix[np.array([stored[i] for i in pos], np.int64)]
-        for i, g in fresh.items():
-            matrix[i] = g
+        if not fresh and stored == list(range(read.matrix.shape[0])):
+            matrix = read.matrix  # the store's rows in the store's order: no copy
+        else:
+            matrix = np.empty((len(views), d), np.float32)
+            pos = np.array([i for i, r in enumerate(stored) if r >= 0], np.int64)
+            if pos.size:
+                matrix[pos] = read.matrix[np.array([stored[i] for i in pos], np.int64)]
+            for i, g in fresh.items():
+                matrix[i] = g
         self._views, self._matrix, self._by_part = views, matrix, {}
         used = {(v.content, v.view) for v in views}
         if store is not None and (fresh or read.rejected or len(read.rows) != len(used)):

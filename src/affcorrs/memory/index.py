@@ -72,7 +72,10 @@ def store_material(model: AffCorrs, views: Sequence[str], descriptor: str) -> di
 def binding(content: str, view: str, features: str, descriptor: np.ndarray) -> str:
     """The sha256 tying a descriptor to the content and the features it describes."""
     h = hashlib.sha256(f"{content}|{view}|{features}|".encode())
-    h.update(np.ascontiguousarray(descriptor, dtype=np.float32).tobytes())
+    d = descriptor
+    if d.dtype != np.float32 or not d.flags.c_contiguous:
+        d = np.ascontiguousarray(d, dtype=np.float32)
+    h.update(d.data)  # the row's bytes, no copy
     return h.hexdigest()
 
 
@@ -161,9 +164,9 @@ class DescriptorStore:
             log.warning("memory store %s is not usable (%s); describing the entries again", self.path.name, exc)
             return _EMPTY
         matrix = mat.numpy()
-        with np.errstate(all="ignore"):
-            norms = np.linalg.norm(matrix.astype(np.float64), axis=1)
-        ok = np.isfinite(matrix).all(axis=1) & (np.abs(norms - 1.0) < UNIT_TOLERANCE)
+        with np.errstate(all="ignore"):  # a row with a NaN or an inf has a NaN or inf square norm: not ok
+            square = np.einsum("ij,ij->i", matrix, matrix)
+        ok = np.abs(square - 1.0) < 2 * UNIT_TOLERANCE  # |n^2 - 1| ~ 2 |n - 1|
         found: dict[tuple[str, str], tuple[int, str]] = {}
         rejected = 0
         for i, r in enumerate(rows):

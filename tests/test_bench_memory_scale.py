@@ -1,0 +1,33 @@
+"""Smoke test of bench/bench_memory_scale.py: tiny sizes, the tiny ViT's weights, in this process."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+from helpers.models import TINY_VIT
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_memory_scale", ROOT / "bench" / "bench_memory_scale.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_scale_report_of_two_small_sizes(tmp_path, tiny_vit_file):
+    out = tmp_path / "s.json"
+    argv = ["--sizes", "20,40", "--repeats", "2", "--queries", "5", "--backbone", TINY_VIT, "--weights",
+            str(tiny_vit_file), "--threads", "1", "--no-isolate", "--out", str(out)]  # fmt: skip
+    assert _bench().main(argv) == 0
+    r = json.loads(out.read_text())
+    assert r["backbone"] == TINY_VIT and len(r["weights"]["sha256"]) == 64 and r["dim"] > 0
+    assert {"torch", "numpy"} <= set(r["versions"]) and "isa" in r["machine"] and "cpu" in r["machine"]
+    row = r["sizes"]["40"]
+    assert (row["entries"], row["views"]) == (40, 80) and row["build"]["n"] == 2
+    assert row["retrieve"]["median_s"] > 0 and row["retrieve"]["k"] == 10 and row["store_mb"] > 0
+    assert row["tracemalloc_peak_build_mb"] > 0 and row["max_rss_mb"] > 0
+    assert r["verdict"] == {}  # no size 2000
