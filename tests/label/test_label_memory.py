@@ -154,10 +154,10 @@ def _counting_init(spec: WorkerSpec) -> None:
     register_tiny_vit()
 
     class Counted(core.Memory):
-        def __post_init__(self) -> None:
+        def __init__(self, *args, **kwargs) -> None:
             with open(os.environ[_COUNT_ENV], "a") as fh:
                 fh.write(f"{os.getpid()}\n")
-            super().__post_init__()
+            super().__init__(*args, **kwargs)
 
     core.Memory = Counted  # type: ignore[misc]
     local._init(spec)

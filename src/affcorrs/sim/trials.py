@@ -518,9 +518,10 @@ def memory_record(ctx: SimContext, world: SimWorld, objects: list, skill: str) -
     sm = sim_memory(ctx)
     _, _, dropped = sm.for_scene(o.spec for o in world.objects)
     used: dict[str, list] = {}
-    for _o, d, body in objects:
-        for h in (d["parts"].get(skill) or {}).get("supports") or []:
-            used.setdefault(h["support"], []).append(body)
+    for o, _d, body in objects:
+        part = o.parts.get(skill)
+        for f in (part.supports if part is not None else None) or ():  # FusedSupport records
+            used.setdefault(f.entry, []).append(body)
     return {
         "entries": len(sm.objects),
         **sm.settings.to_dict(),
