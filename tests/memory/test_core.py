@@ -242,6 +242,11 @@ def test_a_derived_memory_reranks_with_shape_and_cycle(lib, model, tiny_vit_file
         kept._matrix, mem._matrix[[i for i, v in enumerate(mem._views) if v.entry != "other2"]]
     )
     assert mem.derived()._backs is mem._backs and mem.derived(other)._backs is not mem._backs
+    none = mem.derived(keep=lambda name, cls: False)
+    assert len(none) == 0 and none._matrix.shape == (0, mem._matrix.shape[1])
+    with pytest.raises(LibraryError, match="has the part 'grasp'"):
+        none.retrieve(mt, "grasp", 1)
+    assert len({*mem.transfer(mt, ["grasp"]).supports("grasp")}) == 2  # records are hashable
 
 
 def test_the_memory_never_reads_the_library_again_after_its_build(lib, model):

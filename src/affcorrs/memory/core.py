@@ -188,7 +188,7 @@ class FusedSupport:
     view: str
     score: float
     weight: float
-    evidence: Mapping[str, float] | None = None
+    evidence: Mapping[str, float] | None = field(default=None, hash=False)
 
     def to_dict(self) -> dict[str, Any]:
         """``support``, ``view``, ``score``, ``weight`` (6 places): a label row's and a service
@@ -212,7 +212,7 @@ class RerankedView:
 
     entry: str
     view: str
-    evidence: Mapping[str, float]
+    evidence: Mapping[str, float] = field(hash=False)
 
     def to_dict(self) -> dict[str, Any]:
         return {"support": self.entry, "view": self.view, **{k: round(float(v), 6) for k, v in self.evidence.items()}}
@@ -512,7 +512,7 @@ class Memory:
         out.use_cache, out.max_supports, out.cache_dir = self.use_cache, self.max_supports, self.cache_dir
         idx = [i for i, v in enumerate(self._views) if keep is None or keep(v.entry, v.cls)]
         out._views = [self._views[i] for i in idx]
-        out._matrix = self._matrix if keep is None else self._matrix[np.array(idx, np.int64)].reshape(len(idx), -1)
+        out._matrix = self._matrix if keep is None else self._matrix[np.array(idx, np.int64)]
         same = m is self.model
         out._supports = self._supports if same else OrderedDict()
         out._backs = self._backs if same else OrderedDict()
