@@ -53,6 +53,7 @@ __all__ = [
     "expected_grid",
     "key_material",
     "load_features",
+    "model_material",
     "prepare_library_support",
     "save_features",
     "support_features",
@@ -67,6 +68,23 @@ def _jsonable(v: Any) -> Any:
     if isinstance(v, tuple):
         return [_jsonable(x) for x in v]
     return v
+
+
+def model_material(model: AffCorrs) -> dict[str, Any] | None:
+    """The model's part of every cache key (:func:`key_material`; the memory's descriptor store
+    keys on it too): the cache version, the backbone, its weights' sha256 and the config fields
+    that change the descriptors; None when the weights have no sha256 (random init: never cached)."""
+    w = getattr(model.backbone, "weights", None)
+    sha = getattr(w, "sha256", None)
+    if not sha:
+        return None
+    cfg = model.config
+    return {
+        "version": CACHE_VERSION,
+        "backbone": model.backbone_name,
+        "weights_sha256": sha,
+        "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
+    }
 
 
 def key_material(
@@ -84,16 +102,12 @@ def key_material(
             converts it, so one depth in any form gives one key.
         keypoints: whether keypoint descriptors are included.
     """
-    w = getattr(model.backbone, "weights", None)
-    sha = getattr(w, "sha256", None)
-    if not sha:
+    base = model_material(model)
+    if base is None:
         return None
     cfg = model.config
     return {
-        "version": CACHE_VERSION,
-        "backbone": model.backbone_name,
-        "weights_sha256": sha,
-        "config": {k: _jsonable(getattr(cfg, k)) for k in DESCRIBE_KEYS},
+        **base,
         "image_sha256": array_sha256(image),
         "depth_sha256": _depth_sha256(depth, image) if cfg.depth_weight > 0 and depth is not None else None,
         "keypoints": bool(keypoints),

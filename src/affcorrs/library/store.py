@@ -58,6 +58,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import datetime as _dt
+import functools
 import hashlib
 import io as _io
 import json
@@ -375,6 +376,18 @@ class SupportEntry:
     def depth_sha256(self) -> str | None:
         d = self.meta.get("depth")
         return str(d["sha256"]) if d else None
+
+    @functools.cached_property
+    def content_sha256(self) -> str:
+        """sha256 of the entry's pixels as support.json records them: its image's, depth's and
+        part masks' file digests, with the part names (no file is read)."""
+        return json_sha256(
+            {
+                "image": self.image_sha256,
+                "depth": self.depth_sha256,
+                "parts": {p: v.get("sha256") for p, v in sorted(self.parts.items())},
+            }
+        )
 
     @property
     def has_depth(self) -> bool:
@@ -704,11 +717,13 @@ class LibraryState:
         generation: the index's generation the entries were read at.
         entries: every readable entry, sorted by name (a broken index row is left out with a
             warning; ``affcorrs library check`` names it).
+        root: the library's folder (where its caches are; never in outputs).
     """
 
     name: str
     generation: int
     entries: tuple[SupportEntry, ...]
+    root: Path = field(repr=False, compare=False)
     _by_name: dict[str, SupportEntry] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -983,7 +998,7 @@ class Library:
                     name, meta, path, library=self.name, generation=generation, meta_sha256=digest, source=self
                 )
             )
-        state = LibraryState(self.name, generation, tuple(entries))
+        state = LibraryState(self.name, generation, tuple(entries), Path(self.root))
         with _CACHE_LOCK:
             old = _STATES.get(key)
             if old is None or old.generation <= generation:

@@ -63,11 +63,11 @@ import os
 import re
 import time
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 from urllib.parse import parse_qsl, unquote_plus, urlencode
 
 import anyio
@@ -82,11 +82,19 @@ from starlette.requests import HTTPConnection
 from .. import backbones as _b
 from .. import rle as _rle
 from ..camera import Camera
-from ..errors import AffCorrsError, BusyError, ConfigError, InputError, clip
+from ..errors import AffCorrsError, BusyError, ConfigError, InputError, LibraryChanged, clip
 from ..inputs import DEFAULT_DEPTH_SCALE
 from ..library.cache import prepare_library_support
-from ..library.store import ExistsError, Library, NotFoundError, SupportEntry, check_name, check_part_name, wanted_parts
-from ..memory import AUTO, MEMORY_DEFAULTS, VIEW_SETS, Memory, is_negative, mirror
+from ..library.store import (
+    ExistsError,
+    Library,
+    LibraryState,
+    NotFoundError,
+    check_name,
+    check_part_name,
+    wanted_parts,
+)
+from ..memory import AUTO, Memory, MemorySettings, MemoryTransfer, Ranking, is_negative, mirror
 from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..provenance import __version__
@@ -118,6 +126,7 @@ from .schemas import (
 from .work import ModelQueue
 
 log = logging.getLogger(__name__)
+_T = TypeVar("_T")
 
 __all__ = ["LOOPBACK_HOSTS", "ServiceSettings", "create_app", "install_log_redaction"]
 
@@ -261,7 +270,7 @@ class _State:
         self.redact = Redactor(named)
         self.started = time.time()
         self.busy = 0  # requests inside their model section; /healthz reports the queue's own counts
-        #: (library state, model, views) -> Memory; only the current library state's are kept
+        #: (library generation, model, views, descriptor) -> Memory; only the newest state's are kept
         self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
 
     @property
@@ -269,16 +278,16 @@ class _State:
         """The library's folder name (what answers call it; never its path)."""
         return Path(os.path.abspath(self.library.root)).name
 
-    def memory(self, views: str, lib_state: tuple[tuple[str, str], ...]) -> Memory:
-        """The Memory of the library as it is (``lib_state``: each entry's name and folder,
-        ``<name>.<random hex>``, new on every add or replace) for this model and view set, built
-        once (call it under the model lock: it describes the entries the feature cache lacks)."""
-        key = (lib_state, id(self.model), views)
+    def memory(self, settings: MemorySettings, lib_state: LibraryState) -> Memory:
+        """The Memory of ``lib_state`` (the one state of the library the request works on) for
+        this model and the settings' views and descriptor, built once per state (call it with
+        the model: it describes the entries the descriptor store lacks)."""
+        key = (lib_state.generation, id(self.model), settings.views, settings.descriptor)
         mem = self.memories.get(key)
         if mem is None:
-            for k in [k for k in self.memories if k[0] != lib_state]:
+            for k in [k for k in self.memories if k[0] != lib_state.generation]:
                 del self.memories[k]
-            mem = Memory(self.library, self.model, views=VIEW_SETS[views])
+            mem = Memory(lib_state, self.model, settings)
             self.memories[key] = mem
         self.memories.move_to_end(key)
         return mem
@@ -771,8 +780,11 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     state.busy += 1
     try:
         with state.queue.model():
-            if inline is None:
-                support, _ = prepare_library_support(state.library, model, support_name)
+            if inline is None:  # the entry, its files and its skills from one state of the library
+                _, (support, entry) = _on_one_state(
+                    state, lambda ls: prepare_library_support(state.library, model, support_name, state=ls)
+                )
+                binding = entry.skills
             else:
                 support = model.prepare_support(inline[0], parts=inline[1], depth=inline[2])
             result = model.transfer(support, target, target_mask=tmask, depth=depth_m)
@@ -781,91 +793,111 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     return _response(body, support_name, target, result, binding, depth_m if camera else None, camera)
 
 
-def _auto_parts(state: _State, requested: Sequence[str] | None) -> tuple[list[str], dict[str, SupportEntry]]:
-    """The parts to look for (``requested``, or every part of the library's positive entries)
-    and the library's entries by name; LibraryError for an empty library or a missing part."""
+def _auto_parts(lib_state: LibraryState, requested: Sequence[str] | None) -> list[str]:
+    """The parts to look for in ``lib_state`` (``requested``, or every part of its positive
+    entries); LibraryError for an empty library or a part no entry has."""
     for p in requested or ():
         check_part_name(p)
-    entries = {e.name: e for e in state.library.entries()}
-    positives = sorted({p for e in entries.values() if not is_negative(e) for p in e.parts})
-    parts = wanted_parts(
+    positives = sorted({p for e in lib_state.entries if not is_negative(e) for p in e.parts})
+    return wanted_parts(
         positives,
-        bool(entries),
+        bool(lib_state.entries),
         requested,
         "the library",
         "add one: POST /v1/supports, the UI's 'Save to library', or affcorrs library add NAME IMAGE --part P=MASK.png",
         "add one: affcorrs library add NAME IMAGE --part {part}=MASK.png (or POST /v1/supports), or leave the part out",
     )
-    return parts, entries
 
 
-def _clamped(parts: Mapping[str, Mapping[str, Any]], top_k: int) -> list[str]:
-    """Warnings for the parts whose candidates were fewer than ``top_k``."""
+#: how many times a request starts again on the library's newest state when the state it read
+#: changed under it (a support it used was removed or replaced) before it answers 503
+_STATE_RETRIES = 2
+
+
+def _on_one_state(state: _State, work: Callable[[LibraryState], _T]) -> tuple[LibraryState, _T]:
+    """``work(lib_state)`` on one state of the library, read once (entries, their files and the
+    Memory built for it); when the library changed under it (:class:`LibraryChanged`), the work
+    starts again on the new state, and after :data:`_STATE_RETRIES` such changes the request is
+    503 with ``Retry-After`` (never a 500, never an answer mixing two states)."""
+    for _ in range(_STATE_RETRIES + 1):
+        lib_state = state.library.state()
+        try:
+            return lib_state, work(lib_state)
+        except LibraryChanged as exc:
+            log.info("library changed during a request (%s): starting again on its new state", exc.message)
+    raise BusyError(
+        f"the library {lib_state.name!r} kept changing while the request ran",
+        "retry when the library's changes are done",
+        retry_after=1,
+    )
+
+
+def _clamped(candidates: Mapping[str, int], top_k: int) -> list[str]:
+    """Warnings for the parts whose candidates (part -> views having it) were fewer than ``top_k``."""
     return [
-        f"top_k {top_k} is more than the {r['candidates']} support views having {p!r}: using {r['candidates']}"
-        for p, r in parts.items()
-        if top_k > r["candidates"]
+        f"top_k {top_k} is more than the {n} support views having {p!r}: using {n}"
+        for p, n in candidates.items()
+        if top_k > n
     ]
 
 
 def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
-    """``"support": "auto"``: the parts' best supports retrieved from the library, fused."""
-    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
-    fusion = str(body.fusion or MEMORY_DEFAULTS["fusion"])
-    views = str(body.views or MEMORY_DEFAULTS["views"])
-    rerank = str(body.rerank or MEMORY_DEFAULTS["rerank"])
-    rerank_n = int(body.rerank_n if body.rerank_n is not None else MEMORY_DEFAULTS["rerank_n"])  # type: ignore[call-overload]
+    """``"support": "auto"``: the parts' best supports retrieved from one state of the library, fused."""
+    settings = body.memory_settings()
     target, tmask, depth_m = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
-    parts, entries = _auto_parts(state, body.parts)
-    lib_state = tuple((e.name, e.path.name) for e in entries.values())
+
+    def work(lib_state: LibraryState) -> tuple[list[str], MemoryTransfer]:
+        parts = _auto_parts(lib_state, body.parts)
+        mem = state.memory(settings, lib_state)
+        mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
+        return parts, mem.transfer(mt, parts, settings)
+
     state.busy += 1
     try:
         with state.queue.model():
-            mem = state.memory(views, lib_state)
-            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
-            result = mem.transfer(mt, parts, top_k=top_k, fusion=fusion, rerank_rule=rerank, rerank_n=rerank_n)
+            lib_state, (parts, out) = _on_one_state(state, work)
     finally:
         state.busy -= 1
-    used = result.provenance["memory"]["parts"]
-    supports = {p: [SupportHitOut(**h, weight=w) for h, w in zip(used[p]["hits"], used[p]["weights"])] for p in parts}
+    supports = {p: [SupportHitOut(**f.to_dict()) for f in out.supports(p)] for p in parts}
     # a part's skill: the one its best support binds
-    binding = {p: s for p in parts if (s := entries[used[p]["hits"][0]["support"]].skills.get(p))}
-    resp = _response(body, AUTO, target, result, binding, depth_m if camera else None, camera)
+    binding = {p: s for p in parts if (s := lib_state.get(out.supports(p)[0].entry).skills.get(p))}
+    resp = _response(body, AUTO, target, out.result, binding, depth_m if camera else None, camera)
     resp.supports = supports
-    resp.warnings += _clamped(used, top_k)
+    resp.warnings += _clamped({p: f.candidates for p, f in out.parts.items()}, settings.top_k)
     return resp
 
 
 def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
-    top_k = int(body.top_k if body.top_k is not None else MEMORY_DEFAULTS["top_k"])  # type: ignore[call-overload]
-    views = str(body.views or MEMORY_DEFAULTS["views"])
+    settings = body.memory_settings()
     target, tmask, depth_m = _target_inputs(state, body)
-    parts, entries = _auto_parts(state, body.parts)
-    lib_state = tuple((e.name, e.path.name) for e in entries.values())
-    t0 = time.perf_counter()
+    seconds: dict[str, float] = {}
+
+    def work(lib_state: LibraryState) -> dict[str, Ranking]:
+        parts = _auto_parts(lib_state, body.parts)
+        t0 = time.perf_counter()
+        mem = state.memory(settings, lib_state)
+        t1 = time.perf_counter()
+        mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
+        t2 = time.perf_counter()
+        rankings = {p: mem.retrieve(mt, p, settings.top_k) for p in parts}
+        seconds.update(memory=round(t1 - t0, 6), target=round(t2 - t1, 6), retrieve=round(time.perf_counter() - t2, 6))
+        return rankings
+
     state.busy += 1
     try:
         with state.queue.model():
-            mem = state.memory(views, lib_state)
-            t1 = time.perf_counter()
-            mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
-            t2 = time.perf_counter()
-            rankings = {p: mem.retrieve(mt, p, top_k).to_dict() for p in parts}
+            _, rankings = _on_one_state(state, work)
     finally:
         state.busy -= 1
     return RetrieveResponse(
         parts={
-            p: RankingOut(candidates=r["candidates"], hits=[RetrievedOut(**h) for h in r["hits"]])
+            p: RankingOut(candidates=r.candidates, hits=[RetrievedOut(**h.to_dict()) for h in r.hits])
             for p, r in rankings.items()
         },
-        views=list(VIEW_SETS[views]),
-        warnings=_clamped(rankings, top_k),
-        seconds={
-            "memory": round(t1 - t0, 6),
-            "target": round(t2 - t1, 6),
-            "retrieve": round(time.perf_counter() - t2, 6),
-        },
+        views=list(settings.view_set),
+        warnings=_clamped({p: r.candidates for p, r in rankings.items()}, settings.top_k),
+        seconds=seconds,
     )
 
 

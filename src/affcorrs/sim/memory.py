@@ -8,7 +8,7 @@ supports use), and the distractor kinds (box, ball, plate) as negative entries
 (``Library.add(..., negative=True)``), each with its class (the kind) and its depth.  They
 are rendered exactly as the simulator's two supports are (:func:`render_alone`: the trial
 camera, the object alone on the support scene's plain table and light, cropped as
-:func:`affcorrs.skills.scenes.transfer_scene` crops objects, the part mask the segmentation of
+:func:`affcorrs.scenes.transfer_scene` crops objects, the part mask the segmentation of
 its link).
 
 The disjointness rule.  Entry ``j`` of kind ``k`` is drawn from its own generator
@@ -35,15 +35,14 @@ from typing import Any
 import numpy as np
 
 from ..library.store import Library
-from ..memory import SCENE_MEMORY_DEFAULTS, VIEW_SETS, Memory
+from ..memory import Memory, MemorySettings
 from ..pipeline import AffCorrs
-from ..skills.scenes import SceneConfig, crop_box, decision_model
+from ..scenes import SceneConfig, crop_box, decision_model
 from .camera import Render, SimCamera
 from .objects import AFFORDANCE_PART, CONTAINERS, DISTRACTORS, KINDS, TOOLS, ObjectSpec, sample_object
 from .worlds import Placed, SceneSpec, SimWorld, support_scene
 
 __all__ = [
-    "MEMORY_OPTIONS",
     "MEMORY_PER_KIND",
     "MEMORY_SEED",
     "MemoryObject",
@@ -60,9 +59,6 @@ __all__ = [
 MEMORY_SEED = 20230901
 #: Objects of each kind in the memory (``affcorrs sim ... --memory-per-kind``).
 MEMORY_PER_KIND = 2
-#: The scene step's memory settings of ``affcorrs-memory`` (the defaults of ``--support auto``,
-#: with the k-NN vote of 5 views).
-MEMORY_OPTIONS: dict[str, Any] = {**SCENE_MEMORY_DEFAULTS, "vote_k": 5}
 
 
 @dataclass(frozen=True)
@@ -148,7 +144,7 @@ def render_alone(
 ) -> tuple[Render, np.ndarray, tuple[int, int, int, int]]:
     """A one-object scene rendered as the simulator's supports are: the render, the mask of the
     object's link ``part`` (None: the whole object) and the crop box of the object
-    (:func:`affcorrs.skills.scenes.crop_box` with the default crop margin)."""
+    (:func:`affcorrs.scenes.crop_box` with the default crop margin)."""
     world.reset(scene)
     r = camera.render(world.cid, scene.light)
     obj = world.objects[0]
@@ -187,13 +183,13 @@ def build_library(
 class SimMemory:
     """The memory of a simulation run: the library, the :class:`~affcorrs.memory.Memory` of the
     model, the decision model's (None when the model itself decides), the entries' objects and
-    the scene step's settings (:data:`MEMORY_OPTIONS`)."""
+    the scene step's settings (default :meth:`~affcorrs.memory.MemorySettings.scene`)."""
 
     library: Library
     memory: Memory
     decision: Memory | None
     objects: list[MemoryObject]
-    options: dict[str, Any]
+    settings: MemorySettings
     image_sha256: dict[str, str] = field(default_factory=dict)
     _tmp: Any = None
 
@@ -205,11 +201,11 @@ class SimMemory:
         model: AffCorrs,
         root: str | Path | None = None,
         per_kind: int = MEMORY_PER_KIND,
-        options: dict[str, Any] | None = None,
+        settings: MemorySettings | None = None,
     ) -> SimMemory:
         """Render the entries into the library at ``root`` (None: a temporary folder, removed by
         :meth:`close`) and describe them with ``model`` (features cached in ``root/cache``)."""
-        opts = {**MEMORY_OPTIONS, **(options or {})}
+        opts = settings or MemorySettings.scene()
         tmp = None
         if root is None:
             tmp = tempfile.TemporaryDirectory(prefix="affcorrs-sim-memory-")
@@ -220,7 +216,7 @@ class SimMemory:
         if set(lib.names()) != names:  # a reused folder holding other entries: keep only ours
             for n in set(lib.names()) - names:
                 lib.remove(n)
-        mem = Memory(lib, model, views=VIEW_SETS[opts["views"]])
+        mem = Memory(lib, model, opts)
         dmodel = decision_model(model)
         dmem = None if dmodel is model else mem.derived(dmodel)
         return cls(lib, mem, dmem, objs, opts, shas, tmp)
@@ -241,7 +237,7 @@ class SimMemory:
     def info(self) -> dict[str, Any]:
         """What the run's provenance records about the memory."""
         return {
-            **self.options,
+            **self.settings.to_dict(),
             "library": str(self.library.root),
             "entries": len(self.objects),
             "per_kind": len(self.objects) // len(KINDS),

@@ -9,7 +9,7 @@ Every skill takes depth in metres (:func:`affcorrs.inputs.load_depth` applies th
 ``depth_scale`` to an integer depth image, once).  The camera is :mod:`affcorrs.camera`; the
 skills' names and the part -> skill binding are :mod:`affcorrs.skillnames`.
 
-Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcorrs.skills.scenes`.
+Multi-object scenes (instances, distractor rejection, order) are in :mod:`affcorrs.scenes` (above skills and memory).
 """
 
 from __future__ import annotations

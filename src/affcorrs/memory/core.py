@@ -1,0 +1,793 @@
+"""The affordance memory: choose the supports of a target from the library, fuse their scores,
+and say whether a part is there at all.
+
+The library's entries are the memory.  Each entry is kept under one or more *views*
+(:data:`~affcorrs.memory.settings.VIEWS`: the image as annotated and its mirror image, so that
+a handle drawn on the left can answer for a handle on the right); each view has a global
+descriptor (:func:`~affcorrs.memory.evidence.pooled_descriptor`: the mean of the backbone's
+patch descriptors over the object, unit length), computed once from the cached features and
+kept in the descriptor store (:mod:`affcorrs.memory.index`), so a warm build reads one file and
+decodes no image.
+
+>>> memory = Memory(library, model)                     # MemorySettings(): descriptors from the store
+>>> target = memory.prepare_target(image, depth=depth)  # one backbone pass; Target + descriptor
+>>> memory.retrieve(target, part="grasp", k=3)          # Ranking: entries with "grasp", best first
+>>> out = memory.transfer(target, parts=["grasp"])      # MemoryTransfer: re-ranked, top 2 fused
+>>> out.result.masks["grasp"], out.supports("grasp")    # the fused mask; its FusedSupport records
+
+A Memory is built for one library state (:attr:`Memory.state`: its entries as read once; a
+:class:`~affcorrs.library.Library` given is read once) and never reads the library again: its
+supports are prepared from that state's entries, and every transfer's provenance names it
+(``provenance["memory"]["library"]``).
+
+:meth:`Memory.transfer` transfers every part from the top-K views of the entries that have it
+and fuses their score maps into one per part (:func:`~affcorrs.memory.rules.fuse_scores`, rule
+``fusion``), with one CRF on the fused map; its :class:`MemoryTransfer` lists, per part, the
+supports that took part (:class:`FusedSupport`: retrieval score, re-ranking evidence, weight),
+from which ``provenance["memory"]`` is written (:meth:`MemoryTransfer.to_dict`).  Negative
+entries (objects with none of the library's parts, ``affcorrs library add NAME IMAGE
+--negative``) are never transferred from; they take part in :meth:`Memory.vote` (the k-NN rule
+of the scene step, :func:`affcorrs.scenes.scene_transfer`).
+
+Retrieval is brute force (one ``(M, D) @ (D,)`` product): ``bench/bench_memory.py`` times it
+to 100k views, ``bench/bench_memory_scale.py`` the build.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import DESCRIBE_KEYS
+from ..crf import CRFParams
+from ..errors import InputError, LibraryError
+from ..features import ImageFeatures
+from ..inputs import DepthSource, ImageSource, load_depth
+from ..library.cache import cache_key, cached_features, key_material
+from ..library.store import RESERVED_SUPPORT, Library, LibraryState, SupportEntry
+from ..pipeline import AffCorrs, MaskLike
+from ..records import Support, Target, TransferResult
+from ..scoring import Matched, PartScores, check_pair, mask_from_scores, match_target, part_presence, score_part
+from .evidence import (
+    class_token_descriptor,
+    cycle_consistency,
+    support_descriptor,
+    support_share,
+    target_descriptor,
+    transfer_evidence,
+)
+from .index import DescriptorStore, StoredRow, StoreRead, store_material
+from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, vote_masks
+from .settings import CYCLE_RULES, MemorySettings
+
+log = logging.getLogger("affcorrs.memory")
+
+__all__ = [
+    "AUTO",
+    "FusedSupport",
+    "Memory",
+    "MemoryTarget",
+    "MemoryTransfer",
+    "PartFusion",
+    "Ranking",
+    "RerankedView",
+    "Retrieved",
+    "fused_mask",
+    "is_negative",
+    "retrieve",
+]
+
+#: The support name that asks for the memory (``--support auto``, ``"support": "auto"``; no
+#: library entry may have it).
+AUTO = RESERVED_SUPPORT
+
+
+# --------------------------------------------------------------------------- the library state
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True)
+class Retrieved:
+    """One retrieved view: ``entry`` (library name), ``view`` (``VIEWS``), cosine ``score``."""
+
+    entry: str
+    view: str
+    score: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"support": self.entry, "view": self.view, "score": round(float(self.score), 6)}
+
+
+@dataclass(frozen=True)
+class Ranking:
+    """What :meth:`Memory.retrieve` returns: the best ``k`` views having ``part``, best first,
+    out of ``candidates`` views."""
+
+    part: str
+    hits: tuple[Retrieved, ...]
+    candidates: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"part": self.part, "candidates": self.candidates, "hits": [h.to_dict() for h in self.hits]}
+
+
+@dataclass(frozen=True)
+class FusedSupport:
+    """One view fused into a part: ``entry`` and ``view``, its retrieval ``score`` (cosine), its
+    fusion ``weight`` and, when the views were re-ranked, the ``evidence`` the rule read
+    (``sim``, ``qt``, ``tr``, ``best``, ``cover``, and ``support_cover`` / ``cycle`` for the
+    rules that need them)."""
+
+    entry: str
+    view: str
+    score: float
+    weight: float
+    evidence: Mapping[str, float] | None = field(default=None, hash=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``support``, ``view``, ``score``, ``weight`` (6 places): a label row's and a service
+        response's record of it."""
+        return {
+            "support": self.entry,
+            "view": self.view,
+            "score": round(float(self.score), 6),
+            "weight": round(float(self.weight), 6),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FusedSupport:
+        """The record of :meth:`to_dict` (the evidence is not in it)."""
+        return cls(str(d["support"]), str(d["view"]), float(d["score"]), float(d["weight"]))
+
+
+@dataclass(frozen=True)
+class RerankedView:
+    """One view a re-ranking rule ordered: ``entry``, ``view`` and its ``evidence``."""
+
+    entry: str
+    view: str
+    evidence: Mapping[str, float] = field(hash=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"support": self.entry, "view": self.view, **{k: round(float(v), 6) for k, v in self.evidence.items()}}
+
+
+@dataclass(frozen=True)
+class PartFusion:
+    """How one part was fused: ``candidates`` (the views having it), the fused ``supports``
+    (best first), the ``fusion`` rule and, when re-ranked, the ``rerank_rule`` with every view
+    it ordered (``reranked``, in retrieval order)."""
+
+    part: str
+    candidates: int
+    supports: tuple[FusedSupport, ...]
+    fusion: str
+    rerank_rule: str | None = None
+    reranked: tuple[RerankedView, ...] = ()
+
+    def ranking(self) -> Ranking:
+        """The fused views as a :class:`Ranking` (a transfer from exactly these views)."""
+        return Ranking(self.part, tuple(Retrieved(s.entry, s.view, s.score) for s in self.supports), self.candidates)
+
+    def to_dict(self) -> dict[str, Any]:
+        """``provenance["memory"]["parts"][part]``: the ranking of the fused views, the rule, the
+        weights and (re-ranked) every candidate's evidence."""
+        out: dict[str, Any] = {
+            **self.ranking().to_dict(),
+            "fusion": self.fusion,
+            "weights": [round(float(s.weight), 6) for s in self.supports],
+        }
+        if self.rerank_rule is not None:
+            out["rerank"] = {
+                "rule": self.rerank_rule,
+                "n": len(self.reranked),
+                "candidates": [r.to_dict() for r in self.reranked],
+            }
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PartFusion:
+        """The record of :meth:`to_dict` (a result.json's, a label run's, a response's); the
+        fused supports' evidence is taken from the re-ranking candidates."""
+        rr = d.get("rerank")
+        reranked = tuple(
+            RerankedView(
+                str(c["support"]), str(c["view"]), {k: float(v) for k, v in c.items() if k not in ("support", "view")}
+            )
+            for c in (rr or {}).get("candidates", [])
+        )
+        ev = {(r.entry, r.view): r.evidence for r in reranked}
+        sups = tuple(
+            FusedSupport(
+                str(h["support"]), str(h["view"]), float(h["score"]), float(w), ev.get((h["support"], h["view"]))
+            )
+            for h, w in zip(d["hits"], d["weights"])
+        )
+        return cls(str(d["part"]), int(d["candidates"]), sups, str(d["fusion"]), rr["rule"] if rr else None, reranked)
+
+
+@dataclass(frozen=True)
+class MemoryTransfer:
+    """What :meth:`Memory.transfer` returns: the fused ``result`` (a TransferResult whose
+    ``provenance["memory"]`` is :meth:`to_dict`), per part its :class:`PartFusion`, the
+    ``settings`` used and the library state's provenance (``library``)."""
+
+    result: TransferResult
+    parts: Mapping[str, PartFusion]
+    settings: MemorySettings
+    library: Mapping[str, Any]
+
+    def supports(self, part: str) -> tuple[FusedSupport, ...]:
+        """The views fused for ``part``, best first."""
+        return self.parts[part].supports
+
+    def to_dict(self) -> dict[str, Any]:
+        """``provenance["memory"]``: the library state, the views, the settings' top-K and
+        re-ranking, and per part :meth:`PartFusion.to_dict`."""
+        s = self.settings
+        return {
+            "library": dict(self.library),
+            "views": list(s.view_set),
+            "top_k": s.top_k,
+            "rerank": {"rule": s.rerank, "n": s.rerank_n},
+            "parts": {p: f.to_dict() for p, f in self.parts.items()},
+        }
+
+
+@dataclass
+class MemoryTarget:
+    """A prepared target with its global descriptor (:meth:`Memory.prepare_target`).
+
+    Attributes:
+        target: the pipeline's Target.
+        descriptor: ``(D,)`` float32 unit global descriptor of its foreground.
+        features: its ImageFeatures (the cycle re-ranking rules transfer back from them).
+    """
+
+    target: Target
+    descriptor: np.ndarray
+    features: ImageFeatures | None = None
+
+
+@dataclass(frozen=True)
+class _View:
+    """One candidate view: row ``i`` of :attr:`Memory._matrix` is its descriptor."""
+
+    entry: str
+    view: str
+    parts: tuple[str, ...]
+    negative: bool
+    cls: str | None = None
+    content: str = ""
+    features: str = ""
+
+
+def fused_mask(
+    maps: Sequence[np.ndarray],
+    weights: Sequence[float] | np.ndarray,
+    rule: str,
+    background_energy: float,
+    crf: CRFParams | None,
+    image: np.ndarray,
+    view_mask: Callable[[int], np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The part mask of K fused views, and their fused score map (:func:`fuse_scores`): one CRF
+    on the fused map, or for ``vote`` (K > 1) :func:`vote_masks` of each view's own CRF mask.
+
+    Args:
+        maps: K ``(H, W)`` score maps; weights: :func:`fusion_weights`.
+        crf, image: :func:`affcorrs.scoring.mask_from_scores`'s.
+        view_mask: ``i ->`` view i's own mask when the caller has it (default: its CRF here).
+
+    Returns:
+        ``((H, W)`` bool mask, ``(H, W)`` float32 fused scores``)``.
+    """
+    fused = fuse_scores(maps, weights, rule)
+    if rule != "vote" or len(maps) == 1:
+        return mask_from_scores(fused, background_energy, crf, image), fused
+    own = view_mask or (lambda i: mask_from_scores(maps[i], background_energy, crf, image))
+    return vote_masks([own(i) for i in range(len(maps))], weights), fused
+
+
+def is_negative(entry: SupportEntry) -> bool:
+    """Whether a library entry is a negative (an object without any of the library's parts)."""
+    return entry.negative
+
+
+# --------------------------------------------------------------------------- the memory
+
+
+class Memory:
+    """The library, in one state, as a memory for one model (descriptors of every entry's views).
+
+    Args:
+        library: a :class:`~affcorrs.library.Library` (its entries are read once, here) or a
+            library state (:class:`LibraryState`).
+        model: the :class:`~affcorrs.AffCorrs` whose descriptors are compared; entries are
+            described with it (features and descriptors are stored per backbone, weights and
+            config, so entries described with another backbone are described again, never mixed).
+        settings: :class:`~affcorrs.memory.settings.MemorySettings`; its ``views`` and
+            ``descriptor`` choose the descriptors, the rest are the transfers' defaults.
+        use_cache: read and write the feature cache and the descriptor store.
+        max_supports: prepared supports (and back targets) kept in memory (LRUs).
+        cache_dir: the feature cache folder (default: the library's ``cache/``).
+
+    Raises:
+        InputError: the ``cls`` descriptor with a backbone without a class token.
+        LibraryError: the descriptors differ in length even when described again.
+    """
+
+    def __init__(
+        self,
+        library: Library | LibraryState,
+        model: AffCorrs,
+        settings: MemorySettings | None = None,
+        *,
+        use_cache: bool = True,
+        max_supports: int = 8,
+        cache_dir: str | Path | None = None,
+    ) -> None:
+        self.model = model
+        self.settings = MemorySettings() if settings is None else settings
+        if not isinstance(self.settings, MemorySettings):
+            raise TypeError(f"settings must be MemorySettings, not {type(self.settings).__name__}")
+        if self.descriptor == "cls" and not model.spec.has_cls:
+            raise InputError(
+                f"backbone {model.backbone_name} has no class token for the cls descriptor",
+                "use descriptor='pooled', or a ViT backbone (dinov2_vits14_focus)",
+            )
+        t0 = time.perf_counter()
+        self.state: LibraryState = library.state() if isinstance(library, Library) else library
+        self.seconds: dict[str, float] = {"read_library": time.perf_counter() - t0}
+        self.use_cache = use_cache
+        self.max_supports = max_supports
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else Path(self.state.root) / "cache"
+        self._supports: OrderedDict[tuple[str, str], Support] = OrderedDict()
+        self._backs: OrderedDict[tuple[str, str], Target] = OrderedDict()
+        self._by_part: dict[str, np.ndarray] = {}
+        self._views: list[_View] = []
+        self._matrix = np.zeros((0, 0), np.float32)
+        t1 = time.perf_counter()
+        self._build()
+        self.seconds["describe_entries"] = time.perf_counter() - t1
+
+    @property
+    def views(self) -> tuple[str, ...]:
+        """The candidate views of each entry (the settings' view set)."""
+        return self.settings.view_set
+
+    @property
+    def descriptor(self) -> str:
+        """The global descriptor retrieval compares (``pooled`` or ``cls``)."""
+        return self.settings.descriptor
+
+    # ------------------------------------------------------------------ building
+    def _build(self) -> None:
+        """Every entry's views, from the descriptor store where it has them, else described
+        (the store is then written back whole)."""
+        material = store_material(self.model, self.views, self.descriptor) if self.use_cache else None
+        store = None if material is None else DescriptorStore(self.cache_dir, material)
+        read = store.read() if store is not None else StoreRead(np.zeros((0, 0), np.float32), {})
+        views: list[_View] = []
+        stored: list[int] = []  # per view: its row in read.matrix, or -1 when described here
+        fresh: dict[int, np.ndarray] = {}
+        entries: dict[str, SupportEntry] = {}
+        for entry in self.state.entries:
+            entries[entry.name] = entry
+            content = entry.content_sha256
+            for view in self.views:
+                hit = read.rows.get((content, view))
+                if hit is None:
+                    g, features = self._describe(entry, view)
+                    fresh[len(views)] = g
+                    stored.append(-1)
+                else:
+                    features = hit[1]
+                    stored.append(hit[0])
+                views.append(_View(entry.name, view, tuple(entry.parts), entry.negative, entry.cls, content, features))
+        # one backbone and config give every view one length: stored rows of another length than
+        # the views described now are described again
+        dims = {g.shape[0] for g in fresh.values()}
+        if dims and read.dim is not None and read.dim not in dims:
+            log.warning("memory store %s has another descriptor length; describing it again", store and store.path)
+            for i, v in enumerate(views):
+                if stored[i] >= 0:
+                    fresh[i], _ = self._describe(entries[v.entry], v.view)
+                    stored[i] = -1
+            dims = {g.shape[0] for g in fresh.values()}
+        if len(dims) > 1:
+            raise LibraryError(
+                f"the memory's descriptors differ in length even when described again ({sorted(dims)})",
+                f"delete the cache folder {self.cache_dir} and build the Memory again",
+            )
+        d = next(iter(dims)) if dims else (read.dim or 0)
+        if not fresh and stored == list(range(read.matrix.shape[0])):
+            matrix = read.matrix  # the store's rows in the store's order: no copy
+        else:
+            matrix = np.empty((len(views), d), np.float32)
+            pos = np.array([i for i, r in enumerate(stored) if r >= 0], np.int64)
+            if pos.size:
+                matrix[pos] = read.matrix[np.array([stored[i] for i in pos], np.int64)]
+            for i, g in fresh.items():
+                matrix[i] = g
+        self._views, self._matrix, self._by_part = views, matrix, {}
+        used = {(v.content, v.view) for v in views}
+        if store is not None and (fresh or read.rejected or len(read.rows) != len(used)):
+            store.write(
+                StoredRow(v.entry, v.view, v.parts, v.negative, v.cls, v.content, v.features, matrix[i])
+                for i, v in enumerate(views)
+            )
+
+    def _describe(self, entry: SupportEntry, view: str) -> tuple[np.ndarray, str]:
+        """One view's global descriptor, pooled from its (cached) features, and their cache key."""
+        image, masks, depth = self._view_inputs(entry, view)
+        dep = depth if self.model.config.depth_weight > 0 else None
+        material = key_material(self.model, image, dep, False)
+        features = "" if material is None else cache_key(material)
+        cls = self.descriptor == "cls"
+        feats = self._cached(image, dep, f"support {entry.name!r} ({view})", cls=cls)
+        g = class_token_descriptor(feats) if cls else support_descriptor(self.model, feats, masks, depth)
+        return g, features
+
+    def derived(self, model: AffCorrs | None = None, keep: Callable[[str, str | None], bool] | None = None) -> Memory:
+        """This memory with another model of the same backbone and descriptor config (e.g. the
+        scene step's decision model: its descriptors are the same) and/or only the entries
+        ``keep(name, cls)`` accepts (e.g. never a trial's own objects); the descriptors are
+        shared, not recomputed.  Prepared supports and back targets are shared when the model
+        is the same."""
+        m = model or self.model
+        if m.backbone_name != self.model.backbone_name or m.config.differing(self.model.config, keys=DESCRIBE_KEYS):
+            raise InputError(
+                "a derived memory needs the same backbone and descriptor settings",
+                "build a new Memory(library, model) for another backbone or descriptor config",
+            )
+        out = object.__new__(Memory)
+        out.model, out.settings, out.state = m, self.settings, self.state
+        out.use_cache, out.max_supports, out.cache_dir = self.use_cache, self.max_supports, self.cache_dir
+        idx = [i for i, v in enumerate(self._views) if keep is None or keep(v.entry, v.cls)]
+        out._views = [self._views[i] for i in idx]
+        out._matrix = self._matrix if keep is None else self._matrix[np.array(idx, np.int64)]
+        same = m is self.model
+        out._supports = self._supports if same else OrderedDict()
+        out._backs = self._backs if same else OrderedDict()
+        out._by_part = {}
+        out.seconds = dict(self.seconds)
+        return out
+
+    # ------------------------------------------------------------------ contents
+    def __len__(self) -> int:
+        return len(self._views)
+
+    def parts(self) -> set[str]:
+        """Every part some (positive) entry has."""
+        return {p for v in self._views if not v.negative for p in v.parts}
+
+    def _candidates(self, part: str) -> np.ndarray:
+        """Rows of the views of positive entries having ``part`` (computed once per part)."""
+        got = self._by_part.get(part)
+        if got is None:
+            got = np.array([i for i, v in enumerate(self._views) if not v.negative and part in v.parts], np.int64)
+            self._by_part[part] = got
+        return got
+
+    # ------------------------------------------------------------------ entries' views
+    def _view_inputs(
+        self, entry: SupportEntry, view: str
+    ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
+        """``(image, masks, depth in metres)`` of one entry's view, decoded from its files."""
+        image = entry.load_image()
+        masks = entry.load_masks()
+        raw = entry.load_depth()
+        depth = None if raw is None else load_depth(raw, image.shape[:2], name=f"depth of {entry.name!r}")
+        if view == "mirror":
+            image, depth = mirror(image), None if depth is None else mirror(depth)
+            masks = {k: mirror(m) for k, m in masks.items()}
+        return image, masks, depth
+
+    def _cached(self, image: np.ndarray, depth: np.ndarray | None, name: str, cls: bool = False) -> ImageFeatures:
+        return cached_features(self.cache_dir, self.model, image, depth, False, name, self.use_cache, cls=cls)
+
+    def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
+        image, masks, depth = self._view_inputs(entry, view)
+        dep = depth if self.model.config.depth_weight > 0 else None
+        return self._cached(image, dep, f"support {entry.name!r} ({view})"), masks, depth
+
+    def support(self, entry: str, view: str = "original") -> Support:
+        """The prepared Support of one entry's view (LRU-cached)."""
+        key = (entry, view)
+        sup = self._supports.get(key)
+        if sup is not None:
+            self._supports.move_to_end(key)
+            return sup
+        e = self.state.get(entry)
+        if is_negative(e):
+            raise LibraryError(
+                f"{entry!r} is a negative entry (an object without parts): it cannot be a support",
+                "choose a support with parts (affcorrs library list), or --support auto",
+            )
+        feats, masks, depth = self._features(e, view)
+        sup = self.model.prepare_support(feats, parts=masks, depth=depth)
+        self._supports[key] = sup
+        while len(self._supports) > self.max_supports:
+            self._supports.popitem(last=False)
+        return sup
+
+    def back_target(self, entry: str, view: str = "original") -> Target:
+        """One entry's view prepared as a target (LRU-cached): where the re-ranking's cycle check
+        brings a part back, and whose foreground gives the part's share."""
+        key = (entry, view)
+        back = self._backs.get(key)
+        if back is not None:
+            self._backs.move_to_end(key)
+            return back
+        feats, _, depth = self._features(self.state.get(entry), view)
+        back = self.model.prepare_target(feats, depth=depth)
+        self._backs[key] = back
+        while len(self._backs) > self.max_supports:
+            self._backs.popitem(last=False)
+        return back
+
+    def _scored(self, hit: Retrieved, part: str, tgt: Target) -> tuple[Support, Matched, PartScores]:
+        """One retrieved view's Support, its match of ``tgt`` and its scores of ``part``."""
+        sup = self.support(hit.entry, hit.view)
+        check_pair(sup, tgt)
+        m = match_target(sup, tgt)
+        return sup, m, score_part(sup, part, tgt, m)
+
+    def rerank_depth(self, part: str, top_k: int, rerank_n: int) -> int:
+        """How many views a re-ranking of ``part`` retrieves: ``rerank_n`` (at least ``top_k``),
+        clamped to the views having the part (at least 1)."""
+        return max(1, min(max(rerank_n, top_k), int(self._candidates(part).size)))
+
+    def _reranked(
+        self, target: MemoryTarget, part: str, ranking: Ranking, rule: str, top_k: int
+    ) -> tuple[list[int], list[tuple[np.ndarray, np.ndarray]], list[RerankedView]]:
+        """Order ``ranking``'s views by ``rule`` (:func:`rerank_score` of each one's own transfer)
+        and keep the first ``top_k``: their positions in the ranking, ``(score map, cluster
+        scores)`` and every view's evidence."""
+        bg = self.model.config.resolved_background_energy
+        tgt = target.target
+        evs, outs = [], []
+        for h in ranking.hits:
+            sup, m, ps = self._scored(h, part, tgt)
+            cl = ps.clusters.numpy()
+            ev: dict[str, float] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
+            if rule in CYCLE_RULES or "shape" in rule:
+                back = self.back_target(h.entry, h.view)
+                ev["support_cover"] = support_share(back, sup.part(part).query)
+                if rule in CYCLE_RULES:
+                    if target.features is None:
+                        raise InputError(
+                            f"the re-ranking rule {rule!r} needs the target's features",
+                            "prepare the target with Memory.prepare_target",
+                        )
+                    ev.update(
+                        cycle_consistency(self.model, target.features, part, ps.scores > bg, back, sup.part(part).query)
+                    )
+            evs.append(ev)
+            outs.append((ps.scores, cl))
+        order = rerank(evs, rule)[: min(top_k, len(evs))]
+        views = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
+        return order, [outs[i] for i in order], views
+
+    # ------------------------------------------------------------------ targets
+    def prepare_target(
+        self, image: ImageSource | ImageFeatures, target_mask: MaskLike | None = None, depth: DepthSource | None = None
+    ) -> MemoryTarget:
+        """Describe and prepare a target (as :meth:`AffCorrs.prepare_target`) and take its global
+        descriptor (:attr:`descriptor`: pooled over its foreground, or its class token).  The
+        image is loaded once (by the describe), the depth once, in metres."""
+        cls = self.descriptor == "cls"
+        dep = None if depth is None else load_depth(depth, None, name="target depth")
+        if isinstance(image, ImageFeatures):
+            feats = image
+        else:
+            feats = self.model.describe(image, name="target image", depth=dep, cls=cls)
+        if dep is not None and dep.shape != tuple(feats.size):
+            raise InputError(
+                f"target depth is {dep.shape[1]}x{dep.shape[0]} px, the target image {feats.size[1]}x{feats.size[0]} px",
+                "the depth map must be registered to the image",
+            )
+        tgt = self.model.prepare_target(feats, target_mask=target_mask, depth=dep)
+        return MemoryTarget(tgt, class_token_descriptor(feats) if cls else target_descriptor(feats, tgt), feats)
+
+    # ------------------------------------------------------------------ retrieval
+    def retrieve(self, target: MemoryTarget, part: str, k: int = 3) -> Ranking:
+        """The ``k`` views most similar to ``target`` among the positive entries having ``part``.
+
+        Raises:
+            InputError: ``k < 1``; LibraryError: no entry has ``part`` (the message names it and
+            how to add one).  ``k`` above the number of candidates is clamped (a warning).
+        """
+        if k < 1:
+            raise InputError(f"top-k must be at least 1, got {k}", "use e.g. --top-k 3")
+        cand = self._candidates(part)
+        if cand.size == 0:
+            have = sorted(self.parts())
+            raise LibraryError(
+                f"no support in the library {self.state.name!r} has the part {part!r}"
+                + (f" (its parts: {', '.join(have)})" if have else " (the library has no supports)"),
+                f"add one: affcorrs library add NAME IMAGE --part {part}=MASK.png",
+            )
+        if k > cand.size:
+            log.warning("top-k %d is more than the %d views having %r: using %d", k, cand.size, part, cand.size)
+            k = int(cand.size)
+        if self._matrix.shape[1] != target.descriptor.shape[0]:
+            raise InputError(
+                f"the target's descriptor has {target.descriptor.shape[0]} dimensions, the memory's "
+                f"{self._matrix.shape[1]}",
+                "prepare the target with this memory's model (Memory.prepare_target)",
+            )
+        # one product over the whole matrix, then the candidates' scores (no copy of their rows)
+        idx, sims = rank_scores(self._matrix @ target.descriptor, cand, k)
+        hits = tuple(
+            Retrieved(self._views[cand[i]].entry, self._views[cand[i]].view, float(s)) for i, s in zip(idx, sims)
+        )
+        return Ranking(part, hits, int(cand.size))
+
+    def vote(self, target: MemoryTarget, part: str, k: int = 5) -> dict[str, Any]:
+        """The k-NN vote of the memory on ``target`` for ``part``: among the ``k`` views nearest
+        to it (positives of any part and negatives), the share of views of entries having
+        ``part``, with the neighbours."""
+        n = len(self._views)
+        if n == 0:
+            raise LibraryError("the memory is empty", "add supports: affcorrs library add NAME IMAGE --part P=MASK.png")
+        k = max(1, min(int(k), n))
+        idx, sims = rank(target.descriptor, self._matrix, k)
+        nb = [self._views[i] for i in idx]
+        share = sum(1 for v in nb if not v.negative and part in v.parts) / k
+        return {
+            "part": part,
+            "k": k,
+            "share": share,
+            "neighbours": [
+                {"support": v.entry, "view": v.view, "negative": v.negative, "score": round(float(s), 6)}
+                for v, s in zip(nb, sims)
+            ],
+        }
+
+    # ------------------------------------------------------------------ transfer
+    def settings_for(self, settings: MemorySettings | None) -> MemorySettings:
+        """``settings`` (default: the memory's) when a transfer can use them: their ``views`` and
+        ``descriptor`` are the memory's (InputError otherwise)."""
+        if settings is None:
+            return self.settings
+        for name in ("views", "descriptor"):
+            if getattr(settings, name) != getattr(self.settings, name):
+                raise InputError(
+                    f"the transfer's {name} {getattr(settings, name)!r} differ from the memory's "
+                    f"{getattr(self.settings, name)!r}, which its descriptors were made for",
+                    "build a Memory with these settings: Memory(library, model, settings=...)",
+                )
+        return settings
+
+    def transfer(
+        self,
+        target: MemoryTarget,
+        parts: Sequence[str],
+        settings: MemorySettings | None = None,
+        rankings: Mapping[str, Ranking] | None = None,
+    ) -> MemoryTransfer:
+        """Transfer each part from its top-K views and fuse their score maps (one CRF per part).
+
+        Each part is retrieved once: its top ``top_k`` views, or with a re-ranking rule
+        (``settings.rerank`` other than ``sim``) its top ``rerank_n`` (clamped to the
+        candidates), each transferred, ordered by the rule (:func:`rerank_score` of their own
+        evidence) and the first ``top_k`` fused.  ``rankings`` (part -> :class:`Ranking`)
+        reuses a retrieval made before (e.g. the views the scene step's full model fused, for
+        its decision model).
+
+        Args:
+            settings: the transfer's settings (default: the memory's); their ``views`` and
+                ``descriptor`` must be the memory's.
+
+        Returns:
+            :class:`MemoryTransfer`: the TransferResult as :meth:`AffCorrs.transfer` gives it
+            (its ``presence`` judged on the fused scores, ``provenance["memory"]`` the
+            records' :meth:`MemoryTransfer.to_dict`) and per part the fused supports.
+        """
+        s = self.settings_for(settings)
+        if not parts:
+            raise InputError("no parts asked for", "name at least one part, e.g. --part grasp")
+        cfg = self.model.config
+        tgt = target.target
+        t_all = time.perf_counter()
+        bg = cfg.resolved_background_energy
+        crf = cfg.crf_params()
+        masks, scores, cscores, fusions = {}, {}, {}, {}
+        secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
+        for part in parts:
+            given = None if rankings is None else rankings.get(part)
+            ranking = given
+            if ranking is None:
+                ranking = self.retrieve(
+                    target, part, self.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k
+                )
+            t0 = time.perf_counter()
+            hits = list(ranking.hits)
+            reranked: list[RerankedView] | None = None
+            evidence: list[Mapping[str, float] | None] = [None] * len(hits)
+            if s.reranks:
+                if s.top_k > ranking.candidates:
+                    log.warning(
+                        "top-k %d is more than the %d views having %r: using %d",
+                        s.top_k,
+                        ranking.candidates,
+                        part,
+                        ranking.candidates,
+                    )
+                order, outs, reranked = self._reranked(target, part, ranking, s.rerank, s.top_k)
+                hits = [ranking.hits[i] for i in order]
+                evidence = [reranked[i].evidence for i in order]
+            else:
+                outs = []
+                for h in hits:
+                    _, _, ps = self._scored(h, part, tgt)
+                    outs.append((ps.scores, ps.clusters.numpy()))
+            maps = [o[0] for o in outs]
+            clusters = [o[1] for o in outs]
+            w = fusion_weights([h.score for h in hits], s.fusion)
+            t1 = time.perf_counter()
+            masks[part], fused = fused_mask(maps, w, s.fusion, bg, crf, tgt.image)
+            secs["matching"] += t1 - t0
+            secs["crf"] += time.perf_counter() - t1
+            scores[part] = fused
+            cscores[part] = fuse_scores([c.reshape(1, -1) for c in clusters], w, s.fusion).reshape(-1)
+            fusions[part] = PartFusion(
+                part,
+                ranking.candidates,
+                tuple(FusedSupport(h.entry, h.view, h.score, float(x), ev) for h, x, ev in zip(hits, w, evidence)),
+                s.fusion,
+                s.rerank if reranked is not None else None,
+                tuple(reranked or ()),
+            )
+        fg = tgt.foreground_pixels()
+        secs["transfer_total"] = time.perf_counter() - t_all
+        prov: dict[str, Any] = {**self.model.provenance(), "target_foreground": tgt.foreground_source}
+        presence = {p: part_presence(cscores[p], bg, masks[p]) for p in parts}
+        out = MemoryTransfer(
+            TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence),
+            fusions,
+            s,
+            self.state.provenance(),
+        )
+        prov["memory"] = out.to_dict()
+        return out
+
+
+def retrieve(
+    library: Library | Memory,
+    model: AffCorrs,
+    target: ImageSource | MemoryTarget,
+    part: str,
+    k: int = 3,
+    depth: DepthSource | None = None,
+    target_mask: MaskLike | None = None,
+) -> Ranking:
+    """Rank the library's entries having ``part`` by the cosine similarity of their views'
+    global descriptors to the target's (:class:`Memory` does the work; pass a Memory to reuse
+    its descriptors across calls).
+
+    Args:
+        library: a :class:`~affcorrs.library.Library` or a :class:`Memory` of ``model``.
+        target: an image (path, PIL, ``(H, W, 3)`` uint8) or a :class:`MemoryTarget`.
+        part: the part the supports must have.
+        k: how many views to return (clamped to the candidates, with a warning).
+
+    Returns:
+        :class:`Ranking`, best first, with the scores.
+    """
+    mem = library if isinstance(library, Memory) else Memory(library, model)
+    if mem.model is not model:
+        raise InputError("the Memory was built for another model", "pass the library itself, or a Memory of this model")
+    tgt = target if isinstance(target, MemoryTarget) else mem.prepare_target(target, target_mask, depth)
+    return mem.retrieve(tgt, part, k)

@@ -1,0 +1,363 @@
+"""The memory: retrieval, fusion, views, presence, its typed records, one library state, and the
+CLI's --support auto."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import affcorrs.features as features_mod
+from affcorrs import AffCorrs
+from affcorrs.cli.main import main
+from affcorrs.errors import InputError, LibraryError, NotFoundError
+from affcorrs.library import Library, LibraryState
+from affcorrs.memory import (
+    FusedSupport,
+    Memory,
+    MemorySettings,
+    MemoryTransfer,
+    PartFusion,
+    class_token_descriptor,
+    mirror,
+    rerank_score,
+    retrieve,
+)
+from affcorrs.scoring import part_presence
+from helpers.library import TINY_CONFIG, write_pngs
+from helpers.models import TINY_VIT
+from helpers.scenes import make_scene
+
+ORIGINAL = MemorySettings(views="original")
+
+
+def test_part_presence_is_the_likely_match_rule_with_its_evidence():
+    m = np.zeros((4, 4), bool)
+    m[1, 1] = True
+    p = part_presence(np.array([0.01, 0.2]), 0.1, m)
+    assert p["present"] is True and p["best_score"] == 0.2 and p["mask_pixels"] == 1 and p["reason"] is None
+    p = part_presence(np.array([0.01, 0.05]), 0.1, m)
+    assert p["present"] is False and "background energy" in p["reason"]
+    assert part_presence(np.array([0.5]), 0.1, np.zeros((4, 4), bool))["present"] is False
+
+
+# --------------------------------------------------------------------------- retrieval
+
+
+def test_retrieval_ranks_a_copy_of_the_target_first(lib, model):
+    img, _ = make_scene(0)
+    r = retrieve(lib, model, img, part="grasp", k=3)
+    assert r.hits[0].entry == "mug" and r.hits[0].view == "original"
+    # not exactly 1: a support pools over its foreground joined with its part masks
+    assert r.hits[0].score > 0.99 and r.hits[0].score > r.hits[1].score
+    assert r.candidates == 6  # 3 entries x 2 views
+    assert [h.score for h in r.hits] == sorted((h.score for h in r.hits), reverse=True)
+    # the mirror of the target finds the mug's mirror view first
+    r = retrieve(lib, model, mirror(img), part="grasp", k=1)
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "mirror")
+
+
+def test_cls_retrieval_ranks_a_copy_of_the_target_and_of_its_mirror_first(lib, model):
+    img, _ = make_scene(0)
+    cls = MemorySettings(descriptor="cls")
+    mem = Memory(lib, model, cls)
+    mt = mem.prepare_target(img)
+    assert np.allclose(mt.descriptor, class_token_descriptor(model.describe(img, cls=True)), atol=1e-6)
+    r = mem.retrieve(mt, part="grasp", k=3)
+    # the class token is of the whole image: a copy's is the same token
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "original") and r.hits[0].score == pytest.approx(1.0, abs=1e-5)
+    r = mem.retrieve(mem.prepare_target(mirror(img)), part="grasp", k=1)
+    assert (r.hits[0].entry, r.hits[0].view) == ("mug", "mirror") and r.hits[0].score == pytest.approx(1.0, abs=1e-5)
+    # the two descriptors are stored apart, and a second memory reads them back
+    pooled = Memory(lib, model)
+    assert mem._matrix.shape == (6, 48) and pooled._matrix.shape[0] == 6 and pooled._matrix.shape[1] != 48
+    np.testing.assert_array_equal(Memory(lib, model, cls)._matrix, mem._matrix)
+    with pytest.raises(InputError, match="class token"):
+        mem.prepare_target(model.describe(img))  # features described without the token
+
+
+def test_the_cls_descriptor_is_refused_where_it_cannot_work(lib, model, tiny_vit_file):
+    from affcorrs.scenes import scene_transfer
+
+    no_cls = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+    no_cls.spec = dataclasses.replace(no_cls.spec, has_cls=False)
+    with pytest.raises(InputError, match="no class token") as exc:
+        Memory(lib, no_cls, MemorySettings(descriptor="cls"))
+    assert "pooled" in exc.value.hint
+    with pytest.raises(InputError, match="pooled descriptor"):
+        scene_transfer(Memory(lib, model, MemorySettings(descriptor="cls")), ["grasp"])
+
+
+def test_retrieval_only_offers_entries_with_the_part_and_clamps_k(lib, model, caplog):
+    img, _ = make_scene(0)
+    mem = Memory(lib, model, ORIGINAL)
+    mt = mem.prepare_target(img)
+    with caplog.at_level(logging.WARNING):
+        r = mem.retrieve(mt, part="body", k=5)
+    assert [h.entry for h in r.hits] == ["mug"] and "using 1" in caplog.text
+    with pytest.raises(LibraryError, match="'spout'.*") as exc:
+        mem.retrieve(mt, part="spout", k=1)
+    assert "library add" in exc.value.hint and str(lib.root) not in exc.value.message  # named, not a path
+    with pytest.raises(InputError, match="at least 1"):
+        mem.retrieve(mt, part="grasp", k=0)
+
+
+# --------------------------------------------------------------------------- transfer and its records
+
+
+def test_fusion_of_k_identical_supports_equals_the_single_support(tmp_path, model):
+    lib = Library(tmp_path / "same")
+    img, parts = make_scene(0)
+    for n in ("a", "b", "c"):
+        lib.add(n, img, parts)
+    target, _ = make_scene(6, seed=1)
+    single = model.transfer(model.prepare_support(img, parts=parts), target)
+    mem = Memory(lib, model, ORIGINAL)
+    mt = mem.prepare_target(target)
+    for rule in ("weighted", "mean", "max"):
+        out = mem.transfer(mt, ["grasp", "body"], ORIGINAL.replace(top_k=3, fusion=rule, rerank="sim"))
+        fused = out.result
+        for p in ("grasp", "body"):
+            np.testing.assert_allclose(fused.scores[p], single.scores[p], rtol=1e-6, atol=1e-7)
+            assert np.array_equal(fused.masks[p], single.masks[p])
+            assert fused.presence[p] == single.presence[p]
+        assert sorted(s.entry for s in out.supports("grasp")) == ["a", "b", "c"]
+        assert sum(s.weight for s in out.supports("grasp")) == pytest.approx(1.0, abs=1e-9)
+        used = fused.provenance["memory"]["parts"]["grasp"]
+        assert sorted(h["support"] for h in used["hits"]) == ["a", "b", "c"]
+        assert sum(used["weights"]) == pytest.approx(1.0, abs=1e-5)  # rounded to 6 places
+
+
+def test_rerank_orders_the_retrieved_views_by_their_evidence_and_sim_changes_nothing(lib, model):
+    target, _ = make_scene(6, seed=1)
+    both = MemorySettings(views="both")
+    mem = Memory(lib, model, both)
+    mt = mem.prepare_target(target)
+    plain = mem.transfer(mt, ["grasp"], both.replace(top_k=1, rerank="sim"))
+    assert plain.parts["grasp"].rerank_rule is None and plain.supports("grasp")[0].evidence is None
+    for rule in ("qt", "tr", "shape", "cycle", "cycle+shape"):
+        out = mem.transfer(mt, ["grasp"], both.replace(top_k=2, rerank=rule, rerank_n=4))
+        used = out.result.provenance["memory"]["parts"]["grasp"]
+        cands = used["rerank"]["candidates"]
+        assert used["rerank"]["rule"] == rule and len(cands) == 4  # the 4 best-retrieved views
+        assert [c["sim"] for c in cands] == sorted((c["sim"] for c in cands), reverse=True)
+        # the fused views are the first two by the rule's score, in that order
+        best = sorted(cands, key=lambda c: -rerank_score(c, rule))[:2]
+        assert [(h["support"], h["view"]) for h in used["hits"]] == [(c["support"], c["view"]) for c in best]
+        assert len(used["weights"]) == 2 and used["candidates"] == 6
+        assert all({"qt", "tr", "best", "cover"} <= set(c) for c in cands)
+        # the records carry what the provenance says, the evidence unrounded
+        sups = out.supports("grasp")
+        assert [(s.entry, s.view) for s in sups] == [(c["support"], c["view"]) for c in best]
+        assert [round(s.evidence["sim"], 6) for s in sups] == [c["sim"] for c in best]
+    # a depth beyond the candidates is clamped; bad rules and depths are refused
+    out = mem.transfer(mt, ["grasp"], both.replace(top_k=1, rerank="qt", rerank_n=50))
+    assert out.result.provenance["memory"]["parts"]["grasp"]["rerank"]["n"] == 6
+    with pytest.raises(InputError, match="unknown re-ranking rule"):
+        both.replace(rerank="votes")
+    with pytest.raises(InputError, match="at least 1"):
+        both.replace(rerank="qt", rerank_n=0)
+    with pytest.raises(InputError, match="views 'original' differ from the memory's 'both'"):
+        mem.transfer(mt, ["grasp"], ORIGINAL)
+
+
+def test_the_provenance_is_written_from_the_records_and_reads_back_into_them(lib, model):
+    mem = Memory(lib, model)
+    mt = mem.prepare_target(make_scene(6, seed=1)[0])
+    out = mem.transfer(mt, ["grasp", "body"])
+    assert isinstance(out, MemoryTransfer) and out.settings == MemorySettings()
+    prov = out.result.provenance["memory"]
+    assert prov == out.to_dict()
+    assert prov["library"] == {"library": "lib", "generation": lib.generation(), "entries": 3} == mem.state.provenance()
+    assert (prov["views"], prov["top_k"], prov["rerank"]) == (["original", "mirror"], 2, {"rule": "qt", "n": 10})
+    again = json.loads(json.dumps(prov))  # what result.json, a label run and a response hold
+    for p in ("grasp", "body"):
+        back = PartFusion.from_dict(again["parts"][p])
+        assert back.to_dict() == prov["parts"][p]
+        assert [s.to_dict() for s in back.supports] == [s.to_dict() for s in out.supports(p)]
+        for s, hit, w in zip(out.supports(p), prov["parts"][p]["hits"], prov["parts"][p]["weights"]):
+            assert s.to_dict() == {**hit, "weight": w}
+            assert FusedSupport.from_dict(s.to_dict()).entry == s.entry
+    assert [s.entry for s in out.supports("body")] == ["mug", "mug"]  # the one entry with a body: both views
+
+
+def test_a_transfer_retrieves_each_part_once_and_the_target_is_loaded_once(lib, model, monkeypatch, tmp_path):
+    calls = {"retrieve": 0, "load_image": 0}
+    real_retrieve, real_load = Memory.retrieve, features_mod.load_image
+
+    def counting_retrieve(self, *a, **kw):
+        calls["retrieve"] += 1
+        return real_retrieve(self, *a, **kw)
+
+    def counting_load(*a, **kw):
+        calls["load_image"] += 1
+        return real_load(*a, **kw)
+
+    mem = Memory(lib, model)
+    monkeypatch.setattr(Memory, "retrieve", counting_retrieve)
+    monkeypatch.setattr(features_mod, "load_image", counting_load)
+    path = tmp_path / "t.png"
+    Image.fromarray(make_scene(6, seed=1)[0]).save(path)
+    mt = mem.prepare_target(str(path))
+    assert calls["load_image"] == 1
+    for settings in (MemorySettings(), MemorySettings(rerank="sim"), MemorySettings(rerank="cycle", rerank_n=3)):
+        calls["retrieve"] = 0
+        mem.transfer(mt, ["grasp", "body"], settings)
+        assert calls["retrieve"] == 2  # once per part, re-ranked or not
+    assert calls["load_image"] == 1  # the transfers load nothing
+
+
+def test_the_target_depth_is_loaded_once_and_checked_against_the_image(lib, model):
+    mem = Memory(lib, model)
+    img = make_scene(6, seed=1)[0]
+    depth = np.full(img.shape[:2], 700, np.uint16)  # millimetres
+    mt = mem.prepare_target(img, depth=depth)
+    assert mt.target.image.shape == img.shape
+    with pytest.raises(InputError, match="registered to the image"):
+        mem.prepare_target(img, depth=depth[:-1])
+
+
+def test_a_derived_memory_reranks_with_shape_and_cycle(lib, model, tiny_vit_file):
+    mem = Memory(lib, model)
+    mt = mem.prepare_target(make_scene(6, seed=1)[0])
+    other = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)  # another model object
+    for derived in (mem.derived(), mem.derived(other), mem.derived(keep=lambda name, cls: name != "other2")):
+        for rule in ("shape", "cycle"):
+            out = derived.transfer(
+                derived.prepare_target(mt.features) if derived.model is not model else mt,
+                ["grasp"],
+                derived.settings.replace(rerank=rule, rerank_n=3),
+            )
+            cands = out.result.provenance["memory"]["parts"]["grasp"]["rerank"]["candidates"]
+            assert len(cands) == 3 and all("support_cover" in c for c in cands)
+            assert ("cycle" in cands[0]) == (rule == "cycle")
+    kept = mem.derived(keep=lambda name, cls: name != "other2")
+    assert len(kept) == 4 and {v.entry for v in kept._views} == {"mug", "other1"}
+    np.testing.assert_array_equal(
+        kept._matrix, mem._matrix[[i for i, v in enumerate(mem._views) if v.entry != "other2"]]
+    )
+    assert mem.derived()._backs is mem._backs and mem.derived(other)._backs is not mem._backs
+    none = mem.derived(keep=lambda name, cls: False)
+    assert len(none) == 0 and none._matrix.shape == (0, mem._matrix.shape[1])
+    with pytest.raises(LibraryError, match="has the part 'grasp'"):
+        none.retrieve(mt, "grasp", 1)
+    assert len({*mem.transfer(mt, ["grasp"]).supports("grasp")}) == 2  # records are hashable
+
+
+def test_the_memory_never_reads_the_library_again_after_its_build(lib, model):
+    mem = Memory(lib, model)
+    assert isinstance(mem.state, LibraryState) and [e.name for e in mem.state.entries] == ["mug", "other1", "other2"]
+    lib.remove("other1")  # the library changes after the build: the memory keeps its own state
+    assert mem.state.get("other1").name == "other1"
+    with pytest.raises(NotFoundError, match=f"in library 'lib' \\(generation {mem.state.generation}\\)"):
+        mem.state.get("spoon")
+    mt = mem.prepare_target(make_scene(0)[0])
+    out = mem.transfer(mt, ["grasp"], MemorySettings(rerank="sim", top_k=1))
+    assert out.supports("grasp")[0].entry == "mug"
+    # a state given directly is used as it is: only the entries it holds
+    state = LibraryState("lib", 7, tuple(e for e in mem.state.entries if e.name == "mug"), lib.root)
+    small = Memory(state, model)
+    assert len(small) == 2 and small.state.provenance() == {"library": "lib", "generation": 7, "entries": 1}
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def _run(argv, capsys):
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out + out.err
+
+
+def _model_args(tiny_vit_file, tmp_path):
+    cfg = tmp_path / "tiny.json"
+    cfg.write_text(json.dumps(TINY_CONFIG))
+    return ["--backbone", TINY_VIT, "--weights", str(tiny_vit_file), "--config", str(cfg)]
+
+
+def test_cli_auto_writes_the_fused_result_with_its_supports(lib, tiny_vit_file, tmp_path, capsys):
+    files = write_pngs(tmp_path / "in")
+    out = tmp_path / "out"
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--top-k", "2",
+         "--part", "grasp", "--out", str(out), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, text
+    info = json.loads((out / "result.json").read_text())
+    used = info["memory"]["parts"]["grasp"]
+    hits = used["hits"]
+    # the defaults: the 10 best-retrieved views (here all 6) re-ranked by qt, the first two fused
+    d = MemorySettings()
+    assert info["memory"]["rerank"] == {"rule": d.rerank, "n": d.rerank_n}
+    cands = used["rerank"]["candidates"]
+    assert len(cands) == 6 and [c["sim"] for c in cands] == sorted((c["sim"] for c in cands), reverse=True)
+    best = sorted(cands, key=lambda c: -c["qt"])[:2]
+    assert [(h["support"], h["view"]) for h in hits] == [(c["support"], c["view"]) for c in best]
+    assert set(info["present"]) == {"grasp"} and isinstance(info["present"]["grasp"], bool)
+    assert info["presence"]["grasp"]["mask_pixels"] == int(np.count_nonzero(np.array(Image.open(out / "grasp.png"))))
+    assert (out / "overlay.png").is_file() and not (out / "body.png").exists()
+    assert f"from {hits[0]['support']}" in text
+
+
+def test_cli_auto_rerank_records_the_rule_and_its_candidates(lib, tiny_vit_file, tmp_path, capsys):
+    files = write_pngs(tmp_path / "in")
+    out = tmp_path / "out"
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--top-k", "1",
+         "--rerank", "qt", "--rerank-n", "3", "--part", "grasp", "--out", str(out), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, text
+    mem = json.loads((out / "result.json").read_text())["memory"]
+    assert mem["rerank"] == {"rule": "qt", "n": 3}
+    assert len(mem["parts"]["grasp"]["rerank"]["candidates"]) == 3 and len(mem["parts"]["grasp"]["hits"]) == 1
+    code, text = _run(
+        ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--rerank", "qt",
+         "--rerank-n", "0", "--part", "grasp", "--out", str(tmp_path / "o2"), *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 2 and "re-ranking depth must be at least 1" in text
+    assert not (tmp_path / "o2" / "result.json").exists()
+
+
+def test_cli_auto_with_an_empty_library_or_a_missing_part_exits_2(tmp_path, tiny_vit_file, lib, capsys):
+    files = write_pngs(tmp_path / "in")
+    args = [str(files["target"]), "--out", str(tmp_path / "o"), *_model_args(tiny_vit_file, tmp_path)]
+    code, text = _run(["transfer", "--support", "auto", "--library", str(tmp_path / "empty"), *args], capsys)
+    assert code == 2 and "empty" in text and "library add" in text and "Traceback" not in text
+    code, text = _run(["transfer", "--support", "auto", "--library", str(lib.root), "--part", "spout", *args], capsys)
+    assert code == 2 and "'spout'" in text and "--part spout=" in text
+    code, text = _run(["transfer", "--support", "auto", "--library", str(lib.root), "--top-k", "0", *args], capsys)
+    assert code == 2 and "--top-k" in text
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bare_part_without_auto_is_refused(tmp_path, tiny_vit_file, capsys):
+    files = write_pngs(tmp_path / "in")
+    code, text = _run(
+        ["transfer", str(files["support"]), str(files["target"]), "--part", "grasp", "--out", str(tmp_path / "o"),
+         *_model_args(tiny_vit_file, tmp_path)],
+        capsys,
+    )  # fmt: skip
+    assert code == 2 and "names no mask" in text
+
+
+def test_a_transfer_records_presence_per_part(model):
+    img, parts = make_scene(0)
+    target, _ = make_scene(6, seed=1)
+    res = model.transfer(model.prepare_support(img, parts=parts), target)
+    assert set(res.presence) == {"grasp", "body"}
+    for p, ev in res.presence.items():
+        assert ev["present"] == (ev["best_score"] > ev["background_energy"] and ev["mask_pixels"] > 0)
+        assert ev["mask_pixels"] == int(res.masks[p].sum())
+
+
+def test_auto_is_not_a_support_name(tmp_path):
+    img, parts = make_scene(0)
+    with pytest.raises(InputError, match="reserved"):
+        Library(tmp_path / "l").add("auto", img, parts)
