@@ -30,7 +30,6 @@ from affcorrs.scenes import (
     skill_region,
     transfer_scene,
 )
-from affcorrs.skills import Camera
 from helpers.library import TINY_CONFIG
 from helpers.models import TINY_VIT
 from helpers.require import missing
