@@ -78,7 +78,7 @@ def test_flip_average_makes_mirror_images_mirror_descriptors(tiny_vit_file) -> N
         m = AffCorrs.from_pretrained(
             TINY_VIT,
             weights=str(tiny_vit_file),
-            config={"load_size": 62, "stride": 4, "bf16": False, "log_bin": False, "flip_average": flip},
+            config={"load_size": 62, "stride": 4, "precision": "fp32", "log_bin": False, "flip_average": flip},
         )
         a, b = m.describe(img), m.describe(img[:, ::-1].copy())
         h, w = a.grid.shape

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,9 @@ from .inputs import MAX_JSON_BYTES, read_file
 
 VARIANTS = ("full", "ptq-only", "vqt-only")
 FOREGROUNDS = ("saliency", "pixel")
+#: ``Config.precision``: auto = bf16 where the device computes it natively, else fp32
+#: (:func:`affcorrs.backbones.runtime.resolve_precision`); fp16 runs on CUDA only
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
 @dataclass(frozen=True)
@@ -38,7 +42,9 @@ class Config:
     extra_layers: tuple[int, ...] = ()  # more layers concatenated to `layer` (VGG hypercolumns)
     log_bin: bool = True  # 17-bin spatial log-binning of descriptors
     keypoint_layer: int = 9  # layer of the point-correspondence descriptors (supplement)
-    bf16: bool = True  # bfloat16 autocast for the backbone forward pass
+    precision: str = "auto"  # the backbone forward's arithmetic: auto | fp32 | bf16 | fp16 (a
+    # model holds the one auto resolved to: bf16 only where the
+    # device computes it natively, else fp32)
     flip_average: bool = False  # average each layer map with that of the mirrored image,
     # mirrored back (the paper's Limitations: positional bias);
     # two backbone passes per image
@@ -115,7 +121,7 @@ class Config:
 
     def replace(self, **changes: Any) -> Config:
         """A copy with ``changes`` applied (unknown keys rejected)."""
-        return Config.from_dict({**self.to_dict(), **changes})
+        return Config.from_dict({**self.to_dict(), **migrate_keys(changes, "replace()")})
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -134,6 +140,7 @@ class Config:
                 f"{source}: expected a mapping of keys to values, got {type(data).__name__}",
                 "write the config as `key: value` pairs",
             )
+        data = migrate_keys(data, source)
         unknown = sorted(set(data) - set(cls.keys()))
         if unknown:
             raise ConfigError(
@@ -175,7 +182,7 @@ DESCRIBE_KEYS: tuple[str, ...] = (
     "extra_layers",
     "log_bin",
     "keypoint_layer",
-    "bf16",
+    "precision",
     "flip_average",
     "saliency_heads",
     "foreground",
@@ -195,6 +202,40 @@ PRESETS: dict[str, dict[str, Any]] = {
     # background energy 0.5 * K_Q / K_T = 0.0625 (the same formula, other counts).
     "released": {"n_target_clusters": 80, "n_background_clusters": 80},
 }
+
+
+def migrate_keys(data: Mapping[str, Any], source: str = "config") -> dict[str, Any]:
+    """``data`` with the retired key ``bf16`` read as ``precision`` (true -> bf16, false -> fp32),
+    with a FutureWarning naming the new key.  Every mapping that overrides another passes
+    through here before the two are merged, so an old key overrides a new one below it.
+
+    Raises:
+        ConfigError: ``bf16`` and ``precision`` together, or a ``bf16`` that is not a bool.
+    """
+    if "bf16" not in data:
+        return dict(data)
+    out = dict(data)
+    old = out.pop("bf16")
+    if "precision" in out:
+        raise ConfigError(
+            f"{source}: both bf16 (the old key) and precision are set",
+            "keep only precision: auto | fp32 | bf16 | fp16 (bf16: true was precision: bf16, false was fp32)",
+        )
+    if not isinstance(old, bool):
+        raise ConfigError(
+            f"{source}: bf16 = {old!r} has the wrong type (expected bool)",
+            "write precision: auto | fp32 | bf16 | fp16 instead of bf16",
+        )
+    new = "bf16" if old else "fp32"
+    warnings.warn(
+        f"{source}: the config key bf16 is replaced by precision; bf16: {str(old).lower()} is read as "
+        f"precision: {new} (write precision: {new}, or precision: auto for bf16 only where the hardware "
+        "computes it natively)",
+        FutureWarning,
+        stacklevel=3,
+    )
+    out["precision"] = new
+    return out
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
@@ -285,6 +326,11 @@ def _check(c: Config) -> None:
     need(c.kmeans_iters >= 1, f"kmeans_iters must be >= 1, got {c.kmeans_iters}")
     need(c.tau_qt > 0 and c.tau_tr > 0, "tau_qt and tau_tr must be > 0")
     need(c.variant in VARIANTS, f"variant must be one of {VARIANTS}, got {c.variant!r}")
+    if c.precision not in PRECISIONS:
+        raise ConfigError(
+            f"precision must be one of {PRECISIONS}, got {c.precision!r}",
+            "auto picks bf16 where the device computes it natively, else fp32; fp16 needs a CUDA device",
+        )
     need(c.foreground in FOREGROUNDS, f"foreground must be one of {FOREGROUNDS}, got {c.foreground!r}")
     need(c.background_energy is None or c.background_energy > 0, "background_energy must be > 0 or null")
     need(c.background_factor > 0, "background_factor must be > 0")

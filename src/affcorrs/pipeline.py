@@ -15,6 +15,7 @@ model refuses anything made under another set-up.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -26,9 +27,10 @@ import torch
 
 from . import backbones as _backbones
 from .backbones.base import Backbone
+from .backbones.runtime import PrecisionChoice, resolve_precision
 from .backbones.weights import requested_weights
 from .clustering import cluster_target, kmeans
-from .config import Config, read_config_file
+from .config import Config, migrate_keys, read_config_file
 from .descriptors import Descriptors, compact_rows_, object_coordinates, pixel_to_patch_mask
 from .errors import AffCorrsError, ConfigError, InputError
 from .features import ImageFeatures, describe, describe_many
@@ -81,7 +83,17 @@ def resolve_config(
     else:
         raise ConfigError(f"config must be a Config, a mapping or a file path, not {type(config).__name__}")
     base = dict(cal.values) if cal is not None else {}
-    return Config.from_dict({**base, **user}, source=str(config) if isinstance(config, (str, Path)) else "config")
+    source = str(config) if isinstance(config, (str, Path)) else "config"
+    return Config.from_dict({**base, **migrate_keys(user, source)}, source=source)
+
+
+def _device_of(backbone: Backbone) -> str:
+    """The device of a backbone's first parameter or buffer (``cpu`` when it has none)."""
+    if isinstance(backbone, torch.nn.Module):
+        t = next(itertools.chain(backbone.parameters(), backbone.buffers()), None)
+        if t is not None:
+            return str(t.device)
+    return "cpu"
 
 
 class AffCorrs:
@@ -92,11 +104,34 @@ class AffCorrs:
     :meth:`transfer` per target (a backbone pass, target clustering, matching, CRF).
     """
 
-    def __init__(self, backbone: Backbone, config: Config, backbone_name: str) -> None:
+    def __init__(
+        self, backbone: Backbone, config: Config, backbone_name: str, precision: PrecisionChoice | None = None
+    ) -> None:
+        """A model of ``backbone`` (built), run with ``config``.
+
+        Args:
+            precision: how the backbone's precision was chosen (:meth:`from_pretrained` passes
+                it); None: what the backbone says it computes in (its ``precision``), else
+                ``config.precision``.  ``self.config.precision`` is always the one used, so
+                every stamp and cache key names it.
+
+        Raises:
+            ConfigError: ``config.precision`` names another precision than the backbone's.
+        """
         spec = _backbones.get_spec(backbone_name)
         _backbones.check_layers(spec, config)
+        if precision is None:
+            used = getattr(backbone, "precision", None) or config.precision
+            precision = PrecisionChoice(config.precision, used, _device_of(backbone), "the backbone's")
+        if config.precision not in ("auto", precision.used):
+            raise ConfigError(
+                f"the config says precision {config.precision} but the backbone computes in {precision.used}",
+                f"pass a config with precision {precision.used} or auto, or build the model with "
+                f"AffCorrs.from_pretrained(..., config={{'precision': {config.precision!r}}})",
+            )
         self.backbone = backbone
-        self.config = config
+        self.config = config if config.precision == precision.used else config.replace(precision=precision.used)
+        self.precision = precision
         self.backbone_name = backbone_name
         self.spec = spec
 
@@ -119,26 +154,32 @@ class AffCorrs:
             config: a mapping or YAML/JSON path of overrides, merged over the backbone's
                 calibration and the paper defaults; or a complete Config (see
                 :func:`resolve_config`).
+            device: the torch device the backbone runs on; ``config``'s ``precision: auto`` is
+                resolved for it (:func:`affcorrs.backbones.runtime.resolve_precision`: bf16 only
+                where the device computes it natively, else fp32), and the model's config holds
+                the precision used.
             apply_calibration: False = the paper defaults under ``config``, no calibration.
 
         Raises:
             WeightsError: when no weights can be had (the message says which file and how).
-            ConfigError: bad config, or a Config that contradicts the calibration.
+            ConfigError: bad config, a Config that contradicts the calibration, fp16 off CUDA.
         """
         cfg = resolve_config(backbone, config, apply_calibration)
         spec = _backbones.get_spec(backbone)
-        net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, bf16=cfg.bf16, seed=cfg.seed)
+        choice = resolve_precision(cfg.precision, device)  # `auto` is resolved here, once per model
+        net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, precision=choice.used, seed=cfg.seed)
         if not isinstance(net, torch.nn.Module):  # the Backbone protocol has no .to(); every builder makes a Module
             raise TypeError(
                 f"backbone {backbone!r}: its builder returned a {type(net).__name__}, "
                 "not a torch.nn.Module that can be moved to a device"
             )
         net = net.to(device)
-        return cls(net, cfg, backbone)
+        return cls(net, cfg, backbone, precision=choice)
 
     # ------------------------------------------------------------------ provenance
     def provenance(self) -> dict[str, Any]:
-        """Backbone, weights (path, sha256), config, calibration and foreground constants, versions."""
+        """Backbone, weights (path, sha256), config, calibration, precision (requested, used, device,
+        why: :class:`~affcorrs.backbones.runtime.PrecisionChoice`), foreground constants, versions."""
         w = getattr(self.backbone, "weights", None)
         cal = self.spec.calibration
         calibration = None
@@ -154,6 +195,7 @@ class AffCorrs:
             "weights_description": w.describe() if w is not None else None,
             "config": self.config.to_dict(),
             "calibration": calibration,
+            "precision": self.precision.to_dict(),
             "foreground_constants": foreground_constants(),
             "versions": {"affcorrs": __version__, "torch": torch.__version__},
         }

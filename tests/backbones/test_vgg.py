@@ -161,7 +161,7 @@ def test_extract_grid_and_values(tiny_h5: tuple[Path, dict[str, np.ndarray]]) ->
         bb.extract(img, (13,), "hypercolumn", saliency=False)
     with pytest.raises(InputError):
         bb.extract(torch.rand(50, 67), (0,), "hypercolumn", saliency=False)
-    bf = VGGBackbone(VGGWeights(read_hed_h5(path, vgg16_shapes=False), "caffe_bgr", True, "t"), bf16=True)
+    bf = VGGBackbone(VGGWeights(read_hed_h5(path, vgg16_shapes=False), "caffe_bgr", True, "t"), precision="bf16")
     assert torch.isfinite(bf.extract(img, (3,), "hypercolumn", False).maps[3]).all()
 
 

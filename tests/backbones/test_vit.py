@@ -12,7 +12,7 @@ VITS = ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14
 
 @pytest.fixture(scope="module", params=VITS)
 def vit(request):
-    return backbones.create(request.param, "random", stride=4, bf16=False)
+    return backbones.create(request.param, "random", stride=4, precision="fp32")
 
 
 def test_grid_and_facets(vit):
@@ -36,7 +36,7 @@ def test_one_pass_equals_separate_passes(vit):
 
 
 def test_token_facet_equals_the_model_forward():
-    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+    vit = backbones.create("dino_vits8", "random", stride=8, precision="fp32")
     x = torch.rand(3, 32, 32)
     out = vit.extract(x, (11,), "token", saliency=False)
     xn = ((x - vit.mean) / vit.std)[None]
@@ -59,7 +59,7 @@ def test_class_token_is_the_model_forward_and_leaves_the_maps_as_they_were(vit):
 
 
 def test_block_is_prenorm_attention_and_mlp():
-    vit = backbones.create("dinov2_vits14", "random", stride=14, bf16=False)
+    vit = backbones.create("dinov2_vits14", "random", stride=14, precision="fp32")
     blk = vit.model.blocks[3]
     with torch.no_grad():
         blk.ls1.gamma.uniform_(0.5, 1.5)  # random init has gamma = 1e-5: make the branches count
@@ -78,7 +78,7 @@ def test_block_is_prenorm_attention_and_mlp():
 
 
 def test_saliency_is_cls_attention():
-    vit = backbones.create("dino_vits8", "random", stride=8, bf16=False)
+    vit = backbones.create("dino_vits8", "random", stride=8, precision="fp32")
     x = torch.rand(3, 32, 32)
     out = vit.extract(x, (11,), "key", saliency=True, saliency_heads=(0, 2))
     # naive attention of the last block from its input
@@ -95,9 +95,9 @@ def test_saliency_is_cls_attention():
 
 def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights():
     x = torch.rand(3, 40, 48)
-    stored = backbones.create("dino_vits8", "random", stride=4, bf16=True)
-    cast = backbones.create("dino_vits8", "random", stride=4, bf16=False)  # same seed, fp32 weights
-    cast.bf16 = True  # autocast rounds them to bf16 at every call
+    stored = backbones.create("dino_vits8", "random", stride=4, precision="bf16")
+    cast = backbones.create("dino_vits8", "random", stride=4, precision="fp32")  # same seed, fp32 weights
+    cast.precision = "bf16"  # autocast rounds them to bf16 at every call
     a = stored.extract(x, (11, 9), "key", saliency=True)
     b = cast.extract(x, (11, 9), "key", saliency=True)
     for k in (11, 9):
@@ -109,8 +109,8 @@ def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights():
 
 def test_bf16_close_to_fp32():
     x = torch.rand(3, 48, 48)
-    a = backbones.create("dino_vits8", "random", stride=4, bf16=False).extract(x, (11,), "key", False).maps[11]
-    b = backbones.create("dino_vits8", "random", stride=4, bf16=True).extract(x, (11,), "key", False).maps[11]
+    a = backbones.create("dino_vits8", "random", stride=4, precision="fp32").extract(x, (11,), "key", False).maps[11]
+    b = backbones.create("dino_vits8", "random", stride=4, precision="bf16").extract(x, (11,), "key", False).maps[11]
     cos = torch.nn.functional.cosine_similarity(a.reshape(-1, 384), b.reshape(-1, 384), dim=1)
     assert cos.min() > 0.99
 
@@ -123,10 +123,10 @@ def _vits8_state(seed=0):
 
 
 def test_load_official_layout(dino_file):
-    bb = backbones.create("dino_vits8", dino_file, stride=4, bf16=False)
+    bb = backbones.create("dino_vits8", dino_file, stride=4, precision="fp32")
     sd = torch.load(dino_file, weights_only=True)
     assert torch.equal(bb.model.blocks[0].attn.qkv.weight, sd["blocks.0.attn.qkv.weight"])
-    bf = backbones.create("dino_vits8", dino_file, stride=4)  # bf16: linear weights stored rounded
+    bf = backbones.create("dino_vits8", dino_file, stride=4, precision="bf16")  # linear weights stored rounded
     w = bf.model.blocks[0].attn.qkv.weight
     assert w.dtype == torch.bfloat16 and torch.equal(w, sd["blocks.0.attn.qkv.weight"].to(torch.bfloat16))
     assert bf.model.norm.weight.dtype == torch.float32 and torch.equal(bf.model.pos_embed, sd["pos_embed"])

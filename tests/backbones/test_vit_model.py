@@ -124,7 +124,7 @@ def test_descriptors_and_saliency_equal_timms(layout, tmp_path) -> None:
     layers = (depth - 1, depth // 2)
     worst = 0.0
     for H, W, stride in SIZES[tm.patch_embed.patch_size[0]]:
-        ours = build_vit(_spec(name, kw), tmp_path / "w.pth", stride=stride, bf16=False)
+        ours = build_vit(_spec(name, kw), tmp_path / "w.pth", stride=stride, precision="fp32")
         torch.manual_seed(H * W)
         img = torch.rand(3, H, W)
         x = ((img - ours.mean) / ours.std)[None]

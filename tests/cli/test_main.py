@@ -23,7 +23,7 @@ def files(tmp_path_factory):
     Image.fromarray(t).save(d / "target.png")
     for n, m in sp.items():
         Image.fromarray(m.astype(np.uint8) * 255).save(d / f"{n}.png")
-    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nbf16: false\n")
+    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nprecision: fp32\n")
     return d
 
 
@@ -131,7 +131,7 @@ def test_depth_cue_from_the_command_line(files, tiny_vit_file, tmp_path, capsys)
     Image.fromarray(z).save(tmp_path / "d.png")
     Image.fromarray(z[:-8]).save(tmp_path / "short.png")
     cfg = tmp_path / "depth.yaml"
-    cfg.write_text("load_size: 64\nstride: 8\nbf16: false\ndepth_weight: 1.0\n")
+    cfg.write_text("load_size: 64\nstride: 8\nprecision: fp32\ndepth_weight: 1.0\n")
     out = tmp_path / "res"
     depth = ["--support-depth", str(tmp_path / "d.png"), "--target-depth", str(tmp_path / "d.png")]
     assert run(files, tiny_vit_file, out, "--config", str(cfg), *depth) == 0

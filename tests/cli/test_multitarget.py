@@ -28,7 +28,7 @@ def files(tmp_path_factory):
     other.mkdir()
     Image.fromarray(make_scene(2, seed=4)[0][:, :112]).save(other / "t0.png")  # same stem, another size
     (tdir / "notes.txt").write_text("not an image")
-    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nbf16: false\n")
+    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nprecision: fp32\n")
     return d
 
 

@@ -14,7 +14,7 @@ from affcorrs.eval.calibration import fit, leave_one_class_out, loco_folds, mean
 from affcorrs.eval.harness import read_pairs_csv, run_umdi
 from helpers.models import TINY_VIT
 
-TINY = {"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5, "bf16": False}
+TINY = {"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5, "precision": "fp32"}
 
 
 @pytest.mark.parametrize("target_mask", ["object", "saliency"])

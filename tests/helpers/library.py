@@ -11,7 +11,7 @@ from PIL import Image
 from helpers.scenes import make_scene
 
 #: the tiny ViT's config: 64 px, stride 8, no CRF, fp32 (fast and deterministic)
-TINY_CONFIG = {"load_size": 64, "stride": 8, "crf": False, "bf16": False}
+TINY_CONFIG = {"load_size": 64, "stride": 8, "crf": False, "precision": "fp32"}
 
 
 def write_pngs(folder: Path) -> dict[str, Path]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-SMALL = {"load_size": 64, "stride": 8, "crf": False, "bf16": False}
+SMALL = {"load_size": 64, "stride": 8, "crf": False, "precision": "fp32"}
 
 
 def make_scene(shift: int = 0, h: int = 96, w: int = 128, seed: int = 0) -> tuple[np.ndarray, dict[str, np.ndarray]]:

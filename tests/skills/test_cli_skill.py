@@ -31,7 +31,7 @@ def files(tmp_path):
     p["cam"] = tmp_path / "cam.json"
     p["cam"].write_text(json.dumps(cam.to_dict()))
     p["cfg"] = tmp_path / "cfg.json"
-    p["cfg"].write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "bf16": False}))
+    p["cfg"].write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "precision": "fp32"}))
     return p
 
 

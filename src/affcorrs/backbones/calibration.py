@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
-from ..config import Config
+from ..config import Config, migrate_keys
 from ..errors import ConfigError
 
 
@@ -90,7 +90,7 @@ class Calibration:
 
     def config(self, **overrides: Any) -> Config:
         """The paper defaults, these values, then ``overrides`` (unknown keys rejected)."""
-        return Config.from_dict({**self.values, **overrides})
+        return Config.from_dict({**self.values, **migrate_keys(overrides, "overrides")})
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -136,7 +136,7 @@ VGG16_HED = Calibration(
         "extra_layers": (12,),
         "log_bin": False,
         "keypoint_layer": 9,
-        "bf16": False,
+        "precision": "fp32",  # fitted in fp32
         **VGG16_HED_POINT,
     },
     data=(

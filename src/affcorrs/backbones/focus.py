@@ -36,6 +36,7 @@ from safetensors.torch import save_file
 
 from ..errors import WeightsError
 from .base import BackboneSpec
+from .runtime import AUTO
 from .vit import ViTBackbone, load_checkpoint_into
 from .vit_model import create
 from .weights import RANDOM, WeightsInfo, cache_root, sha256_file
@@ -185,7 +186,7 @@ def converted_weights(onnx_path: str | Path) -> Path:
 
 
 def build_focus(
-    spec: BackboneSpec, weights: str | Path | None, stride: int = 4, bf16: bool = True, seed: int = 0
+    spec: BackboneSpec, weights: str | Path | None, stride: int = 4, precision: str = AUTO, seed: int = 0
 ) -> Any:
     """Registry builder of ``dinov2_vits14_focus``.
 
@@ -203,7 +204,7 @@ def build_focus(
             spec,
             stride=stride,
             weights=WeightsInfo("random", None, None, pretrained=False),
-            bf16=bf16,
+            precision=precision,
         )
     if weights is None:
         found = find_focus_onnx()
@@ -226,7 +227,7 @@ def build_focus(
         converted_path=str(st) if st != path else None,
         converted_sha256=sha256_file(st) if st != path else None,
     )
-    return ViTBackbone(model, spec, stride=stride, weights=info, bf16=bf16)
+    return ViTBackbone(model, spec, stride=stride, weights=info, precision=precision)
 
 
 HEAD_SIZE = 224  # the saliency head's input side (the file declares 224 x 224)

@@ -21,6 +21,7 @@ import torch
 
 from ..errors import ConfigError, WeightsError
 from .base import BackboneOutput, BackboneSpec, PatchGrid
+from .runtime import AUTO, DTYPES, backbone_precision
 from .vit_model import VisionTransformer, convert_checkpoint, create, split_qkv
 from .weights import RANDOM, WeightsInfo, hub_reachable, load_state_dict, sha256_file
 
@@ -40,20 +41,27 @@ class ViTBackbone(torch.nn.Module):
         spec: its registry entry.
         stride: patch stride in pixels (<= patch size).
         weights: provenance of the loaded weights.
-        bf16: run the blocks under bfloat16 autocast (CPU or CUDA).  The weights of the
-            linear and convolution layers are then stored in bfloat16: autocast would round
-            them to bfloat16 at every call anyway (the same rounding, so the same results),
-            and they take half the memory.  Norms and embeddings stay float32.
+        precision: what the blocks compute in: ``fp32``; ``bf16`` / ``fp16``: under autocast
+            to that dtype (CPU or CUDA; fp16 is for CUDA), with the weights of the linear and
+            convolution layers stored in it: autocast would round them at every call anyway
+            (the same rounding, so the same results), and they take half the memory.  Norms
+            and embeddings stay float32.  ``auto``: :func:`~.runtime.resolve_precision` for
+            the CPU.
     """
 
     def __init__(
-        self, model: VisionTransformer, spec: BackboneSpec, stride: int, weights: WeightsInfo, bf16: bool = True
+        self,
+        model: VisionTransformer,
+        spec: BackboneSpec,
+        stride: int,
+        weights: WeightsInfo,
+        precision: str = AUTO,
     ) -> None:
         super().__init__()
         self.model = model.eval().requires_grad_(False)
         self.spec = spec
         self.weights = weights
-        self.bf16 = bf16
+        self.precision = backbone_precision(precision)
         self.patch_size = int(model.patch_size)
         if not 1 <= stride <= self.patch_size:
             raise ValueError(f"stride must be in [1, {self.patch_size}] for {spec.name}, got {stride}")
@@ -65,19 +73,19 @@ class ViTBackbone(torch.nn.Module):
         std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
-        if bf16:
+        if self.precision != "fp32":
             for mod in model.modules():
                 if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d)):
-                    mod.to(torch.bfloat16)
+                    mod.to(DTYPES[self.precision])
 
     @property
     def device(self) -> torch.device:
         return self.mean.device
 
     def _autocast(self):
-        if not self.bf16:
+        if self.precision == "fp32":
             return nullcontext()
-        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return torch.autocast(self.device.type, dtype=DTYPES[self.precision])
 
     @torch.inference_mode()
     def extract(
@@ -218,7 +226,7 @@ def layout(spec: BackboneSpec) -> tuple[str, dict]:
 
 
 def build_vit(
-    spec: BackboneSpec, weights: str | Path | None, stride: int = 4, bf16: bool = True, seed: int = 0
+    spec: BackboneSpec, weights: str | Path | None, stride: int = 4, precision: str = AUTO, seed: int = 0
 ) -> ViTBackbone:
     """Build a registry ViT and load its weights.
 
@@ -242,7 +250,7 @@ def build_vit(
         info = WeightsInfo("file", str(Path(weights).resolve()), sha256_file(weights), True)
     else:
         model, info = _from_hub(spec, name, kw)
-    return ViTBackbone(model, spec, stride=stride, weights=info, bf16=bf16)
+    return ViTBackbone(model, spec, stride=stride, weights=info, precision=precision)
 
 
 def load_checkpoint_into(model: VisionTransformer, path: str | Path, spec: BackboneSpec) -> None:

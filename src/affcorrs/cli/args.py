@@ -7,7 +7,7 @@ import time
 from collections.abc import Callable, Mapping
 
 from .. import backbones
-from ..config import read_config_file
+from ..config import PRECISIONS, read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import FUSION_RULES, MEMORY_DEFAULTS, RERANK_RULES, VIEW_SETS
@@ -126,7 +126,7 @@ def add_model_args(
     p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True, weights_help: str | None = None
 ) -> None:
     """The model options every model-loading command shares: ``--backbone`` (unless the command
-    has its own default), ``--weights``, ``--config``, ``--device`` and ``--no-crf``
+    has its own default), ``--weights``, ``--config``, ``--device``, ``--precision`` and ``--no-crf``
     (:func:`config_from_args` folds the last two into the config)."""
     if backbone:
         add_backbone_arg(p)
@@ -141,13 +141,25 @@ def add_model_args(
         "--config", metavar="FILE", help="YAML/JSON config overriding the defaults (unknown keys are errors)"
     )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        help="what the backbone computes in (config key precision; default: the config's, else the "
+        "backbone's calibration, else auto): auto = bf16 where the device computes it natively (a CPU "
+        "with AMX or AVX512-BF16, a CUDA device that supports it), else fp32; fp16 on CUDA only. "
+        "`affcorrs info` says what auto picks here",
+    )
     if crf:
         p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
 
 
 def config_from_args(args: argparse.Namespace) -> dict:
-    """The ``--config`` file (if any) with ``--no-crf`` applied, as a mapping for ``resolve_config``."""
+    """The ``--config`` file (if any) with ``--precision`` and ``--no-crf`` applied, as a mapping
+    for ``resolve_config`` (``--precision`` overrides the file's ``precision``, or its retired
+    ``bf16``)."""
     cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
+    if getattr(args, "precision", None) is not None:
+        cfg = {**{k: v for k, v in cfg.items() if k != "bf16"}, "precision": args.precision}
     if getattr(args, "no_crf", False):
         cfg = {**cfg, "crf": False}
     return cfg

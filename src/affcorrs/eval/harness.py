@@ -321,6 +321,7 @@ def _set_up(es: EvalSettings, root: Path) -> _Run:
         else None
     )
     prov = model.provenance() if model is not None else None
+    cfg = model.config if model is not None else cfg  # with the precision `auto` resolved to
 
     samples = umdi.load_dataset(root)
     folds, loco = _loco_folds(es, model, cfg, samples, root, user, prov) if es.calibration == "loco" else (None, None)

@@ -562,11 +562,14 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     @app.get("/healthz", tags=["service"])
     async def healthz() -> dict[str, Any]:
         """Liveness: answers while transfers run and wait. ``busy``: requests admitted for the
-        model (running, waiting or decoding their inputs); ``queued``: those waiting for it."""
+        model (running, waiting or decoding their inputs); ``queued``: those waiting for it;
+        ``precision``: what the backbone computes in (``fp32 | bf16 | fp16``)."""
         weights = getattr(getattr(state.model, "backbone", None), "weights", None)
+        precision = getattr(state.model, "precision", None)
         return {
             "status": "ok",
             "backbone": state.model.backbone_name,
+            "precision": precision.used if precision is not None else None,
             "weights": public_weights(weights.to_dict()) if weights is not None else None,
             "library": state.library_name,
             "busy": state.queue.admitted,
