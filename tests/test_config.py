@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from affcorrs.config import Config
+from affcorrs.config import DESCRIBE_KEYS, PRECISIONS, Config, migrate_keys
 from affcorrs.errors import ConfigError
 
 
@@ -49,6 +49,8 @@ def test_frozen_and_replace():
         {"background_energy": 0.0},
         {"crf_gaussian_sxy": 0},
         {"crf_bilateral_compat": -1},
+        {"precision": "half"},
+        {"precision": True},
     ],
 )
 def test_rejects_bad(bad):
@@ -87,3 +89,38 @@ def test_background_factor_and_crf_params():
     assert Config(crf=False).crf_params() is None
     assert Config().differing(Config(tau_qt=0.3, seed=2)) == ["seed", "tau_qt"]
     assert Config().differing(Config(tau_qt=0.3), keys=("stride",)) == []
+
+
+def test_precision_default_and_values():
+    assert Config().precision == "auto" and PRECISIONS == ("auto", "fp32", "bf16", "fp16")
+    assert [Config(precision=p).precision for p in PRECISIONS] == list(PRECISIONS)
+    with pytest.raises(ConfigError, match="precision must be one of") as e:
+        Config(precision="int8")
+    assert "fp16 needs a CUDA device" in e.value.hint
+    assert "precision" in DESCRIBE_KEYS and "bf16" not in DESCRIBE_KEYS  # it changes the descriptors
+
+
+@pytest.mark.parametrize(("old", "new"), [(True, "bf16"), (False, "fp32")])
+def test_the_old_bf16_key_is_read_as_precision_with_a_warning(old, new, tmp_path):
+    with pytest.warns(FutureWarning, match=f"bf16 is replaced by precision; bf16: {str(old).lower()} is read as "
+                      f"precision: {new}"):  # fmt: skip
+        assert Config.from_dict({"bf16": old, "stride": 8}) == Config(precision=new, stride=8)
+    y = tmp_path / "old.yaml"
+    y.write_text(f"bf16: {str(old).lower()}\n")
+    with pytest.warns(FutureWarning, match=str(y)):
+        assert Config.from_file(y).precision == new
+    with pytest.warns(FutureWarning):
+        assert Config(precision="fp16").replace(bf16=old).precision == new
+
+
+def test_bf16_and_precision_together_are_refused():
+    with pytest.raises(ConfigError, match="both bf16 \\(the old key\\) and precision are set") as e:
+        Config.from_dict({"bf16": True, "precision": "bf16"})
+    assert "keep only precision" in e.value.hint
+    with pytest.raises(ConfigError, match="bf16 = 'yes' has the wrong type"):
+        Config.from_dict({"bf16": "yes"})
+
+
+def test_migrate_keys_leaves_a_new_mapping_alone():
+    d = {"precision": "fp32", "stride": 8}
+    assert migrate_keys(d) == d and migrate_keys(d) is not d

@@ -381,3 +381,64 @@ def test_target_save_and_load_round_trip(small_model, scene, scene_shifted, tmp_
     assert all(t.data_ptr() % 64 == 0 for t in (back.foreground, back.labels, back.fg_centroids.app))
     sup = small_model.prepare_support(scene[0], scene[1])
     _same_result(small_model.transfer(sup, back), small_model.transfer(sup, tgt))
+
+
+# ------------------------------------------------------------------ precision
+
+
+@pytest.mark.parametrize(("native", "used", "dtype"), [(False, "fp32", torch.float32), (True, "bf16", torch.bfloat16)])
+def test_auto_precision_is_resolved_once_and_recorded(
+    monkeypatch, native, used, dtype, scene, scene_shifted, tiny_vit_file
+):
+    """``precision: auto`` becomes what the CPU computes natively; the model's config (the stamp of
+    its features and the feature cache's key) and its provenance name the precision used."""
+    from affcorrs.backbones import runtime
+    from affcorrs.library.cache import key_material
+    from helpers.models import TINY_VIT
+
+    caps = {"avx2": True, "avx512_bf16": native, "amx_bf16": False}
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps, raising=False)
+    calls = []
+    real = runtime.native_bf16
+    monkeypatch.setattr(runtime, "native_bf16", lambda d="cpu": calls.append(d) or real(d))
+    m = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=SMALL_AUTO)
+    assert len(calls) == 1  # resolved once, when the model is built
+    assert m.config.precision == used and m.backbone.precision == used
+    assert m.backbone.model.blocks[0].attn.qkv.weight.dtype == dtype
+    prov = m.provenance()["precision"]
+    assert (prov["requested"], prov["used"], prov["device"]) == ("auto", used, "cpu")
+    assert prov["why"] == real("cpu")[1]
+    r = m.transfer(m.prepare_support(*scene), scene_shifted[0])
+    assert r.provenance["precision"] == prov and r.provenance["config"]["precision"] == used
+    assert key_material(m, scene[0])["config"]["precision"] == used
+
+
+SMALL_AUTO = {**SMALL, "precision": "auto"}
+
+
+def test_an_old_bf16_key_overrides_the_calibrations_precision():
+    from affcorrs.pipeline import resolve_config
+
+    assert resolve_config("vgg16_hed").precision == "fp32"  # calibrated in fp32
+    with pytest.warns(FutureWarning, match="replaced by precision"):
+        assert resolve_config("vgg16_hed", {"bf16": True}).precision == "bf16"
+    assert resolve_config("vgg16_hed", {"precision": "auto"}).precision == "auto"
+
+
+def test_fp16_on_the_cpu_is_refused():
+    from affcorrs import ConfigError
+    from helpers.models import TINY_VIT
+
+    with pytest.raises(ConfigError, match="fp16 runs on a CUDA device only"):
+        AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "precision": "fp16"})
+
+
+def test_a_model_built_by_hand_takes_its_backbones_precision(small_model):
+    from affcorrs import Config, ConfigError
+
+    assert small_model.backbone.precision == "fp32"
+    m = AffCorrs(small_model.backbone, small_model.config.replace(precision="auto"), "dino_vits8")
+    assert m.config.precision == "fp32" and m.config == small_model.config
+    assert m.provenance()["precision"] == {"requested": "auto", "used": "fp32", "device": "cpu", "why": "the backbone's"}
+    with pytest.raises(ConfigError, match="the config says precision bf16 but the backbone computes in fp32"):
+        AffCorrs(small_model.backbone, Config(**{**small_model.config.__dict__, "precision": "bf16"}), "dino_vits8")

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import PRECISIONS
 from .eval.metrics import iou
 from .pipeline import AffCorrs
 from .results import write_transfer
@@ -136,13 +137,17 @@ def demo_figure(
     return np.concatenate([left, gap, right], axis=1), colors
 
 
-def run_demo(out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None, crf: bool = True) -> dict:
-    """Run the demo transfer and write its outputs into ``out`` (atomically)."""
+def run_demo(
+    out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None, crf: bool = True, precision: str | None = None
+) -> dict:
+    """Run the demo transfer and write its outputs into ``out`` (atomically); ``precision``: the
+    config's ``precision`` (None: the backbone's calibration, else auto)."""
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]
     t0 = time.perf_counter()
-    model = AffCorrs.from_pretrained(backbone, weights=weights, config={"crf": crf})
+    config = {"crf": crf, **({"precision": precision} if precision is not None else {})}
+    model = AffCorrs.from_pretrained(backbone, weights=weights, config=config)
     t_model = time.perf_counter() - t0
     support = model.prepare_support(s_img, s_parts)
     result = model.transfer(support, t_img)
@@ -174,11 +179,17 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--backbone", default="vgg16_hed", help="backbone (default vgg16_hed, which works offline)")
     p.add_argument("--weights", metavar="FILE", help="weights file (default: the backbone's own source)")
     p.add_argument("--no-crf", action="store_true", help="threshold instead of the dense CRF")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        help="what the backbone computes in (default: its calibration, else auto: bf16 where the device "
+        "computes it natively, else fp32)",
+    )
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    info = run_demo(args.out, args.backbone, args.weights, crf=not args.no_crf)
+    info = run_demo(args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision)
     w = info["provenance"]["weights"]
     print(f"demo: {args.backbone} ({w['path']}); transferred grasp and contain between two generated mugs")
     for n, v in info["iou"].items():

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from affcorrs import ConfigError
+from affcorrs import ConfigError, backbones
 from affcorrs.backbones import REGISTRY, Calibration, get_spec, register
 from affcorrs.backbones.calibration import VGG16_HED
 
@@ -74,3 +74,14 @@ def test_auto_backbone_is_the_paper_one_only_when_its_weights_can_be_had(monkeyp
     monkeypatch.setattr(weights, "hub_reachable", lambda *a, **k: True)
     assert backbones.resolve_auto()[0] == backbones.PAPER_BACKBONE
     assert backbones.OFFLINE_DEFAULT in backbones.REGISTRY
+
+
+def test_create_reads_the_old_bf16_argument_as_precision():
+    from helpers.models import TINY_VIT
+
+    with pytest.warns(FutureWarning, match="replaced by precision"):
+        assert backbones.create(TINY_VIT, "random", stride=8, bf16=True).precision == "bf16"
+    with pytest.warns(FutureWarning):
+        assert backbones.create(TINY_VIT, "random", stride=8, bf16=False).precision == "fp32"
+    with pytest.raises(ConfigError, match="both bf16"):
+        backbones.create(TINY_VIT, "random", stride=8, bf16=True, precision="fp32")

@@ -85,6 +85,25 @@ def test_no_crf_is_threshold(files, tiny_vit_file, tmp_path):
     np.testing.assert_array_equal(m, s > info["background_energy"])
 
 
+@pytest.mark.parametrize(("native", "used"), [(False, "fp32"), (True, "bf16")])
+def test_precision_flag_reaches_the_model_and_result_json(files, tiny_vit_file, tmp_path, monkeypatch, native, used):
+    """``--precision auto`` overrides the config file's ``precision: fp32``; result.json names the
+    precision auto resolved to on this (faked) CPU."""
+    import torch
+
+    caps = {"avx2": True, "avx512_bf16": False, "amx_bf16": native}
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps, raising=False)
+    out = tmp_path / "res"
+    assert run(files, tiny_vit_file, out, "--precision", "auto", "--no-crf") == 0
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["precision"] == used
+    assert (info["precision"]["requested"], info["precision"]["used"], info["precision"]["device"]) == (
+        "auto",
+        used,
+        "cpu",
+    )
+
+
 def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=TINY_VIT, **replace):
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}

@@ -19,6 +19,7 @@ from helpers.server import b64png, running, unpng
 def test_health_backbones_openapi(client, tiny_model):
     h = client.get("/healthz").json()
     assert h["status"] == "ok" and h["backbone"] == tiny_model.backbone_name
+    assert h["precision"] == tiny_model.precision.used == "fp32"
     b = client.get("/v1/backbones").json()
     assert [x["name"] for x in b if x["loaded"]] == [tiny_model.backbone_name]
     assert "vgg16_hed" in {x["name"] for x in b}
@@ -93,6 +94,8 @@ def test_transfer_by_name_matches_the_python_api(client, service, tiny_model):
         assert unpng(p["heatmap_png"]).shape == (96, 128, 3)
     assert unpng(out["overlay_png"]).shape == (96, 128, 3)
     assert out["parts"]["grasp"]["skill"] == "grasp" and out["parts"]["grasp"]["skill_output"] is None
+    assert out["provenance"]["precision"] == tiny_model.provenance()["precision"]  # the precision used
+    assert out["provenance"]["precision"]["used"] == out["provenance"]["config"]["precision"] == "fp32"
 
 
 def test_transfer_inline_rle_and_skills(client, tiny_model):
