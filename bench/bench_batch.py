@@ -80,6 +80,7 @@ def main() -> int:
     exe = [sys.executable, "-m", "affcorrs.cli", "transfer"]
     model = ["--backbone", args.backbone] + (["--weights", args.weights] if args.weights else [])
     per_call, batched, inner = [], [], []
+    precision = None
     with tempfile.TemporaryDirectory(prefix="bench_batch.") as tmp:
         d = Path(tmp)
         part_args, targets = _write_inputs(d, args.targets, h, w)
@@ -110,6 +111,7 @@ def main() -> int:
                 )
             )
             inner.append(json.loads((out / "summary.json").read_text())["images_per_second"])
+            precision = json.loads((out / targets[0].stem / "result.json").read_text()).get("precision")
             print(
                 f"run {r + 1}/{args.runs}: one call per image {t:.1f} s, one call for all {batched[-1]:.1f} s",
                 flush=True,
@@ -127,6 +129,7 @@ def main() -> int:
     report = {
         "backbone": args.backbone,
         "weights": args.weights or "the backbone's own source",
+        "precision": precision,  # requested, used, device, why (a result.json's provenance)
         "targets": n,
         "size": [h, w],
         "runs": args.runs,

@@ -400,9 +400,10 @@ def main(argv: list[str] | None = None) -> int:
         }
         report["config"] = {
             k: prov["config"][k]
-            for k in ("depth_weight", "foreground", "crf", "bf16", "load_size")
+            for k in ("depth_weight", "foreground", "crf", "precision", "load_size")
             if k in prov["config"]
         }
+        report["precision"] = prov["precision"]
         report["model_load_s"] = t
         samples = {s.name: s for s in load_dataset(args.data)}
         if dim is None:

@@ -2,14 +2,14 @@
 
 Usage:
     python bench/bench_transfer.py [--backbone dino_vits8] [--weights random|FILE] [--runs 5]
-        [--size 480x640] [--no-crf] [--threads 2] [--fp32-baseline] [--target-mask]
-        [--baseline SRC [--rounds 2]]
+        [--size 480x640] [--no-crf] [--threads 2] [--precision auto|fp32|bf16] [--fp32-baseline]
+        [--target-mask] [--baseline SRC [--rounds 2]]
 
 Prints, for each stage, the median over ``--runs`` runs of the per-target step with a
 prepared support (target descriptors, target clustering, matching, CRF), the support
-preparation, the peak RSS of the process, and -- with ``--fp32-baseline`` -- the same
-per-target step in fp32 in the same process with the bf16/fp32 ratio and the descriptor
-agreement (cosine similarity) between the two.  ``--target-mask`` gives the target's
+preparation, the peak RSS of the process, the precision the backbone computed in, and -- with
+``--fp32-baseline`` -- the same per-target step in fp32 and in bf16 in the same process with the
+bf16/fp32 ratio and the descriptor agreement (cosine similarity) between the two.  ``--target-mask`` gives the target's
 object mask (no saliency / pixel foreground).  Images are generated (no data needed).
 
 ``--baseline SRC`` times another version of affcorrs in the same run: SRC is a checkout
@@ -70,7 +70,8 @@ def main() -> int:
     ap.add_argument("--size", default="480x640", help="HxW of the generated images (UMD_i is 480x640)")
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--fp32-baseline", action="store_true", help="also time fp32 in this process (ratio)")
+    ap.add_argument("--precision", help="config precision of the default run: auto | fp32 | bf16 (default: the config's)")
+    ap.add_argument("--fp32-baseline", action="store_true", help="time fp32 and bf16 in this process (ratio)")
     ap.add_argument("--config", help="extra config (YAML/JSON)")
     ap.add_argument("--target-mask", action="store_true", help="give the target's object mask (no foreground step)")
     ap.add_argument("--baseline", metavar="SRC", help="also time the affcorrs checkout SRC in this run (ratio)")
@@ -92,6 +93,8 @@ def main() -> int:
     cfg = read_config_file(args.config) if args.config else {}
     if args.no_crf:
         cfg["crf"] = False
+    if args.precision:
+        cfg.update(_precision_config(args.precision))
     import affcorrs
 
     report: dict = {
@@ -108,7 +111,7 @@ def main() -> int:
     }
     variants = [("default", {})]
     if args.fp32_baseline:
-        variants = [("fp32", {"bf16": False}), ("bf16", {"bf16": True})]
+        variants = [("fp32", _precision_config("fp32")), ("bf16", _precision_config("bf16"))]
     descs = {}
     for label, extra in variants:
         model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config={**cfg, **extra})
@@ -124,12 +127,15 @@ def main() -> int:
             "per_target_seconds": [r.seconds["transfer_total"] for r in results],
             "mask_pixels": {n: int(m.sum()) for n, m in results[-1].masks.items()},
             "stage_median_seconds": stages,
-            "bf16": model.config.bf16,
+            "precision": _precision_used(model),
             "crf": model.config.crf,
             "grid": list(support.features.grid.shape),
             "descriptor_dim": int(support.features.desc.shape[1]),
         }
-        print(f"[{label}] {args.backbone} weights={model.provenance()['weights_description']}")
+        print(
+            f"[{label}] {args.backbone} weights={model.provenance()['weights_description']} "
+            f"precision={report[label]['precision']}"
+        )
         print(
             f"  support preparation: {t_support:.3f} s; grid {support.features.grid.shape}, "
             f"D = {support.features.desc.shape[1]}"
@@ -185,6 +191,7 @@ def compare(args: argparse.Namespace) -> int:
         + (["--no-crf"] if args.no_crf else [])
         + (["--target-mask"] if args.target_mask else [])
         + (["--config", args.config] if args.config else [])
+        + (["--precision", args.precision] if args.precision else [])
     )
     runs: dict[str, list[dict]] = {"baseline": [], "current": []}
     with tempfile.TemporaryDirectory() as tmp:
@@ -212,6 +219,7 @@ def compare(args: argparse.Namespace) -> int:
             "stage_median_seconds": stages,
             "peak_rss_mb": max(rep["peak_rss_mb"] for rep in reps),
             "mask_pixels": reps[0]["default"]["mask_pixels"],
+            "precision": reps[0]["default"]["precision"],
             "load_average": [rep["load_average"] for rep in reps],
         }
     b, c = summary["baseline"], summary["current"]
@@ -224,7 +232,7 @@ def compare(args: argparse.Namespace) -> int:
     for label in ("baseline", "current"):
         v = summary[label]
         print(
-            f"  {label:8s} per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
+            f"  {label:8s} ({v['precision']}) per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
             f"{v['peak_rss_mb']:.0f} MB; "
             + ", ".join(f"{k} {x:.3f}" for k, x in v["stage_median_seconds"].items() if k != "transfer_total")
         )
@@ -233,6 +241,24 @@ def compare(args: argparse.Namespace) -> int:
         with open(args.json, "w") as fh:
             json.dump(summary, fh, indent=2)
     return 0
+
+
+def _precision_config(name: str) -> dict:
+    """The config that asks for precision ``name``; for a ``--baseline`` checkout older than the
+    ``precision`` key, its ``bf16`` key (``auto`` there: the checkout's default)."""
+    from affcorrs.config import Config
+
+    if "precision" in Config.keys():
+        return {"precision": name}
+    return {} if name == "auto" else {"bf16": name == "bf16"}
+
+
+def _precision_used(model) -> str:
+    """What the model's backbone computed in (its provenance; ``bf16`` from an older checkout's config)."""
+    prov = model.provenance()
+    if "precision" in prov:
+        return prov["precision"]["used"]
+    return "bf16" if model.config.bf16 else "fp32"
 
 
 def _cpu_name() -> str:

@@ -144,6 +144,7 @@ def main() -> int:
     report = {
         "backbone": args.backbone,
         "weights": base.provenance()["weights"],
+        "precision": base.provenance()["precision"],
         "target_mask": args.target_mask,
         "crf": False,
         "depth": not args.no_depth,

@@ -84,6 +84,7 @@ def main() -> int:
     report = {
         "backbone": args.backbone,
         "weights": model.provenance()["weights"],
+        "precision": model.provenance()["precision"],
         "n_images": len(samples),
         "config": {
             k: model.config.to_dict()[k] for k in ("load_size", "stride", "saliency_heads", "saliency_threshold")

@@ -86,6 +86,7 @@ def main() -> int:
     report: dict = {
         "backbone": args.backbone,
         "weights": model.provenance()["weights"],
+        "precision": model.provenance()["precision"],
         "target_mask": args.target_mask,
         "crf": False,
         "background_energy": bg,

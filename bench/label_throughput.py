@@ -144,6 +144,7 @@ def main() -> int:
                         failed_images=failed,
                         weights_used=model["weights"],
                         config=model["config"],
+                        precision=model.get("precision"),  # requested, used, device, why
                         device=s.run["device"],
                     )
                 elif failed != meta["failed_images"]:  # every engine labels the same, so fails on the same

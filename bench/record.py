@@ -5,7 +5,7 @@ beside a record of the run (a benchmark helper, not a test).
 
 copies ``runs/x/summary.json`` to ``docs/results/NAME.json`` byte for byte and writes
 ``docs/results/NAME.run.json``: the command, when it started (UTC), the machine (CPU model,
-cores, memory), the sha256 of a ``--weights`` file, the load average before and after, the wall and CPU seconds of the command and
+its ISA as /proc/cpuinfo and torch report it, the precision ``auto`` picks there, cores, memory), the sha256 of a ``--weights`` file, the load average before and after, the wall and CPU seconds of the command and
 the git commit it ran on (and whether the tree had changes). ``bench/tables.py`` prints these
 in each table's caption. Nothing is copied when the command fails.
 """
@@ -28,23 +28,27 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
+sys.path.insert(0, str(ROOT / "src"))
+
+from affcorrs.backbones.runtime import cpu_description, resolve_precision  # noqa: E402
 
 
 def machine() -> dict:
-    model = "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    cpu = cpu_description()
     mem_gb = None
     try:
         mem_gb = round(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30, 1)
     except (ValueError, OSError):
         pass
-    return {"cpu": model, "cores": os.cpu_count(), "memory_gb": mem_gb, "system": platform.platform()}
+    return {
+        "cpu": cpu["model"] or "?",
+        "isa": cpu["isa"],
+        "torch_cpu_capability": cpu["torch_capability"],
+        "precision_auto": resolve_precision("auto", "cpu").used,
+        "cores": os.cpu_count(),
+        "memory_gb": mem_gb,
+        "system": platform.platform(),
+    }
 
 
 def git(*args: str) -> str:

@@ -330,7 +330,11 @@ def main(argv=None) -> int:
     if args.merge:
         shards = [json.loads(Path(f).read_text()) for f in args.merge]
         results = [r for sh in shards for r in sh["composites"]]
-        extra = {"memory": shards[0].get("memory"), "shards": [sh.get("command") for sh in shards]}
+        extra = {
+            "memory": shards[0].get("memory"),
+            "precision": shards[0].get("precision"),
+            "shards": [sh.get("command") for sh in shards],
+        }
         return report(args, results, sum(sh["seconds"] for sh in shards), extra)
     samples = load_dataset(args.data)
     s_by_name = {s.name: s for s in samples}
@@ -360,7 +364,7 @@ def main(argv=None) -> int:
             for o in r["objects_result"]
         )
         print(f"[{i + 1}/{len(jobs)}] {job['part']} from {job['support']}: {flags} ({r['seconds']:.1f} s)", flush=True)
-    return report(args, results, time.perf_counter() - t0)
+    return report(args, results, time.perf_counter() - t0, {"precision": model.provenance()["precision"]})
 
 
 def build_memory(args, model, samples):
