@@ -70,7 +70,9 @@ def main() -> int:
     ap.add_argument("--size", default="480x640", help="HxW of the generated images (UMD_i is 480x640)")
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--precision", help="config precision of the default run: auto | fp32 | bf16 (default: the config's)")
+    ap.add_argument(
+        "--precision", help="config precision of the default run: auto | fp32 | bf16 (default: the config's)"
+    )
     ap.add_argument("--fp32-baseline", action="store_true", help="time fp32 and bf16 in this process (ratio)")
     ap.add_argument("--config", help="extra config (YAML/JSON)")
     ap.add_argument("--target-mask", action="store_true", help="give the target's object mask (no foreground step)")

@@ -5,8 +5,9 @@ beside a record of the run (a benchmark helper, not a test).
 
 copies ``runs/x/summary.json`` to ``docs/results/NAME.json`` byte for byte and writes
 ``docs/results/NAME.run.json``: the command, when it started (UTC), the machine (CPU model,
-its ISA as /proc/cpuinfo and torch report it, the precision ``auto`` picks there, cores, memory), the sha256 of a ``--weights`` file, the load average before and after, the wall and CPU seconds of the command and
-the git commit it ran on (and whether the tree had changes). ``bench/tables.py`` prints these
+its ISA as /proc/cpuinfo and torch report it, the precision ``auto`` picks there, cores,
+memory), the sha256 of a ``--weights`` file, the load average before and after, the wall and
+CPU seconds of the command and the git commit it ran on (and whether the tree had changes). ``bench/tables.py`` prints these
 in each table's caption. Nothing is copied when the command fails.
 """
 

@@ -439,6 +439,11 @@ def test_a_model_built_by_hand_takes_its_backbones_precision(small_model):
     assert small_model.backbone.precision == "fp32"
     m = AffCorrs(small_model.backbone, small_model.config.replace(precision="auto"), "dino_vits8")
     assert m.config.precision == "fp32" and m.config == small_model.config
-    assert m.provenance()["precision"] == {"requested": "auto", "used": "fp32", "device": "cpu", "why": "the backbone's"}
+    assert m.provenance()["precision"] == {
+        "requested": "auto",
+        "used": "fp32",
+        "device": "cpu",
+        "why": "the backbone's",
+    }
     with pytest.raises(ConfigError, match="the config says precision bf16 but the backbone computes in fp32"):
         AffCorrs(small_model.backbone, Config(**{**small_model.config.__dict__, "precision": "bf16"}), "dino_vits8")

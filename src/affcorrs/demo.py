@@ -138,7 +138,11 @@ def demo_figure(
 
 
 def run_demo(
-    out: str | Path, backbone: str = "vgg16_hed", weights: str | None = None, crf: bool = True, precision: str | None = None
+    out: str | Path,
+    backbone: str = "vgg16_hed",
+    weights: str | None = None,
+    crf: bool = True,
+    precision: str | None = None,
 ) -> dict:
     """Run the demo transfer and write its outputs into ``out`` (atomically); ``precision``: the
     config's ``precision`` (None: the backbone's calibration, else auto)."""

@@ -85,3 +85,25 @@ def test_create_reads_the_old_bf16_argument_as_precision():
         assert backbones.create(TINY_VIT, "random", stride=8, bf16=False).precision == "fp32"
     with pytest.raises(ConfigError, match="both bf16"):
         backbones.create(TINY_VIT, "random", stride=8, bf16=True, precision="fp32")
+
+
+def test_installed_weights_finds_files_without_downloading(tmp_path, monkeypatch):
+    from affcorrs.backbones import registry
+    from helpers.models import TINY_VIT
+
+    hed, onnx = tmp_path / "hed.h5", tmp_path / "focus.onnx"
+    monkeypatch.setattr(registry, "find_hed_weights", lambda: hed)
+    monkeypatch.setattr(registry, "find_focus_onnx", lambda: None)
+    cached = {"vit_small_patch8_224.dino": str(tmp_path / "model.safetensors")}
+    monkeypatch.setattr(registry._vit_module, "_hf_cached_file", cached.get)
+    assert registry.installed_weights("vgg16_hed") == (hed,)
+    assert registry.installed_weights("dinov2_vits14_focus") == ()
+    assert registry.installed_weights("vgg16_hed_focus") == ()  # needs both wheels
+    assert registry.installed_weights("dino_vits8") == (tmp_path / "model.safetensors",)
+    assert registry.installed_weights("dino_vits16") == ()
+    assert registry.installed_weights(TINY_VIT) == ()  # a ViT built by build_vit: its hub file
+    monkeypatch.setattr(registry, "find_focus_onnx", lambda: onnx)
+    assert registry.installed_weights("vgg16_hed_focus") == (hed, onnx)
+    spec = dataclasses.replace(get_spec("vgg16_hed"), name="custom", builder=lambda *a, **k: None, calibration=None)
+    monkeypatch.setitem(REGISTRY, "custom", spec)
+    assert registry.installed_weights("custom") is None  # a builder it does not know

@@ -179,10 +179,14 @@ def test_cpu_description_without_cpuinfo_uses_torch(tmp_path, cpu_caps, monkeypa
     monkeypatch.setattr(runtime.platform, "processor", lambda: "x86_64")
     d = cpu_description(tmp_path / "missing")
     assert d["model"] == "x86_64" and d["isa_source"] == "torch"
-    assert d["isa"] == d["torch_isa"] == {
-        "avx2": True,
-        "avx512f": False,
-        "avx512_bf16": True,
-        "amx_tile": False,
-        "amx_bf16": False,
-    }
+    assert (
+        d["isa"]
+        == d["torch_isa"]
+        == {
+            "avx2": True,
+            "avx512f": False,
+            "avx512_bf16": True,
+            "amx_tile": False,
+            "amx_bf16": False,
+        }
+    )

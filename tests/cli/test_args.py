@@ -27,7 +27,9 @@ def _flags(parser: argparse.ArgumentParser) -> set[str]:
 def test_every_command_with_model_options_takes_precision():
     with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
     assert {("transfer",), ("serve",)} <= set(with_model)
-    missing = [" ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--precision" not in _flags(p)]
+    missing = [
+        " ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--precision" not in _flags(p)
+    ]
     assert missing == []
 
 

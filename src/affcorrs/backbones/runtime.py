@@ -126,8 +126,9 @@ def parse_cpuinfo(text: str) -> tuple[str | None, frozenset[str]]:
     return model, flags if flags is not None else frozenset()
 
 
-def cpu_description(cpuinfo: Path = CPUINFO) -> dict[str, object]:
-    """This machine's CPU for a bug report or a benchmark record.
+def cpu_description(cpuinfo: Path | None = None) -> dict[str, object]:
+    """This machine's CPU for a bug report or a benchmark record, from ``cpuinfo`` (default
+    :data:`CPUINFO`) and torch.
 
     Returns:
         ``model`` (``/proc/cpuinfo``'s model name, else ``platform.processor()``, else None),
@@ -136,6 +137,7 @@ def cpu_description(cpuinfo: Path = CPUINFO) -> dict[str, object]:
         (:func:`cpu_capability`) and ``torch_isa`` (each of :data:`ISA_FLAGS` -> what torch
         detects).
     """
+    cpuinfo = CPUINFO if cpuinfo is None else cpuinfo
     try:
         model, flags = parse_cpuinfo(cpuinfo.read_text(errors="replace"))
     except OSError:

@@ -9,8 +9,10 @@ says so.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
+import re
 import socket
 from dataclasses import dataclass
 from functools import lru_cache
@@ -19,7 +21,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from ..errors import WeightsError
+from ..errors import InputError, WeightsError
+from ..inputs import MAX_JSON_BYTES, read_file
+from ..outputs import write_bytes_atomic
 
 CACHE_ENV = "AFFCORRS_CACHE"
 
@@ -82,6 +86,52 @@ def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:  # noqa: ARG001 
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+#: where :func:`sha256_remembered` keeps digests, under :func:`cache_root`
+SHA256_RECORD = "sha256.json"
+_SHA256_RECORD_MAX = 256  # entries kept (the newest)
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+
+
+def sha256_remembered(path: str | Path) -> tuple[str, bool]:
+    """:func:`sha256_file` of ``path``, remembered across processes in ``cache_root()/sha256.json``
+    under the file's resolved path, size and mtime (ns): while those stay the same, a later call
+    reads no byte of the file.  For reports (``affcorrs info``), not for loading weights: a file
+    rewritten with its size and mtime kept keeps its old digest here.
+
+    Returns:
+        ``(hex digest, True when it came from the record)``.  A record that cannot be read or
+        written is ignored (the digest is then computed).
+    """
+    p = Path(path).resolve()
+    st = p.stat()
+    record_path = cache_root() / SHA256_RECORD
+    record: dict[str, dict] = {}
+    try:
+        loaded = json.loads(read_file(record_path, "sha256 record", max_bytes=MAX_JSON_BYTES))
+        if isinstance(loaded, dict):
+            record = {k: v for k, v in loaded.items() if isinstance(v, dict)}
+    except (InputError, ValueError):  # absent, unreadable or not JSON: start a new one
+        pass
+    hit = record.get(str(p))
+    if (
+        hit is not None
+        and hit.get("size") == st.st_size
+        and hit.get("mtime_ns") == st.st_mtime_ns
+        and isinstance(hit.get("sha256"), str)
+        and _HEX64.fullmatch(hit["sha256"])
+    ):
+        return hit["sha256"], True
+    digest = _sha256_cached(str(p), st.st_size, st.st_mtime_ns)
+    record.pop(str(p), None)
+    record[str(p)] = {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": digest}
+    kept = dict(list(record.items())[-_SHA256_RECORD_MAX:])
+    try:
+        write_bytes_atomic(record_path, json.dumps(kept, indent=1).encode())
+    except OSError as exc:  # a read-only cache folder: nothing remembered, nothing lost
+        log.debug("cannot write %s (%s)", record_path, exc)
+    return digest, False
 
 
 def requested_weights(weights: str | Path | None) -> str | None:

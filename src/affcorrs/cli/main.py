@@ -22,6 +22,7 @@ from ..provenance import __version__
 from ..results import write_transfer
 from .args import add_memory_args, add_model_args, keypoint, model_from_args, part_pair
 from .eval import add_eval_parser
+from .info import add_info_parser
 from .label import add_label_parser
 from .library import add_library_arg, add_library_parser, library_support_args, memory_library
 from .multitarget import add_arguments, run_many, targets_in
@@ -116,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_library_parser(sub)
     add_serve_parser(sub)
     add_label_parser(sub)  # pyarrow and Ray are imported only when `affcorrs label` runs
+    add_info_parser(sub)
     return ap
 
 
