@@ -437,9 +437,7 @@ class VGGBackbone(nn.Module):
         wanted = {FEATURE_INDICES[ly] + 1: ly for ly in layers}  # ReLU after each conv
         last = max(wanted)
         out: dict[int, torch.Tensor] = {}
-        with torch.autocast(
-            device_type=x.device.type, dtype=DTYPES[self.precision], enabled=self.precision != "fp32"
-        ):
+        with torch.autocast(device_type=x.device.type, dtype=DTYPES[self.precision], enabled=self.precision != "fp32"):
             for i, mod in enumerate(self.features):
                 x = mod(x)
                 if i in wanted:
