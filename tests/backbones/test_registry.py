@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from affcorrs import ConfigError
+from affcorrs import ConfigError, backbones
 from affcorrs.backbones import REGISTRY, Calibration, get_spec, register
 from affcorrs.backbones.calibration import VGG16_HED
 
@@ -74,3 +74,36 @@ def test_auto_backbone_is_the_paper_one_only_when_its_weights_can_be_had(monkeyp
     monkeypatch.setattr(weights, "hub_reachable", lambda *a, **k: True)
     assert backbones.resolve_auto()[0] == backbones.PAPER_BACKBONE
     assert backbones.OFFLINE_DEFAULT in backbones.REGISTRY
+
+
+def test_create_reads_the_old_bf16_argument_as_precision():
+    from helpers.models import TINY_VIT
+
+    with pytest.warns(FutureWarning, match="replaced by precision"):
+        assert backbones.create(TINY_VIT, "random", stride=8, bf16=True).precision == "bf16"
+    with pytest.warns(FutureWarning):
+        assert backbones.create(TINY_VIT, "random", stride=8, bf16=False).precision == "fp32"
+    with pytest.raises(ConfigError, match="both bf16"):
+        backbones.create(TINY_VIT, "random", stride=8, bf16=True, precision="fp32")
+
+
+def test_installed_weights_finds_files_without_downloading(tmp_path, monkeypatch):
+    from affcorrs.backbones import registry
+    from helpers.models import TINY_VIT
+
+    hed, onnx = tmp_path / "hed.h5", tmp_path / "focus.onnx"
+    monkeypatch.setattr(registry, "find_hed_weights", lambda: hed)
+    monkeypatch.setattr(registry, "find_focus_onnx", lambda: None)
+    cached = {"vit_small_patch8_224.dino": str(tmp_path / "model.safetensors")}
+    monkeypatch.setattr(registry._vit_module, "_hf_cached_file", cached.get)
+    assert registry.installed_weights("vgg16_hed") == (hed,)
+    assert registry.installed_weights("dinov2_vits14_focus") == ()
+    assert registry.installed_weights("vgg16_hed_focus") == ()  # needs both wheels
+    assert registry.installed_weights("dino_vits8") == (tmp_path / "model.safetensors",)
+    assert registry.installed_weights("dino_vits16") == ()
+    assert registry.installed_weights(TINY_VIT) == ()  # a ViT built by build_vit: its hub file
+    monkeypatch.setattr(registry, "find_focus_onnx", lambda: onnx)
+    assert registry.installed_weights("vgg16_hed_focus") == (hed, onnx)
+    spec = dataclasses.replace(get_spec("vgg16_hed"), name="custom", builder=lambda *a, **k: None, calibration=None)
+    monkeypatch.setitem(REGISTRY, "custom", spec)
+    assert registry.installed_weights("custom") is None  # a builder it does not know

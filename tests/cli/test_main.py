@@ -23,7 +23,7 @@ def files(tmp_path_factory):
     Image.fromarray(t).save(d / "target.png")
     for n, m in sp.items():
         Image.fromarray(m.astype(np.uint8) * 255).save(d / f"{n}.png")
-    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nbf16: false\n")
+    (d / "small.yaml").write_text("load_size: 64\nstride: 8\nprecision: fp32\n")
     return d
 
 
@@ -85,6 +85,25 @@ def test_no_crf_is_threshold(files, tiny_vit_file, tmp_path):
     np.testing.assert_array_equal(m, s > info["background_energy"])
 
 
+@pytest.mark.parametrize(("native", "used"), [(False, "fp32"), (True, "bf16")])
+def test_precision_flag_reaches_the_model_and_result_json(files, tiny_vit_file, tmp_path, monkeypatch, native, used):
+    """``--precision auto`` overrides the config file's ``precision: fp32``; result.json names the
+    precision auto resolved to on this (faked) CPU."""
+    import torch
+
+    caps = {"avx2": True, "avx512_bf16": False, "amx_bf16": native}
+    monkeypatch.setattr(torch.cpu, "get_capabilities", lambda: caps, raising=False)
+    out = tmp_path / "res"
+    assert run(files, tiny_vit_file, out, "--precision", "auto", "--no-crf") == 0
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["precision"] == used
+    assert (info["precision"]["requested"], info["precision"]["used"], info["precision"]["device"]) == (
+        "auto",
+        used,
+        "cpu",
+    )
+
+
 def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=TINY_VIT, **replace):
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}
@@ -131,7 +150,7 @@ def test_depth_cue_from_the_command_line(files, tiny_vit_file, tmp_path, capsys)
     Image.fromarray(z).save(tmp_path / "d.png")
     Image.fromarray(z[:-8]).save(tmp_path / "short.png")
     cfg = tmp_path / "depth.yaml"
-    cfg.write_text("load_size: 64\nstride: 8\nbf16: false\ndepth_weight: 1.0\n")
+    cfg.write_text("load_size: 64\nstride: 8\nprecision: fp32\ndepth_weight: 1.0\n")
     out = tmp_path / "res"
     depth = ["--support-depth", str(tmp_path / "d.png"), "--target-depth", str(tmp_path / "d.png")]
     assert run(files, tiny_vit_file, out, "--config", str(cfg), *depth) == 0
