@@ -154,20 +154,22 @@ def measure(args, n: int) -> dict:
     model = load_model(args)
     settings = MemorySettings(views=args.views)
 
-    def refuse(self, entry, view):
-        raise RuntimeError(f"a warm build described {entry.name!r} ({view}): the store did not hold it")
+    class WarmOnly(Memory):
+        """A Memory whose build may only read the store: describing an entry is a failed run."""
 
-    Memory._describe = refuse  # type: ignore[method-assign]
+        def _describe(self, entry, view):
+            raise RuntimeError(f"a warm build described {entry.name!r} ({view}): the store did not hold it")
+
     rss_before = _rss_mb()
     builds = []
     mem = None
     for _ in range(args.repeats):
         del mem
         t0 = time.perf_counter()
-        mem = Memory(state, model, settings, cache_dir=root / "cache")
+        mem = WarmOnly(state, model, settings, cache_dir=root / "cache")
         builds.append(time.perf_counter() - t0)
     tracemalloc.start()
-    Memory(state, model, settings, cache_dir=root / "cache")
+    WarmOnly(state, model, settings, cache_dir=root / "cache")
     traced_peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     assert mem is not None and len(mem) == n * len(settings.view_set)

@@ -17,6 +17,7 @@ from affcorrs.errors import InputError
 from affcorrs.label import read_labels
 from affcorrs.label.run import label_corpus
 from affcorrs.label.table import LabelSettingsError, mask_png_path
+from affcorrs.memory import MemorySettings
 from affcorrs.rle import decode
 from helpers.library import add_mug
 
@@ -144,7 +145,7 @@ def _after_images(monkeypatch: pytest.MonkeyPatch, k: int, change) -> list[int]:
 
 
 def _auto(c: SimpleNamespace, out: Path, **kw):
-    return _run(c, out, supports=("auto",), top_k=2, **kw)
+    return _run(c, out, supports=("auto",), memory=MemorySettings(top_k=2), **kw)
 
 
 def _used(table) -> set[str]:

@@ -214,7 +214,7 @@ def test_a_transfer_retrieves_each_part_once_and_the_target_is_loaded_once(lib, 
 def test_the_target_depth_is_loaded_once_and_checked_against_the_image(lib, model):
     mem = Memory(lib, model)
     img = make_scene(6, seed=1)[0]
-    depth = np.full(img.shape[:2], 700, np.uint16)  # millimetres
+    depth = (700 + np.mgrid[0 : img.shape[0], 0 : img.shape[1]][0]).astype(np.uint16)  # a tilted plane, mm
     mt = mem.prepare_target(img, depth=depth)
     assert mt.target.image.shape == img.shape
     with pytest.raises(InputError, match="registered to the image"):

@@ -570,4 +570,4 @@ def test_no_answer_holds_a_server_path(client, service, tiny_vit_file, tmp_path)
     for kind in ("transfer", "auto"):
         prov = answers[kind].json()["provenance"]
         assert prov["weights"] == w and prov["weights_description"].startswith(f"{tiny_vit_file.name} (sha256 ")
-    assert answers["auto"].json()["provenance"]["memory"]["library"] == "lib"
+    assert answers["auto"].json()["provenance"]["memory"]["library"]["library"] == "lib"

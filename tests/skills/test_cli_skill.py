@@ -141,11 +141,6 @@ def test_skill_support_auto_takes_each_objects_supports_from_the_library(files, 
     assert "'spout'" in capsys.readouterr().err
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="skills/scenes.py (transfer_scene's skills loop) still divides depth_m by camera.depth_scale before "
-    "run_skill, which now takes metres; passing depth_m as is fixes it (the scene step's owner makes that change)",
-)
 def test_skill_positions_are_in_metres(files, tmp_path):
     """The CLI reads the 16-bit depth once with the camera's depth_scale: each grasp lies on its box
     (within 2 cm of the box's visible points, between the table and the box tops)."""
