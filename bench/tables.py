@@ -658,6 +658,53 @@ def memory_speed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def memory_scale(results: Path) -> str:
+    """``bench/bench_memory_scale.py``: a warm Memory build, retrieval per query and peak memory
+    against the library's size (synthetic entries and descriptors), beside ``Library.state()``
+    (``bench/bench_library_state.py``), what every build and every service request reads first."""
+    s = _load("memory_scale.json")
+    lines = [
+        "| entries | views | store MB | warm build (median) | retrieve per query | tracemalloc peak | max RSS |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for n, r in sorted(s["sizes"].items(), key=lambda kv: int(kv[0])):
+        lines.append(
+            f"| {int(n):,} | {r['views']:,} | {r['store_mb']:.0f} | {r['build']['median_s']:.3f} s | "
+            f"{1000 * r['retrieve']['median_s']:.2f} ms | {r['tracemalloc_peak_build_mb']:.0f} MB | "
+            f"{r['max_rss_mb']:.0f} MB |"
+        )
+    goal = s["goal"]["warm_build_s_at_2000"]
+    at2k = s["sizes"].get("2000", {}).get("build", {}).get("median_s")
+    lines.append("")
+    lines.append(
+        f"Descriptors of {s['dim']} dimensions keyed for `{s['backbone']}` (weights {_weights(s)}), views "
+        f"{', '.join(s['views'])}; medians of {next(iter(s['sizes'].values()))['build']['n']} warm builds and "
+        f"{next(iter(s['sizes'].values()))['retrieve']['queries']} queries (k = "
+        f"{next(iter(s['sizes'].values()))['retrieve']['k']}), each size in its own process; "
+        f"{s['machine']['cpu']} ({', '.join(s['machine']['isa'])}), {s['threads']} torch threads. "
+        + (f"The warm build of 2,000 entries: {at2k:.3f} s against the goal of {goal} s. " if at2k is not None else "")
+        + f"File: {_provenance('memory_scale')}."
+    )
+    try:
+        ls = _load("library_state.json")
+    except MissingResult:
+        return "\n".join(lines) + "\n"
+    r = ls["results"]
+    lines += [
+        "",
+        f"| `Library.state()`, {ls['entries']:,} entries | median |",
+        "| --- | --- |",
+        f"| cold (a new process's first read) | {1000 * r['cold']['median']:.1f} ms |",
+        f"| warm (the generation unchanged) | {1000 * r['warm']['median']:.2f} ms |",
+        f"| `generation()` alone | {1000 * r['generation']['median']:.2f} ms |",
+        f"| after one support replaced | {1000 * r['after_one_change']['median']:.1f} ms |",
+        f"| every entry by `get()`, for comparison | {1000 * r['get_each']['median']:.0f} ms |",
+        "",
+        f"Medians of {r['cold']['runs']} runs. File: {_provenance('library_state')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 _MEMORY_RULES = (
     ("rule_shape", "shape (the default rule), memory mode"),
     ("rule_likely-match", "likely-match alone"),
@@ -865,6 +912,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "memory_umdi": memory_umdi,
     "memory_descriptors": memory_descriptors,
     "memory_speed": memory_speed,
+    "memory_scale": memory_scale,
     "memory_composites": memory_composites,
     "sim_memory": sim_memory,
     "sim_dev_shape_reference": sim_dev_shape_reference,
