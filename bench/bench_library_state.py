@@ -15,7 +15,12 @@ each, added in one ``add_many``; the build is not timed), then the medians (and 
 * ``after_one_change``: ``state()`` after one support was replaced (the unchanged entries'
   parsed metas are reused);
 * ``get_each``: ``[lib.get(n) for n in lib.names()]``, each entry's support.json read from its
-  folder and hashed: how the entries were listed before the state existed (for comparison).
+  folder and hashed: how the entries were listed before the state existed (for comparison);
+* with ``--memory-backbone NAME``, the Memory of the same library (real entries, their real
+  descriptors): ``memory_first_build`` (every view described and the descriptor store written,
+  once) and ``memory_warm_build``, ``Memory(library, model)`` with this process's state caches
+  emptied first: the library's state read cold and the store read, what a new process or a
+  changed library pays (``--memory-load-size`` px images, so describing stays short).
 
 Prints one JSON object (seconds; the machine, versions and the command); ``--out`` also writes it.
 """
@@ -40,7 +45,10 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import affcorrs  # noqa: E402
 import affcorrs.library.store as store  # noqa: E402
 from _common import emit  # noqa: E402
+from affcorrs import AffCorrs  # noqa: E402
 from affcorrs.library import Library  # noqa: E402
+from affcorrs.memory import Memory  # noqa: E402
+from record import machine  # noqa: E402
 
 
 def _supports(n: int, size: int):
@@ -78,6 +86,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--size", type=int, default=16, help="image side in pixels")
     ap.add_argument("--out", help="also write the JSON here")
+    ap.add_argument("--memory-backbone", help="also time a Memory build of the library with this backbone")
+    ap.add_argument("--memory-load-size", type=int, default=32, help="the model's load_size for --memory-backbone")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="affcorrs-bench-state-") as tmp:
         lib = Library(Path(tmp) / "lib")
@@ -100,18 +110,27 @@ def main() -> None:
 
         results["after_one_change"] = _timed(lib.state, args.runs, before=one_change)
         results["get_each"] = _timed(lambda: [lib.get(n) for n in lib.names()], max(1, min(args.runs, 3)))
+        if args.memory_backbone:
+            model = AffCorrs.from_pretrained(args.memory_backbone, config={"load_size": args.memory_load_size})
+            t0 = time.perf_counter()
+            first = Memory(lib, model)
+            results["memory_first_build"] = {"median": time.perf_counter() - t0, "runs": 1}
+            results["memory_warm_build"] = _timed(lambda: Memory(lib, model), args.runs, before=_cold)
+            memory = {
+                "backbone": args.memory_backbone,
+                "weights_sha256": model.provenance().get("weights", {}).get("sha256"),
+                "load_size": args.memory_load_size,
+                "views": len(first),
+                "dim": int(first._matrix.shape[1]),
+            }
     report = {
         "what": "Library.state() against the library's size (seconds)",
         "entries": args.entries,
         "image_size": args.size,
         "build_seconds": build,
         "results": results,
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "load_average": os.getloadavg(),
-        },
+        "memory": memory if args.memory_backbone else None,
+        "machine": {**machine(), "load_average_after": [round(x, 2) for x in os.getloadavg()]},
         "versions": {"affcorrs": affcorrs.__version__, "python": platform.python_version()},
         "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         "command": shlex.join([sys.executable, *sys.argv]),

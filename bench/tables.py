@@ -699,8 +699,25 @@ def memory_scale(results: Path) -> str:
         f"| `generation()` alone | {1000 * r['generation']['median']:.2f} ms |",
         f"| after one support replaced | {1000 * r['after_one_change']['median']:.1f} ms |",
         f"| every entry by `get()`, for comparison | {1000 * r['get_each']['median']:.0f} ms |",
+    ]
+    m = ls.get("memory")
+    if m:
+        lines += [
+            f"| `Memory(library, model)`, warm: the state read cold and the store read | "
+            f"{r['memory_warm_build']['median']:.3f} s |",
+            f"| `Memory(library, model)`, first: {m['views']:,} views described, the store written (once) | "
+            f"{r['memory_first_build']['median']:.0f} s |",
+        ]
+    lines += [
         "",
-        f"Medians of {r['cold']['runs']} runs. File: {_provenance('library_state')}.",
+        f"Medians of {r['cold']['runs']} runs; {ls['image_size']} px supports"
+        + (
+            f"; the Memory's `{m['backbone']}` (weights sha256 `{str(m['weights_sha256'])[:12]}...`, "
+            f"load size {m['load_size']}, {m['dim']}-d descriptors, views original and mirror)"
+            if m
+            else ""
+        )
+        + f". File: {_provenance('library_state')}.",
     ]
     return "\n".join(lines) + "\n"
 
