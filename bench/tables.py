@@ -55,7 +55,7 @@ def _load(name: str) -> dict:
 def _weights(summary: dict) -> str:
     w = summary.get("weights") or {}
     sha = w.get("sha256") or "-"
-    return f"`{Path(str(w.get('path') or '-')).name}`, sha256 `{sha[:12]}...`"
+    return f"`{Path(str(w.get('path') or w.get('file') or '-')).name}`, sha256 `{sha[:12]}...`"
 
 
 def _record(name: str) -> dict | None:
