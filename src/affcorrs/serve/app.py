@@ -48,10 +48,16 @@ pass at a time in arrival order, at most ``limits.max_queue`` requests waiting (
 to start (503 with ``Retry-After``; work that started runs to its end). It runs in the line's
 own worker threads, so reads (``/v1/supports``, its images and thumbnails, ``/v1/backbones``,
 ``/healthz``) never wait for the model nor for its threads. ``affcorrs serve`` also caps the connections
-and cuts slow request heads (uvicorn's settings, :mod:`~affcorrs.serve.server`).  The memory of ``"support": "auto"`` (the
-global descriptors of every entry's views) is kept per library state (each entry's name and
-folder, which every add or replace changes) and view set, so repeated requests describe no
-entry again; a library changed by the API or by another process gets a new one.
+and cuts slow request heads (uvicorn's settings, :mod:`~affcorrs.serve.server`).
+
+**One library state per request.** A request works on one state of the library
+(:meth:`affcorrs.library.Library.state`, cached per generation, so the entries are read once per
+state, not per request): its entries, their files or prepared supports, and for ``"support":
+"auto"`` the Memory built for that state (kept per generation, views and descriptor, so repeated
+requests describe no entry again). When a support it uses is removed or replaced under it
+(:class:`~affcorrs.errors.LibraryChanged`), the request starts again on the new state; after
+:data:`_STATE_RETRIES` such changes it answers 503 with ``Retry-After``. Its provenance names
+the state (library name and generation).
 """
 
 from __future__ import annotations
@@ -269,7 +275,6 @@ class _State:
                 named[p] = Path(p).name
         self.redact = Redactor(named)
         self.started = time.time()
-        self.busy = 0  # requests inside their model section; /healthz reports the queue's own counts
         #: (library generation, model, views, descriptor) -> Memory; only the newest state's are kept
         self.memories: OrderedDict[tuple[Any, ...], Memory] = OrderedDict()
 
@@ -780,19 +785,15 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
         inline = (simg, smasks, sdepth)
         support_name = "(inline)"
 
-    state.busy += 1
-    try:
-        with state.queue.model():
-            if inline is None:  # the entry, its files and its skills from one state of the library
-                _, (support, entry) = _on_one_state(
-                    state, lambda ls: prepare_library_support(state.library, model, support_name, state=ls)
-                )
-                binding = entry.skills
-            else:
-                support = model.prepare_support(inline[0], parts=inline[1], depth=inline[2])
-            result = model.transfer(support, target, target_mask=tmask, depth=depth_m)
-    finally:
-        state.busy -= 1
+    with state.queue.model():
+        if inline is None:  # the entry, its files and its skills from one state of the library
+            _, (support, entry) = _on_one_state(
+                state, lambda ls: prepare_library_support(state.library, model, support_name, state=ls)
+            )
+            binding = entry.skills
+        else:
+            support = model.prepare_support(inline[0], parts=inline[1], depth=inline[2])
+        result = model.transfer(support, target, target_mask=tmask, depth=depth_m)
     return _response(body, support_name, target, result, binding, depth_m if camera else None, camera)
 
 
@@ -856,12 +857,8 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
         mt = mem.prepare_target(target, target_mask=tmask, depth=depth_m)
         return parts, mem.transfer(mt, parts, settings)
 
-    state.busy += 1
-    try:
-        with state.queue.model():
-            lib_state, (parts, out) = _on_one_state(state, work)
-    finally:
-        state.busy -= 1
+    with state.queue.model():
+        lib_state, (parts, out) = _on_one_state(state, work)
     supports = {p: [SupportHitOut(**f.to_dict()) for f in out.supports(p)] for p in parts}
     # a part's skill: the one its best support binds
     binding = {p: s for p in parts if (s := lib_state.get(out.supports(p)[0].entry).skills.get(p))}
@@ -887,12 +884,8 @@ def _retrieve(state: _State, body: RetrieveRequest) -> RetrieveResponse:
         seconds.update(memory=round(t1 - t0, 6), target=round(t2 - t1, 6), retrieve=round(time.perf_counter() - t2, 6))
         return rankings
 
-    state.busy += 1
-    try:
-        with state.queue.model():
-            _, rankings = _on_one_state(state, work)
-    finally:
-        state.busy -= 1
+    with state.queue.model():
+        _, rankings = _on_one_state(state, work)
     return RetrieveResponse(
         parts={
             p: RankingOut(candidates=r.candidates, hits=[RetrievedOut(**h.to_dict()) for h in r.hits])
