@@ -443,6 +443,7 @@ async function runTransfer() {
   $("progress-text").textContent = `done: ${files.length - failed} of ${files.length}`;
   $("run-transfer").disabled = false;
   setStatus(status, failed ? `${failed} target(s) failed` : "", failed ? "error" : "ok");
+  health(); // the header says "ready" again now, not at the next poll
 }
 
 // ------------------------------------------------------------------ wiring
