@@ -124,6 +124,8 @@ def test_transfer_with_support_name_matches_files(files, tmp_path, tiny_vit_file
     assert np.array_equal(a, b) and np.array_equal(b, c)
     info = json.loads((tmp_path / "c" / "result.json").read_text())
     assert info["support_image"] == "library:mug" and info["seconds"]["support_cached"] == 1.0
+    lib = Library(files["lib"])  # the one state the call worked on: its name, generation and size
+    assert info["library"] == {"library": lib.name, "generation": lib.generation(), "entries": len(lib.state())}
 
 
 def test_transfer_support_name_argument_errors(files, capsys):

@@ -157,8 +157,11 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         if len(parts) != len(args.part):
             raise InputError("a part name is given twice", "give each --part a distinct NAME")
     model, t_model = model_from_args(args)
-    if lib is not None:
-        support, entry = prepare_library_support(lib, model, args.support_name)
+    library = None
+    if lib is not None:  # the support, its files and its features from one state of the library
+        state = lib.state()
+        support, entry = prepare_library_support(lib, model, args.support_name, state=state)
+        library = state.provenance()
         parts = {n: f"library:{args.support_name}/{n}" for n in entry.parts}
         args.support = f"library:{args.support_name}"
     else:
@@ -168,6 +171,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
             "support_image": str(args.support),
             "parts": {n: str(p) for n, p in parts.items()},
             "support_depth": args.support_depth,
+            "library": library,
         }
         return run_many(model, support, targets, args.out, inputs=inputs, t_model=t_model, batch_size=args.batch_size)
     result = model.transfer(support, args.target, target_mask=args.target_mask, depth=args.target_depth)
@@ -179,6 +183,7 @@ def cmd_transfer(args: argparse.Namespace) -> int:
         "target_mask": args.target_mask,
         "support_depth": args.support_depth,
         "target_depth": args.target_depth,
+        "library": library,
     }
     write_transfer(args.out, target, support, result, inputs, t_model)
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
