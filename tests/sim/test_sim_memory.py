@@ -49,14 +49,19 @@ def test_memory_objects_cover_every_kind_with_their_parts():
         memory_objects(0)
 
 
-@pytest.mark.parametrize("seed", SEEDS)
-def test_the_memory_never_holds_a_trials_object(seed):
-    """No memory entry is the same object (kind and parameters) as any object of the first 50
-    trials of any cell of the seed, nor as the simulator's supports; nor the same size alone
-    (params rounded as recorded) together with the same colours."""
+#: (seed, trials per cell): the fast tier draws the first 10 trials of the reported seed; the slow
+#: tier the first 50 of every seed (placing the scenes is the cost)
+_DISJOINT = [(0, 10)] + [pytest.param(seed, 50, marks=pytest.mark.slow) for seed in SEEDS]
+
+
+@pytest.mark.parametrize(("seed", "trials"), _DISJOINT)
+def test_the_memory_never_holds_a_trials_object(seed, trials):
+    """No memory entry is the same object (kind and parameters) as any object of the first
+    ``trials`` trials of any cell of the seed, nor as the simulator's supports; nor the same size
+    alone (params rounded as recorded) together with the same colours."""
     objs = memory_objects(3)
-    specs = list(_trial_specs(seed, 50))
-    assert len(specs) > 300
+    specs = list(_trial_specs(seed, trials))
+    assert len(specs) > 6 * trials
     specs += [(("support", s), support_scene(s).objects[0].spec) for s in ("grasp", "contain")]
     clashes = [(o.name, where) for o in objs for where, s in specs if same_object(o.spec, s)]
     assert clashes == []

@@ -35,7 +35,7 @@ def test_no_two_objects_touch():
     for skill in ("grasp", "contain"):
         for t in range(6):
             objs = sample_scene(skill, "multiple", 1, t).objects
-            polys = [_corners(o.spec, o.xy, o.yaw, 0.0) for o in objs]
+            polys = [_corners(footprint(o.spec), o.xy, o.yaw, 0.0) for o in objs]
             for i in range(len(polys)):
                 for j in range(i + 1, len(polys)):
                     assert not rects_touch(polys[i], polys[j]), (skill, t, i, j)
@@ -85,11 +85,36 @@ def test_labelled_parts_render_into_the_segmentation():
         w.close()
 
 
+def test_kinds_are_drawn_again_after_50_failed_placements(monkeypatch):
+    """The redraw path on a cheap scene: the first 50 placements fail (as a crowded draw of kinds
+    does), so the sampler draws the kinds again from the same generator and places those."""
+    from affcorrs.sim import worlds
+
+    place, calls = worlds._place, []
+
+    def failing_first_50(specs, rng, gap):
+        calls.append([s.kind for s, _ in specs])
+        return None if len(calls) <= 50 else place(specs, rng, gap)
+
+    monkeypatch.setattr(worlds, "_place", failing_first_50)
+    scene = sample_scene("contain", "multiple", 0, 0)
+    assert len(calls) == 51 and [o.spec.kind for o in scene.objects] == calls[-1]
+    assert len({tuple(c) for c in calls[:50]}) == 1  # the first 50 tries place one draw of kinds
+    polys = [_corners(footprint(o.spec), o.xy, o.yaw, 0.0) for o in scene.objects]
+    assert not any(rects_touch(a, b) for i, a in enumerate(polys) for b in polys[i + 1 :])
+    assert {o.role for o in scene.objects} == {"target", "distractor"}
+    calls.clear()
+    assert scene.to_dict() == sample_scene("contain", "multiple", 0, 0).to_dict()  # deterministic
+    monkeypatch.undo()
+    assert scene.to_dict() != sample_scene("contain", "multiple", 0, 0).to_dict()  # not the first draw's scene
+
+
+@pytest.mark.slow  # the real scene tries 50 crowded placements first (seconds)
 def test_scene_whose_first_kinds_do_not_fit_is_redrawn_and_placed():
     # seed 13, contain/multiple, trial 34: its first draw of kinds does not fit the workspace in
     # 50 tries; the sampler draws the kinds again instead of stopping the run
     scene = sample_scene("contain", "multiple", 13, 34)
-    polys = [_corners(o.spec, o.xy, o.yaw, 0.0) for o in scene.objects]
+    polys = [_corners(footprint(o.spec), o.xy, o.yaw, 0.0) for o in scene.objects]
     assert 3 <= len(polys) <= 5
     assert not any(rects_touch(a, b) for i, a in enumerate(polys) for b in polys[i + 1 :])
     assert {o.role for o in scene.objects} == {"target", "distractor"}

@@ -92,8 +92,9 @@ def scene_rng(seed: int, skill: str, setting: str, trial: int) -> tuple[np.rando
     return np.random.default_rng(np.random.SeedSequence(key)), key
 
 
-def _corners(spec: ObjectSpec, xy, yaw, grow: float) -> np.ndarray:
-    x0, x1, y0, y1 = footprint(spec)
+def _corners(fp: tuple[float, float, float, float], xy, yaw, grow: float) -> np.ndarray:
+    """The ``(4, 2)`` corners of footprint ``fp`` (:func:`footprint`) grown by ``grow``, at ``xy``, ``yaw``."""
+    x0, x1, y0, y1 = fp
     c = np.array([[x0 - grow, y0 - grow], [x1 + grow, y0 - grow], [x1 + grow, y1 + grow], [x0 - grow, y1 + grow]])
     R = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
     return c @ R.T + np.asarray(xy)
@@ -116,11 +117,11 @@ def _place(specs: list[tuple[ObjectSpec, str]], rng: np.random.Generator, gap: f
     placed: list[Placed] = []
     polys: list[np.ndarray] = []
     for spec, role in specs:
+        fp = footprint(spec)
         for _ in range(300):
             yaw = float(rng.uniform(-math.pi, math.pi))
-            x0, x1, y0, y1 = footprint(spec)
             xy = (float(rng.uniform(xa, xb)), float(rng.uniform(ya, yb)))
-            poly = _corners(spec, xy, yaw, 0.0)
+            poly = _corners(fp, xy, yaw, 0.0)
             if (
                 poly[:, 0].min() < xa - 0.03
                 or poly[:, 0].max() > xb + 0.03
@@ -128,7 +129,7 @@ def _place(specs: list[tuple[ObjectSpec, str]], rng: np.random.Generator, gap: f
                 or poly[:, 1].max() > yb + 0.03
             ):
                 continue
-            grown = _corners(spec, xy, yaw, gap / 2)
+            grown = _corners(fp, xy, yaw, gap / 2)
             if any(rects_touch(grown, q) for q in polys):
                 continue
             placed.append(Placed(spec, xy, yaw, role))
