@@ -14,6 +14,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
+import affcorrs.eval.report as eval_report
 from helpers.models import TINY_TIMM, register_tiny_vit
 from helpers.scenes import SMALL, make_scene
 from helpers.umdi_small import N_INTER, N_INTRA, OBJECTS, write_umdi
@@ -86,6 +87,22 @@ def tiny_config(tmp_path: Path) -> Path:
     p = tmp_path / "tiny.json"
     p.write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5}))
     return p
+
+
+#: a valid 1x1 PNG: an eval report's histogram in the fast tier
+_PLACEHOLDER_PNG = (
+    b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\x00\x00\x00\x01\x00\x00\x00\x01\x08\x00\x00\x00\x00:~\x9bU"
+    b"\x00\x00\x00\nIDATx\x9cc`\x00\x00\x00\x02\x00\x01H\xaf\xa4q\x00\x00\x00\x00IEND\xaeB`\x82"
+)
+
+
+@pytest.fixture(autouse=True)
+def _histograms_drawn_in_slow_tests_only(request, monkeypatch):
+    """An eval report draws one matplotlib histogram per affordance, a fifth of a second each: the
+    fast tier's reports get a placeholder PNG instead (tests/eval/test_report.py draws real ones,
+    and every slow test draws its own)."""
+    if request.node.get_closest_marker("slow") is None:
+        monkeypatch.setattr(eval_report, "_histogram_png", lambda values, title: _PLACEHOLDER_PNG)
 
 
 def pytest_runtest_setup(item):
