@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import traceback
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -51,3 +54,32 @@ def depth_mm(h: int = 96, w: int = 128) -> np.ndarray:
 def dump_json(path: Path, obj) -> Path:
     path.write_text(json.dumps(obj))
     return path
+
+
+def start_forked(op: Callable[[], object]) -> int:
+    """Run ``op`` in a forked child process (another process on the same library files, with the
+    modules already imported: no interpreter start); its pid. The child exits 0 when ``op``
+    returns, 1 when it raises (the traceback on stderr), or with the code ``op`` passes to
+    ``os._exit``; it never returns into pytest."""
+    pid = os.fork()
+    if pid == 0:
+        code = 0
+        try:
+            op()
+        except BaseException:  # noqa: BLE001 - reported to the parent as the exit code
+            traceback.print_exc()
+            code = 1
+        finally:
+            os._exit(code)
+    return pid
+
+
+def wait_forked(pid: int) -> int:
+    """The exit code of a child of :func:`start_forked`, once it has exited."""
+    return os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])
+
+
+def poll_forked(pid: int) -> int | None:
+    """The exit code of a child of :func:`start_forked`; None while it runs."""
+    done, status = os.waitpid(pid, os.WNOHANG)
+    return os.waitstatus_to_exitcode(status) if done else None

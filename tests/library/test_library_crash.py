@@ -17,7 +17,7 @@ import pytest
 
 import affcorrs.library.store as store
 from affcorrs.library import Library
-from helpers.library import add_mug
+from helpers.library import add_mug, start_forked, wait_forked
 
 KILLED = 77
 
@@ -25,25 +25,20 @@ KILLED = 77
 def _killed_at(step: str, nth: int, op: Callable[[], object]) -> int:
     """Run ``op`` in a forked child killed the ``nth`` time it reaches ``step``; its exit code."""
     assert step in store.STEPS
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            seen = [0]
 
-            def step_hook(name: str) -> None:
-                if name == step:
-                    seen[0] += 1
-                    if seen[0] == nth:
-                        os._exit(KILLED)
+    def killed() -> None:
+        seen = [0]
 
-            store._step = step_hook
-            op()
-        except BaseException:  # noqa: BLE001 - reported to the parent as the exit code
-            code = 1
-        os._exit(code)
-    _, status = os.waitpid(pid, 0)
-    return os.waitstatus_to_exitcode(status)
+        def step_hook(name: str) -> None:
+            if name == step:
+                seen[0] += 1
+                if seen[0] == nth:
+                    os._exit(KILLED)
+
+        store._step = step_hook
+        op()
+
+    return wait_forked(start_forked(killed))
 
 
 def _folders(lib: Library) -> list[str]:
@@ -59,12 +54,24 @@ def _repair(lib: Library, how: str) -> None:
     assert lib.check() == []
 
 
-@pytest.fixture()
-def lib(tmp_path):
-    lib = Library(tmp_path / "lib")
+@pytest.fixture(scope="module")
+def _templates(tmp_path_factory):
+    """A library of a, b and c, and an export of x and y, built once: each test copies them."""
+    root = tmp_path_factory.mktemp("templates")
+    lib = Library(root / "lib")
     for n in ("a", "b", "c"):
         add_mug(lib, n, notes=n)
-    return lib
+    src = Library(root / "src")
+    add_mug(src, "x", notes="x")
+    add_mug(src, "y", notes="y")
+    src.export(["x", "y"], root / "ex")
+    return root
+
+
+@pytest.fixture()
+def lib(tmp_path, _templates):
+    shutil.copytree(_templates / "lib", tmp_path / "lib")
+    return Library(tmp_path / "lib")
 
 
 # ---------------------------------------------------------------- removal
@@ -144,11 +151,8 @@ def test_a_killed_replace_keeps_one_version_and_never_brings_the_old_back(lib, s
 
 
 @pytest.fixture()
-def exported(lib, tmp_path):
-    src = Library(tmp_path / "src")
-    add_mug(src, "x", notes="x")
-    add_mug(src, "y", notes="y")
-    src.export(["x", "y"], tmp_path / "ex")
+def exported(lib, tmp_path, _templates):
+    shutil.copytree(_templates / "ex", tmp_path / "ex")
     return tmp_path / "ex"
 
 

@@ -8,9 +8,6 @@ import hashlib
 import json
 import os
 import sqlite3
-import subprocess
-import sys
-import textwrap
 
 import numpy as np
 import pytest
@@ -18,7 +15,7 @@ import pytest
 import affcorrs.library.store as store
 from affcorrs.errors import InputError, LibraryChanged, LibraryError, NotFoundError
 from affcorrs.library import Library
-from helpers.library import add_mug
+from helpers.library import add_mug, poll_forked, start_forked, wait_forked
 from helpers.scenes import make_scene
 
 
@@ -150,15 +147,7 @@ def test_state_is_cached_per_generation_and_sees_other_processes(lib):
     add_mug(lib)
     first = lib.state()
     assert lib.state() is first and Library(lib.root).state() is first
-    script = textwrap.dedent(f"""
-        import sys
-        sys.path.insert(0, {os.path.join(os.path.dirname(__file__), "..")!r})
-        from helpers.library import add_mug
-        from affcorrs.library import Library
-        add_mug(Library({str(lib.root)!r}), "other")
-    """)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
-    subprocess.run([sys.executable, "-c", script], check=True, timeout=120, env=env)
+    assert wait_forked(start_forked(lambda: add_mug(Library(lib.root), "other"))) == 0  # another process
     second = lib.state()
     assert second is not first and second.names() == ("mug", "other") and second.generation > first.generation
     assert first.names() == ("mug",)  # a state never changes
@@ -239,31 +228,26 @@ def test_an_entry_folder_replaced_by_a_link_is_refused_when_read(lib, tmp_path):
 
 # ---------------------------------------------------------------- a concurrent writer
 
-_WRITER = textwrap.dedent("""
-    import sys
-    sys.path.insert(0, {tests!r})
-    from helpers.scenes import make_scene
-    from affcorrs.library import Library
-    lib = Library({root!r})
+
+def _writer(root, n: int) -> None:
+    """``n`` writes of x and y together (replaced, and every third write both removed)."""
+    lib = Library(root)
     img, parts = make_scene(0)
-    pair = lambda i: [dict(name=n, image=img, parts=parts, notes=str(i)) for n in ("x", "y")]
-    for i in range({n}):
-        lib.add_many(pair(i), replace=True)        # x and y change together
+    for i in range(n):
+        lib.add_many([dict(name=k, image=img, parts=parts, notes=str(i)) for k in ("x", "y")], replace=True)
         if i % 3 == 2:
-            lib.remove_many(["x", "y"])            # and go together
-    print("done", flush=True)
-""")
+            lib.remove_many(["x", "y"])  # and go together
 
 
-def test_states_never_mix_two_generations_under_a_concurrent_writer(lib, tmp_path):
+def test_states_never_mix_two_generations_under_a_concurrent_writer(lib):
     img, parts = make_scene(0)
     lib.add_many([dict(name=n, image=img, parts=parts, notes="start") for n in ("x", "y")])
-    script = tmp_path / "writer.py"
-    script.write_text(_WRITER.format(tests=os.path.join(os.path.dirname(__file__), ".."), root=str(lib.root), n=24))
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pid = start_forked(lambda: _writer(lib.root, 24))  # another process, writing while this one reads
     by_generation: dict[int, dict[str, str]] = {}
-    taken = 0
-    while proc.poll() is None or taken < 5:
+    taken, code = 0, None
+    while code is None or taken < 5:
+        if code is None:
+            code = poll_forked(pid)
         store._STATES.clear()  # a cold read every time
         state = Library(lib.root).state()
         taken += 1
@@ -272,8 +256,7 @@ def test_states_never_mix_two_generations_under_a_concurrent_writer(lib, tmp_pat
         if names:  # both of one write
             assert state.get("x").meta["notes"] == state.get("y").meta["notes"]
         assert by_generation.setdefault(state.generation, state.fingerprints()) == state.fingerprints()
-    out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 0 and "done" in out, err
+    assert code == 0
     assert len(by_generation) > 1
 
 
