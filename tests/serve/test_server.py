@@ -64,30 +64,34 @@ def trickle(socks: list[socket.socket], payload: bytes, every: float, within: fl
     return got
 
 
+#: the head and body deadlines of the guarded app, seconds (short: the tests wait them out)
+DEADLINE = 0.5
+
+
 def _status(data: bytes) -> int | None:
     return int(data.split(b" ", 2)[1]) if data.startswith(b"HTTP/1.1 ") else None
 
 
 @pytest.fixture()
 def guarded(make_service):
-    """A served app under ``Limits(header_timeout=1, body_timeout=1, max_connections=3)``: its URL."""
-    lim = Limits(header_timeout=1.0, body_timeout=1.0, max_connections=3)
+    """A served app under ``Limits(header_timeout=DEADLINE, body_timeout=DEADLINE, max_connections=3)``: its URL."""
+    lim = Limits(header_timeout=DEADLINE, body_timeout=DEADLINE, max_connections=3)
     app, _ = make_service(limits=lim)
     with running(app, **uvicorn_options(lim)) as url:
         yield url
 
 
 def test_a_slow_head_is_cut_and_the_cap_holds_meanwhile(guarded):
+    t0 = time.monotonic()  # before the first connection: its deadline runs from its accept
     slow = [_connect(guarded) for _ in range(5)]
     slow[0].send(b"G")  # every connection is open before the cap is asked
-    time.sleep(0.2)
+    time.sleep(0.1)
     r = httpx.get(f"{guarded}/healthz", timeout=5)
     assert r.status_code == 503  # 6 open, 3 served at once
-    t0 = time.monotonic()
-    got = trickle(slow, HEAD, every=0.2, within=4)
-    assert 0.5 < time.monotonic() - t0 < 3
+    got = trickle(slow, HEAD, every=0.1, within=4)
+    assert 0.9 * DEADLINE < time.monotonic() - t0 < DEADLINE + 2
     assert all(_status(d) == 408 for d in got.values()) and got, got
-    assert b"did not arrive within 1 s" in next(iter(got.values()))
+    assert f"did not arrive within {DEADLINE:g} s".encode() in next(iter(got.values()))
     assert httpx.get(f"{guarded}/healthz", timeout=5).status_code == 200  # the slow ones are gone
 
 
@@ -95,21 +99,21 @@ def test_an_idle_connection_is_closed(guarded):
     s = _connect(guarded)
     t0 = time.monotonic()
     got = trickle([s], b"", every=1, within=4)
-    assert 0.8 < time.monotonic() - t0 < 3 and _status(got.get(0, b"HTTP/1.1 408 ")) == 408
+    assert 0.8 * DEADLINE < time.monotonic() - t0 < DEADLINE + 2 and _status(got.get(0, b"HTTP/1.1 408 ")) == 408
 
 
 def test_the_head_deadline_is_per_request_on_a_kept_alive_connection(guarded):
     with httpx.Client(base_url=guarded, timeout=5) as c:  # one connection, kept alive
         for _ in range(4):
             assert c.get("/healthz").status_code == 200
-            time.sleep(0.4)  # 1.6 s in all: more than one head deadline
+            time.sleep(0.4 * DEADLINE)  # 1.6 deadlines in all: more than one head deadline
     s = _connect(guarded)
     s.sendall(HEAD + HEAD)  # pipelined: both answered
     s.settimeout(2)
     data = b""
     while data.count(b"HTTP/1.1 200") < 2:
         data += s.recv(65536)
-    got = trickle([s], HEAD, every=0.2, within=4)  # then a slow head: cut
+    got = trickle([s], HEAD, every=0.1, within=4)  # then a slow head: cut
     rest = got[0]  # the second answer's end, then the 408
     assert (data + rest).count(b"HTTP/1.1 200") == 2 and rest.count(b"HTTP/1.1 408 ") == 1, got
 
@@ -118,9 +122,9 @@ def test_a_slow_body_is_408_and_closed(guarded):
     s = _connect(guarded)
     s.sendall(SLOW_BODY_HEAD)
     t0 = time.monotonic()
-    got = trickle([s], b'{"name": "' + b"x" * 480, every=0.2, within=4)
-    assert 0.8 < time.monotonic() - t0 < 3
-    assert _status(got[0]) == 408 and b"the request body did not arrive within 1 s" in got[0], got
+    got = trickle([s], b'{"name": "' + b"x" * 480, every=0.1, within=4)
+    assert 0.8 * DEADLINE < time.monotonic() - t0 < DEADLINE + 2
+    assert _status(got[0]) == 408 and f"the request body did not arrive within {DEADLINE:g} s".encode() in got[0], got
 
 
 @pytest.mark.slow
