@@ -6,6 +6,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 from helpers.models import TINY_VIT
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -18,13 +20,20 @@ def _bench():
     return mod
 
 
-def test_scale_report_of_two_small_sizes(tmp_path, tiny_vit_file):
+#: the descriptor length given, or read from the model's features (a forward at the default
+#: load size: seconds, slow tier)
+_DIMS = [pytest.param(["--dim", "64"], id="dim-given"), pytest.param([], id="dim-read", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("dim_args", _DIMS)
+def test_scale_report_of_two_small_sizes(tmp_path, tiny_vit_file, dim_args):
     out = tmp_path / "s.json"
     argv = ["--sizes", "20,40", "--repeats", "2", "--queries", "5", "--backbone", TINY_VIT, "--weights",
-            str(tiny_vit_file), "--threads", "1", "--no-isolate", "--out", str(out)]  # fmt: skip
+            str(tiny_vit_file), "--threads", "1", "--no-isolate", "--out", str(out), *dim_args]  # fmt: skip
     assert _bench().main(argv) == 0
     r = json.loads(out.read_text())
-    assert r["backbone"] == TINY_VIT and len(r["weights"]["sha256"]) == 64 and r["dim"] > 0
+    assert r["backbone"] == TINY_VIT and len(r["weights"]["sha256"]) == 64
+    assert r["dim"] > 0 and (not dim_args or r["dim"] == 64)
     assert {"torch", "numpy"} <= set(r["versions"]) and "isa" in r["machine"] and "cpu" in r["machine"]
     row = r["sizes"]["40"]
     assert (row["entries"], row["views"]) == (40, 80) and row["build"]["n"] == 2

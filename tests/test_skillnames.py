@@ -45,6 +45,7 @@ def test_builtins_stay():
     assert set(DEFAULT_BINDINGS.values()) <= set(BUILTIN_SKILLS)
 
 
+@pytest.mark.slow  # a Python subprocess (imports torch): seconds; the layers contract (tests/test_layout.py) checks the imports statically in the fast tier
 def test_the_library_binds_without_the_skills_package():
     """library/store.py checks bindings with this module: nothing of affcorrs.skills is imported."""
     import subprocess
