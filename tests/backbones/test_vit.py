@@ -6,11 +6,15 @@ import torch
 from affcorrs import backbones
 from affcorrs.backbones.vit_model import create
 from affcorrs.errors import WeightsError
+from helpers.models import TINY_TIMM, TINY_VIT
 
 VITS = ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vits14_reg"]
+#: the ViT-Bs' random init (86M parameters) takes a second each: their runs of the per-variant
+#: tests are slow, the ViT-S variants cover patches 8, 14 and 16 and the registers in the fast tier
+_VARIANTS = [pytest.param(n, marks=pytest.mark.slow) if "vitb" in n else n for n in VITS]
 
 
-@pytest.fixture(scope="module", params=VITS)
+@pytest.fixture(scope="module", params=_VARIANTS)
 def vit(request):
     return backbones.create(request.param, "random", stride=4, precision="fp32")
 
@@ -35,8 +39,14 @@ def test_one_pass_equals_separate_passes(vit):
     assert torch.allclose(both.maps[5], only5.maps[5], atol=1e-5)
 
 
-def test_token_facet_equals_the_model_forward():
-    vit = backbones.create("dino_vits8", "random", stride=8, precision="fp32")
+@pytest.fixture(scope="module")
+def vits8_native():
+    """dino_vits8, random, fp32 at its native stride 8 (tests that read it and change nothing)."""
+    return backbones.create("dino_vits8", "random", stride=8, precision="fp32")
+
+
+def test_token_facet_equals_the_model_forward(vits8_native):
+    vit = vits8_native
     x = torch.rand(3, 32, 32)
     out = vit.extract(x, (11,), "token", saliency=False)
     xn = ((x - vit.mean) / vit.std)[None]
@@ -77,8 +87,8 @@ def test_block_is_prenorm_attention_and_mlp():
         assert torch.allclose(blk(x), want, atol=1e-5)
 
 
-def test_saliency_is_cls_attention():
-    vit = backbones.create("dino_vits8", "random", stride=8, precision="fp32")
+def test_saliency_is_cls_attention(vits8_native):
+    vit = vits8_native
     x = torch.rand(3, 32, 32)
     out = vit.extract(x, (11,), "key", saliency=True, saliency_heads=(0, 2))
     # naive attention of the last block from its input
@@ -93,24 +103,31 @@ def test_saliency_is_cls_attention():
     assert torch.allclose(out.saliency.reshape(-1), a, atol=1e-5)
 
 
-def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights():
+@pytest.fixture(scope="module")
+def vits8_fp32_bf16():
+    """dino_vits8, random (one seed), stride 4: fp32 weights and bf16-stored weights (read only)."""
+    return tuple(backbones.create("dino_vits8", "random", stride=4, precision=p) for p in ("fp32", "bf16"))
+
+
+def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights(vits8_fp32_bf16):
+    # the test-only tiny ViT (dino_vits8's layout at width 48): the same code path, a hundredth of the work
     x = torch.rand(3, 40, 48)
-    stored = backbones.create("dino_vits8", "random", stride=4, precision="bf16")
-    cast = backbones.create("dino_vits8", "random", stride=4, precision="fp32")  # same seed, fp32 weights
+    stored = backbones.create(TINY_VIT, "random", stride=4, precision="bf16")
+    cast = backbones.create(TINY_VIT, "random", stride=4, precision="fp32")  # same seed, fp32 weights
     cast.precision = "bf16"  # autocast rounds them to bf16 at every call
     a = stored.extract(x, (11, 9), "key", saliency=True)
     b = cast.extract(x, (11, 9), "key", saliency=True)
     for k in (11, 9):
         assert torch.equal(a.maps[k], b.maps[k])  # bit-identical
     assert torch.equal(a.saliency, b.saliency)
+    stored = vits8_fp32_bf16[1]  # the real width: its linear weights are nearly all of it
     n16 = sum(p.numel() for p in stored.parameters() if p.dtype == torch.bfloat16)
     assert n16 > 0.95 * sum(p.numel() for p in stored.parameters())  # half the memory
 
 
-def test_bf16_close_to_fp32():
+def test_bf16_close_to_fp32(vits8_fp32_bf16):
     x = torch.rand(3, 48, 48)
-    a = backbones.create("dino_vits8", "random", stride=4, precision="fp32").extract(x, (11,), "key", False).maps[11]
-    b = backbones.create("dino_vits8", "random", stride=4, precision="bf16").extract(x, (11,), "key", False).maps[11]
+    a, b = (bb.extract(x, (11,), "key", False).maps[11] for bb in vits8_fp32_bf16)
     cos = torch.nn.functional.cosine_similarity(a.reshape(-1, 384), b.reshape(-1, 384), dim=1)
     assert cos.min() > 0.99
 
@@ -118,8 +135,9 @@ def test_bf16_close_to_fp32():
 # ------------------------------------------------------------------ weights
 
 
-def _vits8_state(seed=0):
-    return create("vit_small_patch8_224", seed=seed).state_dict()
+def _tiny_state(seed=0):
+    """A state dict of the test-only tiny ViT (dino_vits8's layout and keys at width 48)."""
+    return create("vit_small_patch8_224", seed=seed, **TINY_TIMM).state_dict()
 
 
 def test_load_official_layout(dino_file):
@@ -136,13 +154,13 @@ def test_load_official_layout(dino_file):
 def test_load_training_checkpoint_and_safetensors(tmp_path):
     from safetensors.torch import save_file
 
-    sd = _vits8_state(1)
+    sd = _tiny_state(1)
     ck = {"teacher": {f"module.backbone.{k}": v for k, v in sd.items()}, "epoch": 3}
     torch.save(ck, tmp_path / "ck.pth")
-    bb = backbones.create("dino_vits8", tmp_path / "ck.pth")
+    bb = backbones.create(TINY_VIT, tmp_path / "ck.pth")
     assert torch.equal(bb.model.pos_embed, sd["pos_embed"])
     save_file(sd, str(tmp_path / "m.safetensors"))
-    bb2 = backbones.create("dino_vits8", tmp_path / "m.safetensors")
+    bb2 = backbones.create(TINY_VIT, tmp_path / "m.safetensors")
     assert torch.equal(bb2.model.norm.weight, sd["norm.weight"])
 
 
@@ -153,11 +171,11 @@ class Evil:  # an arbitrary pickled object: refused by weights_only
 def test_mismatched_missing_and_unsafe_weights(tmp_path, dino_file):
     with pytest.raises(WeightsError, match="does not"):
         backbones.create("dino_vitb8", dino_file)  # ViT-S weights into ViT-B
-    sd = _vits8_state()
+    sd = _tiny_state()
     del sd["blocks.3.mlp.fc1.weight"]
     torch.save(sd, tmp_path / "partial.pth")
     with pytest.raises(WeightsError, match="missing key"):
-        backbones.create("dino_vits8", tmp_path / "partial.pth")
+        backbones.create(TINY_VIT, tmp_path / "partial.pth")
     with pytest.raises(WeightsError, match="does not exist"):
         backbones.create("dino_vits8", tmp_path / "nope.pth")
     torch.save({"x": Evil()}, tmp_path / "evil.pth")

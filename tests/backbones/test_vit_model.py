@@ -1,7 +1,8 @@
 """The own ViT (``backbones.vit_model``) against timm's: weights, checkpoint conversion and the
 descriptors of the backbone path; and that a ViT run imports neither timm nor torchvision.
 
-The comparisons with timm are skipped where timm is not installed (it is in the ``test`` extra).
+The comparisons with timm are skipped where timm is not installed (it is in the ``test`` extra), and
+run in the slow tier (importing timm takes seconds).
 """
 
 from __future__ import annotations
@@ -101,6 +102,7 @@ def _timm_reference(
     return maps, (s - s.min()) / (s.max() - s.min())
 
 
+@pytest.mark.slow  # importing timm takes seconds; fast tier: tests/test_golden.py, test_vit.py references
 @pytest.mark.parametrize("layout", sorted(TINY))
 def test_random_init_is_timms(layout) -> None:
     name, kw = TINY[layout]
@@ -112,6 +114,7 @@ def test_random_init_is_timms(layout) -> None:
         assert torch.equal(got[k], want[k]), k
 
 
+@pytest.mark.slow  # importing timm takes seconds; fast tier: tests/test_golden.py, test_vit.py references
 @pytest.mark.parametrize("layout", sorted(TINY))
 def test_descriptors_and_saliency_equal_timms(layout, tmp_path) -> None:
     name, kw = TINY[layout]
@@ -160,6 +163,7 @@ def _official_dinov2(name: str, kw: dict, grid: int) -> dict[str, torch.Tensor]:
     return sd
 
 
+@pytest.mark.slow  # importing timm takes seconds; fast tier: tests/test_golden.py, test_vit.py references
 @pytest.mark.parametrize("layout", ["dinov2_224", "dinov2_reg4", "dinov2_518"])
 def test_official_dinov2_checkpoint_converts_as_timms(layout) -> None:
     from timm.models.vision_transformer import checkpoint_filter_fn
