@@ -40,6 +40,19 @@ def small_model():
     return AffCorrs.from_pretrained("dino_vits8", weights="random", config=SMALL)
 
 
+@pytest.fixture(scope="session")
+def huge_png_bytes() -> bytes:
+    """A valid 20000 x 20000 one-bit PNG (400 M pixels, over PIL's own bomb limit) of a few tens
+    of kB, encoded once per session."""
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("1", (20000, 20000)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _tiny_vit_registered():
     register_tiny_vit()

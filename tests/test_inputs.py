@@ -635,10 +635,10 @@ def test_read_timeout(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert time.perf_counter() - t0 < 1.5
 
 
-def test_huge_image_is_too_large_not_unreadable(tmp_path: Path) -> None:
+def test_huge_image_is_too_large_not_unreadable(tmp_path: Path, huge_png_bytes: bytes) -> None:
     """20000 x 20000 is over PIL's own bomb limit: still reported as too large, not unreadable."""
     p = tmp_path / "huge.png"
-    Image.new("1", (20000, 20000)).save(p)
+    p.write_bytes(huge_png_bytes)
     with pytest.raises(InputError, match="over the limit|too large"):
         load_image(p)
     with pytest.raises(InputError, match="over the limit|too large"):

@@ -6,7 +6,6 @@ and names, and hints that name the API's own fields."""
 from __future__ import annotations
 
 import base64
-import io
 import json
 import logging
 import threading
@@ -15,7 +14,6 @@ import time
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from PIL import Image
 
 from affcorrs import rle
 from affcorrs.errors import ConfigError
@@ -362,12 +360,10 @@ def test_redaction_filter_on_records():
 
 
 @pytest.fixture(scope="module")
-def huge_png() -> str:
-    """A 20000 x 20000 PNG (400 M pixels) of a few tens of kB."""
-    buf = io.BytesIO()
-    Image.new("1", (20000, 20000)).save(buf, format="PNG")
-    assert len(buf.getvalue()) < 200_000
-    return base64.b64encode(buf.getvalue()).decode()
+def huge_png(huge_png_bytes) -> str:
+    """A 20000 x 20000 PNG (400 M pixels) of a few tens of kB, base64."""
+    assert len(huge_png_bytes) < 200_000
+    return base64.b64encode(huge_png_bytes).decode()
 
 
 @pytest.mark.parametrize("where", ["target", "target_mask", "depth", "support image", "support part", "library image"])
