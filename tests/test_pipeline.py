@@ -102,10 +102,9 @@ def test_misuse_is_loud(small_model, scene):
         small_model.prepare_support(img, parts={"grasp": np.ones((10, 90), bool)})
 
 
-def test_released_preset_background_clusters(scene, scene_shifted):
-    m = AffCorrs.from_pretrained(
-        "dino_vits8", weights="random", config={**SMALL, "n_target_clusters": 8, "n_background_clusters": 8}
-    )
+def test_released_preset_background_clusters(small_model, scene, scene_shifted):
+    cfg = small_model.config.replace(n_target_clusters=8, n_background_clusters=8)
+    m = AffCorrs(small_model.backbone, cfg, "dino_vits8")
     res = m.transfer(m.prepare_support(scene[0], scene[1]), scene_shifted[0])
     assert res.background_energy == pytest.approx(10 / 16)
     assert res.cluster_scores["grasp"].shape == (8,)
@@ -113,13 +112,14 @@ def test_released_preset_background_clusters(scene, scene_shifted):
 
 def test_config_layer_checks():
     from affcorrs import ConfigError
+    from helpers.models import TINY_VIT  # dino_vits8's 12 layers and facets, at width 48
 
     with pytest.raises(ConfigError, match="out of range"):
-        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "layer": 12})
+        AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "layer": 12})
     with pytest.raises(ConfigError, match="extra_layers = 13 is out of range"):
-        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "extra_layers": [13]})
+        AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "extra_layers": [13]})
     with pytest.raises(ConfigError, match="keypoint_layer = -13"):
-        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "keypoint_layer": -13})
+        AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "keypoint_layer": -13})
     with pytest.raises(ConfigError, match="facet"):
         AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "facet": "hypercolumn"})
     with pytest.raises(ConfigError, match="unknown backbone"):
