@@ -121,7 +121,7 @@ def test_config_layer_checks():
     with pytest.raises(ConfigError, match="keypoint_layer = -13"):
         AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "keypoint_layer": -13})
     with pytest.raises(ConfigError, match="facet"):
-        AffCorrs.from_pretrained("dino_vits8", weights="random", config={**SMALL, "facet": "hypercolumn"})
+        AffCorrs.from_pretrained(TINY_VIT, weights="random", config={**SMALL, "facet": "hypercolumn"})
     with pytest.raises(ConfigError, match="unknown backbone"):
         AffCorrs.from_pretrained("resnet50", weights="random")
 
