@@ -96,6 +96,7 @@ from ..library.store import (
     Library,
     LibraryState,
     NotFoundError,
+    SupportEntry,
     check_name,
     check_part_name,
     wanted_parts,
@@ -768,8 +769,14 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
     inline = None
     if isinstance(body.support, str):
-        entry = state.library.get(body.support).check_support()
-        entry.verify()
+
+        def _checked(ls: LibraryState) -> SupportEntry:
+            e = ls.get(body.support).check_support()
+            e.verify()
+            return e
+
+        # a missing, negative or broken support fails before the queue; a replaced one is read again
+        _, entry = _on_one_state(state, _checked)
         support_name = body.support
         binding = entry.skills
     else:
