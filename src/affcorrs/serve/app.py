@@ -771,7 +771,7 @@ def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     if isinstance(body.support, str):
 
         def _checked(ls: LibraryState) -> SupportEntry:
-            e = ls.get(body.support).check_support()
+            e = ls.get(check_name(body.support)).check_support()
             e.verify()
             return e
 
