@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import os
-import platform
 import shlex
 import statistics
 import sys
@@ -54,7 +53,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "src"))
 
 from _common import emit  # noqa: E402
-from record import git, machine, sha256  # noqa: E402
+from record import git_state, machine, sha256, versions  # noqa: E402
 
 RETRIEVAL_GOAL_S = 0.010  # "retrieval under 10 ms per target for 1,000 entries"
 FUSION_GOAL_RATIO = 2.5  # "top-3 fusion under 2.5x one transfer's time"
@@ -348,8 +347,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    import affcorrs
-
     torch.set_num_threads(args.threads)
     started = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     load0 = os.getloadavg()
@@ -362,14 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         "threads": torch.get_num_threads(),
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS") or "default (OpenBLAS: one per core)",
         "load_average_before": [round(x, 2) for x in load0],
-        "versions": {
-            "affcorrs": affcorrs.__version__,
-            "torch": torch.__version__,
-            "numpy": np.__version__,
-            "python": platform.python_version(),
-        },
-        "git_commit": git("rev-parse", "--short=12", "HEAD"),
-        "git_tree_changed": bool(git("status", "--porcelain", "--untracked-files=no")),
+        "versions": versions(),
+        **git_state(),
         "goals": {
             "retrieval_s_at_1000": RETRIEVAL_GOAL_S,
             "fusion_top3_ratio": FUSION_GOAL_RATIO,

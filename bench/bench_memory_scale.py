@@ -54,27 +54,14 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "src"))
 
 from _common import emit  # noqa: E402
-from record import git, machine, sha256  # noqa: E402
+from record import git_state, machine, sha256, versions  # noqa: E402
 
 BUILD_GOAL_S = 0.5  # "a warm build of 2000 entries takes at most 0.5 s"
-ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vnni", "amx_tile", "asimd", "sve")
 
 
 def _stats(xs: list[float]) -> dict[str, float]:
     a = np.asarray(xs, np.float64)
     return {"median_s": float(np.median(a)), "min_s": float(a.min()), "max_s": float(a.max()), "n": int(a.size)}
-
-
-def cpu_isa() -> list[str]:
-    """The SIMD extensions of this CPU that matter to BLAS (from /proc/cpuinfo's flags)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith(("flags", "Features")):
-                have = set(line.split(":", 1)[1].split())
-                return [f for f in ISA_FLAGS if f in have]
-    except OSError:
-        pass
-    return []
 
 
 def _rss_mb() -> float:
@@ -222,8 +209,6 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    import affcorrs
-
     torch.set_num_threads(args.threads)
     started = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     load0 = os.getloadavg()
@@ -256,17 +241,11 @@ def main(argv: list[str] | None = None) -> int:
             "benchmark": "memory_scale",
             "command": shlex.join(["python", *(sys.argv if argv is None else ["bench/bench_memory_scale.py", *argv])]),
             "started_utc": started.isoformat(),
-            "machine": {**machine(), "isa": cpu_isa(), "machine": platform.machine()},
+            "machine": {**machine(), "machine": platform.machine()},
             "threads": args.threads,
             "load_average_before": [round(x, 2) for x in load0],
-            "versions": {
-                "affcorrs": affcorrs.__version__,
-                "torch": torch.__version__,
-                "numpy": np.__version__,
-                "python": platform.python_version(),
-            },
-            "git_commit": git("rev-parse", "--short=12", "HEAD"),
-            "git_tree_changed": bool(git("status", "--porcelain", "--untracked-files=no")),
+            "versions": versions(),
+            **git_state(),
             "backbone": args.backbone,
             "weights": {
                 "file": Path(w["path"]).name if w.get("path") else None,

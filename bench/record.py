@@ -59,6 +59,29 @@ def git(*args: str) -> str:
         return "?"
 
 
+def versions() -> dict:
+    """The versions a benchmark record names: affcorrs, torch, numpy and Python."""
+    import numpy as np
+    import torch
+
+    import affcorrs
+
+    return {
+        "affcorrs": affcorrs.__version__,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def git_state() -> dict:
+    """The commit a benchmark ran on, and whether the tracked files had changes."""
+    return {
+        "git_commit": git("rev-parse", "--short=12", "HEAD"),
+        "git_tree_changed": bool(git("status", "--porcelain", "--untracked-files=no")),
+    }
+
+
 def sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as fh:

@@ -658,6 +658,11 @@ def memory_speed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _isa(isa: dict | list) -> list[str]:
+    """A record's ISA: ``{flag: present}`` (``record.machine()``) or, in older records, the flags present."""
+    return [f for f, on in isa.items() if on] if isinstance(isa, dict) else list(isa)
+
+
 def memory_scale(results: Path) -> str:
     """``bench/bench_memory_scale.py``: a warm Memory build, retrieval per query and peak memory
     against the library's size (synthetic entries and descriptors), beside ``Library.state()``
@@ -681,7 +686,7 @@ def memory_scale(results: Path) -> str:
         f"{', '.join(s['views'])}; medians of {next(iter(s['sizes'].values()))['build']['n']} warm builds and "
         f"{next(iter(s['sizes'].values()))['retrieve']['queries']} queries (k = "
         f"{next(iter(s['sizes'].values()))['retrieve']['k']}), each size in its own process; "
-        f"{s['machine']['cpu']} ({', '.join(s['machine']['isa'])}), {s['threads']} torch threads. "
+        f"{s['machine']['cpu']} ({', '.join(_isa(s['machine']['isa']))}), {s['threads']} torch threads. "
         + (f"The warm build of 2,000 entries: {at2k:.3f} s against the goal of {goal} s. " if at2k is not None else "")
         + f"File: {_provenance('memory_scale')}."
     )
