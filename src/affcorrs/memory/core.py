@@ -486,8 +486,7 @@ class Memory:
         """``(image, masks, depth in metres)`` of one entry's view, decoded from its files."""
         image = entry.load_image()
         masks = entry.load_masks()
-        raw = entry.load_depth()
-        depth = None if raw is None else load_depth(raw, image.shape[:2], name=f"depth of {entry.name!r}")
+        depth = entry.load_depth()  # metres, checked against the entry's size by the library
         if view == "mirror":
             image, depth = mirror(image), None if depth is None else mirror(depth)
             masks = {k: mirror(m) for k, m in masks.items()}
