@@ -398,7 +398,7 @@ def fit_support_plane(
 
     Args:
         depth_m: ``(H, W)`` float metres, 0 / NaN invalid.
-        camera: :class:`affcorrs.skills.Camera` or None.
+        camera: :class:`affcorrs.camera.Camera` or None.
     """
     cfg = config or SceneConfig()
     z = np.asarray(depth_m, np.float64)
@@ -864,9 +864,9 @@ def transfer_scene(
         image: ``(H, W, 3)`` uint8 target scene.
         depth_m: ``(H, W)`` metres registered to ``image`` (instances by height above the
             support plane, the depth cue, the skills); None = connected components, no skills.
-        camera: :class:`affcorrs.skills.Camera` (needed by the skills).
+        camera: :class:`affcorrs.camera.Camera` (needed by the skills).
         foreground: optional ``(H, W)`` bool scene foreground.
-        skills: part name -> skill name (:func:`affcorrs.skills.bind`); default the bindings.
+        skills: part name -> skill name (:func:`affcorrs.skillnames.bind`); default the bindings.
         object_transfer: memory mode (:func:`scene_transfer`): each object's
             parts come from it (its own supports, fused) instead of ``support`` (then None);
             the joint best-buddy shares need one support and are not computed.

@@ -527,7 +527,7 @@ class SupportEntry:
             raise LibraryError(exc.message, f"re-add the support or `affcorrs library remove {self.name}`") from None
 
     def load_camera(self) -> Any:
-        """The :class:`affcorrs.skills.Camera`, or None."""
+        """The :class:`affcorrs.camera.Camera`, or None."""
         c = self.meta.get("camera")
         if not c:
             return None
@@ -1110,8 +1110,9 @@ class Library:
             negative: a negative entry: an object with none of the library's parts (no ``parts``,
                 ``skills`` or ``keypoints``), which the memory votes with but never transfers from.
             cls: object class, e.g. ``"mug"``.
-            depth: optional ``(H, W)`` depth (16-bit PNG path in mm, or array; :func:`affcorrs.inputs.load_depth`).
-            camera: optional camera: :class:`affcorrs.skills.Camera`, a mapping or a JSON/YAML path.
+            depth: optional ``(H, W)`` depth: raw units of ``camera``'s depth_scale (millimetres without a
+                camera) as a 16-bit PNG or integer array, or float metres (:func:`affcorrs.inputs.load_depth`).
+            camera: optional camera: :class:`affcorrs.camera.Camera`, a mapping or a JSON/YAML path.
             skills: part -> skill overrides (``none`` unbinds) over the default bindings.
             keypoints: optional ``(K, 2)`` (row, col) support pixels.
             notes: free text.
