@@ -7,6 +7,8 @@ Host allow list (the loopback names) is what every test goes through.
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
@@ -23,27 +25,36 @@ def tiny_model(tiny_vit_file):
     return AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
 
 
-@pytest.fixture()
-def make_service(tmp_path, tiny_model):
-    """``make_service(**settings) -> (app, library)``: the mug library under ``tmp_path/lib``;
-    ``settings`` override the ServiceSettings fields (2 MB requests, 200k pixels by default)."""
+@pytest.fixture(scope="session")
+def _mug_library(tmp_path_factory) -> Path:
+    """The mug library, built once: each service's library starts as a copy of it."""
+    from affcorrs.library import Library
+
+    lib = Library(tmp_path_factory.mktemp("mug") / "lib")
+    add_mug(lib)
+    return lib.root
+
+
+def _mug_service(root: Path, model, template: Path, **overrides):
+    """``(app, library)``: a service on the library at ``root`` (a copy of ``template`` when it
+    does not exist yet; the mug added when it is not there)."""
     from affcorrs.library import Library
     from affcorrs.serve.app import ServiceSettings, create_app
 
-    def make(**overrides):
-        lib = Library(tmp_path / "lib")
-        if "mug" not in lib:
-            add_mug(lib)
-        kw = {
-            "library": lib.root,
-            "model": tiny_model,
-            "max_request_bytes": 2_000_000,
-            "max_pixels": 200_000,
-            **overrides,
-        }
-        return create_app(ServiceSettings(**kw)), lib
+    if not root.exists():
+        shutil.copytree(template, root)
+    lib = Library(root)
+    if "mug" not in lib:
+        add_mug(lib)
+    kw = {"library": lib.root, "model": model, "max_request_bytes": 2_000_000, "max_pixels": 200_000, **overrides}
+    return create_app(ServiceSettings(**kw)), lib
 
-    return make
+
+@pytest.fixture()
+def make_service(tmp_path, tiny_model, _mug_library):
+    """``make_service(**settings) -> (app, library)``: the mug library under ``tmp_path/lib``;
+    ``settings`` override the ServiceSettings fields (2 MB requests, 200k pixels by default)."""
+    return lambda **overrides: _mug_service(tmp_path / "lib", tiny_model, _mug_library, **overrides)
 
 
 @pytest.fixture()
@@ -57,6 +68,28 @@ def client(service):
     from fastapi.testclient import TestClient
 
     with TestClient(service[0], base_url=BASE_URL) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def shared_service(tmp_path_factory, tiny_model, _mug_library):
+    """``(app, library)``: one default service per module, for the tests that only read from it or
+    send requests it refuses; the library must end the module as it began (the mug alone)."""
+    app, lib = _mug_service(tmp_path_factory.mktemp("shared") / "lib", tiny_model, _mug_library)
+    before = lib.state()
+    yield app, lib
+    after = lib.state()
+    assert (after.generation, after.fingerprints()) == (before.generation, before.fingerprints()), (
+        "a test changed the shared service's library"
+    )
+
+
+@pytest.fixture(scope="module")
+def shared_client(shared_service):
+    """A test client of :func:`shared_service` (read-only or refused requests only)."""
+    from fastapi.testclient import TestClient
+
+    with TestClient(shared_service[0], base_url=BASE_URL) as c:
         yield c
 
 

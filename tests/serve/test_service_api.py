@@ -70,13 +70,13 @@ def test_supports_crud(client):
         ({"colour": "red"}, 422, "invalid request: colour"),
     ],
 )
-def test_add_support_errors(client, change, status, message):
+def test_add_support_errors(shared_client, change, status, message):
     img, parts = make_scene(0)
     body = {"name": "m", "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}, **change}
-    r = client.post("/v1/supports", json=body)
+    r = shared_client.post("/v1/supports", json=body)
     assert r.status_code == status, r.text
     assert message in r.json()["error"]
-    assert client.get("/v1/supports").json()["supports"][0]["name"] == "mug"
+    assert shared_client.get("/v1/supports").json()["supports"][0]["name"] == "mug"
 
 
 def test_transfer_by_name_matches_the_python_api(client, service, tiny_model):
@@ -138,9 +138,9 @@ def test_transfer_inline_rle_and_skills(client, tiny_model):
         ({"support": {"image": "x", "parts": {}}}, 400, "the inline support has no parts"),
     ],
 )
-def test_transfer_errors(client, change, status, message):
+def test_transfer_errors(shared_client, change, status, message):
     target, _ = make_scene(6, seed=1)
-    r = client.post("/v1/transfer", json={"support": "mug", "target": b64png(target), **change})
+    r = shared_client.post("/v1/transfer", json={"support": "mug", "target": b64png(target), **change})
     assert r.status_code == status, r.text
     assert message in r.json()["error"], r.json()
 

@@ -72,8 +72,8 @@ def asgi_call(app, method: str, path: str, headers=(), body: bytes = b"", query:
 @pytest.mark.parametrize(
     "host", ["127.0.0.1", "127.0.0.1:8765", "localhost", "LocalHost:80", "[::1]", "[::1]:8765", "::1"]
 )
-def test_loopback_hosts_are_answered(service, host):
-    status, body, _ = asgi_call(service[0], "GET", "/healthz", headers=[("host", host)])
+def test_loopback_hosts_are_answered(shared_service, host):
+    status, body, _ = asgi_call(shared_service[0], "GET", "/healthz", headers=[("host", host)])
     assert status == 200 and body["status"] == "ok"
 
 
@@ -90,8 +90,8 @@ def test_loopback_hosts_are_answered(service, host):
         "[::1",
     ],
 )
-def test_other_hosts_get_400_naming_the_fix(service, host):
-    status, body, calls = asgi_call(service[0], "GET", "/v1/supports", headers=[("host", host)])
+def test_other_hosts_get_400_naming_the_fix(shared_service, host):
+    status, body, calls = asgi_call(shared_service[0], "GET", "/v1/supports", headers=[("host", host)])
     assert status == 400 and set(body) == {"error", "hint"}, body
     assert "Host header" in body["error"] and repr(host) in body["error"]
     assert "127.0.0.1" in body["hint"] and calls == 0
@@ -367,7 +367,7 @@ def huge_png(huge_png_bytes) -> str:
 
 
 @pytest.mark.parametrize("where", ["target", "target_mask", "depth", "support image", "support part", "library image"])
-def test_huge_image_is_too_large_not_unreadable(client, huge_png, where):
+def test_huge_image_is_too_large_not_unreadable(shared_client, huge_png, where):
     img, parts = make_scene(0)
     body = {"support": "mug", "target": _target()}
     path = "/v1/transfer"
@@ -384,13 +384,13 @@ def test_huge_image_is_too_large_not_unreadable(client, huge_png, where):
     else:
         path, body = "/v1/supports", {"name": "huge", "image": huge_png, "parts": {"grasp": b64png(parts["grasp"])}}
     t0 = time.perf_counter()
-    r = client.post(path, json=body)
+    r = shared_client.post(path, json=body)
     dt = time.perf_counter() - t0
     assert r.status_code == 400, r.text
     err = r.json()["error"]
     assert ("over the limit" in err or "too large" in err) and "not a readable image" not in err, err
     assert "200,000" in err and dt < 3.0  # refused on the header: nothing decoded
-    assert client.get("/healthz").status_code == 200
+    assert shared_client.get("/healthz").status_code == 200
 
 
 # --------------------------------------------------------------------------- 4. RLE counts
@@ -406,7 +406,7 @@ def test_huge_image_is_too_large_not_unreadable(client, huge_png, where):
     ],
 )
 @pytest.mark.parametrize("where", ["target mask", "part mask 'grasp'"])
-def test_hostile_rle_counts_are_400(client, counts, statuses, where):
+def test_hostile_rle_counts_are_400(shared_client, counts, statuses, where):
     img, _ = make_scene(0)
     m = {"size": [96, 128], "counts": counts}
     body = (
@@ -414,14 +414,14 @@ def test_hostile_rle_counts_are_400(client, counts, statuses, where):
         if where == "target mask"
         else {"support": {"image": b64png(img), "parts": {"grasp": m}}, "target": _target()}
     )
-    r = client.post("/v1/transfer", json=body)
+    r = shared_client.post("/v1/transfer", json=body)
     assert r.status_code in statuses, r.text
     err = r.json()["error"]
     if r.status_code == 400:
         assert err.startswith(f"{where}: RLE count"), err  # names the input and the RLE
     else:
         assert err.startswith("invalid request")
-    assert client.get("/healthz").json()["status"] == "ok"
+    assert shared_client.get("/healthz").json()["status"] == "ok"
 
 
 def test_rle_decoded_under_the_services_pixel_limit(client, monkeypatch):
@@ -466,21 +466,23 @@ def test_empty_foreground_hint_names_the_api_field(client):
 
 
 @pytest.mark.parametrize("name", ["evil\n", "mug\n", "../x", "/abs", "a/b", "", "x" * 65, ".hidden", "é"])
-def test_bad_support_names_are_400(client, service, name):
+def test_bad_support_names_are_400(shared_client, shared_service, name):
     img, parts = make_scene(0)
-    r = client.post(
+    r = shared_client.post(
         "/v1/supports", json={"name": name, "image": b64png(img), "parts": {"grasp": b64png(parts["grasp"])}}
     )
     assert r.status_code == 400 and "support name" in r.json()["error"], r.text
-    assert [e.name for e in service[1].entries()] == ["mug"]
+    assert [e.name for e in shared_service[1].entries()] == ["mug"]
 
 
 @pytest.mark.parametrize("part", ["grasp\n", "../x", "/abs", "overlay", ""])
-def test_bad_part_names_are_400(client, part):
+def test_bad_part_names_are_400(shared_client, part):
     img, parts = make_scene(0)
-    r = client.post("/v1/supports", json={"name": "ok", "image": b64png(img), "parts": {part: b64png(parts["grasp"])}})
+    r = shared_client.post(
+        "/v1/supports", json={"name": "ok", "image": b64png(img), "parts": {part: b64png(parts["grasp"])}}
+    )
     assert r.status_code == 400 and "part name" in r.json()["error"], r.text
-    r = client.post(
+    r = shared_client.post(
         "/v1/transfer",
         json={"support": {"image": b64png(img), "parts": {part: b64png(parts["grasp"])}}, "target": _target()},
     )
@@ -506,7 +508,7 @@ LONG = "n" * 5000
         ("POST", "/v1/transfer", "field"),
     ],
 )
-def test_a_5000_character_name_gets_a_short_4xx(client, method, path, body):
+def test_a_5000_character_name_gets_a_short_4xx(shared_client, method, path, body):
     img, parts = make_scene(0)
     grasp = b64png(parts["grasp"])
     bodies = {
@@ -520,7 +522,7 @@ def test_a_5000_character_name_gets_a_short_4xx(client, method, path, body):
     }
     if path == "/v1/retrieve":
         bodies["auto part"] = {"target": _target(), "parts": [LONG]}
-    r = client.request(method, path, json=bodies[body] if body else None)
+    r = shared_client.request(method, path, json=bodies[body] if body else None)
     assert 400 <= r.status_code < 500 and len(r.content) < 1000, (r.status_code, r.content[:300])
     assert "..." in r.text and LONG[:200] not in r.text
 
