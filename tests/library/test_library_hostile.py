@@ -3,6 +3,7 @@ tampered support.json files, linked and special files in imports, image bombs, o
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import sqlite3
@@ -290,9 +291,18 @@ def test_import_refuses_a_linked_support_folder(exported, tmp_path):
         _import(holder, tmp_path)
 
 
-def test_import_checks_the_pixel_count_before_decoding(exported, tmp_path):
+@pytest.fixture(scope="module")
+def png_13000() -> bytes:
+    """A 13000 x 13000 one-bit PNG of a few hundred KB: under PIL's own bomb limit, so only the
+    library's checks refuse it."""
+    buf = io.BytesIO()
+    Image.new("1", (13000, 13000)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_import_checks_the_pixel_count_before_decoding(exported, tmp_path, png_13000):
     """A 13000 x 13000 PNG of a few hundred KB, with matching sizes in support.json."""
-    Image.new("1", (13000, 13000)).save(exported / "image.png")
+    (exported / "image.png").write_bytes(png_13000)
     meta = json.loads((exported / "support.json").read_text())
     meta["image"].update(height=13000, width=13000)
     meta["image"].pop("sha256")
@@ -303,9 +313,9 @@ def test_import_checks_the_pixel_count_before_decoding(exported, tmp_path):
     assert time.perf_counter() - t0 < 2
 
 
-def test_import_checks_a_mask_header_against_the_image(exported, tmp_path):
+def test_import_checks_a_mask_header_against_the_image(exported, tmp_path, png_13000):
     """A mask whose header is larger than the support's image is refused before it is decoded."""
-    Image.new("1", (13000, 13000)).save(exported / "parts" / "grasp.png")
+    (exported / "parts" / "grasp.png").write_bytes(png_13000)
     meta = json.loads((exported / "support.json").read_text())
     meta["parts"]["grasp"].pop("sha256")
     (exported / "support.json").write_text(json.dumps(meta))
