@@ -7,15 +7,17 @@ keeps clear of schemathesis' pytest plug-in and its ties to pytest internals.
 from __future__ import annotations
 
 import pytest
-import schemathesis
 from hypothesis import HealthCheck, given, settings
 from hypothesis.errors import Unsatisfiable
-from schemathesis import GenerationMode
-from schemathesis.checks import not_a_server_error
 
 
 @pytest.mark.slow
 def test_no_server_errors(make_service):
+    # imported here, not at collection: schemathesis is slow to import and this test is in the slow tier
+    import schemathesis
+    from schemathesis import GenerationMode
+    from schemathesis.checks import not_a_server_error
+
     from affcorrs.serve.app import LOOPBACK_HOSTS
 
     # schemathesis' ASGI client sends 'Host: testserver': that name is allowed here explicitly
