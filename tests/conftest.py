@@ -60,12 +60,15 @@ def _tiny_vit_registered():
 
 @pytest.fixture(scope="session")
 def tiny_vit_file(tmp_path_factory):
-    """A random tiny ViT/8 (``helpers.models``) saved once per session as a bare state dict."""
+    """A random tiny ViT/8 (``helpers.models``) saved once per session as a safetensors state dict
+    (read in a fraction of the time ``torch.load`` takes; the ``.pth`` readers have their own tests)."""
+    from safetensors.torch import save_file
+
     from affcorrs.backbones.vit_model import create
 
     m = create("vit_small_patch8_224", seed=0, **TINY_TIMM)  # timm's init: the weights timm would draw
-    p = tmp_path_factory.mktemp("w") / "tiny_vit.pth"
-    torch.save(m.state_dict(), p)
+    p = tmp_path_factory.mktemp("w") / "tiny_vit.safetensors"
+    save_file(m.state_dict(), str(p))
     return p
 
 
