@@ -10,11 +10,12 @@ from PIL import Image
 
 from affcorrs.camera import Camera
 from affcorrs.cli import main
+from helpers.models import TINY_VIT
 from helpers.synth import look_at, render_box
 
 
 @pytest.fixture()
-def files(tmp_path):
+def files(tmp_path, tiny_vit_file):
     cam = Camera(400, 400, 79.5, 59.5, 0.001, look_at(0.5, 20.0))
     d1, m1, _ = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))
     d2, m2, _ = render_box(cam, 120, 160, centre=(0.07, 0.0), yaw=-0.4, size=(0.06, 0.04, 0.05))
@@ -34,6 +35,7 @@ def files(tmp_path):
     p["cam"].write_text(json.dumps(cam.to_dict()))
     p["cfg"] = tmp_path / "cfg.json"
     p["cfg"].write_text(json.dumps({"load_size": 64, "stride": 8, "crf": False, "precision": "fp32"}))
+    p["weights"] = tiny_vit_file  # the tiny ViT: dino_vits8's layout at width 48
     return p
 
 
@@ -48,9 +50,9 @@ def _args(p, out, **over):
         "--out",
         str(out),
         "--backbone",
-        "dino_vits8",
+        TINY_VIT,
         "--weights",
-        "random",
+        str(p["weights"]),
         "--config",
         str(p["cfg"]),
     ]
@@ -128,7 +130,7 @@ def test_skill_support_auto_takes_each_objects_supports_from_the_library(files, 
     out = tmp_path / "auto"
     argv = ["skill", "--support", "auto", str(files["img"]), "--library", str(lib.root), "--top-k", "1",
             "--depth", str(files["depth"]), "--camera", str(files["cam"]), "--out", str(out),
-            "--backbone", "dino_vits8", "--weights", "random", "--config", str(files["cfg"])]  # fmt: skip
+            "--backbone", TINY_VIT, "--weights", str(files["weights"]), "--config", str(files["cfg"])]  # fmt: skip
     assert main(argv) == 0, capsys.readouterr().err
     info = json.loads((out / "skills.json").read_text())
     assert info["memory"]["top_k"] == 1 and info["inputs"]["support"] == "auto"
