@@ -45,6 +45,11 @@ def _folders(lib: Library) -> list[str]:
     return sorted(p.name for p in lib.entries_dir.iterdir())
 
 
+#: the repairs after a kill: ``check --fix``, and ``--rebuild-index`` then ``check --fix`` (slow tier:
+#: a rebuild is also tested on its own, in tests/library/test_library_hostile.py and below)
+REPAIRS = ["fix", pytest.param("rebuild", marks=pytest.mark.slow)]
+
+
 def _repair(lib: Library, how: str) -> None:
     if how == "fix":
         lib.check(fix=True)
@@ -79,7 +84,7 @@ def lib(tmp_path, _templates):
 REMOVAL_STEPS = [("remove:marked", 1), ("remove:committed", 1), ("discard:renamed", 1), ("discard:renamed", 2)]
 
 
-@pytest.mark.parametrize("how", ["fix", "rebuild"])
+@pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize("step,nth", REMOVAL_STEPS)
 def test_a_killed_removal_is_undone_or_finished(lib, step, nth, how):
     before = {n: lib.get(n).path.name for n in ("a", "b", "c")}
@@ -127,7 +132,7 @@ def test_check_fix_of_a_removal_reports_each_folder(lib):
 # ---------------------------------------------------------------- replace
 
 
-@pytest.mark.parametrize("how", ["fix", "rebuild"])
+@pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize(
     "step", ["commit:staged", "commit:marked", "commit:renamed", "commit:committed", "commit:unmarked"]
 )
@@ -165,7 +170,7 @@ IMPORT_STEPS = [
 ]
 
 
-@pytest.mark.parametrize("how", ["fix", "rebuild"])
+@pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize("step,nth", IMPORT_STEPS)
 def test_a_killed_import_is_all_or_nothing_and_a_rerun_succeeds(lib, exported, step, nth, how):
     before = _folders(lib)
