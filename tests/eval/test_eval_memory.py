@@ -114,18 +114,18 @@ def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
-def test_the_paper_column_equals_the_harness_on_the_same_pairs(umdi_small, tiny_vit_file, tmp_path):
+@pytest.mark.parametrize("split", ["inter", pytest.param("intra", marks=pytest.mark.slow)])  # two protocol runs each
+def test_the_paper_column_equals_the_harness_on_the_same_pairs(umdi_small, tiny_vit_file, tmp_path, split):
     # one scoring path: the memory protocol's mean over every support is the paper protocol's result
     from affcorrs.eval import harness
 
     model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
-    for split in ("inter", "intra"):
-        m = run_memory(model, f"memory-{split}", umdi_small.root, tmp_path / f"m{split}", ks=(1,), rules=("weighted",))
-        h = harness.run_umdi(
-            tmp_path / f"h{split}", split, data_root=umdi_small.root, backbone=TINY_VIT, weights=str(tiny_vit_file),
-            config=TINY_CONFIG,
-        )  # fmt: skip
-        assert m["n_pairs"] == h["n_pairs"]
-        for aff, v in h["per_affordance"].items():
-            # the harness keeps each pair's IoU to 6 decimals (pairs.csv)
-            assert m["per_affordance"]["paper"][aff] == pytest.approx(v["iou"], abs=1e-6), (split, aff)
+    m = run_memory(model, f"memory-{split}", umdi_small.root, tmp_path / f"m{split}", ks=(1,), rules=("weighted",))
+    h = harness.run_umdi(
+        tmp_path / f"h{split}", split, data_root=umdi_small.root, backbone=TINY_VIT, weights=str(tiny_vit_file),
+        config=TINY_CONFIG,
+    )  # fmt: skip
+    assert m["n_pairs"] == h["n_pairs"]
+    for aff, v in h["per_affordance"].items():
+        # the harness keeps each pair's IoU to 6 decimals (pairs.csv)
+        assert m["per_affordance"]["paper"][aff] == pytest.approx(v["iou"], abs=1e-6), (split, aff)

@@ -78,7 +78,16 @@ def test_same_object_and_exclusion():
     assert MEMORY_SEED not in SEEDS
 
 
-def test_memory_library_renders_every_entry_with_its_part(tmp_path):
+#: the kinds rendered: one tool, one container and one distractor in the fast tier, every kind in the
+#: slow tier (a render each)
+_RENDERED = [
+    pytest.param(("screwdriver", "mug", "box"), id="one-per-role"),
+    pytest.param(KINDS, id="every-kind", marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("kinds", _RENDERED)
+def test_memory_library_renders_every_entry_with_its_part(tmp_path, kinds):
     """The library (no model needed): every entry rendered as the supports are, positives with
     a non-empty part mask inside the object, negatives flagged, pixels unlike the supports'."""
     pytest.importorskip("pybullet")
@@ -87,7 +96,8 @@ def test_memory_library_renders_every_entry_with_its_part(tmp_path):
     from affcorrs.sim.memory import build_library
     from affcorrs.sim.trials import SimContext, render_support
 
-    objs = memory_objects(1)
+    assert all(set(kinds) & set(role) for role in (TOOLS, CONTAINERS, DISTRACTORS))  # a part of each kind
+    objs = memory_objects(1, kinds)
     ctx = SimContext.create()
     try:
         lib, shas = build_library(ctx.world, ctx.camera, tmp_path / "lib", objs)

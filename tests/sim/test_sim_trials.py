@@ -160,6 +160,7 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     assert "(vgg16_hed, weights: -, object rule contain: shape+buddies, else shape), seed 1" in text
 
 
+@pytest.mark.slow  # the same physics trial twice; the oracle trials below run it once each in the fast tier
 def test_a_trial_is_deterministic_in_its_seed():
     pytest.importorskip("pybullet")
     from affcorrs.sim.trials import SimContext, run_trial
