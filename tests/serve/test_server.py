@@ -73,25 +73,28 @@ def _status(data: bytes) -> int | None:
 
 
 @pytest.fixture()
-def guarded(make_service):
-    """A served app under ``Limits(header_timeout=DEADLINE, body_timeout=DEADLINE, max_connections=3)``: its URL."""
-    lim = Limits(header_timeout=DEADLINE, body_timeout=DEADLINE, max_connections=3)
+def guarded(make_service, request):
+    """A served app under ``Limits(header_timeout=d, body_timeout=d, max_connections=3)``: its URL
+    (``d``: the fixture's indirect parameter, else :data:`DEADLINE`)."""
+    d = getattr(request, "param", DEADLINE)
+    lim = Limits(header_timeout=d, body_timeout=d, max_connections=3)
     app, _ = make_service(limits=lim)
     with running(app, **uvicorn_options(lim)) as url:
         yield url
 
 
+@pytest.mark.parametrize("guarded", [1.0], indirect=True)  # the cap is asked while all five are open
 def test_a_slow_head_is_cut_and_the_cap_holds_meanwhile(guarded):
     t0 = time.monotonic()  # before the first connection: its deadline runs from its accept
     slow = [_connect(guarded) for _ in range(5)]
     slow[0].send(b"G")  # every connection is open before the cap is asked
-    time.sleep(0.1)
+    time.sleep(0.2)
     r = httpx.get(f"{guarded}/healthz", timeout=5)
     assert r.status_code == 503  # 6 open, 3 served at once
-    got = trickle(slow, HEAD, every=0.1, within=4)
-    assert 0.9 * DEADLINE < time.monotonic() - t0 < DEADLINE + 2
+    got = trickle(slow, HEAD, every=0.2, within=4)
+    assert 0.9 < time.monotonic() - t0 < 3
     assert all(_status(d) == 408 for d in got.values()) and got, got
-    assert f"did not arrive within {DEADLINE:g} s".encode() in next(iter(got.values()))
+    assert b"did not arrive within 1 s" in next(iter(got.values()))
     assert httpx.get(f"{guarded}/healthz", timeout=5).status_code == 200  # the slow ones are gone
 
 
