@@ -114,7 +114,7 @@ _PLACEHOLDER_PNG = (
 
 @pytest.fixture(autouse=True)
 def _histograms_drawn_in_slow_tests_only(request, monkeypatch):
-    """An eval report draws one matplotlib histogram per affordance, a fifth of a second each: the
+    """An eval report draws one matplotlib histogram per affordance, most of a small report's time: the
     fast tier's reports get a placeholder PNG instead (tests/eval/test_report.py draws real ones,
     and every slow test draws its own)."""
     if request.node.get_closest_marker("slow") is None:

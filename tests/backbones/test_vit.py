@@ -9,7 +9,7 @@ from affcorrs.errors import WeightsError
 from helpers.models import TINY_TIMM, TINY_VIT
 
 VITS = ["dino_vits8", "dino_vits16", "dino_vitb8", "dino_vitb16", "dinov2_vits14", "dinov2_vits14_reg"]
-#: the ViT-Bs' random init (86M parameters) takes a second each: their runs of the per-variant
+#: the ViT-Bs' random init (86M parameters) takes seconds: their runs of the per-variant
 #: tests are slow, the ViT-S variants cover patches 8, 14 and 16 and the registers in the fast tier
 _VARIANTS = [pytest.param(n, marks=pytest.mark.slow) if "vitb" in n else n for n in VITS]
 
@@ -110,7 +110,7 @@ def vits8_fp32_bf16():
 
 
 def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights(vits8_fp32_bf16):
-    # the test-only tiny ViT (dino_vits8's layout at width 48): the same code path, a hundredth of the work
+    # the test-only tiny ViT (dino_vits8's layout at width 48): the same code path, a fraction of the work
     x = torch.rand(3, 40, 48)
     stored = backbones.create(TINY_VIT, "random", stride=4, precision="bf16")
     cast = backbones.create(TINY_VIT, "random", stride=4, precision="fp32")  # same seed, fp32 weights
