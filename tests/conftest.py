@@ -60,12 +60,15 @@ def _tiny_vit_registered():
 
 @pytest.fixture(scope="session")
 def tiny_vit_file(tmp_path_factory):
-    """A random tiny ViT/8 (``helpers.models``) saved once per session as a bare state dict."""
+    """A random tiny ViT/8 (``helpers.models``) saved once per session as a safetensors state dict
+    (read in a fraction of the time ``torch.load`` takes; the ``.pth`` readers have their own tests)."""
+    from safetensors.torch import save_file
+
     from affcorrs.backbones.vit_model import create
 
     m = create("vit_small_patch8_224", seed=0, **TINY_TIMM)  # timm's init: the weights timm would draw
-    p = tmp_path_factory.mktemp("w") / "tiny_vit.pth"
-    torch.save(m.state_dict(), p)
+    p = tmp_path_factory.mktemp("w") / "tiny_vit.safetensors"
+    save_file(m.state_dict(), str(p))
     return p
 
 
@@ -111,7 +114,7 @@ _PLACEHOLDER_PNG = (
 
 @pytest.fixture(autouse=True)
 def _histograms_drawn_in_slow_tests_only(request, monkeypatch):
-    """An eval report draws one matplotlib histogram per affordance, a fifth of a second each: the
+    """An eval report draws one matplotlib histogram per affordance, most of a small report's time: the
     fast tier's reports get a placeholder PNG instead (tests/eval/test_report.py draws real ones,
     and every slow test draws its own)."""
     if request.node.get_closest_marker("slow") is None:
