@@ -235,3 +235,44 @@ def test_a_read_only_image_is_accepted():
     ro.setflags(write=False)
     params = CRFParams(iterations=3)
     assert np.array_equal(dense_crf(ro, scores, 0.5, params), dense_crf(img, scores, 0.5, params))
+
+
+def test_background_everywhere_needs_every_score_below_the_energy_by_the_margin() -> None:
+    b = 0.05
+    s = np.zeros((3, 4))  # float64: the margin's edge exactly
+    assert crf_mod.background_everywhere(s, b)
+    s[1, 2] = b * 0.998  # below by more than the 0.1 % margin
+    assert crf_mod.background_everywhere(s, b)
+    s[1, 2] = b * (1 - crf_mod._NO_WIN_MARGIN)  # on the margin: the CRF runs
+    assert not crf_mod.background_everywhere(s, b)
+    s[1, 2] = b  # a tie, and above
+    assert not crf_mod.background_everywhere(s, b)
+    s[1, 2] = 0.3
+    assert not crf_mod.background_everywhere(s, b)
+
+
+@needs_crf
+@pytest.mark.parametrize("max_side", [0, 40])
+def test_a_map_no_pixel_can_win_is_the_empty_mask_the_crf_gives(monkeypatch: pytest.MonkeyPatch, max_side) -> None:
+    crf_mod._KERNELS.clear()
+    img, _ = _textured(7)
+    b = 0.05
+    rng = np.random.default_rng(7)
+    # a strong, smooth region just under the energy, inside a background of zeros: the strongest
+    # pull the pairwise terms can give a pixel, short of a score above the energy
+    s = np.zeros((48, 64), np.float32)
+    s[8:40, 10:54] = (b * rng.uniform(0.990, 0.9989, (32, 44))).astype(np.float32)
+    p = CRFParams(iterations=10, gaussian_compat=10.0, bilateral_compat=10.0, max_side=max_side)
+    # what the CRF itself computes on this map: the background wins every pixel, by a margin
+    q = crf_mod._marginals(img, s, b, CRFParams(iterations=10, gaussian_compat=10.0, bilateral_compat=10.0))
+    assert (q[0] > q[1]).all()
+    # and dense_crf gives that mask without building a CRF
+    built = []
+    monkeypatch.setattr(crf_mod, "_new_crf", lambda *a: built.append(a))
+    out = dense_crf(img, s, b, p)
+    assert out.shape == (48, 64) and out.dtype == bool and not out.any() and not built
+    # one pixel above the energy: the CRF runs again
+    s[20, 20] = b * 1.5
+    with pytest.raises(AttributeError):  # the stub made no CRF object to set a unary on
+        dense_crf(img, s, b, p)
+    assert built

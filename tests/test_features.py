@@ -99,3 +99,55 @@ def test_color_cue_takes_a_read_only_image_without_a_warning():
         warnings.simplefilter("error")
         out = color_cue(ro, grid, Config())
     assert torch.equal(out, color_cue(img, grid, Config())) and not ro.flags.writeable
+
+
+def _with_cues_by_concatenation(d, cues):
+    """The cue assembly as appending one cue at a time (append_cue's concatenation)."""
+    for z, w in cues:
+        d = append_cue(d, z, w)
+    return d
+
+
+def _combine_by_concatenation(maps, log_binned):
+    """combine_layers as normalising each map's copy, concatenating and normalising again."""
+    from affcorrs.descriptors import l2_normalize, log_bin
+
+    outs = []
+    for m in maps:
+        h, w, _ = m.shape
+        mm = log_bin(m).reshape(h * w, -1) if log_binned else m.reshape(h * w, -1).clone()
+        outs.append(l2_normalize(mm, inplace=True))
+    return outs[0] if len(outs) == 1 else l2_normalize(torch.cat(outs, dim=1), inplace=True)
+
+
+@pytest.mark.parametrize("weights", [(0.5, 0.75), (0.5, 0.0), (0.0, 0.75), (1.3, 2.0)])
+def test_with_cues_equals_appending_each_cue_bit_for_bit(weights) -> None:
+    g = torch.Generator().manual_seed(1)
+    d = torch.nn.functional.normalize(torch.randn(300, 96, generator=g), dim=1)
+    c = torch.nn.functional.normalize(torch.randn(300, 32, generator=g), dim=1)
+    r = torch.nn.functional.normalize(torch.randn(300, 24, generator=g), dim=1)
+    r[::3] = 0  # patches without depth
+    cw, dw = weights
+    got = with_cues(d, c, r, Config(color_weight=cw, depth_weight=dw))
+    want = _with_cues_by_concatenation(d, [(z, w) for z, w in ((c, cw), (r, dw)) if w > 0])
+    assert got.shape == want.shape and torch.equal(got, want)
+    assert got.is_contiguous() and got.data_ptr() != d.data_ptr()
+    with pytest.raises(ValueError, match="rows"):
+        with_cues(d, c[:10], r, Config(color_weight=0.5))
+
+
+@pytest.mark.parametrize("log_binned", [False, True])
+def test_combine_layers_equals_normalised_concatenation_bit_for_bit(log_binned) -> None:
+    from affcorrs.features import combine_layers
+
+    g = torch.Generator().manual_seed(2)
+    a = torch.randn(7, 9, 16, generator=g)
+    b = torch.randn(9, 7, 8, generator=g).permute(1, 0, 2)  # a non-contiguous map
+    c = torch.randn(7, 9, 4, generator=g)
+    for maps in ([a], [a, b], [a, b, c]):
+        before = [m.clone() for m in maps]
+        got = combine_layers(maps, log_binned)
+        assert torch.equal(got, _combine_by_concatenation(maps, log_binned)) and got.is_contiguous()
+        assert all(torch.equal(m, k) for m, k in zip(maps, before))  # the maps are not modified
+    with pytest.raises(ValueError, match="grids"):
+        combine_layers([a, torch.randn(7, 8, 4)], log_binned)

@@ -47,6 +47,7 @@ __all__ = [
     "crf_available",
     "threshold_mask",
     "unary_energies",
+    "background_everywhere",
     "dense_crf",
     "refine",
 ]
@@ -198,6 +199,27 @@ def unary_energies(scores: np.ndarray, background_energy: float) -> np.ndarray:
     return np.ascontiguousarray(-np.log(p), dtype=np.float32)
 
 
+#: How far below the background energy every score must lie for :func:`background_everywhere`
+#: (a relative margin: a unary gap of about 1e-3 nats, far above the float32 rounding of a step).
+_NO_WIN_MARGIN = 1e-3
+
+
+def background_everywhere(scores: np.ndarray, background_energy: float) -> bool:
+    """Whether the dense CRF must give no pixel to the part: every score lies below the
+    background energy (by a relative margin of :data:`_NO_WIN_MARGIN`).
+
+    Then each pixel's unary favours the background, and a Potts mean-field step adds to each
+    label only a non-negative, kernel-weighted sum of the current marginals of that label,
+    so ``Q_bg > Q_fg`` holds after every step (each rounding in the filtering is monotone; the
+    margin covers the exponential's): :func:`dense_crf` is then the empty mask without running.
+
+    Args:
+        scores: ``H x W`` score map at the CRF's resolution (checked).
+        background_energy: ``b > 0`` (checked).
+    """
+    return bool(float(np.max(scores)) < background_energy * (1.0 - _NO_WIN_MARGIN))
+
+
 def dense_crf(
     image: np.ndarray, scores: np.ndarray, background_energy: float, params: CRFParams = CRFParams()
 ) -> np.ndarray:
@@ -208,6 +230,8 @@ def dense_crf(
     result equals :func:`threshold_mask` exactly.  With ``params.max_side > 0`` and a longer
     image side above it, the CRF runs on the image and scores resized to that side (spatial
     stds scaled alike) and its foreground-minus-background marginal is upsampled bilinearly.
+    A score map with no pixel that could win (:func:`background_everywhere`) is the empty
+    mask at once, with no CRF built.
 
     Args:
         image: ``H x W x 3`` uint8 RGB target image (drives the bilateral kernel).
@@ -228,8 +252,11 @@ def dense_crf(
     h, w = s.shape
     img = np.ascontiguousarray(_check_image(image, (h, w)))
     b = _check_background(background_energy)
+    _import_densecrf()  # a missing library is reported whatever the scores
     if params.max_side and max(h, w) > params.max_side:
         return _dense_crf_downscaled(img, s, b, params, key=image)
+    if background_everywhere(s, b):
+        return np.zeros((h, w), dtype=bool)
     q = _marginals(img, s, b, params, key=image)
     mask = q[1] > q[0]
     ties = q[1] == q[0]
@@ -361,6 +388,8 @@ def _dense_crf_downscaled(img: np.ndarray, s: np.ndarray, b: float, params: CRFP
     hs, ws = max(1, round(h * f)), max(1, round(w * f))
     img_s = np.ascontiguousarray(cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA))
     s_s = cv2.resize(s.astype(np.float32), (ws, hs), interpolation=cv2.INTER_LINEAR)
+    if background_everywhere(s_s, b):  # the scores the CRF would see
+        return np.zeros((h, w), dtype=bool)
     q = _marginals(img_s, s_s, b, params.scaled(f), key=key)
     diff = cv2.resize(q[1] - q[0], (w, h), interpolation=cv2.INTER_LINEAR)
     return diff > 0

@@ -310,13 +310,26 @@ def with_cues(
     Returns:
         ``(N, D [+ E_c] [+ 256])`` unit-norm.
     """
-    desc = layer_desc
+    blocks = []
     for z, weight, what in ((color_z, config.color_weight, "colour"), (relief_z, config.depth_weight, "depth")):
         if weight > 0:
             if z is None:
                 raise ValueError(f"the {what} cue has weight {weight} but no embedding was given")
-            desc = append_cue(desc, z, weight)
-    return desc
+            if z.shape[0] != layer_desc.shape[0]:
+                raise ValueError(f"the {what} cue has {z.shape[0]} rows for {layer_desc.shape[0]} descriptors")
+            blocks.append((z, weight))
+    if not blocks:
+        return layer_desc
+    # append_cue block by block, written into one buffer: the same values (each normalisation
+    # runs on the leading columns, as append_cue's on its concatenation) without a copy per cue
+    n, end = layer_desc.shape
+    out = layer_desc.new_empty(n, end + sum(int(z.shape[1]) for z, _ in blocks))
+    out[:, :end] = layer_desc
+    for z, weight in blocks:
+        torch.mul(z, weight, out=out[:, end : end + z.shape[1]])
+        end += int(z.shape[1])
+        l2_normalize(out[:, :end], inplace=True)
+    return out
 
 
 def color_cue(image: np.ndarray, grid: PatchGrid, config: Config) -> torch.Tensor:
@@ -358,13 +371,25 @@ def combine_layers(maps: Sequence[torch.Tensor], log_binned: bool) -> torch.Tens
     Each map is optionally log-binned, L2-normalised, and the maps are concatenated
     with equal weight, then normalised again.  Returns ``(h*w, sum D)`` unit-norm.
     """
-    outs = []
-    for m in maps:
+    if len(maps) == 1:
+        m = maps[0]
         h, w, _ = m.shape
         mm = log_bin(m).reshape(h * w, -1) if log_binned else m.reshape(h * w, -1).clone()
-        outs.append(l2_normalize(mm, inplace=True))
-    d = outs[0] if len(outs) == 1 else l2_normalize(torch.cat(outs, dim=1), inplace=True)
-    return d.contiguous()
+        return l2_normalize(mm, inplace=True).contiguous()
+    # each map normalised in its own columns of one buffer, then the whole row: the values of
+    # normalising each map and their concatenation, without the per-map copies
+    h, w, _ = maps[0].shape
+    if any(tuple(m.shape[:2]) != (h, w) for m in maps):
+        raise ValueError(f"layer maps on different grids: {[tuple(m.shape[:2]) for m in maps]}")
+    binned = [log_bin(m) if log_binned else m for m in maps]
+    out = binned[0].new_empty(h * w, sum(int(m.shape[2]) for m in binned))
+    start = 0
+    for m in binned:
+        block = out[:, start : start + m.shape[2]]
+        block.view(h, w, m.shape[2]).copy_(m)
+        l2_normalize(block, inplace=True)
+        start += int(m.shape[2])
+    return l2_normalize(out, inplace=True)
 
 
 def append_cue(desc: torch.Tensor, z: torch.Tensor, weight: float) -> torch.Tensor:
