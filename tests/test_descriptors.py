@@ -246,3 +246,32 @@ def test_compact_rows_in_place_equals_gather(seed):
     assert torch.equal(out, want) and out.data_ptr() == x.data_ptr()
     with pytest.raises(ValueError):
         compact_rows_(torch.randn(4, 3).T, torch.ones(3, dtype=torch.bool))
+
+
+def _log_bin_by_index_select(desc: torch.Tensor) -> torch.Tensor:
+    """log_bin as two index_selects of clamped rows and columns per bin (the reference for the
+    padded windows: the same values, bit for bit)."""
+    from affcorrs.descriptors import _OFFSETS_RING, _OFFSETS_3x3
+
+    def shifted(x, dy, dx):
+        h, w = x.shape[:2]
+        rows = (torch.arange(h) + dy).clamp_(0, h - 1)
+        cols = (torch.arange(w) + dx).clamp_(0, w - 1)
+        return x.index_select(0, rows).index_select(1, cols)
+
+    h, w, D = desc.shape
+    avg = torch.nn.functional.avg_pool2d(
+        desc.permute(2, 0, 1).unsqueeze(0), 3, stride=1, padding=1, count_include_pad=False
+    )[0].permute(1, 2, 0)
+    bins = [shifted(desc, dy, dx) for dy, dx in _OFFSETS_3x3]
+    bins += [shifted(avg, 3 * dy, 3 * dx) for dy, dx in _OFFSETS_RING]
+    return torch.stack(bins, dim=2).reshape(h, w, N_BINS * D)
+
+
+@pytest.mark.parametrize("shape", [(63, 84, 24), (1, 1, 3), (2, 5, 4), (4, 2, 5), (7, 3, 1)])
+def test_log_bin_equals_clamped_index_selects_bit_for_bit(shape) -> None:
+    g = torch.Generator().manual_seed(sum(shape))
+    d = torch.randn(*shape, generator=g)
+    assert torch.equal(log_bin(d), _log_bin_by_index_select(d))
+    nc = torch.randn(shape[1], shape[0], shape[2], generator=g).permute(1, 0, 2)  # non-contiguous input
+    assert torch.equal(log_bin(nc), _log_bin_by_index_select(nc))

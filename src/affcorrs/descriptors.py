@@ -101,18 +101,22 @@ def log_bin(desc: torch.Tensor) -> torch.Tensor:
         1, 2, 0
     )  # (h, w, D)
     out = desc.new_empty(h, w, N_BINS, D)  # written in place: no list of 17 copies
+    # each bin is a window of the border-clamped (edge-replicated) map: one copy per bin
+    near, ring = _clamp_padded(desc, 1), _clamp_padded(avg, 3)
     for b, (dy, dx) in enumerate(_OFFSETS_3x3):
-        out[:, :, b] = _shifted(desc, dy, dx)
+        out[:, :, b] = near[1 + dy : 1 + dy + h, 1 + dx : 1 + dx + w]
     for b, (dy, dx) in enumerate(_OFFSETS_RING, start=len(_OFFSETS_3x3)):
-        out[:, :, b] = _shifted(avg, 3 * dy, 3 * dx)
+        out[:, :, b] = ring[3 + 3 * dy : 3 + 3 * dy + h, 3 + 3 * dx : 3 + 3 * dx + w]
     return out.reshape(h, w, N_BINS * D)
 
 
-def _shifted(x: torch.Tensor, dy: int, dx: int) -> torch.Tensor:
-    """``out[i, j] = x[clamp(i + dy), clamp(j + dx)]`` for ``x`` of shape (h, w, C)."""
+def _clamp_padded(x: torch.Tensor, p: int) -> torch.Tensor:
+    """``(h + 2p, w + 2p, C)``: ``out[i, j] = x[clamp(i - p), clamp(j - p)]`` for ``x`` of shape (h, w, C),
+    so that ``out[p + dy : p + dy + h, p + dx : p + dx + w]`` is ``x`` shifted by ``(dy, dx)``
+    with its border clamped, for ``|dy|, |dx| <= p``."""
     h, w = x.shape[:2]
-    rows = (torch.arange(h, device=x.device) + dy).clamp_(0, h - 1)
-    cols = (torch.arange(w, device=x.device) + dx).clamp_(0, w - 1)
+    rows = torch.arange(-p, h + p, device=x.device).clamp_(0, h - 1)
+    cols = torch.arange(-p, w + p, device=x.device).clamp_(0, w - 1)
     return x.index_select(0, rows).index_select(1, cols)
 
 
