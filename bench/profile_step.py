@@ -37,6 +37,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 sys.path.insert(0, os.path.dirname(__file__))
 
 from affcorrs import AffCorrs  # noqa: E402
+from affcorrs.config import read_config_file  # noqa: E402
 from bench_transfer import scene  # noqa: E402
 
 STAGES = ("backbone", "descriptors", "target_clustering", "matching", "crf", "keypoints")
@@ -96,7 +97,7 @@ def profile_scene(model: AffCorrs, name: str, inputs: tuple, runs: int, prof: cP
     return {"scene": name, "parts": sorted(parts), "step_seconds": step, "rest_seconds": rest, "stages": med}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--backbone", default="vgg16_hed")
     ap.add_argument("--weights", default=None, help="'random' or a file (default: the backbone's own source)")
@@ -105,14 +106,17 @@ def main() -> int:
     ap.add_argument("--umdi", nargs="*", default=[], metavar="SUPPORT:TARGET", help="UMD_i pairs to profile too")
     ap.add_argument("--data", help="UMD_i folder (default: ../shared/data/UMD_i or $AFFCORRS_UMDI)")
     ap.add_argument("--no-crf", action="store_true")
+    ap.add_argument("--config", help="extra config overrides (YAML/JSON file)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="print the N functions with most own time")
     ap.add_argument("--json", help="write the numbers to this file")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.runs < 1:
         raise SystemExit("--runs must be >= 1")
     torch.set_num_threads(args.threads)
-    cfg = {"crf": False} if args.no_crf else {}
+    cfg = dict(read_config_file(args.config)) if args.config else {}
+    if args.no_crf:
+        cfg["crf"] = False
     model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg)
     print(
         f"{args.backbone} ({model.provenance()['weights_description']}), {torch.get_num_threads()} threads, "
