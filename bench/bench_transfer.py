@@ -1,22 +1,36 @@
-"""Per-stage timing and peak memory of AffCorrs transfers (a benchmark script, not a test).
+"""How long the per-target step takes, against a yardstick timed in the same run (a benchmark
+script, not a test).
 
 Usage:
-    python bench/bench_transfer.py [--backbone dino_vits8] [--weights random|FILE] [--runs 5]
-        [--size 480x640] [--no-crf] [--threads 2] [--precision auto|fp32|bf16] [--fp32-baseline]
-        [--target-mask] [--baseline SRC [--rounds 2]]
+    python bench/bench_transfer.py --backbone dino_vits8 --weights random [--size 480x640]
+        [--runs 5] [--rounds 2] [--target-mask] [--no-crf] [--threads 2] [--config FILE]
+        [--precision P] [--runtime R] [--crop C] [--baseline REV|DIR] [--no-stock]
+        [--max-load 1.0] [--wait SECONDS] [--json OUT]
 
-Prints, for each stage, the median over ``--runs`` runs of the per-target step with a
-prepared support (target descriptors, target clustering, matching, CRF), the support
-preparation, the peak RSS of the process, the precision the backbone computed in, and -- with
-``--fp32-baseline`` -- the same per-target step in fp32 and in bf16 in the same process with the
-bf16/fp32 ratio and the descriptor agreement (cosine similarity) between the two.  ``--target-mask`` gives the target's
-object mask (no saliency / pixel foreground).  Images are generated (no data needed).
+One run times, in alternating child processes (each with its own peak RSS):
 
-``--baseline SRC`` times another version of affcorrs in the same run: SRC is a checkout
-(e.g. ``git archive HEAD~1 | tar -x -C /tmp/base``) whose ``src/`` is put first on the
-path of a child process; the baseline and this checkout alternate ``--rounds`` times,
-each in its own process (so each peak RSS is its own), and the ratio of the medians of
-all their per-target runs is printed.
+- ``stock``: the yardstick, a stock forward of the same backbone on the full image in fp32 --
+  timm's ``forward_features`` of the ViT the backbone is built on (random weights, its patch
+  embedding at the config's stride, the input the backbone sees: the image resized so its
+  shorter side is ``load_size``), or for ``vgg16_hed`` a plain torch VGG16 conv stack (13
+  convolutions and ReLUs, 4 max-pools) on that input;
+- ``baseline`` (with ``--baseline``): the per-target step, prepared support given, of another
+  version of affcorrs -- a git revision (exported with ``git archive`` into a temporary folder)
+  or a checkout folder -- with its own defaults (``--precision`` applies to both; keys the
+  baseline does not know, such as ``--crop`` or ``--runtime``, go to the current code only);
+- ``current``: the same step of this checkout, with ``--config`` / ``--precision`` /
+  ``--runtime`` / ``--crop`` applied.
+
+Each step record names the precision and runtime the backbone computed with and its stage
+medians; the report names the CPU model and ISA (``bench/record.py``'s ``machine()``), the
+versions, the git commit and the load average before and after every child.  The ratios
+(``current / stock``, ``current / baseline``, ``baseline / stock``) are of the medians of all
+runs of all rounds.  Images are generated (no data needed): a two-part object on a plain
+background, the target shifted.
+
+A run whose 1-minute load average is above ``--max-load`` at the start is refused (exit 3), or
+waits up to ``--wait`` seconds for it to fall, so that no published speed comes from a shared
+machine.
 """
 
 from __future__ import annotations
@@ -26,14 +40,25 @@ import json
 import os
 import resource
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 
 import numpy as np
-import torch
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from _common import emit  # noqa: E402
+from record import git_state, isa_names, machine, versions  # noqa: E402
+
+SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a step child imports
+REFUSED = 3  # exit status of a run refused for the load
 
 
-def scene(h: int, w: int, shift: int, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def scene(h: int, w: int, shift: float, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A generated ``(h, w, 3)`` uint8 image with a body and a handle, and their masks."""
     rng = np.random.default_rng(seed)
     img = np.clip(rng.normal(190, 12, (h, w, 3)), 0, 255).astype(np.uint8)
     yy, xx = np.mgrid[:h, :w]
@@ -48,229 +73,302 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def per_target(model, support, target, runs: int, target_mask=None) -> tuple[dict[str, float], float, list]:
-    stages: dict[str, list[float]] = {}
-    totals = []
-    results = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        res = model.transfer(support, target, target_mask=target_mask)
-        totals.append(time.perf_counter() - t0)
-        results.append(res)
-        for k, v in res.seconds.items():
-            stages.setdefault(k, []).append(v)
-    return {k: statistics.median(v) for k, v in stages.items()}, statistics.median(totals), results
-
-
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--backbone", default="dino_vits8")
-    ap.add_argument("--weights", default="random", help="'random' (real shapes, random values) or a file")
-    ap.add_argument("--runs", type=int, default=5)
-    ap.add_argument("--size", default="480x640", help="HxW of the generated images (UMD_i is 480x640)")
-    ap.add_argument("--no-crf", action="store_true")
-    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    ap.add_argument(
-        "--precision", help="config precision of the default run: auto | fp32 | bf16 (default: the config's)"
-    )
-    ap.add_argument("--fp32-baseline", action="store_true", help="time fp32 and bf16 in this process (ratio)")
-    ap.add_argument("--config", help="extra config (YAML/JSON)")
-    ap.add_argument("--target-mask", action="store_true", help="give the target's object mask (no foreground step)")
-    ap.add_argument("--baseline", metavar="SRC", help="also time the affcorrs checkout SRC in this run (ratio)")
-    ap.add_argument("--rounds", type=int, default=1, help="with --baseline: baseline/current alternations")
-    ap.add_argument("--json", help="write the numbers to this file")
-    args = ap.parse_args()
-    if args.baseline:
-        return compare(args)
-
-    sys.path.insert(0, os.environ.get(SRC_ENV) or os.path.join(os.path.dirname(__file__), "..", "src"))
-    from affcorrs import AffCorrs
+def _user_config(args: argparse.Namespace) -> dict:
+    """The config mapping of ``--config``, ``--no-crf``, ``--precision``, ``--runtime`` and ``--crop``."""
     from affcorrs.config import read_config_file
+
+    cfg = dict(read_config_file(args.config)) if args.config else {}
+    if args.no_crf:
+        cfg["crf"] = False
+    for key in ("precision", "runtime", "crop"):
+        if getattr(args, key):
+            cfg[key] = getattr(args, key)
+    return cfg
+
+
+# ---------------------------------------------------------------------------- children
+def child_step(args: argparse.Namespace) -> dict:
+    """The per-target step of the affcorrs in ``$AFFCORRS_BENCH_SRC`` (prepared support, ``runs``
+    timed transfers after one warm-up)."""
+    import torch
+
+    from affcorrs import AffCorrs
+    from affcorrs.config import Config
 
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
     s_img, s_parts = scene(h, w, 0.0, 0)
     t_img, t_parts = scene(h, w, 0.05, 1)
     t_mask = (t_parts["grasp"] | t_parts["contain"]) if args.target_mask else None
-    cfg = read_config_file(args.config) if args.config else {}
-    if args.no_crf:
-        cfg["crf"] = False
-    if args.precision:
-        cfg.update(_precision_config(args.precision))
-    import affcorrs
+    cfg = _user_config(args)
+    known = set(Config.keys())
+    dropped = sorted(k for k in cfg if k not in known)
+    if "precision" in dropped and "bf16" in known:  # a checkout older than the precision key
+        cfg["bf16"] = cfg["precision"] == "bf16"
+    cfg = {k: v for k, v in cfg.items() if k in known}
+    model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config=cfg)
+    t0 = time.perf_counter()
+    support = model.prepare_support(s_img, s_parts)
+    t_support = time.perf_counter() - t0
+    model.transfer(support, t_img, target_mask=t_mask)  # warm-up
+    totals, stages, res = [], {}, None
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        res = model.transfer(support, t_img, target_mask=t_mask)
+        totals.append(time.perf_counter() - t0)
+        for k, v in res.seconds.items():
+            stages.setdefault(k, []).append(v)
+    assert res is not None
+    prov = model.provenance()
+    prec = prov.get("precision")
+    old_prec = "bf16" if getattr(model.config, "bf16", False) else "fp32"  # a checkout before the precision key
+    return {
+        "affcorrs_src": os.path.dirname(os.path.dirname(os.path.abspath(sys.modules["affcorrs"].__file__))),
+        "config_dropped": dropped,
+        "precision": prec["used"] if isinstance(prec, dict) else old_prec,
+        "runtime": _runtime_used(prov),
+        "crop": getattr(model.config, "crop", "none"),
+        "crf": model.config.crf,
+        "weights_description": prov.get("weights_description"),
+        "grid": list(support.features.grid.shape),
+        "support_seconds": t_support,
+        "seconds": totals,
+        "stage_median_seconds": {k: statistics.median(v) for k, v in stages.items()},
+        "mask_pixels": {n: int(m.sum()) for n, m in res.masks.items()},
+        "peak_rss_mb": peak_rss_mb(),
+    }
 
+
+def _runtime_used(prov: dict) -> str:
+    rt = prov.get("runtime")
+    if isinstance(rt, dict):
+        return str(rt.get("used", rt))
+    return str(rt) if rt else "torch"
+
+
+def _vgg16_stack():
+    """A plain VGG16 conv stack (torchvision's ``vgg16().features[:30]`` layout, random weights)."""
+    import torch.nn as nn
+
+    layers: list[nn.Module] = []
+    c_in = 3
+    for block, n_convs, c_out in ((0, 2, 64), (1, 2, 128), (2, 3, 256), (3, 3, 512), (4, 3, 512)):
+        if block:
+            layers.append(nn.MaxPool2d(2, 2))
+        for _ in range(n_convs):
+            layers += [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(inplace=True)]
+            c_in = c_out
+    return nn.Sequential(*layers)
+
+
+def child_stock(args: argparse.Namespace) -> dict:
+    """The yardstick: a stock fp32 forward of the backbone's architecture on the full image."""
+    import torch
+
+    from affcorrs.backbones import get_spec
+    from affcorrs.descriptors import resized_shape
+    from affcorrs.pipeline import resolve_config
+
+    torch.set_num_threads(args.threads)
+    h, w = (int(v) for v in args.size.split("x"))
+    cfg = resolve_config(args.backbone, {k: v for k, v in _user_config(args).items() if k in ("load_size", "stride")})
+    hr, wr = resized_shape(h, w, cfg.load_size)
+    spec = get_spec(args.backbone)
+    if args.backbone == "vgg16_hed":
+        model = _vgg16_stack().eval()
+        what = "torch VGG16 conv stack (13 conv + ReLU, 4 max-pools), random weights"
+        forward = model
+    elif "timm" in spec.extra:
+        import timm
+
+        kw = dict(spec.extra.get("timm_kwargs", {}))
+        model = timm.create_model(
+            spec.extra["timm"], pretrained=False, num_classes=0, dynamic_img_size=True, **kw
+        ).eval()
+        model.patch_embed.proj.stride = (cfg.stride, cfg.stride)
+        model.patch_embed.img_size = None  # any input size, as the backbone's own grid takes it
+        what = f"timm {spec.extra['timm']} forward_features, patch stride {cfg.stride}, random weights"
+        forward = model.forward_features
+    else:
+        raise SystemExit(f"no stock forward is defined for {args.backbone} (ViTs with a timm name, vgg16_hed)")
+    x = torch.rand(1, 3, hr, wr, generator=torch.Generator().manual_seed(0))
+    times = []
+    with torch.inference_mode():
+        forward(x)  # warm-up
+        for _ in range(args.runs):
+            t0 = time.perf_counter()
+            forward(x)
+            times.append(time.perf_counter() - t0)
+    return {"what": what, "precision": "fp32", "input": [hr, wr], "stride": cfg.stride, "seconds": times,
+            "peak_rss_mb": peak_rss_mb()}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- parent
+def wait_for_quiet(max_load: float, wait_s: float) -> float | None:
+    """The 1-minute load average once it is at most ``max_load`` (polling for up to ``wait_s``
+    seconds), or None when it stays above."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        load = os.getloadavg()[0]
+        if load <= max_load:
+            return load
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(min(15.0, max(0.0, deadline - time.monotonic())) or 0.1)
+
+
+def _export(rev: str, into: str) -> str:
+    """``git archive REV`` of this repository unpacked into ``into``; returns the folder."""
+    root = os.path.dirname(HERE)
+    arch = subprocess.run(["git", "archive", rev], cwd=root, capture_output=True, check=False)
+    if arch.returncode != 0:
+        raise SystemExit(f"--baseline {rev}: not a folder with src/affcorrs, nor a git revision of this repository")
+    os.makedirs(into, exist_ok=True)
+    subprocess.run(["tar", "-x", "-C", into], input=arch.stdout, check=True)
+    return into
+
+
+def _child_argv(args: argparse.Namespace, kind: str, out: str) -> list[str]:
+    argv = [sys.executable, os.path.abspath(__file__), "--child", kind, "--json-child", out]
+    for key in ("backbone", "weights", "size", "runs", "threads", "config", "precision", "runtime", "crop"):
+        v = getattr(args, key)
+        if v is not None:
+            argv += [f"--{key}", str(v)]
+    return argv + (["--no-crf"] if args.no_crf else []) + (["--target-mask"] if args.target_mask else [])
+
+
+def summarise(recs: list[dict]) -> dict:
+    """The rounds of one kind of child as one record: every run's seconds, their median, the
+    stage medians' medians and the largest peak RSS."""
+    out = {k: v for k, v in recs[0].items() if k not in ("seconds", "stage_median_seconds", "peak_rss_mb")}
+    out["seconds"] = [t for r in recs for t in r["seconds"]]
+    out["median_seconds"] = statistics.median(out["seconds"])
+    if "stage_median_seconds" in recs[0]:
+        out["stage_median_seconds"] = {
+            k: statistics.median(r["stage_median_seconds"][k] for r in recs) for k in recs[0]["stage_median_seconds"]
+        }
+    out["peak_rss_mb"] = max(r["peak_rss_mb"] for r in recs)
+    out["load_average"] = [r["load_average"] for r in recs]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--backbone", default="dino_vits8")
+    ap.add_argument("--weights", default="random", help="'random' (real shapes, random values) or a file")
+    ap.add_argument("--size", default="480x640", help="HxW of the generated images (UMD_i is 480x640)")
+    ap.add_argument("--runs", type=int, default=5, help="timed runs per child, after one warm-up")
+    ap.add_argument("--rounds", type=int, default=2, help="alternations of the children")
+    ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--target-mask", action="store_true", help="give the target's object mask")
+    ap.add_argument("--no-crf", action="store_true")
+    ap.add_argument("--config", help="extra config (YAML/JSON) of the current code")
+    ap.add_argument("--precision", help="config precision: auto | fp32 | bf16 | fp16")
+    ap.add_argument("--runtime", help="config runtime of the current code")
+    ap.add_argument("--crop", help="config crop of the current code")
+    ap.add_argument(
+        "--baseline", metavar="REV|DIR", help="also time this version of affcorrs (a git rev or a checkout)"
+    )
+    ap.add_argument("--no-stock", action="store_true", help="skip the stock forward (no ratios to it)")
+    ap.add_argument("--max-load", type=float, default=1.0, help="refuse a start above this 1-minute load average")
+    ap.add_argument("--wait", type=float, default=0.0, help="seconds to wait for the load to fall before refusing")
+    ap.add_argument("--json", help="write the report here (whole or not at all)")
+    ap.add_argument("--child", choices=["step", "stock"], help=argparse.SUPPRESS)
+    ap.add_argument("--json-child", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.runs < 1 or args.rounds < 1:
+        ap.error("--runs and --rounds must be at least 1")
+    if args.child:
+        sys.path.insert(0, os.environ.get(SRC_ENV) or os.path.join(os.path.dirname(HERE), "src"))
+        rec = child_step(args) if args.child == "step" else child_stock(args)
+        with open(args.json_child, "w") as fh:
+            json.dump(rec, fh)
+        return 0
+
+    load0 = wait_for_quiet(args.max_load, args.wait)
+    if load0 is None:
+        print(
+            f"bench_transfer: the 1-minute load average is {os.getloadavg()[0]:.2f}, above --max-load "
+            f"{args.max_load}: refused (published speeds come from a quiet machine; stop the other jobs, "
+            "or pass --wait SECONDS)",
+            file=sys.stderr,
+        )
+        return REFUSED
+    here = os.path.join(os.path.dirname(HERE), "src")
+    with tempfile.TemporaryDirectory() as tmp:
+        kinds: list[tuple[str, str, str]] = [] if args.no_stock else [("stock", "stock", here)]
+        base_src = None
+        if args.baseline:
+            root = args.baseline if os.path.isdir(args.baseline) else _export(args.baseline, os.path.join(tmp, "base"))
+            base_src = os.path.abspath(os.path.join(root, "src"))
+            if not os.path.isdir(os.path.join(base_src, "affcorrs")):
+                raise SystemExit(f"--baseline {args.baseline}: no src/affcorrs in it")
+            kinds.append(("baseline", "step", base_src))
+        kinds.append(("current", "step", here))
+        recs: dict[str, list[dict]] = {k: [] for k, _, _ in kinds}
+        started = time.time()
+        for r in range(args.rounds):
+            for label, child, src in kinds:
+                out = os.path.join(tmp, f"{label}_{r}.json")
+                before = os.getloadavg()[0]
+                env = {**os.environ, SRC_ENV: src, "PYTHONPATH": src}
+                subprocess.run(_child_argv(args, child, out), env=env, check=True, stdout=subprocess.DEVNULL)
+                rec = json.load(open(out))
+                rec["load_average"] = [round(before, 2), round(os.getloadavg()[0], 2)]
+                recs[label].append(rec)
     report: dict = {
         "backbone": args.backbone,
         "weights": args.weights,
-        "size": [h, w],
+        "size": [int(v) for v in args.size.split("x")],
         "runs": args.runs,
-        "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "cpu": _cpu_name(),
+        "rounds": args.rounds,
+        "threads": args.threads,
         "target_mask": bool(args.target_mask),
-        "affcorrs": os.path.dirname(affcorrs.__file__),
-        "load_average": os.getloadavg()[0],
+        "options": {k: getattr(args, k) for k in ("config", "precision", "runtime", "crop", "no_crf")},
+        "baseline": args.baseline,
+        "machine": machine(),
+        "versions": versions(),
+        **git_state(),
+        "load_average_start": round(load0, 2),
+        "load_average_end": round(os.getloadavg()[0], 2),
+        "wall_seconds": round(time.time() - started, 1),
+        "runs_by_kind": {k: summarise(v) for k, v in recs.items()},
     }
-    variants = [("default", {})]
-    if args.fp32_baseline:
-        variants = [("fp32", _precision_config("fp32")), ("bf16", _precision_config("bf16"))]
-    descs = {}
-    for label, extra in variants:
-        model = AffCorrs.from_pretrained(args.backbone, weights=args.weights, config={**cfg, **extra})
-        t0 = time.perf_counter()
-        support = model.prepare_support(s_img, s_parts)
-        t_support = time.perf_counter() - t0
-        model.transfer(support, t_img, target_mask=t_mask)  # warm-up
-        stages, total, results = per_target(model, support, t_img, args.runs, t_mask)
-        descs[label] = model.describe(t_img).desc
-        report[label] = {
-            "support_seconds": t_support,
-            "per_target_median_seconds": total,
-            "per_target_seconds": [r.seconds["transfer_total"] for r in results],
-            "mask_pixels": {n: int(m.sum()) for n, m in results[-1].masks.items()},
-            "stage_median_seconds": stages,
-            "precision": _precision_used(model),
-            "crf": model.config.crf,
-            "grid": list(support.features.grid.shape),
-            "descriptor_dim": int(support.features.desc.shape[1]),
-        }
-        print(
-            f"[{label}] {args.backbone} weights={model.provenance()['weights_description']} "
-            f"precision={report[label]['precision']}"
-        )
-        print(
-            f"  support preparation: {t_support:.3f} s; grid {support.features.grid.shape}, "
-            f"D = {support.features.desc.shape[1]}"
-        )
-        print(f"  per-target step, median of {args.runs}: {total:.3f} s")
-        for k, v in stages.items():
-            print(f"    {k:20s} {v:.3f} s")
-    if args.fp32_baseline:
-        cos = torch.nn.functional.cosine_similarity(descs["fp32"], descs["bf16"], dim=1)
-        ratio = report["fp32"]["per_target_median_seconds"] / report["bf16"]["per_target_median_seconds"]
-        report["bf16_vs_fp32"] = {
-            "speedup": ratio,
-            "desc_cos_min": float(cos.min()),
-            "desc_cos_median": float(cos.median()),
-        }
-        print(
-            f"  bf16 speed-up over fp32 (same process): {ratio:.2f}x; descriptor cosine bf16 vs fp32: "
-            f"min {cos.min():.5f}, median {cos.median():.5f}"
-        )
-    report["peak_rss_mb"] = peak_rss_mb()
-    print(f"  peak RSS of this process: {report['peak_rss_mb']:.0f} MB")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=2)
+    med = {k: v["median_seconds"] for k, v in report["runs_by_kind"].items()}
+    report["ratios"] = {
+        f"{a}_vs_{b}": med[a] / med[b]
+        for a, b in (("current", "stock"), ("current", "baseline"), ("baseline", "stock"))
+        if a in med and b in med
+    }
+    _print(report)
+    emit(report, args.json) if args.json else None
     return 0
 
 
-SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a --baseline child imports
-
-
-def compare(args: argparse.Namespace) -> int:
-    """Time the baseline checkout and this one in alternating child processes; print the ratio."""
-    import subprocess
-    import tempfile
-
-    here = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "src"))
-    base = os.path.abspath(os.path.join(args.baseline, "src"))
-    if not os.path.isdir(os.path.join(base, "affcorrs")):
-        raise SystemExit(f"--baseline {args.baseline}: no src/affcorrs in it (give a checkout of the repository)")
-    fwd = (
-        [
-            "--backbone",
-            args.backbone,
-            "--weights",
-            args.weights,
-            "--runs",
-            str(args.runs),
-            "--size",
-            args.size,
-            "--threads",
-            str(args.threads),
-        ]
-        + (["--no-crf"] if args.no_crf else [])
-        + (["--target-mask"] if args.target_mask else [])
-        + (["--config", args.config] if args.config else [])
-        + (["--precision", args.precision] if args.precision else [])
-    )
-    runs: dict[str, list[dict]] = {"baseline": [], "current": []}
-    with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.rounds):
-            for label, src in (("baseline", base), ("current", here)):
-                out = os.path.join(tmp, f"{label}_{r}.json")
-                env = {**os.environ, SRC_ENV: src, "PYTHONPATH": src}
-                subprocess.run(
-                    [sys.executable, os.path.abspath(__file__), *fwd, "--json", out],
-                    env=env,
-                    check=True,
-                    stdout=subprocess.DEVNULL,
-                )
-                runs[label].append(json.load(open(out)))
-    summary: dict = {"baseline_src": base, "current_src": here, "rounds": args.rounds, "runs_per_round": args.runs}
-    for label, reps in runs.items():
-        totals = [t for rep in reps for t in rep["default"]["per_target_seconds"]]
-        stages = {
-            k: statistics.median([rep["default"]["stage_median_seconds"][k] for rep in reps])
-            for k in reps[0]["default"]["stage_median_seconds"]
-        }
-        summary[label] = {
-            "per_target_median_seconds": statistics.median(totals),
-            "per_target_seconds": totals,
-            "stage_median_seconds": stages,
-            "peak_rss_mb": max(rep["peak_rss_mb"] for rep in reps),
-            "mask_pixels": reps[0]["default"]["mask_pixels"],
-            "precision": reps[0]["default"]["precision"],
-            "load_average": [rep["load_average"] for rep in reps],
-        }
-    b, c = summary["baseline"], summary["current"]
-    summary["speedup"] = b["per_target_median_seconds"] / c["per_target_median_seconds"]
-    summary["same_mask_pixels"] = b["mask_pixels"] == c["mask_pixels"]
+def _print(report: dict) -> None:
+    m = report["machine"]
     print(
-        f"{args.backbone} weights={args.weights} {args.size} target mask={bool(args.target_mask)}, "
-        f"{args.rounds} x {args.runs} runs each, alternating processes"
+        f"{report['backbone']} weights={report['weights']} {report['size'][0]}x{report['size'][1]}, "
+        f"target mask={report['target_mask']}, {report['rounds']} rounds x {report['runs']} runs; "
+        f"{m['cpu']} ({', '.join(isa_names(m['isa']))}), "
+        f"{report['threads']} threads; load {report['load_average_start']} -> {report['load_average_end']}",
+        file=sys.stderr,
     )
-    for label in ("baseline", "current"):
-        v = summary[label]
+    for label, v in report["runs_by_kind"].items():
+        extra = ""
+        if "stage_median_seconds" in v:
+            st = v["stage_median_seconds"]
+            extra = f" [{v['precision']}, {v['runtime']}, crop {v['crop']}] " + ", ".join(
+                f"{k} {x:.3f}" for k, x in st.items() if k != "transfer_total"
+            )
+        else:
+            extra = f" [{v['what']}, input {v['input']}]"
         print(
-            f"  {label:8s} ({v['precision']}) per-target median {v['per_target_median_seconds']:.3f} s, peak RSS "
-            f"{v['peak_rss_mb']:.0f} MB; "
-            + ", ".join(f"{k} {x:.3f}" for k, x in v["stage_median_seconds"].items() if k != "transfer_total")
+            f"  {label:8s} median {v['median_seconds']:.3f} s, peak RSS {v['peak_rss_mb']:.0f} MB{extra}",
+            file=sys.stderr,
         )
-    print(f"  speed-up {summary['speedup']:.2f}x; same mask pixel counts: {summary['same_mask_pixels']}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(summary, fh, indent=2)
-    return 0
-
-
-def _precision_config(name: str) -> dict:
-    """The config that asks for precision ``name``; for a ``--baseline`` checkout older than the
-    ``precision`` key, its ``bf16`` key (``auto`` there: the checkout's default)."""
-    from affcorrs.config import Config
-
-    if "precision" in Config.keys():
-        return {"precision": name}
-    return {} if name == "auto" else {"bf16": name == "bf16"}
-
-
-def _precision_used(model) -> str:
-    """What the model's backbone computed in (its provenance; ``bf16`` from an older checkout's config)."""
-    prov = model.provenance()
-    if "precision" in prov:
-        return prov["precision"]["used"]
-    return "bf16" if model.config.bf16 else "fp32"
-
-
-def _cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
+    for k, r in report["ratios"].items():
+        print(f"  {k}: {r:.3f}", file=sys.stderr)
 
 
 if __name__ == "__main__":

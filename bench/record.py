@@ -52,6 +52,12 @@ def machine() -> dict:
     }
 
 
+def isa_names(isa: dict | list) -> list[str]:
+    """A record's ISA as the flags present: ``{flag: present}`` (:func:`machine`) or, in older
+    records, the list of flags present."""
+    return [f for f, on in isa.items() if on] if isinstance(isa, dict) else list(isa)
+
+
 def git(*args: str) -> str:
     try:
         return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()

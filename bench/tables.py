@@ -32,7 +32,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
+sys.path.insert(0, str(ROOT / "bench"))
+
 from affcorrs.memory.settings import MemorySettings  # noqa: E402  (the one definition of the defaults)
+from record import isa_names  # noqa: E402  (the one reading of a record's ISA)
 
 RESULTS = ROOT / "docs" / "results"
 PAPER_ENV = "AFFCORRS_PAPER_TABLES"
@@ -249,23 +252,27 @@ def calibration_vgg16_hed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-_SPEED = (
-    "speed_dino_vits8_random_256",
-    "speed_vgg16_hed_480x640_mask",
-    "speed_dinov2_vits14_focus_480x640",
-)
+_SPEED = ("speed_dino_vits8", "speed_vgg16_hed", "speed_dinov2_vits14_focus")
 
 
 def speed(results: Path) -> str:
-    """The per-target step with a prepared support (``bench/bench_transfer.py --json``): medians."""
+    """The per-target step with a prepared support against the stock fp32 forward of the same
+    backbone timed in the same run, and against the baseline commit (``bench/bench_transfer.py``)."""
     lines = [
-        "| backbone | weights | target | per-target step | backbone stage | CRF | peak RSS |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| backbone | weights | target | computed as | stock fp32 forward | baseline step | per-target step | "
+        "step / stock | step / baseline | backbone stage | rest of the step | peak RSS |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    present = []
     for name in _SPEED:
-        b = _load(f"{name}.json")
-        r = b["default"]
-        st = r["stage_median_seconds"]
+        try:
+            b = _load(f"{name}.json")
+        except MissingResult:
+            continue
+        present.append(name)
+        runs = b["runs_by_kind"]
+        cur, stock, base = runs["current"], runs.get("stock"), runs.get("baseline")
+        st = cur["stage_median_seconds"]
         rec = _record(name) or {}
         w = rec.get("weights")
         weights = (
@@ -274,24 +281,45 @@ def speed(results: Path) -> str:
             else (f"`{w['file']}`, sha256 `{w['sha256'][:12]}...`" if w else f"`{Path(b['weights']).name}`")
         )
         h, wd = b["size"]
-        target = f"{h} x {wd}" + (", mask given" if b["target_mask"] else "")
-        back = next((v for k, v in st.items() if k.startswith("backbone")), None)
-        crf = st.get("crf")
+        back = sum(v for k, v in st.items() if k.startswith("backbone"))
+        rest = st["transfer_total"] - back
+        ratio = b["ratios"]
+
+        def secs(v: dict | None) -> str:
+            return "-" if v is None else f"{v['median_seconds']:.3f} s"
+
         cells = [
             f"`{b['backbone']}`",
             weights,
-            target,
-            f"{r['per_target_median_seconds']:.3f} s (median of {b['runs']})",
-            "-" if back is None else f"{back:.3f} s",
-            "-" if crf is None else f"{crf:.3f} s",
-            f"{b['peak_rss_mb']:.0f} MB",
+            f"{h} x {wd}" + (", mask given" if b["target_mask"] else ""),
+            f"{cur['precision']}, {cur['runtime']}, crop {cur['crop']}",
+            secs(stock),
+            secs(base),
+            f"{cur['median_seconds']:.3f} s",
+            f"{ratio['current_vs_stock']:.2f}x" if "current_vs_stock" in ratio else "-",
+            f"{ratio['current_vs_baseline']:.2f}x" if "current_vs_baseline" in ratio else "-",
+            f"{back:.3f} s",
+            f"{rest:.3f} s ({rest / st['transfer_total']:.0%})",
+            f"{cur['peak_rss_mb']:.0f} MB",
         ]
         lines.append("| " + " | ".join(cells) + " |")
-    b0 = _load(f"{_SPEED[0]}.json")
-    lines.append("")
-    lines.append(f"torch {b0['torch']}, {b0['threads']} threads, CPU. Files:")
-    for n in _SPEED:
-        lines.append(f"- {_provenance(n)}")
+    if not present:
+        raise MissingResult(f"{_SPEED[0]}.json")
+    b0 = _load(f"{present[0]}.json")
+    m = b0["machine"]
+    lines += [
+        "",
+        f"Medians of {b0['rounds']} rounds x {b0['runs']} runs, children alternating; {m['cpu']} "
+        f"({', '.join(isa_names(m['isa']))}), torch {b0['versions']['torch']}, {b0['threads']} threads. The stock "
+        "forward is timm's `forward_features` of the ViT (patch stride of the config, random weights) or a plain "
+        "VGG16 conv stack, fp32, on the full image at the backbone's input size; the baseline is the step of the "
+        "commit named in each record. Files:",
+    ]
+    for n in present:
+        bn = _load(f"{n}.json")
+        lines.append(
+            f"- {_provenance(n)}; baseline `{bn['baseline']}`, load average {bn['load_average_start']} at the start"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -658,11 +686,6 @@ def memory_speed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _isa(isa: dict | list) -> list[str]:
-    """A record's ISA: ``{flag: present}`` (``record.machine()``) or, in older records, the flags present."""
-    return [f for f, on in isa.items() if on] if isinstance(isa, dict) else list(isa)
-
-
 def memory_scale(results: Path) -> str:
     """``bench/bench_memory_scale.py``: a warm Memory build, retrieval per query and peak memory
     against the library's size (synthetic entries and descriptors), beside ``Library.state()``
@@ -686,7 +709,7 @@ def memory_scale(results: Path) -> str:
         f"{', '.join(s['views'])}; medians of {next(iter(s['sizes'].values()))['build']['n']} warm builds and "
         f"{next(iter(s['sizes'].values()))['retrieve']['queries']} queries (k = "
         f"{next(iter(s['sizes'].values()))['retrieve']['k']}), each size in its own process; "
-        f"{s['machine']['cpu']} ({', '.join(_isa(s['machine']['isa']))}), {s['threads']} torch threads. "
+        f"{s['machine']['cpu']} ({', '.join(isa_names(s['machine']['isa']))}), {s['threads']} torch threads. "
         + (f"The warm build of 2,000 entries: {at2k:.3f} s against the goal of {goal} s. " if at2k is not None else "")
         + f"File: {_provenance('memory_scale')}."
     )

@@ -1,0 +1,65 @@
+"""bench/bench_transfer.py: the load gate, the summary of rounds, and one tiny run end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "bench"))
+    spec = importlib.util.spec_from_file_location("bench_transfer", ROOT / "bench" / "bench_transfer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_run_above_the_load_limit_is_refused_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert _bench().main(["--max-load", "-1", "--json", str(out)]) == 3
+    assert "refused" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_rounds_summarise_to_every_run_and_the_median():
+    recs = [
+        {"precision": "fp32", "seconds": [3.0, 1.0], "stage_median_seconds": {"crf": 0.2}, "peak_rss_mb": 10.0,
+         "load_average": [0.1, 0.2]},
+        {"precision": "fp32", "seconds": [2.0, 4.0], "stage_median_seconds": {"crf": 0.4}, "peak_rss_mb": 12.0,
+         "load_average": [0.2, 0.3]},
+    ]  # fmt: skip
+    s = _bench().summarise(recs)
+    assert s["seconds"] == [3.0, 1.0, 2.0, 4.0] and s["median_seconds"] == 2.5
+    assert s["stage_median_seconds"] == {"crf": pytest.approx(0.3)} and s["peak_rss_mb"] == 12.0
+    assert s["precision"] == "fp32" and s["load_average"] == [[0.1, 0.2], [0.2, 0.3]]
+
+
+@pytest.mark.slow
+def test_a_tiny_run_times_the_stock_forward_the_baseline_and_the_step(tmp_path):
+    cfg = tmp_path / "small.json"
+    cfg.write_text(json.dumps({"load_size": 32, "crf": False}))
+    out = tmp_path / "r.json"
+    argv = ["--backbone", "dino_vits8", "--weights", "random", "--size", "48x64", "--runs", "2", "--rounds", "1",
+            "--threads", "1", "--target-mask", "--config", str(cfg), "--baseline", str(ROOT), "--max-load", "1000",
+            "--json", str(out)]  # fmt: skip
+    assert _bench().main(argv) == 0
+    r = json.loads(out.read_text())
+    kinds = r["runs_by_kind"]
+    assert set(kinds) == {"stock", "baseline", "current"}
+    assert kinds["stock"]["input"] == [32, 43] and kinds["stock"]["precision"] == "fp32"
+    assert "timm vit_small_patch8_224" in kinds["stock"]["what"] and kinds["stock"]["stride"] == 4
+    for k in ("baseline", "current"):
+        assert len(kinds[k]["seconds"]) == 2 and kinds[k]["precision"] == "fp32"
+        assert kinds[k]["grid"] == [7, 9] and kinds[k]["crf"] is False
+    # the same code twice: the same masks
+    assert kinds["baseline"]["mask_pixels"] == kinds["current"]["mask_pixels"]
+    ratio = r["ratios"]
+    assert ratio["current_vs_stock"] == kinds["current"]["median_seconds"] / kinds["stock"]["median_seconds"]
+    assert set(ratio) == {"current_vs_stock", "current_vs_baseline", "baseline_vs_stock"}
+    assert r["machine"]["cpu"] and "avx2" in r["machine"]["isa"] and r["load_average_start"] <= 1000
