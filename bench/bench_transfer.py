@@ -57,16 +57,24 @@ SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a step child import
 REFUSED = 3  # exit status of a run refused for the load
 
 
-def scene(h: int, w: int, shift: float, seed: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """A generated ``(h, w, 3)`` uint8 image with a body and a handle, and their masks."""
+def scene(h: int, w: int, shift: float, seed: int, scale: float = 1.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """A generated ``(h, w, 3)`` uint8 image with a body and a handle, and their masks; ``scale``
+    sizes the object (its tight box covers about ``(0.44 * scale) ** 2`` of the image)."""
     rng = np.random.default_rng(seed)
     img = np.clip(rng.normal(190, 12, (h, w, 3)), 0, 255).astype(np.uint8)
     yy, xx = np.mgrid[:h, :w]
-    body = ((yy - h * 0.5) / (h * 0.22)) ** 2 + ((xx - w * (0.42 + shift)) / (w * 0.16)) ** 2 < 1
-    handle = (np.abs(yy - h * 0.5) < h * 0.08) & (xx > w * (0.55 + shift)) & (xx < w * (0.7 + shift))
+    cx = w * (0.42 + shift)
+    body = ((yy - h * 0.5) / (h * 0.22 * scale)) ** 2 + ((xx - cx) / (w * 0.16 * scale)) ** 2 < 1
+    handle = (np.abs(yy - h * 0.5) < h * 0.08 * scale) & (xx > cx + w * 0.13 * scale) & (xx < cx + w * 0.28 * scale)
     img[body] = (170, 50, 40)
     img[handle] = (40, 50, 170)
     return img, {"grasp": handle, "contain": body}
+
+
+def box_fraction(mask: np.ndarray) -> float:
+    """The share of the image that the tight box of ``mask`` ``(H, W)`` bool covers."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return float((rows[-1] - rows[0] + 1) * (cols[-1] - cols[0] + 1) / mask.size)
 
 
 def peak_rss_mb() -> float:
@@ -97,8 +105,8 @@ def child_step(args: argparse.Namespace) -> dict:
 
     torch.set_num_threads(args.threads)
     h, w = (int(v) for v in args.size.split("x"))
-    s_img, s_parts = scene(h, w, 0.0, 0)
-    t_img, t_parts = scene(h, w, 0.05, 1)
+    s_img, s_parts = scene(h, w, 0.0, 0, args.object_scale)
+    t_img, t_parts = scene(h, w, 0.05, 1, args.object_scale)
     t_mask = (t_parts["grasp"] | t_parts["contain"]) if args.target_mask else None
     cfg = _user_config(args)
     known = set(Config.keys())
@@ -230,10 +238,11 @@ def _export(rev: str, into: str) -> str:
 
 def _child_argv(args: argparse.Namespace, kind: str, out: str) -> list[str]:
     argv = [sys.executable, os.path.abspath(__file__), "--child", kind, "--json-child", out]
-    for key in ("backbone", "weights", "size", "runs", "threads", "config", "precision", "runtime", "crop"):
+    for key in ("backbone", "weights", "size", "object_scale", "runs", "threads", "config", "precision", "runtime",
+                "crop"):  # fmt: skip
         v = getattr(args, key)
         if v is not None:
-            argv += [f"--{key}", str(v)]
+            argv += [f"--{key.replace('_', '-')}", str(v)]
     return argv + (["--no-crf"] if args.no_crf else []) + (["--target-mask"] if args.target_mask else [])
 
 
@@ -261,6 +270,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=2, help="alternations of the children")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--target-mask", action="store_true", help="give the target's object mask")
+    ap.add_argument(
+        "--object-scale",
+        type=float,
+        default=1.3,
+        help="size of the generated object (1.3: its box with a 10%% margin covers about 47%% of the image, "
+        "the mean of UMD_i's objects)",
+    )
     ap.add_argument("--no-crf", action="store_true")
     ap.add_argument("--config", help="extra config (YAML/JSON) of the current code")
     ap.add_argument("--precision", help="config precision: auto | fp32 | bf16 | fp16")
@@ -316,14 +332,17 @@ def main(argv: list[str] | None = None) -> int:
                 rec = json.load(open(out))
                 rec["load_average"] = [round(before, 2), round(os.getloadavg()[0], 2)]
                 recs[label].append(rec)
+    sizes = [int(v) for v in args.size.split("x")]
     report: dict = {
         "backbone": args.backbone,
         "weights": args.weights,
-        "size": [int(v) for v in args.size.split("x")],
+        "size": sizes,
         "runs": args.runs,
         "rounds": args.rounds,
         "threads": args.threads,
         "target_mask": bool(args.target_mask),
+        "object_scale": args.object_scale,
+        "target_box_fraction": box_fraction(np.logical_or(*scene(*sizes, 0.05, 1, args.object_scale)[1].values())),
         "options": {k: getattr(args, k) for k in ("config", "precision", "runtime", "crop", "no_crf")},
         "baseline": args.baseline,
         "machine": machine(),

@@ -40,6 +40,14 @@ def test_rounds_summarise_to_every_run_and_the_median():
     assert s["precision"] == "fp32" and s["load_average"] == [[0.1, 0.2], [0.2, 0.3]]
 
 
+def test_the_box_fraction_of_a_hand_built_mask():
+    import numpy as np
+
+    m = np.zeros((10, 20), bool)
+    m[2, 3] = m[6, 12] = True  # the box spans rows 2..6 and columns 3..12: 5 x 10 of 10 x 20
+    assert _bench().box_fraction(m) == 0.25
+
+
 @pytest.mark.slow
 def test_a_tiny_run_times_the_stock_forward_the_baseline_and_the_step(tmp_path):
     cfg = tmp_path / "small.json"
@@ -62,4 +70,5 @@ def test_a_tiny_run_times_the_stock_forward_the_baseline_and_the_step(tmp_path):
     ratio = r["ratios"]
     assert ratio["current_vs_stock"] == kinds["current"]["median_seconds"] / kinds["stock"]["median_seconds"]
     assert set(ratio) == {"current_vs_stock", "current_vs_baseline", "baseline_vs_stock"}
+    assert r["object_scale"] == 1.3 and 0.3 < r["target_box_fraction"] < 0.36
     assert r["machine"]["cpu"] and "avx2" in r["machine"]["isa"] and r["load_average_start"] <= 1000
