@@ -2,17 +2,18 @@
 
 Usage:
     python bench/profile_step.py [--backbone vgg16_hed] [--weights random|FILE] [--runs 5]
-        [--size 480x640] [--umdi mug_01:mug_02 ...] [--no-crf] [--threads N] [--cprofile 25]
-        [--json FILE]
+        [--size 480x640] [--object-scale 1.3] [--umdi mug_01:mug_02 ...] [--no-crf]
+        [--config FILE] [--threads N] [--cprofile 25] [--json FILE]
 
 For each scene -- bench/bench_transfer.py's generated one (support and target drawn at
-``--size``, the target's object mask given, CRF as the config says) and, with ``--umdi``,
-UMD_i pairs ``SUPPORT:TARGET`` (the support's affordance masks, the target's object mask) --
-the support is prepared once, one transfer warms up, and ``--runs`` transfers are timed.
-Printed per stage (``TransferResult.seconds``): the median seconds and its share of the
-median step, then the backbone's share against the rest (everything after the forward
-pass: descriptor assembly, clustering, matching and painting, CRF, keypoints).  The goal
-of issue 28 item 5 is ``rest <= 25%`` for both offline backbones.
+``--size``, the object sized by ``--object-scale`` as there, the target's object mask
+given, the CRF as the config says) and, with ``--umdi``, UMD_i pairs ``SUPPORT:TARGET``
+(the support's affordance masks, the target's object mask) -- the support is prepared
+once, one transfer warms up, and ``--runs`` transfers are timed.  Printed per stage
+(``TransferResult.seconds``): the median seconds and its share of the median step, then
+the backbone's share against the rest (everything after the forward pass: descriptor
+assembly, clustering, matching and painting, CRF, keypoints).  The goal of issue 28
+item 5 is ``rest <= 25%`` for both offline backbones.
 
 ``--cprofile N`` adds a cProfile of the timed runs (the N functions with the most own time).
 Timings taken on a loaded machine are only relative; the load average is printed.
@@ -43,10 +44,12 @@ from bench_transfer import scene  # noqa: E402
 STAGES = ("backbone", "descriptors", "target_clustering", "matching", "crf", "keypoints")
 
 
-def generated(h: int, w: int) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def generated(
+    h: int, w: int, scale: float = 1.3
+) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """bench_transfer's scene: support image and parts, target image and its object mask."""
-    s_img, s_parts = scene(h, w, 0.0, 0)
-    t_img, t_parts = scene(h, w, 0.05, 1)
+    s_img, s_parts = scene(h, w, 0.0, 0, scale)
+    t_img, t_parts = scene(h, w, 0.05, 1, scale)
     return s_img, s_parts, t_img, t_parts["grasp"] | t_parts["contain"]
 
 
@@ -103,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default=None, help="'random' or a file (default: the backbone's own source)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--size", default="480x640", help="HxW of the generated scene; 'none' to skip it")
+    ap.add_argument(
+        "--object-scale", type=float, default=1.3, help="size of the generated object (as bench_transfer's)"
+    )
     ap.add_argument("--umdi", nargs="*", default=[], metavar="SUPPORT:TARGET", help="UMD_i pairs to profile too")
     ap.add_argument("--data", help="UMD_i folder (default: ../shared/data/UMD_i or $AFFCORRS_UMDI)")
     ap.add_argument("--no-crf", action="store_true")
@@ -125,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     scenes = []
     if args.size != "none":
         h, w = (int(v) for v in args.size.split("x"))
-        scenes.append((f"generated {args.size}", generated(h, w)))
+        scenes.append((f"generated {args.size}", generated(h, w, args.object_scale)))
     scenes += [(f"UMD_i {p}", umdi_pair(p, args.data)) for p in args.umdi]
     prof = cProfile.Profile() if args.cprofile else None
     report = {
