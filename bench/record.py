@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results"
 sys.path.insert(0, str(ROOT / "src"))
 
-from affcorrs.backbones.runtime import cpu_description, resolve_precision  # noqa: E402
+from affcorrs.backbones.runtime import cpu_description, resolve_precision, resolve_runtime  # noqa: E402
 
 
 def machine() -> dict:
@@ -46,6 +46,7 @@ def machine() -> dict:
         "isa": cpu["isa"],
         "torch_cpu_capability": cpu["torch_capability"],
         "precision_auto": resolve_precision("auto", "cpu").used,
+        "runtime_auto": resolve_runtime("auto").used,  # for any backbone; a record names its own
         "cores": os.cpu_count(),
         "memory_gb": mem_gb,
         "system": platform.platform(),

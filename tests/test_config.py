@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from affcorrs.config import DESCRIBE_KEYS, PRECISIONS, Config, migrate_keys
+from affcorrs.config import DESCRIBE_KEYS, PRECISIONS, RUNTIMES, Config, migrate_keys
 from affcorrs.errors import ConfigError
 
 
@@ -114,6 +114,16 @@ def test_precision_default_and_values():
         Config(precision="int8")
     assert "fp16 needs a CUDA device" in e.value.hint
     assert "precision" in DESCRIBE_KEYS and "bf16" not in DESCRIBE_KEYS  # it changes the descriptors
+
+
+def test_runtime_default_and_values():
+    assert Config().runtime == "auto" and RUNTIMES == ("auto", "torch", "onnxruntime", "openvino")
+    assert [Config(runtime=r).runtime for r in RUNTIMES] == list(RUNTIMES)
+    with pytest.raises(ConfigError, match="runtime must be one of") as e:
+        Config(runtime="tensorrt")
+    assert "onnxruntime / openvino run on the CPU in fp32" in e.value.hint
+    # a graph equals torch within its checked tolerance: features made on one runtime serve the others
+    assert "runtime" not in DESCRIBE_KEYS
 
 
 @pytest.mark.parametrize(("old", "new"), [(True, "bf16"), (False, "fp32")])

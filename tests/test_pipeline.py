@@ -413,6 +413,41 @@ def test_auto_precision_is_resolved_once_and_recorded(
     assert key_material(m, scene[0])["config"]["precision"] == used
 
 
+def test_the_runtime_is_resolved_once_and_recorded(monkeypatch, tiny_vit_file):
+    """``runtime: auto`` becomes what the table says for this backbone here; the model's config and
+    its provenance name the runtime used, and the backbone gets that runtime's runner."""
+    from affcorrs.backbones import runtime
+    from affcorrs.backbones.export import GraphRunner
+    from helpers.models import TINY_VIT
+
+    m = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=SMALL)
+    assert m.config.runtime == "torch" and m.backbone.runner is None
+    prov = m.provenance()["runtime"]
+    assert (prov["requested"], prov["used"], prov["version"], prov["graphs"]) == (
+        "auto",
+        "torch",
+        torch.__version__,
+        [],
+    )
+    rule = runtime.AutoRule(TINY_VIT, (), "onnxruntime", "bench/x.json")
+    monkeypatch.setattr(runtime, "AUTO_RULES", (rule,))
+    m = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config={**SMALL, "precision": "auto"})
+    assert m.config.runtime == "onnxruntime" and isinstance(m.backbone.runner, GraphRunner)
+    assert m.config.precision == "fp32" and m.provenance()["runtime"]["why"].startswith("measured fastest")
+
+
+def test_a_config_naming_another_runtime_than_the_backbones_is_refused(tiny_vit_file):
+    from affcorrs.backbones.registry import create
+    from affcorrs.config import Config
+    from affcorrs.errors import ConfigError
+    from helpers.models import TINY_VIT
+
+    net = create(TINY_VIT, tiny_vit_file, stride=8, precision="fp32")
+    with pytest.raises(ConfigError, match="the config says runtime openvino but the backbone runs on torch"):
+        AffCorrs(net, Config(runtime="openvino", precision="fp32"), TINY_VIT)
+    assert AffCorrs(net, Config(precision="fp32"), TINY_VIT).config.runtime == "torch"
+
+
 SMALL_AUTO = {**SMALL, "precision": "auto"}
 
 

@@ -30,6 +30,10 @@ FOREGROUNDS = ("saliency", "pixel")
 #: ``Config.precision``: auto = bf16 where the device computes it natively, else fp32
 #: (:func:`affcorrs.backbones.runtime.resolve_precision`); fp16 runs on CUDA only
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+#: ``Config.runtime``: auto = the runtime measured fastest for the backbone on this CPU, else torch
+#: (:func:`affcorrs.backbones.runtime.resolve_runtime`); onnxruntime / openvino run an exported
+#: fp32 graph of the backbone forward on the CPU (the extras ``onnx`` / ``openvino``)
+RUNTIMES = ("auto", "torch", "onnxruntime", "openvino")
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,9 @@ class Config:
     precision: str = "auto"  # the backbone forward's arithmetic: auto | fp32 | bf16 | fp16 (a
     # model holds the one auto resolved to: bf16 only where the
     # device computes it natively, else fp32)
+    runtime: str = "auto"  # what runs the backbone forward: auto | torch | onnxruntime | openvino
+    # (a model holds the one auto resolved to: the fastest measured for
+    # the backbone on this CPU, else torch); the graph runtimes compute fp32
     flip_average: bool = False  # average each layer map with that of the mirrored image,
     # mirrored back (the paper's Limitations: positional bias);
     # two backbone passes per image
@@ -359,6 +366,11 @@ def _check(c: Config) -> None:
         raise ConfigError(
             f"precision must be one of {PRECISIONS}, got {c.precision!r}",
             "auto picks bf16 where the device computes it natively, else fp32; fp16 needs a CUDA device",
+        )
+    if c.runtime not in RUNTIMES:
+        raise ConfigError(
+            f"runtime must be one of {RUNTIMES}, got {c.runtime!r}",
+            "auto takes the runtime measured fastest here (else torch); onnxruntime / openvino run on the CPU in fp32",
         )
     need(c.foreground in FOREGROUNDS, f"foreground must be one of {FOREGROUNDS}, got {c.foreground!r}")
     need(c.background_energy is None or c.background_energy > 0, "background_energy must be > 0 or null")

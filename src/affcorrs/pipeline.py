@@ -27,7 +27,8 @@ import torch
 
 from . import backbones as _backbones
 from .backbones.base import Backbone
-from .backbones.runtime import PrecisionChoice, resolve_precision
+from .backbones.export import attach, graph_provenance
+from .backbones.runtime import PrecisionChoice, RuntimeChoice, resolve_forward, runtime_version
 from .backbones.weights import requested_weights
 from .clustering import cluster_target, kmeans
 from .config import Config, migrate_keys, read_config_file
@@ -129,9 +130,20 @@ class AffCorrs:
                 f"pass a config with precision {precision.used} or auto, or build the model with "
                 f"AffCorrs.from_pretrained(..., config={{'precision': {config.precision!r}}})",
             )
+        runtime = getattr(backbone, "runtime_choice", None)
+        if not isinstance(runtime, RuntimeChoice):  # built without from_pretrained: its own forward, in torch
+            runtime = RuntimeChoice(config.runtime, "torch", "the backbone's own forward", runtime_version("torch"))
+        if config.runtime not in ("auto", runtime.used):
+            raise ConfigError(
+                f"the config says runtime {config.runtime} but the backbone runs on {runtime.used}",
+                f"build the model with AffCorrs.from_pretrained(..., config={{'runtime': {config.runtime!r}}})",
+            )
         self.backbone = backbone
-        self.config = config if config.precision == precision.used else config.replace(precision=precision.used)
+        if (config.precision, config.runtime) != (precision.used, runtime.used):
+            config = config.replace(precision=precision.used, runtime=runtime.used)
+        self.config = config
         self.precision = precision
+        self.runtime = runtime
         self.backbone_name = backbone_name
         self.spec = spec
 
@@ -156,8 +168,9 @@ class AffCorrs:
                 :func:`resolve_config`).
             device: the torch device the backbone runs on; ``config``'s ``precision: auto`` is
                 resolved for it (:func:`affcorrs.backbones.runtime.resolve_precision`: bf16 only
-                where the device computes it natively, else fp32), and the model's config holds
-                the precision used.
+                where the device computes it natively, else fp32), and so is ``runtime: auto``
+                (:func:`affcorrs.backbones.runtime.resolve_runtime`); the model's config holds the
+                precision and runtime used.
             apply_calibration: False = the paper defaults under ``config``, no calibration.
 
         Raises:
@@ -166,7 +179,8 @@ class AffCorrs:
         """
         cfg = resolve_config(backbone, config, apply_calibration)
         spec = _backbones.get_spec(backbone)
-        choice = resolve_precision(cfg.precision, device)  # `auto` is resolved here, once per model
+        # `auto` precision and runtime are resolved here, once per model
+        choice, runtime = resolve_forward(cfg.precision, cfg.runtime, backbone, device)
         net = spec.builder(spec, requested_weights(weights), stride=cfg.stride, precision=choice.used, seed=cfg.seed)
         if not isinstance(net, torch.nn.Module):  # the Backbone protocol has no .to(); every builder makes a Module
             raise TypeError(
@@ -174,12 +188,16 @@ class AffCorrs:
                 "not a torch.nn.Module that can be moved to a device"
             )
         net = net.to(device)
+        attach(net, backbone, runtime)
         return cls(net, cfg, backbone, precision=choice)
 
     # ------------------------------------------------------------------ provenance
     def provenance(self) -> dict[str, Any]:
         """Backbone, weights (path, sha256), config, calibration, precision (requested, used, device,
-        why: :class:`~affcorrs.backbones.runtime.PrecisionChoice`), foreground constants, versions."""
+        why: :class:`~affcorrs.backbones.runtime.PrecisionChoice`), runtime (requested, used, why,
+        version: :class:`~affcorrs.backbones.runtime.RuntimeChoice`; ``graphs``: each exported graph
+        used so far, with its largest relative difference from torch fp32), foreground constants,
+        versions."""
         w = getattr(self.backbone, "weights", None)
         cal = self.spec.calibration
         calibration = None
@@ -196,6 +214,7 @@ class AffCorrs:
             "config": self.config.to_dict(),
             "calibration": calibration,
             "precision": self.precision.to_dict(),
+            "runtime": {**self.runtime.to_dict(), "graphs": graph_provenance(self.backbone)},
             "foreground_constants": foreground_constants(),
             "versions": {"affcorrs": __version__, "torch": torch.__version__},
         }

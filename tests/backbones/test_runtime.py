@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 import pytest
 import torch
 
 from affcorrs.backbones import runtime
 from affcorrs.backbones.runtime import (
+    AutoRule,
     PrecisionChoice,
+    RuntimeChoice,
     cpu_capabilities,
     cpu_description,
     native_bf16,
     parse_cpuinfo,
+    resolve_forward,
     resolve_precision,
     resolve_runtime,
 )
@@ -133,10 +137,91 @@ def test_backbone_precision_resolves_auto_for_the_cpu(cpu_caps):
     assert runtime.backbone_precision("fp16") == "fp16"  # the device is the caller's to check
 
 
-def test_runtime_auto_is_torch():
-    assert resolve_runtime() == "torch" and resolve_runtime("torch") == "torch"
+def test_runtime_auto_is_torch_until_measured(monkeypatch):
+    assert runtime.AUTO_RULES == ()  # torch everywhere until a quiet bench run fills the table
+    c = resolve_runtime()
+    assert (c.requested, c.used, c.version) == ("auto", "torch", torch.__version__) and "AUTO_RULES" in c.why
+    assert resolve_runtime("torch") == RuntimeChoice("torch", "torch", "asked for", torch.__version__)
     with pytest.raises(ConfigError, match="runtime must be auto or one of"):
-        resolve_runtime("onnxruntime")
+        resolve_runtime("tensorrt")
+
+
+AVX2_FLAGS = {"avx2": True, "avx512f": False, "avx512_bf16": False, "amx_tile": False, "amx_bf16": False}
+
+
+@pytest.fixture()
+def rules(monkeypatch):
+    def set_rules(*rows: AutoRule) -> None:
+        monkeypatch.setattr(runtime, "AUTO_RULES", rows)
+
+    return set_rules
+
+
+def test_auto_follows_the_table(rules):
+    rules(
+        AutoRule("vgg16_hed", ("avx512f",), "openvino", "bench-a"),
+        AutoRule("vgg16_hed", ("avx2",), "onnxruntime", "bench-b"),
+        AutoRule("*", ("amx_bf16",), "openvino", "bench-c"),
+    )
+    c = resolve_runtime("auto", "vgg16_hed", isa=AVX2_FLAGS)
+    assert c.used == "onnxruntime" and "bench-b" in c.why and c.version == runtime.runtime_version("onnxruntime")
+    assert resolve_runtime("auto", "vgg16_hed", isa={**AVX2_FLAGS, "avx512f": True}).used == "openvino"  # first row
+    assert resolve_runtime("auto", "dino_vits8", isa=AVX2_FLAGS).used == "torch"  # no row for it
+    assert resolve_runtime("auto", "dino_vits8", isa={**AVX2_FLAGS, "amx_bf16": True}).used == "openvino"  # "*"
+    assert resolve_runtime("auto", "vgg16_hed", isa={**AVX2_FLAGS, "avx2": False}).used == "torch"
+    # off the CPU, and in another precision than fp32, auto stays on torch
+    assert resolve_runtime("auto", "vgg16_hed", device="meta", isa=AVX2_FLAGS).used == "torch"
+    c = resolve_runtime("auto", "vgg16_hed", precision="bf16", isa=AVX2_FLAGS)
+    assert c.used == "torch" and "bf16" in c.why
+
+
+def test_auto_skips_a_runtime_that_is_not_installed(rules, monkeypatch):
+    rules(AutoRule("*", (), "onnxruntime", "bench-a"))
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # `import onnxruntime` raises ImportError
+    c = resolve_runtime("auto", "vgg16_hed", isa=AVX2_FLAGS)
+    assert c.used == "torch" and "onnxruntime would be faster here but is not installed" in c.why
+
+
+@pytest.mark.parametrize(("name", "extra"), [("onnxruntime", "onnx"), ("openvino", "openvino")])
+def test_a_runtime_that_is_not_installed_names_its_extra(monkeypatch, name, extra):
+    monkeypatch.setitem(sys.modules, name, None)
+    with pytest.raises(ConfigError, match=f"runtime {name} needs the package {name}") as e:
+        resolve_runtime(name)
+    assert f"pip install 'affcorrs[{extra}]'" in e.value.hint
+
+
+def test_pyproject_declares_the_extras():
+    from pathlib import Path
+
+    import tomllib
+
+    extras = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    assert {n: tuple(extras[e]) for n, (_, e) in runtime.RUNTIME_EXTRAS.items()} == {
+        "onnxruntime": ("onnx>=1.15", "onnxruntime>=1.17"),
+        "openvino": ("openvino>=2024.0",),
+    }
+
+
+def test_a_graph_runtime_is_fp32_on_the_cpu():
+    with pytest.raises(ConfigError, match="runs on the CPU only"):
+        resolve_runtime("openvino", device="meta")
+    with pytest.raises(ConfigError, match="computes in fp32, and precision bf16") as e:
+        resolve_runtime("onnxruntime", precision="bf16")
+    assert "--precision fp32" in e.value.hint and "--runtime torch" in e.value.hint
+
+
+def test_resolve_forward_takes_fp32_for_auto_precision_with_a_graph_runtime(cpu_caps):
+    cpu_caps({**AVX2_ONLY, "amx_bf16": True})  # auto alone would take bf16 here
+    p, r = resolve_forward("auto", "onnxruntime", "vgg16_hed")
+    assert (p.used, r.used) == ("fp32", "onnxruntime") and "onnxruntime computes in fp32" in p.why
+    assert resolve_forward("auto", "auto", "vgg16_hed")[0].used == "bf16"
+    assert resolve_forward("auto", "auto", "vgg16_hed")[1].used == "torch"  # bf16 runs in torch
+    with pytest.raises(ConfigError, match="precision bf16"):
+        resolve_forward("bf16", "openvino", "vgg16_hed")
+    with pytest.raises(ConfigError, match="runtime must be"):
+        resolve_forward("auto", "trt", "vgg16_hed")
 
 
 CPUINFO = """processor\t: 0

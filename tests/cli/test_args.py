@@ -1,4 +1,4 @@
-"""The model options shared by the commands (``affcorrs.cli.args``): ``--precision``."""
+"""The model options shared by the commands (``affcorrs.cli.args``): ``--precision``, ``--runtime``."""
 
 from __future__ import annotations
 
@@ -24,13 +24,31 @@ def _flags(parser: argparse.ArgumentParser) -> set[str]:
     return {s for a in parser._actions for s in a.option_strings}
 
 
-def test_every_command_with_model_options_takes_precision():
+@pytest.mark.parametrize("flag", ["--precision", "--runtime"])
+def test_every_command_with_model_options_takes_precision_and_runtime(flag):
     with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
     assert {("transfer",), ("serve",)} <= set(with_model)
-    missing = [
-        " ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--precision" not in _flags(p)
-    ]
+    missing = [" ".join(path) for path, p in _commands(build_parser()) if path in with_model and flag not in _flags(p)]
     assert missing == []
+
+
+@pytest.mark.parametrize("value", ["auto", "torch", "onnxruntime", "openvino"])
+def test_the_runtime_flag_reaches_the_config(tmp_path, value):
+    p = argparse.ArgumentParser()
+    add_model_args(p)
+    assert config_from_args(p.parse_args(["--runtime", value])) == {"runtime": value}
+    f = tmp_path / "c.yaml"
+    f.write_text("runtime: torch\nstride: 8\n")
+    assert config_from_args(p.parse_args(["--config", str(f), "--runtime", value])) == {"runtime": value, "stride": 8}
+    assert config_from_args(build_parser().parse_args(["serve", "--runtime", value])) == {"runtime": value}
+
+
+def test_a_bad_runtime_is_an_argparse_error(capsys):
+    p = argparse.ArgumentParser()
+    add_model_args(p)
+    with pytest.raises(SystemExit) as e:
+        p.parse_args(["--runtime", "tensorrt"])
+    assert e.value.code == 2 and "invalid choice: 'tensorrt'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("value", ["auto", "fp32", "bf16", "fp16"])

@@ -56,9 +56,12 @@ def _json(capsys, *argv) -> dict:
 def test_json_keys_and_types(capsys, tmp_path, wheels):
     d = _json(capsys, "--library", str(tmp_path / "nolib"))
     assert list(d) == list(JSON_KEYS)
-    for k in ("affcorrs", "python", "torch", "numpy", "system", "runtime_auto"):
+    for k in ("affcorrs", "python", "torch", "numpy", "system"):
         assert isinstance(d[k], str) and d[k]
-    assert d["torch"] == torch.__version__ and d["runtime_auto"] == "torch"
+    assert d["torch"] == torch.__version__
+    assert list(d["runtime_auto"]) == sorted(registry.REGISTRY)
+    assert d["runtime_auto"]["vgg16_hed"] == runtime.resolve_runtime("auto", "vgg16_hed").to_dict()
+    assert d["runtimes"]["torch"] == torch.__version__ and set(d["runtimes"]) == set(runtime.RUNTIMES)
     assert isinstance(d["threads"], int) and d["threads"] == torch.get_num_threads()
     assert set(d["cpu"]) == {"model", "cores", "isa", "isa_source", "torch_capability", "torch_isa"}
     assert set(d["cpu"]["isa"]) == set(runtime.ISA_FLAGS) and all(isinstance(v, bool) for v in d["cpu"]["isa"].values())
@@ -125,7 +128,7 @@ def test_the_precision_line_is_the_resolvers(capsys, monkeypatch, native, used):
     assert main(["info", "--no-hash"]) == 0
     text = capsys.readouterr().out
     assert f"precision  auto -> {used} on cpu: {want.why}\n" in text
-    assert "runtime    auto -> torch\n" in text
+    assert "runtime    auto -> torch: " in text
 
 
 def test_cpu_model_and_isa_from_proc_cpuinfo(capsys, tmp_path, monkeypatch):
@@ -159,3 +162,15 @@ def test_the_library_entries_and_size(capsys, tmp_path):
     d = _json(capsys, "--no-hash", "--library", str(tmp_path / "other"))  # a folder that is not a library
     assert d["library"]["error"] == "not a library: no index.sqlite in it" and d["library"]["bytes"] is None
     assert sorted(p.name for p in (tmp_path / "other").iterdir()) == []  # nothing created in it
+
+
+def test_the_runtime_lines_name_what_auto_takes_and_what_is_installed(capsys, monkeypatch, wheels):
+    import sys
+
+    monkeypatch.setattr(runtime, "AUTO_RULES", (runtime.AutoRule("vgg16_hed", (), "onnxruntime", "bench/x.json"),))
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    assert main(["info", "--no-hash"]) == 0
+    out = capsys.readouterr().out
+    assert "openvino not installed (pip install 'affcorrs[openvino]')" in out
+    assert "runtime    auto -> onnxruntime: measured fastest for vgg16_hed" in out and "(vgg16_hed)" in out
+    assert "runtime    auto -> torch: no measurement" in out

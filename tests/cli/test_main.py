@@ -104,6 +104,36 @@ def test_precision_flag_reaches_the_model_and_result_json(files, tiny_vit_file, 
     )
 
 
+def test_runtime_flag_reaches_the_model_and_result_json(files, tiny_vit_file, tmp_path):
+    out = tmp_path / "res"
+    assert run(files, tiny_vit_file, out, "--runtime", "torch", "--no-crf") == 0
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["runtime"] == "torch"
+    assert {k: info["runtime"][k] for k in ("requested", "used", "why", "graphs")} == {
+        "requested": "torch",
+        "used": "torch",
+        "why": "asked for",
+        "graphs": [],
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_a_graph_runtime_gives_torchs_masks_and_records_its_check(files, tiny_vit_file, tmp_path, monkeypatch, runtime):
+    pytest.importorskip(runtime)
+    monkeypatch.setenv("AFFCORRS_CACHE", str(tmp_path / "cache"))
+    assert run(files, tiny_vit_file, tmp_path / "torch", "--runtime", "torch", "--no-crf") == 0
+    assert run(files, tiny_vit_file, tmp_path / "graph", "--runtime", runtime, "--no-crf") == 0
+    info = json.loads((tmp_path / "graph" / "result.json").read_text())
+    assert info["config"]["runtime"] == runtime and info["runtime"]["used"] == runtime
+    (graph,) = info["runtime"]["graphs"]  # the support's and the target's pass share one graph
+    assert graph["check"]["max_rel_diff"] <= graph["check"]["tolerance"]
+    for part in ("grasp", "body"):
+        a = np.asarray(Image.open(tmp_path / "torch" / f"{part}.png"))
+        b = np.asarray(Image.open(tmp_path / "graph" / f"{part}.png"))
+        assert (a != b).mean() < 0.01  # masks of scores equal to within the graph's tolerance
+
+
 def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=TINY_VIT, **replace):
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}

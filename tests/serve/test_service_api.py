@@ -20,6 +20,7 @@ def test_health_backbones_openapi(client, tiny_model):
     h = client.get("/healthz").json()
     assert h["status"] == "ok" and h["backbone"] == tiny_model.backbone_name
     assert h["precision"] == tiny_model.precision.used == "fp32"
+    assert h["runtime"] == tiny_model.runtime.used == "torch"
     b = client.get("/v1/backbones").json()
     assert [x["name"] for x in b if x["loaded"]] == [tiny_model.backbone_name]
     assert "vgg16_hed" in {x["name"] for x in b}

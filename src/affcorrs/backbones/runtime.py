@@ -8,19 +8,29 @@ answer in its config, so every stamp, cache key and provenance names the precisi
 AVX512-BF16 as torch reports it, a CUDA device that supports bf16 without emulation -- and
 fp32 everywhere else: on a CPU without those instructions bf16 arithmetic is emulated, and
 slower than fp32.  fp16 runs on CUDA only.
+
+:func:`resolve_runtime` is the one place ``Config.runtime`` is resolved (``auto | torch |
+onnxruntime | openvino``), and :func:`resolve_forward` resolves both keys together, as a model
+is built.  The graph runtimes (:mod:`.export`) run an exported fp32 graph of the backbone on the
+CPU; ``auto`` takes one only where :data:`AUTO_RULES` -- filled from ``bench/bench_runtime.py``'s
+quiet measurements -- says it is the fastest on a CPU with that ISA, and torch everywhere else.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import platform
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
+from typing import Protocol
 
 import torch
 
 from ..config import PRECISIONS
+from ..config import RUNTIMES as CONFIG_RUNTIMES
 from ..errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -30,8 +40,13 @@ AUTO = "auto"
 DTYPES: Mapping[str, torch.dtype] = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 #: the CPU capabilities (torch's names, :func:`cpu_capabilities`) that compute bf16 natively
 NATIVE_BF16_ISA = ("amx_bf16", "avx512_bf16")
-#: the runtimes a backbone forward can run on (``torch`` only, for now)
-RUNTIMES = ("torch",)
+#: the runtimes a backbone forward can run on (``Config.runtime`` without ``auto``)
+RUNTIMES = tuple(r for r in CONFIG_RUNTIMES if r != AUTO)
+#: each graph runtime: (the module it imports, the extra that installs it)
+RUNTIME_EXTRAS: Mapping[str, tuple[str, str]] = {
+    "onnxruntime": ("onnxruntime", "onnx"),
+    "openvino": ("openvino", "openvino"),
+}
 #: the instruction sets a bug report names (``/proc/cpuinfo``'s flag names): the ones the
 #: backbone's speed depends on
 ISA_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
@@ -46,16 +61,23 @@ __all__ = [
     "DTYPES",
     "ISA_FLAGS",
     "NATIVE_BF16_ISA",
+    "AUTO_RULES",
+    "AutoRule",
+    "ForwardRunner",
     "PrecisionChoice",
     "RUNTIMES",
+    "RUNTIME_EXTRAS",
+    "RuntimeChoice",
     "backbone_precision",
     "cpu_capabilities",
     "cpu_capability",
     "cpu_description",
     "parse_cpuinfo",
     "native_bf16",
+    "resolve_forward",
     "resolve_precision",
     "resolve_runtime",
+    "runtime_module",
 ]
 
 
@@ -231,15 +253,175 @@ def backbone_precision(precision: str = AUTO) -> str:
     return precision
 
 
-def resolve_runtime(requested: str = AUTO) -> str:
-    """The runtime a backbone forward runs on for ``requested`` (``auto`` or one of
-    :data:`RUNTIMES`): ``torch``, the only one there is.
+@dataclass(frozen=True)
+class RuntimeChoice:
+    """What a model's backbone forward runs on, and why.
+
+    Attributes:
+        requested: ``Config.runtime`` as given (``auto | torch | onnxruntime | openvino``).
+        used: the runtime it runs on (one of :data:`RUNTIMES`).
+        why: one line on how ``used`` was chosen.
+        version: the version of the package of ``used`` (torch's for ``torch``).
+    """
+
+    requested: str
+    used: str
+    why: str
+    version: str
+
+    def to_dict(self) -> dict[str, str]:
+        return {"requested": self.requested, "used": self.used, "why": self.why, "version": self.version}
+
+
+@dataclass(frozen=True)
+class AutoRule:
+    """One row of :data:`AUTO_RULES`: on a CPU with every flag of ``isa``, ``auto`` runs
+    ``backbone`` on ``runtime`` (when that runtime is installed).
+
+    Attributes:
+        backbone: a registry name (``vgg16_hed``, ``dinov2_vits14_focus`` ...), or ``*`` for any.
+        isa: :data:`ISA_FLAGS` the CPU must have (``/proc/cpuinfo``'s names, :func:`cpu_description`).
+        runtime: one of :data:`RUNTIMES`.
+        source: the benchmark record that measured it faster than torch there.
+    """
+
+    backbone: str
+    isa: tuple[str, ...]
+    runtime: str
+    source: str
+
+
+#: what ``runtime: auto`` takes, from quiet runs of ``bench/bench_runtime.py``: the first row that
+#: matches the backbone and the CPU's ISA, and whose runtime is installed, wins; torch when none
+#: does (until a runtime is measured faster on a kind of CPU, torch runs everywhere)
+AUTO_RULES: tuple[AutoRule, ...] = ()
+
+
+class ForwardRunner(Protocol):
+    """Runs part of a backbone's forward on a graph runtime (:class:`.export.GraphRunner`).
+
+    ``runner(what, x, reference)``: the outputs of the graph that ``what`` names (a hashable
+    description of the outputs, made by the backbone) on input ``x``; ``reference(x)`` computes
+    the same outputs in torch fp32, to check the graph against on its first use.
+    """
+
+    choice: RuntimeChoice
+
+    def __call__(
+        self, what: tuple, x: torch.Tensor, reference: Callable[[torch.Tensor], tuple[torch.Tensor, ...]]
+    ) -> tuple[torch.Tensor, ...]: ...
+
+
+def runtime_module(name: str) -> ModuleType:
+    """The package of graph runtime ``name`` (``onnxruntime`` / ``openvino``), imported.
 
     Raises:
-        ConfigError: a runtime that is not one of :data:`RUNTIMES`.
+        ConfigError: it is not installed (naming the extra that installs it).
     """
-    if requested == AUTO:
-        return "torch"
-    if requested not in RUNTIMES:
-        raise ConfigError(f"runtime must be auto or one of {RUNTIMES}, got {requested!r}", "use auto or torch")
-    return requested
+    module, extra = RUNTIME_EXTRAS[name]
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        raise ConfigError(
+            f"runtime {name} needs the package {module}, which is not installed",
+            f"pip install 'affcorrs[{extra}]' (or use --runtime torch, or auto)",
+        ) from None
+
+
+def runtime_version(name: str) -> str:
+    """The version of runtime ``name``'s package (ConfigError naming the extra when it is missing)."""
+    if name == "torch":
+        return str(torch.__version__)
+    mod = runtime_module(name)
+    return str(getattr(mod, "__version__", None) or mod.get_version())
+
+
+def _installed(name: str) -> bool:
+    try:
+        runtime_module(name)
+    except ConfigError:
+        return False
+    return True
+
+
+def resolve_runtime(
+    requested: str = AUTO,
+    backbone: str = "*",
+    device: str | torch.device = "cpu",
+    precision: str = "fp32",
+    isa: Mapping[str, bool] | None = None,
+) -> RuntimeChoice:
+    """The runtime a forward of ``backbone`` on ``device`` in ``precision`` runs on for
+    ``Config.runtime = requested``.
+
+    ``auto``: the first of :data:`AUTO_RULES` whose backbone matches, whose ISA flags the CPU has
+    (``isa``, default :func:`cpu_description`'s) and whose runtime is installed; torch when
+    none does, off the CPU, and for a precision other than fp32.  ``torch``: as asked.  A graph
+    runtime: it must be installed, the device a CPU and the precision fp32 (the exported graphs
+    compute in fp32).
+
+    Raises:
+        ConfigError: an unknown runtime; a graph runtime that is not installed (naming its extra),
+            asked for off the CPU or in bf16 / fp16.
+    """
+    if requested != AUTO and requested not in RUNTIMES:
+        raise ConfigError(
+            f"runtime must be auto or one of {RUNTIMES}, got {requested!r}",
+            "use auto (the fastest measured here), torch, onnxruntime or openvino",
+        )
+    dev = torch.device(device)
+    if requested == "torch":
+        return RuntimeChoice(requested, "torch", "asked for", runtime_version("torch"))
+    if requested != AUTO:
+        if dev.type != "cpu":
+            raise ConfigError(
+                f"runtime {requested} runs on the CPU only, and this model runs on {dev}",
+                "use --runtime torch (or auto) on a GPU, or --device cpu",
+            )
+        if precision != "fp32":
+            raise ConfigError(
+                f"runtime {requested} computes in fp32, and precision {precision} was asked for",
+                f"use --precision fp32 (or auto) with --runtime {requested}, or --runtime torch for {precision}",
+            )
+        return RuntimeChoice(requested, requested, "asked for", runtime_version(requested))
+    if dev.type != "cpu":
+        return RuntimeChoice(AUTO, "torch", f"the graph runtimes run on the CPU, and this model runs on {dev}",
+                             runtime_version("torch"))  # fmt: skip
+    if precision != "fp32":
+        return RuntimeChoice(AUTO, "torch", f"precision {precision} runs in torch (the graph runtimes compute fp32)",
+                             runtime_version("torch"))  # fmt: skip
+    flags = cpu_description()["isa"] if isa is None else isa
+    assert isinstance(flags, Mapping)
+    skipped = []
+    for rule in AUTO_RULES:
+        if rule.backbone not in ("*", backbone) or not all(flags.get(f) for f in rule.isa):
+            continue
+        if not _installed(rule.runtime):
+            skipped.append(rule.runtime)
+            continue
+        why = f"measured fastest for {rule.backbone} on a CPU with {', '.join(rule.isa) or 'any ISA'} ({rule.source})"
+        return RuntimeChoice(AUTO, rule.runtime, why, runtime_version(rule.runtime))
+    why = "no measurement (runtime.AUTO_RULES) finds a runtime faster than torch for this backbone on this CPU"
+    if skipped:
+        why = f"{', '.join(skipped)} would be faster here but is not installed (pip install 'affcorrs[onnx]' / [openvino])"
+    return RuntimeChoice(AUTO, "torch", why, runtime_version("torch"))
+
+
+def resolve_forward(
+    precision: str = AUTO, runtime: str = AUTO, backbone: str = "*", device: str | torch.device = "cpu"
+) -> tuple[PrecisionChoice, RuntimeChoice]:
+    """``Config.precision`` and ``Config.runtime`` resolved together for a model of ``backbone``
+    on ``device``: :func:`resolve_precision`, then :func:`resolve_runtime` for the precision
+    used -- except that ``precision: auto`` with a graph runtime asked for is fp32 (what the
+    graphs compute in).
+
+    Raises:
+        ConfigError: as the two do.
+    """
+    if precision == AUTO and runtime not in (AUTO, "torch") and torch.device(device).type == "cpu":
+        if runtime not in RUNTIMES:
+            resolve_runtime(runtime)  # the error naming the runtimes
+        choice = PrecisionChoice(AUTO, "fp32", str(torch.device(device)), f"runtime {runtime} computes in fp32")
+    else:
+        choice = resolve_precision(precision, device)
+    return choice, resolve_runtime(runtime, backbone, device, choice.used)

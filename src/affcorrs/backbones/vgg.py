@@ -40,7 +40,7 @@ from torch import nn
 
 from affcorrs.backbones.base import BackboneOutput, BackboneSpec, PatchGrid
 from affcorrs.backbones.calibration import VGG16_HED
-from affcorrs.backbones.runtime import DTYPES, backbone_precision
+from affcorrs.backbones.runtime import DTYPES, ForwardRunner, backbone_precision
 from affcorrs.backbones.weights import WeightsInfo, sha256_file
 from affcorrs.errors import ConfigError, InputError, WeightsError
 
@@ -399,6 +399,8 @@ class VGGBackbone(nn.Module):
         self.register_buffer("_mean", mean.view(3, 1, 1), persistent=False)
         self.register_buffer("_scale", scale.view(3, 1, 1), persistent=False)
         self.register_buffer("_perm", perm, persistent=False)
+        #: runs the conv stack on a graph runtime (:func:`.export.attach`); None: torch
+        self.runner: ForwardRunner | None = None
         self.eval().requires_grad_(False).to(device)
 
     # -- helpers
@@ -431,9 +433,20 @@ class VGGBackbone(nn.Module):
         """Full-resolution post-ReLU maps ``(B, C, H / 2**k, W / 2**k)`` of ``layers``
         (B = 1 for a ``(3, H, W)`` image, else the batch of a ``(B, 3, H, W)`` one).
 
-        The forward stops at the deepest requested layer.
+        The forward stops at the deepest requested layer; it runs on :attr:`runner` when the
+        backbone has one (a graph runtime, :func:`.export.attach`), else in torch.
         """
         x = self.normalise(image)
+        order = tuple(sorted(set(layers)))
+        if self.runner is not None:
+            outs = self.runner(("vgg", order), x, lambda t: self.torch_maps(t, order))
+        else:
+            outs = self.torch_maps(x, order)
+        return dict(zip(order, outs))
+
+    def torch_maps(self, x: torch.Tensor, layers: tuple[int, ...]) -> tuple[torch.Tensor, ...]:
+        """The post-ReLU maps of ``layers`` (sorted conv indices) of the normalised input
+        ``x`` ``(B, 3, H, W)``, in torch (autocast to :attr:`precision`), in the order of ``layers``."""
         wanted = {FEATURE_INDICES[ly] + 1: ly for ly in layers}  # ReLU after each conv
         last = max(wanted)
         out: dict[int, torch.Tensor] = {}
@@ -444,7 +457,7 @@ class VGGBackbone(nn.Module):
                     out[wanted[i]] = x
                 if i >= last:
                     break
-        return out
+        return tuple(out[ly] for ly in layers)
 
     @staticmethod
     def sample_at(fmap: torch.Tensor, centers: torch.Tensor, factor: int, grid_shape: tuple[int, int]) -> torch.Tensor:

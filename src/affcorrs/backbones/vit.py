@@ -21,7 +21,7 @@ import torch
 
 from ..errors import ConfigError, WeightsError
 from .base import BackboneOutput, BackboneSpec, PatchGrid
-from .runtime import AUTO, DTYPES, backbone_precision
+from .runtime import AUTO, DTYPES, ForwardRunner, backbone_precision
 from .vit_model import VisionTransformer, convert_checkpoint, create, split_qkv
 from .weights import RANDOM, WeightsInfo, hub_reachable, load_state_dict, sha256_file
 
@@ -73,6 +73,8 @@ class ViTBackbone(torch.nn.Module):
         std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
+        #: runs the blocks on a graph runtime (:func:`.export.attach`); None: torch
+        self.runner: ForwardRunner | None = None
         if self.precision != "fp32":
             for mod in model.modules():
                 if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d)):
@@ -149,37 +151,27 @@ class ViTBackbone(torch.nn.Module):
             )
         if images.ndim != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
-        want = sorted({l % n_blocks for l in layers})
-        sal_layer = n_blocks - 1
-        deepest = n_blocks - 1 if cls else max(want + ([sal_layer] if saliency else []))
+        want = tuple(sorted({l % n_blocks for l in layers}))
         H, W = int(images.shape[-2]), int(images.shape[-1])
         grid = PatchGrid.for_image(H, W, self.patch_size, self.stride)
         x = (images.to(self.device) - self.mean) / self.std
-
-        m = self.model
-        captured: dict[int, torch.Tensor] = {}
-        sal = None
+        what = (
+            "vit",
+            want,
+            facet,
+            bool(saliency),
+            tuple(int(h) for h in saliency_heads) if saliency else (),
+            bool(cls),
+        )
         with self._autocast():
-            x = m.embed(x)  # the tokens of the grid of PatchGrid, after the prefix tokens
-            for i in range(deepest + 1):
-                blk = m.blocks[i]
-                last = i == deepest
-                need_qkv = (i in want and facet in QKV_FACETS) or (saliency and i == sal_layer)
-                if need_qkv:
-                    # the q/k/v of this block, computed once; also feeds blk's own attention
-                    qkv = blk.attn.qkv(blk.norm1(x))
-                    if i in want and facet in QKV_FACETS:
-                        captured[i] = _facet_from_qkv(qkv, facet)
-                    if saliency and i == sal_layer:
-                        sal = _cls_saliency(qkv, self.num_heads, self.num_prefix, saliency_heads)
-                    if last and not (i in want and facet == "token") and not cls:
-                        break
-                    x = blk.finish(x, qkv)
-                else:
-                    x = blk(x)
-                if i in want and facet == "token":
-                    captured[i] = x
-            cls_tok = m.norm(x)[:, 0] if cls else None
+            tokens = self.model.embed(x)  # the tokens of the grid of PatchGrid, after the prefix tokens
+            if self.runner is not None:
+                res = self.runner(what, tokens, lambda t: self.blocks_forward(t, *what[1:]))
+            else:
+                res = self.blocks_forward(tokens, *what[1:])
+        captured = dict(zip(want, res))
+        sal = res[len(want)] if saliency else None
+        cls_tok = res[-1] if cls else None
         outs = []
         for b in range(images.shape[0]):
             maps = {}
@@ -194,6 +186,55 @@ class ViTBackbone(torch.nn.Module):
             c = None if cls_tok is None else cls_tok[b].float()
             outs.append(BackboneOutput(grid=grid, maps=maps, saliency=s, cls=c))
         return outs
+
+    def blocks_forward(
+        self, x: torch.Tensor, want: tuple[int, ...], facet: str, saliency: bool, heads: tuple[int, ...], cls: bool
+    ) -> tuple[torch.Tensor, ...]:
+        """The blocks from the embedded tokens: what :meth:`extract_batch` reads from them.
+
+        Args:
+            x: ``(B, N, D)`` tokens after the position embedding (``N`` = prefix + patches).
+            want: sorted block indices in ``[0, depth)`` whose ``facet`` is returned.
+            saliency: also the CLS-attention saliency of the last block (averaged over ``heads``).
+            cls: also the class token after the last block and the final norm.
+
+        Returns:
+            ``(B, N, D)`` per block of ``want``, then ``(B, N - prefix)`` raw saliency (not
+            normalised) when asked, then ``(B, D)`` class tokens when asked.  Blocks after the
+            deepest one needed are not run; the deepest stops after its qkv projection when only
+            a q/k/v facet and the saliency are read from it.
+        """
+        m = self.model
+        n_blocks = len(m.blocks)
+        sal_layer = n_blocks - 1
+        deepest = n_blocks - 1 if cls else max(list(want) + ([sal_layer] if saliency else []))
+        captured: dict[int, torch.Tensor] = {}
+        sal = None
+        for i in range(deepest + 1):
+            blk = m.blocks[i]
+            last = i == deepest
+            need_qkv = (i in want and facet in QKV_FACETS) or (saliency and i == sal_layer)
+            if need_qkv:
+                # the q/k/v of this block, computed once; also feeds blk's own attention
+                qkv = blk.attn.qkv(blk.norm1(x))
+                if i in want and facet in QKV_FACETS:
+                    captured[i] = _facet_from_qkv(qkv, facet)
+                if saliency and i == sal_layer:
+                    sal = _cls_saliency(qkv, self.num_heads, self.num_prefix, heads)
+                if last and not (i in want and facet == "token") and not cls:
+                    break
+                x = blk.finish(x, qkv)
+            else:
+                x = blk(x)
+            if i in want and facet == "token":
+                captured[i] = x
+        out = [captured[i] for i in want]
+        if saliency:
+            assert sal is not None
+            out.append(sal)
+        if cls:
+            out.append(m.norm(x)[:, 0])
+        return tuple(out)
 
 
 def _facet_from_qkv(qkv: torch.Tensor, facet: str) -> torch.Tensor:
@@ -211,6 +252,9 @@ def _cls_saliency(qkv: torch.Tensor, num_heads: int, num_prefix: int, heads: tup
     """
     q, k, _ = split_qkv(qkv, num_heads).unbind(0)
     scale = q.shape[-1] ** -0.5
+    if torch.jit.is_tracing():  # an exported graph takes any batch (checked against the loop below)
+        a = torch.softmax((q[:, :, :1].float() @ k.float().transpose(-1, -2)) * scale, dim=-1)  # (B,h,1,N)
+        return a[:, list(heads), 0, num_prefix:].mean(1)
     out = []
     for b in range(q.shape[0]):  # image by image: a batched matmul would round differently
         qb, kb = q[b : b + 1, :, :1].float(), k[b : b + 1].float()

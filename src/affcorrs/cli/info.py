@@ -17,9 +17,18 @@ import torch
 
 from .. import backbones
 from ..backbones.registry import installed_weights
-from ..backbones.runtime import ISA_FLAGS, cpu_description, native_bf16, resolve_precision, resolve_runtime
+from ..backbones.runtime import (
+    ISA_FLAGS,
+    RUNTIME_EXTRAS,
+    RUNTIMES,
+    cpu_description,
+    native_bf16,
+    resolve_precision,
+    resolve_runtime,
+    runtime_version,
+)
 from ..backbones.weights import ENV_WEIGHTS, SHA256_RECORD, cache_root, sha256_remembered
-from ..errors import LibraryError
+from ..errors import ConfigError, LibraryError
 from ..library.store import Library, default_library_dir
 from ..provenance import __version__
 from .library import add_library_arg
@@ -39,7 +48,9 @@ JSON_KEYS: dict[str, str] = {
     "([{index, name, bf16_native}])",
     "precision_auto": "{device: {requested, used, device, why}}: what precision auto resolves to on the "
     "CPU and on each CUDA device",
-    "runtime_auto": "the runtime auto picks (str)",
+    "runtime_auto": "{backbone: {requested, used, why, version}}: what runtime auto resolves to on the CPU "
+    "for each backbone (at the precision auto picks there)",
+    "runtimes": "{runtime: version (str) or null: not installed, with the extra that installs it}",
     "backbones": "[{name, installed (bool or null: unknown builder), files ([{path, bytes, sha256 (str or "
     "null), sha256_remembered (bool)}]), fix (str or null: how to install them)}]",
     "weights_env": f"${ENV_WEIGHTS} (str or null)",
@@ -88,12 +99,25 @@ def gather(library: str | os.PathLike | None = None, hash_weights: bool = True) 
         "threads": torch.get_num_threads(),
         "cuda": cuda,
         "precision_auto": precision,
-        "runtime_auto": resolve_runtime("auto"),
+        "runtime_auto": {
+            n: resolve_runtime("auto", n, precision=precision["cpu"]["used"]).to_dict() for n in backbones.available()
+        },
+        "runtimes": _runtimes(),
         "backbones": [_backbone(n, hash_weights) for n in backbones.available()],
         "weights_env": os.environ.get(ENV_WEIGHTS) or None,
         "library": library_state(library),
         "seconds": round(time.perf_counter() - t0, 3),
     }
+
+
+def _runtimes() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in RUNTIMES:
+        try:
+            out[name] = runtime_version(name)
+        except ConfigError:
+            out[name] = None
+    return out
 
 
 def _cuda() -> dict[str, Any]:
@@ -177,7 +201,16 @@ def format_text(info: dict[str, Any]) -> str:
         lines.append(f"cuda       not available (torch built for CUDA {cuda['torch_cuda'] or 'none'})")
     for dev, p in info["precision_auto"].items():
         lines.append(f"precision  auto -> {p['used']} on {dev}: {p['why']}")
-    lines.append(f"runtime    auto -> {info['runtime_auto']}")
+    rts = ", ".join(
+        f"{k} {v}" if v else f"{k} not installed (pip install 'affcorrs[{RUNTIME_EXTRAS[k][1]}]')"
+        for k, v in info["runtimes"].items()
+    )
+    lines.append(f"runtimes   {rts}")
+    picks: dict[str, list[str]] = {}
+    for name, r in info["runtime_auto"].items():
+        picks.setdefault(f"{r['used']}: {r['why']}", []).append(name)
+    for pick, names in picks.items():
+        lines.append(f"runtime    auto -> {pick} ({', '.join(names)})")
     lines.append("backbones")
     for b in info["backbones"]:
         if b["installed"] is None:

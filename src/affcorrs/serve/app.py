@@ -580,13 +580,15 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     async def healthz() -> dict[str, Any]:
         """Liveness: answers while transfers run and wait. ``busy``: requests admitted for the
         model (running, waiting or decoding their inputs); ``queued``: those waiting for it;
-        ``precision``: what the backbone computes in (``fp32 | bf16 | fp16``)."""
+        ``precision``: what the backbone computes in (``fp32 | bf16 | fp16``); ``runtime``: what runs
+        its forward (``torch | onnxruntime | openvino``)."""
         weights = getattr(getattr(state.model, "backbone", None), "weights", None)
         precision = getattr(state.model, "precision", None)
         return {
             "status": "ok",
             "backbone": state.model.backbone_name,
             "precision": precision.used if precision is not None else None,
+            "runtime": getattr(getattr(state.model, "runtime", None), "used", None),
             "weights": public_weights(weights.to_dict()) if weights is not None else None,
             "library": state.library_name,
             "busy": state.queue.admitted,
