@@ -54,6 +54,7 @@ def test_relative_difference_is_the_largest_over_the_outputs():
     assert relative_difference((torch.zeros(2),), (torch.zeros(2),)) == 0.0
     assert relative_difference((torch.zeros(2),), (torch.ones(2),)) == float("inf")
     assert relative_difference((torch.ones(2),), (torch.ones(3),)) == float("inf")
+    assert relative_difference((torch.ones(2),), (torch.ones(2), torch.ones(2))) == float("inf")
     assert relative_difference((torch.ones(2),), (torch.tensor([1.0, float("nan")]),)) == float("inf")
 
 
@@ -189,6 +190,25 @@ def test_a_foreign_graph_with_a_sound_sidecar_fails_its_check_and_is_rebuilt(tmp
         got = net.extract(img, (1,))
     assert "differs from torch" in caplog.text and net.runner.exports == 1
     assert graph_provenance(net)[0]["from_cache"] is False and _maps_diff(want, got) <= TOLERANCE
+
+
+@pytest.mark.slow
+def test_a_foreign_graph_of_other_outputs_is_rebuilt(tmp_path, caplog):
+    """A sound file and sidecar of a graph with two outputs in the place of a one-output graph's."""
+    import hashlib
+
+    img = torch.rand(3, 32, 32)
+    _vgg_runner(tmp_path / "a").extract(img, (1, 2))
+    want = _vgg_runner(tmp_path / "b").extract(img, (1,))
+    (foreign,), (mine, sidecar) = list((tmp_path / "a").glob("*.onnx")), _files(tmp_path / "b")
+    data = foreign.read_bytes()
+    mine.write_bytes(data)
+    meta = json.loads(sidecar.read_text())
+    sidecar.write_text(json.dumps({**meta, "bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}))
+    net = _vgg_runner(tmp_path / "b")
+    with caplog.at_level(logging.WARNING, logger="affcorrs.backbones.export"):
+        got = net.extract(img, (1,))
+    assert "exporting it again" in caplog.text and net.runner.exports == 1 and _maps_diff(want, got) <= TOLERANCE
 
 
 def test_a_graph_over_the_tolerance_is_a_config_error(tmp_path, monkeypatch):

@@ -32,6 +32,7 @@ import hashlib
 import io
 import json
 import logging
+import threading
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -83,7 +84,10 @@ def graphs_dir() -> Path:
 
 def relative_difference(a: tuple[torch.Tensor, ...], b: tuple[torch.Tensor, ...]) -> float:
     """The largest over the output pairs of ``max |a - b| / max |a|`` (0 for an all-zero ``a``
-    equal to ``b``; inf for outputs of different shapes or a non-finite difference)."""
+    equal to ``b``; inf for another number of outputs, outputs of different shapes or a
+    non-finite difference)."""
+    if len(a) != len(b):
+        return float("inf")
     worst = 0.0
     for x, y in zip(a, b, strict=True):
         if tuple(x.shape) != tuple(y.shape):
@@ -217,14 +221,16 @@ class _Session:
             core = mod.Core()
             config = {"INFERENCE_PRECISION_HINT": "f32", "INFERENCE_NUM_THREADS": threads}
             self._compiled = core.compile_model(core.read_model(str(path)), "CPU", config)
+            self._lock = threading.Lock()
 
     def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         arr = np.ascontiguousarray(x.detach().to("cpu", torch.float32).numpy())
         if self.runtime == "onnxruntime":
             outs = self._sess.run(None, {"x": arr})
         else:
-            res = self._compiled(arr)
-            outs = [np.array(res[o], copy=True) for o in self._compiled.outputs]
+            with self._lock:  # a compiled model's own infer request serves one call at a time
+                res = self._compiled(arr)
+                outs = [np.array(res[o], copy=True) for o in self._compiled.outputs]
         return tuple(torch.from_numpy(np.asarray(o, dtype=np.float32)) for o in outs)
 
 
@@ -257,6 +263,7 @@ class GraphRunner:
         self.part = _Part(name, net, _weights_id(net))
         self._cache = cache
         self._graphs: dict[tuple, _Graph] = {}
+        self._lock = threading.Lock()
         self.exports = 0
 
     @property
@@ -269,8 +276,12 @@ class GraphRunner:
         g = self._graphs.get(what)
         if g is not None:
             return g.session(x)
-        g, outs = self._first_use(what, x, reference)
-        self._graphs[what] = g
+        with self._lock:  # one export (and check) per graph, however many threads ask for it
+            g = self._graphs.get(what)
+            if g is not None:
+                return g.session(x)
+            g, outs = self._first_use(what, x, reference)
+            self._graphs[what] = g
         return outs
 
     def provenance(self) -> list[dict[str, Any]]:
@@ -346,12 +357,19 @@ class GraphRunner:
         material = self.material(what)
         key, path, sidecar = self._paths(material)
         session = self._cached(key, material, path, sidecar)
-        from_cache = session is not None
         with torch.inference_mode():
             ref = tuple(t.float() for t in reference(x))
-        if session is None:
+        outs: tuple[torch.Tensor, ...] | None = None
+        if session is not None:
+            try:
+                outs = session(x)
+            except Exception as exc:  # noqa: BLE001 - a graph that loads but does not run is the file's
+                log.warning("cached graph %s does not run (%s): exporting it again", path, type(exc).__name__)
+                session = None
+        from_cache = session is not None
+        if session is None or outs is None:
             session = self._build(what, x, key, material, path, sidecar)
-        outs = session(x)
+            outs = session(x)
         diff = relative_difference(ref, outs)
         if diff > TOLERANCE and from_cache:
             log.warning("cached graph %s differs from torch by %.3g (tolerance %g): exporting it again", path, diff,
