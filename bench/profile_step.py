@@ -44,9 +44,7 @@ from bench_transfer import scene  # noqa: E402
 STAGES = ("backbone", "descriptors", "target_clustering", "matching", "crf", "keypoints")
 
 
-def generated(
-    h: int, w: int, scale: float = 1.3
-) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
+def generated(h: int, w: int, scale: float = 1.3) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray, np.ndarray]:
     """bench_transfer's scene: support image and parts, target image and its object mask."""
     s_img, s_parts = scene(h, w, 0.0, 0, scale)
     t_img, t_parts = scene(h, w, 0.05, 1, scale)
