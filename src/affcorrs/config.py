@@ -30,6 +30,10 @@ FOREGROUNDS = ("saliency", "pixel")
 #: ``Config.precision``: auto = bf16 where the device computes it natively, else fp32
 #: (:func:`affcorrs.backbones.runtime.resolve_precision`); fp16 runs on CUDA only
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+#: ``Config.crop``: none = the backbone sees the whole image; object = only the object's box plus
+#: a margin (affcorrs.features.CROP_MARGIN), at the same scale, its descriptors painted back in
+#: the full image's patch grid
+CROPS = ("none", "object")
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,11 @@ class Config:
     flip_average: bool = False  # average each layer map with that of the mirrored image,
     # mirrored back (the paper's Limitations: positional bias);
     # two backbone passes per image
+    crop: str = "none"  # what the backbone sees: "none" = the whole image; "object" = the
+    # object's box plus a margin (a given target mask, the depth or image
+    # foreground; a support's object joined with its parts), the patches
+    # outside it background. A target whose foreground is the ViT's own
+    # CLS-attention saliency is seen whole (it needs the pass first)
     # --- target foreground ---------------------------------------------------------
     foreground: str = "saliency"  # the target's object when no mask is given: "saliency" = the
     # backbone's CLS attention (the paper), or the pixel foreground
@@ -359,6 +368,11 @@ def _check(c: Config) -> None:
         raise ConfigError(
             f"precision must be one of {PRECISIONS}, got {c.precision!r}",
             "auto picks bf16 where the device computes it natively, else fp32; fp16 needs a CUDA device",
+        )
+    if c.crop not in CROPS:
+        raise ConfigError(
+            f"crop must be one of {CROPS}, got {c.crop!r}",
+            "none: the backbone sees the whole image; object: only the object's box plus a margin",
         )
     need(c.foreground in FOREGROUNDS, f"foreground must be one of {FOREGROUNDS}, got {c.foreground!r}")
     need(c.background_energy is None or c.background_energy > 0, "background_energy must be > 0 or null")

@@ -2,7 +2,10 @@
 
 Section 3.1: descriptors are the backbone's ``facet`` at ``layer`` on a patch grid of
 stride ``stride`` at ``load_size``, log-binned (Amir et al. 2021) and L2-normalised.
-The offline backbones may append two cue blocks (``Config.color_weight``,
+With ``Config.crop`` ``object`` the backbone sees only a window of the resized image
+(:class:`CropBox`: the object's box plus :data:`CROP_MARGIN`, on the patch grid) and the
+descriptors are painted back at their places in the full image's grid (:func:`describe`'s
+``crop``).  The offline backbones may append two cue blocks (``Config.color_weight``,
 ``Config.depth_weight``, see :func:`append_cue`); with both weights 0 the descriptors are
 exactly the paper's.
 
@@ -14,6 +17,7 @@ made under, so a later stage can refuse features made under another set-up.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -33,6 +37,7 @@ from .descriptors import (
     log_bin,
     patch_colors,
     patch_depths,
+    pixel_to_patch_mask,
     resized_shape,
 )
 from .errors import InputError
@@ -40,6 +45,136 @@ from .inputs import DepthSource, ImageSource, load_depth, load_image
 
 log = logging.getLogger(__name__)
 RELIEF_FEATURES = 256  # size of the depth-relief embedding (Config.depth_weight)
+#: ``Config.crop`` ``object``: each side of the object's box moves out by this fraction of the
+#: box's height (top, bottom) or width (left, right) before it is put on the patch grid, so the
+#: backbone sees some context around the object
+CROP_MARGIN = 0.1
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """A window of a full image's patch grid that the backbone saw instead of the whole image.
+
+    Patch ``(i, j)`` of the window's own grid is patch ``(i + row0, j + col0)`` of the full grid
+    (the same centres: the window starts at pixel ``(row0 * stride, col0 * stride)`` of the
+    resized image and ends where its last patch does).
+
+    Attributes:
+        row0, col0: the window's first patch in the full grid.
+        rows, cols: the window's grid shape (each >= 1).
+    """
+
+    row0: int
+    col0: int
+    rows: int
+    cols: int
+
+    def check(self, grid: PatchGrid) -> None:
+        """ValueError unless the window lies inside ``grid`` (the full image's) and holds a patch."""
+        if self.rows < 1 or self.cols < 1 or self.row0 < 0 or self.col0 < 0:
+            raise ValueError(f"crop box {self.to_list()} is empty or starts before the grid")
+        if self.row0 + self.rows > grid.rows or self.col0 + self.cols > grid.cols:
+            raise ValueError(f"crop box {self.to_list()} leaves the {grid.rows}x{grid.cols} patch grid")
+
+    def input_window(self, grid: PatchGrid) -> tuple[int, int, int, int]:
+        """``(y0, y1, x0, x1)`` of the window in the resized image (pixels, end exclusive)."""
+        s, p = grid.stride, grid.patch
+        return (
+            self.row0 * s,
+            (self.row0 + self.rows - 1) * s + p,
+            self.col0 * s,
+            (self.col0 + self.cols - 1) * s + p,
+        )
+
+    def pixel_window(self, grid: PatchGrid, size: tuple[int, int]) -> tuple[int, int, int, int]:
+        """``(y0, y1, x0, x1)`` of the window in the original ``size = (H, W)`` image (pixels,
+        end exclusive, rounded outwards)."""
+        y0, y1, x0, x1 = self.input_window(grid)
+        H, W = size
+        Hr, Wr = grid.input_size
+        return (
+            max(0, (y0 * H) // Hr),
+            min(H, -((-y1 * H) // Hr)),
+            max(0, (x0 * W) // Wr),
+            min(W, -((-x1 * W) // Wr)),
+        )
+
+    def inside(self, grid: PatchGrid) -> torch.Tensor:
+        """``(grid.n,)`` bool: the full grid's patches inside the window (row-major, as the
+        window's own patches are ordered)."""
+        m = torch.zeros(grid.rows, grid.cols, dtype=torch.bool)
+        m[self.row0 : self.row0 + self.rows, self.col0 : self.col0 + self.cols] = True
+        return m.reshape(-1)
+
+    def to_list(self) -> list[int]:
+        """``[row0, col0, rows, cols]`` (JSON, cache keys)."""
+        return [self.row0, self.col0, self.rows, self.cols]
+
+    @staticmethod
+    def from_list(v: Sequence[int]) -> CropBox:
+        if len(v) != 4 or not all(isinstance(x, int) and not isinstance(x, bool) for x in v):
+            raise ValueError(f"a crop box is [row0, col0, rows, cols] integers, got {v!r}")
+        return CropBox(*(int(x) for x in v))
+
+    def to_dict(self, grid: PatchGrid, size: tuple[int, int]) -> dict[str, Any]:
+        """What provenance records: the window in patches, in resized-image and original pixels."""
+        return {
+            "patches": self.to_list(),
+            "grid": [grid.rows, grid.cols],
+            "input_window": list(self.input_window(grid)),
+            "pixel_window": list(self.pixel_window(grid, size)),
+            "fraction": round(self.rows * self.cols / grid.n, 6),
+        }
+
+
+def full_grid(size: tuple[int, int], backbone: Backbone, config: Config) -> PatchGrid:
+    """The patch grid :func:`describe` puts an image of ``size = (H, W)`` on (resized to
+    ``config.load_size``, the backbone's patch and stride)."""
+    Hr, Wr = resized_shape(size[0], size[1], config.load_size)
+    return PatchGrid.for_image(Hr, Wr, int(backbone.patch_size), int(backbone.stride))
+
+
+def crop_box(mask: np.ndarray, grid: PatchGrid, margin: float = CROP_MARGIN) -> CropBox | None:
+    """The window of ``grid`` a crop around ``mask`` takes: the mask's bounding box, each side
+    moved out by ``margin`` of the box's side, clipped to the image, then every patch that
+    overlaps it (and every patch :func:`~affcorrs.descriptors.pixel_to_patch_mask` gives the
+    mask), at least one patch.
+
+    Args:
+        mask: ``(H, W)`` bool at the original image's resolution.
+        grid: the full image's patch grid (:func:`full_grid`).
+
+    Returns:
+        The CropBox, or None when ``mask`` is empty (nothing to crop around).
+    """
+    m = np.asarray(mask, dtype=bool)
+    if m.ndim != 2:
+        raise ValueError(f"a crop mask is (H, W), got shape {m.shape}")
+    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if len(rows) == 0:
+        return None
+    H, W = m.shape
+    Hr, Wr = grid.input_size
+    s, p = grid.stride, grid.patch
+
+    def span(lo: int, hi: int, size: int, size_r: int, n: int) -> tuple[int, int]:
+        """Patch range ``[first, last]`` overlapping pixels ``[lo, hi)`` grown by the margin."""
+        grow = margin * (hi - lo)
+        a = max(0.0, lo - grow) * size_r / size
+        b = min(float(size), hi + grow) * size_r / size
+        first = max(0, math.floor((a - p) / s) + 1)  # first patch with i*s + p > a
+        last = min(n - 1, math.ceil(b / s) - 1)  # last patch with i*s < b
+        first = min(first, n - 1)
+        return first, max(first, last)
+
+    r0, r1 = span(int(rows[0]), int(rows[-1]) + 1, H, Hr, grid.rows)
+    c0, c1 = span(int(cols[0]), int(cols[-1]) + 1, W, Wr, grid.cols)
+    on = pixel_to_patch_mask(torch.from_numpy(m), grid).reshape(grid.rows, grid.cols)
+    if bool(on.any()):
+        pr, pc = torch.nonzero(on.any(1)).reshape(-1), torch.nonzero(on.any(0)).reshape(-1)
+        r0, r1 = min(r0, int(pr[0])), max(r1, int(pr[-1]))
+        c0, c1 = min(c0, int(pc[0])), max(c1, int(pc[-1]))
+    return CropBox(r0, c0, r1 - r0 + 1, c1 - c0 + 1)
 
 
 @dataclass
@@ -58,6 +193,10 @@ class ImageFeatures:
         config: the config they were made under (only :data:`DESCRIBE_KEYS` matter).
         cls: ``(D_c,)`` float32 unit-norm class token of the whole image (a ViT's, when
             :func:`describe` was asked for it), or None.
+        crop: the window of ``grid`` the backbone saw (``Config.crop`` ``object``), or None
+            (the whole image).  Patches outside it are background: their ``desc`` and
+            ``keypoint_desc`` rows are zero (every cue block too) and their saliency 0; the
+            pipeline never clusters them as foreground nor matches against them.
     """
 
     image: np.ndarray
@@ -70,6 +209,12 @@ class ImageFeatures:
     backbone: str = ""
     config: Config | None = None
     cls: torch.Tensor | None = None
+    crop: CropBox | None = None
+
+    @property
+    def inside(self) -> torch.Tensor | None:
+        """``(N,)`` bool: the patches the backbone saw (:attr:`crop`), or None (all of them)."""
+        return None if self.crop is None else self.crop.inside(self.grid)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -103,6 +248,7 @@ def describe(
     saliency: bool | None = None,
     name: str = "image",
     cls: bool = False,
+    crop: CropBox | None = None,
 ) -> ImageFeatures:
     """Descriptors (and saliency) of one image, from one backbone pass.
 
@@ -118,12 +264,25 @@ def describe(
         name: how errors name the image.
         cls: also keep the backbone's class token (``ImageFeatures.cls``; a backbone without
             one, :attr:`~affcorrs.backbones.base.BackboneSpec.has_cls`, is an error).
+        crop: the window of the full image's patch grid (:func:`full_grid`, :func:`crop_box`) the
+            backbone sees, or None (the whole image).  The image is resized to ``load_size``
+            first (the same scale), then cut to the window; the window's descriptors are
+            painted back at their places in the full grid (``ImageFeatures.crop``).
 
     Returns:
         ImageFeatures stamped with ``spec.name`` and ``config``.
     """
     return describe_many(
-        backbone, spec, config, [image], depths=[depth], keypoints=keypoints, saliency=saliency, names=[name], cls=cls
+        backbone,
+        spec,
+        config,
+        [image],
+        depths=[depth],
+        keypoints=keypoints,
+        saliency=saliency,
+        names=[name],
+        cls=cls,
+        crops=[crop],
     )[0]
 
 
@@ -139,6 +298,7 @@ def describe_many(
     names: Sequence[str] | None = None,
     batch_size: int = 4,
     cls: bool = False,
+    crops: Sequence[CropBox | None] | None = None,
 ) -> list[ImageFeatures]:
     """:func:`describe` of several images, batched through the backbone.
 
@@ -154,6 +314,8 @@ def describe_many(
         names: N names for error messages (default ``image 1`` ...).
         batch_size: most images per backbone pass (>= 1); memory grows with it.
         cls: also keep each image's class token (as :func:`describe`).
+        crops: None, or N crop windows (each None or a :class:`CropBox`, as :func:`describe`'s
+            ``crop``); crops of one shape batch together.
 
     Returns:
         N ImageFeatures, in the order of ``images``.
@@ -162,8 +324,11 @@ def describe_many(
     n = len(images)
     depths = [None] * n if depths is None else list(depths)
     names = [f"image {i + 1}" for i in range(n)] if names is None else list(names)
-    if len(depths) != n or len(names) != n:
-        raise ValueError(f"describe_many: {n} images but {len(depths)} depths and {len(names)} names")
+    crops = [None] * n if crops is None else list(crops)
+    if len(depths) != n or len(names) != n or len(crops) != n:
+        raise ValueError(
+            f"describe_many: {n} images but {len(depths)} depths, {len(names)} names and {len(crops)} crops"
+        )
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if cls and not spec.has_cls:
@@ -177,6 +342,7 @@ def describe_many(
     if keypoints and cfg.keypoint_layer not in layers:
         layers.append(cfg.keypoint_layer)
     imgs: list[np.ndarray] = []
+    grids: list[PatchGrid | None] = []
     pending: dict[tuple[int, int], list[tuple[int, torch.Tensor]]] = {}
     results: list[ImageFeatures | None] = [None] * n
 
@@ -184,13 +350,23 @@ def describe_many(
         outs = _extract(backbone, spec, cfg, torch.stack([x for _, x in batch]), tuple(layers), want_sal, cls)
         share = (time.perf_counter() - t0) / len(batch)
         for (i, _), out in zip(batch, outs):
-            results[i] = _assemble(out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share)
+            results[i] = _assemble(
+                out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share, crops[i], grids[i]
+            )
 
     for i, image in enumerate(images):
         img = load_image(image, name=names[i], max_pixels=cfg.max_pixels)
         imgs.append(img)
         t0 = time.perf_counter()
         x = _backbone_input(img, cfg)
+        grids.append(None)
+        box = crops[i]
+        if box is not None:  # the full image's grid, then its window (the same scale, the same patches)
+            grid = PatchGrid.for_image(int(x.shape[-2]), int(x.shape[-1]), int(backbone.patch_size), int(backbone.stride))
+            box.check(grid)
+            y0, y1, x0, x1 = box.input_window(grid)
+            x = x[:, y0:y1, x0:x1].contiguous()
+            grids[i] = grid
         shape = (int(x.shape[-2]), int(x.shape[-1]))
         group = pending.setdefault(shape, [])
         group.append((i, x))
@@ -245,21 +421,41 @@ def _assemble(
     keypoints: bool,
     name: str,
     backbone_seconds: float,
+    crop: CropBox | None = None,
+    full: PatchGrid | None = None,
 ) -> ImageFeatures:
-    """ImageFeatures of one image from its backbone output: descriptors, cues, keypoint layer."""
+    """ImageFeatures of one image from its backbone output: descriptors, cues, keypoint layer;
+    with ``crop`` (the output is of that window of the ``full`` grid) painted back onto ``full``."""
     t1 = time.perf_counter()
     H0, W0 = img.shape[:2]
     grid = out.grid
-    layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)], log_binned=cfg.log_bin)
+    inside = None
+    if crop is not None:
+        assert full is not None  # describe_many makes the full grid of every cropped image
+        if grid.shape != (crop.rows, crop.cols) or (grid.patch, grid.stride) != (full.patch, full.stride):
+            raise ValueError(
+                f"the backbone gave a {grid.rows}x{grid.cols} grid for the {crop.rows}x{crop.cols} crop window"
+            )
+        grid, inside = full, crop.inside(full)
+    layer_desc = paint(
+        combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)], log_binned=cfg.log_bin),
+        inside,
+    )
     color_z = color_cue(img, grid, cfg) if cfg.color_weight > 0 else None
     relief_z = relief_embedding(depth, grid, (H0, W0), cfg, name) if cfg.depth_weight > 0 else None
     desc = with_cues(layer_desc, color_z, relief_z, cfg)
+    if inside is not None and (color_z is not None or relief_z is not None):
+        desc[~inside] = 0  # the cues are the image's, but a patch the backbone did not see is background
     kp = None
     if keypoints:  # keypoints match on the keypoint layer alone (no cue blocks)
         same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
-        kp = layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin)
+        kp = (
+            layer_desc
+            if same
+            else paint(combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin), inside)
+        )
     t2 = time.perf_counter()
-    sal = out.saliency.reshape(-1) if out.saliency is not None else None
+    sal = paint(out.saliency.reshape(-1, 1), inside)[:, 0] if out.saliency is not None else None
     return ImageFeatures(
         img,
         grid,
@@ -271,7 +467,19 @@ def _assemble(
         backbone=spec.name,
         config=cfg,
         cls=None if out.cls is None else l2_normalize(out.cls.reshape(1, -1).float(), inplace=False)[0],
+        crop=crop,
     )
+
+
+def paint(rows: torch.Tensor, inside: torch.Tensor | None) -> torch.Tensor:
+    """``(n, D)`` rows of a crop window's patches at their places among the full grid's ``N``
+    patches (``inside``: ``(N,)`` bool with ``n`` True, :meth:`CropBox.inside`), zeros elsewhere;
+    ``rows`` itself when ``inside`` is None."""
+    if inside is None:
+        return rows
+    out = rows.new_zeros(len(inside), rows.shape[1])
+    out[inside] = rows
+    return out
 
 
 def mirror_average(out: Any, mirrored: Any) -> Any:

@@ -31,9 +31,10 @@ from .backbones.runtime import PrecisionChoice, resolve_precision
 from .backbones.weights import requested_weights
 from .clustering import cluster_target, kmeans
 from .config import Config, migrate_keys, read_config_file
+from .crf import CRFParams
 from .descriptors import Descriptors, compact_rows_, object_coordinates, pixel_to_patch_mask
 from .errors import AffCorrsError, ConfigError, InputError
-from .features import ImageFeatures, describe, describe_many
+from .features import CROP_MARGIN, CropBox, ImageFeatures, crop_box, describe, describe_many, full_grid
 from .foreground import foreground_constants, pixel_foreground
 from .inputs import DepthSource, load_depth, load_image, load_mask
 from .keypoints import assign_keypoints, match_keypoints, nearest_patches
@@ -85,6 +86,33 @@ def resolve_config(
     base = dict(cal.values) if cal is not None else {}
     source = str(config) if isinstance(config, (str, Path)) else "config"
     return Config.from_dict({**base, **migrate_keys(user, source)}, source=source)
+
+
+def crop_window(target: Target) -> tuple[int, int, int, int] | None:
+    """``(y0, y1, x0, x1)``: the target pixels its backbone saw (``Target.crop``), or None (all)."""
+    if target.crop is None:
+        return None
+    return target.crop.pixel_window(target.grid, (int(target.image.shape[0]), int(target.image.shape[1])))
+
+
+def part_mask(
+    scores: np.ndarray,
+    background_energy: float,
+    crf: CRFParams | None,
+    image: np.ndarray,
+    window: tuple[int, int, int, int] | None = None,
+) -> np.ndarray:
+    """``(H, W)`` bool part mask of an ``(H, W)`` score map (:func:`affcorrs.scoring.mask_from_scores`:
+    the dense CRF, or the threshold); with ``window`` (:func:`crop_window`) the CRF runs on those
+    pixels only and every pixel outside it is background (a cropped target's unseen pixels)."""
+    if window is None:
+        return mask_from_scores(scores, background_energy, crf, image)
+    y0, y1, x0, x1 = window
+    out = np.zeros(scores.shape, dtype=bool)
+    out[y0:y1, x0:x1] = mask_from_scores(
+        np.ascontiguousarray(scores[y0:y1, x0:x1]), background_energy, crf, np.ascontiguousarray(image[y0:y1, x0:x1])
+    )
+    return out
 
 
 def _device_of(backbone: Backbone) -> str:
@@ -209,6 +237,7 @@ class AffCorrs:
         name: str = "image",
         depth: DepthSource | None = None,
         cls: bool = False,
+        crop: CropBox | None = None,
     ) -> ImageFeatures:
         """Descriptors (and saliency) of one image, from one backbone pass
         (:func:`affcorrs.features.describe` with this model's backbone and config).
@@ -220,6 +249,8 @@ class AffCorrs:
             depth: optional ``(H, W)`` depth of the image (array, or 16-bit PNG path in mm),
                 for the depth-relief cue (``Config.depth_weight > 0``).
             cls: also keep the class token (``ImageFeatures.cls``; ViT backbones only).
+            crop: the window of the image's patch grid the backbone sees (:meth:`target_crop`,
+                :meth:`support_crop`), or None: the whole image.
         """
         return describe(
             self.backbone,
@@ -231,6 +262,7 @@ class AffCorrs:
             saliency=saliency,
             name=name,
             cls=cls,
+            crop=crop,
         )
 
     def describe_many(
@@ -242,6 +274,7 @@ class AffCorrs:
         depths: Sequence[DepthSource | None] | None = None,
         batch_size: int = 4,
         cls: bool = False,
+        crops: Sequence[CropBox | None] | None = None,
     ) -> list[ImageFeatures]:
         """:meth:`describe` of N images, batched through the backbone
         (:func:`affcorrs.features.describe_many`: images of one resized shape share a
@@ -250,6 +283,7 @@ class AffCorrs:
         Args:
             images: N paths, PIL images or ``(H, W, 3)`` uint8 arrays.
             depths: None or N depths (None, array or 16-bit PNG path, mm) for the depth cue.
+            crops: None or N crop windows (None: the whole image), as :meth:`describe`'s ``crop``.
 
         Returns:
             N ImageFeatures, each with its ``(N_i, D)`` descriptors, in input order.
@@ -265,10 +299,74 @@ class AffCorrs:
             names=names,
             batch_size=batch_size,
             cls=cls,
+            crops=crops,
         )
 
+    # ------------------------------------------------------------------ crop (Config.crop)
+    def crop_around(self, image: np.ndarray, mask: np.ndarray | None) -> CropBox | None:
+        """The window of ``image``'s patch grid around the ``(H, W)`` bool ``mask``
+        (:func:`affcorrs.features.crop_box`: its box plus the margin, on the grid), or None when
+        ``Config.crop`` is ``none``, ``mask`` is None or it is empty (the whole image)."""
+        if self.config.crop != "object" or mask is None:
+            return None
+        return crop_box(mask, full_grid(image.shape[:2], self.backbone, self.config))
+
+    def _saliency_foreground(self) -> bool:
+        """Whether a target without a mask takes the backbone's own saliency (known only after its pass)."""
+        return self.spec.has_saliency and self.config.foreground == "saliency"
+
+    def known_foreground(
+        self, image: np.ndarray, mask: MaskLike | None = None, depth: DepthSource | None = None, name: str = "mask"
+    ) -> np.ndarray | None:
+        """The ``(H, W)`` bool object of ``image`` known before its backbone pass, by the rule of
+        :meth:`prepare_target`: ``mask`` when given, else the RGB-D / image-only foreground
+        (:meth:`pixel_foreground`); None when the object is the backbone's own saliency."""
+        size = (int(image.shape[0]), int(image.shape[1]))
+        if mask is not None:
+            return load_mask(mask, size, name=name)
+        if self._saliency_foreground():
+            return None
+        d = None if depth is None else load_depth(depth, size)
+        return pixel_foreground(image, d, seed=self.config.seed)[0]
+
+    def target_crop(
+        self, image: np.ndarray, target_mask: MaskLike | None = None, depth: DepthSource | None = None
+    ) -> CropBox | None:
+        """The window the backbone sees of a target (``Config.crop`` ``object``): around its
+        foreground when that is known before the pass (:meth:`known_foreground`); None (the whole
+        image) with ``crop`` ``none`` or when the foreground is the ViT's own saliency."""
+        if self.config.crop != "object":
+            return None
+        return self.crop_around(image, self.known_foreground(image, target_mask, depth, "target mask"))
+
+    def support_crop(
+        self,
+        image: np.ndarray,
+        parts: Mapping[str, MaskLike],
+        object_mask: MaskLike | None = None,
+        depth: DepthSource | None = None,
+    ) -> CropBox | None:
+        """The window the backbone sees of a support (``Config.crop`` ``object``): around its
+        object (``object_mask``, else the foreground :meth:`known_foreground` gives) joined with
+        its parts; None (the whole image) with ``crop`` ``none``, or when the object would be the
+        ViT's own saliency and no ``object_mask`` is given."""
+        if self.config.crop != "object":
+            return None
+        obj = self.known_foreground(image, object_mask, depth, "support object mask")
+        if obj is None:
+            return None
+        size = obj.shape
+        for n, m in parts.items():
+            obj = obj | load_mask(m, size, name=f"part mask {n!r}")
+        return self.crop_around(image, obj)
+
     def _features(
-        self, image: ImageLike | ImageFeatures, keypoints: bool, depth: DepthSource | None, name: str
+        self,
+        image: ImageLike | ImageFeatures,
+        keypoints: bool,
+        depth: DepthSource | None,
+        name: str,
+        crop: Any = None,
     ) -> ImageFeatures:
         if isinstance(image, ImageFeatures):
             image.check_made_by(self.backbone_name, self.config, f"the {name}'s features")
@@ -278,6 +376,9 @@ class AffCorrs:
                     "call describe(image, keypoints=True) or pass the image itself",
                 )
             return image
+        if self.config.crop == "object" and crop is not None:
+            img = load_image(image, name=name, max_pixels=self.config.max_pixels)
+            return self.describe(img, keypoints=keypoints, name=name, depth=depth, crop=crop(img))
         return self.describe(image, keypoints=keypoints, name=name, depth=depth)
 
     def _descriptors(self, feats: ImageFeatures, obj: torch.Tensor | None) -> Descriptors:
@@ -319,7 +420,9 @@ class AffCorrs:
         if not parts:
             raise InputError("no support parts given", "pass at least one part mask, e.g. parts={'grasp': mask}")
         has_kp = keypoints is not None and len(keypoints) > 0
-        feats = self._features(image, has_kp, depth, "support image")
+        feats = self._features(
+            image, has_kp, depth, "support image", lambda img: self.support_crop(img, parts, object_mask, depth)
+        )
         t0 = time.perf_counter()
         masks = {str(n): load_mask(m, feats.size, name=f"part mask {n!r}") for n, m in parts.items()}
         kp_by_part = assign_keypoints(keypoints, masks, feats.size) if has_kp else {}
@@ -335,6 +438,8 @@ class AffCorrs:
             obj, _ = self._foreground(feats, object_mask, depth, name="support object mask")
             for q in queries.values():
                 obj = obj | q
+            if feats.inside is not None:  # the patches the backbone did not see are background
+                obj = obj & feats.inside
         desc = self._descriptors(feats, obj)
         out: dict[str, PartQuery] = {}
         for name, q in queries.items():
@@ -375,7 +480,10 @@ class AffCorrs:
         ``describe(image, depth=...)`` otherwise).
         """
         owned = not isinstance(image, ImageFeatures)
-        return self._target(self._features(image, keypoints, depth, "target image"), owned, target_mask, depth)
+        feats = self._features(
+            image, keypoints, depth, "target image", lambda img: self.target_crop(img, target_mask, depth)
+        )
+        return self._target(feats, owned, target_mask, depth)
 
     def _target(
         self, feats: ImageFeatures, owned: bool, target_mask: MaskLike | None, depth: DepthSource | None
@@ -385,6 +493,9 @@ class AffCorrs:
         cfg = self.config
         t0 = time.perf_counter()
         fg, source = self._foreground(feats, target_mask, depth, name="target mask")
+        inside = feats.inside
+        if inside is not None:  # the patches the backbone did not see are background
+            fg = fg & inside
         if not bool(fg.any()):
             raise InputError(
                 f"the target foreground ({source}) covers no patch",
@@ -401,16 +512,31 @@ class AffCorrs:
             # storage goes with fg_desc; ImageFeatures.desc is not Optional for any other use
             feats.desc = None  # type: ignore[assignment]
             desc = None
-        tc = cluster_target(
-            desc,
-            fg,
-            cfg.n_target_clusters,
-            cfg.n_background_clusters,
-            cfg.kmeans_iters,
-            cfg.seed,
-            cfg.geometry_weight,
-            fg_desc=fg_desc,
-        )
+        if inside is not None and desc is not None and cfg.n_background_clusters > 0:
+            # the background clusters are of the patches the backbone saw; the others keep label -1
+            tc = cluster_target(
+                desc[inside],
+                fg[inside],
+                cfg.n_target_clusters,
+                cfg.n_background_clusters,
+                cfg.kmeans_iters,
+                cfg.seed,
+                cfg.geometry_weight,
+            )
+            labels = torch.full((len(fg),), -1, dtype=torch.long)
+            labels[inside] = tc.labels
+            tc.labels = labels
+        else:
+            tc = cluster_target(
+                desc,
+                fg,
+                cfg.n_target_clusters,
+                cfg.n_background_clusters,
+                cfg.kmeans_iters,
+                cfg.seed,
+                cfg.geometry_weight,
+                fg_desc=fg_desc,
+            )
         secs = {**feats.seconds, "target_clustering": time.perf_counter() - t0}
         return Target(
             feats.image,
@@ -424,6 +550,7 @@ class AffCorrs:
             self.backbone_name,
             secs,
             feats.has_depth_cue,
+            feats.crop,
         )
 
     def foreground(
@@ -519,12 +646,13 @@ class AffCorrs:
         secs.update(matching=0.0, crf=0.0, keypoints=0.0)
         matched = match_target(support, tgt)
         masks, scores, cscores, kps = {}, {}, {}, {}
+        window = crop_window(tgt)
         for n in names:
             pq = support.parts[n]
             t0 = time.perf_counter()
             ps = score_part(support, n, tgt, matched)
             t1 = time.perf_counter()
-            mask = mask_from_scores(ps.scores, bg, crf, tgt.image)
+            mask = part_mask(ps.scores, bg, crf, tgt.image, window)
             t2 = time.perf_counter()
             secs["matching"] += t1 - t0
             secs["crf"] += t2 - t1
@@ -535,7 +663,20 @@ class AffCorrs:
                 secs["keypoints"] += time.perf_counter() - t2
         fg_px = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all
-        prov = {**self.provenance(), "target_foreground": tgt.foreground_source}
+        prov = {
+            **self.provenance(),
+            "target_foreground": tgt.foreground_source,
+            "crop": {
+                "mode": cfg.crop,
+                "margin": CROP_MARGIN,
+                "target": None if tgt.crop is None else tgt.crop.to_dict(tgt.grid, (H0, W0)),
+                "support": (
+                    None
+                    if support.features.crop is None
+                    else support.features.crop.to_dict(support.features.grid, support.features.size)
+                ),
+            },
+        }
         presence = {n: part_presence(cscores[n], bg, masks[n]) for n in names}
         return TransferResult(masks, scores, cscores, kps, fg_px, bg, secs, prov, presence)
 

@@ -24,7 +24,7 @@ from .backbones.base import PatchGrid
 from .config import Config
 from .descriptors import Descriptors, patch_to_pixels
 from .errors import InputError
-from .features import ImageFeatures
+from .features import CropBox, ImageFeatures
 from .outputs import write_bytes_atomic
 
 __all__ = ["PartQuery", "Support", "Target", "TransferResult", "load_tensors", "save_tensors"]
@@ -111,6 +111,7 @@ class Target:
         config: the config it was prepared with (scoring checks it matches the support's).
         backbone: the registry name of the backbone that described it.
         has_depth_cue: its descriptors carry the depth-relief cue (see ImageFeatures).
+        crop: the window of ``grid`` its backbone saw (``ImageFeatures.crop``), or None.
     """
 
     image: np.ndarray
@@ -124,6 +125,7 @@ class Target:
     backbone: str
     seconds: dict[str, float] = field(default_factory=dict)
     has_depth_cue: bool = False
+    crop: CropBox | None = None
 
     def foreground_pixels(self) -> np.ndarray:
         """``(H, W)`` bool: the foreground patches painted onto the target image's pixels."""
@@ -151,6 +153,7 @@ class Target:
             "backbone": self.backbone,
             "seconds": json.dumps(self.seconds),
             "has_depth_cue": json.dumps(bool(self.has_depth_cue)),
+            "crop": json.dumps(None if self.crop is None else self.crop.to_list()),
         }
         save_tensors(path, tensors, meta)
 
@@ -171,6 +174,7 @@ class Target:
             meta["backbone"],
             {k: float(v) for k, v in json.loads(meta["seconds"]).items()},
             json.loads(meta["has_depth_cue"]),
+            None if json.loads(meta.get("crop", "null")) is None else CropBox.from_list(json.loads(meta["crop"])),
         )
 
 

@@ -90,7 +90,11 @@ def match_target(support: Support, target: Target) -> Matched:
     F_T = target.fg_centroids
     if F_T.has_geometry and cfg.geometry_flip:
         F_T = apply_flip_choice(F_T, support.object_desc, cfg.geometry_weight)
-    return Matched(F_T, similarity(F_T, support.desc, cfg.geometry_weight))
+    sim_tr = similarity(F_T, support.desc, cfg.geometry_weight)
+    inside = support.features.inside
+    if inside is not None:  # a cropped support's unseen patches are background: never matched (Eq. 3)
+        sim_tr[:, ~inside] = float("-inf")
+    return Matched(F_T, sim_tr)
 
 
 def part_similarities(support: Support, part: str, matched: Matched) -> tuple[torch.Tensor, torch.Tensor]:

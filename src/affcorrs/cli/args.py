@@ -9,7 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .. import backbones
-from ..config import PRECISIONS, read_config_file
+from ..config import CROPS, PRECISIONS, read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import MemorySettings
@@ -106,8 +106,8 @@ def add_model_args(
     p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True, weights_help: str | None = None
 ) -> None:
     """The model options every model-loading command shares: ``--backbone`` (unless the command
-    has its own default), ``--weights``, ``--config``, ``--device``, ``--precision`` and ``--no-crf``
-    (:func:`config_from_args` folds the last two into the config)."""
+    has its own default), ``--weights``, ``--config``, ``--device``, ``--precision``, ``--crop`` and
+    ``--no-crf`` (:func:`config_from_args` folds the last three into the config)."""
     if backbone:
         add_backbone_arg(p)
     p.add_argument(
@@ -129,17 +129,27 @@ def add_model_args(
         "with AMX or AVX512-BF16, a CUDA device that supports it), else fp32; fp16 on CUDA only. "
         "`affcorrs info` says what auto picks here",
     )
+    p.add_argument(
+        "--crop",
+        choices=CROPS,
+        help="what the backbone sees (config key crop; default: the config's, else none): none = the whole "
+        "image; object = the object's box plus a margin (a target mask, the depth or image foreground; a "
+        "support's object and parts), its descriptors painted back at their places. A target whose "
+        "foreground is a ViT's own CLS-attention saliency is seen whole",
+    )
     if crf:
         p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
 
 
 def config_from_args(args: argparse.Namespace) -> dict:
-    """The ``--config`` file (if any) with ``--precision`` and ``--no-crf`` applied, as a mapping
-    for ``resolve_config`` (``--precision`` overrides the file's ``precision``, or its retired
-    ``bf16``)."""
+    """The ``--config`` file (if any) with ``--precision``, ``--crop`` and ``--no-crf`` applied, as a
+    mapping for ``resolve_config`` (``--precision`` overrides the file's ``precision``, or its
+    retired ``bf16``; ``--crop`` the file's ``crop``)."""
     cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
     if getattr(args, "precision", None) is not None:
         cfg = {**{k: v for k, v in cfg.items() if k != "bf16"}, "precision": args.precision}
+    if getattr(args, "crop", None) is not None:
+        cfg = {**cfg, "crop": args.crop}
     if getattr(args, "no_crf", False):
         cfg = {**cfg, "crf": False}
     return cfg

@@ -5,7 +5,7 @@ its metrics.  The :class:`~affcorrs.eval.runner.PairRunner` owns the caches (ima
 features, targets) and the order of work; a method only says what it needs from them:
 
 * :class:`AffCorrsMethod` -- the paper's method through the pipeline's one scoring path
-  (:func:`affcorrs.scoring.score_part` -> :func:`affcorrs.scoring.mask_from_scores`);
+  (:func:`affcorrs.scoring.score_part` -> :func:`affcorrs.pipeline.part_mask`);
   for the swept variants the score map is thresholded over a grid instead
   (:mod:`affcorrs.eval.sweep`);
 * :class:`WholeObjectMethod` -- the floor: predict the whole target foreground;
@@ -28,9 +28,9 @@ import torch
 from ..descriptors import patch_to_pixels, pixel_to_patch_mask
 from ..errors import InputError
 from ..features import ImageFeatures
-from ..pipeline import AffCorrs
+from ..pipeline import AffCorrs, crop_window, part_mask
 from ..records import Target
-from ..scoring import mask_from_scores, match_target, score_part
+from ..scoring import match_target, score_part
 from . import baselines
 
 __all__ = [
@@ -174,7 +174,7 @@ class AffCorrsMethod(Method):
         t0 = runner.timer.add("matching", t0)
         if runner.grid is not None:
             return runner.curves(smap, gt)
-        mask = mask_from_scores(smap, cfg.resolved_background_energy, cfg.crf_params(), tgt.image)
+        mask = part_mask(smap, cfg.resolved_background_energy, cfg.crf_params(), tgt.image, crop_window(tgt))
         runner.timer.add("crf" if cfg.crf else "threshold", t0)
         iou, fw = runner.metrics(mask, gt)
         return {"iou": iou, "fw": fw}

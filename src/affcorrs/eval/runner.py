@@ -10,7 +10,7 @@ import logging
 import os
 import time
 from collections import OrderedDict, defaultdict
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -87,24 +87,36 @@ class PairRunner:
         self.match_memo: dict[tuple[int, int], Any] = {}
 
     # ---------------------------------------------------------------- caches
-    def features(self, name: str) -> Any:
-        """ImageFeatures of sample ``name`` (LRU-cached, bounded by ``cache_bytes``)."""
-        if name in self._feats:
-            self._feats.move_to_end(name)
+    def _key(self, name: str, role: str) -> Any:
+        """The feature LRU's key of sample ``name`` as a ``target`` or ``support``: one entry for
+        both, unless the backbone sees a crop (``Config.crop``), whose window depends on the role."""
+        return name if self.model is None or self.model.config.crop == "none" else (name, role)
+
+    def features(self, name: str, role: str = "target", crop: Callable[[np.ndarray], Any] | None = None) -> Any:
+        """ImageFeatures of sample ``name`` (LRU-cached, bounded by ``cache_bytes``) as a ``role``
+        (``target`` or ``support``); ``crop``: the image -> its crop window (``Config.crop``)."""
+        key = self._key(name, role)
+        if key in self._feats:
+            self._feats.move_to_end(key)
             self.counts["describe_cache_hits"] += 1
-            return self._feats[name]
+            return self._feats[key]
         t0 = time.perf_counter()
         img = self.samples[name].load_rgb()
         # the depth cue, when the config uses it, reads the sample's depth (every UMD_i sample has one)
         depth = self.samples[name].depth if self.model.config.depth_weight > 0 and self.use_depth else None
         self.timer.add("load_data", t0)
-        f = self.model.describe(img, name=name, depth=depth)
+        box = None
+        if crop is not None and self.model.config.crop != "none":
+            t0 = time.perf_counter()
+            box = crop(img)
+            self.timer.add("crop_window", t0)
+        f = self.model.describe(img, name=name, depth=depth, crop=box)
         for k, v in f.seconds.items():
             self.timer.stages[k] += v
         self.counts["describes"] += 1
         nbytes = feature_bytes(f)
         if nbytes <= self.cache_bytes:
-            self._feats[name] = f
+            self._feats[key] = f
             self._feats_bytes += nbytes
             while self._feats_bytes > self.cache_bytes:
                 _, old = self._feats.popitem(last=False)
@@ -130,7 +142,8 @@ class PairRunner:
             self.method.target_extras(self, entry, None, obj)
             self.fg_sources["mask"] += 1
         else:
-            feats = self.features(name)
+            model = self.model
+            feats = self.features(name, "target", lambda img: model.target_crop(img, obj, depth))
             try:
                 tgt = self.model.prepare_target(feats, target_mask=obj, depth=depth)
             except InputError as exc:
@@ -154,7 +167,7 @@ class PairRunner:
         """
         pending: OrderedDict[str, Sequence[tuple[str, str]]] = OrderedDict(groups)
         while pending:
-            name = next((n for n in pending if n in self._feats), next(iter(pending)))
+            name = next((n for n in pending if self._key(n, "support") in self._feats), next(iter(pending)))
             items = pending.pop(name)
             yield from self._run_support(name, items)
 
@@ -163,7 +176,6 @@ class PairRunner:
         parts: dict[str, Any] = {}
         notes: dict[str, str] = {}
         if self.method.uses_support:
-            feats = self.features(name)
             s = self.samples[name]
             t0 = time.perf_counter()
             # every annotated part, not only those of the pairs to run: the object frame joins the
@@ -171,7 +183,10 @@ class PairRunner:
             masks = ground_truths(s, s.load_labels())
             obj = s.load_object_mask() if self.target_mask == "object" else None
             depth = s.load_depth() if self.target_mask == "saliency" and self.use_depth else None
-            t0 = self.timer.add("load_data", t0)
+            self.timer.add("load_data", t0)
+            model = self.model
+            feats = self.features(name, "support", lambda img: model.support_crop(img, masks, obj, depth))
+            t0 = time.perf_counter()
             parts, notes = self.method.support_parts(self, feats, masks, obj, depth)
             self.timer.add("support_parts", t0)
             self.counts["supports"] += 1
