@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from affcorrs.config import DESCRIBE_KEYS, PRECISIONS, Config, migrate_keys
+from affcorrs.config import CROPS, DESCRIBE_KEYS, PRECISIONS, Config, migrate_keys
 from affcorrs.errors import ConfigError
 
 
@@ -114,6 +114,18 @@ def test_precision_default_and_values():
         Config(precision="int8")
     assert "fp16 needs a CUDA device" in e.value.hint
     assert "precision" in DESCRIBE_KEYS and "bf16" not in DESCRIBE_KEYS  # it changes the descriptors
+
+
+def test_crop_default_and_values():
+    assert Config().crop == "none" and CROPS == ("none", "object")
+    assert Config.from_dict({"crop": "object"}).crop == "object"
+    with pytest.raises(ConfigError, match=r"crop must be one of \('none', 'object'\), got 'box'") as e:
+        Config.from_dict({"crop": "box"})
+    assert "object's box" in e.value.hint
+    with pytest.raises(ConfigError, match="crop = 1 has the wrong type"):
+        Config.from_dict({"crop": 1})
+    # features carry their own crop window (ImageFeatures.crop): the key is not a descriptor setting
+    assert "crop" not in DESCRIBE_KEYS
 
 
 @pytest.mark.parametrize(("old", "new"), [(True, "bf16"), (False, "fp32")])

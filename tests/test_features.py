@@ -99,3 +99,127 @@ def test_color_cue_takes_a_read_only_image_without_a_warning():
         warnings.simplefilter("error")
         out = color_cue(ro, grid, Config())
     assert torch.equal(out, color_cue(img, grid, Config())) and not ro.flags.writeable
+
+
+# ---------------------------------------------------------------------------- crop (Config.crop)
+from affcorrs.features import CROP_MARGIN, CropBox, crop_box, full_grid  # noqa: E402
+from helpers.local_backbone import LOCAL, register_local  # noqa: E402
+
+
+@pytest.fixture()
+def local_model():
+    register_local()
+    return AffCorrs.from_pretrained(LOCAL, weights="random", config={"load_size": 32, "stride": 2, "log_bin": False})
+
+
+def test_the_margin_is_a_tenth_of_the_box_side() -> None:
+    assert CROP_MARGIN == 0.1
+
+
+@pytest.mark.parametrize(
+    ("size", "patch", "stride", "box", "want"),
+    [
+        # 40 x 40 grid of 4-px patches at stride 4 (no resize: the image is 160 px): box rows
+        # 40..79 grow by 4 px to 36..83 -> patches overlapping [36, 84): 9 .. 20
+        ((160, 160), 4, 4, (40, 80, 40, 80), CropBox(9, 9, 12, 12)),
+        # patch 8, stride 4 on 64 px: rows 16..31 (16 px, margin 1.6) -> [14.4, 33.6):
+        # first i with 4i + 8 > 14.4 is 2, last with 4i < 33.6 is 8
+        ((64, 64), 8, 4, (16, 32, 16, 32), CropBox(2, 2, 7, 7)),
+        # a one-pixel mask still gets a patch (stride 8, patch 8: pixel 20 is in patch 2)
+        ((64, 64), 8, 8, (20, 21, 20, 21), CropBox(2, 2, 1, 1)),
+        # clipped to the image: a mask at the corner, patch 4 stride 2 on 32 px (15 x 15 patches):
+        # rows [0, 11) -> patches 0..5; columns 22..31 grow to [21, 32) -> patches 9..14
+        ((32, 32), 4, 2, (0, 10, 22, 32), CropBox(0, 9, 6, 6)),
+    ],
+)
+def test_the_crop_box_is_every_patch_overlapping_the_grown_box(size, patch, stride, box, want) -> None:
+    m = np.zeros(size, bool)
+    r0, r1, c0, c1 = box
+    m[r0:r1, c0:c1] = True
+    grid = PatchGrid.for_image(size[0], size[1], patch, stride)
+    got = crop_box(m, grid)
+    assert got == want
+    got.check(grid)
+
+
+def test_a_crop_windows_patches_are_the_full_grids_patches() -> None:
+    grid = PatchGrid.for_image(30, 50, patch=8, stride=4)  # 6 x 11 patches
+    box = CropBox(1, 2, 3, 4)
+    y0, y1, x0, x1 = box.input_window(grid)
+    assert (y0, y1, x0, x1) == (4, 4 + 2 * 4 + 8, 8, 8 + 3 * 4 + 8)
+    sub = PatchGrid.for_image(y1 - y0, x1 - x0, 8, 4)
+    assert sub.shape == (3, 4)
+    full_c = grid.centers().reshape(6, 11, 2)[1:4, 2:6].reshape(-1, 2)
+    assert torch.equal(sub.centers() + torch.tensor([y0, x0]), full_c)
+    inside = box.inside(grid).reshape(6, 11)
+    assert int(inside.sum()) == 12 and bool(inside[1:4, 2:6].all())
+    # rows of the crop's grid in row-major order are the full grid's inside rows in row-major order
+    assert torch.nonzero(box.inside(grid)).reshape(-1).tolist()[:4] == [13, 14, 15, 16]
+
+
+def test_the_pixel_window_rounds_outwards_to_the_original_image() -> None:
+    grid = PatchGrid.for_image(32, 48, patch=4, stride=2)  # a 64 x 96 image at load size 32
+    assert CropBox(3, 5, 4, 2).input_window(grid) == (6, 16, 10, 16)
+    assert CropBox(3, 5, 4, 2).pixel_window(grid, (64, 96)) == (12, 32, 20, 32)
+    assert CropBox(3, 5, 4, 2).pixel_window(grid, (65, 97)) == (12, 33, 20, 33)
+
+
+def test_an_empty_mask_has_no_crop_box_and_a_box_off_the_grid_is_refused() -> None:
+    grid = PatchGrid.for_image(16, 16, 4, 4)
+    assert crop_box(np.zeros((16, 16), bool), grid) is None
+    with pytest.raises(ValueError, match="leaves"):
+        CropBox(2, 2, 3, 1).check(grid)
+    with pytest.raises(ValueError, match="empty"):
+        CropBox(0, 0, 0, 1).check(grid)
+    assert CropBox.from_list([1, 2, 3, 4]) == CropBox(1, 2, 3, 4)
+    with pytest.raises(ValueError, match="row0"):
+        CropBox.from_list([1, 2, 3])
+
+
+def _scene() -> np.ndarray:
+    return np.random.default_rng(3).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+
+
+def test_painted_back_descriptors_equal_the_whole_images_inside_the_box(local_model) -> None:
+    img = _scene()
+    full = local_model.describe(img, keypoints=True, saliency=True)
+    grid = full_grid(img.shape[:2], local_model.backbone, local_model.config)
+    assert grid == full.grid and full.crop is None and full.inside is None
+    box = CropBox(3, 4, 5, 7)
+    crop = local_model.describe(img, keypoints=True, saliency=True, crop=box)
+    assert crop.grid == full.grid and crop.crop == box
+    # the backbone saw only the window (the image resized first, then cut)
+    assert local_model.backbone.calls[-1] == (2 * 4 + 4, 2 * 6 + 4)
+    inside = crop.inside
+    assert int(inside.sum()) == 35
+    assert torch.equal(crop.desc[inside], full.desc[inside])
+    assert torch.equal(crop.keypoint_desc[inside], full.keypoint_desc[inside])
+    assert bool((crop.desc[~inside] == 0).all()) and bool((crop.keypoint_desc[~inside] == 0).all())
+    assert crop.saliency is None  # the local backbone is registered without saliency
+
+
+def test_the_cues_are_the_images_inside_the_box_and_zero_outside(local_model) -> None:
+    img = _scene()
+    cfg = local_model.config.replace(color_weight=0.5)
+    model = AffCorrs(local_model.backbone, cfg, LOCAL)
+    full, crop = model.describe(img), model.describe(img, crop=CropBox(1, 1, 4, 4))
+    inside = crop.inside
+    assert full.desc.shape == crop.desc.shape
+    assert torch.equal(crop.desc[inside], full.desc[inside])
+    assert bool((crop.desc[~inside] == 0).all())
+
+
+def test_describe_many_batches_crops_of_one_shape_and_equals_describe(local_model) -> None:
+    img = _scene()
+    boxes = [CropBox(0, 0, 3, 3), None, CropBox(2, 5, 3, 3)]
+    many = local_model.describe_many([img, img, img], crops=boxes)
+    for f, b in zip(many, boxes):
+        one = local_model.describe(img, crop=b)
+        assert f.crop == b and torch.equal(f.desc, one.desc)
+    with pytest.raises(ValueError, match="crops"):
+        local_model.describe_many([img], crops=[None, None])
+
+
+def test_a_crop_box_off_the_images_grid_is_refused(local_model) -> None:
+    with pytest.raises(ValueError, match="leaves"):
+        local_model.describe(_scene(), crop=CropBox(0, 0, 100, 1))

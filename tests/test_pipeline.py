@@ -447,3 +447,119 @@ def test_a_model_built_by_hand_takes_its_backbones_precision(small_model):
     }
     with pytest.raises(ConfigError, match="the config says precision bf16 but the backbone computes in fp32"):
         AffCorrs(small_model.backbone, Config(**{**small_model.config.__dict__, "precision": "bf16"}), "dino_vits8")
+
+
+# ---------------------------------------------------------------------------- crop (Config.crop)
+from affcorrs.features import CropBox, crop_box, full_grid  # noqa: E402
+from affcorrs.pipeline import crop_window, part_mask  # noqa: E402
+from affcorrs.records import Target  # noqa: E402
+from affcorrs.scoring import match_target  # noqa: E402
+from helpers.local_backbone import LOCAL, register_local  # noqa: E402
+
+
+def _crop_model(crop: str = "object", saliency: bool = False, **cfg) -> AffCorrs:
+    register_local(has_saliency=saliency)
+    base = {"load_size": 32, "stride": 2, "log_bin": False, "crop": crop, "kmeans_iters": 5, "crf": False}
+    return AffCorrs.from_pretrained(LOCAL, weights="random", config={**base, **cfg})
+
+
+def _crop_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 60, (64, 96, 3), dtype=np.uint8)
+    img[20:44, 30:60] = rng.integers(150, 255, (24, 30, 3), dtype=np.uint8)
+    obj = np.zeros((64, 96), bool)
+    obj[20:44, 30:60] = True
+    part = np.zeros_like(obj)
+    part[20:44, 30:40] = True
+    return img, obj, part
+
+
+def test_a_target_with_a_mask_is_cropped_around_it_and_its_outside_is_background() -> None:
+    model = _crop_model()
+    img, obj, _ = _crop_scene()
+    tgt = model.prepare_target(img, target_mask=obj)
+    want = crop_box(obj, full_grid(img.shape[:2], model.backbone, model.config))
+    assert tgt.crop == want and tgt.crop is not None
+    inside = tgt.crop.inside(tgt.grid)
+    assert bool(inside.sum() < tgt.grid.n)
+    assert not bool(tgt.foreground[~inside].any())
+    assert bool((tgt.labels[~inside] == -1).all())
+    # the same target without the crop: whole image, the same grid
+    full = _crop_model("none").prepare_target(img, target_mask=obj)
+    assert full.crop is None and full.grid == tgt.grid
+
+
+def test_background_clusters_of_a_cropped_target_are_of_the_patches_it_saw() -> None:
+    model = _crop_model(n_background_clusters=3)
+    img, obj, _ = _crop_scene()
+    tgt = model.prepare_target(img, target_mask=obj)
+    inside = tgt.crop.inside(tgt.grid)
+    assert bool((tgt.labels[~inside] == -1).all())
+    assert bool((tgt.labels[inside] >= 0).any())
+
+
+def test_a_target_whose_foreground_is_the_backbones_saliency_is_seen_whole() -> None:
+    model = _crop_model(saliency=True, foreground="saliency", saliency_threshold=0.5)
+    img, obj, _ = _crop_scene()
+    assert model.target_crop(img) is None
+    assert model.prepare_target(img).crop is None
+    assert model.target_crop(img, obj) is not None  # a given mask is known before the pass
+    # the pixel foreground is known before the pass too
+    assert _crop_model(saliency=True, foreground="pixel").target_crop(img) is not None
+
+
+def test_a_cropped_support_never_matches_the_patches_it_did_not_see() -> None:
+    model = _crop_model()
+    img, obj, part = _crop_scene()
+    sup = model.prepare_support(img, parts={"grasp": part}, object_mask=obj)
+    box = sup.features.crop
+    assert box == crop_box(obj, full_grid(img.shape[:2], model.backbone, model.config))
+    tgt = model.prepare_target(img, target_mask=obj)
+    sim = match_target(sup, tgt).sim_tr
+    inside = sup.features.inside
+    assert bool(torch.isinf(sim[:, ~inside]).all()) and bool(torch.isfinite(sim[:, inside]).all())
+    res = model.transfer(sup, tgt)
+    assert res.provenance["crop"]["mode"] == "object"
+    assert res.provenance["crop"]["target"]["patches"] == tgt.crop.to_list()
+    assert res.provenance["crop"]["support"]["patches"] == box.to_list()
+    y0, y1, x0, x1 = crop_window(tgt)
+    outside = np.ones(img.shape[:2], bool)
+    outside[y0:y1, x0:x1] = False
+    assert not res.masks["grasp"][outside].any()
+
+
+def test_a_support_is_cropped_around_its_object_joined_with_its_parts() -> None:
+    model = _crop_model()
+    img, obj, part = _crop_scene()
+    far = np.zeros_like(part)
+    far[2:6, 80:90] = True  # a part outside the object box grows the window
+    grid = full_grid(img.shape[:2], model.backbone, model.config)
+    assert model.support_crop(img, {"a": part, "b": far}, obj) == crop_box(obj | far, grid)
+
+
+def test_crop_none_is_todays_transfer_exactly(small_model, scene, scene_shifted) -> None:
+    assert small_model.config.crop == "none"
+    img, parts = scene
+    sup = small_model.prepare_support(img, parts=parts)
+    res = small_model.transfer(sup, scene_shifted[0])
+    assert sup.features.crop is None
+    assert res.provenance["crop"] == {"mode": "none", "margin": 0.1, "target": None, "support": None}
+
+
+def test_the_crf_runs_on_the_window_and_the_rest_is_background() -> None:
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (20, 30, 3), dtype=np.uint8)
+    scores = np.full((20, 30), 0.9, np.float32)
+    whole = part_mask(scores, 0.5, None, img)
+    assert whole.all()
+    win = part_mask(scores, 0.5, None, img, (2, 10, 5, 25))
+    assert win[2:10, 5:25].all() and int(win.sum()) == 8 * 20
+
+
+def test_a_cropped_target_saves_and_loads_its_crop(tmp_path) -> None:
+    model = _crop_model()
+    img, obj, _ = _crop_scene()
+    tgt = model.prepare_target(img, target_mask=obj)
+    tgt.save(tmp_path / "t.safetensors")
+    back = Target.load(tmp_path / "t.safetensors")
+    assert back.crop == tgt.crop and isinstance(back.crop, CropBox)

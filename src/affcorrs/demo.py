@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import PRECISIONS
+from .config import CROPS, PRECISIONS
 from .eval.metrics import iou
 from .pipeline import AffCorrs
 from .results import write_transfer
@@ -143,14 +143,17 @@ def run_demo(
     weights: str | None = None,
     crf: bool = True,
     precision: str | None = None,
+    crop: str | None = None,
 ) -> dict:
-    """Run the demo transfer and write its outputs into ``out`` (atomically); ``precision``: the
-    config's ``precision`` (None: the backbone's calibration, else auto)."""
+    """Run the demo transfer and write its outputs into ``out`` (atomically); ``precision``, ``crop``:
+    the config's ``precision`` and ``crop`` (None: the backbone's calibration, else the default)."""
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]
     t0 = time.perf_counter()
     config = {"crf": crf, **({"precision": precision} if precision is not None else {})}
+    if crop is not None:
+        config["crop"] = crop
     model = AffCorrs.from_pretrained(backbone, weights=weights, config=config)
     t_model = time.perf_counter() - t0
     support = model.prepare_support(s_img, s_parts)
@@ -189,11 +192,14 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
         help="what the backbone computes in (default: its calibration, else auto: bf16 where the device "
         "computes it natively, else fp32)",
     )
+    p.add_argument(
+        "--crop", choices=CROPS, help="what the backbone sees: none (default) = the whole image; object = the object's box"
+    )
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    info = run_demo(args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision)
+    info = run_demo(args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision, crop=args.crop)
     w = info["provenance"]["weights"]
     print(f"demo: {args.backbone} ({w['path']}); transferred grasp and contain between two generated mugs")
     for n, v in info["iou"].items():

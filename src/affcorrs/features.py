@@ -437,23 +437,18 @@ def _assemble(
                 f"the backbone gave a {grid.rows}x{grid.cols} grid for the {crop.rows}x{crop.cols} crop window"
             )
         grid, inside = full, crop.inside(full)
-    layer_desc = paint(
-        combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)], log_binned=cfg.log_bin),
-        inside,
-    )
+    # the descriptors of the patches the backbone saw (all of them without a crop)
+    layer_desc = combine_layers([out.maps[cfg.layer], *(out.maps[l] for l in cfg.extra_layers)], log_binned=cfg.log_bin)
     color_z = color_cue(img, grid, cfg) if cfg.color_weight > 0 else None
     relief_z = relief_embedding(depth, grid, (H0, W0), cfg, name) if cfg.depth_weight > 0 else None
-    desc = with_cues(layer_desc, color_z, relief_z, cfg)
-    if inside is not None and (color_z is not None or relief_z is not None):
-        desc[~inside] = 0  # the cues are the image's, but a patch the backbone did not see is background
+    if inside is not None:  # the cues are of the full grid (the relief's neighbourhood spans it): keep the seen rows
+        color_z = None if color_z is None else color_z[inside]
+        relief_z = None if relief_z is None else relief_z[inside]
+    desc = paint(with_cues(layer_desc, color_z, relief_z, cfg), inside)
     kp = None
     if keypoints:  # keypoints match on the keypoint layer alone (no cue blocks)
         same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
-        kp = (
-            layer_desc
-            if same
-            else paint(combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin), inside)
-        )
+        kp = paint(layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin), inside)
     t2 = time.perf_counter()
     sal = paint(out.saliency.reshape(-1, 1), inside)[:, 0] if out.saliency is not None else None
     return ImageFeatures(

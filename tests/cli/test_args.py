@@ -1,4 +1,4 @@
-"""The model options shared by the commands (``affcorrs.cli.args``): ``--precision``."""
+"""The model options shared by the commands (``affcorrs.cli.args``): ``--precision``, ``--crop``."""
 
 from __future__ import annotations
 
@@ -69,3 +69,29 @@ def test_the_flag_overrides_the_files_precision_or_old_bf16(tmp_path):
         "precision": "fp32",
         "crf": False,
     }
+
+
+def test_every_command_with_model_options_takes_crop():
+    with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
+    assert [" ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--crop" not in _flags(p)] == []
+
+
+@pytest.mark.parametrize("value", ["object", "none"])
+def test_the_crop_flag_reaches_the_config_over_the_files(value, tmp_path):
+    p = argparse.ArgumentParser()
+    add_model_args(p)
+    assert config_from_args(p.parse_args(["--crop", value])) == {"crop": value}
+    f = tmp_path / "c.yaml"
+    f.write_text("crop: none\nstride: 8\n")
+    assert config_from_args(p.parse_args(["--config", str(f), "--crop", value])) == {"crop": value, "stride": 8}
+    assert config_from_args(build_parser().parse_args(["eval", "umdi", "--split", "intra", "--out", "x", "--crop", value]))[
+        "crop"
+    ] == value
+
+
+def test_a_bad_crop_is_an_argparse_error(capsys):
+    p = argparse.ArgumentParser()
+    add_model_args(p)
+    with pytest.raises(SystemExit) as e:
+        p.parse_args(["--crop", "box"])
+    assert e.value.code == 2 and "invalid choice: 'box'" in capsys.readouterr().err

@@ -345,3 +345,28 @@ def test_support_is_prepared_with_all_its_parts(umdi_small: SimpleNamespace) -> 
     runner = harness.PairRunner(samples, "affcorrs", "object", model=RecordingModel())
     list(runner.run([("mug_01", [("mug_02", "grasp")])]))  # one pair of one part
     assert seen[0] == set(umdi_small.objects["mug_01"]) == {"grasp", "contain", "wrap-grasp"}
+
+
+@pytest.mark.parametrize("crop", ["none", "object"])
+def test_a_sample_is_described_once_per_role_only_when_cropped(umdi_small: SimpleNamespace, crop: str) -> None:
+    """With ``crop: object`` a support's window (its object and parts) and a target's (its
+    foreground) differ, so one image is described for each role; with ``none`` once for both."""
+    from affcorrs.pipeline import AffCorrs
+    from helpers.local_backbone import LOCAL, register_local
+
+    register_local()
+    model = AffCorrs.from_pretrained(
+        LOCAL, weights="random", config={"load_size": 32, "stride": 4, "log_bin": False, "crf": False, "crop": crop}
+    )
+    samples = {s.name: s for s in umdi.load_dataset(umdi_small.root)}
+    runner = harness.PairRunner(samples, "affcorrs", "object", model=model)
+    rows = [e[1] for e in runner.run([("mug_01", [("mug_01", "grasp"), ("mug_02", "grasp")])]) if e[0] == "row"]
+    assert len(rows) == 2 and all(0.0 <= r["iou"] <= 1.0 for r in rows)
+    assert runner.counts["describes"] == (3 if crop == "object" else 2)
+    boxes = [k for k in runner._feats]
+    if crop == "object":
+        assert set(boxes) == {("mug_01", "support"), ("mug_01", "target"), ("mug_02", "target")}
+        tgt = runner.target("mug_02").target
+        assert tgt.crop is not None and tgt.crop == model.target_crop(samples["mug_02"].load_rgb(), samples["mug_02"].load_object_mask())
+    else:
+        assert set(boxes) == {"mug_01", "mug_02"}

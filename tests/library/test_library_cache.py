@@ -363,3 +363,30 @@ def test_a_library_support_and_the_memory_share_one_cache_entry(tmp_path, tiny_v
     assert metres.dtype == np.float32 and np.array_equal(metres, (depth_mm() / 1000.0).astype(np.float32))
     assert f.name == f"{cache_key(key_material(model, img, metres))}.safetensors"
     assert cached_features(lib.root / "cache", model, img, metres).seconds.get("cached") == 1.0
+
+
+def test_cache_key_covers_the_crop_window():
+    from affcorrs.features import CropBox
+    from affcorrs.library.cache import cache_key, key_material
+
+    model = _fake(0.0)
+    whole = key_material(model, IMG)
+    assert "crop" not in whole  # the keys of whole-image features stay what they were
+    a, b = key_material(model, IMG, crop=CropBox(0, 0, 2, 2)), key_material(model, IMG, crop=CropBox(0, 1, 2, 2))
+    assert a["crop"] == [0, 0, 2, 2]
+    assert len({cache_key(whole), cache_key(a), cache_key(b)}) == 3
+
+
+def test_a_cropped_library_support_is_cached_apart_from_the_whole_image(lib, tiny_vit_file):
+    model = _model(tiny_vit_file, crop="object", foreground="pixel")
+    calls = _count_passes(model)
+    s1, _ = prepare_library_support(lib, model, "mug")
+    assert s1.features.crop is not None and len(calls) == 1
+    s2, _ = prepare_library_support(lib, model, "mug")
+    assert s2.features.seconds.get("cached") == 1.0 and len(calls) == 1
+    assert s2.features.crop == s1.features.crop and torch.equal(s1.features.desc, s2.features.desc)
+    whole = _model(tiny_vit_file, foreground="pixel")  # crop none: another file, never the crop's
+    calls = _count_passes(whole)
+    s3, _ = prepare_library_support(lib, whole, "mug")
+    assert s3.features.crop is None and len(calls) == 1
+    assert len(list((lib.root / "cache").glob("*.safetensors"))) == 2

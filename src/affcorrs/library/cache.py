@@ -6,7 +6,9 @@ tensors (``desc`` (N, D), ``saliency`` (N,), ``keypoint_desc`` (N, D_k), a ViT's
 safetensors metadata, its patch grid and the key material. The key is the sha256 of: the
 backbone name, the weights file's sha256, every config field that changes the descriptors
 (:data:`affcorrs.config.DESCRIBE_KEYS`), the sha256 of the image's pixels (and of the depth's
-in float32 **metres**, when the depth cue is on) and whether keypoint descriptors are included.
+in float32 **metres**, when the depth cue is on), whether keypoint descriptors are included and,
+for features of a crop (``Config.crop`` ``object``), the crop window (``crop``: a full-image
+feature is never reused for a crop, nor one crop for another).
 So a changed config, weights file or image never reuses a stale cache; random weights (no
 sha256) are never cached. :func:`key_material` is the one key: the library's supports, the
 memory's views and the calibration grid's images (:mod:`affcorrs.eval.calibration`) share a
@@ -36,7 +38,7 @@ from ..backbones.base import PatchGrid
 from ..config import DESCRIBE_KEYS
 from ..descriptors import resized_shape
 from ..errors import AffCorrsError
-from ..features import ImageFeatures
+from ..features import CropBox, ImageFeatures
 from ..inputs import load_depth
 from ..outputs import write_bytes_atomic
 from ..pipeline import AffCorrs
@@ -61,7 +63,7 @@ __all__ = [
 
 CACHE_VERSION = 2  # 2: images keyed by their pixels (was: the library's PNG file)
 #: the key material's fields that name the image (the rest is the model set-up)
-_IMAGE_FIELDS = ("image_sha256", "depth_sha256", "keypoints")
+_IMAGE_FIELDS = ("image_sha256", "depth_sha256", "keypoints", "crop")
 
 
 def _jsonable(v: Any) -> Any:
@@ -88,7 +90,11 @@ def model_material(model: AffCorrs) -> dict[str, Any] | None:
 
 
 def key_material(
-    model: AffCorrs, image: np.ndarray, depth: np.ndarray | None = None, keypoints: bool = False
+    model: AffCorrs,
+    image: np.ndarray,
+    depth: np.ndarray | None = None,
+    keypoints: bool = False,
+    crop: CropBox | None = None,
 ) -> dict[str, Any] | None:
     """What the cache key of ``model.describe(image, depth=depth, keypoints=keypoints)`` hashes,
     or None when the model's weights have no sha256 (random init: never cached).
@@ -101,17 +107,22 @@ def key_material(
             depth (16-bit millimetres, float64) after :func:`affcorrs.inputs.load_depth`
             converts it, so one depth in any form gives one key.
         keypoints: whether keypoint descriptors are included.
+        crop: the crop window described (``describe(..., crop=crop)``); None (the whole image)
+            adds nothing, so the keys of whole-image features do not depend on ``Config.crop``.
     """
     base = model_material(model)
     if base is None:
         return None
     cfg = model.config
-    return {
+    out = {
         **base,
         "image_sha256": array_sha256(image),
         "depth_sha256": _depth_sha256(depth, image) if cfg.depth_weight > 0 and depth is not None else None,
         "keypoints": bool(keypoints),
     }
+    if crop is not None:
+        out["crop"] = crop.to_list()
+    return out
 
 
 def _depth_sha256(depth: np.ndarray, image: np.ndarray) -> str:
@@ -214,6 +225,7 @@ def save_features(path: Path, feats: ImageFeatures, material: dict[str, Any]) ->
         ),
         "has_depth_cue": json.dumps(bool(feats.has_depth_cue)),
         "seconds": json.dumps(feats.seconds),
+        "crop": json.dumps(None if feats.crop is None else feats.crop.to_list()),
     }
     save_tensors(path, tensors, meta)
 
@@ -292,6 +304,12 @@ def _features_from(
     has_depth_cue = json.loads(meta.get("has_depth_cue", "false"))
     if has_depth_cue is not (material.get("depth_sha256") is not None):
         raise ValueError(f"its depth cue flag ({has_depth_cue!r}) does not match the key's depth")
+    crop_v = json.loads(meta.get("crop", "null"))
+    if crop_v != material.get("crop"):
+        raise ValueError(f"its crop window ({crop_v!r}) is not the key's ({material.get('crop')!r})")
+    crop = None if crop_v is None else CropBox.from_list(crop_v)
+    if crop is not None:
+        crop.check(grid)
     return ImageFeatures(
         image,
         grid,
@@ -303,6 +321,7 @@ def _features_from(
         backbone=model.backbone_name,
         config=model.config,
         cls=cls,
+        crop=crop,
     )
 
 
@@ -313,6 +332,7 @@ def support_features(
     keypoints: bool = False,
     use_cache: bool = True,
     depth: np.ndarray | None = None,
+    crop: CropBox | None = None,
 ) -> ImageFeatures:
     """The ImageFeatures of a library support for ``model``, from the cache when it has them.
 
@@ -323,6 +343,7 @@ def support_features(
         keypoints: include keypoint descriptors.
         depth: the entry's depth when the caller read it already (``entry.load_depth()``,
             float32 metres); None reads it when the depth cue is on.
+        crop: the window the backbone sees (``model.support_crop``), or None: the whole image.
 
     Returns:
         ImageFeatures stamped with ``model``'s backbone and config; ``seconds["cached"]`` is
@@ -337,7 +358,7 @@ def support_features(
     elif depth is None:
         depth = entry.load_depth()
     return cached_features(
-        Path(library.root) / "cache", model, image, depth, keypoints, f"support {entry.name!r}", use_cache
+        Path(library.root) / "cache", model, image, depth, keypoints, f"support {entry.name!r}", use_cache, crop=crop
     )
 
 
@@ -350,8 +371,9 @@ def cached_features(
     name: str = "image",
     use_cache: bool = True,
     cls: bool = False,
+    crop: CropBox | None = None,
 ) -> ImageFeatures:
-    """``model.describe(image, depth=depth, keypoints=keypoints, cls=cls)``, read from / written to
+    """``model.describe(image, depth=depth, keypoints=keypoints, cls=cls, crop=crop)``, read from / written to
     ``cache_dir/<key>.safetensors`` (the one cached describe: library supports, their mirror
     views in :mod:`affcorrs.memory`).
 
@@ -360,8 +382,9 @@ def cached_features(
         depth: ``(H, W)`` float32 metres or None (read only when the depth cue is on).
         cls: the class token is wanted too: a cached file without it is a miss (it is then
             rewritten with it; the key does not depend on it, since the other tensors are equal).
+        crop: the crop window to describe (part of the key), or None: the whole image.
     """
-    material = key_material(model, image, depth, keypoints) if use_cache else None
+    material = key_material(model, image, depth, keypoints, crop) if use_cache else None
     path = None
     if material is not None:
         path = cache_dir / f"{cache_key(material)}.safetensors"
@@ -373,7 +396,7 @@ def cached_features(
             if feats is not None:
                 log.info("feature cache hit for %s (%s)", name, path.name)
                 return feats
-    feats = model.describe(image, keypoints=keypoints, name=name, depth=depth, cls=cls)
+    feats = model.describe(image, keypoints=keypoints, name=name, depth=depth, cls=cls, crop=crop)
     if path is not None and material is not None:
         try:
             save_features(path, feats, material)
@@ -403,6 +426,10 @@ def prepare_library_support(
     entry = (library.get(name) if state is None else state.get(name)).check_support()
     kps = entry.keypoints
     depth = entry.load_depth()
-    feats = support_features(library, model, entry, keypoints=bool(kps), use_cache=use_cache, depth=depth)
-    support = model.prepare_support(feats, parts=entry.load_masks(), keypoints=kps or None, depth=depth)
+    masks = entry.load_masks()
+    crop = model.support_crop(entry.load_image(), masks, depth=depth) if model.config.crop != "none" else None
+    feats = support_features(
+        library, model, entry, keypoints=bool(kps), use_cache=use_cache, depth=depth, crop=crop
+    )
+    support = model.prepare_support(feats, parts=masks, keypoints=kps or None, depth=depth)
     return support, entry
