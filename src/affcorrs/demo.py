@@ -193,13 +193,17 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
         "computes it natively, else fp32)",
     )
     p.add_argument(
-        "--crop", choices=CROPS, help="what the backbone sees: none (default) = the whole image; object = the object's box"
+        "--crop",
+        choices=CROPS,
+        help="what the backbone sees: none (default) = the whole image; object = the object's box",
     )
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    info = run_demo(args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision, crop=args.crop)
+    info = run_demo(
+        args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision, crop=args.crop
+    )
     w = info["provenance"]["weights"]
     print(f"demo: {args.backbone} ({w['path']}); transferred grasp and contain between two generated mugs")
     for n, v in info["iou"].items():

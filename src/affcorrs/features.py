@@ -350,9 +350,7 @@ def describe_many(
         outs = _extract(backbone, spec, cfg, torch.stack([x for _, x in batch]), tuple(layers), want_sal, cls)
         share = (time.perf_counter() - t0) / len(batch)
         for (i, _), out in zip(batch, outs):
-            results[i] = _assemble(
-                out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share, crops[i], grids[i]
-            )
+            results[i] = _assemble(out, imgs[i], depths[i], cfg, spec, keypoints, names[i], share, crops[i], grids[i])
 
     for i, image in enumerate(images):
         img = load_image(image, name=names[i], max_pixels=cfg.max_pixels)
@@ -362,7 +360,9 @@ def describe_many(
         grids.append(None)
         box = crops[i]
         if box is not None:  # the full image's grid, then its window (the same scale, the same patches)
-            grid = PatchGrid.for_image(int(x.shape[-2]), int(x.shape[-1]), int(backbone.patch_size), int(backbone.stride))
+            grid = PatchGrid.for_image(
+                int(x.shape[-2]), int(x.shape[-1]), int(backbone.patch_size), int(backbone.stride)
+            )
             box.check(grid)
             y0, y1, x0, x1 = box.input_window(grid)
             x = x[:, y0:y1, x0:x1].contiguous()
@@ -448,7 +448,9 @@ def _assemble(
     kp = None
     if keypoints:  # keypoints match on the keypoint layer alone (no cue blocks)
         same = cfg.keypoint_layer == cfg.layer and not cfg.extra_layers
-        kp = paint(layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin), inside)
+        kp = paint(
+            layer_desc if same else combine_layers([out.maps[cfg.keypoint_layer]], log_binned=cfg.log_bin), inside
+        )
     t2 = time.perf_counter()
     sal = paint(out.saliency.reshape(-1, 1), inside)[:, 0] if out.saliency is not None else None
     return ImageFeatures(

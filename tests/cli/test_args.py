@@ -73,7 +73,9 @@ def test_the_flag_overrides_the_files_precision_or_old_bf16(tmp_path):
 
 def test_every_command_with_model_options_takes_crop():
     with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
-    assert [" ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--crop" not in _flags(p)] == []
+    assert [
+        " ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--crop" not in _flags(p)
+    ] == []
 
 
 @pytest.mark.parametrize("value", ["object", "none"])
@@ -84,9 +86,12 @@ def test_the_crop_flag_reaches_the_config_over_the_files(value, tmp_path):
     f = tmp_path / "c.yaml"
     f.write_text("crop: none\nstride: 8\n")
     assert config_from_args(p.parse_args(["--config", str(f), "--crop", value])) == {"crop": value, "stride": 8}
-    assert config_from_args(build_parser().parse_args(["eval", "umdi", "--split", "intra", "--out", "x", "--crop", value]))[
-        "crop"
-    ] == value
+    assert (
+        config_from_args(
+            build_parser().parse_args(["eval", "umdi", "--split", "intra", "--out", "x", "--crop", value])
+        )["crop"]
+        == value
+    )
 
 
 def test_a_bad_crop_is_an_argparse_error(capsys):

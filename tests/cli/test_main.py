@@ -104,6 +104,22 @@ def test_precision_flag_reaches_the_model_and_result_json(files, tiny_vit_file, 
     )
 
 
+def test_crop_flag_crops_and_result_json_records_the_windows(files, tiny_vit_file, tmp_path):
+    """``--crop object`` with a target mask: the backbone sees the boxes, result.json names them;
+    the tiny ViT's own saliency would need the whole image, so the target is given a mask."""
+    out = tmp_path / "res"
+    assert run(files, tiny_vit_file, out, "--crop", "object", "--no-crf", "--target-mask", str(files / "body.png")) == 0
+    info = json.loads((out / "result.json").read_text())
+    assert info["config"]["crop"] == "object" and info["crop"]["mode"] == "object"
+    t = info["crop"]["target"]
+    assert t is not None and len(t["patches"]) == 4 and 0 < t["fraction"] <= 1
+    # the support's object is the tiny ViT's saliency (known only after the pass): seen whole
+    assert info["crop"]["support"] is None
+    out2 = tmp_path / "res2"
+    assert run(files, tiny_vit_file, out2, "--no-crf") == 0
+    assert json.loads((out2 / "result.json").read_text())["crop"]["mode"] == "none"
+
+
 def _bad(files, weights_file, tmp_path, capsys, *extra, weights=True, backbone=TINY_VIT, **replace):
     out = tmp_path / "bad"
     args = {"support": files / "support.png", "target": files / "target.png", "grasp": files / "grasp.png"}

@@ -367,6 +367,8 @@ def test_a_sample_is_described_once_per_role_only_when_cropped(umdi_small: Simpl
     if crop == "object":
         assert set(boxes) == {("mug_01", "support"), ("mug_01", "target"), ("mug_02", "target")}
         tgt = runner.target("mug_02").target
-        assert tgt.crop is not None and tgt.crop == model.target_crop(samples["mug_02"].load_rgb(), samples["mug_02"].load_object_mask())
+        assert tgt.crop is not None and tgt.crop == model.target_crop(
+            samples["mug_02"].load_rgb(), samples["mug_02"].load_object_mask()
+        )
     else:
         assert set(boxes) == {"mug_01", "mug_02"}

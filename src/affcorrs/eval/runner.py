@@ -110,8 +110,10 @@ class PairRunner:
             t0 = time.perf_counter()
             box = crop(img)
             self.timer.add("crop_window", t0)
-        f = self.model.describe(img, name=name, depth=depth) if box is None else self.model.describe(
-            img, name=name, depth=depth, crop=box
+        f = (
+            self.model.describe(img, name=name, depth=depth)
+            if box is None
+            else self.model.describe(img, name=name, depth=depth, crop=box)
         )
         for k, v in f.seconds.items():
             self.timer.stages[k] += v

@@ -428,8 +428,6 @@ def prepare_library_support(
     depth = entry.load_depth()
     masks = entry.load_masks()
     crop = model.support_crop(entry.load_image(), masks, depth=depth) if model.config.crop != "none" else None
-    feats = support_features(
-        library, model, entry, keypoints=bool(kps), use_cache=use_cache, depth=depth, crop=crop
-    )
+    feats = support_features(library, model, entry, keypoints=bool(kps), use_cache=use_cache, depth=depth, crop=crop)
     support = model.prepare_support(feats, parts=masks, keypoints=kps or None, depth=depth)
     return support, entry
