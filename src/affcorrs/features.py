@@ -267,7 +267,9 @@ def describe(
         crop: the window of the full image's patch grid (:func:`full_grid`, :func:`crop_box`) the
             backbone sees, or None (the whole image).  The image is resized to ``load_size``
             first (the same scale), then cut to the window; the window's descriptors are
-            painted back at their places in the full grid (``ImageFeatures.crop``).
+            painted back at their places in the full grid (``ImageFeatures.crop``).  With
+            ``flip_average`` the window is mirrored (not the whole image); a class token is the
+            window's.
 
     Returns:
         ImageFeatures stamped with ``spec.name`` and ``config``.
