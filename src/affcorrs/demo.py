@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import PRECISIONS, RUNTIMES
+from .config import CROPS, PRECISIONS, RUNTIMES
 from .eval.metrics import iou
 from .pipeline import AffCorrs
 from .results import write_transfer
@@ -144,14 +144,16 @@ def run_demo(
     crf: bool = True,
     precision: str | None = None,
     runtime: str | None = None,
+    crop: str | None = None,
 ) -> dict:
     """Run the demo transfer and write its outputs into ``out`` (atomically); ``precision``,
-    ``runtime``: the config's (None: the backbone's calibration, else auto)."""
+    ``runtime``, ``crop``: the config's (None: the backbone's calibration, else the default)."""
     ex = make_example()
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]
     t0 = time.perf_counter()
-    config = {"crf": crf, **{k: v for k, v in (("precision", precision), ("runtime", runtime)) if v is not None}}
+    opts = (("precision", precision), ("runtime", runtime), ("crop", crop))
+    config = {"crf": crf, **{k: v for k, v in opts if v is not None}}
     model = AffCorrs.from_pretrained(backbone, weights=weights, config=config)
     t_model = time.perf_counter() - t0
     support = model.prepare_support(s_img, s_parts)
@@ -195,12 +197,23 @@ def add_demo_parser(sub: argparse._SubParsersAction) -> None:
         choices=RUNTIMES,
         help="what runs the backbone forward (default auto: the runtime measured fastest here, else torch)",
     )
+    p.add_argument(
+        "--crop",
+        choices=CROPS,
+        help="what the backbone sees: none (default) = the whole image; object = the object's box",
+    )
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     info = run_demo(
-        args.out, args.backbone, args.weights, crf=not args.no_crf, precision=args.precision, runtime=args.runtime
+        args.out,
+        args.backbone,
+        args.weights,
+        crf=not args.no_crf,
+        precision=args.precision,
+        runtime=args.runtime,
+        crop=args.crop,
     )
     w = info["provenance"]["weights"]
     print(f"demo: {args.backbone} ({w['path']}); transferred grasp and contain between two generated mugs")

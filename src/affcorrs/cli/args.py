@@ -9,7 +9,7 @@ from collections.abc import Callable
 from typing import Any
 
 from .. import backbones
-from ..config import PRECISIONS, RUNTIMES, read_config_file
+from ..config import CROPS, PRECISIONS, RUNTIMES, read_config_file
 from ..errors import InputError
 from ..library.store import check_part_name
 from ..memory import MemorySettings
@@ -106,8 +106,8 @@ def add_model_args(
     p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True, weights_help: str | None = None
 ) -> None:
     """The model options every model-loading command shares: ``--backbone`` (unless the command
-    has its own default), ``--weights``, ``--config``, ``--device``, ``--precision``, ``--runtime``
-    and ``--no-crf`` (:func:`config_from_args` folds the last three into the config)."""
+    has its own default), ``--weights``, ``--config``, ``--device``, ``--precision``, ``--runtime``,
+    ``--crop`` and ``--no-crf`` (:func:`config_from_args` folds the last four into the config)."""
     if backbone:
         add_backbone_arg(p)
     p.add_argument(
@@ -137,19 +137,29 @@ def add_model_args(
         "an fp32 graph of it exported once and cached in $AFFCORRS_CACHE/graphs, on the CPU (pip install "
         "'affcorrs[onnx]' / 'affcorrs[openvino]'). `affcorrs info` says what auto picks here",
     )
+    p.add_argument(
+        "--crop",
+        choices=CROPS,
+        help="what the backbone sees (config key crop; default: the config's, else none): none = the whole "
+        "image; object = the object's box plus a margin (a target mask, the depth or image foreground; a "
+        "support's object and parts), its descriptors painted back at their places. A target whose "
+        "foreground is a ViT's own CLS-attention saliency is seen whole",
+    )
     if crf:
         p.add_argument("--no-crf", action="store_true", help="threshold the scores instead of running the dense CRF")
 
 
 def config_from_args(args: argparse.Namespace) -> dict:
-    """The ``--config`` file (if any) with ``--precision``, ``--runtime`` and ``--no-crf`` applied, as
-    a mapping for ``resolve_config`` (``--precision`` overrides the file's ``precision``, or its
-    retired ``bf16``; ``--runtime`` its ``runtime``)."""
+    """The ``--config`` file (if any) with ``--precision``, ``--runtime``, ``--crop`` and ``--no-crf``
+    applied, as a mapping for ``resolve_config`` (``--precision`` overrides the file's ``precision``,
+    or its retired ``bf16``; ``--runtime`` its ``runtime``; ``--crop`` its ``crop``)."""
     cfg = read_config_file(args.config) if getattr(args, "config", None) else {}
     if getattr(args, "precision", None) is not None:
         cfg = {**{k: v for k, v in cfg.items() if k != "bf16"}, "precision": args.precision}
     if getattr(args, "runtime", None) is not None:
         cfg = {**cfg, "runtime": args.runtime}
+    if getattr(args, "crop", None) is not None:
+        cfg = {**cfg, "crop": args.crop}
     if getattr(args, "no_crf", False):
         cfg = {**cfg, "crf": False}
     return cfg
