@@ -591,6 +591,21 @@ def test_the_crf_runs_on_the_window_and_the_rest_is_background() -> None:
     assert win[2:10, 5:25].all() and int(win.sum()) == 8 * 20
 
 
+def test_a_windows_crf_runs_at_the_whole_images_scale() -> None:
+    from affcorrs.crf import CRFParams
+    from affcorrs.pipeline import window_crf
+
+    crf = CRFParams(max_side=400)
+    # 480 x 640 would run at 300 x 400 (factor 0.625): a 240 x 320 window runs at 150 x 200
+    assert window_crf(crf, (480, 640, 3), (240, 320)) == CRFParams(max_side=200)
+    assert window_crf(crf, (480, 640), (101, 33)).max_side == 63  # round(101 * 0.625)
+    assert window_crf(crf, (480, 640), (1, 1)).max_side == 1
+    # an image already at most max_side, a full-resolution CRF, the threshold: as they are
+    assert window_crf(crf, (300, 400), (100, 100)) is crf
+    assert window_crf(CRFParams(max_side=0), (480, 640), (240, 320)) == CRFParams(max_side=0)
+    assert window_crf(None, (480, 640), (240, 320)) is None
+
+
 def test_a_cropped_target_saves_and_loads_its_crop(tmp_path) -> None:
     model = _crop_model()
     img, obj, _ = _crop_scene()

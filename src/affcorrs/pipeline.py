@@ -15,6 +15,7 @@ model refuses anything made under another set-up.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import time
@@ -105,15 +106,30 @@ def part_mask(
 ) -> np.ndarray:
     """``(H, W)`` bool part mask of an ``(H, W)`` score map (:func:`affcorrs.scoring.mask_from_scores`:
     the dense CRF, or the threshold); with ``window`` (:func:`crop_window`) the CRF runs on those
-    pixels only and every pixel outside it is background (a cropped target's unseen pixels)."""
+    pixels only and every pixel outside it is background (a cropped target's unseen pixels).  The
+    window's CRF works at the scale the whole image's would (:func:`window_crf`)."""
     if window is None:
         return mask_from_scores(scores, background_energy, crf, image)
     y0, y1, x0, x1 = window
     out = np.zeros(scores.shape, dtype=bool)
     out[y0:y1, x0:x1] = mask_from_scores(
-        np.ascontiguousarray(scores[y0:y1, x0:x1]), background_energy, crf, np.ascontiguousarray(image[y0:y1, x0:x1])
+        np.ascontiguousarray(scores[y0:y1, x0:x1]),
+        background_energy,
+        window_crf(crf, scores.shape, (y1 - y0, x1 - x0)),
+        np.ascontiguousarray(image[y0:y1, x0:x1]),
     )
     return out
+
+
+def window_crf(crf: CRFParams | None, full: tuple[int, ...], window: tuple[int, int]) -> CRFParams | None:
+    """The CRF of a ``window`` (h, w) of an image of shape ``full`` (H, W, ...) at the whole image's
+    scale: when the whole image's CRF would run downscaled (``max_side`` below its longer side), the
+    window's runs with the same factor (its ``max_side`` the window's longer side times that
+    factor), so a crop samples the same pixels per object, not more."""
+    if crf is None or not crf.max_side or max(full[0], full[1]) <= crf.max_side:
+        return crf
+    f = crf.max_side / max(full[0], full[1])
+    return dataclasses.replace(crf, max_side=max(1, round(max(window) * f)))
 
 
 def _device_of(backbone: Backbone) -> str:
