@@ -12,6 +12,8 @@ import pytest
 from PIL import Image
 
 import affcorrs.features as features_mod
+import affcorrs.memory.core as core_mod
+import affcorrs.pipeline as pipeline_mod
 from affcorrs import AffCorrs
 from affcorrs.cli.main import main
 from affcorrs.errors import InputError, LibraryError, NotFoundError
@@ -23,11 +25,18 @@ from affcorrs.memory import (
     MemoryTransfer,
     PartFusion,
     class_token_descriptor,
+    cycle_consistency,
+    fuse_scores,
+    fused_mask,
+    fusion_weights,
     mirror,
+    rerank,
     rerank_score,
     retrieve,
+    support_share,
+    transfer_evidence,
 )
-from affcorrs.scoring import part_presence
+from affcorrs.scoring import match_target, part_presence, score_part
 from helpers.library import TINY_CONFIG, write_pngs
 from helpers.models import TINY_VIT
 from helpers.scenes import make_scene
@@ -361,3 +370,122 @@ def test_auto_is_not_a_support_name(tmp_path):
     img, parts = make_scene(0)
     with pytest.raises(InputError, match="reserved"):
         Library(tmp_path / "l").add("auto", img, parts)
+
+
+# --------------------------------------------------------------------------- the cost of a transfer
+
+
+def _counting(monkeypatch, *targets):
+    """Count the calls of ``(owner, name)`` functions (monkeypatched for the test)."""
+    calls = {name: 0 for _, name in targets}
+
+    def wrap(owner, name):
+        real = getattr(owner, name)
+
+        def counted(*a, **kw):
+            calls[name] += 1
+            return real(*a, **kw)
+
+        monkeypatch.setattr(owner, name, counted)
+
+    for owner, name in targets:
+        wrap(owner, name)
+    return calls
+
+
+def test_an_auto_transfer_prepares_and_matches_each_view_once_and_runs_one_crf_per_part(lib, model, monkeypatch):
+    mem = Memory(lib, model, max_supports=1)  # an LRU too small to hold a part's views
+    calls = _counting(
+        monkeypatch,
+        (pipeline_mod, "describe"),
+        (AffCorrs, "prepare_support"),
+        (core_mod, "match_target"),
+        (core_mod, "mask_from_scores"),
+    )
+    mt = mem.prepare_target(make_scene(6, seed=1)[0])
+    assert calls["describe"] == 1  # the target's one backbone pass
+    out = mem.transfer(mt, ["grasp", "body"])
+    # grasp: all 6 views re-ranked; body: the mug's 2 views, which grasp's candidates include
+    views = {(c.entry, c.view) for f in out.parts.values() for c in f.reranked}
+    assert len(views) == 6
+    assert calls == {"describe": 1, "prepare_support": 6, "match_target": 6, "mask_from_scores": 2}
+    # a later call (another process's Memory): the prepared supports are read back, no k-means
+    again = Memory(lib, model, max_supports=1)
+    for k in calls:
+        calls[k] = 0
+    out2 = again.transfer(again.prepare_target(make_scene(6, seed=1)[0]), ["grasp", "body"])
+    assert calls == {"describe": 1, "prepare_support": 0, "match_target": 6, "mask_from_scores": 2}
+    assert out2.to_dict() == out.to_dict()
+    for p in ("grasp", "body"):
+        assert np.array_equal(out2.result.masks[p], out.result.masks[p])
+        assert np.array_equal(out2.result.scores[p], out.result.scores[p])
+
+
+def _per_view_transfer(mem, mt, parts, s):
+    """The memory's transfer as it was computed view by view, part by part (the reference the
+    shared pass must equal exactly)."""
+    cfg = mem.model.config
+    bg, crf, tgt = cfg.resolved_background_energy, cfg.crf_params(), mt.target
+    out = {}
+    for part in parts:
+        ranking = mem.retrieve(mt, part, mem.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k)
+        rows = []
+        for h in ranking.hits:
+            sup = mem.support(h.entry, h.view)
+            m = match_target(sup, tgt)
+            ps = score_part(sup, part, tgt, m)
+            cl = ps.clusters.numpy()
+            ev = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
+            if s.rerank in ("cycle", "sim+cycle", "cycle+shape", "shape"):
+                back = mem.back_target(h.entry, h.view)
+                ev["support_cover"] = support_share(back, sup.part(part).query)
+                if "cycle" in s.rerank:
+                    ev.update(cycle_consistency(mem.model, mt.features, part, ps.scores > bg, back, sup.part(part).query))
+            rows.append((h, ps.scores, cl, ev))
+        order = rerank([r[3] for r in rows], s.rerank)[: s.top_k] if s.reranks else list(range(len(rows)))
+        chosen = [rows[i] for i in order]
+        w = fusion_weights([r[0].score for r in chosen], s.fusion)
+        mask, fused = fused_mask([r[1] for r in chosen], w, s.fusion, bg, crf, tgt.image)
+        cs = fuse_scores([r[2].reshape(1, -1) for r in chosen], w, s.fusion).reshape(-1)
+        out[part] = (mask, fused, cs, [(r[0].entry, r[0].view) for r in chosen], [r[3] for r in rows])
+    return out
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [MemorySettings(), MemorySettings(rerank="sim", top_k=3, fusion="weighted"),
+     MemorySettings(rerank="cycle+shape", rerank_n=4, fusion="vote"), MemorySettings(views="original", top_k=1)],
+)  # fmt: skip
+def test_the_shared_pass_equals_the_per_view_transfer_exactly(lib, model, settings):
+    mem = Memory(lib, model, settings, max_supports=2)
+    mt = mem.prepare_target(make_scene(6, seed=1)[0])
+    got = mem.transfer(mt, ["grasp", "body"])
+    ref = _per_view_transfer(Memory(lib, model, settings, use_cache=False), mt, ["grasp", "body"], settings)
+    for p, (mask, fused, cs, chosen, evs) in ref.items():
+        assert np.array_equal(got.result.masks[p], mask)
+        assert np.array_equal(got.result.scores[p], fused)
+        assert np.array_equal(got.result.cluster_scores[p], cs)
+        assert [(s.entry, s.view) for s in got.supports(p)] == chosen
+        if settings.reranks:
+            assert [dict(r.evidence) for r in got.parts[p].reranked] == evs
+
+
+def test_describing_the_entries_shows_a_progress_bar_only_when_asked_and_cold(lib, model, tmp_path, capsys):
+    Memory(lib, model, cache_dir=tmp_path / "quiet")
+    assert capsys.readouterr().err == ""  # cold, not asked
+    Memory(lib, model, cache_dir=tmp_path / "shown", progress=True)
+    err = capsys.readouterr().err
+    assert "describing 'lib'" in err and "6/6" in err and "view" in err
+    Memory(lib, model, cache_dir=tmp_path / "shown", progress=True)
+    assert capsys.readouterr().err == ""  # warm: nothing to describe, no bar
+
+
+def test_cli_auto_progress_flag(lib, tiny_vit_file, tmp_path, capsys):
+    files = write_pngs(tmp_path / "in")
+    base = ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--part", "grasp",
+            *_model_args(tiny_vit_file, tmp_path)]  # fmt: skip
+    code, text = _run([*base, "--out", str(tmp_path / "a")], capsys)
+    assert code == 0 and "describing" not in text  # stderr is not a terminal: quiet
+    (lib.root / "cache").rename(tmp_path / "old-cache")  # cold again
+    code, text = _run([*base, "--out", str(tmp_path / "b"), "--progress"], capsys)
+    assert code == 0 and "describing 'lib'" in text and "6/6" in text

@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ROW,COL",
         help="support keypoint to transfer (repeatable); it must lie in a part mask",
     )
+    t.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="with --support auto, a progress bar while the library's entries are described (a cold feature "
+        "cache; default: when stderr is a terminal)",
+    )
     add_model_args(t)
     add_arguments(t)
     t.add_argument("--out", required=True, metavar="DIR", help="output folder")
@@ -218,7 +225,7 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
     settings = memory_settings(args)  # every option checked before the model loads
     lib, parts = memory_library(args.library, given, settings.top_k)
     model, t_model = model_from_args(args)
-    memory = Memory(lib, model, settings)
+    memory = Memory(lib, model, settings, progress=sys.stderr.isatty() if args.progress is None else args.progress)
     # the target is loaded once, by the memory's describe; its pixels come back in the Target
     mt = memory.prepare_target(target_path, target_mask=args.target_mask, depth=args.target_depth)
     target = mt.target.image

@@ -36,6 +36,7 @@ to 100k views, ``bench/bench_memory_scale.py`` the build.
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
@@ -44,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from ..config import DESCRIBE_KEYS
 from ..crf import CRFParams
@@ -54,7 +56,7 @@ from ..library.cache import cache_key, cached_features, key_material
 from ..library.store import RESERVED_SUPPORT, Library, LibraryState, SupportEntry
 from ..pipeline import AffCorrs, MaskLike
 from ..records import Support, Target, TransferResult
-from ..scoring import Matched, PartScores, check_pair, mask_from_scores, match_target, part_presence, score_part
+from ..scoring import check_pair, mask_from_scores, match_target, part_presence, score_part
 from .evidence import (
     class_token_descriptor,
     cycle_consistency,
@@ -64,6 +66,7 @@ from .evidence import (
     transfer_evidence,
 )
 from .index import DescriptorStore, StoredRow, StoreRead, store_material
+from .prepared import PreparedStore, prepared_material
 from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, vote_masks
 from .settings import CYCLE_RULES, MemorySettings
 
@@ -320,6 +323,8 @@ class Memory:
         use_cache: read and write the feature cache and the descriptor store.
         max_supports: prepared supports (and back targets) kept in memory (LRUs).
         cache_dir: the feature cache folder (default: the library's ``cache/``).
+        progress: show a progress bar (tqdm, on stderr, with a time estimate) while entries
+            are described (the views missing from the descriptor store: a cold cache).
 
     Raises:
         InputError: the ``cls`` descriptor with a backbone without a class token.
@@ -335,6 +340,7 @@ class Memory:
         use_cache: bool = True,
         max_supports: int = 8,
         cache_dir: str | Path | None = None,
+        progress: bool = False,
     ) -> None:
         self.model = model
         self.settings = MemorySettings() if settings is None else settings
@@ -351,6 +357,8 @@ class Memory:
         self.use_cache = use_cache
         self.max_supports = max_supports
         self.cache_dir = Path(cache_dir) if cache_dir is not None else Path(self.state.root) / "cache"
+        self.progress = progress
+        self._prepared = PreparedStore(self.cache_dir, model) if use_cache else None
         self._supports: OrderedDict[tuple[str, str], Support] = OrderedDict()
         self._backs: OrderedDict[tuple[str, str], Target] = OrderedDict()
         self._by_part: dict[str, np.ndarray] = {}
@@ -381,6 +389,15 @@ class Memory:
         stored: list[int] = []  # per view: its row in read.matrix, or -1 when described here
         fresh: dict[int, np.ndarray] = {}
         entries: dict[str, SupportEntry] = {}
+        missing = sum(1 for e in self.state.entries for v in self.views if (e.content_sha256, v) not in read.rows)
+        bar = tqdm(
+            total=missing,
+            desc=f"describing {self.state.name!r}",
+            unit="view",
+            file=sys.stderr,
+            disable=not self.progress or not missing,
+            dynamic_ncols=True,
+        )
         for entry in self.state.entries:
             entries[entry.name] = entry
             content = entry.content_sha256
@@ -388,12 +405,14 @@ class Memory:
                 hit = read.rows.get((content, view))
                 if hit is None:
                     g, features = self._describe(entry, view)
+                    bar.update(1)
                     fresh[len(views)] = g
                     stored.append(-1)
                 else:
                     features = hit[1]
                     stored.append(hit[0])
                 views.append(_View(entry.name, view, tuple(entry.parts), entry.negative, entry.cls, content, features))
+        bar.close()
         # one backbone and config give every view one length: stored rows of another length than
         # the views described now are described again
         dims = {g.shape[0] for g in fresh.values()}
@@ -453,6 +472,8 @@ class Memory:
         out = object.__new__(Memory)
         out.model, out.settings, out.state = m, self.settings, self.state
         out.use_cache, out.max_supports, out.cache_dir = self.use_cache, self.max_supports, self.cache_dir
+        out.progress = self.progress
+        out._prepared = None if self._prepared is None else PreparedStore(self.cache_dir, m)
         idx = [i for i, v in enumerate(self._views) if keep is None or keep(v.entry, v.cls)]
         out._views = [self._views[i] for i in idx]
         out._matrix = self._matrix if keep is None else self._matrix[np.array(idx, np.int64)]
@@ -501,7 +522,9 @@ class Memory:
         return self._cached(image, dep, f"support {entry.name!r} ({view})"), masks, depth
 
     def support(self, entry: str, view: str = "original") -> Support:
-        """The prepared Support of one entry's view (LRU-cached)."""
+        """The prepared Support of one entry's view (LRU-cached; with the cache on, its clusters
+        are read back from the prepared-support store, :mod:`affcorrs.memory.prepared`, after
+        the first call of this model set-up)."""
         key = (entry, view)
         sup = self._supports.get(key)
         if sup is not None:
@@ -514,7 +537,12 @@ class Memory:
                 "choose a support with parts (affcorrs library list), or --support auto",
             )
         feats, masks, depth = self._features(e, view)
-        sup = self.model.prepare_support(feats, parts=masks, depth=depth)
+        material = prepared_material(self.model, e.content_sha256, view) if self._prepared is not None else None
+        sup = None if material is None or self._prepared is None else self._prepared.load(material, feats, list(masks))
+        if sup is None:
+            sup = self.model.prepare_support(feats, parts=masks, depth=depth)
+            if material is not None and self._prepared is not None:
+                self._prepared.save(material, sup)
         self._supports[key] = sup
         while len(self._supports) > self.max_supports:
             self._supports.popitem(last=False)
@@ -535,48 +563,57 @@ class Memory:
             self._backs.popitem(last=False)
         return back
 
-    def _scored(self, hit: Retrieved, part: str, tgt: Target) -> tuple[Support, Matched, PartScores]:
-        """One retrieved view's Support, its match of ``tgt`` and its scores of ``part``."""
-        sup = self.support(hit.entry, hit.view)
-        check_pair(sup, tgt)
-        m = match_target(sup, tgt)
-        return sup, m, score_part(sup, part, tgt, m)
-
     def rerank_depth(self, part: str, top_k: int, rerank_n: int) -> int:
         """How many views a re-ranking of ``part`` retrieves: ``rerank_n`` (at least ``top_k``),
         clamped to the views having the part (at least 1)."""
         return max(1, min(max(rerank_n, top_k), int(self._candidates(part).size)))
 
-    def _reranked(
-        self, target: MemoryTarget, part: str, ranking: Ranking, rule: str, top_k: int
-    ) -> tuple[list[int], list[tuple[np.ndarray, np.ndarray]], list[RerankedView]]:
-        """Order ``ranking``'s views by ``rule`` (:func:`rerank_score` of each one's own transfer)
-        and keep the first ``top_k``: their positions in the ranking, ``(score map, cluster
-        scores)`` and every view's evidence."""
+    def _transferred(
+        self, target: MemoryTarget, rankings: Mapping[str, Ranking], rule: str | None
+    ) -> dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float] | None]]:
+        """Every retrieved view's transfer of every part it was retrieved for, each view visited
+        once: its Support prepared (or read back) once, the target matched against it once
+        (:func:`match_target`, shared by its parts), then each part scored; with a re-ranking
+        ``rule``, each transfer's evidence (:func:`transfer_evidence`, and the support part's
+        share and the cycle check for the rules that read them).
+
+        Returns:
+            ``(part, entry, view) -> ((H, W)`` score map, ``(K_T,)`` cluster scores, evidence or
+            None``)``.
+        """
         bg = self.model.config.resolved_background_energy
         tgt = target.target
-        evs, outs = [], []
-        for h in ranking.hits:
-            sup, m, ps = self._scored(h, part, tgt)
-            cl = ps.clusters.numpy()
-            ev: dict[str, float] = {"sim": h.score, **transfer_evidence(sup, part, tgt, m, cl, bg)}
-            if rule in CYCLE_RULES or "shape" in rule:
-                back = self.back_target(h.entry, h.view)
-                ev["support_cover"] = support_share(back, sup.part(part).query)
-                if rule in CYCLE_RULES:
-                    if target.features is None:
-                        raise InputError(
-                            f"the re-ranking rule {rule!r} needs the target's features",
-                            "prepare the target with Memory.prepare_target",
-                        )
-                    ev.update(
-                        cycle_consistency(self.model, target.features, part, ps.scores > bg, back, sup.part(part).query)
-                    )
-            evs.append(ev)
-            outs.append((ps.scores, cl))
-        order = rerank(evs, rule)[: min(top_k, len(evs))]
-        views = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
-        return order, [outs[i] for i in order], views
+        need: dict[tuple[str, str], list[tuple[str, float]]] = {}
+        for part, ranking in rankings.items():
+            for h in ranking.hits:
+                need.setdefault((h.entry, h.view), []).append((part, h.score))
+        out: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float] | None]] = {}
+        for (entry, view), wanted in need.items():
+            sup = self.support(entry, view)
+            check_pair(sup, tgt)
+            m = match_target(sup, tgt)
+            for part, sim in wanted:
+                ps = score_part(sup, part, tgt, m)
+                cl = ps.clusters.numpy()
+                ev: dict[str, float] | None = None
+                if rule is not None:
+                    ev = {"sim": sim, **transfer_evidence(sup, part, tgt, m, cl, bg)}
+                    if rule in CYCLE_RULES or "shape" in rule:
+                        back = self.back_target(entry, view)
+                        ev["support_cover"] = support_share(back, sup.part(part).query)
+                        if rule in CYCLE_RULES:
+                            if target.features is None:
+                                raise InputError(
+                                    f"the re-ranking rule {rule!r} needs the target's features",
+                                    "prepare the target with Memory.prepare_target",
+                                )
+                            ev.update(
+                                cycle_consistency(
+                                    self.model, target.features, part, ps.scores > bg, back, sup.part(part).query
+                                )
+                            )
+                out[part, entry, view] = (ps.scores, cl, ev)
+        return out
 
     # ------------------------------------------------------------------ targets
     def prepare_target(
@@ -704,15 +741,22 @@ class Memory:
         crf = cfg.crf_params()
         masks, scores, cscores, fusions = {}, {}, {}, {}
         secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
+        ranked: dict[str, Ranking] = {}
         for part in parts:
-            given = None if rankings is None else rankings.get(part)
-            ranking = given
+            ranking = None if rankings is None else rankings.get(part)
             if ranking is None:
                 ranking = self.retrieve(
                     target, part, self.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k
                 )
+            ranked[part] = ranking
+        t0 = time.perf_counter()
+        done = self._transferred(target, ranked, s.rerank if s.reranks else None)
+        secs["matching"] += time.perf_counter() - t0
+        for part in parts:
+            ranking = ranked[part]
             t0 = time.perf_counter()
             hits = list(ranking.hits)
+            outs = [done[part, h.entry, h.view] for h in hits]
             reranked: list[RerankedView] | None = None
             evidence: list[Mapping[str, float] | None] = [None] * len(hits)
             if s.reranks:
@@ -724,14 +768,12 @@ class Memory:
                         part,
                         ranking.candidates,
                     )
-                order, outs, reranked = self._reranked(target, part, ranking, s.rerank, s.top_k)
+                evs = [o[2] or {} for o in outs]
+                order = rerank(evs, s.rerank)[: min(s.top_k, len(evs))]
+                reranked = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
                 hits = [ranking.hits[i] for i in order]
+                outs = [outs[i] for i in order]
                 evidence = [reranked[i].evidence for i in order]
-            else:
-                outs = []
-                for h in hits:
-                    _, _, ps = self._scored(h, part, tgt)
-                    outs.append((ps.scores, ps.clusters.numpy()))
             maps = [o[0] for o in outs]
             clusters = [o[1] for o in outs]
             w = fusion_weights([h.score for h in hits], s.fusion)
