@@ -6,6 +6,8 @@ Usage:
         [--sizes 1000,10000,100000] [--queries 30] [--repeats 5] [--dim D] [--threads 2]
         [--library mug_02,knife_01,hammer_01,spoon_01] [--support mug_02] [--target mug_03]
         [--views original] [--no-fusion] [--no-faiss]
+    python bench/bench_memory.py --auto-library DIR --out docs/results/memory_auto_bench.json
+        [--auto-support cup_01] [--auto-target mug_03] [--auto-part contain] [--repeats 5]
 
 1. Retrieval (synthetic, seeded): for each memory size M (views), M random unit rows of the
    offline backbone's descriptor size (read from its features; ``--dim`` skips the model), the
@@ -25,6 +27,19 @@ Usage:
    K = 3 and K = 1; the ratios (b)/(a).  Also the one-time cost of building the Memory
    (describing its entries): cold (empty cache), features cached but not the descriptors,
    and warm (both cached).
+
+3. ``--auto-library DIR`` (instead of 1 and 2): ``transfer --support auto`` against a one-support
+   transfer, as the CLI runs them after the model is loaded, on a library built beforehand
+   (``AFFCORRS_LIBRARY=DIR affcorrs library import-umdi --data UMD_i --exclude-class mug
+   --exclude-class knife``: 64 entries, seven parts).  The library's caches are warmed first (its
+   entries described, timed as ``cold_build_s`` when they were not), then the medians of
+   ``--repeats`` rounds, the four variants in a rotating order each round: (a) one support, one
+   part: ``prepare_library_support`` of ``--auto-support`` and ``model.transfer`` of
+   ``--auto-part``; (b) the same, all its parts; (c) ``--support auto`` of ``--auto-part``:
+   ``Memory(library, model)`` + ``prepare_target`` + ``transfer`` with the defaults; (d) the
+   same, every part of the library.  The ratios (c)/(a) and (d)/(b) are the goals' (1.5 and 3),
+   and each variant's work is counted on its last round: backbone passes, support preparations
+   (k-means), target matches and CRF calls.
 
 Every number, the machine (CPU, cores, load average before and after), versions, backbone,
 weights file and sha256, the date and the command go to ``--out`` (JSON, written whole).
@@ -315,6 +330,111 @@ def fusion_bench(
     return out
 
 
+AUTO_ONE_PART_GOAL = 1.5  # "--support auto costs at most 1.5x a one-support transfer for one part"
+AUTO_ALL_PARTS_GOAL = 3.0  # "... and at most 3x a one-support transfer of all parts for every part"
+
+
+def _counters():
+    """Count backbone passes, support preparations, target matches and CRF calls (wrapping the
+    functions the pipeline and the memory call by name); returns the counts dict."""
+    import affcorrs.memory.core as core
+    import affcorrs.pipeline as pipeline
+    import affcorrs.scoring as scoring
+
+    counts = {"backbone": 0, "prepare_support": 0, "match_target": 0, "crf": 0}
+
+    def wrap(owner, name, key):
+        real = getattr(owner, name)
+
+        def counted(*a, **kw):
+            counts[key] += 1
+            return real(*a, **kw)
+
+        setattr(owner, name, counted)
+
+    wrap(pipeline, "describe", "backbone")
+    wrap(pipeline.AffCorrs, "prepare_support", "prepare_support")
+    wrap(scoring, "match_target", "match_target")  # AffCorrs.transfer's
+    wrap(core, "match_target", "match_target")  # the memory's
+    wrap(scoring, "refine", "crf")
+    return counts
+
+
+def auto_bench(model, samples: dict, library: str, support_name: str, target_name: str, part: str, repeats: int) -> dict:
+    from affcorrs.library import Library
+    from affcorrs.library.cache import prepare_library_support
+    from affcorrs.memory import Memory
+
+    lib = Library(library)
+    tgt = samples[target_name]
+    if target_name in set(lib.names()):
+        raise SystemExit(f"--auto-target {target_name} is in the library {library}")
+    img, depth = tgt.load_rgb(), tgt.load_depth()
+    t, mem = _timed(Memory, lib, model)
+    all_parts = sorted(mem.parts())
+    entry = lib.get(support_name)
+    if part not in entry.parts or part not in all_parts:
+        raise SystemExit(f"--auto-part {part} is not a part of {support_name} ({sorted(entry.parts)})")
+    out: dict = {
+        "library": str(library),
+        "entries": len(lib.names()),
+        "library_parts": all_parts,
+        "support": support_name,
+        "support_parts": sorted(entry.parts),
+        "target": target_name,
+        "part": part,
+        "repeats": repeats,
+        "first_build_s": t,
+        "settings": mem.settings.to_dict(),
+    }
+
+    def one_support(parts):
+        def run():  # what `affcorrs transfer --support NAME` does once the model is loaded
+            sup, _ = prepare_library_support(lib, model, support_name)
+            return model.transfer(sup, img, parts=parts, depth=depth)
+
+        return run
+
+    def auto(parts):
+        def run():  # what `affcorrs transfer --support auto` does once the model is loaded
+            memory = Memory(lib, model)
+            return memory.transfer(memory.prepare_target(img, depth=depth), parts).result
+
+        return run
+
+    variants = {
+        "one_support_one_part": one_support([part]),
+        "one_support_all_parts": one_support(None),
+        "auto_one_part": auto([part]),
+        "auto_all_parts": auto(all_parts),
+    }
+    out["warm_up_s"] = {n: _timed(fn)[0] for n, fn in variants.items()}  # fills the prepared-support store
+    counts = _counters()
+    names = list(variants)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    work: dict[str, dict[str, int]] = {}
+    for r in range(repeats):
+        for name in names[r % len(names) :] + names[: r % len(names)]:  # rotate the order
+            for k in counts:
+                counts[k] = 0
+            times[name].append(_timed(variants[name])[0])
+            work[name] = dict(counts)
+    for name in names:
+        out[name] = {"median_s": statistics.median(times[name]), "runs_s": times[name], "work": work[name]}
+    out["ratio_one_part"] = out["auto_one_part"]["median_s"] / out["one_support_one_part"]["median_s"]
+    out["ratio_all_parts"] = out["auto_all_parts"]["median_s"] / out["one_support_all_parts"]["median_s"]
+    for name in names:
+        print(f"[auto] {name:22s} median {out[name]['median_s']:.3f} s  work {out[name]['work']}", flush=True)
+    print(f"[auto] ratios: one part {out['ratio_one_part']:.2f}x, all parts {out['ratio_all_parts']:.2f}x", flush=True)
+    return out
+
+
+def auto(model, samples: dict, args: argparse.Namespace) -> dict:
+    return auto_bench(
+        model, samples, args.auto_library, args.auto_support, args.auto_target, args.auto_part, args.repeats
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", help="write the JSON report here (also printed)")
@@ -340,6 +460,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--no-fusion", action="store_true", help="retrieval only (with --dim: no model, no data)")
     ap.add_argument("--no-faiss", action="store_true")
+    ap.add_argument("--auto-library", metavar="DIR", help="time --support auto against one support on this library")
+    ap.add_argument("--auto-support", default="cup_01", help="the one support (a library entry)")
+    ap.add_argument("--auto-target", default="mug_03", help="the UMD_i target (not in the library)")
+    ap.add_argument("--auto-part", default="contain", help="the one part (of the support and the library)")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     if args.queries < 20:
@@ -376,7 +500,7 @@ def main(argv: list[str] | None = None) -> int:
     model = None
     samples = None
     dim = args.dim
-    if not (args.no_fusion and dim):
+    if not (args.no_fusion and dim) or args.auto_library:
         from affcorrs import AffCorrs
         from affcorrs.datasets.umdi import load_dataset
 
@@ -398,6 +522,20 @@ def main(argv: list[str] | None = None) -> int:
         report["precision"] = prov["precision"]
         report["model_load_s"] = t
         samples = {s.name: s for s in load_dataset(args.data)}
+        if args.auto_library:
+            report["goals"] = {"auto_one_part_ratio": AUTO_ONE_PART_GOAL, "auto_all_parts_ratio": AUTO_ALL_PARTS_GOAL}
+            report["auto"] = auto(model, samples, args)
+            report["load_average_after"] = [round(x, 2) for x in os.getloadavg()]
+            report["wall_s"] = time.perf_counter() - t_start
+            a = report["auto"]
+            report["verdict"] = {
+                "auto_one_part_ratio": a["ratio_one_part"],
+                "auto_one_part_goal_met": a["ratio_one_part"] <= AUTO_ONE_PART_GOAL,
+                "auto_all_parts_ratio": a["ratio_all_parts"],
+                "auto_all_parts_goal_met": a["ratio_all_parts"] <= AUTO_ALL_PARTS_GOAL,
+            }
+            emit(report, args.out)
+            return 0
         if dim is None:
             s = samples[args.target]
             feats = model.describe(s.load_rgb(), depth=s.load_depth() if model.config.depth_weight > 0 else None)

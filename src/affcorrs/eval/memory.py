@@ -235,6 +235,7 @@ def run_memory(
                 tdesc["cls"] = class_token_descriptor(feats)
             fg_px = tgt.foreground_pixels()
             matched: dict[tuple[str, str], Any] = {}
+            cycle_memo: dict[tuple[str, bytes], Support | None] = {}  # the target as a support, per query
             for aff in umdi.AFFORDANCES:
                 cs = cands.get((tname, aff))
                 if not cs:
@@ -292,7 +293,14 @@ def run_memory(
                             sup = supports[key]
                             evid[key].update(
                                 cycle_consistency(
-                                    model, feats, aff, smaps[key] > bg, back[key], sup.part(aff).query, depth=tdepth
+                                    model,
+                                    feats,
+                                    aff,
+                                    smaps[key] > bg,
+                                    back[key],
+                                    sup.part(aff).query,
+                                    depth=tdepth,
+                                    memo=cycle_memo,
                                 )
                             )
                 # re-ranking: the top N views by retrieval, ordered by a rule; the first K are fused

@@ -588,6 +588,7 @@ class Memory:
             for h in ranking.hits:
                 need.setdefault((h.entry, h.view), []).append((part, h.score))
         out: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float] | None]] = {}
+        memo: dict[tuple[str, bytes], Support | None] = {}  # the target as a support, per query (cycle rules)
         for (entry, view), wanted in need.items():
             sup = self.support(entry, view)
             check_pair(sup, tgt)
@@ -609,7 +610,13 @@ class Memory:
                                 )
                             ev.update(
                                 cycle_consistency(
-                                    self.model, target.features, part, ps.scores > bg, back, sup.part(part).query
+                                    self.model,
+                                    target.features,
+                                    part,
+                                    ps.scores > bg,
+                                    back,
+                                    sup.part(part).query,
+                                    memo=memo,
                                 )
                             )
                 out[part, entry, view] = (ps.scores, cl, ev)

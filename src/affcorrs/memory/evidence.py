@@ -169,6 +169,7 @@ def cycle_consistency(
     back_target: Target,
     support_query: torch.Tensor,
     depth: np.ndarray | None = None,
+    memo: dict[tuple[str, bytes], Support | None] | None = None,
 ) -> dict[str, float]:
     """Transfer ``part`` back: the target, with its transferred region as the part, is the
     support, and the support image (prepared as a target, ``back_target``) the target.  A
@@ -182,6 +183,10 @@ def cycle_consistency(
         support_query: ``(N_R,)`` bool, the support's own part patches (``Support.part(p).query``,
             on ``back_target``'s grid).
         depth: the target's depth (its foreground, as :meth:`AffCorrs.prepare_support` reads it).
+        memo: the target prepared as a support, by part and query patches, for the calls of one
+            target (its features and depth): a support depends on its part's pixels only
+            through their patches (:func:`affcorrs.descriptors.pixel_to_patch_mask`), so the
+            transfers that bring the same patches back share one preparation (its k-means).
 
     Returns:
         ``{"cycle": IoU of the patches brought back with the support's part patches (0 when the
@@ -189,9 +194,20 @@ def cycle_consistency(
         of the support image's foreground patches}``.
     """
     share = support_share(back_target, support_query)
-    try:
-        back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
-    except InputError:  # the transferred region covers no patch: nothing comes back
+    key = None
+    if memo is not None:
+        q = pixel_to_patch_mask(torch.from_numpy(np.asarray(part_pixels, bool)), target_features.grid)
+        key = (part, q.numpy().tobytes())
+    if key is not None and key in memo:
+        back = memo[key]
+    else:
+        try:
+            back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
+        except InputError:  # the transferred region covers no patch: nothing comes back
+            back = None
+        if key is not None and memo is not None:
+            memo[key] = back
+    if back is None:
         return {"cycle": 0.0, "support_cover": share}
     ps = score_part(back, part, back_target)
     on = _patches_above(back_target, ps.clusters, model.config.resolved_background_energy)
