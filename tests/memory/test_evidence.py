@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from affcorrs.descriptors import pixel_to_patch_mask
 from affcorrs.errors import InputError
 from affcorrs.memory.evidence import (
     class_token_descriptor,
@@ -58,3 +59,37 @@ def test_cycle_brings_a_part_back_onto_its_own_copy_and_evidence_is_in_range(mod
     assert cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query)["cycle"] == 0.0
     with pytest.raises(ValueError, match="back target's grid"):
         cycle_consistency(model, feats, "grasp", none, tgt, sup.part("grasp").query[:-1])
+
+
+def test_the_cycle_memo_prepares_each_query_once_and_changes_nothing(model, monkeypatch):
+    img, parts = make_scene(0)
+    feats = model.describe(img)
+    sup = model.prepare_support(feats, parts=parts)
+    tgt = model.prepare_target(feats, target_mask=parts["grasp"] | parts["body"])
+    grid = feats.grid
+    q = sup.part("grasp").query
+    # two pixel masks with the same patches: the part's mask, and it less one pixel off the
+    # patch centres' rows and columns (pixel_to_patch_mask keeps a patch by its majority)
+    region = parts["grasp"].copy()
+    ys, xs = np.nonzero(region)
+    region[ys[0], xs[0]] = False
+    same = pixel_to_patch_mask(torch.from_numpy(region), grid)
+    assert torch.equal(same, pixel_to_patch_mask(torch.from_numpy(parts["grasp"]), grid))
+    calls = {"n": 0}
+    real = type(model).prepare_support
+
+    def counting(self, *a, **kw):
+        calls["n"] += 1
+        return real(self, *a, **kw)
+
+    monkeypatch.setattr(type(model), "prepare_support", counting)
+    memo: dict = {}
+    plain = [cycle_consistency(model, feats, "grasp", m, tgt, q) for m in (parts["grasp"], region)]
+    assert calls["n"] == 2
+    calls["n"] = 0
+    memoed = [cycle_consistency(model, feats, "grasp", m, tgt, q, memo=memo) for m in (parts["grasp"], region)]
+    assert calls["n"] == 1 and len(memo) == 1 and memoed == plain
+    none = np.zeros(img.shape[:2], bool)  # no patch: remembered as nothing to bring back
+    assert cycle_consistency(model, feats, "grasp", none, tgt, q, memo=memo)["cycle"] == 0.0
+    assert cycle_consistency(model, feats, "grasp", none, tgt, q, memo=memo)["cycle"] == 0.0
+    assert calls["n"] == 2 and len(memo) == 2
