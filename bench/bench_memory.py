@@ -360,7 +360,9 @@ def _counters():
     return counts
 
 
-def auto_bench(model, samples: dict, library: str, support_name: str, target_name: str, part: str, repeats: int) -> dict:
+def auto_bench(
+    model, samples: dict, library: str, support_name: str, target_name: str, part: str, repeats: int
+) -> dict:
     from affcorrs.library import Library
     from affcorrs.library.cache import prepare_library_support
     from affcorrs.memory import Memory

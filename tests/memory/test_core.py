@@ -440,7 +440,9 @@ def _per_view_transfer(mem, mt, parts, s):
                 back = mem.back_target(h.entry, h.view)
                 ev["support_cover"] = support_share(back, sup.part(part).query)
                 if "cycle" in s.rerank:
-                    ev.update(cycle_consistency(mem.model, mt.features, part, ps.scores > bg, back, sup.part(part).query))
+                    ev.update(
+                        cycle_consistency(mem.model, mt.features, part, ps.scores > bg, back, sup.part(part).query)
+                    )
             rows.append((h, ps.scores, cl, ev))
         order = rerank([r[3] for r in rows], s.rerank)[: s.top_k] if s.reranks else list(range(len(rows)))
         chosen = [rows[i] for i in order]

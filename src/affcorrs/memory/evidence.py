@@ -198,14 +198,15 @@ def cycle_consistency(
     if memo is not None:
         q = pixel_to_patch_mask(torch.from_numpy(np.asarray(part_pixels, bool)), target_features.grid)
         key = (part, q.numpy().tobytes())
-    if key is not None and key in memo:
+    back: Support | None
+    if memo is not None and key in memo:
         back = memo[key]
     else:
         try:
             back = model.prepare_support(target_features, {part: part_pixels}, depth=depth)
         except InputError:  # the transferred region covers no patch: nothing comes back
             back = None
-        if key is not None and memo is not None:
+        if memo is not None and key is not None:
             memo[key] = back
     if back is None:
         return {"cycle": 0.0, "support_cover": share}
