@@ -34,7 +34,7 @@ sys.path.insert(0, str(HERE.parent / "src"))
 
 import torch  # noqa: E402
 
-from _common import emit  # noqa: E402
+from _common import REFUSED, add_load_gate, emit, quiet_or_refuse  # noqa: E402
 from affcorrs.backbones.export import attach, graph_provenance  # noqa: E402
 from affcorrs.backbones.registry import get_spec  # noqa: E402
 from affcorrs.backbones.runtime import ISA_FLAGS, resolve_runtime, runtime_version  # noqa: E402
@@ -83,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--vit-weights", default="random", help="dino_vits8's weights (default random)")
     ap.add_argument("--out", help="also write the JSON record here")
+    add_load_gate(ap)
     args = ap.parse_args(argv)
+    if quiet_or_refuse(args, "bench_runtime") is None:
+        return REFUSED
     if args.threads:
         torch.set_num_threads(args.threads)
     shapes = [_shape(s) for s in args.shapes.split(",")]

@@ -50,11 +50,10 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-from _common import emit  # noqa: E402
+from _common import REFUSED, add_load_gate, emit, quiet_or_refuse  # noqa: E402
 from record import git_state, isa_names, machine, versions  # noqa: E402
 
 SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a step child imports
-REFUSED = 3  # exit status of a run refused for the load
 
 
 def scene(h: int, w: int, shift: float, seed: int, scale: float = 1.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
@@ -212,19 +211,6 @@ def child_stock(args: argparse.Namespace) -> dict:
 
 
 # ---------------------------------------------------------------------------- parent
-def wait_for_quiet(max_load: float, wait_s: float) -> float | None:
-    """The 1-minute load average once it is at most ``max_load`` (polling for up to ``wait_s``
-    seconds), or None when it stays above."""
-    deadline = time.monotonic() + wait_s
-    while True:
-        load = os.getloadavg()[0]
-        if load <= max_load:
-            return load
-        if time.monotonic() >= deadline:
-            return None
-        time.sleep(min(15.0, max(0.0, deadline - time.monotonic())) or 0.1)
-
-
 def _export(rev: str, into: str) -> str:
     """``git archive REV`` of this repository unpacked into ``into``; returns the folder."""
     root = os.path.dirname(HERE)
@@ -286,8 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         "--baseline", metavar="REV|DIR", help="also time this version of affcorrs (a git rev or a checkout)"
     )
     ap.add_argument("--no-stock", action="store_true", help="skip the stock forward (no ratios to it)")
-    ap.add_argument("--max-load", type=float, default=1.0, help="refuse a start above this 1-minute load average")
-    ap.add_argument("--wait", type=float, default=0.0, help="seconds to wait for the load to fall before refusing")
+    add_load_gate(ap)
     ap.add_argument("--json", help="write the report here (whole or not at all)")
     ap.add_argument("--child", choices=["step", "stock"], help=argparse.SUPPRESS)
     ap.add_argument("--json-child", help=argparse.SUPPRESS)
@@ -301,14 +286,8 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(rec, fh)
         return 0
 
-    load0 = wait_for_quiet(args.max_load, args.wait)
+    load0 = quiet_or_refuse(args, "bench_transfer")
     if load0 is None:
-        print(
-            f"bench_transfer: the 1-minute load average is {os.getloadavg()[0]:.2f}, above --max-load "
-            f"{args.max_load}: refused (published speeds come from a quiet machine; stop the other jobs, "
-            "or pass --wait SECONDS)",
-            file=sys.stderr,
-        )
         return REFUSED
     here = os.path.join(os.path.dirname(HERE), "src")
     with tempfile.TemporaryDirectory() as tmp:

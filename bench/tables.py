@@ -941,6 +941,84 @@ def sim_memory(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: the crop rule of Config.crop: it may become the default only if no UMD_i mean IoU moves more
+CROP_RULE = 0.005
+_CROP_RUNS = (
+    ("vgg16_hed", "umdi_vgg16_hed_{}_saliency"),
+    ("dinov2_vits14_focus", "umdi_dinov2_vits14_focus_{}_saliency"),
+)
+
+
+def crop(results: Path) -> str:
+    """UMD_i mean IoU with the whole image (``--crop none``) and with the object's box
+    (``--crop object``), same backbone, split and saliency target masks, in-sample constants;
+    each move against :data:`CROP_RULE`."""
+    lines = [
+        f"| backbone | split | whole image | object box (`--crop object`) | change | within {CROP_RULE} |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    names, verdicts = [], []
+    for backbone, pattern in _CROP_RUNS:
+        for split in ("intra", "inter"):
+            base, cropped = pattern.format(split), pattern.format(split) + "_crop"
+            try:
+                a, b = _load(f"{base}.json")["mean"]["iou"], _load(f"{cropped}.json")["mean"]["iou"]
+            except MissingResult:
+                lines.append(f"| `{backbone}` | {split} | not run | not run | - | - |")
+                verdicts.append(None)
+                continue
+            names += [base, cropped]
+            ok = abs(b - a) <= CROP_RULE
+            verdicts.append(ok)
+            lines.append(f"| `{backbone}` | {split} | {a:.3f} | {b:.3f} | {b - a:+.4f} | {'yes' if ok else 'no'} |")
+    if not names:
+        raise MissingResult(f"{_CROP_RUNS[0][1].format('intra')}_crop.json")
+    if all(v is True for v in verdicts):
+        verdict = "every run is within the rule"
+    elif any(v is False for v in verdicts):
+        verdict = "a run moves by more than the rule"
+    else:
+        verdict = "not every run has been made"
+    lines += ["", f"Verdict: {verdict}. Files: " + "; ".join(_provenance(n) for n in names) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def runtimes(results: Path) -> str:
+    """One backbone pass on each runtime against torch in the same run (``bench/bench_runtime.py``),
+    and the ``auto`` rows those numbers suggest."""
+    r = _load("runtime.json")
+    rts = list(dict.fromkeys(rt for e in r["entries"] for rt in e["median_seconds"]))
+    lines = [
+        "| backbone | input | " + " | ".join(rts) + " | largest relative difference from torch |",
+        "| --- | --- | " + " | ".join("---" for _ in rts) + " | --- |",
+    ]
+    for e in r["entries"]:
+        cells = [f"`{e['backbone']}`", f"{e['shape'][0]} x {e['shape'][1]}"]
+        for rt in rts:
+            t = e["median_seconds"].get(rt)
+            cells.append(
+                "-" if t is None else f"{t:.3f} s" + ("" if rt == "torch" else f" ({e['ratio_to_torch'][rt]:.2f}x)")
+            )
+        diffs = []
+        for rt, g in e["graphs"].items():
+            checks = [x["check"]["max_rel_diff"] for x in g if x.get("check")] if isinstance(g, list) else []
+            if checks:
+                diffs.append(f"{rt} {max(checks):.1e}")
+        cells.append(", ".join(diffs) or "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    m = r["machine"]
+    sug = r["suggested_auto_rules"]
+    lines += [
+        "",
+        f"Medians of {r['runs']} rounds (runtimes alternating), {m['cpu']} ({', '.join(isa_names(m['isa']))}), "
+        f"{r['threads']} threads; in parentheses the ratio to torch. Suggested `auto` rows (at least 10% faster than "
+        "torch at every shape): "
+        + ("; ".join(f"`{x['backbone']}` -> {x['runtime']}" for x in sug) if sug else "none (torch everywhere)")
+        + f". File: {_provenance('runtime')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -949,6 +1027,8 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_times": umdi_times,
     "calibration_vgg16_hed": calibration_vgg16_hed,
     "speed": speed,
+    "crop": crop,
+    "runtimes": runtimes,
     "umdi_ablation": umdi_ablation,
     "frame_headroom": frame_headroom,
     "batch": batch,
