@@ -51,7 +51,6 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from _common import REFUSED, add_load_gate, emit, quiet_or_refuse  # noqa: E402
-from record import git_state, isa_names, machine, versions  # noqa: E402
 
 SRC_ENV = "AFFCORRS_BENCH_SRC"  # the affcorrs source folder a step child imports
 
@@ -103,6 +102,10 @@ def child_step(args: argparse.Namespace) -> dict:
     from affcorrs.config import Config
 
     torch.set_num_threads(args.threads)
+    want = os.path.realpath(os.environ.get(SRC_ENV) or os.path.join(os.path.dirname(HERE), "src"))
+    got = os.path.realpath(os.path.dirname(os.path.dirname(sys.modules["affcorrs"].__file__)))
+    if got != want:
+        raise SystemExit(f"bench_transfer: the step child imported affcorrs from {got}, not {want}")
     h, w = (int(v) for v in args.size.split("x"))
     s_img, s_parts = scene(h, w, 0.0, 0, args.object_scale)
     t_img, t_parts = scene(h, w, 0.05, 1, args.object_scale)
@@ -286,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(rec, fh)
         return 0
 
+    # record.py imports this checkout's affcorrs: the parent only (a child imports the one it times)
+    from record import git_state, machine, versions
+
     load0 = quiet_or_refuse(args, "bench_transfer")
     if load0 is None:
         return REFUSED
@@ -344,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _print(report: dict) -> None:
+    from record import isa_names
+
     m = report["machine"]
     print(
         f"{report['backbone']} weights={report['weights']} {report['size'][0]}x{report['size'][1]}, "

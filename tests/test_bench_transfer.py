@@ -65,6 +65,8 @@ def test_a_tiny_run_times_the_stock_forward_the_baseline_and_the_step(tmp_path):
     for k in ("baseline", "current"):
         assert len(kinds[k]["seconds"]) == 2 and kinds[k]["precision"] == "fp32"
         assert kinds[k]["grid"] == [7, 9] and kinds[k]["crf"] is False
+    # each step child imported the affcorrs it was asked to time
+    assert kinds["baseline"]["affcorrs_src"] == kinds["current"]["affcorrs_src"] == str(ROOT / "src")
     # the same code twice: the same masks
     assert kinds["baseline"]["mask_pixels"] == kinds["current"]["mask_pixels"]
     ratio = r["ratios"]
