@@ -252,7 +252,7 @@ def calibration_vgg16_hed(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-_SPEED = ("speed_dino_vits8", "speed_vgg16_hed", "speed_dinov2_vits14_focus")
+_SPEED = ("speed_dino_vits8", "speed_dinov2_vits14_focus", "speed_vgg16_hed", "speed_vgg16_hed_crop")
 
 
 def speed(results: Path) -> str:
@@ -309,7 +309,7 @@ def speed(results: Path) -> str:
     m = b0["machine"]
     lines += [
         "",
-        f"Medians of {b0['rounds']} rounds x {b0['runs']} runs, children alternating; {m['cpu']} "
+        f"Medians of every run of every round (each file's rounds x runs below), children alternating; {m['cpu']} "
         f"({', '.join(isa_names(m['isa']))}), torch {b0['versions']['torch']}, {b0['threads']} threads. The stock "
         "forward is timm's `forward_features` of the ViT (patch stride of the config, random weights) or a plain "
         "VGG16 conv stack, fp32, on the full image at the backbone's input size; the baseline is the step of the "
@@ -317,9 +317,7 @@ def speed(results: Path) -> str:
     ]
     for n in present:
         bn = _load(f"{n}.json")
-        lines.append(
-            f"- {_provenance(n)}; baseline `{bn['baseline']}`, load average {bn['load_average_start']} at the start"
-        )
+        lines.append(f"- {_provenance(n)}; {bn['rounds']} rounds x {bn['runs']} runs; baseline `{bn['baseline']}`")
     return "\n".join(lines) + "\n"
 
 
