@@ -37,7 +37,7 @@ import torch  # noqa: E402
 from _common import REFUSED, add_load_gate, emit, quiet_or_refuse  # noqa: E402
 from affcorrs.backbones.export import attach, graph_provenance  # noqa: E402
 from affcorrs.backbones.registry import get_spec  # noqa: E402
-from affcorrs.backbones.runtime import ISA_FLAGS, resolve_runtime, runtime_version  # noqa: E402
+from affcorrs.backbones.runtime import ISA_FLAGS, resolve_runtime, runtime_versions  # noqa: E402
 from affcorrs.errors import AffCorrsError  # noqa: E402
 from affcorrs.pipeline import resolve_config  # noqa: E402
 from record import git_state, machine, versions  # noqa: E402
@@ -62,16 +62,6 @@ def _build(name: str, runtime: str, vit_weights: str):
     saliency = spec.has_saliency and cfg.foreground == "saliency"
     kw = {"saliency_heads": tuple(cfg.saliency_heads)} if saliency else {}
     return net, (layers, cfg.facet, saliency), kw
-
-
-def _versions(runtimes: list[str]) -> dict[str, str | None]:
-    out: dict[str, str | None] = {}
-    for rt in runtimes:
-        try:
-            out[rt] = runtime_version(rt)
-        except AffCorrsError:
-            out[rt] = None
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -144,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "what": "one backbone pass per runtime (bench/bench_runtime.py)",
         "machine": machine(),
-        "versions": {**versions(), **{rt: v for rt, v in _versions(args.runtimes.split(",")).items()}},
+        "versions": {**versions(), **runtime_versions(args.runtimes.split(","))},
         **git_state(),
         "threads": torch.get_num_threads(),
         "runs": args.runs,

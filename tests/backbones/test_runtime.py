@@ -275,3 +275,10 @@ def test_cpu_description_without_cpuinfo_uses_torch(tmp_path, cpu_caps, monkeypa
             "amx_bf16": False,
         }
     )
+
+
+def test_runtime_versions_name_each_installed_runtime_and_none_for_a_missing_one(monkeypatch):
+    monkeypatch.setitem(sys.modules, "openvino", None)  # `import openvino` raises ImportError
+    got = runtime.runtime_versions(("torch", "openvino"))
+    assert got == {"torch": str(torch.__version__), "openvino": None}
+    assert set(runtime.runtime_versions()) == set(runtime.RUNTIMES)

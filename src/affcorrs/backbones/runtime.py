@@ -21,7 +21,7 @@ from __future__ import annotations
 import importlib
 import logging
 import platform
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -334,6 +334,17 @@ def runtime_version(name: str) -> str:
         return str(torch.__version__)
     mod = runtime_module(name)
     return str(getattr(mod, "__version__", None) or mod.get_version())
+
+
+def runtime_versions(names: Iterable[str] = RUNTIMES) -> dict[str, str | None]:
+    """Each runtime of ``names`` -> the version of its package, or None when it is not installed."""
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = runtime_version(name)
+        except ConfigError:
+            out[name] = None
+    return out
 
 
 def _installed(name: str) -> bool:

@@ -20,15 +20,14 @@ from ..backbones.registry import installed_weights
 from ..backbones.runtime import (
     ISA_FLAGS,
     RUNTIME_EXTRAS,
-    RUNTIMES,
     cpu_description,
     native_bf16,
     resolve_precision,
     resolve_runtime,
-    runtime_version,
+    runtime_versions,
 )
 from ..backbones.weights import ENV_WEIGHTS, SHA256_RECORD, cache_root, sha256_remembered
-from ..errors import ConfigError, LibraryError
+from ..errors import LibraryError
 from ..library.store import Library, default_library_dir
 from ..provenance import __version__
 from .library import add_library_arg
@@ -102,22 +101,12 @@ def gather(library: str | os.PathLike | None = None, hash_weights: bool = True) 
         "runtime_auto": {
             n: resolve_runtime("auto", n, precision=precision["cpu"]["used"]).to_dict() for n in backbones.available()
         },
-        "runtimes": _runtimes(),
+        "runtimes": runtime_versions(),
         "backbones": [_backbone(n, hash_weights) for n in backbones.available()],
         "weights_env": os.environ.get(ENV_WEIGHTS) or None,
         "library": library_state(library),
         "seconds": round(time.perf_counter() - t0, 3),
     }
-
-
-def _runtimes() -> dict[str, str | None]:
-    out: dict[str, str | None] = {}
-    for name in RUNTIMES:
-        try:
-            out[name] = runtime_version(name)
-        except ConfigError:
-            out[name] = None
-    return out
 
 
 def _cuda() -> dict[str, Any]:
