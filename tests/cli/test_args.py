@@ -25,8 +25,8 @@ def _flags(parser: argparse.ArgumentParser) -> set[str]:
     return {s for a in parser._actions for s in a.option_strings}
 
 
-@pytest.mark.parametrize("flag", ["--precision", "--runtime"])
-def test_every_command_with_model_options_takes_precision_and_runtime(flag):
+@pytest.mark.parametrize("flag", ["--precision", "--runtime", "--crop"])
+def test_every_command_with_model_options_takes_precision_runtime_and_crop(flag):
     with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
     assert {("transfer",), ("serve",)} <= set(with_model)
     missing = [" ".join(path) for path, p in _commands(build_parser()) if path in with_model and flag not in _flags(p)]
@@ -44,14 +44,6 @@ def test_the_runtime_flag_reaches_the_config(tmp_path, value):
     assert config_from_args(build_parser().parse_args(["serve", "--runtime", value])) == {"runtime": value}
 
 
-def test_a_bad_runtime_is_an_argparse_error(capsys):
-    p = argparse.ArgumentParser()
-    add_model_args(p)
-    with pytest.raises(SystemExit) as e:
-        p.parse_args(["--runtime", "tensorrt"])
-    assert e.value.code == 2 and "invalid choice: 'tensorrt'" in capsys.readouterr().err
-
-
 @pytest.mark.parametrize("value", ["auto", "fp32", "bf16", "fp16"])
 def test_the_precision_flag_reaches_the_config(value):
     p = argparse.ArgumentParser()
@@ -61,14 +53,6 @@ def test_the_precision_flag_reaches_the_config(value):
     assert config_from_args(p.parse_args([])) == {}  # not given: the config (or calibration) decides
     args = build_parser().parse_args(["serve", "--precision", value])
     assert config_from_args(args) == {"precision": value}
-
-
-def test_a_bad_precision_is_an_argparse_error(capsys):
-    p = argparse.ArgumentParser()
-    add_model_args(p)
-    with pytest.raises(SystemExit) as e:
-        p.parse_args(["--precision", "half"])
-    assert e.value.code == 2 and "invalid choice: 'half'" in capsys.readouterr().err
 
 
 def test_the_flag_overrides_the_files_precision_or_old_bf16(tmp_path):
@@ -90,13 +74,6 @@ def test_the_flag_overrides_the_files_precision_or_old_bf16(tmp_path):
     }
 
 
-def test_every_command_with_model_options_takes_crop():
-    with_model = [path for path, p in _commands(build_parser()) if "--weights" in _flags(p)]
-    assert [
-        " ".join(path) for path, p in _commands(build_parser()) if path in with_model and "--crop" not in _flags(p)
-    ] == []
-
-
 @pytest.mark.parametrize("value", ["object", "none"])
 def test_the_crop_flag_reaches_the_config_over_the_files(value, tmp_path):
     p = argparse.ArgumentParser()
@@ -113,9 +90,10 @@ def test_the_crop_flag_reaches_the_config_over_the_files(value, tmp_path):
     )
 
 
-def test_a_bad_crop_is_an_argparse_error(capsys):
+@pytest.mark.parametrize(("flag", "bad"), [("--precision", "half"), ("--runtime", "tensorrt"), ("--crop", "box")])
+def test_a_bad_model_flag_value_is_an_argparse_error(capsys, flag, bad):
     p = argparse.ArgumentParser()
     add_model_args(p)
     with pytest.raises(SystemExit) as e:
-        p.parse_args(["--crop", "box"])
-    assert e.value.code == 2 and "invalid choice: 'box'" in capsys.readouterr().err
+        p.parse_args([flag, bad])
+    assert e.value.code == 2 and f"invalid choice: '{bad}'" in capsys.readouterr().err
