@@ -133,7 +133,8 @@ def test_fusion_of_k_identical_supports_equals_the_single_support(tmp_path, mode
         for p in ("grasp", "body"):
             np.testing.assert_allclose(fused.scores[p], single.scores[p], rtol=1e-6, atol=1e-7)
             assert np.array_equal(fused.masks[p], single.masks[p])
-            assert fused.presence[p] == single.presence[p]
+            assert {k: fused.presence[p][k] for k in single.presence[p]} == single.presence[p]
+            assert fused.presence[p]["rule"] == "score" and fused.presence[p]["kept"] is False
         assert sorted(s.entry for s in out.supports("grasp")) == ["a", "b", "c"]
         assert sum(s.weight for s in out.supports("grasp")) == pytest.approx(1.0, abs=1e-9)
         used = fused.provenance["memory"]["parts"]["grasp"]

@@ -23,7 +23,7 @@ def test_the_two_sets_of_defaults():
     d = MemorySettings()
     assert d.to_dict() == {
         "top_k": 2, "fusion": "mean", "views": "both", "rerank": "qt", "rerank_n": 10, "descriptor": "pooled",
-        "vote_k": 5,
+        "keep_absent": False, "vote_k": 5,
     }  # fmt: skip
     s = MemorySettings.scene()
     assert (s.top_k, s.fusion, s.views, s.rerank, s.rerank_n, s.vote_k) == (3, "weighted", "original", "sim", 10, 5)
@@ -38,6 +38,7 @@ def test_the_two_sets_of_defaults():
         ({"top_k": True}, "--top-k must be at least 1, got True", "--top-k 3"),
         ({"top_k": 2.0}, "--top-k must be at least 1, got 2.0", "--top-k 3"),
         ({"rerank_n": 0}, "the re-ranking depth must be at least 1, got 0", "--rerank-n 10"),
+        ({"keep_absent": 1}, "--keep-absent must be true or false, got 1", "use --keep-absent"),
         ({"vote_k": -1}, "--vote-k must be at least 1, got -1", "--vote-k 5"),
         ({"fusion": "median"}, "unknown fusion rule 'median'", str(list(FUSION_RULES))),
         ({"views": "mirror"}, "unknown view set (--views) 'mirror'", str(list(VIEW_SETS))),
@@ -71,13 +72,15 @@ def test_every_field_has_its_help_and_the_cli_options_are_built_from_them():
     p = argparse.ArgumentParser()
     add_memory_args(p)
     flags = {a.option_strings[0]: a for a in p._actions if a.option_strings and a.dest != "help"}
-    assert set(flags) == {"--top-k", "--fusion", "--views", "--rerank", "--rerank-n"}
+    assert set(flags) == {"--top-k", "--fusion", "--views", "--rerank", "--rerank-n", "--keep-absent"}
     assert flags["--fusion"].choices == FUSION_RULES and flags["--top-k"].default == 2
     assert flags["--top-k"].help == MemorySettings.help("top_k") + " (default 2)"
     assert memory_settings(p.parse_args([])) == MemorySettings()
     assert memory_settings(p.parse_args(["--top-k", "5", "--rerank", "sim"])) == MemorySettings(top_k=5, rerank="sim")
     with pytest.raises(InputError, match="--top-k must be at least 1"):
         memory_settings(p.parse_args(["--top-k", "0"]))
+    assert memory_settings(p.parse_args(["--keep-absent"])).keep_absent is True
+    assert memory_settings(p.parse_args(["--keep-absent", "--no-keep-absent"])).keep_absent is False
     # the scene commands: their own defaults and --vote-k
     q = argparse.ArgumentParser()
     add_memory_args(q, defaults=MemorySettings.scene(), scene=True)

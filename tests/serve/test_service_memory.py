@@ -10,10 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from affcorrs.memory import FUSION_RULES, RERANK_RULES, VIEW_SETS, MemorySettings
+from affcorrs.memory import FEATURES, FUSION_RULES, RERANK_RULES, VIEW_SETS, MemorySettings
 from helpers.library import add_mug
 from helpers.scenes import make_scene
 from helpers.server import b64png, running, unpng
+
+#: the likely-match rule's presence fields (affcorrs.scoring.part_presence)
+LIKELY = ("present", "best_score", "background_energy", "mask_pixels", "reason")
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +97,10 @@ def test_k_identical_supports_equal_the_named_support(client, service, target_b6
         a, n = auto["parts"][part], named["parts"][part]
         assert np.array_equal(unpng(a["mask_png"]), unpng(n["mask_png"]))
         np.testing.assert_allclose(_scores(a), _scores(n), rtol=1e-6, atol=1e-7)
-        assert a["present"] == n["present"] and a["presence"] == n["presence"]
+        assert a["present"] == n["present"] and {k: a["presence"][k] for k in LIKELY} == {
+            k: n["presence"][k] for k in LIKELY
+        }
+        assert a["presence"]["rule"] == "score" and set(a["presence"]["evidence"]) == set(FEATURES)
         assert a["fraction"] == pytest.approx(n["fraction"])
     assert np.array_equal(unpng(auto["overlay_png"]), unpng(named["overlay_png"]))
 
@@ -104,7 +110,7 @@ def test_named_and_inline_transfers_report_presence(client, target_b64):
     assert d["supports"] is None and d["warnings"] == []
     for p in d["parts"].values():
         ev = p["presence"]
-        assert set(ev) == {"present", "best_score", "background_energy", "mask_pixels", "reason"}
+        assert {k for k, v in ev.items() if v is not None} | {"reason"} == set(LIKELY)  # no memory rule
         assert p["present"] == ev["present"] == (ev["best_score"] > ev["background_energy"] and ev["mask_pixels"] > 0)
         assert (ev["reason"] is None) == ev["present"]
     img, parts = make_scene(0)

@@ -59,7 +59,8 @@ def add_memory_args(
     scene: bool = False,
 ) -> None:
     """The options of ``--support auto``, one per :class:`~affcorrs.memory.MemorySettings`
-    field with its help (``--top-k``, ``--fusion``, ``--views``, ``--rerank``, ``--rerank-n``;
+    field with its help (``--top-k``, ``--fusion``, ``--views``, ``--rerank``, ``--rerank-n``,
+    ``--keep-absent``;
     ``scene``: also ``--vote-k``), into ``group`` (default: a new group of ``p``), with the
     defaults of ``defaults`` (default ``MemorySettings()``; the scene commands pass
     :meth:`~affcorrs.memory.MemorySettings.scene`).  :func:`memory_settings` reads them back."""
@@ -71,6 +72,9 @@ def add_memory_args(
             continue
         default = getattr(d, f.name)
         kw: dict[str, Any] = {"dest": f.name, "default": default, "help": f"{md['help']} (default {default})"}
+        if md.get("bool"):
+            g.add_argument(md["flag"], action=argparse.BooleanOptionalAction, **kw)
+            continue
         if "choices" in md:
             kw["choices"] = md["choices"]
         else:

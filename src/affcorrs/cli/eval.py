@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import shlex
+import sys
 from typing import Any
 
 from ..backbones.weights import cache_root
@@ -15,6 +17,7 @@ from ..eval.baselines import FOOTPRINTS
 from ..eval.harness import run_umdi
 from ..eval.memory import DEFAULT_KS, run_memory
 from ..eval.methods import METHODS
+from ..eval.presence import run_presence
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
 from ..memory import DESCRIPTORS
 from .args import add_model_args, config_from_args, model_from_args, resolve_backbone
@@ -117,6 +120,13 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
         metavar="DIR",
         help="other `affcorrs eval umdi` output folders to add as rows of report.md",
     )
+    u.add_argument(
+        "--presence",
+        action="store_true",
+        help="memory splits: the presence benchmark instead of the IoU grid: for every target and each of the "
+        "seven affordances the memory holds, present or absent against the ground truth, with the presence "
+        "rule fitted leave-one-class-out (docs/memory.md)",
+    )
     u.add_argument("--out", required=True, metavar="DIR", help="output folder (resumed if it exists)")
     u.set_defaults(func=cmd_eval_umdi)
     return e
@@ -127,7 +137,9 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
     logging.getLogger("affcorrs.eval").setLevel(min(logging.getLogger("affcorrs").getEffectiveLevel(), logging.INFO))
     cfg = config_from_args(args)
     if args.split in MEMORY_SPLITS:
-        return _memory(args)
+        return _presence(args) if args.presence else _memory(args)
+    if args.presence:
+        raise InputError("--presence is for the memory splits", "use --split memory-inter or memory-intra")
     if args.top_k is not None or args.descriptors is not None:
         flag = "--top-k" if args.top_k is not None else "--descriptors"
         raise InputError(f"{flag} is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
@@ -226,4 +238,39 @@ def _memory(args: argparse.Namespace) -> int:
     print(f"  {'mean':11s} " + " ".join(f"{s['mean'][h]:15.3f}" for h in head))
     print(f"  (oracle: the best single support chosen with the ground truth, a ceiling; {s['seconds']:.0f} s; wrote "
           f"rows.jsonl, summary.json to {args.out})")  # fmt: skip
+    return 0
+
+
+def _presence(args: argparse.Namespace) -> int:
+    """``--split memory-* --presence`` (:func:`affcorrs.eval.presence.run_presence`)."""
+    other = [f for f, v in (("--method", args.method != "affcorrs"), ("--variant", args.variant != "full"),
+                            ("--calibration", args.calibration != "registry"), ("--workers", args.workers != 1),
+                            ("--compare", bool(args.compare)), ("--no-depth", args.no_depth),
+                            ("--top-k", args.top_k is not None),
+                            ("--descriptors", args.descriptors is not None)) if v]  # fmt: skip
+    if other:
+        raise InputError(
+            f"{', '.join(other)} cannot be combined with --presence",
+            "the presence benchmark runs --support auto's defaults in one process; drop " + ", ".join(other),
+        )
+    model, _ = model_from_args(args)
+    s = run_presence(
+        model,
+        args.split,
+        args.data,
+        args.out,
+        target_mask=args.target_mask,
+        cache_dir=cache_root() / "umdi-features",
+        limit=args.limit,
+        progress=print,
+        command="affcorrs " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+    )
+    print(f"umdi {s['split']} presence | backbone {s['backbone']} | target mask {s['target_mask']} | {s['n']} rows")
+    for name, t in s["rules"].items():
+        o = t["overall"]
+        print(
+            f"  {name:16s} balanced accuracy {o['balanced_accuracy']:.3f}  recall {o['recall']:.3f}  "
+            f"specificity {o['specificity']:.3f}  (tp {o['tp']}, fp {o['fp']}, tn {o['tn']}, fn {o['fn']})"
+        )
+    print(f"  {s['seconds']:.0f} s; wrote presence_rows.jsonl, presence_summary.json to {args.out}")
     return 0

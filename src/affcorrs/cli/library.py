@@ -257,21 +257,7 @@ def cmd_import_umdi(args: argparse.Namespace) -> int:
     todo = [s for s in samples if args.replace or s.name not in existing]
     skipped = len(samples) - len(todo)
 
-    def supports():
-        for s in todo:
-            labels = s.load_labels()
-            parts = {a: s.gt(a, labels) for a in umdi.AFFORDANCES if a in presence[s.name]}
-            if parts:
-                yield dict(
-                    name=s.name,
-                    image=s.load_rgb(),
-                    parts=parts,
-                    cls=s.cls,
-                    depth=s.load_depth(),
-                    notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks",
-                )
-
-    added = lib.add_many(supports(), replace=args.replace)  # one change: all of them or none
+    added = lib.add_many(umdi.support_records(todo, presence), replace=args.replace)  # one change: all of them or none
     print(
         f"added {len(added)} UMD_i support(s) to {lib.root}"
         + (f"; {skipped} already there (--replace)" if skipped else "")

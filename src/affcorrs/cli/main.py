@@ -19,6 +19,7 @@ from ..inputs import load_image
 from ..library import prepare_library_support
 from ..memory import AUTO, Memory
 from ..provenance import __version__
+from ..records import TransferResult
 from ..results import write_transfer
 from .args import add_memory_args, add_model_args, keypoint, memory_settings, model_from_args, part_pair
 from .eval import add_eval_parser
@@ -195,8 +196,17 @@ def cmd_transfer(args: argparse.Namespace) -> int:
     write_transfer(args.out, target, support, result, inputs, t_model)
     print(f"wrote {', '.join(f'{n}.png' for n in parts)}, overlay.png, result.json to {args.out}")
     for n, f in result.foreground_fraction().items():
-        print(f"  {n}: {100 * f:.1f}% of the target")
+        print(f"  {part_line(result, n, f)}")
     return 0
+
+
+def part_line(result: TransferResult, part: str, fraction: float) -> str:
+    """The console's line of one part: ``PART: 12.3% of the target``, or ``PART: not found``
+    (with the kept mask's share when ``--keep-absent`` kept it)."""
+    if result.present(part):
+        return f"{part}: {100 * fraction:.1f}% of the target"
+    kept = bool(result.presence.get(part, {}).get("kept"))
+    return f"{part}: not found" + (f" (mask kept: {100 * fraction:.1f}% of the target)" if kept else "")
 
 
 def cmd_transfer_auto(args: argparse.Namespace) -> int:
@@ -244,8 +254,7 @@ def cmd_transfer_auto(args: argparse.Namespace) -> int:
         hits = ", ".join(
             f"{h.entry}{'' if h.view == 'original' else ' (mirror)'} {h.score:.3f}" for h in out.supports(n)
         )
-        state = "" if result.present(n) else " (not found)"
-        print(f"  {n}: {100 * f:.1f}% of the target{state}; from {hits}")
+        print(f"  {part_line(result, n, f)}; from {hits}")
     return 0
 
 

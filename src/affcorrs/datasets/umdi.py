@@ -44,6 +44,7 @@ __all__ = [
     "enumerate_pairs",
     "load_dataset",
     "memory_candidates",
+    "support_records",
 ]
 
 logger = logging.getLogger(__name__)
@@ -454,3 +455,27 @@ def memory_candidates(
     for p in enumerate_pairs(samples, split.removeprefix("memory-"), presence):
         out.setdefault((p.target.name, p.affordance), []).append(p.support.name)
     return {k: sorted(v) for k, v in out.items()}
+
+
+def support_records(
+    samples: Iterable[Sample], presence: Mapping[str, frozenset[str]] | None = None
+) -> Iterable[dict[str, object]]:
+    """Each sample as a library support (the keyword arguments of
+    :meth:`affcorrs.library.Library.add`): its image, depth, class and ground-truth affordance
+    masks as parts; a sample without any affordance is skipped.  Lazy: one sample is decoded at
+    a time."""
+    samples = list(samples)
+    if presence is None:
+        presence = affordance_presence(samples)
+    for s in samples:
+        labels = s.load_labels()
+        parts = {a: s.gt(a, labels) for a in AFFORDANCES if a in presence[s.name]}
+        if parts:
+            yield dict(
+                name=s.name,
+                image=s.load_rgb(),
+                parts=parts,
+                cls=s.cls,
+                depth=s.load_depth(),
+                notes="UMD_i (Hadjivelichkov et al. 2022): ground-truth affordance masks",
+            )

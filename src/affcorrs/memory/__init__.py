@@ -38,6 +38,7 @@ from .evidence import (
     transfer_evidence,
 )
 from .index import DescriptorStore, store_material
+from .presence import FEATURES, PresenceRule, balanced_accuracy, fit_rule, load_rules, presence_features, rule_for
 from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, rerank_score, vote_masks
 from .settings import (
     CYCLE_RULES,
@@ -52,6 +53,13 @@ from .settings import (
 )
 
 __all__ = [
+    "FEATURES",
+    "PresenceRule",
+    "balanced_accuracy",
+    "fit_rule",
+    "load_rules",
+    "presence_features",
+    "rule_for",
     "AUTO",
     "CYCLE_RULES",
     "DESCRIPTORS",

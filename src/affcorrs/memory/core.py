@@ -67,6 +67,7 @@ from .evidence import (
 )
 from .index import DescriptorStore, StoredRow, StoreRead, store_material
 from .prepared import PreparedStore, prepared_material
+from .presence import DEFAULT_K, presence_features, rule_for
 from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, vote_masks
 from .settings import CYCLE_RULES, MemorySettings
 
@@ -570,16 +571,16 @@ class Memory:
 
     def _transferred(
         self, target: MemoryTarget, rankings: Mapping[str, Ranking], rule: str | None
-    ) -> dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float] | None]]:
+    ) -> dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float]]]:
         """Every retrieved view's transfer of every part it was retrieved for, each view visited
         once: its Support prepared (or read back) once, the target matched against it once
         (:func:`match_target`, shared by its parts), then each part scored; with a re-ranking
         ``rule``, each transfer's evidence (:func:`transfer_evidence`, and the support part's
-        share and the cycle check for the rules that read them).
+        share and the cycle check for the rules that read them).  The transfer's own evidence
+        is always taken (it is cheap, and the presence rule reads it).
 
         Returns:
-            ``(part, entry, view) -> ((H, W)`` score map, ``(K_T,)`` cluster scores, evidence or
-            None``)``.
+            ``(part, entry, view) -> ((H, W)`` score map, ``(K_T,)`` cluster scores, evidence``)``.
         """
         bg = self.model.config.resolved_background_energy
         tgt = target.target
@@ -587,7 +588,7 @@ class Memory:
         for part, ranking in rankings.items():
             for h in ranking.hits:
                 need.setdefault((h.entry, h.view), []).append((part, h.score))
-        out: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float] | None]] = {}
+        out: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float]]] = {}
         memo: dict[tuple[str, bytes], Support | None] = {}  # the target as a support, per query (cycle rules)
         for (entry, view), wanted in need.items():
             sup = self.support(entry, view)
@@ -596,9 +597,8 @@ class Memory:
             for part, sim in wanted:
                 ps = score_part(sup, part, tgt, m)
                 cl = ps.clusters.numpy()
-                ev: dict[str, float] | None = None
+                ev: dict[str, float] = {"sim": sim, **transfer_evidence(sup, part, tgt, m, cl, bg)}
                 if rule is not None:
-                    ev = {"sim": sim, **transfer_evidence(sup, part, tgt, m, cl, bg)}
                     if rule in CYCLE_RULES or "shape" in rule:
                         back = self.back_target(entry, view)
                         ev["support_cover"] = support_share(back, sup.part(part).query)
@@ -729,14 +729,17 @@ class Memory:
         reuses a retrieval made before (e.g. the views the scene step's full model fused, for
         its decision model).
 
+        Whether each part is there is :meth:`presence`'s decision; an absent part's mask is
+        empty unless ``settings.keep_absent`` (its presence then says ``kept``).
+
         Args:
             settings: the transfer's settings (default: the memory's); their ``views`` and
                 ``descriptor`` must be the memory's.
 
         Returns:
             :class:`MemoryTransfer`: the TransferResult as :meth:`AffCorrs.transfer` gives it
-            (its ``presence`` judged on the fused scores, ``provenance["memory"]`` the
-            records' :meth:`MemoryTransfer.to_dict`) and per part the fused supports.
+            (its ``presence`` the memory's decision with its evidence, ``provenance["memory"]``
+            the records' :meth:`MemoryTransfer.to_dict`) and per part the fused supports.
         """
         s = self.settings_for(settings)
         if not parts:
@@ -746,7 +749,7 @@ class Memory:
         t_all = time.perf_counter()
         bg = cfg.resolved_background_energy
         crf = cfg.crf_params()
-        masks, scores, cscores, fusions = {}, {}, {}, {}
+        masks, scores, cscores, fusions, fused_ev = {}, {}, {}, {}, {}
         secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
         ranked: dict[str, Ranking] = {}
         for part in parts:
@@ -775,7 +778,7 @@ class Memory:
                         part,
                         ranking.candidates,
                     )
-                evs = [o[2] or {} for o in outs]
+                evs = [o[2] for o in outs]
                 order = rerank(evs, s.rerank)[: min(s.top_k, len(evs))]
                 reranked = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
                 hits = [ranking.hits[i] for i in order]
@@ -783,6 +786,7 @@ class Memory:
                 evidence = [reranked[i].evidence for i in order]
             maps = [o[0] for o in outs]
             clusters = [o[1] for o in outs]
+            fused_ev[part] = [o[2] for o in outs]
             w = fusion_weights([h.score for h in hits], s.fusion)
             t1 = time.perf_counter()
             masks[part], fused = fused_mask(maps, w, s.fusion, bg, crf, tgt.image)
@@ -799,9 +803,17 @@ class Memory:
                 tuple(reranked or ()),
             )
         fg = tgt.foreground_pixels()
+        t0 = time.perf_counter()
+        presence = self.presence(target, masks, cscores, fused_ev, fg)
+        if not s.keep_absent:
+            for p in parts:
+                if not presence[p]["present"] and masks[p].any():
+                    masks[p] = np.zeros_like(masks[p])
+        for p in parts:
+            presence[p]["kept"] = bool(s.keep_absent and not presence[p]["present"])
+        secs["presence"] = time.perf_counter() - t0
         secs["transfer_total"] = time.perf_counter() - t_all
         prov: dict[str, Any] = {**self.model.provenance(), "target_foreground": tgt.foreground_source}
-        presence = {p: part_presence(cscores[p], bg, masks[p]) for p in parts}
         out = MemoryTransfer(
             TransferResult(masks, scores, cscores, {}, fg, bg, secs, prov, presence),
             fusions,
@@ -809,6 +821,78 @@ class Memory:
             self.state.provenance(),
         )
         prov["memory"] = out.to_dict()
+        return out
+
+    def presence(
+        self,
+        target: MemoryTarget,
+        masks: Mapping[str, np.ndarray],
+        cluster_scores: Mapping[str, np.ndarray],
+        evidence: Mapping[str, Sequence[Mapping[str, float]]],
+        foreground: np.ndarray,
+    ) -> dict[str, dict[str, Any]]:
+        """Whether each part is on the target: the backbone's presence rule
+        (:func:`~affcorrs.memory.presence.rule_for`) on the memory's evidence
+        (:func:`~affcorrs.memory.presence.presence_features`), or, for a backbone without one,
+        the pipeline's rule (:func:`affcorrs.scoring.part_presence`).
+
+        A part whose fused mask is empty is absent whatever the rule says.
+
+        Args:
+            masks: part -> ``(H, W)`` bool fused mask;
+            cluster_scores: part -> ``(K_T,)`` fused cluster scores; evidence: part -> the
+            fused supports' transfer evidence; foreground: ``(H, W)`` bool target foreground.
+
+        Returns:
+            part -> :func:`~affcorrs.scoring.part_presence`'s record with ``rule`` (``memory``
+            or ``score``), and for ``memory`` the ``probability``, ``threshold`` and
+            ``evidence``.
+        """
+        bg = self.model.config.resolved_background_energy
+        rule = rule_for(self.model.backbone_name)
+        sims = self._matrix @ target.descriptor if len(self._views) else np.zeros(0, np.float32)
+        order = np.argsort(-sims, kind="stable")
+        fg_px = int(np.count_nonzero(foreground))
+        out: dict[str, dict[str, Any]] = {}
+        for p, mask in masks.items():
+            rec: dict[str, Any] = part_presence(cluster_scores[p], bg, mask)
+            if sims.size == 0:
+                out[p] = {**rec, "rule": "score"}
+                continue
+            k = min(DEFAULT_K if rule is None else rule.k, sims.size)
+            near = [self._views[i] for i in order[:k]]
+            vote = sum(1 for v in near if not v.negative and p in v.parts) / k
+            cand = self._candidates(p)
+            best_part = float(sims[cand].max()) if cand.size else float(sims.min())
+            ev = presence_features(
+                vote,
+                best_part,
+                float(sims[order[0]]),
+                float(np.max(cluster_scores[p])) if np.size(cluster_scores[p]) else 0.0,
+                bg,
+                int(np.count_nonzero(mask)),
+                fg_px,
+                evidence[p],
+            )
+            if rule is None:
+                out[p] = {**rec, "rule": "score", "evidence": {k2: round(v, 6) for k2, v in ev.items()}}
+                continue
+            ok, prob = rule.decide(ev)
+            reason = (
+                rec["reason"]
+                if ok
+                else f"the memory's evidence says absent (probability {prob:.2f} < {rule.threshold:.2f})"
+            )
+            ok = ok and bool(rec["present"])
+            out[p] = {
+                **rec,
+                "present": bool(ok),
+                "reason": reason,
+                "rule": "memory",
+                "probability": round(prob, 6),
+                "threshold": round(rule.threshold, 6),
+                "evidence": {k2: round(v, 6) for k2, v in ev.items()},
+            }
         return out
 
 

@@ -129,6 +129,16 @@ class MemorySettings:
             cli=False,
         ),
     )
+    keep_absent: bool = field(
+        default=False,
+        metadata={
+            "help": "keep the masks of parts the memory judges absent (flagged 'kept' in their presence); by "
+            "default an absent part's mask is empty",
+            "flag": "--keep-absent",
+            "label": "--keep-absent",
+            "bool": True,
+        },
+    )
     vote_k: int = field(
         default=5,
         metadata=_count(
@@ -144,7 +154,10 @@ class MemorySettings:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             md = f.metadata
-            if "choices" in md:
+            if md.get("bool"):
+                if not isinstance(v, bool):
+                    raise InputError(f"{md['label']} must be true or false, got {v!r}", f"use {md['flag']} or drop it")
+            elif "choices" in md:
                 if not isinstance(v, str) or v not in md["choices"]:
                     raise InputError(f"unknown {md['label']} {v!r}", f"choose one of {list(md['choices'])}")
             elif isinstance(v, bool) or not isinstance(v, int) or v < 1:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt
 
 from ..memory import FUSION_RULES, RERANK_RULES, VIEW_SETS, MemorySettings
 
@@ -65,7 +65,7 @@ class InlineSupport(BaseModel):
 
 
 #: the request fields of ``"support": "auto"``: :class:`~affcorrs.memory.MemorySettings`' options
-MEMORY_FIELDS: tuple[str, ...] = ("top_k", "fusion", "views", "rerank", "rerank_n")
+MEMORY_FIELDS: tuple[str, ...] = ("top_k", "fusion", "views", "rerank", "rerank_n", "keep_absent")
 #: the largest top_k a request may ask for
 MAX_TOP_K = 1000
 #: the most part names a request may list
@@ -110,6 +110,7 @@ class TransferRequest(BaseModel):
     views: Optional[Views] = Field(None, description=_memory_help("views"))
     rerank: Optional[Rerank] = Field(None, description=_memory_help("rerank"))
     rerank_n: Optional[TopK] = Field(None, description=_memory_help("rerank_n"))
+    keep_absent: Optional[StrictBool] = Field(None, description=_memory_help("keep_absent"))
 
     def memory_settings(self) -> MemorySettings:
         """The request's :class:`~affcorrs.memory.MemorySettings` (the fields left out: the defaults)."""
@@ -160,13 +161,21 @@ class ScoreArray(BaseModel):
 
 
 class PresenceOut(BaseModel):
-    """The evidence of ``present`` (affcorrs.scoring.part_presence, the likely-match rule)."""
+    """The evidence of ``present``: the likely-match rule's (affcorrs.scoring.part_presence) and,
+    for ``"support": "auto"``, the memory's presence rule (affcorrs.memory.presence)."""
 
     present: bool
     best_score: float = Field(description="the part's best per-cluster score")
     background_energy: float = Field(description="the threshold it must beat")
-    mask_pixels: int = Field(description="pixels in the final mask")
+    mask_pixels: int = Field(description="pixels in the final mask (before an absent part's mask is emptied)")
     reason: Optional[str] = Field(None, description="why it is not found (None when present)")
+    rule: Optional[str] = Field(
+        None, description="which rule decided: memory (the backbone's fitted presence rule) or score (likely match)"
+    )
+    probability: Optional[float] = Field(None, description="the memory rule's probability that the part is there")
+    threshold: Optional[float] = Field(None, description="the probability at and above which it is present")
+    evidence: Optional[dict[str, float]] = Field(None, description="what the memory rule read (docs/memory.md)")
+    kept: Optional[bool] = Field(None, description="an absent part whose mask was kept (keep_absent)")
 
 
 class SupportHitOut(RetrievedOut):

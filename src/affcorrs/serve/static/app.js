@@ -321,8 +321,10 @@ function partStatus(parts) {
     li.append(`${part}: `, b, p.present ? ` (${(100 * p.fraction).toFixed(1)}% of the target)` : "");
     const ev = p.presence;
     if (ev) {
-      li.title = `best score ${ev.best_score.toFixed(3)} vs background ${ev.background_energy.toFixed(3)}, ` +
-        `${ev.mask_pixels} px` + (ev.reason ? ` — ${ev.reason}` : "");
+      li.title = (ev.rule === "memory" && ev.probability != null
+        ? `memory rule: probability ${ev.probability.toFixed(2)} (present at ${ev.threshold.toFixed(2)}), ` : "") +
+        `best score ${ev.best_score.toFixed(3)} vs background ${ev.background_energy.toFixed(3)}, ` +
+        `${ev.mask_pixels} px` + (ev.kept ? ", mask kept" : "") + (ev.reason ? ` — ${ev.reason}` : "");
     }
     ul.appendChild(li);
   }
