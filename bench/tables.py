@@ -577,6 +577,14 @@ def memory_umdi(results: Path) -> str:
                     f"| `{fixed}` ({what}) | " + " | ".join("-" for _ in affs)
                     + f" | {s['in_sample']['means'][fixed]:.3f} |"
                 )  # fmt: skip
+            elif fixed == _MEMORY_DEFAULT_SETTING:  # a default the committed run's grid predates
+                lines.append(f"| `{fixed}` (the shipped default: not in this run's grid) | "
+                             + " | ".join("-" for _ in affs) + " | - |")  # fmt: skip
+                both = MemorySettings(views_per_entry=2).protocol_name()
+                if both in s["in_sample"]["means"]:
+                    lines.append(f"| `{both}` (the shipped default fusing an entry's two views, "
+                                 f"`--views-per-entry 2`: in-sample) | " + " | ".join("-" for _ in affs)
+                                 + f" | {s['in_sample']['means'][both]:.3f} |")  # fmt: skip
         chosen = sorted(set(s["held_out_choice_memory"].values()))
         absent = s["absent_fraction"]["memory_held_out"]
         lines.append("")

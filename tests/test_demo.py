@@ -9,13 +9,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from scipy import ndimage
 
 import affcorrs.demo
 from affcorrs.backbones.vgg import find_hed_weights
 from affcorrs.cli import main
 from affcorrs.demo import FILL_ALPHA, PANEL_GAP, TITLE_HEIGHT, demo_figure, make_example, render_mug
-from affcorrs.viz import MIN_OBJECT_DELTA_E, MIN_PART_DELTA_E, delta_e, mean_lab, srgb_to_lab
+from affcorrs.viz import (
+    MIN_OBJECT_DELTA_E,
+    MIN_PART_DELTA_E,
+    delta_e,
+    legend_entries,
+    legend_layout,
+    mean_lab,
+    srgb_to_lab,
+)
 from helpers.require import missing
 
 
@@ -38,18 +45,26 @@ def figure():
     return fig, colours, ex
 
 
-def _panels(fig, w):
-    left = fig[TITLE_HEIGHT:, :w]
-    right = fig[TITLE_HEIGHT:, w + PANEL_GAP :]
-    return left, right
+def _left_width(ex, colours):
+    """The support's panel width: its image and its legend panel."""
+    s_img, s_parts, _ = ex["support"]
+    return legend_layout(s_img.shape[:2], legend_entries(s_parts, colours)).size[1]
+
+
+def _panels(fig, ex, colours):
+    """The support's and the target's images (without their legends) in the figure."""
+    w = ex["support"][0].shape[1]
+    x0 = _left_width(ex, colours) + PANEL_GAP
+    return fig[TITLE_HEIGHT:, :w], fig[TITLE_HEIGHT:, x0 : x0 + w], fig[TITLE_HEIGHT:, x0 + w :]
 
 
 def test_demo_figure_layout(figure):
-    fig, _, ex = figure
+    fig, colours, ex = figure
     h, w = ex["support"][0].shape[:2]
-    assert fig.shape == (h + TITLE_HEIGHT, 2 * w + PANEL_GAP, 3) and fig.dtype == np.uint8
-    assert (fig[:, w : w + PANEL_GAP] == 255).all()  # white gap
-    for x0 in (0, w + PANEL_GAP):  # a title strip with black text over each panel
+    lw = _left_width(ex, colours)
+    assert lw > w and fig.shape[0] == h + TITLE_HEIGHT and fig.shape[1] > lw + PANEL_GAP + w and fig.dtype == np.uint8
+    assert (fig[:, lw : lw + PANEL_GAP] == 255).all()  # white gap
+    for x0 in (0, lw + PANEL_GAP):  # a title strip with black text over each panel
         strip = fig[:TITLE_HEIGHT, x0 : x0 + w]
         assert (strip == 255).all(-1).mean() > 0.8 and (strip < 60).all(-1).sum() >= 200
 
@@ -60,8 +75,7 @@ def test_demo_colours_stand_out_from_both_mugs(figure):
     fig, colours, ex = figure
     assert colours == {"grasp": (255, 225, 0), "contain": (255, 0, 255)}
     assert delta_e(colours["grasp"], colours["contain"]) >= MIN_PART_DELTA_E
-    w = ex["support"][0].shape[1]
-    for (img, parts, _), panel in zip((ex["support"], ex["target"]), _panels(fig, w)):
+    for (img, parts, _), panel in zip((ex["support"], ex["target"]), _panels(fig, ex, colours)[:2]):
         for name, m in parts.items():
             assert np.linalg.norm(srgb_to_lab(colours[name]) - mean_lab(img, m)) >= MIN_OBJECT_DELTA_E
             d = np.linalg.norm(srgb_to_lab(panel[m]) - srgb_to_lab(img[m]), axis=-1)
@@ -74,18 +88,19 @@ def test_demo_legends_show_swatches_and_iou(figure):
     s_img, s_parts, _ = ex["support"]
     t_img, t_parts, _ = ex["target"]
     h, w = s_img.shape[:2]
-    for (_img, parts, _), panel in zip((ex["support"], ex["target"]), _panels(fig, w)):
-        # pixels off the parts and their outlines
-        away = ~ndimage.binary_dilation(np.logical_or.reduce(list(parts.values())), iterations=4)
+    lw = _left_width(ex, colours)
+    legends = (fig[TITLE_HEIGHT:, w:lw], _panels(fig, ex, colours)[2])
+    for legend in legends:  # each image's legend panel: a swatch per part
         for name, c in colours.items():
-            swatch = (panel == np.asarray(c, np.uint8)).all(-1) & away
+            swatch = (legend == np.asarray(c, np.uint8)).all(-1)
             assert swatch.sum() >= 15 * 15, f"legend swatch of {name}"
-    # the IoU is printed on the target panel: other IoUs change only the target's legend box
+    # the IoU is printed in the target's legend: other IoUs change only its panel, never a picture
     other, _ = demo_figure(s_img, s_parts, t_img, t_parts, {"grasp": 0.31, "contain": 0.47}, "vgg16_hed")
-    diff = (other != fig).any(-1)
+    assert other.shape[0] == fig.shape[0]
+    n = min(other.shape[1], fig.shape[1])
+    diff = (other[:, :n] != fig[:, :n]).any(-1)
     ys, xs = np.nonzero(diff)
-    assert diff.any() and xs.min() > w + PANEL_GAP and ys.min() >= TITLE_HEIGHT
-    assert not diff[TITLE_HEIGHT:][np.nonzero(t_parts["grasp"] | t_parts["contain"])].any()
+    assert diff.any() and xs.min() >= lw + PANEL_GAP + w and ys.min() >= TITLE_HEIGHT
 
 
 @pytest.mark.slow  # a Python subprocess (imports torch): seconds
@@ -122,8 +137,10 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert info["weights"]["pretrained"] is True
     # the transferred handle must overlap the drawn one (a floor, not a tuned value)
     assert info["iou_vs_drawn_parts"]["grasp"] > 0.25
-    assert Image.open(out / "demo.png").size == (2 * 640 + PANEL_GAP, 480 + TITLE_HEIGHT)
-    assert Image.open(out / "overlay.png").size == (640, 480)
+    fig_w, fig_h = Image.open(out / "demo.png").size
+    assert fig_h == 480 + TITLE_HEIGHT and fig_w > 2 * 640 + PANEL_GAP  # each image with its legend panel
+    ov_w, ov_h = Image.open(out / "overlay.png").size
+    assert ov_h == 480 and ov_w > 640
     # overlay.png uses the demo figure's colours, with a legend
     ov = np.array(Image.open(out / "overlay.png"))
     for c in ((255, 225, 0), (255, 0, 255)):

@@ -61,5 +61,5 @@ def test_every_result_file_has_its_run_record():
 def test_the_memory_table_names_the_shipped_defaults():
     # the renderer takes both from MemorySettings (the one definition), by the protocol's names
     t = _tables()
-    assert t._MEMORY_DEFAULT_SETTING == "rerank=qt,n=10,k=2,views=both"
+    assert t._MEMORY_DEFAULT_SETTING == "rerank=qt,n=10,k=2,views=both,distinct"
     assert t._MEMORY_FIRST_DEFAULT == "k=3,rule=weighted,views=original"

@@ -7,6 +7,7 @@ import pytest
 
 from affcorrs.viz import (
     CONTRAST_PALETTE,
+    MIN_LEGEND_FONT,
     MIN_OBJECT_DELTA_E,
     MIN_PART_DELTA_E,
     OUTLINE_COLOR,
@@ -14,6 +15,8 @@ from affcorrs.viz import (
     contrast_colors,
     delta_e,
     draw_legend,
+    legend_entries,
+    legend_layout,
     mean_lab,
     overlay,
     part_color,
@@ -140,36 +143,94 @@ def _colour_pixels(img, colour):
     return (img == np.asarray(colour, np.uint8)).all(-1)
 
 
-def test_overlay_legend_shows_the_swatch_away_from_the_parts() -> None:
-    img = np.full((120, 160, 3), GREY, np.uint8)
-    m = np.zeros((120, 160), bool)
-    m[10:40, 10:50] = True  # the part sits in the top-left corner
-    colours = {"grasp": (0, 235, 90)}
-    plain = overlay(img, {"grasp": m}, colors=colours)
-    out = overlay(img, {"grasp": m}, colors=colours, legend=True)
-    assert out.shape == img.shape
-    changed = (out != plain).any(-1)
-    assert not changed[m].any(), "the legend must not cover the part"
-    ys, xs = np.nonzero(changed)
-    assert xs.min() > 80 and ys.max() < 60  # top-right: the first corner free of the part
-    swatch = _colour_pixels(out, colours["grasp"]) & changed
-    side = max(10, round(120 / 22))
-    assert swatch.sum() >= (side - 2) ** 2  # the swatch's interior has the part's exact colour
-    assert (out[changed] < 60).all(-1).any(), "legend text is drawn in black"
+SEVEN = ("grasp", "cut", "scoop", "contain", "pound", "support", "wrap-grasp")
 
 
-def test_draw_legend_corner_text_lines_and_errors() -> None:
+def _small_target(h=134, w=100):
+    """A small target whose object fills most of it, with the seven UMD_i parts on the object
+    (``cut`` empty, ``pound`` judged absent)."""
+    yy, xx = np.mgrid[:h, :w]
+    img = np.full((h, w, 3), GREY, np.uint8)
+    obj = ((yy - h / 2) / (0.45 * h)) ** 2 + ((xx - w / 2) / (0.45 * w)) ** 2 < 1
+    img[obj] = BLUE_MUG
+    bands = np.array_split(np.arange(h), 6)
+    masks = {n: np.zeros((h, w), bool) for n in SEVEN}
+    for n, rows in zip([n for n in SEVEN if n != "cut"], bands):
+        masks[n][rows] = obj[rows]
+    presence = {n: {"present": n != "pound"} for n in SEVEN}
+    return img, masks, presence, obj
+
+
+def test_the_legend_is_a_panel_beside_the_image_and_never_covers_the_object() -> None:
+    img, masks, presence, obj = _small_target()
+    plain = overlay(img, masks)
+    out = overlay(img, masks, legend=True, presence=presence)
+    h, w = img.shape[:2]
+    assert out.shape[0] == h and out.shape[1] > w
+    # the picture is the overlay without a legend, pixel for pixel: the object is never covered
+    np.testing.assert_array_equal(out[:h, :w], plain)
+    assert obj.mean() > 0.5  # the object fills the target, so a legend inside it would cover it
+    lay = legend_layout((h, w), legend_entries(masks, contrast_colors([(img, masks)]), presence))
+    assert lay.size == out.shape[:2] and lay.panel[0] == w and lay.image == (h, w)
+    for line in lay.lines:
+        boxes = [line.box] + ([line.swatch] if line.swatch else [])
+        for x0, y0, x1, y1 in boxes:
+            assert x0 >= w and x1 <= lay.size[1] and 0 <= y0 < y1 <= lay.size[0], line
+    # readable at a small target: the floor of the text height, the seven lines in one column
+    assert lay.font_size == MIN_LEGEND_FONT and len(lay.lines) == 7
+    assert len({line.box[0] for line in lay.lines}) == 1
+    ys = [line.box[1] for line in lay.lines]
+    assert ys == sorted(ys) and len(set(ys)) == 7
+    # swatches are drawn in the part's colour, the text in black, on a white panel
+    colours = contrast_colors([(img, masks)])
+    first = lay.lines[0]
+    x0, y0, x1, y1 = first.swatch
+    inner = out[y0 + 2 : y1 - 2, x0 + 2 : x1 - 2]
+    assert (inner == np.asarray(colours["grasp"], np.uint8)).all()
+    tx0, ty0, tx1, ty1 = first.box
+    assert (out[ty0:ty1, tx0:tx1] < 80).all(-1).any()
+    assert (out[:, w + 1 :] == 255).all(-1).mean() > 0.6
+
+
+def test_a_part_not_found_is_listed_as_not_found_with_no_swatch_unless_it_is_drawn() -> None:
+    img, masks, presence, _ = _small_target()
+    colours = contrast_colors([(img, masks)])
+    entries = legend_entries(masks, colours, presence)
+    text = dict(zip(SEVEN, [t for t, _ in entries]))
+    assert text["cut"] == "cut: not found" and text["pound"] == "pound: not found"  # empty; judged absent
+    assert text["grasp"] == "grasp" and text["scoop"] == "scoop"
+    swatch = dict(zip(SEVEN, [c for _, c in entries]))
+    assert swatch["cut"] is None  # nothing drawn: no colour to name
+    assert swatch["pound"] == colours["pound"]  # kept though absent: its pixels are in the picture
+    lay = legend_layout(img.shape[:2], entries)
+    assert [line.text for line in lay.lines] == [t for t, _ in entries]
+    cut = lay.lines[SEVEN.index("cut")]
+    assert cut.swatch is None and cut.box[0] == lay.lines[0].box[0]  # aligned with the others
+    # no presence: an empty mask alone says not found; labels give the found parts' text
+    e = legend_entries({"grasp": masks["grasp"], "cut": masks["cut"]}, colours, labels={"grasp": "grasp  IoU 0.71"})
+    assert [t for t, _ in e] == ["grasp  IoU 0.71", "cut: not found"]
+
+
+def test_the_legend_text_grows_with_the_image_and_fills_columns_when_the_image_is_short() -> None:
+    entries = [(n, (255, 0, 0)) for n in SEVEN]
+    assert legend_layout((480, 640), entries).font_size == round(480 / 22)
+    short = legend_layout((40, 300), entries)
+    assert short.font_size == MIN_LEGEND_FONT
+    assert len({line.box[0] for line in short.lines}) > 1  # several columns
+    assert short.size[0] == 40 and all(line.box[3] <= 40 for line in short.lines)
+    tiny = legend_layout((8, 8), entries[:2])  # shorter than one line: the output grows below
+    assert tiny.size[0] > 8 and tiny.panel[0] == 8
+
+
+def test_draw_legend_keeps_the_image_and_refuses_bad_input() -> None:
     img = np.full((100, 200, 3), 90, np.uint8)
-    out = draw_legend(img, [("grasp", (255, 225, 0)), ("a note", None)], corner="bottom-right")
-    changed = (out != img).any(-1)
-    ys, xs = np.nonzero(changed)
-    assert ys.min() > 40 and xs.min() > 100
+    out = draw_legend(img, [("grasp", (255, 225, 0)), ("a note", None)])
+    np.testing.assert_array_equal(out[:, :200], img)
+    assert out.shape[0] == 100 and out.shape[1] > 200
     assert _colour_pixels(out, (255, 225, 0)).sum() >= 8 * 8
     np.testing.assert_array_equal(draw_legend(img, []), img)
-    with pytest.raises(ValueError, match="corner"):
-        draw_legend(img, [("x", None)], corner="middle")
-    with pytest.raises(ValueError, match="avoid"):
-        draw_legend(img, [("x", None)], avoid=np.zeros((3, 3), bool))
+    with pytest.raises(ValueError, match="H x W x 3 uint8"):
+        draw_legend(img[..., 0], [("x", None)])
 
 
 def test_titled_adds_a_strip_with_text() -> None:

@@ -22,7 +22,7 @@ from .config import CROPS, PRECISIONS, RUNTIMES
 from .eval.metrics import iou
 from .pipeline import AffCorrs
 from .results import write_transfer
-from .viz import contrast_colors, draw_legend, overlay, titled
+from .viz import contrast_colors, draw_legend, legend_entries, overlay, titled
 
 log = logging.getLogger(__name__)
 
@@ -96,13 +96,6 @@ TITLE_HEIGHT = 36
 FILL_ALPHA = 0.6
 
 
-def _union(masks: dict[str, np.ndarray], shape: tuple[int, int]) -> np.ndarray:
-    out = np.zeros(shape, bool)
-    for m in masks.values():
-        out |= np.asarray(m, bool)
-    return out
-
-
 def demo_figure(
     s_img: np.ndarray,
     s_parts: dict[str, np.ndarray],
@@ -118,19 +111,20 @@ def demo_figure(
     and a legend, the target's with each part's IoU against the drawn part.
 
     Returns:
-        The figure, ``(H + TITLE_HEIGHT, 2 W + PANEL_GAP, 3)`` uint8 for two ``(H, W, 3)``
-        images, and the part colours it used.
+        The figure, ``(H + TITLE_HEIGHT, 2 W + PANEL_GAP + the two legend panels, 3)`` uint8
+        for two ``(H, W, 3)`` images (each legend a panel to its image's right), and the part
+        colours it used.
     """
     if s_img.shape != t_img.shape:
         raise ValueError(f"support and target images differ in size: {s_img.shape} vs {t_img.shape}")
     colors = contrast_colors([(s_img, s_parts), (t_img, t_masks)])
     left = overlay(s_img, s_parts, alpha=FILL_ALPHA, colors=colors)
-    left = draw_legend(left, [(n, colors[n]) for n in s_parts], avoid=_union(s_parts, s_img.shape[:2]))
+    left = draw_legend(left, legend_entries(s_parts, colors))
     right = overlay(t_img, t_masks, alpha=FILL_ALPHA, colors=colors)
-    entries = [(f"{n}   IoU {ious[n]:.2f}" if n in ious else n, colors[n]) for n in t_masks]
+    entries = legend_entries(t_masks, colors, labels={n: f"{n}   IoU {v:.2f}" for n, v in ious.items()})
     if ious:
         entries.append(("IoU: overlap with the drawn part (1 = exact)", None))
-    right = draw_legend(right, entries, avoid=_union(t_masks, t_img.shape[:2]))
+    right = draw_legend(right, entries)
     left = titled(left, "support: annotated parts", height=TITLE_HEIGHT)
     right = titled(right, f"target: transferred parts ({backbone})", height=TITLE_HEIGHT)
     gap = np.full((left.shape[0], PANEL_GAP, 3), 255, np.uint8)

@@ -36,14 +36,15 @@ def write_transfer(
         inputs: what the user gave (paths), copied into result.json.
         extra_files: file name -> ``(H, W, 3)`` uint8 image to save beside (e.g. a figure).
         colors: part name -> RGB for overlay.png (default: chosen to stand out from the
-            target, :func:`affcorrs.viz.contrast_colors`); overlay.png has a legend.
+            target, :func:`affcorrs.viz.contrast_colors`); overlay.png has a legend panel to
+            the target's right, a part not found listed as such (:func:`affcorrs.viz.overlay`).
     """
     with AtomicOutputDir(out_dir) as out:
         for name, mask in result.masks.items():
             save_mask_png(out / f"{name}.png", mask)
             save_npy(out / f"{name}_score.npy", result.scores[name].astype(np.float32))
-        labels = {n: f"{n}: not found" for n in result.masks if not result.present(n)}
-        save_rgb_png(out / "overlay.png", overlay(target, result.masks, colors=colors, legend=True, labels=labels))
+        picture = overlay(target, result.masks, colors=colors, legend=True, presence=result.presence)
+        save_rgb_png(out / "overlay.png", picture)
         for fname, img in (extra_files or {}).items():
             save_rgb_png(out / fname, img)
         info = {

@@ -5,8 +5,16 @@ stay readable whatever the object's colour (a red handle overlay on a red mug is
 invisible), so :func:`contrast_colors` keeps the preferred colour only where it is far
 (CIE76 Delta E) from the mean colour of the pixels under the part's masks and from the
 colours already given to other parts, and otherwise takes the first colour of
-:data:`CONTRAST_PALETTE` that is.  Text is drawn with PIL's built-in default font;
-nothing is downloaded.
+:data:`CONTRAST_PALETTE` that is.
+
+A legend never covers the picture: it is a white panel to the image's right
+(:func:`legend_layout` places it, :func:`draw_legend` draws it), its text at least
+:data:`MIN_LEGEND_FONT` px high whatever the image's size, in columns where the image is too
+short for one; a part without pixels, or judged absent, is listed as ``PART: not found``
+(:func:`legend_entries`).  Text is drawn with PIL's built-in default font; nothing is
+downloaded.
+
+>>> overlay(image, masks, legend=True, presence=result.presence)  # (H, W + panel, 3): image left, legend right
 """
 
 from __future__ import annotations
@@ -15,6 +23,8 @@ import colorsys
 import hashlib
 import logging
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
@@ -28,9 +38,14 @@ __all__ = [
     "MIN_PART_DELTA_E",
     "OUTLINE_COLOR",
     "PART_COLORS",
+    "LegendLayout",
+    "LegendLine",
+    "MIN_LEGEND_FONT",
     "contrast_colors",
     "delta_e",
     "draw_legend",
+    "legend_entries",
+    "legend_layout",
     "mean_lab",
     "overlay",
     "part_color",
@@ -70,6 +85,12 @@ MIN_OBJECT_DELTA_E = 60.0
 MIN_PART_DELTA_E = 45.0
 #: The dark line drawn just outside every mask, so an outline shows on light and dark objects alike.
 OUTLINE_COLOR: RGB = (15, 15, 15)
+#: The smallest legend text height in px (a 128 px target's legend is still read at a glance).
+MIN_LEGEND_FONT = 12
+#: The legend's text height is the image height over this (at least :data:`MIN_LEGEND_FONT`).
+LEGEND_FONT_DIVISOR = 22
+#: What a legend says of a part without pixels or judged absent.
+NOT_FOUND = "not found"
 
 
 def _normalise_name(name: str) -> str:
@@ -179,8 +200,9 @@ def overlay(
     colors: Mapping[str, Sequence[int]] | None = None,
     legend: bool = False,
     labels: Mapping[str, str] | None = None,
+    presence: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> np.ndarray:
-    """Blend part colours over masked pixels, outline each mask, optionally add a legend.
+    """Blend part colours over masked pixels, outline each mask, optionally add a legend panel.
 
     Masks are blended in the mapping's order (a later mask is drawn over an earlier one
     where they overlap): ``out = round((1 - alpha) * out + alpha * colour)``.  With
@@ -197,12 +219,17 @@ def overlay(
         contour: draw outlines.
         contour_width: outline thickness in pixels (>= 1).
         colors: part name -> RGB; default :func:`contrast_colors` of this image and masks.
-        legend: draw a legend (swatch + part name) in the image corner that covers the
-            fewest mask pixels (:func:`draw_legend`).
-        labels: part name -> its legend text (default: the name), e.g. ``"grasp: not found"``.
+        legend: add a legend panel to the right of the image (:func:`draw_legend` of
+            :func:`legend_entries`: a swatch and the name per part, ``PART: not found`` for
+            a part without pixels or judged absent); the picture itself is left as drawn.
+        labels: part name -> its legend text (default: the name), e.g. ``"grasp  IoU 0.71"``.
+        presence: part name -> its presence record (``TransferResult.presence``: a part whose
+            ``present`` is False is listed as not found).
 
     Returns:
-        New ``H x W x 3`` uint8 image.
+        New ``H x W x 3`` uint8 image; with a legend ``H' x (W + panel) x 3``, the first ``W``
+        columns of the first ``H`` rows the overlay without it (``H' > H`` only where the image
+        is shorter than one legend line).
     """
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -241,90 +268,137 @@ def overlay(
             out[m & ~inner] = colour
     out = np.clip(out, 0, 255).astype(np.uint8)
     if legend and checked:
-        avoid = np.logical_or.reduce([m for m, _ in checked])
-        text = labels or {}
-        out = draw_legend(out, [(text.get(n, n), tuple(int(v) for v in colors[n])) for n in bool_masks], avoid=avoid)
+        out = draw_legend(out, legend_entries(bool_masks, colors, presence, labels))
     return out
 
 
+def legend_entries(
+    masks: Mapping[str, np.ndarray],
+    colors: Mapping[str, Sequence[int]],
+    presence: Mapping[str, Mapping[str, Any]] | None = None,
+    labels: Mapping[str, str] | None = None,
+) -> list[tuple[str, RGB | None]]:
+    """The legend of an overlay: per part (in the masks' order) its text and swatch colour.
+
+    A part whose mask is empty, or whose ``presence[part]["present"]`` is False, reads
+    ``PART: not found``; its swatch is shown only when its mask is drawn (a part kept though
+    absent), so a colour always names pixels in the picture.
+
+    Args:
+        masks: part name -> ``(H, W)`` bool mask (as drawn).
+        colors: part name -> RGB.
+        presence: part name -> presence record (``{"present": bool, ...}``), or None.
+        labels: part name -> its text when found (default: the name).
+    """
+    out: list[tuple[str, RGB | None]] = []
+    for n, m in masks.items():
+        drawn = bool(np.asarray(m).any())
+        found = drawn and bool((presence or {}).get(n, {}).get("present", True))
+        text = (labels or {}).get(n, n) if found else f"{n}: {NOT_FOUND}"
+        c = colors[n]
+        out.append((text, (int(c[0]), int(c[1]), int(c[2])) if drawn else None))
+    return out
+
+
+@dataclass(frozen=True)
+class LegendLine:
+    """One legend line as placed: its ``text``, swatch ``colour`` (None: text only), the
+    swatch's box and the text's box, ``(x0, y0, x1, y1)`` with exclusive ends in the output's
+    pixels (``swatch`` None without a colour), and ``text_xy``, where PIL draws the text."""
+
+    text: str
+    colour: RGB | None
+    swatch: tuple[int, int, int, int] | None
+    box: tuple[int, int, int, int]
+    text_xy: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class LegendLayout:
+    """Where a legend goes beside an ``(H, W)`` image: the output ``size`` ``(H', W')``, the
+    image at ``(0, 0)``, the ``panel`` box ``(x0, y0, x1, y1)`` (exclusive ends; ``x0 == W``, so
+    no legend pixel lies on the image), the ``font_size`` and the ``lines``."""
+
+    size: tuple[int, int]
+    image: tuple[int, int]
+    panel: tuple[int, int, int, int]
+    font_size: int
+    lines: tuple[LegendLine, ...]
+
+
+def legend_layout(
+    shape: tuple[int, int], entries: Sequence[tuple[str, Sequence[int] | None]], font_size: int | None = None
+) -> LegendLayout:
+    """Place a legend panel to the right of an image of ``shape`` ``(H, W)``.
+
+    The text is ``font_size`` px (default: ``H / 22``, at least :data:`MIN_LEGEND_FONT`), one
+    line per entry, a swatch before the text of an entry with a colour (every text starts at
+    the same x); the lines fill columns as tall as the image (at least one line each), the
+    panel is as wide as the columns need, and the output as tall as the image or its first
+    column, whichever is taller.
+
+    Args:
+        entries: ``(text, RGB or None)`` per line (:func:`legend_entries`).
+    """
+    h, w = int(shape[0]), int(shape[1])
+    size = max(MIN_LEGEND_FONT, int(font_size or round(h / LEGEND_FONT_DIVISOR)))
+    font = _font(size)
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    pad, sw = max(3, size // 3), size  # padding, swatch side
+    line_h = size + pad
+    indent = sw + pad if any(c is not None for _, c in entries) else 0
+    boxes = [measure.textbbox((0, 0), t, font=font) for t, _ in entries]
+    ref = measure.textbbox((0, 0), "Ag", font=font)  # one baseline for every line, whatever its letters
+    col_w = max((b[2] - b[0] for b in boxes), default=0) + indent + pad
+    rows = max(1, (h - pad) // line_h)
+    cols = -(-len(entries) // rows) if entries else 0
+    rows = min(rows, len(entries))
+    panel_w = cols * col_w + pad if entries else 0
+    out_h = max(h, rows * line_h + pad)
+    lines = []
+    for i, ((text, colour), tb) in enumerate(zip(entries, boxes)):
+        x = w + pad + (i // rows) * col_w
+        y = pad + (i % rows) * line_h
+        swatch = (x, y, x + sw, y + sw) if colour is not None else None
+        tx, ty = x + indent, y + (sw - (ref[3] - ref[1])) // 2 - ref[1]
+        rgb = None if colour is None else (int(colour[0]), int(colour[1]), int(colour[2]))
+        lines.append(LegendLine(text, rgb, swatch, (tx + tb[0], ty + tb[1], tx + tb[2], ty + tb[3]), (tx, ty)))
+    return LegendLayout((out_h, w + panel_w), (h, w), (w, 0, w + panel_w, out_h), size, tuple(lines))
+
+
 def draw_legend(
-    image: np.ndarray,
-    entries: Sequence[tuple[str, Sequence[int] | None]],
-    *,
-    avoid: np.ndarray | None = None,
-    font_size: int | None = None,
-    corner: str | None = None,
+    image: np.ndarray, entries: Sequence[tuple[str, Sequence[int] | None]], *, font_size: int | None = None
 ) -> np.ndarray:
-    """Draw a legend box (a colour swatch and a label per line) into a corner of ``image``.
+    """``image`` with a legend panel to its right (:func:`legend_layout`): white, a dark line
+    along the image's edge, per entry a swatch of its colour (outlined) and its text in black.
 
     Args:
         image: ``H x W x 3`` uint8 RGB (not modified).
-        entries: ``(label, RGB)`` per line; an entry with colour ``None`` is a text-only line.
-        avoid: ``H x W`` bool; the box goes in the corner where it covers the fewest of
-            these pixels (ties: top-left, top-right, bottom-left, bottom-right).
-        font_size: text height in px (default: the image height / 22, at least 10).
-        corner: force ``"top-left"``, ``"top-right"``, ``"bottom-left"`` or ``"bottom-right"``.
+        entries: ``(text, RGB)`` per line; colour ``None``: text only (aligned with the others).
+        font_size: text height in px (default: the image height / 22, at least
+            :data:`MIN_LEGEND_FONT`).
 
     Returns:
-        New uint8 image of the same size.
+        New uint8 image, ``H' x (W + panel) x 3``, the image unchanged at its top left (the
+        input itself, copied, without entries).
     """
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
         raise ValueError(f"image must be H x W x 3 uint8, got shape {img.shape} {img.dtype}")
     if not entries:
         return img.copy()
+    lay = legend_layout(img.shape[:2], entries, font_size)
     h, w = img.shape[:2]
-    size = font_size or max(10, round(h / 22))
-    font = _font(size)
-    pil = Image.fromarray(img)
+    pil = Image.new("RGB", (lay.size[1], lay.size[0]), (255, 255, 255))
+    pil.paste(Image.fromarray(img), (0, 0))
     draw = ImageDraw.Draw(pil)
-    pad, sw = max(3, size // 3), size  # padding, swatch side
-    line_h = size + pad
-    widths = []
-    for label, colour in entries:
-        box = draw.textbbox((0, 0), label, font=font)
-        widths.append((box[2] - box[0]) + (sw + pad if colour is not None else 0))
-    bw = min(w, max(widths) + 2 * pad)
-    bh = min(h, len(entries) * line_h + pad)
-    margin = max(2, pad)
-    corners = {
-        "top-left": (margin, margin),
-        "top-right": (w - bw - margin, margin),
-        "bottom-left": (margin, h - bh - margin),
-        "bottom-right": (w - bw - margin, h - bh - margin),
-    }
-    if corner is not None:
-        if corner not in corners:
-            raise ValueError(f"corner must be one of {sorted(corners)}, got {corner!r}")
-        x0, y0 = corners[corner]
-    else:
-        cover = np.zeros((h, w), bool) if avoid is None else np.asarray(avoid, bool)
-        if cover.shape != (h, w):
-            raise ValueError(f"avoid has shape {cover.shape}, image is {(h, w)}")
-
-        def covered(xy: tuple[int, int]) -> int:
-            x, y = max(0, xy[0]), max(0, xy[1])
-            return int(cover[y : y + bh, x : x + bw].sum())
-
-        x0, y0 = min(corners.values(), key=covered)
-    x0, y0 = max(0, x0), max(0, y0)
-    # translucent white box with a dark border
-    box = Image.new("RGBA", pil.size, (0, 0, 0, 0))
-    ImageDraw.Draw(box).rectangle(
-        [x0, y0, x0 + bw - 1, y0 + bh - 1], fill=(255, 255, 255, 225), outline=OUTLINE_COLOR + (255,), width=1
-    )
-    pil = Image.alpha_composite(pil.convert("RGBA"), box).convert("RGB")
-    draw = ImageDraw.Draw(pil)
-    for i, (label, colour) in enumerate(entries):
-        y = y0 + pad + i * line_h
-        x = x0 + pad
-        if colour is not None:
-            draw.rectangle(
-                [x, y, x + sw - 1, y + sw - 1], fill=tuple(int(v) for v in colour), outline=OUTLINE_COLOR, width=1
-            )
-            x += sw + pad
-        tb = draw.textbbox((0, 0), label, font=font)
-        draw.text((x, y + (sw - (tb[3] - tb[1])) // 2 - tb[1]), label, fill=(0, 0, 0), font=font)
+    draw.line([(w, 0), (w, lay.size[0] - 1)], fill=OUTLINE_COLOR, width=1)
+    font = _font(lay.font_size)
+    for line in lay.lines:
+        if line.swatch is not None and line.colour is not None:
+            x0, y0, x1, y1 = line.swatch
+            draw.rectangle([x0, y0, x1 - 1, y1 - 1], fill=line.colour, outline=OUTLINE_COLOR, width=1)
+        draw.text(line.text_xy, line.text, fill=(0, 0, 0), font=font)
     return np.asarray(pil, np.uint8).copy()
 
 

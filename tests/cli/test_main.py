@@ -65,14 +65,15 @@ def test_transfer_end_to_end_official_layout(files, dino_file, tmp_path, capsys)
     assert set(info["foreground_fraction"]) == {"grasp", "body"}
     assert info["foreground_fraction"]["grasp"] == pytest.approx((m == 255).mean())
     assert {"backbone", "matching", "crf", "load_model"} <= set(info["seconds"])
-    assert Image.open(out / "overlay.png").size == (128, 96)
     # overlay.png: the transferred masks over the target, in colours that stand out, with a legend
+    # panel to its right (a part not found says so, from result.json's presence)
     masks = {n: np.array(Image.open(out / f"{n}.png")) == 255 for n in ("grasp", "body")}
     target = np.array(Image.open(files / "target.png").convert("RGB"))
-    labels = {n: f"{n}: not found" for n, ok in info["present"].items() if not ok}  # the legend says "not found"
-    want = overlay(target, masks, legend=True, labels=labels)
-    np.testing.assert_array_equal(np.array(Image.open(out / "overlay.png")), want)
-    assert not np.array_equal(overlay(target, masks, legend=True), overlay(target, masks))
+    want = overlay(target, masks, legend=True, presence=info["presence"])
+    got = np.array(Image.open(out / "overlay.png"))
+    np.testing.assert_array_equal(got, want)
+    assert got.shape[0] == 96 and got.shape[1] > 128
+    np.testing.assert_array_equal(got[:, :128], overlay(target, masks))  # the legend covers nothing
 
 
 def test_no_crf_is_threshold(files, tiny_vit_file, tmp_path):

@@ -64,6 +64,12 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
             assert {"sim", "qt", "tr", "best", "cover", "support_cover", "cycle"} <= set(d)
             assert 0.0 <= d["cycle"] <= 1.0 and 0.0 <= d["cover"] <= 1.0
         assert len(r["detail"]) >= min(2 * r["candidates"], DETAIL_N)  # the cycle-checked views
+    # the distinct-entry variants: K > 1 over both views only; the old names are all there
+    names = set(rows[0]["fused"])
+    assert {"k=2,rule=weighted,views=both,distinct", "k=2,rule=max,views=both,distinct"} <= names
+    assert not any(",distinct" in k for k in names if "views=original" in k or "k=1," in k)
+    assert {k for k in rr if ",distinct" not in k} == set(rerank_settings(detail_n=DETAIL_N, distinct=False))
+    assert s["grid"]["distinct"] is True
     fusion = [k for k in rows[0]["fused"] if not k.startswith("rerank=")]
     rerank = [k for k in rows[0]["fused"] if k.startswith("rerank=")]
     assert s == {**s, **summarise(rows, fusion, rerank)}  # the summary is the rows' summary

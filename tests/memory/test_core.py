@@ -30,10 +30,12 @@ from affcorrs.memory import (
     fused_mask,
     fusion_weights,
     mirror,
+    per_entry_depth,
     rerank,
     rerank_score,
     retrieve,
     support_share,
+    take_per_entry,
     transfer_evidence,
 )
 from affcorrs.scoring import match_target, part_presence, score_part
@@ -143,7 +145,7 @@ def test_fusion_of_k_identical_supports_equals_the_single_support(tmp_path, mode
 
 def test_rerank_orders_the_retrieved_views_by_their_evidence_and_sim_changes_nothing(lib, model):
     target, _ = make_scene(6, seed=1)
-    both = MemorySettings(views="both")
+    both = MemorySettings(views="both", views_per_entry=2)  # every view, an entry's two as well
     mem = Memory(lib, model, both)
     mt = mem.prepare_target(target)
     plain = mem.transfer(mt, ["grasp"], both.replace(top_k=1, rerank="sim"))
@@ -183,6 +185,7 @@ def test_the_provenance_is_written_from_the_records_and_reads_back_into_them(lib
     assert prov == out.to_dict()
     assert prov["library"] == {"library": "lib", "generation": lib.generation(), "entries": 3} == mem.state.provenance()
     assert (prov["views"], prov["top_k"], prov["rerank"]) == (["original", "mirror"], 2, {"rule": "qt", "n": 10})
+    assert prov["views_per_entry"] == 1
     again = json.loads(json.dumps(prov))  # what result.json, a label run and a response hold
     for p in ("grasp", "body"):
         back = PartFusion.from_dict(again["parts"][p])
@@ -191,7 +194,46 @@ def test_the_provenance_is_written_from_the_records_and_reads_back_into_them(lib
         for s, hit, w in zip(out.supports(p), prov["parts"][p]["hits"], prov["parts"][p]["weights"]):
             assert s.to_dict() == {**hit, "weight": w}
             assert FusedSupport.from_dict(s.to_dict()).entry == s.entry
-    assert [s.entry for s in out.supports("body")] == ["mug", "mug"]  # the one entry with a body: both views
+    # the one entry with a body: one teacher, one of its views (the other skipped, and said so)
+    assert [s.entry for s in out.supports("body")] == ["mug"]
+    assert [(x["support"], x["view"]) for x in prov["parts"]["body"]["skipped"]] == [
+        ("mug", {"original": "mirror", "mirror": "original"}[out.supports("body")[0].view])
+    ]
+
+
+def test_the_fused_supports_are_distinct_entries_not_an_entry_and_its_own_mirror(lib, model, caplog):
+    # a copy of the mug as the target: retrieval's two best views are the mug and its mirror
+    mem = Memory(lib, model)
+    mt = mem.prepare_target(make_scene(0)[0])
+    top2 = mem.retrieve(mt, "grasp", 2).hits
+    assert [h.entry for h in top2] == ["mug", "mug"]
+    for rerank_rule in ("sim", "qt"):
+        s = MemorySettings(rerank=rerank_rule)
+        out = mem.transfer(mt, ["grasp"], s)
+        sups = out.supports("grasp")
+        assert len(sups) == 2 and len({f.entry for f in sups}) == 2  # two teachers, not one twice
+        prov = out.result.provenance["memory"]
+        assert prov["views_per_entry"] == 1
+        hits = prov["parts"]["grasp"]["hits"]
+        assert [(h["support"], h["view"]) for h in hits] == [(f.entry, f.view) for f in sups]  # the view of each
+        skipped = prov["parts"]["grasp"]["skipped"]
+        assert {x["support"] for x in skipped} == {sups[0].entry}  # its other view, passed over
+        assert (
+            PartFusion.from_dict(json.loads(json.dumps(prov["parts"]["grasp"]))).skipped == out.parts["grasp"].skipped
+        )
+        # the setting off: exactly the old fusion (the first two views, the mug with its mirror)
+        old = mem.transfer(mt, ["grasp"], s.replace(views_per_entry=2))
+        assert "skipped" not in old.result.provenance["memory"]["parts"]["grasp"]
+        if rerank_rule == "sim":
+            assert [(f.entry, f.view) for f in old.supports("grasp")] == [(h.entry, h.view) for h in top2]
+            ref = _per_view_transfer(mem, mt, ["grasp"], MemorySettings(rerank="sim", views_per_entry=2))["grasp"]
+            assert np.array_equal(old.result.masks["grasp"], ref[0])
+            assert np.array_equal(old.result.scores["grasp"], ref[1])
+    # fewer entries than K: all of them, with a warning
+    with caplog.at_level(logging.WARNING, logger="affcorrs.memory"):
+        out = mem.transfer(mt, ["body"], MemorySettings(top_k=2))
+    assert [f.entry for f in out.supports("body")] == ["mug"]
+    assert "only 1 entries having 'body'" in caplog.text
 
 
 def test_a_transfer_retrieves_each_part_once_and_the_target_is_loaded_once(lib, model, monkeypatch, tmp_path):
@@ -428,9 +470,13 @@ def _per_view_transfer(mem, mt, parts, s):
     bg, crf, tgt = cfg.resolved_background_energy, cfg.crf_params(), mt.target
     out = {}
     for part in parts:
-        ranking = mem.retrieve(mt, part, mem.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k)
+        # every candidate, best first; as deep as the re-ranking (or the top K) and the views per entry need
+        full = mem.retrieve(mt, part, mem.retrieve(mt, part, 1).candidates).hits
+        want = min(s.top_k, len(full))
+        need = per_entry_depth([h.entry for h in full], want, s.per_entry) or len(full)
+        depth = max(mem.rerank_depth(part, s.top_k, s.rerank_n), need) if s.reranks else need
         rows = []
-        for h in ranking.hits:
+        for h in full[:depth]:
             sup = mem.support(h.entry, h.view)
             m = match_target(sup, tgt)
             ps = score_part(sup, part, tgt, m)
@@ -444,8 +490,8 @@ def _per_view_transfer(mem, mt, parts, s):
                         cycle_consistency(mem.model, mt.features, part, ps.scores > bg, back, sup.part(part).query)
                     )
             rows.append((h, ps.scores, cl, ev))
-        order = rerank([r[3] for r in rows], s.rerank)[: s.top_k] if s.reranks else list(range(len(rows)))
-        chosen = [rows[i] for i in order]
+        walk = rerank([r[3] for r in rows], s.rerank) if s.reranks else list(range(len(rows)))
+        chosen = [rows[walk[j]] for j in take_per_entry([rows[i][0].entry for i in walk], s.top_k, s.per_entry)]
         w = fusion_weights([r[0].score for r in chosen], s.fusion)
         mask, fused = fused_mask([r[1] for r in chosen], w, s.fusion, bg, crf, tgt.image)
         cs = fuse_scores([r[2].reshape(1, -1) for r in chosen], w, s.fusion).reshape(-1)
@@ -456,7 +502,8 @@ def _per_view_transfer(mem, mt, parts, s):
 @pytest.mark.parametrize(
     "settings",
     [MemorySettings(), MemorySettings(rerank="sim", top_k=3, fusion="weighted"),
-     MemorySettings(rerank="cycle+shape", rerank_n=4, fusion="vote"), MemorySettings(views="original", top_k=1)],
+     MemorySettings(rerank="cycle+shape", rerank_n=4, fusion="vote"), MemorySettings(views="original", top_k=1),
+     MemorySettings(views_per_entry=2), MemorySettings(rerank="sim", views_per_entry=2)],
 )  # fmt: skip
 def test_the_shared_pass_equals_the_per_view_transfer_exactly(lib, model, settings):
     mem = Memory(lib, model, settings, max_supports=2)

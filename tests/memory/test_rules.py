@@ -10,10 +10,12 @@ from affcorrs.memory.rules import (
     fuse_scores,
     fusion_weights,
     mirror,
+    per_entry_depth,
     rank,
     rank_scores,
     rerank,
     rerank_score,
+    take_per_entry,
     vote_masks,
 )
 from affcorrs.memory.settings import RERANK_RULES
@@ -89,3 +91,15 @@ def test_mirror_flips_columns_into_a_contiguous_copy():
     m = mirror(a)
     assert m.tolist() == [[2, 1, 0], [5, 4, 3]] and m.flags["C_CONTIGUOUS"]
     assert np.array_equal(mirror(m), a)
+
+
+def test_take_per_entry_skips_an_entry_already_taken_and_without_a_cap_keeps_the_first_k():
+    entries = ["cup", "cup", "pot", "pot", "pan"]
+    assert take_per_entry(entries, 2, 1) == [0, 2]  # not the cup's second view
+    assert take_per_entry(entries, 3, 1) == [0, 2, 4]
+    assert take_per_entry(entries, 5, 1) == [0, 2, 4]  # three entries: three views at most
+    assert take_per_entry(entries, 3, 2) == [0, 1, 2]  # a cap of the views an entry has: the first k
+    assert per_entry_depth(entries, 2, 1) == 3 and per_entry_depth(entries, 3, 1) == 5
+    assert per_entry_depth(entries, 4, 1) is None and per_entry_depth(entries, 2, 2) == 2
+    with pytest.raises(ValueError, match="at least 1"):
+        take_per_entry(entries, 0, 1)

@@ -22,13 +22,14 @@ from affcorrs.memory.settings import (
 def test_the_two_sets_of_defaults():
     d = MemorySettings()
     assert d.to_dict() == {
-        "top_k": 2, "fusion": "mean", "views": "both", "rerank": "qt", "rerank_n": 10, "descriptor": "pooled",
-        "vote_k": 5,
+        "top_k": 2, "fusion": "mean", "views": "both", "rerank": "qt", "rerank_n": 10, "views_per_entry": 1,
+        "descriptor": "pooled", "vote_k": 5,
     }  # fmt: skip
     s = MemorySettings.scene()
     assert (s.top_k, s.fusion, s.views, s.rerank, s.rerank_n, s.vote_k) == (3, "weighted", "original", "sim", 10, 5)
     assert d.view_set == ("original", "mirror") and s.view_set == ("original",)
     assert d.reranks and not s.reranks
+    assert d.per_entry == 1 and s.per_entry == 1 and d.replace(views_per_entry=5).per_entry == 2  # at most its views
 
 
 @pytest.mark.parametrize(
@@ -39,6 +40,7 @@ def test_the_two_sets_of_defaults():
         ({"top_k": 2.0}, "--top-k must be at least 1, got 2.0", "--top-k 3"),
         ({"rerank_n": 0}, "the re-ranking depth must be at least 1, got 0", "--rerank-n 10"),
         ({"vote_k": -1}, "--vote-k must be at least 1, got -1", "--vote-k 5"),
+        ({"views_per_entry": 0}, "the views per entry must be at least 1, got 0", "--views-per-entry 1"),
         ({"fusion": "median"}, "unknown fusion rule 'median'", str(list(FUSION_RULES))),
         ({"views": "mirror"}, "unknown view set (--views) 'mirror'", str(list(VIEW_SETS))),
         ({"rerank": "votes"}, "unknown re-ranking rule 'votes'", str(list(RERANK_RULES))),
@@ -71,11 +73,13 @@ def test_every_field_has_its_help_and_the_cli_options_are_built_from_them():
     p = argparse.ArgumentParser()
     add_memory_args(p)
     flags = {a.option_strings[0]: a for a in p._actions if a.option_strings and a.dest != "help"}
-    assert set(flags) == {"--top-k", "--fusion", "--views", "--rerank", "--rerank-n"}
+    assert set(flags) == {"--top-k", "--fusion", "--views", "--rerank", "--rerank-n", "--views-per-entry"}
+    assert flags["--views-per-entry"].default == 1 and flags["--views-per-entry"].type is int
     assert flags["--fusion"].choices == FUSION_RULES and flags["--top-k"].default == 2
     assert flags["--top-k"].help == MemorySettings.help("top_k") + " (default 2)"
     assert memory_settings(p.parse_args([])) == MemorySettings()
     assert memory_settings(p.parse_args(["--top-k", "5", "--rerank", "sim"])) == MemorySettings(top_k=5, rerank="sim")
+    assert memory_settings(p.parse_args(["--views-per-entry", "2"])) == MemorySettings(views_per_entry=2)
     with pytest.raises(InputError, match="--top-k must be at least 1"):
         memory_settings(p.parse_args(["--top-k", "0"]))
     # the scene commands: their own defaults and --vote-k
@@ -86,11 +90,17 @@ def test_every_field_has_its_help_and_the_cli_options_are_built_from_them():
 
 
 def test_the_protocol_names_the_settings_as_its_result_files_do():
-    assert MemorySettings().protocol_name() == "rerank=qt,n=10,k=2,views=both"
+    assert MemorySettings().protocol_name() == "rerank=qt,n=10,k=2,views=both,distinct"
     assert MemorySettings.scene().protocol_name() == "k=3,rule=weighted,views=original"
     assert (
         MemorySettings(fusion="vote", descriptor="cls").protocol_name()
-        == "rerank=qt,n=10,k=2,views=both,fuse=vote,desc=cls"
+        == "rerank=qt,n=10,k=2,views=both,distinct,fuse=vote,desc=cls"
     )
+    # every view may be fused: the names from before the option
+    assert MemorySettings(views_per_entry=2).protocol_name() == "rerank=qt,n=10,k=2,views=both"
+    # a cap that changes nothing (one view, or one support fused) keeps the old name
+    assert MemorySettings(top_k=1).protocol_name() == "rerank=qt,n=10,k=1,views=both"
+    assert MemorySettings(views="original", rerank="sim").protocol_name() == "k=2,rule=mean,views=original"
+    assert setting_name(3, "max", "both", views_per_entry=1) == "k=3,rule=max,views=both,distinct"
     assert setting_name(1, "max", "both", descriptor="cls") == "k=1,rule=max,views=both,desc=cls"
     assert setting_name(2, "mean", "both", "cycle", "all") == "rerank=cycle,n=all,k=2,views=both"

@@ -93,7 +93,8 @@ def test_transfer_by_name_matches_the_python_api(client, service, tiny_model):
         s = np.frombuffer(base64.b64decode(p["scores"]["data"]), "<f4").reshape(p["scores"]["shape"])
         assert np.array_equal(s, ref.scores[n]) and p["score_max"] == pytest.approx(float(ref.scores[n].max()))
         assert unpng(p["heatmap_png"]).shape == (96, 128, 3)
-    assert unpng(out["overlay_png"]).shape == (96, 128, 3)
+    ov = unpng(out["overlay_png"])
+    assert ov.shape[0] == 96 and ov.shape[1] > 128  # the target, its legend panel to the right
     assert out["parts"]["grasp"]["skill"] == "grasp" and out["parts"]["grasp"]["skill_output"] is None
     assert out["provenance"]["precision"] == tiny_model.provenance()["precision"]  # the precision used
     assert out["provenance"]["precision"]["used"] == out["provenance"]["config"]["precision"] == "fp32"

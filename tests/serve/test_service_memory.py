@@ -67,7 +67,8 @@ def test_auto_transfer_returns_masks_presence_and_supports(client, service, targ
     assert d["provenance"]["memory"]["top_k"] == dflt.top_k
     assert d["provenance"]["memory"]["rerank"] == {"rule": dflt.rerank, "n": dflt.rerank_n}
     assert d["parts"]["grasp"]["skill"] == "grasp"  # bound by the best support
-    assert unpng(d["overlay_png"]).shape == (96, 128, 3)
+    ov = unpng(d["overlay_png"])
+    assert ov.shape[0] == 96 and ov.shape[1] > 128  # the target, its legend panel to the right
     # one part, top-1, both views
     r = client.post(
         "/v1/transfer",
@@ -114,20 +115,23 @@ def test_named_and_inline_transfers_report_presence(client, target_b64):
 
 
 def test_a_part_not_found_says_so_in_the_overlay_legend(client, target_b64, monkeypatch):
-    import affcorrs.serve.app as app_mod
 
-    seen = {}
-    real = app_mod.overlay
+    import affcorrs.viz as viz_mod
 
-    def spy(image, masks, **kw):
-        seen.update(kw.get("labels") or {})
-        return real(image, masks, **kw)
+    seen: list[str] = []
+    real = viz_mod.legend_layout
 
-    monkeypatch.setattr(app_mod, "overlay", spy)
+    def spy(shape, entries, font_size=None):
+        lay = real(shape, entries, font_size)
+        seen.extend(line.text for line in lay.lines)
+        return lay
+
+    monkeypatch.setattr(viz_mod, "legend_layout", spy)
     blank = b64png(np.full((96, 128, 3), 255, np.uint8))  # nothing on it
     d = client.post("/v1/transfer", json={"support": "mug", "target": blank}).json()
     absent = [n for n, p in d["parts"].items() if not p["present"]]
-    assert absent and seen == {n: f"{n}: not found" for n in absent}
+    assert absent and {f"{n}: not found" for n in absent} <= set(seen)
+    assert all(f"{n}: not found" not in seen for n, p in d["parts"].items() if p["present"])
 
 
 def test_the_memory_is_cached_per_library_state(client, service, target_b64):

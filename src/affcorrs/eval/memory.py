@@ -12,7 +12,10 @@ that affordance: of other classes (``memory-inter``) or other objects of the sam
   ceiling of choosing one support; never a result);
 - ``top1`` and ``fused``: retrieval (:func:`affcorrs.memory.rank` of the global descriptors)
   and the fusion of the top-K views' score maps (:func:`affcorrs.memory.fuse_scores`), for
-  every ``(K, rule, views)`` of the grid;
+  every ``(K, rule, views)`` of the grid; with both views and K > 1 also the K first views of
+  distinct objects (a view skipped when its object's other view was taken: the setting's name
+  ends its views with ``,distinct``, :data:`affcorrs.memory.MemorySettings.views_per_entry` 1),
+  in retrieval's and in each re-ranking's order;
 - ``whole``: the whole-object floor (the target's foreground as the part).
 
 The constants of retrieval and fusion (K, rule, views) are chosen held out: for each target
@@ -51,11 +54,13 @@ from ..memory import (
     fused_mask,
     fusion_weights,
     mirror,
+    per_entry_depth,
     rank,
     rerank,
     setting_name,
     support_descriptor,
     support_share,
+    take_per_entry,
     target_descriptor,
     transfer_evidence,
 )
@@ -98,9 +103,16 @@ def _desc(descriptor: str) -> str:
     return "" if descriptor == "pooled" else f",desc={descriptor}"
 
 
-def _setting(k: int, rule: str, views: str, descriptor: str = "pooled") -> str:
+def _setting(k: int, rule: str, views: str, descriptor: str = "pooled", per_entry: int | None = None) -> str:
     """The name of a retrieval-order setting (:func:`affcorrs.memory.setting_name`)."""
-    return setting_name(k, rule, views, descriptor=descriptor)
+    return setting_name(k, rule, views, descriptor=descriptor, views_per_entry=per_entry)
+
+
+def _per_entry_variants(k: int, views: str, distinct: bool) -> tuple[int | None, ...]:
+    """The views-per-entry caps a grid scores for fused K of view set ``views``: None (every view
+    may be fused) and, with ``distinct`` where it can change the views fused (K > 1, more than
+    one view per object), 1."""
+    return (None, 1) if distinct and k > 1 and len(VIEW_SETS[views]) > 1 else (None,)
 
 
 def run_memory(
@@ -119,6 +131,7 @@ def run_memory(
     rerank_ns: Sequence[int | str] = RERANK_NS,
     rerank_ks: Sequence[int] = RERANK_KS,
     descriptors: Sequence[str] = ("pooled",),
+    distinct: bool = True,
 ) -> dict[str, Any]:
     """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
 
@@ -138,6 +151,8 @@ def run_memory(
         descriptors: the global descriptors ranked (:data:`affcorrs.memory.DESCRIPTORS`), each
             over the whole grid; ``cls`` needs a ViT backbone.  The transfers are the same for
             all, so the descriptors are compared on the same pairs.
+        distinct: also score each setting of K > 1 over both views fusing K distinct objects
+            (``,distinct`` settings: at most one view per object, the order walked).
 
     Returns:
         The summary (also written).
@@ -211,12 +226,13 @@ def run_memory(
     t_supports = time.perf_counter() - t0
 
     settings = [
-        (k, r, v, d)
+        (k, r, v, d, pe)
         for d in descriptors
         for v in view_sets
         for r in rules
         for k in ks
         if not (k == 1 and r != rules[0])
+        for pe in _per_entry_variants(k, v, distinct)
     ]
     rankings = [(vs, d) for d in descriptors for vs in view_sets]
     rows_path = out / "rows.jsonl"
@@ -306,21 +322,38 @@ def run_memory(
                 # re-ranking: the top N views by retrieval, ordered by a rule; the first K are fused
                 for vs, d in rankings:
                     keys, idx, sims = ranked[vs, d]
+                    objects = [keys[i][0] for i in idx]  # each view's object, in retrieval order
                     for n in rerank_ns:
                         nn = len(keys) if n == "all" else min(int(n), len(keys))
-                        top = [keys[i] for i in idx[:nn]]
                         for rule in RERANK_RULES:
                             if not _rerank_scored(rule, n, detail_n):
                                 continue
-                            order = rerank([{**evid[t], "sim": evid[t][_sim(d)]} for t in top], rule)
+                            # per depth: the top views and their order under the rule
+                            walked: dict[int, tuple[list[tuple[str, str]], list[int]]] = {}
                             for k in rerank_ks:
-                                chosen = tuple(top[j] for j in order[: min(k, nn)])
-                                for fuse in RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1]:
-                                    w = fusion_weights([1.0] * len(chosen), fuse)
-                                    mask, cl = fused_of(chosen, w, fuse)
-                                    name = _rerank_setting(rule, n, k, vs, fuse, d)
-                                    row["fused"][name] = metrics.iou(mask, gt)
-                                    row["present"][name] = part_presence(cl, bg, mask)["present"]
+                                for pe in _per_entry_variants(k, vs, distinct):
+                                    depth = nn
+                                    if pe is not None:  # deep enough for K objects (cycle rules: the checked views)
+                                        most = detail_n if rule in CYCLE_RULES else len(keys)
+                                        depth = max(nn, min(per_entry_depth(objects, k, pe) or len(keys), most))
+                                    if depth not in walked:
+                                        top = [keys[i] for i in idx[:depth]]
+                                        walked[depth] = (
+                                            top,
+                                            rerank([{**evid[t], "sim": evid[t][_sim(d)]} for t in top], rule),
+                                        )
+                                    top, order = walked[depth]
+                                    if pe is None:
+                                        taken = list(range(min(k, depth)))
+                                    else:
+                                        taken = take_per_entry([top[j][0] for j in order], k, pe)
+                                    chosen = tuple(top[order[j]] for j in taken)
+                                    for fuse in RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1]:
+                                        w = fusion_weights([1.0] * len(chosen), fuse)
+                                        mask, cl = fused_of(chosen, w, fuse)
+                                        name = _rerank_setting(rule, n, k, vs, fuse, d, pe)
+                                        row["fused"][name] = metrics.iou(mask, gt)
+                                        row["present"][name] = part_presence(cl, bg, mask)["present"]
                                 if k == 1:
                                     evid[chosen[0]].setdefault(
                                         "iou", row["fused"][_rerank_setting(rule, n, k, vs, descriptor=d)]
@@ -333,16 +366,19 @@ def run_memory(
                 for vs, d in rankings:
                     keys, idx, sims = ranked[vs, d]
                     kmax = min(max(ks), len(keys))
-                    idx, sims = idx[:kmax], sims[:kmax]
                     row["retrieved"][vs + _desc(d)] = [
-                        [keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx, sims)
+                        [keys[i][0], keys[i][1], round(float(x), 6)] for i, x in zip(idx[:kmax], sims[:kmax])
                     ]
-                    for k, rule, v, dd in settings:
+                    for k, rule, v, dd, pe in settings:
                         if v != vs or dd != d:
                             continue
-                        kk = min(k, len(keys))
-                        mask, cl = fused_of(tuple(keys[i] for i in idx[:kk]), fusion_weights(sims[:kk], rule), rule)
-                        name = _setting(k, rule, vs, d)
+                        if pe is None:
+                            pos = list(range(min(k, len(keys))))
+                        else:
+                            pos = take_per_entry([keys[i][0] for i in idx], k, pe)
+                        chosen = tuple(keys[idx[j]] for j in pos)
+                        mask, cl = fused_of(chosen, fusion_weights(sims[pos], rule), rule)
+                        name = _setting(k, rule, vs, d, pe)
                         row["fused"][name] = metrics.iou(mask, gt)
                         pr = part_presence(cl, bg, mask)
                         row["present"][name] = pr["present"]
@@ -354,7 +390,7 @@ def run_memory(
     summary = summarise(
         rows,
         [_setting(*x) for x in settings],
-        rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n, descriptors),
+        rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n, descriptors, distinct),
     )
     summary.update(
         split=split,
@@ -379,6 +415,7 @@ def run_memory(
             "rerank_ks": list(rerank_ks),
             "cycle_checked_views": detail_n,
             "descriptors": list(descriptors),
+            "distinct": distinct,
         },
         # the shipped defaults by the names of the grid (MemorySettings: --support auto, the scene step)
         defaults={"transfer": MemorySettings().protocol_name(), "scene": MemorySettings.scene().protocol_name()},
@@ -438,9 +475,17 @@ def _mean(per: Mapping[str, float]) -> float:
     return float(np.mean(list(per.values()))) if per else float("nan")
 
 
-def _rerank_setting(rule: str, n: int | str, k: int, views: str, fuse: str = "mean", descriptor: str = "pooled") -> str:
+def _rerank_setting(
+    rule: str,
+    n: int | str,
+    k: int,
+    views: str,
+    fuse: str = "mean",
+    descriptor: str = "pooled",
+    per_entry: int | None = None,
+) -> str:
     """The name of a re-ranking setting (:func:`affcorrs.memory.setting_name`)."""
-    return setting_name(k, fuse, views, rule, n, descriptor)
+    return setting_name(k, fuse, views, rule, n, descriptor, per_entry)
 
 
 def _sim(descriptor: str) -> str:
@@ -460,18 +505,21 @@ def rerank_settings(
     ks: Sequence[int] = RERANK_KS,
     detail_n: int = DETAIL_N,
     descriptors: Sequence[str] = ("pooled",),
+    distinct: bool = True,
 ) -> list[str]:
     """Names of the re-ranking settings :func:`run_memory` scores: every rule but ``sim`` (which is
     retrieval's own order), depth N, fused K and (K > 1) fusion :data:`RERANK_FUSIONS`; the cycle
-    rules only where N <= ``detail_n``; for each descriptor."""
+    rules only where N <= ``detail_n``; with ``distinct`` also the K > 1 of both views fusing
+    distinct objects (``,distinct``); for each descriptor."""
     return [
-        _rerank_setting(r, n, k, v, f, d)
+        _rerank_setting(r, n, k, v, f, d, pe)
         for d in descriptors
         for v in view_sets
         for n in ns
         for r in RERANK_RULES
         if _rerank_scored(r, n, detail_n)
         for k in ks
+        for pe in _per_entry_variants(k, v, distinct)
         for f in (RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1])
     ]
 

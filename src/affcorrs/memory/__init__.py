@@ -38,7 +38,18 @@ from .evidence import (
     transfer_evidence,
 )
 from .index import DescriptorStore, store_material
-from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, rerank_score, vote_masks
+from .rules import (
+    fuse_scores,
+    fusion_weights,
+    mirror,
+    per_entry_depth,
+    rank,
+    rank_scores,
+    rerank,
+    rerank_score,
+    take_per_entry,
+    vote_masks,
+)
 from .settings import (
     CYCLE_RULES,
     DESCRIPTORS,
@@ -77,6 +88,7 @@ __all__ = [
     "fusion_weights",
     "is_negative",
     "mirror",
+    "per_entry_depth",
     "pooled_descriptor",
     "rank",
     "rank_scores",
@@ -87,6 +99,7 @@ __all__ = [
     "store_material",
     "support_descriptor",
     "support_share",
+    "take_per_entry",
     "target_descriptor",
     "transfer_evidence",
     "vote_masks",

@@ -67,7 +67,17 @@ from .evidence import (
 )
 from .index import DescriptorStore, StoredRow, StoreRead, store_material
 from .prepared import PreparedStore, prepared_material
-from .rules import fuse_scores, fusion_weights, mirror, rank, rank_scores, rerank, vote_masks
+from .rules import (
+    fuse_scores,
+    fusion_weights,
+    mirror,
+    per_entry_depth,
+    rank,
+    rank_scores,
+    rerank,
+    take_per_entry,
+    vote_masks,
+)
 from .settings import CYCLE_RULES, MemorySettings
 
 log = logging.getLogger("affcorrs.memory")
@@ -167,8 +177,10 @@ class RerankedView:
 @dataclass(frozen=True)
 class PartFusion:
     """How one part was fused: ``candidates`` (the views having it), the fused ``supports``
-    (best first), the ``fusion`` rule and, when re-ranked, the ``rerank_rule`` with every view
-    it ordered (``reranked``, in retrieval order)."""
+    (best first, each naming the view of its entry that was used), the ``fusion`` rule, when
+    re-ranked the ``rerank_rule`` with every view it ordered (``reranked``, in retrieval
+    order), and the ``(entry, view)`` pairs ``skipped`` on the way to the K fused because their
+    entry already had its views taken (``views_per_entry``)."""
 
     part: str
     candidates: int
@@ -176,19 +188,23 @@ class PartFusion:
     fusion: str
     rerank_rule: str | None = None
     reranked: tuple[RerankedView, ...] = ()
+    skipped: tuple[tuple[str, str], ...] = ()
 
     def ranking(self) -> Ranking:
         """The fused views as a :class:`Ranking` (a transfer from exactly these views)."""
         return Ranking(self.part, tuple(Retrieved(s.entry, s.view, s.score) for s in self.supports), self.candidates)
 
     def to_dict(self) -> dict[str, Any]:
-        """``provenance["memory"]["parts"][part]``: the ranking of the fused views, the rule, the
-        weights and (re-ranked) every candidate's evidence."""
+        """``provenance["memory"]["parts"][part]``: the ranking of the fused views (each hit's
+        ``support`` and ``view``), the rule, the weights, the views skipped as their entry's
+        second (when any) and (re-ranked) every candidate's evidence."""
         out: dict[str, Any] = {
             **self.ranking().to_dict(),
             "fusion": self.fusion,
             "weights": [round(float(s.weight), 6) for s in self.supports],
         }
+        if self.skipped:
+            out["skipped"] = [{"support": e, "view": v} for e, v in self.skipped]
         if self.rerank_rule is not None:
             out["rerank"] = {
                 "rule": self.rerank_rule,
@@ -215,7 +231,10 @@ class PartFusion:
             )
             for h, w in zip(d["hits"], d["weights"])
         )
-        return cls(str(d["part"]), int(d["candidates"]), sups, str(d["fusion"]), rr["rule"] if rr else None, reranked)
+        skipped = tuple((str(x["support"]), str(x["view"])) for x in d.get("skipped", ()))
+        return cls(
+            str(d["part"]), int(d["candidates"]), sups, str(d["fusion"]), rr["rule"] if rr else None, reranked, skipped
+        )
 
 
 @dataclass(frozen=True)
@@ -234,13 +253,14 @@ class MemoryTransfer:
         return self.parts[part].supports
 
     def to_dict(self) -> dict[str, Any]:
-        """``provenance["memory"]``: the library state, the views, the settings' top-K and
-        re-ranking, and per part :meth:`PartFusion.to_dict`."""
+        """``provenance["memory"]``: the library state, the views, the settings' top-K, views
+        per entry and re-ranking, and per part :meth:`PartFusion.to_dict`."""
         s = self.settings
         return {
             "library": dict(self.library),
             "views": list(s.view_set),
             "top_k": s.top_k,
+            "views_per_entry": s.views_per_entry,
             "rerank": {"rule": s.rerank, "n": s.rerank_n},
             "parts": {p: f.to_dict() for p, f in self.parts.items()},
         }
@@ -563,6 +583,26 @@ class Memory:
             self._backs.popitem(last=False)
         return back
 
+    def _ranking(self, target: MemoryTarget, part: str, s: MemorySettings) -> Ranking:
+        """The views of ``part`` a transfer under ``s`` retrieves, in one retrieval: with
+        re-ranking its :meth:`rerank_depth` views, else the first ``top_k``; when at most
+        ``per_entry`` views of an entry are fused, deep enough that ``top_k`` views can be taken
+        (where the candidates allow: ``top_k`` times the views per entry always is), cut to the
+        shortest such prefix when that is deeper."""
+        depth = self.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k
+        if s.per_entry >= len(s.view_set):
+            return self.retrieve(target, part, depth)
+        cand = int(self._candidates(part).size)
+        ranking = self.retrieve(target, part, max(depth, min(cand, s.top_k * len(s.view_set))) if cand else depth)
+        need = per_entry_depth([h.entry for h in ranking.hits], min(s.top_k, ranking.candidates), s.per_entry)
+        return Ranking(part, ranking.hits[: max(depth, need or len(ranking.hits))], ranking.candidates)
+
+    @staticmethod
+    def _taken(hits: Sequence[Retrieved], k: int, s: MemorySettings) -> list[int]:
+        """The positions of ``hits`` (in the order walked) that are fused: the first ``k``,
+        skipping a view whose entry already has ``s.per_entry`` views taken."""
+        return take_per_entry([h.entry for h in hits], k, s.per_entry)
+
     def rerank_depth(self, part: str, top_k: int, rerank_n: int) -> int:
         """How many views a re-ranking of ``part`` retrieves: ``rerank_n`` (at least ``top_k``),
         clamped to the views having the part (at least 1)."""
@@ -725,9 +765,13 @@ class Memory:
         Each part is retrieved once: its top ``top_k`` views, or with a re-ranking rule
         (``settings.rerank`` other than ``sim``) its top ``rerank_n`` (clamped to the
         candidates), each transferred, ordered by the rule (:func:`rerank_score` of their own
-        evidence) and the first ``top_k`` fused.  ``rankings`` (part -> :class:`Ranking`)
-        reuses a retrieval made before (e.g. the views the scene step's full model fused, for
-        its decision model).
+        evidence) and the first ``top_k`` fused.  At most ``views_per_entry`` views of one entry
+        are fused (default 1: an entry and its own mirror are one teacher): the order is walked
+        and a view whose entry is taken is skipped (``PartFusion.skipped``), the retrieval made
+        deep enough to fill ``top_k`` when the candidates allow.  ``rankings`` (part ->
+        :class:`Ranking`) reuses a retrieval made before (e.g. the views the scene step's full
+        model fused, for its decision model): in retrieval's order all its views are fused
+        (at most ``views_per_entry`` per entry).
 
         Args:
             settings: the transfer's settings (default: the memory's); their ``views`` and
@@ -749,24 +793,28 @@ class Memory:
         masks, scores, cscores, fusions = {}, {}, {}, {}
         secs = {**tgt.seconds, "matching": 0.0, "crf": 0.0}
         ranked: dict[str, Ranking] = {}
+        fused_k: dict[str, int] = {}  # how many views each part fuses at most
         for part in parts:
             ranking = None if rankings is None else rankings.get(part)
-            if ranking is None:
-                ranking = self.retrieve(
-                    target, part, self.rerank_depth(part, s.top_k, s.rerank_n) if s.reranks else s.top_k
-                )
-            ranked[part] = ranking
+            ranked[part] = self._ranking(target, part, s) if ranking is None else ranking
+            fused_k[part] = s.top_k if ranking is None or s.reranks else len(ranking.hits)
+        # in retrieval's order only the views fused are transferred; re-ranked, every view retrieved
+        todo = {
+            p: r
+            if s.reranks
+            else Ranking(p, tuple(r.hits[i] for i in self._taken(r.hits, fused_k[p], s)), r.candidates)
+            for p, r in ranked.items()
+        }
         t0 = time.perf_counter()
-        done = self._transferred(target, ranked, s.rerank if s.reranks else None)
+        done = self._transferred(target, todo, s.rerank if s.reranks else None)
         secs["matching"] += time.perf_counter() - t0
         for part in parts:
             ranking = ranked[part]
             t0 = time.perf_counter()
             hits = list(ranking.hits)
-            outs = [done[part, h.entry, h.view] for h in hits]
             reranked: list[RerankedView] | None = None
-            evidence: list[Mapping[str, float] | None] = [None] * len(hits)
             if s.reranks:
+                outs = [done[part, h.entry, h.view] for h in hits]
                 if s.top_k > ranking.candidates:
                     log.warning(
                         "top-k %d is more than the %d views having %r: using %d",
@@ -776,11 +824,30 @@ class Memory:
                         ranking.candidates,
                     )
                 evs = [o[2] or {} for o in outs]
-                order = rerank(evs, s.rerank)[: min(s.top_k, len(evs))]
+                walk = rerank(evs, s.rerank)
                 reranked = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
-                hits = [ranking.hits[i] for i in order]
-                outs = [outs[i] for i in order]
-                evidence = [reranked[i].evidence for i in order]
+            else:
+                walk = list(range(len(hits)))
+            taken = self._taken([hits[i] for i in walk], fused_k[part], s)
+            kept, walked = set(taken), len(walk) if len(taken) < fused_k[part] else taken[-1]
+            skipped = tuple((hits[walk[j]].entry, hits[walk[j]].view) for j in range(walked) if j not in kept)
+            order = [walk[j] for j in taken]
+            if len(order) < min(fused_k[part], len(hits)):
+                log.warning(
+                    "top-k %d: only %d entries having %r were found with at most %d view(s) each: fusing %d "
+                    "(--views-per-entry %d fuses an entry's views together)",
+                    s.top_k,
+                    len(order),
+                    part,
+                    s.per_entry,
+                    len(order),
+                    len(s.view_set),
+                )
+            hits = [ranking.hits[i] for i in order]
+            outs = [done[part, h.entry, h.view] for h in hits]
+            evidence: list[Mapping[str, float] | None] = [
+                None if reranked is None else reranked[i].evidence for i in order
+            ]
             maps = [o[0] for o in outs]
             clusters = [o[1] for o in outs]
             w = fusion_weights([h.score for h in hits], s.fusion)
@@ -797,6 +864,7 @@ class Memory:
                 s.fusion,
                 s.rerank if reranked is not None else None,
                 tuple(reranked or ()),
+                skipped,
             )
         fg = tgt.foreground_pixels()
         secs["transfer_total"] = time.perf_counter() - t_all

@@ -1,5 +1,5 @@
-"""The memory's pure rules: ranking, fusion weights and maps, the vote of masks, re-ranking
-scores, mirroring (numpy only: no model, no files).
+"""The memory's pure rules: ranking, the views taken per entry, fusion weights and maps, the
+vote of masks, re-ranking scores, mirroring (numpy only: no model, no files).
 
 Each takes arrays and returns arrays or numbers; :mod:`affcorrs.memory.core` applies them to a
 library, :mod:`affcorrs.eval.memory` to the UMD_i memory protocol's grid.
@@ -18,10 +18,12 @@ __all__ = [
     "fuse_scores",
     "fusion_weights",
     "mirror",
+    "per_entry_depth",
     "rank",
     "rank_scores",
     "rerank",
     "rerank_score",
+    "take_per_entry",
     "vote_masks",
 ]
 
@@ -60,6 +62,33 @@ def rank_scores(scores: np.ndarray, rows: np.ndarray, k: int) -> tuple[np.ndarra
     top = np.argpartition(-sims, k - 1)[:k] if k < c else np.arange(c)
     order = top[np.lexsort((top, -sims[top]))]
     return order.astype(np.int64), sims[order].astype(np.float32)
+
+
+def take_per_entry(entries: Sequence[str], k: int, per_entry: int) -> list[int]:
+    """The first ``k`` positions of ``entries`` (the entry of each view, best first) taking at
+    most ``per_entry`` views of one entry: a view is skipped when its entry already has
+    ``per_entry`` taken.  ``per_entry`` at least the views an entry has keeps the first ``k``.
+
+    >>> take_per_entry(["cup", "cup", "pot", "pan"], 2, 1)   # [0, 2]: not the cup's mirror
+    """
+    if k < 1 or per_entry < 1:
+        raise ValueError(f"k and per_entry must be at least 1, got {k} and {per_entry}")
+    taken: dict[str, int] = {}
+    out: list[int] = []
+    for i, e in enumerate(entries):
+        if taken.get(e, 0) < per_entry:
+            taken[e] = taken.get(e, 0) + 1
+            out.append(i)
+            if len(out) == k:
+                break
+    return out
+
+
+def per_entry_depth(entries: Sequence[str], k: int, per_entry: int) -> int | None:
+    """The length of the shortest prefix of ``entries`` (best first) from which
+    :func:`take_per_entry` takes ``k`` views, or None when all of them do not hold ``k``."""
+    taken = take_per_entry(entries, k, per_entry)
+    return taken[-1] + 1 if len(taken) == k else None
 
 
 def fusion_weights(scores: Sequence[float], rule: str) -> np.ndarray:

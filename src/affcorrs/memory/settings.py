@@ -6,7 +6,7 @@ service its request fields' descriptions, the labeller, the simulator and the me
 their records, and the docs renderer the names of the shipped defaults
 (:meth:`MemorySettings.protocol_name`).  The allowed values are the constants below.
 
->>> MemorySettings()                  # --support auto: re-ranked by qt, top 2 fused by their mean
+>>> MemorySettings()                  # --support auto: re-ranked by qt, top 2 entries fused by their mean
 >>> MemorySettings.scene()            # the scene step: retrieval's order, top 3 weighted, as annotated
 >>> MemorySettings(top_k=0)           # InputError: --top-k must be at least 1, got 0
 """
@@ -118,6 +118,17 @@ class MemorySettings:
             label="the re-ranking depth",
         ),
     )
+    views_per_entry: int = field(
+        default=1,
+        metadata=_count(
+            "--views-per-entry",
+            "fuse at most N views of one library entry (1: the K fused supports are K entries, never an entry "
+            "with its own mirror; 2: an entry's two views may both be fused)",
+            1,
+            metavar="N",
+            label="the views per entry",
+        ),
+    )
     descriptor: str = field(
         default="pooled",
         metadata=_choice(
@@ -169,6 +180,12 @@ class MemorySettings:
         return VIEW_SETS[self.views]
 
     @property
+    def per_entry(self) -> int:
+        """The views of one entry a transfer may fuse: :attr:`views_per_entry`, at most the
+        entry's views (so a count that cannot bite reads as the count of the views)."""
+        return min(self.views_per_entry, len(self.view_set))
+
+    @property
     def reranks(self) -> bool:
         """Whether :attr:`rerank` reorders the retrieved views (``sim`` keeps retrieval's order)."""
         return self.rerank != "sim"
@@ -207,7 +224,9 @@ class MemorySettings:
 
     def protocol_name(self) -> str:
         """This setting as the memory protocol names it in its results (:func:`setting_name`)."""
-        return setting_name(self.top_k, self.fusion, self.views, self.rerank, self.rerank_n, self.descriptor)
+        return setting_name(
+            self.top_k, self.fusion, self.views, self.rerank, self.rerank_n, self.descriptor, self.views_per_entry
+        )
 
 
 def _field(name: str) -> dataclasses.Field:
@@ -218,14 +237,24 @@ def _field(name: str) -> dataclasses.Field:
 
 
 def setting_name(
-    top_k: int, fusion: str, views: str, rerank: str = "sim", rerank_n: int | str = 10, descriptor: str = "pooled"
+    top_k: int,
+    fusion: str,
+    views: str,
+    rerank: str = "sim",
+    rerank_n: int | str = 10,
+    descriptor: str = "pooled",
+    views_per_entry: int | None = None,
 ) -> str:
     """The memory protocol's name of a setting (its result files' keys): ``k=K,rule=R,views=V``
     in retrieval's order, ``rerank=RULE,n=N,k=K,views=V[,fuse=R]`` with re-ranking (``fuse``
-    only when not ``mean``; ``n`` may be ``all``), ``,desc=D`` for another descriptor than
+    only when not ``mean``; ``n`` may be ``all``), ``,distinct`` after the views where at most
+    one view per entry is fused and that changes what is fused (K > 1, both views; None: every
+    view may be fused, as before the option; ``,per_entry=N`` for another cap that bites), ``,desc=D`` for another descriptor than
     ``pooled``."""
     desc = "" if descriptor == "pooled" else f",desc={descriptor}"
+    capped = views_per_entry is not None and top_k > 1 and views_per_entry < len(VIEW_SETS[views])
+    distinct = "" if not capped else ",distinct" if views_per_entry == 1 else f",per_entry={views_per_entry}"
     if rerank == "sim":
-        return f"k={top_k},rule={fusion},views={views}{desc}"
+        return f"k={top_k},rule={fusion},views={views}{distinct}{desc}"
     fuse = "" if fusion == "mean" else f",fuse={fusion}"
-    return f"rerank={rerank},n={rerank_n},k={top_k},views={views}{fuse}{desc}"
+    return f"rerank={rerank},n={rerank_n},k={top_k},views={views}{distinct}{fuse}{desc}"

@@ -113,6 +113,7 @@ from .codec import b64encode, decode_depth, decode_image, decode_mask, heatmap, 
 from .limits import Limits
 from .public import Redactor, public_weights
 from .schemas import (
+    MEMORY_FIELDS,
     RLE,
     BackboneOut,
     ErrorBody,
@@ -739,7 +740,7 @@ def create_app(settings: ServiceSettings | None = None) -> FastAPI:
     return app
 
 
-_AUTO_ONLY = ("parts", "top_k", "fusion", "views", "rerank", "rerank_n")  # fields only "support": "auto" reads
+_AUTO_ONLY = ("parts", *MEMORY_FIELDS)  # fields only "support": "auto" reads
 
 
 def _target_inputs(
@@ -845,13 +846,21 @@ def _on_one_state(state: _State, work: Callable[[LibraryState], _T]) -> tuple[Li
     )
 
 
-def _clamped(candidates: Mapping[str, int], top_k: int) -> list[str]:
-    """Warnings for the parts whose candidates (part -> views having it) were fewer than ``top_k``."""
-    return [
-        f"top_k {top_k} is more than the {n} support views having {p!r}: using {n}"
-        for p, n in candidates.items()
-        if top_k > n
-    ]
+def _clamped(
+    candidates: Mapping[str, int], top_k: int, fused: Mapping[str, int] | None = None, per_entry: int = 1
+) -> list[str]:
+    """Warnings for the parts whose candidates (part -> views having it) were fewer than ``top_k``,
+    and for those whose ``fused`` supports (part -> how many) were fewer than their candidates
+    allow (too few entries for the views taken per entry)."""
+    out = []
+    for p, n in candidates.items():
+        if top_k > n:
+            out.append(f"top_k {top_k} is more than the {n} support views having {p!r}: using {n}")
+        elif fused is not None and fused[p] < top_k:
+            out.append(
+                f"top_k {top_k}: {p!r} has {fused[p]} entries to fuse at views_per_entry {per_entry}: using {fused[p]}"
+            )
+    return out
 
 
 def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
@@ -873,7 +882,12 @@ def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     binding = {p: s for p in parts if (s := lib_state.get(out.supports(p)[0].entry).skills.get(p))}
     resp = _response(body, AUTO, target, out.result, binding, depth_m if camera else None, camera)
     resp.supports = supports
-    resp.warnings += _clamped({p: f.candidates for p, f in out.parts.items()}, settings.top_k)
+    resp.warnings += _clamped(
+        {p: f.candidates for p, f in out.parts.items()},
+        settings.top_k,
+        {p: len(f.supports) for p, f in out.parts.items()},
+        settings.views_per_entry,
+    )
     return resp
 
 
@@ -958,12 +972,13 @@ def _response(
                 po.skill_error = exc.message
         parts[n] = po
 
-    labels = {n: f"{n}: not found" for n in result.masks if not result.present(n)}
     return TransferResponse(
         support=support_name,
         size=[int(shape[0]), int(shape[1])],
         parts=parts,
-        overlay_png=png_b64(overlay(target, result.masks, legend=True, labels=labels)) if body.overlay else None,
+        overlay_png=png_b64(overlay(target, result.masks, legend=True, presence=result.presence))
+        if body.overlay
+        else None,
         background_energy=float(result.background_energy),
         seconds={k: float(v) for k, v in result.seconds.items()},
         provenance=to_jsonable(result.provenance),

@@ -65,7 +65,7 @@ class InlineSupport(BaseModel):
 
 
 #: the request fields of ``"support": "auto"``: :class:`~affcorrs.memory.MemorySettings`' options
-MEMORY_FIELDS: tuple[str, ...] = ("top_k", "fusion", "views", "rerank", "rerank_n")
+MEMORY_FIELDS: tuple[str, ...] = ("top_k", "fusion", "views", "rerank", "rerank_n", "views_per_entry")
 #: the largest top_k a request may ask for
 MAX_TOP_K = 1000
 #: the most part names a request may list
@@ -110,6 +110,7 @@ class TransferRequest(BaseModel):
     views: Optional[Views] = Field(None, description=_memory_help("views"))
     rerank: Optional[Rerank] = Field(None, description=_memory_help("rerank"))
     rerank_n: Optional[TopK] = Field(None, description=_memory_help("rerank_n"))
+    views_per_entry: Optional[TopK] = Field(None, description=_memory_help("views_per_entry"))
 
     def memory_settings(self) -> MemorySettings:
         """The request's :class:`~affcorrs.memory.MemorySettings` (the fields left out: the defaults)."""
