@@ -89,6 +89,10 @@ def test_paint_save_transfer_in_browser(service, tmp_path):
         page.wait_for_function("document.getElementById('progress-text').textContent.startsWith('done')")
         page.screenshot(path=str(shots / "2_result.png"), full_page=True)
         shown = page.get_attribute(".result-overlay", "src")
+        # the target part of the overlay is shown at the heatmaps' scale, its legend panel beside it
+        page.wait_for_function("document.querySelector('.result-overlay').style.width !== ''")
+        shown_w = page.evaluate("document.querySelector('.result-overlay').getBoundingClientRect().width")
+        heat_w = page.evaluate("document.querySelector('.result-heatmap').getBoundingClientRect().width")
         heat = page.get_attribute(".result-heatmap", "src")
         mask_link = page.get_attribute(".download-mask", "href")
         browser.close()
@@ -102,7 +106,9 @@ def test_paint_save_transfer_in_browser(service, tmp_path):
     assert np.array_equal(unpng(shown), unpng(api["overlay_png"]))
     assert np.array_equal(unpng(heat), unpng(api["parts"]["grasp"]["heatmap_png"]))
     assert np.array_equal(unpng(mask_link), unpng(api["parts"]["grasp"]["mask_png"]))
-    assert unpng(shown).shape == (96, 128, 3)
+    ov = unpng(shown)
+    assert ov.shape[0] == 96 and ov.shape[1] > 128  # the target and its legend panel
+    assert shown_w == pytest.approx(heat_w * ov.shape[1] / 128, abs=1.5)
     out = os.environ.get("AFFCORRS_UI_SCREENSHOTS")
     if out:
         Path(out).mkdir(parents=True, exist_ok=True)

@@ -406,7 +406,11 @@ async function runTransfer() {
       const r = await api("POST", "/v1/transfer", transferBody(support, target));
       const images = document.createElement("div");
       images.className = "images";
-      images.appendChild(figure("data:image/png;base64," + r.overlay_png, "transferred parts", "result-overlay"));
+      const overlayFig = figure("data:image/png;base64," + r.overlay_png, "transferred parts", "result-overlay");
+      // the overlay is the target with its legend panel beside it: the target at the heatmaps' scale
+      const overlayImg = overlayFig.querySelector("img");
+      overlayImg.onload = () => { overlayImg.style.width = `${256 * overlayImg.naturalWidth / r.size[1]}px`; };
+      images.appendChild(overlayFig);
       const links = document.createElement("div");
       links.className = "downloads";
       const stem = file.name.replace(/\.[^.]+$/, "");
