@@ -3,7 +3,9 @@
 Pixel ``(u, v)`` (u = column, right; v = row, down) with depth ``z`` (along the optical
 axis, forward) back-projects to camera coordinates
 ``X = ((u - cx) z / fx, (v - cy) z / fy, z)`` and to world coordinates
-``pose @ [X, 1]``.  The skills (:mod:`affcorrs.skills`) take world z as up.
+``pose @ [X, 1]``.  The skills (:mod:`affcorrs.skills`) take world z as up; a camera without
+a pose gives its outputs in its own optical frame (:attr:`Camera.output_frame`), where up is
+-z, towards the camera (a camera looking down at the table).
 
 ``depth_scale`` is the one raw-to-metre factor of the package: an integer depth image's
 units times ``depth_scale`` are metres, applied once by :func:`affcorrs.inputs.load_depth`
@@ -16,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,9 +31,15 @@ from .inputs import DEFAULT_DEPTH_SCALE, MAX_JSON_BYTES, read_file
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Camera", "load_camera"]
+__all__ = ["CAMERA_FRAME", "WORLD_FRAME", "Camera", "load_camera"]
 
-_KEYS = ("fx", "fy", "cx", "cy", "depth_scale", "pose")
+#: the frame of outputs when the camera has a pose (camera-to-world)
+WORLD_FRAME = "world"
+#: the camera's optical frame when it has no name (:attr:`Camera.frame_id`)
+CAMERA_FRAME = "camera_optical_frame"
+_FRAME_ID = re.compile(r"[A-Za-z0-9_./-]{1,128}")
+
+_KEYS = ("fx", "fy", "cx", "cy", "depth_scale", "pose", "frame_id")
 _REQUIRED = ("fx", "fy", "cx", "cy")
 _ORTHO_TOL = 1e-4  # |R^T R - I| and |det R - 1| allowed in a pose's rotation
 
@@ -45,6 +54,9 @@ class Camera:
         depth_scale: metres per unit of the camera's integer depth image (0.001 for a 16-bit
             PNG in millimetres); float depth (``.npy``, float TIFF) is metres whatever it is.
         pose: ``(4, 4)`` camera-to-world rigid transform; None = identity.
+        frame_id: the name of the camera's optical frame (z forward, x right, y down), e.g. a
+            ROS ``CameraInfo``'s ``header.frame_id``; None = :data:`CAMERA_FRAME`.  Outputs are
+            in ``world`` when the camera has a pose, else in this frame (:attr:`output_frame`).
     """
 
     fx: float
@@ -53,6 +65,7 @@ class Camera:
     cy: float
     depth_scale: float = DEFAULT_DEPTH_SCALE
     pose: np.ndarray | None = field(default=None, compare=False)
+    frame_id: str | None = None
 
     def __post_init__(self) -> None:
         for k in ("fx", "fy", "cx", "cy", "depth_scale"):
@@ -68,6 +81,19 @@ class Camera:
             if getattr(self, k) <= 0:
                 raise InputError(f"camera {k} must be > 0, got {getattr(self, k)}", "fix the camera file")
         object.__setattr__(self, "pose", _check_pose(self.pose))
+        if self.frame_id is not None and not (
+            isinstance(self.frame_id, str) and _FRAME_ID.fullmatch(self.frame_id) and self.frame_id != WORLD_FRAME
+        ):
+            raise InputError(
+                f"camera frame_id must be a frame name of letters, digits, '_', '/', '-' or '.' (not {WORLD_FRAME!r}), "
+                f"got {self.frame_id!r}",
+                "give the camera's optical frame, e.g. camera_color_optical_frame",
+            )
+
+    @property
+    def output_frame(self) -> str:
+        """The frame skill outputs are in: ``world`` with a pose, else the camera's optical frame."""
+        return WORLD_FRAME if self.pose is not None else (self.frame_id or CAMERA_FRAME)
 
     @property
     def T(self) -> np.ndarray:
@@ -123,6 +149,7 @@ class Camera:
             "cy": self.cy,
             "depth_scale": self.depth_scale,
             "pose": None if self.pose is None else self.pose.tolist(),
+            **({} if self.frame_id is None else {"frame_id": self.frame_id}),
         }
 
     @classmethod
@@ -147,6 +174,7 @@ class Camera:
                 cy=d["cy"],
                 depth_scale=DEFAULT_DEPTH_SCALE if d.get("depth_scale") is None else d["depth_scale"],
                 pose=d.get("pose"),
+                frame_id=d.get("frame_id"),
             )
         except InputError as exc:
             raise InputError(f"{source}: {exc.message}", exc.hint) from None
@@ -186,7 +214,8 @@ def _check_pose(pose: Any) -> np.ndarray | None:
 
 
 def load_camera(path: str | Path) -> Camera:
-    """Read and validate a camera file (JSON or YAML with ``fx, fy, cx, cy, depth_scale, pose``).
+    """Read and validate a camera file (JSON or YAML with ``fx, fy, cx, cy, depth_scale, pose``
+    [, ``frame_id``]).
 
     Raises:
         InputError: missing / unreadable file, bad syntax, unknown or missing keys, bad values.

@@ -10,6 +10,7 @@ import pytest
 from affcorrs.camera import Camera
 from affcorrs.inputs import load_depth
 from affcorrs.skills import run_skill
+from helpers.schemas import validate
 from helpers.server import b64png, unpng
 from helpers.synth import box_scene
 
@@ -39,12 +40,21 @@ def test_service_skill_positions_equal_the_library_in_metres(client, service, su
         mask = unpng(got["mask_png"]) > 127
         ref = run_skill(part, mask, depth_m, camera, part=part).to_dict()
         assert got["skill_output"]["position"] == pytest.approx(ref["position"], abs=1e-9)
+        # the pose: the library's one to_dict, valid against the schema
+        assert got["skill_output"]["pose"]["frame_id"] == ref["pose"]["frame_id"] == "world"
+        assert _flat(got["skill_output"]["pose"]) == pytest.approx(_flat(ref["pose"]), abs=1e-9)
+        validate(got["skill_output"], "skill_output")
         # and it is near the part (the tiny model's masks are rough), not at the camera (0, 0, 0.6)
         pos = np.array(got["skill_output"]["position"])
         assert np.linalg.norm(pos - truth[part]["position"]) < 0.1 and 0.0 <= pos[2] <= 0.15
     g = out["grasp"]["skill_output"]
     assert g["width"] == pytest.approx(ref_width(out, depth_m, camera), abs=1e-9)
     assert 0.5 * truth["grasp"]["width"] < g["width"] < 2 * truth["grasp"]["width"]
+
+
+def _flat(pose: dict) -> list[float]:
+    """A pose dict's numbers in order (position, quaternion x y z w, approach, opening)."""
+    return [*pose["position"], *(pose["orientation"][k] for k in "xyzw"), *pose["approach"], pose["opening"] or 0.0]
 
 
 def ref_width(out, depth_m, camera) -> float:

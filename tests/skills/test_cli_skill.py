@@ -158,3 +158,31 @@ def test_skill_positions_are_in_metres(files, tmp_path):
         pos = np.array(g["position"])
         assert min(np.linalg.norm(pos - p.mean(0)) for p in (p1, p2)) < 0.02 and 0.0 < pos[2] < 0.06
         assert 0.005 < g["width"] < 0.08
+
+
+def test_skill_poses_are_the_skills_own_and_valid(files, tmp_path):
+    """skills.json's poses are the skill's to_dict (the one the service answers) on the region the
+    scene step acts on, in world (the camera has a pose), and valid against the schema."""
+    from affcorrs.inputs import load_depth
+    from affcorrs.scenes import fit_support_plane, skill_region
+    from affcorrs.skills import run_skill
+    from helpers.schemas import validate
+
+    out = tmp_path / "out"
+    assert main(_args(files, out)) == 0
+    info = json.loads((out / "skills.json").read_text())
+    cam = Camera.from_dict(info["camera"])
+    depth_m = load_depth(files["depth"], (120, 160), depth_scale=cam.depth_scale)
+    plane = fit_support_plane(depth_m, cam)
+    checked = 0
+    for o in info["objects"]:
+        s = o["parts"]["grasp"]["skill_output"]
+        if not s:
+            continue
+        validate(s, "skill_output")
+        assert s["pose"]["frame_id"] == "world" and s["pose"]["position"] == s["position"]
+        mask = np.asarray(Image.open(out / f"object{o['id']}_grasp.png")) > 127
+        ref = run_skill("grasp", skill_region("grasp", mask, plane), depth_m, cam, part="grasp").to_dict()
+        assert s["pose"] == ref["pose"]
+        checked += 1
+    assert checked

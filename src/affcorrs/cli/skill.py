@@ -1,7 +1,8 @@
 """``affcorrs skill``: transfer parts to every object of an RGB-D scene and run their skills.
 
 Writes, atomically (nothing on any error): ``skills.json`` (per object: id, bbox, accepted
-or rejected with the reason, per part its skill output in world metres and radians),
+or rejected with the reason, per part its skill output in metres and radians with its 6-DoF
+pose, :class:`affcorrs.skills.pose.Pose`, in ``world`` or the camera's optical frame),
 ``<part>.png`` (0/255, the part on every accepted object), ``instances.png`` (0 = background,
 k = object k - 1's label, 8 bit), ``object<id>_<part>.png`` per accepted object and part, and
 ``skills.png`` (:func:`affcorrs.skills.draw.draw_skills`).
@@ -221,8 +222,11 @@ def cmd_skill(args: argparse.Namespace) -> int:
         "objects": objects,
         "provenance": model.provenance(),
         "seconds": {"load_model": t_model, **scene.seconds},
-        "units": "positions in world metres (camera pose applied), angles in radians (axis_yaw from world +x "
-        "towards +y, in (-pi/2, pi/2])",
+        "frame_id": camera.output_frame,
+        "units": "positions in metres in frame_id (world when the camera has a pose, else the camera's optical "
+        "frame), angles in radians (axis_yaw from +x towards +y, in (-pi/2, pi/2]); each skill output's pose "
+        "(position, orientation as a unit quaternion x y z w, approach, opening) is "
+        "docs/schemas/skill_pose.schema.json",
     }
     with AtomicOutputDir(args.out) as out:
         for n, m in scene.part_masks().items():
@@ -253,9 +257,14 @@ def cmd_skill(args: argparse.Namespace) -> int:
                     if s["skill"] == "grasp"
                     else ""
                 )
+                pose = s.get("pose")  # a registered skill may set none
+                at = ""
+                if pose:
+                    q = " ".join(f"{pose['orientation'][k]:.3f}" for k in "xyzw")
+                    at = f" in {pose['frame_id']}, q (x y z w) ({q})"
                 print(
                     f"  #{o.order} object {o.instance.id} {n} -> {s['skill']} at "
-                    f"({', '.join(f'{v:.3f}' for v in s['position'])}) m{extra}"
+                    f"({', '.join(f'{v:.3f}' for v in s['position'])}) m{at}{extra}"
                 )
             elif p.skill_error:
                 print(f"  #{o.order} object {o.instance.id} {n}: {p.skill_error}")

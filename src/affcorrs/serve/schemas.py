@@ -54,6 +54,11 @@ class CameraIn(BaseModel):
     cy: float
     depth_scale: float = 0.001
     pose: Optional[list[list[float]]] = Field(None, description="4 x 4 camera-to-world, world z up")
+    frame_id: Optional[str] = Field(
+        None,
+        description="the camera's optical frame (z forward, x right, y down): the frame of the skills' poses "
+        "without a pose (with one they are in world); default camera_optical_frame",
+    )
 
 
 class InlineSupport(BaseModel):
@@ -183,7 +188,11 @@ class PartOut(BaseModel):
     heatmap_png: Optional[str] = Field(None, description="score map / score_max, colour-mapped (RGB PNG)")
     scores: Optional[ScoreArray] = None
     skill: Optional[str] = None
-    skill_output: Optional[dict[str, Any]] = None
+    skill_output: Optional[dict[str, Any]] = Field(
+        None,
+        description="the skill's output; its pose (frame_id, position, orientation x y z w, approach, opening) "
+        "is docs/schemas/skill_pose.schema.json",
+    )
     skill_error: Optional[str] = None
 
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from ..camera import Camera
 from .points import SkillConfig, part_points
+from .pose import Pose, up_vector
 
 log = logging.getLogger(__name__)
 
@@ -20,11 +21,16 @@ __all__ = ["Contain", "contain_point"]
 class Contain:
     """Where to release above a containing region.
 
+    In the camera's output frame (:attr:`affcorrs.camera.Camera.output_frame`): ``world`` (up
+    +z) with a pose, else the camera's optical frame (up -z, towards the camera).
+
     Attributes:
-        position: ``(3,)`` world metres: the region's XY centroid, at the height (world z)
-            of its highest kept point plus ``SkillConfig.contain_clearance_m``.
-        top: world z of that highest point.
+        position: ``(3,)`` metres: the region's XY centroid, ``SkillConfig.contain_clearance_m``
+            above its highest kept point.
+        top: z of that highest point.
         points: depth points used.
+        pose: the 6-DoF release pose (:class:`~affcorrs.skills.pose.Pose`): at ``position``,
+            approaching down (against up), the tool's x along the frame's +x, no opening.
     """
 
     position: np.ndarray
@@ -33,6 +39,7 @@ class Contain:
     clearance: float = 0.0
     n_invalid: int = 0
     n_flying: int = 0
+    pose: Pose | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -43,6 +50,7 @@ class Contain:
             "points": int(self.points),
             "invalid_pixels": int(self.n_invalid),
             "flying_pixels": int(self.n_flying),
+            "pose": None if self.pose is None else self.pose.to_dict(),
         }
 
 
@@ -55,10 +63,12 @@ def contain_point(
         mask: ``(H, W)`` bool part region.
         depth_m: ``(H, W)`` depth in metres (0 / NaN invalid): a depth image read with
             :func:`affcorrs.inputs.load_depth` and the camera's ``depth_scale``.
-        camera: intrinsics and camera-to-world pose (world z up).
+        camera: intrinsics and camera-to-world pose (world z up); without a pose the point is in
+            the camera's optical frame, up being -z.
 
     Returns:
-        Contain at ``(mean x, mean y, max z + clearance)`` of the kept world points.
+        Contain at ``(mean x, mean y, top z) + clearance * up`` of the kept points, ``top`` the
+        z of the highest one along up (the largest z in world, the smallest in the camera frame).
 
     Raises:
         SkillError: empty region, too few valid points.
@@ -66,8 +76,10 @@ def contain_point(
     cfg = config or SkillConfig()
     pts = part_points(mask, depth_m, camera, part, cfg)
     P = pts.world
-    top = float(P[:, 2].max())
-    pos = np.array([P[:, 0].mean(), P[:, 1].mean(), top + cfg.contain_clearance_m])
-    out = Contain(pos, top, len(P), cfg.contain_clearance_m, pts.n_invalid, pts.n_flying)
+    up = up_vector(camera)
+    top = float(P[int(np.argmax(P @ up)), 2])
+    pos = np.array([P[:, 0].mean(), P[:, 1].mean(), top]) + cfg.contain_clearance_m * up
+    pose = Pose.from_axes(pos, np.array([1.0, 0.0, 0.0]), -up, camera.output_frame)
+    out = Contain(pos, top, len(P), cfg.contain_clearance_m, pts.n_invalid, pts.n_flying, pose)
     log.debug("contain %r: %s", part, out.to_dict())
     return out

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..camera import Camera
 from .points import SkillConfig, part_points
+from .pose import Pose, up_vector
 
 log = logging.getLogger(__name__)
 
@@ -22,15 +23,20 @@ __all__ = ["Grasp", "grasp_pose", "wrap_yaw"]
 class Grasp:
     """A top grasp.
 
+    Positions and axes are in the camera's output frame (:attr:`affcorrs.camera.Camera.output_frame`:
+    ``world`` with a pose, else the camera's optical frame, whose xy plane is taken as horizontal).
+
     Attributes:
-        position: ``(3,)`` world metres, the 3D centroid of the part's valid depth points.
-        axis_yaw: radians in ``(-pi/2, pi/2]``: the part's largest principal axis in world XY,
-            measured from world +x towards +y.  The gripper closes across it, i.e. its
+        position: ``(3,)`` metres, the 3D centroid of the part's valid depth points.
+        axis_yaw: radians in ``(-pi/2, pi/2]``: the part's largest principal axis in the XY
+            plane, measured from +x towards +y.  The gripper closes across it, i.e. its
             fingers approach along ``axis_yaw + pi/2``.
         width: metres, the part's extent across the axis (how far the gripper must open).
         points: depth points used.
         length: metres, the part's extent along the axis.
         n_invalid, n_flying: mask pixels without depth / rejected as flying pixels.
+        pose: the 6-DoF grasp (:class:`~affcorrs.skills.pose.Pose`): at ``position``, approaching
+            down (against up), the tool's x along the axis, closing across it, opening ``width``.
     """
 
     position: np.ndarray
@@ -40,6 +46,7 @@ class Grasp:
     length: float = 0.0
     n_invalid: int = 0
     n_flying: int = 0
+    pose: Pose | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -52,6 +59,7 @@ class Grasp:
             "points": int(self.points),
             "invalid_pixels": int(self.n_invalid),
             "flying_pixels": int(self.n_flying),
+            "pose": None if self.pose is None else self.pose.to_dict(),
         }
 
 
@@ -64,13 +72,14 @@ def wrap_yaw(a: float) -> float:
 def grasp_pose(
     mask: np.ndarray, depth_m: np.ndarray, camera: Camera, part: str = "grasp", config: SkillConfig | None = None
 ) -> Grasp:
-    """A top grasp of a part (Section 4.2): centroid, largest XY principal axis, width.
+    """A top grasp of a part (Section 4.2): centroid, largest XY principal axis, width, 6-DoF pose.
 
     Args:
         mask: ``(H, W)`` bool part region.
         depth_m: ``(H, W)`` depth in metres (0 / NaN invalid): a depth image read with
             :func:`affcorrs.inputs.load_depth` and the camera's ``depth_scale``.
-        camera: intrinsics and camera-to-world pose (world z up).
+        camera: intrinsics and camera-to-world pose (world z up); without a pose the grasp is
+            in the camera's optical frame.
         part: part name for error messages.
 
     Returns:
@@ -88,14 +97,18 @@ def grasp_pose(
     evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))  # ascending
     major, minor = evecs[:, 1], evecs[:, 0]
     along, across = xy @ major, xy @ minor
+    yaw = wrap_yaw(math.atan2(major[1], major[0]))
+    width = float(across.max() - across.min())
+    axis = np.array([math.cos(yaw), math.sin(yaw), 0.0])
     g = Grasp(
         position=c,
-        axis_yaw=wrap_yaw(math.atan2(major[1], major[0])),
-        width=float(across.max() - across.min()),
+        axis_yaw=yaw,
+        width=width,
         points=len(P),
         length=float(along.max() - along.min()),
         n_invalid=pts.n_invalid,
         n_flying=pts.n_flying,
+        pose=Pose.from_axes(c, axis, -up_vector(camera), camera.output_frame, opening=width),
     )
     log.debug("grasp %r: %s", part, g.to_dict())
     return g
