@@ -63,6 +63,7 @@ from .pipeline import AffCorrs
 from .records import Support, Target, TransferResult
 from .scoring import part_match
 from .skillnames import bind
+from .skills.cloud import CloudPart, PartCloud, part_cloud
 from .skills.points import SkillConfig
 from .skills.registry import run_skill
 
@@ -272,6 +273,7 @@ class PartMatch:
         memory_share: the memory's k-NN vote for the part (memory mode; None otherwise).
         concavity: :func:`concavity` of the region (None without depth).
         supports: the memory's supports that took part (memory mode), with scores and weights.
+        crop: ``(row0, col0, row1, col1)`` of the instance's crop ``score_map`` covers.
     """
 
     mask: np.ndarray
@@ -295,10 +297,21 @@ class PartMatch:
     memory_share: float | None = None
     concavity: float | None = None
     supports: tuple[FusedSupport, ...] | None = None
+    crop: tuple[int, int, int, int] | None = None
 
     @property
     def pixels(self) -> int:
         return int(self.mask.sum())
+
+    def full_scores(self) -> np.ndarray:
+        """``(H, W)`` float32 ``score_map`` placed on the full image (0 off the crop; the score map
+        itself when it has no crop)."""
+        if self.crop is None:
+            return self.score_map
+        r0, c0, r1, c1 = self.crop
+        out = np.zeros(self.mask.shape, np.float32)
+        out[r0:r1, c0:c1] = self.score_map
+        return out
 
 
 @dataclass
@@ -370,6 +383,21 @@ class SceneResult:
     def accepted(self) -> list[ObjectResult]:
         """Accepted objects in execution order."""
         return sorted((o for o in self.objects if o.accepted), key=_execution_order)
+
+    def part_cloud(
+        self, image: np.ndarray, depth_m: np.ndarray, camera: Camera, part_names: Sequence[str]
+    ) -> PartCloud:
+        """Every valid depth point of every accepted object's accepted parts, labelled with the
+        object's instance id, the part's index in ``part_names`` and its score
+        (:func:`affcorrs.skills.cloud.part_cloud`), in the camera's output frame."""
+        parts = [
+            CloudPart(o.instance.id, n, p.mask, p.full_scores())
+            for o in self.objects
+            if o.accepted
+            for n, p in o.parts.items()
+            if p.accepted
+        ]
+        return part_cloud(image, depth_m, camera, parts, part_names)
 
     def part_masks(self) -> dict[str, np.ndarray]:
         """Part name -> ``(H, W)`` bool union over the accepted objects."""
@@ -997,6 +1025,7 @@ def transfer_scene(
                 memory_share=mshare,
                 concavity=conc,
                 supports=None if got.supports is None else got.supports.get(n),
+                crop=(r0, c0, r1, c1),
             )
             part_matches[n] = pm
         accepted = any(p.accepted for p in part_matches.values())

@@ -94,3 +94,36 @@ def test_a_support_added_with_its_camera_keeps_its_depth_in_metres(client, servi
     stored = entry.load_depth()  # the entry keeps millimetres, read back as metres
     assert stored.dtype == np.float32 and abs(stored[0, 0] - 0.6) < 1e-6 and abs(stored[40, 30] - 0.56) < 1e-6
     assert entry.load_camera().depth_scale == 0.001
+
+
+def test_service_returns_the_part_cloud_on_request(client):
+    """cloud: true answers the binary PLY (base64) of the parts found, the target being object 0;
+    its points are the library's part_cloud of the answered masks."""
+    import base64
+
+    from affcorrs.skills.cloud import CloudPart, part_cloud
+    from helpers.ply import read_ply
+
+    rgb, depth, cam, parts, _ = box_scene()
+    sup = {"image": b64png(rgb), "parts": {p: b64png(m) for p, m in parts.items()}}
+    body = {"support": sup, "target": b64png(rgb), "depth": b64png(depth), "camera": cam, "cloud": True}
+    r = client.post("/v1/transfer", json=body)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    c = out["cloud"]
+    data = base64.b64decode(c["ply"])
+    v, names, frame = read_ply(data)
+    assert names == dict(enumerate(c["parts"])) and c["parts"] == list(out["parts"])
+    assert frame == c["frame_id"] == "world" and len(v) == c["points"] > 0 and set(v["object"]) == {0}
+    camera = Camera.from_dict(cam)
+    depth_m = load_depth(depth, rgb.shape[:2], depth_scale=camera.depth_scale)
+    masks = {n: unpng(p["mask_png"]) > 127 for n, p in out["parts"].items() if p["present"]}
+    ref = part_cloud(
+        rgb, depth_m, camera, [CloudPart(0, n, m, np.zeros(m.shape)) for n, m in masks.items()], c["parts"]
+    )
+    np.testing.assert_array_equal(np.stack([v[k] for k in "xyz"], 1), np.stack([ref.points[k] for k in "xyz"], 1))
+    np.testing.assert_array_equal(v["part"], ref.points["part"])
+    # without the flag no cloud; without depth and camera it is refused, naming the fix
+    assert client.post("/v1/transfer", json={**body, "cloud": False}).json()["cloud"] is None
+    r = client.post("/v1/transfer", json={"support": sup, "target": b64png(rgb), "cloud": True})
+    assert r.status_code == 400 and "depth and camera" in r.json()["error"]

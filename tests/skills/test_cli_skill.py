@@ -186,3 +186,31 @@ def test_skill_poses_are_the_skills_own_and_valid(files, tmp_path):
         assert s["pose"] == ref["pose"]
         checked += 1
     assert checked
+
+
+def test_skill_writes_parts_ply_with_every_accepted_part_point(files, tmp_path):
+    """parts.ply holds each accepted object's part pixels with valid depth, at their world points,
+    labelled with the object id and the part id of skills.json's table."""
+    from affcorrs.inputs import load_depth
+    from helpers.ply import read_ply
+
+    out = tmp_path / "out"
+    assert main(_args(files, out)) == 0
+    info = json.loads((out / "skills.json").read_text())
+    v, names, frame = read_ply((out / "parts.ply").read_bytes())
+    assert names == {p["id"]: p["name"] for p in info["cloud"]["parts"]} == {0: "grasp"}
+    assert frame == info["cloud"]["frame_id"] == info["frame_id"] == "world"
+    assert len(v) == info["cloud"]["points"]
+    cam = Camera.from_dict(info["camera"])
+    depth_m = load_depth(files["depth"], (120, 160), depth_scale=cam.depth_scale)
+    rgb = np.asarray(Image.open(files["img"]))
+    accepted = [o for o in info["objects"] if o["accepted"] and o["parts"]["grasp"]["accepted"]]
+    assert accepted and set(np.unique(v["object"])) == {o["id"] for o in accepted}
+    for o in accepted:
+        mask = np.asarray(Image.open(out / f"object{o['id']}_grasp.png")) > 127
+        mine = v[v["object"] == o["id"]]
+        want, rc = cam.world_points(depth_m, mask)
+        assert len(mine) == len(want) and (mine["part"] == 0).all()
+        np.testing.assert_allclose(np.stack([mine[k] for k in "xyz"], 1), want, atol=1e-6)
+        assert (mine["red"] == rgb[rc[:, 0], rc[:, 1], 0]).all()
+        assert np.isfinite(mine["score"]).all() and (mine["score"] >= 0).all()

@@ -5,7 +5,9 @@ or rejected with the reason, per part its skill output in metres and radians wit
 pose, :class:`affcorrs.skills.pose.Pose`, in ``world`` or the camera's optical frame),
 ``<part>.png`` (0/255, the part on every accepted object), ``instances.png`` (0 = background,
 k = object k - 1's label, 8 bit), ``object<id>_<part>.png`` per accepted object and part, and
-``skills.png`` (:func:`affcorrs.skills.draw.draw_skills`).
+``skills.png`` (:func:`affcorrs.skills.draw.draw_skills`) and ``parts.ply``: every valid depth
+point of every accepted object's accepted parts (:mod:`affcorrs.skills.cloud`; its part-name
+table is ``skills.json``'s ``cloud.parts``).
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         description="Split TARGET into objects, transfer each --part of SUPPORT to each object on its own, "
         "reject objects with no likely match, and run the skill bound to each part (grasp, wrap-grasp "
         "-> grasp: 3D centroid, largest XY principal axis, width; contain -> contain: release point "
-        "above the region). Writes DIR/skills.json, DIR/skills.png and the masks, atomically.",
+        "above the region). Writes DIR/skills.json, DIR/skills.png, the masks and DIR/parts.ply (the "
+        "parts' labelled 3D points), atomically.",
     )
     p.add_argument("support", metavar="SUPPORT", nargs="?", help="support image (left out with --support NAME)")
     p.add_argument("target", metavar="TARGET", nargs="?", help="target scene image")
@@ -192,6 +195,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
             model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
         )
     figure = draw_skills(target, scene, camera)
+    cloud = scene.part_cloud(target, depth_m, camera, list(parts))
 
     objects = [o.to_dict() for o in scene.objects]
     info = {
@@ -219,6 +223,7 @@ def cmd_skill(args: argparse.Namespace) -> int:
         },
         "memory": ({"library": memory.state.provenance(), **settings.to_dict()} if auto else None),
         "order": [o.instance.id for o in scene.accepted],
+        "cloud": cloud.summary("parts.ply"),
         "objects": objects,
         "provenance": model.provenance(),
         "seconds": {"load_model": t_model, **scene.seconds},
@@ -245,9 +250,13 @@ def cmd_skill(args: argparse.Namespace) -> int:
         Image.fromarray(inst, mode="L").save(buf, format="PNG")
         write_bytes_atomic(out / "instances.png", buf.getvalue())
         save_rgb_png(out / "skills.png", figure)
+        write_bytes_atomic(out / "parts.ply", cloud.to_ply())
         save_json(out / "skills.json", info)
     acc = scene.accepted
-    print(f"{len(scene.objects)} object(s), {len(acc)} accepted; wrote skills.json, skills.png and masks to {args.out}")
+    print(
+        f"{len(scene.objects)} object(s), {len(acc)} accepted; wrote skills.json, skills.png, masks and "
+        f"parts.ply ({len(cloud)} points in {cloud.frame_id}) to {args.out}"
+    )
     for o in acc:
         for n, p in o.parts.items():
             if p.skill_output:

@@ -107,6 +107,7 @@ from ..pipeline import AffCorrs
 from ..provenance import __version__
 from ..records import TransferResult
 from ..skillnames import bind
+from ..skills.cloud import CloudPart, part_cloud
 from ..skills.registry import run_skill
 from ..viz import overlay
 from .codec import b64encode, decode_depth, decode_image, decode_mask, heatmap, png_b64
@@ -115,6 +116,7 @@ from .public import Redactor, public_weights
 from .schemas import (
     RLE,
     BackboneOut,
+    CloudOut,
     ErrorBody,
     PartOut,
     PresenceOut,
@@ -757,10 +759,20 @@ def _target_inputs(
     return target, tmask, depth_m
 
 
+def _check_cloud(body: TransferRequest) -> None:
+    """``cloud: true`` needs the depth and the camera the points are lifted with."""
+    if body.cloud and (body.depth is None or body.camera is None):
+        raise InputError(
+            "cloud: true needs the target's depth and camera (the points are lifted with them)",
+            "send depth and camera with the request, or drop cloud",
+        )
+
+
 def _transfer(state: _State, body: TransferRequest) -> TransferResponse:
     """Decode and check every input, then run the model under the lock."""
     mp = state.settings.max_pixels
     model = state.model
+    _check_cloud(body)
     given = [f for f in _AUTO_ONLY if getattr(body, f) is not None]
     if given:
         raise InputError(
@@ -857,6 +869,7 @@ def _clamped(candidates: Mapping[str, int], top_k: int) -> list[str]:
 def _transfer_auto(state: _State, body: TransferRequest) -> TransferResponse:
     """``"support": "auto"``: the parts' best supports retrieved from one state of the library, fused."""
     settings = body.memory_settings()
+    _check_cloud(body)
     target, tmask, depth_m = _target_inputs(state, body)
     camera = Camera.from_dict(body.camera.model_dump(), source="camera") if body.camera else None
 
@@ -959,11 +972,17 @@ def _response(
         parts[n] = po
 
     labels = {n: f"{n}: not found" for n in result.masks if not result.present(n)}
+    cloud = None
+    if body.cloud and depth_m is not None and camera is not None:  # the target is object 0
+        found = [CloudPart(0, n, m, result.scores[n]) for n, m in result.masks.items() if result.present(n)]
+        pc = part_cloud(target, depth_m, camera, found, list(result.masks))
+        cloud = CloudOut(ply=b64encode(pc.to_ply()), frame_id=pc.frame_id, points=len(pc), parts=list(pc.part_names))
     return TransferResponse(
         support=support_name,
         size=[int(shape[0]), int(shape[1])],
         parts=parts,
         overlay_png=png_b64(overlay(target, result.masks, legend=True, labels=labels)) if body.overlay else None,
+        cloud=cloud,
         background_energy=float(result.background_energy),
         seconds={k: float(v) for k, v in result.seconds.items()},
         provenance=to_jsonable(result.provenance),

@@ -12,6 +12,7 @@ __all__ = [
     "RLE",
     "BackboneOut",
     "CameraIn",
+    "CloudOut",
     "ErrorBody",
     "InlineSupport",
     "MaskIn",
@@ -105,6 +106,12 @@ class TransferRequest(BaseModel):
     mask_format: Literal["png", "rle"] = "png"
     scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")
     overlay: bool = Field(True, description="return an overlay PNG of the parts on the target")
+    cloud: bool = Field(
+        False,
+        description="also return the parts' labelled point cloud (binary PLY, base64: every valid depth point "
+        "of each part found, x y z red green blue object part score, as affcorrs skill's parts.ply); needs "
+        "depth and camera",
+    )
     parts: Optional[list[str]] = Field(
         None,
         max_length=MAX_PARTS,
@@ -196,6 +203,15 @@ class PartOut(BaseModel):
     skill_error: Optional[str] = None
 
 
+class CloudOut(BaseModel):
+    """The parts' labelled point cloud (:mod:`affcorrs.skills.cloud`)."""
+
+    ply: str = Field(description="base64 of the binary little-endian PLY")
+    frame_id: str = Field(description="the frame of x y z: world with camera.pose, else the camera's optical frame")
+    points: int
+    parts: list[str] = Field(description="the part-name table: parts[i] is part id i (also in the PLY's comments)")
+
+
 class TransferResponse(BaseModel):
     support: str = Field(description='the support\'s name, "auto" or "(inline)"')
     size: list[int] = Field(description="[H, W] of the target")
@@ -205,6 +221,7 @@ class TransferResponse(BaseModel):
     )
     warnings: list[str] = Field(default_factory=list, description="e.g. top_k clamped to the candidates")
     overlay_png: Optional[str] = None
+    cloud: Optional[CloudOut] = Field(None, description="with cloud: true")
     background_energy: float
     seconds: dict[str, float]
     provenance: dict[str, Any]
