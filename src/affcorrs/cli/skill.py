@@ -14,10 +14,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from ..camera import load_camera
+from ..camera import Camera, load_camera
 from ..errors import InputError
 from ..inputs import load_depth, load_image, load_mask
 from ..library import Library, support_features
@@ -26,12 +28,14 @@ from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, w
 from ..scenes import (
     SHAPE_REFERENCES,
     SceneConfig,
+    SceneResult,
     decision_model,
     prepare_scene_support,
     scene_transfer,
     transfer_scene,
 )
 from ..skillnames import bind
+from ..skills.cloud import PartCloud
 from ..skills.draw import draw_skills
 from .args import add_memory_args, add_model_args, memory_settings, model_from_args, parse_object_rule, part_pair
 from .library import add_library_arg, library_support_args, memory_library
@@ -117,7 +121,26 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_skill)
 
 
-def cmd_skill(args: argparse.Namespace) -> int:
+@dataclass
+class ScenePlan:
+    """What ``affcorrs skill`` (and ``affcorrs stream``) transfer, checked before any image is read
+    or the model loads: the support (``label``), the library and entry (named / auto), the parts
+    (name -> where its mask comes from), the ``--skill`` overrides, the object rules and the memory
+    settings."""
+
+    auto: bool
+    label: str
+    lib: Library | None
+    entry: Any
+    parts: dict[str, str]
+    overrides: dict[str, str]
+    rules: dict[str, Any]
+    settings: MemorySettings
+
+
+def plan_scene(args: argparse.Namespace) -> ScenePlan:
+    """The :class:`ScenePlan` of the options; ``args.support`` / ``args.target`` end up as the
+    support's and the target's paths (``--support auto`` / ``NAME``: the one positional is the target)."""
     auto = args.support_name == AUTO
     bare = [n for n, v in args.part or [] if v is None]
     if bare and not auto:
@@ -126,18 +149,19 @@ def cmd_skill(args: argparse.Namespace) -> int:
             f"give --part {bare[0]}=MASK.png, or --support auto to take the part from the library",
         )
     settings = memory_settings(args, MemorySettings.scene())
+    entry = None
     if auto:
         lib, parts = _auto_parts(args, settings)
-        args.support = "auto"
+        label = "auto"
     else:
         lib, args.support, args.target = library_support_args(args, "SUPPORT", "TARGET")
-    entry = None
+        label = args.support
     if auto:
         pass
     elif lib is not None:
         entry = lib.get(args.support_name).check_support()
         parts = {n: f"library:{entry.name}/{n}" for n in entry.parts}
-        args.support = f"library:{entry.name}"
+        label = f"library:{entry.name}"
     else:
         parts = dict(args.part)
         if len(parts) != len(args.part):
@@ -146,61 +170,134 @@ def cmd_skill(args: argparse.Namespace) -> int:
     overrides = dict(args.skill)
     if len(overrides) != len(args.skill):
         raise InputError("a part is given two --skill bindings", "give each part one --skill")
+    return ScenePlan(auto, label, lib, entry, parts, overrides, rules, settings)
+
+
+@dataclass
+class SceneRun:
+    """The scene step of ``affcorrs skill``, prepared once (model loaded, support prepared or the
+    library's memory built) for any number of targets: ``run(target, depth_m, camera, fg)``."""
+
+    plan: ScenePlan
+    model: Any
+    binding: dict[str, str]
+    support: Any = None
+    object_transfer: Any = None
+    memory: Any = None
+    decision: str = "appearance"
+    seconds_model: float = 0.0
+
+    def __call__(
+        self, target: np.ndarray, depth_m: np.ndarray, camera: Camera, foreground: np.ndarray | None = None
+    ) -> SceneResult:
+        """:func:`affcorrs.scenes.transfer_scene` of ``(H, W, 3)`` uint8 ``target`` with ``(H, W)``
+        ``depth_m`` metres and its camera."""
+        cfg = SceneConfig(**self.plan.rules)
+        if self.object_transfer is not None:
+            return transfer_scene(
+                self.model,
+                None,
+                target,
+                depth_m,
+                camera,
+                foreground=foreground,
+                skills=self.binding,
+                config=cfg,
+                object_transfer=self.object_transfer,
+                parts=list(self.plan.parts),
+            )
+        return transfer_scene(
+            self.model, self.support, target, depth_m, camera, foreground=foreground, skills=self.binding, config=cfg
+        )
+
+    def info(self) -> dict[str, Any]:
+        """The run's part of ``skills.json``: bindings, decision, memory, provenance."""
+        rules = self.plan.rules
+        return {
+            "skills": self.binding,
+            "decision": {
+                "mode": self.decision,
+                "object_rule": rules["object_rule"],
+                "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
+                "shape_reference": rules["shape_reference"],
+                "rule": "a part matches an object when one of the object's target clusters scores above the "
+                "background energy (the CRF's threshold), its mask on the object is non-empty and it "
+                "passes the object-level rule (shape: the region's elongation within a factor of the "
+                "support part's; buddies: its joint best-buddy share); an object matching no part is "
+                "rejected",
+            },
+            "memory": (
+                {"library": self.memory.state.provenance(), **self.plan.settings.to_dict()}
+                if self.memory is not None
+                else None
+            ),
+            "provenance": self.model.provenance(),
+        }
+
+
+def load_support_inputs(
+    plan: ScenePlan, args: argparse.Namespace
+) -> tuple[np.ndarray | None, dict[str, np.ndarray], np.ndarray | None, dict[str, str]]:
+    """The support's image, part masks, depth (metres) and the skill overrides with the library
+    entry's bindings (``--support auto``: none; the memory reads its own)."""
+    overrides = plan.overrides
+    if plan.auto:
+        return None, {}, None, overrides
+    if plan.entry is not None:
+        e = plan.entry
+        overrides = {**{p: (e.parts[p].get("skill") or "none") for p in e.parts}, **overrides}
+        return e.load_image(), e.load_masks(), e.load_depth(), overrides
+    support_img = load_image(args.support, name="support image")
+    masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in plan.parts.items()}
+    s_depth = None
+    if getattr(args, "support_depth", None):
+        s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
+    return support_img, masks, s_depth, overrides
+
+
+def prepare_scene_run(
+    plan: ScenePlan,
+    args: argparse.Namespace,
+    support: tuple[np.ndarray | None, dict[str, np.ndarray], np.ndarray | None, dict[str, str]],
+) -> SceneRun:
+    """Load the model and prepare the support (or build the memory) once."""
+    support_img, masks, s_depth, overrides = support
+    binding = bind(list(plan.parts), overrides)
+    model, t_model = model_from_args(args)
+    if plan.auto:
+        assert plan.lib is not None  # _auto_parts opened it
+        memory = Memory(plan.lib, model, plan.settings)
+        dmodel = decision_model(model) if args.decision == "appearance" else model
+        dmem = None if dmodel is model else memory.derived(dmodel)
+        ot = scene_transfer(memory, list(plan.parts), decision=dmem)
+        return SceneRun(
+            plan, model, binding, object_transfer=ot, memory=memory, decision=args.decision, seconds_model=t_model
+        )
+    support_src: Any = support_img
+    if plan.entry is not None:  # the library's cached features: no backbone pass for the support
+        support_src = support_features(plan.lib, model, plan.entry)
+    sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
+    return SceneRun(plan, model, binding, support=sup, decision=args.decision, seconds_model=t_model)
+
+
+def cmd_skill(args: argparse.Namespace) -> int:
+    plan = plan_scene(args)
+    parts = plan.parts
     # every input is read and checked before the model is built and anything is written
     camera = load_camera(args.camera)
     target = load_image(args.target, name="target image")
     H, W = target.shape[:2]
     depth_m = load_depth(args.depth, (H, W), name="target depth", depth_scale=camera.depth_scale)
-    if auto:
-        support_img, masks, s_depth = None, {}, None
-    elif entry is not None:
-        support_img = entry.load_image()
-        masks = entry.load_masks()
-        s_depth = entry.load_depth()
-        overrides = {**{p: (entry.parts[p].get("skill") or "none") for p in entry.parts}, **overrides}
-    else:
-        support_img = load_image(args.support, name="support image")
-        masks = {n: load_mask(m, support_img.shape[:2], name=f"part mask {n!r}") for n, m in parts.items()}
-        s_depth = None
-    if entry is None and not auto and args.support_depth:
-        s_depth = load_depth(args.support_depth, support_img.shape[:2], name="support depth")
+    support = load_support_inputs(plan, args)
     fg = load_mask(args.target_mask, (H, W), name="target mask") if args.target_mask else None
-    binding = bind(list(parts), overrides)
-
-    model, t_model = model_from_args(args)
-    if auto:
-        assert lib is not None  # _auto_parts opened it
-        memory = Memory(lib, model, settings)
-        dmodel = decision_model(model) if args.decision == "appearance" else model
-        dmem = None if dmodel is model else memory.derived(dmodel)
-        ot = scene_transfer(memory, list(parts), decision=dmem)
-        scene = transfer_scene(
-            model,
-            None,
-            target,
-            depth_m,
-            camera,
-            foreground=fg,
-            skills=binding,
-            config=SceneConfig(**rules),
-            object_transfer=ot,
-            parts=list(parts),
-        )
-    else:
-        support_src = support_img
-        if entry is not None:  # the library's cached features: no backbone pass for the support
-            support_src = support_features(lib, model, entry)
-        sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
-        scene = transfer_scene(
-            model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
-        )
+    run = prepare_scene_run(plan, args, support)
+    scene = run(target, depth_m, camera, fg)
     figure = draw_skills(target, scene, camera)
     cloud = scene.part_cloud(target, depth_m, camera, list(parts))
 
-    objects = [o.to_dict() for o in scene.objects]
     info = {
         "inputs": {
-            "support": args.support,
+            "support": plan.label,
             "target": args.target,
             "parts": parts,
             "depth": args.depth,
@@ -209,30 +306,9 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "target_mask": args.target_mask,
         },
         "camera": camera.to_dict(),
-        "skills": binding,
-        "decision": {
-            "mode": args.decision,
-            "object_rule": rules["object_rule"],
-            "rule_by_skill": [list(r) for r in rules["rule_by_skill"]],
-            "shape_reference": rules["shape_reference"],
-            "rule": "a part matches an object when one of the object's target clusters scores above the "
-            "background energy (the CRF's threshold), its mask on the object is non-empty and it "
-            "passes the object-level rule (shape: the region's elongation within a factor of the "
-            "support part's; buddies: its joint best-buddy share); an object matching no part is "
-            "rejected",
-        },
-        "memory": ({"library": memory.state.provenance(), **settings.to_dict()} if auto else None),
-        "order": [o.instance.id for o in scene.accepted],
-        "cloud": cloud.summary("parts.ply"),
-        "objects": objects,
-        "provenance": model.provenance(),
-        "seconds": {"load_model": t_model, **scene.seconds},
-        "frame_id": camera.output_frame,
-        "units": "positions in metres in frame_id (world when the camera has a pose, else the camera's optical "
-        "frame), angles in radians (axis_yaw from +x towards +y, in (-pi/2, pi/2]); each skill output's pose "
-        "(position, orientation as a unit quaternion x y z w, approach, opening) is "
-        "docs/schemas/skill_pose.schema.json",
+        **scene_info(run, scene, camera, cloud),
     }
+    info["seconds"] = {"load_model": run.seconds_model, **scene.seconds}
     with AtomicOutputDir(args.out) as out:
         for n, m in scene.part_masks().items():
             save_mask_png(out / f"{n}.png", m)
@@ -281,6 +357,22 @@ def cmd_skill(args: argparse.Namespace) -> int:
         if not o.accepted:
             print(f"  object {o.instance.id} rejected: {o.reason}")
     return 0
+
+
+def scene_info(run: SceneRun, scene: SceneResult, camera: Camera, cloud: PartCloud) -> dict[str, Any]:
+    """``skills.json`` less its inputs and camera: the run's bindings, decision, memory and
+    provenance, the execution order, the objects with their skill outputs and poses, the cloud."""
+    return {
+        **run.info(),
+        "order": [o.instance.id for o in scene.accepted],
+        "cloud": cloud.summary("parts.ply"),
+        "objects": [o.to_dict() for o in scene.objects],
+        "frame_id": camera.output_frame,
+        "units": "positions in metres in frame_id (world when the camera has a pose, else the camera's optical "
+        "frame), angles in radians (axis_yaw from +x towards +y, in (-pi/2, pi/2]); each skill output's pose "
+        "(position, orientation as a unit quaternion x y z w, approach, opening) is "
+        "docs/schemas/skill_pose.schema.json",
+    }
 
 
 def _auto_parts(args: argparse.Namespace, settings: MemorySettings) -> tuple[Library, dict[str, str]]:
