@@ -29,6 +29,7 @@ from .multitarget import add_arguments, run_many, targets_in
 from .serve import add_serve_parser
 from .sim import add_sim_parser
 from .skill import add_skill_parser
+from .stream import add_stream_parser
 
 log = logging.getLogger("affcorrs")
 
@@ -120,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_parser(sub)  # the benchmark harness adds its own subcommand
     add_demo_parser(sub)
     add_skill_parser(sub)
+    add_stream_parser(sub)  # rosbags is imported only when `affcorrs stream` runs
     add_sim_parser(sub)  # pybullet is imported only when `affcorrs sim` runs
     add_library_parser(sub)
     add_serve_parser(sub)

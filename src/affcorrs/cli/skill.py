@@ -84,6 +84,15 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, world z up)",
     )
     p.add_argument("--support-depth", metavar="S.png", help="16-bit depth (mm) of SUPPORT (object frame, depth cue)")
+    p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
+    add_scene_options(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.set_defaults(func=cmd_skill)
+
+
+def add_scene_options(p: argparse.ArgumentParser) -> None:
+    """The scene step's options shared by ``affcorrs skill`` and ``affcorrs stream``: ``--skill``,
+    ``--decision``, the model and memory options, ``--object-rule``, ``--shape-reference``."""
     p.add_argument(
         "--skill",
         action="append",
@@ -92,7 +101,6 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         metavar="PART=SKILL",
         help="bind PART to SKILL (grasp, contain or none), overriding the defaults",
     )
-    p.add_argument("--target-mask", metavar="MASK.png", help="scene foreground (default: RGB-D foreground)")
     p.add_argument(
         "--decision",
         choices=("appearance", "scores"),
@@ -117,8 +125,6 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
         "(SceneConfig.shape_reference; fused, the default: the fusion-weighted geometric mean of "
         "the fused supports' parts; first: the first support's part, as before)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    p.set_defaults(func=cmd_skill)
 
 
 @dataclass
