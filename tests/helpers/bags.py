@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from affcorrs.camera import Camera
+from affcorrs.stream.messages import Stamp, camera_info_message
 
 TOPICS = {"image": "/cam/color/image_raw", "depth": "/cam/aligned_depth/image_raw", "info": "/cam/color/camera_info"}
 FRAME_ID = "cam_color_optical_frame"
@@ -40,24 +41,6 @@ def image_msg(ts, ns: int, arr: np.ndarray, encoding: str, frame_id: str = FRAME
     )
 
 
-def info_msg(ts, ns: int, cam: Camera, h: int, w: int):
-    t = ts.types
-    k = np.array([cam.fx, 0, cam.cx, 0, cam.fy, cam.cy, 0, 0, 1.0])
-    return t["sensor_msgs/msg/CameraInfo"](
-        header=header(ts, ns),
-        height=h,
-        width=w,
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
-        k=k,
-        r=np.eye(3).reshape(-1),
-        p=np.array([cam.fx, 0, cam.cx, 0, 0, cam.fy, cam.cy, 0, 0, 0, 1.0, 0]),
-        binning_x=0,
-        binning_y=0,
-        roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-    )
-
-
 def write_rgbd_bag(
     path: Path,
     frames: Sequence[tuple[np.ndarray, np.ndarray]],
@@ -71,7 +54,8 @@ def write_rgbd_bag(
 ) -> list[int]:
     """A rosbag2 of ``frames`` (``(rgb (H, W, 3) uint8, depth (H, W) metres)``): colour in ``colour``
     (``rgb8`` / ``bgr8``), depth in ``depth`` (``16UC1`` mm / ``32FC1`` m) stamped
-    ``depth_offset_ns[i]`` after its colour frame, one CameraInfo per frame; frames in
+    ``depth_offset_ns[i]`` after its colour frame, one CameraInfo per frame (affcorrs' own writer; the images are
+    written here, independently of the decoders they test); frames in
     ``skip_depth`` have no depth message. Returns the colour stamps (ns)."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
@@ -87,7 +71,7 @@ def write_rgbd_bag(
             stamps.append(ns)
             h, wd = z.shape
             img = rgb[..., ::-1] if colour == "bgr8" else rgb
-            w.write(c_inf, ns, ts.serialize_cdr(info_msg(ts, ns, cam, h, wd), "sensor_msgs/msg/CameraInfo"))
+            w.write(c_inf, ns, camera_info_message(Stamp(ns // 10**9, ns % 10**9, FRAME_ID), cam, h, wd))
             w.write(c_img, ns, ts.serialize_cdr(image_msg(ts, ns, img, colour), "sensor_msgs/msg/Image"))
             if i in skip_depth:
                 continue

@@ -9,7 +9,7 @@ from affcorrs.camera import Camera
 from affcorrs.errors import InputError
 from affcorrs.stream import Topics, index_bag
 from affcorrs.stream.bag import iter_frames, write_bag
-from affcorrs.stream.messages import decode_colour, decode_depth
+from affcorrs.stream.messages import Stamp, camera_info_message, decode_colour, decode_depth
 from helpers.bags import FRAME_ID, TOPICS, _ts, image_msg, read_bag, write_rgbd_bag
 
 CAM = Camera(40.0, 40.0, 15.5, 11.5, 0.001)
@@ -89,16 +89,8 @@ def test_a_wrong_encoding_is_refused_before_any_pixel(tmp_path, colour, depth, m
 
 
 def _info(ts):
-    from helpers.bags import info_msg
-
-    return [
-        (
-            T.camera_info,
-            "sensor_msgs/msg/CameraInfo",
-            1,
-            ts.serialize_cdr(info_msg(ts, 1, CAM, 24, 32), "sensor_msgs/msg/CameraInfo"),
-        )
-    ]
+    info = camera_info_message(Stamp(0, 1, FRAME_ID), CAM, 24, 32)
+    return [(T.camera_info, "sensor_msgs/msg/CameraInfo", 1, info)]
 
 
 def test_mismatched_sizes_are_named(tmp_path):

@@ -333,7 +333,7 @@ def iter_frames(path: str | Path, topics: Topics, index: BagIndex, wanted: Itera
                     release(j)
 
 
-def write_bag(path: str | Path, storage: str, messages: Iterable[tuple[str, str, int, bytes]]) -> int:
+def write_bag(path: str | Path, storage: str, messages: Iterable[tuple[str, str, int, bytes | memoryview]]) -> int:
     """Write ``(topic, msgtype, bag time ns, CDR bytes)`` messages into a new rosbag2 folder
     ``path`` (``storage`` ``sqlite3`` or ``mcap``); returns the count."""
     from rosbags.rosbag2 import StoragePlugin, Writer

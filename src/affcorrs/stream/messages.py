@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import re
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from ..errors import ConfigError, InputError
 from ..skills.cloud import PartCloud
 from ..skills.pose import Pose
 
+if TYPE_CHECKING:  # rosbags is imported where a bag is read or written (the `ros` extra)
+    from rosbags.typesys.store import Typestore
+
 __all__ = [
     "COLOUR_ENCODINGS",
     "DEPTH_ENCODINGS",
@@ -28,9 +31,11 @@ __all__ = [
     "MSG_IMAGE",
     "Stamp",
     "camera_from_info",
+    "camera_info_message",
     "cloud_message",
     "decode_colour",
     "decode_depth",
+    "image_message",
     "mask_message",
     "pose_message",
     "string_message",
@@ -65,7 +70,7 @@ _TOPIC_BAD = re.compile(r"[^A-Za-z0-9_]")
 
 
 @functools.cache
-def typestore() -> Any:
+def typestore() -> Typestore:
     """``rosbags``' ROS 2 Humble type store (ConfigError with the install line without rosbags)."""
     try:
         from rosbags.typesys import Stores, get_typestore
@@ -171,27 +176,50 @@ def camera_from_info(msg: Any, topic: str, depth_scale: float | None) -> Camera:
         raise InputError(f"topic {topic}: {exc.message}", exc.hint) from None
 
 
-def _image(stamp: Stamp, img: np.ndarray, encoding: str) -> Any:
+def image_message(stamp: Stamp, img: np.ndarray, encoding: str) -> memoryview:
+    """A ``(H, W)`` or ``(H, W, C)`` array as a CDR ``sensor_msgs/Image`` of ``encoding`` (its
+    bytes as they are: RGB for ``rgb8``, uint16 millimetres for ``16UC1``, ...), little-endian."""
     t = typestore().types
     h, w = img.shape[:2]
     ch = 1 if img.ndim == 2 else img.shape[2]
-    return t[MSG_IMAGE](
+    msg = t[MSG_IMAGE](
         header=stamp.header(),
         height=h,
         width=w,
         encoding=encoding,
         is_bigendian=0,
         step=w * ch * img.dtype.itemsize,
-        data=np.ascontiguousarray(img).view(np.uint8).reshape(-1),
+        data=np.ascontiguousarray(img, img.dtype.newbyteorder("<")).view(np.uint8).reshape(-1),
     )
+    return typestore().serialize_cdr(msg, MSG_IMAGE)
 
 
-def mask_message(stamp: Stamp, mask: np.ndarray) -> bytes:
+def camera_info_message(stamp: Stamp, camera: Camera, h: int, w: int) -> memoryview:
+    """A camera's intrinsics as a CDR ``CameraInfo`` of an ``h x w`` image (no distortion)."""
+    t = typestore().types
+    k = np.array([camera.fx, 0, camera.cx, 0, camera.fy, camera.cy, 0, 0, 1.0])
+    msg = t[MSG_CAMERA_INFO](
+        header=stamp.header(),
+        height=h,
+        width=w,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=k,
+        r=np.eye(3).reshape(-1),
+        p=np.array([camera.fx, 0, camera.cx, 0, 0, camera.fy, camera.cy, 0, 0, 0, 1.0, 0]),
+        binning_x=0,
+        binning_y=0,
+        roi=t["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+    )
+    return typestore().serialize_cdr(msg, MSG_CAMERA_INFO)
+
+
+def mask_message(stamp: Stamp, mask: np.ndarray) -> memoryview:
     """A ``(H, W)`` bool mask as a CDR ``mono8`` Image (0 / 255) with the colour frame's header."""
-    return typestore().serialize_cdr(_image(stamp, np.where(mask, 255, 0).astype(np.uint8), "mono8"), MSG_IMAGE)
+    return image_message(stamp, np.where(mask, 255, 0).astype(np.uint8), "mono8")
 
 
-def cloud_message(stamp: Stamp, cloud: PartCloud, frame_id: str) -> bytes:
+def cloud_message(stamp: Stamp, cloud: PartCloud, frame_id: str) -> memoryview:
     """A :class:`~affcorrs.skills.cloud.PartCloud` as a CDR PointCloud2 (x y z float32, part
     object uint32, score float32; unordered, ``height`` 1)."""
     t = typestore().types
@@ -213,7 +241,7 @@ def cloud_message(stamp: Stamp, cloud: PartCloud, frame_id: str) -> bytes:
     return typestore().serialize_cdr(msg, MSG_CLOUD)
 
 
-def pose_message(stamp: Stamp, pose: Pose) -> bytes:
+def pose_message(stamp: Stamp, pose: Pose) -> memoryview:
     """A :class:`~affcorrs.skills.pose.Pose` as a CDR PoseStamped in the pose's frame (the
     approach is the orientation's z axis; the opening travels in the String topic)."""
     t = typestore().types
@@ -229,6 +257,6 @@ def pose_message(stamp: Stamp, pose: Pose) -> bytes:
     return typestore().serialize_cdr(msg, MSG_POSE)
 
 
-def string_message(text: str) -> bytes:
+def string_message(text: str) -> memoryview:
     """A CDR ``std_msgs/String``."""
     return typestore().serialize_cdr(typestore().types[MSG_STRING](data=text), MSG_STRING)

@@ -215,7 +215,7 @@ def _out_messages(
     part_names: Sequence[str],
     topics: dict[str, dict[str, str]],
     prefix: str,
-) -> Iterator[tuple[str, str, int, bytes]]:
+) -> Iterator[tuple[str, str, int, memoryview]]:
     """The output bag's messages, frame by frame in colour order, read back from the state."""
     names = tuple(part_names)
     for ref in done:
