@@ -12,6 +12,7 @@ __all__ = [
     "RLE",
     "BackboneOut",
     "CameraIn",
+    "CloudOut",
     "ErrorBody",
     "InlineSupport",
     "MaskIn",
@@ -54,6 +55,11 @@ class CameraIn(BaseModel):
     cy: float
     depth_scale: float = 0.001
     pose: Optional[list[list[float]]] = Field(None, description="4 x 4 camera-to-world, world z up")
+    frame_id: Optional[str] = Field(
+        None,
+        description="the camera's optical frame (z forward, x right, y down): the frame of the skills' poses "
+        "without a pose (with one they are in world); default camera_optical_frame",
+    )
 
 
 class InlineSupport(BaseModel):
@@ -100,6 +106,12 @@ class TransferRequest(BaseModel):
     mask_format: Literal["png", "rle"] = "png"
     scores: bool = Field(False, description="also return each part's score map (heatmap PNG + float32 values)")
     overlay: bool = Field(True, description="return an overlay PNG of the parts on the target")
+    cloud: bool = Field(
+        False,
+        description="also return the parts' labelled point cloud (binary PLY, base64: every valid depth point "
+        "of each part found, x y z red green blue object part score, as affcorrs skill's parts.ply); needs "
+        "depth and camera",
+    )
     parts: Optional[list[str]] = Field(
         None,
         max_length=MAX_PARTS,
@@ -193,8 +205,21 @@ class PartOut(BaseModel):
     heatmap_png: Optional[str] = Field(None, description="score map / score_max, colour-mapped (RGB PNG)")
     scores: Optional[ScoreArray] = None
     skill: Optional[str] = None
-    skill_output: Optional[dict[str, Any]] = None
+    skill_output: Optional[dict[str, Any]] = Field(
+        None,
+        description="the skill's output; its pose (frame_id, position, orientation x y z w, approach, opening) "
+        "is docs/schemas/skill_pose.schema.json",
+    )
     skill_error: Optional[str] = None
+
+
+class CloudOut(BaseModel):
+    """The parts' labelled point cloud (:mod:`affcorrs.skills.cloud`)."""
+
+    ply: str = Field(description="base64 of the binary little-endian PLY")
+    frame_id: str = Field(description="the frame of x y z: world with camera.pose, else the camera's optical frame")
+    points: int
+    parts: list[str] = Field(description="the part-name table: parts[i] is part id i (also in the PLY's comments)")
 
 
 class TransferResponse(BaseModel):
@@ -206,6 +231,7 @@ class TransferResponse(BaseModel):
     )
     warnings: list[str] = Field(default_factory=list, description="e.g. top_k clamped to the candidates")
     overlay_png: Optional[str] = None
+    cloud: Optional[CloudOut] = Field(None, description="with cloud: true")
     background_energy: float
     seconds: dict[str, float]
     provenance: dict[str, Any]
