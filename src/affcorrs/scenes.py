@@ -63,6 +63,7 @@ from .pipeline import AffCorrs
 from .records import Support, Target, TransferResult
 from .scoring import part_match
 from .skillnames import bind
+from .skills.fusion import FusedCloud, FusionConfig, Plane, ViewLabels, fuse_views
 from .skills.points import SkillConfig
 from .skills.registry import run_skill
 
@@ -82,6 +83,7 @@ __all__ = [
     "SceneConfig",
     "SceneResult",
     "SceneSupport",
+    "SceneView",
     "SupportPlane",
     "buddy_shares",
     "concavity",
@@ -89,6 +91,7 @@ __all__ = [
     "elongation",
     "find_instances",
     "fit_support_plane",
+    "fuse_scenes",
     "fused_elongation",
     "object_decision",
     "part_match",
@@ -359,12 +362,15 @@ def _execution_order(o: ObjectResult) -> int:
 
 @dataclass
 class SceneResult:
-    """What :func:`transfer_scene` returns: ``objects`` in instance order, ``plane`` (or None)."""
+    """What :func:`transfer_scene` returns: ``objects`` in instance order, ``plane`` (or None);
+    from :func:`fuse_scenes`, the fused objects drawn in the first view, and the cloud."""
 
     objects: list[ObjectResult]
     plane: SupportPlane | None
     foreground: np.ndarray
     seconds: dict[str, float] = field(default_factory=dict)
+    #: several views (:func:`fuse_scenes`): the fused cloud the objects and skills come from
+    fused: FusedCloud | None = None
 
     @property
     def accepted(self) -> list[ObjectResult]:
@@ -1042,3 +1048,100 @@ def transfer_scene(
     return SceneResult(
         objects, plane, fg, {"instances": t1 - t0, "transfer": t2 - t1, "skills": time.perf_counter() - t2}
     )
+
+
+# --------------------------------------------------------------------------- several views
+
+
+@dataclass
+class SceneView:
+    """One RGB-D view of a scene and its scene step: ``result`` (:func:`transfer_scene` on it),
+    ``depth_m`` ``(H, W)`` metres, ``camera`` (with its camera-to-world pose), ``name``."""
+
+    result: SceneResult
+    depth_m: np.ndarray
+    camera: Camera
+    name: str = "view"
+
+    def labels(self, parts: Sequence[str]) -> ViewLabels:
+        """The view as :class:`~affcorrs.skills.fusion.ViewLabels`: its instances, and per part
+        score 1 on the part's region of every accepted object, 0 elsewhere."""
+        shape = np.shape(self.depth_m)
+        inst = np.full(shape, -1, np.int32)
+        scores = {n: np.zeros(shape, np.float32) for n in parts}
+        for o in self.result.objects:
+            inst[o.instance.mask] = o.instance.id
+            for n, p in o.parts.items():
+                if o.accepted and p.accepted and n in scores:
+                    scores[n][p.mask] = 1.0
+        return ViewLabels(np.asarray(self.depth_m, np.float64), self.camera, inst, scores, self.name)
+
+    def world_plane(self) -> Plane | None:
+        """The view's support plane in world coordinates (None without a metric plane)."""
+        sp = self.result.plane
+        if sp is None or sp.normal is None or not sp.valid.any():
+            return None
+        P, px = self.camera.world_points(np.asarray(self.depth_m, np.float64), sp.valid)
+        offset = float(np.median(P @ sp.normal - sp.height[px[:, 0], px[:, 1]]))
+        return Plane(np.asarray(sp.normal, np.float64), offset, sp.margin)
+
+
+def fuse_scenes(
+    views: Sequence[SceneView],
+    skills: Mapping[str, str | None],
+    fusion: FusionConfig | None = None,
+    skill_config: SkillConfig | None = None,
+) -> SceneResult:
+    """Several views' scene steps fused in 3D (:func:`affcorrs.skills.fusion.fuse_views`, the
+    first view's support plane): the objects and skills of the fused cloud, drawn in the first view
+    (an object's mask there: its instances in that view; a part's: the pixels of its part voxels).
+
+    Args:
+        views: the views, each with its :func:`transfer_scene` result; the first one draws.
+        skills: part -> skill name (None: none).
+    """
+    import time
+
+    t0 = time.perf_counter()
+    parts = list(skills)
+    cloud = fuse_views([v.labels(parts) for v in views], skills, views[0].world_plane(), fusion, skill_config)
+    first = views[0].result
+    shape = np.shape(views[0].depth_m)
+    px, vox = cloud.view_points[0]
+    objects = []
+    for fo in cloud.objects:
+        mask = np.zeros(shape, bool)
+        on_first = cloud.object_pixels(0, fo.id)
+        mask[on_first[:, 0], on_first[:, 1]] = True
+        rows, cols = np.nonzero(mask)
+        bbox = (
+            (int(rows.min()), int(cols.min()), int(rows.max()) + 1, int(cols.max()) + 1) if rows.size else (0, 0, 0, 0)
+        )
+        pms = {}
+        for n in parts:
+            pm = np.zeros(shape, bool)
+            on = np.isin(vox, fo.parts[n])
+            pm[px[on, 0], px[on, 1]] = True
+            pms[n] = PartMatch(
+                pm,
+                np.zeros((1, 1), np.float32),
+                fo.votes[n],
+                cloud.config.min_score,
+                fo.accepted[n],
+                fo.reason.get(n),
+                skills[n],
+                skill_output=fo.skills.get(n),
+                skill_error=fo.skill_errors.get(n),
+                skill_pixels=fo.skill_points.get(n),
+            )
+        why = (
+            None
+            if fo.any_accepted
+            else "no match for any part: " + "; ".join(f"{n}: {r}" for n, r in fo.reason.items())
+        )
+        objects.append(
+            ObjectResult(Instance(fo.id, mask, bbox, fo.height, "fused"), pms, fo.any_accepted, why, fo.order)
+        )
+    seconds = {k: sum(v.result.seconds.get(k, 0.0) for v in views) for k in ("instances", "transfer", "skills")}
+    seconds["fusion"] = time.perf_counter() - t0
+    return SceneResult(objects, first.plane, first.foreground, seconds, fused=cloud)

@@ -158,3 +158,90 @@ def test_skill_positions_are_in_metres(files, tmp_path):
         pos = np.array(g["position"])
         assert min(np.linalg.norm(pos - p.mean(0)) for p in (p1, p2)) < 0.02 and 0.0 < pos[2] < 0.06
         assert 0.005 < g["width"] < 0.08
+
+
+# --------------------------------------------------------------------------- several views
+
+
+def _second_view(tmp_path, yaw_deg=90.0):
+    """The scene of ``files`` seen from a second camera: image, depth and camera files."""
+    cam = Camera(400, 400, 79.5, 59.5, 0.001, look_at(0.5, 20.0, yaw_deg))
+    d1, m1, _ = render_box(cam, 120, 160, centre=(-0.05, 0.0), yaw=0.5, size=(0.08, 0.025, 0.03))
+    d2, m2, _ = render_box(cam, 120, 160, centre=(0.07, 0.0), yaw=-0.4, size=(0.06, 0.04, 0.05))
+    plane, _, _ = render_box(cam, 120, 160, centre=(5, 5))
+    depth = np.where(m1, d1, np.where(m2, d2, plane))
+    img = np.full((120, 160, 3), (60, 70, 150), np.uint8)
+    img[m1], img[m2] = (200, 80, 40), (40, 200, 80)
+    p = {k: tmp_path / f"v2_{k}" for k in ("img.png", "depth.png", "cam.json")}
+    Image.fromarray(img).save(p["img.png"])
+    Image.fromarray(np.rint(depth * 1000).astype(np.uint16)).save(p["depth.png"])
+    p["cam.json"].write_text(json.dumps(cam.to_dict()))
+    return [str(p[k]) for k in ("img.png", "depth.png", "cam.json")]
+
+
+def _view_argv(files, out, views, over=()):
+    argv = _args(files, out)
+    argv = [a for a in argv if a not in ("--depth", str(files["depth"]), "--camera", str(files["cam"]))]
+    argv.remove(str(files["img"]))  # TARGET: the views bring it
+    for v in views:
+        argv += ["--view", *map(str, v)]
+    return argv + list(over)
+
+
+def test_one_view_gives_exactly_the_single_view_answer(files, tmp_path):
+    assert main(_args(files, tmp_path / "one")) == 0
+    assert main(_view_argv(files, tmp_path / "view", [(files["img"], files["depth"], files["cam"])])) == 0
+    a, b = (json.loads((tmp_path / d / "skills.json").read_text()) for d in ("one", "view"))
+    assert a["objects"] == b["objects"] and a["order"] == b["order"]
+    assert b["views"]["fusion"] is None and len(b["views"]["files"]) == 1
+    for f in ("grasp.png", "instances.png"):
+        assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "view" / f).read_bytes()
+
+
+def test_two_views_fuse_in_3d_and_a_views_json_folder_gives_the_same(files, tmp_path):
+    v1, v2 = (str(files["img"]), str(files["depth"]), str(files["cam"])), _second_view(tmp_path)
+    out = tmp_path / "two"
+    assert main(_view_argv(files, out, [v1, v2], ["--voxel", "0.004"])) == 0
+    info = json.loads((out / "skills.json").read_text())
+    fusion = info["views"]["fusion"]
+    assert fusion["voxel_m"] == 0.004 and fusion["voxels"] > 100 and "2" in fusion["views_per_voxel"]
+    assert len(info["objects"]) == 2 and all(o["instance_source"] == "fused" for o in info["objects"])
+    (tmp_path / "views.json").write_text(
+        json.dumps({"views": [dict(zip(("image", "depth", "camera"), map(str, v))) for v in (v1, v2)]})
+    )
+    argv = [a for a in _view_argv(files, tmp_path / "dir", []) if a != "--view"]
+    assert main([*argv, "--views-dir", str(tmp_path), "--voxel", "0.004"]) == 0
+    assert json.loads((tmp_path / "dir" / "skills.json").read_text())["objects"] == info["objects"]
+
+
+@pytest.mark.parametrize(
+    "case,match",
+    [
+        ("missing", "view 2: depth file not found"),
+        ("size", "view 2 depth"),
+        ("pose", "rotation is not a rotation"),
+        ("nopose", "view 2: camera"),
+        ("target", "cannot be combined with --view"),
+        ("voxel", "voxel_m must be a positive number"),
+    ],
+)
+def test_bad_views_exit_2_and_write_nothing(files, tmp_path, capsys, case, match):
+    v1, v2 = (files["img"], files["depth"], files["cam"]), _second_view(tmp_path)
+    cam = json.loads(open(v2[2]).read())
+    over: list[str] = []
+    if case == "missing":
+        v2[1] = str(tmp_path / "nope.png")
+    elif case == "size":
+        v2[1] = str(files["small_depth"])
+    elif case in ("pose", "nopose"):
+        cam["pose"] = [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]] if case == "pose" else None
+        open(v2[2], "w").write(json.dumps(cam))
+    elif case == "target":
+        over = ["--depth", str(files["depth"])]
+    else:
+        over = ["--voxel", "0"]
+    out = tmp_path / "out"
+    assert main(_view_argv(files, out, [v1, v2], over)) == 2
+    err = capsys.readouterr().err
+    assert match in err and "\n  fix: " in err
+    assert not out.exists()

@@ -15,6 +15,7 @@ from ..library.store import check_part_name
 from ..memory import MemorySettings
 from ..pipeline import AffCorrs
 from ..scenes import OBJECT_RULES
+from ..skills.fusion import FusionConfig
 
 
 def keypoint(text: str) -> tuple[float, float]:
@@ -214,3 +215,11 @@ def model_from_args(args: argparse.Namespace) -> tuple[AffCorrs, float]:
         device=args.device,
     )
     return model, time.perf_counter() - t0
+
+
+def add_voxel_arg(p: Any) -> None:
+    """``--voxel M``: the side of the fusion's voxels (:class:`~affcorrs.skills.fusion.FusionConfig`)."""
+    d = FusionConfig().voxel_m
+    p.add_argument(
+        "--voxel", type=float, default=d, metavar="M", help=f"side of the fusion's voxels in metres (default {d:g})"
+    )

@@ -20,9 +20,11 @@ from ..memory import MemorySettings
 from ..pipeline import AffCorrs
 from ..scenes import SHAPE_REFERENCES, SceneConfig
 from ..sim.memory import MEMORY_PER_KIND
-from ..sim.report import CELLS, summary, trial_picture, write_json, write_table
+from ..sim.report import ALL_CELLS, summary, trial_picture, write_json, write_table
 from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
-from .args import add_memory_args, add_model_args, config_from_args, memory_settings, parse_object_rule
+from ..sim.worlds import SETTINGS
+from ..skills.fusion import FusionConfig
+from .args import add_memory_args, add_model_args, add_voxel_arg, config_from_args, memory_settings, parse_object_rule
 
 __all__ = ["add_sim_parser"]
 
@@ -78,6 +80,15 @@ def _common(p: argparse.ArgumentParser) -> None:
         help=f"memory objects of every kind (tools, containers, negatives; default {MEMORY_PER_KIND})",
     )
     add_memory_args(p, g, MemorySettings.scene(), scene=True)  # the scene step's defaults, and --vote-k
+    p.add_argument(
+        "--cameras",
+        type=int,
+        default=1,
+        metavar="N",
+        help="views per trial, fused in 3D (default 1: the fixed observation camera alone; N > 1 adds "
+        "N - 1 cameras around the table, seeded by the trial; affcorrs.sim.camera.trial_cameras)",
+    )
+    add_voxel_arg(p)
     p.add_argument("--no-pictures", action="store_true", help="do not write the per-trial pictures")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
 
@@ -94,7 +105,12 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     ss = s.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
     r = ss.add_parser("run", help="one cell: a skill, a setting, a method, N seeded trials")
     r.add_argument("--skill", required=True, choices=("grasp", "contain"))
-    r.add_argument("--setting", required=True, choices=("single", "multiple"))
+    r.add_argument(
+        "--setting",
+        required=True,
+        choices=SETTINGS,
+        help="single, multiple, or occluded (single's scene with a board hiding the part from the first camera)",
+    )
     r.add_argument(
         "--method",
         default="affcorrs",
@@ -113,7 +129,7 @@ def add_sim_parser(sub: argparse._SubParsersAction) -> None:
     t.add_argument(
         "--cells",
         default="grasp-single,grasp-multiple,contain-single,contain-multiple",
-        help="comma-separated SKILL-SETTING cells (default all four; a subset lets a long run be split "
+        help="comma-separated SKILL-SETTING cells (default the paper's four; also grasp-occluded, contain-occluded; a subset lets a long run be split "
         "over processes, merged with `python -m affcorrs.sim.report DIR... --out DIR`)",
     )
     _common(t)
@@ -134,6 +150,9 @@ def _context(args, model):
             f"--memory-per-kind must be at least 1, got {args.memory_per_kind}", "e.g. --memory-per-kind 2"
         )
     settings = memory_settings(args, MemorySettings.scene())
+    if args.cameras < 1:
+        raise InputError(f"--cameras must be at least 1, got {args.cameras}", "e.g. --cameras 3")
+    fusion = FusionConfig(voxel_m=args.voxel)
     return SimContext.create(
         model=model,
         scene_config=SceneConfig(
@@ -144,6 +163,8 @@ def _context(args, model):
         memory_dir=args.memory_dir,
         memory_per_kind=args.memory_per_kind,
         memory_settings=settings,
+        views=args.cameras,
+        fusion=fusion,
     )
 
 
@@ -247,9 +268,9 @@ def cmd_sim_table(args: argparse.Namespace) -> int:
     if bad or not methods:
         raise InputError(f"--methods: unknown method(s) {bad}", f"the methods are {list(METHODS)}")
     cells = [tuple(c.strip().split("-", 1)) for c in args.cells.split(",") if c.strip()]
-    if not cells or any(c not in CELLS for c in cells):
+    if not cells or any(c not in ALL_CELLS for c in cells):
         raise InputError(
-            f"--cells: {args.cells!r} names an unknown cell", f"the cells are {[f'{a}-{b}' for a, b in CELLS]}"
+            f"--cells: {args.cells!r} names an unknown cell", f"the cells are {[f'{a}-{b}' for a, b in ALL_CELLS]}"
         )
     t0 = time.perf_counter()
     model = _model(args) if any(m in MODEL_METHODS for m in methods) else None

@@ -10,27 +10,40 @@ k = object k - 1's label, 8 bit), ``object<id>_<part>.png`` per accepted object 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+from pathlib import Path
 
 import numpy as np
 
-from ..camera import load_camera
+from ..camera import Camera, load_camera
 from ..errors import InputError
-from ..inputs import load_depth, load_image, load_mask
+from ..inputs import MAX_JSON_BYTES, load_depth, load_image, load_mask, read_file
 from ..library import Library, support_features
 from ..memory import AUTO, Memory, MemorySettings
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
 from ..scenes import (
     SHAPE_REFERENCES,
     SceneConfig,
+    SceneView,
     decision_model,
+    fuse_scenes,
     prepare_scene_support,
     scene_transfer,
     transfer_scene,
 )
 from ..skillnames import bind
 from ..skills.draw import draw_skills
-from .args import add_memory_args, add_model_args, memory_settings, model_from_args, parse_object_rule, part_pair
+from ..skills.fusion import FusionConfig
+from .args import (
+    add_memory_args,
+    add_model_args,
+    add_voxel_arg,
+    memory_settings,
+    model_from_args,
+    parse_object_rule,
+    part_pair,
+)
 from .library import add_library_arg, library_support_args, memory_library
 
 log = logging.getLogger(__name__)
@@ -65,16 +78,15 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(p)
     p.add_argument(
         "--depth",
-        required=True,
         metavar="T_DEPTH.png",
         help="depth of TARGET registered to it: a 16-bit PNG (metres = value * the camera's depth_scale, 0.001 for millimetres) or float metres (.npy, float TIFF)",
     )
     p.add_argument(
         "--camera",
-        required=True,
         metavar="CAM.json",
         help="camera of TARGET: JSON/YAML with fx, fy, cx, cy, depth_scale, pose (4x4 camera-to-world, world z up)",
     )
+    add_view_args(p)
     p.add_argument("--support-depth", metavar="S.png", help="16-bit depth (mm) of SUPPORT (object frame, depth cue)")
     p.add_argument(
         "--skill",
@@ -113,7 +125,110 @@ def add_skill_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_skill)
 
 
+def add_view_args(p: argparse.ArgumentParser) -> None:
+    """``--view IMAGE DEPTH CAMERA`` (repeatable), ``--views-dir DIR`` and the fusion's constants."""
+    g = p.add_argument_group(
+        "several views (instead of TARGET, --depth and --camera; fused in 3D, affcorrs.skills.fusion)"
+    )
+    g.add_argument(
+        "--view",
+        nargs=3,
+        action="append",
+        dest="view_files",
+        metavar=("IMAGE", "DEPTH", "CAMERA"),
+        help="one RGB-D view of the scene: its image, its depth and its camera file with a pose (4x4 "
+        "camera-to-world, one world frame for all views); repeatable",
+    )
+    g.add_argument(
+        "--views-dir",
+        dest="views_dir",
+        metavar="DIR",
+        help='a folder with views.json: {"views": [{"image": ..., "depth": ..., "camera": ...}, ...]}, '
+        "paths relative to the folder",
+    )
+    add_voxel_arg(g)
+    d = FusionConfig()
+    g.add_argument(
+        "--depth-tol",
+        type=float,
+        default=d.depth_tol_m,
+        metavar="M",
+        help=f"a view sees a voxel when its depth there agrees within this, in metres (default {d.depth_tol_m:g})",
+    )
+
+
+def _view_files(args: argparse.Namespace) -> list[tuple[str, str, str]] | None:
+    """The ``(image, depth, camera)`` paths of ``--view`` / ``--views-dir DIR``; None without them."""
+    if args.view_files and args.views_dir:
+        raise InputError(
+            "--view and --views-dir are both given", "give the views one way: --view ... or --views-dir DIR"
+        )
+    if args.views_dir:
+        root = Path(args.views_dir)
+        f = root / "views.json"
+        if not f.is_file():
+            raise InputError(f"--views-dir: {f} not found", "give a folder holding views.json")
+        try:
+            data = json.loads(read_file(f, "views.json", max_bytes=MAX_JSON_BYTES).decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InputError(f"--views-dir: {f} is not valid JSON ({exc})", "fix the file's syntax") from None
+        items = data.get("views") if isinstance(data, dict) else None
+        if not isinstance(items, list) or not items:
+            raise InputError(
+                f"--views-dir: {f} has no list 'views'", '{"views": [{"image": ..., "depth": ..., "camera": ...}]}'
+            )
+        out = []
+        for k, it in enumerate(items):
+            if not (isinstance(it, dict) and all(isinstance(it.get(x), str) for x in ("image", "depth", "camera"))):
+                raise InputError(f"--views-dir: view {k} of {f} lacks image, depth or camera", "give all three paths")
+            out.append((str(root / it["image"]), str(root / it["depth"]), str(root / it["camera"])))
+        return out
+    return [tuple(v) for v in args.view_files] if args.view_files else None  # type: ignore[misc]
+
+
+def _load_views(
+    args: argparse.Namespace, files: list[tuple[str, str, str]] | None
+) -> list[tuple[np.ndarray, np.ndarray, Camera]]:
+    """Every view's image, depth (metres) and camera, checked before the model loads."""
+    if files is None:
+        camera = load_camera(args.camera)
+        target = load_image(args.target, name="target image")
+        depth = load_depth(args.depth, target.shape[:2], name="target depth", depth_scale=camera.depth_scale)
+        return [(target, depth, camera)]
+    out = []
+    for k, (img, dep, cam) in enumerate(files, start=1):
+        for what, path in (("image", img), ("depth", dep), ("camera", cam)):
+            if not Path(path).is_file():
+                raise InputError(f"view {k}: {what} file not found: {path}", "check the --view / views.json paths")
+        camera = load_camera(cam)
+        if camera.pose is None and len(files) > 1:
+            raise InputError(
+                f"view {k}: camera {cam} has no pose",
+                "give each view's camera its 4x4 camera-to-world pose (one world frame) to fuse the views",
+            )
+        image = load_image(img, name=f"view {k} image")
+        depth = load_depth(dep, image.shape[:2], name=f"view {k} depth", depth_scale=camera.depth_scale)
+        out.append((image, depth, camera))
+    return out
+
+
 def cmd_skill(args: argparse.Namespace) -> int:
+    files = _view_files(args)
+    if files is not None:
+        given = [f for f, v in (("--depth", args.depth), ("--camera", args.camera)) if v]
+        slot = "support" if args.support_name is not None else "target"
+        if given or getattr(args, slot) is not None:
+            raise InputError(
+                f"{', '.join(given) or 'TARGET'} cannot be combined with --view / --views",
+                "the views bring the target's images, depths and cameras: drop TARGET, --depth and --camera",
+            )
+        setattr(args, slot, files[0][0])  # the first view stands for TARGET (drawn, and in skills.json)
+        args.depth, args.camera = files[0][1], files[0][2]
+    elif args.depth is None or args.camera is None:
+        raise InputError(
+            "--depth and --camera are needed", "give TARGET's depth and camera, or --view IMAGE DEPTH CAMERA"
+        )
+    fusion = FusionConfig(voxel_m=args.voxel, depth_tol_m=args.depth_tol)
     auto = args.support_name == AUTO
     bare = [n for n, v in args.part or [] if v is None]
     if bare and not auto:
@@ -143,10 +258,9 @@ def cmd_skill(args: argparse.Namespace) -> int:
     if len(overrides) != len(args.skill):
         raise InputError("a part is given two --skill bindings", "give each part one --skill")
     # every input is read and checked before the model is built and anything is written
-    camera = load_camera(args.camera)
-    target = load_image(args.target, name="target image")
+    views = _load_views(args, files)
+    target, depth_m, camera = views[0]
     H, W = target.shape[:2]
-    depth_m = load_depth(args.depth, (H, W), name="target depth", depth_scale=camera.depth_scale)
     if auto:
         support_img, masks, s_depth = None, {}, None
     elif entry is not None:
@@ -170,26 +284,42 @@ def cmd_skill(args: argparse.Namespace) -> int:
         dmodel = decision_model(model) if args.decision == "appearance" else model
         dmem = None if dmodel is model else memory.derived(dmodel)
         ot = scene_transfer(memory, list(parts), decision=dmem)
-        scene = transfer_scene(
-            model,
-            None,
-            target,
-            depth_m,
-            camera,
-            foreground=fg,
-            skills=binding,
-            config=SceneConfig(**rules),
-            object_transfer=ot,
-            parts=list(parts),
-        )
+        scenes = [
+            transfer_scene(
+                model,
+                None,
+                img,
+                dm,
+                cam,
+                foreground=fg if k == 0 else None,
+                skills=binding,
+                config=SceneConfig(**rules),
+                object_transfer=ot,
+                parts=list(parts),
+            )
+            for k, (img, dm, cam) in enumerate(views)
+        ]
     else:
         support_src = support_img
         if entry is not None:  # the library's cached features: no backbone pass for the support
             support_src = support_features(lib, model, entry)
         sup = prepare_scene_support(model, support_src, masks, depth=s_depth, decision=args.decision)
-        scene = transfer_scene(
-            model, sup, target, depth_m, camera, foreground=fg, skills=binding, config=SceneConfig(**rules)
+        scenes = [
+            transfer_scene(
+                model, sup, img, dm, cam, foreground=fg if k == 0 else None, skills=binding, config=SceneConfig(**rules)
+            )
+            for k, (img, dm, cam) in enumerate(views)
+        ]
+    # one view: its scene step as it is; several: fused in 3D, drawn in the first view
+    scene = (
+        scenes[0]
+        if len(scenes) == 1
+        else fuse_scenes(
+            [SceneView(sc, dm, cam, f"view {k}") for k, (sc, (_, dm, cam)) in enumerate(zip(scenes, views), start=1)],
+            binding,
+            fusion,
         )
+    )
     figure = draw_skills(target, scene, camera)
 
     objects = [o.to_dict() for o in scene.objects]
@@ -204,6 +334,12 @@ def cmd_skill(args: argparse.Namespace) -> int:
             "target_mask": args.target_mask,
         },
         "camera": camera.to_dict(),
+        "views": None
+        if files is None
+        else {
+            "files": [{"image": i, "depth": d, "camera": c} for i, d, c in files],
+            "fusion": None if scene.fused is None else scene.fused.summary(),
+        },
         "skills": binding,
         "decision": {
             "mode": args.decision,

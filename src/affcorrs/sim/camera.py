@@ -16,7 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 
-__all__ = ["Render", "SimCamera", "DEFAULT_CAMERA"]
+__all__ = ["DEFAULT_CAMERA", "Render", "SimCamera", "trial_cameras"]
 
 
 @dataclass
@@ -115,3 +115,40 @@ class SimCamera:
 
 
 DEFAULT_CAMERA = SimCamera()
+
+
+def trial_cameras(n: int, key: list[int], first: SimCamera = DEFAULT_CAMERA) -> list[SimCamera]:
+    """The ``n`` cameras of a trial: ``first`` (the fixed observation camera), then ``n - 1`` placed
+    around the table, seeded by the trial's scene ``key`` (:func:`affcorrs.sim.worlds.scene_rng`).
+
+    The others look at the workspace centre (jittered by up to 3 cm) from 0.55-0.68 m, 58-72 deg
+    above the table, their azimuths about the centre spread evenly from 90 to 270 deg (0 = world
+    +x), each jittered by up to 15 deg: over the robot's side of the table and its flanks, looking
+    away from the robot's base, so that the parked arm stays out of view (from 300 to 60 deg it
+    shows).  Image-up is world up, made perpendicular to the view.
+    """
+    if n < 1:
+        raise ValueError(f"a trial needs at least one camera, got {n}")
+    rng = np.random.default_rng(np.random.SeedSequence([*map(int, key), 0, 2]))
+    out = [first]
+    for k in range(n - 1):
+        az = math.radians(90.0 + 180.0 * (k + 0.5) / (n - 1) + rng.uniform(-15.0, 15.0))
+        el = math.radians(rng.uniform(58.0, 72.0))
+        dist = rng.uniform(0.55, 0.68)
+        tgt = np.array([0.5 + rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), 0.0])
+        eye = tgt + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        fwd = (tgt - eye) / np.linalg.norm(tgt - eye)
+        up = np.array([0.0, 0.0, 1.0]) - fwd[2] * fwd  # world up, made perpendicular to the view
+        out.append(
+            SimCamera(
+                first.width,
+                first.height,
+                first.fov_deg,
+                tuple(float(v) for v in eye),
+                tuple(float(v) for v in tgt),
+                tuple(float(v) for v in up / np.linalg.norm(up)),
+                first.near,
+                first.far,
+            )
+        )
+    return out

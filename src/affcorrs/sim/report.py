@@ -14,9 +14,23 @@ import numpy as np
 
 from ..skills.draw import draw_skills
 
-__all__ = ["CELLS", "failure_counts", "paper_rows", "summary", "trial_picture", "wilson", "write_json", "write_table"]
+__all__ = [
+    "ALL_CELLS",
+    "CELLS",
+    "failure_counts",
+    "paper_rows",
+    "summary",
+    "trial_picture",
+    "views_table",
+    "wilson",
+    "write_json",
+    "write_table",
+]
 
+#: the paper's cells
 CELLS = [("grasp", "single"), ("grasp", "multiple"), ("contain", "single"), ("contain", "multiple")]
+#: every cell, the occluded setting's included (the views table)
+ALL_CELLS = [(sk, st) for sk in ("grasp", "contain") for st in ("single", "multiple", "occluded")]
 
 
 def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -106,11 +120,19 @@ def summary(
         "relation": {r: {"trials": rel[r], "successes": rel_ok[r]} for r in sorted(rel)},
         "failure_modes": failure_counts(records),
         "seconds_per_trial": round(seconds / n, 2) if n else None,
+        "views": records[0].get("views", 1) if records else None,
+        "part_iou_3d": _mean_iou(records),
         "camera": camera,
         "provenance": provenance,
         "rule": "success iff every corresponding object is used (grasp: lifted >= 8 cm and held; contain: the ball "
         "at rest inside) and no distractor is acted on or touched by the robot or its ball",
     }
+
+
+def _mean_iou(records: list[dict]) -> dict:
+    """The 3D part IoU of the fused clouds over a cell's trials: mean, and the trials with a value."""
+    v = [r["part_iou_3d"] for r in records if r.get("part_iou_3d") is not None]
+    return {"mean": round(float(np.mean(v)), 4) if v else None, "trials": len(v)}
 
 
 def paper_rows(path: str | Path | None = None) -> dict[str, dict]:
@@ -189,6 +211,13 @@ def write_table(
         if s["failure_modes"]:
             modes = "; ".join(f"{k}: {v}" for k, v in s["failure_modes"].items())
             fm.append(f"- {s['method']}, {s['skill']} {s['setting']}: {modes}")
+    extra = [s for s in summaries if (s.get("views") or 1) > 1 or s["setting"] == "occluded"]
+    vtxt = (
+        "\nSuccess and the fused clouds' 3D part IoU by views (the occluded setting and several views):\n\n"
+        + views_table(summaries)
+        if extra
+        else ""
+    )
     text = (
         "# Robot affordance transfer: success rates\n\n"
         "Paper: Table of Section 4.2 / appendix (real Franka, arm-mounted RGB-D camera, 10 trials per cell). "
@@ -200,9 +229,36 @@ def write_table(
         "Failure modes (objects at fault in the failed trials, from the trial records):\n\n"
         + ("\n".join(fm) if fm else "- none")
         + "\n"
+        + vtxt
     )
     (Path(out) / "table.md").write_text(text)
     return text
+
+
+def views_table(summaries: list[dict]) -> str:
+    """Markdown: per method and number of views, each cell's success rate and the fused clouds'
+    mean 3D part IoU (``-``: not run)."""
+    head = "| Method | Views | " + " | ".join(f"{sk.capitalize()}: {st}" for sk, st in ALL_CELLS) + " |\n"
+    head += "| --- | --- |" + " --- |" * len(ALL_CELLS) + "\n"
+    rows = []
+    keys = []
+    for s in summaries:
+        k = (s["method"], s.get("views") or 1)
+        if k not in keys:
+            keys.append(k)
+    for m, v in keys:
+        by = {(s["skill"], s["setting"]): s for s in summaries if (s["method"], s.get("views") or 1) == (m, v)}
+        cells = []
+        for c in ALL_CELLS:
+            x = by.get(c)
+            iou = ((x or {}).get("part_iou_3d") or {}).get("mean")
+            cells.append(
+                "-"
+                if x is None
+                else f"{x['rate']:.2f} ({x['successes']}/{x['trials']}), IoU {'-' if iou is None else f'{iou:.2f}'}"
+            )
+        rows.append(f"| {m} | {v} | " + " | ".join(cells) + " |")
+    return head + "\n".join(rows) + "\n"
 
 
 def merge(dirs: list[str | Path], out: str | Path) -> str:
@@ -214,7 +270,7 @@ def merge(dirs: list[str | Path], out: str | Path) -> str:
         summaries += t["summaries"]
         secs += float(t["seconds"])
         prov = prov or next((s.get("provenance") for s in t["summaries"] if s.get("provenance")), None)
-    order = {c: i for i, c in enumerate(CELLS)}
+    order = {c: i for i, c in enumerate(ALL_CELLS)}
     summaries.sort(key=lambda s: order[(s["skill"], s["setting"])])
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -42,17 +42,20 @@ from ..scenes import (
     PartMatch,
     SceneConfig,
     SceneResult,
+    SceneView,
     find_instances,
+    fuse_scenes,
     prepare_scene_support,
     scene_transfer,
     transfer_scene,
 )
+from ..skills.fusion import FusedCloud, FusionConfig
 from ..skills.registry import run_skill
-from .camera import DEFAULT_CAMERA, Render, SimCamera
+from .camera import DEFAULT_CAMERA, Render, SimCamera, trial_cameras
 from .memory import MEMORY_PER_KIND, SimMemory, render_alone
 from .objects import AFFORDANCE_PART
 from .robot import Panda
-from .worlds import SceneSpec, SimWorld, sample_scene, support_scene
+from .worlds import SceneSpec, SimWorld, add_occluder, sample_scene, support_scene
 
 __all__ = [
     "METHODS",
@@ -61,7 +64,9 @@ __all__ = [
     "execute_contain",
     "execute_grasp",
     "judge",
+    "part_iou_3d",
     "perceive",
+    "perceive_views",
     "prepare_support",
     "run_trial",
     "sim_memory",
@@ -112,6 +117,8 @@ class SimContext:
     memory_per_kind: int = MEMORY_PER_KIND
     memory_settings: MemorySettings = field(default_factory=MemorySettings.scene)  # of affcorrs-memory
     memory: SimMemory | None = None  # built on the first affcorrs-memory trial
+    views: int = 1  # cameras per trial (trial_cameras): the first is ``camera``, the others seeded
+    fusion: FusionConfig = field(default_factory=FusionConfig)  # of several views (fuse_scenes)
 
     @classmethod
     def create(
@@ -122,6 +129,8 @@ class SimContext:
         memory_dir: str | None = None,
         memory_per_kind: int = MEMORY_PER_KIND,
         memory_settings: MemorySettings | None = None,
+        views: int = 1,
+        fusion: FusionConfig | None = None,
     ) -> SimContext:
         return cls(
             SimWorld.create(),
@@ -131,6 +140,8 @@ class SimContext:
             memory_dir=memory_dir,
             memory_per_kind=memory_per_kind,
             memory_settings=memory_settings or MemorySettings.scene(),
+            views=views,
+            fusion=fusion or FusionConfig(),
         )
 
     def close(self) -> None:
@@ -194,9 +205,12 @@ def _order(objects: list[ObjectResult]) -> None:
         o.order = k
 
 
-def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_world: SimWorld) -> SceneResult:
-    """The method's scene result on a rendered view (same skills, different masks)."""
-    cam = ctx.camera.skills_camera()
+def perceive(
+    ctx: SimContext, method: str, skill: str, render: Render, scene_world: SimWorld, camera: SimCamera | None = None
+) -> SceneResult:
+    """The method's scene result on a view rendered by ``camera`` (default the context's): the same
+    skills, different masks."""
+    cam = (camera or ctx.camera).skills_camera()
     depth = render.depth
     if method == "affcorrs":
         return transfer_scene(
@@ -251,9 +265,68 @@ def perceive(ctx: SimContext, method: str, skill: str, render: Render, scene_wor
     return SceneResult(objects, plane, fg, {"instances": 0.0, "transfer": time.perf_counter() - t0, "skills": 0.0})
 
 
+def perceive_views(
+    ctx: SimContext, method: str, skill: str, renders: list[Render], cameras: list[SimCamera], scene_world: SimWorld
+) -> tuple[SceneResult, list[SceneResult], FusedCloud]:
+    """The method on every view, and the views fused (:func:`affcorrs.scenes.fuse_scenes`).
+
+    Returns:
+        The scene the robot acts on (one view: that view's scene step, unchanged; several: the fused
+        one), each view's scene step, and the fused cloud (of one view too, for the 3D part IoU).
+    """
+    scenes = [perceive(ctx, method, skill, r, scene_world, c) for r, c in zip(renders, cameras)]
+    views = [
+        SceneView(sc, r.depth, c.skills_camera(), f"camera {k}")
+        for k, (sc, r, c) in enumerate(zip(scenes, renders, cameras), start=1)
+    ]
+    fused = fuse_scenes(views, {skill: skill}, ctx.fusion)
+    assert fused.fused is not None  # fuse_scenes always returns its cloud
+    return (scenes[0] if len(scenes) == 1 else fused), scenes, fused.fused
+
+
+def part_iou_3d(cloud: FusedCloud, renders: list[Render], world: SimWorld, skill: str) -> float:
+    """The 3D IoU of the fused cloud's ``skill`` part voxels (of the accepted objects) against the
+    simulator's labels: a voxel is of the part when at least half of its points show the part's link
+    of a corresponding object in their view's segmentation.  Every scene has such a part, so a
+    cloud holding none of it and predicting none scores 0 (an occluded part no view sees)."""
+    part = AFFORDANCE_PART[skill]
+    links = {(o.body, o.link_of(part)) for o in world.objects if skill in o.spec.affordances}
+    m = len(cloud.points)
+    hits, total = np.zeros(m), np.zeros(m)
+    for r, (px, vox) in zip(renders, cloud.view_points):
+        b, li = r.body[px[:, 0], px[:, 1]], r.link[px[:, 0], px[:, 1]]
+        on = np.zeros(len(px), bool)
+        for body, link in links:
+            on |= (b == body) & (li == (-1 if link is None else link))
+        hits += np.bincount(vox, on.astype(np.float64), minlength=m)
+        total += np.bincount(vox, minlength=m)
+    gt = hits >= 0.5 * np.maximum(total, 1)
+    gt &= total > 0
+    pred = cloud.part_voxels(skill)
+    union = int((gt | pred).sum())
+    return 0.0 if union == 0 else float((gt & pred).sum() / union)
+
+
+def _fused_bodies(cloud: FusedCloud, renders: list[Render]) -> dict[int, np.ndarray]:
+    """Fused object id -> the segmentation's bodies under its points in every view."""
+    return {
+        fo.id: np.concatenate(
+            [
+                r.body[px[:, 0], px[:, 1]]
+                for r, px in ((r, cloud.object_pixels(v, fo.id)) for v, r in enumerate(renders))
+            ]
+        )
+        for fo in cloud.objects
+    }
+
+
 def instance_body(render: Render, mask: np.ndarray, bodies: list[int]) -> tuple[int | None, float]:
     """The object body most of an instance's pixels show, and the fraction it covers."""
-    b = render.body[mask]
+    return _majority_body(render.body[mask], bodies)
+
+
+def _majority_body(b: np.ndarray, bodies: list[int]) -> tuple[int | None, float]:
+    """The body of ``bodies`` most of the segmentation values ``b`` show, and the fraction it covers."""
     if b.size == 0:
         return None, 0.0
     vals, counts = np.unique(b[np.isin(b, bodies)], return_counts=True)
@@ -434,20 +507,33 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
     world.reset(spec)
     world.__dict__["_put_away"] = []
     robot = Panda(world.cid)
-    before = ctx.camera.render(world.cid, spec.light)
+    cameras = trial_cameras(ctx.views, spec.seed, ctx.camera)
+    if setting == "occluded":
+        tgt = next(o for o in world.objects if skill in o.spec.affordances)
+        add_occluder(world, cameras[0].eye, tgt, AFFORDANCE_PART[skill])
+    renders = [c.render(world.cid, spec.light) for c in cameras]
+    before = renders[0]
     t1 = time.perf_counter()
-    scene = perceive(ctx, method, skill, before, world)
+    scene, _, cloud = perceive_views(ctx, method, skill, renders, cameras, world)
     t2 = time.perf_counter()
     bodies = [o.body for o in world.objects]
     targets = {o.body for o in world.objects if skill in o.spec.affordances}
     distractors = set(bodies) - targets
+    seen = bodies if world.occluder is None else [*bodies, world.occluder]
+    if world.occluder is not None:  # acting on the occluder fails the trial, as on a distractor
+        distractors.add(world.occluder)
+    fused_b = _fused_bodies(scene.fused, renders) if scene.fused is not None else {}
     mon = _Monitor(p, world.cid, robot.body, bodies)
     robot.monitor = mon
     used: set[int] = set()
     attempted: set[int] = set()
     objects = []
     for o in scene.objects:
-        body, purity = instance_body(before, o.instance.mask, bodies)
+        body, purity = (
+            _majority_body(fused_b[o.instance.id], seen)
+            if scene.fused is not None
+            else instance_body(before, o.instance.mask, seen)
+        )
         d = o.to_dict()
         d["body"], d["body_fraction"] = body, round(purity, 3)
         bo = world.by_body(body) if body is not None else None
@@ -490,6 +576,11 @@ def run_trial(ctx: SimContext, skill: str, setting: str, method: str, seed: int,
         "rejected": [d["body"] for o, d, _ in objects if not o.accepted],
         "order": [d["body"] for o, d, _ in sorted((t for t in objects if t[0].accepted), key=lambda t: t[0].order)],
         "memory": None if method != "affcorrs-memory" else memory_record(ctx, world, objects, skill),
+        "views": len(cameras),
+        "cameras": [c.intrinsics() for c in cameras[1:]],
+        "occluder": world.occluder,
+        "part_iou_3d": part_iou_3d(cloud, renders, world, skill),
+        "fusion": cloud.summary(),
         "outcome": {
             "success": success,
             "why": reasons or ["every corresponding object used, no distractor touched"],

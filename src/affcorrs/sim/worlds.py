@@ -8,7 +8,10 @@ sampling inside the workspace so that their XY bounding rectangles, grown by
 - single: one corresponding object, of the support's class (``intra``, half the trials)
   or of another class with the same affordance (``inter``);
 - multiple: 2-3 corresponding objects (any class with the affordance) and 1-2 distractors
-  (objects without it: boxes, balls, plates, and tools for ``contain``).
+  (objects without it: boxes, balls, plates, and tools for ``contain``);
+- occluded: the scene of ``single`` in the same trial, plus an occluder (:func:`add_occluder`):
+  a floating, visual-only board between the first camera and the target's part, which hides the
+  part from that camera and leaves it reachable (the robot and the ball pass through it).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ __all__ = [
     "SimWorld",
     "SUPPORT_CLASS",
     "WORKSPACE",
+    "add_occluder",
     "rects_touch",
     "sample_scene",
     "scene_rng",
@@ -43,6 +47,10 @@ SUPPORT_CLASS = {"grasp": "screwdriver", "contain": "mug"}
 WORKSPACE = (0.33, 0.67, -0.24, 0.24)
 _SKILLS = ("grasp", "contain")
 _SETTINGS = ("single", "multiple")
+#: every setting: the two drawn ones, and ``occluded`` (single's scene with an occluder)
+SETTINGS = (*_SETTINGS, "occluded")
+#: height (world z, metres) of the occluder's board: above any object and below the pre-grasp pose
+OCCLUDER_HEIGHT = 0.3
 
 
 @dataclass
@@ -87,7 +95,8 @@ class SceneSpec:
 
 def scene_rng(seed: int, skill: str, setting: str, trial: int) -> tuple[np.random.Generator, list[int]]:
     """The generator of one trial's scene: a function of (seed, skill, setting, trial) only, so
-    every method sees the same scene in the same trial."""
+    every method sees the same scene in the same trial (``occluded`` draws ``single``'s)."""
+    setting = "single" if setting == "occluded" else setting
     key = [int(seed), _SKILLS.index(skill), _SETTINGS.index(setting), int(trial)]
     return np.random.default_rng(np.random.SeedSequence(key)), key
 
@@ -142,14 +151,15 @@ def _place(specs: list[tuple[ObjectSpec, str]], rng: np.random.Generator, gap: f
 
 def sample_scene(skill: str, setting: str, seed: int, trial: int, gap: float = 0.035) -> SceneSpec:
     """The scene of trial ``trial`` of a (skill, setting) cell under ``seed``."""
-    if skill not in _SKILLS or setting not in _SETTINGS:
-        raise ValueError(f"skill must be one of {_SKILLS} and setting one of {_SETTINGS}")
+    if skill not in _SKILLS or setting not in SETTINGS:
+        raise ValueError(f"skill must be one of {_SKILLS} and setting one of {SETTINGS}")
     rng, key = scene_rng(seed, skill, setting, trial)
+    drawn = "single" if setting == "occluded" else setting
     pool = TOOLS if skill == "grasp" else CONTAINERS
     others = [k for k in pool if k != SUPPORT_CLASS[skill]]
     distractors = DISTRACTORS if skill == "grasp" else DISTRACTORS + TOOLS
-    relation = None if setting != "single" else ("intra" if trial % 2 == 0 else "inter")
-    kinds = _draw_kinds(skill, setting, trial, rng, pool, others, distractors)
+    relation = None if drawn != "single" else ("intra" if trial % 2 == 0 else "inter")
+    kinds = _draw_kinds(skill, drawn, trial, rng, pool, others, distractors)
     table = tuple(float(c) for c in rng.uniform(0.35, 0.85, 3))
     tex_seed = int(rng.integers(0, 2**31 - 1))
     light = (float(rng.uniform(-0.6, 0.6)), float(rng.uniform(-0.6, 0.6)), 1.0)
@@ -158,7 +168,7 @@ def sample_scene(skill: str, setting: str, seed: int, trial: int, gap: float = 0
             # these kinds did not fit the workspace in 50 tries: draw the scene's kinds again from
             # the same generator (only a scene that failed takes this path, so every scene that
             # placed at its first draw is unchanged)
-            kinds = _draw_kinds(skill, setting, trial, rng, pool, others, distractors)
+            kinds = _draw_kinds(skill, drawn, trial, rng, pool, others, distractors)
         for _ in range(50):
             specs = [(sample_object(k, rng), role) for k, role in kinds]
             placed = _place(specs, rng, gap)
@@ -232,6 +242,7 @@ class SimWorld:
     table: int = -1
     objects: list[BuiltObject] = field(default_factory=list)
     placed: list[Placed] = field(default_factory=list)
+    occluder: int | None = None  # the occluded setting's board (add_occluder)
     _texdir: Any = None
 
     @classmethod
@@ -273,6 +284,7 @@ class SimWorld:
         else:
             p.changeVisualShape(self.table, -1, rgbaColor=[*scene.table_rgb, 1], physicsClientId=cid)
         self.placed = list(scene.objects)
+        self.occluder = None
         self.objects = [build(o.spec, o.xy, o.yaw, cid, z=0.001) for o in scene.objects]
         self.step(60)
 
@@ -287,3 +299,28 @@ class SimWorld:
             if o.body == body:
                 return o, pl
         return None
+
+
+def add_occluder(world: SimWorld, eye: Sequence[float], obj: BuiltObject, part: str) -> int:
+    """A floating, visual-only board at :data:`OCCLUDER_HEIGHT` that hides ``obj``'s part ``part``
+    from a camera at ``eye``: the square covering the shadow of the part's bounding box (of its base
+    link for a visual-only part, a container's inside liner), cast from ``eye`` onto the board's
+    height, grown by 1 cm.  No collision shape, so the part stays reachable.  Returns the board's
+    body id (``world.occluder``)."""
+    import pybullet as p  # pybullet: optional (the sim extra)
+
+    cid = world.cid
+    spec = next(pt for pt in obj.spec.parts if pt.name == part)
+    link = obj.link_of(part) if any(sh.collide for sh in spec.shapes) else None
+    lo, hi = p.getAABB(obj.body, -1 if link is None else link, physicsClientId=cid)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    e = np.asarray(eye, np.float64)
+    t = (e[2] - OCCLUDER_HEIGHT) / (e[2] - corners[:, 2])
+    shadow = e[:2] + t[:, None] * (corners[:, :2] - e[:2])
+    c = (shadow.min(0) + shadow.max(0)) / 2
+    half = float((shadow.max(0) - shadow.min(0)).max()) / 2 + 0.01
+    vis = p.createVisualShape(
+        p.GEOM_BOX, halfExtents=[half, half, 0.002], rgbaColor=[0.55, 0.55, 0.58, 1], physicsClientId=cid
+    )
+    world.occluder = p.createMultiBody(0, -1, vis, [float(c[0]), float(c[1]), OCCLUDER_HEIGHT], physicsClientId=cid)
+    return world.occluder

@@ -9,11 +9,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from .points import SkillConfig, part_points
+from .points import SkillConfig, check_points, part_points
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Contain", "contain_point"]
+__all__ = ["Contain", "contain_from_points", "contain_point"]
 
 
 @dataclass
@@ -63,11 +63,23 @@ def contain_point(
     Raises:
         SkillError: empty region, too few valid points.
     """
+    pts = part_points(mask, depth_m, camera, part, config)
+    return contain_from_points(pts.world, part, config, pts.n_invalid, pts.n_flying)
+
+
+def contain_from_points(
+    points: np.ndarray, part: str = "contain", config: SkillConfig | None = None, n_invalid: int = 0, n_flying: int = 0
+) -> Contain:
+    """The release point above a containing region's ``(n, 3)`` world points (metres, world z up),
+    as :func:`contain_point`: ``(mean x, mean y, max z + clearance)``.
+
+    Raises:
+        SkillError: fewer than ``config.min_points`` points (see :func:`check_points`).
+    """
     cfg = config or SkillConfig()
-    pts = part_points(mask, depth_m, camera, part, cfg)
-    P = pts.world
+    P = check_points(points, part, cfg)
     top = float(P[:, 2].max())
     pos = np.array([P[:, 0].mean(), P[:, 1].mean(), top + cfg.contain_clearance_m])
-    out = Contain(pos, top, len(P), cfg.contain_clearance_m, pts.n_invalid, pts.n_flying)
+    out = Contain(pos, top, len(P), cfg.contain_clearance_m, n_invalid, n_flying)
     log.debug("contain %r: %s", part, out.to_dict())
     return out

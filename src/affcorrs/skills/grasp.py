@@ -11,11 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from .points import SkillConfig, part_points
+from .points import SkillConfig, check_points, part_points
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Grasp", "grasp_pose", "wrap_yaw"]
+__all__ = ["Grasp", "grasp_from_points", "grasp_pose", "wrap_yaw"]
 
 
 @dataclass
@@ -82,7 +82,19 @@ def grasp_pose(
         SkillError: empty region, too few valid points (see :func:`part_points`).
     """
     pts = part_points(mask, depth_m, camera, part, config)
-    P = pts.world
+    return grasp_from_points(pts.world, part, config, pts.n_invalid, pts.n_flying)
+
+
+def grasp_from_points(
+    points: np.ndarray, part: str = "grasp", config: SkillConfig | None = None, n_invalid: int = 0, n_flying: int = 0
+) -> Grasp:
+    """The top grasp of a part's ``(n, 3)`` world points (metres, world z up), as :func:`grasp_pose`:
+    their centroid, the largest eigenvector of their XY covariance, their spread across / along it.
+
+    Raises:
+        SkillError: fewer than ``config.min_points`` points (see :func:`check_points`).
+    """
+    P = check_points(points, part, config)
     c = P.mean(axis=0)
     xy = P[:, :2] - c[:2]
     evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))  # ascending
@@ -94,8 +106,8 @@ def grasp_pose(
         width=float(across.max() - across.min()),
         points=len(P),
         length=float(along.max() - along.min()),
-        n_invalid=pts.n_invalid,
-        n_flying=pts.n_flying,
+        n_invalid=n_invalid,
+        n_flying=n_flying,
     )
     log.debug("grasp %r: %s", part, g.to_dict())
     return g

@@ -24,7 +24,7 @@ from ..errors import ConfigError, SkillError
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PartPoints", "SkillConfig", "part_points"]
+__all__ = ["PartPoints", "SkillConfig", "check_points", "part_points"]
 
 
 @dataclass(frozen=True)
@@ -141,3 +141,22 @@ def part_points(
         n_keep,
     )
     return PartPoints(world, np.stack([pr, pc], axis=1), n_mask, n_mask - n_valid, n_valid - n_keep)
+
+
+def check_points(points: np.ndarray, part: str = "part", config: SkillConfig | None = None) -> np.ndarray:
+    """A part's ``(n, 3)`` world points as float64, checked: finite, at least ``config.min_points``.
+
+    Raises:
+        SkillError: a wrong shape, non-finite coordinates or too few points.
+    """
+    cfg = config or SkillConfig()
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise SkillError(f"part {part!r}: points must be (n, 3), got {P.shape}", "pass world points x, y, z")
+    if not np.isfinite(P).all():
+        raise SkillError(f"part {part!r}: non-finite point coordinates", "drop the points without depth")
+    if len(P) < cfg.min_points:
+        raise SkillError(
+            f"part {part!r}: only {len(P)} points (need {cfg.min_points})", "the part is too small or barely seen"
+        )
+    return P
