@@ -9,12 +9,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from .points import SkillConfig, part_points
-from .pose import Pose, up_vector
+from .points import SkillConfig, check_points, part_points
+from .pose import WORLD_UP, Pose, up_vector
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Contain", "contain_point"]
+__all__ = ["Contain", "contain_from_points", "contain_point"]
 
 
 @dataclass
@@ -73,13 +73,35 @@ def contain_point(
     Raises:
         SkillError: empty region, too few valid points.
     """
+    pts = part_points(mask, depth_m, camera, part, config)
+    return contain_from_points(
+        pts.world, part, config, pts.n_invalid, pts.n_flying, up=up_vector(camera), frame_id=camera.output_frame
+    )
+
+
+def contain_from_points(
+    points: np.ndarray,
+    part: str = "contain",
+    config: SkillConfig | None = None,
+    n_invalid: int = 0,
+    n_flying: int = 0,
+    up: np.ndarray = WORLD_UP,
+    frame_id: str = "world",
+) -> Contain:
+    """The release point above a containing region's ``(n, 3)`` points (metres), as
+    :func:`contain_point`: ``(mean x, mean y, top z) + clearance * up``, ``top`` the z of the
+    highest point along ``up``, and its pose approaching along ``-up`` in ``frame_id`` (default:
+    world points, z up).
+
+    Raises:
+        SkillError: fewer than ``config.min_points`` points (see :func:`check_points`).
+    """
     cfg = config or SkillConfig()
-    pts = part_points(mask, depth_m, camera, part, cfg)
-    P = pts.world
-    up = up_vector(camera)
+    P = check_points(points, part, cfg)
+    up = np.asarray(up, np.float64)
     top = float(P[int(np.argmax(P @ up)), 2])
     pos = np.array([P[:, 0].mean(), P[:, 1].mean(), top]) + cfg.contain_clearance_m * up
-    pose = Pose.from_axes(pos, np.array([1.0, 0.0, 0.0]), -up, camera.output_frame)
-    out = Contain(pos, top, len(P), cfg.contain_clearance_m, pts.n_invalid, pts.n_flying, pose)
+    pose = Pose.from_axes(pos, np.array([1.0, 0.0, 0.0]), -up, frame_id)
+    out = Contain(pos, top, len(P), cfg.contain_clearance_m, n_invalid, n_flying, pose)
     log.debug("contain %r: %s", part, out.to_dict())
     return out

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Camera
-from .points import SkillConfig, part_points
-from .pose import Pose, up_vector
+from .points import SkillConfig, check_points, part_points
+from .pose import WORLD_UP, Pose, up_vector
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Grasp", "grasp_pose", "wrap_yaw"]
+__all__ = ["Grasp", "grasp_from_points", "grasp_pose", "wrap_yaw"]
 
 
 @dataclass
@@ -91,7 +91,28 @@ def grasp_pose(
         SkillError: empty region, too few valid points (see :func:`part_points`).
     """
     pts = part_points(mask, depth_m, camera, part, config)
-    P = pts.world
+    return grasp_from_points(
+        pts.world, part, config, pts.n_invalid, pts.n_flying, up=up_vector(camera), frame_id=camera.output_frame
+    )
+
+
+def grasp_from_points(
+    points: np.ndarray,
+    part: str = "grasp",
+    config: SkillConfig | None = None,
+    n_invalid: int = 0,
+    n_flying: int = 0,
+    up: np.ndarray = WORLD_UP,
+    frame_id: str = "world",
+) -> Grasp:
+    """The top grasp of a part's ``(n, 3)`` points (metres), as :func:`grasp_pose`: their
+    centroid, the largest eigenvector of their XY covariance, their spread across / along it, and
+    its pose approaching along ``-up`` in ``frame_id`` (default: world points, z up).
+
+    Raises:
+        SkillError: fewer than ``config.min_points`` points (see :func:`check_points`).
+    """
+    P = check_points(points, part, config)
     c = P.mean(axis=0)
     xy = P[:, :2] - c[:2]
     evals, evecs = np.linalg.eigh(xy.T @ xy / len(xy))  # ascending
@@ -106,9 +127,9 @@ def grasp_pose(
         width=width,
         points=len(P),
         length=float(along.max() - along.min()),
-        n_invalid=pts.n_invalid,
-        n_flying=pts.n_flying,
-        pose=Pose.from_axes(c, axis, -up_vector(camera), camera.output_frame, opening=width),
+        n_invalid=n_invalid,
+        n_flying=n_flying,
+        pose=Pose.from_axes(c, axis, -np.asarray(up, np.float64), frame_id, opening=width),
     )
     log.debug("grasp %r: %s", part, g.to_dict())
     return g

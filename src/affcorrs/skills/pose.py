@@ -31,7 +31,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 
-__all__ = ["Pose", "matrix_from_quat", "quat_from_matrix", "up_vector"]
+__all__ = ["WORLD_UP", "Pose", "matrix_from_quat", "quat_from_matrix", "up_vector"]
 
 _UNIT_TOL = 1e-6  # |norm - 1| allowed in an axis or quaternion read back
 
@@ -39,6 +39,10 @@ _UNIT_TOL = 1e-6  # |norm - 1| allowed in an axis or quaternion read back
 def _num(v: float) -> float:
     """``v`` as a JSON float, ``-0.0`` written ``0.0``."""
     return float(v) + 0.0
+
+
+#: Up in the world frame (z up, REP 103).
+WORLD_UP = np.array([0.0, 0.0, 1.0])
 
 
 def up_vector(camera: Camera) -> np.ndarray:
