@@ -103,3 +103,9 @@ class LibraryChanged(LibraryError):
 class LabelWriteError(AffCorrsError):
     """``affcorrs label`` could not write its table or provenance into the output folder (the
     labelled rows are kept in its ``chunks/``)."""
+
+
+class StorageError(AffCorrsError):
+    """An object-storage URL (``s3://bucket/prefix``) that cannot be read or written: a missing
+    bucket, refused credentials, an unreachable endpoint (the message names the URL, never a
+    key)."""

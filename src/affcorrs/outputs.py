@@ -23,6 +23,7 @@ from .errors import InputError
 
 __all__ = [
     "AtomicOutputDir",
+    "json_bytes",
     "save_json",
     "save_mask_png",
     "save_npy",
@@ -197,8 +198,13 @@ def _json_key(k: Any) -> str | int | float | bool | None:
     return k
 
 
+def json_bytes(obj: Any) -> bytes:
+    """``obj`` as the UTF-8 JSON :func:`save_json` writes (indent 2, key order kept, numpy values
+    converted, non-finite floats refused)."""
+    return (json.dumps(to_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n").encode("utf-8")
+
+
 def save_json(path: str | os.PathLike, obj: Any) -> Path:
     """Save ``obj`` as JSON (indent 2, key order kept, numpy values converted)."""
-    text = json.dumps(to_jsonable(obj), indent=2, sort_keys=False, allow_nan=False) + "\n"
-    data = text.encode("utf-8")
+    data = json_bytes(obj)
     return _write_atomic(path, lambda fh: fh.write(data))

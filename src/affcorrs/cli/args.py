@@ -102,6 +102,18 @@ def add_backbone_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_endpoint_arg(p: argparse.ArgumentParser) -> None:
+    """``--endpoint-url URL``: the S3-compatible store of the command's ``s3://`` URLs (the keys
+    come from the AWS environment: docs/labelling.md)."""
+    p.add_argument(
+        "--endpoint-url",
+        metavar="URL",
+        help="the S3-compatible object store (MinIO, Ceph, SeaweedFS, e.g. http://127.0.0.1:8333) of the s3:// "
+        "URLs; default $AWS_ENDPOINT_URL_S3 or $AWS_ENDPOINT_URL, else AWS. The keys come from "
+        "AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY or AWS_PROFILE and are never recorded",
+    )
+
+
 def add_model_args(
     p: argparse.ArgumentParser, backbone: bool = True, crf: bool = True, weights_help: str | None = None
 ) -> None:

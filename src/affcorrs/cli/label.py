@@ -16,6 +16,10 @@ Besides the inputs, the engine and the model, two options bound what one bad fil
   most N images), so the rows of a run that is killed or stuck survive and the next run
   into the same ``OUT`` resumes from them.
 
+``--images``, ``--out`` and ``--library`` may be ``s3://BUCKET/PREFIX`` URLs (``--endpoint-url``
+for an S3-compatible store; the keys from the AWS environment, never recorded): the library is
+then a snapshot written by ``affcorrs library export NAME... --to s3://...``.
+
 A run works on one state of the library (printed with its generation): when the library
 changes during the run, it stops with exit code 2 and one line saying how to resume (rerun the
 same command); rows labelled under a state that differs for them are labelled again then, and
@@ -29,9 +33,17 @@ import argparse
 import logging
 
 from ..errors import InputError
+from ..label.storage import Store, is_url, join
 from ..library.store import check_part_name
 from ..memory import AUTO
-from .args import add_memory_args, add_model_args, config_from_args, memory_settings, resolve_backbone
+from .args import (
+    add_endpoint_arg,
+    add_memory_args,
+    add_model_args,
+    config_from_args,
+    memory_settings,
+    resolve_backbone,
+)
 from .library import add_library_arg, memory_library
 
 log = logging.getLogger(__name__)
@@ -85,11 +97,16 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--images",
         required=True,
-        metavar="DIR|GLOB|LIST.txt|FILE.parquet",
+        metavar="DIR|GLOB|LIST.txt|FILE.parquet|s3://BUCKET/PREFIX",
         help="a folder (recursive), a glob ('data/**/*.jpg'), a text file of paths (one a line, '#' "
-        "comments) or a parquet table with a string column 'image'",
+        "comments), a parquet table with a string column 'image', or every image object under an s3:// prefix",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder (labels.parquet, provenance.json)")
+    p.add_argument(
+        "--out",
+        required=True,
+        metavar="DIR|s3://BUCKET/PREFIX",
+        help="output folder or object prefix (labels.parquet, provenance.json)",
+    )
     p.add_argument(
         "--engine",
         choices=["local", "ray"],
@@ -134,6 +151,7 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="progress bar (default: when stderr is a terminal)",
     )
+    add_endpoint_arg(p)
     add_memory_args(p)
     add_model_args(p)
     p.set_defaults(func=cmd_label)
@@ -159,9 +177,10 @@ def cmd_label(args: argparse.Namespace) -> int:
             "--part is for --support auto (a named support brings its own parts)", "drop --part, or use --support auto"
         )
     settings = memory_settings(args)
+    store = Store(args.endpoint_url)
     if auto:  # the library and its parts, checked before the model loads
-        open_library(library)  # never creates one
-        _, parts = memory_library(library, parts, settings.top_k)
+        lib = open_library(library, store)  # never creates one (a snapshot: downloaded once)
+        _, parts = memory_library(str(lib.root) if is_url(library) else library, parts, settings.top_k)
     s = label_corpus(
         library,
         args.supports,
@@ -182,6 +201,7 @@ def cmd_label(args: argparse.Namespace) -> int:
         flush_every=args.flush_every,
         parts=parts or None,
         memory=settings,
+        endpoint_url=args.endpoint_url,
     )
     rate = s.run.get("images_per_second")
     if s.relabelled:
@@ -197,7 +217,7 @@ def cmd_label(args: argparse.Namespace) -> int:
         + f" on {args.engine}"
         + (f" at {rate:.2f} images/s" if rate else "")
         + (f" with library {s.library['library']!r} generation {s.library['generation']}" if s.library else "")
-        + f" -> {s.out / 'labels.parquet'} ({s.table.num_rows} rows)"
+        + f" -> {join(s.out, 'labels.parquet')} ({s.table.num_rows} rows)"
     )
     if s.failed:
         print(

@@ -8,8 +8,9 @@ import logging
 
 from ..datasets import umdi
 from ..errors import InputError
+from ..label.storage import Store, export_snapshot, is_url
 from ..library.store import ADD_PART_HINTS, ENV_VAR, Library, LibraryError, check_name, wanted_parts
-from .args import keypoint, part_pair
+from .args import add_endpoint_arg, keypoint, part_pair
 
 log = logging.getLogger(__name__)
 
@@ -96,9 +97,21 @@ def add_library_parser(sub: argparse._SubParsersAction) -> None:
     add_library_arg(rm, suppress=True)
     rm.set_defaults(func=cmd_remove)
 
-    ex = lsub.add_parser("export", help="copy supports to a folder of PNG + JSON (readable without affcorrs)")
+    ex = lsub.add_parser(
+        "export",
+        help="copy supports to a folder of PNG + JSON (readable without affcorrs), or to object storage",
+        description="Copy supports to a folder (DIR/<NAME>/support.json and its PNGs), or, for --to "
+        "s3://BUCKET/PREFIX, write them there as a read-only library snapshot that `affcorrs label "
+        "--library s3://BUCKET/PREFIX` reads on every machine (docs/labelling.md).",
+    )
     ex.add_argument("names", nargs="+", metavar="NAME")
-    ex.add_argument("--to", required=True, metavar="DIR", help="output folder (DIR/<NAME>/support.json, ...)")
+    ex.add_argument(
+        "--to",
+        required=True,
+        metavar="DIR|s3://BUCKET/PREFIX",
+        help="output folder (DIR/<NAME>/support.json, ...), or an object prefix for a library snapshot",
+    )
+    add_endpoint_arg(ex)
     add_library_arg(ex, suppress=True)
     ex.set_defaults(func=cmd_export)
 
@@ -225,6 +238,10 @@ def cmd_remove(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     lib = open_library(args)
+    if is_url(args.to):
+        m = export_snapshot(lib, args.names, args.to, Store(args.endpoint_url))
+        print(f"exported {len(m['supports'])} support(s) to {args.to} as a library snapshot (digest {m['digest']})")
+        return 0
     paths = lib.export(args.names, args.to)
     print(f"exported {len(paths)} support(s) to {args.to}")
     return 0

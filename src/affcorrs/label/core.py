@@ -24,8 +24,11 @@ per part with the support ``auto`` and, in ``supports``, the supports used (JSON
 view, retrieval score, fusion weight).
 
 An image that cannot be read or prepared gives error rows for every (support, part);
-a support that fails on an image gives error rows for its parts. Nothing raises, but for one
-thing: the library changing under the run. A Labeller works on one state of the library (the
+a support that fails on an image gives error rows for its parts. Images may be ``s3://`` URLs
+(read through :func:`affcorrs.label.storage.load_image`: the same size cap and decoder as a
+file). Nothing raises, but for two things: object storage failing (a
+:class:`~affcorrs.errors.StorageError`: the store, not the image, is at fault, so the run
+stops, resumably), and the library changing under the run. A Labeller works on one state of the library (the
 supports it prepared, or its Memory): it checks the library's generation before and after
 each image and raises :class:`~affcorrs.errors.LibraryChanged` when it moved (so an image
 labelled while the library changed gives no rows at all), as it does when a support's file is
@@ -45,14 +48,14 @@ import numpy as np
 import torch
 
 from ..config import Config
-from ..errors import AffCorrsError, InputError, LibraryChanged, WorkerSetupError
-from ..inputs import load_image
+from ..errors import AffCorrsError, InputError, LibraryChanged, StorageError, WorkerSetupError
 from ..library import Library, prepare_library_support
 from ..library.store import LibraryState, SupportEntry
 from ..memory import AUTO, MEMORY_VERSION, Memory, MemorySettings
 from ..pipeline import AffCorrs
 from ..records import Support
 from ..rle import encode
+from .storage import Store, load_image, open_library
 from .table import Row, run_key, support_fingerprint, write_mask_pngs
 
 log = logging.getLogger(__name__)
@@ -63,8 +66,10 @@ __all__ = [
     "LabelMemory",
     "WorkerSetupError",
     "WorkerSpec",
+    "error_kind",
     "error_rows",
     "error_text",
+    "kind_error",
     "part_rows",
     "part_score",
 ]
@@ -125,6 +130,7 @@ class WorkerSpec:
         fingerprints: what the driver's rows depend on in its library state
             (:func:`state_fingerprints`): a worker whose state differs refuses to label
             (:class:`~affcorrs.errors.LibraryChanged`); None: not checked.
+        store: how to reach object storage (``s3://`` images, library snapshot); it holds no key.
     """
 
     backbone: str
@@ -140,6 +146,21 @@ class WorkerSpec:
     read_timeout: float | None = DEFAULT_READ_TIMEOUT
     memory: LabelMemory | None = None
     fingerprints: dict[str, str] | None = field(default=None, hash=False)
+    store: Store = field(default_factory=Store)
+
+
+#: the errors a worker passes to the driver by kind (the rest of its errors are set-up errors)
+_KINDS: dict[str, type[AffCorrsError]] = {"changed": LibraryChanged, "storage": StorageError}
+
+
+def error_kind(exc: AffCorrsError) -> str:
+    """How a worker names ``exc`` to the driver: ``changed``, ``storage`` or ``setup``."""
+    return next((k for k, cls in _KINDS.items() if isinstance(exc, cls)), "setup")
+
+
+def kind_error(kind: str, message: str, hint: str | None) -> AffCorrsError:
+    """The error of a worker's :func:`error_kind`, rebuilt in the driver."""
+    return _KINDS.get(kind, WorkerSetupError)(message, hint)
 
 
 def state_fingerprints(state: LibraryState, prepared: Mapping[str, SupportEntry], auto: bool) -> dict[str, str]:
@@ -265,6 +286,7 @@ class Labeller:
         library, generation: the library the supports (or the memory) were taken from and the
             generation of that state: checked before and after each image (LibraryChanged when
             it moved); None: not checked.
+        store: how to reach object storage for ``s3://`` images.
     """
 
     def __init__(
@@ -278,6 +300,7 @@ class Labeller:
         settings: LabelMemory | None = None,
         library: Library | None = None,
         generation: int | None = None,
+        store: Store | None = None,
     ) -> None:
         if (memory is None) != (settings is None):
             raise ValueError("a memory needs its settings, and settings their memory")
@@ -292,6 +315,7 @@ class Labeller:
         self.masks_dir, self.image_root = masks_dir, image_root
         self.read_timeout = read_timeout
         self.library, self.generation = library, generation
+        self.store = store or Store()
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
 
     @classmethod
@@ -319,7 +343,7 @@ class Labeller:
                     f"{where} built a model that differs from the driver's in {', '.join(diff)} ({shown[:400]})",
                     "install the same affcorrs, weights and packages on every machine",
                 )
-            lib = Library(spec.library)
+            lib = open_library(spec.library, spec.store)
             state = lib.state()
             memory = None
             if spec.memory is not None:
@@ -336,7 +360,7 @@ class Labeller:
                         "rerun the same command to resume once the library stays as it is; "
                         "on a cluster give every node the same library",
                     )
-        except (WorkerSetupError, LibraryChanged):
+        except (WorkerSetupError, LibraryChanged, StorageError):
             raise
         except AffCorrsError as exc:
             raise WorkerSetupError(
@@ -353,6 +377,7 @@ class Labeller:
             spec.memory,
             library=lib,
             generation=state.generation,
+            store=spec.store,
         )
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
@@ -394,12 +419,14 @@ class Labeller:
         model = self.model
         named = [n for n in names if n != AUTO]
         try:
-            rgb = load_image(image, name="image", max_pixels=model.config.max_pixels, read_timeout=self.read_timeout)
+            rgb = load_image(
+                image, self.store, name="image", max_pixels=model.config.max_pixels, read_timeout=self.read_timeout
+            )
             kp = any(pq.keypoints is not None for n in named for pq in self.supports[n].parts.values())
             target = model.prepare_target(rgb, keypoints=kp) if named else None
             # the memory's target and its global descriptor (as `affcorrs transfer --support auto`)
             mt = self.memory.prepare_target(rgb) if self.memory is not None and AUTO in names else None
-        except LibraryChanged:
+        except (LibraryChanged, StorageError):
             raise
         except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run
             self._warn(image, None, exc)

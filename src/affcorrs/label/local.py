@@ -28,8 +28,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from ..errors import AffCorrsError, LibraryChanged
-from .core import Labeller, WorkerSetupError, WorkerSpec, error_rows
+from ..errors import AffCorrsError, LibraryChanged, StorageError
+from .core import Labeller, WorkerSetupError, WorkerSpec, error_kind, error_rows, kind_error
 from .table import Row
 
 log = logging.getLogger(__name__)
@@ -38,18 +38,17 @@ __all__ = ["run_local"]
 
 Item = tuple[str, Sequence[str]]  # (image path, support names still to do)
 #: what a worker sends back instead of rows: ``(kind, message, hint)``, kind ``setup`` (a
-#: WorkerSetupError) or ``changed`` (a LibraryChanged)
+#: WorkerSetupError), ``changed`` (a LibraryChanged) or ``storage`` (a StorageError)
 Failure = tuple[str, str, str | None]
 _STATE: dict[str, Any] = {}
 
 
 def _failure(exc: AffCorrsError) -> Failure:
-    return ("changed" if isinstance(exc, LibraryChanged) else "setup", exc.message, exc.hint)
+    return (error_kind(exc), exc.message, exc.hint)
 
 
 def _raise(failure: Failure) -> None:
-    kind, message, hint = failure
-    raise (LibraryChanged if kind == "changed" else WorkerSetupError)(message, hint)
+    raise kind_error(*failure)
 
 
 def _init(spec: WorkerSpec) -> None:
@@ -64,7 +63,7 @@ def _task(image: str, supports: Sequence[str]) -> list[Row] | Failure:
         return _STATE["error"]
     try:
         return _STATE["labeller"].label(image, supports)
-    except LibraryChanged as exc:
+    except (LibraryChanged, StorageError) as exc:
         return _failure(exc)
 
 

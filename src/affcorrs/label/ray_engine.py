@@ -15,9 +15,15 @@ least every ``flush_every`` images of an actor.
 
 Without ``address`` a local Ray is started (``ray.init(num_cpus=..., include_dashboard=False)``)
 and shut down at the end; ``address="auto"`` joins a running cluster, ``ray://host:10001``
-connects through Ray Client. On a cluster every node needs affcorrs, the weights and the
-library, and the images and OUT at the same paths (a shared file system); an actor whose
-model differs from the driver's (other weights, config or code) fails the run.
+connects through Ray Client. On a cluster every node needs affcorrs and the weights; the
+images, the library and OUT are either at the same paths on every node (a shared file
+system) or on object storage (``s3://``, :mod:`affcorrs.label.storage`): each actor then reads
+its images from the store, opens the library snapshot (downloaded once per node) and Ray's
+writers put each block's rows file under ``OUT/chunks/ray-<id>/`` in the store, with the
+credentials of the node's own AWS environment (none travels with the tasks). An actor whose
+model differs from the driver's (other weights, config or code) fails the run; one whose store
+fails (a :class:`~affcorrs.errors.StorageError`) stops it, and the rerun resumes from the
+blocks written.
 """
 
 from __future__ import annotations
@@ -36,8 +42,9 @@ from typing import Any
 
 import pyarrow as pa
 
-from ..errors import AffCorrsError, InputError, LibraryChanged
-from .core import Labeller, WorkerSetupError, WorkerSpec
+from ..errors import AffCorrsError, InputError, LibraryChanged, StorageError
+from .core import Labeller, WorkerSpec, error_kind, kind_error
+from .storage import Folder
 from .table import CHUNKS_DIR, DEFAULT_FLUSH_EVERY, rows_to_table
 
 log = logging.getLogger(__name__)
@@ -86,13 +93,13 @@ class RayLabeller:
         try:
             for image, todo in zip(batch["image"], batch["supports"]):
                 rows.extend(self.labeller.label(str(image), json.loads(str(todo))))
-        except LibraryChanged as exc:
+        except (LibraryChanged, StorageError) as exc:
             raise RuntimeError(_MARK + json.dumps(_error_record(exc))) from None
         return rows_to_table(rows)
 
 
 def _error_record(exc: AffCorrsError) -> dict[str, str | None]:
-    return {"message": exc.message, "hint": exc.hint, "kind": "changed" if isinstance(exc, LibraryChanged) else "setup"}
+    return {"message": exc.message, "hint": exc.hint, "kind": error_kind(exc)}
 
 
 def _ray() -> Any:
@@ -112,8 +119,7 @@ def _failure(exc: BaseException) -> AffCorrsError:
         for text in (m.group(1), m.group(1).encode().decode("unicode_escape")):  # raw, or inside a repr
             try:
                 d = json.loads(text)
-                kind = LibraryChanged if d.get("kind") == "changed" else WorkerSetupError
-                return kind(str(d["message"]), d.get("hint"))
+                return kind_error(str(d.get("kind")), str(d["message"]), d.get("hint"))
             except (ValueError, KeyError, TypeError):
                 continue
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not set(ln.strip()) <= set("^~")]
@@ -126,7 +132,7 @@ def _failure(exc: BaseException) -> AffCorrsError:
 def run_ray(
     items: Sequence[tuple[str, Sequence[str]]],
     spec: WorkerSpec,
-    out: Path,
+    out: Folder | Path,
     *,
     workers: int = 1,
     threads: int | None = None,
@@ -181,7 +187,10 @@ def run_ray(
             num_cpus=th,
             compute=ray.data.ActorPoolStrategy(size=workers),
         )
-        dest = Path(out) / CHUNKS_DIR / f"ray-{uuid.uuid4().hex[:8]}"
+        folder = out if isinstance(out, Folder) else Folder(out)
+        name = f"{CHUNKS_DIR}/ray-{uuid.uuid4().hex[:8]}"
+        fs, root = folder.filesystem()
+        dest = folder.child(name)
         log.info(
             "Ray: %d images in %d blocks on %d actor(s) x %d CPU(s) (cluster: %g CPUs) -> %s",
             len(items),
@@ -193,7 +202,7 @@ def run_ray(
         )
         try:
             # writes are light: with num_cpus=0 they never wait for the CPUs the actors hold
-            labelled.write_parquet(str(dest), ray_remote_args={"num_cpus": 0})
+            labelled.write_parquet(f"{root}/{name}", filesystem=fs, ray_remote_args={"num_cpus": 0})
         except Exception as exc:  # noqa: BLE001 - Ray wraps the workers' errors in its own types
             raise _failure(exc) from None
     finally:

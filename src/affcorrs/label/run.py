@@ -38,6 +38,14 @@ command starts from the new state: rows labelled under a state whose fingerprint
 (with ``auto``: any change of the library) are dropped and labelled again
 (:attr:`LabelSummary.relabelled` says how many), so one ``labels.parquet`` never holds rows of
 two states that differ for them.
+
+**Object storage.** ``images``, ``library`` and ``out`` may be ``s3://`` URLs
+(:mod:`affcorrs.label.storage`; ``endpoint_url`` for an S3-compatible store, the credentials
+from the machine's AWS environment): the images are listed under the prefix, the library is a
+snapshot written by ``affcorrs library export --to s3://...`` (read-only; its state recorded
+as any library's), and the chunks, ``labels.parquet`` and ``provenance.json`` are objects under
+``out``; resume works from them as from a folder. The provenance records the endpoint, never a
+key. ``png`` needs a local ``out`` and local images.
 """
 
 from __future__ import annotations
@@ -58,7 +66,7 @@ import pyarrow as pa
 import torch
 
 from ..config import Config
-from ..errors import InputError, LibraryChanged, LibraryError
+from ..errors import InputError, LibraryChanged, LibraryError, StorageError
 from ..library import ENV_VAR, Library, SupportEntry, check_name, default_library_dir, prepare_library_support
 from ..library.store import ADD_PART_HINTS, LibraryState, wanted_parts
 from ..memory import AUTO, Memory, MemorySettings
@@ -68,6 +76,8 @@ from .core import DEFAULT_READ_TIMEOUT, Labeller, LabelMemory, WorkerSpec, check
 from .local import run_local
 from .ray_engine import run_ray
 from .sources import image_paths
+from .storage import Folder, Store, is_url
+from .storage import open_library as open_stored_library
 from .table import (
     CHUNKS_DIR,
     COLUMN_DOCS,
@@ -101,7 +111,8 @@ class LabelSummary:
     """What a run did.
 
     Attributes:
-        out: the output folder; table: the whole labels table after the run (arrow).
+        out: the output folder (a path, or the ``s3://`` URL); table: the whole labels table
+            after the run (arrow).
         n_images: images in the corpus; n_labelled: labelled in this run; n_skipped:
             done before (every requested support); failed: image -> error, for the
             corpus' images that have an error row now.
@@ -113,7 +124,7 @@ class LabelSummary:
             differs for them (``generation``: that state's), labelled again by this run.
     """
 
-    out: Path
+    out: Path | str
     table: pa.Table
     n_images: int
     n_labelled: int
@@ -124,13 +135,16 @@ class LabelSummary:
     relabelled: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
-def open_library(root: str | os.PathLike | None) -> Library:
+def open_library(root: str | os.PathLike | None, store: Store | None = None) -> Library:
     """The :class:`affcorrs.library.Library` at ``root`` (default ``$AFFCORRS_LIBRARY``, ...);
-    unlike ``Library()`` it never creates one.
+    unlike ``Library()`` it never creates one. An ``s3://`` URL is a library snapshot, read
+    through ``store`` (:func:`affcorrs.label.storage.open_snapshot`).
 
     Raises:
-        InputError: no library there.
+        InputError: no library there. StorageError: the snapshot's store failed.
     """
+    if is_url(root):
+        return open_stored_library(str(root), store or Store())
     path = Path(root).expanduser() if root is not None else default_library_dir()
     if not (path / "index.sqlite").is_file():
         raise InputError(
@@ -224,15 +238,18 @@ def label_corpus(
     flush_every: int = DEFAULT_FLUSH_EVERY,
     parts: Sequence[str] | None = None,
     memory: MemorySettings | None = None,
+    endpoint_url: str | None = None,
 ) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
     Args:
-        library: the library folder (None: ``$AFFCORRS_LIBRARY`` or the default).
+        library: the library folder, or the ``s3://`` URL of a snapshot (None: ``$AFFCORRS_LIBRARY``
+            or the default).
         supports: support names, or ``["auto"]``: the library as a memory (each image's parts
             from its best-retrieved supports, fused: ``memory``).
-        images: ``DIR | GLOB | LIST.txt | FILE.parquet`` (:mod:`affcorrs.label.sources`).
-        out: output folder (``labels.parquet``, ``provenance.json``, ``masks/``).
+        images: ``DIR | GLOB | LIST.txt | FILE.parquet | s3://BUCKET/PREFIX``
+            (:mod:`affcorrs.label.sources`).
+        out: output folder or ``s3://`` prefix (``labels.parquet``, ``provenance.json``, ``masks/``).
         engine: ``local`` (this process or ``workers`` processes) or ``ray``.
         workers: worker processes / Ray actors; threads: torch threads (Ray: CPUs) each,
             default the CPUs / workers.
@@ -251,6 +268,8 @@ def label_corpus(
             library's positive entries).
         memory: ``--support auto``: the memory's :class:`~affcorrs.memory.MemorySettings`
             (default ``MemorySettings()``).
+        endpoint_url: the S3-compatible store of the ``s3://`` URLs (default
+            ``$AWS_ENDPOINT_URL_S3`` / ``$AWS_ENDPOINT_URL``, else AWS).
 
     Returns:
         :class:`LabelSummary`.
@@ -259,13 +278,23 @@ def label_corpus(
         InputError: missing library or support, no images, bad options, another run's labels
             in ``out``; LibraryError: ``auto`` with a library without a support having the
             parts; LibraryChanged: the library changed during the run (rerun to resume);
-            LabelWriteError: the table, provenance or a chunk cannot be written;
+            LabelWriteError: the table, provenance or a chunk cannot be written; StorageError:
+            object storage failed (missing bucket, refused credentials, no answer: the rows
+            written stay in ``OUT/chunks/`` for the rerun);
             WeightsError / ConfigError from the model; WorkerSetupError.
     """
     names = _check_options(engine, workers, threads, address, supports, read_timeout, flush_every, parts)
     auto = names == [AUTO]
     settings = LabelMemory(tuple(dict.fromkeys(parts or ())), memory if memory is not None else MemorySettings())
-    lib = open_library(library)
+    store = Store(endpoint_url)
+    remote = any(is_url(x) for x in (library, images, out))
+    if png and (is_url(out) or is_url(images)):
+        raise InputError(
+            "--png writes mask files into a local --out for local images",
+            "drop --png (each row's rle column holds its mask), or label local images into a local folder",
+        )
+    lib = open_library(library, store)
+    lib_ref = str(library) if is_url(library) else str(lib.root)
     have = lib.state().names()
     missing = [] if auto else [n for n in names if n not in have]
     if missing:
@@ -273,11 +302,12 @@ def label_corpus(
             f"no support {', '.join(map(repr, missing))} in the library {lib.root}",
             f"its supports are {', '.join(have) or '(none)'}; add one with `affcorrs library add`",
         )
-    out = Path(out).expanduser().absolute()
-    paths = image_paths(images, exclude=[out])
+    folder = Folder(out, store)
+    out = Path(folder.url) if not folder.remote else folder.url
+    paths = image_paths(images, exclude=[folder.url], store=store)
     th = threads or max(1, (os.cpu_count() or 1) // workers)
     started, t0 = _now(), time.perf_counter()
-    with locked(out), _torch_threads(th):  # the supports are prepared with the workers' thread count
+    with locked(folder), _torch_threads(th):  # the supports are prepared with the workers' thread count
         model = AffCorrs.from_pretrained(backbone, weights=weights, config=config, device=device)
         model_prov = model.provenance()
         memory: Memory | None = None
@@ -290,20 +320,20 @@ def label_corpus(
             else:
                 key = run_key(model_prov)
             if overwrite:
-                clear_outputs(out)
-            old = None if overwrite else check_resume(out, key)
+                clear_outputs(folder)
+            old = None if overwrite else check_resume(folder, key)
             prepared = {} if auto else {n: prepare_library_support(lib, model, n, state=state) for n in names}
             check_state(lib, state)
         except LibraryChanged as exc:
-            raise _stopped(lib, state, exc, out, 0, auto) from None
+            raise _stopped(lib, state, exc, folder, 0, auto) from None
         fingerprints = state_fingerprints(state, {n: e for n, (_, e) in prepared.items()}, auto)
         t_setup = time.perf_counter() - t0
         prov, stale = _provenance(
-            key, model_prov, prepared, str(lib.root), old, settings if auto else None, fingerprints, state
+            key, model_prov, prepared, lib_ref, old, settings if auto else None, fingerprints, state
         )
         dropped: dict[str, int] = {}
         table = consolidate(
-            out, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale, dropped=dropped
+            folder, {**prov, "run": {"status": "running", "started": started}}, drop_supports=stale, dropped=dropped
         )
         relabelled: dict[str, Any] = {}
         if dropped.get("rows"):
@@ -323,8 +353,8 @@ def label_corpus(
         else:
             done = done_pairs(table)
             items = [(p, todo) for p in paths if (todo := [n for n in names if (p, n) not in done])]
-        image_root = os.path.commonpath([os.path.dirname(p) for p in paths])
-        masks_dir = str(out / MASKS_DIR) if png else None
+        image_root = "" if is_url(images) else os.path.commonpath([os.path.dirname(p) for p in paths])
+        masks_dir = folder.child(MASKS_DIR) if png else None
         run: dict[str, Any] = {
             "status": "running",
             "started": started,
@@ -341,11 +371,13 @@ def label_corpus(
             "flush_every": flush_every,
             "library": state.provenance(),
         }
+        if remote:
+            run["store"] = store.provenance()
         if relabelled:
             run["relabelled"] = relabelled
         if auto:
             run["memory"] = {**_settings_record(settings), "candidate_views": len(memory or ())}
-        write_provenance(out, {**prov, "run": run})
+        write_provenance(folder, {**prov, "run": run})
         log.info(
             "%d image(s), %d to label against %s (%d done before)",
             len(paths),
@@ -361,7 +393,7 @@ def label_corpus(
                 _weights_arg(weights),
                 model.config,
                 device,
-                str(lib.root),
+                lib_ref,
                 tuple(names),
                 key,
                 th,
@@ -370,18 +402,19 @@ def label_corpus(
                 float(read_timeout),
                 settings if auto else None,
                 fingerprints,
+                store,
             )
             try:
                 if engine == "local":
                     stats = _run_local(
-                        items, out, spec, model, prepared, workers, progress, flush_every, memory, lib, state, labelled
+                        items, folder, spec, model, prepared, workers, progress, flush_every, memory, lib, state, labelled
                     )
                 else:
                     labelled[0] = -1  # unknown: Ray keeps the blocks it finished
                     stats = run_ray(
                         items,
                         spec,
-                        out,
+                        folder,
                         workers=workers,
                         threads=threads,
                         address=address,
@@ -390,13 +423,15 @@ def label_corpus(
                     )
             except LibraryChanged as exc:
                 write_provenance(
-                    out, {**prov, "run": {**run, "status": "stopped", "stopped": _now(), "reason": exc.message}}
+                    folder, {**prov, "run": {**run, "status": "stopped", "stopped": _now(), "reason": exc.message}}
                 )
-                raise _stopped(lib, state, exc, out, labelled[0], auto) from None
+                raise _stopped(lib, state, exc, folder, labelled[0], auto) from None
+            except StorageError as exc:
+                raise _store_failed(exc, folder, labelled[0]) from None
         run = {**run, **stats, "status": "complete", "finished": _now(), "setup_seconds": t_setup}
         if items and stats.get("seconds"):
             run["images_per_second"] = len(items) / stats["seconds"]
-        table = _finish(out, prov, run, paths, names, masks_dir, image_root, t0)
+        table = _finish(folder, prov, run, paths, names, masks_dir, image_root, t0)
     wanted = set(paths)
     failed = {img: err for img, err in failed_images(table).items() if img in wanted}
     return LabelSummary(
@@ -404,7 +439,19 @@ def label_corpus(
     )
 
 
-def _stopped(lib: Library, state: LibraryState, exc: LibraryChanged, out: Path, n: int, auto: bool) -> LibraryChanged:
+def _store_failed(exc: StorageError, out: Folder, n: int) -> StorageError:
+    """The error a run ends with when object storage failed under it: the store's error, what
+    was kept (``n`` images labelled; -1: unknown) and how to resume."""
+    kept = "" if n == 0 else f" (the rows written before are kept in {out.child(CHUNKS_DIR)})"
+    return StorageError(
+        f"{exc.message}; labelling stopped{kept}",
+        f"{exc.hint}; rerun the same command to resume: only the images without rows are labelled"
+        if exc.hint
+        else "rerun the same command to resume",
+    )
+
+
+def _stopped(lib: Library, state: LibraryState, exc: LibraryChanged, out: Folder, n: int, auto: bool) -> LibraryChanged:
     """The error a run ends with when the library changed under it: what happened, what was
     kept (``n`` images labelled; -1: unknown) and how to resume."""
     try:
@@ -415,9 +462,9 @@ def _stopped(lib: Library, state: LibraryState, exc: LibraryChanged, out: Path, 
     if n == 0:
         kept = "nothing was labelled"
     elif n < 0:
-        kept = f"the rows finished are kept in {out / CHUNKS_DIR}"
+        kept = f"the rows finished are kept in {out.child(CHUNKS_DIR)}"
     else:
-        kept = f"the rows of the {n} image(s) labelled are kept in {out / CHUNKS_DIR}"
+        kept = f"the rows of the {n} image(s) labelled are kept in {out.child(CHUNKS_DIR)}"
     log.info("stopped: %s", exc.message)
     return LibraryChanged(
         f"the library {lib.name!r} changed during the run ({moved}): labelling stopped; {kept}",
@@ -489,7 +536,7 @@ def _provenance(
 
 
 def _finish(
-    out: Path,
+    out: Folder,
     prov: Mapping[str, Any],
     run: dict[str, Any],
     paths: Sequence[str],
@@ -526,7 +573,7 @@ def _torch_threads(n: int) -> Iterator[None]:
 
 def _run_local(
     items: Sequence[tuple[str, Sequence[str]]],
-    out: Path,
+    out: Folder,
     spec: WorkerSpec,
     model: AffCorrs,
     prepared: Prepared,
@@ -559,6 +606,7 @@ def _run_local(
             settings,
             library=library,
             generation=None if state is None else state.generation,
+            store=spec.store,
         )
         if workers == 1
         else None

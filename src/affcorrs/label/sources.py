@@ -12,6 +12,8 @@ absolute (``os.path.abspath``: symlinks are kept, not resolved) and without dupl
 * ``FILE.parquet``: the string column ``image`` of a parquet table (other columns are
   ignored); relative paths are relative to the table's folder.
 * one image file: that image.
+* ``s3://BUCKET/PREFIX``: every object under the prefix (recursively) whose name has an image
+  suffix, hidden names (``.name``) skipped, sorted; or one object (:mod:`affcorrs.label.storage`).
 
 Paths from a list or a table are not checked here: a missing or unreadable image becomes
 an error row of the run (:mod:`affcorrs.label.core`), not an error of the whole corpus.
@@ -27,6 +29,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..inputs import read_file
+from .storage import Store, is_url, list_objects
 
 log = logging.getLogger(__name__)
 
@@ -123,25 +126,50 @@ def _from_parquet(path: Path) -> list[str]:
     return [str(Path(v).expanduser() if Path(v).expanduser().is_absolute() else base / v) for v in values]
 
 
-def image_paths(spec: str | os.PathLike, exclude: Sequence[str | os.PathLike] = ()) -> list[str]:
+def _from_prefix(url: str, store: Store, exclude: Sequence[str]) -> list[str]:
+    """The image objects under ``url`` (see the module docstring), outside ``exclude``."""
+    prefix = url.rstrip("/") + "/"
+    found = []
+    for u in list_objects(url, store):
+        rel = u[len(prefix) :] if u.startswith(prefix) else u.rsplit("/", 1)[-1]
+        if any(p.startswith(".") for p in rel.split("/")) or os.path.splitext(u)[1].lower() not in IMAGE_SUFFIXES:
+            continue
+        if not any(u.startswith(e.rstrip("/") + "/") for e in exclude):
+            found.append(u)
+    if not found:
+        raise InputError(
+            f"no images found under {url}",
+            f"check the URL (`aws s3 ls {url}/`); the objects need one of the suffixes {', '.join(IMAGE_SUFFIXES)}",
+        )
+    log.info("%d image(s) under %s", len(found), url)
+    return found
+
+
+def image_paths(
+    spec: str | os.PathLike, exclude: Sequence[str | os.PathLike] = (), store: Store | None = None
+) -> list[str]:
     """The images a corpus spec names (see the module docstring for the forms).
 
     Args:
         spec: a folder, a glob pattern, a ``.txt`` list, a ``.parquet`` table or one image file.
-        exclude: folders whose files are never part of the corpus (the run's own output
-            folder, so that its mask PNGs are not labelled on a rerun).
+        exclude: folders (or prefixes) whose files are never part of the corpus (the run's own
+            output folder, so that its mask PNGs are not labelled on a rerun).
+        store: how to reach object storage, for an ``s3://`` spec.
 
     Returns:
-        ``(N,)`` list of absolute paths, N >= 1, without duplicates.
+        ``(N,)`` list of absolute paths (or ``s3://`` URLs), N >= 1, without duplicates.
 
     Raises:
         InputError: the spec names nothing, is unreadable, or yields no image.
+        StorageError: an ``s3://`` spec whose bucket is missing or whose store refuses us.
     """
     text = os.fspath(spec)
     if not text.strip():
         raise InputError("--images is empty", f"give {_FORMS}")
+    if is_url(text):
+        return _from_prefix(text, store or Store(), [os.fspath(e) for e in exclude if is_url(os.fspath(e))])
     path = Path(text).expanduser()
-    excl = [os.path.abspath(os.path.expanduser(os.fspath(e))) for e in exclude]
+    excl = [os.path.abspath(os.path.expanduser(os.fspath(e))) for e in exclude if not is_url(os.fspath(e))]
     if path.is_dir():
         kind, found = f"folder {path}", _from_dir(path)
     elif path.is_file() and path.suffix.lower() == ".txt":

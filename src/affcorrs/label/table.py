@@ -38,6 +38,10 @@ every part asked for has a row without error.
 A table, provenance or chunk that cannot be written (a read-only folder, a full disk) is a
 :class:`~affcorrs.errors.LabelWriteError` naming the file and the fix; the chunks written
 before stay, for the rerun to merge.
+
+``OUT`` may be an ``s3://bucket/prefix`` (a :class:`~affcorrs.label.storage.Folder`): the same
+files as objects under it, written whole; an object prefix has no lock, so one run at a time
+writes into it (a second run would only label some images twice, its rows merged once).
 """
 
 from __future__ import annotations
@@ -59,9 +63,10 @@ import pyarrow.parquet as pq
 
 from ..errors import InputError, LabelSettingsError, LabelWriteError
 from ..library.store import SupportEntry
-from ..outputs import save_json, save_mask_png, write_bytes_atomic
+from ..outputs import json_bytes, save_json, save_mask_png, write_bytes_atomic
 from ..provenance import __version__, json_sha256, source_fingerprint, weights_id
 from ..rle import decode
+from .storage import Folder, Store, is_url
 
 log = logging.getLogger(__name__)
 
@@ -106,6 +111,8 @@ CHUNKS_DIR = "chunks"
 MASKS_DIR = "masks"
 LOCK_FILE = ".lock"
 META_KEY = b"affcorrs"
+#: the largest labels table, rows file or provenance read back
+MAX_TABLE_BYTES = 8 * 2**30
 
 Row = dict[str, Any]
 
@@ -195,20 +202,26 @@ def support_fingerprint(entry: SupportEntry) -> str:
     return json_sha256(material, 16)
 
 
-def read_provenance(out: Path) -> dict[str, Any] | None:
+def folder(out: Folder | str | os.PathLike, store: Store | None = None) -> Folder:
+    """``out`` as a :class:`~affcorrs.label.storage.Folder` (a local path or an ``s3://`` prefix)."""
+    return out if isinstance(out, Folder) else Folder(out, store)
+
+
+def read_provenance(out: Folder | Path) -> dict[str, Any] | None:
     """``OUT/provenance.json``, or None when there is none.
 
     Raises:
         LabelSettingsError: it exists but is not a provenance file of ``affcorrs label``.
     """
-    path = Path(out) / PROVENANCE_FILE
-    if not path.is_file():
+    f = folder(out)
+    path = f.child(PROVENANCE_FILE)
+    if not f.is_file(PROVENANCE_FILE):
         return None
     try:
-        prov = json.loads(path.read_text(encoding="utf-8"))
+        prov = json.loads(f.read_bytes(PROVENANCE_FILE, "provenance", MAX_TABLE_BYTES).decode("utf-8"))
         if prov.get("format") != FORMAT or not isinstance(prov.get("key"), dict):
             raise ValueError("not an affcorrs-labels file")
-    except (OSError, ValueError, AttributeError) as exc:
+    except (OSError, ValueError, AttributeError, InputError) as exc:
         raise LabelSettingsError(
             f"{path} is unreadable or was not written by `affcorrs label` ({exc})",
             "choose another --out folder, or pass --overwrite to start it anew",
@@ -230,17 +243,17 @@ def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     return out
 
 
-def check_resume(out: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
+def check_resume(out: Folder | Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
     """The previous run's provenance when ``out`` may be resumed under ``key``, None for a
     fresh folder.
 
     Raises:
         LabelSettingsError: ``out`` holds labels of another run key, or rows whose run is unknown.
     """
-    out = Path(out)
-    prov = read_provenance(out)
+    f = folder(out)
+    prov = read_provenance(f)
     if prov is None:
-        if (out / LABELS_FILE).exists() or (out / CHUNKS_DIR).exists():
+        if f.exists(LABELS_FILE) or f.exists(CHUNKS_DIR):
             raise LabelSettingsError(
                 f"{out} holds labels but no {PROVENANCE_FILE}, so the run that made them is unknown",
                 "choose another --out folder, or pass --overwrite to start it anew",
@@ -256,20 +269,24 @@ def check_resume(out: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
     return prov
 
 
-def clear_outputs(out: Path) -> None:
+def clear_outputs(out: Folder | Path) -> None:
     """Remove what ``affcorrs label`` writes in ``out`` (nothing else)."""
-    out = Path(out)
-    for name in (LABELS_FILE, PROVENANCE_FILE):
-        with contextlib.suppress(FileNotFoundError):
-            (out / name).unlink()
+    f = folder(out)
+    f.remove([LABELS_FILE, PROVENANCE_FILE])
     for name in (CHUNKS_DIR, MASKS_DIR):
-        shutil.rmtree(out / name, ignore_errors=True)
+        f.remove_tree(name)
 
 
 @contextlib.contextmanager
-def locked(out: Path) -> Iterator[None]:
-    """Hold ``OUT/.lock`` for the block (InputError when another run holds it)."""
-    out = Path(out)
+def locked(out: Folder | Path) -> Iterator[None]:
+    """Hold ``OUT/.lock`` for the block (InputError when another run holds it). An ``s3://``
+    prefix has no lock: it is checked (bucket, credentials) and used as it is."""
+    f = folder(out)
+    if f.remote:
+        f.check()
+        yield
+        return
+    out = f.path("")
     try:
         out.mkdir(parents=True, exist_ok=True)
         fh = open(out / LOCK_FILE, "a+")
@@ -369,26 +386,35 @@ def write_labels(path: Path, table: pa.Table, provenance: Mapping[str, Any]) -> 
     Raises:
         LabelWriteError: it cannot be written (a read-only folder, a full disk).
     """
-    meta = {META_KEY: json.dumps(provenance, sort_keys=True).encode()}
-    sink = pa.BufferOutputStream()
-    pq.write_table(table.replace_schema_metadata(meta), sink)
     try:
-        return write_bytes_atomic(path, sink.getvalue().to_pybytes())
+        return write_bytes_atomic(path, _table_bytes(table, provenance))
     except OSError as exc:
         raise write_error(Path(path), exc) from None
 
 
-def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | None]:
-    """A ``labels.parquet`` (or a folder holding one) and the provenance in its metadata.
+def read_labels(path: str | os.PathLike, store: Store | None = None) -> tuple[pa.Table, dict[str, Any] | None]:
+    """A ``labels.parquet`` (or a folder or ``s3://`` prefix holding one) and the provenance in
+    its metadata.
 
     Raises:
-        InputError: missing or unreadable file, or not a labels table.
+        InputError: missing or unreadable file, or not a labels table. StorageError: a request
+        to object storage failed.
     """
-    p = Path(path)
-    if p.is_dir():
-        p = p / LABELS_FILE
+    if is_url(path):
+        text = str(path).rstrip("/")
+        base, name = (text.rsplit("/", 1) if text.endswith(".parquet") else (text, LABELS_FILE))
+        f = Folder(base, store)
+        p: Path | str = f.child(name)
+        if not f.is_file(name):
+            raise InputError(f"no labels table at {p}", "run `affcorrs label ... --out URL` first")
+        source: Any = pa.BufferReader(f.read_bytes(name, "labels table", MAX_TABLE_BYTES))
+    else:
+        p = Path(path)
+        if p.is_dir():
+            p = p / LABELS_FILE
+        source = p
     try:
-        t = pq.read_table(p)
+        t = pq.read_table(source)
     except FileNotFoundError:
         raise InputError(f"no labels table at {p}", "run `affcorrs label ... --out DIR` first") from None
     except (OSError, pa.ArrowException) as exc:
@@ -403,13 +429,33 @@ def read_labels(path: str | os.PathLike) -> tuple[pa.Table, dict[str, Any] | Non
     return _normalised(t), (json.loads(meta) if meta else None)
 
 
+def _table_bytes(table: pa.Table, provenance: Mapping[str, Any]) -> bytes:
+    meta = {META_KEY: json.dumps(provenance, sort_keys=True).encode()}
+    sink = pa.BufferOutputStream()
+    pq.write_table(table.replace_schema_metadata(meta), sink)
+    return bytes(sink.getvalue().to_pybytes())
+
+
+def _read_rows(f: Folder, rel: str) -> pa.Table | None:
+    """A rows file of ``f`` cast to :data:`SCHEMA`, or None (with a warning) when it is unreadable."""
+    try:
+        return _normalised(pq.read_table(pa.BufferReader(f.read_bytes(rel, "rows file", MAX_TABLE_BYTES))))
+    except (OSError, pa.ArrowException, KeyError, ValueError) as exc:
+        log.warning("ignoring the unreadable rows file %s (%s); its images are labelled again", f.child(rel), exc)
+        return None
+
+
 def consolidate(
-    out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str] = (), dropped: dict[str, int] | None = None
+    out: Folder | Path,
+    provenance: Mapping[str, Any],
+    drop_supports: Iterable[str] = (),
+    dropped: dict[str, int] | None = None,
 ) -> pa.Table:
     """Merge ``OUT/labels.parquet`` and every rows file under ``OUT/chunks/`` into a new
     ``labels.parquet`` (written atomically with ``provenance``), then remove the chunks.
 
     Args:
+        out: the output folder (a path or an ``s3://`` prefix).
         drop_supports, dropped: as :func:`merge_tables`.
 
     Returns:
@@ -417,8 +463,26 @@ def consolidate(
 
     Raises:
         LabelWriteError: labels.parquet cannot be written (the chunks are kept).
+        StorageError: an ``s3://`` request failed (the chunks are kept).
     """
-    out = Path(out)
+    f = folder(out)
+    if not f.remote:
+        return _consolidate_local(f.path(""), provenance, drop_supports, dropped)
+    tables = []
+    if f.is_file(LABELS_FILE):
+        tables.append(read_labels(f.child(LABELS_FILE), f.store)[0])
+    files = f.files(CHUNKS_DIR, ".parquet")
+    tables.extend(t for t in (_read_rows(f, rel) for rel in files) if t is not None)
+    merged = merge_tables(tables, drop_supports, dropped)
+    f.write_bytes(LABELS_FILE, _table_bytes(merged, provenance))
+    f.remove_tree(CHUNKS_DIR)  # the files merged, and what a failed writer left (its rows are in no table)
+    log.info("labels table %s: %d rows (%d rows file(s) merged)", f.child(LABELS_FILE), merged.num_rows, len(files))
+    return merged
+
+
+def _consolidate_local(
+    out: Path, provenance: Mapping[str, Any], drop_supports: Iterable[str], dropped: dict[str, int] | None
+) -> pa.Table:
     tables, files = [], []
     if (out / LABELS_FILE).is_file():
         tables.append(read_labels(out / LABELS_FILE)[0])
@@ -475,11 +539,12 @@ class ChunkWriter:
     """
 
     def __init__(
-        self, out: Path, every_rows: int = 2000, every_seconds: float = 60.0, every_images: int | None = None
+        self, out: Folder | Path, every_rows: int = 2000, every_seconds: float = 60.0, every_images: int | None = None
     ) -> None:
         if every_images is not None and every_images < 1:
             raise ValueError(f"every_images must be at least 1, got {every_images!r}")
-        self.dir = Path(out) / CHUNKS_DIR
+        self.out = folder(out)
+        self.dir = self.out.child(CHUNKS_DIR)
         self.prefix = f"local-{uuid.uuid4().hex[:8]}"
         self.every_rows, self.every_seconds, self.every_images = every_rows, every_seconds, every_images
         self.rows: list[Row] = []
@@ -506,11 +571,11 @@ class ChunkWriter:
             return
         sink = pa.BufferOutputStream()
         pq.write_table(rows_to_table(self.rows), sink)
-        path = self.dir / f"{self.prefix}-{self.n_files:06d}.parquet"
+        rel = f"{CHUNKS_DIR}/{self.prefix}-{self.n_files:06d}.parquet"
         try:
-            write_bytes_atomic(path, sink.getvalue().to_pybytes())
+            self.out.write_bytes(rel, sink.getvalue().to_pybytes())
         except OSError as exc:
-            raise write_error(path, exc, self.dir.parent) from None
+            raise write_error(Path(self.out.child(rel)), exc, Path(self.out.url)) from None
         self.n_files += 1
         self.rows = []
 
@@ -539,9 +604,13 @@ def write_mask_pngs(masks_dir: Path, image_root: str, rows: Iterable[Row], skip_
     return n
 
 
-def write_provenance(out: Path, provenance: Mapping[str, Any]) -> Path:
-    """``OUT/provenance.json``, atomically (LabelWriteError when it cannot be written)."""
+def write_provenance(out: Folder | Path, provenance: Mapping[str, Any]) -> Path | str:
+    """``OUT/provenance.json``, atomically (LabelWriteError when it cannot be written; StorageError
+    when an upload fails)."""
+    f = folder(out)
+    if f.remote:
+        return f.write_bytes(PROVENANCE_FILE, json_bytes(dict(provenance)))
     try:
-        return save_json(Path(out) / PROVENANCE_FILE, dict(provenance))
+        return save_json(f.path(PROVENANCE_FILE), dict(provenance))
     except OSError as exc:
-        raise write_error(Path(out) / PROVENANCE_FILE, exc) from None
+        raise write_error(f.path(PROVENANCE_FILE), exc) from None
