@@ -407,7 +407,18 @@ def label_corpus(
             try:
                 if engine == "local":
                     stats = _run_local(
-                        items, folder, spec, model, prepared, workers, progress, flush_every, memory, lib, state, labelled
+                        items,
+                        folder,
+                        spec,
+                        model,
+                        prepared,
+                        workers,
+                        progress,
+                        flush_every,
+                        memory,
+                        lib,
+                        state,
+                        labelled,
                     )
                 else:
                     labelled[0] = -1  # unknown: Ray keeps the blocks it finished

@@ -61,7 +61,9 @@ from ..outputs import write_bytes_atomic
 log = logging.getLogger(__name__)
 
 __all__ = [
+    "CREDENTIAL_VARS",
     "ENDPOINT_VARS",
+    "MAX_IMAGE_BYTES",
     "RETRIES",
     "SCHEME",
     "SNAPSHOT_FILE",
@@ -86,6 +88,19 @@ RETRIES = 4
 CONNECT_TIMEOUT = 5.0
 SNAPSHOT_FILE = "snapshot.json"
 SNAPSHOT_FORMAT = "affcorrs-library-snapshot"
+#: the largest image object read (as a local image file: :data:`affcorrs.inputs.MAX_FILE_BYTES`)
+MAX_IMAGE_BYTES = MAX_FILE_BYTES
+#: the environment variables that choose the credentials (their values are hashed, never kept)
+CREDENTIAL_VARS: tuple[str, ...] = (
+    "AWS_ACCESS_KEY_ID",
+    "AWS_SECRET_ACCESS_KEY",
+    "AWS_SESSION_TOKEN",
+    "AWS_PROFILE",
+    "AWS_SHARED_CREDENTIALS_FILE",
+    "AWS_CONFIG_FILE",
+    "AWS_DEFAULT_REGION",
+    "AWS_REGION",
+)
 #: the largest file of a library snapshot read (its index and each entry file)
 MAX_SNAPSHOT_FILE_BYTES = MAX_FILE_BYTES
 _CREDENTIALS_FIX = (
@@ -176,12 +191,19 @@ class Store:
         return {"endpoint_url": self.endpoint()}
 
     def filesystem(self, request_timeout: float | None = None) -> Any:
-        """The ``pyarrow.fs.S3FileSystem`` of this store (one per process, endpoint and timeout)."""
-        return _s3(self.endpoint(), request_timeout)
+        """The ``pyarrow.fs.S3FileSystem`` of this store (one per process, endpoint, timeout and
+        credentials environment)."""
+        return _s3(self.endpoint(), request_timeout, _credentials_token())
+
+
+def _credentials_token() -> str:
+    """A digest of the credential variables: a new file system when they change (the SDK reads
+    them when one is made), without keeping their values."""
+    return hashlib.sha256("\0".join(os.environ.get(v, "") for v in CREDENTIAL_VARS).encode()).hexdigest()
 
 
 @functools.lru_cache(maxsize=8)
-def _s3(endpoint: str | None, request_timeout: float | None) -> Any:
+def _s3(endpoint: str | None, request_timeout: float | None, credentials: str) -> Any:
     pafs = _pafs()
     kw: dict[str, Any] = {}
     if endpoint is not None:
@@ -276,8 +298,8 @@ def load_image(
     """
     if not is_url(src):
         return load_local_image(src, name=name, max_pixels=max_pixels, read_timeout=read_timeout)
-    data = read_object(src, store, name, request_timeout=read_timeout)
-    img = decode_image_bytes(data, f"{name}: {src}", max_pixels)
+    data = read_object(src, store, name, MAX_IMAGE_BYTES, request_timeout=read_timeout)
+    img = decode_image_bytes(data, f"{name} ({src.rsplit('/', 1)[-1]}): {src}", max_pixels)  # as a file's
     return load_local_image(img, name=f"{name} {src}", max_pixels=max_pixels)
 
 
@@ -296,7 +318,11 @@ def list_objects(url: str, store: Store) -> list[str]:
             one = fs.get_file_info(f"{bucket}/{key}")
             if one.type == pafs.FileType.File:
                 return [f"{SCHEME}{bucket}/{key}"]
-        infos = fs.get_file_info(pafs.FileSelector(f"{bucket}/{key}" if key else bucket, recursive=True))
+        infos = fs.get_file_info(
+            pafs.FileSelector(f"{bucket}/{key}" if key else bucket, recursive=True, allow_not_found=True)
+        )
+        if not infos and fs.get_file_info(bucket).type == pafs.FileType.NotFound:
+            raise _error(OSError("NO_SUCH_BUCKET"), url, "list", store)
     return sorted(f"{SCHEME}{i.path}" for i in infos if i.type == pafs.FileType.File)
 
 

@@ -402,7 +402,7 @@ def read_labels(path: str | os.PathLike, store: Store | None = None) -> tuple[pa
     """
     if is_url(path):
         text = str(path).rstrip("/")
-        base, name = (text.rsplit("/", 1) if text.endswith(".parquet") else (text, LABELS_FILE))
+        base, name = text.rsplit("/", 1) if text.endswith(".parquet") else (text, LABELS_FILE)
         f = Folder(base, store)
         p: Path | str = f.child(name)
         if not f.is_file(name):
