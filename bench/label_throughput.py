@@ -31,7 +31,7 @@ keeps the crops as they are). Then it labels the corpus with
 Reports per configuration the median images/s over the repeats (images / wall time of the
 whole call: model load, support preparation, Ray start, worker start, labelling, merge),
 the median seconds of the labelling itself and of Ray's start, and every ratio against the
-baseline (the first configuration, ``local:1``) measured in the same run, with the load
+baseline (the first configuration, ``local/local:1``) measured in the same run, with the load
 average of the machine before and after. Images that fail (an error row, e.g. a foreground
 that covers no patch) count as labelled, as in any corpus; they must be the same images for
 every configuration.

@@ -1017,6 +1017,33 @@ def runtimes(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def label_throughput(results: Path) -> str:
+    """Images per second of ``affcorrs label`` per storage and engine, and S3 against local files
+    for each engine configuration (``bench/label_throughput.py``, in one run)."""
+    r = _load("label_throughput.json")
+    s3 = r.get("s3_vs_local") or {}
+    lines = [
+        "| storage | engine:workers | images/s | vs baseline | from S3 vs local files |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, m in r["medians"].items():
+        storage, config = name.split("/")
+        engine, workers = config.split(":")
+        label = f"ray (two-node cluster):{workers}" if engine == "ray2" else config
+        ratio = s3.get(config, {}).get("images_per_second") if storage == "s3" else None
+        cells = [storage, label, f"{m['images_per_second']:.3f}", f"{m['vs_baseline']:.2f}x"]
+        cells.append("-" if ratio is None else f"{ratio:.0%}")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        f"{r['images']} {r.get('corpus', 'umdi')} images ({r['size']}), supports {', '.join(r['supports'])}, `{r['backbone']}`; "
+        f"medians of {r['repeats_done']} interleaved repeat(s), each the whole call (model load, support "
+        f"preparation, Ray's start and the merge included); baseline `{r['baseline']}`; S3 is a SeaweedFS "
+        f"server on the same machine. File: {_provenance('label_throughput')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -1039,6 +1066,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "memory_composites": memory_composites,
     "sim_memory": sim_memory,
     "sim_dev_shape_reference": sim_dev_shape_reference,
+    "label_throughput": label_throughput,
 }
 
 
