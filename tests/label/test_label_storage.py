@@ -109,7 +109,7 @@ def test_objects_are_listed_and_read_with_their_size_checked_first(s3env: Weed) 
 def test_an_empty_prefix_names_the_url_and_the_fix(s3env: Weed) -> None:
     with pytest.raises(InputError) as ei:
         image_paths(f"s3://{BUCKET}/nothing-here")
-    assert ei.value.message == f"no images found under s3://{BUCKET}/nothing-here"
+    assert ei.value.message == f"no images found in the prefix s3://{BUCKET}/nothing-here"
     assert "aws s3 ls" in ei.value.hint
 
 

@@ -44,7 +44,7 @@ import pyarrow as pa
 
 from ..errors import AffCorrsError, InputError, LibraryChanged, StorageError
 from .core import Labeller, WorkerSpec, error_kind, kind_error
-from .storage import Folder
+from .storage import Folder, request_error
 from .table import CHUNKS_DIR, DEFAULT_FLUSH_EVERY, rows_to_table
 
 log = logging.getLogger(__name__)
@@ -204,7 +204,10 @@ def run_ray(
             # writes are light: with num_cpus=0 they never wait for the CPUs the actors hold
             labelled.write_parquet(f"{root}/{name}", filesystem=fs, ray_remote_args={"num_cpus": 0})
         except Exception as exc:  # noqa: BLE001 - Ray wraps the workers' errors in its own types
-            raise _failure(exc) from None
+            err = _failure(exc)
+            if folder.remote and type(err) is AffCorrsError and "AWS Error" in str(exc):  # a writer's upload
+                err = request_error(exc, dest, "write", folder.store)
+            raise err from None
     finally:
         if started:
             ray.shutdown()

@@ -136,12 +136,6 @@ def _from_prefix(url: str, store: Store, exclude: Sequence[str]) -> list[str]:
             continue
         if not any(u.startswith(e.rstrip("/") + "/") for e in exclude):
             found.append(u)
-    if not found:
-        raise InputError(
-            f"no images found under {url}",
-            f"check the URL (`aws s3 ls {url}/`); the objects need one of the suffixes {', '.join(IMAGE_SUFFIXES)}",
-        )
-    log.info("%d image(s) under %s", len(found), url)
     return found
 
 
@@ -167,7 +161,8 @@ def image_paths(
     if not text.strip():
         raise InputError("--images is empty", f"give {_FORMS}")
     if is_url(text):
-        return _from_prefix(text, store or Store(), [os.fspath(e) for e in exclude if is_url(os.fspath(e))])
+        paths = _from_prefix(text, store or Store(), [os.fspath(e) for e in exclude if is_url(os.fspath(e))])
+        return _found(paths, f"prefix {text}", f"check the URL (`aws s3 ls {text}/`); the objects")
     path = Path(text).expanduser()
     excl = [os.path.abspath(os.path.expanduser(os.fspath(e))) for e in exclude if not is_url(os.fspath(e))]
     if path.is_dir():
@@ -184,10 +179,14 @@ def image_paths(
     else:
         raise InputError(f"--images {text}: no such file or folder", f"give {_FORMS}")
     paths = [p for p in _unique(found, kind) if not _under(p, excl)]
+    return _found(paths, kind, "check the path; a folder's images")
+
+
+def _found(paths: list[str], kind: str, check: str) -> list[str]:
+    """``paths``, or InputError when there are none (``check``: the hint's start)."""
     if not paths:
         raise InputError(
-            f"no images found in the {kind}",
-            f"check the path; a folder's images need one of the suffixes {', '.join(IMAGE_SUFFIXES)}",
+            f"no images found in the {kind}", f"{check} need one of the suffixes {', '.join(IMAGE_SUFFIXES)}"
         )
     log.info("%d image(s) from the %s", len(paths), kind)
     return paths

@@ -77,6 +77,7 @@ __all__ = [
     "open_library",
     "open_snapshot",
     "read_object",
+    "request_error",
 ]
 
 SCHEME = "s3://"
@@ -219,7 +220,7 @@ def _s3(endpoint: str | None, request_timeout: float | None, credentials: str) -
     )
 
 
-def _error(exc: BaseException, url: str, doing: str, store: Store) -> StorageError:
+def request_error(exc: BaseException, url: str, doing: str, store: Store) -> StorageError:
     """A clear error for a failed request on ``url`` (``doing``: "read", "list", "write", ...)."""
     text = str(exc)
     bucket = url[len(SCHEME) :].partition("/")[0]
@@ -245,7 +246,7 @@ def _requests(url: str, doing: str, store: Store) -> Iterator[None]:
     try:
         yield
     except OSError as exc:
-        raise _error(exc, url, doing, store) from None
+        raise request_error(exc, url, doing, store) from None
 
 
 def _info(url: str, store: Store, request_timeout: float | None = None) -> Any:
@@ -322,7 +323,7 @@ def list_objects(url: str, store: Store) -> list[str]:
             pafs.FileSelector(f"{bucket}/{key}" if key else bucket, recursive=True, allow_not_found=True)
         )
         if not infos and fs.get_file_info(bucket).type == pafs.FileType.NotFound:
-            raise _error(OSError("NO_SUCH_BUCKET"), url, "list", store)
+            raise request_error(OSError("NO_SUCH_BUCKET"), url, "list", store)
     return sorted(f"{SCHEME}{i.path}" for i in infos if i.type == pafs.FileType.File)
 
 
