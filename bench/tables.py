@@ -1053,7 +1053,65 @@ def label_throughput(results: Path) -> str:
 
 
 #: table name -> renderer(results folder) -> markdown
+_PRESENCE_RULES = (
+    ("score", "the pipeline's rule (likely match)"),
+    ("memory_held_out", "the memory's rule, held out (splits pooled)"),
+    ("memory_held_out_within", "the memory's rule, held out within the split"),
+)
+
+
+def presence(results: Path) -> str:
+    """The presence benchmark: each rule's decisions against the ground truth, errors both ways,
+    the named absences and the mean IoU each leaves (an absent part scores 0), per memory split;
+    the memory rule's balanced accuracy per affordance."""
+    d = _load("presence.json")
+    fit = d["rule"]["fit"]
+    out = []
+    for sp, v in d["splits"].items():
+        out += [
+            f"**{sp}** ({v['n']} target-affordance rows):",
+            "",
+            "| rule | balanced accuracy | precision | recall | specificity | tp / fp / tn / fn | cup grasp absent "
+            "| knife contain absent | bowl cut absent | mean IoU |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for key, label in _PRESENCE_RULES:
+            t = v["rules"][key]
+            o, c = t["overall"], t["cases"]
+            cases = " | ".join(
+                f"{c[k]['absent']:.2f} of {c[k]['n']}" for k in ("cup/grasp", "knife/contain", "bowl/cut")
+            )
+            out.append(
+                f"| {label} | {o['balanced_accuracy']:.3f} | {o['precision']:.3f} | {o['recall']:.3f} | "
+                f"{o['specificity']:.3f} | {o['tp']} / {o['fp']} / {o['tn']} / {o['fn']} | {cases} | "
+                f"{v['iou'][key]['mean']:.3f} |"
+            )
+        out.append(
+            f"| every mask kept (no decision) | - | - | - | - | - | - | - | - | {v['iou']['kept']['mean']:.3f} |"
+        )
+        per = v["rules"]["memory_held_out"]["per_affordance"]
+        out += [
+            "",
+            "| held-out memory rule | " + " | ".join(AFFORDANCES) + " |",
+            "| --- |" + " --- |" * len(AFFORDANCES),
+            "| balanced accuracy | "
+            + " | ".join(f"{per[a]['balanced_accuracy']:.3f}" if a in per else "-" for a in AFFORDANCES)
+            + " |",
+            "",
+        ]
+    w = ", ".join(f"`{f}` {x:+.2f}" for f, x in zip(d["rule"]["features"], d["rule"]["weights"]))
+    out.append(
+        f"Backbone `{d['backbone']}` ({_weights(d)}), memory settings `{fit['settings']}`, target foreground "
+        f"`{fit['target_mask']}`. The shipped rule is fitted on every row ({fit['data']}; in-sample balanced "
+        f"accuracy {fit['in_sample_balanced_accuracy']:.3f}, labelled so); the figures above are held out "
+        f"({fit['held_out']}). Its weights on the standardised evidence: {w}; present at probability "
+        f"{d['rule']['threshold']:.3f}. {_provenance('presence')}"
+    )
+    return "\n".join(out) + "\n"
+
+
 TABLES: dict[str, Callable[[Path], str]] = {
+    "presence": presence,
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
     "umdi_headline": umdi_headline,
     "umdi_per_affordance": umdi_per_affordance,

@@ -288,7 +288,8 @@ def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tm
         p = o.parts["contain"]
         assert p.memory_share is not None and 0.0 <= p.memory_share <= 1.0
         assert all(isinstance(s, FusedSupport) for s in p.supports)
-        assert [s.entry for s in p.supports] == ["box", "box"]  # the negative is never a support
+        # the negative is never a support, and one entry gives one view (views_per_entry 1)
+        assert [s.entry for s in p.supports] == ["box"]
         assert sum(s.weight for s in p.supports) == pytest.approx(1.0, abs=1e-9)
         if p.likely_match:
             assert p.accepted == (p.memory_share >= 0.5)

@@ -63,7 +63,7 @@ from .pipeline import AffCorrs
 from .records import Support, Target, TransferResult
 from .scoring import part_match
 from .skillnames import bind
-from .skills.cloud import CloudPart, PartCloud, part_cloud
+from .skills.cloud import POINT_DTYPE, CloudPart, PartCloud, labelled_points, part_cloud
 from .skills.fusion import FusedCloud, FusionConfig, Plane, ViewLabels, fuse_views
 from .skills.points import SkillConfig
 from .skills.registry import run_skill
@@ -395,7 +395,12 @@ class SceneResult:
     ) -> PartCloud:
         """Every valid depth point of every accepted object's accepted parts, labelled with the
         object's instance id, the part's index in ``part_names`` and its score
-        (:func:`affcorrs.skills.cloud.part_cloud`), in the camera's output frame."""
+        (:func:`affcorrs.skills.cloud.part_cloud`), in the camera's output frame.  Fused from
+        several views (:attr:`fused`): every accepted part voxel of every accepted fused object,
+        at its mean point in world with its fused score, coloured from ``image`` (the first
+        view) where it sees the voxel, grey elsewhere."""
+        if self.fused is not None:
+            return _fused_cloud(self.fused, image, part_names)
         parts = [
             CloudPart(o.instance.id, n, p.mask, p.full_scores())
             for o in self.objects
@@ -414,6 +419,22 @@ class SceneResult:
                 if p.accepted:
                     m |= p.mask
         return out
+
+
+def _fused_cloud(fused: FusedCloud, image: np.ndarray, part_names: Sequence[str]) -> PartCloud:
+    """:meth:`SceneResult.part_cloud` of a fused scene: the accepted part voxels, in world."""
+    names = tuple(part_names)
+    colour = np.full((len(fused.points), 3), 128, np.uint8)
+    px, vox = fused.view_points[0]
+    colour[vox] = np.asarray(image)[px[:, 0], px[:, 1]]
+    chunks = [
+        labelled_points(fused.points[idx], colour[idx], o.id, names.index(n), fused.scores[n][idx])
+        for o in fused.objects
+        for n, idx in o.parts.items()
+        if o.accepted.get(n) and len(idx) and n in names
+    ]
+    points = np.concatenate(chunks) if chunks else np.zeros(0, POINT_DTYPE)
+    return PartCloud(points, names, "world")
 
 
 # --------------------------------------------------------------------------- support plane and instances

@@ -27,7 +27,9 @@ def test_service_skill_positions_equal_the_library_in_metres(client, service, su
         sup = "box" if support == "library" else "auto"
     body = {"support": sup, "target": b64png(rgb), "depth": b64png(depth), "camera": cam}
     if support == "auto":
-        body["parts"] = ["grasp", "contain"]
+        # the library's one entry: its view and its mirror fused, so the tiny model's mask is as
+        # wide as the named support's (this test is about units, not about fusion)
+        body["parts"], body["views_per_entry"] = ["grasp", "contain"], 2
     r = client.post("/v1/transfer", json=body)
     assert r.status_code == 200, r.text
     out = r.json()["parts"]

@@ -55,7 +55,7 @@ from .runner import ground_truths
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CASES", "L2", "decide_held_out", "run_presence", "summarise_presence"]
+__all__ = ["CASES", "L2", "decide_held_out", "pooled_rule", "run_presence", "summarise_presence"]
 
 #: The named absences the goals read: (class, affordance) pairs no object of the class has.
 CASES: tuple[tuple[str, str], ...] = (("cup", "grasp"), ("knife", "contain"), ("bowl", "cut"))
@@ -296,3 +296,67 @@ def run_presence(
     if "rule_fitted_on_all" in summary:
         save_json(out / "presence_rule.json", summary["rule_fitted_on_all"])
     return summary
+
+
+def pooled_rule(
+    runs: Mapping[str, tuple[Mapping[str, Any], Sequence[Mapping[str, Any]]]], l2: float = L2
+) -> dict[str, Any]:
+    """The rule that ships: fitted on every row of the runs given (``split -> (meta, rows)``, e.g.
+    memory-inter and memory-intra of one backbone), with its held-out figures: each target class's
+    rows of every split decided by a rule fitted on the other classes' rows of all the splits.
+
+    Returns:
+        ``{"rule": PresenceRule.to_dict(), "splits": {split: {"rules": {"score", "memory_held_out",
+        "memory_held_out_within"}, "iou": ...}}}`` (``memory_held_out_within``: folds fitted
+        within that split alone, as :func:`summarise_presence`).
+
+    Raises:
+        ValueError: runs of different backbones, settings or target masks.
+    """
+    metas = [m for m, _ in runs.values()]
+    for key in ("backbone", "settings", "target_mask", "config"):
+        if len({json.dumps(m.get(key), sort_keys=True) for m in metas}) > 1:
+            raise ValueError(f"the runs differ in {key}: pool runs of one backbone and one setting")
+    tagged = [dict(r, _split=sp) for sp, (_, rows) in runs.items() for r in rows]
+    held, _ = decide_held_out(tagged, l2)
+    x = np.array([_features(r) for r in tagged], np.float64)
+    y = np.array([bool(r["truth"]) for r in tagged])
+    meta = metas[0]
+    out: dict[str, Any] = {"splits": {}}
+    figures: dict[str, float] = {}
+    for sp, (m, rows) in runs.items():
+        sel = np.array([r["_split"] == sp for r in tagged])
+        within, _ = decide_held_out(rows, l2)
+        score = np.array([bool(r["present_score"]) for r in rows])
+        decided = {"score": score, "memory_held_out": held[sel], "memory_held_out_within": within}
+        out["splits"][sp] = {
+            "n": len(rows),
+            "code": m.get("code"),
+            "command": m.get("command"),
+            "rules": {k: _table(rows, d) for k, d in decided.items()},
+            "iou": {**{k: _iou(rows, d) for k, d in decided.items()}, "kept": _iou(rows, np.ones(len(rows), bool))},
+        }
+        figures[sp] = out["splits"][sp]["rules"]["memory_held_out"]["overall"]["balanced_accuracy"]
+    rule = fit_rule(x, y, FEATURES, l2=l2, k=int(meta.get("k", DEFAULT_K)))
+    fit = {
+        "data": "UMD_i, "
+        + ", ".join(f"{sp} ({len(rows)} rows)" for sp, (_, rows) in runs.items())
+        + f": {int(y.sum())} of {len(y)} (target, affordance) rows present",
+        "backbone": meta.get("backbone"),
+        "weights": meta.get("weights"),
+        "settings": meta.get("settings"),
+        "target_mask": meta.get("target_mask"),
+        "command": "python bench/fit_presence_rule.py " + " ".join(str(m.get("out", "")) for m in metas),
+        "runs": {sp: m.get("command") for sp, m in zip(runs, metas)},
+        "code": meta.get("code"),
+        "l2": l2,
+        "in_sample_balanced_accuracy": _table(tagged, rule.probabilities(x) >= rule.threshold)["overall"][
+            "balanced_accuracy"
+        ],
+        "held_out_balanced_accuracy": figures,
+        "held_out": "leave-one-class-out over the target classes, the splits pooled",
+    }
+    out["rule"] = PresenceRule(
+        rule.features, rule.mean, rule.scale, rule.weights, rule.bias, rule.threshold, rule.k, fit
+    ).to_dict()
+    return out

@@ -19,7 +19,7 @@ import numpy as np
 from ..camera import Camera
 from ..errors import InputError
 
-__all__ = ["PLY_FIELDS", "POINT_DTYPE", "CloudPart", "PartCloud", "part_cloud"]
+__all__ = ["labelled_points", "PLY_FIELDS", "POINT_DTYPE", "CloudPart", "PartCloud", "part_cloud"]
 
 #: the vertex properties of a part cloud: (name, numpy little-endian dtype, PLY type)
 PLY_FIELDS: tuple[tuple[str, str, str], ...] = (
@@ -100,6 +100,19 @@ def _word(text: str, what: str) -> str:
     return text
 
 
+def labelled_points(
+    xyz: np.ndarray, rgb: np.ndarray, obj: int | np.ndarray, part: int | np.ndarray, score: np.ndarray
+) -> np.ndarray:
+    """``(n,)`` :data:`POINT_DTYPE` points from ``(n, 3)`` metres, ``(n, 3)`` uint8 colours, the
+    object and part ids (scalars or ``(n,)``) and ``(n,)`` scores."""
+    pts = np.zeros(len(xyz), POINT_DTYPE)
+    for k, name in enumerate("xyz"):
+        pts[name] = xyz[:, k]
+    pts["red"], pts["green"], pts["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    pts["object"], pts["part"], pts["score"] = obj, part, score
+    return pts
+
+
 def part_cloud(
     rgb: np.ndarray, depth_m: np.ndarray, camera: Camera, parts: Sequence[CloudPart], part_names: Sequence[str]
 ) -> PartCloud:
@@ -132,13 +145,7 @@ def part_cloud(
                 "give full-image masks and score maps",
             )
         xyz, rc = camera.world_points(z, np.asarray(p.mask, bool))
-        pts = np.zeros(len(xyz), POINT_DTYPE)
-        for k, name in enumerate("xyz"):
-            pts[name] = xyz[:, k]
         col = img[rc[:, 0], rc[:, 1]]
-        pts["red"], pts["green"], pts["blue"] = col[:, 0], col[:, 1], col[:, 2]
-        pts["object"], pts["part"] = p.object, ids[p.part]
-        pts["score"] = np.asarray(p.scores)[rc[:, 0], rc[:, 1]]
-        chunks.append(pts)
+        chunks.append(labelled_points(xyz, col, p.object, ids[p.part], np.asarray(p.scores)[rc[:, 0], rc[:, 1]]))
     points = np.concatenate(chunks) if chunks else np.zeros(0, POINT_DTYPE)
     return PartCloud(points, names, camera.output_frame)
