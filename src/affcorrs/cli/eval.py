@@ -205,15 +205,12 @@ def _memory(args: argparse.Namespace) -> int:
                 f"--descriptors {args.descriptors!r} names unknown descriptors {bad}",
                 f"choose among {', '.join(DESCRIPTORS)}, e.g. --descriptors pooled,cls",
             )
-    other = [f for f, v in (("--method", args.method != "affcorrs"), ("--variant", args.variant != "full"),
-                            ("--calibration", args.calibration != "registry"), ("--limit", args.limit is not None),
-                            ("--workers", args.workers != 1), ("--compare", bool(args.compare)),
-                            ("--no-depth", args.no_depth)) if v]  # fmt: skip
-    if other:
-        raise InputError(
-            f"{', '.join(other)} cannot be combined with --split {args.split}",
-            "the memory protocol runs AffCorrs with the model's constants, in one process; drop " + ", ".join(other),
-        )
+    _refuse_pair_flags(
+        args,
+        ("--limit",),
+        f"--split {args.split}",
+        "the memory protocol runs AffCorrs with the model's constants, in one process",
+    )
     model, _ = model_from_args(args)
     s = run_memory(
         model,
@@ -243,16 +240,12 @@ def _memory(args: argparse.Namespace) -> int:
 
 def _presence(args: argparse.Namespace) -> int:
     """``--split memory-* --presence`` (:func:`affcorrs.eval.presence.run_presence`)."""
-    other = [f for f, v in (("--method", args.method != "affcorrs"), ("--variant", args.variant != "full"),
-                            ("--calibration", args.calibration != "registry"), ("--workers", args.workers != 1),
-                            ("--compare", bool(args.compare)), ("--no-depth", args.no_depth),
-                            ("--top-k", args.top_k is not None),
-                            ("--descriptors", args.descriptors is not None)) if v]  # fmt: skip
-    if other:
-        raise InputError(
-            f"{', '.join(other)} cannot be combined with --presence",
-            "the presence benchmark runs --support auto's defaults in one process; drop " + ", ".join(other),
-        )
+    _refuse_pair_flags(
+        args,
+        ("--top-k", "--descriptors"),
+        "--presence",
+        "the presence benchmark runs --support auto's defaults in one process",
+    )
     model, _ = model_from_args(args)
     s = run_presence(
         model,
@@ -274,3 +267,23 @@ def _presence(args: argparse.Namespace) -> int:
         )
     print(f"  {s['seconds']:.0f} s; wrote presence_rows.jsonl, presence_summary.json to {args.out}")
     return 0
+
+
+def _refuse_pair_flags(args: argparse.Namespace, also: tuple[str, ...], what: str, why: str) -> None:
+    """Refuse the pair protocol's options (``--method``, ``--variant``, ``--calibration``,
+    ``--workers``, ``--compare``, ``--no-depth``) and those of ``also`` (``--limit``,
+    ``--top-k``, ``--descriptors``) where they mean nothing: an InputError naming them."""
+    given = {
+        "--method": args.method != "affcorrs",
+        "--variant": args.variant != "full",
+        "--calibration": args.calibration != "registry",
+        "--limit": "--limit" in also and args.limit is not None,
+        "--workers": args.workers != 1,
+        "--compare": bool(args.compare),
+        "--no-depth": args.no_depth,
+        "--top-k": "--top-k" in also and args.top_k is not None,
+        "--descriptors": "--descriptors" in also and args.descriptors is not None,
+    }
+    other = [f for f, v in given.items() if v]
+    if other:
+        raise InputError(f"{', '.join(other)} cannot be combined with {what}", f"{why}; drop " + ", ".join(other))
