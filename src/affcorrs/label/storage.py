@@ -271,17 +271,23 @@ def read_object(
     Raises:
         InputError: no such object, or over ``max_bytes``. StorageError: the request failed.
     """
-    pafs = _pafs()
-    info = _info(url, store, request_timeout)
-    if info.type != pafs.FileType.File:
-        raise InputError(f"{name}: no object {url}", "check the URL (`aws s3 ls` lists a prefix)")
-    if info.size is not None and info.size > max_bytes:
-        raise InputError(
-            f"{name}: {url} is {info.size:,} bytes, over the limit of {max_bytes:,}",
-            "leave the object out of the corpus, or shrink it",
-        )
     bucket, key = _split(url)
-    with _requests(url, "read", store), store.filesystem(request_timeout).open_input_stream(f"{bucket}/{key}") as f:
+    if not key:
+        raise InputError(f"{name}: no object {url}", "check the URL (`aws s3 ls` lists a prefix)")
+    fs = store.filesystem(request_timeout)
+    try:
+        f = fs.open_input_file(f"{bucket}/{key}")  # one HEAD: its size, before any byte is read
+    except (FileNotFoundError, IsADirectoryError):
+        raise InputError(f"{name}: no object {url}", "check the URL (`aws s3 ls` lists a prefix)") from None
+    except OSError as exc:
+        raise request_error(exc, url, "read", store) from None
+    with f, _requests(url, "read", store):
+        size = f.size()
+        if size > max_bytes:
+            raise InputError(
+                f"{name}: {url} is {size:,} bytes, over the limit of {max_bytes:,}",
+                "leave the object out of the corpus, or shrink it",
+            )
         data = f.read(max_bytes + 1)
     if len(data) > max_bytes:  # it grew after the size was checked
         raise InputError(f"{name}: {url} is over the limit of {max_bytes:,} bytes", "leave it out, or shrink it")
