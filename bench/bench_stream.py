@@ -16,8 +16,11 @@ with its peak RSS (``wait4``):
 - ``transfer``: ``affcorrs transfer --support knife FRAME.png ...`` on the same frames as files.
 
 The report has each one's wall seconds, frames per second and peak RSS, the stream's own
-phases (index, frames, write; its ``stream.json``) and ``stream_over_transfer`` (the ratio of
-wall times). A run whose 1-minute load average is above ``--max-load`` is refused (exit 3).
+phases (index, frames, the scene step within them, write; its ``stream.json``), ``bag_seconds``
+and ``bag_share`` (what the bag itself costs: the index, decoding the frames, saving the resume
+state and writing the output, against the stream's wall time) and ``stream_over_transfer``
+(the ratio of wall times; the stream runs the scene step, one transfer per object and the
+skills, where ``transfer`` runs one transfer of the whole frame). A run whose 1-minute load average is above ``--max-load`` is refused (exit 3).
 """
 
 from __future__ import annotations
@@ -124,11 +127,16 @@ def main(argv=None) -> int:
         r["frames_per_s"] = round(n / r["seconds"], 3)
     stream["phases_s"] = {k: round(v, 3) for k, v in summary["seconds"].items()}
     stream["processed"], stream["messages"] = summary["processed"], summary["messages"]
+    sec = summary["seconds"]
+    bag = sec["index"] + sec["write"] + sec["frames"] - sec["scene"]  # reading, decoding, writing: the bag's own
+    stream["bag_seconds"] = round(bag, 3)
+    stream["bag_share"] = round(bag / stream["seconds"], 4)
     report = {
         "frames": n,
         "size": size,
         "backbone": args.backbone,
         "weights": args.weights,
+        "weights_used": summary["run"]["provenance"].get("weights"),
         "config": args.config,
         "stream": stream,
         "transfer": transfer,

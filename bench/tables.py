@@ -1110,6 +1110,33 @@ def presence(results: Path) -> str:
     return "\n".join(out) + "\n"
 
 
+def stream(results: Path) -> str:
+    """``bench/bench_stream.py``: ``affcorrs stream`` on a bag against ``affcorrs transfer`` on the
+    same frames as files, wall time, frames per second and peak RSS; the bag's own share."""
+    b = _load("stream.json")
+    st, tr = b["stream"], b["transfer"]
+    ph = st["phases_s"]
+    if b.get("weights_used"):
+        weights = _weights({"weights": b["weights_used"]})
+    else:
+        weights = f"`{b['weights']}`" if b.get("weights") else "its default weights (`--weights` not given)"
+    lines = [
+        "| command | wall | frames/s | peak RSS |",
+        "| --- | --- | --- | --- |",
+        f"| `affcorrs stream` (bag in, bag out; scene step per frame) | {st['seconds']:.0f} s | "
+        f"{st['frames_per_s']:.3f} | {st['peak_rss_mb'] / 1024:.2f} GB |",
+        f"| `affcorrs transfer` (the same frames as PNG files) | {tr['seconds']:.0f} s | "
+        f"{tr['frames_per_s']:.3f} | {tr['peak_rss_mb'] / 1024:.2f} GB |",
+        "",
+        f"{b['frames']} frames of {b['size'][0]} x {b['size'][1]}, backbone `{b['backbone']}` with {weights}; stream over transfer "
+        f"{b['stream_over_transfer']:.2f}x in wall time. The stream's phases: index {ph['index']:.1f} s, frames "
+        f"{ph['frames']:.0f} s (of which the scene step {ph['scene']:.0f} s), writing the output bag "
+        f"{ph['write']:.1f} s; the bag itself (index, decoding, resume state, output) {st['bag_seconds']:.1f} s, "
+        f"{100 * st['bag_share']:.1f}% of the stream's wall time. File: {_provenance('stream')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 TABLES: dict[str, Callable[[Path], str]] = {
     "presence": presence,
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -1133,6 +1160,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "sim_memory": sim_memory,
     "sim_dev_shape_reference": sim_dev_shape_reference,
     "label_throughput": label_throughput,
+    "stream": stream,
 }
 
 

@@ -107,6 +107,9 @@ class StreamSummary:
     topics: dict[str, dict[str, str]]
     messages: int
     storage: str
+    #: wall seconds per phase: ``index`` (reading the bag's index), ``frames`` (every frame),
+    #: ``scene`` (of ``frames``: the scene step itself; the rest decodes and saves state),
+    #: ``write`` (the output bag)
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -287,14 +290,17 @@ def stream_bag(
     t1 = time.perf_counter()
     show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
     failed: list[dict[str, Any]] = []
+    t_scene = 0.0  # of the frames phase: the scene step itself (the rest is decoding and saving state)
     with tqdm(total=len(todo), desc="stream", unit="frame", file=sys.stderr, disable=not show) as bar:
         for frame in iter_frames(bag, topics, index, todo):
+            ts = time.perf_counter()
             try:
                 meta, masks, points = _run_frame(scene_fn, frame, topics, part_names)
             except AffCorrsError as exc:  # this frame cannot be used (e.g. no valid depth): say so, go on
                 log.warning("frame %d: %s", frame.ref.index, exc.message)
                 meta = {"stamp": {"sec": frame.ref.stamp.sec, "nanosec": frame.ref.stamp.nanosec}, "error": exc.message}
                 masks, points = {}, np.zeros(0, POINT_DTYPE)
+            t_scene += time.perf_counter() - ts
             _save_frame(state / "frames" / f"{frame.ref.index:08d}.npz", frame.ref, meta, masks, points)
             bar.update(1)
     t2 = time.perf_counter()
@@ -321,7 +327,7 @@ def stream_bag(
         topics=out_topics,
         messages=n,
         storage=storage,
-        seconds={"index": t1 - t0, "frames": t2 - t1, "write": time.perf_counter() - t2},
+        seconds={"index": t1 - t0, "frames": t2 - t1, "scene": t_scene, "write": time.perf_counter() - t2},
     )
     save_json(tmp / "stream.json", {**asdict(summary), "run": run_key})
     tmp.rename(out)
