@@ -2,22 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
+from helpers.bench import load_bench
 from helpers.models import TINY_VIT
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_memory_scale", ROOT / "bench" / "bench_memory_scale.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("bench_memory_scale")
 
 
 #: the descriptor length given, or read from the model's features (a forward at the default

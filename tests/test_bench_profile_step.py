@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
+from helpers.bench import load_bench
 from helpers.models import TINY_VIT
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("profile_step", ROOT / "bench" / "profile_step.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("profile_step")
 
 
 def test_profile_step_reports_each_stage_and_the_rest(tmp_path, tiny_vit_file, capsys):

@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
 from affcorrs.backbones.vgg import find_hed_weights
 from affcorrs.datasets import umdi
-
-ROOT = Path(__file__).resolve().parents[1]
+from helpers.bench import load_bench
 
 
 def _bench():
-    sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location("bench_stream", ROOT / "bench" / "bench_stream.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("bench_stream")
 
 
 def test_a_run_above_the_load_limit_is_refused_and_writes_nothing(tmp_path, capsys):
