@@ -1137,6 +1137,46 @@ def stream(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+_VIEW_CELLS = tuple((sk, st) for sk in ("grasp", "contain") for st in ("single", "multiple", "occluded"))
+_SIM_VIEWS = re.compile(r"sim_views_seed(\d+)_(grasp|contain)_(single|multiple|occluded)_(\d+)cam_(\d+)_trials")
+
+
+def sim_views(results: Path) -> str:
+    """``affcorrs sim run --cameras N``: per seed, method and number of cameras, each cell's success
+    rate [95% Wilson interval] and the fused clouds' mean 3D part IoU, from the files the runs
+    wrote (``docs/results/sim_views_seed<S>_<skill>_<setting>_<N>cam_<T>_trials.json``)."""
+    names = sorted(p.stem for p in results.glob("sim_views_seed*_trials.json") if _SIM_VIEWS.fullmatch(p.stem))
+    if not names:
+        raise MissingResult("sim_views_seed0_grasp_occluded_1cam_50_trials.json")
+    rows: dict[tuple[int, str, int, int], dict] = {}
+    for name in names:
+        x = _load(f"{name}.json")
+        rows.setdefault((int(x["seed"]), x["method"], int(x.get("views") or 1), int(x["trials"])), {})[
+            (x["skill"], x["setting"])
+        ] = x
+    head = " | ".join(f"{sk.capitalize()}: {st}" for sk, st in _VIEW_CELLS)
+    lines = [
+        f"| seed | method | cameras | trials | {head} |",
+        "| --- | --- | --- | --- |" + " --- |" * len(_VIEW_CELLS),
+    ]
+    for (seed, method, cams, trials), by in sorted(rows.items()):
+        cells = []
+        for c in _VIEW_CELLS:
+            x = by.get(c)
+            if x is None:
+                cells.append("-")
+                continue
+            iou = (x.get("part_iou_3d") or {}).get("mean")
+            lo, hi = x["wilson95"]
+            cells.append(
+                f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{lo:.2f}, {hi:.2f}]; "
+                f"3D IoU {'-' if iou is None else f'{iou:.2f}'}"
+            )
+        lines.append(f"| {seed} | {_METHOD.get(method, method)} | {cams} | {trials} | " + " | ".join(cells) + " |")
+    lines += ["", "Files: " + "; ".join(_provenance(n) for n in names) + "."]
+    return "\n".join(lines) + "\n"
+
+
 TABLES: dict[str, Callable[[Path], str]] = {
     "presence": presence,
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
@@ -1161,6 +1201,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "sim_dev_shape_reference": sim_dev_shape_reference,
     "label_throughput": label_throughput,
     "stream": stream,
+    "sim_views": sim_views,
 }
 
 
