@@ -18,6 +18,7 @@ from affcorrs.memory.presence import (
     fit_rule,
     load_rules,
     presence_features,
+    rule_for,
 )
 from helpers.scenes import make_scene
 
@@ -105,7 +106,7 @@ HALF = PresenceRule(("vote",), (0.0,), (1.0,), (100.0,), -50.0, 0.5, 10)
 
 def test_the_memory_empties_an_absent_part_unless_kept(lib, model, monkeypatch):
     """``grasp``: all three entries have it (vote 1); ``body``: one of three (vote 1/3)."""
-    monkeypatch.setattr(core, "rule_for", lambda name: HALF)
+    monkeypatch.setattr(core, "rule_for", lambda name, settings=None: HALF)
     s = MemorySettings(top_k=1, rerank="sim")
     mem = Memory(lib, model, s)
     target, _ = make_scene(0)
@@ -125,14 +126,25 @@ def test_the_memory_empties_an_absent_part_unless_kept(lib, model, monkeypatch):
     assert kept.presence["body"]["mask_pixels"] == int(kept.masks["body"].sum())
     # a rule that takes a third of the votes finds the body, and keeps its mask as it was
     third = PresenceRule(("vote",), (0.0,), (1.0,), (100.0,), -30.0, 0.5, 10)
-    monkeypatch.setattr(core, "rule_for", lambda name: third)
+    monkeypatch.setattr(core, "rule_for", lambda name, settings=None: third)
     found = mem.transfer(mt, ["body"]).result
     assert found.presence["body"]["present"] and np.array_equal(found.masks["body"], kept.masks["body"])
 
 
 def test_without_a_rule_the_memory_keeps_the_score_rule_and_records_the_evidence(lib, model, monkeypatch):
-    monkeypatch.setattr(core, "rule_for", lambda name: None)
+    monkeypatch.setattr(core, "rule_for", lambda name, settings=None: None)
     mem = Memory(lib, model, MemorySettings(top_k=1, rerank="sim"))
     mt = mem.prepare_target(make_scene(0)[0])
     p = mem.transfer(mt, ["body"]).result.presence["body"]
     assert p["rule"] == "score" and set(p["evidence"]) == set(FEATURES) and "probability" not in p
+
+
+def test_the_shipped_rule_applies_only_to_the_settings_it_was_fitted_with() -> None:
+    shipped = rule_for("vgg16_hed")
+    assert shipped is not None
+    fitted = shipped.fit["settings"]
+    assert fitted == MemorySettings().protocol_name()  # fitted on the transfer defaults
+    assert rule_for("vgg16_hed", fitted) is shipped
+    # the scene step's settings fuse other supports (no re-ranking evidence): the rule does not apply
+    assert rule_for("vgg16_hed", MemorySettings.scene().protocol_name()) is None
+    assert rule_for("no_such_backbone", fitted) is None

@@ -220,7 +220,7 @@ def run_presence(
     lib = _library(out / "library", samples, presence)
     s = settings or MemorySettings()
     mem = Memory(lib, model, s, cache_dir=cache_dir, max_supports=4 * len(samples), progress=progress is not None)
-    shipped = rule_for(model.backbone_name)
+    shipped = rule_for(model.backbone_name, s.protocol_name())
     cfg = model.config
     use_depth = target_mask == "saliency"
     meta = {

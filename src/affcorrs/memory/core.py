@@ -873,7 +873,7 @@ class Memory:
             )
         fg = tgt.foreground_pixels()
         t0 = time.perf_counter()
-        presence = self.presence(target, masks, cscores, fused_ev, fg)
+        presence = self.presence(target, masks, cscores, fused_ev, fg, s)
         if not s.keep_absent:
             for p in parts:
                 if presence[p]["rule"] == "memory" and not presence[p]["present"] and masks[p].any():
@@ -899,9 +899,10 @@ class Memory:
         cluster_scores: Mapping[str, np.ndarray],
         evidence: Mapping[str, Sequence[Mapping[str, float]]],
         foreground: np.ndarray,
+        settings: MemorySettings | None = None,
     ) -> dict[str, dict[str, Any]]:
-        """Whether each part is on the target: the backbone's presence rule
-        (:func:`~affcorrs.memory.presence.rule_for`) on the memory's evidence
+        """Whether each part is on the target: the backbone's presence rule fitted with these
+        memory ``settings`` (:func:`~affcorrs.memory.presence.rule_for`) on the memory's evidence
         (:func:`~affcorrs.memory.presence.presence_features`), or, for a backbone without one,
         the pipeline's rule (:func:`affcorrs.scoring.part_presence`).
 
@@ -910,7 +911,8 @@ class Memory:
         Args:
             masks: part -> ``(H, W)`` bool fused mask;
             cluster_scores: part -> ``(K_T,)`` fused cluster scores; evidence: part -> the
-            fused supports' transfer evidence; foreground: ``(H, W)`` bool target foreground.
+            fused supports' transfer evidence; foreground: ``(H, W)`` bool target foreground;
+            settings: the transfer's memory settings (default: the memory's own).
 
         Returns:
             part -> :func:`~affcorrs.scoring.part_presence`'s record with ``rule`` (``memory``
@@ -918,7 +920,7 @@ class Memory:
             ``evidence``.
         """
         bg = self.model.config.resolved_background_energy
-        rule = rule_for(self.model.backbone_name)
+        rule = rule_for(self.model.backbone_name, (settings or self.settings).protocol_name())
         sims = self._matrix @ target.descriptor if len(self._views) else np.zeros(0, np.float32)
         order = np.argsort(-sims, kind="stable")
         fg_px = int(np.count_nonzero(foreground))

@@ -326,10 +326,21 @@ def load_rules(text: str | None = None) -> dict[str, PresenceRule]:
 _SHIPPED: dict[str, PresenceRule] | None = None
 
 
-def rule_for(backbone: str) -> PresenceRule | None:
+def rule_for(backbone: str, settings: str | None = None) -> PresenceRule | None:
     """The shipped presence rule of ``backbone`` (read once), or None: that backbone keeps the
-    pipeline's rule (:func:`affcorrs.scoring.part_match`)."""
+    pipeline's rule (:func:`affcorrs.scoring.part_match`).
+
+    Args:
+        settings: the memory settings of the transfer to decide, as the protocol names them
+            (:meth:`~affcorrs.memory.settings.MemorySettings.protocol_name`). The rule's evidence
+            (the fused supports, their ``qt`` and ``tr``) depends on them, so a rule applies only
+            to the settings it was fitted with (its ``fit["settings"]``): other settings get None.
+            None: the backbone's rule whatever it was fitted with.
+    """
     global _SHIPPED
     if _SHIPPED is None:
         _SHIPPED = load_rules()
-    return _SHIPPED.get(backbone)
+    rule = _SHIPPED.get(backbone)
+    if rule is None or settings is None or rule.fit.get("settings") in (None, settings):
+        return rule
+    return None
