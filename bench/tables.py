@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from affcorrs.memory.settings import MemorySettings  # noqa: E402  (the one definition of the defaults)
+from affcorrs.sim.report import ALL_CELLS  # noqa: E402  (the simulator's cells, in its order)
 from record import isa_names  # noqa: E402  (the one reading of a record's ISA)
 
 RESULTS = ROOT / "docs" / "results"
@@ -1052,7 +1053,6 @@ def label_throughput(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-#: table name -> renderer(results folder) -> markdown
 _PRESENCE_RULES = (
     ("score", "the pipeline's rule (likely match)"),
     ("memory_held_out", "the memory's rule, held out (splits pooled)"),
@@ -1137,7 +1137,6 @@ def stream(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-_VIEW_CELLS = tuple((sk, st) for sk in ("grasp", "contain") for st in ("single", "multiple", "occluded"))
 _SIM_VIEWS = re.compile(r"sim_views_seed(\d+)_(grasp|contain)_(single|multiple|occluded)_(\d+)cam_(\d+)_trials")
 
 
@@ -1154,14 +1153,14 @@ def sim_views(results: Path) -> str:
         rows.setdefault((int(x["seed"]), x["method"], int(x.get("views") or 1), int(x["trials"])), {})[
             (x["skill"], x["setting"])
         ] = x
-    head = " | ".join(f"{sk.capitalize()}: {st}" for sk, st in _VIEW_CELLS)
+    head = " | ".join(f"{sk.capitalize()}: {st}" for sk, st in ALL_CELLS)
     lines = [
         f"| seed | method | cameras | trials | {head} |",
-        "| --- | --- | --- | --- |" + " --- |" * len(_VIEW_CELLS),
+        "| --- | --- | --- | --- |" + " --- |" * len(ALL_CELLS),
     ]
     for (seed, method, cams, trials), by in sorted(rows.items()):
         cells = []
-        for c in _VIEW_CELLS:
+        for c in ALL_CELLS:
             x = by.get(c)
             if x is None:
                 cells.append("-")
@@ -1177,6 +1176,7 @@ def sim_views(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "presence": presence,
     "umdi_vgg16_hed_in_sample": umdi_vgg16_hed_in_sample,
