@@ -276,3 +276,64 @@ def test_a_map_no_pixel_can_win_is_the_empty_mask_the_crf_gives(monkeypatch: pyt
     with pytest.raises(AttributeError):  # the stub made no CRF object to set a unary on
         dense_crf(img, s, b, p)
     assert built
+
+
+@pytest.mark.parametrize(
+    "homes, slots, total",
+    [
+        ([0, 1, 2], 4, 0),  # no collisions
+        ([0, 0, 0, 3], 5, 3),  # 0 -> 0, 1, 2: one and two past home; 3 stays
+        ([0, 0, 0, 2], 5, 4),  # the run from 0 pushes 2's key to 3
+        ([3, 3, 3], 4, 3),  # 3 -> 3, 0, 1 round the wrap: 1 + 2
+    ],
+)
+def test_probe_displacement_is_linear_probing_by_hand(homes, slots, total) -> None:
+    assert crf_mod.probe_displacement(np.array(homes), slots) == total
+
+
+def test_lattice_probe_cost_of_one_pixel_by_hand() -> None:
+    # one pixel at 0: vertices (0, 0), (1, 1), (2, -1); 3 keys make the 2-slot table grow to
+    # 8; with a = 1664525 = 5 (mod 8) they hash to 0, a^2 + a = 6 and 2a^2 - a = 5: no collision
+    assert crf_mod.lattice_probe_cost(1, 1, 3.0) == 0.0
+    with pytest.raises(InputError, match="lattice size"):
+        crf_mod.lattice_probe_cost(0, 4, 3.0)
+
+
+@pytest.mark.parametrize(
+    "size, slow",
+    [((220, 291), True), ((110, 291), True), ((220, 582), True), ((220, 290), False), ((221, 291), False)],
+)
+def test_working_size_moves_the_sizes_whose_lattice_probes_badly(size, slow) -> None:
+    h, w = size
+    out = crf_mod.working_size(h, w, CRFParams())
+    assert (out != size) == slow
+    assert out[0] >= h and out[1] >= w and out[0] - h <= 4 and out[1] - w <= 4
+    assert crf_mod.lattice_probe_cost(*out, 3.0) <= crf_mod._PROBE_LIMIT
+    assert crf_mod.working_size(h, w, CRFParams(gaussian_compat=0)) == size  # no lattice, no move
+
+
+@needs_crf
+def test_a_slow_size_runs_a_little_larger_and_keeps_the_mask(monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(3)
+    h, w = 220, 291
+    img = np.full((h, w, 3), 90, np.uint8)
+    img[40:160, 50:210] = 200
+    img = np.clip(img + rng.integers(0, 20, (h, w, 3)), 0, 255).astype(np.uint8)
+    s = np.zeros((h, w), np.float32)
+    s[50:150, 60:200] = 2.0
+    s += rng.random((h, w), dtype=np.float32) * 0.6
+    built = []
+    dcrf = crf_mod._import_densecrf()
+    real = dcrf.DenseCRF2D
+
+    def spy(width: int, height: int, labels: int):
+        built.append((height, width))
+        return real(width, height, labels)
+
+    monkeypatch.setattr(dcrf, "DenseCRF2D", spy)
+    moved = dense_crf(img, s, 0.5)
+    assert built == [crf_mod.working_size(h, w, CRFParams())] and built[0] != (h, w)
+    monkeypatch.setattr(crf_mod, "_PROBE_LIMIT", float("inf"))  # the slow build, for comparison
+    kept = dense_crf(img.copy(), s, 0.5)
+    assert built[1] == (h, w) and moved.shape == kept.shape == (h, w)
+    assert kept.sum() > 10000 and (moved != kept).sum() <= 0.001 * h * w

@@ -22,6 +22,15 @@ the CRF object of each image it has seen, with its kernels, while that image arr
 benchmark refines every target image once per pair, and a new score map only replaces the
 unary term.  Mean-field inference starts from the unary term alone, so a cached object
 gives bit-identical marginals (``tests/test_crf.py`` checks it).
+
+pydensecrf's lattice is a hash table with linear probing, and its hash is linear in the
+lattice key.  The smoothness kernel's keys depend on the image size alone, so at some
+sizes (220 x 291 at ``sxy = 3``, about one in a few hundred) they pile into a few runs of
+the table and building that kernel takes a hundred times longer.  :func:`lattice_probe_cost`
+reproduces the keys and the table's probing from the size, and :func:`working_size` moves
+such a size to the nearest one a pixel or two larger, where the CRF runs on the image and
+scores extended by their edge values; the marginals are cut back to the image.  Every
+other size is left as it is, so its masks are unchanged.
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ import time
 import weakref
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -50,6 +60,9 @@ __all__ = [
     "background_everywhere",
     "dense_crf",
     "refine",
+    "lattice_probe_cost",
+    "probe_displacement",
+    "working_size",
 ]
 
 #: Probability floor, so that ``-log(p)`` stays finite where ``S == 0``.
@@ -269,19 +282,26 @@ def _marginals(img: np.ndarray, s: np.ndarray, b: float, params: CRFParams, key:
     """``(2, h, w)`` float32 mean-field marginals ``[background, foreground]`` (arguments checked).
 
     ``key``: the caller's image array, whose CRF object (with its pairwise kernels) is
-    cached while it lives (:class:`_KernelCache`); None = build a fresh one.
+    cached while it lives (:class:`_KernelCache`); None = build a fresh one.  The CRF runs
+    at :func:`working_size`, on the image and scores extended by their last row and column.
     """
     h, w = s.shape
     t0 = time.perf_counter()
+    wh, ww = working_size(h, w, params)
+    if (wh, ww) != (h, w):  # a size whose lattice builds slowly: run a little larger
+        logger.debug("dense CRF: %dx%d builds a slow lattice, run at %dx%d", w, h, ww, wh)
+        pad = ((0, wh - h), (0, ww - w))
+        img = np.ascontiguousarray(np.pad(img, (*pad, (0, 0)), mode="edge"))
+        s = np.pad(s, pad, mode="edge")
     crf = _KERNELS.get(key, img, params) if key is not None else None
     if crf is None:
         crf = _new_crf(img, params)
         if key is not None:
             _KERNELS.put(key, img, params, crf)
     crf.setUnaryEnergy(unary_energies(s, b))
-    q = np.asarray(crf.inference(int(params.iterations)), dtype=np.float32).reshape(2, h, w)
-    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", w, h, params.iterations, time.perf_counter() - t0)
-    return q
+    q = np.asarray(crf.inference(int(params.iterations)), dtype=np.float32).reshape(2, wh, ww)
+    logger.debug("dense CRF on %dx%d, %d iterations: %.3f s", ww, wh, params.iterations, time.perf_counter() - t0)
+    return q[:, :h, :w]
 
 
 def _new_crf(img: np.ndarray, params: CRFParams) -> Any:
@@ -301,6 +321,111 @@ def _new_crf(img: np.ndarray, params: CRFParams) -> Any:
             compat=float(params.bilateral_compat),
         )
     return crf
+
+
+#: pydensecrf's lattice hash: ``r = (r + key[i]) * 1664525`` over the key, modulo 2**64
+_LATTICE_HASH = np.uint64(1664525)
+#: mean probes past its slot per lattice vertex above which a size is moved (a random hash
+#: at the table's load gives under 1; the slow sizes give hundreds)
+_PROBE_LIMIT = 16.0
+#: pixels a working size may add to each side, tried in order of added area
+_PAD_STEPS = 4
+
+
+@lru_cache(maxsize=256)
+def lattice_probe_cost(h: int, w: int, sxy: float) -> float:
+    """Mean linear-probing displacement per vertex of the smoothness kernel's lattice.
+
+    Follows the permutohedral lattice of Adams et al. (2010) for the 2-D features
+    ``(x / sxy, y / sxy)`` in float32 as pydensecrf's SSE build does: elevation, the nearest
+    remainder-0 point, the simplex's rank and its three vertices; then hashes each distinct
+    vertex into a table of ``2 h w`` slots (doubled while it would be half full) and measures, order-free, how far linear probing
+    carries each one from its slot (a Lindley recursion over the slots, twice round for the
+    wrap).
+
+    Args:
+        h, w: image size in pixels (> 0).
+        sxy: the kernel's spatial standard deviation in pixels (> 0).
+
+    Returns:
+        The mean displacement in slots (0 = no collisions).
+    """
+    if h <= 0 or w <= 0 or not sxy > 0:
+        raise InputError(f"lattice size {h}x{w} with sxy {sxy} is invalid", "use positive sizes and sxy")
+    one3 = np.float32(1.0 / 3.0)
+    inv_std = np.float32(math.sqrt(2.0 / 3.0) * 3)
+    sf0, sf1 = np.float32(1.0 / math.sqrt(2.0) * inv_std), np.float32(1.0 / math.sqrt(6.0) * inv_std)
+    ys, xs = np.divmod(np.arange(h * w, dtype=np.int64), w)
+    cf0 = (xs.astype(np.float32) / np.float32(sxy)) * sf0
+    cf1 = (ys.astype(np.float32) / np.float32(sxy)) * sf1
+    elevated = np.stack([cf1 + cf0, cf1 - cf0, np.float32(-2.0) * cf1])
+    v = np.rint(one3 * elevated)
+    rem0 = v * np.float32(3.0)
+    diff = elevated - rem0
+    rank = np.zeros_like(elevated)
+    for i in range(2):
+        for j in range(i + 1, 3):
+            c = (diff[i] < diff[j]).astype(np.float32)
+            rank[i] += c
+            rank[j] += 1 - c
+    rank += v.sum(0)
+    shift = np.where(rank < 0, 3.0, 0.0) - np.where(rank >= 3, 3.0, 0.0)
+    rank += shift
+    rem0 += shift
+    k0s, k1s = [], []
+    for r in range(3):  # canonical simplex: r for the first 3 - r ranks, r - 3 after
+        k0s.append((rem0[0] + np.where(rank[0] <= 2 - r, r, r - 3)).astype(np.int64))
+        k1s.append((rem0[1] + np.where(rank[1] <= 2 - r, r, r - 3)).astype(np.int64))
+    k0, k1 = np.concatenate(k0s), np.concatenate(k1s)
+    lo0, lo1 = int(k0.min()), int(k1.min())
+    span = int(k1.max()) - lo1 + 1
+    seen = np.zeros((int(k0.max()) - lo0 + 1) * span, dtype=bool)  # distinct vertices, as flags
+    seen[(k0 - lo0) * span + (k1 - lo1)] = True
+    flat = np.flatnonzero(seen)
+    k0, k1 = flat // span + lo0, flat % span + lo1
+    n_keys = len(flat)
+    with np.errstate(over="ignore"):  # unsigned 64-bit arithmetic, as the C++ size_t
+        key = (k0.astype(np.uint64) * _LATTICE_HASH + k1.astype(np.uint64)) * _LATTICE_HASH
+    slots = 2 * h * w
+    while 2 * n_keys >= slots:  # the table doubles whenever it is half full
+        slots *= 2
+    return probe_displacement((key % np.uint64(slots)).astype(np.int64), slots) / n_keys
+
+
+def probe_displacement(homes: np.ndarray, slots: int) -> int:
+    """Total slots linear probing carries keys past their home slots, in any insertion order.
+
+    Args:
+        homes: ``(M,)`` int home slot of each distinct key, ``0 <= homes < slots``, ``M < slots``.
+        slots: table size.
+
+    Returns:
+        The sum over keys of (slot taken - home slot), counted round the wrap.
+    """
+    load = np.bincount(homes, minlength=slots) - 1
+    excess = np.cumsum(np.concatenate([load, load]))  # twice round: the wrap's carry settles
+    carried = excess - np.minimum(np.minimum.accumulate(excess), 0)
+    return int(carried[slots:].sum())
+
+
+def working_size(h: int, w: int, params: CRFParams) -> tuple[int, int]:
+    """The size the CRF runs at for an ``h x w`` image: itself, unless its lattice is slow.
+
+    A size whose smoothness-kernel lattice probes badly (:func:`lattice_probe_cost` above
+    :data:`_PROBE_LIMIT`) becomes the nearest ``(h + dh, w + dw)``, ``0 <= dh, dw <= 4``, by
+    added area, that does not.  Without the smoothness kernel every size is kept.
+    """
+    if params.gaussian_compat <= 0:
+        return h, w
+    sxy = float(params.gaussian_sxy)
+    steps = sorted(
+        ((dh, dw) for dh in range(_PAD_STEPS + 1) for dw in range(_PAD_STEPS + 1)),
+        key=lambda d: ((h + d[0]) * (w + d[1]), d),
+    )
+    for dh, dw in steps:
+        if lattice_probe_cost(h + dh, w + dw, sxy) <= _PROBE_LIMIT:
+            return h + dh, w + dw
+    return h, w
 
 
 #: bytes a CRF object with both kernels holds per pixel (measured: 18.3 MB for 300 x 390 px)
