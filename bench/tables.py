@@ -1176,6 +1176,42 @@ def sim_views(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def crf_lattice(results: Path) -> str:
+    """``bench/bench_crf_lattice.py``: the CRF at the sizes whose smoothness lattice builds slowly,
+    moved and kept, and the move's decision on a held-out sample of sizes, errors both ways."""
+    r = _load("crf_lattice.json")
+    d = r["decision"]
+    lines = [
+        "| image size | the CRF runs at | CRF, moved | CRF, kept as it is | kept / moved | mask pixels differing |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for x in r["slow_sizes"]:
+        (h, w), (wh, ww) = x["size"], x["working_size"]
+        lines.append(
+            f"| {h} x {w} | {wh} x {ww} | {x['moved_s']:.3f} s | {x['kept_s']:.3f} s | "
+            f"{x['kept_s'] / x['moved_s']:.1f}x | {x['pixels_differing']} of {x['foreground_pixels']} foreground |"
+        )
+    worst = max(d["rows"], key=lambda x: x["slowdown"])
+    slow = d["slow_moved"] + d["slow_kept"]
+    fast = d["fast_moved"] + d["fast_kept"]
+    m = r["machine"]
+    lines += [
+        "",
+        f"Medians of the repeats (moved and kept alternating), smoothness kernel `sxy` 3, {m['cpu']} "
+        f"({', '.join(isa_names(m['isa']))}). The decision on {d['sample']} sizes drawn with seed {d['seed']} "
+        f"(not the seed the predictor was written with), a size *slow* when its kernel build per pixel is over "
+        f"{d['slow_factor']:g}x its `sxy`'s median: {d['slow_moved']} of {slow} slow sizes moved "
+        f"({d['slow_kept']} missed, {d['slow_seconds_total']:.1f} s of builds in all the slow ones), "
+        f"{d['fast_moved']} of {fast} fast sizes moved needlessly; the slowest, {worst['h']} x {worst['w']} at `sxy` "
+        f"{worst['sxy']:g}, built in {worst['build_s']:.2f} s, {worst['slowdown']:.0f}x the median per pixel, and was "
+        f"{'moved' if worst['moved'] else 'kept'}. The prediction takes {1000 * d['predict_s_median']:.0f} ms "
+        f"per size (median; at most {1000 * d['predict_s_max']:.0f} ms), once per size in a process. The bench "
+        f"started at a load average of {r['load_before'][0]:.2f} and ended at {r['load_after'][0]:.2f}. "
+        f"File: {_provenance('crf_lattice')}.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "presence": presence,
@@ -1202,6 +1238,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "label_throughput": label_throughput,
     "stream": stream,
     "sim_views": sim_views,
+    "crf_lattice": crf_lattice,
 }
 
 
