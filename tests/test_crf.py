@@ -312,6 +312,7 @@ def test_working_size_moves_the_sizes_whose_lattice_probes_badly(size, slow) -> 
     assert crf_mod.working_size(h, w, CRFParams(gaussian_compat=0)) == size  # no lattice, no move
 
 
+@pytest.mark.slow
 @needs_crf
 def test_a_slow_size_runs_a_little_larger_and_keeps_the_mask(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(3)

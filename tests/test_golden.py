@@ -37,6 +37,7 @@ def two_threads():
     torch.set_num_threads(old)
 
 
+@pytest.mark.slow
 def test_vit_random_weights_scores_are_golden(two_threads) -> None:
     g = json.loads((GOLDEN / "vit_random_scores.json").read_text())
     m = AffCorrs.from_pretrained("dino_vits8", weights="random", config=SMALL)

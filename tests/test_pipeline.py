@@ -9,6 +9,7 @@ from affcorrs import AffCorrs, InputError, Support, TransferResult
 from helpers.scenes import SMALL
 
 
+@pytest.mark.slow
 def test_transfer_shapes_and_types(small_model, scene, scene_shifted):
     img, parts = scene
     sup = small_model.prepare_support(img, parts=parts)
@@ -35,6 +36,7 @@ def test_threshold_mode_is_scores_above_background(small_model, scene, scene_shi
         np.testing.assert_array_equal(res.masks[n], res.scores[n] > bg)
 
 
+@pytest.mark.slow
 def test_deterministic(small_model, scene, scene_shifted):
     a = small_model.transfer(small_model.prepare_support(scene[0], scene[1]), scene_shifted[0])
     b = small_model.transfer(small_model.prepare_support(scene[0], scene[1]), scene_shifted[0])
@@ -71,6 +73,7 @@ def test_keypoints(small_model, scene):
         small_model.prepare_support(scene[0], scene[1], keypoints={"grasp": [(500, 5)]})
 
 
+@pytest.mark.slow
 def test_misuse_is_loud(small_model, scene):
     img, parts = scene
     with pytest.raises(InputError, match="no support parts"):
@@ -312,6 +315,7 @@ def _same_result(a, b):
     np.testing.assert_array_equal(a.foreground, b.foreground)
 
 
+@pytest.mark.slow
 def test_describe_many_equals_describe_one_by_one(small_model):
     from helpers.scenes import make_scene
 
@@ -327,6 +331,7 @@ def test_describe_many_equals_describe_one_by_one(small_model):
         assert f.seconds["backbone"] > 0
 
 
+@pytest.mark.slow
 def test_transfer_many_equals_transfer(small_model, scene, scene_shifted):
     from helpers.scenes import make_scene
 

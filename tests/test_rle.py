@@ -97,6 +97,7 @@ def test_max_pixels_is_a_parameter():
     assert rle.decode(rle.encode(m), max_pixels=100).all()
 
 
+@pytest.mark.slow
 def test_fuzzed_rle_never_raises_anything_but_input_error():
     from hypothesis import given, settings
     from hypothesis import strategies as st

@@ -273,6 +273,7 @@ def _scene_with_camera():
     return rgb, depth, flat, tall, Camera(300.0, 300.0, w / 2, h / 2, depth_scale=1.0)
 
 
+@pytest.mark.slow
 def test_scene_in_memory_mode_records_votes_and_supports_and_applies_the_rule(tmp_path, model):
     rgb, depth, flat, tall, cam = _scene_with_camera()
     lib = Library(tmp_path / "scene")
@@ -319,6 +320,7 @@ def test_scene_transfer_uses_the_memorys_settings_unless_given(tmp_path, model):
         )  # fmt: skip
 
 
+@pytest.mark.slow
 def test_the_fused_shape_reference_is_the_weighted_mean_of_the_fused_supports_shapes(tmp_path, model):
     rgb, depth, flat, tall, cam = _scene_with_camera()
     lib = Library(tmp_path / "shapes")

@@ -11,6 +11,7 @@ from affcorrs.backbones.concat import ConcatBackbone, resample_to_grid
 from affcorrs.backbones.weights import WeightsInfo
 
 
+@pytest.mark.slow
 def test_resample_to_grid_is_exact_on_linear_maps() -> None:
     # patch 8 and patch 14 at stride 4 on a 64 x 64 image: centres 3.5 + 4i and 6.5 + 4j
     src, dst = PatchGrid.for_image(64, 64, patch=8, stride=4), PatchGrid.for_image(64, 64, patch=14, stride=4)

@@ -58,6 +58,7 @@ def test_relative_difference_is_the_largest_over_the_outputs():
     assert relative_difference((torch.ones(2),), (torch.tensor([1.0, float("nan")]),)) == float("inf")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("runtime", RUNTIME_PARAMS)
 @pytest.mark.parametrize("ceil", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_the_vgg_graph_equals_torch_at_every_shape(tmp_path, runtime, ceil):

@@ -182,6 +182,7 @@ def test_sampling_hits_pixel_centres(factor: int) -> None:
     torch.testing.assert_close(s.reshape(-1, 2), want, rtol=0, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_torchvision_state_dict(tmp_path: Path) -> None:
     sd = {}
     c_in = 3

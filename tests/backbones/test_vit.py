@@ -19,6 +19,7 @@ def vit(request):
     return backbones.create(request.param, "random", stride=4, precision="fp32")
 
 
+@pytest.mark.slow
 def test_grid_and_facets(vit):
     p = vit.patch_size
     H, W = 2 * p + 8, 3 * p
@@ -55,6 +56,7 @@ def test_token_facet_equals_the_model_forward(vits8_native):
     assert torch.allclose(ours, ref[:, 1:], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_class_token_is_the_model_forward_and_leaves_the_maps_as_they_were(vit):
     x = torch.rand(3, 2 * vit.patch_size + 4, 2 * vit.patch_size)
     plain = vit.extract(x, (9,), "key", saliency=True)
@@ -109,6 +111,7 @@ def vits8_fp32_bf16():
     return tuple(backbones.create("dino_vits8", "random", stride=4, precision=p) for p in ("fp32", "bf16"))
 
 
+@pytest.mark.slow
 def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights(vits8_fp32_bf16):
     # the test-only tiny ViT (dino_vits8's layout at width 48): the same code path, a fraction of the work
     x = torch.rand(3, 40, 48)
@@ -125,6 +128,7 @@ def test_bf16_weights_give_the_results_of_autocast_on_fp32_weights(vits8_fp32_bf
     assert n16 > 0.95 * sum(p.numel() for p in stored.parameters())  # half the memory
 
 
+@pytest.mark.slow
 def test_bf16_close_to_fp32(vits8_fp32_bf16):
     x = torch.rand(3, 48, 48)
     a, b = (bb.extract(x, (11,), "key", False).maps[11] for bb in vits8_fp32_bf16)
@@ -140,6 +144,7 @@ def _tiny_state(seed=0):
     return create("vit_small_patch8_224", seed=seed, **TINY_TIMM).state_dict()
 
 
+@pytest.mark.slow
 def test_load_official_layout(dino_file):
     bb = backbones.create("dino_vits8", dino_file, stride=4, precision="fp32")
     sd = torch.load(dino_file, weights_only=True)

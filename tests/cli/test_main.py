@@ -189,6 +189,7 @@ def test_bad_images(files, tiny_vit_file, tmp_path, capsys):
     assert "missing.jpg" in _bad(files, tiny_vit_file, tmp_path, capsys, target=tmp_path / "missing.jpg")
 
 
+@pytest.mark.slow
 def test_depth_cue_from_the_command_line(files, tiny_vit_file, tmp_path, capsys):
     """--support-depth / --target-depth feed the depth cue; result.json records them; a depth
     of the wrong size is refused with exit 2 and no output."""

@@ -59,6 +59,7 @@ def _same_outputs(a: Path, b: Path) -> None:
         np.testing.assert_array_equal(np.load(a / f"{n}_score.npy"), np.load(b / f"{n}_score.npy"))
 
 
+@pytest.mark.slow
 def test_several_targets_each_in_its_folder_as_one_call_each(files, tiny_vit_file, tmp_path, capsys):
     targets = [files / "targets" / "t0.png", files / "targets" / "t1.png", files / "other" / "t0.png"]
     out = tmp_path / "many"

@@ -17,6 +17,7 @@ from helpers.models import TINY_VIT
 TINY = {"load_size": 64, "stride": 8, "crf": False, "kmeans_iters": 5, "precision": "fp32"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("target_mask", ["object", "saliency"])
 def test_calibrate_iou_equals_eval_no_crf(
     umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path, target_mask: str
@@ -102,6 +103,7 @@ def test_run_grid_reweighted_cues_equal_describe(umdi_small: SimpleNamespace, ti
     assert len({res.results["intra"][si].tobytes() for si in range(16)}) > 8  # the grid points differ
 
 
+@pytest.mark.slow
 def test_loco_folds_are_leave_one_class_out_and_cached(
     umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -218,6 +220,7 @@ def test_eval_loco_refuses_uncalibrated_backbones(
         )
 
 
+@pytest.mark.slow
 def test_eval_no_depth_reads_no_depth(umdi_small: SimpleNamespace, tiny_vit_file: Path, tmp_path: Path) -> None:
     """--no-depth: the image-only foreground instead of the RGB-D one, and the depth cue refused."""
     from affcorrs.errors import InputError

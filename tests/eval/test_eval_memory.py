@@ -43,6 +43,7 @@ def test_held_out_choice_ignores_the_held_out_class():
     assert held_out_choice(rows, ["A", "B"]) == {"bowl": "A", "knife": "A", "mug": "B"}
 
 
+@pytest.mark.slow
 def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, tmp_path):
     model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
     s = run_memory(model, "memory-inter", umdi_small.root, tmp_path / "out", ks=(1, 2), rules=("weighted", "max"))
@@ -78,6 +79,7 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
     assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
 
 
+@pytest.mark.slow
 def test_run_memory_ranks_both_descriptors_on_the_same_transfers(umdi_small, tiny_vit_file, tmp_path):
     model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
     kw = {"ks": (1, 2), "rules": ("mean",), "rerank_ns": (3,), "rerank_ks": (1,)}
@@ -120,6 +122,7 @@ def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     assert not (tmp_path / "o").exists()  # refused before anything is written
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("split", ["inter", pytest.param("intra", marks=pytest.mark.slow)])  # two protocol runs each
 def test_the_paper_column_equals_the_harness_on_the_same_pairs(umdi_small, tiny_vit_file, tmp_path, split):
     # one scoring path: the memory protocol's mean over every support is the paper protocol's result

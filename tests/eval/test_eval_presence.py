@@ -88,6 +88,7 @@ def test_one_class_only_has_no_held_out_rule():
     assert math.isclose(s["rules"]["score"]["overall"]["recall"], 1.0)
 
 
+@pytest.mark.slow
 def test_run_presence_on_the_small_dataset_resumes_and_asks_every_part_the_memory_holds(
     umdi_small, tiny_vit_file, tmp_path
 ):

@@ -308,6 +308,7 @@ def test_runner_failure_gives_empty_prediction(umdi_small: SimpleNamespace) -> N
     assert notes and "smaller than one patch" in notes[0]["note"]
 
 
+@pytest.mark.slow
 @pytest.mark.needs(umdi.default_data_root().is_dir(), "real UMD_i data not available (../shared/data/UMD_i)")
 def test_real_data_whole_object_floor(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("AFFCORRS_PAPER_TABLES", raising=False)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import io
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from affcorrs.eval.report import _histogram_png  # bound before the fast tier's placeholder
 
 
+@pytest.mark.slow
 def test_a_histogram_is_a_drawn_png_of_the_figure_size():
     png = _histogram_png(np.array([0.05, 0.5, 0.52, 0.55, 0.97]), "grasp: 5 pairs, mean IoU 0.518")
     img = Image.open(io.BytesIO(png))

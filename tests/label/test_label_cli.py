@@ -31,6 +31,7 @@ def _args(c: SimpleNamespace, tmp_path: Path) -> list[str]:
     ]
 
 
+@pytest.mark.slow
 def test_label_folder_with_pngs_end_to_end(corpus: SimpleNamespace, tmp_path: Path, capsys) -> None:
     images = corpus.root / "images"
     out = images / "labels"  # inside the corpus: its masks must never become images of the next run

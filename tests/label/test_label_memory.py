@@ -85,6 +85,7 @@ def test_named_support_rows_record_presence(corpus: SimpleNamespace, tmp_path: P
     assert "memory" not in read_labels(tmp_path / "o")[1]["key"]
 
 
+@pytest.mark.slow
 def test_resume_with_another_memory_reuses_no_rows(
     two_mugs: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

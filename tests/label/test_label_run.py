@@ -58,6 +58,7 @@ def test_corpus_with_bad_images_is_labelled_whole(corpus: SimpleNamespace, tmp_p
     assert not (out / "chunks").exists()
 
 
+@pytest.mark.slow
 def test_rerun_skips_what_is_done_and_retries_failures(corpus: SimpleNamespace, tmp_path: Path) -> None:
     out = tmp_path / "out"
     first = _run(corpus, out)
@@ -78,6 +79,7 @@ def test_rerun_skips_what_is_done_and_retries_failures(corpus: SimpleNamespace, 
     assert same.equals(third.table)
 
 
+@pytest.mark.slow
 def test_changed_support_is_labelled_again(corpus: SimpleNamespace, tmp_path: Path) -> None:
     out = tmp_path / "out"
     _run(corpus, out)
@@ -152,6 +154,7 @@ def _used(table) -> set[str]:
     return {u["support"] for r in table.to_pylist() if r["supports"] for u in json.loads(r["supports"])}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change", ["remove", "add", "replace"])
 def test_auto_run_stops_when_the_library_changes_and_the_rerun_relabels_the_old_state(
     corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, change: str
@@ -192,6 +195,7 @@ def test_auto_run_stops_when_the_library_changes_and_the_rerun_relabels_the_old_
     assert read_labels(out)[1]["supports"]["auto"]["fingerprint"] == c.lib.state().digest()
 
 
+@pytest.mark.slow
 def test_named_run_stops_and_the_rerun_relabels_only_the_changed_support(
     corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -236,6 +240,7 @@ def test_a_change_while_the_run_sets_up_stops_before_any_image(
     assert _run(corpus, tmp_path / "out").n_labelled == 5
 
 
+@pytest.mark.slow
 def test_cli_run_that_the_library_changes_under_exits_2_with_one_line(
     corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
@@ -279,6 +284,7 @@ def test_cli_run_that_the_library_changes_under_exits_2_with_one_line(
 # --------------------------------------------------------------------------- the last write
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("err", [errno.ENOSPC, errno.EROFS])
 def test_labels_that_cannot_be_written_keep_the_chunks(
     corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, err: int

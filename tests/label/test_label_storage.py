@@ -92,6 +92,7 @@ def test_snapshot_manifest_naming_a_file_outside_the_library_is_refused() -> Non
 # --------------------------------------------------------------------------- reading and listing
 
 
+@pytest.mark.slow
 def test_objects_are_listed_and_read_with_their_size_checked_first(s3env: Weed) -> None:
     s3env.put("read/a.png", b"x" * 100)
     s3env.put("read/sub/b.JPG", b"y")
@@ -129,6 +130,7 @@ def test_wrong_credentials_say_so_and_never_show_the_key(s3env: Weed, monkeypatc
     assert "wrong-secret-Kx7" not in str(ei.value)
 
 
+@pytest.mark.slow
 def test_an_unreachable_endpoint_names_it_and_says_how_to_resume(s3env: Weed, monkeypatch) -> None:
     with pytest.raises(StorageError) as ei:
         Folder(f"s3://{BUCKET}/out", Store("http://127.0.0.1:9")).check()
@@ -170,6 +172,7 @@ def test_a_snapshot_file_changed_after_the_manifest_is_refused(s3env: Weed, corp
 # --------------------------------------------------------------------------- labelling
 
 
+@pytest.mark.slow
 def test_s3_run_equals_the_local_run_and_leaks_no_key(
     s3env: Weed, corpus: SimpleNamespace, tmp_path: Path, caplog, capsys
 ) -> None:
@@ -215,6 +218,7 @@ def test_hostile_objects_become_error_rows_naming_the_url(s3env: Weed, corpus: S
     assert f"{big} is {len(big_bytes):,} bytes, over the limit" in s.failed[big]
 
 
+@pytest.mark.slow
 def test_cli_exports_the_library_and_labels_from_s3(s3env: Weed, corpus: SimpleNamespace, monkeypatch, capsys) -> None:
     _upload(s3env, "cli/images", corpus.good[:2])
     monkeypatch.delenv("AWS_ENDPOINT_URL")

@@ -137,6 +137,7 @@ def test_fifo_in_the_corpus_folder_gives_error_rows_and_the_run_finishes(
     assert all(r["error"] is None and r["rle"] for k in ("img_0.png", "img_1.png") for r in by[k])
 
 
+@pytest.mark.slow
 def test_a_read_that_hangs_times_out_into_error_rows(
     corpus: SimpleNamespace, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -269,6 +270,7 @@ def labeller(corpus: SimpleNamespace) -> Labeller:
     return Labeller(model, {"mug": prepare_library_support(corpus.lib, model, "mug")}, read_timeout=0.3)
 
 
+@pytest.mark.slow
 def test_labeller_read_timeout_gives_error_rows(
     labeller: Labeller, corpus: SimpleNamespace, monkeypatch: pytest.MonkeyPatch
 ) -> None:

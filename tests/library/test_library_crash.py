@@ -84,6 +84,7 @@ def lib(tmp_path, _templates):
 REMOVAL_STEPS = [("remove:marked", 1), ("remove:committed", 1), ("discard:renamed", 1), ("discard:renamed", 2)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize("step,nth", REMOVAL_STEPS)
 def test_a_killed_removal_is_undone_or_finished(lib, step, nth, how):
@@ -132,6 +133,7 @@ def test_check_fix_of_a_removal_reports_each_folder(lib):
 # ---------------------------------------------------------------- replace
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize(
     "step", ["commit:staged", "commit:marked", "commit:renamed", "commit:committed", "commit:unmarked"]
@@ -170,6 +172,7 @@ IMPORT_STEPS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", REPAIRS)
 @pytest.mark.parametrize("step,nth", IMPORT_STEPS)
 def test_a_killed_import_is_all_or_nothing_and_a_rerun_succeeds(lib, exported, step, nth, how):

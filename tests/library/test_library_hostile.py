@@ -300,6 +300,7 @@ def png_13000() -> bytes:
     return buf.getvalue()
 
 
+@pytest.mark.slow
 def test_import_checks_the_pixel_count_before_decoding(exported, tmp_path, png_13000):
     """A 13000 x 13000 PNG of a few hundred KB, with matching sizes in support.json."""
     (exported / "image.png").write_bytes(png_13000)

@@ -242,6 +242,7 @@ def _lib(f, *argv):
     return main(["library", "--library", str(f["lib"]), *map(str, argv)])
 
 
+@pytest.mark.slow
 def test_cli_add_negative_list_show(files, tmp_path, capsys):
     assert _lib(files, "add", "ball", files["ball"], "--negative", "--class", "ball") == 0
     assert "added 'ball' (negative: no parts)" in capsys.readouterr().out

@@ -239,6 +239,7 @@ def _writer(root, n: int) -> None:
             lib.remove_many(["x", "y"])  # and go together
 
 
+@pytest.mark.slow
 def test_states_never_mix_two_generations_under_a_concurrent_writer(lib):
     img, parts = make_scene(0)
     lib.add_many([dict(name=n, image=img, parts=parts, notes="start") for n in ("x", "y")])

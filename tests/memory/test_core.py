@@ -500,6 +500,7 @@ def _per_view_transfer(mem, mt, parts, s):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "settings",
     [MemorySettings(), MemorySettings(rerank="sim", top_k=3, fusion="weighted"),
@@ -530,6 +531,7 @@ def test_describing_the_entries_shows_a_progress_bar_only_when_asked_and_cold(li
     assert capsys.readouterr().err == ""  # warm: nothing to describe, no bar
 
 
+@pytest.mark.slow
 def test_cli_auto_progress_flag(lib, tiny_vit_file, tmp_path, capsys):
     files = write_pngs(tmp_path / "in")
     base = ["transfer", "--support", "auto", str(files["target"]), "--library", str(lib.root), "--part", "grasp",

@@ -116,6 +116,7 @@ POISONS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("poison", list(POISONS))
 def test_a_poisoned_store_is_a_miss_and_is_described_again(lib, model, poison, describes, caplog):
     edit, misses = POISONS[poison]
@@ -135,6 +136,7 @@ def test_a_poisoned_store_is_a_miss_and_is_described_again(lib, model, poison, d
     assert describes["views"] == 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["another key", "not a safetensors file", "no manifest"])
 def test_a_store_of_another_key_or_unreadable_is_ignored_whole(lib, model, damage, describes, caplog):
     good = Memory(lib, model)._matrix.copy()

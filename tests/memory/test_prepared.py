@@ -47,6 +47,7 @@ def _counting_prepare(monkeypatch):
     return calls
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["model", "geo_model"])
 def test_a_support_read_back_equals_the_one_prepared_and_runs_no_kmeans(
     lib, which, request, monkeypatch, tiny_vit_file

@@ -83,6 +83,7 @@ def guarded(make_service, request):
         yield url
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("guarded", [1.0], indirect=True)  # the cap is asked while all five are open
 def test_a_slow_head_is_cut_and_the_cap_holds_meanwhile(guarded):
     t0 = time.monotonic()  # before the first connection: its deadline runs from its accept
@@ -98,6 +99,7 @@ def test_a_slow_head_is_cut_and_the_cap_holds_meanwhile(guarded):
     assert httpx.get(f"{guarded}/healthz", timeout=5).status_code == 200  # the slow ones are gone
 
 
+@pytest.mark.slow
 def test_an_idle_connection_is_closed(guarded):
     s = _connect(guarded)
     t0 = time.monotonic()
@@ -105,6 +107,7 @@ def test_an_idle_connection_is_closed(guarded):
     assert 0.8 * DEADLINE < time.monotonic() - t0 < DEADLINE + 2 and _status(got.get(0, b"HTTP/1.1 408 ")) == 408
 
 
+@pytest.mark.slow
 def test_the_head_deadline_is_per_request_on_a_kept_alive_connection(guarded):
     with httpx.Client(base_url=guarded, timeout=5) as c:  # one connection, kept alive
         for _ in range(4):
@@ -121,6 +124,7 @@ def test_the_head_deadline_is_per_request_on_a_kept_alive_connection(guarded):
     assert (data + rest).count(b"HTTP/1.1 200") == 2 and rest.count(b"HTTP/1.1 408 ") == 1, got
 
 
+@pytest.mark.slow
 def test_a_slow_body_is_408_and_closed(guarded):
     s = _connect(guarded)
     s.sendall(SLOW_BODY_HEAD)

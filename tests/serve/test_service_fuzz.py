@@ -187,6 +187,7 @@ def test_fuzz_rle_and_names(make_service, tmp_path):
     assert all(max(s) < 500 for s in seen.values()), seen
 
 
+@pytest.mark.slow
 def test_rle_strategies_reach_the_decoder():
     """The fuzz counts cover the decoder's refusals (a quick check of the strategies' reach)."""
     from hypothesis import find

@@ -55,6 +55,7 @@ def _until(cond, timeout=10.0):
         time.sleep(0.02)
 
 
+@pytest.mark.slow
 def test_reads_answer_and_the_full_line_sheds_while_the_model_is_busy(make_service, held_model):
     inside, gate = held_model
     app, _ = make_service(limits=Limits(max_queue=1, request_timeout=30))
@@ -86,6 +87,7 @@ def test_reads_answer_and_the_full_line_sheds_while_the_model_is_busy(make_servi
         assert (h["busy"], h["queued"]) == (0, 0)
 
 
+@pytest.mark.slow
 def test_a_request_that_cannot_start_in_time_is_503_and_the_model_is_free_after(make_service, held_model):
     inside, gate = held_model
     app, _ = make_service(limits=Limits(max_queue=2, request_timeout=0.5))
@@ -147,6 +149,7 @@ def _asgi(app, receive_chunks, timeout_headers=()):
     return start["status"], dict(start["headers"]), data, time.perf_counter() - t0
 
 
+@pytest.mark.slow
 def test_a_body_that_does_not_arrive_in_time_is_408_and_closes(make_service):
     app, lib = make_service(limits=Limits(body_timeout=0.3))
     status, headers, data, took = _asgi(app, [(0, b'{"name": ', True), (0.2, b'"x"', True), (0.2, b"", True)])

@@ -84,6 +84,7 @@ def test_auto_transfer_returns_masks_presence_and_supports(client, service, targ
     assert d["provenance"]["memory"]["views"] == ["original", "mirror"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fusion", FUSION_RULES)
 def test_k_identical_supports_equal_the_named_support(client, service, target_b64, fusion):
     _, lib = service
@@ -162,6 +163,7 @@ def test_the_memory_is_cached_per_library_state(client, service, target_b64):
     assert [h["support"] for h in d["supports"]["grasp"]] == ["mug"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "change,status,message",
     [

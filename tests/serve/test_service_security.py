@@ -130,6 +130,7 @@ def test_allowed_hosts_setting(make_service):
         ServiceSettings(allowed_hosts="localhost")
 
 
+@pytest.mark.slow
 def test_real_server_refuses_a_rebinding_page(service):
     import httpx
 
@@ -289,6 +290,7 @@ def test_token_checked_before_the_body_is_read(make_service):
         assert r.status_code == 401
 
 
+@pytest.mark.slow
 def test_access_log_never_shows_the_token(make_service):
     """A real uvicorn server with its access log on: the token in a URL is redacted."""
     import httpx
@@ -366,6 +368,7 @@ def huge_png(huge_png_bytes) -> str:
     return base64.b64encode(huge_png_bytes).decode()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["target", "target_mask", "depth", "support image", "support part", "library image"])
 def test_huge_image_is_too_large_not_unreadable(shared_client, huge_png, where):
     img, parts = make_scene(0)

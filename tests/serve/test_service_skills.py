@@ -15,6 +15,7 @@ from helpers.server import b64png, unpng
 from helpers.synth import box_scene
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("depth_scale", [0.001, 0.0001])
 @pytest.mark.parametrize("support", ["inline", "library", "auto"])
 def test_service_skill_positions_equal_the_library_in_metres(client, service, support, depth_scale):

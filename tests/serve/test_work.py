@@ -54,6 +54,7 @@ def test_model_is_held_one_at_a_time_in_arrival_order():
     assert order == ["B", "C", "D"] and q.waiting == 0
 
 
+@pytest.mark.slow
 def test_a_wait_past_the_time_limit_is_busy_and_leaves_nobody_holding_the_model():
     q = ModelQueue(max_queue=2, timeout_s=0.3)
     gate, inside = threading.Event(), threading.Event()

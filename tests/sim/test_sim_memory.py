@@ -54,6 +54,7 @@ def test_memory_objects_cover_every_kind_with_their_parts():
 _DISJOINT = [(0, 10)] + [pytest.param(seed, 50, marks=pytest.mark.slow) for seed in SEEDS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("seed", "trials"), _DISJOINT)
 def test_the_memory_never_holds_a_trials_object(seed, trials):
     """No memory entry is the same object (kind and parameters) as any object of the first
@@ -86,6 +87,7 @@ _RENDERED = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kinds", _RENDERED)
 def test_memory_library_renders_every_entry_with_its_part(tmp_path, kinds):
     """The library (no model needed): every entry rendered as the supports are, positives with

@@ -58,12 +58,14 @@ def _run(skill, scene, mutate=None):
         w.close()
 
 
+@pytest.mark.slow
 def test_oracle_grasp_lifts_the_screwdriver():
     ex, body = _run("grasp", easy_scene("grasp"))
     assert ex["held_body"] == body
     assert 0.01 < ex["finger_opening_after_close_m"] < 0.04  # closed on the handle, not on air
 
 
+@pytest.mark.slow
 def test_grasp_beside_the_object_lifts_nothing():
     def off(g):
         return {**g, "position": [g["position"][0], g["position"][1] + 0.12, g["position"][2]]}

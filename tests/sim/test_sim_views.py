@@ -30,6 +30,7 @@ def test_the_occluded_setting_draws_singles_scene():
         assert o.setting == "occluded" and o.to_dict()["objects"] == s.to_dict()["objects"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("skill", ["grasp", "contain"])
 def test_the_occluder_hides_the_part_from_the_first_camera_only_and_no_camera_sees_the_robot(skill):
     pytest.importorskip("pybullet")
@@ -53,6 +54,7 @@ def test_the_occluder_hides_the_part_from_the_first_camera_only_and_no_camera_se
         w.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cameras", [1, 3])
 def test_the_fused_oracle_finds_the_occluded_part_with_three_cameras(cameras):
     pytest.importorskip("pybullet")

@@ -17,6 +17,7 @@ def test_same_seed_same_scene_other_seed_other_scene():
     assert a != sample_scene("grasp", "multiple", 7, 4).to_dict()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("skill", ["grasp", "contain"])
 def test_settings_hold_the_right_objects(skill):
     for t in range(6):
@@ -31,6 +32,7 @@ def test_settings_hold_the_right_objects(skill):
             assert (skill in o.spec.affordances) == (o.role == "target")
 
 
+@pytest.mark.slow
 def test_no_two_objects_touch():
     for skill in ("grasp", "contain"):
         for t in range(6):

@@ -244,6 +244,7 @@ def _view_argv(files, out, views, over=()):
     return argv + list(over)
 
 
+@pytest.mark.slow
 def test_one_view_gives_exactly_the_single_view_answer(files, tmp_path):
     assert main(_args(files, tmp_path / "one")) == 0
     assert main(_view_argv(files, tmp_path / "view", [(files["img"], files["depth"], files["cam"])])) == 0
@@ -254,6 +255,7 @@ def test_one_view_gives_exactly_the_single_view_answer(files, tmp_path):
         assert (tmp_path / "one" / f).read_bytes() == (tmp_path / "view" / f).read_bytes()
 
 
+@pytest.mark.slow
 def test_two_views_fuse_in_3d_and_a_views_json_folder_gives_the_same(files, tmp_path):
     v1, v2 = (str(files["img"]), str(files["depth"]), str(files["cam"])), _second_view(tmp_path)
     out = tmp_path / "two"

@@ -23,6 +23,7 @@ def frames(n: int = 3, h: int = 24, w: int = 32) -> list[tuple[np.ndarray, np.nd
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
 @pytest.mark.parametrize("colour,depth", [("rgb8", "16UC1"), ("bgr8", "32FC1")])
 def test_frames_decode_to_rgb_and_metres(tmp_path, storage, colour, depth):
