@@ -20,6 +20,11 @@ Besides the inputs, the engine and the model, two options bound what one bad fil
 for an S3-compatible store; the keys from the AWS environment, never recorded): the library is
 then a snapshot written by ``affcorrs library export NAME... --to s3://...``.
 
+``--camera FILE [--depth-suffix _depth.png]`` adds each found part's skill from the image's
+depth beside it (``NAME_depth.png`` for ``NAME.png``): the columns ``skill``, ``skill_output``
+(the skill's JSON with its 6-DoF ``pose``, as ``affcorrs skill`` and the service write it) and
+``skill_error``.
+
 A run works on one state of the library (printed with its generation): when the library
 changes during the run, it stops with exit code 2 and one line saying how to resume (rerun the
 same command); rows labelled under a state that differs for them are labelled again then, and
@@ -32,6 +37,7 @@ from __future__ import annotations
 import argparse
 import logging
 
+from ..camera import load_camera
 from ..errors import InputError
 from ..label.storage import Store, is_url, join
 from ..library.store import check_part_name
@@ -143,6 +149,19 @@ def add_label_parser(sub: argparse._SubParsersAction) -> None:
         "ray: blocks of at most N images), so a killed or stuck run keeps them (default "
         "%(default)d, >= 1)",
     )
+    p.add_argument(
+        "--camera",
+        metavar="FILE",
+        help="the corpus' camera (JSON/YAML: fx, fy, cx, cy, depth_scale, pose as for affcorrs skill): each found "
+        "part's skill and 6-DoF pose from the image's depth beside it, in the columns skill, skill_output, skill_error",
+    )
+    p.add_argument(
+        "--depth-suffix",
+        default="_depth.png",
+        metavar="SUFFIX",
+        help="with --camera: image NAME.EXT's depth is NAME + SUFFIX (default %(default)s; files with it are not "
+        "labelled as images)",
+    )
     p.add_argument("--png", action="store_true", help="also write OUT/masks/<image>/<support>/<part>.png (0/255)")
     p.add_argument("--overwrite", action="store_true", help="delete the labels already in OUT instead of resuming")
     p.add_argument(
@@ -162,6 +181,7 @@ def cmd_label(args: argparse.Namespace) -> int:
         import pyarrow  # noqa: F401
     except ImportError:
         raise InputError("affcorrs label needs pyarrow", 'pip install "affcorrs[label]"') from None
+    from ..label.core import LabelSkills  # (as label.run: pyarrow, only when `affcorrs label` runs)
     from ..label.run import label_corpus, open_library  # imports pyarrow: only `affcorrs label` runs it
 
     library = getattr(args, "library", None)
@@ -177,6 +197,7 @@ def cmd_label(args: argparse.Namespace) -> int:
             "--part is for --support auto (a named support brings its own parts)", "drop --part, or use --support auto"
         )
     settings = memory_settings(args)
+    skills = LabelSkills(load_camera(args.camera), args.depth_suffix) if args.camera else None
     store = Store(args.endpoint_url)
     if auto:  # the library and its parts, checked before the model loads
         lib = open_library(library, store)  # never creates one (a snapshot: downloaded once)
@@ -202,6 +223,7 @@ def cmd_label(args: argparse.Namespace) -> int:
         parts=parts or None,
         memory=settings,
         endpoint_url=args.endpoint_url,
+        skills=skills,
     )
     rate = s.run.get("images_per_second")
     if s.relabelled:

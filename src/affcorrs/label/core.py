@@ -14,7 +14,11 @@ row per (support, part):
 * ``rle``: the part's mask (COCO RLE, :func:`affcorrs.rle.encode`, as JSON);
 * ``score``: :func:`part_score`, the mean of the part's score map over its mask;
 * ``fraction``: mask pixels / image pixels;
-* ``present``: whether the part was found (the result's ``presence``).
+* ``present``: whether the part was found (the result's ``presence``);
+* with ``--camera`` (:class:`LabelSkills`: the corpus' camera, each image's depth beside it),
+  ``skill`` (the part's skill, :func:`affcorrs.skillnames.bind`), ``skill_output`` (the skill's
+  ``to_dict()`` as JSON, its 6-DoF ``pose`` included: the one shape ``affcorrs skill`` and the
+  service write) and ``skill_error`` (why a bound, found part has no output).
 
 With ``--support auto`` (:class:`LabelMemory`) the worker holds a
 :class:`~affcorrs.memory.Memory` of the library instead of prepared supports (built once per
@@ -39,6 +43,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +52,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..camera import Camera
 from ..config import Config
 from ..errors import AffCorrsError, InputError, LibraryChanged, StorageError, WorkerSetupError
 from ..library import Library, prepare_library_support
@@ -55,7 +61,9 @@ from ..memory import AUTO, MEMORY_VERSION, Memory, MemorySettings
 from ..pipeline import AffCorrs
 from ..records import Support
 from ..rle import encode
-from .storage import Store, load_image, open_library
+from ..skillnames import bind
+from ..skills.registry import run_skill
+from .storage import Store, load_depth, load_image, open_library
 from .table import Row, run_key, support_fingerprint, write_mask_pngs
 
 log = logging.getLogger(__name__)
@@ -64,6 +72,7 @@ __all__ = [
     "DEFAULT_READ_TIMEOUT",
     "Labeller",
     "LabelMemory",
+    "LabelSkills",
     "WorkerSetupError",
     "WorkerSpec",
     "error_kind",
@@ -72,6 +81,7 @@ __all__ = [
     "kind_error",
     "part_rows",
     "part_score",
+    "part_skills",
 ]
 
 
@@ -112,6 +122,37 @@ class LabelMemory:
 
 
 @dataclass(frozen=True)
+class LabelSkills:
+    """``--camera``: the skills of each labelled part from the image's depth (picklable).
+
+    Attributes:
+        camera: the corpus' camera (intrinsics, ``depth_scale``, optional camera-to-world pose:
+            the poses' ``frame_id`` is ``world`` with one, else the optical frame).
+        depth_suffix: an image ``NAME.EXT``'s depth is ``NAME`` + this (a 16-bit PNG in units
+            of ``depth_scale``, or float metres as ``.npy`` / TIFF); files with it are not images.
+    """
+
+    camera: Camera
+    depth_suffix: str = "_depth.png"
+
+    def __post_init__(self) -> None:
+        if not self.depth_suffix or "/" in self.depth_suffix or "\\" in self.depth_suffix:
+            raise InputError(
+                f"--depth-suffix {self.depth_suffix!r} is not a file-name ending",
+                "give the ending that turns an image's name (without its extension) into its depth's, e.g. _depth.png",
+            )
+
+    def depth_of(self, image: str) -> str:
+        """The depth file (or ``s3://`` object) of ``image``."""
+        stem, _ = os.path.splitext(image)
+        return stem + self.depth_suffix
+
+    def key(self) -> dict[str, Any]:
+        """The run key's ``skills``: what the skill columns depend on."""
+        return {"camera": self.camera.to_dict(), "depth_suffix": self.depth_suffix}
+
+
+@dataclass(frozen=True)
 class WorkerSpec:
     """What a worker process or Ray actor needs to build its :class:`Labeller` (picklable).
 
@@ -131,6 +172,7 @@ class WorkerSpec:
             (:func:`state_fingerprints`): a worker whose state differs refuses to label
             (:class:`~affcorrs.errors.LibraryChanged`); None: not checked.
         store: how to reach object storage (``s3://`` images, library snapshot); it holds no key.
+        skills: ``--camera``: each part's skill from the image's depth (None: no skill columns).
     """
 
     backbone: str
@@ -147,6 +189,7 @@ class WorkerSpec:
     memory: LabelMemory | None = None
     fingerprints: dict[str, str] | None = field(default=None, hash=False)
     store: Store = field(default_factory=Store)
+    skills: LabelSkills | None = None
 
 
 #: the errors a worker passes to the driver by kind (the rest of its errors are set-up errors)
@@ -198,6 +241,7 @@ def part_rows(
     scores: Mapping[str, np.ndarray],
     present: Mapping[str, bool] | None = None,
     used: Mapping[str, Sequence[Mapping[str, Any]]] | None = None,
+    skills: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[Row]:
     """The rows of one (image, support): one per part, in ``masks``' order.
 
@@ -207,6 +251,8 @@ def part_rows(
         present: part -> whether it was found (default: True for every part).
         used: ``--support auto``: part -> the supports fused (``support``, ``view``, ``score``,
             ``weight``), stored as JSON in ``supports``; None: ``supports`` is null.
+        skills: part -> its ``skill``, ``skill_output`` (dict, stored as JSON) and
+            ``skill_error`` (:func:`part_skills`); None: the skill columns are null.
     """
     rows = []
     for part, m in masks.items():
@@ -222,9 +268,60 @@ def part_rows(
                 "error": None,
                 "present": True if present is None else bool(present[part]),
                 "supports": None if used is None else json.dumps([dict(u) for u in used[part]]),
+                **_skill_columns(None if skills is None else skills.get(part)),
             }
         )
     return rows
+
+
+def _skill_columns(got: Mapping[str, Any] | None) -> dict[str, Any]:
+    got = got or {}
+    out = got.get("skill_output")
+    return {
+        "skill": got.get("skill"),
+        "skill_output": None if out is None else json.dumps(out),
+        "skill_error": got.get("skill_error"),
+    }
+
+
+def part_skills(
+    masks: Mapping[str, np.ndarray],
+    present: Mapping[str, bool],
+    depth_m: np.ndarray | None,
+    camera: Camera,
+    depth_error: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Each part's skill on one image, as ``affcorrs skill`` and the service run it.
+
+    Args:
+        masks: part -> ``(H, W)`` bool mask; present: part -> found.
+        depth_m: ``(H, W)`` metres (0 invalid), or None when it could not be read
+            (``depth_error`` says why).
+        camera: the image's camera.
+
+    Returns:
+        part -> ``{"skill", "skill_output", "skill_error"}``: the bound skill (None for an
+        unbound part, whose other two are None), its ``to_dict()`` when it ran, else why not
+        (the part not found, no depth, the skill's own error).
+    """
+    out: dict[str, dict[str, Any]] = {}
+    binding = bind(list(masks))
+    for part in masks:
+        skill = binding.get(part)
+        got: dict[str, Any] = {"skill": skill, "skill_output": None, "skill_error": None}
+        if not skill:
+            pass
+        elif not present[part] or not np.asarray(masks[part]).any():
+            got["skill_error"] = "the part was not found"
+        elif depth_m is None:
+            got["skill_error"] = depth_error
+        else:
+            try:
+                got["skill_output"] = run_skill(skill, masks[part], depth_m, camera, part=part).to_dict()
+            except AffCorrsError as exc:
+                got["skill_error"] = exc.message
+        out[part] = got
+    return out
 
 
 def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> list[Row]:
@@ -240,6 +337,7 @@ def error_rows(image: str, support: str, parts: Sequence[str], error: str) -> li
             "error": error,
             "present": None,
             "supports": None,
+            **_skill_columns(None),
         }
         for p in parts
     ]
@@ -287,6 +385,8 @@ class Labeller:
             generation of that state: checked before and after each image (LibraryChanged when
             it moved); None: not checked.
         store: how to reach object storage for ``s3://`` images.
+        skills: ``--camera``: run each found part's skill on the image's depth
+            (:class:`LabelSkills`); None: the skill columns are null.
     """
 
     def __init__(
@@ -301,6 +401,7 @@ class Labeller:
         library: Library | None = None,
         generation: int | None = None,
         store: Store | None = None,
+        skills: LabelSkills | None = None,
     ) -> None:
         if (memory is None) != (settings is None):
             raise ValueError("a memory needs its settings, and settings their memory")
@@ -316,6 +417,7 @@ class Labeller:
         self.read_timeout = read_timeout
         self.library, self.generation = library, generation
         self.store = store or Store()
+        self.skills = skills
         self._once = _OnceFilter()  # the pipeline's per-transfer warnings ("only the support has depth"), once
 
     @classmethod
@@ -335,7 +437,8 @@ class Labeller:
                 spec.backbone, weights=spec.weights, config=spec.config, device=spec.device, apply_calibration=False
             )
             key = run_key(model.provenance())
-            want = {k: v for k, v in spec.key.items() if k != "memory"}  # the model alone (the memory: spec.memory)
+            # the model alone (the memory and the skills: spec.memory, spec.skills)
+            want = {k: v for k, v in spec.key.items() if k not in ("memory", "skills")}
             diff = sorted(k for k in set(key) | set(want) if key.get(k) != want.get(k))
             if diff:
                 shown = "; ".join(f"{k}: driver {want.get(k)!r}, worker {key.get(k)!r}" for k in diff)
@@ -378,6 +481,7 @@ class Labeller:
             library=lib,
             generation=state.generation,
             store=spec.store,
+            skills=spec.skills,
         )
 
     def label(self, image: str, supports: Sequence[str] | None = None) -> list[Row]:
@@ -431,6 +535,7 @@ class Labeller:
         except Exception as exc:  # noqa: BLE001 - a bad image is a row, never the end of the run
             self._warn(image, None, exc)
             return [r for n in names for r in error_rows(image, n, self.parts[n], error_text(exc))]
+        depth_m, depth_error = self._depth(image, rgb.shape[:2])
         rows: list[Row] = []
         for n in names:
             parts = self.parts[n]
@@ -445,13 +550,38 @@ class Labeller:
                     res = model.transfer(self.supports[n], target)
                     used = None
                 masks = {p: res.masks[p] for p in parts}
-                rows.extend(part_rows(image, n, masks, res.scores, {p: res.present(p) for p in parts}, used))
+                present = {p: res.present(p) for p in parts}
+                skills = None
+                if self.skills is not None:
+                    skills = part_skills(masks, present, depth_m, self.skills.camera, depth_error)
+                rows.extend(part_rows(image, n, masks, res.scores, present, used, skills))
             except LibraryChanged:
                 raise
             except Exception as exc:  # noqa: BLE001 - as above, for one support
                 self._warn(image, n, exc)
                 rows.extend(error_rows(image, n, parts, error_text(exc)))
         return rows
+
+    def _depth(self, image: str, shape: tuple[int, int]) -> tuple[np.ndarray | None, str | None]:
+        """``image``'s depth in metres and None, or None and why it cannot be used (no skills)."""
+        if self.skills is None:
+            return None, None
+        src = self.skills.depth_of(image)
+        try:
+            depth = load_depth(
+                src,
+                self.store,
+                shape,
+                depth_scale=self.skills.camera.depth_scale,
+                max_pixels=self.model.config.max_pixels,
+                read_timeout=self.read_timeout,
+            )
+        except (LibraryChanged, StorageError):
+            raise
+        except AffCorrsError as exc:
+            log.warning("depth of %s: %s", image, error_text(exc))
+            return None, f"depth {src}: {error_text(exc)}"
+        return depth, None
 
     @staticmethod
     def _warn(image: str, support: str | None, exc: BaseException) -> None:

@@ -72,7 +72,7 @@ from ..library.store import ADD_PART_HINTS, LibraryState, wanted_parts
 from ..memory import AUTO, Memory, MemorySettings
 from ..pipeline import AffCorrs
 from ..records import Support
-from .core import DEFAULT_READ_TIMEOUT, Labeller, LabelMemory, WorkerSpec, check_state, state_fingerprints
+from .core import DEFAULT_READ_TIMEOUT, Labeller, LabelMemory, LabelSkills, WorkerSpec, check_state, state_fingerprints
 from .local import run_local
 from .ray_engine import run_ray
 from .sources import image_paths
@@ -239,6 +239,7 @@ def label_corpus(
     parts: Sequence[str] | None = None,
     memory: MemorySettings | None = None,
     endpoint_url: str | None = None,
+    skills: LabelSkills | None = None,
 ) -> LabelSummary:
     """Label every image of a corpus with the parts of library supports.
 
@@ -270,6 +271,9 @@ def label_corpus(
             (default ``MemorySettings()``).
         endpoint_url: the S3-compatible store of the ``s3://`` URLs (default
             ``$AWS_ENDPOINT_URL_S3`` / ``$AWS_ENDPOINT_URL``, else AWS).
+        skills: ``--camera``: each found part's skill (and its 6-DoF pose) from the image's
+            depth beside it (:class:`~affcorrs.label.core.LabelSkills`; the depth files are not
+            labelled as images); in the run key, so a folder of another camera is refused.
 
     Returns:
         :class:`LabelSummary`.
@@ -305,6 +309,13 @@ def label_corpus(
     folder = Folder(out, store)
     out = Path(folder.url) if not folder.remote else folder.url
     paths = image_paths(images, exclude=[folder.url], store=store)
+    if skills is not None:  # an image's depth is beside it, not an image of the corpus
+        paths = [p for p in paths if not p.endswith(skills.depth_suffix)]
+        if not paths:
+            raise InputError(
+                f"every image of {os.fspath(images)} ends with the depth suffix {skills.depth_suffix!r}",
+                "give the folder of the colour images, or another --depth-suffix",
+            )
     th = threads or max(1, (os.cpu_count() or 1) // workers)
     started, t0 = _now(), time.perf_counter()
     with locked(folder), _torch_threads(th):  # the supports are prepared with the workers' thread count
@@ -316,9 +327,9 @@ def label_corpus(
             if auto:
                 memory = Memory(state, model, settings.settings)  # fills the cache and the store for the workers
                 settings = _memory_parts(memory, settings, parts, lib)
-                key = run_key(model_prov, settings.key())
+                key = run_key(model_prov, settings.key(), None if skills is None else skills.key())
             else:
-                key = run_key(model_prov)
+                key = run_key(model_prov, skills=None if skills is None else skills.key())
             if overwrite:
                 clear_outputs(folder)
             old = None if overwrite else check_resume(folder, key)
@@ -403,6 +414,7 @@ def label_corpus(
                 settings if auto else None,
                 fingerprints,
                 store,
+                skills,
             )
             try:
                 if engine == "local":
@@ -618,6 +630,7 @@ def _run_local(
             library=library,
             generation=None if state is None else state.generation,
             store=spec.store,
+            skills=spec.skills,
         )
         if workers == 1
         else None

@@ -54,6 +54,7 @@ import numpy as np
 from ..backbones.weights import cache_root
 from ..errors import InputError, StorageError, clip
 from ..inputs import MAX_FILE_BYTES, MAX_JSON_BYTES, MAX_PIXELS, decode_image_bytes, read_file
+from ..inputs import load_depth as load_local_depth
 from ..inputs import load_image as load_local_image
 from ..library import Library
 from ..outputs import write_bytes_atomic
@@ -73,6 +74,7 @@ __all__ = [
     "is_url",
     "join",
     "list_objects",
+    "load_depth",
     "load_image",
     "open_library",
     "open_snapshot",
@@ -308,6 +310,33 @@ def load_image(
     data = read_object(src, store, name, MAX_IMAGE_BYTES, request_timeout=read_timeout)
     img = decode_image_bytes(data, f"{name} ({src.rsplit('/', 1)[-1]}): {src}", max_pixels)  # as a file's
     return load_local_image(img, name=f"{name} {src}", max_pixels=max_pixels)
+
+
+def load_depth(
+    src: str,
+    store: Store,
+    shape: tuple[int, int],
+    depth_scale: float,
+    max_pixels: int = MAX_PIXELS,
+    read_timeout: float | None = None,
+) -> np.ndarray:
+    """A depth file or object as ``H x W`` float32 metres, through :func:`affcorrs.inputs.load_depth`
+    (an object is fetched under the image cap, its header's pixel count checked, then decoded:
+    16-bit PNG or float TIFF; a ``.npy`` depth must be a file).
+
+    Raises:
+        InputError: missing, too large, not a depth map, another size than ``shape``.
+        StorageError: the request failed.
+    """
+    if not is_url(src):
+        return load_local_depth(src, shape, name="depth", depth_scale=depth_scale)
+    if src.lower().endswith(".npy"):
+        raise InputError(
+            f"depth {src}: a .npy depth is read from files only", "store object-storage depth as a 16-bit PNG"
+        )
+    data = read_object(src, store, "depth", MAX_IMAGE_BYTES, request_timeout=read_timeout)
+    img = decode_image_bytes(data, f"depth ({src.rsplit('/', 1)[-1]}): {src}", max_pixels)
+    return load_local_depth(img, shape, name=f"depth {src}", depth_scale=depth_scale)
 
 
 def list_objects(url: str, store: Store) -> list[str]:

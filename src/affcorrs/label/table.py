@@ -18,9 +18,11 @@ Columns (:data:`COLUMNS`): ``image`` (absolute path), ``support``, ``part``, ``r
 RLE as a JSON string ``{"size": [h, w], "counts": "..."}``), ``score``, ``fraction``,
 ``error``, ``present`` (whether the part was found: :func:`affcorrs.scoring.part_presence`)
 and ``supports`` (``--support auto`` only: the memory's supports of the part as a JSON list
-``[{"support", "view", "score", "weight"}]``, best first; null for a named support).
+``[{"support", "view", "score", "weight"}]``, best first; null for a named support); with
+``--camera`` also ``skill``, ``skill_output`` (JSON, with the 6-DoF ``pose``) and ``skill_error``.
 ``rle``, ``score``, ``fraction`` and ``present`` are null exactly when ``error`` is set.
-Tables written before ``present`` and ``supports`` existed read with those columns null.
+Tables written before ``present``, ``supports`` and the skill columns existed read with those
+columns null.
 
 A rerun resumes only when the recorded run key (:func:`run_key`: backbone, weights
 sha256, config, calibration, foreground constants, affcorrs version and the fingerprint
@@ -116,7 +118,20 @@ MAX_TABLE_BYTES = 8 * 2**30
 
 Row = dict[str, Any]
 
-COLUMNS: tuple[str, ...] = ("image", "support", "part", "rle", "score", "fraction", "error", "present", "supports")
+COLUMNS: tuple[str, ...] = (
+    "image",
+    "support",
+    "part",
+    "rle",
+    "score",
+    "fraction",
+    "error",
+    "present",
+    "supports",
+    "skill",
+    "skill_output",
+    "skill_error",
+)
 #: columns of tables written before ``present`` and ``supports`` (VERSION 1): the rest read as null
 REQUIRED_COLUMNS: tuple[str, ...] = COLUMNS[:7]
 SCHEMA = pa.schema(
@@ -130,6 +145,9 @@ SCHEMA = pa.schema(
         pa.field("error", pa.string()),
         pa.field("present", pa.bool_()),
         pa.field("supports", pa.string()),
+        pa.field("skill", pa.string()),
+        pa.field("skill_output", pa.string()),
+        pa.field("skill_error", pa.string()),
     ]
 )
 COLUMN_DOCS: dict[str, str] = {
@@ -144,19 +162,27 @@ COLUMN_DOCS: dict[str, str] = {
     "when not); null with an error",
     "supports": "--support auto: the memory's supports of this part, best first, as a JSON list of "
     '{"support", "view", "score" (retrieval cosine), "weight" (fusion weight)}; null for a named support',
+    "skill": "--camera: the part's skill (affcorrs.skillnames.bind: grasp, contain, ...); null for an unbound part",
+    "skill_output": "--camera: the skill's output as JSON, the shape affcorrs skill and the service write: for a "
+    "grasp position, axis_yaw, width, ... and pose {frame_id, position, orientation {x, y, z, w}, approach, "
+    "opening} (docs/schemas/skill_pose.schema.json); null when it did not run",
+    "skill_error": "--camera: why a bound part has no skill_output (not found, no depth, the skill's error)",
 }
 
 
 # --------------------------------------------------------------------------- provenance
 
 
-def run_key(provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def run_key(
+    provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = None, skills: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """What two runs must share for their rows to live in one table.
 
     Args:
         provenance: ``AffCorrs.provenance()``.
         memory: ``--support auto``: the memory's settings and the library's state
             (:meth:`affcorrs.label.core.LabelMemory.key`); None for named supports.
+        skills: ``--camera``: the camera and depth suffix (:meth:`affcorrs.label.core.LabelSkills.key`).
 
     Returns:
         backbone, weights id (sha256, pretrained, source), config, calibration,
@@ -175,6 +201,8 @@ def run_key(provenance: Mapping[str, Any], memory: Mapping[str, Any] | None = No
     }
     if memory is not None:
         key["memory"] = dict(memory)
+    if skills is not None:
+        key["skills"] = dict(skills)
     return key
 
 
