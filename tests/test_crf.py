@@ -312,6 +312,11 @@ def test_working_size_moves_the_sizes_whose_lattice_probes_badly(size, slow) -> 
     assert crf_mod.working_size(h, w, CRFParams(gaussian_compat=0)) == size  # no lattice, no move
 
 
+def test_a_size_too_large_to_predict_is_kept(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(crf_mod, "_PREDICT_MAX_PIXELS", 220 * 291 - 1)
+    assert crf_mod.working_size(220, 291, CRFParams()) == (220, 291)
+
+
 @pytest.mark.slow
 @needs_crf
 def test_a_slow_size_runs_a_little_larger_and_keeps_the_mask(monkeypatch: pytest.MonkeyPatch) -> None:

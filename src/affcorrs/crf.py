@@ -330,6 +330,9 @@ _LATTICE_HASH = np.uint64(1664525)
 _PROBE_LIMIT = 16.0
 #: pixels a working size may add to each side, tried in order of added area
 _PAD_STEPS = 4
+#: above this many pixels the size is kept unpredicted (the prediction's arrays grow with the
+#: image; ``crf_max_side`` keeps the CRF's own size far below it by default)
+_PREDICT_MAX_PIXELS = 4_000_000
 
 
 @lru_cache(maxsize=256)
@@ -339,9 +342,9 @@ def lattice_probe_cost(h: int, w: int, sxy: float) -> float:
     Follows the permutohedral lattice of Adams et al. (2010) for the 2-D features
     ``(x / sxy, y / sxy)`` in float32 as pydensecrf's SSE build does: elevation, the nearest
     remainder-0 point, the simplex's rank and its three vertices; then hashes each distinct
-    vertex into a table of ``2 h w`` slots (doubled while it would be half full) and measures, order-free, how far linear probing
-    carries each one from its slot (a Lindley recursion over the slots, twice round for the
-    wrap).
+    vertex into a table of ``2 h w`` slots (doubled while it would be half full) and measures,
+    order-free, how far linear probing carries each one from its slot (a Lindley recursion
+    over the slots, twice round for the wrap).
 
     Args:
         h, w: image size in pixels (> 0).
@@ -413,9 +416,10 @@ def working_size(h: int, w: int, params: CRFParams) -> tuple[int, int]:
 
     A size whose smoothness-kernel lattice probes badly (:func:`lattice_probe_cost` above
     :data:`_PROBE_LIMIT`) becomes the nearest ``(h + dh, w + dw)``, ``0 <= dh, dw <= 4``, by
-    added area, that does not.  Without the smoothness kernel every size is kept.
+    added area, that does not.  Without the smoothness kernel, and above
+    :data:`_PREDICT_MAX_PIXELS`, every size is kept.
     """
-    if params.gaussian_compat <= 0:
+    if params.gaussian_compat <= 0 or h * w > _PREDICT_MAX_PIXELS:
         return h, w
     sxy = float(params.gaussian_sxy)
     steps = sorted(
