@@ -861,7 +861,17 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_rerank_seed13_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_fused_seed0_50_trials", "shape, contain=shape+concave"),
     ("sim_memory_fused_seed13_50_trials", "shape, contain=shape+concave"),
+    ("sim_memory_defaults_seed0_50_trials", None),
+    ("sim_memory_defaults_seed13_50_trials", None),
 )
+
+
+def _object_rule(scene_config: dict) -> str | None:
+    """A run's object rule as the flag reads (``shape, contain=shape+concave``), from its scene config."""
+    rule = scene_config.get("object_rule")
+    if rule is None:
+        return None
+    return ", ".join([rule, *(f"{sk}={r}" for sk, r in scene_config.get("rule_by_skill") or [])])
 
 
 #: the development runs that chose SceneConfig.shape_reference (seeds 1 and 2, never reported as results)
@@ -920,7 +930,7 @@ def sim_memory(results: Path) -> str:
         names.append(name)
         for x in t["summaries"] if "summaries" in t else [t]:
             sc = (x.get("provenance") or {}).get("scene_config") or {}
-            shown = rule or sc.get("object_rule")
+            shown = rule or _object_rule(sc)
             # runs made before SceneConfig.shape_reference existed compared with the first support
             ref = f"; shape reference {sc.get('shape_reference', 'first')}" if x["method"] == "affcorrs-memory" else ""
             label = _METHOD.get(x["method"], x["method"]) + (
@@ -1147,18 +1157,19 @@ def sim_views(results: Path) -> str:
     names = sorted(p.stem for p in results.glob("sim_views_seed*_trials.json") if _SIM_VIEWS.fullmatch(p.stem))
     if not names:
         raise MissingResult("sim_views_seed0_grasp_occluded_1cam_50_trials.json")
-    rows: dict[tuple[int, str, int, int], dict] = {}
+    rows: dict[tuple[int, str, str, int, int], dict] = {}
     for name in names:
         x = _load(f"{name}.json")
-        rows.setdefault((int(x["seed"]), x["method"], int(x.get("views") or 1), int(x["trials"])), {})[
+        rule = _object_rule((x.get("provenance") or {}).get("scene_config") or {}) or "-"
+        rows.setdefault((int(x["seed"]), x["method"], rule, int(x.get("views") or 1), int(x["trials"])), {})[
             (x["skill"], x["setting"])
         ] = x
     head = " | ".join(f"{sk.capitalize()}: {st}" for sk, st in ALL_CELLS)
     lines = [
-        f"| seed | method | cameras | trials | {head} |",
-        "| --- | --- | --- | --- |" + " --- |" * len(ALL_CELLS),
+        f"| seed | method | object rule | cameras | trials | {head} |",
+        "| --- | --- | --- | --- | --- |" + " --- |" * len(ALL_CELLS),
     ]
-    for (seed, method, cams, trials), by in sorted(rows.items()):
+    for (seed, method, rule, cams, trials), by in sorted(rows.items()):
         cells = []
         for c in ALL_CELLS:
             x = by.get(c)
@@ -1171,7 +1182,9 @@ def sim_views(results: Path) -> str:
                 f"{x['rate']:.2f} ({x['successes']}/{x['trials']}) [{lo:.2f}, {hi:.2f}]; "
                 f"3D IoU {'-' if iou is None else f'{iou:.2f}'}"
             )
-        lines.append(f"| {seed} | {_METHOD.get(method, method)} | {cams} | {trials} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| {seed} | {_METHOD.get(method, method)} | {rule} | {cams} | {trials} | " + " | ".join(cells) + " |"
+        )
     lines += ["", "Files: " + "; ".join(_provenance(n) for n in names) + "."]
     return "\n".join(lines) + "\n"
 
