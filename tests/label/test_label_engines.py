@@ -10,6 +10,7 @@ import pytest
 
 from affcorrs.label import read_labels
 from affcorrs.label.run import label_corpus
+from helpers.depth import CORPUS_CAMERA, write_depth_beside
 
 pytestmark = pytest.mark.slow
 
@@ -105,3 +106,19 @@ def test_ray_writes_a_rows_file_per_flush_every_images_and_a_fifo_is_error_rows(
     assert sorted(i for imgs in per_file for i in imgs) == sorted(images) and all(len(i) == 1 for i in per_file)
     rows = [r for f in files for r in pq.read_table(f).to_pylist() if r["image"] == str(fifo)]
     assert len(rows) == 2 and all("FIFO" in r["error"] and "not a regular file" in r["error"] for r in rows)
+
+
+def test_every_engine_writes_the_same_skill_columns(
+    local_ray, corpus: SimpleNamespace, random_vit: dict, tmp_path: Path
+) -> None:
+    from affcorrs.label.core import LabelSkills
+
+    for p in corpus.good:
+        write_depth_beside(p)
+    skills = LabelSkills(CORPUS_CAMERA)
+    one = _run(corpus, random_vit, tmp_path / "one", skills=skills).table.to_pylist()
+    assert any(r["skill_output"] for r in one) or all(r["skill_error"] for r in one if r["skill"])
+    assert {r["skill"] for r in one if r["part"] == "grasp" and r["error"] is None} == {"grasp"}
+    for kw in ({"engine": "ray", "workers": 2}, {"workers": 2}):
+        got = _run(corpus, random_vit, tmp_path / kw.get("engine", "local"), skills=skills, **kw)
+        assert got.table.to_pylist() == one

@@ -9,7 +9,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from PIL import Image
 
 from affcorrs.camera import Camera
 from affcorrs.cli import main
@@ -20,19 +19,8 @@ from affcorrs.label.run import label_corpus
 from affcorrs.label.table import read_labels
 from affcorrs.rle import decode
 from affcorrs.skills.registry import run_skill
+from helpers.depth import CORPUS_CAMERA, write_depth_beside
 from helpers.library import dump_json
-
-CAMERA = Camera(fx=150.0, fy=150.0, cx=64.0, cy=48.0, depth_scale=0.001)
-
-
-def _write_depth(image: Path) -> Path:
-    """A table 0.70 m away with the mug 4 cm nearer where it is coloured (16-bit PNG, mm)."""
-    rgb = np.asarray(Image.open(image)).astype(int)
-    depth = np.full(rgb.shape[:2], 700, np.uint16)
-    depth[np.abs(rgb - 200).sum(-1) > 60] = 660
-    path = image.with_name(image.stem + "_depth.png")
-    Image.fromarray(depth).save(path)
-    return path
 
 
 def _label(c: SimpleNamespace, out: Path, skills: LabelSkills | None, **kw):
@@ -41,8 +29,8 @@ def _label(c: SimpleNamespace, out: Path, skills: LabelSkills | None, **kw):
 
 @pytest.mark.slow
 def test_found_parts_get_the_skill_output_run_skill_gives_on_the_image_depth(corpus, tmp_path: Path) -> None:
-    depths = [_write_depth(p) for p in corpus.good[:2]]  # the third image has no depth
-    s = _label(corpus, tmp_path / "out", LabelSkills(CAMERA))
+    depths = [write_depth_beside(p) for p in corpus.good[:2]]  # the third image has no depth
+    s = _label(corpus, tmp_path / "out", LabelSkills(CORPUS_CAMERA))
     images = {r["image"] for r in s.table.to_pylist()}
     assert images == {str(p) for p in [*corpus.good, corpus.bad]}  # the depth files are not images
     ran = 0
@@ -62,10 +50,10 @@ def test_found_parts_get_the_skill_output_run_skill_gives_on_the_image_depth(cor
         elif not (r["present"] and mask.any()):
             assert r["skill_output"] is None and r["skill_error"] == "the part was not found"
         else:
-            want = run_skill("grasp", mask, load_depth(depth, mask.shape), CAMERA, part="grasp").to_dict()
+            want = run_skill("grasp", mask, load_depth(depth, mask.shape), CORPUS_CAMERA, part="grasp").to_dict()
             got = json.loads(r["skill_output"])
             assert got == json.loads(json.dumps(want)) and r["skill_error"] is None
-            assert got["pose"]["frame_id"] == CAMERA.output_frame and len(got["pose"]["position"]) == 3
+            assert got["pose"]["frame_id"] == CORPUS_CAMERA.output_frame and len(got["pose"]["position"]) == 3
             ran += 1
     assert ran >= 1
 
@@ -78,33 +66,33 @@ def test_part_skills_by_hand() -> None:
     masks["wrap-grasp"][0, :3] = True  # 3 pixels: fewer than the skill needs
     depth = np.full(shape, 0.7, np.float32)
     present = {"grasp": True, "body": True, "contain": False, "wrap-grasp": True}
-    got = part_skills(masks, present, depth, CAMERA)
+    got = part_skills(masks, present, depth, CORPUS_CAMERA)
     assert got["body"] == {"skill": None, "skill_output": None, "skill_error": None}
     assert got["contain"] == {"skill": "contain", "skill_output": None, "skill_error": "the part was not found"}
-    want = run_skill("grasp", masks["grasp"], depth, CAMERA, part="grasp").to_dict()
+    want = run_skill("grasp", masks["grasp"], depth, CORPUS_CAMERA, part="grasp").to_dict()
     assert got["grasp"] == {"skill": "grasp", "skill_output": want, "skill_error": None}
     assert got["wrap-grasp"]["skill"] == "grasp" and "valid depth" in got["wrap-grasp"]["skill_error"]
-    no_depth = part_skills(masks, {**present, "contain": True}, None, CAMERA, "depth d.png: missing")
+    no_depth = part_skills(masks, {**present, "contain": True}, None, CORPUS_CAMERA, "depth d.png: missing")
     assert no_depth["grasp"]["skill_error"] == no_depth["contain"]["skill_error"] == "depth d.png: missing"
 
 
 @pytest.mark.slow
 def test_another_camera_is_another_run_and_a_bad_suffix_is_refused(corpus, tmp_path: Path) -> None:
-    _write_depth(corpus.good[0])
+    write_depth_beside(corpus.good[0])
     out = tmp_path / "out"
-    _label(corpus, out, LabelSkills(CAMERA))
+    _label(corpus, out, LabelSkills(CORPUS_CAMERA))
     other = Camera(fx=151.0, fy=150.0, cx=64.0, cy=48.0, depth_scale=0.001)
     with pytest.raises(LabelSettingsError, match=r"skills\.camera"):
         _label(corpus, out, LabelSkills(other))
     with pytest.raises(InputError, match="depth-suffix"):
-        LabelSkills(CAMERA, "a/b.png")
-    assert LabelSkills(CAMERA, "_d.png").depth_of("s3://b/x/img_1.png") == "s3://b/x/img_1_d.png"
+        LabelSkills(CORPUS_CAMERA, "a/b.png")
+    assert LabelSkills(CORPUS_CAMERA, "_d.png").depth_of("s3://b/x/img_1.png") == "s3://b/x/img_1_d.png"
 
 
 @pytest.mark.slow
 def test_cli_label_with_a_camera(corpus, tmp_path: Path, capsys) -> None:
-    _write_depth(corpus.good[0])
-    cam = dump_json(tmp_path / "camera.json", CAMERA.to_dict())
+    write_depth_beside(corpus.good[0])
+    cam = dump_json(tmp_path / "camera.json", CORPUS_CAMERA.to_dict())
     cfg = dump_json(tmp_path / "cfg.json", corpus.model["config"])
     argv = ["label", "--library", str(corpus.lib.root), "--support", "mug", "--images", str(corpus.good[0])]
     argv += ["--backbone", corpus.model["backbone"], "--weights", corpus.model["weights"], "--config", str(cfg)]
@@ -113,7 +101,7 @@ def test_cli_label_with_a_camera(corpus, tmp_path: Path, capsys) -> None:
     table, prov = read_labels(tmp_path / "out" / "labels.parquet")
     rows = {x["part"]: x for x in table.to_pylist()}
     assert rows["grasp"]["skill"] == "grasp" and rows["body"]["skill"] is None
-    assert prov["key"]["skills"] == LabelSkills(CAMERA).key()
+    assert prov["key"]["skills"] == LabelSkills(CORPUS_CAMERA).key()
     capsys.readouterr()
     assert main([*argv, "--camera", str(tmp_path / "nope.json")]) == 2
     err = capsys.readouterr().err
