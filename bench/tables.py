@@ -1147,14 +1147,18 @@ def stream(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-_SIM_VIEWS = re.compile(r"sim_views_seed(\d+)_(grasp|contain)_(single|multiple|occluded)_(\d+)cam_(\d+)_trials")
+#: ``sim_views_seed<S>_<skill>_<setting>_<N>cam_<T>_trials[_<variant>]`` (a variant: another object rule)
+_SIM_VIEWS = re.compile(
+    r"sim_views_seed(\d+)_(grasp|contain)_(single|multiple|occluded)_(\d+)cam_(\d+)_trials(_[a-z0-9]+)?"
+)
 
 
 def sim_views(results: Path) -> str:
     """``affcorrs sim run --cameras N``: per seed, method and number of cameras, each cell's success
     rate [95% Wilson interval] and the fused clouds' mean 3D part IoU, from the files the runs
-    wrote (``docs/results/sim_views_seed<S>_<skill>_<setting>_<N>cam_<T>_trials.json``)."""
-    names = sorted(p.stem for p in results.glob("sim_views_seed*_trials.json") if _SIM_VIEWS.fullmatch(p.stem))
+    wrote (``docs/results/sim_views_seed<S>_<skill>_<setting>_<N>cam_<T>_trials[_<variant>].json``), a row
+    per seed, method, object rule and number of cameras."""
+    names = sorted(p.stem for p in results.glob("sim_views_seed*.json") if _SIM_VIEWS.fullmatch(p.stem))
     if not names:
         raise MissingResult("sim_views_seed0_grasp_occluded_1cam_50_trials.json")
     rows: dict[tuple[int, str, str, int, int], dict] = {}

@@ -116,8 +116,13 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
     add_sim_parser(ap.add_subparsers(dest="cmd"))
     run = ["sim", "run", "--skill", "grasp", "--setting", "multiple", "--out", "x"]
     a = ap.parse_args(run)
-    assert (a.object_rule, a.grasp_region) == ("shape", "standing")
+    assert (a.object_rule, a.grasp_region) == ("shape,contain=shape+concave", "standing")
     from affcorrs.cli.args import parse_object_rule
+
+    assert parse_object_rule(a.object_rule) == {
+        "object_rule": "shape",
+        "rule_by_skill": (("contain", "shape+concave"),),
+    }
     from affcorrs.cli.sim import _context
     from affcorrs.errors import InputError
 

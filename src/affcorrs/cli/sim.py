@@ -18,10 +18,10 @@ from PIL import Image
 from ..errors import InputError
 from ..memory import MemorySettings
 from ..pipeline import AffCorrs
-from ..scenes import SHAPE_REFERENCES, SceneConfig
+from ..scenes import OBJECT_RULES, SHAPE_REFERENCES, SceneConfig
 from ..sim.memory import MEMORY_PER_KIND
 from ..sim.report import ALL_CELLS, summary, trial_picture, write_json, write_table
-from ..sim.trials import METHODS, MODEL_METHODS, SimContext, run_trial
+from ..sim.trials import METHODS, MODEL_METHODS, SIM_OBJECT_RULE, SimContext, run_trial
 from ..sim.worlds import SETTINGS
 from ..skills.fusion import FusionConfig
 from .args import add_memory_args, add_model_args, add_voxel_arg, config_from_args, memory_settings, parse_object_rule
@@ -43,12 +43,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     add_model_args(p, backbone=False, crf=False)
     p.add_argument(
         "--object-rule",
-        default="shape",
+        default=SIM_OBJECT_RULE,
         metavar="RULE[,SKILL=RULE...]",
         help="affcorrs' object-level decision: a rule for every part (SceneConfig.object_rule), then "
-        "optional per-skill rules (rule_by_skill), e.g. 'shape,contain=shape+buddies'; rules: "
-        "shape (default: the likely-match rule and the support part's shape), likely-match (the "
-        "rule alone, as before), buddies, shape+buddies",
+        f"optional per-skill rules (rule_by_skill); default {SIM_OBJECT_RULE}: the likely-match rule and "
+        "the support part's shape, and for contain also the region's concavity (chosen on the "
+        f"development seeds 1 and 2); rules: {', '.join(OBJECT_RULES)}",
     )
     p.add_argument(
         "--grasp-region",

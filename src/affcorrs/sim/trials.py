@@ -73,6 +73,10 @@ __all__ = [
 ]
 
 METHODS = ("affcorrs", "affcorrs-memory", "whole-object", "oracle")
+#: the simulator's default object rule (``affcorrs sim --object-rule``): ``shape`` for every part,
+#: and for contain also the region's concavity, which rejects a ball's or a box's top taken for a
+#: container's inside (chosen on the development seeds 1 and 2; docs/simulator.md)
+SIM_OBJECT_RULE = "shape,contain=shape+concave"
 #: the methods that run the AffCorrs model
 MODEL_METHODS = ("affcorrs", "affcorrs-memory")
 BALL_RADIUS = 0.015
