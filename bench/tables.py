@@ -391,10 +391,10 @@ def sim_seed0_10_trials(results: Path) -> str:
             )
         lines.append(f"| sim, {any_s['trials']} trials: {name} | " + " | ".join(cells) + " |")
     prov = next((s.get("provenance") for s in t["summaries"] if s.get("provenance")), None) or {}
-    rule = (prov.get("scene_config") or {}).get("object_rule")
+    rule = _object_rule(prov.get("scene_config") or {})
     lines.append("")
     lines.append(
-        f"Simulated: PyBullet, Franka Panda, seed {t['summaries'][0]['seed']} (nothing fitted on it), "
+        f"Simulated: PyBullet, Franka Panda, seed {t['summaries'][0]['seed']} (no constant fitted on it), "
         f"object rule `{rule}`; AffCorrs with `{prov.get('backbone', '?')}`, weights {_weights(prov)}; "
         f"the whole table took {float(t['seconds']) / 60:.1f} min. The paper's rows: "
         f"`paper_tables.json`. File: {_provenance('sim_table_seed0_10_trials')}."
@@ -864,6 +864,8 @@ _SIM_MEMORY_FILES = (
     ("sim_memory_defaults_seed0_50_trials", None),
     ("sim_memory_defaults_seed13_50_trials", None),
 )
+#: files rerunning a row with later code: shown as their own row, with the commit they ran
+_SIM_MEMORY_RERUNS = ("sim_memory_defaults_seed0_50_trials", "sim_memory_defaults_seed13_50_trials")
 
 
 def _object_rule(scene_config: dict) -> str | None:
@@ -938,6 +940,8 @@ def sim_memory(results: Path) -> str:
                 if shown and x["method"] != "oracle"
                 else ""
             )
+            if name in _SIM_MEMORY_RERUNS:
+                label += f", rerun at `{(_record(name) or {}).get('git_commit', '?')}`"
             rows.setdefault((int(x["seed"]), label, int(x["trials"])), {})[(x["skill"], x["setting"])] = x
     if not names:
         raise MissingResult("sim_memory_seed0_10_trials.json")
