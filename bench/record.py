@@ -84,12 +84,9 @@ def versions() -> dict:
 def git_state() -> dict:
     """The commit a benchmark ran on, and whether the tracked files had changes."""
     return {
-        "git_commit": commit,
-        "git_tree_changed": changed,
+        "git_commit": git("rev-parse", "--short=12", "HEAD"),
+        "git_tree_changed": bool(git("status", "--porcelain", "--untracked-files=no")),
     }
-    after = git("rev-parse", "--short=12", "HEAD")
-    if after != commit:  # commits landed while it ran (its processes imported the code of their start)
-        record["git_commit_after"] = after
 
 
 def sha256(path: str) -> str:
@@ -113,8 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if not cmd:
         ap.error("no command after --")
     started = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
-    commit = git("rev-parse", "--short=12", "HEAD")  # the code the command starts on
-    changed = bool(git("status", "--porcelain", "--untracked-files=no"))
+    state = git_state()  # the code the command starts on
     load0 = os.getloadavg()
     t0 = time.perf_counter()
     rc = subprocess.call(cmd, cwd=ROOT)
@@ -136,11 +132,10 @@ def main(argv: list[str] | None = None) -> int:
         "wall_seconds": round(wall, 1),
         "cpu_seconds": round(ru.ru_utime + ru.ru_stime, 1),
         "weights": None if not args.weights else {"file": Path(args.weights).name, "sha256": sha256(args.weights)},
-        "git_commit": commit,
-        "git_tree_changed": changed,
+        **state,
     }
-    after = git("rev-parse", "--short=12", "HEAD")
-    if after != commit:  # commits landed while it ran (its processes imported the code of their start)
+    after = git_state()["git_commit"]
+    if after != state["git_commit"]:  # commits landed while it ran (its processes imported the code of their start)
         record["git_commit_after"] = after
     (RESULTS / f"{args.name}.run.json").write_text(json.dumps(record, indent=2) + "\n", encoding="utf-8")
     print(f"record: docs/results/{args.name}.json ({wall:.0f} s)")
