@@ -490,6 +490,8 @@ def test_a_model_built_by_hand_takes_its_backbones_precision(small_model):
 
 
 # ---------------------------------------------------------------------------- crop (Config.crop)
+from affcorrs import crf as crf_mod  # noqa: E402
+from affcorrs.crf import crf_available  # noqa: E402
 from affcorrs.features import CropBox, crop_box, full_grid  # noqa: E402
 from affcorrs.pipeline import crop_window, part_mask  # noqa: E402
 from affcorrs.records import Target  # noqa: E402
@@ -566,6 +568,32 @@ def test_a_cropped_support_never_matches_the_patches_it_did_not_see() -> None:
     outside = np.ones(img.shape[:2], bool)
     outside[y0:y1, x0:x1] = False
     assert not res.masks["grasp"][outside].any()
+
+
+@pytest.mark.skipif(not crf_available(), reason="pydensecrf not installed")
+def test_every_part_of_a_cropped_target_refines_on_one_window_image(monkeypatch) -> None:
+    model = _crop_model(crf=True, background_energy=1e-6)  # every part's CRF runs
+    img, obj, part = _crop_scene()
+    other = np.zeros_like(obj)
+    other[20:44, 45:60] = True
+    sup = model.prepare_support(img, parts={"grasp": part, "contain": other}, object_mask=obj)
+    tgt = model.prepare_target(img, target_mask=obj)
+    win = tgt.window_image()
+    y0, y1, x0, x1 = crop_window(tgt)
+    assert win is tgt.window_image() and win.flags.c_contiguous and np.array_equal(win, img[y0:y1, x0:x1])
+    crf_mod._KERNELS.clear()
+    built = []
+    real = crf_mod._new_crf
+    monkeypatch.setattr(crf_mod, "_new_crf", lambda im, p: built.append(im.shape) or real(im, p))
+    res = model.transfer(sup, tgt)
+    assert len(built) == 1  # two parts, one set of kernels
+    cfg = model.config
+    for n in ("grasp", "contain"):  # the same masks as cutting the window per part
+        want = part_mask(res.scores[n], cfg.resolved_background_energy, cfg.crf_params(), img, crop_window(tgt))
+        np.testing.assert_array_equal(res.masks[n], want)
+    assert _crop_model("none").prepare_target(img, target_mask=obj).window_image() is None
+    with pytest.raises(ValueError, match="window image"):
+        part_mask(res.scores["grasp"], 0.1, None, img, crop_window(tgt), win[1:])
 
 
 def test_a_support_is_cropped_around_its_object_joined_with_its_parts() -> None:

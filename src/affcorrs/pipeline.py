@@ -92,9 +92,7 @@ def resolve_config(
 
 def crop_window(target: Target) -> tuple[int, int, int, int] | None:
     """``(y0, y1, x0, x1)``: the target pixels its backbone saw (``Target.crop``), or None (all)."""
-    if target.crop is None:
-        return None
-    return target.crop.pixel_window(target.grid, (int(target.image.shape[0]), int(target.image.shape[1])))
+    return target.window()
 
 
 def part_mask(
@@ -103,20 +101,27 @@ def part_mask(
     crf: CRFParams | None,
     image: np.ndarray,
     window: tuple[int, int, int, int] | None = None,
+    window_image: np.ndarray | None = None,
 ) -> np.ndarray:
     """``(H, W)`` bool part mask of an ``(H, W)`` score map (:func:`affcorrs.scoring.mask_from_scores`:
     the dense CRF, or the threshold); with ``window`` (:func:`crop_window`) the CRF runs on those
     pixels only and every pixel outside it is background (a cropped target's unseen pixels).  The
-    window's CRF works at the scale the whole image's would (:func:`window_crf`)."""
+    window's CRF works at the scale the whole image's would (:func:`window_crf`).
+    ``window_image``: those pixels of ``image`` as one array kept for every part
+    (:meth:`Target.window_image`, so the CRF's kernels are built once); None: cut here."""
     if window is None:
         return mask_from_scores(scores, background_energy, crf, image)
     y0, y1, x0, x1 = window
+    if window_image is None:
+        window_image = np.ascontiguousarray(image[y0:y1, x0:x1])
+    elif window_image.shape[:2] != (y1 - y0, x1 - x0):
+        raise ValueError(f"window image {window_image.shape[:2]} is not the window's {(y1 - y0, x1 - x0)}")
     out = np.zeros(scores.shape, dtype=bool)
     out[y0:y1, x0:x1] = mask_from_scores(
         np.ascontiguousarray(scores[y0:y1, x0:x1]),
         background_energy,
         window_crf(crf, scores.shape, (y1 - y0, x1 - x0)),
-        np.ascontiguousarray(image[y0:y1, x0:x1]),
+        window_image,
     )
     return out
 
@@ -687,7 +692,7 @@ class AffCorrs:
             t0 = time.perf_counter()
             ps = score_part(support, n, tgt, matched)
             t1 = time.perf_counter()
-            mask = part_mask(ps.scores, bg, crf, tgt.image, window)
+            mask = part_mask(ps.scores, bg, crf, tgt.image, window, tgt.window_image())
             t2 = time.perf_counter()
             secs["matching"] += t1 - t0
             secs["crf"] += t2 - t1

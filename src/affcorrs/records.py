@@ -126,6 +126,25 @@ class Target:
     seconds: dict[str, float] = field(default_factory=dict)
     has_depth_cue: bool = False
     crop: CropBox | None = None
+    _window_image: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
+
+    def window(self) -> tuple[int, int, int, int] | None:
+        """``(y0, y1, x0, x1)``: the pixels its backbone saw (``crop`` in image pixels), or None (all)."""
+        if self.crop is None:
+            return None
+        return self.crop.pixel_window(self.grid, (int(self.image.shape[0]), int(self.image.shape[1])))
+
+    def window_image(self) -> np.ndarray | None:
+        """``(h, w, 3)`` uint8 C-contiguous copy of :meth:`window`'s pixels, made once, or None
+        without a crop: the one array every part's CRF of this target refines on, so the CRF's
+        kernels (cached per image array, :mod:`affcorrs.crf`) are built once per target."""
+        w = self.window()
+        if w is None:
+            return None
+        if self._window_image is None:
+            y0, y1, x0, x1 = w
+            self._window_image = np.ascontiguousarray(self.image[y0:y1, x0:x1])
+        return self._window_image
 
     def foreground_pixels(self) -> np.ndarray:
         """``(H, W)`` bool: the foreground patches painted onto the target image's pixels."""

@@ -174,7 +174,9 @@ class AffCorrsMethod(Method):
         t0 = runner.timer.add("matching", t0)
         if runner.grid is not None:
             return runner.curves(smap, gt)
-        mask = part_mask(smap, cfg.resolved_background_energy, cfg.crf_params(), tgt.image, crop_window(tgt))
+        mask = part_mask(
+            smap, cfg.resolved_background_energy, cfg.crf_params(), tgt.image, crop_window(tgt), tgt.window_image()
+        )
         runner.timer.add("crf" if cfg.crf else "threshold", t0)
         iou, fw = runner.metrics(mask, gt)
         return {"iou": iou, "fw": fw}
