@@ -17,6 +17,7 @@ from affcorrs.inputs import load_depth
 from affcorrs.label.core import LabelSkills, part_skills
 from affcorrs.label.run import label_corpus
 from affcorrs.label.table import read_labels
+from affcorrs.outputs import to_jsonable
 from affcorrs.rle import decode
 from affcorrs.skills.registry import run_skill
 from helpers.depth import CORPUS_CAMERA, write_depth_beside
@@ -52,7 +53,7 @@ def test_found_parts_get_the_skill_output_run_skill_gives_on_the_image_depth(cor
         else:
             want = run_skill("grasp", mask, load_depth(depth, mask.shape), CORPUS_CAMERA, part="grasp").to_dict()
             got = json.loads(r["skill_output"])
-            assert got == json.loads(json.dumps(want)) and r["skill_error"] is None
+            assert got == to_jsonable(want) and r["skill_error"] is None
             assert got["pose"]["frame_id"] == CORPUS_CAMERA.output_frame and len(got["pose"]["position"]) == 3
             ran += 1
     assert ran >= 1
@@ -70,7 +71,7 @@ def test_part_skills_by_hand() -> None:
     assert got["body"] == {"skill": None, "skill_output": None, "skill_error": None}
     assert got["contain"] == {"skill": "contain", "skill_output": None, "skill_error": "the part was not found"}
     want = run_skill("grasp", masks["grasp"], depth, CORPUS_CAMERA, part="grasp").to_dict()
-    assert got["grasp"] == {"skill": "grasp", "skill_output": want, "skill_error": None}
+    assert got["grasp"] == {"skill": "grasp", "skill_output": to_jsonable(want), "skill_error": None}
     assert got["wrap-grasp"]["skill"] == "grasp" and "valid depth" in got["wrap-grasp"]["skill_error"]
     no_depth = part_skills(masks, {**present, "contain": True}, None, CORPUS_CAMERA, "depth d.png: missing")
     assert no_depth["grasp"]["skill_error"] == no_depth["contain"]["skill_error"] == "depth d.png: missing"

@@ -58,6 +58,7 @@ from ..errors import AffCorrsError, InputError, LibraryChanged, StorageError, Wo
 from ..library import Library, prepare_library_support
 from ..library.store import LibraryState, SupportEntry
 from ..memory import AUTO, MEMORY_VERSION, Memory, MemorySettings
+from ..outputs import to_jsonable
 from ..pipeline import AffCorrs
 from ..records import Support
 from ..rle import encode
@@ -279,7 +280,7 @@ def _skill_columns(got: Mapping[str, Any] | None) -> dict[str, Any]:
     out = got.get("skill_output")
     return {
         "skill": got.get("skill"),
-        "skill_output": None if out is None else json.dumps(out),
+        "skill_output": None if out is None else json.dumps(out, allow_nan=False),
         "skill_error": got.get("skill_error"),
     }
 
@@ -317,7 +318,8 @@ def part_skills(
             got["skill_error"] = depth_error
         else:
             try:
-                got["skill_output"] = run_skill(skill, masks[part], depth_m, camera, part=part).to_dict()
+                raw = run_skill(skill, masks[part], depth_m, camera, part=part).to_dict()
+                got["skill_output"] = to_jsonable(raw)  # as the service's skill_output: strict JSON
             except AffCorrsError as exc:
                 got["skill_error"] = exc.message
         out[part] = got
