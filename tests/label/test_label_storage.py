@@ -19,10 +19,11 @@ from affcorrs.cli import main
 from affcorrs.errors import InputError, StorageError
 from affcorrs.label import read_labels, storage
 from affcorrs.label import run as run_mod
-from affcorrs.label.core import Labeller
+from affcorrs.label.core import Labeller, LabelSkills
 from affcorrs.label.run import label_corpus
 from affcorrs.label.sources import image_paths
 from affcorrs.label.storage import Folder, Store, export_snapshot, open_snapshot, read_object
+from helpers.depth import CORPUS_CAMERA, write_depth_beside
 from helpers.require import missing
 from helpers.seaweed import ACCESS_KEY, BUCKET, SECRET_KEY, Weed
 
@@ -202,6 +203,33 @@ def test_s3_run_equals_the_local_run_and_leaks_no_key(
     written = b"".join(s3env.get(u) for u in s3env.keys("eq/labels"))
     seen = written + caplog.text.encode() + "".join(capsys.readouterr()).encode()
     assert SECRET_KEY.encode() not in seen and ACCESS_KEY.encode() not in seen
+
+
+@pytest.mark.slow
+def test_depth_objects_give_the_skill_columns_of_local_files(
+    s3env: Weed, corpus: SimpleNamespace, tmp_path: Path
+) -> None:
+    depths = [write_depth_beside(p) for p in corpus.good[:2]]  # the third image has no depth
+    _upload(s3env, "rgbd/images", [*corpus.good, *depths])
+    skills = LabelSkills(CORPUS_CAMERA)
+    s = label_corpus(
+        corpus.lib.root, ["mug"], f"s3://{BUCKET}/rgbd/images", f"s3://{BUCKET}/rgbd/out", progress=False,
+        skills=skills, **corpus.model,
+    )  # fmt: skip
+    local_dir = tmp_path / "local"
+    local_dir.mkdir()
+    for p in [*corpus.good, *depths]:
+        (local_dir / p.name).write_bytes(p.read_bytes())
+    local = label_corpus(
+        corpus.lib.root, ["mug"], local_dir, tmp_path / "out", progress=False, skills=skills, **corpus.model
+    )
+    assert s.n_images == 3  # the depth objects are not images
+    cols = ("image", "part", "skill", "skill_output")
+    got = [{c: r[c] for c in cols} for r in _without_folder(s.table.to_pylist(), f"s3://{BUCKET}/rgbd/images")]
+    want = [{c: r[c] for c in cols} for r in _without_folder(local.table.to_pylist(), str(local_dir))]
+    assert got == want and any(r["skill_output"] for r in got)
+    no_depth = [r for r in s.table.to_pylist() if r["image"].endswith("img_2.png") and r["skill"]]
+    assert no_depth and all(r["skill_output"] is None and "img_2_depth.png" in r["skill_error"] for r in no_depth)
 
 
 def test_hostile_objects_become_error_rows_naming_the_url(s3env: Weed, corpus: SimpleNamespace, monkeypatch) -> None:
