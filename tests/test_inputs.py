@@ -390,6 +390,25 @@ def test_depth_float_array_and_npy(tmp_path: Path) -> None:
     np.testing.assert_allclose(load_depth(p, (1, 2)), d)
 
 
+def test_depth_reads_within_the_pixel_cap_and_timeout_it_is_given(tmp_path: Path, monkeypatch) -> None:
+    import affcorrs.inputs as inputs_mod
+
+    d = np.full((6, 8), 700, np.uint16)
+    d[0, 0] = 650
+    Image.fromarray(d).save(tmp_path / "d.png")
+    np.save(tmp_path / "d.npy", d.astype(np.float32) / 1000)
+    for name in ("d.png", "d.npy"):
+        assert load_depth(tmp_path / name, (6, 8), max_pixels=48).shape == (6, 8)
+        with pytest.raises(InputError, match=r"= 48 (pixels|values), over the limit of 47"):
+            load_depth(tmp_path / name, (6, 8), max_pixels=47)
+    seen = []
+    real = inputs_mod.read_file
+    monkeypatch.setattr(inputs_mod, "read_file", lambda *a, **kw: seen.append(kw.get("timeout")) or real(*a, **kw))
+    load_depth(tmp_path / "d.png", (6, 8), read_timeout=2.5)
+    load_depth(tmp_path / "d.npy", (6, 8), read_timeout=3.5)
+    assert seen == [2.5, 3.5]
+
+
 def test_depth_8bit_refused(tmp_path: Path) -> None:
     p = _save(tmp_path, "d.png", np.full((2, 2), 9, np.uint8), "L")
     with pytest.raises(InputError, match="8-bit") as ei:

@@ -739,6 +739,8 @@ def load_depth(
     shape: tuple[int, int] | None,
     name: str = "depth",
     depth_scale: float = DEFAULT_DEPTH_SCALE,
+    max_pixels: int = MAX_PIXELS,
+    read_timeout: float | None = None,
 ) -> np.ndarray:
     """Load a depth map as ``H x W`` ``float32`` metres (0 = missing): the package's one
     conversion of depth to metres.
@@ -762,6 +764,8 @@ def load_depth(
         shape: expected ``(H, W)``; ``None`` skips the check.  A mismatch is refused.
         name: label for messages.
         depth_scale: metres per unit of an integer depth (finite, > 0).
+        max_pixels: the largest ``H * W`` accepted (read from the header before decoding).
+        read_timeout: seconds to wait for a file's bytes (:func:`read_file`); None waits.
 
     Returns:
         ``H x W`` ``float32`` depth in metres.
@@ -775,12 +779,14 @@ def load_depth(
     if not (np.isfinite(depth_scale) and depth_scale > 0):
         raise InputError(f"{label}: depth_scale must be a finite number > 0, got {depth_scale}", _PLAUSIBLE_HINT)
     if isinstance(src, (str, os.PathLike)) and Path(src).suffix.lower() == ".npy":
-        arr = _npy_from_bytes(read_file(src, label), f"{label}: {Path(src)}", MAX_PIXELS)
+        arr = _npy_from_bytes(read_file(src, label, timeout=read_timeout), f"{label}: {Path(src)}", max_pixels)
     elif isinstance(src, np.ndarray):
         arr = src
     elif isinstance(src, (Image.Image, str, os.PathLike)):
         img = (
-            _decode_pil(src, label, MAX_PIXELS) if isinstance(src, Image.Image) else _open_path(src, label, MAX_PIXELS)
+            _decode_pil(src, label, max_pixels)
+            if isinstance(src, Image.Image)
+            else _open_path(src, label, max_pixels, read_timeout)
         )
         mode = img.mode
         if mode.startswith("I;16") or mode == "I":

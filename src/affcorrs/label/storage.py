@@ -329,14 +329,16 @@ def load_depth(
         StorageError: the request failed.
     """
     if not is_url(src):
-        return load_local_depth(src, shape, name="depth", depth_scale=depth_scale)
+        return load_local_depth(
+            src, shape, name="depth", depth_scale=depth_scale, max_pixels=max_pixels, read_timeout=read_timeout
+        )
     if src.lower().endswith(".npy"):
         raise InputError(
             f"depth {src}: a .npy depth is read from files only", "store object-storage depth as a 16-bit PNG"
         )
     data = read_object(src, store, "depth", MAX_IMAGE_BYTES, request_timeout=read_timeout)
     img = decode_image_bytes(data, f"depth ({src.rsplit('/', 1)[-1]}): {src}", max_pixels)
-    return load_local_depth(img, shape, name=f"depth {src}", depth_scale=depth_scale)
+    return load_local_depth(img, shape, name=f"depth {src}", depth_scale=depth_scale, max_pixels=max_pixels)
 
 
 def list_objects(url: str, store: Store) -> list[str]:
