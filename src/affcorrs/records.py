@@ -27,7 +27,7 @@ from .errors import InputError
 from .features import CropBox, ImageFeatures
 from .outputs import write_bytes_atomic
 
-__all__ = ["PartQuery", "Support", "Target", "TransferResult", "load_tensors", "save_tensors"]
+__all__ = ["PartQuery", "Support", "Target", "TransferResult", "all_finite", "load_tensors", "save_tensors"]
 
 
 def save_tensors(path: str | Path, tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> Path:
@@ -47,6 +47,21 @@ def load_tensors(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, s
         meta = fh.metadata() or {}
         tensors = {k: fh.get_tensor(k).clone() for k in fh.keys()}
     return tensors, dict(meta)
+
+
+def all_finite(t: torch.Tensor) -> bool:
+    """Whether every value of the float tensor ``t`` (any shape) is finite: the test a tensor read
+    from a file passes before it is used.
+
+    A finite sum proves it in one pass without a temporary: a NaN or an infinity anywhere makes
+    any sum of them NaN or infinite, whatever the order of the additions. A sum that overflows
+    from finite values alone is decided by the elementwise test.
+    """
+    if not t.is_floating_point():
+        raise ValueError(f"all_finite takes a float tensor, got {t.dtype}")
+    if t.numel() == 0 or bool(torch.isfinite(t.sum())):
+        return True
+    return bool(torch.isfinite(t).all())
 
 
 @dataclass

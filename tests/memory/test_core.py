@@ -18,6 +18,7 @@ from affcorrs import AffCorrs
 from affcorrs.cli.main import main
 from affcorrs.errors import InputError, LibraryError, NotFoundError
 from affcorrs.library import Library, LibraryState
+from affcorrs.library.store import SupportEntry
 from affcorrs.memory import (
     FusedSupport,
     Memory,
@@ -444,6 +445,7 @@ def test_an_auto_transfer_prepares_and_matches_each_view_once_and_runs_one_crf_p
         (AffCorrs, "prepare_support"),
         (core_mod, "match_target"),
         (core_mod, "mask_from_scores"),
+        (SupportEntry, "load_image"),
     )
     mt = mem.prepare_target(make_scene(6, seed=1)[0])
     assert calls["describe"] == 1  # the target's one backbone pass
@@ -451,13 +453,14 @@ def test_an_auto_transfer_prepares_and_matches_each_view_once_and_runs_one_crf_p
     # grasp: all 6 views re-ranked; body: the mug's 2 views, which grasp's candidates include
     views = {(c.entry, c.view) for f in out.parts.values() for c in f.reranked}
     assert len(views) == 6
-    assert calls == {"describe": 1, "prepare_support": 6, "match_target": 6, "mask_from_scores": 2}
+    # each of the 3 entries' files decoded once for its two views
+    assert calls == {"describe": 1, "prepare_support": 6, "match_target": 6, "mask_from_scores": 2, "load_image": 3}
     # a later call (another process's Memory): the prepared supports are read back, no k-means
     again = Memory(lib, model, max_supports=1)
     for k in calls:
         calls[k] = 0
     out2 = again.transfer(again.prepare_target(make_scene(6, seed=1)[0]), ["grasp", "body"])
-    assert calls == {"describe": 1, "prepare_support": 0, "match_target": 6, "mask_from_scores": 2}
+    assert calls == {"describe": 1, "prepare_support": 0, "match_target": 6, "mask_from_scores": 2, "load_image": 3}
     assert out2.to_dict() == out.to_dict()
     for p in ("grasp", "body"):
         assert np.array_equal(out2.result.masks[p], out.result.masks[p])

@@ -43,7 +43,7 @@ from ..inputs import load_depth
 from ..outputs import write_bytes_atomic
 from ..pipeline import AffCorrs
 from ..provenance import array_sha256, json_sha256
-from ..records import Support, load_tensors, save_tensors
+from ..records import Support, all_finite, load_tensors, save_tensors
 from .store import Library, LibraryState, SupportEntry
 
 log = logging.getLogger(__name__)
@@ -203,7 +203,7 @@ def _check_tensor(name: str, t: torch.Tensor, rows: int | None, dims: dict[str, 
             raise ValueError(f"{name} has dtype {t.dtype}, this set-up's is {known[1]}")
     elif not t.is_floating_point():
         raise ValueError(f"{name} has dtype {t.dtype}, not a float")
-    if not bool(torch.isfinite(t).all()):
+    if not all_finite(t):
         n = int((~torch.isfinite(t)).sum())
         raise ValueError(f"{name} has {n} value(s) that are not finite")
 

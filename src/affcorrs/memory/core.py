@@ -38,7 +38,7 @@ from __future__ import annotations
 import logging
 import sys
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -322,6 +322,26 @@ def fused_mask(
     return vote_masks([own(i) for i in range(len(maps))], weights), fused
 
 
+class _Decoded:
+    """An entry's decoded files ``(image, masks, depth)`` kept while views of it remain to be
+    visited in one call (an entry and its mirror are decoded once), dropped after its last."""
+
+    def __init__(self, visits: Counter[str]) -> None:
+        self._left = visits  # entry -> views of it still to visit
+        self._kept: dict[str, tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]] = {}
+
+    def get(self, entry: str) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None] | None:
+        return self._kept.get(entry)
+
+    def keep(self, entry: str, inputs: tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]) -> None:
+        self._kept[entry] = inputs
+
+    def visited(self, entry: str) -> None:
+        self._left[entry] -= 1
+        if self._left[entry] <= 0:
+            self._kept.pop(entry, None)
+
+
 def is_negative(entry: SupportEntry) -> bool:
     """Whether a library entry is a negative (an object without any of the library's parts)."""
     return entry.negative
@@ -523,12 +543,17 @@ class Memory:
 
     # ------------------------------------------------------------------ entries' views
     def _view_inputs(
-        self, entry: SupportEntry, view: str
+        self, entry: SupportEntry, view: str, decoded: _Decoded | None = None
     ) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
-        """``(image, masks, depth in metres)`` of one entry's view, decoded from its files."""
-        image = entry.load_image()
-        masks = entry.load_masks()
-        depth = entry.load_depth()  # metres, checked against the entry's size by the library
+        """``(image, masks, depth in metres)`` of one entry's view, decoded from its files (once
+        per entry with ``decoded``, its views' visits of one call sharing the decode)."""
+        got = None if decoded is None else decoded.get(entry.name)
+        if got is None:
+            # depth in metres, checked against the entry's size by the library
+            got = entry.load_image(), entry.load_masks(), entry.load_depth()
+            if decoded is not None:
+                decoded.keep(entry.name, got)
+        image, masks, depth = got[0], dict(got[1]), got[2]
         if view == "mirror":
             image, depth = mirror(image), None if depth is None else mirror(depth)
             masks = {k: mirror(m) for k, m in masks.items()}
@@ -537,8 +562,10 @@ class Memory:
     def _cached(self, image: np.ndarray, depth: np.ndarray | None, name: str, cls: bool = False) -> ImageFeatures:
         return cached_features(self.cache_dir, self.model, image, depth, False, name, self.use_cache, cls=cls)
 
-    def _features(self, entry: SupportEntry, view: str) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
-        image, masks, depth = self._view_inputs(entry, view)
+    def _features(
+        self, entry: SupportEntry, view: str, decoded: _Decoded | None = None
+    ) -> tuple[ImageFeatures, dict[str, np.ndarray], Any]:
+        image, masks, depth = self._view_inputs(entry, view, decoded)
         dep = depth if self.model.config.depth_weight > 0 else None
         return self._cached(image, dep, f"support {entry.name!r} ({view})"), masks, depth
 
@@ -546,6 +573,9 @@ class Memory:
         """The prepared Support of one entry's view (LRU-cached; with the cache on, its clusters
         are read back from the prepared-support store, :mod:`affcorrs.memory.prepared`, after
         the first call of this model set-up)."""
+        return self._support(entry, view, None)
+
+    def _support(self, entry: str, view: str, decoded: _Decoded | None) -> Support:
         key = (entry, view)
         sup = self._supports.get(key)
         if sup is not None:
@@ -557,7 +587,7 @@ class Memory:
                 f"{entry!r} is a negative entry (an object without parts): it cannot be a support",
                 "choose a support with parts (affcorrs library list), or --support auto",
             )
-        feats, masks, depth = self._features(e, view)
+        feats, masks, depth = self._features(e, view, decoded)
         material = prepared_material(self.model, e.content_sha256, view) if self._prepared is not None else None
         sup = None if material is None or self._prepared is None else self._prepared.load(material, feats, list(masks))
         if sup is None:
@@ -572,12 +602,15 @@ class Memory:
     def back_target(self, entry: str, view: str = "original") -> Target:
         """One entry's view prepared as a target (LRU-cached): where the re-ranking's cycle check
         brings a part back, and whose foreground gives the part's share."""
+        return self._back_target(entry, view, None)
+
+    def _back_target(self, entry: str, view: str, decoded: _Decoded | None) -> Target:
         key = (entry, view)
         back = self._backs.get(key)
         if back is not None:
             self._backs.move_to_end(key)
             return back
-        feats, _, depth = self._features(self.state.get(entry), view)
+        feats, _, depth = self._features(self.state.get(entry), view, decoded)
         back = self.model.prepare_target(feats, depth=depth)
         self._backs[key] = back
         while len(self._backs) > self.max_supports:
@@ -630,8 +663,9 @@ class Memory:
                 need.setdefault((h.entry, h.view), []).append((part, h.score))
         out: dict[tuple[str, str, str], tuple[np.ndarray, np.ndarray, dict[str, float]]] = {}
         memo: dict[tuple[str, bytes], Support | None] = {}  # the target as a support, per query (cycle rules)
+        decoded = _Decoded(Counter(e for e, _ in need))
         for (entry, view), wanted in need.items():
-            sup = self.support(entry, view)
+            sup = self._support(entry, view, decoded)
             check_pair(sup, tgt)
             m = match_target(sup, tgt)
             for part, sim in wanted:
@@ -640,7 +674,7 @@ class Memory:
                 ev: dict[str, float] = {"sim": sim, **transfer_evidence(sup, part, tgt, m, cl, bg)}
                 if rule is not None:
                     if rule in CYCLE_RULES or "shape" in rule:
-                        back = self.back_target(entry, view)
+                        back = self._back_target(entry, view, decoded)
                         ev["support_cover"] = support_share(back, sup.part(part).query)
                         if rule in CYCLE_RULES:
                             if target.features is None:
@@ -660,6 +694,7 @@ class Memory:
                                 )
                             )
                 out[part, entry, view] = (ps.scores, cl, ev)
+            decoded.visited(entry)
         return out
 
     # ------------------------------------------------------------------ targets

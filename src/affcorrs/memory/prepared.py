@@ -35,7 +35,7 @@ from ..features import ImageFeatures
 from ..library.cache import cache_key, model_material
 from ..pipeline import AffCorrs
 from ..provenance import __version__
-from ..records import PartQuery, Support, load_tensors, save_tensors
+from ..records import PartQuery, Support, all_finite, load_tensors, save_tensors
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,7 @@ class PreparedStore:
             bad_shape = t.ndim != len(shape) or any(s is not None and s != x for s, x in zip(shape, t.shape))
             if t.dtype != dtype or bad_shape:
                 raise ValueError(f"{name} is {t.dtype} {tuple(t.shape)}, not {dtype} {shape}")
-            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            if t.is_floating_point() and not all_finite(t):
                 raise ValueError(f"{name} has values that are not finite")
             return t
 
