@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT / "src"))
 sys.path.insert(0, str(ROOT / "bench"))
 
 from affcorrs.memory.settings import MemorySettings  # noqa: E402  (the one definition of the defaults)
+from affcorrs.scenes import object_rule_text  # noqa: E402  (the one spelling of the object rules)
 from affcorrs.sim.report import ALL_CELLS  # noqa: E402  (the simulator's cells, in its order)
 from record import isa_names  # noqa: E402  (the one reading of a record's ISA)
 
@@ -869,11 +870,9 @@ _SIM_MEMORY_RERUNS = ("sim_memory_defaults_seed0_50_trials", "sim_memory_default
 
 
 def _object_rule(scene_config: dict) -> str | None:
-    """A run's object rule as the flag reads (``shape, contain=shape+concave``), from its scene config."""
+    """A run's object rule as the flag reads (``shape,contain=shape+concave``), from its scene config."""
     rule = scene_config.get("object_rule")
-    if rule is None:
-        return None
-    return ", ".join([rule, *(f"{sk}={r}" for sk, r in scene_config.get("rule_by_skill") or [])])
+    return None if rule is None else object_rule_text(rule, scene_config.get("rule_by_skill") or ())
 
 
 #: the development runs that chose SceneConfig.shape_reference (seeds 1 and 2, never reported as results)

@@ -7,6 +7,7 @@ import pytest
 
 from affcorrs import AffCorrs
 from affcorrs.camera import Camera
+from affcorrs.cli.args import parse_object_rule
 from affcorrs.errors import ConfigError, InputError
 from affcorrs.inputs import load_depth
 from affcorrs.library import Library
@@ -24,6 +25,7 @@ from affcorrs.scenes import (
     find_instances,
     fused_elongation,
     object_decision,
+    object_rule_text,
     part_match,
     scene_transfer,
     shape_ratio,
@@ -411,3 +413,22 @@ def test_contain_from_cup_accepts_mug_and_bowl_rejects_knife():
     for n in ("mug_01", "bowl_02"):
         c = v[n].parts["contain"].skill_output
         assert c is not None and c["position"][2] > c["top"] > 0.02  # above the container's rim
+
+
+@pytest.mark.parametrize(
+    ("rule", "by_skill", "text"),
+    [
+        ("shape", (), "shape"),
+        ("shape", (("contain", "shape+concave"),), "shape,contain=shape+concave"),
+        (
+            "likely-match",
+            (("grasp", "shape"), ("contain", "shape+buddies")),
+            "likely-match,grasp=shape,contain=shape+buddies",
+        ),
+    ],
+)
+def test_object_rule_text_is_the_flag_the_parser_reads_back(rule, by_skill, text):
+    assert object_rule_text(rule, by_skill) == text
+    assert parse_object_rule(text) == {"object_rule": rule, "rule_by_skill": tuple(by_skill)}
+    # a provenance's JSON lists of pairs read the same
+    assert object_rule_text(rule, [list(p) for p in by_skill]) == text

@@ -98,6 +98,7 @@ __all__ = [
     "part_match",
     "skill_region",
     "prepare_scene_support",
+    "object_rule_text",
     "scene_transfer",
     "shape_ratio",
     "transfer_scene",
@@ -819,6 +820,12 @@ class ObjectTransferred:
 #: Transfers the parts to one object, given its features and its prepared target (memory
 #: mode, :func:`scene_transfer`); None = the one support of :func:`transfer_scene`.
 ObjectTransfer = Callable[[ImageFeatures, Target, "np.ndarray | None"], ObjectTransferred]
+
+
+def object_rule_text(object_rule: str, rule_by_skill: Sequence[Sequence[str]] = ()) -> str:
+    """The object-level rules as ``--object-rule`` reads them (``shape,contain=shape+concave``):
+    ``object_rule`` first, then each ``(skill, rule)`` of ``rule_by_skill`` as ``skill=rule``."""
+    return ",".join([object_rule, *(f"{sk}={r}" for sk, r in rule_by_skill)])
 
 
 def decision_model(model: AffCorrs) -> AffCorrs:

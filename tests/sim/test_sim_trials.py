@@ -164,7 +164,7 @@ def test_object_rule_flag_names_every_rule_and_reaches_the_table(tmp_path):
         1.0,
         provenance={"scene_config": {"object_rule": "shape", "rule_by_skill": [["contain", "shape+buddies"]]}},
     )
-    assert "(vgg16_hed, weights: -, object rule contain: shape+buddies, else shape), seed 1" in text
+    assert "(vgg16_hed, weights: -, object rule shape,contain=shape+buddies), seed 1" in text
 
 
 @pytest.mark.slow  # the same physics trial twice; the oracle trials below run it once each in the fast tier

@@ -12,6 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..scenes import object_rule_text
 from ..skills.draw import draw_skills
 
 __all__ = [
@@ -186,8 +187,7 @@ def write_table(
         n = sorted({s["trials"] for s in by.values()})
         sc = (provenance or {}).get("scene_config") or {}
         rule = sc.get("object_rule")
-        per_skill = ", ".join(f"{k}: {v}" for k, v in sc.get("rule_by_skill") or ())
-        rtxt = (f", object rule {per_skill}, else {rule}" if per_skill else f", object rule {rule}") if rule else ""
+        rtxt = f", object rule {object_rule_text(rule, sc.get('rule_by_skill') or ())}" if rule else ""
         mem = (any_s.get("provenance") or {}).get("memory") or (provenance or {}).get("memory") or {}
         mtxt = (
             f", memory of {mem.get('entries', '?')} entries, top-{mem.get('top_k')} {mem.get('fusion')}, "
