@@ -795,9 +795,13 @@ class SceneSupport:
     """A support prepared for scenes: ``support`` (full model) and, when the model has the
     geometry term, ``decision_model`` / ``decision_support`` (geometry off) for the decision."""
 
-    support: Any
-    decision_model: Any = None
-    decision_support: Any = None
+    support: Support
+    decision_model: AffCorrs | None = None
+    decision_support: Support | None = None
+
+    def __post_init__(self) -> None:
+        if (self.decision_model is None) != (self.decision_support is None):
+            raise ValueError("a SceneSupport takes a decision model and its support together, or neither")
 
 
 @dataclass
@@ -989,7 +993,7 @@ def transfer_scene(
                 assert sup is not None and dsup_or_sup is not None  # a support is given without object_transfer
                 res = model.transfer(sup, tgt)
                 dtgt = tgt if dmodel is None else dmodel.prepare_target(feats, cmask, depth=cdepth)
-                dec = res if dmodel is None else dmodel.transfer(dsup, dtgt)
+                dec = res if dmodel is None or dsup is None else dmodel.transfer(dsup, dtgt)
                 got = ObjectTransferred(res, dec, dsup_or_sup)
                 fg_desc = feats.desc[dtgt.foreground].clone()
         except InputError as exc:  # e.g. an instance smaller than one patch at the load size

@@ -27,10 +27,13 @@ from ..inputs import MAX_JSON_BYTES, load_depth, load_image, load_mask, read_fil
 from ..library import Library, support_features
 from ..memory import AUTO, Memory, MemorySettings
 from ..outputs import AtomicOutputDir, save_json, save_mask_png, save_rgb_png, write_bytes_atomic
+from ..pipeline import AffCorrs
 from ..scenes import (
     SHAPE_REFERENCES,
+    ObjectTransfer,
     SceneConfig,
     SceneResult,
+    SceneSupport,
     SceneView,
     decision_model,
     fuse_scenes,
@@ -197,11 +200,11 @@ class SceneRun:
     library's memory built) for any number of targets: ``run(target, depth_m, camera, fg)``."""
 
     plan: ScenePlan
-    model: Any
+    model: AffCorrs
     binding: dict[str, str]
-    support: Any = None
-    object_transfer: Any = None
-    memory: Any = None
+    support: SceneSupport | None = None
+    object_transfer: ObjectTransfer | None = None
+    memory: Memory | None = None
     decision: str = "appearance"
     seconds_model: float = 0.0
 

@@ -180,7 +180,7 @@ class ServiceSettings:
     max_request_bytes: int = 32 * 2**20  # largest request body (bytes); 0: no limit
     max_pixels: int = 16_000_000  # largest image / RLE mask (width x height)
     limits: Limits = Limits()  # the model's queue and time limit, the body and head deadlines, the connection cap
-    model: Any = None  # a ready AffCorrs instead of loading one (tests)
+    model: AffCorrs | None = None  # a ready AffCorrs instead of loading one (tests)
 
     def __post_init__(self) -> None:
         self.check()

@@ -29,11 +29,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from ..errors import SkillError
+from ..errors import ConfigError, SkillError
 from ..memory import MemorySettings
 from ..pipeline import AffCorrs
 from ..scenes import (
@@ -42,6 +41,7 @@ from ..scenes import (
     PartMatch,
     SceneConfig,
     SceneResult,
+    SceneSupport,
     SceneView,
     find_instances,
     fuse_scenes,
@@ -113,8 +113,8 @@ class SimContext:
 
     world: SimWorld
     camera: SimCamera = DEFAULT_CAMERA
-    model: Any = None
-    supports: dict[str, Any] = field(default_factory=dict)
+    model: AffCorrs | None = None
+    supports: dict[str, SceneSupport] = field(default_factory=dict)
     support_renders: dict[str, tuple[Render, np.ndarray]] = field(default_factory=dict)
     scene_config: SceneConfig = field(default_factory=SceneConfig)  # of affcorrs' transfer_scene
     memory_dir: str | None = None  # affcorrs-memory: the library's folder (None: a temporary one)
@@ -148,6 +148,15 @@ class SimContext:
             fusion=fusion or FusionConfig(),
         )
 
+    def the_model(self) -> AffCorrs:
+        """The model the AffCorrs methods run (ConfigError when the context was made without one)."""
+        if self.model is None:
+            raise ConfigError(
+                "this simulator context has no model: the affcorrs methods need one",
+                "create it with SimContext.create(model=AffCorrs.from_pretrained(...))",
+            )
+        return self.model
+
     def close(self) -> None:
         if self.memory is not None:
             self.memory.close()
@@ -167,18 +176,18 @@ def sim_memory(ctx: SimContext) -> SimMemory:
     in the world, so before a trial's scene)."""
     if ctx.memory is None:
         ctx.memory = SimMemory.build(
-            ctx.world, ctx.camera, ctx.model, ctx.memory_dir, ctx.memory_per_kind, ctx.memory_settings
+            ctx.world, ctx.camera, ctx.the_model(), ctx.memory_dir, ctx.memory_per_kind, ctx.memory_settings
         )
     return ctx.memory
 
 
-def prepare_support(ctx: SimContext, skill: str) -> Any:
+def prepare_support(ctx: SimContext, skill: str) -> SceneSupport:
     """The prepared scene support (cached on the context): the support object's crop, its
     part mask from the segmentation of the annotated link, its depth."""
     if skill not in ctx.supports:
         r, mask, (r0, c0, r1, c1) = render_support(ctx, skill)
         ctx.supports[skill] = prepare_scene_support(
-            ctx.model,
+            ctx.the_model(),
             np.ascontiguousarray(r.rgb[r0:r1, c0:c1]),
             {skill: mask[r0:r1, c0:c1]},
             depth=np.ascontiguousarray(r.depth[r0:r1, c0:c1]).astype(np.float32),
@@ -218,7 +227,7 @@ def perceive(
     depth = render.depth
     if method == "affcorrs":
         return transfer_scene(
-            ctx.model,
+            ctx.the_model(),
             prepare_support(ctx, skill),
             render.rgb,
             depth.astype(np.float32),
@@ -230,7 +239,7 @@ def perceive(
         sm = sim_memory(ctx)
         mem, dmem, _ = sm.for_scene(o.spec for o in scene_world.objects)
         return transfer_scene(
-            ctx.model,
+            ctx.the_model(),
             None,
             render.rgb,
             depth.astype(np.float32),
