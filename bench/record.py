@@ -32,6 +32,7 @@ RESULTS = ROOT / "docs" / "results"
 sys.path.insert(0, str(ROOT / "src"))
 
 from affcorrs.backbones.runtime import cpu_description, resolve_precision, resolve_runtime  # noqa: E402
+from affcorrs.threads import wait_policy  # noqa: E402
 
 
 def machine() -> dict:
@@ -50,6 +51,8 @@ def machine() -> dict:
         "cores": os.cpu_count(),
         "memory_gb": mem_gb,
         "system": platform.platform(),
+        # how torch's idle threads wait in this process (its children inherit the variable)
+        "omp_wait_policy": wait_policy()["policy"],
     }
 
 

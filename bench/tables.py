@@ -1232,6 +1232,40 @@ def crf_lattice(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def threads(results: Path) -> str:
+    """torch's threads spinning or sleeping while they wait, alone and with a second process at
+    once (``bench/bench_threads.py``), one row per workload."""
+    names = [n for n in ("threads_scene", "threads_step") if (RESULTS / f"{n}.json").is_file()]
+    if not names:
+        raise MissingResult("threads_scene.json")
+    lines = [
+        "| workload | backbone | alone, spin | alone, passive | passive / spin | two at once, spin "
+        "| two at once, passive | passive / spin | same masks |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    files = []
+    for n in names:
+        r = _load(f"{n}.json")
+        c = r["cells"]
+        what = {"scene": "scene step (skill example)", "step": "per-target step (480 x 640)"}[r["workload"]]
+        lines.append(
+            f"| {what} | `{r['backbone']}` | {c['spin/alone']['median_s']:.2f} s | {c['passive/alone']['median_s']:.2f} s "
+            f"| {r['passive_over_spin']['alone']:.2f}x | {c['spin/busy']['median_s']:.2f} s "
+            f"| {c['passive/busy']['median_s']:.2f} s | {r['passive_over_spin']['busy']:.2f}x "
+            f"| {'yes' if r['same_masks'] else 'NO'} |"
+        )
+        files.append(_provenance(n))
+    m = _load(f"{names[0]}.json")
+    mm = m["machine"]
+    lines += [
+        "",
+        f"Medians of every run of every round ({m['rounds']} rounds x {m['runs']} runs per child, the four cells "
+        f"rotating), {mm['cpu']} ({', '.join(isa_names(mm['isa']))}), {m['threads_per_child']} torch threads per child; "
+        '"two at once": two children started together. Files: ' + "; ".join(files) + ".",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 #: table name -> renderer(results folder) -> markdown
 TABLES: dict[str, Callable[[Path], str]] = {
     "presence": presence,
@@ -1243,6 +1277,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "speed": speed,
     "crop": crop,
     "runtimes": runtimes,
+    "threads": threads,
     "umdi_ablation": umdi_ablation,
     "frame_headroom": frame_headroom,
     "batch": batch,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from . import threads as threads  # first: torch's threads wait passively unless the user says otherwise
 from .config import Config
 from .errors import AffCorrsError, ConfigError, DatasetError, InputError, SkillError, WeightsError
 from .pipeline import AffCorrs, ImageFeatures, Support, Target, TransferResult

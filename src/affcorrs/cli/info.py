@@ -30,6 +30,7 @@ from ..backbones.weights import ENV_WEIGHTS, SHA256_RECORD, cache_root, sha256_r
 from ..errors import LibraryError
 from ..library.store import Library, default_library_dir
 from ..provenance import __version__
+from ..threads import wait_policy
 from .library import add_library_arg
 
 #: the keys of ``affcorrs info --json`` and what each holds (the command's help lists them)
@@ -43,6 +44,8 @@ JSON_KEYS: dict[str, str] = {
     + ", ".join(ISA_FLAGS)
     + "), isa_source (/proc/cpuinfo or torch), torch_capability (str), torch_isa ({flag: bool})",
     "threads": "torch.get_num_threads() (int)",
+    "wait_policy": "policy (str: PASSIVE, ACTIVE or libgomp's default), set_by (user, affcorrs or nobody): how "
+    "torch's idle OpenMP threads wait (affcorrs.threads)",
     "cuda": "available (bool), torch_cuda (str or null: the CUDA torch was built for), devices "
     "([{index, name, bf16_native}])",
     "precision_auto": "{device: {requested, used, device, why}}: what precision auto resolves to on the "
@@ -96,6 +99,7 @@ def gather(library: str | os.PathLike | None = None, hash_weights: bool = True) 
         "system": platform.platform(),
         "cpu": cpu,
         "threads": torch.get_num_threads(),
+        "wait_policy": wait_policy(),
         "cuda": cuda,
         "precision_auto": precision,
         "runtime_auto": {
@@ -181,7 +185,8 @@ def format_text(info: dict[str, Any]) -> str:
         f"system     {info['system']}",
         f"cpu        {cpu['model'] or 'unknown'} ({cpu['cores']} cores)",
         f"isa        {isa} (from {cpu['isa_source']}); torch's CPU capability {cpu['torch_capability']}",
-        f"threads    {info['threads']} (torch)",
+        f"threads    {info['threads']} (torch), waiting {info['wait_policy']['policy']} "
+        f"(set by {info['wait_policy']['set_by']})",
     ]
     cuda = info["cuda"]
     if cuda["devices"]:
