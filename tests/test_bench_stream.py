@@ -1,4 +1,4 @@
-"""bench/bench_stream.py: the load gate, and a two-frame run end to end (stream and transfer)."""
+"""bench/bench_stream.py: a two-frame run end to end, stream and transfer (the load gate: test_bench_common.py)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,6 @@ from helpers.bench import load_bench
 
 def _bench():
     return load_bench("bench_stream")
-
-
-def test_a_run_above_the_load_limit_is_refused_and_writes_nothing(tmp_path, capsys):
-    out = tmp_path / "r.json"
-    assert _bench().main(["--max-load", "-1", "--json", str(out)]) == 3
-    assert "refused" in capsys.readouterr().err
-    assert not out.exists()
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""bench/bench_threads.py: the load gate, and one round end to end (both policies, both loads)."""
+"""bench/bench_threads.py: one round end to end (both policies, both loads; the load gate: test_bench_common.py)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,6 @@ from helpers.bench import load_bench
 
 def _bench():
     return load_bench("bench_threads")
-
-
-def test_a_run_above_the_load_limit_is_refused_and_writes_nothing(tmp_path, capsys):
-    out = tmp_path / "r.json"
-    assert _bench().main(["--max-load", "-1", "--json", str(out)]) == 3
-    assert "refused" in capsys.readouterr().err
-    assert not out.exists()
 
 
 @pytest.mark.slow

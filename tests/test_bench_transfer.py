@@ -1,4 +1,4 @@
-"""bench/bench_transfer.py: the load gate, the summary of rounds, and one tiny run end to end."""
+"""bench/bench_transfer.py: the summary of rounds, and one tiny run end to end (the load gate: test_bench_common.py)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _bench():
     return load_bench("bench_transfer")
-
-
-def test_a_run_above_the_load_limit_is_refused_and_writes_nothing(tmp_path, capsys):
-    out = tmp_path / "r.json"
-    assert _bench().main(["--max-load", "-1", "--json", str(out)]) == 3
-    assert "refused" in capsys.readouterr().err
-    assert not out.exists()
 
 
 def test_rounds_summarise_to_every_run_and_the_median():
