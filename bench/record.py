@@ -62,9 +62,9 @@ def isa_names(isa: dict | list) -> list[str]:
     return [f for f, on in isa.items() if on] if isinstance(isa, dict) else list(isa)
 
 
-def git(*args: str) -> str:
+def git(*args: str, root: Path = ROOT) -> str:
     try:
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "?"
 
@@ -84,12 +84,12 @@ def versions() -> dict:
     }
 
 
-def git_state() -> dict:
-    """The commit a benchmark ran on, and whether the tracked files had changes."""
-    return {
-        "git_commit": git("rev-parse", "--short=12", "HEAD"),
-        "git_tree_changed": bool(git("status", "--porcelain", "--untracked-files=no")),
-    }
+def git_state(root: Path = ROOT) -> dict:
+    """The commit a benchmark ran on, and whether the tracked files had changes (the result files
+    under docs/results/ aside: an earlier record of the same session writes them, and they are
+    not code)."""
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ".", ":!docs/results", root=root)
+    return {"git_commit": git("rev-parse", "--short=12", "HEAD", root=root), "git_tree_changed": bool(status)}
 
 
 def sha256(path: str) -> str:
