@@ -682,6 +682,21 @@ def memory_speed(results: Path) -> str:
                     f"| {label}; views {fr['views']}, {len(fr['library'])} entries (`{run_name}`) | "
                     f"{fr[key]['median_s']:.2f} s | {fr[key]['median_s'] / fr['single_transfer']['median_s']:.2f}x |"
                 )
+    auto = _load("memory_auto_bench.json")
+    a = auto["auto"]
+    lines += [
+        "",
+        f"| `--support auto` on {a['entries']} entries ({len(a['library_parts'])} parts), target `{a['target']}` "
+        "| median | against one support | goal |",
+        "| --- | --- | --- | --- |",
+        f"| one support (`{a['support']}`), part `{a['part']}` | {a['one_support_one_part']['median_s']:.3f} s | - | - |",
+        f"| one support (`{a['support']}`), all its {len(a['support_parts'])} parts "
+        f"| {a['one_support_all_parts']['median_s']:.3f} s | - | - |",
+        f"| `--support auto`, part `{a['part']}` | {a['auto_one_part']['median_s']:.3f} s | "
+        f"{a['ratio_one_part']:.2f}x | at most {auto['goals']['auto_one_part_ratio']:g}x |",
+        f"| `--support auto`, all {len(a['library_parts'])} parts | {a['auto_all_parts']['median_s']:.3f} s | "
+        f"{a['ratio_all_parts']:.2f}x | at most {auto['goals']['auto_all_parts_ratio']:g}x |",
+    ]
     lines.append("")
     lines.append(
         f"Descriptors of {one['retrieval']['dim']} dimensions (`{one['backbone']}`, weights {_weights(one)}); "
@@ -689,7 +704,10 @@ def memory_speed(results: Path) -> str:
         f"The earlier code gathered the candidates' rows before the product (retrieval now takes one product "
         f"over the whole matrix). Files: {_provenance('memory_bench_retrieval_blas1')}; "
         f"{_provenance('memory_bench_blas1')} (also the fusion rows); {_provenance('memory_bench')}"
-        + (f"; {_provenance('memory_bench_default')}." if len(runs) > 1 else ".")
+        + (f"; {_provenance('memory_bench_default')}" if len(runs) > 1 else "")
+        + f". The `--support auto` rows: the defaults, a new Memory per call after the model is loaded, "
+        f"{a['repeats']} rounds, {auto['threads']} torch threads, weights {_weights(auto)}; "
+        f"{_provenance('memory_auto_bench')}."
     )
     return "\n".join(lines) + "\n"
 
