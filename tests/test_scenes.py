@@ -18,20 +18,24 @@ from affcorrs.scenes import (
     ObjectResult,
     PartMatch,
     SceneConfig,
+    SceneSupport,
     SupportPlane,
     buddy_shares,
     concavity,
+    decision_model,
     elongation,
     find_instances,
     fused_elongation,
     object_decision,
     object_rule_text,
     part_match,
+    prepare_scene_support,
     scene_transfer,
     shape_ratio,
     skill_region,
     transfer_scene,
 )
+from affcorrs.skills.composite import compose
 from helpers.library import TINY_CONFIG
 from helpers.models import TINY_VIT
 from helpers.require import missing
@@ -432,3 +436,34 @@ def test_object_rule_text_is_the_flag_the_parser_reads_back(rule, by_skill, text
     assert parse_object_rule(text) == {"object_rule": rule, "rule_by_skill": tuple(by_skill)}
     # a provenance's JSON lists of pairs read the same
     assert object_rule_text(rule, [list(p) for p in by_skill]) == text
+
+
+def test_the_decision_model_drops_the_geometry_and_the_crf_and_shares_the_backbone(tiny_vit_file):
+    cfg = {**TINY_CONFIG, "geometry_weight": 0.35, "crf": True}
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=cfg)
+    dm = decision_model(model)
+    assert dm is not model and dm.backbone is model.backbone
+    assert dm.config.geometry_weight == 0.0 and dm.config.crf is False
+    assert set(dm.config.differing(model.config)) == {"geometry_weight", "crf"}
+    plain = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config={**TINY_CONFIG, "geometry_weight": 0.0})
+    assert decision_model(plain) is plain  # no geometry term: the model decides itself
+
+
+@pytest.mark.slow
+def test_the_decision_models_crf_changes_no_scene_output():
+    # the decision reads cluster scores only: with its CRF on (as it once ran) every object's
+    # record and every part mask is the same
+    s, model = _umdi(), _vgg()
+    S = s["knife_01"]
+    parts, depth = {"grasp": S.gt("grasp")}, S.load_depth()
+    sup = prepare_scene_support(model, S.load_rgb(), parts, depth=depth)
+    assert sup.decision_model is not None and sup.decision_model.config.crf is False
+    dm_crf = type(model)(model.backbone, sup.decision_model.config.replace(crf=True), model.backbone_name)
+    with_crf = SceneSupport(sup.support, dm_crf, dm_crf.prepare_support(S.load_rgb(), parts, depth=depth))
+    c = compose([s[n] for n in ("hammer_01", "bowl_01", "spoon_01")])
+    d = load_depth(c.depth, None, depth_scale=c.camera.depth_scale)
+    a = transfer_scene(model, sup, c.rgb, d, c.camera)
+    b = transfer_scene(model, with_crf, c.rgb, d, c.camera)
+    assert [o.to_dict() for o in a.objects] == [o.to_dict() for o in b.objects]
+    assert np.array_equal(a.part_masks()["grasp"], b.part_masks()["grasp"])
+    assert sum(o.accepted for o in a.objects) == 2  # hammer and spoon, not the bowl

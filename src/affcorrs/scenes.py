@@ -834,10 +834,13 @@ def object_rule_text(object_rule: str, rule_by_skill: Sequence[Sequence[str]] = 
 
 def decision_model(model: AffCorrs) -> AffCorrs:
     """The model whose scores decide: ``model`` with ``geometry_weight = 0`` (same backbone
-    object, no second load), or ``model`` itself when it has no geometry term."""
+    object, no second load), or ``model`` itself when it has no geometry term.
+
+    The decision reads only its cluster scores (never its masks), so the second model runs no
+    CRF: ``crf = False`` changes its masks alone (the CRF refines masks after the scores)."""
     if float(getattr(model.config, "geometry_weight", 0.0)) == 0.0:
         return model
-    return type(model)(model.backbone, model.config.replace(geometry_weight=0.0), model.backbone_name)
+    return type(model)(model.backbone, model.config.replace(geometry_weight=0.0, crf=False), model.backbone_name)
 
 
 def scene_transfer(
