@@ -23,34 +23,33 @@ WAIT_POLICY_ENV = "OMP_WAIT_POLICY"
 #: what affcorrs sets when the user has not set :data:`WAIT_POLICY_ENV`
 AFFCORRS_WAIT_POLICY = "PASSIVE"
 
-# what default_wait_policy found: "user" (set before), "affcorrs" (set by it), "late" (torch was
-# already imported, so libgomp had read the environment of the process's start)
-_origin: str | None = None
+# what default_wait_policy found, once: the policy libgomp reads (or has read) and who set it
+_found: dict[str, str] | None = None
 
 
 def default_wait_policy() -> None:
-    """Set ``OMP_WAIT_POLICY=PASSIVE`` when it is unset and torch is not imported yet (called
-    once, by ``import affcorrs``, before any torch import)."""
-    global _origin
-    if _origin is not None:
+    """Set ``OMP_WAIT_POLICY=PASSIVE`` when it is unset and torch is not imported yet, and note
+    the policy in effect (called once, by ``import affcorrs``, before any torch import)."""
+    global _found
+    if _found is not None:
         return
-    if os.environ.get(WAIT_POLICY_ENV):
-        _origin = "user"
-    elif "torch" in sys.modules:
-        _origin = "late"
+    value = os.environ.get(WAIT_POLICY_ENV, "")
+    if value:
+        _found = {"policy": value.upper(), "set_by": "user"}
+    elif "torch" in sys.modules:  # libgomp has read the environment of the process's start already
+        _found = {"policy": "libgomp default (spin, then sleep)", "set_by": "nobody"}
     else:
         os.environ[WAIT_POLICY_ENV] = AFFCORRS_WAIT_POLICY
-        _origin = "affcorrs"
+        _found = {"policy": AFFCORRS_WAIT_POLICY, "set_by": "affcorrs"}
 
 
 def wait_policy() -> dict[str, str]:
-    """The wait policy of this process's torch threads, for ``affcorrs info`` and provenance:
-    ``{"policy": PASSIVE | ACTIVE | (libgomp default), "set_by": user | affcorrs | nobody}``."""
-    value = os.environ.get(WAIT_POLICY_ENV, "")
-    if _origin == "late" or not value:
-        # torch was loaded before affcorrs could set it: the policy of the process's start
-        return {"policy": value.upper() or "libgomp default (spin, then sleep)", "set_by": "nobody"}
-    return {"policy": value.upper(), "set_by": "user" if _origin == "user" else "affcorrs"}
+    """The wait policy of this process's torch threads as it was when affcorrs was imported (what
+    libgomp reads), for ``affcorrs info`` and provenance: ``{"policy": PASSIVE | ACTIVE | libgomp
+    default, "set_by": user | affcorrs | nobody}``."""
+    default_wait_policy()
+    assert _found is not None  # set by default_wait_policy
+    return dict(_found)
 
 
 default_wait_policy()  # on import, which affcorrs/__init__.py makes first
