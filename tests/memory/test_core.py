@@ -20,6 +20,9 @@ from affcorrs.errors import InputError, LibraryError, NotFoundError
 from affcorrs.library import Library, LibraryState
 from affcorrs.library.store import SupportEntry
 from affcorrs.memory import (
+    AGREE_RULES,
+    PLACE_RULES,
+    RERANK_RULES,
     FusedSupport,
     Memory,
     MemorySettings,
@@ -33,7 +36,6 @@ from affcorrs.memory import (
     mirror,
     per_entry_depth,
     rerank,
-    rerank_score,
     retrieve,
     support_share,
     take_per_entry,
@@ -152,16 +154,21 @@ def test_rerank_orders_the_retrieved_views_by_their_evidence_and_sim_changes_not
     mt = mem.prepare_target(target)
     plain = mem.transfer(mt, ["grasp"], both.replace(top_k=1, rerank="sim"))
     assert plain.parts["grasp"].rerank_rule is None and plain.supports("grasp")[0].evidence is None
-    for rule in ("qt", "tr", "shape", "cycle", "cycle+shape"):
+    for rule in [r for r in RERANK_RULES if r != "sim"]:
         out = mem.transfer(mt, ["grasp"], both.replace(top_k=2, rerank=rule, rerank_n=4))
         used = out.result.provenance["memory"]["parts"]["grasp"]
         cands = used["rerank"]["candidates"]
         assert used["rerank"]["rule"] == rule and len(cands) == 4  # the 4 best-retrieved views
         assert [c["sim"] for c in cands] == sorted((c["sim"] for c in cands), reverse=True)
         # the fused views are the first two by the rule's score, in that order
-        best = sorted(cands, key=lambda c: -rerank_score(c, rule))[:2]
+        best = [cands[i] for i in rerank(cands, rule)[:2]]
         assert [(h["support"], h["view"]) for h in used["hits"]] == [(c["support"], c["view"]) for c in best]
         assert len(used["weights"]) == 2 and used["candidates"] == 6
+        assert ("place" in cands[0]) == (rule in PLACE_RULES) and ("agree" in cands[0]) == (rule in AGREE_RULES)
+        if rule in PLACE_RULES:
+            assert all(c["place"] <= 0 and {"place_us", "place_vs", "place_ut", "place_vt"} <= set(c) for c in cands)
+        if rule in AGREE_RULES:  # each view's mean IoU with the other entries' views: in [0, 1]
+            assert all(0.0 <= c["agree"] <= 1.0 for c in cands)
         assert all({"qt", "tr", "best", "cover"} <= set(c) for c in cands)
         # the records carry what the provenance says, the evidence unrounded
         sups = out.supports("grasp")

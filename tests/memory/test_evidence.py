@@ -6,13 +6,18 @@ import numpy as np
 import pytest
 import torch
 
+from affcorrs.backbones.base import PatchGrid
 from affcorrs.descriptors import pixel_to_patch_mask
 from affcorrs.errors import InputError
 from affcorrs.memory.evidence import (
+    EMPTY_PLACE,
     class_token_descriptor,
     cycle_consistency,
+    part_place,
+    placement_evidence,
     pooled_descriptor,
     transfer_evidence,
+    transferred_patches,
 )
 from affcorrs.scoring import match_target, score_part
 from helpers.scenes import make_scene
@@ -93,3 +98,47 @@ def test_the_cycle_memo_prepares_each_query_once_and_changes_nothing(model, monk
     assert cycle_consistency(model, feats, "grasp", none, tgt, q, memo=memo)["cycle"] == 0.0
     assert cycle_consistency(model, feats, "grasp", none, tgt, q, memo=memo)["cycle"] == 0.0
     assert calls["n"] == 2 and len(memo) == 2
+
+
+class _Obj:
+    """What part_place reads of a target: its grid and its labels (-1 off the object)."""
+
+    def __init__(self, obj: np.ndarray) -> None:
+        self.grid = PatchGrid(obj.shape[0], obj.shape[1], 1, 1, obj.shape)
+        self.labels = torch.from_numpy(np.where(obj.reshape(-1), 0, -1))
+
+
+def _cols(rows: int, cols: int, on: range) -> torch.Tensor:
+    m = np.zeros((rows, cols), bool)
+    m[:, list(on)] = True
+    return torch.from_numpy(m.reshape(-1))
+
+
+def test_part_place_is_the_parts_distance_from_the_centre_in_standard_deviations():
+    obj = _Obj(np.ones((3, 9), bool))  # 27 patches: columns 0..8 three times, rows 0..2 nine times
+    sd_u = np.sqrt(3 * 60 / 26)  # the columns' sample variance: 3 * sum((c - 4)^2) / (27 - 1)
+    u, v = part_place(obj, _cols(3, 9, range(7, 9)))  # the last two columns: 3.5 from the centre
+    assert u == pytest.approx(3.5 / sd_u) and v == pytest.approx(0.0, abs=1e-6)
+    u0, _ = part_place(obj, _cols(3, 9, range(0, 2)))  # the other end: the same distance
+    assert u0 == pytest.approx(u)
+    assert part_place(obj, _cols(3, 9, range(0))) is None
+    with pytest.raises(ValueError, match="target's grid"):
+        part_place(obj, torch.zeros(5, dtype=torch.bool))
+
+
+def test_placement_compares_where_the_part_lies_in_the_support_and_the_target():
+    sup, tgt = _Obj(np.ones((3, 9), bool)), _Obj(np.ones((3, 9), bool))
+    end = _cols(3, 9, range(7, 9))
+    at_end = placement_evidence(sup, end, tgt, _cols(3, 9, range(0, 2)))
+    assert at_end["place"] == pytest.approx(0.0, abs=1e-6)  # an end against an end
+    middle = placement_evidence(sup, end, tgt, _cols(3, 9, range(4, 5)))
+    assert middle["place"] == pytest.approx(-3.5 / np.sqrt(3 * 60 / 26))
+    assert middle["place_ut"] == pytest.approx(0.0, abs=1e-6) and middle["place_us"] > 1.3
+    empty = placement_evidence(sup, end, tgt, _cols(3, 9, range(0)))
+    assert empty["place"] == EMPTY_PLACE and empty["place_ut"] == -1.0
+
+
+def test_transferred_patches_are_the_foreground_patches_of_clusters_above_the_energy():
+    t = _Obj(np.ones((1, 4), bool))
+    t.labels = torch.tensor([0, 1, -1, 1])
+    assert transferred_patches(t, np.array([0.1, 0.9]), 0.5).tolist() == [False, True, False, True]

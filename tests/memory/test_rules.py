@@ -7,18 +7,20 @@ import pytest
 
 from affcorrs.errors import InputError
 from affcorrs.memory.rules import (
+    agreement,
     fuse_scores,
     fusion_weights,
     mirror,
     per_entry_depth,
     rank,
     rank_scores,
+    ranks01,
     rerank,
     rerank_score,
     take_per_entry,
     vote_masks,
 )
-from affcorrs.memory.settings import RERANK_RULES
+from affcorrs.memory.settings import RANK_SUM_RULES, RERANK_RULES
 
 
 def test_rank_puts_a_copy_of_the_query_first_and_orders_by_cosine():
@@ -103,3 +105,35 @@ def test_take_per_entry_skips_an_entry_already_taken_and_without_a_cap_keeps_the
     assert per_entry_depth(entries, 4, 1) is None and per_entry_depth(entries, 2, 2) == 2
     with pytest.raises(ValueError, match="at least 1"):
         take_per_entry(entries, 0, 1)
+
+
+def test_ranks01_scales_ranks_to_unit_range_and_averages_ties():
+    assert ranks01([0.2, 0.9, 0.2]).tolist() == [0.25, 1.0, 0.25]
+    assert ranks01([3.0, 1.0, 2.0]).tolist() == [1.0, 0.0, 0.5]
+    assert ranks01([7.0]).tolist() == [1.0] and ranks01([]).size == 0
+
+
+def test_rank_sum_rules_add_their_terms_ranks_and_have_no_score_of_one_view():
+    views = [
+        {"qt": 0.5, "agree": 0.2, "place": -1.0},
+        {"qt": 0.7, "agree": 0.1, "place": -0.5},
+        {"qt": 0.6, "agree": 0.9, "place": 0.0},
+    ]
+    # qt ranks 0, 1, 0.5; agree 0.5, 0, 1; place 0, 0.5, 1
+    assert rerank(views, "qt+agree") == [2, 1, 0]  # sums 0.5, 1, 1.5
+    assert rerank(views, "qt+place") == [1, 2, 0]  # sums 0, 1.5, 1.5: the tie keeps the order
+    assert rerank(views, "qt+agree+place") == [2, 1, 0]  # sums 0.5, 1.5, 2.5
+    assert rerank(views, "agree") == [2, 0, 1] and rerank(views, "place") == [2, 1, 0]
+    assert set(RANK_SUM_RULES) <= set(RERANK_RULES)
+    with pytest.raises(ValueError, match="against each other"):
+        rerank_score(views[0], "qt+agree")
+
+
+def test_agreement_is_the_mean_iou_with_the_other_entries_views():
+    regions = np.array([[1, 1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 0]], bool)
+    # view 0 (a) against 1 and 2 (b): IoU 1/2 and 0; its own mirror (view 3, also a) never votes
+    got = agreement(regions, ["a", "b", "b", "a"])
+    assert got.tolist() == [0.25, 0.25, 0.0, 0.0]  # view 3 is empty: IoU 0 with every region
+    assert agreement(regions[:1], ["a"]).tolist() == [0.0]  # no other entry
+    with pytest.raises(ValueError, match="regions must be"):
+        agreement(regions, ["a", "b"])

@@ -41,13 +41,16 @@ from ..datasets import umdi
 from ..errors import InputError
 from ..library.cache import cached_features
 from ..memory import (
+    AGREE_RULES,
     CYCLE_RULES,
     DESCRIPTORS,
     FUSION_RULES,
+    PLACE_RULES,
     RERANK_RULES,
     VIEW_SETS,
     VIEWS,
     MemorySettings,
+    agreement,
     class_token_descriptor,
     cycle_consistency,
     fuse_scores,
@@ -55,6 +58,7 @@ from ..memory import (
     fusion_weights,
     mirror,
     per_entry_depth,
+    placement_evidence,
     rank,
     rerank,
     setting_name,
@@ -63,6 +67,7 @@ from ..memory import (
     take_per_entry,
     target_descriptor,
     transfer_evidence,
+    transferred_patches,
 )
 from ..outputs import save_json
 from ..pipeline import AffCorrs
@@ -296,6 +301,8 @@ def run_memory(
                 # is the pooled descriptor's cosine (its order is retrieval's), ``sim_cls`` the
                 # class token's
                 evid: dict[tuple[str, str], dict[str, float]] = {}
+                # each view's part as transferred, on the target's patches (placement, agreement)
+                regions = {key: transferred_patches(tgt, c, bg) for key, c in clus.items()}
                 for (_, d), (keys, idx, sims) in ranked.items():
                     for rank_i, (i, x) in enumerate(zip(idx, sims)):
                         key = keys[i]
@@ -303,6 +310,7 @@ def run_memory(
                             sup = supports[key]
                             ev = transfer_evidence(sup, aff, tgt, matched[key], clus[key], bg)
                             ev["support_cover"] = support_share(back[key], sup.part(aff).query)
+                            ev.update(placement_evidence(back[key], sup.part(aff).query, tgt, regions[key]))
                             evid[key] = ev
                         evid[key][_sim(d)] = float(x)
                         if rank_i < detail_n and "cycle" not in evid[key]:
@@ -323,6 +331,7 @@ def run_memory(
                 for vs, d in rankings:
                     keys, idx, sims = ranked[vs, d]
                     objects = [keys[i][0] for i in idx]  # each view's object, in retrieval order
+                    agreed: dict[int, np.ndarray] = {}  # per depth: the top views' agreement
                     for n in rerank_ns:
                         nn = len(keys) if n == "all" else min(int(n), len(keys))
                         for rule in RERANK_RULES:
@@ -338,10 +347,14 @@ def run_memory(
                                         depth = max(nn, min(per_entry_depth(objects, k, pe) or len(keys), most))
                                     if depth not in walked:
                                         top = [keys[i] for i in idx[:depth]]
-                                        walked[depth] = (
-                                            top,
-                                            rerank([{**evid[t], "sim": evid[t][_sim(d)]} for t in top], rule),
-                                        )
+                                        evs = [{**evid[t], "sim": evid[t][_sim(d)]} for t in top]
+                                        if rule in AGREE_RULES:
+                                            if depth not in agreed:
+                                                agreed[depth] = agreement(
+                                                    np.stack([regions[t].numpy() for t in top]), [t[0] for t in top]
+                                                )
+                                            evs = [{**ev, "agree": float(a)} for ev, a in zip(evs, agreed[depth])]
+                                        walked[depth] = (top, rerank(evs, rule))
                                     top, order = walked[depth]
                                     if pe is None:
                                         taken = list(range(min(k, depth)))
@@ -530,6 +543,21 @@ def _of(setting: str) -> str:
     return tail[1] if len(tail) == 2 else "pooled"
 
 
+#: The re-ranking grid's pieces, each measured alone and with the others: the rules before
+#: placement and agreement (``rerank``), those and the placement rules (``rerank_place``), those
+#: and the agreement rules (``rerank_agree``), every rule (``rerank_both``).
+RERANK_PIECES: dict[str, frozenset[str]] = {
+    "rerank_place": frozenset(PLACE_RULES - AGREE_RULES),
+    "rerank_agree": frozenset(AGREE_RULES - PLACE_RULES),
+    "rerank_both": frozenset(PLACE_RULES | AGREE_RULES),
+}
+
+
+def _rule_of(setting: str) -> str:
+    """The re-ranking rule of a setting's name (``sim`` for retrieval's order)."""
+    return setting.split(",", 1)[0].removeprefix("rerank=") if setting.startswith("rerank=") else "sim"
+
+
 def held_out_choice(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, str]:
     """Target class -> the setting with the best mean IoU (mean over affordances) on the rows of
     the other classes' targets."""
@@ -565,8 +593,14 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
         tag = "" if d == "pooled" else f"_{d}"
         fused = [st for st in settings if _of(st) == d]
         rr = [st for st in rerank if _of(st) == d]
+        new = PLACE_RULES | AGREE_RULES
+        before = [st for st in rr if _rule_of(st) not in new]
         grids["top1" + tag] = [st for st in fused if st.startswith("k=1,")]
-        grids["fused" + tag], grids["rerank" + tag] = fused, rr
+        grids["fused" + tag], grids["rerank" + tag] = fused, before
+        for piece, rules in RERANK_PIECES.items():
+            with_piece = [st for st in rr if _rule_of(st) not in new or _rule_of(st) in rules]
+            if len(with_piece) > len(before):
+                grids[piece + tag] = with_piece
         grids["memory" + tag] = fused + rr
     if len(descs) > 1:
         grids["memory_any"] = list(settings) + list(rerank)

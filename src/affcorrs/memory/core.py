@@ -60,15 +60,18 @@ from ..scoring import check_pair, mask_from_scores, match_target, part_presence,
 from .evidence import (
     class_token_descriptor,
     cycle_consistency,
+    placement_evidence,
     support_descriptor,
     support_share,
     target_descriptor,
     transfer_evidence,
+    transferred_patches,
 )
 from .index import DescriptorStore, StoredRow, StoreRead, store_material
 from .prepared import PreparedStore, prepared_material
 from .presence import DEFAULT_K, presence_features, rule_for
 from .rules import (
+    agreement,
     fuse_scores,
     fusion_weights,
     mirror,
@@ -79,7 +82,7 @@ from .rules import (
     take_per_entry,
     vote_masks,
 )
-from .settings import CYCLE_RULES, MemorySettings
+from .settings import AGREE_RULES, CYCLE_RULES, PLACE_RULES, MemorySettings
 
 log = logging.getLogger("affcorrs.memory")
 
@@ -673,9 +676,13 @@ class Memory:
                 cl = ps.clusters.numpy()
                 ev: dict[str, float] = {"sim": sim, **transfer_evidence(sup, part, tgt, m, cl, bg)}
                 if rule is not None:
-                    if rule in CYCLE_RULES or "shape" in rule:
+                    if rule in CYCLE_RULES or rule in PLACE_RULES or "shape" in rule:
                         back = self._back_target(entry, view, decoded)
                         ev["support_cover"] = support_share(back, sup.part(part).query)
+                        if rule in PLACE_RULES:
+                            ev.update(
+                                placement_evidence(back, sup.part(part).query, tgt, transferred_patches(tgt, cl, bg))
+                            )
                         if rule in CYCLE_RULES:
                             if target.features is None:
                                 raise InputError(
@@ -863,6 +870,10 @@ class Memory:
                         ranking.candidates,
                     )
                 evs = [o[2] for o in outs]
+                if s.rerank in AGREE_RULES:
+                    regions = np.stack([transferred_patches(tgt, o[1], bg).numpy() for o in outs])
+                    ag = agreement(regions, [h.entry for h in hits])
+                    evs = [{**ev, "agree": float(a)} for ev, a in zip(evs, ag)]
                 walk = rerank(evs, s.rerank)
                 reranked = [RerankedView(h.entry, h.view, ev) for h, ev in zip(ranking.hits, evs)]
             else:

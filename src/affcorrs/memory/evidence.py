@@ -5,8 +5,9 @@ evidence, the support's part share and the cycle check (torch, the pipeline's ma
   object, unit length; :func:`support_descriptor`, :func:`target_descriptor`) and
   :func:`class_token_descriptor` (a ViT's class token);
 - a transfer's evidence without ground truth (:func:`transfer_evidence`), the support part's
-  share of its own object (:func:`support_share`) and the part brought back
-  (:func:`cycle_consistency`): what the re-ranking rules (:func:`affcorrs.memory.rules.rerank_score`)
+  share of its own object (:func:`support_share`), where the part lies on its object in the
+  support and where it lands in the target (:func:`placement_evidence`) and the part brought
+  back (:func:`cycle_consistency`): what the re-ranking rules (:func:`affcorrs.memory.rules.rerank_score`)
   read.
 """
 
@@ -17,7 +18,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 
-from ..descriptors import pixel_to_patch_mask
+from ..descriptors import object_coordinates, pixel_to_patch_mask
 from ..errors import InputError
 from ..features import ImageFeatures
 from ..pipeline import AffCorrs
@@ -27,11 +28,14 @@ from ..scoring import Matched, part_similarities, score_part
 __all__ = [
     "class_token_descriptor",
     "cycle_consistency",
+    "part_place",
+    "placement_evidence",
     "pooled_descriptor",
     "support_descriptor",
     "support_share",
     "target_descriptor",
     "transfer_evidence",
+    "transferred_patches",
 ]
 
 
@@ -123,7 +127,7 @@ def transfer_evidence(
     if cs.shape[0] != sim_qt.shape[1]:
         raise ValueError(f"clusters must be (K_T,) = ({sim_qt.shape[1]},), got {tuple(cs.shape)}")
     fg = target.labels >= 0
-    on = _patches_above(target, cs, background_energy)
+    on = transferred_patches(target, cs, background_energy)
     n_fg = int(fg.sum())
     return {
         "qt": float(sim_qt.max(1).values.mean()),
@@ -133,14 +137,76 @@ def transfer_evidence(
     }
 
 
-def _patches_above(target: Target, clusters: torch.Tensor, background_energy: float) -> torch.Tensor:
+def transferred_patches(target: Target, clusters: torch.Tensor | np.ndarray, background_energy: float) -> torch.Tensor:
     """``(N,)`` bool: the target's foreground patches whose cluster scores above the background
-    energy (the part as the method's pixel rule paints it, on patches)."""
+    energy (the part as the method's pixel rule paints it, on patches).
+
+    Args:
+        clusters: ``(K_T,)`` per-cluster scores S of the part.
+    """
+    cs = torch.as_tensor(np.asarray(clusters, np.float32).reshape(-1))
     lab = target.labels
     fg = lab >= 0
     on = torch.zeros_like(fg)
-    on[fg] = clusters[lab[fg]] > background_energy
+    on[fg] = cs[lab[fg]] > background_energy
     return on
+
+
+def part_place(target: Target, part: torch.Tensor) -> tuple[float, float] | None:
+    """Where a part lies on its object: the mean position of its patches in the object's
+    principal-axes frame (:func:`affcorrs.descriptors.object_coordinates`, unit standard
+    deviation along each axis), as distances from the object's centre: ``(|u|, |v|)``, along
+    the main axis and across it.  The distances, not the signed positions: a frame's sign is
+    read from the object's shape, which two objects of different classes need not share.
+
+    Args:
+        target: an image prepared as a target (its foreground is the object).
+        part: ``(N,)`` bool patches of the part on ``target``'s grid.
+
+    Returns:
+        ``(|u|, |v|)``, or None when the part covers no patch.
+    """
+    if part.shape != target.labels.shape:
+        raise ValueError(f"part must be on the target's grid ({tuple(target.labels.shape)}), got {tuple(part.shape)}")
+    part = part.bool()
+    if not bool(part.any()):
+        return None
+    coords = object_coordinates(target.grid, (target.labels >= 0) | part)
+    u, v = coords[part].double().mean(0).tolist()
+    return abs(u), abs(v)
+
+
+#: ``place`` of a transfer that paints nothing: below any place two parts can have (their
+#: distances from the centre are a few standard deviations at most).
+EMPTY_PLACE = -10.0
+
+
+def placement_evidence(
+    back_target: Target, support_query: torch.Tensor, target: Target, region: torch.Tensor
+) -> dict[str, float]:
+    """Where the part lies on the support's object against where it lands on the target's.
+
+    Args:
+        back_target: the support image prepared as a target (its foreground is the support's object).
+        support_query: ``(N_R,)`` bool, the support part's patches on ``back_target``'s grid.
+        target: the target.
+        region: ``(N,)`` bool, the part as transferred (:func:`transferred_patches`).
+
+    Returns:
+        ``{"place": -(| |u_s| - |u_t| | + | |v_s| - |v_t| |)`` (0 where the part lands at the
+        support's place; :data:`EMPTY_PLACE` for an empty transfer or support part), and each
+        side's :func:`part_place` as ``place_us, place_vs, place_ut, place_vt`` (-1 where
+        there is none)``}``.
+    """
+    ps, pt = part_place(back_target, support_query), part_place(target, region)
+    out = {"place_us": -1.0, "place_vs": -1.0, "place_ut": -1.0, "place_vt": -1.0}
+    if ps is not None:
+        out["place_us"], out["place_vs"] = ps
+    if pt is not None:
+        out["place_ut"], out["place_vt"] = pt
+    if ps is None or pt is None:
+        return {"place": EMPTY_PLACE, **out}
+    return {"place": -(abs(ps[0] - pt[0]) + abs(ps[1] - pt[1])), **out}
 
 
 def support_share(back_target: Target, support_query: torch.Tensor) -> float:
@@ -211,6 +277,6 @@ def cycle_consistency(
     if back is None:
         return {"cycle": 0.0, "support_cover": share}
     ps = score_part(back, part, back_target)
-    on = _patches_above(back_target, ps.clusters, model.config.resolved_background_energy)
+    on = transferred_patches(back_target, ps.clusters, model.config.resolved_background_energy)
     union = int((on | support_query).sum())
     return {"cycle": float((on & support_query).sum()) / union if union else 0.0, "support_cover": share}

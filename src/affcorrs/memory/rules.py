@@ -12,15 +12,17 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
-from .settings import FUSION_RULES, RERANK_RULES
+from .settings import FUSION_RULES, RANK_SUM_RULES, RERANK_RULES
 
 __all__ = [
+    "agreement",
     "fuse_scores",
     "fusion_weights",
     "mirror",
     "per_entry_depth",
     "rank",
     "rank_scores",
+    "ranks01",
     "rerank",
     "rerank_score",
     "take_per_entry",
@@ -167,14 +169,22 @@ def rerank_score(view: Mapping[str, float], rule: str) -> float:
     - ``qt``, ``tr``: :func:`affcorrs.memory.evidence.transfer_evidence`'s similarities;
     - ``shape``: ``-|log((cover + e) / (support_cover + e))|``, e = 0.01: the part's share of the
       target as transferred against its share of the support (a teacher whose part is a small
-      handle should not paint the whole object); ``cycle+shape``: the cycle IoU plus it.
+      handle should not paint the whole object); ``cycle+shape``: the cycle IoU plus it;
+    - ``place``: :func:`affcorrs.memory.evidence.placement_evidence`'s ``place`` (does the part
+      land where it lies on the support's object?);
+    - ``agree``: :func:`agreement` (do the other entries' views put the part at the same place?).
+
+    The rank-sum rules (:data:`RANK_SUM_RULES`) score a view against the others re-ranked with
+    it, so they have no score of one view: :func:`rerank` orders them.
 
     Args:
         view: the view's numbers: ``sim`` and the keys the rule reads.
     """
     if rule not in RERANK_RULES:
         raise InputError(f"unknown re-ranking rule {rule!r}", f"choose one of {list(RERANK_RULES)}")
-    if rule in ("sim", "qt", "tr", "cycle"):
+    if rule in RANK_SUM_RULES:
+        raise ValueError(f"the rule {rule!r} ranks views against each other: order them with rerank()")
+    if rule in ("sim", "qt", "tr", "cycle", "place", "agree"):
         return float(view[rule])
     if rule == "sim+cycle":
         return float(view["sim"]) + float(view["cycle"])
@@ -182,11 +192,64 @@ def rerank_score(view: Mapping[str, float], rule: str) -> float:
     return shape if rule == "shape" else float(view["cycle"]) + shape
 
 
+def ranks01(values: Sequence[float]) -> np.ndarray:
+    """Each value's rank among ``values`` scaled to [0, 1] (0 the lowest, 1 the highest; ties
+    share their mean rank; one value ranks 1).
+
+    >>> ranks01([0.2, 0.9, 0.2])   # array([0.25, 1.  , 0.25])
+    """
+    x = np.asarray(values, np.float64).reshape(-1)
+    n = x.size
+    if n == 0:
+        return np.zeros(0)
+    if n == 1:
+        return np.ones(1)
+    order = np.argsort(x, kind="stable")
+    r = np.empty(n)
+    r[order] = np.arange(n, dtype=np.float64)
+    for v in np.unique(x):  # ties: their mean rank
+        tie = x == v
+        if tie.sum() > 1:
+            r[tie] = r[tie].mean()
+    return r / (n - 1)
+
+
 def rerank(views: Sequence[Mapping[str, float]], rule: str) -> list[int]:
     """Positions of ``views`` (retrieved views, best retrieval first) ordered by
-    :func:`rerank_score`, best first; ties keep the retrieval order."""
-    scores = [rerank_score(v, rule) for v in views]
+    :func:`rerank_score`, or for a rank-sum rule (:data:`RANK_SUM_RULES`) by the sum of its
+    terms' :func:`ranks01` among ``views``; best first; ties keep the retrieval order."""
+    if rule in RANK_SUM_RULES:
+        scores = list(np.sum([ranks01([float(v[t]) for v in views]) for t in RANK_SUM_RULES[rule]], axis=0))
+    else:
+        scores = [rerank_score(v, rule) for v in views]
     return sorted(range(len(views)), key=lambda i: (-scores[i], i))
+
+
+def agreement(regions: np.ndarray, entries: Sequence[str]) -> np.ndarray:
+    """How well each view's transferred region agrees with the other entries' views: the mean
+    IoU of its region with each view of another entry (a view and its entry's mirror are one
+    teacher, so they never vote for each other).
+
+    Args:
+        regions: ``(V, N)`` bool, each view's transferred part on the target's patches.
+        entries: ``V`` entry names, one per view.
+
+    Returns:
+        ``(V,)`` float64 in [0, 1]; 0 for a view with no other entry beside it, and for an IoU of
+        two empty regions.
+    """
+    r = np.asarray(regions, bool)
+    if r.ndim != 2 or r.shape[0] != len(entries):
+        raise ValueError(f"regions must be (V, N) with V = {len(entries)} entries, got {r.shape}")
+    f = r.astype(np.float64)
+    inter = f @ f.T
+    size = f.sum(1)
+    union = size[:, None] + size[None, :] - inter
+    iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+    ent = np.asarray(list(entries), dtype=object)
+    other = ent[:, None] != ent[None, :]
+    n = other.sum(1)
+    return np.divide((iou * other).sum(1), n, out=np.zeros(len(entries)), where=n > 0)
 
 
 def mirror(a: np.ndarray) -> np.ndarray:

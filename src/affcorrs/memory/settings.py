@@ -21,11 +21,14 @@ from typing import Any
 from ..errors import InputError
 
 __all__ = [
+    "AGREE_RULES",
     "CYCLE_RULES",
     "DESCRIPTORS",
     "FUSION_RULES",
     "MEMORY_VERSION",
     "MemorySettings",
+    "PLACE_RULES",
+    "RANK_SUM_RULES",
     "RERANK_RULES",
     "VIEWS",
     "VIEW_SETS",
@@ -46,9 +49,35 @@ DESCRIPTORS: tuple[str, ...] = ("pooled", "cls")
 FUSION_RULES: tuple[str, ...] = ("weighted", "mean", "max", "vote")
 #: Re-ranking rules (:func:`affcorrs.memory.rules.rerank_score`): the score each of the top-N
 #: retrieved views gets from its retrieval score ``sim`` and its transfer's evidence.
-RERANK_RULES: tuple[str, ...] = ("sim", "cycle", "sim+cycle", "qt", "tr", "shape", "cycle+shape")
+RERANK_RULES: tuple[str, ...] = (
+    "sim",
+    "cycle",
+    "sim+cycle",
+    "qt",
+    "tr",
+    "shape",
+    "cycle+shape",
+    "place",
+    "agree",
+    "qt+place",
+    "qt+agree",
+    "qt+agree+place",
+)
 #: The rules that read the cycle check (a second transfer per view; the others are free).
 CYCLE_RULES: frozenset[str] = frozenset({"cycle", "sim+cycle", "cycle+shape"})
+#: The rules that read where the part lies on its object (``place``: the support image prepared
+#: as a target, :func:`affcorrs.memory.evidence.placement_evidence`).
+PLACE_RULES: frozenset[str] = frozenset({"place", "qt+place", "qt+agree+place"})
+#: The rules that read how the re-ranked views agree with each other (``agree``:
+#: :func:`affcorrs.memory.rules.agreement`, over the views re-ranked together).
+AGREE_RULES: frozenset[str] = frozenset({"agree", "qt+agree", "qt+agree+place"})
+#: The rules that add their terms' ranks among the views re-ranked together (each term's rank
+#: scaled to [0, 1], ties averaged), so that terms on different scales weigh alike.
+RANK_SUM_RULES: dict[str, tuple[str, ...]] = {
+    "qt+place": ("qt", "place"),
+    "qt+agree": ("qt", "agree"),
+    "qt+agree+place": ("qt", "agree", "place"),
+}
 
 
 def _count(flag: str, help: str, example: int, metavar: str = "K", label: str | None = None, **extra: Any) -> Any:
