@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 sys.path.insert(0, str(ROOT / "bench"))
 
+from affcorrs.eval.memory import DEFAULT_RERANK_RULES  # noqa: E402  (the default grid of the memory protocol)
 from affcorrs.memory.settings import MemorySettings  # noqa: E402  (the one definition of the defaults)
 from affcorrs.scenes import object_rule_text  # noqa: E402  (the one spelling of the object rules)
 from affcorrs.sim.report import ALL_CELLS  # noqa: E402  (the simulator's cells, in its order)
@@ -536,9 +537,13 @@ _MEMORY_COLUMNS = (
     ("top1_held_out", "top-1 retrieval (held out)"),
     ("fused_held_out", "top-K fusion (held out)"),
     ("rerank_held_out", "re-ranking of the top N, first K fused (held out)"),
+    ("rerank_place_held_out", "re-ranking, the rules above and placement's (held out)"),
+    ("rerank_agree_held_out", "re-ranking, the rules above and agreement's (held out)"),
+    ("rerank_both_held_out", "re-ranking, every rule: placement's and agreement's too (held out)"),
     ("memory_held_out", "**both grids together (held out): the headline**"),
     ("fused_best_in_sample", "top-K fusion, best setting in-sample"),
     ("rerank_best_in_sample", "re-ranking, best setting in-sample"),
+    ("rerank_both_best_in_sample", "re-ranking with every rule, best setting in-sample"),
     ("oracle", "oracle single support (ceiling, chosen with the ground truth)"),
     ("whole_object", "whole-object floor"),
 )
@@ -569,7 +574,9 @@ def memory_umdi(results: Path) -> str:
         lines.append("| | " + " | ".join(affs) + " | mean |")
         lines.append("|" + " --- |" * (len(affs) + 2))
         for key, label in _MEMORY_COLUMNS:
-            per = cols.get(key, {})
+            if key not in cols:  # a grid the committed run predates
+                continue
+            per = cols[key]
             lines.append(f"| {label} | " + " | ".join(f"{per[a]:.3f}" if a in per else "-" for a in affs)
                          + f" | {s['mean'][key]:.3f} |")  # fmt: skip
         for fixed, what in ((_MEMORY_DEFAULT_SETTING, "the shipped default, chosen on these runs: in-sample"),
@@ -589,6 +596,17 @@ def memory_umdi(results: Path) -> str:
                                  + f" | {s['in_sample']['means'][both]:.3f} |")  # fmt: skip
         chosen = sorted(set(s["held_out_choice_memory"].values()))
         absent = s["absent_fraction"]["memory_held_out"]
+        knife = s.get("per_class_held_out", {}).get("knife")
+        if knife and split == "inter":
+            lines.append("")
+            lines.append(
+                "The knives' grasp from a memory without knives (memory-inter, held out): "
+                + "; ".join(f"{label.split(' (')[0].strip('*')} {knife[g]['grasp']:.3f}" for g, label in (
+                    ("rerank", "re-ranking, the rules before"), ("rerank_place", "with placement's"),
+                    ("rerank_agree", "with agreement's"), ("rerank_both", "with both"), ("memory", "the headline"),
+                    ("oracle", "oracle")) if g in knife and "grasp" in knife[g])
+                + "."
+            )  # fmt: skip
         lines.append("")
         lines.append(
             f"Held-out settings of the headline (per target class, chosen on the other classes): "
@@ -597,10 +615,20 @@ def memory_umdi(results: Path) -> str:
             f"(every UMD_i target has its part; emptying their masks would give mean "
             f"{s['held_out_absent_emptied']['memory_held_out']['mean']:.3f}). Backbone `{s['backbone']}`, weights {_weights(s)}, "
             f"target mask `{s['target_mask']}`, CRF {'on' if s['crf_applied'] else 'off'}; "
-            f"{s['seconds'] / 60:.0f} min. File: {_provenance(name)}."
+            f"{s['seconds'] / 60:.0f} min{_memory_grid_note(s)}. File: {_provenance(name)}."
         )
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _memory_grid_note(s: dict) -> str:
+    """What a memory run's re-ranking grid held beyond the default one (``--rerank-rules``)."""
+    rules = s.get("grid", {}).get("rerank_rules", [])
+    extra = [r for r in rules if r not in DEFAULT_RERANK_RULES]
+    if not extra:
+        return ""
+    return (f" with the re-ranking rules {', '.join(f'`{r}`' for r in extra)} in the grid besides the default "
+            f"ones (the grid of `--rerank-rules all`)")  # fmt: skip
 
 
 _DESCRIPTOR_ROWS = (

@@ -9,7 +9,16 @@ import pytest
 from affcorrs import AffCorrs
 from affcorrs.cli.main import main
 from affcorrs.datasets import umdi
-from affcorrs.eval.memory import DETAIL_N, held_out_choice, rerank_settings, run_memory, summarise
+from affcorrs.errors import InputError
+from affcorrs.eval.memory import (
+    DEFAULT_RERANK_RULES,
+    DETAIL_N,
+    held_out_choice,
+    rerank_settings,
+    resummarise,
+    run_memory,
+    summarise,
+)
 from helpers.library import TINY_CONFIG
 from helpers.models import TINY_VIT
 
@@ -43,6 +52,37 @@ def test_held_out_choice_ignores_the_held_out_class():
     assert held_out_choice(rows, ["A", "B"]) == {"bowl": "A", "knife": "A", "mug": "B"}
 
 
+def test_summary_measures_placement_and_agreement_alone_and_together():
+    qt, ag, pl = (
+        "rerank=qt,n=10,k=1,views=original",
+        "rerank=agree,n=10,k=1,views=original",
+        "rerank=place,n=10,k=1,views=original",
+    )
+    top1 = "k=1,rule=weighted,views=original"
+    vals = {"mug": (0.5, 0.8, 0.6, 0.4), "knife": (0.4, 0.7, 0.2, 0.3), "bowl": (0.6, 0.9, 0.7, 0.5)}
+    rows = [
+        {"class": c, "affordance": "grasp", "candidates": 1, "paper_sum": 0.1, "oracle": 1.0, "whole": 0.2,
+         "fused": dict(zip((qt, ag, pl, top1), v)), "present": dict.fromkeys((qt, ag, pl, top1), True)}
+        for c, v in vals.items()
+    ]  # fmt: skip
+    s = summarise(rows, [top1], [qt, ag, pl])
+    m = s["mean"]
+    assert m["rerank_held_out"] == pytest.approx(0.5)  # the rules before: qt alone
+    assert m["rerank_agree_held_out"] == pytest.approx(0.8)  # agree wins on every other class
+    # placement against qt on the other classes: mug 0.45 < 0.5, knife 0.65 > 0.55, bowl 0.4 < 0.45
+    assert s["held_out_choices"]["rerank_place"] == {"bowl": qt, "knife": pl, "mug": qt}
+    assert m["rerank_place_held_out"] == pytest.approx((0.5 + 0.2 + 0.6) / 3)
+    assert m["rerank_both_held_out"] == pytest.approx(0.8) and m["memory_every_rule_held_out"] == pytest.approx(0.8)
+    assert m["memory_held_out"] == pytest.approx(0.5)  # the headline: fusion and the rules before
+    assert s["per_class_held_out"]["knife"]["rerank_agree"]["grasp"] == pytest.approx(0.7)
+    assert s["per_class_held_out"]["knife"]["oracle"]["grasp"] == 1.0
+
+
+def test_resummarise_refuses_a_folder_without_a_run(tmp_path):
+    with pytest.raises(InputError, match="no finished memory-protocol run"):
+        resummarise(tmp_path)
+
+
 @pytest.mark.slow
 def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, tmp_path):
     model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
@@ -74,9 +114,35 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
     fusion = [k for k in rows[0]["fused"] if not k.startswith("rerank=")]
     rerank = [k for k in rows[0]["fused"] if k.startswith("rerank=")]
     assert s == {**s, **summarise(rows, fusion, rerank)}  # the summary is the rows' summary
+    assert resummarise(tmp_path / "out") == {**s, "resummarised": True}
+    # the default grid leaves the placement and agreement rules out (measured on request)
+    assert s["grid"]["rerank_rules"] == list(DEFAULT_RERANK_RULES)
+    assert not {"rerank_place", "rerank_agree", "rerank_both"} & set(s["in_sample"]["best_of"])
     # the headline grid is both grids: its held-out figure is one of theirs per class
     assert set(s["held_out_choice_memory"].values()) <= set(fusion + rerank)
     assert set(s["per_affordance"]["paper"]) == {"grasp"}  # inter: only grasp crosses classes here
+
+
+@pytest.mark.slow
+def test_run_memory_scores_the_placement_and_agreement_rules_asked_for(umdi_small, tiny_vit_file, tmp_path):
+    model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
+    kw = {"ks": (1,), "rules": ("mean",), "rerank_ns": (3,), "rerank_ks": (1, 2)}
+    with pytest.raises(InputError, match="cannot be scored"):
+        run_memory(model, "memory-intra", umdi_small.root, tmp_path / "bad", rerank_rules=("sim",), **kw)
+    assert not (tmp_path / "bad").exists()
+    rules = ("qt", "agree", "qt+place")
+    s = run_memory(model, "memory-intra", umdi_small.root, tmp_path / "o", rerank_rules=rules, **kw)
+    rows = [json.loads(x) for x in (tmp_path / "o" / "rows.jsonl").read_text().splitlines()]
+    want = set(rerank_settings(ns=(3,), ks=(1, 2), rules=rules))
+    assert {k for k in rows[0]["fused"] if k.startswith("rerank=")} == want
+    assert {k.split(",")[0] for k in want} == {"rerank=qt", "rerank=agree", "rerank=qt+place"}
+    for r in rows:  # every view's placement is recorded with its evidence
+        assert all(d["place"] <= 0.0 and d["place_us"] >= 0.0 for d in r["detail"])
+    best = s["in_sample"]["best_of"]
+    assert {"rerank", "rerank_place", "rerank_agree", "rerank_both"} <= set(best)
+    assert best["rerank"].startswith("rerank=qt,")  # the rules before: qt alone here
+    assert s["grid"]["rerank_rules"] == list(rules)
+    assert resummarise(tmp_path / "o") == {**s, "resummarised": True}
 
 
 @pytest.mark.slow
@@ -116,6 +182,11 @@ def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "unknown descriptors ['token']" in err and "pooled,cls" in err
+    assert main(["eval", "umdi", "--split", "inter", "--rerank-rules", "all", "--out", str(tmp_path / "o")]) == 2
+    assert "--rerank-rules is for the memory splits" in capsys.readouterr().err
+    argv = ["eval", "umdi", "--split", "memory-intra", "--rerank-rules", "qt,sim,votes", "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    assert "cannot score: ['sim', 'votes']" in capsys.readouterr().err
     argv = ["eval", "umdi", "--split", "memory-intra", "--descriptors", "cls", "--backbone", "vgg16_hed"]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     assert "vgg16_hed has no class token" in capsys.readouterr().err

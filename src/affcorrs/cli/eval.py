@@ -15,11 +15,11 @@ from ..datasets.umdi import ENV_VAR, MEMORY_SPLITS, SPLITS
 from ..errors import InputError
 from ..eval.baselines import FOOTPRINTS
 from ..eval.harness import run_umdi
-from ..eval.memory import DEFAULT_KS, run_memory
+from ..eval.memory import DEFAULT_KS, DEFAULT_RERANK_RULES, run_memory
 from ..eval.methods import METHODS
 from ..eval.presence import run_presence
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
-from ..memory import DESCRIPTORS
+from ..memory import DESCRIPTORS, RERANK_RULES
 from .args import add_model_args, config_from_args, model_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
@@ -55,6 +55,13 @@ def add_eval_parser(sub: Any) -> argparse.ArgumentParser:
         default=None,
         metavar="K[,K...]",
         help="memory splits: the fusion sizes of the grid, chosen held out (default 1,2,3,5)",
+    )
+    u.add_argument(
+        "--rerank-rules",
+        default=None,
+        metavar="RULE[,RULE...]",
+        help="memory splits: the re-ranking rules of the grid, or all (default: every rule but sim and the "
+        "placement and agreement rules; docs/memory.md)",
     )
     u.add_argument(
         "--descriptors",
@@ -140,8 +147,14 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
         return _presence(args) if args.presence else _memory(args)
     if args.presence:
         raise InputError("--presence is for the memory splits", "use --split memory-inter or memory-intra")
-    if args.top_k is not None or args.descriptors is not None:
-        flag = "--top-k" if args.top_k is not None else "--descriptors"
+    if args.top_k is not None or args.descriptors is not None or args.rerank_rules is not None:
+        flag = (
+            "--top-k"
+            if args.top_k is not None
+            else "--descriptors"
+            if args.descriptors is not None
+            else "--rerank-rules"
+        )
         raise InputError(f"{flag} is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
     s = run_umdi(
         args.out,
@@ -205,6 +218,16 @@ def _memory(args: argparse.Namespace) -> int:
                 f"--descriptors {args.descriptors!r} names unknown descriptors {bad}",
                 f"choose among {', '.join(DESCRIPTORS)}, e.g. --descriptors pooled,cls",
             )
+    rules = DEFAULT_RERANK_RULES
+    if args.rerank_rules is not None:
+        given = [v.strip() for v in str(args.rerank_rules).split(",") if v.strip()]
+        rules = tuple(r for r in RERANK_RULES if r != "sim") if given == ["all"] else tuple(dict.fromkeys(given))
+        wrong = [r for r in rules if r not in RERANK_RULES or r == "sim"]
+        if wrong or not rules:
+            raise InputError(
+                f"--rerank-rules {args.rerank_rules!r} names rules the grid cannot score: {wrong or 'none'}",
+                f"choose among {', '.join(r for r in RERANK_RULES if r != 'sim')}, or all",
+            )
     _refuse_pair_flags(
         args,
         ("--limit",),
@@ -222,6 +245,7 @@ def _memory(args: argparse.Namespace) -> int:
         progress=print,
         cache_dir=cache_root() / "umdi-features",
         descriptors=descriptors,
+        rerank_rules=rules,
     )
     w = s.get("weights") or {}
     print(f"umdi {s['split']} | backbone {s['backbone']} | weights {w.get('path')} | target mask {s['target_mask']}")
@@ -242,7 +266,7 @@ def _presence(args: argparse.Namespace) -> int:
     """``--split memory-* --presence`` (:func:`affcorrs.eval.presence.run_presence`)."""
     _refuse_pair_flags(
         args,
-        ("--top-k", "--descriptors"),
+        ("--top-k", "--descriptors", "--rerank-rules"),
         "--presence",
         "the presence benchmark runs --support auto's defaults in one process",
     )
@@ -283,6 +307,7 @@ def _refuse_pair_flags(args: argparse.Namespace, also: tuple[str, ...], what: st
         "--no-depth": args.no_depth,
         "--top-k": "--top-k" in also and args.top_k is not None,
         "--descriptors": "--descriptors" in also and args.descriptors is not None,
+        "--rerank-rules": "--rerank-rules" in also and args.rerank_rules is not None,
     }
     other = [f for f, v in given.items() if v]
     if other:

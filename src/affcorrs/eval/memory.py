@@ -80,12 +80,14 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_KS",
+    "DEFAULT_RERANK_RULES",
     "DETAIL_N",
     "RERANK_FUSIONS",
     "RERANK_KS",
     "RERANK_NS",
     "held_out_choice",
     "rerank_settings",
+    "resummarise",
     "run_memory",
     "summarise",
 ]
@@ -100,6 +102,12 @@ RERANK_NS: tuple[int | str, ...] = (3, 5, 10, "all")
 RERANK_KS: tuple[int, ...] = (1, 2, 3)
 #: How the first K re-ranked views are fused: their score maps' mean, or a vote of their masks.
 RERANK_FUSIONS: tuple[str, ...] = ("mean", "vote")
+#: The re-ranking rules the grid scores by default: every rule but ``sim`` (retrieval's own order)
+#: and the placement and agreement rules, which the protocol measures on request
+#: (``--rerank-rules all``) and which do not beat the others held out (docs/memory.md).
+DEFAULT_RERANK_RULES: tuple[str, ...] = tuple(
+    r for r in RERANK_RULES if r != "sim" and r not in PLACE_RULES | AGREE_RULES
+)
 
 
 def _desc(descriptor: str) -> str:
@@ -137,6 +145,7 @@ def run_memory(
     rerank_ks: Sequence[int] = RERANK_KS,
     descriptors: Sequence[str] = ("pooled",),
     distinct: bool = True,
+    rerank_rules: Sequence[str] = DEFAULT_RERANK_RULES,
 ) -> dict[str, Any]:
     """Run the memory protocol; write ``rows.jsonl`` and ``summary.json`` under ``out_dir``.
 
@@ -158,12 +167,20 @@ def run_memory(
             all, so the descriptors are compared on the same pairs.
         distinct: also score each setting of K > 1 over both views fusing K distinct objects
             (``,distinct`` settings: at most one view per object, the order walked).
+        rerank_rules: the re-ranking rules of the grid (:data:`affcorrs.memory.RERANK_RULES`
+            but ``sim``).
 
     Returns:
         The summary (also written).
     """
     if split not in umdi.MEMORY_SPLITS:
         raise ValueError(f"split must be one of {umdi.MEMORY_SPLITS}, not {split!r}")
+    wrong = [r for r in rerank_rules if r not in RERANK_RULES or r == "sim"]
+    if wrong or not rerank_rules:
+        raise InputError(
+            f"re-ranking rules {list(rerank_rules)}: {wrong or 'none'} cannot be scored",
+            f"choose among {', '.join(r for r in RERANK_RULES if r != 'sim')}, or all",
+        )
     bad = [d for d in descriptors if d not in DESCRIPTORS]
     if bad or not descriptors:
         raise ValueError(f"descriptors must be among {DESCRIPTORS}, got {list(descriptors)}")
@@ -334,7 +351,7 @@ def run_memory(
                     agreed: dict[int, np.ndarray] = {}  # per depth: the top views' agreement
                     for n in rerank_ns:
                         nn = len(keys) if n == "all" else min(int(n), len(keys))
-                        for rule in RERANK_RULES:
+                        for rule in rerank_rules:
                             if not _rerank_scored(rule, n, detail_n):
                                 continue
                             # per depth: the top views and their order under the rule
@@ -403,7 +420,7 @@ def run_memory(
     summary = summarise(
         rows,
         [_setting(*x) for x in settings],
-        rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n, descriptors, distinct),
+        rerank_settings(view_sets, rerank_ns, rerank_ks, detail_n, descriptors, distinct, rerank_rules),
     )
     summary.update(
         split=split,
@@ -423,7 +440,7 @@ def run_memory(
             "ks": list(ks),
             "rules": list(rules),
             "view_sets": list(view_sets),
-            "rerank_rules": [r for r in RERANK_RULES if r != "sim"],
+            "rerank_rules": list(rerank_rules),
             "rerank_ns": list(rerank_ns),
             "rerank_ks": list(rerank_ks),
             "cycle_checked_views": detail_n,
@@ -439,6 +456,51 @@ def run_memory(
     )
     save_json(out / "summary.json", summary)
     return summary
+
+
+def resummarise(out_dir: Path | str) -> dict[str, Any]:
+    """The summary of a finished run computed again from its ``rows.jsonl`` by this version's
+    :func:`summarise`, over the grid its ``summary.json`` names; the run's own fields (timing,
+    model, config) are kept, and ``resummarised`` notes it.  Rewrites ``summary.json``.
+
+    Raises:
+        InputError: the folder lacks the run's files, or the rows do not hold the grid's settings.
+    """
+    out = Path(out_dir)
+    try:
+        old = json.loads((out / "summary.json").read_text(encoding="utf-8"))
+        rows = [json.loads(line) for line in (out / "rows.jsonl").read_text(encoding="utf-8").splitlines()]
+        g = old["grid"]
+    except (OSError, ValueError, KeyError) as e:
+        raise InputError(
+            f"{out} holds no finished memory-protocol run ({e})", "give the --out folder of a run"
+        ) from None
+    settings = [
+        _setting(k, r, v, d, pe)
+        for d in g["descriptors"]
+        for v in g["view_sets"]
+        for r in g["rules"]
+        for k in g["ks"]
+        if not (k == 1 and r != g["rules"][0])
+        for pe in _per_entry_variants(k, v, g["distinct"])
+    ]
+    rr = rerank_settings(
+        g["view_sets"],
+        g["rerank_ns"],
+        g["rerank_ks"],
+        g["cycle_checked_views"],
+        g["descriptors"],
+        g["distinct"],
+        g["rerank_rules"],
+    )
+    missing = [st for st in [*settings, *rr] if rows and st not in rows[0]["fused"]]
+    if missing:
+        raise InputError(
+            f"the rows lack {len(missing)} settings of the grid (e.g. {missing[0]})", "run the protocol again"
+        )
+    new = {**old, **summarise(rows, settings, rr), "resummarised": True}
+    save_json(out / "summary.json", new)
+    return new
 
 
 class _MaskMemo:
@@ -519,9 +581,10 @@ def rerank_settings(
     detail_n: int = DETAIL_N,
     descriptors: Sequence[str] = ("pooled",),
     distinct: bool = True,
+    rules: Sequence[str] = DEFAULT_RERANK_RULES,
 ) -> list[str]:
-    """Names of the re-ranking settings :func:`run_memory` scores: every rule but ``sim`` (which is
-    retrieval's own order), depth N, fused K and (K > 1) fusion :data:`RERANK_FUSIONS`; the cycle
+    """Names of the re-ranking settings :func:`run_memory` scores: each of ``rules`` (never ``sim``,
+    which is retrieval's own order), depth N, fused K and (K > 1) fusion :data:`RERANK_FUSIONS`; the cycle
     rules only where N <= ``detail_n``; with ``distinct`` also the K > 1 of both views fusing
     distinct objects (``,distinct``); for each descriptor."""
     return [
@@ -530,7 +593,7 @@ def rerank_settings(
         for v in view_sets
         for n in ns
         for r in RERANK_RULES
-        if _rerank_scored(r, n, detail_n)
+        if r in rules and _rerank_scored(r, n, detail_n)
         for k in ks
         for pe in _per_entry_variants(k, v, distinct)
         for f in (RERANK_FUSIONS if k > 1 else RERANK_FUSIONS[:1])
@@ -545,7 +608,9 @@ def _of(setting: str) -> str:
 
 #: The re-ranking grid's pieces, each measured alone and with the others: the rules before
 #: placement and agreement (``rerank``), those and the placement rules (``rerank_place``), those
-#: and the agreement rules (``rerank_agree``), every rule (``rerank_both``).
+#: and the agreement rules (``rerank_agree``), every rule (``rerank_both``).  The headline
+#: (``memory``) chooses among the fusion grid and the rules before; ``memory_every_rule`` among
+#: the fusion grid and every rule.
 RERANK_PIECES: dict[str, frozenset[str]] = {
     "rerank_place": frozenset(PLACE_RULES - AGREE_RULES),
     "rerank_agree": frozenset(AGREE_RULES - PLACE_RULES),
@@ -601,7 +666,10 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
             with_piece = [st for st in rr if _rule_of(st) not in new or _rule_of(st) in rules]
             if len(with_piece) > len(before):
                 grids[piece + tag] = with_piece
-        grids["memory" + tag] = fused + rr
+        # the headline: fusion and the rules before the pieces; beside it, every rule
+        grids["memory" + tag] = fused + before
+        if len(rr) > len(before):
+            grids["memory_every_rule" + tag] = fused + rr
     if len(descs) > 1:
         grids["memory_any"] = list(settings) + list(rerank)
     cols: dict[str, dict[str, float]] = {"paper": paper}
@@ -612,6 +680,12 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
             cols[f"{g}_held_out"] = _per_affordance(rows, lambda r, c=choices[g]: r["fused"][c[r["class"]]])
     cols["oracle"] = _per_affordance(rows, lambda r: r["oracle"])
     cols["whole_object"] = _per_affordance(rows, lambda r: r["whole"])
+    # per target class, each held-out column and the oracle (e.g. the knives' grasp from a memory without knives)
+    per_class: dict[str, dict[str, dict[str, float]]] = {}
+    for c in sorted({r["class"] for r in rows}):
+        rc = [r for r in rows if r["class"] == c]
+        per_class[c] = {g: _per_affordance(rc, lambda r, st=ch[c]: r["fused"][st]) for g, ch in choices.items()}
+        per_class[c]["oracle"] = _per_affordance(rc, lambda r: r["oracle"])
     in_sample = {st: _mean(_per_affordance(rows, lambda r, st=st: r["fused"][st])) for st in [*settings, *rerank]}
     best = {}
     for g in [g for g in grids if g.startswith(("fused", "rerank"))]:
@@ -643,6 +717,7 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
             "best_of": best,
             "means": {k: round(v, 6) for k, v in in_sample.items()},
         },
+        "per_class_held_out": per_class,
         "absent_fraction": absent,
         "held_out_absent_emptied": emptied,
     }
