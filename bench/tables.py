@@ -617,8 +617,27 @@ def memory_umdi(results: Path) -> str:
             f"target mask `{s['target_mask']}`, CRF {'on' if s['crf_applied'] else 'off'}; "
             f"{s['seconds'] / 60:.0f} min{_memory_grid_note(s)}. File: {_provenance(name)}."
         )
+        lines += _memory_default_grid_line(s, f"{name}_default_grid")
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _memory_default_grid_line(s: dict, name: str) -> list[str]:
+    """The same protocol with the default grid, when committed: its time, and whether every
+    setting it scores has the figure of the bigger run."""
+    try:
+        d = _load(f"{name}.json")
+    except MissingResult:
+        return []
+    means, big = d["in_sample"]["means"], s["in_sample"]["means"]
+    same = all(big.get(k) == v for k, v in means.items())
+    return [
+        "",
+        f"With the default grid (no `--rerank-rules`: {len(means)} settings) the same protocol took "
+        f"{d['seconds'] / 60:.0f} min, every setting's figure "
+        + ("equal to the run above" if same else "**not** equal to the run above")
+        + f", the headline {d['mean']['memory_held_out']:.3f}. File: {_provenance(name)}.",
+    ]
 
 
 def _memory_grid_note(s: dict) -> str:
@@ -1085,6 +1104,40 @@ def runtimes(results: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
+def runtime_umdi(results: Path) -> str:
+    """UMD_i's pair protocol with each runtime (``affcorrs eval umdi --runtime``), one after the
+    other: the means, the largest per-affordance difference and the backbone stage's time."""
+    lines = [
+        "| split | runtime | mean IoU | mean Fw | largest difference from torch (per affordance, IoU / Fw) "
+        "| backbone stage | whole run |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    notes = []
+    for split in ("intra", "inter"):
+        runs = {rt: _load(f"umdi_vgg16_hed_{split}_saliency_rt_{rt}.json") for rt in ("torch", "onnxruntime")}
+        base = runs["torch"]
+        for rt, s in runs.items():
+            pa, pb = s["per_affordance"], base["per_affordance"]
+            d_iou = max(abs(pa[a]["iou"] - pb[a]["iou"]) for a in pb)
+            d_fw = max(abs(pa[a]["fw"] - pb[a]["fw"]) for a in pb)
+            t, tb = s["stage_seconds"]["backbone"], base["stage_seconds"]["backbone"]
+            lines.append(
+                f"| {split} | {s['config']['runtime']} | {s['mean']['iou']:.3f} | {s['mean']['fw']:.3f} | "
+                + ("-" if rt == "torch" else f"{d_iou:.1e} / {d_fw:.1e}")
+                + f" | {t:.1f} s" + ("" if rt == "torch" else f" ({t / tb:.2f}x)")
+                + f" | {s['seconds']:.0f} s" + ("" if rt == "torch" else f" ({s['seconds'] / base['seconds']:.2f}x)") + " |"
+            )  # fmt: skip
+            notes.append(_provenance(f"umdi_vgg16_hed_{split}_saliency_rt_{rt}"))
+    s0 = runs["torch"]
+    lines += [
+        "",
+        f"`{s0['backbone']}`, weights {_weights(s0)}, target mask `{s0['target_mask']}`, CRF on, "
+        f"{s0['workers']} workers (one torch thread each), the four runs one after the other. Files: "
+        + "; ".join(notes) + ".",
+    ]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
 def label_throughput(results: Path) -> str:
     """Images per second of ``affcorrs label`` per storage and engine, and S3 against local files
     for each engine configuration (``bench/label_throughput.py``, in one run)."""
@@ -1330,6 +1383,7 @@ TABLES: dict[str, Callable[[Path], str]] = {
     "skills_composites": skills_composites,
     "sim_seed0_10_trials": sim_seed0_10_trials,
     "memory_umdi": memory_umdi,
+    "runtime_umdi": runtime_umdi,
     "memory_descriptors": memory_descriptors,
     "memory_speed": memory_speed,
     "memory_scale": memory_scale,

@@ -59,7 +59,10 @@ needs_umdi_and_hed = pytest.mark.needs(
 @needs_umdi_and_hed
 def test_vgg16_hed_umdi_pairs_are_golden(tmp_path: Path, two_threads) -> None:
     g = json.loads((GOLDEN / "vgg16_hed_intra_saliency_12.json").read_text())
-    s = run_umdi(tmp_path / "g", "intra", backbone="vgg16_hed", target_mask="saliency", limit=12)
+    # torch's fp32 forward, as recorded (runtime auto may take a graph runtime here: within 2e-6, not exact)
+    s = run_umdi(
+        tmp_path / "g", "intra", backbone="vgg16_hed", target_mask="saliency", limit=12, config={"runtime": "torch"}
+    )
     assert s["weights"]["sha256"].startswith(g["weights_sha256_prefix"])
     rows = {(r["support"], r["target"], r["affordance"]): r for r in read_pairs_csv(tmp_path / "g" / "pairs.csv")[0]}
     want = {(p["support"], p["target"], p["affordance"]): p for p in g["pairs"]}

@@ -137,10 +137,13 @@ def test_backbone_precision_resolves_auto_for_the_cpu(cpu_caps):
     assert runtime.backbone_precision("fp16") == "fp16"  # the device is the caller's to check
 
 
-def test_runtime_auto_is_torch_until_measured(monkeypatch):
-    assert runtime.AUTO_RULES == ()  # torch everywhere until a quiet bench run fills the table
-    c = resolve_runtime()
+def test_runtime_auto_is_torch_where_nothing_was_measured(monkeypatch):
+    # the shipped table: vgg16_hed on an AVX2 CPU only, each row citing the records that measured it
+    assert [(r.backbone, r.isa, r.runtime) for r in runtime.AUTO_RULES] == [("vgg16_hed", ("avx2",), "onnxruntime")]
+    assert all(r.source.startswith("docs/results/") for r in runtime.AUTO_RULES)
+    c = resolve_runtime(backbone="dino_vits8")
     assert (c.requested, c.used, c.version) == ("auto", "torch", torch.__version__) and "AUTO_RULES" in c.why
+    assert resolve_runtime(backbone="vgg16_hed", isa={"avx2": False}).used == "torch"
     assert resolve_runtime("torch") == RuntimeChoice("torch", "torch", "asked for", torch.__version__)
     with pytest.raises(ConfigError, match="runtime must be auto or one of"):
         resolve_runtime("tensorrt")

@@ -291,10 +291,18 @@ class AutoRule:
     source: str
 
 
-#: what ``runtime: auto`` takes, from quiet runs of ``bench/bench_runtime.py``: the first row that
-#: matches the backbone and the CPU's ISA, and whose runtime is installed, wins; torch when none
-#: does (until a runtime is measured faster on a kind of CPU, torch runs everywhere)
-AUTO_RULES: tuple[AutoRule, ...] = ()
+#: what ``runtime: auto`` takes: a runtime ``bench/bench_runtime.py`` measured at least 10% faster
+#: than torch for that backbone on a CPU with that ISA, and with which UMD_i's figures equal torch's
+#: to three decimals.  The first row that matches the backbone and the CPU's ISA, and whose runtime
+#: is installed, wins; torch when none does (docs/performance.md, "Runtimes")
+AUTO_RULES: tuple[AutoRule, ...] = (
+    AutoRule(
+        "vgg16_hed",
+        ("avx2",),
+        "onnxruntime",
+        "docs/results/runtime.json; UMD_i: docs/results/umdi_vgg16_hed_{intra,inter}_saliency_rt_onnxruntime.json",
+    ),
+)
 
 
 class ForwardRunner(Protocol):
