@@ -13,12 +13,14 @@ from affcorrs.errors import InputError
 from affcorrs.eval.memory import (
     DEFAULT_RERANK_RULES,
     DETAIL_N,
+    grid_rerank_rules,
     held_out_choice,
     rerank_settings,
     resummarise,
     run_memory,
     summarise,
 )
+from affcorrs.memory import RERANK_RULES
 from helpers.library import TINY_CONFIG
 from helpers.models import TINY_VIT
 
@@ -78,6 +80,15 @@ def test_summary_measures_placement_and_agreement_alone_and_together():
     assert s["per_class_held_out"]["knife"]["oracle"]["grasp"] == 1.0
 
 
+def test_grid_rerank_rules_reads_all_a_list_or_names_and_refuses_sim():
+    assert grid_rerank_rules("all") == tuple(r for r in RERANK_RULES if r != "sim")
+    assert grid_rerank_rules("qt, agree,qt") == ("qt", "agree") == grid_rerank_rules(["qt", "agree"])
+    assert "place" not in DEFAULT_RERANK_RULES and "qt" in DEFAULT_RERANK_RULES
+    for bad in ("sim", "qt,votes", ""):
+        with pytest.raises(InputError, match="the grid cannot score"):
+            grid_rerank_rules(bad)
+
+
 def test_resummarise_refuses_a_folder_without_a_run(tmp_path):
     with pytest.raises(InputError, match="no finished memory-protocol run"):
         resummarise(tmp_path)
@@ -127,7 +138,7 @@ def test_run_memory_writes_rows_whose_columns_agree(umdi_small, tiny_vit_file, t
 def test_run_memory_scores_the_placement_and_agreement_rules_asked_for(umdi_small, tiny_vit_file, tmp_path):
     model = AffCorrs.from_pretrained(TINY_VIT, weights=tiny_vit_file, config=TINY_CONFIG)
     kw = {"ks": (1,), "rules": ("mean",), "rerank_ns": (3,), "rerank_ks": (1, 2)}
-    with pytest.raises(InputError, match="cannot be scored"):
+    with pytest.raises(InputError, match="cannot score"):
         run_memory(model, "memory-intra", umdi_small.root, tmp_path / "bad", rerank_rules=("sim",), **kw)
     assert not (tmp_path / "bad").exists()
     rules = ("qt", "agree", "qt+place")
@@ -186,7 +197,7 @@ def test_cli_memory_split_refuses_options_it_does_not_take(tmp_path, capsys):
     assert "--rerank-rules is for the memory splits" in capsys.readouterr().err
     argv = ["eval", "umdi", "--split", "memory-intra", "--rerank-rules", "qt,sim,votes", "--out", str(tmp_path / "o")]
     assert main(argv) == 2
-    assert "cannot score: ['sim', 'votes']" in capsys.readouterr().err
+    assert "the grid cannot score ['sim', 'votes']" in capsys.readouterr().err
     argv = ["eval", "umdi", "--split", "memory-intra", "--descriptors", "cls", "--backbone", "vgg16_hed"]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     assert "vgg16_hed has no class token" in capsys.readouterr().err

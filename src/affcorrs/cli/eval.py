@@ -15,11 +15,11 @@ from ..datasets.umdi import ENV_VAR, MEMORY_SPLITS, SPLITS
 from ..errors import InputError
 from ..eval.baselines import FOOTPRINTS
 from ..eval.harness import run_umdi
-from ..eval.memory import DEFAULT_KS, DEFAULT_RERANK_RULES, run_memory
+from ..eval.memory import DEFAULT_KS, DEFAULT_RERANK_RULES, grid_rerank_rules, run_memory
 from ..eval.methods import METHODS
 from ..eval.presence import run_presence
 from ..eval.settings import CALIBRATIONS, TARGET_MASKS
-from ..memory import DESCRIPTORS, RERANK_RULES
+from ..memory import DESCRIPTORS
 from .args import add_model_args, config_from_args, model_from_args, resolve_backbone
 
 __all__ = ["add_eval_parser", "cmd_eval_umdi"]
@@ -218,16 +218,7 @@ def _memory(args: argparse.Namespace) -> int:
                 f"--descriptors {args.descriptors!r} names unknown descriptors {bad}",
                 f"choose among {', '.join(DESCRIPTORS)}, e.g. --descriptors pooled,cls",
             )
-    rules = DEFAULT_RERANK_RULES
-    if args.rerank_rules is not None:
-        given = [v.strip() for v in str(args.rerank_rules).split(",") if v.strip()]
-        rules = tuple(r for r in RERANK_RULES if r != "sim") if given == ["all"] else tuple(dict.fromkeys(given))
-        wrong = [r for r in rules if r not in RERANK_RULES or r == "sim"]
-        if wrong or not rules:
-            raise InputError(
-                f"--rerank-rules {args.rerank_rules!r} names rules the grid cannot score: {wrong or 'none'}",
-                f"choose among {', '.join(r for r in RERANK_RULES if r != 'sim')}, or all",
-            )
+    rules = DEFAULT_RERANK_RULES if args.rerank_rules is None else grid_rerank_rules(str(args.rerank_rules))
     _refuse_pair_flags(
         args,
         ("--limit",),

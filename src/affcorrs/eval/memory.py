@@ -85,6 +85,7 @@ __all__ = [
     "RERANK_FUSIONS",
     "RERANK_KS",
     "RERANK_NS",
+    "grid_rerank_rules",
     "held_out_choice",
     "rerank_settings",
     "resummarise",
@@ -108,6 +109,26 @@ RERANK_FUSIONS: tuple[str, ...] = ("mean", "vote")
 DEFAULT_RERANK_RULES: tuple[str, ...] = tuple(
     r for r in RERANK_RULES if r != "sim" and r not in PLACE_RULES | AGREE_RULES
 )
+
+
+def grid_rerank_rules(rules: Sequence[str] | str) -> tuple[str, ...]:
+    """The re-ranking rules a grid scores, checked: ``"all"`` (every rule but ``sim``), a
+    comma-separated list, or a sequence of rule names (duplicates dropped, order kept).
+
+    Raises:
+        InputError: an unknown rule, ``sim`` (retrieval's own order, never re-ranked), or none.
+    """
+    names = [v.strip() for v in rules.split(",") if v.strip()] if isinstance(rules, str) else list(rules)
+    if names == ["all"]:
+        return tuple(r for r in RERANK_RULES if r != "sim")
+    out = tuple(dict.fromkeys(names))
+    wrong = [r for r in out if r not in RERANK_RULES or r == "sim"]
+    if wrong or not out:
+        raise InputError(
+            f"re-ranking rules {list(out)}: the grid cannot score {wrong or 'none'}",
+            f"choose among {', '.join(r for r in RERANK_RULES if r != 'sim')}, or all (--rerank-rules all)",
+        )
+    return out
 
 
 def _desc(descriptor: str) -> str:
@@ -175,12 +196,7 @@ def run_memory(
     """
     if split not in umdi.MEMORY_SPLITS:
         raise ValueError(f"split must be one of {umdi.MEMORY_SPLITS}, not {split!r}")
-    wrong = [r for r in rerank_rules if r not in RERANK_RULES or r == "sim"]
-    if wrong or not rerank_rules:
-        raise InputError(
-            f"re-ranking rules {list(rerank_rules)}: {wrong or 'none'} cannot be scored",
-            f"choose among {', '.join(r for r in RERANK_RULES if r != 'sim')}, or all",
-        )
+    rerank_rules = grid_rerank_rules(rerank_rules)
     bad = [d for d in descriptors if d not in DESCRIPTORS]
     if bad or not descriptors:
         raise ValueError(f"descriptors must be among {DESCRIPTORS}, got {list(descriptors)}")
