@@ -601,7 +601,7 @@ def memory_umdi(results: Path) -> str:
             lines.append("")
             lines.append(
                 "The knives' grasp from a memory without knives (memory-inter, held out): "
-                + "; ".join(f"{label.split(' (')[0].strip('*')} {knife[g]['grasp']:.3f}" for g, label in (
+                + "; ".join(f"{label} {knife[g]['grasp']:.3f}" for g, label in (
                     ("rerank", "re-ranking, the rules before"), ("rerank_place", "with placement's"),
                     ("rerank_agree", "with agreement's"), ("rerank_both", "with both"), ("memory", "the headline"),
                     ("oracle", "oracle")) if g in knife and "grasp" in knife[g])

@@ -147,15 +147,10 @@ def cmd_eval_umdi(args: argparse.Namespace) -> int:
         return _presence(args) if args.presence else _memory(args)
     if args.presence:
         raise InputError("--presence is for the memory splits", "use --split memory-inter or memory-intra")
-    if args.top_k is not None or args.descriptors is not None or args.rerank_rules is not None:
-        flag = (
-            "--top-k"
-            if args.top_k is not None
-            else "--descriptors"
-            if args.descriptors is not None
-            else "--rerank-rules"
-        )
-        raise InputError(f"{flag} is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
+    memory_only = {"--top-k": args.top_k, "--descriptors": args.descriptors, "--rerank-rules": args.rerank_rules}
+    given = [flag for flag, value in memory_only.items() if value is not None]
+    if given:
+        raise InputError(f"{given[0]} is for the memory splits", "use --split memory-inter or memory-intra, or drop it")
     s = run_umdi(
         args.out,
         args.split,

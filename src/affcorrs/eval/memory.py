@@ -82,6 +82,7 @@ __all__ = [
     "DEFAULT_KS",
     "DEFAULT_RERANK_RULES",
     "DETAIL_N",
+    "PIECE_RULES",
     "RERANK_FUSIONS",
     "RERANK_KS",
     "RERANK_NS",
@@ -103,12 +104,12 @@ RERANK_NS: tuple[int | str, ...] = (3, 5, 10, "all")
 RERANK_KS: tuple[int, ...] = (1, 2, 3)
 #: How the first K re-ranked views are fused: their score maps' mean, or a vote of their masks.
 RERANK_FUSIONS: tuple[str, ...] = ("mean", "vote")
+#: The placement and agreement rules: the re-ranking grid's pieces (:data:`RERANK_PIECES`).
+PIECE_RULES: frozenset[str] = PLACE_RULES | AGREE_RULES
 #: The re-ranking rules the grid scores by default: every rule but ``sim`` (retrieval's own order)
-#: and the placement and agreement rules, which the protocol measures on request
-#: (``--rerank-rules all``) and which do not beat the others held out (docs/memory.md).
-DEFAULT_RERANK_RULES: tuple[str, ...] = tuple(
-    r for r in RERANK_RULES if r != "sim" and r not in PLACE_RULES | AGREE_RULES
-)
+#: and :data:`PIECE_RULES`, which the protocol measures on request (``--rerank-rules all``) and
+#: which do not beat the others held out (docs/memory.md).
+DEFAULT_RERANK_RULES: tuple[str, ...] = tuple(r for r in RERANK_RULES if r != "sim" and r not in PIECE_RULES)
 
 
 def grid_rerank_rules(rules: Sequence[str] | str) -> tuple[str, ...]:
@@ -147,6 +148,22 @@ def _per_entry_variants(k: int, views: str, distinct: bool) -> tuple[int | None,
     may be fused) and, with ``distinct`` where it can change the views fused (K > 1, more than
     one view per object), 1."""
     return (None, 1) if distinct and k > 1 and len(VIEW_SETS[views]) > 1 else (None,)
+
+
+def _fusion_grid(
+    ks: Sequence[int], rules: Sequence[str], view_sets: Sequence[str], descriptors: Sequence[str], distinct: bool
+) -> list[tuple[int, str, str, str, int | None]]:
+    """The retrieval-order grid, as ``(K, rule, views, descriptor, views per entry)`` (K = 1 once,
+    with the first rule: one view fuses to itself under every rule)."""
+    return [
+        (k, r, v, d, pe)
+        for d in descriptors
+        for v in view_sets
+        for r in rules
+        for k in ks
+        if not (k == 1 and r != rules[0])
+        for pe in _per_entry_variants(k, v, distinct)
+    ]
 
 
 def run_memory(
@@ -263,15 +280,7 @@ def run_memory(
             say(f"supports: {i + 1}/{len(needed)} described ({time.perf_counter() - t0:.0f} s)")
     t_supports = time.perf_counter() - t0
 
-    settings = [
-        (k, r, v, d, pe)
-        for d in descriptors
-        for v in view_sets
-        for r in rules
-        for k in ks
-        if not (k == 1 and r != rules[0])
-        for pe in _per_entry_variants(k, v, distinct)
-    ]
+    settings = _fusion_grid(ks, rules, view_sets, descriptors, distinct)
     rankings = [(vs, d) for d in descriptors for vs in view_sets]
     rows_path = out / "rows.jsonl"
     n_rows = 0
@@ -492,13 +501,7 @@ def resummarise(out_dir: Path | str) -> dict[str, Any]:
             f"{out} holds no finished memory-protocol run ({e})", "give the --out folder of a run"
         ) from None
     settings = [
-        _setting(k, r, v, d, pe)
-        for d in g["descriptors"]
-        for v in g["view_sets"]
-        for r in g["rules"]
-        for k in g["ks"]
-        if not (k == 1 and r != g["rules"][0])
-        for pe in _per_entry_variants(k, v, g["distinct"])
+        _setting(*x) for x in _fusion_grid(g["ks"], g["rules"], g["view_sets"], g["descriptors"], g["distinct"])
     ]
     rr = rerank_settings(
         g["view_sets"],
@@ -630,7 +633,7 @@ def _of(setting: str) -> str:
 RERANK_PIECES: dict[str, frozenset[str]] = {
     "rerank_place": frozenset(PLACE_RULES - AGREE_RULES),
     "rerank_agree": frozenset(AGREE_RULES - PLACE_RULES),
-    "rerank_both": frozenset(PLACE_RULES | AGREE_RULES),
+    "rerank_both": PIECE_RULES,
 }
 
 
@@ -674,12 +677,11 @@ def summarise(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], rerank
         tag = "" if d == "pooled" else f"_{d}"
         fused = [st for st in settings if _of(st) == d]
         rr = [st for st in rerank if _of(st) == d]
-        new = PLACE_RULES | AGREE_RULES
-        before = [st for st in rr if _rule_of(st) not in new]
+        before = [st for st in rr if _rule_of(st) not in PIECE_RULES]
         grids["top1" + tag] = [st for st in fused if st.startswith("k=1,")]
         grids["fused" + tag], grids["rerank" + tag] = fused, before
         for piece, rules in RERANK_PIECES.items():
-            with_piece = [st for st in rr if _rule_of(st) not in new or _rule_of(st) in rules]
+            with_piece = [st for st in rr if _rule_of(st) not in PIECE_RULES or _rule_of(st) in rules]
             if len(with_piece) > len(before):
                 grids[piece + tag] = with_piece
         # the headline: fusion and the rules before the pieces; beside it, every rule
