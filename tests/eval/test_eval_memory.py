@@ -92,6 +92,25 @@ def test_grid_rerank_rules_reads_all_a_list_or_names_and_refuses_sim():
 def test_resummarise_refuses_a_folder_without_a_run(tmp_path):
     with pytest.raises(InputError, match="no finished memory-protocol run"):
         resummarise(tmp_path)
+    # files of the wrong shape: a list for the summary, rows that are not objects
+    (tmp_path / "summary.json").write_text("[1, 2]")
+    (tmp_path / "rows.jsonl").write_text("{}\n")
+    with pytest.raises(InputError, match="no finished memory-protocol run .TypeError"):
+        resummarise(tmp_path)
+    grid = {"ks": [1], "rules": ["mean"], "view_sets": ["original"], "descriptors": ["pooled"], "distinct": True,
+            "rerank_ns": [3], "rerank_ks": [1], "cycle_checked_views": 10, "rerank_rules": ["qt"]}  # fmt: skip
+    (tmp_path / "summary.json").write_text(json.dumps({"grid": grid}))
+    (tmp_path / "rows.jsonl").write_text("[1]\n")
+    with pytest.raises(InputError, match="no finished memory-protocol run"):
+        resummarise(tmp_path)
+    # a row that lacks a setting of the grid is named by its line; nothing is rewritten
+    full = {"k=1,rule=mean,views=original": 0.5, "rerank=qt,n=3,k=1,views=original": 0.6}
+    row = {"class": "mug", "affordance": "grasp", "fused": full}
+    lines = [json.dumps(row), json.dumps({**row, "fused": {"k=1,rule=mean,views=original": 0.5}})]
+    (tmp_path / "rows.jsonl").write_text("\n".join(lines))
+    with pytest.raises(InputError, match=r"1 of the 2 rows \(the first: line 2\) lack settings"):
+        resummarise(tmp_path)
+    assert json.loads((tmp_path / "summary.json").read_text()) == {"grid": grid}
 
 
 @pytest.mark.slow

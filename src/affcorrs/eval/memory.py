@@ -39,6 +39,7 @@ import numpy as np
 from ..crf import CRFParams
 from ..datasets import umdi
 from ..errors import InputError
+from ..inputs import MAX_JSON_BYTES, read_file
 from ..library.cache import cached_features
 from ..memory import (
     AGREE_RULES,
@@ -492,30 +493,37 @@ def resummarise(out_dir: Path | str) -> dict[str, Any]:
         InputError: the folder lacks the run's files, or the rows do not hold the grid's settings.
     """
     out = Path(out_dir)
-    try:
-        old = json.loads((out / "summary.json").read_text(encoding="utf-8"))
-        rows = [json.loads(line) for line in (out / "rows.jsonl").read_text(encoding="utf-8").splitlines()]
+    fix = "give the --out folder of a finished memory-protocol run"
+    try:  # the run's own files, read as any outside file (regular, bounded), then their shape checked
+        old = json.loads(read_file(out / "summary.json", "the run's summary.json", max_bytes=MAX_JSON_BYTES))
+        text = read_file(out / "rows.jsonl", "the run's rows.jsonl").decode("utf-8")
+        rows = [json.loads(line) for line in text.splitlines()]
         g = old["grid"]
-    except (OSError, ValueError, KeyError) as e:
+        settings = [
+            _setting(*x) for x in _fusion_grid(g["ks"], g["rules"], g["view_sets"], g["descriptors"], g["distinct"])
+        ]
+        rr = rerank_settings(
+            g["view_sets"],
+            g["rerank_ns"],
+            g["rerank_ks"],
+            g["cycle_checked_views"],
+            g["descriptors"],
+            g["distinct"],
+            g["rerank_rules"],
+        )
+        lacking = [
+            i
+            for i, r in enumerate(rows)
+            if not isinstance(r["fused"], dict) or not set(settings + rr) <= set(r["fused"])
+        ]
+    except InputError as e:  # a file missing, not regular or too large: read_file says which
+        raise InputError(f"{out} holds no finished memory-protocol run ({e.message})", fix) from None
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise InputError(f"{out} holds no finished memory-protocol run ({type(e).__name__}: {e})", fix) from None
+    if lacking:
         raise InputError(
-            f"{out} holds no finished memory-protocol run ({e})", "give the --out folder of a run"
-        ) from None
-    settings = [
-        _setting(*x) for x in _fusion_grid(g["ks"], g["rules"], g["view_sets"], g["descriptors"], g["distinct"])
-    ]
-    rr = rerank_settings(
-        g["view_sets"],
-        g["rerank_ns"],
-        g["rerank_ks"],
-        g["cycle_checked_views"],
-        g["descriptors"],
-        g["distinct"],
-        g["rerank_rules"],
-    )
-    missing = [st for st in [*settings, *rr] if rows and st not in rows[0]["fused"]]
-    if missing:
-        raise InputError(
-            f"the rows lack {len(missing)} settings of the grid (e.g. {missing[0]})", "run the protocol again"
+            f"{len(lacking)} of the {len(rows)} rows (the first: line {lacking[0] + 1}) lack settings of the run's grid",
+            "run the protocol again",
         )
     new = {**old, **summarise(rows, settings, rr), "resummarised": True}
     save_json(out / "summary.json", new)
